@@ -1,0 +1,55 @@
+"""fingerik-torch: differentiable inverse kinematics of coupled humanoid fingers in PyTorch.
+
+The finger model is imported eagerly; the solvers, the learner and the URDF loader (which pulls
+in pytorch-kinematics) load on first use.
+"""
+
+from importlib import import_module
+from typing import Any
+
+from .finger import CoupledChain, CoupledFinger, Hand
+from .spec import INDEX, LITTLE, MIDDLE, PRESETS, RING, FingerSpec, get_spec
+from .status import Status
+
+_LAZY = {
+    "load_urdf": "urdf",
+    "PaperMLP": "learn.mlp",
+    "paper_gradients": "learn.gradients",
+    "AdaptiveLR": "learn.adaptive_lr",
+    "solve_online": "learn.online",
+    "OnlineResult": "learn.online",
+    "paper_trajectory": "learn.trajectory",
+    "IKResult": "solve.result",
+    "solve_exact": "solve.exact",
+    "solve_dls": "solve.dls",
+    "AmortizedIK": "solve.amortized",
+}
+
+__all__ = [
+    "FingerSpec",
+    "INDEX",
+    "MIDDLE",
+    "RING",
+    "LITTLE",
+    "PRESETS",
+    "get_spec",
+    "CoupledChain",
+    "CoupledFinger",
+    "Hand",
+    "Status",
+    *_LAZY,
+]
+
+__version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -1,0 +1,204 @@
+"""The coupled finger and the hand as differentiable ``nn.Module``s (eqs 1-5, Sec. 7.2)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from . import kinematics, workspace
+from ._checks import check_points
+from .geometry import LowerBounded
+from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
+
+__all__ = ["CoupledChain", "CoupledFinger", "Hand"]
+
+
+class Fixed(nn.Module):
+    """A constant tensor held as a buffer, the non-learnable twin of ``LowerBounded``."""
+
+    def __init__(self, value: Tensor) -> None:
+        super().__init__()
+        self.register_buffer("value", value)
+
+    def forward(self) -> Tensor:
+        return self.value
+
+
+def _limits_tensor(specs: Sequence[FingerSpec], dtype: torch.dtype) -> Tensor:
+    unbounded = ((-math.inf, math.inf), (-math.inf, math.inf))
+    return torch.tensor([spec.limits or unbounded for spec in specs], dtype=dtype)  # (F, 2, 2)
+
+
+class CoupledChain(nn.Module):
+    """Kinematics shared by one coupled finger and by F of them side by side.
+
+    Subclasses fix ``event_shape``: ``(2,)`` for a finger, ``(F, 2)`` for a hand. The geometry has
+    the shape of the fingers, ``lengths`` ``(*fingers, 3)`` and ``coupling`` ``(*fingers)``, and is
+    cast to the dtype of each input, so a float64 finger serves float32 and float64 callers.
+    """
+
+    event_shape: tuple[int, ...]
+
+    def __init__(self, specs: Sequence[FingerSpec], learnable: bool, dtype: torch.dtype, squeeze: bool) -> None:
+        super().__init__()
+        lengths = torch.tensor([spec.lengths for spec in specs], dtype=dtype)  # (F, 3)
+        coupling = torch.tensor([spec.coupling for spec in specs], dtype=dtype)  # (F,)
+        limits = _limits_tensor(specs, dtype)  # (F, 2, 2)
+        if squeeze:
+            lengths, coupling, limits = lengths[0], coupling[0], limits[0]
+        self.names = tuple(spec.name for spec in specs)
+        self._has_limits = tuple(spec.limits is not None for spec in specs)
+        self.link_lengths = LowerBounded(lengths, 0.0) if learnable else Fixed(lengths)
+        self.joint_coupling = LowerBounded(coupling, -1.0) if learnable else Fixed(coupling)
+        self.register_buffer("limits", limits)
+
+    # geometry ---------------------------------------------------------------------------------
+    @property
+    def lengths(self) -> Tensor:
+        """``(*fingers, 3)`` link lengths (l1, l2, l3) in metres."""
+        return self.link_lengths()
+
+    @property
+    def coupling(self) -> Tensor:
+        """``(*fingers)`` coupling lambda of eq. 1."""
+        return self.joint_coupling()
+
+    @property
+    def learnable(self) -> bool:
+        return isinstance(self.link_lengths, LowerBounded)
+
+    @property
+    def device(self) -> torch.device:
+        return self.limits.device
+
+    def geometry(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """``(lengths, coupling)`` in ``like``'s dtype (differentiable when learnable)."""
+        return self.lengths.to(like.dtype), self.coupling.to(like.dtype)
+
+    def check_theta(self, theta: object) -> Tensor:
+        return check_points(theta, "theta", self.event_shape, "(theta1, theta2)", self.device)
+
+    def check_targets(self, targets: object) -> Tensor:
+        return check_points(targets, "targets", self.event_shape, "(x, y) in metres", self.device)
+
+    # kinematics -------------------------------------------------------------------------------
+    def forward(self, theta: Tensor) -> Tensor:
+        """Fingertip ``(..., *event_shape)`` = (x_f, y_f) in metres for theta (theta1, theta2)."""
+        theta = self.check_theta(theta)
+        return kinematics.fingertip(theta, *self.geometry(theta))
+
+    def jacobian(self, theta: Tensor) -> Tensor:
+        """Analytic Jacobian ``(..., *event_shape[:-1], 2, 2)`` of the fingertip in theta."""
+        theta = self.check_theta(theta)
+        return kinematics.fingertip_jacobian(theta, *self.geometry(theta))
+
+    def joints(self, theta: Tensor) -> Tensor:
+        """Full joint vector ``(..., *event_shape[:-1], 3)`` = (theta1, theta2, theta3), eq. 4."""
+        theta = self.check_theta(theta)
+        return kinematics.joint_angles(theta, self.geometry(theta)[1])
+
+    def posture(self, theta: Tensor) -> Tensor:
+        """Posture theta_f ``(..., *event_shape[:-1])``, eq. 5."""
+        theta = self.check_theta(theta)
+        return kinematics.posture(theta, self.geometry(theta)[1])
+
+    # workspace --------------------------------------------------------------------------------
+    @property
+    def theta2_max(self) -> Tensor:
+        """The paper's theta2,max in radians, from its auxiliary equation (Sec. 7.2)."""
+        return workspace.theta2_max(self.lengths, self.coupling)
+
+    @property
+    def theta2_singular(self) -> Tensor:
+        """theta2* in radians: the first theta2 > 0 where det J = 0."""
+        return workspace.theta2_singular(self.lengths, self.coupling)
+
+    @property
+    def reach(self) -> tuple[Tensor, Tensor]:
+        """``(r_min, r_max)`` in metres: the annulus of reachable fingertips."""
+        return workspace.reach(self.lengths, self.coupling)
+
+    def is_reachable(self, targets: Tensor, tolerance: float = 0.0) -> Tensor:
+        """Boolean ``(..., *event_shape[:-1])``: r_min - tolerance <= abs(p) <= r_max + tolerance.
+
+        Non-finite targets are not reachable.
+        """
+        targets = self.check_targets(targets)
+        r_min, r_max = (r.to(targets.dtype) for r in self.reach)
+        distance = torch.linalg.vector_norm(targets, dim=-1)
+        return (distance >= r_min - tolerance) & (distance <= r_max + tolerance) & targets.isfinite().all(-1)
+
+    def _spec(self, index: tuple[int, ...]) -> FingerSpec:
+        lengths, coupling, limits = self.lengths[index], self.coupling[index], self.limits[index]
+        finger = index[0] if index else 0
+        has_limits = self._has_limits[finger]
+        return FingerSpec(
+            self.names[finger],
+            tuple(lengths.tolist()),
+            float(coupling),
+            tuple(map(tuple, limits.tolist())) if has_limits else None,
+        )
+
+
+class CoupledFinger(CoupledChain):
+    """One planar finger with theta3 = lambda * theta2.
+
+    Args:
+        spec: a ``FingerSpec`` or a preset name (``"index"``, ``"middle"``, ``"ring"``, ``"little"``).
+        learnable: hold the lengths and lambda as ``nn.Parameter``s (kept > 0 and > -1) instead
+            of buffers, to calibrate the finger by gradient descent.
+        dtype: storage dtype of the geometry; inputs of other floating dtypes are served too.
+
+    Example:
+        >>> finger = CoupledFinger(INDEX)
+        >>> finger(torch.zeros(5, 2, dtype=torch.float64)).shape
+        torch.Size([5, 2])
+    """
+
+    event_shape = (2,)
+
+    def __init__(self, spec: FingerSpec | str, learnable: bool = False, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__([get_spec(spec)], learnable, dtype, squeeze=True)
+
+    def to_spec(self) -> FingerSpec:
+        """The current geometry as a ``FingerSpec`` (after calibration, the learned values)."""
+        return self._spec(())
+
+    def extra_repr(self) -> str:
+        lengths = ", ".join(f"{v:.4g}" for v in self.lengths.tolist())
+        return f"{self.names[0]!r}, lengths=({lengths}), coupling={float(self.coupling):.4g}"
+
+
+class Hand(CoupledChain):
+    """F coupled fingers batched over a finger dimension (default: the four of Table 1).
+
+    ``hand(theta)`` maps ``(..., F, 2)`` angles to ``(..., F, 2)`` fingertips, and
+    ``hand.jacobian(theta)`` gives ``(..., F, 2, 2)``. Arguments as for ``CoupledFinger``.
+    """
+
+    def __init__(
+        self,
+        specs: Sequence[FingerSpec | str] = (INDEX, MIDDLE, RING, LITTLE),
+        learnable: bool = False,
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        resolved = [get_spec(spec) for spec in specs]
+        if not resolved:
+            raise ValueError("Hand needs at least one finger spec, got none")
+        super().__init__(resolved, learnable, dtype, squeeze=False)
+        self.event_shape = (len(resolved), 2)
+
+    def to_specs(self) -> list[FingerSpec]:
+        """The current geometry of each finger as a ``FingerSpec``."""
+        return [self._spec((i,)) for i in range(len(self.names))]
+
+    def finger(self, name_or_index: str | int) -> CoupledFinger:
+        """A stand-alone ``CoupledFinger`` with the current geometry of one finger (a copy)."""
+        index = self.names.index(name_or_index) if isinstance(name_or_index, str) else name_or_index
+        return CoupledFinger(self._spec((index,)), dtype=self.limits.dtype).to(self.device)
+
+    def extra_repr(self) -> str:
+        return f"fingers={self.names}"

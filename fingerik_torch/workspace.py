@@ -1,0 +1,86 @@
+"""Singular angles and reach of the coupled finger (Sec. 7.2), as pure tensor functions.
+
+Every function broadcasts over the geometry: ``lengths`` ``(..., 3)``, ``coupling`` ``(...)``.
+The angles are found under ``torch.no_grad()``; ``reach`` stays differentiable in the geometry
+(at theta2*, d abs(g) / d theta2 = 0, so the angle's own dependence drops out).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from .kinematics import jacobian_determinant, stretch_deficit
+
+__all__ = ["theta2_max", "theta2_singular", "reach", "first_positive_root"]
+
+_GRID_POINTS = 2048
+_BISECTIONS = 64
+
+
+@torch.no_grad()
+def first_positive_root(fn: Callable[[Tensor], Tensor], batch_shape: torch.Size, like: Tensor) -> Tensor:
+    """The first t in (0, pi] where ``fn(t)`` stops being positive, or pi where it never does.
+
+    ``fn`` maps angles ``(K, *batch_shape)`` to values of that shape and must be positive just
+    above 0. The first sign change on a grid of 2048 points is refined by bisection, so two roots
+    closer than pi / 2048 are not told apart.
+
+    Returns:
+        ``batch_shape`` angles, float64 on ``like``'s device.
+    """
+    grid = torch.linspace(0.0, math.pi, _GRID_POINTS + 1, dtype=torch.float64, device=like.device)[1:]
+    grid = grid.reshape(-1, *([1] * len(batch_shape))).expand(-1, *batch_shape)  # (K, *batch)
+    non_positive = fn(grid) <= 0.0
+    has_root = non_positive.any(dim=0)
+    first = non_positive.to(torch.int8).argmax(dim=0)  # first True along K
+    upper = torch.where(has_root, grid.gather(0, first[None]).squeeze(0), math.pi)
+    lower = torch.where(has_root, upper - math.pi / _GRID_POINTS, math.pi)
+    for _ in range(_BISECTIONS):
+        middle = 0.5 * (lower + upper)
+        positive = fn(middle[None]).squeeze(0) > 0.0
+        lower = torch.where(positive, middle, lower)
+        upper = torch.where(positive, upper, middle)
+    return 0.5 * (lower + upper)
+
+
+def _float64(lengths: Tensor, coupling: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
+    lengths = lengths.detach().to(torch.float64)
+    coupling = coupling.detach().to(torch.float64)
+    return lengths, coupling, torch.broadcast_shapes(lengths.shape[:-1], coupling.shape)
+
+
+def theta2_max(lengths: Tensor, coupling: Tensor) -> Tensor:
+    """The paper's theta2,max: first root of l2 sin t + l3 sin((1 + lambda) t) = 0 (Sec. 7.2).
+
+    This is where the tip returns to the line of the first link, near but not at the singularity.
+    """
+    lengths64, coupling64, shape = _float64(lengths, coupling)
+    l2, l3 = lengths64[..., 1], lengths64[..., 2]
+    root = first_positive_root(lambda t: l2 * torch.sin(t) + l3 * torch.sin((1.0 + coupling64) * t), shape, lengths)
+    return root.to(lengths.dtype)
+
+
+def theta2_singular(lengths: Tensor, coupling: Tensor) -> Tensor:
+    """theta2*: the first theta2 > 0 with det J = 0, a local minimum of abs(g) (PAPER-NOTES).
+
+    abs(g) decreases strictly on [0, theta2*], so each reachable target has exactly one solution
+    there. Where det J stays positive on all of (0, pi], theta2* is pi.
+    """
+    lengths64, coupling64, shape = _float64(lengths, coupling)
+    root = first_positive_root(lambda t: jacobian_determinant(t, lengths64, coupling64), shape, lengths)
+    return root.to(lengths.dtype)
+
+
+def reach(lengths: Tensor, coupling: Tensor) -> tuple[Tensor, Tensor]:
+    """``(r_min, r_max)``: the distances from the MCP joint reached with theta2 in [0, theta2*].
+
+    r_max = l1 + l2 + l3 and r_min = abs(g(theta2*)), each of shape ``(...)``.
+    """
+    r_max = lengths.sum(-1)
+    deficit = stretch_deficit(theta2_singular(lengths, coupling), lengths, coupling)
+    r_min = torch.sqrt(((r_max - deficit) * (r_max + deficit)).clamp_min(0.0))
+    return r_min, r_max
