@@ -30,7 +30,7 @@ class FingerSpec:
         lengths = tuple(float(v) for v in self.lengths)
         if len(lengths) != 3:
             raise ValueError(f"FingerSpec.lengths must hold 3 values (l1, l2, l3), got {self.lengths!r}")
-        for field, value in zip(("l1", "l2", "l3"), lengths):
+        for field, value in zip(("l1", "l2", "l3"), lengths, strict=True):
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"FingerSpec.lengths: {field} must be finite and > 0 m, got {value!r}")
         coupling = float(self.coupling)
@@ -56,7 +56,7 @@ def _checked_limits(limits: JointLimits) -> JointLimits:
         ) from None
     if len(pairs) != 2:
         raise ValueError(f"FingerSpec.limits must hold 2 (lo, hi) pairs, for theta1 and theta2, got {limits!r}")
-    for joint, (lo, hi) in zip(("theta1", "theta2"), pairs):
+    for joint, (lo, hi) in zip(("theta1", "theta2"), pairs, strict=True):
         if math.isnan(lo) or math.isnan(hi) or lo > hi:
             raise ValueError(f"FingerSpec.limits: {joint} needs lower <= upper, got ({lo!r}, {hi!r})")
     return pairs  # type: ignore[return-value]
