@@ -132,7 +132,7 @@ class CoupledChain(nn.Module):
         return (distance >= r_min - tolerance) & (distance <= r_max + tolerance) & targets.isfinite().all(-1)
 
     def _spec(self, index: tuple[int, ...]) -> FingerSpec:
-        lengths, coupling, limits = self.lengths[index], self.coupling[index], self.limits[index]
+        lengths, coupling, limits = (value.detach()[index] for value in (self.lengths, self.coupling, self.limits))
         finger = index[0] if index else 0
         has_limits = self._has_limits[finger]
         return FingerSpec(

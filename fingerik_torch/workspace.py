@@ -13,7 +13,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from .kinematics import jacobian_determinant, stretch_deficit
+from .kinematics import fingertip, jacobian_determinant
 
 __all__ = ["theta2_max", "theta2_singular", "reach", "first_positive_root"]
 
@@ -80,7 +80,7 @@ def reach(lengths: Tensor, coupling: Tensor) -> tuple[Tensor, Tensor]:
 
     r_max = l1 + l2 + l3 and r_min = abs(g(theta2*)), each of shape ``(...)``.
     """
-    r_max = lengths.sum(-1)
-    deficit = stretch_deficit(theta2_singular(lengths, coupling), lengths, coupling)
-    r_min = torch.sqrt(((r_max - deficit) * (r_max + deficit)).clamp_min(0.0))
-    return r_min, r_max
+    theta2 = theta2_singular(lengths, coupling)
+    theta = torch.stack((torch.zeros_like(theta2), theta2), dim=-1)  # (..., 2) at theta1 = 0
+    r_min = torch.linalg.vector_norm(fingertip(theta, lengths, coupling), dim=-1)
+    return r_min, lengths.sum(-1)

@@ -1,0 +1,21 @@
+"""Shared fixtures: the four presets, batch shapes that collide with the dimensions 2, 3 and 4."""
+
+import pytest
+import torch
+
+from fingerik_torch import PRESETS
+
+BATCH_SHAPES = [(), (7,), (3, 4), (2, 3, 4)]
+SPECS = list(PRESETS.values())
+
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+@pytest.fixture(params=SPECS, ids=lambda spec: spec.name)
+def spec(request):
+    return request.param
+
+
+@pytest.fixture
+def generator():
+    return torch.Generator().manual_seed(20140101)

@@ -1,0 +1,36 @@
+"""The project's own promises: the README's commands, CI, lint."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def readme_commands() -> list[str]:
+    lines = (ROOT / "README.md").read_text().splitlines()
+    return [line.strip() for line in lines if line.strip().startswith("python3 -m venv .venv")]
+
+
+def test_readme_has_exactly_two_setup_commands_and_ci_runs_the_test_one():
+    commands = readme_commands()
+    assert len(commands) == 2, commands
+    ci_script = (ROOT / ".ci" / "run").read_text()
+    assert any(command in ci_script.splitlines() for command in commands if "pytest" in command)
+
+
+def test_public_names_import():
+    import fingerik_torch
+
+    missing = [name for name in fingerik_torch.__all__ if not hasattr(fingerik_torch, name)]
+    assert not missing
+
+
+@pytest.mark.skipif(shutil.which("ruff", path=str(Path(sys.executable).parent)) is None, reason="ruff not installed")
+def test_ruff_clean():
+    ruff = shutil.which("ruff", path=str(Path(sys.executable).parent))
+    result = subprocess.run([ruff, "check", str(ROOT)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout
