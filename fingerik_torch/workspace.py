@@ -17,8 +17,9 @@ from .kinematics import fingertip, jacobian_determinant
 
 __all__ = ["theta2_max", "theta2_singular", "reach", "first_positive_root"]
 
-_GRID_POINTS = 2048
-_BISECTIONS = 64
+_COARSE_POINTS = 2048  # first scan of (0, pi]: roots closer than pi / 2048 are not told apart
+_FINE_POINTS = 64  # each refinement shrinks the bracket 64-fold
+_REFINEMENTS = 5  # bracket width pi / 2048 / 64^5, about 1e-12 rad, before the final secant step
 
 
 @torch.no_grad()
@@ -26,25 +27,28 @@ def first_positive_root(fn: Callable[[Tensor], Tensor], batch_shape: torch.Size,
     """The first t in (0, pi] where ``fn(t)`` stops being positive, or pi where it never does.
 
     ``fn`` maps angles ``(K, *batch_shape)`` to values of that shape and must be positive just
-    above 0. The first sign change on a grid of 2048 points is refined by bisection, so two roots
-    closer than pi / 2048 are not told apart.
+    above 0. A scan of 2048 points finds the first sign change; five 64-point scans of the bracket
+    and a secant step refine it, each a single vectorized evaluation.
 
     Returns:
         ``batch_shape`` angles, float64 on ``like``'s device.
     """
-    grid = torch.linspace(0.0, math.pi, _GRID_POINTS + 1, dtype=torch.float64, device=like.device)[1:]
-    grid = grid.reshape(-1, *([1] * len(batch_shape))).expand(-1, *batch_shape)  # (K, *batch)
-    non_positive = fn(grid) <= 0.0
-    has_root = non_positive.any(dim=0)
-    first = non_positive.to(torch.int8).argmax(dim=0)  # first True along K
-    upper = torch.where(has_root, grid.gather(0, first[None]).squeeze(0), math.pi)
-    lower = torch.where(has_root, upper - math.pi / _GRID_POINTS, math.pi)
-    for _ in range(_BISECTIONS):
-        middle = 0.5 * (lower + upper)
-        positive = fn(middle[None]).squeeze(0) > 0.0
-        lower = torch.where(positive, middle, lower)
-        upper = torch.where(positive, upper, middle)
-    return 0.5 * (lower + upper)
+    options = {"dtype": torch.float64, "device": like.device}
+    lower = torch.zeros(batch_shape, **options)
+    width = torch.full(batch_shape, math.pi, **options)
+    has_root = torch.ones(batch_shape, dtype=torch.bool, device=like.device)
+    for points in (_COARSE_POINTS, *[_FINE_POINTS] * _REFINEMENTS):
+        fractions = torch.arange(1, points + 1, **options).reshape(-1, *([1] * len(batch_shape))) / points
+        grid = lower + width * fractions  # (K, *batch); fn(lower) > 0 and, with a root, fn(upper) <= 0
+        non_positive = fn(grid) <= 0.0
+        has_root &= non_positive.any(dim=0)
+        first = non_positive.to(torch.int8).argmax(dim=0, keepdim=True)  # first True along K
+        width = width / points
+        lower = torch.where(has_root, grid.gather(0, first).squeeze(0) - width, lower)
+    upper = lower + width
+    value_lower, value_upper = fn(torch.stack((lower, upper))).unbind(0)
+    secant = lower + width * value_lower / (value_lower - value_upper).clamp_min(torch.finfo(torch.float64).tiny)
+    return torch.where(has_root, secant.clamp(lower, upper), math.pi)
 
 
 def _float64(lengths: Tensor, coupling: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
