@@ -63,7 +63,7 @@ def fingertip_jacobian(theta: Tensor, lengths: Tensor, coupling: Tensor) -> Tens
 
 def joint_angles(theta: Tensor, coupling: Tensor) -> Tensor:
     """All three joints ``(..., 3)`` = (theta1, theta2, theta3 = lambda * theta2), eq. 4."""
-    return torch.cat((theta, coupling * theta[..., 1:]), dim=-1)
+    return torch.cat((theta, coupling[..., None] * theta[..., 1:]), dim=-1)
 
 
 def posture(theta: Tensor, coupling: Tensor) -> Tensor:

@@ -155,6 +155,8 @@ def test_hand_matches_its_fingers(learnable, generator):
         finger = CoupledFinger(spec)
         torch.testing.assert_close(tips[:, index], finger(theta[:, index]), rtol=0, atol=1e-15)
         torch.testing.assert_close(jacobians[:, index], finger.jacobian(theta[:, index]), rtol=0, atol=1e-15)
+        torch.testing.assert_close(hand.joints(theta)[:, index], finger.joints(theta[:, index]), rtol=0, atol=1e-15)
+        torch.testing.assert_close(hand.posture(theta)[:, index], finger.posture(theta[:, index]), rtol=0, atol=1e-15)
     assert hand.names == tuple(spec.name for spec in SPECS)
     assert hand.to_specs()[2].lengths == pytest.approx(SPECS[2].lengths, rel=1e-14)
 
