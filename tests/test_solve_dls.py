@@ -1,0 +1,240 @@
+"""solve_dls: convergence from the default guess, agreement with the exact solution, limits, statuses."""
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+import fingerik_torch
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status
+from fingerik_torch.kinematics import fingertip, fingertip_jacobian, joint_angles
+from fingerik_torch.solve.dls import DLSSettings, default_initial, solve_dls
+
+from conftest import BATCH_SHAPES, cuda
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Run single-threaded: on a loaded 2-core machine, small parallel regions wait for a time slice."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def geometry(spec):
+    return torch.tensor(spec.lengths, dtype=torch.float64), torch.tensor(spec.coupling, dtype=torch.float64)
+
+
+def tip_error(spec, theta, targets):
+    tips = fingertip(theta.to(torch.float64), *geometry(spec))
+    return torch.linalg.vector_norm(tips - targets.to(torch.float64), dim=-1)
+
+
+def branch_theta(finger, generator, count):
+    """Joints with theta2 uniform in [0, theta2*] and theta1 in [-pi, pi)."""
+    theta1 = (torch.rand(count, generator=generator, dtype=torch.float64) * 2 - 1) * math.pi
+    theta2 = torch.rand(count, generator=generator, dtype=torch.float64) * float(finger.theta2_singular)
+    return torch.stack((theta1, theta2), dim=-1)
+
+
+class PlainFinger:
+    """A duck-typed finger: FK and Jacobian from the kernels, no is_reachable, no nn.Module."""
+
+    event_shape = (2,)
+
+    def __init__(self, spec):
+        self.lengths, self.coupling = geometry(spec)
+        self.limits = torch.full((2, 2), math.inf, dtype=torch.float64) * torch.tensor([-1.0, 1.0])
+
+    def __call__(self, theta):
+        return fingertip(theta, self.lengths.to(theta.dtype), self.coupling.to(theta.dtype))
+
+    forward = __call__
+
+    def jacobian(self, theta):
+        return fingertip_jacobian(theta, self.lengths.to(theta.dtype), self.coupling.to(theta.dtype))
+
+    def joints(self, theta):
+        return joint_angles(theta, self.coupling.to(theta.dtype))
+
+    def check_targets(self, targets):
+        return targets
+
+
+def test_public_name():
+    assert fingerik_torch.solve_dls is solve_dls
+
+
+def test_converges_from_default_guess_and_matches_exact(spec, generator):
+    finger = CoupledFinger(spec)
+    theta = branch_theta(finger, generator, 3000)
+    targets = fingertip(theta, *geometry(spec))
+    result = solve_dls(finger, targets)
+    assert bool(result.solved.all()), result.counts()
+    assert tip_error(spec, result.theta, targets).max() <= 1e-9
+    assert (result.error - tip_error(spec, result.theta, targets)).abs().max() <= 1e-15
+    # on the branch theta2 in [0, theta2*] the solution is unique (PAPER-NOTES); compare where the
+    # target pins theta down (theta2 away from the singular circles, where 1e-9 m means ~1e-4 rad)
+    in_branch = (result.theta[:, 1] >= 0) & (result.theta[:, 1] <= float(finger.theta2_singular))
+    assert float(in_branch.double().mean()) >= 0.9
+    regular = in_branch & (theta[:, 1] > 0.1) & (theta[:, 1] < float(finger.theta2_singular) - 0.1)
+    difference = torch.remainder(result.theta - theta + math.pi, 2 * math.pi) - math.pi
+    assert difference[regular].abs().max() <= 1e-6
+
+
+def test_hand_and_float32(generator):
+    hand = Hand()
+    theta = torch.stack((torch.full((50, 4), 0.4), 0.3 + torch.rand(50, 4, generator=generator)), -1)
+    targets = hand(theta.double())
+    result = solve_dls(hand, targets)
+    assert result.shape == (50, 4) and bool(result.solved.all())
+    result32 = solve_dls(hand, targets.float())
+    assert result32.theta.dtype == torch.float32 and bool(result32.solved.all())
+    for index, spec in enumerate(hand.to_specs()):
+        assert tip_error(spec, result32.theta[:, index], targets[:, index]).max() <= 1e-5
+
+
+@pytest.mark.parametrize("shape", BATCH_SHAPES, ids=str)
+def test_batch_shapes(shape):
+    finger = CoupledFinger(INDEX)
+    theta = torch.full((*shape, 2), 0.8, dtype=torch.float64)
+    result = solve_dls(finger, finger(theta))
+    assert result.theta.shape == (*shape, 2) and result.joints.shape == (*shape, 3)
+    assert result.status.shape == shape and result.iterations.shape == shape and result.error.shape == shape
+    assert bool(result.solved.all())
+
+
+def test_respects_joint_limits(generator):
+    limits = ((-0.5, 1.2), (0.1, 1.4))
+    spec = FingerSpec("limited", INDEX.lengths, INDEX.coupling, limits=limits)
+    finger = CoupledFinger(spec)
+    inside = torch.stack(
+        (
+            -0.4 + 1.5 * torch.rand(200, generator=generator, dtype=torch.float64),
+            0.2 + 1.1 * torch.rand(200, generator=generator, dtype=torch.float64),
+        ),
+        dim=-1,
+    )
+    outside = torch.tensor([[2.5, 0.5], [0.0, 2.2], [-1.5, 0.05]], dtype=torch.float64)
+    targets = finger(torch.cat((inside, outside)))
+    start = torch.tensor([3.0, -1.0], dtype=torch.float64).expand_as(targets)  # outside the limits
+    result = solve_dls(finger, targets, initial=start)
+    lower, upper = finger.limits[:, 0], finger.limits[:, 1]
+    assert bool(((result.theta >= lower) & (result.theta <= upper)).all())
+    assert bool(result.solved[:200].all())
+    # the targets outside the limited workspace end at a constrained minimum of the error
+    assert result.status[200:].tolist() == [Status.UNREACHABLE] * 3
+    assert bool((result.error[200:] > 1e-4).all())
+
+
+def test_statuses_and_no_nan():
+    finger = CoupledFinger(INDEX)
+    targets = torch.tensor(
+        [[0.05, 0.05], [0.3, 0.0], [0.0, 0.002], [math.nan, 0.0], [0.0, -math.inf]], dtype=torch.float64
+    )
+    result = solve_dls(finger, targets)
+    assert result.status.tolist() == [Status.SOLVED, Status.UNREACHABLE, Status.UNREACHABLE] + [Status.INVALID] * 2
+    for field in (result.theta, result.joints, result.error):
+        assert not bool(field.isnan().any())
+    assert bool((result.theta[3:] == 0).all()) and bool(result.error[3:].isinf().all())
+    assert result.iterations[3:].tolist() == [0, 0]
+    # the unreachable target ends at the nearest reachable point: stretched along +x
+    assert abs(float(result.error[1]) - (0.3 - INDEX.reach_max)) <= 1e-9
+
+
+def test_unreachable_without_is_reachable_stalls():
+    finger = PlainFinger(INDEX)
+    targets = torch.tensor([[0.3, 0.0], [0.04, 0.07]], dtype=torch.float64)
+    result = solve_dls(finger, targets)
+    assert result.status.tolist() == [Status.UNREACHABLE, Status.SOLVED]
+    assert int(result.iterations[0]) < 200
+
+
+def test_iteration_cap_and_frozen_targets(generator):
+    finger = CoupledFinger(INDEX)
+    targets = finger(branch_theta(finger, generator, 500))
+    capped = solve_dls(finger, targets, max_iterations=2)
+    assert int(capped.iterations.max()) == 2
+    assert bool((capped.status[~capped.solved] == Status.NOT_CONVERGED).all()) and bool(capped.failed.any())
+    short, long = solve_dls(finger, targets, max_iterations=60), solve_dls(finger, targets, max_iterations=200)
+    done = short.solved
+    assert torch.equal(short.theta[done], long.theta[done]) and torch.equal(short.iterations, long.iterations)
+    assert len(set(short.iterations.tolist())) > 1  # each target stops on its own
+
+
+def test_initial_guess(generator):
+    finger = CoupledFinger(INDEX)
+    theta = branch_theta(finger, generator, 20)
+    targets = finger(theta)
+    exact_start = solve_dls(finger, targets, initial=theta)
+    assert bool(exact_start.solved.all()) and int(exact_start.iterations.max()) == 0
+    assert torch.equal(solve_dls(finger, targets, max_iterations=0).theta, default_initial(finger, targets))
+    with pytest.raises(ValueError, match="initial"):
+        solve_dls(finger, targets, initial=theta[:5])
+
+
+def test_default_initial_points_at_the_target():
+    finger = CoupledFinger(INDEX)
+    targets = torch.tensor([[0.0, 0.08], [-0.05, -0.02]], dtype=torch.float64)
+    guess = default_initial(finger, targets)
+    assert torch.allclose(guess[:, 1], 0.5 * finger.theta2_singular.expand(2))
+    tips = finger(guess)
+    cosine = (tips * targets).sum(-1) / (tips.norm(dim=-1) * targets.norm(dim=-1))
+    assert torch.allclose(cosine, torch.ones(2, dtype=torch.float64))
+
+
+def test_settings_reject_unknown_and_bad_values():
+    with pytest.raises(TypeError, match=r"unknown solve_dls option.*dampign.*valid options"):
+        solve_dls(CoupledFinger(INDEX), torch.zeros(1, 2, dtype=torch.float64), dampign=1.0)
+    with pytest.raises(ValueError, match="damping_increase"):
+        DLSSettings(damping_increase=0.5)
+    with pytest.raises(ValueError, match="max_iterations"):
+        DLSSettings.of(max_iterations=-1)
+    settings = DLSSettings.of(DLSSettings(damping=1e-2), max_iterations=7)
+    assert settings.damping == 1e-2 and settings.max_iterations == 7
+
+
+def test_strict_raises():
+    finger = CoupledFinger(INDEX)
+    targets = torch.tensor([[0.05, 0.05], [0.3, 0.0], [math.nan, 0.0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"2 of 3 targets.*first indices: 1, 2"):
+        solve_dls(finger, targets, strict=True)
+
+
+def test_any_finger_interface(generator):
+    spec = INDEX
+    plain = PlainFinger(spec)
+    theta = branch_theta(CoupledFinger(spec), generator, 100)
+    targets = plain(theta)
+    result = solve_dls(plain, targets)
+    assert bool(result.solved.all()) and tip_error(spec, result.theta, targets).max() <= 1e-9
+    learnable = CoupledFinger(spec, learnable=True)
+    assert bool(solve_dls(learnable, targets).solved.all())
+    with pytest.raises(TypeError, match="jacobian"):
+        solve_dls(object(), targets)
+
+
+@pytest.mark.skipif(not (MODELS / "index.urdf").exists(), reason="needs models/index.urdf")
+def test_urdf_finger(generator):
+    load_urdf = pytest.importorskip("fingerik_torch.urdf").load_urdf
+    finger = load_urdf(MODELS / "index.urdf")
+    theta = branch_theta(CoupledFinger(INDEX), generator, 50)
+    targets = fingertip(theta, *geometry(INDEX))
+    result = solve_dls(finger, targets)
+    assert bool(result.solved.all())
+    assert tip_error(INDEX, result.theta, targets).max() <= 1e-9
+
+
+@cuda
+@pytest.mark.cuda
+def test_cuda(generator):
+    finger = CoupledFinger(INDEX).to("cuda")
+    theta = branch_theta(CoupledFinger(INDEX), generator, 1000)
+    targets = fingertip(theta, *geometry(INDEX))
+    result = solve_dls(finger, targets.to("cuda"))
+    assert result.theta.device.type == "cuda" and bool(result.solved.all())
+    assert tip_error(INDEX, result.theta.cpu(), targets).max() <= 1e-9
