@@ -8,7 +8,10 @@ from fingerik_torch import PRESETS
 BATCH_SHAPES = [(), (7,), (3, 4), (2, 3, 4)]
 SPECS = list(PRESETS.values())
 
-cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+def cuda(test):
+    """Mark a test as needing CUDA (selected by ``-m cuda``) and skip it without a GPU."""
+    return pytest.mark.cuda(pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")(test))
 
 
 @pytest.fixture(params=SPECS, ids=lambda spec: spec.name)
