@@ -269,8 +269,15 @@ def peak_memory_above_outputs(method: Method, finger: CoupledFinger, targets: Te
         return float(peak - held)
     from torch.profiler import ProfilerActivity, profile
 
-    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as profiler:
-        outputs = method.run(finger, targets)
+    # The profiler sees the calling thread only, and solve_exact hands chunks to worker threads when
+    # torch has several: measure single-threaded (T threads hold T chunks, a constant, not per target).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as profiler:
+            outputs = method.run(finger, targets)
+    finally:
+        torch.set_num_threads(threads)
     del outputs
     try:  # the raw allocation records: prof.events() drops those attributed to operators
         events = [e for e in profiler.profiler.kineto_results.events() if e.name() == "[memory]"]
