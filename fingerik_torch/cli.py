@@ -1,16 +1,79 @@
-"""The ``fingerik`` command line: ``fingerik demo``, ``fingerik benchmark``, ``fingerik reproduce``."""
+"""The ``fingerik`` command line: ``fingerik demo``, ``fingerik reproduce``, ``fingerik study``, ``fingerik benchmark``.
+
+Bad input (an unknown finger, a negative count, an output path that cannot be written) ends with
+one line ``fingerik: error: ...`` on stderr and exit status 2, never a traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import runpy
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NoReturn
 
 import torch
 
 from .finger import CoupledFinger
 from .spec import PRESETS
+
+USAGE_ERROR = 2
+TRAJECTORY_FINGERS = ("index", "middle")  # the fingers with a Table 2 trajectory
+STUDY_MAX_ITERATIONS = 5000
+BENCHMARK_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "benchmark.py"
+
+
+class CommandError(Exception):
+    """Bad command-line input found after parsing; its message is the one-line error."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line (no usage block), exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(USAGE_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _count(minimum: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _fingers(text: str) -> tuple[str, ...]:
+    names = tuple(name.strip().lower() for name in text.split(",") if name.strip())
+    if not names:
+        raise argparse.ArgumentTypeError("expected finger names separated by commas, e.g. index,middle")
+    for name in names:
+        if name not in PRESETS:
+            raise argparse.ArgumentTypeError(f"unknown finger {name!r}; known fingers: {', '.join(PRESETS)}")
+        if name not in TRAJECTORY_FINGERS:
+            raise argparse.ArgumentTypeError(
+                f"the paper gives no trajectory (Table 2) for the {name} finger; "
+                f"choose from {', '.join(TRAJECTORY_FINGERS)}"
+            )
+    return tuple(dict.fromkeys(names))
 
 
 def demo(args: argparse.Namespace) -> int:
@@ -31,19 +94,136 @@ def demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def reproduce(args: argparse.Namespace) -> int:
+    """Section 4: the online learner on the Table 2 trajectories, Figs 4-11, the workspace, the summary."""
+    from .reproduce.io import prepare_output_dir
+    from .reproduce.paper import ReproduceSettings, run_reproduce
+
+    out = prepare_output_dir(args.out)
+    settings = ReproduceSettings(
+        seed=args.seed, fingers=args.fingers, num_targets=args.targets, max_iterations=args.max_iterations
+    )
+    for path in run_reproduce(settings, out, progress=not args.quiet):
+        print(path)
+    if args.study:  # the study's own defaults: seeds 0.., its iteration cap
+        return study(argparse.Namespace(**{**vars(args), "seed": 0, "max_iterations": STUDY_MAX_ITERATIONS}))
+    return 0
+
+
+def study(args: argparse.Namespace) -> int:
+    """The adaptive-rate study: iterations to converge over many seeds, adaptive against fixed rates and Adam."""
+    from .reproduce.io import prepare_output_dir
+    from .reproduce.study import StudySettings, run_study
+
+    out = prepare_output_dir(args.out)
+    settings = StudySettings(
+        num_seeds=args.seeds,
+        first_seed=args.seed,
+        fingers=args.fingers,
+        num_targets=args.targets,
+        max_iterations=args.max_iterations,
+        adam_lr=args.adam_lr,
+    )
+    for path in run_study(settings, out, progress=not args.quiet):
+        print(path)
+    return 0
+
+
+def benchmark(args: argparse.Namespace) -> int:
+    """Run ``scripts/benchmark.py`` of a source checkout with the remaining arguments."""
+    if not BENCHMARK_SCRIPT.is_file():
+        raise CommandError(f"the benchmark needs a source checkout: {BENCHMARK_SCRIPT} not found")
+    namespace = runpy.run_path(str(BENCHMARK_SCRIPT), run_name="fingerik_benchmark")
+    result = namespace["main"](list(args.arguments))
+    return int(result or 0)
+
+
+def _add_learning_options(parser: argparse.ArgumentParser, max_iterations: int) -> None:
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    parser.add_argument(
+        "--fingers",
+        type=_fingers,
+        default=TRAJECTORY_FINGERS,
+        metavar="NAMES",
+        help="comma-separated fingers with a Table 2 trajectory (default: index,middle)",
+    )
+    parser.add_argument(
+        "--targets", type=_count(1), default=None, metavar="N", help="targets along each trajectory (default 20)"
+    )
+    parser.add_argument(
+        "--max-iterations",
+        type=_count(1),
+        default=max_iterations,
+        metavar="N",
+        help=f"iterations allowed per target (default {max_iterations})",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fingerik", description=__doc__)
-    commands = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="fingerik", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
     demo_parser = commands.add_parser("demo", help="print FK, Jacobian and workspace of the four fingers")
     demo_parser.add_argument("--theta1", type=float, default=20.0, help="MCP angle in degrees")
     demo_parser.add_argument("--theta2", type=float, default=45.0, help="PIP angle in degrees")
     demo_parser.set_defaults(run=demo)
+
+    reproduce_parser = commands.add_parser(
+        "reproduce", help="the paper's Section 4: Figs 4-11, the workspace figure and the summary tables"
+    )
+    _add_learning_options(reproduce_parser, max_iterations=20000)
+    reproduce_parser.add_argument(
+        "--seed", type=_count(0), default=14, help="seed of the initial weights and of xi (default 14, see README)"
+    )
+    reproduce_parser.add_argument(
+        "--study",
+        action="store_true",
+        help="also run the adaptive-rate study (seeds 0.., at most 5000 iterations per target)",
+    )
+    reproduce_parser.add_argument("--seeds", type=_count(1), default=20, metavar="N", help="seeds of the study")
+    reproduce_parser.add_argument("--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="Adam's lr")
+    reproduce_parser.set_defaults(run=reproduce)
+
+    study_parser = commands.add_parser(
+        "study", help="adaptive learning rate (two readings) against fixed rates and Adam over many seeds"
+    )
+    _add_learning_options(study_parser, max_iterations=STUDY_MAX_ITERATIONS)
+    study_parser.add_argument("--seed", type=_count(0), default=0, help="first seed (default 0)")
+    study_parser.add_argument("--seeds", type=_count(1), default=20, metavar="N", help="number of seeds (default 20)")
+    study_parser.add_argument(
+        "--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="torch.optim.Adam's lr (default 0.01)"
+    )
+    study_parser.set_defaults(run=study)
+
+    benchmark_parser = commands.add_parser(
+        "benchmark", help="the solver benchmark (scripts/benchmark.py of a source checkout)", add_help=False
+    )
+    benchmark_parser.set_defaults(run=benchmark)  # every further argument goes to scripts/benchmark.py
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.run(args)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "benchmark":
+        args.arguments = extra
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    from .reproduce.io import OutputError
+
+    try:
+        return args.run(args)
+    except (CommandError, OutputError) as error:
+        parser.exit(USAGE_ERROR, f"fingerik: error: {error}\n")
+    except BrokenPipeError:  # stdout closed early, as by `fingerik demo | head -1`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except OSError as error:  # an output that could not be written half-way through
+        where = f" {error.filename!r}" if error.filename else ""
+        parser.exit(USAGE_ERROR, f"fingerik: error: cannot write{where}: {error.strerror or error}\n")
+    except KeyboardInterrupt:
+        parser.exit(130, "fingerik: interrupted\n")
 
 
 if __name__ == "__main__":

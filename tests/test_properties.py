@@ -6,8 +6,11 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fingerik_torch import CoupledFinger
+from fingerik_torch import CoupledFinger, solve_exact
 from fingerik_torch.kinematics import jacobian_determinant
+from fingerik_torch.learn.gradients import paper_gradients
+from fingerik_torch.learn.mlp import PaperMLP
+from fingerik_torch.solve.amortized import sample_reachable
 
 from strategies import finger_specs, unit_floats
 
@@ -33,3 +36,66 @@ def test_solution_branch_is_monotone(spec, fraction):
     r_min, r_max = (float(r) for r in finger.reach)
     tip = finger(torch.stack((torch.zeros_like(theta2), theta2)))
     assert r_min <= float(torch.linalg.vector_norm(tip)) <= r_max
+
+
+# The exact solver, both ways round, and the hand-derived gradients -----------------------------
+# Each example draws one geometry and a seed; the seed draws a small batch of joints or targets, so
+# every example checks many points of that finger at the cost of one table build.
+POINTS = 32
+seeds = st.integers(min_value=0, max_value=2**31 - 1)
+SOLVER_SETTINGS = settings(max_examples=30, deadline=None)
+
+
+def _wrapped(angle: torch.Tensor) -> torch.Tensor:
+    """The angle in (-pi, pi], so that theta1 = pi and theta1 = -pi compare equal."""
+    return torch.atan2(torch.sin(angle), torch.cos(angle))
+
+
+@SOLVER_SETTINGS
+@given(spec=finger_specs(), seed=seeds)
+def test_fk_then_solve_exact_recovers_the_joints(spec, seed):
+    """Conditioning: abs(p) is stationary in theta2 at both ends of [0, theta2*] (det J = 0 there), so a
+    rounding error of 1e-17 m in the fingertip moves the solution by about 1e-17 / abs(d abs(p) / d theta2),
+    which grows without bound at theta2 = 0 and theta2 = theta2*. theta2 is therefore drawn from
+    [1e-3, 1 - 1e-3] * theta2*, where that amplification stays far below 1e-9 rad for these geometries."""
+    finger = CoupledFinger(spec)
+    generator = torch.Generator().manual_seed(seed)
+    theta2_singular = float(finger.theta2_singular)
+    uniform = torch.rand(POINTS, 2, generator=generator, dtype=torch.float64)
+    theta1 = (2.0 * uniform[:, 0] - 1.0) * math.pi
+    theta2 = theta2_singular * (1e-3 + (1.0 - 2e-3) * uniform[:, 1])
+    theta = torch.stack((theta1, theta2), dim=-1)
+    result = solve_exact(finger, finger(theta))
+    assert bool(result.solved.all())
+    torch.testing.assert_close(_wrapped(result.theta[:, 0] - theta1), torch.zeros_like(theta1), rtol=0, atol=1e-9)
+    torch.testing.assert_close(result.theta[:, 1], theta2, rtol=0, atol=1e-9)
+
+
+@SOLVER_SETTINGS
+@given(spec=finger_specs(), seed=seeds)
+def test_solve_exact_then_fk_reaches_the_target(spec, seed):
+    finger = CoupledFinger(spec)
+    targets = sample_reachable(finger, (POINTS,), torch.Generator().manual_seed(seed))
+    result = solve_exact(finger, targets)
+    assert bool(result.solved.all())
+    theta2 = result.theta[:, 1]
+    assert bool((theta2 >= 0.0).all()) and bool((theta2 <= finger.theta2_singular).all())
+    reached = torch.linalg.vector_norm(finger(result.theta) - targets, dim=-1)  # independent of result.error
+    assert float(reached.max()) <= 1e-9
+
+
+@settings(max_examples=25, deadline=None)
+@given(spec=finger_specs(), seed=seeds)
+def test_paper_gradients_match_autograd(spec, seed):
+    finger = CoupledFinger(spec)
+    generator = torch.Generator().manual_seed(seed)
+    net = PaperMLP(generator=generator)
+    targets = sample_reachable(finger, (8,), generator)
+    expected = dict(net.named_parameters())
+    loss = 0.5 * (targets - finger(net(targets))).square().sum()  # eq. 12, summed over the batch
+    gradients = torch.autograd.grad(loss, list(expected.values()))
+    derived = paper_gradients(net, finger, targets)
+    assert derived.keys() == expected.keys()
+    for (name, _), autograd_gradient in zip(expected.items(), gradients, strict=True):
+        scale = float(autograd_gradient.abs().max())
+        torch.testing.assert_close(derived[name], autograd_gradient, rtol=0, atol=1e-10 * scale, msg=name)

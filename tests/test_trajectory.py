@@ -52,17 +52,17 @@ def test_points_on_eq26_and_reachable(name, num, x_range):
 
 @pytest.mark.parametrize("name", FINGERS)
 def test_default_range(name):
-    """The default runs from x = 0.08 m (extended) to x = -0.02 m (flexed), across the curve's peak."""
+    """The default runs from x = -0.02 m (flexed) to x = 0.08 m (extended), across the curve's peak."""
     targets = paper_trajectory(name)
     assert targets.shape == (20, 2)
-    assert targets[0, 0].item() == pytest.approx(0.08) and targets[-1, 0].item() == pytest.approx(-0.02)
-    assert (targets[1:, 0] < targets[:-1, 0]).all()
+    assert targets[0, 0].item() == pytest.approx(-0.02) and targets[-1, 0].item() == pytest.approx(0.08)
+    assert (targets[1:, 0] > targets[:-1, 0]).all()
     a2, a1, _ = PAPER_TABLE2[name]
     assert -0.02 < -a1 / (2 * a2) < 0.08  # the peak lies inside
     distance = targets.norm(dim=-1)
     r_min, r_max = (float(r) for r in CoupledFinger(name).reach)
     assert distance.max() < r_max - 0.01 and distance.min() > r_min + 0.01  # 10 mm margins
-    assert distance[0] > distance[-1]  # the finger flexes along the default direction
+    assert distance[0] < distance[-1]  # the finger extends along the default direction
 
 
 def test_dtype_device_and_names():

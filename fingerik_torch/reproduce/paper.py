@@ -1,0 +1,93 @@
+"""``fingerik reproduce``: the online learner of Sec. 4 on the Table 2 trajectories, its figures and tables.
+
+Each finger's network starts from ``PaperMLP(generator=torch.Generator().manual_seed(seed))`` and
+its optimizer's xi stream from the same seed, so a finger's run does not depend on which other
+fingers are run, and the same seed gives the same files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from ..finger import Hand
+from ..learn.online import solve_online
+from ..learn.trajectory import paper_trajectory
+from . import figures
+from .io import save_figure, write_json, write_text
+from .progress import Progress
+from .record import FingerRun, finger_run
+from .summary import finger_summary, summary_markdown
+
+__all__ = ["ReproduceSettings", "run_fingers", "run_reproduce"]
+
+# Of seeds 0-19 under the documented rule, seed 14 takes the median iterations (2726) on the index
+# finger's first target and converges every target of both fingers; seed 0 leaves the index finger's
+# first target unconverged after 20000 iterations (``fingerik study`` has the whole distribution).
+DEFAULT_SEED = 14
+
+_FIGURES = (
+    ("trajectories", figures.trajectory_figure),
+    ("errors", figures.error_figure),
+    ("joints", figures.joint_figure),
+    ("learning_rate", figures.learning_rate_figure),
+)
+
+
+@dataclass(frozen=True)
+class ReproduceSettings:
+    """seed: of the initial weights and the xi stream. fingers: with a Table 2 trajectory.
+    num_targets: targets along each trajectory (None: ``paper_trajectory``'s default).
+    max_iterations: per target. tolerance: metres (Sec. 4: 0.5 mm). rule: of ``AdaptiveLR``."""
+
+    seed: int = DEFAULT_SEED
+    fingers: tuple[str, ...] = ("index", "middle")
+    num_targets: int | None = None
+    max_iterations: int = 20000
+    tolerance: float = 5e-4
+    rule: str = "documented"
+
+
+def run_fingers(settings: ReproduceSettings) -> list[FingerRun]:
+    """The online learner on each finger's Table 2 trajectory, the fingers side by side as one ``Hand``
+    (one network per finger, all seeded with ``settings.seed``; module docstring)."""
+    hand = Hand(specs=settings.fingers)
+    num = {} if settings.num_targets is None else {"num": settings.num_targets}
+    targets = torch.stack([paper_trajectory(name, **num) for name in settings.fingers], dim=1)  # (T, F, 2)
+    result = solve_online(
+        hand,
+        targets,
+        seed=[settings.seed] * len(settings.fingers),
+        tolerance=settings.tolerance,
+        max_iterations=settings.max_iterations,
+        optimizer_options={"rule": settings.rule},
+    )
+    return [finger_run(result, hand.finger(f), settings.seed, (f,)) for f in range(len(settings.fingers))]
+
+
+def run_reproduce(settings: ReproduceSettings, out: Path, progress: bool = True) -> list[Path]:
+    """Run every finger, write its four figures, the workspace figure and ``summary.{md,json}`` into ``out``.
+
+    Returns:
+        The written paths, in the order written.
+    """
+    steps = 1 + len(settings.fingers) * len(_FIGURES) + 2
+    written: list[Path] = []
+    with Progress(steps, "fingerik reproduce", enabled=progress) as bar:
+        bar.advance(0, f"learning the trajectories of {', '.join(settings.fingers)}")
+        runs = run_fingers(settings)
+        bar.advance(note=", ".join(f"{run.name}: {int(run.iterations.sum())} iterations" for run in runs))
+        for run in runs:
+            for (kind, draw), number in zip(_FIGURES, figures.PAPER_FIGURES[run.name], strict=True):
+                written.append(save_figure(draw(run), out / f"fig{number:02d}_{run.name}_{kind}.png"))
+                bar.advance(note=written[-1].name)
+        written.append(save_figure(figures.workspace_figure(runs), out / "workspace.png"))
+        bar.advance(note=written[-1].name)
+        summaries = [finger_summary(run, settings.tolerance) for run in runs]
+        document = {"settings": asdict(settings), "fingers": summaries}
+        written.append(write_json(out / "summary.json", document))
+        written.append(write_text(out / "summary.md", summary_markdown(summaries, asdict(settings))))
+        bar.advance(note="summary")
+    return written

@@ -1,0 +1,424 @@
+"""The table of bad inputs: every row runs a public entry point and states the error or status it must get.
+
+A row is ``(run, expected)``: ``run(tmp_path)`` calls the entry point; ``expected`` is ``Raises(type, regex)``
+or a check of the returned value. Rows that need CUDA are marked ``cuda`` and skipped without a GPU. Rows
+whose entry point misbehaves today are ``xfail(strict=True)`` with the fix in the reason (the module is
+not this file's to change). /tmp/team/README-issue6.md holds the same table for the README.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import torch
+
+from fingerik_torch import INDEX, CoupledFinger, Hand, Status, solve_dls, solve_exact
+from fingerik_torch.learn.adaptive_lr import AdaptiveLR
+from fingerik_torch.learn.mlp import PaperMLP
+from fingerik_torch.solve.amortized import AmortizedIK, sample_reachable
+from fingerik_torch.urdf import load_urdf
+
+ROOT = Path(__file__).resolve().parents[1]
+F64 = torch.float64
+NAN, INF = math.nan, math.inf
+BIG_BATCH = 3_000_000  # float32 targets: 24 MB in, about 100 MB of results out
+BIG_BATCH_EXTRA_BYTES = 32 * 2**20  # chunked: about 13 MiB above inputs and outputs (unchunked: several 100 MB)
+
+
+@dataclass(frozen=True)
+class Raises:
+    error: type[BaseException]
+    match: str
+
+
+def _finger() -> CoupledFinger:
+    return CoupledFinger(INDEX)
+
+
+def _reachable(count: int = 3, dtype: torch.dtype = F64) -> torch.Tensor:
+    return sample_reachable(_finger(), (count,), torch.Generator().manual_seed(6), dtype=dtype)
+
+
+def _with_bad_rows(*rows: tuple[float, float]) -> torch.Tensor:
+    """Two reachable targets, then the given rows."""
+    return torch.cat((_reachable(2), torch.tensor(rows, dtype=F64)))
+
+
+# checks of returned values -----------------------------------------------------------------------
+def _invalid_rows_flagged(bad: int):
+    """The last ``bad`` targets INVALID with theta = 0 and error = inf; the others SOLVED; no NaN anywhere."""
+
+    def check(result) -> None:
+        expected = torch.tensor([Status.SOLVED] * (len(result.status) - bad) + [Status.INVALID] * bad)
+        assert result.status.tolist() == expected.tolist()
+        for name in ("theta", "joints"):
+            assert not bool(getattr(result, name).isnan().any()), name
+        assert bool((result.theta[-bad:] == 0).all())
+        assert bool(torch.isinf(result.error[-bad:]).all()) and bool(result.error[:-bad].isfinite().all())
+
+    return check
+
+
+def _nan_stays_in_its_row(out: torch.Tensor) -> None:
+    """FK of a non-finite angle is NaN in that row only (IEEE propagation, like torch.sin); finite rows stay finite."""
+    assert bool(out[0].isfinite().all()) and bool(out[1].isnan().all())
+
+
+def _empty(shape: tuple[int, ...]):
+    def check(out) -> None:
+        if isinstance(out, torch.Tensor):
+            assert tuple(out.shape) == shape
+        else:
+            assert tuple(out.theta.shape) == (*shape, 2) and tuple(out.status.shape) == shape
+            assert tuple(out.joints.shape) == (*shape, 3) and out.counts()["SOLVED"] == 0
+
+    return check
+
+
+def _solved_in(dtype: torch.dtype):
+    def check(result) -> None:
+        assert result.theta.dtype == dtype and bool(result.solved.all())
+
+    return check
+
+
+def _fk_follows_input_dtype(pair) -> None:
+    """A float64 finger serves float32 angles in float32, agreeing with float64 to float32 rounding."""
+    tip32, tip64 = pair
+    assert tip32.dtype == torch.float32
+    torch.testing.assert_close(tip32.double(), tip64, rtol=0, atol=1e-7)
+
+
+def _all_solved(result) -> None:
+    assert bool(result.solved.all()) and not bool(result.theta.isnan().any())
+
+
+def _same_results(pair) -> None:
+    """Chunks of 7 give the answer of one chunk: equal statuses and iterations, theta to an ulp or two (a
+    chunk whose length is no multiple of the SIMD width takes the scalar sin/cos for its tail)."""
+    chunked, whole = pair
+    for name in ("iterations", "status"):
+        assert torch.equal(getattr(chunked, name), getattr(whole, name)), name
+    for name in ("theta", "joints"):
+        torch.testing.assert_close(getattr(chunked, name), getattr(whole, name), rtol=0, atol=1e-14)
+
+
+def _hand_rows_flagged(result) -> None:
+    assert result.status.tolist() == [[Status.SOLVED] * 4, [Status.INVALID] * 4]
+    assert not bool(result.theta.isnan().any())
+
+
+def _is_false(reachable: torch.Tensor) -> None:
+    assert reachable.tolist() == [True, True, False, False]
+
+
+# entry points run on bad input ------------------------------------------------------------------
+def _fk_rows(theta2: float):
+    return lambda _: _finger()(torch.tensor([[0.1, 0.5], [0.1, theta2]], dtype=F64))
+
+
+def _mixed_dtype_fk(_):
+    theta = torch.tensor([[0.3, 0.8], [-1.0, 2.0]], dtype=F64)
+    return _finger()(theta.float()), _finger()(theta)
+
+
+def _big_batch(_):
+    """``solve_exact`` on 3e6 float32 targets: chunked, so the memory above inputs and outputs stays small."""
+    from torch.profiler import ProfilerActivity, profile
+
+    finger = _finger()
+    targets = sample_reachable(finger, (BIG_BATCH,), torch.Generator().manual_seed(6), dtype=torch.float32)
+    solve_exact(finger, targets[:10])  # the table is built (and cached) before the measurement
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # chunks in this thread: the profiler sees no allocations of worker threads
+    try:
+        with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as profiler:
+            result = solve_exact(finger, targets)
+    finally:
+        torch.set_num_threads(threads)
+    events = sorted(
+        (e for e in profiler.profiler.kineto_results.events() if e.name() == "[memory]"), key=lambda e: e.start_ns()
+    )
+    assert events, "the profiler recorded no allocations"
+    current = peak = 0
+    for event in events:
+        current += event.nbytes()
+        peak = max(peak, current)
+    assert peak - current <= BIG_BATCH_EXTRA_BYTES, f"{(peak - current) / 2**20:.2f} MiB above the outputs"
+    return result
+
+
+def _chunked(_):
+    targets = _reachable(1000)
+    return solve_exact(_finger(), targets, chunk_size=7), solve_exact(_finger(), targets)
+
+
+def _write(tmp_path: Path, text: str | bytes, name: str) -> Path:
+    path = tmp_path / name
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    return path
+
+
+def _urdf_without_mimic(tmp_path: Path) -> Path:
+    text = (ROOT / "models" / "index.urdf").read_text()
+    stripped = re.sub(r"\s*<mimic[^>]*/>", "", text)
+    assert stripped != text
+    return _write(tmp_path, stripped, "no_mimic.urdf")
+
+
+def _stepped_optimizer() -> tuple[PaperMLP, dict]:
+    """A ``PaperMLP`` and the state dict of an ``AdaptiveLR`` after one step on it."""
+    net = PaperMLP(generator=torch.Generator().manual_seed(0))
+    optimizer = AdaptiveLR(net.parameters())
+    target = torch.tensor([0.05, 0.05], dtype=F64)
+
+    def closure():
+        optimizer.zero_grad()
+        errors = target - _finger()(net(target))
+        loss = 0.5 * errors.square().sum()
+        loss.backward()
+        return loss, errors
+
+    optimizer.step(closure)
+    return net, optimizer.state_dict()
+
+
+def _load_garbled_state(edit):
+    """Load an ``AdaptiveLR`` state dict after ``edit(state_dict)``, then take one step."""
+
+    def run(_):
+        net, state_dict = _stepped_optimizer()
+        edit(state_dict)
+        optimizer = AdaptiveLR(net.parameters())
+        optimizer.load_state_dict(state_dict)
+        target = torch.tensor([0.05, 0.05], dtype=F64)
+
+        def closure():
+            optimizer.zero_grad()
+            errors = target - _finger()(net(target))
+            loss = 0.5 * errors.square().sum()
+            loss.backward()
+            return loss, errors
+
+        optimizer.step(closure)  # reaching here without an error is the failure
+        return optimizer
+
+    return run
+
+
+def _cuda_row(run, expected, row_id):
+    return pytest.param(
+        run,
+        expected,
+        id=row_id,
+        marks=(pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")),
+    )
+
+
+_LOAD_FIX = (
+    "AdaptiveLR.load_state_dict must validate before loading: run _check_group on every loaded param group "
+    "and require each param state to be empty or hold exactly the tensors step, eta, errors, window_change, "
+    "run_down, run_up, window_steps; raise ValueError naming the bad key"
+)
+
+SHAPE = r"must have shape \(\.\.\., 2\)"
+ROWS = [
+    # non-finite targets: a per-target status, never a NaN
+    pytest.param(
+        lambda _: solve_exact(_finger(), _with_bad_rows((NAN, 0.05))), _invalid_rows_flagged(1), id="exact-nan"
+    ),
+    pytest.param(
+        lambda _: solve_exact(_finger(), _with_bad_rows((INF, 0.0), (0.0, -INF))),
+        _invalid_rows_flagged(2),
+        id="exact-inf",
+    ),
+    pytest.param(
+        lambda _: solve_exact(_finger(), _with_bad_rows((NAN, 0.05)).float()),
+        _invalid_rows_flagged(1),
+        id="exact-nan-f32",
+    ),
+    pytest.param(
+        lambda _: solve_dls(_finger(), _with_bad_rows((NAN, 0.05), (INF, 0.0))),
+        _invalid_rows_flagged(2),
+        id="dls-nan-inf",
+    ),
+    pytest.param(
+        lambda _: solve_exact(Hand(), torch.cat((_reachable(4)[None], torch.full((1, 4, 2), NAN, dtype=F64)))),
+        _hand_rows_flagged,
+        id="exact-hand-nan",
+    ),
+    pytest.param(
+        lambda _: _finger().is_reachable(_with_bad_rows((NAN, 0.0), (INF, 0.0))), _is_false, id="is-reachable-nan"
+    ),
+    # non-finite angles: FK propagates NaN row by row; a NaN initial guess of solve_dls is replaced
+    pytest.param(_fk_rows(NAN), _nan_stays_in_its_row, id="fk-nan-theta"),
+    pytest.param(_fk_rows(INF), _nan_stays_in_its_row, id="fk-inf-theta"),
+    pytest.param(
+        lambda _: solve_dls(_finger(), _reachable(2), initial=torch.full((2, 2), NAN, dtype=F64)),
+        _all_solved,
+        id="dls-nan-initial",
+    ),
+    # wrong trailing shapes, 0-d tensors, non-tensors
+    pytest.param(
+        lambda _: solve_exact(_finger(), torch.zeros(5, 3, dtype=F64)), Raises(ValueError, SHAPE), id="exact-shape"
+    ),
+    pytest.param(
+        lambda _: solve_dls(_finger(), torch.zeros(2, 1, dtype=F64)), Raises(ValueError, SHAPE), id="dls-shape"
+    ),
+    pytest.param(lambda _: _finger()(torch.zeros(2, 3, dtype=F64)), Raises(ValueError, SHAPE), id="fk-shape"),
+    pytest.param(
+        lambda _: Hand()(torch.zeros(3, 2, dtype=F64)), Raises(ValueError, r"shape \(\.\.\., 4, 2\)"), id="hand-shape"
+    ),
+    pytest.param(lambda _: PaperMLP()(torch.zeros(4, 3, dtype=F64)), Raises(ValueError, SHAPE), id="mlp-shape"),
+    pytest.param(
+        lambda _: AmortizedIK.load("index")(torch.zeros(4, 3, dtype=F64)),
+        Raises(ValueError, SHAPE),
+        id="amortized-shape",
+    ),
+    pytest.param(
+        lambda _: solve_exact(_finger(), torch.tensor(0.05, dtype=F64)), Raises(ValueError, SHAPE), id="exact-0d"
+    ),
+    pytest.param(lambda _: _finger()(torch.tensor(0.5, dtype=F64)), Raises(ValueError, SHAPE), id="fk-0d"),
+    pytest.param(
+        lambda _: _finger().jacobian(torch.tensor(0.5, dtype=F64)), Raises(ValueError, SHAPE), id="jacobian-0d"
+    ),
+    pytest.param(lambda _: solve_exact(_finger(), [0.05, 0.05]), Raises(TypeError, "torch.Tensor"), id="exact-list"),
+    # integer dtypes
+    pytest.param(
+        lambda _: solve_exact(_finger(), torch.zeros(3, 2, dtype=torch.int64)),
+        Raises(TypeError, "floating-point.*int64"),
+        id="exact-int64",
+    ),
+    pytest.param(
+        lambda _: solve_dls(_finger(), torch.zeros(3, 2, dtype=torch.int32)),
+        Raises(TypeError, "floating-point.*int32"),
+        id="dls-int32",
+    ),
+    pytest.param(
+        lambda _: _finger()(torch.zeros(3, 2, dtype=torch.int64)),
+        Raises(TypeError, "floating-point.*int64"),
+        id="fk-int64",
+    ),
+    # mixed dtypes: the finger follows the input's dtype
+    pytest.param(_mixed_dtype_fk, _fk_follows_input_dtype, id="fk-f64-finger-f32-theta"),
+    pytest.param(
+        lambda _: solve_exact(_finger(), _reachable(5, torch.float32)), _solved_in(torch.float32), id="exact-f32"
+    ),
+    pytest.param(
+        lambda _: solve_exact(CoupledFinger(INDEX, dtype=torch.float32), _reachable(5)),
+        _solved_in(F64),
+        id="exact-f32-finger",
+    ),
+    pytest.param(lambda _: solve_dls(_finger(), _reachable(5, torch.float32)), _solved_in(torch.float32), id="dls-f32"),
+    # mixed devices
+    _cuda_row(
+        lambda _: solve_exact(_finger(), _reachable(3).cuda()),
+        Raises(ValueError, "on cuda.*finger is on cpu"),
+        "exact-cuda-targets-cpu-finger",
+    ),
+    _cuda_row(
+        lambda _: _finger().cuda()(torch.zeros(3, 2, dtype=F64)),
+        Raises(ValueError, "on cpu.*finger is on cuda"),
+        "fk-cpu-theta-cuda-finger",
+    ),
+    _cuda_row(
+        lambda _: solve_dls(_finger(), _reachable(3).cuda()),
+        Raises(ValueError, "on cuda.*finger is on cpu"),
+        "dls-cuda-targets-cpu-finger",
+    ),
+    # empty batches
+    pytest.param(lambda _: solve_exact(_finger(), torch.zeros(0, 2, dtype=F64)), _empty((0,)), id="exact-empty"),
+    pytest.param(lambda _: solve_exact(Hand(), torch.zeros(0, 4, 2, dtype=F64)), _empty((0, 4)), id="exact-hand-empty"),
+    pytest.param(lambda _: solve_dls(_finger(), torch.zeros(3, 0, 2, dtype=F64)), _empty((3, 0)), id="dls-empty"),
+    pytest.param(lambda _: _finger()(torch.zeros(0, 2, dtype=F64)), _empty((0, 2)), id="fk-empty"),
+    pytest.param(lambda _: _finger().jacobian(torch.zeros(0, 2, dtype=F64)), _empty((0, 2, 2)), id="jacobian-empty"),
+    # batches too large to solve in one go: chunked
+    pytest.param(_chunked, _same_results, id="exact-chunk-size-7"),
+    pytest.param(_big_batch, _all_solved, id="exact-3e6-float32", marks=pytest.mark.slow),
+    # files
+    pytest.param(
+        lambda tmp_path: load_urdf(_write(tmp_path, "<robot name='x'><link name='a'>", "bad.urdf")),
+        Raises(ValueError, r"bad\.urdf: malformed XML"),
+        id="urdf-malformed",
+    ),
+    pytest.param(
+        lambda tmp_path: load_urdf(_urdf_without_mimic(tmp_path)),
+        Raises(ValueError, r"no_mimic\.urdf: the chain to 'index_tip' has no <mimic>"),
+        id="urdf-no-mimic",
+    ),
+    pytest.param(
+        lambda tmp_path: load_urdf(tmp_path / "missing.urdf"),
+        Raises(ValueError, "cannot read the file"),
+        id="urdf-missing",
+    ),
+    pytest.param(
+        lambda tmp_path: AmortizedIK.load(_write(tmp_path, b"\x00garbage\xff" * 100, "bad.pt")),
+        Raises(ValueError, r"bad\.pt is not a readable AmortizedIK weights file"),
+        id="weights-garbage",
+    ),
+    pytest.param(
+        lambda tmp_path: AmortizedIK.load(
+            _write(tmp_path, (ROOT / "models" / "amortized_index.pt").read_bytes()[:500], "cut.pt")
+        ),
+        Raises(ValueError, r"cut\.pt is not a readable AmortizedIK weights file"),
+        id="weights-truncated",
+    ),
+    pytest.param(
+        lambda tmp_path: AmortizedIK.load(tmp_path / "missing.pt"),
+        Raises(FileNotFoundError, "no AmortizedIK weights"),
+        id="weights-missing",
+    ),
+    # optimizer state dicts
+    pytest.param(
+        lambda _: AdaptiveLR(PaperMLP().parameters()).load_state_dict({"state": {}}),
+        Raises(KeyError, "param_groups"),
+        id="adaptive-lr-no-param-groups",
+    ),
+    pytest.param(
+        lambda _: AdaptiveLR(PaperMLP().parameters()).load_state_dict({"state": {}, "param_groups": [{"params": [0]}]}),
+        Raises(ValueError, "doesn't match the size"),
+        id="adaptive-lr-wrong-group-size",
+    ),
+    pytest.param(
+        _load_garbled_state(lambda sd: sd["param_groups"][0].update(rule="nonsense")),
+        Raises(ValueError, "Invalid rule"),
+        id="adaptive-lr-bad-rule",
+    ),
+    pytest.param(
+        _load_garbled_state(lambda sd: sd["state"][0].pop("eta")),
+        Raises(ValueError, "eta"),
+        id="adaptive-lr-missing-eta",
+        marks=pytest.mark.xfail(
+            strict=True, raises=KeyError, reason=_LOAD_FIX + " (today: KeyError 'eta' at the next step)"
+        ),
+    ),
+    pytest.param(
+        _load_garbled_state(lambda sd: sd["state"][0].update(eta="garbage")),
+        Raises(ValueError, "eta"),
+        id="adaptive-lr-garbled-eta",
+        marks=pytest.mark.xfail(
+            strict=True,
+            raises=AttributeError,
+            reason=_LOAD_FIX + " (today: AttributeError 'str' ... 'shape' at the next step)",
+        ),
+    ),
+    pytest.param(
+        _load_garbled_state(lambda sd: sd["param_groups"][0].update(beta=5.0)),
+        Raises(ValueError, "Invalid beta"),
+        id="adaptive-lr-bad-beta",
+        marks=pytest.mark.xfail(strict=True, reason=_LOAD_FIX + " (today: beta = 5 is loaded and used silently)"),
+    ),
+]
+
+
+@pytest.mark.parametrize(("run", "expected"), ROWS)
+def test_bad_input(run, expected, tmp_path):
+    if isinstance(expected, Raises):
+        with pytest.raises(expected.error, match=expected.match):
+            run(tmp_path)
+    else:
+        expected(run(tmp_path))
