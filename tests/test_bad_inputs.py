@@ -219,12 +219,6 @@ def _cuda_row(run, expected, row_id):
     )
 
 
-_LOAD_FIX = (
-    "AdaptiveLR.load_state_dict must validate before loading: run _check_group on every loaded param group "
-    "and require each param state to be empty or hold exactly the tensors step, eta, errors, window_change, "
-    "run_down, run_up, window_steps; raise ValueError naming the bad key"
-)
-
 SHAPE = r"must have shape \(\.\.\., 2\)"
 ROWS = [
     # non-finite targets: a per-target status, never a NaN
@@ -379,9 +373,14 @@ ROWS = [
         id="adaptive-lr-no-param-groups",
     ),
     pytest.param(
-        lambda _: AdaptiveLR(PaperMLP().parameters()).load_state_dict({"state": {}, "param_groups": [{"params": [0]}]}),
+        _load_garbled_state(lambda sd: sd["param_groups"][0].update(params=[0])),
         Raises(ValueError, "doesn't match the size"),
         id="adaptive-lr-wrong-group-size",
+    ),
+    pytest.param(
+        lambda _: AdaptiveLR(PaperMLP().parameters()).load_state_dict({"state": {}, "param_groups": [{"params": [0]}]}),
+        Raises(ValueError, r"a param group lacks \['P', 'Q', 'beta'"),
+        id="adaptive-lr-group-without-settings",
     ),
     pytest.param(
         _load_garbled_state(lambda sd: sd["param_groups"][0].update(rule="nonsense")),
@@ -392,25 +391,16 @@ ROWS = [
         _load_garbled_state(lambda sd: sd["state"][0].pop("eta")),
         Raises(ValueError, "eta"),
         id="adaptive-lr-missing-eta",
-        marks=pytest.mark.xfail(
-            strict=True, raises=KeyError, reason=_LOAD_FIX + " (today: KeyError 'eta' at the next step)"
-        ),
     ),
     pytest.param(
         _load_garbled_state(lambda sd: sd["state"][0].update(eta="garbage")),
         Raises(ValueError, "eta"),
         id="adaptive-lr-garbled-eta",
-        marks=pytest.mark.xfail(
-            strict=True,
-            raises=AttributeError,
-            reason=_LOAD_FIX + " (today: AttributeError 'str' ... 'shape' at the next step)",
-        ),
     ),
     pytest.param(
         _load_garbled_state(lambda sd: sd["param_groups"][0].update(beta=5.0)),
         Raises(ValueError, "Invalid beta"),
         id="adaptive-lr-bad-beta",
-        marks=pytest.mark.xfail(strict=True, reason=_LOAD_FIX + " (today: beta = 5 is loaded and used silently)"),
     ),
 ]
 

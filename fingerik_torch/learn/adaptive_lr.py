@@ -68,6 +68,7 @@ __all__ = ["AdaptiveLR", "RateState", "adaptive_rate_update", "counter_uniform"]
 
 RULES = ("documented", "literal")
 _COUNTERS = ("run_down", "run_up", "window_steps")
+_STATE_KEYS = ("step", "eta", "errors", "window_change", *_COUNTERS)
 _MASK64 = (1 << 64) - 1
 
 
@@ -315,7 +316,20 @@ class AdaptiveLR(torch.optim.Optimizer):
         return torch.tensor(seeds, dtype=torch.int64, device=device).reshape(shape)
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        """As torch's, then restores the int64 counters that torch casts to the parameters' dtype."""
+        """As torch's, after checking the loaded hyper-parameters and rule state (``ValueError`` naming
+        what is wrong), then restores the int64 counters that torch casts to the parameters' dtype."""
+        for group in state_dict["param_groups"]:
+            missing = sorted(set(self.defaults) - set(group))
+            if missing:
+                raise ValueError(f"AdaptiveLR state_dict: a param group lacks {missing}")
+            self._check_group(group)
+        for index, state in state_dict["state"].items():
+            wrong = sorted(key for key in _STATE_KEYS if not isinstance(state.get(key), Tensor))
+            if state and (wrong or set(state) != set(_STATE_KEYS)):
+                raise ValueError(
+                    f"AdaptiveLR state_dict: the state of parameter {index} must be empty or hold the tensors "
+                    f"{_STATE_KEYS}; got keys {sorted(state)}, not tensors or missing: {wrong}"
+                )
         super().load_state_dict(state_dict)
         for state in self.state.values():
             for name in _COUNTERS:

@@ -23,10 +23,9 @@ from .summary import finger_summary, summary_markdown
 
 __all__ = ["ReproduceSettings", "run_fingers", "run_reproduce"]
 
-# Of seeds 0-19 under the documented rule, seed 14 takes the median iterations (2726) on the index
-# finger's first target and converges every target of both fingers; seed 0 leaves the index finger's
-# first target unconverged after 20000 iterations (``fingerik study`` has the whole distribution).
-DEFAULT_SEED = 14
+# Seed 0, with no selection: from the default start (flexion, ``DEFAULT_X_RANGE``) every seed the
+# study ran converges on both trajectories; ``fingerik study`` has the whole distribution.
+DEFAULT_SEED = 0
 
 _FIGURES = (
     ("trajectories", figures.trajectory_figure),
