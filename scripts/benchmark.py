@@ -41,6 +41,7 @@ if __package__ in (None, ""):  # run as a file: python scripts/benchmark.py
 
 from fingerik_torch import PRESETS, CoupledFinger, Status
 from fingerik_torch.kinematics import fingertip
+from fingerik_torch.reproduce.io import write_text
 from fingerik_torch.solve.amortized import AmortizedIK, sample_reachable
 
 DEFAULT_SIZES = (100, 1_000, 10_000, 100_000, 1_000_000)
@@ -533,8 +534,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{bar['verdict']}: {bar['bar']}: {bar['value']}")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "benchmark.json").write_text(json.dumps(_finite(report), indent=2, allow_nan=False) + "\n")
-        (args.out / "benchmark.md").write_text(table)
+        write_text(args.out / "benchmark.json", json.dumps(_finite(report), indent=2, allow_nan=False) + "\n")
+        write_text(args.out / "benchmark.md", table)  # atomic: an interrupted run leaves no half file
     return 0
 
 
