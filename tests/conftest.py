@@ -22,3 +22,12 @@ def spec(request):
 @pytest.fixture
 def generator():
     return torch.Generator().manual_seed(20140101)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Run a module single-threaded: on a loaded 2-core machine, small parallel regions wait for a time slice."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -174,6 +174,12 @@ def _stepped_optimizer() -> tuple[PaperMLP, dict]:
     """A ``PaperMLP`` and the state dict of an ``AdaptiveLR`` after one step on it."""
     net = PaperMLP(generator=torch.Generator().manual_seed(0))
     optimizer = AdaptiveLR(net.parameters())
+    optimizer.step(_closure(net, optimizer))
+    return net, optimizer.state_dict()
+
+
+def _closure(net: PaperMLP, optimizer: AdaptiveLR):
+    """The closure of one online step towards a fixed target: (loss of eq. 12, errors)."""
     target = torch.tensor([0.05, 0.05], dtype=F64)
 
     def closure():
@@ -183,8 +189,7 @@ def _stepped_optimizer() -> tuple[PaperMLP, dict]:
         loss.backward()
         return loss, errors
 
-    optimizer.step(closure)
-    return net, optimizer.state_dict()
+    return closure
 
 
 def _load_garbled_state(edit):
@@ -195,16 +200,7 @@ def _load_garbled_state(edit):
         edit(state_dict)
         optimizer = AdaptiveLR(net.parameters())
         optimizer.load_state_dict(state_dict)
-        target = torch.tensor([0.05, 0.05], dtype=F64)
-
-        def closure():
-            optimizer.zero_grad()
-            errors = target - _finger()(net(target))
-            loss = 0.5 * errors.square().sum()
-            loss.backward()
-            return loss, errors
-
-        optimizer.step(closure)  # reaching here without an error is the failure
+        optimizer.step(_closure(net, optimizer))  # reaching here without an error is the failure
         return optimizer
 
     return run

@@ -18,13 +18,7 @@ from conftest import SPECS
 # DLS run to rounding, so that finite differences see the true solution map
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Run single-threaded: on a loaded 2-core machine, small parallel regions wait for a time slice."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 SOLVERS = {

@@ -15,14 +15,7 @@ from fingerik_torch.solve.result import IKResult
 from conftest import BATCH_SHAPES, SPECS, cuda
 from strategies import finger_specs
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Run single-threaded: on a loaded 2-core machine, small parallel regions wait for a time slice."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # geometries from PAPER-NOTES where theta2* is not the global minimum of abs(g), or the paper's
