@@ -16,6 +16,7 @@ stops updating while the others go on. Only iterations are looped over, never ne
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -132,7 +133,7 @@ def _next_trainable(trainable: Tensor) -> Tensor:
     return torch.cat((first, torch.full_like(first[:1], count)))
 
 
-def _backward(optimizer: AdaptiveLR, errors: Tensor, batched: bool) -> Callable[[], tuple[Tensor, Tensor]]:
+def _backward(optimizer: torch.optim.Optimizer, errors: Tensor, batched: bool) -> Callable[[], tuple[Tensor, Tensor]]:
     """The closure of ``AdaptiveLR.step`` for errors ``(B, 2)`` of a forward pass already made."""
 
     def closure() -> tuple[Tensor, Tensor]:
@@ -155,6 +156,7 @@ def solve_online(
     max_iterations: int = 100_000,
     trace: bool = True,
     optimizer_options: dict[str, Any] | None = None,
+    optimizer: Callable[..., torch.optim.Optimizer] | None = None,
 ) -> OnlineResult:
     """Solve the targets in turn by online network learning (module docstring).
 
@@ -172,6 +174,10 @@ def solve_online(
         trace: record the per-iteration traces (Figs 4-11).
         optimizer_options: keyword arguments of ``AdaptiveLR`` (beta, sigma, P, Q, rule, error_unit,
             max_decrease, lr); ``num_networks`` and ``seed`` are set here.
+        optimizer: another optimizer in place of ``AdaptiveLR``: a factory called as
+            ``optimizer(params, num_networks=B or None, seed=...)`` whose ``step(closure, active)``
+            updates only the networks in the ``(B,)`` mask ``active`` and whose ``learning_rates``
+            lists each group's per-network rates (the study's masked Adam is one).
 
     Returns:
         An ``OnlineResult``.
@@ -190,15 +196,16 @@ def solve_online(
     options = dict(optimizer_options or {})
     if {"num_networks", "seed"} & options.keys():
         raise ValueError("optimizer_options must not set num_networks or seed; solve_online sets them")
+    if optimizer is not None and options:
+        raise ValueError("give optimizer_options (for AdaptiveLR) or an optimizer factory, not both")
 
     count, network_shape = targets.shape[0], targets.shape[1:-1]  # network dims include the hand's fingers
     batched = len(network_shape) > 0
     size = network_shape.numel()
     seeds = _network_seeds(seed, size)
     net = _network(net, seeds, generator, batched, targets)
-    optimizer = AdaptiveLR(
-        net.parameters(), num_networks=size if batched else None, seed=seeds if batched else seeds[0], **options
-    )
+    factory = optimizer or functools.partial(AdaptiveLR, **options)
+    optimizer = factory(net.parameters(), num_networks=size if batched else None, seed=seeds if batched else seeds[0])
     flat = targets.reshape(count, size, 2)  # (T, B, 2)
     lengths, coupling = (g.detach() for g in finger.geometry(targets))
     lengths = lengths.expand(*network_shape, 3).reshape(size, 3)

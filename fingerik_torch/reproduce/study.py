@@ -21,6 +21,7 @@ is censored: the measures that include it did not converge; the tables count the
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -33,8 +34,6 @@ import torch
 from torch import Tensor
 
 from ..finger import Hand
-from ..kinematics import fingertip
-from ..learn.mlp import PaperMLP
 from ..learn.online import solve_online
 from ..learn.trajectory import paper_trajectory
 from ..spec import get_spec
@@ -44,7 +43,16 @@ from .io import save_figure, write_json, write_text
 from .progress import Progress
 from .summary import significant
 
-__all__ = ["StudySettings", "Method", "study_methods", "run_method", "adam_online", "run_study", "study_markdown"]
+__all__ = [
+    "StudySettings",
+    "Method",
+    "MaskedAdam",
+    "study_methods",
+    "run_method",
+    "adam_online",
+    "run_study",
+    "study_markdown",
+]
 
 NEVER = 1 << 62  # P and Q that are never reached: the rule of eqs 28-33 never checks
 PAPER_BETA = 0.0015
@@ -97,60 +105,52 @@ def study_targets(settings: StudySettings) -> tuple[Hand, Tensor, list[int]]:
     return hand, targets, seeds
 
 
+class MaskedAdam(torch.optim.Adam):
+    """``torch.optim.Adam`` with the step interface ``solve_online`` drives: ``step(closure, active)``
+    updates only the networks in ``active``; the others keep their weights and moments (module docstring)."""
+
+    def __init__(self, params: Any, num_networks: int | None = None, seed: Any = None, lr: float = 0.01) -> None:
+        super().__init__(params, lr=lr)
+        self.num_networks = num_networks
+
+    @property
+    def learning_rates(self) -> list[Tensor]:
+        return [torch.full((self.num_networks or 1,), group["lr"]) for group in self.param_groups]
+
+    def step(self, closure: Any, active: Tensor | None = None) -> Tensor:  # type: ignore[override]
+        with torch.enable_grad():
+            loss, _ = closure()
+        params = [p for group in self.param_groups for p in group["params"]]
+        frozen = [(p, p.detach().clone(), {k: v.clone() for k, v in self.state[p].items()}) for p in params]
+        super().step()
+        if active is None:
+            return loss
+        with torch.no_grad():
+            keep = (~active).reshape(-1, 1, 1)  # (B, 1, 1) against weights (B, out, in)
+            for p, before, state in frozen:
+                p.copy_(torch.where(keep, before, p))
+                for key in ("exp_avg", "exp_avg_sq"):
+                    if key in state:
+                        self.state[p][key].copy_(torch.where(keep, state[key], self.state[p][key]))
+                    else:  # first step: the moments were zero before it
+                        self.state[p][key].masked_fill_(keep.expand_as(p), 0.0)
+        return loss
+
+
 def adam_online(
     hand: Hand, targets: Tensor, seeds: Sequence[int], lr: float, tolerance: float, max_iterations: int
 ) -> tuple[Tensor, Tensor]:
-    """``solve_online``'s protocol with ``torch.optim.Adam`` (module docstring) for targets ``(T, *n, F, 2)``.
-
-    Returns:
-        iterations ``(T, *n, F)`` int64 and status ``(T, *n, F)`` int8 (SOLVED or NOT_CONVERGED).
-    """
-    count, network_shape = targets.shape[0], targets.shape[1:-1]
-    size = network_shape.numel()
-    flat = targets.reshape(count, size, 2)  # (T, B, 2)
-    lengths, coupling = hand.geometry(targets)
-    lengths = lengths.expand(*network_shape, 3).reshape(size, 3)
-    coupling = coupling.expand(network_shape).reshape(size)
-    net = PaperMLP.from_seeds(list(seeds), dtype=targets.dtype, device=targets.device)
-    optimizer = torch.optim.Adam(net.parameters(), lr=lr)
-    networks = torch.arange(size, device=targets.device)
-    current = torch.zeros(size, dtype=torch.int64, device=targets.device)
-    updates = torch.zeros_like(current)
-    iterations = torch.zeros(count, size, dtype=torch.int64, device=targets.device)
-    status = torch.full((count, size), int(Status.NOT_CONVERGED), dtype=torch.int8, device=targets.device)
-    while bool((active := current < count).any()):
-        desired = flat[current.clamp(max=count - 1), networks]  # (B, 2)
-        errors = desired - fingertip(net(desired[:, None])[:, 0], lengths, coupling)  # (B, 2), eqs 13-14
-        with torch.no_grad():
-            within = errors.abs().amax(-1) < tolerance
-            accept = active & (within | (updates >= max_iterations))
-            update = active & ~accept
-        if bool(update.any()):
-            optimizer.zero_grad(set_to_none=True)
-            (0.5 * (errors.square().sum(-1) * update).sum()).backward()  # eq. 12 of the updating networks
-            frozen = [
-                (p, p.detach().clone(), {k: v.clone() for k, v in optimizer.state[p].items()}) for p in net.parameters()
-            ]
-            optimizer.step()
-            with torch.no_grad():
-                keep = (~update).reshape(-1, 1, 1)
-                for p, before, state in frozen:
-                    p.copy_(torch.where(keep, before, p))
-                    for key in ("exp_avg", "exp_avg_sq"):
-                        if key in state:
-                            optimizer.state[p][key].copy_(torch.where(keep, state[key], optimizer.state[p][key]))
-                        else:  # first step: the moments were zero before it
-                            optimizer.state[p][key].masked_fill_(keep.expand_as(p), 0.0)
-            updates += update
-        target, network = current[accept], networks[accept]
-        iterations[target, network] = updates[accept]
-        status[target, network] = torch.where(within[accept], int(Status.SOLVED), int(Status.NOT_CONVERGED)).to(
-            torch.int8
-        )
-        current = torch.where(accept, current + 1, current)
-        updates = torch.where(accept, 0, updates)
-    shape = (count, *network_shape)
-    return iterations.reshape(shape), status.reshape(shape)
+    """``solve_online`` with ``MaskedAdam`` for targets ``(T, *n, F, 2)``: iterations and status ``(T, *n, F)``."""
+    result = solve_online(
+        hand,
+        targets,
+        seed=list(seeds),
+        tolerance=tolerance,
+        max_iterations=max_iterations,
+        trace=False,
+        optimizer=functools.partial(MaskedAdam, lr=lr),
+    )
+    return result.iterations, result.status
 
 
 def run_method(method: Method, settings: StudySettings) -> tuple[np.ndarray, np.ndarray]:
