@@ -100,8 +100,9 @@ def reproduce(args: argparse.Namespace) -> int:
     from .reproduce.paper import ReproduceSettings, run_reproduce
 
     out = prepare_output_dir(args.out)
+    seed = {} if args.seed is None else {"seed": args.seed}  # None: ReproduceSettings' DEFAULT_SEED
     settings = ReproduceSettings(
-        seed=args.seed, fingers=args.fingers, num_targets=args.targets, max_iterations=args.max_iterations
+        **seed, fingers=args.fingers, num_targets=args.targets, max_iterations=args.max_iterations
     )
     for path in run_reproduce(settings, out, progress=not args.quiet):
         print(path)
@@ -174,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_learning_options(reproduce_parser, max_iterations=20000)
     reproduce_parser.add_argument(
-        "--seed", type=_count(0), default=14, help="seed of the initial weights and of xi (default 14, see README)"
+        "--seed", type=_count(0), default=None, help="seed of the initial weights and of xi (default 0, see README)"
     )
     reproduce_parser.add_argument(
         "--study",
