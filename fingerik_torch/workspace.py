@@ -79,12 +79,13 @@ def theta2_singular(lengths: Tensor, coupling: Tensor) -> Tensor:
     return root.to(lengths.dtype)
 
 
-def reach(lengths: Tensor, coupling: Tensor) -> tuple[Tensor, Tensor]:
+def reach(lengths: Tensor, coupling: Tensor, singular: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``(r_min, r_max)``: the distances from the MCP joint reached with theta2 in [0, theta2*].
 
-    r_max = l1 + l2 + l3 and r_min = abs(g(theta2*)), each of shape ``(...)``.
+    r_max = l1 + l2 + l3 and r_min = abs(g(theta2*)), each of shape ``(...)``; ``singular`` is
+    theta2* where the caller already has it.
     """
-    theta2 = theta2_singular(lengths, coupling)
+    theta2 = theta2_singular(lengths, coupling) if singular is None else singular
     theta = torch.stack((torch.zeros_like(theta2), theta2), dim=-1)  # (..., 2) at theta1 = 0
     r_min = torch.linalg.vector_norm(fingertip(theta, lengths, coupling), dim=-1)
     return r_min, lengths.sum(-1)

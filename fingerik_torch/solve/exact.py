@@ -75,10 +75,10 @@ class _Geometry:
         """From ``lengths`` ``(F, 3)`` and ``coupling`` ``(F,)``."""
         lengths = lengths.detach().to(torch.float64)
         coupling = coupling.detach().to(torch.float64)
-        theta2_singular = workspace.theta2_singular(lengths, coupling)[:, None]
+        singular = workspace.theta2_singular(lengths, coupling)
+        r_min, r_max = (r[:, None] for r in workspace.reach(lengths, coupling, singular))
+        theta2_singular = singular[:, None]
         deficit_max = kinematics.stretch_deficit(theta2_singular, lengths[:, None, :], coupling[:, None])
-        r_max = lengths.sum(-1, keepdim=True)
-        r_min = torch.sqrt((r_max - deficit_max) * (r_max + deficit_max))
         l1, l2, l3 = lengths[:, None, :].unbind(-1)
         coupling = coupling[:, None]
         weights = (l1 * l2, l1 * l3, l2 * l3, l1 * l3 * (1.0 + coupling), l2 * l3 * coupling)
