@@ -134,7 +134,7 @@ def _next_trainable(trainable: Tensor) -> Tensor:
 
 
 def _backward(optimizer: torch.optim.Optimizer, errors: Tensor, batched: bool) -> Callable[[], tuple[Tensor, Tensor]]:
-    """The closure of ``AdaptiveLR.step`` for errors ``(B, 2)`` of a forward pass already made."""
+    """The closure of the optimizer's ``step`` for errors ``(B, 2)`` of a forward pass already made."""
 
     def closure() -> tuple[Tensor, Tensor]:
         optimizer.zero_grad(set_to_none=True)
