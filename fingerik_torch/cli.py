@@ -9,10 +9,8 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import runpy
 import sys
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import NoReturn
 
 import torch
@@ -21,9 +19,12 @@ from .finger import CoupledFinger
 from .spec import PRESETS
 
 USAGE_ERROR = 2
+DESCRIPTION = """\
+Inverse kinematics of coupled humanoid fingers (Kim 2014) and of URDF hands.
+
+Each command has its own --help. Bad input ends with one line on stderr and exit status 2."""
 TRAJECTORY_FINGERS = ("index", "middle")  # the fingers with a Table 2 trajectory
 STUDY_MAX_ITERATIONS = 5000
-BENCHMARK_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "benchmark.py"
 
 
 class CommandError(Exception):
@@ -131,12 +132,10 @@ def study(args: argparse.Namespace) -> int:
 
 
 def benchmark(args: argparse.Namespace) -> int:
-    """Run ``scripts/benchmark.py`` of a source checkout with the remaining arguments."""
-    if not BENCHMARK_SCRIPT.is_file():
-        raise CommandError(f"the benchmark needs a source checkout: {BENCHMARK_SCRIPT} not found")
-    namespace = runpy.run_path(str(BENCHMARK_SCRIPT), run_name="fingerik_benchmark")
-    result = namespace["main"](list(args.arguments))
-    return int(result or 0)
+    """Run the benchmark (``fingerik_torch.benchmark``) with the remaining arguments."""
+    from .benchmark import main as benchmark_main
+
+    return benchmark_main(list(args.arguments))
 
 
 def _add_learning_options(parser: argparse.ArgumentParser, max_iterations: int) -> None:
@@ -162,7 +161,7 @@ def _add_learning_options(parser: argparse.ArgumentParser, max_iterations: int) 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="fingerik", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = _Parser(prog="fingerik", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     demo_parser = commands.add_parser("demo", help="print FK, Jacobian and workspace of the four fingers")
@@ -198,9 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     study_parser.set_defaults(run=study)
 
     benchmark_parser = commands.add_parser(
-        "benchmark", help="the solver benchmark (scripts/benchmark.py of a source checkout)", add_help=False
+        "benchmark", help="the benchmark against pytorch-kinematics and plain PyTorch (see its --help)", add_help=False
     )
-    benchmark_parser.set_defaults(run=benchmark)  # every further argument goes to scripts/benchmark.py
+    benchmark_parser.set_defaults(run=benchmark)  # every further argument goes to the benchmark's own parser
     return parser
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from fingerik_torch import PRESETS, CoupledFinger
-from fingerik_torch.cli import BENCHMARK_SCRIPT, main
+from fingerik_torch.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,8 +97,22 @@ def test_console_entry_point_gives_no_traceback(tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1 and "unknown finger" in result.stderr
 
 
-@pytest.mark.skipif(not BENCHMARK_SCRIPT.is_file(), reason="scripts/benchmark.py is not in this checkout")
-def test_benchmark_forwards_its_arguments_to_the_script(capsys):
+def test_benchmark_forwards_its_arguments_to_its_parser(capsys):
     status, out, _ = run_main(["benchmark", "--help"], capsys)
     assert status == 0
-    assert "--max-n-online" in out  # the script's own option, so the script's parser answered
+    assert out.startswith("usage: fingerik benchmark")
+    assert "--max-n-online" in out  # the finger suite's own option, so the benchmark's parser answered
+    text = " ".join(out.split())  # undo argparse's line wrapping
+    assert text.count("(default: 0.5)") == 1 and "(default: None)" not in text
+    assert "(default: cpu, and cuda if present) (default" not in text  # each default said once
+
+
+def test_benchmark_bad_argument_is_one_line(capsys):
+    status, _, err = run_main(["benchmark", "--n", "0"], capsys)
+    assert_usage_error(status, err, "--n")
+
+
+def test_top_level_help_is_plain_text(capsys):
+    status, out, _ = run_main(["--help"], capsys)
+    assert status == 0
+    assert "``" not in out and "traceback" not in out.lower()

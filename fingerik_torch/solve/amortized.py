@@ -2,7 +2,7 @@
 
 The network is trained over the whole reachable annulus with the forward-kinematics loss alone,
 abs(fk(net(p)) - p)^2, so it needs no joint labels. Its inductive bias follows the exact structure
-of the coupled finger (PAPER-NOTES): theta2 depends on abs(p) only, and given theta2 the base angle
+of the coupled finger (Kim 2014, eqs 2-3): theta2 depends on abs(p) only, and given theta2 the base angle
 is theta1 = atan2(y, x) - arg g(theta2), g(t) = l1 + l2 exp(i t) + l3 exp(i (1 + lambda) t). The
 network therefore sees two features of the radius,
 
@@ -35,12 +35,12 @@ from torch import Tensor, nn
 
 from ..finger import CoupledFinger
 from ..kinematics import fingertip
+from ..models import MODELS_DIR
 from ..spec import FingerSpec, get_spec
 from .result import IKResult
 
 __all__ = ["AmortizedIK", "MODELS_DIR", "sample_reachable", "train_amortized"]
 
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 FORMAT = "fingerik-torch/amortized-ik"
 VERSION = 1
 REFINE_DAMPING = 1e-9

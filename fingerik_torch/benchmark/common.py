@@ -1,0 +1,132 @@
+"""Measurement and reporting shared by the benchmark suites: timing, peak memory, the machine, verdicts."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+__all__ = ["Suite", "bar", "finite", "machine", "peak_memory_above_outputs", "rate", "synchronize", "time_call"]
+
+
+@dataclass
+class Suite:
+    """What one suite measured: JSON-ready rows, its pass/fail bars, the methods it skipped, a markdown table."""
+
+    name: str
+    rows: list[dict[str, Any]]
+    bars: list[dict[str, str]]
+    table: str
+    skipped: list[dict[str, str]] = field(default_factory=list)
+
+
+def bar(name: str, value: str, passed: bool | None) -> dict[str, str]:
+    """One performance bar with its measured value and a PASS / FAIL / NOT MEASURED verdict."""
+    return {"bar": name, "value": value, "verdict": {True: "PASS", False: "FAIL", None: "NOT MEASURED"}[passed]}
+
+
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_call(run: Callable[[], Any], device: torch.device, min_seconds: float, max_repeats: int) -> tuple[float, Any]:
+    """(best seconds, last outputs) of ``run()``, repeated until ``min_seconds`` are spent or ``max_repeats`` runs."""
+    best, spent, repeats, outputs = math.inf, 0.0, 0, None
+    while repeats < max_repeats and (repeats == 0 or spent < min_seconds):
+        outputs = None
+        synchronize(device)
+        start = time.perf_counter()
+        outputs = run()
+        synchronize(device)
+        elapsed = time.perf_counter() - start
+        best, spent, repeats = min(best, elapsed), spent + elapsed, repeats + 1
+    return best, outputs
+
+
+def peak_memory_above_outputs(run: Callable[[], Any], device: torch.device) -> float | None:
+    """Bytes allocated at the peak of one ``run()``, less those still held by its outputs at the end."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        base = torch.cuda.memory_allocated(device)
+        outputs = run()
+        torch.cuda.synchronize(device)
+        peak = torch.cuda.max_memory_allocated(device) - base
+        held = torch.cuda.memory_allocated(device) - base
+        del outputs
+        return float(peak - held)
+    from torch.profiler import ProfilerActivity, profile
+
+    # The profiler sees the calling thread only, and solve_exact hands chunks to worker threads when
+    # torch has several: measure single-threaded (T threads hold T chunks, a constant, not per target).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as profiler:
+            outputs = run()
+    finally:
+        torch.set_num_threads(threads)
+    del outputs
+    try:  # the raw allocation records: prof.events() drops those attributed to operators
+        events = [e for e in profiler.profiler.kineto_results.events() if e.name() == "[memory]"]
+    except AttributeError:
+        return None
+    events = [e for e in events if e.device_type() == torch.autograd.DeviceType.CPU]
+    events.sort(key=lambda e: e.start_ns())
+    current = peak = 0
+    for event in events:
+        current += event.nbytes()
+        peak = max(peak, current)
+    return float(peak - current)
+
+
+def machine() -> dict[str, Any]:
+    """The CPU, GPU, thread count, load and package versions of this run."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as info:
+            cpu = next(line.split(":", 1)[1].strip() for line in info if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "load_average_1min": os.getloadavg()[0],
+        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "pytorch_kinematics": _version("pytorch-kinematics"),
+        "platform": platform.platform(),
+    }
+
+
+def _version(package: str) -> str | None:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def rate(value: float) -> str:
+    """``7.57 M``, ``14.9 k`` or ``850``: a rate for the tables."""
+    return f"{value / 1e6:.2f} M" if value >= 1e6 else f"{value / 1e3:.1f} k" if value >= 1e3 else f"{value:.0f}"
+
+
+def finite(value: Any) -> Any:
+    """JSON-safe copy: non-finite floats become null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: finite(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite(item) for item in value]
+    return value
