@@ -6,7 +6,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -32,6 +31,7 @@ sys.exit(main([*argv, "--no-memory", "--quiet", "--devices", "cpu"]))
 
 
 def test_every_package_is_listed_in_pyproject():
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
     listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {".".join(path.parent.relative_to(ROOT).parts) for path in (ROOT / "fingerik_torch").rglob("__init__.py")}
     assert found | {"fingerik_torch.models"} == listed
