@@ -2,7 +2,8 @@
 
 Each suite is a module of this package with ``TITLE``, ``add_arguments(parser)``,
 ``check_arguments(args) -> str | None`` and ``run(args, devices) -> common.Suite``; ``SUITES`` names
-them in the order they run. Every speed claim is a ratio measured side by side in one run against a
+them in the order they run. A suite's options carry its name (``--hand-fk-n``), except the finger
+suite's, which came first. Every speed claim is a ratio measured side by side in one run against a
 baseline written in the suite (pytorch-kinematics, or the plain eager PyTorch a user would write).
 """
 
