@@ -1,9 +1,8 @@
 """The table of bad inputs: every row runs a public entry point and states the error or status it must get.
 
 A row is ``(run, expected)``: ``run(tmp_path)`` calls the entry point; ``expected`` is ``Raises(type, regex)``
-or a check of the returned value. Rows that need CUDA are marked ``cuda`` and skipped without a GPU. Rows
-whose entry point misbehaves today are ``xfail(strict=True)`` with the fix in the reason (the module is
-not this file's to change). /tmp/team/README-issue6.md holds the same table for the README.
+or a check of the returned value. Rows that need CUDA are marked ``cuda`` and skipped without a GPU.
+The README's "Bad inputs" table lists the same rows.
 """
 
 from __future__ import annotations
@@ -19,10 +18,10 @@ import torch
 from fingerik_torch import INDEX, CoupledFinger, Hand, Status, solve_dls, solve_exact
 from fingerik_torch.learn.adaptive_lr import AdaptiveLR
 from fingerik_torch.learn.mlp import PaperMLP
+from fingerik_torch.models import model_path
 from fingerik_torch.solve.amortized import AmortizedIK, sample_reachable
 from fingerik_torch.urdf import load_urdf
 
-ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64
 NAN, INF = math.nan, math.inf
 BIG_BATCH = 3_000_000  # float32 targets: 24 MB in, about 100 MB of results out
@@ -164,7 +163,7 @@ def _write(tmp_path: Path, text: str | bytes, name: str) -> Path:
 
 
 def _urdf_without_mimic(tmp_path: Path) -> Path:
-    text = (ROOT / "models" / "index.urdf").read_text()
+    text = model_path("index.urdf").read_text()
     stripped = re.sub(r"\s*<mimic[^>]*/>", "", text)
     assert stripped != text
     return _write(tmp_path, stripped, "no_mimic.urdf")
@@ -352,7 +351,7 @@ ROWS = [
     ),
     pytest.param(
         lambda tmp_path: AmortizedIK.load(
-            _write(tmp_path, (ROOT / "models" / "amortized_index.pt").read_bytes()[:500], "cut.pt")
+            _write(tmp_path, model_path("amortized_index.pt").read_bytes()[:500], "cut.pt")
         ),
         Raises(ValueError, r"cut\.pt is not a readable AmortizedIK weights file"),
         id="weights-truncated",
