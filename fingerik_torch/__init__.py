@@ -1,7 +1,7 @@
 """fingerik-torch: differentiable inverse kinematics of coupled humanoid fingers in PyTorch.
 
-The finger model is imported eagerly; the solvers, the learner and the URDF loader (which pulls
-in pytorch-kinematics) load on first use.
+The finger model is imported eagerly; the solvers, the learner, the URDF loaders and the tree model
+load on first use.
 """
 
 from importlib import import_module
@@ -13,6 +13,9 @@ from .status import Status
 
 _LAZY = {
     "load_urdf": "urdf",
+    "load_hand": "urdf",
+    "KinematicTree": "model",
+    "KinematicModel": "model",
     "PaperMLP": "learn.mlp",
     "paper_gradients": "learn.gradients",
     "AdaptiveLR": "learn.adaptive_lr",

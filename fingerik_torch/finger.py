@@ -11,6 +11,7 @@ from torch import Tensor, nn
 from . import kinematics, workspace
 from ._checks import check_points
 from .geometry import LowerBounded
+from .model.tree import KinematicTree
 from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
 
 __all__ = ["CoupledChain", "CoupledFinger", "Hand"]
@@ -130,6 +131,32 @@ class CoupledChain(nn.Module):
         r_min, r_max = (r.to(targets.dtype) for r in self.reach)
         distance = torch.linalg.vector_norm(targets, dim=-1)
         return (distance >= r_min - tolerance) & (distance <= r_max + tolerance) & targets.isfinite().all(-1)
+
+    # the same finger as a tree -----------------------------------------------------------------
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The independent joints, ``<name>_mcp`` and ``<name>_pip`` of each finger (as in its URDF)."""
+        return tuple(f"{name}_{joint}" for name in self.names for joint in ("mcp", "pip"))
+
+    @property
+    def tip_names(self) -> tuple[str, ...]:
+        """The fingertip links, ``<name>_tip`` of each finger."""
+        return tuple(f"{name}_tip" for name in self.names)
+
+    def to_tree(self, learnable: bool = False) -> KinematicTree:
+        """The equivalent ``KinematicTree`` (a snapshot of the current geometry), in 3-D.
+
+        Its q is the angles flattened to ``(..., 2 F)`` (``joint_names``), its tips ``(..., F, 3)`` are
+        the closed form's fingertips with z = 0: every finger's base sits at the origin, as in the closed form.
+        """
+        from .urdf.write import finger_robot, hand_robot
+
+        source = f"{type(self).__name__}.to_tree()"
+        if self.limits.dim() == 2:  # one finger
+            robot = finger_robot(self._spec(()), source)
+        else:
+            robot = hand_robot([self._spec((i,)) for i in range(len(self.names))], 0.0, source)
+        return KinematicTree(robot, learnable=learnable, dtype=self.limits.dtype).to(self.device)
 
     def _spec(self, index: tuple[int, ...]) -> FingerSpec:
         lengths, coupling, limits = (value.detach()[index] for value in (self.lengths, self.coupling, self.limits))

@@ -7,135 +7,135 @@
   <link name="index_intermediate" />
   <link name="index_distal" />
   <link name="index_tip" />
+  <link name="middle_base" />
+  <link name="middle_proximal" />
+  <link name="middle_intermediate" />
+  <link name="middle_distal" />
+  <link name="middle_tip" />
+  <link name="ring_base" />
+  <link name="ring_proximal" />
+  <link name="ring_intermediate" />
+  <link name="ring_distal" />
+  <link name="ring_tip" />
+  <link name="little_base" />
+  <link name="little_proximal" />
+  <link name="little_intermediate" />
+  <link name="little_distal" />
+  <link name="little_tip" />
   <joint name="index_mcp" type="continuous">
     <parent link="index_base" />
     <child link="index_proximal" />
-    <origin xyz="0.0 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="index_pip" type="continuous">
     <parent link="index_proximal" />
     <child link="index_intermediate" />
-    <origin xyz="0.05 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.05 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="index_dip" type="continuous">
     <parent link="index_intermediate" />
     <child link="index_distal" />
-    <origin xyz="0.03 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.03 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
     <mimic joint="index_pip" multiplier="0.6175" offset="0" />
   </joint>
   <joint name="index_tip_joint" type="fixed">
     <parent link="index_distal" />
     <child link="index_tip" />
-    <origin xyz="0.025 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.025 0 0" rpy="0 0 0" />
   </joint>
   <joint name="index_mount" type="fixed">
     <parent link="palm" />
     <child link="index_base" />
-    <origin xyz="0.0 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0 0 0" rpy="0 0 0" />
   </joint>
-  <link name="middle_base" />
-  <link name="middle_proximal" />
-  <link name="middle_intermediate" />
-  <link name="middle_distal" />
-  <link name="middle_tip" />
   <joint name="middle_mcp" type="continuous">
     <parent link="middle_base" />
     <child link="middle_proximal" />
-    <origin xyz="0.0 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="middle_pip" type="continuous">
     <parent link="middle_proximal" />
     <child link="middle_intermediate" />
-    <origin xyz="0.058 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.058 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="middle_dip" type="continuous">
     <parent link="middle_intermediate" />
     <child link="middle_distal" />
-    <origin xyz="0.035 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.035 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
     <mimic joint="middle_pip" multiplier="0.4715" offset="0" />
   </joint>
   <joint name="middle_tip_joint" type="fixed">
     <parent link="middle_distal" />
     <child link="middle_tip" />
-    <origin xyz="0.028 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.028 0 0" rpy="0 0 0" />
   </joint>
   <joint name="middle_mount" type="fixed">
     <parent link="palm" />
     <child link="middle_base" />
-    <origin xyz="0.0 0.0 -0.02" rpy="0 0 0" />
+    <origin xyz="0 0 -0.02" rpy="0 0 0" />
   </joint>
-  <link name="ring_base" />
-  <link name="ring_proximal" />
-  <link name="ring_intermediate" />
-  <link name="ring_distal" />
-  <link name="ring_tip" />
   <joint name="ring_mcp" type="continuous">
     <parent link="ring_base" />
     <child link="ring_proximal" />
-    <origin xyz="0.0 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="ring_pip" type="continuous">
     <parent link="ring_proximal" />
     <child link="ring_intermediate" />
-    <origin xyz="0.055 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.055 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="ring_dip" type="continuous">
     <parent link="ring_intermediate" />
     <child link="ring_distal" />
-    <origin xyz="0.032 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.032 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
     <mimic joint="ring_pip" multiplier="0.439" offset="0" />
   </joint>
   <joint name="ring_tip_joint" type="fixed">
     <parent link="ring_distal" />
     <child link="ring_tip" />
-    <origin xyz="0.025 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.025 0 0" rpy="0 0 0" />
   </joint>
   <joint name="ring_mount" type="fixed">
     <parent link="palm" />
     <child link="ring_base" />
-    <origin xyz="0.0 0.0 -0.04" rpy="0 0 0" />
+    <origin xyz="0 0 -0.04" rpy="0 0 0" />
   </joint>
-  <link name="little_base" />
-  <link name="little_proximal" />
-  <link name="little_intermediate" />
-  <link name="little_distal" />
-  <link name="little_tip" />
   <joint name="little_mcp" type="continuous">
     <parent link="little_base" />
     <child link="little_proximal" />
-    <origin xyz="0.0 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="little_pip" type="continuous">
     <parent link="little_proximal" />
     <child link="little_intermediate" />
-    <origin xyz="0.045 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.045 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="little_dip" type="continuous">
     <parent link="little_intermediate" />
     <child link="little_distal" />
-    <origin xyz="0.025 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.025 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
     <mimic joint="little_pip" multiplier="0.4143" offset="0" />
   </joint>
   <joint name="little_tip_joint" type="fixed">
     <parent link="little_distal" />
     <child link="little_tip" />
-    <origin xyz="0.022 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.022 0 0" rpy="0 0 0" />
   </joint>
   <joint name="little_mount" type="fixed">
     <parent link="palm" />
     <child link="little_base" />
-    <origin xyz="0.0 0.0 -0.06" rpy="0 0 0" />
+    <origin xyz="0 0 -0.06" rpy="0 0 0" />
   </joint>
 </robot>

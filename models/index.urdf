@@ -9,25 +9,25 @@
   <joint name="index_mcp" type="continuous">
     <parent link="index_base" />
     <child link="index_proximal" />
-    <origin xyz="0.0 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="index_pip" type="continuous">
     <parent link="index_proximal" />
     <child link="index_intermediate" />
-    <origin xyz="0.05 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.05 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="index_dip" type="continuous">
     <parent link="index_intermediate" />
     <child link="index_distal" />
-    <origin xyz="0.03 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.03 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
     <mimic joint="index_pip" multiplier="0.6175" offset="0" />
   </joint>
   <joint name="index_tip_joint" type="fixed">
     <parent link="index_distal" />
     <child link="index_tip" />
-    <origin xyz="0.025 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.025 0 0" rpy="0 0 0" />
   </joint>
 </robot>

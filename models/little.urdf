@@ -9,25 +9,25 @@
   <joint name="little_mcp" type="continuous">
     <parent link="little_base" />
     <child link="little_proximal" />
-    <origin xyz="0.0 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="little_pip" type="continuous">
     <parent link="little_proximal" />
     <child link="little_intermediate" />
-    <origin xyz="0.045 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.045 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="little_dip" type="continuous">
     <parent link="little_intermediate" />
     <child link="little_distal" />
-    <origin xyz="0.025 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.025 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
     <mimic joint="little_pip" multiplier="0.4143" offset="0" />
   </joint>
   <joint name="little_tip_joint" type="fixed">
     <parent link="little_distal" />
     <child link="little_tip" />
-    <origin xyz="0.022 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.022 0 0" rpy="0 0 0" />
   </joint>
 </robot>

@@ -9,25 +9,25 @@
   <joint name="middle_mcp" type="continuous">
     <parent link="middle_base" />
     <child link="middle_proximal" />
-    <origin xyz="0.0 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="middle_pip" type="continuous">
     <parent link="middle_proximal" />
     <child link="middle_intermediate" />
-    <origin xyz="0.058 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.058 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="middle_dip" type="continuous">
     <parent link="middle_intermediate" />
     <child link="middle_distal" />
-    <origin xyz="0.035 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.035 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
     <mimic joint="middle_pip" multiplier="0.4715" offset="0" />
   </joint>
   <joint name="middle_tip_joint" type="fixed">
     <parent link="middle_distal" />
     <child link="middle_tip" />
-    <origin xyz="0.028 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.028 0 0" rpy="0 0 0" />
   </joint>
 </robot>

@@ -9,25 +9,25 @@
   <joint name="ring_mcp" type="continuous">
     <parent link="ring_base" />
     <child link="ring_proximal" />
-    <origin xyz="0.0 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="ring_pip" type="continuous">
     <parent link="ring_proximal" />
     <child link="ring_intermediate" />
-    <origin xyz="0.055 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.055 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
   </joint>
   <joint name="ring_dip" type="continuous">
     <parent link="ring_intermediate" />
     <child link="ring_distal" />
-    <origin xyz="0.032 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.032 0 0" rpy="0 0 0" />
     <axis xyz="0 0 1" />
     <mimic joint="ring_pip" multiplier="0.439" offset="0" />
   </joint>
   <joint name="ring_tip_joint" type="fixed">
     <parent link="ring_distal" />
     <child link="ring_tip" />
-    <origin xyz="0.025 0.0 0.0" rpy="0 0 0" />
+    <origin xyz="0.025 0 0" rpy="0 0 0" />
   </joint>
 </robot>

@@ -1,0 +1,94 @@
+"""Joint coupling q_full = A q + b from ``<mimic>`` tags, fixed or learnable.
+
+A mimic joint follows its leader, q_j = m_j q_leader + o_j, and a leader may itself be a mimic
+(C follows B follows A). A and b come from the per-joint (m_j, o_j) by resolving the chains:
+row_j = m_j row_leader and b_j = m_j b_leader + o_j, repeated as many times as the longest chain.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .description import Robot
+
+__all__ = ["Coupling", "resolve"]
+
+
+def resolve(unit: Tensor, leader: Tensor, multiplier: Tensor, offset: Tensor, depth: int) -> tuple[Tensor, Tensor]:
+    """A ``(n, D)`` and b ``(n,)`` of q_full = A q + b.
+
+    Args:
+        unit: ``(n, D)``, 1 at (j, i) where full joint j is independent joint i, else 0.
+        leader: ``(n,)`` index of each joint's direct leader (any index for an independent joint).
+        multiplier, offset: ``(n,)`` m_j and o_j of each mimic joint, 0 for an independent joint.
+        depth: the length of the longest mimic chain.
+    """
+    matrix, bias = unit, torch.zeros_like(offset)
+    for _ in range(depth):
+        matrix = unit + multiplier[:, None] * matrix[leader]
+        bias = offset + multiplier * bias[leader]
+    return matrix, bias
+
+
+class Coupling(nn.Module):
+    """q_full = A q + b: the moving joints ``full`` (rows of A) from the independent ones (its columns).
+
+    The independent joints are those of ``full`` without ``<mimic>``, in the order of ``independent``.
+    With ``learnable`` the mimic multipliers and offsets are ``nn.Parameter``s (``multiplier``, ``offset``,
+    one per joint of ``mimic_names``) and A, b are composed from them at each call; otherwise A and b
+    are buffers computed once.
+    """
+
+    def __init__(
+        self, robot: Robot, full: Sequence[str], independent: Sequence[str], learnable: bool, dtype: torch.dtype
+    ) -> None:
+        super().__init__()
+        joints = robot.by_name
+        index = {name: i for i, name in enumerate(full)}
+        self.independent_names = tuple(independent)
+        self.mimic_names = tuple(name for name in full if joints[name].mimic is not None)
+        for name in self.mimic_names:
+            leader = joints[name].mimic.leader
+            if leader not in index:
+                robot.fail(f"the <mimic> of joint {name!r} refers to the joint {leader!r}, outside the loaded tree")
+        unit = torch.zeros(len(full), len(self.independent_names), dtype=dtype)
+        unit[[index[name] for name in self.independent_names], range(len(self.independent_names))] = 1.0
+        leader = list(range(len(full)))
+        for name in self.mimic_names:
+            leader[index[name]] = index[joints[name].mimic.leader]
+        self.depth = max((_chain_length(robot, name) for name in self.mimic_names), default=0)
+        self.register_buffer("unit", unit)
+        self.register_buffer("leader", torch.tensor(leader, dtype=torch.long))
+        self.register_buffer("mimic_index", torch.tensor([index[name] for name in self.mimic_names], dtype=torch.long))
+        multiplier = torch.tensor([joints[name].mimic.multiplier for name in self.mimic_names], dtype=dtype)
+        offset = torch.tensor([joints[name].mimic.offset for name in self.mimic_names], dtype=dtype)
+        self.learnable = learnable
+        if learnable:
+            self.multiplier = nn.Parameter(multiplier)
+            self.offset = nn.Parameter(offset)
+        else:
+            self.register_buffer("multiplier", multiplier)
+            self.register_buffer("offset", offset)
+            matrix, bias = self._compose()
+            self.register_buffer("matrix", matrix)
+            self.register_buffer("bias", bias)
+
+    def _compose(self) -> tuple[Tensor, Tensor]:
+        zeros = torch.zeros(self.unit.shape[0], dtype=self.multiplier.dtype, device=self.unit.device)
+        multiplier = zeros.index_copy(0, self.mimic_index, self.multiplier)
+        offset = zeros.index_copy(0, self.mimic_index, self.offset)
+        return resolve(self.unit, self.leader, multiplier, offset, self.depth)
+
+    def forward(self) -> tuple[Tensor, Tensor]:
+        """``(A, b)``: ``(n, D)`` and ``(n,)``."""
+        return self._compose() if self.learnable else (self.matrix, self.bias)
+
+
+def _chain_length(robot: Robot, name: str) -> int:
+    joints, length = robot.by_name, 0
+    while joints[name].mimic is not None:
+        name, length = joints[name].mimic.leader, length + 1
+    return length
