@@ -14,22 +14,20 @@ from torch import Tensor, nn
 from .._checks import check_points
 from ..model.description import Joint, Robot
 from ..model.tree import KinematicTree
+from ..models import model_names, model_path
 from .read import read_urdf
 
 __all__ = ["PlanarFinger", "load_hand", "load_urdf", "model_file", "preset_names"]
 
-_MODELS = Path(__file__).resolve().parents[2] / "models"
-
-
 def preset_names() -> list[str]:
     """Names of the bundled URDF models, e.g. ``"index"``, ``"hand"``, ``"coupled_hand"``."""
-    return sorted(path.stem for path in _MODELS.glob("*.urdf"))
+    return model_names(".urdf")
 
 
 def model_file(path_or_preset: str | Path) -> Path:
     """The file of a bundled model named ``path_or_preset`` (a ``str`` without a suffix), else the path itself."""
     if isinstance(path_or_preset, str) and path_or_preset in preset_names():
-        return _MODELS / f"{path_or_preset}.urdf"
+        return model_path(f"{path_or_preset}.urdf")
     if isinstance(path_or_preset, str) and not Path(path_or_preset).suffix and not Path(path_or_preset).exists():
         raise ValueError(f"{path_or_preset!r} is neither a file nor a bundled model; the models are {preset_names()}")
     return Path(path_or_preset)
