@@ -1,4 +1,4 @@
-"""URDF files from the specs, and load_urdf: the pytorch-kinematics chain with the <mimic> coupling applied."""
+"""URDF files from the specs, and load_urdf: the planar finger view of load_hand, the <mimic> coupling applied."""
 
 import cmath
 import math
@@ -15,7 +15,8 @@ from fingerik_torch.urdf import finger_urdf, hand_urdf
 
 from conftest import BATCH_SHAPES, cuda
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = ROOT / "models"
 
 
 def random_theta(shape, generator, dtype=torch.float64):
@@ -35,8 +36,14 @@ def test_models_match_the_generator(name):
     assert (MODELS / f"{name}.urdf").read_text() == expected, "stale: run python scripts/make_urdf.py"
 
 
+def test_test_hands_match_the_generator():
+    files = runpy.run_path(str(ROOT / "scripts" / "make_urdf.py"))["model_files"]()
+    for name in ("coupled_hand.urdf", "hand16.urdf"):
+        assert (MODELS / name).read_text() == files[name], "stale: run python scripts/make_urdf.py"
+
+
 def test_make_urdf_script_writes_and_checks(tmp_path, capsys):
-    main = runpy.run_path(str(MODELS.parent / "scripts" / "make_urdf.py"))["main"]
+    main = runpy.run_path(str(ROOT / "scripts" / "make_urdf.py"))["main"]
     assert main(["--check", "--out", str(MODELS)]) == 0
     assert main(["--out", str(tmp_path)]) == 0
     assert sorted(path.name for path in tmp_path.iterdir()) == sorted(path.name for path in MODELS.glob("*.urdf"))
@@ -79,7 +86,9 @@ def test_finger_file_agrees_with_coupled_finger(spec, shape, generator):
 def test_geometry_read_from_the_file(spec):
     finger = load_urdf(MODELS / f"{spec.name}.urdf")
     assert finger.names == (spec.name,)
-    assert finger.joint_names == (f"{spec.name}_mcp", f"{spec.name}_pip", f"{spec.name}_dip")
+    assert finger.joint_names == (f"{spec.name}_mcp", f"{spec.name}_pip")
+    assert finger.full_joint_names == (*finger.joint_names, f"{spec.name}_dip")
+    assert finger.tip_names == (f"{spec.name}_tip",)
     torch.testing.assert_close(finger.lengths, torch.tensor(spec.lengths, dtype=torch.float64), rtol=0, atol=1e-15)
     assert float(finger.coupling) == spec.coupling
     assert torch.equal(finger.limits, CoupledFinger(spec).limits)  # +-inf: the presets have no limits
@@ -126,13 +135,12 @@ def test_side_branch_and_tip_choice(tmp_path, generator):
 def test_origin_matrix_follows_the_urdf_rpy_convention():
     from pytorch_kinematics.transforms import Transform3d, quaternion_from_euler
 
-    from fingerik_torch.urdf import _Joint, _origin_matrix
+    from fingerik_torch.model.tree import origin_matrix
 
     rpy, xyz = (0.3, -0.2, 1.1), (0.01, -0.02, 0.03)
-    joint = _Joint("j", "fixed", "a", "b", xyz, rpy, (1.0, 0.0, 0.0), (-math.inf, math.inf), None)
     rotation = quaternion_from_euler(torch.tensor(rpy, dtype=torch.float64), "sxyz")
     expected = Transform3d(rot=rotation, pos=torch.tensor(xyz, dtype=torch.float64), dtype=torch.float64)
-    torch.testing.assert_close(_origin_matrix(joint), expected.get_matrix()[0], rtol=0, atol=1e-15)
+    torch.testing.assert_close(origin_matrix(xyz, rpy), expected.get_matrix()[0], rtol=0, atol=1e-15)
 
 
 # differentiation ---------------------------------------------------------------------------------
@@ -164,16 +172,15 @@ def test_float32_inputs(generator):
     torch.testing.assert_close(jacobian.double(), finger.jacobian(theta), rtol=0, atol=1e-6)
 
 
-def test_to_moves_buffers_and_chain(generator):
+def test_to_moves_the_tree(generator):
     finger = load_urdf(MODELS / "little.urdf")
     theta = random_theta((4,), generator)
     expected = finger(theta)
-    assert finger.chain.dtype == torch.float64
     assert finger.to(torch.float32) is finger
-    assert finger.chain.dtype == torch.float32 and finger.limits.dtype == finger.mimic_matrix.dtype == torch.float32
+    assert finger.limits.dtype == finger.to_tree().rotation.dtype == torch.float32
     torch.testing.assert_close(finger(theta.float()).double(), expected, rtol=0, atol=1e-6)
     finger.to(torch.float64)
-    assert finger.chain.dtype == torch.float64
+    assert finger.to_tree().rotation.dtype == torch.float64
 
 
 @cuda
@@ -183,14 +190,14 @@ def test_cuda(generator):
     theta = random_theta((3, 4), generator)
     expected, expected_jacobian = finger(theta), finger.jacobian(theta)
     finger.cuda()
-    assert finger.chain.device == finger.device == theta.cuda().device
+    assert finger.to_tree().rotation.device == finger.device == theta.cuda().device
     torch.testing.assert_close(finger(theta.cuda()).cpu(), expected, rtol=0, atol=1e-12)
     torch.testing.assert_close(finger.jacobian(theta.cuda()).cpu(), expected_jacobian, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="finger is on"):
         finger(theta)
 
 
-# why load_urdf: the stock chain ------------------------------------------------------------------
+# why not the stock chain: pytorch-kinematics ignores <mimic> ------------------------------------
 def test_stock_chain_ignores_the_coupling(generator):
     import pytorch_kinematics as pk
 
@@ -226,10 +233,10 @@ BAD_URDFS = {
     ),
     "missing_link": (INDEX_URDF.replace('<link name="index_distal" />', ""), "not defined"),
     "out_of_plane": (INDEX_URDF.replace('<axis xyz="0 0 1" />', '<axis xyz="0 1 0" />', 1), "x-y plane"),
-    "bad_number": (INDEX_URDF.replace('xyz="0.05 0.0 0.0"', 'xyz="0.05 zero 0.0"'), "not 3 number"),
+    "bad_number": (INDEX_URDF.replace('xyz="0.05 0 0"', 'xyz="0.05 zero 0"'), "not 3 number"),
     "limits_reversed": (
         finger_urdf(FingerSpec("index", INDEX.lengths, INDEX.coupling, ((0.0, 1.0), (0.0, 2.0)))).replace(
-            'lower="0.0" upper="1.0"', 'lower="1.0" upper="0.0"'
+            'lower="0" upper="1"', 'lower="1" upper="0"'
         ),
         "lower limit",
     ),

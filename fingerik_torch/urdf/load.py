@@ -19,6 +19,7 @@ from .read import read_urdf
 
 __all__ = ["PlanarFinger", "load_hand", "load_urdf", "model_file", "preset_names"]
 
+
 def preset_names() -> list[str]:
     """Names of the bundled URDF models, e.g. ``"index"``, ``"hand"``, ``"coupled_hand"``."""
     return model_names(".urdf")

@@ -111,11 +111,10 @@ class _Reader:
         if kind not in (*MOVING, "fixed"):
             self.fail(f"{where} has type {kind!r}; supported: {(*MOVING, 'fixed')}")
         origin = element.find("origin")
-        axis, limits, mimic = (1.0, 0.0, 0.0), (-math.inf, math.inf), None
+        axis, limits = (1.0, 0.0, 0.0), (-math.inf, math.inf)  # a fixed joint's are not read
         if kind in MOVING:
             axis = self.axis(element.find("axis"), f"{where} <axis>")
             limits = self.limits(element.find("limit"), kind, f"{where} <limit>")
-            mimic = self.mimic(element.find("mimic"), f"{where} <mimic>")
         return Joint(
             name,
             kind,
@@ -125,7 +124,7 @@ class _Reader:
             self.numbers(origin, "rpy", "0 0 0", f"{where} <origin>", 3),
             axis,
             limits,
-            mimic,
+            self.mimic(element.find("mimic"), f"{where} <mimic>"),
         )
 
     def axis(self, element: ET.Element | None, where: str) -> tuple[float, float, float]:
