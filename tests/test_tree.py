@@ -225,7 +225,7 @@ def test_bad_q():
 def test_protocol_and_to():
     tree = load_hand(FILES["coupled_hand"])
     assert isinstance(tree, KinematicModel)
-    assert tree.to(torch.float32) is tree and tree.limits.dtype == tree.rotation.dtype == torch.float32
+    assert tree.to(torch.float32) is tree and tree.limits.dtype == tree.step_matrices.dtype == torch.float32
     assert tree(torch.zeros(6)).dtype == torch.float32
 
 

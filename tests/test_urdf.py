@@ -177,10 +177,10 @@ def test_to_moves_the_tree(generator):
     theta = random_theta((4,), generator)
     expected = finger(theta)
     assert finger.to(torch.float32) is finger
-    assert finger.limits.dtype == finger.to_tree().rotation.dtype == torch.float32
+    assert finger.limits.dtype == finger.to_tree().step_matrices.dtype == torch.float32
     torch.testing.assert_close(finger(theta.float()).double(), expected, rtol=0, atol=1e-6)
     finger.to(torch.float64)
-    assert finger.to_tree().rotation.dtype == torch.float64
+    assert finger.to_tree().step_matrices.dtype == torch.float64
 
 
 @cuda
@@ -190,7 +190,7 @@ def test_cuda(generator):
     theta = random_theta((3, 4), generator)
     expected, expected_jacobian = finger(theta), finger.jacobian(theta)
     finger.cuda()
-    assert finger.to_tree().rotation.device == finger.device == theta.cuda().device
+    assert finger.to_tree().step_matrices.device == finger.device == theta.cuda().device
     torch.testing.assert_close(finger(theta.cuda()).cpu(), expected, rtol=0, atol=1e-12)
     torch.testing.assert_close(finger.jacobian(theta.cuda()).cpu(), expected_jacobian, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="finger is on"):

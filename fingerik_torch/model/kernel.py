@@ -1,9 +1,17 @@
-"""Pure tensor kernels of tree kinematics: batched joint motions, composition by depth, tips, Jacobian.
+"""Pure tensor kernels of tree kinematics: tips by nested products, frames and the Jacobian by depth.
 
-Frames are numbered 0 (the root) and 1..n (the child frames of the n moving joints, ordered by depth:
-every frame's parent frame comes before it). Fixed joints are folded into the constants beforehand,
-so every moving joint j has one constant transform (R0_j, p0_j) from its parent frame to its joint frame.
-Batch dimensions are flattened to N by the caller.
+The moving joints are numbered 0..n-1 by depth (a joint's parent frame comes first) and joint n is a
+padding joint that never moves; fixed joints are folded into the constants beforehand, so joint j has
+one constant transform (R0_j, p0_j) from its parent frame to its joint frame. With Rodrigues' formula
+for the unit axis a (K = [a]x), R(theta) = I + sin(theta) K + (1 - cos(theta)) K^2, so
+
+    R0 R(theta) = M0 + sin(theta) M1 + (1 - cos(theta)) M2,    (M0, M1, M2) = (R0, R0 K, R0 K^2),
+
+three constant matrices per joint, and a prismatic joint moves its frame by d R0 a. Every op below
+runs over all samples and all joints (or tips) of one step at once: the Python loops run over the
+depth of the tree, not over joints or samples.
+
+Shapes: ``S`` angles are ``(n + 1, N)``, the N samples last, so that each step is a few large ops.
 """
 
 from __future__ import annotations
@@ -13,89 +21,94 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["Level", "compose", "jacobian", "joint_motion", "points"]
+__all__ = ["Level", "frames_by_depth", "jacobian_columns", "tips_inward"]
 
-Level = tuple[int, int, Tensor]
-"""Frames ``start:end`` (1-based) of one depth, and the index of each one's parent within the previous depth."""
-
-
-def joint_motion(
-    q: Tensor,
-    rotation: Tensor,
-    rotation_sin: Tensor,
-    rotation_versine: Tensor,
-    translation: Tensor,
-    slide: Tensor,
-    revolute: Tensor,
-    prismatic: Tensor,
-) -> tuple[Tensor, Tensor]:
-    """Transforms from each parent frame to each moving joint's child frame, all joints in one op.
-
-    Rodrigues: R(theta) = I + sin(theta) K + (1 - cos(theta)) K^2 for the unit axis a (K = [a]x), so
-    R0 R(theta) = R0 + sin(theta) R0 K + (1 - cos(theta)) R0 K^2 with the three constants precomputed;
-    a prismatic joint moves by d R0 a.
-
-    Args:
-        q: ``(N, n)`` joint coordinates (radians or metres) in frame order.
-        rotation, rotation_sin, rotation_versine: ``(n, 3, 3)`` R0, R0 K and R0 K^2.
-        translation, slide: ``(n, 3)`` p0 and R0 a.
-        revolute, prismatic: ``(n,)`` 1.0 where the joint is of that kind, else 0.0.
-
-    Returns:
-        ``(N, n, 3, 3)`` rotations and ``(N, n, 3)`` translations.
-    """
-    angle = q * revolute
-    sin, versine = torch.sin(angle), 2.0 * torch.sin(0.5 * angle) ** 2  # 1 - cos, without cancellation
-    rotations = rotation + sin[..., None, None] * rotation_sin + versine[..., None, None] * rotation_versine
-    translations = translation + (q * prismatic)[..., None] * slide
-    return rotations, translations
+Level = tuple[int, int, Tensor, Tensor]
+"""Joints ``start:end`` of one depth, each one's parent index within the previous depth ``(k,)`` (unused at
+depth 1), and their constants ``(k, 3, 11)``: [M0 | M1 | M2 | p0 | R0 a] as columns."""
 
 
-def compose(rotations: Tensor, translations: Tensor, levels: Sequence[Level]) -> tuple[Tensor, Tensor]:
-    """World poses of the root and the n joint frames from the local motions, one batched product per depth.
-
-    Returns:
-        ``(N, 1 + n, 3, 3)`` rotations and ``(N, 1 + n, 3)`` translations; frame 0 is the root (identity).
-    """
-    batch = rotations.shape[0]
-    world_r = [torch.eye(3, dtype=rotations.dtype, device=rotations.device).expand(batch, 1, 3, 3)]
-    world_p = [translations.new_zeros(batch, 1, 3)]
-    for start, end, parent in levels:
-        local_r, local_p = rotations[:, start - 1 : end - 1], translations[:, start - 1 : end - 1]
-        parent_r, parent_p = world_r[-1][:, parent], world_p[-1][:, parent]  # (N, k, 3, 3), (N, k, 3)
-        world_r.append(parent_r @ local_r)
-        world_p.append((parent_r @ local_p[..., None])[..., 0] + parent_p)
-    return torch.cat(world_r, dim=1), torch.cat(world_p, dim=1)
-
-
-def points(world_r: Tensor, world_p: Tensor, frame: Tensor, offset: Tensor) -> Tensor:
-    """``(N, P, 3)`` positions of P points, each fixed at ``offset`` ``(P, 3)`` in frame ``frame`` ``(P,)``."""
-    return (world_r[:, frame] @ offset[..., None])[..., 0] + world_p[:, frame]
-
-
-def jacobian(
-    world_r: Tensor,
-    world_p: Tensor,
-    tips: Tensor,
-    axis: Tensor,
-    revolute: Tensor,
-    prismatic: Tensor,
-    ancestor: Tensor,
+def tips_inward(
+    sin: Tensor,
+    versine: Tensor,
+    slide: Tensor | None,
+    steps: Tensor,
+    matrices: Tensor,
+    translations: Tensor,
+    slides: Tensor,
+    offsets: Tensor,
 ) -> Tensor:
-    """``(N, T, 3, n)`` d tip / d q_full from the joint axes: a x (tip - o) for a revolute joint, a for a
-    prismatic one, zero where the joint is not on the tip's path.
+    """Tip positions ``(T, 3, N)`` by nesting from each tip towards the root: v <- R0 R(theta) v + p0 (+ d R0 a).
+
+    Only matrix-vector products: each step applies, for every tip at once, the next joint on its path.
 
     Args:
-        world_r, world_p: ``(N, 1 + n, ...)`` world poses from ``compose``.
-        tips: ``(N, T, 3)`` tip positions.
-        axis: ``(n, 3)`` unit axis of each joint in its own frame.
-        revolute, prismatic: ``(n,)`` 1.0 where the joint is of that kind.
-        ancestor: ``(T, n)`` 1.0 where joint j moves tip t.
+        sin, versine: ``(n + 1, N)`` sin(theta) and 1 - cos(theta) of every joint (0 for the padding joint).
+        slide: ``(n + 1, N)`` displacement d of the prismatic joints (0 elsewhere), or None if there are none.
+        steps: ``(S, T)`` the joint applied at step s for tip t, from the tip inward (padding joint n after
+            the root is reached).
+        matrices: ``(S, T, 9, 3)`` [M0; M1; M2] of those joints stacked by rows.
+        translations, slides: ``(S, T, 3, 1)`` p0 and R0 a of those joints.
+        offsets: ``(T, 3, 1)`` each tip in its last moving frame.
     """
-    axes = (world_r[:, 1:] @ axis[..., None])[..., 0]  # (N, n, 3) in the root frame
-    lever = tips[:, :, None, :] - world_p[:, None, 1:, :]  # (N, T, n, 3)
-    columns = (
-        revolute[:, None] * torch.linalg.cross(axes[:, None].expand_as(lever), lever)
-        + (prismatic[:, None] * axes)[:, None]
-    )  # (N, T, n, 3)
-    return (ancestor[..., None] * columns).transpose(-1, -2)
+    v = offsets
+    for s in range(steps.shape[0]):
+        u = torch.matmul(matrices[s], v)  # (T, 9, N) or (T, 9, 1) at the first step
+        joint = steps[s]
+        v = torch.addcmul(u[:, :3], sin[joint][:, None], u[:, 3:6])
+        v = torch.addcmul(v, versine[joint][:, None], u[:, 6:]) + translations[s]
+        if slide is not None:
+            v = torch.addcmul(v, slide[joint][:, None], slides[s])
+    return v.expand(-1, -1, sin.shape[-1])
+
+
+def frames_by_depth(
+    sin: Tensor, versine: Tensor, slide: Tensor | None, levels: Sequence[Level]
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """World rotation, position, joint origin and axis of each joint frame, composed depth by depth.
+
+    At each depth, the parents' rotations times the constants [M0 | M1 | M2 | p0 | R0 a] are one batched
+    matrix product ``(k, 3 N, 3) @ (k, 3, 11)``.
+
+    Returns:
+        rotations ``(n, N, 3, 3)``, positions ``(n, N, 3)``, origins ``(n, N, 3)`` (the joint frame's origin
+        before a prismatic displacement) and axes ``(n, N, 3)`` (the unit joint axes), in the root frame.
+    """
+    samples = sin.shape[-1]
+    rotations, positions, origins, axes = (
+        [sin.new_zeros(0, samples, 3, 3)],
+        *([sin.new_zeros(0, samples, 3)] for _ in range(3)),
+    )
+    for start, end, parent, constants in levels:
+        s, c = sin[start:end, :, None, None], versine[start:end, :, None, None]  # (k, N, 1, 1)
+        if start == 0:  # depth 1: the parent is the root
+            u = constants[:, None].expand(-1, samples, -1, -1)  # (k, N, 3, 11)
+            parent_position = None
+        else:
+            parent_rotation = rotations[-1][parent]  # (k, N, 3, 3)
+            u = torch.matmul(parent_rotation.reshape(len(parent), -1, 3), constants)
+            u = u.reshape(len(parent), samples, 3, 11)
+            parent_position = positions[-1][parent]
+        rotation = torch.addcmul(torch.addcmul(u[..., 0:3], s, u[..., 3:6]), c, u[..., 6:9])
+        origin = u[..., 9] if parent_position is None else u[..., 9] + parent_position
+        axis = u[..., 10]
+        position = origin if slide is None else torch.addcmul(origin, slide[start:end, :, None], axis)
+        rotations.append(rotation)
+        positions.append(position)
+        origins.append(origin)
+        axes.append(axis)
+    return tuple(torch.cat(values, dim=0) for values in (rotations, positions, origins, axes))
+
+
+def jacobian_columns(tips: Tensor, origins: Tensor, axes: Tensor, pairs: Tensor, prismatic: Tensor) -> Tensor:
+    """``(P, N, 3)`` d tip_t / d theta_j for the P (tip, joint) pairs where joint j moves tip t:
+    a x (tip - o) for a revolute joint, a for a prismatic one.
+
+    Args:
+        tips: ``(T, N, 3)``; origins, axes: ``(n, N, 3)`` from ``frames_by_depth``.
+        pairs: ``(2, P)`` tip and joint index of each pair.
+        prismatic: ``(P, 1, 1)`` True where the pair's joint is prismatic.
+    """
+    tip, joint = pairs
+    axis = axes[joint]  # (P, N, 3)
+    return torch.where(prismatic, axis, torch.linalg.cross(axis, tips[tip] - origins[joint]))

@@ -158,45 +158,19 @@ class KinematicTree(nn.Module):
         self.joint_names = tuple(joint.name for joint in moving if joint.mimic is None)
         self.dof = len(self.joint_names)
         self.tip_names = _tips(robot, tips, self.link_names)
-
-        self._levels = []
-        for level, (start, end, parents) in enumerate(layout.levels()):
-            self.register_buffer(f"parent_{level}", torch.tensor(parents, dtype=torch.long))
-            self._levels.append((start, end, f"parent_{level}"))
-        self._register_joints(layout, dtype)
-        index = layout.frame_index
-        self.register_buffer("file_order", torch.tensor([index[name] - 1 for name in self.full_joint_names]))
-        for prefix, links in (("tip", self.tip_names), ("link", self.link_names)):
-            placements = [layout.placement[link] for link in links]
-            offsets = _stack([offset for _, offset in placements], (4, 4))
-            self.register_buffer(f"{prefix}_frame", torch.tensor([index[frame] for frame, _ in placements]))
-            self.register_buffer(f"{prefix}_rotation", offsets[:, :3, :3].to(dtype))
-            self.register_buffer(f"{prefix}_offset", offsets[:, :3, 3].to(dtype))
-        ancestor = torch.zeros(len(self.tip_names), len(layout.order), dtype=dtype)
-        for t, frame in enumerate(self.tip_frame.tolist()):
-            ancestor[t, [f - 1 for f in layout.ancestors(frame)]] = 1.0
-        self.register_buffer("ancestor", ancestor)
         self.coupling = Coupling(robot, [joint.name for joint in layout.order], self.joint_names, learnable, dtype)
         self.register_buffer("limits", _limits(robot, moving, self.joint_names, dtype))
-
-    def _register_joints(self, layout: _Layout, dtype: torch.dtype) -> None:
-        order = layout.order
-        transforms = _stack([layout.origin[joint.name][1] for joint in order], (4, 4))
-        rotation = transforms[:, :3, :3]
-        cross = _stack([_cross_matrix(joint.axis) for joint in order], (3, 3))
-        axis = torch.tensor([joint.axis for joint in order], dtype=torch.float64).reshape(-1, 3)
-        constants = {
-            "rotation": rotation,
-            "rotation_sin": rotation @ cross,
-            "rotation_versine": rotation @ cross @ cross,
-            "translation": transforms[:, :3, 3],
-            "slide": (rotation @ axis[..., None])[..., 0],
-            "axis": axis,
-            "revolute": torch.tensor([float(joint.kind != "prismatic") for joint in order], dtype=torch.float64),
-            "prismatic": torch.tensor([float(joint.kind == "prismatic") for joint in order], dtype=torch.float64),
-        }
+        constants = _constants(layout, self.tip_names, self.link_names)
+        self._has_prismatic = any(joint.kind == "prismatic" for joint in layout.order)
+        self._levels = []
+        for level, (start, end, parent, columns) in enumerate(constants.pop("levels")):
+            self.register_buffer(f"level_{level}_parent", parent)
+            self.register_buffer(f"level_{level}_columns", columns.to(dtype))
+            self._levels.append((start, end, f"level_{level}_parent", f"level_{level}_columns"))
         for name, value in constants.items():
-            self.register_buffer(name, value.to(dtype))
+            self.register_buffer(name, value.to(dtype) if value.is_floating_point() else value)
+        index = layout.frame_index  # 1-based: 0 is the root
+        self.register_buffer("file_order", torch.tensor([index[name] - 1 for name in self.full_joint_names]))
 
     # kinematics ---------------------------------------------------------------------------------
     @property
@@ -213,75 +187,137 @@ class KinematicTree(nn.Module):
             raise TypeError(f"q must be float32 or float64, got {q.dtype}")
         return q
 
-    def _full(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        """q_full ``(N, n)`` in frame order and A ``(n, D)`` in q's dtype, for q ``(N, D)``."""
+    def _angles(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor]:
+        """For q ``(..., D)``: q flattened ``(N, D)``; sin, 1 - cos and the prismatic displacement (or None)
+        of the n + 1 joints ``(n + 1, N)`` (the last the padding joint); A ``(n, D)`` in q's dtype."""
+        flat = q.reshape(math.prod(q.shape[:-1]), self.dof)
         matrix, bias = (value.to(q.dtype) for value in self.coupling())
-        return q @ matrix.T + bias, matrix
+        padded_matrix = torch.cat((matrix, matrix.new_zeros(1, self.dof)))
+        padded_bias = torch.cat((bias, bias.new_zeros(1)))
+        q_full = torch.addmm(padded_bias[:, None], padded_matrix, flat.T)  # (n + 1, N): A q + b
+        slide = q_full * self.prismatic.to(q.dtype)[:, None] if self._has_prismatic else None
+        return flat, torch.sin(q_full), 1.0 - torch.cos(q_full), slide, matrix
 
-    def _world(self, q_full: Tensor) -> tuple[Tensor, Tensor]:
-        dtype = q_full.dtype
-        rotations, translations = kernel.joint_motion(
-            q_full,
-            *(
-                getattr(self, name).to(dtype)
-                for name in ("rotation", "rotation_sin", "rotation_versine", "translation", "slide")
-            ),
-            self.revolute.to(dtype),
-            self.prismatic.to(dtype),
-        )
-        levels = [(start, end, getattr(self, parent)) for start, end, parent in self._levels]
-        return kernel.compose(rotations, translations, levels)
-
-    def _flat(self, q: Tensor) -> Tensor:
-        return q.reshape(math.prod(q.shape[:-1]), self.dof)
+    def _frames(self, q: Tensor) -> tuple[Tensor, ...]:
+        """World rotations ``(n + 1, N, 3, 3)`` and positions ``(n + 1, N, 3)`` of the joint frames and the
+        root (last), the joint origins and axes ``(n, N, 3)``, and A."""
+        flat, sin, versine, slide, matrix = self._angles(q)
+        levels = [
+            (start, end, getattr(self, parent), getattr(self, columns).to(q.dtype))
+            for start, end, parent, columns in self._levels
+        ]
+        rotations, positions, origins, axes = kernel.frames_by_depth(sin, versine, slide, levels)
+        root_rotation = torch.eye(3, dtype=q.dtype, device=q.device).expand(1, flat.shape[0], 3, 3)
+        rotations = torch.cat((rotations, root_rotation))
+        positions = torch.cat((positions, positions.new_zeros(1, flat.shape[0], 3)))
+        return rotations, positions, origins, axes, matrix
 
     def forward(self, q: Tensor) -> Tensor:
         """Tip positions ``(..., T, 3)`` in metres in the root link's frame."""
         q = self.check_q(q)
-        q_full, _ = self._full(self._flat(q))
-        world_r, world_p = self._world(q_full)
-        tips = kernel.points(world_r, world_p, self.tip_frame, self.tip_offset.to(q.dtype))
-        return tips.reshape(*q.shape[:-1], len(self.tip_names), 3)
+        _, sin, versine, slide, _ = self._angles(q)
+        dtype = q.dtype
+        tips = kernel.tips_inward(
+            sin,
+            versine,
+            slide,
+            self.steps,
+            self.step_matrices.to(dtype),
+            self.step_translations.to(dtype),
+            self.step_slides.to(dtype),
+            self.tip_offsets.to(dtype),
+        )  # (T, 3, N)
+        return tips.permute(2, 0, 1).reshape(*q.shape[:-1], len(self.tip_names), 3)
 
     def jacobian(self, q: Tensor) -> Tensor:
         """Analytic Jacobian ``(..., T, 3, D)`` = J_full(A q + b) A, from the joint axes."""
         q = self.check_q(q)
-        q_full, matrix = self._full(self._flat(q))
-        world_r, world_p = self._world(q_full)
-        tips = kernel.points(world_r, world_p, self.tip_frame, self.tip_offset.to(q.dtype))
-        full = kernel.jacobian(
-            world_r,
-            world_p,
-            tips,
-            self.axis.to(q.dtype),
-            self.revolute.to(q.dtype),
-            self.prismatic.to(q.dtype),
-            self.ancestor.to(q.dtype),
-        )  # (N, T, 3, n)
-        return (full @ matrix).reshape(*q.shape[:-1], len(self.tip_names), 3, self.dof)
+        rotations, positions, origins, axes, matrix = self._frames(q)
+        tips = self._points(rotations, positions, self.tip_frame, self.tip_offsets.to(q.dtype))  # (T, N, 3)
+        columns = kernel.jacobian_columns(tips, origins, axes, self.pairs, self.pair_prismatic)  # (P, N, 3)
+        tip_of_pair = self.pair_tips.to(q.dtype)  # (P, T, 1) one-hot
+        coupled = (tip_of_pair * matrix[self.pairs[1]][:, None, :]).flatten(1)  # (P, T D): A's rows per tip
+        jacobian = torch.tensordot(columns, coupled, dims=([0], [0]))  # (N, 3, T D)
+        shape = (*q.shape[:-1], 3, len(self.tip_names), self.dof)
+        return jacobian.reshape(shape).transpose(-3, -2)
 
     def joints(self, q: Tensor) -> Tensor:
         """The moving joints ``(..., n)`` = A q + b, in the order of ``full_joint_names``."""
         q = self.check_q(q)
-        q_full, _ = self._full(self._flat(q))
-        return q_full[:, self.file_order].reshape(*q.shape[:-1], len(self.full_joint_names))
+        matrix, bias = (value.to(q.dtype) for value in self.coupling())
+        return (q @ matrix.T + bias)[..., self.file_order]
 
     def frames(self, q: Tensor) -> Tensor:
         """Poses ``(..., L, 4, 4)`` of all links in the root link's frame, in the order of ``link_names``."""
         q = self.check_q(q)
-        q_full, _ = self._full(self._flat(q))
-        world_r, world_p = self._world(q_full)
-        rotation = world_r[:, self.link_frame] @ self.link_rotation.to(q.dtype)  # (N, L, 3, 3)
-        position = kernel.points(world_r, world_p, self.link_frame, self.link_offset.to(q.dtype))
+        rotations, positions, *_ = self._frames(q)
+        rotation = rotations[self.link_frame] @ self.link_rotations.to(q.dtype)[:, None]  # (L, N, 3, 3)
+        position = self._points(rotations, positions, self.link_frame, self.link_offsets.to(q.dtype))
         bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype, device=q.device).expand(*position.shape[:-1], 1, 4)
-        poses = torch.cat((torch.cat((rotation, position[..., None]), dim=-1), bottom), dim=-2)
-        return poses.reshape(*q.shape[:-1], len(self.link_names), 4, 4)
+        poses = torch.cat((torch.cat((rotation, position[..., None]), dim=-1), bottom), dim=-2)  # (L, N, 4, 4)
+        return poses.transpose(0, 1).reshape(*q.shape[:-1], len(self.link_names), 4, 4)
+
+    @staticmethod
+    def _points(rotations: Tensor, positions: Tensor, frame: Tensor, offsets: Tensor) -> Tensor:
+        """``(P, N, 3)`` positions of points fixed at ``offsets`` ``(P, 3, 1)`` in the frames ``frame`` ``(P,)``."""
+        return (rotations[frame] @ offsets[:, None])[..., 0] + positions[frame]
 
     def extra_repr(self) -> str:
         return (
             f"{self.name!r}, dof={self.dof}, joints={len(self.full_joint_names)}, tips={self.tip_names}, "
             f"learnable={self.learnable}"
         )
+
+
+def _constants(layout: _Layout, tips: Sequence[str], links: Sequence[str]) -> dict:
+    """The float64 constants of the kernels (see ``kernel``), in joint order (by depth); the padding joint
+    and the root are index n."""
+    order = layout.order
+    n = len(order)
+    frame = {None: n, **{joint.name: i for i, joint in enumerate(order)}}
+    transforms = _stack([layout.origin[joint.name][1] for joint in order], (4, 4))
+    rotation, translation = transforms[:, :3, :3], transforms[:, :3, 3]
+    cross = _stack([_cross_matrix(joint.axis if joint.kind != "prismatic" else (0, 0, 0)) for joint in order], (3, 3))
+    axis = torch.tensor([joint.axis for joint in order], dtype=torch.float64).reshape(-1, 3)
+    slide = (rotation @ axis[..., None])[..., 0]  # R0 a
+    # rows [M0; M1; M2] for the nested products, columns [M0 | M1 | M2 | p0 | R0 a] for the depth products
+    stacked = torch.cat((rotation, rotation @ cross, rotation @ cross @ cross), dim=1)  # (n, 9, 3)
+    columns = torch.cat((stacked.reshape(n, 3, 3, 3).transpose(1, 2).reshape(n, 3, 9), translation[..., None],
+                         slide[..., None]), dim=-1)  # (n, 3, 11)  # fmt: skip
+    padded = torch.cat((stacked, torch.cat((torch.eye(3), torch.zeros(6, 3))).to(torch.float64)[None]))
+    padded_translation = torch.cat((translation, torch.zeros(1, 3, dtype=torch.float64)))
+    padded_slide = torch.cat((slide, torch.zeros(1, 3, dtype=torch.float64)))
+
+    tip_frames = [frame[layout.placement[tip][0]] for tip in tips]
+    paths = [layout.ancestors(f + 1) if f < n else [] for f in tip_frames]  # frames 1.., tip side first
+    depth = max((len(path) for path in paths), default=0)
+    steps = torch.full((depth, len(tips)), n, dtype=torch.long)
+    for t, path in enumerate(paths):
+        steps[: len(path), t] = torch.tensor([f - 1 for f in path], dtype=torch.long)
+    pairs = torch.tensor([(t, f - 1) for t, path in enumerate(paths) for f in path], dtype=torch.long).reshape(-1, 2)
+    levels = []
+    for start, end, parents in layout.levels():
+        levels.append((start - 1, end - 1, torch.tensor(parents, dtype=torch.long), columns[start - 1 : end - 1]))
+    placements = {
+        prefix: [layout.placement[link] for link in names] for prefix, names in (("tip", tips), ("link", links))
+    }
+    offsets = {prefix: _stack([offset for _, offset in value], (4, 4)) for prefix, value in placements.items()}
+    return {
+        "levels": levels,
+        "prismatic": torch.tensor([float(joint.kind == "prismatic") for joint in order] + [0.0], dtype=torch.float64),
+        "steps": steps,
+        "step_matrices": padded[steps],  # (S, T, 9, 3)
+        "step_translations": padded_translation[steps][..., None],  # (S, T, 3, 1)
+        "step_slides": padded_slide[steps][..., None],
+        "tip_frame": torch.tensor(tip_frames, dtype=torch.long),
+        "tip_offsets": offsets["tip"][:, :3, 3:],  # (T, 3, 1)
+        "link_frame": torch.tensor([frame[f] for f, _ in placements["link"]], dtype=torch.long),
+        "link_rotations": offsets["link"][:, :3, :3],
+        "link_offsets": offsets["link"][:, :3, 3:],
+        "pairs": pairs.T.contiguous(),  # (2, P): tip, joint
+        "pair_prismatic": torch.tensor([order[j].kind == "prismatic" for _, j in pairs.tolist()]).reshape(-1, 1, 1),
+        "pair_tips": torch.nn.functional.one_hot(pairs[:, 0], len(tips)).to(torch.float64)[..., None],  # (P, T, 1)
+    }
 
 
 def _tips(robot: Robot, tips: Sequence[str] | str | None, links: Sequence[str]) -> tuple[str, ...]:
