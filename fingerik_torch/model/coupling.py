@@ -7,14 +7,18 @@ row_j = m_j row_leader and b_j = m_j b_leader + o_j, repeated as many times as t
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
 
-from .description import Robot
+from .description import Joint, Robot
 
-__all__ = ["Coupling", "resolve"]
+__all__ = ["Coupling", "coupled_limits", "resolve"]
+
+_ROUNDING = 1e-12
+"""Relative change below which a mimic joint's limits are taken as its leader's (the file's rounding)."""
 
 
 def resolve(unit: Tensor, leader: Tensor, multiplier: Tensor, offset: Tensor, depth: int) -> tuple[Tensor, Tensor]:
@@ -92,3 +96,28 @@ def _chain_length(robot: Robot, name: str) -> int:
     while joints[name].mimic is not None:
         name, length = joints[name].mimic.leader, length + 1
     return length
+
+
+def coupled_limits(robot: Robot, moving: Sequence[Joint], independent: Sequence[str]) -> Tensor:
+    """``(D, 2)`` float64: each independent joint's limits, narrowed by the limits of the joints that mimic it
+    (through the composed multiplier and offset of their chains); a narrowing within rounding is ignored."""
+    joints = robot.by_name
+    limits = {name: list(joints[name].limits) for name in independent}
+    for joint in moving:
+        if joint.mimic is None or joint.limits == (-math.inf, math.inf):
+            continue
+        leader, multiplier, offset = robot.leader_of(joint)
+        lower, upper = joint.limits
+        if multiplier == 0.0:
+            if not lower <= offset <= upper:
+                robot.fail(f"joint {joint.name!r} is held at {offset} by its <mimic>, outside its limits")
+            continue
+        bounds = sorted(((lower - offset) / multiplier, (upper - offset) / multiplier))
+        current = limits[leader]
+        if bounds[0] > current[0] + _ROUNDING * max(1.0, abs(current[0])):  # narrower by more than rounding
+            current[0] = bounds[0]
+        if bounds[1] < current[1] - _ROUNDING * max(1.0, abs(current[1])):
+            current[1] = bounds[1]
+        if limits[leader][0] > limits[leader][1]:
+            robot.fail(f"the limits of joint {joint.name!r} leave its leader {leader!r} no range")
+    return torch.tensor([limits[name] for name in independent], dtype=torch.float64).reshape(-1, 2)

@@ -11,7 +11,7 @@ three constant matrices per joint, and a prismatic joint moves its frame by d R0
 runs over all samples and all joints (or tips) of one step at once: the Python loops run over the
 depth of the tree, not over joints or samples.
 
-Shapes: ``S`` angles are ``(n + 1, N)``, the N samples last, so that each step is a few large ops.
+Angles come as ``(n + 1, N)`` (the N samples last), so that each step is a few large ops.
 """
 
 from __future__ import annotations

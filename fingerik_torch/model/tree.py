@@ -1,114 +1,27 @@
 """``KinematicTree``: batched forward kinematics and Jacobians of any tree of links with coupled joints.
 
-The constants (each joint's origin with the fixed joints above it folded in, the Rodrigues terms of its
-axis, the tips' offsets) are computed once in float64 from the file's numbers and kept as buffers; each
-call casts them to the input's dtype, computes every joint's motion in one op (``kernel.joint_motion``)
-and composes the frames depth by depth (``kernel.compose``).
+The constants (``layout``: each joint's origin with the fixed joints above it folded in, the Rodrigues
+terms of its axis, the tips' offsets) are computed once in float64 from the file's numbers and kept as
+buffers; each call casts them to the input's dtype. Tips come from nested matrix-vector products from
+each tip inward (``kernel.tips_inward``); frames and the Jacobian from products depth by depth
+(``kernel.frames_by_depth``).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 from .._checks import check_points
 from . import kernel
-from .coupling import Coupling
-from .description import Joint, Robot
+from .coupling import Coupling, coupled_limits
+from .description import Robot
+from .layout import Layout
 
-__all__ = ["KinematicTree", "origin_matrix"]
-
-
-def origin_matrix(xyz: Sequence[float], rpy: Sequence[float]) -> Tensor:
-    """``(4, 4)`` float64 transform of an ``<origin>``: R = Rz(yaw) Ry(pitch) Rx(roll) (URDF convention)."""
-    roll, pitch, yaw = rpy
-    cr, sr, cp, sp, cy, sy = (f(a) for a in (roll, pitch, yaw) for f in (math.cos, math.sin))
-    rotation = [
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ]
-    matrix = torch.eye(4, dtype=torch.float64)
-    matrix[:3, :3] = torch.tensor(rotation, dtype=torch.float64)
-    matrix[:3, 3] = torch.tensor(xyz, dtype=torch.float64)
-    return matrix
-
-
-_ROUNDING = 1e-12
-"""Relative change below which a mimic joint's limits are taken as its leader's (the file's rounding)."""
-
-
-def _cross_matrix(axis: Sequence[float]) -> Tensor:
-    x, y, z = axis
-    return torch.tensor([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]], dtype=torch.float64)
-
-
-def _stack(matrices: list[Tensor], shape: tuple[int, ...]) -> Tensor:
-    return torch.stack(matrices) if matrices else torch.zeros(0, *shape, dtype=torch.float64)
-
-
-@dataclass
-class _Layout:
-    """The tree below ``root`` with the fixed joints folded in.
-
-    ``order``: the moving joints by depth (file order within a depth), frame i + 1 being joint i's child;
-    ``origin``: joint name -> (its parent frame, the (4, 4) transform from that frame to the joint frame);
-    ``placement``: link -> (its frame, the (4, 4) transform from that frame to the link); a frame is
-    named by its joint, ``None`` for the root.
-    """
-
-    order: list[Joint]
-    origin: dict[str, tuple[str | None, Tensor]]
-    placement: dict[str, tuple[str | None, Tensor]]
-    depth: dict[str | None, int]
-
-    @classmethod
-    def of(cls, robot: Robot, root: str) -> _Layout:
-        placement: dict[str, tuple[str | None, Tensor]] = {root: (None, torch.eye(4, dtype=torch.float64))}
-        origin: dict[str, tuple[str | None, Tensor]] = {}
-        depth: dict[str | None, int] = {None: 0}
-        by_child = {joint.child: joint for joint in robot.joints}
-        moving = []
-        for link in robot.descendants(root)[1:]:  # parents first
-            joint = by_child[link]
-            frame, offset = placement[joint.parent]
-            transform = offset @ origin_matrix(joint.xyz, joint.rpy)
-            if joint.moving:
-                moving.append(joint)
-                origin[joint.name] = (frame, transform)
-                depth[joint.name] = depth[frame] + 1
-                placement[link] = (joint.name, torch.eye(4, dtype=torch.float64))
-            else:
-                placement[link] = (frame, transform)
-        file_order = {joint.name: i for i, joint in enumerate(robot.joints)}
-        order = sorted(moving, key=lambda joint: (depth[joint.name], file_order[joint.name]))
-        return cls(order, origin, placement, depth)
-
-    @property
-    def frame_index(self) -> dict[str | None, int]:
-        return {None: 0, **{joint.name: i + 1 for i, joint in enumerate(self.order)}}
-
-    def levels(self) -> list[tuple[int, int, list[int]]]:
-        """Per depth: frames ``start:end`` and each one's parent index within the previous depth."""
-        index, levels, previous = self.frame_index, [], 0
-        for level in range(1, max(self.depth.values()) + 1):
-            frames = [index[joint.name] for joint in self.order if self.depth[joint.name] == level]
-            parents = [index[self.origin[joint.name][0]] - previous for joint in self.order[frames[0] - 1 : frames[-1]]]
-            levels.append((frames[0], frames[-1] + 1, parents))
-            previous = frames[0]
-        return levels
-
-    def ancestors(self, frame: int) -> list[int]:
-        """The moving frames from ``frame`` up to (not including) the root."""
-        index, frames = self.frame_index, []
-        while frame:
-            frames.append(frame)
-            frame = index[self.origin[self.order[frame - 1].name][0]]
-        return frames
+__all__ = ["KinematicTree"]
 
 
 class KinematicTree(nn.Module):
@@ -150,7 +63,7 @@ class KinematicTree(nn.Module):
         if root not in robot.links:
             robot.fail(f"root {root!r} is not a link of the file")
         below = set(robot.descendants(root))
-        layout = _Layout.of(robot, root)
+        layout = Layout.of(robot, root)
         moving = [joint for joint in robot.joints if joint.name in layout.origin]  # file order
         self.name, self.root_name = robot.name, root
         self.link_names = tuple(link for link in robot.links if link in below)
@@ -159,8 +72,8 @@ class KinematicTree(nn.Module):
         self.dof = len(self.joint_names)
         self.tip_names = _tips(robot, tips, self.link_names)
         self.coupling = Coupling(robot, [joint.name for joint in layout.order], self.joint_names, learnable, dtype)
-        self.register_buffer("limits", _limits(robot, moving, self.joint_names, dtype))
-        constants = _constants(layout, self.tip_names, self.link_names)
+        self.register_buffer("limits", coupled_limits(robot, moving, self.joint_names).to(dtype))
+        constants = layout.constants(self.tip_names, self.link_names)
         self._has_prismatic = any(joint.kind == "prismatic" for joint in layout.order)
         self._levels = []
         for level, (start, end, parent, columns) in enumerate(constants.pop("levels")):
@@ -169,8 +82,7 @@ class KinematicTree(nn.Module):
             self._levels.append((start, end, f"level_{level}_parent", f"level_{level}_columns"))
         for name, value in constants.items():
             self.register_buffer(name, value.to(dtype) if value.is_floating_point() else value)
-        index = layout.frame_index  # 1-based: 0 is the root
-        self.register_buffer("file_order", torch.tensor([index[name] - 1 for name in self.full_joint_names]))
+        self.register_buffer("file_order", torch.tensor([layout.index[name] for name in self.full_joint_names]))
 
     # kinematics ---------------------------------------------------------------------------------
     @property
@@ -269,57 +181,6 @@ class KinematicTree(nn.Module):
         )
 
 
-def _constants(layout: _Layout, tips: Sequence[str], links: Sequence[str]) -> dict:
-    """The float64 constants of the kernels (see ``kernel``), in joint order (by depth); the padding joint
-    and the root are index n."""
-    order = layout.order
-    n = len(order)
-    frame = {None: n, **{joint.name: i for i, joint in enumerate(order)}}
-    transforms = _stack([layout.origin[joint.name][1] for joint in order], (4, 4))
-    rotation, translation = transforms[:, :3, :3], transforms[:, :3, 3]
-    cross = _stack([_cross_matrix(joint.axis if joint.kind != "prismatic" else (0, 0, 0)) for joint in order], (3, 3))
-    axis = torch.tensor([joint.axis for joint in order], dtype=torch.float64).reshape(-1, 3)
-    slide = (rotation @ axis[..., None])[..., 0]  # R0 a
-    # rows [M0; M1; M2] for the nested products, columns [M0 | M1 | M2 | p0 | R0 a] for the depth products
-    stacked = torch.cat((rotation, rotation @ cross, rotation @ cross @ cross), dim=1)  # (n, 9, 3)
-    columns = torch.cat((stacked.reshape(n, 3, 3, 3).transpose(1, 2).reshape(n, 3, 9), translation[..., None],
-                         slide[..., None]), dim=-1)  # (n, 3, 11)  # fmt: skip
-    padded = torch.cat((stacked, torch.cat((torch.eye(3), torch.zeros(6, 3))).to(torch.float64)[None]))
-    padded_translation = torch.cat((translation, torch.zeros(1, 3, dtype=torch.float64)))
-    padded_slide = torch.cat((slide, torch.zeros(1, 3, dtype=torch.float64)))
-
-    tip_frames = [frame[layout.placement[tip][0]] for tip in tips]
-    paths = [layout.ancestors(f + 1) if f < n else [] for f in tip_frames]  # frames 1.., tip side first
-    depth = max((len(path) for path in paths), default=0)
-    steps = torch.full((depth, len(tips)), n, dtype=torch.long)
-    for t, path in enumerate(paths):
-        steps[: len(path), t] = torch.tensor([f - 1 for f in path], dtype=torch.long)
-    pairs = torch.tensor([(t, f - 1) for t, path in enumerate(paths) for f in path], dtype=torch.long).reshape(-1, 2)
-    levels = []
-    for start, end, parents in layout.levels():
-        levels.append((start - 1, end - 1, torch.tensor(parents, dtype=torch.long), columns[start - 1 : end - 1]))
-    placements = {
-        prefix: [layout.placement[link] for link in names] for prefix, names in (("tip", tips), ("link", links))
-    }
-    offsets = {prefix: _stack([offset for _, offset in value], (4, 4)) for prefix, value in placements.items()}
-    return {
-        "levels": levels,
-        "prismatic": torch.tensor([float(joint.kind == "prismatic") for joint in order] + [0.0], dtype=torch.float64),
-        "steps": steps,
-        "step_matrices": padded[steps],  # (S, T, 9, 3)
-        "step_translations": padded_translation[steps][..., None],  # (S, T, 3, 1)
-        "step_slides": padded_slide[steps][..., None],
-        "tip_frame": torch.tensor(tip_frames, dtype=torch.long),
-        "tip_offsets": offsets["tip"][:, :3, 3:],  # (T, 3, 1)
-        "link_frame": torch.tensor([frame[f] for f, _ in placements["link"]], dtype=torch.long),
-        "link_rotations": offsets["link"][:, :3, :3],
-        "link_offsets": offsets["link"][:, :3, 3:],
-        "pairs": pairs.T.contiguous(),  # (2, P): tip, joint
-        "pair_prismatic": torch.tensor([order[j].kind == "prismatic" for _, j in pairs.tolist()]).reshape(-1, 1, 1),
-        "pair_tips": torch.nn.functional.one_hot(pairs[:, 0], len(tips)).to(torch.float64)[..., None],  # (P, T, 1)
-    }
-
-
 def _tips(robot: Robot, tips: Sequence[str] | str | None, links: Sequence[str]) -> tuple[str, ...]:
     if tips is None:
         leaves = set(robot.leaves())
@@ -331,27 +192,3 @@ def _tips(robot: Robot, tips: Sequence[str] | str | None, links: Sequence[str]) 
     if len(set(tips)) != len(tips):
         robot.fail(f"tips must be distinct, got {list(tips)}")
     return tips
-
-
-def _limits(robot: Robot, moving: list[Joint], independent: Sequence[str], dtype: torch.dtype) -> Tensor:
-    """``(D, 2)``: each independent joint's limits, narrowed by the limits of the joints that mimic it."""
-    joints = robot.by_name
-    limits = {name: list(joints[name].limits) for name in independent}
-    for joint in moving:
-        if joint.mimic is None or joint.limits == (-math.inf, math.inf):
-            continue
-        leader, multiplier, offset = robot.leader_of(joint)
-        lower, upper = joint.limits
-        if multiplier == 0.0:
-            if not lower <= offset <= upper:
-                robot.fail(f"joint {joint.name!r} is held at {offset} by its <mimic>, outside its limits")
-            continue
-        bounds = sorted(((lower - offset) / multiplier, (upper - offset) / multiplier))
-        current = limits[leader]
-        if bounds[0] > current[0] + _ROUNDING * max(1.0, abs(current[0])):  # narrower by more than rounding
-            current[0] = bounds[0]
-        if bounds[1] < current[1] - _ROUNDING * max(1.0, abs(current[1])):
-            current[1] = bounds[1]
-        if limits[leader][0] > limits[leader][1]:
-            robot.fail(f"the limits of joint {joint.name!r} leave its leader {leader!r} no range")
-    return torch.tensor([limits[name] for name in independent], dtype=dtype).reshape(-1, 2)
