@@ -1,19 +1,22 @@
-"""Batched damped least squares (Levenberg-Marquardt) on the analytic Jacobian, for any finger.
+"""Batched damped least squares (Levenberg-Marquardt) for any finger, hand or kinematic model.
 
-Each target runs its own Levenberg-Marquardt iteration on the fingertip residual r = fk(theta) - p:
+``solve_dls(model, targets)`` serves two kinds of model:
 
-    step = -(J^T J + mu s I)^-1 J^T r,    s = trace(J^T J) / 2,
+* the paper's planar fingers (``CoupledFinger``, ``Hand``, learnable or ``load_urdf`` fingers: anything
+  with ``event_shape`` and ``check_targets``; targets ``(..., 2)`` or ``(..., F, 2)``): each target runs
+  its own Levenberg-Marquardt iteration on the fingertip residual r = fk(theta) - p,
 
-solved in closed form (2 x 2), then projected onto the joint limits. A step that lowers the
-fingertip error is accepted and mu shrinks; otherwise it is rejected and mu grows (per target,
-``torch.where`` under ``torch.no_grad()``, theseus style). Targets that reach the tolerance, or whose
-projected step falls below ``step_tolerance`` (a local minimum of the error, e.g. the nearest
-reachable point of an unreachable target), are frozen; the loop ends when none is left or at
-``max_iterations``.
+      step = -(J^T J + mu s I)^-1 J^T r,    s = trace(J^T J) / 2,
 
-Any finger with ``finger(theta)`` -> (..., 2), ``finger.jacobian(theta)`` -> (..., 2, 2),
-``finger.joints(theta)``, ``finger.limits`` (2, 2) or (F, 2, 2) (+-inf where none), ``event_shape`` and
-``check_targets`` works: ``CoupledFinger``, ``Hand``, learnable fingers, ``load_urdf`` fingers.
+  solved in closed form (2 x 2), then projected onto the joint limits. A step that lowers the
+  fingertip error is accepted and mu shrinks; otherwise it is rejected and mu grows (per target,
+  ``torch.where``, theseus style). Targets that reach the tolerance, or whose projected step falls
+  below ``step_tolerance`` (a local minimum of the error, e.g. the nearest reachable point of an
+  unreachable target), are frozen; the loop ends when none is left or at ``max_iterations``.
+* whole-hand models of ``fingerik_torch.model`` (``load_hand``, ``CoupledFinger.to_tree()``: ``dof``,
+  ``tip_names``, ``limits`` ``(D, 2)``, ``model(q)`` -> ``(..., T, d)``, ``model.jacobian(q)``; targets
+  ``(..., T, d)``): the same iteration on the weighted residual of every tip at once, bounded, finger
+  by finger (``fingerik_torch.solve.lm``).
 """
 
 from __future__ import annotations
@@ -25,13 +28,21 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .. import workspace
+from ..finger import CoupledChain
 from ..status import Status
 from .implicit import attach_implicit_gradient, needs_gradient
+from .lm import solve_model
 from .result import IKResult, default_tolerance
+from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats
+from .structure import random_inside
 
 __all__ = ["DLSSettings", "default_initial", "solve_dls"]
 
-_INTERFACE = ("forward", "jacobian", "joints", "limits", "event_shape", "check_targets")
+_FINGER_INTERFACE = ("forward", "jacobian", "joints", "limits", "event_shape", "check_targets")
+_CACHE_SIZE = 16
+_constants_cache: dict[tuple, _FingerConstants] = {}
+_TURN = ((0.0, -1.0), (1.0, 0.0))  # R, the quarter turn: J = R M (``_planar_kinematics``)
 
 
 @dataclass(frozen=True)
@@ -43,10 +54,12 @@ class DLSSettings:
         damping_increase: factor on mu after a rejected step (> 1).
         damping_decrease: factor on mu after an accepted step (in (0, 1]).
         damping_min, damping_max: bounds of mu.
-        max_iterations: iteration cap (0 returns the projected initial guess).
+        max_iterations: iteration cap per start (0 returns the projected initial guess).
         tolerance: fingertip error in metres below which a target is SOLVED (None: 1e-9 in float64,
-            1e-6 in float32).
+            1e-6 in float32); for a whole-hand model, the worst tip of non-zero weight.
         step_tolerance: a projected step shorter than this (radians) ends a target's iteration.
+        seed: seeds the random starts of ``restarts`` (the same seed, the same starts).
+        chunk_size: whole-hand targets solved at a time (None: 8192 on CPU, 2^18 on CUDA).
     """
 
     damping: float = 1e-3
@@ -57,6 +70,8 @@ class DLSSettings:
     max_iterations: int = 100
     tolerance: float | None = None
     step_tolerance: float = 1e-13
+    seed: int = 0
+    chunk_size: int | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 < self.damping_min <= self.damping <= self.damping_max:
@@ -74,6 +89,10 @@ class DLSSettings:
             raise ValueError(f"DLSSettings.tolerance must be > 0 metres (or None), got {self.tolerance}")
         if not self.step_tolerance >= 0.0:
             raise ValueError(f"DLSSettings.step_tolerance must be >= 0, got {self.step_tolerance}")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**63):
+            raise ValueError(f"DLSSettings.seed must be an int in [0, 2^63), got {self.seed!r}")
+        if self.chunk_size is not None and not (isinstance(self.chunk_size, int) and self.chunk_size >= 1):
+            raise ValueError(f"DLSSettings.chunk_size must be an int >= 1 (or None), got {self.chunk_size!r}")
 
     @classmethod
     def of(cls, settings: DLSSettings | None = None, **options: Any) -> DLSSettings:
@@ -82,9 +101,77 @@ class DLSSettings:
         unknown = sorted(set(options) - set(names))
         if unknown:
             raise TypeError(f"unknown solve_dls option(s) {unknown}; valid options: {names}")
-        return replace(settings or cls(), **options)
+        return replace(settings or cls(), **options) if options else settings or cls()
 
 
+def solve_dls(
+    model: Any,
+    targets: Tensor,
+    *,
+    weights: Tensor | None = None,
+    initial: Tensor | None = None,
+    restarts: int = 1,
+    strict: bool = False,
+    settings: DLSSettings | None = None,
+    **options: Any,
+) -> IKResult:
+    """Batched Levenberg-Marquardt inverse kinematics for any finger or whole-hand model (module docstring).
+
+    Args:
+        model: a ``CoupledFinger``, ``Hand``, learnable or URDF-loaded finger (targets ``(..., 2)``,
+            ``(..., F, 2)``), or a whole-hand model such as ``load_hand(...)`` (targets ``(..., T, d)``).
+        targets: fingertip positions in metres.
+        weights: whole-hand models only: ``(T,)`` or ``(..., T)`` per-tip weights >= 0 of the
+            residual (default 1); a tip of weight 0 is ignored (its target may then be NaN).
+        initial: starting joints, ``(..., 2)`` / ``(..., F, 2)`` for a finger or ``(..., D)`` for a
+            model (default ``default_initial``: for a model, the middle of each joint's limits),
+            projected onto the joint limits; a row with a non-finite entry gets the default.
+        restarts: starts per target (>= 1). After the first, the targets (whole-hand: the fingers)
+            left unsolved restart from joints drawn uniformly inside the limits (``seed``), each
+            keeping its best: SOLVED first, then the lowest residual. ``iterations`` sums all starts.
+        strict: raise ``ValueError`` if any target is not SOLVED.
+        settings: a ``DLSSettings``; ``options`` override its fields by name (``damping``,
+            ``max_iterations``, ``tolerance``, ``seed``, ...). Unknown names raise ``TypeError``.
+
+    Returns:
+        ``IKResult``: SOLVED where the fingertip error (whole-hand: the worst tip of non-zero weight)
+        <= tolerance; INVALID (theta = 0 projected onto the limits) for non-finite targets;
+        UNREACHABLE where ``model.is_reachable`` (if the model has one) says so, or where the
+        iteration stopped at a least-squares minimum of the error above the tolerance (the best
+        point it can reach within the joint limits); NOT_CONVERGED at ``max_iterations``. Every
+        returned joint lies inside its limits. With targets or model parameters that require grad,
+        theta carries the implicit gradient (``fingerik_torch.solve.implicit``; first-order reverse
+        mode only).
+    """
+    settings = DLSSettings.of(settings, **options)
+    if not (isinstance(restarts, int) and restarts >= 1):
+        raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
+    planar = hasattr(model, "event_shape") and hasattr(model, "check_targets")
+    if not planar:
+        dtype = targets.dtype if isinstance(targets, Tensor) else None
+        tolerance = _tolerance(settings, dtype)
+        result = solve_model(model, targets, weights, initial, restarts, settings, tolerance)
+    else:
+        missing = [name for name in _FINGER_INTERFACE if not hasattr(model, name)]
+        if missing:
+            kind = type(model).__name__
+            raise TypeError(f"solve_dls needs a finger with {list(_FINGER_INTERFACE)}; {kind} lacks {missing}")
+        if weights is not None:
+            raise ValueError(
+                f"weights apply to whole-hand models (targets (..., T, d)); each fingertip of a {type(model).__name__} "
+                "is a target of its own: leave a finger out by not solving it"
+            )
+        result = _solve_planar(model, targets, initial, restarts, settings)
+    return result.raise_if_failed() if strict else result
+
+
+def _tolerance(settings: DLSSettings, dtype: torch.dtype | None) -> float:
+    if settings.tolerance is not None:
+        return settings.tolerance
+    return default_tolerance(dtype) if dtype is not None else default_tolerance(torch.float64)
+
+
+# the paper's planar fingers -----------------------------------------------------------------------
 def _limits(finger: Any, like: Tensor) -> tuple[Tensor, Tensor]:
     limits = finger.limits.to(like.dtype)  # (*fingers, 2 joints, lo/hi)
     return limits[..., 0], limits[..., 1]
@@ -94,6 +181,44 @@ def _project(theta: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
     return torch.minimum(torch.maximum(theta, lower), upper)
 
 
+@dataclass(frozen=True)
+class _FingerConstants:
+    """float64 constants of a ``CoupledChain``'s current geometry, shaped like its fingers.
+
+    ``rates`` ``(..., 3)``: the link phases are theta1 + rates theta2, rates = (0, 1, 1 + lambda);
+    ``arms`` ``(..., 3, 2)``: columns (l1, l2, l3) and (0, l2, (1 + lambda) l3), so that
+    [cos phases; sin phases] @ arms holds the tip (eqs 2-3) and d tip / d theta2 (``_planar_kinematics``).
+    """
+
+    theta2_singular: Tensor
+    r_min: Tensor
+    r_max: Tensor
+    rates: Tensor
+    arms: Tensor
+    floats: tuple[tuple[float, ...], ...]  # per finger: l1, l2, l3, lambda, theta2*, r_min, r_max
+
+    @staticmethod
+    def of(finger: CoupledChain) -> _FingerConstants:
+        """The constants of ``finger``, cached by the geometry's values and device."""
+        lengths, coupling = finger.lengths.detach(), finger.coupling.detach()
+        key = (tuple(lengths.flatten().tolist()), tuple(coupling.flatten().tolist()), str(lengths.device))
+        found = _constants_cache.get(key)
+        if found is None:
+            lengths, coupling = lengths.to(torch.float64), coupling.to(torch.float64)
+            singular = workspace.theta2_singular(lengths, coupling)
+            r_min, r_max = (r.detach() for r in workspace.reach(lengths, coupling, singular))
+            l1, l2, l3 = lengths.unbind(-1)
+            rates = torch.stack((torch.zeros_like(coupling), torch.ones_like(coupling), 1.0 + coupling), -1)
+            arms = torch.stack((lengths, torch.stack((torch.zeros_like(l1), l2, (1.0 + coupling) * l3), -1)), -1)
+            columns = (*lengths.reshape(-1, 3).T, *(v.reshape(-1) for v in (coupling, singular, r_min, r_max)))
+            floats = tuple(zip(*(column.tolist() for column in columns), strict=True))
+            found = _FingerConstants(singular, r_min, r_max, rates, arms, floats)
+            if len(_constants_cache) >= _CACHE_SIZE:
+                _constants_cache.pop(next(iter(_constants_cache)))
+            _constants_cache[key] = found
+        return found
+
+
 def default_initial(finger: Any, targets: Tensor) -> Tensor:
     """A posture ``(..., 2)`` that points the fingertip along each target's direction.
 
@@ -101,7 +226,9 @@ def default_initial(finger: Any, targets: Tensor) -> Tensor:
     knows theta2*, else pi / 4; theta1 turns the tip of (0, theta2) onto the target's ray.
     """
     lower, upper = _limits(finger, targets)
-    if hasattr(finger, "theta2_singular"):
+    if isinstance(finger, CoupledChain):
+        bend = 0.5 * _FingerConstants.of(finger).theta2_singular.to(targets.dtype)
+    elif hasattr(finger, "theta2_singular"):
         bend = 0.5 * finger.theta2_singular.to(targets.dtype)
     else:
         bend = torch.full_like(lower[..., 1], 0.25 * math.pi)
@@ -114,57 +241,56 @@ def default_initial(finger: Any, targets: Tensor) -> Tensor:
     return _project(torch.stack((theta1, theta2), dim=-1), lower, upper)
 
 
-def _damped_step(jacobian: Tensor, residual: Tensor, damping: Tensor) -> Tensor:
-    """``-(J^T J + mu s I)^-1 J^T r`` ``(..., 2)`` in closed form, s = trace(J^T J) / 2 + eps."""
-    j00, j01, j10, j11 = jacobian.flatten(-2).unbind(-1)
-    r0, r1 = residual.unbind(-1)
-    a, b, c = j00 * j00 + j10 * j10, j00 * j01 + j10 * j11, j01 * j01 + j11 * j11  # J^T J
-    g0, g1 = j00 * r0 + j10 * r1, j01 * r0 + j11 * r1  # J^T r
+def _damped_step(matrix: Tensor, residual: Tensor, damping: Tensor, turn: Tensor) -> Tensor:
+    """``-(J^T J + mu s I)^-1 J^T r`` ``(..., 2)`` in closed form from M = R^T J (``_planar_kinematics``)
+    and ``turn`` = R, s = trace(J^T J) / 2 + eps."""
+    normal = matrix.mT @ matrix  # J^T J = M^T M
+    g0, g1 = ((residual @ turn)[..., None, :] @ matrix)[..., 0, :].unbind(-1)  # J^T r = M^T (R^T r)
+    a, b, c = normal[..., 0, 0], normal[..., 0, 1], normal[..., 1, 1]
     shift = damping * (0.5 * (a + c) + torch.finfo(a.dtype).eps)
     a, c = a + shift, c + shift
     determinant = a * c - b * b  # > 0
     return torch.stack((b * g1 - c * g0, b * g0 - a * g1), dim=-1) / determinant[..., None]
 
 
-def _error(finger: Any, theta: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
-    residual = finger(theta) - goal
-    return residual, torch.linalg.vector_norm(residual, dim=-1)
+def _planar_kinematics(finger: Any, like: Tensor) -> Any:
+    """``theta -> (tip (..., 2), M (..., 2, 2))`` with J = R M, R the quarter turn: M's first column is
+    the tip (d tip / d theta1 = R tip), its second R^T d tip / d theta2. J^T J = M^T M and J^T r =
+    M^T R^T r, so the loop never needs J itself. For a ``CoupledChain`` M = [cos phases; sin phases] @ arms
+    (eqs 2-3, ``_FingerConstants``): seven ops for the tip and the Jacobian."""
+    if not isinstance(finger, CoupledChain):
+        turn_back = torch.tensor(_TURN, dtype=like.dtype, device=like.device).mT
+
+        def evaluate_any(theta: Tensor) -> tuple[Tensor, Tensor]:
+            return finger(theta), turn_back @ finger.jacobian(theta)
+
+        return evaluate_any
+    constants = _FingerConstants.of(finger)
+    rates, arms = constants.rates.to(like.dtype), constants.arms.to(like.dtype)
+
+    def evaluate(theta: Tensor) -> tuple[Tensor, Tensor]:
+        phases = torch.addcmul(theta[..., :1], theta[..., 1:], rates)  # (..., 3)
+        matrix = torch.stack((torch.cos(phases), torch.sin(phases)), dim=-2) @ arms  # (..., 2, 2)
+        return matrix[..., 0], matrix
+
+    return evaluate
 
 
-def solve_dls(
-    finger: Any,
-    targets: Tensor,
-    *,
-    initial: Tensor | None = None,
-    strict: bool = False,
-    settings: DLSSettings | None = None,
-    **options: Any,
+def _reachable(finger: Any, targets: Tensor) -> Tensor | None:
+    """``finger.is_reachable(targets)`` (with the cached reach for a ``CoupledChain``), or None."""
+    if isinstance(finger, CoupledChain):
+        constants = _FingerConstants.of(finger)
+        r_min, r_max = constants.r_min.to(targets.dtype), constants.r_max.to(targets.dtype)
+        distance = torch.linalg.vector_norm(targets, dim=-1)
+        return (distance >= r_min) & (distance <= r_max) & targets.isfinite().all(-1)
+    return finger.is_reachable(targets) if hasattr(finger, "is_reachable") else None
+
+
+def _solve_planar(
+    finger: Any, targets: Tensor, initial: Tensor | None, restarts: int, settings: DLSSettings
 ) -> IKResult:
-    """Batched Levenberg-Marquardt inverse kinematics for any finger (see the module docstring).
-
-    Args:
-        finger: a ``CoupledFinger``, ``Hand``, learnable or URDF-loaded finger.
-        targets: ``(..., *finger.event_shape)`` fingertip positions (x, y) in metres.
-        initial: ``(..., *finger.event_shape)`` starting joints (default ``default_initial``),
-            projected onto the joint limits.
-        strict: raise ``ValueError`` if any target is not SOLVED.
-        settings: a ``DLSSettings``; ``options`` override its fields by name (``damping``,
-            ``max_iterations``, ``tolerance``, ...). Unknown names raise ``TypeError``.
-
-    Returns:
-        ``IKResult``: SOLVED where the fingertip error <= tolerance; INVALID (theta = 0) for non-finite
-        targets; UNREACHABLE where ``finger.is_reachable`` (if the finger has one) says so, or where the
-        iteration stopped at a local minimum of the error above the tolerance (the nearest point it
-        can reach within the joint limits); NOT_CONVERGED at ``max_iterations``. ``iterations``
-        counts each target's iterations until it was frozen. With targets or finger parameters that
-        require grad, theta carries the implicit gradient (``fingerik_torch.solve.implicit``).
-    """
-    missing = [name for name in _INTERFACE if not hasattr(finger, name)]
-    if missing:
-        raise TypeError(f"solve_dls needs a finger with {list(_INTERFACE)}; {type(finger).__name__} lacks {missing}")
-    settings = DLSSettings.of(settings, **options)
     targets = finger.check_targets(targets)
-    tolerance = default_tolerance(targets.dtype) if settings.tolerance is None else settings.tolerance
+    tolerance = _tolerance(settings, targets.dtype)
     if initial is not None:
         if not isinstance(initial, Tensor) or initial.shape != targets.shape or initial.device != targets.device:
             got = (tuple(initial.shape), str(initial.device)) if isinstance(initial, Tensor) else type(initial).__name__
@@ -172,56 +298,161 @@ def solve_dls(
                 f"initial must be a tensor of the targets' shape {tuple(targets.shape)} on {targets.device} "
                 f"= (theta1, theta2), got {got}"
             )
-        initial = initial.to(targets.dtype)
-    with torch.no_grad():
-        theta, error, iterations, stalled, valid = _iterate(finger, targets.detach(), initial, settings, tolerance)
-        solved = error <= tolerance
-        unreachable = stalled
-        if hasattr(finger, "is_reachable"):
-            unreachable = unreachable | ~finger.is_reachable(targets.detach())
-        status = torch.full_like(iterations, Status.NOT_CONVERGED, dtype=torch.int8)
-        status.masked_fill_(unreachable, Status.UNREACHABLE)
-        status.masked_fill_(solved, Status.SOLVED)
-        status.masked_fill_(~valid, Status.INVALID)
-        error.masked_fill_(~valid, math.inf)
+        initial = initial.detach().to(targets.dtype)
+    detached = targets.detach()
+    if isinstance(finger, CoupledChain) and targets.numel() <= 2 * SCALAR_MAX_TARGETS and restarts == 1:
+        theta, error, iterations, status = _solve_floats(finger, detached, initial, settings, tolerance)
+    else:
+        theta, error, iterations, status = _solve_batched(finger, detached, initial, restarts, settings, tolerance)
     if needs_gradient(finger, targets):
         theta = attach_implicit_gradient(finger, theta, targets, status)
-    result = IKResult(theta=theta, joints=finger.joints(theta), error=error, iterations=iterations, status=status)
-    return result.raise_if_failed() if strict else result
+    return IKResult(theta=theta, joints=finger.joints(theta), error=error, iterations=iterations, status=status)
 
 
-def _iterate(
-    finger: Any, targets: Tensor, initial: Tensor | None, settings: DLSSettings, tolerance: float
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The Levenberg-Marquardt loop; returns theta, error, iterations, stalled and the finite mask."""
-    valid = targets.isfinite().all(-1)
-    goal = torch.where(valid[..., None], targets, 0.0)
-    lower, upper = _limits(finger, targets)
-    theta = default_initial(finger, goal) if initial is None else _project(initial.detach(), lower, upper)
-    theta = torch.where(valid[..., None], theta.nan_to_num(0.0, 0.0, 0.0), 0.0)
-    residual, error = _error(finger, theta, goal)
-    jacobian = finger.jacobian(theta)
-    damping = torch.full_like(error, settings.damping)
-    iterations = torch.zeros(error.shape, dtype=torch.int32, device=error.device)
-    stalled = torch.zeros_like(valid)
-    active = valid & (error > tolerance)
-    for _ in range(settings.max_iterations):
-        if not bool(active.any()):
-            break
-        candidate = _project(theta + _damped_step(jacobian, residual, damping), lower, upper)
-        candidate_residual, candidate_error = _error(finger, candidate, goal)
-        accept = active & (candidate_error < error)
-        moved = torch.linalg.vector_norm(candidate - theta, dim=-1)
-        stalled |= active & (moved <= settings.step_tolerance)
-        theta = torch.where(accept[..., None], candidate, theta)
-        residual = torch.where(accept[..., None], candidate_residual, residual)
-        error = torch.where(accept, candidate_error, error)
-        jacobian = torch.where(accept[..., None, None], finger.jacobian(candidate), jacobian)
-        damping = torch.where(
-            accept,
-            (damping * settings.damping_decrease).clamp_min(settings.damping_min),
-            torch.where(active, (damping * settings.damping_increase).clamp_max(settings.damping_max), damping),
+def _solve_floats(
+    finger: CoupledChain, targets: Tensor, initial: Tensor | None, settings: DLSSettings, tolerance: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``_solve_batched`` for a few targets, on Python floats (``fingerik_torch.solve.scalar``)."""
+    constants = _FingerConstants.of(finger)
+    limits = finger.limits.reshape(-1, 2, 2).tolist()
+    fingers = [
+        PlanarFloats(l1, l2, l3, coupling, (tuple(lim[0]), tuple(lim[1])), singular, r_min, r_max)
+        for (l1, l2, l3, coupling, singular, r_min, r_max), lim in zip(constants.floats, limits, strict=True)
+    ]
+    starts = [None] * (targets.numel() // 2) if initial is None else initial.reshape(-1, 2).tolist()
+    thetas, errors, counts, statuses = [], [], [], []
+    for index, ((x, y), start) in enumerate(zip(targets.reshape(-1, 2).tolist(), starts, strict=True)):
+        model = fingers[index % len(fingers)]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            thetas.append(model.project(0.0, 0.0))
+            errors.append(math.inf)
+            counts.append(0)
+            statuses.append(Status.INVALID)
+            continue
+        if start is None or not all(map(math.isfinite, start)):
+            start = model.default_initial(x, y)
+        theta1, theta2, error, iterations, stalled = solve_planar_floats(
+            model, x, y, model.project(*start), settings, tolerance
         )
-        iterations += active.to(torch.int32)
-        active &= (error > tolerance) & ~stalled
-    return theta, error, iterations, stalled & (error > tolerance), valid
+        thetas.append((theta1, theta2))
+        errors.append(error)
+        counts.append(iterations)
+        distance = math.hypot(x, y)
+        if error <= tolerance:
+            statuses.append(Status.SOLVED)
+        elif stalled or not model.r_min <= distance <= model.r_max:
+            statuses.append(Status.UNREACHABLE)
+        else:
+            statuses.append(Status.NOT_CONVERGED)
+    like = {"dtype": targets.dtype, "device": targets.device}
+    theta = torch.tensor(thetas, **like).reshape(targets.shape)
+    if targets.dtype != torch.float64:  # the error of the theta returned, rounded to the targets' dtype
+        errors = _float_errors(fingers, theta, targets, errors)
+    shape = targets.shape[:-1]
+    return (
+        theta,
+        torch.tensor(errors, **like).reshape(shape),
+        torch.tensor(counts, dtype=torch.int32, device=targets.device).reshape(shape),
+        torch.tensor(statuses, dtype=torch.int8, device=targets.device).reshape(shape),
+    )
+
+
+def _float_errors(fingers: list[PlanarFloats], theta: Tensor, targets: Tensor, errors: list[float]) -> list[float]:
+    rounded = theta.reshape(-1, 2).tolist()
+    points = targets.reshape(-1, 2).tolist()
+    out = []
+    for index, ((theta1, theta2), (x, y), error) in enumerate(zip(rounded, points, errors, strict=True)):
+        tip_x, tip_y, _ = fingers[index % len(fingers)].tip_and_jacobian(theta1, theta2)
+        out.append(math.hypot(tip_x - x, tip_y - y) if math.isfinite(error) else error)
+    return out
+
+
+def _solve_batched(
+    finger: Any, targets: Tensor, initial: Tensor | None, restarts: int, settings: DLSSettings, tolerance: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """theta, error, iterations and status of detached targets, by the batched loop (``_PlanarRun``)."""
+    with torch.no_grad():
+        goal = targets
+        valid = goal.isfinite().all(-1)
+        goal = torch.where(valid[..., None], goal, 0.0)
+        lower, upper = _limits(finger, goal)
+        bounded = bool(lower.isfinite().any() | upper.isfinite().any())
+        default = default_initial(finger, goal) if initial is None or not bool(initial.isfinite().all()) else None
+        start = default if initial is None else _project(initial, lower, upper)
+        if default is not None and initial is not None:
+            start = torch.where(initial.isfinite().all(-1, keepdim=True), start, default)
+        start = torch.where(valid[..., None], start, _project(torch.zeros_like(start), lower, upper))
+        kinematics = _planar_kinematics(finger, goal)
+        run = _PlanarRun(kinematics, goal, lower, upper, bounded, settings, tolerance, valid)
+        theta, error, iterations, stalled = run(start)
+        generator = torch.Generator().manual_seed(settings.seed)
+        batch_shape = goal.shape[: goal.dim() - len(finger.event_shape)]
+        for _ in range(restarts - 1):
+            failed = valid & (error > tolerance)
+            if not bool(failed.any()):
+                break
+            drawn = random_inside(lower, upper, tuple(batch_shape), generator).to(goal)
+            again = run(torch.where(failed[..., None], drawn, theta))
+            better = failed & ((again[1] <= tolerance) | (again[1] < error))
+            theta = torch.where(better[..., None], again[0], theta)
+            error, stalled = torch.where(better, again[1], error), torch.where(better, again[3], stalled)
+            iterations = iterations + again[2]
+        unreachable = stalled & (error > tolerance)
+        reachable = _reachable(finger, goal)
+        if reachable is not None:
+            unreachable = unreachable | ~reachable
+        status = torch.full_like(iterations, Status.NOT_CONVERGED, dtype=torch.int8)
+        status.masked_fill_(unreachable, Status.UNREACHABLE)
+        status.masked_fill_(error <= tolerance, Status.SOLVED)
+        status.masked_fill_(~valid, Status.INVALID)
+        error = error.masked_fill(~valid, math.inf)
+    return theta, error, iterations, status
+
+
+@dataclass
+class _PlanarRun:
+    """The Levenberg-Marquardt loop of the planar fingers from a start ``(..., 2)`` inside the limits;
+    returns theta, error, iterations and stalled."""
+
+    kinematics: Any
+    goal: Tensor
+    lower: Tensor
+    upper: Tensor
+    bounded: bool
+    settings: DLSSettings
+    tolerance: float
+    valid: Tensor
+
+    def __call__(self, theta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        settings, tolerance = self.settings, self.tolerance
+        turn = torch.tensor(_TURN, dtype=theta.dtype, device=theta.device)
+        tips, matrix = self.kinematics(theta)
+        residual = tips - self.goal
+        error = torch.linalg.vector_norm(residual, dim=-1)
+        damping = torch.full_like(error, settings.damping)
+        iterations = torch.zeros(error.shape, dtype=torch.int32, device=error.device)
+        stalled = torch.zeros_like(self.valid)
+        active = self.valid & (error > tolerance)
+        for _ in range(settings.max_iterations):
+            if not bool(active.any()):
+                break
+            candidate = theta + _damped_step(matrix, residual, damping, turn)
+            if self.bounded:
+                candidate = _project(candidate, self.lower, self.upper)
+            candidate_tips, candidate_matrix = self.kinematics(candidate)
+            candidate_residual = candidate_tips - self.goal
+            candidate_error = torch.linalg.vector_norm(candidate_residual, dim=-1)
+            accept = active & (candidate_error < error)
+            stalled |= active & (torch.linalg.vector_norm(candidate - theta, dim=-1) <= settings.step_tolerance)
+            theta = torch.where(accept[..., None], candidate, theta)
+            residual = torch.where(accept[..., None], candidate_residual, residual)
+            error = torch.where(accept, candidate_error, error)
+            matrix = torch.where(accept[..., None, None], candidate_matrix, matrix)
+            damping = torch.where(
+                accept,
+                (damping * settings.damping_decrease).clamp_min(settings.damping_min),
+                torch.where(active, (damping * settings.damping_increase).clamp_max(settings.damping_max), damping),
+            )
+            iterations += active.to(torch.int32)
+            active &= (error > tolerance) & ~stalled
+        return theta, error, iterations, stalled

@@ -1,0 +1,69 @@
+"""Batched solves of many small symmetric positive definite systems, the linear algebra of each LM step.
+
+LAPACK solves a batch of small matrices one call per matrix (about 0.5 to 3 us each on a CPU core
+for sizes 4 to 16), which dominates a Levenberg-Marquardt step of a hand. For blocks of up to
+``UNROLLED_MAX`` unknowns the Cholesky factorization and both substitutions are instead unrolled
+into elementwise ops over the batch, laid out batch-last so that every op runs over one contiguous
+vector (about 60 ns per 4 x 4 system); larger blocks, and tiny batches (where the unrolled ops'
+per-op overhead dominates), go to ``torch.linalg.cholesky_ex``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["UNROLLED_MAX", "solve_spd"]
+
+UNROLLED_MAX = 8
+_UNROLLED_MIN_BATCH = 64
+
+
+def solve_spd(matrix: Tensor, rhs: Tensor) -> Tensor:
+    """``matrix^-1 rhs`` for symmetric positive definite ``matrix`` ``(N, b, b)`` and ``rhs`` ``(N, b)``.
+
+    A system that is not positive definite to working precision gets the solution 0 (in the LM
+    step: the step is rejected and the damping grows), so the result is finite for finite inputs.
+    """
+    size = matrix.shape[-1]
+    if size <= UNROLLED_MAX and matrix.shape[0] >= _UNROLLED_MIN_BATCH:
+        solution = _unrolled_cholesky_solve(matrix.permute(1, 2, 0).contiguous(), rhs.T.contiguous())
+        return solution.T
+    factor, info = torch.linalg.cholesky_ex(matrix)
+    definite = info == 0
+    factor = torch.where(definite[:, None, None], factor, torch.eye(size, dtype=matrix.dtype, device=matrix.device))
+    return torch.where(definite[:, None], torch.cholesky_solve(rhs[..., None], factor)[..., 0], 0.0)
+
+
+def _unrolled_cholesky_solve(matrix: Tensor, rhs: Tensor) -> Tensor:
+    """``(b, N)`` solution of batch-last ``matrix`` ``(b, b, N)`` and ``rhs`` ``(b, N)`` (A = L L^T)."""
+    size = matrix.shape[0]
+    lower: list[list[Tensor]] = [[] for _ in range(size)]  # lower[i][k] = L_ik, k <= i
+    inverse_pivot: list[Tensor] = []
+    definite = torch.ones_like(rhs[0], dtype=torch.bool)
+    for j in range(size):
+        pivot = matrix[j, j]
+        for k in range(j):
+            pivot = pivot - lower[j][k] * lower[j][k]
+        definite &= pivot > 0.0
+        pivot = torch.where(pivot > 0.0, pivot, 1.0)
+        inverse_pivot.append(pivot.rsqrt())
+        lower[j].append(pivot.sqrt())
+        for i in range(j + 1, size):
+            entry = matrix[i, j]
+            for k in range(j):
+                entry = entry - lower[i][k] * lower[j][k]
+            lower[i].append(entry * inverse_pivot[j])
+    forward: list[Tensor] = []  # L y = rhs
+    for j in range(size):
+        value = rhs[j]
+        for k in range(j):
+            value = value - lower[j][k] * forward[k]
+        forward.append(value * inverse_pivot[j])
+    solution: list[Tensor] = [rhs[0]] * size  # L^T x = y
+    for j in reversed(range(size)):
+        value = forward[j]
+        for k in range(j + 1, size):
+            value = value - lower[k][j] * solution[k]
+        solution[j] = value * inverse_pivot[j]
+    return torch.where(definite, torch.stack(solution), 0.0)
