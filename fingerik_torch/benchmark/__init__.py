@@ -13,6 +13,7 @@ __all__ = ["SUITES", "main"]
 
 SUITES: dict[str, str] = {
     "finger": "finger",
+    "hand_fk": "hand_fk",
 }
 """Suite name -> module of this package."""
 

@@ -40,14 +40,21 @@ def resolve(unit: Tensor, leader: Tensor, multiplier: Tensor, offset: Tensor, de
 class Coupling(nn.Module):
     """q_full = A q + b: the moving joints ``full`` (rows of A) from the independent ones (its columns).
 
-    The independent joints are those of ``full`` without ``<mimic>``, in the order of ``independent``.
+    The independent joints are those of ``full`` without ``<mimic>``, in the order of ``independent``;
+    ``padding`` zero rows follow those of ``full`` (joints that never move).
     With ``learnable`` the mimic multipliers and offsets are ``nn.Parameter``s (``multiplier``, ``offset``,
     one per joint of ``mimic_names``) and A, b are composed from them at each call; otherwise A and b
     are buffers computed once.
     """
 
     def __init__(
-        self, robot: Robot, full: Sequence[str], independent: Sequence[str], learnable: bool, dtype: torch.dtype
+        self,
+        robot: Robot,
+        full: Sequence[str],
+        independent: Sequence[str],
+        learnable: bool,
+        dtype: torch.dtype,
+        padding: int = 0,
     ) -> None:
         super().__init__()
         joints = robot.by_name
@@ -58,9 +65,9 @@ class Coupling(nn.Module):
             leader = joints[name].mimic.leader
             if leader not in index:
                 robot.fail(f"the <mimic> of joint {name!r} refers to the joint {leader!r}, outside the loaded tree")
-        unit = torch.zeros(len(full), len(self.independent_names), dtype=dtype)
+        unit = torch.zeros(len(full) + padding, len(self.independent_names), dtype=dtype)
         unit[[index[name] for name in self.independent_names], range(len(self.independent_names))] = 1.0
-        leader = list(range(len(full)))
+        leader = list(range(len(full) + padding))
         for name in self.mimic_names:
             leader[index[name]] = index[joints[name].mimic.leader]
         self.depth = max((_chain_length(robot, name) for name in self.mimic_names), default=0)

@@ -21,11 +21,12 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["Level", "frames_by_depth", "jacobian_columns", "tips_inward"]
+__all__ = ["Level", "frames_by_depth", "jacobian_columns", "points", "tips_inward"]
 
 Level = tuple[int, int, Tensor, Tensor]
-"""Joints ``start:end`` of one depth, each one's parent index within the previous depth ``(k,)`` (unused at
-depth 1), and their constants ``(k, 3, 11)``: [M0 | M1 | M2 | p0 | R0 a] as columns."""
+"""Joints ``start:end`` of one depth, each one's parent index within the previous depth ``(k,)``, and their
+constants C = [M0 | M1 | M2 | p0 | R0 a] ``(k, 3, 11)`` at depth 1, or C^T repeated for each row of the
+parent's rotation ``(3 k, 11, 3)`` deeper."""
 
 
 def tips_inward(
@@ -52,13 +53,14 @@ def tips_inward(
         offsets: ``(T, 3, 1)`` each tip in its last moving frame.
     """
     v = offsets
+    step_sin, step_versine = sin[steps][:, :, None], versine[steps][:, :, None]  # (S, T, 1, N)
+    step_slide = None if slide is None else slide[steps][:, :, None]
     for s in range(steps.shape[0]):
-        u = torch.matmul(matrices[s], v)  # (T, 9, N) or (T, 9, 1) at the first step
-        joint = steps[s]
-        v = torch.addcmul(u[:, :3], sin[joint][:, None], u[:, 3:6])
-        v = torch.addcmul(v, versine[joint][:, None], u[:, 6:]) + translations[s]
-        if slide is not None:
-            v = torch.addcmul(v, slide[joint][:, None], slides[s])
+        u = torch.bmm(matrices[s], v) if v.shape[-1] > 1 else matrices[s] @ v  # (T, 9, N)
+        v = torch.addcmul(u[:, :3], step_sin[s], u[:, 3:6])
+        v = torch.addcmul(v, step_versine[s], u[:, 6:]) + translations[s]
+        if step_slide is not None:
+            v = torch.addcmul(v, step_slide[s], slides[s])
     return v.expand(-1, -1, sin.shape[-1])
 
 
@@ -67,48 +69,47 @@ def frames_by_depth(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """World rotation, position, joint origin and axis of each joint frame, composed depth by depth.
 
-    At each depth, the parents' rotations times the constants [M0 | M1 | M2 | p0 | R0 a] are one batched
-    matrix product ``(k, 3 N, 3) @ (k, 3, 11)``.
+    At each depth below the first, the parents' rotations R_p times C = [M0 | M1 | M2 | p0 | R0 a] are one
+    batched product: row i of R_p C is C^T (11, 3) @ R_p[i] (3, N).
 
     Returns:
-        rotations ``(n, N, 3, 3)``, positions ``(n, N, 3)``, origins ``(n, N, 3)`` (the joint frame's origin
-        before a prismatic displacement) and axes ``(n, N, 3)`` (the unit joint axes), in the root frame.
+        rotations ``(n, 3, 3, N)``, positions ``(n, 3, N)``, origins ``(n, 3, N)`` (the joint frame's origin
+        before a prismatic displacement) and axes ``(n, 3, N)`` (the unit joint axes), in the root frame.
     """
     samples = sin.shape[-1]
-    rotations, positions, origins, axes = (
-        [sin.new_zeros(0, samples, 3, 3)],
-        *([sin.new_zeros(0, samples, 3)] for _ in range(3)),
-    )
+    rotations, positions, origins, axes = [sin.new_zeros(0, 3, 3, samples)], [], [], []
+    for values in (positions, origins, axes):
+        values.append(sin.new_zeros(0, 3, samples))
     for start, end, parent, constants in levels:
-        s, c = sin[start:end, :, None, None], versine[start:end, :, None, None]  # (k, N, 1, 1)
-        if start == 0:  # depth 1: the parent is the root
-            u = constants[:, None].expand(-1, samples, -1, -1)  # (k, N, 3, 11)
-            parent_position = None
+        s, c = sin[start:end, None, None], versine[start:end, None, None]  # (k, 1, 1, N)
+        if start == 0:  # depth 1: the parent is the root, R_p C = C
+            u = constants[..., None]  # (k, 3, 11, 1)
         else:
-            parent_rotation = rotations[-1][parent]  # (k, N, 3, 3)
-            u = torch.matmul(parent_rotation.reshape(len(parent), -1, 3), constants)
-            u = u.reshape(len(parent), samples, 3, 11)
-            parent_position = positions[-1][parent]
-        rotation = torch.addcmul(torch.addcmul(u[..., 0:3], s, u[..., 3:6]), c, u[..., 6:9])
-        origin = u[..., 9] if parent_position is None else u[..., 9] + parent_position
-        axis = u[..., 10]
-        position = origin if slide is None else torch.addcmul(origin, slide[start:end, :, None], axis)
-        rotations.append(rotation)
-        positions.append(position)
-        origins.append(origin)
-        axes.append(axis)
-    return tuple(torch.cat(values, dim=0) for values in (rotations, positions, origins, axes))
+            parent_rotation = rotations[-1][parent].reshape(3 * (end - start), 3, samples)
+            u = torch.bmm(constants, parent_rotation).reshape(end - start, 3, 11, samples)  # R_p C
+        rotations.append(torch.addcmul(torch.addcmul(u[:, :, 0:3], s, u[:, :, 3:6]), c, u[:, :, 6:9]))
+        origin = u[:, :, 9] if start == 0 else u[:, :, 9] + positions[-1][parent]
+        axis = u[:, :, 10]
+        origins.append(origin.expand(-1, -1, samples))
+        axes.append(axis.expand(-1, -1, samples))
+        positions.append(origins[-1] if slide is None else torch.addcmul(origin, slide[start:end, None], axis))
+    return tuple(torch.cat(values) for values in (rotations, positions, origins, axes))
+
+
+def points(rotations: Tensor, positions: Tensor, frame: Tensor, offsets: Tensor) -> Tensor:
+    """``(P, 3, N)`` positions of points fixed at ``offsets`` ``(P, 3, 1)`` in the frames ``frame`` ``(P,)``."""
+    return (rotations[frame] * offsets[:, None, :, 0, None]).sum(2) + positions[frame]
 
 
 def jacobian_columns(tips: Tensor, origins: Tensor, axes: Tensor, pairs: Tensor, prismatic: Tensor) -> Tensor:
-    """``(P, N, 3)`` d tip_t / d theta_j for the P (tip, joint) pairs where joint j moves tip t:
+    """``(P, 3, N)`` d tip_t / d theta_j for the P (tip, joint) pairs where joint j moves tip t:
     a x (tip - o) for a revolute joint, a for a prismatic one.
 
     Args:
-        tips: ``(T, N, 3)``; origins, axes: ``(n, N, 3)`` from ``frames_by_depth``.
+        tips: ``(T, 3, N)``; origins, axes: ``(n, 3, N)`` from ``frames_by_depth``.
         pairs: ``(2, P)`` tip and joint index of each pair.
         prismatic: ``(P, 1, 1)`` True where the pair's joint is prismatic.
     """
     tip, joint = pairs
-    axis = axes[joint]  # (P, N, 3)
-    return torch.where(prismatic, axis, torch.linalg.cross(axis, tips[tip] - origins[joint]))
+    axis = axes[joint]  # (P, 3, N)
+    return torch.where(prismatic, axis, torch.linalg.cross(axis, tips[tip] - origins[joint], dim=1))

@@ -144,6 +144,9 @@ class Layout:
             joints = [i for i, joint in enumerate(self.order) if self.depth[joint.name] == level]
             start, end = joints[0], joints[-1] + 1
             parents = [index[self.origin[self.order[i].name][0]] - previous for i in joints] if level > 1 else []
-            levels.append((start, end, torch.tensor(parents, dtype=torch.long), columns[start:end]))
+            constants = columns[start:end]  # (k, 3, 11) at depth 1; deeper C^T once per row of R_p: (3 k, 11, 3)
+            if level > 1:
+                constants = constants.transpose(1, 2).repeat_interleave(3, dim=0)
+            levels.append((start, end, torch.tensor(parents, dtype=torch.long), constants))
             previous = start
         return levels

@@ -71,7 +71,8 @@ class KinematicTree(nn.Module):
         self.joint_names = tuple(joint.name for joint in moving if joint.mimic is None)
         self.dof = len(self.joint_names)
         self.tip_names = _tips(robot, tips, self.link_names)
-        self.coupling = Coupling(robot, [joint.name for joint in layout.order], self.joint_names, learnable, dtype)
+        rows = [joint.name for joint in layout.order]
+        self.coupling = Coupling(robot, rows, self.joint_names, learnable, dtype, padding=1)
         self.register_buffer("limits", coupled_limits(robot, moving, self.joint_names).to(dtype))
         constants = layout.constants(self.tip_names, self.link_names)
         self._has_prismatic = any(joint.kind == "prismatic" for joint in layout.order)
@@ -101,27 +102,25 @@ class KinematicTree(nn.Module):
 
     def _angles(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor]:
         """For q ``(..., D)``: q flattened ``(N, D)``; sin, 1 - cos and the prismatic displacement (or None)
-        of the n + 1 joints ``(n + 1, N)`` (the last the padding joint); A ``(n, D)`` in q's dtype."""
+        of the n + 1 joints ``(n + 1, N)`` (the last the padding joint); A ``(n + 1, D)`` in q's dtype."""
         flat = q.reshape(math.prod(q.shape[:-1]), self.dof)
-        matrix, bias = (value.to(q.dtype) for value in self.coupling())
-        padded_matrix = torch.cat((matrix, matrix.new_zeros(1, self.dof)))
-        padded_bias = torch.cat((bias, bias.new_zeros(1)))
-        q_full = torch.addmm(padded_bias[:, None], padded_matrix, flat.T)  # (n + 1, N): A q + b
+        matrix, bias = (value.to(q.dtype) for value in self.coupling())  # with the padding joint's zero row
+        q_full = torch.addmm(bias[:, None], matrix, flat.T)  # (n + 1, N): A q + b
         slide = q_full * self.prismatic.to(q.dtype)[:, None] if self._has_prismatic else None
         return flat, torch.sin(q_full), 1.0 - torch.cos(q_full), slide, matrix
 
     def _frames(self, q: Tensor) -> tuple[Tensor, ...]:
-        """World rotations ``(n + 1, N, 3, 3)`` and positions ``(n + 1, N, 3)`` of the joint frames and the
-        root (last), the joint origins and axes ``(n, N, 3)``, and A."""
+        """World rotations ``(n + 1, 3, 3, N)`` and positions ``(n + 1, 3, N)`` of the joint frames and the
+        root (last), the joint origins and axes ``(n, 3, N)``, and A."""
         flat, sin, versine, slide, matrix = self._angles(q)
         levels = [
-            (start, end, getattr(self, parent), getattr(self, columns).to(q.dtype))
-            for start, end, parent, columns in self._levels
+            (start, end, getattr(self, parent), getattr(self, constants).to(q.dtype))
+            for start, end, parent, constants in self._levels
         ]
         rotations, positions, origins, axes = kernel.frames_by_depth(sin, versine, slide, levels)
-        root_rotation = torch.eye(3, dtype=q.dtype, device=q.device).expand(1, flat.shape[0], 3, 3)
+        root_rotation = torch.eye(3, dtype=q.dtype, device=q.device)[None, ..., None].expand(1, 3, 3, flat.shape[0])
         rotations = torch.cat((rotations, root_rotation))
-        positions = torch.cat((positions, positions.new_zeros(1, flat.shape[0], 3)))
+        positions = torch.cat((positions, positions.new_zeros(1, 3, flat.shape[0])))
         return rotations, positions, origins, axes, matrix
 
     def forward(self, q: Tensor) -> Tensor:
@@ -145,34 +144,31 @@ class KinematicTree(nn.Module):
         """Analytic Jacobian ``(..., T, 3, D)`` = J_full(A q + b) A, from the joint axes."""
         q = self.check_q(q)
         rotations, positions, origins, axes, matrix = self._frames(q)
-        tips = self._points(rotations, positions, self.tip_frame, self.tip_offsets.to(q.dtype))  # (T, N, 3)
-        columns = kernel.jacobian_columns(tips, origins, axes, self.pairs, self.pair_prismatic)  # (P, N, 3)
+        tips = kernel.points(rotations, positions, self.tip_frame, self.tip_offsets.to(q.dtype))  # (T, 3, N)
+        columns = kernel.jacobian_columns(tips, origins, axes, self.pairs, self.pair_prismatic)  # (P, 3, N)
         tip_of_pair = self.pair_tips.to(q.dtype)  # (P, T, 1) one-hot
         coupled = (tip_of_pair * matrix[self.pairs[1]][:, None, :]).flatten(1)  # (P, T D): A's rows per tip
-        jacobian = torch.tensordot(columns, coupled, dims=([0], [0]))  # (N, 3, T D)
-        shape = (*q.shape[:-1], 3, len(self.tip_names), self.dof)
-        return jacobian.reshape(shape).transpose(-3, -2)
+        jacobian = torch.tensordot(columns, coupled, dims=([0], [0]))  # (3, N, T D)
+        jacobian = jacobian.reshape(3, *q.shape[:-1], len(self.tip_names), self.dof)
+        return jacobian.movedim(0, -2)
 
     def joints(self, q: Tensor) -> Tensor:
         """The moving joints ``(..., n)`` = A q + b, in the order of ``full_joint_names``."""
         q = self.check_q(q)
         matrix, bias = (value.to(q.dtype) for value in self.coupling())
-        return (q @ matrix.T + bias)[..., self.file_order]
+        return (q @ matrix[:-1].T + bias[:-1])[..., self.file_order]
 
     def frames(self, q: Tensor) -> Tensor:
         """Poses ``(..., L, 4, 4)`` of all links in the root link's frame, in the order of ``link_names``."""
         q = self.check_q(q)
         rotations, positions, *_ = self._frames(q)
-        rotation = rotations[self.link_frame] @ self.link_rotations.to(q.dtype)[:, None]  # (L, N, 3, 3)
-        position = self._points(rotations, positions, self.link_frame, self.link_offsets.to(q.dtype))
-        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype, device=q.device).expand(*position.shape[:-1], 1, 4)
-        poses = torch.cat((torch.cat((rotation, position[..., None]), dim=-1), bottom), dim=-2)  # (L, N, 4, 4)
-        return poses.transpose(0, 1).reshape(*q.shape[:-1], len(self.link_names), 4, 4)
-
-    @staticmethod
-    def _points(rotations: Tensor, positions: Tensor, frame: Tensor, offsets: Tensor) -> Tensor:
-        """``(P, N, 3)`` positions of points fixed at ``offsets`` ``(P, 3, 1)`` in the frames ``frame`` ``(P,)``."""
-        return (rotations[frame] @ offsets[:, None])[..., 0] + positions[frame]
+        dtype = q.dtype
+        rotation = torch.einsum("limn,lmj->lijn", rotations[self.link_frame], self.link_rotations.to(dtype))
+        position = kernel.points(rotations, positions, self.link_frame, self.link_offsets.to(dtype))  # (L, 3, N)
+        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=q.device)[None, None, :, None]
+        bottom = bottom.expand(len(self.link_names), 1, 4, position.shape[-1])
+        poses = torch.cat((torch.cat((rotation, position[:, :, None]), dim=2), bottom), dim=1)  # (L, 4, 4, N)
+        return poses.permute(3, 0, 1, 2).reshape(*q.shape[:-1], len(self.link_names), 4, 4)
 
     def extra_repr(self) -> str:
         return (
