@@ -20,7 +20,7 @@ from fingerik_torch.learn.adaptive_lr import AdaptiveLR
 from fingerik_torch.learn.mlp import PaperMLP
 from fingerik_torch.models import model_path
 from fingerik_torch.solve.amortized import AmortizedIK, sample_reachable
-from fingerik_torch.urdf import load_urdf
+from fingerik_torch.urdf import load_hand, load_urdf
 
 F64 = torch.float64
 NAN, INF = math.nan, math.inf
@@ -167,6 +167,16 @@ def _urdf_without_mimic(tmp_path: Path) -> Path:
     stripped = re.sub(r"\s*<mimic[^>]*/>", "", text)
     assert stripped != text
     return _write(tmp_path, stripped, "no_mimic.urdf")
+
+
+def _index_urdf(tmp_path: Path, old: str, new: str, name: str, encoding: str = "utf-8") -> Path:
+    text = model_path("index.urdf").read_text()
+    assert old in text
+    return _write(tmp_path, text.replace(old, new).encode(encoding), name)
+
+
+def _loads_as_index(tree) -> None:
+    assert tree.joint_names == ("index_mcp", "index_pip")
 
 
 def _stepped_optimizer() -> tuple[PaperMLP, dict]:
@@ -343,6 +353,36 @@ ROWS = [
         lambda tmp_path: load_urdf(tmp_path / "missing.urdf"),
         Raises(ValueError, "cannot read the file"),
         id="urdf-missing",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_index_urdf(tmp_path, 'multiplier="0.6175"', 'multiplier="1e309"', "big.urdf")),
+        Raises(ValueError, r"big\.urdf: joint 'index_dip' <mimic>: multiplier='1e309' overflows float64"),
+        id="urdf-non-finite",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_index_urdf(tmp_path, 'xyz="0.05 0 0"', 'xyz="inf 0 0"', "inf.urdf")),
+        Raises(ValueError, r"inf\.urdf: joint 'index_pip' <origin>: xyz='inf 0 0' is not 3 number\(s\)"),
+        id="urdf-inf",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_index_urdf(tmp_path, '<axis xyz="0 0 1" />', '<axis xyz="0 0 1e-30" />', "a.urdf")),
+        Raises(ValueError, r"a\.urdf: joint 'index_mcp' <axis>: xyz='0.0 0.0 1e-30' has norm 1e-30; expected a"),
+        id="urdf-zero-axis",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_index_urdf(tmp_path, "<robot", '<!DOCTYPE r [<!ENTITY a "aa">]><robot', "e.urdf")),
+        Raises(ValueError, r"e\.urdf: refused XML: a <!DOCTYPE> declaration: entity definitions are refused"),
+        id="urdf-entities",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_index_urdf(tmp_path, "</robot>", "<a>" * 10**5 + "</a>" * 10**5 + "</robot>", "d")),
+        Raises(ValueError, r"/d: refused XML: elements nested deeper than 64 levels"),
+        id="urdf-deep-nesting",
+    ),
+    pytest.param(
+        lambda tmp_path: load_urdf(_index_urdf(tmp_path, '"1.0"?>', '"1.0" encoding="UTF-16"?>', "u.urdf", "utf-16")),
+        _loads_as_index,
+        id="urdf-utf16",
     ),
     pytest.param(
         lambda tmp_path: AmortizedIK.load(_write(tmp_path, b"\x00garbage\xff" * 100, "bad.pt")),

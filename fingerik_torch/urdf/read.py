@@ -131,7 +131,7 @@ class _Reader:
         axis = self.numbers(element, "xyz", "1 0 0", where, 3)  # URDF's default axis
         norm = math.hypot(*axis)
         if norm < MIN_AXIS_NORM:
-            self.fail(f"{where}: xyz={' '.join(map(repr, axis))} has norm {norm:.3g}; expected a direction")
+            self.fail(f"{where}: xyz={' '.join(map(repr, axis))!r} has norm {norm:.3g}; expected a direction")
         return tuple(value / norm for value in axis)
 
     def limits(self, element: ET.Element | None, kind: str, where: str) -> tuple[float, float]:
