@@ -124,9 +124,9 @@
   <joint name="thumb_joint_0" type="revolute">
     <parent link="palm" />
     <child link="thumb_base" />
-    <origin xyz="-0.018 0.02 -0.045" rpy="-1.6 0 1.65" />
+    <origin xyz="0.018 0.032 0.025" rpy="-0.7 0 0.2" />
     <axis xyz="-1 0 0" />
-    <limit lower="0.26" upper="1.4" effort="1" velocity="1" />
+    <limit lower="-0.3" upper="0.9" effort="1" velocity="1" />
   </joint>
   <joint name="thumb_joint_1" type="revolute">
     <parent link="thumb_base" />

@@ -99,8 +99,8 @@ def hand16() -> Robot:
     thumb = [f"thumb_{part}" for part in ("base", "proximal", "middle", "distal", "tip")]
     links += thumb
     joints += [
-        Joint("thumb_joint_0", "revolute", "palm", thumb[0], (-0.018, 0.02, -0.045), (-1.6, 0.0, 1.65),
-              (-1.0, 0.0, 0.0), (0.26, 1.4)),
+        Joint("thumb_joint_0", "revolute", "palm", thumb[0], (0.018, 0.032, 0.025), (-0.7, 0.0, 0.2),
+              (-1.0, 0.0, 0.0), (-0.3, 0.9)),
         Joint("thumb_joint_1", "revolute", thumb[0], thumb[1], (-0.027, 0.005, 0.0), (0.0, 0.0, 0.0), spread,
               (-0.1, 1.16)),
         Joint("thumb_joint_2", "revolute", thumb[1], thumb[2], (0.0, 0.0, 0.055), (0.0, 0.0, 0.0), bend, (-0.19, 1.64)),

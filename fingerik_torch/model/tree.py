@@ -31,9 +31,10 @@ class KinematicTree(nn.Module):
     the order of ``joint_names``) to the T tip positions ``(..., T, 3)`` in metres in the root link's frame;
     ``tree.jacobian(q)`` gives ``(..., T, 3, D)``, ``tree.joints(q)`` the n moving joints ``(..., n)`` =
     A q + b (order ``full_joint_names``), ``tree.frames(q)`` all link poses ``(..., L, 4, 4)`` (order
-    ``link_names``). Any batch shape, float32 and float64 inputs whatever the storage dtype, CPU or CUDA
-    (``.to()`` moves everything), differentiable (autograd, ``torch.func.jacrev``, ``torch.vmap``).
-    Build one with ``fingerik_torch.load_hand``.
+    ``link_names``; ``link_parents`` names each one's parent link, None for the root). Any batch shape,
+    float32 and float64 inputs whatever the storage dtype, CPU or CUDA (``.to()`` moves everything),
+    differentiable (autograd, ``torch.func.jacrev``, ``torch.vmap``). Build one with
+    ``fingerik_torch.load_hand``.
 
     Args:
         robot: the tree as read from a URDF (``fingerik_torch.urdf.read_urdf``) or built by hand.
@@ -67,6 +68,8 @@ class KinematicTree(nn.Module):
         moving = [joint for joint in robot.joints if joint.name in layout.origin]  # file order
         self.name, self.root_name = robot.name, root
         self.link_names = tuple(link for link in robot.links if link in below)
+        parents = {joint.child: joint.parent for joint in robot.joints}
+        self.link_parents = tuple(None if link == root else parents[link] for link in self.link_names)
         self.full_joint_names = tuple(joint.name for joint in moving)
         self.joint_names = tuple(joint.name for joint in moving if joint.mimic is None)
         self.dof = len(self.joint_names)
