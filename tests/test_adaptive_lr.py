@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from fingerik_torch import AdaptiveLR
-from fingerik_torch.learn.adaptive_lr import RateState, adaptive_rate_update, counter_uniform
+from fingerik_torch.learn.rate_rule import RateState, adaptive_rate_update, counter_uniform
 
 SIGMA, P, Q = 0.5, 3, 5
 MASK = (1 << 64) - 1
@@ -273,15 +273,165 @@ def test_invalid_hyper_parameters_raise(option, value, message):
 def test_bad_closures_and_shapes_raise():
     weight = torch.nn.Parameter(torch.zeros(3, 2, dtype=torch.float64))
     optimizer = AdaptiveLR([weight], num_networks=3)
-    with pytest.raises(RuntimeError, match="closure"):
-        optimizer.step(None)
-    with pytest.raises(TypeError, match=r"\(loss, errors\)"):
-        optimizer.step(lambda: torch.tensor(1.0))
-    with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):
-        optimizer.step(lambda: (torch.tensor(1.0), torch.zeros(3, 3)))
+    with pytest.raises(TypeError, match=r"step\(errors=errors\) after loss.backward\(\)"):
+        optimizer.step()
+    with pytest.raises(TypeError, match=r"closure that returns \(loss, errors\)"):
+        optimizer.step(lambda: torch.tensor(1.0))  # a plain closure gives only the loss
+    with pytest.raises(TypeError, match="not both"):
+        optimizer.step(lambda: (torch.tensor(1.0), torch.zeros(3, 2)), errors=torch.zeros(3, 2))
+    with pytest.raises(ValueError, match=r"K >= 1"):
+        optimizer.step(errors=torch.tensor(1.0))
+    with pytest.raises(ValueError, match=r"K >= 1"):
+        optimizer.step(errors=[0.1, 0.2])
     with pytest.raises(ValueError, match="num_networks=3"):
-        optimizer.step(lambda: (torch.tensor(1.0), torch.zeros(4, 2)))
+        optimizer.step(errors=torch.zeros(4, 2))
     with pytest.raises(ValueError, match="active"):
-        optimizer.step(lambda: (torch.tensor(1.0), torch.zeros(3, 2)), torch.ones(2, dtype=torch.bool))
+        optimizer.step(active=torch.ones(2, dtype=torch.bool), errors=torch.zeros(3, 2))
     with pytest.raises(ValueError, match="leading dim 4"):
-        AdaptiveLR([weight], num_networks=4).step(lambda: (torch.tensor(1.0), torch.zeros(4, 2)))
+        AdaptiveLR([weight], num_networks=4).step(errors=torch.zeros(4, 2))
+    optimizer.step(errors=torch.full((3, 2), 0.01))
+    with pytest.raises(ValueError, match="keep the shape of the first step"):
+        optimizer.step(errors=torch.zeros(3, 3))
+
+
+# the standard loop ----------------------------------------------------------------------------
+def test_standard_loop_equals_the_closure_form():
+    """zero_grad(); backward(); step(errors=...) takes the same steps as step(closure)."""
+    model, inputs, desired = linear_problem()
+    twin = copy.deepcopy(model)
+    by_closure = AdaptiveLR(model.parameters(), seed=4)
+    closure = closure_for(model, by_closure, inputs, desired)
+    standard = AdaptiveLR(twin.parameters(), seed=4)
+    for _ in range(40):
+        by_closure.step(closure)
+        standard.zero_grad()
+        errors = desired - twin(inputs)
+        (0.5 * errors.square().sum()).backward()
+        assert standard.step(errors=errors) is None
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), twin.parameters(), strict=True))
+    assert torch.equal(standard.param_groups[0]["lr"], by_closure.learning_rates[0])
+
+
+def test_live_rate_in_param_groups_per_network():
+    weight = torch.nn.Parameter(torch.tensor([[0.3, -0.2], [0.1, 0.4]], dtype=torch.float64))
+    optimizer = AdaptiveLR([weight], num_networks=2, seed=0)
+    assert optimizer.param_groups[0]["lr"] is None  # eq. 27 needs the first errors
+    closure = toy_closure(weight, optimizer, torch.full((2, 2), 0.05, dtype=torch.float64))
+    for _ in range(30):
+        optimizer.step(closure)
+        rate = optimizer.param_groups[0]["lr"]
+        assert rate.shape == (2,) and torch.equal(rate, optimizer.learning_rates[0])
+    assert float(rate[0]) != float(rate[1])  # each network its own rate, moved by the rule
+
+
+@pytest.mark.parametrize("num_networks", [None, 3])
+def test_a_scheduler_drives_the_rate_in_a_standard_training_loop(num_networks):
+    """ExponentialLR scales the live rate; the next step starts from it (literal rule: eta stays put)."""
+    torch.manual_seed(0)
+    lead = () if num_networks is None else (num_networks,)
+    weight = torch.nn.Parameter(0.1 * torch.randn(*lead, 2, dtype=torch.float64))
+    desired = torch.full((*lead, 2), 0.05, dtype=torch.float64)
+    optimizer = AdaptiveLR([weight], rule="literal", lr=0.2, num_networks=num_networks)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=0.5)
+    losses = []
+    for epoch in range(4):
+        for _ in range(5):
+            optimizer.zero_grad()
+            errors = desired - torch.tanh(3.0 * weight)
+            loss = 0.5 * errors.square().sum()
+            loss.backward()
+            before, grad = weight.detach().clone(), weight.grad.clone()
+            optimizer.step(errors=errors)
+            rate = 0.2 * 0.5**epoch
+            torch.testing.assert_close(weight.detach(), before - rate * grad, rtol=1e-15, atol=0)
+            losses.append(float(loss.detach()))
+        scheduler.step()
+        assert torch.allclose(optimizer.param_groups[0]["lr"], torch.tensor(0.2 * 0.5 ** (epoch + 1)).double())
+    assert scheduler.get_last_lr()[0].shape == lead and losses[-1] < 0.5 * losses[0]
+
+
+def test_any_number_of_error_components():
+    """K = 3 errors per network: eq. 27 takes the largest, S_e sums all three."""
+    weight = torch.nn.Parameter(torch.zeros(2, 3, dtype=torch.float64))
+    optimizer = AdaptiveLR([weight], num_networks=2, beta=0.01)
+    desired = torch.tensor([[0.01, -0.03, 0.02], [0.0, 0.0, 0.004]], dtype=torch.float64)
+    closure = toy_closure(weight, optimizer, desired)
+    optimizer.step(closure)
+    torch.testing.assert_close(optimizer.learning_rates[0], torch.tensor([0.06, 0.008], dtype=torch.float64))
+    assert torch.equal(optimizer.state_dict()["state"][0]["errors"], desired / 1e-3)  # e_k in millimetres
+    for _ in range(100):
+        loss = optimizer.step(closure)
+    assert float(loss.detach()) < 1e-3 * 0.5 * float(desired.square().sum())
+
+
+# a rule that cannot start or would be poisoned ---------------------------------------------------
+def test_zero_first_errors_defer_eta0_until_a_nonzero_error():
+    weight = torch.nn.Parameter(torch.zeros(2, 2, dtype=torch.float64))
+    optimizer = AdaptiveLR([weight], num_networks=2)
+    desired = torch.zeros(2, 2, dtype=torch.float64)
+    closure = toy_closure(weight, optimizer, desired)
+    for _ in range(3):
+        optimizer.step(closure)  # all errors zero: no rate, no step, nothing counted
+    assert optimizer.learning_rates[0].tolist() == [0.0, 0.0]
+    assert optimizer.state_dict()["state"][0]["step"].tolist() == [0, 0]
+    desired[0] = torch.tensor([0.02, -0.01], dtype=torch.float64)  # network 0 gets an error, network 1 still none
+    optimizer.step(closure)
+    eta0 = -0.02 * math.log10(0.0015)  # eq. 27 from the first nonzero errors
+    assert optimizer.learning_rates[0].tolist() == pytest.approx([eta0, 0.0], rel=1e-15)
+    assert optimizer.state_dict()["state"][0]["step"].tolist() == [1, 0]
+    for _ in range(50):
+        optimizer.step(closure)
+    assert float(desired[0].sub(torch.tanh(3.0 * weight[0])).abs().max()) < 1e-3  # it learns
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_error_skips_the_step_without_poisoning_the_rate(bad):
+    weight = torch.nn.Parameter(torch.tensor([[0.3, -0.2], [0.1, 0.4]], dtype=torch.float64))
+    optimizer = AdaptiveLR([weight], num_networks=2, seed=1)
+    desired = torch.full((2, 2), 0.05, dtype=torch.float64)
+    closure = toy_closure(weight, optimizer, desired)
+    for _ in range(5):
+        optimizer.step(closure)
+    before = copy.deepcopy(optimizer.state_dict()["state"][0]), weight.detach().clone()
+    desired[1, 0] = bad  # network 1's closure is poisoned for one step (its gradient too)
+    optimizer.step(closure)
+    after = optimizer.state_dict()["state"][0]
+    assert torch.equal(weight.detach()[1], before[1][1]) and not torch.equal(weight.detach()[0], before[1][0])
+    for name, value in after.items():
+        assert torch.equal(value[1], before[0][name][1]), name  # network 1 as it was
+    desired[1, 0] = 0.05
+    for _ in range(20):
+        optimizer.step(closure)
+    assert bool(optimizer.learning_rates[0].isfinite().all()) and bool(weight.isfinite().all())
+
+
+# seeds -------------------------------------------------------------------------------------------
+def test_seeds_up_to_2_to_the_64():
+    """Keys are 64-bit words: s + b wraps modulo 2^64, as SplitMix64's arithmetic does."""
+    weight = torch.nn.Parameter(torch.zeros(2, 2, dtype=torch.float64))
+    optimizer = AdaptiveLR([weight], num_networks=2, seed=2**63 - 1)
+    optimizer.step(errors=torch.full((2, 2), 0.01, dtype=torch.float64))
+    top = AdaptiveLR([torch.nn.Parameter(torch.zeros(2, 2))], num_networks=2, seed=[2**64 - 1, 0])
+    top.step(errors=torch.full((2, 2), 0.01))
+    with pytest.raises(ValueError, match=r"in \[0, 2\*\*64\)"):
+        AdaptiveLR([weight], seed=2**64)
+
+
+def test_state_dict_survives_torch_save_and_a_weights_only_load(tmp_path):
+    weight = torch.nn.Parameter(torch.tensor([[0.3, -0.2], [0.1, 0.4]], dtype=torch.float64))
+    optimizer = AdaptiveLR([weight], num_networks=2, seed=3)
+    closure = toy_closure(weight, optimizer, torch.full((2, 2), 0.05, dtype=torch.float64))
+    for _ in range(7):
+        optimizer.step(closure)
+    torch.save(optimizer.state_dict(), tmp_path / "adaptive.pt")
+    twin = torch.nn.Parameter(weight.detach().clone())
+    loaded = AdaptiveLR([twin], num_networks=2, seed=3)
+    loaded.load_state_dict(torch.load(tmp_path / "adaptive.pt", weights_only=True))
+    assert torch.equal(loaded.param_groups[0]["lr"], optimizer.param_groups[0]["lr"])
+    twin_closure = toy_closure(twin, loaded, torch.full((2, 2), 0.05, dtype=torch.float64))
+    for _ in range(20):
+        optimizer.step(closure)
+        loaded.step(twin_closure)
+    assert torch.equal(twin.detach(), weight.detach()) and torch.equal(
+        loaded.learning_rates[0], optimizer.learning_rates[0]
+    )

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from fingerik_torch import CoupledFinger, Hand, PaperMLP, Status, paper_trajectory, solve_online
+from fingerik_torch import CoupledFinger, Hand, IKResult, PaperMLP, Status, paper_trajectory, solve_online
 from fingerik_torch.kinematics import fingertip
 
 TOLERANCE = 5e-4
@@ -29,7 +29,9 @@ def test_table2_trajectories_converge_at_every_point(name):
     assert (result.status == Status.SOLVED).all()
     errors = fk_errors(finger, result)  # independent FK of the accepted joints
     assert float(errors.abs().amax()) < TOLERANCE
-    torch.testing.assert_close(result.errors, errors, rtol=0, atol=1e-15)
+    torch.testing.assert_close(result.axis_errors, errors, rtol=0, atol=1e-15)
+    torch.testing.assert_close(result.max_axis_error, errors.abs().amax(-1), rtol=0, atol=0)
+    torch.testing.assert_close(result.error, errors.norm(dim=-1), rtol=0, atol=1e-16)  # IKResult's distance
     assert torch.equal(result.joints[..., 2], finger.coupling * result.theta[..., 1])  # eq. 4
     torch.testing.assert_close(result.posture, result.joints.sum(-1), rtol=0, atol=1e-14)  # eq. 5
     # the traces: one row per forward pass, the accepting passes at accepted_at
@@ -38,7 +40,7 @@ def test_table2_trajectories_converge_at_every_point(name):
     assert torch.equal(result.trace_updated.sum(0), result.iterations.sum(0))
     for b in range(len(seeds)):
         rows = result.accepted_at[:, b]
-        torch.testing.assert_close(result.trace_errors[rows, b], result.errors[:, b], rtol=0, atol=1e-15)
+        torch.testing.assert_close(result.trace_axis_errors[rows, b], result.axis_errors[:, b], rtol=0, atol=1e-15)
     lengths, coupling = finger.geometry(result.theta)
     torch.testing.assert_close(
         result.trace_actual, fingertip(result.trace_theta, lengths, coupling), rtol=0, atol=1e-15
@@ -91,8 +93,13 @@ def test_hand_trains_one_network_per_finger():
 
 
 def assert_finite(result):
+    """Every floating field finite, but the errors of INVALID targets: +inf, as in IKResult."""
+    invalid = result.status == Status.INVALID
     for name, value in result.to_dict().items():
-        if name != "targets" and value.is_floating_point():
+        if name in ("error", "axis_errors", "max_axis_error"):
+            mask = invalid if value.dim() == invalid.dim() else invalid[..., None].expand_as(value)
+            assert value[mask].isinf().all() and value[~mask].isfinite().all(), name
+        elif name != "targets" and value.is_floating_point():
             assert value.isfinite().all(), name
 
 
@@ -106,8 +113,10 @@ def test_unreachable_and_invalid_targets_get_their_status_without_training():
     assert result.iterations[1:3].tolist() == [0, 0] and result.accepted_at[1:3].tolist() == [-1, -1]
     assert_finite(result)
     assert result.trace_target.unique().tolist() == [0, 3]
-    assert float(result.errors[[0, 3]].abs().amax()) < TOLERANCE
-    assert torch.equal(result.errors[2], torch.zeros(2, dtype=torch.float64))
+    assert float(result.max_axis_error[[0, 3]].amax()) < TOLERANCE
+    assert float(result.error[1]) == pytest.approx(
+        math.dist((0.5, 0.5), finger(torch.zeros(2, dtype=torch.float64)).tolist())
+    )
 
 
 def test_networks_whose_targets_are_all_skipped():
@@ -126,8 +135,11 @@ def test_iteration_cap_gives_not_converged_and_moves_on():
     result = solve_online(finger, targets, seed=0, max_iterations=4)
     assert (result.status == Status.NOT_CONVERGED).all()
     assert result.iterations.tolist() == [4, 4, 4]
-    torch.testing.assert_close(result.errors, fk_errors(finger, result), rtol=0, atol=1e-15)
-    assert (result.errors.abs().amax(-1) >= TOLERANCE).all()
+    torch.testing.assert_close(result.axis_errors, fk_errors(finger, result), rtol=0, atol=1e-15)
+    assert (result.max_axis_error >= TOLERANCE).all()
+    assert result.iterations.dtype == torch.int32 and result.status.dtype == torch.int8
+    with pytest.raises(ValueError, match="3 of 3 targets were not solved"):
+        solve_online(finger, targets, seed=0, max_iterations=4, strict=True)
 
 
 def test_to_numpy_to_dict_and_no_trace():
@@ -136,6 +148,7 @@ def test_to_numpy_to_dict_and_no_trace():
     result = solve_online(finger, targets, seed=0, trace=False, max_iterations=3)
     arrays = result.to_numpy()
     assert set(arrays) == set(result.to_dict()) and arrays["theta"].shape == (2, 2)
+    assert isinstance(result, IKResult) and result.counts()["NOT_CONVERGED"] == 2
     assert arrays["status"].dtype.name == "int8" and arrays["trace_lr"].shape == (0,)
 
 

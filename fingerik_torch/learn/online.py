@@ -1,17 +1,23 @@
 """Online inverse kinematics by network learning (Secs 3.1 and 4, Fig. 2).
 
-For each target in turn a ``PaperMLP`` is trained by autograd and ``AdaptiveLR`` on
-J = (e1^2 + e2^2) / 2 (eq. 12) until max(|e1|, |e2|) < ``tolerance`` (Sec. 4: 0.5 mm); its joint
-angles are then accepted and the next target starts from the same weights and the same optimizer
-state: the adapted rate, the counters of the rule (the jump of S_e at a new target is an ordinary
-Delta_e > 0) and the xi stream carry on; eta(0) of eq. 27 is set once, on the very first step.
+For each target in turn a ``PaperMLP`` is trained on J = (e1^2 + e2^2) / 2 (eq. 12) with the adaptive
+learning rate (Appendix 7.1) until the paper's acceptance measure max(|e1|, |e2|) is below
+``tolerance`` (Sec. 4: 0.5 mm); its joint angles are then accepted and the next target starts from
+the same weights and the same rate state: the adapted rate, the counters of the rule (the jump of
+S_e at a new target is an ordinary Delta_e > 0) and the xi stream carry on; eta(0) of eq. 27 is set
+once, on a network's first update.
 
 The multiple-network scheme of Fig. 2 is a leading network dim: targets ``(T, *networks, *event)``
 give one network per entry of ``networks`` (for a ``Hand``, whose event is ``(F, 2)``, at least one
-network per finger), all held by one batched ``PaperMLP`` and stepped by one ``AdaptiveLR`` with a
-rate per network. Each network runs its own target sequence; a network that accepts a target spends
-that iteration without an update and then starts its next target, one that has finished them all
-stops updating while the others go on. Only iterations are looped over, never networks.
+network per finger), all held by one batched ``PaperMLP``. Each network runs its own target
+sequence; a network that accepts a target spends that iteration without an update and then starts
+its next target, one that has finished them all stops updating while the others go on. Only
+iterations are looped over, never networks.
+
+``solve_online`` wires three parts, each with one job: the ``TargetScheduler`` (which target each
+network works on, acceptance, the iteration cap), the update (``FusedUpdate``: the hand-derived
+gradients of eqs 15-22 and the rate rule in a few batched ops, the default; or ``AutogradUpdate``:
+autograd and an optimizer, the reference) and the ``TraceRecorder`` (Figs 4-11).
 """
 
 from __future__ import annotations
@@ -19,56 +25,68 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from ..finger import CoupledChain
 from ..kinematics import fingertip, joint_angles, posture
+from ..solve.result import IKResult
 from ..status import Status
 from .adaptive_lr import AdaptiveLR
 from .mlp import PaperMLP
+from .rate_rule import SEED_LIMIT, RateSettings, seed_keys
+from .schedule import TargetScheduler
+from .trace import TraceRecorder
+from .update import AutogradUpdate, FusedUpdate
 
 __all__ = ["OnlineResult", "solve_online"]
 
+UPDATES = ("fused", "autograd")
+CHECK_EVERY = 32  # off the CPU: iterations between checks whether any network still trains (a host sync)
 
-@dataclass
-class OnlineResult:
-    """What ``solve_online`` found, shapes with T targets, I iterations and the network shape ``(*n)``.
 
-    Per target (``(T, *n, ...)``):
-        targets ``(T, *n, 2)``: the desired fingertips (x_f^d, y_f^d) in metres; for a hand n ends with F.
-        theta ``(..., 2)``: accepted (theta1, theta2) in radians. joints ``(..., 3)``: theta1..theta3 (eq. 4).
-        posture ``(...)``: theta_f (eq. 5). errors ``(..., 2)``: e1, e2 = target - FK(theta), recomputed
-        from the accepted joints. iterations ``(...)``: weight updates spent on the target.
-        status ``(...)`` int8 ``Status``: SOLVED; NOT_CONVERGED (the iteration cap was hit: the joints
-        at the cap are recorded and the next target starts from those weights); UNREACHABLE or
-        INVALID (non-finite target): skipped without training, theta, joints and posture 0, errors
-        target - FK(0) for an unreachable target and 0 for an invalid one.
+@dataclass(kw_only=True, repr=False)
+class OnlineResult(IKResult):
+    """What ``solve_online`` found: an ``IKResult`` with the paper's measures and the learning traces.
+
+    Shapes with T targets, I iterations and the network shape ``(*n)`` (for a hand n ends with F).
+    The ``IKResult`` fields, per target ``(T, *n)``, mean what they mean for the batch solvers:
+        theta ``(..., 2)``: the accepted (theta1, theta2) in radians; 0 for a skipped target (below).
+        joints ``(..., 3)``: theta1..theta3 (eq. 4). error: the fingertip distance abs(FK(theta) - target)
+        in metres, recomputed from the accepted joints (+inf for a non-finite target). iterations:
+        int32 weight updates spent on the target. status int8 ``Status``: SOLVED (accepted within the
+        tolerance), NOT_CONVERGED (the iteration cap was hit: the joints at the cap are recorded and the
+        next target starts from those weights), UNREACHABLE or INVALID (a non-finite target): skipped
+        without training. ``solved``, ``counts()``, ``raise_if_failed()`` as for every ``IKResult``.
+    The extension, per target:
+        targets ``(T, *n, 2)``: the desired fingertips (x_f^d, y_f^d) in metres.
+        posture ``(...)``: theta_f (eq. 5).
+        axis_errors ``(..., 2)``: the paper's errors (e1, e2) = target - FK(theta) (eqs 13-14, desired
+        minus actual), +inf for a non-finite target.
+        max_axis_error ``(...)``: max(|e1|, |e2|), the paper's acceptance measure (Sec. 4): a target
+        is SOLVED when it is below the tolerance (0.5 mm), so a tip up to sqrt(2) * 0.5 = 0.71 mm away
+        can pass; ``error`` is the distance itself.
         accepted_at ``(...)``: the iteration (index into the traces) at which the target was
         accepted, the markers of Figs 4-11; -1 for skipped targets.
     Per iteration (``(I, *n, ...)``, empty when ``trace=False``), the forward pass of that iteration:
         trace_target: index of the target the network works on (the last one once it has finished).
-        trace_theta ``(..., 2)``, trace_errors ``(..., 2)``: joints and errors e1, e2 of that pass.
+        trace_theta ``(..., 2)``, trace_axis_errors ``(..., 2)``: joints and (e1, e2) of that pass.
         trace_lr: the rate of that iteration's update (the current rate where there was none; 0 before
-        a network's first step). trace_updated (bool): whether the weights moved after that pass.
+        eq. 27 set it). trace_updated (bool): whether the weights moved after that pass.
     ``trace_desired`` and ``trace_actual`` give the desired and actual fingertips per iteration.
     """
 
     targets: Tensor
-    theta: Tensor
-    joints: Tensor
     posture: Tensor
-    errors: Tensor
-    iterations: Tensor
-    status: Tensor
+    axis_errors: Tensor
+    max_axis_error: Tensor
     accepted_at: Tensor
     trace_target: Tensor
     trace_theta: Tensor
-    trace_errors: Tensor
+    trace_axis_errors: Tensor
     trace_lr: Tensor
     trace_updated: Tensor
 
@@ -82,21 +100,22 @@ class OnlineResult:
     @property
     def trace_actual(self) -> Tensor:
         """``(I, *n, 2)`` actual fingertip FK(theta) of each iteration."""
-        return self.trace_desired - self.trace_errors
+        return self.trace_desired - self.trace_axis_errors
 
     def to_dict(self) -> dict[str, Tensor]:
-        """The fields as a dict of tensors."""
-        return asdict(self)
-
-    def to_numpy(self) -> dict[str, np.ndarray]:
-        """The fields as a dict of numpy arrays (on the CPU)."""
-        return {name: value.detach().cpu().numpy() for name, value in self.to_dict().items()}
+        """The fields that are set, as a dict of tensors (not copied)."""
+        values = {field.name: getattr(self, field.name) for field in fields(self)}
+        return {name: value for name, value in values.items() if value is not None}
 
 
 def _network_seeds(seed: int | Sequence[int], count: int) -> list[int]:
     seeds = [seed + b for b in range(count)] if isinstance(seed, int) else [int(s) for s in seed]
     if len(seeds) != count:
         raise ValueError(f"seed must be an int or {count} ints, one per network, got {len(seeds)}")
+    if not all(0 <= s < SEED_LIMIT for s in seeds):
+        raise ValueError(
+            f"seeds must lie in [0, 2**64) (torch.Generator.manual_seed), got {seed!r} for {count} networks"
+        )
     return seeds
 
 
@@ -125,24 +144,47 @@ def _network(
     return net
 
 
-def _next_trainable(trainable: Tensor) -> Tensor:
-    """``(T+1, B)``: for each t the first t' >= t with ``trainable[t']`` (T where there is none)."""
-    count = trainable.shape[0]
-    steps = torch.arange(count, device=trainable.device)[:, None]
-    first = torch.where(trainable, steps, count).flip(0).cummin(0).values.flip(0)
-    return torch.cat((first, torch.full_like(first[:1], count)))
+def _check_settings(
+    targets: Tensor, event: tuple[int, ...], tolerance: float, max_iterations: int, update: str | None
+) -> None:
+    if targets.dim() < len(event) + 1 or targets.shape[0] == 0:
+        expected = ", ".join(map(str, event))
+        raise ValueError(
+            f"targets must have shape (T, ..., {expected}) with T >= 1 targets, got {tuple(targets.shape)}"
+        )
+    if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be a finite number of metres > 0, got {tolerance!r}")
+    if not (isinstance(max_iterations, int) and not isinstance(max_iterations, bool) and max_iterations >= 0):
+        raise ValueError(f"max_iterations must be an int >= 0, got {max_iterations!r}")
+    if update is not None and update not in UPDATES:
+        raise ValueError(f"update must be one of {UPDATES} (or None), got {update!r}")
 
 
-def _backward(optimizer: torch.optim.Optimizer, errors: Tensor, batched: bool) -> Callable[[], tuple[Tensor, Tensor]]:
-    """The closure of the optimizer's ``step`` for errors ``(B, 2)`` of a forward pass already made."""
-
-    def closure() -> tuple[Tensor, Tensor]:
-        optimizer.zero_grad(set_to_none=True)
-        loss = 0.5 * errors.square().sum()  # eq. 12, summed over independent networks
-        loss.backward()
-        return loss, errors.detach() if batched else errors.detach()[0]
-
-    return closure
+def _make_update(
+    net: PaperMLP,
+    lengths: Tensor,
+    coupling: Tensor,
+    seeds: list[int],
+    batched: bool,
+    update: str | None,
+    options: dict[str, Any],
+    optimizer: Callable[..., torch.optim.Optimizer] | None,
+) -> FusedUpdate | AutogradUpdate:
+    """The update part: fused for ``AdaptiveLR`` unless autograd is asked for; autograd for a factory."""
+    if {"num_networks", "seed"} & options.keys():
+        raise ValueError("optimizer_options must not set num_networks or seed; solve_online sets them")
+    if optimizer is not None and options:
+        raise ValueError("give optimizer_options (for AdaptiveLR) or an optimizer factory, not both")
+    if optimizer is not None and update == "fused":
+        raise ValueError("update='fused' runs AdaptiveLR's rule itself; an optimizer factory needs update='autograd'")
+    size = len(seeds)
+    factory = optimizer or functools.partial(AdaptiveLR, **options)
+    if optimizer is None and update != "autograd":
+        AdaptiveLR(net.parameters(), **options)  # the same checks and messages as the reference path
+        lr = options.pop("lr", None)
+        return FusedUpdate(net, lengths, coupling, RateSettings(**options), lr, seed_keys(seeds, size))
+    built = factory(net.parameters(), num_networks=size if batched else None, seed=seeds if batched else seeds[0])
+    return AutogradUpdate(net, lengths, coupling, built)
 
 
 def solve_online(
@@ -155,6 +197,8 @@ def solve_online(
     tolerance: float = 5e-4,
     max_iterations: int = 100_000,
     trace: bool = True,
+    strict: bool = False,
+    update: str | None = None,
     optimizer_options: dict[str, Any] | None = None,
     optimizer: Callable[..., torch.optim.Optimizer] | None = None,
 ) -> OnlineResult:
@@ -167,117 +211,77 @@ def solve_online(
             hand one network per finger; ``(T, B, F, 2)`` B per finger.
         net: the network to train (in place); None builds one (B networks: batched) in the targets'
             dtype: from ``generator`` if given, else network b from ``torch.Generator().manual_seed(s_b)``.
-        seed: an int s (networks s, s+1, ...) or one int per network; it seeds the networks (without
-            ``generator`` or ``net``) and the optimizer's xi streams.
-        tolerance: accept when max(|e1|, |e2|) < tolerance, metres (Sec. 4: 0.5 mm).
+        seed: an int s (networks s, s+1, ...) or one int per network, in [0, 2**64); it seeds the
+            networks (without ``generator`` or ``net``) and the xi streams of the rate rule.
+        tolerance: accept when the paper's measure max(|e1|, |e2|) < tolerance, metres (Sec. 4: 0.5 mm).
         max_iterations: weight updates allowed per target before it is given up as NOT_CONVERGED.
         trace: record the per-iteration traces (Figs 4-11).
+        strict: raise ``ValueError`` if any target is not SOLVED (``IKResult.raise_if_failed``).
+        update: ``"fused"`` (the default with ``AdaptiveLR``): the hand-derived gradients of eqs 15-22
+            and the rate rule in batched tensor ops, no autograd; ``"autograd"``: ``loss.backward()``
+            and ``AdaptiveLR.step`` (the reference; the two agree to rounding). An optimizer factory
+            always runs through autograd.
         optimizer_options: keyword arguments of ``AdaptiveLR`` (beta, sigma, P, Q, rule, error_unit,
             max_decrease, lr); ``num_networks`` and ``seed`` are set here.
         optimizer: another optimizer in place of ``AdaptiveLR``: a factory called as
             ``optimizer(params, num_networks=B or None, seed=...)`` whose ``step(closure, active)``
-            updates only the networks in the ``(B,)`` mask ``active`` and whose ``learning_rates``
-            lists each group's per-network rates (the study's masked Adam is one).
+            updates only the networks in the ``(B,)`` mask ``active``; its ``param_groups[0]["lr"]``
+            is traced as the rate (the study's masked Adam is one).
 
     Returns:
         An ``OnlineResult``.
     """
     targets = finger.check_targets(targets)
     event = finger.event_shape
-    if targets.dim() < len(event) + 1 or targets.shape[0] == 0:
-        expected = ", ".join(map(str, event))
-        raise ValueError(
-            f"targets must have shape (T, ..., {expected}) with T >= 1 targets, got {tuple(targets.shape)}"
-        )
-    if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance > 0):
-        raise ValueError(f"tolerance must be a finite number of metres > 0, got {tolerance!r}")
-    if not (isinstance(max_iterations, int) and not isinstance(max_iterations, bool) and max_iterations >= 0):
-        raise ValueError(f"max_iterations must be an int >= 0, got {max_iterations!r}")
-    options = dict(optimizer_options or {})
-    if {"num_networks", "seed"} & options.keys():
-        raise ValueError("optimizer_options must not set num_networks or seed; solve_online sets them")
-    if optimizer is not None and options:
-        raise ValueError("give optimizer_options (for AdaptiveLR) or an optimizer factory, not both")
-
+    _check_settings(targets, event, tolerance, max_iterations, update)
     count, network_shape = targets.shape[0], targets.shape[1:-1]  # network dims include the hand's fingers
     batched = len(network_shape) > 0
     size = network_shape.numel()
     seeds = _network_seeds(seed, size)
     net = _network(net, seeds, generator, batched, targets)
-    factory = optimizer or functools.partial(AdaptiveLR, **options)
-    optimizer = factory(net.parameters(), num_networks=size if batched else None, seed=seeds if batched else seeds[0])
     flat = targets.reshape(count, size, 2)  # (T, B, 2)
     lengths, coupling = (g.detach() for g in finger.geometry(targets))
     lengths = lengths.expand(*network_shape, 3).reshape(size, 3)
     coupling = coupling.expand(network_shape).reshape(size)
+    learner = _make_update(net, lengths, coupling, seeds, batched, update, dict(optimizer_options or {}), optimizer)
+
     finite = flat.isfinite().all(-1)  # (T, B)
     reachable = finger.is_reachable(targets).reshape(count, size)
-    trainable = finite & reachable
-    following = _next_trainable(trainable)  # (T+1, B)
-
-    networks = torch.arange(size, device=targets.device)
-    theta_out = torch.zeros_like(flat)
-    iterations = torch.zeros(count, size, dtype=torch.int64, device=targets.device)
-    accepted_at = torch.full_like(iterations, -1)
-    status = torch.where(finite, torch.where(reachable, Status.NOT_CONVERGED, Status.UNREACHABLE), Status.INVALID)
-    status = status.to(torch.int8)
-    current = following[0].clone()  # (B,) the target each network works on; T once it has finished
-    last = current.clamp(max=count - 1)  # the target a finished network last worked on
-    updates = torch.zeros_like(current)  # weight updates on the current target
-    rate = torch.zeros(size, dtype=targets.dtype, device=targets.device)
-    records: list[tuple[Tensor, ...]] = []
+    schedule = TargetScheduler(flat, finite & reachable, tolerance, max_iterations)
+    recorder = TraceRecorder(trace)
+    check_every = 1 if targets.device.type == "cpu" else CHECK_EVERY  # later rows are trimmed
     iteration = 0
-    while True:
-        active = current < count
-        if not bool(active.any()):
-            break
-        index = torch.where(active, current, last)
-        desired = torch.where(trainable[index, networks, None], flat[index, networks], 0.0)  # (B, 2), finite
-        theta = net(desired) if batched else net(desired[0]).unsqueeze(0)  # (B, 2)
-        errors = desired - fingertip(theta, lengths, coupling)  # eqs 13-14: (B, 2)
-        with torch.no_grad():
-            within = errors.abs().amax(-1) < tolerance
-            accept = active & (within | (updates >= max_iterations))
-            update = active & ~accept
-        if bool(update.any()):
-            optimizer.step(_backward(optimizer, errors, batched), update if batched else None)
-            rate = optimizer.learning_rates[0].reshape(size)
-            updates += update
-        if trace:
-            records.append((index, theta.detach(), errors.detach(), rate, update))
-        if bool(accept.any()):
-            target, network = current[accept], networks[accept]
-            theta_out[target, network] = theta.detach()[accept]
-            iterations[target, network] = updates[accept]
-            accepted_at[target, network] = iteration
-            status[target, network] = torch.where(within[accept], Status.SOLVED, Status.NOT_CONVERGED).to(torch.int8)
-            last = torch.where(accept, current, last)
-            current = torch.where(accept, following[(current + 1).clamp(max=count), networks], current)
-            updates = torch.where(accept, 0, updates)
+    while iteration % check_every or schedule.any_active():
+        index = schedule.index
+        theta, errors = learner.forward(schedule.desired)
+        moved = schedule.step(theta, errors, iteration)
+        recorder.record(index, theta, errors, learner.update(moved), moved)
         iteration += 1
 
+    theta_out, within, iterations, accepted_at = schedule.accepted()
+    status = torch.where(finite, torch.where(reachable, Status.NOT_CONVERGED, Status.UNREACHABLE), Status.INVALID)
+    status = torch.where(within & (accepted_at >= 0), Status.SOLVED, status).to(torch.int8)
     with torch.no_grad():
-        errors_out = torch.where(finite[..., None], flat - fingertip(theta_out, lengths, coupling), 0.0)  # from FK
-    shape = (count, *network_shape)
-    like = (current, flat[0], flat[0], rate, active)  # one record's shapes and dtypes
-    columns = zip(*records, strict=True) if records else ([] for _ in like)
-    trace_target, trace_theta, trace_errors, trace_lr, trace_updated = (
-        torch.stack(column) if records else one.new_empty(0, *one.shape)
-        for column, one in zip(columns, like, strict=True)
-    )
-    steps_shape = (trace_target.shape[0], *network_shape)
-    return OnlineResult(
-        targets=targets,
+        axis_errors = torch.where(finite[..., None], flat - fingertip(theta_out, lengths, coupling), math.inf)
+    length = int(accepted_at.max()) + 1  # iterations up to the last acceptance (0: none trained)
+    like = (schedule.index, flat[0], flat[0], learner.rate, schedule.active)  # one record's shapes and dtypes
+    trace_target, trace_theta, trace_errors, trace_lr, trace_updated = recorder.columns(length, like)
+    shape, steps_shape = (count, *network_shape), (trace_target.shape[0], *network_shape)
+    result = OnlineResult(
         theta=theta_out.reshape(*shape, 2),
         joints=joint_angles(theta_out, coupling).reshape(*shape, 3),  # eq. 4
-        posture=posture(theta_out, coupling).reshape(shape),
-        errors=errors_out.reshape(*shape, 2),
-        iterations=iterations.reshape(shape),
+        error=torch.linalg.vector_norm(axis_errors, dim=-1).reshape(shape),
+        iterations=iterations.to(torch.int32).reshape(shape),
         status=status.reshape(shape),
+        targets=targets,
+        posture=posture(theta_out, coupling).reshape(shape),
+        axis_errors=axis_errors.reshape(*shape, 2),
+        max_axis_error=axis_errors.abs().amax(-1).reshape(shape),
         accepted_at=accepted_at.reshape(shape),
         trace_target=trace_target.reshape(steps_shape),
         trace_theta=trace_theta.reshape(*steps_shape, 2),
-        trace_errors=trace_errors.reshape(*steps_shape, 2),
+        trace_axis_errors=trace_errors.reshape(*steps_shape, 2),
         trace_lr=trace_lr.reshape(steps_shape),
         trace_updated=trace_updated.reshape(steps_shape),
     )
+    return result.raise_if_failed() if strict else result

@@ -59,7 +59,7 @@ def finger_run(result: OnlineResult, finger: CoupledFinger, seed: int, index: tu
     trace_theta = result.trace_theta[pick][:end]
     targets = result.targets[pick].detach().cpu().numpy()
     desired = targets[result.trace_target[pick][:end].cpu().numpy()]  # (I, 2)
-    trace_errors = result.trace_errors[pick][:end].detach().cpu().numpy()
+    trace_errors = result.trace_axis_errors[pick][:end].detach().cpu().numpy()
     lengths, coupling = finger.geometry(trace_theta)
     r_min, r_max = (float(r) for r in finger.reach)
     return FingerRun(
@@ -69,7 +69,7 @@ def finger_run(result: OnlineResult, finger: CoupledFinger, seed: int, index: tu
         iterations=result.iterations[pick].cpu().numpy(),
         status=result.status[pick].cpu().numpy(),
         accepted_at=accepted_at,
-        errors=result.errors[pick].detach().cpu().numpy(),
+        errors=result.axis_errors[pick].detach().cpu().numpy(),
         joints=result.joints[pick].detach().cpu().numpy(),
         desired=desired,
         actual=desired - trace_errors,  # e = desired - actual, eqs 13-14

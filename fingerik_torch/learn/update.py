@@ -1,0 +1,183 @@
+"""The update of ``solve_online``: one forward pass and one weight step of B paper networks at a time.
+
+Two implementations of the same job, chosen by ``solve_online(update=...)``:
+
+``FusedUpdate`` (``update="fused"``, the default)
+    no autograd: the network of eqs 6-11, the fingertip of eqs 2-3 and the errors of eqs 13-14, then
+    the hand-derived backpropagation of eqs 15-22, the adaptive rate of eqs 27-33 (``rate_step``) and
+    the weight step of eqs 23-25, w <- w + eta delta act, written in place. All B networks go
+    through each batched tensor op together, activations as columns ``(B, n, 1)``; no Python loop
+    over networks and no host synchronisation. The per-update cost is a fixed number of small tensor
+    ops, a few times less than autograd plus an optimizer step (``fingerik benchmark --suite learner``).
+``AutogradUpdate`` (``update="autograd"``, the reference)
+    J = (e1^2 + e2^2) / 2 (eq. 12) through ``PaperMLP`` and the finger's FK, ``loss.backward()`` and
+    ``optimizer.step`` (``AdaptiveLR`` or any optimizer from a factory). With ``AdaptiveLR`` the two
+    agree to rounding (the tests compare the weights after 100 updates in float64).
+
+Both follow the same protocol: ``forward(desired)`` returns (theta, errors) ``(B, 2)`` for the desired
+fingertips ``(B, 2)``; ``update(mask)`` then steps the networks in the bool mask ``(B,)`` from that
+forward pass and returns every network's current rate ``(B,)`` (0 where none is set yet).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from ..kinematics import fingertip
+from .mlp import PaperMLP
+from .rate_rule import RateSettings, RateState, XiBlocks, rate_step
+
+__all__ = ["AutogradUpdate", "FusedUpdate"]
+
+
+def _batched(tensor: Tensor, batched: bool) -> Tensor:
+    """A single network's weight ``(out, in)`` as a batch of one ``(1, out, in)``; a view, so writes reach it."""
+    return tensor.detach() if batched else tensor.detach().unsqueeze(0)
+
+
+class FusedUpdate:
+    """B paper networks stepped by eqs 15-25 with the adaptive rate, without autograd (module docstring).
+
+    Args:
+        net: the ``PaperMLP`` to train in place (single: B = 1, or batched with B networks).
+        lengths: ``(B, 3)`` link lengths and coupling ``(B,)`` lambda of the finger each network drives.
+        settings: the rule's settings. lr: eta(0), or None for eq. 27 from each network's first errors.
+        keys: ``(B,)`` int64 xi keys (``seed_keys``).
+    """
+
+    def __init__(
+        self,
+        net: PaperMLP,
+        lengths: Tensor,
+        coupling: Tensor,
+        settings: RateSettings,
+        lr: float | None,
+        keys: Tensor,
+    ) -> None:
+        batched = net.num_networks is not None
+        self.w_hidden1, self.w_hidden2, self.w_output = (_batched(w, batched) for w in net.parameters())
+        self.bias2, self.weights2 = self.w_hidden2[..., :1], self.w_hidden2[..., 1:]  # w_k0 and w_kj, j >= 1
+        self.slope1 = None if bool((net.slope_hidden1 == 1).all()) else net.slope_hidden1[:, None]  # (M, 1)
+        self.slope2 = None if bool((net.slope_hidden2 == 1).all()) else net.slope_hidden2[:, None]  # (N, 1)
+        like = {"dtype": self.w_output.dtype, "device": self.w_output.device}
+        size = self.w_output.shape[0]
+        ones = torch.ones(size, **like)
+        coupled = (1.0 + coupling).to(**like)
+        self.phase_rates = torch.stack((torch.zeros_like(ones), ones, coupled), -1)  # (B, 3): dphase_i / dtheta2
+        self.link_sums = torch.stack((torch.ones(size, 3, **like), self.phase_rates), 1)  # (B, 2, 3)
+        self.lengths = lengths.to(**like)
+        self.ones = ones[:, None]  # z_0 = 1 (eq. 6): (B, 1)
+        self.turn = torch.tensor([[0.0, -1.0], [1.0, 0.0]], **like)  # (e1, e2) @ turn = (e2, -e1)
+        self.chain_base, self.chain_slope = torch.tensor([1.0, 0.0], **like), torch.tensor([0.0, 2.0], **like)
+        self.settings = settings
+        self.state = RateState.zeros((size,), 2, ones)
+        if lr is not None:
+            self.state = self.state._replace(eta=torch.full_like(ones, lr))
+        self.steps = torch.zeros(size, dtype=torch.int64, device=ones.device)
+        self.xi = XiBlocks(keys.to(ones.device))
+        self.desired: Tensor | None = None
+
+    @property
+    def rate(self) -> Tensor:
+        """``(B,)`` each network's current rate (0 before eq. 27 set it)."""
+        return self.state.eta
+
+    def _inputs(self, desired: Tensor) -> None:
+        """z = (1, x_f^d, y_f^d) (eq. 6) as a column and a row, rebuilt only when the desired tips change."""
+        if desired is not self.desired:
+            self.desired = desired
+            z = torch.cat((self.ones, desired), -1)  # (B, 3)
+            self.z_column, self.z_row = z.unsqueeze(-1), z.unsqueeze(-2)
+
+    @torch.no_grad()
+    def forward(self, desired: Tensor) -> tuple[Tensor, Tensor]:
+        """theta and errors ``(B, 2)`` for the desired fingertips ``(B, 2)``; keeps what ``update`` needs."""
+        self._inputs(desired)
+        h1 = torch.bmm(self.w_hidden1, self.z_column)  # eq. 8: I_j (B, M, 1)
+        h1 = torch.sigmoid(h1 if self.slope1 is None else self.slope1 * h1)  # eq. 7
+        h2 = torch.baddbmm(self.bias2, self.weights2, h1)  # eq. 10: I_k with the bias unit h_0 = 1 (B, N, 1)
+        h2 = torch.sigmoid(h2 if self.slope2 is None else self.slope2 * h2)  # eq. 9
+        u = torch.bmm(self.w_output, h2).squeeze(-1)  # eq. 11: (B, 2)
+        theta1, theta2 = u[:, :1], u[:, 1:].square()  # eq. 11: theta2 = u2^2
+        phases = torch.addcmul(
+            theta1, self.phase_rates, theta2
+        )  # (B, 3): theta1, theta1 + theta2, theta1 + (1 + lambda) theta2
+        arms = torch.stack((self.lengths * phases.cos(), self.lengths * phases.sin()), -1)  # (B, 3, 2)
+        sums = torch.bmm(self.link_sums, arms)  # (B, 2, 2): row 0 the tip (eqs 2-3), row 1 sum_i dphase_i/dtheta2 arm_i
+        errors = desired - sums[:, 0]  # eqs 13-14
+        self.saved = (u, h1, h2, sums, errors)
+        return torch.cat((theta1, theta2), -1), errors
+
+    @torch.no_grad()
+    def update(self, mask: Tensor) -> Tensor:
+        """Step the networks in ``mask`` ``(B,)`` from the last forward pass; returns the rates ``(B,)``."""
+        u, h1, h2, sums, errors = self.saved
+        xi = self.xi(self.steps)
+        self.state, self.steps, moved = rate_step(self.state, self.steps, errors, xi, self.settings, mask)
+        eta = torch.where(moved, self.state.eta, 0.0)
+        # eq. 20 with eqs 16-19: (a, b) = (-y_f, x_f), (c, d) = 2 u2 (-sum_i dphase_i l_i sin, sum_i dphase_i l_i cos)
+        crossed = torch.bmm(sums, (errors @ self.turn).unsqueeze(-1))  # (B, 2, 1): e2 * (x-part) - e1 * (y-part)
+        chain = torch.addcmul(self.chain_base, u, self.chain_slope)  # (1, 2 u2) = dtheta / du (eq. 11)
+        delta_o = crossed * (chain * eta[:, None]).unsqueeze(-1)  # eta delta_ol (B, 2, 1)
+        delta_h2 = torch.bmm(self.w_output.mT, delta_o) * _sigmoid_slope(h2, self.slope2)  # eq. 21: (B, N, 1)
+        delta_h1 = torch.bmm(self.weights2.mT, delta_h2) * _sigmoid_slope(h1, self.slope1)  # eq. 22: (B, M, 1)
+        self.w_output.baddbmm_(delta_o, h2.mT)  # eq. 23: w_lk += eta delta_ol h_k
+        self.bias2.add_(delta_h2)  # eq. 24 for the bias unit h_0 = 1
+        self.weights2.baddbmm_(delta_h2, h1.mT)  # eq. 24: w_kj += eta delta_h2k h_j
+        self.w_hidden1.baddbmm_(delta_h1, self.z_row)  # eq. 25: w_ji += eta delta_h1j z_i
+        return self.state.eta
+
+
+def _sigmoid_slope(h: Tensor, slope: Tensor | None) -> Tensor:
+    """dh/dI = s h (1 - h) of the sigmoids of eqs 7 and 9."""
+    derivative = torch.addcmul(h, h, h, value=-1.0)
+    return derivative if slope is None else slope * derivative
+
+
+class AutogradUpdate:
+    """The reference update: autograd of J (eq. 12) and ``optimizer.step(closure, active)`` (module docstring).
+
+    Args:
+        net: the ``PaperMLP`` (single or batched) the optimizer holds.
+        lengths: ``(B, 3)`` link lengths and coupling ``(B,)`` lambda of the finger each network drives.
+        optimizer: an optimizer over ``net``'s parameters whose ``step(closure, active)`` takes a closure
+            returning ``(loss, errors)`` and, with B networks, the ``(B,)`` mask of those that step.
+    """
+
+    def __init__(self, net: PaperMLP, lengths: Tensor, coupling: Tensor, optimizer: torch.optim.Optimizer) -> None:
+        self.net, self.lengths, self.coupling, self.optimizer = net, lengths, coupling, optimizer
+        self.batched = net.num_networks is not None
+        self.size = lengths.shape[0]
+
+    @property
+    def rate(self) -> Tensor:
+        """``(B,)`` the rate of the first parameter group, per network (0 where none is set yet)."""
+        rate = self.optimizer.param_groups[0]["lr"]
+        like = self.lengths[:, 0]
+        if rate is None:
+            return torch.zeros_like(like)
+        return torch.as_tensor(rate, dtype=like.dtype, device=like.device).expand(self.size).clone()
+
+    def forward(self, desired: Tensor) -> tuple[Tensor, Tensor]:
+        theta = self.net(desired) if self.batched else self.net(desired[0]).unsqueeze(0)  # (B, 2)
+        self.errors = desired - fingertip(theta, self.lengths, self.coupling)  # eqs 13-14: (B, 2)
+        return theta.detach(), self.errors.detach()
+
+    def update(self, mask: Tensor) -> Tensor:
+        if bool(mask.any()):  # an optimizer with a global step count (Adam) must not count idle iterations
+            self.optimizer.step(self._closure(), mask if self.batched else None)
+        return self.rate
+
+    def _closure(self) -> Callable[[], tuple[Tensor, Tensor]]:
+        errors = self.errors
+
+        def closure() -> tuple[Tensor, Tensor]:
+            self.optimizer.zero_grad(set_to_none=True)
+            loss = 0.5 * errors.square().sum()  # eq. 12, summed over independent networks
+            loss.backward()
+            return loss, errors.detach() if self.batched else errors.detach()[0]
+
+        return closure
