@@ -13,7 +13,8 @@ limits, so no iterate leaves them. The model splits into units (``structure``: f
 no joint), each with its own damping, step acceptance and convergence: a step of a unit is accepted
 when it lowers that unit's weighted residual, mu shrinks, else mu grows; a unit is done when its
 worst weighted tip is within the tolerance, or when its projected step falls below
-``step_tolerance`` (a constrained least-squares minimum: UNREACHABLE when above the tolerance).
+``step_tolerance`` or lowers its residual by rounding only (a constrained least-squares minimum:
+UNREACHABLE when above the tolerance).
 Targets whose units are all done are dropped from the batch (compaction), so the work follows the
 hard targets. Restarts then draw new starts inside the limits for the units a start left unsolved,
 keeping each unit's best.
@@ -40,13 +41,13 @@ if TYPE_CHECKING:
 __all__ = ["MODEL_INTERFACE", "default_model_initial", "solve_model"]
 
 MODEL_INTERFACE = ("dof", "tip_names", "limits", "jacobian", "joints")
-DEFAULT_CHUNK_SIZE = {"cpu": 1 << 13, "cuda": 1 << 18}
+DEFAULT_CHUNK_SIZE = {"cpu": 1 << 16, "cuda": 1 << 20}
 
 
 @dataclass
 class _Problem:
-    """Targets of one chunk: goal ``(N, T, d)`` (0 where not finite), sqrt weights ``(N, T)``,
-    ``counted`` ``(N, T)`` (weight > 0), and the limits ``(D,)``."""
+    """Targets of one chunk, samples last: goal ``(T, d, N)`` (0 where not finite), sqrt weights
+    ``(T, N)``, ``counted`` ``(T, N)`` (weight > 0), and the limits ``(D, 1)``."""
 
     goal: Tensor
     root: Tensor
@@ -54,18 +55,20 @@ class _Problem:
     lower: Tensor
     upper: Tensor
 
-    def rows(self, index: Tensor) -> _Problem:
-        return replace(self, goal=self.goal[index], root=self.root[index], counted=self.counted[index])
+    def columns(self, index: Tensor) -> _Problem:
+        goal, root, counted = (value.index_select(-1, index) for value in (self.goal, self.root, self.counted))
+        return replace(self, goal=goal, root=root, counted=counted)
 
 
 @dataclass
 class _State:
-    """Per target ``(N, ...)``: joints, tips, Jacobian, tip distances, and per unit ``(N, C)`` the weighted
-    cost, the worst counted tip distance, the damping and the stall flag; iterations ``(N,)``."""
+    """Per target, samples last: joints ``(D, N)``, tips ``(T, d, N)``, each group's Jacobian blocks
+    ``(rows, b, k, N)``, tip distances ``(T, N)``; per unit ``(C, N)`` the weighted cost, the worst counted
+    tip distance, the damping and the stall flag; iterations ``(N,)``."""
 
     theta: Tensor
     tips: Tensor
-    jacobian: Tensor
+    blocks: list[Tensor]
     distance: Tensor
     cost: Tensor
     error: Tensor
@@ -73,75 +76,90 @@ class _State:
     stalled: Tensor
     iterations: Tensor
 
-    def rows(self, index: Tensor) -> _State:
-        return _State(*(value[index] for value in self.__dict__.values()))
+    def columns(self, index: Tensor) -> _State:
+        values = {name: value for name, value in vars(self).items() if name != "blocks"}
+        picked = {name: value.index_select(-1, index) for name, value in values.items()}
+        return _State(blocks=[block.index_select(-1, index) for block in self.blocks], **picked)
 
     def put(self, index: Tensor, other: _State) -> None:
-        for name, value in self.__dict__.items():
-            value[index] = getattr(other, name)
+        for name, value in vars(self).items():
+            if name == "blocks":
+                for block, new in zip(value, other.blocks, strict=True):
+                    block.index_copy_(-1, index, new)
+            else:
+                value.index_copy_(-1, index, getattr(other, name))
 
 
-def _tips_and_jacobian(model: Any, theta: Tensor) -> tuple[Tensor, Tensor]:
+def _evaluate(model: Any, structure: Structure, theta: Tensor) -> tuple[Tensor, list[Tensor]]:
+    """Tips ``(T, d, N)`` and the groups' Jacobian blocks at joints ``(D, N)`` (``model.tips_and_jacobian``
+    where the model has one, else ``model(q)`` and ``model.jacobian(q)``)."""
+    q = theta.T
     both = getattr(model, "tips_and_jacobian", None)
-    return both(theta) if both is not None else (model(theta), model.jacobian(theta))
+    tips, jacobian = both(q) if both is not None else (model(q), model.jacobian(q))
+    flat = jacobian.permute(1, 2, 3, 0).reshape(-1, q.shape[0])  # (T d D, N): a view for a samples-last model
+    blocks = [flat.index_select(0, group.jacobian_index).view(*group.shape, q.shape[0]) for group in structure.groups]
+    return tips.permute(1, 2, 0), blocks
 
 
 def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
-    """``(N, C)`` sum or max of ``values`` ``(N, k)`` over the entries of each unit."""
-    out = values.new_zeros(values.shape[0], units)
+    """``(C, N)`` sum or max of ``values`` ``(k, N)`` over the entries of each unit."""
+    out = values.new_zeros(units, values.shape[-1])
     if reduce == "sum":
-        return out.index_add_(1, unit, values)
-    return out.scatter_reduce_(1, unit.expand_as(values), values, "amax")
+        return out.index_add_(0, unit, values)
+    return out.scatter_reduce_(0, unit[:, None].expand_as(values), values, "amax")
 
 
 def _measure(problem: _Problem, structure: Structure, tips: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Tip distances ``(N, T)``, and per unit the weighted cost and the worst counted distance ``(N, C)``."""
-    distance = torch.linalg.vector_norm(tips - problem.goal, dim=-1)
+    """Tip distances ``(T, N)``, and per unit the weighted cost and the worst counted distance ``(C, N)``."""
+    distance = (tips - problem.goal).square().sum(1).sqrt()
     cost = _by_unit((problem.root * distance).square(), structure.tip_unit, structure.units, "sum")
     error = _by_unit(torch.where(problem.counted, distance, 0.0), structure.tip_unit, structure.units, "max")
     return distance, cost, error
 
 
 def _state_at(model: Any, problem: _Problem, structure: Structure, theta: Tensor, damping: float) -> _State:
-    tips, jacobian = _tips_and_jacobian(model, theta)
+    tips, blocks = _evaluate(model, structure, theta)
     distance, cost, error = _measure(problem, structure, tips)
     return _State(
         theta,
         tips,
-        jacobian,
+        blocks,
         distance,
         cost,
         error,
         torch.full_like(cost, damping),
         torch.zeros_like(cost, dtype=torch.bool),
-        torch.zeros(theta.shape[0], dtype=torch.int32, device=theta.device),
+        torch.zeros(theta.shape[-1], dtype=torch.int32, device=theta.device),
     )
 
 
 def _step(problem: _Problem, structure: Structure, state: _State) -> Tensor:
-    """The projected damped step's candidate joints ``(N, D)`` (module docstring)."""
-    root = problem.root[..., None, None]
-    weighted = (root * state.jacobian).flatten(1, 2)  # (N, m, D)
-    residual = (problem.root[..., None] * (state.tips - problem.goal)).flatten(1)  # (N, m)
-    normal = weighted.mT @ weighted  # (N, D, D)
-    gradient = (weighted.mT @ residual[..., None])[..., 0]  # (N, D)
-    theta, lower, upper = state.theta, problem.lower, problem.upper
-    held = ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
-    free = (~held).to(theta.dtype)
-    diagonal = normal.diagonal(dim1=-2, dim2=-1) * free
-    scale = _by_unit(diagonal, structure.joint_unit, structure.units, "sum") / _by_unit(
-        free, structure.joint_unit, structure.units, "sum"
-    ).clamp_min(1.0)
-    shift = (state.damping * (scale + torch.finfo(theta.dtype).eps))[:, structure.joint_unit]  # (N, D)
-    system = normal * (free[:, :, None] * free[:, None, :])
-    system.diagonal(dim1=-2, dim2=-1).add_(shift * free + (1.0 - free))
-    rhs = -gradient * free
-    delta = torch.zeros_like(theta)
-    for block in structure.blocks:  # (k, b): k units of b joints each
-        count, size = block.shape
-        matrices = system[:, block[:, :, None], block[:, None, :]].reshape(-1, size, size)
-        delta[:, block] = solve_spd(matrices, rhs[:, block].reshape(-1, size)).reshape(-1, count, size)
-    return torch.minimum(torch.maximum(theta + delta, lower), upper)
+    """The projected damped step's candidate joints ``(D, N)`` (module docstring), group by group."""
+    count = state.theta.shape[-1]
+    residual = (state.tips - problem.goal).reshape(-1, count)  # (T d, N)
+    candidate = state.theta.clone()
+    eps = torch.finfo(candidate.dtype).eps
+    for group, jacobian in zip(structure.groups, state.blocks, strict=True):
+        rows, size, units = group.shape
+        root = problem.root.index_select(0, group.weight_index).view(rows, units, count)
+        weighted = jacobian * root[:, None]  # W^1/2 J (rows, b, k, N)
+        weighted_residual = residual.index_select(0, group.residual_index).view(rows, units, count) * root
+        normal = (weighted[:, :, None] * weighted[:, None, :]).sum(0)  # J^T W J (b, b, k, N)
+        gradient = (weighted * weighted_residual[:, None]).sum(0)  # J^T W r (b, k, N)
+        theta = state.theta.index_select(0, group.joints).view(size, units, count)
+        lower = problem.lower.index_select(0, group.joints).view(size, units, 1)
+        upper = problem.upper.index_select(0, group.joints).view(size, units, 1)
+        held = ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
+        free = (~held).to(theta.dtype)
+        diagonal = normal.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # (b, k, N)
+        scale = (diagonal * free).sum(0) / free.sum(0).clamp_min(1.0)
+        shift = state.damping.index_select(0, group.units) * (scale + eps)  # mu s (k, N)
+        system = normal * (free[:, None] * free[None, :])
+        system.diagonal(dim1=0, dim2=1).add_((shift * free + (1.0 - free)).permute(1, 2, 0))
+        delta = solve_spd(system, -gradient * free)
+        moved = torch.minimum(torch.maximum(theta + delta, lower), upper)
+        candidate.index_copy_(0, group.joints, moved.view(size * units, count))
+    return candidate
 
 
 def _damping_floor(settings: DLSSettings, dtype: torch.dtype) -> float:
@@ -154,35 +172,44 @@ def _iterate(
     model: Any, problem: _Problem, structure: Structure, state: _State, settings: DLSSettings, tolerance: float
 ) -> _State:
     """Run the loop on every target of ``state`` (updated in place and returned)."""
-    active = (state.error > tolerance) & ~state.stalled  # (N, C)
-    rows = active.any(1).nonzero()[:, 0]
-    work, local, active = state.rows(rows), problem.rows(rows), active[rows]
+    floor = _damping_floor(settings, state.theta.dtype)
+    rounding = 16.0 * torch.finfo(state.theta.dtype).eps
+    active = (state.error > tolerance) & ~state.stalled  # (C, N)
+    columns = active.any(0).nonzero()[:, 0]
+    work, local, active = state.columns(columns), problem.columns(columns), active[:, columns]
     for _ in range(settings.max_iterations):
-        if rows.numel() == 0:
+        if columns.numel() == 0:
             break
         candidate = _step(local, structure, work)
-        tips, jacobian = _tips_and_jacobian(model, candidate)
+        tips, blocks = _evaluate(model, structure, candidate)
         distance, cost, error = _measure(local, structure, tips)
-        with torch.no_grad():
-            moved = _by_unit((candidate - work.theta).abs(), structure.joint_unit, structure.units, "max")
-            accept = active & (cost < work.cost)  # (M, C)
-            joint_accept, tip_accept = accept[:, structure.joint_unit], accept[:, structure.tip_unit]
-            work.stalled |= active & (moved <= settings.step_tolerance)
-            work.theta = torch.where(joint_accept, candidate, work.theta)
-            work.tips = torch.where(tip_accept[..., None], tips, work.tips)
-            work.jacobian = torch.where(tip_accept[..., None, None], jacobian, work.jacobian)
-            work.distance = torch.where(tip_accept, distance, work.distance)
-            work.cost = torch.where(accept, cost, work.cost)
-            work.error = torch.where(accept, error, work.error)
-            factor = torch.where(accept, settings.damping_decrease, torch.where(active, settings.damping_increase, 1.0))
-            work.damping = (work.damping * factor).clamp_(_damping_floor(settings, factor.dtype), settings.damping_max)
-            work.iterations += active.any(1).to(torch.int32)
-            active &= (work.error > tolerance) & ~work.stalled
-            going = active.any(1)
+        moved = _by_unit((candidate - work.theta).abs(), structure.joint_unit, structure.units, "max")
+        accept = active & (cost < work.cost)  # (C, N)
+        tip_accept = accept.index_select(0, structure.tip_unit)
+        # no progress: the projected step is below step_tolerance, or it lowers the cost by rounding only
+        # (a least-squares minimum with a large residual, where Gauss-Newton's steps stay finite)
+        negligible = accept & (work.cost - cost <= rounding * work.cost)
+        work.stalled |= active & ((moved <= settings.step_tolerance) | negligible)
+        work.theta = torch.where(accept.index_select(0, structure.joint_unit), candidate, work.theta)
+        work.tips = torch.where(tip_accept[:, None], tips, work.tips)
+        work.blocks = [
+            torch.where(accept.index_select(0, group.units), new, old)
+            for group, new, old in zip(structure.groups, blocks, work.blocks, strict=True)
+        ]
+        work.distance = torch.where(tip_accept, distance, work.distance)
+        work.cost = torch.where(accept, cost, work.cost)
+        work.error = torch.where(accept, error, work.error)
+        factor = torch.where(accept, settings.damping_decrease, torch.where(active, settings.damping_increase, 1.0))
+        work.damping = (work.damping * factor).clamp_(floor, settings.damping_max)
+        work.iterations += active.any(0)
+        active &= (work.error > tolerance) & ~work.stalled
+        going = active.any(0)
         if not bool(going.all()):
-            state.put(rows[~going], work.rows(~going))
-            rows, work, local, active = rows[going], work.rows(going), local.rows(going), active[going]
-    state.put(rows, work)
+            done = (~going).nonzero()[:, 0]
+            state.put(columns[done], work.columns(done))
+            kept = going.nonzero()[:, 0]
+            columns, work, local, active = columns[kept], work.columns(kept), local.columns(kept), active[:, kept]
+    state.put(columns, work)
     return state
 
 
@@ -198,26 +225,28 @@ def _restart(
 ) -> _State:
     """Up to ``restarts - 1`` new starts for the units left unsolved, each unit keeping its best."""
     for _ in range(restarts - 1):
-        unsolved = best.error > tolerance  # (N, C)
-        rows = unsolved.any(1).nonzero()[:, 0]
-        if rows.numel() == 0:
+        unsolved = best.error > tolerance  # (C, N)
+        columns = unsolved.any(0).nonzero()[:, 0]
+        if columns.numel() == 0:
             break
-        drawn = random_inside(problem.lower, problem.upper, (rows.numel(),), generator).to(best.theta)
-        start = torch.where(unsolved[rows][:, structure.joint_unit], drawn, best.theta[rows])
-        local = problem.rows(rows)
+        drawn = random_inside(problem.lower[:, 0], problem.upper[:, 0], (columns.numel(),), generator)
+        old = best.columns(columns)
+        start = torch.where(
+            unsolved[:, columns].index_select(0, structure.joint_unit), drawn.T.to(old.theta), old.theta
+        )
+        local = problem.columns(columns)
         trial = _state_at(model, local, structure, start, settings.damping)
         trial = _iterate(model, local, structure, trial, settings, tolerance)
-        old = best.rows(rows)
         # a unit's best: solved first, then the lowest weighted residual
-        better = unsolved[rows] & ((trial.error <= tolerance) | (trial.cost < old.cost))
-        joint_better, tip_better = better[:, structure.joint_unit], better[:, structure.tip_unit]
-        old.theta = torch.where(joint_better, trial.theta, old.theta)
-        old.tips = torch.where(tip_better[..., None], trial.tips, old.tips)
+        better = unsolved[:, columns] & ((trial.error <= tolerance) | (trial.cost < old.cost))
+        tip_better = better.index_select(0, structure.tip_unit)
+        old.theta = torch.where(better.index_select(0, structure.joint_unit), trial.theta, old.theta)
+        old.tips = torch.where(tip_better[:, None], trial.tips, old.tips)
         old.distance = torch.where(tip_better, trial.distance, old.distance)
         old.cost, old.error = torch.where(better, trial.cost, old.cost), torch.where(better, trial.error, old.error)
         old.stalled = torch.where(better, trial.stalled, old.stalled)
         old.iterations = old.iterations + trial.iterations
-        best.put(rows, old)
+        best.put(columns, old)
     return best
 
 
@@ -304,49 +333,47 @@ def solve_model(
         initial = torch.where(initial.isfinite().all(-1, keepdim=True), initial, default)
     structure = structure_of(model).to(targets.device)
     with torch.no_grad():
-        flat_targets = targets.detach().reshape(-1, *targets.shape[-2:])
-        flat_weights = weights.reshape(-1, weights.shape[-1])
-        finite_tips = flat_targets.isfinite().all(-1)  # (N, T)
-        valid = (finite_tips | (flat_weights == 0)).all(-1)
+        flat_targets = targets.detach().reshape(-1, *targets.shape[-2:]).permute(1, 2, 0)  # (T, d, N)
+        flat_weights = weights.reshape(-1, weights.shape[-1]).T  # (T, N)
+        finite_tips = flat_targets.isfinite().all(1)  # (T, N)
+        valid = (finite_tips | (flat_weights == 0)).all(0)
         limits = model.limits.to(targets.dtype)
-        lower, upper = limits[:, 0], limits[:, 1]
-        theta = torch.minimum(torch.maximum(initial.reshape(-1, dof), lower), upper)
-        theta = torch.where(valid[:, None], theta, torch.minimum(torch.maximum(torch.zeros_like(lower), lower), upper))
+        lower, upper = limits[:, :1], limits[:, 1:]  # (D, 1)
+        theta = torch.minimum(torch.maximum(initial.reshape(-1, dof).T, lower), upper)  # (D, N)
+        theta = torch.where(valid, theta, torch.minimum(torch.maximum(torch.zeros_like(lower), lower), upper))
         problem = _Problem(
-            torch.where(finite_tips[..., None], flat_targets, 0.0),
-            flat_weights.sqrt(),
-            flat_weights > 0,
-            lower,
-            upper,
+            torch.where(finite_tips[:, None], flat_targets, 0.0), flat_weights.sqrt(), flat_weights > 0, lower, upper
         )
         generator = torch.Generator().manual_seed(settings.seed)
-        count = flat_targets.shape[0]
+        count = valid.shape[0]
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
         tip_error = torch.full(finite_tips.shape, math.inf, dtype=targets.dtype, device=targets.device)
         error = torch.full((count,), math.inf, dtype=targets.dtype, device=targets.device)
         stalled = torch.zeros(count, dtype=torch.bool, device=targets.device)
         iterations = torch.zeros(count, dtype=torch.int32, device=targets.device)
         for start in range(0, count, chunk):
-            rows = torch.arange(start, min(start + chunk, count), device=targets.device)
-            rows = rows[valid[rows]]
-            if rows.numel() == 0:
+            columns = torch.arange(start, min(start + chunk, count), device=targets.device)
+            columns = columns[valid[columns]]
+            if columns.numel() == 0:
                 continue
-            local = problem.rows(rows)
-            state = _state_at(model, local, structure, theta[rows], settings.damping)
+            local = problem.columns(columns)
+            state = _state_at(model, local, structure, theta[:, columns], settings.damping)
             state = _iterate(model, local, structure, state, settings, tolerance)
             state = _restart(model, local, structure, state, settings, tolerance, restarts, generator)
-            theta[rows], iterations[rows] = state.theta, state.iterations
-            tip_error[rows] = torch.where(finite_tips[rows], state.distance, math.inf)
-            error[rows] = state.error.amax(1) if structure.units else 0.0
-            stalled[rows] = (state.stalled & (state.error > tolerance)).any(1)
+            theta[:, columns], iterations[columns] = state.theta, state.iterations
+            tip_error[:, columns] = torch.where(finite_tips[:, columns], state.distance, math.inf)
+            error[columns] = state.error.amax(0) if structure.units else 0.0
+            stalled[columns] = (state.stalled & (state.error > tolerance)).any(0)
         invalid = (~valid).nonzero()[:, 0]
         if invalid.numel():
-            distance = torch.linalg.vector_norm(model(theta[invalid]) - problem.goal[invalid], dim=-1)
-            tip_error[invalid] = torch.where(finite_tips[invalid], distance, math.inf)
+            tips = model(theta[:, invalid].T).permute(1, 2, 0)
+            distance = (tips - problem.goal[..., invalid]).square().sum(1).sqrt()
+            tip_error[:, invalid] = torch.where(finite_tips[:, invalid], distance, math.inf)
         status = torch.full((count,), Status.NOT_CONVERGED, dtype=torch.int8, device=targets.device)
         status.masked_fill_(stalled, Status.UNREACHABLE)
         status.masked_fill_(error <= tolerance, Status.SOLVED)
         status.masked_fill_(~valid, Status.INVALID)
+        theta, tip_error = theta.T, tip_error.T
     theta, status = theta.reshape(*batch, dof), status.reshape(batch)
     if needs_gradient(model, targets):
         theta = attach_least_squares_gradient(model, theta, targets, weights, status)
@@ -356,5 +383,5 @@ def solve_model(
         error=error.reshape(batch),
         iterations=iterations.reshape(batch),
         status=status,
-        tip_error=tip_error.reshape(*batch, -1),
+        tip_error=tip_error.reshape(*batch, tip_error.shape[-1]),
     )

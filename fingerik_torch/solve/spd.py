@@ -20,23 +20,25 @@ _UNROLLED_MIN_BATCH = 64
 
 
 def solve_spd(matrix: Tensor, rhs: Tensor) -> Tensor:
-    """``matrix^-1 rhs`` for symmetric positive definite ``matrix`` ``(N, b, b)`` and ``rhs`` ``(N, b)``.
+    """``matrix^-1 rhs`` for symmetric positive definite systems laid out samples last: ``matrix``
+    ``(b, b, *batch)``, ``rhs`` and the solution ``(b, *batch)``.
 
     A system that is not positive definite to working precision gets the solution 0 (in the LM
     step: the step is rejected and the damping grows), so the result is finite for finite inputs.
     """
-    size = matrix.shape[-1]
-    if size <= UNROLLED_MAX and matrix.shape[0] >= _UNROLLED_MIN_BATCH:
-        solution = _unrolled_cholesky_solve(matrix.permute(1, 2, 0).contiguous(), rhs.T.contiguous())
-        return solution.T
-    factor, info = torch.linalg.cholesky_ex(matrix)
+    size, batch = matrix.shape[0], matrix.shape[2:]
+    if size <= UNROLLED_MAX and rhs[0].numel() >= _UNROLLED_MIN_BATCH:
+        return _unrolled_cholesky_solve(matrix, rhs)
+    stacked = matrix.reshape(size, size, -1).permute(2, 0, 1)  # (B, b, b)
+    factor, info = torch.linalg.cholesky_ex(stacked)
     definite = info == 0
     factor = torch.where(definite[:, None, None], factor, torch.eye(size, dtype=matrix.dtype, device=matrix.device))
-    return torch.where(definite[:, None], torch.cholesky_solve(rhs[..., None], factor)[..., 0], 0.0)
+    solution = torch.cholesky_solve(rhs.reshape(size, -1).T[..., None], factor)[..., 0]  # (B, b)
+    return torch.where(definite[:, None], solution, 0.0).T.reshape(size, *batch)
 
 
 def _unrolled_cholesky_solve(matrix: Tensor, rhs: Tensor) -> Tensor:
-    """``(b, N)`` solution of batch-last ``matrix`` ``(b, b, N)`` and ``rhs`` ``(b, N)`` (A = L L^T)."""
+    """``(b, *batch)`` solution of ``matrix`` ``(b, b, *batch)`` and ``rhs`` ``(b, *batch)`` (A = L L^T)."""
     size = matrix.shape[0]
     lower: list[list[Tensor]] = [[] for _ in range(size)]  # lower[i][k] = L_ik, k <= i
     inverse_pivot: list[Tensor] = []

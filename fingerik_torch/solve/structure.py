@@ -8,7 +8,8 @@ fingers were solved one by one, in one batched loop. A hand whose joints all int
 
 The dependence is read from the sparsity of the Jacobian at two random joint vectors inside the
 limits (a structural zero of ``model.jacobian`` is exactly 0.0; an accidental one at both points has
-probability zero), once per model.
+probability zero), once per model. Units of the same shape (joints, tips) form a ``Group``, whose
+Jacobian blocks the solver gathers with one index from the samples-last Jacobian.
 """
 
 from __future__ import annotations
@@ -21,34 +22,63 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["Structure", "random_inside", "structure_of"]
+__all__ = ["Group", "Structure", "random_inside", "structure_of"]
 
 _PROBES = 2
 _cache: weakref.WeakKeyDictionary[Any, Structure] = weakref.WeakKeyDictionary()
 
 
 @dataclass(frozen=True)
+class Group:
+    """k units with b joints and u tips each (rows = u d residual rows).
+
+    Attributes:
+        units: ``(k,)`` their unit numbers.
+        joints: ``(b * k,)`` their joints, joint-major: entry i k + j is joint i of unit j.
+        jacobian_index: ``(rows * b * k,)`` into the Jacobian flattened over (tip, coordinate, joint):
+            the block of each unit, laid out (row, joint, unit).
+        residual_index: ``(rows * k,)`` into the residual flattened over (tip, coordinate), (row, unit).
+        weight_index: ``(rows * k,)`` the tip of each residual row.
+    """
+
+    units: Tensor
+    joints: Tensor
+    jacobian_index: Tensor
+    residual_index: Tensor
+    weight_index: Tensor
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(rows, b, k)."""
+        count = self.units.numel()
+        size = self.joints.numel() // count
+        return self.residual_index.numel() // count, size, count
+
+    def to(self, device: torch.device) -> Group:
+        return Group(*(value.to(device) for value in vars(self).values()))
+
+
+@dataclass(frozen=True)
 class Structure:
-    """The units of a model with D joints and T tips.
+    """The units of a model with D joints and T tips of dimension d.
 
     Attributes:
         joint_unit: ``(D,)`` the unit of each joint.
         tip_unit: ``(T,)`` the unit of each tip.
         units: C, the number of units.
-        blocks: per block size b, ``(k, b)`` the joints of the k units with b joints (units without
-            joints have no block).
+        groups: the units with joints and tips, by shape.
     """
 
     joint_unit: Tensor
     tip_unit: Tensor
     units: int
-    blocks: tuple[Tensor, ...]
+    groups: tuple[Group, ...]
 
     def to(self, device: torch.device) -> Structure:
         if self.joint_unit.device == device:
             return self
-        moved = (self.joint_unit.to(device), self.tip_unit.to(device), [block.to(device) for block in self.blocks])
-        return Structure(moved[0], moved[1], self.units, tuple(moved[2]))
+        groups = tuple(group.to(device) for group in self.groups)
+        return Structure(self.joint_unit.to(device), self.tip_unit.to(device), self.units, groups)
 
 
 def random_inside(lower: Tensor, upper: Tensor, shape: tuple[int, ...], generator: torch.Generator) -> Tensor:
@@ -79,8 +109,8 @@ def _probe(model: Any) -> Structure:
     q = random_inside(limits[:, 0], limits[:, 1], (_PROBES,), generator).to(limits.dtype)
     with torch.no_grad():
         jacobian = model.jacobian(q.to(limits.device))  # (P, T, d, D)
-    depends = (jacobian != 0).any(-2).any(0).cpu()  # (T, D)
-    joints = depends.shape[1]
+    dim, joints = jacobian.shape[-2:]
+    depends = (jacobian != 0).any(-2).any(0).cpu().tolist()  # (T, D)
     parent = list(range(joints))
 
     def root(joint: int) -> int:
@@ -89,25 +119,46 @@ def _probe(model: Any) -> Structure:
             joint = parent[joint]
         return joint
 
-    for row in depends.tolist():
-        moved = [joint for joint, flag in enumerate(row) if flag]
+    moved_by = [[joint for joint, flag in enumerate(row) if flag] for row in depends]
+    for moved in moved_by:
         for joint in moved[1:]:
             parent[root(joint)] = root(moved[0])
     roots = [root(joint) for joint in range(joints)]
     numbering = {value: index for index, value in enumerate(dict.fromkeys(roots))}
     joint_unit = [numbering[value] for value in roots]
     tip_unit, units = [], len(numbering)
-    for row in depends.tolist():
-        moved = [joint for joint, flag in enumerate(row) if flag]
+    for moved in moved_by:
         tip_unit.append(joint_unit[moved[0]] if moved else units)  # a tip no joint moves: a unit alone
         units += not moved
-    members: dict[int, list[int]] = {}
-    for joint, unit in enumerate(joint_unit):
-        members.setdefault(unit, []).append(joint)
-    by_size: dict[int, list[list[int]]] = {}
-    for indices in members.values():
-        by_size.setdefault(len(indices), []).append(indices)
-    blocks = tuple(torch.tensor(group, dtype=torch.long) for _, group in sorted(by_size.items()))
-    return Structure(
-        torch.tensor(joint_unit, dtype=torch.long), torch.tensor(tip_unit, dtype=torch.long), units, blocks
-    ).to(limits.device)
+    shapes: dict[tuple[int, int], list[int]] = {}
+    for unit in range(len(numbering)):
+        unit_tips = [tip for tip, owner in enumerate(tip_unit) if owner == unit]
+        if unit_tips:
+            shapes.setdefault((joint_unit.count(unit), len(unit_tips)), []).append(unit)
+    groups = tuple(_group(members, joint_unit, tip_unit, dim, joints) for members in shapes.values())
+    structure = Structure(torch.tensor(joint_unit), torch.tensor(tip_unit, dtype=torch.long), units, groups)
+    return structure.to(limits.device)
+
+
+def _group(members: list[int], joint_unit: list[int], tip_unit: list[int], dim: int, joints: int) -> Group:
+    unit_joints = [[joint for joint, owner in enumerate(joint_unit) if owner == unit] for unit in members]
+    unit_rows = [
+        [(tip, coordinate) for tip, owner in enumerate(tip_unit) if owner == unit for coordinate in range(dim)]
+        for unit in members
+    ]
+    size, rows = len(unit_joints[0]), len(unit_rows[0])
+    jacobian_index = [
+        (unit_rows[j][r][0] * dim + unit_rows[j][r][1]) * joints + unit_joints[j][i]
+        for r in range(rows)
+        for i in range(size)
+        for j in range(len(members))
+    ]
+    residual_index = [unit_rows[j][r][0] * dim + unit_rows[j][r][1] for r in range(rows) for j in range(len(members))]
+    weight_index = [unit_rows[j][r][0] for r in range(rows) for j in range(len(members))]
+    flat_joints = [unit_joints[j][i] for i in range(size) for j in range(len(members))]
+    return Group(
+        *(
+            torch.tensor(values, dtype=torch.long)
+            for values in (members, flat_joints, jacobian_index, residual_index, weight_index)
+        )
+    )
