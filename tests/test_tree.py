@@ -163,6 +163,16 @@ def test_batch_shapes(shape, generator):
     torch.testing.assert_close(jacobian.reshape(-1, 5, 3, 6), tree.jacobian(flat), rtol=0, atol=0)
 
 
+def test_large_batches_in_blocks_give_the_same_answer(generator):
+    """On the CPU, N above a block (2^14 float64 samples) runs block by block."""
+    tree = load_hand(FILES["gripper"])
+    q = random_q(tree, (20_000,), generator)
+    parts = (q[:7], q[7:16_390], q[16_390:])
+    for function in (tree, tree.jacobian, tree.frames):
+        expected = torch.cat([function(part) for part in parts])
+        torch.testing.assert_close(function(q), expected, rtol=0, atol=1e-15)
+
+
 def test_empty_batch():
     tree = load_hand(FILES["hand16"])
     assert tree(torch.zeros(0, 16, dtype=torch.float64)).shape == (0, 4, 3)

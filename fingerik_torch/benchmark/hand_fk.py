@@ -5,8 +5,9 @@ Rows, for each hand (default: the bundled 6-independent/12-joint ``coupled_hand`
 independent joints, coupling included); pytorch-kinematics' FK of the same URDF (its chain parsed once)
 for the same joint values, q_full = A q + b applied by hand (it ignores ``<mimic>``), asked for the tip
 frames only (``frame_indices``), in chunks of ``--hand-fk-pk-chunk`` poses (one call at N = 1e6 needs
-about 14 GB); and, for information, ``KinematicTree`` Jacobian (``(N, T, 3, D)``; pytorch-kinematics
-has no whole-tree Jacobian). The same seeded joint values (uniform within the limits) serve every row.
+about 14 GB); and, for information, ``KinematicTree`` Jacobian (``(N, T, 3, D)``, up to
+``--hand-fk-max-n-jacobian``; pytorch-kinematics has no whole-tree Jacobian). The same seeded joint
+values (uniform within the limits) serve every row.
 
 Columns: poses/s (best of a few repeats, wall clock), the speedup over pytorch-kinematics at the same
 hand, dtype, device and N, and the largest distance between the two tips in metres (a check that both
@@ -105,11 +106,12 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
                     q = all_q[:n].to(dtype)
                     ours, tips = measure(hand, OURS, tree, q, args)
                     theirs, their_tips = measure(hand, BASELINE, baseline, q, args)
-                    jacobian, _ = measure(hand, JACOBIAN, tree.jacobian, q, args)
                     ours.speedup = ours.poses_per_s / theirs.poses_per_s
                     difference = torch.linalg.vector_norm(tips.double() - their_tips.double(), dim=-1).max()
                     ours.max_tip_difference_m = float(difference)
-                    rows += [ours, theirs, jacobian]
+                    rows += [ours, theirs]
+                    if n <= args.hand_fk_max_n_jacobian:
+                        rows.append(measure(hand, JACOBIAN, tree.jacobian, q, args)[0])
                     if not args.quiet:
                         print(
                             f"[hand-fk {time.perf_counter() - started:6.1f} s] {hand} {device_name} {ours.dtype} "
@@ -160,6 +162,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--hand-fk-pk-chunk", type=int, default=100_000, help="poses per pytorch-kinematics call (memory)"
+    )
+    group.add_argument(
+        "--hand-fk-max-n-jacobian", type=int, default=100_000, help="largest N of the Jacobian rows (memory)"
     )
 
 

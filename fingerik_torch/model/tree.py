@@ -10,7 +10,7 @@ each tip inward (``kernel.tips_inward``); frames and the Jacobian from products 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -22,6 +22,9 @@ from .description import Robot
 from .layout import Layout
 
 __all__ = ["KinematicTree"]
+
+_BLOCK_BYTES = 2**17
+"""Samples per block on the CPU: this many bytes of one coordinate (2^15 float32, 2^14 float64)."""
 
 
 class KinematicTree(nn.Module):
@@ -103,34 +106,61 @@ class KinematicTree(nn.Module):
             raise TypeError(f"q must be float32 or float64, got {q.dtype}")
         return q
 
-    def _angles(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor]:
-        """For q ``(..., D)``: q flattened ``(N, D)``; sin, 1 - cos and the prismatic displacement (or None)
-        of the n + 1 joints ``(n + 1, N)`` (the last the padding joint); A ``(n + 1, D)`` in q's dtype."""
-        flat = q.reshape(math.prod(q.shape[:-1]), self.dof)
-        matrix, bias = (value.to(q.dtype) for value in self.coupling())  # with the padding joint's zero row
+    def _angles(self, flat: Tensor) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+        """For q ``(N, D)``: sin, 1 - cos and the prismatic displacement (or None) of the n + 1 joints
+        ``(n + 1, N)`` (the last the padding joint), and A ``(n + 1, D)`` in q's dtype."""
+        matrix, bias = (value.to(flat.dtype) for value in self.coupling())  # with the padding joint's zero row
         q_full = torch.addmm(bias[:, None], matrix, flat.T)  # (n + 1, N): A q + b
-        slide = q_full * self.prismatic.to(q.dtype)[:, None] if self._has_prismatic else None
-        return flat, torch.sin(q_full), 1.0 - torch.cos(q_full), slide, matrix
+        slide = q_full * self.prismatic.to(flat.dtype)[:, None] if self._has_prismatic else None
+        return torch.sin(q_full), 1.0 - torch.cos(q_full), slide, matrix
 
-    def _frames(self, q: Tensor) -> tuple[Tensor, ...]:
+    def _world(self, flat: Tensor) -> tuple[Tensor, ...]:
         """World rotations ``(n + 1, 3, 3, N)`` and positions ``(n + 1, 3, N)`` of the joint frames and the
         root (last), the joint origins and axes ``(n, 3, N)``, and A."""
-        flat, sin, versine, slide, matrix = self._angles(q)
+        sin, versine, slide, matrix = self._angles(flat)
+        dtype, samples = flat.dtype, flat.shape[0]
         levels = [
-            (start, end, getattr(self, parent), getattr(self, constants).to(q.dtype))
+            (start, end, getattr(self, parent), getattr(self, constants).to(dtype))
             for start, end, parent, constants in self._levels
         ]
         rotations, positions, origins, axes = kernel.frames_by_depth(sin, versine, slide, levels)
-        root_rotation = torch.eye(3, dtype=q.dtype, device=q.device)[None, ..., None].expand(1, 3, 3, flat.shape[0])
+        root_rotation = torch.eye(3, dtype=dtype, device=flat.device)[None, ..., None].expand(1, 3, 3, samples)
         rotations = torch.cat((rotations, root_rotation))
-        positions = torch.cat((positions, positions.new_zeros(1, 3, flat.shape[0])))
+        positions = torch.cat((positions, positions.new_zeros(1, 3, samples)))
         return rotations, positions, origins, axes, matrix
+
+    def _per_block(self, function: Callable[[Tensor], Tensor], q: Tensor, shape: tuple[int, ...]) -> Tensor:
+        """``function`` of q ``(..., D)`` flattened to ``(N, D)``, reshaped to ``(..., *shape)``; on the CPU in
+        blocks of samples whose intermediates stay in the cache (2-4x faster at N = 1e6)."""
+        flat = q.reshape(math.prod(q.shape[:-1]), self.dof)
+        size = _BLOCK_BYTES // flat.element_size()
+        if flat.device.type == "cpu" and flat.shape[0] > size:
+            result = torch.cat([function(block) for block in flat.split(size)])
+        else:
+            result = function(flat)
+        return result.reshape(*q.shape[:-1], *shape)
 
     def forward(self, q: Tensor) -> Tensor:
         """Tip positions ``(..., T, 3)`` in metres in the root link's frame."""
+        return self._per_block(self._tips, self.check_q(q), (len(self.tip_names), 3))
+
+    def jacobian(self, q: Tensor) -> Tensor:
+        """Analytic Jacobian ``(..., T, 3, D)`` = J_full(A q + b) A, from the joint axes."""
+        return self._per_block(self._jacobian, self.check_q(q), (len(self.tip_names), 3, self.dof))
+
+    def frames(self, q: Tensor) -> Tensor:
+        """Poses ``(..., L, 4, 4)`` of all links in the root link's frame, in the order of ``link_names``."""
+        return self._per_block(self._frames, self.check_q(q), (len(self.link_names), 4, 4))
+
+    def joints(self, q: Tensor) -> Tensor:
+        """The moving joints ``(..., n)`` = A q + b, in the order of ``full_joint_names``."""
         q = self.check_q(q)
-        _, sin, versine, slide, _ = self._angles(q)
-        dtype = q.dtype
+        matrix, bias = (value.to(q.dtype) for value in self.coupling())
+        return (q @ matrix[:-1].T + bias[:-1])[..., self.file_order]
+
+    def _tips(self, flat: Tensor) -> Tensor:
+        sin, versine, slide, _ = self._angles(flat)
+        dtype = flat.dtype
         tips = kernel.tips_inward(
             sin,
             versine,
@@ -141,37 +171,26 @@ class KinematicTree(nn.Module):
             self.step_slides.to(dtype),
             self.tip_offsets.to(dtype),
         )  # (T, 3, N)
-        return tips.permute(2, 0, 1).reshape(*q.shape[:-1], len(self.tip_names), 3)
+        return tips.permute(2, 0, 1)
 
-    def jacobian(self, q: Tensor) -> Tensor:
-        """Analytic Jacobian ``(..., T, 3, D)`` = J_full(A q + b) A, from the joint axes."""
-        q = self.check_q(q)
-        rotations, positions, origins, axes, matrix = self._frames(q)
-        tips = kernel.points(rotations, positions, self.tip_frame, self.tip_offsets.to(q.dtype))  # (T, 3, N)
+    def _jacobian(self, flat: Tensor) -> Tensor:
+        rotations, positions, origins, axes, matrix = self._world(flat)
+        tips = kernel.points(rotations, positions, self.tip_frame, self.tip_offsets.to(flat.dtype))  # (T, 3, N)
         columns = kernel.jacobian_columns(tips, origins, axes, self.pairs, self.pair_prismatic)  # (P, 3, N)
-        tip_of_pair = self.pair_tips.to(q.dtype)  # (P, T, 1) one-hot
+        tip_of_pair = self.pair_tips.to(flat.dtype)  # (P, T, 1) one-hot
         coupled = (tip_of_pair * matrix[self.pairs[1]][:, None, :]).flatten(1)  # (P, T D): A's rows per tip
         jacobian = torch.tensordot(columns, coupled, dims=([0], [0]))  # (3, N, T D)
-        jacobian = jacobian.reshape(3, *q.shape[:-1], len(self.tip_names), self.dof)
-        return jacobian.movedim(0, -2)
+        return jacobian.reshape(3, -1, len(self.tip_names), self.dof).movedim(0, -2)
 
-    def joints(self, q: Tensor) -> Tensor:
-        """The moving joints ``(..., n)`` = A q + b, in the order of ``full_joint_names``."""
-        q = self.check_q(q)
-        matrix, bias = (value.to(q.dtype) for value in self.coupling())
-        return (q @ matrix[:-1].T + bias[:-1])[..., self.file_order]
-
-    def frames(self, q: Tensor) -> Tensor:
-        """Poses ``(..., L, 4, 4)`` of all links in the root link's frame, in the order of ``link_names``."""
-        q = self.check_q(q)
-        rotations, positions, *_ = self._frames(q)
-        dtype = q.dtype
+    def _frames(self, flat: Tensor) -> Tensor:
+        rotations, positions, *_ = self._world(flat)
+        dtype = flat.dtype
         rotation = torch.einsum("limn,lmj->lijn", rotations[self.link_frame], self.link_rotations.to(dtype))
         position = kernel.points(rotations, positions, self.link_frame, self.link_offsets.to(dtype))  # (L, 3, N)
-        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=q.device)[None, None, :, None]
+        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=flat.device)[None, None, :, None]
         bottom = bottom.expand(len(self.link_names), 1, 4, position.shape[-1])
         poses = torch.cat((torch.cat((rotation, position[:, :, None]), dim=2), bottom), dim=1)  # (L, 4, 4, N)
-        return poses.permute(3, 0, 1, 2).reshape(*q.shape[:-1], len(self.link_names), 4, 4)
+        return poses.permute(3, 0, 1, 2)
 
     def extra_repr(self) -> str:
         return (
