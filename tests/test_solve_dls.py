@@ -232,3 +232,65 @@ def test_cuda(generator):
     result = solve_dls(finger, targets.to("cuda"))
     assert result.theta.device.type == "cuda" and bool(result.solved.all())
     assert tip_error(INDEX, result.theta.cpu(), targets).max() <= 1e-9
+
+
+def test_few_targets_on_floats_match_the_batched_loop(generator):
+    """At most 8 targets run on Python floats (the latency path); the same targets in a batch of 9 take the
+    batched loop: the same statuses and joints to rounding, with limits, unreachable and bad rows."""
+    limited = FingerSpec("limited", INDEX.lengths, INDEX.coupling, limits=((-0.5, 1.2), (0.1, 1.4)))
+    for spec in (INDEX, limited):
+        finger = CoupledFinger(spec)
+        targets = torch.cat(
+            (
+                finger(branch_theta(CoupledFinger(INDEX), generator, 4)),
+                torch.tensor([[0.3, 0.0], [0.0, 0.002], [math.nan, 0.0], [0.0, 0.09]], dtype=torch.float64),
+            )
+        )
+        for dtype, atol in ((torch.float64, 1e-9), (torch.float32, 1e-4)):
+            few = solve_dls(finger, targets.to(dtype))  # 8 targets
+            batched = solve_dls(finger, torch.cat((targets, targets[:1])).to(dtype))  # 9 targets
+            assert few.status.tolist() == batched.status[:8].tolist()
+            solved = few.solved  # the nearest point of an unreachable target is singular: theta is loose there
+            torch.testing.assert_close(few.theta[solved], batched.theta[:8][solved], rtol=0, atol=atol)
+            torch.testing.assert_close(few.error, batched.error[:8], rtol=1e-4, atol=atol * 1e-2)
+            if dtype == torch.float64:  # unreachable targets may stop an iteration apart
+                assert few.iterations[few.solved].tolist() == batched.iterations[:8][few.solved].tolist()
+
+
+def test_nan_initial_guess_gets_the_default_guess(generator):
+    """Not the stretched, singular pose (0, 0): rows with a non-finite start use default_initial."""
+    finger = CoupledFinger(INDEX)
+    targets = finger(branch_theta(finger, generator, 200))
+    nan = torch.full_like(targets, math.nan)
+    result = solve_dls(finger, targets, initial=nan)
+    assert bool(result.solved.all()), result
+    assert torch.equal(result.theta, solve_dls(finger, targets).theta)
+    mixed = branch_theta(finger, generator, 200)
+    mixed[::2, 1] = math.nan
+    start = solve_dls(finger, targets, initial=mixed, max_iterations=0).theta
+    torch.testing.assert_close(start[::2], default_initial(finger, targets[::2]), rtol=0, atol=0)
+    torch.testing.assert_close(start[1::2], mixed[1::2], rtol=0, atol=0)
+
+
+def test_restarts_recover_targets_a_start_misses(generator):
+    """From random starts on the solution branch some targets stall; new starts are drawn inside the limits."""
+    finger = CoupledFinger(INDEX)
+    targets = finger(branch_theta(finger, generator, 200))
+    start = branch_theta(finger, generator, 200)
+    single = solve_dls(finger, targets, initial=start)
+    several = solve_dls(finger, targets, initial=start, restarts=4)
+    assert single.counts()["SOLVED"] < several.counts()["SOLVED"] == 200
+    assert torch.equal(several.theta[single.solved], single.theta[single.solved])
+    assert bool((several.iterations[~single.solved] > single.iterations[~single.solved]).all())
+    with pytest.raises(ValueError, match="restarts"):
+        solve_dls(finger, targets, restarts=0)
+
+
+def test_status_names_in_the_result():
+    finger = CoupledFinger(INDEX)
+    result = solve_dls(finger, torch.tensor([[0.05, 0.05], [0.3, 0.0], [math.nan, 0.0]], dtype=torch.float64))
+    assert result.status_names().tolist() == ["SOLVED", "UNREACHABLE", "INVALID"]
+    assert "status=[SOLVED, UNREACHABLE, INVALID]" in repr(result) and "UNREACHABLE=1" in repr(result)
+    assert result.counts() == {"SOLVED": 1, "UNREACHABLE": 1, "INVALID": 1, "NOT_CONVERGED": 0}
+    assert f"{Status.UNREACHABLE}" == str(Status.UNREACHABLE) == "UNREACHABLE"
+    assert "metres" in Status.UNREACHABLE.explanation
