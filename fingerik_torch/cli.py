@@ -52,6 +52,14 @@ def _count(minimum: int) -> Callable[[str], int]:
     return parse
 
 
+def _seed(text: str) -> int:
+    """A seed of torch.Generator and of the rate rule's xi streams: an integer in [0, 2**64)."""
+    value = _count(0)(text)
+    if value >= 1 << 64:
+        raise argparse.ArgumentTypeError(f"expected a seed in [0, 2**64), got {value}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -117,6 +125,8 @@ def study(args: argparse.Namespace) -> int:
     from .reproduce.io import prepare_output_dir
     from .reproduce.study import StudySettings, run_study
 
+    if args.seed + args.seeds > 1 << 64:
+        raise CommandError(f"--seed {args.seed} with --seeds {args.seeds} runs past the largest seed, 2**64 - 1")
     out = prepare_output_dir(args.out)
     settings = StudySettings(
         num_seeds=args.seeds,
@@ -174,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_learning_options(reproduce_parser, max_iterations=20000)
     reproduce_parser.add_argument(
-        "--seed", type=_count(0), default=None, help="seed of the initial weights and of xi (default 0, see README)"
+        "--seed", type=_seed, default=None, help="seed of the initial weights and of xi (default 0, see README)"
     )
     reproduce_parser.add_argument(
         "--study",
@@ -189,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
         "study", help="adaptive learning rate (two readings) against fixed rates and Adam over many seeds"
     )
     _add_learning_options(study_parser, max_iterations=STUDY_MAX_ITERATIONS)
-    study_parser.add_argument("--seed", type=_count(0), default=0, help="first seed (default 0)")
+    study_parser.add_argument("--seed", type=_seed, default=0, help="first seed (default 0)")
     study_parser.add_argument("--seeds", type=_count(1), default=20, metavar="N", help="number of seeds (default 20)")
     study_parser.add_argument(
         "--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="torch.optim.Adam's lr (default 0.01)"

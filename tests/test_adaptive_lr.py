@@ -381,7 +381,7 @@ def test_zero_first_errors_defer_eta0_until_a_nonzero_error():
     assert optimizer.state_dict()["state"][0]["step"].tolist() == [1, 0]
     for _ in range(50):
         optimizer.step(closure)
-    assert float(desired[0].sub(torch.tanh(3.0 * weight[0])).abs().max()) < 1e-3  # it learns
+    assert float(desired[0].sub(torch.tanh(3.0 * weight.detach()[0])).abs().max()) < 1e-3  # it learns
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])

@@ -215,6 +215,81 @@ def _load_garbled_state(edit):
     return run
 
 
+def _cli_exit(*argv: str):
+    """Run ``fingerik`` with ``argv``: its exit status and the lines it wrote on stderr."""
+    import contextlib
+    import io
+
+    from fingerik_torch.cli import main
+
+    def run(tmp_path: Path) -> tuple[object, list[str]]:
+        stderr = io.StringIO()
+        with contextlib.redirect_stderr(stderr), pytest.raises(SystemExit) as exit_:
+            main([argv[0], "--out", str(tmp_path), *argv[1:]])
+        return exit_.value.code, stderr.getvalue().strip().splitlines()
+
+    return run
+
+
+def _one_line_usage_error(result) -> None:
+    code, lines = result
+    assert code == 2 and len(lines) == 1 and "2**64" in lines[0], lines
+
+
+def _stepped_two_networks(seed: int):
+    """``AdaptiveLR`` over two networks with xi keys ``seed``, ``seed + 1``, after ten steps."""
+
+    def run(_):
+        net = PaperMLP(num_networks=2, generator=torch.Generator().manual_seed(0))
+        optimizer = AdaptiveLR(net.parameters(), num_networks=2, seed=seed)
+        target = torch.tensor([0.05, 0.05], dtype=F64).expand(2, 2)
+        for _ in range(10):
+            optimizer.zero_grad()
+            errors = target - _finger()(net(target))
+            (0.5 * errors.square().sum()).backward()
+            optimizer.step(errors=errors)
+        return optimizer
+
+    return run
+
+
+def _rates_set_and_finite(optimizer) -> None:
+    rates = optimizer.param_groups[0]["lr"]
+    assert bool((rates > 0).all()) and bool(rates.isfinite().all()), rates
+
+
+def _zero_then_nonzero_errors(_):
+    """First errors all zero (eq. 27 would give eta(0) = 0 for good), then 2 cm."""
+    weight = torch.nn.Parameter(torch.zeros(2, dtype=F64))
+    optimizer = AdaptiveLR([weight])
+    for errors in (torch.zeros(2, dtype=F64), torch.tensor([0.02, -0.01], dtype=F64)):
+        weight.grad = -errors
+        optimizer.step(errors=errors)
+    return optimizer
+
+
+def _eta0_from_first_nonzero(optimizer) -> None:
+    assert float(optimizer.param_groups[0]["lr"]) == -0.02 * math.log10(0.0015)
+
+
+def _one_non_finite_step(bad: float):
+    def run(_):
+        net = PaperMLP(generator=torch.Generator().manual_seed(0))
+        optimizer = AdaptiveLR(net.parameters())
+        closure = _closure(net, optimizer)
+        optimizer.step(closure)
+        rate, weights = optimizer.param_groups[0]["lr"].clone(), [p.detach().clone() for p in net.parameters()]
+        optimizer.zero_grad()
+        optimizer.step(errors=torch.tensor([bad, 0.01], dtype=F64))  # one poisoned evaluation
+        assert torch.equal(optimizer.param_groups[0]["lr"], rate)
+        assert all(torch.equal(p, w) for p, w in zip(net.parameters(), weights, strict=True))
+        for _ in range(5):
+            optimizer.step(closure)
+        return optimizer
+
+    return run
+
+
 def _cuda_row(run, expected, row_id):
     return pytest.param(
         run,
@@ -437,6 +512,20 @@ ROWS = [
         Raises(ValueError, "Invalid beta"),
         id="adaptive-lr-bad-beta",
     ),
+    # seeds past 2**63, rates that could stick
+    pytest.param(_cli_exit("reproduce", "--seed", str(2**64)), _one_line_usage_error, id="reproduce-seed-2-64"),
+    pytest.param(
+        _cli_exit("study", "--seed", str(2**64 - 5), "--seeds", "20"), _one_line_usage_error, id="study-seeds-past-2-64"
+    ),
+    pytest.param(_stepped_two_networks(2**63 - 1), _rates_set_and_finite, id="adaptive-lr-seed-2-63-minus-1"),
+    pytest.param(
+        lambda _: AdaptiveLR(PaperMLP().parameters(), seed=2**64),
+        Raises(ValueError, r"Invalid seed value: 18446744073709551616, expected .* in \[0, 2\*\*64\)"),
+        id="adaptive-lr-seed-2-64",
+    ),
+    pytest.param(_zero_then_nonzero_errors, _eta0_from_first_nonzero, id="adaptive-lr-zero-first-errors"),
+    pytest.param(_one_non_finite_step(NAN), _rates_set_and_finite, id="adaptive-lr-nan-errors"),
+    pytest.param(_one_non_finite_step(INF), _rates_set_and_finite, id="adaptive-lr-inf-errors"),
 ]
 
 

@@ -193,7 +193,7 @@ def test_study_writes_its_table_and_box_plot(tmp_path):
         *(f"fixed {k} eta(0)" for k in (1, 2, 5, 10)),
         "Adam (lr=0.01)",
     ]
-    # As printed, eqs 30-33 never fire (PAPER-NOTES.md): the literal reading is the fixed rate eta(0).
+    # As printed, eqs 30-33 never fire (rate_rule's literal reading): it is the fixed rate eta(0).
     assert by_name["adaptive (literal)"]["iterations"] == by_name["fixed 1 eta(0)"]["iterations"]
     for entry in by_name.values():
         iterations, solved = np.asarray(entry["iterations"]), np.asarray(entry["solved"])  # (seeds, targets)

@@ -14,7 +14,7 @@ FINGERS = sorted(PAPER_TABLE2)
 
 
 def exact_solution(finger: CoupledFinger, targets: torch.Tensor) -> torch.Tensor:
-    """theta with theta2 in [0, theta2*] by bisection on abs(g(theta2)) = abs(p) (PAPER-NOTES), no reach test."""
+    """theta with theta2 in [0, theta2*] by bisection on abs(g(theta2)) = abs(p) (abs(g) falls on it), no reach test."""
     lengths, coupling = finger.geometry(targets)
     distance = targets.norm(dim=-1)
     lower = torch.zeros_like(distance)

@@ -4,7 +4,8 @@ A 2-M-N-2 network maps a desired fingertip (x_f^d, y_f^d) to joint angles (theta
 
 - eq. 6: input z = (z_0, z_1, z_2) = (1, x_f^d, y_f^d), z_0 the bias unit;
 - eqs 7-8: I_j = sum_{i=0..2} w_ji z_i and h_j = 1 / (1 + exp(-s_j I_j)), j = 1..M, with the bias
-  unit h_0 = 1 (eq. 7 is misprinted in the paper; this is its evident reading, PAPER-NOTES.md);
+  unit h_0 = 1 (eq. 7 is misprinted in the paper, its exponent reads -z_j(t_j(t)); this is its
+  evident reading, the sigmoid of eq. 9 with the slope s_j);
 - eqs 9-10: I_k = sum_{j=0..M} w_kj h_j and h_k = 1 / (1 + exp(-s_k I_k)), k = 1..N, no bias unit;
 - eq. 11: u_l = sum_{k=1..N} w_lk h_k, theta1 = u1 and theta2 = u2^2 >= 0.
 

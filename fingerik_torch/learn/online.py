@@ -257,6 +257,7 @@ def solve_online(
         moved = schedule.step(theta, errors, iteration)
         recorder.record(index, theta, errors, learner.update(moved), moved)
         iteration += 1
+    learner.write_back()
 
     theta_out, within, iterations, accepted_at = schedule.accepted()
     status = torch.where(finite, torch.where(reachable, Status.NOT_CONVERGED, Status.UNREACHABLE), Status.INVALID)

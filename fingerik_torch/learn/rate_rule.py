@@ -155,14 +155,15 @@ class XiBlocks:
     def __init__(self, keys: Tensor, size: int = 64) -> None:
         self.keys, self.size, self.calls = keys, size, 0
         self.offsets = torch.arange(size, dtype=torch.int64, device=keys.device)
-        self.base = self.block = keys
+        self.rows = torch.arange(keys.numel(), dtype=torch.int64, device=keys.device).reshape(keys.shape) * size
+        self.block = self.shift = keys
 
     def __call__(self, counters: Tensor) -> Tensor:
         if self.calls % self.size == 0:
-            self.base = counters.unsqueeze(-1)  # (B, 1)
-            self.block = counter_uniform(self.keys.unsqueeze(-1), self.base + self.offsets)  # (B, size)
+            self.block = counter_uniform(self.keys.unsqueeze(-1), counters.unsqueeze(-1) + self.offsets)  # (B, size)
+            self.shift = self.rows - counters  # counter n of stream b sits at b * size + n - n_b(now)
         self.calls += 1
-        return self.block.gather(-1, counters.unsqueeze(-1) - self.base).squeeze(-1)
+        return torch.take(self.block, counters + self.shift)
 
 
 @dataclass(frozen=True)

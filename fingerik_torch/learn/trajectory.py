@@ -9,7 +9,7 @@ from torch import Tensor
 
 from ..finger import CoupledFinger
 
-__all__ = ["TABLE2", "DEFAULT_X_RANGE", "paper_trajectory"]
+__all__ = ["TABLE2", "DEFAULT_TARGETS", "DEFAULT_X_RANGE", "paper_trajectory"]
 
 # Table 2: (a2, a1, a0) of y_f = a2 x_f^2 + a1 x_f + a0, in metres.
 TABLE2: dict[str, tuple[float, float, float]] = {
@@ -25,13 +25,14 @@ TABLE2: dict[str, tuple[float, float, float]] = {
 # near 0, where its gradient vanishes, and from that end the first target can take thousands of
 # updates (measured over 8 seeds: 0 of 320 targets unsolved from flexion, 44 from the extended end).
 DEFAULT_X_RANGE = (-0.02, 0.08)
+DEFAULT_TARGETS = 20  # the paper shows 20-odd circles per trajectory (Figs 6 and 10)
 
 _CHECK_POINTS = 1001
 
 
 def paper_trajectory(
     name: str,
-    num: int = 20,
+    num: int = DEFAULT_TARGETS,
     x_range: tuple[float, float] | None = None,
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,

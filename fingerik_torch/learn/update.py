@@ -33,16 +33,21 @@ from .rate_rule import RateSettings, RateState, XiBlocks, rate_step
 __all__ = ["AutogradUpdate", "FusedUpdate"]
 
 
-def _batched(tensor: Tensor, batched: bool) -> Tensor:
-    """A single network's weight ``(out, in)`` as a batch of one ``(1, out, in)``; a view, so writes reach it."""
-    return tensor.detach() if batched else tensor.detach().unsqueeze(0)
+def _networks_last(weight: Tensor, batched: bool) -> Tensor:
+    """A weight ``(B, out, in)`` (single network: ``(out, in)``) as a contiguous ``(out, in, B)`` copy."""
+    weight = weight.detach() if batched else weight.detach().unsqueeze(0)
+    return weight.permute(1, 2, 0).contiguous()
 
 
 class FusedUpdate:
     """B paper networks stepped by eqs 15-25 with the adaptive rate, without autograd (module docstring).
 
+    The weights are held as contiguous copies with the networks last, ``(out, in, B)``, so that every
+    op runs along contiguous networks and a weight step is one ``addcmul_``; ``write_back`` copies them
+    into ``net``.
+
     Args:
-        net: the ``PaperMLP`` to train in place (single: B = 1, or batched with B networks).
+        net: the ``PaperMLP`` to train (single: B = 1, or batched with B networks).
         lengths: ``(B, 3)`` link lengths and coupling ``(B,)`` lambda of the finger each network drives.
         settings: the rule's settings. lr: eta(0), or None for eq. 27 from each network's first errors.
         keys: ``(B,)`` int64 xi keys (``seed_keys``).
@@ -57,27 +62,33 @@ class FusedUpdate:
         lr: float | None,
         keys: Tensor,
     ) -> None:
-        batched = net.num_networks is not None
-        self.w_hidden1, self.w_hidden2, self.w_output = (_batched(w, batched) for w in net.parameters())
-        self.bias2, self.weights2 = self.w_hidden2[..., :1], self.w_hidden2[..., 1:]  # w_k0 and w_kj, j >= 1
+        self.net = net
+        self.w_hidden1, self.w_hidden2, self.w_output = (
+            _networks_last(w, net.num_networks is not None) for w in net.parameters()
+        )  # (M, 3, B), (N, M+1, B), (2, N, B)
+        self.weights2 = self.w_hidden2[:, 1:]  # w_kj for j >= 1: (N, M, B)
         self.slope1 = None if bool((net.slope_hidden1 == 1).all()) else net.slope_hidden1[:, None]  # (M, 1)
         self.slope2 = None if bool((net.slope_hidden2 == 1).all()) else net.slope_hidden2[:, None]  # (N, 1)
         like = {"dtype": self.w_output.dtype, "device": self.w_output.device}
-        size = self.w_output.shape[0]
+        m, size = self.w_hidden1.shape[0], self.w_output.shape[-1]
         ones = torch.ones(size, **like)
-        coupled = (1.0 + coupling).to(**like)
-        self.phase_rates = torch.stack((torch.zeros_like(ones), ones, coupled), -1)  # (B, 3): dphase_i / dtheta2
-        self.link_sums = torch.stack((torch.ones(size, 3, **like), self.phase_rates), 1)  # (B, 2, 3)
-        self.lengths = lengths.to(**like)
-        self.ones = ones[:, None]  # z_0 = 1 (eq. 6): (B, 1)
-        self.turn = torch.tensor([[0.0, -1.0], [1.0, 0.0]], **like)  # (e1, e2) @ turn = (e2, -e1)
-        self.chain_base, self.chain_slope = torch.tensor([1.0, 0.0], **like), torch.tensor([0.0, 2.0], **like)
+        lengths = lengths.to(**like).T  # (3, B)
+        self.phase_rates = torch.stack((torch.zeros_like(ones), ones, 1.0 + coupling.to(**like)))  # (3, B)
+        self.link_weights = torch.stack((lengths, self.phase_rates * lengths))[:, None]  # (2, 1, 3, B)
+        self.h1 = torch.ones(m + 1, size, **like)  # (h_0 = 1, h_1..h_M) of the last forward pass
+        self.h1_row, self.h1_units = self.h1[None], self.h1[1:]  # (1, M+1, B), (M, B): views
+        self.trig = torch.empty(2, 3, size, **like)  # (cos, sin) of the three link phases
+        self.cos, self.sin = self.trig
+        self.turn = torch.tensor([[0.0, 1.0], [-1.0, 0.0]], **like)  # turn @ (e1, e2) = (e2, -e1)
+        self.chain_base = torch.tensor([[1.0], [0.0]], **like)
+        self.chain_slope = torch.tensor([[0.0], [2.0]], **like)
         self.settings = settings
         self.state = RateState.zeros((size,), 2, ones)
         if lr is not None:
             self.state = self.state._replace(eta=torch.full_like(ones, lr))
         self.steps = torch.zeros(size, dtype=torch.int64, device=ones.device)
         self.xi = XiBlocks(keys.to(ones.device))
+        self.ones = ones[None]  # z_0 = 1 (eq. 6): (1, B)
         self.desired: Tensor | None = None
 
     @property
@@ -86,49 +97,53 @@ class FusedUpdate:
         return self.state.eta
 
     def _inputs(self, desired: Tensor) -> None:
-        """z = (1, x_f^d, y_f^d) (eq. 6) as a column and a row, rebuilt only when the desired tips change."""
+        """z = (1, x_f^d, y_f^d) (eq. 6) ``(1, 3, B)``, rebuilt only when the desired tips change."""
         if desired is not self.desired:
-            self.desired = desired
-            z = torch.cat((self.ones, desired), -1)  # (B, 3)
-            self.z_column, self.z_row = z.unsqueeze(-1), z.unsqueeze(-2)
+            self.desired, self.desired_t = desired, desired.T
+            self.z = torch.cat((self.ones, self.desired_t))[None]
 
     @torch.no_grad()
     def forward(self, desired: Tensor) -> tuple[Tensor, Tensor]:
         """theta and errors ``(B, 2)`` for the desired fingertips ``(B, 2)``; keeps what ``update`` needs."""
         self._inputs(desired)
-        h1 = torch.bmm(self.w_hidden1, self.z_column)  # eq. 8: I_j (B, M, 1)
-        h1 = torch.sigmoid(h1 if self.slope1 is None else self.slope1 * h1)  # eq. 7
-        h2 = torch.baddbmm(self.bias2, self.weights2, h1)  # eq. 10: I_k with the bias unit h_0 = 1 (B, N, 1)
-        h2 = torch.sigmoid(h2 if self.slope2 is None else self.slope2 * h2)  # eq. 9
-        u = torch.bmm(self.w_output, h2).squeeze(-1)  # eq. 11: (B, 2)
-        theta1, theta2 = u[:, :1], u[:, 1:].square()  # eq. 11: theta2 = u2^2
-        phases = torch.addcmul(
-            theta1, self.phase_rates, theta2
-        )  # (B, 3): theta1, theta1 + theta2, theta1 + (1 + lambda) theta2
-        arms = torch.stack((self.lengths * phases.cos(), self.lengths * phases.sin()), -1)  # (B, 3, 2)
-        sums = torch.bmm(self.link_sums, arms)  # (B, 2, 2): row 0 the tip (eqs 2-3), row 1 sum_i dphase_i/dtheta2 arm_i
-        errors = desired - sums[:, 0]  # eqs 13-14
-        self.saved = (u, h1, h2, sums, errors)
-        return torch.cat((theta1, theta2), -1), errors
+        hidden1 = (self.w_hidden1 * self.z).sum(1)  # eq. 8: I_j (M, B)
+        torch.sigmoid(hidden1 if self.slope1 is None else self.slope1 * hidden1, out=self.h1_units)  # eq. 7
+        hidden2 = (self.w_hidden2 * self.h1_row).sum(1)  # eq. 10: I_k with the bias unit h_0 = 1 (N, B)
+        h2 = torch.sigmoid(hidden2 if self.slope2 is None else self.slope2 * hidden2)[None]  # eq. 9: (1, N, B)
+        u = (self.w_output * h2).sum(1)  # eq. 11: (2, B)
+        theta1, u2 = u.unbind()
+        theta2 = u2 * u2  # eq. 11
+        phases = torch.addcmul(theta1, self.phase_rates, theta2)  # theta1, theta1 + theta2, theta1 + (1+lambda) theta2
+        torch.cos(phases, out=self.cos)
+        torch.sin(phases, out=self.sin)
+        sums = (self.link_weights * self.trig).sum(2)  # (2, 2, B): the tip (eqs 2-3); sum_i dphase_i/dtheta2 l_i trig_i
+        errors = self.desired_t - sums[0]  # eqs 13-14: (2, B)
+        self.saved = (u, h2, sums, errors, errors.T)
+        return torch.stack((theta1, theta2), -1), self.saved[-1]
 
     @torch.no_grad()
     def update(self, mask: Tensor) -> Tensor:
         """Step the networks in ``mask`` ``(B,)`` from the last forward pass; returns the rates ``(B,)``."""
-        u, h1, h2, sums, errors = self.saved
+        u, h2, sums, errors, errors_by_network = self.saved
         xi = self.xi(self.steps)
-        self.state, self.steps, moved = rate_step(self.state, self.steps, errors, xi, self.settings, mask)
+        self.state, self.steps, moved = rate_step(self.state, self.steps, errors_by_network, xi, self.settings, mask)
         eta = torch.where(moved, self.state.eta, 0.0)
         # eq. 20 with eqs 16-19: (a, b) = (-y_f, x_f), (c, d) = 2 u2 (-sum_i dphase_i l_i sin, sum_i dphase_i l_i cos)
-        crossed = torch.bmm(sums, (errors @ self.turn).unsqueeze(-1))  # (B, 2, 1): e2 * (x-part) - e1 * (y-part)
-        chain = torch.addcmul(self.chain_base, u, self.chain_slope)  # (1, 2 u2) = dtheta / du (eq. 11)
-        delta_o = crossed * (chain * eta[:, None]).unsqueeze(-1)  # eta delta_ol (B, 2, 1)
-        delta_h2 = torch.bmm(self.w_output.mT, delta_o) * _sigmoid_slope(h2, self.slope2)  # eq. 21: (B, N, 1)
-        delta_h1 = torch.bmm(self.weights2.mT, delta_h2) * _sigmoid_slope(h1, self.slope1)  # eq. 22: (B, M, 1)
-        self.w_output.baddbmm_(delta_o, h2.mT)  # eq. 23: w_lk += eta delta_ol h_k
-        self.bias2.add_(delta_h2)  # eq. 24 for the bias unit h_0 = 1
-        self.weights2.baddbmm_(delta_h2, h1.mT)  # eq. 24: w_kj += eta delta_h2k h_j
-        self.w_hidden1.baddbmm_(delta_h1, self.z_row)  # eq. 25: w_ji += eta delta_h1j z_i
+        crossed = (sums * (self.turn @ errors)).sum(1)  # (2, B): e2 (x part) - e1 (y part) of each row
+        delta_o = (crossed * torch.addcmul(self.chain_base, u, self.chain_slope) * eta)[:, None]  # eta delta_ol
+        delta_h2 = ((self.w_output * delta_o).sum(0) * _sigmoid_slope(h2[0], self.slope2))[:, None]  # eq. 21
+        delta_h1 = (self.weights2 * delta_h2).sum(0) * _sigmoid_slope(self.h1_units, self.slope1)  # eq. 22
+        self.w_output.addcmul_(delta_o, h2)  # eq. 23: w_lk += eta delta_ol h_k
+        self.w_hidden2.addcmul_(delta_h2, self.h1_row)  # eq. 24: w_kj += eta delta_h2k h_j, h_0 = 1
+        self.w_hidden1.addcmul_(delta_h1[:, None], self.z)  # eq. 25: w_ji += eta delta_h1j z_i
         return self.state.eta
+
+    @torch.no_grad()
+    def write_back(self) -> None:
+        """Copy the trained weights into ``net``."""
+        weights = (self.w_hidden1, self.w_hidden2, self.w_output)
+        for parameter, weight in zip(self.net.parameters(), weights, strict=True):
+            parameter.copy_(weight.permute(2, 0, 1).reshape(parameter.shape))
 
 
 def _sigmoid_slope(h: Tensor, slope: Tensor | None) -> Tensor:
@@ -181,3 +196,6 @@ class AutogradUpdate:
             return loss, errors.detach() if self.batched else errors.detach()[0]
 
         return closure
+
+    def write_back(self) -> None:
+        """Nothing to do: the optimizer steps ``net``'s parameters in place."""

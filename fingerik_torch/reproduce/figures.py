@@ -15,7 +15,7 @@ import torch
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Annulus, Circle
-from matplotlib.ticker import FuncFormatter
+from matplotlib.ticker import FuncFormatter, MaxNLocator
 
 from ..kinematics import fingertip
 from .record import FingerRun
@@ -76,13 +76,15 @@ def error_figure(run: FingerRun, tolerance: float = 5e-4) -> Figure:
     """Figs 5 and 9: the errors e1 (x) and e2 (y) per iteration with the acceptance band."""
     figure = Figure(figsize=_SIZE)
     steps, accepted = _iterations(run), _accepted(run)
+    linear = 2 * tolerance * MM  # the symlog axis is linear inside +-linear mm, logarithmic beyond
+    band = f"accepted: max(|e1|, |e2|) < {tolerance * MM:g} mm"
     for axis_index, axis in enumerate(figure.subplots(2, 1, sharex=True)):
-        axis.axhspan(-tolerance * MM, tolerance * MM, color="tab:green", alpha=0.25, label=f"±{tolerance * MM:g} mm")
+        axis.axhspan(-tolerance * MM, tolerance * MM, color="tab:green", alpha=0.25, label=band)
         axis.plot(steps, run.trace_errors[:, axis_index] * MM, color="tab:red", lw=1.0, label=f"$e_{axis_index + 1}$")
         axis.scatter(accepted, run.trace_errors[accepted, axis_index] * MM, **_MARKER)
-        axis.set_yscale("symlog", linthresh=2 * tolerance * MM)  # linear inside the band, logarithmic beyond
+        axis.set_yscale("symlog", linthresh=linear)
         axis.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
-        axis.set_ylabel(f"$e_{axis_index + 1}$ (mm)")
+        axis.set_ylabel(f"$e_{axis_index + 1}$ (mm)\nsymlog, linear in ±{linear:g} mm", fontsize=9)
         axis.legend(loc="upper right", fontsize=8)
         axis.grid(alpha=0.3)
     axis.set_xlabel("iteration")
@@ -168,7 +170,10 @@ def workspace_figure(runs: Sequence[FingerRun]) -> Figure:
         _draw_workspace(zoom, run, inset=True)
         zoom.set_aspect("equal")
         zoom.set(xlim=(-2.5 * r_min, 2.5 * r_min), ylim=(-2.5 * r_min, 2.5 * r_min))
-        zoom.tick_params(labelsize=6)
+        zoom.tick_params(labelsize=6, direction="in", pad=-12)  # labels inside: no grid line of the axis crosses them
+        for ticks in (zoom.xaxis, zoom.yaxis):
+            ticks.set_major_locator(MaxNLocator(nbins=4, prune="lower"))  # no two labels in the corner
+        zoom.set_zorder(3)
         axis.indicate_inset_zoom(zoom, edgecolor="0.4")
     figure.suptitle("Sec. 7.2 (Fig. 12) equivalent: workspace, $\\theta_{2,max}$ and $\\theta_2^*$", fontsize=11)
     figure.tight_layout()

@@ -14,7 +14,7 @@ import torch
 
 from ..finger import Hand
 from ..learn.online import solve_online
-from ..learn.trajectory import paper_trajectory
+from ..learn.trajectory import DEFAULT_TARGETS, paper_trajectory
 from . import figures
 from .io import save_figure, write_json, write_text
 from .progress import Progress
@@ -38,8 +38,10 @@ _FIGURES = (
 @dataclass(frozen=True)
 class ReproduceSettings:
     """seed: of the initial weights and the xi stream. fingers: with a Table 2 trajectory.
-    num_targets: targets along each trajectory (None: ``paper_trajectory``'s default).
-    max_iterations: per target. tolerance: metres (Sec. 4: 0.5 mm). rule: of ``AdaptiveLR``."""
+    num_targets: targets along each trajectory (None: ``paper_trajectory``'s default, 20; the
+    settings hold the number used).
+    max_iterations: per target. tolerance: of the paper's acceptance measure max(|e1|, |e2|), metres
+    (Sec. 4: 0.5 mm). rule: of ``AdaptiveLR``."""
 
     seed: int = DEFAULT_SEED
     fingers: tuple[str, ...] = ("index", "middle")
@@ -48,13 +50,17 @@ class ReproduceSettings:
     tolerance: float = 5e-4
     rule: str = "documented"
 
+    def __post_init__(self) -> None:
+        if self.num_targets is None:
+            object.__setattr__(self, "num_targets", DEFAULT_TARGETS)
+
 
 def run_fingers(settings: ReproduceSettings) -> list[FingerRun]:
     """The online learner on each finger's Table 2 trajectory, the fingers side by side as one ``Hand``
     (one network per finger, all seeded with ``settings.seed``; module docstring)."""
     hand = Hand(specs=settings.fingers)
-    num = {} if settings.num_targets is None else {"num": settings.num_targets}
-    targets = torch.stack([paper_trajectory(name, **num) for name in settings.fingers], dim=1)  # (T, F, 2)
+    paths = [paper_trajectory(name, settings.num_targets) for name in settings.fingers]
+    targets = torch.stack(paths, dim=1)  # (T, F, 2)
     result = solve_online(
         hand,
         targets,

@@ -2,8 +2,10 @@
 
 For N seeds and each Table 2 finger, every method trains network b from
 ``PaperMLP(generator=torch.Generator().manual_seed(first_seed + b))`` along the same trajectory with the
-protocol of ``solve_online`` (accept at max(|e1|, |e2|) < 0.5 mm, then the next target from the same
-weights and optimizer state), all N x F networks batched in one run per method. Methods:
+protocol of ``solve_online`` (accept when the paper's measure max(|e1|, |e2|) is below 0.5 mm, then the
+next target from the same weights and optimizer state), all N x F networks batched in one run per
+method. The adaptive and fixed rates run ``solve_online``'s fused update (the hand-derived gradients
+of eqs 15-22 and the rate rule, no autograd); Adam runs through autograd. Methods:
 
 - ``adaptive (documented)`` / ``adaptive (literal)``: ``AdaptiveLR`` with its two readings of eqs 28-33.
 - ``fixed k eta(0)``: the same optimizer with the rule switched off (P = Q = 2^62, so no check ever
@@ -35,7 +37,7 @@ from torch import Tensor
 
 from ..finger import Hand
 from ..learn.online import solve_online
-from ..learn.trajectory import paper_trajectory
+from ..learn.trajectory import DEFAULT_TARGETS, paper_trajectory
 from ..spec import get_spec
 from ..status import Status
 from .figures import study_figure
@@ -62,7 +64,7 @@ MEASURES = ("first target", "later targets", "whole trajectory")
 @dataclass(frozen=True)
 class StudySettings:
     """num_seeds networks per finger, seeds first_seed, first_seed + 1, ...; targets per trajectory
-    (None: ``paper_trajectory``'s default); max_iterations per target; fixed-rate multiples of eta(0);
+    (None: ``paper_trajectory``'s default, 20); max_iterations per target; fixed-rate multiples of eta(0);
     adam_lr: the learning rate of ``torch.optim.Adam`` (its other settings are torch's defaults)."""
 
     num_seeds: int = 20
@@ -70,9 +72,13 @@ class StudySettings:
     fingers: tuple[str, ...] = ("index", "middle")
     num_targets: int | None = None
     max_iterations: int = 5000
-    tolerance: float = 5e-4
+    tolerance: float = 5e-4  # of the paper's acceptance measure max(|e1|, |e2|), metres
     multiples: tuple[float, ...] = (1.0, 2.0, 5.0, 10.0)
     adam_lr: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.num_targets is None:
+            object.__setattr__(self, "num_targets", DEFAULT_TARGETS)
 
 
 @dataclass(frozen=True)
@@ -98,8 +104,7 @@ def study_targets(settings: StudySettings) -> tuple[Hand, Tensor, list[int]]:
     """The hand of the fingers, targets ``(T, N, F, 2)`` (network (b, f) runs finger f's trajectory)
     and the seed of each network, in (b, f) order."""
     hand = Hand(specs=tuple(get_spec(name) for name in settings.fingers))
-    num = {} if settings.num_targets is None else {"num": settings.num_targets}
-    paths = torch.stack([paper_trajectory(name, **num) for name in settings.fingers], dim=1)  # (T, F, 2)
+    paths = torch.stack([paper_trajectory(name, settings.num_targets) for name in settings.fingers], dim=1)  # (T, F, 2)
     targets = paths[:, None].expand(-1, settings.num_seeds, -1, -1).contiguous()  # (T, N, F, 2)
     seeds = [settings.first_seed + b for b in range(settings.num_seeds) for _ in settings.fingers]
     return hand, targets, seeds
@@ -111,11 +116,6 @@ class MaskedAdam(torch.optim.Adam):
 
     def __init__(self, params: Any, num_networks: int | None = None, seed: Any = None, lr: float = 0.01) -> None:
         super().__init__(params, lr=lr)
-        self.num_networks = num_networks
-
-    @property
-    def learning_rates(self) -> list[Tensor]:
-        return [torch.full((self.num_networks or 1,), group["lr"]) for group in self.param_groups]
 
     def step(self, closure: Any, active: Tensor | None = None) -> Tensor:  # type: ignore[override]
         with torch.enable_grad():
@@ -223,7 +223,8 @@ def study_markdown(document: dict[str, Any]) -> str:
         "# The adaptive learning rate against fixed rates and Adam",
         "",
         f"{settings['num_seeds']} seeds from {settings['first_seed']}, "
-        f"{document['targets']} targets per trajectory, tolerance {settings['tolerance'] * 1e3:g} mm, "
+        f"{document['targets']} targets per trajectory, a target accepted when max(abs(e1), abs(e2)) < "
+        f"{settings['tolerance'] * 1e3:g} mm (the paper's measure), "
         f"at most {cap} iterations per target. Cells: median [lower quartile, upper quartile] of the iterations "
         "(weight updates) to converge over the seeds; a run that hit the cap on a target counts the iterations it "
         "spent, and ≥ marks a quantile that such runs hold down (a lower bound).",
@@ -264,7 +265,10 @@ def run_study(settings: StudySettings, out: Path, progress: bool = True) -> list
             bar.advance(note=f"{method.name}: {entries[-1]['seconds']:.0f} s")
         document = {"settings": asdict(settings), "targets": targets, "methods": entries}
         document["seconds"] = time.perf_counter() - started
-        title = f"Iterations to converge over {settings.num_seeds} seeds (0.5 mm, cap {settings.max_iterations})"
+        title = (
+            f"Iterations to converge over {settings.num_seeds} seeds "
+            f"(max(|e1|, |e2|) < {settings.tolerance * 1e3:g} mm, cap {settings.max_iterations})"
+        )
         figure = study_figure(boxes, title, settings.max_iterations)
         written = [save_figure(figure, out / "study_boxplot.png")]
         written.append(write_text(out / "study.md", study_markdown(document)))

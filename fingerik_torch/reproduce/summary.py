@@ -1,7 +1,9 @@
 """The summary tables of ``fingerik reproduce``: per finger, as a JSON-ready dict and as markdown.
 
 Numbers are rounded to 6 significant digits so that the JSON of a seed is the same from run to run
-and readable; lengths in millimetres, angles in degrees.
+and readable; lengths in millimetres, angles in degrees. The errors are the paper's e1, e2 (eqs 13-14,
+desired minus actual), and the tolerance applies to its acceptance measure max(|e1|, |e2|) (Sec. 4),
+not to the fingertip distance: a tip up to sqrt(2) times the tolerance away can pass.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def finger_summary(run: FingerRun, tolerance: float) -> dict[str, Any]:
         "status": run.status_names,
         "targets_mm": significant(run.targets * MM),
         "final_errors_mm": significant(run.errors * MM),
-        "max_final_error_mm": significant(np.abs(run.errors).max() * MM),
+        "max_final_axis_error_mm": significant(np.abs(run.errors).max() * MM),  # max(|e1|, |e2|) over the targets
         "accepted_joints_deg": significant(run.joints * DEG),
         "eta0": significant(rates[0]) if rates.size else None,
         "eta_min": significant(rates.min()) if rates.size else None,
@@ -76,15 +78,19 @@ def summary_markdown(summaries: Sequence[dict[str, Any]], settings: dict[str, An
         "",
         "Settings: " + ", ".join(f"{key} = {value}" for key, value in settings.items()),
         "",
+        f"A target is accepted (SOLVED) when the paper's acceptance measure max(abs(e1), abs(e2)) is below the "
+        f"tolerance, {settings['tolerance'] * MM:g} mm (Sec. 4); e = desired - actual (eqs 13-14).",
+        "",
         "| finger | targets solved | iterations, first target (initial posturing) | later targets: median (max) "
-        "| total iterations | max final error (mm) | eta(0) | eta range | theta2,max (deg) | theta2* (deg) |",
+        "| total iterations | largest final max(abs(e1), abs(e2)) (mm) | eta(0) | eta range | theta2,max (deg) "
+        "| theta2* (deg) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summaries:
         lines.append(
             f"| {s['finger']} | {s['solved']}/{s['targets']} | {s['first_target_iterations']} "
             f"| {_number(s['later_iterations_median'])} ({_number(s['later_iterations_max'])}) "
-            f"| {s['total_iterations']} | {s['max_final_error_mm']:.4f} | {_number(s['eta0'], '.4g')} "
+            f"| {s['total_iterations']} | {s['max_final_axis_error_mm']:.4f} | {_number(s['eta0'], '.4g')} "
             f"| {_number(s['eta_min'], '.3g')} .. {_number(s['eta_max'], '.3g')} "
             f"| {s['theta2_max_deg']:.2f} | {s['theta2_singular_deg']:.2f} |"
         )
