@@ -188,3 +188,20 @@ def test_mimic_leader_outside_the_loaded_subtree():
     problem = "'pinky_proximal_joint' refers to the joint 'ring_proximal_joint', outside the loaded tree"
     with pytest.raises(ValueError, match=problem):
         load_hand(HANDS / "svh_like.urdf", root="pinky_base")
+
+
+# the README --------------------------------------------------------------------------------------
+def test_readme_real_hands_example_runs():
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = text.split("## Real hands", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    exec(compile(code, "README.md real hands", "exec"), {})
+
+
+def test_skeleton_figure_draws_every_link_of_every_pose():
+    from fingerik_torch.model.draw import real_hands_figure
+
+    figure = real_hands_figure(("coupled_hand",), fractions=(0.0, 0.5))
+    (axes,) = figure.axes
+    links = len(load_hand("coupled_hand").link_names)
+    assert len(axes.lines) == 2 * (links - 1)  # one segment per link but the root, per pose
+    assert "6 independent, 12 joints (6 mimic)" in axes.get_title()
