@@ -180,3 +180,13 @@ def test_bad_inputs_raise(kwargs, error, match):
     arguments = {"targets": torch.tensor([[0.05, 0.05]], dtype=torch.float64), **kwargs}
     with pytest.raises(error, match=match):
         solve_online(CoupledFinger("index"), **arguments)
+
+
+def test_results_are_ordinary_tensors_autograd_can_use():
+    """The fused loop runs under inference mode; what it returns is not an inference tensor."""
+    finger = CoupledFinger("middle")
+    result = solve_online(finger, paper_trajectory("middle", num=2, x_range=FLEXION_FIRST), seed=0, max_iterations=50)
+    assert not any(value.is_inference() for value in result.to_dict().values())
+    weight = torch.ones(2, dtype=torch.float64, requires_grad=True)
+    (result.theta * weight).sum().backward()
+    assert torch.equal(weight.grad, result.theta.sum(0))

@@ -208,6 +208,106 @@ def test_study_writes_its_table_and_box_plot(tmp_path):
     assert all(f"| {name} |" in text for name in by_name)
 
 
+# The table rows of ``StudySettings(num_seeds=3, num_targets=3, max_iterations=600)`` as the study printed
+# them before its adaptive and fixed rates moved to the fused update (autograd and AdaptiveLR.step then),
+# without the run time column: index finger, then middle finger.
+SMALL_STUDY_ROWS = [
+    (
+        "adaptive (documented)",
+        "487 [440, 518]",
+        "107 [88, 118]",
+        "557 [540, 606]",
+    ),
+    (
+        "adaptive (literal)",
+        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
+        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
+        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
+    ),
+    (
+        "fixed 1 eta(0)",
+        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
+        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
+        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
+    ),
+    (
+        "fixed 2 eta(0)",
+        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
+        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
+        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
+    ),
+    (
+        "fixed 5 eta(0)",
+        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
+        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
+        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
+    ),
+    (
+        "fixed 10 eta(0)",
+        "550 [488, 552]",
+        "≥ 1051 [≥ 971, ≥ 1057], 1/3 conv.",
+        "≥ 1490 [≥ 1468, ≥ 1546], 1/3 conv.",
+    ),
+    (
+        "Adam (lr=0.01)",
+        "138 [125, 162]",
+        "236 [223, 358]",
+        "374 [348, 520]",
+    ),
+    (
+        "adaptive (documented)",
+        "206 [194, 319]",
+        "92 [74, 106]",
+        "326 [300, 406]",
+    ),
+    (
+        "adaptive (literal)",
+        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
+        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
+        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
+    ),
+    (
+        "fixed 1 eta(0)",
+        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
+        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
+        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
+    ),
+    (
+        "fixed 2 eta(0)",
+        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
+        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
+        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
+    ),
+    (
+        "fixed 5 eta(0)",
+        "413 [360, ≥ 506], 2/3 conv.",
+        "≥ 1200 [≥ 1126, ≥ 1200], 0/3 conv.",
+        "≥ 1613 [≥ 1560, ≥ 1633], 0/3 conv.",
+    ),
+    (
+        "fixed 10 eta(0)",
+        "197 [182, 298]",
+        "786 [670, 810]",
+        "983 [968, 992]",
+    ),
+    (
+        "Adam (lr=0.01)",
+        "141 [122, 146]",
+        "219 [206, 352]",
+        "360 [329, 498]",
+    ),
+]
+
+
+def test_the_small_study_reproduces_its_table_rows(tmp_path):
+    from fingerik_torch.reproduce.study import StudySettings, run_study
+
+    run_study(StudySettings(num_seeds=3, num_targets=3, max_iterations=600), tmp_path, progress=False)
+    lines = (tmp_path / "study.md").read_text().splitlines()
+    rows = [line.strip("|").split(" | ") for line in lines if line.startswith("| ") and "| method |" not in line]
+    assert [tuple(cell.strip() for cell in row[:-1]) for row in rows] == SMALL_STUDY_ROWS  # without the run time
+
+
 def test_adam_online_batch_equals_single_networks_and_a_plain_adam_loop():
     """Networks batched side by side converge in the same iterations as each alone, and alone as a
     textbook torch.optim.Adam loop on one network (first target: no network sits out an update)."""

@@ -14,6 +14,7 @@ __all__ = ["SUITES", "main"]
 SUITES: dict[str, str] = {
     "finger": "finger",
     "hand_fk": "hand_fk",
+    "learner": "learner",
 }
 """Suite name -> module of this package."""
 

@@ -187,6 +187,21 @@ def _make_update(
     return AutogradUpdate(net, lengths, coupling, built)
 
 
+def _learn(
+    learner: FusedUpdate | AutogradUpdate, schedule: TargetScheduler, recorder: TraceRecorder, check_every: int
+) -> None:
+    """Fig. 2's loop: forward, judge, update, record, until no network has a target left. Whether any has
+    is asked every ``check_every`` iterations (a host synchronisation); the rows past the last
+    acceptance are trimmed by the caller."""
+    iteration = 0
+    while iteration % check_every or schedule.any_active():
+        index = schedule.index
+        theta, errors = learner.forward(schedule.desired)
+        moved = schedule.step(theta, errors, iteration)
+        recorder.record(index, theta, errors, learner.update(moved), moved)
+        iteration += 1
+
+
 def solve_online(
     finger: CoupledChain,
     targets: Tensor,
@@ -249,14 +264,8 @@ def solve_online(
     reachable = finger.is_reachable(targets).reshape(count, size)
     schedule = TargetScheduler(flat, finite & reachable, tolerance, max_iterations)
     recorder = TraceRecorder(trace)
-    check_every = 1 if targets.device.type == "cpu" else CHECK_EVERY  # later rows are trimmed
-    iteration = 0
-    while iteration % check_every or schedule.any_active():
-        index = schedule.index
-        theta, errors = learner.forward(schedule.desired)
-        moved = schedule.step(theta, errors, iteration)
-        recorder.record(index, theta, errors, learner.update(moved), moved)
-        iteration += 1
+    with torch.inference_mode(isinstance(learner, FusedUpdate)):  # no autograd at all; the results are copies
+        _learn(learner, schedule, recorder, check_every=1 if targets.device.type == "cpu" else CHECK_EVERY)
     learner.write_back()
 
     theta_out, within, iterations, accepted_at = schedule.accepted()

@@ -274,10 +274,10 @@ def adaptive_rate_update(
     alpha = sigma * torch.log10(1.0 + change)  # literal: NaN for Delta_e <= -1 unit, never selected
     if documented:
         passed = torch.exp(-ratio) < xi  # eqs 30 and 32 with |Delta_e|
-        factor = torch.where(increase, 1.0 + alpha, 1.0 - alpha.clamp(max=max_decrease))  # eqs 31, 33
+        factor = torch.where(increase, 1.0 + alpha, torch.rsub(alpha.clamp(max=max_decrease), 1.0))  # eqs 31, 33
     else:
         passed = torch.exp(torch.where(increase, -ratio, ratio)) < xi  # eqs 30, 32
-        factor = torch.where(increase, 1.0 + alpha, 1.0 - alpha)  # eqs 31, 33
+        factor = torch.where(increase, 1.0 + alpha, torch.rsub(alpha, 1.0))  # eqs 31, 33: 1 + alpha, 1 - alpha
     return RateState(  # a check starts the runs and the window again
         eta=torch.where(check & passed, state.eta * factor, state.eta),
         errors=errors,
@@ -311,9 +311,9 @@ def rate_step(
     eta = torch.where(state.eta > 0, state.eta, largest * settings.eta0_per_metre)  # eq. 27 where no rate is set
     moved = (eta > 0) & (largest < math.inf)  # finite errors and a rate to step with
     if active is not None:
-        moved = moved & active
+        moved &= active
     new = adaptive_rate_update(
-        state._replace(eta=eta),
+        RateState(eta, *state[1:]),
         errors / settings.error_unit,  # e_k in error units
         xi,
         settings.sigma,
@@ -322,6 +322,12 @@ def rate_step(
         settings.rule,
         settings.max_decrease,
     )
-    per_network = moved.unsqueeze(-1)  # against the errors (..., K)
-    kept = (torch.where(per_network if a is new.errors else moved, a, b) for a, b in zip(new, state, strict=True))
-    return RateState(*kept), steps + moved, moved
+    kept = RateState(
+        torch.where(moved, new.eta, state.eta),
+        torch.where(moved.unsqueeze(-1), new.errors, state.errors),
+        torch.where(moved, new.run_down, state.run_down),
+        torch.where(moved, new.run_up, state.run_up),
+        torch.where(moved, new.window_steps, state.window_steps),
+        torch.where(moved, new.window_change, state.window_change),
+    )
+    return kept, steps + moved, moved

@@ -102,9 +102,10 @@ class FusedUpdate:
             self.desired, self.desired_t = desired, desired.T
             self.z = torch.cat((self.ones, self.desired_t))[None]
 
-    @torch.no_grad()
     def forward(self, desired: Tensor) -> tuple[Tensor, Tensor]:
-        """theta and errors ``(B, 2)`` for the desired fingertips ``(B, 2)``; keeps what ``update`` needs."""
+        """theta and errors ``(B, 2)`` for the desired fingertips ``(B, 2)``; keeps what ``update`` needs.
+
+        No autograd (and no ``no_grad`` needed): every tensor here is a detached copy."""
         self._inputs(desired)
         hidden1 = (self.w_hidden1 * self.z).sum(1)  # eq. 8: I_j (M, B)
         torch.sigmoid(hidden1 if self.slope1 is None else self.slope1 * hidden1, out=self.h1_units)  # eq. 7
@@ -121,7 +122,6 @@ class FusedUpdate:
         self.saved = (u, h2, sums, errors, errors.T)
         return torch.stack((theta1, theta2), -1), self.saved[-1]
 
-    @torch.no_grad()
     def update(self, mask: Tensor) -> Tensor:
         """Step the networks in ``mask`` ``(B,)`` from the last forward pass; returns the rates ``(B,)``."""
         u, h2, sums, errors, errors_by_network = self.saved
