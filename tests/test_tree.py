@@ -164,7 +164,7 @@ def test_batch_shapes(shape, generator):
 
 
 def test_large_batches_in_blocks_give_the_same_answer(generator):
-    """On the CPU, N above a block (2^14 float64 samples) runs block by block."""
+    """On the CPU, N above a block (2^14 float64 samples for the tips, 4096 for the rest) runs block by block."""
     tree = load_hand(FILES["gripper"])
     q = random_q(tree, (20_000,), generator)
     parts = (q[:7], q[7:16_390], q[16_390:])

@@ -73,27 +73,28 @@ def frames_by_depth(
     batched product: row i of R_p C is C^T (11, 3) @ R_p[i] (3, N).
 
     Returns:
-        rotations ``(n, 3, 3, N)``, positions ``(n, 3, N)``, origins ``(n, 3, N)`` (the joint frame's origin
-        before a prismatic displacement) and axes ``(n, 3, N)`` (the unit joint axes), in the root frame.
+        rotations ``(n + 1, 3, 3, N)`` and positions ``(n + 1, 3, N)`` of the joint frames and the root (last),
+        origins ``(n, 3, N)`` (the joint frame's origin before a prismatic displacement) and axes
+        ``(n, 3, N)`` (the unit joint axes), in the root frame.
     """
     samples = sin.shape[-1]
-    rotations, positions, origins, axes = [sin.new_zeros(0, 3, 3, samples)], [], [], []
-    for values in (positions, origins, axes):
-        values.append(sin.new_zeros(0, 3, samples))
+    rotations, positions, origins, axes = [], [], [], []
     for start, end, parent, constants in levels:
         s, c = sin[start:end, None, None], versine[start:end, None, None]  # (k, 1, 1, N)
         if start == 0:  # depth 1: the parent is the root, R_p C = C
-            u = constants[..., None]  # (k, 3, 11, 1)
+            u = constants[..., None].expand(-1, -1, -1, samples)  # (k, 3, 11, N)
         else:
             parent_rotation = rotations[-1][parent].reshape(3 * (end - start), 3, samples)
             u = torch.bmm(constants, parent_rotation).reshape(end - start, 3, 11, samples)  # R_p C
         rotations.append(torch.addcmul(torch.addcmul(u[:, :, 0:3], s, u[:, :, 3:6]), c, u[:, :, 6:9]))
-        origin = u[:, :, 9] if start == 0 else u[:, :, 9] + positions[-1][parent]
-        axis = u[:, :, 10]
-        origins.append(origin.expand(-1, -1, samples))
-        axes.append(axis.expand(-1, -1, samples))
-        positions.append(origins[-1] if slide is None else torch.addcmul(origin, slide[start:end, None], axis))
-    return tuple(torch.cat(values) for values in (rotations, positions, origins, axes))
+        origins.append(u[:, :, 9] if start == 0 else u[:, :, 9] + positions[-1][parent])
+        axes.append(u[:, :, 10])
+        positions.append(origins[-1] if slide is None else torch.addcmul(origins[-1], slide[start:end, None], axes[-1]))
+    rotations.append(torch.eye(3, dtype=sin.dtype, device=sin.device)[None, ..., None].expand(1, 3, 3, samples))
+    positions.append(sin.new_zeros(1, 3, samples))
+    positions = torch.cat(positions)
+    origins = positions[:-1] if slide is None else torch.cat([sin.new_zeros(0, 3, samples), *origins])
+    return torch.cat(rotations), positions, origins, torch.cat([sin.new_zeros(0, 3, samples), *axes])
 
 
 def points(rotations: Tensor, positions: Tensor, frame: Tensor, offsets: Tensor) -> Tensor:
@@ -101,15 +102,17 @@ def points(rotations: Tensor, positions: Tensor, frame: Tensor, offsets: Tensor)
     return (rotations[frame] * offsets[:, None, :, 0, None]).sum(2) + positions[frame]
 
 
-def jacobian_columns(tips: Tensor, origins: Tensor, axes: Tensor, pairs: Tensor, prismatic: Tensor) -> Tensor:
+def jacobian_columns(tips: Tensor, origins: Tensor, axes: Tensor, pairs: Tensor, prismatic: Tensor | None) -> Tensor:
     """``(P, 3, N)`` d tip_t / d theta_j for the P (tip, joint) pairs where joint j moves tip t:
     a x (tip - o) for a revolute joint, a for a prismatic one.
 
     Args:
         tips: ``(T, 3, N)``; origins, axes: ``(n, 3, N)`` from ``frames_by_depth``.
         pairs: ``(2, P)`` tip and joint index of each pair.
-        prismatic: ``(P, 1, 1)`` True where the pair's joint is prismatic.
+        prismatic: ``(P, 1, 1)`` True where the pair's joint is prismatic, or None if none is.
     """
     tip, joint = pairs
     axis = axes[joint]  # (P, 3, N)
-    return torch.where(prismatic, axis, torch.linalg.cross(axis, tips[tip] - origins[joint], dim=1))
+    (a0, a1, a2), (b0, b1, b2) = axis.unbind(1), (tips[tip] - origins[joint]).unbind(1)
+    columns = torch.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), dim=1)  # a x (tip - o)
+    return columns if prismatic is None else torch.where(prismatic, axis, columns)

@@ -23,8 +23,10 @@ from .layout import Layout
 
 __all__ = ["KinematicTree"]
 
-_BLOCK_BYTES = 2**17
-"""Samples per block on the CPU: this many bytes of one coordinate (2^15 float32, 2^14 float64)."""
+_TIP_BLOCK_BYTES = 2**17
+"""Samples per block of ``forward`` on the CPU: this many bytes of one coordinate (2^15 float32, 2^14 float64)."""
+_FRAME_BLOCK = 4096
+"""Samples per block of ``jacobian`` and ``frames`` on the CPU (their intermediates hold every joint frame)."""
 
 
 class KinematicTree(nn.Module):
@@ -118,22 +120,17 @@ class KinematicTree(nn.Module):
         """World rotations ``(n + 1, 3, 3, N)`` and positions ``(n + 1, 3, N)`` of the joint frames and the
         root (last), the joint origins and axes ``(n, 3, N)``, and A."""
         sin, versine, slide, matrix = self._angles(flat)
-        dtype, samples = flat.dtype, flat.shape[0]
+        dtype = flat.dtype
         levels = [
             (start, end, getattr(self, parent), getattr(self, constants).to(dtype))
             for start, end, parent, constants in self._levels
         ]
-        rotations, positions, origins, axes = kernel.frames_by_depth(sin, versine, slide, levels)
-        root_rotation = torch.eye(3, dtype=dtype, device=flat.device)[None, ..., None].expand(1, 3, 3, samples)
-        rotations = torch.cat((rotations, root_rotation))
-        positions = torch.cat((positions, positions.new_zeros(1, 3, samples)))
-        return rotations, positions, origins, axes, matrix
+        return (*kernel.frames_by_depth(sin, versine, slide, levels), matrix)
 
-    def _per_block(self, function: Callable[[Tensor], Tensor], q: Tensor, shape: tuple[int, ...]) -> Tensor:
+    def _per_block(self, function: Callable[[Tensor], Tensor], q: Tensor, shape: tuple[int, ...], size: int) -> Tensor:
         """``function`` of q ``(..., D)`` flattened to ``(N, D)``, reshaped to ``(..., *shape)``; on the CPU in
-        blocks of samples whose intermediates stay in the cache (2-4x faster at N = 1e6)."""
+        blocks of ``size`` samples whose intermediates stay in the cache (2-4x faster at N = 1e6)."""
         flat = q.reshape(math.prod(q.shape[:-1]), self.dof)
-        size = _BLOCK_BYTES // flat.element_size()
         if flat.device.type == "cpu" and flat.shape[0] > size:
             result = torch.cat([function(block) for block in flat.split(size)])
         else:
@@ -142,15 +139,17 @@ class KinematicTree(nn.Module):
 
     def forward(self, q: Tensor) -> Tensor:
         """Tip positions ``(..., T, 3)`` in metres in the root link's frame."""
-        return self._per_block(self._tips, self.check_q(q), (len(self.tip_names), 3))
+        q = self.check_q(q)
+        return self._per_block(self._tips, q, (len(self.tip_names), 3), _TIP_BLOCK_BYTES // q.element_size())
 
     def jacobian(self, q: Tensor) -> Tensor:
         """Analytic Jacobian ``(..., T, 3, D)`` = J_full(A q + b) A, from the joint axes."""
-        return self._per_block(self._jacobian, self.check_q(q), (len(self.tip_names), 3, self.dof))
+        shape = (len(self.tip_names), 3, self.dof)
+        return self._per_block(self._jacobian, self.check_q(q), shape, _FRAME_BLOCK)
 
     def frames(self, q: Tensor) -> Tensor:
         """Poses ``(..., L, 4, 4)`` of all links in the root link's frame, in the order of ``link_names``."""
-        return self._per_block(self._frames, self.check_q(q), (len(self.link_names), 4, 4))
+        return self._per_block(self._frames, self.check_q(q), (len(self.link_names), 4, 4), _FRAME_BLOCK)
 
     def joints(self, q: Tensor) -> Tensor:
         """The moving joints ``(..., n)`` = A q + b, in the order of ``full_joint_names``."""
@@ -176,7 +175,8 @@ class KinematicTree(nn.Module):
     def _jacobian(self, flat: Tensor) -> Tensor:
         rotations, positions, origins, axes, matrix = self._world(flat)
         tips = kernel.points(rotations, positions, self.tip_frame, self.tip_offsets.to(flat.dtype))  # (T, 3, N)
-        columns = kernel.jacobian_columns(tips, origins, axes, self.pairs, self.pair_prismatic)  # (P, 3, N)
+        prismatic = self.pair_prismatic if self._has_prismatic else None
+        columns = kernel.jacobian_columns(tips, origins, axes, self.pairs, prismatic)  # (P, 3, N)
         tip_of_pair = self.pair_tips.to(flat.dtype)  # (P, T, 1) one-hot
         coupled = (tip_of_pair * matrix[self.pairs[1]][:, None, :]).flatten(1)  # (P, T D): A's rows per tip
         jacobian = torch.tensordot(columns, coupled, dims=([0], [0]))  # (3, N, T D)
