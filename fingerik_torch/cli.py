@@ -11,6 +11,7 @@ import math
 import os
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import NoReturn
 
 import torch
@@ -148,6 +149,73 @@ def benchmark(args: argparse.Namespace) -> int:
     return benchmark_main(list(args.arguments))
 
 
+def solve(args: argparse.Namespace) -> int:
+    """Solve a .npy/.csv file of targets with a finger or a hand (``fingerik_torch.solve.command``)."""
+    from .solve.command import SolveInputError, SolveJob, run_solve
+
+    job = SolveJob(
+        model=args.model,
+        targets=args.targets,
+        out=args.out,
+        tips=args.tips,
+        output_format=args.format,
+        chunk=args.chunk,
+        restarts=args.restarts,
+        tolerance=args.tolerance,
+        dtype=torch.float32 if args.dtype == "float32" else torch.float64,
+        solver=args.solver,
+        weights=args.weights,
+        progress=not args.quiet,
+    )
+    try:
+        counts, paths = run_solve(job)
+    except SolveInputError as error:
+        raise CommandError(str(error)) from None
+    print(", ".join(f"{name} {count:,}" for name, count in counts.items()))
+    for path in paths:
+        print(path)
+    return 0
+
+
+def _names(text: str) -> tuple[str, ...]:
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    if not names:
+        raise argparse.ArgumentTypeError("expected link names separated by commas, e.g. index_tip,thumb_tip")
+    return names
+
+
+def _weights(text: str) -> tuple[float, ...]:
+    try:
+        weights = tuple(float(value) for value in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
+    if not all(math.isfinite(value) and value >= 0 for value in weights):
+        raise argparse.ArgumentTypeError(f"weights must be finite and >= 0, got {text!r}")
+    return weights
+
+
+def _add_solve_parser(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "solve",
+        help="solve a .npy/.csv file of fingertip targets (N x 2 for a finger, N x T x 3 for a hand)",
+        description="Solve the targets of a .npy or .csv file with a finger or a hand, chunk by chunk, and write "
+        "the joints, the errors and the statuses (.npy or .csv) to --out.",
+    )
+    parser.add_argument("model", help="a paper finger (index, middle, ring, little), a bundled hand or a URDF file")
+    parser.add_argument("targets", type=Path, help="N x 2 (x, y), N x T x 3 or N x 3T targets in metres")
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
+    parser.add_argument("--tips", type=_names, default=None, metavar="LINKS", help="tip links of a hand, in order")
+    parser.add_argument("--format", choices=("npy", "csv"), default=None, help="outputs (default: the targets')")
+    parser.add_argument("--chunk", type=_count(1), default=65_536, metavar="N", help="targets per chunk")
+    parser.add_argument("--restarts", type=_count(1), default=1, metavar="K", help="starts per target (default 1)")
+    parser.add_argument("--tolerance", type=_positive_float, default=None, metavar="M", help="SOLVED within, m")
+    parser.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="(default float64)")
+    parser.add_argument("--solver", choices=("dls", "exact"), default="dls", help="exact: the paper's fingers only")
+    parser.add_argument("--weights", type=_weights, default=None, metavar="W", help="per-tip weights w1,w2,...")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(run=solve)
+
+
 def _add_learning_options(parser: argparse.ArgumentParser, max_iterations: int) -> None:
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     parser.add_argument(
@@ -205,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="torch.optim.Adam's lr (default 0.01)"
     )
     study_parser.set_defaults(run=study)
+
+    _add_solve_parser(commands)
 
     benchmark_parser = commands.add_parser(
         "benchmark", help="the benchmark against pytorch-kinematics and plain PyTorch (see its --help)", add_help=False

@@ -15,6 +15,7 @@ SUITES: dict[str, str] = {
     "finger": "finger",
     "hand_fk": "hand_fk",
     "learner": "learner",
+    "hand_ik": "hand_ik",
 }
 """Suite name -> module of this package."""
 

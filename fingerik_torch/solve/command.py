@@ -1,0 +1,286 @@
+"""``fingerik solve``: a file of fingertip targets solved with a named model, streamed in chunks.
+
+Targets come from ``.npy`` (read through a memory map) or ``.csv`` (read a chunk of lines at a time, an
+optional header line skipped), so a file larger than memory is solved chunk by chunk:
+
+* ``N x 2`` (x, y) in metres: a planar finger, the paper's preset (``index``, ``middle``, ``ring``,
+  ``little``: ``CoupledFinger``) or a URDF finger file (``load_urdf``);
+* ``N x T x 3`` (``.npy``) or ``N x 3T`` (x, y, z of each tip in turn): a hand, a bundled model or a URDF
+  file (``load_hand``, ``--tips`` choosing and ordering the T tip links).
+
+The outputs go to ``--out`` as ``.npy`` (written through memory maps) or one ``results.csv``: the
+joints ``(N, D)``, the worst tip error ``(N,)`` in metres, each tip's error ``(N, T)`` (hands) and the
+status ``(N,)`` (int8 codes of ``Status``, ``status.txt`` names them; the CSV spells them). Any problem
+with the inputs raises ``SolveInputError`` with a one-line message naming the file.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import torch
+
+from ..finger import CoupledFinger
+from ..spec import PRESETS
+from ..status import Status
+from .dls import solve_dls
+from .exact import solve_exact
+
+__all__ = ["SolveInputError", "SolveJob", "run_solve"]
+
+SUFFIXES = (".npy", ".csv")
+
+
+class SolveInputError(ValueError):
+    """A bad targets file, model or option; the message is one line."""
+
+
+@dataclass
+class SolveJob:
+    """What ``fingerik solve`` was asked to do."""
+
+    model: str
+    targets: Path
+    out: Path
+    tips: Sequence[str] | None = None
+    output_format: str | None = None  # "npy" or "csv"; None: the targets' format
+    chunk: int = 65_536
+    restarts: int = 1
+    tolerance: float | None = None
+    dtype: torch.dtype = torch.float64
+    solver: str = "dls"
+    weights: Sequence[float] | None = None
+    progress: bool = True
+
+
+# reading ------------------------------------------------------------------------------------------
+class _Targets:
+    """Rows of a targets file: ``count``, ``width`` (numbers per row) and ``chunks(size)`` of float64 arrays."""
+
+    def __init__(self, path: Path) -> None:
+        if path.suffix.lower() not in SUFFIXES:
+            raise SolveInputError(f"{path}: targets must be a .npy or .csv file, got {path.suffix or 'no suffix'!r}")
+        if not path.is_file():
+            raise SolveInputError(f"{path}: no such file")
+        self.path = path
+        self.csv = path.suffix.lower() == ".csv"
+        self.count, self.width, self.shape, self._array, self._header = self._csv() if self.csv else self._npy()
+
+    def _npy(self) -> tuple[int, int, tuple[int, ...], np.ndarray, bool]:
+        try:
+            array = np.load(self.path, mmap_mode="r", allow_pickle=False)
+        except (ValueError, OSError, EOFError) as error:
+            raise SolveInputError(f"{self.path}: not a readable .npy array ({error})") from None
+        if not isinstance(array, np.ndarray) or array.dtype.kind not in "fiu":
+            kind = getattr(array, "dtype", type(array).__name__)
+            raise SolveInputError(f"{self.path}: expected an array of numbers, got {kind}")
+        if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[-1] != 3):
+            raise SolveInputError(
+                f"{self.path}: expected targets N x 2 (a finger), N x T x 3 or N x 3T (a hand), got {array.shape}"
+            )
+        return array.shape[0], math.prod(array.shape[1:]), tuple(array.shape[1:]), array, False
+
+    def _csv(self) -> tuple[int, int, tuple[int, ...], None, bool]:
+        try:
+            with self.path.open("r", encoding="utf-8") as file:
+                first = file.readline()
+                header = bool(first.strip()) and not any(map(_number, first.split(",")))
+                if header:
+                    first = file.readline()
+                width = len(first.split(",")) if first.strip() else 0
+                count = (1 if first.strip() else 0) + sum(1 for line in file if line.strip())
+        except (OSError, UnicodeDecodeError) as error:
+            raise SolveInputError(f"{self.path}: cannot read the file ({error})") from None
+        if not count:
+            raise SolveInputError(f"{self.path}: no targets in the file (expected rows of x, y[, z, ...] numbers)")
+        return count, width, (width,), None, header
+
+    def chunks(self, size: int) -> Iterator[np.ndarray]:
+        """``(n, width)`` float64 arrays of consecutive rows, n <= ``size``."""
+        if not self.csv:
+            for start in range(0, self.count, size):
+                yield np.array(self._array[start : start + size], dtype=np.float64).reshape(-1, self.width)
+            return
+        with self.path.open("r", encoding="utf-8") as file:
+            if self._header:
+                file.readline()
+            lines = (line for line in file if line.strip())
+            row = 1 + self._header
+            while True:
+                block = list(itertools.islice(lines, size))
+                if not block:
+                    return
+                yield self._parse(block, row)
+                row += len(block)
+
+    def _parse(self, lines: list[str], first_row: int) -> np.ndarray:
+        values = np.empty((len(lines), self.width), dtype=np.float64)
+        for index, line in enumerate(lines):
+            fields = line.split(",")
+            if len(fields) != self.width:
+                raise SolveInputError(
+                    f"{self.path}: line {first_row + index} has {len(fields)} values, expected {self.width}"
+                )
+            try:
+                values[index] = [float(text) for text in fields]
+            except ValueError:
+                raise SolveInputError(
+                    f"{self.path}: line {first_row + index} is not numbers: {line.strip()[:60]!r}"
+                ) from None
+        return values
+
+
+def _number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+# the model ----------------------------------------------------------------------------------------
+@dataclass
+class _Model:
+    model: Any
+    planar: bool
+    joint_names: tuple[str, ...]
+    tip_names: tuple[str, ...]
+
+
+def _load_model(job: SolveJob, targets: _Targets) -> _Model:
+    from ..urdf import load_hand, load_urdf
+
+    planar = targets.shape == (2,)  # N x 2
+    try:
+        if planar:
+            if job.tips:
+                raise SolveInputError("--tips applies to hands (targets N x T x 3); these targets are N x 2, a finger")
+            model = CoupledFinger(job.model) if job.model.lower() in PRESETS else load_urdf(job.model)
+            return _Model(model, True, ("theta1", "theta2"), ("tip",))
+        model = load_hand(job.model, tips=job.tips)
+    except SolveInputError:
+        raise
+    except (ValueError, OSError, KeyError) as error:
+        raise SolveInputError(f"cannot load the model {job.model!r}: {error}".replace("\n", " ")) from None
+    tips = len(model.tip_names)
+    if targets.width != 3 * tips:
+        raise SolveInputError(
+            f"{targets.path}: rows of {targets.width} numbers do not fit {job.model!r}, whose {tips} tips "
+            f"{list(model.tip_names)} need {3 * tips} (x, y, z each; N x 2 targets are for a finger)"
+        )
+    if job.solver != "dls":
+        raise SolveInputError(f"--solver {job.solver} serves the paper's planar fingers; hands use dls")
+    return _Model(model, False, tuple(model.joint_names), tuple(model.tip_names))
+
+
+# writing ------------------------------------------------------------------------------------------
+class _NpyOutputs:
+    """``joints.npy``, ``errors.npy``, ``tip_errors.npy`` (hands) and ``status.npy`` through memory maps."""
+
+    def __init__(self, out: Path, count: int, model: _Model) -> None:
+        shapes = {
+            "joints": ((count, len(model.joint_names)), np.float64),
+            "errors": ((count,), np.float64),
+            "status": ((count,), np.int8),
+        }
+        if not model.planar:
+            shapes["tip_errors"] = ((count, len(model.tip_names)), np.float64)
+        self.paths = {name: out / f"{name}.npy" for name in shapes}
+        self.arrays = {
+            name: np.lib.format.open_memmap(self.paths[name], mode="w+", dtype=dtype, shape=shape)
+            for name, (shape, dtype) in shapes.items()
+        }
+        names = out / "status.txt"
+        names.write_text("".join(f"{member.value} {member.name}: {member.explanation}\n" for member in Status))
+        self.paths["status names"] = names
+        self.row = 0
+
+    def write(self, values: dict[str, np.ndarray]) -> None:
+        count = len(values["status"])
+        for name, array in self.arrays.items():
+            array[self.row : self.row + count] = values[name]
+        self.row += count
+
+    def close(self) -> None:
+        for array in self.arrays.values():
+            array.flush()
+
+
+class _CsvOutputs:
+    """One ``results.csv``: status name, worst error, each tip's error (hands), the joints."""
+
+    def __init__(self, out: Path, count: int, model: _Model) -> None:
+        self.paths = {"results": out / "results.csv"}
+        self.file: TextIO = self.paths["results"].open("w", encoding="utf-8", newline="")
+        self.planar = model.planar
+        tips = [] if model.planar else [f"error_{name}" for name in model.tip_names]
+        self.file.write(",".join(["status", "error", *tips, *model.joint_names]) + "\n")
+
+    def write(self, values: dict[str, np.ndarray]) -> None:
+        names = [Status(int(code)).name for code in values["status"]]
+        columns = [values["errors"][:, None]] + ([] if self.planar else [values["tip_errors"]]) + [values["joints"]]
+        numbers = np.concatenate(columns, axis=1)
+        self.file.writelines(
+            name + "," + ",".join(repr(float(value)) for value in row) + "\n"
+            for name, row in zip(names, numbers, strict=True)
+        )
+
+    def close(self) -> None:
+        self.file.close()
+
+
+# solving ------------------------------------------------------------------------------------------
+def _solve_chunk(job: SolveJob, model: _Model, rows: np.ndarray) -> dict[str, np.ndarray]:
+    device = model.model.limits.device
+    targets = torch.from_numpy(rows).to(device=device, dtype=job.dtype)
+    options = {"tolerance": job.tolerance} if job.tolerance is not None else {}
+    if model.planar and job.solver == "exact":
+        result = solve_exact(model.model, targets, **options)
+    elif model.planar:
+        result = solve_dls(model.model, targets, restarts=job.restarts, **options)
+    else:
+        targets = targets.reshape(len(rows), len(model.tip_names), 3)
+        weights = None if job.weights is None else torch.tensor(job.weights, dtype=job.dtype, device=device)
+        result = solve_dls(model.model, targets, weights=weights, restarts=job.restarts, **options)
+    values = {
+        "joints": result.theta.detach().double().cpu().numpy(),
+        "errors": result.error.double().cpu().numpy(),
+        "status": result.status.cpu().numpy(),
+    }
+    if not model.planar:
+        values["tip_errors"] = result.tip_error.double().cpu().numpy()
+    return values
+
+
+def run_solve(job: SolveJob, progress_stream: TextIO | None = None) -> tuple[dict[str, int], list[Path]]:
+    """Solve every target of ``job.targets``; returns (how many targets got each status, the files written)."""
+    from ..reproduce.io import prepare_output_dir
+    from ..reproduce.progress import Progress
+
+    targets = _Targets(job.targets)
+    model = _load_model(job, targets)
+    if job.weights is not None and (model.planar or len(job.weights) != len(model.tip_names)):
+        expected = "none (a finger)" if model.planar else f"{len(model.tip_names)}, one per tip {list(model.tip_names)}"
+        raise SolveInputError(f"--weights: got {len(job.weights)} weights, expected {expected}")
+    output_format = job.output_format or ("csv" if targets.csv else "npy")
+    out = prepare_output_dir(job.out)
+    outputs = (_CsvOutputs if output_format == "csv" else _NpyOutputs)(out, targets.count, model)
+    counts = dict.fromkeys((member.name for member in Status), 0)
+    chunks = math.ceil(targets.count / job.chunk)
+    try:
+        with Progress(chunks, f"solve {targets.path.name}", stream=progress_stream, enabled=job.progress) as bar:
+            for rows in targets.chunks(job.chunk):
+                values = _solve_chunk(job, model, rows)
+                outputs.write(values)
+                for code, number in zip(*np.unique(values["status"], return_counts=True), strict=True):
+                    counts[Status(int(code)).name] += int(number)
+                bar.advance(note=f"{sum(counts.values()):,}/{targets.count:,} targets")
+    finally:
+        outputs.close()
+    return counts, list(outputs.paths.values())
