@@ -341,3 +341,27 @@ def test_index_preset_is_the_paper_finger(generator):
     tree, finger = load_hand("index"), CoupledFinger(INDEX)
     theta = random_q(tree, (9,), generator)
     torch.testing.assert_close(tree(theta)[:, 0, :2], finger(theta), rtol=0, atol=1e-12)
+
+
+def test_learned_coupling_round_trips_through_the_state_dict(generator):
+    model = load_hand(FILES["svh_like"], learnable=True)
+    with torch.no_grad():
+        model.coupling.multiplier.mul_(1.1)
+        model.coupling.offset.add_(0.01)
+    fresh = load_hand(FILES["svh_like"], learnable=True)
+    q = random_q(model, (3,), generator)
+    assert not torch.equal(fresh(q), model(q))
+    fresh.load_state_dict(model.state_dict())
+    assert torch.equal(fresh(q), model(q)) and torch.equal(fresh.jacobian(q), model.jacobian(q))
+
+
+def test_a_tree_without_moving_joints():
+    robot = parse_urdf(
+        '<robot name="r"><link name="a"/><link name="b"/><joint name="j" type="fixed"><parent link="a"/>'
+        '<child link="b"/><origin xyz="1 2 3"/></joint></robot>'
+    )
+    tree = KinematicTree(robot)
+    q = torch.zeros(5, 0, dtype=torch.float64)
+    assert tree(q).tolist() == [[[1.0, 2.0, 3.0]]] * 5
+    assert tree.jacobian(q).shape == (5, 1, 3, 0) and tree.joints(q).shape == (5, 0)
+    assert tree.frames(q).shape == (5, 2, 4, 4) and tree.limits.shape == (0, 2)

@@ -133,7 +133,9 @@ class Layout:
             "link_rotations": offsets["link"][:, :3, :3],  # (L, 3, 3)
             "link_offsets": offsets["link"][:, :3, 3:],  # (L, 3, 1)
             "pairs": pairs.T.contiguous(),  # (2, P): tip, joint
-            "pair_prismatic": torch.tensor([order[j].kind == "prismatic" for _, j in pairs.tolist()]).reshape(-1, 1, 1),
+            "pair_prismatic": torch.tensor(
+                [order[j].kind == "prismatic" for _, j in pairs.tolist()], dtype=torch.bool
+            ).reshape(-1, 1, 1),
             "pair_tips": torch.nn.functional.one_hot(pairs[:, 0], len(tips)).to(F64)[..., None],  # (P, T, 1)
         }
 

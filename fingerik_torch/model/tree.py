@@ -91,7 +91,9 @@ class KinematicTree(nn.Module):
             self._levels.append((start, end, f"level_{level}_parent", f"level_{level}_columns"))
         for name, value in constants.items():
             self.register_buffer(name, value.to(dtype) if value.is_floating_point() else value)
-        self.register_buffer("file_order", torch.tensor([layout.index[name] for name in self.full_joint_names]))
+        self.register_buffer(
+            "file_order", torch.tensor([layout.index[name] for name in self.full_joint_names], dtype=torch.long)
+        )
 
     # kinematics ---------------------------------------------------------------------------------
     @property
@@ -180,7 +182,7 @@ class KinematicTree(nn.Module):
         tip_of_pair = self.pair_tips.to(flat.dtype)  # (P, T, 1) one-hot
         coupled = (tip_of_pair * matrix[self.pairs[1]][:, None, :]).flatten(1)  # (P, T D): A's rows per tip
         jacobian = torch.tensordot(columns, coupled, dims=([0], [0]))  # (3, N, T D)
-        return jacobian.reshape(3, -1, len(self.tip_names), self.dof).movedim(0, -2)
+        return jacobian.reshape(3, flat.shape[0], len(self.tip_names), self.dof).movedim(0, -2)
 
     def _frames(self, flat: Tensor) -> Tensor:
         rotations, positions, *_ = self._world(flat)
