@@ -7,7 +7,8 @@ fingertip from the same URDF (pytorch-kinematics ignores ``<mimic>``, so each ch
 q_full = A q + b and its positional Jacobian rows J_chain(A q + b) are multiplied by A), stacked into the
 whole-hand Jacobian, and a batched Levenberg-Marquardt loop in plain torch (``torch.linalg.solve`` of
 J^T J + mu s I, per-target damping, steps clamped to the limits, all targets stepped until every one
-is within the tolerance or ``--hand-ik-pk-iterations``), from the middle of the limits like ours.
+is within the tolerance or ``--hand-ik-pk-iterations``), from the middle of the limits like ours. Both
+stop at half of ``--hand-ik-tolerance`` (a margin for float32 rounding; success is measured in float64).
 The targets are the tips of seeded random joints inside the limits, 5% of each range away from them
 (the same targets for every row of a hand); N above ``--hand-ik-max-n-pk`` runs ours only.
 
@@ -297,7 +298,7 @@ def methods_for(
     hand: str, tree: KinematicTree, tree64: KinematicTree, dtype: torch.dtype, args: argparse.Namespace
 ) -> tuple[list[tuple[str, Solver, int | None]], list[dict[str, str]]]:
     """(name, solver, largest N) of ours and the route for one hand and dtype, and what was skipped."""
-    tolerance = args.hand_ik_tolerance
+    tolerance = 0.5 * args.hand_ik_tolerance  # both stop at half the success distance: float32 rounding's margin
 
     def ours(targets: Tensor) -> tuple[Tensor, Tensor, float]:
         result = solve_dls(tree, targets, tolerance=tolerance, restarts=args.hand_ik_restarts)
@@ -311,7 +312,7 @@ def methods_for(
 
     def baseline(targets: Tensor) -> tuple[Tensor, Tensor, float]:
         q, iterations = route.solve(targets, tolerance, args.hand_ik_pk_iterations)
-        return q, iterations, float((_errors(tree64, q, targets.double()) <= tolerance).double().mean())
+        return q, iterations, float((_errors(tree64, q, targets.double()) <= args.hand_ik_tolerance).double().mean())
 
     return [*methods, (ROUTE, baseline, args.hand_ik_max_n_pk)], []
 
@@ -347,5 +348,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         if row.method == OURS and same:
             row.speedup = row.targets_per_s / same[0].targets_per_s
     latency = latencies(args, torch.device(devices[0]))
-    data = [asdict(row) for row in rows] + [{"latency": asdict(item)} for item in latency]
+    data = [{"kind": "batch", **asdict(row)} for row in rows] + [
+        {"kind": "latency", **asdict(item)} for item in latency
+    ]
     return Suite("hand_ik", data, verdicts(rows, latency, sizes[-1]), markdown(rows, latency, args), skipped)

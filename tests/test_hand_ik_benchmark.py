@@ -1,0 +1,56 @@
+"""A tiny run of the benchmark's hand IK suite: its rows, the route's agreement with ours, its bars."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from fingerik_torch.benchmark import main
+from fingerik_torch.benchmark.hand_ik import OURS, ROUTE
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory):
+    out = tmp_path_factory.mktemp("benchmark")
+    argv = ["--suites", "hand_ik", "--hand-ik-n", "8", "16", "--hand-ik-max-n-pk", "8", "--hand-ik-latency-calls", "3"]
+    argv += ["--min-seconds", "0", "--max-repeats", "1", "--devices", "cpu", "--quiet", "--out", str(out)]
+    assert main(argv) == 0
+    return json.loads((out / "benchmark.json").read_text())["suites"]["hand_ik"], (out / "benchmark.md").read_text()
+
+
+def test_rows_for_every_hand_dtype_and_n(suite):
+    data, text = suite
+    batches = [row for row in data["rows"] if row["kind"] == "batch"]
+    keys = {(row["hand"], row["method"], row["dtype"], row["n"]) for row in batches}
+    expected = {
+        (hand, method, dtype, n)
+        for hand in ("coupled_hand", "hand16")
+        for dtype in ("float32", "float64")
+        for method, n in ((OURS, 8), (OURS, 16), (ROUTE, 8))
+    }
+    assert keys == expected and len(batches) == len(expected) and data["skipped"] == []
+    for row in batches:
+        assert row["targets_per_s"] > 0 and 0.0 <= row["success_rate"] <= 1.0
+        if row["method"] == OURS:
+            assert row["success_rate"] == 1.0 and row["max_error_m"] <= 1e-6
+            assert (row["speedup"] is None) == (row["n"] == 16)  # the route runs up to --hand-ik-max-n-pk
+        else:
+            assert row["success_rate"] >= 0.75  # the same targets, solved by the route too
+    latencies = {(row["method"], row["model"]) for row in data["rows"] if row["kind"] == "latency"}
+    assert latencies == {
+        ("solve_exact", "index finger"),
+        ("solve_dls", "index finger"),
+        ("solve_dls", "coupled_hand"),
+        ("solve_dls", "hand16"),
+    }
+    assert "| one call, N = 1 |" in text
+
+
+def test_bars_have_verdicts(suite):
+    data, _ = suite
+    names = [item["bar"] for item in data["bars"]]
+    assert sum("solved to 1e-06 m" in name for name in names) == 4
+    assert sum("the pytorch-kinematics route" in name for name in names) == 4
+    assert sum("latency" in name for name in names) == 2
+    assert all(item["verdict"] in ("PASS", "FAIL") for item in data["bars"])
