@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -11,8 +12,10 @@ from torch import Tensor, nn
 from . import kinematics, workspace
 from ._checks import check_points
 from .geometry import LowerBounded
-from .model.tree import KinematicTree
 from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
+
+if TYPE_CHECKING:
+    from .model.tree import KinematicTree
 
 __all__ = ["CoupledChain", "CoupledFinger", "Hand"]
 
@@ -149,6 +152,7 @@ class CoupledChain(nn.Module):
         Its q is the angles flattened to ``(..., 2 F)`` (``joint_names``), its tips ``(..., F, 3)`` are
         the closed form's fingertips with z = 0: every finger's base sits at the origin, as in the closed form.
         """
+        from .model.tree import KinematicTree
         from .urdf.write import finger_robot, hand_robot
 
         source = f"{type(self).__name__}.to_tree()"
