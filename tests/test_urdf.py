@@ -252,6 +252,16 @@ def test_bad_urdf_raises_naming_the_file(tmp_path, case):
     assert re.search(problem, str(error.value)), str(error.value)
 
 
+def test_other_moving_joints_on_the_base_are_refused(tmp_path):
+    extra = (
+        '<link name="extra" /><joint name="extra_joint" type="continuous"><parent link="index_base" />'
+        '<child link="extra" /><axis xyz="0 0 1" /></joint></robot>'
+    )
+    path = write(tmp_path, INDEX_URDF.replace("</robot>", extra))
+    with pytest.raises(ValueError, match=r"base link 'index_base' carries other moving joints"):
+        load_urdf(path, tip_link="index_tip")
+
+
 def test_missing_file_raises_naming_it(tmp_path):
     path = tmp_path / "absent.urdf"
     with pytest.raises(ValueError, match=re.escape(str(path)) + ".*cannot read"):

@@ -199,5 +199,7 @@ def load_urdf(path: str | Path, tip_link: str | None = None) -> PlanarFinger:
         robot.fail(f"tip_link {tip_link!r} is not a child link of any joint; the tip links are {leaves}")
     mcp, pip, dip = _finger_joints(robot, tip_link)
     tree = KinematicTree(robot, tips=[tip_link], root=mcp.parent)
+    if tree.full_joint_names != (mcp.name, pip.name, dip.name):
+        robot.fail(f"the finger's base link {mcp.parent!r} carries other moving joints: {tree.full_joint_names}")
     name = robot.name if leaves == [tip_link] else tip_link
     return PlanarFinger(tree, name, [mcp.child, pip.child, dip.child, tip_link])
