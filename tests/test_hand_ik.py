@@ -261,3 +261,20 @@ def test_the_paper_finger_as_a_tree_agrees_with_the_planar_solver():
     whole = solve_dls(tree, tree(theta))
     assert bool(planar.solved.all()) and bool(whole.solved.all())
     torch.testing.assert_close(whole.theta, planar.theta, rtol=0, atol=1e-6)  # unique inside these limits
+
+
+@pytest.mark.parametrize("name", ["coupled_hand", "hand16", "gripper"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+def test_differenced_jacobian_solves_the_same_targets(models, name, dtype):
+    """jacobian="differences": one evaluation per joint of the largest unit instead of model.jacobian."""
+    model = models[name]
+    targets = model(inside(model, 60, seed=12)).to(dtype)
+    differenced = solve_dls(model, targets, restarts=4, jacobian="differences")
+    assert differenced.counts()["SOLVED"] == 60 and within_limits(model, differenced.theta)
+    bound = 1e-9 if dtype == torch.float64 else 1e-5
+    assert float(fk_distance(model, differenced.theta, targets).max()) <= bound
+    colors = structure_of(model).colors
+    assert len(colors) == {"coupled_hand": 2, "hand16": 4, "gripper": 4}[name]
+    assert sorted(torch.cat(colors).tolist()) == list(range(model.dof))
+    with pytest.raises(ValueError, match="jacobian must be 'model' or 'differences'"):
+        solve_dls(model, targets, jacobian="autograd")

@@ -59,7 +59,10 @@ class DLSSettings:
             1e-6 in float32); for a whole-hand model, the worst tip of non-zero weight.
         step_tolerance: a projected step shorter than this (radians) ends a target's iteration.
         seed: seeds the random starts of ``restarts`` (the same seed, the same starts).
-        chunk_size: whole-hand targets solved at a time (None: 8192 on CPU, 2^18 on CUDA).
+        chunk_size: whole-hand targets solved at a time (None: 2^16 on CPU, 2^20 on CUDA).
+        jacobian: whole-hand models: ``"model"`` (``model.jacobian``) or ``"differences"`` (grouped
+            forward differences of ``model(q)``, one evaluation per joint of the largest finger: faster
+            where the analytic Jacobian costs more than that many evaluations; ``fingerik_torch.solve.lm``).
     """
 
     damping: float = 1e-3
@@ -72,6 +75,7 @@ class DLSSettings:
     step_tolerance: float = 1e-13
     seed: int = 0
     chunk_size: int | None = None
+    jacobian: str = "model"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.damping_min <= self.damping <= self.damping_max:
@@ -93,6 +97,8 @@ class DLSSettings:
             raise ValueError(f"DLSSettings.seed must be an int in [0, 2^63), got {self.seed!r}")
         if self.chunk_size is not None and not (isinstance(self.chunk_size, int) and self.chunk_size >= 1):
             raise ValueError(f"DLSSettings.chunk_size must be an int >= 1 (or None), got {self.chunk_size!r}")
+        if self.jacobian not in ("model", "differences"):
+            raise ValueError(f"DLSSettings.jacobian must be 'model' or 'differences', got {self.jacobian!r}")
 
     @classmethod
     def of(cls, settings: DLSSettings | None = None, **options: Any) -> DLSSettings:

@@ -90,15 +90,38 @@ class _State:
                 value.index_copy_(-1, index, getattr(other, name))
 
 
-def _evaluate(model: Any, structure: Structure, theta: Tensor) -> tuple[Tensor, list[Tensor]]:
-    """Tips ``(T, d, N)`` and the groups' Jacobian blocks at joints ``(D, N)`` (``model.tips_and_jacobian``
-    where the model has one, else ``model(q)`` and ``model.jacobian(q)``)."""
+def _evaluate(model: Any, structure: Structure, theta: Tensor, differences: bool) -> tuple[Tensor, list[Tensor]]:
+    """Tips ``(T, d, N)`` and the groups' Jacobian blocks at joints ``(D, N)``: from ``model.jacobian`` (or
+    ``model.tips_and_jacobian`` where the model has one), or with ``differences`` from ``_differences``."""
     q = theta.T
+    if differences:
+        tips = model(q).permute(1, 2, 0)
+        return tips, _differences(model, structure, theta, tips)
     both = getattr(model, "tips_and_jacobian", None)
     tips, jacobian = both(q) if both is not None else (model(q), model.jacobian(q))
     flat = jacobian.permute(1, 2, 3, 0).reshape(-1, q.shape[0])  # (T d D, N): a view for a samples-last model
     blocks = [flat.index_select(0, group.jacobian_index).view(*group.shape, q.shape[0]) for group in structure.groups]
     return tips.permute(1, 2, 0), blocks
+
+
+def _differences(model: Any, structure: Structure, theta: Tensor, tips: Tensor) -> list[Tensor]:
+    """The groups' Jacobian blocks by forward differences of ``model(q)``, h = sqrt(eps) (1 + abs(q)), grouped
+    (Curtis, Powell and Reid 1974): one evaluation moves joint i of every unit and gives column i of each
+    unit's block, so a hand whose units have at most b joints costs b evaluations beyond ``tips``."""
+    count = theta.shape[-1]
+    base = tips.reshape(-1, count)  # (T d, N)
+    step = (theta + torch.finfo(theta.dtype).eps ** 0.5 * (1.0 + theta.abs())) - theta  # exactly representable
+    blocks = [theta.new_empty(*group.shape, count) for group in structure.groups]
+    for color, joints in enumerate(structure.colors):
+        moved = theta.index_add(0, joints, step.index_select(0, joints))
+        shifted = model(moved.T).permute(1, 2, 0).reshape(-1, count)
+        for group, block in zip(structure.groups, blocks, strict=True):
+            rows, size, units = group.shape
+            if color < size:
+                change = shifted.index_select(0, group.residual_index) - base.index_select(0, group.residual_index)
+                column = group.joints.view(size, units)[color]
+                block[:, color] = change.view(rows, units, count) / step.index_select(0, column)
+    return blocks
 
 
 def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
@@ -117,8 +140,26 @@ def _measure(problem: _Problem, structure: Structure, tips: Tensor) -> tuple[Ten
     return distance, cost, error
 
 
-def _state_at(model: Any, problem: _Problem, structure: Structure, theta: Tensor, damping: float) -> _State:
-    tips, blocks = _evaluate(model, structure, theta)
+def _state_at(
+    model: Any,
+    problem: _Problem,
+    structure: Structure,
+    theta: Tensor,
+    settings: DLSSettings,
+    shared: bool = False,
+) -> _State:
+    """The state at joints ``theta`` ``(D, N)``; ``shared``: every column is the same start (the default
+    guess), whose tips and Jacobian are computed once."""
+    differences = settings.jacobian == "differences"
+    if shared:
+        tips, blocks = _evaluate(model, structure, theta[:, :1], differences)
+        count = theta.shape[-1]
+        tips, blocks = (
+            tips.expand(*tips.shape[:-1], count).clone(),
+            [b.expand(*b.shape[:-1], count).clone() for b in blocks],
+        )
+    else:
+        tips, blocks = _evaluate(model, structure, theta, differences)
     distance, cost, error = _measure(problem, structure, tips)
     return _State(
         theta,
@@ -127,7 +168,7 @@ def _state_at(model: Any, problem: _Problem, structure: Structure, theta: Tensor
         distance,
         cost,
         error,
-        torch.full_like(cost, damping),
+        torch.full_like(cost, settings.damping),
         torch.zeros_like(cost, dtype=torch.bool),
         torch.zeros(theta.shape[-1], dtype=torch.int32, device=theta.device),
     )
@@ -173,6 +214,7 @@ def _iterate(
 ) -> _State:
     """Run the loop on every target of ``state`` (updated in place and returned)."""
     floor = _damping_floor(settings, state.theta.dtype)
+    differences = settings.jacobian == "differences"
     rounding = 16.0 * torch.finfo(state.theta.dtype).eps
     active = (state.error > tolerance) & ~state.stalled  # (C, N)
     columns = active.any(0).nonzero()[:, 0]
@@ -181,7 +223,7 @@ def _iterate(
         if columns.numel() == 0:
             break
         candidate = _step(local, structure, work)
-        tips, blocks = _evaluate(model, structure, candidate)
+        tips, blocks = _evaluate(model, structure, candidate, differences)
         distance, cost, error = _measure(local, structure, tips)
         moved = _by_unit((candidate - work.theta).abs(), structure.joint_unit, structure.units, "max")
         accept = active & (cost < work.cost)  # (C, N)
@@ -235,7 +277,7 @@ def _restart(
             unsolved[:, columns].index_select(0, structure.joint_unit), drawn.T.to(old.theta), old.theta
         )
         local = problem.columns(columns)
-        trial = _state_at(model, local, structure, start, settings.damping)
+        trial = _state_at(model, local, structure, start, settings)
         trial = _iterate(model, local, structure, trial, settings, tolerance)
         # a unit's best: solved first, then the lowest weighted residual
         better = unsolved[:, columns] & ((trial.error <= tolerance) | (trial.cost < old.cost))
@@ -327,10 +369,10 @@ def solve_model(
     batch, dof = targets.shape[:-2], model.dof
     default = default_model_initial(model, batch, targets.dtype).to(targets.device)
     if initial is None:
-        initial = default
+        start = default
     else:
-        initial = _check_initial(model, initial, targets)
-        initial = torch.where(initial.isfinite().all(-1, keepdim=True), initial, default)
+        start = _check_initial(model, initial, targets)
+        start = torch.where(start.isfinite().all(-1, keepdim=True), start, default)
     structure = structure_of(model).to(targets.device)
     with torch.no_grad():
         flat_targets = targets.detach().reshape(-1, *targets.shape[-2:]).permute(1, 2, 0)  # (T, d, N)
@@ -339,7 +381,7 @@ def solve_model(
         valid = (finite_tips | (flat_weights == 0)).all(0)
         limits = model.limits.to(targets.dtype)
         lower, upper = limits[:, :1], limits[:, 1:]  # (D, 1)
-        theta = torch.minimum(torch.maximum(initial.reshape(-1, dof).T, lower), upper)  # (D, N)
+        theta = torch.minimum(torch.maximum(start.reshape(-1, dof).T, lower), upper)  # (D, N)
         theta = torch.where(valid, theta, torch.minimum(torch.maximum(torch.zeros_like(lower), lower), upper))
         problem = _Problem(
             torch.where(finite_tips[:, None], flat_targets, 0.0), flat_weights.sqrt(), flat_weights > 0, lower, upper
@@ -357,7 +399,7 @@ def solve_model(
             if columns.numel() == 0:
                 continue
             local = problem.columns(columns)
-            state = _state_at(model, local, structure, theta[:, columns], settings.damping)
+            state = _state_at(model, local, structure, theta[:, columns], settings, shared=initial is None)
             state = _iterate(model, local, structure, state, settings, tolerance)
             state = _restart(model, local, structure, state, settings, tolerance, restarts, generator)
             theta[:, columns], iterations[columns] = state.theta, state.iterations

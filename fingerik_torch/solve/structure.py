@@ -74,6 +74,16 @@ class Structure:
     units: int
     groups: tuple[Group, ...]
 
+    @property
+    def colors(self) -> tuple[Tensor, ...]:
+        """Joint i of every unit that has one, for i = 0, 1, ...: the columns of the Jacobian that one
+        evaluation of the model can difference at once (no tip depends on two of them)."""
+        width = max((group.shape[1] for group in self.groups), default=0)
+        return tuple(
+            torch.cat([group.joints.view(group.shape[1], -1)[i] for group in self.groups if group.shape[1] > i])
+            for i in range(width)
+        )
+
     def to(self, device: torch.device) -> Structure:
         if self.joint_unit.device == device:
             return self
