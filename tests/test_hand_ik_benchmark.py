@@ -7,7 +7,7 @@ import json
 import pytest
 
 from fingerik_torch.benchmark import main
-from fingerik_torch.benchmark.hand_ik import OURS, ROUTE
+from fingerik_torch.benchmark.hand_ik import ROUTE, VARIANTS
 
 
 @pytest.fixture(scope="module")
@@ -27,12 +27,12 @@ def test_rows_for_every_hand_dtype_and_n(suite):
         (hand, method, dtype, n)
         for hand in ("coupled_hand", "hand16")
         for dtype in ("float32", "float64")
-        for method, n in ((OURS, 8), (OURS, 16), (ROUTE, 8))
+        for method, n in [(ours, size) for ours in VARIANTS.values() for size in (8, 16)] + [(ROUTE, 8)]
     }
     assert keys == expected and len(batches) == len(expected) and data["skipped"] == []
     for row in batches:
         assert row["targets_per_s"] > 0 and 0.0 <= row["success_rate"] <= 1.0
-        if row["method"] == OURS:
+        if row["method"] in VARIANTS.values():
             assert row["success_rate"] == 1.0 and row["max_error_m"] <= 1e-6
             assert (row["speedup"] is None) == (row["n"] == 16)  # the route runs up to --hand-ik-max-n-pk
         else:
@@ -50,7 +50,7 @@ def test_rows_for_every_hand_dtype_and_n(suite):
 def test_bars_have_verdicts(suite):
     data, _ = suite
     names = [item["bar"] for item in data["bars"]]
-    assert sum("solved to 1e-06 m" in name for name in names) == 4
-    assert sum("the pytorch-kinematics route" in name for name in names) == 4
+    assert sum("solved to 1e-06 m" in name for name in names) == 8  # 2 variants x 2 hands x 2 dtypes
+    assert sum("the pytorch-kinematics route" in name for name in names) == 8
     assert sum("latency" in name for name in names) == 2
     assert all(item["verdict"] in ("PASS", "FAIL") for item in data["bars"])

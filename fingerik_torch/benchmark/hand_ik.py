@@ -2,7 +2,8 @@
 
 Rows, for each hand (default: the bundled 6-independent/12-joint, 5-tip ``coupled_hand`` and the
 16-joint, 4-tip ``hand16``), dtype (float32, float64) and N: ``solve_dls(load_hand(hand), targets)``
-(``--hand-ik-restarts`` starts per target) and the pytorch-kinematics route: one ``pk.SerialChain`` per
+(``--hand-ik-restarts`` starts per target), with the model's Jacobian (the default) and with
+``jacobian="differences"``, and the pytorch-kinematics route: one ``pk.SerialChain`` per
 fingertip from the same URDF (pytorch-kinematics ignores ``<mimic>``, so each chain's joints are set to
 q_full = A q + b and its positional Jacobian rows J_chain(A q + b) are multiplied by A), stacked into the
 whole-hand Jacobian, and a batched Levenberg-Marquardt loop in plain torch (``torch.linalg.solve`` of
@@ -47,6 +48,7 @@ SUCCESS_BAR = 0.999
 SPEEDUP_BAR, SPEEDUP_AIM = 30.0, 100.0
 LATENCY_BARS_MS = {"solve_exact": 0.1, "solve_dls": 0.5}
 OURS, ROUTE = "solve_dls", "pytorch-kinematics route"
+VARIANTS = {"model": OURS, "differences": f"{OURS} (differenced Jacobian)"}
 
 
 @dataclass
@@ -214,18 +216,20 @@ def latencies(args: argparse.Namespace, device: torch.device) -> list[Latency]:
 
 def verdicts(rows: list[Row], latency: list[Latency], largest: int) -> list[dict[str, str]]:
     bars = []
-    ours = [row for row in rows if row.method == OURS and row.device == "cpu"]
+    ours = [row for row in rows if row.method in VARIANTS.values() and row.device == "cpu"]
     for row in ours:
         if row.n != largest:
             continue
-        name = f"{row.hand} {row.dtype} N={row.n:,}: >= {SUCCESS_BAR:.1%} of targets solved to {1e-6:g} m"
+        name = f"{row.method} {row.hand} {row.dtype} N={row.n:,}: >= {SUCCESS_BAR:.1%} of targets solved to {1e-6:g} m"
         bars.append(
             bar(name, f"{row.success_rate:.3%} (max error {row.max_error_m:.1e} m)", row.success_rate >= SUCCESS_BAR)
         )
     for row in ours:
-        if row.speedup is None or row.n != max(r.n for r in ours if r.hand == row.hand and r.speedup is not None):
+        compared = [r.n for r in ours if (r.hand, r.method) == (row.hand, row.method) and r.speedup is not None]
+        if row.speedup is None or row.n != max(compared):
             continue
-        name = f"{row.hand} {row.dtype}: >= {SPEEDUP_BAR:g}x the pytorch-kinematics route (aim {SPEEDUP_AIM:g}x)"
+        name = f"{row.method} {row.hand} {row.dtype}: >= {SPEEDUP_BAR:g}x the pytorch-kinematics route"
+        name += f" (aim {SPEEDUP_AIM:g}x)"
         bars.append(bar(name, f"{row.speedup:.1f}x at N={row.n:,}", row.speedup >= SPEEDUP_BAR))
     for item in latency:
         if item.model == "index finger":
@@ -268,6 +272,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--hand-ik-max-n-pk", type=int, default=10_000, help="largest N for the pytorch-kinematics route"
     )
     group.add_argument("--hand-ik-restarts", type=int, default=1, help="solve_dls starts per target")
+    group.add_argument(
+        "--hand-ik-jacobian",
+        nargs="+",
+        choices=list(VARIANTS),
+        default=list(VARIANTS),
+        help="solve_dls jacobian settings",
+    )
     group.add_argument("--hand-ik-tolerance", type=float, default=1e-6, help="success: every tip within this, m")
     group.add_argument("--hand-ik-pk-iterations", type=int, default=100, help="iteration cap of the route's loop")
     group.add_argument("--hand-ik-latency-calls", type=int, default=200, help="calls timed for each N = 1 latency")
@@ -300,11 +311,16 @@ def methods_for(
     """(name, solver, largest N) of ours and the route for one hand and dtype, and what was skipped."""
     tolerance = 0.5 * args.hand_ik_tolerance  # both stop at half the success distance: float32 rounding's margin
 
-    def ours(targets: Tensor) -> tuple[Tensor, Tensor, float]:
-        result = solve_dls(tree, targets, tolerance=tolerance, restarts=args.hand_ik_restarts)
-        return result.theta, result.iterations, result.success_rate()
+    def ours(jacobian: str) -> Solver:
+        def solve(targets: Tensor) -> tuple[Tensor, Tensor, float]:
+            result = solve_dls(tree, targets, tolerance=tolerance, restarts=args.hand_ik_restarts, jacobian=jacobian)
+            return result.theta, result.iterations, result.success_rate()
 
-    methods: list[tuple[str, Solver, int | None]] = [(OURS, ours, None)]
+        return solve
+
+    methods: list[tuple[str, Solver, int | None]] = [
+        (VARIANTS[name], ours(name), None) for name in args.hand_ik_jacobian
+    ]
     try:
         route = PytorchKinematicsRoute(hand, tree, dtype, tree.device)
     except Exception as error:  # no pytorch-kinematics, or it cannot read the file
@@ -345,7 +361,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
     for row in rows:
         key = (row.hand, row.device, row.dtype, row.n)
         same = [r for r in rows if r.method == ROUTE and (r.hand, r.device, r.dtype, r.n) == key]
-        if row.method == OURS and same:
+        if row.method in VARIANTS.values() and same:
             row.speedup = row.targets_per_s / same[0].targets_per_s
     latency = latencies(args, torch.device(devices[0]))
     data = [{"kind": "batch", **asdict(row)} for row in rows] + [
