@@ -3,12 +3,12 @@ import math
 import pytest
 import torch
 
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, workspace
 from fingerik_torch.kinematics import fingertip, jacobian_determinant, stretch_deficit
 
 from conftest import SPECS
 
-# PAPER-NOTES.md, Sec. 7.2 table: theta2,max (deg), theta2* (deg), r_min (mm), r_max (mm).
+# Sec. 7.2 of Kim 2014, computed in float64: theta2,max (deg), theta2* (deg), r_min (mm), r_max (mm).
 NOTES = {
     "index": (141.32, 139.34, 9.84, 105),
     "middle": (149.29, 148.59, 6.31, 121),
@@ -52,7 +52,7 @@ def test_theta2_singular_is_where_det_j_vanishes_and_abs_g_turns(spec):
 
 
 def test_first_local_minimum_not_the_global_one():
-    """60/25/12 mm, lambda 1.4: abs(g) rises and falls again after theta2* (PAPER-NOTES)."""
+    """60/25/12 mm, lambda 1.4: abs(g) rises and falls again after theta2*."""
     finger = CoupledFinger(FingerSpec("odd", (0.060, 0.025, 0.012), 1.4))
     assert math.degrees(finger.theta2_singular) == pytest.approx(105.9, abs=0.05)
     assert float(abs_g(finger, torch.tensor(math.pi, dtype=torch.float64))) < float(finger.reach[0])
@@ -116,3 +116,40 @@ def test_reachable_tips_come_from_the_solution_branch(spec, generator):
     theta = theta * torch.stack((torch.tensor(2 * math.pi, dtype=torch.float64), finger.theta2_singular))
     tips = fingertip(theta, finger.lengths, finger.coupling)
     assert bool(finger.is_reachable(tips, tolerance=1e-15).all())
+
+
+@pytest.mark.parametrize("coupling", [5000.0, 1e5, 300.0, -0.999])
+def test_theta2_singular_finds_a_dip_narrower_than_any_fixed_scan(coupling):
+    """A high coupling makes det J fall through zero within about pi / (1 + lambda) of 0; the walk of
+    ``first_sine_root`` never steps over a zero, however narrow the stretch before it."""
+    spec = FingerSpec("coupled", INDEX.lengths, coupling)
+    finger = CoupledFinger(spec)
+    t = float(finger.theta2_singular)
+    if coupling > 0:
+        assert t < 2 * math.pi / (1 + coupling)
+    grid = torch.linspace(0, t, 100_001, dtype=torch.float64)[1:-1]
+    determinant = jacobian_determinant(grid, finger.lengths, finger.coupling)
+    assert bool((determinant > 0).all()), "no earlier zero"
+    if t < math.pi:
+        at = jacobian_determinant(torch.tensor(t, dtype=torch.float64), finger.lengths, finger.coupling)
+        assert abs(float(at)) <= 1e-13 * float(determinant.max())
+        after = torch.tensor(min(t * (1 + 1e-6), math.pi), dtype=torch.float64)
+        assert float(jacobian_determinant(after, finger.lengths, finger.coupling)) < 0
+
+
+def test_theta2_singular_for_lambda_5000():
+    finger = CoupledFinger(FingerSpec("stiff", INDEX.lengths, 5000.0))
+    assert float(finger.theta2_singular) == pytest.approx(0.000628240, rel=1e-6)
+
+
+def test_first_sine_root_of_a_plain_sine_and_no_root():
+    amplitudes = torch.tensor([[1.0], [1.0]], dtype=torch.float64)
+    frequencies = torch.tensor([[3.0], [0.25]], dtype=torch.float64)
+    roots = workspace.first_sine_root(amplitudes, frequencies)  # sin(3 t): pi / 3; sin(t / 4): none in (0, pi]
+    torch.testing.assert_close(roots, torch.tensor([math.pi / 3, math.pi], dtype=torch.float64), rtol=1e-15, atol=0)
+
+
+def test_first_sine_root_that_needs_too_many_steps_raises(monkeypatch):
+    monkeypatch.setattr(workspace, "MAX_SEARCH_STEPS", 2)
+    with pytest.raises(ValueError, match=r"needs more than 2 certified steps.*not supported"):
+        workspace.theta2_singular(torch.tensor(INDEX.lengths), torch.tensor(INDEX.coupling))
