@@ -2,19 +2,22 @@
 ``CoupledFinger`` and ``PaperMLP``.
 
 Compiling costs about 20-30 s per graph on this 2-core CPU, so one compiled function holds the FK, the
-Jacobian and ``solve_exact``'s per-chunk kernel (``_solve_chunk``), with ``fullgraph=True``. The public
-``solve_exact`` itself cannot compile as one graph: it looks its Hermite table up in a dict keyed by the
-geometry's values (``.tolist()``, a graph break), sends chunks to a thread pool, and fills its outputs
-chunk by chunk; its kernel holds all the arithmetic, so that is what is compiled.
+Jacobian and ``solve_exact``'s per-chunk kernel (``_solve_chunk`` with ``max_iterations=1``: elementwise
+work only), with ``fullgraph=True``. The public ``solve_exact`` itself runs eagerly under
+``torch.compile`` (``torch.compiler.disable``: it looks its Hermite table up by value, sends chunks to a
+thread pool and settles a data-dependent subset of targets), so compiling a function that calls it
+takes about a second.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import pytest
 import torch
 from torch.func import functional_call, grad, jacrev, vmap
 
-from fingerik_torch import INDEX, CoupledFinger
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, solve_exact
 from fingerik_torch.learn.gradients import paper_gradients
 from fingerik_torch.learn.mlp import PaperMLP
 from fingerik_torch.solve.amortized import sample_reachable
@@ -28,8 +31,8 @@ def _fk_jacobian_and_inverse(finger: CoupledFinger, table, theta: torch.Tensor):
     tip = finger(theta)
     jacobian = finger.jacobian(theta)
     xy = tip.T.reshape(2, 1, -1).clone()  # (2, F=1, n), the kernel's layout; it writes into it
-    theta1, theta2, *_ = _solve_chunk(table, xy, 1)
-    return tip, jacobian, torch.stack((theta1[0], theta2[0]), dim=-1)
+    solution = _solve_chunk(table, xy, 1)
+    return tip, jacobian, torch.stack((solution.theta1[0], solution.theta2[0]), dim=-1)
 
 
 DEVICES = [
@@ -57,6 +60,29 @@ def test_compiled_fk_jacobian_and_exact_kernel_match_eager(device):
     for compiled_value, eager_value in zip(compiled(finger, table, theta), eager, strict=True):
         torch.testing.assert_close(compiled_value, eager_value, rtol=0, atol=1e-13)
     torch.testing.assert_close(eager[2], theta, rtol=0, atol=1e-9)  # the kernel inverts the FK
+
+
+def _table_tensors(table) -> list[torch.Tensor]:
+    geometry = table.geometry
+    values = [getattr(geometry, field.name) for field in dataclasses.fields(geometry) if field.name != "weights"]
+    return [table.cells, *values, *geometry.weights]
+
+
+def test_table_built_under_a_transform_is_plain_and_solve_exact_compiles():
+    """A table first built while ``torch.func.grad`` runs holds plain tensors (a factory function under a
+    transform returns a wrapped one, which would outlive it in the cache), and ``torch.compile`` of a
+    function calling ``solve_exact`` then matches eager."""
+    finger = CoupledFinger(FingerSpec("traced", (0.0511, 0.0307, 0.0249), 0.6))  # a geometry no other test caches
+
+    def loss(q: torch.Tensor) -> torch.Tensor:
+        stretch_table(finger)  # built here, inside the transform
+        return (q * q).sum()
+
+    grad(loss)(torch.ones(2, dtype=F64))
+    assert not any(torch._C._functorch.is_functorch_wrapped_tensor(t) for t in _table_tensors(stretch_table(finger)))
+    targets = sample_reachable(finger, (64,), torch.Generator().manual_seed(5))
+    compiled = torch.compile(lambda q: solve_exact(finger, q).theta)
+    torch.testing.assert_close(compiled(targets), solve_exact(finger, targets).theta, rtol=0, atol=0)
 
 
 # torch.func ---------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Property-based tests over random finger geometries (lengths 5-80 mm, lambda in [0, 1.5])."""
+"""Property-based tests over random finger geometries: lengths 5-80 mm and lambda in [0, 1.5] (``finger_specs``),
+and for the exact solver also lengths 1 mm to 1 m and lambda in (-1, 3] (``wide_finger_specs``)."""
 
 import math
 
@@ -6,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fingerik_torch import CoupledFinger, solve_exact
+from fingerik_torch import CoupledFinger, FingerSpec, solve_exact
 from fingerik_torch.kinematics import jacobian_determinant
 from fingerik_torch.learn.gradients import paper_gradients
 from fingerik_torch.learn.mlp import PaperMLP
@@ -99,3 +100,35 @@ def test_paper_gradients_match_autograd(spec, seed):
     for (name, _), autograd_gradient in zip(expected.items(), gradients, strict=True):
         scale = float(autograd_gradient.abs().max())
         torch.testing.assert_close(derived[name], autograd_gradient, rtol=0, atol=1e-10 * scale, msg=name)
+
+
+# Lengths 1 mm to 1 m (log-uniform) and lambda in (-1, 3]: this covers fingers where det J has a deep
+# minimum inside (0, theta2*), so that abs(g) is nearly flat there and the table guess is poor.
+log_lengths = st.floats(min_value=-3.0, max_value=0.0).map(lambda exponent: 10.0**exponent)
+wide_couplings = st.floats(min_value=-1.0, max_value=3.0, exclude_min=True)
+SWEEP_POINTS = 1001
+
+
+@st.composite
+def wide_finger_specs(draw) -> FingerSpec:
+    return FingerSpec("wide", (draw(log_lengths), draw(log_lengths), draw(log_lengths)), draw(wide_couplings))
+
+
+@settings(max_examples=60, deadline=None)
+@given(spec=wide_finger_specs(), seed=seeds)
+def test_solve_exact_is_exact_on_a_dense_sweep_of_theta2(spec, seed):
+    """FK targets of theta2 over the whole of [0, theta2*], ends included (theta1 random): every one
+    SOLVED, its fingertip to about 1e-15 of the finger's size, theta2 on the solution branch."""
+    finger = CoupledFinger(spec)
+    theta2_singular = float(finger.theta2_singular)
+    theta2 = torch.linspace(0.0, theta2_singular, SWEEP_POINTS, dtype=torch.float64)
+    theta1 = (
+        2.0 * torch.rand(SWEEP_POINTS, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) - 1.0
+    ) * math.pi
+    targets = finger(torch.stack((theta1, theta2), dim=-1))
+    result = solve_exact(finger, targets)
+    assert result.counts()["SOLVED"] == SWEEP_POINTS, result.counts()
+    reached = torch.linalg.vector_norm(finger(result.theta) - targets, dim=-1)
+    assert float(reached.max()) <= 2e-15 * spec.reach_max
+    solved_theta2 = result.theta[:, 1]
+    assert bool((solved_theta2 >= 0.0).all()) and bool((solved_theta2 <= theta2_singular).all())

@@ -8,9 +8,9 @@ from hypothesis import given, settings
 
 import fingerik_torch
 from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status
-from fingerik_torch.kinematics import fingertip
-from fingerik_torch.solve.exact import solve_exact
-from fingerik_torch.solve.result import IKResult
+from fingerik_torch.kinematics import fingertip, jacobian_determinant
+from fingerik_torch.solve.exact import ExactSettings, solve_exact
+from fingerik_torch.solve.result import IKResult, default_tolerance
 
 from conftest import BATCH_SHAPES, SPECS, cuda
 from strategies import finger_specs
@@ -18,12 +18,15 @@ from strategies import finger_specs
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-# geometries from PAPER-NOTES where theta2* is not the global minimum of abs(g), or the paper's
-# theta2,max falls before theta2*, and one whose det J never vanishes before pi
+# det J has a deep minimum inside (0, theta2*) (and no zero before pi): abs(g) is nearly flat there
+FLAT = FingerSpec("flat", (0.0532, 0.0540, 0.0206), 1.584)
+# geometries where theta2* is not the global minimum of abs(g), or the paper's theta2,max falls
+# before theta2*, one whose det J never vanishes before pi, and the flat one
 ODD_SPECS = [
     FingerSpec("rise-again", (0.060, 0.025, 0.012), 1.4),
     FingerSpec("early-max", (0.025, 0.025, 0.025), 0.25),
     FingerSpec("uncoupled", (0.03, 0.03, 0.03), 0.0),
+    FLAT,
 ]
 
 
@@ -134,14 +137,52 @@ def test_fingertip_error_float32(spec, generator):
     assert (result.error.double() - error).abs().max() <= 1e-7
 
 
-def test_fewer_newton_steps_still_accurate(generator):
+def test_max_iterations(generator):
     finger = CoupledFinger(INDEX)
     targets = annulus_targets(finger, generator)
-    guess = solve_exact(finger, targets, newton_steps=0)  # the table alone
-    refined = solve_exact(finger, targets, newton_steps=3)
-    assert tip_error(INDEX, guess.theta, targets).max() <= 1e-9
-    assert tip_error(INDEX, refined.theta, targets).max() <= 1e-14
-    assert int(refined.iterations.max()) == 3
+    guess = solve_exact(finger, targets, max_iterations=0)  # the table alone
+    one_step = solve_exact(finger, targets, max_iterations=1)
+    assert tip_error(INDEX, guess.theta, targets).max() <= 1e-9 and int(guess.iterations.max()) == 0
+    assert tip_error(INDEX, one_step.theta, targets).max() <= 1e-15  # one Newton step reaches rounding
+    assert int(one_step.iterations.max()) == 1
+    assert torch.equal(solve_exact(finger, targets).theta, one_step.theta)  # nothing left to settle
+
+
+def sweep(finger, generator, count=2001):
+    """FK targets of theta2 over the whole of [0, theta2*] (both ends included), theta1 random."""
+    theta2 = torch.linspace(0.0, float(finger.theta2_singular), count, dtype=torch.float64)
+    theta1 = (torch.rand(count, generator=generator, dtype=torch.float64) * 2 - 1) * math.pi
+    return finger(torch.stack((theta1, theta2), dim=-1))
+
+
+def test_flat_stretch_of_abs_g_is_solved_to_rounding(generator):
+    finger = CoupledFinger(FLAT)
+    d_abs_g = jacobian_determinant(torch.linspace(0.1, 3.0, 300, dtype=torch.float64), *geometry(FLAT))
+    assert float(d_abs_g.min()) < 1e-3 * float(d_abs_g.max())  # the geometry is of the hard kind
+    targets = sweep(finger, generator)
+    result = solve_exact(finger, targets)
+    assert result.counts()["SOLVED"] == len(targets)
+    assert tip_error(FLAT, result.theta, targets).max() <= 2e-15 * FLAT.reach_max
+    assert int(result.iterations.max()) > 1  # the safeguarded iteration did the work
+    assert bool(((result.theta[:, 1] >= 0) & (result.theta[:, 1] <= finger.theta2_singular)).all())
+
+
+def test_too_few_iterations_are_not_converged_not_unreachable(generator):
+    finger = CoupledFinger(FLAT)
+    targets = torch.cat((sweep(finger, generator), torch.tensor([[1.0, 0.0]], dtype=torch.float64)))
+    result = solve_exact(finger, targets, max_iterations=2)
+    counts = result.counts()
+    assert counts["NOT_CONVERGED"] > 0 and counts["UNREACHABLE"] == 1  # only the target 1 m away
+    assert int(result.status[-1]) == Status.UNREACHABLE
+    not_converged = result.status == Status.NOT_CONVERGED
+    assert bool((result.error[not_converged] > default_tolerance(torch.float64)).all())
+    assert not bool(result.theta.isnan().any())
+
+
+def test_tolerance_below_rounding_is_not_converged():
+    finger = CoupledFinger(INDEX)
+    targets = torch.tensor([[0.05, 0.05], [0.3, 0.0]], dtype=torch.float64)
+    assert solve_exact(finger, targets, tolerance=1e-30).status.tolist() == [Status.NOT_CONVERGED, Status.UNREACHABLE]
 
 
 @pytest.mark.parametrize("shape", BATCH_SHAPES, ids=str)
@@ -278,8 +319,31 @@ def test_bad_inputs_raise():
         solve_exact(finger, torch.zeros(3, 2, dtype=torch.int64))
     with pytest.raises(TypeError, match="solve_dls"):
         solve_exact(object(), torch.zeros(3, 2))
-    with pytest.raises(ValueError, match="chunk_size"):
-        solve_exact(finger, torch.zeros(3, 2), chunk_size=-1)
+    with pytest.raises(TypeError, match="newton_steps"):
+        solve_exact(finger, torch.zeros(3, 2), newton_steps=1)  # type: ignore[call-arg]
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"tolerance": math.nan}, "tolerance must be a finite number > 0 metres"),
+        ({"tolerance": math.inf}, "tolerance must be a finite number > 0 metres"),
+        ({"tolerance": -1.0}, r"tolerance must be .* got -1\.0"),
+        ({"tolerance": 0}, "tolerance must be"),
+        ({"tolerance": "1e-9"}, "tolerance must be"),
+        ({"chunk_size": 0}, r"chunk_size must be an int >= 1 \(or None for the default\), got 0"),
+        ({"chunk_size": 1.5}, "chunk_size must be an int >= 1"),
+        ({"chunk_size": -1}, "chunk_size must be an int >= 1"),
+        ({"chunk_size": True}, "chunk_size must be an int >= 1"),
+        ({"max_iterations": -1}, "max_iterations must be an int >= 0, got -1"),
+        ({"max_iterations": 2.0}, "max_iterations must be an int >= 0"),
+    ],
+)
+def test_bad_settings_raise(options, message):
+    with pytest.raises(ValueError, match=message):
+        solve_exact(CoupledFinger(INDEX), torch.zeros(3, 2, dtype=torch.float64), **options)
+    with pytest.raises(ValueError, match=message):
+        ExactSettings(**options)
 
 
 def test_float32_finger_storage():

@@ -1,21 +1,28 @@
 """The exact batched solver of the coupled finger: theta2 from abs(p) by a 1-D root find, then theta1.
 
-Every reachable target has exactly one solution with theta2 in [0, theta2*] (PAPER-NOTES):
-abs(g(theta2)) = abs(p), theta1 = atan2(y, x) - arg g(theta2), with
-g(t) = l1 + l2 exp(i t) + l3 exp(i (1 + lambda) t).
+Every reachable target has exactly one solution with theta2 in [0, theta2*] (Kim 2014, Sec. 7.2, with
+theta2* the first zero of det J, ``workspace.theta2_singular``; abs(g) decreases strictly on [0, theta2*]):
+abs(g(theta2)) = abs(p), theta1 = atan2(y, x) - arg g(theta2), with g(t) = l1 + l2 exp(i t) +
+l3 exp(i (1 + lambda) t), the fingertip of eqs 2-3 at theta1 = 0.
 
 The root is found in variables that stay linear at both singular circles. With
 D(t) = sqrt(r_max^2 - abs(g(t))^2) (``kinematics.stretch_deficit``, linear in t at t = 0) and
 S(t) = sqrt(abs(g(t))^2 - r_min^2) (linear in theta2* - t at t = theta2*), D^2 + S^2 = R^2 is constant,
 and a target gives D_p = sqrt((r_max - abs(p)) (r_max + abs(p))) and S_p alike, without cancellation.
+h(t) = D(t) S_p - S(t) D_p = R^2 sin(phi(t) - phi_p), phi = atan2(D, S), increases on [0, theta2*], and
+its slope det J (S_p S + D_p D) / (D S) stays finite at both ends.
 
 * w = D / (D + S) runs from 0 to 1 over [0, theta2*] and t(w) is smooth at both ends. A cubic
   Hermite table of t(w) on a uniform grid of ``TABLE_CELLS`` cells, built once per geometry (and
-  cached), gives a first guess good to about 1e-11 rad; its cell [t_k, t_k+1] brackets the root.
-* ``newton_steps`` safeguarded Newton steps (bisection where a step leaves the bracket, which is
-  narrowed at every step) solve h(t) = D(t) S_p - S(t) D_p = R^2 sin(phi(t) - phi_p) = 0 with
-  phi = atan2(D, S): h increases on [0, theta2*] and its slope det J (S_p S + D_p D) / (D S) stays
-  finite at both ends. The table nodes themselves are found by the same step from [0, theta2*].
+  cached), gives the first guess; its cell [t_k, t_k+1] brackets the root. Where abs(g) is smooth the
+  guess is good to about 1e-11 rad, and one Newton step on h, kept inside the cell, reaches rounding.
+* Where abs(g) is nearly flat inside (0, theta2*) (det J has a deep minimum there), t(w) is steep and
+  the guess can be far off. Every target is therefore checked after that step: where abs(g(theta2))^2
+  misses abs(p)^2 by more than rounding (``_RADIAL_ULPS``), the target goes on with a safeguarded Newton
+  iteration (``_safeguarded_solve``: a bisection of the bracket wherever Newton would leave it or stops
+  halving its steps), which converges on every finger: the bracket halves at least every second step.
+  A target it cannot settle within ``max_iterations`` is NOT_CONVERGED, never UNREACHABLE. The table
+  nodes themselves are found by the same iteration from [0, theta2*].
 
 The work is done in float64 for every input dtype, chunk by chunk (``chunk_size`` targets), so the
 memory above the inputs and outputs stays a few MB for any batch; on a multi-threaded CPU the chunks
@@ -24,24 +31,27 @@ go to single-threaded workers (``_chunk_workers``).
 
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor
 
 from .. import kinematics, workspace
+from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
 from .implicit import attach_implicit_gradient, needs_gradient
 from .result import IKResult, default_tolerance
 
-__all__ = ["solve_exact", "StretchTable", "stretch_table"]
+__all__ = ["solve_exact", "ExactSettings", "StretchTable", "stretch_table"]
 
 TABLE_CELLS = 256
-DEFAULT_CHUNK_SIZE = {"cpu": 1 << 16, "cuda": 1 << 21}
-_TABLE_NEWTON_STEPS = 48  # from [0, theta2*]; bisection alone would need 53 to reach rounding
-_BRACKET_SLACK = 1e-10  # rad: a Newton step this close outside its bracket is still taken
+DEFAULT_CHUNK_SIZE = {"cpu": 1 << 14, "cuda": 1 << 21}  # on CPU, a chunk's temporaries stay in L2
+_TABLE_ITERATIONS = 128  # the nodes, from [0, theta2*]; the bracket halves at least every second step
+_EPS = torch.finfo(torch.float64).eps
+_RADIAL_ULPS = 8.0  # a target is settled when abs(abs(g)^2 - abs(p)^2) <= 8 eps r_max abs(p)
 _TINY = 1e-300  # keeps 0/0 Newton steps at the singular circles at 0; nudges the origin to +x
 _CACHE_SIZE = 16
 _cache: dict[tuple, StretchTable] = {}
@@ -50,9 +60,28 @@ _PER_THREAD_SETTINGS = "ATen parallel backend: OpenMP" in torch.__config__.paral
 os.register_at_fork(after_in_child=_workers.clear)  # a forked child (e.g. a DataLoader worker) has no threads
 
 
-def _choose(mask: Tensor, chosen: Tensor, other: Tensor) -> Tensor:
-    """``torch.where(mask, chosen, other)`` for finite values, as a 0/1 blend (several times faster on CPU)."""
-    return torch.lerp(other, chosen, mask.to(other.dtype))
+@dataclass(frozen=True)
+class ExactSettings:
+    """Settings of ``solve_exact``, checked when built (``ValueError`` naming the field).
+
+    Attributes:
+        tolerance: fingertip error in metres up to which a target is SOLVED (None: 1e-9 in float64,
+            1e-6 in float32), so that a target a rounding error outside the annulus is SOLVED and one
+            farther out UNREACHABLE.
+        max_iterations: iterations per target: the first is the Newton step from the table guess,
+            which settles a target wherever abs(g) is not nearly flat; the rest go to the targets it does
+            not settle (0 keeps the table guess).
+        chunk_size: targets per chunk (None: 2^14 on CPU, 2^21 on CUDA); any batch size works.
+    """
+
+    tolerance: float | None = None
+    max_iterations: int = 100
+    chunk_size: int | None = None
+
+    def __post_init__(self) -> None:
+        check_tolerance("solve_exact tolerance", self.tolerance)
+        check_count("solve_exact max_iterations", self.max_iterations, minimum=0)
+        check_count("solve_exact chunk_size", self.chunk_size, minimum=1, optional=True)
 
 
 @dataclass(frozen=True)
@@ -64,17 +93,17 @@ class _Geometry:
     l2: Tensor
     l3: Tensor
     coupling: Tensor
+    coupled: Tensor  # 1 + lambda
     theta2_singular: Tensor
     r_min: Tensor
     r_max: Tensor
     deficit_max: Tensor  # R = D(theta2*)
+    radial_tolerance: Tensor  # _RADIAL_ULPS eps r_max
     weights: tuple[Tensor, ...]  # l1 l2, l1 l3, l2 l3, l1 l3 (1 + lambda), l2 l3 lambda
 
     @staticmethod
     def of(lengths: Tensor, coupling: Tensor) -> _Geometry:
-        """From ``lengths`` ``(F, 3)`` and ``coupling`` ``(F,)``."""
-        lengths = lengths.detach().to(torch.float64)
-        coupling = coupling.detach().to(torch.float64)
+        """From float64 ``lengths`` ``(F, 3)`` and ``coupling`` ``(F,)``."""
         singular = workspace.theta2_singular(lengths, coupling)
         r_min, r_max = (r[:, None] for r in workspace.reach(lengths, coupling, singular))
         theta2_singular = singular[:, None]
@@ -82,44 +111,129 @@ class _Geometry:
         l1, l2, l3 = lengths[:, None, :].unbind(-1)
         coupling = coupling[:, None]
         weights = (l1 * l2, l1 * l3, l2 * l3, l1 * l3 * (1.0 + coupling), l2 * l3 * coupling)
-        return _Geometry(lengths[:, None, :], l1, l2, l3, coupling, theta2_singular, r_min, r_max, deficit_max, weights)
+        return _Geometry(
+            lengths[:, None, :],
+            l1,
+            l2,
+            l3,
+            coupling,
+            1.0 + coupling,
+            theta2_singular,
+            r_min,
+            r_max,
+            deficit_max,
+            _RADIAL_ULPS * _EPS * r_max,
+            weights,
+        )
 
-    def deficit_and_determinant(self, theta2: Tensor) -> tuple[Tensor, Tensor]:
-        """D(theta2) (``kinematics.stretch_deficit``) and det J (``kinematics.jacobian_determinant``)
+    def take(self, fingers: Tensor) -> _Geometry:
+        """The constants of finger ``fingers[j]`` in column j: ``(1, m)`` rows against ``(1, m)`` targets."""
+
+        def pick(value: Tensor) -> Tensor:
+            return value[fingers].transpose(0, 1)  # (F, 1, ...) -> (1, m, ...)
+
+        columns = {field.name: pick(getattr(self, field.name)) for field in fields(self) if field.name != "weights"}
+        return _Geometry(**columns, weights=tuple(pick(weight) for weight in self.weights))
+
+    def evaluate(self, theta2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """D(theta2) (``kinematics.stretch_deficit``), S(theta2) and det J (``kinematics.jacobian_determinant``)
         from the sines and cosines of a = theta2 / 2 and c = lambda theta2 / 2 (and of their sum,
-        the coupled half angle b = (1 + lambda) theta2 / 2, by the addition theorems)."""
+        the coupled half angle b = (1 + lambda) theta2 / 2, by the addition theorems).
+
+        D^2 / 4 = l1 l2 sin^2 a + l1 l3 sin^2 b + l2 l3 sin^2 c is a sum of positive terms, exact to rounding
+        near theta2 = 0. S^2 = abs(g)^2 - r_min^2 comes from the components g_x = r_max - 2 (l2 sin^2 a +
+        l3 sin^2 b), g_y = 2 (l2 sin a cos a + l3 sin b cos b), whose rounding is that of the forward
+        kinematics, about eps r_max (R^2 - D^2 would lose digits where abs(g) is small against R)."""
         half = 0.5 * theta2
         lagging = half * self.coupling
         sin_a, cos_a, sin_c, cos_c = torch.sin(half), torch.cos(half), torch.sin(lagging), torch.cos(lagging)
-        sin_b = sin_a * cos_c + cos_a * sin_c
-        cos_b = cos_a * cos_c - sin_a * sin_c
+        sin_b = torch.addcmul(sin_a * cos_c, cos_a, sin_c)
+        cos_b = torch.addcmul(cos_a * cos_c, sin_a, sin_c, value=-1.0)
+        square_a, square_b, square_c = sin_a * sin_a, sin_b * sin_b, sin_c * sin_c
+        twice_a, twice_b, twice_c = sin_a * cos_a, sin_b * cos_b, sin_c * cos_c  # sin(2 x) / 2
         l1l2, l1l3, l2l3, l1l3_coupled, l2l3_lagging = self.weights
-        weighted_a, weighted_b, weighted_c = l1l2 * sin_a, l1l3 * sin_b, l2l3 * sin_c
-        terms = weighted_a * sin_a + weighted_b * sin_b + weighted_c * sin_c  # D^2 / 4, no cancellation
-        determinant = weighted_a * cos_a + (l1l3_coupled * sin_b) * cos_b + (l2l3_lagging * sin_c) * cos_c
-        return 2.0 * torch.sqrt(terms), 2.0 * determinant
+        terms = (l1l2 * square_a).addcmul_(l1l3, square_b).addcmul_(l2l3, square_c)  # D^2 / 4, no cancellation
+        determinant = (l1l2 * twice_a).addcmul_(l1l3_coupled, twice_b).addcmul_(l2l3_lagging, twice_c)
+        g_x = (self.l2 * square_a).addcmul_(self.l3, square_b).mul_(-2.0).add_(self.r_max)
+        half_g_y = (self.l2 * twice_a).addcmul_(self.l3, twice_b)
+        rest = (g_x * g_x).sub_(self.r_min * self.r_min).addcmul_(half_g_y, half_g_y, value=4.0).clamp_min_(0.0)
+        return 2.0 * torch.sqrt(terms), rest.sqrt_(), 2.0 * determinant
 
     def newton_step(
         self, theta2: Tensor, lower: Tensor, upper: Tensor, deficit_target: Tensor, rest_target: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """One safeguarded Newton step on h(t) = D(t) S_p - S(t) D_p; returns (theta2, lower, upper)."""
-        radius = self.deficit_max
-        deficit, determinant = self.deficit_and_determinant(theta2)
-        rest = torch.sqrt(((radius - deficit) * (radius + deficit)).clamp_min_(0.0))  # S(t)
-        residual = deficit * rest_target - rest * deficit_target  # h(t), increasing in t
-        below = residual < 0.0  # the root lies above theta2
-        lower, upper = _choose(below, theta2, lower), _choose(below, upper, theta2)
+    ) -> Tensor:
+        """One Newton step on h(t) = D(t) S_p - S(t) D_p, kept inside [lower, upper]."""
+        deficit, rest, determinant = self.evaluate(theta2)
+        residual = deficit * rest_target - rest * deficit_target
         # t - h / h' with h' = det J (S_p S + D_p D) / (D S)
         slope = determinant * (rest_target * rest + deficit_target * deficit) + _TINY
-        candidate = theta2 - residual * deficit * rest / slope
-        middle, half_width = 0.5 * (lower + upper), 0.5 * (upper - lower) + _BRACKET_SLACK
-        return _choose((candidate - middle).abs_() > half_width, middle, candidate), lower, upper
+        return torch.clamp(theta2 - residual * deficit * rest / slope, lower, upper)
 
     def target_deficit_and_rest(self, distance: Tensor) -> tuple[Tensor, Tensor]:
         """(D_p, S_p) of targets at ``distance`` in [r_min, r_max], without cancellation."""
         deficit = torch.sqrt((self.r_max - distance) * (self.r_max + distance))
         rest = torch.sqrt((distance - self.r_min) * (distance + self.r_min))
         return deficit, rest
+
+    def tip(self, theta2: Tensor) -> tuple[Tensor, Tensor]:
+        """g(theta2) = (g_x, g_y), the fingertip at theta1 = 0 (eqs 2-3)."""
+        coupled = theta2 * self.coupled
+        g_x = self.l2 * torch.cos(theta2) + self.l3 * torch.cos(coupled) + self.l1
+        g_y = self.l2 * torch.sin(theta2) + self.l3 * torch.sin(coupled)
+        return g_x, g_y
+
+    def unsettled(self, g_x: Tensor, g_y: Tensor, distance: Tensor) -> Tensor:
+        """Where abs(g)^2 misses distance^2 by more than rounding: abs(g) - distance above about
+        ``_RADIAL_ULPS / 2`` eps r_max."""
+        miss = (g_x * g_x).addcmul_(g_y, g_y).sub_(distance * distance).abs_()
+        return miss > self.radial_tolerance * distance
+
+
+def _safeguarded_solve(
+    geometry: _Geometry,
+    theta2: Tensor,
+    lower: Tensor,
+    upper: Tensor,
+    deficit_target: Tensor,
+    rest_target: Tensor,
+    max_iterations: int,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Solve h(t) = 0 in the bracket [lower, upper] from ``theta2`` by Newton with bisection (rtsafe).
+
+    A step bisects the bracket where Newton would leave it or would not halve the step before last, so
+    the bracket halves at least every second step and the iteration converges on every finger, also
+    where rounding makes the sign of h noisy (a flat stretch of abs(g)). A target is settled when a
+    Newton step or its bracket is within 4 ulp of theta2*.
+
+    Returns:
+        theta2, the iterations each target took (int32) and whether it settled, all of ``theta2``'s shape.
+    """
+    resolution = 4.0 * _EPS * geometry.theta2_singular
+    settled = torch.zeros_like(theta2, dtype=torch.bool)
+    iterations = torch.zeros_like(theta2, dtype=torch.int32)
+    step_before_last = last_step = upper - lower
+    for _ in range(max_iterations):
+        deficit, rest, determinant = geometry.evaluate(theta2)
+        residual = deficit * rest_target - rest * deficit_target
+        below = residual < 0.0  # the root lies above theta2
+        lower, upper = torch.where(below, theta2, lower), torch.where(below, upper, theta2)
+        newton = theta2 - residual * deficit * rest / (determinant * (rest_target * rest + deficit_target * deficit))
+        # strictly inside: at t = pi, where S ~ sqrt(pi - t) when det J(pi) != 0, Newton would not move
+        inside = ((newton > lower) & (newton < upper)) | (residual == 0.0)
+        bisect = ~(inside & (2.0 * (newton - theta2).abs() <= step_before_last.abs()))  # NaN (0 / 0) bisects too
+        candidate = torch.where(bisect, 0.5 * (lower + upper), newton)
+        step = candidate - theta2
+        active = ~settled
+        theta2 = torch.where(active, candidate, theta2)
+        iterations += active.to(torch.int32)
+        settled |= (upper - lower <= resolution) | (~bisect & (step.abs() <= resolution))
+        step_before_last, last_step = (
+            torch.where(active, last_step, step_before_last),
+            torch.where(active, step, last_step),
+        )
+        if bool(settled.all()):
+            break
+    return theta2, iterations, settled
 
 
 @dataclass(frozen=True)
@@ -139,7 +253,7 @@ class StretchTable:
 
     @staticmethod
     def build(lengths: Tensor, coupling: Tensor) -> StretchTable:
-        """The table of geometry ``lengths`` ``(F, 3)``, ``coupling`` ``(F,)``."""
+        """The table of float64 geometry ``lengths`` ``(F, 3)``, ``coupling`` ``(F,)``."""
         geometry = _Geometry.of(lengths, coupling)
         nodes = _solve_nodes(geometry)  # (F, K+1) t_k at w_k = k / K
         return StretchTable(geometry, _hermite_cells(nodes, _node_slopes(geometry, nodes)))
@@ -153,19 +267,18 @@ class StretchTable:
         if self.fingers > 1:
             row += torch.arange(0, self.fingers * TABLE_CELLS, TABLE_CELLS, device=row.device)[:, None]
         a0, a1, a2, a3, upper = self.cells.index_select(0, row.view(-1)).view(*row.shape, 5).unbind(-1)
-        return a0 + position * (a1 + position * (a2 + position * a3)), a0, upper
+        return torch.addcmul(a0, position, torch.addcmul(a1, position, torch.addcmul(a2, position, a3))), a0, upper
 
 
 def _solve_nodes(geometry: _Geometry) -> Tensor:
-    """``(F, K+1)`` roots t_k of the nodes w_k = k / K, by safeguarded Newton from [0, theta2*]."""
+    """``(F, K+1)`` roots t_k of the nodes w_k = k / K, by ``_safeguarded_solve`` from [0, theta2*]."""
     w = torch.linspace(0.0, 1.0, TABLE_CELLS + 1, dtype=torch.float64, device=geometry.coupling.device)
     norm = torch.sqrt(w * w + (1.0 - w) * (1.0 - w))
     deficit_target, rest_target = geometry.deficit_max * (w / norm), geometry.deficit_max * ((1.0 - w) / norm)
-    lower = torch.zeros_like(deficit_target)
-    upper = geometry.theta2_singular.expand_as(lower)
-    theta2 = w * upper
-    for _ in range(_TABLE_NEWTON_STEPS):
-        theta2, lower, upper = geometry.newton_step(theta2, lower, upper, deficit_target, rest_target)
+    upper = geometry.theta2_singular.expand_as(deficit_target)
+    theta2, _, _ = _safeguarded_solve(
+        geometry, w * upper, torch.zeros_like(upper), upper, deficit_target, rest_target, _TABLE_ITERATIONS
+    )
     theta2[:, :1], theta2[:, -1:] = 0.0, geometry.theta2_singular
     return theta2
 
@@ -174,8 +287,7 @@ def _node_slopes(geometry: _Geometry, nodes: Tensor) -> Tensor:
     """``(F, K+1)`` dt/dw = (D S / det J) (D + S)^2 / R^2 at the nodes, and its limits at both ends,
     R / sqrt(abs(d det J / dt)), where D and S are linear in t."""
     radius, coupling = geometry.deficit_max, geometry.coupling
-    deficit, determinant = geometry.deficit_and_determinant(nodes)
-    rest = torch.sqrt(((radius - deficit) * (radius + deficit)).clamp_min(0.0))
+    deficit, rest, determinant = geometry.evaluate(nodes)
     slopes = deficit * rest * (deficit + rest) ** 2 / (determinant * radius**2)
     ends = nodes[:, [0, -1]]
     curvature = (
@@ -203,44 +315,91 @@ def _hermite_cells(nodes: Tensor, slopes: Tensor) -> Tensor:
 
 
 def stretch_table(finger: CoupledChain) -> StretchTable:
-    """The ``StretchTable`` of ``finger``'s current geometry (cached by value and device)."""
-    lengths = finger.lengths.detach().reshape(-1, 3)
-    coupling = finger.coupling.detach().reshape(-1)
-    key = (tuple(lengths.flatten().tolist()), tuple(coupling.tolist()), str(lengths.device))
+    """The ``StretchTable`` of ``finger``'s current geometry (cached by value and device).
+
+    The key holds the geometry as Python floats, and the table is built from fresh tensors of those
+    values with ``torch.func`` transforms switched off (a factory function under ``jacrev`` or ``grad``
+    returns a wrapped tensor, which outlives its transform in the cache and breaks a later
+    ``torch.compile``), so the cache holds plain float64 tensors only.
+    """
+    lengths = tuple(finger.lengths.detach().reshape(-1).tolist())
+    coupling = tuple(finger.coupling.detach().reshape(-1).tolist())
+    key = (lengths, coupling, str(finger.device))
     table = _cache.get(key)
     if table is None:
-        table = StretchTable.build(lengths, coupling)
+        options = {"dtype": torch.float64, "device": finger.device}
+        with torch._C._DisableFuncTorch():
+            table = StretchTable.build(torch.tensor(lengths, **options).view(-1, 3), torch.tensor(coupling, **options))
         if len(_cache) >= _CACHE_SIZE:
             _cache.pop(next(iter(_cache)))
         _cache[key] = table
     return table
 
 
-def _solve_chunk(table: StretchTable, xy: Tensor, newton_steps: int) -> tuple[Tensor, ...]:
+@dataclass(frozen=True)
+class _Chunk:
+    """The float64 solution of a chunk of targets, each field ``(F, n)``."""
+
+    theta1: Tensor
+    theta2: Tensor
+    g_x: Tensor  # g(theta2)
+    g_y: Tensor
+    valid: Tensor  # finite target
+    outside: Tensor  # abs(p) outside [r_min, r_max]: solved for the nearest point of the annulus
+    iterations: Tensor  # int32
+
+
+def _solve_chunk(table: StretchTable, xy: Tensor, max_iterations: int) -> _Chunk:
     """Solve float64 targets ``xy`` ``(2, F, n)``; non-finite ones are set to the origin in place.
 
-    Returns:
-        theta1, theta2, g_x, g_y (g at theta2) and the finite mask, each ``(F, n)``.
+    With ``max_iterations <= 1`` the work is elementwise, without data-dependent branches (so it
+    compiles as one graph); beyond, the targets the first step leaves unsettled are gathered and go on
+    with ``_safeguarded_solve``.
     """
     geometry = table.geometry
     x, y = xy.unbind(0)
     valid = (x * 0.0 + y * 0.0) == 0.0  # 0 * inf and 0 * nan are nan (cheaper than isfinite on CPU)
     x, y = xy.nan_to_num_(0.0, 0.0, 0.0).unbind(0)
-    distance = torch.addcmul(x * x, y, y).sqrt_()
-    distance = torch.clamp(distance, geometry.r_min, geometry.r_max)  # nearest reachable, same direction
+    reach = torch.addcmul(x * x, y, y).sqrt_()
+    distance = torch.clamp(reach, geometry.r_min, geometry.r_max)  # nearest reachable, same direction
+    outside = distance != reach
     deficit_target, rest_target = geometry.target_deficit_and_rest(distance)
     theta2, lower, upper = table.guess(deficit_target / (deficit_target + rest_target))
-    for _ in range(newton_steps):
-        theta2, lower, upper = geometry.newton_step(theta2, lower, upper, deficit_target, rest_target)
-    theta2 = torch.minimum(theta2.clamp_min_(0.0), geometry.theta2_singular)  # the bracket's slack
-    coupled = theta2 * (1.0 + geometry.coupling)
-    g_x = geometry.l2 * torch.cos(theta2) + geometry.l3 * torch.cos(coupled) + geometry.l1
-    g_y = geometry.l2 * torch.sin(theta2) + geometry.l3 * torch.sin(coupled)
+    if max_iterations > 0:
+        theta2 = geometry.newton_step(theta2, lower, upper, deficit_target, rest_target)
+    g_x, g_y = geometry.tip(theta2)
+    iterations = valid.to(torch.int32) if max_iterations > 0 else torch.zeros_like(valid, dtype=torch.int32)
+    if max_iterations > 1:
+        unsettled_mask = geometry.unsettled(g_x, g_y, distance)
+        if bool(unsettled_mask.any()):
+            flat = unsettled_mask.view(-1).nonzero().squeeze(1)
+            state = (lower, upper, deficit_target, rest_target)
+            solved, tip_x, tip_y, extra = _settle(geometry, flat, theta2, state, max_iterations - 1)
+            for field, value in ((theta2, solved), (g_x, tip_x), (g_y, tip_y)):
+                field.view(-1)[flat] = value
+            iterations.view(-1).index_add_(0, flat, extra)
     # theta1 = arg(p) - arg(g) = arg(p conj(g)); (0, 0) is taken as the +x direction. Adding +0.0
     # turns a -0.0 imaginary part into +0.0, so that atan2 stays in (-pi, pi].
     nudged = x + _TINY
-    theta1 = torch.atan2((y * g_x - nudged * g_y).add_(0.0), nudged * g_x + y * g_y)
-    return theta1, theta2, g_x, g_y, valid
+    theta1 = torch.atan2(torch.addcmul(y * g_x, nudged, g_y, value=-1.0).add_(0.0), torch.addcmul(nudged * g_x, y, g_y))
+    return _Chunk(theta1, theta2, g_x, g_y, valid, outside, iterations)
+
+
+def _settle(
+    geometry: _Geometry, flat: Tensor, theta2: Tensor, state: tuple[Tensor, ...], max_iterations: int
+) -> tuple[Tensor, ...]:
+    """Run ``_safeguarded_solve`` on the targets at flat indices ``flat`` of the ``(F, n)`` chunk.
+
+    Returns:
+        ``(m,)`` theta2, g_x, g_y and the iterations of those targets.
+    """
+    fingers = flat // theta2.shape[1]
+    local = geometry.take(fingers) if geometry.coupling.shape[0] > 1 else geometry
+    lower, upper, deficit_target, rest_target = (value.reshape(-1)[flat][None] for value in state)
+    solved, iterations, _ = _safeguarded_solve(
+        local, theta2.view(-1)[flat][None], lower, upper, deficit_target, rest_target, max_iterations
+    )
+    return tuple(value.squeeze(0) for value in (solved, *local.tip(solved), iterations))
 
 
 def _chunk_workers(device: torch.device) -> ThreadPoolExecutor | None:
@@ -261,12 +420,11 @@ def _chunk_workers(device: torch.device) -> ThreadPoolExecutor | None:
     return _workers[workers]
 
 
-def _solve_batch(
-    finger: CoupledChain, targets: Tensor, tolerance: float, newton_steps: int, chunk_size: int
-) -> IKResult:
+def _solve_batch(finger: CoupledChain, targets: Tensor, settings: ExactSettings) -> IKResult:
     """The result for detached targets, every field filled chunk by chunk."""
     table = stretch_table(finger)
     geometry = table.geometry
+    tolerance = default_tolerance(targets.dtype) if settings.tolerance is None else settings.tolerance
     batch_shape = targets.shape[:-1]
     flat = targets.reshape(-1, table.fingers, 2)  # (M, F, 2)
     like = dict(dtype=targets.dtype, device=targets.device)
@@ -275,40 +433,58 @@ def _solve_batch(
     iterations = torch.empty(flat.shape[:-1], dtype=torch.int32, device=targets.device)
     status = torch.empty(flat.shape[:-1], dtype=torch.int8, device=targets.device)
     limits = finger.limits.to(torch.float64).reshape(-1, 1, 2, 2)  # (F, 1, joint, lo/hi)
+    has_limits = bool(torch.isfinite(finger.limits).any())
     coupling = geometry.coupling[:, 0].to(targets.dtype)  # (F,)
     # the fingertip exp(i theta1) g(theta2) is the forward kinematics of the returned theta, unless
     # theta changes after the solve (joint limits, float32 rounding): then it is recomputed
-    exact_output = targets.dtype == torch.float64 and not bool(torch.isfinite(finger.limits).any())
+    exact_output = targets.dtype == torch.float64 and not has_limits
 
     def solve_rows(rows: slice) -> None:
         chunk = flat[rows]
         xy = torch.empty((2, *chunk.shape[1::-1]), dtype=torch.float64, device=targets.device)
         xy.copy_(chunk.permute(2, 1, 0))  # (2, F, n)
-        theta1, theta2, g_x, g_y, valid = _solve_chunk(table, xy, newton_steps)
+        solution = _solve_chunk(table, xy, settings.max_iterations)
+        theta1, theta2, valid = solution.theta1, solution.theta2, solution.valid
+        all_valid = bool(valid.all())
         out = theta[rows].permute(2, 1, 0)  # (2, F, n) view of the output
+        unreachable = solution.outside  # SOLVED anyway where the error is within the tolerance
         if exact_output:
             out[0], out[1] = theta1, theta2
             cos1, sin1 = torch.cos(theta1), torch.sin(theta1)
-            tip_x, tip_y = cos1 * g_x - sin1 * g_y, sin1 * g_x + cos1 * g_y
+            tip_x = cos1 * solution.g_x - sin1 * solution.g_y
+            tip_y = sin1 * solution.g_x + cos1 * solution.g_y
         else:
-            solution = torch.stack((theta1, theta2), dim=-1)  # (F, n, 2)
-            solution = torch.minimum(torch.maximum(solution, limits[..., 0]), limits[..., 1])
-            out.copy_(solution.permute(2, 0, 1))
-            solution = out.permute(1, 2, 0).to(torch.float64)  # as returned
-            tip_x, tip_y = kinematics.fingertip(solution, geometry.lengths, geometry.coupling).unbind(-1)
-        out.mul_(valid)  # zeros for non-finite targets
+            angles = torch.stack((theta1, theta2), dim=-1)  # (F, n, 2)
+            if has_limits:
+                within = torch.minimum(torch.maximum(angles, limits[..., 0]), limits[..., 1])
+                unreachable = unreachable | (within != angles).any(-1)  # beyond a joint limit
+                angles = within
+            out.copy_(angles.permute(2, 0, 1))
+            returned = out.permute(1, 2, 0).to(torch.float64)  # as returned
+            tip_x, tip_y = kinematics.fingertip(returned, geometry.lengths, geometry.coupling).unbind(-1)
         offset_x, offset_y = tip_x - xy[0], tip_y - xy[1]
         distance = torch.addcmul(offset_x * offset_x, offset_y, offset_y).sqrt_()  # (F, n)
-        # + 0 where valid, + inf where not (1 / 0 - 1), without the slow torch.where/masked_fill
-        distance += valid.to(torch.float64).reciprocal_().sub_(1.0)
+        if not all_valid:
+            out.mul_(valid)  # zeros for non-finite targets
+            distance.masked_fill_(~valid, math.inf)
         error[rows].T.copy_(distance)
-        # SOLVED = 0 / UNREACHABLE = 1 from the error; + 1 gives INVALID = 2 to non-finite targets
-        status[rows].T.copy_(distance > tolerance).add_(~valid)
-        iterations[rows].T.copy_(valid).mul_(newton_steps)
+        failed = distance > tolerance
+        code = status[rows].T
+        if bool(failed.any()):
+            # UNREACHABLE = 1 outside the annulus or the joint limits, NOT_CONVERGED = 3 inside them,
+            # INVALID = 2 for non-finite targets (their distance is inf)
+            code.copy_(failed).add_(~valid).add_(failed & valid & ~unreachable, alpha=2)
+        else:
+            code.zero_()  # SOLVED
+        iterations[rows].T.copy_(solution.iterations)
         joints[rows, :, :2] = theta[rows]
         torch.mul(theta[rows, :, 1], coupling, out=joints[rows, :, 2])  # eq. 4
 
-    step = max(1, chunk_size // table.fingers)
+    step = max(
+        1,
+        (settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"]))
+        // table.fingers,
+    )
     chunks = [slice(start, start + step) for start in range(0, flat.shape[0], step)]
     workers = _chunk_workers(targets.device) if len(chunks) > 1 else None
     if workers is None:
@@ -326,37 +502,41 @@ def _solve_batch(
     )
 
 
+@torch.compiler.disable
 def solve_exact(
     finger: CoupledChain,
     targets: Tensor,
     *,
     strict: bool = False,
     tolerance: float | None = None,
-    newton_steps: int = 1,
+    max_iterations: int = ExactSettings.max_iterations,
     chunk_size: int | None = None,
 ) -> IKResult:
     """Exact inverse kinematics of a ``CoupledFinger`` or a ``Hand`` for a batch of targets.
+
+    In float64 the fingertip of every reachable target is found to rounding, about 1e-15 of the
+    finger's size, on every finger ``FingerSpec`` accepts (see the module docstring).
 
     Args:
         finger: a ``CoupledFinger`` (targets ``(..., 2)``) or a ``Hand`` of F fingers (targets
             ``(..., F, 2)``); any ``CoupledChain``.
         targets: fingertip positions (x, y) in metres, float32 or float64, on the finger's device.
         strict: raise ``ValueError`` if any target is not SOLVED.
-        tolerance: fingertip error in metres up to which a target is SOLVED (default 1e-9 in float64,
-            1e-6 in float32), so that a target a rounding error outside the annulus is SOLVED and one
-            farther out UNREACHABLE.
-        newton_steps: safeguarded Newton steps after the table guess (0 keeps the guess, good to
-            about 1e-11 m; 1 reaches rounding).
-        chunk_size: targets per chunk (default 2^16 on CPU, 2^21 on CUDA); any batch size works.
+        tolerance, max_iterations, chunk_size: see ``ExactSettings``; bad values raise ``ValueError``.
 
     Returns:
         ``IKResult`` of batch shape ``targets.shape[:-1]``, theta2 in [0, theta2*], theta1 in (-pi, pi].
         An unreachable target gets the solution of the nearest point of the annulus along its
         direction (+x for the origin) and UNREACHABLE; so does a target whose solution breaks the
         finger's joint limits, with theta clamped into them (``solve_dls`` finds the nearest point
-        within limits). A non-finite target is INVALID with theta = 0. When the targets or the
-        finger's parameters require grad, theta carries the implicit gradient
-        (``fingerik_torch.solve.implicit``).
+        within limits). A reachable target whose error stays above the tolerance (a tolerance below
+        rounding, or ``max_iterations`` too small) is NOT_CONVERGED. A non-finite target is INVALID
+        with theta = 0. When the targets or the finger's parameters require grad, theta carries the
+        implicit gradient (``fingerik_torch.solve.implicit``).
+
+    Under ``torch.compile`` it runs eagerly (a graph break): it looks its table up by value, hands chunks
+    to threads and settles a data-dependent subset of targets. Its per-chunk kernel (``_solve_chunk``
+    with ``max_iterations=1``) compiles as one graph.
 
     Example:
         >>> finger = CoupledFinger("index")
@@ -369,14 +549,9 @@ def solve_exact(
             f"solve_exact needs a CoupledFinger or a Hand, got {type(finger).__name__}; use solve_dls for other fingers"
         )
     targets = finger.check_targets(targets)
-    if newton_steps < 0:
-        raise ValueError(f"newton_steps must be >= 0, got {newton_steps}")
-    chunk_size = chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    tolerance = default_tolerance(targets.dtype) if tolerance is None else float(tolerance)
+    settings = ExactSettings(tolerance=tolerance, max_iterations=max_iterations, chunk_size=chunk_size)
     with torch.no_grad():
-        result = _solve_batch(finger, targets.detach(), tolerance, newton_steps, chunk_size)
+        result = _solve_batch(finger, targets.detach(), settings)
     if needs_gradient(finger, targets):
         result.theta = attach_implicit_gradient(finger, result.theta, targets, result.status)
         result.joints = kinematics.joint_angles(result.theta, finger.geometry(result.theta)[1])
