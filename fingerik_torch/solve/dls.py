@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from .. import workspace
+from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
 from ..status import Status
 from .implicit import attach_implicit_gradient, needs_gradient
@@ -87,16 +88,13 @@ class DLSSettings:
             raise ValueError(f"DLSSettings.damping_increase must be > 1, got {self.damping_increase}")
         if not 0.0 < self.damping_decrease <= 1.0:
             raise ValueError(f"DLSSettings.damping_decrease must be in (0, 1], got {self.damping_decrease}")
-        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 0):
-            raise ValueError(f"DLSSettings.max_iterations must be an int >= 0, got {self.max_iterations!r}")
-        if self.tolerance is not None and not self.tolerance > 0.0:
-            raise ValueError(f"DLSSettings.tolerance must be > 0 metres (or None), got {self.tolerance}")
+        check_count("DLSSettings.max_iterations", self.max_iterations, minimum=0)
+        check_tolerance("DLSSettings.tolerance", self.tolerance)
         if not self.step_tolerance >= 0.0:
             raise ValueError(f"DLSSettings.step_tolerance must be >= 0, got {self.step_tolerance}")
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2**63):
             raise ValueError(f"DLSSettings.seed must be an int in [0, 2^63), got {self.seed!r}")
-        if self.chunk_size is not None and not (isinstance(self.chunk_size, int) and self.chunk_size >= 1):
-            raise ValueError(f"DLSSettings.chunk_size must be an int >= 1 (or None), got {self.chunk_size!r}")
+        check_count("DLSSettings.chunk_size", self.chunk_size, minimum=1, optional=True)
         if self.jacobian not in ("model", "differences"):
             raise ValueError(f"DLSSettings.jacobian must be 'model' or 'differences', got {self.jacobian!r}")
 
