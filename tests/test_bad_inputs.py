@@ -290,6 +290,68 @@ def _one_non_finite_step(bad: float):
     return run
 
 
+def _derivative(kind: str, solver: str):
+    """A derivative of solved joints that is refused: ``jacfwd``, ``jacrev`` of ``jacrev``, or backward
+    through a gradient taken with ``create_graph=True`` (with respect to the targets)."""
+
+    def run(_):
+        finger = _finger()
+        solve = solve_exact if solver == "exact" else solve_dls
+        point = finger(torch.tensor([0.3, 0.8], dtype=F64))
+        theta = lambda p: solve(finger, p).theta  # noqa: E731
+        if kind == "jacfwd":
+            return torch.func.jacfwd(theta)(point)
+        if kind == "jacrev2":
+            return torch.func.jacrev(torch.func.jacrev(theta))(point)
+        targets = point.clone().requires_grad_()
+        (gradient,) = torch.autograd.grad(theta(targets).sum(), targets, create_graph=True)
+        gradient.sum().backward()
+        return gradient
+
+    return run
+
+
+def _solved_from_nan_initial(_):
+    targets = _reachable(200)
+    return solve_dls(_finger(), targets, initial=torch.full_like(targets, NAN)), solve_dls(_finger(), targets)
+
+
+def _default_guess_used(pair) -> None:
+    with_nan, plain = pair
+    assert bool(with_nan.solved.all()) and torch.equal(with_nan.theta, plain.theta)
+
+
+def _hand_targets(nan_tip: bool = False) -> torch.Tensor:
+    hand = load_hand("coupled_hand")
+    targets = hand(hand.limits.mean(-1).expand(3, -1))
+    if nan_tip:
+        targets[1, 2, 0] = NAN
+    return targets
+
+
+def _hand_nan_tip_flagged(result) -> None:
+    assert result.status.tolist() == [Status.SOLVED, Status.INVALID, Status.SOLVED]
+    assert not bool(result.theta.isnan().any()) and math.isinf(result.error[1]) and math.isinf(result.tip_error[1, 2])
+
+
+def _cli_solve(content: bytes, name: str, model: str = "index"):
+    """``fingerik solve`` on a file holding ``content``: its exit status and the lines on stderr."""
+
+    def run(tmp_path: Path) -> tuple[object, list[str]]:
+        path = _write(tmp_path, content, name)
+        return _cli_exit("solve", model, str(path), "--quiet")(tmp_path / "out")
+
+    return run
+
+
+def _one_line_naming(name: str):
+    def check(result) -> None:
+        code, lines = result
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("fingerik: error: ") and name in lines[0], lines
+
+    return check
+
+
 def _cuda_row(run, expected, row_id):
     return pytest.param(
         run,
@@ -328,13 +390,56 @@ ROWS = [
     pytest.param(
         lambda _: _finger().is_reachable(_with_bad_rows((NAN, 0.0), (INF, 0.0))), _is_false, id="is-reachable-nan"
     ),
-    # non-finite angles: FK propagates NaN row by row; a NaN initial guess of solve_dls is replaced
+    # non-finite angles: FK propagates NaN row by row; a NaN initial guess of solve_dls gets the default guess
     pytest.param(_fk_rows(NAN), _nan_stays_in_its_row, id="fk-nan-theta"),
     pytest.param(_fk_rows(INF), _nan_stays_in_its_row, id="fk-inf-theta"),
     pytest.param(
         lambda _: solve_dls(_finger(), _reachable(2), initial=torch.full((2, 2), NAN, dtype=F64)),
         _all_solved,
         id="dls-nan-initial",
+    ),
+    pytest.param(_solved_from_nan_initial, _default_guess_used, id="dls-nan-initial-200"),
+    # derivatives: first-order reverse mode only; forward mode and second order are refused, never zeros
+    pytest.param(_derivative("jacfwd", "exact"), Raises(NotImplementedError, "forward-mode"), id="exact-jacfwd"),
+    pytest.param(_derivative("jacfwd", "dls"), Raises(NotImplementedError, "forward-mode"), id="dls-jacfwd"),
+    pytest.param(
+        _derivative("jacrev2", "exact"), Raises(NotImplementedError, "second derivatives"), id="exact-jacrev-jacrev"
+    ),
+    pytest.param(
+        _derivative("create_graph", "dls"), Raises(NotImplementedError, "second derivatives"), id="dls-create-graph"
+    ),
+    # targets in millimetres: UNREACHABLE, and the strict error says so
+    pytest.param(
+        lambda _: solve_exact(_finger(), torch.tensor([[30.0, 70.0]], dtype=F64), strict=True),
+        Raises(ValueError, r"targets are in metres.*76\.1 m from the workspace: were the targets given in millimetres"),
+        id="exact-millimetres",
+    ),
+    pytest.param(
+        lambda _: solve_dls(_finger(), torch.tensor([[30.0, 70.0]], dtype=F64), strict=True),
+        Raises(ValueError, r"UNREACHABLE 1: .*targets are in metres.*millimetres"),
+        id="dls-millimetres",
+    ),
+    # whole-hand models
+    pytest.param(
+        lambda _: solve_dls(load_hand("coupled_hand"), _hand_targets(nan_tip=True)),
+        _hand_nan_tip_flagged,
+        id="hand-dls-nan-tip",
+    ),
+    pytest.param(
+        lambda _: solve_dls(load_hand("coupled_hand"), _hand_targets(), weights=torch.tensor([1.0, -1.0, 1, 1, 1])),
+        Raises(ValueError, r"weights must be finite and >= 0"),
+        id="hand-dls-negative-weight",
+    ),
+    pytest.param(
+        lambda _: solve_dls(load_hand("coupled_hand"), _hand_targets()[:, :4]),
+        Raises(ValueError, r"targets must have shape \(\.\.\., 5, d\) = one position per tip"),
+        id="hand-dls-shape",
+    ),
+    pytest.param(
+        _cli_solve(b"\x93NUMPY garbage", "garbage.npy"), _one_line_naming("garbage.npy"), id="cli-solve-garbage-npy"
+    ),
+    pytest.param(
+        _cli_solve(b"0.05,0.05\n0.1\n", "ragged.csv"), _one_line_naming("ragged.csv: line 2"), id="cli-solve-ragged-csv"
     ),
     # wrong trailing shapes, 0-d tensors, non-tensors
     pytest.param(
