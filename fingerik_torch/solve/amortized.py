@@ -33,6 +33,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .._checks import check_points
 from ..finger import CoupledFinger
 from ..kinematics import fingertip
 from ..models import MODELS_DIR
@@ -280,14 +281,7 @@ def _resolve(source: str | Path | FingerSpec) -> tuple[FingerSpec | None, Path]:
 
 
 def _check_targets(targets: object, device: torch.device) -> None:
-    if not isinstance(targets, Tensor) or not targets.is_floating_point():
-        raise TypeError(
-            f"targets must be a floating-point torch.Tensor of shape (..., 2), got {type(targets).__name__}"
-        )
-    if targets.dim() < 1 or targets.shape[-1] != 2:
-        raise ValueError(f"targets must have shape (..., 2) = (x, y) in metres, got {tuple(targets.shape)}")
-    if targets.device != device:
-        raise ValueError(f"targets are on {targets.device} but the model is on {device}; move one with .to()")
+    check_points(targets, "targets", (2,), "(x, y) in metres", device)
 
 
 def train_amortized(
