@@ -190,3 +190,26 @@ def test_results_are_ordinary_tensors_autograd_can_use():
     weight = torch.ones(2, dtype=torch.float64, requires_grad=True)
     (result.theta * weight).sum().backward()
     assert torch.equal(weight.grad, result.theta.sum(0))
+
+
+def test_the_device_schedule_gives_the_cpu_results(monkeypatch):
+    """Off the CPU the loop asks whether any network trains only every few iterations and books
+    acceptances branch-free on every iteration; forced on the CPU, both give the same result."""
+    from fingerik_torch.learn import online, schedule
+
+    finger = CoupledFinger("middle")
+    targets = paper_trajectory("middle", num=3, x_range=FLEXION_FIRST).clone()
+    targets = torch.stack((targets, targets.flip(0)), dim=1)  # two networks finishing at other iterations
+    targets[1, 1] = math.nan
+    expected = solve_online(finger, targets, seed=[0, 1], max_iterations=2000)
+    monkeypatch.setattr(online, "_check_interval", lambda device: 7)
+    original = schedule.TargetScheduler.__init__
+
+    def booking_every_iteration(self, *args):
+        original(self, *args)
+        self.skip_idle = False
+
+    monkeypatch.setattr(schedule.TargetScheduler, "__init__", booking_every_iteration)
+    result = solve_online(finger, targets, seed=[0, 1], max_iterations=2000)
+    for name, value in expected.to_dict().items():
+        torch.testing.assert_close(getattr(result, name), value, rtol=0, atol=0, equal_nan=True, msg=name)

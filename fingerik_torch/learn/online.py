@@ -187,6 +187,12 @@ def _make_update(
     return AutogradUpdate(net, lengths, coupling, built)
 
 
+def _check_interval(device: torch.device) -> int:
+    """Iterations between checks whether any network still trains: every one on the CPU, where the
+    check costs nothing; ``CHECK_EVERY`` elsewhere, where it waits for the device."""
+    return 1 if device.type == "cpu" else CHECK_EVERY
+
+
 def _learn(
     learner: FusedUpdate | AutogradUpdate, schedule: TargetScheduler, recorder: TraceRecorder, check_every: int
 ) -> None:
@@ -265,7 +271,7 @@ def solve_online(
     schedule = TargetScheduler(flat, finite & reachable, tolerance, max_iterations)
     recorder = TraceRecorder(trace)
     with torch.inference_mode(isinstance(learner, FusedUpdate)):  # no autograd at all; the results are copies
-        _learn(learner, schedule, recorder, check_every=1 if targets.device.type == "cpu" else CHECK_EVERY)
+        _learn(learner, schedule, recorder, _check_interval(targets.device))
     learner.write_back()
 
     theta_out, within, iterations, accepted_at = schedule.accepted()
