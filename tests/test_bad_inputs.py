@@ -25,7 +25,7 @@ from fingerik_torch.urdf import load_hand, load_urdf
 F64 = torch.float64
 NAN, INF = math.nan, math.inf
 BIG_BATCH = 3_000_000  # float32 targets: 24 MB in, about 100 MB of results out
-BIG_BATCH_EXTRA_BYTES = 32 * 2**20  # chunked: about 13 MiB above inputs and outputs (unchunked: several 100 MB)
+BIG_BATCH_EXTRA_BYTES = 32 * 2**20  # chunked: about 4 MiB above inputs and outputs (unchunked: several 100 MB)
 
 
 @dataclass(frozen=True)
@@ -482,6 +482,27 @@ ROWS = [
         Raises(TypeError, "floating-point.*int64"),
         id="fk-int64",
     ),
+    # half precision: refused at every entry point (float32 or float64 expected)
+    pytest.param(
+        lambda _: solve_exact(_finger(), _reachable(3).half()),
+        Raises(TypeError, r"targets must be float32 or float64, got torch\.float16"),
+        id="exact-float16",
+    ),
+    pytest.param(
+        lambda _: solve_dls(_finger(), _reachable(3).bfloat16()),
+        Raises(TypeError, r"targets must be float32 or float64, got torch\.bfloat16"),
+        id="dls-bfloat16",
+    ),
+    pytest.param(
+        lambda _: _finger()(torch.zeros(3, 2, dtype=torch.float16)),
+        Raises(TypeError, r"theta must be float32 or float64, got torch\.float16"),
+        id="fk-float16",
+    ),
+    pytest.param(
+        lambda _: AmortizedIK.load("index")(_reachable(3).half()),
+        Raises(TypeError, r"targets must be float32 or float64, got torch\.float16"),
+        id="amortized-float16",
+    ),
     # mixed dtypes: the finger follows the input's dtype
     pytest.param(_mixed_dtype_fk, _fk_follows_input_dtype, id="fk-f64-finger-f32-theta"),
     pytest.param(
@@ -517,6 +538,32 @@ ROWS = [
     pytest.param(lambda _: _finger().jacobian(torch.zeros(0, 2, dtype=F64)), _empty((0, 2, 2)), id="jacobian-empty"),
     # batches too large to solve in one go: chunked
     pytest.param(_chunked, _same_results, id="exact-chunk-size-7"),
+    # bad solver settings: a ValueError naming the setting and what it must be
+    pytest.param(
+        lambda _: solve_exact(_finger(), _reachable(3), tolerance=NAN),
+        Raises(ValueError, r"solve_exact tolerance must be a finite number > 0 metres .*got nan"),
+        id="exact-tolerance-nan",
+    ),
+    pytest.param(
+        lambda _: solve_exact(_finger(), _reachable(3), tolerance=-1.0),
+        Raises(ValueError, r"solve_exact tolerance must be a finite number > 0 metres .*got -1\.0"),
+        id="exact-tolerance-negative",
+    ),
+    pytest.param(
+        lambda _: solve_exact(_finger(), _reachable(3), chunk_size=0),
+        Raises(ValueError, r"solve_exact chunk_size must be an int >= 1 .*got 0"),
+        id="exact-chunk-size-0",
+    ),
+    pytest.param(
+        lambda _: solve_exact(_finger(), _reachable(3), chunk_size=1.5),
+        Raises(ValueError, r"solve_exact chunk_size must be an int >= 1 .*got 1\.5"),
+        id="exact-chunk-size-1.5",
+    ),
+    pytest.param(
+        lambda _: solve_dls(_finger(), _reachable(3), tolerance=NAN),
+        Raises(ValueError, r"DLSSettings\.tolerance must be a finite number > 0 metres .*got nan"),
+        id="dls-tolerance-nan",
+    ),
     pytest.param(_big_batch, _all_solved, id="exact-3e6-float32", marks=pytest.mark.slow),
     # files
     pytest.param(
