@@ -167,6 +167,18 @@ def test_flat_stretch_of_abs_g_is_solved_to_rounding(generator):
     assert bool(((result.theta[:, 1] >= 0) & (result.theta[:, 1] <= finger.theta2_singular)).all())
 
 
+def test_hand_with_a_flat_finger_settles_each_finger_with_its_own_geometry(generator):
+    hand = Hand([FLAT, INDEX, FLAT])
+    targets = torch.stack([sweep(CoupledFinger(spec), generator) for spec in hand.to_specs()], dim=1)  # (2001, 3, 2)
+    result = solve_exact(hand, targets)
+    assert bool(result.solved.all()) and int(result.iterations[:, 0].max()) > 1
+    tips = fingertip(result.theta, hand.lengths, hand.coupling)
+    assert torch.linalg.vector_norm(tips - targets, dim=-1).max() <= 2e-15 * FLAT.reach_max
+    index = solve_exact(CoupledFinger(INDEX), targets[:, 1])  # the regular finger: as on its own
+    assert torch.equal(index.iterations, result.iterations[:, 1])
+    assert torch.allclose(index.theta, result.theta[:, 1], rtol=0, atol=1e-15)
+
+
 def test_too_few_iterations_are_not_converged_not_unreachable(generator):
     finger = CoupledFinger(FLAT)
     targets = torch.cat((sweep(finger, generator), torch.tensor([[1.0, 0.0]], dtype=torch.float64)))

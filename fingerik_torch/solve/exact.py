@@ -1,28 +1,31 @@
 """The exact batched solver of the coupled finger: theta2 from abs(p) by a 1-D root find, then theta1.
 
-Every reachable target has exactly one solution with theta2 in [0, theta2*] (Kim 2014, Sec. 7.2, with
-theta2* the first zero of det J, ``workspace.theta2_singular``; abs(g) decreases strictly on [0, theta2*]):
-abs(g(theta2)) = abs(p), theta1 = atan2(y, x) - arg g(theta2), with g(t) = l1 + l2 exp(i t) +
-l3 exp(i (1 + lambda) t), the fingertip of eqs 2-3 at theta1 = 0.
+The fingertip at theta1 = 0 (eqs 2-3) is g(t) = l1 + l2 exp(i t) + l3 exp(i (1 + lambda) t) with
+t = theta2, and det J = -(1/2) d abs(g)^2 / dt (Sec. 7.2 of Kim 2014 places the singularity). With
+theta2* the first zero of det J above 0 (``workspace.theta2_singular``), abs(g) decreases strictly on
+[0, theta2*], so every reachable target has exactly one solution there: abs(g(theta2)) = abs(p),
+theta1 = atan2(y, x) - arg g(theta2).
 
 The root is found in variables that stay linear at both singular circles. With
 D(t) = sqrt(r_max^2 - abs(g(t))^2) (``kinematics.stretch_deficit``, linear in t at t = 0) and
 S(t) = sqrt(abs(g(t))^2 - r_min^2) (linear in theta2* - t at t = theta2*), D^2 + S^2 = R^2 is constant,
 and a target gives D_p = sqrt((r_max - abs(p)) (r_max + abs(p))) and S_p alike, without cancellation.
 h(t) = D(t) S_p - S(t) D_p = R^2 sin(phi(t) - phi_p), phi = atan2(D, S), increases on [0, theta2*], and
-its slope det J (S_p S + D_p D) / (D S) stays finite at both ends.
+its slope det J (S_p S + D_p D) / (D S) stays finite at both ends. D comes from a sum of positive terms
+and S from the components of g (``_Geometry.evaluate``), each exact to rounding where it is small.
 
 * w = D / (D + S) runs from 0 to 1 over [0, theta2*] and t(w) is smooth at both ends. A cubic
   Hermite table of t(w) on a uniform grid of ``TABLE_CELLS`` cells, built once per geometry (and
-  cached), gives the first guess; its cell [t_k, t_k+1] brackets the root. Where abs(g) is smooth the
-  guess is good to about 1e-11 rad, and one Newton step on h, kept inside the cell, reaches rounding.
+  cached), gives the first guess; its cell [t_k, t_k+1] brackets the root. Where abs(g) is not nearly
+  flat the guess is good to about 1e-10 rad (a few pm at the fingertip of the presets), and one Newton
+  step on h, kept inside the cell, reaches rounding.
 * Where abs(g) is nearly flat inside (0, theta2*) (det J has a deep minimum there), t(w) is steep and
   the guess can be far off. Every target is therefore checked after that step: where abs(g(theta2))^2
   misses abs(p)^2 by more than rounding (``_RADIAL_ULPS``), the target goes on with a safeguarded Newton
   iteration (``_safeguarded_solve``: a bisection of the bracket wherever Newton would leave it or stops
   halving its steps), which converges on every finger: the bracket halves at least every second step.
-  A target it cannot settle within ``max_iterations`` is NOT_CONVERGED, never UNREACHABLE. The table
-  nodes themselves are found by the same iteration from [0, theta2*].
+  A reachable target left above the tolerance (``max_iterations`` too small, or a tolerance below
+  rounding) is NOT_CONVERGED, never UNREACHABLE. The table nodes are found by the same iteration.
 
 The work is done in float64 for every input dtype, chunk by chunk (``chunk_size`` targets), so the
 memory above the inputs and outputs stays a few MB for any batch; on a multi-threaded CPU the chunks
@@ -52,7 +55,7 @@ DEFAULT_CHUNK_SIZE = {"cpu": 1 << 14, "cuda": 1 << 21}  # on CPU, a chunk's temp
 _TABLE_ITERATIONS = 128  # the nodes, from [0, theta2*]; the bracket halves at least every second step
 _EPS = torch.finfo(torch.float64).eps
 _RADIAL_ULPS = 8.0  # a target is settled when abs(abs(g)^2 - abs(p)^2) <= 8 eps r_max abs(p)
-_TINY = 1e-300  # keeps 0/0 Newton steps at the singular circles at 0; nudges the origin to +x
+_TINY = 1e-300  # keeps 0/0 first Newton steps at the singular circles at 0; nudges the origin to +x
 _CACHE_SIZE = 16
 _cache: dict[tuple, StretchTable] = {}
 _workers: dict[int, ThreadPoolExecutor] = {}
