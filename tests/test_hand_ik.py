@@ -278,3 +278,18 @@ def test_differenced_jacobian_solves_the_same_targets(models, name, dtype):
     assert sorted(torch.cat(colors).tolist()) == list(range(model.dof))
     with pytest.raises(ValueError, match="jacobian must be 'model' or 'differences'"):
         solve_dls(model, targets, jacobian="autograd")
+
+
+def test_chunks_stream_and_each_target_counts_its_own_iterations(models):
+    """Finished targets make room for queued ones; a target's iterations stop at max_iterations of its own."""
+    model = models["hand16"]
+    targets = model(inside(model, 50, seed=13))
+    whole = solve_dls(model, targets)
+    streamed = solve_dls(model, targets, chunk_size=7)
+    assert torch.equal(streamed.status, whole.status) and torch.equal(streamed.iterations, whole.iterations)
+    torch.testing.assert_close(streamed.theta, whole.theta, rtol=0, atol=1e-7)  # rounding: LAPACK or unrolled
+    capped = solve_dls(model, targets, max_iterations=3, chunk_size=7)
+    assert int(capped.iterations.max()) == 3 and bool(capped.failed.any())
+    assert bool((capped.status[capped.failed] == Status.NOT_CONVERGED).all())
+    untouched = solve_dls(model, targets, max_iterations=0)
+    assert int(untouched.iterations.max()) == 0 and torch.equal(untouched.theta, model.limits.mean(-1).expand(50, -1))

@@ -60,7 +60,8 @@ class DLSSettings:
             1e-6 in float32); for a whole-hand model, the worst tip of non-zero weight.
         step_tolerance: a projected step shorter than this (radians) ends a target's iteration.
         seed: seeds the random starts of ``restarts`` (the same seed, the same starts).
-        chunk_size: whole-hand targets solved at a time (None: 2^16 on CPU, 2^20 on CUDA).
+        chunk_size: whole-hand targets iterated at a time (None: 2^13 on CPU, 2^20 on CUDA); finished
+            targets make room for the next ones (``fingerik_torch.solve.lm``).
         jacobian: whole-hand models: ``"model"`` (``model.jacobian``) or ``"differences"`` (grouped
             forward differences of ``model(q)``, one evaluation per joint of the largest finger: faster
             where the analytic Jacobian costs more than that many evaluations; ``fingerik_torch.solve.lm``).

@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 __all__ = ["MODEL_INTERFACE", "default_model_initial", "solve_model"]
 
 MODEL_INTERFACE = ("dof", "tip_names", "limits", "jacobian", "joints")
-DEFAULT_CHUNK_SIZE = {"cpu": 1 << 16, "cuda": 1 << 20}
+DEFAULT_CHUNK_SIZE = {"cpu": 1 << 13, "cuda": 1 << 20}
 
 
 @dataclass
@@ -81,13 +81,35 @@ class _State:
         picked = {name: value.index_select(-1, index) for name, value in values.items()}
         return _State(blocks=[block.index_select(-1, index) for block in self.blocks], **picked)
 
-    def put(self, index: Tensor, other: _State) -> None:
-        for name, value in vars(self).items():
-            if name == "blocks":
-                for block, new in zip(value, other.blocks, strict=True):
-                    block.index_copy_(-1, index, new)
-            else:
-                value.index_copy_(-1, index, getattr(other, name))
+    def cat(self, other: _State) -> _State:
+        values = {
+            name: torch.cat((value, getattr(other, name)), -1) for name, value in vars(self).items() if name != "blocks"
+        }
+        return _State(blocks=[torch.cat(pair, -1) for pair in zip(self.blocks, other.blocks, strict=True)], **values)
+
+
+@dataclass
+class _Outcome:
+    """What is kept of each finished target, samples last: joints ``(D, N)``, tip distances ``(T, N)``, per
+    unit ``(C, N)`` the weighted cost, the worst counted distance and the stall flag; iterations ``(N,)``."""
+
+    theta: Tensor
+    distance: Tensor
+    cost: Tensor
+    error: Tensor
+    stalled: Tensor
+    iterations: Tensor
+
+    @staticmethod
+    def empty(like: _State, count: int) -> _Outcome:
+        return _Outcome(*(getattr(like, name).new_empty(*getattr(like, name).shape[:-1], count) for name in _KEPT))
+
+    def put(self, index: Tensor, state: _State) -> None:
+        for name in _KEPT:
+            getattr(self, name).index_copy_(-1, index, getattr(state, name))
+
+
+_KEPT = ("theta", "distance", "cost", "error", "stalled", "iterations")
 
 
 def _evaluate(model: Any, structure: Structure, theta: Tensor, differences: bool) -> tuple[Tensor, list[Tensor]]:
@@ -209,62 +231,94 @@ def _damping_floor(settings: DLSSettings, dtype: torch.dtype) -> float:
     return max(settings.damping_min, 10.0 * torch.finfo(dtype).eps)
 
 
-def _iterate(
-    model: Any, problem: _Problem, structure: Structure, state: _State, settings: DLSSettings, tolerance: float
-) -> _State:
-    """Run the loop on every target of ``state`` (updated in place and returned)."""
-    floor = _damping_floor(settings, state.theta.dtype)
+def _run(
+    model: Any,
+    problem: _Problem,
+    structure: Structure,
+    starts: Tensor,
+    settings: DLSSettings,
+    tolerance: float,
+    chunk: int,
+    shared: bool,
+) -> _Outcome:
+    """The loop on every target of ``problem`` from ``starts`` ``(D, N)``, streamed through a working set of at
+    most ``chunk`` targets: whenever it falls to half, the next targets join it, so that the few slow
+    targets of a batch never keep a whole chunk iterating. Each target stops on its own (tolerance,
+    stall, or ``max_iterations`` of its own)."""
+    floor = _damping_floor(settings, starts.dtype)
     differences = settings.jacobian == "differences"
-    rounding = 16.0 * torch.finfo(state.theta.dtype).eps
-    active = (state.error > tolerance) & ~state.stalled  # (C, N)
-    columns = active.any(0).nonzero()[:, 0]
-    work, local, active = state.columns(columns), problem.columns(columns), active[:, columns]
-    for _ in range(settings.max_iterations):
-        if columns.numel() == 0:
-            break
-        candidate = _step(local, structure, work)
-        tips, blocks = _evaluate(model, structure, candidate, differences)
-        distance, cost, error = _measure(local, structure, tips)
-        moved = _by_unit((candidate - work.theta).abs(), structure.joint_unit, structure.units, "max")
-        accept = active & (cost < work.cost)  # (C, N)
-        tip_accept = accept.index_select(0, structure.tip_unit)
-        # no progress: the projected step is below step_tolerance, or it lowers the cost by rounding only
-        # (a least-squares minimum with a large residual, where Gauss-Newton's steps stay finite)
-        negligible = accept & (work.cost - cost <= rounding * work.cost)
-        work.stalled |= active & ((moved <= settings.step_tolerance) | negligible)
-        work.theta = torch.where(accept.index_select(0, structure.joint_unit), candidate, work.theta)
-        work.tips = torch.where(tip_accept[:, None], tips, work.tips)
-        work.blocks = [
-            torch.where(accept.index_select(0, group.units), new, old)
-            for group, new, old in zip(structure.groups, blocks, work.blocks, strict=True)
-        ]
-        work.distance = torch.where(tip_accept, distance, work.distance)
-        work.cost = torch.where(accept, cost, work.cost)
-        work.error = torch.where(accept, error, work.error)
-        factor = torch.where(accept, settings.damping_decrease, torch.where(active, settings.damping_increase, 1.0))
-        work.damping = (work.damping * factor).clamp_(floor, settings.damping_max)
-        work.iterations += active.any(0)
-        active &= (work.error > tolerance) & ~work.stalled
+    rounding = 16.0 * torch.finfo(starts.dtype).eps
+    count = starts.shape[-1]
+    outcome: _Outcome | None = None
+    columns = torch.zeros(0, dtype=torch.long, device=starts.device)
+    work = local = active = None
+    queued = 0
+    while True:
+        if queued < count and columns.numel() <= chunk // 2:
+            joining = torch.arange(queued, min(count, queued + chunk - columns.numel()), device=starts.device)
+            queued += joining.numel()
+            fresh_problem = problem.columns(joining)
+            fresh = _state_at(model, fresh_problem, structure, starts[:, joining], settings, shared)
+            fresh_active = (fresh.error > tolerance) & ~fresh.stalled & (settings.max_iterations > 0)
+            if outcome is None:
+                outcome = _Outcome.empty(fresh, count)
+            if work is None:
+                columns, work, local, active = joining, fresh, fresh_problem, fresh_active
+            else:
+                columns, work = torch.cat((columns, joining)), work.cat(fresh)
+                local = replace(
+                    local,
+                    **{
+                        name: torch.cat((getattr(local, name), getattr(fresh_problem, name)), -1)
+                        for name in ("goal", "root", "counted")
+                    },
+                )
+                active = torch.cat((active, fresh_active), -1)
+        else:
+            candidate = _step(local, structure, work)
+            tips, blocks = _evaluate(model, structure, candidate, differences)
+            distance, cost, error = _measure(local, structure, tips)
+            moved = _by_unit((candidate - work.theta).abs(), structure.joint_unit, structure.units, "max")
+            accept = active & (cost < work.cost)  # (C, N)
+            tip_accept = accept.index_select(0, structure.tip_unit)
+            # no progress: the projected step is below step_tolerance, or it lowers the cost by rounding only
+            # (a least-squares minimum with a large residual, where Gauss-Newton's steps stay finite)
+            negligible = accept & (work.cost - cost <= rounding * work.cost)
+            work.stalled |= active & ((moved <= settings.step_tolerance) | negligible)
+            work.theta = torch.where(accept.index_select(0, structure.joint_unit), candidate, work.theta)
+            work.tips = torch.where(tip_accept[:, None], tips, work.tips)
+            work.blocks = [
+                torch.where(accept.index_select(0, group.units), new, old)
+                for group, new, old in zip(structure.groups, blocks, work.blocks, strict=True)
+            ]
+            work.distance = torch.where(tip_accept, distance, work.distance)
+            work.cost = torch.where(accept, cost, work.cost)
+            work.error = torch.where(accept, error, work.error)
+            factor = torch.where(accept, settings.damping_decrease, torch.where(active, settings.damping_increase, 1.0))
+            work.damping = (work.damping * factor).clamp_(floor, settings.damping_max)
+            work.iterations += active.any(0)
+            active &= (work.error > tolerance) & ~work.stalled & (work.iterations < settings.max_iterations)
         going = active.any(0)
         if not bool(going.all()):
             done = (~going).nonzero()[:, 0]
-            state.put(columns[done], work.columns(done))
+            outcome.put(columns[done], work.columns(done))
             kept = going.nonzero()[:, 0]
             columns, work, local, active = columns[kept], work.columns(kept), local.columns(kept), active[:, kept]
-    state.put(columns, work)
-    return state
+        if columns.numel() == 0 and queued == count:
+            return outcome
 
 
 def _restart(
     model: Any,
     problem: _Problem,
     structure: Structure,
-    best: _State,
+    best: _Outcome,
     settings: DLSSettings,
     tolerance: float,
+    chunk: int,
     restarts: int,
     generator: torch.Generator,
-) -> _State:
+) -> _Outcome:
     """Up to ``restarts - 1`` new starts for the units left unsolved, each unit keeping its best."""
     for _ in range(restarts - 1):
         unsolved = best.error > tolerance  # (C, N)
@@ -272,23 +326,24 @@ def _restart(
         if columns.numel() == 0:
             break
         drawn = random_inside(problem.lower[:, 0], problem.upper[:, 0], (columns.numel(),), generator)
-        old = best.columns(columns)
-        start = torch.where(
-            unsolved[:, columns].index_select(0, structure.joint_unit), drawn.T.to(old.theta), old.theta
-        )
-        local = problem.columns(columns)
-        trial = _state_at(model, local, structure, start, settings)
-        trial = _iterate(model, local, structure, trial, settings, tolerance)
+        redraw = unsolved[:, columns].index_select(0, structure.joint_unit)
+        kept_theta = best.theta.index_select(-1, columns)
+        start = torch.where(redraw, drawn.T.to(kept_theta), kept_theta)
+        trial = _run(model, problem.columns(columns), structure, start, settings, tolerance, chunk, shared=False)
         # a unit's best: solved first, then the lowest weighted residual
-        better = unsolved[:, columns] & ((trial.error <= tolerance) | (trial.cost < old.cost))
-        tip_better = better.index_select(0, structure.tip_unit)
-        old.theta = torch.where(better.index_select(0, structure.joint_unit), trial.theta, old.theta)
-        old.tips = torch.where(tip_better[:, None], trial.tips, old.tips)
-        old.distance = torch.where(tip_better, trial.distance, old.distance)
-        old.cost, old.error = torch.where(better, trial.cost, old.cost), torch.where(better, trial.error, old.error)
-        old.stalled = torch.where(better, trial.stalled, old.stalled)
-        old.iterations = old.iterations + trial.iterations
-        best.put(columns, old)
+        old_cost = best.cost.index_select(-1, columns)
+        better = unsolved[:, columns] & ((trial.error <= tolerance) | (trial.cost < old_cost))
+        masks = {
+            "theta": better.index_select(0, structure.joint_unit),
+            "distance": better.index_select(0, structure.tip_unit),
+            "cost": better,
+            "error": better,
+            "stalled": better,
+        }
+        for name, mask in masks.items():
+            merged = torch.where(mask, getattr(trial, name), getattr(best, name).index_select(-1, columns))
+            getattr(best, name).index_copy_(-1, columns, merged)
+        best.iterations.index_add_(0, columns, trial.iterations)
     return best
 
 
@@ -393,19 +448,15 @@ def solve_model(
         error = torch.full((count,), math.inf, dtype=targets.dtype, device=targets.device)
         stalled = torch.zeros(count, dtype=torch.bool, device=targets.device)
         iterations = torch.zeros(count, dtype=torch.int32, device=targets.device)
-        for start in range(0, count, chunk):
-            columns = torch.arange(start, min(start + chunk, count), device=targets.device)
-            columns = columns[valid[columns]]
-            if columns.numel() == 0:
-                continue
+        columns = valid.nonzero()[:, 0]
+        if columns.numel():
             local = problem.columns(columns)
-            state = _state_at(model, local, structure, theta[:, columns], settings, shared=initial is None)
-            state = _iterate(model, local, structure, state, settings, tolerance)
-            state = _restart(model, local, structure, state, settings, tolerance, restarts, generator)
-            theta[:, columns], iterations[columns] = state.theta, state.iterations
-            tip_error[:, columns] = torch.where(finite_tips[:, columns], state.distance, math.inf)
-            error[columns] = state.error.amax(0) if structure.units else 0.0
-            stalled[columns] = (state.stalled & (state.error > tolerance)).any(0)
+            outcome = _run(model, local, structure, theta[:, columns], settings, tolerance, chunk, initial is None)
+            outcome = _restart(model, local, structure, outcome, settings, tolerance, chunk, restarts, generator)
+            theta[:, columns], iterations[columns] = outcome.theta, outcome.iterations
+            tip_error[:, columns] = torch.where(finite_tips[:, columns], outcome.distance, math.inf)
+            error[columns] = outcome.error.amax(0) if structure.units else 0.0
+            stalled[columns] = (outcome.stalled & (outcome.error > tolerance)).any(0)
         invalid = (~valid).nonzero()[:, 0]
         if invalid.numel():
             tips = model(theta[:, invalid].T).permute(1, 2, 0)
