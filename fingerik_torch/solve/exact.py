@@ -51,7 +51,8 @@ from .result import IKResult, default_tolerance
 __all__ = ["solve_exact", "ExactSettings", "StretchTable", "stretch_table"]
 
 TABLE_CELLS = 256
-DEFAULT_CHUNK_SIZE = {"cpu": 1 << 14, "cuda": 1 << 21}  # on CPU, a chunk's temporaries stay in L2
+DEFAULT_CHUNK_SIZE = {"cpu": 1 << 14, "cuda": 1 << 21}  # in one CPU thread, a chunk's temporaries stay in L2
+_THREADED_CHUNK_SIZE = 1 << 16  # chunks for several CPU workers: fewer Python calls per target share the GIL
 _TABLE_ITERATIONS = 128  # the nodes, from [0, theta2*]; the bracket halves at least every second step
 _EPS = torch.finfo(torch.float64).eps
 _RADIAL_ULPS = 8.0  # a target is settled when abs(abs(g)^2 - abs(p)^2) <= 8 eps r_max abs(p)
@@ -74,7 +75,8 @@ class ExactSettings:
         max_iterations: iterations per target: the first is the Newton step from the table guess,
             which settles a target wherever abs(g) is not nearly flat; the rest go to the targets it does
             not settle (0 keeps the table guess).
-        chunk_size: targets per chunk (None: 2^14 on CPU, 2^21 on CUDA); any batch size works.
+        chunk_size: targets per chunk (None: 2^14 on a CPU in one thread, 2^16 when the chunks go to
+            several threads, 2^21 on CUDA); any batch size works.
     """
 
     tolerance: float | None = None
@@ -483,14 +485,13 @@ def _solve_batch(finger: CoupledChain, targets: Tensor, settings: ExactSettings)
         joints[rows, :, :2] = theta[rows]
         torch.mul(theta[rows, :, 1], coupling, out=joints[rows, :, 2])  # eq. 4
 
-    step = max(
-        1,
-        (settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"]))
-        // table.fingers,
+    workers = _chunk_workers(targets.device)
+    default = (
+        _THREADED_CHUNK_SIZE if workers else DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
     )
+    step = max(1, (settings.chunk_size or default) // table.fingers)
     chunks = [slice(start, start + step) for start in range(0, flat.shape[0], step)]
-    workers = _chunk_workers(targets.device) if len(chunks) > 1 else None
-    if workers is None:
+    if workers is None or len(chunks) == 1:
         for rows in chunks:
             solve_rows(rows)
     else:
