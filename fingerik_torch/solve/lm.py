@@ -137,12 +137,12 @@ def _differences(model: Any, structure: Structure, theta: Tensor, tips: Tensor) 
     for color, joints in enumerate(structure.colors):
         moved = theta.index_add(0, joints, step.index_select(0, joints))
         shifted = model(moved.T).permute(1, 2, 0).reshape(-1, count)
+        change = shifted - base
         for group, block in zip(structure.groups, blocks, strict=True):
             rows, size, units = group.shape
             if color < size:
-                change = shifted.index_select(0, group.residual_index) - base.index_select(0, group.residual_index)
                 column = group.joints.view(size, units)[color]
-                block[:, color] = change.view(rows, units, count) / step.index_select(0, column)
+                block[:, color] = change.index_select(0, group.residual_index).view(rows, units, count) / step[column]
     return blocks
 
 
@@ -196,13 +196,21 @@ def _state_at(
     )
 
 
-def _step(problem: _Problem, structure: Structure, state: _State) -> Tensor:
+def _group_bounds(problem: _Problem, structure: Structure) -> list[tuple[Tensor, Tensor]]:
+    """(lower, upper) ``(b, k, 1)`` of each group's joints."""
+    return [
+        tuple(bound.index_select(0, group.joints).view(*group.shape[1:], 1) for bound in (problem.lower, problem.upper))
+        for group in structure.groups
+    ]
+
+
+def _step(problem: _Problem, structure: Structure, state: _State, bounds: list[tuple[Tensor, Tensor]]) -> Tensor:
     """The projected damped step's candidate joints ``(D, N)`` (module docstring), group by group."""
     count = state.theta.shape[-1]
     residual = (state.tips - problem.goal).reshape(-1, count)  # (T d, N)
     candidate = state.theta.clone()
     eps = torch.finfo(candidate.dtype).eps
-    for group, jacobian in zip(structure.groups, state.blocks, strict=True):
+    for group, jacobian, (lower, upper) in zip(structure.groups, state.blocks, bounds, strict=True):
         rows, size, units = group.shape
         root = problem.root.index_select(0, group.weight_index).view(rows, units, count)
         weighted = jacobian * root[:, None]  # W^1/2 J (rows, b, k, N)
@@ -210,8 +218,6 @@ def _step(problem: _Problem, structure: Structure, state: _State) -> Tensor:
         normal = (weighted[:, :, None] * weighted[:, None, :]).sum(0)  # J^T W J (b, b, k, N)
         gradient = (weighted * weighted_residual[:, None]).sum(0)  # J^T W r (b, k, N)
         theta = state.theta.index_select(0, group.joints).view(size, units, count)
-        lower = problem.lower.index_select(0, group.joints).view(size, units, 1)
-        upper = problem.upper.index_select(0, group.joints).view(size, units, 1)
         held = ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
         free = (~held).to(theta.dtype)
         diagonal = normal.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # (b, k, N)
@@ -249,6 +255,7 @@ def _run(
     differences = settings.jacobian == "differences"
     rounding = 16.0 * torch.finfo(starts.dtype).eps
     count = starts.shape[-1]
+    bounds = _group_bounds(problem, structure)
     outcome: _Outcome | None = None
     columns = torch.zeros(0, dtype=torch.long, device=starts.device)
     work = local = active = None
@@ -275,7 +282,7 @@ def _run(
                 )
                 active = torch.cat((active, fresh_active), -1)
         else:
-            candidate = _step(local, structure, work)
+            candidate = _step(local, structure, work, bounds)
             tips, blocks = _evaluate(model, structure, candidate, differences)
             distance, cost, error = _measure(local, structure, tips)
             moved = _by_unit((candidate - work.theta).abs(), structure.joint_unit, structure.units, "max")
@@ -299,7 +306,11 @@ def _run(
             work.iterations += active.any(0)
             active &= (work.error > tolerance) & ~work.stalled & (work.iterations < settings.max_iterations)
         going = active.any(0)
-        if not bool(going.all()):
+        finished = columns.numel() - int(going.sum())
+        # compact when a quarter of the working set is done (a finished target is frozen until then: its
+        # units are inactive), before a refill, and at the end
+        refill = queued < count and columns.numel() - finished <= chunk // 2
+        if finished and (4 * finished >= columns.numel() or refill or finished == columns.numel()):
             done = (~going).nonzero()[:, 0]
             outcome.put(columns[done], work.columns(done))
             kept = going.nonzero()[:, 0]

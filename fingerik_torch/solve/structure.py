@@ -14,6 +14,7 @@ Jacobian blocks the solver gathers with one index from the samples-last Jacobian
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from dataclasses import dataclass
@@ -74,7 +75,7 @@ class Structure:
     units: int
     groups: tuple[Group, ...]
 
-    @property
+    @functools.cached_property
     def colors(self) -> tuple[Tensor, ...]:
         """Joint i of every unit that has one, for i = 0, 1, ...: the columns of the Jacobian that one
         evaluation of the model can difference at once (no tip depends on two of them)."""
