@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from fingerik_torch import INDEX, MIDDLE, CoupledFinger, FingerSpec, Hand, Status, load_hand, solve_dls
 from fingerik_torch.solve.structure import random_inside, structure_of
 
-from conftest import BATCH_SHAPES
+from conftest import BATCH_SHAPES, cuda
 
 HANDS = Path(__file__).resolve().parent / "hands"
 F64 = torch.float64
@@ -293,3 +293,13 @@ def test_chunks_stream_and_each_target_counts_its_own_iterations(models):
     assert bool((capped.status[capped.failed] == Status.NOT_CONVERGED).all())
     untouched = solve_dls(model, targets, max_iterations=0)
     assert int(untouched.iterations.max()) == 0 and torch.equal(untouched.theta, model.limits.mean(-1).expand(50, -1))
+
+
+@cuda
+def test_cuda_round_trip():
+    model = load_hand("hand16").to("cuda")
+    targets = model(inside(load_hand("hand16"), 200, seed=14).to("cuda"))
+    for dtype, bound in ((torch.float64, 1e-9), (torch.float32, 1e-5)):
+        result = solve_dls(model, targets.to(dtype), restarts=4)
+        assert result.theta.device.type == "cuda" and result.counts()["SOLVED"] == 200
+        assert float(fk_distance(model, result.theta, targets).max()) <= bound and within_limits(model, result.theta)
