@@ -3,6 +3,7 @@ and for the exact solver also lengths 1 mm to 1 m and lambda in (-1, 3] (``wide_
 
 import math
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -15,6 +16,7 @@ from fingerik_torch.solve.amortized import sample_reachable
 
 from strategies import finger_specs, unit_floats
 
+pytestmark = pytest.mark.usefixtures("one_thread")
 PROPERTY_SETTINGS = settings(max_examples=40, deadline=None)
 
 

@@ -208,12 +208,14 @@ def _safeguarded_solve(
     A step bisects the bracket where Newton would leave it or would not halve the step before last, so
     the bracket halves at least every second step and the iteration converges on every finger, also
     where rounding makes the sign of h noisy (a flat stretch of abs(g)). A target is settled when a
-    Newton step or its bracket is within 4 ulp of theta2*.
+    Newton step moves its fingertip by at most 2 eps r_max (abs(d abs(g) / dt) = abs(det J) / abs(g)),
+    or its bracket is within 4 ulp of theta2*.
 
     Returns:
         theta2, the iterations each target took (int32) and whether it settled, all of ``theta2``'s shape.
     """
     resolution = 4.0 * _EPS * geometry.theta2_singular
+    r_min_squared, reach_rounding = geometry.r_min * geometry.r_min, 2.0 * _EPS * geometry.r_max
     settled = torch.zeros_like(theta2, dtype=torch.bool)
     iterations = torch.zeros_like(theta2, dtype=torch.int32)
     step_before_last = last_step = upper - lower
@@ -222,16 +224,22 @@ def _safeguarded_solve(
         residual = deficit * rest_target - rest * deficit_target
         below = residual < 0.0  # the root lies above theta2
         lower, upper = torch.where(below, theta2, lower), torch.where(below, upper, theta2)
-        newton = theta2 - residual * deficit * rest / (determinant * (rest_target * rest + deficit_target * deficit))
-        # strictly inside: at t = pi, where S ~ sqrt(pi - t) when det J(pi) != 0, Newton would not move
-        inside = ((newton > lower) & (newton < upper)) | (residual == 0.0)
-        bisect = ~(inside & (2.0 * (newton - theta2).abs() <= step_before_last.abs()))  # NaN (0 / 0) bisects too
+        newton_step = -residual * deficit * rest / (determinant * (rest_target * rest + deficit_target * deficit))
+        newton = theta2 + newton_step
+        # D S = 0 at t = 0 and t = theta2*, where Newton cannot leave them (at theta2* = pi with det J(pi) != 0,
+        # S ~ sqrt(pi - t) and the step is 0): bisect there
+        interior = (theta2 > 0.0) & (theta2 < geometry.theta2_singular)
+        inside = (newton >= lower) & (newton <= upper) & interior
+        # the Newton step moves the fingertip by rounding only: settled at Newton's point (also where
+        # rounding keeps it from halving its steps)
+        still = inside & ((determinant * newton_step).abs() <= reach_rounding * torch.sqrt(rest * rest + r_min_squared))
+        bisect = ~(inside & (2.0 * newton_step.abs() <= step_before_last.abs())) & ~still  # NaN (0 / 0) bisects
         candidate = torch.where(bisect, 0.5 * (lower + upper), newton)
         step = candidate - theta2
         active = ~settled
         theta2 = torch.where(active, candidate, theta2)
         iterations += active.to(torch.int32)
-        settled |= (upper - lower <= resolution) | (~bisect & (step.abs() <= resolution))
+        settled |= (upper - lower <= resolution) | still
         step_before_last, last_step = (
             torch.where(active, last_step, step_before_last),
             torch.where(active, step, last_step),
@@ -276,16 +284,15 @@ class StretchTable:
 
 
 def _solve_nodes(geometry: _Geometry) -> Tensor:
-    """``(F, K+1)`` roots t_k of the nodes w_k = k / K, by ``_safeguarded_solve`` from [0, theta2*]."""
-    w = torch.linspace(0.0, 1.0, TABLE_CELLS + 1, dtype=torch.float64, device=geometry.coupling.device)
+    """``(F, K+1)`` roots t_k of the nodes w_k = k / K: t_0 = 0, t_K = theta2*, and the inner ones by
+    ``_safeguarded_solve`` from [0, theta2*]."""
+    w = torch.linspace(0.0, 1.0, TABLE_CELLS + 1, dtype=torch.float64, device=geometry.coupling.device)[1:-1]
     norm = torch.sqrt(w * w + (1.0 - w) * (1.0 - w))
     deficit_target, rest_target = geometry.deficit_max * (w / norm), geometry.deficit_max * ((1.0 - w) / norm)
     upper = geometry.theta2_singular.expand_as(deficit_target)
-    theta2, _, _ = _safeguarded_solve(
-        geometry, w * upper, torch.zeros_like(upper), upper, deficit_target, rest_target, _TABLE_ITERATIONS
-    )
-    theta2[:, :1], theta2[:, -1:] = 0.0, geometry.theta2_singular
-    return theta2
+    lower = torch.zeros_like(upper)
+    inner, _, _ = _safeguarded_solve(geometry, w * upper, lower, upper, deficit_target, rest_target, _TABLE_ITERATIONS)
+    return torch.cat((lower[:, :1], inner, geometry.theta2_singular), dim=1)
 
 
 def _node_slopes(geometry: _Geometry, nodes: Tensor) -> Tensor:
