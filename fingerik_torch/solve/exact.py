@@ -379,6 +379,8 @@ def _solve_chunk(table: StretchTable, xy: Tensor, max_iterations: int) -> _Chunk
     theta2, lower, upper = table.guess(deficit_target / (deficit_target + rest_target))
     if max_iterations > 0:
         theta2 = geometry.newton_step(theta2, lower, upper, deficit_target, rest_target)
+    else:
+        theta2 = torch.clamp(theta2, lower, upper)  # the cubic may overshoot its cell by rounding
     g_x, g_y = geometry.tip(theta2)
     iterations = valid.to(torch.int32) if max_iterations > 0 else torch.zeros_like(valid, dtype=torch.int32)
     if max_iterations > 1:
