@@ -1,4 +1,4 @@
-"""The ``fingerik`` command line: ``fingerik demo``, ``fingerik reproduce``, ``fingerik study``, ``fingerik benchmark``.
+"""The ``fingerik`` command line: ``demo``, ``reproduce``, ``study``, ``solve`` (a file of targets), ``benchmark``.
 
 Bad input (an unknown finger, a negative count, an output path that cannot be written) ends with
 one line ``fingerik: error: ...`` on stderr and exit status 2, never a traceback.
