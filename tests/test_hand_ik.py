@@ -303,3 +303,11 @@ def test_cuda_round_trip():
         result = solve_dls(model, targets.to(dtype), restarts=4)
         assert result.theta.device.type == "cuda" and result.counts()["SOLVED"] == 200
         assert float(fk_distance(model, result.theta, targets).max()) <= bound and within_limits(model, result.theta)
+
+
+def test_readme_whole_hand_example_runs():
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = text.split("## Whole-hand IK", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    namespace: dict = {}
+    exec(compile(code, "README.md whole-hand IK", "exec"), namespace)
+    assert namespace["result"].success_rate() >= 0.99 and namespace["targets"].grad is not None
