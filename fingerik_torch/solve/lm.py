@@ -15,9 +15,13 @@ when it lowers that unit's weighted residual, mu shrinks, else mu grows; a unit 
 worst weighted tip is within the tolerance, or when its projected step falls below
 ``step_tolerance`` or lowers its residual by rounding only (a constrained least-squares minimum:
 UNREACHABLE when above the tolerance).
-Targets whose units are all done are dropped from the batch (compaction), so the work follows the
-hard targets. Restarts then draw new starts inside the limits for the units a start left unsolved,
-keeping each unit's best.
+
+The batch streams through a working set of ``chunk_size`` targets, laid out with the samples last:
+targets whose units are all done leave it (compaction) and queued ones join it when it falls to half,
+so the work follows the hard targets and a few slow ones never hold the rest; each target has
+``max_iterations`` of its own. Restarts then draw new starts inside the limits for the units a start
+left unsolved, keeping each unit's best. The Jacobian is ``model.jacobian``'s, or with
+``jacobian="differences"`` forward differences of ``model(q)`` grouped by unit (``_differences``).
 """
 
 from __future__ import annotations
@@ -57,6 +61,12 @@ class _Problem:
 
     def columns(self, index: Tensor) -> _Problem:
         goal, root, counted = (value.index_select(-1, index) for value in (self.goal, self.root, self.counted))
+        return replace(self, goal=goal, root=root, counted=counted)
+
+    def cat(self, other: _Problem) -> _Problem:
+        goal, root, counted = (
+            torch.cat((getattr(self, name), getattr(other, name)), -1) for name in ("goal", "root", "counted")
+        )
         return replace(self, goal=goal, root=root, counted=counted)
 
 
@@ -273,13 +283,7 @@ def _run(
                 columns, work, local, active = joining, fresh, fresh_problem, fresh_active
             else:
                 columns, work = torch.cat((columns, joining)), work.cat(fresh)
-                local = replace(
-                    local,
-                    **{
-                        name: torch.cat((getattr(local, name), getattr(fresh_problem, name)), -1)
-                        for name in ("goal", "root", "counted")
-                    },
-                )
+                local = local.cat(fresh_problem)
                 active = torch.cat((active, fresh_active), -1)
         else:
             candidate = _step(local, structure, work, bounds)
