@@ -37,6 +37,16 @@ def check_points(value: object, name: str, event_shape: tuple[int, ...], meaning
     return value
 
 
+def check_storage_dtype(dtype: object) -> None:
+    """The dtype a model stores its geometry in: float32 or float64 (see ``check_points`` on half precision).
+
+    Raises:
+        TypeError: any other dtype.
+    """
+    if dtype not in SUPPORTED_DTYPES:
+        raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+
+
 def check_tolerance(name: str, value: object) -> None:
     """A fingertip tolerance: a finite number > 0 metres, or None for the dtype's default.
 

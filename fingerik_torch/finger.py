@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from . import kinematics, workspace
-from ._checks import check_points
+from ._checks import check_points, check_storage_dtype
 from .geometry import LowerBounded
 from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
 
@@ -48,6 +48,7 @@ class CoupledChain(nn.Module):
 
     def __init__(self, specs: Sequence[FingerSpec], learnable: bool, dtype: torch.dtype, squeeze: bool) -> None:
         super().__init__()
+        check_storage_dtype(dtype)
         lengths = torch.tensor([spec.lengths for spec in specs], dtype=dtype)  # (F, 3)
         coupling = torch.tensor([spec.coupling for spec in specs], dtype=dtype)  # (F,)
         limits = _limits_tensor(specs, dtype)  # (F, 2, 2)

@@ -503,6 +503,16 @@ ROWS = [
         Raises(TypeError, r"targets must be float32 or float64, got torch\.float16"),
         id="amortized-float16",
     ),
+    pytest.param(
+        lambda _: CoupledFinger(INDEX, dtype=torch.float16),
+        Raises(TypeError, r"dtype must be torch\.float32 or torch\.float64, got torch\.float16"),
+        id="finger-storage-float16",
+    ),
+    pytest.param(
+        lambda _: load_hand("coupled_hand", dtype=torch.bfloat16),
+        Raises(TypeError, r"dtype must be torch\.float32 or torch\.float64, got torch\.bfloat16"),
+        id="tree-storage-bfloat16",
+    ),
     # mixed dtypes: the finger follows the input's dtype
     pytest.param(_mixed_dtype_fk, _fk_follows_input_dtype, id="fk-f64-finger-f32-theta"),
     pytest.param(

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_points
+from .._checks import check_points, check_storage_dtype
 from . import kernel
 from .coupling import Coupling, coupled_limits
 from .description import Robot
@@ -63,8 +63,7 @@ class KinematicTree(nn.Module):
         dtype: torch.dtype = torch.float64,
     ) -> None:
         super().__init__()
-        if dtype not in (torch.float32, torch.float64):
-            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        check_storage_dtype(dtype)
         root = robot.root if root is None else root
         if root not in robot.links:
             robot.fail(f"root {root!r} is not a link of the file")
