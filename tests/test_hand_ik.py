@@ -217,7 +217,9 @@ def test_initial_guess(models):
     nan[1:3, 2] = math.nan
     replaced = solve_dls(model, targets, initial=nan)
     default = solve_dls(model, targets)
-    assert torch.equal(replaced.theta[1:3], default.theta[1:3]) and bool(replaced.solved.all())
+    # the same start as the default's, evaluated in a batch of another size: equal up to rounding
+    torch.testing.assert_close(replaced.theta[1:3], default.theta[1:3], rtol=0, atol=1e-12)
+    assert bool(replaced.solved.all())
     assert torch.equal(solve_dls(model, targets, max_iterations=0).theta, model.limits.mean(-1).expand(5, -1))
     with pytest.raises(ValueError, match=r"initial must be a tensor of shape \(5, 6\)"):
         solve_dls(model, targets, initial=q[:, :4])

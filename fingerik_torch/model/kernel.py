@@ -1,4 +1,5 @@
-"""Pure tensor kernels of tree kinematics: tips by nested products, frames and the Jacobian by depth.
+"""Pure tensor kernels of tree kinematics: tips by nested products (with their Jacobian by forward mode
+along them), frames by depth.
 
 The moving joints are numbered 0..n-1 by depth (a joint's parent frame comes first) and joint n is a
 padding joint that never moves; fixed joints are folded into the constants beforehand, so joint j has
@@ -21,7 +22,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["Level", "frames_by_depth", "jacobian_columns", "points", "tips_inward"]
+__all__ = ["Level", "frames_by_depth", "points", "tips_and_derivatives", "tips_inward"]
 
 Level = tuple[int, int, Tensor, Tensor]
 """Joints ``start:end`` of one depth, each one's parent index within the previous depth ``(k,)``, and their
@@ -64,21 +65,64 @@ def tips_inward(
     return v.expand(-1, -1, sin.shape[-1])
 
 
+def tips_and_derivatives(
+    sin: Tensor,
+    versine: Tensor,
+    slide: Tensor | None,
+    steps: Tensor,
+    matrices: Tensor,
+    translations: Tensor,
+    slides: Tensor,
+    offsets: Tensor,
+    coefficients: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """Tip positions ``(T, 3, N)`` and their derivatives in the B independent joints that move each tip
+    ``(T, 3, B, N)``, by forward mode along the nesting of ``tips_inward``.
+
+    With v the tip in the frame of the step's joint, the step maps v <- R0 R(theta) v + p0 + d R0 a and
+    each derivative w <- R0 R(theta) w + A_ji (R0 R'(theta) v + R0 a [prismatic]), where
+    R0 R'(theta) = cos(theta) M1 + sin(theta) M2 and A_ji is the coupling from independent joint i to the
+    step's joint j: the point and its B derivatives share one rotation product per step, and no frame
+    of the root is formed.
+
+    Args:
+        sin, versine, slide, steps, matrices, translations, offsets: as in ``tips_inward``.
+        slides: ``(S, T, 3, 1)`` R0 a of the steps' prismatic joints, 0 for the others.
+        coefficients: ``(S, T, B)`` A_ji of each step's joint j and each tip's independent joints i.
+    """
+    tips, width, samples = offsets.shape[0], coefficients.shape[-1], sin.shape[-1]
+    step_sin, step_versine = sin[steps][:, :, None, None], versine[steps][:, :, None, None]  # (S, T, 1, 1, N)
+    step_slide = None if slide is None else slide[steps][:, :, None]
+    state = offsets.new_zeros(tips, 3, 1 + width, samples)  # the point, then its derivatives
+    state[:, :, 0] = offsets
+    for s in range(steps.shape[0]):
+        u = torch.bmm(matrices[s], state.view(tips, 3, -1)).view(tips, 9, 1 + width, samples)
+        state = torch.addcmul(u[:, :3], step_sin[s], u[:, 3:6])
+        state = torch.addcmul(state, step_versine[s], u[:, 6:])
+        sin_s, cos_s = step_sin[s][:, :, 0], 1.0 - step_versine[s][:, :, 0]  # (T, 1, N)
+        turn = torch.addcmul(u[:, 6:, 0] * sin_s, cos_s, u[:, 3:6, 0])  # R0 R'(theta) v
+        state[:, :, 0] += translations[s]
+        if step_slide is not None:
+            state[:, :, 0] += step_slide[s] * slides[s]
+            turn = turn + slides[s]
+        state[:, :, 1:] += coefficients[s][:, None, :, None] * turn[:, :, None]
+    return state[:, :, 0], state[:, :, 1:]
+
+
 def frames_by_depth(
     sin: Tensor, versine: Tensor, slide: Tensor | None, levels: Sequence[Level]
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """World rotation, position, joint origin and axis of each joint frame, composed depth by depth.
+) -> tuple[Tensor, Tensor]:
+    """World rotation and position of each joint frame, composed depth by depth.
 
     At each depth below the first, the parents' rotations R_p times C = [M0 | M1 | M2 | p0 | R0 a] are one
     batched product: row i of R_p C is C^T (11, 3) @ R_p[i] (3, N).
 
     Returns:
         rotations ``(n + 1, 3, 3, N)`` and positions ``(n + 1, 3, N)`` of the joint frames and the root (last),
-        origins ``(n, 3, N)`` (the joint frame's origin before a prismatic displacement) and axes
-        ``(n, 3, N)`` (the unit joint axes), in the root frame.
+        in the root frame.
     """
     samples = sin.shape[-1]
-    rotations, positions, origins, axes = [], [], [], []
+    rotations, positions = [], []
     for start, end, parent, constants in levels:
         s, c = sin[start:end, None, None], versine[start:end, None, None]  # (k, 1, 1, N)
         if start == 0:  # depth 1: the parent is the root, R_p C = C
@@ -87,32 +131,13 @@ def frames_by_depth(
             parent_rotation = rotations[-1][parent].reshape(3 * (end - start), 3, samples)
             u = torch.bmm(constants, parent_rotation).reshape(end - start, 3, 11, samples)  # R_p C
         rotations.append(torch.addcmul(torch.addcmul(u[:, :, 0:3], s, u[:, :, 3:6]), c, u[:, :, 6:9]))
-        origins.append(u[:, :, 9] if start == 0 else u[:, :, 9] + positions[-1][parent])
-        axes.append(u[:, :, 10])
-        positions.append(origins[-1] if slide is None else torch.addcmul(origins[-1], slide[start:end, None], axes[-1]))
+        origin = u[:, :, 9] if start == 0 else u[:, :, 9] + positions[-1][parent]
+        positions.append(origin if slide is None else torch.addcmul(origin, slide[start:end, None], u[:, :, 10]))
     rotations.append(torch.eye(3, dtype=sin.dtype, device=sin.device)[None, ..., None].expand(1, 3, 3, samples))
     positions.append(sin.new_zeros(1, 3, samples))
-    positions = torch.cat(positions)
-    origins = positions[:-1] if slide is None else torch.cat([sin.new_zeros(0, 3, samples), *origins])
-    return torch.cat(rotations), positions, origins, torch.cat([sin.new_zeros(0, 3, samples), *axes])
+    return torch.cat(rotations), torch.cat(positions)
 
 
 def points(rotations: Tensor, positions: Tensor, frame: Tensor, offsets: Tensor) -> Tensor:
     """``(P, 3, N)`` positions of points fixed at ``offsets`` ``(P, 3, 1)`` in the frames ``frame`` ``(P,)``."""
     return (rotations[frame] * offsets[:, None, :, 0, None]).sum(2) + positions[frame]
-
-
-def jacobian_columns(tips: Tensor, origins: Tensor, axes: Tensor, pairs: Tensor, prismatic: Tensor | None) -> Tensor:
-    """``(P, 3, N)`` d tip_t / d theta_j for the P (tip, joint) pairs where joint j moves tip t:
-    a x (tip - o) for a revolute joint, a for a prismatic one.
-
-    Args:
-        tips: ``(T, 3, N)``; origins, axes: ``(n, 3, N)`` from ``frames_by_depth``.
-        pairs: ``(2, P)`` tip and joint index of each pair.
-        prismatic: ``(P, 1, 1)`` True where the pair's joint is prismatic, or None if none is.
-    """
-    tip, joint = pairs
-    axis = axes[joint]  # (P, 3, N)
-    (a0, a1, a2), (b0, b1, b2) = axis.unbind(1), (tips[tip] - origins[joint]).unbind(1)
-    columns = torch.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), dim=1)  # a x (tip - o)
-    return columns if prismatic is None else torch.where(prismatic, axis, columns)

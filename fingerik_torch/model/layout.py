@@ -108,35 +108,29 @@ class Layout:
         padding = torch.cat((torch.eye(3, dtype=F64), torch.zeros(6, 3, dtype=F64)))[None]  # M0 = I, M1 = M2 = 0
         padded_rows = torch.cat((rows, padding))
         padded_translation = torch.cat((translation, torch.zeros(1, 3, dtype=F64)))
-        padded_slide = torch.cat((slide, torch.zeros(1, 3, dtype=F64)))
+        prismatic = torch.tensor([float(joint.kind == "prismatic") for joint in order] + [0.0], dtype=F64)
+        padded_slide = torch.cat((slide, torch.zeros(1, 3, dtype=F64))) * prismatic[:, None]  # R0 a, prismatic only
 
         tip_frames = [index[self.placement[tip][0]] for tip in tips]
         paths = [self.path(frame) for frame in tip_frames]  # tip side first
         steps = torch.full((max(map(len, paths), default=0), len(tips)), n, dtype=torch.long)  # (S, T)
         for t, path in enumerate(paths):
             steps[: len(path), t] = torch.tensor(path, dtype=torch.long)
-        pairs = torch.tensor([(t, j) for t, path in enumerate(paths) for j in path], dtype=torch.long).reshape(-1, 2)
         placements = {
             name: [self.placement[link] for link in group] for name, group in (("tip", tips), ("link", links))
         }
         offsets = {name: _stack([offset for _, offset in group], (4, 4)) for name, group in placements.items()}
         return {
             "levels": self._levels(columns),
-            "prismatic": torch.tensor([float(joint.kind == "prismatic") for joint in order] + [0.0], dtype=F64),
+            "prismatic": prismatic,
             "steps": steps,
             "step_matrices": padded_rows[steps],  # (S, T, 9, 3)
             "step_translations": padded_translation[steps][..., None],  # (S, T, 3, 1)
             "step_slides": padded_slide[steps][..., None],
-            "tip_frame": torch.tensor(tip_frames, dtype=torch.long),
             "tip_offsets": offsets["tip"][:, :3, 3:],  # (T, 3, 1)
             "link_frame": torch.tensor([index[frame] for frame, _ in placements["link"]], dtype=torch.long),
             "link_rotations": offsets["link"][:, :3, :3],  # (L, 3, 3)
             "link_offsets": offsets["link"][:, :3, 3:],  # (L, 3, 1)
-            "pairs": pairs.T.contiguous(),  # (2, P): tip, joint
-            "pair_prismatic": torch.tensor(
-                [order[j].kind == "prismatic" for _, j in pairs.tolist()], dtype=torch.bool
-            ).reshape(-1, 1, 1),
-            "pair_tips": torch.nn.functional.one_hot(pairs[:, 0], len(tips)).to(F64)[..., None],  # (P, T, 1)
         }
 
     def _levels(self, columns: Tensor) -> list[tuple[int, int, Tensor, Tensor]]:

@@ -11,7 +11,7 @@ from typing import Protocol, runtime_checkable
 
 from torch import Tensor
 
-__all__ = ["KinematicModel"]
+__all__ = ["JacobianEntries", "KinematicModel"]
 
 
 @runtime_checkable
@@ -51,4 +51,21 @@ class KinematicModel(Protocol):
 
     def frames(self, q: Tensor) -> Tensor:
         """Poses of all links ``(..., L, 4, 4)`` in the root frame, for drawing."""
+        ...
+
+
+@runtime_checkable
+class JacobianEntries(Protocol):
+    """Optional, for solvers: a model that gives its tips and the entries of its Jacobian that are not
+    structurally zero in one pass (``solve_dls`` uses it where a model has it, else ``__call__`` and
+    ``jacobian``).
+
+    Attributes:
+        jacobian_entries: ``(E,)`` long, the flat indices into ``(T, d, D)`` of those entries.
+    """
+
+    jacobian_entries: Tensor
+
+    def tips_and_entries(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """Tip positions ``(..., T, d)`` and the Jacobian's entries ``(..., E)`` at ``jacobian_entries``."""
         ...

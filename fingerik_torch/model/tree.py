@@ -3,7 +3,9 @@
 The constants (``layout``: each joint's origin with the fixed joints above it folded in, the Rodrigues
 terms of its axis, the tips' offsets) are computed once in float64 from the file's numbers and kept as
 buffers; each call casts them to the input's dtype. Tips come from nested matrix-vector products from
-each tip inward (``kernel.tips_inward``); frames and the Jacobian from products depth by depth
+each tip inward (``kernel.tips_inward``); the Jacobian by forward mode along the same products
+(``kernel.tips_and_derivatives``), only in the independent joints that move each tip, one pass per group
+of tips with the same path length and as many such joints; frames from products depth by depth
 (``kernel.frames_by_depth``).
 """
 
@@ -17,7 +19,7 @@ from torch import Tensor, nn
 
 from .._checks import check_points, check_storage_dtype
 from . import kernel
-from .coupling import Coupling, coupled_limits
+from .coupling import Coupling, coupled_limits, resolve
 from .description import Robot
 from .layout import Layout
 
@@ -90,6 +92,23 @@ class KinematicTree(nn.Module):
             self._levels.append((start, end, f"level_{level}_parent", f"level_{level}_columns"))
         for name, value in constants.items():
             self.register_buffer(name, value.to(dtype) if value.is_floating_point() else value)
+        self._tip_groups, rows, entries = [], [], []
+        for group, (tips_of_group, length, joints) in enumerate(_tip_groups(self.coupling, self.steps)):
+            rows.append((tips_of_group[:, None] * 3 + torch.arange(3)).flatten())  # (T_g 3,) into the tips' (T 3)
+            entries.append((rows[-1].view(-1, 3, 1) * self.dof + joints[:, None, :]).flatten())  # into (T 3 D)
+            values = {
+                "joints": joints,
+                "steps": self.steps[:length, tips_of_group],
+                "matrices": self.step_matrices[:length, tips_of_group],
+                "translations": self.step_translations[:length, tips_of_group],
+                "slides": self.step_slides[:length, tips_of_group],
+                "offsets": self.tip_offsets[tips_of_group],
+            }
+            for name, value in values.items():
+                self.register_buffer(f"tip_group_{group}_{name}", value)
+            self._tip_groups.append(f"tip_group_{group}_")
+        self.register_buffer("tip_rows", torch.cat(rows).argsort())  # the groups' tip rows back in tip order
+        self.register_buffer("jacobian_entries", torch.cat(entries))
         self.register_buffer(
             "file_order", torch.tensor([layout.index[name] for name in self.full_joint_names], dtype=torch.long)
         )
@@ -117,17 +136,6 @@ class KinematicTree(nn.Module):
         slide = q_full * self.prismatic.to(flat.dtype)[:, None] if self._has_prismatic else None
         return torch.sin(q_full), 1.0 - torch.cos(q_full), slide, matrix
 
-    def _world(self, flat: Tensor) -> tuple[Tensor, ...]:
-        """World rotations ``(n + 1, 3, 3, N)`` and positions ``(n + 1, 3, N)`` of the joint frames and the
-        root (last), the joint origins and axes ``(n, 3, N)``, and A."""
-        sin, versine, slide, matrix = self._angles(flat)
-        dtype = flat.dtype
-        levels = [
-            (start, end, getattr(self, parent), getattr(self, constants).to(dtype))
-            for start, end, parent, constants in self._levels
-        ]
-        return (*kernel.frames_by_depth(sin, versine, slide, levels), matrix)
-
     def _per_block(self, function: Callable[[Tensor], Tensor], q: Tensor, shape: tuple[int, ...], size: int) -> Tensor:
         """``function`` of q ``(..., D)`` flattened to ``(N, D)``, reshaped to ``(..., *shape)``; on the CPU in
         blocks of ``size`` samples whose intermediates stay in the cache (2-4x faster at N = 1e6)."""
@@ -144,9 +152,18 @@ class KinematicTree(nn.Module):
         return self._per_block(self._tips, q, (len(self.tip_names), 3), _TIP_BLOCK_BYTES // q.element_size())
 
     def jacobian(self, q: Tensor) -> Tensor:
-        """Analytic Jacobian ``(..., T, 3, D)`` = J_full(A q + b) A, from the joint axes."""
+        """Analytic Jacobian ``(..., T, 3, D)`` = J_full(A q + b) A."""
         shape = (len(self.tip_names), 3, self.dof)
         return self._per_block(self._jacobian, self.check_q(q), shape, _FRAME_BLOCK)
+
+    def tips_and_entries(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """``forward(q)`` ``(..., T, 3)`` and the Jacobian's entries ``(..., E)`` at ``jacobian_entries`` (those
+        that are not structurally zero) from one pass, as views of samples-last storage: what ``solve_dls``
+        reads without a copy (``protocol.JacobianEntries``)."""
+        q = self.check_q(q)
+        tips, entries = self._tips_and_entries(q.reshape(math.prod(q.shape[:-1]), self.dof))
+        batch = q.shape[:-1]
+        return tips.T.reshape(*batch, len(self.tip_names), 3), entries.T.reshape(*batch, entries.shape[0])
 
     def frames(self, q: Tensor) -> Tensor:
         """Poses ``(..., L, 4, 4)`` of all links in the root link's frame, in the order of ``link_names``."""
@@ -159,9 +176,12 @@ class KinematicTree(nn.Module):
         return (q @ matrix[:-1].T + bias[:-1])[..., self.file_order]
 
     def _tips(self, flat: Tensor) -> Tensor:
-        sin, versine, slide, _ = self._angles(flat)
-        dtype = flat.dtype
-        tips = kernel.tips_inward(
+        return self._tips_at(*self._angles(flat)[:3]).permute(2, 0, 1)
+
+    def _tips_at(self, sin: Tensor, versine: Tensor, slide: Tensor | None) -> Tensor:
+        """Tip positions ``(T, 3, N)`` from the joints' sin, 1 - cos and displacements ``(n + 1, N)``."""
+        dtype = sin.dtype
+        return kernel.tips_inward(
             sin,
             versine,
             slide,
@@ -170,22 +190,45 @@ class KinematicTree(nn.Module):
             self.step_translations.to(dtype),
             self.step_slides.to(dtype),
             self.tip_offsets.to(dtype),
-        )  # (T, 3, N)
-        return tips.permute(2, 0, 1)
+        )
+
+    def _tips_and_entries(self, flat: Tensor) -> tuple[Tensor, Tensor]:
+        """Tips ``(T 3, N)`` and the Jacobian's entries ``(E, N)``, samples last, in one forward-mode pass per
+        group of tips with paths of the same length moved by as many independent joints (no padding)."""
+        sin, versine, slide, matrix = self._angles(flat)
+        dtype, tips, entries = flat.dtype, [], []
+        for prefix in self._tip_groups:
+            group = {name: getattr(self, prefix + name) for name in _GROUP_BUFFERS}
+            steps = group["steps"]
+            group_tips, derivatives = kernel.tips_and_derivatives(
+                sin,
+                versine,
+                slide,
+                steps,
+                group["matrices"].to(dtype),
+                group["translations"].to(dtype),
+                group["slides"].to(dtype),
+                group["offsets"].to(dtype),
+                matrix[steps[:, :, None], group["joints"]],  # (S, T_g, B_g): A_ji
+            )  # (T_g, 3, N), (T_g, 3, B_g, N)
+            tips.append(group_tips.flatten(0, 1))
+            entries.append(derivatives.flatten(0, 2))
+        return torch.cat(tips).index_select(0, self.tip_rows), torch.cat(entries)
 
     def _jacobian(self, flat: Tensor) -> Tensor:
-        rotations, positions, origins, axes, matrix = self._world(flat)
-        tips = kernel.points(rotations, positions, self.tip_frame, self.tip_offsets.to(flat.dtype))  # (T, 3, N)
-        prismatic = self.pair_prismatic if self._has_prismatic else None
-        columns = kernel.jacobian_columns(tips, origins, axes, self.pairs, prismatic)  # (P, 3, N)
-        tip_of_pair = self.pair_tips.to(flat.dtype)  # (P, T, 1) one-hot
-        coupled = (tip_of_pair * matrix[self.pairs[1]][:, None, :]).flatten(1)  # (P, T D): A's rows per tip
-        jacobian = torch.tensordot(columns, coupled, dims=([0], [0]))  # (3, N, T D)
-        return jacobian.reshape(3, flat.shape[0], len(self.tip_names), self.dof).movedim(0, -2)
+        entries = self._tips_and_entries(flat)[1]
+        jacobian = entries.new_zeros(len(self.tip_names) * 3 * self.dof, flat.shape[0])
+        jacobian = jacobian.index_copy(0, self.jacobian_entries, entries)  # (T 3 D, N)
+        return jacobian.T.reshape(flat.shape[0], len(self.tip_names), 3, self.dof)
 
     def _frames(self, flat: Tensor) -> Tensor:
-        rotations, positions, *_ = self._world(flat)
+        sin, versine, slide, _ = self._angles(flat)
         dtype = flat.dtype
+        levels = [
+            (start, end, getattr(self, parent), getattr(self, constants).to(dtype))
+            for start, end, parent, constants in self._levels
+        ]
+        rotations, positions = kernel.frames_by_depth(sin, versine, slide, levels)
         rotation = torch.einsum("limn,lmj->lijn", rotations[self.link_frame], self.link_rotations.to(dtype))
         position = kernel.points(rotations, positions, self.link_frame, self.link_offsets.to(dtype))  # (L, 3, N)
         bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=flat.device)[None, None, :, None]
@@ -198,6 +241,31 @@ class KinematicTree(nn.Module):
             f"{self.name!r}, dof={self.dof}, joints={len(self.full_joint_names)}, tips={self.tip_names}, "
             f"learnable={self.learnable}"
         )
+
+
+_GROUP_BUFFERS = ("joints", "steps", "matrices", "translations", "slides", "offsets")
+
+
+def _tip_groups(coupling: Coupling, steps: Tensor) -> list[tuple[Tensor, int, Tensor]]:
+    """The tips grouped by (joints on the path, independent joints moving them): each group's tips ``(T_g,)``,
+    its path length S_g and each tip's independent joints ``(T_g, B_g)`` (those with a structural nonzero of
+    A on its path)."""
+    ones = torch.zeros(coupling.unit.shape[0], dtype=torch.float64).index_fill(0, coupling.mimic_index, 1.0)
+    pattern = resolve(coupling.unit.double(), coupling.leader, ones, torch.zeros_like(ones), coupling.depth)[0] != 0
+    padding = pattern.shape[0] - 1
+    groups: dict[tuple[int, int], list[tuple[int, list[int]]]] = {}
+    for tip in range(steps.shape[1]):
+        path = steps[:, tip]
+        joints = pattern[path].any(0).nonzero()[:, 0].tolist()
+        groups.setdefault((int((path != padding).sum()), len(joints)), []).append((tip, joints))
+    return [
+        (
+            torch.tensor([tip for tip, _ in members], dtype=torch.long),
+            length,
+            torch.tensor([joints for _, joints in members], dtype=torch.long).reshape(len(members), width),
+        )
+        for (length, width), members in groups.items()
+    ]
 
 
 def _tips(robot: Robot, tips: Sequence[str] | str | None, links: Sequence[str]) -> tuple[str, ...]:

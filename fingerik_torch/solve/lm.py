@@ -123,16 +123,23 @@ _KEPT = ("theta", "distance", "cost", "error", "stalled", "iterations")
 
 
 def _evaluate(model: Any, structure: Structure, theta: Tensor, differences: bool) -> tuple[Tensor, list[Tensor]]:
-    """Tips ``(T, d, N)`` and the groups' Jacobian blocks at joints ``(D, N)``: from ``model.jacobian`` (or
-    ``model.tips_and_jacobian`` where the model has one), or with ``differences`` from ``_differences``."""
+    """Tips ``(T, d, N)`` and the groups' Jacobian blocks at joints ``(D, N)``: from ``model.tips_and_entries``
+    where the model has it (``protocol.JacobianEntries``), else ``model.tips_and_jacobian`` or ``model(q)`` and
+    ``model.jacobian``, or with ``differences`` from ``_differences``."""
     q = theta.T
     if differences:
         tips = model(q).permute(1, 2, 0)
         return tips, _differences(model, structure, theta, tips)
-    both = getattr(model, "tips_and_jacobian", None)
-    tips, jacobian = both(q) if both is not None else (model(q), model.jacobian(q))
-    flat = jacobian.permute(1, 2, 3, 0).reshape(-1, q.shape[0])  # (T d D, N): a view for a samples-last model
-    blocks = [flat.index_select(0, group.jacobian_index).view(*group.shape, q.shape[0]) for group in structure.groups]
+    if hasattr(model, "tips_and_entries"):
+        tips, entries = model.tips_and_entries(q)
+        flat = entries.T  # (E, N): a view for a samples-last model
+        if structure.zero_entry:
+            flat = torch.cat((flat, flat.new_zeros(1, q.shape[0])))
+    else:
+        both = getattr(model, "tips_and_jacobian", None)
+        tips, jacobian = both(q) if both is not None else (model(q), model.jacobian(q))
+        flat = jacobian.permute(1, 2, 3, 0).reshape(-1, q.shape[0])  # (T d D, N): a view for a samples-last model
+    blocks = [flat.index_select(0, group.entry_index).view(*group.shape, q.shape[0]) for group in structure.groups]
     return tips.permute(1, 2, 0), blocks
 
 

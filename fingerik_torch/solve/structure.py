@@ -38,6 +38,8 @@ class Group:
         joints: ``(b * k,)`` their joints, joint-major: entry i k + j is joint i of unit j.
         jacobian_index: ``(rows * b * k,)`` into the Jacobian flattened over (tip, coordinate, joint):
             the block of each unit, laid out (row, joint, unit).
+        entry_index: the same entries among the model's ``jacobian_entries`` (``protocol.JacobianEntries``),
+            E for a structural zero; ``jacobian_index`` for a model without them.
         residual_index: ``(rows * k,)`` into the residual flattened over (tip, coordinate), (row, unit).
         weight_index: ``(rows * k,)`` the tip of each residual row.
     """
@@ -45,6 +47,7 @@ class Group:
     units: Tensor
     joints: Tensor
     jacobian_index: Tensor
+    entry_index: Tensor
     residual_index: Tensor
     weight_index: Tensor
 
@@ -68,12 +71,14 @@ class Structure:
         tip_unit: ``(T,)`` the unit of each tip.
         units: C, the number of units.
         groups: the units with joints and tips, by shape.
+        zero_entry: some ``entry_index`` is a structural zero (E): the entries need a zero appended.
     """
 
     joint_unit: Tensor
     tip_unit: Tensor
     units: int
     groups: tuple[Group, ...]
+    zero_entry: bool = False
 
     @functools.cached_property
     def colors(self) -> tuple[Tensor, ...]:
@@ -89,7 +94,7 @@ class Structure:
         if self.joint_unit.device == device:
             return self
         groups = tuple(group.to(device) for group in self.groups)
-        return Structure(self.joint_unit.to(device), self.tip_unit.to(device), self.units, groups)
+        return Structure(self.joint_unit.to(device), self.tip_unit.to(device), self.units, groups, self.zero_entry)
 
 
 def random_inside(lower: Tensor, upper: Tensor, shape: tuple[int, ...], generator: torch.Generator) -> Tensor:
@@ -146,12 +151,21 @@ def _probe(model: Any) -> Structure:
         unit_tips = [tip for tip, owner in enumerate(tip_unit) if owner == unit]
         if unit_tips:
             shapes.setdefault((joint_unit.count(unit), len(unit_tips)), []).append(unit)
-    groups = tuple(_group(members, joint_unit, tip_unit, dim, joints) for members in shapes.values())
-    structure = Structure(torch.tensor(joint_unit), torch.tensor(tip_unit, dtype=torch.long), units, groups)
+    entries = getattr(model, "jacobian_entries", None)
+    lookup = None
+    if entries is not None:  # position among the entries, E where none
+        entries = entries.cpu()
+        lookup = torch.full((len(depends) * dim * joints,), entries.numel(), dtype=torch.long)
+        lookup[entries] = torch.arange(entries.numel())
+    groups = tuple(_group(members, joint_unit, tip_unit, dim, joints, lookup) for members in shapes.values())
+    zero_entry = lookup is not None and any(bool((group.entry_index == entries.numel()).any()) for group in groups)
+    structure = Structure(torch.tensor(joint_unit), torch.tensor(tip_unit, dtype=torch.long), units, groups, zero_entry)
     return structure.to(limits.device)
 
 
-def _group(members: list[int], joint_unit: list[int], tip_unit: list[int], dim: int, joints: int) -> Group:
+def _group(
+    members: list[int], joint_unit: list[int], tip_unit: list[int], dim: int, joints: int, lookup: Tensor | None
+) -> Group:
     unit_joints = [[joint for joint, owner in enumerate(joint_unit) if owner == unit] for unit in members]
     unit_rows = [
         [(tip, coordinate) for tip, owner in enumerate(tip_unit) if owner == unit for coordinate in range(dim)]
@@ -167,9 +181,11 @@ def _group(members: list[int], joint_unit: list[int], tip_unit: list[int], dim: 
     residual_index = [unit_rows[j][r][0] * dim + unit_rows[j][r][1] for r in range(rows) for j in range(len(members))]
     weight_index = [unit_rows[j][r][0] for r in range(rows) for j in range(len(members))]
     flat_joints = [unit_joints[j][i] for i in range(size) for j in range(len(members))]
+    jacobian_index = torch.tensor(jacobian_index, dtype=torch.long)
+    entry_index = jacobian_index if lookup is None else lookup[jacobian_index]
     return Group(
-        *(
-            torch.tensor(values, dtype=torch.long)
-            for values in (members, flat_joints, jacobian_index, residual_index, weight_index)
-        )
+        *(torch.tensor(values, dtype=torch.long) for values in (members, flat_joints)),
+        jacobian_index,
+        entry_index,
+        *(torch.tensor(values, dtype=torch.long) for values in (residual_index, weight_index)),
     )
