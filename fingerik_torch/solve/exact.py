@@ -38,6 +38,7 @@ import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
+from dataclasses import field as dataclass_field
 
 import torch
 from torch import Tensor
@@ -45,6 +46,7 @@ from torch import Tensor
 from .. import kinematics, workspace
 from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
+from .exact_scalar import SCALAR_MAX_TARGETS, ExactFloats, solve_exact_floats
 from .implicit import attach_implicit_gradient, needs_gradient
 from .result import IKResult, default_tolerance
 
@@ -259,10 +261,21 @@ class StretchTable:
 
     geometry: _Geometry
     cells: Tensor
+    _floats: dict[tuple[float, ...], tuple[ExactFloats, ...]] = dataclass_field(
+        default_factory=dict, init=False, repr=False
+    )
 
     @property
     def fingers(self) -> int:
         return self.geometry.coupling.shape[0]
+
+    def floats(self, limits: tuple[float, ...]) -> tuple[ExactFloats, ...]:
+        """The table per finger as Python floats, with the joint limits ``limits`` (lo1, hi1, lo2, hi2 per
+        finger, flat), for the latency path (cached by limits)."""
+        found = self._floats.get(limits)
+        if found is None:
+            found = self._floats[limits] = ExactFloats.build(self, limits)
+        return found
 
     @staticmethod
     def build(lengths: Tensor, coupling: Tensor) -> StretchTable:
@@ -515,6 +528,14 @@ def _solve_batch(finger: CoupledChain, targets: Tensor, settings: ExactSettings)
     )
 
 
+def _solve_floats(finger: CoupledChain, targets: Tensor, settings: ExactSettings) -> IKResult:
+    """``_solve_batch`` for a few targets, on Python floats (``fingerik_torch.solve.exact_scalar``)."""
+    fingers = stretch_table(finger).floats(tuple(finger.limits.reshape(-1).tolist()))
+    tolerance = default_tolerance(targets.dtype) if settings.tolerance is None else settings.tolerance
+    theta, joints, error, iterations, status = solve_exact_floats(fingers, targets, tolerance, settings.max_iterations)
+    return IKResult(theta=theta, joints=joints, error=error, iterations=iterations, status=status)
+
+
 @torch.compiler.disable
 def solve_exact(
     finger: CoupledChain,
@@ -564,7 +585,10 @@ def solve_exact(
     targets = finger.check_targets(targets)
     settings = ExactSettings(tolerance=tolerance, max_iterations=max_iterations, chunk_size=chunk_size)
     with torch.no_grad():
-        result = _solve_batch(finger, targets.detach(), settings)
+        if 0 < targets.numel() <= 2 * SCALAR_MAX_TARGETS:
+            result = _solve_floats(finger, targets.detach(), settings)
+        else:
+            result = _solve_batch(finger, targets.detach(), settings)
     if needs_gradient(finger, targets):
         result.theta = attach_implicit_gradient(finger, result.theta, targets, result.status)
         result.joints = kinematics.joint_angles(result.theta, finger.geometry(result.theta)[1])

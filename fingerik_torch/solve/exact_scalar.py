@@ -1,0 +1,222 @@
+"""The latency path of ``solve_exact``: a few targets on Python floats.
+
+A controller or a simulator step calls IK one target at a time, where the batched solver's cost is
+per-op overhead (some eighty tensor ops per chunk at a microsecond or more each, for a few flops of
+work per target). For at most ``SCALAR_MAX_TARGETS`` targets ``solve_exact`` runs this path instead:
+the same table guess, Newton step, settling test, safeguarded iteration, theta1, joint limits, error
+and statuses as the batched solver (``fingerik_torch.solve.exact``), each written out on Python
+floats in float64 arithmetic, with the geometry and the Hermite rows of the cached ``StretchTable``
+read out once per finger (``ExactFloats.of``). Its results equal the batched solver's to rounding
+(tests/test_exact_small.py checks them side by side). The result tensors are built at the end,
+each from an ``array`` of its values.
+"""
+
+from __future__ import annotations
+
+import math
+from array import array
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+from ..status import Status
+from .scalar import SCALAR_MAX_TARGETS, PlanarFloats
+
+if TYPE_CHECKING:
+    from .exact import StretchTable
+
+__all__ = ["SCALAR_MAX_TARGETS", "ExactFloats", "solve_exact_floats"]
+
+_EPS = 2.0**-52
+_RADIAL_ULPS = 8.0  # as in fingerik_torch.solve.exact
+_TINY = 1e-300
+_FLOAT_CODES = {torch.float64: "d", torch.float32: "f"}  # array type codes of the result dtypes
+
+
+def _divide(numerator: float, denominator: float) -> float:
+    """``numerator / denominator`` with the tensor path's IEEE results at a zero denominator (inf or NaN),
+    where Python raises."""
+    if denominator != 0.0:
+        return numerator / denominator
+    if numerator == 0.0 or numerator != numerator:
+        return math.nan
+    return math.copysign(math.inf, numerator) * math.copysign(1.0, denominator)
+
+
+def _round(values: list[float], dtype: torch.dtype) -> list[float]:
+    """``values`` rounded to ``dtype`` (float32 or float64), as Python floats."""
+    return array("f", values).tolist() if dtype == torch.float32 else values
+
+
+@dataclass(frozen=True)
+class ExactFloats:
+    """One finger of a ``StretchTable`` as floats: ``planar`` (lengths, coupling, limits, theta2*, reach),
+    R = D(theta2*), the radial settling tolerance, the weights of D^2 / 4 and det J, and the finger's
+    ``TABLE_CELLS`` Hermite rows (a0, a1, a2, a3, t_k+1)."""
+
+    planar: PlanarFloats
+    deficit_max: float
+    radial_tolerance: float
+    weights: tuple[float, float, float, float, float]  # l1 l2, l1 l3, l2 l3, l1 l3 (1 + lambda), l2 l3 lambda
+    cells: tuple[tuple[float, float, float, float, float], ...]
+
+    @staticmethod
+    def build(table: StretchTable, limits: tuple[float, ...]) -> tuple[ExactFloats, ...]:
+        """Per finger of ``table``, with the joint limits ``limits`` (lo1, hi1, lo2, hi2 per finger, flat)."""
+        geometry = table.geometry
+        names = ("l1", "l2", "l3", "coupling", "theta2_singular", "r_min", "r_max", "deficit_max", "radial_tolerance")
+        columns = zip(*(getattr(geometry, name).reshape(-1).tolist() for name in names), strict=True)
+        weights = zip(*(weight.reshape(-1).tolist() for weight in geometry.weights), strict=True)
+        cells = table.cells.view(table.fingers, -1, 5).tolist()
+        found = []
+        for index, ((l1, l2, l3, coupling, singular, r_min, r_max, radius, radial), weight, rows) in enumerate(
+            zip(columns, weights, cells, strict=True)
+        ):
+            lo1, hi1, lo2, hi2 = limits[4 * index : 4 * index + 4]
+            planar = PlanarFloats(l1, l2, l3, coupling, ((lo1, hi1), (lo2, hi2)), singular, r_min, r_max)
+            found.append(ExactFloats(planar, radius, radial, weight, tuple(map(tuple, rows))))
+        return tuple(found)
+
+    def evaluate(self, theta2: float) -> tuple[float, float, float]:
+        """D(theta2), S(theta2) and det J, as ``_Geometry.evaluate`` (the half angles a, b, c)."""
+        finger = self.planar
+        half = 0.5 * theta2
+        lagging = half * finger.coupling
+        sin_a, cos_a, sin_c, cos_c = math.sin(half), math.cos(half), math.sin(lagging), math.cos(lagging)
+        sin_b = sin_a * cos_c + cos_a * sin_c
+        cos_b = cos_a * cos_c - sin_a * sin_c
+        square_a, square_b, square_c = sin_a * sin_a, sin_b * sin_b, sin_c * sin_c
+        twice_a, twice_b, twice_c = sin_a * cos_a, sin_b * cos_b, sin_c * cos_c
+        l1l2, l1l3, l2l3, l1l3_coupled, l2l3_lagging = self.weights
+        terms = l1l2 * square_a + l1l3 * square_b + l2l3 * square_c  # D^2 / 4
+        determinant = l1l2 * twice_a + l1l3_coupled * twice_b + l2l3_lagging * twice_c
+        g_x = -2.0 * (finger.l2 * square_a + finger.l3 * square_b) + finger.r_max
+        half_g_y = finger.l2 * twice_a + finger.l3 * twice_b
+        rest = max(g_x * g_x - finger.r_min * finger.r_min + 4.0 * half_g_y * half_g_y, 0.0)
+        return 2.0 * math.sqrt(terms), math.sqrt(rest), 2.0 * determinant
+
+    def tip(self, theta2: float) -> tuple[float, float]:
+        """g(theta2), the fingertip at theta1 = 0 (eqs 2-3)."""
+        finger = self.planar
+        coupled = theta2 * (1.0 + finger.coupling)
+        g_x = finger.l2 * math.cos(theta2) + finger.l3 * math.cos(coupled) + finger.l1
+        return g_x, finger.l2 * math.sin(theta2) + finger.l3 * math.sin(coupled)
+
+    def guess(self, position: float) -> tuple[float, float, float]:
+        """Hermite guess of theta2 and its cell (lower, upper) at w = ``position`` in [0, 1]."""
+        position *= len(self.cells)
+        cell = min(math.floor(position), len(self.cells) - 1)
+        position -= cell
+        a0, a1, a2, a3, upper = self.cells[cell]
+        return a0 + position * (a1 + position * (a2 + position * a3)), a0, upper
+
+    def settle(
+        self, theta2: float, lower: float, upper: float, deficit_target: float, rest_target: float, max_iterations: int
+    ) -> tuple[float, int]:
+        """``_safeguarded_solve`` for one target: theta2 and the iterations it took."""
+        finger = self.planar
+        resolution = 4.0 * _EPS * finger.theta2_singular
+        r_min_squared, reach_rounding = finger.r_min * finger.r_min, 2.0 * _EPS * finger.r_max
+        step_before_last = last_step = upper - lower
+        iterations = 0
+        for _ in range(max_iterations):
+            deficit, rest, determinant = self.evaluate(theta2)
+            residual = deficit * rest_target - rest * deficit_target
+            if residual < 0.0:
+                lower = theta2
+            else:
+                upper = theta2
+            slope = determinant * (rest_target * rest + deficit_target * deficit)
+            newton_step = _divide(-residual * deficit * rest, slope)
+            newton = theta2 + newton_step
+            inside = lower <= newton <= upper and 0.0 < theta2 < finger.theta2_singular
+            still = inside and abs(determinant * newton_step) <= reach_rounding * math.sqrt(rest * rest + r_min_squared)
+            bisect = not (inside and 2.0 * abs(newton_step) <= abs(step_before_last)) and not still
+            candidate = 0.5 * (lower + upper) if bisect else newton
+            step_before_last, last_step = last_step, candidate - theta2
+            theta2 = candidate
+            iterations += 1
+            if upper - lower <= resolution or still:
+                break
+        return theta2, iterations
+
+    def solve(self, x: float, y: float, max_iterations: int) -> tuple[float, float, float, float, bool, int]:
+        """``_solve_chunk`` for one finite target: theta1, theta2, g(theta2), whether it lies outside the
+        annulus, and the iterations after the first Newton step."""
+        finger = self.planar
+        reach = math.sqrt(x * x + y * y)
+        distance = min(max(reach, finger.r_min), finger.r_max)
+        deficit_target = math.sqrt((finger.r_max - distance) * (finger.r_max + distance))
+        rest_target = math.sqrt((distance - finger.r_min) * (distance + finger.r_min))
+        theta2, lower, upper = self.guess(deficit_target / (deficit_target + rest_target))
+        iterations = 0
+        if max_iterations > 0:  # the Newton step of _Geometry.newton_step
+            deficit, rest, determinant = self.evaluate(theta2)
+            residual = deficit * rest_target - rest * deficit_target
+            slope = determinant * (rest_target * rest + deficit_target * deficit) + _TINY
+            theta2 -= _divide(residual * deficit * rest, slope)
+        theta2 = min(max(theta2, lower), upper)
+        g_x, g_y = self.tip(theta2)
+        if max_iterations > 1 and abs(g_x * g_x + g_y * g_y - distance * distance) > self.radial_tolerance * distance:
+            theta2, iterations = self.settle(theta2, lower, upper, deficit_target, rest_target, max_iterations - 1)
+            g_x, g_y = self.tip(theta2)
+        nudged = x + _TINY
+        theta1 = math.atan2(y * g_x - nudged * g_y + 0.0, nudged * g_x + y * g_y)
+        return theta1, theta2, g_x, g_y, distance != reach, iterations
+
+
+def solve_exact_floats(
+    fingers: tuple[ExactFloats, ...], targets: Tensor, tolerance: float, max_iterations: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """theta, joints, error, iterations and status of a few detached targets ``(..., F, 2)`` of the F
+    ``fingers`` (``(..., 2)`` for one), as ``_solve_batch`` gives them."""
+    dtype = targets.dtype
+    has_limits = any(math.isfinite(bound) for item in fingers for pair in item.planar.limits for bound in pair)
+    exact_output = dtype == torch.float64 and not has_limits  # as in _solve_batch
+    couplings = _round([item.planar.coupling for item in fingers], dtype)
+    thetas, joints, errors, counts, statuses = [], [], [], [], []
+    for index, (x, y) in enumerate(targets.reshape(-1, 2).tolist()):
+        model = fingers[index % len(fingers)]
+        valid = math.isfinite(x) and math.isfinite(y)
+        if not valid:
+            x, y = 0.0, 0.0  # solved as the origin, then reported INVALID with theta = 0
+        theta1, theta2, g_x, g_y, unreachable, iterations = model.solve(x, y, max_iterations)
+        iterations += valid and max_iterations > 0  # the first step counts for finite targets only
+        if exact_output:
+            cos1, sin1 = math.cos(theta1), math.sin(theta1)
+            tip_x, tip_y = cos1 * g_x - sin1 * g_y, sin1 * g_x + cos1 * g_y
+        else:
+            within = model.planar.project(theta1, theta2)
+            unreachable = unreachable or within != (theta1, theta2)  # beyond a joint limit
+            theta1, theta2 = _round(list(within), dtype)
+            tip_x, tip_y, _ = model.planar.tip_and_jacobian(theta1, theta2)
+        error = math.sqrt((tip_x - x) * (tip_x - x) + (tip_y - y) * (tip_y - y))
+        if not valid:
+            theta1, theta2, error = 0.0, 0.0, math.inf
+        thetas += (theta1, theta2)
+        joints += (theta1, theta2, theta2 * couplings[index % len(fingers)])  # eq. 4
+        errors.append(error)
+        counts.append(iterations)
+        if not error > tolerance:
+            statuses.append(Status.SOLVED)
+        elif not valid:
+            statuses.append(Status.INVALID)
+        else:  # UNREACHABLE outside the annulus or the joint limits, NOT_CONVERGED inside them
+            statuses.append(Status.UNREACHABLE if unreachable else Status.NOT_CONVERGED)
+    shape, device = targets.shape[:-1], targets.device
+    return (
+        _tensor(array(_FLOAT_CODES[dtype], thetas), dtype, (*shape, 2), device),
+        _tensor(array(_FLOAT_CODES[dtype], joints), dtype, (*shape, 3), device),
+        _tensor(array(_FLOAT_CODES[dtype], errors), dtype, shape, device),
+        _tensor(array("i", counts), torch.int32, shape, device),
+        _tensor(array("b", statuses), torch.int8, shape, device),
+    )
+
+
+def _tensor(values: array, dtype: torch.dtype, shape: tuple[int, ...], device: torch.device) -> Tensor:
+    """A tensor of ``shape`` on ``device`` holding ``values`` (on the CPU it shares their memory:
+    ``torch.frombuffer`` costs a third of ``torch.tensor`` of a list)."""
+    tensor = torch.frombuffer(values, dtype=dtype).view(shape)
+    return tensor if device.type == "cpu" else tensor.to(device)
