@@ -142,6 +142,33 @@ def test_jacobian_matches_jacrev_and_central_differences(name, generator):
     torch.testing.assert_close(jacobian, differences, rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("name", sorted(FILES))
+def test_tips_and_entries_are_the_tips_and_the_jacobian(name, generator):
+    """The one-pass tips and Jacobian entries equal ``tree(q)`` and ``tree.jacobian(q)``; the other entries are 0."""
+    tree = load_hand(FILES[name])
+    q = random_q(tree, (3, 4), generator)
+    tips, entries = tree.tips_and_entries(q)
+    jacobian = tree.jacobian(q).flatten(-3)  # (3, 4, T 3 D)
+    assert entries.shape == (3, 4, tree.jacobian_entries.numel())
+    torch.testing.assert_close(tips, tree(q), rtol=0, atol=1e-12)
+    torch.testing.assert_close(entries, jacobian[..., tree.jacobian_entries], rtol=0, atol=1e-12)
+    others = torch.ones(jacobian.shape[-1], dtype=torch.bool).index_fill(0, tree.jacobian_entries, False)
+    assert not jacobian[..., others].any()
+
+
+def test_gradcheck_tips_and_entries_with_a_learnable_coupling(generator):
+    """Differentiable in q, and in the mimic multipliers as the derivative of ``tree``'s own Jacobian is."""
+    tree = load_hand(FILES["svh_like"], learnable=True)
+    q = random_q(tree, (2,), generator).requires_grad_()
+    assert torch.autograd.gradcheck(tree.tips_and_entries, (q,))
+    multiplier = tree.coupling.multiplier
+    ours = torch.autograd.grad(tree.tips_and_entries(q)[1].square().sum(), multiplier)[0]
+    reference = torch.vmap(torch.func.jacrev(tree))(q).flatten(-3)[..., tree.jacobian_entries]
+    expected = torch.autograd.grad(reference.square().sum(), multiplier)[0]
+    assert expected.abs().sum() > 0
+    torch.testing.assert_close(ours, expected, rtol=0, atol=1e-10)
+
+
 def test_gradcheck_forward_jacobian_and_frames(generator):
     tree = load_hand(FILES["gripper"])
     q = random_q(tree, (2,), generator).requires_grad_()

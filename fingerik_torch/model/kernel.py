@@ -93,10 +93,10 @@ def tips_and_derivatives(
     tips, width, samples = offsets.shape[0], coefficients.shape[-1], sin.shape[-1]
     step_sin, step_versine = sin[steps][:, :, None, None], versine[steps][:, :, None, None]  # (S, T, 1, 1, N)
     step_slide = None if slide is None else slide[steps][:, :, None]
-    state = offsets.new_zeros(tips, 3, 1 + width, samples)  # the point, then its derivatives
+    state = offsets.new_zeros(tips, 3, 1 + width, 1)  # the point, then its derivatives: constant until a joint
     state[:, :, 0] = offsets
     for s in range(steps.shape[0]):
-        u = torch.bmm(matrices[s], state.view(tips, 3, -1)).view(tips, 9, 1 + width, samples)
+        u = torch.bmm(matrices[s], state.view(tips, 3, -1)).view(tips, 9, 1 + width, -1)
         state = torch.addcmul(u[:, :3], step_sin[s], u[:, 3:6])
         state = torch.addcmul(state, step_versine[s], u[:, 6:])
         sin_s, cos_s = step_sin[s][:, :, 0], 1.0 - step_versine[s][:, :, 0]  # (T, 1, N)
@@ -106,6 +106,7 @@ def tips_and_derivatives(
             state[:, :, 0] += step_slide[s] * slides[s]
             turn = turn + slides[s]
         state[:, :, 1:] += coefficients[s][:, None, :, None] * turn[:, :, None]
+    state = state.expand(-1, -1, -1, samples)
     return state[:, :, 0], state[:, :, 1:]
 
 
