@@ -1,5 +1,6 @@
 """solve_exact's latency path (at most 8 targets, on Python floats) against its batched solver, side by side."""
 
+import copy
 import math
 
 import pytest
@@ -10,6 +11,8 @@ from fingerik_torch.kinematics import jacobian_determinant
 from fingerik_torch.solve import exact
 from fingerik_torch.solve.exact import ExactSettings, _solve_batch, solve_exact
 from fingerik_torch.solve.exact_scalar import SCALAR_MAX_TARGETS
+
+from conftest import cuda
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -164,3 +167,14 @@ def test_gradient_equals_the_batched_solvers(learnable, generator):
     assert bool(small[0].abs().sum() > 0)
     for value, reference in zip(small, batched, strict=True):
         torch.testing.assert_close(value, reference, rtol=1e-6, atol=1e-9)
+
+
+@cuda
+def test_cuda_gives_the_cpu_result(generator):
+    """On CUDA too (the table is built there, so theta may differ by rounding)."""
+    targets = mixed_targets(CoupledFinger(INDEX), generator, count=8)[:SCALAR_MAX_TARGETS]
+    for model, batch in ((CoupledFinger(INDEX), targets), (Hand(), targets.view(2, 4, 2))):
+        on_cpu = fields_of(solve_exact(model, batch))
+        on_cuda = fields_of(solve_exact(copy.deepcopy(model).to("cuda"), batch.to("cuda")))
+        assert {value.device.type for value in on_cuda.values()} == {"cuda"}
+        assert_same(model, batch, {name: value.cpu() for name, value in on_cuda.items()}, on_cpu)

@@ -29,7 +29,9 @@ and S from the components of g (``_Geometry.evaluate``), each exact to rounding 
 
 The work is done in float64 for every input dtype, chunk by chunk (``chunk_size`` targets), so the
 memory above the inputs and outputs stays a few MB for any batch; on a multi-threaded CPU the chunks
-go to single-threaded workers (``_chunk_workers``).
+go to single-threaded workers (``_chunk_workers``). A call of at most ``SCALAR_MAX_TARGETS`` targets
+(a controller's step) runs the same steps on Python floats instead (``fingerik_torch.solve.exact_scalar``,
+from the same cached table), where the batched solver's cost would be per-op overhead.
 """
 
 from __future__ import annotations
