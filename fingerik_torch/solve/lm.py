@@ -472,8 +472,9 @@ def solve_model(
         iterations = torch.zeros(count, dtype=torch.int32, device=targets.device)
         columns = valid.nonzero()[:, 0]
         if columns.numel():
-            local = problem.columns(columns)
-            outcome = _run(model, local, structure, theta[:, columns], settings, tolerance, chunk, initial is None)
+            every = columns.numel() == count  # the usual case: no copy of the targets
+            local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
+            outcome = _run(model, local, structure, start, settings, tolerance, chunk, initial is None)
             outcome = _restart(model, local, structure, outcome, settings, tolerance, chunk, restarts, generator)
             theta[:, columns], iterations[columns] = outcome.theta, outcome.iterations
             tip_error[:, columns] = torch.where(finite_tips[:, columns], outcome.distance, math.inf)
