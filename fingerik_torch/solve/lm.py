@@ -20,8 +20,11 @@ The batch streams through a working set of ``chunk_size`` targets, laid out with
 targets whose units are all done leave it (compaction) and queued ones join it when it falls to half,
 so the work follows the hard targets and a few slow ones never hold the rest; each target has
 ``max_iterations`` of its own. Restarts then draw new starts inside the limits for the units a start
-left unsolved, keeping each unit's best. The Jacobian is ``model.jacobian``'s, or with
-``jacobian="differences"`` forward differences of ``model(q)`` grouped by unit (``_differences``).
+left unsolved, keeping each unit's best. The tips and the Jacobian come from one pass where the model
+offers one (``model.tips_and_entries``, ``protocol.JacobianEntries``: only the entries that are not
+structurally zero, samples last, as a ``KinematicTree`` gives them), else from ``model(q)`` and
+``model.jacobian``, or with ``jacobian="differences"`` forward differences of ``model(q)`` grouped by
+unit (``_differences``).
 """
 
 from __future__ import annotations
