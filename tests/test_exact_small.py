@@ -10,7 +10,7 @@ from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, Hand, Statu
 from fingerik_torch.kinematics import jacobian_determinant
 from fingerik_torch.solve import exact
 from fingerik_torch.solve.exact import ExactSettings, _solve_batch, solve_exact
-from fingerik_torch.solve.exact_scalar import SCALAR_MAX_TARGETS
+from fingerik_torch.solve.scalar import SCALAR_MAX_TARGETS
 
 from conftest import cuda
 

@@ -48,9 +48,10 @@ from torch import Tensor
 from .. import kinematics, workspace
 from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
-from .exact_scalar import SCALAR_MAX_TARGETS, ExactFloats, solve_exact_floats
+from .exact_scalar import ExactFloats, solve_exact_floats
 from .implicit import attach_implicit_gradient, needs_gradient
 from .result import IKResult, default_tolerance
+from .scalar import SCALAR_MAX_TARGETS
 
 __all__ = ["solve_exact", "ExactSettings", "StretchTable", "stretch_table"]
 
@@ -264,7 +265,7 @@ class StretchTable:
     geometry: _Geometry
     cells: Tensor
     _floats: dict[tuple[float, ...], tuple[ExactFloats, ...]] = dataclass_field(
-        default_factory=dict, init=False, repr=False
+        default_factory=dict, init=False, repr=False, compare=False
     )
 
     @property
@@ -276,6 +277,8 @@ class StretchTable:
         finger, flat), for the latency path (cached by limits)."""
         found = self._floats.get(limits)
         if found is None:
+            if len(self._floats) >= _CACHE_SIZE:
+                self._floats.pop(next(iter(self._floats)))
             found = self._floats[limits] = ExactFloats.build(self, limits)
         return found
 

@@ -1,14 +1,14 @@
 """The latency path of ``solve_exact``: a few targets on Python floats.
 
 A controller or a simulator step calls IK one target at a time, where the batched solver's cost is
-per-op overhead (some eighty tensor ops per chunk at a microsecond or more each, for a few flops of
-work per target). For at most ``SCALAR_MAX_TARGETS`` targets ``solve_exact`` runs this path instead:
-the same table guess, Newton step, settling test, safeguarded iteration, theta1, joint limits, error
-and statuses as the batched solver (``fingerik_torch.solve.exact``), each written out on Python
-floats in float64 arithmetic, with the geometry and the Hermite rows of the cached ``StretchTable``
-read out once per finger (``ExactFloats.of``). Its results equal the batched solver's to rounding
-(tests/test_exact_small.py checks them side by side). The result tensors are built at the end,
-each from an ``array`` of its values.
+per-op overhead (some hundred tensor ops per chunk at a few microseconds each, for a few hundred flops
+per target). For at most ``SCALAR_MAX_TARGETS`` targets (as ``solve_dls``, ``fingerik_torch.solve.scalar``)
+``solve_exact`` runs this path instead: the same table guess, Newton step, settling test, safeguarded
+iteration, theta1, joint limits, error and statuses as the batched solver (``fingerik_torch.solve.exact``),
+each written out on Python floats in float64 arithmetic, with the geometry and the Hermite rows of the
+cached ``StretchTable`` read out once per finger and joint limits (``StretchTable.floats``). Its results
+equal the batched solver's to rounding (tests/test_exact_small.py checks them side by side). The result
+tensors are built at the end, each from an ``array`` of its values.
 """
 
 from __future__ import annotations
@@ -22,16 +22,15 @@ import torch
 from torch import Tensor
 
 from ..status import Status
-from .scalar import SCALAR_MAX_TARGETS, PlanarFloats
+from .scalar import PlanarFloats
 
 if TYPE_CHECKING:
     from .exact import StretchTable
 
-__all__ = ["SCALAR_MAX_TARGETS", "ExactFloats", "solve_exact_floats"]
+__all__ = ["ExactFloats", "solve_exact_floats"]
 
 _EPS = 2.0**-52
-_RADIAL_ULPS = 8.0  # as in fingerik_torch.solve.exact
-_TINY = 1e-300
+_TINY = 1e-300  # as in fingerik_torch.solve.exact
 _FLOAT_CODES = {torch.float64: "d", torch.float32: "f"}  # array type codes of the result dtypes
 
 
@@ -53,11 +52,10 @@ def _round(values: list[float], dtype: torch.dtype) -> list[float]:
 @dataclass(frozen=True)
 class ExactFloats:
     """One finger of a ``StretchTable`` as floats: ``planar`` (lengths, coupling, limits, theta2*, reach),
-    R = D(theta2*), the radial settling tolerance, the weights of D^2 / 4 and det J, and the finger's
-    ``TABLE_CELLS`` Hermite rows (a0, a1, a2, a3, t_k+1)."""
+    the radial settling tolerance, the weights of D^2 / 4 and det J, and the finger's ``TABLE_CELLS``
+    Hermite rows (a0, a1, a2, a3, t_k+1)."""
 
     planar: PlanarFloats
-    deficit_max: float
     radial_tolerance: float
     weights: tuple[float, float, float, float, float]  # l1 l2, l1 l3, l2 l3, l1 l3 (1 + lambda), l2 l3 lambda
     cells: tuple[tuple[float, float, float, float, float], ...]
@@ -66,17 +64,17 @@ class ExactFloats:
     def build(table: StretchTable, limits: tuple[float, ...]) -> tuple[ExactFloats, ...]:
         """Per finger of ``table``, with the joint limits ``limits`` (lo1, hi1, lo2, hi2 per finger, flat)."""
         geometry = table.geometry
-        names = ("l1", "l2", "l3", "coupling", "theta2_singular", "r_min", "r_max", "deficit_max", "radial_tolerance")
+        names = ("l1", "l2", "l3", "coupling", "theta2_singular", "r_min", "r_max", "radial_tolerance")
         columns = zip(*(getattr(geometry, name).reshape(-1).tolist() for name in names), strict=True)
         weights = zip(*(weight.reshape(-1).tolist() for weight in geometry.weights), strict=True)
         cells = table.cells.view(table.fingers, -1, 5).tolist()
         found = []
-        for index, ((l1, l2, l3, coupling, singular, r_min, r_max, radius, radial), weight, rows) in enumerate(
+        for index, ((l1, l2, l3, coupling, singular, r_min, r_max, radial), weight, rows) in enumerate(
             zip(columns, weights, cells, strict=True)
         ):
             lo1, hi1, lo2, hi2 = limits[4 * index : 4 * index + 4]
             planar = PlanarFloats(l1, l2, l3, coupling, ((lo1, hi1), (lo2, hi2)), singular, r_min, r_max)
-            found.append(ExactFloats(planar, radius, radial, weight, tuple(map(tuple, rows))))
+            found.append(ExactFloats(planar, radial, weight, tuple(map(tuple, rows))))
         return tuple(found)
 
     def evaluate(self, theta2: float) -> tuple[float, float, float]:
