@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from array import array
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -44,7 +45,7 @@ def _divide(numerator: float, denominator: float) -> float:
     return math.copysign(math.inf, numerator) * math.copysign(1.0, denominator)
 
 
-def _round(values: list[float], dtype: torch.dtype) -> list[float]:
+def _round(values: Sequence[float], dtype: torch.dtype) -> Sequence[float]:
     """``values`` rounded to ``dtype`` (float32 or float64), as Python floats."""
     return array("f", values).tolist() if dtype == torch.float32 else values
 
@@ -188,7 +189,7 @@ def solve_exact_floats(
         else:
             within = model.planar.project(theta1, theta2)
             unreachable = unreachable or within != (theta1, theta2)  # beyond a joint limit
-            theta1, theta2 = _round(list(within), dtype)
+            theta1, theta2 = _round(within, dtype)
             tip_x, tip_y, _ = model.planar.tip_and_jacobian(theta1, theta2)
         error = math.sqrt((tip_x - x) * (tip_x - x) + (tip_y - y) * (tip_y - y))
         if not valid:
@@ -216,5 +217,7 @@ def solve_exact_floats(
 def _tensor(values: array, dtype: torch.dtype, shape: tuple[int, ...], device: torch.device) -> Tensor:
     """A tensor of ``shape`` on ``device`` holding ``values`` (on the CPU it shares their memory:
     ``torch.frombuffer`` costs a third of ``torch.tensor`` of a list)."""
-    tensor = torch.frombuffer(values, dtype=dtype).view(shape)
+    tensor = torch.frombuffer(values, dtype=dtype)
+    if tensor.shape != shape:
+        tensor = tensor.view(shape)
     return tensor if device.type == "cpu" else tensor.to(device)
