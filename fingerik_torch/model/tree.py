@@ -28,7 +28,8 @@ __all__ = ["KinematicTree"]
 _TIP_BLOCK_BYTES = 2**17
 """Samples per block of ``forward`` on the CPU: this many bytes of one coordinate (2^15 float32, 2^14 float64)."""
 _FRAME_BLOCK = 4096
-"""Samples per block of ``jacobian`` and ``frames`` on the CPU (their intermediates hold every joint frame)."""
+"""Samples per block of ``jacobian`` and ``frames`` on the CPU (their intermediates hold each tip's derivatives,
+every joint frame)."""
 
 
 class KinematicTree(nn.Module):
