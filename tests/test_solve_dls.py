@@ -71,7 +71,7 @@ def test_converges_from_default_guess_and_matches_exact(spec, generator):
     assert bool(result.solved.all()), result.counts()
     assert tip_error(spec, result.theta, targets).max() <= 1e-9
     assert (result.error - tip_error(spec, result.theta, targets)).abs().max() <= 1e-15
-    # on the branch theta2 in [0, theta2*] the solution is unique (PAPER-NOTES); compare where the
+    # on the branch theta2 in [0, theta2*] the solution is unique (abs(g) decreases strictly there); compare where the
     # target pins theta down (theta2 away from the singular circles, where 1e-9 m means ~1e-4 rad)
     in_branch = (result.theta[:, 1] >= 0) & (result.theta[:, 1] <= float(finger.theta2_singular))
     assert float(in_branch.double().mean()) >= 0.9
