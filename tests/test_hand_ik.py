@@ -313,3 +313,19 @@ def test_readme_whole_hand_example_runs():
     namespace: dict = {}
     exec(compile(code, "README.md whole-hand IK", "exec"), namespace)
     assert namespace["result"].success_rate() >= 0.99 and namespace["targets"].grad is not None
+
+
+def test_float32_solves_follow_a_changed_float64_geometry():
+    # the float32 casts of a float64 tree's buffers are kept between calls: an in-place change of a buffer
+    # (load_state_dict) and a move (.to()) must reach them, or a float32 solve would use the old hand
+    tree = load_hand("coupled_hand")
+    q = inside(tree, 64, seed=3)
+    solve_dls(tree, tree(q).float())  # the casts exist now
+    state = {name: value * 1.1 if name.endswith("offsets") else value for name, value in tree.state_dict().items()}
+    tree.load_state_dict(state)
+    targets = tree(q)
+    result = solve_dls(tree, targets.float(), tolerance=1e-5)
+    assert result.counts()["SOLVED"] == 64
+    tips = tree(result.theta.double())
+    assert float((tips - targets).norm(dim=-1).max()) < 1e-5
+    torch.testing.assert_close(tree.float()(q.float()), targets.float(), rtol=0, atol=1e-6)

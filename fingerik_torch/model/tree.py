@@ -2,11 +2,12 @@
 
 The constants (``layout``: each joint's origin with the fixed joints above it folded in, the Rodrigues
 terms of its axis, the tips' offsets) are computed once in float64 from the file's numbers and kept as
-buffers; each call casts them to the input's dtype. Tips come from nested matrix-vector products from
-each tip inward (``kernel.tips_inward``); the Jacobian by forward mode along the same products
-(``kernel.tips_and_derivatives``), only in the independent joints that move each tip, one pass per group
-of tips with the same path length and as many such joints; frames from products depth by depth
-(``kernel.frames_by_depth``).
+buffers; a call in another dtype uses their casts, made once per dtype and kept until a buffer is replaced
+or changed in place (``_derived``; never for a learnable coupling, composed at every call). Tips come
+from nested matrix-vector products from each tip inward (``kernel.tips_inward``); the Jacobian by forward
+mode along the same products (``kernel.tips_and_derivatives``), only in the independent joints that move
+each tip, one pass per group of tips with the same path length and as many such joints; frames from
+products depth by depth (``kernel.frames_by_depth``).
 """
 
 from __future__ import annotations
@@ -93,6 +94,7 @@ class KinematicTree(nn.Module):
             self._levels.append((start, end, f"level_{level}_parent", f"level_{level}_columns"))
         for name, value in constants.items():
             self.register_buffer(name, value.to(dtype) if value.is_floating_point() else value)
+        self._derived_values: dict[tuple[object, ...], tuple[tuple[int, ...], tuple[Tensor, ...], Tensor]] = {}
         self._tip_groups, rows, entries = [], [], []
         for group, (tips_of_group, length, joints) in enumerate(_tip_groups(self.coupling, self.steps)):
             rows.append((tips_of_group[:, None] * 3 + torch.arange(3)).flatten())  # (T_g 3,) into the tips' (T 3)
@@ -129,12 +131,58 @@ class KinematicTree(nn.Module):
             raise TypeError(f"q must be float32 or float64, got {q.dtype}")
         return q
 
+    def _derived(self, key: tuple[object, ...], sources: tuple[Tensor, ...], build: Callable[[], Tensor]) -> Tensor:
+        """``build()`` of ``sources``, kept under ``key`` until one of them is replaced (``.to()``, a new buffer)
+        or changed in place (``load_state_dict``, ``copy_``: its version counter moves)."""
+        try:
+            stamp = tuple(value._version for value in sources)
+        except RuntimeError:  # inference tensors keep no version counter: nothing to check a copy against
+            return build()
+        entry = self._derived_values.get(key)
+        if entry is not None and entry[0] == stamp and all(a is b for a, b in zip(entry[1], sources, strict=True)):
+            return entry[2]
+        value = build()
+        self._derived_values[key] = (stamp, sources, value)
+        return value
+
+    def _cast(self, name: str, dtype: torch.dtype) -> Tensor:
+        """The buffer ``name`` in ``dtype`` (itself in its own dtype, else a cast made once)."""
+        value = getattr(self, name)
+        if value.dtype == dtype:
+            return value
+        return self._derived(("cast", name, dtype), (value,), lambda: value.to(dtype))
+
+    def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> KinematicTree:
+        self._derived_values.clear()  # the buffers are replaced: drop the casts of the old ones
+        return super()._apply(fn, recurse)
+
+    def _coupling(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """(A, b) with the padding joint's zero row in ``dtype``: composed at every call when learnable."""
+        if self.learnable:
+            return tuple(value.to(dtype) for value in self.coupling())
+        matrix, bias = self.coupling()
+        return tuple(
+            self._derived(("coupling", index, dtype), (value,), lambda value=value: value.to(dtype))
+            for index, value in enumerate((matrix, bias))
+        )
+
+    def _coefficients(self, prefix: str, matrix: Tensor) -> Tensor:
+        """``(S, T_g, B_g)`` A_ji of the steps' joints j and the independent joints i of the tip group."""
+        steps, joints = getattr(self, prefix + "steps"), getattr(self, prefix + "joints")
+
+        def build() -> Tensor:
+            return matrix[steps[:, :, None], joints]
+
+        if self.learnable:
+            return build()
+        return self._derived(("coefficients", prefix, matrix.dtype), (matrix, steps, joints), build)
+
     def _angles(self, flat: Tensor) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
         """For q ``(N, D)``: sin, 1 - cos and the prismatic displacement (or None) of the n + 1 joints
         ``(n + 1, N)`` (the last the padding joint), and A ``(n + 1, D)`` in q's dtype."""
-        matrix, bias = (value.to(flat.dtype) for value in self.coupling())  # with the padding joint's zero row
+        matrix, bias = self._coupling(flat.dtype)
         q_full = torch.addmm(bias[:, None], matrix, flat.T)  # (n + 1, N): A q + b
-        slide = q_full * self.prismatic.to(flat.dtype)[:, None] if self._has_prismatic else None
+        slide = q_full * self._cast("prismatic", flat.dtype)[:, None] if self._has_prismatic else None
         return torch.sin(q_full), 1.0 - torch.cos(q_full), slide, matrix
 
     def _per_block(self, function: Callable[[Tensor], Tensor], q: Tensor, shape: tuple[int, ...], size: int) -> Tensor:
@@ -187,10 +235,10 @@ class KinematicTree(nn.Module):
             versine,
             slide,
             self.steps,
-            self.step_matrices.to(dtype),
-            self.step_translations.to(dtype),
-            self.step_slides.to(dtype),
-            self.tip_offsets.to(dtype),
+            self._cast("step_matrices", dtype),
+            self._cast("step_translations", dtype),
+            self._cast("step_slides", dtype),
+            self._cast("tip_offsets", dtype),
         )
 
     def _tips_and_entries(self, flat: Tensor) -> tuple[Tensor, Tensor]:
@@ -199,18 +247,13 @@ class KinematicTree(nn.Module):
         sin, versine, slide, matrix = self._angles(flat)
         dtype, tips, entries = flat.dtype, [], []
         for prefix in self._tip_groups:
-            group = {name: getattr(self, prefix + name) for name in _GROUP_BUFFERS}
-            steps = group["steps"]
             group_tips, derivatives = kernel.tips_and_derivatives(
                 sin,
                 versine,
                 slide,
-                steps,
-                group["matrices"].to(dtype),
-                group["translations"].to(dtype),
-                group["slides"].to(dtype),
-                group["offsets"].to(dtype),
-                matrix[steps[:, :, None], group["joints"]],  # (S, T_g, B_g): A_ji
+                getattr(self, prefix + "steps"),
+                *(self._cast(prefix + name, dtype) for name in ("matrices", "translations", "slides", "offsets")),
+                self._coefficients(prefix, matrix),  # (S, T_g, B_g): A_ji
             )  # (T_g, 3, N), (T_g, 3, B_g, N)
             tips.append(group_tips.flatten(0, 1))
             entries.append(derivatives.flatten(0, 2))
@@ -242,9 +285,6 @@ class KinematicTree(nn.Module):
             f"{self.name!r}, dof={self.dof}, joints={len(self.full_joint_names)}, tips={self.tip_names}, "
             f"learnable={self.learnable}"
         )
-
-
-_GROUP_BUFFERS = ("joints", "steps", "matrices", "translations", "slides", "offsets")
 
 
 def _tip_groups(coupling: Coupling, steps: Tensor) -> list[tuple[Tensor, int, Tensor]]:

@@ -239,13 +239,18 @@ def _step(problem: _Problem, structure: Structure, state: _State, bounds: list[t
         gradient = (weighted * weighted_residual[:, None]).sum(0)  # J^T W r (b, k, N)
         theta = state.theta.index_select(0, group.joints).view(size, units, count)
         held = ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
-        free = (~held).to(theta.dtype)
-        diagonal = normal.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # (b, k, N)
-        scale = (diagonal * free).sum(0) / free.sum(0).clamp_min(1.0)
-        shift = state.damping.index_select(0, group.units) * (scale + eps)  # mu s (k, N)
-        system = normal * (free[:, None] * free[None, :])
-        system.diagonal(dim1=0, dim2=1).add_((shift * free + (1.0 - free)).permute(1, 2, 0))
-        delta = solve_spd(system, -gradient * free)
+        damping = state.damping.index_select(0, group.units)  # mu (k, N)
+        if size == 1:  # one joint per unit: s = J^T W J, and the step in closed form
+            normal = normal[0]
+            delta = torch.where(held, 0.0, -gradient / torch.addcmul(normal, damping, normal + eps))
+        else:
+            free = (~held).to(theta.dtype)
+            diagonal = normal.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # (b, k, N)
+            scale = (diagonal * free).sum(0) / free.sum(0).clamp_min(1.0)
+            shift = damping * (scale + eps)  # mu s (k, N)
+            system = normal * (free[:, None] * free[None, :])
+            system.diagonal(dim1=0, dim2=1).add_((shift * free + (1.0 - free)).permute(1, 2, 0))
+            delta = solve_spd(system, -gradient * free)
         moved = torch.minimum(torch.maximum(theta + delta, lower), upper)
         candidate.index_copy_(0, group.joints, moved.view(size * units, count))
     return candidate
