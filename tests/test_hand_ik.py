@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fingerik_torch import INDEX, MIDDLE, CoupledFinger, FingerSpec, Hand, Status, load_hand, solve_dls
+from fingerik_torch.solve.spd import solve_spd
 from fingerik_torch.solve.structure import random_inside, structure_of
 
 from conftest import BATCH_SHAPES, cuda
@@ -329,3 +330,18 @@ def test_float32_solves_follow_a_changed_float64_geometry():
     tips = tree(result.theta.double())
     assert float((tips - targets).norm(dim=-1).max()) < 1e-5
     torch.testing.assert_close(tree.float()(q.float()), targets.float(), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("size", [1, 2, 3])
+def test_small_spd_solves_agree_with_lapack(size):
+    # the step's closed forms (2 x 2: Cramer's rule) and the unrolled Cholesky, samples last, against LAPACK;
+    # a system that is not positive definite gets 0
+    generator = torch.Generator().manual_seed(size)
+    factor = torch.randn(100, size, size, generator=generator, dtype=F64)
+    matrix = factor @ factor.mT + 0.1 * torch.eye(size, dtype=F64)
+    rhs = torch.randn(100, size, generator=generator, dtype=F64)
+    matrix[0] = -torch.eye(size, dtype=F64)
+    expected = torch.linalg.solve(matrix, rhs)
+    expected[0] = 0.0
+    solved = solve_spd(matrix.permute(1, 2, 0), rhs.T).T
+    torch.testing.assert_close(solved, expected, rtol=1e-9, atol=1e-12)

@@ -75,12 +75,12 @@ class _Problem:
 
 @dataclass
 class _State:
-    """Per target, samples last: joints ``(D, N)``, tips ``(T, d, N)``, each group's Jacobian blocks
+    """Per target, samples last: joints ``(D, N)``, tip residuals ``(T, d, N)``, each group's Jacobian blocks
     ``(rows, b, k, N)``, tip distances ``(T, N)``; per unit ``(C, N)`` the weighted cost, the worst counted
     tip distance, the damping and the stall flag; iterations ``(N,)``."""
 
     theta: Tensor
-    tips: Tensor
+    residual: Tensor
     blocks: list[Tensor]
     distance: Tensor
     cost: Tensor
@@ -174,12 +174,16 @@ def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
     return out.scatter_reduce_(0, unit[:, None].expand_as(values), values, "amax")
 
 
-def _measure(problem: _Problem, structure: Structure, tips: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Tip distances ``(T, N)``, and per unit the weighted cost and the worst counted distance ``(C, N)``."""
-    distance = (tips - problem.goal).square().sum(1).sqrt()
-    cost = _by_unit((problem.root * distance).square(), structure.tip_unit, structure.units, "sum")
-    error = _by_unit(torch.where(problem.counted, distance, 0.0), structure.tip_unit, structure.units, "max")
-    return distance, cost, error
+def _measure(problem: _Problem, structure: Structure, tips: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Tip residuals ``(T, d, N)`` and distances ``(T, N)``, and per unit the weighted cost and the worst counted
+    distance ``(C, N)``."""
+    residual = tips - problem.goal
+    distance = residual.square().sum(1).sqrt()
+    cost, error = (problem.root * distance).square(), torch.where(problem.counted, distance, 0.0)
+    if not structure.tip_per_unit:
+        cost = _by_unit(cost, structure.tip_unit, structure.units, "sum")
+        error = _by_unit(error, structure.tip_unit, structure.units, "max")
+    return residual, distance, cost, error
 
 
 def _state_at(
@@ -202,10 +206,10 @@ def _state_at(
         )
     else:
         tips, blocks = _evaluate(model, structure, theta, differences)
-    distance, cost, error = _measure(problem, structure, tips)
+    residual, distance, cost, error = _measure(problem, structure, tips)
     return _State(
         theta,
-        tips,
+        residual,
         blocks,
         distance,
         cost,
@@ -227,7 +231,7 @@ def _group_bounds(problem: _Problem, structure: Structure) -> list[tuple[Tensor,
 def _step(problem: _Problem, structure: Structure, state: _State, bounds: list[tuple[Tensor, Tensor]]) -> Tensor:
     """The projected damped step's candidate joints ``(D, N)`` (module docstring), group by group."""
     count = state.theta.shape[-1]
-    residual = (state.tips - problem.goal).reshape(-1, count)  # (T d, N)
+    residual = state.residual.reshape(-1, count)  # (T d, N)
     candidate = state.theta.clone()
     eps = torch.finfo(candidate.dtype).eps
     for group, jacobian, (lower, upper) in zip(structure.groups, state.blocks, bounds, strict=True):
@@ -303,16 +307,16 @@ def _run(
         else:
             candidate = _step(local, structure, work, bounds)
             tips, blocks = _evaluate(model, structure, candidate, differences)
-            distance, cost, error = _measure(local, structure, tips)
+            residual, distance, cost, error = _measure(local, structure, tips)
             moved = _by_unit((candidate - work.theta).abs(), structure.joint_unit, structure.units, "max")
             accept = active & (cost < work.cost)  # (C, N)
-            tip_accept = accept.index_select(0, structure.tip_unit)
+            tip_accept = accept if structure.tip_per_unit else accept.index_select(0, structure.tip_unit)
             # no progress: the projected step is below step_tolerance, or it lowers the cost by rounding only
             # (a least-squares minimum with a large residual, where Gauss-Newton's steps stay finite)
             negligible = accept & (work.cost - cost <= rounding * work.cost)
             work.stalled |= active & ((moved <= settings.step_tolerance) | negligible)
             work.theta = torch.where(accept.index_select(0, structure.joint_unit), candidate, work.theta)
-            work.tips = torch.where(tip_accept[:, None], tips, work.tips)
+            work.residual = torch.where(tip_accept[:, None], residual, work.residual)
             work.blocks = [
                 torch.where(accept.index_select(0, group.units), new, old)
                 for group, new, old in zip(structure.groups, blocks, work.blocks, strict=True)

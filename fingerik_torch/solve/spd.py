@@ -4,8 +4,8 @@ LAPACK solves a batch of small matrices one call per matrix (about 0.5 to 3 us e
 for sizes 4 to 16), which dominates a Levenberg-Marquardt step of a hand. For blocks of up to
 ``UNROLLED_MAX`` unknowns the Cholesky factorization and both substitutions are instead unrolled
 into elementwise ops over the batch, laid out batch-last so that every op runs over one contiguous
-vector (about 60 ns per 4 x 4 system); larger blocks, and tiny batches (where the unrolled ops'
-per-op overhead dominates), go to ``torch.linalg.cholesky_ex``.
+vector (about 60 ns per 4 x 4 system); a 2 x 2 block by Cramer's rule, fewer ops still. Larger blocks,
+and tiny batches (where the unrolled ops' per-op overhead dominates), go to ``torch.linalg.cholesky_ex``.
 """
 
 from __future__ import annotations
@@ -27,6 +27,8 @@ def solve_spd(matrix: Tensor, rhs: Tensor) -> Tensor:
     step: the step is rejected and the damping grows), so the result is finite for finite inputs.
     """
     size, batch = matrix.shape[0], matrix.shape[2:]
+    if size == 2:
+        return _solve_2x2(matrix, rhs)
     if size <= UNROLLED_MAX and rhs[0].numel() >= _UNROLLED_MIN_BATCH:
         return _unrolled_cholesky_solve(matrix, rhs)
     stacked = matrix.reshape(size, size, -1).permute(2, 0, 1)  # (B, b, b)
@@ -35,6 +37,16 @@ def solve_spd(matrix: Tensor, rhs: Tensor) -> Tensor:
     factor = torch.where(definite[:, None, None], factor, torch.eye(size, dtype=matrix.dtype, device=matrix.device))
     solution = torch.cholesky_solve(rhs.reshape(size, -1).T[..., None], factor)[..., 0]  # (B, b)
     return torch.where(definite[:, None], solution, 0.0).T.reshape(size, *batch)
+
+
+def _solve_2x2(matrix: Tensor, rhs: Tensor) -> Tensor:
+    """``(2, *batch)`` solution of ``matrix`` ``(2, 2, *batch)`` and ``rhs`` ``(2, *batch)`` by Cramer's rule."""
+    (a, b), (_, c) = matrix
+    determinant = torch.addcmul(a * c, b, b, value=-1.0)
+    definite = (a > 0.0) & (determinant > 0.0)
+    first = torch.addcmul(c * rhs[0], b, rhs[1], value=-1.0)
+    second = torch.addcmul(a * rhs[1], b, rhs[0], value=-1.0)
+    return torch.where(definite, torch.stack((first, second)) / determinant, 0.0)
 
 
 def _unrolled_cholesky_solve(matrix: Tensor, rhs: Tensor) -> Tensor:

@@ -72,6 +72,7 @@ class Structure:
         units: C, the number of units.
         groups: the units with joints and tips, by shape.
         zero_entry: some ``entry_index`` is a structural zero (E): the entries need a zero appended.
+        tip_per_unit: tip t is unit t's only tip (``tip_unit`` = 0, 1, ..., T - 1): per-tip values are per-unit.
     """
 
     joint_unit: Tensor
@@ -79,6 +80,7 @@ class Structure:
     units: int
     groups: tuple[Group, ...]
     zero_entry: bool = False
+    tip_per_unit: bool = False
 
     @functools.cached_property
     def colors(self) -> tuple[Tensor, ...]:
@@ -94,7 +96,14 @@ class Structure:
         if self.joint_unit.device == device:
             return self
         groups = tuple(group.to(device) for group in self.groups)
-        return Structure(self.joint_unit.to(device), self.tip_unit.to(device), self.units, groups, self.zero_entry)
+        return Structure(
+            self.joint_unit.to(device),
+            self.tip_unit.to(device),
+            self.units,
+            groups,
+            self.zero_entry,
+            self.tip_per_unit,
+        )
 
 
 def random_inside(lower: Tensor, upper: Tensor, shape: tuple[int, ...], generator: torch.Generator) -> Tensor:
@@ -159,7 +168,10 @@ def _probe(model: Any) -> Structure:
         lookup[entries] = torch.arange(entries.numel())
     groups = tuple(_group(members, joint_unit, tip_unit, dim, joints, lookup) for members in shapes.values())
     zero_entry = lookup is not None and any(bool((group.entry_index == entries.numel()).any()) for group in groups)
-    structure = Structure(torch.tensor(joint_unit), torch.tensor(tip_unit, dtype=torch.long), units, groups, zero_entry)
+    tip_per_unit = tip_unit == list(range(units))
+    structure = Structure(
+        torch.tensor(joint_unit), torch.tensor(tip_unit, dtype=torch.long), units, groups, zero_entry, tip_per_unit
+    )
     return structure.to(limits.device)
 
 
