@@ -1,7 +1,7 @@
 """Train the amortized IK networks (``fingerik_torch.solve.amortized``) with the FK loss alone.
 
     python scripts/train_amortized.py                    # the four presets -> models/amortized_<finger>.pt
-    python scripts/train_amortized.py --finger index --steps 500 --out /tmp/models
+    python scripts/train_amortized.py --finger index --steps 500 --out results/models
 
 Deterministic for a seed on a given machine (one CPU thread by default). Prints the raw accuracy
 of each trained model over a dense area-uniform reachable sample.
