@@ -13,7 +13,17 @@ from typing import Any
 
 import torch
 
-__all__ = ["Suite", "bar", "finite", "machine", "peak_memory_above_outputs", "rate", "synchronize", "time_call"]
+__all__ = [
+    "Suite",
+    "bar",
+    "finite",
+    "joints_within_limits",
+    "machine",
+    "peak_memory_above_outputs",
+    "rate",
+    "synchronize",
+    "time_call",
+]
 
 
 @dataclass
@@ -30,6 +40,14 @@ class Suite:
 def bar(name: str, value: str, passed: bool | None) -> dict[str, str]:
     """One performance bar with its measured value and a PASS / FAIL / NOT MEASURED verdict."""
     return {"bar": name, "value": value, "verdict": {True: "PASS", False: "FAIL", None: "NOT MEASURED"}[passed]}
+
+
+def joints_within_limits(model: Any, n: int, seed: int, margin: float = 0.0) -> torch.Tensor:
+    """``(n, D)`` float64 CPU joint values uniform inside the model's limits, ``margin`` of each range away
+    from them (joints without limits within +-pi), from a generator seeded with ``seed``."""
+    lower, upper = model.limits.detach().double().cpu().clamp(-math.pi, math.pi).unbind(-1)
+    uniform = torch.rand(n, model.dof, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    return lower + (margin + (1.0 - 2.0 * margin) * uniform) * (upper - lower)
 
 
 def synchronize(device: torch.device) -> None:

@@ -17,7 +17,6 @@ compute the same thing; pytorch-kinematics rounds the file's origins to float32)
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -29,7 +28,7 @@ from torch import Tensor
 from ..model.tree import KinematicTree
 from ..models import model_path
 from ..urdf import load_hand, preset_names
-from .common import Suite, bar, rate, time_call
+from .common import Suite, bar, joints_within_limits, rate, time_call
 
 TITLE = "whole-hand forward kinematics: KinematicTree against pytorch-kinematics"
 DEFAULT_SIZES = (1_000, 10_000, 100_000, 1_000_000)
@@ -50,13 +49,6 @@ class Row:
     seconds: float
     speedup: float | None = None  # ours over the baseline, same hand, dtype, device and N
     max_tip_difference_m: float | None = None
-
-
-def joint_values(tree: KinematicTree, n: int, seed: int) -> Tensor:
-    """``(n, D)`` float64 joint values uniform within the limits (within +-pi where there are none)."""
-    lower, upper = tree.limits.double().clamp(-math.pi, math.pi).unbind(-1)
-    generator = torch.Generator().manual_seed(seed)
-    return lower + torch.rand(n, tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)
 
 
 def pytorch_kinematics_tips(hand: str, tree: KinematicTree, dtype: torch.dtype, device: torch.device, chunk: int):
@@ -96,7 +88,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         device = torch.device(device_name)
         for hand in args.hand_fk_hands:
             tree = load_hand(hand).to(device)
-            all_q = joint_values(tree, sizes[-1], args.seed).to(device)
+            all_q = joints_within_limits(tree, sizes[-1], args.seed).to(device)
             for dtype in (torch.float32, torch.float64):
                 baseline = pytorch_kinematics_tips(hand, tree, dtype, device, args.hand_fk_pk_chunk)
                 methods = ((OURS, tree), (BASELINE, baseline), (JACOBIAN, tree.jacobian))

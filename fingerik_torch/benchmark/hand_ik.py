@@ -39,7 +39,7 @@ from ..model.tree import KinematicTree
 from ..solve.dls import solve_dls
 from ..solve.exact import solve_exact
 from ..urdf import load_hand, model_file
-from .common import Suite, bar, rate, time_call
+from .common import Suite, bar, joints_within_limits, rate, time_call
 
 TITLE = "whole-hand IK: solve_dls against the pytorch-kinematics route"
 DEFAULT_SIZES = (1_000, 10_000, 100_000)
@@ -80,9 +80,7 @@ class Latency:
 def targets_of(tree: KinematicTree, n: int, seed: int, margin: float = 0.05) -> Tensor:
     """``(n, T, 3)`` float64 tips of joints uniform inside the limits, ``margin`` of each range away from them
     (on the tree's device; joints without limits within +-pi)."""
-    lower, upper = tree.limits.detach().double().cpu().clamp(-math.pi, math.pi).unbind(-1)
-    uniform = torch.rand(n, tree.dof, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-    q = lower + (margin + (1.0 - 2.0 * margin) * uniform) * (upper - lower)
+    q = joints_within_limits(tree, n, seed, margin)
     with torch.no_grad():
         return tree(q.to(tree.device))
 
