@@ -35,7 +35,7 @@ from ..status import Status
 from .implicit import attach_implicit_gradient, needs_gradient
 from .lm import solve_model
 from .result import IKResult, default_tolerance
-from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats
+from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats, tensor_of
 from .structure import random_inside
 
 __all__ = ["DLSSettings", "default_initial", "solve_dls"]
@@ -329,7 +329,7 @@ def _solve_floats(
     for index, ((x, y), start) in enumerate(zip(targets.reshape(-1, 2).tolist(), starts, strict=True)):
         model = fingers[index % len(fingers)]
         if not (math.isfinite(x) and math.isfinite(y)):
-            thetas.append(model.project(0.0, 0.0))
+            thetas += model.project(0.0, 0.0)
             errors.append(math.inf)
             counts.append(0)
             statuses.append(Status.INVALID)
@@ -339,7 +339,7 @@ def _solve_floats(
         theta1, theta2, error, iterations, stalled = solve_planar_floats(
             model, x, y, model.project(*start), settings, tolerance
         )
-        thetas.append((theta1, theta2))
+        thetas += (theta1, theta2)
         errors.append(error)
         counts.append(iterations)
         distance = math.hypot(x, y)
@@ -349,16 +349,15 @@ def _solve_floats(
             statuses.append(Status.UNREACHABLE)
         else:
             statuses.append(Status.NOT_CONVERGED)
-    like = {"dtype": targets.dtype, "device": targets.device}
-    theta = torch.tensor(thetas, **like).reshape(targets.shape)
-    if targets.dtype != torch.float64:  # the error of the theta returned, rounded to the targets' dtype
+    dtype, device, shape = targets.dtype, targets.device, targets.shape[:-1]
+    theta = tensor_of(thetas, dtype, targets.shape, device)
+    if dtype != torch.float64:  # the error of the theta returned, rounded to the targets' dtype
         errors = _float_errors(fingers, theta, targets, errors)
-    shape = targets.shape[:-1]
     return (
         theta,
-        torch.tensor(errors, **like).reshape(shape),
-        torch.tensor(counts, dtype=torch.int32, device=targets.device).reshape(shape),
-        torch.tensor(statuses, dtype=torch.int8, device=targets.device).reshape(shape),
+        tensor_of(errors, dtype, shape, device),
+        tensor_of(counts, torch.int32, shape, device),
+        tensor_of(statuses, torch.int8, shape, device),
     )
 
 

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from ..status import Status
-from .scalar import PlanarFloats
+from .scalar import PlanarFloats, tensor_of
 
 if TYPE_CHECKING:
     from .exact import StretchTable
@@ -32,7 +32,6 @@ __all__ = ["ExactFloats", "solve_exact_floats"]
 
 _EPS = 2.0**-52
 _TINY = 1e-300  # as in fingerik_torch.solve.exact
-_FLOAT_CODES = {torch.float64: "d", torch.float32: "f"}  # array type codes of the result dtypes
 
 
 def _divide(numerator: float, denominator: float) -> float:
@@ -206,18 +205,9 @@ def solve_exact_floats(
             statuses.append(Status.UNREACHABLE if unreachable else Status.NOT_CONVERGED)
     shape, device = targets.shape[:-1], targets.device
     return (
-        _tensor(array(_FLOAT_CODES[dtype], thetas), dtype, (*shape, 2), device),
-        _tensor(array(_FLOAT_CODES[dtype], joints), dtype, (*shape, 3), device),
-        _tensor(array(_FLOAT_CODES[dtype], errors), dtype, shape, device),
-        _tensor(array("i", counts), torch.int32, shape, device),
-        _tensor(array("b", statuses), torch.int8, shape, device),
+        tensor_of(thetas, dtype, (*shape, 2), device),
+        tensor_of(joints, dtype, (*shape, 3), device),
+        tensor_of(errors, dtype, shape, device),
+        tensor_of(counts, torch.int32, shape, device),
+        tensor_of(statuses, torch.int8, shape, device),
     )
-
-
-def _tensor(values: array, dtype: torch.dtype, shape: tuple[int, ...], device: torch.device) -> Tensor:
-    """A tensor of ``shape`` on ``device`` holding ``values`` (on the CPU it shares their memory:
-    ``torch.frombuffer`` costs a third of ``torch.tensor`` of a list)."""
-    tensor = torch.frombuffer(values, dtype=dtype)
-    if tensor.shape != shape:
-        tensor = tensor.view(shape)
-    return tensor if device.type == "cpu" else tensor.to(device)

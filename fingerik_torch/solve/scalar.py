@@ -12,16 +12,35 @@ the Jacobian of eqs 2-3 written out per finger. Its results equal the batched lo
 from __future__ import annotations
 
 import math
+from array import array
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
 
 if TYPE_CHECKING:
     from .dls import DLSSettings
 
-__all__ = ["SCALAR_MAX_TARGETS", "PlanarFloats", "solve_planar_floats"]
+__all__ = ["SCALAR_MAX_TARGETS", "PlanarFloats", "solve_planar_floats", "tensor_of"]
 
 SCALAR_MAX_TARGETS = 8
 _EPS = 2.0**-52  # the damping floor's eps (float64 arithmetic)
+_ARRAY_CODES = {torch.float64: "d", torch.float32: "f", torch.int32: "i", torch.int8: "b"}
+
+
+def tensor_of(values: Iterable[float], dtype: torch.dtype, shape: tuple[int, ...], device: torch.device) -> Tensor:
+    """A tensor of ``shape`` on ``device`` holding the Python numbers ``values`` (float64/float32/int32/int8).
+
+    On the CPU it shares the memory of one ``array``: ``torch.frombuffer`` costs a third of ``torch.tensor``
+    of a list, which matters on the latency paths.
+    """
+    buffer = array(_ARRAY_CODES[dtype], values)
+    if not buffer:
+        return torch.empty(shape, dtype=dtype, device=device)
+    tensor = torch.frombuffer(buffer, dtype=dtype).view(shape)
+    return tensor if device.type == "cpu" else tensor.to(device)
 
 
 @dataclass(frozen=True)
