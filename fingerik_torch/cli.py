@@ -32,7 +32,7 @@ class CommandError(Exception):
     """Bad command-line input found after parsing; its message is the one-line error."""
 
 
-class _Parser(argparse.ArgumentParser):
+class OneLineErrorParser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose errors are one line (no usage block), exit status 2."""
 
     def error(self, message: str) -> NoReturn:
@@ -239,8 +239,10 @@ def _add_learning_options(parser: argparse.ArgumentParser, max_iterations: int) 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="fingerik", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = OneLineErrorParser(
+        prog="fingerik", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=OneLineErrorParser)
 
     demo_parser = commands.add_parser("demo", help="print FK, Jacobian and workspace of the four fingers")
     demo_parser.add_argument("--theta1", type=float, default=20.0, help="MCP angle in degrees")

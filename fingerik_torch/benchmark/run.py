@@ -10,22 +10,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 from types import ModuleType
-from typing import Any, NoReturn
+from typing import Any
 
 import torch
 
+from ..cli import OneLineErrorParser
 from ..reproduce.io import write_text
 from . import SUITES
 from .common import Suite, finite, machine
-
-USAGE_ERROR = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    """One-line errors (no usage block) with exit status 2, like the rest of ``fingerik``."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(USAGE_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
@@ -43,7 +35,7 @@ def suite_modules(names: Sequence[str]) -> list[ModuleType]:
 
 
 def build_parser(prog: str = "fingerik benchmark") -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineErrorParser(
         prog=prog,
         description="Benchmark the solvers and kinematics against pytorch-kinematics and plain eager PyTorch.",
         formatter_class=_Help,
