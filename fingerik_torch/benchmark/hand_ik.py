@@ -124,26 +124,28 @@ class PytorchKinematicsRoute:
         damping = torch.full((count,), 1e-3, dtype=q.dtype, device=q.device)
         iterations = torch.zeros(count, dtype=torch.int32, device=q.device)
         identity = torch.eye(self.dof, dtype=q.dtype, device=q.device)
+        floor = 10.0 * torch.finfo(q.dtype).eps  # J^T J + mu s I stays positive definite in rounding
         for _ in range(max_iterations):
             active = (tips - targets).norm(dim=-1).amax(-1) > tolerance
             if not bool(active.any()):
                 break
             flat = jacobian.flatten(1, 2)  # (N, 3T, D)
             normal = flat.mT @ flat
-            scale = normal.diagonal(dim1=-2, dim2=-1).mean(-1)
-            step = torch.linalg.solve(
+            scale = normal.diagonal(dim1=-2, dim2=-1).mean(-1) + floor
+            step, info = torch.linalg.solve_ex(
                 normal + (damping * scale)[:, None, None] * identity, -(flat.mT @ residual[..., None])
             )
-            candidate = torch.minimum(torch.maximum(q + step[..., 0], lower), upper)
+            solved = (info == 0) & step.isfinite().all(-2)[..., 0]  # a singular system: the step is rejected
+            candidate = torch.minimum(torch.maximum(q + step[..., 0].nan_to_num(0.0, 0.0, 0.0), lower), upper)
             new_tips, new_jacobian = self.tips_and_jacobian(candidate)
             new_residual = (new_tips - targets).flatten(1)
             new_cost = new_residual.square().sum(-1)
-            accept = active & (new_cost < cost)
+            accept = active & solved & (new_cost < cost)
             q = torch.where(accept[:, None], candidate, q)
             tips = torch.where(accept[:, None, None], new_tips, tips)
             jacobian = torch.where(accept[:, None, None, None], new_jacobian, jacobian)
             residual, cost = torch.where(accept[:, None], new_residual, residual), torch.where(accept, new_cost, cost)
-            damping = torch.where(accept, damping * 0.1, torch.where(active, damping * 10.0, damping)).clamp(1e-12, 1e8)
+            damping = torch.where(accept, damping * 0.1, torch.where(active, damping * 10.0, damping)).clamp(floor, 1e8)
             iterations += active.to(torch.int32)
         return q, iterations
 
