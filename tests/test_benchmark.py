@@ -89,3 +89,21 @@ def test_verdicts_follow_the_bars() -> None:
     assert [bar["verdict"] for bar in finger_suite.verdicts([slow, baseline], 1_000_000)] == ["FAIL"] * 4
     no_baseline = [bar["verdict"] for bar in finger_suite.verdicts([good], 1_000_000)]
     assert no_baseline == ["PASS", "NOT MEASURED", "PASS", "PASS"]
+
+
+def test_a_suite_that_fails_is_recorded_and_the_others_written(tmp_path, monkeypatch) -> None:
+    from fingerik_torch.benchmark import hand_fk
+
+    def broken(args, devices):
+        raise MemoryError("no room for the batch")
+
+    monkeypatch.setattr(hand_fk, "run", broken)
+    argv = ["--suites", "hand_fk", "learner", "--learner-networks", "1", "--learner-updates", "2"]
+    assert main([*argv, "--min-seconds", "0", "--max-repeats", "1", "--quiet", "--out", str(tmp_path)]) == 0
+    suites = json.loads((tmp_path / "benchmark.json").read_text())["suites"]
+    assert suites["hand_fk"]["rows"] == [] and suites["hand_fk"]["bars"] == []
+    assert suites["hand_fk"]["skipped"] == [
+        {"method": "the hand_fk suite", "error": "MemoryError: no room for the batch"}
+    ]
+    assert len(suites["learner"]["rows"]) == 3
+    assert "Skipped the hand_fk suite: MemoryError: no room for the batch" in (tmp_path / "benchmark.md").read_text()

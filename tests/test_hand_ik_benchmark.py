@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from fingerik_torch.benchmark import main
+from fingerik_torch.benchmark import hand_ik, main
 from fingerik_torch.benchmark.hand_ik import ROUTE, VARIANTS
 
 
@@ -38,12 +38,7 @@ def test_rows_for_every_hand_dtype_and_n(suite):
         else:
             assert row["success_rate"] >= 0.75  # the same targets, solved by the route too
     latencies = {(row["method"], row["model"]) for row in data["rows"] if row["kind"] == "latency"}
-    assert latencies == {
-        ("solve_exact", "index finger"),
-        ("solve_dls", "index finger"),
-        ("solve_dls", "coupled_hand"),
-        ("solve_dls", "hand16"),
-    }
+    assert latencies == {("solve_exact", "index finger"), ("solve_dls", "index finger")}
     assert "| one call, N = 1 |" in text
 
 
@@ -54,3 +49,33 @@ def test_bars_have_verdicts(suite):
     assert sum("the pytorch-kinematics route" in name for name in names) == 8
     assert sum("latency" in name for name in names) == 2
     assert all(item["verdict"] in ("PASS", "FAIL") for item in data["bars"])
+
+
+def test_a_failing_baseline_is_recorded_and_the_rest_written(tmp_path, monkeypatch):
+    def singular(*args, **kwargs):
+        raise RuntimeError("torch.linalg.solve: The solver failed because the input matrix is singular.")
+
+    monkeypatch.setattr(hand_ik.PytorchKinematicsRoute, "solve", singular)
+    argv = ["--suites", "hand_ik", "--hand-ik-hands", "coupled_hand", "--hand-ik-n", "4", "--hand-ik-jacobian", "model"]
+    argv += [
+        "--hand-ik-latency-calls",
+        "1",
+        "--min-seconds",
+        "0",
+        "--max-repeats",
+        "1",
+        "--quiet",
+        "--out",
+        str(tmp_path),
+    ]
+    assert main(argv) == 0
+    data = json.loads((tmp_path / "benchmark.json").read_text())["suites"]["hand_ik"]
+    methods = {(row["method"], row["dtype"]) for row in data["rows"] if row["kind"] == "batch"}
+    assert methods == {(VARIANTS["model"], "float32"), (VARIANTS["model"], "float64")}
+    assert all(row["speedup"] is None for row in data["rows"] if row["kind"] == "batch")
+    assert len(data["skipped"]) == 2 and all(item["method"].startswith(ROUTE) for item in data["skipped"])
+    assert all(
+        "RuntimeError: torch.linalg.solve" in item["error"] and "singular" in item["error"] for item in data["skipped"]
+    )
+    text = (tmp_path / "benchmark.md").read_text()
+    assert text.count(f"Skipped {ROUTE} coupled_hand") == 2 and f"| coupled_hand | {VARIANTS['model']} |" in text

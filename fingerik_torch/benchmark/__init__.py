@@ -16,6 +16,7 @@ SUITES: dict[str, str] = {
     "hand_fk": "hand_fk",
     "learner": "learner",
     "hand_ik": "hand_ik",
+    "latency": "latency",
 }
 """Suite name -> module of this package."""
 

@@ -6,16 +6,21 @@ import importlib.metadata
 import math
 import os
 import platform
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
+Result = TypeVar("Result")
+
 __all__ = [
     "Suite",
+    "attempt",
     "bar",
+    "coupling_of",
     "finite",
     "joints_within_limits",
     "machine",
@@ -40,6 +45,26 @@ class Suite:
 def bar(name: str, value: str, passed: bool | None) -> dict[str, str]:
     """One performance bar with its measured value and a PASS / FAIL / NOT MEASURED verdict."""
     return {"bar": name, "value": value, "verdict": {True: "PASS", False: "FAIL", None: "NOT MEASURED"}[passed]}
+
+
+def attempt(skipped: list[dict[str, str]], label: str, call: Callable[[], Result]) -> Result | None:
+    """``call()``, or None with ``label`` and the error appended to ``skipped`` (and said on stderr): a
+    method that fails on one row (a baseline's singular step, a missing package) must not sink the run."""
+    try:
+        return call()
+    except Exception as error:
+        skipped.append({"method": label, "error": f"{type(error).__name__}: {error}"})
+        print(f"benchmark: skipping {label}: {skipped[-1]['error']}", file=sys.stderr, flush=True)
+        return None
+
+
+def coupling_of(model: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """(A ``(n, D)``, b ``(n,)``) float64 of q_full = A q + b, the rows in the order of ``model.full_joint_names``
+    (read from ``model.joints``, which is affine): how a tool that ignores ``<mimic>`` sets every joint."""
+    with torch.no_grad():
+        eye = torch.eye(model.dof, dtype=torch.float64, device=model.device)
+        bias = model.joints(torch.zeros(model.dof, dtype=torch.float64, device=model.device))
+        return (model.joints(eye) - bias).T, bias
 
 
 def joints_within_limits(model: Any, n: int, seed: int, margin: float = 0.0) -> torch.Tensor:

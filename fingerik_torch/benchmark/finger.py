@@ -22,6 +22,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from typing import Any
 
 import torch
@@ -32,7 +33,7 @@ from ..kinematics import fingertip
 from ..solve.amortized import AmortizedIK, sample_reachable
 from ..spec import PRESETS
 from ..status import Status
-from .common import Suite, bar, peak_memory_above_outputs, rate, time_call
+from .common import Suite, attempt, bar, peak_memory_above_outputs, rate, time_call
 
 TITLE = "the paper's finger: batch IK solvers against pytorch-kinematics"
 DEFAULT_SIZES = (100, 1_000, 10_000, 100_000, 1_000_000)
@@ -351,15 +352,15 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         finger = CoupledFinger(args.finger).to(device)
         for method in methods:
             warmup = all_targets[: min(sizes[0], method.warmup_n)].to(device=device, dtype=method.dtype)
-            try:
-                method.run(finger, warmup)  # first-call costs: caches, lazy imports, restart seeds
-            except Exception as error:  # one broken solver must not sink the whole run
-                label = f"{method.name} {device_name} {str(method.dtype).removeprefix('torch.')}"
-                skipped.append({"method": label, "error": f"{type(error).__name__}: {error}"})
-                print(f"benchmark: skipping {label}: {skipped[-1]['error']}", file=sys.stderr, flush=True)
-                continue
+            label = f"{method.name} {device_name} {str(method.dtype).removeprefix('torch.')}"
+            if attempt(skipped, label, partial(method.run, finger, warmup)) is None:
+                continue  # first-call costs (caches, lazy imports, restart seeds), and a method that cannot run
             for n in method_sizes(method, sizes):
-                row = measure(method, finger, all_targets[:n].to(device), args)
+                row = attempt(
+                    skipped, f"{label} N={n:,}", partial(measure, method, finger, all_targets[:n].to(device), args)
+                )
+                if row is None:
+                    continue
                 rows.append(row)
                 if not args.quiet:
                     print(

@@ -21,6 +21,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from functools import partial
 
 import torch
 from torch import Tensor
@@ -28,7 +29,7 @@ from torch import Tensor
 from ..model.tree import KinematicTree
 from ..models import model_path
 from ..urdf import load_hand, preset_names
-from .common import Suite, bar, joints_within_limits, rate, time_call
+from .common import Suite, attempt, bar, coupling_of, joints_within_limits, rate, time_call
 
 TITLE = "whole-hand forward kinematics: KinematicTree against pytorch-kinematics"
 DEFAULT_SIZES = (1_000, 10_000, 100_000, 1_000_000)
@@ -56,11 +57,9 @@ def pytorch_kinematics_tips(hand: str, tree: KinematicTree, dtype: torch.dtype, 
     import pytorch_kinematics as pk
 
     chain = pk.build_chain_from_urdf(model_path(f"{hand}.urdf").read_bytes()).to(dtype=dtype, device=device)
-    names = chain.get_joint_parameter_names()
-    order = torch.tensor([tree.full_joint_names.index(name) for name in names], device=device)
+    order = [tree.full_joint_names.index(name) for name in chain.get_joint_parameter_names()]
     tips = chain.get_frame_indices(*tree.tip_names)
-    matrix, bias = (value.to(dtype) for value in tree.coupling())
-    file_rows = matrix[tree.file_order][order], bias[tree.file_order][order]  # q_full in the chain's order
+    file_rows = [value[order].to(dtype) for value in coupling_of(tree)]  # q_full = A q + b in the chain's order
 
     def run(q: Tensor) -> Tensor:
         parts = []
@@ -83,6 +82,7 @@ def measure(
 def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
     sizes = sorted(set(args.hand_fk_n))
     rows: list[Row] = []
+    skipped: list[dict[str, str]] = []
     started = time.perf_counter()
     for device_name in devices:
         device = torch.device(device_name)
@@ -90,29 +90,49 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
             tree = load_hand(hand).to(device)
             all_q = joints_within_limits(tree, sizes[-1], args.seed).to(device)
             for dtype in (torch.float32, torch.float64):
-                baseline = pytorch_kinematics_tips(hand, tree, dtype, device, args.hand_fk_pk_chunk)
-                methods = ((OURS, tree), (BASELINE, baseline), (JACOBIAN, tree.jacobian))
-                for _, method in methods:
-                    method(all_q[:2].to(dtype))  # first-call costs
+                label = f"{hand} {device_name} {str(dtype).removeprefix('torch.')}"
+                baseline = partial(pytorch_kinematics_tips, hand, tree, dtype, device, args.hand_fk_pk_chunk)
+                methods = {OURS: tree, BASELINE: attempt(skipped, f"{BASELINE} {label}", baseline)}
+                methods[JACOBIAN] = tree.jacobian
+                for name, method in list(methods.items()):  # first-call costs, and a method that cannot run at all
+                    if (
+                        method is None
+                        or attempt(skipped, f"{name} {label}", partial(method, all_q[:2].to(dtype))) is None
+                    ):
+                        del methods[name]
                 for n in sizes:
-                    q = all_q[:n].to(dtype)
-                    ours, tips = measure(hand, OURS, tree, q, args)
-                    theirs, their_tips = measure(hand, BASELINE, baseline, q, args)
-                    ours.speedup = ours.poses_per_s / theirs.poses_per_s
-                    difference = torch.linalg.vector_norm(tips.double() - their_tips.double(), dim=-1).max()
-                    ours.max_tip_difference_m = float(difference)
-                    rows += [ours, theirs]
-                    if n <= args.hand_fk_max_n_jacobian:
-                        rows.append(measure(hand, JACOBIAN, tree.jacobian, q, args)[0])
+                    measured = _measure_all(hand, label, methods, all_q[:n].to(dtype), args, skipped)
+                    rows += measured
                     if not args.quiet:
                         print(
-                            f"[hand-fk {time.perf_counter() - started:6.1f} s] {hand} {device_name} {ours.dtype} "
-                            f"N={n:,}: {rate(ours.poses_per_s)} poses/s, pytorch-kinematics "
-                            f"{rate(theirs.poses_per_s)}/s, {ours.speedup:.1f}x",
+                            f"[hand-fk {time.perf_counter() - started:6.1f} s] {label} N={n:,}: "
+                            + ", ".join(f"{row.method} {rate(row.poses_per_s)} poses/s" for row in measured),
                             file=sys.stderr,
                             flush=True,
                         )
-    return Suite("hand_fk", [asdict(row) for row in rows], verdicts(rows), markdown(rows))
+    return Suite("hand_fk", [asdict(row) for row in rows], verdicts(rows), markdown(rows), skipped)
+
+
+def _measure_all(
+    hand: str,
+    label: str,
+    methods: dict[str, Callable[[Tensor], Tensor]],
+    q: Tensor,
+    args: argparse.Namespace,
+    skipped: list[dict[str, str]],
+) -> list[Row]:
+    """The rows of every method at one N (a failing one skipped), ours with its speedup and tip difference."""
+    measured = {}
+    for name, method in methods.items():
+        if name != JACOBIAN or len(q) <= args.hand_fk_max_n_jacobian:
+            found = attempt(skipped, f"{name} {label} N={len(q):,}", partial(measure, hand, name, method, q, args))
+            if found is not None:
+                measured[name] = found
+    if OURS in measured and BASELINE in measured:
+        (ours, tips), (theirs, their_tips) = measured[OURS], measured[BASELINE]
+        ours.speedup = ours.poses_per_s / theirs.poses_per_s
+        ours.max_tip_difference_m = float(torch.linalg.vector_norm(tips.double() - their_tips.double(), dim=-1).max())
+    return [row for row, _ in measured.values()]
 
 
 def verdicts(rows: list[Row]) -> list[dict[str, str]]:

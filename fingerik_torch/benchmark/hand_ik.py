@@ -2,7 +2,7 @@
 
 Rows, for each hand (default: the bundled 6-independent/12-joint, 5-tip ``coupled_hand`` and the
 16-joint, 4-tip ``hand16``), dtype (float32, float64) and N: ``solve_dls(load_hand(hand), targets)``
-(``--hand-ik-restarts`` starts per target), with the model's Jacobian (the default) and with
+(its default starts per target, or ``--hand-ik-restarts``), with the model's Jacobian (the default) and with
 ``jacobian="differences"``, and the pytorch-kinematics route: one ``pk.SerialChain`` per
 fingertip from the same URDF (pytorch-kinematics ignores ``<mimic>``, so each chain's joints are set to
 q_full = A q + b and its positional Jacobian rows J_chain(A q + b) are multiplied by A), stacked into the
@@ -17,7 +17,8 @@ Columns: targets/s (best of a few repeats, wall clock), success (the worst tip w
 ``--hand-ik-tolerance``, measured here in float64 by the tree's FK of the returned joints), the method's
 own SOLVED rate, the worst and median error, mean iterations; the speedup over the route at the same
 hand, dtype and N. Then the latency of one call at N = 1 (median of ``--hand-ik-latency-calls`` calls)
-for ``solve_exact`` and ``solve_dls`` on the paper's index finger and ``solve_dls`` on each hand.
+for ``solve_exact`` and ``solve_dls`` on the paper's index finger (one hand target at a time: the
+latency suite). A method that fails on a row is listed as skipped with its error; the rest is written.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from functools import partial
 from typing import Any
 
 import torch
@@ -39,7 +41,7 @@ from ..model.tree import KinematicTree
 from ..solve.dls import solve_dls
 from ..solve.exact import solve_exact
 from ..urdf import load_hand, model_file
-from .common import Suite, bar, joints_within_limits, rate, time_call
+from .common import Suite, attempt, bar, coupling_of, joints_within_limits, rate, synchronize, time_call
 
 TITLE = "whole-hand IK: solve_dls against the pytorch-kinematics route"
 DEFAULT_SIZES = (1_000, 10_000, 100_000)
@@ -92,18 +94,14 @@ class PytorchKinematicsRoute:
         import pytorch_kinematics as pk
 
         text = model_file(hand).read_bytes()
-        dof = tree.dof
-        with torch.no_grad():
-            eye = torch.eye(dof, dtype=torch.float64, device=device)
-            bias = tree.joints(torch.zeros(dof, dtype=torch.float64, device=device))  # q_full = A q + b
-            matrix = (tree.joints(eye) - bias).T  # (n, D)
+        matrix, bias = (value.to(device) for value in coupling_of(tree))  # q_full = A q + b, (n, D) and (n,)
         self.chains = []
         for tip in tree.tip_names:
             chain = pk.build_serial_chain_from_urdf(text, tip).to(dtype=dtype, device=device)
             rows = [tree.full_joint_names.index(name) for name in chain.get_joint_parameter_names()]
             self.chains.append((chain, matrix[rows].to(dtype), bias[rows].to(dtype)))
         self.limits = tree.limits.to(device=device, dtype=dtype)
-        self.dof = dof
+        self.dof = tree.dof
 
     def tips_and_jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(N, T, 3)`` tips and ``(N, T, 3, D)`` positional Jacobian: J_chain(A q + b) A per chain, stacked."""
@@ -114,10 +112,13 @@ class PytorchKinematicsRoute:
             jacobians.append(jacobian[:, :3] @ matrix)
         return torch.stack(tips, 1), torch.stack(jacobians, 1)
 
-    def solve(self, targets: Tensor, tolerance: float, max_iterations: int) -> tuple[Tensor, Tensor]:
-        """(q ``(N, D)``, iterations ``(N,)``) from the middle of the limits."""
+    def solve(
+        self, targets: Tensor, tolerance: float, max_iterations: int, initial: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """(q ``(N, D)``, iterations ``(N,)``) from ``initial`` ``(N, D)`` (default: the middle of the limits)."""
         count, lower, upper = targets.shape[0], self.limits[:, 0], self.limits[:, 1]
-        q = (0.5 * (lower + upper)).expand(count, self.dof).clone()
+        start = 0.5 * (lower + upper) if initial is None else initial
+        q = torch.minimum(torch.maximum(start.expand(count, self.dof), lower), upper)
         tips, jacobian = self.tips_and_jacobian(q)
         residual = (tips - targets).flatten(1)
         cost = residual.square().sum(-1)
@@ -187,31 +188,34 @@ def measure(
     )
 
 
-def latencies(args: argparse.Namespace, device: torch.device) -> list[Latency]:
-    """One call at N = 1, repeated: solve_exact and solve_dls on the index finger, solve_dls on each hand."""
+def latencies(args: argparse.Namespace, device: torch.device, skipped: list[dict[str, str]]) -> list[Latency]:
+    """One call at N = 1, repeated: solve_exact and solve_dls on the index finger (the hands' single targets
+    are the latency suite's)."""
     finger = CoupledFinger("index").to(device)
     point = finger(torch.tensor([[0.3, 0.8]], dtype=torch.float64, device=device))
-    cases: list[tuple[str, str, Callable[[], Any]]] = [
-        ("solve_exact", "index finger", lambda: solve_exact(finger, point)),
-        ("solve_dls", "index finger", lambda: solve_dls(finger, point)),
+    cases: list[tuple[str, Callable[[], Any]]] = [
+        ("solve_exact", lambda: solve_exact(finger, point)),
+        ("solve_dls", lambda: solve_dls(finger, point)),
     ]
-    for hand in args.hand_ik_hands:
-        tree = load_hand(hand).to(device)
-        target = targets_of(tree, 1, args.seed + 7).to(device)
-        cases.append(("solve_dls", hand, lambda tree=tree, target=target: solve_dls(tree, target)))
     rows = []
-    for method, model, call in cases:
-        for _ in range(10):  # caches, lazy imports
-            call()
-        times = []
-        for _ in range(args.hand_ik_latency_calls):
-            start = time.perf_counter()
-            call()
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            times.append(time.perf_counter() - start)
-        rows.append(Latency(method, model, "float64", 1e3 * statistics.median(times), 1e3 * min(times)))
+    for method, call in cases:
+        timed = attempt(skipped, f"{method} index finger N = 1", partial(_median_call, call, device, args))
+        if timed is not None:
+            rows.append(Latency(method, "index finger", "float64", *timed))
     return rows
+
+
+def _median_call(call: Callable[[], Any], device: torch.device, args: argparse.Namespace) -> tuple[float, float]:
+    """(median, best) milliseconds of ``--hand-ik-latency-calls`` calls after 10 untimed ones."""
+    for _ in range(10):  # caches, lazy imports
+        call()
+    times = []
+    for _ in range(args.hand_ik_latency_calls):
+        start = time.perf_counter()
+        call()
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times), 1e3 * min(times)
 
 
 def verdicts(rows: list[Row], latency: list[Latency], largest: int) -> list[dict[str, str]]:
@@ -240,10 +244,11 @@ def verdicts(rows: list[Row], latency: list[Latency], largest: int) -> list[dict
 
 
 def markdown(rows: list[Row], latency: list[Latency], args: argparse.Namespace) -> str:
+    starts = "its default starts" if args.hand_ik_restarts is None else f"{args.hand_ik_restarts} start(s)"
     lines = [
         f"Targets: tips of random joints inside the limits, 5% of each range away from them; success = every "
         f"tip within {args.hand_ik_tolerance:g} m (float64 FK of the returned joints); own = the method's SOLVED "
-        f"rate; {args.hand_ik_restarts} start(s) per target for solve_dls.",
+        f"rate; {starts} per target for solve_dls.",
         "",
         "| hand | method | device | dtype | N | targets/s | speedup | success | own | max error | median error "
         "| iterations |",
@@ -271,7 +276,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--hand-ik-max-n-pk", type=int, default=10_000, help="largest N for the pytorch-kinematics route"
     )
-    group.add_argument("--hand-ik-restarts", type=int, default=1, help="solve_dls starts per target")
+    group.add_argument(
+        "--hand-ik-restarts", type=int, default=None, help="solve_dls starts per target (default: solve_dls's own)"
+    )
     group.add_argument(
         "--hand-ik-jacobian",
         nargs="+",
@@ -286,7 +293,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def check_arguments(args: argparse.Namespace) -> str | None:
     """The problem with the hand IK suite's arguments, or None."""
-    counts = (min(args.hand_ik_n), args.hand_ik_max_n_pk, args.hand_ik_restarts, args.hand_ik_pk_iterations)
+    restarts = 1 if args.hand_ik_restarts is None else args.hand_ik_restarts
+    counts = (min(args.hand_ik_n), args.hand_ik_max_n_pk, restarts, args.hand_ik_pk_iterations)
     if min(counts) < 1 or args.hand_ik_latency_calls < 1:
         return (
             "--hand-ik-n, --hand-ik-max-n-pk, --hand-ik-restarts, --hand-ik-pk-iterations and "
@@ -306,14 +314,20 @@ Solver = Callable[[Tensor], tuple[Tensor, Tensor, float]]  # targets -> (joints,
 
 
 def methods_for(
-    hand: str, tree: KinematicTree, tree64: KinematicTree, dtype: torch.dtype, args: argparse.Namespace
-) -> tuple[list[tuple[str, Solver, int | None]], list[dict[str, str]]]:
-    """(name, solver, largest N) of ours and the route for one hand and dtype, and what was skipped."""
+    hand: str,
+    tree: KinematicTree,
+    tree64: KinematicTree,
+    dtype: torch.dtype,
+    args: argparse.Namespace,
+    skipped: list[dict[str, str]],
+) -> list[tuple[str, Solver, int | None]]:
+    """(name, solver, largest N) of ours and the route for one hand and dtype; what cannot be built is skipped."""
     tolerance = 0.5 * args.hand_ik_tolerance  # both stop at half the success distance: float32 rounding's margin
+    restarts = {} if args.hand_ik_restarts is None else {"restarts": args.hand_ik_restarts}
 
     def ours(jacobian: str) -> Solver:
         def solve(targets: Tensor) -> tuple[Tensor, Tensor, float]:
-            result = solve_dls(tree, targets, tolerance=tolerance, restarts=args.hand_ik_restarts, jacobian=jacobian)
+            result = solve_dls(tree, targets, tolerance=tolerance, jacobian=jacobian, **restarts)
             return result.theta, result.iterations, result.success_rate()
 
         return solve
@@ -321,16 +335,16 @@ def methods_for(
     methods: list[tuple[str, Solver, int | None]] = [
         (VARIANTS[name], ours(name), None) for name in args.hand_ik_jacobian
     ]
-    try:
-        route = PytorchKinematicsRoute(hand, tree, dtype, tree.device)
-    except Exception as error:  # no pytorch-kinematics, or it cannot read the file
-        return methods, [{"method": f"{ROUTE} {hand}", "error": f"{type(error).__name__}: {error}"}]
+    label = f"{ROUTE} {hand} {str(dtype).removeprefix('torch.')}"
+    route = attempt(skipped, label, partial(PytorchKinematicsRoute, hand, tree, dtype, tree.device))
+    if route is None:  # no pytorch-kinematics, or it cannot read the file
+        return methods
 
     def baseline(targets: Tensor) -> tuple[Tensor, Tensor, float]:
         q, iterations = route.solve(targets, tolerance, args.hand_ik_pk_iterations)
         return q, iterations, float((_errors(tree64, q, targets.double()) <= args.hand_ik_tolerance).double().mean())
 
-    return [*methods, (ROUTE, baseline, args.hand_ik_max_n_pk)], []
+    return [*methods, (ROUTE, baseline, args.hand_ik_max_n_pk)]
 
 
 def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
@@ -344,12 +358,15 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
             tree, tree64 = load_hand(hand).to(device), load_hand(hand).to(device)
             all_targets = targets_of(tree64, sizes[-1], args.seed)
             for dtype in (torch.float32, torch.float64):
-                methods, missing = methods_for(hand, tree, tree64, dtype, args)
-                skipped += missing
-                for method, solve, cap in methods:
-                    solve(all_targets[:10].to(dtype))  # first-call costs
+                for method, solve, cap in methods_for(hand, tree, tree64, dtype, args, skipped):
+                    label = f"{method} {hand} {device_name} {str(dtype).removeprefix('torch.')}"
+                    if attempt(skipped, f"{label} (first call)", partial(solve, all_targets[:10].to(dtype))) is None:
+                        continue  # first-call costs, and a method that cannot run at all
                     for n in [size for size in sizes if cap is None or size <= cap] or [cap]:
-                        row = measure(hand, method, solve, tree64, all_targets[:n], dtype, args)
+                        call = partial(measure, hand, method, solve, tree64, all_targets[:n], dtype, args)
+                        row = attempt(skipped, f"{label} N={n:,}", call)
+                        if row is None:
+                            continue
                         rows.append(row)
                         if not args.quiet:
                             print(
@@ -363,7 +380,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         same = [r for r in rows if r.method == ROUTE and (r.hand, r.device, r.dtype, r.n) == key]
         if row.method in VARIANTS.values() and same:
             row.speedup = row.targets_per_s / same[0].targets_per_s
-    latency = latencies(args, torch.device(devices[0]))
+    latency = latencies(args, torch.device(devices[0]), skipped)
     data = [{"kind": "batch", **asdict(row)} for row in rows] + [
         {"kind": "latency", **asdict(item)} for item in latency
     ]

@@ -25,6 +25,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from functools import partial
 
 import torch
 
@@ -33,7 +34,7 @@ from ..kinematics import fingertip
 from ..learn.mlp import PaperMLP
 from ..learn.online import solve_online
 from ..learn.trajectory import paper_trajectory
-from .common import Suite, bar, time_call
+from .common import Suite, attempt, bar, time_call
 
 TITLE = "the paper's learner: one update of B networks, solve_online against a plain eager loop"
 DEFAULT_NETWORKS = (1, 64, 1024)
@@ -97,6 +98,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
     threads = torch.get_num_threads()
     torch.set_num_threads(args.learner_threads)
     rows: list[Row] = []
+    skipped: list[dict[str, str]] = []
     started = time.perf_counter()
     try:
         for device_name in devices:
@@ -110,12 +112,13 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
                 )
                 measured = []
                 for name, method, passes in methods:
-                    method()  # first-call costs
-                    seconds, _ = time_call(method, device, args.min_seconds, args.max_repeats)
-                    per_update = 1e6 * seconds / passes
-                    measured.append(Row(name, device_name, networks, updates, per_update, per_update / networks))
+                    timed = attempt(skipped, f"{name} {device_name} B={networks}", partial(_time, method, device, args))
+                    if timed is not None:
+                        per_update = 1e6 * timed / passes
+                        measured.append(Row(name, device_name, networks, updates, per_update, per_update / networks))
+                eager = [row for row in measured if row.method == EAGER]
                 for row in measured:
-                    row.speedup = measured[0].us_per_update / row.us_per_update
+                    row.speedup = eager[0].us_per_update / row.us_per_update if eager else None
                 rows += measured
                 if not args.quiet:
                     print(
@@ -126,7 +129,14 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
                     )
     finally:
         torch.set_num_threads(threads)
-    return Suite("learner", [asdict(row) for row in rows], verdicts(rows), markdown(rows, args.learner_threads))
+    table = markdown(rows, args.learner_threads)
+    return Suite("learner", [asdict(row) for row in rows], verdicts(rows), table, skipped)
+
+
+def _time(method: Callable[[], object], device: torch.device, args: argparse.Namespace) -> float:
+    """Best seconds of ``method()`` after one untimed call (first-call costs)."""
+    method()
+    return time_call(method, device, args.min_seconds, args.max_repeats)[0]
 
 
 def verdicts(rows: list[Row]) -> list[dict[str, str]]:
@@ -136,9 +146,9 @@ def verdicts(rows: list[Row]) -> list[dict[str, str]]:
         f"aim: fused update >= {SPEEDUP_AIM:g}x the plain eager loop at B = {BAR_NETWORKS} (CPU)",
     ]
     found = [row for row in rows if row.method == FUSED and row.device == "cpu" and row.networks == BAR_NETWORKS]
-    if not found:
-        return [bar(name, f"no CPU row at B = {BAR_NETWORKS}", None) for name in names]
-    speedup = found[0].speedup or 0.0
+    if not found or found[0].speedup is None:
+        return [bar(name, f"no CPU rows of both at B = {BAR_NETWORKS}", None) for name in names]
+    speedup = found[0].speedup
     value = f"{speedup:.2f}x ({found[0].us_per_update:.0f} us per update)"
     return [bar(names[0], value, speedup >= SPEEDUP_BAR), bar(names[1], value, speedup >= SPEEDUP_AIM)]
 
@@ -154,7 +164,7 @@ def markdown(rows: list[Row], threads: int) -> str:
     for row in rows:
         lines.append(
             f"| {row.method} | {row.device} | {row.networks:,} | {row.us_per_update:.0f} "
-            f"| {row.us_per_network_update:.2f} | {row.speedup:.2f}x |"
+            f"| {row.us_per_network_update:.2f} | {'-' if row.speedup is None else f'{row.speedup:.2f}x'} |"
         )
     return "\n".join(lines) + "\n"
 

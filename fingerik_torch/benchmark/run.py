@@ -8,6 +8,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -17,7 +18,7 @@ import torch
 from ..cli import OneLineErrorParser
 from ..reproduce.io import write_text
 from . import SUITES
-from .common import Suite, finite, machine
+from .common import Suite, attempt, finite, machine
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
@@ -68,12 +69,20 @@ def parse_args(argv: Sequence[str] | None, prog: str = "fingerik benchmark") -> 
     return args
 
 
+def _run_suite(name: str, args: argparse.Namespace, devices: list[str]) -> Suite:
+    """The suite's results; a suite that fails as a whole is written as skipped with its error, so the others
+    (and the report) still are."""
+    skipped: list[dict[str, str]] = []
+    suite = attempt(skipped, f"the {name} suite", partial(suite_modules([name])[0].run, args, devices))
+    return suite if suite is not None else Suite(name, [], [], "The suite failed; nothing was measured.\n", skipped)
+
+
 def run_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     load_before = os.getloadavg()[0]
     devices = args.devices or ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-    suites: list[Suite] = [module.run(args, devices) for module in suite_modules(args.suites)]
+    suites = [_run_suite(name, args, devices) for name in args.suites]
     settings = {key: (str(value) if isinstance(value, Path) else value) for key, value in vars(args).items()}
     return {
         "machine": {**machine(), "load_average_1min_at_start": load_before},
