@@ -1,7 +1,10 @@
-"""The ``fingerik`` command line: ``demo``, ``reproduce``, ``study``, ``solve`` (a file of targets), ``benchmark``.
+"""The ``fingerik`` command line: ``demo``, ``info``, ``draw``, ``solve`` (a file of targets), ``reproduce``,
+``study``, ``benchmark``.
 
 Bad input (an unknown finger, a negative count, an output path that cannot be written) ends with
-one line ``fingerik: error: ...`` on stderr and exit status 2, never a traceback.
+one line ``fingerik: error: ...`` on stderr and exit status 2, never a traceback. Every command writes
+its files all or nothing (``reproduce.io.output_files``): a run that fails leaves the earlier outputs as
+they were, and its message says so. Each command is one ``_add_<command>`` function in ``COMMANDS``.
 """
 
 from __future__ import annotations
@@ -20,10 +23,12 @@ from .finger import CoupledFinger
 from .spec import PRESETS
 
 USAGE_ERROR = 2
+NOT_SOLVED = 1  # `fingerik solve --strict`: some target was not SOLVED
 DESCRIPTION = """\
 Inverse kinematics of coupled humanoid fingers (Kim 2014) and of URDF hands.
 
-Each command has its own --help. Bad input ends with one line on stderr and exit status 2."""
+Each command has its own --help. Bad input ends with one line on stderr and exit status 2; a run that
+fails writes none of its files (earlier ones stay as they were)."""
 TRAJECTORY_FINGERS = ("index", "middle")  # the fingers with a Table 2 trajectory
 STUDY_MAX_ITERATIONS = 5000
 
@@ -96,7 +101,9 @@ def demo(args: argparse.Namespace) -> int:
         r_min, r_max = (1e3 * float(r) for r in finger.reach)
         theta3 = math.degrees(finger.joints(theta)[2])
         rows = ", ".join(f"[{row[0]:8.3f}, {row[1]:8.3f}]" for row in jacobian.tolist())
-        print(f"{spec.name:>6}: tip = ({tip[0]:8.3f}, {tip[1]:8.3f}) mm, theta3 = {theta3:6.2f} deg, J = [{rows}] mm")
+        print(
+            f"{spec.name:>6}: tip = ({tip[0]:8.3f}, {tip[1]:8.3f}) mm, theta3 = {theta3:6.2f} deg, J = [{rows}] mm/rad"
+        )
         print(
             f"{'':>6}  theta2,max = {math.degrees(finger.theta2_max):.2f} deg, theta2* = "
             f"{math.degrees(finger.theta2_singular):.2f} deg, reach = [{r_min:.2f}, {r_max:.2f}] mm"
@@ -168,12 +175,51 @@ def solve(args: argparse.Namespace) -> int:
         progress=not args.quiet,
     )
     try:
-        counts, paths = run_solve(job)
+        summary = run_solve(job)
     except SolveInputError as error:
         raise CommandError(str(error)) from None
-    print(", ".join(f"{name} {count:,}" for name, count in counts.items()))
-    for path in paths:
+    print(summary.line())
+    for path in summary.paths:
         print(path)
+    if not summary.failed:
+        return 0
+    if args.strict:  # the outputs are written all the same, to see which targets failed and why
+        print(f"fingerik: error: {summary.failures()}; the outputs were written", file=sys.stderr)
+        return NOT_SOLVED
+    print(f"fingerik: {summary.failures()}", file=sys.stderr)
+    return 0
+
+
+def info(args: argparse.Namespace) -> int:
+    """Print a model's joints, couplings, limits, tips and the CSV header of its targets."""
+    from .urdf.info import hand_info
+
+    try:
+        print(hand_info(args.model, tips=args.tips))
+    except (ValueError, OSError) as error:
+        raise CommandError(f"cannot load the model {args.model!r}: {error}".replace("\n", " ")) from None
+    return 0
+
+
+def draw(args: argparse.Namespace) -> int:
+    """Draw a model at a few fractions of its joint ranges, one panel per pose, into a PNG."""
+    from .model.draw import draw_hand, poses_between_limits
+    from .reproduce.io import output_files, prepare_output_dir
+    from .urdf import load_hand
+    from .urdf.load import model_file
+
+    if args.out.suffix.lower() != ".png":
+        raise CommandError(f"--out: expected a .png file, got {str(args.out)!r}")
+    try:
+        source = model_file(args.model)
+        model = load_hand(source, tips=args.tips)
+    except (ValueError, OSError) as error:
+        raise CommandError(f"cannot load the model {args.model!r}: {error}".replace("\n", " ")) from None
+    prepare_output_dir(args.out.parent)
+    titles = [f"{model.name}, {fraction:.0%} of each range" for fraction in args.poses]
+    with output_files(inputs=[source]):
+        draw_hand(model, poses_between_limits(model, args.poses), args.out, titles=titles)
+    print(args.out)
     return 0
 
 
@@ -194,17 +240,65 @@ def _weights(text: str) -> tuple[float, ...]:
     return weights
 
 
+def _fractions(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(value) for value in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas, e.g. 0,0.5,1, got {text!r}") from None
+    if not all(0.0 <= value <= 1.0 for value in values):
+        raise argparse.ArgumentTypeError(f"expected fractions of the joint ranges in [0, 1], got {text!r}")
+    return values
+
+
+def _add_demo_parser(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser("demo", help="print FK, Jacobian and workspace of the four fingers")
+    parser.add_argument("--theta1", type=float, default=20.0, help="MCP angle in degrees")
+    parser.add_argument("--theta2", type=float, default=45.0, help="PIP angle in degrees")
+    parser.set_defaults(run=demo)
+
+
+def _add_info_parser(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "info",
+        help="a model's joints, mimic couplings, limits, tips and the CSV columns of its targets",
+        description="Print the independent joints (the columns of q) with their limits, the mimic joints with "
+        "their couplings (multiplier, offset), the tips in order and the CSV header a `fingerik solve` input needs.",
+    )
+    parser.add_argument("model", help="a bundled model (hand16, coupled_hand, index, ...) or a URDF file")
+    parser.add_argument("--tips", type=_names, default=None, metavar="LINKS", help="tip links, in order")
+    parser.set_defaults(run=info)
+
+
+def _add_draw_parser(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "draw",
+        help="draw a model's skeleton at a few poses into a PNG",
+        description="Draw a model's links and tips in 3-D (metres, equal axes), one panel per pose: each pose "
+        "puts every independent joint the same fraction of the way from its lower to its upper limit.",
+    )
+    parser.add_argument("model", help="a bundled model (hand16, coupled_hand, index, ...) or a URDF file")
+    parser.add_argument("--out", required=True, type=Path, metavar="PNG", help="the picture to write")
+    parser.add_argument(
+        "--poses", type=_fractions, default=(0.0, 0.45, 0.9), metavar="F", help="fractions (default 0,0.45,0.9)"
+    )
+    parser.add_argument("--tips", type=_names, default=None, metavar="LINKS", help="tip links, drawn as dots")
+    parser.set_defaults(run=draw)
+
+
 def _add_solve_parser(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
         "solve",
         help="solve a .npy/.csv file of fingertip targets (N x 2 for a finger, N x T x 3 for a hand)",
         description="Solve the targets of a .npy or .csv file with a finger or a hand, chunk by chunk, and write "
-        "the joints, the errors and the statuses (.npy or .csv) to --out.",
+        "the joints, the errors and the statuses (.npy or .csv) to --out, all of them or, if the run fails, none. "
+        "`fingerik info MODEL` prints the columns the targets need.",
     )
     parser.add_argument("model", help="a paper finger (index, middle, ring, little), a bundled hand or a URDF file")
     parser.add_argument("targets", type=Path, help="N x 2 (x, y), N x T x 3 or N x 3T targets in metres")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (created if missing)")
-    parser.add_argument("--tips", type=_names, default=None, metavar="LINKS", help="tip links of a hand, in order")
+    parser.add_argument(
+        "--tips", type=_names, default=None, metavar="LINKS", help="tip links of a hand, in order (one for a finger)"
+    )
     parser.add_argument("--format", choices=("npy", "csv"), default=None, help="outputs (default: the targets')")
     parser.add_argument("--chunk", type=_count(1), default=65_536, metavar="N", help="targets per chunk")
     parser.add_argument("--restarts", type=_count(1), default=1, metavar="K", help="starts per target (default 1)")
@@ -212,6 +306,9 @@ def _add_solve_parser(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="(default float64)")
     parser.add_argument("--solver", choices=("dls", "exact"), default="dls", help="exact: the paper's fingers only")
     parser.add_argument("--weights", type=_weights, default=None, metavar="W", help="per-tip weights w1,w2,...")
+    parser.add_argument(
+        "--strict", action="store_true", help=f"exit status {NOT_SOLVED} if any target is not SOLVED (outputs written)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(run=solve)
 
@@ -238,74 +335,89 @@ def _add_learning_options(parser: argparse.ArgumentParser, max_iterations: int) 
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_reproduce_parser(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "reproduce", help="the paper's Section 4: Figs 4-11, the workspace figure and the summary tables"
+    )
+    _add_learning_options(parser, max_iterations=20000)
+    parser.add_argument(
+        "--seed", type=_seed, default=None, help="seed of the initial weights and of xi (default 0, see README)"
+    )
+    parser.add_argument(
+        "--study",
+        action="store_true",
+        help="also run the adaptive-rate study (seeds 0.., at most 5000 iterations per target)",
+    )
+    parser.add_argument("--seeds", type=_count(1), default=20, metavar="N", help="seeds of the study")
+    parser.add_argument("--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="Adam's lr")
+    parser.set_defaults(run=reproduce)
+
+
+def _add_study_parser(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "study", help="adaptive learning rate (two readings) against fixed rates and Adam over many seeds"
+    )
+    _add_learning_options(parser, max_iterations=STUDY_MAX_ITERATIONS)
+    parser.add_argument("--seed", type=_seed, default=0, help="first seed (default 0)")
+    parser.add_argument("--seeds", type=_count(1), default=20, metavar="N", help="number of seeds (default 20)")
+    parser.add_argument(
+        "--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="torch.optim.Adam's lr (default 0.01)"
+    )
+    parser.set_defaults(run=study)
+
+
+def _add_benchmark_parser(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "benchmark", help="the benchmark against pytorch-kinematics and plain PyTorch (see its --help)", add_help=False
+    )
+    parser.set_defaults(run=benchmark, forward_arguments=True)  # every further argument goes to its own parser
+
+
+COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
+    _add_demo_parser,
+    _add_info_parser,
+    _add_draw_parser,
+    _add_solve_parser,
+    _add_reproduce_parser,
+    _add_study_parser,
+    _add_benchmark_parser,
+)
+"""One function per subcommand, in the order of ``fingerik --help``: each adds its parser and sets ``run``."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineErrorParser(
         prog="fingerik", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     commands = parser.add_subparsers(dest="command", required=True, parser_class=OneLineErrorParser)
-
-    demo_parser = commands.add_parser("demo", help="print FK, Jacobian and workspace of the four fingers")
-    demo_parser.add_argument("--theta1", type=float, default=20.0, help="MCP angle in degrees")
-    demo_parser.add_argument("--theta2", type=float, default=45.0, help="PIP angle in degrees")
-    demo_parser.set_defaults(run=demo)
-
-    reproduce_parser = commands.add_parser(
-        "reproduce", help="the paper's Section 4: Figs 4-11, the workspace figure and the summary tables"
-    )
-    _add_learning_options(reproduce_parser, max_iterations=20000)
-    reproduce_parser.add_argument(
-        "--seed", type=_seed, default=None, help="seed of the initial weights and of xi (default 0, see README)"
-    )
-    reproduce_parser.add_argument(
-        "--study",
-        action="store_true",
-        help="also run the adaptive-rate study (seeds 0.., at most 5000 iterations per target)",
-    )
-    reproduce_parser.add_argument("--seeds", type=_count(1), default=20, metavar="N", help="seeds of the study")
-    reproduce_parser.add_argument("--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="Adam's lr")
-    reproduce_parser.set_defaults(run=reproduce)
-
-    study_parser = commands.add_parser(
-        "study", help="adaptive learning rate (two readings) against fixed rates and Adam over many seeds"
-    )
-    _add_learning_options(study_parser, max_iterations=STUDY_MAX_ITERATIONS)
-    study_parser.add_argument("--seed", type=_seed, default=0, help="first seed (default 0)")
-    study_parser.add_argument("--seeds", type=_count(1), default=20, metavar="N", help="number of seeds (default 20)")
-    study_parser.add_argument(
-        "--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="torch.optim.Adam's lr (default 0.01)"
-    )
-    study_parser.set_defaults(run=study)
-
-    _add_solve_parser(commands)
-
-    benchmark_parser = commands.add_parser(
-        "benchmark", help="the benchmark against pytorch-kinematics and plain PyTorch (see its --help)", add_help=False
-    )
-    benchmark_parser.set_defaults(run=benchmark)  # every further argument goes to the benchmark's own parser
+    for add_command in COMMANDS:
+        add_command(commands)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
-    if args.command == "benchmark":
+    if getattr(args, "forward_arguments", False):
         args.arguments = extra
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
-    from .reproduce.io import OutputError
+    from .reproduce.io import OutputError, discarded_note, output_files
 
     try:
-        return args.run(args)
+        with output_files():  # every file of the run is renamed into place only if the whole run succeeds
+            return args.run(args)
     except (CommandError, OutputError) as error:
-        parser.exit(USAGE_ERROR, f"fingerik: error: {error}\n")
+        parser.exit(USAGE_ERROR, f"fingerik: error: {error}{discarded_note(error)}\n")
     except BrokenPipeError:  # stdout closed early, as by `fingerik demo | head -1`
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
     except OSError as error:  # an output that could not be written half-way through
         where = f" {error.filename!r}" if error.filename else ""
-        parser.exit(USAGE_ERROR, f"fingerik: error: cannot write{where}: {error.strerror or error}\n")
-    except KeyboardInterrupt:
-        parser.exit(130, "fingerik: interrupted\n")
+        reason = error.strerror or error
+        parser.exit(USAGE_ERROR, f"fingerik: error: cannot write{where}: {reason}{discarded_note(error)}\n")
+    except KeyboardInterrupt as error:
+        parser.exit(130, f"fingerik: interrupted{discarded_note(error)}\n")
 
 
 if __name__ == "__main__":

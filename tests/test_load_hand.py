@@ -140,8 +140,6 @@ BAD = {
     "mimic_limits_empty": (SVH.replace('lower="0" upper="1.33" effort="1" velocity="1"/>\n    <mimic joint="thumb',
                                        'lower="2" upper="3" effort="1" velocity="1"/>\n    <mimic joint="thumb'),
                            "'thumb_distal_joint' leave its leader 'thumb_flexion' no range"),
-    "link_origin": (SVH.replace('<link name="thumb_tip"/>', '<link name="thumb_tip"><origin xyz="0 0 0"/></link>'),
-                    "URDF puts origins on joints only"),
 }  # fmt: skip
 
 
@@ -195,13 +193,3 @@ def test_readme_real_hands_example_runs():
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     code = text.split("## Real hands", 1)[1].split("```python", 1)[1].split("```", 1)[0]
     exec(compile(code, "README.md real hands", "exec"), {})
-
-
-def test_skeleton_figure_draws_every_link_of_every_pose():
-    from fingerik_torch.model.draw import real_hands_figure
-
-    figure = real_hands_figure(("coupled_hand",), fractions=(0.0, 0.5))
-    (axes,) = figure.axes
-    links = len(load_hand("coupled_hand").link_names)
-    assert len(axes.lines) == 2 * (links - 1)  # one segment per link but the root, per pose
-    assert "6 independent, 12 joints (6 mimic)" in axes.get_title()

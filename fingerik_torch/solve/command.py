@@ -6,12 +6,14 @@ optional header line skipped), so a file larger than memory is solved chunk by c
 * ``N x 2`` (x, y) in metres: a planar finger, the paper's preset (``index``, ``middle``, ``ring``,
   ``little``: ``CoupledFinger``) or a URDF finger file (``load_urdf``);
 * ``N x T x 3`` (``.npy``) or ``N x 3T`` (x, y, z of each tip in turn): a hand, a bundled model or a URDF
-  file (``load_hand``, ``--tips`` choosing and ordering the T tip links).
+  file (``load_hand``, ``--tips`` choosing and ordering the T tip links; one link chooses the finger
+  of a URDF hand for N x 2 targets).
 
 The outputs go to ``--out`` as ``.npy`` (written through memory maps) or one ``results.csv``: the
 joints ``(N, D)``, the worst tip error ``(N,)`` in metres, each tip's error ``(N, T)`` (hands) and the
-status ``(N,)`` (int8 codes of ``Status``, ``status.txt`` names them; the CSV spells them). Any problem
-with the inputs raises ``SolveInputError`` with a one-line message naming the file.
+status ``(N,)`` (int8 codes of ``Status``, ``status.txt`` names them; the CSV spells them), all of them
+or none (see ``run_solve``). Any problem with the inputs raises ``SolveInputError`` with a one-line
+message naming the file.
 """
 
 from __future__ import annotations
@@ -27,14 +29,18 @@ import numpy as np
 import torch
 
 from ..finger import CoupledFinger
+from ..reproduce.io import OutputFiles, output_files, prepare_output_dir
+from ..reproduce.progress import Progress
 from ..spec import PRESETS
 from ..status import Status
 from .dls import solve_dls
 from .exact import solve_exact
+from .result import IKResult
 
-__all__ = ["SolveInputError", "SolveJob", "run_solve"]
+__all__ = ["SolveInputError", "SolveJob", "SolveSummary", "run_solve"]
 
 SUFFIXES = (".npy", ".csv")
+_OPTION_OF_ARGUMENT = {"tip_link=": "--tips LINK", "tip_link ": "--tips "}  # the loaders' words, the command's
 
 
 class SolveInputError(ValueError):
@@ -159,20 +165,28 @@ def _load_model(job: SolveJob, targets: _Targets) -> _Model:
     planar = targets.shape == (2,)  # N x 2
     try:
         if planar:
-            if job.tips:
-                raise SolveInputError("--tips applies to hands (targets N x T x 3); these targets are N x 2, a finger")
-            model = CoupledFinger(job.model) if job.model.lower() in PRESETS else load_urdf(job.model)
+            if job.model.lower() in PRESETS:
+                if job.tips:
+                    raise SolveInputError(f"--tips: the paper's {job.model} finger has one tip; --tips is for URDFs")
+                return _Model(CoupledFinger(job.model), True, ("theta1", "theta2"), ("tip",))
+            if job.tips and len(job.tips) != 1:
+                raise SolveInputError(f"--tips: N x 2 targets are for one planar finger; name one tip, got {job.tips}")
+            model = load_urdf(job.model, tip_link=job.tips[0] if job.tips else None)
             return _Model(model, True, ("theta1", "theta2"), ("tip",))
         model = load_hand(job.model, tips=job.tips)
     except SolveInputError:
         raise
     except (ValueError, OSError, KeyError) as error:
-        raise SolveInputError(f"cannot load the model {job.model!r}: {error}".replace("\n", " ")) from None
+        message = str(error).replace("\n", " ")
+        for argument, option in _OPTION_OF_ARGUMENT.items():
+            message = message.replace(argument, option)
+        raise SolveInputError(f"cannot load the model {job.model!r}: {message}") from None
     tips = len(model.tip_names)
     if targets.width != 3 * tips:
         raise SolveInputError(
             f"{targets.path}: rows of {targets.width} numbers do not fit {job.model!r}, whose {tips} tips "
-            f"{list(model.tip_names)} need {3 * tips} (x, y, z each; N x 2 targets are for a finger)"
+            f"{list(model.tip_names)} need {3 * tips} (x, y, z each; N x 2 targets are for a finger; "
+            f"`fingerik info {job.model}` prints the columns)"
         )
     if job.solver != "dls":
         raise SolveInputError(f"--solver {job.solver} serves the paper's planar fingers; hands use dls")
@@ -183,22 +197,23 @@ def _load_model(job: SolveJob, targets: _Targets) -> _Model:
 class _NpyOutputs:
     """``joints.npy``, ``errors.npy``, ``tip_errors.npy`` (hands) and ``status.npy`` through memory maps."""
 
-    def __init__(self, out: Path, count: int, model: _Model) -> None:
+    def __init__(self, files: OutputFiles, out: Path, count: int, model: _Model) -> None:
         shapes = {
             "joints": ((count, len(model.joint_names)), np.float64),
             "errors": ((count,), np.float64),
             "status": ((count,), np.int8),
         }
-        if not model.planar:
+        if model.planar:
+            files.remove_at_commit(out / "tip_errors.npy")  # an earlier hand run's, which these outputs replace
+        else:
             shapes["tip_errors"] = ((count, len(model.tip_names)), np.float64)
         self.paths = {name: out / f"{name}.npy" for name in shapes}
         self.arrays = {
-            name: np.lib.format.open_memmap(self.paths[name], mode="w+", dtype=dtype, shape=shape)
+            name: np.lib.format.open_memmap(files.stage(self.paths[name]), mode="w+", dtype=dtype, shape=shape)
             for name, (shape, dtype) in shapes.items()
         }
-        names = out / "status.txt"
-        names.write_text("".join(f"{member.value} {member.name}: {member.explanation}\n" for member in Status))
-        self.paths["status names"] = names
+        text = "".join(f"{member.value} {member.name}: {member.explanation}\n" for member in Status)
+        self.paths["status names"] = files.write(out / "status.txt", lambda file: file.write(text.encode("utf-8")))
         self.row = 0
 
     def write(self, values: dict[str, np.ndarray]) -> None:
@@ -210,14 +225,15 @@ class _NpyOutputs:
     def close(self) -> None:
         for array in self.arrays.values():
             array.flush()
+        self.arrays.clear()  # the maps are released before the files are renamed
 
 
 class _CsvOutputs:
     """One ``results.csv``: status name, worst error, each tip's error (hands), the joints."""
 
-    def __init__(self, out: Path, count: int, model: _Model) -> None:
+    def __init__(self, files: OutputFiles, out: Path, count: int, model: _Model) -> None:
         self.paths = {"results": out / "results.csv"}
-        self.file: TextIO = self.paths["results"].open("w", encoding="utf-8", newline="")
+        self.file: TextIO = files.stage(self.paths["results"]).open("w", encoding="utf-8", newline="")
         self.planar = model.planar
         tips = [] if model.planar else [f"error_{name}" for name in model.tip_names]
         self.file.write(",".join(["status", "error", *tips, *model.joint_names]) + "\n")
@@ -236,33 +252,70 @@ class _CsvOutputs:
 
 
 # solving ------------------------------------------------------------------------------------------
-def _solve_chunk(job: SolveJob, model: _Model, rows: np.ndarray) -> dict[str, np.ndarray]:
+@dataclass
+class SolveSummary:
+    """What a run did: how many targets got each status (every ``Status``, by name), the files written, and
+    the millimetre hint of the first chunk that gave one (``""`` if none)."""
+
+    counts: dict[str, int]
+    paths: list[Path]
+    unit_hint: str = ""
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    @property
+    def failed(self) -> int:
+        """Targets not SOLVED."""
+        return self.total - self.counts[Status.SOLVED.name]
+
+    def line(self) -> str:
+        """``SOLVED 298, UNREACHABLE 0, ...``: every status by name."""
+        return ", ".join(f"{name} {count:,}" for name, count in self.counts.items())
+
+    def failures(self) -> str:
+        """One sentence on the targets not SOLVED: how many, each status's count and meaning, the hint."""
+        reasons = "; ".join(
+            f"{name} {count:,}: {Status[name].explanation}"
+            for name, count in self.counts.items()
+            if count and name != Status.SOLVED.name
+        )
+        return f"{self.failed:,} of {self.total:,} targets were not solved ({reasons}){self.unit_hint}"
+
+
+def _solve_chunk(job: SolveJob, model: _Model, rows: np.ndarray) -> IKResult:
     device = model.model.limits.device
     targets = torch.from_numpy(rows).to(device=device, dtype=job.dtype)
     options = {"tolerance": job.tolerance} if job.tolerance is not None else {}
     if model.planar and job.solver == "exact":
-        result = solve_exact(model.model, targets, **options)
-    elif model.planar:
-        result = solve_dls(model.model, targets, restarts=job.restarts, **options)
-    else:
-        targets = targets.reshape(len(rows), len(model.tip_names), 3)
-        weights = None if job.weights is None else torch.tensor(job.weights, dtype=job.dtype, device=device)
-        result = solve_dls(model.model, targets, weights=weights, restarts=job.restarts, **options)
+        return solve_exact(model.model, targets, **options)
+    if model.planar:
+        return solve_dls(model.model, targets, restarts=job.restarts, **options)
+    targets = targets.reshape(len(rows), len(model.tip_names), 3)
+    weights = None if job.weights is None else torch.tensor(job.weights, dtype=job.dtype, device=device)
+    return solve_dls(model.model, targets, weights=weights, restarts=job.restarts, **options)
+
+
+def _values(result: IKResult, planar: bool) -> dict[str, np.ndarray]:
     values = {
         "joints": result.theta.detach().double().cpu().numpy(),
         "errors": result.error.double().cpu().numpy(),
         "status": result.status.cpu().numpy(),
     }
-    if not model.planar:
+    if not planar:
         values["tip_errors"] = result.tip_error.double().cpu().numpy()
     return values
 
 
-def run_solve(job: SolveJob, progress_stream: TextIO | None = None) -> tuple[dict[str, int], list[Path]]:
-    """Solve every target of ``job.targets``; returns (how many targets got each status, the files written)."""
-    from ..reproduce.io import prepare_output_dir
-    from ..reproduce.progress import Progress
+def run_solve(job: SolveJob, progress_stream: TextIO | None = None) -> SolveSummary:
+    """Solve every target of ``job.targets`` and write the outputs, all of them or none.
 
+    The outputs are written to temporary files beside their destinations and renamed onto them only
+    when every chunk was solved and written (``reproduce.io.output_files``): a run that fails part-way
+    (a bad line, a full disk) leaves the earlier outputs as they were. An output onto the targets file
+    or the model file is refused before anything is written.
+    """
     targets = _Targets(job.targets)
     model = _load_model(job, targets)
     if job.weights is not None and (model.planar or len(job.weights) != len(model.tip_names)):
@@ -270,17 +323,21 @@ def run_solve(job: SolveJob, progress_stream: TextIO | None = None) -> tuple[dic
         raise SolveInputError(f"--weights: got {len(job.weights)} weights, expected {expected}")
     output_format = job.output_format or ("csv" if targets.csv else "npy")
     out = prepare_output_dir(job.out)
-    outputs = (_CsvOutputs if output_format == "csv" else _NpyOutputs)(out, targets.count, model)
-    counts = dict.fromkeys((member.name for member in Status), 0)
+    inputs = [job.targets] + ([Path(job.model)] if Path(job.model).is_file() else [])
+    summary = SolveSummary(dict.fromkeys((member.name for member in Status), 0), [])
     chunks = math.ceil(targets.count / job.chunk)
-    try:
-        with Progress(chunks, f"solve {targets.path.name}", stream=progress_stream, enabled=job.progress) as bar:
-            for rows in targets.chunks(job.chunk):
-                values = _solve_chunk(job, model, rows)
-                outputs.write(values)
-                for code, number in zip(*np.unique(values["status"], return_counts=True), strict=True):
-                    counts[Status(int(code)).name] += int(number)
-                bar.advance(note=f"{sum(counts.values()):,}/{targets.count:,} targets")
-    finally:
-        outputs.close()
-    return counts, list(outputs.paths.values())
+    with output_files(inputs) as files:
+        outputs = (_CsvOutputs if output_format == "csv" else _NpyOutputs)(files, out, targets.count, model)
+        try:
+            with Progress(chunks, f"solve {targets.path.name}", stream=progress_stream, enabled=job.progress) as bar:
+                for rows in targets.chunks(job.chunk):
+                    result = _solve_chunk(job, model, rows)
+                    outputs.write(_values(result, model.planar))
+                    for name, count in result.counts().items():
+                        summary.counts[name] += count
+                    summary.unit_hint = summary.unit_hint or result._unit_hint()
+                    bar.advance(note=f"{summary.total:,}/{targets.count:,} targets")
+        finally:
+            outputs.close()
+    summary.paths = list(outputs.paths.values())
+    return summary
