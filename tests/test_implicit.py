@@ -265,7 +265,7 @@ def test_forward_mode_and_second_order_are_refused(case):
         solve(torch.autograd.forward_ad.make_dual(point, torch.ones_like(point)))
     with pytest.raises(NotImplementedError, match="second derivatives"):
         torch.func.jacrev(torch.func.jacrev(solve))(point)
-    with pytest.raises(NotImplementedError, match="forward-mode"):
+    with pytest.raises(NotImplementedError, match="second derivatives"):  # forward over reverse mode
         torch.func.hessian(lambda p: solve(p).sum())(point)
     targets = point.clone().requires_grad_()
     (gradient,) = torch.autograd.grad(solve(targets).sum(), targets, create_graph=True)  # first order: fine
