@@ -26,4 +26,4 @@ def test_quickstart_notebook_executes():
     client.execute()  # raises CellExecutionError, naming the cell, if any cell fails
     outputs = [output for cell in notebook.cells if cell.cell_type == "code" for output in cell.outputs]
     assert not [output for output in outputs if output.get("output_type") == "error"]
-    assert sum("image/png" in output.get("data", {}) for output in outputs) == 2  # the two plots were drawn
+    assert sum("image/png" in output.get("data", {}) for output in outputs) == 3  # two plots and the hand
