@@ -282,7 +282,7 @@ def _add_draw_parser(commands: argparse._SubParsersAction) -> None:
         "--poses", type=_fractions, default=(0.0, 0.45, 0.9), metavar="F", help="fractions (default 0,0.45,0.9)"
     )
     parser.add_argument("--tips", type=_names, default=None, metavar="LINKS", help="tip links, drawn as dots")
-    parser.set_defaults(run=draw)
+    parser.set_defaults(run=draw, writes_files=True)
 
 
 def _add_solve_parser(commands: argparse._SubParsersAction) -> None:
@@ -310,7 +310,7 @@ def _add_solve_parser(commands: argparse._SubParsersAction) -> None:
         "--strict", action="store_true", help=f"exit status {NOT_SOLVED} if any target is not SOLVED (outputs written)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.set_defaults(run=solve)
+    parser.set_defaults(run=solve, writes_files=True)
 
 
 def _add_learning_options(parser: argparse.ArgumentParser, max_iterations: int) -> None:
@@ -350,7 +350,7 @@ def _add_reproduce_parser(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--seeds", type=_count(1), default=20, metavar="N", help="seeds of the study")
     parser.add_argument("--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="Adam's lr")
-    parser.set_defaults(run=reproduce)
+    parser.set_defaults(run=reproduce, writes_files=True)
 
 
 def _add_study_parser(commands: argparse._SubParsersAction) -> None:
@@ -363,14 +363,15 @@ def _add_study_parser(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--adam-lr", type=_positive_float, default=0.01, metavar="LR", help="torch.optim.Adam's lr (default 0.01)"
     )
-    parser.set_defaults(run=study)
+    parser.set_defaults(run=study, writes_files=True)
 
 
 def _add_benchmark_parser(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
         "benchmark", help="the benchmark against pytorch-kinematics and plain PyTorch (see its --help)", add_help=False
     )
-    parser.set_defaults(run=benchmark, forward_arguments=True)  # every further argument goes to its own parser
+    # every further argument goes to the benchmark's own parser
+    parser.set_defaults(run=benchmark, forward_arguments=True, writes_files=True)
 
 
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
@@ -382,7 +383,8 @@ COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     _add_study_parser,
     _add_benchmark_parser,
 )
-"""One function per subcommand, in the order of ``fingerik --help``: each adds its parser and sets ``run``."""
+"""One function per subcommand, in the order of ``fingerik --help``: each adds its parser and sets ``run``
+(and ``writes_files=True`` for a command that writes files: its error messages say that a failed run wrote none)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -404,20 +406,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     from .reproduce.io import OutputError, discarded_note, output_files
 
+    def note(error: BaseException) -> str:  # a command that writes files says that a failed run wrote none
+        return discarded_note(error) if getattr(args, "writes_files", False) else ""
+
     try:
         with output_files():  # every file of the run is renamed into place only if the whole run succeeds
             return args.run(args)
     except (CommandError, OutputError) as error:
-        parser.exit(USAGE_ERROR, f"fingerik: error: {error}{discarded_note(error)}\n")
+        parser.exit(USAGE_ERROR, f"fingerik: error: {error}{note(error)}\n")
     except BrokenPipeError:  # stdout closed early, as by `fingerik demo | head -1`
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
     except OSError as error:  # an output that could not be written half-way through
         where = f" {error.filename!r}" if error.filename else ""
         reason = error.strerror or error
-        parser.exit(USAGE_ERROR, f"fingerik: error: cannot write{where}: {reason}{discarded_note(error)}\n")
+        parser.exit(USAGE_ERROR, f"fingerik: error: cannot write{where}: {reason}{note(error)}\n")
     except KeyboardInterrupt as error:
-        parser.exit(130, f"fingerik: interrupted{discarded_note(error)}\n")
+        parser.exit(130, f"fingerik: interrupted{note(error)}\n")
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ def test_demo_prints_the_tip_of_every_preset_from_the_finger_module(capsys):
         line = next(line for line in out.splitlines() if line.strip().startswith(f"{name}:"))
         tip = CoupledFinger(spec)(theta) * 1e3
         assert f"({float(tip[0]):8.3f}, {float(tip[1]):8.3f}) mm" in line
+        assert line.endswith("] mm/rad")  # the Jacobian's unit
 
 
 @pytest.mark.parametrize(
