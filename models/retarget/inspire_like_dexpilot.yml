@@ -1,0 +1,17 @@
+# Retargeting config in dex-retargeting's format for the bundled inspire_like (6 independent of 12 joints).
+# urdf_path is relative to urdf_dir (default: the bundled models). scaling_factor: the robot's
+# palm to middle fingertip, stretched, over a human hand's wrist to middle fingertip (0.18 m).
+retargeting:
+  type: DexPilot
+  urdf_path: inspire_like.urdf
+
+  # thumb first; the vectors are every fingertip pair and the wrist to every fingertip
+  wrist_link_name: "palm"
+  finger_tip_link_names: ["thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip"]
+  scaling_factor: 1.29
+
+  # a thumb-finger pair closer than project_dist is closed until it opens past escape_dist
+  project_dist: 0.03
+  escape_dist: 0.05
+  normal_delta: 0.004
+  low_pass_alpha: 0.2
