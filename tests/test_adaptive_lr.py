@@ -435,3 +435,95 @@ def test_state_dict_survives_torch_save_and_a_weights_only_load(tmp_path):
     assert torch.equal(twin.detach(), weight.detach()) and torch.equal(
         loaded.learning_rates[0], optimizer.learning_rates[0]
     )
+
+
+# refused groups and state, whole steps --------------------------------------------------------
+def two_groups():
+    """One single-network group and one of three networks, each with a gradient to step on."""
+    single = torch.nn.Parameter(torch.tensor([0.3, -0.2], dtype=torch.float64))
+    batched = torch.nn.Parameter(torch.zeros(3, 2, dtype=torch.float64))
+    optimizer = AdaptiveLR([single])
+    optimizer.add_param_group({"params": [batched], "num_networks": 3, "seed": [4, 5, 6]})
+    single.grad, batched.grad = torch.ones_like(single), torch.ones_like(batched)
+    return optimizer, single, batched
+
+
+def snapshot(optimizer, *parameters):
+    return copy.deepcopy(optimizer.state_dict()), [p.detach().clone() for p in parameters]
+
+
+def test_a_refused_param_group_is_not_added():
+    optimizer, single, batched = two_groups()
+    extra = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))
+    for bad in ({"beta": 7.0}, {"num_networks": 0}, {"lr": -1.0}, {"seed": -3}):
+        with pytest.raises(ValueError, match="Invalid"):
+            optimizer.add_param_group({"params": [extra], **bad})
+    assert len(optimizer.param_groups) == 2
+    optimizer.step(errors=torch.full((3, 2), 0.01, dtype=torch.float64))  # later steps work
+    assert all(torch.equal(p.grad, torch.ones_like(p)) for p in (single, batched))
+    assert all(rate is not None for rate in optimizer.learning_rates)
+
+
+@pytest.mark.parametrize("fault", ["errors of the wrong shape", "a setting edited to a bad value", "active"])
+def test_a_step_that_is_refused_changes_no_group(fault):
+    """A step checks every group before it changes any: a refused step leaves the weights, rates and rule
+    state of all groups as they were, and the next good step goes on."""
+    optimizer, single, batched = two_groups()
+    good = torch.full((3, 2), 0.01, dtype=torch.float64)
+    optimizer.step(errors=good)
+    before = snapshot(optimizer, single, batched)
+    errors, active = good, None
+    if fault == "errors of the wrong shape":  # fine for the groups that have stepped, not for a new one of 3
+        optimizer.add_param_group({"params": [torch.nn.Parameter(torch.zeros(3, 1))], "num_networks": 3})
+        errors = torch.full((6,), 0.01, dtype=torch.float64)
+    elif fault == "a setting edited to a bad value":
+        optimizer.param_groups[1]["beta"] = 7.0
+    else:
+        active = torch.ones(3, dtype=torch.bool)  # fine for three networks, not for the single one
+    with pytest.raises(ValueError):
+        optimizer.step(active=active, errors=errors)
+    after = snapshot(optimizer, single, batched)
+    optimizer.param_groups[1]["beta"] = 0.0015
+    assert all(torch.equal(a, b) for a, b in zip(before[1], after[1], strict=True))
+    for state, again in zip(before[0]["state"].values(), after[0]["state"].values(), strict=True):
+        assert all(torch.equal(state[key], again[key]) for key in state)
+    optimizer.step(errors=good)
+    assert not torch.equal(single.detach(), before[1][0]) and not torch.equal(batched.detach(), before[1][1])
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("eta", torch.zeros(2, dtype=torch.float64), r"'eta' of parameter 0 must be of the group's network shape"),
+        ("eta", torch.tensor(-1.0, dtype=torch.float64), r"'eta' .* must be finite and >= 0"),
+        ("eta", torch.tensor(math.nan, dtype=torch.float64), r"'eta' .* must be finite and >= 0"),
+        ("eta", torch.tensor(True), r"'eta' .* must be a floating-point tensor"),
+        ("errors", torch.zeros(2, 2, dtype=torch.float64), r"'errors' .* of shape \(\*\(\), K\)"),
+        ("errors", torch.zeros(0, dtype=torch.float64), r"'errors' .* K >= 1"),
+        ("run_down", torch.tensor(1.5), r"'run_down' .* integer counts >= 0"),
+        ("step", torch.tensor(-1), r"'step' .* integer counts >= 0"),
+        ("window_steps", torch.zeros(3, dtype=torch.int64), r"'window_steps' .* network shape"),
+    ],
+)
+def test_a_bad_rule_state_is_refused_at_load(key, value, message):
+    model, inputs, desired = linear_problem()
+    optimizer = AdaptiveLR(model.parameters())
+    run(optimizer, model, closure_for(model, optimizer, inputs, desired), 3)
+    state_dict = copy.deepcopy(optimizer.state_dict())
+    state_dict["state"][0][key] = value
+    fresh = AdaptiveLR(model.parameters())
+    with pytest.raises(ValueError, match=message):
+        fresh.load_state_dict(state_dict)
+    assert not fresh.state  # nothing was loaded
+
+
+def test_a_loaded_state_with_float_counters_resumes():
+    """torch casts every state tensor but "step" to the parameters' dtype: integral float counters load."""
+    model, inputs, desired = linear_problem()
+    optimizer = AdaptiveLR(model.parameters())
+    run(optimizer, model, closure_for(model, optimizer, inputs, desired), 3)
+    state_dict = copy.deepcopy(optimizer.state_dict())
+    state_dict["state"][0]["step"] = state_dict["state"][0]["step"].double()
+    loaded = AdaptiveLR(copy.deepcopy(model).parameters())
+    loaded.load_state_dict(state_dict)
+    assert all(loaded.state_dict()["state"][0][key].dtype == torch.int64 for key in ("step", "run_up"))

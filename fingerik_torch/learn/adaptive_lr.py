@@ -151,29 +151,40 @@ class AdaptiveLR(torch.optim.Optimizer):
         seed_keys(group["seed"], networks)
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
+        """As torch's, after checking the group's settings (with the defaults it does not set): a group
+        that is refused is not added."""
+        if isinstance(param_group, dict):
+            self._check_group({**self.defaults, **param_group})
         super().add_param_group(param_group)
-        self._check_group(self.param_groups[-1])
 
     # state ------------------------------------------------------------------------------------
     def _state(self, group: dict[str, Any]) -> dict[str, Tensor]:
-        """The group's rule state, kept under its first parameter (as LBFGS does)."""
-        return self.state[group["params"][0]]
+        """The group's rule state, kept under its first parameter (as LBFGS does); empty before its first
+        step (reading it adds no entry to ``state``)."""
+        return self.state.get(group["params"][0], {})
 
-    def _init_state(self, group: dict[str, Any], errors: Tensor) -> dict[str, Tensor]:
-        first = group["params"][0]
-        shape = () if group["num_networks"] is None else (group["num_networks"],)
+    @staticmethod
+    def _network_shape(group: dict[str, Any]) -> tuple[int, ...]:
+        return () if group["num_networks"] is None else (group["num_networks"],)
+
+    def _check_parameters(self, group: dict[str, Any]) -> None:
+        shape = self._network_shape(group)
         for p in group["params"]:
             if shape and (p.dim() == 0 or p.shape[0] != shape[0]):
                 raise ValueError(
                     f"with num_networks={shape[0]} every parameter needs a leading dim {shape[0]}, got {tuple(p.shape)}"
                 )
+
+    def _initial_state(self, group: dict[str, Any], errors: Tensor) -> dict[str, Tensor]:
+        """The rule state before the group's first step (S_e(0) = 0), for ``errors`` of its first step."""
+        first = group["params"][0]
+        shape = self._network_shape(group)
         if shape and (errors.dim() < 2 or errors.shape[0] != shape[0]):
             raise ValueError(
                 f"with num_networks={shape[0]} errors must have shape ({shape[0]}, ..., K), got {tuple(errors.shape)}"
             )
         components = errors[0].numel() if shape else errors.numel()
-        state = self._state(group)
-        state.update(RateState.zeros(shape, components, first)._asdict())  # S_e(0) = 0
+        state = RateState.zeros(shape, components, first)._asdict()
         state["step"] = torch.zeros(shape, dtype=torch.int64, device=first.device)  # per network; the xi counter
         return state
 
@@ -186,12 +197,15 @@ class AdaptiveLR(torch.optim.Optimizer):
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """As torch's, after checking the loaded hyper-parameters and rule state (``ValueError`` naming
-        what is wrong), then restores the int64 counters that torch casts to the parameters' dtype."""
-        for group in state_dict["param_groups"]:
+        what is wrong: a missing setting, a state that is not the rule's tensors of the group's network
+        shape), then restores the int64 counters that torch casts to the parameters' dtype."""
+        groups = state_dict["param_groups"]
+        for group in groups:
             missing = sorted(set(self.defaults) - set(group))
             if missing:
                 raise ValueError(f"AdaptiveLR state_dict: a param group lacks {missing}")
             self._check_group(group)
+        owners = {index: group for group in groups for index in group["params"]}
         for index, state in state_dict["state"].items():
             wrong = sorted(key for key in _STATE_KEYS if not isinstance(state.get(key), Tensor))
             if state and (wrong or set(state) != set(_STATE_KEYS)):
@@ -199,13 +213,48 @@ class AdaptiveLR(torch.optim.Optimizer):
                     f"AdaptiveLR state_dict: the state of parameter {index} must be empty or hold the tensors "
                     f"{_STATE_KEYS}; got keys {sorted(state)}, not tensors or missing: {wrong}"
                 )
+            if state and index in owners:
+                self._check_state(index, state, self._network_shape(owners[index]))
         super().load_state_dict(state_dict)
-        for state in self.state.values():
-            for name in _COUNTERS:
+        for group in self.param_groups:
+            state = self._state(group)
+            for name in ("step", *_COUNTERS):
                 if name in state:
                     state[name] = state[name].to(torch.int64)
-        for group in self.param_groups:
+            if "step" in state:  # torch leaves "step" where it was saved
+                state["step"] = state["step"].to(group["params"][0].device)
             group["lr"] = self._live(group["lr"])
+
+    @staticmethod
+    def _check_state(index: object, state: dict[str, Tensor], shape: tuple[int, ...]) -> None:
+        """The rule state of a group of network shape ``shape``: floats and counters of that shape, errors
+        ``(*shape, K)``; ``ValueError`` naming the entry and what was expected."""
+
+        def fail(name: str, expected: str) -> None:
+            value = state[name]
+            raise ValueError(
+                f"AdaptiveLR state_dict: {name!r} of parameter {index} must be {expected}, got {value.dtype} "
+                f"of shape {tuple(value.shape)}"
+            )
+
+        for name in ("eta", "window_change", "errors"):
+            value = state[name]
+            if not value.is_floating_point():
+                fail(name, "a floating-point tensor")
+            if not bool(value.isfinite().all()) or (name != "errors" and not bool((value >= 0).all())):
+                fail(name, "finite" + ("" if name == "errors" else " and >= 0"))
+        for name in ("step", *_COUNTERS):
+            value = state[name]
+            if value.is_complex() or value.dtype == torch.bool or not bool((value >= 0).all()):
+                fail(name, "a tensor of integer counts >= 0")
+            if value.is_floating_point() and not bool((value == value.round()).all()):
+                fail(name, "a tensor of integer counts >= 0")
+        for name in ("eta", "window_change", "step", *_COUNTERS):
+            if state[name].shape != shape:
+                fail(name, f"of the group's network shape {shape}")
+        errors = state["errors"]
+        if errors.dim() != len(shape) + 1 or errors.shape[:-1] != shape or errors.shape[-1] == 0:
+            fail("errors", f"of shape (*{shape}, K) with K >= 1 error components")
 
     @staticmethod
     def _live(rate: Any) -> Any:
@@ -241,12 +290,21 @@ class AdaptiveLR(torch.optim.Optimizer):
         if not isinstance(errors, Tensor) or errors.dim() == 0 or errors.numel() == 0:
             got = tuple(errors.shape) if isinstance(errors, Tensor) else type(errors).__name__
             raise ValueError(f"errors must be a tensor (..., K) with K >= 1 errors in metres, got {got}")
-        for group in self.param_groups:
-            self._step_group(group, errors.detach(), active)
+        # every group is checked and its step computed before any group changes: a step is whole or not at all
+        steps = [self._group_step(group, errors.detach(), active) for group in self.param_groups]
+        for group, (state, moved) in zip(self.param_groups, steps, strict=True):
+            self._apply(group, state, moved)
         return loss
 
-    def _step_group(self, group: dict[str, Any], errors: Tensor, active: Tensor | None) -> None:
-        state = self._state(group) if "step" in self._state(group) else self._init_state(group, errors)
+    def _group_step(
+        self, group: dict[str, Any], errors: Tensor, active: Tensor | None
+    ) -> tuple[dict[str, Tensor], Tensor]:
+        """The group's rule state after this step and the networks that move, checked and computed without
+        changing the optimizer or the parameters."""
+        self._check_parameters(group)
+        state = self._state(group)
+        if "step" not in state:
+            state = self._initial_state(group, errors)
         shape = state["eta"].shape
         flat = errors.to(state["eta"].dtype).reshape(*shape, -1)  # (B?, K): all e_k of each network
         if flat.shape != state["errors"].shape:
@@ -266,10 +324,14 @@ class AdaptiveLR(torch.optim.Optimizer):
         keys = seed_keys(group["seed"], group["num_networks"], flat.device)
         xi = counter_uniform(keys, state["step"]).to(flat.dtype)
         settings = RateSettings(**{name: group[name] for name in _RULE_SETTINGS})
-        new, state["step"], moved = rate_step(old, state["step"], flat, xi, settings, active)
-        state.update(new._asdict())
-        group["lr"] = self._live(new.eta)
+        new, steps, moved = rate_step(old, state["step"], flat, xi, settings, active)
+        return {**new._asdict(), "step": steps}, moved
+
+    def _apply(self, group: dict[str, Any], state: dict[str, Tensor], moved: Tensor) -> None:
+        """Write a step of ``_group_step``: the rule state, the live rate and the weights (eqs 23-25)."""
+        self.state[group["params"][0]].update(state)
+        group["lr"] = self._live(state["eta"])
         for p in group["params"]:
             if p.grad is not None:
-                lead = (-1,) + (1,) * (p.dim() - 1) if shape else ()
-                p.copy_(torch.where(moved.reshape(lead), p - new.eta.reshape(lead) * p.grad, p))  # eqs 23-25
+                lead = (-1,) + (1,) * (p.dim() - 1) if moved.dim() else ()
+                p.copy_(torch.where(moved.reshape(lead), p - state["eta"].reshape(lead) * p.grad, p))
