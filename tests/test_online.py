@@ -7,6 +7,7 @@ import torch
 
 from fingerik_torch import CoupledFinger, Hand, IKResult, PaperMLP, Status, paper_trajectory, solve_online
 from fingerik_torch.kinematics import fingertip
+from fingerik_torch.urdf import load_hand, load_urdf
 
 TOLERANCE = 5e-4
 # From flexion towards extension. Started at the extended end (the default range), the paper's
@@ -169,6 +170,10 @@ def test_optimizer_options_reach_the_optimizer():
         ({"tolerance": 0.0}, ValueError, "tolerance"),
         ({"max_iterations": -1}, ValueError, "max_iterations"),
         ({"seed": [1, 2]}, ValueError, "one per network"),
+        ({"seed": 1.5}, ValueError, r"seed must be an int in \[0, 2\*\*64\) .* got 1\.5"),
+        ({"seed": [1.5]}, ValueError, r"one int per network \(1 here\), got \[1\.5\]"),
+        ({"seed": "7"}, ValueError, "seed must be an int"),
+        ({"seed": True}, ValueError, "seed must be an int"),
         ({"optimizer_options": {"beta": 2.0}}, ValueError, "Invalid beta value"),
         ({"optimizer_options": {"seed": 3}}, ValueError, "sets them"),
         ({"optimizer_options": {"gamma": 3}}, TypeError, "gamma"),
@@ -180,6 +185,20 @@ def test_bad_inputs_raise(kwargs, error, match):
     arguments = {"targets": torch.tensor([[0.05, 0.05]], dtype=torch.float64), **kwargs}
     with pytest.raises(error, match=match):
         solve_online(CoupledFinger("index"), **arguments)
+
+
+@pytest.mark.parametrize("load", [load_urdf, load_hand], ids=["load_urdf", "load_hand"])
+def test_other_models_are_refused_naming_what_is_accepted(load):
+    """The network learns the paper's closed-form finger; a URDF finger or a tree is solve_dls's."""
+    with pytest.raises(TypeError, match=r"a CoupledFinger or a Hand .* got (PlanarFinger|KinematicTree); .*solve_dls"):
+        solve_online(load("index"), torch.tensor([[0.05, 0.05]], dtype=torch.float64))
+
+
+def test_a_numpy_integer_seed_is_an_int():
+    numpy = pytest.importorskip("numpy", reason="numpy integer seeds")
+    targets = torch.tensor([[0.05, 0.05]], dtype=torch.float64)
+    ours = solve_online(CoupledFinger("index"), targets, seed=numpy.int64(3), max_iterations=20)
+    assert torch.equal(ours.theta, solve_online(CoupledFinger("index"), targets, seed=3, max_iterations=20).theta)
 
 
 def test_results_are_ordinary_tensors_autograd_can_use():

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
@@ -108,8 +109,18 @@ class OnlineResult(IKResult):
         return {name: value for name, value in values.items() if value is not None}
 
 
+def _is_integer(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 def _network_seeds(seed: int | Sequence[int], count: int) -> list[int]:
-    seeds = [seed + b for b in range(count)] if isinstance(seed, int) else [int(s) for s in seed]
+    listed = isinstance(seed, Sequence) and not isinstance(seed, str)
+    if not (_is_integer(seed) or (listed and all(_is_integer(s) for s in seed))):
+        raise ValueError(
+            f"seed must be an int in [0, 2**64) (networks s, s+1, ...) or one int per network ({count} here), "
+            f"got {seed!r}"
+        )
+    seeds = [int(seed) + b for b in range(count)] if _is_integer(seed) else [int(s) for s in seed]
     if len(seeds) != count:
         raise ValueError(f"seed must be an int or {count} ints, one per network, got {len(seeds)}")
     if not all(0 <= s < SEED_LIMIT for s in seeds):
@@ -252,6 +263,12 @@ def solve_online(
     Returns:
         An ``OnlineResult``.
     """
+    if not isinstance(finger, CoupledChain):
+        raise TypeError(
+            "solve_online needs the paper's finger, a CoupledFinger or a Hand (the network learns theta1, theta2 "
+            f"through the closed-form FK of eqs 2-4), got {type(finger).__name__}; solve a URDF finger "
+            "(load_urdf) or a KinematicTree (load_hand) with solve_dls"
+        )
     targets = finger.check_targets(targets)
     event = finger.event_shape
     _check_settings(targets, event, tolerance, max_iterations, update)
