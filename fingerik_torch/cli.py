@@ -1,5 +1,5 @@
-"""The ``fingerik`` command line: ``demo``, ``info``, ``draw``, ``solve`` (a file of targets), ``reproduce``,
-``study``, ``benchmark``.
+"""The ``fingerik`` command line: ``demo``, ``info``, ``draw``, ``solve`` (a file of targets), ``retarget``
+(a recording of human hand keypoints), ``reproduce``, ``study``, ``benchmark``.
 
 Bad input (an unknown finger, a negative count, an output path that cannot be written) ends with
 one line ``fingerik: error: ...`` on stderr and exit status 2, never a traceback. Every command writes
@@ -184,7 +184,7 @@ def solve(args: argparse.Namespace) -> int:
     if not summary.failed:
         return 0
     if args.strict:  # the outputs are written all the same, to see which targets failed and why
-        print(f"fingerik: error: {summary.failures()}; the outputs were written", file=sys.stderr)
+        print(f"fingerik: error: {summary.failures()} The outputs were written (--strict).", file=sys.stderr)
         return NOT_SOLVED
     print(f"fingerik: {summary.failures()}", file=sys.stderr)
     return 0
@@ -374,11 +374,18 @@ def _add_benchmark_parser(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(run=benchmark, forward_arguments=True, writes_files=True)
 
 
+def _add_retarget_parser(commands: argparse._SubParsersAction) -> None:
+    from .retarget.command import add_parser
+
+    add_parser(commands)
+
+
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     _add_demo_parser,
     _add_info_parser,
     _add_draw_parser,
     _add_solve_parser,
+    _add_retarget_parser,
     _add_reproduce_parser,
     _add_study_parser,
     _add_benchmark_parser,

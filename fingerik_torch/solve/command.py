@@ -275,13 +275,13 @@ class SolveSummary:
         return ", ".join(f"{name} {count:,}" for name, count in self.counts.items())
 
     def failures(self) -> str:
-        """One sentence on the targets not SOLVED: how many, each status's count and meaning, the hint."""
+        """Sentences on the targets not SOLVED: how many, each status's count and meaning, the millimetre hint."""
         reasons = "; ".join(
             f"{name} {count:,}: {Status[name].explanation}"
             for name, count in self.counts.items()
             if count and name != Status.SOLVED.name
         )
-        return f"{self.failed:,} of {self.total:,} targets were not solved ({reasons}){self.unit_hint}"
+        return f"{self.failed:,} of {self.total:,} targets were not solved ({reasons}){self.unit_hint or '.'}"
 
 
 def _solve_chunk(job: SolveJob, model: _Model, rows: np.ndarray) -> IKResult:
