@@ -303,6 +303,8 @@ def _derivative(kind: str, solver: str):
             return torch.func.jacfwd(theta)(point)
         if kind == "jacrev2":
             return torch.func.jacrev(torch.func.jacrev(theta))(point)
+        if kind == "hessian":
+            return torch.func.hessian(lambda p: theta(p).sum())(point)
         targets = point.clone().requires_grad_()
         (gradient,) = torch.autograd.grad(theta(targets).sum(), targets, create_graph=True)
         gradient.sum().backward()
@@ -350,6 +352,76 @@ def _one_line_naming(name: str):
         assert code == 2 and len(lines) == 1 and lines[0].startswith("fingerik: error: ") and name in lines[0], lines
 
     return check
+
+
+def _gradient_at_bounds(case: str):
+    """d theta / d p ``(D, *target)`` of a SOLVED target with joints at their limits, and the held joints:
+    ``"locked"``, a finger whose theta2 has lower = upper = 0.8; ``"resting"``, coupled_hand with the ring
+    finger on its lower limit (0) and the little finger on its upper one (1.47)."""
+
+    def run(_):
+        if case == "locked":
+            from fingerik_torch import FingerSpec
+
+            finger = CoupledFinger(FingerSpec("locked", INDEX.lengths, INDEX.coupling, limits=((-1, 1), (0.8, 0.8))))
+            targets = finger(torch.tensor([0.3, 0.8], dtype=F64))
+            return torch.func.jacrev(lambda p: solve_dls(finger, p).theta)(targets), [1]
+        model = load_hand("coupled_hand")
+        lower, upper = model.limits.T
+        joints = lower + 0.4 * (upper - lower)
+        joints[2], joints[3] = lower[2], upper[3]
+        return torch.func.jacrev(lambda p: solve_dls(model, p).theta)(model(joints)), [2, 3]
+
+    return run
+
+
+def _held_joints_get_zero(result) -> None:
+    """The held joints' rows are 0 (one-sided where a joint rests on its limit); the free joints' are not."""
+    jacobian, held = result
+    free = [j for j in range(jacobian.shape[0]) if j not in held]
+    assert bool(jacobian.isfinite().all()) and bool((jacobian[held] == 0).all())
+    assert bool((jacobian[free].flatten(1) != 0).any(-1).all())
+
+
+def _refused_group_not_added(_):
+    net = PaperMLP(generator=torch.Generator().manual_seed(0))
+    optimizer = AdaptiveLR([net.w_hidden])
+    with pytest.raises(ValueError, match="Invalid beta value: 7"):
+        optimizer.add_param_group({"params": [net.w_output], "beta": 7.0})
+    optimizer.step(_closure(net, optimizer))  # the later steps work
+    return optimizer
+
+
+def _one_group(optimizer) -> None:
+    assert len(optimizer.param_groups) == 1
+    _rates_set_and_finite(optimizer)
+
+
+def _step_refused_by_a_later_group(_):
+    """A group added after a step, of 3 networks, refuses this step's errors: the first group must not move."""
+    net = PaperMLP(generator=torch.Generator().manual_seed(0))
+    optimizer = AdaptiveLR(net.parameters())
+    closure = _closure(net, optimizer)
+    optimizer.step(closure)
+    before = [p.detach().clone() for p in net.parameters()], optimizer.param_groups[0]["lr"].clone()
+    optimizer.add_param_group({"params": [torch.nn.Parameter(torch.zeros(3, 2, dtype=F64))], "num_networks": 3})
+    with pytest.raises(ValueError, match=r"with num_networks=3 errors must have shape \(3, \.\.\., K\)"):
+        optimizer.step(closure)
+    return before, [p.detach().clone() for p in net.parameters()], optimizer.param_groups[0]["lr"]
+
+
+def _nothing_moved(result) -> None:
+    (weights, rate), after, rate_after = result
+    assert all(torch.equal(a, b) for a, b in zip(weights, after, strict=True)) and torch.equal(rate, rate_after)
+
+
+def _online(finger_of, **options):
+    def run(_):
+        from fingerik_torch import solve_online
+
+        return solve_online(finger_of(), torch.tensor([[0.05, 0.05]], dtype=F64), max_iterations=5, **options)
+
+    return run
 
 
 def _cuda_row(run, expected, row_id):
@@ -408,6 +480,10 @@ ROWS = [
     pytest.param(
         _derivative("create_graph", "dls"), Raises(NotImplementedError, "second derivatives"), id="dls-create-graph"
     ),
+    pytest.param(_derivative("hessian", "dls"), Raises(NotImplementedError, "second derivatives"), id="dls-hessian"),
+    # joints at their limits: held, gradient 0 (one-sided on a resting limit), the free joints' block alone
+    pytest.param(_gradient_at_bounds("locked"), _held_joints_get_zero, id="dls-gradient-locked-joint"),
+    pytest.param(_gradient_at_bounds("resting"), _held_joints_get_zero, id="dls-gradient-joint-on-its-limit"),
     # targets in millimetres: UNREACHABLE, and the strict error says so
     pytest.param(
         lambda _: solve_exact(_finger(), torch.tensor([[30.0, 70.0]], dtype=F64), strict=True),
@@ -432,7 +508,7 @@ ROWS = [
     ),
     pytest.param(
         lambda _: solve_dls(load_hand("coupled_hand"), _hand_targets()[:, :4]),
-        Raises(ValueError, r"targets must have shape \(\.\.\., 5, d\) = one position per tip"),
+        Raises(ValueError, r"targets must have shape \(\.\.\., 5, 3\) = one position per tip"),
         id="hand-dls-shape",
     ),
     pytest.param(
@@ -674,6 +750,20 @@ ROWS = [
         Raises(ValueError, "Invalid beta"),
         id="adaptive-lr-bad-beta",
     ),
+    pytest.param(
+        _load_garbled_state(lambda sd: sd["state"][0].update(eta=torch.zeros(3, dtype=F64))),
+        Raises(
+            ValueError, r"'eta' of parameter 0 must be of the group's network shape \(\), got torch.float64 of shape"
+        ),
+        id="adaptive-lr-eta-wrong-shape",
+    ),
+    pytest.param(
+        _load_garbled_state(lambda sd: sd["state"][0].update(run_up=torch.tensor(0.5))),
+        Raises(ValueError, "'run_up' of parameter 0 must be a tensor of integer counts >= 0"),
+        id="adaptive-lr-fractional-counter",
+    ),
+    pytest.param(_refused_group_not_added, _one_group, id="adaptive-lr-refused-group-not-added"),
+    pytest.param(_step_refused_by_a_later_group, _nothing_moved, id="adaptive-lr-no-partial-step"),
     # seeds past 2**63, rates that could stick
     pytest.param(_cli_exit("reproduce", "--seed", str(2**64)), _one_line_usage_error, id="reproduce-seed-2-64"),
     pytest.param(
@@ -688,6 +778,22 @@ ROWS = [
     pytest.param(_zero_then_nonzero_errors, _eta0_from_first_nonzero, id="adaptive-lr-zero-first-errors"),
     pytest.param(_one_non_finite_step(NAN), _rates_set_and_finite, id="adaptive-lr-nan-errors"),
     pytest.param(_one_non_finite_step(INF), _rates_set_and_finite, id="adaptive-lr-inf-errors"),
+    # the online learner: its seeds and the fingers it trains on
+    pytest.param(
+        _online(_finger, seed=1.5),
+        Raises(ValueError, r"seed must be an int in \[0, 2\*\*64\) .* got 1\.5"),
+        id="online-seed-float",
+    ),
+    pytest.param(
+        _online(lambda: load_urdf("index")),
+        Raises(TypeError, r"a CoupledFinger or a Hand .* got PlanarFinger; solve a URDF finger .* with solve_dls"),
+        id="online-urdf-finger",
+    ),
+    pytest.param(
+        _online(lambda: load_hand("coupled_hand")),
+        Raises(TypeError, r"a CoupledFinger or a Hand .* got KinematicTree"),
+        id="online-kinematic-tree",
+    ),
 ]
 
 

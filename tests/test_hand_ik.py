@@ -98,7 +98,12 @@ def test_joint_limits_are_never_violated(models, name, seed, scale, offset):
     result = solve_dls(model, targets, max_iterations=30)
     assert within_limits(model, result.theta)
     assert bool(result.error.isfinite().all()) and not bool(result.theta.isnan().any())
-    assert set(result.status.tolist()) <= {Status.SOLVED, Status.UNREACHABLE, Status.NOT_CONVERGED}
+    assert set(result.status.tolist()) <= {
+        Status.SOLVED,
+        Status.UNREACHABLE,
+        Status.NOT_CONVERGED,
+        Status.LOCAL_MINIMUM,
+    }
 
 
 def test_unreachable_target_gets_the_least_squares_best(models):
@@ -107,7 +112,7 @@ def test_unreachable_target_gets_the_least_squares_best(models):
     weights = torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0], dtype=F64)  # the index finger alone
     targets = torch.tensor([[0.02, 0.03, 0.15]], dtype=F64).expand(1, 5, 3).clone()
     result = solve_dls(model, targets, weights=weights)
-    assert result.status.tolist() == [Status.UNREACHABLE]
+    assert result.status.tolist() == [Status.LOCAL_MINIMUM]  # within the chain's reach: not proven unreachable
     lower, upper = model.limits[0].tolist()
     scan = model.joints(torch.zeros(20001, model.dof, dtype=F64)).new_zeros(20001, model.dof)
     scan[:, 0] = torch.linspace(lower, upper, 20001, dtype=F64)
@@ -185,7 +190,7 @@ def test_restarts_help_a_redundant_hand(models):
     model = models["hand16"]
     targets = model(inside(model, 40, seed=7))
     start = model.limits[:, 0].expand(40, -1).clone()
-    single = solve_dls(model, targets, initial=start)
+    single = solve_dls(model, targets, initial=start, restarts=1)
     several = solve_dls(model, targets, initial=start, restarts=4)
     assert single.counts()["SOLVED"] < 30 and several.counts()["SOLVED"] == 40
     solved = single.solved
@@ -202,7 +207,7 @@ def test_restarts_on_unbounded_joints(models, name):
     minimum of the distance (e.g. a fold beyond theta2*); new starts in [-pi, pi] find the target."""
     model = models[name] if name in models else Hand().to_tree()
     targets = model(inside(model, 100, seed=8))
-    single, several = solve_dls(model, targets), solve_dls(model, targets, restarts=4)
+    single, several = solve_dls(model, targets, restarts=1), solve_dls(model, targets, restarts=4)
     assert single.counts()["SOLVED"] < several.counts()["SOLVED"]
     assert several.counts()["SOLVED"] >= 97
 
@@ -235,7 +240,7 @@ def test_bad_arguments(models):
         solve_dls(model, targets, weights=torch.tensor([1.0, math.nan, 1.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match=r"weights must have shape \(5,\) or \(\.\.\., 5\)"):
         solve_dls(model, targets, weights=torch.ones(3))
-    with pytest.raises(ValueError, match=r"targets must have shape \(\.\.\., 5, d\)"):
+    with pytest.raises(ValueError, match=r"targets must have shape \(\.\.\., 5, 3\)"):
         solve_dls(model, targets[:, :4])
     with pytest.raises(TypeError, match="float32 or float64"):
         solve_dls(model, targets.to(torch.int64))
@@ -291,7 +296,7 @@ def test_chunks_stream_and_each_target_counts_its_own_iterations(models):
     streamed = solve_dls(model, targets, chunk_size=7)
     assert torch.equal(streamed.status, whole.status) and torch.equal(streamed.iterations, whole.iterations)
     torch.testing.assert_close(streamed.theta, whole.theta, rtol=0, atol=1e-7)  # rounding: LAPACK or unrolled
-    capped = solve_dls(model, targets, max_iterations=3, chunk_size=7)
+    capped = solve_dls(model, targets, max_iterations=3, chunk_size=7, restarts=1)
     assert int(capped.iterations.max()) == 3 and bool(capped.failed.any())
     assert bool((capped.status[capped.failed] == Status.NOT_CONVERGED).all())
     untouched = solve_dls(model, targets, max_iterations=0)

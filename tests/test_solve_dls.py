@@ -120,8 +120,11 @@ def test_respects_joint_limits(generator):
     lower, upper = finger.limits[:, 0], finger.limits[:, 1]
     assert bool(((result.theta >= lower) & (result.theta <= upper)).all())
     assert bool(result.solved[:200].all())
-    # the targets outside the limited workspace end at a constrained minimum of the error
-    assert result.status[200:].tolist() == [Status.UNREACHABLE] * 3
+    # the targets outside the limited workspace end at a constrained minimum of the error: UNREACHABLE only
+    # where the closed form proves it, LOCAL_MINIMUM otherwise
+    assert not bool(result.solved[200:].any())
+    proven = result.status == Status.UNREACHABLE
+    assert not bool(finger.is_reachable(targets)[proven].any())
     assert bool((result.error[200:] > 1e-4).all())
 
 
@@ -144,14 +147,14 @@ def test_unreachable_without_is_reachable_stalls():
     finger = PlainFinger(INDEX)
     targets = torch.tensor([[0.3, 0.0], [0.04, 0.07]], dtype=torch.float64)
     result = solve_dls(finger, targets)
-    assert result.status.tolist() == [Status.UNREACHABLE, Status.SOLVED]
-    assert int(result.iterations[0]) < 200
+    assert result.status.tolist() == [Status.LOCAL_MINIMUM, Status.SOLVED]  # nothing proves it unreachable
+    assert int(result.iterations[0]) <= 100 * (1 + DLSSettings().restart_patience)  # restarts stop early
 
 
 def test_iteration_cap_and_frozen_targets(generator):
     finger = CoupledFinger(INDEX)
     targets = finger(branch_theta(finger, generator, 500))
-    capped = solve_dls(finger, targets, max_iterations=2)
+    capped = solve_dls(finger, targets, max_iterations=2, restarts=1)
     assert int(capped.iterations.max()) == 2
     assert bool((capped.status[~capped.solved] == Status.NOT_CONVERGED).all()) and bool(capped.failed.any())
     short, long = solve_dls(finger, targets, max_iterations=60), solve_dls(finger, targets, max_iterations=200)
@@ -277,7 +280,7 @@ def test_restarts_recover_targets_a_start_misses(generator):
     finger = CoupledFinger(INDEX)
     targets = finger(branch_theta(finger, generator, 200))
     start = branch_theta(finger, generator, 200)
-    single = solve_dls(finger, targets, initial=start)
+    single = solve_dls(finger, targets, initial=start, restarts=1)
     several = solve_dls(finger, targets, initial=start, restarts=4)
     assert single.counts()["SOLVED"] < several.counts()["SOLVED"] == 200
     assert torch.equal(several.theta[single.solved], single.theta[single.solved])
@@ -291,6 +294,6 @@ def test_status_names_in_the_result():
     result = solve_dls(finger, torch.tensor([[0.05, 0.05], [0.3, 0.0], [math.nan, 0.0]], dtype=torch.float64))
     assert result.status_names().tolist() == ["SOLVED", "UNREACHABLE", "INVALID"]
     assert "status=[SOLVED, UNREACHABLE, INVALID]" in repr(result) and "UNREACHABLE=1" in repr(result)
-    assert result.counts() == {"SOLVED": 1, "UNREACHABLE": 1, "INVALID": 1, "NOT_CONVERGED": 0}
+    assert result.counts() == {"SOLVED": 1, "UNREACHABLE": 1, "INVALID": 1, "NOT_CONVERGED": 0, "LOCAL_MINIMUM": 0}
     assert f"{Status.UNREACHABLE}" == str(Status.UNREACHABLE) == "UNREACHABLE"
     assert "metres" in Status.UNREACHABLE.explanation

@@ -33,7 +33,7 @@ from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
 from ..status import Status
 from .implicit import attach_implicit_gradient, needs_gradient
-from .lm import solve_model
+from .lm import IMPROVEMENT, limits_in, model_extent, solve_model
 from .result import IKResult, default_tolerance
 from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats, tensor_of
 from .structure import random_inside
@@ -56,10 +56,18 @@ class DLSSettings:
         damping_decrease: factor on mu after an accepted step (in (0, 1]).
         damping_min, damping_max: bounds of mu.
         max_iterations: iteration cap per start (0 returns the projected initial guess).
-        tolerance: fingertip error in metres below which a target is SOLVED (None: 1e-9 in float64,
-            1e-6 in float32); for a whole-hand model, the worst tip of non-zero weight.
+        tolerance: fingertip error in metres below which a target is SOLVED; for a whole-hand model, the
+            worst tip of non-zero weight. None: ``result.default_tolerance`` of the targets' dtype and the
+            model's size, max(1e-9 m, 32 eps extent) in float64 and max(1e-6 m, 32 eps extent) in float32,
+            extent the farthest a fingertip reaches from the root (eps = 2.2e-16, 1.2e-7).
         step_tolerance: a projected step shorter than this (radians) ends a target's iteration.
         seed: seeds the random starts of ``restarts`` (the same seed, the same starts).
+        restarts: starts per target at most (>= 1; the ``restarts`` argument overrides it): the targets
+            (whole-hand: the fingers) left unsolved by a start get new starts drawn inside the limits, in
+            rounds of 2, 4, 8, ... starts at once. The default 16 costs little where few targets fail.
+        restart_patience: a target (whole-hand: a finger) stops restarting after this many starts in a
+            row that did not lower its best residual (an unreachable target that no bound proves so); one
+            proven unreachable is never restarted.
         chunk_size: whole-hand targets iterated at a time (None: 2^13 on CPU, 2^20 on CUDA); finished
             targets make room for the next ones (``fingerik_torch.solve.lm``).
         jacobian: whole-hand models: ``"model"`` (``model.jacobian``) or ``"differences"`` (grouped
@@ -76,6 +84,8 @@ class DLSSettings:
     tolerance: float | None = None
     step_tolerance: float = 1e-13
     seed: int = 0
+    restarts: int = 16
+    restart_patience: int = 4
     chunk_size: int | None = None
     jacobian: str = "model"
 
@@ -96,6 +106,8 @@ class DLSSettings:
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2**63):
             raise ValueError(f"DLSSettings.seed must be an int in [0, 2^63), got {self.seed!r}")
         check_count("DLSSettings.chunk_size", self.chunk_size, minimum=1, optional=True)
+        check_count("DLSSettings.restarts", self.restarts, minimum=1)
+        check_count("DLSSettings.restart_patience", self.restart_patience, minimum=1)
         if self.jacobian not in ("model", "differences"):
             raise ValueError(f"DLSSettings.jacobian must be 'model' or 'differences', got {self.jacobian!r}")
 
@@ -115,7 +127,7 @@ def solve_dls(
     *,
     weights: Tensor | None = None,
     initial: Tensor | None = None,
-    restarts: int = 1,
+    restarts: int | None = None,
     strict: bool = False,
     settings: DLSSettings | None = None,
     **options: Any,
@@ -131,9 +143,11 @@ def solve_dls(
         initial: starting joints, ``(..., 2)`` / ``(..., F, 2)`` for a finger or ``(..., D)`` for a
             model (default ``default_initial``: for a model, the middle of each joint's limits),
             projected onto the joint limits; a row with a non-finite entry gets the default.
-        restarts: starts per target (>= 1). After the first, the targets (whole-hand: the fingers)
-            left unsolved restart from joints drawn uniformly inside the limits (``seed``), each
-            keeping its best: SOLVED first, then the lowest residual. ``iterations`` sums all starts.
+        restarts: starts per target at most (>= 1; None: ``settings.restarts``, 16). After the first,
+            the targets (whole-hand: the fingers) left unsolved, and not proven unreachable, restart
+            from joints drawn uniformly inside the limits (``seed``), each keeping its best: SOLVED
+            first, then the lowest residual; ``restart_patience`` ends a finger's restarts early.
+            ``iterations`` sums all starts.
         strict: raise ``ValueError`` if any target is not SOLVED.
         settings: a ``DLSSettings``; ``options`` override its fields by name (``damping``,
             ``max_iterations``, ``tolerance``, ``seed``, ...). Unknown names raise ``TypeError``.
@@ -141,20 +155,24 @@ def solve_dls(
     Returns:
         ``IKResult``: SOLVED where the fingertip error (whole-hand: the worst tip of non-zero weight)
         <= tolerance; INVALID (theta = 0 projected onto the limits) for non-finite targets;
-        UNREACHABLE where ``model.is_reachable`` (if the model has one) says so, or where the
-        iteration stopped at a least-squares minimum of the error above the tolerance (the best
-        point it can reach within the joint limits); NOT_CONVERGED at ``max_iterations``. Every
+        UNREACHABLE where it is proven: outside the finger's workspace by ``is_reachable`` (the
+        closed form of the paper's finger), or, for a whole-hand model, a tip's target farther from
+        its chain's first moving joint than the chain's greatest reach (``structure.reach_bounds``);
+        LOCAL_MINIMUM where the iteration stopped at a least-squares minimum above the tolerance
+        without such a proof (the best found inside the limits); NOT_CONVERGED at ``max_iterations``. Every
         returned joint lies inside its limits. With targets or model parameters that require grad,
         theta carries the implicit gradient (``fingerik_torch.solve.implicit``; first-order reverse
         mode only).
     """
     settings = DLSSettings.of(settings, **options)
-    if not (isinstance(restarts, int) and restarts >= 1):
+    if restarts is None:
+        restarts = settings.restarts
+    if not (isinstance(restarts, int) and not isinstance(restarts, bool) and restarts >= 1):
         raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
     planar = hasattr(model, "event_shape") and hasattr(model, "check_targets")
     if not planar:
         dtype = targets.dtype if isinstance(targets, Tensor) else None
-        tolerance = _tolerance(settings, dtype)
+        tolerance = _tolerance(settings, dtype, model_extent(model))
         result = solve_model(model, targets, weights, initial, restarts, settings, tolerance)
     else:
         missing = [name for name in _FINGER_INTERFACE if not hasattr(model, name)]
@@ -170,15 +188,23 @@ def solve_dls(
     return result.raise_if_failed() if strict else result
 
 
-def _tolerance(settings: DLSSettings, dtype: torch.dtype | None) -> float:
+def _tolerance(settings: DLSSettings, dtype: torch.dtype | None, extent: float | None) -> float:
     if settings.tolerance is not None:
         return settings.tolerance
-    return default_tolerance(dtype) if dtype is not None else default_tolerance(torch.float64)
+    return default_tolerance(dtype or torch.float64, extent)
+
+
+def _planar_extent(finger: Any) -> float | None:
+    """The farthest the finger's tip reaches from its base (r_max), for the default tolerance."""
+    if isinstance(finger, CoupledChain):
+        return float(_FingerConstants.of(finger).r_max.max())
+    reach = getattr(finger, "reach", None)
+    return float(reach[1].detach().max()) if isinstance(reach, tuple) else None
 
 
 # the paper's planar fingers -----------------------------------------------------------------------
 def _limits(finger: Any, like: Tensor) -> tuple[Tensor, Tensor]:
-    limits = finger.limits.to(like.dtype)  # (*fingers, 2 joints, lo/hi)
+    limits = limits_in(finger.limits, like.dtype)  # (*fingers, 2 joints, lo/hi), rounded inwards
     return limits[..., 0], limits[..., 1]
 
 
@@ -295,7 +321,7 @@ def _solve_planar(
     finger: Any, targets: Tensor, initial: Tensor | None, restarts: int, settings: DLSSettings
 ) -> IKResult:
     targets = finger.check_targets(targets)
-    tolerance = _tolerance(settings, targets.dtype)
+    tolerance = _tolerance(settings, targets.dtype, _planar_extent(finger))
     if initial is not None:
         if not isinstance(initial, Tensor) or initial.shape != targets.shape or initial.device != targets.device:
             got = (tuple(initial.shape), str(initial.device)) if isinstance(initial, Tensor) else type(initial).__name__
@@ -305,9 +331,16 @@ def _solve_planar(
             )
         initial = initial.detach().to(targets.dtype)
     detached = targets.detach()
-    if isinstance(finger, CoupledChain) and targets.numel() <= 2 * SCALAR_MAX_TARGETS and restarts == 1:
+    few = isinstance(finger, CoupledChain) and targets.numel() <= 2 * SCALAR_MAX_TARGETS
+    if few:  # a few targets on floats; restarts, where one is needed, by the batched loop
         theta, error, iterations, status = _solve_floats(finger, detached, initial, settings, tolerance)
-    else:
+    restart = (
+        few
+        and restarts > 1
+        and settings.max_iterations > 0
+        and bool(((status == Status.LOCAL_MINIMUM) | (status == Status.NOT_CONVERGED)).any())
+    )
+    if not few or restart:
         theta, error, iterations, status = _solve_batched(finger, detached, initial, restarts, settings, tolerance)
     if needs_gradient(finger, targets):
         theta = attach_implicit_gradient(finger, theta, targets, status)
@@ -345,13 +378,14 @@ def _solve_floats(
         distance = math.hypot(x, y)
         if error <= tolerance:
             statuses.append(Status.SOLVED)
-        elif stalled or not model.r_min <= distance <= model.r_max:
+        elif not model.r_min <= distance <= model.r_max:
             statuses.append(Status.UNREACHABLE)
         else:
-            statuses.append(Status.NOT_CONVERGED)
+            statuses.append(Status.LOCAL_MINIMUM if stalled else Status.NOT_CONVERGED)
     dtype, device, shape = targets.dtype, targets.device, targets.shape[:-1]
     theta = tensor_of(thetas, dtype, targets.shape, device)
-    if dtype != torch.float64:  # the error of the theta returned, rounded to the targets' dtype
+    if dtype != torch.float64:  # rounded inside the limits, and the error of the theta returned
+        theta = _project(theta, *_limits(finger, theta))
         errors = _float_errors(fingers, theta, targets, errors)
     return (
         theta,
@@ -391,22 +425,25 @@ def _solve_batched(
         theta, error, iterations, stalled = run(start)
         generator = torch.Generator().manual_seed(settings.seed)
         batch_shape = goal.shape[: goal.dim() - len(finger.event_shape)]
-        for _ in range(restarts - 1):
-            failed = valid & (error > tolerance)
+        reachable = _reachable(finger, goal)
+        possible = valid if reachable is None else valid & reachable
+        stale = torch.zeros_like(iterations)  # restarts in a row that did not lower a target's error
+        for _ in range(restarts - 1 if settings.max_iterations else 0):
+            failed = possible & (error > tolerance) & (stale < settings.restart_patience)
             if not bool(failed.any()):
                 break
             drawn = random_inside(lower, upper, tuple(batch_shape), generator).to(goal)
             again = run(torch.where(failed[..., None], drawn, theta))
             better = failed & ((again[1] <= tolerance) | (again[1] < error))
+            improved = failed & ((again[1] <= tolerance) | (again[1] < (1.0 - IMPROVEMENT) * error))
+            stale = torch.where(improved, 0, stale + failed.to(stale.dtype))
             theta = torch.where(better[..., None], again[0], theta)
             error, stalled = torch.where(better, again[1], error), torch.where(better, again[3], stalled)
             iterations = iterations + again[2]
-        unreachable = stalled & (error > tolerance)
-        reachable = _reachable(finger, goal)
-        if reachable is not None:
-            unreachable = unreachable | ~reachable
         status = torch.full_like(iterations, Status.NOT_CONVERGED, dtype=torch.int8)
-        status.masked_fill_(unreachable, Status.UNREACHABLE)
+        status.masked_fill_(stalled & (error > tolerance), Status.LOCAL_MINIMUM)
+        if reachable is not None:
+            status.masked_fill_(~reachable, Status.UNREACHABLE)
         status.masked_fill_(error <= tolerance, Status.SOLVED)
         status.masked_fill_(~valid, Status.INVALID)
         error = error.masked_fill(~valid, math.inf)

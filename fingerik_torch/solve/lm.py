@@ -40,12 +40,12 @@ from ..status import Status
 from .implicit import attach_least_squares_gradient, needs_gradient
 from .result import IKResult
 from .spd import solve_spd
-from .structure import Structure, random_inside, structure_of
+from .structure import Structure, random_inside, reach_bounds, structure_of
 
 if TYPE_CHECKING:
     from .dls import DLSSettings
 
-__all__ = ["MODEL_INTERFACE", "default_model_initial", "solve_model"]
+__all__ = ["IMPROVEMENT", "MODEL_INTERFACE", "default_model_initial", "limits_in", "model_extent", "solve_model"]
 
 MODEL_INTERFACE = ("dof", "tip_names", "limits", "jacobian", "joints")
 DEFAULT_CHUNK_SIZE = {"cpu": 1 << 13, "cuda": 1 << 20}
@@ -352,21 +352,38 @@ def _restart(
     chunk: int,
     restarts: int,
     generator: torch.Generator,
+    proven: Tensor,
 ) -> _Outcome:
-    """Up to ``restarts - 1`` new starts for the units left unsolved, each unit keeping its best."""
-    for _ in range(restarts - 1):
-        unsolved = best.error > tolerance  # (C, N)
+    """Up to ``restarts - 1`` new starts inside the limits for the units left unsolved, each unit keeping its
+    best: SOLVED first, then the lowest weighted residual.
+
+    The starts come in rounds, each giving every unit still unsolved 2, 4, 8, ... starts at once (one batched
+    run whatever their number). A unit proven unreachable (``proven`` ``(C, N)``) is not restarted, and a unit
+    stops once ``settings.restart_patience`` starts in a row have not lowered its best residual (by more than
+    ``IMPROVEMENT``): an unreachable target that no bound proves so stops after a few rounds.
+    """
+    stale = torch.zeros_like(proven, dtype=torch.int32)  # (C, N) starts in a row without improvement
+    used, fan = 1, 2
+    while used < restarts and settings.max_iterations:
+        unsolved = (best.error > tolerance) & ~proven & (stale < settings.restart_patience)  # (C, N)
         columns = unsolved.any(0).nonzero()[:, 0]
         if columns.numel() == 0:
             break
-        drawn = random_inside(problem.lower[:, 0], problem.upper[:, 0], (columns.numel(),), generator)
-        redraw = unsolved[:, columns].index_select(0, structure.joint_unit)
-        kept_theta = best.theta.index_select(-1, columns)
+        fan = min(fan, restarts - used)
+        count = columns.numel()
+        replicas = columns.repeat_interleave(fan)
+        drawn = random_inside(problem.lower[:, 0], problem.upper[:, 0], (replicas.numel(),), generator)
+        redraw = unsolved[:, replicas].index_select(0, structure.joint_unit)
+        kept_theta = best.theta.index_select(-1, replicas)
         start = torch.where(redraw, drawn.T.to(kept_theta), kept_theta)
-        trial = _run(model, problem.columns(columns), structure, start, settings, tolerance, chunk, shared=False)
-        # a unit's best: solved first, then the lowest weighted residual
+        trial = _run(model, problem.columns(replicas), structure, start, settings, tolerance, chunk, shared=False)
+        pick = _best_replica(trial, structure, tolerance, count, fan)
         old_cost = best.cost.index_select(-1, columns)
-        better = unsolved[:, columns] & ((trial.error <= tolerance) | (trial.cost < old_cost))
+        solved = pick.error <= tolerance
+        better = unsolved[:, columns] & (solved | (pick.cost < old_cost))
+        improved = solved | (pick.cost < (1.0 - IMPROVEMENT) * old_cost)
+        stale_columns = stale.index_select(-1, columns)
+        stale.index_copy_(-1, columns, torch.where(unsolved[:, columns] & ~improved, stale_columns + fan, 0))
         masks = {
             "theta": better.index_select(0, structure.joint_unit),
             "distance": better.index_select(0, structure.tip_unit),
@@ -375,10 +392,37 @@ def _restart(
             "stalled": better,
         }
         for name, mask in masks.items():
-            merged = torch.where(mask, getattr(trial, name), getattr(best, name).index_select(-1, columns))
+            merged = torch.where(mask, getattr(pick, name), getattr(best, name).index_select(-1, columns))
             getattr(best, name).index_copy_(-1, columns, merged)
-        best.iterations.index_add_(0, columns, trial.iterations)
+        best.iterations.index_add_(0, columns, pick.iterations)
+        used += fan
+        fan *= 2
     return best
+
+
+IMPROVEMENT = 1e-6
+"""A restart improves a unit when it lowers its best weighted residual by more than this fraction."""
+
+
+def _best_replica(trial: _Outcome, structure: Structure, tolerance: float, count: int, fan: int) -> _Outcome:
+    """Per unit, the best of each target's ``fan`` consecutive replicas in ``trial`` (SOLVED first, then the
+    lowest weighted residual); iterations summed over the replicas."""
+    units = trial.cost.shape[0]
+    score = torch.where(trial.error <= tolerance, -1.0, trial.cost).view(units, count, fan)
+    choice = score.argmin(-1, keepdim=True)  # (C, n, 1)
+
+    def gather(values: Tensor, unit: Tensor | None) -> Tensor:
+        index = choice if unit is None else choice.index_select(0, unit)
+        return values.view(*values.shape[:-1], count, fan).gather(-1, index)[..., 0]
+
+    return _Outcome(
+        theta=gather(trial.theta, structure.joint_unit),
+        distance=gather(trial.distance, structure.tip_unit),
+        cost=gather(trial.cost, None),
+        error=gather(trial.error, None),
+        stalled=gather(trial.stalled, None),
+        iterations=trial.iterations.view(count, fan).sum(-1, dtype=torch.int32),
+    )
 
 
 def default_model_initial(model: Any, shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
@@ -398,15 +442,15 @@ def check_model(model: Any) -> None:
         )
 
 
-def _check_targets(model: Any, targets: object) -> Tensor:
+def _check_targets(model: Any, targets: object, dim: int) -> Tensor:
     tips = len(model.tip_names)
     device = model.limits.device
-    expected = f"(..., {tips}, d) = one position per tip {tuple(model.tip_names)} in metres"
+    expected = f"(..., {tips}, {dim}) = one position per tip {tuple(model.tip_names)} in metres"
     if not isinstance(targets, Tensor):
         raise TypeError(f"targets must be a torch.Tensor of shape {expected}, got {type(targets).__name__}")
     if targets.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"targets must be float32 or float64, got {targets.dtype}")
-    if targets.dim() < 2 or targets.shape[-2] != tips:
+    if targets.dim() < 2 or targets.shape[-2] != tips or targets.shape[-1] != dim:
         raise ValueError(f"targets must have shape {expected}, got {tuple(targets.shape)}")
     if targets.device != device:
         raise ValueError(f"targets are on {targets.device} but the model is on {device}; move one with .to()")
@@ -415,17 +459,22 @@ def _check_targets(model: Any, targets: object) -> Tensor:
 
 def _check_weights(weights: object, targets: Tensor) -> Tensor:
     batch, tips = targets.shape[:-2], targets.shape[-2]
+    expected = f"({tips},) or (..., {tips}) broadcasting to the targets' {(*batch, tips)}"
     if weights is None:
         return targets.new_ones(()).expand(*batch, tips)
     if not isinstance(weights, Tensor):
-        weights = torch.as_tensor(weights, dtype=targets.dtype, device=targets.device)
+        try:
+            weights = torch.as_tensor(weights, dtype=targets.dtype, device=targets.device)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(
+                f"weights must be a tensor or a sequence of numbers of shape {expected}, got {weights!r}"
+            ) from None
+    if weights.is_complex():
+        raise TypeError(f"weights must be real numbers, got {weights.dtype}")
     try:
         weights = weights.to(device=targets.device, dtype=targets.dtype).expand(*batch, tips)
     except RuntimeError:
-        raise ValueError(
-            f"weights must have shape ({tips},) or (..., {tips}) broadcasting to the targets' {(*batch, tips)}, "
-            f"got {tuple(weights.shape)}"
-        ) from None
+        raise ValueError(f"weights must have shape {expected}, got {tuple(weights.shape)}") from None
     if not bool((weights.isfinite() & (weights >= 0)).all()):
         raise ValueError("weights must be finite and >= 0 (0 ignores a tip)")
     return weights
@@ -442,6 +491,35 @@ def _check_initial(model: Any, initial: object, targets: Tensor) -> Tensor:
     return initial.detach().to(targets.dtype)
 
 
+def limits_in(limits: Tensor, dtype: torch.dtype) -> Tensor:
+    """``(..., 2)`` (lower, upper) ``limits`` in ``dtype``, rounded inwards: a joint inside them is inside the
+    given limits too (a float32 cast rounds to the nearest, which may lie outside)."""
+    limits = limits.detach()
+    cast = limits.to(dtype)
+    if dtype == limits.dtype:
+        return cast
+    lower, upper = cast.unbind(-1)
+    wide_lower, wide_upper = limits.double().unbind(-1)
+    lower = torch.where(lower.double() < wide_lower, torch.nextafter(lower, torch.full_like(lower, math.inf)), lower)
+    upper = torch.where(upper.double() > wide_upper, torch.nextafter(upper, torch.full_like(upper, -math.inf)), upper)
+    return torch.stack((lower, upper), -1)
+
+
+def model_extent(model: Any) -> float | None:
+    """The greatest distance from the root frame's origin that a tip can reach (metres; None where unknown):
+    the scale of the model's coordinates, for the default tolerance (``result.default_tolerance``)."""
+    bounds = reach_bounds(model)
+    if bounds is None or bounds[1].numel() == 0:
+        return None
+    extent = float((bounds[0].norm(dim=-1) + bounds[1]).max())
+    return extent if math.isfinite(extent) else None
+
+
+_FAR = 1e6
+"""A tip's target farther than this many times the model's extent from its chain's center is moved onto that
+sphere (along the same ray) for the iteration, so that squares never overflow; it is UNREACHABLE either way."""
+
+
 def solve_model(
     model: Any,
     targets: object,
@@ -453,52 +531,65 @@ def solve_model(
 ) -> IKResult:
     """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``)."""
     check_model(model)
-    targets = _check_targets(model, targets)
+    structure = structure_of(model)
+    targets = _check_targets(model, targets, structure.dim)
+    structure = structure.to(targets.device)
     weights = _check_weights(weights, targets)
-    batch, dof = targets.shape[:-2], model.dof
+    batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
+    count = math.prod(batch)
     default = default_model_initial(model, batch, targets.dtype).to(targets.device)
     if initial is None:
         start = default
     else:
         start = _check_initial(model, initial, targets)
         start = torch.where(start.isfinite().all(-1, keepdim=True), start, default)
-    structure = structure_of(model).to(targets.device)
     with torch.no_grad():
-        flat_targets = targets.detach().reshape(-1, *targets.shape[-2:]).permute(1, 2, 0)  # (T, d, N)
-        flat_weights = weights.reshape(-1, weights.shape[-1]).T  # (T, N)
+        flat_targets = targets.detach().reshape(count, tips, structure.dim).permute(1, 2, 0)  # (T, d, N)
+        flat_weights = weights.reshape(count, tips).T  # (T, N)
         finite_tips = flat_targets.isfinite().all(1)  # (T, N)
         valid = (finite_tips | (flat_weights == 0)).all(0)
-        limits = model.limits.to(targets.dtype)
+        limits = limits_in(model.limits, targets.dtype)
         lower, upper = limits[:, :1], limits[:, 1:]  # (D, 1)
-        theta = torch.minimum(torch.maximum(start.reshape(-1, dof).T, lower), upper)  # (D, N)
+        theta = torch.minimum(torch.maximum(start.reshape(count, dof).T, lower), upper)  # (D, N)
         theta = torch.where(valid, theta, torch.minimum(torch.maximum(torch.zeros_like(lower), lower), upper))
-        problem = _Problem(
-            torch.where(finite_tips[:, None], flat_targets, 0.0), flat_weights.sqrt(), flat_weights > 0, lower, upper
-        )
+        goal = torch.where(finite_tips[:, None], flat_targets, 0.0)
+        beyond, far, goal = _beyond_reach(model, structure, goal, finite_tips & (flat_weights > 0))
+        # weights scale the residuals only: each unit's are divided by their largest, so that the damping,
+        # the acceptance and the stall test see the same numbers whatever the weights' scale
+        largest = _by_unit(flat_weights, structure.tip_unit, structure.units, "max").index_select(0, structure.tip_unit)
+        scaled = torch.where(largest > 0, flat_weights / largest, 0.0)
+        problem = _Problem(goal, scaled.sqrt(), flat_weights > 0, lower, upper)
+        proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
         generator = torch.Generator().manual_seed(settings.seed)
-        count = valid.shape[0]
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-        tip_error = torch.full(finite_tips.shape, math.inf, dtype=targets.dtype, device=targets.device)
-        error = torch.full((count,), math.inf, dtype=targets.dtype, device=targets.device)
+        distance = torch.full(finite_tips.shape, math.inf, dtype=targets.dtype, device=targets.device)
         stalled = torch.zeros(count, dtype=torch.bool, device=targets.device)
         iterations = torch.zeros(count, dtype=torch.int32, device=targets.device)
+        measure = torch.ones(count, dtype=torch.bool, device=targets.device)  # measured after the loop
         columns = valid.nonzero()[:, 0]
-        if columns.numel():
+        if columns.numel() and structure.groups:
             every = columns.numel() == count  # the usual case: no copy of the targets
             local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
             outcome = _run(model, local, structure, start, settings, tolerance, chunk, initial is None)
-            outcome = _restart(model, local, structure, outcome, settings, tolerance, chunk, restarts, generator)
+            local_proven = proven if every else proven[:, columns]
+            outcome = _restart(
+                model, local, structure, outcome, settings, tolerance, chunk, restarts, generator, local_proven
+            )
             theta[:, columns], iterations[columns] = outcome.theta, outcome.iterations
-            tip_error[:, columns] = torch.where(finite_tips[:, columns], outcome.distance, math.inf)
-            error[columns] = outcome.error.amax(0) if structure.units else 0.0
+            distance[:, columns] = outcome.distance
             stalled[columns] = (outcome.stalled & (outcome.error > tolerance)).any(0)
-        invalid = (~valid).nonzero()[:, 0]
-        if invalid.numel():
-            tips = model(theta[:, invalid].T).permute(1, 2, 0)
-            distance = (tips - problem.goal[..., invalid]).square().sum(1).sqrt()
-            tip_error[:, invalid] = torch.where(finite_tips[:, invalid], distance, math.inf)
+            measure[columns] = far[:, columns].any(0)  # the loop's goal was moved: measure against the target
+        again = measure.nonzero()[:, 0]
+        if again.numel():  # invalid targets, a model without moving joints, moved goals
+            tips_again = model(theta[:, again].T).permute(1, 2, 0)
+            distance[:, again] = _distance(tips_again, flat_targets[..., again])
+        tip_error = torch.where(finite_tips, distance, math.inf)
+        counted = torch.where(flat_weights > 0, tip_error, 0.0)
+        error = torch.where(valid, counted.amax(0) if tips else counted.new_zeros(count), math.inf)
+        unreachable = proven.any(0) & valid
         status = torch.full((count,), Status.NOT_CONVERGED, dtype=torch.int8, device=targets.device)
-        status.masked_fill_(stalled, Status.UNREACHABLE)
+        status.masked_fill_(stalled, Status.LOCAL_MINIMUM)
+        status.masked_fill_(unreachable, Status.UNREACHABLE)
         status.masked_fill_(error <= tolerance, Status.SOLVED)
         status.masked_fill_(~valid, Status.INVALID)
         theta, tip_error = theta.T, tip_error.T
@@ -511,5 +602,42 @@ def solve_model(
         error=error.reshape(batch),
         iterations=iterations.reshape(batch),
         status=status,
-        tip_error=tip_error.reshape(*batch, tip_error.shape[-1]),
+        tip_error=tip_error.reshape(*batch, tips),
     )
+
+
+def _distance(tips: Tensor, targets: Tensor) -> Tensor:
+    """``(T, N)`` abs(tips - targets) over the coordinates (dim 1), without overflow for huge targets."""
+    difference = tips - targets
+    scale = difference.abs().amax(1, keepdim=True)
+    scale = torch.where(scale.isfinite() & (scale > 0), scale, 1.0)
+    return (difference / scale).square().sum(1).sqrt() * scale[:, 0]
+
+
+def _beyond_reach(model: Any, structure: Structure, goal: Tensor, counted: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``(T, N)`` the counted tips whose target is proven out of reach (``structure.reach_bounds``; for another
+    model, the tips that no joint moves, which reach only their fixed place), ``(T, N)`` the targets farther
+    than ``_FAR`` extents from their chain's center, and the goal ``(T, d, N)`` with those moved onto that
+    sphere along the same ray."""
+    bounds = reach_bounds(model)
+    if bounds is None:
+        joint_units = int(structure.joint_unit.max()) + 1 if structure.joint_unit.numel() else 0
+        fixed = (structure.tip_unit >= joint_units).cpu()
+        if not bool(fixed.any()):
+            return torch.zeros_like(counted), torch.zeros_like(counted), goal
+        zero = torch.zeros(1, model.dof, dtype=goal.dtype, device=goal.device)
+        centers = model(zero).detach()[0].double().cpu()
+        reach = torch.where(fixed, 0.0, math.inf).double()
+    else:
+        centers, reach = bounds
+    centers, reach = centers.to(goal), reach.to(device=goal.device)
+    offset = goal - centers[:, :, None]
+    distance = _distance(offset, torch.zeros_like(offset)).double()  # (T, N)
+    extent = reach + centers.double().norm(dim=-1)
+    margin = 1e-9 * extent + 1e-12  # the rounding of the model's numbers
+    beyond = counted & (distance > (reach + margin)[:, None])
+    far = beyond & (distance > _FAR * extent.clamp_min(1e-3)[:, None])
+    if bool(far.any()):
+        shrink = torch.where(far, _FAR * extent.clamp_min(1e-3)[:, None] / distance, 1.0).to(goal)
+        goal = centers[:, :, None] + offset * shrink[:, None]
+    return beyond, far, goal

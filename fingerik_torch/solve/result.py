@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -15,14 +16,20 @@ __all__ = ["IKResult", "default_tolerance"]
 _SHOWN_INDICES = 5
 _SHOWN_STATUSES = 8  # a result of at most this many targets lists each status in its repr
 _DEFAULT_TOLERANCE = {torch.float64: 1e-9, torch.float32: 1e-6}  # metres
+_ROUNDING_ULPS = 32.0  # the forward kinematics' rounding at the model's extent, with room
 _UNIT_HINT_M = 1.0  # an unreachable target missed by more than this is probably not in metres
 _NAMES = np.array([member.name for member in Status])
 
 
-def default_tolerance(dtype: torch.dtype) -> float:
-    """The fingertip error (metres) below which a solver calls a target SOLVED: 1 nm in float64,
-    1 um in float32 and narrower types."""
-    return _DEFAULT_TOLERANCE.get(dtype, 1e-6)
+def default_tolerance(dtype: torch.dtype, extent: float | None = None) -> float:
+    """The fingertip error (metres) below which a solver calls a target SOLVED: 1 nm in float64, 1 um in
+    float32 and narrower types, or ``_ROUNDING_ULPS`` rounding units of the dtype at the model's ``extent``
+    (the farthest a fingertip reaches from the root, metres) where that is larger: float32 targets on a
+    1 m finger get 3.8 um, on a 10 m one 38 um (its coordinates round to 0.6 um)."""
+    base = _DEFAULT_TOLERANCE.get(dtype, 1e-6)
+    if extent is None or not math.isfinite(extent) or not dtype.is_floating_point:
+        return base
+    return max(base, _ROUNDING_ULPS * torch.finfo(dtype).eps * extent)
 
 
 @dataclass

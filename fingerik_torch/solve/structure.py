@@ -14,6 +14,7 @@ Jacobian blocks the solver gathers with one index from the samples-last Jacobian
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import weakref
@@ -23,10 +24,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["Group", "Structure", "random_inside", "structure_of"]
+__all__ = ["Group", "Structure", "random_inside", "reach_bounds", "structure_of"]
 
 _PROBES = 2
 _cache: weakref.WeakKeyDictionary[Any, Structure] = weakref.WeakKeyDictionary()
+_reach_cache: weakref.WeakKeyDictionary[Any, tuple[tuple, tuple[Tensor, Tensor]]] = weakref.WeakKeyDictionary()
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,7 @@ class Structure:
         groups: the units with joints and tips, by shape.
         zero_entry: some ``entry_index`` is a structural zero (E): the entries need a zero appended.
         tip_per_unit: tip t is unit t's only tip (``tip_unit`` = 0, 1, ..., T - 1): per-tip values are per-unit.
+        dim: d, the dimension of each tip (3 for a ``KinematicTree``).
     """
 
     joint_unit: Tensor
@@ -81,6 +84,7 @@ class Structure:
     groups: tuple[Group, ...]
     zero_entry: bool = False
     tip_per_unit: bool = False
+    dim: int = 3
 
     @functools.cached_property
     def colors(self) -> tuple[Tensor, ...]:
@@ -103,6 +107,7 @@ class Structure:
             groups,
             self.zero_entry,
             self.tip_per_unit,
+            self.dim,
         )
 
 
@@ -114,6 +119,73 @@ def random_inside(lower: Tensor, upper: Tensor, shape: tuple[int, ...], generato
     high = torch.where(upper.isfinite(), upper, low + 2 * math.pi)
     uniform = torch.rand((*shape, *lower.shape), generator=generator, dtype=torch.float64)
     return low + uniform * (high - low)
+
+
+def reach_bounds(model: Any) -> tuple[Tensor, Tensor] | None:
+    """A proven bound on where each tip can go: ``(centers (T, 3), reach (T,))`` float64 such that
+    abs(tip_t(q) - centers_t) <= reach_t for every joint vector q, or None for a model that does not
+    expose its chains (only a ``KinematicTree``'s buffers are read).
+
+    The center is the origin of the tip's first moving joint from the root (fixed: the frames above it
+    do not move, and a joint turns about, or slides from, its own origin); by the triangle inequality the
+    tip is at most the sum of the distances between successive joint origins along the chain, plus the
+    tip's offset from the last one, plus each prismatic joint's greatest travel (the interval of A q + b
+    over the limits; an unbounded one gives an infinite reach). A tip that no joint moves has reach 0
+    about its fixed position. Kept per model until one of the buffers it reads is replaced or changed in place.
+    """
+    names = ("steps", "step_translations", "tip_offsets", "prismatic", "file_order", "joints", "limits")
+    if not all(hasattr(model, name) for name in names):
+        return None
+    sources = [getattr(model, name) for name in names if name != "joints"]
+    sources += list(model.parameters()) if hasattr(model, "parameters") else []
+    key = tuple((value.data_ptr(), value._version, value.device) for value in sources)
+    try:
+        found = _reach_cache.get(model)
+    except TypeError:  # not weakly referenceable
+        found = None
+    if found is not None and found[0] == key:
+        return found[1]
+    bounds = _reach(model)
+    with contextlib.suppress(TypeError):  # not weakly referenceable: recomputed each time
+        _reach_cache[model] = (key, bounds)
+    return bounds
+
+
+def _reach(model: Any) -> tuple[Tensor, Tensor]:
+    """``reach_bounds`` computed afresh."""
+    steps = model.steps.cpu()  # (S, T): each tip's joints from the tip inward, padded by n
+    padding = model.prismatic.numel() - 1
+    translations = model.step_translations.detach().double().cpu()[..., 0]  # (S, T, 3): origins in the parent frame
+    offsets = model.tip_offsets.detach().double().cpu()[..., 0]  # (T, 3)
+    moving = steps != padding
+    length = moving.sum(0)  # (T,)
+    lengths = translations.norm(dim=-1) * moving  # (S, T)
+    innermost = (length - 1).clamp_min(0)  # the step of the root-most joint
+    columns = torch.arange(steps.shape[1])
+    centers = torch.where(length[:, None] > 0, translations[innermost, columns], offsets)
+    # every origin but the root-most joint's own, and the tip's offset
+    reach = lengths.sum(0) - torch.where(length > 0, lengths[innermost, columns], 0.0) + offsets.norm(dim=-1)
+    reach = torch.where(length > 0, reach, 0.0)
+    prismatic = model.prismatic.detach().cpu()[:-1] > 0
+    if bool(prismatic.any()):
+        travel = _joint_travel(model)[model.file_order.cpu().argsort()]  # (n,) in the internal (depth) order
+        travel = torch.cat((torch.where(prismatic, travel, 0.0), travel.new_zeros(1)))
+        reach = reach + travel[steps].sum(0)
+    return centers, reach
+
+
+def _joint_travel(model: Any) -> Tensor:
+    """``(n,)`` float64 the greatest abs(A q + b) of each full joint over the limits (inf where unbounded)."""
+    limits = model.limits.detach().double().cpu()
+    dof = limits.shape[0]
+    with torch.no_grad():
+        basis = torch.cat((torch.zeros(1, dof), torch.eye(dof))).to(model.limits)
+        values = model.joints(basis).detach().double().cpu()  # (1 + D, n)
+    bias, matrix = values[0], (values[1:] - values[0]).T  # (n,), (n, D)
+    lower, upper = limits[:, 0], limits[:, 1]
+    low_ends = torch.where(matrix == 0, 0.0, torch.where(matrix > 0, matrix * lower, matrix * upper))
+    high_ends = torch.where(matrix == 0, 0.0, torch.where(matrix > 0, matrix * upper, matrix * lower))
+    return torch.maximum((bias + low_ends.sum(-1)).abs(), (bias + high_ends.sum(-1)).abs())
 
 
 def structure_of(model: Any) -> Structure:
@@ -170,7 +242,13 @@ def _probe(model: Any) -> Structure:
     zero_entry = lookup is not None and any(bool((group.entry_index == entries.numel()).any()) for group in groups)
     tip_per_unit = tip_unit == list(range(units))
     structure = Structure(
-        torch.tensor(joint_unit), torch.tensor(tip_unit, dtype=torch.long), units, groups, zero_entry, tip_per_unit
+        torch.tensor(joint_unit, dtype=torch.long),
+        torch.tensor(tip_unit, dtype=torch.long),
+        units,
+        groups,
+        zero_entry,
+        tip_per_unit,
+        dim,
     )
     return structure.to(limits.device)
 
