@@ -123,18 +123,33 @@ class CoupledChain(nn.Module):
 
     @property
     def reach(self) -> tuple[Tensor, Tensor]:
-        """``(r_min, r_max)`` in metres: the annulus of reachable fingertips."""
-        return workspace.reach(self.lengths, self.coupling)
+        """``(r_min, r_max)`` in metres: the distances the fingertip reaches with theta2 inside its limits
+        (``workspace.theta2_domain``; without limits theta2 in [-pi, pi]), differentiable in the geometry."""
+        return workspace.reach(self.lengths, self.coupling, limits=self.limits)
 
     def is_reachable(self, targets: Tensor, tolerance: float = 0.0) -> Tensor:
-        """Boolean ``(..., *event_shape[:-1])``: r_min - tolerance <= abs(p) <= r_max + tolerance.
+        """Boolean ``(..., *event_shape[:-1])``: the target lies within ``tolerance`` of the workspace inside the
+        joint limits. That is r_min - tolerance <= abs(p) <= r_max + tolerance (``reach``, widened by 8 ulps of
+        r_max for the rounding of a fingertip's distance), and where theta1's limits leave less than a whole
+        turn, also a solution inside them or a nearest point within ``tolerance`` (``solve_exact``, which
+        decides UNREACHABLE the same way).
 
         Non-finite targets are not reachable.
         """
         targets = self.check_targets(targets)
         r_min, r_max = (r.to(targets.dtype) for r in self.reach)
         distance = torch.linalg.vector_norm(targets, dim=-1)
-        return (distance >= r_min - tolerance) & (distance <= r_max + tolerance) & targets.isfinite().all(-1)
+        slack = tolerance + 8.0 * torch.finfo(targets.dtype).eps * r_max  # the rounding of an FK output's distance
+        reachable = (distance >= r_min - slack) & (distance <= r_max + slack) & targets.isfinite().all(-1)
+        turn = self.limits[..., 0, 1] - self.limits[..., 0, 0]
+        if bool((turn < 2.0 * math.pi).any()) and bool(reachable.any()):
+            from .solve.exact import solve_exact
+            from .status import Status
+
+            with torch.no_grad():  # a tolerance of about 0: UNREACHABLE where no solution lies inside the limits
+                result = solve_exact(self, targets.detach(), tolerance=max(tolerance, torch.finfo(torch.float64).tiny))
+            reachable &= (result.status != Status.UNREACHABLE) | (result.error <= tolerance)
+        return reachable
 
     # the same finger as a tree -----------------------------------------------------------------
     @property

@@ -2,7 +2,12 @@
 
 Every function broadcasts over the geometry: ``lengths`` ``(..., 3)``, ``coupling`` ``(...)``.
 The angles are found under ``torch.no_grad()``; ``reach`` stays differentiable in the geometry
-(at theta2*, d abs(g) / d theta2 = 0, so the angle's own dependence drops out).
+(at theta2* and the other turning points d abs(g) / d theta2 = 0, so the angle's own dependence drops out).
+
+With joint limits the fingertip exp(i theta1) g(theta2) spans theta2 over ``theta2_domain`` (the limits,
+an unbounded side stopping at -pi or pi). abs(g) is even in theta2 and monotone between the turning
+points, the zeros of det J (``turning_points``): the distances reached are the range of abs(g) over the
+domain, attained at its ends, at 0 or at a turning point inside it.
 """
 
 from __future__ import annotations
@@ -12,12 +17,14 @@ import math
 import torch
 from torch import Tensor
 
-from .kinematics import fingertip
+from .kinematics import fingertip, jacobian_determinant
 
-__all__ = ["theta2_max", "theta2_singular", "reach", "first_sine_root"]
+__all__ = ["theta2_max", "theta2_singular", "reach", "first_sine_root", "theta2_domain", "turning_points"]
 
 MAX_SEARCH_STEPS = 4096  # the walk of ``first_sine_root``; fingers with abs(lambda) <= 1e5 need a few tens
 _NOISE_ULPS = 8.0  # rounding of a sum of sines, in units of eps times its amplitudes
+TURNING_SAMPLES = 256  # samples of det J per pi / max(1, abs(1 + lambda)) beyond theta2*
+_MAX_TURNING_SAMPLES = 1 << 16
 
 
 @torch.no_grad()
@@ -107,13 +114,96 @@ def theta2_singular(lengths: Tensor, coupling: Tensor) -> Tensor:
     return first_sine_root(amplitudes, frequencies).to(lengths.dtype)
 
 
-def reach(lengths: Tensor, coupling: Tensor, singular: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """``(r_min, r_max)``: the distances from the MCP joint reached with theta2 in [0, theta2*].
+def theta2_domain(limits: Tensor) -> Tensor:
+    """``(..., 2)`` float64 (lower, upper) of theta2 from joint limits ``(..., 2, 2)`` (rows theta1, theta2):
+    the limits, an unbounded side stopping at -pi or pi (or at the other bound, where that lies beyond)."""
+    lower, upper = limits.detach().to(torch.float64)[..., 1, :].unbind(-1)
+    lower, upper = (
+        torch.where(lower.isfinite(), lower, upper.clamp(max=-math.pi)),
+        torch.where(upper.isfinite(), upper, lower.clamp(min=math.pi)),
+    )
+    return torch.stack((lower, upper), dim=-1)
 
-    r_max = l1 + l2 + l3 and r_min = abs(g(theta2*)), each of shape ``(...)``; ``singular`` is
-    theta2* where the caller already has it.
+
+@torch.no_grad()
+def turning_points(lengths: Tensor, coupling: Tensor, upto: Tensor, singular: Tensor | None = None) -> Tensor:
+    """``(..., K)`` the zeros of det J in (0, ``upto``], ascending, padded with +inf: theta2* (certified,
+    ``theta2_singular``; pi where det J stays positive up to pi) and the later ones, where abs(g) turns again.
+
+    The later ones come from the sign changes of det J on a grid of ``TURNING_SAMPLES`` samples per
+    pi / max(1, abs(1 + lambda)) (at most 2^16 in all), refined by bisection: two zeros closer than a
+    sample (a dip of abs(g) by about (pi / 256)^3 of its scale) are not told apart.
+
+    Args:
+        upto: ``(...)`` the largest abs(theta2) of interest, e.g. ``theta2_domain(limits).abs().amax(-1)``.
+        singular: theta2* where the caller already has it.
+    """
+    shape = torch.broadcast_shapes(lengths.shape[:-1], coupling.shape, upto.shape)
+    l1, l2, l3, coupling64 = (value.expand(shape).reshape(-1) for value in _float64(lengths, coupling))
+    first = theta2_singular(lengths, coupling) if singular is None else singular
+    first = first.detach().to(torch.float64).expand(shape).reshape(-1)
+    upto = upto.detach().to(torch.float64).expand(shape).reshape(-1)
+    span = (upto - first).clamp_min(0.0)
+    density = TURNING_SAMPLES * torch.maximum((1.0 + coupling64).abs(), torch.ones_like(coupling64)) / math.pi
+    samples = int(min(max(math.ceil(float((span * density).max()) if span.numel() else 0.0), 1), _MAX_TURNING_SAMPLES))
+    fraction = torch.linspace(0.0, 1.0, samples + 1, dtype=torch.float64, device=upto.device)[1:]
+    grid = first[:, None] + span[:, None] * fraction  # (F, n), from one sample above theta2*
+    lengths64 = torch.stack((l1, l2, l3), -1)[:, None, :]
+
+    def determinant(t: Tensor, rows: Tensor) -> Tensor:
+        return jacobian_determinant(t, lengths64[rows, 0], coupling64[rows])
+
+    signs = determinant(grid, torch.arange(grid.shape[0], device=grid.device)[:, None]) >= 0.0
+    rows, columns = torch.nonzero(signs[:, 1:] != signs[:, :-1], as_tuple=True)
+    lower, upper = grid[rows, columns], grid[rows, columns + 1]
+    rising = ~signs[rows, columns]
+    for _ in range(64):
+        middle = 0.5 * (lower + upper)
+        below = (determinant(middle, rows) >= 0.0) != rising  # the zero lies above the middle
+        lower, upper = torch.where(below, middle, lower), torch.where(below, upper, middle)
+    counts = torch.bincount(rows, minlength=grid.shape[0])
+    width = 1 + (int(counts.max()) if counts.numel() else 0)
+    points = torch.full((grid.shape[0], width), math.inf, dtype=torch.float64, device=grid.device)
+    points[:, 0] = torch.where(first <= upto, first, math.inf)
+    if rows.numel():
+        order = torch.arange(rows.numel(), device=rows.device) - (torch.cumsum(counts, 0) - counts)[rows]
+        points[rows, 1 + order] = 0.5 * (lower + upper)
+    return points.reshape(*shape, width)
+
+
+def reach(
+    lengths: Tensor, coupling: Tensor, singular: Tensor | None = None, limits: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """``(r_min, r_max)``: the distances from the MCP joint the fingertip reaches, each of shape ``(...)``.
+
+    Without ``limits``: those of theta2 in [0, theta2*], r_max = l1 + l2 + l3 and r_min = abs(g(theta2*))
+    (the solution branch); ``singular`` is theta2* where the caller already has it. With joint limits
+    ``(..., 2, 2)``: the range of abs(g) over ``theta2_domain(limits)``, where a target inside it is
+    reachable unless theta1's limits turn the fingertip away from its direction.
     """
     theta2 = theta2_singular(lengths, coupling) if singular is None else singular
-    theta = torch.stack((torch.zeros_like(theta2), theta2), dim=-1)  # (..., 2) at theta1 = 0
-    r_min = torch.linalg.vector_norm(fingertip(theta, lengths, coupling), dim=-1)
-    return r_min, lengths.sum(-1)
+    if limits is None:
+        theta = torch.stack((torch.zeros_like(theta2), theta2), dim=-1)  # (..., 2) at theta1 = 0
+        r_min = torch.linalg.vector_norm(fingertip(theta, lengths, coupling), dim=-1)
+        return r_min, lengths.sum(-1)
+    angles, present = extreme_candidates(lengths, coupling, limits, theta2)
+    theta = torch.stack((torch.zeros_like(angles), angles.to(lengths.dtype)), dim=-1)
+    distance = torch.linalg.vector_norm(fingertip(theta, lengths[..., None, :], coupling[..., None]), dim=-1)
+    stretched = present[..., 0]  # theta2 = 0 inside the domain: abs(g(0)) = l1 + l2 + l3 exactly
+    r_max = torch.where(stretched, lengths.sum(-1), distance.masked_fill(~present, -math.inf).amax(-1))
+    return distance.masked_fill(~present, math.inf).amin(-1), r_max
+
+
+def extreme_candidates(
+    lengths: Tensor, coupling: Tensor, limits: Tensor, singular: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """``(..., C)`` float64 angles theta2 where abs(g) may take its extremes over ``theta2_domain(limits)``,
+    and whether each lies in the domain: 0, the domain's ends, and +- every turning point."""
+    domain = theta2_domain(limits)
+    lower, upper = domain.unbind(-1)
+    points = turning_points(lengths, coupling, domain.abs().amax(-1), singular)
+    points = torch.where(points.isfinite(), points, 0.0)
+    zero = torch.zeros_like(lower)[..., None]
+    angles = torch.cat((zero, lower[..., None], upper[..., None], points, -points), dim=-1)
+    present = (angles >= lower[..., None]) & (angles <= upper[..., None])
+    return angles, present

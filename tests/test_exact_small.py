@@ -41,14 +41,20 @@ def one_at_a_time(finger, targets, **options):
     return {name: torch.stack([getattr(result, name) for result in results]) for name in FIELDS}
 
 
-def well_conditioned(finger, targets, theta):
-    """Finite targets 1e-3 inside the annulus whose solution has abs(det J) > 1e-2 L^2 (L = l1 + l2 + l3)."""
+def well_conditioned(finger, targets, theta, status=None):
+    """Finite targets 1e-3 inside the annulus whose solution has abs(det J) > 1e-2 L^2 (L = l1 + l2 + l3);
+    with ``status``, not the UNREACHABLE targets of a finger with joint limits (their nearest point is a
+    minimum of the distance, which pins theta only to about sqrt(eps))."""
     lengths, coupling = (value.detach() for value in (finger.lengths, finger.coupling))
     r_min, r_max = (value.detach() for value in finger.reach)
     radius = torch.linalg.vector_norm(targets.double(), dim=-1)
     inside = (radius > r_min * (1 + 1e-3)) & (radius < r_max * (1 - 1e-3))
     determinant = jacobian_determinant(theta[..., 1].double(), lengths, coupling)
-    return inside & (determinant.abs() > 1e-2 * lengths.sum(-1) ** 2)
+    regular = inside & (determinant.abs() > 1e-2 * lengths.sum(-1) ** 2)
+    if status is not None:
+        limited = finger.limits.isfinite().flatten(-2).any(-1)
+        regular &= ~(limited & (status == Status.UNREACHABLE))
+    return regular
 
 
 def assert_same(finger, targets, small, batched):
@@ -64,7 +70,7 @@ def assert_same(finger, targets, small, batched):
     tiny = 1e-13 if dtype == torch.float64 else 1e-6
     assert small["status"].tolist() == batched["status"].tolist()
     torch.testing.assert_close(small["error"], batched["error"], rtol=1e-6, atol=1e-15 if tiny < 1e-12 else 1e-7)
-    regular = well_conditioned(finger, targets, batched["theta"])
+    regular = well_conditioned(finger, targets, batched["theta"], batched["status"])
     count = int(regular.sum())
     assert int((small["iterations"] != batched["iterations"])[regular].sum()) <= max(1, count // 100)
     for name in ("theta", "joints"):

@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 
 import fingerik_torch
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status, workspace
 from fingerik_torch.kinematics import fingertip, jacobian_determinant
 from fingerik_torch.solve.exact import ExactSettings, solve_exact
 from fingerik_torch.solve.result import IKResult, default_tolerance
@@ -113,7 +113,12 @@ def test_fingertip_error_float64_whole_annulus(spec, generator):
     assert bool(result.solved.all())
     assert (result.error - error).abs().max() <= 1e-15  # the reported error is the true one
     theta2_singular = float(finger.theta2_singular)
-    assert bool(((result.theta[:, 1] >= 0) & (result.theta[:, 1] <= theta2_singular)).all())
+    # the solution branch [0, theta2*] where it reaches; beyond theta2*, up to pi, where abs(g) falls lower
+    on_branch = torch.linalg.vector_norm(targets, dim=-1) >= workspace.reach(finger.lengths, finger.coupling)[0]
+    theta2 = result.theta[:, 1]
+    assert bool(((theta2 >= 0) & (theta2 <= theta2_singular))[on_branch].all())
+    assert bool(((theta2 > theta2_singular) & (theta2 <= math.pi))[~on_branch].all())
+    assert bool(on_branch.all()) == (spec.name != "rise-again")
 
 
 @settings(max_examples=30, deadline=None)

@@ -55,7 +55,9 @@ def test_first_local_minimum_not_the_global_one():
     """60/25/12 mm, lambda 1.4: abs(g) rises and falls again after theta2*."""
     finger = CoupledFinger(FingerSpec("odd", (0.060, 0.025, 0.012), 1.4))
     assert math.degrees(finger.theta2_singular) == pytest.approx(105.9, abs=0.05)
-    assert float(abs_g(finger, torch.tensor(math.pi, dtype=torch.float64))) < float(finger.reach[0])
+    at_pi = float(abs_g(finger, torch.tensor(math.pi, dtype=torch.float64)))
+    assert at_pi < float(workspace.reach(finger.lengths, finger.coupling)[0])  # the solution branch's r_min
+    assert float(finger.reach[0]) == pytest.approx(at_pi, rel=1e-15)  # theta2 spans [-pi, pi] without limits
 
 
 def test_theta2_max_can_fall_before_theta2_singular():
@@ -153,3 +155,51 @@ def test_first_sine_root_that_needs_too_many_steps_raises(monkeypatch):
     monkeypatch.setattr(workspace, "MAX_SEARCH_STEPS", 2)
     with pytest.raises(ValueError, match=r"needs more than 2 certified steps.*not supported"):
         workspace.theta2_singular(torch.tensor(INDEX.lengths), torch.tensor(INDEX.coupling))
+
+
+@pytest.mark.parametrize("coupling", [-0.5, 0.6175, 1.4, 2.0, 3.0])
+def test_turning_points_are_the_sign_changes_of_det_j(coupling):
+    """Against a dense scan of det J over (0, 2 pi]: every zero, in order, theta2* first."""
+    lengths = torch.tensor([0.04, 0.03, 0.02], dtype=torch.float64)
+    coupling = torch.tensor(coupling, dtype=torch.float64)
+    upto = torch.tensor(2 * math.pi, dtype=torch.float64)
+    points = workspace.turning_points(lengths, coupling, upto)
+    points = points[points.isfinite()]
+    grid = torch.linspace(1e-9, 2 * math.pi, 400_001, dtype=torch.float64)
+    signs = jacobian_determinant(grid, lengths, coupling) >= 0
+    changes = grid[1:][signs[1:] != signs[:-1]]
+    singular = workspace.theta2_singular(lengths, coupling)
+    if float(changes[0]) > math.pi:  # det J > 0 on (0, pi]: theta2* = pi, a bound of the pieces, not a zero
+        changes = torch.cat((singular[None], changes))
+    assert len(points) == len(changes) and bool((points > 0).all())
+    torch.testing.assert_close(points, changes, rtol=0, atol=2e-5)
+    assert float(points[0]) == float(singular)
+    at = jacobian_determinant(points[changes != math.pi], lengths, coupling).abs()
+    assert float(at.max()) <= 1e-15
+
+
+def test_theta2_domain_stops_an_unbounded_side_at_pi():
+    inf = math.inf
+    limits = torch.tensor(
+        [
+            [[-inf, inf], [-inf, inf]],
+            [[0.0, 1.0], [0.5, inf]],
+            [[0.0, 1.0], [-inf, -4.0]],
+            [[0.0, 1.0], [4.0, inf]],
+            [[0.0, 1.0], [-0.2, 2.0]],
+        ],
+        dtype=torch.float64,
+    )
+    expected = [[-math.pi, math.pi], [0.5, math.pi], [-4.0, -4.0], [4.0, 4.0], [-0.2, 2.0]]
+    assert workspace.theta2_domain(limits).tolist() == expected
+
+
+def test_reach_with_limits_is_differentiable_in_the_geometry():
+    spec = FingerSpec("limited", INDEX.lengths, INDEX.coupling, limits=((-1.0, 1.0), (0.4, 1.2)))
+    finger = CoupledFinger(spec, learnable=True)
+    r_min, r_max = finger.reach
+    (gradient,) = torch.autograd.grad(r_min + r_max, finger.link_lengths.raw)
+    step = 1e-6
+    up = FingerSpec("up", (spec.lengths[0] * (1 + step), *spec.lengths[1:]), spec.coupling, spec.limits)
+    numeric = (sum(float(r) for r in CoupledFinger(up).reach) - float((r_min + r_max).detach())) / step
+    assert float(gradient[0]) == pytest.approx(numeric, rel=1e-4)

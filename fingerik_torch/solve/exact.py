@@ -48,6 +48,7 @@ from torch import Tensor
 from .. import kinematics, workspace
 from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
+from .exact_limits import Branches, angle_slack, into_arc, resolve
 from .exact_scalar import ExactFloats, solve_exact_floats
 from .implicit import attach_implicit_gradient, needs_gradient
 from .result import IKResult, default_tolerance
@@ -267,6 +268,9 @@ class StretchTable:
     _floats: dict[tuple[float, ...], tuple[ExactFloats, ...]] = dataclass_field(
         default_factory=dict, init=False, repr=False, compare=False
     )
+    _branches: dict[tuple[float, ...], Branches | None] = dataclass_field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     @property
     def fingers(self) -> int:
@@ -281,6 +285,25 @@ class StretchTable:
                 self._floats.pop(next(iter(self._floats)))
             found = self._floats[limits] = ExactFloats.build(self, limits)
         return found
+
+    def branches(self, limits: tuple[float, ...]) -> Branches | None:
+        """The ``Branches`` of the joint limits ``limits`` (lo1, hi1, lo2, hi2 per finger, flat), or None
+        where every finger is ``simple`` (cached by limits)."""
+        if limits not in self._branches:
+            if len(self._branches) >= _CACHE_SIZE:
+                self._branches.pop(next(iter(self._branches)))
+            geometry = self.geometry
+            bounds = torch.tensor(limits, dtype=torch.float64, device=geometry.coupling.device).view(-1, 2, 2)
+            with torch._C._DisableFuncTorch():
+                found = Branches.of(
+                    geometry.lengths[:, 0],
+                    geometry.coupling[:, 0],
+                    bounds,
+                    geometry.theta2_singular[:, 0],
+                    geometry.r_min[:, 0],
+                )
+            self._branches[limits] = None if bool(found.simple.all()) else found
+        return self._branches[limits]
 
     @staticmethod
     def build(lengths: Tensor, coupling: Tensor) -> StretchTable:
@@ -375,16 +398,18 @@ class _Chunk:
     g_x: Tensor  # g(theta2)
     g_y: Tensor
     valid: Tensor  # finite target
-    outside: Tensor  # abs(p) outside [r_min, r_max]: solved for the nearest point of the annulus
+    outside: Tensor  # outside the (limited) workspace: solved for its nearest point
     iterations: Tensor  # int32
 
 
-def _solve_chunk(table: StretchTable, xy: Tensor, max_iterations: int) -> _Chunk:
+def _solve_chunk(table: StretchTable, xy: Tensor, max_iterations: int, branches: Branches | None = None) -> _Chunk:
     """Solve float64 targets ``xy`` ``(2, F, n)``; non-finite ones are set to the origin in place.
 
-    With ``max_iterations <= 1`` the work is elementwise, without data-dependent branches (so it
-    compiles as one graph); beyond, the targets the first step leaves unsettled are gathered and go on
-    with ``_safeguarded_solve``.
+    With ``max_iterations <= 1`` and no ``branches`` the work is elementwise, without data-dependent
+    branches (so it compiles as one graph); beyond, the targets the first step leaves unsettled are
+    gathered and go on with ``_safeguarded_solve``. With ``branches`` (joint limits, or a finger whose
+    abs(g) falls below r_min after theta2*) the solution is checked against the limits
+    (``_within_limits``).
     """
     geometry = table.geometry
     x, y = xy.unbind(0)
@@ -414,7 +439,46 @@ def _solve_chunk(table: StretchTable, xy: Tensor, max_iterations: int) -> _Chunk
     # turns a -0.0 imaginary part into +0.0, so that atan2 stays in (-pi, pi].
     nudged = x + _TINY
     theta1 = torch.atan2(torch.addcmul(y * g_x, nudged, g_y, value=-1.0).add_(0.0), torch.addcmul(nudged * g_x, y, g_y))
-    return _Chunk(theta1, theta2, g_x, g_y, valid, outside, iterations)
+    solution = _Chunk(theta1, theta2, g_x, g_y, valid, outside, iterations)
+    return solution if branches is None else _within_limits(branches, x, y, reach, solution, max_iterations)
+
+
+def _within_limits(
+    branches: Branches, x: Tensor, y: Tensor, reach: Tensor, solution: _Chunk, max_iterations: int
+) -> _Chunk:
+    """The chunk's solution inside the joint limits: the branch's theta2 where it and its theta1 (by whole
+    turns) lie inside them, else its mirror -theta2 (theta1 = arg(p g)), else the later pieces of the
+    domain or the nearest point (``exact_limits.resolve``, for the targets gathered). ``simple`` fingers
+    keep the branch's solution as it is. ``g_x``, ``g_y`` are left as the branch's."""
+    lower1, upper1, lower2, upper2 = (
+        value[:, None]
+        for value in (branches.theta1_lower, branches.theta1_upper, branches.theta2_lower, branches.theta2_upper)
+    )
+    simple = branches.simple[:, None]
+    theta2, g_x, g_y, outside = solution.theta2, solution.g_x, solution.g_y, solution.outside
+    low, high = lower2 - angle_slack(lower2), upper2 + angle_slack(upper2)
+    turned, gap = into_arc(solution.theta1, lower1, upper1)
+    nudged = x + _TINY
+    mirror = torch.atan2(torch.addcmul(y * g_x, nudged, g_y).add_(0.0), torch.addcmul(nudged * g_x, y, g_y, value=-1.0))
+    mirror_turned, mirror_gap = into_arc(mirror, lower1, upper1)
+    on_branch = simple | (~outside & (theta2 >= low) & (theta2 <= high) & (gap == 0.0))
+    on_mirror = ~outside & (theta2 <= -low) & (theta2 >= -high) & (mirror_gap == 0.0)
+    theta1 = torch.where(on_branch, turned, mirror_turned)
+    theta2 = torch.where(on_branch, theta2, -theta2).clamp_(lower2, upper2)
+    unreachable = outside & simple
+    iterations = solution.iterations
+    elsewhere = solution.valid & ~on_branch & ~on_mirror
+    if bool(elsewhere.any()):
+        flat = elsewhere.view(-1).nonzero().squeeze(1)
+        fingers = flat // theta2.shape[1]
+        angle1, angle2, off, extra = resolve(
+            branches, fingers, x.reshape(-1)[flat], y.reshape(-1)[flat], reach.reshape(-1)[flat], max_iterations
+        )
+        for field, value in ((theta1, angle1), (theta2, angle2), (unreachable, off)):
+            field.view(-1)[flat] = value
+        iterations = iterations.clone()
+        iterations.view(-1).index_add_(0, flat, extra)
+    return _Chunk(theta1, theta2, g_x, g_y, solution.valid, unreachable, iterations)
 
 
 def _settle(
@@ -464,34 +528,28 @@ def _solve_batch(finger: CoupledChain, targets: Tensor, settings: ExactSettings)
     error = torch.empty(flat.shape[:-1], **like)
     iterations = torch.empty(flat.shape[:-1], dtype=torch.int32, device=targets.device)
     status = torch.empty(flat.shape[:-1], dtype=torch.int8, device=targets.device)
-    limits = finger.limits.to(torch.float64).reshape(-1, 1, 2, 2)  # (F, 1, joint, lo/hi)
-    has_limits = bool(torch.isfinite(finger.limits).any())
+    branches = table.branches(tuple(finger.limits.reshape(-1).tolist()))
     coupling = geometry.coupling[:, 0].to(targets.dtype)  # (F,)
     # the fingertip exp(i theta1) g(theta2) is the forward kinematics of the returned theta, unless
-    # theta changes after the solve (joint limits, float32 rounding): then it is recomputed
-    exact_output = targets.dtype == torch.float64 and not has_limits
+    # theta is not the branch's (joint limits) or changes after the solve (float32 rounding): then it is
+    # recomputed
+    exact_output = targets.dtype == torch.float64 and branches is None
 
     def solve_rows(rows: slice) -> None:
         chunk = flat[rows]
         xy = torch.empty((2, *chunk.shape[1::-1]), dtype=torch.float64, device=targets.device)
         xy.copy_(chunk.permute(2, 1, 0))  # (2, F, n)
-        solution = _solve_chunk(table, xy, settings.max_iterations)
+        solution = _solve_chunk(table, xy, settings.max_iterations, branches)
         theta1, theta2, valid = solution.theta1, solution.theta2, solution.valid
         all_valid = bool(valid.all())
         out = theta[rows].permute(2, 1, 0)  # (2, F, n) view of the output
         unreachable = solution.outside  # SOLVED anyway where the error is within the tolerance
+        out[0], out[1] = theta1, theta2
         if exact_output:
-            out[0], out[1] = theta1, theta2
             cos1, sin1 = torch.cos(theta1), torch.sin(theta1)
             tip_x = cos1 * solution.g_x - sin1 * solution.g_y
             tip_y = sin1 * solution.g_x + cos1 * solution.g_y
         else:
-            angles = torch.stack((theta1, theta2), dim=-1)  # (F, n, 2)
-            if has_limits:
-                within = torch.minimum(torch.maximum(angles, limits[..., 0]), limits[..., 1])
-                unreachable = unreachable | (within != angles).any(-1)  # beyond a joint limit
-                angles = within
-            out.copy_(angles.permute(2, 0, 1))
             returned = out.permute(1, 2, 0).to(torch.float64)  # as returned
             tip_x, tip_y = kinematics.fingertip(returned, geometry.lengths, geometry.coupling).unbind(-1)
         offset_x, offset_y = tip_x - xy[0], tip_y - xy[1]

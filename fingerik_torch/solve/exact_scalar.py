@@ -4,7 +4,8 @@ A controller or a simulator step calls IK one target at a time, where the batche
 per-op overhead (some hundred tensor ops per chunk at a few microseconds each, for a few hundred flops
 per target). For at most ``SCALAR_MAX_TARGETS`` targets (as ``solve_dls``, ``fingerik_torch.solve.scalar``)
 ``solve_exact`` runs this path instead: the same table guess, Newton step, settling test, safeguarded
-iteration, theta1, joint limits, error and statuses as the batched solver (``fingerik_torch.solve.exact``),
+iteration, theta1, joint limits (``fingerik_torch.solve.exact_limits``: the pieces of the domain, the search
+and the nearest point), error and statuses as the batched solver (``fingerik_torch.solve.exact``),
 each written out on Python floats in float64 arithmetic, with the geometry and the Hermite rows of the
 cached ``StretchTable`` read out once per finger and joint limits (``StretchTable.floats``). Its results
 equal the batched solver's to rounding (tests/test_exact_small.py checks them side by side). The result
@@ -23,6 +24,7 @@ import torch
 from torch import Tensor
 
 from ..status import Status
+from .exact_limits import GOLDEN_STEPS, NEAREST_BASINS, NEAREST_SAMPLES
 from .scalar import PlanarFloats, tensor_of
 
 if TYPE_CHECKING:
@@ -32,6 +34,10 @@ __all__ = ["ExactFloats", "solve_exact_floats"]
 
 _EPS = 2.0**-52
 _TINY = 1e-300  # as in fingerik_torch.solve.exact
+_RADIAL_ULPS = 8.0
+_ANGLE_ULPS = 64.0  # as in fingerik_torch.solve.exact_limits
+_TURN = 2.0 * math.pi
+_INVERSE_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 def _divide(numerator: float, denominator: float) -> float:
@@ -42,6 +48,40 @@ def _divide(numerator: float, denominator: float) -> float:
     if numerator == 0.0 or numerator != numerator:
         return math.nan
     return math.copysign(math.inf, numerator) * math.copysign(1.0, denominator)
+
+
+def _slack(bound: float) -> float:
+    """``exact_limits.angle_slack``."""
+    return _ANGLE_ULPS * _EPS * (1.0 + (abs(bound) if math.isfinite(bound) else 0.0))
+
+
+def _into_arc(theta1: float, lower: float, upper: float) -> tuple[float, float]:
+    """``exact_limits.into_arc``: theta1 turned into [lower, upper], and the angle left to the arc."""
+    if lower <= theta1 <= upper:
+        return theta1, 0.0
+    turn = (theta1 - lower) % _TURN
+    beyond, short = turn - (upper - lower), _TURN - turn
+    turned = lower + turn if beyond <= 0.0 else (lower if short < beyond else upper)
+    gap = max(min(beyond, short), 0.0)
+    return min(max(turned, lower), upper), (0.0 if gap <= _slack(lower) + _slack(upper) else gap)
+
+
+def _turn(x: float, y: float, g_x: float, g_y: float) -> float:
+    """theta1 = arg(p conj(g)), (0, 0) taken as the +x direction."""
+    nudged = x + _TINY
+    return math.atan2(y * g_x - nudged * g_y + 0.0, nudged * g_x + y * g_y)
+
+
+@dataclass(frozen=True)
+class LimitFloats:
+    """``exact_limits.Branches`` of one finger as floats: theta1's limits (both finite or both infinite),
+    theta2's domain, the pieces (start, end, abs(g) at both) in the order tried, and the range of abs(g)
+    (low, high, the theta2 of each)."""
+
+    theta1: tuple[float, float]
+    theta2: tuple[float, float]
+    pieces: tuple[tuple[float, float, float, float], ...]
+    extremes: tuple[float, float, float, float]
 
 
 def _round(values: Sequence[float], dtype: torch.dtype) -> Sequence[float]:
@@ -56,6 +96,7 @@ class ExactFloats:
     Hermite rows (a0, a1, a2, a3, t_k+1)."""
 
     planar: PlanarFloats
+    limits: LimitFloats | None  # None: the branch's solution stands as it is (no limits, abs(g) >= r_min)
     radial_tolerance: float
     weights: tuple[float, float, float, float, float]  # l1 l2, l1 l3, l2 l3, l1 l3 (1 + lambda), l2 l3 lambda
     cells: tuple[tuple[float, float, float, float, float], ...]
@@ -64,6 +105,12 @@ class ExactFloats:
     def build(table: StretchTable, limits: tuple[float, ...]) -> tuple[ExactFloats, ...]:
         """Per finger of ``table``, with the joint limits ``limits`` (lo1, hi1, lo2, hi2 per finger, flat)."""
         geometry = table.geometry
+        branches = table.branches(limits)
+        pieces = (
+            [None] * table.fingers
+            if branches is None
+            else [None if simple else LimitFloats(*rest) for *rest, simple in branches.floats()]
+        )
         names = ("l1", "l2", "l3", "coupling", "theta2_singular", "r_min", "r_max", "radial_tolerance")
         columns = zip(*(getattr(geometry, name).reshape(-1).tolist() for name in names), strict=True)
         weights = zip(*(weight.reshape(-1).tolist() for weight in geometry.weights), strict=True)
@@ -74,7 +121,7 @@ class ExactFloats:
         ):
             lo1, hi1, lo2, hi2 = limits[4 * index : 4 * index + 4]
             planar = PlanarFloats(l1, l2, l3, coupling, ((lo1, hi1), (lo2, hi2)), singular, r_min, r_max)
-            found.append(ExactFloats(planar, radial, weight, tuple(map(tuple, rows))))
+            found.append(ExactFloats(planar, pieces[index], radial, weight, tuple(map(tuple, rows))))
         return tuple(found)
 
     def evaluate(self, theta2: float) -> tuple[float, float, float]:
@@ -162,7 +209,113 @@ class ExactFloats:
             g_x, g_y = self.tip(theta2)
         nudged = x + _TINY
         theta1 = math.atan2(y * g_x - nudged * g_y + 0.0, nudged * g_x + y * g_y)
-        return theta1, theta2, g_x, g_y, distance != reach, iterations
+        if self.limits is None:
+            return theta1, theta2, g_x, g_y, distance != reach, iterations
+        (lower1, upper1), (lower2, upper2) = self.limits.theta1, self.limits.theta2
+        if distance == reach:  # the branch's theta2, or its mirror (``exact._within_limits``)
+            turned, gap = _into_arc(theta1, lower1, upper1)
+            if lower2 - _slack(lower2) <= theta2 <= upper2 + _slack(upper2) and gap == 0.0:
+                return turned, min(max(theta2, lower2), upper2), g_x, g_y, False, iterations
+            mirror = math.atan2(y * g_x + nudged * g_y + 0.0, nudged * g_x - y * g_y)
+            turned, gap = _into_arc(mirror, lower1, upper1)
+            if lower2 - _slack(lower2) <= -theta2 <= upper2 + _slack(upper2) and gap == 0.0:
+                return turned, min(max(-theta2, lower2), upper2), g_x, g_y, False, iterations
+        theta1, theta2, outside, extra = self.resolve(x, y, reach, max_iterations)
+        return theta1, theta2, g_x, g_y, outside, iterations + extra
+
+    def root(
+        self, start: float, end: float, reach_start: float, reach_end: float, distance: float, max_iterations: int
+    ) -> tuple[float, int]:
+        """``exact_limits._root``: theta2 in [start, end] with abs(g(theta2)) = distance, and the iterations."""
+        finger = self.planar
+        rising = reach_end >= reach_start
+        square = distance * distance
+        spread = reach_end * reach_end - reach_start * reach_start
+        fraction = _divide(square - reach_start * reach_start, spread)
+        fraction = 0.5 if fraction != fraction else min(max(fraction, 0.0), 1.0)
+        theta2 = start + (end - start) * fraction
+        lower, upper = start, end
+        tolerance = _RADIAL_ULPS * _EPS * finger.r_max * distance
+        resolution = 4.0 * _EPS * max(abs(start), abs(end))
+        step_before_last = last_step = end - start
+        iterations = 0
+        settled = upper - lower <= resolution
+        for _ in range(max_iterations):
+            if settled:
+                break
+            g_x, g_y = self.tip(theta2)
+            miss = g_x * g_x + g_y * g_y - square
+            slope = -2.0 * self.evaluate(theta2)[2]
+            if (miss < 0.0) == rising:
+                lower = theta2
+            else:
+                upper = theta2
+            newton_step = _divide(-miss, slope)
+            newton = theta2 + newton_step
+            inside = lower <= newton <= upper and 2.0 * abs(newton_step) <= abs(step_before_last)
+            candidate = newton if inside else 0.5 * (lower + upper)
+            if abs(miss) <= tolerance:
+                break
+            step_before_last, last_step = last_step, candidate - theta2
+            theta2 = candidate
+            iterations += 1
+            settled = upper - lower <= resolution
+        return min(max(theta2, start), end), iterations
+
+    def distance_to_arc(self, theta2: float, x: float, y: float, distance: float) -> tuple[float, float]:
+        """``exact_limits._distance_to_arc``: the squared distance to the arc at theta2, and its theta1."""
+        g_x, g_y = self.tip(theta2)
+        turned, gap = _into_arc(_turn(x, y, g_x, g_y), *self.limits.theta1)
+        radius = math.sqrt(g_x * g_x + g_y * g_y)
+        half = math.sin(0.5 * gap)
+        return (radius - distance) ** 2 + 4.0 * radius * distance * half * half, turned
+
+    def golden(self, left: float, right: float, x: float, y: float, distance: float) -> float:
+        """The golden-section search of ``exact_limits._nearest`` on [left, right]: theta2."""
+        inner_left = right - _INVERSE_GOLDEN * (right - left)
+        inner_right = left + _INVERSE_GOLDEN * (right - left)
+        value_left = self.distance_to_arc(inner_left, x, y, distance)[0]
+        value_right = self.distance_to_arc(inner_right, x, y, distance)[0]
+        for _ in range(GOLDEN_STEPS):
+            if value_left <= value_right:
+                right, inner_right, value_right = inner_right, inner_left, value_left
+                inner_left = right - _INVERSE_GOLDEN * (right - left)
+                value_left = self.distance_to_arc(inner_left, x, y, distance)[0]
+            else:
+                left, inner_left, value_left = inner_left, inner_right, value_right
+                inner_right = left + _INVERSE_GOLDEN * (right - left)
+                value_right = self.distance_to_arc(inner_right, x, y, distance)[0]
+        return 0.5 * (left + right)
+
+    def resolve(self, x: float, y: float, distance: float, max_iterations: int) -> tuple[float, float, bool, int]:
+        """``exact_limits.resolve``: theta1, theta2, whether the target lies outside the limited workspace,
+        and the iterations."""
+        limits = self.limits
+        lower1, upper1 = limits.theta1
+        slack = _RADIAL_ULPS * _EPS * self.planar.r_max
+        iterations = 0
+        for start, end, reach_start, reach_end in limits.pieces:
+            if not min(reach_start, reach_end) - slack <= distance <= max(reach_start, reach_end) + slack:
+                continue
+            root, taken = self.root(start, end, reach_start, reach_end, distance, max_iterations)
+            iterations += taken
+            turned, gap = _into_arc(_turn(x, y, *self.tip(root)), lower1, upper1)
+            if gap == 0.0:
+                return turned, root, False, iterations
+        reach_low, reach_high, angle_low, angle_high = limits.extremes
+        if math.isinf(lower1) and not reach_low <= distance <= reach_high:  # theta1 free: the nearest extreme
+            theta2 = angle_low if distance < reach_low else angle_high
+            return self.distance_to_arc(theta2, x, y, distance)[1], theta2, True, iterations
+        lower2, upper2 = limits.theta2
+        grid = [lower2 + (upper2 - lower2) * (k / NEAREST_SAMPLES) for k in range(NEAREST_SAMPLES + 1)]
+        values = [self.distance_to_arc(t, x, y, distance)[0] for t in grid]
+        padded = [math.inf, *values, math.inf]
+        local = [k for k in range(len(values)) if values[k] <= padded[k] and values[k] <= padded[k + 2]]
+        basins = sorted(local, key=values.__getitem__)[:NEAREST_BASINS]
+        basins += basins[:1] * (NEAREST_BASINS - len(basins))  # fewer: the lowest again
+        found = [self.golden(grid[max(k - 1, 0)], grid[min(k + 1, NEAREST_SAMPLES)], x, y, distance) for k in basins]
+        theta2 = min(found, key=lambda t: self.distance_to_arc(t, x, y, distance)[0])
+        return self.distance_to_arc(theta2, x, y, distance)[1], theta2, True, iterations
 
 
 def solve_exact_floats(
@@ -171,8 +324,7 @@ def solve_exact_floats(
     """theta, joints, error, iterations and status of a few detached targets ``(..., F, 2)`` of the F
     ``fingers`` (``(..., 2)`` for one), as ``_solve_batch`` gives them."""
     dtype = targets.dtype
-    has_limits = any(math.isfinite(bound) for item in fingers for pair in item.planar.limits for bound in pair)
-    exact_output = dtype == torch.float64 and not has_limits  # as in _solve_batch
+    exact_output = dtype == torch.float64 and all(item.limits is None for item in fingers)  # as in _solve_batch
     couplings = _round([item.planar.coupling for item in fingers], dtype)
     thetas, joints, errors, counts, statuses = [], [], [], [], []
     for index, (x, y) in enumerate(targets.reshape(-1, 2).tolist()):
@@ -186,9 +338,7 @@ def solve_exact_floats(
             cos1, sin1 = math.cos(theta1), math.sin(theta1)
             tip_x, tip_y = cos1 * g_x - sin1 * g_y, sin1 * g_x + cos1 * g_y
         else:
-            within = model.planar.project(theta1, theta2)
-            unreachable = unreachable or within != (theta1, theta2)  # beyond a joint limit
-            theta1, theta2 = _round(within, dtype)
+            theta1, theta2 = _round((theta1, theta2), dtype)
             tip_x, tip_y, _ = model.planar.tip_and_jacobian(theta1, theta2)
         error = math.sqrt((tip_x - x) * (tip_x - x) + (tip_y - y) * (tip_y - y))
         if not valid:
