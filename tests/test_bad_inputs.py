@@ -517,6 +517,11 @@ ROWS = [
     pytest.param(
         _cli_solve(b"0.05,0.05\n0.1\n", "ragged.csv"), _one_line_naming("ragged.csv: line 2"), id="cli-solve-ragged-csv"
     ),
+    pytest.param(  # a finger of a hand file: the message names the command's option, not load_urdf's tip_link=
+        _cli_solve(b"0.05,0.05\n", "planar.csv", model="hand"),
+        _one_line_naming("choose one with --tips LINK"),
+        id="cli-solve-planar-targets-hand-file-names-tips",
+    ),
     # wrong trailing shapes, 0-d tensors, non-tensors
     pytest.param(
         lambda _: solve_exact(_finger(), torch.zeros(5, 3, dtype=F64)), Raises(ValueError, SHAPE), id="exact-shape"
