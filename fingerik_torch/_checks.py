@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -45,6 +46,22 @@ def check_storage_dtype(dtype: object) -> None:
     """
     if dtype not in SUPPORTED_DTYPES:
         raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+
+
+def check_conversion(fn: Callable[[Tensor], Tensor], model: str) -> None:
+    """Refuse a conversion of a model's geometry to half precision (``.half()``, ``.bfloat16()``,
+    ``.to(torch.float16)``), the way round the storage check: ``fn`` is the function ``nn.Module._apply``
+    applies to every tensor, tried on a float64 scalar before any tensor is changed.
+
+    Raises:
+        TypeError: ``fn`` turns float64 into any dtype but float32 or float64.
+    """
+    dtype = fn(torch.zeros((), dtype=torch.float64)).dtype
+    if dtype not in SUPPORTED_DTYPES:
+        raise TypeError(
+            f"{model} cannot be converted to {dtype}: it stores its geometry in float32 or float64 (half precision "
+            "cannot hold a fingertip to the solvers' tolerance); use .float() or .double()"
+        )
 
 
 def check_tolerance(name: str, value: object) -> None:

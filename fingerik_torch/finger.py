@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
 from . import kinematics, workspace
-from ._checks import check_points, check_storage_dtype
+from ._checks import check_conversion, check_points, check_storage_dtype
 from .geometry import LowerBounded
 from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
 
@@ -59,6 +59,10 @@ class CoupledChain(nn.Module):
         self.link_lengths = LowerBounded(lengths, 0.0) if learnable else Fixed(lengths)
         self.joint_coupling = LowerBounded(coupling, -1.0) if learnable else Fixed(coupling)
         self.register_buffer("limits", limits)
+
+    def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> CoupledChain:
+        check_conversion(fn, type(self).__name__)  # .half() and .bfloat16() are refused like dtype=torch.float16
+        return super()._apply(fn, recurse)
 
     # geometry ---------------------------------------------------------------------------------
     @property

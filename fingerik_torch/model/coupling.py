@@ -1,8 +1,10 @@
 """Joint coupling q_full = A q + b from ``<mimic>`` tags, fixed or learnable.
 
 A mimic joint follows its leader, q_j = m_j q_leader + o_j, and a leader may itself be a mimic
-(C follows B follows A). A and b come from the per-joint (m_j, o_j) by resolving the chains:
-row_j = m_j row_leader and b_j = m_j b_leader + o_j, repeated as many times as the longest chain.
+(C follows B follows A). Every chain ends at one independent joint, so each row of A has one non-zero:
+A is held as that column per row (``column``) and its value (``scale``), O(n) however many joints. The
+scales and b come from the per-joint (m_j, o_j) by resolving the chains: scale_j = m_j scale_leader and
+b_j = m_j b_leader + o_j, repeated as many times as the longest chain.
 """
 
 from __future__ import annotations
@@ -22,29 +24,30 @@ _ROUNDING = 1e-12
 
 
 def resolve(unit: Tensor, leader: Tensor, multiplier: Tensor, offset: Tensor, depth: int) -> tuple[Tensor, Tensor]:
-    """A ``(n, D)`` and b ``(n,)`` of q_full = A q + b.
+    """The scales ``(n,)`` of A's non-zeros (the entry of each row at its ``column``) and b ``(n,)``.
 
     Args:
-        unit: ``(n, D)``, 1 at (j, i) where full joint j is independent joint i, else 0.
+        unit: ``(n,)`` 1 where joint j is independent, else 0.
         leader: ``(n,)`` index of each joint's direct leader (any index for an independent joint).
         multiplier, offset: ``(n,)`` m_j and o_j of each mimic joint, 0 for an independent joint.
         depth: the length of the longest mimic chain.
     """
-    matrix, bias = unit, torch.zeros_like(offset)
+    scale, bias = unit, torch.zeros_like(offset)
     for _ in range(depth):
-        matrix = unit + multiplier[:, None] * matrix[leader]
+        scale = unit + multiplier * scale[leader]
         bias = offset + multiplier * bias[leader]
-    return matrix, bias
+    return scale, bias
 
 
 class Coupling(nn.Module):
     """q_full = A q + b: the moving joints ``full`` (rows of A) from the independent ones (its columns).
 
     The independent joints are those of ``full`` without ``<mimic>``, in the order of ``independent``;
-    ``padding`` zero rows follow those of ``full`` (joints that never move).
+    ``padding`` zero rows follow those of ``full`` (joints that never move). Row j of A holds ``scale[j]``
+    at ``column[j]`` (the independent joint that drives joint j), zeros elsewhere.
     With ``learnable`` the mimic multipliers and offsets are ``nn.Parameter``s (``multiplier``, ``offset``,
-    one per joint of ``mimic_names``) and A, b are composed from them at each call; otherwise A and b
-    are buffers computed once.
+    one per joint of ``mimic_names``) and the scales and b are composed from them at each call; otherwise
+    they are buffers computed once.
     """
 
     def __init__(
@@ -59,20 +62,23 @@ class Coupling(nn.Module):
         super().__init__()
         joints = robot.by_name
         index = {name: i for i, name in enumerate(full)}
+        columns = {name: i for i, name in enumerate(independent)}
         self.independent_names = tuple(independent)
         self.mimic_names = tuple(name for name in full if joints[name].mimic is not None)
         for name in self.mimic_names:
             leader = joints[name].mimic.leader
             if leader not in index:
                 robot.fail(f"the <mimic> of joint {name!r} refers to the joint {leader!r}, outside the loaded tree")
-        unit = torch.zeros(len(full) + padding, len(self.independent_names), dtype=dtype)
-        unit[[index[name] for name in self.independent_names], range(len(self.independent_names))] = 1.0
+        unit = torch.zeros(len(full) + padding, dtype=dtype)
+        unit[[index[name] for name in self.independent_names]] = 1.0
         leader = list(range(len(full) + padding))
         for name in self.mimic_names:
             leader[index[name]] = index[joints[name].mimic.leader]
-        self.depth = max((_chain_length(robot, name) for name in self.mimic_names), default=0)
+        column = [columns[robot.leader_of(joints[name])[0]] for name in full] + [0] * padding
+        self.depth = max((robot.chain_length(name) for name in self.mimic_names), default=0)
         self.register_buffer("unit", unit)
         self.register_buffer("leader", torch.tensor(leader, dtype=torch.long))
+        self.register_buffer("column", torch.tensor(column, dtype=torch.long))
         self.register_buffer("mimic_index", torch.tensor([index[name] for name in self.mimic_names], dtype=torch.long))
         multiplier = torch.tensor([joints[name].mimic.multiplier for name in self.mimic_names], dtype=dtype)
         offset = torch.tensor([joints[name].mimic.offset for name in self.mimic_names], dtype=dtype)
@@ -83,26 +89,19 @@ class Coupling(nn.Module):
         else:
             self.register_buffer("multiplier", multiplier)
             self.register_buffer("offset", offset)
-            matrix, bias = self._compose()
-            self.register_buffer("matrix", matrix)
+            scale, bias = self._compose()
+            self.register_buffer("scale", scale)
             self.register_buffer("bias", bias)
 
     def _compose(self) -> tuple[Tensor, Tensor]:
         zeros = torch.zeros(self.unit.shape[0], dtype=self.multiplier.dtype, device=self.unit.device)
         multiplier = zeros.index_copy(0, self.mimic_index, self.multiplier)
         offset = zeros.index_copy(0, self.mimic_index, self.offset)
-        return resolve(self.unit, self.leader, multiplier, offset, self.depth)
+        return resolve(self.unit.to(multiplier.dtype), self.leader, multiplier, offset, self.depth)
 
     def forward(self) -> tuple[Tensor, Tensor]:
-        """``(A, b)``: ``(n, D)`` and ``(n,)``."""
-        return self._compose() if self.learnable else (self.matrix, self.bias)
-
-
-def _chain_length(robot: Robot, name: str) -> int:
-    joints, length = robot.by_name, 0
-    while joints[name].mimic is not None:
-        name, length = joints[name].mimic.leader, length + 1
-    return length
+        """``(scale, bias)``: ``(n,)`` each, A's non-zero per row (at ``column``) and b."""
+        return self._compose() if self.learnable else (self.scale, self.bias)
 
 
 def coupled_limits(robot: Robot, moving: Sequence[Joint], independent: Sequence[str]) -> Tensor:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NoReturn
 
 __all__ = ["MOVING", "Joint", "Mimic", "Robot"]
@@ -16,6 +17,9 @@ MOVING = ("revolute", "continuous", "prismatic")
 """Joint types with one coordinate; ``fixed`` joints have none."""
 
 Vector = tuple[float, float, float]
+
+_FLOAT32_MAX = 3.4028234663852886e38
+"""The largest float32: a coupling beyond it overflows the float32 inputs that every model serves."""
 
 
 @dataclass(frozen=True)
@@ -53,8 +57,8 @@ class Joint:
 class Robot:
     """A tree of ``links`` joined by ``joints``, as read from ``source`` (a file name, or what built it).
 
-    Construction checks that the links form one tree and that every ``<mimic>`` names a moving joint
-    and forms no loop.
+    Construction checks that the links form one tree and that every ``<mimic>`` names a moving joint,
+    forms no loop and composes to a multiplier and an offset that do not overflow float32.
     """
 
     name: str
@@ -87,33 +91,40 @@ class Robot:
             self.fail(f"expected one root link (a link that is no joint's child), got {roots or 'none: a loop'}")
         if len(self.descendants(roots[0])) != len(self.links):
             self.fail("the joints form a loop")
-        self._check_mimics()
+        self._leaders  # noqa: B018 (resolving the couplings checks every <mimic>)
 
-    # queries ----------------------------------------------------------------------------------
-    @property
+    # queries (each computed once: a frozen description) -----------------------------------------
+    @cached_property
     def root(self) -> str:
         children = {joint.child for joint in self.joints}
         return next(link for link in self.links if link not in children)
 
-    @property
+    @cached_property
     def by_name(self) -> dict[str, Joint]:
         return {joint.name: joint for joint in self.joints}
 
+    @cached_property
+    def _children(self) -> dict[str, list[Joint]]:
+        children: dict[str, list[Joint]] = {link: [] for link in self.links}
+        for joint in self.joints:
+            children[joint.parent].append(joint)
+        return children
+
     def child_joints(self, link: str) -> list[Joint]:
         """The joints whose parent is ``link``, in file order."""
-        return [joint for joint in self.joints if joint.parent == link]
+        return list(self._children[link])
 
     def descendants(self, link: str) -> list[str]:
         """``link`` and every link below it, parents before children (breadth first, file order)."""
         order = [link]
         for current in order:
-            order.extend(joint.child for joint in self.child_joints(current))
+            order.extend(joint.child for joint in self._children[current])
             if len(order) > len(self.links):
                 break  # a loop below link; __post_init__ reports it
         return order
 
     def leaves(self) -> list[str]:
-        """Links that are no joint's parent, in file order (the default tips)."""
+        """Links that are no joint's parent, in file order."""
         parents = {joint.parent for joint in self.joints}
         return [link for link in self.links if link not in parents]
 
@@ -121,34 +132,53 @@ class Robot:
         raise ValueError(f"{self.source}: {problem}")
 
     # couplings --------------------------------------------------------------------------------
-    def _check_mimics(self) -> None:
-        joints = self.by_name
+    @cached_property
+    def _leaders(self) -> dict[str, tuple[str, float, float, int]]:
+        """Mimic joint -> (its independent leader, composed multiplier, composed offset, chain length), checked:
+        every ``<mimic>`` names a moving joint, forms no loop, and composes along its chain to a multiplier and
+        an offset inside float32's range (what every model serves). Each chain is followed once."""
+        joints, leaders = self.by_name, {}
         for joint in self.joints:
-            if joint.mimic is None:
+            if joint.mimic is None or joint.name in leaders:
                 continue
-            where = f"the <mimic> of joint {joint.name!r}"
-            if not joint.moving:
-                self.fail(f"{where}: a {joint.kind} joint cannot mimic another joint")
-            chain = [joint.name]
-            leader = joint.mimic.leader
-            while True:
-                if leader not in joints:
-                    self.fail(f"{where} refers to the joint {leader!r}, which is missing")
-                if not joints[leader].moving:
-                    self.fail(f"{where} refers to the {joints[leader].kind} joint {leader!r}; expected a moving joint")
-                if leader in chain:
-                    self.fail(f"{where} forms a loop: {' -> '.join([*chain, leader])}")
+            chain, seen = [joint], {joint.name}  # followed down to an independent or a resolved joint, then back up
+            while chain[-1].mimic is not None and chain[-1].name not in leaders:
+                where = f"the <mimic> of joint {chain[-1].name!r}"
+                if not chain[-1].moving:
+                    self.fail(f"{where}: a {chain[-1].kind} joint cannot mimic another joint")
+                leader = joints.get(chain[-1].mimic.leader)
+                if leader is None:
+                    self.fail(f"{where} refers to the joint {chain[-1].mimic.leader!r}, which is missing")
+                if not leader.moving:
+                    self.fail(f"{where} refers to the {leader.kind} joint {leader.name!r}; expected a moving joint")
+                if leader.name in seen:
+                    names = [item.name for item in chain[chain.index(leader) :]]
+                    self.fail(f"the <mimic> of joint {names[0]!r} forms a loop: {' -> '.join([*names, leader.name])}")
                 chain.append(leader)
-                if joints[leader].mimic is None:
-                    break
-                leader = joints[leader].mimic.leader
+                seen.add(leader.name)
+            for follower in reversed(chain[:-1]):
+                leaders[follower.name] = self._composed(follower, leaders)
+        return leaders
+
+    def _composed(
+        self, joint: Joint, leaders: dict[str, tuple[str, float, float, int]]
+    ) -> tuple[str, float, float, int]:
+        """``joint``'s entry of ``_leaders`` from its direct leader's (resolved before it, or independent)."""
+        mimic = joint.mimic
+        name, multiplier, offset, length = leaders.get(mimic.leader, (mimic.leader, 1.0, 0.0, 0))
+        multiplier, offset = mimic.multiplier * multiplier, mimic.multiplier * offset + mimic.offset
+        if not (abs(multiplier) <= _FLOAT32_MAX and abs(offset) <= _FLOAT32_MAX):
+            self.fail(
+                f"the <mimic> of joint {joint.name!r} follows {name!r} with multiplier {multiplier:.3g} and offset "
+                f"{offset:.3g} (composed along its chain of mimics): it overflows; expected magnitudes within "
+                f"float32's range ({_FLOAT32_MAX:.3g}), which every model serves"
+            )
+        return name, multiplier, offset, length + 1
 
     def leader_of(self, joint: Joint) -> tuple[str, float, float]:
         """The independent joint that drives ``joint`` and the composed (multiplier, offset) of its chain."""
-        multiplier, offset = 1.0, 0.0
-        joints = self.by_name
-        while joint.mimic is not None:
-            offset = multiplier * joint.mimic.offset + offset
-            multiplier = multiplier * joint.mimic.multiplier
-            joint = joints[joint.mimic.leader]
-        return joint.name, multiplier, offset
+        return self._leaders.get(joint.name, (joint.name, 1.0, 0.0, 0))[:3]
+
+    def chain_length(self, name: str) -> int:
+        """How many ``<mimic>`` links join the joint ``name`` to its independent leader (0 for an independent one)."""
+        return self._leaders.get(name, (name, 1.0, 0.0, 0))[3]

@@ -7,7 +7,6 @@ stands for the root frame and for the padding joint that never moves.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -16,29 +15,41 @@ from torch import Tensor
 
 from .description import Joint, Robot
 
-__all__ = ["Layout", "origin_matrix"]
+__all__ = ["Layout", "origin_matrices", "origin_matrix"]
 
 F64 = torch.float64
 
 
-def origin_matrix(xyz: Sequence[float], rpy: Sequence[float]) -> Tensor:
-    """``(4, 4)`` float64 transform of an ``<origin>``: R = Rz(yaw) Ry(pitch) Rx(roll) (URDF convention)."""
-    roll, pitch, yaw = rpy
-    cr, sr, cp, sp, cy, sy = (f(a) for a in (roll, pitch, yaw) for f in (math.cos, math.sin))
-    rotation = [
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ]
-    matrix = torch.eye(4, dtype=F64)
-    matrix[:3, :3] = torch.tensor(rotation, dtype=F64)
-    matrix[:3, 3] = torch.tensor(xyz, dtype=F64)
+def origin_matrices(xyz: Tensor, rpy: Tensor) -> Tensor:
+    """``(J, 4, 4)`` float64 transforms of J ``<origin>``s ``(J, 3)`` each: R = Rz(yaw) Ry(pitch) Rx(roll) (URDF)."""
+    cr, cp, cy = torch.cos(rpy).unbind(-1)
+    sr, sp, sy = torch.sin(rpy).unbind(-1)
+    rotation = torch.stack(
+        [
+            torch.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+            torch.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+            torch.stack([-sp, cp * sr, cp * cr], -1),
+        ],
+        -2,
+    )
+    matrix = torch.eye(4, dtype=F64).repeat(xyz.shape[0], 1, 1)
+    matrix[:, :3, :3] = rotation
+    matrix[:, :3, 3] = xyz
     return matrix
 
 
-def _cross_matrix(axis: Sequence[float]) -> Tensor:
-    x, y, z = axis
-    return torch.tensor([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]], dtype=F64)
+def origin_matrix(xyz: Sequence[float], rpy: Sequence[float]) -> Tensor:
+    """``(4, 4)`` float64 transform of one ``<origin>`` (see ``origin_matrices``)."""
+    return origin_matrices(torch.tensor([xyz], dtype=F64), torch.tensor([rpy], dtype=F64))[0]
+
+
+def _cross_matrices(axis: Tensor) -> Tensor:
+    """``(n, 3, 3)`` [a]x of the axes ``(n, 3)``."""
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack(
+        [torch.stack([zero, -z, y], -1), torch.stack([z, zero, -x], -1), torch.stack([-y, x, zero], -1)], -2
+    )
 
 
 def _stack(matrices: list[Tensor], shape: tuple[int, ...]) -> Tensor:
@@ -59,31 +70,37 @@ class Layout:
     origin: dict[str, tuple[str | None, Tensor]]
     placement: dict[str, tuple[str | None, Tensor]]
     depth: dict[str | None, int]
+    index: dict[str | None, int]
+    """Frame name -> index: joints 0..n-1, the root n."""
 
     @classmethod
     def of(cls, robot: Robot, root: str) -> Layout:
-        placement: dict[str, tuple[str | None, Tensor]] = {root: (None, torch.eye(4, dtype=F64))}
+        eye = torch.eye(4, dtype=F64)  # shared: the placements are read, never changed in place
+        placement: dict[str, tuple[str | None, Tensor]] = {root: (None, eye)}
         origin: dict[str, tuple[str | None, Tensor]] = {}
         depth: dict[str | None, int] = {None: 0}
         by_child = {joint.child: joint for joint in robot.joints}
-        for link in robot.descendants(root)[1:]:  # parents first
-            joint = by_child[link]
+        links = robot.descendants(root)[1:]  # parents first
+        joints = [by_child[link] for link in links]
+        transforms = origin_matrices(
+            torch.tensor([joint.xyz for joint in joints], dtype=F64).reshape(-1, 3),
+            torch.tensor([joint.rpy for joint in joints], dtype=F64).reshape(-1, 3),
+        ).unbind(0)
+        for link, joint, transform in zip(links, joints, transforms, strict=True):
             frame, offset = placement[joint.parent]
-            transform = offset @ origin_matrix(joint.xyz, joint.rpy)
+            if offset is not eye:  # below a fixed joint: fold its transform in
+                transform = offset @ transform
             if joint.moving:
                 origin[joint.name] = (frame, transform)
                 depth[joint.name] = depth[frame] + 1
-                placement[link] = (joint.name, torch.eye(4, dtype=F64))
+                placement[link] = (joint.name, eye)
             else:
                 placement[link] = (frame, transform)
         file_order = {joint.name: i for i, joint in enumerate(robot.joints)}
-        order = sorted((robot.by_name[name] for name in origin), key=lambda j: (depth[j.name], file_order[j.name]))
-        return cls(order, origin, placement, depth)
-
-    @property
-    def index(self) -> dict[str | None, int]:
-        """Frame name -> index: joints 0..n-1, the root n."""
-        return {None: len(self.order), **{joint.name: i for i, joint in enumerate(self.order)}}
+        joints = robot.by_name
+        order = sorted((joints[name] for name in origin), key=lambda j: (depth[j.name], file_order[j.name]))
+        index = {None: len(order), **{joint.name: i for i, joint in enumerate(order)}}
+        return cls(order, origin, placement, depth, index)
 
     def path(self, frame: int) -> list[int]:
         """The joints moving ``frame``: itself and its ancestors, up to (not including) the root."""
@@ -98,9 +115,9 @@ class Layout:
         order, n, index = self.order, len(self.order), self.index
         transforms = _stack([self.origin[joint.name][1] for joint in order], (4, 4))
         rotation, translation = transforms[:, :3, :3], transforms[:, :3, 3]
-        turning = [joint.axis if joint.kind != "prismatic" else (0.0, 0.0, 0.0) for joint in order]
-        cross = _stack([_cross_matrix(axis) for axis in turning], (3, 3))
         axis = torch.tensor([joint.axis for joint in order], dtype=F64).reshape(-1, 3)
+        turning = torch.tensor([joint.kind != "prismatic" for joint in order], dtype=F64)
+        cross = _cross_matrices(axis * turning[:, None])
         slide = (rotation @ axis[..., None])[..., 0]  # R0 a
         rows = torch.cat((rotation, rotation @ cross, rotation @ cross @ cross), dim=1)  # (n, 9, 3): [M0; M1; M2]
         blocks = rows.reshape(n, 3, 3, 3).transpose(1, 2).reshape(n, 3, 9)  # (n, 3, 9): [M0 | M1 | M2]
@@ -136,8 +153,10 @@ class Layout:
     def _levels(self, columns: Tensor) -> list[tuple[int, int, Tensor, Tensor]]:
         """Per depth: joints ``start:end``, each one's parent index within the previous depth, their columns."""
         index, levels, previous = self.index, [], 0
-        for level in range(1, max(self.depth.values()) + 1):
-            joints = [i for i, joint in enumerate(self.order) if self.depth[joint.name] == level]
+        by_depth: dict[int, list[int]] = {}
+        for i, joint in enumerate(self.order):  # by depth already: each depth's joints are consecutive
+            by_depth.setdefault(self.depth[joint.name], []).append(i)
+        for level, joints in sorted(by_depth.items()):
             start, end = joints[0], joints[-1] + 1
             parents = [index[self.origin[self.order[i].name][0]] - previous for i in joints] if level > 1 else []
             constants = columns[start:end]  # (k, 3, 11) at depth 1; deeper C^T once per row of R_p: (3 k, 11, 3)

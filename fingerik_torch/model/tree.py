@@ -18,13 +18,13 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_points, check_storage_dtype
+from .._checks import check_conversion, check_points, check_storage_dtype
 from . import kernel
-from .coupling import Coupling, coupled_limits, resolve
+from .coupling import Coupling, coupled_limits
 from .description import Robot
 from .layout import Layout
 
-__all__ = ["KinematicTree"]
+__all__ = ["KinematicTree", "default_tips"]
 
 _TIP_BLOCK_BYTES = 2**17
 """Samples per block of ``forward`` on the CPU: this many bytes of one coordinate (2^15 float32, 2^14 float64)."""
@@ -47,7 +47,8 @@ class KinematicTree(nn.Module):
 
     Args:
         robot: the tree as read from a URDF (``fingerik_torch.urdf.read_urdf``) or built by hand.
-        tips: links whose positions ``forward`` returns (default: the leaf links).
+        tips: links whose positions ``forward`` returns (default: the leaf links that end a branch of
+            moving joints, ``default_tips``: not an IMU or ``ee_link`` fixed to the palm or the root).
         root: the link whose frame the positions are in (default: the robot's root); only the links
             below it are loaded.
         learnable: hold the mimic multipliers and offsets as ``nn.Parameter``s (``tree.coupling``).
@@ -75,13 +76,14 @@ class KinematicTree(nn.Module):
         layout = Layout.of(robot, root)
         moving = [joint for joint in robot.joints if joint.name in layout.origin]  # file order
         self.name, self.root_name = robot.name, root
+        self.robot = robot  # the description, to build trees over other tips (``with_tips``)
         self.link_names = tuple(link for link in robot.links if link in below)
         parents = {joint.child: joint.parent for joint in robot.joints}
         self.link_parents = tuple(None if link == root else parents[link] for link in self.link_names)
         self.full_joint_names = tuple(joint.name for joint in moving)
         self.joint_names = tuple(joint.name for joint in moving if joint.mimic is None)
         self.dof = len(self.joint_names)
-        self.tip_names = _tips(robot, tips, self.link_names)
+        self.tip_names = _tips(robot, tips, self.link_names, layout)
         rows = [joint.name for joint in layout.order]
         self.coupling = Coupling(robot, rows, self.joint_names, learnable, dtype, padding=1)
         self.register_buffer("limits", coupled_limits(robot, moving, self.joint_names).to(dtype))
@@ -115,6 +117,14 @@ class KinematicTree(nn.Module):
         self.register_buffer(
             "file_order", torch.tensor([layout.index[name] for name in self.full_joint_names], dtype=torch.long)
         )
+
+    def with_tips(self, tips: Sequence[str] | str) -> KinematicTree:
+        """A tree of the same description and root whose tips are ``tips`` (any links of this tree), in the same
+        storage dtype and on the same device; a learnable coupling is shared with this tree, not copied."""
+        tree = KinematicTree(self.robot, tips, self.root_name, self.learnable, self.limits.dtype).to(self.device)
+        if self.learnable:
+            tree.coupling = self.coupling
+        return tree
 
     # kinematics ---------------------------------------------------------------------------------
     @property
@@ -153,37 +163,43 @@ class KinematicTree(nn.Module):
         return self._derived(("cast", name, dtype), (value,), lambda: value.to(dtype))
 
     def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> KinematicTree:
+        check_conversion(fn, "KinematicTree")  # .half() and .bfloat16() are refused like dtype=torch.float16
         self._derived_values.clear()  # the buffers are replaced: drop the casts of the old ones
         return super()._apply(fn, recurse)
 
-    def _coupling(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-        """(A, b) with the padding joint's zero row in ``dtype``: composed at every call when learnable."""
-        if self.learnable:
-            return tuple(value.to(dtype) for value in self.coupling())
-        matrix, bias = self.coupling()
-        return tuple(
-            self._derived(("coupling", index, dtype), (value,), lambda value=value: value.to(dtype))
-            for index, value in enumerate((matrix, bias))
-        )
+    def _coupling(self, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+        """A ``(n + 1, D)`` (dense, for one matrix product per call), b and A's non-zero per row ``(n + 1,)``, the
+        padding joint's zeros last, in ``dtype``: made once per dtype, or composed at every call when learnable."""
 
-    def _coefficients(self, prefix: str, matrix: Tensor) -> Tensor:
+        def dense(scale: Tensor) -> Tensor:
+            rows = torch.arange(scale.shape[0] - 1, device=scale.device)
+            return scale.new_zeros(scale.shape[0], self.dof).index_put((rows, self.coupling.column[:-1]), scale[:-1])
+
+        if self.learnable:
+            scale, bias = (value.to(dtype) for value in self.coupling())
+            return dense(scale), bias, scale
+        scale, bias = (self._derived(("coupling", index, dtype), (value,), lambda value=value: value.to(dtype))
+                       for index, value in enumerate(self.coupling()))  # fmt: skip
+        return self._derived(("coupling matrix", dtype), (scale,), lambda: dense(scale)), bias, scale
+
+    def _coefficients(self, prefix: str, scale: Tensor) -> Tensor:
         """``(S, T_g, B_g)`` A_ji of the steps' joints j and the independent joints i of the tip group."""
-        steps, joints = getattr(self, prefix + "steps"), getattr(self, prefix + "joints")
+        steps, joints, column = getattr(self, prefix + "steps"), getattr(self, prefix + "joints"), self.coupling.column
 
         def build() -> Tensor:
-            return matrix[steps[:, :, None], joints]
+            return torch.where(column[steps][:, :, None] == joints, scale[steps][:, :, None], 0.0)
 
         if self.learnable:
             return build()
-        return self._derived(("coefficients", prefix, matrix.dtype), (matrix, steps, joints), build)
+        return self._derived(("coefficients", prefix, scale.dtype), (scale, steps, joints), build)
 
     def _angles(self, flat: Tensor) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
         """For q ``(N, D)``: sin, 1 - cos and the prismatic displacement (or None) of the n + 1 joints
-        ``(n + 1, N)`` (the last the padding joint), and A ``(n + 1, D)`` in q's dtype."""
-        matrix, bias = self._coupling(flat.dtype)
+        ``(n + 1, N)`` (the last the padding joint), and A's non-zero per row ``(n + 1,)`` in q's dtype."""
+        matrix, bias, scale = self._coupling(flat.dtype)
         q_full = torch.addmm(bias[:, None], matrix, flat.T)  # (n + 1, N): A q + b
         slide = q_full * self._cast("prismatic", flat.dtype)[:, None] if self._has_prismatic else None
-        return torch.sin(q_full), 1.0 - torch.cos(q_full), slide, matrix
+        return torch.sin(q_full), 1.0 - torch.cos(q_full), slide, scale
 
     def _per_block(self, function: Callable[[Tensor], Tensor], q: Tensor, shape: tuple[int, ...], size: int) -> Tensor:
         """``function`` of q ``(..., D)`` flattened to ``(N, D)``, reshaped to ``(..., *shape)``; on the CPU in
@@ -221,8 +237,8 @@ class KinematicTree(nn.Module):
     def joints(self, q: Tensor) -> Tensor:
         """The moving joints ``(..., n)`` = A q + b, in the order of ``full_joint_names``."""
         q = self.check_q(q)
-        matrix, bias = (value.to(q.dtype) for value in self.coupling())
-        return (q @ matrix[:-1].T + bias[:-1])[..., self.file_order]
+        scale, bias = (value.to(q.dtype)[self.file_order] for value in self.coupling())
+        return torch.addcmul(bias, scale, q[..., self.coupling.column[self.file_order]])
 
     def _tips(self, flat: Tensor) -> Tensor:
         return self._tips_at(*self._angles(flat)[:3]).permute(2, 0, 1)
@@ -244,7 +260,7 @@ class KinematicTree(nn.Module):
     def _tips_and_entries(self, flat: Tensor) -> tuple[Tensor, Tensor]:
         """Tips ``(T 3, N)`` and the Jacobian's entries ``(E, N)``, samples last, in one forward-mode pass per
         group of tips with paths of the same length moved by as many independent joints (no padding)."""
-        sin, versine, slide, matrix = self._angles(flat)
+        sin, versine, slide, scale = self._angles(flat)
         dtype, tips, entries = flat.dtype, [], []
         for prefix in self._tip_groups:
             group_tips, derivatives = kernel.tips_and_derivatives(
@@ -253,7 +269,7 @@ class KinematicTree(nn.Module):
                 slide,
                 getattr(self, prefix + "steps"),
                 *(self._cast(prefix + name, dtype) for name in ("matrices", "translations", "slides", "offsets")),
-                self._coefficients(prefix, matrix),  # (S, T_g, B_g): A_ji
+                self._coefficients(prefix, scale),  # (S, T_g, B_g): A_ji
             )  # (T_g, 3, N), (T_g, 3, B_g, N)
             tips.append(group_tips.flatten(0, 1))
             entries.append(derivatives.flatten(0, 2))
@@ -289,16 +305,15 @@ class KinematicTree(nn.Module):
 
 def _tip_groups(coupling: Coupling, steps: Tensor) -> list[tuple[Tensor, int, Tensor]]:
     """The tips grouped by (joints on the path, independent joints moving them): each group's tips ``(T_g,)``,
-    its path length S_g and each tip's independent joints ``(T_g, B_g)`` (those with a structural nonzero of
-    A on its path)."""
-    ones = torch.zeros(coupling.unit.shape[0], dtype=torch.float64).index_fill(0, coupling.mimic_index, 1.0)
-    pattern = resolve(coupling.unit.double(), coupling.leader, ones, torch.zeros_like(ones), coupling.depth)[0] != 0
-    padding = pattern.shape[0] - 1
+    its path length S_g and each tip's independent joints ``(T_g, B_g)`` (the columns of A's non-zeros on its
+    path)."""
+    padding = coupling.column.shape[0] - 1
+    column = coupling.column.tolist()
     groups: dict[tuple[int, int], list[tuple[int, list[int]]]] = {}
-    for tip in range(steps.shape[1]):
-        path = steps[:, tip]
-        joints = pattern[path].any(0).nonzero()[:, 0].tolist()
-        groups.setdefault((int((path != padding).sum()), len(joints)), []).append((tip, joints))
+    for tip, path in enumerate(steps.T.tolist()):
+        path = [joint for joint in path if joint != padding]
+        joints = sorted({column[joint] for joint in path})
+        groups.setdefault((len(path), len(joints)), []).append((tip, joints))
     return [
         (
             torch.tensor([tip for tip, _ in members], dtype=torch.long),
@@ -309,14 +324,34 @@ def _tip_groups(coupling: Coupling, steps: Tensor) -> list[tuple[Tensor, int, Te
     ]
 
 
-def _tips(robot: Robot, tips: Sequence[str] | str | None, links: Sequence[str]) -> tuple[str, ...]:
+def _tips(robot: Robot, tips: object, links: Sequence[str], layout: Layout) -> tuple[str, ...]:
+    """The tips named, else the default: the leaf links that end a branch of moving joints (see ``default_tips``)."""
     if tips is None:
-        leaves = set(robot.leaves())
-        return tuple(link for link in links if link in leaves)
-    tips = (tips,) if isinstance(tips, str) else tuple(tips)
+        return default_tips(robot, links, layout)
+    if isinstance(tips, str):
+        tips = (tips,)
+    elif isinstance(tips, Sequence) and all(isinstance(link, str) for link in tips):
+        tips = tuple(tips)
+    else:
+        raise TypeError(f"tips must be a link name or a sequence of link names (or None for the default), got {tips!r}")
+    if not tips:
+        robot.fail("tips is empty; name one or more links (or None for the default, the fingertips)")
     for link in tips:
         if link not in links:
             robot.fail(f"tip {link!r} is not a link of the loaded tree; the links are {list(links)}")
     if len(set(tips)) != len(tips):
         robot.fail(f"tips must be distinct, got {list(tips)}")
     return tips
+
+
+def default_tips(robot: Robot, links: Sequence[str], layout: Layout) -> tuple[str, ...]:
+    """The leaf links (of ``links``, in their order) that end a branch of moving joints.
+
+    A leaf fixed to a body that carries moving joints of its own (an IMU or an ``ee_link`` on the palm,
+    the forearm or the root, beside the fingers) is no tip; where no leaf is left (a tree without moving
+    joints), the leaves are the tips.
+    """
+    leaves = set(robot.leaves())
+    carrying = {frame for frame, _ in layout.origin.values()}  # the frames that moving joints hang from
+    ends = tuple(link for link in links if link in leaves and layout.placement[link][0] not in carrying)
+    return ends or tuple(link for link in links if link in leaves)
