@@ -17,6 +17,7 @@ SUITES: dict[str, str] = {
     "learner": "learner",
     "hand_ik": "hand_ik",
     "latency": "latency",
+    "retarget": "retarget",
 }
 """Suite name -> module of this package."""
 

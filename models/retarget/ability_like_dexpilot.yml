@@ -4,6 +4,8 @@
 retargeting:
   type: DexPilot
   urdf_path: ability_like.urdf
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["thumb_q1", "thumb_q2", "index_q1", "middle_q1", "ring_q1", "little_q1"]
 
   # thumb first; the vectors are every fingertip pair and the wrist to every fingertip
   wrist_link_name: "palm"

@@ -4,8 +4,9 @@ retargeting:
   type: position
   urdf_path: ability_like.urdf
 
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["thumb_q1", "thumb_q2", "index_q1", "middle_q1", "ring_q1", "little_q1"]
   # offline: link positions against keypoint positions, the hand flying on a free base
-  target_joint_names: null
   target_link_names: ["thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip"]
   target_link_human_indices: [4, 8, 12, 16, 20]
   add_dummy_free_joint: true

@@ -4,6 +4,8 @@
 retargeting:
   type: vector
   urdf_path: ability_like.urdf
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["thumb_q1", "thumb_q2", "index_q1", "middle_q1", "ring_q1", "little_q1"]
 
   # vectors from the palm to the fingertips
   target_origin_link_names: ["palm", "palm", "palm", "palm", "palm"]

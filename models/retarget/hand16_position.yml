@@ -5,7 +5,6 @@ retargeting:
   urdf_path: hand16.urdf
 
   # offline: link positions against keypoint positions, the hand flying on a free base
-  target_joint_names: null
   target_link_names: ["thumb_tip", "index_tip", "middle_tip", "ring_tip", "thumb_distal", "index_distal", "middle_distal", "ring_distal"]
   target_link_human_indices: [4, 8, 12, 16, 3, 7, 11, 15]
   add_dummy_free_joint: true

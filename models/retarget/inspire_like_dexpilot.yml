@@ -4,6 +4,8 @@
 retargeting:
   type: DexPilot
   urdf_path: inspire_like.urdf
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["thumb_yaw", "thumb_pitch", "index_proximal", "middle_proximal", "ring_proximal", "little_proximal"]
 
   # thumb first; the vectors are every fingertip pair and the wrist to every fingertip
   wrist_link_name: "palm"

@@ -4,8 +4,9 @@ retargeting:
   type: position
   urdf_path: inspire_like.urdf
 
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["thumb_yaw", "thumb_pitch", "index_proximal", "middle_proximal", "ring_proximal", "little_proximal"]
   # offline: link positions against keypoint positions, the hand flying on a free base
-  target_joint_names: null
   target_link_names: ["thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip"]
   target_link_human_indices: [4, 8, 12, 16, 20]
   add_dummy_free_joint: true

@@ -4,6 +4,8 @@
 retargeting:
   type: vector
   urdf_path: inspire_like.urdf
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["thumb_yaw", "thumb_pitch", "index_proximal", "middle_proximal", "ring_proximal", "little_proximal"]
 
   # vectors from the palm to the fingertips
   target_origin_link_names: ["palm", "palm", "palm", "palm", "palm"]

@@ -4,6 +4,8 @@
 retargeting:
   type: DexPilot
   urdf_path: shadow_like.urdf
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["WRJ2", "WRJ1", "THJ5", "THJ4", "THJ3", "THJ2", "THJ1", "FFJ4", "FFJ3", "FFJ2", "MFJ4", "MFJ3", "MFJ2", "RFJ4", "RFJ3", "RFJ2", "LFJ5", "LFJ4", "LFJ3", "LFJ2"]
 
   # thumb first; the vectors are every fingertip pair and the wrist to every fingertip
   wrist_link_name: "palm"

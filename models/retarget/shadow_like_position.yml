@@ -4,8 +4,9 @@ retargeting:
   type: position
   urdf_path: shadow_like.urdf
 
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["WRJ2", "WRJ1", "THJ5", "THJ4", "THJ3", "THJ2", "THJ1", "FFJ4", "FFJ3", "FFJ2", "MFJ4", "MFJ3", "MFJ2", "RFJ4", "RFJ3", "RFJ2", "LFJ5", "LFJ4", "LFJ3", "LFJ2"]
   # offline: link positions against keypoint positions, the hand flying on a free base
-  target_joint_names: null
   target_link_names: ["thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip", "thumb_distal", "index_distal", "middle_distal", "ring_distal", "little_distal"]
   target_link_human_indices: [4, 8, 12, 16, 20, 3, 7, 11, 15, 19]
   add_dummy_free_joint: true

@@ -4,6 +4,8 @@
 retargeting:
   type: vector
   urdf_path: shadow_like.urdf
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["WRJ2", "WRJ1", "THJ5", "THJ4", "THJ3", "THJ2", "THJ1", "FFJ4", "FFJ3", "FFJ2", "MFJ4", "MFJ3", "MFJ2", "RFJ4", "RFJ3", "RFJ2", "LFJ5", "LFJ4", "LFJ3", "LFJ2"]
 
   # vectors from the palm to the fingertips and to the DIP-level links
   target_origin_link_names: ["palm", "palm", "palm", "palm", "palm", "palm", "palm", "palm", "palm", "palm"]

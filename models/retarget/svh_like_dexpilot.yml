@@ -4,6 +4,8 @@
 retargeting:
   type: DexPilot
   urdf_path: svh_like.urdf
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["thumb_opposition", "thumb_flexion", "index_mcp", "index_pip", "middle_mcp", "middle_pip", "ring_mcp", "finger_spread", "little_mcp"]
 
   # thumb first; the vectors are every fingertip pair and the wrist to every fingertip
   wrist_link_name: "base_link"

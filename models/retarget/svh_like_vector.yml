@@ -4,6 +4,8 @@
 retargeting:
   type: vector
   urdf_path: svh_like.urdf
+  # the independent joints (the <mimic> joints follow them)
+  target_joint_names: ["thumb_opposition", "thumb_flexion", "index_mcp", "index_pip", "middle_mcp", "middle_pip", "ring_mcp", "finger_spread", "little_mcp"]
 
   # vectors from the base_link to the fingertips and to the DIP-level links
   target_origin_link_names: ["base_link", "base_link", "base_link", "base_link", "base_link", "base_link", "base_link", "base_link", "base_link", "base_link"]
