@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from ..cli import OneLineErrorParser
-from ..reproduce.io import write_text
+from ..reproduce.io import output_files, write_text
 from . import SUITES
 from .common import Suite, attempt, finite, machine
 
@@ -121,8 +121,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "fingerik benchmark") ->
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         report = {key: value for key, value in report.items() if key != "tables"}
-        write_text(args.out / "benchmark.json", json.dumps(finite(report), indent=2, allow_nan=False) + "\n")
-        write_text(args.out / "benchmark.md", table)  # atomic: an interrupted run leaves no half file
+        with output_files():  # both files or neither, never a half-written one
+            write_text(args.out / "benchmark.json", json.dumps(finite(report), indent=2, allow_nan=False) + "\n")
+            write_text(args.out / "benchmark.md", table)
     return 0
 
 

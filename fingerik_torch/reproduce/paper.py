@@ -16,7 +16,7 @@ from ..finger import Hand
 from ..learn.online import solve_online
 from ..learn.trajectory import DEFAULT_TARGETS, paper_trajectory
 from . import figures
-from .io import save_figure, write_json, write_text
+from .io import output_files, save_figure, write_json, write_text
 from .progress import Progress
 from .record import FingerRun, finger_run
 from .summary import finger_summary, summary_markdown
@@ -73,14 +73,15 @@ def run_fingers(settings: ReproduceSettings) -> list[FingerRun]:
 
 
 def run_reproduce(settings: ReproduceSettings, out: Path, progress: bool = True) -> list[Path]:
-    """Run every finger, write its four figures, the workspace figure and ``summary.{md,json}`` into ``out``.
+    """Run every finger, write its four figures, the workspace figure and ``summary.{md,json}`` into ``out``
+    (all of them, renamed into place at the end, or none).
 
     Returns:
         The written paths, in the order written.
     """
     steps = 1 + len(settings.fingers) * len(_FIGURES) + 2
     written: list[Path] = []
-    with Progress(steps, "fingerik reproduce", enabled=progress) as bar:
+    with Progress(steps, "fingerik reproduce", enabled=progress) as bar, output_files():  # every file or none
         bar.advance(0, f"learning the trajectories of {', '.join(settings.fingers)}")
         runs = run_fingers(settings)
         bar.advance(note=", ".join(f"{run.name}: {int(run.iterations.sum())} iterations" for run in runs))

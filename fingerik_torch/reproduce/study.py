@@ -41,7 +41,7 @@ from ..learn.trajectory import DEFAULT_TARGETS, paper_trajectory
 from ..spec import get_spec
 from ..status import Status
 from .figures import study_figure
-from .io import save_figure, write_json, write_text
+from .io import output_files, save_figure, write_json, write_text
 from .progress import Progress
 from .summary import significant
 
@@ -270,9 +270,10 @@ def run_study(settings: StudySettings, out: Path, progress: bool = True) -> list
             f"(max(|e1|, |e2|) < {settings.tolerance * 1e3:g} mm, cap {settings.max_iterations})"
         )
         figure = study_figure(boxes, title, settings.max_iterations)
-        written = [save_figure(figure, out / "study_boxplot.png")]
-        written.append(write_text(out / "study.md", study_markdown(document)))
-        written.append(write_json(out / "study.json", _json_safe(document)))
+        with output_files():  # the three files or none
+            written = [save_figure(figure, out / "study_boxplot.png")]
+            written.append(write_text(out / "study.md", study_markdown(document)))
+            written.append(write_json(out / "study.json", _json_safe(document)))
         bar.advance(note="tables")
     return written
 
