@@ -363,7 +363,8 @@ def _gradient_at_bounds(case: str):
         if case == "locked":
             from fingerik_torch import FingerSpec
 
-            finger = CoupledFinger(FingerSpec("locked", INDEX.lengths, INDEX.coupling, limits=((-1, 1), (0.8, 0.8))))
+            spec = FingerSpec("locked", (0.045, 0.028, 0.02), 0.7, limits=((-1.0, 1.0), (0.8, 0.8)))
+            finger = CoupledFinger(spec)
             targets = finger(torch.tensor([0.3, 0.8], dtype=F64))
             return torch.func.jacrev(lambda p: solve_dls(finger, p).theta)(targets), [1]
         model = load_hand("coupled_hand")
@@ -385,9 +386,9 @@ def _held_joints_get_zero(result) -> None:
 
 def _refused_group_not_added(_):
     net = PaperMLP(generator=torch.Generator().manual_seed(0))
-    optimizer = AdaptiveLR([net.w_hidden])
+    optimizer = AdaptiveLR([net.w_hidden1])
     with pytest.raises(ValueError, match="Invalid beta value: 7"):
-        optimizer.add_param_group({"params": [net.w_output], "beta": 7.0})
+        optimizer.add_param_group({"params": [net.w_hidden2, net.w_output], "beta": 7.0})
     optimizer.step(_closure(net, optimizer))  # the later steps work
     return optimizer
 
