@@ -187,11 +187,14 @@ def run_retarget(args: argparse.Namespace) -> dict[str, Any]:
                 if args.landmarks:
                     chunk = to_operator_frame(chunk, args.hand)
                 ok = chunk.isfinite().all(-1).all(-1)
-                with torch.no_grad():
-                    if args.offline:
-                        solved = retargeter.retarget(chunk, causal=False, initial=previous).theta
-                    else:
-                        solved = torch.stack([retargeter.step(frame) for frame in chunk])
+                try:
+                    with torch.no_grad():
+                        if args.offline:
+                            solved = retargeter.retarget(chunk, causal=False, initial=previous).theta
+                        else:
+                            solved = torch.stack([retargeter.step(frame) for frame in chunk])
+                except ValueError as error:  # keypoints the retargeter refuses (millimetres)
+                    raise RetargetInputError(f"{args.keypoints}: frames {begin}-{end - 1}: {error}") from None
                 previous = solved[-1]
                 full_chunk = retargeter.model.joints(solved)
                 theta[begin:end], joints[begin:end], valid[begin:end] = solved.numpy(), full_chunk.numpy(), ok.numpy()
