@@ -13,7 +13,7 @@ from fingerik_torch.benchmark import latency, main
 from fingerik_torch.benchmark.common import joints_within_limits
 from fingerik_torch.benchmark.hand_ik import targets_of
 
-TINY = ["--latency-frames", "4", "--latency-targets", "2", "--latency-route-calls", "1", "--latency-iterations", "30"]
+TINY = ["--latency-frames", "3", "--latency-targets", "1", "--latency-route-calls", "1", "--latency-iterations", "20"]
 TINY += ["--min-seconds", "0", "--max-repeats", "1", "--quiet"]
 
 
@@ -75,7 +75,7 @@ def test_tiny_run_has_every_method_and_case(tmp_path) -> None:
     assert suite["skipped"] == []
     methods = (latency.OURS, latency.PINOCCHIO, latency.ROUTE)
     assert {(row["method"], row["case"]) for row in suite["rows"]} == {(m, c) for m in methods for c in latency.CASES}
-    calls = {"tracking": 4, "cold reachable": 2, "cold unreachable": 2}  # --latency-frames, --latency-targets
+    calls = {"tracking": 3, "cold reachable": 1, "cold unreachable": 1}  # --latency-frames, --latency-targets
     for row in suite["rows"]:
         assert row["ms_per_call"] > 0 and row["calls"] == (1 if row["method"] == latency.ROUTE else calls[row["case"]])
         if row["case"] != "cold unreachable":

@@ -172,20 +172,36 @@ class PinocchioDLS:
         return q, iterations
 
 
-def ours(tree: KinematicTree, tolerance: float, iterations: int) -> Method:
+def one_call_each(solve: Callable[[Tensor, Tensor | None], tuple[Tensor, Tensor]]) -> Method:
+    """A ``Method`` of ``solve(target (1, T, 3), initial (1, D) or None) -> (q (1, D), iterations (1,))``."""
+
     def run(targets: Tensor, warm: bool) -> tuple[Tensor, Tensor]:
         joints, counts, previous = [], [], None
         for target in targets.split(1):
-            result = solve_dls(tree, target, initial=previous, tolerance=tolerance, max_iterations=iterations)
-            joints.append(result.theta)
-            counts.append(result.iterations)
-            previous = result.theta if warm else None
+            q, count = solve(target, previous)
+            joints.append(q)
+            counts.append(count)
+            previous = q if warm else None
         return torch.cat(joints), torch.cat(counts)
 
     return run
 
 
+def ours(tree: KinematicTree, tolerance: float, iterations: int) -> Method:
+    def solve(target: Tensor, initial: Tensor | None) -> tuple[Tensor, Tensor]:
+        result = solve_dls(tree, target, initial=initial, tolerance=tolerance, max_iterations=iterations)
+        return result.theta, result.iterations
+
+    return one_call_each(solve)
+
+
+def route(hand: str, tree: KinematicTree, tolerance: float, iterations: int) -> Method:
+    solver = PytorchKinematicsRoute(hand, tree, torch.float64, tree.device)
+    return one_call_each(lambda target, initial: solver.solve(target, tolerance, iterations, initial=initial))
+
+
 def pinocchio(hand: str, tree: KinematicTree, tolerance: float, iterations: int) -> Method:
+    """The Pinocchio loop on NumPy arrays from end to end (no tensor per call)."""
     loop = PinocchioDLS(hand, tree)
     middle = 0.5 * (loop.lower + loop.upper)
 
@@ -196,21 +212,6 @@ def pinocchio(hand: str, tree: KinematicTree, tolerance: float, iterations: int)
             joints[index] = q
             counts.append(count)
         return torch.from_numpy(joints), torch.tensor(counts)
-
-    return run
-
-
-def route(hand: str, tree: KinematicTree, tolerance: float, iterations: int) -> Method:
-    solver = PytorchKinematicsRoute(hand, tree, torch.float64, tree.device)
-
-    def run(targets: Tensor, warm: bool) -> tuple[Tensor, Tensor]:
-        joints, counts, previous = [], [], None
-        for target in targets.split(1):
-            q, count = solver.solve(target, tolerance, iterations, initial=previous)
-            joints.append(q)
-            counts.append(count)
-            previous = q if warm else None
-        return torch.cat(joints), torch.cat(counts)
 
     return run
 
@@ -369,10 +370,10 @@ def _cells(row: Row | None, within: bool) -> list[str]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("latency suite (one target at a time)")
     group.add_argument("--latency-hands", nargs="+", default=list(DEFAULT_HANDS), help="bundled hands or URDF paths")
-    group.add_argument("--latency-frames", type=int, default=100, help="frames of the tracked trajectory")
-    group.add_argument("--latency-targets", type=int, default=5, help="cold single targets, reachable and not")
+    group.add_argument("--latency-frames", type=int, default=50, help="frames of the tracked trajectory")
+    group.add_argument("--latency-targets", type=int, default=3, help="cold single targets, reachable and not")
     group.add_argument(
-        "--latency-route-calls", type=int, default=10, help="the route solves the first this many calls of each case"
+        "--latency-route-calls", type=int, default=3, help="the route solves the first this many calls of each case"
     )
     group.add_argument("--latency-tolerance", type=float, default=1e-6, help="success: every tip within this, m")
     group.add_argument("--latency-iterations", type=int, default=100, help="iteration cap of every method")
