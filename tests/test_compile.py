@@ -93,8 +93,9 @@ def _theta(*shape: int) -> torch.Tensor:
 def test_vmap_through_the_finger():
     finger = CoupledFinger(INDEX)
     theta = _theta(6, 5)
-    torch.testing.assert_close(vmap(vmap(finger))(theta), finger(theta), rtol=0, atol=0)
-    torch.testing.assert_close(vmap(finger.jacobian)(theta), finger.jacobian(theta), rtol=0, atol=0)
+    # to rounding: a batching rule may take another kernel, whose rounding depends on the CPU's vector width
+    torch.testing.assert_close(vmap(vmap(finger))(theta), finger(theta), rtol=0, atol=1e-15)
+    torch.testing.assert_close(vmap(finger.jacobian)(theta), finger.jacobian(theta), rtol=0, atol=1e-15)
 
 
 def test_vmap_jacrev_through_the_finger_matches_the_analytic_jacobian():

@@ -243,8 +243,8 @@ def test_origins_keep_float64_digits():
 def test_vmap_jacrev_and_grad_compose(generator):
     tree = load_hand(FILES["hand16"])
     q = random_q(tree, (3,), generator)
-    torch.testing.assert_close(torch.vmap(tree)(q), tree(q), rtol=0, atol=0)
-    # one sample at a time, the batched products round differently (a few 1e-17)
+    # one sample at a time, the batched products round differently (a few 1e-17, by the CPU's kernels)
+    torch.testing.assert_close(torch.vmap(tree)(q), tree(q), rtol=0, atol=1e-15)
     torch.testing.assert_close(torch.vmap(tree.jacobian)(q), tree.jacobian(q), rtol=0, atol=1e-15)
     hessian = torch.func.jacrev(torch.func.jacrev(lambda x: tree(x)[0, 0]))(q[0])  # second order through FK
     assert hessian.shape == (16, 16) and torch.allclose(hessian, hessian.T, atol=1e-14)
