@@ -1,0 +1,488 @@
+"""``Retargeter``: human hand keypoints to the joints of a robot hand, online or for whole recordings.
+
+Each frame minimizes an objective (``objective``: vectors, positions or DexPilot's) plus the temporal
+term regularization * |q - q_previous|^2, inside the joint limits, with the bounded Levenberg-Marquardt
+of ``fingerik_torch.solve.least_squares``. ``retarget`` takes ``(..., F, 21, 3)`` keypoints: the leading
+axes are independent sequences, solved together.
+
+* causal (``causal=True``, and ``step`` one frame at a time): frame f starts from frame f - 1's solution
+  and its temporal term pulls toward it (dex-retargeting's semantics, batched over the sequences);
+* offline (``causal=False``): every frame of every sequence at once. With regularization 0 the frames
+  are independent; otherwise the temporal term couples each frame to both neighbours,
+  regularization * sum_f |q_f - q_{f-1}|^2, solved by block-Jacobi sweeps (each sweep one batched solve
+  of every frame toward the mean of its neighbours' current joints) until no joint moves by more than
+  ``SWEEP_TOLERANCE``.
+
+A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
+frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
+DexPilot does not move on it.
+
+Gradients: ``theta`` carries the implicit gradient of the minimum with respect to the keypoints, a
+learnable scaling and learnable coupling parameters. At a minimum the projected gradient of the cost
+vanishes, G(theta*, x) = 0 on the free joints (those not on an active bound), so
+
+    d theta*_free / d x = -(d^2 C / d theta_free^2)^-1 d^2 C / d theta_free d x,
+
+with the exact Hessian of the cost (second derivatives of the kinematics included, by autograd:
+the residuals do not vanish at a retargeting minimum); held joints get none. In causal mode the
+previous solution enters the temporal term, so the gradient also flows back through earlier frames.
+Offline with regularization > 0 (the sweeps' fixed point) gives no gradient and says so.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ..model.description import Joint, Robot
+from ..model.tree import KinematicTree
+from ..solve.implicit import attach_solution, needs_gradient
+from ..solve.least_squares import (
+    JointResidual,
+    LeastSquaresSettings,
+    LeastSquaresSolution,
+    Term,
+    problem_cost,
+    solve_least_squares,
+)
+from ..status import Status
+from .frame import HANDS, check_hand_side
+from .objective import KEYPOINTS, Objective
+
+__all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
+
+FREE_BASE_JOINTS = (
+    *(f"dummy_{axis}_translation_joint" for axis in "xyz"),
+    *(f"dummy_{axis}_rotation_joint" for axis in "xyz"),
+)
+"""The joints of a free base, in order (dex-retargeting's names): prismatic x y z, then revolute x y z."""
+_FREE_BASE_LIMITS = ((-5.0, 5.0),) * 3 + ((-2 * math.pi, 2 * math.pi),) * 3
+SWEEP_TOLERANCE = 1e-7
+"""Radians: offline smoothing stops when no joint of any frame moves by more than this in a sweep."""
+MAX_SWEEPS = 50
+TRANSFORMS_REFUSED = (
+    "torch.func transforms (jacrev, jacfwd, jvp, grad, vmap) of retargeted joints are not supported: forward-mode "
+    "derivatives are refused, and the implicit gradient is taken in reverse mode with torch.autograd (backward, "
+    "torch.autograd.grad)"
+)
+_HAND_SPAN_LIMIT = 1.0
+"""Metres: keypoints whose median frame spans more than this are refused (millimetres, most likely)."""
+
+
+@dataclass
+class RetargetResult:
+    """Robot joints for every frame of a batch of sequences ``(..., F)``.
+
+    Attributes:
+        theta: ``(..., F, D)`` the independent joints (``Retargeter.joint_names``), inside the limits (a
+            mimic joint's own limits included); the low-pass filter's output where one is set (causal).
+        joints: ``(..., F, n)`` every moving joint (``Retargeter.full_joint_names``) from ``theta``.
+        cost: ``(..., F)`` the cost the solver reached at each frame (the temporal term included).
+        status: ``(..., F)`` int8 ``fingerik_torch.Status``: SOLVED (the iteration converged), NOT_CONVERGED
+            (iteration cap), INVALID (a non-finite keypoint: the previous frame's joints held).
+        iterations: ``(..., F)`` int32 solver steps.
+    """
+
+    theta: Tensor
+    joints: Tensor
+    cost: Tensor
+    status: Tensor
+    iterations: Tensor
+
+    @property
+    def valid(self) -> Tensor:
+        """``(..., F)`` bool: the frame's keypoints were finite (status not INVALID)."""
+        return self.status != Status.INVALID
+
+
+def free_base_robot(robot: Robot) -> Robot:
+    """``robot`` below a 6-DoF free base: dummy links and the joints of ``FREE_BASE_JOINTS`` above its root."""
+    links = [f"dummy_{axis}_translation_link" for axis in "xyz"] + [f"dummy_{axis}_rotation_link" for axis in "xyz"]
+    clash = sorted(set(links) & set(robot.links) | set(FREE_BASE_JOINTS) & set(robot.by_name))
+    if clash:
+        robot.fail(f"already has the free base's links or joints {clash}")
+    joints = []
+    for index, (name, limits) in enumerate(zip(FREE_BASE_JOINTS, _FREE_BASE_LIMITS, strict=True)):
+        axis = tuple(float(index % 3 == k) for k in range(3))
+        child = links[index + 1] if index < 5 else robot.root
+        kind = "prismatic" if index < 3 else "revolute"
+        joints.append(Joint(name, kind, links[index], child, axis=axis, limits=limits))
+    return Robot(robot.name, (*links, *robot.links), (*joints, *robot.joints), robot.source)
+
+
+def _link_tree(model: object, objective: Objective) -> KinematicTree:
+    if not isinstance(model, KinematicTree):
+        raise TypeError(f"model must be a KinematicTree (fingerik_torch.load_hand), got {type(model).__name__}")
+    missing = [link for link in objective.links if link not in model.link_names]
+    if missing:
+        raise ValueError(
+            f"the objective's links {missing} are not links of the model {model.name!r}; its links are "
+            f"{list(model.link_names)}"
+        )
+    if not objective.free_base:
+        return model.with_tips(objective.links)
+    if model.learnable:
+        raise ValueError("a free base on a learnable model is not supported: load the model with learnable=False")
+    robot = free_base_robot(model.robot)
+    tree = KinematicTree(robot, objective.links, None, False, model.limits.dtype)
+    return tree.to(model.device)
+
+
+class Retargeter(nn.Module):
+    """Retarget human hand keypoints to a robot hand (module docstring).
+
+    Args:
+        model: the robot hand, a ``KinematicTree`` (``fingerik_torch.load_hand``) with any tips: the
+            retargeter builds its own tree over ``objective.links`` from the same description.
+        objective: a ``VectorObjective``, ``PositionObjective`` or ``DexPilotObjective``.
+        regularization: the weight of every temporal term (dex-retargeting's ``normal_delta``); 0 switches
+            them all off.
+        low_pass_alpha: the output filter y <- y + alpha (theta - y) of causal retargeting and ``step``
+            (1: no filter); the solver's warm start is the unfiltered solution.
+        joints: the independent joints to solve for (dex-retargeting's ``target_joint_names``; default all);
+            the others are held at their initial value.
+        hand: the robot hand's side ("right", "left"; None: unknown): keypoints of the other hand warn
+            (``frame.check_hand_side``).
+        settings: ``LeastSquaresSettings``; ``options`` override its fields by name (unknown keys:
+            ``TypeError``).
+
+    Attributes:
+        joint_names: the D independent joints of ``theta`` (a free base's first).
+        full_joint_names: the n moving joints of ``joints``.
+        model: the tree over the objective's links.
+    """
+
+    def __init__(
+        self,
+        model: KinematicTree,
+        objective: Objective,
+        *,
+        regularization: float = 4e-3,
+        low_pass_alpha: float = 1.0,
+        joints: Sequence[str] | None = None,
+        hand: str | None = None,
+        settings: LeastSquaresSettings | None = None,
+        **options: Any,
+    ) -> None:
+        super().__init__()
+        if hand not in (None, *HANDS):
+            raise ValueError(f"hand must be one of {HANDS} or None, got {hand!r}")
+        self.hand = hand
+        if not isinstance(objective, Objective):
+            raise TypeError(
+                "objective must be a VectorObjective, PositionObjective or DexPilotObjective, "
+                f"got {type(objective).__name__}"
+            )
+        if not (isinstance(regularization, (int, float)) and math.isfinite(regularization) and regularization >= 0):
+            raise ValueError(f"regularization must be a finite number >= 0, got {regularization!r}")
+        if not (isinstance(low_pass_alpha, (int, float)) and 0.0 < low_pass_alpha <= 1.0):
+            raise ValueError(f"low_pass_alpha must be in (0, 1] (1: no filter), got {low_pass_alpha!r}")
+        self.objective = objective
+        self.model = _link_tree(model, objective)
+        self.regularization = float(regularization)
+        self.low_pass_alpha = float(low_pass_alpha)
+        self.settings = LeastSquaresSettings.of(settings, **options)
+        self.joint_names, self.full_joint_names = self.model.joint_names, self.model.full_joint_names
+        self.dof = self.model.dof
+        if joints is None:
+            held = [False] * self.dof
+        else:
+            unknown = [name for name in joints if name not in self.joint_names]
+            if unknown or isinstance(joints, str):
+                raise ValueError(
+                    f"joints {unknown or joints!r} are not independent joints of the model; they are "
+                    f"{list(self.joint_names)}"
+                )
+            held = [name not in joints for name in self.joint_names]
+        self.register_buffer("held", torch.tensor(held, dtype=torch.bool, device=self.model.device))
+        self.reset()
+
+    @classmethod
+    def from_dex_config(cls, path: Any, urdf_dir: Any = None, **overrides: Any) -> Retargeter:
+        """A retargeter from a dex-retargeting YAML config (``fingerik_torch.retarget.config``)."""
+        from . import config
+
+        return config.from_dex_config(cls, path, urdf_dir, **overrides)
+
+    # state ----------------------------------------------------------------------------------------
+    @property
+    def limits(self) -> Tensor:
+        """``(D, 2)`` the limits of ``joint_names``."""
+        return self.model.limits
+
+    def reset(self) -> None:
+        """Forget the online state of ``step``: the previous solution, the hysteresis, the filter."""
+        self._previous: Tensor | None = None
+        self._state: Tensor | None = None
+        self._filtered: Tensor | None = None
+
+    def default_initial(self, dtype: torch.dtype) -> Tensor:
+        """``(D,)`` the middle of each joint's limits, 0 where one is infinite (projected onto the limits)."""
+        limits = self.limits.to(dtype)
+        lower, upper = limits[:, 0], limits[:, 1]
+        middle = torch.where(lower.isfinite() & upper.isfinite(), 0.5 * (lower + upper), torch.zeros_like(lower))
+        return torch.minimum(torch.maximum(middle, lower), upper)
+
+    # checks ---------------------------------------------------------------------------------------
+    def _check_keypoints(self, keypoints: object, name: str, frames: bool) -> Tensor:
+        expected = f"(..., F, {KEYPOINTS}, 3)" if frames else f"({KEYPOINTS}, 3)"
+        if isinstance(keypoints, np.ndarray):
+            keypoints = torch.from_numpy(keypoints)
+        if not isinstance(keypoints, Tensor):
+            raise TypeError(
+                f"{name} must be a torch.Tensor of shape {expected} in metres, got {type(keypoints).__name__}"
+            )
+        if keypoints.dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"{name} must be float32 or float64, got {keypoints.dtype}")
+        shape = tuple(keypoints.shape)
+        if (frames and (len(shape) < 3 or shape[-2:] != (KEYPOINTS, 3))) or (not frames and shape != (KEYPOINTS, 3)):
+            raise ValueError(
+                f"{name} must have shape {expected}: {KEYPOINTS} MediaPipe hand keypoints (x, y, z) per frame, "
+                f"got {shape}"
+            )
+        if keypoints.device != self.limits.device:
+            raise ValueError(f"{name} is on {keypoints.device} but the retargeter is on {self.limits.device}")
+        return keypoints
+
+    def _valid(self, keypoints: Tensor) -> Tensor:
+        """``(...)`` bool: every keypoint the objective reads is finite."""
+        used = keypoints.detach()[..., list(self.objective.keypoints), :]
+        return used.isfinite().all(-1).all(-1)
+
+    def _check_units(self, keypoints: Tensor, valid: Tensor) -> None:
+        used = keypoints.detach()[..., list(self.objective.keypoints), :][valid]  # (M, K, 3)
+        if used.shape[0] == 0:
+            return
+        span = (used.amax(1) - used.amin(1)).norm(dim=-1)  # (M,)
+        median = float(span.median())
+        if median > _HAND_SPAN_LIMIT:
+            raise ValueError(
+                f"keypoints span {median:.3g} (median over frames) between the keypoints the objective reads; a "
+                f"human hand spans about 0.2 m: the keypoints must be in metres (were they given in millimetres?)"
+            )
+
+    def _check_initial(self, initial: object, batch: tuple[int, ...], dtype: torch.dtype) -> Tensor:
+        shape = (*batch, self.dof)
+        if initial is None:
+            return self.default_initial(dtype).expand(shape)
+        if not isinstance(initial, Tensor) or tuple(initial.shape) not in (shape, (self.dof,)):
+            got = tuple(initial.shape) if isinstance(initial, Tensor) else type(initial).__name__
+            raise ValueError(
+                f"initial must be a tensor of shape {shape} or ({self.dof},): the joints {list(self.joint_names)} "
+                f"before the first frame of each sequence, got {got}"
+            )
+        initial = initial.detach().to(device=self.limits.device, dtype=dtype)
+        if not bool(initial.isfinite().all()):
+            raise ValueError("initial must be finite")
+        limits = self.limits.to(dtype)
+        return torch.minimum(torch.maximum(initial, limits[:, 0]), limits[:, 1]).expand(shape)
+
+    def _needs_gradient(self, keypoints: Tensor) -> bool:
+        """Whether the joints must carry the implicit gradient; ``torch.func`` transforms are refused."""
+        tensors = [keypoints, *self.parameters()]
+        if any(torch._C._functorch.is_functorch_wrapped_tensor(tensor) for tensor in tensors):
+            raise NotImplementedError(TRANSFORMS_REFUSED)
+        return needs_gradient(self, keypoints)
+
+    # solving --------------------------------------------------------------------------------------
+    def _solve(self, terms: list[Term], start: Tensor) -> LeastSquaresSolution:
+        limits = self.limits.to(start.dtype)
+        return solve_least_squares(
+            self.model, terms, start, limits[:, 0], limits[:, 1], held=self.held, settings=self.settings
+        )
+
+    def _frame_terms(self, human: Tensor, valid: Tensor, state: Tensor | None, toward: Tensor | None) -> list[Term]:
+        terms = self.objective.terms(human, valid, state)
+        if toward is not None and self.regularization > 0.0:
+            terms.append(JointResidual(toward, self.regularization * valid.to(human.dtype)))
+        return terms
+
+    def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
+        """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
+        theta = solution.theta.detach().requires_grad_(True)
+        with torch.enable_grad():
+            cost = problem_cost(terms, self.model(theta), theta).sum()
+            gradient = torch.autograd.grad(cost, theta, create_graph=True)[0]  # (N, D)
+            rows = [
+                torch.autograd.grad(gradient[:, j].sum(), theta, retain_graph=True, allow_unused=True)[0]
+                for j in range(self.dof)
+            ]
+        hessian = torch.stack([torch.zeros_like(theta) if row is None else row for row in rows], 1).detach()
+        free = (~solution.held & keep[:, None]).to(theta.dtype)  # (N, D)
+        system = hessian * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
+        rtol = torch.finfo(theta.dtype).eps ** 0.5
+        inverse = torch.linalg.pinv(system, rtol=rtol, hermitian=True) * (free[:, :, None] * free[:, None, :])
+
+        def adjoint(upstream: Tensor) -> Tensor:
+            return -(inverse @ upstream[..., None])[..., 0]
+
+        return attach_solution(gradient, solution.theta.detach(), adjoint)
+
+    def _causal(
+        self, keypoints: Tensor, valid: Tensor, start: Tensor, state: Tensor | None, gradient: bool
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
+        """Frame by frame over ``keypoints`` ``(S, F, 21, 3)``: joints ``(S, F, D)``, cost, status and
+        iterations ``(S, F)``, and the objective's state after the last frame."""
+        previous, thetas, costs, statuses, iterations = start, [], [], [], []
+        for frame in range(keypoints.shape[1]):
+            ok = valid[:, frame]
+            human = torch.where(ok[:, None, None], keypoints[:, frame], 0.0)
+            state = self.objective.advance(human, ok, state)
+            terms = self._frame_terms(human, ok, state, previous)
+            solution = self._solve(terms, previous.detach())
+            status = torch.where(solution.converged, Status.SOLVED, Status.NOT_CONVERGED).to(torch.int8)
+            theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
+            previous = torch.where(ok[:, None], theta, previous)
+            thetas.append(previous)
+            costs.append(solution.cost)
+            statuses.append(torch.where(ok, status, Status.INVALID).to(torch.int8))
+            iterations.append(solution.iterations)
+        return (
+            torch.stack(thetas, 1),
+            torch.stack(costs, 1),
+            torch.stack(statuses, 1),
+            torch.stack(iterations, 1),
+            state,
+        )
+
+    def _offline(
+        self, keypoints: Tensor, valid: Tensor, start: Tensor, gradient: bool
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Every frame of ``keypoints`` ``(S, F, 21, 3)`` at once (module docstring)."""
+        count, frames = keypoints.shape[:2]
+        state = self.objective.state(count, keypoints.device)
+        states = []
+        if state is not None:  # the hysteresis depends on the human keypoints only: a scan over the frames
+            for frame in range(frames):
+                ok = valid[:, frame]
+                state = self.objective.advance(torch.where(ok[:, None, None], keypoints[:, frame], 0.0), ok, state)
+                states.append(state)
+        flat_state = None if state is None else torch.stack(states, 1).flatten(0, 1)
+        ok = valid.flatten()
+        human = torch.where(ok[:, None, None], keypoints.flatten(0, 1), 0.0)
+        initial = start[:, None].expand(count, frames, self.dof).flatten(0, 1)
+        terms = self.objective.terms(human, ok, flat_state)
+        solution = self._solve(terms, initial)
+        if self.regularization > 0.0:
+            if gradient:
+                raise NotImplementedError(
+                    "gradients of offline retargeting with regularization > 0 are not supported; use causal=True "
+                    "or regularization=0"
+                )
+            solution = self._smooth(terms, solution, start, valid)
+        converged = solution.converged.view(count, frames)
+        theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
+        theta = theta.view(count, frames, self.dof)
+        # an invalid frame holds the last valid frame's joints (the initial ones before the first)
+        index = torch.arange(frames, device=valid.device).expand(count, frames)
+        last = torch.where(valid, index, -1).cummax(1).values  # (S, F)
+        padded = torch.cat((start[:, None], theta), 1)
+        theta = padded.gather(1, (last + 1)[..., None].expand(-1, -1, self.dof))
+        status = torch.where(converged, Status.SOLVED, Status.NOT_CONVERGED).to(torch.int8)
+        status = torch.where(valid, status, Status.INVALID).to(torch.int8)
+        return theta, solution.cost.view(count, frames), status, solution.iterations.view(count, frames)
+
+    def _smooth(
+        self, terms: list[Term], solution: LeastSquaresSolution, start: Tensor, valid: Tensor
+    ) -> LeastSquaresSolution:
+        """Block-Jacobi sweeps of the temporal term over each sequence, from the independent frames' joints."""
+        count, frames = valid.shape
+        iterations = solution.iterations
+        for _ in range(MAX_SWEEPS):
+            theta = solution.theta.view(count, frames, self.dof)
+            before = torch.cat((start[:, None], theta[:, :-1]), 1)  # the first frame pulls toward the initial
+            after = torch.cat((theta[:, 1:], theta[:, -1:]), 1)
+            last = torch.zeros(count, frames, 1, dtype=torch.bool, device=theta.device)
+            last[:, -1] = True
+            toward = torch.where(last, before, 0.5 * (before + after)).flatten(0, 1)
+            weight = torch.where(last[..., 0], 1.0, 2.0).flatten() * self.regularization
+            smoothed = self._solve([*terms, JointResidual(toward, weight)], solution.theta)
+            iterations = iterations + smoothed.iterations
+            moved = float((smoothed.theta - solution.theta).abs().amax()) if smoothed.theta.numel() else 0.0
+            solution = smoothed
+            if moved <= SWEEP_TOLERANCE:
+                break
+        solution.iterations = iterations
+        return solution
+
+    def _filter(self, theta: Tensor, filtered: Tensor | None) -> Tensor:
+        """The low-pass filter over the frames of ``theta`` ``(S, F, D)``, from ``filtered`` ``(S, D)`` (None: the
+        first frame)."""
+        if self.low_pass_alpha == 1.0:
+            return theta
+        outputs = []
+        for frame in range(theta.shape[1]):
+            current = theta[:, frame]
+            filtered = current if filtered is None else filtered + self.low_pass_alpha * (current - filtered)
+            outputs.append(filtered)
+        return torch.stack(outputs, 1)
+
+    # public ---------------------------------------------------------------------------------------
+    def retarget(self, keypoints: Tensor, *, causal: bool = True, initial: Tensor | None = None) -> RetargetResult:
+        """Joints for every frame of ``keypoints`` ``(..., F, 21, 3)`` (metres, operator frame).
+
+        Args:
+            keypoints: human hand keypoints; the leading axes are independent sequences.
+            causal: frame by frame (True) or every frame at once (False): module docstring.
+            initial: ``(..., D)`` or ``(D,)`` the joints before the first frame (default
+                ``default_initial``): the first warm start and the first temporal term's target.
+
+        Raises:
+            TypeError / ValueError: keypoints that are not a float tensor of that shape, or that span
+                more than a metre (millimetres); an ``initial`` of another shape.
+        """
+        keypoints = self._check_keypoints(keypoints, "keypoints", frames=True)
+        batch, frames = tuple(keypoints.shape[:-3]), keypoints.shape[-3]
+        valid = self._valid(keypoints)
+        self._check_units(keypoints, valid)
+        if self.hand is not None:
+            check_hand_side(keypoints, self.hand)
+        start = self._check_initial(initial, batch, keypoints.dtype).reshape(-1, self.dof)
+        flat = keypoints.reshape(-1, frames, KEYPOINTS, 3)
+        valid = valid.reshape(-1, frames)
+        gradient = self._needs_gradient(keypoints)
+        if causal:
+            state = self.objective.state(flat.shape[0], flat.device)
+            theta, cost, status, iterations, _ = self._causal(flat, valid, start, state, gradient)
+            theta = self._filter(theta, None)
+        else:
+            theta, cost, status, iterations = self._offline(flat, valid, start, gradient)
+        theta = theta.reshape(*batch, frames, self.dof)
+        return RetargetResult(
+            theta=theta,
+            joints=self.model.joints(theta),
+            cost=cost.reshape(*batch, frames),
+            status=status.reshape(*batch, frames),
+            iterations=iterations.reshape(*batch, frames),
+        )
+
+    def step(self, frame: Tensor) -> Tensor:
+        """The joints ``(D,)`` for one frame ``(21, 3)``, warm-started from the previous call's solution and
+        pulled toward it; the hysteresis and the low-pass filter keep their state (``reset`` clears it). A
+        frame with a non-finite keypoint returns the previous output."""
+        frame = self._check_keypoints(frame, "frame", frames=False)
+        first = self._previous is None or self._previous.dtype != frame.dtype
+        if first:
+            self._previous = self.default_initial(frame.dtype)[None]
+            self._state = self.objective.state(1, frame.device)
+            self._filtered = None
+        valid = self._valid(frame)[None]
+        if not bool(valid[0]):
+            return (self._previous if self._filtered is None else self._filtered)[0]
+        self._check_units(frame, valid[0])
+        if first and self.hand is not None:
+            check_hand_side(frame, self.hand)
+        gradient = self._needs_gradient(frame)
+        theta, _, _, _, self._state = self._causal(
+            frame[None, None], valid[:, None], self._previous, self._state, gradient
+        )
+        self._previous = theta[:, 0] if gradient else theta[:, 0].detach()
+        output = self._filter(theta, self._filtered)[:, 0]
+        self._filtered = output if gradient else output.detach()
+        return output[0]

@@ -1,0 +1,366 @@
+"""Batched bounded Levenberg-Marquardt over a sum of residual terms read from a model's link positions.
+
+A problem is a list of terms. Each term gives, from the positions of the model's links ``(N, L, 3)``,
+their Jacobians ``(N, L, 3, D)`` and the joints theta ``(N, D)``, a ``Residual``: G groups of k
+residuals r_g ``(N, G, k)``, their Jacobian ``(N, G, k, D)`` (or None: the joints themselves, r = theta -
+target), a weight w_g >= 0 per group and an optional Huber threshold delta. A term's cost is
+
+    quadratic:  sum_g w_g |r_g|^2,
+    robust:     sum_g w_g h(|r_g|),  h(d) = d^2 / (2 delta) for d < delta, d - delta / 2 above
+                (``torch.nn.SmoothL1Loss(beta=delta)`` of the distance),
+
+and the problem's cost the sum over its terms: tip-position IK is one quadratic term on the tips
+(``LinkResidual(tips, None, targets, weights)``), retargeting robust terms on vectors between links plus
+a quadratic term toward the previous solution (``JointResidual``).
+
+Robust terms go through iteratively reweighted least squares: at every step each group's weight is
+W_g = w_g h'(d_g) / d_g at its current distance d_g (2 w_g for a quadratic group), so that the gradient
+g = sum_g W_g J_g^T r_g is the cost's exact gradient and H = sum_g W_g J_g^T J_g its Gauss-Newton matrix.
+A step solves (H + mu s I) delta = -g, s the mean diagonal of H over the free joints, and is accepted
+when it lowers the true (robust) cost; mu shrinks after an accepted step, grows after a rejected one.
+
+Bounds by an active set: a joint at a bound whose descent direction -g points out of its range is held
+(as is every joint of ``held``); a free joint that the step would carry past a bound is put on the bound
+and held, and the others are solved again given that move (up to ``projection_passes`` times), so a step
+never leaves the limits and no joint is merely clipped.
+
+Samples are independent and batched on the first axis, with no per-sample Python (up to
+``FLOAT_MAX_SAMPLES`` samples on the CPU go through the same iteration on NumPy floats instead,
+``least_squares_floats``, where torch's per-op overhead would dominate); the one host
+synchronisation per iteration is the test whether any sample is still going (on the CPU, also whether a
+projection pass put a new joint on a bound). A sample stops when an accepted step lowers its cost by
+at most ``cost_tolerance`` relative, its projected gradient is within ``gradient_tolerance``, its step
+is within ``step_tolerance``, or mu reaches ``damping_max`` (a minimum to rounding): converged; or at
+``max_iterations``: not converged.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Any, Protocol
+
+import torch
+from torch import Tensor
+
+from .._checks import check_count
+from .spd import solve_spd
+
+__all__ = [
+    "FLOAT_MAX_SAMPLES",
+    "JointResidual",
+    "LeastSquaresSettings",
+    "LeastSquaresSolution",
+    "LinkResidual",
+    "Residual",
+    "Term",
+    "links_and_jacobian",
+    "problem_cost",
+    "solve_least_squares",
+]
+
+
+FLOAT_MAX_SAMPLES = 4
+"""Up to this many samples on the CPU, a ``KinematicTree`` with fixed coupling is solved on NumPy floats
+(``least_squares_floats``): the same iteration without per-op torch overhead."""
+
+
+@dataclass(frozen=True)
+class LeastSquaresSettings:
+    """Settings of ``solve_least_squares``; ``LeastSquaresSettings.of(**options)`` rejects unknown keys.
+
+    Attributes:
+        damping: initial mu, relative to the mean diagonal of the Gauss-Newton matrix over the free joints.
+        damping_increase, damping_decrease: factors on mu after a rejected (> 1) / accepted (in (0, 1]) step.
+        damping_min, damping_max: bounds of mu; a sample whose mu reaches ``damping_max`` stops (converged).
+        max_iterations: steps per sample (0 returns the projected initial joints).
+        cost_tolerance: an accepted step that lowers the cost by at most this fraction ends a sample.
+        gradient_tolerance: a projected gradient within this (cost per radian) ends a sample.
+        step_tolerance: a step within this (radians) ends a sample.
+        projection_passes: solves per step at most, each putting the joints that left their range on it.
+    """
+
+    damping: float = 1e-3
+    damping_increase: float = 10.0
+    damping_decrease: float = 0.1
+    damping_min: float = 1e-9
+    damping_max: float = 1e8
+    max_iterations: int = 50
+    cost_tolerance: float = 1e-8
+    gradient_tolerance: float = 1e-12
+    step_tolerance: float = 1e-10
+    projection_passes: int = 4
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.damping_min <= self.damping <= self.damping_max:
+            raise ValueError(
+                "LeastSquaresSettings needs 0 < damping_min <= damping <= damping_max, got "
+                f"{self.damping_min}, {self.damping}, {self.damping_max}"
+            )
+        if not self.damping_increase > 1.0:
+            raise ValueError(f"LeastSquaresSettings.damping_increase must be > 1, got {self.damping_increase}")
+        if not 0.0 < self.damping_decrease <= 1.0:
+            raise ValueError(f"LeastSquaresSettings.damping_decrease must be in (0, 1], got {self.damping_decrease}")
+        check_count("LeastSquaresSettings.max_iterations", self.max_iterations, minimum=0)
+        check_count("LeastSquaresSettings.projection_passes", self.projection_passes, minimum=1)
+        for name in ("cost_tolerance", "gradient_tolerance", "step_tolerance"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"LeastSquaresSettings.{name} must be a finite number >= 0, got {value!r}")
+
+    @classmethod
+    def of(cls, settings: LeastSquaresSettings | None = None, **options: Any) -> LeastSquaresSettings:
+        """``settings`` (default: the defaults) with ``options`` replaced; unknown keys raise ``TypeError``."""
+        names = [field.name for field in fields(cls)]
+        unknown = sorted(set(options) - set(names))
+        if unknown:
+            raise TypeError(f"unknown least-squares option(s) {unknown}; valid options: {names}")
+        return replace(settings or cls(), **options) if options else settings or cls()
+
+
+@dataclass
+class Residual:
+    """G groups of k residuals of N samples: ``values`` ``(N, G, k)``, their Jacobian ``(N, G, k, D)`` (None:
+    the joints themselves, G k = D, the Jacobian the identity), ``weight`` ``(N, G)`` >= 0 and ``huber``
+    (delta of a robust term, None for a quadratic one)."""
+
+    values: Tensor
+    jacobian: Tensor | None
+    weight: Tensor
+    huber: float | None = None
+
+    def cost(self) -> Tensor:
+        """``(N,)`` the term's cost (module docstring), differentiable (no NaN gradient at a zero residual)."""
+        square = self.values.square().sum(-1)  # (N, G)
+        if self.huber is None:
+            return (self.weight * square).sum(-1)
+        delta = self.huber
+        distance = torch.where(square > delta * delta, square, delta * delta).sqrt()
+        loss = torch.where(square > delta * delta, distance - 0.5 * delta, 0.5 * square / delta)
+        return (self.weight * loss).sum(-1)
+
+    def reweighted(self) -> Tensor:
+        """``(N, G)`` the group weights W_g of the Gauss-Newton model at the current residuals."""
+        if self.huber is None:
+            return 2.0 * self.weight
+        distance = self.values.square().sum(-1).sqrt()
+        return self.weight / torch.clamp_min(distance, self.huber)
+
+
+class Term(Protocol):
+    """One residual term of a problem: ``links`` are the indices it reads among the model's links."""
+
+    def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
+        """The term at link positions ``(N, L, 3)``, their Jacobian ``(N, L, 3, D)`` (None: the values only)
+        and joints ``(N, D)``."""
+        ...
+
+
+@dataclass
+class LinkResidual:
+    """r_g = p(task_g) - p(origin_g) - target_g (``origin`` None: r_g = p(task_g) - target_g), by group of
+    3 (the distance) or, ``per_coordinate``, of 1 (each coordinate on its own, as SmoothL1Loss of positions).
+
+    Attributes:
+        task, origin: ``(G,)`` long indices into the model's links.
+        target: ``(N, G, 3)``; weight: ``(N, G)`` (repeated over the coordinates when ``per_coordinate``).
+    """
+
+    task: Tensor
+    origin: Tensor | None
+    target: Tensor
+    weight: Tensor
+    huber: float | None = None
+    per_coordinate: bool = False
+
+    def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
+        values = links.index_select(1, self.task) - self.target
+        derivative = None if jacobian is None else jacobian.index_select(1, self.task)
+        if self.origin is not None:
+            values = values - links.index_select(1, self.origin)
+            if derivative is not None:
+                derivative = derivative - jacobian.index_select(1, self.origin)
+        weight = self.weight
+        if self.per_coordinate:
+            values = values.reshape(values.shape[0], -1, 1)
+            weight = weight.repeat_interleave(3, dim=-1)
+            if derivative is not None:
+                derivative = derivative.reshape(derivative.shape[0], -1, 1, derivative.shape[-1])
+        return Residual(values, derivative, weight, self.huber)
+
+
+@dataclass
+class JointResidual:
+    """weight * |theta - target|^2: the term toward a previous solution. ``target`` ``(N, D)``, ``weight``
+    ``(N,)`` or a number."""
+
+    target: Tensor
+    weight: Tensor | float
+
+    def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
+        weight = torch.as_tensor(self.weight, dtype=theta.dtype, device=theta.device)
+        weight = weight.reshape(-1, 1).expand(theta.shape[0], theta.shape[1])
+        return Residual((theta - self.target)[..., None], None, weight, None)
+
+
+@dataclass
+class LeastSquaresSolution:
+    """Per sample: joints ``(N, D)``, the cost ``(N,)``, iterations ``(N,)`` int32, converged ``(N,)`` bool and
+    ``held`` ``(N, D)`` bool (the joints held at the end: on an active bound or held throughout)."""
+
+    theta: Tensor
+    cost: Tensor
+    iterations: Tensor
+    converged: Tensor
+    held: Tensor
+
+
+def links_and_jacobian(model: Any, theta: Tensor, jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
+    """The model's tip (link) positions ``(N, L, 3)`` and, with ``jacobian``, their Jacobian ``(N, L, 3, D)``,
+    from one pass where the model has ``tips_and_entries`` (``protocol.JacobianEntries``)."""
+    if not jacobian:
+        return model(theta), None
+    if hasattr(model, "tips_and_entries"):
+        tips, entries = model.tips_and_entries(theta)
+        count, dof = theta.shape
+        dense = entries.new_zeros(count, tips.shape[1] * tips.shape[2] * dof)
+        dense.index_copy_(1, model.jacobian_entries, entries)
+        return tips, dense.view(count, tips.shape[1], tips.shape[2], dof)
+    return model(theta), model.jacobian(theta)
+
+
+def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
+    """``(N,)`` the sum of the terms' costs at link positions ``(N, L, 3)`` and joints ``(N, D)``
+    (differentiable: what the implicit gradient differentiates twice)."""
+    return sum(term.residual(links, None, theta).cost() for term in terms)
+
+
+def _measure(terms: Sequence[Term], links: Tensor, jacobian: Tensor, theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The cost ``(N,)``, the gradient g ``(N, D)`` and the Gauss-Newton matrix H ``(N, D, D)``."""
+    count, dof = theta.shape
+    cost = theta.new_zeros(count)
+    gradient = theta.new_zeros(count, dof)
+    normal = theta.new_zeros(count, dof, dof)
+    for term in terms:
+        residual = term.residual(links, jacobian, theta)
+        cost = cost + residual.cost()
+        weight = residual.reweighted()  # (N, G)
+        if residual.jacobian is None:  # the joints themselves
+            values, diagonal = residual.values.reshape(count, dof), weight.reshape(count, dof)
+            gradient = gradient + diagonal * values
+            normal = normal + torch.diag_embed(diagonal)
+            continue
+        root = weight.sqrt()[..., None]  # (N, G, 1)
+        rows = (residual.jacobian * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
+        weighted = (residual.values * root).reshape(count, -1, 1)  # W^1/2 r
+        gradient = gradient + (rows.mT @ weighted)[..., 0]
+        normal = normal + rows.mT @ rows
+    return cost, gradient, normal
+
+
+def _solve(system: Tensor, rhs: Tensor) -> Tensor:
+    """``system^-1 rhs`` for ``(N, D, D)`` positive definite systems (0 where one is not, to rounding)."""
+    return solve_spd(system.permute(1, 2, 0), rhs.T).T
+
+
+def _step(
+    normal: Tensor,
+    gradient: Tensor,
+    theta: Tensor,
+    lower: Tensor,
+    upper: Tensor,
+    damping: Tensor,
+    held: Tensor,
+    passes: int,
+) -> tuple[Tensor, Tensor]:
+    """The projected damped step's candidate joints ``(N, D)`` and the joints it holds ``(N, D)`` (module
+    docstring): each pass puts the free joints that the solved step carries past a bound on that bound."""
+    eps = torch.finfo(theta.dtype).eps
+    fixed = torch.zeros_like(theta)  # the step of the held joints: 0, or onto the bound they would cross
+    for _ in range(passes):
+        free = (~held).to(theta.dtype)
+        diagonal = normal.diagonal(dim1=-2, dim2=-1)
+        scale = (diagonal * free).sum(-1) / free.sum(-1).clamp_min(1.0)
+        system = normal * (free[:, :, None] * free[:, None, :])
+        system = system + torch.diag_embed(free * (damping * scale + eps)[:, None] + (1.0 - free))
+        rhs = -(gradient + (normal @ fixed[..., None])[..., 0]) * free
+        step = torch.where(held, fixed, _solve(system, rhs))
+        moved = theta + step
+        crossing = ~held & ((moved < lower) | (moved > upper))
+        if theta.device.type == "cpu" and not bool(crossing.any()):
+            break
+        fixed = torch.where(crossing, torch.minimum(torch.maximum(moved, lower), upper) - theta, fixed)
+        held = held | crossing
+    return torch.minimum(torch.maximum(theta + step, lower), upper), held
+
+
+def solve_least_squares(
+    model: Any,
+    terms: Sequence[Term],
+    initial: Tensor,
+    lower: Tensor,
+    upper: Tensor,
+    *,
+    held: Tensor | None = None,
+    settings: LeastSquaresSettings | None = None,
+) -> LeastSquaresSolution:
+    """Minimize the sum of ``terms`` over the joints of ``model`` inside ``lower`` <= theta <= ``upper``.
+
+    Args:
+        model: a model whose tips are the links the terms read (``model(q)`` -> ``(N, L, 3)``, ``jacobian``),
+            e.g. a ``KinematicTree`` over those links.
+        terms: the residual terms (``LinkResidual``, ``JointResidual`` or any ``Term``).
+        initial: ``(N, D)`` the starting joints (projected onto the limits).
+        lower, upper: ``(D,)`` the limits (+-inf where none).
+        held: ``(D,)`` bool, joints held at their initial value throughout.
+        settings: ``LeastSquaresSettings``.
+
+    Returns:
+        ``LeastSquaresSolution``, without a graph (run under ``torch.no_grad``).
+    """
+    settings = settings or LeastSquaresSettings()
+    if initial.shape[0] <= FLOAT_MAX_SAMPLES and initial.device.type == "cpu":
+        from .least_squares_floats import float_tree, solve_few
+
+        tree = float_tree(model)
+        if tree is not None and all(isinstance(term, (LinkResidual, JointResidual)) for term in terms):
+            return solve_few(tree, terms, initial, lower, upper, held, settings)
+    with torch.no_grad():
+        theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
+        count, dof = theta.shape
+        always = torch.zeros(dof, dtype=torch.bool, device=theta.device) if held is None else held
+        always = always.expand(count, dof)
+        links, jacobian = links_and_jacobian(model, theta)
+        cost, gradient, normal = _measure(terms, links, jacobian, theta)
+        damping = torch.full_like(cost, settings.damping)
+        floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
+        iterations = torch.zeros(count, dtype=torch.int32, device=theta.device)
+        converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
+        active = torch.ones(count, dtype=torch.bool, device=theta.device)
+        for _ in range(settings.max_iterations):
+            bound = always | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
+            small = torch.where(bound, 0.0, gradient).abs().amax(-1) <= settings.gradient_tolerance
+            converged |= active & small
+            active &= ~small
+            if not bool(active.any()):
+                break
+            candidate, _ = _step(normal, gradient, theta, lower, upper, damping, bound, settings.projection_passes)
+            links, jacobian = links_and_jacobian(model, candidate)
+            new_cost, new_gradient, new_normal = _measure(terms, links, jacobian, candidate)
+            accept = active & (new_cost < cost)
+            tiny_step = (candidate - theta).abs().amax(-1) <= settings.step_tolerance
+            flat = accept & (cost - new_cost <= settings.cost_tolerance * cost)
+            stuck = active & ~accept & (damping >= settings.damping_max)
+            theta = torch.where(accept[:, None], candidate, theta)
+            cost = torch.where(accept, new_cost, cost)
+            gradient = torch.where(accept[:, None], new_gradient, gradient)
+            normal = torch.where(accept[:, None, None], new_normal, normal)
+            factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
+            damping = torch.where(active, (damping * factor).clamp(floor, settings.damping_max), damping)
+            iterations += active.to(torch.int32)
+            done = active & (tiny_step | flat | stuck)
+            converged |= done
+            active &= ~done
+        bound = always | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
+    return LeastSquaresSolution(theta, cost, iterations, converged, bound)

@@ -1,0 +1,304 @@
+"""The latency path of ``solve_least_squares``: one sample on NumPy float64 arrays.
+
+An online retargeter solves one frame at a time, where the batched loop's cost is per-op torch
+overhead (a few hundred small tensor ops per iteration). ``FloatTree.of(tree)`` flattens a
+``KinematicTree`` once into NumPy arrays (each moving joint's parent, constant transform, axis and
+kind by depth, the coupling A and b, each tip's frame and offset); ``solve_floats`` then runs the same
+iteration as ``solve_least_squares`` (the same reweighting, projected damped step with its active set,
+acceptance on the true cost, damping and stopping rules, on the same ``LinkResidual`` and
+``JointResidual`` terms, their tensors read as arrays) for one sample. Its results equal the batched
+loop's to rounding (tests/test_retarget.py checks them side by side).
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..model.layout import Layout
+from ..model.tree import KinematicTree
+from .least_squares import JointResidual, LeastSquaresSettings, LeastSquaresSolution, LinkResidual
+
+__all__ = ["FloatTree", "float_tree", "solve_floats", "solve_few"]
+
+_cache: weakref.WeakKeyDictionary[KinematicTree, FloatTree] = weakref.WeakKeyDictionary()
+
+
+@dataclass(frozen=True)
+class FloatTree:
+    """A ``KinematicTree`` as float64 arrays, its n moving joints by depth (``Layout``).
+
+    Attributes:
+        levels: per depth, (joint indices ``(k,)``, their parents ``(k,)`` (n for the root)).
+        rotation, translation: ``(n, 3, 3)``, ``(n, 3)`` each joint's constant transform from its parent frame.
+        cross, square: ``(n, 3, 3)`` R0 K and R0 K^2 (K = [a]x, zero for a prismatic joint).
+        skew: ``(n, 3, 3)`` K; prismatic_axis: ``(n, 3)`` a of the prismatic joints, 0 for the others.
+        slide: ``(n, 3)`` R0 a of the prismatic joints, 0 for the others.
+        matrix, bias: ``(n, D)``, ``(n,)`` q_full = A q + b by depth.
+        tip_frame: ``(T,)`` each tip's joint frame (n: the root); tip_offset: ``(T, 3)`` the tip in it.
+        moves: ``(T, n)`` joint j moves tip t.
+    """
+
+    levels: tuple[tuple[np.ndarray, np.ndarray], ...]
+    rotation: np.ndarray
+    translation: np.ndarray
+    cross: np.ndarray
+    square: np.ndarray
+    skew: np.ndarray
+    prismatic_axis: np.ndarray
+    slide: np.ndarray
+    matrix: np.ndarray
+    bias: np.ndarray
+    tip_frame: np.ndarray
+    tip_offset: np.ndarray
+    moves: np.ndarray
+
+    @classmethod
+    def of(cls, tree: KinematicTree) -> FloatTree:
+        layout = Layout.of(tree.robot, tree.root_name)
+        order, index = layout.order, layout.index
+        count = len(order)
+        transforms = np.array([layout.origin[joint.name][1].numpy() for joint in order]).reshape(count, 4, 4)
+        rotation, translation = transforms[:, :3, :3], transforms[:, :3, 3]
+        axis = np.array([joint.axis for joint in order], dtype=np.float64).reshape(count, 3)
+        revolute = np.array([joint.kind != "prismatic" for joint in order], dtype=bool)
+        cross = np.zeros((count, 3, 3))
+        x, y, z = axis.T
+        cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -z, y, -x
+        cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = z, -y, x
+        cross = cross * revolute[:, None, None]
+        parents = np.array([index[layout.origin[joint.name][0]] for joint in order], dtype=np.int64)
+        depth = np.array([layout.depth[joint.name] for joint in order])
+        levels = tuple(
+            (np.flatnonzero(depth == level), parents[depth == level])
+            for level in range(1, int(depth.max(initial=0)) + 1)
+        )
+        with torch.no_grad():  # A and b through the public map q -> A q + b, rows by depth
+            basis = torch.cat((torch.zeros(1, tree.dof), torch.eye(tree.dof))).to(tree.limits)
+            full = tree.joints(basis).double().cpu().numpy()  # (1 + D, n) in full_joint_names order
+        rows = [tree.full_joint_names.index(joint.name) for joint in order]
+        bias, matrix = full[0, rows], (full[1:, rows] - full[0, rows]).T
+        frames = np.array([index[layout.placement[tip][0]] for tip in tree.tip_names], dtype=np.int64)
+        offsets = np.array([layout.placement[tip][1][:3, 3].numpy() for tip in tree.tip_names]).reshape(-1, 3)
+        moves = np.zeros((len(frames), count), dtype=bool)
+        for tip, frame in enumerate(frames):
+            moves[tip, layout.path(int(frame))] = True
+        return cls(
+            levels,
+            rotation,
+            translation,
+            rotation @ cross,
+            rotation @ cross @ cross,
+            cross,
+            axis * ~revolute[:, None],
+            (rotation @ axis[..., None])[..., 0] * ~revolute[:, None],
+            matrix,
+            bias,
+            frames,
+            offsets,
+            moves,
+        )
+
+    def tips_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tip positions ``(T, 3)`` and their Jacobian ``(T, 3, D)`` at the independent joints ``(D,)``."""
+        q = self.matrix @ theta + self.bias
+        count = q.shape[0]
+        turn = self.rotation + np.sin(q)[:, None, None] * self.cross + (1.0 - np.cos(q))[:, None, None] * self.square
+        shift = self.translation + q[:, None] * self.slide
+        rotations = np.empty((count + 1, 3, 3))
+        positions = np.empty((count + 1, 3))
+        rotations[count], positions[count] = np.eye(3), 0.0
+        for joints, parents in self.levels:
+            above = rotations[parents]
+            rotations[joints] = above @ turn[joints]
+            positions[joints] = positions[parents] + (above @ shift[joints][..., None])[..., 0]
+        tips = (rotations[self.tip_frame] @ self.tip_offset[..., None])[..., 0] + positions[self.tip_frame]
+        joints = rotations[:count]
+        skew = joints @ self.skew @ joints.transpose(0, 2, 1)  # (n, 3, 3): [R_j a_j]x, 0 for a prismatic joint
+        lever = tips[:, None, :, None] - positions[None, :count, :, None]  # (T, n, 3, 1)
+        columns = (skew @ lever)[..., 0] + (joints @ self.prismatic_axis[..., None])[..., 0]  # (T, n, 3)
+        columns = columns * self.moves[..., None]
+        return tips, columns.transpose(0, 2, 1) @ self.matrix
+
+
+@dataclass
+class _Term:
+    """A term's arrays: ``task``, ``origin`` (or None) indices, ``target`` ``(G, 3)`` or ``(D,)``, ``weight``."""
+
+    task: np.ndarray | None
+    origin: np.ndarray | None
+    target: np.ndarray
+    weight: np.ndarray
+    huber: float | None
+    per_coordinate: bool
+
+
+def _terms(terms: Sequence[object], sample: int) -> list[_Term]:
+    out = []
+    for term in terms:
+        if isinstance(term, LinkResidual):
+            origin = None if term.origin is None else term.origin.cpu().numpy()
+            target, weight = (value[sample].detach().double().cpu().numpy() for value in (term.target, term.weight))
+            out.append(_Term(term.task.cpu().numpy(), origin, target, weight, term.huber, term.per_coordinate))
+        elif isinstance(term, JointResidual):
+            weight = torch.as_tensor(term.weight).detach().double().reshape(-1)
+            weight = weight[sample if weight.numel() > 1 else 0].item()
+            target = term.target[sample].detach().double().cpu().numpy()
+            out.append(_Term(None, None, target, np.full(target.shape, weight), None, False))
+        else:
+            raise TypeError(f"the float path takes LinkResidual and JointResidual terms, got {type(term).__name__}")
+    return out
+
+
+def _measure(
+    terms: list[_Term], tips: np.ndarray, jacobian: np.ndarray, theta: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """The cost, the gradient ``(D,)`` and the Gauss-Newton matrix ``(D, D)`` (``least_squares._measure``)."""
+    dof = theta.shape[0]
+    cost, gradient, normal = 0.0, np.zeros(dof), np.zeros((dof, dof))
+    for term in terms:
+        if term.task is None:  # the joints themselves
+            values = theta - term.target
+            cost += float(term.weight @ (values * values))
+            gradient += 2.0 * term.weight * values
+            normal[np.diag_indices(dof)] += 2.0 * term.weight
+            continue
+        values, rows = tips[term.task] - term.target, jacobian[term.task]
+        if term.origin is not None:
+            values, rows = values - tips[term.origin], rows - jacobian[term.origin]
+        weight = term.weight
+        if term.per_coordinate:
+            values, rows, weight = values.reshape(-1, 1), rows.reshape(-1, 1, dof), np.repeat(weight, 3)
+        square = (values * values).sum(-1)
+        if term.huber is None:
+            cost += float(weight @ square)
+            reweighted = 2.0 * weight
+        else:
+            delta = term.huber
+            distance = np.sqrt(square)
+            cost += float(weight @ np.where(distance > delta, distance - 0.5 * delta, 0.5 * square / delta))
+            reweighted = weight / np.maximum(distance, delta)
+        flat = rows.reshape(-1, dof)
+        scaled = flat * np.repeat(reweighted, values.shape[-1])[:, None]
+        gradient += scaled.T @ values.reshape(-1)
+        normal += scaled.T @ flat
+    return cost, gradient, normal
+
+
+def _step(
+    normal: np.ndarray,
+    gradient: np.ndarray,
+    theta: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    damping: float,
+    held: np.ndarray,
+    passes: int,
+) -> np.ndarray:
+    """The projected damped step's candidate joints (``least_squares._step``)."""
+    eps = np.finfo(np.float64).eps
+    fixed = np.zeros_like(theta)
+    step = fixed
+    for _ in range(passes):
+        free = ~held
+        diagonal = np.diagonal(normal)
+        scale = diagonal[free].sum() / max(int(free.sum()), 1)
+        system = normal * np.outer(free, free)
+        system[np.diag_indices(theta.shape[0])] += np.where(free, damping * scale + eps, 1.0)
+        rhs = -(gradient + normal @ fixed) * free
+        try:
+            factor = np.linalg.cholesky(system)
+            solved = np.linalg.solve(factor.T, np.linalg.solve(factor, rhs))
+        except np.linalg.LinAlgError:  # not positive definite: no step (rejected, the damping grows)
+            solved = np.zeros_like(theta)
+        step = np.where(held, fixed, solved)
+        moved = theta + step
+        crossing = ~held & ((moved < lower) | (moved > upper))
+        if not crossing.any():
+            break
+        fixed = np.where(crossing, np.clip(moved, lower, upper) - theta, fixed)
+        held = held | crossing
+    return np.minimum(np.maximum(theta + step, lower), upper)
+
+
+def solve_floats(
+    tree: FloatTree,
+    terms: Sequence[object],
+    initial: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    held: np.ndarray,
+    settings: LeastSquaresSettings,
+    sample: int = 0,
+) -> tuple[np.ndarray, float, int, bool, np.ndarray]:
+    """``solve_least_squares`` of sample ``sample`` of ``terms``: joints ``(D,)``, cost, iterations, converged
+    and the held joints ``(D,)``."""
+    arrays = _terms(terms, sample)
+    theta = np.minimum(np.maximum(initial, lower), upper)
+    cost, gradient, normal = _measure(arrays, *tree.tips_and_jacobian(theta), theta)
+    damping = settings.damping
+    floor = max(settings.damping_min, 10.0 * np.finfo(np.float64).eps)
+    iterations, converged = 0, False
+    for _ in range(settings.max_iterations):
+        bound = held | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
+        if np.abs(np.where(bound, 0.0, gradient)).max(initial=0.0) <= settings.gradient_tolerance:
+            converged = True
+            break
+        candidate = _step(normal, gradient, theta, lower, upper, damping, bound, settings.projection_passes)
+        new_cost, new_gradient, new_normal = _measure(arrays, *tree.tips_and_jacobian(candidate), candidate)
+        accept = new_cost < cost
+        tiny_step = np.abs(candidate - theta).max(initial=0.0) <= settings.step_tolerance
+        flat = accept and cost - new_cost <= settings.cost_tolerance * cost
+        stuck = not accept and damping >= settings.damping_max
+        if accept:
+            theta, cost, gradient, normal = candidate, new_cost, new_gradient, new_normal
+        factor = settings.damping_decrease if accept else settings.damping_increase
+        damping = min(max(damping * factor, floor), settings.damping_max)
+        iterations += 1
+        if tiny_step or flat or stuck:
+            converged = True
+            break
+    bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
+    return theta, cost, iterations, converged, bound
+
+
+def float_tree(model: Any) -> FloatTree | None:
+    """The ``FloatTree`` of ``model`` (kept per model), or None where the float path does not serve it: not a
+    ``KinematicTree``, or a learnable coupling (composed at every call)."""
+    if not isinstance(model, KinematicTree) or model.learnable:
+        return None
+    tree = _cache.get(model)
+    if tree is None:
+        tree = _cache[model] = FloatTree.of(model)
+    return tree
+
+
+def solve_few(
+    tree: FloatTree,
+    terms: Sequence[object],
+    initial: Tensor,
+    lower: Tensor,
+    upper: Tensor,
+    held: Tensor | None,
+    settings: LeastSquaresSettings,
+) -> LeastSquaresSolution:
+    """``solve_least_squares`` of a few samples ``(N, D)``, one after the other on floats."""
+    bounds = [value.detach().double().numpy() for value in (lower, upper)]
+    dof = initial.shape[1]
+    always = np.zeros(dof, dtype=bool) if held is None else held.cpu().numpy()
+    starts = initial.detach().double().numpy()
+    outcomes = [solve_floats(tree, terms, starts[i], *bounds, always, settings, i) for i in range(initial.shape[0])]
+    theta = np.array([outcome[0] for outcome in outcomes]).reshape(-1, dof)
+    return LeastSquaresSolution(
+        torch.from_numpy(theta).to(initial.dtype),
+        torch.tensor([outcome[1] for outcome in outcomes], dtype=initial.dtype),
+        torch.tensor([outcome[2] for outcome in outcomes], dtype=torch.int32),
+        torch.tensor([outcome[3] for outcome in outcomes], dtype=torch.bool),
+        torch.from_numpy(np.array([outcome[4] for outcome in outcomes]).reshape(-1, dof)),
+    )
