@@ -20,7 +20,7 @@ from fingerik_torch.learn.adaptive_lr import AdaptiveLR
 from fingerik_torch.learn.mlp import PaperMLP
 from fingerik_torch.models import model_path
 from fingerik_torch.solve.amortized import AmortizedIK, sample_reachable
-from fingerik_torch.urdf import load_hand, load_urdf
+from fingerik_torch.urdf import URDFWarning, load_hand, load_urdf
 
 F64 = torch.float64
 NAN, INF = math.nan, math.inf
@@ -177,6 +177,41 @@ def _index_urdf(tmp_path: Path, old: str, new: str, name: str, encoding: str = "
 
 def _loads_as_index(tree) -> None:
     assert tree.joint_names == ("index_mcp", "index_pip")
+
+
+def _warns_once(run):
+    """``run(tmp_path)`` under a check that it warns exactly once (a ``URDFWarning``): (its result, the message)."""
+
+    def call(tmp_path: Path):
+        with pytest.warns(URDFWarning) as caught:
+            result = run(tmp_path)
+        assert len(caught) == 1, [str(item.message) for item in caught]
+        return result, str(caught[0].message)
+
+    return call
+
+
+def _index_loads_naming(named: str):
+    """The index finger loaded as if the ignored element were absent; the warning names the file and it."""
+
+    def check(pair) -> None:
+        tree, message = pair
+        assert tree.joint_names == ("index_mcp", "index_pip") and named in message and ".urdf: ignored" in message
+        q = torch.tensor([0.3, 0.7], dtype=F64)
+        torch.testing.assert_close(tree(q), load_hand("index")(q), rtol=0, atol=0)
+
+    return check
+
+
+def _mimic_chain_urdf(tmp_path: Path, first: str, second: str) -> Path:
+    """The index finger with a third joint after the DIP joint mimicking it: a chain of two mimics."""
+    dip = '<mimic joint="index_pip" multiplier="0.6175" offset="0" />'
+    text = model_path("index.urdf").read_text().replace(dip, dip.replace("0.6175", first))
+    extra = (
+        '<link name="index_nail" /><joint name="index_nail_joint" type="continuous"><parent link="index_tip" />'
+        f'<child link="index_nail" /><axis xyz="0 0 1" /><mimic joint="index_dip" multiplier="{second}" /></joint>'
+    )
+    return _write(tmp_path, text.replace("</robot>", extra + "</robot>"), "chain.urdf")
 
 
 def _stepped_optimizer() -> tuple[PaperMLP, dict]:
@@ -702,6 +737,97 @@ ROWS = [
         lambda tmp_path: load_urdf(_index_urdf(tmp_path, '"1.0"?>', '"1.0" encoding="UTF-16"?>', "u.urdf", "utf-16")),
         _loads_as_index,
         id="urdf-utf16",
+    ),
+    # what URDF does not define where it stands: ignored with one warning; hostile or meaningless input refused
+    pytest.param(
+        _warns_once(
+            lambda tmp_path: load_hand(
+                _index_urdf(
+                    tmp_path,
+                    '<link name="index_base" />',
+                    '<link name="index_base"><origin xyz="0 0 1"/></link>',
+                    "o.urdf",
+                )
+            )
+        ),
+        _index_loads_naming("link 'index_base': <origin>"),
+        id="urdf-link-origin-ignored",
+    ),
+    pytest.param(
+        _warns_once(lambda tmp_path: load_hand(_index_urdf(tmp_path, "</robot>", "<sensor/></robot>", "tag.urdf"))),
+        _index_loads_naming("<robot>: <sensor>"),
+        id="urdf-unknown-tag-ignored",
+    ),
+    pytest.param(
+        _warns_once(
+            lambda tmp_path: load_hand(_index_urdf(tmp_path, 'type="continuous"', 'type="continuous" x="1"', "a.urdf"))
+        ),
+        _index_loads_naming("joint 'index_mcp': attribute 'x'"),
+        id="urdf-extra-attribute-ignored",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(
+            _index_urdf(tmp_path, "</robot>", '<xacro:include filename="f.xacro"/></robot>', "x.urdf")
+        ),
+        Raises(ValueError, r"x\.urdf: an unprocessed xacro file \(<xacro:include>\); run xacro first"),
+        id="urdf-xacro-include",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_index_urdf(tmp_path, "</robot>", '<xacro:finger prefix="l_"/></robot>', "x.urdf")),
+        Raises(ValueError, r"x\.urdf: an unprocessed xacro file \(<xacro:finger>\); run xacro first"),
+        id="urdf-xacro-macro-call",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_index_urdf(tmp_path, '"index_tip"', '"${prefix}index_tip"', "x.urdf")),
+        Raises(ValueError, r"x\.urdf: an unprocessed xacro file \(<link name='\$\{prefix\}index_tip'>\); run xacro"),
+        id="urdf-xacro-prefix",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_mimic_chain_urdf(tmp_path, "1e200", "1e200")),
+        Raises(
+            ValueError, r"chain\.urdf: the <mimic> of joint 'index_dip' follows 'index_pip' with multiplier 1e\+200"
+        ),
+        id="urdf-mimic-overflow-1e200",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_mimic_chain_urdf(tmp_path, "1e20", "1e20"), dtype=torch.float32),
+        Raises(ValueError, r"'index_nail_joint' follows 'index_pip' with multiplier 1e\+40 .*float32's range"),
+        id="urdf-mimic-chain-overflows-float32",
+    ),
+    pytest.param(
+        lambda tmp_path: load_hand(_mimic_chain_urdf(tmp_path, "1e39", "1")),
+        Raises(ValueError, r"'index_dip' follows 'index_pip' with multiplier 1e\+39 .*overflows"),
+        id="urdf-mimic-overflow-1e39",
+    ),
+    pytest.param(
+        lambda _: load_hand("hand16", tips=[]),
+        Raises(ValueError, r"hand16\.urdf: tips is empty; name one or more links"),
+        id="load-hand-tips-empty",
+    ),
+    pytest.param(
+        lambda _: load_hand("hand16", tips=123),
+        Raises(TypeError, r"tips must be a link name or a sequence of link names .* got 123"),
+        id="load-hand-tips-int",
+    ),
+    pytest.param(
+        lambda _: load_hand("coupled_hand").half(),
+        Raises(TypeError, r"KinematicTree cannot be converted to torch\.float16: .*use \.float\(\) or \.double\(\)"),
+        id="tree-half",
+    ),
+    pytest.param(
+        lambda _: load_hand("coupled_hand").bfloat16(),
+        Raises(TypeError, r"KinematicTree cannot be converted to torch\.bfloat16"),
+        id="tree-bfloat16",
+    ),
+    pytest.param(
+        lambda _: CoupledFinger(INDEX).half(),
+        Raises(TypeError, r"CoupledFinger cannot be converted to torch\.float16"),
+        id="finger-half",
+    ),
+    pytest.param(
+        lambda _: Hand().to(torch.bfloat16),
+        Raises(TypeError, r"Hand cannot be converted to torch\.bfloat16"),
+        id="hand-bfloat16",
     ),
     pytest.param(
         lambda tmp_path: AmortizedIK.load(_write(tmp_path, b"\x00garbage\xff" * 100, "bad.pt")),

@@ -5,6 +5,7 @@ import math
 import re
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,7 @@ import torch
 
 from fingerik_torch import load_hand
 from fingerik_torch.models import model_path
-from fingerik_torch.urdf import preset_names, read_urdf
+from fingerik_torch.urdf import URDFWarning, preset_names, read_urdf
 
 HANDS = Path(__file__).resolve().parent / "hands"
 SVH = (HANDS / "svh_like.urdf").read_text()
@@ -117,7 +118,22 @@ BAD = {
     "limit_overflow": (SVH.replace('lower="0" upper="0.99"', 'lower="-1e400" upper="1"'), "lower='-1e400' overflows"),
     "limits_reversed": (SVH.replace('lower="0" upper="0.99"', 'lower="1" upper="0.5"'), "lower limit 1.0 > upper"),
     "bad_number": (SVH.replace('xyz="-0.017 0.012 0.03"', 'xyz="-0.017 0.012"'), "is not 3 number"),
-    "xacro": (SVH.replace('rpy="0 -0.26 1.5708"', 'rpy="0 0 ${pi/2}"'), "unprocessed xacro"),
+    "xacro": (SVH.replace('rpy="0 -0.26 1.5708"', 'rpy="0 0 ${pi/2}"'), "unprocessed xacro.*run xacro first"),
+    "xacro_include": (SVH.replace('<link name="thumb_tip"/>', '<link name="thumb_tip"/><xacro:include filename="a"/>'),
+                      r"unprocessed xacro file \(<xacro:include>\); run xacro first"),
+    "xacro_macro_call": (SVH.replace('<link name="thumb_tip"/>', '<link name="thumb_tip"/><xacro:finger side="l"/>'),
+                         r"\(<xacro:finger>\); run xacro first"),
+    "xacro_prefix": (SVH.replace('<link name="thumb_tip"/>', '<link name="${prefix}thumb_tip"/>'),
+                     r"\(<link name='\$\{prefix\}thumb_tip'>\); run xacro first"),
+    "xacro_argument": (SVH.replace('name="svh_like"', 'name="$(arg name)"'), r"\$\(arg name\).*run xacro first"),
+    "mimic_overflow_chained": (
+        SVH.replace('"ring_proximal_joint" multiplier="1"', '"ring_proximal_joint" multiplier="1e20"').replace(
+            '"pinky_proximal_joint" multiplier="1.3588"', '"pinky_proximal_joint" multiplier="-1e20"'),
+        r"'pinky_distal_joint' follows 'ring_proximal_joint' with multiplier -1e\+40 and offset 0 \(composed along"),
+    "mimic_overflow_float64": (SVH.replace('multiplier="1" offset', 'multiplier="1e200" offset'),
+                               r"'pinky_proximal_joint' follows 'ring_proximal_joint' with multiplier 1e\+200"),
+    "mimic_overflow_float32": (SVH.replace('multiplier="2"', 'multiplier="1e39"'),
+                               r"'pinky_spread' follows 'ring_spread' with multiplier 1e\+39.*float32's range"),
     "floating": (SVH.replace('"thumb_opposition" type="revolute"', '"thumb_opposition" type="floating"'), "floating"),
     "missing_link": (SVH.replace('<link name="thumb_tip"/>', ""), "'thumb_tip', which is not defined"),
     "duplicate_link": (SVH.replace('<link name="thumb_tip"/>', '<link name="thumb_tip"/><link name="thumb_tip"/>'),
@@ -151,6 +167,104 @@ def test_bad_file_raises_naming_the_file_and_the_problem(tmp_path, case):
     with pytest.raises(ValueError, match=re.escape(str(path))) as error:
         load_hand(path)
     assert re.search(problem, str(error.value)), str(error.value)
+
+
+# what URDF does not define is ignored, with one warning ----------------------------------------------
+LENIENT = {  # what a published file holds that URDF does not define there: the edit, how the warning names it
+    "link_origin": (('<link name="thumb_tip"/>', '<link name="thumb_tip"><origin xyz="0 0 1"/></link>'),
+                    "link 'thumb_tip': <origin>"),
+    "unknown_tag": (("</robot>", "<sensor name='imu'/></robot>"), "<robot>: <sensor>"),
+    "unknown_joint_child": (('<axis xyz="0 0 -1"/>', '<axis xyz="0 0 -1"/><actuator name="a"/>'),
+                            "joint 'thumb_opposition': <actuator>"),
+    "extra_attribute": (('<axis xyz="0 0 -1"/>', '<axis xyz="0 0 -1" frame="world"/>'),
+                        "joint 'thumb_opposition' <axis>: attribute 'frame'"),
+    "second_origin": (('<axis xyz="0 0 -1"/>', '<axis xyz="0 0 -1"/><origin xyz="9 9 9"/>'),
+                      "joint 'thumb_opposition': a second <origin> (the first is read)"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", LENIENT)
+def test_what_urdf_does_not_define_is_ignored_with_one_warning(tmp_path, case):
+    (old, new), named = LENIENT[case]
+    assert SVH.count(old) >= 1
+    path = write(tmp_path, SVH.replace(old, new, 1), f"{case}.urdf")
+    with pytest.warns(URDFWarning) as caught:
+        tree = load_hand(path)
+    assert len(caught) == 1, [str(w.message) for w in caught]
+    message = str(caught[0].message)
+    assert message.startswith(f"{path}: ignored what URDF does not define there: ") and named in message
+    assert caught[0].filename == __file__  # it points at the caller's line
+    q = torch.full((tree.dof,), 0.2, dtype=torch.float64)
+    torch.testing.assert_close(tree(q), load_hand(HANDS / "svh_like.urdf")(q), rtol=0, atol=0)
+
+
+def test_many_undefined_elements_make_one_warning_that_counts_the_rest(tmp_path):
+    text = SVH.replace("<link name=", '<link extra="1" name=')
+    with pytest.warns(URDFWarning) as caught:
+        load_hand(write(tmp_path, text))
+    assert len(caught) == 1 and re.search(r"attribute 'extra'.* and 1[0-9] more$", str(caught[0].message))
+
+
+def test_known_elements_and_namespaces_warn_of_nothing(tmp_path):
+    text = SVH.replace('<robot name="svh_like">', '<robot name="svh_like" xmlns:xacro="http://www.ros.org/wiki/xacro">')
+    text = text.replace(
+        '<limit lower="0" upper="0.99" effort="1" velocity="1"/>',
+        '<limit lower="0" upper="0.99" effort="1" velocity="1"/><dynamics damping="0.1"/>'
+        '<safety_controller k_velocity="1"/><calibration rising="0"/>',
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for source in (
+            write(tmp_path, text),
+            HANDS / "gripper.urdf",
+            *(model_path(f"{n}.urdf") for n in preset_names()),
+        ):
+            load_hand(source)
+
+
+def test_bad_tips_arguments():
+    with pytest.raises(ValueError, match=r"hand16\.urdf: tips is empty; name one or more links"):
+        load_hand("hand16", tips=[])
+    for bad in (123, [1, 2], None.__class__):
+        with pytest.raises(TypeError, match="tips must be a link name or a sequence of link names"):
+            load_hand("hand16", tips=bad)
+
+
+# size: loading is linear in the joints --------------------------------------------------------------
+def _star(count: int) -> str:
+    links = "".join(f'<link name="l{i}"/>' for i in range(count))
+    joints = "".join(
+        f'<joint name="j{i}" type="revolute"><parent link="base"/><child link="l{i}"/><origin xyz="0 0 {i * 1e-3}"/>'
+        f'<axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>'
+        for i in range(count)
+    )
+    return f'<robot name="star"><link name="base"/>{links}{joints}</robot>'
+
+
+def _chain(count: int, mimic: bool) -> str:
+    links = "".join(f'<link name="l{i}"/>' for i in range(count + 1))
+    joints = "".join(
+        f'<joint name="j{i}" type="revolute"><parent link="l{i}"/><child link="l{i + 1}"/><origin xyz="0 0 0.001"/>'
+        f'<axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/>'
+        + (f'<mimic joint="j{i - 1}" multiplier="1"/>' if mimic and i else "")
+        + "</joint>"
+        for i in range(count)
+    )
+    return f'<robot name="chain">{links}{joints}</robot>'
+
+
+@pytest.mark.parametrize(
+    ("text", "dof", "tips"),
+    [(_star(3000), 3000, 3000), (_chain(3000, mimic=False), 3000, 1), (_chain(3000, mimic=True), 1, 1)],
+    ids=["star", "chain", "chain_of_mimics"],
+)
+def test_thousands_of_joints_load(tmp_path, text, dof, tips):
+    """Star, chain and a chain of 3000 mimics each following the one before (quadratic in the joints before:
+    about 20 s each at this size, a second or two now)."""
+    tree = load_hand(write(tmp_path, text))
+    assert tree.dof == dof and len(tree.tip_names) == tips and len(tree.full_joint_names) == 3000
+    if dof == 1:
+        assert tree.joints(torch.tensor([0.25], dtype=torch.float64)).unique().tolist() == [0.25]
 
 
 def test_invalid_bytes_name_the_file(tmp_path):

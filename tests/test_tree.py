@@ -393,3 +393,22 @@ def test_a_tree_without_moving_joints():
     assert tree(q).tolist() == [[[1.0, 2.0, 3.0]]] * 5
     assert tree.jacobian(q).shape == (5, 1, 3, 0) and tree.joints(q).shape == (5, 0)
     assert tree.frames(q).shape == (5, 2, 4, 4) and tree.limits.shape == (0, 2)
+
+
+@pytest.mark.parametrize("convert", ["half", "bfloat16", "float16_by_to"])
+def test_half_precision_conversions_are_refused_before_anything_changes(convert):
+    tree = load_hand(FILES["svh_like"])
+    q = torch.full((tree.dof,), 0.3, dtype=torch.float64)
+    before = tree(q)
+    apply = {
+        "half": lambda m: m.half(),
+        "bfloat16": lambda m: m.bfloat16(),
+        "float16_by_to": lambda m: m.to(torch.half),
+    }
+    with pytest.raises(
+        TypeError, match=r"KinematicTree cannot be converted to torch\.(b?float16).*\.float\(\) or \.double"
+    ):
+        apply[convert](tree)
+    assert all(buffer.dtype != torch.float16 and buffer.dtype != torch.bfloat16 for buffer in tree.buffers())
+    assert torch.equal(tree(q), before)
+    assert tree.float().limits.dtype == torch.float32 and tree.double().limits.dtype == torch.float64
