@@ -16,7 +16,20 @@ import torch
 
 Result = TypeVar("Result")
 
+HANDS = (
+    "coupled_hand",
+    "hand16",
+    "inspire_like",
+    "ability_like",
+    "svh_like",
+    "allegro_like",
+    "leap_like",
+    "shadow_like",
+)
+"""Every bundled hand: the two test hands and the six of the structures of published robot hands."""
+
 __all__ = [
+    "HANDS",
     "Suite",
     "attempt",
     "bar",

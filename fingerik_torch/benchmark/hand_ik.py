@@ -41,7 +41,7 @@ from ..model.tree import KinematicTree
 from ..solve.dls import solve_dls
 from ..solve.exact import solve_exact
 from ..urdf import load_hand, model_file
-from .common import Suite, attempt, bar, coupling_of, joints_within_limits, rate, synchronize, time_call
+from .common import HANDS, Suite, attempt, bar, coupling_of, joints_within_limits, rate, synchronize, time_call
 
 TITLE = "whole-hand IK: solve_dls against the pytorch-kinematics route"
 DEFAULT_SIZES = (1_000, 10_000, 100_000)
@@ -228,13 +228,16 @@ def verdicts(rows: list[Row], latency: list[Latency], largest: int) -> list[dict
         bars.append(
             bar(name, f"{row.success_rate:.3%} (max error {row.max_error_m:.1e} m)", row.success_rate >= SUCCESS_BAR)
         )
+    groups: dict[tuple[str, str, str], list[Row]] = {}
     for row in ours:
-        compared = [r.n for r in ours if (r.hand, r.method) == (row.hand, row.method) and r.speedup is not None]
-        if row.speedup is None or row.n != max(compared):
-            continue
-        name = f"{row.method} {row.hand} {row.dtype}: >= {SPEEDUP_BAR:g}x the pytorch-kinematics route"
-        name += f" (aim {SPEEDUP_AIM:g}x)"
-        bars.append(bar(name, f"{row.speedup:.1f}x at N={row.n:,}", row.speedup >= SPEEDUP_BAR))
+        if row.speedup is not None:
+            groups.setdefault((row.method, row.hand, row.dtype), []).append(row)
+    for (method, hand, dtype), compared in groups.items():
+        slowest = min(compared, key=lambda row: row.speedup or 0.0)
+        name = f"{method} {hand} {dtype}: >= {SPEEDUP_BAR:g}x the pytorch-kinematics route at every N (aim "
+        name += f"{SPEEDUP_AIM:g}x)"
+        value = ", ".join(f"{row.speedup:.1f}x at N={row.n:,}" for row in compared)
+        bars.append(bar(name, value, (slowest.speedup or 0.0) >= SPEEDUP_BAR))
     for item in latency:
         if item.model == "index finger":
             limit = LATENCY_BARS_MS[item.method]
@@ -271,7 +274,12 @@ def markdown(rows: list[Row], latency: list[Latency], args: argparse.Namespace) 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("hand IK suite")
-    group.add_argument("--hand-ik-hands", nargs="+", default=list(DEFAULT_HANDS), help="bundled hands or URDF paths")
+    group.add_argument(
+        "--hand-ik-hands",
+        nargs="+",
+        default=list(DEFAULT_HANDS),
+        help=f"bundled hands or URDF paths (default: {' '.join(DEFAULT_HANDS)}; every bundled hand: {' '.join(HANDS)})",
+    )
     group.add_argument("--hand-ik-n", type=int, nargs="+", default=list(DEFAULT_SIZES), help="batch sizes N")
     group.add_argument(
         "--hand-ik-max-n-pk", type=int, default=10_000, help="largest N for the pytorch-kinematics route"

@@ -39,20 +39,11 @@ from torch import Tensor
 from ..model.tree import KinematicTree
 from ..solve.dls import solve_dls
 from ..urdf import load_hand, model_file
-from .common import Suite, attempt, bar, coupling_of, joints_within_limits, machine, time_call
+from .common import HANDS, Suite, attempt, bar, coupling_of, joints_within_limits, machine, time_call
 from .hand_ik import PytorchKinematicsRoute, targets_of
 
 TITLE = "one target at a time: solve_dls against a Pinocchio damped-least-squares loop and the pytorch-kinematics route"
-DEFAULT_HANDS = (
-    "coupled_hand",
-    "hand16",
-    "inspire_like",
-    "ability_like",
-    "svh_like",
-    "allegro_like",
-    "leap_like",
-    "shadow_like",
-)
+DEFAULT_HANDS = HANDS
 OURS, PINOCCHIO, ROUTE = "solve_dls", "Pinocchio DLS loop", "pytorch-kinematics route"
 CASES = ("tracking", "cold reachable", "cold unreachable")
 TRACKING_BAR = 0.998  # share of tracked frames within the tolerance
