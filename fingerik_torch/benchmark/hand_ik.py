@@ -294,6 +294,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=list(VARIANTS),
         help="solve_dls jacobian settings",
     )
+    group.add_argument(
+        "--hand-ik-dtypes", nargs="+", choices=["float32", "float64"], default=["float32", "float64"], help="dtypes"
+    )
     group.add_argument("--hand-ik-tolerance", type=float, default=1e-6, help="success: every tip within this, m")
     group.add_argument("--hand-ik-pk-iterations", type=int, default=100, help="iteration cap of the route's loop")
     group.add_argument("--hand-ik-latency-calls", type=int, default=200, help="calls timed for each N = 1 latency")
@@ -365,7 +368,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         for hand in args.hand_ik_hands:
             tree, tree64 = load_hand(hand).to(device), load_hand(hand).to(device)
             all_targets = targets_of(tree64, sizes[-1], args.seed)
-            for dtype in (torch.float32, torch.float64):
+            for dtype in (getattr(torch, name) for name in args.hand_ik_dtypes):
                 for method, solve, cap in methods_for(hand, tree, tree64, dtype, args, skipped):
                     label = f"{method} {hand} {device_name} {str(dtype).removeprefix('torch.')}"
                     if attempt(skipped, f"{label} (first call)", partial(solve, all_targets[:10].to(dtype))) is None:
