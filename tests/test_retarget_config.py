@@ -179,3 +179,13 @@ def test_robot_side_of_a_hand_turned_over(tmp_path):
     rt = Retargeter.from_dex_config(write(tmp_path, VECTOR.replace("hand16.urdf", "turned.urdf")))
     assert rt.hand == "left" and robot_side(rt.config, build_model(rt.config)) == "left"
     assert Retargeter.from_dex_config("hand16_vector").hand == "right"
+
+
+def test_a_root_frame_turned_away_from_the_operator_frame_warns(tmp_path):
+    robot = read_urdf(model_path("hand16.urdf"))
+    turn = Joint("turn", "fixed", "turned_root", robot.root, rpy=(0.0, 0.0, math.pi / 2))
+    turned = Robot(robot.name, ("turned_root", *robot.links), (turn, *robot.joints))
+    (tmp_path / "turned.urdf").write_text(robot_urdf(turned))
+    with pytest.warns(UserWarning, match="does not look like the operator frame"):
+        rt = Retargeter.from_dex_config(write(tmp_path, VECTOR.replace("hand16.urdf", "turned.urdf")))
+    assert rt.hand is None

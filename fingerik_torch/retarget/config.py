@@ -28,11 +28,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
+from torch import Tensor
 
 from ..model.description import Robot
 from ..model.tree import KinematicTree
@@ -350,20 +352,26 @@ def thumb_and_little(config: DexConfig) -> tuple[str, str] | None:
     return (pairs[4], ulnar[0]) if 4 in pairs and ulnar else None
 
 
-def robot_side(config: DexConfig, model: KinematicTree) -> str | None:
-    """ "right" or "left": which operator frame the robot hand is drawn in, from the side (y in its root frame)
-    its thumb tip is on against its most ulnar fingertip with every joint at 0 (or its nearest limit);
-    None if that is less than 1 cm either way or the config has no thumb."""
+def thumb_offset(config: DexConfig, model: KinematicTree) -> Tensor | None:
+    """``(3,)`` the robot's thumb tip minus its most ulnar fingertip in the root frame, every joint at 0 (or
+    its nearest limit); None where the config matches no thumb tip."""
     links = thumb_and_little(config)
     if links is None:
         return None
     tree = model.with_tips(links)
     lower, upper = tree.limits.unbind(-1)
     tips = tree(torch.zeros_like(lower).clamp(lower, upper)).detach()
-    across = float(tips[0, 1] - tips[1, 1])
-    if abs(across) < 0.01:
+    return tips[0] - tips[1]
+
+
+def robot_side(config: DexConfig, model: KinematicTree) -> str | None:
+    """ "right" or "left": the operator frame the robot hand is drawn in, from the side its thumb is on
+    (``thumb_offset``: +y right, -y left); None where that offset is under 1 cm across y or mostly along
+    another axis (a root frame turned away from the operator frame's), or the config has no thumb."""
+    offset = thumb_offset(config, model)
+    if offset is None or abs(float(offset[1])) < 0.01 or abs(float(offset[1])) < abs(float(offset[0])):
         return None
-    return "right" if across > 0 else "left"
+    return "right" if float(offset[1]) > 0 else "left"
 
 
 def from_dex_config(
@@ -379,7 +387,11 @@ def from_dex_config(
             this project's (``regularization``, ``scaling``, ``huber_delta``, ``low_pass_alpha``), and
             ``settings`` (``LeastSquaresSettings``) for the solver.
 
-    The retargeter gets ``hand``: "right"/"left" (the robot's side, ``robot_side``) or None, and ``config``.
+    The retargeter gets ``hand`` (the robot's side, ``robot_side``) and ``config`` (the ``DexConfig``).
+
+    Warns:
+        UserWarning: a vector or DexPilot config whose robot has its thumb along x of its root frame (a
+            root frame turned away from the operator frame's).
     """
     options = {key: overrides.pop(key) for key in RETARGETER_OPTIONS if key in overrides}
     config = read_dex_config(path, urdf_dir, **overrides)
@@ -399,14 +411,23 @@ def from_dex_config(
                 f"they are {list(model.joint_names)}"
             )
     alpha = config.low_pass_alpha if 0.0 <= config.low_pass_alpha <= 1.0 else 1.0
+    hand = robot_side(config, model)
+    offset = thumb_offset(config, model)
+    if hand is None and offset is not None and config.type != "position" and abs(float(offset[0])) > 0.01:
+        warnings.warn(
+            f"{config.source}: the thumb of {config.urdf_path.name} lies along x of its root frame, not along y: "
+            "its root frame does not look like the operator frame (x palmar, y towards the thumb, z along the "
+            "fingers), in which vector and DexPilot retargeting compare the robot's vectors with the human's",
+            stacklevel=3,
+        )
     retargeter = cls(
         model,
         build_objective(config),
         regularization=config.normal_delta,
         low_pass_alpha=alpha,
         joints=joints,
+        hand=hand,
         **options,
     )
     retargeter.config = config
-    retargeter.hand = robot_side(config, model)
     return retargeter
