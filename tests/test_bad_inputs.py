@@ -19,6 +19,7 @@ from fingerik_torch import INDEX, CoupledFinger, Hand, Status, solve_dls, solve_
 from fingerik_torch.learn.adaptive_lr import AdaptiveLR
 from fingerik_torch.learn.mlp import PaperMLP
 from fingerik_torch.models import model_path
+from fingerik_torch.retarget import Retargeter, to_operator_frame
 from fingerik_torch.solve.amortized import AmortizedIK, sample_reachable
 from fingerik_torch.urdf import URDFWarning, load_hand, load_urdf
 
@@ -154,6 +155,16 @@ def _big_batch(_):
 def _chunked(_):
     targets = _reachable(1000)
     return solve_exact(_finger(), targets, chunk_size=7), solve_exact(_finger(), targets)
+
+
+_RETARGET_CONFIG = """\
+retargeting:
+  type: vector
+  urdf_path: hand16.urdf
+  target_origin_link_names: [palm, palm]
+  target_task_link_names: [thumb_tip, ring_tip]
+  target_link_human_indices: [[0, 0], [4, 16]]
+"""
 
 
 def _write(tmp_path: Path, text: str | bytes, name: str) -> Path:
@@ -925,6 +936,38 @@ ROWS = [
         _online(lambda: load_hand("coupled_hand")),
         Raises(TypeError, r"a CoupledFinger or a Hand .* got KinematicTree"),
         id="online-kinematic-tree",
+    ),
+    # retargeting: the operator frame and dex-retargeting configs
+    pytest.param(
+        lambda _: to_operator_frame(torch.zeros(4, 21, 2)),
+        Raises(ValueError, r"landmarks must have shape \(\.\.\., 21, 3\) .* got \(4, 21, 2\)"),
+        id="operator-frame-shape",
+    ),
+    pytest.param(
+        lambda tmp_path: Retargeter.from_dex_config(
+            _write(tmp_path, _RETARGET_CONFIG + "  scaling_facter: 1\n", "c.yml")
+        ),
+        Raises(ValueError, r"c\.yml: unknown keys \['scaling_facter'\]; dex-retargeting's keys are"),
+        id="retarget-config-unknown-key",
+    ),
+    pytest.param(
+        lambda tmp_path: Retargeter.from_dex_config(
+            _write(tmp_path, _RETARGET_CONFIG.replace("ring_tip", "ring_tipp"), "c.yml")
+        ),
+        Raises(ValueError, r"links \['ring_tipp'\] are not links of hand16\.urdf; its links are"),
+        id="retarget-config-missing-link",
+    ),
+    pytest.param(
+        lambda tmp_path: Retargeter.from_dex_config(
+            _write(tmp_path, _RETARGET_CONFIG.replace("hand16.urdf", "absent.urdf"), "c.yml")
+        ),
+        Raises(ValueError, r"urdf_path 'absent\.urdf' is not a file \(looked for .*\); pass urdf_dir="),
+        id="retarget-config-missing-urdf",
+    ),
+    pytest.param(
+        lambda _: Retargeter.from_dex_config("hand16_vector", regularisation=0.0),
+        Raises(TypeError, r"unknown override 'regularisation'; the overrides are"),
+        id="retarget-config-unknown-override",
     ),
 ]
 
