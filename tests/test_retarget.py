@@ -89,6 +89,7 @@ def test_causal_and_offline_agree_without_regularization(hand):
     torch.testing.assert_close(causal.cost, offline.cost, atol=1e-10, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_regularization_smooths_and_offline_is_at_least_as_good(hand):
     """With the temporal term the causal output moves less per frame on noisy keypoints; the offline
     smoothing's sequence cost (data + regularization * sum |q_f - q_f-1|^2) is not above the causal one's."""
@@ -335,3 +336,38 @@ def test_forward_mode_and_offline_smoothing_gradients_are_refused(hand):
         retargeter.retarget(dual)
     with pytest.raises(NotImplementedError, match="offline"):
         retargeter.retarget(keypoints.clone().requires_grad_(True), causal=False)
+
+
+def test_float_path_equals_the_batched_path(hand, monkeypatch):
+    """A few samples on the CPU go through the NumPy iteration, more through the batched torch loop: the
+    same joints, costs, held joints and convergence on the same problems (bounds active, DexPilot weights,
+    a temporal term); the batched loop gives the same whether finished samples leave its working set."""
+    from fingerik_torch.solve.least_squares import FLOAT_MAX_SAMPLES, JointResidual, solve_least_squares
+
+    count = FLOAT_MAX_SAMPLES + 3
+    _, keypoints = _motion(hand, count, seed=13, spread=1.1)  # past the limits: some joints end on a bound
+    keypoints = keypoints + 0.01 * torch.randn(
+        keypoints.shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64
+    )
+    objective = DexPilotObjective(TIPS, "palm")
+    retargeter = Retargeter(hand, objective)
+    valid = torch.ones(count, dtype=torch.bool)
+    state = objective.advance(keypoints, valid, objective.state(count, keypoints.device))
+    start = retargeter.default_initial(torch.float64).expand(count, -1)
+    terms = [*objective.terms(keypoints, valid, state), JointResidual(start, 4e-3)]
+    limits = hand.limits
+    batched = solve_least_squares(retargeter.model, terms, start, limits[:, 0], limits[:, 1])
+    assert bool(batched.held.any())
+    monkeypatch.setattr("fingerik_torch.solve.least_squares.COMPACT_MIN_SAMPLES", 1)  # finished samples leave
+    compacted = solve_least_squares(retargeter.model, terms, start, limits[:, 0], limits[:, 1])
+    torch.testing.assert_close(compacted.theta, batched.theta, atol=1e-10, rtol=0.0)
+    torch.testing.assert_close(compacted.cost, batched.cost, atol=1e-14, rtol=1e-10)
+    assert torch.equal(compacted.converged, batched.converged) and torch.equal(compacted.held, batched.held)
+    for sample in range(count):
+        alone_terms = [*objective.terms(keypoints[sample : sample + 1], valid[:1], state[sample : sample + 1])]
+        alone_terms.append(JointResidual(start[:1], 4e-3))
+        alone = solve_least_squares(retargeter.model, alone_terms, start[:1], limits[:, 0], limits[:, 1])
+        torch.testing.assert_close(alone.theta[0], batched.theta[sample], atol=1e-5, rtol=0.0)
+        torch.testing.assert_close(alone.cost[0], batched.cost[sample], atol=1e-12, rtol=1e-6)
+        assert alone.converged[0] == batched.converged[sample]
+        assert alone.held[0].tolist() == batched.held[sample].tolist()

@@ -61,6 +61,8 @@ __all__ = [
 ]
 
 
+COMPACT_MIN_SAMPLES = 64
+"""A working set of at least this many samples drops its finished ones when they are half of it."""
 FLOAT_MAX_SAMPLES = 4
 """Up to this many samples on the CPU, a ``KinematicTree`` with fixed coupling is solved on NumPy floats
 (``least_squares_floats``): the same iteration without per-op torch overhead."""
@@ -86,8 +88,8 @@ class LeastSquaresSettings:
     damping_decrease: float = 0.1
     damping_min: float = 1e-9
     damping_max: float = 1e8
-    max_iterations: int = 50
-    cost_tolerance: float = 1e-8
+    max_iterations: int = 100
+    cost_tolerance: float = 1e-10
     gradient_tolerance: float = 1e-12
     step_tolerance: float = 1e-10
     projection_passes: int = 4
@@ -149,7 +151,8 @@ class Residual:
 
 
 class Term(Protocol):
-    """One residual term of a problem: ``links`` are the indices it reads among the model's links."""
+    """One residual term of a problem (optionally with ``select(index)``, the term of some samples, which
+    lets the loop drop finished samples from its working set)."""
 
     def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
         """The term at link positions ``(N, L, 3)``, their Jacobian ``(N, L, 3, D)`` (None: the values only)
@@ -189,6 +192,10 @@ class LinkResidual:
                 derivative = derivative.reshape(derivative.shape[0], -1, 1, derivative.shape[-1])
         return Residual(values, derivative, weight, self.huber)
 
+    def select(self, index: Tensor) -> LinkResidual:
+        """The term of the samples ``index``."""
+        return replace(self, target=self.target[index], weight=self.weight[index])
+
 
 @dataclass
 class JointResidual:
@@ -203,6 +210,13 @@ class JointResidual:
         weight = weight.reshape(-1, 1).expand(theta.shape[0], theta.shape[1])
         return Residual((theta - self.target)[..., None], None, weight, None)
 
+    def select(self, index: Tensor) -> JointResidual:
+        """The term of the samples ``index``."""
+        weight = self.weight
+        if isinstance(weight, Tensor) and weight.numel() > 1:
+            weight = weight[index]
+        return JointResidual(self.target[index], weight)
+
 
 @dataclass
 class LeastSquaresSolution:
@@ -214,6 +228,36 @@ class LeastSquaresSolution:
     iterations: Tensor
     converged: Tensor
     held: Tensor
+
+
+@dataclass
+class _Outputs:
+    """The finished samples' values, written at their places in the batch as samples leave the working set."""
+
+    theta: Tensor
+    cost: Tensor
+    gradient: Tensor
+    iterations: Tensor
+    converged: Tensor
+    held: Tensor
+
+    @staticmethod
+    def like(theta: Tensor, cost: Tensor) -> _Outputs:
+        count = theta.shape[0]
+        return _Outputs(
+            torch.empty_like(theta),
+            torch.empty_like(cost),
+            torch.empty_like(theta),
+            torch.zeros(count, dtype=torch.int32, device=theta.device),
+            torch.zeros(count, dtype=torch.bool, device=theta.device),
+            torch.zeros_like(theta, dtype=torch.bool),  # set at the end
+        )
+
+    def put(
+        self, index: Tensor, theta: Tensor, cost: Tensor, gradient: Tensor, iterations: Tensor, converged: Tensor
+    ) -> None:
+        for name, value in zip(self.__annotations__, (theta, cost, gradient, iterations, converged), strict=False):
+            getattr(self, name).index_copy_(0, index, value)
 
 
 def links_and_jacobian(model: Any, theta: Tensor, jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
@@ -338,13 +382,40 @@ def solve_least_squares(
         iterations = torch.zeros(count, dtype=torch.int32, device=theta.device)
         converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
         active = torch.ones(count, dtype=torch.bool, device=theta.device)
+        columns = torch.arange(count, device=theta.device)  # the working samples' places in the batch
+        out = _Outputs.like(theta, cost)
+        compact = all(hasattr(term, "select") for term in terms)
         for _ in range(settings.max_iterations):
             bound = always | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
             small = torch.where(bound, 0.0, gradient).abs().amax(-1) <= settings.gradient_tolerance
             converged |= active & small
             active &= ~small
-            if not bool(active.any()):
+            remaining = int(active.sum())
+            if remaining == 0:
                 break
+            if compact and 2 * remaining <= active.shape[0] and active.shape[0] >= COMPACT_MIN_SAMPLES:
+                finished = (~active).nonzero()[:, 0]
+                out.put(
+                    columns[finished], *(value[finished] for value in (theta, cost, gradient, iterations, converged))
+                )
+                keep = active.nonzero()[:, 0]
+                theta, cost, gradient, normal, damping, iterations, converged, always, active, columns = (
+                    value[keep]
+                    for value in (
+                        theta,
+                        cost,
+                        gradient,
+                        normal,
+                        damping,
+                        iterations,
+                        converged,
+                        always,
+                        active,
+                        columns,
+                    )
+                )
+                terms = [term.select(keep) for term in terms]
+                bound = bound[keep]
             candidate, _ = _step(normal, gradient, theta, lower, upper, damping, bound, settings.projection_passes)
             links, jacobian = links_and_jacobian(model, candidate)
             new_cost, new_gradient, new_normal = _measure(terms, links, jacobian, candidate)
@@ -362,5 +433,7 @@ def solve_least_squares(
             done = active & (tiny_step | flat | stuck)
             converged |= done
             active &= ~done
-        bound = always | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
-    return LeastSquaresSolution(theta, cost, iterations, converged, bound)
+        out.put(columns, theta, cost, gradient, iterations, converged)
+        at_lower, at_upper = (out.theta <= lower) & (out.gradient >= 0), (out.theta >= upper) & (out.gradient <= 0)
+        out.held = at_lower | at_upper | (False if held is None else held)
+    return LeastSquaresSolution(out.theta, out.cost, out.iterations, out.converged, out.held)
