@@ -26,7 +26,7 @@ _LAZY = {
     "solve_exact": "solve.exact",
     "solve_dls": "solve.dls",
     "AmortizedIK": "solve.amortized",
-    "draw_hand": "model.draw",
+    "draw_hand": "draw",
 }
 
 __all__ = [

@@ -13,9 +13,8 @@ import pytest
 import torch
 
 from fingerik_torch import load_hand
-from fingerik_torch.cli import main
-from fingerik_torch.reproduce.io import OutputError, output_files, write_text
-from fingerik_torch.solve import command
+from fingerik_torch.cli import main, solve_job
+from fingerik_torch.output import OutputError, output_files, write_text
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -122,7 +121,7 @@ def test_a_write_failure_leaves_the_previous_outputs_untouched(targets, tmp_path
     argv = ["--out", out, "--chunk", CHUNK, "--format", output_format, "--quiet"]
     assert run(capsys, "solve", "coupled_hand", tmp_path / "first.npy", *argv)[0] == 0
     before = snapshot(out)
-    outputs = command._CsvOutputs if output_format == "csv" else command._NpyOutputs
+    outputs = solve_job._CsvOutputs if output_format == "csv" else solve_job._NpyOutputs
     write, calls = outputs.write, []
 
     def write_then_fill_the_disk(self, values):

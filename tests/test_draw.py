@@ -11,7 +11,7 @@ import torch
 
 from fingerik_torch import CoupledFinger, Hand, draw_hand, load_hand
 from fingerik_torch.cli import main
-from fingerik_torch.model.draw import poses_between_limits
+from fingerik_torch.draw import poses_between_limits
 from fingerik_torch.urdf.load import model_file
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -95,10 +95,10 @@ def test_fingerik_draw_bad_input_is_one_line(argv, message, tmp_path, capsys):
 
 
 def test_the_module_writes_no_file_when_run(tmp_path, monkeypatch):
-    """``python -m fingerik_torch.model.draw --help`` once wrote a PNG named ``--help``."""
+    """``python -m fingerik_torch.draw --help`` once wrote a PNG named ``--help``."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "argv", ["draw.py", "--help"])
     with warnings.catch_warnings():  # the module is imported already: runpy says so
         warnings.simplefilter("ignore", RuntimeWarning)
-        runpy.run_module("fingerik_torch.model.draw", run_name="__main__")
+        runpy.run_module("fingerik_torch.draw", run_name="__main__")
     assert list(tmp_path.iterdir()) == []

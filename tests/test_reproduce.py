@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from fingerik_torch import CoupledFinger, Status, paper_trajectory
+from fingerik_torch import output as atomic
 from fingerik_torch.cli import main
 from fingerik_torch.kinematics import fingertip
-from fingerik_torch.reproduce import io as atomic
-from fingerik_torch.reproduce.progress import Progress
+from fingerik_torch.output import Progress
 
 PNG = b"\x89PNG\r\n\x1a\n"
 SMALL = ["--targets", "2", "--max-iterations", "30", "--quiet"]

@@ -15,9 +15,8 @@ import torch
 from ..finger import Hand
 from ..learn.online import solve_online
 from ..learn.trajectory import DEFAULT_TARGETS, paper_trajectory
+from ..output import Progress, output_files, save_figure, write_json, write_text
 from . import figures
-from .io import output_files, save_figure, write_json, write_text
-from .progress import Progress
 from .record import FingerRun, finger_run
 from .summary import finger_summary, summary_markdown
 

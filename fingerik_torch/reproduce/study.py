@@ -38,11 +38,10 @@ from torch import Tensor
 from ..finger import Hand
 from ..learn.online import solve_online
 from ..learn.trajectory import DEFAULT_TARGETS, paper_trajectory
+from ..output import Progress, output_files, save_figure, write_json, write_text
 from ..spec import get_spec
 from ..status import Status
 from .figures import study_figure
-from .io import output_files, save_figure, write_json, write_text
-from .progress import Progress
 from .summary import significant
 
 __all__ = [

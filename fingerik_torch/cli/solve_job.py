@@ -1,4 +1,4 @@
-"""``fingerik solve``: a file of fingertip targets solved with a named model, streamed in chunks.
+"""The job of ``fingerik solve``: a file of fingertip targets solved with a named model, streamed in chunks.
 
 Targets come from ``.npy`` (read through a memory map) or ``.csv`` (read a chunk of lines at a time, an
 optional header line skipped), so a file larger than memory is solved chunk by chunk:
@@ -29,13 +29,12 @@ import numpy as np
 import torch
 
 from ..finger import CoupledFinger
-from ..reproduce.io import OutputFiles, output_files, prepare_output_dir
-from ..reproduce.progress import Progress
+from ..output import OutputFiles, Progress, output_files, prepare_output_dir
+from ..solve.dls import solve_dls
+from ..solve.exact import solve_exact
+from ..solve.result import IKResult
 from ..spec import PRESETS
 from ..status import Status
-from .dls import solve_dls
-from .exact import solve_exact
-from .result import IKResult
 
 __all__ = ["SolveInputError", "SolveJob", "SolveSummary", "run_solve"]
 
@@ -312,7 +311,7 @@ def run_solve(job: SolveJob, progress_stream: TextIO | None = None) -> SolveSumm
     """Solve every target of ``job.targets`` and write the outputs, all of them or none.
 
     The outputs are written to temporary files beside their destinations and renamed onto them only
-    when every chunk was solved and written (``reproduce.io.output_files``): a run that fails part-way
+    when every chunk was solved and written (``fingerik_torch.output.output_files``): a run that fails part-way
     (a bad line, a full disk) leaves the earlier outputs as they were. An output onto the targets file
     or the model file is refused before anything is written.
     """
