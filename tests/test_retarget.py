@@ -313,7 +313,7 @@ def test_learnable_scaling_and_coupling_get_gradients(hand):
     loss().backward()
     multiplier = retargeter.model.coupling.multiplier
     assert scaling.grad is not None and multiplier.grad is not None
-    step = 1e-6
+    step = 1e-4  # central differences: O(step^2) off, and the solves' rounding (CPU-dependent) over 2 step stays small
     for parameter in (scaling, multiplier):
         with torch.no_grad():
             index = (0,) * parameter.dim()
