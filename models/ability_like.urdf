@@ -20,7 +20,7 @@
   <joint name="thumb_q1" type="revolute">
     <parent link="palm" />
     <child link="thumb_base" />
-    <origin xyz="0.024 -0.012 0.03" rpy="0 0 0" />
+    <origin xyz="0.012 0.024 0.03" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 0 1" />
     <limit lower="-2.0944" upper="0" effort="1" velocity="1" />
   </joint>
@@ -39,7 +39,7 @@
   <joint name="index_q1" type="revolute">
     <parent link="palm" />
     <child link="index_proximal" />
-    <origin xyz="0.028 0 0.098" rpy="0 0 0" />
+    <origin xyz="0 0.028 0.098" rpy="0 0 1.5707963267948966" />
     <axis xyz="1 0 0" />
     <limit lower="0" upper="2.0944" effort="1" velocity="1" />
   </joint>
@@ -59,7 +59,7 @@
   <joint name="middle_q1" type="revolute">
     <parent link="palm" />
     <child link="middle_proximal" />
-    <origin xyz="0.009 0 0.1" rpy="0 0 0" />
+    <origin xyz="0 0.009 0.1" rpy="0 0 1.5707963267948966" />
     <axis xyz="1 0 0" />
     <limit lower="0" upper="2.0944" effort="1" velocity="1" />
   </joint>
@@ -79,7 +79,7 @@
   <joint name="ring_q1" type="revolute">
     <parent link="palm" />
     <child link="ring_proximal" />
-    <origin xyz="-0.01 0 0.096" rpy="0 0 0" />
+    <origin xyz="0 -0.01 0.096" rpy="0 0 1.5707963267948966" />
     <axis xyz="1 0 0" />
     <limit lower="0" upper="2.0944" effort="1" velocity="1" />
   </joint>
@@ -99,7 +99,7 @@
   <joint name="little_q1" type="revolute">
     <parent link="palm" />
     <child link="little_proximal" />
-    <origin xyz="-0.028 0 0.09" rpy="0 0 0" />
+    <origin xyz="0 -0.028 0.09" rpy="0 0 1.5707963267948966" />
     <axis xyz="1 0 0" />
     <limit lower="0" upper="2.0944" effort="1" velocity="1" />
   </joint>

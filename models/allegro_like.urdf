@@ -26,12 +26,12 @@
   <joint name="wrist_joint" type="fixed">
     <parent link="palm" />
     <child link="wrist" />
-    <origin xyz="0 0 -0.04" rpy="0 0 0" />
+    <origin xyz="0 0 -0.04" rpy="0 0 1.5707963267948966" />
   </joint>
   <joint name="thumb_rotation" type="revolute">
     <parent link="palm" />
     <child link="thumb_base" />
-    <origin xyz="0.03 -0.016 0.018" rpy="0.4 0.8 0" />
+    <origin xyz="0.016 0.03 0.018" rpy="0.4 0.8 1.5707963267948966" />
     <axis xyz="0 0 1" />
     <limit lower="0.263" upper="1.396" effort="1" velocity="1" />
   </joint>
@@ -64,7 +64,7 @@
   <joint name="index_spread" type="revolute">
     <parent link="palm" />
     <child link="index_base" />
-    <origin xyz="0.0435 0 0.095" rpy="0 0 0" />
+    <origin xyz="0 0.0435 0.095" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 1 0" />
     <limit lower="-0.47" upper="0.47" effort="1" velocity="1" />
   </joint>
@@ -97,7 +97,7 @@
   <joint name="middle_spread" type="revolute">
     <parent link="palm" />
     <child link="middle_base" />
-    <origin xyz="0 0 0.095" rpy="0 0 0" />
+    <origin xyz="0 0 0.095" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 1 0" />
     <limit lower="-0.47" upper="0.47" effort="1" velocity="1" />
   </joint>
@@ -130,7 +130,7 @@
   <joint name="ring_spread" type="revolute">
     <parent link="palm" />
     <child link="ring_base" />
-    <origin xyz="-0.0435 0 0.095" rpy="0 0 0" />
+    <origin xyz="0 -0.0435 0.095" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 1 0" />
     <limit lower="-0.47" upper="0.47" effort="1" velocity="1" />
   </joint>

@@ -22,7 +22,7 @@
   <joint name="thumb_yaw" type="revolute">
     <parent link="palm" />
     <child link="thumb_base" />
-    <origin xyz="0.027 -0.016 0.065" rpy="0 0 0" />
+    <origin xyz="0.016 0.027 0.065" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 0 -1" />
     <limit lower="0" upper="1.308" effort="1" velocity="1" />
   </joint>
@@ -57,7 +57,7 @@
   <joint name="index_proximal" type="revolute">
     <parent link="palm" />
     <child link="index_proximal" />
-    <origin xyz="0.032 0 0.145" rpy="0 0 0" />
+    <origin xyz="0 0.032 0.145" rpy="0 0 1.5707963267948966" />
     <axis xyz="1 0 0" />
     <limit lower="0" upper="1.47" effort="1" velocity="1" />
   </joint>
@@ -77,7 +77,7 @@
   <joint name="middle_proximal" type="revolute">
     <parent link="palm" />
     <child link="middle_proximal" />
-    <origin xyz="0.011 0 0.148" rpy="0 0 0" />
+    <origin xyz="0 0.011 0.148" rpy="0 0 1.5707963267948966" />
     <axis xyz="1 0 0" />
     <limit lower="0" upper="1.47" effort="1" velocity="1" />
   </joint>
@@ -97,7 +97,7 @@
   <joint name="ring_proximal" type="revolute">
     <parent link="palm" />
     <child link="ring_proximal" />
-    <origin xyz="-0.011 0 0.144" rpy="0 0 0" />
+    <origin xyz="0 -0.011 0.144" rpy="0 0 1.5707963267948966" />
     <axis xyz="1 0 0" />
     <limit lower="0" upper="1.47" effort="1" velocity="1" />
   </joint>
@@ -117,7 +117,7 @@
   <joint name="little_proximal" type="revolute">
     <parent link="palm" />
     <child link="little_proximal" />
-    <origin xyz="-0.031 0 0.138" rpy="0 0 0" />
+    <origin xyz="0 -0.031 0.138" rpy="0 0 1.5707963267948966" />
     <axis xyz="1 0 0" />
     <limit lower="0" upper="1.47" effort="1" velocity="1" />
   </joint>

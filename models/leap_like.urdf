@@ -25,7 +25,7 @@
   <joint name="thumb_cmc_side" type="revolute">
     <parent link="palm" />
     <child link="thumb_base" />
-    <origin xyz="0.028 -0.014 0.02" rpy="0.4 0.8 0" />
+    <origin xyz="0.014 0.028 0.02" rpy="0.4 0.8 1.5707963267948966" />
     <axis xyz="0 -1 0" />
     <limit lower="-0.349" upper="2.094" effort="1" velocity="1" />
   </joint>
@@ -58,7 +58,7 @@
   <joint name="index_mcp_side" type="revolute">
     <parent link="palm" />
     <child link="index_knuckle" />
-    <origin xyz="0.038 0 0.098" rpy="0 -0.03 0" />
+    <origin xyz="0 0.038 0.098" rpy="0 -0.03 1.5707963267948966" />
     <axis xyz="0 1 0" />
     <limit lower="-1.047" upper="1.047" effort="1" velocity="1" />
   </joint>
@@ -91,7 +91,7 @@
   <joint name="middle_mcp_side" type="revolute">
     <parent link="palm" />
     <child link="middle_knuckle" />
-    <origin xyz="0 0 0.1" rpy="0 0 0" />
+    <origin xyz="0 0 0.1" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 1 0" />
     <limit lower="-1.047" upper="1.047" effort="1" velocity="1" />
   </joint>
@@ -124,7 +124,7 @@
   <joint name="ring_mcp_side" type="revolute">
     <parent link="palm" />
     <child link="ring_knuckle" />
-    <origin xyz="-0.038 0 0.096" rpy="0 0.03 0" />
+    <origin xyz="0 -0.038 0.096" rpy="0 0.03 1.5707963267948966" />
     <axis xyz="0 1 0" />
     <limit lower="-1.047" upper="1.047" effort="1" velocity="1" />
   </joint>

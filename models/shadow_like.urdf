@@ -36,12 +36,12 @@
   <joint name="ee_joint" type="fixed">
     <parent link="forearm" />
     <child link="ee_link" />
-    <origin xyz="0 0 0" rpy="0 0 1.5707963267948966" />
+    <origin xyz="0 0 0" rpy="0 0 3.141592653589793" />
   </joint>
   <joint name="WRJ2" type="revolute">
     <parent link="forearm" />
     <child link="wrist" />
-    <origin xyz="0 -0.01 0.213" rpy="0 0 0" />
+    <origin xyz="0.01 0 0.213" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 1 0" />
     <limit lower="-0.524" upper="0.175" effort="1" velocity="1" />
   </joint>

@@ -30,7 +30,7 @@
   <joint name="thumb_opposition" type="revolute">
     <parent link="base_link" />
     <child link="thumb_base" />
-    <origin xyz="0.018 -0.012 0.03" rpy="0 0 0" />
+    <origin xyz="0.012 0.018 0.03" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 0 -1" />
     <limit lower="0" upper="0.9879" effort="1" velocity="1" />
   </joint>
@@ -65,7 +65,7 @@
   <joint name="index_spread" type="revolute">
     <parent link="base_link" />
     <child link="index_base" />
-    <origin xyz="0.025 0 0.11" rpy="0 0 0" />
+    <origin xyz="0 0.025 0.11" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 1 0" />
     <limit lower="0" upper="0.28" effort="1" velocity="1" />
     <mimic joint="finger_spread" multiplier="0.5" offset="0" />
@@ -100,7 +100,7 @@
   <joint name="middle_mcp" type="revolute">
     <parent link="base_link" />
     <child link="middle_proximal" />
-    <origin xyz="0 0 0.12" rpy="0 0 0" />
+    <origin xyz="0 0 0.12" rpy="0 0 1.5707963267948966" />
     <axis xyz="1 0 0" />
     <limit lower="0" upper="0.7985" effort="1" velocity="1" />
   </joint>
@@ -127,7 +127,7 @@
   <joint name="ring_spread" type="revolute">
     <parent link="base_link" />
     <child link="ring_base" />
-    <origin xyz="-0.025 0 0.108" rpy="0 0 0" />
+    <origin xyz="0 -0.025 0.108" rpy="0 0 1.5707963267948966" />
     <axis xyz="0 -1 0" />
     <limit lower="0" upper="0.28" effort="1" velocity="1" />
     <mimic joint="finger_spread" multiplier="0.5" offset="0" />
@@ -163,7 +163,7 @@
   <joint name="palm_arch" type="revolute">
     <parent link="base_link" />
     <child link="little_metacarpal" />
-    <origin xyz="-0.03 0 0.04" rpy="0 0 0" />
+    <origin xyz="0 -0.03 0.04" rpy="0 0 1.5707963267948966" />
     <axis xyz="0.2873478855663454 0 0.9578262852211513" />
     <limit lower="0" upper="0.9879" effort="1" velocity="1" />
     <mimic joint="thumb_opposition" multiplier="1" offset="0" />

@@ -3,10 +3,12 @@
 ``ability_like`` and ``svh_like``.
 
 Each has the joints, the couplings and limits of the order of the product it is named after; the
-geometry is of the order of a human hand, written here, not taken from any product's files. One
-convention for all: the root's z runs along the fingers, the palm faces -y, the fingers are spread
-along x (the index at +x, the thumb beside it), a finger flexes about +x (towards the palm, -y) and
-spreads about y. Every fingertip is a fixed link ``<finger>_tip`` (thumb, index, middle, ring, little).
+geometry is of the order of a human hand, written here, not taken from any product's files. The root
+frame of every hand is the operator frame of hand retargeting: x palmar (the palm faces +x), y towards
+the thumb, z along the fingers. The designs below are written in a design frame turned from it by -90
+degrees about z (the palm faces -y, the fingers are spread along x with the index and the thumb at +x,
+a finger flexes about +x and spreads about y); ``_Builder`` turns the joints on the root into the root
+frame. Every fingertip is a fixed link ``<finger>_tip`` (thumb, index, middle, ring, little).
 """
 
 from __future__ import annotations
@@ -47,12 +49,22 @@ class Segment:
 
 
 class _Builder:
+    """Links and joints written in the design frame; a joint on the root is turned into the root frame."""
+
     def __init__(self, root: str) -> None:
         self.links, self.joints = [root], []
 
+    def _placed(self, parent: str, xyz: Vector, rpy: Vector) -> tuple[Vector, Vector]:
+        """The origin of a joint on ``parent``, turned by +90 degrees about z where ``parent`` is the root
+        (URDF's R = Rz(yaw) Ry(pitch) Rx(roll): the turn adds to the yaw)."""
+        if parent != self.links[0]:
+            return xyz, rpy
+        x, y, z = xyz
+        return (0.0 - y, x, z), (rpy[0], rpy[1], rpy[2] + math.pi / 2)  # 0.0 - y: no -0 in the file
+
     def fixed(self, name: str, parent: str, child: str, xyz: Vector, rpy: Vector = (0.0, 0.0, 0.0)) -> str:
         self.links.append(child)
-        self.joints.append(Joint(name, "fixed", parent, child, xyz, rpy))
+        self.joints.append(Joint(name, "fixed", parent, child, *self._placed(parent, xyz, rpy)))
         return child
 
     def chain(
@@ -67,8 +79,7 @@ class _Builder:
                     "revolute",
                     parent,
                     segment.link,
-                    segment.xyz,
-                    segment.rpy,
+                    *self._placed(parent, segment.xyz, segment.rpy),
                     segment.axis,
                     segment.limits,
                     segment.mimic,

@@ -87,7 +87,9 @@ def test_fk_matches_pinocchio(name, generator):
             q_pin[model.joints[joint].idx_q] = full[model.names[joint]]
         pin.forwardKinematics(model, data, q_pin)
         pin.updateFramePlacements(model, data)
-        expected = torch.tensor([data.oMf[model.getFrameId(tip)].translation.tolist() for tip in hand.tip_names])
+        expected = torch.tensor(
+            [data.oMf[model.getFrameId(tip)].translation.tolist() for tip in hand.tip_names], dtype=torch.float64
+        )
         torch.testing.assert_close(hand(q), expected, rtol=0, atol=1e-14)
 
 
