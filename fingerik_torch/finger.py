@@ -134,16 +134,16 @@ class CoupledChain(nn.Module):
     def is_reachable(self, targets: Tensor, tolerance: float = 0.0) -> Tensor:
         """Boolean ``(..., *event_shape[:-1])``: the target lies within ``tolerance`` of the workspace inside the
         joint limits. That is r_min - tolerance <= abs(p) <= r_max + tolerance (``reach``, widened by 8 ulps of
-        r_max for the rounding of a fingertip's distance), and where theta1's limits leave less than a whole
-        turn, also a solution inside them or a nearest point within ``tolerance`` (``solve_exact``, which
-        decides UNREACHABLE the same way).
+        r_max for the rounding of a fingertip), and where theta1's limits leave less than a whole turn, also a
+        solution inside them or a nearest point that near (``solve_exact``, which decides UNREACHABLE the same
+        way).
 
         Non-finite targets are not reachable.
         """
         targets = self.check_targets(targets)
         r_min, r_max = (r.to(targets.dtype) for r in self.reach)
         distance = torch.linalg.vector_norm(targets, dim=-1)
-        slack = tolerance + 8.0 * torch.finfo(targets.dtype).eps * r_max  # the rounding of an FK output's distance
+        slack = tolerance + 8.0 * torch.finfo(targets.dtype).eps * r_max  # the rounding of an FK output
         reachable = (distance >= r_min - slack) & (distance <= r_max + slack) & targets.isfinite().all(-1)
         turn = self.limits[..., 0, 1] - self.limits[..., 0, 0]
         if bool((turn < 2.0 * math.pi).any()) and bool(reachable.any()):
@@ -152,7 +152,7 @@ class CoupledChain(nn.Module):
 
             with torch.no_grad():  # a tolerance of about 0: UNREACHABLE where no solution lies inside the limits
                 result = solve_exact(self, targets.detach(), tolerance=max(tolerance, torch.finfo(torch.float64).tiny))
-            reachable &= (result.status != Status.UNREACHABLE) | (result.error <= tolerance)
+            reachable &= (result.status != Status.UNREACHABLE) | (result.error <= slack)
         return reachable
 
     # the same finger as a tree -----------------------------------------------------------------

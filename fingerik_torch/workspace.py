@@ -25,6 +25,7 @@ MAX_SEARCH_STEPS = 4096  # the walk of ``first_sine_root``; fingers with abs(lam
 _NOISE_ULPS = 8.0  # rounding of a sum of sines, in units of eps times its amplitudes
 TURNING_SAMPLES = 256  # samples of det J per pi / max(1, abs(1 + lambda)) beyond theta2*
 _MAX_TURNING_SAMPLES = 1 << 16
+_REFINE_STEPS = 16  # safeguarded Newton steps from a sample's bracket onto a later turning point
 
 
 @torch.no_grad()
@@ -131,8 +132,8 @@ def turning_points(lengths: Tensor, coupling: Tensor, upto: Tensor, singular: Te
     ``theta2_singular``; pi where det J stays positive up to pi) and the later ones, where abs(g) turns again.
 
     The later ones come from the sign changes of det J on a grid of ``TURNING_SAMPLES`` samples per
-    pi / max(1, abs(1 + lambda)) (at most 2^16 in all), refined by bisection: two zeros closer than a
-    sample (a dip of abs(g) by about (pi / 256)^3 of its scale) are not told apart.
+    pi / max(1, abs(1 + lambda)) (at most 2^16 in all), refined by Newton kept inside each bracket: two
+    zeros closer than a sample (a dip of abs(g) by about (pi / 256)^3 of its scale) are not told apart.
 
     Args:
         upto: ``(...)`` the largest abs(theta2) of interest, e.g. ``theta2_domain(limits).abs().amax(-1)``.
@@ -157,17 +158,26 @@ def turning_points(lengths: Tensor, coupling: Tensor, upto: Tensor, singular: Te
     rows, columns = torch.nonzero(signs[:, 1:] != signs[:, :-1], as_tuple=True)
     lower, upper = grid[rows, columns], grid[rows, columns + 1]
     rising = ~signs[rows, columns]
-    for _ in range(64):
-        middle = 0.5 * (lower + upper)
-        below = (determinant(middle, rows) >= 0.0) != rising  # the zero lies above the middle
-        lower, upper = torch.where(below, middle, lower), torch.where(below, upper, middle)
+    t = 0.5 * (lower + upper)
+    rates = coupling64[rows]
+    curvatures = (l1[rows] * l2[rows], l1[rows] * l3[rows] * (1.0 + rates) ** 2, l2[rows] * l3[rows] * rates**2)
+    for _ in range(_REFINE_STEPS):  # Newton on det J, kept inside the bracket (bisection where it would leave)
+        value = determinant(t, rows)
+        below = (value >= 0.0) != rising  # the zero lies above t
+        lower, upper = torch.where(below, t, lower), torch.where(below, upper, t)
+        slope = curvatures[0] * torch.cos(t) + curvatures[1] * torch.cos((1.0 + rates) * t)
+        newton = t - value / (slope + curvatures[2] * torch.cos(rates * t))
+        step = torch.where((newton >= lower) & (newton <= upper), newton, 0.5 * (lower + upper))
+        if bool((step == t).all()):
+            break
+        t = step
     counts = torch.bincount(rows, minlength=grid.shape[0])
     width = 1 + (int(counts.max()) if counts.numel() else 0)
     points = torch.full((grid.shape[0], width), math.inf, dtype=torch.float64, device=grid.device)
     points[:, 0] = torch.where(first <= upto, first, math.inf)
     if rows.numel():
         order = torch.arange(rows.numel(), device=rows.device) - (torch.cumsum(counts, 0) - counts)[rows]
-        points[rows, 1 + order] = 0.5 * (lower + upper)
+        points[rows, 1 + order] = t
     return points.reshape(*shape, width)
 
 
@@ -195,13 +205,15 @@ def reach(
 
 
 def extreme_candidates(
-    lengths: Tensor, coupling: Tensor, limits: Tensor, singular: Tensor | None = None
+    lengths: Tensor, coupling: Tensor, limits: Tensor, singular: Tensor | None = None, points: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
     """``(..., C)`` float64 angles theta2 where abs(g) may take its extremes over ``theta2_domain(limits)``,
-    and whether each lies in the domain: 0, the domain's ends, and +- every turning point."""
+    and whether each lies in the domain: 0, the domain's ends, and +- every turning point (``points``
+    where the caller already has them)."""
     domain = theta2_domain(limits)
     lower, upper = domain.unbind(-1)
-    points = turning_points(lengths, coupling, domain.abs().amax(-1), singular)
+    if points is None:
+        points = turning_points(lengths, coupling, domain.abs().amax(-1), singular)
     points = torch.where(points.isfinite(), points, 0.0)
     zero = torch.zeros_like(lower)[..., None]
     angles = torch.cat((zero, lower[..., None], upper[..., None], points, -points), dim=-1)

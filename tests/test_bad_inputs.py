@@ -969,6 +969,7 @@ ROWS = [
         Raises(TypeError, r"unknown override 'regularisation'; the overrides are"),
         id="retarget-config-unknown-override",
     ),
+    pytest.param(lambda _: _fk_inside_limits(), _all_solved, id="exact-fk-inside-limits"),
 ]
 
 
@@ -979,3 +980,19 @@ def test_bad_input(run, expected, tmp_path):
             run(tmp_path)
     else:
         expected(run(tmp_path))
+
+
+def _fk_inside_limits():
+    """``solve_exact`` of the finger's own fingertips, joints inside limits that ask for theta1 past pi,
+    theta1 below -pi, a negative theta2, and theta2 near pi where abs(g) falls below the branch's r_min."""
+    from fingerik_torch import FingerSpec
+
+    specs = [
+        FingerSpec("past", INDEX.lengths, INDEX.coupling, limits=((2.5, 4.0), (0.0, 2.0))),
+        FingerSpec("below", INDEX.lengths, INDEX.coupling, limits=((-5.0, -3.0), (0.0, 2.0))),
+        FingerSpec("negative", INDEX.lengths, INDEX.coupling, limits=((-1.0, 1.0), (-2.0, -0.1))),
+        FingerSpec("folded", (0.04, 0.03, 0.02), 2.0, limits=((-math.pi, math.pi), (-math.pi, math.pi))),
+    ]
+    hand = Hand(specs)
+    theta = torch.tensor([[[3.5, 0.8], [-4.0, 1.0], [0.3, -1.0], [0.4, 3.0]]], dtype=F64)
+    return solve_exact(hand, hand(theta.expand(3, -1, -1)))

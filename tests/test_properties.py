@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fingerik_torch import CoupledFinger, FingerSpec, solve_exact
+from fingerik_torch import CoupledFinger, FingerSpec, solve_exact, workspace
 from fingerik_torch.kinematics import jacobian_determinant
 from fingerik_torch.learn.gradients import paper_gradients
 from fingerik_torch.learn.mlp import PaperMLP
@@ -82,7 +82,9 @@ def test_solve_exact_then_fk_reaches_the_target(spec, seed):
     result = solve_exact(finger, targets)
     assert bool(result.solved.all())
     theta2 = result.theta[:, 1]
-    assert bool((theta2 >= 0.0).all()) and bool((theta2 <= finger.theta2_singular).all())
+    # the solution branch [0, theta2*], except below its r_min, where abs(g) falls lower after theta2*
+    on_branch = torch.linalg.vector_norm(targets, dim=-1) >= workspace.reach(finger.lengths, finger.coupling)[0]
+    assert bool((theta2 >= 0.0).all()) and bool((theta2 <= finger.theta2_singular)[on_branch].all())
     reached = torch.linalg.vector_norm(finger(result.theta) - targets, dim=-1)  # independent of result.error
     assert float(reached.max()) <= 1e-9
 
@@ -134,3 +136,35 @@ def test_solve_exact_is_exact_on_a_dense_sweep_of_theta2(spec, seed):
     assert float(reached.max()) <= 2e-15 * spec.reach_max
     solved_theta2 = result.theta[:, 1]
     assert bool((solved_theta2 >= 0.0).all()) and bool((solved_theta2 <= theta2_singular).all())
+
+
+# Joint limits: any theta1 range (whole turns, beyond +-pi), theta2 of either sign up to pi ----------
+theta1_ranges = st.tuples(st.floats(-8.0, 8.0), st.floats(0.0, 8.0)).map(lambda pair: (pair[0], pair[0] + pair[1]))
+theta2_ranges = st.tuples(st.floats(-math.pi, math.pi), st.floats(-math.pi, math.pi)).map(
+    lambda pair: tuple(sorted(pair))
+)
+joint_limits = st.one_of(st.none(), st.tuples(theta1_ranges, theta2_ranges))
+CORNERS = torch.tensor([[0, 0], [0, 1], [1, 0], [1, 1], [0.5, 0], [0.5, 1], [0, 0.5], [1, 0.5]], dtype=torch.float64)
+
+
+@settings(max_examples=40, deadline=None)
+@given(spec=wide_finger_specs(), limits=joint_limits, seed=seeds)
+def test_fk_of_joints_inside_random_limits_is_solved(spec, limits, seed):
+    """FK of random joints inside random limits (their corners and edges included): SOLVED both ways (the
+    batched solver and the latency path), the fingertip to rounding of the finger's size, the joints
+    inside the limits. Without limits theta2 spans [-pi, pi]."""
+    finger = CoupledFinger(FingerSpec("limited", spec.lengths, spec.coupling, limits))
+    (lower1, upper1), (lower2, upper2) = limits or ((-4.0, 4.0), (-math.pi, math.pi))
+    lower, upper = (torch.tensor(bounds, dtype=torch.float64) for bounds in ((lower1, lower2), (upper1, upper2)))
+    uniform = torch.rand(POINTS, 2, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    theta = lower + torch.cat((uniform, CORNERS)) * (upper - lower)
+    targets = finger(theta)
+    for result in (solve_exact(finger, targets), solve_exact(finger, targets[:4])):
+        assert bool(result.solved.all()), result
+        inside = (result.theta >= finger.limits[:, 0]) & (result.theta <= finger.limits[:, 1])
+        assert bool(inside.all())
+        reached = torch.linalg.vector_norm(finger(result.theta) - targets[: len(result.theta)], dim=-1)
+        # 1e-13: at a corner of the limits of a wide finger, theta1 is off by some 50 ulps where torch's
+        # scalar sin/cos serve (1e-14 of the reach; 1e-16 with AVX2 kernels): the bound holds on any CPU
+        assert float(reached.max()) <= 1e-13 * spec.reach_max
+    assert bool(finger.is_reachable(targets).all())

@@ -48,7 +48,7 @@ from torch import Tensor
 from .. import kinematics, workspace
 from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
-from .exact_limits import Branches, angle_slack, into_arc, resolve
+from .exact_limits import Branches, along_the_limit, angle_slack, into_arc, resolve
 from .exact_scalar import ExactFloats, solve_exact_floats
 from .implicit import attach_implicit_gradient, needs_gradient
 from .result import IKResult, default_tolerance
@@ -465,6 +465,11 @@ def _within_limits(
     on_mirror = ~outside & (theta2 <= -low) & (theta2 >= -high) & (mirror_gap == 0.0)
     theta1 = torch.where(on_branch, turned, mirror_turned)
     theta2 = torch.where(on_branch, theta2, -theta2).clamp_(lower2, upper2)
+    held = (on_branch | on_mirror) & ((theta1 == lower1) | (theta1 == upper1))
+    if bool(held.any()):
+        angles = torch.stack((theta1, theta2), dim=-1)
+        lengths, coupling = branches.lengths[:, None, :], branches.coupling[:, None]
+        theta2 = torch.where(held, along_the_limit(lengths, coupling, angles, x, y, lower2, upper2), theta2)
     unreachable = outside & simple
     iterations = solution.iterations
     elsewhere = solution.valid & ~on_branch & ~on_mirror

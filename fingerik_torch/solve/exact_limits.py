@@ -9,9 +9,10 @@ one before its mirror. The first piece whose theta2 gives a theta1 inside theta1
 ``into_arc``) is the solution.
 
 Where no piece gives one the target lies outside the limited workspace, and the solution is its nearest
-point: with theta1 free, the extreme of abs(g) nearest to r (exact); with theta1 limited, the minimum over
-theta2 of the distance to the arc that theta1's limits leave (``NEAREST_SAMPLES`` samples of the domain,
-then a golden-section search in the lowest few local minima of the samples).
+point, on the boundary of the limited workspace: with theta1 free, the extreme of abs(g) nearest to r
+(exact); with theta1 limited, the nearest of the fingertips with theta2 at an end of a piece (theta1 as near
+the target's direction as its limits allow) and the minima of the distance along both ends of theta1's arc
+(``NEAREST_SAMPLES`` samples of the domain, then safeguarded Newton from the lowest few).
 """
 
 from __future__ import annotations
@@ -24,16 +25,24 @@ from torch import Tensor
 
 from .. import kinematics, workspace
 
-__all__ = ["Branches", "GOLDEN_STEPS", "NEAREST_BASINS", "NEAREST_SAMPLES", "angle_slack", "into_arc", "resolve"]
+__all__ = [
+    "Branches",
+    "NEWTON_STEPS",
+    "NEAREST_BASINS",
+    "NEAREST_SAMPLES",
+    "along_the_limit",
+    "angle_slack",
+    "into_arc",
+    "resolve",
+]
 
-NEAREST_SAMPLES = 128  # samples of the theta2 domain for the nearest point of a limited workspace
-NEAREST_BASINS = 4  # the lowest local minima of those samples refined
-GOLDEN_STEPS = 64  # golden-section steps: the bracket of two samples shrinks below rounding
+NEAREST_SAMPLES = 48  # samples of the theta2 domain along an end of theta1's arc (8 per turn of g at lambda = 3)
+NEAREST_BASINS = 2  # the lowest local minima of those samples refined
+NEWTON_STEPS = 32  # safeguarded Newton steps onto a minimum along an end of theta1's arc (a few suffice)
 _EPS = torch.finfo(torch.float64).eps
 _RADIAL_ULPS = 8.0  # as in fingerik_torch.solve.exact
 _ANGLE_ULPS = 64.0  # a joint within 64 ulps of its limit is at the limit
 _TURN = 2.0 * math.pi
-_INVERSE_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 def angle_slack(bound: Tensor) -> Tensor:
@@ -41,9 +50,10 @@ def angle_slack(bound: Tensor) -> Tensor:
     return _ANGLE_ULPS * _EPS * (1.0 + bound.abs().nan_to_num(0.0, 0.0, 0.0))
 
 
-def into_arc(theta1: Tensor, lower: Tensor, upper: Tensor) -> tuple[Tensor, Tensor]:
+def into_arc(theta1: Tensor, lower: Tensor, upper: Tensor, snap: bool = True) -> tuple[Tensor, Tensor]:
     """theta1 turned by whole turns into [lower, upper] where it fits (kept where it already does), else
-    onto the nearer end of the arc; and the angle ``gap`` that remains to that end (0 where it fits).
+    onto the nearer end of the arc; and the angle ``gap`` that remains to that end (0 where it fits, and
+    with ``snap`` also where it is within rounding of the arc, ``angle_slack``).
 
     ``lower`` and ``upper`` are ``Branches.theta1_lower`` / ``theta1_upper``: both infinite (free), or both finite.
     """
@@ -55,8 +65,24 @@ def into_arc(theta1: Tensor, lower: Tensor, upper: Tensor) -> tuple[Tensor, Tens
     keep = (theta1 >= lower) & (theta1 <= upper)
     turned = torch.where(keep, theta1, turned).clamp(lower, upper)
     gap = torch.where(keep, 0.0, gap)
+    if not snap:
+        return turned, gap
     slack = angle_slack(lower) + angle_slack(upper)
     return turned, torch.where(gap <= slack, 0.0, gap)
+
+
+def along_the_limit(
+    lengths: Tensor, coupling: Tensor, theta: Tensor, x: Tensor, y: Tensor, lower2: Tensor, upper2: Tensor
+) -> Tensor:
+    """theta2 after one Gauss-Newton step on the fingertip's distance from p with theta1 held, kept inside
+    [lower2, upper2]: where theta1 was put on its limit, the solution of abs(g(theta2)) = abs(p) leaves a
+    tangential error of abs(p) times theta1's change, which the step removes (near a singular circle that
+    solution is ill-conditioned, while the fingertip's path in theta2 is not). ``theta`` ``(..., 2)``."""
+    tip = kinematics.fingertip(theta, lengths, coupling)
+    column = kinematics.fingertip_jacobian(theta, lengths, coupling)[..., 1]  # d tip / d theta2
+    offset_x, offset_y = tip[..., 0] - x, tip[..., 1] - y
+    step = (offset_x * column[..., 0] + offset_y * column[..., 1]) / (column * column).sum(-1)
+    return (theta[..., 1] - step.nan_to_num(0.0, 0.0, 0.0)).clamp(lower2, upper2)
 
 
 @dataclass(frozen=True)
@@ -111,7 +137,7 @@ class Branches:
         present = (starts <= ends) & spans
         starts, ends = torch.where(present, starts, 0.0), torch.where(present, ends, 0.0)
         reach_starts, reach_ends = (_abs_g(lengths[:, None, :], coupling[:, None], angle) for angle in (starts, ends))
-        angles, inside = workspace.extreme_candidates(lengths, coupling, limits, singular)
+        angles, inside = workspace.extreme_candidates(lengths, coupling, limits, singular, points)
         distance = _abs_g(lengths[:, None, :], coupling[:, None], angles)
         low_index = distance.masked_fill(~inside, math.inf).argmin(-1, keepdim=True)
         high_index = distance.masked_fill(~inside, -math.inf).argmax(-1, keepdim=True)
@@ -247,6 +273,19 @@ def _search(branches: Branches, fingers: Tensor, x: Tensor, y: Tensor, distance:
         inside = gap == 0.0
         iterations.index_add_(0, rows, taken)
         rows, root, turned = rows[inside], root[inside], turned[inside]
+        held = (turned == lower1[rows]) | (turned == upper1[rows])
+        if bool(held.any()):
+            bounds = (branches.theta2_lower[fingers[rows]], branches.theta2_upper[fingers[rows]])
+            moved = along_the_limit(
+                lengths[rows, None],
+                coupling[rows, None],
+                torch.stack((turned, root), -1)[:, None],
+                x[rows, None],
+                y[rows, None],
+                bounds[0][:, None],
+                bounds[1][:, None],
+            )[:, 0]
+            root = torch.where(held, moved, root)
         theta1[rows], theta2[rows], found[rows] = turned, root, True
         if bool(found.all()):
             break
@@ -259,61 +298,88 @@ def _distance_to_arc(
     """The squared distance from p to the nearest fingertip at ``theta2`` with theta1 inside its limits,
     (abs(g) - r)^2 + 4 abs(g) r sin^2(gap / 2), and that theta1."""
     g_x, g_y = _tip(lengths, coupling, theta2)
-    turned, gap = into_arc(_turn(x, y, g_x, g_y), lower1, upper1)
+    turned, gap = into_arc(_turn(x, y, g_x, g_y), lower1, upper1, snap=False)  # no flat stretch at the minimum
     radius = torch.sqrt(g_x * g_x + g_y * g_y)
     half = torch.sin(0.5 * gap)
     return (radius - distance) ** 2 + 4.0 * radius * distance * half * half, turned
 
 
-def _nearest(branches: Branches, fingers: Tensor, x: Tensor, y: Tensor, distance: Tensor) -> tuple[Tensor, Tensor]:
-    """theta1, theta2 ``(m,)`` of the nearest point of the limited workspace to targets it does not hold.
-
-    The distance to the arc at theta2 has a narrow valley where an end of the arc passes near the target,
-    so the ``NEAREST_BASINS`` lowest local minima of the samples are each refined, and the lowest kept.
-    """
-    lengths, coupling = branches.lengths[fingers][:, None], branches.coupling[fingers][:, None]
-    lower1, upper1 = branches.theta1_lower[fingers], branches.theta1_upper[fingers]
-    lower2, upper2 = branches.theta2_lower[fingers], branches.theta2_upper[fingers]
+def _edge_minimum(
+    lengths: Tensor, coupling: Tensor, edge: Tensor, x: Tensor, y: Tensor, lower2: Tensor, upper2: Tensor
+) -> tuple[Tensor, Tensor]:
+    """theta2 ``(m,)`` minimizing h(t) = abs(exp(i edge) g(t) - p)^2 over [lower2, upper2] with theta1 held at
+    ``edge``, and h there: ``NEAREST_SAMPLES`` samples, then safeguarded Newton on h' in the brackets of the
+    ``NEAREST_BASINS`` lowest local minima (h is smooth: the minimum to rounding in a few steps)."""
+    cos_edge, sin_edge = torch.cos(edge), torch.sin(edge)
+    target_x, target_y = x * cos_edge + y * sin_edge, y * cos_edge - x * sin_edge  # q = p exp(-i edge)
     fraction = torch.linspace(0.0, 1.0, NEAREST_SAMPLES + 1, dtype=x.dtype, device=x.device)
     grid = lower2[:, None] + (upper2 - lower2)[:, None] * fraction  # (m, K + 1)
-    columns = (x[:, None], y[:, None], distance[:, None], lower1[:, None], upper1[:, None])
-    squared, _ = _distance_to_arc(lengths, coupling, grid, *columns)
+    g_x, g_y = _tip(lengths[:, None], coupling[:, None], grid)
+    squared = (g_x - target_x[:, None]) ** 2 + (g_y - target_y[:, None]) ** 2
     padded = torch.nn.functional.pad(squared, (1, 1), value=math.inf)
     local = (squared <= padded[:, :-2]) & (squared <= padded[:, 2:])
     lowest = squared.masked_fill(~local, math.inf).topk(NEAREST_BASINS, dim=-1, largest=False)  # (m, B)
     basins = torch.where(lowest.values.isinf(), lowest.indices[:, :1], lowest.indices)  # fewer: the lowest again
-    left = grid.gather(-1, (basins - 1).clamp_min(0)).reshape(-1)
-    right = grid.gather(-1, (basins + 1).clamp_max(NEAREST_SAMPLES)).reshape(-1)
-    rest = tuple(value.repeat_interleave(NEAREST_BASINS) for value in (x, y, distance, lower1, upper1))
-    lengths, coupling = (
-        lengths[:, 0].repeat_interleave(NEAREST_BASINS, 0),
-        coupling[:, 0].repeat_interleave(NEAREST_BASINS),
-    )
-    inner_left = right - _INVERSE_GOLDEN * (right - left)
-    inner_right = left + _INVERSE_GOLDEN * (right - left)
-    value_left = _distance_to_arc(lengths, coupling, inner_left, *rest)[0]
-    value_right = _distance_to_arc(lengths, coupling, inner_right, *rest)[0]
-    for _ in range(GOLDEN_STEPS):
-        lower_side = value_left <= value_right  # the minimum lies in [left, inner_right]
-        right = torch.where(lower_side, inner_right, right)
-        left = torch.where(lower_side, left, inner_left)
-        new = torch.where(lower_side, right - _INVERSE_GOLDEN * (right - left), left + _INVERSE_GOLDEN * (right - left))
-        value_new = _distance_to_arc(lengths, coupling, new, *rest)[0]
-        inner_left, inner_right = torch.where(lower_side, new, inner_right), torch.where(lower_side, inner_left, new)
-        value_left, value_right = (
-            torch.where(lower_side, value_new, value_right),
-            torch.where(lower_side, value_left, value_new),
-        )
-    refined = 0.5 * (left + right)
-    values = _distance_to_arc(lengths, coupling, refined, *rest)[0].view(-1, NEAREST_BASINS)
-    theta2 = refined.view(-1, NEAREST_BASINS).gather(-1, values.argmin(-1, keepdim=True))[:, 0]
-    free = lower1.isinf()  # theta1 free: the extreme of abs(g) nearest to r, exactly
+    t = grid.gather(-1, basins).reshape(-1)
+    lower = grid.gather(-1, (basins - 1).clamp_min(0)).reshape(-1)
+    upper = grid.gather(-1, (basins + 1).clamp_max(NEAREST_SAMPLES)).reshape(-1)
+    lengths, coupling = lengths.repeat_interleave(NEAREST_BASINS, 0), coupling.repeat_interleave(NEAREST_BASINS)
+    (l1, l2, l3), rate = lengths.unbind(-1), 1.0 + coupling
+    target_x, target_y = target_x.repeat_interleave(NEAREST_BASINS), target_y.repeat_interleave(NEAREST_BASINS)
+    for _ in range(NEWTON_STEPS):
+        cos1, sin1, cos2, sin2 = torch.cos(t), torch.sin(t), torch.cos(rate * t), torch.sin(rate * t)
+        offset_x, offset_y = l1 + l2 * cos1 + l3 * cos2 - target_x, l2 * sin1 + l3 * sin2 - target_y
+        slope_x, slope_y = -(l2 * sin1 + l3 * rate * sin2), l2 * cos1 + l3 * rate * cos2  # g'
+        bend = rate * rate * l3
+        curve_x, curve_y = -(l2 * cos1 + bend * cos2), -(l2 * sin1 + bend * sin2)  # g''
+        first = offset_x * slope_x + offset_y * slope_y  # h' / 2
+        second = slope_x * slope_x + slope_y * slope_y + offset_x * curve_x + offset_y * curve_y  # h'' / 2
+        rising = first > 0.0  # the minimum lies below t
+        lower, upper = torch.where(rising, lower, t), torch.where(rising, t, upper)
+        newton = t - first / second
+        step = torch.where((second > 0.0) & (newton >= lower) & (newton <= upper), newton, 0.5 * (lower + upper))
+        if bool((step == t).all()):
+            break
+        t = step
+    g_x, g_y = _tip(lengths, coupling, t)
+    values = ((g_x - target_x) ** 2 + (g_y - target_y) ** 2).view(-1, NEAREST_BASINS)
+    best = values.argmin(-1, keepdim=True)
+    return t.view(-1, NEAREST_BASINS).gather(-1, best)[:, 0], values.gather(-1, best)[:, 0]
+
+
+def _nearest(branches: Branches, fingers: Tensor, x: Tensor, y: Tensor, distance: Tensor) -> tuple[Tensor, Tensor]:
+    """theta1, theta2 ``(m,)`` of the nearest point of the limited workspace to targets it does not hold.
+
+    It lies on the workspace's boundary: theta1 on a limit (``_edge_minimum`` for each), or theta2 at an
+    end of a piece (a limit or a turning point) with theta1 as near the target's direction as its limits
+    allow. With theta1 free of limits (a whole turn or more) it is the extreme of abs(g) nearest to r.
+    """
+    lengths, coupling = branches.lengths[fingers], branches.coupling[fingers]
+    lower1, upper1 = branches.theta1_lower[fingers], branches.theta1_upper[fingers]
+    lower2, upper2 = branches.theta2_lower[fingers], branches.theta2_upper[fingers]
+    present = branches.present[fingers].repeat(1, 2)
+    ends = torch.cat((branches.starts[fingers], branches.ends[fingers]), dim=1)  # (m, 2 P)
+    columns = (x[:, None], y[:, None], distance[:, None], lower1[:, None], upper1[:, None])
+    squared, turned = _distance_to_arc(lengths[:, None], coupling[:, None], ends, *columns)
+    best = squared.masked_fill(~present, math.inf).argmin(-1, keepdim=True)
+    theta1, theta2 = turned.gather(-1, best)[:, 0], ends.gather(-1, best)[:, 0]
+    value = squared.gather(-1, best)[:, 0]
+    free = (upper1 - lower1) >= _TURN  # includes two infinite limits
     low, high = branches.reach_low[fingers], branches.reach_high[fingers]
     extreme = torch.where(distance < low, branches.angle_low[fingers], branches.angle_high[fingers])
-    theta2 = torch.where(free & ((distance < low) | (distance > high)), extreme, theta2)
-    theta1 = _distance_to_arc(
-        branches.lengths[fingers], branches.coupling[fingers], theta2, x, y, distance, lower1, upper1
-    )[1]
+    radial = free & ((distance < low) | (distance > high))
+    if bool(radial.any()):
+        turn = _distance_to_arc(lengths, coupling, extreme, x, y, distance, lower1, upper1)[1]
+        theta1, theta2 = torch.where(radial, turn, theta1), torch.where(radial, extreme, theta2)
+    edges = ~free
+    if bool(edges.any()):
+        rows = edges.nonzero().squeeze(1)
+        for edge in (lower1, upper1):
+            bounds = (x[rows], y[rows], lower2[rows], upper2[rows])
+            angle, squared = _edge_minimum(lengths[rows], coupling[rows], edge[rows], *bounds)
+            nearer = squared < value[rows]
+            better = rows[nearer]
+            theta1[better], theta2[better], value[better] = edge[better], angle[nearer], squared[nearer]
     return theta1, theta2
 
 

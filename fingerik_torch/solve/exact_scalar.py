@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from ..status import Status
-from .exact_limits import GOLDEN_STEPS, NEAREST_BASINS, NEAREST_SAMPLES
+from .exact_limits import NEAREST_BASINS, NEAREST_SAMPLES, NEWTON_STEPS
 from .scalar import PlanarFloats, tensor_of
 
 if TYPE_CHECKING:
@@ -37,7 +37,6 @@ _TINY = 1e-300  # as in fingerik_torch.solve.exact
 _RADIAL_ULPS = 8.0
 _ANGLE_ULPS = 64.0  # as in fingerik_torch.solve.exact_limits
 _TURN = 2.0 * math.pi
-_INVERSE_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 def _divide(numerator: float, denominator: float) -> float:
@@ -55,7 +54,7 @@ def _slack(bound: float) -> float:
     return _ANGLE_ULPS * _EPS * (1.0 + (abs(bound) if math.isfinite(bound) else 0.0))
 
 
-def _into_arc(theta1: float, lower: float, upper: float) -> tuple[float, float]:
+def _into_arc(theta1: float, lower: float, upper: float, snap: bool = True) -> tuple[float, float]:
     """``exact_limits.into_arc``: theta1 turned into [lower, upper], and the angle left to the arc."""
     if lower <= theta1 <= upper:
         return theta1, 0.0
@@ -63,7 +62,7 @@ def _into_arc(theta1: float, lower: float, upper: float) -> tuple[float, float]:
     beyond, short = turn - (upper - lower), _TURN - turn
     turned = lower + turn if beyond <= 0.0 else (lower if short < beyond else upper)
     gap = max(min(beyond, short), 0.0)
-    return min(max(turned, lower), upper), (0.0 if gap <= _slack(lower) + _slack(upper) else gap)
+    return min(max(turned, lower), upper), (0.0 if snap and gap <= _slack(lower) + _slack(upper) else gap)
 
 
 def _turn(x: float, y: float, g_x: float, g_y: float) -> float:
@@ -215,13 +214,23 @@ class ExactFloats:
         if distance == reach:  # the branch's theta2, or its mirror (``exact._within_limits``)
             turned, gap = _into_arc(theta1, lower1, upper1)
             if lower2 - _slack(lower2) <= theta2 <= upper2 + _slack(upper2) and gap == 0.0:
-                return turned, min(max(theta2, lower2), upper2), g_x, g_y, False, iterations
+                return turned, self.along_the_limit(turned, theta2, x, y), g_x, g_y, False, iterations
             mirror = math.atan2(y * g_x + nudged * g_y + 0.0, nudged * g_x - y * g_y)
             turned, gap = _into_arc(mirror, lower1, upper1)
             if lower2 - _slack(lower2) <= -theta2 <= upper2 + _slack(upper2) and gap == 0.0:
-                return turned, min(max(-theta2, lower2), upper2), g_x, g_y, False, iterations
+                return turned, self.along_the_limit(turned, -theta2, x, y), g_x, g_y, False, iterations
         theta1, theta2, outside, extra = self.resolve(x, y, reach, max_iterations)
         return theta1, theta2, g_x, g_y, outside, iterations + extra
+
+    def along_the_limit(self, theta1: float, theta2: float, x: float, y: float) -> float:
+        """theta2 inside its limits, after ``exact_limits.along_the_limit``'s step where theta1 is on a limit."""
+        lower2, upper2 = self.limits.theta2
+        theta2 = min(max(theta2, lower2), upper2)
+        if theta1 not in self.limits.theta1:
+            return theta2
+        tip_x, tip_y, (_, column_x, _, column_y) = self.planar.tip_and_jacobian(theta1, theta2)
+        step = _divide((tip_x - x) * column_x + (tip_y - y) * column_y, column_x * column_x + column_y * column_y)
+        return min(max(theta2 - (step if math.isfinite(step) else 0.0), lower2), upper2)
 
     def root(
         self, start: float, end: float, reach_start: float, reach_end: float, distance: float, max_iterations: int
@@ -265,27 +274,10 @@ class ExactFloats:
     def distance_to_arc(self, theta2: float, x: float, y: float, distance: float) -> tuple[float, float]:
         """``exact_limits._distance_to_arc``: the squared distance to the arc at theta2, and its theta1."""
         g_x, g_y = self.tip(theta2)
-        turned, gap = _into_arc(_turn(x, y, g_x, g_y), *self.limits.theta1)
+        turned, gap = _into_arc(_turn(x, y, g_x, g_y), *self.limits.theta1, snap=False)
         radius = math.sqrt(g_x * g_x + g_y * g_y)
         half = math.sin(0.5 * gap)
         return (radius - distance) ** 2 + 4.0 * radius * distance * half * half, turned
-
-    def golden(self, left: float, right: float, x: float, y: float, distance: float) -> float:
-        """The golden-section search of ``exact_limits._nearest`` on [left, right]: theta2."""
-        inner_left = right - _INVERSE_GOLDEN * (right - left)
-        inner_right = left + _INVERSE_GOLDEN * (right - left)
-        value_left = self.distance_to_arc(inner_left, x, y, distance)[0]
-        value_right = self.distance_to_arc(inner_right, x, y, distance)[0]
-        for _ in range(GOLDEN_STEPS):
-            if value_left <= value_right:
-                right, inner_right, value_right = inner_right, inner_left, value_left
-                inner_left = right - _INVERSE_GOLDEN * (right - left)
-                value_left = self.distance_to_arc(inner_left, x, y, distance)[0]
-            else:
-                left, inner_left, value_left = inner_left, inner_right, value_right
-                inner_right = left + _INVERSE_GOLDEN * (right - left)
-                value_right = self.distance_to_arc(inner_right, x, y, distance)[0]
-        return 0.5 * (left + right)
 
     def resolve(self, x: float, y: float, distance: float, max_iterations: int) -> tuple[float, float, bool, int]:
         """``exact_limits.resolve``: theta1, theta2, whether the target lies outside the limited workspace,
@@ -301,21 +293,73 @@ class ExactFloats:
             iterations += taken
             turned, gap = _into_arc(_turn(x, y, *self.tip(root)), lower1, upper1)
             if gap == 0.0:
-                return turned, root, False, iterations
-        reach_low, reach_high, angle_low, angle_high = limits.extremes
-        if math.isinf(lower1) and not reach_low <= distance <= reach_high:  # theta1 free: the nearest extreme
-            theta2 = angle_low if distance < reach_low else angle_high
-            return self.distance_to_arc(theta2, x, y, distance)[1], theta2, True, iterations
-        lower2, upper2 = limits.theta2
+                return turned, self.along_the_limit(turned, root, x, y), False, iterations
+        return (*self.nearest(x, y, distance), True, iterations)
+
+    def edge_minimum(self, edge: float, x: float, y: float) -> tuple[float, float]:
+        """``exact_limits._edge_minimum`` for one target: theta2 and h(theta2) along theta1 = ``edge``."""
+        finger = self.planar
+        l1, l2, l3, rate = finger.l1, finger.l2, finger.l3, 1.0 + finger.coupling
+        cos_edge, sin_edge = math.cos(edge), math.sin(edge)
+        target_x, target_y = x * cos_edge + y * sin_edge, y * cos_edge - x * sin_edge
+        lower2, upper2 = self.limits.theta2
         grid = [lower2 + (upper2 - lower2) * (k / NEAREST_SAMPLES) for k in range(NEAREST_SAMPLES + 1)]
-        values = [self.distance_to_arc(t, x, y, distance)[0] for t in grid]
+
+        def squared(t: float) -> float:
+            g_x, g_y = self.tip(t)
+            return (g_x - target_x) ** 2 + (g_y - target_y) ** 2
+
+        values = [squared(t) for t in grid]
         padded = [math.inf, *values, math.inf]
         local = [k for k in range(len(values)) if values[k] <= padded[k] and values[k] <= padded[k + 2]]
         basins = sorted(local, key=values.__getitem__)[:NEAREST_BASINS]
         basins += basins[:1] * (NEAREST_BASINS - len(basins))  # fewer: the lowest again
-        found = [self.golden(grid[max(k - 1, 0)], grid[min(k + 1, NEAREST_SAMPLES)], x, y, distance) for k in basins]
-        theta2 = min(found, key=lambda t: self.distance_to_arc(t, x, y, distance)[0])
-        return self.distance_to_arc(theta2, x, y, distance)[1], theta2, True, iterations
+        found = []
+        for k in basins:
+            t, lower, upper = grid[k], grid[max(k - 1, 0)], grid[min(k + 1, NEAREST_SAMPLES)]
+            for _ in range(NEWTON_STEPS):
+                cos1, sin1, cos2, sin2 = math.cos(t), math.sin(t), math.cos(rate * t), math.sin(rate * t)
+                offset_x, offset_y = l1 + l2 * cos1 + l3 * cos2 - target_x, l2 * sin1 + l3 * sin2 - target_y
+                slope_x, slope_y = -(l2 * sin1 + l3 * rate * sin2), l2 * cos1 + l3 * rate * cos2
+                bend = rate * rate * l3
+                curve_x, curve_y = -(l2 * cos1 + bend * cos2), -(l2 * sin1 + bend * sin2)
+                first = offset_x * slope_x + offset_y * slope_y
+                second = slope_x * slope_x + slope_y * slope_y + offset_x * curve_x + offset_y * curve_y
+                if first > 0.0:
+                    upper = t
+                else:
+                    lower = t
+                newton = t - _divide(first, second)
+                step = newton if second > 0.0 and lower <= newton <= upper else 0.5 * (lower + upper)
+                if step == t:
+                    break
+                t = step
+            found.append((squared(t), t))
+        value, t = min(found, key=lambda item: item[0])
+        return t, value
+
+    def nearest(self, x: float, y: float, distance: float) -> tuple[float, float]:
+        """``exact_limits._nearest`` for one target: theta1, theta2 of the nearest point of the workspace."""
+        limits = self.limits
+        lower1, upper1 = limits.theta1
+        candidates = [end for piece in limits.pieces for end in piece[:2]]
+        candidates = candidates[::2] + candidates[1::2]  # the starts, then the ends (the batched order)
+        value, theta1, theta2 = math.inf, 0.0, 0.0
+        for end in candidates:
+            squared, turned = self.distance_to_arc(end, x, y, distance)
+            if squared < value:
+                value, theta1, theta2 = squared, turned, end
+        reach_low, reach_high, angle_low, angle_high = limits.extremes
+        if upper1 - lower1 >= _TURN:
+            if not reach_low <= distance <= reach_high:  # theta1 free: the extreme of abs(g) nearest to r
+                theta2 = angle_low if distance < reach_low else angle_high
+                theta1 = self.distance_to_arc(theta2, x, y, distance)[1]
+            return theta1, theta2
+        for edge in (lower1, upper1):
+            angle, squared = self.edge_minimum(edge, x, y)
+            if squared < value:
+                value, theta1, theta2 = squared, edge, angle
+        return theta1, theta2
 
 
 def solve_exact_floats(
