@@ -129,3 +129,16 @@ def test_a_copy_with_an_origin_under_a_link_loads_with_one_warning(tmp_path):
         bundled = load_hand("svh_like")
     q = torch.full((bundled.dof,), 0.3, dtype=torch.float64)
     torch.testing.assert_close(hand(q), bundled(q), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", HANDS)
+def test_the_root_frame_is_the_operator_frame(name):
+    """x palmar, y towards the thumb, z along the fingers: the thumb lies on the +y side of the fingers, the
+    stretched fingers point along +z, and flexing every joint by 0.3 rad moves the fingertips towards +x
+    (palmar)."""
+    hand = load_hand(name)
+    lower, upper = hand.limits.unbind(-1)
+    stretched = lower.clamp(min=0.0)
+    stretched, flexed = hand(stretched), hand(torch.minimum(stretched + 0.3, upper))  # (T, 3): the thumb first
+    assert bool((stretched[0, 1] > stretched[1:, 1]).all())
+    assert bool((stretched[1:, 2] > 0.1).all()) and bool((flexed[1:, 0] > stretched[1:, 0]).all())
