@@ -31,7 +31,7 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import torch
 from torch import Tensor
@@ -93,7 +93,7 @@ class DexConfig:
     ignore_mimic_joint: bool = False
     has_joint_limits: bool = True
 
-    def fail(self, problem: str) -> None:
+    def fail(self, problem: str) -> NoReturn:
         raise ValueError(f"{self.source}: {problem}")
 
     @property

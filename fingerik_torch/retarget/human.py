@@ -346,7 +346,7 @@ def _fast(hand: HumanHand, frames: int, generator: torch.Generator, every: int) 
     for k in range(keys):
         pose = hand.pose(0.0, float(spread[k]), thumb=(lower + 0.8 * thumb[k] * (upper - lower)).tolist())
         for position in range(4):
-            mcp, pip = 0.9 * flexion[k, position] * _FINGER_LIMITS[1][1], 0.9 * flexion[k, position] * 1.9
+            mcp, pip = (0.9 * flexion[k, position] * limits[1] for limits in _FINGER_LIMITS[1:3])
             pose[5 + 4 * position : 8 + 4 * position] = torch.stack((mcp, pip, 2.0 / 3.0 * pip))
         poses.append(pose)
     segments = [_blend(poses[k], poses[k + 1], every + 1)[:-1] for k in range(keys - 1)]
