@@ -79,6 +79,7 @@ def test_same_seed_same_bits_in_one_process(name, first_run):
     assert DIGESTS[name]() == first_run[name]
 
 
+@pytest.mark.slow
 def test_same_seed_same_bits_in_a_fresh_process(first_run):
     """A fresh interpreter (another hash seed, another global torch seed) gives the same bits."""
     code = (

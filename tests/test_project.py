@@ -15,11 +15,17 @@ def readme_commands() -> list[str]:
     return [line.strip() for line in lines if line.strip().startswith("python3 -m venv .venv")]
 
 
-def test_readme_has_exactly_two_setup_commands_and_ci_runs_the_test_one():
+def test_readme_commands_install_then_reproduce_or_test_and_ci_runs_the_test_one():
     commands = readme_commands()
-    assert len(commands) == 2, commands
+    assert all(".venv/bin/pip install" in command for command in commands), commands
+    assert any(command.endswith("fingerik reproduce --out results") for command in commands), commands
+    tests = [command for command in commands if command.endswith(".venv/bin/python -m pytest -q")]
+    assert tests, commands  # the whole suite, the slow tests too: nothing deselected on the command line
     ci_script = (ROOT / ".ci" / "run").read_text()
-    assert any(command in ci_script.splitlines() for command in commands if "pytest" in command)
+    assert any(command in ci_script.splitlines() for command in tests)
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    options = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    assert "-m" not in options["addopts"].split() and "slow" not in options["addopts"]  # nor by default
 
 
 def test_public_names_import():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from fingerik_torch import CoupledFinger, Status, paper_trajectory
+from fingerik_torch import CoupledFinger, Status, paper_trajectory, solve_online
 from fingerik_torch import output as atomic
 from fingerik_torch.cli import main
 from fingerik_torch.kinematics import fingertip
@@ -208,104 +208,32 @@ def test_study_writes_its_table_and_box_plot(tmp_path):
     assert all(f"| {name} |" in text for name in by_name)
 
 
-# The table rows of ``StudySettings(num_seeds=3, num_targets=3, max_iterations=600)`` as the study printed
-# them before its adaptive and fixed rates moved to the fused update (autograd and AdaptiveLR.step then),
-# without the run time column: index finger, then middle finger.
-SMALL_STUDY_ROWS = [
-    (
-        "adaptive (documented)",
-        "487 [440, 518]",
-        "107 [88, 118]",
-        "557 [540, 606]",
-    ),
-    (
-        "adaptive (literal)",
-        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
-        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
-        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
-    ),
-    (
-        "fixed 1 eta(0)",
-        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
-        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
-        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
-    ),
-    (
-        "fixed 2 eta(0)",
-        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
-        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
-        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
-    ),
-    (
-        "fixed 5 eta(0)",
-        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
-        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
-        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
-    ),
-    (
-        "fixed 10 eta(0)",
-        "550 [488, 552]",
-        "≥ 1051 [≥ 971, ≥ 1057], 1/3 conv.",
-        "≥ 1490 [≥ 1468, ≥ 1546], 1/3 conv.",
-    ),
-    (
-        "Adam (lr=0.01)",
-        "138 [125, 162]",
-        "236 [223, 358]",
-        "374 [348, 520]",
-    ),
-    (
-        "adaptive (documented)",
-        "206 [194, 319]",
-        "92 [74, 106]",
-        "326 [300, 406]",
-    ),
-    (
-        "adaptive (literal)",
-        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
-        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
-        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
-    ),
-    (
-        "fixed 1 eta(0)",
-        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
-        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
-        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
-    ),
-    (
-        "fixed 2 eta(0)",
-        "≥ 600 [≥ 600, ≥ 600], 0/3 conv.",
-        "≥ 1200 [≥ 1200, ≥ 1200], 0/3 conv.",
-        "≥ 1800 [≥ 1800, ≥ 1800], 0/3 conv.",
-    ),
-    (
-        "fixed 5 eta(0)",
-        "413 [360, ≥ 506], 2/3 conv.",
-        "≥ 1200 [≥ 1126, ≥ 1200], 0/3 conv.",
-        "≥ 1613 [≥ 1560, ≥ 1633], 0/3 conv.",
-    ),
-    (
-        "fixed 10 eta(0)",
-        "197 [182, 298]",
-        "786 [670, 810]",
-        "983 [968, 992]",
-    ),
-    (
-        "Adam (lr=0.01)",
-        "141 [122, 146]",
-        "219 [206, 352]",
-        "360 [329, 498]",
-    ),
-]
+@pytest.mark.slow
+def test_the_studys_rates_converge_as_solve_onlines_autograd_update():
+    """Each learning rate of the study (the fused update of the hand-derived gradients) takes the iterations
+    and ends with the statuses of ``solve_online``'s reference update (autograd and ``AdaptiveLR.step``)."""
+    from fingerik_torch.reproduce.study import StudySettings, run_method, study_methods, study_targets
 
-
-def test_the_small_study_reproduces_its_table_rows(tmp_path):
-    from fingerik_torch.reproduce.study import StudySettings, run_study
-
-    run_study(StudySettings(num_seeds=3, num_targets=3, max_iterations=600), tmp_path, progress=False)
-    lines = (tmp_path / "study.md").read_text().splitlines()
-    rows = [line.strip("|").split(" | ") for line in lines if line.startswith("| ") and "| method |" not in line]
-    assert [tuple(cell.strip() for cell in row[:-1]) for row in rows] == SMALL_STUDY_ROWS  # without the run time
+    settings = StudySettings(num_seeds=2, num_targets=1, max_iterations=250)
+    hand, targets, seeds = study_targets(settings)
+    methods = {method.name: method for method in study_methods(settings)}
+    solved = []
+    for method in (methods["adaptive (documented)"], methods["fixed 5 eta(0)"]):
+        iterations, status = run_method(method, settings)
+        reference = solve_online(
+            hand,
+            targets,
+            seed=seeds,
+            tolerance=settings.tolerance,
+            max_iterations=settings.max_iterations,
+            trace=False,
+            optimizer_options=method.options,
+            update="autograd",
+        )
+        np.testing.assert_array_equal(iterations, reference.iterations.numpy(), err_msg=method.name)
+        np.testing.assert_array_equal(status, reference.status.numpy(), err_msg=method.name)
+        solved.append(int((status == Status.SOLVED).sum()))
+    assert 0 < sum(solved) < 2 * status.size  # in 250 iterations some networks converge, some do not
 
 
 def test_adam_online_batch_equals_single_networks_and_a_plain_adam_loop():
