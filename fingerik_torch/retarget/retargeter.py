@@ -11,7 +11,7 @@ axes are independent sequences, solved together.
   are independent; otherwise the temporal term couples each frame to both neighbours,
   regularization * sum_f |q_f - q_{f-1}|^2, solved by block-Jacobi sweeps (each sweep one batched solve
   of every frame toward the mean of its neighbours' current joints) until no joint moves by more than
-  ``SWEEP_TOLERANCE``.
+  ``SWEEP_TOLERANCE`` (at most ``MAX_SWEEPS`` sweeps).
 
 A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
@@ -63,9 +63,9 @@ FREE_BASE_JOINTS = (
 )
 """The joints of a free base, in order (dex-retargeting's names): prismatic x y z, then revolute x y z."""
 _FREE_BASE_LIMITS = ((-5.0, 5.0),) * 3 + ((-2 * math.pi, 2 * math.pi),) * 3
-SWEEP_TOLERANCE = 1e-7
+SWEEP_TOLERANCE = 1e-6
 """Radians: offline smoothing stops when no joint of any frame moves by more than this in a sweep."""
-MAX_SWEEPS = 50
+MAX_SWEEPS = 20
 TRANSFORMS_REFUSED = (
     "torch.func transforms (jacrev, jacfwd, jvp, grad, vmap) of retargeted joints are not supported: forward-mode "
     "derivatives are refused, and the implicit gradient is taken in reverse mode with torch.autograd (backward, "
