@@ -26,6 +26,7 @@ _LAZY = {
     "solve_exact": "solve.exact",
     "solve_dls": "solve.dls",
     "AmortizedIK": "solve.amortized",
+    "Retargeter": "retarget",
     "draw_hand": "draw",
 }
 
