@@ -13,6 +13,7 @@ from . import kinematics, workspace
 from ._checks import check_conversion, check_points, check_storage_dtype
 from .geometry import LowerBounded
 from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
+from .workspace.limits import distance_to_workspace
 
 if TYPE_CHECKING:
     from .model.tree import KinematicTree
@@ -135,8 +136,8 @@ class CoupledChain(nn.Module):
         """Boolean ``(..., *event_shape[:-1])``: the target lies within ``tolerance`` of the workspace inside the
         joint limits. That is r_min - tolerance <= abs(p) <= r_max + tolerance (``reach``, widened by 8 ulps of
         r_max for the rounding of a fingertip), and where theta1's limits leave less than a whole turn, also a
-        solution inside them or a nearest point that near (``solve_exact``, which decides UNREACHABLE the same
-        way).
+        solution inside them or a nearest point that near (``workspace.limits.distance_to_workspace``, as
+        ``solve_exact`` decides UNREACHABLE).
 
         Non-finite targets are not reachable.
         """
@@ -147,12 +148,8 @@ class CoupledChain(nn.Module):
         reachable = (distance >= r_min - slack) & (distance <= r_max + slack) & targets.isfinite().all(-1)
         turn = self.limits[..., 0, 1] - self.limits[..., 0, 0]
         if bool((turn < 2.0 * math.pi).any()) and bool(reachable.any()):
-            from .solve.exact import solve_exact
-            from .status import Status
-
-            with torch.no_grad():  # a tolerance of about 0: UNREACHABLE where no solution lies inside the limits
-                result = solve_exact(self, targets.detach(), tolerance=max(tolerance, torch.finfo(torch.float64).tiny))
-            reachable &= (result.status != Status.UNREACHABLE) | (result.error <= slack)
+            geometry = (self.lengths.reshape(-1, 3), self.coupling.reshape(-1), self.limits.reshape(-1, 2, 2))
+            reachable &= distance_to_workspace(*geometry, targets) <= slack
         return reachable
 
     # the same finger as a tree -----------------------------------------------------------------

@@ -48,11 +48,11 @@ from torch import Tensor
 from .. import kinematics, workspace
 from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
-from .exact_limits import Branches, along_the_limit, angle_slack, into_arc, resolve
-from .exact_scalar import ExactFloats, solve_exact_floats
+from ..workspace.limits import Branches, along_the_limit, angle_slack, into_arc, resolve
+from .exact_scalar import ExactFloats, LimitFloats, solve_exact_floats
 from .implicit import attach_implicit_gradient, needs_gradient
 from .result import IKResult, default_tolerance
-from .scalar import SCALAR_MAX_TARGETS
+from .scalar import SCALAR_MAX_TARGETS, PlanarFloats
 
 __all__ = ["solve_exact", "ExactSettings", "StretchTable", "stretch_table"]
 
@@ -283,8 +283,30 @@ class StretchTable:
         if found is None:
             if len(self._floats) >= _CACHE_SIZE:
                 self._floats.pop(next(iter(self._floats)))
-            found = self._floats[limits] = ExactFloats.build(self, limits)
+            found = self._floats[limits] = self._build_floats(limits)
         return found
+
+    def _build_floats(self, limits: tuple[float, ...]) -> tuple[ExactFloats, ...]:
+        """Per finger, with the joint limits ``limits`` (lo1, hi1, lo2, hi2 per finger, flat)."""
+        geometry = self.geometry
+        branches = self.branches(limits)
+        pieces = (
+            [None] * self.fingers
+            if branches is None
+            else [None if simple else LimitFloats(*rest) for *rest, simple in branches.floats()]
+        )
+        names = ("l1", "l2", "l3", "coupling", "theta2_singular", "r_min", "r_max", "radial_tolerance")
+        columns = zip(*(getattr(geometry, name).reshape(-1).tolist() for name in names), strict=True)
+        weights = zip(*(weight.reshape(-1).tolist() for weight in geometry.weights), strict=True)
+        cells = self.cells.view(self.fingers, -1, 5).tolist()
+        found = []
+        for index, ((l1, l2, l3, coupling, singular, r_min, r_max, radial), weight, rows) in enumerate(
+            zip(columns, weights, cells, strict=True)
+        ):
+            lo1, hi1, lo2, hi2 = limits[4 * index : 4 * index + 4]
+            planar = PlanarFloats(l1, l2, l3, coupling, ((lo1, hi1), (lo2, hi2)), singular, r_min, r_max)
+            found.append(ExactFloats(planar, pieces[index], radial, weight, tuple(map(tuple, rows))))
+        return tuple(found)
 
     def branches(self, limits: tuple[float, ...]) -> Branches | None:
         """The ``Branches`` of the joint limits ``limits`` (lo1, hi1, lo2, hi2 per finger, flat), or None
@@ -448,7 +470,7 @@ def _within_limits(
 ) -> _Chunk:
     """The chunk's solution inside the joint limits: the branch's theta2 where it and its theta1 (by whole
     turns) lie inside them, else its mirror -theta2 (theta1 = arg(p g)), else the later pieces of the
-    domain or the nearest point (``exact_limits.resolve``, for the targets gathered). ``simple`` fingers
+    domain or the nearest point (``workspace.limits.resolve``, for the targets gathered). ``simple`` fingers
     keep the branch's solution as it is. ``g_x``, ``g_y`` are left as the branch's."""
     lower1, upper1, lower2, upper2 = (
         value[:, None]

@@ -4,7 +4,7 @@ A controller or a simulator step calls IK one target at a time, where the batche
 per-op overhead (some hundred tensor ops per chunk at a few microseconds each, for a few hundred flops
 per target). For at most ``SCALAR_MAX_TARGETS`` targets (as ``solve_dls``, ``fingerik_torch.solve.scalar``)
 ``solve_exact`` runs this path instead: the same table guess, Newton step, settling test, safeguarded
-iteration, theta1, joint limits (``fingerik_torch.solve.exact_limits``: the pieces of the domain, the search
+iteration, theta1, joint limits (``fingerik_torch.workspace.limits``: the pieces of the domain, the search
 and the nearest point), error and statuses as the batched solver (``fingerik_torch.solve.exact``),
 each written out on Python floats in float64 arithmetic, with the geometry and the Hermite rows of the
 cached ``StretchTable`` read out once per finger and joint limits (``StretchTable.floats``). Its results
@@ -18,24 +18,20 @@ import math
 from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from ..status import Status
-from .exact_limits import NEAREST_BASINS, NEAREST_SAMPLES, NEWTON_STEPS
+from ..workspace.limits import NEAREST_BASINS, NEAREST_SAMPLES, NEWTON_STEPS
 from .scalar import PlanarFloats, tensor_of
-
-if TYPE_CHECKING:
-    from .exact import StretchTable
 
 __all__ = ["ExactFloats", "solve_exact_floats"]
 
 _EPS = 2.0**-52
 _TINY = 1e-300  # as in fingerik_torch.solve.exact
 _RADIAL_ULPS = 8.0
-_ANGLE_ULPS = 64.0  # as in fingerik_torch.solve.exact_limits
+_ANGLE_ULPS = 64.0  # as in fingerik_torch.workspace.limits
 _TURN = 2.0 * math.pi
 
 
@@ -50,12 +46,12 @@ def _divide(numerator: float, denominator: float) -> float:
 
 
 def _slack(bound: float) -> float:
-    """``exact_limits.angle_slack``."""
+    """``workspace.limits.angle_slack``."""
     return _ANGLE_ULPS * _EPS * (1.0 + (abs(bound) if math.isfinite(bound) else 0.0))
 
 
 def _into_arc(theta1: float, lower: float, upper: float, snap: bool = True) -> tuple[float, float]:
-    """``exact_limits.into_arc``: theta1 turned into [lower, upper], and the angle left to the arc."""
+    """``workspace.limits.into_arc``: theta1 turned into [lower, upper], and the angle left to the arc."""
     if lower <= theta1 <= upper:
         return theta1, 0.0
     turn = (theta1 - lower) % _TURN
@@ -73,7 +69,7 @@ def _turn(x: float, y: float, g_x: float, g_y: float) -> float:
 
 @dataclass(frozen=True)
 class LimitFloats:
-    """``exact_limits.Branches`` of one finger as floats: theta1's limits (both finite or both infinite),
+    """``workspace.limits.Branches`` of one finger as floats: theta1's limits (both finite or both infinite),
     theta2's domain, the pieces (start, end, abs(g) at both) in the order tried, and the range of abs(g)
     (low, high, the theta2 of each)."""
 
@@ -99,29 +95,6 @@ class ExactFloats:
     radial_tolerance: float
     weights: tuple[float, float, float, float, float]  # l1 l2, l1 l3, l2 l3, l1 l3 (1 + lambda), l2 l3 lambda
     cells: tuple[tuple[float, float, float, float, float], ...]
-
-    @staticmethod
-    def build(table: StretchTable, limits: tuple[float, ...]) -> tuple[ExactFloats, ...]:
-        """Per finger of ``table``, with the joint limits ``limits`` (lo1, hi1, lo2, hi2 per finger, flat)."""
-        geometry = table.geometry
-        branches = table.branches(limits)
-        pieces = (
-            [None] * table.fingers
-            if branches is None
-            else [None if simple else LimitFloats(*rest) for *rest, simple in branches.floats()]
-        )
-        names = ("l1", "l2", "l3", "coupling", "theta2_singular", "r_min", "r_max", "radial_tolerance")
-        columns = zip(*(getattr(geometry, name).reshape(-1).tolist() for name in names), strict=True)
-        weights = zip(*(weight.reshape(-1).tolist() for weight in geometry.weights), strict=True)
-        cells = table.cells.view(table.fingers, -1, 5).tolist()
-        found = []
-        for index, ((l1, l2, l3, coupling, singular, r_min, r_max, radial), weight, rows) in enumerate(
-            zip(columns, weights, cells, strict=True)
-        ):
-            lo1, hi1, lo2, hi2 = limits[4 * index : 4 * index + 4]
-            planar = PlanarFloats(l1, l2, l3, coupling, ((lo1, hi1), (lo2, hi2)), singular, r_min, r_max)
-            found.append(ExactFloats(planar, pieces[index], radial, weight, tuple(map(tuple, rows))))
-        return tuple(found)
 
     def evaluate(self, theta2: float) -> tuple[float, float, float]:
         """D(theta2), S(theta2) and det J, as ``_Geometry.evaluate`` (the half angles a, b, c)."""
@@ -223,7 +196,7 @@ class ExactFloats:
         return theta1, theta2, g_x, g_y, outside, iterations + extra
 
     def along_the_limit(self, theta1: float, theta2: float, x: float, y: float) -> float:
-        """theta2 inside its limits, after ``exact_limits.along_the_limit``'s step where theta1 is on a limit."""
+        """theta2 inside its limits, after ``workspace.limits.along_the_limit``'s step where theta1 is on a limit."""
         lower2, upper2 = self.limits.theta2
         theta2 = min(max(theta2, lower2), upper2)
         if theta1 not in self.limits.theta1:
@@ -235,7 +208,7 @@ class ExactFloats:
     def root(
         self, start: float, end: float, reach_start: float, reach_end: float, distance: float, max_iterations: int
     ) -> tuple[float, int]:
-        """``exact_limits._root``: theta2 in [start, end] with abs(g(theta2)) = distance, and the iterations."""
+        """``workspace.limits._root``: theta2 in [start, end] with abs(g(theta2)) = distance, and the iterations."""
         finger = self.planar
         rising = reach_end >= reach_start
         square = distance * distance
@@ -272,7 +245,7 @@ class ExactFloats:
         return min(max(theta2, start), end), iterations
 
     def distance_to_arc(self, theta2: float, x: float, y: float, distance: float) -> tuple[float, float]:
-        """``exact_limits._distance_to_arc``: the squared distance to the arc at theta2, and its theta1."""
+        """``workspace.limits._distance_to_arc``: the squared distance to the arc at theta2, and its theta1."""
         g_x, g_y = self.tip(theta2)
         turned, gap = _into_arc(_turn(x, y, g_x, g_y), *self.limits.theta1, snap=False)
         radius = math.sqrt(g_x * g_x + g_y * g_y)
@@ -280,7 +253,7 @@ class ExactFloats:
         return (radius - distance) ** 2 + 4.0 * radius * distance * half * half, turned
 
     def resolve(self, x: float, y: float, distance: float, max_iterations: int) -> tuple[float, float, bool, int]:
-        """``exact_limits.resolve``: theta1, theta2, whether the target lies outside the limited workspace,
+        """``workspace.limits.resolve``: theta1, theta2, whether the target lies outside the limited workspace,
         and the iterations."""
         limits = self.limits
         lower1, upper1 = limits.theta1
@@ -297,7 +270,7 @@ class ExactFloats:
         return (*self.nearest(x, y, distance), True, iterations)
 
     def edge_minimum(self, edge: float, x: float, y: float) -> tuple[float, float]:
-        """``exact_limits._edge_minimum`` for one target: theta2 and h(theta2) along theta1 = ``edge``."""
+        """``workspace.limits._edge_minimum`` for one target: theta2 and h(theta2) along theta1 = ``edge``."""
         finger = self.planar
         l1, l2, l3, rate = finger.l1, finger.l2, finger.l3, 1.0 + finger.coupling
         cos_edge, sin_edge = math.cos(edge), math.sin(edge)
@@ -339,7 +312,7 @@ class ExactFloats:
         return t, value
 
     def nearest(self, x: float, y: float, distance: float) -> tuple[float, float]:
-        """``exact_limits._nearest`` for one target: theta1, theta2 of the nearest point of the workspace."""
+        """``workspace.limits._nearest`` for one target: theta1, theta2 of the nearest point of the workspace."""
         limits = self.limits
         lower1, upper1 = limits.theta1
         candidates = [end for piece in limits.pieces for end in piece[:2]]

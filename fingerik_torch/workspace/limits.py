@@ -1,10 +1,10 @@
-"""The joint limits of ``solve_exact``: which solution lies inside them, and the nearest point where none does.
+"""The workspace inside the joint limits: which solution lies inside them, and the nearest point where none does.
 
 The fingertip is exp(i theta1) g(theta2), so a target at distance r is reached at every theta2 of the
 domain (``workspace.theta2_domain``) with abs(g(theta2)) = r, each with theta1 = arg(p) - arg(g(theta2)) up to
 whole turns. abs(g) is even and monotone between its turning points (``workspace.turning_points``), so the
 domain splits into pieces, each holding at most one such theta2: the solution branch [0, theta2*] and its
-mirror [-theta2*, 0] first (the batched solver's table settles those), then the later pieces, the positive
+mirror [-theta2*, 0] first (``solve_exact``'s table settles those), then the later pieces, the positive
 one before its mirror. The first piece whose theta2 gives a theta1 inside theta1's limits (by whole turns,
 ``into_arc``) is the solution.
 
@@ -27,6 +27,7 @@ from .. import kinematics, workspace
 
 __all__ = [
     "Branches",
+    "distance_to_workspace",
     "NEWTON_STEPS",
     "NEAREST_BASINS",
     "NEAREST_SAMPLES",
@@ -40,7 +41,7 @@ NEAREST_SAMPLES = 48  # samples of the theta2 domain along an end of theta1's ar
 NEAREST_BASINS = 2  # the lowest local minima of those samples refined
 NEWTON_STEPS = 32  # safeguarded Newton steps onto a minimum along an end of theta1's arc (a few suffice)
 _EPS = torch.finfo(torch.float64).eps
-_RADIAL_ULPS = 8.0  # as in fingerik_torch.solve.exact
+_RADIAL_ULPS = 8.0  # a distance within 8 ulps of r_max abs(p) (abs(g)^2 against abs(p)^2) is reached
 _ANGLE_ULPS = 64.0  # a joint within 64 ulps of its limit is at the limit
 _TURN = 2.0 * math.pi
 
@@ -393,3 +394,26 @@ def resolve(
         rows = (~found).nonzero().squeeze(1)
         theta1[rows], theta2[rows] = _nearest(branches, fingers[rows], x[rows], y[rows], distance[rows])
     return theta1, theta2, ~found, iterations
+
+
+def distance_to_workspace(lengths: Tensor, coupling: Tensor, limits: Tensor, targets: Tensor) -> Tensor:
+    """``(...)`` float64: how far each target ``(..., F, 2)`` lies from the workspace of its finger inside the
+    joint limits, 0 where a solution lies inside them (``resolve``), inf for a non-finite target.
+
+    Args:
+        lengths, coupling, limits: ``(F, 3)``, ``(F,)``, ``(F, 2, 2)``, the F fingers (F = 1 for one finger).
+    """
+    lengths, coupling, limits = (value.detach().to(torch.float64) for value in (lengths, coupling, limits))
+    singular = workspace.theta2_singular(lengths, coupling)
+    r_min = workspace.reach(lengths, coupling, singular)[0]
+    branches = Branches.of(lengths, coupling, limits, singular, r_min)
+    points = targets.detach().to(torch.float64).reshape(-1, 2)
+    fingers = torch.arange(points.shape[0], device=points.device) % coupling.shape[0]
+    result = torch.full(points.shape[:1], math.inf, dtype=torch.float64, device=points.device)
+    rows = points.isfinite().all(-1).nonzero().squeeze(1)
+    x, y = points[rows].unbind(-1)
+    distance = torch.sqrt(x * x + y * y)
+    theta1, theta2, outside, _ = resolve(branches, fingers[rows], x, y, distance, 100)
+    tips = kinematics.fingertip(torch.stack((theta1, theta2), -1), lengths[fingers[rows]], coupling[fingers[rows]])
+    result[rows] = torch.where(outside, torch.linalg.vector_norm(tips - points[rows], dim=-1), 0.0)
+    return result.reshape(targets.shape[:-1])

@@ -7,7 +7,9 @@ The angles are found under ``torch.no_grad()``; ``reach`` stays differentiable i
 With joint limits the fingertip exp(i theta1) g(theta2) spans theta2 over ``theta2_domain`` (the limits,
 an unbounded side stopping at -pi or pi). abs(g) is even in theta2 and monotone between the turning
 points, the zeros of det J (``turning_points``): the distances reached are the range of abs(g) over the
-domain, attained at its ends, at 0 or at a turning point inside it.
+domain, attained at its ends, at 0 or at a turning point inside it. Where theta1's limits turn the
+fingertip away from a target's direction, ``fingerik_torch.workspace.limits`` tells which solution lies
+inside them, and the nearest point where none does.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import math
 import torch
 from torch import Tensor
 
-from .kinematics import fingertip, jacobian_determinant
+from ..kinematics import fingertip, jacobian_determinant
 
 __all__ = ["theta2_max", "theta2_singular", "reach", "first_sine_root", "theta2_domain", "turning_points"]
 
