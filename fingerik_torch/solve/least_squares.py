@@ -36,15 +36,21 @@ is within ``step_tolerance``, or mu reaches ``damping_max`` (a minimum to roundi
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from .._checks import check_count
+from .least_squares_problem import (
+    JointResidual,
+    LeastSquaresSettings,
+    LeastSquaresSolution,
+    LinkResidual,
+    Residual,
+    Term,
+)
 from .spd import solve_spd
 
 __all__ = [
@@ -66,168 +72,6 @@ COMPACT_MIN_SAMPLES = 64
 FLOAT_MAX_SAMPLES = 4
 """Up to this many samples on the CPU, a ``KinematicTree`` with fixed coupling is solved on NumPy floats
 (``least_squares_floats``): the same iteration without per-op torch overhead."""
-
-
-@dataclass(frozen=True)
-class LeastSquaresSettings:
-    """Settings of ``solve_least_squares``; ``LeastSquaresSettings.of(**options)`` rejects unknown keys.
-
-    Attributes:
-        damping: initial mu, relative to the mean diagonal of the Gauss-Newton matrix over the free joints.
-        damping_increase, damping_decrease: factors on mu after a rejected (> 1) / accepted (in (0, 1]) step.
-        damping_min, damping_max: bounds of mu; a sample whose mu reaches ``damping_max`` stops (converged).
-        max_iterations: steps per sample (0 returns the projected initial joints).
-        cost_tolerance: an accepted step that lowers the cost by at most this fraction ends a sample.
-        gradient_tolerance: a projected gradient within this (cost per radian) ends a sample.
-        step_tolerance: a step within this (radians) ends a sample.
-        projection_passes: solves per step at most, each putting the joints that left their range on it.
-    """
-
-    damping: float = 1e-3
-    damping_increase: float = 10.0
-    damping_decrease: float = 0.1
-    damping_min: float = 1e-9
-    damping_max: float = 1e8
-    max_iterations: int = 100
-    cost_tolerance: float = 1e-10
-    gradient_tolerance: float = 1e-12
-    step_tolerance: float = 1e-10
-    projection_passes: int = 4
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.damping_min <= self.damping <= self.damping_max:
-            raise ValueError(
-                "LeastSquaresSettings needs 0 < damping_min <= damping <= damping_max, got "
-                f"{self.damping_min}, {self.damping}, {self.damping_max}"
-            )
-        if not self.damping_increase > 1.0:
-            raise ValueError(f"LeastSquaresSettings.damping_increase must be > 1, got {self.damping_increase}")
-        if not 0.0 < self.damping_decrease <= 1.0:
-            raise ValueError(f"LeastSquaresSettings.damping_decrease must be in (0, 1], got {self.damping_decrease}")
-        check_count("LeastSquaresSettings.max_iterations", self.max_iterations, minimum=0)
-        check_count("LeastSquaresSettings.projection_passes", self.projection_passes, minimum=1)
-        for name in ("cost_tolerance", "gradient_tolerance", "step_tolerance"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"LeastSquaresSettings.{name} must be a finite number >= 0, got {value!r}")
-
-    @classmethod
-    def of(cls, settings: LeastSquaresSettings | None = None, **options: Any) -> LeastSquaresSettings:
-        """``settings`` (default: the defaults) with ``options`` replaced; unknown keys raise ``TypeError``."""
-        names = [field.name for field in fields(cls)]
-        unknown = sorted(set(options) - set(names))
-        if unknown:
-            raise TypeError(f"unknown least-squares option(s) {unknown}; valid options: {names}")
-        return replace(settings or cls(), **options) if options else settings or cls()
-
-
-@dataclass
-class Residual:
-    """G groups of k residuals of N samples: ``values`` ``(N, G, k)``, their Jacobian ``(N, G, k, D)`` (None:
-    the joints themselves, G k = D, the Jacobian the identity), ``weight`` ``(N, G)`` >= 0 and ``huber``
-    (delta of a robust term, None for a quadratic one)."""
-
-    values: Tensor
-    jacobian: Tensor | None
-    weight: Tensor
-    huber: float | None = None
-
-    def cost(self) -> Tensor:
-        """``(N,)`` the term's cost (module docstring), differentiable (no NaN gradient at a zero residual)."""
-        square = self.values.square().sum(-1)  # (N, G)
-        if self.huber is None:
-            return (self.weight * square).sum(-1)
-        delta = self.huber
-        distance = torch.where(square > delta * delta, square, delta * delta).sqrt()
-        loss = torch.where(square > delta * delta, distance - 0.5 * delta, 0.5 * square / delta)
-        return (self.weight * loss).sum(-1)
-
-    def reweighted(self) -> Tensor:
-        """``(N, G)`` the group weights W_g of the Gauss-Newton model at the current residuals."""
-        if self.huber is None:
-            return 2.0 * self.weight
-        distance = self.values.square().sum(-1).sqrt()
-        return self.weight / torch.clamp_min(distance, self.huber)
-
-
-class Term(Protocol):
-    """One residual term of a problem (optionally with ``select(index)``, the term of some samples, which
-    lets the loop drop finished samples from its working set)."""
-
-    def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
-        """The term at link positions ``(N, L, 3)``, their Jacobian ``(N, L, 3, D)`` (None: the values only)
-        and joints ``(N, D)``."""
-        ...
-
-
-@dataclass
-class LinkResidual:
-    """r_g = p(task_g) - p(origin_g) - target_g (``origin`` None: r_g = p(task_g) - target_g), by group of
-    3 (the distance) or, ``per_coordinate``, of 1 (each coordinate on its own, as SmoothL1Loss of positions).
-
-    Attributes:
-        task, origin: ``(G,)`` long indices into the model's links.
-        target: ``(N, G, 3)``; weight: ``(N, G)`` (repeated over the coordinates when ``per_coordinate``).
-    """
-
-    task: Tensor
-    origin: Tensor | None
-    target: Tensor
-    weight: Tensor
-    huber: float | None = None
-    per_coordinate: bool = False
-
-    def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
-        values = links.index_select(1, self.task) - self.target
-        derivative = None if jacobian is None else jacobian.index_select(1, self.task)
-        if self.origin is not None:
-            values = values - links.index_select(1, self.origin)
-            if derivative is not None:
-                derivative = derivative - jacobian.index_select(1, self.origin)
-        weight = self.weight
-        if self.per_coordinate:
-            values = values.reshape(values.shape[0], -1, 1)
-            weight = weight.repeat_interleave(3, dim=-1)
-            if derivative is not None:
-                derivative = derivative.reshape(derivative.shape[0], -1, 1, derivative.shape[-1])
-        return Residual(values, derivative, weight, self.huber)
-
-    def select(self, index: Tensor) -> LinkResidual:
-        """The term of the samples ``index``."""
-        return replace(self, target=self.target[index], weight=self.weight[index])
-
-
-@dataclass
-class JointResidual:
-    """weight * |theta - target|^2: the term toward a previous solution. ``target`` ``(N, D)``, ``weight``
-    ``(N,)`` or a number."""
-
-    target: Tensor
-    weight: Tensor | float
-
-    def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
-        weight = torch.as_tensor(self.weight, dtype=theta.dtype, device=theta.device)
-        weight = weight.reshape(-1, 1).expand(theta.shape[0], theta.shape[1])
-        return Residual((theta - self.target)[..., None], None, weight, None)
-
-    def select(self, index: Tensor) -> JointResidual:
-        """The term of the samples ``index``."""
-        weight = self.weight
-        if isinstance(weight, Tensor) and weight.numel() > 1:
-            weight = weight[index]
-        return JointResidual(self.target[index], weight)
-
-
-@dataclass
-class LeastSquaresSolution:
-    """Per sample: joints ``(N, D)``, the cost ``(N,)``, iterations ``(N,)`` int32, converged ``(N,)`` bool and
-    ``held`` ``(N, D)`` bool (the joints held at the end: on an active bound or held throughout)."""
-
-    theta: Tensor
-    cost: Tensor
-    iterations: Tensor
-    converged: Tensor
-    held: Tensor
 
 
 @dataclass

@@ -23,7 +23,7 @@ from torch import Tensor
 
 from ..model.layout import Layout
 from ..model.tree import KinematicTree
-from .least_squares import JointResidual, LeastSquaresSettings, LeastSquaresSolution, LinkResidual
+from .least_squares_problem import JointResidual, LeastSquaresSettings, LeastSquaresSolution, LinkResidual
 
 __all__ = ["FloatTree", "float_tree", "solve_floats", "solve_few"]
 
@@ -38,11 +38,13 @@ class FloatTree:
         levels: per depth, (joint indices ``(k,)``, their parents ``(k,)`` (n for the root)).
         rotation, translation: ``(n, 3, 3)``, ``(n, 3)`` each joint's constant transform from its parent frame.
         cross, square: ``(n, 3, 3)`` R0 K and R0 K^2 (K = [a]x, zero for a prismatic joint).
-        skew: ``(n, 3, 3)`` K; prismatic_axis: ``(n, 3)`` a of the prismatic joints, 0 for the others.
+        revolute_axis, prismatic_axis: ``(n, 3)`` a of the revolute / prismatic joints, 0 for the others.
         slide: ``(n, 3)`` R0 a of the prismatic joints, 0 for the others.
         matrix, bias: ``(n, D)``, ``(n,)`` q_full = A q + b by depth.
         tip_frame: ``(T,)`` each tip's joint frame (n: the root); tip_offset: ``(T, 3)`` the tip in it.
         moves: ``(T, n)`` joint j moves tip t.
+        above: ``(n, n)`` revolute joint i is joint j or one of its ancestors (the pairs where
+            d^2 p / dq_i dq_j = a_i x dp/dq_j; zero elsewhere).
     """
 
     levels: tuple[tuple[np.ndarray, np.ndarray], ...]
@@ -50,7 +52,7 @@ class FloatTree:
     translation: np.ndarray
     cross: np.ndarray
     square: np.ndarray
-    skew: np.ndarray
+    revolute_axis: np.ndarray
     prismatic_axis: np.ndarray
     slide: np.ndarray
     matrix: np.ndarray
@@ -58,6 +60,7 @@ class FloatTree:
     tip_frame: np.ndarray
     tip_offset: np.ndarray
     moves: np.ndarray
+    above: np.ndarray
 
     @classmethod
     def of(cls, tree: KinematicTree) -> FloatTree:
@@ -89,13 +92,17 @@ class FloatTree:
         moves = np.zeros((len(frames), count), dtype=bool)
         for tip, frame in enumerate(frames):
             moves[tip, layout.path(int(frame))] = True
+        above = np.zeros((count, count), dtype=bool)
+        for joint in range(count):
+            above[layout.path(joint), joint] = True
+        above &= revolute[:, None]
         return cls(
             levels,
             rotation,
             translation,
             rotation @ cross,
             rotation @ cross @ cross,
-            cross,
+            axis * revolute[:, None],
             axis * ~revolute[:, None],
             (rotation @ axis[..., None])[..., 0] * ~revolute[:, None],
             matrix,
@@ -103,10 +110,18 @@ class FloatTree:
             frames,
             offsets,
             moves,
+            above,
         )
 
     def tips_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip positions ``(T, 3)`` and their Jacobian ``(T, 3, D)`` at the independent joints ``(D,)``."""
+        tips, columns, _ = self.kinematics(theta)
+        return tips, columns.transpose(0, 2, 1) @ self.matrix
+
+    def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tip positions ``(T, 3)``, their derivatives by the n moving joints ``(T, n, 3)`` (zero where a joint
+        does not move a tip) and the revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic
+        joint), at the independent joints ``(D,)``."""
         q = self.matrix @ theta + self.bias
         count = q.shape[0]
         turn = self.rotation + np.sin(q)[:, None, None] * self.cross + (1.0 - np.cos(q))[:, None, None] * self.square
@@ -120,11 +135,19 @@ class FloatTree:
             positions[joints] = positions[parents] + (above @ shift[joints][..., None])[..., 0]
         tips = (rotations[self.tip_frame] @ self.tip_offset[..., None])[..., 0] + positions[self.tip_frame]
         joints = rotations[:count]
-        skew = joints @ self.skew @ joints.transpose(0, 2, 1)  # (n, 3, 3): [R_j a_j]x, 0 for a prismatic joint
-        lever = tips[:, None, :, None] - positions[None, :count, :, None]  # (T, n, 3, 1)
-        columns = (skew @ lever)[..., 0] + (joints @ self.prismatic_axis[..., None])[..., 0]  # (T, n, 3)
-        columns = columns * self.moves[..., None]
-        return tips, columns.transpose(0, 2, 1) @ self.matrix
+        axes = (joints @ self.revolute_axis[..., None])[..., 0]  # (n, 3): R_j a_j, 0 for a prismatic joint
+        lever = tips[:, None, :] - positions[None, :count]  # (T, n, 3)
+        columns = np.cross(axes, lever) + (joints @ self.prismatic_axis[..., None])[..., 0]  # (T, n, 3)
+        return tips, columns * self.moves[..., None], axes
+
+    def curvature(self, columns: np.ndarray, axes: np.ndarray, force: np.ndarray) -> np.ndarray:
+        """``(D, D)`` sum_t force_t . d^2 p_t / dtheta^2: the second derivatives of the tips weighted by
+        ``force`` ``(T, 3)``, from ``kinematics``' ``columns`` and ``axes``. For revolute i equal to or above
+        j, d^2 p / dq_i dq_j = a_i x dp/dq_j, so force . (a_i x c_j) = a_i . (c_j x force); q = A theta + b."""
+        moment = np.cross(columns, force[:, None, :]).sum(0)  # (n, 3): sum_t c_tj x force_t
+        upper = (axes @ moment.T) * self.above  # (n, n), i above or equal to j
+        full = upper + upper.T - np.diag(np.diagonal(upper))
+        return self.matrix.T @ full @ self.matrix
 
 
 @dataclass
