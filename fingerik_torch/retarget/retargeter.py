@@ -40,7 +40,6 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..model.description import Joint, Robot
 from ..model.tree import KinematicTree
 from ..solve.implicit import attach_solution, needs_gradient
 from ..solve.least_squares import (
@@ -53,16 +52,11 @@ from ..solve.least_squares import (
 )
 from ..status import Status
 from .frame import HANDS, check_hand_side
+from .free_base import FREE_BASE_JOINTS, free_base_robot
 from .objective import KEYPOINTS, Objective
 
 __all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
 
-FREE_BASE_JOINTS = (
-    *(f"dummy_{axis}_translation_joint" for axis in "xyz"),
-    *(f"dummy_{axis}_rotation_joint" for axis in "xyz"),
-)
-"""The joints of a free base, in order (dex-retargeting's names): prismatic x y z, then revolute x y z."""
-_FREE_BASE_LIMITS = ((-5.0, 5.0),) * 3 + ((-2 * math.pi, 2 * math.pi),) * 3
 SWEEP_TOLERANCE = 1e-6
 """Radians: offline smoothing stops when no joint of any frame moves by more than this in a sweep."""
 MAX_SWEEPS = 20
@@ -99,21 +93,6 @@ class RetargetResult:
     def valid(self) -> Tensor:
         """``(..., F)`` bool: the frame's keypoints were finite (status not INVALID)."""
         return self.status != Status.INVALID
-
-
-def free_base_robot(robot: Robot) -> Robot:
-    """``robot`` below a 6-DoF free base: dummy links and the joints of ``FREE_BASE_JOINTS`` above its root."""
-    links = [f"dummy_{axis}_translation_link" for axis in "xyz"] + [f"dummy_{axis}_rotation_link" for axis in "xyz"]
-    clash = sorted(set(links) & set(robot.links) | set(FREE_BASE_JOINTS) & set(robot.by_name))
-    if clash:
-        robot.fail(f"already has the free base's links or joints {clash}")
-    joints = []
-    for index, (name, limits) in enumerate(zip(FREE_BASE_JOINTS, _FREE_BASE_LIMITS, strict=True)):
-        axis = tuple(float(index % 3 == k) for k in range(3))
-        child = links[index + 1] if index < 5 else robot.root
-        kind = "prismatic" if index < 3 else "revolute"
-        joints.append(Joint(name, kind, links[index], child, axis=axis, limits=limits))
-    return Robot(robot.name, (*links, *robot.links), (*joints, *robot.joints), robot.source)
 
 
 def _link_tree(model: object, objective: Objective) -> KinematicTree:
