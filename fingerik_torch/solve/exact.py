@@ -3,7 +3,7 @@
 The fingertip at theta1 = 0 (eqs 2-3) is g(t) = l1 + l2 exp(i t) + l3 exp(i (1 + lambda) t) with
 t = theta2, and det J = -(1/2) d abs(g)^2 / dt (Sec. 7.2 of Kim 2014 places the singularity). With
 theta2* the first zero of det J above 0 (``workspace.theta2_singular``), abs(g) decreases strictly on
-[0, theta2*], so every reachable target has exactly one solution there: abs(g(theta2)) = abs(p),
+[0, theta2*], so every target of the annulus [r_min, r_max] has exactly one solution there: abs(g(theta2)) = abs(p),
 theta1 = atan2(y, x) - arg g(theta2).
 
 The root is found in variables that stay linear at both singular circles. With
@@ -26,6 +26,10 @@ and S from the components of g (``_Geometry.evaluate``), each exact to rounding 
   halving its steps), which converges on every finger: the bracket halves at least every second step.
   A reachable target left above the tolerance (``max_iterations`` too small, or a tolerance below
   rounding) is NOT_CONVERGED, never UNREACHABLE. The table nodes are found by the same iteration.
+
+With joint limits, or where abs(g) falls below r_min after theta2*, the solution is then checked against
+the limits (``_within_limits``): the branch's theta2, its mirror -theta2, else the later pieces of
+theta2's domain or the nearest point of the limited workspace (``fingerik_torch.workspace.limits``).
 
 The work is done in float64 for every input dtype, chunk by chunk (``chunk_size`` targets), so the
 memory above the inputs and outputs stays a few MB for any batch; on a multi-threaded CPU the chunks
@@ -649,11 +653,13 @@ def solve_exact(
         tolerance, max_iterations, chunk_size: see ``ExactSettings``; bad values raise ``ValueError``.
 
     Returns:
-        ``IKResult`` of batch shape ``targets.shape[:-1]``, theta2 in [0, theta2*], theta1 in (-pi, pi].
-        An unreachable target gets the solution of the nearest point of the annulus along its
-        direction (+x for the origin) and UNREACHABLE; so does a target whose solution breaks the
-        finger's joint limits, with theta clamped into them (``solve_dls`` finds the nearest point
-        within limits). A reachable target whose error stays above the tolerance (a tolerance below
+        ``IKResult`` of batch shape ``targets.shape[:-1]``, the joints inside the finger's limits. Without
+        limits theta2 spans [-pi, pi]: a target of the annulus [r_min, r_max] keeps theta2 in [0, theta2*]
+        and theta1 in (-pi, pi]. With limits (any theta1 range, theta2 of either sign) the first piece of
+        theta2's domain whose solution lies inside them gives it (``fingerik_torch.workspace.limits``), so
+        the fingertip of any joints inside the limits is SOLVED. A target outside the (limited) workspace
+        gets the joints of its nearest point and UNREACHABLE (along its direction, +x for the origin,
+        where theta1 is free). A reachable target whose error stays above the tolerance (a tolerance below
         rounding, or ``max_iterations`` too small) is NOT_CONVERGED. A non-finite target is INVALID
         with theta = 0. When the targets or the finger's parameters require grad, theta carries the
         implicit gradient (``fingerik_torch.solve.implicit``).
