@@ -46,8 +46,8 @@ class Coupling(nn.Module):
     ``padding`` zero rows follow those of ``full`` (joints that never move). Row j of A holds ``scale[j]``
     at ``column[j]`` (the independent joint that drives joint j), zeros elsewhere.
     With ``learnable`` the mimic multipliers and offsets are ``nn.Parameter``s (``multiplier``, ``offset``,
-    one per joint of ``mimic_names``) and the scales and b are composed from them at each call; otherwise
-    they are buffers computed once.
+    one per joint of ``mimic_names``) and the scales and b are composed from them at each call (``resolve``);
+    otherwise they are buffers computed once.
     """
 
     def __init__(
@@ -86,12 +86,12 @@ class Coupling(nn.Module):
         if learnable:
             self.multiplier = nn.Parameter(multiplier)
             self.offset = nn.Parameter(offset)
-        else:
+        else:  # the chains composed once, in float64 (``Robot.leader_of``), without a loop of small tensor ops
             self.register_buffer("multiplier", multiplier)
             self.register_buffer("offset", offset)
-            scale, bias = self._compose()
-            self.register_buffer("scale", scale)
-            self.register_buffer("bias", bias)
+            composed = [robot.leader_of(joints[name])[1:] for name in full] + [(0.0, 0.0)] * padding
+            self.register_buffer("scale", torch.tensor([value for value, _ in composed], dtype=dtype))
+            self.register_buffer("bias", torch.tensor([value for _, value in composed], dtype=dtype))
 
     def _compose(self) -> tuple[Tensor, Tensor]:
         zeros = torch.zeros(self.unit.shape[0], dtype=self.multiplier.dtype, device=self.unit.device)
