@@ -996,3 +996,48 @@ def _fk_inside_limits():
     hand = Hand(specs)
     theta = torch.tensor([[[3.5, 0.8], [-4.0, 1.0], [0.3, -1.0], [0.4, 3.0]]], dtype=F64)
     return solve_exact(hand, hand(theta.expand(3, -1, -1)))
+
+
+# whole-hand solve_dls: shapes, weights, huge targets, models without joints ------------------------------
+def _coupled_targets(last: int = 3) -> torch.Tensor:
+    model = load_hand("coupled_hand")
+    return model(model.limits.mean(-1).expand(2, -1))[..., :last] if last <= 3 else torch.zeros(2, 5, last)
+
+
+def _huge_unreachable(result) -> None:
+    assert result.status.tolist() == [Status.UNREACHABLE] * 2 and bool(result.error.isfinite().all())
+
+
+SOLVER_ROWS = [
+    pytest.param(
+        lambda _, last=last: solve_dls(load_hand("coupled_hand"), _coupled_targets(last)),
+        Raises(ValueError, r"targets must have shape \(\.\.\., 5, 3\).* got \(2, 5, " + f"{last}"),
+        id=f"hand-dls-last-dimension-{last}",
+    )
+    for last in (1, 2, 4)
+] + [
+    pytest.param(
+        lambda _: solve_dls(load_hand("coupled_hand"), _coupled_targets(), weights="abc"),
+        Raises(TypeError, r"weights must be a tensor or a sequence of numbers of shape \(5,\)"),
+        id="hand-dls-weights-string",
+    ),
+    pytest.param(
+        lambda _: solve_dls(load_hand("coupled_hand"), torch.full((2, 5, 3), 1e150, dtype=F64)),
+        _huge_unreachable,
+        id="hand-dls-targets-1e150",
+    ),
+    pytest.param(
+        lambda _: solve_dls(load_hand("coupled_hand"), _coupled_targets(), restarts=1.5),
+        Raises(ValueError, r"restarts must be an int >= 1, got 1.5"),
+        id="hand-dls-restarts-float",
+    ),
+]
+
+
+@pytest.mark.parametrize(("run", "expected"), SOLVER_ROWS)
+def test_bad_solver_input(run, expected, tmp_path):
+    if isinstance(expected, Raises):
+        with pytest.raises(expected.error, match=expected.match):
+            run(tmp_path)
+    else:
+        expected(run(tmp_path))

@@ -38,12 +38,16 @@ from .result import IKResult, default_tolerance
 from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats, tensor_of
 from .structure import random_inside
 
-__all__ = ["DLSSettings", "default_initial", "solve_dls"]
+__all__ = ["SINGLE_THREAD_MAX", "DLSSettings", "default_initial", "solve_dls"]
 
 _FINGER_INTERFACE = ("forward", "jacobian", "joints", "limits", "event_shape", "check_targets")
 _CACHE_SIZE = 16
 _constants_cache: dict[tuple, _FingerConstants] = {}
 _TURN = ((0.0, -1.0), (1.0, 0.0))  # R, the quarter turn: J = R M (``_planar_kinematics``)
+_DEFAULT_DAMPING = {"whole_hand": 1.0, "finger": 1e-3}
+SINGLE_THREAD_MAX = 1 << 14
+"""A CPU call with at most about this many targets runs on one torch thread (the caller's setting restored after
+it): its small kernels gain nothing from a second thread, and lose several times over on a loaded machine."""
 
 
 @dataclass(frozen=True)
@@ -51,7 +55,10 @@ class DLSSettings:
     """Settings of ``solve_dls``; ``DLSSettings.of(**options)`` rejects unknown keys.
 
     Attributes:
-        damping: initial mu, relative to the mean diagonal of J^T J.
+        damping: initial mu, relative to the mean diagonal of J^T J (None: 1 for a whole-hand model, whose
+            mid-range start lies far from the target, where nearly full Gauss-Newton steps would run into
+            the limits and stall there: 1e-3 trapped half of the targets of a 16-joint LEAP-like hand in
+            local minima, 1 six percent; 1e-3 for the paper's finger, whose default start points at the target).
         damping_increase: factor on mu after a rejected step (> 1).
         damping_decrease: factor on mu after an accepted step (in (0, 1]).
         damping_min, damping_max: bounds of mu.
@@ -64,7 +71,10 @@ class DLSSettings:
         seed: seeds the random starts of ``restarts`` (the same seed, the same starts).
         restarts: starts per target at most (>= 1; the ``restarts`` argument overrides it): the targets
             (whole-hand: the fingers) left unsolved by a start get new starts drawn inside the limits, in
-            rounds of 2, 4, 8, ... starts at once. The default 16 costs little where few targets fail.
+            rounds of 8, 16, ... starts at once. The default 32 costs little where few targets fail.
+        restart_iterations: whole-hand models: the iteration cap of each restart (at most
+            ``max_iterations``): one of several fresh starts that has not converged by then is rarely the
+            one that solves the finger, and the round's slowest start sets its time.
         restart_patience: a target (whole-hand: a finger) stops restarting after this many starts in a
             row that did not lower its best residual (an unreachable target that no bound proves so); one
             proven unreachable is never restarted.
@@ -75,7 +85,7 @@ class DLSSettings:
             where the analytic Jacobian costs more than that many evaluations; ``fingerik_torch.solve.lm``).
     """
 
-    damping: float = 1e-3
+    damping: float | None = None
     damping_increase: float = 10.0
     damping_decrease: float = 0.1
     damping_min: float = 1e-12
@@ -84,13 +94,15 @@ class DLSSettings:
     tolerance: float | None = None
     step_tolerance: float = 1e-13
     seed: int = 0
-    restarts: int = 16
-    restart_patience: int = 4
+    restarts: int = 32
+    restart_iterations: int = 30
+    restart_patience: int = 16
     chunk_size: int | None = None
     jacobian: str = "model"
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.damping_min <= self.damping <= self.damping_max:
+        values = _DEFAULT_DAMPING.values() if self.damping is None else (self.damping,)
+        if not all(0.0 < self.damping_min <= value <= self.damping_max for value in values):
             raise ValueError(
                 f"DLSSettings needs 0 < damping_min <= damping <= damping_max, got "
                 f"{self.damping_min}, {self.damping}, {self.damping_max}"
@@ -108,8 +120,15 @@ class DLSSettings:
         check_count("DLSSettings.chunk_size", self.chunk_size, minimum=1, optional=True)
         check_count("DLSSettings.restarts", self.restarts, minimum=1)
         check_count("DLSSettings.restart_patience", self.restart_patience, minimum=1)
+        check_count("DLSSettings.restart_iterations", self.restart_iterations, minimum=1)
         if self.jacobian not in ("model", "differences"):
             raise ValueError(f"DLSSettings.jacobian must be 'model' or 'differences', got {self.jacobian!r}")
+
+    def initial_damping(self, whole_hand: bool) -> float:
+        """``damping``, or its default for a whole-hand model or the paper's finger."""
+        if self.damping is not None:
+            return self.damping
+        return _DEFAULT_DAMPING["whole_hand" if whole_hand else "finger"]
 
     @classmethod
     def of(cls, settings: DLSSettings | None = None, **options: Any) -> DLSSettings:
@@ -143,7 +162,7 @@ def solve_dls(
         initial: starting joints, ``(..., 2)`` / ``(..., F, 2)`` for a finger or ``(..., D)`` for a
             model (default ``default_initial``: for a model, the middle of each joint's limits),
             projected onto the joint limits; a row with a non-finite entry gets the default.
-        restarts: starts per target at most (>= 1; None: ``settings.restarts``, 16). After the first,
+        restarts: starts per target at most (>= 1; None: ``settings.restarts``, 32). After the first,
             the targets (whole-hand: the fingers) left unsolved, and not proven unreachable, restart
             from joints drawn uniformly inside the limits (``seed``), each keeping its best: SOLVED
             first, then the lowest residual; ``restart_patience`` ends a finger's restarts early.
@@ -165,6 +184,27 @@ def solve_dls(
         mode only).
     """
     settings = DLSSettings.of(settings, **options)
+    threads = torch.get_num_threads()
+    few = isinstance(targets, Tensor) and targets.device.type == "cpu" and _batch_size(targets) <= SINGLE_THREAD_MAX
+    if few and threads > 1:
+        torch.set_num_threads(1)
+    try:
+        result = _solve(model, targets, weights, initial, restarts, settings)
+    finally:
+        if few and threads > 1:
+            torch.set_num_threads(threads)
+    return result.raise_if_failed() if strict else result
+
+
+def _batch_size(targets: Tensor) -> int:
+    """The number of targets, about: a whole-hand batch (..., T, d) or a finger's (..., 2)."""
+    return targets.numel() // max(1, math.prod(targets.shape[-2:]))
+
+
+def _solve(
+    model: Any, targets: Tensor, weights: Any, initial: Any, restarts: int | None, settings: DLSSettings
+) -> IKResult:
+    """``solve_dls`` without the thread choice and ``strict``."""
     if restarts is None:
         restarts = settings.restarts
     if not (isinstance(restarts, int) and not isinstance(restarts, bool) and restarts >= 1):
@@ -185,7 +225,7 @@ def solve_dls(
                 "is a target of its own: leave a finger out by not solving it"
             )
         result = _solve_planar(model, targets, initial, restarts, settings)
-    return result.raise_if_failed() if strict else result
+    return result
 
 
 def _tolerance(settings: DLSSettings, dtype: torch.dtype | None, extent: float | None) -> float:
@@ -470,7 +510,7 @@ class _PlanarRun:
         tips, matrix = self.kinematics(theta)
         residual = tips - self.goal
         error = torch.linalg.vector_norm(residual, dim=-1)
-        damping = torch.full_like(error, settings.damping)
+        damping = torch.full_like(error, settings.initial_damping(whole_hand=False))
         iterations = torch.zeros(error.shape, dtype=torch.int32, device=error.device)
         stalled = torch.zeros_like(self.valid)
         active = self.valid & (error > tolerance)

@@ -214,7 +214,7 @@ def _state_at(
         distance,
         cost,
         error,
-        torch.full_like(cost, settings.damping),
+        torch.full_like(cost, settings.initial_damping(whole_hand=True)),
         torch.zeros_like(cost, dtype=torch.bool),
         torch.zeros(theta.shape[-1], dtype=torch.int32, device=theta.device),
     )
@@ -251,13 +251,21 @@ def _step(problem: _Problem, structure: Structure, state: _State, bounds: list[t
             free = (~held).to(theta.dtype)
             diagonal = normal.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # (b, k, N)
             scale = (diagonal * free).sum(0) / free.sum(0).clamp_min(1.0)
-            shift = damping * (scale + eps)  # mu s (k, N)
+            if rows > structure.dim:  # mu s: several tips, whose weights may differ: a joint's own diagonal
+                shift = damping * (torch.maximum(diagonal, _OWN_SCALE * scale) + eps * scale + eps)  # (b, k, N)
+            else:  # mu s, s the mean diagonal (one tip: its weight is 1)
+                shift = damping * (scale + eps)
             system = normal * (free[:, None] * free[None, :])
             system.diagonal(dim1=0, dim2=1).add_((shift * free + (1.0 - free)).permute(1, 2, 0))
             delta = solve_spd(system, -gradient * free)
         moved = torch.minimum(torch.maximum(theta + delta, lower), upper)
         candidate.index_copy_(0, group.joints, moved.view(size * units, count))
     return candidate
+
+
+_OWN_SCALE = 1e-3
+"""In a unit of several tips, a joint's damping scale is its own diagonal entry of J^T W J, at least this fraction
+of the mean diagonal: a joint that moves only a tip of small weight beside one of large weight still moves."""
 
 
 def _damping_floor(settings: DLSSettings, dtype: torch.dtype) -> float:
@@ -275,11 +283,13 @@ def _run(
     tolerance: float,
     chunk: int,
     shared: bool,
+    fan: int = 1,
 ) -> _Outcome:
     """The loop on every target of ``problem`` from ``starts`` ``(D, N)``, streamed through a working set of at
     most ``chunk`` targets: whenever it falls to half, the next targets join it, so that the few slow
     targets of a batch never keep a whole chunk iterating. Each target stops on its own (tolerance,
-    stall, or ``max_iterations`` of its own)."""
+    stall, or ``max_iterations`` of its own). With ``fan`` > 1 the targets are ``fan`` consecutive replicas of
+    each target (restarts): a unit solved in one replica stops in the others."""
     floor = _damping_floor(settings, starts.dtype)
     differences = settings.jacobian == "differences"
     rounding = 16.0 * torch.finfo(starts.dtype).eps
@@ -313,7 +323,11 @@ def _run(
             tip_accept = accept if structure.tip_per_unit else accept.index_select(0, structure.tip_unit)
             # no progress: the projected step is below step_tolerance, or it lowers the cost by rounding only
             # (a least-squares minimum with a large residual, where Gauss-Newton's steps stay finite)
-            negligible = accept & (work.cost - cost <= rounding * work.cost)
+            # (per tip, so that a tip of small weight beside one of large weight still counts)
+            gained = (work.distance.square() - distance.square() > rounding * work.distance.square()) & local.counted
+            if not structure.tip_per_unit:
+                gained = _by_unit(gained.to(cost.dtype), structure.tip_unit, structure.units, "max") > 0
+            negligible = accept & (work.cost - cost <= rounding * work.cost) & ~gained
             work.stalled |= active & ((moved <= settings.step_tolerance) | negligible)
             work.theta = torch.where(accept.index_select(0, structure.joint_unit), candidate, work.theta)
             work.residual = torch.where(tip_accept[:, None], residual, work.residual)
@@ -328,6 +342,11 @@ def _run(
             work.damping = (work.damping * factor).clamp_(floor, settings.damping_max)
             work.iterations += active.any(0)
             active &= (work.error > tolerance) & ~work.stalled & (work.iterations < settings.max_iterations)
+            if fan > 1:
+                owner = columns // fan
+                solved = torch.zeros(structure.units, count // fan, dtype=work.error.dtype, device=owner.device)
+                solved.index_add_(1, owner, (work.error <= tolerance).to(solved.dtype))
+                active &= solved.index_select(1, owner) == 0
         going = active.any(0)
         finished = columns.numel() - int(going.sum())
         # compact when a quarter of the working set is done (a finished target is frozen until then: its
@@ -357,13 +376,14 @@ def _restart(
     """Up to ``restarts - 1`` new starts inside the limits for the units left unsolved, each unit keeping its
     best: SOLVED first, then the lowest weighted residual.
 
-    The starts come in rounds, each giving every unit still unsolved 2, 4, 8, ... starts at once (one batched
+    The starts come in rounds, each giving every unit still unsolved 8, 16, ... starts at once (one batched
     run whatever their number). A unit proven unreachable (``proven`` ``(C, N)``) is not restarted, and a unit
     stops once ``settings.restart_patience`` starts in a row have not lowered its best residual (by more than
     ``IMPROVEMENT``): an unreachable target that no bound proves so stops after a few rounds.
     """
     stale = torch.zeros_like(proven, dtype=torch.int32)  # (C, N) starts in a row without improvement
-    used, fan = 1, 2
+    capped = replace(settings, max_iterations=min(settings.restart_iterations, settings.max_iterations))
+    used, fan = 1, _FIRST_FAN
     while used < restarts and settings.max_iterations:
         unsolved = (best.error > tolerance) & ~proven & (stale < settings.restart_patience)  # (C, N)
         columns = unsolved.any(0).nonzero()[:, 0]
@@ -376,7 +396,7 @@ def _restart(
         redraw = unsolved[:, replicas].index_select(0, structure.joint_unit)
         kept_theta = best.theta.index_select(-1, replicas)
         start = torch.where(redraw, drawn.T.to(kept_theta), kept_theta)
-        trial = _run(model, problem.columns(replicas), structure, start, settings, tolerance, chunk, shared=False)
+        trial = _run(model, problem.columns(replicas), structure, start, capped, tolerance, chunk, False, fan)
         pick = _best_replica(trial, structure, tolerance, count, fan)
         old_cost = best.cost.index_select(-1, columns)
         solved = pick.error <= tolerance
@@ -401,6 +421,9 @@ def _restart(
 
 
 IMPROVEMENT = 1e-6
+_FIRST_FAN = 8
+"""Starts per unsolved unit in the first round of restarts: one batched run of a few more columns costs about
+as much as one of fewer, and most units are solved by then."""
 """A restart improves a unit when it lowers its best weighted residual by more than this fraction."""
 
 

@@ -94,7 +94,7 @@ def solve_planar_floats(
     tip_x, tip_y, jacobian = finger.tip_and_jacobian(theta1, theta2)
     r0, r1 = tip_x - x, tip_y - y
     error = math.sqrt(r0 * r0 + r1 * r1)
-    damping, iterations, stalled = settings.damping, 0, False
+    damping, iterations, stalled = settings.initial_damping(whole_hand=False), 0, False
     active = error > tolerance
     for _ in range(settings.max_iterations):
         if not active:

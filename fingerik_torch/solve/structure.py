@@ -114,10 +114,15 @@ class Structure:
 def random_inside(lower: Tensor, upper: Tensor, shape: tuple[int, ...], generator: torch.Generator) -> Tensor:
     """``(*shape, *lower.shape)`` float64 joints uniform inside (lower, upper); an infinite side is taken
     as 2 pi (radians) from the other side, [-pi, pi] where both are infinite."""
+    uniform = torch.rand((*shape, *lower.shape), generator=generator, dtype=torch.float64)
+    return _inside(lower, upper, uniform)
+
+
+def _inside(lower: Tensor, upper: Tensor, uniform: Tensor) -> Tensor:
+    """``random_inside`` at the given fractions ``uniform`` ``(..., *lower.shape)`` in [0, 1)."""
     lower, upper = lower.detach().double().cpu(), upper.detach().double().cpu()
     low = torch.where(lower.isfinite(), lower, torch.where(upper.isfinite(), upper - 2 * math.pi, -math.pi))
     high = torch.where(upper.isfinite(), upper, low + 2 * math.pi)
-    uniform = torch.rand((*shape, *lower.shape), generator=generator, dtype=torch.float64)
     return low + uniform * (high - low)
 
 
@@ -157,6 +162,8 @@ def _reach(model: Any) -> tuple[Tensor, Tensor]:
     padding = model.prismatic.numel() - 1
     translations = model.step_translations.detach().double().cpu()[..., 0]  # (S, T, 3): origins in the parent frame
     offsets = model.tip_offsets.detach().double().cpu()[..., 0]  # (T, 3)
+    if steps.shape[0] == 0:  # no tip moves
+        return offsets, offsets.new_zeros(offsets.shape[0])
     moving = steps != padding
     length = moving.sum(0)  # (T,)
     lengths = translations.norm(dim=-1) * moving  # (S, T)
@@ -202,8 +209,14 @@ def structure_of(model: Any) -> Structure:
 
 def _probe(model: Any) -> Structure:
     limits = model.limits.detach()
-    generator = torch.Generator().manual_seed(0)
-    q = random_inside(limits[:, 0], limits[:, 1], (_PROBES,), generator).to(limits.dtype)
+    # fixed irrational fractions, not random draws: the probe also runs inside torch.func transforms (vmap)
+    count = limits.shape[0]
+    fractions = [
+        [math.fmod((probe + 1) * (joint + 1) * math.sqrt(2.0) + 0.5 * probe, 1.0) for joint in range(count)]
+        for probe in range(_PROBES)
+    ]
+    q = _inside(limits[:, 0], limits[:, 1], torch.tensor(fractions, dtype=torch.float64).reshape(_PROBES, count))
+    q = q.to(limits.dtype)
     with torch.no_grad():
         jacobian = model.jacobian(q.to(limits.device))  # (P, T, d, D)
     dim, joints = jacobian.shape[-2:]
