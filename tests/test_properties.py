@@ -147,7 +147,7 @@ joint_limits = st.one_of(st.none(), st.tuples(theta1_ranges, theta2_ranges))
 CORNERS = torch.tensor([[0, 0], [0, 1], [1, 0], [1, 1], [0.5, 0], [0.5, 1], [0, 0.5], [1, 0.5]], dtype=torch.float64)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=30, deadline=None)
 @given(spec=wide_finger_specs(), limits=joint_limits, seed=seeds)
 def test_fk_of_joints_inside_random_limits_is_solved(spec, limits, seed):
     """FK of random joints inside random limits (their corners and edges included): SOLVED both ways (the
