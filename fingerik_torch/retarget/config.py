@@ -40,6 +40,7 @@ from ..model.description import Robot
 from ..model.tree import KinematicTree
 from ..models import MODELS_DIR
 from ..urdf.read import read_urdf
+from .free_base import FREE_BASE_JOINTS
 from .objective import DexPilotObjective, Objective, PositionObjective, VectorObjective
 
 __all__ = [
@@ -398,11 +399,9 @@ def from_dex_config(
     model = build_model(config)
     joints = config.target_joint_names
     if joints is not None and config.add_dummy_free_joint:
-        from .retargeter import FREE_BASE_JOINTS
-
         joints = (*FREE_BASE_JOINTS, *joints)
     if joints is not None:
-        unknown = [name for name in joints if name not in model.joint_names and not name.startswith("dummy_")]
+        unknown = [name for name in joints if name not in (*model.joint_names, *FREE_BASE_JOINTS)]
         if unknown:
             mimic = [name for name in unknown if name in model.full_joint_names]
             note = f" ({mimic} follow others by <mimic>; set ignore_mimic_joint: true to solve them)" if mimic else ""
