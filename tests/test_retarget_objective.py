@@ -63,7 +63,7 @@ def test_gradient_is_the_cost_gradient(hand, name):
         state[:, :2] = True  # two pairs projected: the high weights and the short vectors in play
     terms = [*objective.terms(human, valid, state), JointResidual(_joints(tree, 4, seed=3), 4e-3)]
     links, jacobian = links_and_jacobian(tree, theta)
-    cost, gradient, _ = _measure(terms, links, jacobian, theta)
+    cost, gradient, _, _ = _measure(terms, links, jacobian, theta)
     leaf = theta.clone().requires_grad_(True)
     reference = problem_cost(terms, tree(leaf), leaf)
     (autograd,) = torch.autograd.grad(reference.sum(), leaf)
@@ -186,3 +186,50 @@ def test_dexpilot_vectors_and_hysteresis():
 def test_bad_objective_arguments(build, match):
     with pytest.raises((ValueError, TypeError), match=match):
         build()
+
+
+@pytest.mark.parametrize("name", ["vector", "position", "dexpilot"])
+def test_curvature_completes_the_hessian(hand, name):
+    """With quadratic terms (no Huber switch) the Gauss-Newton matrix plus the kinematics' curvature term is
+    the cost's exact Hessian (autograd's, second derivatives of the forward kinematics included), on the
+    batched path and on the NumPy path, mimic couplings and a prismatic free base included."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from fingerik_torch.retarget.retargeter import _link_tree
+    from fingerik_torch.solve.least_squares import _evaluate
+    from fingerik_torch.solve.least_squares_curvature import tree_curvature
+    from fingerik_torch.solve.least_squares_floats import _evaluate as evaluate_floats
+    from fingerik_torch.solve.least_squares_floats import _terms, float_tree
+
+    objective = _objectives()[name]
+    if name == "position":
+        objective.free_base = True
+    tree = _link_tree(hand, objective)
+    theta = _joints(tree, 3, seed=5)
+    human = _keypoints(3, seed=6)
+    state = objective.state(3, theta.device)
+    if state is not None:
+        state[:, :2] = True
+    valid = torch.ones(3, dtype=torch.bool)
+    terms = [replace(term, huber=None) for term in objective.terms(human, valid, state)]
+    terms.append(JointResidual(_joints(tree, 3, seed=7), 4e-3))
+    rows = []
+    for sample in range(3):
+        index = torch.tensor([sample])
+
+        def cost(q, index=index):
+            picked = [term.select(index) for term in terms]
+            return problem_cost(picked, tree(q[None]), q[None]).sum()
+
+        rows.append(torch.autograd.functional.hessian(cost, theta[sample]))
+    reference = torch.stack(rows)
+    _, _, normal, curvature = _evaluate(tree, tree_curvature(tree, theta), terms, theta)
+    assert float((reference - normal).abs().max()) > 1e-3 * float(reference.abs().max())  # the term matters
+    torch.testing.assert_close(normal + curvature, reference, rtol=1e-9, atol=1e-12)
+    floats = float_tree(tree)
+    for sample in range(3):
+        arrays = _terms(terms, sample, floats.tip_frame.shape[0])
+        _, _, normal, curvature = evaluate_floats(floats, arrays, theta[sample].numpy(), True)
+        np.testing.assert_allclose(normal + curvature, reference[sample].numpy(), rtol=1e-9, atol=1e-12)

@@ -16,8 +16,12 @@ a quadratic term toward the previous solution (``JointResidual``).
 Robust terms go through iteratively reweighted least squares: at every step each group's weight is
 W_g = w_g h'(d_g) / d_g at its current distance d_g (2 w_g for a quadratic group), so that the gradient
 g = sum_g W_g J_g^T r_g is the cost's exact gradient and H = sum_g W_g J_g^T J_g its Gauss-Newton matrix.
-A step solves (H + mu s I) delta = -g, s the mean diagonal of H over the free joints, and is accepted
-when it lowers the true (robust) cost; mu shrinks after an accepted step, grows after a rejected one.
+A step solves (H + S + mu s I) delta = -g, s the mean diagonal of H over the free joints and S the
+kinematics' curvature sum_g W_g r_g . d^2 r_g / dtheta^2 (``least_squares_curvature``; with it the
+step is Newton's on the kinematics, quadratic where the robot cannot match its targets and Gauss-Newton
+is linear at the rate of the residual over the lever arm; on H alone where H + S + mu s I is not
+positive definite, or with ``second_order=False``), and is accepted when it lowers the true (robust)
+cost; mu shrinks after an accepted step, grows after a rejected one.
 
 Bounds by an active set: a joint at a bound whose descent direction -g points out of its range is held
 (as is every joint of ``held``); a free joint that the step would carry past a bound is put on the bound
@@ -43,6 +47,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .least_squares_curvature import TreeCurvature, tree_curvature
 from .least_squares_problem import (
     JointResidual,
     LeastSquaresSettings,
@@ -124,12 +129,16 @@ def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
     return sum(term.residual(links, None, theta).cost() for term in terms)
 
 
-def _measure(terms: Sequence[Term], links: Tensor, jacobian: Tensor, theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The cost ``(N,)``, the gradient g ``(N, D)`` and the Gauss-Newton matrix H ``(N, D, D)``."""
+def _measure(
+    terms: Sequence[Term], links: Tensor, jacobian: Tensor, theta: Tensor, forces: bool = False
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """The cost ``(N,)``, the gradient g ``(N, D)``, the Gauss-Newton matrix H ``(N, D, D)`` and, with ``forces``,
+    the weighted residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None)."""
     count, dof = theta.shape
     cost = theta.new_zeros(count)
     gradient = theta.new_zeros(count, dof)
     normal = theta.new_zeros(count, dof, dof)
+    force = links.new_zeros(links.shape) if forces else None
     for term in terms:
         residual = term.residual(links, jacobian, theta)
         cost = cost + residual.cost()
@@ -144,16 +153,34 @@ def _measure(terms: Sequence[Term], links: Tensor, jacobian: Tensor, theta: Tens
         weighted = (residual.values * root).reshape(count, -1, 1)  # W^1/2 r
         gradient = gradient + (rows.mT @ weighted)[..., 0]
         normal = normal + rows.mT @ rows
-    return cost, gradient, normal
+        if force is not None:
+            force = force + term.forces(residual.values * weight[..., None], links.shape[1])
+    return cost, gradient, normal, force
 
 
-def _solve(system: Tensor, rhs: Tensor) -> Tensor:
-    """``system^-1 rhs`` for ``(N, D, D)`` positive definite systems (0 where one is not, to rounding)."""
-    return solve_spd(system.permute(1, 2, 0), rhs.T).T
+def _evaluate(
+    model: Any, curvature: TreeCurvature | None, terms: Sequence[Term], theta: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """The cost, gradient and Gauss-Newton matrix at ``theta`` (``_measure``) and, with ``curvature``, the
+    kinematics' curvature term ``(N, D, D)`` (``least_squares_curvature``; else None)."""
+    if curvature is None:
+        links, jacobian = links_and_jacobian(model, theta)
+        return _measure(terms, links, jacobian, theta)
+    links, jacobian, columns, axes = curvature.kinematics(model, theta)
+    cost, gradient, normal, force = _measure(terms, links, jacobian, theta, forces=True)
+    return cost, gradient, normal, curvature.curvature(columns, axes, force)
+
+
+def _solve(system: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
+    """``system^-1 rhs`` for ``(N, D, D)`` positive definite systems (0 where one is not, to rounding) and
+    ``(N,)`` whether each was (``solve_spd`` gives 0 for a system that is not; a zero ``rhs`` counts as one)."""
+    solution = solve_spd(system.permute(1, 2, 0), rhs.T).T
+    return solution, (solution != 0).any(-1) | (rhs == 0).all(-1)
 
 
 def _step(
     normal: Tensor,
+    curvature: Tensor | None,
     gradient: Tensor,
     theta: Tensor,
     lower: Tensor,
@@ -163,17 +190,24 @@ def _step(
     passes: int,
 ) -> tuple[Tensor, Tensor]:
     """The projected damped step's candidate joints ``(N, D)`` and the joints it holds ``(N, D)`` (module
-    docstring): each pass puts the free joints that the solved step carries past a bound on that bound."""
+    docstring): each pass puts the free joints that the solved step carries past a bound on that bound. The
+    step is on ``normal + curvature`` where that damped system is positive definite, on ``normal`` elsewhere."""
     eps = torch.finfo(theta.dtype).eps
     fixed = torch.zeros_like(theta)  # the step of the held joints: 0, or onto the bound they would cross
+    model = normal if curvature is None else normal + curvature
     for _ in range(passes):
         free = (~held).to(theta.dtype)
         diagonal = normal.diagonal(dim1=-2, dim2=-1)
         scale = (diagonal * free).sum(-1) / free.sum(-1).clamp_min(1.0)
-        system = normal * (free[:, :, None] * free[:, None, :])
-        system = system + torch.diag_embed(free * (damping * scale + eps)[:, None] + (1.0 - free))
-        rhs = -(gradient + (normal @ fixed[..., None])[..., 0]) * free
-        step = torch.where(held, fixed, _solve(system, rhs))
+        mask = free[:, :, None] * free[:, None, :]
+        shift = torch.diag_embed(free * (damping * scale + eps)[:, None] + (1.0 - free))
+        rhs = -(gradient + (model @ fixed[..., None])[..., 0]) * free
+        solved, definite = _solve(model * mask + shift, rhs)
+        if curvature is not None and (theta.device.type != "cpu" or not bool(definite.all())):
+            model = torch.where(definite[:, None, None], model, normal)  # Gauss-Newton from here on
+            rhs = -(gradient + (model @ fixed[..., None])[..., 0]) * free
+            solved = torch.where(definite[:, None], solved, _solve(model * mask + shift, rhs)[0])
+        step = torch.where(held, fixed, solved)
         moved = theta + step
         crossing = ~held & ((moved < lower) | (moved > upper))
         if theta.device.type == "cpu" and not bool(crossing.any()):
@@ -219,8 +253,9 @@ def solve_least_squares(
         count, dof = theta.shape
         always = torch.zeros(dof, dtype=torch.bool, device=theta.device) if held is None else held
         always = always.expand(count, dof)
-        links, jacobian = links_and_jacobian(model, theta)
-        cost, gradient, normal = _measure(terms, links, jacobian, theta)
+        second = settings.second_order and all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+        geometry = tree_curvature(model, theta) if second else None
+        cost, gradient, normal, curvature = _evaluate(model, geometry, terms, theta)
         damping = torch.full_like(cost, settings.damping)
         floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
         iterations = torch.zeros(count, dtype=torch.int32, device=theta.device)
@@ -260,9 +295,11 @@ def solve_least_squares(
                 )
                 terms = [term.select(keep) for term in terms]
                 bound = bound[keep]
-            candidate, _ = _step(normal, gradient, theta, lower, upper, damping, bound, settings.projection_passes)
-            links, jacobian = links_and_jacobian(model, candidate)
-            new_cost, new_gradient, new_normal = _measure(terms, links, jacobian, candidate)
+                curvature = None if curvature is None else curvature[keep]
+            candidate, _ = _step(
+                normal, curvature, gradient, theta, lower, upper, damping, bound, settings.projection_passes
+            )
+            new_cost, new_gradient, new_normal, new_curvature = _evaluate(model, geometry, terms, candidate)
             accept = active & (new_cost < cost)
             tiny_step = (candidate - theta).abs().amax(-1) <= settings.step_tolerance
             flat = accept & (cost - new_cost <= settings.cost_tolerance * cost)
@@ -271,6 +308,8 @@ def solve_least_squares(
             cost = torch.where(accept, new_cost, cost)
             gradient = torch.where(accept[:, None], new_gradient, gradient)
             normal = torch.where(accept[:, None, None], new_normal, normal)
+            if curvature is not None:
+                curvature = torch.where(accept[:, None, None], new_curvature, curvature)
             factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
             damping = torch.where(active, (damping * factor).clamp(floor, settings.damping_max), damping)
             iterations += active.to(torch.int32)

@@ -152,7 +152,8 @@ class FloatTree:
 
 @dataclass
 class _Term:
-    """A term's arrays: ``task``, ``origin`` (or None) indices, ``target`` ``(G, 3)`` or ``(D,)``, ``weight``."""
+    """A term's arrays: ``task``, ``origin`` (or None) indices, ``target`` ``(G, 3)`` or ``(D,)``, ``weight``, and
+    ``spread`` ``(T, G)`` (+1 at each group's task tip, -1 at its origin: the weighted residuals to tip forces)."""
 
     task: np.ndarray | None
     origin: np.ndarray | None
@@ -160,17 +161,24 @@ class _Term:
     weight: np.ndarray
     huber: float | None
     per_coordinate: bool
+    spread: np.ndarray | None = None
 
 
-def _terms(terms: Sequence[object], sample: int) -> list[_Term]:
+def _terms(terms: Sequence[object], sample: int, tips: int) -> list[_Term]:
     out = []
     for term in terms:
         if isinstance(term, LinkResidual):
+            task = term.task.cpu().numpy()
             origin = None if term.origin is None else term.origin.cpu().numpy()
             target, weight = (value[sample].detach().double().cpu().numpy() for value in (term.target, term.weight))
-            out.append(_Term(term.task.cpu().numpy(), origin, target, weight, term.huber, term.per_coordinate))
+            spread = np.zeros((tips, task.shape[0]))
+            groups = np.arange(task.shape[0])
+            np.add.at(spread, (task, groups), 1.0)
+            if origin is not None:
+                np.add.at(spread, (origin, groups), -1.0)
+            out.append(_Term(task, origin, target, weight, term.huber, term.per_coordinate, spread))
         elif isinstance(term, JointResidual):
-            weight = torch.as_tensor(term.weight).detach().double().reshape(-1)
+            weight = torch.as_tensor(term.weight, dtype=torch.float64).detach().reshape(-1)
             weight = weight[sample if weight.numel() > 1 else 0].item()
             target = term.target[sample].detach().double().cpu().numpy()
             out.append(_Term(None, None, target, np.full(target.shape, weight), None, False))
@@ -181,10 +189,11 @@ def _terms(terms: Sequence[object], sample: int) -> list[_Term]:
 
 def _measure(
     terms: list[_Term], tips: np.ndarray, jacobian: np.ndarray, theta: np.ndarray
-) -> tuple[float, np.ndarray, np.ndarray]:
-    """The cost, the gradient ``(D,)`` and the Gauss-Newton matrix ``(D, D)`` (``least_squares._measure``)."""
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """The cost, the gradient ``(D,)``, the Gauss-Newton matrix ``(D, D)`` (``least_squares._measure``) and the
+    tip forces ``(T, 3)``: sum over groups of W_g r_g on their task tip, minus on their origin tip."""
     dof = theta.shape[0]
-    cost, gradient, normal = 0.0, np.zeros(dof), np.zeros((dof, dof))
+    cost, gradient, normal, force = 0.0, np.zeros(dof), np.zeros((dof, dof)), np.zeros_like(tips)
     for term in terms:
         if term.task is None:  # the joints themselves
             values = theta - term.target
@@ -207,15 +216,35 @@ def _measure(
             distance = np.sqrt(square)
             cost += float(weight @ np.where(distance > delta, distance - 0.5 * delta, 0.5 * square / delta))
             reweighted = weight / np.maximum(distance, delta)
+        weighted = reweighted[:, None] * values  # W^1/2 (W^1/2 r)
         flat = rows.reshape(-1, dof)
         scaled = flat * np.repeat(reweighted, values.shape[-1])[:, None]
-        gradient += scaled.T @ values.reshape(-1)
+        gradient += flat.T @ weighted.reshape(-1)
         normal += scaled.T @ flat
-    return cost, gradient, normal
+        force += term.spread @ weighted.reshape(-1, 3)
+    return cost, gradient, normal, force
+
+
+def _evaluate(
+    tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The cost, gradient, Gauss-Newton matrix and (``second_order``) the kinematics' curvature term at ``theta``."""
+    tips, columns, axes = tree.kinematics(theta)
+    cost, gradient, normal, force = _measure(terms, tips, columns.transpose(0, 2, 1) @ tree.matrix, theta)
+    return cost, gradient, normal, tree.curvature(columns, axes, force) if second_order else None
+
+
+def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    try:
+        factor = np.linalg.cholesky(system)
+    except np.linalg.LinAlgError:
+        return None
+    return np.linalg.solve(factor.T, np.linalg.solve(factor, rhs))
 
 
 def _step(
     normal: np.ndarray,
+    curvature: np.ndarray | None,
     gradient: np.ndarray,
     theta: np.ndarray,
     lower: np.ndarray,
@@ -224,21 +253,29 @@ def _step(
     held: np.ndarray,
     passes: int,
 ) -> np.ndarray:
-    """The projected damped step's candidate joints (``least_squares._step``)."""
+    """The projected damped step's candidate joints (``least_squares._step``): on ``normal + curvature`` while
+    that damped system is positive definite, on the Gauss-Newton ``normal`` alone otherwise."""
+    dof = theta.shape[0]
     eps = np.finfo(np.float64).eps
     fixed = np.zeros_like(theta)
     step = fixed
+    model = normal if curvature is None else normal + curvature
     for _ in range(passes):
         free = ~held
-        diagonal = np.diagonal(normal)
-        scale = diagonal[free].sum() / max(int(free.sum()), 1)
-        system = normal * np.outer(free, free)
-        system[np.diag_indices(theta.shape[0])] += np.where(free, damping * scale + eps, 1.0)
-        rhs = -(gradient + normal @ fixed) * free
-        try:
-            factor = np.linalg.cholesky(system)
-            solved = np.linalg.solve(factor.T, np.linalg.solve(factor, rhs))
-        except np.linalg.LinAlgError:  # not positive definite: no step (rejected, the damping grows)
+        scale = np.diagonal(normal)[free].sum() / max(int(free.sum()), 1)
+        shift = np.where(free, damping * scale + eps, 1.0)
+        mask = np.outer(free, free)
+        rhs = -(gradient + model @ fixed) * free
+        system = model * mask
+        system[np.diag_indices(dof)] += shift
+        solved = _cholesky_solve(system, rhs)
+        if solved is None and model is not normal:  # not positive definite: Gauss-Newton from here on
+            model = normal
+            rhs = -(gradient + model @ fixed) * free
+            system = model * mask
+            system[np.diag_indices(dof)] += shift
+            solved = _cholesky_solve(system, rhs)
+        if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros_like(theta)
         step = np.where(held, fixed, solved)
         moved = theta + step
@@ -262,9 +299,10 @@ def solve_floats(
 ) -> tuple[np.ndarray, float, int, bool, np.ndarray]:
     """``solve_least_squares`` of sample ``sample`` of ``terms``: joints ``(D,)``, cost, iterations, converged
     and the held joints ``(D,)``."""
-    arrays = _terms(terms, sample)
+    arrays = _terms(terms, sample, tree.tip_frame.shape[0])
+    second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    cost, gradient, normal = _measure(arrays, *tree.tips_and_jacobian(theta), theta)
+    cost, gradient, normal, curvature = _evaluate(tree, arrays, theta, second)
     damping = settings.damping
     floor = max(settings.damping_min, 10.0 * np.finfo(np.float64).eps)
     iterations, converged = 0, False
@@ -273,14 +311,14 @@ def solve_floats(
         if np.abs(np.where(bound, 0.0, gradient)).max(initial=0.0) <= settings.gradient_tolerance:
             converged = True
             break
-        candidate = _step(normal, gradient, theta, lower, upper, damping, bound, settings.projection_passes)
-        new_cost, new_gradient, new_normal = _measure(arrays, *tree.tips_and_jacobian(candidate), candidate)
+        candidate = _step(normal, curvature, gradient, theta, lower, upper, damping, bound, settings.projection_passes)
+        new_cost, new_gradient, new_normal, new_curvature = _evaluate(tree, arrays, candidate, second)
         accept = new_cost < cost
         tiny_step = np.abs(candidate - theta).max(initial=0.0) <= settings.step_tolerance
         flat = accept and cost - new_cost <= settings.cost_tolerance * cost
         stuck = not accept and damping >= settings.damping_max
         if accept:
-            theta, cost, gradient, normal = candidate, new_cost, new_gradient, new_normal
+            theta, cost, gradient, normal, curvature = candidate, new_cost, new_gradient, new_normal, new_curvature
         factor = settings.damping_decrease if accept else settings.damping_increase
         damping = min(max(damping * factor, floor), settings.damping_max)
         iterations += 1

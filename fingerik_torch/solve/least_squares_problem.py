@@ -34,6 +34,9 @@ class LeastSquaresSettings:
         gradient_tolerance: a projected gradient within this (cost per radian) ends a sample.
         step_tolerance: a step within this (radians) ends a sample.
         projection_passes: solves per step at most, each putting the joints that left their range on it.
+        second_order: add the residual-weighted second derivatives of the link positions to the Gauss-Newton
+            matrix (a Newton step on the kinematics, where the residuals do not vanish at the minimum), on the
+            Gauss-Newton matrix alone where that damped sum is not positive definite.
     """
 
     damping: float = 1e-3
@@ -46,6 +49,7 @@ class LeastSquaresSettings:
     gradient_tolerance: float = 1e-12
     step_tolerance: float = 1e-10
     projection_passes: int = 4
+    second_order: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 < self.damping_min <= self.damping <= self.damping_max:
@@ -148,6 +152,17 @@ class LinkResidual:
     def select(self, index: Tensor) -> LinkResidual:
         """The term of the samples ``index``."""
         return replace(self, target=self.target[index], weight=self.weight[index])
+
+    def forces(self, weighted: Tensor, links: int) -> Tensor:
+        """``(N, links, 3)`` the groups' weighted residuals W_g r_g (``weighted``, as ``residual``'s values)
+        gathered on the links, + on each task link and - on its origin: the term's second derivative through
+        the link positions is sum_l force_l . d^2 p_l / dtheta^2."""
+        weighted = weighted.reshape(weighted.shape[0], -1, 3)
+        forces = weighted.new_zeros(weighted.shape[0], links, 3)
+        forces.index_add_(1, self.task, weighted)
+        if self.origin is not None:
+            forces.index_add_(1, self.origin, -weighted)
+        return forces
 
 
 @dataclass
