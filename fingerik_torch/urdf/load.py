@@ -46,15 +46,22 @@ def load_hand(
 
     Args:
         path_or_preset: a URDF file, or the name of a bundled model (``preset_names()``).
-        tips: the links whose positions the model returns (default: the leaf links).
+        tips: the links whose positions the model returns (default: the leaf links that end a branch of
+            moving joints; a leaf fixed to a body that carries moving joints, such as an IMU on the palm or an
+            ``ee_link`` on the root, is no tip).
         learnable: hold the mimic multipliers and offsets as ``nn.Parameter``s, to identify the coupling.
         dtype: storage dtype; float32 and float64 inputs are served either way.
         root: the link whose frame positions are in (default: the file's root link).
 
     Raises:
-        ValueError: naming the file and the problem (unreadable, malformed or refused XML, a number that
-            is not finite, a zero axis, links that are not one tree, a ``<mimic>`` of a missing joint or in
-            a loop, an unknown tip).
+        ValueError: naming the file and the problem (unreadable, malformed or refused XML, unprocessed
+            xacro, a number that is not finite, a zero axis, links that are not one tree, a ``<mimic>`` of a
+            missing joint, in a loop or overflowing float32 along its chain, an unknown tip, ``tips=[]``).
+        TypeError: ``tips`` neither a link name nor a sequence of them; ``dtype`` not float32 or float64.
+
+    Warns:
+        URDFWarning: once per file, naming the elements and attributes URDF does not define where they
+            stand (an ``<origin>`` under a ``<link>``, an unknown tag, an extra attribute); they are ignored.
     """
     return KinematicTree(read_urdf(model_file(path_or_preset)), tips, root, learnable, dtype)
 
