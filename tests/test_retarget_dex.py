@@ -66,11 +66,11 @@ def test_the_benchmark_suite_runs_side_by_side():
     from fingerik_torch.benchmark import retarget
     from fingerik_torch.benchmark.run import parse_args
 
-    arguments = ["--suites", "retarget", "--retarget-configs", "hand16_dexpilot", "--retarget-frames", "8"]
+    arguments = ["--suites", "retarget", "--retarget-configs", "inspire_like_dexpilot", "--retarget-frames", "8"]
     suite = retarget.run(parse_args([*arguments, "--retarget-sequences", "1", "--quiet"]), ["cpu"])
     methods = {row["method"] for row in suite.rows if "method" in row}
     assert {"dex-retargeting online", "ours online (step)"} <= methods and not suite.skipped
     measures = {row["measure"] for row in suite.rows if "measure" in row}
     assert any(measure.startswith("DexPilot thumb-finger gap") for measure in measures)
     assert all(item["verdict"] in ("PASS", "FAIL") for item in suite.bars)
-    assert "| hand16_dexpilot | dex-retargeting online |" in suite.table
+    assert "| inspire_like_dexpilot | dex-retargeting online |" in suite.table
