@@ -32,10 +32,10 @@ Samples are independent and batched on the first axis, with no per-sample Python
 ``FLOAT_MAX_SAMPLES`` samples on the CPU go through the same iteration on NumPy floats instead,
 ``least_squares_floats``, where torch's per-op overhead would dominate); the one host
 synchronisation per iteration is the test whether any sample is still going (on the CPU, also whether a
-projection pass put a new joint on a bound). A sample stops when an accepted step lowers its cost by
-at most ``cost_tolerance`` relative, its projected gradient is within ``gradient_tolerance``, its step
-is within ``step_tolerance``, or mu reaches ``damping_max`` (a minimum to rounding): converged; or at
-``max_iterations``: not converged.
+projection pass put a new joint on a bound). A sample stops when a step changes its cost by at most
+``cost_tolerance`` relative (lowers it, or raises it by rounding at a minimum), its projected gradient
+is within ``gradient_tolerance``, its step is within ``step_tolerance``, or mu reaches ``damping_max``
+(a minimum to rounding): converged; or at ``max_iterations``: not converged.
 """
 
 from __future__ import annotations
@@ -302,7 +302,7 @@ def solve_least_squares(
             new_cost, new_gradient, new_normal, new_curvature = _evaluate(model, geometry, terms, candidate)
             accept = active & (new_cost < cost)
             tiny_step = (candidate - theta).abs().amax(-1) <= settings.step_tolerance
-            flat = accept & (cost - new_cost <= settings.cost_tolerance * cost)
+            flat = active & ((cost - new_cost).abs() <= settings.cost_tolerance * cost)
             stuck = active & ~accept & (damping >= settings.damping_max)
             theta = torch.where(accept[:, None], candidate, theta)
             cost = torch.where(accept, new_cost, cost)

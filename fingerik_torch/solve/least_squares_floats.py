@@ -30,6 +30,17 @@ __all__ = ["FloatTree", "float_tree", "solve_floats", "solve_few"]
 _cache: weakref.WeakKeyDictionary[KinematicTree, FloatTree] = weakref.WeakKeyDictionary()
 
 
+def _cross_matrices() -> np.ndarray:
+    matrices = np.zeros((3, 3, 3))
+    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):  # [v]x_ab = -eps_abc v_c
+        matrices[c, a, b], matrices[c, b, a] = -1.0, 1.0
+    return matrices.reshape(3, 9)
+
+
+_CROSS = _cross_matrices()
+"""``(3, 9)``: v @ _CROSS is [v]x ``(3, 3)`` flattened (the Levi-Civita symbol, [v]x_ab = -eps_abc v_c)."""
+
+
 @dataclass(frozen=True)
 class FloatTree:
     """A ``KinematicTree`` as float64 arrays, its n moving joints by depth (``Layout``).
@@ -136,15 +147,20 @@ class FloatTree:
         tips = (rotations[self.tip_frame] @ self.tip_offset[..., None])[..., 0] + positions[self.tip_frame]
         joints = rotations[:count]
         axes = (joints @ self.revolute_axis[..., None])[..., 0]  # (n, 3): R_j a_j, 0 for a prismatic joint
-        lever = tips[:, None, :] - positions[None, :count]  # (T, n, 3)
-        columns = np.cross(axes, lever) + (joints @ self.prismatic_axis[..., None])[..., 0]  # (T, n, 3)
-        return tips, columns * self.moves[..., None], axes
+        slides = (joints @ self.prismatic_axis[..., None])[..., 0]
+        skew = (axes @ _CROSS).reshape(count, 3, 3)  # [a_j]x
+        # a_j x (p_t - o_j) = [a_j]x p_t - a_j x o_j
+        turning = (skew.reshape(3 * count, 3) @ tips.T).reshape(count, 3, -1).transpose(2, 0, 1)  # (T, n, 3)
+        fixed = slides - (skew @ positions[:count, :, None])[..., 0]  # (n, 3)
+        return tips, (turning + fixed) * self.moves[..., None], axes
 
     def curvature(self, columns: np.ndarray, axes: np.ndarray, force: np.ndarray) -> np.ndarray:
         """``(D, D)`` sum_t force_t . d^2 p_t / dtheta^2: the second derivatives of the tips weighted by
         ``force`` ``(T, 3)``, from ``kinematics``' ``columns`` and ``axes``. For revolute i equal to or above
         j, d^2 p / dq_i dq_j = a_i x dp/dq_j, so force . (a_i x c_j) = a_i . (c_j x force); q = A theta + b."""
-        moment = np.cross(columns, force[:, None, :]).sum(0)  # (n, 3): sum_t c_tj x force_t
+        count = columns.shape[1]
+        skew = (force @ _CROSS).reshape(-1, 3)  # (T 3, 3): [force_t]x; c x f = c^T [f]x as a row
+        moment = columns.transpose(1, 0, 2).reshape(count, -1) @ skew  # (n, 3): sum_t c_tj x force_t
         upper = (axes @ moment.T) * self.above  # (n, n), i above or equal to j
         full = upper + upper.T - np.diag(np.diagonal(upper))
         return self.matrix.T @ full @ self.matrix
@@ -235,11 +251,13 @@ def _evaluate(
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    """``system^-1 rhs``, or None where ``system`` is not positive definite (its Cholesky factorization fails:
+    the test; one LU solve is then cheaper than two triangular solves through NumPy)."""
     try:
-        factor = np.linalg.cholesky(system)
+        np.linalg.cholesky(system)
     except np.linalg.LinAlgError:
         return None
-    return np.linalg.solve(factor.T, np.linalg.solve(factor, rhs))
+    return np.linalg.solve(system, rhs)
 
 
 def _step(
@@ -315,7 +333,7 @@ def solve_floats(
         new_cost, new_gradient, new_normal, new_curvature = _evaluate(tree, arrays, candidate, second)
         accept = new_cost < cost
         tiny_step = np.abs(candidate - theta).max(initial=0.0) <= settings.step_tolerance
-        flat = accept and cost - new_cost <= settings.cost_tolerance * cost
+        flat = abs(cost - new_cost) <= settings.cost_tolerance * cost
         stuck = not accept and damping >= settings.damping_max
         if accept:
             theta, cost, gradient, normal, curvature = candidate, new_cost, new_gradient, new_normal, new_curvature

@@ -30,7 +30,7 @@ class LeastSquaresSettings:
         damping_increase, damping_decrease: factors on mu after a rejected (> 1) / accepted (in (0, 1]) step.
         damping_min, damping_max: bounds of mu; a sample whose mu reaches ``damping_max`` stops (converged).
         max_iterations: steps per sample (0 returns the projected initial joints).
-        cost_tolerance: an accepted step that lowers the cost by at most this fraction ends a sample.
+        cost_tolerance: a step that changes the cost by at most this fraction (either way) ends a sample.
         gradient_tolerance: a projected gradient within this (cost per radian) ends a sample.
         step_tolerance: a step within this (radians) ends a sample.
         projection_passes: solves per step at most, each putting the joints that left their range on it.
