@@ -169,8 +169,8 @@ class CoupledChain(nn.Module):
         Its q is the angles flattened to ``(..., 2 F)`` (``joint_names``), its tips ``(..., F, 3)`` are
         the closed form's fingertips with z = 0: every finger's base sits at the origin, as in the closed form.
         """
+        from .model.fingers import finger_robot, hand_robot
         from .model.tree import KinematicTree
-        from .urdf.write import finger_robot, hand_robot
 
         source = f"{type(self).__name__}.to_tree()"
         if self.limits.dim() == 2:  # one finger
