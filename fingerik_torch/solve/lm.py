@@ -13,18 +13,21 @@ limits, so no iterate leaves them. The model splits into units (``structure``: f
 no joint), each with its own damping, step acceptance and convergence: a step of a unit is accepted
 when it lowers that unit's weighted residual, mu shrinks, else mu grows; a unit is done when its
 worst weighted tip is within the tolerance, or when its projected step falls below
-``step_tolerance`` or lowers its residual by rounding only (a constrained least-squares minimum:
-UNREACHABLE when above the tolerance).
+``step_tolerance`` or lowers every tip's residual by rounding only (a constrained least-squares minimum:
+LOCAL_MINIMUM when above the tolerance). A target is UNREACHABLE only where that is proven: some tip's
+target lies beyond its chain's greatest reach (``structure.reach_bounds``). Weights scale the residuals
+only: each unit's are divided by their largest, and a unit of several tips damps each joint on its own
+scale, so that no weight's size sets the damping or the stall test.
 
 The batch streams through a working set of ``chunk_size`` targets, laid out with the samples last:
 targets whose units are all done leave it (compaction) and queued ones join it when it falls to half,
 so the work follows the hard targets and a few slow ones never hold the rest; each target has
 ``max_iterations`` of its own. Restarts then draw new starts inside the limits for the units a start
-left unsolved, keeping each unit's best. The tips and the Jacobian come from one pass where the model
-offers one (``model.tips_and_entries``, ``protocol.JacobianEntries``: only the entries that are not
-structurally zero, samples last, as a ``KinematicTree`` gives them), else from ``model(q)`` and
-``model.jacobian``, or with ``jacobian="differences"`` forward differences of ``model(q)`` grouped by
-unit (``_differences``).
+left unsolved (``_restart``: batched rounds, each unit keeping its best). The tips and the Jacobian
+come from one pass where the model offers one (``model.tips_and_entries``, ``protocol.JacobianEntries``:
+only the entries that are not structurally zero, samples last, as a ``KinematicTree`` gives them), else
+from ``model(q)`` and ``model.jacobian``, or with ``jacobian="differences"`` forward differences of
+``model(q)`` grouped by unit (``_differences``).
 """
 
 from __future__ import annotations
