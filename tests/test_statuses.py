@@ -153,3 +153,40 @@ def test_huge_targets_get_an_answer():
     assert result.status.tolist() == [Status.UNREACHABLE] * 2
     assert bool(result.error.isfinite().all()) and float(result.error.min()) > 1e149
     assert not bool(result.theta.isnan().any())
+
+
+class _Recording:
+    """A whole-hand model that records torch's thread count whenever it is evaluated."""
+
+    def __init__(self, model):
+        self.model, self.seen = model, set()
+        self.dof, self.tip_names, self.joint_names = model.dof, model.tip_names, model.joint_names
+
+    @property
+    def limits(self):
+        return self.model.limits
+
+    def __call__(self, q):
+        self.seen.add(torch.get_num_threads())
+        return self.model(q)
+
+    def jacobian(self, q):
+        return self.model.jacobian(q)
+
+    def joints(self, q):
+        return self.model.joints(q)
+
+
+def test_a_call_runs_on_one_thread_and_restores_the_callers_setting():
+    recording = _Recording(load_hand("hand16"))
+    targets = recording.model(inside(recording.model, 4, seed=7))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert bool(solve_dls(recording, targets).solved.all())
+        assert recording.seen == {1} and torch.get_num_threads() == 2
+        with pytest.raises(TypeError, match=r"targets must be a torch\.Tensor"):
+            solve_dls(recording, targets.tolist())
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -33,7 +33,7 @@ from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
 from ..status import Status
 from .implicit import attach_implicit_gradient, needs_gradient
-from .lm import IMPROVEMENT, limits_in, model_extent, solve_model
+from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT, limits_in, model_extent, solve_model
 from .result import IKResult, default_tolerance
 from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats, tensor_of
 from .structure import random_inside
@@ -46,8 +46,9 @@ _constants_cache: dict[tuple, _FingerConstants] = {}
 _TURN = ((0.0, -1.0), (1.0, 0.0))  # R, the quarter turn: J = R M (``_planar_kinematics``)
 _DEFAULT_DAMPING = {"whole_hand": 1.0, "finger": 1e-3}
 SINGLE_THREAD_MAX = 1 << 14
-"""A CPU call with at most about this many targets runs on one torch thread (the caller's setting restored after
-it): its small kernels gain nothing from a second thread, and lose several times over on a loaded machine."""
+"""A CPU call that iterates at most about this many targets at once (a whole-hand model: its working set,
+``chunk_size``, whatever the batch) runs on one torch thread, the caller's setting restored after it: its small
+elementwise kernels gain nothing from a second thread and lose several times over on a loaded machine."""
 
 
 @dataclass(frozen=True)
@@ -185,7 +186,12 @@ def solve_dls(
     """
     settings = DLSSettings.of(settings, **options)
     threads = torch.get_num_threads()
-    few = isinstance(targets, Tensor) and targets.device.type == "cpu" and _batch_size(targets) <= SINGLE_THREAD_MAX
+    planar = hasattr(model, "event_shape") and hasattr(model, "check_targets")
+    # a whole-hand model iterates a working set of chunk_size targets at most, whatever the batch size
+    working = _batch_size(targets) if isinstance(targets, Tensor) else 0
+    if not planar:
+        working = min(working, settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"])
+    few = isinstance(targets, Tensor) and targets.device.type == "cpu" and working <= SINGLE_THREAD_MAX
     if few and threads > 1:
         torch.set_num_threads(1)
     try:
