@@ -16,7 +16,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from ..output import USAGE_ERROR, OneLineErrorParser, OutputError, discarded_note, output_files
-from . import benchmark, demo, draw, info, reproduce, solve, study
+from . import benchmark, demo, draw, info, reproduce, retarget, solve, study
 from .arguments import CommandError
 
 __all__ = ["COMMANDS", "USAGE_ERROR", "CommandError", "OneLineErrorParser", "build_parser", "main"]
@@ -28,18 +28,12 @@ Each command has its own --help. Bad input ends with one line on stderr and exit
 fails writes none of its files (earlier ones stay as they were)."""
 
 
-def _add_retarget_parser(commands: argparse._SubParsersAction) -> None:
-    from ..retarget.command import add_parser
-
-    add_parser(commands)
-
-
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     demo.add_parser,
     info.add_parser,
     draw.add_parser,
     solve.add_parser,
-    _add_retarget_parser,
+    retarget.add_parser,
     reproduce.add_parser,
     study.add_parser,
     benchmark.add_parser,

@@ -72,8 +72,8 @@ def _skeleton(keypoints: Any) -> Any:
     """The 21 keypoints as a model ``draw_hand`` draws: a link per keypoint joined to its parent keypoint."""
     import torch
 
-    from .frame import NUM_KEYPOINTS
-    from .human import KEYPOINT_NAMES
+    from ..retarget.frame import NUM_KEYPOINTS
+    from ..retarget.human import KEYPOINT_NAMES
 
     class Keypoints:
         name = "human keypoints"
@@ -106,8 +106,8 @@ def frames_figure(path: Path, retargeter: Any, human: np.ndarray, theta: np.ndar
     import torch
     from matplotlib import image
 
-    from ..model.draw import draw_hand
-    from ..reproduce.io import write_atomic
+    from ..draw import draw_hand
+    from ..output import write_atomic
 
     titles = [f"frame {frame}" for frame in frames]
     skeleton, poses = _skeleton(human)
@@ -123,7 +123,7 @@ def trajectories_figure(path: Path, names: Sequence[str], theta: np.ndarray, val
     """``path``: every joint of ``theta`` ``(F, D)`` against the frame, the frames not ``valid`` shaded."""
     from matplotlib.figure import Figure
 
-    from ..reproduce.io import save_figure
+    from ..output import save_figure
 
     figure = Figure(figsize=(10.0, 5.0), layout="constrained")
     axes = figure.add_subplot()
@@ -150,11 +150,10 @@ def run_retarget(args: argparse.Namespace) -> dict[str, Any]:
     """
     import torch
 
-    from ..reproduce.io import output_files, prepare_output_dir
-    from ..reproduce.progress import Progress
-    from .config import config_file
-    from .frame import to_operator_frame
-    from .retargeter import Retargeter
+    from ..output import Progress, output_files, prepare_output_dir
+    from ..retarget.config import config_file
+    from ..retarget.frame import to_operator_frame
+    from ..retarget.retargeter import Retargeter
 
     keypoints = read_keypoints(args.keypoints)
     overrides = {"regularization": args.regularization, "low_pass_alpha": args.low_pass_alpha}
@@ -250,7 +249,7 @@ def _weight(text: str) -> float:
 
 def retarget(args: argparse.Namespace) -> int:
     """The ``fingerik retarget`` subcommand."""
-    from ..cli import CommandError
+    from .arguments import CommandError
 
     try:
         summary = run_retarget(args)
