@@ -189,9 +189,9 @@ def _terms(terms: Sequence[object], sample: int, tips: int) -> list[_Term]:
             target, weight = (value[sample].detach().double().cpu().numpy() for value in (term.target, term.weight))
             spread = np.zeros((tips, task.shape[0]))
             groups = np.arange(task.shape[0])
-            np.add.at(spread, (task, groups), 1.0)
+            spread[task, groups] = 1.0  # one task and at most one origin per group
             if origin is not None:
-                np.add.at(spread, (origin, groups), -1.0)
+                spread[origin, groups] -= 1.0
             out.append(_Term(task, origin, target, weight, term.huber, term.per_coordinate, spread))
         elif isinstance(term, JointResidual):
             weight = torch.as_tensor(term.weight, dtype=torch.float64).detach().reshape(-1)
