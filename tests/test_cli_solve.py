@@ -194,3 +194,20 @@ def test_tips_chooses_the_finger_of_a_hand_file_for_planar_targets(tmp_path, cap
     assert np.allclose(solved, theta.numpy(), atol=1e-8)
     code, _, err = run(capsys, "solve", "hand", path, "--out", tmp_path / "o", "--tips", "index_tip,middle_tip")
     assert code == 2 and "--tips: N x 2 targets are for one planar finger" in err
+
+
+@pytest.mark.parametrize("argv, restarts", [((), None), (("--restarts", 3), 3)])
+def test_restarts_default_to_the_solvers(hand, tmp_path, capsys, monkeypatch, argv, restarts):
+    from fingerik_torch.cli import solve_job
+
+    seen = []
+    real = solve_job.solve_dls
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["restarts"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(solve_job, "solve_dls", spy)
+    np.save(tmp_path / "targets.npy", hand_targets(hand, 4))
+    code, out, _ = run(capsys, "solve", "coupled_hand", tmp_path / "targets.npy", "--out", tmp_path / "o", *argv)
+    assert code == 0 and summary(out) == expected(SOLVED=4) and seen == [restarts]

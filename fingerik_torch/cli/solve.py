@@ -69,7 +69,11 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--format", choices=("npy", "csv"), default=None, help="outputs (default: the targets')")
     parser.add_argument("--chunk", type=arguments.count(1), default=65_536, metavar="N", help="targets per chunk")
     parser.add_argument(
-        "--restarts", type=arguments.count(1), default=1, metavar="K", help="starts per target (default 1)"
+        "--restarts",
+        type=arguments.count(1),
+        default=None,
+        metavar="K",
+        help="starts per target at most (default: solve_dls's, 32 in rounds)",
     )
     parser.add_argument(
         "--tolerance", type=arguments.positive_float, default=None, metavar="M", help="SOLVED within, m"

@@ -30,9 +30,9 @@ import torch
 
 from ..finger import CoupledFinger
 from ..output import OutputFiles, Progress, output_files, prepare_output_dir
+from ..result import IKResult
 from ..solve.dls import solve_dls
 from ..solve.exact import solve_exact
-from ..solve.result import IKResult
 from ..spec import PRESETS
 from ..status import Status
 
@@ -56,7 +56,7 @@ class SolveJob:
     tips: Sequence[str] | None = None
     output_format: str | None = None  # "npy" or "csv"; None: the targets' format
     chunk: int = 65_536
-    restarts: int = 1
+    restarts: int | None = None  # None: solve_dls's default
     tolerance: float | None = None
     dtype: torch.dtype = torch.float64
     solver: str = "dls"
