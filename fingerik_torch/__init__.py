@@ -22,7 +22,7 @@ _LAZY = {
     "solve_online": "learn.online",
     "OnlineResult": "learn.online",
     "paper_trajectory": "learn.trajectory",
-    "IKResult": "solve.result",
+    "IKResult": "result",
     "solve_exact": "solve.exact",
     "solve_dls": "solve.dls",
     "AmortizedIK": "solve.amortized",

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 import fingerik_torch
 from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status, workspace
 from fingerik_torch.kinematics import fingertip, jacobian_determinant
+from fingerik_torch.result import IKResult, default_tolerance
 from fingerik_torch.solve.exact import ExactSettings, solve_exact
-from fingerik_torch.solve.result import IKResult, default_tolerance
 
 from conftest import BATCH_SHAPES, SPECS, cuda
 from strategies import finger_specs

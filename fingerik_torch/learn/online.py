@@ -34,7 +34,7 @@ from torch import Tensor
 
 from ..finger import CoupledChain
 from ..kinematics import fingertip, joint_angles, posture
-from ..solve.result import IKResult
+from ..result import IKResult
 from ..status import Status
 from .adaptive_lr import AdaptiveLR
 from .mlp import PaperMLP

@@ -37,8 +37,8 @@ from .._checks import check_points
 from ..finger import CoupledFinger
 from ..kinematics import fingertip
 from ..models import MODELS_DIR
+from ..result import IKResult
 from ..spec import FingerSpec, get_spec
-from .result import IKResult
 
 __all__ = ["AmortizedIK", "MODELS_DIR", "sample_reachable", "train_amortized"]
 

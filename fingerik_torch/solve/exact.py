@@ -52,10 +52,10 @@ from torch import Tensor
 from .. import kinematics, workspace
 from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
+from ..result import IKResult, default_tolerance
 from ..workspace.limits import Branches, along_the_limit, angle_slack, into_arc, resolve
 from .exact_scalar import ExactFloats, LimitFloats, solve_exact_floats
 from .implicit import attach_implicit_gradient, needs_gradient
-from .result import IKResult, default_tolerance
 from .scalar import SCALAR_MAX_TARGETS, PlanarFloats
 
 __all__ = ["solve_exact", "ExactSettings", "StretchTable", "stretch_table"]

@@ -39,14 +39,14 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from ..result import IKResult
 from ..status import Status
 from .implicit import attach_least_squares_gradient, needs_gradient
-from .result import IKResult
 from .spd import solve_spd
 from .structure import Structure, random_inside, reach_bounds, structure_of
 
 if TYPE_CHECKING:
-    from .dls import DLSSettings
+    from .dls_settings import DLSSettings
 
 __all__ = ["IMPROVEMENT", "MODEL_INTERFACE", "default_model_initial", "limits_in", "model_extent", "solve_model"]
 

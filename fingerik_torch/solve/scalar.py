@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 if TYPE_CHECKING:
-    from .dls import DLSSettings
+    from .dls_settings import DLSSettings
 
 __all__ = ["SCALAR_MAX_TARGETS", "PlanarFloats", "solve_planar_floats", "tensor_of"]
 
