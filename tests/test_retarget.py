@@ -371,3 +371,25 @@ def test_float_path_equals_the_batched_path(hand, monkeypatch):
         torch.testing.assert_close(alone.cost[0], batched.cost[sample], atol=1e-12, rtol=1e-6)
         assert alone.converged[0] == batched.converged[sample]
         assert alone.held[0].tolist() == batched.held[sample].tolist()
+
+
+@pytest.mark.parametrize("causal", [True, False])
+def test_second_order_steps_reach_gauss_newton_s_minimum_in_fewer_iterations(causal):
+    """Where the robot cannot match the human vectors (a bundled config on human-proportioned motion), the
+    second-order step (the kinematics' curvature added) ends every frame at a cost no higher than plain
+    Gauss-Newton's (to 1e-7 relative) in fewer iterations in all; one frame at a time (NumPy path) and
+    all frames at once (batched path)."""
+    from fingerik_torch.retarget.human import human_motion
+    from fingerik_torch.solve.least_squares import LeastSquaresSettings
+
+    keypoints = human_motion("mixed", 8, noise=0.001, seed=4).keypoints
+    results = {}
+    for second_order in (True, False):
+        settings = LeastSquaresSettings(second_order=second_order)
+        rt = Retargeter.from_dex_config("inspire_like_vector", regularization=0.0, settings=settings)
+        with torch.no_grad():
+            results[second_order] = rt.retarget(keypoints, causal=causal)
+    newton, gauss = results[True], results[False]
+    assert bool((newton.status == Status.SOLVED).all())
+    assert bool((newton.cost <= gauss.cost * (1 + 1e-7)).all())
+    assert int(newton.iterations.sum()) < int(gauss.iterations.sum())
