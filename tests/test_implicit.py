@@ -9,6 +9,7 @@ from torch.func import functional_call
 
 from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, Hand, load_hand
 from fingerik_torch.kinematics import fingertip_jacobian
+from fingerik_torch.solve import dls
 from fingerik_torch.solve.dls import solve_dls
 from fingerik_torch.solve.exact import solve_exact
 from fingerik_torch.solve.implicit import attach_implicit_gradient, solve_2x2
@@ -252,6 +253,24 @@ def _refusal_cases():
         "dls-hand": (lambda p: solve_dls(finger, p[None].expand(12, 2)).theta, point),  # the batched loop
         "dls-tree": (lambda p: solve_dls(tree, p).theta, tree(_inside(tree, 1, seed=5))[0]),
     }
+
+
+@pytest.mark.parametrize("transform", ["hessian", "jacfwd"])
+def test_a_refused_solve_leaves_nothing_behind_for_the_next(transform):
+    """A finger's constants first computed inside a transform are not kept: a later solve of the same geometry
+    (another finger object) differentiates normally."""
+    spec = FingerSpec("fresh", (0.0471, 0.0263, 0.0187), 0.71 + 0.01 * ["hessian", "jacfwd"].index(transform))
+    finger = CoupledFinger(spec)
+    point = finger(torch.tensor([0.3, 0.8], dtype=torch.float64))
+    solve = lambda p: solve_dls(finger, p).theta  # noqa: E731
+    refused = {"hessian": torch.func.hessian(lambda p: solve(p).sum()), "jacfwd": torch.func.jacfwd(solve)}
+    with pytest.raises(NotImplementedError):
+        refused[transform](point)
+    other = CoupledFinger(FingerSpec("locked", spec.lengths, spec.coupling, limits=((-1, 1), (0.8, 0.8))))
+    jacobian = torch.func.jacrev(lambda p: solve_dls(other, p).theta)(point)
+    dls._constants_cache.clear()
+    expected = torch.func.jacrev(lambda p: solve_dls(other, p).theta)(point)  # constants computed afresh
+    assert jacobian[1].eq(0).all() and jacobian[0].ne(0).any() and torch.equal(jacobian, expected)
 
 
 @pytest.mark.parametrize("case", ["exact", "dls", "dls-hand", "dls-tree"])
