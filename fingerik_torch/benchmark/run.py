@@ -15,8 +15,7 @@ from typing import Any
 
 import torch
 
-from ..cli import OneLineErrorParser
-from ..reproduce.io import output_files, write_text
+from ..output import OneLineErrorParser, output_files, write_text
 from . import SUITES
 from .common import Suite, attempt, finite, machine
 
