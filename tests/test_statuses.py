@@ -190,3 +190,28 @@ def test_a_call_runs_on_one_thread_and_restores_the_callers_setting():
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize(
+    "lengths, coupling",
+    [((0.05, 0.03, 0.02), 2.0), ((0.02, 0.05, 0.04), 0.3), ((0.03, 0.03, 0.06), 1.5), ((0.04, 0.01, 0.05), 0.0)],
+)
+@pytest.mark.parametrize("count", [3, 400], ids=["floats", "batched"])
+def test_planar_fk_inside_random_limits_is_never_unreachable(lengths, coupling, count):
+    """UNREACHABLE of the paper's fingers is the workspace inside the joint limits: a fingertip the finger reaches
+    inside its limits (odd geometries, theta2 up to 3 on lambda = 2) is never called unreachable."""
+    from fingerik_torch import CoupledFinger, FingerSpec
+
+    generator = torch.Generator().manual_seed(int(100 * coupling) + count)
+    for _ in range(3):
+        ends = torch.sort(torch.rand(2, 2, generator=generator, dtype=F64), dim=-1).values
+        limits = ((-2.0 + 3.0 * ends[0, 0], -2.0 + 3.0 * ends[0, 1]), (3.1 * ends[1, 0], 3.1 * ends[1, 1]))
+        finger = CoupledFinger(FingerSpec("odd", lengths, coupling, limits=limits))
+        lower, upper = finger.limits[..., 0].to(F64), finger.limits[..., 1].to(F64)
+        theta = lower + torch.rand(count, 2, generator=generator, dtype=F64) * (upper - lower)
+        if count > 3:
+            theta[0] = upper  # a corner: theta2 at its upper limit
+        status = solve_dls(finger, finger(theta)).status
+        assert not (status == Status.UNREACHABLE).any(), (limits, theta[status == Status.UNREACHABLE])
+    finger = CoupledFinger(FingerSpec("lambda2", lengths, coupling))
+    assert solve_dls(finger, finger(torch.tensor([[0.0, 3.0]] * count, dtype=F64))).status.ne(Status.UNREACHABLE).all()

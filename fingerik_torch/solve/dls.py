@@ -270,12 +270,7 @@ def _planar_kinematics(finger: Any, like: Tensor) -> Any:
 
 
 def _reachable(finger: Any, targets: Tensor) -> Tensor | None:
-    """``finger.is_reachable(targets)`` (with the cached reach for a ``CoupledChain``), or None."""
-    if isinstance(finger, CoupledChain):
-        constants = _FingerConstants.of(finger)
-        r_min, r_max = constants.r_min.to(targets.dtype), constants.r_max.to(targets.dtype)
-        distance = torch.linalg.vector_norm(targets, dim=-1)
-        return (distance >= r_min) & (distance <= r_max) & targets.isfinite().all(-1)
+    """``finger.is_reachable(targets)`` (the workspace inside the joint limits), or None where it has none."""
     return finger.is_reachable(targets) if hasattr(finger, "is_reachable") else None
 
 
@@ -316,8 +311,8 @@ def _solve_floats(
     constants = _FingerConstants.of(finger)
     limits = finger.limits.reshape(-1, 2, 2).tolist()
     fingers = [
-        PlanarFloats(l1, l2, l3, coupling, (tuple(lim[0]), tuple(lim[1])), singular, r_min, r_max)
-        for (l1, l2, l3, coupling, singular, r_min, r_max), lim in zip(constants.floats, limits, strict=True)
+        PlanarFloats(l1, l2, l3, coupling, (tuple(lim[0]), tuple(lim[1])), *rest)
+        for (l1, l2, l3, coupling, *rest), lim in zip(constants.floats, limits, strict=True)
     ]
     starts = [None] * (targets.numel() // 2) if initial is None else initial.reshape(-1, 2).tolist()
     thetas, errors, counts, statuses = [], [], [], []
@@ -337,14 +332,15 @@ def _solve_floats(
         thetas += (theta1, theta2)
         errors.append(error)
         counts.append(iterations)
-        distance = math.hypot(x, y)
         if error <= tolerance:
             statuses.append(Status.SOLVED)
-        elif not model.r_min <= distance <= model.r_max:
-            statuses.append(Status.UNREACHABLE)
         else:
             statuses.append(Status.LOCAL_MINIMUM if stalled else Status.NOT_CONVERGED)
     dtype, device, shape = targets.dtype, targets.device, targets.shape[:-1]
+    status = tensor_of(statuses, torch.int8, shape, device)
+    unsolved = (status == Status.LOCAL_MINIMUM) | (status == Status.NOT_CONVERGED)
+    if bool(unsolved.any()):  # proven outside the workspace inside the limits
+        status.masked_fill_(unsolved & ~finger.is_reachable(targets), Status.UNREACHABLE)
     theta = tensor_of(thetas, dtype, targets.shape, device)
     if dtype != torch.float64:  # rounded inside the limits, and the error of the theta returned
         theta = _project(theta, *_limits(finger, theta))
@@ -353,7 +349,7 @@ def _solve_floats(
         theta,
         tensor_of(errors, dtype, shape, device),
         tensor_of(counts, torch.int32, shape, device),
-        tensor_of(statuses, torch.int8, shape, device),
+        status,
     )
 
 
