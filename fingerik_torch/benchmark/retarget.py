@@ -14,7 +14,9 @@ hand) the rows are:
 * quality, both causal on the same sequence, filters off: with the temporal term off in both
   (``regularization=0``, dex's ``normal_delta=0``) each frame's vector cost, evaluated for both answers
   by dex-retargeting's own objective function (so the measure is neither solver's report): the share of
-  frames where ours is at most dex's (relative 1e-6) and the mean ratio; with the configs' defaults the
+  frames where ours is at most dex's (relative 1e-6), the same against dex's answer clamped into the URDF's
+  limits (dex-retargeting widens each by 1e-3 rad, so its raw answer solves a looser problem), and the mean
+  cost; with the configs' defaults the
   mean vector error |v_robot - s v_human| and the smoothness, mean |q_f+1 - 2 q_f + q_f-1|; for
   DexPilot configs, on a pinching sequence, the mean robot thumb-to-finger gap on the frames where the
   human holds a pinch (measured by this project's FK of either answer).
@@ -250,8 +252,15 @@ def measure_quality(name: str, rt: Any, dex: DexRetargeting | None, sequence: An
         ours = np.array([dex_free.cost(frame, q) for frame, q in zip(frames, our_qpos, strict=True)])
         theirs = np.array([dex_free.cost(frame, q) for frame, q in zip(frames, dex_qpos, strict=True)])
         share = float(np.mean(ours <= theirs * (1 + 1e-6) + 1e-12))
+        # dex-retargeting widens every joint limit by 1e-3 rad: its answer clamped into the URDF's limits is the
+        # one that solves the same bounded problem as ours
+        lower, upper = free.limits.T
+        clamped = dex_from_theta(free, dex_free, theta_from_dex(free, dex_free, dex_qpos).clamp(lower, upper))
+        theirs_clamped = np.array([dex_free.cost(frame, q) for frame, q in zip(frames, clamped, strict=True)])
+        share_clamped = float(np.mean(ours <= theirs_clamped * (1 + 1e-6) + 1e-12))
         results += [
             Quality(name, "share of frames with cost <= dex's (regularization 0)", share, None),
+            Quality(name, "share of frames with cost <= dex's clamped into the limits", share_clamped, None),
             Quality(name, "mean vector cost (regularization 0)", float(ours.mean()), float(theirs.mean())),
         ]
     if isinstance(rt.objective, (VectorObjective, DexPilotObjective)):
@@ -295,7 +304,8 @@ def verdicts(rows: list[Row], quality: list[Quality]) -> list[dict[str, str]]:
         bars += [bar(names[0], value, row.speedup >= need), bar(names[1], value, row.speedup >= aim)]
     for q in quality:
         if q.measure.startswith("share"):
-            bars.append(bar(f"{q.config}: cost <= dex's on >= 90% of frames", f"{q.ours:.0%}", q.ours >= SHARE_BAR))
+            what = q.measure.removeprefix("share of frames with ")
+            bars.append(bar(f"{q.config}: {what} on >= 90% of frames", f"{q.ours:.0%}", q.ours >= SHARE_BAR))
         elif q.measure.startswith("mean vector cost") and q.dex is not None:
             bars.append(bar(f"{q.config}: mean cost lower than dex's", f"{q.ours:.3g} vs {q.dex:.3g}", q.ours < q.dex))
         elif q.measure.startswith("mean vector error") and q.dex is not None:
