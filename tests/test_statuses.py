@@ -215,3 +215,17 @@ def test_planar_fk_inside_random_limits_is_never_unreachable(lengths, coupling, 
         assert not (status == Status.UNREACHABLE).any(), (limits, theta[status == Status.UNREACHABLE])
     finger = CoupledFinger(FingerSpec("lambda2", lengths, coupling))
     assert solve_dls(finger, finger(torch.tensor([[0.0, 3.0]] * count, dtype=F64))).status.ne(Status.UNREACHABLE).all()
+
+
+def test_no_restart_is_spent_beside_a_target_just_off_the_workspace():
+    """A target moved a micrometre off the reachable surface stalls at its least-squares minimum: LOCAL_MINIMUM
+    from the first start, which no restart can lower, so the default restarts leave it as one start does."""
+    hand = load_hand("coupled_hand")
+    lower, upper = hand.limits.T
+    uniform = torch.rand(4, hand.dof, generator=torch.Generator().manual_seed(1), dtype=F64)
+    targets = hand(lower + (0.1 + 0.8 * uniform) * (upper - lower)) + 1e-6
+    options = {"tolerance": 1e-13, "max_iterations": 200}
+    once, default = solve_dls(hand, targets, restarts=1, **options), solve_dls(hand, targets, **options)
+    assert (once.status == Status.LOCAL_MINIMUM).all() and (default.status == Status.LOCAL_MINIMUM).all()
+    assert torch.equal(default.iterations, once.iterations) and torch.equal(default.theta, once.theta)
+    assert (once.error < 1e-5).all()

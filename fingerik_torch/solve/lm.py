@@ -375,6 +375,7 @@ def _restart(
     restarts: int,
     generator: torch.Generator,
     proven: Tensor,
+    near: float,
 ) -> _Outcome:
     """Up to ``restarts - 1`` new starts inside the limits for the units left unsolved, each unit keeping its
     best: SOLVED first, then the lowest weighted residual.
@@ -382,13 +383,17 @@ def _restart(
     The starts come in rounds, each giving every unit still unsolved 8, 16, ... starts at once (one batched
     run whatever their number). A unit proven unreachable (``proven`` ``(C, N)``) is not restarted, and a unit
     stops once ``settings.restart_patience`` starts in a row have not lowered its best residual (by more than
-    ``IMPROVEMENT``): an unreachable target that no bound proves so stops after a few rounds.
+    ``IMPROVEMENT``): an unreachable target that no bound proves so stops after a few rounds. A unit that
+    stalled within ``near`` metres of its targets, but not within a rounding's ``_ROUNDED`` tolerances, is not
+    restarted: it rests at the least-squares minimum beside a target just off the workspace (a trapped start
+    misses by a link's length, not a hair).
     """
     stale = torch.zeros_like(proven, dtype=torch.int32)  # (C, N) starts in a row without improvement
     capped = replace(settings, max_iterations=min(settings.restart_iterations, settings.max_iterations))
     used, fan = 1, _FIRST_FAN
     while used < restarts and settings.max_iterations:
         unsolved = (best.error > tolerance) & ~proven & (stale < settings.restart_patience)  # (C, N)
+        unsolved &= ~(best.stalled & (best.error > _ROUNDED * tolerance) & (best.error <= near))
         columns = unsolved.any(0).nonzero()[:, 0]
         if columns.numel() == 0:
             break
@@ -424,6 +429,10 @@ def _restart(
 
 
 IMPROVEMENT = 1e-6
+NEAR_MINIMUM = 1e-4
+"""A unit that stalls within this fraction of the model's extent of its targets is not restarted (``_restart``)."""
+_ROUNDED = 100.0
+"""A unit stalled within this many tolerances (float32 rounding under uneven weights) is still restarted."""
 _FIRST_FAN = 8
 """Starts per unsolved unit in the first round of restarts: one batched run of a few more columns costs about
 as much as one of fewer, and most units are solved by then."""
@@ -598,8 +607,9 @@ def solve_model(
             local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
             outcome = _run(model, local, structure, start, settings, tolerance, chunk, initial is None)
             local_proven = proven if every else proven[:, columns]
+            near = max(tolerance, NEAR_MINIMUM * (model_extent(model) or 0.0))
             outcome = _restart(
-                model, local, structure, outcome, settings, tolerance, chunk, restarts, generator, local_proven
+                model, local, structure, outcome, settings, tolerance, chunk, restarts, generator, local_proven, near
             )
             theta[:, columns], iterations[columns] = outcome.theta, outcome.iterations
             distance[:, columns] = outcome.distance
