@@ -297,3 +297,15 @@ def test_status_names_in_the_result():
     assert result.counts() == {"SOLVED": 1, "UNREACHABLE": 1, "INVALID": 1, "NOT_CONVERGED": 0, "LOCAL_MINIMUM": 0}
     assert f"{Status.UNREACHABLE}" == str(Status.UNREACHABLE) == "UNREACHABLE"
     assert "metres" in Status.UNREACHABLE.explanation
+
+
+@pytest.mark.parametrize("count", [1, 40], ids=["floats", "batched"])
+def test_a_joint_held_at_its_limit_lets_the_other_converge(count):
+    """A target just beyond the reach left by theta2 >= 0.3: the nearest posture rests theta2 on its limit, and
+    theta1 converges to the target's ray (the active set), well inside the iteration budget."""
+    finger = CoupledFinger(FingerSpec("bounded", INDEX.lengths, INDEX.coupling, limits=((-3, 3), (0.3, 3.0))))
+    tip = finger(torch.tensor([0.2, 0.3], dtype=torch.float64))
+    targets = (tip * (1 + 1e-5 / tip.norm())).expand(count, 2)
+    result = solve_dls(finger, targets, max_iterations=500)
+    assert (result.status == Status.UNREACHABLE).all() and (result.iterations < 250).all()
+    assert torch.allclose(result.theta, torch.tensor([0.2, 0.3], dtype=torch.float64), rtol=0, atol=1e-9)

@@ -234,16 +234,26 @@ def default_initial(finger: Any, targets: Tensor) -> Tensor:
     return _project(torch.stack((theta1, theta2), dim=-1), lower, upper)
 
 
-def _damped_step(matrix: Tensor, residual: Tensor, damping: Tensor, turn: Tensor) -> Tensor:
+def _damped_step(
+    matrix: Tensor, residual: Tensor, damping: Tensor, turn: Tensor, bounds: tuple[Tensor, Tensor, Tensor] | None
+) -> Tensor:
     """``-(J^T J + mu s I)^-1 J^T r`` ``(..., 2)`` in closed form from M = R^T J (``_planar_kinematics``)
-    and ``turn`` = R, s = trace(J^T J) / 2 + eps."""
+    and ``turn`` = R, s = trace(J^T J) / 2 + eps. With ``bounds`` (theta, lower, upper), a joint at a limit
+    whose descent leads outward is held and the other takes its own damped step (the active set)."""
     normal = matrix.mT @ matrix  # J^T J = M^T M
-    g0, g1 = ((residual @ turn)[..., None, :] @ matrix)[..., 0, :].unbind(-1)  # J^T r = M^T (R^T r)
+    gradient = ((residual @ turn)[..., None, :] @ matrix)[..., 0, :]  # J^T r = M^T (R^T r)
+    g0, g1 = gradient.unbind(-1)
     a, b, c = normal[..., 0, 0], normal[..., 0, 1], normal[..., 1, 1]
     shift = damping * (0.5 * (a + c) + torch.finfo(a.dtype).eps)
     a, c = a + shift, c + shift
     determinant = a * c - b * b  # > 0
-    return torch.stack((b * g1 - c * g0, b * g0 - a * g1), dim=-1) / determinant[..., None]
+    step = torch.stack((b * g1 - c * g0, b * g0 - a * g1), dim=-1) / determinant[..., None]
+    if bounds is None:
+        return step
+    theta, lower, upper = bounds
+    held = ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))  # (..., 2)
+    own = -gradient / torch.stack((a, c), dim=-1)
+    return torch.where(held, 0.0, torch.where(held.any(-1, keepdim=True), own, step))
 
 
 def _planar_kinematics(finger: Any, like: Tensor) -> Any:
@@ -435,7 +445,8 @@ class _PlanarRun:
         for _ in range(settings.max_iterations):
             if not bool(active.any()):
                 break
-            candidate = theta + _damped_step(matrix, residual, damping, turn)
+            bounds = (theta, self.lower, self.upper) if self.bounded else None
+            candidate = theta + _damped_step(matrix, residual, damping, turn, bounds)
             if self.bounded:
                 candidate = _project(candidate, self.lower, self.upper)
             candidate_tips, candidate_matrix = self.kinematics(candidate)

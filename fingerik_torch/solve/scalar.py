@@ -104,8 +104,14 @@ def solve_planar_floats(
         g0, g1 = j00 * r0 + j10 * r1, j01 * r0 + j11 * r1
         shift = damping * (0.5 * (a + c) + _EPS)
         a, c = a + shift, c + shift
-        determinant = a * c - b * b
-        step1, step2 = (b * g1 - c * g0) / determinant, (b * g0 - a * g1) / determinant
+        (lo1, hi1), (lo2, hi2) = finger.limits
+        held1 = (theta1 <= lo1 and g0 > 0.0) or (theta1 >= hi1 and g0 < 0.0)  # descent leads out: held
+        held2 = (theta2 <= lo2 and g1 > 0.0) or (theta2 >= hi2 and g1 < 0.0)
+        if held1 or held2:  # the free joint's own damped step
+            step1, step2 = (0.0 if held1 else -g0 / a), (0.0 if held2 else -g1 / c)
+        else:
+            determinant = a * c - b * b
+            step1, step2 = (b * g1 - c * g0) / determinant, (b * g0 - a * g1) / determinant
         candidate1, candidate2 = finger.project(theta1 + step1, theta2 + step2)
         tip_x, tip_y, candidate_jacobian = finger.tip_and_jacobian(candidate1, candidate2)
         c0, c1 = tip_x - x, tip_y - y
