@@ -13,9 +13,10 @@ def run(args: argparse.Namespace) -> int:
     from ..urdf.info import hand_info
 
     try:
-        print(hand_info(args.model, tips=args.tips))
+        text = hand_info(args.model, tips=args.tips)
     except (ValueError, OSError) as error:
         raise CommandError(f"cannot load the model {args.model!r}: {error}".replace("\n", " ")) from None
+    print(text)
     return 0
 
 
