@@ -287,7 +287,7 @@ def measure_quality(name: str, rt: Any, dex: DexRetargeting | None, sequence: An
 
 
 def verdicts(rows: list[Row], quality: list[Quality]) -> list[dict[str, str]]:
-    """The issue's bars: speed (online and offline on the CPU against dex-retargeting) and quality."""
+    """The bars: speed (online and offline on the CPU against dex-retargeting) and quality."""
     bars = []
 
     def slowest(prefix: str) -> Row | None:
