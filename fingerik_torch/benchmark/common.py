@@ -14,6 +14,8 @@ from typing import Any, TypeVar
 
 import torch
 
+from ..urdf import model_file
+
 Result = TypeVar("Result")
 
 HANDS = (
@@ -33,6 +35,7 @@ __all__ = [
     "Suite",
     "attempt",
     "bar",
+    "check_hands",
     "coupling_of",
     "finite",
     "joints_within_limits",
@@ -69,6 +72,16 @@ def attempt(skipped: list[dict[str, str]], label: str, call: Callable[[], Result
         skipped.append({"method": label, "error": f"{type(error).__name__}: {error}"})
         print(f"benchmark: skipping {label}: {skipped[-1]['error']}", file=sys.stderr, flush=True)
         return None
+
+
+def check_hands(hands: list[str]) -> str | None:
+    """The problem with the first of ``hands`` (bundled names or URDF paths) that is not a model file, or None."""
+    for hand in hands:
+        try:
+            model_file(hand)
+        except ValueError as error:
+            return str(error)
+    return None
 
 
 def coupling_of(model: Any) -> tuple[torch.Tensor, torch.Tensor]:

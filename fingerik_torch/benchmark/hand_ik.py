@@ -41,7 +41,18 @@ from ..model.tree import KinematicTree
 from ..solve.dls import solve_dls
 from ..solve.exact import solve_exact
 from ..urdf import load_hand, model_file
-from .common import HANDS, Suite, attempt, bar, coupling_of, joints_within_limits, rate, synchronize, time_call
+from .common import (
+    HANDS,
+    Suite,
+    attempt,
+    bar,
+    check_hands,
+    coupling_of,
+    joints_within_limits,
+    rate,
+    synchronize,
+    time_call,
+)
 
 TITLE = "whole-hand IK: solve_dls against the pytorch-kinematics route"
 DEFAULT_SIZES = (1_000, 10_000, 100_000)
@@ -313,12 +324,7 @@ def check_arguments(args: argparse.Namespace) -> str | None:
         )
     if not (math.isfinite(args.hand_ik_tolerance) and args.hand_ik_tolerance > 0):
         return f"--hand-ik-tolerance must be a finite number > 0, got {args.hand_ik_tolerance}"
-    for hand in args.hand_ik_hands:
-        try:
-            model_file(hand)
-        except ValueError as error:
-            return str(error)
-    return None
+    return check_hands(args.hand_ik_hands)
 
 
 Solver = Callable[[Tensor], tuple[Tensor, Tensor, float]]  # targets -> (joints, iterations, own SOLVED rate)

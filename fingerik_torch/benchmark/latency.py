@@ -39,7 +39,7 @@ from torch import Tensor
 from ..model.tree import KinematicTree
 from ..solve.dls import solve_dls
 from ..urdf import load_hand, model_file
-from .common import HANDS, Suite, attempt, bar, coupling_of, joints_within_limits, machine, time_call
+from .common import HANDS, Suite, attempt, bar, check_hands, coupling_of, joints_within_limits, machine, time_call
 from .hand_ik import PytorchKinematicsRoute, targets_of
 
 TITLE = "one target at a time: solve_dls against a Pinocchio damped-least-squares loop and the pytorch-kinematics route"
@@ -376,9 +376,4 @@ def check_arguments(args: argparse.Namespace) -> str | None:
         return "--latency-frames, --latency-targets, --latency-route-calls and --latency-iterations must be >= 1"
     if not (math.isfinite(args.latency_tolerance) and args.latency_tolerance > 0):
         return f"--latency-tolerance must be a finite number > 0, got {args.latency_tolerance}"
-    for hand in args.latency_hands:
-        try:
-            model_file(hand)
-        except ValueError as error:
-            return str(error)
-    return None
+    return check_hands(args.latency_hands)

@@ -43,14 +43,23 @@ def seed(text: str) -> int:
     return value
 
 
-def positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
+def number(accept: Callable[[float], bool], expected: str) -> Callable[[str], float]:
+    """A parser of a number that ``accept`` takes; any other is refused as not ``expected``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    parse.__name__ = expected
+    return parse
+
+
+positive_float = number(lambda value: math.isfinite(value) and value > 0.0, "a finite number > 0")
 
 
 def fingers(text: str) -> tuple[str, ...]:

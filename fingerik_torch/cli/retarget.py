@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from .arguments import number
+
 __all__ = ["RetargetInputError", "add_parser", "read_keypoints", "run_retarget"]
 
 CHUNK = 256
@@ -34,6 +36,8 @@ PREVIEW_FRAMES = 4
 """Frames drawn in ``frames.png``."""
 MEDIAPIPE_PARENTS = (None, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19)
 """The parent keypoint of each of the 21 (the skeleton drawn for the human hand)."""
+_FRACTION = number(lambda value: 0.0 < value <= 1.0, "a number in (0, 1] (1: no filter)")
+_WEIGHT = number(lambda value: math.isfinite(value) and value >= 0.0, "a finite number >= 0 (0: no temporal term)")
 
 
 class RetargetInputError(ValueError):
@@ -227,26 +231,6 @@ def run_retarget(args: argparse.Namespace) -> dict[str, Any]:
     return summary
 
 
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1] (1: no filter), got {text!r}")
-    return value
-
-
-def _weight(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0.0):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0 (0: no temporal term), got {text!r}")
-    return value
-
-
 def retarget(args: argparse.Namespace) -> int:
     """The ``fingerik retarget`` subcommand."""
     from .arguments import CommandError
@@ -284,7 +268,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         "--landmarks", action="store_true", help="the keypoints are MediaPipe world landmarks: to the operator frame"
     )
     parser.add_argument("--hand", choices=("right", "left"), default="right", help="the hand of --landmarks")
-    parser.add_argument("--regularization", type=_weight, default=None, metavar="W", help="the temporal weight")
-    parser.add_argument("--low-pass-alpha", type=_fraction, default=None, metavar="A", help="output filter (1: none)")
+    parser.add_argument("--regularization", type=_WEIGHT, default=None, metavar="W", help="the temporal weight")
+    parser.add_argument("--low-pass-alpha", type=_FRACTION, default=None, metavar="A", help="output filter (1: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(run=retarget, writes_files=True)
