@@ -12,17 +12,23 @@ from torch import Tensor, nn
 from . import kinematics, workspace
 from ._checks import check_conversion, check_points, check_storage_dtype
 from .geometry import LowerBounded
+from .model.protocol import PlanarClosedForm
 from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
 from .workspace.limits import distance_to_workspace
 
 if TYPE_CHECKING:
+    from .model.description import Robot
     from .model.tree import KinematicTree
 
 __all__ = ["CoupledChain", "CoupledFinger", "Hand"]
 
+_UNBOUNDED = (-math.inf, math.inf)
+
 
 class Fixed(nn.Module):
     """A constant tensor held as a buffer, the non-learnable twin of ``LowerBounded``."""
+
+    value: Tensor
 
     def __init__(self, value: Tensor) -> None:
         super().__init__()
@@ -32,34 +38,52 @@ class Fixed(nn.Module):
         return self.value
 
 
-def _limits_tensor(specs: Sequence[FingerSpec], dtype: torch.dtype) -> Tensor:
-    unbounded = ((-math.inf, math.inf), (-math.inf, math.inf))
-    return torch.tensor([spec.limits or unbounded for spec in specs], dtype=dtype)  # (F, 2, 2)
+def _joint_limits(specs: Sequence[FingerSpec], dtype: torch.dtype) -> Tensor:
+    """``(D, 2)``, D = 2 F: (lower, upper) of theta1 and theta2 of each finger in turn, +-inf where none."""
+    rows = [row for spec in specs for row in (spec.limits or (_UNBOUNDED, _UNBOUNDED))]
+    return torch.tensor(rows, dtype=dtype).reshape(2 * len(specs), 2)
 
 
-class CoupledChain(nn.Module):
-    """Kinematics shared by one coupled finger and by F of them side by side.
+class CoupledChain(nn.Module, PlanarClosedForm):
+    """Kinematics shared by one coupled finger and by F of them side by side: a ``KinematicModel`` with the
+    paper's closed forms (``PlanarClosedForm``).
 
     Subclasses fix ``event_shape``: ``(2,)`` for a finger, ``(F, 2)`` for a hand. The geometry has
     the shape of the fingers, ``lengths`` ``(*fingers, 3)`` and ``coupling`` ``(*fingers)``, and is
     cast to the dtype of each input, so a float64 finger serves float32 and float64 callers.
+
+    Attributes:
+        names: the F finger names.
+        dof: D = 2 F independent joints, ``joint_names`` ``<name>_mcp`` and ``<name>_pip`` of each finger.
+        full_joint_names: ``<name>_mcp``, ``<name>_pip`` and ``<name>_dip`` of each finger.
+        tip_names: ``<name>_tip`` of each finger; ``link_names`` the links of ``to_tree()``.
+        limits: ``(D, 2)`` (lower, upper) of theta1 and theta2 of each finger in turn, +-inf where none
+            (``limits.reshape(*event_shape, 2)`` per finger).
     """
 
     event_shape: tuple[int, ...]
+    limits: Tensor
+    link_lengths: LowerBounded | Fixed
+    joint_coupling: LowerBounded | Fixed
 
     def __init__(self, specs: Sequence[FingerSpec], learnable: bool, dtype: torch.dtype, squeeze: bool) -> None:
         super().__init__()
         check_storage_dtype(dtype)
         lengths = torch.tensor([spec.lengths for spec in specs], dtype=dtype)  # (F, 3)
         coupling = torch.tensor([spec.coupling for spec in specs], dtype=dtype)  # (F,)
-        limits = _limits_tensor(specs, dtype)  # (F, 2, 2)
         if squeeze:
-            lengths, coupling, limits = lengths[0], coupling[0], limits[0]
+            lengths, coupling = lengths[0], coupling[0]
+        self.event_shape = (2,) if squeeze else (len(specs), 2)
         self.names = tuple(spec.name for spec in specs)
+        self.dof = 2 * len(specs)
+        self.joint_names = tuple(f"{name}_{joint}" for name in self.names for joint in ("mcp", "pip"))
+        self.full_joint_names = tuple(f"{name}_{joint}" for name in self.names for joint in ("mcp", "pip", "dip"))
+        self.tip_names = tuple(f"{name}_tip" for name in self.names)
         self._has_limits = tuple(spec.limits is not None for spec in specs)
         self.link_lengths = LowerBounded(lengths, 0.0) if learnable else Fixed(lengths)
         self.joint_coupling = LowerBounded(coupling, -1.0) if learnable else Fixed(coupling)
-        self.register_buffer("limits", limits)
+        self.register_buffer("limits", _joint_limits(specs, dtype))
+        self.link_names = self._robot(list(specs)).links
 
     def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> CoupledChain:
         check_conversion(fn, type(self).__name__)  # .half() and .bfloat16() are refused like dtype=torch.float16
@@ -87,6 +111,10 @@ class CoupledChain(nn.Module):
     def geometry(self, like: Tensor) -> tuple[Tensor, Tensor]:
         """``(lengths, coupling)`` in ``like``'s dtype (differentiable when learnable)."""
         return self.lengths.to(like.dtype), self.coupling.to(like.dtype)
+
+    def _finger_limits(self) -> Tensor:
+        """``limits`` per finger, ``(*fingers, 2, 2)``: rows theta1, theta2, columns lower, upper."""
+        return self.limits.reshape(*self.event_shape, 2)
 
     def check_theta(self, theta: object) -> Tensor:
         return check_points(theta, "theta", self.event_shape, "(theta1, theta2)", self.device)
@@ -130,7 +158,7 @@ class CoupledChain(nn.Module):
     def reach(self) -> tuple[Tensor, Tensor]:
         """``(r_min, r_max)`` in metres: the distances the fingertip reaches with theta2 inside its limits
         (``workspace.theta2_domain``; without limits theta2 in [-pi, pi]), differentiable in the geometry."""
-        return workspace.reach(self.lengths, self.coupling, limits=self.limits)
+        return workspace.reach(self.lengths, self.coupling, limits=self._finger_limits())
 
     def is_reachable(self, targets: Tensor, tolerance: float = 0.0) -> Tensor:
         """Boolean ``(..., *event_shape[:-1])``: the target lies within ``tolerance`` of the workspace inside the
@@ -146,22 +174,19 @@ class CoupledChain(nn.Module):
         distance = torch.linalg.vector_norm(targets, dim=-1)
         slack = tolerance + 8.0 * torch.finfo(targets.dtype).eps * r_max  # the rounding of an FK output
         reachable = (distance >= r_min - slack) & (distance <= r_max + slack) & targets.isfinite().all(-1)
-        turn = self.limits[..., 0, 1] - self.limits[..., 0, 0]
-        if bool((turn < 2.0 * math.pi).any()) and bool(reachable.any()):
+        lower, upper = self.limits[0::2].unbind(-1)  # theta1 of each finger
+        if bool((upper - lower < 2.0 * math.pi).any()) and bool(reachable.any()):
             geometry = (self.lengths.reshape(-1, 3), self.coupling.reshape(-1), self.limits.reshape(-1, 2, 2))
             reachable &= distance_to_workspace(*geometry, targets) <= slack
         return reachable
 
     # the same finger as a tree -----------------------------------------------------------------
-    @property
-    def joint_names(self) -> tuple[str, ...]:
-        """The independent joints, ``<name>_mcp`` and ``<name>_pip`` of each finger (as in its URDF)."""
-        return tuple(f"{name}_{joint}" for name in self.names for joint in ("mcp", "pip"))
-
-    @property
-    def tip_names(self) -> tuple[str, ...]:
-        """The fingertip links, ``<name>_tip`` of each finger."""
-        return tuple(f"{name}_tip" for name in self.names)
+    def frames(self, theta: Tensor) -> Tensor:
+        """Poses ``(..., L, 4, 4)`` of the links of ``to_tree()`` (``link_names``), for drawing: from a snapshot of
+        the geometry, differentiable in theta only."""
+        theta = self.check_theta(theta)
+        batch = theta.shape[: theta.dim() - len(self.event_shape)]
+        return self.to_tree().frames(theta.reshape(*batch, self.dof))
 
     def to_tree(self, learnable: bool = False) -> KinematicTree:
         """The equivalent ``KinematicTree`` (a snapshot of the current geometry), in 3-D.
@@ -169,25 +194,29 @@ class CoupledChain(nn.Module):
         Its q is the angles flattened to ``(..., 2 F)`` (``joint_names``), its tips ``(..., F, 3)`` are
         the closed form's fingertips with z = 0: every finger's base sits at the origin, as in the closed form.
         """
-        from .model.fingers import finger_robot, hand_robot
         from .model.tree import KinematicTree
 
-        source = f"{type(self).__name__}.to_tree()"
-        if self.limits.dim() == 2:  # one finger
-            robot = finger_robot(self._spec(()), source)
-        else:
-            robot = hand_robot([self._spec((i,)) for i in range(len(self.names))], 0.0, source)
+        robot = self._robot([self._spec(finger) for finger in range(len(self.names))])
         return KinematicTree(robot, learnable=learnable, dtype=self.limits.dtype).to(self.device)
 
-    def _spec(self, index: tuple[int, ...]) -> FingerSpec:
-        lengths, coupling, limits = (value.detach()[index] for value in (self.lengths, self.coupling, self.limits))
-        finger = index[0] if index else 0
-        has_limits = self._has_limits[finger]
+    def _robot(self, specs: list[FingerSpec]) -> Robot:
+        """The description of ``specs`` as this model's tree: one finger, or a hand of them at z = 0."""
+        from .model.fingers import finger_robot, hand_robot
+
+        source = f"{type(self).__name__}.to_tree()"
+        if len(self.event_shape) == 1:
+            return finger_robot(specs[0], source)
+        return hand_robot(specs, 0.0, source)
+
+    def _spec(self, finger: int) -> FingerSpec:
+        """The current geometry of finger ``finger`` as a ``FingerSpec``."""
+        lengths, coupling = self.lengths.detach().reshape(-1, 3)[finger], self.coupling.detach().reshape(-1)[finger]
+        limits = self.limits.detach()[2 * finger : 2 * finger + 2]
         return FingerSpec(
             self.names[finger],
             tuple(lengths.tolist()),
             float(coupling),
-            tuple(map(tuple, limits.tolist())) if has_limits else None,
+            tuple(map(tuple, limits.tolist())) if self._has_limits[finger] else None,
         )
 
 
@@ -206,14 +235,12 @@ class CoupledFinger(CoupledChain):
         torch.Size([5, 2])
     """
 
-    event_shape = (2,)
-
     def __init__(self, spec: FingerSpec | str, learnable: bool = False, dtype: torch.dtype = torch.float64) -> None:
         super().__init__([get_spec(spec)], learnable, dtype, squeeze=True)
 
     def to_spec(self) -> FingerSpec:
         """The current geometry as a ``FingerSpec`` (after calibration, the learned values)."""
-        return self._spec(())
+        return self._spec(0)
 
     def extra_repr(self) -> str:
         lengths = ", ".join(f"{v:.4g}" for v in self.lengths.tolist())
@@ -237,16 +264,15 @@ class Hand(CoupledChain):
         if not resolved:
             raise ValueError("Hand needs at least one finger spec, got none")
         super().__init__(resolved, learnable, dtype, squeeze=False)
-        self.event_shape = (len(resolved), 2)
 
     def to_specs(self) -> list[FingerSpec]:
         """The current geometry of each finger as a ``FingerSpec``."""
-        return [self._spec((i,)) for i in range(len(self.names))]
+        return [self._spec(finger) for finger in range(len(self.names))]
 
     def finger(self, name_or_index: str | int) -> CoupledFinger:
         """A stand-alone ``CoupledFinger`` with the current geometry of one finger (a copy)."""
         index = self.names.index(name_or_index) if isinstance(name_or_index, str) else name_or_index
-        return CoupledFinger(self._spec((index,)), dtype=self.limits.dtype).to(self.device)
+        return CoupledFinger(self._spec(index), dtype=self.limits.dtype).to(self.device)
 
     def extra_repr(self) -> str:
         return f"fingers={self.names}"

@@ -15,9 +15,37 @@ from torch import Tensor
 
 from .description import Joint, Robot
 
-__all__ = ["Layout", "origin_matrices", "origin_matrix"]
+__all__ = ["KernelConstants", "Layout", "origin_matrices", "origin_matrix"]
 
 F64 = torch.float64
+
+
+@dataclass(frozen=True)
+class KernelConstants:
+    """The float64 constants of the kernels (``kernel``) for a layout's n moving joints, T tips and L links.
+
+    Attributes:
+        levels: per depth, its joints ``start:end``, each one's parent index within the depth above and
+            their Rodrigues columns (``kernel.frames_by_depth``).
+        prismatic: ``(n + 1,)`` 1 for a prismatic joint, else 0 (the padding joint last).
+        steps: ``(S, T)`` long, the joints on each tip's path, tip side first, padded with n.
+        step_matrices, step_translations, step_slides: ``(S, T, 9, 3)``, ``(S, T, 3, 1)`` and ``(S, T, 3, 1)``,
+            each step's [M0; M1; M2], origin translation and R0 a (prismatic joints only).
+        tip_offsets: ``(T, 3, 1)`` each tip's position in its frame.
+        link_frame: ``(L,)`` long, the joint frame each link hangs from (n: the root).
+        link_rotations, link_offsets: ``(L, 3, 3)`` and ``(L, 3, 1)``, each link's pose in that frame.
+    """
+
+    levels: list[tuple[int, int, Tensor, Tensor]]
+    prismatic: Tensor
+    steps: Tensor
+    step_matrices: Tensor
+    step_translations: Tensor
+    step_slides: Tensor
+    tip_offsets: Tensor
+    link_frame: Tensor
+    link_rotations: Tensor
+    link_offsets: Tensor
 
 
 def origin_matrices(xyz: Tensor, rpy: Tensor) -> Tensor:
@@ -110,7 +138,7 @@ class Layout:
             frame = index[self.origin[self.order[frame].name][0]]
         return joints
 
-    def constants(self, tips: Sequence[str], links: Sequence[str]) -> dict[str, object]:
+    def constants(self, tips: Sequence[str], links: Sequence[str]) -> KernelConstants:
         """The float64 constants of the kernels (see ``kernel``) for the given tips and links."""
         order, n, index = self.order, len(self.order), self.index
         transforms = _stack([self.origin[joint.name][1] for joint in order], (4, 4))
@@ -137,18 +165,18 @@ class Layout:
             name: [self.placement[link] for link in group] for name, group in (("tip", tips), ("link", links))
         }
         offsets = {name: _stack([offset for _, offset in group], (4, 4)) for name, group in placements.items()}
-        return {
-            "levels": self._levels(columns),
-            "prismatic": prismatic,
-            "steps": steps,
-            "step_matrices": padded_rows[steps],  # (S, T, 9, 3)
-            "step_translations": padded_translation[steps][..., None],  # (S, T, 3, 1)
-            "step_slides": padded_slide[steps][..., None],
-            "tip_offsets": offsets["tip"][:, :3, 3:],  # (T, 3, 1)
-            "link_frame": torch.tensor([index[frame] for frame, _ in placements["link"]], dtype=torch.long),
-            "link_rotations": offsets["link"][:, :3, :3],  # (L, 3, 3)
-            "link_offsets": offsets["link"][:, :3, 3:],  # (L, 3, 1)
-        }
+        return KernelConstants(
+            levels=self._levels(columns),
+            prismatic=prismatic,
+            steps=steps,
+            step_matrices=padded_rows[steps],  # (S, T, 9, 3)
+            step_translations=padded_translation[steps][..., None],  # (S, T, 3, 1)
+            step_slides=padded_slide[steps][..., None],
+            tip_offsets=offsets["tip"][:, :3, 3:],  # (T, 3, 1)
+            link_frame=torch.tensor([index[frame] for frame, _ in placements["link"]], dtype=torch.long),
+            link_rotations=offsets["link"][:, :3, :3],  # (L, 3, 3)
+            link_offsets=offsets["link"][:, :3, 3:],  # (L, 3, 1)
+        )
 
     def _levels(self, columns: Tensor) -> list[tuple[int, int, Tensor, Tensor]]:
         """Per depth: joints ``start:end``, each one's parent index within the previous depth, their columns."""

@@ -1,17 +1,23 @@
-"""The questions every kinematic model answers, whatever its structure.
+"""The questions every kinematic model answers, whatever its structure, and the closed forms some add.
 
 A model maps the D independent joints q ``(..., D)`` to T tip positions ``(..., T, d)``. Coupled joints
 (URDF ``<mimic>``, the paper's eq. 1) follow from q: the full joint vector is q_full = A q + b ``(..., n)``,
-so the Jacobian in q is J_full(A q + b) A.
+so the Jacobian in q is J_full(A q + b) A. Every solver takes a ``KinematicModel``; the exact solver and
+the planar fast path of ``solve_dls`` also need ``PlanarClosedForm``, the geometry of the paper's finger.
+
+A class declares a protocol by subclassing it (``CoupledChain``, ``KinematicTree``): ``isinstance`` is then
+decided by the class, on every Python version. Without that it checks the members by name (structurally),
+which from Python 3.12 on does not see an ``nn.Module``'s buffers and parameters.
 """
 
 from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
+import torch
 from torch import Tensor
 
-__all__ = ["JacobianEntries", "KinematicModel"]
+__all__ = ["JacobianEntries", "KinematicModel", "PlanarClosedForm"]
 
 
 @runtime_checkable
@@ -26,6 +32,11 @@ class KinematicModel(Protocol):
         link_names: the L links, in the order of ``frames(q)``.
         limits: ``(D, 2)`` (lower, upper) of each independent joint, +-inf where none; a coupled joint's
             own limits narrow its leader's range.
+
+    A ``PlanarClosedForm`` model (the paper's fingers) takes q and gives its tips in its ``event_shape``
+    instead: q ``(..., 2)`` and tips ``(..., 2)`` for one finger, ``(..., F, 2)`` both for F fingers side by
+    side (D = 2 F, q flattened in the order of ``joint_names``), its Jacobian per finger ``(..., [F,] 2, 2)``
+    and its joints ``(..., [F,] 3)``.
     """
 
     dof: int
@@ -33,9 +44,7 @@ class KinematicModel(Protocol):
     full_joint_names: tuple[str, ...]
     tip_names: tuple[str, ...]
     link_names: tuple[str, ...]
-
-    @property
-    def limits(self) -> Tensor: ...
+    limits: Tensor
 
     def __call__(self, q: Tensor) -> Tensor:
         """Tip positions ``(..., T, d)`` for q ``(..., D)``."""
@@ -51,6 +60,40 @@ class KinematicModel(Protocol):
 
     def frames(self, q: Tensor) -> Tensor:
         """Poses of all links ``(..., L, 4, 4)`` in the root frame, for drawing."""
+        ...
+
+
+@runtime_checkable
+class PlanarClosedForm(KinematicModel, Protocol):
+    """Optional: a model of the paper's planar coupled fingers (theta3 = lambda theta2, eqs 1-5), whose
+    geometry the closed forms read: ``solve_exact`` needs it, ``solve_dls`` takes its 2 x 2 fast path for it.
+
+    Each finger has two independent joints theta = (theta1, theta2) and its fingertip (x, y) moves in its
+    base's x-y plane, l1, l2 and l3 along its links, from its MCP joint at the origin.
+
+    Attributes:
+        event_shape: ``(2,)`` for one finger, ``(F, 2)`` for F fingers: the shape of theta and of the tips.
+        lengths: ``(*fingers, 3)`` (l1, l2, l3) in metres.
+        coupling: ``(*fingers)`` lambda of eq. 1.
+        device: where the geometry lives (and the inputs must).
+
+    ``limits`` ``(D, 2)`` per finger is ``limits.reshape(*event_shape, 2)``: rows theta1, theta2 of each.
+    """
+
+    event_shape: tuple[int, ...]
+
+    @property
+    def lengths(self) -> Tensor: ...
+
+    @property
+    def coupling(self) -> Tensor: ...
+
+    @property
+    def device(self) -> torch.device: ...
+
+    def check_targets(self, targets: object) -> Tensor:
+        """``targets`` as a floating tensor ``(..., *event_shape)`` on ``device``, else a ``ValueError`` or
+        ``TypeError`` naming what was expected."""
         ...
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -23,6 +24,7 @@ from . import kernel
 from .coupling import Coupling, coupled_limits
 from .description import Robot
 from .layout import Layout
+from .protocol import JacobianEntries, KinematicModel
 
 __all__ = ["KinematicTree", "default_tips"]
 
@@ -33,7 +35,49 @@ _FRAME_BLOCK = 4096
 every joint frame)."""
 
 
-class KinematicTree(nn.Module):
+class _Level(nn.Module):
+    """The joints ``start:end`` of one depth for ``kernel.frames_by_depth``: each one's parent index within the
+    depth above ``(k,)`` (none at depth 1) and their Rodrigues columns, in the storage dtype."""
+
+    parent: Tensor
+    columns: Tensor
+
+    def __init__(self, start: int, end: int, parent: Tensor, columns: Tensor) -> None:
+        super().__init__()
+        self.start, self.end = start, end
+        self.register_buffer("parent", parent)
+        self.register_buffer("columns", columns)
+
+
+class _TipGroup(nn.Module):
+    """The tips whose paths have the same length S_g and are moved by as many independent joints B_g
+    (``kernel.tips_and_derivatives``): their slices of the tree's step constants, in the storage dtype.
+
+    Attributes:
+        joints: ``(T_g, B_g)`` long, the independent joints that move each tip.
+        steps: ``(S_g, T_g)`` long, the joints on each tip's path.
+        matrices, translations, slides: ``(S_g, T_g, 9, 3)``, ``(S_g, T_g, 3, 1)``, ``(S_g, T_g, 3, 1)``.
+        offsets: ``(T_g, 3, 1)`` each tip's position in its frame.
+    """
+
+    joints: Tensor
+    steps: Tensor
+    matrices: Tensor
+    translations: Tensor
+    slides: Tensor
+    offsets: Tensor
+
+    def __init__(self, tree: KinematicTree, tips: Tensor, length: int, joints: Tensor) -> None:
+        super().__init__()
+        self.register_buffer("joints", joints)
+        self.register_buffer("steps", tree.steps[:length, tips])
+        self.register_buffer("matrices", tree.step_matrices[:length, tips])
+        self.register_buffer("translations", tree.step_translations[:length, tips])
+        self.register_buffer("slides", tree.step_slides[:length, tips])
+        self.register_buffer("offsets", tree.tip_offsets[tips])
+
+
+class KinematicTree(nn.Module, KinematicModel, JacobianEntries):
     """A tree of links with revolute, continuous, prismatic and fixed joints, some coupled by ``<mimic>``.
 
     ``tree(q)`` maps the D independent joints q ``(..., D)`` (radians, metres for prismatic joints, in
@@ -58,6 +102,23 @@ class KinematicTree(nn.Module):
         limits: ``(D, 2)`` (lower, upper) of the independent joints, +-inf where none; a mimic joint's own
             limits narrow its leader's range (through the file's multiplier and offset).
     """
+
+    limits: Tensor
+    coupling: Coupling
+    levels: nn.ModuleList  # of _Level, by depth
+    tip_groups: nn.ModuleList  # of _TipGroup
+    prismatic: Tensor  # the constants of ``layout.KernelConstants``, in the storage dtype
+    steps: Tensor
+    step_matrices: Tensor
+    step_translations: Tensor
+    step_slides: Tensor
+    tip_offsets: Tensor
+    link_frame: Tensor
+    link_rotations: Tensor
+    link_offsets: Tensor
+    tip_rows: Tensor  # (T 3,) long: the tip groups' rows back in tip order
+    jacobian_entries: Tensor
+    file_order: Tensor  # (n,) long: each of ``full_joint_names``' row in the layout
 
     def __init__(
         self,
@@ -84,34 +145,31 @@ class KinematicTree(nn.Module):
         self.joint_names = tuple(joint.name for joint in moving if joint.mimic is None)
         self.dof = len(self.joint_names)
         self.tip_names = _tips(robot, tips, self.link_names, layout)
-        rows = [joint.name for joint in layout.order]
-        self.coupling = Coupling(robot, rows, self.joint_names, learnable, dtype, padding=1)
+        order = [joint.name for joint in layout.order]
+        self.coupling = Coupling(robot, order, self.joint_names, learnable, dtype, padding=1)
         self.register_buffer("limits", coupled_limits(robot, moving, self.joint_names).to(dtype))
         constants = layout.constants(self.tip_names, self.link_names)
         self._has_prismatic = any(joint.kind == "prismatic" for joint in layout.order)
-        self._levels = []
-        for level, (start, end, parent, columns) in enumerate(constants.pop("levels")):
-            self.register_buffer(f"level_{level}_parent", parent)
-            self.register_buffer(f"level_{level}_columns", columns.to(dtype))
-            self._levels.append((start, end, f"level_{level}_parent", f"level_{level}_columns"))
-        for name, value in constants.items():
-            self.register_buffer(name, value.to(dtype) if value.is_floating_point() else value)
+        self.levels = nn.ModuleList(
+            _Level(start, end, parent, columns.to(dtype)) for start, end, parent, columns in constants.levels
+        )
+        self.register_buffer("prismatic", constants.prismatic.to(dtype))
+        self.register_buffer("steps", constants.steps)
+        self.register_buffer("step_matrices", constants.step_matrices.to(dtype))
+        self.register_buffer("step_translations", constants.step_translations.to(dtype))
+        self.register_buffer("step_slides", constants.step_slides.to(dtype))
+        self.register_buffer("tip_offsets", constants.tip_offsets.to(dtype))
+        self.register_buffer("link_frame", constants.link_frame)
+        self.register_buffer("link_rotations", constants.link_rotations.to(dtype))
+        self.register_buffer("link_offsets", constants.link_offsets.to(dtype))
         self._derived_values: dict[tuple[object, ...], tuple[tuple[int, ...], tuple[Tensor, ...], Tensor]] = {}
-        self._tip_groups, rows, entries = [], [], []
-        for group, (tips_of_group, length, joints) in enumerate(_tip_groups(self.coupling, self.steps)):
-            rows.append((tips_of_group[:, None] * 3 + torch.arange(3)).flatten())  # (T_g 3,) into the tips' (T 3)
-            entries.append((rows[-1].view(-1, 3, 1) * self.dof + joints[:, None, :]).flatten())  # into (T 3 D)
-            values = {
-                "joints": joints,
-                "steps": self.steps[:length, tips_of_group],
-                "matrices": self.step_matrices[:length, tips_of_group],
-                "translations": self.step_translations[:length, tips_of_group],
-                "slides": self.step_slides[:length, tips_of_group],
-                "offsets": self.tip_offsets[tips_of_group],
-            }
-            for name, value in values.items():
-                self.register_buffer(f"tip_group_{group}_{name}", value)
-            self._tip_groups.append(f"tip_group_{group}_")
+        groups = _tip_groups(self.coupling, self.steps)
+        self.tip_groups = nn.ModuleList(_TipGroup(self, members, length, joints) for members, length, joints in groups)
+        rows = [(members[:, None] * 3 + torch.arange(3)).flatten() for members, _, _ in groups]  # (T_g 3,) into (T 3)
+        entries = [
+            (row.view(-1, 3, 1) * self.dof + joints[:, None, :]).flatten()  # into (T 3 D)
+            for row, (_, _, joints) in zip(rows, groups, strict=True)
+        ]
         self.register_buffer("tip_rows", torch.cat(rows).argsort())  # the groups' tip rows back in tip order
         self.register_buffer("jacobian_entries", torch.cat(entries))
         self.register_buffer(
@@ -155,12 +213,12 @@ class KinematicTree(nn.Module):
         self._derived_values[key] = (stamp, sources, value)
         return value
 
-    def _cast(self, name: str, dtype: torch.dtype) -> Tensor:
-        """The buffer ``name`` in ``dtype`` (itself in its own dtype, else a cast made once)."""
-        value = getattr(self, name)
+    def _cast(self, value: Tensor, dtype: torch.dtype) -> Tensor:
+        """The buffer ``value`` in ``dtype`` (itself in its own dtype, else a cast made once, kept while ``value``
+        is: the entry holds it, so its id names no other tensor meanwhile)."""
         if value.dtype == dtype:
             return value
-        return self._derived(("cast", name, dtype), (value,), lambda: value.to(dtype))
+        return self._derived(("cast", id(value), dtype), (value,), lambda: value.to(dtype))
 
     def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> KinematicTree:
         check_conversion(fn, "KinematicTree")  # .half() and .bfloat16() are refused like dtype=torch.float16
@@ -182,23 +240,23 @@ class KinematicTree(nn.Module):
                        for index, value in enumerate(self.coupling()))  # fmt: skip
         return self._derived(("coupling matrix", dtype), (scale,), lambda: dense(scale)), bias, scale
 
-    def _coefficients(self, prefix: str, scale: Tensor) -> Tensor:
+    def _coefficients(self, group: _TipGroup, scale: Tensor) -> Tensor:
         """``(S, T_g, B_g)`` A_ji of the steps' joints j and the independent joints i of the tip group."""
-        steps, joints, column = getattr(self, prefix + "steps"), getattr(self, prefix + "joints"), self.coupling.column
+        steps, joints, column = group.steps, group.joints, self.coupling.column
 
         def build() -> Tensor:
             return torch.where(column[steps][:, :, None] == joints, scale[steps][:, :, None], 0.0)
 
         if self.learnable:
             return build()
-        return self._derived(("coefficients", prefix, scale.dtype), (scale, steps, joints), build)
+        return self._derived(("coefficients", id(group), scale.dtype), (scale, steps, joints), build)
 
     def _angles(self, flat: Tensor) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
         """For q ``(N, D)``: sin, 1 - cos and the prismatic displacement (or None) of the n + 1 joints
         ``(n + 1, N)`` (the last the padding joint), and A's non-zero per row ``(n + 1,)`` in q's dtype."""
         matrix, bias, scale = self._coupling(flat.dtype)
         q_full = torch.addmm(bias[:, None], matrix, flat.T)  # (n + 1, N): A q + b
-        slide = q_full * self._cast("prismatic", flat.dtype)[:, None] if self._has_prismatic else None
+        slide = q_full * self._cast(self.prismatic, flat.dtype)[:, None] if self._has_prismatic else None
         return torch.sin(q_full), 1.0 - torch.cos(q_full), slide, scale
 
     def _per_block(self, function: Callable[[Tensor], Tensor], q: Tensor, shape: tuple[int, ...], size: int) -> Tensor:
@@ -240,6 +298,12 @@ class KinematicTree(nn.Module):
         scale, bias = (value.to(q.dtype)[self.file_order] for value in self.coupling())
         return torch.addcmul(bias, scale, q[..., self.coupling.column[self.file_order]])
 
+    def _groups(self) -> list[_TipGroup]:
+        return cast("list[_TipGroup]", list(self.tip_groups))
+
+    def _depths(self) -> list[_Level]:
+        return cast("list[_Level]", list(self.levels))
+
     def _tips(self, flat: Tensor) -> Tensor:
         return self._tips_at(*self._angles(flat)[:3]).permute(2, 0, 1)
 
@@ -251,10 +315,10 @@ class KinematicTree(nn.Module):
             versine,
             slide,
             self.steps,
-            self._cast("step_matrices", dtype),
-            self._cast("step_translations", dtype),
-            self._cast("step_slides", dtype),
-            self._cast("tip_offsets", dtype),
+            self._cast(self.step_matrices, dtype),
+            self._cast(self.step_translations, dtype),
+            self._cast(self.step_slides, dtype),
+            self._cast(self.tip_offsets, dtype),
         )
 
     def _tips_and_entries(self, flat: Tensor) -> tuple[Tensor, Tensor]:
@@ -262,14 +326,14 @@ class KinematicTree(nn.Module):
         group of tips with paths of the same length moved by as many independent joints (no padding)."""
         sin, versine, slide, scale = self._angles(flat)
         dtype, tips, entries = flat.dtype, [], []
-        for prefix in self._tip_groups:
+        for group in self._groups():
             group_tips, derivatives = kernel.tips_and_derivatives(
                 sin,
                 versine,
                 slide,
-                getattr(self, prefix + "steps"),
-                *(self._cast(prefix + name, dtype) for name in ("matrices", "translations", "slides", "offsets")),
-                self._coefficients(prefix, scale),  # (S, T_g, B_g): A_ji
+                group.steps,
+                *(self._cast(value, dtype) for value in (group.matrices, group.translations, group.slides, group.offsets)),
+                self._coefficients(group, scale),  # (S, T_g, B_g): A_ji
             )  # (T_g, 3, N), (T_g, 3, B_g, N)
             tips.append(group_tips.flatten(0, 1))
             entries.append(derivatives.flatten(0, 2))
@@ -284,10 +348,7 @@ class KinematicTree(nn.Module):
     def _frames(self, flat: Tensor) -> Tensor:
         sin, versine, slide, _ = self._angles(flat)
         dtype = flat.dtype
-        levels = [
-            (start, end, getattr(self, parent), getattr(self, constants).to(dtype))
-            for start, end, parent, constants in self._levels
-        ]
+        levels = [(level.start, level.end, level.parent, level.columns.to(dtype)) for level in self._depths()]
         rotations, positions = kernel.frames_by_depth(sin, versine, slide, levels)
         rotation = torch.einsum("limn,lmj->lijn", rotations[self.link_frame], self.link_rotations.to(dtype))
         position = kernel.points(rotations, positions, self.link_frame, self.link_offsets.to(dtype))  # (L, 3, N)
