@@ -16,6 +16,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from torch import Tensor
 
+from .model.protocol import KinematicModel, PlanarClosedForm
+
 __all__ = ["draw_hand", "poses_between_limits"]
 
 _PANEL_INCHES = 4.0
@@ -26,7 +28,7 @@ _MARGIN = 0.05  # of the largest extent, around the drawn points
 def _tree_and_poses(model: Any, q: Tensor | Sequence[float]) -> tuple[Any, Tensor]:
     """The model as a tree with ``frames`` and ``link_parents``, and q as ``(P, D)`` poses of that tree."""
     tree = model if hasattr(model, "frames") and hasattr(model, "link_parents") else None
-    if tree is None and hasattr(model, "to_tree"):  # the paper's CoupledFinger / Hand, a URDF PlanarFinger
+    if tree is None and hasattr(model, "to_tree"):  # the paper's CoupledFinger / Hand (load_urdf's finger too)
         tree = model.to_tree()
     if tree is None:
         raise TypeError(
@@ -45,12 +47,14 @@ def _tree_and_poses(model: Any, q: Tensor | Sequence[float]) -> tuple[Any, Tenso
     return tree, q.reshape(-1, tree.dof)
 
 
-def poses_between_limits(model: Any, fractions: Sequence[float]) -> Tensor:
+def poses_between_limits(model: KinematicModel, fractions: Sequence[float]) -> Tensor:
     """``(len(fractions), D)`` poses at each fraction of the way from the lower to the upper limits of the
-    independent joints (within +-pi/2 where a joint has none)."""
+    independent joints (within +-pi/2 where a joint has none); ``(len(fractions), *event_shape)`` for the
+    paper's fingers (``PlanarClosedForm``)."""
     lower, upper = model.limits.clamp(-torch.pi / 2, torch.pi / 2).unbind(-1)
     fractions = torch.tensor(fractions, dtype=model.limits.dtype, device=model.limits.device)[:, None]
-    return lower + fractions * (upper - lower)
+    poses = lower + fractions * (upper - lower)
+    return poses.reshape(-1, *model.event_shape) if isinstance(model, PlanarClosedForm) else poses
 
 
 def draw_hand(

@@ -17,7 +17,6 @@ from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
 from .workspace.limits import distance_to_workspace
 
 if TYPE_CHECKING:
-    from .model.description import Robot
     from .model.tree import KinematicTree
 
 __all__ = ["CoupledChain", "CoupledFinger", "Hand"]
@@ -83,7 +82,10 @@ class CoupledChain(nn.Module, PlanarClosedForm):
         self.link_lengths = LowerBounded(lengths, 0.0) if learnable else Fixed(lengths)
         self.joint_coupling = LowerBounded(coupling, -1.0) if learnable else Fixed(coupling)
         self.register_buffer("limits", _joint_limits(specs, dtype))
-        self.link_names = self._robot(list(specs)).links
+        from .model.fingers import HAND_ROOT, finger_links  # the tree descriptions load on first use
+
+        fingers = [link for name in self.names for link in finger_links(name)]
+        self.link_names = tuple(fingers if squeeze else [HAND_ROOT, *fingers])
 
     def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> CoupledChain:
         check_conversion(fn, type(self).__name__)  # .half() and .bfloat16() are refused like dtype=torch.float16
@@ -194,19 +196,12 @@ class CoupledChain(nn.Module, PlanarClosedForm):
         Its q is the angles flattened to ``(..., 2 F)`` (``joint_names``), its tips ``(..., F, 3)`` are
         the closed form's fingertips with z = 0: every finger's base sits at the origin, as in the closed form.
         """
+        from .model.fingers import finger_robot, hand_robot
         from .model.tree import KinematicTree
 
-        robot = self._robot([self._spec(finger) for finger in range(len(self.names))])
+        specs, source = [self._spec(finger) for finger in range(len(self.names))], f"{type(self).__name__}.to_tree()"
+        robot = finger_robot(specs[0], source) if len(self.event_shape) == 1 else hand_robot(specs, 0.0, source)
         return KinematicTree(robot, learnable=learnable, dtype=self.limits.dtype).to(self.device)
-
-    def _robot(self, specs: list[FingerSpec]) -> Robot:
-        """The description of ``specs`` as this model's tree: one finger, or a hand of them at z = 0."""
-        from .model.fingers import finger_robot, hand_robot
-
-        source = f"{type(self).__name__}.to_tree()"
-        if len(self.event_shape) == 1:
-            return finger_robot(specs[0], source)
-        return hand_robot(specs, 0.0, source)
 
     def _spec(self, finger: int) -> FingerSpec:
         """The current geometry of finger ``finger`` as a ``FingerSpec``."""

@@ -928,9 +928,9 @@ ROWS = [
         id="online-seed-float",
     ),
     pytest.param(
-        _online(lambda: load_urdf("index")),
-        Raises(TypeError, r"a CoupledFinger or a Hand .* got PlanarFinger; solve a URDF finger .* with solve_dls"),
-        id="online-urdf-finger",
+        lambda _: solve_exact(load_hand("hand16"), torch.zeros(1, 5, 3, dtype=F64)),
+        Raises(TypeError, r"solve_exact needs .*PlanarClosedForm.* got KinematicTree, .*solve_dls"),
+        id="exact-kinematic-tree",
     ),
     pytest.param(
         _online(lambda: load_hand("coupled_hand")),

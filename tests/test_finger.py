@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand
+from fingerik_torch import INDEX, MIDDLE, CoupledFinger, FingerSpec, Hand
 
 from conftest import BATCH_SHAPES, SPECS, cuda
 
@@ -166,3 +166,46 @@ def test_hand_rejects_wrong_finger_count():
         Hand()(torch.zeros(3, 2))
     with pytest.raises(ValueError, match="at least one"):
         Hand([])
+
+
+# one model world: the paper's fingers are KinematicModels with closed forms ---------------------------------------
+def test_finger_and_hand_implement_the_model_protocols():
+    from fingerik_torch.model import KinematicModel, PlanarClosedForm
+
+    limited = FingerSpec("limited", INDEX.lengths, INDEX.coupling, ((-0.5, 1.2), (0.1, 1.4)))
+    for model in (CoupledFinger(limited), Hand([limited, MIDDLE])):
+        assert isinstance(model, KinematicModel) and isinstance(model, PlanarClosedForm)
+        tree = model.to_tree()
+        assert model.dof == tree.dof == 2 * len(model.names)
+        for names in ("joint_names", "full_joint_names", "tip_names", "link_names"):
+            assert getattr(model, names) == getattr(tree, names), names
+        assert model.limits.shape == (model.dof, 2)
+        assert torch.equal(model.limits, tree.limits)
+        theta = torch.rand(3, *model.event_shape, dtype=torch.float64)
+        flat = theta.reshape(3, model.dof)
+        torch.testing.assert_close(model.frames(theta), tree.frames(flat), rtol=0, atol=1e-15)
+        torch.testing.assert_close(model(theta).reshape(3, -1, 2), tree(flat)[..., :2], rtol=0, atol=1e-15)
+    hand = Hand([limited, MIDDLE])
+    assert hand.limits[:2].tolist() == [[-0.5, 1.2], [0.1, 1.4]] and bool(hand.limits[2:].isinf().all())
+    assert torch.equal(hand.finger("limited").limits, CoupledFinger(limited).limits)
+    assert hand.to_specs() == [limited, MIDDLE]
+
+
+def test_every_solver_takes_a_coupled_finger():
+    from fingerik_torch import solve_dls, solve_exact, solve_online
+
+    finger = CoupledFinger(INDEX)
+    theta = torch.tensor([[0.3, 0.8], [-0.2, 1.1]], dtype=torch.float64)
+    targets, tree = finger(theta), finger.to_tree()
+    for result in (solve_dls(finger, targets), solve_exact(finger, targets), solve_dls(tree, tree(theta))):
+        assert bool(result.solved.all())
+        torch.testing.assert_close(finger(result.theta), targets, rtol=0, atol=1e-9)
+    assert solve_online(finger, targets, max_iterations=3).theta.shape == (2, 2)
+
+
+def test_solve_exact_names_the_protocol_a_model_lacks():
+    from fingerik_torch import load_hand, solve_exact
+
+    tree = load_hand("hand16")
+    with pytest.raises(TypeError, match=r"PlanarClosedForm.* got KinematicTree.* solve_dls"):
+        solve_exact(tree, torch.zeros(tree.dof, dtype=torch.float64))

@@ -187,11 +187,16 @@ def test_bad_inputs_raise(kwargs, error, match):
         solve_online(CoupledFinger("index"), **arguments)
 
 
-@pytest.mark.parametrize("load", [load_urdf, load_hand], ids=["load_urdf", "load_hand"])
-def test_other_models_are_refused_naming_what_is_accepted(load):
-    """The network learns the paper's closed-form finger; a URDF finger or a tree is solve_dls's."""
-    with pytest.raises(TypeError, match=r"a CoupledFinger or a Hand .* got (PlanarFinger|KinematicTree); .*solve_dls"):
-        solve_online(load("index"), torch.tensor([[0.05, 0.05]], dtype=torch.float64))
+def test_a_tree_is_refused_naming_what_is_accepted():
+    """The network learns the paper's closed-form finger; a tree is solve_dls's."""
+    with pytest.raises(TypeError, match=r"a CoupledFinger or a Hand .* got KinematicTree; .*solve_dls"):
+        solve_online(load_hand("index"), torch.tensor([[0.05, 0.05]], dtype=torch.float64))
+
+
+def test_a_urdf_finger_is_learned():
+    """load_urdf gives the paper's CoupledFinger, so the learner takes it."""
+    targets = torch.tensor([[0.05, 0.05]], dtype=torch.float64)
+    assert solve_online(load_urdf("index"), targets, max_iterations=5).theta.shape == (1, 2)
 
 
 def test_a_numpy_integer_seed_is_an_int():

@@ -9,6 +9,7 @@ import torch
 import fingerik_torch
 from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status
 from fingerik_torch.kinematics import fingertip, fingertip_jacobian, joint_angles
+from fingerik_torch.model import KinematicModel, PlanarClosedForm
 from fingerik_torch.solve.dls import DLSSettings, default_initial, solve_dls
 
 from conftest import BATCH_SHAPES, cuda
@@ -36,13 +37,23 @@ def branch_theta(finger, generator, count):
 
 
 class PlainFinger:
-    """A duck-typed finger: FK and Jacobian from the kernels, no is_reachable, no nn.Module."""
+    """A duck-typed finger: the members of ``PlanarClosedForm`` by name, FK and Jacobian from the kernels, no
+    is_reachable, no nn.Module."""
 
     event_shape = (2,)
+    dof = 2
+    joint_names = ("mcp", "pip")
+    full_joint_names = ("mcp", "pip", "dip")
+    tip_names = ("tip",)
+    link_names = ()
+    device = torch.device("cpu")
 
     def __init__(self, spec):
         self.lengths, self.coupling = geometry(spec)
         self.limits = torch.full((2, 2), math.inf, dtype=torch.float64) * torch.tensor([-1.0, 1.0])
+
+    def frames(self, theta):
+        raise NotImplementedError
 
     def __call__(self, theta):
         return fingertip(theta, self.lengths.to(theta.dtype), self.coupling.to(theta.dtype))
@@ -205,6 +216,7 @@ def test_strict_raises():
 def test_any_finger_interface(generator):
     spec = INDEX
     plain = PlainFinger(spec)
+    assert isinstance(plain, PlanarClosedForm) and isinstance(plain, KinematicModel)
     theta = branch_theta(CoupledFinger(spec), generator, 100)
     targets = plain(theta)
     result = solve_dls(plain, targets)
@@ -213,6 +225,22 @@ def test_any_finger_interface(generator):
     assert bool(solve_dls(learnable, targets).solved.all())
     with pytest.raises(TypeError, match="jacobian"):
         solve_dls(object(), targets)
+
+
+def test_the_planar_path_is_chosen_by_the_closed_form_protocol(generator):
+    """A CoupledFinger and the same finger as a tree solve the same targets, each on its own path: the finger's
+    targets (..., 2) on the planar one, the tree's (..., 1, 3) on the whole-hand one."""
+    finger = CoupledFinger(INDEX)
+    tree = finger.to_tree()
+    assert isinstance(finger, PlanarClosedForm) and not isinstance(tree, PlanarClosedForm)
+    theta = branch_theta(finger, generator, 40)
+    planar = solve_dls(finger, finger(theta))
+    whole = solve_dls(tree, tree(theta))
+    assert planar.theta.shape == (40, 2) and whole.theta.shape == (40, 2)
+    assert bool(planar.solved.all()) and bool(whole.solved.all())
+    torch.testing.assert_close(finger(whole.theta), finger(theta), rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="weights apply to whole-hand models"):
+        solve_dls(finger, finger(theta), weights=torch.ones(1, dtype=torch.float64))
 
 
 @pytest.mark.skipif(not (MODELS / "index.urdf").exists(), reason="needs models/index.urdf")

@@ -1,4 +1,5 @@
-"""URDF files from the specs, and load_urdf: the planar finger view of load_hand, the <mimic> coupling applied."""
+"""URDF files from the specs, and load_urdf: the paper's finger of a file as a CoupledFinger of its lengths, lambda
+and limits."""
 
 import cmath
 import math
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from fingerik_torch import INDEX, PRESETS, CoupledFinger, FingerSpec, load_urdf
+from fingerik_torch import INDEX, PRESETS, CoupledFinger, FingerSpec, load_hand, load_urdf
 from fingerik_torch.urdf import finger_urdf, hand_urdf
 
 from conftest import BATCH_SHAPES, cuda
@@ -69,6 +70,31 @@ def test_limits_are_written_and_read_back(tmp_path):
     finger = load_urdf(write(tmp_path, finger_urdf(spec)))
     assert finger.limits.tolist() == [[-0.3, 1.2], [0.0, 1.9]]
     assert torch.equal(finger.limits, CoupledFinger(spec).limits)
+    assert finger.to_spec() == spec
+
+
+def test_load_urdf_gives_the_preset(spec):
+    """The paper's finger file loads as a CoupledFinger equal to the preset it was written from."""
+    finger = load_urdf(MODELS / f"{spec.name}.urdf")
+    assert type(finger) is CoupledFinger
+    assert finger.to_spec() == spec  # name, lengths, lambda and limits, exactly
+    reference = CoupledFinger(spec)
+    for name in ("lengths", "coupling", "limits"):
+        assert torch.equal(getattr(finger, name), getattr(reference, name)), name
+
+
+def test_load_urdf_options(generator):
+    finger = load_urdf("index", learnable=True, dtype=torch.float32)
+    assert finger.learnable and finger.limits.dtype == finger.lengths.dtype == torch.float32
+    theta = random_theta((5,), generator)
+    torch.testing.assert_close(finger(theta).double(), CoupledFinger(INDEX)(theta), rtol=0, atol=1e-6)
+
+
+def test_planar_finger_is_a_deprecated_alias():
+    import fingerik_torch.urdf
+
+    with pytest.warns(DeprecationWarning, match="load_urdf returns a CoupledFinger"):
+        assert fingerik_torch.urdf.PlanarFinger is CoupledFinger
 
 
 # agreement with CoupledFinger --------------------------------------------------------------------
@@ -97,16 +123,19 @@ def test_geometry_read_from_the_file(spec):
 @pytest.mark.parametrize("shape", [(), (3, 4)], ids=str)
 def test_hand_file_agrees_for_each_tip_link(spec, shape, generator):
     finger = load_urdf(MODELS / "hand.urdf", tip_link=f"{spec.name}_tip")
-    assert finger.base_link == f"{spec.name}_base"
+    assert finger.to_spec() == FingerSpec(f"{spec.name}_tip", spec.lengths, spec.coupling, spec.limits)
     reference = CoupledFinger(spec)
     theta = random_theta(shape, generator)
     torch.testing.assert_close(finger(theta), reference(theta), rtol=0, atol=1e-12)
     torch.testing.assert_close(finger.jacobian(theta), reference.jacobian(theta), rtol=0, atol=1e-12)
 
 
-def test_mimic_offset_is_applied(tmp_path, generator):
+def test_mimic_offset_is_refused_and_load_hand_applies_it(tmp_path, generator):
     text = finger_urdf(INDEX).replace('multiplier="0.6175" offset="0"', 'multiplier="0.6175" offset="0.3"')
-    finger = load_urdf(write(tmp_path, text))
+    path = write(tmp_path, text)
+    with pytest.raises(ValueError, match=r"offset 0 and multiplier lambda > -1 .*load_hand"):
+        load_urdf(path)
+    tree = load_hand(path)
     theta = random_theta((50,), generator)
     l1, l2, l3 = INDEX.lengths
     expected = [
@@ -114,8 +143,7 @@ def test_mimic_offset_is_applied(tmp_path, generator):
         for t1, t2 in theta.tolist()
     ]
     expected = torch.tensor([[p.real, p.imag] for p in expected], dtype=torch.float64)
-    torch.testing.assert_close(finger(theta), expected, rtol=0, atol=1e-12)
-    torch.testing.assert_close(finger.joints(theta)[:, 2], INDEX.coupling * theta[:, 1] + 0.3, rtol=0, atol=1e-15)
+    torch.testing.assert_close(tree(theta)[:, 0, :2], expected, rtol=0, atol=1e-12)
 
 
 def test_side_branch_and_tip_choice(tmp_path, generator):
@@ -172,12 +200,12 @@ def test_float32_inputs(generator):
     torch.testing.assert_close(jacobian.double(), finger.jacobian(theta), rtol=0, atol=1e-6)
 
 
-def test_to_moves_the_tree(generator):
+def test_to_moves_the_finger(generator):
     finger = load_urdf(MODELS / "little.urdf")
     theta = random_theta((4,), generator)
     expected = finger(theta)
     assert finger.to(torch.float32) is finger
-    assert finger.limits.dtype == finger.to_tree().step_matrices.dtype == torch.float32
+    assert finger.limits.dtype == finger.lengths.dtype == finger.to_tree().step_matrices.dtype == torch.float32
     torch.testing.assert_close(finger(theta.float()).double(), expected, rtol=0, atol=1e-6)
     finger.to(torch.float64)
     assert finger.to_tree().step_matrices.dtype == torch.float64
@@ -233,6 +261,13 @@ BAD_URDFS = {
     ),
     "missing_link": (INDEX_URDF.replace('<link name="index_distal" />', ""), "not defined"),
     "out_of_plane": (INDEX_URDF.replace('<axis xyz="0 0 1" />', '<axis xyz="0 1 0" />', 1), "x-y plane"),
+    "axis_minus_z": (INDEX_URDF.replace('<axis xyz="0 0 1" />', '<axis xyz="0 0 -1" />', 1), r"each joint about \+z"),
+    "link_along_y": (INDEX_URDF.replace('xyz="0.05 0 0"', 'xyz="0 0.05 0"'), r"x-y plane is \(0.0, 0.05\)"),
+    "yaw": (INDEX_URDF.replace('xyz="0.05 0 0" rpy="0 0 0"', 'xyz="0.05 0 0" rpy="0 0 0.2"'), "turns its frame"),
+    "mcp_off_origin": (
+        INDEX_URDF.replace('<origin xyz="0 0 0" rpy="0 0 0" />', '<origin xyz="0.01 0 0" rpy="0 0 0" />', 1),
+        "at the base link's origin",
+    ),
     "bad_number": (INDEX_URDF.replace('xyz="0.05 0 0"', 'xyz="0.05 zero 0"'), "not 3 number"),
     "limits_reversed": (
         finger_urdf(FingerSpec("index", INDEX.lengths, INDEX.coupling, ((0.0, 1.0), (0.0, 2.0)))).replace(

@@ -266,8 +266,8 @@ def solve_online(
     if not isinstance(finger, CoupledChain):
         raise TypeError(
             "solve_online needs the paper's finger, a CoupledFinger or a Hand (the network learns theta1, theta2 "
-            f"through the closed-form FK of eqs 2-4), got {type(finger).__name__}; solve a URDF finger "
-            "(load_urdf) or a KinematicTree (load_hand) with solve_dls"
+            f"through the closed-form FK of eqs 2-4; load_urdf gives one), got {type(finger).__name__}; solve any "
+            "other KinematicModel (a KinematicTree from load_hand) with solve_dls"
         )
     targets = finger.check_targets(targets)
     event = finger.event_shape

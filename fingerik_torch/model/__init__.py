@@ -1,8 +1,32 @@
-"""Kinematic models over one protocol: the description of a tree, its coupling, its batched kernel."""
+"""Kinematic models over one protocol: the description of a tree, its coupling, its batched kernel.
 
-from .coupling import Coupling
-from .description import Joint, Mimic, Robot
-from .protocol import KinematicModel
-from .tree import KinematicTree
+The protocols are imported eagerly (the paper's finger implements them); the tree and its parts load on
+first use.
+"""
 
-__all__ = ["Coupling", "Joint", "KinematicModel", "KinematicTree", "Mimic", "Robot"]
+from importlib import import_module
+from typing import Any
+
+from .protocol import JacobianEntries, KinematicModel, PlanarClosedForm
+
+_LAZY = {
+    "Coupling": "coupling",
+    "Joint": "description",
+    "Mimic": "description",
+    "Robot": "description",
+    "KinematicTree": "tree",
+}
+
+__all__ = ["JacobianEntries", "KinematicModel", "PlanarClosedForm", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

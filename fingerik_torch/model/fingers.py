@@ -14,12 +14,21 @@ from collections.abc import Sequence
 from ..spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec
 from .description import Joint, Mimic, Robot
 
-__all__ = ["FINGER_SPACING", "finger_robot", "hand_robot"]
+__all__ = ["FINGER_SPACING", "HAND_ROOT", "finger_links", "finger_robot", "hand_robot"]
 
 FINGER_SPACING = 0.02
 """Distance in metres between neighbouring finger planes in ``hand_urdf`` (illustrative: the paper has no palm)."""
 
+HAND_ROOT = "palm"
+"""The root link of ``hand_robot``."""
+
 _Z = (0.0, 0.0, 1.0)
+
+
+def finger_links(name: str) -> list[str]:
+    """The links of the finger ``name``, root first: ``<name>_base``, ``_proximal``, ``_intermediate``, ``_distal``
+    and ``_tip``."""
+    return [f"{name}_{part}" for part in ("base", "proximal", "intermediate", "distal", "tip")]
 
 
 def _finger_parts(spec: FingerSpec, mount: str | None, mount_xyz: Sequence[float]) -> tuple[list[str], list[Joint]]:
@@ -29,7 +38,7 @@ def _finger_parts(spec: FingerSpec, mount: str | None, mount_xyz: Sequence[float
     unbounded = (-math.inf, math.inf)
     theta1_limits, theta2_limits = spec.limits or (unbounded, unbounded)
     theta3_limits = tuple(sorted(spec.coupling * v for v in theta2_limits)) if spec.limits else unbounded
-    links = [f"{name}_{part}" for part in ("base", "proximal", "intermediate", "distal", "tip")]
+    links = finger_links(name)
     base, proximal, intermediate, distal, tip = links
     kind = "continuous" if spec.limits is None else "revolute"
     joints = [
@@ -68,7 +77,7 @@ def hand_robot(
     spacing: float = FINGER_SPACING,
     source: str = "<hand_robot>",
 ) -> Robot:
-    """A hand as a ``Robot``: link ``palm`` with one finger per spec as a branch.
+    """A hand as a ``Robot``: link ``palm`` (``HAND_ROOT``) with one finger per spec as a branch.
 
     Finger i hangs from the palm by a fixed joint ``<name>_mount`` at z = -i * spacing, so the fingers
     move in parallel planes. ``load_urdf(path, tip_link="<name>_tip")`` roots the finger at its
@@ -78,9 +87,9 @@ def hand_robot(
     names = [spec.name for spec in specs]
     if not names or len(set(names)) != len(names):
         raise ValueError(f"hand_urdf needs one or more fingers with distinct names, got {names}")
-    links, joints = ["palm"], []
+    links, joints = [HAND_ROOT], []
     for i, spec in enumerate(specs):
-        finger_links, finger_joints = _finger_parts(spec, "palm", (0.0, 0.0, -i * spacing))
-        links += finger_links
+        parts, finger_joints = _finger_parts(spec, HAND_ROOT, (0.0, 0.0, -i * spacing))
+        links += parts
         joints += finger_joints
     return Robot("hand", tuple(links), tuple(joints), source)

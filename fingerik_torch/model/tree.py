@@ -332,7 +332,10 @@ class KinematicTree(nn.Module, KinematicModel, JacobianEntries):
                 versine,
                 slide,
                 group.steps,
-                *(self._cast(value, dtype) for value in (group.matrices, group.translations, group.slides, group.offsets)),
+                self._cast(group.matrices, dtype),
+                self._cast(group.translations, dtype),
+                self._cast(group.slides, dtype),
+                self._cast(group.offsets, dtype),
                 self._coefficients(group, scale),  # (S, T_g, B_g): A_ji
             )  # (T_g, 3, N), (T_g, 3, B_g, N)
             tips.append(group_tips.flatten(0, 1))

@@ -2,8 +2,8 @@
 
 ``solve_dls(model, targets)`` serves two kinds of model:
 
-* the paper's planar fingers (``CoupledFinger``, ``Hand``, learnable or ``load_urdf`` fingers: anything
-  with ``event_shape`` and ``check_targets``; targets ``(..., 2)`` or ``(..., F, 2)``): each target runs
+* the paper's planar fingers (``CoupledFinger``, ``Hand``, learnable or ``load_urdf`` fingers: any
+  ``protocol.PlanarClosedForm``; targets ``(..., 2)`` or ``(..., F, 2)``): each target runs
   its own Levenberg-Marquardt iteration on the fingertip residual r = fk(theta) - p,
 
       step = -(J^T J + mu s I)^-1 J^T r,    s = trace(J^T J) / 2,
@@ -13,7 +13,7 @@
   ``torch.where``, theseus style). Targets that reach the tolerance, or whose projected step falls
   below ``step_tolerance`` (a local minimum of the error, e.g. the nearest reachable point of an
   unreachable target), are frozen; the loop ends when none is left or at ``max_iterations``.
-* whole-hand models of ``fingerik_torch.model`` (``load_hand``, ``CoupledFinger.to_tree()``: ``dof``,
+* any other ``KinematicModel`` (``load_hand``, ``CoupledFinger.to_tree()``: ``dof``,
   ``tip_names``, ``limits`` ``(D, 2)``, ``model(q)`` -> ``(..., T, d)``, ``model.jacobian(q)``; targets
   ``(..., T, d)``): the same iteration on the weighted residual of every tip at once, bounded, finger
   by finger (``fingerik_torch.solve.lm``).
@@ -30,6 +30,7 @@ from torch import Tensor
 
 from .. import workspace
 from ..finger import CoupledChain
+from ..model.protocol import KinematicModel, PlanarClosedForm
 from ..result import IKResult, default_tolerance
 from ..status import Status
 from .dls_settings import DLSSettings
@@ -40,7 +41,6 @@ from .structure import random_inside
 
 __all__ = ["SINGLE_THREAD_MAX", "DLSSettings", "default_initial", "solve_dls"]
 
-_FINGER_INTERFACE = ("forward", "jacobian", "joints", "limits", "event_shape", "check_targets")
 _CACHE_SIZE = 16
 _constants_cache: dict[tuple, _FingerConstants] = {}
 _TURN = ((0.0, -1.0), (1.0, 0.0))  # R, the quarter turn: J = R M (``_planar_kinematics``)
@@ -51,7 +51,7 @@ elementwise kernels gain nothing from a second thread and lose several times ove
 
 
 def solve_dls(
-    model: Any,
+    model: KinematicModel,
     targets: Tensor,
     *,
     weights: Tensor | None = None,
@@ -64,8 +64,9 @@ def solve_dls(
     """Batched Levenberg-Marquardt inverse kinematics for any finger or whole-hand model (module docstring).
 
     Args:
-        model: a ``CoupledFinger``, ``Hand``, learnable or URDF-loaded finger (targets ``(..., 2)``,
-            ``(..., F, 2)``), or a whole-hand model such as ``load_hand(...)`` (targets ``(..., T, d)``).
+        model: a ``KinematicModel``: a ``CoupledFinger``, ``Hand``, learnable or URDF-loaded finger (a
+            ``PlanarClosedForm``; targets ``(..., 2)``, ``(..., F, 2)``), or a whole-hand model such as
+            ``load_hand(...)`` (targets ``(..., T, d)``).
         targets: fingertip positions in metres.
         weights: whole-hand models only: ``(T,)`` or ``(..., T)`` per-tip weights >= 0 of the
             residual (default 1); a tip of weight 0 is ignored (its target may then be NaN).
@@ -95,7 +96,7 @@ def solve_dls(
     """
     settings = DLSSettings.of(settings, **options)
     threads = torch.get_num_threads()
-    planar = hasattr(model, "event_shape") and hasattr(model, "check_targets")
+    planar = isinstance(model, PlanarClosedForm)
     # a whole-hand model iterates a working set of chunk_size targets at most, whatever the batch size
     working = _batch_size(targets) if isinstance(targets, Tensor) else 0
     if not planar:
@@ -117,23 +118,18 @@ def _batch_size(targets: Tensor) -> int:
 
 
 def _solve(
-    model: Any, targets: Tensor, weights: Any, initial: Any, restarts: int | None, settings: DLSSettings
+    model: KinematicModel, targets: Tensor, weights: Any, initial: Any, restarts: int | None, settings: DLSSettings
 ) -> IKResult:
     """``solve_dls`` without the thread choice and ``strict``."""
     if restarts is None:
         restarts = settings.restarts
     if not (isinstance(restarts, int) and not isinstance(restarts, bool) and restarts >= 1):
         raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
-    planar = hasattr(model, "event_shape") and hasattr(model, "check_targets")
-    if not planar:
+    if not isinstance(model, PlanarClosedForm):
         dtype = targets.dtype if isinstance(targets, Tensor) else None
         tolerance = _tolerance(settings, dtype, model_extent(model))
         result = solve_model(model, targets, weights, initial, restarts, settings, tolerance)
     else:
-        missing = [name for name in _FINGER_INTERFACE if not hasattr(model, name)]
-        if missing:
-            kind = type(model).__name__
-            raise TypeError(f"solve_dls needs a finger with {list(_FINGER_INTERFACE)}; {kind} lacks {missing}")
         if weights is not None:
             raise ValueError(
                 f"weights apply to whole-hand models (targets (..., T, d)); each fingertip of a {type(model).__name__} "
@@ -159,7 +155,7 @@ def _planar_extent(finger: Any) -> float | None:
 
 # the paper's planar fingers -----------------------------------------------------------------------
 def _limits(finger: Any, like: Tensor) -> tuple[Tensor, Tensor]:
-    limits = limits_in(finger.limits, like.dtype)  # (*fingers, 2 joints, lo/hi), rounded inwards
+    limits = limits_in(finger.limits, like.dtype).reshape(*finger.event_shape, 2)  # (*fingers, 2, lo/hi), inwards
     return limits[..., 0], limits[..., 1]
 
 

@@ -51,7 +51,7 @@ from torch import Tensor
 
 from .. import kinematics, workspace
 from .._checks import check_count, check_tolerance
-from ..finger import CoupledChain
+from ..model.protocol import PlanarClosedForm
 from ..result import IKResult, default_tolerance
 from ..workspace.limits import Branches, along_the_limit, angle_slack, into_arc, resolve
 from .exact_scalar import ExactFloats, LimitFloats, solve_exact_floats
@@ -393,7 +393,7 @@ def _hermite_cells(nodes: Tensor, slopes: Tensor) -> Tensor:
     return torch.stack((left, slope_left, a2, a3, right), dim=-1).reshape(-1, 5)
 
 
-def stretch_table(finger: CoupledChain) -> StretchTable:
+def stretch_table(finger: PlanarClosedForm) -> StretchTable:
     """The ``StretchTable`` of ``finger``'s current geometry (cached by value and device).
 
     The key holds the geometry as Python floats, and the table is built from fresh tensors of those
@@ -547,7 +547,7 @@ def _chunk_workers(device: torch.device) -> ThreadPoolExecutor | None:
     return _workers[workers]
 
 
-def _solve_batch(finger: CoupledChain, targets: Tensor, settings: ExactSettings) -> IKResult:
+def _solve_batch(finger: PlanarClosedForm, targets: Tensor, settings: ExactSettings) -> IKResult:
     """The result for detached targets, every field filled chunk by chunk."""
     table = stretch_table(finger)
     geometry = table.geometry
@@ -622,7 +622,7 @@ def _solve_batch(finger: CoupledChain, targets: Tensor, settings: ExactSettings)
     )
 
 
-def _solve_floats(finger: CoupledChain, targets: Tensor, settings: ExactSettings) -> IKResult:
+def _solve_floats(finger: PlanarClosedForm, targets: Tensor, settings: ExactSettings) -> IKResult:
     """``_solve_batch`` for a few targets, on Python floats (``fingerik_torch.solve.exact_scalar``)."""
     fingers = stretch_table(finger).floats(tuple(finger.limits.reshape(-1).tolist()))
     tolerance = default_tolerance(targets.dtype) if settings.tolerance is None else settings.tolerance
@@ -632,7 +632,7 @@ def _solve_floats(finger: CoupledChain, targets: Tensor, settings: ExactSettings
 
 @torch.compiler.disable
 def solve_exact(
-    finger: CoupledChain,
+    finger: PlanarClosedForm,
     targets: Tensor,
     *,
     strict: bool = False,
@@ -646,8 +646,8 @@ def solve_exact(
     finger's size, on every finger ``FingerSpec`` accepts (see the module docstring).
 
     Args:
-        finger: a ``CoupledFinger`` (targets ``(..., 2)``) or a ``Hand`` of F fingers (targets
-            ``(..., F, 2)``); any ``CoupledChain``.
+        finger: a model with the paper's closed forms, ``protocol.PlanarClosedForm``: a ``CoupledFinger``
+            (targets ``(..., 2)``), a ``Hand`` of F fingers (targets ``(..., F, 2)``), ``load_urdf``'s finger.
         targets: fingertip positions (x, y) in metres, float32 or float64, on the finger's device.
         strict: raise ``ValueError`` if any target is not SOLVED.
         tolerance, max_iterations, chunk_size: see ``ExactSettings``; bad values raise ``ValueError``.
@@ -674,9 +674,11 @@ def solve_exact(
         >>> solve_exact(finger, finger(theta)).theta
         tensor([0.3000, 0.8000], dtype=torch.float64)
     """
-    if not isinstance(finger, CoupledChain):
+    if not isinstance(finger, PlanarClosedForm):
         raise TypeError(
-            f"solve_exact needs a CoupledFinger or a Hand, got {type(finger).__name__}; use solve_dls for other fingers"
+            "solve_exact needs a model with the paper's closed forms (PlanarClosedForm: event_shape, lengths, "
+            f"coupling), such as a CoupledFinger or a Hand; got {type(finger).__name__}, which is not one: use "
+            "solve_dls for any KinematicModel"
         )
     targets = finger.check_targets(targets)
     settings = ExactSettings(tolerance=tolerance, max_iterations=max_iterations, chunk_size=chunk_size)
@@ -687,5 +689,5 @@ def solve_exact(
             result = _solve_batch(finger, targets.detach(), settings)
     if needs_gradient(finger, targets):
         result.theta = attach_implicit_gradient(finger, result.theta, targets, result.status)
-        result.joints = kinematics.joint_angles(result.theta, finger.geometry(result.theta)[1])
+        result.joints = kinematics.joint_angles(result.theta, finger.coupling.to(result.theta.dtype))
     return result.raise_if_failed() if strict else result

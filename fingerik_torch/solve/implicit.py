@@ -191,8 +191,8 @@ def attach_implicit_gradient(finger: Any, theta: Tensor, targets: Tensor, status
     """Re-attach a solution ``theta`` ``(..., 2)`` of a planar finger to the targets and the finger's geometry.
 
     Args:
-        finger: any finger with ``finger(theta)`` -> ``(..., 2)``, ``finger.jacobian(theta)`` -> ``(..., 2, 2)``
-            and ``finger.limits`` ``(..., 2, 2)`` of (theta1, theta2).
+        finger: a ``PlanarClosedForm``: ``finger(theta)`` -> ``(..., 2)``, ``finger.jacobian(theta)`` ->
+            ``(..., 2, 2)`` and ``finger.limits`` ``(D, 2)``, (theta1, theta2) of each finger.
         theta: ``(..., 2)`` solved joints (their graph, if any, is dropped).
         targets: ``(..., 2)`` the targets solved for, possibly requiring grad.
         status: ``(...)`` per-target ``Status``; only SOLVED targets get a gradient.
@@ -206,7 +206,7 @@ def attach_implicit_gradient(finger: Any, theta: Tensor, targets: Tensor, status
     theta = theta.detach()
     with torch.no_grad():
         jacobian = finger.jacobian(theta)  # (..., 2, 2)
-        held = joints_at_bounds(theta, finger.limits)  # (..., 2)
+        held = joints_at_bounds(theta, finger.limits.reshape(*finger.event_shape, 2))  # (..., 2)
         # J^T, whose row k is column k of J; a held joint's row becomes the free column turned by a quarter
         # turn: J'^-T (v * free) = c v_c / abs(c)^2, the free column's least-squares map
         columns = jacobian.mT

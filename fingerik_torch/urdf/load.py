@@ -1,23 +1,26 @@
-"""``load_hand``: any URDF tree as a ``KinematicTree``; ``load_urdf``: the paper's planar finger view of one.
+"""``load_hand``: any URDF tree as a ``KinematicTree``; ``load_urdf``: the paper's finger of one, a ``CoupledFinger``.
 
 Bundled models load by name from any folder (``load_hand("index")``, ``load_hand("coupled_hand")``).
 """
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from torch import Tensor, nn
 
-from .._checks import check_points
+from ..finger import CoupledFinger
+from ..model.coupling import coupled_limits
 from ..model.description import Joint, Robot
 from ..model.tree import KinematicTree
 from ..models import model_names, model_path
+from ..spec import FingerSpec
 from .read import read_urdf
 
-__all__ = ["PlanarFinger", "load_hand", "load_urdf", "model_file", "preset_names"]
+__all__ = ["load_hand", "load_urdf", "model_file", "preset_names"]
 
 
 def preset_names() -> list[str]:
@@ -66,73 +69,16 @@ def load_hand(
     return KinematicTree(read_urdf(model_file(path_or_preset)), tips, root, learnable, dtype)
 
 
-# the planar finger view --------------------------------------------------------------------------
-class PlanarFinger(nn.Module):
-    """A coupled finger read from a URDF, used like ``CoupledFinger``: ``event_shape = (2,)``.
-
-    ``finger(theta)`` maps theta (..., 2) = (theta1, theta2), the two independent joints, to the fingertip
-    (..., 2) = (x, y) in metres in the finger's base link (the parent link of the MCP joint);
-    ``finger.jacobian(theta)`` gives (..., 2, 2) and ``finger.joints(theta)`` the full joint vector (..., 3).
-    It is a view of ``to_tree()``, a ``KinematicTree`` whose fingertip moves in the base link's x-y plane.
-    Build one with ``load_urdf``.
-
-    Attributes:
-        limits: ``(2, 2)`` of (theta1, theta2), +-inf where none.
-        lengths: ``(3,)`` distances in the x-y plane between the joint axes and from the DIP axis to the tip.
-        coupling: ``()`` the DIP joint's mimic multiplier (lambda of eq. 1).
-    """
-
-    event_shape = (2,)
-
-    def __init__(self, tree: KinematicTree, name: str, axis_links: Sequence[str]) -> None:
-        super().__init__()
-        self.tree = tree
-        self.names = (name,)
-        self.joint_names, self.full_joint_names, self.tip_names = (
-            tree.joint_names,
-            tree.full_joint_names,
-            tree.tip_names,
+# the paper's finger -------------------------------------------------------------------------------
+def __getattr__(name: str) -> type:
+    if name == "PlanarFinger":
+        warnings.warn(
+            "PlanarFinger is deprecated: load_urdf returns a CoupledFinger; use fingerik_torch.CoupledFinger",
+            DeprecationWarning,
+            stacklevel=2,
         )
-        self.base_link, self.tip_link = tree.root_name, tree.tip_names[0]
-        links = [tree.link_names.index(link) for link in axis_links]  # MCP, PIP, DIP child links and the tip
-        origins = tree.frames(torch.zeros(2, dtype=tree.limits.dtype, device=tree.device))[links, :2, 3]  # (4, 2)
-        self.register_buffer("lengths", torch.linalg.vector_norm(origins.diff(dim=0), dim=-1))
-        self.register_buffer("coupling", tree.coupling.multiplier[0].detach().clone())
-
-    @property
-    def limits(self) -> Tensor:
-        return self.tree.limits
-
-    @property
-    def device(self) -> torch.device:
-        return self.tree.device
-
-    def to_tree(self) -> KinematicTree:
-        return self.tree
-
-    def check_theta(self, theta: object) -> Tensor:
-        return check_points(theta, "theta", self.event_shape, "(theta1, theta2)", self.device)
-
-    def check_targets(self, targets: object) -> Tensor:
-        return check_points(targets, "targets", self.event_shape, "(x, y) in metres", self.device)
-
-    def forward(self, theta: Tensor) -> Tensor:
-        """Fingertip (..., 2) = (x, y) in metres."""
-        return self.tree(self.check_theta(theta))[..., 0, :2]
-
-    def jacobian(self, theta: Tensor) -> Tensor:
-        """Jacobian (..., 2, 2) of the fingertip: J_full(A theta + b)[(x, y) rows] @ A."""
-        return self.tree.jacobian(self.check_theta(theta))[..., 0, :2, :]
-
-    def joints(self, theta: Tensor) -> Tensor:
-        """Full joint vector (..., 3) = A theta + b, in the order of ``full_joint_names``."""
-        return self.tree.joints(self.check_theta(theta))
-
-    def extra_repr(self) -> str:
-        lengths = ", ".join(f"{v:.4g}" for v in self.lengths.tolist())
-        return (
-            f"{self.names[0]!r}, tip_link={self.tip_link!r}, lengths=({lengths}), coupling={float(self.coupling):.4g}"
-        )
+        return CoupledFinger
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _path_to(robot: Robot, link: str) -> list[Joint]:
@@ -178,23 +124,71 @@ def _finger_joints(robot: Robot, tip_link: str) -> list[Joint]:
     return moving
 
 
-def load_urdf(path: str | Path, tip_link: str | None = None) -> PlanarFinger:
-    """Load the paper's coupled finger from a URDF: ``load_hand`` rooted at the finger's base, seen in 2-D.
+def _finger_spec(robot: Robot, name: str, tip_link: str, joints: list[Joint]) -> FingerSpec:
+    """The ``FingerSpec`` of the planar chain MCP, PIP, DIP to ``tip_link`` (``_finger_joints``): each link along
+    +x of its joint (the paper's convention), its length the distance to the next joint or to the tip."""
+    mcp, pip, dip = joints
+    path = _path_to(robot, tip_link)
+    below = path[path.index(mcp) :]
+    for joint in below:
+        if joint.rpy[2] != 0.0 or (joint.moving and joint.axis[2] < 0.0):
+            robot.fail(
+                f"joint {joint.name!r} turns its frame (rpy={joint.rpy}, axis={joint.axis}); load_urdf expects "
+                "the paper's finger: each joint about +z, each link along +x of its joint at theta = 0 "
+                "(load_hand loads any tree)"
+            )
+    if mcp.xyz[:2] != (0.0, 0.0):
+        robot.fail(
+            f"the MCP joint {mcp.name!r} sits at xyz={mcp.xyz} in its parent link {mcp.parent!r}; load_urdf expects "
+            "it at the base link's origin in the x-y plane (load_hand loads any tree)"
+        )
+    lengths = []  # from each moving joint to the next, and from the DIP joint to the tip
+    for first, last in ((mcp, pip), (pip, dip), (dip, None)):
+        links = below[below.index(first) + 1 : below.index(last) + 1 if last else None]
+        x, y = sum(joint.xyz[0] for joint in links), sum(joint.xyz[1] for joint in links)
+        if y != 0.0 or not x > 0.0:
+            robot.fail(
+                f"from {first.name!r} to {last.name if last else tip_link!r} the offset in the x-y plane is "
+                f"({x}, {y}); load_urdf expects the paper's finger, each link a positive length along +x "
+                "(load_hand loads any tree)"
+            )
+        lengths.append(x)
+    mimic = dip.mimic
+    if mimic is None or mimic.offset != 0.0 or not mimic.multiplier > -1.0:
+        robot.fail(
+            f"the <mimic> of {dip.name!r} is {mimic}; load_urdf expects the paper's theta3 = lambda theta2 (eq. 1): "
+            "offset 0 and multiplier lambda > -1 (load_hand loads any coupling)"
+        )
+    theta1, theta2 = coupled_limits(robot, joints, (mcp.name, pip.name)).tolist()
+    limits = ((theta1[0], theta1[1]), (theta2[0], theta2[1]))
+    limited = any(math.isfinite(value) for pair in limits for value in pair)
+    return FingerSpec(name, (lengths[0], lengths[1], lengths[2]), mimic.multiplier, limits if limited else None)
+
+
+def load_urdf(
+    path: str | Path, tip_link: str | None = None, learnable: bool = False, dtype: torch.dtype = torch.float64
+) -> CoupledFinger:
+    """Load the paper's coupled finger from a URDF as a ``CoupledFinger`` of the file's lengths, lambda and limits.
 
     Args:
         path: a URDF file or a bundled model, e.g. ``"index"`` or ``models/index.urdf``.
         tip_link: the fingertip link. ``None`` takes the file's only leaf link; a hand URDF
             (``"hand"``) has one per finger, so name one, e.g. ``"index_tip"``.
+        learnable, dtype: as for ``CoupledFinger``.
 
-    The chain from the finger's base link (the parent of its first moving joint) to ``tip_link`` must
-    hold exactly three revolute joints, MCP, PIP and DIP, turning about z, with the DIP joint mimicking
-    the PIP joint. The finger's name is the robot's name for a single-leaf file, else ``tip_link``.
-    Any other tree loads with ``load_hand``.
+    The chain from the finger's base link (the parent of its first moving joint) to ``tip_link`` must be
+    the paper's finger (eq. 1, Fig. 1): three revolute or continuous joints, MCP, PIP and DIP, each turning
+    about +z, the DIP joint mimicking the PIP joint with offset 0 and multiplier lambda > -1, the MCP joint
+    at the base link's origin and each link along +x of its joint (lengths l1, l2, l3: the x offsets to the
+    next joint and to the tip; offsets along z are dropped, the fingertip is its projection on the base's
+    x-y plane). The limits are the MCP's and the PIP's, narrowed by the DIP's own through lambda. The
+    finger's name is the robot's name for a single-leaf file, else ``tip_link``. Any other tree loads with
+    ``load_hand``; ``CoupledFinger.to_tree()`` is this finger as a tree again.
 
     Raises:
         ValueError: naming the file and the problem: as ``load_hand``, and an unknown or ambiguous tip
-            link, a wrong number or kind of joints on the chain, no ``<mimic>``, or a chain that leaves
-            the x-y plane.
+            link, a wrong number or kind of joints on the chain, no ``<mimic>`` or one with an offset, a
+            chain that leaves the x-y plane, or links not along +x of their joints.
     """
     robot = read_urdf(model_file(path))
     leaves = robot.leaves()
@@ -204,9 +198,11 @@ def load_urdf(path: str | Path, tip_link: str | None = None) -> PlanarFinger:
         tip_link = leaves[0]
     elif tip_link not in robot.links or tip_link == robot.root:
         robot.fail(f"tip_link {tip_link!r} is not a child link of any joint; the tip links are {leaves}")
-    mcp, pip, dip = _finger_joints(robot, tip_link)
-    tree = KinematicTree(robot, tips=[tip_link], root=mcp.parent)
-    if tree.full_joint_names != (mcp.name, pip.name, dip.name):
-        robot.fail(f"the finger's base link {mcp.parent!r} carries other moving joints: {tree.full_joint_names}")
+    joints = _finger_joints(robot, tip_link)
+    base = joints[0].parent
+    below = set(robot.descendants(base))
+    moving = [joint.name for joint in robot.joints if joint.moving and joint.parent in below]
+    if set(moving) != {joint.name for joint in joints}:
+        robot.fail(f"the finger's base link {base!r} carries other moving joints: {moving}")
     name = robot.name if leaves == [tip_link] else tip_link
-    return PlanarFinger(tree, name, [mcp.child, pip.child, dip.child, tip_link])
+    return CoupledFinger(_finger_spec(robot, name, tip_link, joints), learnable, dtype)
