@@ -52,8 +52,8 @@ def poses_between_limits(model: KinematicModel, fractions: Sequence[float]) -> T
     independent joints (within +-pi/2 where a joint has none); ``(len(fractions), *event_shape)`` for the
     paper's fingers (``PlanarClosedForm``)."""
     lower, upper = model.limits.clamp(-torch.pi / 2, torch.pi / 2).unbind(-1)
-    fractions = torch.tensor(fractions, dtype=model.limits.dtype, device=model.limits.device)[:, None]
-    poses = lower + fractions * (upper - lower)
+    weights = torch.tensor(fractions, dtype=model.limits.dtype, device=model.limits.device)[:, None]
+    poses = lower + weights * (upper - lower)
     return poses.reshape(-1, *model.event_shape) if isinstance(model, PlanarClosedForm) else poses
 
 

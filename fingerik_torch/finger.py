@@ -206,13 +206,10 @@ class CoupledChain(nn.Module, PlanarClosedForm):
     def _spec(self, finger: int) -> FingerSpec:
         """The current geometry of finger ``finger`` as a ``FingerSpec``."""
         lengths, coupling = self.lengths.detach().reshape(-1, 3)[finger], self.coupling.detach().reshape(-1)[finger]
-        limits = self.limits.detach()[2 * finger : 2 * finger + 2]
-        return FingerSpec(
-            self.names[finger],
-            tuple(lengths.tolist()),
-            float(coupling),
-            tuple(map(tuple, limits.tolist())) if self._has_limits[finger] else None,
-        )
+        theta1, theta2 = self.limits.detach()[2 * finger : 2 * finger + 2].tolist()
+        l1, l2, l3 = lengths.tolist()
+        limits = ((theta1[0], theta1[1]), (theta2[0], theta2[1])) if self._has_limits[finger] else None
+        return FingerSpec(self.names[finger], (l1, l2, l3), float(coupling), limits)
 
 
 class CoupledFinger(CoupledChain):

@@ -59,7 +59,7 @@ def _checked_limits(limits: JointLimits) -> JointLimits:
     for joint, (lo, hi) in zip(("theta1", "theta2"), pairs, strict=True):
         if math.isnan(lo) or math.isnan(hi) or lo > hi:
             raise ValueError(f"FingerSpec.limits: {joint} needs lower <= upper, got ({lo!r}, {hi!r})")
-    return pairs  # type: ignore[return-value]
+    return pairs
 
 
 # Table 1 (metres).

@@ -50,6 +50,15 @@ class Coupling(nn.Module):
     otherwise they are buffers computed once.
     """
 
+    unit: Tensor  # (n + padding,) 1 for an independent joint
+    leader: Tensor  # (n + padding,) long: each joint's direct leader (itself where independent)
+    column: Tensor  # (n + padding,) long: the independent joint that drives each joint
+    mimic_index: Tensor  # (M,) long: the rows of the mimic joints
+    multiplier: Tensor  # (M,) each mimic's own multiplier and offset (parameters when learnable)
+    offset: Tensor
+    scale: Tensor  # (n + padding,) composed, when not learnable
+    bias: Tensor
+
     def __init__(
         self,
         robot: Robot,
@@ -64,24 +73,26 @@ class Coupling(nn.Module):
         index = {name: i for i, name in enumerate(full)}
         columns = {name: i for i, name in enumerate(independent)}
         self.independent_names = tuple(independent)
-        self.mimic_names = tuple(name for name in full if joints[name].mimic is not None)
-        for name in self.mimic_names:
-            leader = joints[name].mimic.leader
-            if leader not in index:
-                robot.fail(f"the <mimic> of joint {name!r} refers to the joint {leader!r}, outside the loaded tree")
+        mimics = {name: mimic for name in full if (mimic := joints[name].mimic) is not None}
+        self.mimic_names = tuple(mimics)
+        for name, mimic in mimics.items():
+            if mimic.leader not in index:
+                robot.fail(
+                    f"the <mimic> of joint {name!r} refers to the joint {mimic.leader!r}, outside the loaded tree"
+                )
         unit = torch.zeros(len(full) + padding, dtype=dtype)
         unit[[index[name] for name in self.independent_names]] = 1.0
         leader = list(range(len(full) + padding))
-        for name in self.mimic_names:
-            leader[index[name]] = index[joints[name].mimic.leader]
+        for name, mimic in mimics.items():
+            leader[index[name]] = index[mimic.leader]
         column = [columns[robot.leader_of(joints[name])[0]] for name in full] + [0] * padding
         self.depth = max((robot.chain_length(name) for name in self.mimic_names), default=0)
         self.register_buffer("unit", unit)
         self.register_buffer("leader", torch.tensor(leader, dtype=torch.long))
         self.register_buffer("column", torch.tensor(column, dtype=torch.long))
         self.register_buffer("mimic_index", torch.tensor([index[name] for name in self.mimic_names], dtype=torch.long))
-        multiplier = torch.tensor([joints[name].mimic.multiplier for name in self.mimic_names], dtype=dtype)
-        offset = torch.tensor([joints[name].mimic.offset for name in self.mimic_names], dtype=dtype)
+        multiplier = torch.tensor([mimic.multiplier for mimic in mimics.values()], dtype=dtype)
+        offset = torch.tensor([mimic.offset for mimic in mimics.values()], dtype=dtype)
         self.learnable = learnable
         if learnable:
             self.multiplier = nn.Parameter(multiplier)

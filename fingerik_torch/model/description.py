@@ -137,7 +137,8 @@ class Robot:
         """Mimic joint -> (its independent leader, composed multiplier, composed offset, chain length), checked:
         every ``<mimic>`` names a moving joint, forms no loop, and composes along its chain to a multiplier and
         an offset inside float32's range (what every model serves). Each chain is followed once."""
-        joints, leaders = self.by_name, {}
+        joints: dict[str, Joint] = self.by_name
+        leaders: dict[str, tuple[str, float, float, int]] = {}
         for joint in self.joints:
             if joint.mimic is None or joint.name in leaders:
                 continue
@@ -165,6 +166,8 @@ class Robot:
     ) -> tuple[str, float, float, int]:
         """``joint``'s entry of ``_leaders`` from its direct leader's (resolved before it, or independent)."""
         mimic = joint.mimic
+        if mimic is None:  # an independent joint leads itself
+            return joint.name, 1.0, 0.0, 0
         name, multiplier, offset, length = leaders.get(mimic.leader, (mimic.leader, 1.0, 0.0, 0))
         multiplier, offset = mimic.multiplier * multiplier, mimic.multiplier * offset + mimic.offset
         if not (abs(multiplier) <= _FLOAT32_MAX and abs(offset) <= _FLOAT32_MAX):

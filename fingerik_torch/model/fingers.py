@@ -31,13 +31,16 @@ def finger_links(name: str) -> list[str]:
     return [f"{name}_{part}" for part in ("base", "proximal", "intermediate", "distal", "tip")]
 
 
-def _finger_parts(spec: FingerSpec, mount: str | None, mount_xyz: Sequence[float]) -> tuple[list[str], list[Joint]]:
+def _finger_parts(
+    spec: FingerSpec, mount: str | None, mount_xyz: tuple[float, float, float]
+) -> tuple[list[str], list[Joint]]:
     """Links and joints of ``spec`` below ``<name>_base``, hung from ``mount`` by a fixed joint if given."""
     name = spec.name
     l1, l2, l3 = spec.lengths
     unbounded = (-math.inf, math.inf)
     theta1_limits, theta2_limits = spec.limits or (unbounded, unbounded)
-    theta3_limits = tuple(sorted(spec.coupling * v for v in theta2_limits)) if spec.limits else unbounded
+    lower3, upper3 = sorted(spec.coupling * v for v in theta2_limits)
+    theta3_limits = (lower3, upper3) if spec.limits else unbounded
     links = finger_links(name)
     base, proximal, intermediate, distal, tip = links
     kind = "continuous" if spec.limits is None else "revolute"
@@ -57,7 +60,7 @@ def _finger_parts(spec: FingerSpec, mount: str | None, mount_xyz: Sequence[float
         Joint(f"{name}_tip_joint", "fixed", distal, tip, (l3, 0.0, 0.0)),
     ]
     if mount is not None:
-        joints.append(Joint(f"{name}_mount", "fixed", mount, base, tuple(mount_xyz)))
+        joints.append(Joint(f"{name}_mount", "fixed", mount, base, mount_xyz))
     return links, joints
 
 
@@ -68,7 +71,7 @@ def finger_robot(spec: FingerSpec, source: str = "<finger_robot>") -> Robot:
     joint with multiplier lambda. With ``spec.limits`` the joints are revolute (the DIP limits are lambda
     times the PIP limits), without them continuous.
     """
-    links, joints = _finger_parts(spec, None, ())
+    links, joints = _finger_parts(spec, None, (0.0, 0.0, 0.0))
     return Robot(spec.name, tuple(links), tuple(joints), source)
 
 

@@ -123,7 +123,8 @@ def frames_by_depth(
         in the root frame.
     """
     samples = sin.shape[-1]
-    rotations, positions = [], []
+    rotations: list[Tensor] = []
+    positions: list[Tensor] = []
     for start, end, parent, constants in levels:
         s, c = sin[start:end, None, None], versine[start:end, None, None]  # (k, 1, 1, N)
         if start == 0:  # depth 1: the parent is the root, R_p C = C

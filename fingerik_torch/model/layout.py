@@ -125,9 +125,9 @@ class Layout:
             else:
                 placement[link] = (frame, transform)
         file_order = {joint.name: i for i, joint in enumerate(robot.joints)}
-        joints = robot.by_name
-        order = sorted((joints[name] for name in origin), key=lambda j: (depth[j.name], file_order[j.name]))
-        index = {None: len(order), **{joint.name: i for i, joint in enumerate(order)}}
+        by_name = robot.by_name
+        order = sorted((by_name[name] for name in origin), key=lambda j: (depth[j.name], file_order[j.name]))
+        index: dict[str | None, int] = {None: len(order), **{joint.name: i for i, joint in enumerate(order)}}
         return cls(order, origin, placement, depth, index)
 
     def path(self, frame: int) -> list[int]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import cast
 
 import torch
@@ -236,7 +237,7 @@ class KinematicTree(nn.Module, KinematicModel, JacobianEntries):
         if self.learnable:
             scale, bias = (value.to(dtype) for value in self.coupling())
             return dense(scale), bias, scale
-        scale, bias = (self._derived(("coupling", index, dtype), (value,), lambda value=value: value.to(dtype))
+        scale, bias = (self._derived(("coupling", index, dtype), (value,), partial(value.to, dtype))
                        for index, value in enumerate(self.coupling()))  # fmt: skip
         return self._derived(("coupling matrix", dtype), (scale,), lambda: dense(scale)), bias, scale
 

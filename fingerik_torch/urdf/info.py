@@ -59,11 +59,10 @@ def hand_info(path_or_preset: str | Path, tips: Sequence[str] | None = None) -> 
     for column, (name, limits) in enumerate(zip(tree.joint_names, tree.limits.tolist(), strict=True)):
         kind = joints[name].kind
         lines.append(f"  {column:3d}  {name:<{width}}  {kind:<10}  {_range(tuple(limits), unit.get(kind, 'rad'))}")
-    mimics = [name for name in tree.full_joint_names if joints[name].mimic is not None]
+    mimics = {name: mimic for name in tree.full_joint_names if (mimic := joints[name].mimic) is not None}
     lines += ["", "mimic joints, q = multiplier * q_leader + offset:" if mimics else "mimic joints: none"]
-    for name in mimics:
+    for name, mimic in mimics.items():
         joint = joints[name]
-        mimic = joint.mimic
         driver, multiplier, offset = robot.leader_of(joint)
         through = "" if driver == mimic.leader else f" (= {_affine(multiplier, driver, offset)})"
         lines.append(

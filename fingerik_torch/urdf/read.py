@@ -19,6 +19,7 @@ import warnings
 import xml.etree.ElementTree as ET
 import xml.parsers.expat as expat
 from pathlib import Path
+from types import FrameType
 from typing import NoReturn
 
 from ..model.description import MOVING, Joint, Mimic, Robot
@@ -59,7 +60,8 @@ class URDFWarning(UserWarning):
 
 def _caller_level() -> int:
     """The ``stacklevel`` of a warning that points at the first caller outside fingerik_torch."""
-    frame, level = sys._getframe(1), 1
+    frame: FrameType | None = sys._getframe(1)
+    level = 1
     while frame is not None and frame.f_globals.get("__name__", "").startswith("fingerik_torch"):
         frame, level = frame.f_back, level + 1
     return level
@@ -196,19 +198,24 @@ class _Reader:
             kind,
             self.attribute(element.find("parent"), "link", f"{where} <parent>"),
             self.attribute(element.find("child"), "link", f"{where} <child>"),
-            self.numbers(origin, "xyz", "0 0 0", f"{where} <origin>", 3),
-            self.numbers(origin, "rpy", "0 0 0", f"{where} <origin>", 3),
+            self.vector(origin, "xyz", "0 0 0", f"{where} <origin>"),
+            self.vector(origin, "rpy", "0 0 0", f"{where} <origin>"),
             axis,
             limits,
             self.mimic(element.find("mimic"), f"{where} <mimic>"),
         )
 
     def axis(self, element: ET.Element | None, where: str) -> tuple[float, float, float]:
-        axis = self.numbers(element, "xyz", "1 0 0", where, 3)  # URDF's default axis
-        norm = math.hypot(*axis)
+        x, y, z = self.vector(element, "xyz", "1 0 0", where)  # URDF's default axis
+        norm = math.hypot(x, y, z)
         if norm < MIN_AXIS_NORM:
-            self.fail(f"{where}: xyz={' '.join(map(repr, axis))!r} has norm {norm:.3g}; expected a direction")
-        return tuple(value / norm for value in axis)
+            self.fail(f"{where}: xyz={' '.join(map(repr, (x, y, z)))!r} has norm {norm:.3g}; expected a direction")
+        return x / norm, y / norm, z / norm
+
+    def vector(self, element: ET.Element | None, name: str, default: str, where: str) -> tuple[float, float, float]:
+        """``numbers`` of 3 values, as a 3-tuple."""
+        x, y, z = self.numbers(element, name, default, where, 3)
+        return x, y, z
 
     def limits(self, element: ET.Element | None, kind: str, where: str) -> tuple[float, float]:
         if kind == "continuous" or element is None:
