@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, NoReturn, TextIO
+from typing import Any, BinaryIO, NoReturn, TextIO
 
 __all__ = [
     "USAGE_ERROR",
@@ -113,7 +113,7 @@ class OutputFiles:
         self._check(destination, self._inputs)
         self._removed.append(destination)
 
-    def write(self, path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]) -> Path:
+    def write(self, path: str | os.PathLike[str], write: Callable[[BinaryIO], Any]) -> Path:
         """Call ``write(file)`` on the temporary file of ``path``; returns ``path``."""
         with open(self.stage(path), "wb") as file:
             write(file)
@@ -215,7 +215,7 @@ def discarded_note(error: BaseException) -> str:
     )
 
 
-def write_atomic(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]) -> Path:
+def write_atomic(path: str | os.PathLike[str], write: Callable[[BinaryIO], Any]) -> Path:
     """Call ``write(file)`` on a temporary file beside ``path``; it becomes ``path`` when the outputs are committed
     (at once outside an ``output_files`` block)."""
     with output_files() as files:

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from typing import TypeVar
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from .status import Status
+
+_Result = TypeVar("_Result", bound="IKResult")
 
 __all__ = ["IKResult", "default_tolerance"]
 
@@ -99,7 +102,7 @@ class IKResult:
         values = {item.name: getattr(self, item.name) for item in fields(self)}
         return {name: value.detach().cpu().numpy() for name, value in values.items() if value is not None}
 
-    def raise_if_failed(self) -> IKResult:
+    def raise_if_failed(self: _Result) -> _Result:
         """Raise ``ValueError`` naming how many targets failed, why, and the first indices; else return self."""
         failed = self.failed
         count = int(failed.sum())

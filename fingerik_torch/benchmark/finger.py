@@ -98,6 +98,9 @@ def coupled_pseudo_inverse_ik(finger: CoupledFinger, dtype: torch.dtype, retries
         return seeds.to(dtype=dtype, device=device)
 
     class CoupledPseudoInverseIK(pk.PseudoInverseIK):
+        _revolute_mask: Tensor
+        _jacobian_fn: Callable[..., Any]
+
         def __init__(self) -> None:
             super().__init__(
                 chain,
@@ -158,14 +161,11 @@ def make_methods(args: argparse.Namespace, finger_name: str) -> list[Method]:
         return theta, None, theta
 
     methods.append(Method("amortized (raw)", torch.float32, raw))
+    def refined(steps: int, f: CoupledFinger, p: Tensor) -> tuple[Tensor, float | None, Any]:
+        return _from_result(model_on(p.device).solve(f, p, refine_steps=steps))
+
     for steps in args.refine_steps:
-        methods.append(
-            Method(
-                f"amortized + {steps} DLS",
-                torch.float64,
-                lambda f, p, k=steps: _from_result(model_on(p.device).solve(f, p, refine_steps=k)),
-            )
-        )
+        methods.append(Method(f"amortized + {steps} DLS", torch.float64, partial(refined, steps)))
     networks = args.online_networks
 
     def online(f: CoupledFinger, p: Tensor) -> tuple[Tensor, float | None, Any]:

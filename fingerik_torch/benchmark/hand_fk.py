@@ -92,14 +92,14 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
             for dtype in (torch.float32, torch.float64):
                 label = f"{hand} {device_name} {str(dtype).removeprefix('torch.')}"
                 baseline = partial(pytorch_kinematics_tips, hand, tree, dtype, device, args.hand_fk_pk_chunk)
-                methods = {OURS: tree, BASELINE: attempt(skipped, f"{BASELINE} {label}", baseline)}
-                methods[JACOBIAN] = tree.jacobian
-                for name, method in list(methods.items()):  # first-call costs, and a method that cannot run at all
-                    if (
-                        method is None
-                        or attempt(skipped, f"{name} {label}", partial(method, all_q[:2].to(dtype))) is None
-                    ):
-                        del methods[name]
+                candidates = {OURS: tree, BASELINE: attempt(skipped, f"{BASELINE} {label}", baseline)}
+                candidates[JACOBIAN] = tree.jacobian
+                methods = {  # first-call costs paid, and a method that cannot run at all left out
+                    name: method
+                    for name, method in candidates.items()
+                    if method is not None
+                    and attempt(skipped, f"{name} {label}", partial(method, all_q[:2].to(dtype))) is not None
+                }
                 for n in sizes:
                     measured = _measure_all(hand, label, methods, all_q[:n].to(dtype), args, skipped)
                     rows += measured
@@ -137,13 +137,13 @@ def _measure_all(
 
 def verdicts(rows: list[Row]) -> list[dict[str, str]]:
     """The bars: the smallest speedup over pytorch-kinematics on the CPU, against 10x (required) and 30x (aim)."""
-    speedups = [row for row in rows if row.speedup is not None and row.device == "cpu"]
+    speedups = [(row.speedup, row) for row in rows if row.speedup is not None and row.device == "cpu"]
     names = [f"hand FK >= {SPEEDUP_BAR:g}x pytorch-kinematics (every hand, dtype, N)", f"aim: >= {SPEEDUP_AIM:g}x"]
     if not speedups:
         return [bar(name, "no CPU rows", None) for name in names]
-    slowest = min(speedups, key=lambda row: row.speedup)
-    value = f"min {slowest.speedup:.1f}x ({slowest.hand} {slowest.dtype} N={slowest.n:,})"
-    return [bar(names[0], value, slowest.speedup >= SPEEDUP_BAR), bar(names[1], value, slowest.speedup >= SPEEDUP_AIM)]
+    speedup, slowest = min(speedups, key=lambda pair: pair[0])
+    value = f"min {speedup:.1f}x ({slowest.hand} {slowest.dtype} N={slowest.n:,})"
+    return [bar(names[0], value, speedup >= SPEEDUP_BAR), bar(names[1], value, speedup >= SPEEDUP_AIM)]
 
 
 def markdown(rows: list[Row]) -> str:

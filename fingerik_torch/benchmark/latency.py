@@ -304,8 +304,8 @@ def verdicts(rows: list[Row], args: argparse.Namespace) -> list[dict[str, str]]:
         if mine is not None:
             name = f"{OURS} {hand} tracking: >= {TRACKING_BAR:.1%} of frames within {args.latency_tolerance:g} m"
             bars.append(bar(name, f"{mine.success_rate:.2%} of {mine.calls}", mine.success_rate >= TRACKING_BAR))
-        cold = [_find(rows, hand, OURS, case) for case in CASES[1:]]
-        if all(cold):
+        cold = [row for case in CASES[1:] if (row := _find(rows, hand, OURS, case)) is not None]
+        if cold and len(cold) == len(CASES) - 1:
             dof, limit = cold[0].dof, cold_bar_ms(cold[0].dof)
             name = f"{OURS} {hand} ({dof} joints) cold single target, reachable and unreachable: <= {limit:.2f} ms"
             value = " / ".join(f"{row.ms_per_call:.3f} ms" for row in cold)

@@ -83,12 +83,10 @@ def eager_run(networks: int, updates: int, device: torch.device) -> Callable[[],
             errors = desired - fingertip(net(desired), finger.lengths, finger.coupling)
             done = errors.abs().amax(-1) < TOLERANCE  # the acceptance test, kept on the device
             loss = 0.5 * errors.square().sum()
-            for p in params:
-                p.grad = None
-            loss.backward()
+            gradients = torch.autograd.grad(loss, params)
             with torch.no_grad():
-                for p in params:
-                    p -= lr * p.grad
+                for p, gradient in zip(params, gradients, strict=True):
+                    p.sub_(lr * gradient)
         return done
 
     return run

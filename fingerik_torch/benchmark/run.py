@@ -27,7 +27,7 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
         text = action.help or ""
         if action.default in (None, False) or "default" in text:
             return text
-        return super()._get_help_string(action)
+        return super()._get_help_string(action) or text
 
 
 def suite_modules(names: Sequence[str]) -> list[ModuleType]:

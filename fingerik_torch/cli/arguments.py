@@ -10,6 +10,7 @@ import argparse
 import math
 from collections.abc import Callable
 
+from ..learn.trajectory import DEFAULT_TARGETS
 from ..spec import PRESETS
 
 TRAJECTORY_FINGERS = ("index", "middle")  # the fingers with a Table 2 trajectory
@@ -119,7 +120,11 @@ def add_learning_options(parser: argparse.ArgumentParser, max_iterations: int) -
         help="comma-separated fingers with a Table 2 trajectory (default: index,middle)",
     )
     parser.add_argument(
-        "--targets", type=count(1), default=None, metavar="N", help="targets along each trajectory (default 20)"
+        "--targets",
+        type=count(1),
+        default=DEFAULT_TARGETS,
+        metavar="N",
+        help=f"targets along each trajectory (default {DEFAULT_TARGETS})",
     )
     parser.add_argument(
         "--max-iterations",

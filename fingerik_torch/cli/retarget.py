@@ -188,7 +188,7 @@ def run_retarget(args: argparse.Namespace) -> dict[str, Any]:
                 end = min(begin + CHUNK, count)
                 chunk = torch.from_numpy(np.array(keypoints[begin:end], dtype=np.float64))
                 if args.landmarks:
-                    chunk = to_operator_frame(chunk, args.hand)
+                    chunk = torch.as_tensor(to_operator_frame(chunk, args.hand))  # a tensor in, a tensor out
                 ok = chunk.isfinite().all(-1).all(-1)
                 try:
                     with torch.no_grad():

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..finger import CoupledFinger
+from ..model.protocol import KinematicModel, PlanarClosedForm
 from ..output import OutputFiles, Progress, output_files, prepare_output_dir
 from ..result import IKResult
 from ..solve.dls import solve_dls
@@ -75,6 +76,7 @@ class _Targets:
             raise SolveInputError(f"{path}: no such file")
         self.path = path
         self.csv = path.suffix.lower() == ".csv"
+        self._array: np.ndarray | None  # the .npy file's rows, None for a CSV file (read row by row)
         self.count, self.width, self.shape, self._array, self._header = self._csv() if self.csv else self._npy()
 
     def _npy(self) -> tuple[int, int, tuple[int, ...], np.ndarray, bool]:
@@ -108,7 +110,7 @@ class _Targets:
 
     def chunks(self, size: int) -> Iterator[np.ndarray]:
         """``(n, width)`` float64 arrays of consecutive rows, n <= ``size``."""
-        if not self.csv:
+        if self._array is not None:  # a .npy file, memory-mapped
             for start in range(0, self.count, size):
                 yield np.array(self._array[start : start + size], dtype=np.float64).reshape(-1, self.width)
             return
@@ -152,10 +154,14 @@ def _number(text: str) -> bool:
 # the model ----------------------------------------------------------------------------------------
 @dataclass
 class _Model:
-    model: Any
-    planar: bool
+    model: KinematicModel
     joint_names: tuple[str, ...]
     tip_names: tuple[str, ...]
+
+    @property
+    def planar(self) -> bool:
+        """The paper's finger (``CoupledFinger``: targets N x 2), else a tree (N x 3 T)."""
+        return isinstance(self.model, PlanarClosedForm)
 
 
 def _load_model(job: SolveJob, targets: _Targets) -> _Model:
@@ -167,11 +173,11 @@ def _load_model(job: SolveJob, targets: _Targets) -> _Model:
             if job.model.lower() in PRESETS:
                 if job.tips:
                     raise SolveInputError(f"--tips: the paper's {job.model} finger has one tip; --tips is for URDFs")
-                return _Model(CoupledFinger(job.model), True, ("theta1", "theta2"), ("tip",))
+                return _Model(CoupledFinger(job.model), ("theta1", "theta2"), ("tip",))
             if job.tips and len(job.tips) != 1:
                 raise SolveInputError(f"--tips: N x 2 targets are for one planar finger; name one tip, got {job.tips}")
-            model = load_urdf(job.model, tip_link=job.tips[0] if job.tips else None)
-            return _Model(model, True, ("theta1", "theta2"), ("tip",))
+            finger = load_urdf(job.model, tip_link=job.tips[0] if job.tips else None)
+            return _Model(finger, ("theta1", "theta2"), ("tip",))
         model = load_hand(job.model, tips=job.tips)
     except SolveInputError:
         raise
@@ -189,7 +195,7 @@ def _load_model(job: SolveJob, targets: _Targets) -> _Model:
         )
     if job.solver != "dls":
         raise SolveInputError(f"--solver {job.solver} serves the paper's planar fingers; hands use dls")
-    return _Model(model, False, tuple(model.joint_names), tuple(model.tip_names))
+    return _Model(model, tuple(model.joint_names), tuple(model.tip_names))
 
 
 # writing ------------------------------------------------------------------------------------------
@@ -286,8 +292,8 @@ class SolveSummary:
 def _solve_chunk(job: SolveJob, model: _Model, rows: np.ndarray) -> IKResult:
     device = model.model.limits.device
     targets = torch.from_numpy(rows).to(device=device, dtype=job.dtype)
-    options = {"tolerance": job.tolerance} if job.tolerance is not None else {}
-    if model.planar and job.solver == "exact":
+    options: dict[str, Any] = {"tolerance": job.tolerance} if job.tolerance is not None else {}
+    if isinstance(model.model, PlanarClosedForm) and job.solver == "exact":
         return solve_exact(model.model, targets, **options)
     if model.planar:
         return solve_dls(model.model, targets, restarts=job.restarts, **options)
@@ -302,7 +308,7 @@ def _values(result: IKResult, planar: bool) -> dict[str, np.ndarray]:
         "errors": result.error.double().cpu().numpy(),
         "status": result.status.cpu().numpy(),
     }
-    if not planar:
+    if not planar and result.tip_error is not None:
         values["tip_errors"] = result.tip_error.double().cpu().numpy()
     return values
 

@@ -54,7 +54,7 @@ class NetworkRates(Tensor):
     write a tensor rate with ``fill_``, which for a plain tensor takes one number only.
     """
 
-    def fill_(self, value: Any) -> Tensor:  # type: ignore[override]
+    def fill_(self, value: Any) -> Tensor:
         if isinstance(value, Tensor) and value.dim() > 0:
             return self.copy_(value)
         return super().fill_(value)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -41,7 +42,7 @@ def _checked_sizes(hidden: tuple[int, int]) -> tuple[int, int]:
         sizes = ()
     if len(sizes) != 2 or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in sizes):
         raise ValueError(f"hidden must be two positive ints (M, N), the neurons of the hidden layers, got {hidden!r}")
-    return sizes  # type: ignore[return-value]
+    return sizes
 
 
 def _checked_slopes(slope: float | tuple[float, float]) -> tuple[float, float]:
@@ -77,6 +78,9 @@ class PaperMLP(nn.Module):
         torch.Size([1, 2])
     """
 
+    slope_hidden1: Tensor  # (M,) s_j, eq. 7
+    slope_hidden2: Tensor  # (N,) s_k, eq. 9
+
     def __init__(
         self,
         hidden: tuple[int, int] = (5, 3),
@@ -97,7 +101,7 @@ class PaperMLP(nn.Module):
         self.num_networks = num_networks
         m, n = self.hidden_sizes
         lead = () if num_networks is None else (num_networks,)
-        factory = {"dtype": dtype, "device": device}
+        factory: dict[str, Any] = {"dtype": dtype, "device": device}
         self.w_hidden1 = nn.Parameter(torch.empty(*lead, m, 3, **factory))  # eq. 8: w_ji
         self.w_hidden2 = nn.Parameter(torch.empty(*lead, n, m + 1, **factory))  # eq. 10: w_kj
         self.w_output = nn.Parameter(torch.empty(*lead, 2, n, **factory))  # eq. 11: w_lk

@@ -27,7 +27,7 @@ import math
 import numbers
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, TypeGuard
 
 import torch
 from torch import Tensor
@@ -109,18 +109,20 @@ class OnlineResult(IKResult):
         return {name: value for name, value in values.items() if value is not None}
 
 
-def _is_integer(value: object) -> bool:
+def _is_integer(value: object) -> TypeGuard[numbers.Integral]:
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def _network_seeds(seed: int | Sequence[int], count: int) -> list[int]:
-    listed = isinstance(seed, Sequence) and not isinstance(seed, str)
-    if not (_is_integer(seed) or (listed and all(_is_integer(s) for s in seed))):
+    if _is_integer(seed):
+        seeds = [int(seed) + b for b in range(count)]
+    elif isinstance(seed, Sequence) and not isinstance(seed, str) and all(_is_integer(s) for s in seed):
+        seeds = [int(s) for s in seed]
+    else:
         raise ValueError(
             f"seed must be an int in [0, 2**64) (networks s, s+1, ...) or one int per network ({count} here), "
             f"got {seed!r}"
         )
-    seeds = [int(seed) + b for b in range(count)] if _is_integer(seed) else [int(s) for s in seed]
     if len(seeds) != count:
         raise ValueError(f"seed must be an int or {count} ints, one per network, got {len(seeds)}")
     if not all(0 <= s < SEED_LIMIT for s in seeds):

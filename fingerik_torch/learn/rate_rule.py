@@ -70,7 +70,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, TypeGuard
 
 import torch
 from torch import Tensor
@@ -122,7 +122,7 @@ def counter_uniform(key: Tensor, counter: Tensor) -> Tensor:
     return (_shift_right(z, 11).to(torch.float64) + 0.5) * 2.0**-53
 
 
-def _is_int(value: object) -> bool:
+def _is_int(value: object) -> TypeGuard[int]:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
@@ -134,8 +134,9 @@ def seed_keys(seed: object, count: int | None, device: torch.device | str | None
     Raises:
         ValueError: a seed outside [0, 2^64), not an int, or the wrong number of seeds.
     """
-    seeds = list(seed) if isinstance(seed, Sequence) and not isinstance(seed, str) else [seed]
-    if not seeds or not all(_is_int(s) and 0 <= s < SEED_LIMIT for s in seeds):
+    given = list(seed) if isinstance(seed, Sequence) and not isinstance(seed, str) else [seed]
+    seeds = [s for s in given if _is_int(s) and 0 <= s < SEED_LIMIT]
+    if not seeds or len(seeds) != len(given):
         raise ValueError(f"Invalid seed value: {seed!r}, expected an int or a sequence of ints in [0, 2**64)")
     wanted = count or 1
     if isinstance(seed, Sequence) and len(seeds) != wanted:

@@ -9,6 +9,7 @@ target was accepted (the paper's "moment of each circle").
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -33,7 +34,9 @@ __all__ = [
 # The paper's figure numbers: (trajectories, errors, joints, learning rate) per finger.
 PAPER_FIGURES = {"index": (4, 5, 6, 7), "middle": (8, 9, 10, 11)}
 MM, DEG = 1e3, 180.0 / np.pi
-_MARKER = {"marker": "o", "facecolors": "none", "edgecolors": "k", "s": 28, "zorder": 3, "label": "accepted"}
+_MARKER: dict[str, Any] = {
+    "marker": "o", "facecolors": "none", "edgecolors": "k", "s": 28, "zorder": 3, "label": "accepted"
+}  # fmt: skip
 _SIZE = (7.0, 5.0)
 
 
@@ -136,7 +139,8 @@ def _draw_workspace(axis: Axes, run: FingerRun, inset: bool) -> None:
     axis.add_patch(Annulus((0, 0), r_max, r_max - r_min, color="tab:blue", alpha=0.12, label="reachable annulus"))
     for radius in (r_min, r_max):
         axis.add_patch(Circle((0, 0), radius, fill=False, ls=":", color="tab:blue"))
-    postures = (  # (theta2, label, style): the folded ones drawn on top of each other, 1-2 deg apart
+    # (theta2, label, style): the folded ones drawn on top of each other, 1-2 deg apart
+    postures: tuple[tuple[float, str, dict[str, Any]], ...] = (
         (0.0, "stretched, $\\theta_2 = 0$", {"color": "tab:gray", "lw": 2}),
         (run.theta2_max, f"$\\theta_{{2,max}}$ = {run.theta2_max * DEG:.2f}° (paper)", {"color": "orange", "lw": 4}),
         (run.theta2_singular, f"$\\theta_2^*$ = {run.theta2_singular * DEG:.2f}° (det J = 0)", {"color": "k", "lw": 1}),

@@ -37,21 +37,16 @@ _FIGURES = (
 @dataclass(frozen=True)
 class ReproduceSettings:
     """seed: of the initial weights and the xi stream. fingers: with a Table 2 trajectory.
-    num_targets: targets along each trajectory (None: ``paper_trajectory``'s default, 20; the
-    settings hold the number used).
+    num_targets: targets along each trajectory (default ``paper_trajectory``'s, 20).
     max_iterations: per target. tolerance: of the paper's acceptance measure max(|e1|, |e2|), metres
     (Sec. 4: 0.5 mm). rule: of ``AdaptiveLR``."""
 
     seed: int = DEFAULT_SEED
     fingers: tuple[str, ...] = ("index", "middle")
-    num_targets: int | None = None
+    num_targets: int = DEFAULT_TARGETS
     max_iterations: int = 20000
     tolerance: float = 5e-4
     rule: str = "documented"
-
-    def __post_init__(self) -> None:
-        if self.num_targets is None:
-            object.__setattr__(self, "num_targets", DEFAULT_TARGETS)
 
 
 def run_fingers(settings: ReproduceSettings) -> list[FingerRun]:

@@ -53,7 +53,7 @@ class FingerRun:
 
 def finger_run(result: OnlineResult, finger: CoupledFinger, seed: int, index: tuple[int, ...] = ()) -> FingerRun:
     """The run of network ``index`` (into the network dims of ``result``) on ``finger``."""
-    pick = (slice(None), *index)
+    pick: tuple[slice | int, ...] = (slice(None), *index)
     accepted_at = result.accepted_at[pick].cpu().numpy()
     end = int(accepted_at.max()) + 1 if accepted_at.size and accepted_at.max() >= 0 else 0
     trace_theta = result.trace_theta[pick][:end]

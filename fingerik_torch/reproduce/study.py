@@ -63,21 +63,17 @@ MEASURES = ("first target", "later targets", "whole trajectory")
 @dataclass(frozen=True)
 class StudySettings:
     """num_seeds networks per finger, seeds first_seed, first_seed + 1, ...; targets per trajectory
-    (None: ``paper_trajectory``'s default, 20); max_iterations per target; fixed-rate multiples of eta(0);
+    (default ``paper_trajectory``'s, 20); max_iterations per target; fixed-rate multiples of eta(0);
     adam_lr: the learning rate of ``torch.optim.Adam`` (its other settings are torch's defaults)."""
 
     num_seeds: int = 20
     first_seed: int = 0
     fingers: tuple[str, ...] = ("index", "middle")
-    num_targets: int | None = None
+    num_targets: int = DEFAULT_TARGETS
     max_iterations: int = 5000
     tolerance: float = 5e-4  # of the paper's acceptance measure max(|e1|, |e2|), metres
     multiples: tuple[float, ...] = (1.0, 2.0, 5.0, 10.0)
     adam_lr: float = 0.01
-
-    def __post_init__(self) -> None:
-        if self.num_targets is None:
-            object.__setattr__(self, "num_targets", DEFAULT_TARGETS)
 
 
 @dataclass(frozen=True)
@@ -244,7 +240,10 @@ def run_study(settings: StudySettings, out: Path, progress: bool = True) -> list
     started = time.perf_counter()
     targets = study_targets(settings)[1].shape[0]
     shown = MEASURES if targets > 1 else MEASURES[:1]  # one target: no later targets
-    entries, boxes = [], {f"{finger}: {measure}": {} for finger in settings.fingers for measure in shown}
+    entries: list[dict[str, Any]] = []
+    boxes: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {
+        f"{finger}: {measure}": {} for finger in settings.fingers for measure in shown
+    }
     with Progress(len(methods) + 1, f"fingerik study ({settings.num_seeds} seeds)", enabled=progress) as bar:
         for method in methods:
             bar.advance(0, method.name)

@@ -98,6 +98,12 @@ class AmortizedIK(nn.Module):
         >>> result = model.solve(CoupledFinger("index"), targets, refine_steps=2)
     """
 
+    r_min: Tensor  # the finger's constants, ``()`` each: the annulus, theta2*, and its geometry
+    r_max: Tensor
+    theta2_singular: Tensor
+    lengths: Tensor  # (3,)
+    coupling: Tensor
+
     def __init__(self, spec: FingerSpec | str, hidden: Sequence[int] = (32, 32), seed: int = 0) -> None:
         super().__init__()
         self.spec = get_spec(spec)
@@ -117,10 +123,11 @@ class AmortizedIK(nn.Module):
             torch.manual_seed(seed)
             for width_in, width_out in itertools.pairwise(widths):
                 layers += [nn.Linear(width_in, width_out), nn.Tanh()]
-            layers.append(nn.Linear(widths[-1], 1))
-        self.net = nn.Sequential(*layers)
-        nn.init.zeros_(self.net[-1].weight)  # start at the prior theta2 = theta2* * s
-        nn.init.zeros_(self.net[-1].bias)
+            head = nn.Linear(widths[-1], 1)
+        self.net = nn.Sequential(*layers, head)
+        nn.init.zeros_(head.weight)  # start at the prior theta2 = theta2* * s
+        nn.init.zeros_(head.bias)
+        self.training_info: dict[str, Any] = {}  # how the weights were trained, as saved with them
 
     def geometry(self, like: Tensor) -> tuple[Tensor, Tensor]:
         """``(lengths, coupling)`` of the trained-for finger in ``like``'s dtype."""
@@ -145,8 +152,8 @@ class AmortizedIK(nn.Module):
         finite = targets.isfinite().all(-1, keepdim=True)  # (..., 1)
         targets = torch.where(finite, targets, torch.zeros_like(targets))
         features = self.features(targets)
-        weight = self.net[0].weight
-        z = self.net(features.to(weight.dtype)).to(targets.dtype)[..., 0]  # (...) theta2 logit
+        weights = next(self.net.parameters())
+        z = self.net(features.to(weights.dtype)).to(targets.dtype)[..., 0]  # (...) theta2 logit
         fraction = (torch.atan2(features[..., 0], features[..., 1]) / (0.5 * math.pi)).clamp(_LOGIT_EPS, 1 - _LOGIT_EPS)
         prior = torch.log(fraction) - torch.log1p(-fraction)  # logit(s)
         theta2 = self.theta2_singular.to(targets.dtype) * torch.sigmoid(z + prior)
