@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from torch import Tensor
 
-from .model.protocol import KinematicModel, PlanarClosedForm
+from .model.protocol import KinematicModel, has_closed_forms
 
 __all__ = ["draw_hand", "poses_between_limits"]
 
@@ -54,7 +54,7 @@ def poses_between_limits(model: KinematicModel, fractions: Sequence[float]) -> T
     lower, upper = model.limits.clamp(-torch.pi / 2, torch.pi / 2).unbind(-1)
     weights = torch.tensor(fractions, dtype=model.limits.dtype, device=model.limits.device)[:, None]
     poses = lower + weights * (upper - lower)
-    return poses.reshape(-1, *model.event_shape) if isinstance(model, PlanarClosedForm) else poses
+    return poses.reshape(-1, *model.event_shape) if has_closed_forms(model) else poses
 
 
 def draw_hand(

@@ -9,7 +9,7 @@ import torch
 import fingerik_torch
 from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status
 from fingerik_torch.kinematics import fingertip, fingertip_jacobian, joint_angles
-from fingerik_torch.model import KinematicModel, PlanarClosedForm
+from fingerik_torch.model import KinematicModel, PlanarClosedForm, has_closed_forms
 from fingerik_torch.solve.dls import DLSSettings, default_initial, solve_dls
 
 from conftest import BATCH_SHAPES, cuda
@@ -216,7 +216,7 @@ def test_strict_raises():
 def test_any_finger_interface(generator):
     spec = INDEX
     plain = PlainFinger(spec)
-    assert isinstance(plain, PlanarClosedForm) and isinstance(plain, KinematicModel)
+    assert isinstance(plain, PlanarClosedForm) and isinstance(plain, KinematicModel) and has_closed_forms(plain)
     theta = branch_theta(CoupledFinger(spec), generator, 100)
     targets = plain(theta)
     result = solve_dls(plain, targets)
@@ -233,6 +233,7 @@ def test_the_planar_path_is_chosen_by_the_closed_form_protocol(generator):
     finger = CoupledFinger(INDEX)
     tree = finger.to_tree()
     assert isinstance(finger, PlanarClosedForm) and not isinstance(tree, PlanarClosedForm)
+    assert has_closed_forms(finger) and not has_closed_forms(tree)
     theta = branch_theta(finger, generator, 40)
     planar = solve_dls(finger, finger(theta))
     whole = solve_dls(tree, tree(theta))

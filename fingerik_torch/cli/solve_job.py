@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from ..finger import CoupledFinger
-from ..model.protocol import KinematicModel, PlanarClosedForm
+from ..model.protocol import KinematicModel, has_closed_forms
 from ..output import OutputFiles, Progress, output_files, prepare_output_dir
 from ..result import IKResult
 from ..solve.dls import solve_dls
@@ -161,7 +161,7 @@ class _Model:
     @property
     def planar(self) -> bool:
         """The paper's finger (``CoupledFinger``: targets N x 2), else a tree (N x 3 T)."""
-        return isinstance(self.model, PlanarClosedForm)
+        return has_closed_forms(self.model)
 
 
 def _load_model(job: SolveJob, targets: _Targets) -> _Model:
@@ -293,7 +293,7 @@ def _solve_chunk(job: SolveJob, model: _Model, rows: np.ndarray) -> IKResult:
     device = model.model.limits.device
     targets = torch.from_numpy(rows).to(device=device, dtype=job.dtype)
     options: dict[str, Any] = {"tolerance": job.tolerance} if job.tolerance is not None else {}
-    if isinstance(model.model, PlanarClosedForm) and job.solver == "exact":
+    if has_closed_forms(model.model) and job.solver == "exact":
         return solve_exact(model.model, targets, **options)
     if model.planar:
         return solve_dls(model.model, targets, restarts=job.restarts, **options)

@@ -7,17 +7,18 @@ the planar fast path of ``solve_dls`` also need ``PlanarClosedForm``, the geomet
 
 A class declares a protocol by subclassing it (``CoupledChain``, ``KinematicTree``): ``isinstance`` is then
 decided by the class, on every Python version. Without that it checks the members by name (structurally),
-which from Python 3.12 on does not see an ``nn.Module``'s buffers and parameters.
+which from Python 3.12 on does not see an ``nn.Module``'s buffers and parameters, and before it costs about
+0.1 ms a call: the solvers ask ``has_closed_forms``, which looks at a declaring class's MRO.
 """
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Protocol, TypeGuard, runtime_checkable
 
 import torch
 from torch import Tensor
 
-__all__ = ["JacobianEntries", "KinematicModel", "PlanarClosedForm"]
+__all__ = ["JacobianEntries", "KinematicModel", "PlanarClosedForm", "has_closed_forms"]
 
 
 @runtime_checkable
@@ -95,6 +96,20 @@ class PlanarClosedForm(KinematicModel, Protocol):
         """``targets`` as a floating tensor ``(..., *event_shape)`` on ``device``, else a ``ValueError`` or
         ``TypeError`` naming what was expected."""
         ...
+
+
+def has_closed_forms(model: object) -> TypeGuard[PlanarClosedForm]:
+    """Whether ``model`` is a ``PlanarClosedForm``, as the solvers decide it: by its class where the class declares
+    the protocols (subclasses ``PlanarClosedForm``, or ``KinematicModel`` alone: no closed forms), else by
+    ``isinstance``'s check of the members by name (a duck-typed model).
+
+    ``isinstance`` on a runtime protocol collects and checks its members at every call (about 0.1 ms before
+    Python 3.12), too slow for a solver's entry; a declared class costs a look at its MRO.
+    """
+    declared = type(model).__mro__
+    if PlanarClosedForm in declared:
+        return True
+    return KinematicModel not in declared and isinstance(model, PlanarClosedForm)
 
 
 @runtime_checkable

@@ -3,8 +3,8 @@
 ``solve_dls(model, targets)`` serves two kinds of model:
 
 * the paper's planar fingers (``CoupledFinger``, ``Hand``, learnable or ``load_urdf`` fingers: any
-  ``protocol.PlanarClosedForm``; targets ``(..., 2)`` or ``(..., F, 2)``): each target runs
-  its own Levenberg-Marquardt iteration on the fingertip residual r = fk(theta) - p,
+  ``protocol.PlanarClosedForm``, ``protocol.has_closed_forms``; targets ``(..., 2)`` or ``(..., F, 2)``):
+  each target runs its own Levenberg-Marquardt iteration on the fingertip residual r = fk(theta) - p,
 
       step = -(J^T J + mu s I)^-1 J^T r,    s = trace(J^T J) / 2,
 
@@ -30,7 +30,7 @@ from torch import Tensor
 
 from .. import workspace
 from ..finger import CoupledChain
-from ..model.protocol import KinematicModel, PlanarClosedForm
+from ..model.protocol import KinematicModel, has_closed_forms
 from ..result import IKResult, default_tolerance
 from ..status import Status
 from .dls_settings import DLSSettings
@@ -96,7 +96,7 @@ def solve_dls(
     """
     settings = DLSSettings.of(settings, **options)
     threads = torch.get_num_threads()
-    planar = isinstance(model, PlanarClosedForm)
+    planar = has_closed_forms(model)
     # a whole-hand model iterates a working set of chunk_size targets at most, whatever the batch size
     working = _batch_size(targets) if isinstance(targets, Tensor) else 0
     if not planar:
@@ -105,7 +105,7 @@ def solve_dls(
     if few and threads > 1:
         torch.set_num_threads(1)
     try:
-        result = _solve(model, targets, weights, initial, restarts, settings)
+        result = _solve(model, planar, targets, weights, initial, restarts, settings)
     finally:
         if few and threads > 1:
             torch.set_num_threads(threads)
@@ -118,14 +118,20 @@ def _batch_size(targets: Tensor) -> int:
 
 
 def _solve(
-    model: KinematicModel, targets: Tensor, weights: Any, initial: Any, restarts: int | None, settings: DLSSettings
+    model: KinematicModel,
+    planar: bool,
+    targets: Tensor,
+    weights: Any,
+    initial: Any,
+    restarts: int | None,
+    settings: DLSSettings,
 ) -> IKResult:
-    """``solve_dls`` without the thread choice and ``strict``."""
+    """``solve_dls`` without the thread choice and ``strict``; ``planar``: the model is a ``PlanarClosedForm``."""
     if restarts is None:
         restarts = settings.restarts
     if not (isinstance(restarts, int) and not isinstance(restarts, bool) and restarts >= 1):
         raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
-    if not isinstance(model, PlanarClosedForm):
+    if not planar:
         dtype = targets.dtype if isinstance(targets, Tensor) else None
         tolerance = _tolerance(settings, dtype, model_extent(model))
         result = solve_model(model, targets, weights, initial, restarts, settings, tolerance)

@@ -51,7 +51,7 @@ from torch import Tensor
 
 from .. import kinematics, workspace
 from .._checks import check_count, check_tolerance
-from ..model.protocol import PlanarClosedForm
+from ..model.protocol import PlanarClosedForm, has_closed_forms
 from ..result import IKResult, default_tolerance
 from ..workspace.limits import Branches, along_the_limit, angle_slack, into_arc, resolve
 from .exact_scalar import ExactFloats, LimitFloats, solve_exact_floats
@@ -674,7 +674,7 @@ def solve_exact(
         >>> solve_exact(finger, finger(theta)).theta
         tensor([0.3000, 0.8000], dtype=torch.float64)
     """
-    if not isinstance(finger, PlanarClosedForm):
+    if not has_closed_forms(finger):
         raise TypeError(
             "solve_exact needs a model with the paper's closed forms (PlanarClosedForm: event_shape, lengths, "
             f"coupling), such as a CoupledFinger or a Hand; got {type(finger).__name__}, which is not one: use "
