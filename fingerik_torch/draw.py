@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import Any
 
 import torch
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from torch import Tensor
 
+from .finger import CoupledChain
 from .model.protocol import KinematicModel, has_closed_forms
+from .model.tree import KinematicTree
 
 __all__ = ["draw_hand", "poses_between_limits"]
 
@@ -25,18 +26,18 @@ _LINK_COLOUR, _TIP_COLOUR = "tab:blue", "tab:red"
 _MARGIN = 0.05  # of the largest extent, around the drawn points
 
 
-def _tree_and_poses(model: Any, q: Tensor | Sequence[float]) -> tuple[Any, Tensor]:
+def _tree_and_poses(model: KinematicModel, q: Tensor | Sequence[float]) -> tuple[KinematicTree, Tensor]:
     """The model as a tree with ``frames`` and ``link_parents``, and q as ``(P, D)`` poses of that tree."""
-    tree = model if hasattr(model, "frames") and hasattr(model, "link_parents") else None
-    if tree is None and hasattr(model, "to_tree"):  # the paper's CoupledFinger / Hand (load_urdf's finger too)
+    if isinstance(model, KinematicTree):
+        tree = model
+    elif isinstance(model, CoupledChain):  # the paper's CoupledFinger / Hand (load_urdf's finger too)
         tree = model.to_tree()
-    if tree is None:
+    else:
         raise TypeError(
-            f"model: expected a KinematicTree (load_hand), a CoupledFinger, a Hand or a finger with to_tree(), "
-            f"got {type(model).__name__}"
+            f"model: expected a KinematicTree (load_hand), a CoupledFinger or a Hand, got {type(model).__name__}"
         )
     q = torch.as_tensor(q, dtype=tree.limits.dtype, device=tree.device).detach()
-    event = tuple(getattr(model, "event_shape", (tree.dof,)))  # a Hand's q is (..., F, 2), its tree's (..., 2 F)
+    event = model.event_shape if has_closed_forms(model) else (tree.dof,)  # a Hand's (F, 2), its tree's (2 F,)
     if q.shape[q.dim() - len(event) :] != event:
         raise ValueError(
             f"q: expected joint values of shape (P, {', '.join(map(str, event))}) or "
@@ -58,7 +59,7 @@ def poses_between_limits(model: KinematicModel, fractions: Sequence[float]) -> T
 
 
 def draw_hand(
-    model: Any,
+    model: KinematicModel,
     q: Tensor | Sequence[float],
     path: str | os.PathLike[str] | None = None,
     *,

@@ -14,6 +14,8 @@ from typing import Any, TypeVar
 
 import torch
 
+from ..model.protocol import KinematicModel
+from ..model.tree import KinematicTree
 from ..urdf import model_file
 
 Result = TypeVar("Result")
@@ -84,7 +86,7 @@ def check_hands(hands: list[str]) -> str | None:
     return None
 
 
-def coupling_of(model: Any) -> tuple[torch.Tensor, torch.Tensor]:
+def coupling_of(model: KinematicTree) -> tuple[torch.Tensor, torch.Tensor]:
     """(A ``(n, D)``, b ``(n,)``) float64 of q_full = A q + b, the rows in the order of ``model.full_joint_names``
     (read from ``model.joints``, which is affine): how a tool that ignores ``<mimic>`` sets every joint."""
     with torch.no_grad():
@@ -93,7 +95,7 @@ def coupling_of(model: Any) -> tuple[torch.Tensor, torch.Tensor]:
         return (model.joints(eye) - bias).T, bias
 
 
-def joints_within_limits(model: Any, n: int, seed: int, margin: float = 0.0) -> torch.Tensor:
+def joints_within_limits(model: KinematicModel, n: int, seed: int, margin: float = 0.0) -> torch.Tensor:
     """``(n, D)`` float64 CPU joint values uniform inside the model's limits, ``margin`` of each range away
     from them (joints without limits within +-pi), from a generator seeded with ``seed``."""
     lower, upper = model.limits.detach().double().cpu().clamp(-math.pi, math.pi).unbind(-1)
