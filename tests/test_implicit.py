@@ -9,7 +9,7 @@ from torch.func import functional_call
 
 from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, Hand, load_hand
 from fingerik_torch.kinematics import fingertip_jacobian
-from fingerik_torch.solve import dls
+from fingerik_torch.workspace import constants
 from fingerik_torch.solve.dls import solve_dls
 from fingerik_torch.solve.exact import solve_exact
 from fingerik_torch.solve.implicit import attach_implicit_gradient, solve_2x2
@@ -268,7 +268,7 @@ def test_a_refused_solve_leaves_nothing_behind_for_the_next(transform):
         refused[transform](point)
     other = CoupledFinger(FingerSpec("locked", spec.lengths, spec.coupling, limits=((-1, 1), (0.8, 0.8))))
     jacobian = torch.func.jacrev(lambda p: solve_dls(other, p).theta)(point)
-    dls._constants_cache.clear()
+    constants._cache.clear()
     expected = torch.func.jacrev(lambda p: solve_dls(other, p).theta)(point)  # constants computed afresh
     assert jacobian[1].eq(0).all() and jacobian[0].ne(0).any() and torch.equal(jacobian, expected)
 

@@ -26,7 +26,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from ..kinematics import fingertip
+from ..kinematics import fingertip, link_arms, link_rates
 from .mlp import PaperMLP
 from .rate_rule import RateSettings, RateState, XiBlocks, rate_step
 
@@ -72,9 +72,10 @@ class FusedUpdate:
         like = {"dtype": self.w_output.dtype, "device": self.w_output.device}
         m, size = self.w_hidden1.shape[0], self.w_output.shape[-1]
         ones = torch.ones(size, **like)
-        lengths = lengths.to(**like).T  # (3, B)
-        self.phase_rates = torch.stack((torch.zeros_like(ones), ones, 1.0 + coupling.to(**like)))  # (3, B)
-        self.link_weights = torch.stack((lengths, self.phase_rates * lengths))[:, None]  # (2, 1, 3, B)
+        lengths, coupling = lengths.detach().to(**like), coupling.detach().to(**like)
+        # the rates and arms of kinematics.tip_and_turned_jacobian, networks last: (3, B) and (2, 1, 3, B)
+        self.phase_rates = link_rates(coupling).T.contiguous()
+        self.link_weights = link_arms(lengths, coupling).permute(2, 1, 0).contiguous()[:, None]
         self.h1 = torch.ones(m + 1, size, **like)  # (h_0 = 1, h_1..h_M) of the last forward pass
         self.h1_row, self.h1_units = self.h1[None], self.h1[1:]  # (1, M+1, B), (M, B): views
         self.trig = torch.empty(2, 3, size, **like)  # (cos, sin) of the three link phases
@@ -114,10 +115,12 @@ class FusedUpdate:
         u = (self.w_output * h2).sum(1)  # eq. 11: (2, B)
         theta1, u2 = u.unbind()
         theta2 = u2 * u2  # eq. 11
-        phases = torch.addcmul(theta1, self.phase_rates, theta2)  # theta1, theta1 + theta2, theta1 + (1+lambda) theta2
+        # kinematics.tip_and_turned_jacobian with the networks last: the link phases theta1 + rates theta2,
+        # and sums (2, 2, B) = M^T, rows the tip (eqs 2-3) and sum_i dphase_i/dtheta2 l_i (cos, sin)(phase_i)
+        phases = torch.addcmul(theta1, self.phase_rates, theta2)
         torch.cos(phases, out=self.cos)
         torch.sin(phases, out=self.sin)
-        sums = (self.link_weights * self.trig).sum(2)  # (2, 2, B): the tip (eqs 2-3); sum_i dphase_i/dtheta2 l_i trig_i
+        sums = (self.link_weights * self.trig).sum(2)
         errors = self.desired_t - sums[0]  # eqs 13-14: (2, B)
         self.saved = (u, h2, sums, errors, errors.T)
         return torch.stack((theta1, theta2), -1), self.saved[-1]

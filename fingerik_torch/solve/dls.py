@@ -28,10 +28,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .. import workspace
+from .. import kinematics
 from ..finger import CoupledChain
 from ..result import IKResult, default_tolerance
 from ..status import Status
+from ..workspace.constants import FingerConstants
 from .dls_settings import DLSSettings
 from .implicit import attach_implicit_gradient, needs_gradient
 from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT, limits_in, model_extent, solve_model
@@ -41,9 +42,6 @@ from .structure import random_inside
 __all__ = ["SINGLE_THREAD_MAX", "DLSSettings", "default_initial", "solve_dls"]
 
 _FINGER_INTERFACE = ("forward", "jacobian", "joints", "limits", "event_shape", "check_targets")
-_CACHE_SIZE = 16
-_constants_cache: dict[tuple, _FingerConstants] = {}
-_TURN = ((0.0, -1.0), (1.0, 0.0))  # R, the quarter turn: J = R M (``_planar_kinematics``)
 SINGLE_THREAD_MAX = 1 << 14
 """A CPU call that iterates at most about this many targets at once (a whole-hand model: its working set,
 ``chunk_size``, whatever the batch) runs on one torch thread, the caller's setting restored after it: its small
@@ -152,7 +150,7 @@ def _tolerance(settings: DLSSettings, dtype: torch.dtype | None, extent: float |
 def _planar_extent(finger: Any) -> float | None:
     """The farthest the finger's tip reaches from its base (r_max), for the default tolerance."""
     if isinstance(finger, CoupledChain):
-        return float(_FingerConstants.of(finger).r_max.max())
+        return float(FingerConstants.of(finger.lengths, finger.coupling).r_max.max())
     reach = getattr(finger, "reach", None)
     return float(reach[1].detach().max()) if isinstance(reach, tuple) else None
 
@@ -167,51 +165,6 @@ def _project(theta: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
     return torch.minimum(torch.maximum(theta, lower), upper)
 
 
-@dataclass(frozen=True)
-class _FingerConstants:
-    """float64 constants of a ``CoupledChain``'s current geometry, shaped like its fingers.
-
-    ``rates`` ``(..., 3)``: the link phases are theta1 + rates theta2, rates = (0, 1, 1 + lambda);
-    ``arms`` ``(..., 3, 2)``: columns (l1, l2, l3) and (0, l2, (1 + lambda) l3), so that
-    [cos phases; sin phases] @ arms holds the tip (eqs 2-3) and d tip / d theta2 (``_planar_kinematics``).
-    """
-
-    theta2_singular: Tensor
-    r_min: Tensor
-    r_max: Tensor
-    rates: Tensor
-    arms: Tensor
-    floats: tuple[tuple[float, ...], ...]  # per finger: l1, l2, l3, lambda, theta2*, r_min, r_max
-
-    @staticmethod
-    def of(finger: CoupledChain) -> _FingerConstants:
-        """The constants of ``finger``, cached by the geometry's values and device.
-
-        Under a ``torch.func`` transform the constants are computed afresh and not cached: tensors made
-        there belong to that transform's level and must not escape it into a later call.
-        """
-        lengths, coupling = finger.lengths.detach(), finger.coupling.detach()
-        key = (tuple(lengths.flatten().tolist()), tuple(coupling.flatten().tolist()), str(lengths.device))
-        transformed = bool(torch._C._functorch.get_interpreter_stack())
-        found = None if transformed else _constants_cache.get(key)
-        if found is None:
-            lengths, coupling = lengths.to(torch.float64), coupling.to(torch.float64)
-            singular = workspace.theta2_singular(lengths, coupling)
-            r_min, r_max = (r.detach() for r in workspace.reach(lengths, coupling, singular))
-            l1, l2, l3 = lengths.unbind(-1)
-            rates = torch.stack((torch.zeros_like(coupling), torch.ones_like(coupling), 1.0 + coupling), -1)
-            arms = torch.stack((lengths, torch.stack((torch.zeros_like(l1), l2, (1.0 + coupling) * l3), -1)), -1)
-            columns = (*lengths.reshape(-1, 3).T, *(v.reshape(-1) for v in (coupling, singular, r_min, r_max)))
-            floats = tuple(zip(*(column.tolist() for column in columns), strict=True))
-            found = _FingerConstants(singular, r_min, r_max, rates, arms, floats)
-            if transformed:
-                return found
-            if len(_constants_cache) >= _CACHE_SIZE:
-                _constants_cache.pop(next(iter(_constants_cache)))
-            _constants_cache[key] = found
-        return found
-
-
 def default_initial(finger: Any, targets: Tensor) -> Tensor:
     """A posture ``(..., 2)`` that points the fingertip along each target's direction.
 
@@ -220,7 +173,7 @@ def default_initial(finger: Any, targets: Tensor) -> Tensor:
     """
     lower, upper = _limits(finger, targets)
     if isinstance(finger, CoupledChain):
-        bend = 0.5 * _FingerConstants.of(finger).theta2_singular.to(targets.dtype)
+        bend = 0.5 * FingerConstants.of(finger.lengths, finger.coupling).theta2_singular.to(targets.dtype)
     elif hasattr(finger, "theta2_singular"):
         bend = 0.5 * finger.theta2_singular.to(targets.dtype)
     else:
@@ -242,12 +195,11 @@ def _damped_step(
     whose descent leads outward is held and the other takes its own damped step (the active set)."""
     normal = matrix.mT @ matrix  # J^T J = M^T M
     gradient = ((residual @ turn)[..., None, :] @ matrix)[..., 0, :]  # J^T r = M^T (R^T r)
-    g0, g1 = gradient.unbind(-1)
+    g0, g1 = gradient.neg().unbind(-1)
     a, b, c = normal[..., 0, 0], normal[..., 0, 1], normal[..., 1, 1]
     shift = damping * (0.5 * (a + c) + torch.finfo(a.dtype).eps)
     a, c = a + shift, c + shift
-    determinant = a * c - b * b  # > 0
-    step = torch.stack((b * g1 - c * g0, b * g0 - a * g1), dim=-1) / determinant[..., None]
+    step = torch.stack(kinematics.solve_2x2(a, b, b, c, g0, g1)[:2], dim=-1)  # determinant > 0
     if bounds is None:
         return step
     theta, lower, upper = bounds
@@ -257,24 +209,22 @@ def _damped_step(
 
 
 def _planar_kinematics(finger: Any, like: Tensor) -> Any:
-    """``theta -> (tip (..., 2), M (..., 2, 2))`` with J = R M, R the quarter turn: M's first column is
-    the tip (d tip / d theta1 = R tip), its second R^T d tip / d theta2. J^T J = M^T M and J^T r =
-    M^T R^T r, so the loop never needs J itself. For a ``CoupledChain`` M = [cos phases; sin phases] @ arms
-    (eqs 2-3, ``_FingerConstants``): seven ops for the tip and the Jacobian."""
+    """``theta -> (tip (..., 2), M (..., 2, 2))`` with J = R M, R the quarter turn
+    (``kinematics.tip_and_turned_jacobian``): J^T J = M^T M and J^T r = M^T R^T r, so the loop never needs
+    J itself. For a ``CoupledChain`` M comes from its cached rates and arms (``FingerConstants``): seven ops
+    for the tip and the Jacobian."""
     if not isinstance(finger, CoupledChain):
-        turn_back = torch.tensor(_TURN, dtype=like.dtype, device=like.device).mT
+        turn_back = torch.tensor(kinematics.QUARTER_TURN, dtype=like.dtype, device=like.device).mT
 
         def evaluate_any(theta: Tensor) -> tuple[Tensor, Tensor]:
             return finger(theta), turn_back @ finger.jacobian(theta)
 
         return evaluate_any
-    constants = _FingerConstants.of(finger)
+    constants = FingerConstants.of(finger.lengths, finger.coupling)
     rates, arms = constants.rates.to(like.dtype), constants.arms.to(like.dtype)
 
     def evaluate(theta: Tensor) -> tuple[Tensor, Tensor]:
-        phases = torch.addcmul(theta[..., :1], theta[..., 1:], rates)  # (..., 3)
-        matrix = torch.stack((torch.cos(phases), torch.sin(phases)), dim=-2) @ arms  # (..., 2, 2)
-        return matrix[..., 0], matrix
+        return kinematics.tip_and_turned_jacobian(theta, rates, arms)
 
     return evaluate
 
@@ -318,11 +268,11 @@ def _solve_floats(
     finger: CoupledChain, targets: Tensor, initial: Tensor | None, settings: DLSSettings, tolerance: float
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``_solve_batched`` for a few targets, on Python floats (``fingerik_torch.solve.scalar``)."""
-    constants = _FingerConstants.of(finger)
+    constants = FingerConstants.of(finger.lengths, finger.coupling)
     limits = finger.limits.reshape(-1, 2, 2).tolist()
     fingers = [
-        PlanarFloats(l1, l2, l3, coupling, (tuple(lim[0]), tuple(lim[1])), *rest)
-        for (l1, l2, l3, coupling, *rest), lim in zip(constants.floats, limits, strict=True)
+        PlanarFloats(floats, (tuple(lim[0]), tuple(lim[1])), singular)
+        for floats, (singular, _, _), lim in zip(constants.fingers, constants.reach_floats, limits, strict=True)
     ]
     starts = [None] * (targets.numel() // 2) if initial is None else initial.reshape(-1, 2).tolist()
     thetas, errors, counts, statuses = [], [], [], []
@@ -368,7 +318,7 @@ def _float_errors(fingers: list[PlanarFloats], theta: Tensor, targets: Tensor, e
     points = targets.reshape(-1, 2).tolist()
     out = []
     for index, ((theta1, theta2), (x, y), error) in enumerate(zip(rounded, points, errors, strict=True)):
-        tip_x, tip_y, _ = fingers[index % len(fingers)].tip_and_jacobian(theta1, theta2)
+        tip_x, tip_y, _ = fingers[index % len(fingers)].finger.tip_and_jacobian(theta1, theta2)
         out.append(math.hypot(tip_x - x, tip_y - y) if math.isfinite(error) else error)
     return out
 
@@ -434,7 +384,7 @@ class _PlanarRun:
 
     def __call__(self, theta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         settings, tolerance = self.settings, self.tolerance
-        turn = torch.tensor(_TURN, dtype=theta.dtype, device=theta.device)
+        turn = torch.tensor(kinematics.QUARTER_TURN, dtype=theta.dtype, device=theta.device)
         tips, matrix = self.kinematics(theta)
         residual = tips - self.goal
         error = torch.linalg.vector_norm(residual, dim=-1)

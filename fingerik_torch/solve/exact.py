@@ -49,14 +49,15 @@ from dataclasses import field as dataclass_field
 import torch
 from torch import Tensor
 
-from .. import kinematics, workspace
+from .. import kinematics
 from .._checks import check_count, check_tolerance
 from ..finger import CoupledChain
 from ..result import IKResult, default_tolerance
+from ..workspace.constants import FingerConstants
 from ..workspace.limits import Branches, along_the_limit, angle_slack, into_arc, resolve
 from .exact_scalar import ExactFloats, LimitFloats, solve_exact_floats
 from .implicit import attach_implicit_gradient, needs_gradient
-from .scalar import SCALAR_MAX_TARGETS, PlanarFloats
+from .scalar import SCALAR_MAX_TARGETS
 
 __all__ = ["solve_exact", "ExactSettings", "StretchTable", "stretch_table"]
 
@@ -68,7 +69,7 @@ _EPS = torch.finfo(torch.float64).eps
 _RADIAL_ULPS = 8.0  # a target is settled when abs(abs(g)^2 - abs(p)^2) <= 8 eps r_max abs(p)
 _TINY = 1e-300  # keeps 0/0 first Newton steps at the singular circles at 0; nudges the origin to +x
 _CACHE_SIZE = 16
-_cache: dict[tuple, StretchTable] = {}
+_cache: dict[int, StretchTable] = {}  # by id(table.constants)
 _workers: dict[int, ThreadPoolExecutor] = {}
 _PER_THREAD_SETTINGS = "ATen parallel backend: OpenMP" in torch.__config__.parallel_info()
 os.register_at_fork(after_in_child=_workers.clear)  # a forked child (e.g. a DataLoader worker) has no threads
@@ -117,17 +118,23 @@ class _Geometry:
     weights: tuple[Tensor, ...]  # l1 l2, l1 l3, l2 l3, l1 l3 (1 + lambda), l2 l3 lambda
 
     @staticmethod
-    def of(lengths: Tensor, coupling: Tensor) -> _Geometry:
-        """From float64 ``lengths`` ``(F, 3)`` and ``coupling`` ``(F,)``."""
-        singular = workspace.theta2_singular(lengths, coupling)
-        r_min, r_max = (r[:, None] for r in workspace.reach(lengths, coupling, singular))
-        theta2_singular = singular[:, None]
-        deficit_max = kinematics.stretch_deficit(theta2_singular, lengths[:, None, :], coupling[:, None])
-        l1, l2, l3 = lengths[:, None, :].unbind(-1)
-        coupling = coupling[:, None]
-        weights = (l1 * l2, l1 * l3, l2 * l3, l1 * l3 * (1.0 + coupling), l2 * l3 * coupling)
+    def of(constants: FingerConstants) -> _Geometry:
+        """The columns of a finger's or a hand's ``FingerConstants``."""
+        lengths = constants.lengths.reshape(-1, 1, 3)
+        coupling, theta2_singular, r_min, r_max, deficit_max = (
+            value.reshape(-1, 1)
+            for value in (
+                constants.coupling,
+                constants.theta2_singular,
+                constants.r_min,
+                constants.r_max,
+                constants.deficit_max,
+            )
+        )
+        l1, l2, l3 = lengths.unbind(-1)
+        weights = tuple(constants.stretch_weights.reshape(-1, 1, 5).unbind(-1))
         return _Geometry(
-            lengths[:, None, :],
+            lengths,
             l1,
             l2,
             l3,
@@ -191,11 +198,8 @@ class _Geometry:
         return deficit, rest
 
     def tip(self, theta2: Tensor) -> tuple[Tensor, Tensor]:
-        """g(theta2) = (g_x, g_y), the fingertip at theta1 = 0 (eqs 2-3)."""
-        coupled = theta2 * self.coupled
-        g_x = self.l2 * torch.cos(theta2) + self.l3 * torch.cos(coupled) + self.l1
-        g_y = self.l2 * torch.sin(theta2) + self.l3 * torch.sin(coupled)
-        return g_x, g_y
+        """g(theta2) = (g_x, g_y), the fingertip at theta1 = 0 (``kinematics.proximal_frame_tip``)."""
+        return kinematics.proximal_frame_tip(theta2, self.lengths, self.coupling)
 
     def unsettled(self, g_x: Tensor, g_y: Tensor, distance: Tensor) -> Tensor:
         """Where abs(g)^2 misses distance^2 by more than rounding: abs(g) - distance above about
@@ -267,6 +271,7 @@ class StretchTable:
     on cell k with s = K w - k in [0, 1].
     """
 
+    constants: FingerConstants
     geometry: _Geometry
     cells: Tensor
     _floats: dict[tuple[float, ...], tuple[ExactFloats, ...]] = dataclass_field(
@@ -292,25 +297,21 @@ class StretchTable:
 
     def _build_floats(self, limits: tuple[float, ...]) -> tuple[ExactFloats, ...]:
         """Per finger, with the joint limits ``limits`` (lo1, hi1, lo2, hi2 per finger, flat)."""
-        geometry = self.geometry
         branches = self.branches(limits)
         pieces = (
             [None] * self.fingers
             if branches is None
             else [None if simple else LimitFloats(*rest) for *rest, simple in branches.floats()]
         )
-        names = ("l1", "l2", "l3", "coupling", "theta2_singular", "r_min", "r_max", "radial_tolerance")
-        columns = zip(*(getattr(geometry, name).reshape(-1).tolist() for name in names), strict=True)
-        weights = zip(*(weight.reshape(-1).tolist() for weight in geometry.weights), strict=True)
+        constants = self.constants
+        radial = self.geometry.radial_tolerance.reshape(-1).tolist()
+        weights = constants.stretch_weights.reshape(-1, 5).tolist()
         cells = self.cells.view(self.fingers, -1, 5).tolist()
-        found = []
-        for index, ((l1, l2, l3, coupling, singular, r_min, r_max, radial), weight, rows) in enumerate(
-            zip(columns, weights, cells, strict=True)
-        ):
-            lo1, hi1, lo2, hi2 = limits[4 * index : 4 * index + 4]
-            planar = PlanarFloats(l1, l2, l3, coupling, ((lo1, hi1), (lo2, hi2)), singular, r_min, r_max)
-            found.append(ExactFloats(planar, pieces[index], radial, weight, tuple(map(tuple, rows))))
-        return tuple(found)
+        rows = zip(constants.fingers, constants.reach_floats, pieces, radial, weights, cells, strict=True)
+        return tuple(
+            ExactFloats(finger, *reach, piece, tolerance, tuple(weight), tuple(map(tuple, cell_rows)))
+            for finger, reach, piece, tolerance, weight, cell_rows in rows
+        )
 
     def branches(self, limits: tuple[float, ...]) -> Branches | None:
         """The ``Branches`` of the joint limits ``limits`` (lo1, hi1, lo2, hi2 per finger, flat), or None
@@ -332,11 +333,11 @@ class StretchTable:
         return self._branches[limits]
 
     @staticmethod
-    def build(lengths: Tensor, coupling: Tensor) -> StretchTable:
-        """The table of float64 geometry ``lengths`` ``(F, 3)``, ``coupling`` ``(F,)``."""
-        geometry = _Geometry.of(lengths, coupling)
+    def build(constants: FingerConstants) -> StretchTable:
+        """The table of a finger's or a hand's ``FingerConstants``."""
+        geometry = _Geometry.of(constants)
         nodes = _solve_nodes(geometry)  # (F, K+1) t_k at w_k = k / K
-        return StretchTable(geometry, _hermite_cells(nodes, _node_slopes(geometry, nodes)))
+        return StretchTable(constants, geometry, _hermite_cells(nodes, _node_slopes(geometry, nodes)))
 
     def guess(self, position: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Hermite guess of theta2 and its bracket (lower, upper) at w = ``position`` ``(F, n)`` in [0, 1]."""
@@ -394,24 +395,22 @@ def _hermite_cells(nodes: Tensor, slopes: Tensor) -> Tensor:
 
 
 def stretch_table(finger: CoupledChain) -> StretchTable:
-    """The ``StretchTable`` of ``finger``'s current geometry (cached by value and device).
+    """The ``StretchTable`` of ``finger``'s current geometry (cached with its ``FingerConstants``).
 
-    The key holds the geometry as Python floats, and the table is built from fresh tensors of those
-    values with ``torch.func`` transforms switched off (a factory function under ``jacrev`` or ``grad``
-    returns a wrapped tensor, which outlives its transform in the cache and breaks a later
-    ``torch.compile``), so the cache holds plain float64 tensors only.
+    The constants are plain float64 tensors made from the geometry's values (``FingerConstants.of``), and
+    the table is built from them with ``torch.func`` transforms switched off (a factory function under
+    ``jacrev`` or ``grad`` returns a wrapped tensor, which outlives its transform in the cache and breaks
+    a later ``torch.compile``), so the cache holds plain float64 tensors only. It is keyed by the
+    constants' identity, which its entry keeps alive.
     """
-    lengths = tuple(finger.lengths.detach().reshape(-1).tolist())
-    coupling = tuple(finger.coupling.detach().reshape(-1).tolist())
-    key = (lengths, coupling, str(finger.device))
-    table = _cache.get(key)
+    constants = FingerConstants.of(finger.lengths, finger.coupling)
+    table = _cache.get(id(constants))
     if table is None:
-        options = {"dtype": torch.float64, "device": finger.device}
         with torch._C._DisableFuncTorch():
-            table = StretchTable.build(torch.tensor(lengths, **options).view(-1, 3), torch.tensor(coupling, **options))
+            table = StretchTable.build(constants)
         if len(_cache) >= _CACHE_SIZE:
             _cache.pop(next(iter(_cache)))
-        _cache[key] = table
+        _cache[id(constants)] = table
     return table
 
 
@@ -547,79 +546,126 @@ def _chunk_workers(device: torch.device) -> ThreadPoolExecutor | None:
     return _workers[workers]
 
 
+@dataclass(frozen=True)
+class _Batch:
+    """A batch of detached targets ``(M, F, 2)`` and the result tensors it fills, chunk by chunk of rows
+    (``_solve_rows``): theta ``(M, F, 2)``, joints ``(M, F, 3)``, error, iterations (int32) and status (int8)
+    ``(M, F)``, in the targets' dtype and on their device."""
+
+    table: StretchTable
+    branches: Branches | None  # None: the branch's solution stands (no limits, abs(g) >= r_min)
+    targets: Tensor
+    coupling: Tensor  # (F,) lambda in the targets' dtype
+    tolerance: float
+    max_iterations: int
+    theta: Tensor
+    joints: Tensor
+    error: Tensor
+    iterations: Tensor
+    status: Tensor
+
+    @staticmethod
+    def of(finger: CoupledChain, targets: Tensor, settings: ExactSettings) -> _Batch:
+        table = stretch_table(finger)
+        rows = targets.reshape(-1, table.fingers, 2)  # (M, F, 2)
+        like = {"dtype": targets.dtype, "device": targets.device}
+        shape, device = rows.shape[:-1], targets.device
+        return _Batch(
+            table=table,
+            branches=table.branches(tuple(finger.limits.reshape(-1).tolist())),
+            targets=rows,
+            coupling=table.geometry.coupling[:, 0].to(targets.dtype),
+            tolerance=default_tolerance(targets.dtype) if settings.tolerance is None else settings.tolerance,
+            max_iterations=settings.max_iterations,
+            theta=torch.empty_like(rows),
+            joints=torch.empty((*shape, 3), **like),
+            error=torch.empty(shape, **like),
+            iterations=torch.empty(shape, dtype=torch.int32, device=device),
+            status=torch.empty(shape, dtype=torch.int8, device=device),
+        )
+
+    @property
+    def exact_output(self) -> bool:
+        """Whether the fingertip exp(i theta1) g(theta2) of the solve is that of the theta returned: unless
+        theta is not the branch's (joint limits) or changes after the solve (float32 rounding)."""
+        return self.targets.dtype == torch.float64 and self.branches is None
+
+    def result(self, batch_shape: torch.Size) -> IKResult:
+        return IKResult(
+            theta=self.theta.reshape(*batch_shape, 2),
+            joints=self.joints.reshape(*batch_shape, 3),
+            error=self.error.reshape(batch_shape),
+            iterations=self.iterations.reshape(batch_shape),
+            status=self.status.reshape(batch_shape),
+        )
+
+
+def _fingers_first(rows: Tensor) -> Tensor:
+    """The view ``(k, F, n)`` of result rows ``(n, F, k)`` (``(F, n)`` of ``(n, F)``), the layout of a chunk's
+    work (each field a contiguous row of targets per finger): a chunk's results are written into the result
+    through it, one strided copy per field and no temporary."""
+    return rows.permute(*reversed(range(rows.dim())))
+
+
+def _solve_rows(batch: _Batch, rows: slice) -> None:
+    """Solve the targets ``batch.targets[rows]`` and fill their rows of the result, in named steps."""
+    targets = _fingers_first(batch.targets[rows])  # (2, F, n)
+    xy = torch.empty(targets.shape, dtype=torch.float64, device=targets.device).copy_(targets)  # contiguous
+    solution = _solve_chunk(batch.table, xy, batch.max_iterations, batch.branches)
+    theta = _fingers_first(batch.theta[rows])  # (2, F, n): theta is written in the targets' dtype
+    theta[0], theta[1] = solution.theta1, solution.theta2
+    tip_x, tip_y = _returned_fingertip(batch, solution, theta)
+    offset_x, offset_y = tip_x - xy[0], tip_y - xy[1]
+    error = torch.addcmul(offset_x * offset_x, offset_y, offset_y).sqrt_()  # (F, n)
+    if not bool(solution.valid.all()):
+        theta.mul_(solution.valid)  # theta = 0 for non-finite targets
+        error.masked_fill_(~solution.valid, math.inf)
+    _fingers_first(batch.error[rows]).copy_(error)
+    _status_codes(error > batch.tolerance, solution, _fingers_first(batch.status[rows]))
+    _fingers_first(batch.iterations[rows]).copy_(solution.iterations)
+    batch.joints[rows, :, :2] = batch.theta[rows]
+    torch.mul(batch.theta[rows, :, 1], batch.coupling, out=batch.joints[rows, :, 2])  # eq. 4
+
+
+def _returned_fingertip(batch: _Batch, solution: _Chunk, theta: Tensor) -> tuple[Tensor, Tensor]:
+    """The float64 fingertip ``(F, n)`` x and y of the theta returned, ``theta`` ``(2, F, n)``: exp(i theta1)
+    g(theta2) from the solve where that is it (``_Batch.exact_output``), else eqs 2-3 afresh."""
+    if batch.exact_output:
+        cos1, sin1 = torch.cos(solution.theta1), torch.sin(solution.theta1)
+        return cos1 * solution.g_x - sin1 * solution.g_y, sin1 * solution.g_x + cos1 * solution.g_y
+    geometry = batch.table.geometry
+    returned = theta.permute(1, 2, 0).to(torch.float64)  # (F, n, 2), as returned
+    return kinematics.fingertip(returned, geometry.lengths, geometry.coupling).unbind(-1)
+
+
+def _status_codes(failed: Tensor, solution: _Chunk, out: Tensor) -> None:
+    """The status codes ``(F, n)`` into ``out``: SOLVED = 0 where the error is within the tolerance (also
+    outside the annulus or the joint limits), else UNREACHABLE = 1 outside them, NOT_CONVERGED = 3 inside
+    them and INVALID = 2 for non-finite targets (their error is inf, so they have ``failed``)."""
+    if bool(failed.any()):
+        valid = solution.valid
+        out.copy_(failed).add_(~valid).add_(failed & valid & ~solution.outside, alpha=2)
+    else:
+        out.zero_()
+
+
 def _solve_batch(finger: CoupledChain, targets: Tensor, settings: ExactSettings) -> IKResult:
-    """The result for detached targets, every field filled chunk by chunk."""
-    table = stretch_table(finger)
-    geometry = table.geometry
-    tolerance = default_tolerance(targets.dtype) if settings.tolerance is None else settings.tolerance
-    batch_shape = targets.shape[:-1]
-    flat = targets.reshape(-1, table.fingers, 2)  # (M, F, 2)
-    like = dict(dtype=targets.dtype, device=targets.device)
-    theta, joints = torch.empty_like(flat), torch.empty((*flat.shape[:-1], 3), **like)
-    error = torch.empty(flat.shape[:-1], **like)
-    iterations = torch.empty(flat.shape[:-1], dtype=torch.int32, device=targets.device)
-    status = torch.empty(flat.shape[:-1], dtype=torch.int8, device=targets.device)
-    branches = table.branches(tuple(finger.limits.reshape(-1).tolist()))
-    coupling = geometry.coupling[:, 0].to(targets.dtype)  # (F,)
-    # the fingertip exp(i theta1) g(theta2) is the forward kinematics of the returned theta, unless
-    # theta is not the branch's (joint limits) or changes after the solve (float32 rounding): then it is
-    # recomputed
-    exact_output = targets.dtype == torch.float64 and branches is None
-
-    def solve_rows(rows: slice) -> None:
-        chunk = flat[rows]
-        xy = torch.empty((2, *chunk.shape[1::-1]), dtype=torch.float64, device=targets.device)
-        xy.copy_(chunk.permute(2, 1, 0))  # (2, F, n)
-        solution = _solve_chunk(table, xy, settings.max_iterations, branches)
-        theta1, theta2, valid = solution.theta1, solution.theta2, solution.valid
-        all_valid = bool(valid.all())
-        out = theta[rows].permute(2, 1, 0)  # (2, F, n) view of the output
-        unreachable = solution.outside  # SOLVED anyway where the error is within the tolerance
-        out[0], out[1] = theta1, theta2
-        if exact_output:
-            cos1, sin1 = torch.cos(theta1), torch.sin(theta1)
-            tip_x = cos1 * solution.g_x - sin1 * solution.g_y
-            tip_y = sin1 * solution.g_x + cos1 * solution.g_y
-        else:
-            returned = out.permute(1, 2, 0).to(torch.float64)  # as returned
-            tip_x, tip_y = kinematics.fingertip(returned, geometry.lengths, geometry.coupling).unbind(-1)
-        offset_x, offset_y = tip_x - xy[0], tip_y - xy[1]
-        distance = torch.addcmul(offset_x * offset_x, offset_y, offset_y).sqrt_()  # (F, n)
-        if not all_valid:
-            out.mul_(valid)  # zeros for non-finite targets
-            distance.masked_fill_(~valid, math.inf)
-        error[rows].T.copy_(distance)
-        failed = distance > tolerance
-        code = status[rows].T
-        if bool(failed.any()):
-            # UNREACHABLE = 1 outside the annulus or the joint limits, NOT_CONVERGED = 3 inside them,
-            # INVALID = 2 for non-finite targets (their distance is inf)
-            code.copy_(failed).add_(~valid).add_(failed & valid & ~unreachable, alpha=2)
-        else:
-            code.zero_()  # SOLVED
-        iterations[rows].T.copy_(solution.iterations)
-        joints[rows, :, :2] = theta[rows]
-        torch.mul(theta[rows, :, 1], coupling, out=joints[rows, :, 2])  # eq. 4
-
+    """The result for detached targets, every field filled chunk by chunk (``_solve_rows``): in this thread,
+    or by single-threaded workers (``_chunk_workers``) where the caller runs several intra-op threads."""
+    batch = _Batch.of(finger, targets, settings)
     workers = _chunk_workers(targets.device)
     default = (
         _THREADED_CHUNK_SIZE if workers else DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
     )
-    step = max(1, (settings.chunk_size or default) // table.fingers)
-    chunks = [slice(start, start + step) for start in range(0, flat.shape[0], step)]
+    step = max(1, (settings.chunk_size or default) // batch.table.fingers)
+    chunks = [slice(start, start + step) for start in range(0, batch.targets.shape[0], step)]
     if workers is None or len(chunks) == 1:
         for rows in chunks:
-            solve_rows(rows)
+            _solve_rows(batch, rows)
     else:
-        for done in [workers.submit(solve_rows, rows) for rows in chunks]:
+        for done in [workers.submit(_solve_rows, batch, rows) for rows in chunks]:
             done.result()
-    return IKResult(
-        theta=theta.reshape(*batch_shape, 2),
-        joints=joints.reshape(*batch_shape, 3),
-        error=error.reshape(batch_shape),
-        iterations=iterations.reshape(batch_shape),
-        status=status.reshape(batch_shape),
-    )
+    return batch.result(targets.shape[:-1])
 
 
 def _solve_floats(finger: CoupledChain, targets: Tensor, settings: ExactSettings) -> IKResult:

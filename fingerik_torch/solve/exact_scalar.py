@@ -22,9 +22,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..kinematics import FingerFloats
 from ..status import Status
 from ..workspace.limits import NEAREST_BASINS, NEAREST_SAMPLES, NEWTON_STEPS
-from .scalar import PlanarFloats, tensor_of
+from .scalar import tensor_of
 
 __all__ = ["ExactFloats", "solve_exact_floats"]
 
@@ -86,11 +87,14 @@ def _round(values: Sequence[float], dtype: torch.dtype) -> Sequence[float]:
 
 @dataclass(frozen=True)
 class ExactFloats:
-    """One finger of a ``StretchTable`` as floats: ``planar`` (lengths, coupling, limits, theta2*, reach),
-    the radial settling tolerance, the weights of D^2 / 4 and det J, and the finger's ``TABLE_CELLS``
-    Hermite rows (a0, a1, a2, a3, t_k+1)."""
+    """One finger of a ``StretchTable`` as floats: its fingertip (``kinematics.FingerFloats``), theta2*, the
+    reach (r_min, r_max), the joint limits, the radial settling tolerance, the weights of D^2 / 4 and det J,
+    and the finger's ``TABLE_CELLS`` Hermite rows (a0, a1, a2, a3, t_k+1)."""
 
-    planar: PlanarFloats
+    finger: FingerFloats
+    theta2_singular: float
+    r_min: float
+    r_max: float
     limits: LimitFloats | None  # None: the branch's solution stands as it is (no limits, abs(g) >= r_min)
     radial_tolerance: float
     weights: tuple[float, float, float, float, float]  # l1 l2, l1 l3, l2 l3, l1 l3 (1 + lambda), l2 l3 lambda
@@ -98,7 +102,7 @@ class ExactFloats:
 
     def evaluate(self, theta2: float) -> tuple[float, float, float]:
         """D(theta2), S(theta2) and det J, as ``_Geometry.evaluate`` (the half angles a, b, c)."""
-        finger = self.planar
+        finger = self.finger
         half = 0.5 * theta2
         lagging = half * finger.coupling
         sin_a, cos_a, sin_c, cos_c = math.sin(half), math.cos(half), math.sin(lagging), math.cos(lagging)
@@ -109,17 +113,10 @@ class ExactFloats:
         l1l2, l1l3, l2l3, l1l3_coupled, l2l3_lagging = self.weights
         terms = l1l2 * square_a + l1l3 * square_b + l2l3 * square_c  # D^2 / 4
         determinant = l1l2 * twice_a + l1l3_coupled * twice_b + l2l3_lagging * twice_c
-        g_x = -2.0 * (finger.l2 * square_a + finger.l3 * square_b) + finger.r_max
+        g_x = -2.0 * (finger.l2 * square_a + finger.l3 * square_b) + self.r_max
         half_g_y = finger.l2 * twice_a + finger.l3 * twice_b
-        rest = max(g_x * g_x - finger.r_min * finger.r_min + 4.0 * half_g_y * half_g_y, 0.0)
+        rest = max(g_x * g_x - self.r_min * self.r_min + 4.0 * half_g_y * half_g_y, 0.0)
         return 2.0 * math.sqrt(terms), math.sqrt(rest), 2.0 * determinant
-
-    def tip(self, theta2: float) -> tuple[float, float]:
-        """g(theta2), the fingertip at theta1 = 0 (eqs 2-3)."""
-        finger = self.planar
-        coupled = theta2 * (1.0 + finger.coupling)
-        g_x = finger.l2 * math.cos(theta2) + finger.l3 * math.cos(coupled) + finger.l1
-        return g_x, finger.l2 * math.sin(theta2) + finger.l3 * math.sin(coupled)
 
     def guess(self, position: float) -> tuple[float, float, float]:
         """Hermite guess of theta2 and its cell (lower, upper) at w = ``position`` in [0, 1]."""
@@ -133,9 +130,8 @@ class ExactFloats:
         self, theta2: float, lower: float, upper: float, deficit_target: float, rest_target: float, max_iterations: int
     ) -> tuple[float, int]:
         """``_safeguarded_solve`` for one target: theta2 and the iterations it took."""
-        finger = self.planar
-        resolution = 4.0 * _EPS * finger.theta2_singular
-        r_min_squared, reach_rounding = finger.r_min * finger.r_min, 2.0 * _EPS * finger.r_max
+        resolution = 4.0 * _EPS * self.theta2_singular
+        r_min_squared, reach_rounding = self.r_min * self.r_min, 2.0 * _EPS * self.r_max
         step_before_last = last_step = upper - lower
         iterations = 0
         for _ in range(max_iterations):
@@ -148,7 +144,7 @@ class ExactFloats:
             slope = determinant * (rest_target * rest + deficit_target * deficit)
             newton_step = _divide(-residual * deficit * rest, slope)
             newton = theta2 + newton_step
-            inside = lower <= newton <= upper and 0.0 < theta2 < finger.theta2_singular
+            inside = lower <= newton <= upper and 0.0 < theta2 < self.theta2_singular
             still = inside and abs(determinant * newton_step) <= reach_rounding * math.sqrt(rest * rest + r_min_squared)
             bisect = not (inside and 2.0 * abs(newton_step) <= abs(step_before_last)) and not still
             candidate = 0.5 * (lower + upper) if bisect else newton
@@ -162,11 +158,10 @@ class ExactFloats:
     def solve(self, x: float, y: float, max_iterations: int) -> tuple[float, float, float, float, bool, int]:
         """``_solve_chunk`` for one finite target: theta1, theta2, g(theta2), whether it lies outside the
         annulus, and the iterations after the first Newton step."""
-        finger = self.planar
         reach = math.sqrt(x * x + y * y)
-        distance = min(max(reach, finger.r_min), finger.r_max)
-        deficit_target = math.sqrt((finger.r_max - distance) * (finger.r_max + distance))
-        rest_target = math.sqrt((distance - finger.r_min) * (distance + finger.r_min))
+        distance = min(max(reach, self.r_min), self.r_max)
+        deficit_target = math.sqrt((self.r_max - distance) * (self.r_max + distance))
+        rest_target = math.sqrt((distance - self.r_min) * (distance + self.r_min))
         theta2, lower, upper = self.guess(deficit_target / (deficit_target + rest_target))
         iterations = 0
         if max_iterations > 0:  # the Newton step of _Geometry.newton_step
@@ -175,10 +170,10 @@ class ExactFloats:
             slope = determinant * (rest_target * rest + deficit_target * deficit) + _TINY
             theta2 -= _divide(residual * deficit * rest, slope)
         theta2 = min(max(theta2, lower), upper)
-        g_x, g_y = self.tip(theta2)
+        g_x, g_y = self.finger.proximal_frame_tip(theta2)
         if max_iterations > 1 and abs(g_x * g_x + g_y * g_y - distance * distance) > self.radial_tolerance * distance:
             theta2, iterations = self.settle(theta2, lower, upper, deficit_target, rest_target, max_iterations - 1)
-            g_x, g_y = self.tip(theta2)
+            g_x, g_y = self.finger.proximal_frame_tip(theta2)
         nudged = x + _TINY
         theta1 = math.atan2(y * g_x - nudged * g_y + 0.0, nudged * g_x + y * g_y)
         if self.limits is None:
@@ -201,7 +196,7 @@ class ExactFloats:
         theta2 = min(max(theta2, lower2), upper2)
         if theta1 not in self.limits.theta1:
             return theta2
-        tip_x, tip_y, (_, column_x, _, column_y) = self.planar.tip_and_jacobian(theta1, theta2)
+        tip_x, tip_y, (_, column_x, _, column_y) = self.finger.tip_and_jacobian(theta1, theta2)
         step = _divide((tip_x - x) * column_x + (tip_y - y) * column_y, column_x * column_x + column_y * column_y)
         return min(max(theta2 - (step if math.isfinite(step) else 0.0), lower2), upper2)
 
@@ -209,7 +204,6 @@ class ExactFloats:
         self, start: float, end: float, reach_start: float, reach_end: float, distance: float, max_iterations: int
     ) -> tuple[float, int]:
         """``workspace.limits._root``: theta2 in [start, end] with abs(g(theta2)) = distance, and the iterations."""
-        finger = self.planar
         rising = reach_end >= reach_start
         square = distance * distance
         spread = reach_end * reach_end - reach_start * reach_start
@@ -217,7 +211,7 @@ class ExactFloats:
         fraction = 0.5 if fraction != fraction else min(max(fraction, 0.0), 1.0)
         theta2 = start + (end - start) * fraction
         lower, upper = start, end
-        tolerance = _RADIAL_ULPS * _EPS * finger.r_max * distance
+        tolerance = _RADIAL_ULPS * _EPS * self.r_max * distance
         resolution = 4.0 * _EPS * max(abs(start), abs(end))
         step_before_last = last_step = end - start
         iterations = 0
@@ -225,7 +219,7 @@ class ExactFloats:
         for _ in range(max_iterations):
             if settled:
                 break
-            g_x, g_y = self.tip(theta2)
+            g_x, g_y = self.finger.proximal_frame_tip(theta2)
             miss = g_x * g_x + g_y * g_y - square
             slope = -2.0 * self.evaluate(theta2)[2]
             if (miss < 0.0) == rising:
@@ -246,7 +240,7 @@ class ExactFloats:
 
     def distance_to_arc(self, theta2: float, x: float, y: float, distance: float) -> tuple[float, float]:
         """``workspace.limits._distance_to_arc``: the squared distance to the arc at theta2, and its theta1."""
-        g_x, g_y = self.tip(theta2)
+        g_x, g_y = self.finger.proximal_frame_tip(theta2)
         turned, gap = _into_arc(_turn(x, y, g_x, g_y), *self.limits.theta1, snap=False)
         radius = math.sqrt(g_x * g_x + g_y * g_y)
         half = math.sin(0.5 * gap)
@@ -257,29 +251,29 @@ class ExactFloats:
         and the iterations."""
         limits = self.limits
         lower1, upper1 = limits.theta1
-        slack = _RADIAL_ULPS * _EPS * self.planar.r_max
+        slack = _RADIAL_ULPS * _EPS * self.r_max
         iterations = 0
         for start, end, reach_start, reach_end in limits.pieces:
             if not min(reach_start, reach_end) - slack <= distance <= max(reach_start, reach_end) + slack:
                 continue
             root, taken = self.root(start, end, reach_start, reach_end, distance, max_iterations)
             iterations += taken
-            turned, gap = _into_arc(_turn(x, y, *self.tip(root)), lower1, upper1)
+            turned, gap = _into_arc(_turn(x, y, *self.finger.proximal_frame_tip(root)), lower1, upper1)
             if gap == 0.0:
                 return turned, self.along_the_limit(turned, root, x, y), False, iterations
         return (*self.nearest(x, y, distance), True, iterations)
 
     def edge_minimum(self, edge: float, x: float, y: float) -> tuple[float, float]:
         """``workspace.limits._edge_minimum`` for one target: theta2 and h(theta2) along theta1 = ``edge``."""
-        finger = self.planar
-        l1, l2, l3, rate = finger.l1, finger.l2, finger.l3, 1.0 + finger.coupling
+        finger = self.finger
+        l1, l2, l3, rate = finger.l1, finger.l2, finger.l3, finger.rate
         cos_edge, sin_edge = math.cos(edge), math.sin(edge)
         target_x, target_y = x * cos_edge + y * sin_edge, y * cos_edge - x * sin_edge
         lower2, upper2 = self.limits.theta2
         grid = [lower2 + (upper2 - lower2) * (k / NEAREST_SAMPLES) for k in range(NEAREST_SAMPLES + 1)]
 
         def squared(t: float) -> float:
-            g_x, g_y = self.tip(t)
+            g_x, g_y = self.finger.proximal_frame_tip(t)
             return (g_x - target_x) ** 2 + (g_y - target_y) ** 2
 
         values = [squared(t) for t in grid]
@@ -342,7 +336,7 @@ def solve_exact_floats(
     ``fingers`` (``(..., 2)`` for one), as ``_solve_batch`` gives them."""
     dtype = targets.dtype
     exact_output = dtype == torch.float64 and all(item.limits is None for item in fingers)  # as in _solve_batch
-    couplings = _round([item.planar.coupling for item in fingers], dtype)
+    couplings = _round([item.finger.coupling for item in fingers], dtype)
     thetas, joints, errors, counts, statuses = [], [], [], [], []
     for index, (x, y) in enumerate(targets.reshape(-1, 2).tolist()):
         model = fingers[index % len(fingers)]
@@ -356,7 +350,7 @@ def solve_exact_floats(
             tip_x, tip_y = cos1 * g_x - sin1 * g_y, sin1 * g_x + cos1 * g_y
         else:
             theta1, theta2 = _round((theta1, theta2), dtype)
-            tip_x, tip_y, _ = model.planar.tip_and_jacobian(theta1, theta2)
+            tip_x, tip_y, _ = model.finger.tip_and_jacobian(theta1, theta2)
         error = math.sqrt((tip_x - x) * (tip_x - x) + (tip_y - y) * (tip_y - y))
         if not valid:
             theta1, theta2, error = 0.0, 0.0, math.inf

@@ -4,9 +4,9 @@ A controller or a simulator step calls IK one target at a time, where the batche
 per-op overhead (about a hundred tensor ops per iteration at a microsecond or two each). For at most
 ``SCALAR_MAX_TARGETS`` targets ``solve_dls`` runs this loop instead: the same Levenberg-Marquardt
 iteration, default guess, projection, acceptance, damping, freezing and statuses as the batched
-loop (``fingerik_torch.solve.dls``), on Python floats in float64 arithmetic, with the fingertip and
-the Jacobian of eqs 2-3 written out per finger. Its results equal the batched loop's to rounding
-(tests/test_solve_dls.py checks them side by side).
+loop (``fingerik_torch.solve.dls``), on Python floats in float64 arithmetic: the fingertip and the
+Jacobian of eqs 2-3 of ``kinematics.FingerFloats`` and the 2 x 2 solve of ``kinematics.solve_2x2``. Its
+results equal the batched loop's to rounding (tests/test_solve_dls.py checks them side by side).
 """
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
+
+from ..kinematics import FingerFloats, solve_2x2
 
 if TYPE_CHECKING:
     from .dls_settings import DLSSettings
@@ -45,28 +47,12 @@ def tensor_of(values: Iterable[float], dtype: torch.dtype, shape: tuple[int, ...
 
 @dataclass(frozen=True)
 class PlanarFloats:
-    """One finger as floats: lengths, coupling lambda, limits ((lo, hi) of theta1 and theta2, +-inf
-    where none), theta2* and the reach (r_min, r_max)."""
+    """One finger as floats: its fingertip and Jacobian (``kinematics.FingerFloats``), the limits ((lo, hi) of
+    theta1 and theta2, +-inf where none) and theta2*."""
 
-    l1: float
-    l2: float
-    l3: float
-    coupling: float
+    finger: FingerFloats
     limits: tuple[tuple[float, float], tuple[float, float]]
     theta2_singular: float
-    r_min: float
-    r_max: float
-
-    def tip_and_jacobian(self, theta1: float, theta2: float) -> tuple[float, float, tuple[float, float, float, float]]:
-        """The fingertip (x, y) (eqs 2-3) and J = ((dx/dtheta1, dx/dtheta2), (dy/dtheta1, dy/dtheta2)), flat."""
-        phase2, phase3 = theta1 + theta2, theta1 + (1.0 + self.coupling) * theta2
-        cos1, sin1 = math.cos(theta1), math.sin(theta1)
-        cos2, sin2 = math.cos(phase2), math.sin(phase2)
-        cos3, sin3 = math.cos(phase3), math.sin(phase3)
-        coupled = self.l3 * (1.0 + self.coupling)
-        x = self.l1 * cos1 + self.l2 * cos2 + self.l3 * cos3
-        y = self.l1 * sin1 + self.l2 * sin2 + self.l3 * sin3
-        return x, y, (-y, -(self.l2 * sin2 + coupled * sin3), x, self.l2 * cos2 + coupled * cos3)
 
     def project(self, theta1: float, theta2: float) -> tuple[float, float]:
         (lo1, hi1), (lo2, hi2) = self.limits
@@ -76,7 +62,7 @@ class PlanarFloats:
         """``dls.default_initial`` for one target: theta2 mid-range (or theta2* / 2), theta1 onto its ray."""
         lo2, hi2 = self.limits[1]
         theta2 = 0.5 * (lo2 + hi2) if math.isfinite(lo2) and math.isfinite(hi2) else 0.5 * self.theta2_singular
-        tip_x, tip_y, _ = self.tip_and_jacobian(0.0, theta2)
+        tip_x, tip_y, _ = self.finger.tip_and_jacobian(0.0, theta2)  # as dls.default_initial's fingertip
         turn = math.atan2(y, x) - math.atan2(tip_y, tip_x)
         return self.project(math.atan2(math.sin(turn), math.cos(turn)), theta2)
 
@@ -91,7 +77,8 @@ def solve_planar_floats(
 ) -> tuple[float, float, float, int, bool]:
     """One finite target from a start inside the limits: (theta1, theta2, error, iterations, stalled)."""
     theta1, theta2 = start
-    tip_x, tip_y, jacobian = finger.tip_and_jacobian(theta1, theta2)
+    tip_and_jacobian = finger.finger.tip_and_jacobian
+    tip_x, tip_y, jacobian = tip_and_jacobian(theta1, theta2)
     r0, r1 = tip_x - x, tip_y - y
     error = math.sqrt(r0 * r0 + r1 * r1)
     damping, iterations, stalled = settings.initial_damping(whole_hand=False), 0, False
@@ -101,7 +88,7 @@ def solve_planar_floats(
             break
         j00, j01, j10, j11 = jacobian
         a, b, c = j00 * j00 + j10 * j10, j00 * j01 + j10 * j11, j01 * j01 + j11 * j11
-        g0, g1 = j00 * r0 + j10 * r1, j01 * r0 + j11 * r1
+        g0, g1 = j00 * r0 + j10 * r1, j01 * r0 + j11 * r1  # J^T r
         shift = damping * (0.5 * (a + c) + _EPS)
         a, c = a + shift, c + shift
         (lo1, hi1), (lo2, hi2) = finger.limits
@@ -109,11 +96,10 @@ def solve_planar_floats(
         held2 = (theta2 <= lo2 and g1 > 0.0) or (theta2 >= hi2 and g1 < 0.0)
         if held1 or held2:  # the free joint's own damped step
             step1, step2 = (0.0 if held1 else -g0 / a), (0.0 if held2 else -g1 / c)
-        else:
-            determinant = a * c - b * b
-            step1, step2 = (b * g1 - c * g0) / determinant, (b * g0 - a * g1) / determinant
+        else:  # -(J^T J + mu s I)^-1 J^T r, the determinant > 0
+            step1, step2, _ = solve_2x2(a, b, b, c, -g0, -g1)
         candidate1, candidate2 = finger.project(theta1 + step1, theta2 + step2)
-        tip_x, tip_y, candidate_jacobian = finger.tip_and_jacobian(candidate1, candidate2)
+        tip_x, tip_y, candidate_jacobian = tip_and_jacobian(candidate1, candidate2)
         c0, c1 = tip_x - x, tip_y - y
         candidate_error = math.sqrt(c0 * c0 + c1 * c1)
         stalled = stalled or math.hypot(candidate1 - theta1, candidate2 - theta2) <= settings.step_tolerance

@@ -188,12 +188,8 @@ def _abs_g(lengths: Tensor, coupling: Tensor, theta2: Tensor) -> Tensor:
 
 
 def _tip(lengths: Tensor, coupling: Tensor, theta2: Tensor) -> tuple[Tensor, Tensor]:
-    l1, l2, l3 = lengths.unbind(-1)
-    coupled = (1.0 + coupling) * theta2
-    return (
-        l1 + l2 * torch.cos(theta2) + l3 * torch.cos(coupled),
-        l2 * torch.sin(theta2) + l3 * torch.sin(coupled),
-    )
+    """g(theta2), the fingertip at theta1 = 0 (``kinematics.proximal_frame_tip``)."""
+    return kinematics.proximal_frame_tip(theta2, lengths, coupling)
 
 
 def _turn(x: Tensor, y: Tensor, g_x: Tensor, g_y: Tensor) -> Tensor:
