@@ -9,10 +9,10 @@ from torch.func import functional_call
 
 from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, Hand, load_hand
 from fingerik_torch.kinematics import fingertip_jacobian
-from fingerik_torch.workspace import constants
 from fingerik_torch.solve.dls import solve_dls
 from fingerik_torch.solve.exact import solve_exact
 from fingerik_torch.solve.implicit import attach_implicit_gradient, solve_2x2
+from fingerik_torch.workspace import constants
 
 from conftest import SPECS
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..kinematics import solve_2x2
+
 __all__ = ["UNROLLED_MAX", "solve_spd"]
 
 UNROLLED_MAX = 8
@@ -40,13 +42,12 @@ def solve_spd(matrix: Tensor, rhs: Tensor) -> Tensor:
 
 
 def _solve_2x2(matrix: Tensor, rhs: Tensor) -> Tensor:
-    """``(2, *batch)`` solution of ``matrix`` ``(2, 2, *batch)`` and ``rhs`` ``(2, *batch)`` by Cramer's rule."""
+    """``(2, *batch)`` solution of ``matrix`` ``(2, 2, *batch)`` and ``rhs`` ``(2, *batch)`` by Cramer's rule
+    (``kinematics.solve_2x2``)."""
     (a, b), (_, c) = matrix
-    determinant = torch.addcmul(a * c, b, b, value=-1.0)
+    first, second, determinant = solve_2x2(a, b, b, c, rhs[0], rhs[1])
     definite = (a > 0.0) & (determinant > 0.0)
-    first = torch.addcmul(c * rhs[0], b, rhs[1], value=-1.0)
-    second = torch.addcmul(a * rhs[1], b, rhs[0], value=-1.0)
-    return torch.where(definite, torch.stack((first, second)) / determinant, 0.0)
+    return torch.where(definite, torch.stack((first, second)), 0.0)
 
 
 def _unrolled_cholesky_solve(matrix: Tensor, rhs: Tensor) -> Tensor:
