@@ -566,6 +566,7 @@ class _Batch:
 
     @staticmethod
     def of(finger: CoupledChain, targets: Tensor, settings: ExactSettings) -> _Batch:
+        """The batch of ``targets`` ``(..., F, 2)`` (``(..., 2)`` for one finger), its result tensors empty."""
         table = stretch_table(finger)
         rows = targets.reshape(-1, table.fingers, 2)  # (M, F, 2)
         like = {"dtype": targets.dtype, "device": targets.device}
@@ -591,6 +592,7 @@ class _Batch:
         return self.targets.dtype == torch.float64 and self.branches is None
 
     def result(self, batch_shape: torch.Size) -> IKResult:
+        """The filled result, of batch shape ``batch_shape``."""
         return IKResult(
             theta=self.theta.reshape(*batch_shape, 2),
             joints=self.joints.reshape(*batch_shape, 3),
