@@ -16,6 +16,7 @@ _LAZY = {
     "load_hand": "urdf",
     "KinematicTree": "model",
     "KinematicModel": "model",
+    "PlanarClosedForm": "model",
     "PaperMLP": "learn.mlp",
     "paper_gradients": "learn.gradients",
     "AdaptiveLR": "learn.adaptive_lr",
