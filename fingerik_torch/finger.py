@@ -12,7 +12,7 @@ from torch import Tensor, nn
 from . import kinematics, workspace
 from ._checks import check_conversion, check_points, check_storage_dtype
 from .geometry import LowerBounded
-from .model.protocol import PlanarClosedForm
+from .model.protocol import KinematicModel, PlanarClosedForm, implements
 from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
 from .workspace.limits import distance_to_workspace
 
@@ -43,11 +43,12 @@ def _joint_limits(specs: Sequence[FingerSpec], dtype: torch.dtype) -> Tensor:
     return torch.tensor(rows, dtype=dtype).reshape(2 * len(specs), 2)
 
 
-class CoupledChain(nn.Module, PlanarClosedForm):
+@implements(KinematicModel, PlanarClosedForm)
+class CoupledChain(nn.Module):
     """Kinematics shared by one coupled finger and by F of them side by side: a ``KinematicModel`` with the
     paper's closed forms (``PlanarClosedForm``).
 
-    Subclasses fix ``event_shape``: ``(2,)`` for a finger, ``(F, 2)`` for a hand. The geometry has
+    ``event_shape`` is ``(2,)`` for a finger (``squeeze``), ``(F, 2)`` for a hand. The geometry has
     the shape of the fingers, ``lengths`` ``(*fingers, 3)`` and ``coupling`` ``(*fingers)``, and is
     cast to the dtype of each input, so a float64 finger serves float32 and float64 callers.
 

@@ -7,7 +7,7 @@ first use.
 from importlib import import_module
 from typing import Any
 
-from .protocol import JacobianEntries, KinematicModel, PlanarClosedForm, has_closed_forms
+from .protocol import JacobianEntries, KinematicModel, PlanarClosedForm, has_closed_forms, implements
 
 _LAZY = {
     "Coupling": "coupling",
@@ -17,7 +17,7 @@ _LAZY = {
     "KinematicTree": "tree",
 }
 
-__all__ = ["JacobianEntries", "KinematicModel", "PlanarClosedForm", "has_closed_forms", *_LAZY]
+__all__ = ["JacobianEntries", "KinematicModel", "PlanarClosedForm", "has_closed_forms", "implements", *_LAZY]
 
 
 def __getattr__(name: str) -> Any:

@@ -5,20 +5,27 @@ A model maps the D independent joints q ``(..., D)`` to T tip positions ``(..., 
 so the Jacobian in q is J_full(A q + b) A. Every solver takes a ``KinematicModel``; the exact solver and
 the planar fast path of ``solve_dls`` also need ``PlanarClosedForm``, the geometry of the paper's finger.
 
-A class declares a protocol by subclassing it (``CoupledChain``, ``KinematicTree``): ``isinstance`` is then
-decided by the class, on every Python version. Without that it checks the members by name (structurally),
+A class declares the protocols it implements with ``@implements(...)`` (``CoupledChain``, ``KinematicTree``):
+``isinstance`` then holds by the class on every Python version, and ``has_closed_forms``, which the solvers
+ask, decides by a look at its MRO. Without that, ``isinstance`` checks the members by name (structurally),
 which from Python 3.12 on does not see an ``nn.Module``'s buffers and parameters, and before it costs about
-0.1 ms a call: the solvers ask ``has_closed_forms``, which looks at a declaring class's MRO.
+0.1 ms a call. (Subclassing a protocol would declare it too, but makes every ``isinstance`` against the class
+a Python-level check, some 4 us.)
 """
 
 from __future__ import annotations
 
-from typing import Protocol, TypeGuard, runtime_checkable
+from collections.abc import Callable
+from typing import Protocol, TypeGuard, TypeVar, runtime_checkable
 
 import torch
 from torch import Tensor
 
-__all__ = ["JacobianEntries", "KinematicModel", "PlanarClosedForm", "has_closed_forms"]
+__all__ = ["JacobianEntries", "KinematicModel", "PlanarClosedForm", "has_closed_forms", "implements"]
+
+_Class = TypeVar("_Class", bound=type)
+_DECLARED: dict[type, frozenset[type]] = {}
+"""Class -> the protocols it declares (``implements``)."""
 
 
 @runtime_checkable
@@ -98,18 +105,31 @@ class PlanarClosedForm(KinematicModel, Protocol):
         ...
 
 
+def implements(*protocols: type) -> Callable[[_Class], _Class]:
+    """Class decorator: the class (and its subclasses) implements ``protocols``, each of which registers it as a
+    virtual subclass."""
+
+    def declare(cls: _Class) -> _Class:
+        for protocol in protocols:
+            protocol.register(cls)  # type: ignore[attr-defined]  # a Protocol is an ABC
+        _DECLARED[cls] = frozenset(protocols)
+        return cls
+
+    return declare
+
+
 def has_closed_forms(model: object) -> TypeGuard[PlanarClosedForm]:
-    """Whether ``model`` is a ``PlanarClosedForm``, as the solvers decide it: by its class where the class declares
-    the protocols (subclasses ``PlanarClosedForm``, or ``KinematicModel`` alone: no closed forms), else by
-    ``isinstance``'s check of the members by name (a duck-typed model).
+    """Whether ``model`` is a ``PlanarClosedForm``, as the solvers decide it: by the nearest class of its MRO that
+    declares its protocols (``implements``), else by ``isinstance``'s check of the members by name (a duck-typed
+    model).
 
     ``isinstance`` on a runtime protocol collects and checks its members at every call (about 0.1 ms before
     Python 3.12), too slow for a solver's entry; a declared class costs a look at its MRO.
     """
-    declared = type(model).__mro__
-    if PlanarClosedForm in declared:
-        return True
-    return KinematicModel not in declared and isinstance(model, PlanarClosedForm)
+    for cls in type(model).__mro__:
+        if cls in _DECLARED:
+            return PlanarClosedForm in _DECLARED[cls]
+    return isinstance(model, PlanarClosedForm)
 
 
 @runtime_checkable

@@ -25,7 +25,7 @@ from . import kernel
 from .coupling import Coupling, coupled_limits
 from .description import Robot
 from .layout import Layout
-from .protocol import JacobianEntries, KinematicModel
+from .protocol import JacobianEntries, KinematicModel, implements
 
 __all__ = ["KinematicTree", "default_tips"]
 
@@ -78,7 +78,8 @@ class _TipGroup(nn.Module):
         self.register_buffer("offsets", tree.tip_offsets[tips])
 
 
-class KinematicTree(nn.Module, KinematicModel, JacobianEntries):
+@implements(KinematicModel, JacobianEntries)
+class KinematicTree(nn.Module):
     """A tree of links with revolute, continuous, prismatic and fixed joints, some coupled by ``<mimic>``.
 
     ``tree(q)`` maps the D independent joints q ``(..., D)`` (radians, metres for prismatic joints, in
