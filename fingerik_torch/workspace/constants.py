@@ -58,7 +58,7 @@ class FingerConstants:
         of those values with ``torch.func`` transforms switched off (a tensor made under ``jacrev`` or
         ``grad`` is wrapped, and would outlive its transform in the cache), so the cache holds plain tensors.
         """
-        values = tuple(lengths.detach().reshape(-1).tolist()), tuple(coupling.detach().reshape(-1).tolist())
+        values = tuple(lengths.detach().flatten().tolist()), tuple(coupling.detach().flatten().tolist())
         key = (*values, tuple(coupling.shape), str(lengths.device))
         found = _cache.get(key)
         if found is None:
