@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from matplotlib.figure import Figure
@@ -17,7 +18,6 @@ from torch import Tensor
 
 from .finger import CoupledChain
 from .model.protocol import KinematicModel, has_closed_forms
-from .model.tree import KinematicTree
 
 __all__ = ["draw_hand", "poses_between_limits"]
 
@@ -26,15 +26,16 @@ _LINK_COLOUR, _TIP_COLOUR = "tab:blue", "tab:red"
 _MARGIN = 0.05  # of the largest extent, around the drawn points
 
 
-def _tree_and_poses(model: KinematicModel, q: Tensor | Sequence[float]) -> tuple[KinematicTree, Tensor]:
-    """The model as a tree with ``frames`` and ``link_parents``, and q as ``(P, D)`` poses of that tree."""
-    if isinstance(model, KinematicTree):
-        tree = model
-    elif isinstance(model, CoupledChain):  # the paper's CoupledFinger / Hand (load_urdf's finger too)
+def _tree_and_poses(model: Any, q: Tensor | Sequence[float]) -> tuple[Any, Tensor]:
+    """The model as a tree with ``frames`` and ``link_parents`` (a ``KinematicTree`` or any object with them, such
+    as a skeleton of keypoints), and q as ``(P, D)`` poses of that tree."""
+    tree = model if hasattr(model, "frames") and hasattr(model, "link_parents") else None
+    if tree is None and isinstance(model, CoupledChain):  # the paper's CoupledFinger / Hand (load_urdf's finger too)
         tree = model.to_tree()
-    else:
+    if tree is None:
         raise TypeError(
-            f"model: expected a KinematicTree (load_hand), a CoupledFinger or a Hand, got {type(model).__name__}"
+            f"model: expected a KinematicTree (load_hand), a CoupledFinger, a Hand or a tree with frames and "
+            f"link_parents, got {type(model).__name__}"
         )
     q = torch.as_tensor(q, dtype=tree.limits.dtype, device=tree.device).detach()
     event = model.event_shape if has_closed_forms(model) else (tree.dof,)  # a Hand's (F, 2), its tree's (2 F,)
@@ -59,7 +60,7 @@ def poses_between_limits(model: KinematicModel, fractions: Sequence[float]) -> T
 
 
 def draw_hand(
-    model: KinematicModel,
+    model: Any,
     q: Tensor | Sequence[float],
     path: str | os.PathLike[str] | None = None,
     *,
