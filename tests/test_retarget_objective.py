@@ -63,7 +63,7 @@ def test_gradient_is_the_cost_gradient(hand, name):
         state[:, :2] = True  # two pairs projected: the high weights and the short vectors in play
     terms = [*objective.terms(human, valid, state), JointResidual(_joints(tree, 4, seed=3), 4e-3)]
     links, jacobian = links_and_jacobian(tree, theta)
-    cost, gradient, _, _ = _measure(terms, links, jacobian, theta)
+    cost, gradient, _, _, _ = _measure(terms, links, jacobian, theta)
     leaf = theta.clone().requires_grad_(True)
     reference = problem_cost(terms, tree(leaf), leaf)
     (autograd,) = torch.autograd.grad(reference.sum(), leaf)
@@ -198,7 +198,6 @@ def test_curvature_completes_the_hessian(hand, name):
     import numpy as np
 
     from fingerik_torch.retarget.retargeter import _link_tree
-    from fingerik_torch.solve.least_squares import _evaluate
     from fingerik_torch.solve.least_squares_curvature import tree_curvature
     from fingerik_torch.solve.least_squares_floats import _evaluate as evaluate_floats
     from fingerik_torch.solve.least_squares_floats import _terms, float_tree
@@ -225,11 +224,14 @@ def test_curvature_completes_the_hessian(hand, name):
 
         rows.append(torch.autograd.functional.hessian(cost, theta[sample]))
     reference = torch.stack(rows)
-    _, _, normal, curvature = _evaluate(tree, tree_curvature(tree, theta), terms, theta)
+    geometry = tree_curvature(tree, theta)
+    links, jacobian, columns, axes = geometry.kinematics(tree, theta)
+    _, _, normal, force, _ = _measure(terms, links, jacobian, theta, forces=True)
+    curvature = geometry.curvature(columns, axes, force)
     assert float((reference - normal).abs().max()) > 1e-3 * float(reference.abs().max())  # the term matters
     torch.testing.assert_close(normal + curvature, reference, rtol=1e-9, atol=1e-12)
     floats = float_tree(tree)
     for sample in range(3):
         arrays = _terms(terms, sample, floats.tip_frame.shape[0])
-        _, _, normal, curvature = evaluate_floats(floats, arrays, theta[sample].numpy(), True)
+        _, _, normal, curvature, _ = evaluate_floats(floats, arrays, theta[sample].numpy(), True)
         np.testing.assert_allclose(normal + curvature, reference[sample].numpy(), rtol=1e-9, atol=1e-12)

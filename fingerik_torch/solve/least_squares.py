@@ -10,8 +10,8 @@ target), a weight w_g >= 0 per group and an optional Huber threshold delta. A te
                 (``torch.nn.SmoothL1Loss(beta=delta)`` of the distance),
 
 and the problem's cost the sum over its terms: tip-position IK is one quadratic term on the tips
-(``LinkResidual(tips, None, targets, weights)``), retargeting robust terms on vectors between links plus
-a quadratic term toward the previous solution (``JointResidual``).
+(``LinkResidual(tips, None, targets, weights, tolerance=...)``), retargeting robust terms on vectors
+between links plus a quadratic term toward the previous solution (``JointResidual``).
 
 Robust terms go through iteratively reweighted least squares: at every step each group's weight is
 W_g = w_g h'(d_g) / d_g at its current distance d_g (2 w_g for a quadratic group), so that the gradient
@@ -23,6 +23,13 @@ is linear at the rate of the residual over the lever arm; on H alone where H + S
 positive definite, or with ``second_order=False``), and is accepted when it lowers the true (robust)
 cost; mu shrinks after an accepted step, grows after a rejected one.
 
+Units: the joints split into units that no residual group couples (``units_of``: two joints share a unit
+when some group reads a link that both move; a hand's fingers without a shared wrist are units of their
+own), so H and S are block diagonal and the problem is one independent problem per unit. Each unit of
+each sample has its own mu, s, step acceptance (on its own cost) and stopping tests, and its block is
+solved on its own (the units of one size batched together): exactly as if the units were solved one by
+one. A problem of one unit is the plain loop.
+
 Bounds by an active set: a joint at a bound whose descent direction -g points out of its range is held
 (as is every joint of ``held``); a free joint that the step would carry past a bound is put on the bound
 and held, and the others are solved again given that move (up to ``projection_passes`` times), so a step
@@ -30,18 +37,20 @@ never leaves the limits and no joint is merely clipped.
 
 Samples are independent and batched on the first axis, with no per-sample Python (up to
 ``FLOAT_MAX_SAMPLES`` samples on the CPU go through the same iteration on NumPy floats instead,
-``least_squares_floats``, where torch's per-op overhead would dominate); the one host
-synchronisation per iteration is the test whether any sample is still going (on the CPU, also whether a
-projection pass put a new joint on a bound). A sample stops when a step changes its cost by at most
-``cost_tolerance`` relative (lowers it, or raises it by rounding at a minimum), its projected gradient
-is within ``gradient_tolerance``, its step is within ``step_tolerance``, or mu reaches ``damping_max``
-(a minimum to rounding): converged; or at ``max_iterations``: not converged.
+``least_squares_floats``, where torch's per-op overhead would dominate). They stream through a working set
+of ``chunk_size`` samples: finished ones leave it and queued ones join it when it falls to half. The one
+host synchronisation per iteration is the test whether any sample is still going (on the CPU, also
+whether a projection pass put a new joint on a bound). A unit stops when every group of weight > 0 of its
+terms with a ``tolerance`` is within it, when a step changes its cost by at most ``cost_tolerance``
+relative (lowers it, or raises it by rounding at a minimum), its projected gradient is within
+``gradient_tolerance``, its step is within ``step_tolerance``, or mu reaches ``damping_max`` (a minimum to
+rounding): converged; a sample stops when all its units have, or at ``max_iterations``: not converged.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import torch
@@ -55,10 +64,15 @@ from .least_squares_problem import (
     LinkResidual,
     Residual,
     Term,
+    Units,
+    group_units,
+    tip_units,
+    units_of,
 )
 from .spd import solve_spd
 
 __all__ = [
+    "DEFAULT_CHUNK_SIZE",
     "FLOAT_MAX_SAMPLES",
     "JointResidual",
     "LeastSquaresSettings",
@@ -66,9 +80,11 @@ __all__ = [
     "LinkResidual",
     "Residual",
     "Term",
+    "Units",
     "links_and_jacobian",
     "problem_cost",
     "solve_least_squares",
+    "units_of",
 ]
 
 
@@ -77,36 +93,8 @@ COMPACT_MIN_SAMPLES = 64
 FLOAT_MAX_SAMPLES = 4
 """Up to this many samples on the CPU, a ``KinematicTree`` with fixed coupling is solved on NumPy floats
 (``least_squares_floats``): the same iteration without per-op torch overhead."""
-
-
-@dataclass
-class _Outputs:
-    """The finished samples' values, written at their places in the batch as samples leave the working set."""
-
-    theta: Tensor
-    cost: Tensor
-    gradient: Tensor
-    iterations: Tensor
-    converged: Tensor
-    held: Tensor
-
-    @staticmethod
-    def like(theta: Tensor, cost: Tensor) -> _Outputs:
-        count = theta.shape[0]
-        return _Outputs(
-            torch.empty_like(theta),
-            torch.empty_like(cost),
-            torch.empty_like(theta),
-            torch.zeros(count, dtype=torch.int32, device=theta.device),
-            torch.zeros(count, dtype=torch.bool, device=theta.device),
-            torch.zeros_like(theta, dtype=torch.bool),  # set at the end
-        )
-
-    def put(
-        self, index: Tensor, theta: Tensor, cost: Tensor, gradient: Tensor, iterations: Tensor, converged: Tensor
-    ) -> None:
-        for name, value in zip(self.__annotations__, (theta, cost, gradient, iterations, converged), strict=False):
-            getattr(self, name).index_copy_(0, index, value)
+DEFAULT_CHUNK_SIZE = {"cpu": 1 << 13, "cuda": 1 << 20}
+"""Samples iterated at a time where ``LeastSquaresSettings.chunk_size`` is None, by device type."""
 
 
 def links_and_jacobian(model: Any, theta: Tensor, jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
@@ -123,25 +111,96 @@ def links_and_jacobian(model: Any, theta: Tensor, jacobian: bool = True) -> tupl
     return model(theta), model.jacobian(theta)
 
 
+def _differences(model: Any, theta: Tensor, units: Units, tip_unit: Tensor) -> tuple[Tensor, Tensor]:
+    """The links ``(N, L, d)`` and their Jacobian ``(N, L, d, D)`` by forward differences of ``model(q)``,
+    h = sqrt(eps) (1 + abs(q)), grouped (Curtis, Powell and Reid 1974): one evaluation moves joint i of every
+    unit and gives the column of each, so units of at most b joints cost b evaluations beyond the links."""
+    links = model(theta)
+    dof = theta.shape[1]
+    step = (theta + torch.finfo(theta.dtype).eps ** 0.5 * (1.0 + theta.abs())) - theta  # exactly representable
+    jacobian = links.new_zeros(*links.shape, dof)
+    own = tip_unit[:, None] == units.joint_unit[None, :]  # (L, D): joint j moves link l
+    for color in range(max((block.shape[0] for block in units.blocks), default=0)):
+        joints = torch.cat([block[color] for block in units.blocks if block.shape[0] > color])
+        moved = theta.index_add(1, joints, step.index_select(1, joints))
+        change = model(moved) - links  # (N, L, d)
+        columns = change[..., None] / step.index_select(1, joints)[:, None, None, :]  # (N, L, d, j)
+        mask = own.index_select(1, joints)[None, :, None, :]
+        jacobian.index_add_(3, joints, torch.where(mask, columns, 0.0))
+    return links, jacobian
+
+
 def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
     """``(N,)`` the sum of the terms' costs at link positions ``(N, L, 3)`` and joints ``(N, D)``
     (differentiable: what the implicit gradient differentiates twice)."""
     return sum(term.residual(links, None, theta).cost() for term in terms)
 
 
+@dataclass
+class _Problem:
+    """What the loop reads at every evaluation: the model, its curvature geometry (or None), the units, the
+    tips' units (None for one unit), each term's groups' units, and ``differences``."""
+
+    model: Any
+    geometry: TreeCurvature | None
+    units: Units
+    tip_unit: Tensor | None
+    group_units: list[Tensor | None]
+    differences: bool
+
+
+@dataclass
+class _Evaluation:
+    """At joints ``(N, D)``: each unit's cost ``(N, C)``, the gradient g ``(N, D)``, the Gauss-Newton matrix H
+    ``(N, D, D)``, the curvature S ``(N, D, D)`` (or None) and whether each unit's tolerance groups are all
+    met ``(N, C)``."""
+
+    cost: Tensor
+    gradient: Tensor
+    normal: Tensor
+    curvature: Tensor | None
+    met: Tensor
+
+
 def _measure(
-    terms: Sequence[Term], links: Tensor, jacobian: Tensor, theta: Tensor, forces: bool = False
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
-    """The cost ``(N,)``, the gradient g ``(N, D)``, the Gauss-Newton matrix H ``(N, D, D)`` and, with ``forces``,
-    the weighted residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None)."""
+    terms: Sequence[Term],
+    links: Tensor,
+    jacobian: Tensor,
+    theta: Tensor,
+    forces: bool = False,
+    units: Units | None = None,
+    groups: Sequence[Tensor | None] | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor]:
+    """The cost, the gradient g ``(N, D)``, the Gauss-Newton matrix H ``(N, D, D)``, with ``forces`` the weighted
+    residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None), and whether each unit's
+    groups in terms with a tolerance are all met. Without ``units`` (one unit) the cost is ``(N,)`` and the
+    test ``(N, 1)``; with them (and ``groups``, each term's groups' units) both are per unit ``(N, C)``."""
     count, dof = theta.shape
-    cost = theta.new_zeros(count)
+    single = units is None or units.count == 1
+    width = 1 if units is None else units.count
+    cost = theta.new_zeros(count) if single else theta.new_zeros(count, width + 1)  # column C: no joint moves
+    unmet = torch.zeros(count, width + 1, dtype=torch.int32, device=theta.device)  # groups not met
+    judged = torch.zeros(width + 1, dtype=torch.bool, device=theta.device)
     gradient = theta.new_zeros(count, dof)
     normal = theta.new_zeros(count, dof, dof)
     force = links.new_zeros(links.shape) if forces else None
-    for term in terms:
+    for index, term in enumerate(terms):
         residual = term.residual(links, jacobian, theta)
-        cost = cost + residual.cost()
+        group_unit = None if groups is None else groups[index]
+        if group_unit is None:
+            cost = cost + residual.cost()
+        else:
+            cost.index_add_(1, group_unit, residual.group_cost())
+        tolerance = getattr(term, "tolerance", None)
+        if tolerance is not None:
+            distance = residual.values.square().sum(-1).sqrt()  # (N, G)
+            off = (residual.weight > 0) & ~(distance <= tolerance)
+            if group_unit is None:
+                unmet[:, 0] += off.sum(-1, dtype=torch.int32)
+                judged[0] = True
+            else:
+                unmet.index_add_(1, group_unit, off.to(torch.int32))
+                judged.index_fill_(0, group_unit, True)
         weight = residual.reweighted()  # (N, G)
         if residual.jacobian is None:  # the joints themselves
             values, diagonal = residual.values.reshape(count, dof), weight.reshape(count, dof)
@@ -155,27 +214,47 @@ def _measure(
         normal = normal + rows.mT @ rows
         if force is not None:
             force = force + term.forces(residual.values * weight[..., None], links.shape[1])
-    return cost, gradient, normal, force
+    met = ((unmet == 0) & judged)[:, :width]
+    if not single:
+        cost = cost[:, :width]
+    elif units is not None:
+        cost = cost[:, None]
+    return cost, gradient, normal, force, met
 
 
-def _evaluate(
-    model: Any, curvature: TreeCurvature | None, terms: Sequence[Term], theta: Tensor
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
-    """The cost, gradient and Gauss-Newton matrix at ``theta`` (``_measure``) and, with ``curvature``, the
-    kinematics' curvature term ``(N, D, D)`` (``least_squares_curvature``; else None)."""
-    if curvature is None:
-        links, jacobian = links_and_jacobian(model, theta)
-        return _measure(terms, links, jacobian, theta)
-    links, jacobian, columns, axes = curvature.kinematics(model, theta)
-    cost, gradient, normal, force = _measure(terms, links, jacobian, theta, forces=True)
-    return cost, gradient, normal, curvature.curvature(columns, axes, force)
+def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evaluation:
+    """The costs, gradient, Gauss-Newton matrix, curvature and tolerance test at ``theta`` (module docstring)."""
+    units, geometry = problem.units, problem.geometry
+    if geometry is not None:
+        links, jacobian, columns, axes = geometry.kinematics(problem.model, theta)
+    elif problem.differences:
+        assert problem.tip_unit is not None
+        links, jacobian = _differences(problem.model, theta, units, problem.tip_unit)
+    else:
+        links, jacobian = links_and_jacobian(problem.model, theta)
+    cost, gradient, normal, force, met = _measure(
+        terms, links, jacobian, theta, geometry is not None, units, problem.group_units
+    )
+    curvature = None if geometry is None else geometry.curvature(columns, axes, force)
+    return _Evaluation(cost, gradient, normal, curvature, met)
 
 
-def _solve(system: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
-    """``system^-1 rhs`` for ``(N, D, D)`` positive definite systems (0 where one is not, to rounding) and
-    ``(N,)`` whether each was (``solve_spd`` gives 0 for a system that is not; a zero ``rhs`` counts as one)."""
-    solution = solve_spd(system.permute(1, 2, 0), rhs.T).T
-    return solution, (solution != 0).any(-1) | (rhs == 0).all(-1)
+def _solve(system: Tensor, rhs: Tensor, units: Units) -> tuple[Tensor, Tensor]:
+    """``system^-1 rhs`` for ``(N, D, D)`` positive definite systems that are block diagonal by unit, each unit's
+    block solved on its own (0 where one is not positive definite, to rounding), and ``(N, C)`` whether each
+    unit's block was (``solve_spd`` gives 0 for a system that is not; a zero ``rhs`` counts as one)."""
+    if units.count == 1:
+        solution = solve_spd(system.permute(1, 2, 0), rhs.T).T
+        return solution, ((solution != 0).any(-1) | (rhs == 0).all(-1))[:, None]
+    solution = torch.empty_like(rhs)
+    definite = torch.empty(rhs.shape[0], units.count, dtype=torch.bool, device=rhs.device)
+    for joints, block_units in zip(units.blocks, units.block_units, strict=True):
+        block = system[:, joints[:, None, :], joints[None, :, :]].permute(1, 2, 3, 0)  # (b, b, k, N)
+        right = rhs[:, joints].permute(1, 2, 0)  # (b, k, N)
+        solved = solve_spd(block, right)
+        solution[:, joints.reshape(-1)] = solved.permute(2, 0, 1).reshape(rhs.shape[0], -1)
+        definite[:, block_units] = ((solved != 0).any(0) | (right == 0).all(0)).T
+    return solution, definite
 
 
 def _step(
@@ -188,25 +267,27 @@ def _step(
     damping: Tensor,
     held: Tensor,
     passes: int,
+    units: Units,
 ) -> tuple[Tensor, Tensor]:
     """The projected damped step's candidate joints ``(N, D)`` and the joints it holds ``(N, D)`` (module
-    docstring): each pass puts the free joints that the solved step carries past a bound on that bound. The
-    step is on ``normal + curvature`` where that damped system is positive definite, on ``normal`` elsewhere."""
+    docstring), with each unit's damping ``(N, C)``: each pass puts the free joints that the solved step
+    carries past a bound on that bound. A unit steps on ``normal + curvature`` where that damped block is
+    positive definite, on ``normal`` elsewhere."""
     eps = torch.finfo(theta.dtype).eps
     fixed = torch.zeros_like(theta)  # the step of the held joints: 0, or onto the bound they would cross
     model = normal if curvature is None else normal + curvature
     for _ in range(passes):
         free = (~held).to(theta.dtype)
         diagonal = normal.diagonal(dim1=-2, dim2=-1)
-        scale = (diagonal * free).sum(-1) / free.sum(-1).clamp_min(1.0)
+        scale = units.reduce(diagonal * free, "sum") / units.reduce(free, "sum").clamp_min(1.0)  # s (N, C)
         mask = free[:, :, None] * free[:, None, :]
-        shift = torch.diag_embed(free * (damping * scale + eps)[:, None] + (1.0 - free))
+        shift = torch.diag_embed(free * units.spread(damping * scale + eps) + (1.0 - free))
         rhs = -(gradient + (model @ fixed[..., None])[..., 0]) * free
-        solved, definite = _solve(model * mask + shift, rhs)
+        solved, definite = _solve(model * mask + shift, rhs, units)
         if curvature is not None and (theta.device.type != "cpu" or not bool(definite.all())):
-            model = torch.where(definite[:, None, None], model, normal)  # Gauss-Newton from here on
+            model = torch.where(units.spread(definite)[:, :, None], model, normal)  # Gauss-Newton from here on
             rhs = -(gradient + (model @ fixed[..., None])[..., 0]) * free
-            solved = torch.where(definite[:, None], solved, _solve(model * mask + shift, rhs)[0])
+            solved = torch.where(units.spread(definite), solved, _solve(model * mask + shift, rhs, units)[0])
         step = torch.where(held, fixed, solved)
         moved = theta + step
         crossing = ~held & ((moved < lower) | (moved > upper))
@@ -215,6 +296,67 @@ def _step(
         fixed = torch.where(crossing, torch.minimum(torch.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
     return torch.minimum(torch.maximum(theta + step, lower), upper), held
+
+
+@dataclass
+class _Work:
+    """The working set, samples first: joints ``(n, D)``, the evaluation there, per unit ``(n, C)`` the damping,
+    whether it is still iterating and whether it stopped by a test, iterations ``(n,)`` and each sample's
+    place in the batch ``(n,)``."""
+
+    theta: Tensor
+    cost: Tensor
+    gradient: Tensor
+    normal: Tensor
+    curvature: Tensor | None
+    met: Tensor
+    damping: Tensor
+    active: Tensor
+    converged: Tensor
+    iterations: Tensor
+    columns: Tensor
+
+    def select(self, index: Tensor) -> _Work:
+        values = {field.name: getattr(self, field.name) for field in fields(self)}
+        return _Work(**{name: None if value is None else value[index] for name, value in values.items()})
+
+    def cat(self, other: _Work) -> _Work:
+        values = {field.name: (getattr(self, field.name), getattr(other, field.name)) for field in fields(self)}
+        return _Work(**{name: None if pair[0] is None else torch.cat(pair) for name, pair in values.items()})
+
+    def take(self, theta: Tensor, evaluation: _Evaluation, accept: Tensor, units: Units) -> None:
+        """Move the units ``accept`` ``(n, C)`` to joints ``theta`` ``(n, D)`` and their ``evaluation``."""
+        joints = units.spread(accept)
+        self.theta = torch.where(joints, theta, self.theta)
+        self.cost = torch.where(accept, evaluation.cost, self.cost)
+        self.met = torch.where(accept, evaluation.met, self.met)
+        self.gradient = torch.where(joints, evaluation.gradient, self.gradient)
+        both = joints[:, :, None] & joints[:, None, :]  # block diagonal: a unit's rows and columns
+        self.normal = torch.where(both, evaluation.normal, self.normal)
+        if self.curvature is not None:
+            self.curvature = torch.where(both, evaluation.curvature, self.curvature)
+
+
+def _start(
+    problem: _Problem, terms: Sequence[Term], theta: Tensor, columns: Tensor, settings: LeastSquaresSettings
+) -> _Work:
+    """The working set of samples ``columns`` from joints ``theta`` ``(n, D)``."""
+    evaluation = _evaluate(problem, terms, theta)
+    count, units = theta.shape[0], problem.units.count
+    flags = torch.zeros(count, units, dtype=torch.bool, device=theta.device)
+    return _Work(
+        theta,
+        evaluation.cost,
+        evaluation.gradient,
+        evaluation.normal,
+        evaluation.curvature,
+        evaluation.met,
+        torch.full((count, units), settings.damping, dtype=theta.dtype, device=theta.device),
+        torch.full_like(flags, settings.max_iterations > 0),
+        flags,
+        torch.zeros(count, dtype=torch.int32, device=theta.device),
+        columns,
+    )
 
 
 def solve_least_squares(
@@ -226,6 +368,7 @@ def solve_least_squares(
     *,
     held: Tensor | None = None,
     settings: LeastSquaresSettings | None = None,
+    units: Tensor | None = None,
 ) -> LeastSquaresSolution:
     """Minimize the sum of ``terms`` over the joints of ``model`` inside ``lower`` <= theta <= ``upper``.
 
@@ -237,86 +380,133 @@ def solve_least_squares(
         lower, upper: ``(D,)`` the limits (+-inf where none).
         held: ``(D,)`` bool, joints held at their initial value throughout.
         settings: ``LeastSquaresSettings``.
+        units: ``(D,)`` integer labels of the units (joints that no residual group couples: the caller
+            vouches for it); None: ``units_of(model, terms)``.
 
     Returns:
         ``LeastSquaresSolution``, without a graph (run under ``torch.no_grad``).
     """
     settings = settings or LeastSquaresSettings()
-    if initial.shape[0] <= FLOAT_MAX_SAMPLES and initial.device.type == "cpu":
+    terms = list(terms)
+    count, dof = initial.shape
+    if units is None:
+        split = units_of(model, terms, dof, initial.device)
+    else:
+        if tuple(units.shape) != (dof,):
+            raise ValueError(f"units must have shape ({dof},): one label per joint, got {tuple(units.shape)}")
+        split = Units.of(units.tolist(), initial.device)
+    known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+    if split.count > 1 and not known:
+        raise ValueError("units need terms whose groups name their links (LinkResidual, JointResidual)")
+    tip_unit = None if split.count == 1 and settings.jacobian == "model" else tip_units(model, split)
+    groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
+    if count <= FLOAT_MAX_SAMPLES and initial.device.type == "cpu" and known and settings.jacobian == "model":
         from .least_squares_floats import float_tree, solve_few
 
         tree = float_tree(model)
-        if tree is not None and all(isinstance(term, (LinkResidual, JointResidual)) for term in terms):
-            return solve_few(tree, terms, initial, lower, upper, held, settings)
+        if tree is not None:
+            return solve_few(tree, terms, initial, lower, upper, held, settings, split, groups)
     with torch.no_grad():
         theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
-        count, dof = theta.shape
-        always = torch.zeros(dof, dtype=torch.bool, device=theta.device) if held is None else held
-        always = always.expand(count, dof)
-        second = settings.second_order and all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+        second = settings.second_order and settings.jacobian == "model" and known
         geometry = tree_curvature(model, theta) if second else None
-        cost, gradient, normal, curvature = _evaluate(model, geometry, terms, theta)
-        damping = torch.full_like(cost, settings.damping)
-        floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
-        iterations = torch.zeros(count, dtype=torch.int32, device=theta.device)
-        converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
-        active = torch.ones(count, dtype=torch.bool, device=theta.device)
-        columns = torch.arange(count, device=theta.device)  # the working samples' places in the batch
-        out = _Outputs.like(theta, cost)
-        compact = all(hasattr(term, "select") for term in terms)
-        for _ in range(settings.max_iterations):
-            bound = always | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
-            small = torch.where(bound, 0.0, gradient).abs().amax(-1) <= settings.gradient_tolerance
-            converged |= active & small
-            active &= ~small
-            remaining = int(active.sum())
-            if remaining == 0:
+        problem = _Problem(model, geometry, split, tip_unit, groups, settings.jacobian == "differences")
+        return _run(problem, terms, theta, lower, upper, held, settings)
+
+
+def _run(
+    problem: _Problem,
+    terms: list[Term],
+    theta: Tensor,
+    lower: Tensor,
+    upper: Tensor,
+    held: Tensor | None,
+    settings: LeastSquaresSettings,
+) -> LeastSquaresSolution:
+    """The loop over the samples of ``theta`` ``(N, D)``, streamed through the working set (module docstring)."""
+    units = problem.units
+    count, dof = theta.shape
+    device = theta.device
+    always = torch.zeros(dof, dtype=torch.bool, device=device) if held is None else held
+    floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
+    selectable = all(hasattr(term, "select") for term in terms)
+    chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(device.type, DEFAULT_CHUNK_SIZE["cpu"])
+    chunk = chunk if selectable else max(count, 1)
+    out_theta, out_gradient = torch.empty_like(theta), torch.empty_like(theta)
+    out_cost = theta.new_empty(count)
+    out_iterations = torch.zeros(count, dtype=torch.int32, device=device)
+    out_converged = torch.zeros(count, units.count, dtype=torch.bool, device=device)
+    work: _Work | None = None
+    local = terms
+    queued = 0
+    while True:
+        size = 0 if work is None else work.theta.shape[0]
+        if queued < count and size <= chunk // 2:
+            joining = torch.arange(queued, min(count, queued + chunk - size), device=device)
+            queued += joining.numel()
+            whole = joining.numel() == count  # the usual case: no copy of the terms
+            fresh_terms = terms if whole else [term.select(joining) for term in terms]
+            fresh = _start(problem, fresh_terms, theta if whole else theta[joining], joining, settings)
+            work = fresh if work is None else work.cat(fresh)
+            local = fresh_terms if work is fresh else [term.select(work.columns) for term in terms]
+        assert work is not None
+        bound = always | ((work.theta <= lower) & (work.gradient > 0)) | ((work.theta >= upper) & (work.gradient < 0))
+        small = units.reduce(torch.where(bound, 0.0, work.gradient).abs(), "max") <= settings.gradient_tolerance
+        work.active &= (work.iterations < settings.max_iterations)[:, None]
+        done = work.active & (small | work.met)
+        work.converged |= done
+        work.active &= ~done
+        going = work.active.any(-1)
+        remaining = int(going.sum())
+        size = work.theta.shape[0]
+        refill = queued < count and remaining <= chunk // 2
+        compact = selectable and 2 * remaining <= size and size >= COMPACT_MIN_SAMPLES
+        if remaining < size and (remaining == 0 or refill or compact):
+            finished = (~going).nonzero()[:, 0]
+            places = work.columns[finished]
+            out_theta[places], out_gradient[places] = work.theta[finished], work.gradient[finished]
+            out_cost[places] = work.cost[finished].sum(-1)
+            out_iterations[places], out_converged[places] = work.iterations[finished], work.converged[finished]
+            keep = going.nonzero()[:, 0]
+            work = work.select(keep)
+            local = [term.select(work.columns) for term in terms] if selectable else local
+            bound = bound[keep]
+            size = remaining
+        if size == 0:
+            if queued == count:
                 break
-            if compact and 2 * remaining <= active.shape[0] and active.shape[0] >= COMPACT_MIN_SAMPLES:
-                finished = (~active).nonzero()[:, 0]
-                out.put(
-                    columns[finished], *(value[finished] for value in (theta, cost, gradient, iterations, converged))
-                )
-                keep = active.nonzero()[:, 0]
-                theta, cost, gradient, normal, damping, iterations, converged, always, active, columns = (
-                    value[keep]
-                    for value in (
-                        theta,
-                        cost,
-                        gradient,
-                        normal,
-                        damping,
-                        iterations,
-                        converged,
-                        always,
-                        active,
-                        columns,
-                    )
-                )
-                terms = [term.select(keep) for term in terms]
-                bound = bound[keep]
-                curvature = None if curvature is None else curvature[keep]
-            candidate, _ = _step(
-                normal, curvature, gradient, theta, lower, upper, damping, bound, settings.projection_passes
-            )
-            new_cost, new_gradient, new_normal, new_curvature = _evaluate(model, geometry, terms, candidate)
-            accept = active & (new_cost < cost)
-            tiny_step = (candidate - theta).abs().amax(-1) <= settings.step_tolerance
-            flat = active & ((cost - new_cost).abs() <= settings.cost_tolerance * cost)
-            stuck = active & ~accept & (damping >= settings.damping_max)
-            theta = torch.where(accept[:, None], candidate, theta)
-            cost = torch.where(accept, new_cost, cost)
-            gradient = torch.where(accept[:, None], new_gradient, gradient)
-            normal = torch.where(accept[:, None, None], new_normal, normal)
-            if curvature is not None:
-                curvature = torch.where(accept[:, None, None], new_curvature, curvature)
-            factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
-            damping = torch.where(active, (damping * factor).clamp(floor, settings.damping_max), damping)
-            iterations += active.to(torch.int32)
-            done = active & (tiny_step | flat | stuck)
-            converged |= done
-            active &= ~done
-        out.put(columns, theta, cost, gradient, iterations, converged)
-        at_lower, at_upper = (out.theta <= lower) & (out.gradient >= 0), (out.theta >= upper) & (out.gradient <= 0)
-        out.held = at_lower | at_upper | (False if held is None else held)
-    return LeastSquaresSolution(out.theta, out.cost, out.iterations, out.converged, out.held)
+            work = None
+            continue
+        if refill:
+            continue
+        candidate, _ = _step(
+            work.normal,
+            work.curvature,
+            work.gradient,
+            work.theta,
+            lower,
+            upper,
+            work.damping,
+            bound,
+            settings.projection_passes,
+            units,
+        )
+        evaluation = _evaluate(problem, local, candidate)
+        active = work.active
+        accept = active & (evaluation.cost < work.cost)
+        tiny_step = units.reduce((candidate - work.theta).abs(), "max") <= settings.step_tolerance
+        flat = active & ((work.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.cost)
+        stuck = active & ~accept & (work.damping >= settings.damping_max)
+        work.take(candidate, evaluation, accept, units)
+        factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
+        work.damping = torch.where(active, (work.damping * factor).clamp(floor, settings.damping_max), work.damping)
+        work.iterations += active.any(-1).to(torch.int32)
+        stop = active & (tiny_step | flat | stuck)
+        work.converged |= stop
+        work.active = active & ~stop
+    at_lower = (out_theta <= lower) & (out_gradient >= 0)
+    at_upper = (out_theta >= upper) & (out_gradient <= 0)
+    out_held = at_lower | at_upper | always
+    return LeastSquaresSolution(
+        out_theta, out_cost, out_iterations, out_converged.all(-1), out_held, units.joint_unit, out_converged
+    )

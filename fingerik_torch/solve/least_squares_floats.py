@@ -23,7 +23,7 @@ from torch import Tensor
 
 from ..model.layout import Layout
 from ..model.tree import KinematicTree
-from .least_squares_problem import JointResidual, LeastSquaresSettings, LeastSquaresSolution, LinkResidual
+from .least_squares_problem import JointResidual, LeastSquaresSettings, LeastSquaresSolution, LinkResidual, Units
 
 __all__ = ["FloatTree", "float_tree", "solve_floats", "solve_few"]
 
@@ -168,8 +168,9 @@ class FloatTree:
 
 @dataclass
 class _Term:
-    """A term's arrays: ``task``, ``origin`` (or None) indices, ``target`` ``(G, 3)`` or ``(D,)``, ``weight``, and
-    ``spread`` ``(T, G)`` (+1 at each group's task tip, -1 at its origin: the weighted residuals to tip forces)."""
+    """A term's arrays: ``task``, ``origin`` (or None) indices, ``target`` ``(G, 3)`` or ``(D,)``, ``weight``,
+    ``spread`` ``(T, G)`` (+1 at each group's task tip, -1 at its origin: the weighted residuals to tip forces),
+    ``unit`` ``(G,)`` each group's unit (None for one unit) and the term's ``tolerance``."""
 
     task: np.ndarray | None
     origin: np.ndarray | None
@@ -178,11 +179,30 @@ class _Term:
     huber: float | None
     per_coordinate: bool
     spread: np.ndarray | None = None
+    unit: np.ndarray | None = None
+    tolerance: float | None = None
 
 
-def _terms(terms: Sequence[object], sample: int, tips: int) -> list[_Term]:
+@dataclass(frozen=True)
+class _Units:
+    """``Units`` as NumPy: C, each unit's joints (``slice(None)`` for one unit)."""
+
+    count: int
+    joints: tuple[np.ndarray | slice, ...]
+
+    @staticmethod
+    def of(units: Units) -> _Units:
+        if units.count == 1:
+            return _Units(1, (slice(None),))
+        labels = units.joint_unit.cpu().numpy()
+        return _Units(units.count, tuple(np.flatnonzero(labels == unit) for unit in range(units.count)))
+
+
+def _terms(
+    terms: Sequence[object], sample: int, tips: int, group_units: Sequence[Tensor | None] | None = None
+) -> list[_Term]:
     out = []
-    for term in terms:
+    for index, term in enumerate(terms):
         if isinstance(term, LinkResidual):
             task = term.task.cpu().numpy()
             origin = None if term.origin is None else term.origin.cpu().numpy()
@@ -200,20 +220,29 @@ def _terms(terms: Sequence[object], sample: int, tips: int) -> list[_Term]:
             out.append(_Term(None, None, target, np.full(target.shape, weight), None, False))
         else:
             raise TypeError(f"the float path takes LinkResidual and JointResidual terms, got {type(term).__name__}")
+        unit = None if group_units is None else group_units[index]
+        out[-1].unit = None if unit is None else unit.cpu().numpy()
+        out[-1].tolerance = getattr(term, "tolerance", None)
     return out
 
 
 def _measure(
-    terms: list[_Term], tips: np.ndarray, jacobian: np.ndarray, theta: np.ndarray
-) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-    """The cost, the gradient ``(D,)``, the Gauss-Newton matrix ``(D, D)`` (``least_squares._measure``) and the
-    tip forces ``(T, 3)``: sum over groups of W_g r_g on their task tip, minus on their origin tip."""
+    terms: list[_Term], tips: np.ndarray, jacobian: np.ndarray, theta: np.ndarray, units: int = 1
+) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray, list[bool]]:
+    """Each of the ``units``' cost, the gradient ``(D,)``, the Gauss-Newton matrix ``(D, D)``
+    (``least_squares._evaluate``), the tip forces ``(T, 3)`` (sum over groups of W_g r_g on their task tip, minus
+    on their origin tip) and whether each unit's groups in terms with a tolerance are all met."""
     dof = theta.shape[0]
     cost, gradient, normal, force = 0.0, np.zeros(dof), np.zeros((dof, dof)), np.zeros_like(tips)
+    costs = np.zeros(units + 1) if units > 1 else None  # entry C: groups no joint moves
+    unmet, judged = np.zeros(units + 1), np.zeros(units + 1, dtype=bool)
     for term in terms:
         if term.task is None:  # the joints themselves
             values = theta - term.target
-            cost += float(term.weight @ (values * values))
+            if costs is None:
+                cost += float(term.weight @ (values * values))
+            else:
+                costs += np.bincount(term.unit, weights=term.weight * values * values, minlength=units + 1)
             gradient += 2.0 * term.weight * values
             normal[np.diag_indices(dof)] += 2.0 * term.weight
             continue
@@ -225,29 +254,43 @@ def _measure(
             values, rows, weight = values.reshape(-1, 1), rows.reshape(-1, 1, dof), np.repeat(weight, 3)
         square = (values * values).sum(-1)
         if term.huber is None:
-            cost += float(weight @ square)
+            loss = square
             reweighted = 2.0 * weight
         else:
             delta = term.huber
             distance = np.sqrt(square)
-            cost += float(weight @ np.where(distance > delta, distance - 0.5 * delta, 0.5 * square / delta))
+            loss = np.where(distance > delta, distance - 0.5 * delta, 0.5 * square / delta)
             reweighted = weight / np.maximum(distance, delta)
+        if costs is None:
+            cost += float(weight @ loss)
+        else:
+            costs += np.bincount(term.unit, weights=weight * loss, minlength=units + 1)
+        if term.tolerance is not None:
+            off = (weight > 0) & ~(np.sqrt(square) <= term.tolerance)
+            if costs is None:
+                unmet[0] += off.sum()
+                judged[0] = True
+            else:
+                unmet += np.bincount(term.unit, weights=off, minlength=units + 1)
+                judged[term.unit] = True
         weighted = reweighted[:, None] * values  # W^1/2 (W^1/2 r)
         flat = rows.reshape(-1, dof)
         scaled = flat * np.repeat(reweighted, values.shape[-1])[:, None]
         gradient += flat.T @ weighted.reshape(-1)
         normal += scaled.T @ flat
         force += term.spread @ weighted.reshape(-1, 3)
-    return cost, gradient, normal, force
+    met = ((unmet == 0) & judged)[:units].tolist()
+    return [cost] if costs is None else costs[:units].tolist(), gradient, normal, force, met
 
 
 def _evaluate(
-    tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool
-) -> tuple[float, np.ndarray, np.ndarray, np.ndarray | None]:
-    """The cost, gradient, Gauss-Newton matrix and (``second_order``) the kinematics' curvature term at ``theta``."""
+    tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool, units: int = 1
+) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray | None, list[bool]]:
+    """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) the kinematics' curvature term
+    and each unit's tolerance test at ``theta``."""
     tips, columns, axes = tree.kinematics(theta)
-    cost, gradient, normal, force = _measure(terms, tips, columns.transpose(0, 2, 1) @ tree.matrix, theta)
-    return cost, gradient, normal, tree.curvature(columns, axes, force) if second_order else None
+    cost, gradient, normal, force, met = _measure(terms, tips, columns.transpose(0, 2, 1) @ tree.matrix, theta, units)
+    return cost, gradient, normal, tree.curvature(columns, axes, force) if second_order else None, met
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -314,37 +357,83 @@ def solve_floats(
     held: np.ndarray,
     settings: LeastSquaresSettings,
     sample: int = 0,
-) -> tuple[np.ndarray, float, int, bool, np.ndarray]:
-    """``solve_least_squares`` of sample ``sample`` of ``terms``: joints ``(D,)``, cost, iterations, converged
-    and the held joints ``(D,)``."""
-    arrays = _terms(terms, sample, tree.tip_frame.shape[0])
+    units: _Units | None = None,
+    group_units: Sequence[Tensor | None] | None = None,
+) -> tuple[np.ndarray, float, int, list[bool], np.ndarray]:
+    """``solve_least_squares`` of sample ``sample`` of ``terms``: joints ``(D,)``, cost, iterations, whether each
+    of the ``units`` (default: one) converged, and the held joints ``(D,)``; ``group_units``: the unit of each
+    term's groups (``least_squares_problem.group_units``; None for one unit). Each unit has its own damping,
+    acceptance and stopping tests, and its own block of the step (the units share no residual group)."""
+    units = units or _Units(1, (slice(None),))
+    count = units.count
+    arrays = _terms(terms, sample, tree.tip_frame.shape[0], group_units)
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    cost, gradient, normal, curvature = _evaluate(tree, arrays, theta, second)
-    damping = settings.damping
+    cost, gradient, normal, curvature, met = _evaluate(tree, arrays, theta, second, count)
+    damping = [settings.damping] * count
     floor = max(settings.damping_min, 10.0 * np.finfo(np.float64).eps)
-    iterations, converged = 0, False
+    iterations, converged, active = 0, [False] * count, [True] * count
     for _ in range(settings.max_iterations):
         bound = held | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
-        if np.abs(np.where(bound, 0.0, gradient)).max(initial=0.0) <= settings.gradient_tolerance:
-            converged = True
+        projected = np.abs(np.where(bound, 0.0, gradient))
+        for unit, joints in enumerate(units.joints):
+            if active[unit] and (met[unit] or projected[joints].max(initial=0.0) <= settings.gradient_tolerance):
+                converged[unit], active[unit] = True, False
+        if not any(active):
             break
-        candidate = _step(normal, curvature, gradient, theta, lower, upper, damping, bound, settings.projection_passes)
-        new_cost, new_gradient, new_normal, new_curvature = _evaluate(tree, arrays, candidate, second)
-        accept = new_cost < cost
-        tiny_step = np.abs(candidate - theta).max(initial=0.0) <= settings.step_tolerance
-        flat = abs(cost - new_cost) <= settings.cost_tolerance * cost
-        stuck = not accept and damping >= settings.damping_max
-        if accept:
-            theta, cost, gradient, normal, curvature = candidate, new_cost, new_gradient, new_normal, new_curvature
-        factor = settings.damping_decrease if accept else settings.damping_increase
-        damping = min(max(damping * factor, floor), settings.damping_max)
+        if count == 1:
+            passes = settings.projection_passes
+            candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes)
+        else:
+            candidate = theta.copy()
+            for unit, joints in enumerate(units.joints):
+                if active[unit]:
+                    block = np.ix_(joints, joints)
+                    candidate[joints] = _step(
+                        normal[block],
+                        None if curvature is None else curvature[block],
+                        gradient[joints],
+                        theta[joints],
+                        lower[joints],
+                        upper[joints],
+                        damping[unit],
+                        bound[joints],
+                        settings.projection_passes,
+                    )
+        new_cost, new_gradient, new_normal, new_curvature, new_met = _evaluate(tree, arrays, candidate, second, count)
+        change = np.abs(candidate - theta)
+        if count > 1:
+            theta, gradient, normal = theta.copy(), gradient.copy(), normal.copy()
+            curvature = None if curvature is None else curvature.copy()
+        for unit, joints in enumerate(units.joints):
+            if not active[unit]:
+                continue
+            accept = new_cost[unit] < cost[unit]
+            tiny_step = change[joints].max(initial=0.0) <= settings.step_tolerance
+            flat = abs(cost[unit] - new_cost[unit]) <= settings.cost_tolerance * cost[unit]
+            stuck = not accept and damping[unit] >= settings.damping_max
+            if accept and count == 1:
+                theta, gradient, normal, curvature = candidate, new_gradient, new_normal, new_curvature
+            elif accept:
+                block = np.ix_(joints, joints)
+                theta[joints], gradient[joints], normal[block] = (
+                    candidate[joints],
+                    new_gradient[joints],
+                    new_normal[block],
+                )
+                if curvature is not None:
+                    curvature[block] = new_curvature[block]
+            if accept:
+                cost[unit], met[unit] = new_cost[unit], new_met[unit]
+            factor = settings.damping_decrease if accept else settings.damping_increase
+            damping[unit] = min(max(damping[unit] * factor, floor), settings.damping_max)
+            if tiny_step or flat or stuck:
+                converged[unit], active[unit] = True, False
         iterations += 1
-        if tiny_step or flat or stuck:
-            converged = True
+        if not any(active):
             break
     bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
-    return theta, cost, iterations, converged, bound
+    return theta, sum(cost), iterations, converged, bound
 
 
 def float_tree(model: Any) -> FloatTree | None:
@@ -366,18 +455,28 @@ def solve_few(
     upper: Tensor,
     held: Tensor | None,
     settings: LeastSquaresSettings,
+    units: Units,
+    group_units: Sequence[Tensor | None],
 ) -> LeastSquaresSolution:
-    """``solve_least_squares`` of a few samples ``(N, D)``, one after the other on floats."""
+    """``solve_least_squares`` of a few samples ``(N, D)``, one after the other on floats, with ``units`` and each
+    term's groups' units (``least_squares_problem.group_units``, None for one unit)."""
     bounds = [value.detach().double().numpy() for value in (lower, upper)]
     dof = initial.shape[1]
     always = np.zeros(dof, dtype=bool) if held is None else held.cpu().numpy()
     starts = initial.detach().double().numpy()
-    outcomes = [solve_floats(tree, terms, starts[i], *bounds, always, settings, i) for i in range(initial.shape[0])]
+    split = _Units.of(units)
+    outcomes = [
+        solve_floats(tree, terms, starts[i], *bounds, always, settings, i, split, group_units)
+        for i in range(initial.shape[0])
+    ]
     theta = np.array([outcome[0] for outcome in outcomes]).reshape(-1, dof)
+    converged = torch.tensor([outcome[3] for outcome in outcomes], dtype=torch.bool).reshape(-1, units.count)
     return LeastSquaresSolution(
         torch.from_numpy(theta).to(initial.dtype),
         torch.tensor([outcome[1] for outcome in outcomes], dtype=initial.dtype),
         torch.tensor([outcome[2] for outcome in outcomes], dtype=torch.int32),
-        torch.tensor([outcome[3] for outcome in outcomes], dtype=torch.bool),
+        converged.all(-1),
         torch.from_numpy(np.array([outcome[4] for outcome in outcomes]).reshape(-1, dof)),
+        units.joint_unit,
+        converged,
     )

@@ -3,13 +3,15 @@
 A problem is a list of terms. Each term gives, from the positions of the model's links ``(N, L, 3)``,
 their Jacobians ``(N, L, 3, D)`` and the joints theta ``(N, D)``, a ``Residual``: G groups of k
 residuals r_g ``(N, G, k)``, their Jacobian ``(N, G, k, D)`` (or None: the joints themselves), a weight
-w_g >= 0 per group and an optional Huber threshold delta. The batched solver (``least_squares``) and its
-path on NumPy floats (``least_squares_floats``) both read these.
+w_g >= 0 per group and an optional Huber threshold delta; a ``LinkResidual`` may also carry a tolerance,
+within which its groups count as met (a unit whose counted groups all are stops). The batched solver
+(``least_squares``) and its path on NumPy floats (``least_squares_floats``) both read these.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
 from typing import Any, Protocol
 
@@ -17,8 +19,20 @@ import torch
 from torch import Tensor
 
 from .._checks import check_count
+from .structure import structure_of
 
-__all__ = ["JointResidual", "LeastSquaresSettings", "LeastSquaresSolution", "LinkResidual", "Residual", "Term"]
+__all__ = [
+    "JointResidual",
+    "LeastSquaresSettings",
+    "LeastSquaresSolution",
+    "LinkResidual",
+    "Residual",
+    "Term",
+    "Units",
+    "group_units",
+    "tip_units",
+    "units_of",
+]
 
 
 @dataclass(frozen=True)
@@ -36,7 +50,12 @@ class LeastSquaresSettings:
         projection_passes: solves per step at most, each putting the joints that left their range on it.
         second_order: add the residual-weighted second derivatives of the link positions to the Gauss-Newton
             matrix (a Newton step on the kinematics, where the residuals do not vanish at the minimum), on the
-            Gauss-Newton matrix alone where that damped sum is not positive definite.
+            Gauss-Newton matrix alone where that damped sum is not positive definite (a ``KinematicTree``
+            with fixed coupling and ``jacobian="model"`` only).
+        chunk_size: samples iterated at a time (None: 2^13 on the CPU, 2^20 on CUDA); finished samples make
+            room for the next ones.
+        jacobian: ``"model"`` (the model's Jacobian) or ``"differences"`` (forward differences of ``model(q)``,
+            one evaluation per joint of the largest unit).
     """
 
     damping: float = 1e-3
@@ -50,6 +69,8 @@ class LeastSquaresSettings:
     step_tolerance: float = 1e-10
     projection_passes: int = 4
     second_order: bool = True
+    chunk_size: int | None = None
+    jacobian: str = "model"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.damping_min <= self.damping <= self.damping_max:
@@ -63,6 +84,9 @@ class LeastSquaresSettings:
             raise ValueError(f"LeastSquaresSettings.damping_decrease must be in (0, 1], got {self.damping_decrease}")
         check_count("LeastSquaresSettings.max_iterations", self.max_iterations, minimum=0)
         check_count("LeastSquaresSettings.projection_passes", self.projection_passes, minimum=1)
+        check_count("LeastSquaresSettings.chunk_size", self.chunk_size, minimum=1, optional=True)
+        if self.jacobian not in ("model", "differences"):
+            raise ValueError(f"LeastSquaresSettings.jacobian must be 'model' or 'differences', got {self.jacobian!r}")
         for name in ("cost_tolerance", "gradient_tolerance", "step_tolerance"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
@@ -91,13 +115,17 @@ class Residual:
 
     def cost(self) -> Tensor:
         """``(N,)`` the term's cost (module docstring), differentiable (no NaN gradient at a zero residual)."""
+        return self.group_cost().sum(-1)
+
+    def group_cost(self) -> Tensor:
+        """``(N, G)`` each group's cost, w_g abs(r_g)^2 or w_g h(abs(r_g))."""
         square = self.values.square().sum(-1)  # (N, G)
         if self.huber is None:
-            return (self.weight * square).sum(-1)
+            return self.weight * square
         delta = self.huber
         distance = torch.where(square > delta * delta, square, delta * delta).sqrt()
         loss = torch.where(square > delta * delta, distance - 0.5 * delta, 0.5 * square / delta)
-        return (self.weight * loss).sum(-1)
+        return self.weight * loss
 
     def reweighted(self) -> Tensor:
         """``(N, G)`` the group weights W_g of the Gauss-Newton model at the current residuals."""
@@ -125,6 +153,8 @@ class LinkResidual:
     Attributes:
         task, origin: ``(G,)`` long indices into the model's links.
         target: ``(N, G, 3)``; weight: ``(N, G)`` (repeated over the coordinates when ``per_coordinate``).
+        tolerance: None, or the distance abs(r_g) within which a group is met: a unit whose groups of
+            weight > 0 in such terms are all met stops (tip IK's SOLVED test).
     """
 
     task: Tensor
@@ -133,6 +163,7 @@ class LinkResidual:
     weight: Tensor
     huber: float | None = None
     per_coordinate: bool = False
+    tolerance: float | None = None
 
     def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
         values = links.index_select(1, self.task) - self.target
@@ -188,11 +219,112 @@ class JointResidual:
 
 @dataclass
 class LeastSquaresSolution:
-    """Per sample: joints ``(N, D)``, the cost ``(N,)``, iterations ``(N,)`` int32, converged ``(N,)`` bool and
-    ``held`` ``(N, D)`` bool (the joints held at the end: on an active bound or held throughout)."""
+    """Per sample: joints ``(N, D)``, the cost ``(N,)``, iterations ``(N,)`` int32, converged ``(N,)`` bool (every
+    unit stopped by a test, not by ``max_iterations``) and ``held`` ``(N, D)`` bool (the joints held at the end:
+    on an active bound or held throughout); the units: ``unit`` ``(D,)`` long, each joint's unit, and
+    ``unit_converged`` ``(N, C)`` bool, whether each unit stopped by a test (within its terms' tolerance, or
+    at a minimum: its gradient, step or change of cost below the tolerances, or its damping at the most)."""
 
     theta: Tensor
     cost: Tensor
     iterations: Tensor
     converged: Tensor
     held: Tensor
+    unit: Tensor
+    unit_converged: Tensor
+
+
+@dataclass(frozen=True)
+class Units:
+    """The units of a problem's D joints (module docstring).
+
+    Attributes:
+        joint_unit: ``(D,)`` long, the unit of each joint, numbered 0, 1, ... by first joint.
+        count: C, the number of units.
+        blocks: the units by size b: ``(b, k)`` long, joint i of each of k units of b joints.
+        block_units: ``(k,)`` long, the units of each block.
+    """
+
+    joint_unit: Tensor
+    count: int
+    blocks: tuple[Tensor, ...]
+    block_units: tuple[Tensor, ...]
+
+    @staticmethod
+    def of(joint_unit: Sequence[int], device: torch.device) -> Units:
+        """The units of labels ``joint_unit`` (any integers; renumbered by first joint)."""
+        numbering = {value: index for index, value in enumerate(dict.fromkeys(joint_unit))}
+        labels = [numbering[value] for value in joint_unit]
+        members: dict[int, list[int]] = {}
+        for joint, unit in enumerate(labels):
+            members.setdefault(unit, []).append(joint)
+        by_size: dict[int, list[int]] = {}
+        for unit, joints in members.items():
+            by_size.setdefault(len(joints), []).append(unit)
+        blocks = tuple(
+            torch.tensor([[members[unit][i] for unit in units] for i in range(size)], dtype=torch.long, device=device)
+            for size, units in by_size.items()
+        )
+        block_units = tuple(torch.tensor(units, dtype=torch.long, device=device) for units in by_size.values())
+        return Units(torch.tensor(labels, dtype=torch.long, device=device), len(members), blocks, block_units)
+
+    def reduce(self, values: Tensor, reduce: str) -> Tensor:
+        """``(N, C)`` the sum or the max of ``values`` ``(N, D)`` over each unit's joints."""
+        if self.count == 1:
+            return values.sum(-1, keepdim=True) if reduce == "sum" else values.amax(-1, keepdim=True)
+        out = values.new_zeros(values.shape[0], self.count)
+        if reduce == "sum":
+            return out.index_add_(1, self.joint_unit, values)
+        return out.scatter_reduce_(1, self.joint_unit.expand_as(values), values, "amax")
+
+    def spread(self, values: Tensor) -> Tensor:
+        """``(N, D)`` each joint's unit's value of ``values`` ``(N, C)``."""
+        return values if self.count == 1 else values.index_select(1, self.joint_unit)
+
+
+def units_of(model: Any, terms: Sequence[Term], dof: int, device: torch.device) -> Units:
+    """The units of ``terms`` on ``model``: the model's tips split its joints (``structure.structure_of``: the
+    joints that move one tip share a unit), and a ``LinkResidual`` group with an origin joins the units of
+    its two links. A problem with a term of another kind, or a model whose tips the probe cannot read, is
+    one unit."""
+    if dof == 0:
+        return Units.of([], device)
+    known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+    if not known or not hasattr(model, "jacobian") or not hasattr(model, "limits"):
+        return Units.of([0] * dof, device)
+    structure = structure_of(model)
+    joint_units = int(structure.joint_unit.max()) + 1
+    tip_unit = [unit if unit < joint_units else -1 for unit in structure.tip_unit.tolist()]
+    parent = list(range(joint_units))  # the union-find over the model's units
+
+    def root(unit: int) -> int:
+        while parent[unit] != unit:
+            unit = parent[unit]
+        return unit
+
+    for term in terms:
+        if isinstance(term, LinkResidual) and term.origin is not None:
+            for task, origin in zip(term.task.tolist(), term.origin.tolist(), strict=True):
+                first, second = tip_unit[task], tip_unit[origin]
+                if first >= 0 and second >= 0:
+                    parent[root(first)] = root(second)
+    return Units.of([root(unit) for unit in structure.joint_unit.tolist()], device)
+
+
+def tip_units(model: Any, units: Units) -> Tensor:
+    """``(T,)`` long the unit of each of the model's tips (C where no joint moves it)."""
+    structure = structure_of(model).to(units.joint_unit.device)
+    first = torch.full((structure.units,), units.count, dtype=torch.long, device=units.joint_unit.device)
+    first.scatter_(0, structure.joint_unit.flip(0), units.joint_unit.flip(0))  # a joint of each model unit
+    return first.index_select(0, structure.tip_unit)
+
+
+def group_units(term: Term, units: Units, tip_unit: Tensor | None) -> Tensor:
+    """``(G,)`` long the unit of each of ``term``'s residual groups (C: a group no joint moves)."""
+    if isinstance(term, JointResidual):
+        return units.joint_unit
+    assert isinstance(term, LinkResidual) and tip_unit is not None
+    unit = tip_unit.index_select(0, term.task)
+    if term.origin is not None:
+        unit = torch.minimum(unit, tip_unit.index_select(0, term.origin))  # joined (or one fixed link: C)
+    return unit.repeat_interleave(3) if term.per_coordinate else unit
