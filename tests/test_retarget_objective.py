@@ -63,7 +63,7 @@ def test_gradient_is_the_cost_gradient(hand, name):
         state[:, :2] = True  # two pairs projected: the high weights and the short vectors in play
     terms = [*objective.terms(human, valid, state), JointResidual(_joints(tree, 4, seed=3), 4e-3)]
     links, jacobian = links_and_jacobian(tree, theta)
-    cost, gradient, _, _, _ = _measure(terms, links, jacobian, theta)
+    cost, gradient = _measure(terms, links, jacobian, theta)[:2]
     leaf = theta.clone().requires_grad_(True)
     reference = problem_cost(terms, tree(leaf), leaf)
     (autograd,) = torch.autograd.grad(reference.sum(), leaf)
@@ -226,12 +226,12 @@ def test_curvature_completes_the_hessian(hand, name):
     reference = torch.stack(rows)
     geometry = tree_curvature(tree, theta)
     links, jacobian, columns, axes = geometry.kinematics(tree, theta)
-    _, _, normal, force, _ = _measure(terms, links, jacobian, theta, forces=True)
+    normal, force = _measure(terms, links, jacobian, theta, forces=True)[2:4]
     curvature = geometry.curvature(columns, axes, force)
     assert float((reference - normal).abs().max()) > 1e-3 * float(reference.abs().max())  # the term matters
     torch.testing.assert_close(normal + curvature, reference, rtol=1e-9, atol=1e-12)
     floats = float_tree(tree)
     for sample in range(3):
         arrays = _terms(terms, sample, floats.tip_frame.shape[0])
-        _, _, normal, curvature, _ = evaluate_floats(floats, arrays, theta[sample].numpy(), True)
+        normal, curvature = evaluate_floats(floats, arrays, theta[sample].numpy(), True)[2:4]
         np.testing.assert_allclose(normal + curvature, reference[sample].numpy(), rtol=1e-9, atol=1e-12)

@@ -1,5 +1,6 @@
-"""The settings of ``solve_dls``, read by its loops: the paper's finger's (``dls``), whole hands' (``lm``) and
-the loop on Python floats for a few targets (``scalar``)."""
+"""The settings of ``solve_dls``, read by its loops: the paper's finger's (``dls``), whole hands' (``lm``, which maps
+them onto the least-squares core's ``LeastSquaresSettings``) and the loop on Python floats for a few targets
+(``scalar``)."""
 
 from __future__ import annotations
 

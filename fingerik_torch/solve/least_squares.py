@@ -58,6 +58,7 @@ from torch import Tensor
 
 from .least_squares_curvature import TreeCurvature, tree_curvature
 from .least_squares_problem import (
+    JOINT_SCALE_MIN,
     JointResidual,
     LeastSquaresSettings,
     LeastSquaresSolution,
@@ -139,7 +140,8 @@ def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
 @dataclass
 class _Problem:
     """What the loop reads at every evaluation: the model, its curvature geometry (or None), the units, the
-    tips' units (None for one unit), each term's groups' units, and ``differences``."""
+    tips' units (None for one unit), each term's groups' units, and ``differences``; ``judged_units``: the unit
+    of each group of the terms with a tolerance, in order (``_measure``'s squares)."""
 
     model: Any
     geometry: TreeCurvature | None
@@ -147,19 +149,21 @@ class _Problem:
     tip_unit: Tensor | None
     group_units: list[Tensor | None]
     differences: bool
+    judged_units: Tensor
 
 
 @dataclass
 class _Evaluation:
     """At joints ``(N, D)``: each unit's cost ``(N, C)``, the gradient g ``(N, D)``, the Gauss-Newton matrix H
-    ``(N, D, D)``, the curvature S ``(N, D, D)`` (or None) and whether each unit's tolerance groups are all
-    met ``(N, C)``."""
+    ``(N, D, D)``, the curvature S ``(N, D, D)`` (or None), whether each unit's tolerance groups are all
+    met ``(N, C)`` and those groups' squared distances ``(N, G)`` (0 where their weight is)."""
 
     cost: Tensor
     gradient: Tensor
     normal: Tensor
     curvature: Tensor | None
     met: Tensor
+    squares: Tensor
 
 
 def _measure(
@@ -170,10 +174,11 @@ def _measure(
     forces: bool = False,
     units: Units | None = None,
     groups: Sequence[Tensor | None] | None = None,
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor, Tensor]:
     """The cost, the gradient g ``(N, D)``, the Gauss-Newton matrix H ``(N, D, D)``, with ``forces`` the weighted
-    residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None), and whether each unit's
-    groups in terms with a tolerance are all met. Without ``units`` (one unit) the cost is ``(N,)`` and the
+    residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None), whether each unit's
+    groups in terms with a tolerance are all met, and those groups' squared distances ``(N, G)`` (0 where their
+    weight is). Without ``units`` (one unit) the cost is ``(N,)`` and the
     test ``(N, 1)``; with them (and ``groups``, each term's groups' units) both are per unit ``(N, C)``."""
     count, dof = theta.shape
     single = units is None or units.count == 1
@@ -184,6 +189,7 @@ def _measure(
     gradient = theta.new_zeros(count, dof)
     normal = theta.new_zeros(count, dof, dof)
     force = links.new_zeros(links.shape) if forces else None
+    squares = []
     for index, term in enumerate(terms):
         residual = term.residual(links, jacobian, theta)
         group_unit = None if groups is None else groups[index]
@@ -193,8 +199,9 @@ def _measure(
             cost.index_add_(1, group_unit, residual.group_cost())
         tolerance = getattr(term, "tolerance", None)
         if tolerance is not None:
-            distance = residual.values.square().sum(-1).sqrt()  # (N, G)
-            off = (residual.weight > 0) & ~(distance <= tolerance)
+            square = torch.where(residual.weight > 0, residual.values.square().sum(-1), 0.0)  # (N, G)
+            squares.append(square)
+            off = ~(square.sqrt() <= tolerance)
             if group_unit is None:
                 unmet[:, 0] += off.sum(-1, dtype=torch.int32)
                 judged[0] = True
@@ -219,7 +226,8 @@ def _measure(
         cost = cost[:, :width]
     elif units is not None:
         cost = cost[:, None]
-    return cost, gradient, normal, force, met
+    squared = torch.cat(squares, -1) if squares else theta.new_zeros(count, 0)
+    return cost, gradient, normal, force, met, squared
 
 
 def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evaluation:
@@ -232,11 +240,11 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
         links, jacobian = _differences(problem.model, theta, units, problem.tip_unit)
     else:
         links, jacobian = links_and_jacobian(problem.model, theta)
-    cost, gradient, normal, force, met = _measure(
+    cost, gradient, normal, force, met, squares = _measure(
         terms, links, jacobian, theta, geometry is not None, units, problem.group_units
     )
     curvature = None if geometry is None else geometry.curvature(columns, axes, force)
-    return _Evaluation(cost, gradient, normal, curvature, met)
+    return _Evaluation(cost, gradient, normal, curvature, met, squares)
 
 
 def _solve(system: Tensor, rhs: Tensor, units: Units) -> tuple[Tensor, Tensor]:
@@ -268,9 +276,11 @@ def _step(
     held: Tensor,
     passes: int,
     units: Units,
+    joint_scale: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """The projected damped step's candidate joints ``(N, D)`` and the joints it holds ``(N, D)`` (module
-    docstring), with each unit's damping ``(N, C)``: each pass puts the free joints that the solved step
+    docstring), with each unit's damping ``(N, C)`` (``joint_scale``: on each joint's own diagonal, module
+    ``least_squares_problem``'s ``damping_scale="joint"``): each pass puts the free joints that the solved step
     carries past a bound on that bound. A unit steps on ``normal + curvature`` where that damped block is
     positive definite, on ``normal`` elsewhere."""
     eps = torch.finfo(theta.dtype).eps
@@ -281,7 +291,12 @@ def _step(
         diagonal = normal.diagonal(dim1=-2, dim2=-1)
         scale = units.reduce(diagonal * free, "sum") / units.reduce(free, "sum").clamp_min(1.0)  # s (N, C)
         mask = free[:, :, None] * free[:, None, :]
-        shift = torch.diag_embed(free * units.spread(damping * scale + eps) + (1.0 - free))
+        if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
+            own = torch.maximum(diagonal, JOINT_SCALE_MIN * units.spread(scale))
+            own = own + eps * units.spread(scale) + eps
+            shift = torch.diag_embed(free * units.spread(damping) * own + (1.0 - free))  # no absolute term
+        else:
+            shift = torch.diag_embed(free * units.spread(damping * scale + eps) + (1.0 - free))
         rhs = -(gradient + (model @ fixed[..., None])[..., 0]) * free
         solved, definite = _solve(model * mask + shift, rhs, units)
         if curvature is not None and (theta.device.type != "cpu" or not bool(definite.all())):
@@ -298,6 +313,15 @@ def _step(
     return torch.minimum(torch.maximum(theta + step, lower), upper), held
 
 
+def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) -> Tensor:
+    """``(n, C)`` whether some group of a unit's terms with a tolerance came closer by more than ``tolerance`` of its
+    own squared distance (``before``, ``after`` ``(n, G)``): progress, even where the unit's cost barely moved (a
+    group of small weight beside one of large weight)."""
+    closer = (before - after > tolerance * before).to(torch.int32)
+    found = closer.new_zeros(closer.shape[0], problem.units.count + 1)
+    return found.index_add_(1, problem.judged_units, closer)[:, : problem.units.count] > 0
+
+
 @dataclass
 class _Work:
     """The working set, samples first: joints ``(n, D)``, the evaluation there, per unit ``(n, C)`` the damping,
@@ -310,6 +334,7 @@ class _Work:
     normal: Tensor
     curvature: Tensor | None
     met: Tensor
+    squares: Tensor
     damping: Tensor
     active: Tensor
     converged: Tensor
@@ -324,12 +349,14 @@ class _Work:
         values = {field.name: (getattr(self, field.name), getattr(other, field.name)) for field in fields(self)}
         return _Work(**{name: None if pair[0] is None else torch.cat(pair) for name, pair in values.items()})
 
-    def take(self, theta: Tensor, evaluation: _Evaluation, accept: Tensor, units: Units) -> None:
+    def take(self, theta: Tensor, evaluation: _Evaluation, accept: Tensor, problem: _Problem) -> None:
         """Move the units ``accept`` ``(n, C)`` to joints ``theta`` ``(n, D)`` and their ``evaluation``."""
+        units = problem.units
         joints = units.spread(accept)
         self.theta = torch.where(joints, theta, self.theta)
         self.cost = torch.where(accept, evaluation.cost, self.cost)
         self.met = torch.where(accept, evaluation.met, self.met)
+        self.squares = torch.where(accept.index_select(1, problem.judged_units), evaluation.squares, self.squares)
         self.gradient = torch.where(joints, evaluation.gradient, self.gradient)
         both = joints[:, :, None] & joints[:, None, :]  # block diagonal: a unit's rows and columns
         self.normal = torch.where(both, evaluation.normal, self.normal)
@@ -351,6 +378,7 @@ def _start(
         evaluation.normal,
         evaluation.curvature,
         evaluation.met,
+        evaluation.squares,
         torch.full((count, units), settings.damping, dtype=theta.dtype, device=theta.device),
         torch.full_like(flags, settings.max_iterations > 0),
         flags,
@@ -400,7 +428,8 @@ def solve_least_squares(
         raise ValueError("units need terms whose groups name their links (LinkResidual, JointResidual)")
     tip_unit = None if split.count == 1 and settings.jacobian == "model" else tip_units(model, split)
     groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
-    if count <= FLOAT_MAX_SAMPLES and initial.device.type == "cpu" and known and settings.jacobian == "model":
+    few = count <= FLOAT_MAX_SAMPLES and initial.device.type == "cpu" and known and settings.jacobian == "model"
+    if few and _plain(initial, lower, upper, *(value for term in terms for value in vars(term).values())):
         from .least_squares_floats import float_tree, solve_few
 
         tree = float_tree(model)
@@ -410,8 +439,24 @@ def solve_least_squares(
         theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
         second = settings.second_order and settings.jacobian == "model" and known
         geometry = tree_curvature(model, theta) if second else None
-        problem = _Problem(model, geometry, split, tip_unit, groups, settings.jacobian == "differences")
+        judged = [
+            torch.zeros(term.task.numel() * (3 if term.per_coordinate else 1), dtype=torch.long, device=theta.device)
+            if unit is None
+            else unit
+            for term, unit in zip(terms, groups, strict=True)
+            if getattr(term, "tolerance", None) is not None
+        ]
+        judged_units = torch.cat(judged) if judged else torch.zeros(0, dtype=torch.long, device=theta.device)
+        differences = settings.jacobian == "differences"
+        problem = _Problem(model, geometry, split, tip_unit, groups, differences, judged_units)
         return _run(problem, terms, theta, lower, upper, held, settings)
+
+
+def _plain(*values: object) -> bool:
+    """Whether the tensors among ``values`` hold their own data (no ``torch.func`` transform wraps them), so that
+    NumPy can read them."""
+    wrapped = torch._C._functorch.is_functorch_wrapped_tensor
+    return not any(isinstance(value, Tensor) and wrapped(value) for value in values)
 
 
 def _run(
@@ -490,14 +535,16 @@ def _run(
             bound,
             settings.projection_passes,
             units,
+            settings.damping_scale == "joint",
         )
         evaluation = _evaluate(problem, local, candidate)
         active = work.active
         accept = active & (evaluation.cost < work.cost)
         tiny_step = units.reduce((candidate - work.theta).abs(), "max") <= settings.step_tolerance
         flat = active & ((work.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.cost)
+        flat &= ~_gained(work.squares, evaluation.squares, settings.cost_tolerance, problem)
         stuck = active & ~accept & (work.damping >= settings.damping_max)
-        work.take(candidate, evaluation, accept, units)
+        work.take(candidate, evaluation, accept, problem)
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
         work.damping = torch.where(active, (work.damping * factor).clamp(floor, settings.damping_max), work.damping)
         work.iterations += active.any(-1).to(torch.int32)

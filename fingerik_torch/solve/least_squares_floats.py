@@ -23,7 +23,14 @@ from torch import Tensor
 
 from ..model.layout import Layout
 from ..model.tree import KinematicTree
-from .least_squares_problem import JointResidual, LeastSquaresSettings, LeastSquaresSolution, LinkResidual, Units
+from .least_squares_problem import (
+    JOINT_SCALE_MIN,
+    JointResidual,
+    LeastSquaresSettings,
+    LeastSquaresSolution,
+    LinkResidual,
+    Units,
+)
 
 __all__ = ["FloatTree", "float_tree", "solve_floats", "solve_few"]
 
@@ -228,14 +235,16 @@ def _terms(
 
 def _measure(
     terms: list[_Term], tips: np.ndarray, jacobian: np.ndarray, theta: np.ndarray, units: int = 1
-) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray, list[bool]]:
+) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray, tuple[list[bool], np.ndarray]]:
     """Each of the ``units``' cost, the gradient ``(D,)``, the Gauss-Newton matrix ``(D, D)``
     (``least_squares._evaluate``), the tip forces ``(T, 3)`` (sum over groups of W_g r_g on their task tip, minus
-    on their origin tip) and whether each unit's groups in terms with a tolerance are all met."""
+    on their origin tip), and (whether each unit's groups in terms with a tolerance are all met, those groups'
+    squared distances, 0 where their weight is)."""
     dof = theta.shape[0]
     cost, gradient, normal, force = 0.0, np.zeros(dof), np.zeros((dof, dof)), np.zeros_like(tips)
     costs = np.zeros(units + 1) if units > 1 else None  # entry C: groups no joint moves
     unmet, judged = np.zeros(units + 1), np.zeros(units + 1, dtype=bool)
+    squares = []
     for term in terms:
         if term.task is None:  # the joints themselves
             values = theta - term.target
@@ -266,7 +275,9 @@ def _measure(
         else:
             costs += np.bincount(term.unit, weights=weight * loss, minlength=units + 1)
         if term.tolerance is not None:
-            off = (weight > 0) & ~(np.sqrt(square) <= term.tolerance)
+            counted = np.where(weight > 0, square, 0.0)
+            squares.append(counted)
+            off = ~(np.sqrt(counted) <= term.tolerance)
             if costs is None:
                 unmet[0] += off.sum()
                 judged[0] = True
@@ -280,14 +291,15 @@ def _measure(
         normal += scaled.T @ flat
         force += term.spread @ weighted.reshape(-1, 3)
     met = ((unmet == 0) & judged)[:units].tolist()
-    return [cost] if costs is None else costs[:units].tolist(), gradient, normal, force, met
+    squared = np.concatenate(squares) if squares else np.zeros(0)
+    return [cost] if costs is None else costs[:units].tolist(), gradient, normal, force, (met, squared)
 
 
 def _evaluate(
     tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool, units: int = 1
-) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray | None, list[bool]]:
+) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray | None, tuple[list[bool], np.ndarray]]:
     """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) the kinematics' curvature term
-    and each unit's tolerance test at ``theta``."""
+    and each unit's tolerance test with its groups' squared distances at ``theta``."""
     tips, columns, axes = tree.kinematics(theta)
     cost, gradient, normal, force, met = _measure(terms, tips, columns.transpose(0, 2, 1) @ tree.matrix, theta, units)
     return cost, gradient, normal, tree.curvature(columns, axes, force) if second_order else None, met
@@ -313,6 +325,7 @@ def _step(
     damping: float,
     held: np.ndarray,
     passes: int,
+    joint_scale: bool = False,
 ) -> np.ndarray:
     """The projected damped step's candidate joints (``least_squares._step``): on ``normal + curvature`` while
     that damped system is positive definite, on the Gauss-Newton ``normal`` alone otherwise."""
@@ -324,7 +337,11 @@ def _step(
     for _ in range(passes):
         free = ~held
         scale = np.diagonal(normal)[free].sum() / max(int(free.sum()), 1)
-        shift = np.where(free, damping * scale + eps, 1.0)
+        if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
+            own = np.maximum(np.diagonal(normal), JOINT_SCALE_MIN * scale)
+            shift = np.where(free, damping * (own + eps * scale + eps), 1.0)  # no absolute term
+        else:
+            shift = np.where(free, damping * scale + eps, 1.0)
         mask = np.outer(free, free)
         rhs = -(gradient + model @ fixed) * free
         system = model * mask
@@ -366,10 +383,19 @@ def solve_floats(
     acceptance and stopping tests, and its own block of the step (the units share no residual group)."""
     units = units or _Units(1, (slice(None),))
     count = units.count
+    joint_scale = settings.damping_scale == "joint"
     arrays = _terms(terms, sample, tree.tip_frame.shape[0], group_units)
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    cost, gradient, normal, curvature, met = _evaluate(tree, arrays, theta, second, count)
+    cost, gradient, normal, curvature, (met, squares) = _evaluate(tree, arrays, theta, second, count)
+    judged = [
+        np.zeros(term.weight.shape[0] * (3 if term.per_coordinate else 1), dtype=np.int64)
+        if term.unit is None
+        else term.unit
+        for term in arrays
+        if term.tolerance is not None
+    ]
+    judged_units = np.concatenate(judged) if judged else None  # the unit of each of ``squares``' groups
     damping = [settings.damping] * count
     floor = max(settings.damping_min, 10.0 * np.finfo(np.float64).eps)
     iterations, converged, active = 0, [False] * count, [True] * count
@@ -383,7 +409,7 @@ def solve_floats(
             break
         if count == 1:
             passes = settings.projection_passes
-            candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes)
+            candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:
             candidate = theta.copy()
             for unit, joints in enumerate(units.joints):
@@ -399,9 +425,18 @@ def solve_floats(
                         damping[unit],
                         bound[joints],
                         settings.projection_passes,
+                        joint_scale,
                     )
-        new_cost, new_gradient, new_normal, new_curvature, new_met = _evaluate(tree, arrays, candidate, second, count)
+        new_cost, new_gradient, new_normal, new_curvature, (new_met, new_squares) = _evaluate(
+            tree, arrays, candidate, second, count
+        )
         change = np.abs(candidate - theta)
+        gained = [False] * count  # some tolerance group came closer by more than cost_tolerance of its own
+        if judged_units is not None:
+            closer = squares - new_squares > settings.cost_tolerance * squares
+            gained = (np.bincount(judged_units, weights=closer, minlength=count + 1)[:count] > 0).tolist()
+            accepted = np.array([new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False])
+            squares = np.where(accepted[judged_units], new_squares, squares)
         if count > 1:
             theta, gradient, normal = theta.copy(), gradient.copy(), normal.copy()
             curvature = None if curvature is None else curvature.copy()
@@ -410,7 +445,7 @@ def solve_floats(
                 continue
             accept = new_cost[unit] < cost[unit]
             tiny_step = change[joints].max(initial=0.0) <= settings.step_tolerance
-            flat = abs(cost[unit] - new_cost[unit]) <= settings.cost_tolerance * cost[unit]
+            flat = abs(cost[unit] - new_cost[unit]) <= settings.cost_tolerance * cost[unit] and not gained[unit]
             stuck = not accept and damping[unit] >= settings.damping_max
             if accept and count == 1:
                 theta, gradient, normal, curvature = candidate, new_gradient, new_normal, new_curvature

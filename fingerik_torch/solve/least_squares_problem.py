@@ -22,6 +22,7 @@ from .._checks import check_count
 from .structure import structure_of
 
 __all__ = [
+    "JOINT_SCALE_MIN",
     "JointResidual",
     "LeastSquaresSettings",
     "LeastSquaresSolution",
@@ -35,6 +36,10 @@ __all__ = [
 ]
 
 
+JOINT_SCALE_MIN = 1e-3
+"""With ``damping_scale="joint"``, a joint's damping scale is at least this fraction of its unit's mean diagonal."""
+
+
 @dataclass(frozen=True)
 class LeastSquaresSettings:
     """Settings of ``solve_least_squares``; ``LeastSquaresSettings.of(**options)`` rejects unknown keys.
@@ -42,12 +47,17 @@ class LeastSquaresSettings:
     Attributes:
         damping: initial mu, relative to the mean diagonal of the Gauss-Newton matrix over the free joints.
         damping_increase, damping_decrease: factors on mu after a rejected (> 1) / accepted (in (0, 1]) step.
-        damping_min, damping_max: bounds of mu; a sample whose mu reaches ``damping_max`` stops (converged).
+        damping_min, damping_max: bounds of mu; a unit whose mu reaches ``damping_max`` stops (converged).
         max_iterations: steps per sample (0 returns the projected initial joints).
-        cost_tolerance: a step that changes the cost by at most this fraction (either way) ends a sample.
-        gradient_tolerance: a projected gradient within this (cost per radian) ends a sample.
-        step_tolerance: a step within this (radians) ends a sample.
+        cost_tolerance: a step that changes a unit's cost by at most this fraction (either way) ends the unit,
+            unless a group of a term with a tolerance came closer by more than this fraction of its own.
+        gradient_tolerance: a projected gradient within this (cost per radian) ends a unit.
+        step_tolerance: a step within this (radians) ends a unit.
         projection_passes: solves per step at most, each putting the joints that left their range on it.
+        damping_scale: s of the damping mu s I: ``"mean"``, the mean diagonal of the Gauss-Newton matrix over a
+            unit's free joints, or ``"joint"``, each joint's own diagonal entry, at least ``JOINT_SCALE_MIN`` of
+            that mean (Marquardt's scaling: a joint that moves only a residual of small weight beside one of
+            large weight still moves).
         second_order: add the residual-weighted second derivatives of the link positions to the Gauss-Newton
             matrix (a Newton step on the kinematics, where the residuals do not vanish at the minimum), on the
             Gauss-Newton matrix alone where that damped sum is not positive definite (a ``KinematicTree``
@@ -69,6 +79,7 @@ class LeastSquaresSettings:
     step_tolerance: float = 1e-10
     projection_passes: int = 4
     second_order: bool = True
+    damping_scale: str = "mean"
     chunk_size: int | None = None
     jacobian: str = "model"
 
@@ -85,6 +96,10 @@ class LeastSquaresSettings:
         check_count("LeastSquaresSettings.max_iterations", self.max_iterations, minimum=0)
         check_count("LeastSquaresSettings.projection_passes", self.projection_passes, minimum=1)
         check_count("LeastSquaresSettings.chunk_size", self.chunk_size, minimum=1, optional=True)
+        if self.damping_scale not in ("mean", "joint"):
+            raise ValueError(
+                f"LeastSquaresSettings.damping_scale must be 'mean' or 'joint', got {self.damping_scale!r}"
+            )
         if self.jacobian not in ("model", "differences"):
             raise ValueError(f"LeastSquaresSettings.jacobian must be 'model' or 'differences', got {self.jacobian!r}")
         for name in ("cost_tolerance", "gradient_tolerance", "step_tolerance"):
