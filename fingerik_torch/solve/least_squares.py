@@ -286,7 +286,7 @@ def _step(
     eps = torch.finfo(theta.dtype).eps
     fixed = torch.zeros_like(theta)  # the step of the held joints: 0, or onto the bound they would cross
     model = normal if curvature is None else normal + curvature
-    for _ in range(passes):
+    for index in range(passes):
         free = (~held).to(theta.dtype)
         diagonal = normal.diagonal(dim1=-2, dim2=-1)
         scale = units.reduce(diagonal * free, "sum") / units.reduce(free, "sum").clamp_min(1.0)  # s (N, C)
@@ -297,7 +297,8 @@ def _step(
             shift = torch.diag_embed(free * units.spread(damping) * own + (1.0 - free))  # no absolute term
         else:
             shift = torch.diag_embed(free * units.spread(damping * scale + eps) + (1.0 - free))
-        rhs = -(gradient + (model @ fixed[..., None])[..., 0]) * free
+        moved_held = gradient if index == 0 else gradient + (model @ fixed[..., None])[..., 0]  # nothing moved yet
+        rhs = -moved_held * free
         solved, definite = _solve(model * mask + shift, rhs, units)
         if curvature is not None and (theta.device.type != "cpu" or not bool(definite.all())):
             model = torch.where(units.spread(definite)[:, :, None], model, normal)  # Gauss-Newton from here on
