@@ -150,18 +150,39 @@ class _Problem:
     group_units: list[Tensor | None]
     differences: bool
     judged_units: Tensor
+    block_rows: list[Tensor] | None
+
+
+def _block_rows(terms: Sequence[Term], groups: Sequence[Tensor | None], units: Units, dof: int) -> list[Tensor]:
+    """For each of ``units``' blocks of k units of b joints, ``(r, b, k)`` long indices into the weighted
+    Jacobian rows of all terms, stacked and flattened over (row, joint) with a zero row last: the rows of each
+    unit (padded with the zero row to the most of any unit of the block) at its joints (``_measure``)."""
+    row_unit: list[int] = []
+    for term, unit in zip(terms, groups, strict=True):
+        if isinstance(term, LinkResidual) and unit is not None:
+            row_unit += unit.repeat_interleave(1 if term.per_coordinate else 3).tolist()
+    padding = len(row_unit)
+    indices = []
+    for joints, block_units in zip(units.blocks, units.block_units, strict=True):
+        rows = [[row for row, owner in enumerate(row_unit) if owner == unit] for unit in block_units.tolist()]
+        depth = max(1, *(len(own) for own in rows))
+        rows = [own + [padding] * (depth - len(own)) for own in rows]
+        table = torch.tensor(rows, dtype=torch.long, device=joints.device).T  # (r, k)
+        indices.append(table[:, None, :] * dof + joints[None])  # (r, b, k)
+    return indices
 
 
 @dataclass
 class _Evaluation:
-    """At joints ``(N, D)``: each unit's cost ``(N, C)``, the gradient g ``(N, D)``, the Gauss-Newton matrix H
-    ``(N, D, D)``, the curvature S ``(N, D, D)`` (or None), whether each unit's tolerance groups are all
-    met ``(N, C)`` and those groups' squared distances ``(N, G)`` (0 where their weight is)."""
+    """At joints ``(N, D)``: each unit's cost ``(N, C)``, the gradient g ``(N, D)``, the Gauss-Newton matrix H and
+    the curvature S (or None) as blocks, one ``(b, b, k, N)`` per block of ``Units`` (samples last; one unit:
+    one ``(D, D, 1, N)`` block), whether each unit's tolerance groups are all met ``(N, C)`` and those groups'
+    squared distances ``(N, G)`` (0 where their weight is)."""
 
     cost: Tensor
     gradient: Tensor
-    normal: Tensor
-    curvature: Tensor | None
+    normal: list[Tensor]
+    curvature: list[Tensor] | None
     met: Tensor
     squares: Tensor
 
@@ -174,12 +195,14 @@ def _measure(
     forces: bool = False,
     units: Units | None = None,
     groups: Sequence[Tensor | None] | None = None,
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor, Tensor]:
+    block_rows: list[Tensor] | None = None,
+) -> tuple[Tensor, Tensor, Tensor | list[Tensor], Tensor | None, Tensor, Tensor]:
     """The cost, the gradient g ``(N, D)``, the Gauss-Newton matrix H ``(N, D, D)``, with ``forces`` the weighted
     residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None), whether each unit's
     groups in terms with a tolerance are all met, and those groups' squared distances ``(N, G)`` (0 where their
     weight is). Without ``units`` (one unit) the cost is ``(N,)`` and the
-    test ``(N, 1)``; with them (and ``groups``, each term's groups' units) both are per unit ``(N, C)``."""
+    test ``(N, 1)``; with them (and ``groups``, each term's groups' units) both are per unit ``(N, C)``. With
+    ``block_rows`` (``_block_rows``) H comes as the units' blocks ``(b, b, k, N)``, else dense ``(N, D, D)``."""
     count, dof = theta.shape
     single = units is None or units.count == 1
     width = 1 if units is None else units.count
@@ -187,7 +210,9 @@ def _measure(
     unmet = torch.zeros(count, width + 1, dtype=torch.int32, device=theta.device)  # groups not met
     judged = torch.zeros(width + 1, dtype=torch.bool, device=theta.device)
     gradient = theta.new_zeros(count, dof)
-    normal = theta.new_zeros(count, dof, dof)
+    normal = theta.new_zeros(count, dof, dof) if block_rows is None else None
+    diagonal_sum = theta.new_zeros(count, dof)  # the joints' own terms (blocks)
+    stacked = []  # the weighted Jacobian rows (blocks)
     force = links.new_zeros(links.shape) if forces else None
     squares = []
     for index, term in enumerate(terms):
@@ -212,13 +237,20 @@ def _measure(
         if residual.jacobian is None:  # the joints themselves
             values, diagonal = residual.values.reshape(count, dof), weight.reshape(count, dof)
             gradient = gradient + diagonal * values
-            normal = normal + torch.diag_embed(diagonal)
+            if normal is None:
+                diagonal_sum = diagonal_sum + diagonal
+            else:
+                normal = normal + torch.diag_embed(diagonal)
             continue
         root = weight.sqrt()[..., None]  # (N, G, 1)
         rows = (residual.jacobian * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
         weighted = (residual.values * root).reshape(count, -1, 1)  # W^1/2 r
-        gradient = gradient + (rows.mT @ weighted)[..., 0]
-        normal = normal + rows.mT @ rows
+        if normal is None:
+            gradient = gradient + (rows * weighted).sum(1)
+            stacked.append(rows)
+        else:
+            gradient = gradient + (rows.mT @ weighted)[..., 0]
+            normal = normal + rows.mT @ rows
         if force is not None:
             force = force + term.forces(residual.values * weight[..., None], links.shape[1])
     met = ((unmet == 0) & judged)[:, :width]
@@ -227,7 +259,23 @@ def _measure(
     elif units is not None:
         cost = cost[:, None]
     squared = torch.cat(squares, -1) if squares else theta.new_zeros(count, 0)
+    if block_rows is not None and units is not None:
+        flat = torch.cat((*stacked, theta.new_zeros(count, 1, dof)), 1).reshape(count, -1)  # zero row last
+        blocks = []
+        for index, joints in zip(block_rows, units.blocks, strict=True):
+            part = flat.index_select(1, index.reshape(-1)).view(count, *index.shape)  # (N, r, b, k)
+            block = (part[:, :, :, None] * part[:, :, None, :]).sum(1).permute(1, 2, 3, 0)  # (b, b, k, N)
+            block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
+            blocks.append(block)
+        return cost, gradient, blocks, force, met, squared
     return cost, gradient, normal, force, met, squared
+
+
+def _blocks(matrix: Tensor, units: Units) -> list[Tensor]:
+    """The units' blocks ``(b, b, k, N)`` of a block diagonal ``(N, D, D)`` matrix (one unit: a view)."""
+    if units.count == 1:
+        return [matrix.permute(1, 2, 0)[:, :, None]]
+    return [matrix[:, joints[:, None, :], joints[None, :, :]].permute(1, 2, 3, 0) for joints in units.blocks]
 
 
 def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evaluation:
@@ -241,33 +289,32 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
     else:
         links, jacobian = links_and_jacobian(problem.model, theta)
     cost, gradient, normal, force, met, squares = _measure(
-        terms, links, jacobian, theta, geometry is not None, units, problem.group_units
+        terms, links, jacobian, theta, geometry is not None, units, problem.group_units, problem.block_rows
     )
-    curvature = None if geometry is None else geometry.curvature(columns, axes, force)
-    return _Evaluation(cost, gradient, normal, curvature, met, squares)
+    blocks = _blocks(normal, units) if isinstance(normal, Tensor) else normal
+    curvature = None if geometry is None else _blocks(geometry.curvature(columns, axes, force), units)
+    return _Evaluation(cost, gradient, blocks, curvature, met, squares)
 
 
-def _solve(system: Tensor, rhs: Tensor, units: Units) -> tuple[Tensor, Tensor]:
-    """``system^-1 rhs`` for ``(N, D, D)`` positive definite systems that are block diagonal by unit, each unit's
-    block solved on its own (0 where one is not positive definite, to rounding), and ``(N, C)`` whether each
-    unit's block was (``solve_spd`` gives 0 for a system that is not; a zero ``rhs`` counts as one)."""
-    if units.count == 1:
-        solution = solve_spd(system.permute(1, 2, 0), rhs.T).T
-        return solution, ((solution != 0).any(-1) | (rhs == 0).all(-1))[:, None]
-    solution = torch.empty_like(rhs)
-    definite = torch.empty(rhs.shape[0], units.count, dtype=torch.bool, device=rhs.device)
-    for joints, block_units in zip(units.blocks, units.block_units, strict=True):
-        block = system[:, joints[:, None, :], joints[None, :, :]].permute(1, 2, 3, 0)  # (b, b, k, N)
-        right = rhs[:, joints].permute(1, 2, 0)  # (b, k, N)
-        solved = solve_spd(block, right)
-        solution[:, joints.reshape(-1)] = solved.permute(2, 0, 1).reshape(rhs.shape[0], -1)
-        definite[:, block_units] = ((solved != 0).any(0) | (right == 0).all(0)).T
-    return solution, definite
+def _solve_block(
+    matrix: Tensor, gradient: Tensor, moved: Tensor | None, free: Tensor, shift: Tensor
+) -> tuple[Tensor, Tensor]:
+    """The free joints' step ``(b, k, N)`` of a block of k units: ``matrix`` ``(b, b, k, N)`` restricted to the
+    ``free`` joints plus the damping ``shift`` (1 on the held joints) against the gradient ``(b, k, N)`` given the
+    held joints' ``moved`` (or None); 0 where the system is not positive definite, to rounding, and ``(k, N)``
+    whether each was (``solve_spd`` gives 0 for a system that is not; a zero right-hand side counts as one)."""
+    if moved is not None:
+        gradient = gradient + (matrix * moved[None]).sum(1)
+    system = matrix * (free[:, None] * free[None, :])
+    system.diagonal(dim1=0, dim2=1).add_(shift.permute(1, 2, 0))
+    rhs = -gradient * free
+    solution = solve_spd(system, rhs)
+    return solution, (solution != 0).any(0) | (rhs == 0).all(0)
 
 
 def _step(
-    normal: Tensor,
-    curvature: Tensor | None,
+    normal: list[Tensor],
+    curvature: list[Tensor] | None,
     gradient: Tensor,
     theta: Tensor,
     lower: Tensor,
@@ -279,31 +326,36 @@ def _step(
     joint_scale: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """The projected damped step's candidate joints ``(N, D)`` and the joints it holds ``(N, D)`` (module
-    docstring), with each unit's damping ``(N, C)`` (``joint_scale``: on each joint's own diagonal, module
-    ``least_squares_problem``'s ``damping_scale="joint"``): each pass puts the free joints that the solved step
-    carries past a bound on that bound. A unit steps on ``normal + curvature`` where that damped block is
-    positive definite, on ``normal`` elsewhere."""
+    docstring), unit by unit on the blocks of H (and S) ``(b, b, k, N)`` with each unit's damping ``(N, C)``
+    (``joint_scale``: on each joint's own diagonal, ``LeastSquaresSettings.damping_scale="joint"``): each pass
+    puts the free joints that the solved step carries past a bound on that bound. A unit steps on H + S where
+    that damped block is positive definite, on H elsewhere."""
     eps = torch.finfo(theta.dtype).eps
+    count = theta.shape[0]
     fixed = torch.zeros_like(theta)  # the step of the held joints: 0, or onto the bound they would cross
-    model = normal if curvature is None else normal + curvature
+    models = normal if curvature is None else [h + c for h, c in zip(normal, curvature, strict=True)]
     for index in range(passes):
         free = (~held).to(theta.dtype)
-        diagonal = normal.diagonal(dim1=-2, dim2=-1)
-        scale = units.reduce(diagonal * free, "sum") / units.reduce(free, "sum").clamp_min(1.0)  # s (N, C)
-        mask = free[:, :, None] * free[:, None, :]
-        if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
-            own = torch.maximum(diagonal, JOINT_SCALE_MIN * units.spread(scale))
-            own = own + eps * units.spread(scale) + eps
-            shift = torch.diag_embed(free * units.spread(damping) * own + (1.0 - free))  # no absolute term
-        else:
-            shift = torch.diag_embed(free * units.spread(damping * scale + eps) + (1.0 - free))
-        moved_held = gradient if index == 0 else gradient + (model @ fixed[..., None])[..., 0]  # nothing moved yet
-        rhs = -moved_held * free
-        solved, definite = _solve(model * mask + shift, rhs, units)
-        if curvature is not None and (theta.device.type != "cpu" or not bool(definite.all())):
-            model = torch.where(units.spread(definite)[:, :, None], model, normal)  # Gauss-Newton from here on
-            rhs = -(gradient + (model @ fixed[..., None])[..., 0]) * free
-            solved = torch.where(units.spread(definite), solved, _solve(model * mask + shift, rhs, units)[0])
+        solved = torch.empty_like(theta)
+        for block, (joints, block_units) in enumerate(zip(units.blocks, units.block_units, strict=True)):
+            hessian, model = normal[block], models[block]
+            own_free = free[:, joints].permute(1, 2, 0)  # (b, k, N)
+            diagonal = hessian.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # (b, k, N)
+            scale = (diagonal * own_free).sum(0) / own_free.sum(0).clamp_min(1.0)  # s (k, N)
+            mu = damping[:, block_units].T  # (k, N)
+            if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
+                shift = mu * (torch.maximum(diagonal, JOINT_SCALE_MIN * scale) + eps * scale + eps)
+            else:
+                shift = mu * scale + eps
+            shift = shift * own_free + (1.0 - own_free)
+            own_gradient = gradient[:, joints].permute(1, 2, 0)
+            moved = fixed[:, joints].permute(1, 2, 0) if index else None  # nothing moved in the first pass
+            step, definite = _solve_block(model, own_gradient, moved, own_free, shift)
+            if curvature is not None and (theta.device.type != "cpu" or not bool(definite.all())):
+                model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
+                models[block] = model
+                step = torch.where(definite, step, _solve_block(model, own_gradient, moved, own_free, shift)[0])
+            solved[:, joints.reshape(-1)] = step.permute(2, 0, 1).reshape(count, -1)
         step = torch.where(held, fixed, solved)
         moved = theta + step
         crossing = ~held & ((moved < lower) | (moved > upper))
@@ -332,8 +384,8 @@ class _Work:
     theta: Tensor
     cost: Tensor
     gradient: Tensor
-    normal: Tensor
-    curvature: Tensor | None
+    normal: list[Tensor]
+    curvature: list[Tensor] | None
     met: Tensor
     squares: Tensor
     damping: Tensor
@@ -343,12 +395,22 @@ class _Work:
     columns: Tensor
 
     def select(self, index: Tensor) -> _Work:
-        values = {field.name: getattr(self, field.name) for field in fields(self)}
-        return _Work(**{name: None if value is None else value[index] for name, value in values.items()})
+        def pick(value: Any) -> Any:
+            if isinstance(value, list):  # blocks, samples last
+                return [block.index_select(-1, index) for block in value]
+            return None if value is None else value[index]
+
+        return _Work(**{field.name: pick(getattr(self, field.name)) for field in fields(self)})
 
     def cat(self, other: _Work) -> _Work:
-        values = {field.name: (getattr(self, field.name), getattr(other, field.name)) for field in fields(self)}
-        return _Work(**{name: None if pair[0] is None else torch.cat(pair) for name, pair in values.items()})
+        def join(first: Any, second: Any) -> Any:
+            if isinstance(first, list):  # blocks, samples last
+                return [torch.cat(pair, -1) for pair in zip(first, second, strict=True)]
+            return None if first is None else torch.cat((first, second))
+
+        return _Work(
+            **{field.name: join(getattr(self, field.name), getattr(other, field.name)) for field in fields(self)}
+        )
 
     def take(self, theta: Tensor, evaluation: _Evaluation, accept: Tensor, problem: _Problem) -> None:
         """Move the units ``accept`` ``(n, C)`` to joints ``theta`` ``(n, D)`` and their ``evaluation``."""
@@ -359,10 +421,12 @@ class _Work:
         self.met = torch.where(accept, evaluation.met, self.met)
         self.squares = torch.where(accept.index_select(1, problem.judged_units), evaluation.squares, self.squares)
         self.gradient = torch.where(joints, evaluation.gradient, self.gradient)
-        both = joints[:, :, None] & joints[:, None, :]  # block diagonal: a unit's rows and columns
-        self.normal = torch.where(both, evaluation.normal, self.normal)
-        if self.curvature is not None:
-            self.curvature = torch.where(both, evaluation.curvature, self.curvature)
+        taken = [accept[:, block_units].T for block_units in units.block_units]  # (k, N) per block
+        pairs = zip(taken, evaluation.normal, self.normal, strict=True)
+        self.normal = [torch.where(a, new, old) for a, new, old in pairs]
+        if self.curvature is not None and evaluation.curvature is not None:
+            pairs = zip(taken, evaluation.curvature, self.curvature, strict=True)
+            self.curvature = [torch.where(a, new, old) for a, new, old in pairs]
 
 
 def _start(
@@ -449,7 +513,8 @@ def solve_least_squares(
         ]
         judged_units = torch.cat(judged) if judged else torch.zeros(0, dtype=torch.long, device=theta.device)
         differences = settings.jacobian == "differences"
-        problem = _Problem(model, geometry, split, tip_unit, groups, differences, judged_units)
+        block_rows = None if split.count == 1 else _block_rows(terms, groups, split, dof)
+        problem = _Problem(model, geometry, split, tip_unit, groups, differences, judged_units, block_rows)
         return _run(problem, terms, theta, lower, upper, held, settings)
 
 
