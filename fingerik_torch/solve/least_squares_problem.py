@@ -4,8 +4,10 @@ A problem is a list of terms. Each term gives, from the positions of the model's
 their Jacobians ``(N, L, 3, D)`` and the joints theta ``(N, D)``, a ``Residual``: G groups of k
 residuals r_g ``(N, G, k)``, their Jacobian ``(N, G, k, D)`` (or None: the joints themselves), a weight
 w_g >= 0 per group and an optional Huber threshold delta; a ``LinkResidual`` may also carry a tolerance,
-within which its groups count as met (a unit whose counted groups all are stops). The batched solver
-(``least_squares``) and its path on NumPy floats (``least_squares_floats``) both read these.
+within which its groups count as met (a unit whose counted groups all are stops). ``Units`` / ``units_of``
+split the joints into units that no residual group couples (from the model's tips and the terms' links),
+each solved as its own problem. The batched solver (``least_squares``) and its path on NumPy floats
+(``least_squares_floats``) both read these.
 """
 
 from __future__ import annotations
