@@ -261,10 +261,11 @@ def _measure(
     squared = torch.cat(squares, -1) if squares else theta.new_zeros(count, 0)
     if block_rows is not None and units is not None:
         flat = torch.cat((*stacked, theta.new_zeros(count, 1, dof)), 1).reshape(count, -1)  # zero row last
+        flat = flat.T.contiguous()  # samples last: each block's rows are whole rows of it
         blocks = []
         for index, joints in zip(block_rows, units.blocks, strict=True):
-            part = flat.index_select(1, index.reshape(-1)).view(count, *index.shape)  # (N, r, b, k)
-            block = (part[:, :, :, None] * part[:, :, None, :]).sum(1).permute(1, 2, 3, 0)  # (b, b, k, N)
+            part = flat.index_select(0, index.reshape(-1)).view(*index.shape, count)  # (r, b, k, N)
+            block = (part[:, :, None] * part[:, None]).sum(0)  # (b, b, k, N)
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
             blocks.append(block)
         return cost, gradient, blocks, force, met, squared
