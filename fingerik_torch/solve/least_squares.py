@@ -463,6 +463,7 @@ def solve_least_squares(
     held: Tensor | None = None,
     settings: LeastSquaresSettings | None = None,
     units: Tensor | None = None,
+    race: int = 1,
 ) -> LeastSquaresSolution:
     """Minimize the sum of ``terms`` over the joints of ``model`` inside ``lower`` <= theta <= ``upper``.
 
@@ -476,6 +477,8 @@ def solve_least_squares(
         settings: ``LeastSquaresSettings``.
         units: ``(D,)`` integer labels of the units (joints that no residual group couples: the caller
             vouches for it); None: ``units_of(model, terms)``.
+        race: the samples come in groups of ``race`` consecutive starts of one problem (restarts): a unit that
+            meets its terms' tolerance in one of them stops in the others (which are then not converged).
 
     Returns:
         ``LeastSquaresSolution``, without a graph (run under ``torch.no_grad``).
@@ -516,7 +519,7 @@ def solve_least_squares(
         differences = settings.jacobian == "differences"
         block_rows = None if split.count == 1 else _block_rows(terms, groups, split, dof)
         problem = _Problem(model, geometry, split, tip_unit, groups, differences, judged_units, block_rows)
-        return _run(problem, terms, theta, lower, upper, held, settings)
+        return _run(problem, terms, theta, lower, upper, held, settings, race)
 
 
 def _plain(*values: object) -> bool:
@@ -534,9 +537,12 @@ def _run(
     upper: Tensor,
     held: Tensor | None,
     settings: LeastSquaresSettings,
+    race: int = 1,
 ) -> LeastSquaresSolution:
-    """The loop over the samples of ``theta`` ``(N, D)``, streamed through the working set (module docstring)."""
+    """The loop over the samples of ``theta`` ``(N, D)``, streamed through the working set (module docstring);
+    ``race``: see ``solve_least_squares``."""
     units = problem.units
+    raced = torch.zeros(max(1, theta.shape[0] // race), units.count, dtype=torch.int32, device=theta.device)
     count, dof = theta.shape
     device = theta.device
     always = torch.zeros(dof, dtype=torch.bool, device=device) if held is None else held
@@ -568,6 +574,10 @@ def _run(
         done = work.active & (small | work.met)
         work.converged |= done
         work.active &= ~done
+        if race > 1:  # a unit met in one start of a problem stops in its other starts
+            owner = work.columns // race
+            raced.index_add_(0, owner, work.met.to(torch.int32))
+            work.active &= raced.index_select(0, owner) == 0
         going = work.active.any(-1)
         remaining = int(going.sum())
         size = work.theta.shape[0]

@@ -120,13 +120,22 @@ def _run(
     starts: Tensor,
     settings: LeastSquaresSettings,
     tolerance: float,
+    fan: int = 1,
 ) -> _Outcome:
     """The core on every target of ``problem`` from ``starts`` ``(D, N)``: each target stops on its own
-    (tolerance, a minimum, or ``max_iterations`` of its own)."""
+    (tolerance, a minimum, or ``max_iterations`` of its own). With ``fan`` > 1 the targets are ``fan``
+    consecutive replicas of each target (restarts): a unit solved in one replica stops in the others."""
     tips = torch.arange(structure.tip_unit.numel(), device=starts.device)
     term = LinkResidual(tips, None, problem.goal.permute(2, 0, 1), problem.weight.T, tolerance=tolerance)
     solution = solve_least_squares(
-        model, [term], starts.T, problem.lower[:, 0], problem.upper[:, 0], settings=settings, units=structure.joint_unit
+        model,
+        [term],
+        starts.T,
+        problem.lower[:, 0],
+        problem.upper[:, 0],
+        settings=settings,
+        units=structure.joint_unit,
+        race=fan,
     )
     theta = solution.theta.T
     distance = (model(solution.theta).permute(1, 2, 0) - problem.goal).square().sum(1).sqrt()  # (T, N)
@@ -184,7 +193,7 @@ def _restart(
         redraw = unsolved[:, replicas].index_select(0, structure.joint_unit)
         kept_theta = best.theta.index_select(-1, replicas)
         start = torch.where(redraw, drawn.T.to(kept_theta), kept_theta)
-        trial = _run(model, problem.columns(replicas), structure, start, capped, tolerance)
+        trial = _run(model, problem.columns(replicas), structure, start, capped, tolerance, fan)
         pick = _best_replica(trial, structure, tolerance, count, fan)
         old_cost = best.cost.index_select(-1, columns)
         solved = pick.error <= tolerance
