@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fingerik_torch import INDEX, MIDDLE, CoupledFinger, FingerSpec, Hand, Status, load_hand, solve_dls
+from fingerik_torch.solve.least_squares import Units
 from fingerik_torch.solve.spd import solve_spd
 from fingerik_torch.solve.structure import random_inside, structure_of
 
@@ -281,9 +282,9 @@ def test_differenced_jacobian_solves_the_same_targets(models, name, dtype):
     assert differenced.counts()["SOLVED"] == 60 and within_limits(model, differenced.theta)
     bound = 1e-9 if dtype == torch.float64 else 1e-5
     assert float(fk_distance(model, differenced.theta, targets).max()) <= bound
-    colors = structure_of(model).colors
-    assert len(colors) == {"coupled_hand": 2, "hand16": 4, "gripper": 4}[name]
-    assert sorted(torch.cat(colors).tolist()) == list(range(model.dof))
+    blocks = Units.of(structure_of(model).joint_unit.tolist(), model.limits.device).blocks  # joint i of each unit
+    assert max(len(block) for block in blocks) == {"coupled_hand": 2, "hand16": 4, "gripper": 4}[name]
+    assert sorted(torch.cat([block.flatten() for block in blocks]).tolist()) == list(range(model.dof))
     with pytest.raises(ValueError, match="jacobian must be 'model' or 'differences'"):
         solve_dls(model, targets, jacobian="autograd")
 

@@ -394,7 +394,7 @@ def solve_model(
         iterations = torch.zeros(count, dtype=torch.int32, device=targets.device)
         measure = torch.ones(count, dtype=torch.bool, device=targets.device)  # measured after the loop
         columns = valid.nonzero()[:, 0]
-        if columns.numel() and structure.groups:
+        if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets
             local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
             outcome = _run(model, local, structure, start, core, tolerance)

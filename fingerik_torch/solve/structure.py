@@ -2,20 +2,19 @@
 
 Two joints belong to the same unit when some tip depends on both; a tip belongs to the unit of its
 joints. Without shared joints (a wrist) every finger is its own unit, and J^T W J is block diagonal
-with one block per unit: each Levenberg-Marquardt step then solves one small system per finger, and
-each finger keeps its own damping and its own convergence test (``solve_dls``), exactly as if the
-fingers were solved one by one, in one batched loop. A hand whose joints all interact is one unit.
+with one block per unit: the least-squares core (``least_squares``, ``least_squares_problem.units_of``)
+then solves one small system per finger, and each finger keeps its own damping and its own convergence
+test, exactly as if the fingers were solved one by one, in one batched loop. A hand whose joints all
+interact is one unit. The reach bounds of the tips (``reach_bounds``) are here too.
 
-The dependence is read from the sparsity of the Jacobian at two random joint vectors inside the
+The dependence is read from the sparsity of the Jacobian at two fixed joint vectors inside the
 limits (a structural zero of ``model.jacobian`` is exactly 0.0; an accidental one at both points has
-probability zero), once per model. Units of the same shape (joints, tips) form a ``Group``, whose
-Jacobian blocks the solver gathers with one index from the samples-last Jacobian.
+probability zero), once per model.
 """
 
 from __future__ import annotations
 
 import contextlib
-import functools
 import math
 import weakref
 from dataclasses import dataclass
@@ -24,44 +23,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["Group", "Structure", "random_inside", "reach_bounds", "structure_of"]
+__all__ = ["Structure", "random_inside", "reach_bounds", "structure_of"]
 
 _PROBES = 2
 _cache: weakref.WeakKeyDictionary[Any, Structure] = weakref.WeakKeyDictionary()
 _reach_cache: weakref.WeakKeyDictionary[Any, tuple[tuple, tuple[Tensor, Tensor]]] = weakref.WeakKeyDictionary()
-
-
-@dataclass(frozen=True)
-class Group:
-    """k units with b joints and u tips each (rows = u d residual rows).
-
-    Attributes:
-        units: ``(k,)`` their unit numbers.
-        joints: ``(b * k,)`` their joints, joint-major: entry i k + j is joint i of unit j.
-        jacobian_index: ``(rows * b * k,)`` into the Jacobian flattened over (tip, coordinate, joint):
-            the block of each unit, laid out (row, joint, unit).
-        entry_index: the same entries among the model's ``jacobian_entries`` (``protocol.JacobianEntries``),
-            E for a structural zero; ``jacobian_index`` for a model without them.
-        residual_index: ``(rows * k,)`` into the residual flattened over (tip, coordinate), (row, unit).
-        weight_index: ``(rows * k,)`` the tip of each residual row.
-    """
-
-    units: Tensor
-    joints: Tensor
-    jacobian_index: Tensor
-    entry_index: Tensor
-    residual_index: Tensor
-    weight_index: Tensor
-
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        """(rows, b, k)."""
-        count = self.units.numel()
-        size = self.joints.numel() // count
-        return self.residual_index.numel() // count, size, count
-
-    def to(self, device: torch.device) -> Group:
-        return Group(*(value.to(device) for value in vars(self).values()))
 
 
 @dataclass(frozen=True)
@@ -71,44 +37,25 @@ class Structure:
     Attributes:
         joint_unit: ``(D,)`` the unit of each joint.
         tip_unit: ``(T,)`` the unit of each tip.
-        units: C, the number of units.
-        groups: the units with joints and tips, by shape.
-        zero_entry: some ``entry_index`` is a structural zero (E): the entries need a zero appended.
-        tip_per_unit: tip t is unit t's only tip (``tip_unit`` = 0, 1, ..., T - 1): per-tip values are per-unit.
+        units: C, the number of units (the units of the joints first, then one per tip that no joint moves).
         dim: d, the dimension of each tip (3 for a ``KinematicTree``).
     """
 
     joint_unit: Tensor
     tip_unit: Tensor
     units: int
-    groups: tuple[Group, ...]
-    zero_entry: bool = False
-    tip_per_unit: bool = False
     dim: int = 3
 
-    @functools.cached_property
-    def colors(self) -> tuple[Tensor, ...]:
-        """Joint i of every unit that has one, for i = 0, 1, ...: the columns of the Jacobian that one
-        evaluation of the model can difference at once (no tip depends on two of them)."""
-        width = max((group.shape[1] for group in self.groups), default=0)
-        return tuple(
-            torch.cat([group.joints.view(group.shape[1], -1)[i] for group in self.groups if group.shape[1] > i])
-            for i in range(width)
-        )
+    @property
+    def moving(self) -> bool:
+        """Whether some joint moves some tip."""
+        joint_units = int(self.joint_unit.max()) + 1 if self.joint_unit.numel() else 0
+        return bool((self.tip_unit < joint_units).any())
 
     def to(self, device: torch.device) -> Structure:
         if self.joint_unit.device == device:
             return self
-        groups = tuple(group.to(device) for group in self.groups)
-        return Structure(
-            self.joint_unit.to(device),
-            self.tip_unit.to(device),
-            self.units,
-            groups,
-            self.zero_entry,
-            self.tip_per_unit,
-            self.dim,
-        )
+        return Structure(self.joint_unit.to(device), self.tip_unit.to(device), self.units, self.dim)
 
 
 def random_inside(lower: Tensor, upper: Tensor, shape: tuple[int, ...], generator: torch.Generator) -> Tensor:
@@ -240,55 +187,7 @@ def _probe(model: Any) -> Structure:
     for moved in moved_by:
         tip_unit.append(joint_unit[moved[0]] if moved else units)  # a tip no joint moves: a unit alone
         units += not moved
-    shapes: dict[tuple[int, int], list[int]] = {}
-    for unit in range(len(numbering)):
-        unit_tips = [tip for tip, owner in enumerate(tip_unit) if owner == unit]
-        if unit_tips:
-            shapes.setdefault((joint_unit.count(unit), len(unit_tips)), []).append(unit)
-    entries = getattr(model, "jacobian_entries", None)
-    lookup = None
-    if entries is not None:  # position among the entries, E where none
-        entries = entries.cpu()
-        lookup = torch.full((len(depends) * dim * joints,), entries.numel(), dtype=torch.long)
-        lookup[entries] = torch.arange(entries.numel())
-    groups = tuple(_group(members, joint_unit, tip_unit, dim, joints, lookup) for members in shapes.values())
-    zero_entry = lookup is not None and any(bool((group.entry_index == entries.numel()).any()) for group in groups)
-    tip_per_unit = tip_unit == list(range(units))
     structure = Structure(
-        torch.tensor(joint_unit, dtype=torch.long),
-        torch.tensor(tip_unit, dtype=torch.long),
-        units,
-        groups,
-        zero_entry,
-        tip_per_unit,
-        dim,
+        torch.tensor(joint_unit, dtype=torch.long), torch.tensor(tip_unit, dtype=torch.long), units, dim
     )
     return structure.to(limits.device)
-
-
-def _group(
-    members: list[int], joint_unit: list[int], tip_unit: list[int], dim: int, joints: int, lookup: Tensor | None
-) -> Group:
-    unit_joints = [[joint for joint, owner in enumerate(joint_unit) if owner == unit] for unit in members]
-    unit_rows = [
-        [(tip, coordinate) for tip, owner in enumerate(tip_unit) if owner == unit for coordinate in range(dim)]
-        for unit in members
-    ]
-    size, rows = len(unit_joints[0]), len(unit_rows[0])
-    jacobian_index = [
-        (unit_rows[j][r][0] * dim + unit_rows[j][r][1]) * joints + unit_joints[j][i]
-        for r in range(rows)
-        for i in range(size)
-        for j in range(len(members))
-    ]
-    residual_index = [unit_rows[j][r][0] * dim + unit_rows[j][r][1] for r in range(rows) for j in range(len(members))]
-    weight_index = [unit_rows[j][r][0] for r in range(rows) for j in range(len(members))]
-    flat_joints = [unit_joints[j][i] for i in range(size) for j in range(len(members))]
-    jacobian_index = torch.tensor(jacobian_index, dtype=torch.long)
-    entry_index = jacobian_index if lookup is None else lookup[jacobian_index]
-    return Group(
-        *(torch.tensor(values, dtype=torch.long) for values in (members, flat_joints)),
-        jacobian_index,
-        entry_index,
-        *(torch.tensor(values, dtype=torch.long) for values in (residual_index, weight_index)),
-    )
