@@ -229,17 +229,24 @@ class Retargeter(nn.Module):
             raise ValueError(f"{name} is on {keypoints.device} but the retargeter is on {self.limits.device}")
         return keypoints
 
+    def _used(self, keypoints: Tensor) -> Tensor:
+        """``(..., K, 3)`` the keypoints the objective reads, detached."""
+        index = getattr(self, "_used_index", None)  # kept from the last call (a plain attribute, not state)
+        if index is None or index.device != keypoints.device:
+            index = self._used_index = torch.tensor(self.objective.keypoints, dtype=torch.long, device=keypoints.device)
+        return keypoints.detach().index_select(-2, index)
+
     def _valid(self, keypoints: Tensor) -> Tensor:
         """``(...)`` bool: every keypoint the objective reads is finite."""
-        used = keypoints.detach()[..., list(self.objective.keypoints), :]
-        return used.isfinite().all(-1).all(-1)
+        return self._used(keypoints).isfinite().flatten(-2).all(-1)
 
     def _check_units(self, keypoints: Tensor, valid: Tensor) -> None:
-        used = keypoints.detach()[..., list(self.objective.keypoints), :][valid]  # (M, K, 3)
+        used = self._used(keypoints)
+        used = used[valid] if used.dim() > 2 else used[None]  # (M, K, 3)
         if used.shape[0] == 0:
             return
-        span = (used.amax(1) - used.amin(1)).norm(dim=-1)  # (M,)
-        median = float(span.median())
+        low, high = torch.aminmax(used, dim=1)
+        median = float((high - low).norm(dim=-1).median())  # of the frames' spans
         if median > _HAND_SPAN_LIMIT:
             raise ValueError(
                 f"keypoints span {median:.3g} (median over frames) between the keypoints the objective reads; a "
@@ -303,6 +310,17 @@ class Retargeter(nn.Module):
 
         return attach_solution(gradient, solution.theta.detach(), adjoint)
 
+    def _next_frame(
+        self, human: Tensor, ok: Tensor, previous: Tensor, state: Tensor | None, gradient: bool
+    ) -> tuple[Tensor, LeastSquaresSolution, Tensor | None]:
+        """One causal frame of the sequences, keypoints ``(S, 21, 3)`` (finite), ``ok`` ``(S,)``: the joints ``(S, D)``
+        (with the implicit gradient where ``gradient``), the solution and the objective's state after the frame."""
+        state = self.objective.advance(human, ok, state)
+        terms = self._frame_terms(human, ok, state, previous)
+        solution = self._solve(terms, previous.detach())
+        theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
+        return theta, solution, state
+
     def _causal(
         self, keypoints: Tensor, valid: Tensor, start: Tensor, state: Tensor | None, gradient: bool
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
@@ -312,11 +330,8 @@ class Retargeter(nn.Module):
         for frame in range(keypoints.shape[1]):
             ok = valid[:, frame]
             human = torch.where(ok[:, None, None], keypoints[:, frame], 0.0)
-            state = self.objective.advance(human, ok, state)
-            terms = self._frame_terms(human, ok, state, previous)
-            solution = self._solve(terms, previous.detach())
+            theta, solution, state = self._next_frame(human, ok, previous, state, gradient)
             status = torch.where(solution.converged, Status.SOLVED, Status.NOT_CONVERGED).to(torch.int8)
-            theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
             previous = torch.where(ok[:, None], theta, previous)
             thetas.append(previous)
             costs.append(solution.cost)
@@ -451,17 +466,16 @@ class Retargeter(nn.Module):
             self._previous = self.default_initial(frame.dtype)[None]
             self._state = self.objective.state(1, frame.device)
             self._filtered = None
-        valid = self._valid(frame)[None]
+        human = frame[None]
+        valid = self._valid(human)  # (1,)
         if not bool(valid[0]):
             return (self._previous if self._filtered is None else self._filtered)[0]
         self._check_units(frame, valid[0])
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
         gradient = self._needs_gradient(frame)
-        theta, _, _, _, self._state = self._causal(
-            frame[None, None], valid[:, None], self._previous, self._state, gradient
-        )
-        self._previous = theta[:, 0] if gradient else theta[:, 0].detach()
-        output = self._filter(theta, self._filtered)[:, 0]
+        theta, _, self._state = self._next_frame(human, valid, self._previous, self._state, gradient)
+        self._previous = theta if gradient else theta.detach()
+        output = self._filter(theta[:, None], self._filtered)[:, 0]
         self._filtered = output if gradient else output.detach()
         return output[0]

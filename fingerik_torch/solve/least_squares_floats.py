@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.linalg import _umath_linalg
 from torch import Tensor
 
 from ..model.layout import Layout
@@ -46,35 +47,42 @@ def _cross_matrices() -> np.ndarray:
 
 _CROSS = _cross_matrices()
 """``(3, 9)``: v @ _CROSS is [v]x ``(3, 3)`` flattened (the Levi-Civita symbol, [v]x_ab = -eps_abc v_c)."""
+_EPS = float(np.finfo(np.float64).eps)
+_CROSS_BY_COLUMN = _CROSS.reshape(3, 3, 3).transpose(2, 1, 0).reshape(9, 3)
+"""``(9, 3)``: _CROSS_BY_COLUMN @ v is [v]x transposed, flattened: row 3 c + i holds [v]x_ic."""
 
 
 @dataclass(frozen=True)
 class FloatTree:
-    """A ``KinematicTree`` as float64 arrays, its n moving joints by depth (``Layout``).
+    """A ``KinematicTree`` as float64 arrays, its n moving joints by depth (``Layout``), frame n the root.
+
+    Each joint's transform from its parent frame is linear in w_j = (sin q_j, cos q_j, q_j, 1): for a
+    revolute joint R0 (I + sin q K + (1 - cos q) K^2) (K = [a]x) with the constant offset t0, for a prismatic
+    one R0 with t0 + q R0 a; the frames then compose depth by depth.
 
     Attributes:
-        levels: per depth, (joint indices ``(k,)``, their parents ``(k,)`` (n for the root)).
-        rotation, translation: ``(n, 3, 3)``, ``(n, 3)`` each joint's constant transform from its parent frame.
-        cross, square: ``(n, 3, 3)`` R0 K and R0 K^2 (K = [a]x, zero for a prismatic joint).
-        revolute_axis, prismatic_axis: ``(n, 3)`` a of the revolute / prismatic joints, 0 for the others.
-        slide: ``(n, 3)`` R0 a of the prismatic joints, 0 for the others.
-        matrix, bias: ``(n, D)``, ``(n,)`` q_full = A q + b by depth.
-        tip_frame: ``(T,)`` each tip's joint frame (n: the root); tip_offset: ``(T, 3)`` the tip in it.
-        moves: ``(T, n)`` joint j moves tip t.
-        above: ``(n, n)`` revolute joint i is joint j or one of its ancestors (the pairs where
-            d^2 p / dq_i dq_j = a_i x dp/dq_j; zero elsewhere).
+        angles, offset: ``(4 (n + 1), D)``, ``(4 (n + 1),)``: w = angles theta + offset holds (q_j, q_j, q_j, 1)
+            per joint (q = A theta + b), (0, 0, 0, 1) for the root, before the sine and cosine.
+        blocks: ``(n + 1, 16, 4)`` each frame's transform from its parent ``(4, 4)`` flattened, as a matrix on w_j.
+        levels: per depth from 2: (first joint, end, the parents: a slice or an index array); depth 1 hangs
+            from the root, whose transform is the identity.
+        axis: ``(n, 3, 1)`` each joint's axis in its own frame.
+        revolute, prismatic: ``(n, 1)`` 1 for a joint of that kind, 0 for the other (None: every joint revolute).
+        matrix: ``(n, D)`` A of q = A theta + b by depth.
+        tip_frame: ``(T,)`` each tip's frame; tip_offset: ``(T, 4, 1)`` the tip in it, homogeneous.
+        moves: ``(T, 1, n)`` 1 where joint j moves tip t.
+        above: ``(n, n)`` 1 where joint i is above joint j, 1/2 where i = j, 0 elsewhere (the pairs where
+            d^2 p / dq_i dq_j = a_i x dp/dq_j for a revolute i).
     """
 
-    levels: tuple[tuple[np.ndarray, np.ndarray], ...]
-    rotation: np.ndarray
-    translation: np.ndarray
-    cross: np.ndarray
-    square: np.ndarray
-    revolute_axis: np.ndarray
-    prismatic_axis: np.ndarray
-    slide: np.ndarray
+    angles: np.ndarray
+    offset: np.ndarray
+    blocks: np.ndarray
+    levels: tuple[tuple[int, int, slice | np.ndarray], ...]
+    axis: np.ndarray
+    revolute: np.ndarray | None
+    prismatic: np.ndarray | None
     matrix: np.ndarray
-    bias: np.ndarray
     tip_frame: np.ndarray
     tip_offset: np.ndarray
     moves: np.ndarray
@@ -89,42 +97,58 @@ class FloatTree:
         rotation, translation = transforms[:, :3, :3], transforms[:, :3, 3]
         axis = np.array([joint.axis for joint in order], dtype=np.float64).reshape(count, 3)
         revolute = np.array([joint.kind != "prismatic" for joint in order], dtype=bool)
-        cross = np.zeros((count, 3, 3))
-        x, y, z = axis.T
-        cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -z, y, -x
-        cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = z, -y, x
-        cross = cross * revolute[:, None, None]
+        skew = ((axis * revolute[:, None]) @ _CROSS).reshape(count, 3, 3)  # K = [a]x, 0 for a prismatic joint
+        cross, square = rotation @ skew, rotation @ skew @ skew  # R0 K, R0 K^2
+        blocks = np.zeros((count + 1, 4, 4, 4))  # (frame, row, column, [sin, cos, q, 1])
+        blocks[:count, :3, :3, 0] = cross
+        blocks[:count, :3, :3, 1] = -square
+        blocks[:count, :3, :3, 3] = rotation + square
+        blocks[:count, :3, 3, 2] = (rotation @ axis[..., None])[..., 0] * ~revolute[:, None]
+        blocks[:count, :3, 3, 3] = translation
+        blocks[:, 3, 3, 3] = 1.0
+        blocks[count, :3, :3, 3] = np.eye(3)
         parents = np.array([index[layout.origin[joint.name][0]] for joint in order], dtype=np.int64)
-        depth = np.array([layout.depth[joint.name] for joint in order])
-        levels = tuple(
-            (np.flatnonzero(depth == level), parents[depth == level])
-            for level in range(1, int(depth.max(initial=0)) + 1)
-        )
+        depth = np.array([layout.depth[joint.name] for joint in order], dtype=np.int64)
+        levels = []
+        for level in range(2, int(depth.max(initial=0)) + 1):
+            (joints,) = np.nonzero(depth == level)
+            start, end = int(joints[0]), int(joints[-1]) + 1
+            if end - start != len(joints):
+                raise AssertionError("Layout orders the joints by depth")
+            above = parents[start:end]
+            if (above == above[0]).all():
+                above = slice(int(above[0]), int(above[0]) + 1)  # one parent: broadcast
+            elif (np.diff(above) == 1).all():
+                above = slice(int(above[0]), int(above[-1]) + 1)
+            levels.append((start, end, above))
         with torch.no_grad():  # A and b through the public map q -> A q + b, rows by depth
             basis = torch.cat((torch.zeros(1, tree.dof), torch.eye(tree.dof))).to(tree.limits)
             full = tree.joints(basis).double().cpu().numpy()  # (1 + D, n) in full_joint_names order
         rows = [tree.full_joint_names.index(joint.name) for joint in order]
         bias, matrix = full[0, rows], (full[1:, rows] - full[0, rows]).T
+        angles = np.zeros((count + 1, 4, tree.dof))
+        angles[:count, :3] = matrix[:, None, :]
+        offset = np.zeros((count + 1, 4))
+        offset[:count, :3] = bias[:, None]
+        offset[:, 3] = 1.0
         frames = np.array([index[layout.placement[tip][0]] for tip in tree.tip_names], dtype=np.int64)
-        offsets = np.array([layout.placement[tip][1][:3, 3].numpy() for tip in tree.tip_names]).reshape(-1, 3)
-        moves = np.zeros((len(frames), count), dtype=bool)
+        offsets = np.array([layout.placement[tip][1][:, 3].numpy() for tip in tree.tip_names]).reshape(-1, 4, 1)
+        moves = np.zeros((len(frames), 1, count))
         for tip, frame in enumerate(frames):
-            moves[tip, layout.path(int(frame))] = True
-        above = np.zeros((count, count), dtype=bool)
+            moves[tip, 0, layout.path(int(frame))] = 1.0
+        above = np.zeros((count, count))
         for joint in range(count):
-            above[layout.path(joint), joint] = True
-        above &= revolute[:, None]
+            above[layout.path(joint), joint] = 1.0
+        above[np.diag_indices(count)] = 0.5
+        kinds = None if revolute.all() else (revolute[:, None] * 1.0, ~revolute[:, None] * 1.0)
         return cls(
-            levels,
-            rotation,
-            translation,
-            rotation @ cross,
-            rotation @ cross @ cross,
-            axis * revolute[:, None],
-            axis * ~revolute[:, None],
-            (rotation @ axis[..., None])[..., 0] * ~revolute[:, None],
+            angles.reshape(4 * (count + 1), tree.dof),
+            offset.reshape(-1),
+            blocks.reshape(count + 1, 16, 4),
+            tuple(levels),
+            axis[..., None],
+            *(kinds or (None, None)),
             matrix,
-            bias,
             frames,
             offsets,
             moves,
@@ -133,51 +157,48 @@ class FloatTree:
 
     def tips_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip positions ``(T, 3)`` and their Jacobian ``(T, 3, D)`` at the independent joints ``(D,)``."""
-        tips, columns, _ = self.kinematics(theta)
-        return tips, columns.transpose(0, 2, 1) @ self.matrix
+        tips, jacobian, _, _ = self.kinematics(theta)
+        return tips, jacobian
 
-    def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Tip positions ``(T, 3)``, their derivatives by the n moving joints ``(T, n, 3)`` (zero where a joint
-        does not move a tip) and the revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic
-        joint), at the independent joints ``(D,)``."""
-        q = self.matrix @ theta + self.bias
-        count = q.shape[0]
-        turn = self.rotation + np.sin(q)[:, None, None] * self.cross + (1.0 - np.cos(q))[:, None, None] * self.square
-        shift = self.translation + q[:, None] * self.slide
-        rotations = np.empty((count + 1, 3, 3))
-        positions = np.empty((count + 1, 3))
-        rotations[count], positions[count] = np.eye(3), 0.0
-        for joints, parents in self.levels:
-            above = rotations[parents]
-            rotations[joints] = above @ turn[joints]
-            positions[joints] = positions[parents] + (above @ shift[joints][..., None])[..., 0]
-        tips = (rotations[self.tip_frame] @ self.tip_offset[..., None])[..., 0] + positions[self.tip_frame]
-        joints = rotations[:count]
-        axes = (joints @ self.revolute_axis[..., None])[..., 0]  # (n, 3): R_j a_j, 0 for a prismatic joint
-        slides = (joints @ self.prismatic_axis[..., None])[..., 0]
-        skew = (axes @ _CROSS).reshape(count, 3, 3)  # [a_j]x
-        # a_j x (p_t - o_j) = [a_j]x p_t - a_j x o_j
-        turning = (skew.reshape(3 * count, 3) @ tips.T).reshape(count, 3, -1).transpose(2, 0, 1)  # (T, n, 3)
-        fixed = slides - (skew @ positions[:count, :, None])[..., 0]  # (n, 3)
-        return tips, (turning + fixed) * self.moves[..., None], axes
+    def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """At the independent joints ``(D,)``: the tip positions ``(T, 3)``, their Jacobian ``(T, 3, D)``, their
+        derivatives by the n moving joints ``(T, 3, n)`` (zero where a joint does not move a tip) and the
+        revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic joint)."""
+        count, tips_count = self.matrix.shape[0], self.tip_frame.shape[0]
+        w = (self.angles @ theta + self.offset).reshape(count + 1, 4)
+        np.sin(w[:, 0], out=w[:, 0])
+        np.cos(w[:, 1], out=w[:, 1])
+        frames = (self.blocks @ w[..., None]).reshape(count + 1, 4, 4)  # each from its parent
+        for start, end, parents in self.levels:  # then from the root, depth by depth
+            np.matmul(frames[parents], frames[start:end], out=frames[start:end])
+        tips = (frames[self.tip_frame] @ self.tip_offset)[:, :3, 0]
+        axes = (frames[:count, :3, :3] @ self.axis)[..., 0]  # (n, 3) R_j a_j
+        turning = axes if self.revolute is None else axes * self.revolute
+        skew = (_CROSS_BY_COLUMN @ turning.T).reshape(3, 3, count)  # [c, i, j]: [a_j]x_ic
+        lever = (skew * frames[:count, :3, 3].T).sum(1)  # (3, n): [a_j]x^T o_j = -a_j x o_j
+        if self.prismatic is not None:
+            lever = lever + (axes * self.prismatic).T  # a prismatic joint moves its tips along R_j a_j
+        # a_j x (p_t - o_j) = [a_j]x p_t - a_j x o_j, zero where joint j does not move tip t
+        columns = (tips @ skew.reshape(3, 3 * count) + lever.reshape(-1)).reshape(tips_count, 3, count) * self.moves
+        jacobian = (columns.reshape(3 * tips_count, count) @ self.matrix).reshape(tips_count, 3, self.matrix.shape[1])
+        return tips, jacobian, columns, turning
 
     def curvature(self, columns: np.ndarray, axes: np.ndarray, force: np.ndarray) -> np.ndarray:
         """``(D, D)`` sum_t force_t . d^2 p_t / dtheta^2: the second derivatives of the tips weighted by
         ``force`` ``(T, 3)``, from ``kinematics``' ``columns`` and ``axes``. For revolute i equal to or above
         j, d^2 p / dq_i dq_j = a_i x dp/dq_j, so force . (a_i x c_j) = a_i . (c_j x force); q = A theta + b."""
-        count = columns.shape[1]
         skew = (force @ _CROSS).reshape(-1, 3)  # (T 3, 3): [force_t]x; c x f = c^T [f]x as a row
-        moment = columns.transpose(1, 0, 2).reshape(count, -1) @ skew  # (n, 3): sum_t c_tj x force_t
-        upper = (axes @ moment.T) * self.above  # (n, n), i above or equal to j
-        full = upper + upper.T - np.diag(np.diagonal(upper))
-        return self.matrix.T @ full @ self.matrix
+        moment = skew.T @ columns.reshape(3 * columns.shape[0], columns.shape[2])  # (3, n): sum_t c_tj x force_t
+        upper = (axes @ moment) * self.above  # (n, n): a_i . m_j, i above j, half of it on the diagonal
+        return self.matrix.T @ (upper + upper.T) @ self.matrix
 
 
 @dataclass
 class _Term:
     """A term's arrays: ``task``, ``origin`` (or None) indices, ``target`` ``(G, 3)`` or ``(D,)``, ``weight``,
-    ``spread`` ``(T, G)`` (+1 at each group's task tip, -1 at its origin: the weighted residuals to tip forces),
-    ``unit`` ``(G,)`` each group's unit (None for one unit) and the term's ``tolerance``."""
+    ``spread`` ``(T, G)`` (+1 at each group's task tip, -1 at its origin: the weighted residuals to tip forces;
+    None where the groups are the tips in order), ``unit`` ``(G,)`` each group's unit (None for one unit) and the
+    term's ``tolerance``."""
 
     task: np.ndarray | None
     origin: np.ndarray | None
@@ -188,6 +209,11 @@ class _Term:
     spread: np.ndarray | None = None
     unit: np.ndarray | None = None
     tolerance: float | None = None
+
+
+def _floats(value: Tensor) -> np.ndarray:
+    """``value`` as a float64 array (no copy where it is one already)."""
+    return value.numpy(force=True).astype(np.float64, copy=False)
 
 
 @dataclass(frozen=True)
@@ -211,20 +237,21 @@ def _terms(
     out = []
     for index, term in enumerate(terms):
         if isinstance(term, LinkResidual):
-            task = term.task.cpu().numpy()
-            origin = None if term.origin is None else term.origin.cpu().numpy()
-            target, weight = (value[sample].detach().double().cpu().numpy() for value in (term.target, term.weight))
-            spread = np.zeros((tips, task.shape[0]))
-            groups = np.arange(task.shape[0])
-            spread[task, groups] = 1.0  # one task and at most one origin per group
-            if origin is not None:
-                spread[origin, groups] -= 1.0
+            task = term.task.numpy(force=True)
+            origin = None if term.origin is None else term.origin.numpy(force=True)
+            target, weight = _floats(term.target)[sample], _floats(term.weight)[sample]
+            spread = None  # the tips themselves, in order
+            if origin is not None or task.shape[0] != tips or (task != np.arange(tips)).any():
+                identity = np.eye(tips)  # one task and at most one origin per group
+                spread = (identity[task] if origin is None else identity[task] - identity[origin]).T
             out.append(_Term(task, origin, target, weight, term.huber, term.per_coordinate, spread))
         elif isinstance(term, JointResidual):
-            weight = torch.as_tensor(term.weight, dtype=torch.float64).detach().reshape(-1)
-            weight = weight[sample if weight.numel() > 1 else 0].item()
-            target = term.target[sample].detach().double().cpu().numpy()
-            out.append(_Term(None, None, target, np.full(target.shape, weight), None, False))
+            weight = term.weight
+            if isinstance(weight, Tensor):
+                weight = _floats(weight).reshape(-1)
+                weight = weight[sample if weight.shape[0] > 1 else 0]
+            target = _floats(term.target)[sample]
+            out.append(_Term(None, None, target, np.full(target.shape, float(weight)), None, False))
         else:
             raise TypeError(f"the float path takes LinkResidual and JointResidual terms, got {type(term).__name__}")
         unit = None if group_units is None else group_units[index]
@@ -238,8 +265,8 @@ def _measure(
 ) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray, tuple[list[bool], np.ndarray]]:
     """Each of the ``units``' cost, the gradient ``(D,)``, the Gauss-Newton matrix ``(D, D)``
     (``least_squares._evaluate``), the tip forces ``(T, 3)`` (sum over groups of W_g r_g on their task tip, minus
-    on their origin tip), and (whether each unit's groups in terms with a tolerance are all met, those groups'
-    squared distances, 0 where their weight is)."""
+    on their origin tip; the link terms' gradient is J^T force), and (whether each unit's groups in terms with a
+    tolerance are all met, those groups' squared distances, 0 where their weight is)."""
     dof = theta.shape[0]
     cost, gradient, normal, force = 0.0, np.zeros(dof), np.zeros((dof, dof)), np.zeros_like(tips)
     costs = np.zeros(units + 1) if units > 1 else None  # entry C: groups no joint moves
@@ -253,11 +280,13 @@ def _measure(
             else:
                 costs += np.bincount(term.unit, weights=term.weight * values * values, minlength=units + 1)
             gradient += 2.0 * term.weight * values
-            normal[np.diag_indices(dof)] += 2.0 * term.weight
+            normal.reshape(-1)[:: dof + 1] += 2.0 * term.weight
             continue
-        values, rows = tips[term.task] - term.target, jacobian[term.task]
-        if term.origin is not None:
-            values, rows = values - tips[term.origin], rows - jacobian[term.origin]
+        if term.spread is None:
+            values, rows = tips - term.target, jacobian
+        else:  # p(task) - p(origin) - target
+            values = term.spread.T @ tips - term.target
+            rows = (term.spread.T @ jacobian.reshape(tips.shape[0], 3 * dof)).reshape(-1, 3, dof)
         weight = term.weight
         if term.per_coordinate:
             values, rows, weight = values.reshape(-1, 1), rows.reshape(-1, 1, dof), np.repeat(weight, 3)
@@ -284,12 +313,10 @@ def _measure(
             else:
                 unmet += np.bincount(term.unit, weights=off, minlength=units + 1)
                 judged[term.unit] = True
-        weighted = reweighted[:, None] * values  # W^1/2 (W^1/2 r)
-        flat = rows.reshape(-1, dof)
-        scaled = flat * np.repeat(reweighted, values.shape[-1])[:, None]
-        gradient += flat.T @ weighted.reshape(-1)
-        normal += scaled.T @ flat
-        force += term.spread @ weighted.reshape(-1, 3)
+        normal += (rows * reweighted[:, None, None]).reshape(-1, dof).T @ rows.reshape(-1, dof)
+        weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
+        force += weighted if term.spread is None else term.spread @ weighted
+    gradient += jacobian.reshape(3 * tips.shape[0], dof).T @ force.reshape(-1)  # the link terms'
     met = ((unmet == 0) & judged)[:units].tolist()
     squared = np.concatenate(squares) if squares else np.zeros(0)
     return [cost] if costs is None else costs[:units].tolist(), gradient, normal, force, (met, squared)
@@ -300,19 +327,23 @@ def _evaluate(
 ) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray | None, tuple[list[bool], np.ndarray]]:
     """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) the kinematics' curvature term
     and each unit's tolerance test with its groups' squared distances at ``theta``."""
-    tips, columns, axes = tree.kinematics(theta)
-    cost, gradient, normal, force, met = _measure(terms, tips, columns.transpose(0, 2, 1) @ tree.matrix, theta, units)
+    tips, jacobian, columns, axes = tree.kinematics(theta)
+    cost, gradient, normal, force, met = _measure(terms, tips, jacobian, theta, units)
     return cost, gradient, normal, tree.curvature(columns, axes, force) if second_order else None, met
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
     """``system^-1 rhs``, or None where ``system`` is not positive definite (its Cholesky factorization fails:
-    the test; one LU solve is then cheaper than two triangular solves through NumPy)."""
-    try:
-        np.linalg.cholesky(system)
-    except np.linalg.LinAlgError:
-        return None
-    return np.linalg.solve(system, rhs)
+    the test; one LU solve is then cheaper than two triangular solves through NumPy). The gufuncs behind
+    ``np.linalg.cholesky`` and ``np.linalg.solve``, called directly: their wrappers' checks and error state
+    cost more than the factorizations of these small systems; a failed factorization is all NaN."""
+    if system.shape[0] == 0:
+        return rhs.copy()
+    with np.errstate(invalid="ignore"):
+        factor = _umath_linalg.cholesky_lo(system)
+        if factor[0, 0] != factor[0, 0]:  # NaN: not positive definite
+            return None
+        return _umath_linalg.solve1(system, rhs)
 
 
 def _step(
@@ -330,37 +361,38 @@ def _step(
     """The projected damped step's candidate joints (``least_squares._step``): on ``normal + curvature`` while
     that damped system is positive definite, on the Gauss-Newton ``normal`` alone otherwise."""
     dof = theta.shape[0]
-    eps = np.finfo(np.float64).eps
+    eps = _EPS
     fixed = np.zeros_like(theta)
     step = fixed
     model = normal if curvature is None else normal + curvature
-    for _ in range(passes):
+    diagonal = normal.diagonal()
+    for index in range(passes):
         free = ~held
-        scale = np.diagonal(normal)[free].sum() / max(int(free.sum()), 1)
+        scale = float(diagonal @ free) / max(np.count_nonzero(free), 1)
         if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
-            own = np.maximum(np.diagonal(normal), JOINT_SCALE_MIN * scale)
+            own = np.maximum(diagonal, JOINT_SCALE_MIN * scale)
             shift = np.where(free, damping * (own + eps * scale + eps), 1.0)  # no absolute term
         else:
             shift = np.where(free, damping * scale + eps, 1.0)
-        mask = np.outer(free, free)
-        rhs = -(gradient + model @ fixed) * free
+        mask = free[:, None] & free
+        rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free  # fixed = 0 first
         system = model * mask
-        system[np.diag_indices(dof)] += shift
+        system.reshape(-1)[:: dof + 1] += shift
         solved = _cholesky_solve(system, rhs)
         if solved is None and model is not normal:  # not positive definite: Gauss-Newton from here on
             model = normal
             rhs = -(gradient + model @ fixed) * free
             system = model * mask
-            system[np.diag_indices(dof)] += shift
+            system.reshape(-1)[:: dof + 1] += shift
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros_like(theta)
         step = np.where(held, fixed, solved)
         moved = theta + step
-        crossing = ~held & ((moved < lower) | (moved > upper))
+        crossing = free & ((moved < lower) | (moved > upper))
         if not crossing.any():
             break
-        fixed = np.where(crossing, np.clip(moved, lower, upper) - theta, fixed)
+        fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
     return np.minimum(np.maximum(theta + step, lower), upper)
 
