@@ -1,5 +1,5 @@
 """The NumPy path's kinematics (``least_squares_floats.FloatTree``) against the tree's own, on every bundled hand,
-a prismatic joint and a free base; its positive definite solve."""
+a prismatic joint and a free base; its positive definite solve and its step of several units at once."""
 
 from pathlib import Path
 
@@ -10,7 +10,7 @@ import torch
 from fingerik_torch import load_hand
 from fingerik_torch.model.tree import KinematicTree
 from fingerik_torch.retarget.free_base import free_base_robot
-from fingerik_torch.solve.least_squares_floats import FloatTree, _cholesky_solve
+from fingerik_torch.solve.least_squares_floats import FloatTree, _cholesky_solve, _step
 
 TEST_HANDS = Path(__file__).resolve().parent / "hands"
 TREES = {
@@ -52,3 +52,42 @@ def test_cholesky_solve_refuses_a_matrix_that_is_not_positive_definite(generator
     indefinite = definite - 2.0 * np.abs(np.linalg.eigvalsh(definite)).max() * np.outer(rhs, rhs) / (rhs @ rhs)
     assert _cholesky_solve(indefinite, rhs) is None
     assert _cholesky_solve(np.zeros((0, 0)), np.zeros(0)).shape == (0,)
+
+
+def test_one_step_of_every_unit_equals_the_units_own_steps(generator):
+    """Block-diagonal systems (units share no residual group): the step of all units at once (each its own
+    damping and mean diagonal, some joints held, some carried past a bound) equals each unit's own step; with a
+    block that is not positive definite even on Gauss-Newton's matrix it declines (the units then go one by one)."""
+    labels = np.array([0, 1, 0, 2, 1, 1, 2])
+    dof = labels.shape[0]
+    random = torch.randn(3, dof, dof, generator=generator, dtype=torch.float64).numpy()
+    same = labels[:, None] == labels[None, :]
+    normal = (random[0] @ random[0].T + 0.1 * np.eye(dof)) * same
+    curvature = 0.5 * (random[1] + random[1].T) * same
+    gradient = 10.0 * random[2, 0]
+    theta = np.zeros(dof)
+    lower, upper = np.full(dof, -0.05), np.full(dof, 0.05)
+    held = np.zeros(dof, dtype=bool)
+    held[3] = True
+    damping = np.array([1e-3, 1e-1, 1e-2])
+    for joint_scale in (False, True):
+        together = _step(normal, curvature * 1e-3, gradient, theta, lower, upper, damping, held, 4, joint_scale, labels)
+        for unit in range(3):
+            joints = np.flatnonzero(labels == unit)
+            block = np.ix_(joints, joints)
+            alone = _step(
+                normal[block],
+                curvature[block] * 1e-3,
+                gradient[joints],
+                theta[joints],
+                lower[joints],
+                upper[joints],
+                float(damping[unit]),
+                held[joints],
+                4,
+                joint_scale,
+            )
+            np.testing.assert_allclose(together[joints], alone, rtol=0.0, atol=1e-14)
+    assert ((together == lower) | (together == upper)).any()  # a pass put some joint on a bound
+    indefinite = normal - 2.0 * np.abs(np.linalg.eigvalsh(normal)).max() * np.eye(dof) * (labels == 1)
+    assert _step(indefinite, None, gradient, theta, lower, upper, damping, held, 4, False, labels) is None

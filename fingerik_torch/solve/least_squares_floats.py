@@ -222,13 +222,14 @@ class _Units:
 
     count: int
     joints: tuple[np.ndarray | slice, ...]
+    labels: np.ndarray | None = None  # (D,) each joint's unit (None for one unit)
 
     @staticmethod
     def of(units: Units) -> _Units:
         if units.count == 1:
             return _Units(1, (slice(None),))
         labels = units.joint_unit.cpu().numpy()
-        return _Units(units.count, tuple(np.flatnonzero(labels == unit) for unit in range(units.count)))
+        return _Units(units.count, tuple(np.flatnonzero(labels == unit) for unit in range(units.count)), labels)
 
 
 def _terms(
@@ -357,9 +358,15 @@ def _step(
     held: np.ndarray,
     passes: int,
     joint_scale: bool = False,
-) -> np.ndarray:
+    labels: np.ndarray | None = None,
+) -> np.ndarray | None:
     """The projected damped step's candidate joints (``least_squares._step``): on ``normal + curvature`` while
-    that damped system is positive definite, on the Gauss-Newton ``normal`` alone otherwise."""
+    that damped system is positive definite, on the Gauss-Newton ``normal`` alone otherwise.
+
+    With ``labels`` ``(D,)`` (each joint's unit) and ``damping`` ``(C,)`` (each unit's), every unit's step at
+    once: the units share no residual group, so the systems are block diagonal and one solve is the units' own
+    (each its own mean diagonal and damping, its joints' passes unchanged once it has none crossing); None where
+    a damped system is not positive definite (which unit's is not known: the caller steps unit by unit)."""
     dof = theta.shape[0]
     eps = _EPS
     fixed = np.zeros_like(theta)
@@ -368,17 +375,25 @@ def _step(
     diagonal = normal.diagonal()
     for index in range(passes):
         free = ~held
-        scale = float(diagonal @ free) / max(np.count_nonzero(free), 1)
+        if labels is None:
+            scale, mu = float(diagonal @ free) / max(np.count_nonzero(free), 1), damping
+        else:  # each joint's unit's mean diagonal over its free joints
+            units = damping.shape[0]
+            count = np.maximum(np.bincount(labels, weights=free, minlength=units), 1.0)
+            scale = (np.bincount(labels, weights=diagonal * free, minlength=units) / count)[labels]
+            mu = damping[labels]
         if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
             own = np.maximum(diagonal, JOINT_SCALE_MIN * scale)
-            shift = np.where(free, damping * (own + eps * scale + eps), 1.0)  # no absolute term
+            shift = np.where(free, mu * (own + eps * scale + eps), 1.0)  # no absolute term
         else:
-            shift = np.where(free, damping * scale + eps, 1.0)
+            shift = np.where(free, mu * scale + eps, 1.0)
         mask = free[:, None] & free
         rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free  # fixed = 0 first
         system = model * mask
         system.reshape(-1)[:: dof + 1] += shift
         solved = _cholesky_solve(system, rhs)
+        if solved is None and labels is not None:
+            return None
         if solved is None and model is not normal:  # not positive definite: Gauss-Newton from here on
             model = normal
             rhs = -(gradient + model @ fixed) * free
@@ -439,10 +454,16 @@ def solve_floats(
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
+        passes = settings.projection_passes
         if count == 1:
-            passes = settings.projection_passes
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
-        else:
+        else:  # every active unit at once; unit by unit where a system is not positive definite
+            still = bound | ~np.array(active)[units.labels]
+            mu = np.array(damping)
+            candidate = _step(
+                normal, curvature, gradient, theta, lower, upper, mu, still, passes, joint_scale, units.labels
+            )
+        if candidate is None:
             candidate = theta.copy()
             for unit, joints in enumerate(units.joints):
                 if active[unit]:
