@@ -223,13 +223,21 @@ class _Units:
     count: int
     joints: tuple[np.ndarray | slice, ...]
     labels: np.ndarray | None = None  # (D,) each joint's unit (None for one unit)
+    members: np.ndarray | None = None  # (C, D) bool, unit c holds joint j (None for one unit)
 
     @staticmethod
     def of(units: Units) -> _Units:
         if units.count == 1:
             return _Units(1, (slice(None),))
         labels = units.joint_unit.cpu().numpy()
-        return _Units(units.count, tuple(np.flatnonzero(labels == unit) for unit in range(units.count)), labels)
+        members = labels == np.arange(units.count)[:, None]
+        return _Units(units.count, tuple(np.flatnonzero(row) for row in members), labels, members)
+
+    def largest(self, values: np.ndarray) -> list[float]:
+        """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none)."""
+        if self.members is None:
+            return [float(values.max(initial=0.0))]
+        return np.where(self.members, values, 0.0).max(1, initial=0.0).tolist()
 
 
 def _terms(
@@ -448,9 +456,9 @@ def solve_floats(
     iterations, converged, active = 0, [False] * count, [True] * count
     for _ in range(settings.max_iterations):
         bound = held | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
-        projected = np.abs(np.where(bound, 0.0, gradient))
-        for unit, joints in enumerate(units.joints):
-            if active[unit] and (met[unit] or projected[joints].max(initial=0.0) <= settings.gradient_tolerance):
+        projected = units.largest(np.abs(np.where(bound, 0.0, gradient)))
+        for unit in range(count):
+            if active[unit] and (met[unit] or projected[unit] <= settings.gradient_tolerance):
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
@@ -483,40 +491,36 @@ def solve_floats(
         new_cost, new_gradient, new_normal, new_curvature, (new_met, new_squares) = _evaluate(
             tree, arrays, candidate, second, count
         )
-        change = np.abs(candidate - theta)
+        change = units.largest(np.abs(candidate - theta))
         gained = [False] * count  # some tolerance group came closer by more than cost_tolerance of its own
         if judged_units is not None:
             closer = squares - new_squares > settings.cost_tolerance * squares
             gained = (np.bincount(judged_units, weights=closer, minlength=count + 1)[:count] > 0).tolist()
             accepted = np.array([new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False])
             squares = np.where(accepted[judged_units], new_squares, squares)
-        if count > 1:
-            theta, gradient, normal = theta.copy(), gradient.copy(), normal.copy()
-            curvature = None if curvature is None else curvature.copy()
-        for unit, joints in enumerate(units.joints):
+        taken = []  # the units whose part of the step is accepted
+        for unit in range(count):
             if not active[unit]:
                 continue
             accept = new_cost[unit] < cost[unit]
-            tiny_step = change[joints].max(initial=0.0) <= settings.step_tolerance
+            tiny_step = change[unit] <= settings.step_tolerance
             flat = abs(cost[unit] - new_cost[unit]) <= settings.cost_tolerance * cost[unit] and not gained[unit]
             stuck = not accept and damping[unit] >= settings.damping_max
-            if accept and count == 1:
-                theta, gradient, normal, curvature = candidate, new_gradient, new_normal, new_curvature
-            elif accept:
-                block = np.ix_(joints, joints)
-                theta[joints], gradient[joints], normal[block] = (
-                    candidate[joints],
-                    new_gradient[joints],
-                    new_normal[block],
-                )
-                if curvature is not None:
-                    curvature[block] = new_curvature[block]
             if accept:
+                taken.append(unit)
                 cost[unit], met[unit] = new_cost[unit], new_met[unit]
             factor = settings.damping_decrease if accept else settings.damping_increase
             damping[unit] = min(max(damping[unit] * factor, floor), settings.damping_max)
             if tiny_step or flat or stuck:
                 converged[unit], active[unit] = True, False
+        if taken and count == 1:
+            theta, gradient, normal, curvature = candidate, new_gradient, new_normal, new_curvature
+        elif taken:  # the accepted units' joints and their blocks of the (block diagonal) matrices
+            joints = units.members[taken].any(0)
+            block = joints[:, None] & joints
+            theta, gradient = np.where(joints, candidate, theta), np.where(joints, new_gradient, gradient)
+            normal = np.where(block, new_normal, normal)
+            curvature = None if curvature is None else np.where(block, new_curvature, curvature)
         iterations += 1
         if not any(active):
             break
