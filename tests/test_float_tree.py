@@ -1,0 +1,93 @@
+"""The NumPy path's kinematics (``least_squares_floats.FloatTree``) against the tree's own, on every bundled hand,
+a prismatic joint and a free base; its positive definite solve and its step of several units at once."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fingerik_torch import load_hand
+from fingerik_torch.model.tree import KinematicTree
+from fingerik_torch.retarget.free_base import free_base_robot
+from fingerik_torch.solve.least_squares_floats import FloatTree, _cholesky_solve, _step
+
+TEST_HANDS = Path(__file__).resolve().parent / "hands"
+TREES = {
+    "coupled_hand": lambda: load_hand("coupled_hand"),
+    "hand16": lambda: load_hand("hand16"),
+    "inspire_like": lambda: load_hand("inspire_like"),
+    "ability_like": lambda: load_hand("ability_like"),
+    "svh_like": lambda: load_hand("svh_like"),
+    "allegro_like": lambda: load_hand("allegro_like"),
+    "leap_like": lambda: load_hand("leap_like"),
+    "shadow_like": lambda: load_hand("shadow_like"),
+    "shadow_like from the palm": lambda: load_hand("shadow_like", root="palm"),
+    "index": lambda: load_hand("index"),
+    "gripper": lambda: load_hand(TEST_HANDS / "gripper.urdf"),  # a prismatic joint
+    "hand16 on a free base": lambda: KinematicTree(  # three prismatic joints, then three revolute ones
+        free_base_robot(load_hand("hand16").robot), ("palm", "thumb_tip", "index_tip"), None, False, torch.float64
+    ),
+}
+
+
+@pytest.mark.parametrize("name", TREES)
+def test_tips_and_jacobian_equal_the_tree_s(name, generator):
+    tree = TREES[name]()
+    floats = FloatTree.of(tree)
+    lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
+    q = lower + torch.rand(4, tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)
+    with torch.no_grad():
+        tips, jacobian = tree(q), tree.jacobian(q)
+    for sample in range(q.shape[0]):
+        got_tips, got_jacobian = floats.tips_and_jacobian(q[sample].numpy())
+        np.testing.assert_allclose(got_tips, tips[sample].numpy(), rtol=0.0, atol=1e-14)
+        np.testing.assert_allclose(got_jacobian, jacobian[sample].numpy(), rtol=0.0, atol=1e-13)
+
+
+def test_cholesky_solve_refuses_a_matrix_that_is_not_positive_definite(generator):
+    rows = torch.randn(6, 6, generator=generator, dtype=torch.float64).numpy()
+    definite, rhs = rows @ rows.T + np.eye(6), np.arange(6.0)
+    np.testing.assert_allclose(definite @ _cholesky_solve(definite, rhs), rhs, rtol=0.0, atol=1e-12)
+    indefinite = definite - 2.0 * np.abs(np.linalg.eigvalsh(definite)).max() * np.outer(rhs, rhs) / (rhs @ rhs)
+    assert _cholesky_solve(indefinite, rhs) is None
+    assert _cholesky_solve(np.zeros((0, 0)), np.zeros(0)).shape == (0,)
+
+
+def test_one_step_of_every_unit_equals_the_units_own_steps(generator):
+    """Block-diagonal systems (units share no residual group): the step of all units at once (each its own
+    damping and mean diagonal, some joints held, some carried past a bound) equals each unit's own step; with a
+    block that is not positive definite even on Gauss-Newton's matrix it declines (the units then go one by one)."""
+    labels = np.array([0, 1, 0, 2, 1, 1, 2])
+    dof = labels.shape[0]
+    random = torch.randn(3, dof, dof, generator=generator, dtype=torch.float64).numpy()
+    same = labels[:, None] == labels[None, :]
+    normal = (random[0] @ random[0].T + 0.1 * np.eye(dof)) * same
+    curvature = 0.5 * (random[1] + random[1].T) * same
+    gradient = 10.0 * random[2, 0]
+    theta = np.zeros(dof)
+    lower, upper = np.full(dof, -0.05), np.full(dof, 0.05)
+    held = np.zeros(dof, dtype=bool)
+    held[3] = True
+    damping = np.array([1e-3, 1e-1, 1e-2])
+    for joint_scale in (False, True):
+        together = _step(normal, curvature * 1e-3, gradient, theta, lower, upper, damping, held, 4, joint_scale, labels)
+        for unit in range(3):
+            joints = np.flatnonzero(labels == unit)
+            block = np.ix_(joints, joints)
+            alone = _step(
+                normal[block],
+                curvature[block] * 1e-3,
+                gradient[joints],
+                theta[joints],
+                lower[joints],
+                upper[joints],
+                float(damping[unit]),
+                held[joints],
+                4,
+                joint_scale,
+            )
+            np.testing.assert_allclose(together[joints], alone, rtol=0.0, atol=1e-14)
+    assert ((together == lower) | (together == upper)).any()  # a pass put some joint on a bound
+    indefinite = normal - 2.0 * np.abs(np.linalg.eigvalsh(normal)).max() * np.eye(dof) * (labels == 1)
+    assert _step(indefinite, None, gradient, theta, lower, upper, damping, held, 4, False, labels) is None
