@@ -22,11 +22,14 @@ import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .arguments import number
+
+if TYPE_CHECKING:
+    from ..retarget.retargeter import Retargeter
 
 __all__ = ["RetargetInputError", "add_parser", "read_keypoints", "run_retarget"]
 
@@ -104,7 +107,9 @@ def _render(figure: Any) -> np.ndarray:
     return np.asarray(canvas.buffer_rgba())
 
 
-def frames_figure(path: Path, retargeter: Any, human: np.ndarray, theta: np.ndarray, frames: Sequence[int]) -> None:
+def frames_figure(
+    path: Path, retargeter: Retargeter, human: np.ndarray, theta: np.ndarray, frames: Sequence[int]
+) -> None:
     """``path``: the human keypoints ``human`` ``(K, 21, 3)`` (top) above the robot hand at ``theta`` ``(K, D)``
     (bottom), K panels titled with the ``frames`` they are, drawn by ``draw_hand``."""
     import torch

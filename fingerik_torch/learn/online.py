@@ -41,7 +41,7 @@ from .mlp import PaperMLP
 from .rate_rule import SEED_LIMIT, RateSettings, seed_keys
 from .schedule import TargetScheduler
 from .trace import TraceRecorder
-from .update import AutogradUpdate, FusedUpdate
+from .update import AutogradUpdate, FusedUpdate, MaskedStepOptimizer
 
 __all__ = ["OnlineResult", "solve_online"]
 
@@ -181,7 +181,7 @@ def _make_update(
     batched: bool,
     update: str | None,
     options: dict[str, Any],
-    optimizer: Callable[..., torch.optim.Optimizer] | None,
+    optimizer: Callable[..., MaskedStepOptimizer] | None,
 ) -> FusedUpdate | AutogradUpdate:
     """The update part: fused for ``AdaptiveLR`` unless autograd is asked for; autograd for a factory."""
     if {"num_networks", "seed"} & options.keys():
@@ -191,7 +191,7 @@ def _make_update(
     if optimizer is not None and update == "fused":
         raise ValueError("update='fused' runs AdaptiveLR's rule itself; an optimizer factory needs update='autograd'")
     size = len(seeds)
-    factory = optimizer or functools.partial(AdaptiveLR, **options)
+    factory: Callable[..., MaskedStepOptimizer] = optimizer or functools.partial(AdaptiveLR, **options)
     if optimizer is None and update != "autograd":
         AdaptiveLR(net.parameters(), **options)  # the same checks and messages as the reference path
         lr = options.pop("lr", None)
@@ -234,7 +234,7 @@ def solve_online(
     strict: bool = False,
     update: str | None = None,
     optimizer_options: dict[str, Any] | None = None,
-    optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+    optimizer: Callable[..., MaskedStepOptimizer] | None = None,
 ) -> OnlineResult:
     """Solve the targets in turn by online network learning (module docstring).
 

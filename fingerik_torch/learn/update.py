@@ -22,6 +22,7 @@ forward pass and returns every network's current rate ``(B,)`` (0 where none is 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor
@@ -30,7 +31,19 @@ from ..kinematics import fingertip, link_arms, link_rates
 from .mlp import PaperMLP
 from .rate_rule import RateSettings, RateState, XiBlocks, rate_step
 
-__all__ = ["AutogradUpdate", "FusedUpdate"]
+__all__ = ["AutogradUpdate", "FusedUpdate", "MaskedStepOptimizer"]
+
+
+class MaskedStepOptimizer(Protocol):
+    """The optimizer ``AutogradUpdate`` drives (``AdaptiveLR``, or what an optimizer factory builds): a
+    ``torch.optim.Optimizer`` whose ``step(closure, active)`` takes a closure returning ``(loss, errors)`` and,
+    with B networks, the ``(B,)`` bool mask of those that step (None: all)."""
+
+    param_groups: list[dict[str, Any]]
+
+    def zero_grad(self, set_to_none: bool = True) -> None: ...
+
+    def step(self, closure: Callable[[], tuple[Tensor, Tensor]], active: Tensor | None = None) -> object: ...
 
 
 def _networks_last(weight: Tensor, batched: bool) -> Tensor:
@@ -69,20 +82,21 @@ class FusedUpdate:
         self.weights2 = self.w_hidden2[:, 1:]  # w_kj for j >= 1: (N, M, B)
         self.slope1 = None if bool((net.slope_hidden1 == 1).all()) else net.slope_hidden1[:, None]  # (M, 1)
         self.slope2 = None if bool((net.slope_hidden2 == 1).all()) else net.slope_hidden2[:, None]  # (N, 1)
-        like = {"dtype": self.w_output.dtype, "device": self.w_output.device}
+        dtype, device = self.w_output.dtype, self.w_output.device
         m, size = self.w_hidden1.shape[0], self.w_output.shape[-1]
-        ones = torch.ones(size, **like)
-        lengths, coupling = lengths.detach().to(**like), coupling.detach().to(**like)
+        ones = torch.ones(size, dtype=dtype, device=device)
+        lengths = lengths.detach().to(dtype=dtype, device=device)
+        coupling = coupling.detach().to(dtype=dtype, device=device)
         # the rates and arms of kinematics.tip_and_turned_jacobian, networks last: (3, B) and (2, 1, 3, B)
         self.phase_rates = link_rates(coupling).T.contiguous()
         self.link_weights = link_arms(lengths, coupling).permute(2, 1, 0).contiguous()[:, None]
-        self.h1 = torch.ones(m + 1, size, **like)  # (h_0 = 1, h_1..h_M) of the last forward pass
+        self.h1 = torch.ones(m + 1, size, dtype=dtype, device=device)  # (h_0 = 1, h_1..h_M) of the last forward pass
         self.h1_row, self.h1_units = self.h1[None], self.h1[1:]  # (1, M+1, B), (M, B): views
-        self.trig = torch.empty(2, 3, size, **like)  # (cos, sin) of the three link phases
+        self.trig = torch.empty(2, 3, size, dtype=dtype, device=device)  # (cos, sin) of the three link phases
         self.cos, self.sin = self.trig
-        self.turn = torch.tensor([[0.0, 1.0], [-1.0, 0.0]], **like)  # turn @ (e1, e2) = (e2, -e1)
-        self.chain_base = torch.tensor([[1.0], [0.0]], **like)
-        self.chain_slope = torch.tensor([[0.0], [2.0]], **like)
+        self.turn = torch.tensor([[0.0, 1.0], [-1.0, 0.0]], dtype=dtype, device=device)  # turn @ (e1, e2) = (e2, -e1)
+        self.chain_base = torch.tensor([[1.0], [0.0]], dtype=dtype, device=device)
+        self.chain_slope = torch.tensor([[0.0], [2.0]], dtype=dtype, device=device)
         self.settings = settings
         self.state = RateState.zeros((size,), 2, ones)
         if lr is not None:
@@ -165,7 +179,7 @@ class AutogradUpdate:
             returning ``(loss, errors)`` and, with B networks, the ``(B,)`` mask of those that step.
     """
 
-    def __init__(self, net: PaperMLP, lengths: Tensor, coupling: Tensor, optimizer: torch.optim.Optimizer) -> None:
+    def __init__(self, net: PaperMLP, lengths: Tensor, coupling: Tensor, optimizer: MaskedStepOptimizer) -> None:
         self.net, self.lengths, self.coupling, self.optimizer = net, lengths, coupling, optimizer
         self.batched = net.num_networks is not None
         self.size = lengths.shape[0]

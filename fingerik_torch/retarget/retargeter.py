@@ -51,6 +51,7 @@ from ..solve.least_squares import (
     solve_least_squares,
 )
 from ..status import Status
+from .config import DexConfig
 from .frame import HANDS, check_hand_side
 from .free_base import FREE_BASE_JOINTS, free_base_robot
 from .objective import KEYPOINTS, Objective
@@ -136,6 +137,8 @@ class Retargeter(nn.Module):
         full_joint_names: the n moving joints of ``joints``.
         model: the tree over the objective's links.
     """
+
+    config: DexConfig  # the config read, on a retargeter from ``from_dex_config``
 
     def __init__(
         self,

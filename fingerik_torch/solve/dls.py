@@ -22,15 +22,16 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor
 
 from .. import kinematics
 from ..finger import CoupledChain
-from ..model.protocol import KinematicModel, has_closed_forms
+from ..model.protocol import KinematicModel, PlanarClosedForm, has_closed_forms
 from ..result import IKResult, default_tolerance
 from ..status import Status
 from ..workspace.constants import FingerConstants
@@ -119,8 +120,8 @@ def _solve(
     model: KinematicModel,
     planar: bool,
     targets: Tensor,
-    weights: Any,
-    initial: Any,
+    weights: Tensor | None,
+    initial: Tensor | None,
     restarts: int | None,
     settings: DLSSettings,
 ) -> IKResult:
@@ -139,7 +140,7 @@ def _solve(
                 f"weights apply to whole-hand models (targets (..., T, d)); each fingertip of a {type(model).__name__} "
                 "is a target of its own: leave a finger out by not solving it"
             )
-        result = _solve_planar(model, targets, initial, restarts, settings)
+        result = _solve_planar(cast(PlanarClosedForm, model), targets, initial, restarts, settings)
     return result
 
 
@@ -149,7 +150,7 @@ def _tolerance(settings: DLSSettings, dtype: torch.dtype | None, extent: float |
     return default_tolerance(dtype or torch.float64, extent)
 
 
-def _planar_extent(finger: Any) -> float | None:
+def _planar_extent(finger: PlanarClosedForm) -> float | None:
     """The farthest the finger's tip reaches from its base (r_max), for the default tolerance."""
     if isinstance(finger, CoupledChain):
         return float(FingerConstants.of(finger.lengths, finger.coupling).r_max.max())
@@ -158,7 +159,7 @@ def _planar_extent(finger: Any) -> float | None:
 
 
 # the paper's planar fingers -----------------------------------------------------------------------
-def _limits(finger: Any, like: Tensor) -> tuple[Tensor, Tensor]:
+def _limits(finger: PlanarClosedForm, like: Tensor) -> tuple[Tensor, Tensor]:
     limits = limits_in(finger.limits, like.dtype).reshape(*finger.event_shape, 2)  # (*fingers, 2, lo/hi), inwards
     return limits[..., 0], limits[..., 1]
 
@@ -167,7 +168,7 @@ def _project(theta: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
     return torch.minimum(torch.maximum(theta, lower), upper)
 
 
-def default_initial(finger: Any, targets: Tensor) -> Tensor:
+def default_initial(finger: PlanarClosedForm, targets: Tensor) -> Tensor:
     """A posture ``(..., 2)`` that points the fingertip along each target's direction.
 
     theta2 is the middle of its limits where they are finite, else theta2* / 2 where the finger
@@ -187,6 +188,10 @@ def default_initial(finger: Any, targets: Tensor) -> Tensor:
     turn = torch.atan2(targets[..., 1], targets[..., 0]) - torch.atan2(tip[..., 1], tip[..., 0])
     theta1 = torch.atan2(torch.sin(turn), torch.cos(turn))  # wrapped to [-pi, pi]
     return _project(torch.stack((theta1, theta2), dim=-1), lower, upper)
+
+
+_PlanarKinematics = Callable[[Tensor], tuple[Tensor, Tensor]]
+"""theta ``(..., 2)`` -> the tip ``(..., 2)`` and M = R^T J ``(..., 2, 2)`` (``_planar_kinematics``)."""
 
 
 def _damped_step(
@@ -210,7 +215,7 @@ def _damped_step(
     return torch.where(held, 0.0, torch.where(held.any(-1, keepdim=True), own, step))
 
 
-def _planar_kinematics(finger: Any, like: Tensor) -> Any:
+def _planar_kinematics(finger: PlanarClosedForm, like: Tensor) -> _PlanarKinematics:
     """``theta -> (tip (..., 2), M (..., 2, 2))`` with J = R M, R the quarter turn
     (``kinematics.tip_and_turned_jacobian``): J^T J = M^T M and J^T r = M^T R^T r, so the loop never needs
     J itself. For a ``CoupledChain`` M comes from its cached rates and arms (``FingerConstants``): seven ops
@@ -231,13 +236,13 @@ def _planar_kinematics(finger: Any, like: Tensor) -> Any:
     return evaluate
 
 
-def _reachable(finger: Any, targets: Tensor) -> Tensor | None:
+def _reachable(finger: PlanarClosedForm, targets: Tensor) -> Tensor | None:
     """``finger.is_reachable(targets)`` (the workspace inside the joint limits), or None where it has none."""
     return finger.is_reachable(targets) if hasattr(finger, "is_reachable") else None
 
 
 def _solve_planar(
-    finger: Any, targets: Tensor, initial: Tensor | None, restarts: int, settings: DLSSettings
+    finger: PlanarClosedForm, targets: Tensor, initial: Tensor | None, restarts: int, settings: DLSSettings
 ) -> IKResult:
     targets = finger.check_targets(targets)
     tolerance = _tolerance(settings, targets.dtype, _planar_extent(finger))
@@ -250,9 +255,10 @@ def _solve_planar(
             )
         initial = initial.detach().to(targets.dtype)
     detached = targets.detach()
-    few = isinstance(finger, CoupledChain) and targets.numel() <= 2 * SCALAR_MAX_TARGETS
-    if few:  # a few targets on floats; restarts, where one is needed, by the batched loop
-        theta, error, iterations, status = _solve_floats(finger, detached, initial, settings, tolerance)
+    chain = finger if isinstance(finger, CoupledChain) and targets.numel() <= 2 * SCALAR_MAX_TARGETS else None
+    few = chain is not None
+    if chain is not None:  # a few targets on floats; restarts, where one is needed, by the batched loop
+        theta, error, iterations, status = _solve_floats(chain, detached, initial, settings, tolerance)
     restart = (
         few
         and restarts > 1
@@ -277,7 +283,10 @@ def _solve_floats(
         for floats, (singular, _, _), lim in zip(constants.fingers, constants.reach_floats, limits, strict=True)
     ]
     starts = [None] * (targets.numel() // 2) if initial is None else initial.reshape(-1, 2).tolist()
-    thetas, errors, counts, statuses = [], [], [], []
+    thetas: list[float] = []
+    errors: list[float] = []
+    counts: list[int] = []
+    statuses: list[Status] = []
     for index, ((x, y), start) in enumerate(zip(targets.reshape(-1, 2).tolist(), starts, strict=True)):
         model = fingers[index % len(fingers)]
         if not (math.isfinite(x) and math.isfinite(y)):
@@ -326,7 +335,12 @@ def _float_errors(fingers: list[PlanarFloats], theta: Tensor, targets: Tensor, e
 
 
 def _solve_batched(
-    finger: Any, targets: Tensor, initial: Tensor | None, restarts: int, settings: DLSSettings, tolerance: float
+    finger: PlanarClosedForm,
+    targets: Tensor,
+    initial: Tensor | None,
+    restarts: int,
+    settings: DLSSettings,
+    tolerance: float,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """theta, error, iterations and status of detached targets, by the batched loop (``_PlanarRun``)."""
     with torch.no_grad():
@@ -335,10 +349,12 @@ def _solve_batched(
         goal = torch.where(valid[..., None], goal, 0.0)
         lower, upper = _limits(finger, goal)
         bounded = bool(lower.isfinite().any() | upper.isfinite().any())
-        default = default_initial(finger, goal) if initial is None or not bool(initial.isfinite().all()) else None
-        start = default if initial is None else _project(initial, lower, upper)
-        if default is not None and initial is not None:
-            start = torch.where(initial.isfinite().all(-1, keepdim=True), start, default)
+        if initial is None:
+            start = default_initial(finger, goal)
+        else:
+            start = _project(initial, lower, upper)
+            if not bool(initial.isfinite().all()):
+                start = torch.where(initial.isfinite().all(-1, keepdim=True), start, default_initial(finger, goal))
         start = torch.where(valid[..., None], start, _project(torch.zeros_like(start), lower, upper))
         kinematics = _planar_kinematics(finger, goal)
         run = _PlanarRun(kinematics, goal, lower, upper, bounded, settings, tolerance, valid)
@@ -375,7 +391,7 @@ class _PlanarRun:
     """The Levenberg-Marquardt loop of the planar fingers from a start ``(..., 2)`` inside the limits;
     returns theta, error, iterations and stalled."""
 
-    kinematics: Any
+    kinematics: _PlanarKinematics
     goal: Tensor
     lower: Tensor
     upper: Tensor

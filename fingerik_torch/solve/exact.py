@@ -309,8 +309,8 @@ class StretchTable:
         cells = self.cells.view(self.fingers, -1, 5).tolist()
         rows = zip(constants.fingers, constants.reach_floats, pieces, radial, weights, cells, strict=True)
         return tuple(
-            ExactFloats(finger, *reach, piece, tolerance, tuple(weight), tuple(map(tuple, cell_rows)))
-            for finger, reach, piece, tolerance, weight, cell_rows in rows
+            ExactFloats(finger, singular, r_min, r_max, piece, tolerance, tuple(weight), tuple(map(tuple, cell_rows)))
+            for finger, (singular, r_min, r_max), piece, tolerance, weight, cell_rows in rows
         )
 
     def branches(self, limits: tuple[float, ...]) -> Branches | None:
@@ -569,8 +569,7 @@ class _Batch:
         """The batch of ``targets`` ``(..., F, 2)`` (``(..., 2)`` for one finger), its result tensors empty."""
         table = stretch_table(finger)
         rows = targets.reshape(-1, table.fingers, 2)  # (M, F, 2)
-        like = {"dtype": targets.dtype, "device": targets.device}
-        shape, device = rows.shape[:-1], targets.device
+        shape, dtype, device = rows.shape[:-1], targets.dtype, targets.device
         return _Batch(
             table=table,
             branches=table.branches(tuple(finger.limits.reshape(-1).tolist())),
@@ -579,8 +578,8 @@ class _Batch:
             tolerance=default_tolerance(targets.dtype) if settings.tolerance is None else settings.tolerance,
             max_iterations=settings.max_iterations,
             theta=torch.empty_like(rows),
-            joints=torch.empty((*shape, 3), **like),
-            error=torch.empty(shape, **like),
+            joints=torch.empty((*shape, 3), dtype=dtype, device=device),
+            error=torch.empty(shape, dtype=dtype, device=device),
             iterations=torch.empty(shape, dtype=torch.int32, device=device),
             status=torch.empty(shape, dtype=torch.int8, device=device),
         )
@@ -637,7 +636,8 @@ def _returned_fingertip(batch: _Batch, solution: _Chunk, theta: Tensor) -> tuple
         return cos1 * solution.g_x - sin1 * solution.g_y, sin1 * solution.g_x + cos1 * solution.g_y
     geometry = batch.table.geometry
     returned = theta.permute(1, 2, 0).to(torch.float64)  # (F, n, 2), as returned
-    return kinematics.fingertip(returned, geometry.lengths, geometry.coupling).unbind(-1)
+    tip_x, tip_y = kinematics.fingertip(returned, geometry.lengths, geometry.coupling).unbind(-1)
+    return tip_x, tip_y
 
 
 def _status_codes(failed: Tensor, solution: _Chunk, out: Tensor) -> None:

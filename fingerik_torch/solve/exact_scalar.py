@@ -176,25 +176,26 @@ class ExactFloats:
             g_x, g_y = self.finger.proximal_frame_tip(theta2)
         nudged = x + _TINY
         theta1 = math.atan2(y * g_x - nudged * g_y + 0.0, nudged * g_x + y * g_y)
-        if self.limits is None:
+        limits = self.limits
+        if limits is None:
             return theta1, theta2, g_x, g_y, distance != reach, iterations
-        (lower1, upper1), (lower2, upper2) = self.limits.theta1, self.limits.theta2
+        (lower1, upper1), (lower2, upper2) = limits.theta1, limits.theta2
         if distance == reach:  # the branch's theta2, or its mirror (``exact._within_limits``)
             turned, gap = _into_arc(theta1, lower1, upper1)
             if lower2 - _slack(lower2) <= theta2 <= upper2 + _slack(upper2) and gap == 0.0:
-                return turned, self.along_the_limit(turned, theta2, x, y), g_x, g_y, False, iterations
+                return turned, self.along_the_limit(limits, turned, theta2, x, y), g_x, g_y, False, iterations
             mirror = math.atan2(y * g_x + nudged * g_y + 0.0, nudged * g_x - y * g_y)
             turned, gap = _into_arc(mirror, lower1, upper1)
             if lower2 - _slack(lower2) <= -theta2 <= upper2 + _slack(upper2) and gap == 0.0:
-                return turned, self.along_the_limit(turned, -theta2, x, y), g_x, g_y, False, iterations
-        theta1, theta2, outside, extra = self.resolve(x, y, reach, max_iterations)
+                return turned, self.along_the_limit(limits, turned, -theta2, x, y), g_x, g_y, False, iterations
+        theta1, theta2, outside, extra = self.resolve(limits, x, y, reach, max_iterations)
         return theta1, theta2, g_x, g_y, outside, iterations + extra
 
-    def along_the_limit(self, theta1: float, theta2: float, x: float, y: float) -> float:
+    def along_the_limit(self, limits: LimitFloats, theta1: float, theta2: float, x: float, y: float) -> float:
         """theta2 inside its limits, after ``workspace.limits.along_the_limit``'s step where theta1 is on a limit."""
-        lower2, upper2 = self.limits.theta2
+        lower2, upper2 = limits.theta2
         theta2 = min(max(theta2, lower2), upper2)
-        if theta1 not in self.limits.theta1:
+        if theta1 not in limits.theta1:
             return theta2
         tip_x, tip_y, (_, column_x, _, column_y) = self.finger.tip_and_jacobian(theta1, theta2)
         step = _divide((tip_x - x) * column_x + (tip_y - y) * column_y, column_x * column_x + column_y * column_y)
@@ -238,18 +239,22 @@ class ExactFloats:
             settled = upper - lower <= resolution
         return min(max(theta2, start), end), iterations
 
-    def distance_to_arc(self, theta2: float, x: float, y: float, distance: float) -> tuple[float, float]:
+    def distance_to_arc(
+        self, limits: LimitFloats, theta2: float, x: float, y: float, distance: float
+    ) -> tuple[float, float]:
         """``workspace.limits._distance_to_arc``: the squared distance to the arc at theta2, and its theta1."""
         g_x, g_y = self.finger.proximal_frame_tip(theta2)
-        turned, gap = _into_arc(_turn(x, y, g_x, g_y), *self.limits.theta1, snap=False)
+        lower1, upper1 = limits.theta1
+        turned, gap = _into_arc(_turn(x, y, g_x, g_y), lower1, upper1, snap=False)
         radius = math.sqrt(g_x * g_x + g_y * g_y)
         half = math.sin(0.5 * gap)
         return (radius - distance) ** 2 + 4.0 * radius * distance * half * half, turned
 
-    def resolve(self, x: float, y: float, distance: float, max_iterations: int) -> tuple[float, float, bool, int]:
+    def resolve(
+        self, limits: LimitFloats, x: float, y: float, distance: float, max_iterations: int
+    ) -> tuple[float, float, bool, int]:
         """``workspace.limits.resolve``: theta1, theta2, whether the target lies outside the limited workspace,
         and the iterations."""
-        limits = self.limits
         lower1, upper1 = limits.theta1
         slack = _RADIAL_ULPS * _EPS * self.r_max
         iterations = 0
@@ -260,16 +265,16 @@ class ExactFloats:
             iterations += taken
             turned, gap = _into_arc(_turn(x, y, *self.finger.proximal_frame_tip(root)), lower1, upper1)
             if gap == 0.0:
-                return turned, self.along_the_limit(turned, root, x, y), False, iterations
-        return (*self.nearest(x, y, distance), True, iterations)
+                return turned, self.along_the_limit(limits, turned, root, x, y), False, iterations
+        return (*self.nearest(limits, x, y, distance), True, iterations)
 
-    def edge_minimum(self, edge: float, x: float, y: float) -> tuple[float, float]:
+    def edge_minimum(self, limits: LimitFloats, edge: float, x: float, y: float) -> tuple[float, float]:
         """``workspace.limits._edge_minimum`` for one target: theta2 and h(theta2) along theta1 = ``edge``."""
         finger = self.finger
         l1, l2, l3, rate = finger.l1, finger.l2, finger.l3, finger.rate
         cos_edge, sin_edge = math.cos(edge), math.sin(edge)
         target_x, target_y = x * cos_edge + y * sin_edge, y * cos_edge - x * sin_edge
-        lower2, upper2 = self.limits.theta2
+        lower2, upper2 = limits.theta2
         grid = [lower2 + (upper2 - lower2) * (k / NEAREST_SAMPLES) for k in range(NEAREST_SAMPLES + 1)]
 
         def squared(t: float) -> float:
@@ -305,25 +310,24 @@ class ExactFloats:
         value, t = min(found, key=lambda item: item[0])
         return t, value
 
-    def nearest(self, x: float, y: float, distance: float) -> tuple[float, float]:
+    def nearest(self, limits: LimitFloats, x: float, y: float, distance: float) -> tuple[float, float]:
         """``workspace.limits._nearest`` for one target: theta1, theta2 of the nearest point of the workspace."""
-        limits = self.limits
         lower1, upper1 = limits.theta1
         candidates = [end for piece in limits.pieces for end in piece[:2]]
         candidates = candidates[::2] + candidates[1::2]  # the starts, then the ends (the batched order)
         value, theta1, theta2 = math.inf, 0.0, 0.0
         for end in candidates:
-            squared, turned = self.distance_to_arc(end, x, y, distance)
+            squared, turned = self.distance_to_arc(limits, end, x, y, distance)
             if squared < value:
                 value, theta1, theta2 = squared, turned, end
         reach_low, reach_high, angle_low, angle_high = limits.extremes
         if upper1 - lower1 >= _TURN:
             if not reach_low <= distance <= reach_high:  # theta1 free: the extreme of abs(g) nearest to r
                 theta2 = angle_low if distance < reach_low else angle_high
-                theta1 = self.distance_to_arc(theta2, x, y, distance)[1]
+                theta1 = self.distance_to_arc(limits, theta2, x, y, distance)[1]
             return theta1, theta2
         for edge in (lower1, upper1):
-            angle, squared = self.edge_minimum(edge, x, y)
+            angle, squared = self.edge_minimum(limits, edge, x, y)
             if squared < value:
                 value, theta1, theta2 = squared, edge, angle
         return theta1, theta2
@@ -337,7 +341,11 @@ def solve_exact_floats(
     dtype = targets.dtype
     exact_output = dtype == torch.float64 and all(item.limits is None for item in fingers)  # as in _solve_batch
     couplings = _round([item.finger.coupling for item in fingers], dtype)
-    thetas, joints, errors, counts, statuses = [], [], [], [], []
+    thetas: list[float] = []
+    joints: list[float] = []
+    errors: list[float] = []
+    counts: list[int] = []
+    statuses: list[Status] = []
     for index, (x, y) in enumerate(targets.reshape(-1, 2).tolist()):
         model = fingers[index % len(fingers)]
         valid = math.isfinite(x) and math.isfinite(y)

@@ -62,11 +62,11 @@ class FingerConstants:
         key = (*values, tuple(coupling.shape), str(lengths.device))
         found = _cache.get(key)
         if found is None:
-            options = {"dtype": torch.float64, "device": lengths.device}
+            device = lengths.device
             with torch._C._DisableFuncTorch():
                 found = FingerConstants._build(
-                    torch.tensor(values[0], **options).view(*coupling.shape, 3),
-                    torch.tensor(values[1], **options).view(coupling.shape),
+                    torch.tensor(values[0], dtype=torch.float64, device=device).view(*coupling.shape, 3),
+                    torch.tensor(values[1], dtype=torch.float64, device=device).view(coupling.shape),
                 )
             if len(_cache) >= _CACHE_SIZE:
                 _cache.pop(next(iter(_cache)))
