@@ -35,9 +35,9 @@ __all__ = ["AutogradUpdate", "FusedUpdate", "MaskedStepOptimizer"]
 
 
 class MaskedStepOptimizer(Protocol):
-    """The optimizer ``AutogradUpdate`` drives (``AdaptiveLR``, or what an optimizer factory builds): a
-    ``torch.optim.Optimizer`` whose ``step(closure, active)`` takes a closure returning ``(loss, errors)`` and,
-    with B networks, the ``(B,)`` bool mask of those that step (None: all)."""
+    """The optimizer ``AutogradUpdate`` drives (``AdaptiveLR``, or what an optimizer factory builds): one whose
+    ``step(closure, active)`` takes a closure returning ``(loss, errors)`` and, with B networks, the ``(B,)``
+    bool mask of those that step (None: all)."""
 
     param_groups: list[dict[str, Any]]
 
