@@ -326,7 +326,7 @@ def test_learnable_scaling_and_coupling_get_gradients(hand):
         assert parameter.grad[index].item() == pytest.approx((up - down) / (2 * step), rel=1e-3, abs=1e-6)
 
 
-def test_forward_mode_and_offline_smoothing_gradients_are_refused(hand):
+def test_forward_mode_is_refused(hand):
     _, keypoints = _motion(hand, 2)
     retargeter = _vector(hand)
     with pytest.raises(NotImplementedError, match="forward-mode"):
@@ -334,8 +334,6 @@ def test_forward_mode_and_offline_smoothing_gradients_are_refused(hand):
     with torch.autograd.forward_ad.dual_level(), pytest.raises(NotImplementedError, match="forward-mode"):
         dual = torch.autograd.forward_ad.make_dual(keypoints, torch.ones_like(keypoints))
         retargeter.retarget(dual)
-    with pytest.raises(NotImplementedError, match="offline"):
-        retargeter.retarget(keypoints.clone().requires_grad_(True), causal=False)
 
 
 def test_float_path_equals_the_batched_path(hand, monkeypatch):

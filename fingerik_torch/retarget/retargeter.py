@@ -51,6 +51,7 @@ from ..solve.least_squares import (
     solve_least_squares,
 )
 from ..status import Status
+from . import banded, offline
 from .frame import HANDS, check_hand_side
 from .free_base import FREE_BASE_JOINTS, free_base_robot
 from .objective import KEYPOINTS, Objective
@@ -282,9 +283,10 @@ class Retargeter(nn.Module):
             terms.append(JointResidual(toward, self.regularization * valid.to(human.dtype)))
         return terms
 
-    def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
-        """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
-        theta = solution.theta.detach().requires_grad_(True)
+    def _cost_derivatives(self, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
+        """The gradient ``(N, D)`` of the frames' costs at ``theta`` ``(N, D)`` (with its graph to the keypoints
+        and parameters) and their exact Hessian ``(N, D, D)`` (detached)."""
+        theta = theta.detach().requires_grad_(True)
         with torch.enable_grad():
             cost = problem_cost(terms, self.model(theta), theta).sum()
             gradient = torch.autograd.grad(cost, theta, create_graph=True)[0]  # (N, D)
@@ -293,6 +295,12 @@ class Retargeter(nn.Module):
                 for j in range(self.dof)
             ]
         hessian = torch.stack([torch.zeros_like(theta) if row is None else row for row in rows], 1).detach()
+        return gradient, hessian
+
+    def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
+        """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
+        gradient, hessian = self._cost_derivatives(terms, solution.theta)
+        theta = solution.theta
         free = (~solution.held & keep[:, None]).to(theta.dtype)  # (N, D)
         system = hessian * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
         rtol = torch.finfo(theta.dtype).eps ** 0.5
@@ -300,6 +308,28 @@ class Retargeter(nn.Module):
 
         def adjoint(upstream: Tensor) -> Tensor:
             return -(inverse @ upstream[..., None])[..., 0]
+
+        return attach_solution(gradient, solution.theta.detach(), adjoint)
+
+    def _attach_smoothed(
+        self, terms: list[Term], solution: LeastSquaresSolution, start: Tensor, valid: Tensor
+    ) -> Tensor:
+        """``solution.theta`` of the smoothed sequences with the implicit gradient: the same as ``_attach`` with
+        each sequence's Hessian (block tridiagonal, ``banded``) in place of the frames' own; a sequence that
+        did not converge gets none."""
+        count, frames = valid.shape
+        shape = (count, frames, self.dof)
+        gradient, hessian = self._cost_derivatives(terms, solution.theta)
+        theta = solution.theta.view(shape)
+        limits = self.limits.to(theta.dtype)
+        total = gradient.detach().view(shape) + self._temporal_gradient(theta, start)
+        held = self.held | ((theta <= limits[:, 0]) & (total >= 0)) | ((theta >= limits[:, 1]) & (total <= 0))
+        converged = solution.converged.view(count, frames).all(1)
+        free = (~held & converged[:, None, None]).to(theta.dtype)
+        system = self._sequence_system(hessian.view(*shape, self.dof), free, None)
+
+        def adjoint(upstream: Tensor) -> Tensor:
+            return -(system.solve(upstream.view(shape) * free) * free).flatten(0, 1)
 
         return attach_solution(gradient, solution.theta.detach(), adjoint)
 
@@ -345,18 +375,14 @@ class Retargeter(nn.Module):
         flat_state = None if state is None else torch.stack(states, 1).flatten(0, 1)
         ok = valid.flatten()
         human = torch.where(ok[:, None, None], keypoints.flatten(0, 1), 0.0)
-        initial = start[:, None].expand(count, frames, self.dof).flatten(0, 1)
         terms = self.objective.terms(human, ok, flat_state)
-        solution = self._solve(terms, initial)
+        solution = self._coarse_to_fine(terms, start, valid)
         if self.regularization > 0.0:
-            if gradient:
-                raise NotImplementedError(
-                    "gradients of offline retargeting with regularization > 0 are not supported; use causal=True "
-                    "or regularization=0"
-                )
             solution = self._smooth(terms, solution, start, valid)
+            theta = self._attach_smoothed(terms, solution, start, valid) if gradient else solution.theta
+        else:
+            theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
         converged = solution.converged.view(count, frames)
-        theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
         theta = theta.view(count, frames, self.dof)
         # an invalid frame holds the last valid frame's joints (the initial ones before the first)
         index = torch.arange(frames, device=valid.device).expand(count, frames)
@@ -367,28 +393,127 @@ class Retargeter(nn.Module):
         status = torch.where(valid, status, Status.INVALID).to(torch.int8)
         return theta, solution.cost.view(count, frames), status, solution.iterations.view(count, frames)
 
+    def _coarse_to_fine(self, terms: list[Term], start: Tensor, valid: Tensor) -> LeastSquaresSolution:
+        """The independent frames' solutions ``(S F, ...)``, level by level (``offline``): each level's frames
+        start from the interpolation of the frames solved before them."""
+        count, frames = valid.shape
+        dtype, device = start.dtype, start.device
+        theta = start[:, None].expand(count, frames, self.dof).clone()
+        known = torch.zeros(count, frames, dtype=torch.bool, device=device)
+        total = count * frames
+        solution = LeastSquaresSolution(
+            theta.view(total, self.dof).clone(),
+            torch.zeros(total, dtype=dtype, device=device),
+            torch.zeros(total, dtype=torch.int32, device=device),
+            torch.zeros(total, dtype=torch.bool, device=device),
+            torch.zeros(total, self.dof, dtype=torch.bool, device=device),
+        )
+        sequences = torch.arange(count, device=device)[:, None] * frames
+        for level in offline.levels(frames, device):
+            guess = offline.interpolate_known(theta, known, start)[:, level]  # (S, k, D)
+            index = (sequences + level).flatten()
+            part = self._solve([term.select(index) for term in terms], guess.flatten(0, 1))
+            for name in ("theta", "cost", "iterations", "converged", "held"):
+                getattr(solution, name).index_copy_(0, index, getattr(part, name))
+            theta[:, level] = part.theta.view(count, -1, self.dof)
+            known[:, level] = valid[:, level]
+        return solution
+
     def _smooth(
         self, terms: list[Term], solution: LeastSquaresSolution, start: Tensor, valid: Tensor
     ) -> LeastSquaresSolution:
-        """Block-Jacobi sweeps of the temporal term over each sequence, from the independent frames' joints."""
+        """Each sequence's cost (the frames' costs and the temporal term) minimized from the independent frames'
+        ``solution`` by projected damped Newton steps on its block-tridiagonal Hessian (module docstring)."""
+        settings = self.settings
         count, frames = valid.shape
-        iterations = solution.iterations
-        for _ in range(MAX_SWEEPS):
-            theta = solution.theta.view(count, frames, self.dof)
-            before = torch.cat((start[:, None], theta[:, :-1]), 1)  # the first frame pulls toward the initial
-            after = torch.cat((theta[:, 1:], theta[:, -1:]), 1)
-            last = torch.zeros(count, frames, 1, dtype=torch.bool, device=theta.device)
-            last[:, -1] = True
-            toward = torch.where(last, before, 0.5 * (before + after)).flatten(0, 1)
-            weight = torch.where(last[..., 0], 1.0, 2.0).flatten() * self.regularization
-            smoothed = self._solve([*terms, JointResidual(toward, weight)], solution.theta)
-            iterations = iterations + smoothed.iterations
-            moved = float((smoothed.theta - solution.theta).abs().amax()) if smoothed.theta.numel() else 0.0
-            solution = smoothed
-            if moved <= SWEEP_TOLERANCE:
+        shape = (count, frames, self.dof)
+        theta = solution.theta.view(shape).clone()
+        limits = self.limits.to(theta.dtype)
+        lower, upper = limits[:, 0], limits[:, 1]
+        sequences = torch.arange(count * frames, device=theta.device).view(count, frames)
+        energy = self._sequence_cost(terms, theta, start).sum(-1)  # (S,)
+        damping = torch.full_like(energy, settings.damping)
+        floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
+        steps = torch.zeros(count, dtype=torch.int32, device=theta.device)
+        converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
+        active = torch.ones(count, dtype=torch.bool, device=theta.device)
+        held = solution.held.view(shape).clone()
+        for _ in range(settings.max_iterations):
+            going = active.nonzero()[:, 0]
+            if going.numel() == 0:
                 break
-        solution.iterations = iterations
-        return solution
+            index = sequences[going].flatten()
+            chosen = [term.select(index) for term in terms]
+            current = theta[going]
+            gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1))
+            gradient = gradient.detach().view(current.shape) + self._temporal_gradient(current, start[going])
+            bound = self.held | ((current <= lower) & (gradient > 0)) | ((current >= upper) & (gradient < 0))
+            held[going] = bound
+            small = torch.where(bound, 0.0, gradient).abs().amax((1, 2)) <= settings.gradient_tolerance
+            free = (~bound).to(theta.dtype)
+            before, mu = energy[going], damping[going]
+            accept = torch.zeros_like(small)
+            candidate, new_energy = current, before
+            while True:  # the Hessian is kept: more damping until the step is taken or mu reaches its cap
+                trying = ~accept & ~small & (mu <= settings.damping_max)
+                if not bool(trying.any()):
+                    break
+                system = self._sequence_system(hessian.view(*current.shape, self.dof), free, mu)
+                moved = torch.minimum(torch.maximum(current + system.solve(-gradient * free), lower), upper)
+                moved_energy = self._sequence_cost(chosen, moved, start[going]).sum(-1)
+                better = trying & system.definite & (moved_energy < before)
+                candidate = torch.where(better[:, None, None], moved, candidate)
+                new_energy = torch.where(better, moved_energy, new_energy)
+                accept |= better
+                mu = torch.where(trying & ~better, mu * settings.damping_increase, mu)
+            theta[going] = candidate
+            energy[going] = new_energy
+            flat = accept & ((before - new_energy) <= settings.cost_tolerance * before)
+            tiny = accept & ((candidate - current).abs().amax((1, 2)) <= settings.step_tolerance)
+            damping[going] = (mu * settings.damping_decrease).clamp(floor, settings.damping_max)
+            steps[going] += (~small).to(torch.int32)
+            done = small | flat | tiny | ~accept  # not accepted: mu reached its cap, a minimum to rounding
+            converged[going] = done
+            active[going] = ~done
+        cost = self._sequence_cost(terms, theta, start)
+        return LeastSquaresSolution(
+            theta.flatten(0, 1),
+            cost.flatten(),
+            (solution.iterations.view(count, frames) + steps[:, None]).flatten(),
+            converged[:, None].expand(count, frames).flatten(),
+            held.flatten(0, 1),
+        )
+
+    def _sequence_cost(self, terms: list[Term], theta: Tensor, start: Tensor) -> Tensor:
+        """``(S, F)`` each frame's cost at ``theta`` ``(S, F, D)`` plus regularization * |q_f - q_{f-1}|^2
+        (q_{-1} = ``start`` ``(S, D)``): a sequence's cost is their sum."""
+        flat = theta.flatten(0, 1)
+        data = problem_cost(terms, self.model(flat), flat).view(theta.shape[:2])
+        step = theta - torch.cat((start[:, None], theta[:, :-1]), 1)
+        return data + self.regularization * step.square().sum(-1)
+
+    def _temporal_gradient(self, theta: Tensor, start: Tensor) -> Tensor:
+        """``(S, F, D)`` the gradient of regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} = ``start``) at ``theta``."""
+        step = theta - torch.cat((start[:, None], theta[:, :-1]), 1)  # q_f - q_{f-1}
+        ahead = torch.cat((step[:, 1:], torch.zeros_like(step[:, :1])), 1)  # q_{f+1} - q_f, 0 after the last
+        return 2.0 * self.regularization * (step - ahead)
+
+    def _sequence_system(self, hessian: Tensor, free: Tensor, damping: Tensor | None) -> banded.BlockTridiagonal:
+        """The factored Hessian of each sequence's cost from the frames' Hessians ``(S, F, D, D)`` and the temporal
+        term's, on the ``free`` ``(S, F, D)`` joints (the identity on the others), with ``damping`` ``(S,)`` mu
+        times the mean diagonal over the free joints added (None: none)."""
+        frames = free.shape[1]
+        edges = torch.full((frames,), 2.0, dtype=free.dtype, device=free.device)
+        edges[-1] = 1.0  # the temporal terms that hold frame f: to f - 1 (or the initial) and to f + 1
+        weight = 2.0 * self.regularization
+        diagonal = hessian * (free[..., :, None] * free[..., None, :])
+        shift = weight * edges[:, None]
+        if damping is not None:
+            mean = ((diagonal.diagonal(dim1=-2, dim2=-1) + shift) * free).sum((1, 2)) / free.sum((1, 2)).clamp_min(1)
+            shift = shift + (damping * mean)[:, None, None]
+        diagonal = diagonal + torch.diag_embed(free * shift + (1.0 - free))
+        coupling = -weight * free[:, :-1] * free[:, 1:]
+        return banded.BlockTridiagonal.factor(diagonal, coupling)
 
     def _filter(self, theta: Tensor, filtered: Tensor | None) -> Tensor:
         """The low-pass filter over the frames of ``theta`` ``(S, F, D)``, from ``filtered`` ``(S, D)`` (None: the
