@@ -7,11 +7,16 @@ axes are independent sequences, solved together.
 
 * causal (``causal=True``, and ``step`` one frame at a time): frame f starts from frame f - 1's solution
   and its temporal term pulls toward it (dex-retargeting's semantics, batched over the sequences);
-* offline (``causal=False``): every frame of every sequence at once. With regularization 0 the frames
-  are independent; otherwise the temporal term couples each frame to both neighbours,
-  regularization * sum_f |q_f - q_{f-1}|^2, solved by block-Jacobi sweeps (each sweep one batched solve
-  of every frame toward the mean of its neighbours' current joints) until no joint moves by more than
-  ``SWEEP_TOLERANCE`` (at most ``MAX_SWEEPS`` sweeps).
+* offline (``causal=False``): every frame of every sequence at once, coarse to fine (``offline``: every
+  16th frame first, from the initial joints, then the frames between, each started from the
+  interpolation of those solved before it). With regularization 0 the frames are independent; otherwise
+  the temporal term couples each frame to both neighbours and each sequence's cost,
+  sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
+  from the independent frames' joints by damped projected Newton steps on its exact Hessian, block
+  tridiagonal over the frames (``banded``): joints on a bound whose descent points outward are held, a
+  step is projected onto the limits and taken where it lowers the sequence's cost, the damping grows
+  (on the same Hessian) until it does; a sequence stops on the solver's tolerances
+  (``LeastSquaresSettings``: cost change, projected gradient, step, damping cap).
 
 A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
@@ -26,7 +31,9 @@ vanishes, G(theta*, x) = 0 on the free joints (those not on an active bound), so
 with the exact Hessian of the cost (second derivatives of the kinematics included, by autograd:
 the residuals do not vanish at a retargeting minimum); held joints get none. In causal mode the
 previous solution enters the temporal term, so the gradient also flows back through earlier frames.
-Offline with regularization > 0 (the sweeps' fixed point) gives no gradient and says so.
+Offline with regularization > 0 the same holds for each sequence's cost, with its block-tridiagonal
+Hessian (``banded``) in place of the frames' own: the gradient of a frame's joints reaches every frame's
+keypoints of the sequence; a sequence that did not converge gets none.
 """
 
 from __future__ import annotations
@@ -58,9 +65,6 @@ from .objective import KEYPOINTS, Objective
 
 __all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
 
-SWEEP_TOLERANCE = 1e-6
-"""Radians: offline smoothing stops when no joint of any frame moves by more than this in a sweep."""
-MAX_SWEEPS = 20
 TRANSFORMS_REFUSED = (
     "torch.func transforms (jacrev, jacfwd, jvp, grad, vmap) of retargeted joints are not supported: forward-mode "
     "derivatives are refused, and the implicit gradient is taken in reverse mode with torch.autograd (backward, "
@@ -78,7 +82,8 @@ class RetargetResult:
         theta: ``(..., F, D)`` the independent joints (``Retargeter.joint_names``), inside the limits (a
             mimic joint's own limits included); the low-pass filter's output where one is set (causal).
         joints: ``(..., F, n)`` every moving joint (``Retargeter.full_joint_names``) from ``theta``.
-        cost: ``(..., F)`` the cost the solver reached at each frame (the temporal term included).
+        cost: ``(..., F)`` the cost the solver reached at each frame, the temporal term included (offline smoothing:
+            the frame's own cost plus regularization * |q_f - q_{f-1}|^2, summing to the sequence's cost).
         status: ``(..., F)`` int8 ``fingerik_torch.Status``: SOLVED (the iteration converged), NOT_CONVERGED
             (iteration cap), INVALID (a non-finite keypoint: the previous frame's joints held).
         iterations: ``(..., F)`` int32 solver steps.
@@ -446,6 +451,7 @@ class Retargeter(nn.Module):
             chosen = [term.select(index) for term in terms]
             current = theta[going]
             gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1))
+            hessian = hessian.view(*current.shape, self.dof)
             gradient = gradient.detach().view(current.shape) + self._temporal_gradient(current, start[going])
             bound = self.held | ((current <= lower) & (gradient > 0)) | ((current >= upper) & (gradient < 0))
             held[going] = bound
@@ -458,7 +464,7 @@ class Retargeter(nn.Module):
                 trying = ~accept & ~small & (mu <= settings.damping_max)
                 if not bool(trying.any()):
                     break
-                system = self._sequence_system(hessian.view(*current.shape, self.dof), free, mu)
+                system = self._sequence_system(hessian, free, mu)
                 moved = torch.minimum(torch.maximum(current + system.solve(-gradient * free), lower), upper)
                 moved_energy = self._sequence_cost(chosen, moved, start[going]).sum(-1)
                 better = trying & system.definite & (moved_energy < before)
