@@ -74,3 +74,24 @@ def test_the_benchmark_suite_runs_side_by_side():
     assert any(measure.startswith("DexPilot thumb-finger gap") for measure in measures)
     assert all(item["verdict"] in ("PASS", "FAIL") for item in suite.bars)
     assert "| inspire_like_dexpilot | dex-retargeting online |" in suite.table
+
+
+@pytest.mark.slow
+def test_offline_vector_cost_at_most_dex_retargeting_s():
+    """The same bar for offline retargeting (every frame at once, coarse to fine) against dex-retargeting's
+    causal answer clamped into the URDF's limits (dex-retargeting widens every limit by 1e-3 rad, a looser
+    problem), and a mean cost lower than its raw answer's."""
+    keypoints = human_motion("mixed", 60, noise=0.001, seed=12).keypoints
+    rt = Retargeter.from_dex_config(HAND, regularization=0.0, low_pass_alpha=1.0)
+    dex = DexRetargeting(HAND, normal_delta=0.0, low_pass_alpha=1.0)
+    with torch.no_grad():
+        ours = dex_from_theta(rt, dex, rt.retarget(keypoints, causal=False).theta)
+    theirs = dex.run(keypoints.numpy())
+    lower, upper = rt.limits.T
+    clamped = dex_from_theta(rt, dex, theta_from_dex(rt, dex, theirs).clamp(lower, upper))
+    frames = keypoints.numpy()
+    our_cost = np.array([dex.cost(frame, q) for frame, q in zip(frames, ours, strict=True)])
+    their_cost = np.array([dex.cost(frame, q) for frame, q in zip(frames, theirs, strict=True)])
+    clamped_cost = np.array([dex.cost(frame, q) for frame, q in zip(frames, clamped, strict=True)])
+    assert np.mean(our_cost <= clamped_cost * (1 + 1e-6) + 1e-12) >= 0.9
+    assert our_cost.mean() < their_cost.mean()

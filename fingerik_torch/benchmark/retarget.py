@@ -11,12 +11,12 @@ hand) the rows are:
   ``--retarget-sequences`` sequences in one call) with the temporal term off (independent frames) and at
   the config's weight (smoothed); the same on CUDA where there is a GPU. Speedup = frames/s over
   dex-retargeting's on the same config.
-* quality, both causal on the same sequence, filters off: with the temporal term off in both
-  (``regularization=0``, dex's ``normal_delta=0``) each frame's vector cost, evaluated for both answers
-  by dex-retargeting's own objective function (so the measure is neither solver's report): the share of
-  frames where ours is at most dex's (relative 1e-6), the same against dex's answer clamped into the URDF's
-  limits (dex-retargeting widens each by 1e-3 rad, so its raw answer solves a looser problem), and the mean
-  cost; with the configs' defaults the
+* quality, on the same sequence, filters off: with the temporal term off in both (``regularization=0``,
+  dex's ``normal_delta=0``) each frame's vector cost, evaluated for both answers by dex-retargeting's own
+  objective function (so the measure is neither solver's report): the share of frames where ours is at
+  most dex's (relative 1e-6), the same against dex's answer clamped into the URDF's limits
+  (dex-retargeting widens each by 1e-3 rad, so its raw answer solves a looser problem), and the mean
+  cost, for our causal answer and our offline one (against dex's, causal); with the configs' defaults the
   mean vector error |v_robot - s v_human| and the smoothness, mean |q_f+1 - 2 q_f + q_f-1|; for
   DexPilot configs, on a pinching sequence, the mean robot thumb-to-finger gap on the frames where the
   human holds a pinch (measured by this project's FK of either answer).
@@ -247,22 +247,30 @@ def measure_quality(name: str, rt: Any, dex: DexRetargeting | None, sequence: An
         dex_default = DexRetargeting(name, low_pass_alpha=1.0)
     if isinstance(rt.objective, VectorObjective) and dex_free is not None:
         dex_qpos = dex_free.run(keypoints.numpy())
-        our_qpos = dex_from_theta(free, dex_free, ours_free)
         frames = keypoints.numpy()
-        ours = np.array([dex_free.cost(frame, q) for frame, q in zip(frames, our_qpos, strict=True)])
         theirs = np.array([dex_free.cost(frame, q) for frame, q in zip(frames, dex_qpos, strict=True)])
-        share = float(np.mean(ours <= theirs * (1 + 1e-6) + 1e-12))
         # dex-retargeting widens every joint limit by 1e-3 rad: its answer clamped into the URDF's limits is the
         # one that solves the same bounded problem as ours
         lower, upper = free.limits.T
         clamped = dex_from_theta(free, dex_free, theta_from_dex(free, dex_free, dex_qpos).clamp(lower, upper))
         theirs_clamped = np.array([dex_free.cost(frame, q) for frame, q in zip(frames, clamped, strict=True)])
-        share_clamped = float(np.mean(ours <= theirs_clamped * (1 + 1e-6) + 1e-12))
-        results += [
-            Quality(name, "share of frames with cost <= dex's (regularization 0)", share, None),
-            Quality(name, "share of frames with cost <= dex's clamped into the limits", share_clamped, None),
-            Quality(name, "mean vector cost (regularization 0)", float(ours.mean()), float(theirs.mean())),
-        ]
+        with torch.no_grad():
+            ours_offline = free.retarget(keypoints, causal=False).theta
+        for mode, theta in (("", ours_free), ("offline, ", ours_offline)):
+            our_qpos = dex_from_theta(free, dex_free, theta)
+            ours = np.array([dex_free.cost(frame, q) for frame, q in zip(frames, our_qpos, strict=True)])
+            share = float(np.mean(ours <= theirs * (1 + 1e-6) + 1e-12))
+            share_clamped = float(np.mean(ours <= theirs_clamped * (1 + 1e-6) + 1e-12))
+            results += [
+                Quality(name, f"share of frames with cost <= dex's ({mode}regularization 0)", share, None),
+                Quality(
+                    name,
+                    f"share of frames with cost <= dex's clamped into the limits ({mode}regularization 0)",
+                    share_clamped,
+                    None,
+                ),
+                Quality(name, f"mean vector cost ({mode}regularization 0)", float(ours.mean()), float(theirs.mean())),
+            ]
     if isinstance(rt.objective, (VectorObjective, DexPilotObjective)):
         dex_theta = (
             None if dex_default is None else theta_from_dex(default, dex_default, dex_default.run(keypoints.numpy()))
