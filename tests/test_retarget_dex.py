@@ -78,7 +78,7 @@ def test_the_benchmark_suite_runs_side_by_side():
 
 @pytest.mark.slow
 def test_offline_vector_cost_at_most_dex_retargeting_s():
-    """The same bar for offline retargeting (every frame at once, coarse to fine) against dex-retargeting's
+    """The same bar for offline retargeting (every frame at once) against dex-retargeting's
     causal answer clamped into the URDF's limits (dex-retargeting widens every limit by 1e-3 rad, a looser
     problem), and a mean cost lower than its raw answer's."""
     keypoints = human_motion("mixed", 60, noise=0.001, seed=12).keypoints

@@ -1,5 +1,5 @@
-"""Offline retargeting: the coarse-to-fine schedule, the block-tridiagonal solve, the smoothed sequence's
-minimum and its implicit gradient."""
+"""Offline retargeting: the block-tridiagonal solve, the smoothed sequence's minimum and its implicit
+gradient."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ import torch
 import fingerik_torch as fk
 from fingerik_torch.retarget import Retargeter, VectorObjective
 from fingerik_torch.retarget.banded import BlockTridiagonal
-from fingerik_torch.retarget.offline import interpolate_known, levels
 from fingerik_torch.solve.least_squares import problem_cost
 from fingerik_torch.status import Status
 
@@ -40,28 +39,6 @@ def _keypoints(hand, frames, sequences=(), seed=0, noise=0.004):
     keypoints = links[..., :1, :].expand(*links.shape[:-2], 21, 3).clone()
     keypoints[..., HUMAN_TIPS, :] = links[..., 1:, :]
     return keypoints + noise * torch.randn(keypoints.shape, generator=generator, dtype=torch.float64)
-
-
-@pytest.mark.parametrize("frames", [1, 2, 15, 16, 17, 33, 100])
-def test_levels_cover_every_frame_once_coarse_first(frames):
-    found = levels(frames, torch.device("cpu"))
-    joined = torch.cat(found)
-    assert sorted(joined.tolist()) == list(range(frames))
-    assert found[0][0] == 0 and bool((found[0] % 16 == 0).all())
-    solved = set(found[0].tolist())
-    for level in found[1:]:  # each later frame has a frame solved before it, at most 8 frames back
-        assert all(any(frame - back in solved for back in range(1, 9)) for frame in level.tolist())
-        solved |= set(level.tolist())
-
-
-def test_interpolation_between_known_frames():
-    theta = torch.arange(6, dtype=torch.float64).reshape(1, 6, 1) * 10.0
-    known = torch.tensor([[False, True, False, False, True, False]])
-    start = torch.tensor([[-1.0]], dtype=torch.float64)
-    result = interpolate_known(theta, known, start)[0, :, 0].tolist()
-    assert result == pytest.approx([10.0, 10.0, 20.0, 30.0, 40.0, 40.0])
-    none = interpolate_known(theta, torch.zeros_like(known), start)
-    assert bool((none == -1.0).all())
 
 
 def test_block_tridiagonal_solve_equals_the_dense_solve():

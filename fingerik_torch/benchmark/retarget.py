@@ -315,7 +315,9 @@ def verdicts(rows: list[Row], quality: list[Quality]) -> list[dict[str, str]]:
             what = q.measure.removeprefix("share of frames with ")
             bars.append(bar(f"{q.config}: {what} on >= 90% of frames", f"{q.ours:.0%}", q.ours >= SHARE_BAR))
         elif q.measure.startswith("mean vector cost") and q.dex is not None:
-            bars.append(bar(f"{q.config}: mean cost lower than dex's", f"{q.ours:.3g} vs {q.dex:.3g}", q.ours < q.dex))
+            what = q.measure.removeprefix("mean vector cost ")
+            label = f"{q.config}: mean cost lower than dex's {what}"
+            bars.append(bar(label, f"{q.ours:.4g} vs {q.dex:.4g}", q.ours < q.dex))
         elif q.measure.startswith("mean vector error") and q.dex is not None:
             value = f"{q.ours * 1e3:.2f} mm vs {q.dex * 1e3:.2f} mm"
             bars.append(

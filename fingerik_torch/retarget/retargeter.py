@@ -7,11 +7,9 @@ axes are independent sequences, solved together.
 
 * causal (``causal=True``, and ``step`` one frame at a time): frame f starts from frame f - 1's solution
   and its temporal term pulls toward it (dex-retargeting's semantics, batched over the sequences);
-* offline (``causal=False``): every frame of every sequence at once, coarse to fine (``offline``: every
-  16th frame first, from the initial joints, then the frames between, each started from the
-  interpolation of those solved before it). With regularization 0 the frames are independent; otherwise
-  the temporal term couples each frame to both neighbours and each sequence's cost,
-  sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
+* offline (``causal=False``): every frame of every sequence at once, each started from the initial
+  joints. With regularization 0 the frames are independent; otherwise the temporal term couples each
+  frame to both neighbours and each sequence's cost, sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
   from the independent frames' joints by damped projected Newton steps on its exact Hessian, block
   tridiagonal over the frames (``banded``): joints on a bound whose descent points outward are held, a
   step is projected onto the limits and taken where it lowers the sequence's cost, the damping grows
@@ -58,7 +56,7 @@ from ..solve.least_squares import (
     solve_least_squares,
 )
 from ..status import Status
-from . import banded, offline
+from . import banded
 from .frame import HANDS, check_hand_side
 from .free_base import FREE_BASE_JOINTS, free_base_robot
 from .objective import KEYPOINTS, Objective
@@ -380,8 +378,9 @@ class Retargeter(nn.Module):
         flat_state = None if state is None else torch.stack(states, 1).flatten(0, 1)
         ok = valid.flatten()
         human = torch.where(ok[:, None, None], keypoints.flatten(0, 1), 0.0)
+        initial = start[:, None].expand(count, frames, self.dof).flatten(0, 1)
         terms = self.objective.terms(human, ok, flat_state)
-        solution = self._coarse_to_fine(terms, start, valid)
+        solution = self._solve(terms, initial)
         if self.regularization > 0.0:
             solution = self._smooth(terms, solution, start, valid)
             theta = self._attach_smoothed(terms, solution, start, valid) if gradient else solution.theta
@@ -397,32 +396,6 @@ class Retargeter(nn.Module):
         status = torch.where(converged, Status.SOLVED, Status.NOT_CONVERGED).to(torch.int8)
         status = torch.where(valid, status, Status.INVALID).to(torch.int8)
         return theta, solution.cost.view(count, frames), status, solution.iterations.view(count, frames)
-
-    def _coarse_to_fine(self, terms: list[Term], start: Tensor, valid: Tensor) -> LeastSquaresSolution:
-        """The independent frames' solutions ``(S F, ...)``, level by level (``offline``): each level's frames
-        start from the interpolation of the frames solved before them."""
-        count, frames = valid.shape
-        dtype, device = start.dtype, start.device
-        theta = start[:, None].expand(count, frames, self.dof).clone()
-        known = torch.zeros(count, frames, dtype=torch.bool, device=device)
-        total = count * frames
-        solution = LeastSquaresSolution(
-            theta.view(total, self.dof).clone(),
-            torch.zeros(total, dtype=dtype, device=device),
-            torch.zeros(total, dtype=torch.int32, device=device),
-            torch.zeros(total, dtype=torch.bool, device=device),
-            torch.zeros(total, self.dof, dtype=torch.bool, device=device),
-        )
-        sequences = torch.arange(count, device=device)[:, None] * frames
-        for level in offline.levels(frames, device):
-            guess = offline.interpolate_known(theta, known, start)[:, level]  # (S, k, D)
-            index = (sequences + level).flatten()
-            part = self._solve([term.select(index) for term in terms], guess.flatten(0, 1))
-            for name in ("theta", "cost", "iterations", "converged", "held"):
-                getattr(solution, name).index_copy_(0, index, getattr(part, name))
-            theta[:, level] = part.theta.view(count, -1, self.dof)
-            known[:, level] = valid[:, level]
-        return solution
 
     def _smooth(
         self, terms: list[Term], solution: LeastSquaresSolution, start: Tensor, valid: Tensor
