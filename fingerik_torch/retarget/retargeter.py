@@ -9,7 +9,8 @@ axes are independent sequences, solved together.
   and its temporal term pulls toward it (dex-retargeting's semantics, batched over the sequences);
 * offline (``causal=False``): every frame of every sequence at once, each started from the initial
   joints. With regularization 0 the frames are independent; otherwise the temporal term couples each
-  frame to both neighbours and each sequence's cost, sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
+  frame to both neighbours and each sequence's cost,
+  sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
   from the independent frames' joints by damped projected Newton steps on its exact Hessian, block
   tridiagonal over the frames (``banded``): joints on a bound whose descent points outward are held, a
   step is projected onto the limits and taken where it lowers the sequence's cost, the damping grows
