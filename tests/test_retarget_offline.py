@@ -10,6 +10,7 @@ import torch
 
 import fingerik_torch as fk
 from fingerik_torch.retarget import Retargeter, VectorObjective
+from fingerik_torch.retarget import retargeter as retargeter_module
 from fingerik_torch.retarget.banded import BlockTridiagonal
 from fingerik_torch.solve.least_squares import problem_cost
 from fingerik_torch.status import Status
@@ -77,9 +78,10 @@ def _sequence_cost(retargeter, keypoints, theta):
     return data + retargeter.regularization * path.diff(dim=1).square().sum((1, 2))
 
 
-def test_smoothed_sequence_is_a_minimum_inside_the_limits(hand):
+def test_smoothed_sequence_is_a_minimum_inside_the_limits(hand, monkeypatch):
     """Offline smoothing minimizes each sequence's cost: no joint moved alone (inside its limits) lowers it,
-    and it is not above the causal answer's or the independent frames'."""
+    and it is not above the causal answer's or the independent frames' (to the solver's own tolerance)."""
+    monkeypatch.setattr(retargeter_module, "SMOOTHING_TOLERANCE", 0.0)
     keypoints = _keypoints(hand, 12, (2,), seed=1)
     retargeter = _retargeter(hand, regularization=4e-2)
     result = retargeter.retarget(keypoints, causal=False)
@@ -99,9 +101,10 @@ def test_smoothed_sequence_is_a_minimum_inside_the_limits(hand):
 
 
 @pytest.mark.slow
-def test_smoothed_gradcheck(hand):
+def test_smoothed_gradcheck(hand, monkeypatch):
     """The implicit gradient through the smoothed sequence (the block-tridiagonal Hessian) against finite
     differences of the solver, float64."""
+    monkeypatch.setattr(retargeter_module, "SMOOTHING_TOLERANCE", 0.0)
     keypoints = _keypoints(hand, 3, seed=11, noise=0.003)
     retargeter = _retargeter(
         hand, regularization=4e-2, cost_tolerance=0.0, step_tolerance=1e-15, gradient_tolerance=1e-15
@@ -114,3 +117,15 @@ def test_smoothed_gradcheck(hand):
         return retargeter.retarget(full, causal=False).theta
 
     assert torch.autograd.gradcheck(function, (used,), eps=1e-4, atol=1e-4, rtol=1e-3)
+
+
+def test_smoothing_tolerance_stays_near_the_minimum(hand, monkeypatch):
+    """The default smoothing tolerance stops each sequence within about that fraction of its minimum."""
+    keypoints = _keypoints(hand, 12, (2,), seed=4)
+    retargeter = _retargeter(hand, regularization=4e-2)
+    tolerance = retargeter_module.SMOOTHING_TOLERANCE
+    stopped = _sequence_cost(retargeter, keypoints, retargeter.retarget(keypoints, causal=False).theta)
+    monkeypatch.setattr(retargeter_module, "SMOOTHING_TOLERANCE", 0.0)
+    best = _sequence_cost(retargeter, keypoints, retargeter.retarget(keypoints, causal=False).theta)
+    assert bool((stopped >= best - 1e-12).all())
+    assert bool((stopped <= best * (1 + 10 * tolerance)).all())

@@ -14,8 +14,9 @@ axes are independent sequences, solved together.
   from the independent frames' joints by damped projected Newton steps on its exact Hessian, block
   tridiagonal over the frames (``banded``): joints on a bound whose descent points outward are held, a
   step is projected onto the limits and taken where it lowers the sequence's cost, the damping grows
-  (on the same Hessian) until it does; a sequence stops on the solver's tolerances
-  (``LeastSquaresSettings``: cost change, projected gradient, step, damping cap).
+  (on the same Hessian) until it does; a sequence stops when a step lowers its cost by at most
+  ``SMOOTHING_TOLERANCE`` relative, or on the solver's tolerances (``LeastSquaresSettings``: projected
+  gradient, step, damping cap).
 
 A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
@@ -64,6 +65,10 @@ from .objective import KEYPOINTS, Objective
 
 __all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
 
+SMOOTHING_TOLERANCE = 1e-5
+"""Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
+solver's own, stricter ``cost_tolerance``, and its other tests); the frames' costs are then near their
+minimum to about this fraction too."""
 TRANSFORMS_REFUSED = (
     "torch.func transforms (jacrev, jacfwd, jvp, grad, vmap) of retargeted joints are not supported: forward-mode "
     "derivatives are refused, and the implicit gradient is taken in reverse mode with torch.autograd (backward, "
@@ -448,7 +453,8 @@ class Retargeter(nn.Module):
                 mu = torch.where(trying & ~better, mu * settings.damping_increase, mu)
             theta[going] = candidate
             energy[going] = new_energy
-            flat = accept & ((before - new_energy) <= settings.cost_tolerance * before)
+            tolerance = max(settings.cost_tolerance, SMOOTHING_TOLERANCE)
+            flat = accept & ((before - new_energy) <= tolerance * before)
             tiny = accept & ((candidate - current).abs().amax((1, 2)) <= settings.step_tolerance)
             damping[going] = (mu * settings.damping_decrease).clamp(floor, settings.damping_max)
             steps[going] += (~small).to(torch.int32)
