@@ -7,11 +7,16 @@ axes are independent sequences, solved together.
 
 * causal (``causal=True``, and ``step`` one frame at a time): frame f starts from frame f - 1's solution
   and its temporal term pulls toward it (dex-retargeting's semantics, batched over the sequences);
-* offline (``causal=False``): every frame of every sequence at once. With regularization 0 the frames
-  are independent; otherwise the temporal term couples each frame to both neighbours,
-  regularization * sum_f |q_f - q_{f-1}|^2, solved by block-Jacobi sweeps (each sweep one batched solve
-  of every frame toward the mean of its neighbours' current joints) until no joint moves by more than
-  ``SWEEP_TOLERANCE`` (at most ``MAX_SWEEPS`` sweeps).
+* offline (``causal=False``): every frame of every sequence at once, each started from the initial
+  joints. With regularization 0 the frames are independent; otherwise the temporal term couples each
+  frame to both neighbours and each sequence's cost,
+  sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
+  from the independent frames' joints by damped projected Newton steps on its exact Hessian, block
+  tridiagonal over the frames (``banded``): joints on a bound whose descent points outward are held, a
+  step is projected onto the limits and taken where it lowers the sequence's cost, the damping grows
+  (on the same Hessian) until it does; a sequence stops when a step lowers its cost by at most
+  ``SMOOTHING_TOLERANCE`` relative, or on the solver's tolerances (``LeastSquaresSettings``: projected
+  gradient, step, damping cap).
 
 A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
@@ -26,7 +31,9 @@ vanishes, G(theta*, x) = 0 on the free joints (those not on an active bound), so
 with the exact Hessian of the cost (second derivatives of the kinematics included, by autograd:
 the residuals do not vanish at a retargeting minimum); held joints get none. In causal mode the
 previous solution enters the temporal term, so the gradient also flows back through earlier frames.
-Offline with regularization > 0 (the sweeps' fixed point) gives no gradient and says so.
+Offline with regularization > 0 the same holds for each sequence's cost, with its block-tridiagonal
+Hessian (``banded``) in place of the frames' own: the gradient of a frame's joints reaches every frame's
+keypoints of the sequence; a sequence that did not converge gets none.
 """
 
 from __future__ import annotations
@@ -51,6 +58,7 @@ from ..solve.least_squares import (
     solve_least_squares,
 )
 from ..status import Status
+from . import banded
 from .config import DexConfig
 from .frame import HANDS, check_hand_side
 from .free_base import FREE_BASE_JOINTS, free_base_robot
@@ -58,9 +66,10 @@ from .objective import KEYPOINTS, Objective
 
 __all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
 
-SWEEP_TOLERANCE = 1e-6
-"""Radians: offline smoothing stops when no joint of any frame moves by more than this in a sweep."""
-MAX_SWEEPS = 20
+SMOOTHING_TOLERANCE = 1e-5
+"""Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
+solver's own, stricter ``cost_tolerance``, and its other tests); the frames' costs are then near their
+minimum to about this fraction too."""
 TRANSFORMS_REFUSED = (
     "torch.func transforms (jacrev, jacfwd, jvp, grad, vmap) of retargeted joints are not supported: forward-mode "
     "derivatives are refused, and the implicit gradient is taken in reverse mode with torch.autograd (backward, "
@@ -78,7 +87,8 @@ class RetargetResult:
         theta: ``(..., F, D)`` the independent joints (``Retargeter.joint_names``), inside the limits (a
             mimic joint's own limits included); the low-pass filter's output where one is set (causal).
         joints: ``(..., F, n)`` every moving joint (``Retargeter.full_joint_names``) from ``theta``.
-        cost: ``(..., F)`` the cost the solver reached at each frame (the temporal term included).
+        cost: ``(..., F)`` the cost the solver reached at each frame, the temporal term included (offline smoothing:
+            the frame's own cost plus regularization * |q_f - q_{f-1}|^2, summing to the sequence's cost).
         status: ``(..., F)`` int8 ``fingerik_torch.Status``: SOLVED (the iteration converged), NOT_CONVERGED
             (iteration cap), INVALID (a non-finite keypoint: the previous frame's joints held).
         iterations: ``(..., F)`` int32 solver steps.
@@ -292,9 +302,10 @@ class Retargeter(nn.Module):
             terms.append(JointResidual(toward, self.regularization * valid.to(human.dtype)))
         return terms
 
-    def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
-        """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
-        theta = solution.theta.detach().requires_grad_(True)
+    def _cost_derivatives(self, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
+        """The gradient ``(N, D)`` of the frames' costs at ``theta`` ``(N, D)`` (with its graph to the keypoints
+        and parameters) and their exact Hessian ``(N, D, D)`` (detached)."""
+        theta = theta.detach().requires_grad_(True)
         with torch.enable_grad():
             cost = problem_cost(terms, self.model(theta), theta).sum()
             gradient = torch.autograd.grad(cost, theta, create_graph=True)[0]  # (N, D)
@@ -303,6 +314,12 @@ class Retargeter(nn.Module):
                 for j in range(self.dof)
             ]
         hessian = torch.stack([torch.zeros_like(theta) if row is None else row for row in rows], 1).detach()
+        return gradient, hessian
+
+    def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
+        """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
+        gradient, hessian = self._cost_derivatives(terms, solution.theta)
+        theta = solution.theta
         free = (~solution.held & keep[:, None]).to(theta.dtype)  # (N, D)
         system = hessian * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
         rtol = torch.finfo(theta.dtype).eps ** 0.5
@@ -323,6 +340,28 @@ class Retargeter(nn.Module):
         solution = self._solve(terms, previous.detach())
         theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
         return theta, solution, state
+
+    def _attach_smoothed(
+        self, terms: list[Term], solution: LeastSquaresSolution, start: Tensor, valid: Tensor
+    ) -> Tensor:
+        """``solution.theta`` of the smoothed sequences with the implicit gradient: the same as ``_attach`` with
+        each sequence's Hessian (block tridiagonal, ``banded``) in place of the frames' own; a sequence that
+        did not converge gets none."""
+        count, frames = valid.shape
+        shape = (count, frames, self.dof)
+        gradient, hessian = self._cost_derivatives(terms, solution.theta)
+        theta = solution.theta.view(shape)
+        limits = self.limits.to(theta.dtype)
+        total = gradient.detach().view(shape) + self._temporal_gradient(theta, start)
+        held = self.held | ((theta <= limits[:, 0]) & (total >= 0)) | ((theta >= limits[:, 1]) & (total <= 0))
+        converged = solution.converged.view(count, frames).all(1)
+        free = (~held & converged[:, None, None]).to(theta.dtype)
+        system = self._sequence_system(hessian.view(*shape, self.dof), free, None)
+
+        def adjoint(upstream: Tensor) -> Tensor:
+            return -(system.solve(upstream.view(shape) * free) * free).flatten(0, 1)
+
+        return attach_solution(gradient, solution.theta.detach(), adjoint)
 
     def _causal(
         self, keypoints: Tensor, valid: Tensor, start: Tensor, state: Tensor | None, gradient: bool
@@ -367,14 +406,11 @@ class Retargeter(nn.Module):
         terms = self.objective.terms(human, ok, flat_state)
         solution = self._solve(terms, initial)
         if self.regularization > 0.0:
-            if gradient:
-                raise NotImplementedError(
-                    "gradients of offline retargeting with regularization > 0 are not supported; use causal=True "
-                    "or regularization=0"
-                )
             solution = self._smooth(terms, solution, start, valid)
+            theta = self._attach_smoothed(terms, solution, start, valid) if gradient else solution.theta
+        else:
+            theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
         converged = solution.converged.view(count, frames)
-        theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
         theta = theta.view(count, frames, self.dof)
         # an invalid frame holds the last valid frame's joints (the initial ones before the first)
         index = torch.arange(frames, device=valid.device).expand(count, frames)
@@ -388,25 +424,102 @@ class Retargeter(nn.Module):
     def _smooth(
         self, terms: list[Term], solution: LeastSquaresSolution, start: Tensor, valid: Tensor
     ) -> LeastSquaresSolution:
-        """Block-Jacobi sweeps of the temporal term over each sequence, from the independent frames' joints."""
+        """Each sequence's cost (the frames' costs and the temporal term) minimized from the independent frames'
+        ``solution`` by projected damped Newton steps on its block-tridiagonal Hessian (module docstring)."""
+        settings = self.settings
         count, frames = valid.shape
-        iterations = solution.iterations
-        for _ in range(MAX_SWEEPS):
-            theta = solution.theta.view(count, frames, self.dof)
-            before = torch.cat((start[:, None], theta[:, :-1]), 1)  # the first frame pulls toward the initial
-            after = torch.cat((theta[:, 1:], theta[:, -1:]), 1)
-            last = torch.zeros(count, frames, 1, dtype=torch.bool, device=theta.device)
-            last[:, -1] = True
-            toward = torch.where(last, before, 0.5 * (before + after)).flatten(0, 1)
-            weight = torch.where(last[..., 0], 1.0, 2.0).flatten() * self.regularization
-            smoothed = self._solve([*terms, JointResidual(toward, weight)], solution.theta)
-            iterations = iterations + smoothed.iterations
-            moved = float((smoothed.theta - solution.theta).abs().amax()) if smoothed.theta.numel() else 0.0
-            solution = smoothed
-            if moved <= SWEEP_TOLERANCE:
+        shape = (count, frames, self.dof)
+        theta = solution.theta.view(shape).clone()
+        limits = self.limits.to(theta.dtype)
+        lower, upper = limits[:, 0], limits[:, 1]
+        sequences = torch.arange(count * frames, device=theta.device).view(count, frames)
+        energy = self._sequence_cost(terms, theta, start).sum(-1)  # (S,)
+        damping = torch.full_like(energy, settings.damping)
+        floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
+        steps = torch.zeros(count, dtype=torch.int32, device=theta.device)
+        converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
+        active = torch.ones(count, dtype=torch.bool, device=theta.device)
+        held = solution.held.view(shape).clone()
+        for _ in range(settings.max_iterations):
+            going = active.nonzero()[:, 0]
+            if going.numel() == 0:
                 break
-        solution.iterations = iterations
-        return solution
+            index = sequences[going].flatten()
+            chosen = [term.select(index) for term in terms]
+            current = theta[going]
+            gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1))
+            hessian = hessian.view(*current.shape, self.dof)
+            gradient = gradient.detach().view(current.shape) + self._temporal_gradient(current, start[going])
+            bound = self.held | ((current <= lower) & (gradient > 0)) | ((current >= upper) & (gradient < 0))
+            held[going] = bound
+            small = torch.where(bound, 0.0, gradient).abs().amax((1, 2)) <= settings.gradient_tolerance
+            free = (~bound).to(theta.dtype)
+            before, mu = energy[going], damping[going]
+            accept = torch.zeros_like(small)
+            candidate, new_energy = current, before
+            while True:  # the Hessian is kept: more damping until the step is taken or mu reaches its cap
+                trying = ~accept & ~small & (mu <= settings.damping_max)
+                if not bool(trying.any()):
+                    break
+                system = self._sequence_system(hessian, free, mu)
+                moved = torch.minimum(torch.maximum(current + system.solve(-gradient * free), lower), upper)
+                moved_energy = self._sequence_cost(chosen, moved, start[going]).sum(-1)
+                better = trying & system.definite & (moved_energy < before)
+                candidate = torch.where(better[:, None, None], moved, candidate)
+                new_energy = torch.where(better, moved_energy, new_energy)
+                accept |= better
+                mu = torch.where(trying & ~better, mu * settings.damping_increase, mu)
+            theta[going] = candidate
+            energy[going] = new_energy
+            tolerance = max(settings.cost_tolerance, SMOOTHING_TOLERANCE)
+            flat = accept & ((before - new_energy) <= tolerance * before)
+            tiny = accept & ((candidate - current).abs().amax((1, 2)) <= settings.step_tolerance)
+            damping[going] = (mu * settings.damping_decrease).clamp(floor, settings.damping_max)
+            steps[going] += (~small).to(torch.int32)
+            done = small | flat | tiny | ~accept  # not accepted: mu reached its cap, a minimum to rounding
+            converged[going] = done
+            active[going] = ~done
+        cost = self._sequence_cost(terms, theta, start)
+        return LeastSquaresSolution(
+            theta.flatten(0, 1),
+            cost.flatten(),
+            (solution.iterations.view(count, frames) + steps[:, None]).flatten(),
+            converged[:, None].expand(count, frames).flatten(),
+            held.flatten(0, 1),
+            solution.unit,
+            converged[:, None, None].expand(count, frames, solution.unit_converged.shape[-1]).flatten(0, 1),
+        )
+
+    def _sequence_cost(self, terms: list[Term], theta: Tensor, start: Tensor) -> Tensor:
+        """``(S, F)`` each frame's cost at ``theta`` ``(S, F, D)`` plus regularization * |q_f - q_{f-1}|^2
+        (q_{-1} = ``start`` ``(S, D)``): a sequence's cost is their sum."""
+        flat = theta.flatten(0, 1)
+        data = problem_cost(terms, self.model(flat), flat).view(theta.shape[:2])
+        step = theta - torch.cat((start[:, None], theta[:, :-1]), 1)
+        return data + self.regularization * step.square().sum(-1)
+
+    def _temporal_gradient(self, theta: Tensor, start: Tensor) -> Tensor:
+        """``(S, F, D)`` the gradient of regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} = ``start``) at ``theta``."""
+        step = theta - torch.cat((start[:, None], theta[:, :-1]), 1)  # q_f - q_{f-1}
+        ahead = torch.cat((step[:, 1:], torch.zeros_like(step[:, :1])), 1)  # q_{f+1} - q_f, 0 after the last
+        return 2.0 * self.regularization * (step - ahead)
+
+    def _sequence_system(self, hessian: Tensor, free: Tensor, damping: Tensor | None) -> banded.BlockTridiagonal:
+        """The factored Hessian of each sequence's cost from the frames' Hessians ``(S, F, D, D)`` and the temporal
+        term's, on the ``free`` ``(S, F, D)`` joints (the identity on the others), with ``damping`` ``(S,)`` mu
+        times the mean diagonal over the free joints added (None: none)."""
+        frames = free.shape[1]
+        edges = torch.full((frames,), 2.0, dtype=free.dtype, device=free.device)
+        edges[-1] = 1.0  # the temporal terms that hold frame f: to f - 1 (or the initial) and to f + 1
+        weight = 2.0 * self.regularization
+        diagonal = hessian * (free[..., :, None] * free[..., None, :])
+        shift = weight * edges[:, None]
+        if damping is not None:
+            mean = ((diagonal.diagonal(dim1=-2, dim2=-1) + shift) * free).sum((1, 2)) / free.sum((1, 2)).clamp_min(1)
+            shift = shift + (damping * mean)[:, None, None]
+        diagonal = diagonal + torch.diag_embed(free * shift + (1.0 - free))
+        coupling = -weight * free[:, :-1] * free[:, 1:]
+        return banded.BlockTridiagonal.factor(diagonal, coupling)
 
     def _filter(self, theta: Tensor, filtered: Tensor | None) -> Tensor:
         """The low-pass filter over the frames of ``theta`` ``(S, F, D)``, from ``filtered`` ``(S, D)`` (None: the
