@@ -31,6 +31,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -188,7 +189,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
     pinching = human_motion("pinch", frames, noise=NOISE_M, seed=args.seed)
     for name in args.retarget_configs:
         rt = Retargeter.from_dex_config(name)
-        dex = attempt(skipped, f"{DEX} {name}", lambda name=name: DexRetargeting(name))
+        dex = attempt(skipped, f"{DEX} {name}", partial(DexRetargeting, name))
         dex_rate = None
         if dex is not None:
             seconds, _ = _seconds(lambda dex=dex: dex.run(keypoints.numpy()), torch.device("cpu"))
@@ -213,11 +214,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
                     with torch.no_grad():
                         return model.retarget(on_device, causal=False).theta
 
-                timed = attempt(
-                    skipped,
-                    f"{method} on {device_name}",
-                    lambda offline=offline, device=device: _seconds(offline, device),
-                )
+                timed = attempt(skipped, f"{method} on {device_name}", partial(_seconds, offline, device))
                 if timed is not None:
                     rows.append(Row(name, method, device_name, sequences * frames, sequences * frames / timed[0]))
         for row in rows:
@@ -298,18 +295,22 @@ def verdicts(rows: list[Row], quality: list[Quality]) -> list[dict[str, str]]:
     """The bars: speed (online and offline on the CPU against dex-retargeting) and quality."""
     bars = []
 
-    def slowest(prefix: str) -> Row | None:
-        found = [r for r in rows if r.device == "cpu" and r.method.startswith(prefix) and r.speedup is not None]
-        return min(found, key=lambda r: r.speedup) if found else None
+    def slowest(prefix: str) -> tuple[Row, float] | None:
+        """The CPU row of ``prefix`` with the smallest speedup, and that speedup."""
+        found = [
+            (r, r.speedup) for r in rows if r.device == "cpu" and r.method.startswith(prefix) and r.speedup is not None
+        ]
+        return min(found, key=lambda pair: pair[1]) if found else None
 
     for prefix, need, aim in (("ours online", ONLINE_BAR, ONLINE_AIM), ("ours offline", OFFLINE_BAR, OFFLINE_AIM)):
-        row = slowest(prefix)
+        found = slowest(prefix)
         names = [f"{prefix} >= {need:g}x {DEX}'s frames/s (CPU)", f"aim: {prefix} >= {aim:g}x"]
-        if row is None:
+        if found is None:
             bars += [bar(label, f"no {DEX} rows", None) for label in names]
             continue
-        value = f"min {row.speedup:.1f}x ({row.config}, {row.method})"
-        bars += [bar(names[0], value, row.speedup >= need), bar(names[1], value, row.speedup >= aim)]
+        row, speedup = found
+        value = f"min {speedup:.1f}x ({row.config}, {row.method})"
+        bars += [bar(names[0], value, speedup >= need), bar(names[1], value, speedup >= aim)]
     for q in quality:
         if q.measure.startswith("share"):
             what = q.measure.removeprefix("share of frames with ")

@@ -41,7 +41,7 @@ class BlockTridiagonal:
         count, frames, dof = diagonal.shape[:3]
         identity = torch.eye(dof, dtype=diagonal.dtype, device=diagonal.device)
         definite = torch.ones(count, dtype=torch.bool, device=diagonal.device)
-        factors = []
+        factors: list[Tensor] = []
         pivot = diagonal[:, 0]
         for frame in range(frames):
             if frame:  # C_f = A_f - B C_{f-1}^-1 B, B = diag(b): (C^-1)_ij b_i b_j
@@ -56,7 +56,7 @@ class BlockTridiagonal:
     def solve(self, rhs: Tensor) -> Tensor:
         """``(S, F, D)`` K^-1 ``rhs`` ``(S, F, D)``; 0 for a sequence whose K is not positive definite."""
         frames = rhs.shape[1]
-        forward = []  # y_f = rhs_f - B_{f-1} C_{f-1}^-1 y_{f-1}
+        forward: list[Tensor] = []  # y_f = rhs_f - B_{f-1} C_{f-1}^-1 y_{f-1}
         for frame in range(frames):
             value = rhs[:, frame]
             if frame:

@@ -31,7 +31,7 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar, cast
 
 import torch
 from torch import Tensor
@@ -120,6 +120,12 @@ _NAME_LISTS = (
 )
 _NUMBERS = ("scaling_factor", "normal_delta", "huber_delta", "project_dist", "escape_dist", "low_pass_alpha")
 _FLAGS = ("add_dummy_free_joint", "ignore_mimic_joint", "has_joint_limits")
+_Value = TypeVar("_Value")
+
+
+def _required(value: _Value | None) -> _Value:
+    """A key that ``_check_structure`` requires for the config's type: present on every config read."""
+    return cast(_Value, value)
 
 
 def config_names() -> list[str]:
@@ -165,7 +171,7 @@ def _load_yaml(path: Path) -> dict[str, Any]:
 def _value(source: str, key: str, value: Any) -> Any:
     """``value`` of ``key`` checked and normalized (lists to tuples, numbers to floats)."""
 
-    def fail(expected: str) -> None:
+    def fail(expected: str) -> NoReturn:
         raise ValueError(f"{source}: {key} must be {expected}, got {value!r}")
 
     if key in _NAME_LISTS:
@@ -265,20 +271,23 @@ def _check_structure(config: DexConfig) -> None:
     missing = [key for key in required if getattr(config, key) is None]
     if missing:
         config.fail(f"{TYPES[config.type]} retargeting needs the keys {missing}")
-    indices = config.target_link_human_indices
     if config.type == "vector":
-        count = len(config.target_task_link_names)
-        if len(config.target_origin_link_names) != count:
+        indices = _required(config.target_link_human_indices)
+        count = len(_required(config.target_task_link_names))
+        origins = _required(config.target_origin_link_names)
+        if len(origins) != count:
             config.fail(
-                f"target_origin_link_names has {len(config.target_origin_link_names)} links and "
+                f"target_origin_link_names has {len(origins)} links and "
                 f"target_task_link_names {count}; expected one origin per task link"
             )
         if len(indices) != 2 or any(not isinstance(row, tuple) or len(row) != count for row in indices):
             config.fail(f"target_link_human_indices must be 2 lists of {count} keypoints (origins, tasks)")
     elif config.type == "position":
+        indices = _required(config.target_link_human_indices)
+        links = _required(config.target_link_names)
         flat = tuple(v for row in indices for v in (row if isinstance(row, tuple) else (row,)))
-        if len(flat) != len(config.target_link_names):
-            config.fail(f"target_link_human_indices must be {len(config.target_link_names)} keypoints, one per link")
+        if len(flat) != len(links):
+            config.fail(f"target_link_human_indices must be {len(links)} keypoints, one per link")
         object.__setattr__(config, "target_link_human_indices", flat)
     if config.add_dummy_free_joint and config.type != "position":
         config.fail("add_dummy_free_joint is supported for position retargeting only (a hand flying in the world)")
@@ -313,24 +322,24 @@ def build_objective(config: DexConfig) -> Objective:
     huber = config.huber_delta
     if config.type == "vector":
         return VectorObjective(
-            config.target_origin_link_names,
-            config.target_task_link_names,
-            [list(row) for row in config.target_link_human_indices],
+            _required(config.target_origin_link_names),
+            _required(config.target_task_link_names),
+            [list(row) for row in _required(config.target_link_human_indices)],
             scaling=config.scaling_factor,
             huber_delta=0.02 if huber is None else huber,
         )
     if config.type == "position":
         return PositionObjective(
-            config.target_link_names,
-            list(config.target_link_human_indices),
+            _required(config.target_link_names),
+            list(_required(config.target_link_human_indices)),
             scaling=config.scaling_factor,
             huber_delta=0.02 if huber is None else huber,
             free_base=config.add_dummy_free_joint,
         )
     indices = config.target_link_human_indices
     return DexPilotObjective(
-        config.finger_tip_link_names,
-        config.wrist_link_name,
+        _required(config.finger_tip_link_names),
+        _required(config.wrist_link_name),
         human_indices=None if indices is None else [list(row) for row in indices],
         scaling=config.scaling_factor,
         huber_delta=DEXPILOT_HUBER_DELTA if huber is None else huber,
@@ -343,12 +352,13 @@ def thumb_and_little(config: DexConfig) -> tuple[str, str] | None:
     """The robot links the config matches to the human thumb tip (4) and to the most ulnar fingertip it
     uses (20, 16 or 12), or None where it matches no thumb tip."""
     if config.type == "dexpilot":
-        tips = config.finger_tip_link_names
+        tips = _required(config.finger_tip_link_names)
         return (tips[0], tips[-1]) if config.target_link_human_indices is None else None
+    indices = _required(config.target_link_human_indices)
     if config.type == "vector":
-        pairs = dict(zip(config.target_link_human_indices[1], config.target_task_link_names, strict=True))
+        pairs = dict(zip(indices[1], _required(config.target_task_link_names), strict=True))
     else:
-        pairs = dict(zip(config.target_link_human_indices, config.target_link_names, strict=True))
+        pairs = dict(zip(indices, _required(config.target_link_names), strict=True))
     ulnar = [pairs[index] for index in (20, 16, 12) if index in pairs]
     return (pairs[4], ulnar[0]) if 4 in pairs and ulnar else None
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from typing import overload
 
 import numpy as np
 import torch
@@ -83,6 +84,10 @@ def _warn_if_millimetres(relative: Tensor, what: str) -> None:
         )
 
 
+@overload
+def to_operator_frame(landmarks: Tensor, hand: str = "right") -> Tensor: ...
+@overload
+def to_operator_frame(landmarks: np.ndarray, hand: str = "right") -> np.ndarray: ...
 def to_operator_frame(landmarks: Tensor | np.ndarray, hand: str = "right") -> Tensor | np.ndarray:
     """MediaPipe world landmarks ``(..., 21, 3)`` to keypoints in the operator frame (module docstring).
 

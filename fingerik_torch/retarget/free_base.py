@@ -25,7 +25,7 @@ def free_base_robot(robot: Robot) -> Robot:
         robot.fail(f"already has the free base's links or joints {clash}")
     joints = []
     for index, (name, limits) in enumerate(zip(FREE_BASE_JOINTS, _FREE_BASE_LIMITS, strict=True)):
-        axis = tuple(float(index % 3 == k) for k in range(3))
+        axis = (float(index % 3 == 0), float(index % 3 == 1), float(index % 3 == 2))
         child = links[index + 1] if index < 5 else robot.root
         kind = "prismatic" if index < 3 else "revolute"
         joints.append(Joint(name, kind, links[index], child, axis=axis, limits=limits))

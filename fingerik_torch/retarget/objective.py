@@ -19,6 +19,7 @@ The retargeter adds the temporal term regularization * |q - q_previous|^2 (``Joi
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -78,6 +79,7 @@ class Objective(nn.Module):
     links: tuple[str, ...]
     keypoints: tuple[int, ...]
     free_base: bool = False
+    scaling: Tensor
 
     def _set_scaling(self, scaling: float | Tensor) -> None:
         if isinstance(scaling, nn.Parameter):
@@ -115,6 +117,11 @@ class VectorObjective(Objective):
         scaling: s, robot size over human size (a number, or an ``nn.Parameter`` to learn it).
         huber_delta: delta of SmoothL1 in metres.
     """
+
+    origin_index: Tensor
+    task_index: Tensor
+    human_origin: Tensor
+    human_task: Tensor
 
     def __init__(
         self,
@@ -165,6 +172,9 @@ class PositionObjective(Objective):
             flying in the keypoints' frame.
     """
 
+    link_index: Tensor
+    human_index: Tensor
+
     def __init__(
         self,
         links: Sequence[str],
@@ -211,6 +221,15 @@ class DexPilotObjective(Objective):
             which it is released (metres).
         eta1, eta2: the projected length of a thumb pair and of a finger pair (metres).
     """
+
+    origin_index: Tensor
+    task_index: Tensor
+    human_origin: Tensor
+    human_task: Tensor
+    pair_first: Tensor
+    pair_second: Tensor
+    projected_weight: Tensor
+    projected_length: Tensor
 
     def __init__(
         self,
@@ -276,6 +295,7 @@ class DexPilotObjective(Objective):
 
     def advance(self, human: Tensor, valid: Tensor, state: Tensor | None) -> Tensor:
         distance = self.human_vectors(human)[:, : self.pairs].detach().norm(dim=-1)  # (N, P)
+        state = cast(Tensor, state)  # this objective's state (``state``) is never None
         thumb = distance[:, : self.thumb_pairs]
         old = state[:, : self.thumb_pairs]
         pinched = (thumb < self.project_dist) | (old & ~(thumb > self.escape_dist))
@@ -284,6 +304,7 @@ class DexPilotObjective(Objective):
         return torch.where(valid[:, None], torch.cat((pinched, fingers), 1), state)
 
     def terms(self, human: Tensor, valid: Tensor, state: Tensor | None) -> list[Term]:
+        state = cast(Tensor, state)  # this objective's state (``state``) is never None
         dtype = human.dtype
         vectors = self.human_vectors(human)  # (N, V, 3)
         pairs = vectors[:, : self.pairs]

@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, cast
 
 import numpy as np
 import torch
@@ -77,6 +77,14 @@ TRANSFORMS_REFUSED = (
 )
 _HAND_SPAN_LIMIT = 1.0
 """Metres: keypoints whose median frame spans more than this are refused (millimetres, most likely)."""
+
+
+class _SelectableTerm(Term, Protocol):
+    """A term with ``select`` (the objectives' ``LinkResidual`` and the temporal ``JointResidual``)."""
+
+    def select(self, index: Tensor) -> _SelectableTerm:
+        """The term of the samples ``index``."""
+        ...
 
 
 @dataclass
@@ -149,6 +157,7 @@ class Retargeter(nn.Module):
     """
 
     config: DexConfig  # the config read, on a retargeter from ``from_dex_config``
+    held: Tensor  # (D,) bool buffer: the joints not in ``joints``
 
     def __init__(
         self,
@@ -398,7 +407,7 @@ class Retargeter(nn.Module):
             for frame in range(frames):
                 ok = valid[:, frame]
                 state = self.objective.advance(torch.where(ok[:, None, None], keypoints[:, frame], 0.0), ok, state)
-                states.append(state)
+                states.append(cast(Tensor, state))  # an objective with a state keeps one
         flat_state = None if state is None else torch.stack(states, 1).flatten(0, 1)
         ok = valid.flatten()
         human = torch.where(ok[:, None, None], keypoints.flatten(0, 1), 0.0)
@@ -445,7 +454,7 @@ class Retargeter(nn.Module):
             if going.numel() == 0:
                 break
             index = sequences[going].flatten()
-            chosen = [term.select(index) for term in terms]
+            chosen: list[Term] = [cast(_SelectableTerm, term).select(index) for term in terms]
             current = theta[going]
             gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1))
             hessian = hessian.view(*current.shape, self.dof)
@@ -577,20 +586,21 @@ class Retargeter(nn.Module):
         pulled toward it; the hysteresis and the low-pass filter keep their state (``reset`` clears it). A
         frame with a non-finite keypoint returns the previous output."""
         frame = self._check_keypoints(frame, "frame", frames=False)
-        first = self._previous is None or self._previous.dtype != frame.dtype
-        if first:
-            self._previous = self.default_initial(frame.dtype)[None]
+        previous = self._previous
+        first = previous is None or previous.dtype != frame.dtype
+        if previous is None or first:  # ``first`` holds ``previous is None``; said again for the type checker
+            previous = self._previous = self.default_initial(frame.dtype)[None]
             self._state = self.objective.state(1, frame.device)
             self._filtered = None
         human = frame[None]
         valid = self._valid(human)  # (1,)
         if not bool(valid[0]):
-            return (self._previous if self._filtered is None else self._filtered)[0]
+            return (previous if self._filtered is None else self._filtered)[0]
         self._check_units(frame, valid[0])
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
         gradient = self._needs_gradient(frame)
-        theta, _, self._state = self._next_frame(human, valid, self._previous, self._state, gradient)
+        theta, _, self._state = self._next_frame(human, valid, previous, self._state, gradient)
         self._previous = theta if gradient else theta.detach()
         output = self._filter(theta[:, None], self._filtered)[:, 0]
         self._filtered = output if gradient else output.detach()
