@@ -160,18 +160,23 @@ class FloatTree:
         tips, jacobian, _, _ = self.kinematics(theta)
         return tips, jacobian
 
-    def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """At the independent joints ``(D,)``: the tip positions ``(T, 3)``, their Jacobian ``(T, 3, D)``, their
-        derivatives by the n moving joints ``(T, 3, n)`` (zero where a joint does not move a tip) and the
-        revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic joint)."""
-        count, tips_count = self.matrix.shape[0], self.tip_frame.shape[0]
+    def frames_and_tips(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """At the independent joints ``(D,)``: each frame from the root ``(n + 1, 4, 4)`` and the tips ``(T, 3)``."""
+        count = self.matrix.shape[0]
         w = (self.angles @ theta + self.offset).reshape(count + 1, 4)
         np.sin(w[:, 0], out=w[:, 0])
         np.cos(w[:, 1], out=w[:, 1])
         frames = (self.blocks @ w[..., None]).reshape(count + 1, 4, 4)  # each from its parent
         for start, end, parents in self.levels:  # then from the root, depth by depth
             np.matmul(frames[parents], frames[start:end], out=frames[start:end])
-        tips = (frames[self.tip_frame] @ self.tip_offset)[:, :3, 0]
+        return frames, (frames[self.tip_frame] @ self.tip_offset)[:, :3, 0]
+
+    def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """At the independent joints ``(D,)``: the tip positions ``(T, 3)``, their Jacobian ``(T, 3, D)``, their
+        derivatives by the n moving joints ``(T, 3, n)`` (zero where a joint does not move a tip) and the
+        revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic joint)."""
+        count, tips_count = self.matrix.shape[0], self.tip_frame.shape[0]
+        frames, tips = self.frames_and_tips(theta)
         axes = (frames[:count, :3, :3] @ self.axis)[..., 0]  # (n, 3) R_j a_j
         turning = axes if self.revolute is None else axes * self.revolute
         skew = (_CROSS_BY_COLUMN @ turning.T).reshape(3, 3, count)  # [c, i, j]: [a_j]x_ic

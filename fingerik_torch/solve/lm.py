@@ -20,17 +20,27 @@ batched rounds, each unit keeping its best), the statuses and the implicit gradi
 
 from __future__ import annotations
 
+import contextlib
 import math
+import weakref
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from ..result import IKResult
 from ..status import Status
 from .implicit import attach_least_squares_gradient, needs_gradient
-from .least_squares import DEFAULT_CHUNK_SIZE, LeastSquaresSettings, LinkResidual, solve_least_squares
+from .least_squares import (
+    DEFAULT_CHUNK_SIZE,
+    FLOAT_MAX_SAMPLES,
+    LeastSquaresSettings,
+    LinkResidual,
+    solve_least_squares,
+)
+from .least_squares_floats import float_tree
 from .structure import Structure, random_inside, reach_bounds, structure_of
 
 if TYPE_CHECKING:
@@ -138,7 +148,7 @@ def _run(
         race=fan,
     )
     theta = solution.theta.T
-    distance = (model(solution.theta).permute(1, 2, 0) - problem.goal).square().sum(1).sqrt()  # (T, N)
+    distance = (_tips(model, solution.theta).permute(1, 2, 0) - problem.goal).square().sum(1).sqrt()  # (T, N)
     cost = (problem.weight * distance.square()).to(distance.dtype)
     error = torch.where(problem.counted, distance, 0.0)
     cost = _by_unit(cost, structure.tip_unit, structure.units, "sum")
@@ -149,6 +159,18 @@ def _run(
     limit = ((theta <= problem.lower) | (theta >= problem.upper)).to(cost.dtype)
     bounded = _by_unit(limit, structure.joint_unit, structure.units, "max") > 0
     return _Outcome(theta, distance, cost, error, stalled, bounded, solution.iterations)
+
+
+def _tips(model: Any, theta: Tensor) -> Tensor:
+    """``model(theta)`` ``(N, T, d)`` for joints ``(N, D)``; a few samples of a ``KinematicTree`` on the CPU by its
+    float64 arrays (``least_squares_floats.FloatTree``, as the core's few-sample path; one torch forward costs
+    several times more at N = 1)."""
+    few = theta.shape[0] <= FLOAT_MAX_SAMPLES and theta.device.type == "cpu"
+    tree = float_tree(model) if few and not torch._C._functorch.is_functorch_wrapped_tensor(theta) else None
+    if tree is None:
+        return model(theta)
+    tips = [tree.frames_and_tips(joints)[1] for joints in theta.double().numpy()]
+    return torch.from_numpy(np.stack(tips)).to(theta.dtype)
 
 
 def _restart(
@@ -177,7 +199,7 @@ def _restart(
     a face of the limits' box beside a reachable target, and is restarted.
     """
     stale = torch.zeros_like(proven, dtype=torch.int32)  # (C, N) starts in a row without improvement
-    capped = replace(core, max_iterations=min(settings.restart_iterations, settings.max_iterations))
+    capped = None
     used, fan = 1, _FIRST_FAN
     while used < restarts and settings.max_iterations:
         unsolved = (best.error > tolerance) & ~proven & (stale < settings.restart_patience)  # (C, N)
@@ -187,6 +209,7 @@ def _restart(
         if columns.numel() == 0:
             break
         fan = min(fan, restarts - used)
+        capped = capped or replace(core, max_iterations=min(settings.restart_iterations, settings.max_iterations))
         count = columns.numel()
         replicas = columns.repeat_interleave(fan)
         drawn = random_inside(problem.lower[:, 0], problem.upper[:, 0], (replicas.numel(),), generator)
@@ -337,8 +360,20 @@ def model_extent(model: Any) -> float | None:
     bounds = reach_bounds(model)
     if bounds is None or bounds[1].numel() == 0:
         return None
+    try:
+        found = _extent_cache.get(model)
+    except TypeError:  # not weakly referenceable
+        found = None
+    if found is not None and found[0] is bounds:  # kept as long as the reach bounds are
+        return found[1]
     extent = float((bounds[0].norm(dim=-1) + bounds[1]).max())
-    return extent if math.isfinite(extent) else None
+    extent = extent if math.isfinite(extent) else None
+    with contextlib.suppress(TypeError):
+        _extent_cache[model] = (bounds, extent)
+    return extent
+
+
+_extent_cache: weakref.WeakKeyDictionary[Any, tuple[tuple[Tensor, Tensor], float | None]] = weakref.WeakKeyDictionary()
 
 
 _FAR = 1e6
@@ -363,12 +398,13 @@ def solve_model(
     weights = _check_weights(weights, targets)
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
-    default = default_model_initial(model, batch, targets.dtype).to(targets.device)
     if initial is None:
-        start = default
+        start = default_model_initial(model, batch, targets.dtype).to(targets.device)
     else:
         start = _check_initial(model, initial, targets)
-        start = torch.where(start.isfinite().all(-1, keepdim=True), start, default)
+        finite = start.isfinite().all(-1, keepdim=True)
+        if not bool(finite.all()):
+            start = torch.where(finite, start, default_model_initial(model, batch, targets.dtype).to(targets.device))
     with torch.no_grad():
         flat_targets = targets.detach().reshape(count, tips, structure.dim).permute(1, 2, 0)  # (T, d, N)
         flat_weights = weights.reshape(count, tips).T  # (T, N)
@@ -409,7 +445,7 @@ def solve_model(
             measure[columns] = far[:, columns].any(0)  # the loop's goal was moved: measure against the target
         again = measure.nonzero()[:, 0]
         if again.numel():  # invalid targets, a model without moving joints, moved goals
-            tips_again = model(theta[:, again].T).permute(1, 2, 0)
+            tips_again = _tips(model, theta[:, again].T).permute(1, 2, 0)
             distance[:, again] = _distance(tips_again, flat_targets[..., again])
         tip_error = torch.where(finite_tips, distance, math.inf)
         counted = torch.where(flat_weights > 0, tip_error, 0.0)
