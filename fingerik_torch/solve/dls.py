@@ -132,7 +132,9 @@ def _solve(
         raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
     if not planar:
         dtype = targets.dtype if isinstance(targets, Tensor) else None
-        tolerance = _tolerance(settings, dtype, model_extent(model))
+        tolerance = settings.tolerance
+        if tolerance is None:  # the model's extent only where it sets the tolerance
+            tolerance = _tolerance(settings, dtype, model_extent(model))
         result = solve_model(model, targets, weights, initial, restarts, settings, tolerance)
     else:
         if weights is not None:

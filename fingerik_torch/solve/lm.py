@@ -354,10 +354,11 @@ def limits_in(limits: Tensor, dtype: torch.dtype) -> Tensor:
     return torch.stack((lower, upper), -1)
 
 
-def model_extent(model: Any) -> float | None:
+def model_extent(model: Any, bounds: tuple[Tensor, Tensor] | None = None) -> float | None:
     """The greatest distance from the root frame's origin that a tip can reach (metres; None where unknown):
-    the scale of the model's coordinates, for the default tolerance (``result.default_tolerance``)."""
-    bounds = reach_bounds(model)
+    the scale of the model's coordinates, for the default tolerance (``result.default_tolerance``); ``bounds``:
+    the model's ``reach_bounds`` where the caller holds them."""
+    bounds = bounds or reach_bounds(model)
     if bounds is None or bounds[1].numel() == 0:
         return None
     try:
@@ -415,7 +416,8 @@ def solve_model(
         theta = torch.minimum(torch.maximum(start.reshape(count, dof).T, lower), upper)  # (D, N)
         theta = torch.where(valid, theta, torch.minimum(torch.maximum(torch.zeros_like(lower), lower), upper))
         goal = torch.where(finite_tips[:, None], flat_targets, 0.0)
-        beyond, far, goal = _beyond_reach(model, structure, goal, finite_tips & (flat_weights > 0))
+        bounds = reach_bounds(model)
+        beyond, far, goal = _beyond_reach(model, bounds, structure, goal, finite_tips & (flat_weights > 0))
         # weights scale the residuals only: each unit's are divided by their largest, so that the damping,
         # the acceptance and the stall test see the same numbers whatever the weights' scale
         largest = _by_unit(flat_weights, structure.tip_unit, structure.units, "max").index_select(0, structure.tip_unit)
@@ -435,7 +437,7 @@ def solve_model(
             local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
             outcome = _run(model, local, structure, start, core, tolerance)
             local_proven = proven if every else proven[:, columns]
-            near = max(tolerance, NEAR_MINIMUM * (model_extent(model) or 0.0))
+            near = max(tolerance, NEAR_MINIMUM * (model_extent(model, bounds) or 0.0))
             outcome = _restart(
                 model, local, structure, outcome, settings, core, tolerance, restarts, generator, local_proven, near
             )
@@ -478,12 +480,13 @@ def _distance(tips: Tensor, targets: Tensor) -> Tensor:
     return (difference / scale).square().sum(1).sqrt() * scale[:, 0]
 
 
-def _beyond_reach(model: Any, structure: Structure, goal: Tensor, counted: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _beyond_reach(
+    model: Any, bounds: tuple[Tensor, Tensor] | None, structure: Structure, goal: Tensor, counted: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
     """``(T, N)`` the counted tips whose target is proven out of reach (``structure.reach_bounds``; for another
     model, the tips that no joint moves, which reach only their fixed place), ``(T, N)`` the targets farther
     than ``_FAR`` extents from their chain's center, and the goal ``(T, d, N)`` with those moved onto that
-    sphere along the same ray."""
-    bounds = reach_bounds(model)
+    sphere along the same ray; ``bounds``: the model's ``reach_bounds``."""
     if bounds is None:
         joint_units = int(structure.joint_unit.max()) + 1 if structure.joint_unit.numel() else 0
         fixed = (structure.tip_unit >= joint_units).cpu()
