@@ -232,6 +232,17 @@ class _Units:
 
     @staticmethod
     def of(units: Units) -> _Units:
+        """``units`` as NumPy, kept per ``Units`` object (``Units.of`` keeps those per labels)."""
+        found = _units_cache.get(id(units))
+        if found is not None and found[0] is units:
+            return found[1]
+        if len(_units_cache) >= 256:
+            _units_cache.clear()
+        _units_cache[id(units)] = (units, _Units._of(units))
+        return _units_cache[id(units)][1]
+
+    @staticmethod
+    def _of(units: Units) -> _Units:
         if units.count == 1:
             return _Units(1, (slice(None),))
         labels = units.joint_unit.cpu().numpy()
@@ -243,6 +254,9 @@ class _Units:
         if self.members is None:
             return [float(values.max(initial=0.0))]
         return np.where(self.members, values, 0.0).max(1, initial=0.0).tolist()
+
+
+_units_cache: dict[int, tuple[Units, _Units]] = {}
 
 
 def _terms(

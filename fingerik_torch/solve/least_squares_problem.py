@@ -12,6 +12,7 @@ each solved as its own problem. The batched solver (``least_squares``) and its p
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
@@ -269,21 +270,9 @@ class Units:
 
     @staticmethod
     def of(joint_unit: Sequence[int], device: torch.device) -> Units:
-        """The units of labels ``joint_unit`` (any integers; renumbered by first joint)."""
-        numbering = {value: index for index, value in enumerate(dict.fromkeys(joint_unit))}
-        labels = [numbering[value] for value in joint_unit]
-        members: dict[int, list[int]] = {}
-        for joint, unit in enumerate(labels):
-            members.setdefault(unit, []).append(joint)
-        by_size: dict[int, list[int]] = {}
-        for unit, joints in members.items():
-            by_size.setdefault(len(joints), []).append(unit)
-        blocks = tuple(
-            torch.tensor([[members[unit][i] for unit in units] for i in range(size)], dtype=torch.long, device=device)
-            for size, units in by_size.items()
-        )
-        block_units = tuple(torch.tensor(units, dtype=torch.long, device=device) for units in by_size.values())
-        return Units(torch.tensor(labels, dtype=torch.long, device=device), len(members), blocks, block_units)
+        """The units of labels ``joint_unit`` (any integers; renumbered by first joint), kept per labels and
+        device (a solve of one target would otherwise build them at every call)."""
+        return _units(tuple(joint_unit), torch.device(device))
 
     def reduce(self, values: Tensor, reduce: str) -> Tensor:
         """``(N, C)`` the sum or the max of ``values`` ``(N, D)`` over each unit's joints."""
@@ -297,6 +286,25 @@ class Units:
     def spread(self, values: Tensor) -> Tensor:
         """``(N, D)`` each joint's unit's value of ``values`` ``(N, C)``."""
         return values if self.count == 1 else values.index_select(1, self.joint_unit)
+
+
+@functools.lru_cache(maxsize=256)
+def _units(joint_unit: tuple[int, ...], device: torch.device) -> Units:
+    """``Units.of`` computed afresh."""
+    numbering = {value: index for index, value in enumerate(dict.fromkeys(joint_unit))}
+    labels = [numbering[value] for value in joint_unit]
+    members: dict[int, list[int]] = {}
+    for joint, unit in enumerate(labels):
+        members.setdefault(unit, []).append(joint)
+    by_size: dict[int, list[int]] = {}
+    for unit, joints in members.items():
+        by_size.setdefault(len(joints), []).append(unit)
+    blocks = tuple(
+        torch.tensor([[members[unit][i] for unit in units] for i in range(size)], dtype=torch.long, device=device)
+        for size, units in by_size.items()
+    )
+    block_units = tuple(torch.tensor(units, dtype=torch.long, device=device) for units in by_size.values())
+    return Units(torch.tensor(labels, dtype=torch.long, device=device), len(members), blocks, block_units)
 
 
 def units_of(model: Any, terms: Sequence[Term], dof: int, device: torch.device) -> Units:
