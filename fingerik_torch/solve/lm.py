@@ -21,6 +21,7 @@ batched rounds, each unit keeping its best), the statuses and the implicit gradi
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import weakref
 from dataclasses import dataclass, replace
@@ -98,10 +99,11 @@ def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
     return out.scatter_reduce_(0, unit[:, None].expand_as(values), values, "amax")
 
 
+@functools.lru_cache(maxsize=64)
 def core_settings(settings: DLSSettings, dtype: torch.dtype, chunk: int) -> LeastSquaresSettings:
     """The core's settings for ``solve_dls``'s: Gauss-Newton steps (no curvature: the residuals vanish at a
     reachable target), damping on each joint's own scale (tips of very different weights), no gradient test,
-    and a unit at a minimum when a step changes its cost by rounding."""
+    and a unit at a minimum when a step changes its cost by rounding (kept per settings: both are frozen)."""
     return LeastSquaresSettings(
         damping=settings.initial_damping(whole_hand=True),
         damping_increase=settings.damping_increase,
@@ -182,7 +184,6 @@ def _restart(
     core: LeastSquaresSettings,
     tolerance: float,
     restarts: int,
-    generator: torch.Generator,
     proven: Tensor,
     near: float,
 ) -> _Outcome:
@@ -199,7 +200,7 @@ def _restart(
     a face of the limits' box beside a reachable target, and is restarted.
     """
     stale = torch.zeros_like(proven, dtype=torch.int32)  # (C, N) starts in a row without improvement
-    capped = None
+    capped, generator = None, None  # the restarts' settings and their draws (``settings.seed``) once needed
     used, fan = 1, _FIRST_FAN
     while used < restarts and settings.max_iterations:
         unsolved = (best.error > tolerance) & ~proven & (stale < settings.restart_patience)  # (C, N)
@@ -210,6 +211,7 @@ def _restart(
             break
         fan = min(fan, restarts - used)
         capped = capped or replace(core, max_iterations=min(settings.restart_iterations, settings.max_iterations))
+        generator = generator or torch.Generator().manual_seed(settings.seed)
         count = columns.numel()
         replicas = columns.repeat_interleave(fan)
         drawn = random_inside(problem.lower[:, 0], problem.upper[:, 0], (replicas.numel(),), generator)
@@ -424,13 +426,8 @@ def solve_model(
         scaled = torch.where(largest > 0, flat_weights / largest, 0.0)
         problem = _Problem(goal, scaled, flat_weights > 0, lower, upper)
         proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
-        generator = torch.Generator().manual_seed(settings.seed)
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
         core = core_settings(settings, targets.dtype, chunk)
-        distance = torch.full(finite_tips.shape, math.inf, dtype=targets.dtype, device=targets.device)
-        stalled = torch.zeros(count, dtype=torch.bool, device=targets.device)
-        iterations = torch.zeros(count, dtype=torch.int32, device=targets.device)
-        measure = torch.ones(count, dtype=torch.bool, device=targets.device)  # measured after the loop
         columns = valid.nonzero()[:, 0]
         if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets
@@ -439,12 +436,19 @@ def solve_model(
             local_proven = proven if every else proven[:, columns]
             near = max(tolerance, NEAR_MINIMUM * (model_extent(model, bounds) or 0.0))
             outcome = _restart(
-                model, local, structure, outcome, settings, core, tolerance, restarts, generator, local_proven, near
+                model, local, structure, outcome, settings, core, tolerance, restarts, local_proven, near
             )
-            theta[:, columns], iterations[columns] = outcome.theta, outcome.iterations
-            distance[:, columns] = outcome.distance
-            stalled[columns] = outcome.stalled.any(0)
-            measure[columns] = far[:, columns].any(0)  # the loop's goal was moved: measure against the target
+            if every:  # the loop's results are the targets'
+                theta, iterations, distance = outcome.theta, outcome.iterations, outcome.distance
+                stalled, measure = outcome.stalled.any(0), far.any(0)
+            else:
+                distance, stalled, iterations, measure = _unsolved(finite_tips, targets.dtype)
+                theta[:, columns], iterations[columns] = outcome.theta, outcome.iterations
+                distance[:, columns] = outcome.distance
+                stalled[columns] = outcome.stalled.any(0)
+                measure[columns] = far[:, columns].any(0)  # the loop's goal was moved: measure against the target
+        else:
+            distance, stalled, iterations, measure = _unsolved(finite_tips, targets.dtype)
         again = measure.nonzero()[:, 0]
         if again.numel():  # invalid targets, a model without moving joints, moved goals
             tips_again = _tips(model, theta[:, again].T).permute(1, 2, 0)
@@ -469,6 +473,18 @@ def solve_model(
         iterations=iterations.reshape(batch),
         status=status,
         tip_error=tip_error.reshape(*batch, tips),
+    )
+
+
+def _unsolved(finite_tips: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """For targets ``(T, N)`` that the loop has not run on: the tip distances (inf, in ``dtype``), stalled (no),
+    iterations (0) and whether to measure them after the loop (yes)."""
+    count, device = finite_tips.shape[1], finite_tips.device
+    return (
+        torch.full(finite_tips.shape, math.inf, dtype=dtype, device=device),
+        torch.zeros(count, dtype=torch.bool, device=device),
+        torch.zeros(count, dtype=torch.int32, device=device),
+        torch.ones(count, dtype=torch.bool, device=device),
     )
 
 
