@@ -20,17 +20,28 @@ batched rounds, each unit keeping its best), the statuses and the implicit gradi
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
+import weakref
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from ..result import IKResult
 from ..status import Status
 from .implicit import attach_least_squares_gradient, needs_gradient
-from .least_squares import DEFAULT_CHUNK_SIZE, LeastSquaresSettings, LinkResidual, solve_least_squares
+from .least_squares import (
+    DEFAULT_CHUNK_SIZE,
+    FLOAT_MAX_SAMPLES,
+    LeastSquaresSettings,
+    LinkResidual,
+    solve_least_squares,
+)
+from .least_squares_floats import float_tree
 from .structure import Structure, random_inside, reach_bounds, structure_of
 
 if TYPE_CHECKING:
@@ -88,10 +99,11 @@ def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
     return out.scatter_reduce_(0, unit[:, None].expand_as(values), values, "amax")
 
 
+@functools.lru_cache(maxsize=64)
 def core_settings(settings: DLSSettings, dtype: torch.dtype, chunk: int) -> LeastSquaresSettings:
     """The core's settings for ``solve_dls``'s: Gauss-Newton steps (no curvature: the residuals vanish at a
     reachable target), damping on each joint's own scale (tips of very different weights), no gradient test,
-    and a unit at a minimum when a step changes its cost by rounding."""
+    and a unit at a minimum when a step changes its cost by rounding (kept per settings: both are frozen)."""
     return LeastSquaresSettings(
         damping=settings.initial_damping(whole_hand=True),
         damping_increase=settings.damping_increase,
@@ -138,7 +150,7 @@ def _run(
         race=fan,
     )
     theta = solution.theta.T
-    distance = (model(solution.theta).permute(1, 2, 0) - problem.goal).square().sum(1).sqrt()  # (T, N)
+    distance = (_tips(model, solution.theta).permute(1, 2, 0) - problem.goal).square().sum(1).sqrt()  # (T, N)
     cost = (problem.weight * distance.square()).to(distance.dtype)
     error = torch.where(problem.counted, distance, 0.0)
     cost = _by_unit(cost, structure.tip_unit, structure.units, "sum")
@@ -151,6 +163,18 @@ def _run(
     return _Outcome(theta, distance, cost, error, stalled, bounded, solution.iterations)
 
 
+def _tips(model: Any, theta: Tensor) -> Tensor:
+    """``model(theta)`` ``(N, T, d)`` for joints ``(N, D)``; a few samples of a ``KinematicTree`` on the CPU by its
+    float64 arrays (``least_squares_floats.FloatTree``, as the core's few-sample path; one torch forward costs
+    several times more at N = 1)."""
+    few = theta.shape[0] <= FLOAT_MAX_SAMPLES and theta.device.type == "cpu"
+    tree = float_tree(model) if few and not torch._C._functorch.is_functorch_wrapped_tensor(theta) else None
+    if tree is None:
+        return model(theta)
+    tips = [tree.frames_and_tips(joints)[1] for joints in theta.double().numpy()]
+    return torch.from_numpy(np.stack(tips)).to(theta.dtype)
+
+
 def _restart(
     model: Any,
     problem: _Problem,
@@ -160,7 +184,6 @@ def _restart(
     core: LeastSquaresSettings,
     tolerance: float,
     restarts: int,
-    generator: torch.Generator,
     proven: Tensor,
     near: float,
 ) -> _Outcome:
@@ -177,7 +200,7 @@ def _restart(
     a face of the limits' box beside a reachable target, and is restarted.
     """
     stale = torch.zeros_like(proven, dtype=torch.int32)  # (C, N) starts in a row without improvement
-    capped = replace(core, max_iterations=min(settings.restart_iterations, settings.max_iterations))
+    capped, generator = None, None  # the restarts' settings and their draws (``settings.seed``) once needed
     used, fan = 1, _FIRST_FAN
     while used < restarts and settings.max_iterations:
         unsolved = (best.error > tolerance) & ~proven & (stale < settings.restart_patience)  # (C, N)
@@ -187,6 +210,8 @@ def _restart(
         if columns.numel() == 0:
             break
         fan = min(fan, restarts - used)
+        capped = capped or replace(core, max_iterations=min(settings.restart_iterations, settings.max_iterations))
+        generator = generator or torch.Generator().manual_seed(settings.seed)
         count = columns.numel()
         replicas = columns.repeat_interleave(fan)
         drawn = random_inside(problem.lower[:, 0], problem.upper[:, 0], (replicas.numel(),), generator)
@@ -331,14 +356,27 @@ def limits_in(limits: Tensor, dtype: torch.dtype) -> Tensor:
     return torch.stack((lower, upper), -1)
 
 
-def model_extent(model: Any) -> float | None:
+def model_extent(model: Any, bounds: tuple[Tensor, Tensor] | None = None) -> float | None:
     """The greatest distance from the root frame's origin that a tip can reach (metres; None where unknown):
-    the scale of the model's coordinates, for the default tolerance (``result.default_tolerance``)."""
-    bounds = reach_bounds(model)
+    the scale of the model's coordinates, for the default tolerance (``result.default_tolerance``); ``bounds``:
+    the model's ``reach_bounds`` where the caller holds them."""
+    bounds = bounds or reach_bounds(model)
     if bounds is None or bounds[1].numel() == 0:
         return None
+    try:
+        found = _extent_cache.get(model)
+    except TypeError:  # not weakly referenceable
+        found = None
+    if found is not None and found[0] is bounds:  # kept as long as the reach bounds are
+        return found[1]
     extent = float((bounds[0].norm(dim=-1) + bounds[1]).max())
-    return extent if math.isfinite(extent) else None
+    extent = extent if math.isfinite(extent) else None
+    with contextlib.suppress(TypeError):
+        _extent_cache[model] = (bounds, extent)
+    return extent
+
+
+_extent_cache: weakref.WeakKeyDictionary[Any, tuple[tuple[Tensor, Tensor], float | None]] = weakref.WeakKeyDictionary()
 
 
 _FAR = 1e6
@@ -363,12 +401,13 @@ def solve_model(
     weights = _check_weights(weights, targets)
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
-    default = default_model_initial(model, batch, targets.dtype).to(targets.device)
     if initial is None:
-        start = default
+        start = default_model_initial(model, batch, targets.dtype).to(targets.device)
     else:
         start = _check_initial(model, initial, targets)
-        start = torch.where(start.isfinite().all(-1, keepdim=True), start, default)
+        finite = start.isfinite().all(-1, keepdim=True)
+        if not bool(finite.all()):
+            start = torch.where(finite, start, default_model_initial(model, batch, targets.dtype).to(targets.device))
     with torch.no_grad():
         flat_targets = targets.detach().reshape(count, tips, structure.dim).permute(1, 2, 0)  # (T, d, N)
         flat_weights = weights.reshape(count, tips).T  # (T, N)
@@ -379,37 +418,40 @@ def solve_model(
         theta = torch.minimum(torch.maximum(start.reshape(count, dof).T, lower), upper)  # (D, N)
         theta = torch.where(valid, theta, torch.minimum(torch.maximum(torch.zeros_like(lower), lower), upper))
         goal = torch.where(finite_tips[:, None], flat_targets, 0.0)
-        beyond, far, goal = _beyond_reach(model, structure, goal, finite_tips & (flat_weights > 0))
+        bounds = reach_bounds(model)
+        beyond, far, goal = _beyond_reach(model, bounds, structure, goal, finite_tips & (flat_weights > 0))
         # weights scale the residuals only: each unit's are divided by their largest, so that the damping,
         # the acceptance and the stall test see the same numbers whatever the weights' scale
         largest = _by_unit(flat_weights, structure.tip_unit, structure.units, "max").index_select(0, structure.tip_unit)
         scaled = torch.where(largest > 0, flat_weights / largest, 0.0)
         problem = _Problem(goal, scaled, flat_weights > 0, lower, upper)
         proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
-        generator = torch.Generator().manual_seed(settings.seed)
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
         core = core_settings(settings, targets.dtype, chunk)
-        distance = torch.full(finite_tips.shape, math.inf, dtype=targets.dtype, device=targets.device)
-        stalled = torch.zeros(count, dtype=torch.bool, device=targets.device)
-        iterations = torch.zeros(count, dtype=torch.int32, device=targets.device)
-        measure = torch.ones(count, dtype=torch.bool, device=targets.device)  # measured after the loop
         columns = valid.nonzero()[:, 0]
         if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets
             local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
             outcome = _run(model, local, structure, start, core, tolerance)
             local_proven = proven if every else proven[:, columns]
-            near = max(tolerance, NEAR_MINIMUM * (model_extent(model) or 0.0))
+            near = max(tolerance, NEAR_MINIMUM * (model_extent(model, bounds) or 0.0))
             outcome = _restart(
-                model, local, structure, outcome, settings, core, tolerance, restarts, generator, local_proven, near
+                model, local, structure, outcome, settings, core, tolerance, restarts, local_proven, near
             )
-            theta[:, columns], iterations[columns] = outcome.theta, outcome.iterations
-            distance[:, columns] = outcome.distance
-            stalled[columns] = outcome.stalled.any(0)
-            measure[columns] = far[:, columns].any(0)  # the loop's goal was moved: measure against the target
+            if every:  # the loop's results are the targets'
+                theta, iterations, distance = outcome.theta, outcome.iterations, outcome.distance
+                stalled, measure = outcome.stalled.any(0), far.any(0)
+            else:
+                distance, stalled, iterations, measure = _unsolved(finite_tips, targets.dtype)
+                theta[:, columns], iterations[columns] = outcome.theta, outcome.iterations
+                distance[:, columns] = outcome.distance
+                stalled[columns] = outcome.stalled.any(0)
+                measure[columns] = far[:, columns].any(0)  # the loop's goal was moved: measure against the target
+        else:
+            distance, stalled, iterations, measure = _unsolved(finite_tips, targets.dtype)
         again = measure.nonzero()[:, 0]
         if again.numel():  # invalid targets, a model without moving joints, moved goals
-            tips_again = model(theta[:, again].T).permute(1, 2, 0)
+            tips_again = _tips(model, theta[:, again].T).permute(1, 2, 0)
             distance[:, again] = _distance(tips_again, flat_targets[..., again])
         tip_error = torch.where(finite_tips, distance, math.inf)
         counted = torch.where(flat_weights > 0, tip_error, 0.0)
@@ -434,6 +476,18 @@ def solve_model(
     )
 
 
+def _unsolved(finite_tips: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """For targets ``(T, N)`` that the loop has not run on: the tip distances (inf, in ``dtype``), stalled (no),
+    iterations (0) and whether to measure them after the loop (yes)."""
+    count, device = finite_tips.shape[1], finite_tips.device
+    return (
+        torch.full(finite_tips.shape, math.inf, dtype=dtype, device=device),
+        torch.zeros(count, dtype=torch.bool, device=device),
+        torch.zeros(count, dtype=torch.int32, device=device),
+        torch.ones(count, dtype=torch.bool, device=device),
+    )
+
+
 def _distance(tips: Tensor, targets: Tensor) -> Tensor:
     """``(T, N)`` abs(tips - targets) over the coordinates (dim 1), without overflow for huge targets."""
     difference = tips - targets
@@ -442,12 +496,13 @@ def _distance(tips: Tensor, targets: Tensor) -> Tensor:
     return (difference / scale).square().sum(1).sqrt() * scale[:, 0]
 
 
-def _beyond_reach(model: Any, structure: Structure, goal: Tensor, counted: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _beyond_reach(
+    model: Any, bounds: tuple[Tensor, Tensor] | None, structure: Structure, goal: Tensor, counted: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
     """``(T, N)`` the counted tips whose target is proven out of reach (``structure.reach_bounds``; for another
     model, the tips that no joint moves, which reach only their fixed place), ``(T, N)`` the targets farther
     than ``_FAR`` extents from their chain's center, and the goal ``(T, d, N)`` with those moved onto that
-    sphere along the same ray."""
-    bounds = reach_bounds(model)
+    sphere along the same ray; ``bounds``: the model's ``reach_bounds``."""
     if bounds is None:
         joint_units = int(structure.joint_unit.max()) + 1 if structure.joint_unit.numel() else 0
         fixed = (structure.tip_unit >= joint_units).cpu()
