@@ -58,6 +58,7 @@ import torch
 import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
 
+from .. import kinematics
 from ..status import Status
 
 __all__ = [
@@ -85,10 +86,10 @@ def solve_2x2(matrix: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
     Returns:
         ``(solution (..., 2), determinant (...))``; the solution is inf/NaN where the determinant is 0.
     """
-    a, b, c, d = matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 1, 0], matrix[..., 1, 1]
-    u, v = rhs[..., 0], rhs[..., 1]
-    determinant = a * d - b * c
-    return torch.stack((d * u - b * v, a * v - c * u), dim=-1) / determinant[..., None], determinant
+    first, second, determinant = kinematics.solve_2x2(
+        matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 1, 0], matrix[..., 1, 1], rhs[..., 0], rhs[..., 1]
+    )
+    return torch.stack((first, second), dim=-1), determinant
 
 
 def joints_at_bounds(theta: Tensor, limits: Tensor) -> Tensor:
