@@ -90,7 +90,7 @@ __all__ = [
 
 
 COMPACT_MIN_SAMPLES = 64
-"""A working set of at least this many samples drops its finished ones when they are half of it."""
+"""A working set of at least this many samples drops its finished ones when they are a quarter of it."""
 FLOAT_MAX_SAMPLES = 4
 """Up to this many samples on the CPU, a ``KinematicTree`` with fixed coupling is solved on NumPy floats
 (``least_squares_floats``): the same iteration without per-op torch overhead."""
@@ -141,7 +141,9 @@ def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
 class _Problem:
     """What the loop reads at every evaluation: the model, its curvature geometry (or None), the units, the
     tips' units (None for one unit), each term's groups' units, and ``differences``; ``judged_units``: the unit
-    of each group of the terms with a tolerance, in order (``_measure``'s squares)."""
+    of each group of the terms with a tolerance, in order (``_measure``'s squares); ``block_rows``: each
+    block's rows (``_block_rows``, None for one unit), read from the model's Jacobian entries where
+    ``entries`` (else from the dense Jacobian), with a zero row appended where ``zero_row``."""
 
     model: Any
     geometry: TreeCurvature | None
@@ -150,26 +152,84 @@ class _Problem:
     group_units: list[Tensor | None]
     differences: bool
     judged_units: Tensor
-    block_rows: list[Tensor] | None
+    block_rows: list[_BlockRows] | None
+    entries: bool = False
+    zero_row: bool = True
 
 
-def _block_rows(terms: Sequence[Term], groups: Sequence[Tensor | None], units: Units, dof: int) -> list[Tensor]:
-    """For each of ``units``' blocks of k units of b joints, ``(r, b, k)`` long indices into the weighted
-    Jacobian rows of all terms, stacked and flattened over (row, joint) with a zero row last: the rows of each
-    unit (padded with the zero row to the most of any unit of the block) at its joints (``_measure``)."""
+@dataclass(frozen=True)
+class _BlockRows:
+    """The weighted Jacobian rows of a block of k units of b joints, samples last: ``task`` and ``origin``
+    ``(r, b, k)`` long, the rows of the link Jacobian (flat over (link, coordinate, joint), or the model's
+    entries) whose difference is row i of each unit at its joints (``origin`` None: no term has an origin);
+    ``row`` ``(r, k)`` long, the residual row it belongs to (0: padding up to the most rows of any unit of the
+    block, whose weight is 0)."""
+
+    task: Tensor
+    origin: Tensor | None
+    row: Tensor
+
+
+def _block_rows(
+    terms: Sequence[Term],
+    groups: Sequence[Tensor | None],
+    units: Units,
+    dof: int,
+    links: int,
+    entries: list[int] | None,
+) -> tuple[list[_BlockRows], bool]:
+    """Each of ``units``' blocks' rows (``_BlockRows``) over the residual rows of the ``LinkResidual`` terms in
+    order (numbered from 1), into the flat Jacobian of ``links`` links (``(links 3 D,)``, or the model's
+    ``entries`` at those flat indices), where index Z, the last, is a zero row; and whether some real row
+    reads Z (a structural zero, or a term without an origin beside one with)."""
+    zero = links * 3 * dof if entries is None else len(entries)
+    lookup = None if entries is None else {flat: index for index, flat in enumerate(entries)}
+    origins = any(isinstance(term, LinkResidual) and term.origin is not None for term in terms)
     row_unit: list[int] = []
+    row_task: list[int] = []  # the flat row (link, coordinate) of each residual row
+    row_origin: list[int] = []  # -1: none
     for term, unit in zip(terms, groups, strict=True):
         if isinstance(term, LinkResidual) and unit is not None:
             row_unit += unit.repeat_interleave(1 if term.per_coordinate else 3).tolist()
-    padding = len(row_unit)
-    indices = []
+            origin = term.origin.tolist() if term.origin is not None else [-1] * term.task.numel()
+            for task, source in zip(term.task.tolist(), origin, strict=True):
+                row_task += [3 * task + c for c in range(3)]
+                row_origin += [3 * source + c if source >= 0 else -1 for c in range(3)]
+
+    def flat(link_row: int, joint: int) -> int:
+        if link_row < 0:
+            return zero
+        index = link_row * dof + joint
+        return index if lookup is None else lookup.get(index, zero)
+
+    def gather(
+        table: list[list[int]], at: list[list[int]], link_rows: list[int], padding: int
+    ) -> list[list[list[int]]]:
+        """``(r, b, k)`` the flat Jacobian row of row i of each unit (``table`` ``(k, r)``) at its joints ``at``
+        ``(b, k)``."""
+        depth = len(table[0])
+        return [
+            [
+                [padding if own[i] < 0 else flat(link_rows[own[i]], joint[u]) for u, own in enumerate(table)]
+                for joint in at
+            ]
+            for i in range(depth)
+        ]
+
+    blocks, reads_zero = [], origins
     for joints, block_units in zip(units.blocks, units.block_units, strict=True):
         rows = [[row for row, owner in enumerate(row_unit) if owner == unit] for unit in block_units.tolist()]
         depth = max(1, *(len(own) for own in rows))
-        rows = [own + [padding] * (depth - len(own)) for own in rows]
-        table = torch.tensor(rows, dtype=torch.long, device=joints.device).T  # (r, k)
-        indices.append(table[:, None, :] * dof + joints[None])  # (r, b, k)
-    return indices
+        table = [own + [-1] * (depth - len(own)) for own in rows]  # (k, r), -1: padding
+        at = joints.tolist()  # (b, k)
+
+        device = joints.device
+        task = torch.tensor(gather(table, at, row_task, 0), dtype=torch.long, device=device)  # padding: weight 0
+        reads_zero |= bool((task == zero).any())
+        origin = torch.tensor(gather(table, at, row_origin, zero), dtype=torch.long, device=device) if origins else None
+        row = (torch.tensor(table, dtype=torch.long, device=device).T + 1).contiguous()
+        blocks.append(_BlockRows(task, origin, row))
+    return blocks, reads_zero
 
 
 @dataclass
@@ -195,28 +255,31 @@ def _measure(
     forces: bool = False,
     units: Units | None = None,
     groups: Sequence[Tensor | None] | None = None,
-    block_rows: list[Tensor] | None = None,
+    block_rows: list[_BlockRows] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor | list[Tensor], Tensor | None, Tensor, Tensor]:
     """The cost, the gradient g ``(N, D)``, the Gauss-Newton matrix H ``(N, D, D)``, with ``forces`` the weighted
     residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None), whether each unit's
     groups in terms with a tolerance are all met, and those groups' squared distances ``(N, G)`` (0 where their
     weight is). Without ``units`` (one unit) the cost is ``(N,)`` and the
     test ``(N, 1)``; with them (and ``groups``, each term's groups' units) both are per unit ``(N, C)``. With
-    ``block_rows`` (``_block_rows``) H comes as the units' blocks ``(b, b, k, N)``, else dense ``(N, D, D)``."""
+    ``block_rows`` (``_block_rows``) ``jacobian`` is the flat link Jacobian samples last ``(S, N)`` that they
+    index and H comes as the units' blocks ``(b, b, k, N)``; else ``jacobian`` is ``(N, L, 3, D)`` and H dense
+    ``(N, D, D)``."""
     count, dof = theta.shape
     single = units is None or units.count == 1
     width = 1 if units is None else units.count
+    by_blocks = block_rows is not None and units is not None
     cost = theta.new_zeros(count) if single else theta.new_zeros(count, width + 1)  # column C: no joint moves
     unmet = torch.zeros(count, width + 1, dtype=torch.int32, device=theta.device)  # groups not met
     judged = torch.zeros(width + 1, dtype=torch.bool, device=theta.device)
     gradient = theta.new_zeros(count, dof)
-    normal = theta.new_zeros(count, dof, dof) if block_rows is None else None
-    diagonal_sum = theta.new_zeros(count, dof)  # the joints' own terms (blocks)
-    stacked = []  # the weighted Jacobian rows (blocks)
+    normal = None if by_blocks else theta.new_zeros(count, dof, dof)
+    diagonal_sum = None  # the joints' own terms (blocks)
+    roots, weighted_rows = [theta.new_zeros(count, 1)], [theta.new_zeros(count, 1)]  # row 0: padding (blocks)
     force = links.new_zeros(links.shape) if forces else None
     squares = []
     for index, term in enumerate(terms):
-        residual = term.residual(links, jacobian, theta)
+        residual = term.residual(links, None if by_blocks else jacobian, theta)
         group_unit = None if groups is None else groups[index]
         if group_unit is None:
             cost = cost + residual.cost()
@@ -234,21 +297,21 @@ def _measure(
                 unmet.index_add_(1, group_unit, off.to(torch.int32))
                 judged.index_fill_(0, group_unit, True)
         weight = residual.reweighted()  # (N, G)
-        if residual.jacobian is None:  # the joints themselves
+        if not isinstance(term, LinkResidual) if by_blocks else residual.jacobian is None:  # the joints themselves
             values, diagonal = residual.values.reshape(count, dof), weight.reshape(count, dof)
             gradient = gradient + diagonal * values
             if normal is None:
-                diagonal_sum = diagonal_sum + diagonal
+                diagonal_sum = diagonal if diagonal_sum is None else diagonal_sum + diagonal
             else:
                 normal = normal + torch.diag_embed(diagonal)
             continue
         root = weight.sqrt()[..., None]  # (N, G, 1)
-        rows = (residual.jacobian * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
         weighted = (residual.values * root).reshape(count, -1, 1)  # W^1/2 r
-        if normal is None:
-            gradient = gradient + (rows * weighted).sum(1)
-            stacked.append(rows)
+        if by_blocks:
+            roots.append(root.expand(residual.values.shape).reshape(count, -1))
+            weighted_rows.append(weighted[..., 0])
         else:
+            rows = (residual.jacobian * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
             gradient = gradient + (rows.mT @ weighted)[..., 0]
             normal = normal + rows.mT @ rows
         if force is not None:
@@ -259,17 +322,26 @@ def _measure(
     elif units is not None:
         cost = cost[:, None]
     squared = torch.cat(squares, -1) if squares else theta.new_zeros(count, 0)
-    if block_rows is not None and units is not None:
-        flat = torch.cat((*stacked, theta.new_zeros(count, 1, dof)), 1).reshape(count, -1)  # zero row last
-        flat = flat.T.contiguous()  # samples last: each block's rows are whole rows of it
-        blocks = []
-        for index, joints in zip(block_rows, units.blocks, strict=True):
-            part = flat.index_select(0, index.reshape(-1)).view(*index.shape, count)  # (r, b, k, N)
-            block = (part[:, :, None] * part[:, None]).sum(0)  # (b, b, k, N)
+    if not by_blocks:
+        return cost, gradient, normal, force, met, squared
+    assert block_rows is not None and units is not None
+    root_rows = torch.cat(roots, 1).T.contiguous()  # (R + 1, N), samples last
+    residual_rows = torch.cat(weighted_rows, 1).T.contiguous()
+    own_gradient = gradient.T.contiguous()  # (D, N)
+    blocks = []
+    for rows, joints in zip(block_rows, units.blocks, strict=True):
+        shape = (*rows.task.shape, count)  # (r, b, k, N)
+        part = jacobian.index_select(0, rows.task.view(-1)).view(shape)
+        if rows.origin is not None:
+            part = part - jacobian.index_select(0, rows.origin.view(-1)).view(shape)
+        part = part * root_rows.index_select(0, rows.row.view(-1)).view(shape[0], 1, *shape[2:])  # W^1/2 J
+        block = (part[:, :, None] * part[:, None]).sum(0)  # (b, b, k, N)
+        residual = residual_rows.index_select(0, rows.row.view(-1)).view(shape[0], 1, *shape[2:])
+        own_gradient.index_add_(0, joints.view(-1), (part * residual).sum(0).view(-1, count))
+        if diagonal_sum is not None:
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
-            blocks.append(block)
-        return cost, gradient, blocks, force, met, squared
-    return cost, gradient, normal, force, met, squared
+        blocks.append(block)
+    return cost, own_gradient.T, blocks, force, met, squared
 
 
 def _blocks(matrix: Tensor, units: Units) -> list[Tensor]:
@@ -287,8 +359,16 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
     elif problem.differences:
         assert problem.tip_unit is not None
         links, jacobian = _differences(problem.model, theta, units, problem.tip_unit)
+    elif problem.entries:
+        links, entries = problem.model.tips_and_entries(theta)
+        jacobian = entries.T  # (E, N): a view of samples-last storage
     else:
         links, jacobian = links_and_jacobian(problem.model, theta)
+    if problem.block_rows is not None:
+        if not problem.entries:
+            jacobian = jacobian.reshape(theta.shape[0], -1).T  # (L 3 D, N)
+        if problem.zero_row:
+            jacobian = torch.cat((jacobian, jacobian.new_zeros(1, theta.shape[0])))
     cost, gradient, normal, force, met, squares = _measure(
         terms, links, jacobian, theta, geometry is not None, units, problem.group_units, problem.block_rows
     )
@@ -298,19 +378,20 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
 
 
 def _solve_block(
-    matrix: Tensor, gradient: Tensor, moved: Tensor | None, free: Tensor, shift: Tensor
-) -> tuple[Tensor, Tensor]:
+    matrix: Tensor, gradient: Tensor, moved: Tensor | None, free: Tensor, shift: Tensor, test: bool = False
+) -> tuple[Tensor, Tensor | None]:
     """The free joints' step ``(b, k, N)`` of a block of k units: ``matrix`` ``(b, b, k, N)`` restricted to the
     ``free`` joints plus the damping ``shift`` (1 on the held joints) against the gradient ``(b, k, N)`` given the
-    held joints' ``moved`` (or None); 0 where the system is not positive definite, to rounding, and ``(k, N)``
-    whether each was (``solve_spd`` gives 0 for a system that is not; a zero right-hand side counts as one)."""
+    held joints' ``moved`` (or None); 0 where the system is not positive definite, to rounding, and with ``test``
+    ``(k, N)`` whether each was (``solve_spd`` gives 0 for a system that is not; a zero right-hand side counts as
+    one), else None."""
     if moved is not None:
         gradient = gradient + (matrix * moved[None]).sum(1)
     system = matrix * (free[:, None] * free[None, :])
     system.diagonal(dim1=0, dim2=1).add_(shift.permute(1, 2, 0))
     rhs = -gradient * free
     solution = solve_spd(system, rhs)
-    return solution, (solution != 0).any(0) | (rhs == 0).all(0)
+    return solution, (solution != 0).any(0) | (rhs == 0).all(0) if test else None
 
 
 def _step(
@@ -330,9 +411,15 @@ def _step(
     docstring), unit by unit on the blocks of H (and S) ``(b, b, k, N)`` with each unit's damping ``(N, C)``
     (``joint_scale``: on each joint's own diagonal, ``LeastSquaresSettings.damping_scale="joint"``): each pass
     puts the free joints that the solved step carries past a bound on that bound. A unit steps on H + S where
-    that damped block is positive definite, on H elsewhere."""
+    that damped block is positive definite, on H elsewhere. (Worked samples last, as the blocks.)"""
     eps = torch.finfo(theta.dtype).eps
     count = theta.shape[0]
+    theta, gradient, held = theta.T.contiguous(), gradient.T.contiguous(), held.T.contiguous()  # (D, N)
+    lower, upper, damping = lower[:, None], upper[:, None], damping.T.contiguous()
+
+    def own(values: Tensor, joints: Tensor) -> Tensor:  # (b, k, N) of ``values`` (D, N)
+        return values.index_select(0, joints.view(-1)).view(*joints.shape, count)
+
     fixed = torch.zeros_like(theta)  # the step of the held joints: 0, or onto the bound they would cross
     models = normal if curvature is None else [h + c for h, c in zip(normal, curvature, strict=True)]
     for index in range(passes):
@@ -340,23 +427,24 @@ def _step(
         solved = torch.empty_like(theta)
         for block, (joints, block_units) in enumerate(zip(units.blocks, units.block_units, strict=True)):
             hessian, model = normal[block], models[block]
-            own_free = free[:, joints].permute(1, 2, 0)  # (b, k, N)
+            own_free = own(free, joints)  # (b, k, N)
             diagonal = hessian.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # (b, k, N)
             scale = (diagonal * own_free).sum(0) / own_free.sum(0).clamp_min(1.0)  # s (k, N)
-            mu = damping[:, block_units].T  # (k, N)
+            mu = damping.index_select(0, block_units)  # (k, N)
             if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
                 shift = mu * (torch.maximum(diagonal, JOINT_SCALE_MIN * scale) + eps * scale + eps)
             else:
                 shift = mu * scale + eps
             shift = shift * own_free + (1.0 - own_free)
-            own_gradient = gradient[:, joints].permute(1, 2, 0)
-            moved = fixed[:, joints].permute(1, 2, 0) if index else None  # nothing moved in the first pass
-            step, definite = _solve_block(model, own_gradient, moved, own_free, shift)
-            if curvature is not None and (theta.device.type != "cpu" or not bool(definite.all())):
+            own_gradient = own(gradient, joints)
+            moved = own(fixed, joints) if index else None  # nothing moved in the first pass
+            test = curvature is not None
+            step, definite = _solve_block(model, own_gradient, moved, own_free, shift, test)
+            if definite is not None and (theta.device.type != "cpu" or not bool(definite.all())):
                 model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
                 models[block] = model
                 step = torch.where(definite, step, _solve_block(model, own_gradient, moved, own_free, shift)[0])
-            solved[:, joints.reshape(-1)] = step.permute(2, 0, 1).reshape(count, -1)
+            solved.index_copy_(0, joints.view(-1), step.reshape(-1, count))
         step = torch.where(held, fixed, solved)
         moved = theta + step
         crossing = ~held & ((moved < lower) | (moved > upper))
@@ -364,7 +452,7 @@ def _step(
             break
         fixed = torch.where(crossing, torch.minimum(torch.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
-    return torch.minimum(torch.maximum(theta + step, lower), upper), held
+    return torch.minimum(torch.maximum(theta + step, lower), upper).T, held.T
 
 
 def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) -> Tensor:
@@ -517,8 +605,15 @@ def solve_least_squares(
         ]
         judged_units = torch.cat(judged) if judged else torch.zeros(0, dtype=torch.long, device=theta.device)
         differences = settings.jacobian == "differences"
-        block_rows = None if split.count == 1 else _block_rows(terms, groups, split, dof)
-        problem = _Problem(model, geometry, split, tip_unit, groups, differences, judged_units, block_rows)
+        entries = split.count > 1 and geometry is None and not differences and hasattr(model, "tips_and_entries")
+        block_rows, zero_row = None, True
+        if split.count > 1:
+            assert tip_unit is not None
+            lookup = model.jacobian_entries.tolist() if entries else None
+            block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup)
+        problem = _Problem(
+            model, geometry, split, tip_unit, groups, differences, judged_units, block_rows, entries, zero_row
+        )
         return _run(problem, terms, theta, lower, upper, held, settings, race)
 
 
@@ -582,7 +677,7 @@ def _run(
         remaining = int(going.sum())
         size = work.theta.shape[0]
         refill = queued < count and remaining <= chunk // 2
-        compact = selectable and 2 * remaining <= size and size >= COMPACT_MIN_SAMPLES
+        compact = selectable and 4 * (size - remaining) >= size and size >= COMPACT_MIN_SAMPLES
         if remaining < size and (remaining == 0 or refill or compact):
             finished = (~going).nonzero()[:, 0]
             places = work.columns[finished]
