@@ -88,10 +88,13 @@ def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
     return out.scatter_reduce_(0, unit[:, None].expand_as(values), values, "amax")
 
 
-def core_settings(settings: DLSSettings, dtype: torch.dtype, chunk: int) -> LeastSquaresSettings:
+def core_settings(
+    settings: DLSSettings, dtype: torch.dtype, chunk: int, several_tips: bool = True
+) -> LeastSquaresSettings:
     """The core's settings for ``solve_dls``'s: Gauss-Newton steps (no curvature: the residuals vanish at a
-    reachable target), damping on each joint's own scale (tips of very different weights), no gradient test,
-    and a unit at a minimum when a step changes its cost by rounding."""
+    reachable target), damping on each joint's own scale where a unit moves ``several_tips`` (tips of very
+    different weights; else the mean diagonal: one tip, one weight), no gradient test, and a unit at a minimum
+    when a step changes its cost by rounding."""
     return LeastSquaresSettings(
         damping=settings.initial_damping(whole_hand=True),
         damping_increase=settings.damping_increase,
@@ -103,7 +106,7 @@ def core_settings(settings: DLSSettings, dtype: torch.dtype, chunk: int) -> Leas
         gradient_tolerance=0.0,
         step_tolerance=settings.step_tolerance,
         second_order=False,
-        damping_scale="joint",
+        damping_scale="joint" if several_tips else "mean",
         chunk_size=chunk,
         jacobian=settings.jacobian,
     )
@@ -388,7 +391,9 @@ def solve_model(
         proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
         generator = torch.Generator().manual_seed(settings.seed)
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-        core = core_settings(settings, targets.dtype, chunk)
+        moved_tips = structure.tip_unit[structure.tip_unit < structure.joint_unit.max() + 1]
+        several_tips = bool((torch.bincount(moved_tips) > 1).any()) if moved_tips.numel() else False
+        core = core_settings(settings, targets.dtype, chunk, several_tips)
         distance = torch.full(finite_tips.shape, math.inf, dtype=targets.dtype, device=targets.device)
         stalled = torch.zeros(count, dtype=torch.bool, device=targets.device)
         iterations = torch.zeros(count, dtype=torch.int32, device=targets.device)
