@@ -378,19 +378,25 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
 
 
 def _solve_block(
-    matrix: Tensor, gradient: Tensor, moved: Tensor | None, free: Tensor, shift: Tensor, test: bool = False
+    matrix: Tensor,
+    gradient: Tensor,
+    moved: Tensor | None,
+    free: Tensor,
+    shift: Tensor,
+    test: bool = False,
+    systems: int | None = None,
 ) -> tuple[Tensor, Tensor | None]:
     """The free joints' step ``(b, k, N)`` of a block of k units: ``matrix`` ``(b, b, k, N)`` restricted to the
     ``free`` joints plus the damping ``shift`` (1 on the held joints) against the gradient ``(b, k, N)`` given the
     held joints' ``moved`` (or None); 0 where the system is not positive definite, to rounding, and with ``test``
     ``(k, N)`` whether each was (``solve_spd`` gives 0 for a system that is not; a zero right-hand side counts as
-    one), else None."""
+    one), else None; ``systems``: see ``solve_spd``."""
     if moved is not None:
         gradient = gradient + (matrix * moved[None]).sum(1)
     system = matrix * (free[:, None] * free[None, :])
     system.diagonal(dim1=0, dim2=1).add_(shift.permute(1, 2, 0))
     rhs = -gradient * free
-    solution = solve_spd(system, rhs)
+    solution = solve_spd(system, rhs, systems)
     return solution, (solution != 0).any(0) | (rhs == 0).all(0) if test else None
 
 
@@ -422,9 +428,10 @@ def _step(
 
     fixed = torch.zeros_like(theta)  # the step of the held joints: 0, or onto the bound they would cross
     models = normal if curvature is None else [h + c for h, c in zip(normal, curvature, strict=True)]
+    solved = torch.empty_like(theta)
+    again = None  # the samples solved again in a later pass on the CPU: those with a joint newly on a bound
     for index in range(passes):
         free = (~held).to(theta.dtype)
-        solved = torch.empty_like(theta)
         for block, (joints, block_units) in enumerate(zip(units.blocks, units.block_units, strict=True)):
             hessian, model = normal[block], models[block]
             own_free = own(free, joints)  # (b, k, N)
@@ -439,6 +446,11 @@ def _step(
             own_gradient = own(gradient, joints)
             moved = own(fixed, joints) if index else None  # nothing moved in the first pass
             test = curvature is not None
+            if again is not None and moved is not None and not test:  # the others' systems are the last pass's
+                chosen = [value.index_select(-1, again) for value in (model, own_gradient, moved, own_free, shift)]
+                step = _solve_block(*chosen, systems=shift[0].numel())[0]  # solved as in the whole batch
+                solved[joints.view(-1, 1), again] = step.reshape(-1, again.numel())
+                continue
             step, definite = _solve_block(model, own_gradient, moved, own_free, shift, test)
             if definite is not None and (theta.device.type != "cpu" or not bool(definite.all())):
                 model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
@@ -448,8 +460,10 @@ def _step(
         step = torch.where(held, fixed, solved)
         moved = theta + step
         crossing = ~held & ((moved < lower) | (moved > upper))
-        if theta.device.type == "cpu" and not bool(crossing.any()):
-            break
+        if theta.device.type == "cpu":
+            again = crossing.any(0).nonzero()[:, 0]
+            if again.numel() == 0:
+                break
         fixed = torch.where(crossing, torch.minimum(torch.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
     return torch.minimum(torch.maximum(theta + step, lower), upper).T, held.T

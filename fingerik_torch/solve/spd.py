@@ -19,9 +19,10 @@ UNROLLED_MAX = 8
 _UNROLLED_MIN_BATCH = 64
 
 
-def solve_spd(matrix: Tensor, rhs: Tensor) -> Tensor:
+def solve_spd(matrix: Tensor, rhs: Tensor, systems: int | None = None) -> Tensor:
     """``matrix^-1 rhs`` for symmetric positive definite systems laid out samples last: ``matrix``
-    ``(b, b, *batch)``, ``rhs`` and the solution ``(b, *batch)``.
+    ``(b, b, *batch)``, ``rhs`` and the solution ``(b, *batch)``; ``systems``: the size of the batch that
+    picks the method (default: this one's), so that some systems of a batch round as the whole batch would.
 
     A system that is not positive definite to working precision gets the solution 0 (in the LM
     step: the step is rejected and the damping grows), so the result is finite for finite inputs.
@@ -29,7 +30,7 @@ def solve_spd(matrix: Tensor, rhs: Tensor) -> Tensor:
     size, batch = matrix.shape[0], matrix.shape[2:]
     if size == 2:
         return _solve_2x2(matrix, rhs)
-    if size <= UNROLLED_MAX and rhs[0].numel() >= _UNROLLED_MIN_BATCH:
+    if size <= UNROLLED_MAX and (rhs[0].numel() if systems is None else systems) >= _UNROLLED_MIN_BATCH:
         return _unrolled_cholesky_solve(matrix, rhs)
     stacked = matrix.reshape(size, size, -1).permute(2, 0, 1)  # (B, b, b)
     factor, info = torch.linalg.cholesky_ex(stacked)
