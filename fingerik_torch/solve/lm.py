@@ -100,10 +100,13 @@ def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
 
 
 @functools.lru_cache(maxsize=64)
-def core_settings(settings: DLSSettings, dtype: torch.dtype, chunk: int) -> LeastSquaresSettings:
+def core_settings(
+    settings: DLSSettings, dtype: torch.dtype, chunk: int, several_tips: bool = True
+) -> LeastSquaresSettings:
     """The core's settings for ``solve_dls``'s: Gauss-Newton steps (no curvature: the residuals vanish at a
-    reachable target), damping on each joint's own scale (tips of very different weights), no gradient test,
-    and a unit at a minimum when a step changes its cost by rounding (kept per settings: both are frozen)."""
+    reachable target), damping on each joint's own scale where a unit moves ``several_tips`` (tips of very
+    different weights; else the mean diagonal: one tip, one weight), no gradient test, and a unit at a minimum
+    when a step changes its cost by rounding (kept per settings: both are frozen)."""
     return LeastSquaresSettings(
         damping=settings.initial_damping(whole_hand=True),
         damping_increase=settings.damping_increase,
@@ -115,7 +118,7 @@ def core_settings(settings: DLSSettings, dtype: torch.dtype, chunk: int) -> Leas
         gradient_tolerance=0.0,
         step_tolerance=settings.step_tolerance,
         second_order=False,
-        damping_scale="joint",
+        damping_scale="joint" if several_tips else "mean",
         chunk_size=chunk,
         jacobian=settings.jacobian,
     )
@@ -427,7 +430,9 @@ def solve_model(
         problem = _Problem(goal, scaled, flat_weights > 0, lower, upper)
         proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-        core = core_settings(settings, targets.dtype, chunk)
+        moved_tips = structure.tip_unit[structure.tip_unit < structure.units]
+        several_tips = bool((torch.bincount(moved_tips) > 1).any()) if moved_tips.numel() else False
+        core = core_settings(settings, targets.dtype, chunk, several_tips)
         columns = valid.nonzero()[:, 0]
         if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets
