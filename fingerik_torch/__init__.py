@@ -7,15 +7,15 @@ load on first use.
 from importlib import import_module
 from typing import Any
 
-from .finger import CoupledChain, CoupledFinger, Hand
+from .finger import CoupledFinger, PlanarFingers, PlanarHand
 from .spec import INDEX, LITTLE, MIDDLE, PRESETS, RING, FingerSpec, get_spec
 from .status import Status
 
 _LAZY = {
     "load_urdf": "urdf",
     "load_hand": "urdf",
-    "KinematicTree": "model",
-    "KinematicModel": "model",
+    "KinematicTree": "tree",
+    "KinematicModel": "tree",
     "PlanarClosedForm": "model",
     "PaperMLP": "learn.mlp",
     "paper_gradients": "learn.gradients",
@@ -39,9 +39,9 @@ __all__ = [
     "LITTLE",
     "PRESETS",
     "get_spec",
-    "CoupledChain",
+    "PlanarFingers",
     "CoupledFinger",
-    "Hand",
+    "PlanarHand",
     "Status",
     *_LAZY,
 ]
@@ -54,6 +54,8 @@ def __getattr__(name: str) -> Any:
         value = getattr(import_module(f".{_LAZY[name]}", __name__), name)
         globals()[name] = value
         return value
+    if name in ("Hand", "CoupledChain"):  # renamed in this release: a DeprecationWarning, then the new class
+        return getattr(import_module(".finger", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

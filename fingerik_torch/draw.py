@@ -16,8 +16,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from torch import Tensor
 
-from .finger import CoupledChain
-from .model.protocol import KinematicModel, has_closed_forms
+from .finger import PlanarFingers
+from .tree.protocol import KinematicModel, has_closed_forms
 
 __all__ = ["draw_hand", "poses_between_limits"]
 
@@ -30,15 +30,15 @@ def _tree_and_poses(model: Any, q: Tensor | Sequence[float]) -> tuple[Any, Tenso
     """The model as a tree with ``frames`` and ``link_parents`` (a ``KinematicTree`` or any object with them, such
     as a skeleton of keypoints), and q as ``(P, D)`` poses of that tree."""
     tree = model if hasattr(model, "frames") and hasattr(model, "link_parents") else None
-    if tree is None and isinstance(model, CoupledChain):  # the paper's CoupledFinger / Hand (load_urdf's finger too)
+    if tree is None and isinstance(model, PlanarFingers):  # the paper's CoupledFinger, PlanarHand
         tree = model.to_tree()
     if tree is None:
         raise TypeError(
-            f"model: expected a KinematicTree (load_hand), a CoupledFinger, a Hand or a tree with frames and "
+            f"model: expected a KinematicTree (load_hand), a CoupledFinger, a PlanarHand or a tree with frames and "
             f"link_parents, got {type(model).__name__}"
         )
     q = torch.as_tensor(q, dtype=tree.limits.dtype, device=tree.device).detach()
-    event = model.event_shape if has_closed_forms(model) else (tree.dof,)  # a Hand's (F, 2), its tree's (2 F,)
+    event = model.event_shape if has_closed_forms(model) else (tree.dof,)  # a PlanarHand's (F, 2), its tree's (2 F,)
     if q.shape[q.dim() - len(event) :] != event:
         raise ValueError(
             f"q: expected joint values of shape (P, {', '.join(map(str, event))}) or "
@@ -71,10 +71,10 @@ def draw_hand(
     """Draw ``model`` at the poses ``q`` side by side; save a PNG to ``path`` if given.
 
     Args:
-        model: a ``KinematicTree`` (``load_hand``), the paper's ``CoupledFinger`` or ``Hand``, or a URDF
+        model: a ``KinematicTree`` (``load_hand``), the paper's ``CoupledFinger`` or ``PlanarHand``, or a URDF
             finger (``load_urdf``).
         q: joint values in the model's own shape: ``(D,)`` or ``(P, D)`` for a tree, ``(2,)`` / ``(P, 2)``
-            for a finger, ``(F, 2)`` / ``(P, F, 2)`` for a ``Hand``; one panel per pose.
+            for a finger, ``(F, 2)`` / ``(P, F, 2)`` for a ``PlanarHand``; one panel per pose.
         path: where to write the PNG (atomically); None only returns the figure.
         titles: one per pose (default: the model's name, and the pose's number when there are several).
         view: the panels' (elevation, azimuth) in degrees (default: (20, -60), or from above, (90, -90),

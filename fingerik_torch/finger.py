@@ -11,15 +11,16 @@ from torch import Tensor, nn
 
 from . import kinematics, workspace
 from ._checks import check_conversion, check_points, check_storage_dtype
-from .geometry import LowerBounded
-from .model.protocol import KinematicModel, PlanarClosedForm, implements
+from ._deprecation import warn_renamed
+from .bounded import LowerBounded
 from .spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec, get_spec
+from .tree.protocol import KinematicModel, PlanarClosedForm, implements
 from .workspace.limits import distance_to_workspace
 
 if TYPE_CHECKING:
-    from .model.tree import KinematicTree
+    from .tree.tree import KinematicTree
 
-__all__ = ["CoupledChain", "CoupledFinger", "Hand"]
+__all__ = ["PlanarFingers", "CoupledFinger", "PlanarHand"]
 
 _UNBOUNDED = (-math.inf, math.inf)
 
@@ -44,7 +45,7 @@ def _joint_limits(specs: Sequence[FingerSpec], dtype: torch.dtype) -> Tensor:
 
 
 @implements(KinematicModel, PlanarClosedForm)
-class CoupledChain(nn.Module):
+class PlanarFingers(nn.Module):
     """Kinematics shared by one coupled finger and by F of them side by side: a ``KinematicModel`` with the
     paper's closed forms (``PlanarClosedForm``).
 
@@ -83,12 +84,12 @@ class CoupledChain(nn.Module):
         self.link_lengths = LowerBounded(lengths, 0.0) if learnable else Fixed(lengths)
         self.joint_coupling = LowerBounded(coupling, -1.0) if learnable else Fixed(coupling)
         self.register_buffer("limits", _joint_limits(specs, dtype))
-        from .model.fingers import HAND_ROOT, finger_links  # the tree descriptions load on first use
+        from .tree.fingers import HAND_ROOT, finger_links  # the tree descriptions load on first use
 
         fingers = [link for name in self.names for link in finger_links(name)]
         self.link_names = tuple(fingers if squeeze else [HAND_ROOT, *fingers])
 
-    def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> CoupledChain:
+    def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> PlanarFingers:
         check_conversion(fn, type(self).__name__)  # .half() and .bfloat16() are refused like dtype=torch.float16
         return super()._apply(fn, recurse)
 
@@ -197,8 +198,8 @@ class CoupledChain(nn.Module):
         Its q is the angles flattened to ``(..., 2 F)`` (``joint_names``), its tips ``(..., F, 3)`` are
         the closed form's fingertips with z = 0: every finger's base sits at the origin, as in the closed form.
         """
-        from .model.fingers import finger_robot, hand_robot
-        from .model.tree import KinematicTree
+        from .tree.fingers import finger_robot, hand_robot
+        from .tree.tree import KinematicTree
 
         specs, source = [self._spec(finger) for finger in range(len(self.names))], f"{type(self).__name__}.to_tree()"
         robot = finger_robot(specs[0], source) if len(self.event_shape) == 1 else hand_robot(specs, 0.0, source)
@@ -213,7 +214,7 @@ class CoupledChain(nn.Module):
         return FingerSpec(self.names[finger], (l1, l2, l3), float(coupling), limits)
 
 
-class CoupledFinger(CoupledChain):
+class CoupledFinger(PlanarFingers):
     """One planar finger with theta3 = lambda * theta2.
 
     Args:
@@ -240,7 +241,7 @@ class CoupledFinger(CoupledChain):
         return f"{self.names[0]!r}, lengths=({lengths}), coupling={float(self.coupling):.4g}"
 
 
-class Hand(CoupledChain):
+class PlanarHand(PlanarFingers):
     """F coupled fingers batched over a finger dimension (default: the four of Table 1).
 
     ``hand(theta)`` maps ``(..., F, 2)`` angles to ``(..., F, 2)`` fingertips, and
@@ -255,7 +256,7 @@ class Hand(CoupledChain):
     ) -> None:
         resolved = [get_spec(spec) for spec in specs]
         if not resolved:
-            raise ValueError("Hand needs at least one finger spec, got none")
+            raise ValueError("PlanarHand needs at least one finger spec, got none")
         super().__init__(resolved, learnable, dtype, squeeze=False)
 
     def to_specs(self) -> list[FingerSpec]:
@@ -269,3 +270,14 @@ class Hand(CoupledChain):
 
     def extra_repr(self) -> str:
         return f"fingers={self.names}"
+
+
+_RENAMED = {"Hand": "PlanarHand", "CoupledChain": "PlanarFingers"}
+"""Old public names kept for one release: each resolves to its new class with a DeprecationWarning."""
+
+
+def __getattr__(name: str) -> type:
+    if name in _RENAMED:
+        warn_renamed(f"fingerik_torch.{name}", f"fingerik_torch.{_RENAMED[name]}")
+        return globals()[_RENAMED[name]]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

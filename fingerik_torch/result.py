@@ -40,7 +40,7 @@ class IKResult:
     """Joint values and per-target diagnostics for a batch of fingertip targets.
 
     The batch shape ``(...)`` is that of the targets without their event dimensions: ``(..., 2)``
-    targets of a ``CoupledFinger`` give ``(...)``, a ``Hand``'s ``(..., F, 2)`` give ``(..., F)`` (one
+    targets of a ``CoupledFinger`` give ``(...)``, a ``PlanarHand``'s ``(..., F, 2)`` give ``(..., F)`` (one
     entry per finger), and the ``(..., T, 3)`` fingertips of a whole-hand model give ``(...)``.
 
     Attributes:

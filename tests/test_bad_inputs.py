@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from fingerik_torch import INDEX, CoupledFinger, Hand, Status, solve_dls, solve_exact
+from fingerik_torch import INDEX, CoupledFinger, PlanarHand, Status, solve_dls, solve_exact
 from fingerik_torch.learn.adaptive_lr import AdaptiveLR
 from fingerik_torch.learn.mlp import PaperMLP
 from fingerik_torch.models import model_path
@@ -502,7 +502,7 @@ ROWS = [
         id="dls-nan-inf",
     ),
     pytest.param(
-        lambda _: solve_exact(Hand(), torch.cat((_reachable(4)[None], torch.full((1, 4, 2), NAN, dtype=F64)))),
+        lambda _: solve_exact(PlanarHand(), torch.cat((_reachable(4)[None], torch.full((1, 4, 2), NAN, dtype=F64)))),
         _hand_rows_flagged,
         id="exact-hand-nan",
     ),
@@ -578,7 +578,9 @@ ROWS = [
     ),
     pytest.param(lambda _: _finger()(torch.zeros(2, 3, dtype=F64)), Raises(ValueError, SHAPE), id="fk-shape"),
     pytest.param(
-        lambda _: Hand()(torch.zeros(3, 2, dtype=F64)), Raises(ValueError, r"shape \(\.\.\., 4, 2\)"), id="hand-shape"
+        lambda _: PlanarHand()(torch.zeros(3, 2, dtype=F64)),
+        Raises(ValueError, r"shape \(\.\.\., 4, 2\)"),
+        id="hand-shape",
     ),
     pytest.param(lambda _: PaperMLP()(torch.zeros(4, 3, dtype=F64)), Raises(ValueError, SHAPE), id="mlp-shape"),
     pytest.param(
@@ -670,7 +672,9 @@ ROWS = [
     ),
     # empty batches
     pytest.param(lambda _: solve_exact(_finger(), torch.zeros(0, 2, dtype=F64)), _empty((0,)), id="exact-empty"),
-    pytest.param(lambda _: solve_exact(Hand(), torch.zeros(0, 4, 2, dtype=F64)), _empty((0, 4)), id="exact-hand-empty"),
+    pytest.param(
+        lambda _: solve_exact(PlanarHand(), torch.zeros(0, 4, 2, dtype=F64)), _empty((0, 4)), id="exact-hand-empty"
+    ),
     pytest.param(lambda _: solve_dls(_finger(), torch.zeros(3, 0, 2, dtype=F64)), _empty((3, 0)), id="dls-empty"),
     pytest.param(lambda _: _finger()(torch.zeros(0, 2, dtype=F64)), _empty((0, 2)), id="fk-empty"),
     pytest.param(lambda _: _finger().jacobian(torch.zeros(0, 2, dtype=F64)), _empty((0, 2, 2)), id="jacobian-empty"),
@@ -836,8 +840,8 @@ ROWS = [
         id="finger-half",
     ),
     pytest.param(
-        lambda _: Hand().to(torch.bfloat16),
-        Raises(TypeError, r"Hand cannot be converted to torch\.bfloat16"),
+        lambda _: PlanarHand().to(torch.bfloat16),
+        Raises(TypeError, r"PlanarHand cannot be converted to torch\.bfloat16"),
         id="hand-bfloat16",
     ),
     pytest.param(
@@ -934,7 +938,7 @@ ROWS = [
     ),
     pytest.param(
         _online(lambda: load_hand("coupled_hand")),
-        Raises(TypeError, r"a CoupledFinger or a Hand .* got KinematicTree"),
+        Raises(TypeError, r"a CoupledFinger or a PlanarHand .* got KinematicTree"),
         id="online-kinematic-tree",
     ),
     # retargeting: the operator frame and dex-retargeting configs
@@ -993,7 +997,7 @@ def _fk_inside_limits():
         FingerSpec("negative", INDEX.lengths, INDEX.coupling, limits=((-1.0, 1.0), (-2.0, -0.1))),
         FingerSpec("folded", (0.04, 0.03, 0.02), 2.0, limits=((-math.pi, math.pi), (-math.pi, math.pi))),
     ]
-    hand = Hand(specs)
+    hand = PlanarHand(specs)
     theta = torch.tensor([[[3.5, 0.8], [-4.0, 1.0], [0.3, -1.0], [0.4, 3.0]]], dtype=F64)
     return solve_exact(hand, hand(theta.expand(3, -1, -1)))
 

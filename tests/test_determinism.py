@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from fingerik_torch import INDEX, CoupledFinger, Hand, solve_dls, solve_exact
+from fingerik_torch import INDEX, CoupledFinger, PlanarHand, solve_dls, solve_exact
 from fingerik_torch.learn.gradients import paper_gradients
 from fingerik_torch.learn.mlp import PaperMLP
 from fingerik_torch.learn.online import solve_online
@@ -119,7 +119,7 @@ DEVICES = [
 
 
 def _run_everything(device: str) -> dict[str, torch.Tensor]:
-    finger, hand = CoupledFinger(INDEX).to(device), Hand().to(device)
+    finger, hand = CoupledFinger(INDEX).to(device), PlanarHand().to(device)
     generator = torch.Generator().manual_seed(8)
     targets = sample_reachable(finger, (64,), generator).to(device)
     theta = torch.rand(64, 2, generator=generator, dtype=torch.float64).to(device)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from fingerik_torch import CoupledFinger, Hand, draw_hand, load_hand
+from fingerik_torch import CoupledFinger, PlanarHand, draw_hand, load_hand
 from fingerik_torch.cli import main
 from fingerik_torch.draw import poses_between_limits
 from fingerik_torch.urdf.load import model_file
@@ -43,7 +43,7 @@ def test_each_pose_gets_a_panel_with_a_segment_per_link_at_the_models_frames(nam
 
 @pytest.mark.parametrize("kind", ["finger", "hand"])
 def test_the_papers_finger_and_hand_are_drawn_through_their_trees(kind, tmp_path):
-    model = CoupledFinger("index") if kind == "finger" else Hand()
+    model = CoupledFinger("index") if kind == "finger" else PlanarHand()
     theta = torch.tensor([0.3, 0.9], dtype=torch.float64)
     q = theta if kind == "finger" else theta.expand(4, 2)
     figure = draw_hand(model, q, tmp_path / "finger.png")

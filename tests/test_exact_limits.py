@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status, solve_dls, solve_exact, workspace
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, PlanarHand, Status, solve_dls, solve_exact, workspace
 from fingerik_torch.solve.exact import ExactSettings, _solve_batch
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -145,7 +145,7 @@ def test_targets_outside_get_the_nearest_point_of_the_limited_workspace(name, ge
 def test_the_presets_keep_the_solution_branch(generator):
     """Without limits theta2 spans [-pi, pi], but a target of the annulus keeps its solution in [0, theta2*]
     and theta1 in (-pi, pi], and the reach is the annulus of Table 1's fingers."""
-    hand = Hand()
+    hand = PlanarHand()
     theta = torch.rand(500, 4, 2, generator=generator, dtype=F64) * torch.tensor([2 * PI, 1.0]) - torch.tensor([PI, 0])
     theta[..., 1] *= hand.theta2_singular
     result = solve_exact(hand, hand(theta))
@@ -170,7 +170,7 @@ def test_reach_is_the_range_over_the_limits():
 
 def test_hand_of_limited_and_free_fingers_equals_its_fingers(generator):
     specs = [LIMITED["theta1-past-pi"], INDEX, LIMITED["negative-theta2"], LIMITED["lambda-3-narrow-theta1"]]
-    hand = Hand(specs)
+    hand = PlanarHand(specs)
     targets = torch.stack([(torch.rand(100, 2, generator=generator, dtype=F64) * 2 - 1) * 0.11 for _ in specs], 1)
     together = solve_exact(hand, targets)
     for index, spec in enumerate(specs):

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, Hand, Status
+from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, PlanarHand, Status
 from fingerik_torch.kinematics import jacobian_determinant
 from fingerik_torch.solve import exact
 from fingerik_torch.solve.exact import ExactSettings, _solve_batch, solve_exact
@@ -113,7 +113,7 @@ def test_few_iterations_give_the_batched_statuses(max_iterations, generator):
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=str)
 def test_hand_poses_equal_the_batched_solver(dtype, generator):
     """Two poses of a hand of four fingers (8 targets), one with a limited finger: each finger its own geometry."""
-    hand = Hand((INDEX, FLAT, LIMITED, LITTLE))
+    hand = PlanarHand((INDEX, FLAT, LIMITED, LITTLE))
     targets = torch.stack([mixed_targets(hand.finger(index), generator, 40) for index in range(4)], dim=1).to(dtype)
     pairs = targets.unflatten(0, (-1, 2))  # (23, 2, 4, 2): 8 targets per call
     small = [fields_of(solve_exact(hand, pair)) for pair in pairs]
@@ -145,7 +145,7 @@ def test_at_most_eight_targets_take_the_latency_path(monkeypatch, generator):
     monkeypatch.setattr(exact, "_solve_batch", lambda *args: calls.append(args) or _solve_batch(*args))
     targets = mixed_targets(finger, generator, count=SCALAR_MAX_TARGETS)[:SCALAR_MAX_TARGETS]
     solve_exact(finger, targets)
-    solve_exact(Hand(), targets.view(2, 4, 2))
+    solve_exact(PlanarHand(), targets.view(2, 4, 2))
     assert not calls
     for batch in (torch.cat((targets, targets[:1])), targets[:0]):
         solve_exact(finger, batch)
@@ -179,7 +179,7 @@ def test_gradient_equals_the_batched_solvers(learnable, generator):
 def test_cuda_gives_the_cpu_result(generator):
     """On CUDA too (the table is built there, so theta may differ by rounding)."""
     targets = mixed_targets(CoupledFinger(INDEX), generator, count=8)[:SCALAR_MAX_TARGETS]
-    for model, batch in ((CoupledFinger(INDEX), targets), (Hand(), targets.view(2, 4, 2))):
+    for model, batch in ((CoupledFinger(INDEX), targets), (PlanarHand(), targets.view(2, 4, 2))):
         on_cpu = fields_of(solve_exact(model, batch))
         on_cuda = fields_of(solve_exact(copy.deepcopy(model).to("cuda"), batch.to("cuda")))
         assert {value.device.type for value in on_cuda.values()} == {"cuda"}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from fingerik_torch import INDEX, MIDDLE, CoupledFinger, FingerSpec, Hand
+from fingerik_torch import INDEX, MIDDLE, CoupledFinger, FingerSpec, PlanarHand
 
 from conftest import BATCH_SHAPES, SPECS, cuda
 
@@ -147,7 +147,7 @@ def test_cuda_matches_cpu(generator):
 
 @pytest.mark.parametrize("learnable", [False, True])
 def test_hand_matches_its_fingers(learnable, generator):
-    hand = Hand(learnable=learnable)
+    hand = PlanarHand(learnable=learnable)
     theta = random_theta((3, 4), generator)  # (batch 3, fingers 4)
     tips, jacobians = hand(theta), hand.jacobian(theta)
     assert tips.shape == (3, 4, 2) and jacobians.shape == (3, 4, 2, 2)
@@ -163,17 +163,17 @@ def test_hand_matches_its_fingers(learnable, generator):
 
 def test_hand_rejects_wrong_finger_count():
     with pytest.raises(ValueError, match=r"\(\.\.\., 4, 2\)"):
-        Hand()(torch.zeros(3, 2))
+        PlanarHand()(torch.zeros(3, 2))
     with pytest.raises(ValueError, match="at least one"):
-        Hand([])
+        PlanarHand([])
 
 
 # one model world: the paper's fingers are KinematicModels with closed forms ---------------------------------------
 def test_finger_and_hand_implement_the_model_protocols():
-    from fingerik_torch.model import KinematicModel, PlanarClosedForm
+    from fingerik_torch.tree import KinematicModel, PlanarClosedForm
 
     limited = FingerSpec("limited", INDEX.lengths, INDEX.coupling, ((-0.5, 1.2), (0.1, 1.4)))
-    for model in (CoupledFinger(limited), Hand([limited, MIDDLE])):
+    for model in (CoupledFinger(limited), PlanarHand([limited, MIDDLE])):
         assert isinstance(model, KinematicModel) and isinstance(model, PlanarClosedForm)
         tree = model.to_tree()
         assert model.dof == tree.dof == 2 * len(model.names)
@@ -185,7 +185,7 @@ def test_finger_and_hand_implement_the_model_protocols():
         flat = theta.reshape(3, model.dof)
         torch.testing.assert_close(model.frames(theta), tree.frames(flat), rtol=0, atol=1e-15)
         torch.testing.assert_close(model(theta).reshape(3, -1, 2), tree(flat)[..., :2], rtol=0, atol=1e-15)
-    hand = Hand([limited, MIDDLE])
+    hand = PlanarHand([limited, MIDDLE])
     assert hand.limits[:2].tolist() == [[-0.5, 1.2], [0.1, 1.4]] and bool(hand.limits[2:].isinf().all())
     assert torch.equal(hand.finger("limited").limits, CoupledFinger(limited).limits)
     assert hand.to_specs() == [limited, MIDDLE]

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from fingerik_torch import load_hand
-from fingerik_torch.model.tree import KinematicTree
 from fingerik_torch.retarget.free_base import free_base_robot
 from fingerik_torch.solve.least_squares_floats import FloatTree, _cholesky_solve, _step
+from fingerik_torch.tree.tree import KinematicTree
 
 TEST_HANDS = Path(__file__).resolve().parent / "hands"
 TREES = {

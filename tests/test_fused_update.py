@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from fingerik_torch import CoupledFinger, Hand, PaperMLP, Status, paper_gradients, paper_trajectory, solve_online
+from fingerik_torch import CoupledFinger, PaperMLP, PlanarHand, Status, paper_gradients, paper_trajectory, solve_online
 from fingerik_torch.learn.adaptive_lr import AdaptiveLR
 from fingerik_torch.learn.rate_rule import RateSettings, seed_keys
 from fingerik_torch.learn.update import AutogradUpdate, FusedUpdate
@@ -70,7 +70,7 @@ def test_fused_equals_autograd_after_100_updates(options):
 
 def test_fused_equals_autograd_with_slopes_other_sizes_and_a_hand():
     """Other hidden sizes and sigmoid slopes, and each network driving another finger of a hand."""
-    hand = Hand()
+    hand = PlanarHand()
     seeds = [3, 4, 5, 6]
     lengths, coupling = hand.lengths.detach(), hand.coupling.detach()
     theta = torch.tensor([[0.3, 0.9], [0.1, 1.2], [0.5, 0.4], [0.2, 1.0]], dtype=torch.float64)

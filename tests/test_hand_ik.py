@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fingerik_torch import INDEX, MIDDLE, CoupledFinger, FingerSpec, Hand, Status, load_hand, solve_dls
+from fingerik_torch import INDEX, MIDDLE, CoupledFinger, FingerSpec, PlanarHand, Status, load_hand, solve_dls
 from fingerik_torch.solve.least_squares import Units
 from fingerik_torch.solve.spd import solve_spd
 from fingerik_torch.solve.structure import random_inside, structure_of
@@ -25,7 +25,7 @@ MODELS = {
     "svh_like": lambda: load_hand(HANDS / "svh_like.urdf"),
     "gripper": lambda: load_hand(HANDS / "gripper.urdf"),  # a prismatic joint, an unbounded roll: one unit
     "finger_tree": lambda: CoupledFinger(LIMITED).to_tree(),
-    "hand_tree": lambda: Hand((LIMITED, LIMITED_MIDDLE)).to_tree(),
+    "hand_tree": lambda: PlanarHand((LIMITED, LIMITED_MIDDLE)).to_tree(),
 }
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -206,7 +206,7 @@ def test_restarts_help_a_redundant_hand(models):
 def test_restarts_on_unbounded_joints(models, name):
     """Unbounded joints start at 0 (the paper's stretched, singular finger) and may stall in a local
     minimum of the distance (e.g. a fold beyond theta2*); new starts in [-pi, pi] find the target."""
-    model = models[name] if name in models else Hand().to_tree()
+    model = models[name] if name in models else PlanarHand().to_tree()
     targets = model(inside(model, 100, seed=8))
     single, several = solve_dls(model, targets, restarts=1), solve_dls(model, targets, restarts=4)
     assert single.counts()["SOLVED"] < several.counts()["SOLVED"]

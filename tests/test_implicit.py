@@ -7,7 +7,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, Hand, load_hand
+from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, PlanarHand, load_hand
 from fingerik_torch.kinematics import fingertip_jacobian
 from fingerik_torch.solve.dls import solve_dls
 from fingerik_torch.solve.exact import solve_exact
@@ -50,7 +50,7 @@ def test_gradcheck_targets(solver, spec, generator):
 
 @pytest.mark.parametrize("solver", SOLVERS, ids=str)
 def test_gradcheck_targets_hand(solver, generator):
-    hand = Hand()
+    hand = PlanarHand()
     targets = inner_targets(hand, generator, 1).requires_grad_()
     solve = SOLVERS[solver]
     assert torch.autograd.gradcheck(lambda p: solve(hand, p).theta, (targets,))
@@ -69,7 +69,7 @@ class Solved(nn.Module):
 
 @pytest.mark.parametrize(("solver", "fingers"), [("exact", 1), ("dls", 1), ("exact", 2)], ids=str)
 def test_gradcheck_learnable_parameters(solver, fingers, generator):
-    finger = CoupledFinger(INDEX, learnable=True) if fingers == 1 else Hand((INDEX, LITTLE), learnable=True)
+    finger = CoupledFinger(INDEX, learnable=True) if fingers == 1 else PlanarHand((INDEX, LITTLE), learnable=True)
     module = Solved(finger, SOLVERS[solver])
     targets = inner_targets(finger, generator, 2)
     names = [name for name, _ in module.named_parameters()]

@@ -10,7 +10,16 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, KinematicTree, load_hand, solve_dls, solve_exact
+from fingerik_torch import (
+    INDEX,
+    CoupledFinger,
+    FingerSpec,
+    KinematicTree,
+    PlanarHand,
+    load_hand,
+    solve_dls,
+    solve_exact,
+)
 from fingerik_torch.solve.implicit import joints_at_bounds
 from fingerik_torch.urdf import parse_urdf
 
@@ -234,7 +243,7 @@ def test_planar_finger_with_theta2_locked(solver, fingers):
     """d theta / d p and d theta / d (lengths, lambda) of the planar path: theta2's rows 0, theta1's those of
     the closed form; re-solving a target moved off the tip's circle (``solve_dls`` of ``to_tree``) agrees."""
     locked = FingerSpec("locked", INDEX.lengths, INDEX.coupling, limits=((-1.0, 1.0), (LOCKED, LOCKED)))
-    finger = CoupledFinger(locked, learnable=True) if fingers == 1 else Hand((locked, locked), learnable=True)
+    finger = CoupledFinger(locked, learnable=True) if fingers == 1 else PlanarHand((locked, locked), learnable=True)
     theta = torch.tensor([[0.3, LOCKED], [-0.4, LOCKED]], dtype=F64)
     theta = theta if fingers == 1 else torch.stack((theta, theta + torch.tensor([0.1, 0.0], dtype=F64)), -2)
     targets = finger(theta).detach()

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from fingerik_torch import CoupledFinger, Hand, workspace
+from fingerik_torch import CoupledFinger, PlanarHand, workspace
 from fingerik_torch.kinematics import (
     QUARTER_TURN,
     FingerFloats,
@@ -35,7 +35,7 @@ def _geometry(spec, dtype=F64):
 
 
 def _hand_geometry(dtype=F64):
-    return Hand(dtype=dtype).geometry(torch.empty(0, dtype=dtype))
+    return PlanarHand(dtype=dtype).geometry(torch.empty(0, dtype=dtype))
 
 
 def _turned(matrix):
@@ -112,7 +112,7 @@ def test_solve_2x2_on_tensors_and_floats(generator):
 
 @pytest.mark.parametrize("finger", ["index", "hand"])
 def test_finger_constants(finger):
-    model = Hand() if finger == "hand" else CoupledFinger("index")
+    model = PlanarHand() if finger == "hand" else CoupledFinger("index")
     constants = FingerConstants.of(model.lengths, model.coupling)
     assert FingerConstants.of(model.lengths.float(), model.coupling.float()) is not constants  # other values
     assert FingerConstants.of(model.lengths.clone(), model.coupling.clone()) is constants  # cached by value

@@ -2,7 +2,7 @@
 
 Every module of ``fingerik_torch`` is parsed with ``ast``; every import counts, at module level, inside
 functions and under ``if TYPE_CHECKING:``. A package ``__init__`` that re-exports names is looked
-through: ``from fingerik_torch.model import KinematicTree`` is an edge to ``fingerik_torch.model.tree``,
+through: ``from fingerik_torch.tree import KinematicTree`` is an edge to ``fingerik_torch.tree.tree``,
 the module that defines it (the lazy ``_LAZY`` table of ``fingerik_torch/__init__.py`` included), and what
 a package's ``__init__`` imports from its own modules is not an edge.
 """
@@ -22,9 +22,9 @@ PACKAGE = "fingerik_torch"
 Layers = tuple[tuple[str, tuple[tuple[str, ...], ...]], ...]
 
 LAYERS: Layers = (
-    ("foundation", (("spec", "status", "result", "_checks"),)),
-    ("planar kinematics", (("kinematics", "workspace", "geometry"),)),
-    ("models", (("finger", "model"),)),
+    ("foundation", (("spec", "status", "result", "_checks", "_deprecation"),)),
+    ("planar kinematics", (("kinematics", "workspace", "bounded", "geometry"),)),
+    ("models", (("finger", "tree", "model"),)),
     ("URDF", (("urdf",),)),
     ("solvers and the learner", (("solve",), ("learn",))),
     ("retargeting", (("retarget",),)),
@@ -185,7 +185,7 @@ def graph() -> dict[str, set[str]]:
 
 def test_the_graph_sees_the_package(graph):
     assert "fingerik_torch.solve.lm" in graph
-    assert "fingerik_torch.model.tree" in graph["fingerik_torch.urdf.load"]
+    assert "fingerik_torch.tree.tree" in graph["fingerik_torch.urdf.load"]
     for module in graph:
         if module != PACKAGE:
             place_of(module)  # every module is in a layer
@@ -203,7 +203,7 @@ def test_no_upward_import(graph):
 
 # The checker itself, on small synthetic packages.
 
-SYNTHETIC_LAYERS: Layers = (("low", (("spec",),)), ("middle", (("model",),)), ("high", (("solve",), ("learn",))))
+SYNTHETIC_LAYERS: Layers = (("low", (("spec",),)), ("middle", (("tree",),)), ("high", (("solve",), ("learn",))))
 
 
 def _write_package(root: Path, files: Mapping[str, str]) -> Path:
@@ -238,36 +238,36 @@ def test_checker_finds_an_upward_import_through_a_reexport(tmp_path):
         {
             "__init__.py": "_LAZY = {'solve_it': 'solve.core'}\n",
             "spec.py": "",
-            "model/__init__.py": "from .tree import Tree\n",
-            "model/tree.py": "from ..spec import X\n\ndef g():\n    from fingerik_torch import solve_it\n",
+            "tree/__init__.py": "from .tree import Tree\n",
+            "tree/tree.py": "from ..spec import X\n\ndef g():\n    from fingerik_torch import solve_it\n",
             "solve/__init__.py": "",
-            "solve/core.py": "from ..model import Tree\n",
+            "solve/core.py": "from ..tree import Tree\n",
             "learn/__init__.py": "",
             "learn/online.py": "from fingerik_torch.solve.core import Result\n",
         },
     )
     graph = import_graph(package)
-    assert graph["fingerik_torch.solve.core"] == {"fingerik_torch.model.tree"}
+    assert graph["fingerik_torch.solve.core"] == {"fingerik_torch.tree.tree"}
     assert upward_imports(graph, SYNTHETIC_LAYERS) == [
         "fingerik_torch.learn.online (high) imports fingerik_torch.solve.core (high)",
-        "fingerik_torch.model.tree (middle) imports fingerik_torch.solve.core (high)",
+        "fingerik_torch.tree.tree (middle) imports fingerik_torch.solve.core (high)",
     ]
-    assert cycles(graph) == [["fingerik_torch.model.tree", "fingerik_torch.solve.core"]]
+    assert cycles(graph) == [["fingerik_torch.solve.core", "fingerik_torch.tree.tree"]]
 
 
 def test_checker_passes_a_clean_package(tmp_path):
     package = _write_package(
         tmp_path,
         {
-            "__init__.py": "from .model.tree import Tree\n",
+            "__init__.py": "from .tree.tree import Tree\n",
             "spec.py": "",
-            "model/__init__.py": "from .tree import Tree\n\n__all__ = ['Tree']\n",
-            "model/tree.py": "from fingerik_torch.spec import X\nimport fingerik_torch.spec\n",
+            "tree/__init__.py": "from .tree import Tree\n\n__all__ = ['Tree']\n",
+            "tree/tree.py": "from fingerik_torch.spec import X\nimport fingerik_torch.spec\n",
             "solve/__init__.py": "",
-            "solve/core.py": "from ..model import Tree\nfrom fingerik_torch import spec\n",
+            "solve/core.py": "from ..tree import Tree\nfrom fingerik_torch import spec\n",
         },
     )
     graph = import_graph(package)
-    assert graph["fingerik_torch.solve.core"] == {"fingerik_torch.model.tree", "fingerik_torch.spec"}
+    assert graph["fingerik_torch.solve.core"] == {"fingerik_torch.tree.tree", "fingerik_torch.spec"}
     assert upward_imports(graph, SYNTHETIC_LAYERS) == []
     assert cycles(graph) == []

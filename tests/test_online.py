@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from fingerik_torch import CoupledFinger, Hand, IKResult, PaperMLP, Status, paper_trajectory, solve_online
+from fingerik_torch import CoupledFinger, IKResult, PaperMLP, PlanarHand, Status, paper_trajectory, solve_online
 from fingerik_torch.kinematics import fingertip
 from fingerik_torch.urdf import load_hand, load_urdf
 
@@ -80,7 +80,7 @@ def test_a_passed_network_and_a_generator():
 
 
 def test_hand_trains_one_network_per_finger():
-    hand = Hand()
+    hand = PlanarHand()
     theta = torch.tensor([[0.3, 1.0], [0.35, 0.95]], dtype=torch.float64)  # (T, 2) for each finger
     targets = hand(theta[:, None, :].expand(-1, 4, -1))  # (T, F, 2), reachable by construction
     result = solve_online(hand, targets, seed=20, max_iterations=3000)  # fingers: seeds 20..23
@@ -189,7 +189,7 @@ def test_bad_inputs_raise(kwargs, error, match):
 
 def test_a_tree_is_refused_naming_what_is_accepted():
     """The network learns the paper's closed-form finger; a tree is solve_dls's."""
-    with pytest.raises(TypeError, match=r"a CoupledFinger or a Hand .* got KinematicTree; .*solve_dls"):
+    with pytest.raises(TypeError, match=r"a CoupledFinger or a PlanarHand .* got KinematicTree; .*solve_dls"):
         solve_online(load_hand("index"), torch.tensor([[0.05, 0.05]], dtype=torch.float64))
 
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from fingerik_torch import CoupledFinger, FingerSpec, Hand, PaperMLP, paper_gradients
+from fingerik_torch import CoupledFinger, FingerSpec, PaperMLP, PlanarHand, paper_gradients
 
 from conftest import SPECS
 
@@ -120,7 +120,7 @@ def test_float32(generator):
 def test_bad_inputs():
     net, finger = PaperMLP(), CoupledFinger("index")
     with pytest.raises(TypeError, match="CoupledFinger"):
-        paper_gradients(net, Hand(), torch.zeros(4, 2, dtype=torch.float64))
+        paper_gradients(net, PlanarHand(), torch.zeros(4, 2, dtype=torch.float64))
     with pytest.raises(TypeError, match="PaperMLP"):
         paper_gradients(torch.nn.Linear(2, 2), finger, torch.zeros(2, dtype=torch.float64))
     with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):

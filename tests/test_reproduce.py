@@ -239,11 +239,11 @@ def test_the_studys_rates_converge_as_solve_onlines_autograd_update():
 def test_adam_online_batch_equals_single_networks_and_a_plain_adam_loop():
     """Networks batched side by side converge in the same iterations as each alone, and alone as a
     textbook torch.optim.Adam loop on one network (first target: no network sits out an update)."""
-    from fingerik_torch import Hand
+    from fingerik_torch import PlanarHand
     from fingerik_torch.learn.mlp import PaperMLP
     from fingerik_torch.reproduce.study import adam_online
 
-    hand = Hand(specs=("middle",))
+    hand = PlanarHand(specs=("middle",))
     target = paper_trajectory("middle", 1)  # (1, 2)
     seeds = [5, 6, 7]
     batched, status = adam_online(hand, target[:, None, None].expand(1, 3, 1, 2), seeds, 0.02, 5e-4, 400)

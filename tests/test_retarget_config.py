@@ -6,7 +6,6 @@ import textwrap
 
 import pytest
 
-from fingerik_torch.model.description import Joint, Robot
 from fingerik_torch.models import model_path
 from fingerik_torch.retarget import DexPilotObjective, PositionObjective, Retargeter, VectorObjective
 from fingerik_torch.retarget.config import (
@@ -16,6 +15,7 @@ from fingerik_torch.retarget.config import (
     read_dex_config,
     robot_side,
 )
+from fingerik_torch.tree.description import Joint, Robot
 from fingerik_torch.urdf.read import read_urdf
 from fingerik_torch.urdf.write import robot_urdf
 

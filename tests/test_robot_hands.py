@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from fingerik_torch import load_hand
-from fingerik_torch.model.tree import KinematicTree
 from fingerik_torch.models import model_path
+from fingerik_torch.tree.tree import KinematicTree
 from fingerik_torch.urdf import URDFWarning, parse_urdf
 
 FINGERS = ("thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip")

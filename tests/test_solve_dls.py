@@ -7,10 +7,10 @@ import pytest
 import torch
 
 import fingerik_torch
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, PlanarHand, Status
 from fingerik_torch.kinematics import fingertip, fingertip_jacobian, joint_angles
-from fingerik_torch.model import KinematicModel, PlanarClosedForm, has_closed_forms
 from fingerik_torch.solve.dls import DLSSettings, default_initial, solve_dls
+from fingerik_torch.tree import KinematicModel, PlanarClosedForm, has_closed_forms
 
 from conftest import BATCH_SHAPES, cuda
 
@@ -92,7 +92,7 @@ def test_converges_from_default_guess_and_matches_exact(spec, generator):
 
 
 def test_hand_and_float32(generator):
-    hand = Hand()
+    hand = PlanarHand()
     theta = torch.stack((torch.full((50, 4), 0.4), 0.3 + torch.rand(50, 4, generator=generator)), -1)
     targets = hand(theta.double())
     result = solve_dls(hand, targets)

@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 
 import fingerik_torch
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, Status, workspace
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, PlanarHand, Status, workspace
 from fingerik_torch.kinematics import fingertip, jacobian_determinant
 from fingerik_torch.result import IKResult, default_tolerance
 from fingerik_torch.solve.exact import ExactSettings, solve_exact
@@ -84,7 +84,7 @@ def test_recovers_joints(spec, generator):
 
 
 def test_hand_recovers_joints(generator):
-    hand = Hand()
+    hand = PlanarHand()
     theta2_singular = hand.theta2_singular  # (4,)
     theta = torch.stack(
         (
@@ -173,7 +173,7 @@ def test_flat_stretch_of_abs_g_is_solved_to_rounding(generator):
 
 
 def test_hand_with_a_flat_finger_settles_each_finger_with_its_own_geometry(generator):
-    hand = Hand([FLAT, INDEX, FLAT])
+    hand = PlanarHand([FLAT, INDEX, FLAT])
     targets = torch.stack([sweep(CoupledFinger(spec), generator) for spec in hand.to_specs()], dim=1)  # (2001, 3, 2)
     result = solve_exact(hand, targets)
     assert bool(result.solved.all()) and int(result.iterations[:, 0].max()) > 1
@@ -217,7 +217,7 @@ def test_batch_shapes(shape, generator):
 
 @pytest.mark.parametrize("shape", BATCH_SHAPES, ids=str)
 def test_hand_batch_shapes(shape):
-    hand = Hand()
+    hand = PlanarHand()
     theta = torch.full((*shape, 4, 2), 0.7, dtype=torch.float64)
     result = solve_exact(hand, hand(theta))
     assert result.theta.shape == (*shape, 4, 2) and result.status.shape == (*shape, 4)
@@ -276,7 +276,7 @@ def test_strict_raises_with_count_and_indices():
     assert bool(solve_exact(finger, targets[:1], strict=True).solved.all())
 
 
-@pytest.mark.parametrize("finger", [CoupledFinger(INDEX), Hand()], ids=["finger", "hand"])
+@pytest.mark.parametrize("finger", [CoupledFinger(INDEX), PlanarHand()], ids=["finger", "hand"])
 def test_chunks_give_the_same_answer(finger, generator):
     shape = (97, *finger.event_shape)
     targets = (torch.rand(shape, generator=generator, dtype=torch.float64) * 2 - 1) * 0.1
@@ -293,7 +293,7 @@ def test_chunks_give_the_same_answer(finger, generator):
 
 
 def test_chunk_workers_match_serial(generator):
-    finger = Hand()
+    finger = PlanarHand()
     targets = (torch.rand(3000, 4, 2, generator=generator, dtype=torch.float64) * 2 - 1) * 0.1
     serial = solve_exact(finger, targets, chunk_size=1000)  # one thread (the module fixture)
     torch.set_num_threads(2)  # chunks go to two single-threaded workers

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from fingerik_torch import Status, load_hand, solve_dls
-from fingerik_torch.model import KinematicTree
 from fingerik_torch.solve.structure import random_inside, reach_bounds
+from fingerik_torch.tree import KinematicTree
 from fingerik_torch.urdf import parse_urdf
 
 F64 = torch.float64

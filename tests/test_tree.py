@@ -11,7 +11,7 @@ import pytest
 import torch
 from scipy.linalg import expm
 
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, KinematicModel, KinematicTree, load_hand
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, KinematicModel, KinematicTree, PlanarHand, load_hand
 from fingerik_torch.models import model_path
 from fingerik_torch.urdf import parse_urdf
 
@@ -297,7 +297,7 @@ def test_coupled_finger_tree_equals_the_closed_form(spec, shape, generator):
 
 @pytest.mark.parametrize("shape", SHAPES, ids=str)
 def test_hand_tree_equals_the_closed_form(shape, generator):
-    hand = Hand()
+    hand = PlanarHand()
     tree = hand.to_tree()
     assert tree.joint_names == hand.joint_names and tree.tip_names == hand.tip_names
     theta = torch.rand(*shape, 4, 2, generator=generator, dtype=torch.float64) * 2 - 1

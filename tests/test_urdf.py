@@ -163,7 +163,7 @@ def test_side_branch_and_tip_choice(tmp_path, generator):
 def test_origin_matrix_follows_the_urdf_rpy_convention():
     from pytorch_kinematics.transforms import Transform3d, quaternion_from_euler
 
-    from fingerik_torch.model.layout import origin_matrix
+    from fingerik_torch.tree.layout import origin_matrix
 
     rpy, xyz = (0.3, -0.2, 1.1), (0.01, -0.02, 0.03)
     rotation = quaternion_from_euler(torch.tensor(rpy, dtype=torch.float64), "sxyz")

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, Hand, workspace
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, PlanarHand, workspace
 from fingerik_torch.kinematics import fingertip, jacobian_determinant, stretch_deficit
 
 from conftest import SPECS
@@ -77,7 +77,7 @@ def test_stretch_deficit_matches_its_definition(spec, generator):
 
 
 def test_hand_workspace_is_batched_over_fingers():
-    hand = Hand()
+    hand = PlanarHand()
     for index, spec in enumerate(SPECS):
         finger = CoupledFinger(spec)
         torch.testing.assert_close(hand.theta2_singular[index], finger.theta2_singular, rtol=1e-15, atol=0)

@@ -14,8 +14,8 @@ from typing import Any, TypeVar
 
 import torch
 
-from ..model.protocol import KinematicModel
-from ..model.tree import KinematicTree
+from ..tree.protocol import KinematicModel
+from ..tree.tree import KinematicTree
 from ..urdf import model_file
 
 Result = TypeVar("Result")

@@ -26,8 +26,8 @@ from functools import partial
 import torch
 from torch import Tensor
 
-from ..model.tree import KinematicTree
 from ..models import model_path
+from ..tree.tree import KinematicTree
 from ..urdf import load_hand, preset_names
 from .common import Suite, attempt, bar, coupling_of, joints_within_limits, rate, time_call
 

@@ -37,9 +37,9 @@ import torch
 from torch import Tensor
 
 from ..finger import CoupledFinger
-from ..model.tree import KinematicTree
 from ..solve.dls import solve_dls
 from ..solve.exact import solve_exact
+from ..tree.tree import KinematicTree
 from ..urdf import load_hand, model_file
 from .common import (
     HANDS,

@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..model.tree import KinematicTree
 from ..solve.dls import solve_dls
+from ..tree.tree import KinematicTree
 from ..urdf import load_hand, model_file
 from .common import HANDS, Suite, attempt, bar, check_hands, coupling_of, joints_within_limits, machine, time_call
 from .hand_ik import PytorchKinematicsRoute, targets_of

@@ -29,13 +29,13 @@ import numpy as np
 import torch
 
 from ..finger import CoupledFinger
-from ..model.protocol import KinematicModel, has_closed_forms
 from ..output import OutputFiles, Progress, output_files, prepare_output_dir
 from ..result import IKResult
 from ..solve.dls import solve_dls
 from ..solve.exact import solve_exact
 from ..spec import PRESETS
 from ..status import Status
+from ..tree.protocol import KinematicModel, has_closed_forms
 
 __all__ = ["SolveInputError", "SolveJob", "SolveSummary", "run_solve"]
 

@@ -8,7 +8,7 @@ S_e at a new target is an ordinary Delta_e > 0) and the xi stream carry on; eta(
 once, on a network's first update.
 
 The multiple-network scheme of Fig. 2 is a leading network dim: targets ``(T, *networks, *event)``
-give one network per entry of ``networks`` (for a ``Hand``, whose event is ``(F, 2)``, at least one
+give one network per entry of ``networks`` (for a ``PlanarHand``, whose event is ``(F, 2)``, at least one
 network per finger), all held by one batched ``PaperMLP``. Each network runs its own target
 sequence; a network that accepts a target spends that iteration without an update and then starts
 its next target, one that has finished them all stops updating while the others go on. Only
@@ -32,7 +32,7 @@ from typing import Any, TypeGuard
 import torch
 from torch import Tensor
 
-from ..finger import CoupledChain
+from ..finger import PlanarFingers
 from ..kinematics import fingertip, joint_angles, posture
 from ..result import IKResult
 from ..status import Status
@@ -222,7 +222,7 @@ def _learn(
 
 
 def solve_online(
-    finger: CoupledChain,
+    finger: PlanarFingers,
     targets: Tensor,
     net: PaperMLP | None = None,
     *,
@@ -239,7 +239,7 @@ def solve_online(
     """Solve the targets in turn by online network learning (module docstring).
 
     Args:
-        finger: a ``CoupledFinger`` (event ``(2,)``) or a ``Hand`` (event ``(F, 2)``).
+        finger: a ``CoupledFinger`` (event ``(2,)``) or a ``PlanarHand`` (event ``(F, 2)``).
         targets: ``(T, *networks, *event)`` desired fingertips in metres, solved in order along T.
             ``(T, 2)`` with a finger is one network; ``(T, B, 2)`` B networks; ``(T, F, 2)`` with a
             hand one network per finger; ``(T, B, F, 2)`` B per finger.
@@ -265,9 +265,9 @@ def solve_online(
     Returns:
         An ``OnlineResult``.
     """
-    if not isinstance(finger, CoupledChain):
+    if not isinstance(finger, PlanarFingers):
         raise TypeError(
-            "solve_online needs the paper's finger, a CoupledFinger or a Hand (the network learns theta1, theta2 "
+            "solve_online needs the paper's finger, a CoupledFinger or a PlanarHand (the network learns theta1, theta2 "
             f"through the closed-form FK of eqs 2-4; load_urdf gives one), got {type(finger).__name__}; solve any "
             "other KinematicModel (a KinematicTree from load_hand) with solve_dls"
         )

@@ -1,32 +1,16 @@
-"""Kinematic models over one protocol: the description of a tree, its coupling, its batched kernel.
+"""Deprecated alias of ``fingerik_torch.tree`` (the kinematic-tree code, renamed so that it is not mistaken for
+the bundled ``models/``): ``fingerik_torch.model`` and its modules resolve to ``fingerik_torch.tree``'s."""
 
-The protocols are imported eagerly (the paper's finger implements them); the tree and its parts load on
-first use.
-"""
-
+import sys
 from importlib import import_module
 from typing import Any
 
-from .protocol import JacobianEntries, KinematicModel, PlanarClosedForm, has_closed_forms, implements
+from .._deprecation import warn_renamed
 
-_LAZY = {
-    "Coupling": "coupling",
-    "Joint": "description",
-    "Mimic": "description",
-    "Robot": "description",
-    "KinematicTree": "tree",
-}
-
-__all__ = ["JacobianEntries", "KinematicModel", "PlanarClosedForm", "has_closed_forms", "implements", *_LAZY]
+warn_renamed("fingerik_torch.model", "fingerik_torch.tree")
+for _module in ("coupling", "description", "fingers", "kernel", "layout", "protocol", "tree"):
+    sys.modules[f"{__name__}.{_module}"] = import_module(f"fingerik_torch.tree.{_module}")
 
 
 def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(import_module(f".{_LAZY[name]}", __name__), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+    return getattr(import_module("fingerik_torch.tree"), name)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from ..finger import Hand
+from ..finger import PlanarHand
 from ..learn.online import solve_online
 from ..learn.trajectory import DEFAULT_TARGETS, paper_trajectory
 from ..output import Progress, output_files, save_figure, write_json, write_text
@@ -50,9 +50,9 @@ class ReproduceSettings:
 
 
 def run_fingers(settings: ReproduceSettings) -> list[FingerRun]:
-    """The online learner on each finger's Table 2 trajectory, the fingers side by side as one ``Hand``
+    """The online learner on each finger's Table 2 trajectory, the fingers side by side as one ``PlanarHand``
     (one network per finger, all seeded with ``settings.seed``; module docstring)."""
-    hand = Hand(specs=settings.fingers)
+    hand = PlanarHand(specs=settings.fingers)
     paths = [paper_trajectory(name, settings.num_targets) for name in settings.fingers]
     targets = torch.stack(paths, dim=1)  # (T, F, 2)
     result = solve_online(

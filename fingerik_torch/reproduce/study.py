@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..finger import Hand
+from ..finger import PlanarHand
 from ..learn.online import solve_online
 from ..learn.trajectory import DEFAULT_TARGETS, paper_trajectory
 from ..output import Progress, output_files, save_figure, write_json, write_text
@@ -95,10 +95,10 @@ def study_methods(settings: StudySettings) -> list[Method]:
     return [*adaptive, *fixed, Method(f"Adam (lr={settings.adam_lr:g})", adam_lr=settings.adam_lr)]
 
 
-def study_targets(settings: StudySettings) -> tuple[Hand, Tensor, list[int]]:
+def study_targets(settings: StudySettings) -> tuple[PlanarHand, Tensor, list[int]]:
     """The hand of the fingers, targets ``(T, N, F, 2)`` (network (b, f) runs finger f's trajectory)
     and the seed of each network, in (b, f) order."""
-    hand = Hand(specs=tuple(get_spec(name) for name in settings.fingers))
+    hand = PlanarHand(specs=tuple(get_spec(name) for name in settings.fingers))
     paths = torch.stack([paper_trajectory(name, settings.num_targets) for name in settings.fingers], dim=1)  # (T, F, 2)
     targets = paths[:, None].expand(-1, settings.num_seeds, -1, -1).contiguous()  # (T, N, F, 2)
     seeds = [settings.first_seed + b for b in range(settings.num_seeds) for _ in settings.fingers]
@@ -133,7 +133,7 @@ class MaskedAdam(torch.optim.Adam):
 
 
 def adam_online(
-    hand: Hand, targets: Tensor, seeds: Sequence[int], lr: float, tolerance: float, max_iterations: int
+    hand: PlanarHand, targets: Tensor, seeds: Sequence[int], lr: float, tolerance: float, max_iterations: int
 ) -> tuple[Tensor, Tensor]:
     """``solve_online`` with ``MaskedAdam`` for targets ``(T, *n, F, 2)``: iterations and status ``(T, *n, F)``."""
     result = solve_online(

@@ -36,9 +36,9 @@ from typing import Any, NoReturn, TypeVar, cast
 import torch
 from torch import Tensor
 
-from ..model.description import Robot
-from ..model.tree import KinematicTree
 from ..models import MODELS_DIR
+from ..tree.description import Robot
+from ..tree.tree import KinematicTree
 from ..urdf.read import read_urdf
 from .free_base import FREE_BASE_JOINTS
 from .objective import DexPilotObjective, Objective, PositionObjective, VectorObjective

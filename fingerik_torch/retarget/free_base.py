@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from ..model.description import Joint, Robot
+from ..tree.description import Joint, Robot
 
 __all__ = ["FREE_BASE_JOINTS", "free_base_robot"]
 

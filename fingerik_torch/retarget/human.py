@@ -42,8 +42,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ..model.description import Joint, Robot
-from ..model.tree import KinematicTree
+from ..tree.description import Joint, Robot
+from ..tree.tree import KinematicTree
 from .frame import NUM_KEYPOINTS, to_operator_frame
 
 __all__ = [

@@ -47,7 +47,6 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..model.tree import KinematicTree
 from ..solve.implicit import attach_solution, needs_gradient
 from ..solve.least_squares import (
     JointResidual,
@@ -58,6 +57,7 @@ from ..solve.least_squares import (
     solve_least_squares,
 )
 from ..status import Status
+from ..tree.tree import KinematicTree
 from . import banded
 from .config import DexConfig
 from .frame import HANDS, check_hand_side

@@ -2,7 +2,7 @@
 
 ``solve_dls(model, targets)`` serves two kinds of model:
 
-* the paper's planar fingers (``CoupledFinger``, ``Hand``, learnable or ``load_urdf`` fingers: any
+* the paper's planar fingers (``CoupledFinger``, ``PlanarHand``, learnable or ``load_urdf`` fingers: any
   ``protocol.PlanarClosedForm``, ``protocol.has_closed_forms``; targets ``(..., 2)`` or ``(..., F, 2)``):
   each target runs its own Levenberg-Marquardt iteration on the fingertip residual r = fk(theta) - p,
 
@@ -30,10 +30,10 @@ import torch
 from torch import Tensor
 
 from .. import kinematics
-from ..finger import CoupledChain
-from ..model.protocol import KinematicModel, PlanarClosedForm, has_closed_forms
+from ..finger import PlanarFingers
 from ..result import IKResult, default_tolerance
 from ..status import Status
+from ..tree.protocol import KinematicModel, PlanarClosedForm, has_closed_forms
 from ..workspace.constants import FingerConstants
 from .dls_settings import DLSSettings
 from .implicit import attach_implicit_gradient, needs_gradient
@@ -63,7 +63,7 @@ def solve_dls(
     """Batched Levenberg-Marquardt inverse kinematics for any finger or whole-hand model (module docstring).
 
     Args:
-        model: a ``KinematicModel``: a ``CoupledFinger``, ``Hand``, learnable or URDF-loaded finger (a
+        model: a ``KinematicModel``: a ``CoupledFinger``, ``PlanarHand``, learnable or URDF-loaded finger (a
             ``PlanarClosedForm``; targets ``(..., 2)``, ``(..., F, 2)``), or a whole-hand model such as
             ``load_hand(...)`` (targets ``(..., T, d)``).
         targets: fingertip positions in metres.
@@ -154,7 +154,7 @@ def _tolerance(settings: DLSSettings, dtype: torch.dtype | None, extent: float |
 
 def _planar_extent(finger: PlanarClosedForm) -> float | None:
     """The farthest the finger's tip reaches from its base (r_max), for the default tolerance."""
-    if isinstance(finger, CoupledChain):
+    if isinstance(finger, PlanarFingers):
         return float(FingerConstants.of(finger.lengths, finger.coupling).r_max.max())
     reach = getattr(finger, "reach", None)
     return float(reach[1].detach().max()) if isinstance(reach, tuple) else None
@@ -177,7 +177,7 @@ def default_initial(finger: PlanarClosedForm, targets: Tensor) -> Tensor:
     knows theta2*, else pi / 4; theta1 turns the tip of (0, theta2) onto the target's ray.
     """
     lower, upper = _limits(finger, targets)
-    if isinstance(finger, CoupledChain):
+    if isinstance(finger, PlanarFingers):
         bend = 0.5 * FingerConstants.of(finger.lengths, finger.coupling).theta2_singular.to(targets.dtype)
     elif hasattr(finger, "theta2_singular"):
         bend = 0.5 * finger.theta2_singular.to(targets.dtype)
@@ -220,9 +220,9 @@ def _damped_step(
 def _planar_kinematics(finger: PlanarClosedForm, like: Tensor) -> _PlanarKinematics:
     """``theta -> (tip (..., 2), M (..., 2, 2))`` with J = R M, R the quarter turn
     (``kinematics.tip_and_turned_jacobian``): J^T J = M^T M and J^T r = M^T R^T r, so the loop never needs
-    J itself. For a ``CoupledChain`` M comes from its cached rates and arms (``FingerConstants``): seven ops
+    J itself. For a ``PlanarFingers`` M comes from its cached rates and arms (``FingerConstants``): seven ops
     for the tip and the Jacobian."""
-    if not isinstance(finger, CoupledChain):
+    if not isinstance(finger, PlanarFingers):
         turn_back = torch.tensor(kinematics.QUARTER_TURN, dtype=like.dtype, device=like.device).mT
 
         def evaluate_any(theta: Tensor) -> tuple[Tensor, Tensor]:
@@ -257,7 +257,7 @@ def _solve_planar(
             )
         initial = initial.detach().to(targets.dtype)
     detached = targets.detach()
-    chain = finger if isinstance(finger, CoupledChain) and targets.numel() <= 2 * SCALAR_MAX_TARGETS else None
+    chain = finger if isinstance(finger, PlanarFingers) and targets.numel() <= 2 * SCALAR_MAX_TARGETS else None
     few = chain is not None
     if chain is not None:  # a few targets on floats; restarts, where one is needed, by the batched loop
         theta, error, iterations, status = _solve_floats(chain, detached, initial, settings, tolerance)
@@ -275,7 +275,7 @@ def _solve_planar(
 
 
 def _solve_floats(
-    finger: CoupledChain, targets: Tensor, initial: Tensor | None, settings: DLSSettings, tolerance: float
+    finger: PlanarFingers, targets: Tensor, initial: Tensor | None, settings: DLSSettings, tolerance: float
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``_solve_batched`` for a few targets, on Python floats (``fingerik_torch.solve.scalar``)."""
     constants = FingerConstants.of(finger.lengths, finger.coupling)

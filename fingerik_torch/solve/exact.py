@@ -51,8 +51,8 @@ from torch import Tensor
 
 from .. import kinematics
 from .._checks import check_count, check_tolerance
-from ..model.protocol import PlanarClosedForm, has_closed_forms
 from ..result import IKResult, default_tolerance
+from ..tree.protocol import PlanarClosedForm, has_closed_forms
 from ..workspace.constants import FingerConstants
 from ..workspace.limits import Branches, along_the_limit, angle_slack, into_arc, resolve
 from .exact_scalar import ExactFloats, LimitFloats, solve_exact_floats
@@ -688,14 +688,14 @@ def solve_exact(
     max_iterations: int = ExactSettings.max_iterations,
     chunk_size: int | None = None,
 ) -> IKResult:
-    """Exact inverse kinematics of a ``CoupledFinger`` or a ``Hand`` for a batch of targets.
+    """Exact inverse kinematics of a ``CoupledFinger`` or a ``PlanarHand`` for a batch of targets.
 
     In float64 the fingertip of every reachable target is found to rounding, about 1e-15 of the
     finger's size, on every finger ``FingerSpec`` accepts (see the module docstring).
 
     Args:
         finger: a model with the paper's closed forms, ``protocol.PlanarClosedForm``: a ``CoupledFinger``
-            (targets ``(..., 2)``), a ``Hand`` of F fingers (targets ``(..., F, 2)``), ``load_urdf``'s finger.
+            (targets ``(..., 2)``), a ``PlanarHand`` of F fingers (targets ``(..., F, 2)``), ``load_urdf``'s finger.
         targets: fingertip positions (x, y) in metres, float32 or float64, on the finger's device.
         strict: raise ``ValueError`` if any target is not SOLVED.
         tolerance, max_iterations, chunk_size: see ``ExactSettings``; bad values raise ``ValueError``.
@@ -725,7 +725,7 @@ def solve_exact(
     if not has_closed_forms(finger):
         raise TypeError(
             "solve_exact needs a model with the paper's closed forms (PlanarClosedForm: event_shape, lengths, "
-            f"coupling), such as a CoupledFinger or a Hand; got {type(finger).__name__}, which is not one: use "
+            f"coupling), such as a CoupledFinger or a PlanarHand; got {type(finger).__name__}, which is not one: use "
             "solve_dls for any KinematicModel"
         )
     targets = finger.check_targets(targets)

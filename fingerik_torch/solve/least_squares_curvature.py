@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..model.tree import KinematicTree
+from ..tree.tree import KinematicTree
 
 __all__ = ["TreeCurvature", "tree_curvature"]
 

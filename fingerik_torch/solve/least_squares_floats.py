@@ -22,8 +22,8 @@ import torch
 from numpy.linalg import _umath_linalg
 from torch import Tensor
 
-from ..model.layout import Layout
-from ..model.tree import KinematicTree
+from ..tree.layout import Layout
+from ..tree.tree import KinematicTree
 from .least_squares_problem import (
     JOINT_SCALE_MIN,
     JointResidual,

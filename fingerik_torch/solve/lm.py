@@ -291,7 +291,7 @@ def check_model(model: Any) -> None:
     missing = [name for name in MODEL_INTERFACE if not hasattr(model, name)]
     if missing or not callable(model):
         raise TypeError(
-            f"solve_dls needs a CoupledFinger / Hand-like finger or a kinematic model with {list(MODEL_INTERFACE)} "
+            f"solve_dls needs a CoupledFinger / PlanarHand or a kinematic model with {list(MODEL_INTERFACE)} "
             f"(e.g. from fingerik_torch.load_hand); {type(model).__name__} lacks {missing or ['__call__']}"
         )
 

@@ -1,4 +1,4 @@
-"""The latency path of ``solve_dls``: a few planar targets of a ``CoupledChain`` on Python floats.
+"""The latency path of ``solve_dls``: a few planar targets of a ``PlanarFingers`` on Python floats.
 
 A controller or a simulator step calls IK one target at a time, where the batched loop's cost is
 per-op overhead (about a hundred tensor ops per iteration at a microsecond or two each). For at most

@@ -6,8 +6,8 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-from ..model.tree import KinematicTree
 from ..spec import PRESETS
+from ..tree.tree import KinematicTree
 from .load import model_file
 from .read import read_urdf
 

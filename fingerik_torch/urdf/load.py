@@ -13,11 +13,11 @@ from pathlib import Path
 import torch
 
 from ..finger import CoupledFinger
-from ..model.coupling import coupled_limits
-from ..model.description import Joint, Robot
-from ..model.tree import KinematicTree
 from ..models import model_names, model_path
 from ..spec import FingerSpec
+from ..tree.coupling import coupled_limits
+from ..tree.description import Joint, Robot
+from ..tree.tree import KinematicTree
 from .read import read_urdf
 
 __all__ = ["load_hand", "load_urdf", "model_file", "preset_names"]

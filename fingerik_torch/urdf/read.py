@@ -22,7 +22,7 @@ from pathlib import Path
 from types import FrameType
 from typing import NoReturn
 
-from ..model.description import MOVING, Joint, Mimic, Robot
+from ..tree.description import MOVING, Joint, Mimic, Robot
 
 __all__ = ["MAX_DEPTH", "URDFWarning", "parse_urdf", "read_urdf"]
 

@@ -1,5 +1,5 @@
 """Writing URDF: any ``Robot`` description (``robot_urdf``), and the paper's fingers from ``FingerSpec``s
-(the descriptions of ``fingerik_torch.model.fingers`` as files; the DIP joint carries
+(the descriptions of ``fingerik_torch.tree.fingers`` as files; the DIP joint carries
 ``<mimic joint="<name>_pip" multiplier="lambda" offset="0"/>``, eq. 1)."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import math
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 
-from ..model.description import Robot
-from ..model.fingers import FINGER_SPACING, finger_robot, hand_robot
 from ..spec import INDEX, LITTLE, MIDDLE, RING, FingerSpec
+from ..tree.description import Robot
+from ..tree.fingers import FINGER_SPACING, finger_robot, hand_robot
 
 __all__ = ["FINGER_SPACING", "finger_robot", "finger_urdf", "hand_robot", "hand_urdf", "robot_urdf"]
 

@@ -5,7 +5,7 @@ A model maps the D independent joints q ``(..., D)`` to T tip positions ``(..., 
 so the Jacobian in q is J_full(A q + b) A. Every solver takes a ``KinematicModel``; the exact solver and
 the planar fast path of ``solve_dls`` also need ``PlanarClosedForm``, the geometry of the paper's finger.
 
-A class declares the protocols it implements with ``@implements(...)`` (``CoupledChain``, ``KinematicTree``):
+A class declares the protocols it implements with ``@implements(...)`` (``PlanarFingers``, ``KinematicTree``):
 ``isinstance`` then holds by the class on every Python version, and ``has_closed_forms``, which the solvers
 ask, decides by a look at its MRO. Without that, ``isinstance`` checks the members by name (structurally),
 which from Python 3.12 on does not see an ``nn.Module``'s buffers and parameters, and before it costs about
