@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, cast
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -52,6 +52,7 @@ from ..solve.least_squares import (
     JointResidual,
     LeastSquaresSettings,
     LeastSquaresSolution,
+    SelectableTerm,
     Term,
     problem_cost,
     solve_least_squares,
@@ -77,14 +78,6 @@ TRANSFORMS_REFUSED = (
 )
 _HAND_SPAN_LIMIT = 1.0
 """Metres: keypoints whose median frame spans more than this are refused (millimetres, most likely)."""
-
-
-class _SelectableTerm(Term, Protocol):
-    """A term with ``select`` (the objectives' ``LinkResidual`` and the temporal ``JointResidual``)."""
-
-    def select(self, index: Tensor) -> _SelectableTerm:
-        """The term of the samples ``index``."""
-        ...
 
 
 @dataclass
@@ -454,7 +447,7 @@ class Retargeter(nn.Module):
             if going.numel() == 0:
                 break
             index = sequences[going].flatten()
-            chosen: list[Term] = [cast(_SelectableTerm, term).select(index) for term in terms]
+            chosen: list[Term] = [cast(SelectableTerm, term).select(index) for term in terms]
             current = theta[going]
             gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1))
             hessian = hessian.view(*current.shape, self.dof)

@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_count
+from ..tree.protocol import KinematicModel
 from .structure import structure_of
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "LeastSquaresSolution",
     "LinkResidual",
     "Residual",
+    "SelectableTerm",
     "Term",
     "Units",
     "group_units",
@@ -163,6 +165,15 @@ class Term(Protocol):
         ...
 
 
+class SelectableTerm(Term, Protocol):
+    """A term with ``select(index)``, the term of some samples, which lets the loop drop finished samples from
+    its working set (``LinkResidual``, ``JointResidual``)."""
+
+    def select(self, index: Tensor) -> SelectableTerm:
+        """The term of the samples ``index``."""
+        ...
+
+
 @dataclass
 class LinkResidual:
     """r_g = p(task_g) - p(origin_g) - target_g (``origin`` None: r_g = p(task_g) - target_g), by group of
@@ -185,11 +196,13 @@ class LinkResidual:
 
     def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
         values = links.index_select(1, self.task) - self.target
-        derivative = None if jacobian is None else jacobian.index_select(1, self.task)
+        derivative: Tensor | None = None
+        if jacobian is not None:
+            derivative = jacobian.index_select(1, self.task)
+            if self.origin is not None:
+                derivative = derivative - jacobian.index_select(1, self.origin)
         if self.origin is not None:
             values = values - links.index_select(1, self.origin)
-            if derivative is not None:
-                derivative = derivative - jacobian.index_select(1, self.origin)
         weight = self.weight
         if self.per_coordinate:
             values = values.reshape(values.shape[0], -1, 1)
@@ -307,7 +320,7 @@ def _units(joint_unit: tuple[int, ...], device: torch.device) -> Units:
     return Units(torch.tensor(labels, dtype=torch.long, device=device), len(members), blocks, block_units)
 
 
-def units_of(model: Any, terms: Sequence[Term], dof: int, device: torch.device) -> Units:
+def units_of(model: KinematicModel, terms: Sequence[Term], dof: int, device: torch.device) -> Units:
     """The units of ``terms`` on ``model``: the model's tips split its joints (``structure.structure_of``: the
     joints that move one tip share a unit), and a ``LinkResidual`` group with an origin joins the units of
     its two links. A problem with a term of another kind, or a model whose tips the probe cannot read, is
@@ -336,7 +349,7 @@ def units_of(model: Any, terms: Sequence[Term], dof: int, device: torch.device) 
     return Units.of([root(unit) for unit in structure.joint_unit.tolist()], device)
 
 
-def tip_units(model: Any, units: Units) -> Tensor:
+def tip_units(model: KinematicModel, units: Units) -> Tensor:
     """``(T,)`` long the unit of each of the model's tips (C where no joint moves it)."""
     structure = structure_of(model).to(units.joint_unit.device)
     first = torch.full((structure.units,), units.count, dtype=torch.long, device=units.joint_unit.device)

@@ -18,10 +18,15 @@ import contextlib
 import math
 import weakref
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import Tensor
+
+from ..tree.protocol import KinematicModel
+
+if TYPE_CHECKING:
+    from ..tree.tree import KinematicTree
 
 __all__ = ["Structure", "random_inside", "reach_bounds", "structure_of"]
 
@@ -73,7 +78,7 @@ def _inside(lower: Tensor, upper: Tensor, uniform: Tensor) -> Tensor:
     return low + uniform * (high - low)
 
 
-def reach_bounds(model: Any) -> tuple[Tensor, Tensor] | None:
+def reach_bounds(model: KinematicModel) -> tuple[Tensor, Tensor] | None:
     """A proven bound on where each tip can go: ``(centers (T, 3), reach (T,))`` float64 such that
     abs(tip_t(q) - centers_t) <= reach_t for every joint vector q, or None for a model that does not
     expose its chains (only a ``KinematicTree``'s buffers are read).
@@ -97,13 +102,13 @@ def reach_bounds(model: Any) -> tuple[Tensor, Tensor] | None:
         found = None
     if found is not None and found[0] == key:
         return found[1]
-    bounds = _reach(model)
+    bounds = _reach(cast("KinematicTree", model))  # it has the buffers ``names``
     with contextlib.suppress(TypeError):  # not weakly referenceable: recomputed each time
         _reach_cache[model] = (key, bounds)
     return bounds
 
 
-def _reach(model: Any) -> tuple[Tensor, Tensor]:
+def _reach(model: KinematicTree) -> tuple[Tensor, Tensor]:
     """``reach_bounds`` computed afresh."""
     steps = model.steps.cpu()  # (S, T): each tip's joints from the tip inward, padded by n
     padding = model.prismatic.numel() - 1
@@ -128,7 +133,7 @@ def _reach(model: Any) -> tuple[Tensor, Tensor]:
     return centers, reach
 
 
-def _joint_travel(model: Any) -> Tensor:
+def _joint_travel(model: KinematicTree) -> Tensor:
     """``(n,)`` float64 the greatest abs(A q + b) of each full joint over the limits (inf where unbounded)."""
     limits = model.limits.detach().double().cpu()
     dof = limits.shape[0]
@@ -142,7 +147,7 @@ def _joint_travel(model: Any) -> Tensor:
     return torch.maximum((bias + low_ends.sum(-1)).abs(), (bias + high_ends.sum(-1)).abs())
 
 
-def structure_of(model: Any) -> Structure:
+def structure_of(model: KinematicModel) -> Structure:
     """The ``Structure`` of ``model`` (cached per model object where it can be weakly referenced)."""
     try:
         structure = _cache.get(model)
@@ -154,7 +159,7 @@ def structure_of(model: Any) -> Structure:
     return structure
 
 
-def _probe(model: Any) -> Structure:
+def _probe(model: KinematicModel) -> Structure:
     limits = model.limits.detach()
     # fixed irrational fractions, not random draws: the probe also runs inside torch.func transforms (vmap)
     count = limits.shape[0]
