@@ -15,7 +15,7 @@ from __future__ import annotations
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import cast
 
 import numpy as np
 import torch
@@ -23,6 +23,7 @@ from numpy.linalg import _umath_linalg
 from torch import Tensor
 
 from ..tree.layout import Layout
+from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
 from .least_squares_problem import (
     JOINT_SCALE_MIN,
@@ -115,12 +116,13 @@ class FloatTree:
             start, end = int(joints[0]), int(joints[-1]) + 1
             if end - start != len(joints):
                 raise AssertionError("Layout orders the joints by depth")
-            above = parents[start:end]
-            if (above == above[0]).all():
-                above = slice(int(above[0]), int(above[0]) + 1)  # one parent: broadcast
-            elif (np.diff(above) == 1).all():
-                above = slice(int(above[0]), int(above[-1]) + 1)
-            levels.append((start, end, above))
+            parent_rows = parents[start:end]
+            parent_slice: slice | np.ndarray = parent_rows
+            if (parent_rows == parent_rows[0]).all():
+                parent_slice = slice(int(parent_rows[0]), int(parent_rows[0]) + 1)  # one parent: broadcast
+            elif (np.diff(parent_rows) == 1).all():
+                parent_slice = slice(int(parent_rows[0]), int(parent_rows[-1]) + 1)
+            levels.append((start, end, parent_slice))
         with torch.no_grad():  # A and b through the public map q -> A q + b, rows by depth
             basis = torch.cat((torch.zeros(1, tree.dof), torch.eye(tree.dof))).to(tree.limits)
             full = tree.joints(basis).double().cpu().numpy()  # (1 + D, n) in full_joint_names order
@@ -140,14 +142,16 @@ class FloatTree:
         for joint in range(count):
             above[layout.path(joint), joint] = 1.0
         above[np.diag_indices(count)] = 0.5
-        kinds = None if revolute.all() else (revolute[:, None] * 1.0, ~revolute[:, None] * 1.0)
+        kinds: tuple[np.ndarray | None, np.ndarray | None] = (
+            (None, None) if revolute.all() else (revolute[:, None] * 1.0, ~revolute[:, None] * 1.0)
+        )
         return cls(
             angles.reshape(4 * (count + 1), tree.dof),
             offset.reshape(-1),
             blocks.reshape(count + 1, 16, 4),
             tuple(levels),
             axis[..., None],
-            *(kinds or (None, None)),
+            *kinds,
             matrix,
             frames,
             offsets,
@@ -306,7 +310,9 @@ def _measure(
             if costs is None:
                 cost += float(term.weight @ (values * values))
             else:
-                costs += np.bincount(term.unit, weights=term.weight * values * values, minlength=units + 1)
+                costs += np.bincount(
+                    cast(np.ndarray, term.unit), weights=term.weight * values * values, minlength=units + 1
+                )
             gradient += 2.0 * term.weight * values
             normal.reshape(-1)[:: dof + 1] += 2.0 * term.weight
             continue
@@ -330,7 +336,7 @@ def _measure(
         if costs is None:
             cost += float(weight @ loss)
         else:
-            costs += np.bincount(term.unit, weights=weight * loss, minlength=units + 1)
+            costs += np.bincount(cast(np.ndarray, term.unit), weights=weight * loss, minlength=units + 1)
         if term.tolerance is not None:
             counted = np.where(weight > 0, square, 0.0)
             squares.append(counted)
@@ -339,7 +345,7 @@ def _measure(
                 unmet[0] += off.sum()
                 judged[0] = True
             else:
-                unmet += np.bincount(term.unit, weights=off, minlength=units + 1)
+                unmet += np.bincount(cast(np.ndarray, term.unit), weights=off, minlength=units + 1)
                 judged[term.unit] = True
         normal += (rows * reweighted[:, None, None]).reshape(-1, dof).T @ rows.reshape(-1, dof)
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
@@ -381,7 +387,7 @@ def _step(
     theta: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
-    damping: float,
+    damping: float | np.ndarray,
     held: np.ndarray,
     passes: int,
     joint_scale: bool = False,
@@ -400,15 +406,18 @@ def _step(
     step = fixed
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
+    scale: float | np.ndarray
+    mu: float | np.ndarray
     for index in range(passes):
         free = ~held
         if labels is None:
-            scale, mu = float(diagonal @ free) / max(np.count_nonzero(free), 1), damping
+            scale, mu = float(diagonal @ free) / max(cast(int, np.count_nonzero(free)), 1), damping
         else:  # each joint's unit's mean diagonal over its free joints
-            units = damping.shape[0]
+            unit_damping = cast(np.ndarray, damping)  # (C,) with labels
+            units = unit_damping.shape[0]
             count = np.maximum(np.bincount(labels, weights=free, minlength=units), 1.0)
             scale = (np.bincount(labels, weights=diagonal * free, minlength=units) / count)[labels]
-            mu = damping[labels]
+            mu = unit_damping[labels]
         if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
             own = np.maximum(diagonal, JOINT_SCALE_MIN * scale)
             shift = np.where(free, mu * (own + eps * scale + eps), 1.0)  # no absolute term
@@ -473,6 +482,9 @@ def solve_floats(
     damping = [settings.damping] * count
     floor = max(settings.damping_min, 10.0 * np.finfo(np.float64).eps)
     iterations, converged, active = 0, [False] * count, [True] * count
+    # with several units (the only case that reads them) each unit's joints are an index array and members is set
+    unit_joints = cast(tuple[np.ndarray, ...], units.joints)
+    unit_members = cast(np.ndarray, units.members)
     for _ in range(settings.max_iterations):
         bound = held | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
         projected = units.largest(np.abs(np.where(bound, 0.0, gradient)))
@@ -492,7 +504,7 @@ def solve_floats(
             )
         if candidate is None:
             candidate = theta.copy()
-            for unit, joints in enumerate(units.joints):
+            for unit, joints in enumerate(unit_joints):
                 if active[unit]:
                     block = np.ix_(joints, joints)
                     candidate[joints] = _step(
@@ -535,11 +547,11 @@ def solve_floats(
         if taken and count == 1:
             theta, gradient, normal, curvature = candidate, new_gradient, new_normal, new_curvature
         elif taken:  # the accepted units' joints and their blocks of the (block diagonal) matrices
-            joints = units.members[taken].any(0)
-            block = joints[:, None] & joints
-            theta, gradient = np.where(joints, candidate, theta), np.where(joints, new_gradient, gradient)
-            normal = np.where(block, new_normal, normal)
-            curvature = None if curvature is None else np.where(block, new_curvature, curvature)
+            moved = cast(np.ndarray, unit_members[taken].any(0))  # (D,) the accepted units' joints
+            pairs = moved[:, None] & moved
+            theta, gradient = np.where(moved, candidate, theta), np.where(moved, new_gradient, gradient)
+            normal = np.where(pairs, new_normal, normal)
+            curvature = None if curvature is None else np.where(pairs, cast(np.ndarray, new_curvature), curvature)
         iterations += 1
         if not any(active):
             break
@@ -547,7 +559,7 @@ def solve_floats(
     return theta, sum(cost), iterations, converged, bound
 
 
-def float_tree(model: Any) -> FloatTree | None:
+def float_tree(model: KinematicModel) -> FloatTree | None:
     """The ``FloatTree`` of ``model`` (kept per model), or None where the float path does not serve it: not a
     ``KinematicTree``, or a learnable coupling (composed at every call)."""
     if not isinstance(model, KinematicTree) or model.learnable:
@@ -571,13 +583,13 @@ def solve_few(
 ) -> LeastSquaresSolution:
     """``solve_least_squares`` of a few samples ``(N, D)``, one after the other on floats, with ``units`` and each
     term's groups' units (``least_squares_problem.group_units``, None for one unit)."""
-    bounds = [value.detach().double().numpy() for value in (lower, upper)]
+    lower_floats, upper_floats = lower.detach().double().numpy(), upper.detach().double().numpy()
     dof = initial.shape[1]
     always = np.zeros(dof, dtype=bool) if held is None else held.cpu().numpy()
     starts = initial.detach().double().numpy()
     split = _Units.of(units)
     outcomes = [
-        solve_floats(tree, terms, starts[i], *bounds, always, settings, i, split, group_units)
+        solve_floats(tree, terms, starts[i], lower_floats, upper_floats, always, settings, i, split, group_units)
         for i in range(initial.shape[0])
     ]
     theta = np.array([outcome[0] for outcome in outcomes]).reshape(-1, dof)
