@@ -51,7 +51,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor
@@ -136,7 +136,7 @@ def _differences(model: Any, theta: Tensor, units: Units, tip_unit: Tensor) -> t
 def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
     """``(N,)`` the sum of the terms' costs at link positions ``(N, L, 3)`` and joints ``(N, D)``
     (differentiable: what the implicit gradient differentiates twice)."""
-    return sum(term.residual(links, None, theta).cost() for term in terms)
+    return cast(Tensor, sum(term.residual(links, None, theta).cost() for term in terms))
 
 
 @dataclass
@@ -193,8 +193,8 @@ def _block_rows(
     for term, unit in zip(terms, groups, strict=True):
         if isinstance(term, LinkResidual) and unit is not None:
             row_unit += unit.repeat_interleave(1 if term.per_coordinate else 3).tolist()
-            origin = term.origin.tolist() if term.origin is not None else [-1] * term.task.numel()
-            for task, source in zip(term.task.tolist(), origin, strict=True):
+            sources = term.origin.tolist() if term.origin is not None else [-1] * term.task.numel()
+            for task, source in zip(term.task.tolist(), sources, strict=True):
                 row_task += [3 * task + c for c in range(3)]
                 row_origin += [3 * source + c if source >= 0 else -1 for c in range(3)]
 
@@ -313,11 +313,12 @@ def _measure(
             roots.append(root.expand(residual.values.shape).reshape(count, -1))
             weighted_rows.append(weighted[..., 0])
         else:
-            rows = (residual.jacobian * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
+            # not by blocks: the dense normal, and a term with a Jacobian
+            rows = (cast(Tensor, residual.jacobian) * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
             gradient = gradient + (rows.mT @ weighted)[..., 0]
-            normal = normal + rows.mT @ rows
-        if force is not None:
-            force = force + term.forces(residual.values * weight[..., None], links.shape[1])
+            normal = cast(Tensor, normal) + rows.mT @ rows
+        if force is not None:  # second order: known terms, and only a LinkResidual comes here
+            force = force + cast(LinkResidual, term).forces(residual.values * weight[..., None], links.shape[1])
     met = ((unmet == 0) & judged)[:, :width]
     if not single:
         cost = cost[:, :width]
@@ -325,21 +326,21 @@ def _measure(
         cost = cost[:, None]
     squared = torch.cat(squares, -1) if squares else theta.new_zeros(count, 0)
     if not by_blocks:
-        return cost, gradient, normal, force, met, squared
+        return cost, gradient, cast(Tensor, normal), force, met, squared
     assert block_rows is not None and units is not None
     root_rows = torch.cat(roots, 1).T.contiguous()  # (R + 1, N), samples last
     residual_rows = torch.cat(weighted_rows, 1).T.contiguous()
     own_gradient = gradient.T.contiguous()  # (D, N)
     blocks = []
-    for rows, joints in zip(block_rows, units.blocks, strict=True):
-        shape = (*rows.task.shape, count)  # (r, b, k, N)
-        part = jacobian.index_select(0, rows.task.view(-1)).view(shape)
-        if rows.origin is not None:
-            part = part - jacobian.index_select(0, rows.origin.view(-1)).view(shape)
-        part = part * root_rows.index_select(0, rows.row.view(-1)).view(shape[0], 1, *shape[2:])  # W^1/2 J
+    for block_row, joints in zip(block_rows, units.blocks, strict=True):
+        shape = (*block_row.task.shape, count)  # (r, b, k, N)
+        part = jacobian.index_select(0, block_row.task.view(-1)).view(shape)
+        if block_row.origin is not None:
+            part = part - jacobian.index_select(0, block_row.origin.view(-1)).view(shape)
+        part = part * root_rows.index_select(0, block_row.row.view(-1)).view(shape[0], 1, *shape[2:])  # W^1/2 J
         block = (part[:, :, None] * part[:, None]).sum(0)  # (b, b, k, N)
-        residual = residual_rows.index_select(0, rows.row.view(-1)).view(shape[0], 1, *shape[2:])
-        own_gradient.index_add_(0, joints.view(-1), (part * residual).sum(0).view(-1, count))
+        weighted_residual = residual_rows.index_select(0, block_row.row.view(-1)).view(shape[0], 1, *shape[2:])
+        own_gradient.index_add_(0, joints.view(-1), (part * weighted_residual).sum(0).view(-1, count))
         if diagonal_sum is not None:
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
         blocks.append(block)
@@ -365,7 +366,8 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
         links, entries = problem.model.tips_and_entries(theta)
         jacobian = entries.T  # (E, N): a view of samples-last storage
     else:
-        links, jacobian = links_and_jacobian(problem.model, theta)
+        links, dense = links_and_jacobian(problem.model, theta)
+        jacobian = cast(Tensor, dense)  # asked for: not None
     if problem.block_rows is not None:
         if not problem.entries:
             jacobian = jacobian.reshape(theta.shape[0], -1).T  # (L 3 D, N)
@@ -375,7 +377,7 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
         terms, links, jacobian, theta, geometry is not None, units, problem.group_units, problem.block_rows
     )
     blocks = _blocks(normal, units) if isinstance(normal, Tensor) else normal
-    curvature = None if geometry is None else _blocks(geometry.curvature(columns, axes, force), units)
+    curvature = None if geometry is None else _blocks(geometry.curvature(columns, axes, cast(Tensor, force)), units)
     return _Evaluation(cost, gradient, blocks, curvature, met, squares)
 
 
@@ -449,8 +451,11 @@ def _step(
             moved = own(fixed, joints) if index else None  # nothing moved in the first pass
             test = curvature is not None
             if again is not None and moved is not None and not test:  # the others' systems are the last pass's
-                chosen = [value.index_select(-1, again) for value in (model, own_gradient, moved, own_free, shift)]
-                step = _solve_block(*chosen, systems=shift[0].numel())[0]  # solved as in the whole batch
+                chosen = (value.index_select(-1, again) for value in (model, own_gradient, moved, own_free, shift))
+                matrix_part, gradient_part, moved_part, free_part, shift_part = chosen
+                step = _solve_block(  # solved as in the whole batch
+                    matrix_part, gradient_part, moved_part, free_part, shift_part, systems=shift[0].numel()
+                )[0]
                 solved[joints.view(-1, 1), again] = step.reshape(-1, again.numel())
                 continue
             step, definite = _solve_block(model, own_gradient, moved, own_free, shift, test)
@@ -613,7 +618,11 @@ def solve_least_squares(
         second = settings.second_order and settings.jacobian == "model" and known
         geometry = tree_curvature(model, theta) if second else None
         judged = [
-            torch.zeros(term.task.numel() * (3 if term.per_coordinate else 1), dtype=torch.long, device=theta.device)
+            torch.zeros(
+                cast(LinkResidual, term).task.numel() * (3 if cast(LinkResidual, term).per_coordinate else 1),
+                dtype=torch.long,
+                device=theta.device,
+            )
             if unit is None
             else unit
             for term, unit in zip(terms, groups, strict=True)
@@ -659,6 +668,7 @@ def _run(
     always = torch.zeros(dof, dtype=torch.bool, device=device) if held is None else held
     floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
     selectable = all(hasattr(term, "select") for term in terms)
+    selectable_terms = cast(list[SelectableTerm], terms)  # read only where ``selectable``
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(device.type, DEFAULT_CHUNK_SIZE["cpu"])
     chunk = chunk if selectable else max(count, 1)
     out_theta, out_gradient = torch.empty_like(theta), torch.empty_like(theta)
@@ -674,10 +684,10 @@ def _run(
             joining = torch.arange(queued, min(count, queued + chunk - size), device=device)
             queued += joining.numel()
             whole = joining.numel() == count  # the usual case: no copy of the terms
-            fresh_terms = terms if whole else [term.select(joining) for term in terms]
+            fresh_terms: list[Term] = terms if whole else [term.select(joining) for term in selectable_terms]
             fresh = _start(problem, fresh_terms, theta if whole else theta[joining], joining, settings)
             work = fresh if work is None else work.cat(fresh)
-            local = fresh_terms if work is fresh else [term.select(work.columns) for term in terms]
+            local = fresh_terms if work is fresh else [term.select(work.columns) for term in selectable_terms]
         assert work is not None
         bound = always | ((work.theta <= lower) & (work.gradient > 0)) | ((work.theta >= upper) & (work.gradient < 0))
         small = units.reduce(torch.where(bound, 0.0, work.gradient).abs(), "max") <= settings.gradient_tolerance
@@ -702,7 +712,7 @@ def _run(
             out_iterations[places], out_converged[places] = work.iterations[finished], work.converged[finished]
             keep = going.nonzero()[:, 0]
             work = work.select(keep)
-            local = [term.select(work.columns) for term in terms] if selectable else local
+            local = [term.select(work.columns) for term in selectable_terms] if selectable else local
             bound = bound[keep]
             size = remaining
         if size == 0:
