@@ -372,8 +372,8 @@ def model_extent(model: Any, bounds: tuple[Tensor, Tensor] | None = None) -> flo
         found = None
     if found is not None and found[0] is bounds:  # kept as long as the reach bounds are
         return found[1]
-    extent = float((bounds[0].norm(dim=-1) + bounds[1]).max())
-    extent = extent if math.isfinite(extent) else None
+    largest = float((bounds[0].norm(dim=-1) + bounds[1]).max())
+    extent = largest if math.isfinite(largest) else None
     with contextlib.suppress(TypeError):
         _extent_cache[model] = (bounds, extent)
     return extent
