@@ -33,6 +33,7 @@ from torch import Tensor
 
 from ..result import IKResult
 from ..status import Status
+from ..tree.protocol import KinematicModel
 from .implicit import attach_least_squares_gradient, needs_gradient
 from .least_squares import (
     DEFAULT_CHUNK_SIZE,
@@ -129,7 +130,7 @@ _ROUNDING = 16.0
 
 
 def _run(
-    model: Any,
+    model: KinematicModel,
     problem: _Problem,
     structure: Structure,
     starts: Tensor,
@@ -166,7 +167,7 @@ def _run(
     return _Outcome(theta, distance, cost, error, stalled, bounded, solution.iterations)
 
 
-def _tips(model: Any, theta: Tensor) -> Tensor:
+def _tips(model: KinematicModel, theta: Tensor) -> Tensor:
     """``model(theta)`` ``(N, T, d)`` for joints ``(N, D)``; a few samples of a ``KinematicTree`` on the CPU by its
     float64 arrays (``least_squares_floats.FloatTree``, as the core's few-sample path; one torch forward costs
     several times more at N = 1)."""
@@ -179,7 +180,7 @@ def _tips(model: Any, theta: Tensor) -> Tensor:
 
 
 def _restart(
-    model: Any,
+    model: KinematicModel,
     problem: _Problem,
     structure: Structure,
     best: _Outcome,
@@ -279,7 +280,7 @@ def _best_replica(trial: _Outcome, structure: Structure, tolerance: float, count
     )
 
 
-def default_model_initial(model: Any, shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
+def default_model_initial(model: KinematicModel, shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
     """``(*shape, D)``: the middle of each joint's limits, or 0 projected onto them where one is infinite."""
     limits = model.limits.to(dtype)
     lower, upper = limits[:, 0], limits[:, 1]
@@ -287,7 +288,7 @@ def default_model_initial(model: Any, shape: tuple[int, ...], dtype: torch.dtype
     return torch.minimum(torch.maximum(middle, lower), upper).expand(*shape, -1)
 
 
-def check_model(model: Any) -> None:
+def check_model(model: object) -> None:
     missing = [name for name in MODEL_INTERFACE if not hasattr(model, name)]
     if missing or not callable(model):
         raise TypeError(
@@ -296,7 +297,7 @@ def check_model(model: Any) -> None:
         )
 
 
-def _check_targets(model: Any, targets: object, dim: int) -> Tensor:
+def _check_targets(model: KinematicModel, targets: object, dim: int) -> Tensor:
     tips = len(model.tip_names)
     device = model.limits.device
     expected = f"(..., {tips}, {dim}) = one position per tip {tuple(model.tip_names)} in metres"
@@ -334,7 +335,7 @@ def _check_weights(weights: object, targets: Tensor) -> Tensor:
     return weights
 
 
-def _check_initial(model: Any, initial: object, targets: Tensor) -> Tensor:
+def _check_initial(model: KinematicModel, initial: object, targets: Tensor) -> Tensor:
     shape = (*targets.shape[:-2], model.dof)
     if not isinstance(initial, Tensor) or tuple(initial.shape) != shape or initial.device != targets.device:
         got = (tuple(initial.shape), str(initial.device)) if isinstance(initial, Tensor) else type(initial).__name__
@@ -359,7 +360,7 @@ def limits_in(limits: Tensor, dtype: torch.dtype) -> Tensor:
     return torch.stack((lower, upper), -1)
 
 
-def model_extent(model: Any, bounds: tuple[Tensor, Tensor] | None = None) -> float | None:
+def model_extent(model: KinematicModel, bounds: tuple[Tensor, Tensor] | None = None) -> float | None:
     """The greatest distance from the root frame's origin that a tip can reach (metres; None where unknown):
     the scale of the model's coordinates, for the default tolerance (``result.default_tolerance``); ``bounds``:
     the model's ``reach_bounds`` where the caller holds them."""
@@ -388,7 +389,7 @@ sphere (along the same ray) for the iteration, so that squares never overflow; i
 
 
 def solve_model(
-    model: Any,
+    model: KinematicModel,
     targets: object,
     weights: object,
     initial: object,
@@ -502,7 +503,7 @@ def _distance(tips: Tensor, targets: Tensor) -> Tensor:
 
 
 def _beyond_reach(
-    model: Any, bounds: tuple[Tensor, Tensor] | None, structure: Structure, goal: Tensor, counted: Tensor
+    model: KinematicModel, bounds: tuple[Tensor, Tensor] | None, structure: Structure, goal: Tensor, counted: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
     """``(T, N)`` the counted tips whose target is proven out of reach (``structure.reach_bounds``; for another
     model, the tips that no joint moves, which reach only their fixed place), ``(T, N)`` the targets farther
