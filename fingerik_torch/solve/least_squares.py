@@ -51,11 +51,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import Tensor
 
+from ..tree.protocol import JacobianEntries, KinematicModel
 from .least_squares_curvature import TreeCurvature, tree_curvature
 from .least_squares_problem import (
     JOINT_SCALE_MIN,
@@ -72,6 +73,9 @@ from .least_squares_problem import (
     units_of,
 )
 from .spd import solve_spd
+
+if TYPE_CHECKING:
+    from ..tree.tree import KinematicTree
 
 __all__ = [
     "DEFAULT_CHUNK_SIZE",
@@ -100,21 +104,22 @@ DEFAULT_CHUNK_SIZE = {"cpu": 1 << 13, "cuda": 1 << 20}
 """Samples iterated at a time where ``LeastSquaresSettings.chunk_size`` is None, by device type."""
 
 
-def links_and_jacobian(model: Any, theta: Tensor, jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
+def links_and_jacobian(model: KinematicModel, theta: Tensor, jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
     """The model's tip (link) positions ``(N, L, 3)`` and, with ``jacobian``, their Jacobian ``(N, L, 3, D)``,
     from one pass where the model has ``tips_and_entries`` (``protocol.JacobianEntries``)."""
     if not jacobian:
         return model(theta), None
     if hasattr(model, "tips_and_entries"):
-        tips, entries = model.tips_and_entries(theta)
+        one_pass = cast(JacobianEntries, model)
+        tips, entries = one_pass.tips_and_entries(theta)
         count, dof = theta.shape
         dense = entries.new_zeros(count, tips.shape[1] * tips.shape[2] * dof)
-        dense.index_copy_(1, model.jacobian_entries, entries)
+        dense.index_copy_(1, one_pass.jacobian_entries, entries)
         return tips, dense.view(count, tips.shape[1], tips.shape[2], dof)
     return model(theta), model.jacobian(theta)
 
 
-def _differences(model: Any, theta: Tensor, units: Units, tip_unit: Tensor) -> tuple[Tensor, Tensor]:
+def _differences(model: KinematicModel, theta: Tensor, units: Units, tip_unit: Tensor) -> tuple[Tensor, Tensor]:
     """The links ``(N, L, d)`` and their Jacobian ``(N, L, d, D)`` by forward differences of ``model(q)``,
     h = sqrt(eps) (1 + abs(q)), grouped (Curtis, Powell and Reid 1974): one evaluation moves joint i of every
     unit and gives the column of each, so units of at most b joints cost b evaluations beyond the links."""
@@ -147,7 +152,7 @@ class _Problem:
     block's rows (``_block_rows``, None for one unit), read from the model's Jacobian entries where
     ``entries`` (else from the dense Jacobian), with a zero row appended where ``zero_row``."""
 
-    model: Any
+    model: KinematicModel
     geometry: TreeCurvature | None
     units: Units
     tip_unit: Tensor | None
@@ -358,12 +363,13 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
     """The costs, gradient, Gauss-Newton matrix, curvature and tolerance test at ``theta`` (module docstring)."""
     units, geometry = problem.units, problem.geometry
     if geometry is not None:
-        links, jacobian, columns, axes = geometry.kinematics(problem.model, theta)
+        tree = cast("KinematicTree", problem.model)  # a geometry is a KinematicTree's (``tree_curvature``)
+        links, jacobian, columns, axes = geometry.kinematics(tree, theta)
     elif problem.differences:
         assert problem.tip_unit is not None
         links, jacobian = _differences(problem.model, theta, units, problem.tip_unit)
     elif problem.entries:
-        links, entries = problem.model.tips_and_entries(theta)
+        links, entries = cast(JacobianEntries, problem.model).tips_and_entries(theta)  # ``entries``: it has them
         jacobian = entries.T  # (E, N): a view of samples-last storage
     else:
         links, dense = links_and_jacobian(problem.model, theta)
@@ -563,7 +569,7 @@ def _start(
 
 
 def solve_least_squares(
-    model: Any,
+    model: KinematicModel,
     terms: Sequence[Term],
     initial: Tensor,
     lower: Tensor,
@@ -634,7 +640,7 @@ def solve_least_squares(
         block_rows, zero_row = None, True
         if split.count > 1:
             assert tip_unit is not None
-            lookup = model.jacobian_entries.tolist() if entries else None
+            lookup = cast(JacobianEntries, model).jacobian_entries.tolist() if entries else None
             block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup)
         problem = _Problem(
             model, geometry, split, tip_unit, groups, differences, judged_units, block_rows, entries, zero_row
