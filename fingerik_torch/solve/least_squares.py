@@ -51,11 +51,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import Tensor
 
+from ..tree.protocol import JacobianEntries, KinematicModel
 from .least_squares_curvature import TreeCurvature, tree_curvature
 from .least_squares_problem import (
     JOINT_SCALE_MIN,
@@ -64,6 +65,7 @@ from .least_squares_problem import (
     LeastSquaresSolution,
     LinkResidual,
     Residual,
+    SelectableTerm,
     Term,
     Units,
     group_units,
@@ -71,6 +73,9 @@ from .least_squares_problem import (
     units_of,
 )
 from .spd import solve_spd
+
+if TYPE_CHECKING:
+    from ..tree.tree import KinematicTree
 
 __all__ = [
     "DEFAULT_CHUNK_SIZE",
@@ -80,6 +85,7 @@ __all__ = [
     "LeastSquaresSolution",
     "LinkResidual",
     "Residual",
+    "SelectableTerm",
     "Term",
     "Units",
     "links_and_jacobian",
@@ -98,21 +104,22 @@ DEFAULT_CHUNK_SIZE = {"cpu": 1 << 13, "cuda": 1 << 20}
 """Samples iterated at a time where ``LeastSquaresSettings.chunk_size`` is None, by device type."""
 
 
-def links_and_jacobian(model: Any, theta: Tensor, jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
+def links_and_jacobian(model: KinematicModel, theta: Tensor, jacobian: bool = True) -> tuple[Tensor, Tensor | None]:
     """The model's tip (link) positions ``(N, L, 3)`` and, with ``jacobian``, their Jacobian ``(N, L, 3, D)``,
     from one pass where the model has ``tips_and_entries`` (``protocol.JacobianEntries``)."""
     if not jacobian:
         return model(theta), None
     if hasattr(model, "tips_and_entries"):
-        tips, entries = model.tips_and_entries(theta)
+        one_pass = cast(JacobianEntries, model)
+        tips, entries = one_pass.tips_and_entries(theta)
         count, dof = theta.shape
         dense = entries.new_zeros(count, tips.shape[1] * tips.shape[2] * dof)
-        dense.index_copy_(1, model.jacobian_entries, entries)
+        dense.index_copy_(1, one_pass.jacobian_entries, entries)
         return tips, dense.view(count, tips.shape[1], tips.shape[2], dof)
     return model(theta), model.jacobian(theta)
 
 
-def _differences(model: Any, theta: Tensor, units: Units, tip_unit: Tensor) -> tuple[Tensor, Tensor]:
+def _differences(model: KinematicModel, theta: Tensor, units: Units, tip_unit: Tensor) -> tuple[Tensor, Tensor]:
     """The links ``(N, L, d)`` and their Jacobian ``(N, L, d, D)`` by forward differences of ``model(q)``,
     h = sqrt(eps) (1 + abs(q)), grouped (Curtis, Powell and Reid 1974): one evaluation moves joint i of every
     unit and gives the column of each, so units of at most b joints cost b evaluations beyond the links."""
@@ -134,7 +141,7 @@ def _differences(model: Any, theta: Tensor, units: Units, tip_unit: Tensor) -> t
 def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
     """``(N,)`` the sum of the terms' costs at link positions ``(N, L, 3)`` and joints ``(N, D)``
     (differentiable: what the implicit gradient differentiates twice)."""
-    return sum(term.residual(links, None, theta).cost() for term in terms)
+    return cast(Tensor, sum(term.residual(links, None, theta).cost() for term in terms))
 
 
 @dataclass
@@ -145,7 +152,7 @@ class _Problem:
     block's rows (``_block_rows``, None for one unit), read from the model's Jacobian entries where
     ``entries`` (else from the dense Jacobian), with a zero row appended where ``zero_row``."""
 
-    model: Any
+    model: KinematicModel
     geometry: TreeCurvature | None
     units: Units
     tip_unit: Tensor | None
@@ -191,8 +198,8 @@ def _block_rows(
     for term, unit in zip(terms, groups, strict=True):
         if isinstance(term, LinkResidual) and unit is not None:
             row_unit += unit.repeat_interleave(1 if term.per_coordinate else 3).tolist()
-            origin = term.origin.tolist() if term.origin is not None else [-1] * term.task.numel()
-            for task, source in zip(term.task.tolist(), origin, strict=True):
+            sources = term.origin.tolist() if term.origin is not None else [-1] * term.task.numel()
+            for task, source in zip(term.task.tolist(), sources, strict=True):
                 row_task += [3 * task + c for c in range(3)]
                 row_origin += [3 * source + c if source >= 0 else -1 for c in range(3)]
 
@@ -311,11 +318,12 @@ def _measure(
             roots.append(root.expand(residual.values.shape).reshape(count, -1))
             weighted_rows.append(weighted[..., 0])
         else:
-            rows = (residual.jacobian * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
+            # not by blocks: the dense normal, and a term with a Jacobian
+            rows = (cast(Tensor, residual.jacobian) * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
             gradient = gradient + (rows.mT @ weighted)[..., 0]
-            normal = normal + rows.mT @ rows
-        if force is not None:
-            force = force + term.forces(residual.values * weight[..., None], links.shape[1])
+            normal = cast(Tensor, normal) + rows.mT @ rows
+        if force is not None:  # second order: known terms, and only a LinkResidual comes here
+            force = force + cast(LinkResidual, term).forces(residual.values * weight[..., None], links.shape[1])
     met = ((unmet == 0) & judged)[:, :width]
     if not single:
         cost = cost[:, :width]
@@ -323,21 +331,21 @@ def _measure(
         cost = cost[:, None]
     squared = torch.cat(squares, -1) if squares else theta.new_zeros(count, 0)
     if not by_blocks:
-        return cost, gradient, normal, force, met, squared
+        return cost, gradient, cast(Tensor, normal), force, met, squared
     assert block_rows is not None and units is not None
     root_rows = torch.cat(roots, 1).T.contiguous()  # (R + 1, N), samples last
     residual_rows = torch.cat(weighted_rows, 1).T.contiguous()
     own_gradient = gradient.T.contiguous()  # (D, N)
     blocks = []
-    for rows, joints in zip(block_rows, units.blocks, strict=True):
-        shape = (*rows.task.shape, count)  # (r, b, k, N)
-        part = jacobian.index_select(0, rows.task.view(-1)).view(shape)
-        if rows.origin is not None:
-            part = part - jacobian.index_select(0, rows.origin.view(-1)).view(shape)
-        part = part * root_rows.index_select(0, rows.row.view(-1)).view(shape[0], 1, *shape[2:])  # W^1/2 J
+    for block_row, joints in zip(block_rows, units.blocks, strict=True):
+        shape = (*block_row.task.shape, count)  # (r, b, k, N)
+        part = jacobian.index_select(0, block_row.task.view(-1)).view(shape)
+        if block_row.origin is not None:
+            part = part - jacobian.index_select(0, block_row.origin.view(-1)).view(shape)
+        part = part * root_rows.index_select(0, block_row.row.view(-1)).view(shape[0], 1, *shape[2:])  # W^1/2 J
         block = (part[:, :, None] * part[:, None]).sum(0)  # (b, b, k, N)
-        residual = residual_rows.index_select(0, rows.row.view(-1)).view(shape[0], 1, *shape[2:])
-        own_gradient.index_add_(0, joints.view(-1), (part * residual).sum(0).view(-1, count))
+        weighted_residual = residual_rows.index_select(0, block_row.row.view(-1)).view(shape[0], 1, *shape[2:])
+        own_gradient.index_add_(0, joints.view(-1), (part * weighted_residual).sum(0).view(-1, count))
         if diagonal_sum is not None:
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
         blocks.append(block)
@@ -355,15 +363,17 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
     """The costs, gradient, Gauss-Newton matrix, curvature and tolerance test at ``theta`` (module docstring)."""
     units, geometry = problem.units, problem.geometry
     if geometry is not None:
-        links, jacobian, columns, axes = geometry.kinematics(problem.model, theta)
+        tree = cast("KinematicTree", problem.model)  # a geometry is a KinematicTree's (``tree_curvature``)
+        links, jacobian, columns, axes = geometry.kinematics(tree, theta)
     elif problem.differences:
         assert problem.tip_unit is not None
         links, jacobian = _differences(problem.model, theta, units, problem.tip_unit)
     elif problem.entries:
-        links, entries = problem.model.tips_and_entries(theta)
+        links, entries = cast(JacobianEntries, problem.model).tips_and_entries(theta)  # ``entries``: it has them
         jacobian = entries.T  # (E, N): a view of samples-last storage
     else:
-        links, jacobian = links_and_jacobian(problem.model, theta)
+        links, dense = links_and_jacobian(problem.model, theta)
+        jacobian = cast(Tensor, dense)  # asked for: not None
     if problem.block_rows is not None:
         if not problem.entries:
             jacobian = jacobian.reshape(theta.shape[0], -1).T  # (L 3 D, N)
@@ -373,7 +383,7 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
         terms, links, jacobian, theta, geometry is not None, units, problem.group_units, problem.block_rows
     )
     blocks = _blocks(normal, units) if isinstance(normal, Tensor) else normal
-    curvature = None if geometry is None else _blocks(geometry.curvature(columns, axes, force), units)
+    curvature = None if geometry is None else _blocks(geometry.curvature(columns, axes, cast(Tensor, force)), units)
     return _Evaluation(cost, gradient, blocks, curvature, met, squares)
 
 
@@ -447,8 +457,11 @@ def _step(
             moved = own(fixed, joints) if index else None  # nothing moved in the first pass
             test = curvature is not None
             if again is not None and moved is not None and not test:  # the others' systems are the last pass's
-                chosen = [value.index_select(-1, again) for value in (model, own_gradient, moved, own_free, shift)]
-                step = _solve_block(*chosen, systems=shift[0].numel())[0]  # solved as in the whole batch
+                chosen = (value.index_select(-1, again) for value in (model, own_gradient, moved, own_free, shift))
+                matrix_part, gradient_part, moved_part, free_part, shift_part = chosen
+                step = _solve_block(  # solved as in the whole batch
+                    matrix_part, gradient_part, moved_part, free_part, shift_part, systems=shift[0].numel()
+                )[0]
                 solved[joints.view(-1, 1), again] = step.reshape(-1, again.numel())
                 continue
             step, definite = _solve_block(model, own_gradient, moved, own_free, shift, test)
@@ -556,7 +569,7 @@ def _start(
 
 
 def solve_least_squares(
-    model: Any,
+    model: KinematicModel,
     terms: Sequence[Term],
     initial: Tensor,
     lower: Tensor,
@@ -611,7 +624,11 @@ def solve_least_squares(
         second = settings.second_order and settings.jacobian == "model" and known
         geometry = tree_curvature(model, theta) if second else None
         judged = [
-            torch.zeros(term.task.numel() * (3 if term.per_coordinate else 1), dtype=torch.long, device=theta.device)
+            torch.zeros(
+                cast(LinkResidual, term).task.numel() * (3 if cast(LinkResidual, term).per_coordinate else 1),
+                dtype=torch.long,
+                device=theta.device,
+            )
             if unit is None
             else unit
             for term, unit in zip(terms, groups, strict=True)
@@ -623,7 +640,7 @@ def solve_least_squares(
         block_rows, zero_row = None, True
         if split.count > 1:
             assert tip_unit is not None
-            lookup = model.jacobian_entries.tolist() if entries else None
+            lookup = cast(JacobianEntries, model).jacobian_entries.tolist() if entries else None
             block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup)
         problem = _Problem(
             model, geometry, split, tip_unit, groups, differences, judged_units, block_rows, entries, zero_row
@@ -657,6 +674,7 @@ def _run(
     always = torch.zeros(dof, dtype=torch.bool, device=device) if held is None else held
     floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
     selectable = all(hasattr(term, "select") for term in terms)
+    selectable_terms = cast(list[SelectableTerm], terms)  # read only where ``selectable``
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(device.type, DEFAULT_CHUNK_SIZE["cpu"])
     chunk = chunk if selectable else max(count, 1)
     out_theta, out_gradient = torch.empty_like(theta), torch.empty_like(theta)
@@ -672,10 +690,10 @@ def _run(
             joining = torch.arange(queued, min(count, queued + chunk - size), device=device)
             queued += joining.numel()
             whole = joining.numel() == count  # the usual case: no copy of the terms
-            fresh_terms = terms if whole else [term.select(joining) for term in terms]
+            fresh_terms: list[Term] = terms if whole else [term.select(joining) for term in selectable_terms]
             fresh = _start(problem, fresh_terms, theta if whole else theta[joining], joining, settings)
             work = fresh if work is None else work.cat(fresh)
-            local = fresh_terms if work is fresh else [term.select(work.columns) for term in terms]
+            local = fresh_terms if work is fresh else [term.select(work.columns) for term in selectable_terms]
         assert work is not None
         bound = always | ((work.theta <= lower) & (work.gradient > 0)) | ((work.theta >= upper) & (work.gradient < 0))
         small = units.reduce(torch.where(bound, 0.0, work.gradient).abs(), "max") <= settings.gradient_tolerance
@@ -700,7 +718,7 @@ def _run(
             out_iterations[places], out_converged[places] = work.iterations[finished], work.converged[finished]
             keep = going.nonzero()[:, 0]
             work = work.select(keep)
-            local = [term.select(work.columns) for term in terms] if selectable else local
+            local = [term.select(work.columns) for term in selectable_terms] if selectable else local
             bound = bound[keep]
             size = remaining
         if size == 0:
