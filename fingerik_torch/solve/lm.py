@@ -431,9 +431,7 @@ def solve_model(
         problem = _Problem(goal, scaled, flat_weights > 0, lower, upper)
         proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-        moved_tips = structure.tip_unit[structure.tip_unit < structure.units]
-        several_tips = bool((torch.bincount(moved_tips) > 1).any()) if moved_tips.numel() else False
-        core = core_settings(settings, targets.dtype, chunk, several_tips)
+        core = core_settings(settings, targets.dtype, chunk, structure.several_tips)
         columns = valid.nonzero()[:, 0]
         if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets

@@ -15,6 +15,7 @@ probability zero), once per model.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import weakref
 from dataclasses import dataclass
@@ -51,11 +52,21 @@ class Structure:
     units: int
     dim: int = 3
 
+    @functools.cached_property
+    def moved_tip_unit(self) -> Tensor:
+        """The units of the tips that some joint moves (a tip no joint moves is a unit of its own)."""
+        joint_units = int(self.joint_unit.max()) + 1 if self.joint_unit.numel() else 0
+        return self.tip_unit[self.tip_unit < joint_units]
+
     @property
     def moving(self) -> bool:
         """Whether some joint moves some tip."""
-        joint_units = int(self.joint_unit.max()) + 1 if self.joint_unit.numel() else 0
-        return bool((self.tip_unit < joint_units).any())
+        return self.moved_tip_unit.numel() > 0
+
+    @functools.cached_property
+    def several_tips(self) -> bool:
+        """Whether some unit of joints moves several tips."""
+        return self.moving and bool((torch.bincount(self.moved_tip_unit) > 1).any())
 
     def to(self, device: torch.device) -> Structure:
         if self.joint_unit.device == device:
