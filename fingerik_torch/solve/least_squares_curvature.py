@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import Tensor
 
+from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
 
 __all__ = ["TreeCurvature", "tree_curvature"]
@@ -34,25 +34,40 @@ _cache: weakref.WeakKeyDictionary[KinematicTree, dict[tuple[torch.dtype, torch.d
 
 @dataclass(frozen=True)
 class TreeCurvature:
-    """A ``KinematicTree``'s structure for its tips' Jacobian and curvature from its link poses.
+    """A ``KinematicTree``'s structure for its tips' Jacobian and curvature from its link poses, on the P
+    (tip, joint) pairs where the joint moves the tip and the Q (joint, joint) pairs on one path, and the
+    nonzero entries of A (the other entries are structural zeros: a finger's joints move only its tips).
 
     Attributes:
         tips: ``(T,)`` each tip's index in ``link_names``.
         children: ``(n,)`` each moving joint's child link in ``link_names`` (order ``full_joint_names``).
-        revolute_axis, prismatic_axis: ``(n, 3)`` the joint's axis in its child frame for a revolute /
-            prismatic joint, 0 for the other kind.
-        moves: ``(T, n, 1)`` 1 where joint j moves tip t.
-        above: ``(n, n)`` 1 where revolute joint i is joint j or above it.
-        matrix: ``(n, D)`` A of q = A theta + b.
+        axis: ``(n, 3)`` each joint's axis in its child frame.
+        revolute: ``(n, 1)`` 1 for a revolute joint, 0 for a prismatic one.
+        pair_tip, pair_joint: ``(P,)`` the tip t and the moving joint j of each pair where j moves t.
+        spread_pair, spread_weight: ``(R,)`` a pair (t, j) and A_jd for each nonzero A_jd.
+        spread_entry: ``(R, 3)`` the places t 3 D + c D + d of its coordinates c in the flat ``(T, 3, D)``
+            Jacobian.
+        upper_row, upper_column: ``(Q,)`` revolute joint i and joint j, i equal to or above j.
+        fold_pair, fold_weight: ``(M,)`` a pair (i, j), in either order, and A_id A_je for each nonzero one.
+        fold_entry: ``(M,)`` its place d D + e in the flat ``(D, D)`` curvature.
+        dof: D.
     """
 
     tips: Tensor
     children: Tensor
-    revolute_axis: Tensor
-    prismatic_axis: Tensor
-    moves: Tensor
-    above: Tensor
-    matrix: Tensor
+    axis: Tensor
+    revolute: Tensor
+    pair_tip: Tensor
+    pair_joint: Tensor
+    spread_pair: Tensor
+    spread_weight: Tensor
+    spread_entry: Tensor
+    upper_row: Tensor
+    upper_column: Tensor
+    fold_pair: Tensor
+    fold_weight: Tensor
+    fold_entry: Tensor
+    dof: int
 
     @classmethod
     def of(cls, tree: KinematicTree, dtype: torch.dtype, device: torch.device) -> TreeCurvature:
@@ -68,56 +83,80 @@ class TreeCurvature:
                 if joint.name in position:
                     moving.append(position[joint.name])
                 link = joint.parent
-            return moving
+            return sorted(moving)
 
-        count = len(joints)
-        revolute = torch.tensor([joint.kind != "prismatic" for joint in joints], dtype=torch.bool)
-        axis = torch.tensor([joint.axis for joint in joints], dtype=torch.float64).reshape(count, 3)
-        moves = torch.zeros(len(tree.tip_names), count, 1, dtype=torch.float64)
-        for tip, name in enumerate(tree.tip_names):
-            moves[tip, path(name)] = 1.0
-        above = torch.zeros(count, count, dtype=torch.float64)
-        for index, joint in enumerate(joints):
-            above[path(joint.child), index] = 1.0
-        above = above * revolute[:, None]
+        revolute = [joint.kind != "prismatic" for joint in joints]
         with torch.no_grad():  # A through the public map q -> A q + b
             basis = torch.cat((torch.zeros(1, tree.dof), torch.eye(tree.dof))).to(tree.limits)
             full = tree.joints(basis).double()  # (1 + D, n)
+        matrix = (full[1:] - full[0]).T.tolist()  # (n, D)
+        dof = tree.dof
+        nonzero = [[(d, value) for d, value in enumerate(row) if value != 0.0] for row in matrix]
+        pairs = [(tip, joint) for tip, name in enumerate(tree.tip_names) for joint in path(name)]
+        spread = [(p, value, tip, d) for p, (tip, joint) in enumerate(pairs) for d, value in nonzero[joint]]
+        uppers = [(i, j) for j, joint in enumerate(joints) for i in path(joint.child) if revolute[i]]
+        orders = [(q, i, j) for q, (i, j) in enumerate(uppers)] + [
+            (q, j, i) for q, (i, j) in enumerate(uppers) if i != j
+        ]
+        fold = [(q, a * b, d * dof + e) for q, i, j in orders for d, a in nonzero[i] for e, b in nonzero[j]]
         names = list(tree.link_names)
-        values = (
-            torch.tensor([names.index(name) for name in tree.tip_names], dtype=torch.long),
-            torch.tensor([names.index(joint.child) for joint in joints], dtype=torch.long),
-            axis * revolute[:, None],
-            axis * ~revolute[:, None],
-            moves,
-            above,
-            (full[1:] - full[0]).T,
+
+        def long(values: list[int]) -> Tensor:
+            return torch.tensor(values, dtype=torch.long, device=device)
+
+        def real(values: list[float]) -> Tensor:
+            return torch.tensor(values, dtype=dtype, device=device)
+
+        return cls(
+            long([names.index(name) for name in tree.tip_names]),
+            long([names.index(joint.child) for joint in joints]),
+            torch.tensor([joint.axis for joint in joints], dtype=dtype, device=device).reshape(len(joints), 3),
+            real([float(kind) for kind in revolute])[:, None],
+            long([tip for tip, _ in pairs]),
+            long([joint for _, joint in pairs]),
+            long([p for p, _, _, _ in spread]),
+            real([value for _, value, _, _ in spread]),
+            long([[tip * 3 * dof + c * dof + d for c in range(3)] for _, _, tip, d in spread]).reshape(-1, 3),
+            long([i for i, _ in uppers]),
+            long([j for _, j in uppers]),
+            long([q for q, _, _ in fold]),
+            real([value for _, value, _ in fold]),
+            long([entry for _, _, entry in fold]),
+            dof,
         )
-        return cls(*(value.to(device) if i < 2 else value.to(device, dtype) for i, value in enumerate(values)))
 
     def kinematics(self, model: KinematicTree, theta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """At joints ``(N, D)``: the tips ``(N, T, 3)``, their Jacobian ``(N, T, 3, D)``, their derivatives by the
-        moving joints ``(N, T, n, 3)`` and the revolute axes in the root frame ``(N, n, 3)``."""
+        """At joints ``(N, D)``: the tips ``(N, T, 3)``, their Jacobian ``(N, T, 3, D)``, the derivatives
+        dp_t / dq_j of the pairs ``(N, P, 3)`` and the revolute axes in the root frame ``(N, n, 3)``."""
         poses = model.frames(theta)  # (N, L, 4, 4)
-        frames = poses.index_select(1, self.children)
-        rotation, origin = frames[..., :3, :3], frames[..., :3, 3]
-        axes = (rotation @ self.revolute_axis[..., None])[..., 0]  # (N, n, 3)
-        slides = (rotation @ self.prismatic_axis[..., None])[..., 0]
-        tips = poses.index_select(1, self.tips)[..., :3, 3]  # (N, T, 3)
-        lever = tips[:, :, None] - origin[:, None]  # (N, T, n, 3)
-        columns = (torch.linalg.cross(axes[:, None].expand_as(lever), lever) + slides[:, None]) * self.moves
-        return tips, columns.mT @ self.matrix, columns, axes
+        position = poses[..., :3, 3]
+        rotation = poses[..., :3, :3].index_select(1, self.children)  # (N, n, 3, 3)
+        axis = self.axis
+        world = rotation[..., 0] * axis[:, :1] + rotation[..., 1] * axis[:, 1:2] + rotation[..., 2] * axis[:, 2:]
+        axes = world * self.revolute  # (N, n, 3); a prismatic joint's world axis is its column
+        tips = position.index_select(1, self.tips)  # (N, T, 3)
+        lever = tips.index_select(1, self.pair_tip) - position.index_select(1, self.children[self.pair_joint])
+        columns = torch.linalg.cross(axes.index_select(1, self.pair_joint), lever)
+        columns = columns + (world - axes).index_select(1, self.pair_joint)  # (N, P, 3)
+        count, dof = theta.shape
+        spread = columns.index_select(1, self.spread_pair) * self.spread_weight[:, None]  # (N, R, 3)
+        jacobian = columns.new_zeros(count, tips.shape[1] * 3 * dof)
+        jacobian.index_add_(1, self.spread_entry.view(-1), spread.view(count, -1))
+        return tips, jacobian.view(count, -1, 3, dof), columns, axes
 
     def curvature(self, columns: Tensor, axes: Tensor, force: Tensor) -> Tensor:
         """``(N, D, D)`` sum_t force_t . d^2 p_t / dtheta^2 from ``kinematics``' ``columns`` and ``axes`` and the
         tip forces ``(N, T, 3)`` (module docstring)."""
-        moment = torch.linalg.cross(columns, force[:, :, None].expand_as(columns)).sum(1)  # (N, n, 3)
-        upper = (axes @ moment.mT) * self.above  # (N, n, n)
-        full = upper + upper.mT - torch.diag_embed(upper.diagonal(dim1=-2, dim2=-1))
-        return self.matrix.T @ full @ self.matrix
+        count = axes.shape[0]
+        pair_moment = torch.linalg.cross(columns, force.index_select(1, self.pair_tip))  # c_tj x f_t (N, P, 3)
+        moment = axes.new_zeros(axes.shape).index_add_(1, self.pair_joint, pair_moment)  # (N, n, 3)
+        upper = (axes.index_select(1, self.upper_row) * moment.index_select(1, self.upper_column)).sum(-1)  # (N, Q)
+        dof = self.dof
+        folded = upper.index_select(1, self.fold_pair) * self.fold_weight  # (N, M)
+        return upper.new_zeros(count, dof * dof).index_add_(1, self.fold_entry, folded).view(count, dof, dof)
 
 
-def tree_curvature(model: Any, theta: Tensor) -> TreeCurvature | None:
+def tree_curvature(model: KinematicModel, theta: Tensor) -> TreeCurvature | None:
     """The ``TreeCurvature`` of ``model`` in ``theta``'s dtype and device (kept per model), or None where it
     does not apply: not a ``KinematicTree``, or a learnable coupling (A composed at every call)."""
     if not isinstance(model, KinematicTree) or model.learnable:
