@@ -52,11 +52,13 @@ from ..solve.least_squares import (
     JointResidual,
     LeastSquaresSettings,
     LeastSquaresSolution,
+    LinkResidual,
     SelectableTerm,
     Term,
     problem_cost,
     solve_least_squares,
 )
+from ..solve.least_squares_curvature import exact_derivatives, tree_curvature
 from ..status import Status
 from ..tree.tree import KinematicTree
 from . import banded
@@ -304,19 +306,29 @@ class Retargeter(nn.Module):
             terms.append(JointResidual(toward, self.regularization * valid.to(human.dtype)))
         return terms
 
-    def _cost_derivatives(self, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
-        """The gradient ``(N, D)`` of the frames' costs at ``theta`` ``(N, D)`` (with its graph to the keypoints
-        and parameters) and their exact Hessian ``(N, D, D)`` (detached)."""
+    def _cost_derivatives(self, terms: list[Term], theta: Tensor, graph: bool = True) -> tuple[Tensor, Tensor]:
+        """The gradient ``(N, D)`` of the frames' costs at ``theta`` ``(N, D)`` (with ``graph``, with its graph to the
+        keypoints and parameters; else detached) and their exact Hessian ``(N, D, D)`` (detached): by
+        ``exact_derivatives`` where the tree's curvature applies (fixed couplings, link and joint terms), else by
+        autograd, one pass per joint."""
+        known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+        geometry = tree_curvature(self.model, theta) if known else None
+        if geometry is not None:
+            _, gradient, hessian = exact_derivatives(geometry, self.model, terms, theta.detach())
+            if not graph:
+                return gradient, hessian
         theta = theta.detach().requires_grad_(True)
         with torch.enable_grad():
             cost = problem_cost(terms, self.model(theta), theta).sum()
             gradient = torch.autograd.grad(cost, theta, create_graph=True)[0]  # (N, D)
+            if geometry is not None:
+                return gradient, hessian
             rows = [
                 torch.autograd.grad(gradient[:, j].sum(), theta, retain_graph=True, allow_unused=True)[0]
                 for j in range(self.dof)
             ]
         hessian = torch.stack([torch.zeros_like(theta) if row is None else row for row in rows], 1).detach()
-        return gradient, hessian
+        return gradient if graph else gradient.detach(), hessian
 
     def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
         """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
@@ -449,9 +461,9 @@ class Retargeter(nn.Module):
             index = sequences[going].flatten()
             chosen: list[Term] = [cast(SelectableTerm, term).select(index) for term in terms]
             current = theta[going]
-            gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1))
+            gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1), graph=False)
             hessian = hessian.view(*current.shape, self.dof)
-            gradient = gradient.detach().view(current.shape) + self._temporal_gradient(current, start[going])
+            gradient = gradient.view(current.shape) + self._temporal_gradient(current, start[going])
             bound = self.held | ((current <= lower) & (gradient > 0)) | ((current >= upper) & (gradient < 0))
             held[going] = bound
             small = torch.where(bound, 0.0, gradient).abs().amax((1, 2)) <= settings.gradient_tolerance
