@@ -11,78 +11,50 @@ import fingerik_torch as fk
 from fingerik_torch.retarget import DexPilotObjective, PositionObjective, Retargeter, VectorObjective
 from fingerik_torch.status import Status
 
-HAND = "coupled_hand"
-TIPS = ("thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip")
-HUMAN_TIPS = [4, 8, 12, 16, 20]
+from conftest import COUPLED_HAND, COUPLED_TIPS, HUMAN_TIPS, tip_motion, tip_vectors
 
 
-@pytest.fixture(scope="module")
-def hand():
-    return fk.load_hand(HAND)
-
-
-def _vector(hand, **options):
-    objective = VectorObjective(["palm"] * 5, TIPS, [[0] * 5, HUMAN_TIPS])
-    return Retargeter(hand, objective, **options)
-
-
-def _motion(hand, frames, sequences=(), seed=0, spread=0.8):
-    """Joints ``(*sequences, F, D)`` moving smoothly inside the limits and the keypoints ``(..., F, 21, 3)`` they
-    give: the tips at 4 8 12 16 20 relative to the palm at 0, the other keypoints near the palm."""
-    limits = hand.limits
-    generator = torch.Generator().manual_seed(seed)
-    phase = 2 * math.pi * torch.rand(*sequences, 1, hand.dof, generator=generator, dtype=torch.float64)
-    time = torch.linspace(0.0, 1.0, frames, dtype=torch.float64)[:, None]
-    wave = 0.5 + 0.5 * spread * torch.sin(2 * math.pi * time + phase)
-    theta = limits[:, 0] + (limits[:, 1] - limits[:, 0]) * wave
-    tree = hand.with_tips(["palm", *TIPS])
-    links = tree(theta)
-    keypoints = links[..., :1, :].expand(*links.shape[:-2], 21, 3).clone()
-    keypoints[..., HUMAN_TIPS, :] = links[..., 1:, :]
-    keypoints = keypoints + 0.01 * torch.arange(21, dtype=torch.float64)[:, None] * (
-        torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64) * (torch.arange(21) % 4 != 0)[:, None]
-    )
-    return theta, keypoints
-
-
-def test_reaches_reachable_keypoints(hand):
+def test_reaches_reachable_keypoints(coupled_hand):
     """Keypoints made by the robot's own kinematics are matched to rounding, inside the limits."""
-    theta, keypoints = _motion(hand, 6)
-    result = _vector(hand, regularization=0.0).retarget(keypoints)
-    assert result.theta.shape == (6, hand.dof) and result.joints.shape == (6, len(hand.full_joint_names))
+    theta, keypoints = tip_motion(coupled_hand, 6)
+    result = tip_vectors(coupled_hand, regularization=0.0).retarget(keypoints)
+    assert result.theta.shape == (6, coupled_hand.dof) and result.joints.shape == (
+        6,
+        len(coupled_hand.full_joint_names),
+    )
     assert float(result.cost.max()) < 1e-14
     assert bool((result.status == Status.SOLVED).all())
     torch.testing.assert_close(result.theta, theta, atol=1e-6, rtol=0.0)
-    limits = hand.limits
+    limits = coupled_hand.limits
     assert bool(((result.theta >= limits[:, 0]) & (result.theta <= limits[:, 1])).all())
-    torch.testing.assert_close(result.joints, hand.joints(result.theta))
+    torch.testing.assert_close(result.joints, coupled_hand.joints(result.theta))
 
 
-def test_bound_holds_a_joint_and_the_others_still_fit(hand):
+def test_bound_holds_a_joint_and_the_others_still_fit(coupled_hand):
     """A target that needs the index finger past its upper limit: the index joint sits on the limit and
     the other fingers are matched as if it were not there."""
-    limits = hand.limits
+    limits = coupled_hand.limits
     theta = 0.5 * (limits[:, 0] + limits[:, 1]).expand(1, -1).clone()
-    tree = hand.with_tips(["palm", *TIPS])
+    tree = coupled_hand.with_tips(["palm", *COUPLED_TIPS])
     beyond = theta.clone()
-    index = hand.joint_names.index("index_proximal_joint")
+    index = coupled_hand.joint_names.index("index_proximal_joint")
     beyond[0, index] = limits[index, 1] + 0.3
     links = tree(beyond)  # forward kinematics does not clip to the limits
     keypoints = torch.zeros(1, 21, 3, dtype=torch.float64)
     keypoints[:, 0] = links[:, 0]
     keypoints[:, HUMAN_TIPS] = links[:, 1:]
-    result = _vector(hand, regularization=0.0).retarget(keypoints)
+    result = tip_vectors(coupled_hand, regularization=0.0).retarget(keypoints)
     assert float(result.theta[0, index]) == pytest.approx(float(limits[index, 1]), abs=1e-12)
-    others = [j for j in range(hand.dof) if j != index]
+    others = [j for j in range(coupled_hand.dof) if j != index]
     torch.testing.assert_close(result.theta[0, others], theta[0, others], atol=1e-6, rtol=0.0)
 
 
-def test_causal_and_offline_agree_without_regularization(hand):
-    _, keypoints = _motion(hand, 5, (2,), seed=4)
+def test_causal_and_offline_agree_without_regularization(coupled_hand):
+    _, keypoints = tip_motion(coupled_hand, 5, (2,), seed=4)
     keypoints = keypoints + 0.003 * torch.randn(
         keypoints.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64
     )
-    retargeter = _vector(hand, regularization=0.0, cost_tolerance=1e-14)
+    retargeter = tip_vectors(coupled_hand, regularization=0.0, cost_tolerance=1e-14)
     causal = retargeter.retarget(keypoints, causal=True)
     offline = retargeter.retarget(keypoints, causal=False)
     torch.testing.assert_close(causal.theta, offline.theta, atol=2e-5, rtol=0.0)
@@ -90,17 +62,17 @@ def test_causal_and_offline_agree_without_regularization(hand):
 
 
 @pytest.mark.slow
-def test_regularization_smooths_and_offline_is_at_least_as_good(hand):
+def test_regularization_smooths_and_offline_is_at_least_as_good(coupled_hand):
     """With the temporal term the causal output moves less per frame on noisy keypoints; the offline
     smoothing's sequence cost (data + regularization * sum |q_f - q_f-1|^2) is not above the causal one's."""
-    _, keypoints = _motion(hand, 8, seed=5)
+    _, keypoints = tip_motion(coupled_hand, 8, seed=5)
     keypoints = keypoints + 0.004 * torch.randn(
         keypoints.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64
     )
-    rough = _vector(hand, regularization=0.0).retarget(keypoints).theta
-    smooth = _vector(hand, regularization=4e-2).retarget(keypoints).theta
+    rough = tip_vectors(coupled_hand, regularization=0.0).retarget(keypoints).theta
+    smooth = tip_vectors(coupled_hand, regularization=4e-2).retarget(keypoints).theta
     assert float(smooth.diff(dim=0).abs().mean()) < float(rough.diff(dim=0).abs().mean())
-    retargeter = _vector(hand, regularization=4e-2)
+    retargeter = tip_vectors(coupled_hand, regularization=4e-2)
     initial = retargeter.default_initial(torch.float64)
 
     def sequence_cost(theta):
@@ -120,12 +92,12 @@ def _data_cost(retargeter, keypoints, theta):
     return problem_cost(terms, retargeter.model(theta), theta)
 
 
-def test_nan_frames_hold_the_previous_solution(hand):
-    _, keypoints = _motion(hand, 8, seed=2)
+def test_nan_frames_hold_the_previous_solution(coupled_hand):
+    _, keypoints = tip_motion(coupled_hand, 8, seed=2)
     keypoints[3, 8] = math.nan  # a dropped detection
     keypoints[0, 0, 1] = math.inf  # the first frame too: it holds the initial joints
     keypoints[5, 2] = math.nan  # a keypoint the objective does not read: the frame is kept
-    retargeter = _vector(hand)
+    retargeter = tip_vectors(coupled_hand)
     for causal in (True, False):
         result = retargeter.retarget(keypoints, causal=causal)
         assert bool(result.theta.isfinite().all())
@@ -140,27 +112,27 @@ def test_nan_frames_hold_the_previous_solution(hand):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("shape", [(5,), (3, 5), (2, 1, 5)])
-def test_shapes_and_dtypes(hand, dtype, shape):
+def test_shapes_and_dtypes(coupled_hand, dtype, shape):
     """``(F, 21, 3)`` and ``(S, F, 21, 3)`` (a sequence count equal to D, F equal to the vector count),
     float32 and float64: every output in the input's dtype and shape, and equal to one sequence at a time."""
     *sequences, frames = shape
-    _, keypoints = _motion(hand, frames, tuple(sequences), seed=7)
+    _, keypoints = tip_motion(coupled_hand, frames, tuple(sequences), seed=7)
     keypoints = keypoints.to(dtype)
-    retargeter = _vector(hand)
+    retargeter = tip_vectors(coupled_hand)
     result = retargeter.retarget(keypoints)
-    assert result.theta.shape == (*shape, hand.dof) and result.theta.dtype == dtype
+    assert result.theta.shape == (*shape, coupled_hand.dof) and result.theta.dtype == dtype
     assert result.cost.shape == shape and result.status.shape == shape and result.iterations.shape == shape
-    assert result.joints.shape == (*shape, len(hand.full_joint_names))
+    assert result.joints.shape == (*shape, len(coupled_hand.full_joint_names))
     tolerance = 1e-3 if dtype == torch.float32 else 1e-6
     first = keypoints.reshape(-1, frames, 21, 3)[0]
     alone = retargeter.retarget(first).theta
-    torch.testing.assert_close(result.theta.reshape(-1, frames, hand.dof)[0], alone, atol=tolerance, rtol=0.0)
+    torch.testing.assert_close(result.theta.reshape(-1, frames, coupled_hand.dof)[0], alone, atol=tolerance, rtol=0.0)
     assert bool(result.theta.isfinite().all()) and bool((result.status == Status.SOLVED).all())
 
 
-def test_step_equals_causal_retargeting_with_the_filter(hand):
-    _, keypoints = _motion(hand, 6, seed=3)
-    retargeter = _vector(hand, low_pass_alpha=0.3)
+def test_step_equals_causal_retargeting_with_the_filter(coupled_hand):
+    _, keypoints = tip_motion(coupled_hand, 6, seed=3)
+    retargeter = tip_vectors(coupled_hand, low_pass_alpha=0.3)
     batch = retargeter.retarget(keypoints).theta
     retargeter.reset()
     online = torch.stack([retargeter.step(frame) for frame in keypoints])
@@ -170,14 +142,14 @@ def test_step_equals_causal_retargeting_with_the_filter(hand):
     torch.testing.assert_close(retargeter.step(keypoints[0]), batch[0], atol=1e-9, rtol=0.0)
 
 
-def test_dexpilot_pinches(hand):
+def test_dexpilot_pinches(coupled_hand):
     """A human pinch (thumb and index tips 1 cm apart) closes the robot's thumb-index gap well below
     what plain vectors give."""
-    _, keypoints = _motion(hand, 4, seed=6)
+    _, keypoints = tip_motion(coupled_hand, 4, seed=6)
     keypoints[:, 8] = keypoints[:, 4] + torch.tensor([0.01, 0.0, 0.0], dtype=torch.float64)
-    dexpilot = Retargeter(hand, DexPilotObjective(TIPS, "palm")).retarget(keypoints)
-    vector = _vector(hand).retarget(keypoints)
-    tips = hand.with_tips(list(TIPS))
+    dexpilot = Retargeter(coupled_hand, DexPilotObjective(COUPLED_TIPS, "palm")).retarget(keypoints)
+    vector = tip_vectors(coupled_hand).retarget(keypoints)
+    tips = coupled_hand.with_tips(list(COUPLED_TIPS))
 
     def gap(result):
         links = tips(result.theta)
@@ -186,45 +158,45 @@ def test_dexpilot_pinches(hand):
     assert bool((gap(dexpilot) < gap(vector)).all())
 
 
-def test_position_objective_with_a_free_base(hand):
-    """A hand moved rigidly in the keypoints' frame: the free base recovers its pose and the fingers."""
-    theta, keypoints = _motion(hand, 3, seed=8)
+def test_position_objective_with_a_free_base(coupled_hand):
+    """A coupled_hand moved rigidly in the keypoints' frame: the free base recovers its pose and the fingers."""
+    theta, keypoints = tip_motion(coupled_hand, 3, seed=8)
     angle = 0.4
     rotation = torch.tensor(
         [[math.cos(angle), -math.sin(angle), 0.0], [math.sin(angle), math.cos(angle), 0.0], [0.0, 0.0, 1.0]],
         dtype=torch.float64,
     )
     shift = torch.tensor([0.1, -0.05, 0.2], dtype=torch.float64)
-    tree = hand.with_tips(["palm", *TIPS])
+    tree = coupled_hand.with_tips(["palm", *COUPLED_TIPS])
     links = tree(theta) @ rotation.T + shift
     keypoints = torch.zeros(3, 21, 3, dtype=torch.float64)
     keypoints[:, [0, *HUMAN_TIPS]] = links
-    objective = PositionObjective(["palm", *TIPS], [0, *HUMAN_TIPS], free_base=True)
-    retargeter = Retargeter(hand, objective, regularization=0.0, max_iterations=200)
+    objective = PositionObjective(["palm", *COUPLED_TIPS], [0, *HUMAN_TIPS], free_base=True)
+    retargeter = Retargeter(coupled_hand, objective, regularization=0.0, max_iterations=200)
     assert retargeter.joint_names[:6] == fk.retarget.retargeter.FREE_BASE_JOINTS
     initial = retargeter.default_initial(torch.float64).clone()
-    initial[:3] = shift  # start near the hand, as dex-retargeting's warm start does
+    initial[:3] = shift  # start near the coupled_hand, as dex-retargeting's warm start does
     result = retargeter.retarget(keypoints, initial=initial)
     assert float(result.cost.max()) < 1e-12
     torch.testing.assert_close(result.theta[:, 6:], theta, atol=1e-5, rtol=0.0)
 
 
-def test_joints_subset_holds_the_others(hand):
-    _, keypoints = _motion(hand, 3, seed=9)
-    names = [name for name in hand.joint_names if name != "ring_proximal_joint"]
-    retargeter = _vector(hand, joints=names)
+def test_joints_subset_holds_the_others(coupled_hand):
+    _, keypoints = tip_motion(coupled_hand, 3, seed=9)
+    names = [name for name in coupled_hand.joint_names if name != "ring_proximal_joint"]
+    retargeter = tip_vectors(coupled_hand, joints=names)
     initial = retargeter.default_initial(torch.float64)
     result = retargeter.retarget(keypoints, initial=initial)
-    ring = hand.joint_names.index("ring_proximal_joint")
+    ring = coupled_hand.joint_names.index("ring_proximal_joint")
     assert bool((result.theta[:, ring] == initial[ring]).all())
     with pytest.raises(ValueError, match="not independent joints"):
-        _vector(hand, joints=["nope"])
+        tip_vectors(coupled_hand, joints=["nope"])
 
 
-def test_model_with_other_tips_and_missing_links(hand):
-    assert _vector(fk.load_hand(HAND, tips=["thumb_tip"])).model.tip_names == ("palm", *TIPS)
+def test_model_with_other_tips_and_missing_links(coupled_hand):
+    assert tip_vectors(fk.load_hand(COUPLED_HAND, tips=["thumb_tip"])).model.tip_names == ("palm", *COUPLED_TIPS)
     with pytest.raises(ValueError, match=r"links \['nowhere'\] are not links"):
-        Retargeter(hand, VectorObjective(["palm"], ["nowhere"], [[0], [4]]))
+        Retargeter(coupled_hand, VectorObjective(["palm"], ["nowhere"], [[0], [4]]))
     with pytest.raises(TypeError, match="KinematicTree"):
         Retargeter(object(), VectorObjective(["palm"], ["thumb_tip"], [[0], [4]]))
 
@@ -238,39 +210,39 @@ def test_model_with_other_tips_and_missing_links(hand):
         ([[0.0] * 3] * 21, TypeError, "torch.Tensor"),
     ],
 )
-def test_bad_keypoints(hand, keypoints, error, match):
+def test_bad_keypoints(coupled_hand, keypoints, error, match):
     with pytest.raises(error, match=match):
-        _vector(hand).retarget(keypoints)
+        tip_vectors(coupled_hand).retarget(keypoints)
 
 
-def test_millimetres_are_refused(hand):
-    _, keypoints = _motion(hand, 3)
+def test_millimetres_are_refused(coupled_hand):
+    _, keypoints = tip_motion(coupled_hand, 3)
     with pytest.raises(ValueError, match="millimetres"):
-        _vector(hand).retarget(keypoints * 1000)
+        tip_vectors(coupled_hand).retarget(keypoints * 1000)
     with pytest.raises(ValueError, match="millimetres"):
-        _vector(hand).step(keypoints[0] * 1000)
+        tip_vectors(coupled_hand).step(keypoints[0] * 1000)
 
 
-def test_bad_settings(hand):
+def test_bad_settings(coupled_hand):
     with pytest.raises(TypeError, match="unknown least-squares option"):
-        _vector(hand, tolerance=1e-3)
+        tip_vectors(coupled_hand, tolerance=1e-3)
     with pytest.raises(ValueError, match="regularization"):
-        _vector(hand, regularization=-1.0)
+        tip_vectors(coupled_hand, regularization=-1.0)
     with pytest.raises(ValueError, match="low_pass_alpha"):
-        _vector(hand, low_pass_alpha=0.0)
+        tip_vectors(coupled_hand, low_pass_alpha=0.0)
     with pytest.raises(ValueError, match="initial"):
-        _vector(hand).retarget(_motion(hand, 2)[1], initial=torch.zeros(3))
+        tip_vectors(coupled_hand).retarget(tip_motion(coupled_hand, 2)[1], initial=torch.zeros(3))
 
 
 # implicit gradients -----------------------------------------------------------------------------------
-def _gradcheck_keypoints(hand, causal, regularization, objective=None):
-    _, keypoints = _motion(hand, 2, seed=11, spread=0.5)
+def _gradcheck_keypoints(coupled_hand, causal, regularization, objective=None):
+    _, keypoints = tip_motion(coupled_hand, 2, seed=11, spread=0.5)
     keypoints = keypoints + 0.004 * torch.randn(
         keypoints.shape, generator=torch.Generator().manual_seed(2), dtype=torch.float64
     )
-    objective = objective or VectorObjective(["palm"] * 5, TIPS, [[0] * 5, HUMAN_TIPS])
+    objective = objective or VectorObjective(["palm"] * 5, COUPLED_TIPS, [[0] * 5, HUMAN_TIPS])
     retargeter = Retargeter(
-        hand,
+        coupled_hand,
         objective,
         regularization=regularization,
         cost_tolerance=0.0,
@@ -289,23 +261,23 @@ def _gradcheck_keypoints(hand, causal, regularization, objective=None):
 
 
 @pytest.mark.parametrize(("causal", "regularization"), [(True, 4e-3), (False, 0.0)])
-def test_gradcheck_keypoints(hand, causal, regularization):
+def test_gradcheck_keypoints(coupled_hand, causal, regularization):
     """The implicit gradient (exact Hessian of the robust cost on the free joints; through the previous
     frame's solution in causal mode) against finite differences of the solver, float64."""
-    _gradcheck_keypoints(hand, causal, regularization)
+    _gradcheck_keypoints(coupled_hand, causal, regularization)
 
 
-def test_gradcheck_dexpilot(hand):
-    _gradcheck_keypoints(hand, True, 4e-3, DexPilotObjective(TIPS, "palm", scaling=1.1))
+def test_gradcheck_dexpilot(coupled_hand):
+    _gradcheck_keypoints(coupled_hand, True, 4e-3, DexPilotObjective(COUPLED_TIPS, "palm", scaling=1.1))
 
 
-def test_learnable_scaling_and_coupling_get_gradients(hand):
-    learnable = fk.load_hand(HAND, learnable=True)
+def test_learnable_scaling_and_coupling_get_gradients(coupled_hand):
+    learnable = fk.load_hand(COUPLED_HAND, learnable=True)
     scaling = torch.nn.Parameter(torch.tensor(1.1, dtype=torch.float64))
-    objective = VectorObjective(["palm"] * 5, TIPS, [[0] * 5, HUMAN_TIPS], scaling=scaling)
+    objective = VectorObjective(["palm"] * 5, COUPLED_TIPS, [[0] * 5, HUMAN_TIPS], scaling=scaling)
     retargeter = Retargeter(learnable, objective, regularization=4e-3, cost_tolerance=0.0, max_iterations=200)
     assert any(parameter is scaling for parameter in retargeter.parameters())
-    _, keypoints = _motion(hand, 2, seed=12, spread=0.5)
+    _, keypoints = tip_motion(coupled_hand, 2, seed=12, spread=0.5)
 
     def loss():
         return retargeter.retarget(keypoints).theta.square().sum()
@@ -326,9 +298,9 @@ def test_learnable_scaling_and_coupling_get_gradients(hand):
         assert parameter.grad[index].item() == pytest.approx((up - down) / (2 * step), rel=1e-3, abs=1e-6)
 
 
-def test_forward_mode_is_refused(hand):
-    _, keypoints = _motion(hand, 2)
-    retargeter = _vector(hand)
+def test_forward_mode_is_refused(coupled_hand):
+    _, keypoints = tip_motion(coupled_hand, 2)
+    retargeter = tip_vectors(coupled_hand)
     with pytest.raises(NotImplementedError, match="forward-mode"):
         torch.func.jvp(lambda points: retargeter.retarget(points).theta, (keypoints,), (torch.ones_like(keypoints),))
     with torch.autograd.forward_ad.dual_level(), pytest.raises(NotImplementedError, match="forward-mode"):
@@ -336,24 +308,24 @@ def test_forward_mode_is_refused(hand):
         retargeter.retarget(dual)
 
 
-def test_float_path_equals_the_batched_path(hand, monkeypatch):
+def test_float_path_equals_the_batched_path(coupled_hand, monkeypatch):
     """A few samples on the CPU go through the NumPy iteration, more through the batched torch loop: the
     same joints, costs, held joints and convergence on the same problems (bounds active, DexPilot weights,
     a temporal term); the batched loop gives the same whether finished samples leave its working set."""
     from fingerik_torch.solve.least_squares import FLOAT_MAX_SAMPLES, JointResidual, solve_least_squares
 
     count = FLOAT_MAX_SAMPLES + 3
-    _, keypoints = _motion(hand, count, seed=13, spread=1.1)  # past the limits: some joints end on a bound
+    _, keypoints = tip_motion(coupled_hand, count, seed=13, spread=1.1)  # past the limits: some joints end on a bound
     keypoints = keypoints + 0.01 * torch.randn(
         keypoints.shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64
     )
-    objective = DexPilotObjective(TIPS, "palm")
-    retargeter = Retargeter(hand, objective)
+    objective = DexPilotObjective(COUPLED_TIPS, "palm")
+    retargeter = Retargeter(coupled_hand, objective)
     valid = torch.ones(count, dtype=torch.bool)
     state = objective.advance(keypoints, valid, objective.state(count, keypoints.device))
     start = retargeter.default_initial(torch.float64).expand(count, -1)
     terms = [*objective.terms(keypoints, valid, state), JointResidual(start, 4e-3)]
-    limits = hand.limits
+    limits = coupled_hand.limits
     batched = solve_least_squares(retargeter.model, terms, start, limits[:, 0], limits[:, 1])
     assert bool(batched.held.any())
     monkeypatch.setattr("fingerik_torch.solve.least_squares.COMPACT_MIN_SAMPLES", 1)  # finished samples leave

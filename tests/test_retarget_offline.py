@@ -3,43 +3,15 @@ gradient."""
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
 
-import fingerik_torch as fk
-from fingerik_torch.retarget import Retargeter, VectorObjective
 from fingerik_torch.retarget import retargeter as retargeter_module
 from fingerik_torch.retarget.banded import BlockTridiagonal
 from fingerik_torch.solve.least_squares import problem_cost
 from fingerik_torch.status import Status
 
-HAND = "coupled_hand"
-TIPS = ("thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip")
-HUMAN_TIPS = [4, 8, 12, 16, 20]
-
-
-@pytest.fixture(scope="module")
-def hand():
-    return fk.load_hand(HAND)
-
-
-def _retargeter(hand, **options):
-    return Retargeter(hand, VectorObjective(["palm"] * 5, TIPS, [[0] * 5, HUMAN_TIPS]), **options)
-
-
-def _keypoints(hand, frames, sequences=(), seed=0, noise=0.004):
-    """Keypoints ``(*sequences, F, 21, 3)`` of the robot's own tips on a smooth joint path, plus noise."""
-    limits = hand.limits
-    generator = torch.Generator().manual_seed(seed)
-    phase = 2 * math.pi * torch.rand(*sequences, 1, hand.dof, generator=generator, dtype=torch.float64)
-    time = torch.linspace(0.0, 1.0, frames, dtype=torch.float64)[:, None]
-    theta = limits[:, 0] + (limits[:, 1] - limits[:, 0]) * (0.5 + 0.4 * torch.sin(2 * math.pi * time + phase))
-    links = hand.with_tips(["palm", *TIPS])(theta)
-    keypoints = links[..., :1, :].expand(*links.shape[:-2], 21, 3).clone()
-    keypoints[..., HUMAN_TIPS, :] = links[..., 1:, :]
-    return keypoints + noise * torch.randn(keypoints.shape, generator=generator, dtype=torch.float64)
+from conftest import COUPLED_TIPS, HUMAN_TIPS, tip_motion, tip_vectors
 
 
 def test_block_tridiagonal_solve_equals_the_dense_solve():
@@ -78,22 +50,22 @@ def _sequence_cost(retargeter, keypoints, theta):
     return data + retargeter.regularization * path.diff(dim=1).square().sum((1, 2))
 
 
-def test_smoothed_sequence_is_a_minimum_inside_the_limits(hand, monkeypatch):
+def test_smoothed_sequence_is_a_minimum_inside_the_limits(coupled_hand, monkeypatch):
     """Offline smoothing minimizes each sequence's cost: no joint moved alone (inside its limits) lowers it,
     and it is not above the causal answer's or the independent frames' (to the solver's own tolerance)."""
     monkeypatch.setattr(retargeter_module, "SMOOTHING_TOLERANCE", 0.0)
-    keypoints = _keypoints(hand, 12, (2,), seed=1)
-    retargeter = _retargeter(hand, regularization=4e-2)
+    keypoints = tip_motion(coupled_hand, 12, (2,), seed=1, noise=0.004)[1]
+    retargeter = tip_vectors(coupled_hand, regularization=4e-2)
     result = retargeter.retarget(keypoints, causal=False)
     assert bool((result.status == Status.SOLVED).all())
     limits = retargeter.limits
     assert bool(((result.theta >= limits[:, 0]) & (result.theta <= limits[:, 1])).all())
     best = _sequence_cost(retargeter, keypoints, result.theta)
     causal = _sequence_cost(retargeter, keypoints, retargeter.retarget(keypoints, causal=True).theta)
-    independent = _retargeter(hand, regularization=0.0).retarget(keypoints, causal=False).theta
+    independent = tip_vectors(coupled_hand, regularization=0.0).retarget(keypoints, causal=False).theta
     assert bool((best <= causal + 1e-12).all())
     assert bool((best <= _sequence_cost(retargeter, keypoints, independent) + 1e-12).all())
-    for frame, joint in [(0, 0), (5, 3), (11, hand.dof - 1)]:
+    for frame, joint in [(0, 0), (5, 3), (11, coupled_hand.dof - 1)]:
         for step in (1e-4, -1e-4):
             moved = result.theta.clone()
             moved[:, frame, joint] = (moved[:, frame, joint] + step).clamp(limits[joint, 0], limits[joint, 1])
@@ -101,13 +73,13 @@ def test_smoothed_sequence_is_a_minimum_inside_the_limits(hand, monkeypatch):
 
 
 @pytest.mark.slow
-def test_smoothed_gradcheck(hand, monkeypatch):
+def test_smoothed_gradcheck(coupled_hand, monkeypatch):
     """The implicit gradient through the smoothed sequence (the block-tridiagonal Hessian) against finite
     differences of the solver, float64."""
     monkeypatch.setattr(retargeter_module, "SMOOTHING_TOLERANCE", 0.0)
-    keypoints = _keypoints(hand, 3, seed=11, noise=0.003)
-    retargeter = _retargeter(
-        hand, regularization=4e-2, cost_tolerance=0.0, step_tolerance=1e-15, gradient_tolerance=1e-15
+    keypoints = tip_motion(coupled_hand, 3, seed=11, noise=0.003)[1]
+    retargeter = tip_vectors(
+        coupled_hand, regularization=4e-2, cost_tolerance=0.0, step_tolerance=1e-15, gradient_tolerance=1e-15
     )
     used = keypoints[:, [8]].clone().requires_grad_(True)
 
@@ -119,13 +91,62 @@ def test_smoothed_gradcheck(hand, monkeypatch):
     assert torch.autograd.gradcheck(function, (used,), eps=1e-4, atol=1e-4, rtol=1e-3)
 
 
-def test_smoothing_tolerance_stays_near_the_minimum(hand, monkeypatch):
+def test_smoothing_tolerance_stays_near_the_minimum(coupled_hand, monkeypatch):
     """The default smoothing tolerance stops each sequence within about that fraction of its minimum."""
-    keypoints = _keypoints(hand, 12, (2,), seed=4)
-    retargeter = _retargeter(hand, regularization=4e-2)
+    keypoints = tip_motion(coupled_hand, 12, (2,), seed=4, noise=0.004)[1]
+    retargeter = tip_vectors(coupled_hand, regularization=4e-2)
     tolerance = retargeter_module.SMOOTHING_TOLERANCE
     stopped = _sequence_cost(retargeter, keypoints, retargeter.retarget(keypoints, causal=False).theta)
     monkeypatch.setattr(retargeter_module, "SMOOTHING_TOLERANCE", 0.0)
     best = _sequence_cost(retargeter, keypoints, retargeter.retarget(keypoints, causal=False).theta)
     assert bool((stopped >= best - 1e-12).all())
     assert bool((stopped <= best * (1 + 10 * tolerance)).all())
+
+
+@pytest.mark.parametrize("objective", ["vector", "dexpilot", "position"])
+def test_exact_derivatives_equal_autograd(coupled_hand, objective):
+    """The smoothing steps' cost, gradient and Hessian without autograd (``exact_derivatives``: Gauss-Newton, the
+    kinematics' curvature and the radial part of the Huber groups past their threshold) equal autograd's of the
+    same cost, float64, on groups on both sides of the threshold, mimic couplings and a free base included."""
+    from fingerik_torch.retarget import DexPilotObjective, PositionObjective, Retargeter
+    from fingerik_torch.solve.least_squares import JointResidual
+    from fingerik_torch.solve.least_squares_curvature import exact_derivatives, tree_curvature
+
+    objectives = {
+        "vector": tip_vectors(coupled_hand).objective,
+        "dexpilot": DexPilotObjective(COUPLED_TIPS, "palm", scaling=1.1),
+        "position": PositionObjective([*COUPLED_TIPS, "index_proximal"], [*HUMAN_TIPS, 5], free_base=True),
+    }
+    retargeter = Retargeter(coupled_hand, objectives[objective])
+    count = 4
+    joints, keypoints = tip_motion(coupled_hand, count, seed=3, noise=0.01)
+    base = torch.zeros(count, retargeter.dof - coupled_hand.dof, dtype=torch.float64)  # the free base at rest
+    theta = torch.cat((base, joints), 1) + 0.3 * torch.randn(
+        count, retargeter.dof, generator=torch.Generator().manual_seed(2), dtype=torch.float64
+    )
+    valid = torch.ones(count, dtype=torch.bool)
+    state = retargeter.objective.state(count, keypoints.device)
+    if state is not None:
+        state[:, :2] = True
+    terms = retargeter.objective.terms(keypoints, valid, state)
+    terms.append(JointResidual(theta.flip(0), 0.1))
+    links = retargeter.model(theta)
+    residual = terms[0].residual(links, None, theta)
+    distance = residual.values.norm(dim=-1)
+    assert bool((distance > residual.huber).any()) and bool((distance < residual.huber).any())
+    cost, gradient, hessian = exact_derivatives(tree_curvature(retargeter.model, theta), retargeter.model, terms, theta)
+    expected_cost = problem_cost(terms, links, theta)
+    point = theta.clone().requires_grad_(True)
+    expected_gradient = torch.autograd.grad(problem_cost(terms, retargeter.model(point), point).sum(), point)[0]
+    rows = []
+    for sample in range(count):
+        index = torch.tensor([sample])
+        picked = [term.select(index) for term in terms]
+        rows.append(
+            torch.autograd.functional.hessian(
+                lambda q, picked=picked: problem_cost(picked, retargeter.model(q[None]), q[None]).sum(), theta[sample]
+            )
+        )
+    torch.testing.assert_close(cost, expected_cost, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(gradient, expected_gradient, rtol=1e-10, atol=1e-13)
+    torch.testing.assert_close(hessian, torch.stack(rows), rtol=1e-9, atol=1e-12)
