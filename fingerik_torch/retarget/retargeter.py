@@ -12,11 +12,12 @@ axes are independent sequences, solved together.
   frame to both neighbours and each sequence's cost,
   sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
   from the independent frames' joints by damped projected Newton steps on its exact Hessian, block
-  tridiagonal over the frames (``banded``): joints on a bound whose descent points outward are held, a
-  step is projected onto the limits and taken where it lowers the sequence's cost, the damping grows
-  (on the same Hessian) until it does; a sequence stops when a step lowers its cost by at most
-  ``SMOOTHING_TOLERANCE`` relative, or on the solver's tolerances (``LeastSquaresSettings``: projected
-  gradient, step, damping cap).
+  tridiagonal over the frames (``banded``), unit by unit (the joints that no residual group couples, as in
+  the solver: each unit of each sequence is a problem of its own, with its share of the cost): joints on
+  a bound whose descent points outward are held, a step is projected onto the limits and taken where it
+  lowers the unit's cost, the damping grows (on the same Hessian) until it does; a unit stops when a step
+  lowers its cost by at most ``SMOOTHING_TOLERANCE`` relative, or on the solver's tolerances
+  (``LeastSquaresSettings``: projected gradient, step, damping cap), and a sequence when all its units have.
 
 A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
@@ -28,8 +29,9 @@ vanishes, G(theta*, x) = 0 on the free joints (those not on an active bound), so
 
     d theta*_free / d x = -(d^2 C / d theta_free^2)^-1 d^2 C / d theta_free d x,
 
-with the exact Hessian of the cost (second derivatives of the kinematics included, by autograd:
-the residuals do not vanish at a retargeting minimum); held joints get none. In causal mode the
+with the exact Hessian of the cost (second derivatives of the kinematics included: the residuals do not
+vanish at a retargeting minimum; ``least_squares_curvature.exact_derivatives``, by autograd on a learnable
+model); held joints get none. In causal mode the
 previous solution enters the temporal term, so the gradient also flows back through earlier frames.
 Offline with regularization > 0 the same holds for each sequence's cost, with its block-tridiagonal
 Hessian (``banded``) in place of the frames' own: the gradient of a frame's joints reaches every frame's
@@ -72,7 +74,7 @@ from .objective import KEYPOINTS, Objective
 __all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
 
 SMOOTHING_TOLERANCE = 1e-5
-"""Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
+"""Offline smoothing stops a unit when a Newton step lowers its cost by at most this fraction (or on the
 solver's own, stricter ``cost_tolerance``, and its other tests); the frames' costs are then near their
 minimum to about this fraction too."""
 TRANSFORMS_REFUSED = (
