@@ -14,13 +14,20 @@ tips of the retargeter's tree, in the order of ``links``). The costs are dex-ret
   it opens past ``escape_dist``: a hysteresis kept in a per-sequence state.
 
 The retargeter adds the temporal term regularization * |q - q_previous|^2 (``JointResidual``).
+
+The per-frame quantities (``human_vectors``, ``targets``, ``advance``) are written once for torch tensors and
+NumPy arrays alike (``_constants`` gives the objective's index and weight arrays in the keypoints' own kind
+and dtype): ``terms`` wraps them in a ``LinkResidual`` for the batched solver (with their graph to the
+keypoints and the scaling), and the online step reads them on arrays.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import cast
+from types import SimpleNamespace
+from typing import Any, cast
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -61,6 +68,22 @@ def _indices(value: object, name: str, shape: tuple[int, ...], meaning: str) -> 
     return indices
 
 
+Array = Any
+"""A ``torch.Tensor`` or a NumPy array: the per-frame quantities take either (``Objective._constants``)."""
+
+
+def _backend(like: Array) -> Any:
+    """The module whose functions act on ``like``: ``numpy`` for an array, ``torch`` for a tensor."""
+    return np if isinstance(like, np.ndarray) else torch
+
+
+def _norm(vectors: Array) -> Array:
+    """``(...)`` the lengths of ``vectors`` ``(..., 3)``."""
+    if isinstance(vectors, np.ndarray):
+        return np.sqrt((vectors * vectors).sum(-1))
+    return vectors.norm(dim=-1)
+
+
 def _positive(value: float, name: str) -> float:
     if not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0.0 and value < float("inf")):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
@@ -73,13 +96,15 @@ class Objective(nn.Module):
     scaling factor (a number, or an ``nn.Parameter`` to learn it) and ``free_base``.
 
     ``state(count)`` starts the per-sequence state (None where there is none), ``advance`` moves it by one
-    frame, and ``terms`` gives the residual terms of a batch of frames.
+    frame, ``targets`` gives the targets and weights of a batch of frames and ``terms`` their residual terms.
     """
 
     links: tuple[str, ...]
     keypoints: tuple[int, ...]
     free_base: bool = False
     scaling: Tensor
+    _constant_names: tuple[str, ...] = ()
+    """The buffers that ``targets`` and ``advance`` read (besides ``scaling``)."""
 
     def _set_scaling(self, scaling: float | Tensor) -> None:
         if isinstance(scaling, nn.Parameter):
@@ -94,17 +119,47 @@ class Objective(nn.Module):
     def _link_index(self, names: Sequence[str]) -> Tensor:
         return torch.tensor([self.links.index(name) for name in names], dtype=torch.long)
 
+    def _constants(self, like: Array) -> SimpleNamespace:
+        """The buffers ``_constant_names`` and ``scaling`` for keypoints ``like``: for a tensor the buffers, the
+        floating ones (and the scaling, with its graph) in its dtype; for an array NumPy copies in its dtype
+        (kept per dtype; the scaling read at every call)."""
+        if isinstance(like, Tensor):
+            values = {name: getattr(self, name) for name in self._constant_names}
+            values = {name: v.to(like.dtype) if v.is_floating_point() else v for name, v in values.items()}
+            return SimpleNamespace(**values, scaling=self.scaling.to(like.dtype))
+        kept = self.__dict__.setdefault("_numpy_constants", {})  # a plain attribute, not module state
+        found = kept.get(like.dtype)
+        if found is None:
+            found = kept[like.dtype] = SimpleNamespace()
+            for name in self._constant_names:
+                value = getattr(self, name).detach().cpu().numpy()
+                setattr(found, name, value.astype(like.dtype) if value.dtype.kind == "f" else value)
+        found.scaling = like.dtype.type(self.scaling.item())
+        return found
+
     def state(self, count: int, device: torch.device) -> Tensor | None:
         """The state of ``count`` sequences before their first frame (None: the objective keeps none)."""
         return None
 
-    def advance(self, human: Tensor, valid: Tensor, state: Tensor | None) -> Tensor | None:
-        """The state after the frames ``human`` ``(N, 21, 3)``; frames not ``valid`` ``(N,)`` leave it."""
+    def advance(self, human: Array, valid: Array, state: Array | None) -> Array | None:
+        """The state after the frames ``human`` ``(N, 21, 3)``; frames not ``valid`` ``(N,)`` leave it (tensors
+        or NumPy arrays)."""
         return state
+
+    def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
+        """The targets ``(N, G, 3)`` and weights ``(N, G)`` (or ``(1, G)``: the same for every frame) of the
+        residual groups of the frames ``human`` ``(N, 21, 3)`` (finite) in their ``state``, tensors or NumPy
+        arrays as ``human``."""
+        raise NotImplementedError
 
     def terms(self, human: Tensor, valid: Tensor, state: Tensor | None) -> list[Term]:
         """The residual terms of the frames ``human`` ``(N, 21, 3)`` (finite), ``valid`` ``(N,)`` (weight 0 if
         not) in their ``state``."""
+        target, weight = self.targets(human, state)
+        return [self._residual(target, weight * valid.to(human.dtype)[:, None])]
+
+    def _residual(self, target: Tensor, weight: Tensor) -> LinkResidual:
+        """The objective's ``LinkResidual`` with ``target`` ``(N, G, 3)`` and ``weight`` ``(N, G)``."""
         raise NotImplementedError
 
 
@@ -122,6 +177,8 @@ class VectorObjective(Objective):
     task_index: Tensor
     human_origin: Tensor
     human_task: Tensor
+    group_weight: Tensor
+    _constant_names = ("human_origin", "human_task", "group_weight")
 
     def __init__(
         self,
@@ -147,16 +204,20 @@ class VectorObjective(Objective):
         self.register_buffer("task_index", self._link_index(task))
         self.register_buffer("human_origin", human[0])
         self.register_buffer("human_task", human[1])
+        self.register_buffer("group_weight", torch.full((len(task),), 1.0 / len(task), dtype=torch.float64))
 
-    def human_vectors(self, human: Tensor) -> Tensor:
+    def human_vectors(self, human: Array) -> Array:
         """``(N, V, 3)`` the human vectors."""
-        return human.index_select(1, self.human_task) - human.index_select(1, self.human_origin)
+        constants = self._constants(human)
+        return human[:, constants.human_task] - human[:, constants.human_origin]
 
-    def terms(self, human: Tensor, valid: Tensor, state: Tensor | None) -> list[Term]:
-        target = self.scaling.to(human.dtype) * self.human_vectors(human)
-        count = self.task_index.numel()
-        weight = (valid.to(human.dtype) / count)[:, None].expand(-1, count)
-        return [LinkResidual(self.task_index, self.origin_index, target, weight, self.huber_delta)]
+    def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
+        constants = self._constants(human)
+        target = constants.scaling * (human[:, constants.human_task] - human[:, constants.human_origin])
+        return target, constants.group_weight[None]
+
+    def _residual(self, target: Tensor, weight: Tensor) -> LinkResidual:
+        return LinkResidual(self.task_index, self.origin_index, target, weight, self.huber_delta)
 
 
 class PositionObjective(Objective):
@@ -174,6 +235,8 @@ class PositionObjective(Objective):
 
     link_index: Tensor
     human_index: Tensor
+    group_weight: Tensor
+    _constant_names = ("human_index", "group_weight")
 
     def __init__(
         self,
@@ -194,12 +257,15 @@ class PositionObjective(Objective):
         self._set_scaling(scaling)
         self.register_buffer("link_index", self._link_index(names))
         self.register_buffer("human_index", human)
+        self.register_buffer("group_weight", torch.full((len(names),), 1.0 / (3 * len(names)), dtype=torch.float64))
 
-    def terms(self, human: Tensor, valid: Tensor, state: Tensor | None) -> list[Term]:
-        target = self.scaling.to(human.dtype) * human.index_select(1, self.human_index)
-        count = self.link_index.numel()
-        weight = (valid.to(human.dtype) / (3 * count))[:, None].expand(-1, count)
-        return [LinkResidual(self.link_index, None, target, weight, self.huber_delta, per_coordinate=True)]
+    def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
+        constants = self._constants(human)
+        target = constants.scaling * human[:, constants.human_index]
+        return target, constants.group_weight[None]
+
+    def _residual(self, target: Tensor, weight: Tensor) -> LinkResidual:
+        return LinkResidual(self.link_index, None, target, weight, self.huber_delta, per_coordinate=True)
 
 
 class DexPilotObjective(Objective):
@@ -230,6 +296,16 @@ class DexPilotObjective(Objective):
     pair_second: Tensor
     projected_weight: Tensor
     projected_length: Tensor
+    wrist_weight: Tensor
+    _constant_names = (
+        "human_origin",
+        "human_task",
+        "pair_first",
+        "pair_second",
+        "projected_weight",
+        "projected_length",
+        "wrist_weight",
+    )
 
     def __init__(
         self,
@@ -284,38 +360,45 @@ class DexPilotObjective(Objective):
         self.register_buffer("projected_weight", torch.tensor(high, dtype=torch.float64))
         lengths = [eta1] * self.thumb_pairs + [eta2] * (self.pairs - self.thumb_pairs)
         self.register_buffer("projected_length", torch.tensor(lengths, dtype=torch.float64))
+        wrist = torch.full((fingers,), float(self.pairs + fingers), dtype=torch.float64)
+        self.register_buffer("wrist_weight", wrist)
 
-    def human_vectors(self, human: Tensor) -> Tensor:
+    def human_vectors(self, human: Array) -> Array:
         """``(N, V, 3)`` the human vectors (pairs first, then the wrist vectors)."""
-        return human.index_select(1, self.human_task) - human.index_select(1, self.human_origin)
+        constants = self._constants(human)
+        return human[:, constants.human_task] - human[:, constants.human_origin]
 
     def state(self, count: int, device: torch.device) -> Tensor:
         """``(count, P)`` bool: which fingertip pairs are projected (none at the start)."""
         return torch.zeros(count, self.pairs, dtype=torch.bool, device=device)
 
-    def advance(self, human: Tensor, valid: Tensor, state: Tensor | None) -> Tensor:
-        distance = self.human_vectors(human)[:, : self.pairs].detach().norm(dim=-1)  # (N, P)
-        state = cast(Tensor, state)  # this objective's state (``state``) is never None
+    def advance(self, human: Array, valid: Array, state: Array | None) -> Array:
+        if isinstance(human, Tensor):
+            human = human.detach()
+        constants, xp = self._constants(human), _backend(human)
+        distance = _norm(self.human_vectors(human)[:, : self.pairs])  # (N, P)
+        state = cast(Array, state)  # this objective's state (``state``) is never None
         thumb = distance[:, : self.thumb_pairs]
         old = state[:, : self.thumb_pairs]
         pinched = (thumb < self.project_dist) | (old & ~(thumb > self.escape_dist))
-        both = pinched.index_select(1, self.pair_first) & pinched.index_select(1, self.pair_second)
+        both = pinched[:, constants.pair_first] & pinched[:, constants.pair_second]
         fingers = both & (distance[:, self.thumb_pairs :] <= _PAIR_REACH)
-        return torch.where(valid[:, None], torch.cat((pinched, fingers), 1), state)
+        return xp.where(valid[:, None], xp.concatenate((pinched, fingers), axis=1), state)
 
-    def terms(self, human: Tensor, valid: Tensor, state: Tensor | None) -> list[Term]:
-        state = cast(Tensor, state)  # this objective's state (``state``) is never None
-        dtype = human.dtype
-        vectors = self.human_vectors(human)  # (N, V, 3)
+    def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
+        state = cast(Array, state)  # this objective's state (``state``) is never None
+        constants, xp = self._constants(human), _backend(human)
+        vectors = human[:, constants.human_task] - human[:, constants.human_origin]  # (N, V, 3)
         pairs = vectors[:, : self.pairs]
-        direction = pairs / (pairs.norm(dim=-1, keepdim=True) + _DIRECTION_EPS)
-        projected = direction * self.projected_length.to(dtype)[:, None]
-        scaled = self.scaling.to(dtype) * vectors
-        target = torch.cat(
-            (torch.where(state[..., None], projected, scaled[:, : self.pairs]), scaled[:, self.pairs :]), 1
+        direction = pairs / (_norm(pairs)[..., None] + _DIRECTION_EPS)
+        projected = direction * constants.projected_length[:, None]
+        scaled = constants.scaling * vectors
+        target = xp.concatenate(
+            (xp.where(state[..., None], projected, scaled[:, : self.pairs]), scaled[:, self.pairs :]), axis=1
         )
-        weight = torch.where(state, self.projected_weight.to(dtype), 1.0)
-        wrist = weight.new_full((weight.shape[0], self.fingers), float(self.pairs + self.fingers))
-        count = self.task_index.numel()
-        weight = torch.cat((weight, wrist), 1) * (valid.to(dtype) / count)[:, None]
-        return [LinkResidual(self.task_index, self.origin_index, target, weight, self.huber_delta)]
+        weight = xp.where(state, constants.projected_weight, 1.0)
+        wrist = xp.broadcast_to(constants.wrist_weight, (weight.shape[0], self.fingers))
+        return target, xp.concatenate((weight, wrist), axis=1) * (1.0 / self.task_index.numel())
+
+    def _residual(self, target: Tensor, weight: Tensor) -> LinkResidual:
+        return LinkResidual(self.task_index, self.origin_index, target, weight, self.huber_delta)

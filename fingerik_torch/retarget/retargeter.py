@@ -22,6 +22,9 @@ A frame with a non-finite keypoint that the objective reads (a dropped detection
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
 DexPilot does not move on it.
 
+``step`` without a gradient to carry, on the CPU, solves its frame on NumPy arrays (``online``): the
+same terms and iteration as the batched path, without torch's per-op overhead.
+
 Gradients: ``theta`` carries the implicit gradient of the minimum with respect to the keypoints, a
 learnable scaling and learnable coupling parameters. At a minimum the projected gradient of the cost
 vanishes, G(theta*, x) = 0 on the free joints (those not on an active bound), so
@@ -47,7 +50,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..solve.implicit import attach_solution, needs_gradient
+from ..solve.implicit import attach_solution, tensors_need_gradient
 from ..solve.least_squares import (
     JointResidual,
     LeastSquaresSettings,
@@ -64,8 +67,12 @@ from .config import DexConfig
 from .frame import HANDS, check_hand_side
 from .free_base import FREE_BASE_JOINTS, free_base_robot
 from .objective import KEYPOINTS, Objective
+from .online import FrameProblem, OnlineState
 
 __all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
+
+_ONE_VALID = np.ones(1, dtype=bool)
+"""The validity of the one frame that ``step`` solves on arrays."""
 
 SMOOTHING_TOLERANCE = 1e-5
 """Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
@@ -78,6 +85,21 @@ TRANSFORMS_REFUSED = (
 )
 _HAND_SPAN_LIMIT = 1.0
 """Metres: keypoints whose median frame spans more than this are refused (millimetres, most likely)."""
+
+
+def _check_span(median: float) -> None:
+    """Refuse keypoints whose frames span ``median`` (the median over the frames) more than ``_HAND_SPAN_LIMIT``."""
+    if median > _HAND_SPAN_LIMIT:
+        raise ValueError(
+            f"keypoints span {median:.3g} (median over frames) between the keypoints the objective reads; a "
+            f"human hand spans about 0.2 m: the keypoints must be in metres (were they given in millimetres?)"
+        )
+
+
+def _low_pass(current: Any, filtered: Any, alpha: float) -> Any:
+    """The low-pass filter y <- y + alpha (theta - y): its output after ``current`` (a tensor or an array) from
+    its last output ``filtered`` (None: the first frame, which passes)."""
+    return current if filtered is None else filtered + alpha * (current - filtered)
 
 
 @dataclass
@@ -212,9 +234,17 @@ class Retargeter(nn.Module):
 
     def reset(self) -> None:
         """Forget the online state of ``step``: the previous solution, the hysteresis, the filter."""
-        self._previous: Tensor | None = None
-        self._state: Tensor | None = None
-        self._filtered: Tensor | None = None
+        self._online: OnlineState | None = None
+
+    def _frame_problem(self, dtype: torch.dtype) -> FrameProblem | None:
+        """``step``'s frame problem on arrays for keypoints of ``dtype`` (None: the float path does not serve it),
+        kept for the last settings object, regularization, dtype and the limits' device and dtype."""
+        limits = self.limits
+        key = (dtype, self.regularization, limits.device, limits.dtype)
+        kept = self.__dict__.get("_frame_problem_kept")  # (settings, key, problem): a plain attribute, not state
+        if kept is None or kept[0] is not self.settings or kept[1] != key:
+            kept = self.__dict__["_frame_problem_kept"] = (self.settings, key, FrameProblem.of(self, dtype))
+        return kept[2]
 
     def default_initial(self, dtype: torch.dtype) -> Tensor:
         """``(D,)`` the middle of each joint's limits, 0 where one is infinite (projected onto the limits)."""
@@ -261,12 +291,7 @@ class Retargeter(nn.Module):
         if used.shape[0] == 0:
             return
         low, high = torch.aminmax(used, dim=1)
-        median = float((high - low).norm(dim=-1).median())  # of the frames' spans
-        if median > _HAND_SPAN_LIMIT:
-            raise ValueError(
-                f"keypoints span {median:.3g} (median over frames) between the keypoints the objective reads; a "
-                f"human hand spans about 0.2 m: the keypoints must be in metres (were they given in millimetres?)"
-            )
+        _check_span(float((high - low).norm(dim=-1).median()))  # of the frames' spans
 
     def _check_initial(self, initial: object, batch: tuple[int, ...], dtype: torch.dtype) -> Tensor:
         shape = (*batch, self.dof)
@@ -289,7 +314,7 @@ class Retargeter(nn.Module):
         tensors = [keypoints, *self.parameters()]
         if any(torch._C._functorch.is_functorch_wrapped_tensor(tensor) for tensor in tensors):
             raise NotImplementedError(TRANSFORMS_REFUSED)
-        return needs_gradient(self, keypoints)
+        return tensors_need_gradient(tensors)
 
     # solving --------------------------------------------------------------------------------------
     def _solve(self, terms: list[Term], start: Tensor) -> LeastSquaresSolution:
@@ -530,8 +555,7 @@ class Retargeter(nn.Module):
             return theta
         outputs = []
         for frame in range(theta.shape[1]):
-            current = theta[:, frame]
-            filtered = current if filtered is None else filtered + self.low_pass_alpha * (current - filtered)
+            filtered = _low_pass(theta[:, frame], filtered, self.low_pass_alpha)
             outputs.append(filtered)
         return torch.stack(outputs, 1)
 
@@ -579,22 +603,51 @@ class Retargeter(nn.Module):
         pulled toward it; the hysteresis and the low-pass filter keep their state (``reset`` clears it). A
         frame with a non-finite keypoint returns the previous output."""
         frame = self._check_keypoints(frame, "frame", frames=False)
-        previous = self._previous
-        first = previous is None or previous.dtype != frame.dtype
-        if previous is None or first:  # ``first`` holds ``previous is None``; said again for the type checker
-            previous = self._previous = self.default_initial(frame.dtype)[None]
-            self._state = self.objective.state(1, frame.device)
-            self._filtered = None
+        online = self._online
+        first = online is None or online.previous.dtype != frame.dtype
+        if online is None or first:  # ``first`` holds ``online is None``; said again for the type checker
+            initial = self.default_initial(frame.dtype)[None]
+            online = self._online = OnlineState(initial, self.objective.state(1, frame.device), None)
+        gradient = self._needs_gradient(frame)
+        problem = None if gradient else self._frame_problem(frame.dtype)
+        if problem is None:
+            return self._step_tensors(frame, online, first, gradient)
+        return self._step_arrays(frame, online, first, problem)
+
+    def _step_tensors(self, frame: Tensor, online: OnlineState, first: bool, gradient: bool) -> Tensor:
+        """``step`` on tensors, through ``solve_least_squares`` (with the implicit gradient where ``gradient``)."""
         human = frame[None]
         valid = self._valid(human)  # (1,)
         if not bool(valid[0]):
-            return (previous if self._filtered is None else self._filtered)[0]
+            return online.output()
         self._check_units(frame, valid[0])
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
-        gradient = self._needs_gradient(frame)
-        theta, _, self._state = self._next_frame(human, valid, previous, self._state, gradient)
-        self._previous = theta if gradient else theta.detach()
-        output = self._filter(theta[:, None], self._filtered)[:, 0]
-        self._filtered = output if gradient else output.detach()
+        theta, _, online.hysteresis = self._next_frame(human, valid, online.previous, online.hysteresis, gradient)
+        online.previous = theta if gradient else theta.detach()
+        output = self._filter(theta[:, None], online.filtered)[:, 0]
+        online.filtered = output if gradient else output.detach()
         return output[0]
+
+    def _step_arrays(self, frame: Tensor, online: OnlineState, first: bool, problem: FrameProblem) -> Tensor:
+        """``step`` on NumPy arrays (``online``): the same frame, state and answer as ``_step_tensors`` without a
+        gradient; the state stays tensors, sharing the arrays' memory."""
+        human = frame.detach().numpy()  # (21, 3)
+        used = human[problem.used]
+        if not np.isfinite(used).all():
+            return online.output()
+        span = used.max(0) - used.min(0)
+        _check_span(math.sqrt(span @ span))
+        if first and self.hand is not None:
+            check_hand_side(frame, self.hand)
+        hysteresis = online.hysteresis
+        if hysteresis is not None:
+            hysteresis = self.objective.advance(human[None], _ONE_VALID, hysteresis.numpy())
+        target, weight = self.objective.targets(human[None], hysteresis)
+        theta, _ = problem.solve(target[0], weight[0], online.previous.numpy()[0])
+        filtered = None if online.filtered is None else online.filtered.numpy()[0]
+        output = theta if self.low_pass_alpha == 1.0 else _low_pass(theta, filtered, self.low_pass_alpha)
+        online.hysteresis = None if hysteresis is None else torch.from_numpy(hysteresis)
+        online.previous = torch.from_numpy(theta)[None]
+        online.filtered = torch.from_numpy(output)[None]
+        return online.filtered[0]

@@ -51,7 +51,7 @@ forward mode over reverse mode and raises at the call with the second-derivative
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -67,6 +67,7 @@ __all__ = [
     "attach_least_squares_gradient",
     "joints_at_bounds",
     "needs_gradient",
+    "tensors_need_gradient",
     "solve_2x2",
 ]
 
@@ -124,7 +125,11 @@ def needs_gradient(model: Any, targets: Tensor) -> bool:
     """Whether the solution must carry derivatives: autograd is on and the targets or any parameter of
     the model require grad, or a ``torch.func`` transform or forward-mode AD follows them (which the
     solution then refuses with a clear error instead of returning zeros)."""
-    tensors = [targets, *(model.parameters() if hasattr(model, "parameters") else ())]
+    return tensors_need_gradient([targets, *(model.parameters() if hasattr(model, "parameters") else ())])
+
+
+def tensors_need_gradient(tensors: Sequence[Tensor]) -> bool:
+    """``needs_gradient`` of the ``tensors`` themselves (the targets and the model's parameters)."""
     if torch.is_grad_enabled() and any(tensor.requires_grad for tensor in tensors):
         return True
     return any(_traced(tensor) for tensor in tensors)

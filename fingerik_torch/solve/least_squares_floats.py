@@ -34,7 +34,7 @@ from .least_squares_problem import (
     Units,
 )
 
-__all__ = ["FloatTree", "float_tree", "solve_floats", "solve_few"]
+__all__ = ["FloatTree", "FloatUnits", "float_terms", "float_tree", "solve_arrays", "solve_floats", "solve_few"]
 
 _cache: weakref.WeakKeyDictionary[KinematicTree, FloatTree] = weakref.WeakKeyDictionary()
 
@@ -464,10 +464,25 @@ def solve_floats(
     of the ``units`` (default: one) converged, and the held joints ``(D,)``; ``group_units``: the unit of each
     term's groups (``least_squares_problem.group_units``; None for one unit). Each unit has its own damping,
     acceptance and stopping tests, and its own block of the step (the units share no residual group)."""
+    arrays = _terms(terms, sample, tree.tip_frame.shape[0], group_units)
+    return solve_arrays(tree, arrays, initial, lower, upper, held, settings, units)
+
+
+def solve_arrays(
+    tree: FloatTree,
+    arrays: list[_Term],
+    initial: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    held: np.ndarray,
+    settings: LeastSquaresSettings,
+    units: _Units | None = None,
+) -> tuple[np.ndarray, float, int, list[bool], np.ndarray]:
+    """``solve_floats`` on terms already as arrays (``float_terms``): a caller that solves one problem after another
+    with new targets and weights (the online retargeter) writes them into the same arrays."""
     units = units or _Units(1, (slice(None),))
     count = units.count
     joint_scale = settings.damping_scale == "joint"
-    arrays = _terms(terms, sample, tree.tip_frame.shape[0], group_units)
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
     cost, gradient, normal, curvature, (met, squares) = _evaluate(tree, arrays, theta, second, count)
@@ -557,6 +572,20 @@ def solve_floats(
             break
     bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
     return theta, sum(cost), iterations, converged, bound
+
+
+FloatUnits = _Units
+"""``Units`` as NumPy (``FloatUnits.of(units)``), what ``solve_arrays`` takes."""
+
+
+def float_terms(terms: Sequence[object], tips: int, group_units: Sequence[Tensor | None] | None = None) -> list[_Term]:
+    """The first sample of ``terms`` (``LinkResidual``, ``JointResidual``) as the arrays that ``solve_arrays`` reads
+    (owned copies: a caller may write new targets and weights into them), each group with its unit from
+    ``group_units`` (``least_squares_problem.group_units``; None for one unit), on a tree of ``tips`` tips."""
+    arrays = _terms(terms, 0, tips, group_units)
+    for term in arrays:
+        term.target, term.weight = term.target.copy(), term.weight.copy()
+    return arrays
 
 
 def float_tree(model: KinematicModel) -> FloatTree | None:
