@@ -22,6 +22,7 @@ hand) the rows are:
   human holds a pinch (measured by this project's FK of either answer).
 
 dex-retargeting is optional (the ``bench`` extra); without it only our rows are measured.
+``--retarget-online-only`` measures the online rows alone (ours ``step`` and dex-retargeting's).
 """
 
 from __future__ import annotations
@@ -203,7 +204,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
 
         seconds, _ = _seconds(online, torch.device("cpu"))
         rows.append(Row(name, "ours online (step)", "cpu", frames, frames / seconds))
-        for device_name in devices:
+        for device_name in () if args.retarget_online_only else devices:
             device = torch.device(device_name)
             on_device = batch.to(device)
             for weight, label in ((0.0, "independent frames"), (rt.regularization, "smoothed")):
@@ -220,7 +221,8 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         for row in rows:
             if row.config == name and dex_rate is not None and not row.method.startswith(DEX):
                 row.speedup = row.frames_per_s / dex_rate
-        quality += measure_quality(name, rt, dex, sequence, pinching)
+        if not args.retarget_online_only:
+            quality += measure_quality(name, rt, dex, sequence, pinching)
         done = [f"{row.method} {rate(row.frames_per_s)}/s" for row in rows if row.config == name]
         _say(args, started, f"{name}: " + ", ".join(done))
     records = [asdict(row) for row in rows] + [asdict(q) for q in quality]
@@ -303,6 +305,8 @@ def verdicts(rows: list[Row], quality: list[Quality]) -> list[dict[str, str]]:
         return min(found, key=lambda pair: pair[1]) if found else None
 
     for prefix, need, aim in (("ours online", ONLINE_BAR, ONLINE_AIM), ("ours offline", OFFLINE_BAR, OFFLINE_AIM)):
+        if not any(r.method.startswith(prefix) for r in rows):  # not measured (--retarget-online-only)
+            continue
         found = slowest(prefix)
         names = [f"{prefix} >= {need:g}x {DEX}'s frames/s (CPU)", f"aim: {prefix} >= {aim:g}x"]
         if found is None:
@@ -359,6 +363,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--retarget-frames", type=int, default=120, help="frames per sequence (default 120)")
     group.add_argument(
         "--retarget-sequences", type=int, default=16, help="sequences of the offline rows, in one call (default 16)"
+    )
+    group.add_argument(
+        "--retarget-online-only",
+        action="store_true",
+        help="only the online speed rows (ours step and dex-retargeting's), no offline or quality rows",
     )
 
 

@@ -6,7 +6,7 @@ overhead (the objective's quantities, the terms, the solver's set-up) around a N
 of ``least_squares_floats`` (``float_terms``), the tree, the limits, the held joints and the units, exactly
 as ``solve_least_squares`` would for one sample. ``solve`` then writes a frame's targets and weights
 (``Objective.targets`` on arrays) and the previous solution into those arrays and runs the same iteration
-(``solve_arrays``); the answers equal the batched path's to rounding.
+(``solve_floats``); the answers equal the batched path's to rounding.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from ..solve.least_squares import LeastSquaresSettings, units_of
-from ..solve.least_squares_floats import FloatTree, FloatUnits, float_terms, float_tree, solve_arrays
+from ..solve.least_squares_floats import FloatTree, FloatUnits, float_terms, float_tree, solve_floats
 from ..solve.least_squares_problem import group_units, tip_units
 
 __all__ = ["FrameProblem", "OnlineState"]
@@ -105,7 +105,7 @@ class FrameProblem:
         for term in temporal:  # the JointResidual toward the previous solution
             term.target[...] = previous
         start = previous.astype(np.float64)
-        theta, _, _, converged, _ = solve_arrays(
+        theta, _, _, converged, _, _ = solve_floats(
             self.tree, self.terms, start, self.lower, self.upper, self.held, self.settings, self.units
         )
         return theta.astype(self.dtype), all(converged)
