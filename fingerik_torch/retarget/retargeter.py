@@ -631,7 +631,7 @@ class Retargeter(nn.Module):
 
     def _step_arrays(self, frame: Tensor, online: OnlineState, first: bool, problem: FrameProblem) -> Tensor:
         """``step`` on NumPy arrays (``online``): the same frame, state and answer as ``_step_tensors`` without a
-        gradient; the state stays tensors, sharing the arrays' memory."""
+        gradient; the state stays tensors, sharing the arrays' memory (a graph a previous frame left is dropped)."""
         human = frame.detach().numpy()  # (21, 3)
         used = human[problem.used]
         if not np.isfinite(used).all():
@@ -644,8 +644,8 @@ class Retargeter(nn.Module):
         if hysteresis is not None:
             hysteresis = self.objective.advance(human[None], _ONE_VALID, hysteresis.numpy())
         target, weight = self.objective.targets(human[None], hysteresis)
-        theta, _ = problem.solve(target[0], weight[0], online.previous.numpy()[0])
-        filtered = None if online.filtered is None else online.filtered.numpy()[0]
+        theta, _ = problem.solve(target[0], weight[0], online.previous.detach().numpy()[0])
+        filtered = None if online.filtered is None else online.filtered.detach().numpy()[0]
         output = theta if self.low_pass_alpha == 1.0 else _low_pass(theta, filtered, self.low_pass_alpha)
         online.hysteresis = None if hysteresis is None else torch.from_numpy(hysteresis)
         online.previous = torch.from_numpy(theta)[None]
