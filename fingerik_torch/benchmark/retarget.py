@@ -7,10 +7,11 @@ hand) the rows are:
 
 * speed, frames per second on one sequence of ``--retarget-frames`` frames: ours online (``step``, one
   frame at a time, the config's filter) and dex-retargeting's ``SeqRetargeting.retarget`` (its
-  Pinocchio + NLopt SLSQP, one frame at a time); ours offline (``retarget(causal=False)``, the
-  ``--retarget-sequences`` sequences in one call) with the temporal term off (independent frames) and at
-  the config's weight (smoothed); the same on CUDA where there is a GPU. Speedup = frames/s over
-  dex-retargeting's on the same config.
+  Pinocchio + NLopt SLSQP, one frame at a time), each from its reset state after one untimed pass over the
+  same frames (first-call set-up, on either side, is not a frame's cost); ours offline
+  (``retarget(causal=False)``, the ``--retarget-sequences`` sequences in one call) with the temporal term
+  off (independent frames) and at the config's weight (smoothed); the same on CUDA where there is a GPU.
+  Speedup = frames/s over dex-retargeting's on the same config.
 * quality, on the same sequence, filters off: with the temporal term off in both (``regularization=0``,
   dex's ``normal_delta=0``) each frame's vector cost, evaluated for both answers by dex-retargeting's own
   objective function (so the measure is neither solver's report): the share of frames where ours is at
@@ -193,6 +194,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         dex = attempt(skipped, f"{DEX} {name}", partial(DexRetargeting, name))
         dex_rate = None
         if dex is not None:
+            dex.run(keypoints.numpy())  # the untimed pass
             seconds, _ = _seconds(lambda dex=dex: dex.run(keypoints.numpy()), torch.device("cpu"))
             dex_rate = frames / seconds
             rows.append(Row(name, f"{DEX} online", "cpu", frames, dex_rate))
@@ -202,6 +204,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
             with torch.no_grad():
                 return torch.stack([rt.step(frame) for frame in keypoints])
 
+        online()  # the untimed pass
         seconds, _ = _seconds(online, torch.device("cpu"))
         rows.append(Row(name, "ours online (step)", "cpu", frames, frames / seconds))
         for device_name in () if args.retarget_online_only else devices:
