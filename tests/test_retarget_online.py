@@ -123,3 +123,26 @@ def test_float32_frames(hand):
     torch.testing.assert_close(single.double(), _steps(retargeter, keypoints), atol=1e-4, rtol=0.0)
     with pytest.raises(ValueError, match="millimetres"):
         retargeter.step(keypoints[0].float() * 1000)
+
+
+@pytest.mark.parametrize("kind", ["vector", "dexpilot"])
+def test_causal_retargeting_of_a_few_sequences_on_arrays(hand, kind):
+    """Causal ``retarget`` of up to ``FLOAT_MAX_SAMPLES`` sequences runs on arrays, of more (or with a gradient) on
+    tensors: the same joints, costs, statuses and iterations, dropped frames included."""
+    retargeter = _retargeters(hand)[kind]
+    keypoints = torch.stack([_keypoints(hand, 10, seed=5 + k, pinch=kind == "dexpilot") for k in range(2)])
+    keypoints[0, 3, 8] = math.nan
+    keypoints[1, 0, 0] = math.inf
+    with torch.no_grad():
+        arrays = retargeter.retarget(keypoints)
+    tracked = retargeter.retarget(keypoints.clone().requires_grad_(True))
+    assert tracked.theta.requires_grad and not arrays.theta.requires_grad
+    torch.testing.assert_close(arrays.theta, tracked.theta.detach(), atol=1e-12, rtol=0.0)
+    torch.testing.assert_close(arrays.cost, tracked.cost, atol=1e-15, rtol=1e-9)
+    assert torch.equal(arrays.status, tracked.status) and torch.equal(arrays.iterations, tracked.iterations)
+    assert arrays.status[0, 3] == fk.Status.INVALID and arrays.status[1, 0] == fk.Status.INVALID
+    for dtype in (torch.float32, torch.float64):
+        with torch.no_grad():
+            result = retargeter.retarget(keypoints.to(dtype))
+        assert result.theta.dtype == result.cost.dtype == dtype
+        assert result.status.dtype == torch.int8 and result.iterations.dtype == torch.int32

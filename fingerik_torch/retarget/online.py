@@ -4,9 +4,10 @@ An online retargeter solves one small problem per frame, where the cost of a fra
 overhead (the objective's quantities, the terms, the solver's set-up) around a NumPy iteration.
 ``FrameProblem.of`` builds a frame's problem once: the objective's terms and the temporal term as the arrays
 of ``least_squares_floats`` (``float_terms``), the tree, the limits, the held joints and the units, exactly
-as ``solve_least_squares`` would for one sample. ``solve`` then writes a frame's targets and weights
-(``Objective.targets`` on arrays) and the previous solution into those arrays and runs the same iteration
-(``solve_floats``); the answers equal the batched path's to rounding.
+as ``solve_least_squares`` would for one sample. ``solve`` then moves the objective's state (DexPilot's
+hysteresis, ``Objective.advance`` on arrays), writes the frame's targets and weights (``Objective.targets``)
+and the previous solution into those arrays and runs the same iteration (``solve_floats``) as
+``solve_least_squares`` runs for a few samples: the same answers.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ from torch import Tensor
 from ..solve.least_squares import LeastSquaresSettings, units_of
 from ..solve.least_squares_floats import FloatTree, FloatUnits, float_terms, float_tree, solve_floats
 from ..solve.least_squares_problem import group_units, tip_units
+from .objective import Objective
 
-__all__ = ["FrameProblem", "OnlineState"]
+__all__ = ["FrameProblem", "FrameSolution", "OnlineState"]
 
 
 @dataclass
@@ -46,6 +48,7 @@ class FrameProblem:
     """A retargeter's frame as arrays (module docstring), for keypoints of one dtype.
 
     Attributes:
+        objective: the retargeter's objective.
         tree: the retargeter's tree as arrays.
         terms: the objective's ``LinkResidual`` then (with a temporal term) the ``JointResidual``, as arrays.
         lower, upper: ``(D,)`` the limits in the keypoints' dtype, as float64; held: ``(D,)`` bool.
@@ -55,6 +58,7 @@ class FrameProblem:
         dtype: the keypoints' NumPy dtype: answers are rounded to it, as the tensor path's are.
     """
 
+    objective: Objective
     tree: FloatTree
     terms: list[Any]
     lower: np.ndarray
@@ -85,6 +89,7 @@ class FrameProblem:
         groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
         limits = retargeter.limits.to(dtype).double().numpy()
         return cls(
+            retargeter.objective,
             tree,
             float_terms(terms, tree.tip_frame.shape[0], groups),
             limits[:, 0].copy(),
@@ -96,16 +101,42 @@ class FrameProblem:
             np.dtype(str(dtype).removeprefix("torch.")),
         )
 
-    def solve(self, target: np.ndarray, weight: np.ndarray, previous: np.ndarray) -> tuple[np.ndarray, bool]:
-        """The joints ``(D,)`` (in ``dtype``) of a frame with the objective's ``target`` ``(G, 3)`` and ``weight``
-        ``(G,)``, started from ``previous`` ``(D,)`` and pulled toward it, and whether the solver converged."""
+    def solve(self, human: np.ndarray, state: np.ndarray | None, previous: np.ndarray) -> FrameSolution:
+        """One frame: keypoints ``human`` ``(21, 3)`` (those the objective reads finite), the objective's ``state``
+        ``(1, P)`` before it (None where it keeps none), started from ``previous`` ``(D,)`` and pulled toward it."""
+        frame = human[None]
+        if state is not None:
+            state = self.objective.advance(frame, _ONE_VALID, state)
+        target, weight = self.objective.targets(frame, state)
         link, *temporal = self.terms
-        link.target[...] = target
-        link.weight[...] = weight
+        link.target[...] = target[0]
+        link.weight[...] = weight[0]
         for term in temporal:  # the JointResidual toward the previous solution
             term.target[...] = previous
-        start = previous.astype(np.float64)
-        theta, _, _, converged, _, _ = solve_floats(
-            self.tree, self.terms, start, self.lower, self.upper, self.held, self.settings, self.units
+        theta, cost, iterations, converged, _, _ = solve_floats(
+            self.tree,
+            self.terms,
+            previous.astype(np.float64),
+            self.lower,
+            self.upper,
+            self.held,
+            self.settings,
+            self.units,
         )
-        return theta.astype(self.dtype), all(converged)
+        return FrameSolution(theta.astype(self.dtype), cost, iterations, all(converged), state)
+
+
+@dataclass
+class FrameSolution:
+    """``FrameProblem.solve``'s answer: the joints ``theta`` ``(D,)`` in the keypoints' dtype, the cost, the solver's
+    iterations, whether it converged, and the objective's ``state`` ``(1, P)`` after the frame (or None)."""
+
+    theta: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+    state: np.ndarray | None
+
+
+_ONE_VALID = np.ones(1, dtype=bool)
+"""The validity of the one frame that ``FrameProblem.solve`` solves."""

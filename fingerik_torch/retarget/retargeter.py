@@ -52,6 +52,7 @@ from torch import Tensor, nn
 
 from ..solve.implicit import attach_solution, tensors_need_gradient
 from ..solve.least_squares import (
+    FLOAT_MAX_SAMPLES,
     JointResidual,
     LeastSquaresSettings,
     LeastSquaresSolution,
@@ -70,9 +71,6 @@ from .objective import KEYPOINTS, Objective
 from .online import FrameProblem, OnlineState
 
 __all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
-
-_ONE_VALID = np.ones(1, dtype=bool)
-"""The validity of the one frame that ``step`` solves on arrays."""
 
 SMOOTHING_TOLERANCE = 1e-5
 """Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
@@ -395,6 +393,10 @@ class Retargeter(nn.Module):
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
         """Frame by frame over ``keypoints`` ``(S, F, 21, 3)``: joints ``(S, F, D)``, cost, status and
         iterations ``(S, F)``, and the objective's state after the last frame."""
+        few = keypoints.shape[0] <= FLOAT_MAX_SAMPLES  # where ``solve_least_squares`` solves each on floats
+        problem = self._frame_problem(keypoints.dtype) if few and not gradient else None
+        if problem is not None:
+            return self._causal_arrays(problem, keypoints, valid, start, state)
         previous, thetas, costs, statuses, iterations = start, [], [], [], []
         for frame in range(keypoints.shape[1]):
             ok = valid[:, frame]
@@ -412,6 +414,38 @@ class Retargeter(nn.Module):
             torch.stack(statuses, 1),
             torch.stack(iterations, 1),
             state,
+        )
+
+    def _causal_arrays(
+        self, problem: FrameProblem, keypoints: Tensor, valid: Tensor, start: Tensor, state: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
+        """``_causal`` without a gradient on NumPy arrays (``online``), one sequence after the other as
+        ``solve_least_squares`` solves a few: the same answers without torch ops per frame."""
+        count, frames = valid.shape
+        human, ok = keypoints.detach().numpy(), valid.numpy()
+        theta = np.empty((count, frames, self.dof), dtype=problem.dtype)
+        cost = np.zeros((count, frames), dtype=problem.dtype)  # an invalid frame: 0, as its weights are
+        iterations = np.zeros((count, frames), dtype=np.int32)
+        status = np.full((count, frames), Status.INVALID, dtype=np.int8)
+        states = None if state is None else state.numpy().copy()
+        for sequence in range(count):
+            previous = start[sequence].numpy()
+            hysteresis = None if states is None else states[sequence : sequence + 1]
+            for frame in range(frames):
+                if ok[sequence, frame]:
+                    solution = problem.solve(human[sequence, frame], hysteresis, previous)
+                    previous, hysteresis = solution.theta, solution.state
+                    cost[sequence, frame], iterations[sequence, frame] = solution.cost, solution.iterations
+                    status[sequence, frame] = Status.SOLVED if solution.converged else Status.NOT_CONVERGED
+                theta[sequence, frame] = previous
+            if states is not None and hysteresis is not None:
+                states[sequence] = hysteresis[0]
+        return (
+            torch.from_numpy(theta),
+            torch.from_numpy(cost),
+            torch.from_numpy(status),
+            torch.from_numpy(iterations),
+            None if states is None else torch.from_numpy(states),
         )
 
     def _offline(
@@ -640,14 +674,12 @@ class Retargeter(nn.Module):
         _check_span(math.sqrt(span @ span))
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
-        hysteresis = online.hysteresis
-        if hysteresis is not None:
-            hysteresis = self.objective.advance(human[None], _ONE_VALID, hysteresis.numpy())
-        target, weight = self.objective.targets(human[None], hysteresis)
-        theta, _ = problem.solve(target[0], weight[0], online.previous.detach().numpy()[0])
+        hysteresis = None if online.hysteresis is None else online.hysteresis.numpy()
+        solution = problem.solve(human, hysteresis, online.previous.detach().numpy()[0])
+        theta = solution.theta
         filtered = None if online.filtered is None else online.filtered.detach().numpy()[0]
         output = theta if self.low_pass_alpha == 1.0 else _low_pass(theta, filtered, self.low_pass_alpha)
-        online.hysteresis = None if hysteresis is None else torch.from_numpy(hysteresis)
+        online.hysteresis = None if solution.state is None else torch.from_numpy(solution.state)
         online.previous = torch.from_numpy(theta)[None]
         online.filtered = torch.from_numpy(output)[None]
         return online.filtered[0]
