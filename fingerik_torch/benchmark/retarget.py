@@ -352,7 +352,8 @@ def markdown(rows: list[Row], quality: list[Quality]) -> str:
         speedup = "-" if row.speedup is None else f"{row.speedup:,.1f}x"
         cells = (row.config, row.method, row.device, f"{row.frames:,}", rate(row.frames_per_s), speedup)
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "| config | measure | ours | dex-retargeting |", "|---|---|---:|---:|"]
+    if quality:
+        lines += ["", "| config | measure | ours | dex-retargeting |", "|---|---|---:|---:|"]
     for q in quality:
         lines.append(f"| {q.config} | {q.measure} | {q.ours:.4g} | {'-' if q.dex is None else f'{q.dex:.4g}'} |")
     return "\n".join(lines) + "\n"
