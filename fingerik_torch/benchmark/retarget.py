@@ -7,10 +7,11 @@ hand) the rows are:
 
 * speed, frames per second on one sequence of ``--retarget-frames`` frames: ours online (``step``, one
   frame at a time, the config's filter) and dex-retargeting's ``SeqRetargeting.retarget`` (its
-  Pinocchio + NLopt SLSQP, one frame at a time); ours offline (``retarget(causal=False)``, the
-  ``--retarget-sequences`` sequences in one call) with the temporal term off (independent frames) and at
-  the config's weight (smoothed); the same on CUDA where there is a GPU. Speedup = frames/s over
-  dex-retargeting's on the same config.
+  Pinocchio + NLopt SLSQP, one frame at a time), each from its reset state after one untimed pass over the
+  same frames (first-call set-up, on either side, is not a frame's cost); ours offline
+  (``retarget(causal=False)``, the ``--retarget-sequences`` sequences in one call) with the temporal term
+  off (independent frames) and at the config's weight (smoothed); the same on CUDA where there is a GPU.
+  Speedup = frames/s over dex-retargeting's on the same config.
 * quality, on the same sequence, filters off: with the temporal term off in both (``regularization=0``,
   dex's ``normal_delta=0``) each frame's vector cost, evaluated for both answers by dex-retargeting's own
   objective function (so the measure is neither solver's report): the share of frames where ours is at
@@ -22,6 +23,7 @@ hand) the rows are:
   human holds a pinch (measured by this project's FK of either answer).
 
 dex-retargeting is optional (the ``bench`` extra); without it only our rows are measured.
+``--retarget-online-only`` measures the online rows alone (ours ``step`` and dex-retargeting's).
 """
 
 from __future__ import annotations
@@ -192,6 +194,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         dex = attempt(skipped, f"{DEX} {name}", partial(DexRetargeting, name))
         dex_rate = None
         if dex is not None:
+            dex.run(keypoints.numpy())  # the untimed pass
             seconds, _ = _seconds(lambda dex=dex: dex.run(keypoints.numpy()), torch.device("cpu"))
             dex_rate = frames / seconds
             rows.append(Row(name, f"{DEX} online", "cpu", frames, dex_rate))
@@ -201,9 +204,10 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
             with torch.no_grad():
                 return torch.stack([rt.step(frame) for frame in keypoints])
 
+        online()  # the untimed pass
         seconds, _ = _seconds(online, torch.device("cpu"))
         rows.append(Row(name, "ours online (step)", "cpu", frames, frames / seconds))
-        for device_name in devices:
+        for device_name in () if args.retarget_online_only else devices:
             device = torch.device(device_name)
             on_device = batch.to(device)
             for weight, label in ((0.0, "independent frames"), (rt.regularization, "smoothed")):
@@ -220,7 +224,8 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         for row in rows:
             if row.config == name and dex_rate is not None and not row.method.startswith(DEX):
                 row.speedup = row.frames_per_s / dex_rate
-        quality += measure_quality(name, rt, dex, sequence, pinching)
+        if not args.retarget_online_only:
+            quality += measure_quality(name, rt, dex, sequence, pinching)
         done = [f"{row.method} {rate(row.frames_per_s)}/s" for row in rows if row.config == name]
         _say(args, started, f"{name}: " + ", ".join(done))
     records = [asdict(row) for row in rows] + [asdict(q) for q in quality]
@@ -303,6 +308,8 @@ def verdicts(rows: list[Row], quality: list[Quality]) -> list[dict[str, str]]:
         return min(found, key=lambda pair: pair[1]) if found else None
 
     for prefix, need, aim in (("ours online", ONLINE_BAR, ONLINE_AIM), ("ours offline", OFFLINE_BAR, OFFLINE_AIM)):
+        if not any(r.method.startswith(prefix) for r in rows):  # not measured (--retarget-online-only)
+            continue
         found = slowest(prefix)
         names = [f"{prefix} >= {need:g}x {DEX}'s frames/s (CPU)", f"aim: {prefix} >= {aim:g}x"]
         if found is None:
@@ -345,7 +352,8 @@ def markdown(rows: list[Row], quality: list[Quality]) -> str:
         speedup = "-" if row.speedup is None else f"{row.speedup:,.1f}x"
         cells = (row.config, row.method, row.device, f"{row.frames:,}", rate(row.frames_per_s), speedup)
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "| config | measure | ours | dex-retargeting |", "|---|---|---:|---:|"]
+    if quality:
+        lines += ["", "| config | measure | ours | dex-retargeting |", "|---|---|---:|---:|"]
     for q in quality:
         lines.append(f"| {q.config} | {q.measure} | {q.ours:.4g} | {'-' if q.dex is None else f'{q.dex:.4g}'} |")
     return "\n".join(lines) + "\n"
@@ -359,6 +367,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--retarget-frames", type=int, default=120, help="frames per sequence (default 120)")
     group.add_argument(
         "--retarget-sequences", type=int, default=16, help="sequences of the offline rows, in one call (default 16)"
+    )
+    group.add_argument(
+        "--retarget-online-only",
+        action="store_true",
+        help="only the online speed rows (ours step and dex-retargeting's), no offline or quality rows",
     )
 
 
