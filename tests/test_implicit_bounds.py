@@ -204,7 +204,9 @@ def test_planar_finger_resting_on_a_limit(solver):
     planar = torch.nn.functional.pad(targets, (0, 1))[None]  # (1 tip, 3)
     assert torch.allclose(torch.func.jacrev(solve_tree)(planar)[:, 0, :2], jacobian, rtol=1e-9, atol=1e-12)
     direction = torch.nn.functional.pad(-finger.jacobian(theta)[:, 1], (0, 1))[None]  # pushes theta2 out
-    expected = _one_sided(solve_tree, planar, direction)
+    # a re-solve off the reachable surface rests where the rounding of its cost hides a better joint (here up to
+    # about 1e-11 rad from the minimum): steps of 1e-5 keep that well inside the tolerance of the quotient
+    expected = _one_sided(solve_tree, planar, direction, step=1e-5)
     assert torch.allclose(jacobian @ direction[0, :2], expected, rtol=1e-6, atol=1e-7)
 
 

@@ -37,7 +37,8 @@ from ..tree.protocol import KinematicModel, PlanarClosedForm, has_closed_forms
 from ..workspace.constants import FingerConstants
 from .dls_settings import DLSSettings
 from .implicit import attach_implicit_gradient, needs_gradient
-from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT, limits_in, model_extent, solve_model
+from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT, limits_in, model_extent
+from .lm_few import solve_model
 from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats, tensor_of
 from .structure import random_inside
 

@@ -11,7 +11,7 @@ from .._checks import check_count, check_tolerance
 
 __all__ = ["DLSSettings"]
 
-_DEFAULT_DAMPING = {"whole_hand": 1.0, "finger": 1e-3}
+_DEFAULT_DAMPING = {"whole_hand": 1.0, "warm": 1e-2, "finger": 1e-3}
 
 
 @dataclass(frozen=True)
@@ -19,10 +19,13 @@ class DLSSettings:
     """Settings of ``solve_dls``; ``DLSSettings.of(**options)`` rejects unknown keys.
 
     Attributes:
-        damping: initial mu, relative to the mean diagonal of J^T J (None: 1 for a whole-hand model, whose
-            mid-range start lies far from the target, where nearly full Gauss-Newton steps would run into
-            the limits and stall there: 1e-3 trapped half of the targets of a 16-joint LEAP-like hand in
-            local minima, 1 six percent; 1e-3 for the paper's finger, whose default start points at the target).
+        damping: initial mu, relative to the mean diagonal of J^T J (None: 1 for a whole-hand model from its
+            default mid-range start or a random restart, which lie far from the target, where nearly full
+            Gauss-Newton steps would run into the limits and stall there: 1e-3 trapped half of the targets of a
+            16-joint LEAP-like hand in local minima, 1 six percent; 1e-2 for a whole-hand model from the caller's
+            ``initial`` (finite throughout), a warm start such as the last frame's answer, which lies near the
+            target: 1 took 5.1 iterations per frame tracking an Inspire-like hand, 1e-2 3.2; 1e-3 for the paper's
+            finger, whose default start points at the target).
         damping_increase: factor on mu after a rejected step (> 1).
         damping_decrease: factor on mu after an accepted step (in (0, 1]).
         damping_min, damping_max: bounds of mu.
@@ -88,11 +91,12 @@ class DLSSettings:
         if self.jacobian not in ("model", "differences"):
             raise ValueError(f"DLSSettings.jacobian must be 'model' or 'differences', got {self.jacobian!r}")
 
-    def initial_damping(self, whole_hand: bool) -> float:
-        """``damping``, or its default for a whole-hand model or the paper's finger."""
+    def initial_damping(self, whole_hand: bool, warm: bool = False) -> float:
+        """``damping``, or its default for a whole-hand model (from the caller's initial guess where ``warm``) or
+        the paper's finger."""
         if self.damping is not None:
             return self.damping
-        return _DEFAULT_DAMPING["whole_hand" if whole_hand else "finger"]
+        return _DEFAULT_DAMPING[("warm" if warm else "whole_hand") if whole_hand else "finger"]
 
     @classmethod
     def of(cls, settings: DLSSettings | None = None, **options: Any) -> DLSSettings:

@@ -34,7 +34,7 @@ from .least_squares_problem import (
     Units,
 )
 
-__all__ = ["FloatTree", "float_tree", "solve_floats", "solve_few"]
+__all__ = ["FloatTree", "float_tree", "solve_few", "solve_floats", "tip_term"]
 
 _cache: weakref.WeakKeyDictionary[KinematicTree, FloatTree] = weakref.WeakKeyDictionary()
 
@@ -358,12 +358,12 @@ def _measure(
 
 def _evaluate(
     tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool, units: int = 1
-) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray | None, tuple[list[bool], np.ndarray]]:
-    """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) the kinematics' curvature term
-    and each unit's tolerance test with its groups' squared distances at ``theta``."""
+) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray | None, tuple[list[bool], np.ndarray], np.ndarray]:
+    """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) the kinematics' curvature term,
+    each unit's tolerance test with its groups' squared distances, and the tips ``(T, 3)`` at ``theta``."""
     tips, jacobian, columns, axes = tree.kinematics(theta)
     cost, gradient, normal, force, met = _measure(terms, tips, jacobian, theta, units)
-    return cost, gradient, normal, tree.curvature(columns, axes, force) if second_order else None, met
+    return cost, gradient, normal, tree.curvature(columns, axes, force) if second_order else None, met, tips
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -448,29 +448,37 @@ def _step(
     return np.minimum(np.maximum(theta + step, lower), upper)
 
 
+def tip_term(goal: np.ndarray, weight: np.ndarray, tolerance: float, unit: np.ndarray | None) -> _Term:
+    """A ``LinkResidual`` on every tip in order as arrays: targets ``goal`` ``(T, 3)``, weights ``(T,)``, the stop
+    ``tolerance`` and each tip's unit ``(T,)`` (C where no joint moves it; None for one unit)."""
+    return _Term(_ALL, None, goal, weight, None, False, None, unit, tolerance)
+
+
+_ALL = np.zeros(0, dtype=np.int64)
+"""``tip_term``'s task: any array (``_measure`` reads the task only as a link term's mark; spread None: every tip)."""
+
+
 def solve_floats(
     tree: FloatTree,
-    terms: Sequence[object],
+    arrays: list[_Term],
     initial: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
     held: np.ndarray,
     settings: LeastSquaresSettings,
-    sample: int = 0,
     units: _Units | None = None,
-    group_units: Sequence[Tensor | None] | None = None,
-) -> tuple[np.ndarray, float, int, list[bool], np.ndarray]:
-    """``solve_least_squares`` of sample ``sample`` of ``terms``: joints ``(D,)``, cost, iterations, whether each
-    of the ``units`` (default: one) converged, and the held joints ``(D,)``; ``group_units``: the unit of each
-    term's groups (``least_squares_problem.group_units``; None for one unit). Each unit has its own damping,
-    acceptance and stopping tests, and its own block of the step (the units share no residual group)."""
+) -> tuple[np.ndarray, float, int, list[bool], np.ndarray, np.ndarray]:
+    """``solve_least_squares`` of one sample of the terms ``arrays`` (``_terms``, ``tip_term``): joints ``(D,)``,
+    cost, iterations, whether each of the ``units`` (default: one) converged, the held joints ``(D,)`` and the
+    tips ``(T, 3)`` at the joints. Each unit has its own damping, acceptance and stopping tests, and its own
+    block of the step (the units share no residual group)."""
     units = units or _Units(1, (slice(None),))
     count = units.count
     joint_scale = settings.damping_scale == "joint"
-    arrays = _terms(terms, sample, tree.tip_frame.shape[0], group_units)
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    cost, gradient, normal, curvature, (met, squares) = _evaluate(tree, arrays, theta, second, count)
+    cost, gradient, normal, curvature, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count)
+    tips: np.ndarray | None = first_tips
     judged = [
         np.zeros(term.weight.shape[0] * (3 if term.per_coordinate else 1), dtype=np.int64)
         if term.unit is None
@@ -519,7 +527,7 @@ def solve_floats(
                         settings.projection_passes,
                         joint_scale,
                     )
-        new_cost, new_gradient, new_normal, new_curvature, (new_met, new_squares) = _evaluate(
+        new_cost, new_gradient, new_normal, new_curvature, (new_met, new_squares), new_tips = _evaluate(
             tree, arrays, candidate, second, count
         )
         change = units.largest(np.abs(candidate - theta))
@@ -530,6 +538,7 @@ def solve_floats(
             accepted = np.array([new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False])
             squares = np.where(accepted[judged_units], new_squares, squares)
         taken = []  # the units whose part of the step is accepted
+        stepping = [unit for unit in range(count) if active[unit]]
         for unit in range(count):
             if not active[unit]:
                 continue
@@ -545,18 +554,21 @@ def solve_floats(
             if tiny_step or flat or stuck:
                 converged[unit], active[unit] = True, False
         if taken and count == 1:
-            theta, gradient, normal, curvature = candidate, new_gradient, new_normal, new_curvature
+            theta, gradient, normal, curvature, tips = candidate, new_gradient, new_normal, new_curvature, new_tips
         elif taken:  # the accepted units' joints and their blocks of the (block diagonal) matrices
             moved = cast(np.ndarray, unit_members[taken].any(0))  # (D,) the accepted units' joints
             pairs = moved[:, None] & moved
             theta, gradient = np.where(moved, candidate, theta), np.where(moved, new_gradient, gradient)
             normal = np.where(pairs, new_normal, normal)
             curvature = None if curvature is None else np.where(pairs, cast(np.ndarray, new_curvature), curvature)
+            # every stepping unit taken: the joints are the candidate's (the others were held), else measured at the end
+            tips = new_tips if len(taken) == len(stepping) else None
         iterations += 1
         if not any(active):
             break
     bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
-    return theta, sum(cost), iterations, converged, bound
+    tips = tree.frames_and_tips(theta)[1] if tips is None else tips
+    return theta, sum(cost), iterations, converged, bound, tips
 
 
 def float_tree(model: KinematicModel) -> FloatTree | None:
@@ -588,8 +600,11 @@ def solve_few(
     always = np.zeros(dof, dtype=bool) if held is None else held.cpu().numpy()
     starts = initial.detach().double().numpy()
     split = _Units.of(units)
+    tips = tree.tip_frame.shape[0]
     outcomes = [
-        solve_floats(tree, terms, starts[i], lower_floats, upper_floats, always, settings, i, split, group_units)
+        solve_floats(
+            tree, _terms(terms, i, tips, group_units), starts[i], lower_floats, upper_floats, always, settings, split
+        )
         for i in range(initial.shape[0])
     ]
     theta = np.array([outcome[0] for outcome in outcomes]).reshape(-1, dof)

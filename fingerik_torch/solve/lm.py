@@ -54,8 +54,9 @@ __all__ = [
     "MODEL_INTERFACE",
     "default_model_initial",
     "limits_in",
+    "check_problem",
     "model_extent",
-    "solve_model",
+    "solve_checked",
 ]
 
 MODEL_INTERFACE = ("dof", "tip_names", "limits", "jacobian", "joints")
@@ -102,14 +103,15 @@ def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
 
 @functools.lru_cache(maxsize=64)
 def core_settings(
-    settings: DLSSettings, dtype: torch.dtype, chunk: int, several_tips: bool = True
+    settings: DLSSettings, dtype: torch.dtype, chunk: int, several_tips: bool = True, warm: bool = False
 ) -> LeastSquaresSettings:
     """The core's settings for ``solve_dls``'s: Gauss-Newton steps (no curvature: the residuals vanish at a
     reachable target), damping on each joint's own scale where a unit moves ``several_tips`` (tips of very
-    different weights; else the mean diagonal: one tip, one weight), no gradient test, and a unit at a minimum
-    when a step changes its cost by rounding (kept per settings: both are frozen)."""
+    different weights; else the mean diagonal: one tip, one weight), the initial damping of a ``warm`` start
+    (the caller's initial guess) or of the default one, no gradient test, and a unit at a minimum when a step
+    changes its cost by rounding (kept per settings: both are frozen)."""
     return LeastSquaresSettings(
-        damping=settings.initial_damping(whole_hand=True),
+        damping=settings.initial_damping(whole_hand=True, warm=warm),
         damping_increase=settings.damping_increase,
         damping_decrease=settings.damping_decrease,
         damping_min=settings.damping_min,
@@ -214,7 +216,11 @@ def _restart(
         if columns.numel() == 0:
             break
         fan = min(fan, restarts - used)
-        capped = capped or replace(core, max_iterations=min(settings.restart_iterations, settings.max_iterations))
+        capped = capped or replace(
+            core,
+            damping=settings.initial_damping(whole_hand=True),  # a random start lies far from the target
+            max_iterations=min(settings.restart_iterations, settings.max_iterations),
+        )
         generator = generator or torch.Generator().manual_seed(settings.seed)
         count = columns.numel()
         replicas = columns.repeat_interleave(fan)
@@ -388,29 +394,42 @@ _FAR = 1e6
 sphere (along the same ray) for the iteration, so that squares never overflow; it is UNREACHABLE either way."""
 
 
-def solve_model(
-    model: KinematicModel,
-    targets: object,
-    weights: object,
-    initial: object,
-    restarts: int,
-    settings: DLSSettings,
-    tolerance: float,
-) -> IKResult:
-    """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``)."""
+def check_problem(
+    model: KinematicModel, targets: object, weights: object, initial: object
+) -> tuple[Structure, Tensor, Tensor, Tensor | None]:
+    """``solve_dls``' checks of a whole-hand problem: the model's ``Structure`` (on the targets' device), the
+    targets ``(..., T, d)``, the weights broadcast to ``(..., T)`` and the initial guess ``(..., D)`` detached in
+    the targets' dtype (None: the default start)."""
     check_model(model)
     structure = structure_of(model)
     targets = _check_targets(model, targets, structure.dim)
     structure = structure.to(targets.device)
     weights = _check_weights(weights, targets)
+    return structure, targets, weights, None if initial is None else _check_initial(model, initial, targets)
+
+
+def solve_checked(
+    model: KinematicModel,
+    structure: Structure,
+    targets: Tensor,
+    weights: Tensor,
+    given: Tensor | None,
+    restarts: int,
+    settings: DLSSettings,
+    tolerance: float,
+) -> IKResult:
+    """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``) of the problem that
+    ``check_problem`` returns, batched on torch."""
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
-    if initial is None:
+    warm = False  # every start the caller's (a row with a non-finite entry gets the default)
+    if given is None:
         start = default_model_initial(model, batch, targets.dtype).to(targets.device)
     else:
-        start = _check_initial(model, initial, targets)
+        start = given
         finite = start.isfinite().all(-1, keepdim=True)
-        if not bool(finite.all()):
+        warm = bool(finite.all())
+        if not warm:
             start = torch.where(finite, start, default_model_initial(model, batch, targets.dtype).to(targets.device))
     with torch.no_grad():
         flat_targets = targets.detach().reshape(count, tips, structure.dim).permute(1, 2, 0)  # (T, d, N)
@@ -431,7 +450,7 @@ def solve_model(
         problem = _Problem(goal, scaled, flat_weights > 0, lower, upper)
         proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-        core = core_settings(settings, targets.dtype, chunk, structure.several_tips)
+        core = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm)
         columns = valid.nonzero()[:, 0]
         if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets

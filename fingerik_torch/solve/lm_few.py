@@ -1,0 +1,377 @@
+"""Whole-hand tip IK (``solve_model``) and its few-target path: up to ``FLOAT_MAX_SAMPLES`` targets of a
+``KinematicTree`` on the CPU on NumPy floats; any other problem goes to ``lm``'s batched layer.
+
+One whole-hand target per call (teleoperation, online retargeting) spends more in the tip-IK layer's small torch
+ops than in the iteration itself. Here the checked targets are converted to NumPy once; the default start, the
+reach proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), the tip distances and the
+statuses run on float64 arrays, and the result's tensors are built once at the end. What does not change per model
+and dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling) is kept while
+the buffers it reads are unchanged. The formulas are ``lm``'s (``lm._beyond_reach``, ``lm._distance``,
+``lm._run``'s per-unit outcome, ``lm.solve_checked``'s statuses) on arrays; the restarts, where a unit needs them,
+and the implicit gradients, where they are needed, are the batched layer's own (``lm._restart``,
+``implicit.attach_least_squares_gradient``). tests/test_hand_ik_paths.py compares the two paths.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass
+from typing import cast
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..result import IKResult
+from ..status import Status
+from ..tree.protocol import KinematicModel
+from ..tree.tree import KinematicTree
+from .dls_settings import DLSSettings
+from .implicit import _traced, attach_least_squares_gradient, needs_gradient
+from .least_squares import DEFAULT_CHUNK_SIZE, FLOAT_MAX_SAMPLES
+from .least_squares_floats import FloatTree, _Units, float_tree, solve_floats, tip_term
+from .least_squares_problem import LeastSquaresSettings, Units
+from .lm import (
+    _FAR,
+    _ROUNDED,
+    NEAR_MINIMUM,
+    _Outcome,
+    _Problem,
+    _restart,
+    check_problem,
+    core_settings,
+    default_model_initial,
+    limits_in,
+    model_extent,
+    solve_checked,
+)
+from .structure import Structure, reach_bounds
+
+__all__ = ["solve_model"]
+
+_cache: weakref.WeakKeyDictionary[KinematicTree, dict[torch.dtype, _Constants]] = weakref.WeakKeyDictionary()
+
+
+@dataclass(frozen=True)
+class _Constants:
+    """A tree's arrays for the few-target path, in one dtype of the targets (float64 numbers).
+
+    Attributes:
+        stamp: the buffers read, with their version counters (``_constants`` rebuilds when one changes).
+        lower, upper: ``(D,)`` ``lm.limits_in`` of the targets' dtype; middle, zero: ``(D,)`` the default start
+            (``lm.default_model_initial``) and that of an invalid target (0 projected onto the limits).
+        centers, reach_limit, far: ``(T, 3)``, ``(T,)`` the reach bounds: a tip's target farther than
+            ``reach_limit`` from its center is proven out of reach, one farther than ``far`` is moved onto the
+            sphere of that radius (``lm._beyond_reach``); extent: ``lm.model_extent``.
+        tip_unit, joint_unit: ``(T,)``, ``(D,)`` the ``Structure``'s units; tip_members, joint_members:
+            ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints.
+        units, group_unit: the core's units (``_Units``) and each tip's unit among them (C' where no joint
+            moves it; None for one unit).
+        scale, bias, column: ``(n,)`` ``model.joints``' q_j = scale_j theta_column_j + bias_j (``full_joint_names``
+            order), in the targets' dtype.
+        parameters: the model's parameters (a gradient reaches them only where some requires grad).
+    """
+
+    stamp: tuple[tuple[Tensor, int], ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    middle: np.ndarray
+    zero: np.ndarray
+    centers: np.ndarray
+    reach_limit: np.ndarray
+    far: np.ndarray
+    extent: float | None
+    tip_unit: np.ndarray
+    joint_unit: np.ndarray
+    tip_members: np.ndarray
+    joint_members: np.ndarray
+    joint_units: int
+    units: _Units
+    group_unit: np.ndarray | None
+    scale: Tensor
+    bias: Tensor
+    column: Tensor
+    parameters: tuple[Tensor, ...]
+
+
+_SOURCES = ("limits", "steps", "step_translations", "tip_offsets", "prismatic", "file_order")
+"""The buffers of a ``KinematicTree`` that ``_Constants`` reads (besides those of ``FloatTree``, fixed per tree)."""
+
+
+def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -> _Constants:
+    """The ``_Constants`` of ``model`` in ``dtype``, kept per model and dtype while its buffers are unchanged."""
+    sources = [getattr(model, name) for name in _SOURCES]
+    kept = _cache.setdefault(model, {})
+    found = kept.get(dtype)
+    if (
+        found is not None
+        and len(found.stamp) == len(sources)
+        and all(
+            value is old and value._version == version
+            for value, (old, version) in zip(sources, found.stamp, strict=True)
+        )
+    ):
+        return found
+    limits = limits_in(model.limits, dtype).double().numpy()
+    lower, upper = np.ascontiguousarray(limits[:, 0]), np.ascontiguousarray(limits[:, 1])
+    middle = default_model_initial(model, (), dtype).double().numpy()
+    bounds = reach_bounds(model)
+    assert bounds is not None  # a KinematicTree exposes its chains
+    centers, reach = (value.double().numpy() for value in bounds)
+    extent = reach + np.linalg.norm(centers, axis=-1)
+    tip_unit, joint_unit = structure.tip_unit.numpy(), structure.joint_unit.numpy()
+    joint_units = int(joint_unit.max()) + 1 if joint_unit.size else 0
+    units = Units.of(joint_unit.tolist(), torch.device("cpu"))
+    with torch.no_grad():
+        scale, bias = (value.to(dtype)[model.file_order] for value in model.coupling())
+    constants = _Constants(
+        stamp=tuple((value, value._version) for value in sources),
+        lower=lower,
+        upper=upper,
+        middle=middle,
+        zero=np.minimum(np.maximum(0.0, lower), upper),
+        centers=centers,
+        reach_limit=reach + 1e-9 * extent + 1e-12,  # the margin: the rounding of the model's numbers
+        far=_FAR * np.maximum(extent, 1e-3),
+        extent=model_extent(model, bounds),
+        tip_unit=tip_unit,
+        joint_unit=joint_unit,
+        tip_members=tip_unit == np.arange(structure.units)[:, None],
+        joint_members=joint_unit == np.arange(structure.units)[:, None],
+        joint_units=joint_units,
+        units=_Units.of(units),
+        group_unit=None if units.count == 1 else np.minimum(tip_unit, units.count),
+        scale=scale,
+        bias=bias,
+        column=model.coupling.column[model.file_order],
+        parameters=tuple(model.parameters()),
+    )
+    kept[dtype] = constants
+    return constants
+
+
+def _distance(difference: np.ndarray) -> np.ndarray:
+    """``(..., T)`` abs(``difference``) ``(..., T, 3)`` over the coordinates without overflow (``lm._distance``)."""
+    scale = np.abs(difference).max(-1, keepdims=True)
+    scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
+    return np.sqrt(np.square(difference / scale).sum(-1)) * scale[..., 0]
+
+
+def _by_unit(values: np.ndarray, members: np.ndarray) -> np.ndarray:
+    """``(N, C)`` the largest of ``values`` ``(N, k)`` >= 0 over each unit's entries ``members`` ``(C, k)``."""
+    return np.where(members, values[:, None, :], 0.0).max(-1, initial=0.0)
+
+
+def solve_model(
+    model: KinematicModel,
+    targets: object,
+    weights: object,
+    initial: object,
+    restarts: int,
+    settings: DLSSettings,
+    tolerance: float,
+) -> IKResult:
+    """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``): ``lm.check_problem``,
+    then the few-target path on NumPy where ``_few_tree`` finds it serves, else ``lm.solve_checked``."""
+    structure, targets, weights, given = check_problem(model, targets, weights, initial)
+    tree = _few_tree(model, structure, settings, targets, weights, given)
+    if tree is None:
+        return solve_checked(model, structure, targets, weights, given, restarts, settings, tolerance)
+    return _solve_few(
+        cast(KinematicTree, model), tree, structure, targets, weights, given, restarts, settings, tolerance
+    )
+
+
+def _few_tree(
+    model: KinematicModel,
+    structure: Structure,
+    settings: DLSSettings,
+    targets: Tensor,
+    weights: Tensor,
+    initial: Tensor | None,
+) -> FloatTree | None:
+    """The ``FloatTree`` of ``model`` where the few-target path serves: at most ``FLOAT_MAX_SAMPLES`` targets on the
+    CPU of a ``KinematicTree`` with some moving joint (``float_tree``: not a learnable coupling), the model's
+    Jacobian, and no ``torch.func`` transform or forward-mode AD on the inputs; else None."""
+    few = targets.numel() <= FLOAT_MAX_SAMPLES * max(1, targets.shape[-2] * targets.shape[-1])
+    if not (few and targets.device.type == "cpu" and settings.jacobian == "model" and structure.moving):
+        return None
+    if any(_traced(value) for value in (targets, weights, initial) if value is not None):
+        return None
+    return float_tree(model)
+
+
+def _solve_few(
+    model: KinematicTree,
+    tree: FloatTree,
+    structure: Structure,
+    targets: Tensor,
+    weights: Tensor,
+    initial: Tensor | None,
+    restarts: int,
+    settings: DLSSettings,
+    tolerance: float,
+) -> IKResult:
+    """``lm.solve_checked`` of checked ``targets`` ``(..., T, 3)`` (at most ``FLOAT_MAX_SAMPLES``, on the CPU, no
+    ``torch.func`` transform), ``weights`` ``(..., T)`` and ``initial`` ``(..., D)`` (or None) on NumPy floats."""
+    constants = _constants(model, structure, targets.dtype)
+    batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
+    count = math.prod(batch)
+    goal = targets.detach().reshape(count, tips, 3).double().numpy()
+    weight = weights.detach().reshape(count, tips).double().numpy()
+    finite = np.isfinite(goal).all(-1)  # (N, T)
+    counted = weight > 0
+    valid = (finite | ~counted).all(-1)  # (N,)
+    warm = False  # every start the caller's (a row with a non-finite entry gets the default)
+    if initial is None:
+        start = np.broadcast_to(constants.middle, (count, dof))
+    else:
+        start = initial.reshape(count, dof).double().numpy()
+        finite_start = np.isfinite(start).all(-1, keepdims=True)
+        warm = bool(finite_start.all())
+        start = np.where(finite_start, start, constants.middle)
+    theta = np.minimum(np.maximum(start, constants.lower), constants.upper)
+    theta = np.where(valid[:, None], theta, constants.zero)
+    goal = np.where(finite[..., None], goal, 0.0)
+    # the reach proof (lm._beyond_reach)
+    offset = goal - constants.centers
+    reach_distance = _distance(offset)
+    beyond = finite & counted & (reach_distance > constants.reach_limit)
+    far = beyond & (reach_distance > constants.far)
+    if far.any():
+        shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
+        goal = constants.centers + offset * shrink[..., None]
+    largest = _by_unit(weight, constants.tip_members)[:, constants.tip_unit]  # (N, T) each tip's unit's largest
+    scaled = np.where(largest > 0, weight / np.where(largest > 0, largest, 1.0), 0.0)
+    proven = _by_unit(beyond * 1.0, constants.tip_members) > 0  # (N, C)
+    chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
+    core = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm)
+    held = np.zeros(dof, dtype=bool)
+    iterations = np.zeros(count, dtype=np.int64)
+    distance = np.full((count, tips), math.inf)
+    rows = np.flatnonzero(valid)
+    converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
+    rounds = targets.dtype != torch.float64  # the joints are returned in the targets' dtype: measured there
+    for row in rows:
+        term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
+        solution = solve_floats(tree, [term], theta[row], constants.lower, constants.upper, held, core, constants.units)
+        theta[row], iterations[row], reached = solution[0], solution[2], solution[5]
+        if rounds:
+            theta[row] = torch.from_numpy(theta[row]).to(targets.dtype).double().numpy()
+            reached = tree.frames_and_tips(theta[row])[1]
+        distance[row] = np.sqrt(np.square(reached - goal[row]).sum(-1))
+        converged[row, : constants.joint_units] = solution[3]
+    unit_error = _by_unit(np.where(counted, distance, 0.0), constants.tip_members)  # (N, C)
+    stalled = converged & (unit_error > tolerance) & valid[:, None]
+    near = max(tolerance, NEAR_MINIMUM * (constants.extent or 0.0))
+    bounded = _by_unit(((theta <= constants.lower) | (theta >= constants.upper)) * 1.0, constants.joint_members) > 0
+    unsolved = (unit_error > tolerance) & ~proven
+    beside = stalled & ~bounded & (unit_error > _ROUNDED * tolerance) & (unit_error <= near)
+    if restarts > 1 and settings.max_iterations and (unsolved & ~beside)[rows].any():
+        cost = np.where(constants.tip_members, (scaled * distance**2)[:, None, :], 0.0).sum(-1)
+        theta[rows], distance[rows], stalled[rows], iterations[rows] = _restarted(
+            model,
+            structure,
+            targets.dtype,
+            (goal, scaled, counted, constants),
+            (theta, distance, cost, unit_error, stalled, bounded, iterations),
+            rows,
+            settings,
+            core,
+            tolerance,
+            restarts,
+            proven,
+            near,
+        )
+    measure = ~valid | far.any(-1)  # invalid targets, moved goals: against the target as given
+    if measure.any():
+        again = np.flatnonzero(measure)
+        measured = np.stack([tree.frames_and_tips(theta[row])[1] for row in again])
+        distance[again] = _distance(measured - targets.detach().reshape(count, tips, 3).double().numpy()[again])
+    tip_error = np.where(finite, distance, math.inf)
+    error = np.where(counted, tip_error, 0.0).max(-1, initial=0.0)
+    error = np.where(valid, error, math.inf)
+    unreachable = proven.any(-1) & valid
+    status = np.full(count, int(Status.NOT_CONVERGED), dtype=np.int8)
+    status[stalled.any(-1)] = Status.LOCAL_MINIMUM
+    status[unreachable] = Status.UNREACHABLE
+    status[error <= tolerance] = Status.SOLVED
+    status[~valid] = Status.INVALID
+    return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
+
+
+def _restarted(
+    model: KinematicTree,
+    structure: Structure,
+    dtype: torch.dtype,
+    problem: tuple[np.ndarray, np.ndarray, np.ndarray, _Constants],
+    first: tuple[np.ndarray, ...],
+    rows: np.ndarray,
+    settings: DLSSettings,
+    core: LeastSquaresSettings,
+    tolerance: float,
+    restarts: int,
+    proven: np.ndarray,
+    near: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``lm._restart`` of the valid targets ``rows`` from the first start's outcome ``first`` (theta, distance, cost,
+    error, stalled, bounded, iterations; samples first): their joints, tip distances, stalled units, iterations."""
+    goal, scaled, counted, constants = problem
+
+    def tensor(values: np.ndarray, kind: torch.dtype = dtype) -> Tensor:  # samples last
+        return torch.from_numpy(np.ascontiguousarray(np.moveaxis(values[rows], 0, -1))).to(kind)
+
+    theta, distance, cost, error, stalled, bounded, iterations = first
+    best = _Outcome(
+        tensor(theta),
+        tensor(distance),
+        tensor(cost),
+        tensor(error),
+        tensor(stalled, torch.bool),
+        tensor(bounded, torch.bool),
+        torch.from_numpy(iterations[rows]).to(torch.int32),
+    )
+    lower = torch.from_numpy(constants.lower).to(dtype)[:, None]
+    upper = torch.from_numpy(constants.upper).to(dtype)[:, None]
+    local = _Problem(tensor(goal), tensor(scaled), tensor(counted, torch.bool), lower, upper)
+    proven_units = tensor(proven, torch.bool)
+    best = _restart(model, local, structure, best, settings, core, tolerance, restarts, proven_units, near)
+    return (
+        best.theta.T.double().numpy(),
+        best.distance.T.double().numpy(),
+        best.stalled.T.numpy(),
+        best.iterations.numpy(),
+    )
+
+
+def _result(
+    model: KinematicTree,
+    constants: _Constants,
+    targets: Tensor,
+    weights: Tensor,
+    theta: np.ndarray,
+    status: np.ndarray,
+    error: np.ndarray,
+    iterations: np.ndarray,
+    tip_error: np.ndarray,
+) -> IKResult:
+    """The ``IKResult`` of the arrays (samples first), in the batch shape and dtype of ``targets``; the implicit
+    gradient attached where the targets or the model's parameters require it."""
+    batch, dtype = targets.shape[:-2], targets.dtype
+    solved = torch.from_numpy(theta).to(dtype).reshape(*batch, theta.shape[-1])
+    codes = torch.from_numpy(status).reshape(batch)
+    grad = torch.is_grad_enabled() and targets.requires_grad
+    if grad or (constants.parameters and needs_gradient(model, targets)):
+        solved = attach_least_squares_gradient(model, solved, targets, weights, codes)
+        joints = model.joints(solved)
+    else:
+        joints = torch.addcmul(constants.bias, constants.scale, solved[..., constants.column])  # as model.joints
+    return IKResult(
+        theta=solved,
+        joints=joints,
+        error=torch.from_numpy(error).to(dtype).reshape(batch),
+        iterations=torch.from_numpy(iterations).to(torch.int32).reshape(batch),
+        status=codes,
+        tip_error=torch.from_numpy(tip_error).to(dtype).reshape(*batch, tip_error.shape[-1]),
+    )
