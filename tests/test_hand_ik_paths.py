@@ -1,12 +1,15 @@
-"""Whole-hand IK of a few targets on the CPU (the least-squares core's NumPy path) against the batched path: the
-same statuses, joints and implicit gradients for reachable targets, targets with joints on their limits and
-unreachable ones, on hands with and without a shared wrist."""
+"""Whole-hand IK of a few targets on the CPU (the few-target path: the tip-IK layer and the least-squares core on
+NumPy) against the batched path: the same statuses, joints and implicit gradients for reachable targets, targets
+with joints on their limits and unreachable ones, on hands with and without a shared wrist; with warm starts,
+weights, far and non-finite targets; and through restarts."""
 
 import pytest
 import torch
 
 from fingerik_torch import Status, load_hand, solve_dls
+from fingerik_torch.solve.dls_settings import DLSSettings
 from fingerik_torch.solve.least_squares import FLOAT_MAX_SAMPLES
+from fingerik_torch.solve.lm import check_problem, solve_checked
 from fingerik_torch.solve.structure import random_inside
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -41,3 +44,53 @@ def test_few_targets_agree_with_the_batched_path(name):
     (batched.theta[:4] * weights).sum().backward()
     torch.testing.assert_close(few_targets.grad, padded.grad[:4], rtol=1e-5, atol=1e-6)
     assert bool((few_targets.grad[few.status == Status.SOLVED] != 0).any())  # the gradient is there
+
+
+def _both_paths(model, targets, weights, initial, restarts, **options):
+    """``solve_dls``' whole-hand result by the few-target path and by the batched layer (``lm.solve_checked``) on
+    the same checked problem."""
+    settings = DLSSettings.of(**options)
+    few = solve_dls(model, targets, weights=weights, initial=initial, restarts=restarts, settings=settings)
+    problem = check_problem(model, targets, weights, initial)
+    batched = solve_checked(model, *problem, restarts, settings, settings.tolerance)
+    return few, batched
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=str)
+@pytest.mark.parametrize("name", ["hand16", "inspire_like"])
+def test_few_targets_with_weights_warm_starts_and_bad_targets_agree_with_the_batched_path(name, dtype):
+    """A warm start (the caller's initial), uneven weights with an ignored NaN tip, a target a billion metres away
+    (moved onto a sphere for the iteration, measured as given) and a non-finite one (INVALID): the few-target path
+    gives the batched layer's statuses, joints, errors and (float64) iterations."""
+    model = load_hand(name).to(dtype)
+    targets = _targets(model, seed=5)
+    lower, upper = model.limits.unbind(-1)
+    initial = random_inside(lower, upper, (4,), torch.Generator().manual_seed(6)).to(targets)
+    weights = torch.ones(4, targets.shape[1], dtype=dtype)
+    weights[:, 0] = 0.0
+    targets[0, 0] = torch.nan  # ignored: weight 0
+    weights[1, -1] = 3.0
+    targets[2, -1] = 1e9
+    targets[3, 1, 2] = torch.inf
+    few, batched = _both_paths(model, targets, weights, initial, 1, tolerance=1e-6 if dtype == torch.float32 else 1e-9)
+    assert few.status.tolist() == batched.status.tolist()
+    assert few.status[2] == Status.UNREACHABLE and few.status[3] == Status.INVALID
+    atol = 1e-6 if dtype == torch.float64 else 1e-3
+    torch.testing.assert_close(few.theta, batched.theta, rtol=0, atol=atol)
+    torch.testing.assert_close(few.tip_error, batched.tip_error, rtol=1e-6, atol=atol * 1e-2)
+    torch.testing.assert_close(few.joints, model.joints(few.theta), rtol=0, atol=0)
+    if dtype == torch.float64:  # the float32 batched loop rounds differently
+        assert few.iterations.tolist() == batched.iterations.tolist()
+
+
+def test_few_targets_restart_as_the_batched_path():
+    """Three iterations a start leave units unsolved: the restarts (the batched layer's, from the few-target
+    path's first start) give the same statuses, joints and iterations as the batched layer's own."""
+    model = load_hand("leap_like")
+    lower, upper = model.limits.unbind(-1)
+    q = random_inside(lower, upper, (3,), torch.Generator().manual_seed(7))
+    few, batched = _both_paths(model, model(q), None, None, 32, max_iterations=3, tolerance=1e-9)
+    assert int(few.iterations.max()) > 3  # restarted
+    assert few.status.tolist() == batched.status.tolist()
+    torch.testing.assert_close(few.theta, batched.theta, rtol=0, atol=1e-9)
+    assert few.iterations.tolist() == batched.iterations.tolist()
