@@ -102,7 +102,7 @@ _SOURCES = ("limits", "steps", "step_translations", "tip_offsets", "prismatic", 
 def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -> _Constants:
     """The ``_Constants`` of ``model`` in ``dtype``, kept per model and dtype while its buffers are unchanged."""
     buffers = model._buffers  # read directly: nn.Module's attribute lookup costs more than the check
-    sources = [buffers[name] for name in _SOURCES]
+    sources = [cast(Tensor, buffers[name]) for name in _SOURCES]
     kept = _cache.setdefault(model, {})
     found = kept.get(dtype)
     if (
