@@ -103,13 +103,20 @@ def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
 
 @functools.lru_cache(maxsize=64)
 def core_settings(
-    settings: DLSSettings, dtype: torch.dtype, chunk: int, several_tips: bool = True, warm: bool = False
+    settings: DLSSettings,
+    dtype: torch.dtype,
+    chunk: int,
+    several_tips: bool = True,
+    warm: bool = False,
+    newton: bool = False,
 ) -> LeastSquaresSettings:
     """The core's settings for ``solve_dls``'s: Gauss-Newton steps (no curvature: the residuals vanish at a
-    reachable target), damping on each joint's own scale where a unit moves ``several_tips`` (tips of very
-    different weights; else the mean diagonal: one tip, one weight), the initial damping of a ``warm`` start
-    (the caller's initial guess) or of the default one, no gradient test, and a unit at a minimum when a step
-    changes its cost by rounding (kept per settings: both are frozen)."""
+    reachable target), or with the kinematics' curvature (``newton``: for a target proven out of reach, whose
+    residual does not vanish at its minimum, where Gauss-Newton converges slowly: the cold unreachable targets of
+    the latency suite took 100 iterations and take 6 to 21), damping on each joint's own scale where a unit
+    moves ``several_tips`` (tips of very different weights; else the mean diagonal: one tip, one weight), the
+    initial damping of a ``warm`` start (the caller's initial guess) or of the default one, no gradient test,
+    and a unit at a minimum when a step changes its cost by rounding (kept per settings: both are frozen)."""
     return LeastSquaresSettings(
         damping=settings.initial_damping(whole_hand=True, warm=warm),
         damping_increase=settings.damping_increase,
@@ -120,7 +127,7 @@ def core_settings(
         cost_tolerance=_ROUNDING * torch.finfo(dtype).eps,
         gradient_tolerance=0.0,
         step_tolerance=settings.step_tolerance,
-        second_order=False,
+        second_order=newton,
         damping_scale="joint" if several_tips else "mean",
         chunk_size=chunk,
         jacobian=settings.jacobian,
@@ -167,6 +174,33 @@ def _run(
     limit = ((theta <= problem.lower) | (theta >= problem.upper)).to(cost.dtype)
     bounded = _by_unit(limit, structure.joint_unit, structure.units, "max") > 0
     return _Outcome(theta, distance, cost, error, stalled, bounded, solution.iterations)
+
+
+def _first_run(
+    model: KinematicModel,
+    problem: _Problem,
+    structure: Structure,
+    starts: Tensor,
+    settings: tuple[LeastSquaresSettings, LeastSquaresSettings],
+    tolerance: float,
+    proven: Tensor,
+) -> _Outcome:
+    """``_run`` from ``starts`` ``(D, N)`` with the core's ``settings`` (Gauss-Newton, Newton): Newton steps for the
+    targets with a tip ``proven`` ``(N,)`` out of reach (``core_settings``), Gauss-Newton for the others."""
+    plain, newton = settings
+    if not bool(proven.any()) or bool(proven.all()):
+        return _run(model, problem, structure, starts, newton if bool(proven.any()) else plain, tolerance)
+    parts = [proven.nonzero()[:, 0], (~proven).nonzero()[:, 0]]
+    runs = [_run(model, problem.columns(part), structure, starts[:, part], core, tolerance)
+            for part, core in zip(parts, (newton, plain), strict=True)]  # fmt: skip
+    merged = {}
+    for name in ("theta", "distance", "cost", "error", "stalled", "bounded", "iterations"):
+        first = getattr(runs[0], name)
+        values = first.new_empty((*first.shape[:-1], proven.shape[0]))
+        for part, run in zip(parts, runs, strict=True):
+            values.index_copy_(-1, part, getattr(run, name))
+        merged[name] = values
+    return _Outcome(**merged)
 
 
 def _tips(model: KinematicModel, theta: Tensor) -> Tensor:
@@ -455,8 +489,9 @@ def solve_checked(
         if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets
             local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
-            outcome = _run(model, local, structure, start, core, tolerance)
             local_proven = proven if every else proven[:, columns]
+            newton = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm, newton=True)
+            outcome = _first_run(model, local, structure, start, (core, newton), tolerance, local_proven.any(0))
             near = max(tolerance, NEAR_MINIMUM * (model_extent(model, bounds) or 0.0))
             outcome = _restart(
                 model, local, structure, outcome, settings, core, tolerance, restarts, local_proven, near

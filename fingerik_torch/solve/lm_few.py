@@ -248,6 +248,7 @@ def _solve_few(
     proven = _by_unit(beyond * 1.0, constants.tip_members) > 0  # (N, C)
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
     core = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm)
+    newton = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm, newton=True)
     held = np.zeros(dof, dtype=bool)
     iterations = np.zeros(count, dtype=np.int64)
     distance = np.full((count, tips), math.inf)
@@ -256,7 +257,10 @@ def _solve_few(
     rounds = targets.dtype != torch.float64  # the joints are returned in the targets' dtype: measured there
     for row in rows:
         term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
-        solution = solve_floats(tree, [term], theta[row], constants.lower, constants.upper, held, core, constants.units)
+        steps = newton if proven[row].any() else core  # as lm._first_run
+        solution = solve_floats(
+            tree, [term], theta[row], constants.lower, constants.upper, held, steps, constants.units
+        )
         theta[row], iterations[row], reached = solution[0], solution[2], solution[5]
         if rounds:
             theta[row] = torch.from_numpy(theta[row]).to(targets.dtype).double().numpy()
