@@ -94,3 +94,23 @@ def test_few_targets_restart_as_the_batched_path():
     assert few.status.tolist() == batched.status.tolist()
     torch.testing.assert_close(few.theta, batched.theta, rtol=0, atol=1e-9)
     assert few.iterations.tolist() == batched.iterations.tolist()
+
+
+@pytest.mark.parametrize("name", ["inspire_like", "shadow_like"])
+def test_a_proven_unreachable_target_stops_at_its_least_squares_minimum(name):
+    """Every tip 1.5 times as far from the root as a pose puts it (out of reach, proven): the iteration ends
+    well before its cap at a stationary point of the weighted residual inside the limits (the gradient vanishes
+    on the joints not held at a limit), on either path."""
+    model = load_hand(name)
+    lower, upper = model.limits.unbind(-1)
+    q = random_inside(lower, upper, (5,), torch.Generator().manual_seed(8))
+    targets = 1.5 * model(q)
+    for result in (solve_dls(model, targets[:1], restarts=1), solve_dls(model, targets, restarts=1)):
+        assert result.status[0] == Status.UNREACHABLE
+        assert int(result.iterations[0]) < 50
+        theta = result.theta[0]
+        residual = model(theta) - targets[0]  # (T, 3)
+        gradient = torch.einsum("tc,tcd->d", residual, model.jacobian(theta))
+        pushed_out = ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
+        scale = float(model.jacobian(theta).abs().amax() * residual.abs().amax())
+        assert float(gradient[~pushed_out].abs().max()) <= 1e-7 * scale  # the rounding of the cost near its minimum
