@@ -553,7 +553,7 @@ def solve_floats(
             damping[unit] = min(max(damping[unit] * factor, floor), settings.damping_max)
             if tiny_step or flat or stuck:
                 converged[unit], active[unit] = True, False
-        if taken and count == 1:
+        if taken and len(taken) == len(stepping):  # every stepping unit's: the candidate (the others were held)
             theta, gradient, normal, curvature, tips = candidate, new_gradient, new_normal, new_curvature, new_tips
         elif taken:  # the accepted units' joints and their blocks of the (block diagonal) matrices
             moved = cast(np.ndarray, unit_members[taken].any(0))  # (D,) the accepted units' joints
@@ -561,8 +561,7 @@ def solve_floats(
             theta, gradient = np.where(moved, candidate, theta), np.where(moved, new_gradient, gradient)
             normal = np.where(pairs, new_normal, normal)
             curvature = None if curvature is None else np.where(pairs, cast(np.ndarray, new_curvature), curvature)
-            # every stepping unit taken: the joints are the candidate's (the others were held), else measured at the end
-            tips = new_tips if len(taken) == len(stepping) else None
+            tips = None  # some units' tips are the candidate's, the others' the old ones: measured at the end
         iterations += 1
         if not any(active):
             break
