@@ -15,7 +15,10 @@ sets the damping or the stall test.
 
 This module is the layer over the core: the checks of the targets, weights and initial guess, the reach
 proof, the restarts (``_restart``: new starts inside the limits for the units a start left unsolved, in
-batched rounds, each unit keeping its best), the statuses and the implicit gradients.
+batched rounds, each unit keeping its best), the statuses and the implicit gradients, batched on torch
+(``solve_checked``); a few targets of a ``KinematicTree`` on the CPU run the same layer on NumPy (``lm_few``).
+A target with a tip proven out of reach iterates with Newton steps (the kinematics' curvature, ``core_settings``):
+its residual does not vanish at the minimum, where Gauss-Newton converges slowly.
 """
 
 from __future__ import annotations
