@@ -15,7 +15,10 @@ sets the damping or the stall test.
 
 This module is the layer over the core: the checks of the targets, weights and initial guess, the reach
 proof, the restarts (``_restart``: new starts inside the limits for the units a start left unsolved, in
-batched rounds, each unit keeping its best), the statuses and the implicit gradients.
+batched rounds, each unit keeping its best), the statuses and the implicit gradients, batched on torch
+(``solve_checked``); a few targets of a ``KinematicTree`` on the CPU run the same layer on NumPy (``lm_few``).
+A target with a tip proven out of reach iterates with Newton steps (the kinematics' curvature, ``core_settings``):
+its residual does not vanish at the minimum, where Gauss-Newton converges slowly.
 """
 
 from __future__ import annotations
@@ -54,8 +57,9 @@ __all__ = [
     "MODEL_INTERFACE",
     "default_model_initial",
     "limits_in",
+    "check_problem",
     "model_extent",
-    "solve_model",
+    "solve_checked",
 ]
 
 MODEL_INTERFACE = ("dof", "tip_names", "limits", "jacobian", "joints")
@@ -102,14 +106,22 @@ def _by_unit(values: Tensor, unit: Tensor, units: int, reduce: str) -> Tensor:
 
 @functools.lru_cache(maxsize=64)
 def core_settings(
-    settings: DLSSettings, dtype: torch.dtype, chunk: int, several_tips: bool = True
+    settings: DLSSettings,
+    dtype: torch.dtype,
+    chunk: int,
+    several_tips: bool = True,
+    warm: bool = False,
+    newton: bool = False,
 ) -> LeastSquaresSettings:
     """The core's settings for ``solve_dls``'s: Gauss-Newton steps (no curvature: the residuals vanish at a
-    reachable target), damping on each joint's own scale where a unit moves ``several_tips`` (tips of very
-    different weights; else the mean diagonal: one tip, one weight), no gradient test, and a unit at a minimum
-    when a step changes its cost by rounding (kept per settings: both are frozen)."""
+    reachable target), or with the kinematics' curvature (``newton``: for a target proven out of reach, whose
+    residual does not vanish at its minimum, where Gauss-Newton converges slowly: the cold unreachable targets of
+    the latency suite took 100 iterations and take 6 to 21), damping on each joint's own scale where a unit
+    moves ``several_tips`` (tips of very different weights; else the mean diagonal: one tip, one weight), the
+    initial damping of a ``warm`` start (the caller's initial guess) or of the default one, no gradient test,
+    and a unit at a minimum when a step changes its cost by rounding (kept per settings: both are frozen)."""
     return LeastSquaresSettings(
-        damping=settings.initial_damping(whole_hand=True),
+        damping=settings.initial_damping(whole_hand=True, warm=warm),
         damping_increase=settings.damping_increase,
         damping_decrease=settings.damping_decrease,
         damping_min=settings.damping_min,
@@ -118,7 +130,7 @@ def core_settings(
         cost_tolerance=_ROUNDING * torch.finfo(dtype).eps,
         gradient_tolerance=0.0,
         step_tolerance=settings.step_tolerance,
-        second_order=False,
+        second_order=newton,
         damping_scale="joint" if several_tips else "mean",
         chunk_size=chunk,
         jacobian=settings.jacobian,
@@ -165,6 +177,33 @@ def _run(
     limit = ((theta <= problem.lower) | (theta >= problem.upper)).to(cost.dtype)
     bounded = _by_unit(limit, structure.joint_unit, structure.units, "max") > 0
     return _Outcome(theta, distance, cost, error, stalled, bounded, solution.iterations)
+
+
+def _first_run(
+    model: KinematicModel,
+    problem: _Problem,
+    structure: Structure,
+    starts: Tensor,
+    settings: tuple[LeastSquaresSettings, LeastSquaresSettings],
+    tolerance: float,
+    proven: Tensor,
+) -> _Outcome:
+    """``_run`` from ``starts`` ``(D, N)`` with the core's ``settings`` (Gauss-Newton, Newton): Newton steps for the
+    targets with a tip ``proven`` ``(N,)`` out of reach (``core_settings``), Gauss-Newton for the others."""
+    plain, newton = settings
+    if not bool(proven.any()) or bool(proven.all()):
+        return _run(model, problem, structure, starts, newton if bool(proven.any()) else plain, tolerance)
+    parts = [proven.nonzero()[:, 0], (~proven).nonzero()[:, 0]]
+    runs = [_run(model, problem.columns(part), structure, starts[:, part], core, tolerance)
+            for part, core in zip(parts, (newton, plain), strict=True)]  # fmt: skip
+    merged = {}
+    for name in ("theta", "distance", "cost", "error", "stalled", "bounded", "iterations"):
+        first = getattr(runs[0], name)
+        values = first.new_empty((*first.shape[:-1], proven.shape[0]))
+        for part, run in zip(parts, runs, strict=True):
+            values.index_copy_(-1, part, getattr(run, name))
+        merged[name] = values
+    return _Outcome(**merged)
 
 
 def _tips(model: KinematicModel, theta: Tensor) -> Tensor:
@@ -214,7 +253,11 @@ def _restart(
         if columns.numel() == 0:
             break
         fan = min(fan, restarts - used)
-        capped = capped or replace(core, max_iterations=min(settings.restart_iterations, settings.max_iterations))
+        capped = capped or replace(
+            core,
+            damping=settings.initial_damping(whole_hand=True),  # a random start lies far from the target
+            max_iterations=min(settings.restart_iterations, settings.max_iterations),
+        )
         generator = generator or torch.Generator().manual_seed(settings.seed)
         count = columns.numel()
         replicas = columns.repeat_interleave(fan)
@@ -388,29 +431,42 @@ _FAR = 1e6
 sphere (along the same ray) for the iteration, so that squares never overflow; it is UNREACHABLE either way."""
 
 
-def solve_model(
-    model: KinematicModel,
-    targets: object,
-    weights: object,
-    initial: object,
-    restarts: int,
-    settings: DLSSettings,
-    tolerance: float,
-) -> IKResult:
-    """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``)."""
+def check_problem(
+    model: KinematicModel, targets: object, weights: object, initial: object
+) -> tuple[Structure, Tensor, Tensor, Tensor | None]:
+    """``solve_dls``' checks of a whole-hand problem: the model's ``Structure`` (on the targets' device), the
+    targets ``(..., T, d)``, the weights broadcast to ``(..., T)`` and the initial guess ``(..., D)`` detached in
+    the targets' dtype (None: the default start)."""
     check_model(model)
     structure = structure_of(model)
     targets = _check_targets(model, targets, structure.dim)
     structure = structure.to(targets.device)
     weights = _check_weights(weights, targets)
+    return structure, targets, weights, None if initial is None else _check_initial(model, initial, targets)
+
+
+def solve_checked(
+    model: KinematicModel,
+    structure: Structure,
+    targets: Tensor,
+    weights: Tensor,
+    given: Tensor | None,
+    restarts: int,
+    settings: DLSSettings,
+    tolerance: float,
+) -> IKResult:
+    """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``) of the problem that
+    ``check_problem`` returns, batched on torch."""
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
-    if initial is None:
+    warm = False  # every start the caller's (a row with a non-finite entry gets the default)
+    if given is None:
         start = default_model_initial(model, batch, targets.dtype).to(targets.device)
     else:
-        start = _check_initial(model, initial, targets)
+        start = given
         finite = start.isfinite().all(-1, keepdim=True)
-        if not bool(finite.all()):
+        warm = bool(finite.all())
+        if not warm:
             start = torch.where(finite, start, default_model_initial(model, batch, targets.dtype).to(targets.device))
     with torch.no_grad():
         flat_targets = targets.detach().reshape(count, tips, structure.dim).permute(1, 2, 0)  # (T, d, N)
@@ -431,13 +487,14 @@ def solve_model(
         problem = _Problem(goal, scaled, flat_weights > 0, lower, upper)
         proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-        core = core_settings(settings, targets.dtype, chunk, structure.several_tips)
+        core = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm)
         columns = valid.nonzero()[:, 0]
         if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets
             local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
-            outcome = _run(model, local, structure, start, core, tolerance)
             local_proven = proven if every else proven[:, columns]
+            newton = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm, newton=True)
+            outcome = _first_run(model, local, structure, start, (core, newton), tolerance, local_proven.any(0))
             near = max(tolerance, NEAR_MINIMUM * (model_extent(model, bounds) or 0.0))
             outcome = _restart(
                 model, local, structure, outcome, settings, core, tolerance, restarts, local_proven, near
