@@ -24,7 +24,8 @@ def _targets(model, seed):
 
 
 @pytest.mark.parametrize("name", ["hand16", "coupled_hand", "svh_like", "shadow_like"])
-def test_few_targets_agree_with_the_batched_path(name):
+def test_few_targets_agree_with_the_batched_path(name, monkeypatch):
+    monkeypatch.setattr("fingerik_torch.solve.least_squares.FLOAT_TAIL_SAMPLES", 0)  # batched to the end
     model = load_hand(name)
     targets = _targets(model, seed=3)
     assert targets.shape[0] <= FLOAT_MAX_SAMPLES

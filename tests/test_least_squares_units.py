@@ -23,9 +23,10 @@ def test_units_follow_the_fingers_and_the_links_a_group_joins():
 
 
 @pytest.mark.parametrize("samples", [3, 40], ids=["floats", "batched"])
-def test_each_unit_converges_as_if_alone(samples):
+def test_each_unit_converges_as_if_alone(samples, monkeypatch):
     """All fingers at once give each finger the joints and the iterations it gets when it is the only one
-    counted (the others' weight 0: met at the start), on both paths."""
+    counted (the others' weight 0: met at the start), on both paths (the batched one to the end)."""
+    monkeypatch.setattr("fingerik_torch.solve.least_squares.FLOAT_TAIL_SAMPLES", 0)
     model = load_hand("hand16")
     lower, upper = model.limits.unbind(-1)
     q = random_inside(lower, upper, (samples,), torch.Generator().manual_seed(2))

@@ -342,6 +342,7 @@ def test_float_path_equals_the_batched_path(hand, monkeypatch):
     a temporal term); the batched loop gives the same whether finished samples leave its working set."""
     from fingerik_torch.solve.least_squares import FLOAT_MAX_SAMPLES, JointResidual, solve_least_squares
 
+    monkeypatch.setattr("fingerik_torch.solve.least_squares.FLOAT_TAIL_SAMPLES", 0)  # batched to the end
     count = FLOAT_MAX_SAMPLES + 3
     _, keypoints = _motion(hand, count, seed=13, spread=1.1)  # past the limits: some joints end on a bound
     keypoints = keypoints + 0.01 * torch.randn(

@@ -37,8 +37,10 @@ never leaves the limits and no joint is merely clipped.
 
 Samples are independent and batched on the first axis, with no per-sample Python (up to
 ``FLOAT_MAX_SAMPLES`` samples on the CPU go through the same iteration on NumPy floats instead,
-``least_squares_floats``, where torch's per-op overhead would dominate). They stream through a working set
-of ``chunk_size`` samples: finished ones leave it and queued ones join it when it falls to half. The one
+``least_squares_floats``, where torch's per-op overhead would dominate, and so do the last
+``FLOAT_TAIL_SAMPLES`` samples of a batch that are still iterating, from where they are, where no restarts
+race). They stream through a working set of ``chunk_size`` samples: finished ones leave it and queued ones
+join it when it falls to half. The one
 host synchronisation per iteration is the test whether any sample is still going (on the CPU, also
 whether a projection pass put a new joint on a bound). A unit stops when every group of weight > 0 of its
 terms with a ``tolerance`` is within it, when a step changes its cost by at most ``cost_tolerance``
@@ -76,10 +78,12 @@ from .spd import solve_spd
 
 if TYPE_CHECKING:
     from ..tree.tree import KinematicTree
+    from .least_squares_floats import FloatTree
 
 __all__ = [
     "DEFAULT_CHUNK_SIZE",
     "FLOAT_MAX_SAMPLES",
+    "FLOAT_TAIL_SAMPLES",
     "JointResidual",
     "LeastSquaresSettings",
     "LeastSquaresSolution",
@@ -100,6 +104,10 @@ COMPACT_MIN_SAMPLES = 64
 FLOAT_MAX_SAMPLES = 4
 """Up to this many samples on the CPU, a ``KinematicTree`` with fixed coupling is solved on NumPy floats
 (``least_squares_floats``): the same iteration without per-op torch overhead."""
+FLOAT_TAIL_SAMPLES = 4
+"""When the batched loop on the CPU is down to this many samples still iterating (and none queued), they go on
+on NumPy floats from where they are (their joints, damping and iterations so far): one float step of a sample
+costs about a fifth of a torch step of a few samples, which is all per-op overhead."""
 DEFAULT_CHUNK_SIZE = {"cpu": 1 << 13, "cuda": 1 << 20}
 """Samples iterated at a time where ``LeastSquaresSettings.chunk_size`` is None, by device type."""
 
@@ -150,7 +158,8 @@ class _Problem:
     tips' units (None for one unit), each term's groups' units, and ``differences``; ``judged_units``: the unit
     of each group of the terms with a tolerance, in order (``_measure``'s squares); ``block_rows``: each
     block's rows (``_block_rows``, None for one unit), read from the model's Jacobian entries where
-    ``entries`` (else from the dense Jacobian), with a zero row appended where ``zero_row``."""
+    ``entries`` (else from the dense Jacobian), with a zero row appended where ``zero_row``; ``floats``: the
+    model's ``FloatTree`` where the float path can finish the last few samples (else None)."""
 
     model: KinematicModel
     geometry: TreeCurvature | None
@@ -162,6 +171,7 @@ class _Problem:
     block_rows: list[_BlockRows] | None
     entries: bool = False
     zero_row: bool = True
+    floats: FloatTree | None = None
 
 
 @dataclass(frozen=True)
@@ -482,6 +492,11 @@ def _step(
     return torch.minimum(torch.maximum(theta + step, lower), upper).T, held.T
 
 
+def _held(theta: Tensor, gradient: Tensor, lower: Tensor, upper: Tensor, always: Tensor) -> Tensor:
+    """``(n, D)`` the joints held at the end: on a bound that the gradient presses against, or held throughout."""
+    return ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0)) | always
+
+
 def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) -> Tensor:
     """``(n, C)`` whether some group of a unit's terms with a tolerance came closer by more than ``tolerance`` of its
     own squared distance (``before``, ``after`` ``(n, G)``): progress, even where the unit's cost barely moved (a
@@ -612,13 +627,14 @@ def solve_least_squares(
         raise ValueError("units need terms whose groups name their links (LinkResidual, JointResidual)")
     tip_unit = None if split.count == 1 and settings.jacobian == "model" else tip_units(model, split)
     groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
-    few = count <= FLOAT_MAX_SAMPLES and initial.device.type == "cpu" and known and settings.jacobian == "model"
-    if few and _plain(initial, lower, upper, *(value for term in terms for value in vars(term).values())):
+    floats = None
+    on_floats = initial.device.type == "cpu" and known and settings.jacobian == "model"
+    if on_floats and _plain(initial, lower, upper, *(value for term in terms for value in vars(term).values())):
         from .least_squares_floats import float_tree, solve_few
 
-        tree = float_tree(model)
-        if tree is not None:
-            return solve_few(tree, terms, initial, lower, upper, held, settings, split, groups)
+        floats = float_tree(model)
+        if floats is not None and count <= FLOAT_MAX_SAMPLES:
+            return solve_few(floats, terms, initial, lower, upper, held, settings, split, groups)
     with torch.no_grad():
         theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
         second = settings.second_order and settings.jacobian == "model" and known
@@ -643,7 +659,7 @@ def solve_least_squares(
             lookup = cast(JacobianEntries, model).jacobian_entries.tolist() if entries else None
             block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup)
         problem = _Problem(
-            model, geometry, split, tip_unit, groups, differences, judged_units, block_rows, entries, zero_row
+            model, geometry, split, tip_unit, groups, differences, judged_units, block_rows, entries, zero_row, floats
         )
         return _run(problem, terms, theta, lower, upper, held, settings, race)
 
@@ -677,7 +693,7 @@ def _run(
     selectable_terms = cast(list[SelectableTerm], terms)  # read only where ``selectable``
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(device.type, DEFAULT_CHUNK_SIZE["cpu"])
     chunk = chunk if selectable else max(count, 1)
-    out_theta, out_gradient = torch.empty_like(theta), torch.empty_like(theta)
+    out_theta, out_held = torch.empty_like(theta), torch.empty_like(theta, dtype=torch.bool)
     out_cost = theta.new_empty(count)
     out_iterations = torch.zeros(count, dtype=torch.int32, device=device)
     out_converged = torch.zeros(count, units.count, dtype=torch.bool, device=device)
@@ -710,10 +726,13 @@ def _run(
         size = work.theta.shape[0]
         refill = queued < count and remaining <= chunk // 2
         compact = selectable and 4 * (size - remaining) >= size and size >= COMPACT_MIN_SAMPLES
-        if remaining < size and (remaining == 0 or refill or compact):
+        tail = selectable and problem.floats is not None and race == 1 and queued == count
+        tail &= remaining <= FLOAT_TAIL_SAMPLES
+        if remaining < size and (remaining == 0 or refill or compact or tail):
             finished = (~going).nonzero()[:, 0]
             places = work.columns[finished]
-            out_theta[places], out_gradient[places] = work.theta[finished], work.gradient[finished]
+            out_theta[places], gradient = work.theta[finished], work.gradient[finished]
+            out_held[places] = _held(out_theta[places], gradient, lower, upper, always)
             out_cost[places] = work.cost[finished].sum(-1)
             out_iterations[places], out_converged[places] = work.iterations[finished], work.converged[finished]
             keep = going.nonzero()[:, 0]
@@ -726,6 +745,16 @@ def _run(
                 break
             work = None
             continue
+        if tail:  # the last few samples go on on floats from where they are (no torch overhead per op)
+            from .least_squares_floats import solve_few
+
+            state = (work.damping, work.active, work.iterations)
+            tree = cast("FloatTree", problem.floats)  # ``tail`` is only where there is one
+            rest = solve_few(tree, local, work.theta, lower, upper, held, settings, units, problem.group_units, state)
+            places = work.columns
+            out_theta[places], out_held[places], out_cost[places] = rest.theta, rest.held, rest.cost
+            out_iterations[places], out_converged[places] = rest.iterations, work.converged | rest.unit_converged
+            break
         if refill:
             continue
         candidate, _ = _step(
@@ -755,9 +784,6 @@ def _run(
         stop = active & (tiny_step | flat | stuck)
         work.converged |= stop
         work.active = active & ~stop
-    at_lower = (out_theta <= lower) & (out_gradient >= 0)
-    at_upper = (out_theta >= upper) & (out_gradient <= 0)
-    out_held = at_lower | at_upper | always
     return LeastSquaresSolution(
         out_theta, out_cost, out_iterations, out_converged.all(-1), out_held, units.joint_unit, out_converged
     )

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import cast
 
 import numpy as np
@@ -459,11 +459,15 @@ def solve_floats(
     sample: int = 0,
     units: _Units | None = None,
     group_units: Sequence[Tensor | None] | None = None,
+    damping: Sequence[float] | None = None,
+    active: Sequence[bool] | None = None,
 ) -> tuple[np.ndarray, float, int, list[bool], np.ndarray]:
     """``solve_least_squares`` of sample ``sample`` of ``terms``: joints ``(D,)``, cost, iterations, whether each
     of the ``units`` (default: one) converged, and the held joints ``(D,)``; ``group_units``: the unit of each
     term's groups (``least_squares_problem.group_units``; None for one unit). Each unit has its own damping,
-    acceptance and stopping tests, and its own block of the step (the units share no residual group)."""
+    acceptance and stopping tests, and its own block of the step (the units share no residual group).
+    ``damping`` and ``active`` (per unit): the state of a sample that the batched loop hands on mid-way (its
+    damping so far, the units still iterating; default: ``settings.damping``, all)."""
     units = units or _Units(1, (slice(None),))
     count = units.count
     joint_scale = settings.damping_scale == "joint"
@@ -479,9 +483,9 @@ def solve_floats(
         if term.tolerance is not None
     ]
     judged_units = np.concatenate(judged) if judged else None  # the unit of each of ``squares``' groups
-    damping = [settings.damping] * count
+    damping = [settings.damping] * count if damping is None else list(damping)
     floor = max(settings.damping_min, 10.0 * np.finfo(np.float64).eps)
-    iterations, converged, active = 0, [False] * count, [True] * count
+    iterations, converged, active = 0, [False] * count, [True] * count if active is None else list(active)
     # with several units (the only case that reads them) each unit's joints are an index array and members is set
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
@@ -580,16 +584,35 @@ def solve_few(
     settings: LeastSquaresSettings,
     units: Units,
     group_units: Sequence[Tensor | None],
+    state: tuple[Tensor, Tensor, Tensor] | None = None,
 ) -> LeastSquaresSolution:
     """``solve_least_squares`` of a few samples ``(N, D)``, one after the other on floats, with ``units`` and each
-    term's groups' units (``least_squares_problem.group_units``, None for one unit)."""
+    term's groups' units (``least_squares_problem.group_units``, None for one unit); ``state``: where the
+    batched loop hands samples on mid-way, their damping and units still iterating ``(N, C)`` and iterations so
+    far ``(N,)`` (the iterations returned count them; a unit not iterating is not converged here)."""
     lower_floats, upper_floats = lower.detach().double().numpy(), upper.detach().double().numpy()
     dof = initial.shape[1]
     always = np.zeros(dof, dtype=bool) if held is None else held.cpu().numpy()
     starts = initial.detach().double().numpy()
     split = _Units.of(units)
+    damping, active, done = (None, None, [0] * initial.shape[0]) if state is None else (
+        state[0].double().tolist(), state[1].tolist(), state[2].tolist()
+    )  # fmt: skip
     outcomes = [
-        solve_floats(tree, terms, starts[i], lower_floats, upper_floats, always, settings, i, split, group_units)
+        solve_floats(
+            tree,
+            terms,
+            starts[i],
+            lower_floats,
+            upper_floats,
+            always,
+            settings if state is None else replace(settings, max_iterations=settings.max_iterations - done[i]),
+            i,
+            split,
+            group_units,
+            None if damping is None else damping[i],
+            None if active is None else active[i],
+        )
         for i in range(initial.shape[0])
     ]
     theta = np.array([outcome[0] for outcome in outcomes]).reshape(-1, dof)
@@ -597,7 +620,7 @@ def solve_few(
     return LeastSquaresSolution(
         torch.from_numpy(theta).to(initial.dtype),
         torch.tensor([outcome[1] for outcome in outcomes], dtype=initial.dtype),
-        torch.tensor([outcome[2] for outcome in outcomes], dtype=torch.int32),
+        torch.tensor([outcome[2] + done[i] for i, outcome in enumerate(outcomes)], dtype=torch.int32),
         converged.all(-1),
         torch.from_numpy(np.array([outcome[4] for outcome in outcomes]).reshape(-1, dof)),
         units.joint_unit,
