@@ -38,10 +38,9 @@ never leaves the limits and no joint is merely clipped.
 Samples are independent and batched on the first axis, with no per-sample Python (up to
 ``FLOAT_MAX_SAMPLES`` samples on the CPU go through the same iteration on NumPy floats instead,
 ``least_squares_floats``, where torch's per-op overhead would dominate, and so do the last
-``FLOAT_TAIL_SAMPLES`` samples of a batch that are still iterating, from where they are, where no restarts
-race). They stream through a working set of ``chunk_size`` samples: finished ones leave it and queued ones
-join it when it falls to half. The one
-host synchronisation per iteration is the test whether any sample is still going (on the CPU, also
+``FLOAT_TAIL_SAMPLES`` samples of a batch that are still iterating, from where they are). They stream through
+a working set of ``chunk_size`` samples: finished ones leave it and queued ones join it when it falls to half.
+The one host synchronisation per iteration is the test whether any sample is still going (on the CPU, also
 whether a projection pass put a new joint on a bound). A unit stops when every group of weight > 0 of its
 terms with a ``tolerance`` is within it, when a step changes its cost by at most ``cost_tolerance``
 relative (lowers it, or raises it by rounding at a minimum), its projected gradient is within
@@ -726,7 +725,7 @@ def _run(
         size = work.theta.shape[0]
         refill = queued < count and remaining <= chunk // 2
         compact = selectable and 4 * (size - remaining) >= size and size >= COMPACT_MIN_SAMPLES
-        tail = selectable and problem.floats is not None and race == 1 and queued == count
+        tail = selectable and problem.floats is not None and queued == count
         tail &= remaining <= FLOAT_TAIL_SAMPLES
         if remaining < size and (remaining == 0 or refill or compact or tail):
             finished = (~going).nonzero()[:, 0]
@@ -750,7 +749,9 @@ def _run(
 
             state = (work.damping, work.active, work.iterations)
             tree = cast("FloatTree", problem.floats)  # ``tail`` is only where there is one
-            rest = solve_few(tree, local, work.theta, lower, upper, held, settings, units, problem.group_units, state)
+            problems = work.columns // race if race > 1 else None
+            groups = problem.group_units
+            rest = solve_few(tree, local, work.theta, lower, upper, held, settings, units, groups, state, problems)
             places = work.columns
             out_theta[places], out_held[places], out_cost[places] = rest.theta, rest.held, rest.cost
             out_iterations[places], out_converged[places] = rest.iterations, work.converged | rest.unit_converged

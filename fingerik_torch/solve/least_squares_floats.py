@@ -461,9 +461,10 @@ def solve_floats(
     group_units: Sequence[Tensor | None] | None = None,
     damping: Sequence[float] | None = None,
     active: Sequence[bool] | None = None,
-) -> tuple[np.ndarray, float, int, list[bool], np.ndarray]:
+) -> tuple[np.ndarray, float, int, list[bool], np.ndarray, list[bool]]:
     """``solve_least_squares`` of sample ``sample`` of ``terms``: joints ``(D,)``, cost, iterations, whether each
-    of the ``units`` (default: one) converged, and the held joints ``(D,)``; ``group_units``: the unit of each
+    of the ``units`` (default: one) converged, the held joints ``(D,)`` and whether each unit's groups in terms
+    with a tolerance are all met; ``group_units``: the unit of each
     term's groups (``least_squares_problem.group_units``; None for one unit). Each unit has its own damping,
     acceptance and stopping tests, and its own block of the step (the units share no residual group).
     ``damping`` and ``active`` (per unit): the state of a sample that the batched loop hands on mid-way (its
@@ -560,7 +561,7 @@ def solve_floats(
         if not any(active):
             break
     bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
-    return theta, sum(cost), iterations, converged, bound
+    return theta, sum(cost), iterations, converged, bound, met
 
 
 def float_tree(model: KinematicModel) -> FloatTree | None:
@@ -585,11 +586,14 @@ def solve_few(
     units: Units,
     group_units: Sequence[Tensor | None],
     state: tuple[Tensor, Tensor, Tensor] | None = None,
+    problems: Tensor | None = None,
 ) -> LeastSquaresSolution:
     """``solve_least_squares`` of a few samples ``(N, D)``, one after the other on floats, with ``units`` and each
     term's groups' units (``least_squares_problem.group_units``, None for one unit); ``state``: where the
     batched loop hands samples on mid-way, their damping and units still iterating ``(N, C)`` and iterations so
-    far ``(N,)`` (the iterations returned count them; a unit not iterating is not converged here)."""
+    far ``(N,)`` (the iterations returned count them; a unit not iterating is not converged here); ``problems``
+    ``(N,)``: samples of one label are starts of one problem (``solve_least_squares``'s ``race``): a unit met in
+    one does not iterate in the later ones."""
     lower_floats, upper_floats = lower.detach().double().numpy(), upper.detach().double().numpy()
     dof = initial.shape[1]
     always = np.zeros(dof, dtype=bool) if held is None else held.cpu().numpy()
@@ -598,8 +602,15 @@ def solve_few(
     damping, active, done = (None, None, [0] * initial.shape[0]) if state is None else (
         state[0].double().tolist(), state[1].tolist(), state[2].tolist()
     )  # fmt: skip
-    outcomes = [
-        solve_floats(
+    labels = None if problems is None else problems.tolist()
+    met: dict[int, list[bool]] = {}  # each problem's units met so far
+    outcomes = []
+    for i in range(initial.shape[0]):
+        going = None if active is None else active[i]
+        if labels is not None:  # the units met in an earlier start of the problem do not iterate
+            own = met.get(labels[i], [False] * units.count)
+            going = [not stop and still for stop, still in zip(own, going or [True] * units.count, strict=True)]
+        outcome = solve_floats(
             tree,
             terms,
             starts[i],
@@ -611,10 +622,11 @@ def solve_few(
             split,
             group_units,
             None if damping is None else damping[i],
-            None if active is None else active[i],
+            going,
         )
-        for i in range(initial.shape[0])
-    ]
+        if labels is not None:
+            met[labels[i]] = [before or now for before, now in zip(own, outcome[5], strict=True)]
+        outcomes.append(outcome)
     theta = np.array([outcome[0] for outcome in outcomes]).reshape(-1, dof)
     converged = torch.tensor([outcome[3] for outcome in outcomes], dtype=torch.bool).reshape(-1, units.count)
     return LeastSquaresSolution(
