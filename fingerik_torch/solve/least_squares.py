@@ -103,10 +103,12 @@ COMPACT_MIN_SAMPLES = 64
 FLOAT_MAX_SAMPLES = 4
 """Up to this many samples on the CPU, a ``KinematicTree`` with fixed coupling is solved on NumPy floats
 (``least_squares_floats``): the same iteration without per-op torch overhead."""
-FLOAT_TAIL_SAMPLES = 4
+FLOAT_TAIL_SAMPLES = 16
 """When the batched loop on the CPU is down to this many samples still iterating (and none queued), they go on
-on NumPy floats from where they are (their joints, damping and iterations so far): one float step of a sample
-costs about a fifth of a torch step of a few samples, which is all per-op overhead."""
+on NumPy floats from where they are (their joints, damping and iterations so far): a torch step of a few samples
+is all per-op overhead, about six float steps of one sample, and on floats each sample stops on its own where
+the batch steps until its slowest (solve_dls at N = 1000 on the hands with a long tail: 16 measured best of 4,
+8, 16 and 32)."""
 DEFAULT_CHUNK_SIZE = {"cpu": 1 << 13, "cuda": 1 << 20}
 """Samples iterated at a time where ``LeastSquaresSettings.chunk_size`` is None, by device type."""
 
