@@ -370,9 +370,16 @@ def _blocks(matrix: Tensor, units: Units) -> list[Tensor]:
     return [matrix[:, joints[:, None, :], joints[None, :, :]].permute(1, 2, 3, 0) for joints in units.blocks]
 
 
-def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evaluation:
-    """The costs, gradient, Gauss-Newton matrix, curvature and tolerance test at ``theta`` (module docstring)."""
+def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: bool = False) -> _Evaluation:
+    """The costs, gradient, Gauss-Newton matrix, curvature and tolerance test at ``theta`` (module docstring);
+    ``shared``: every sample has the first one's joints (a common start), whose links and Jacobian are computed
+    once (without curvature or differences)."""
     units, geometry = problem.units, problem.geometry
+    count = theta.shape[0]
+    if shared and geometry is None and not problem.differences:
+        theta = theta[:1]
+    else:
+        shared = False
     if geometry is not None:
         tree = cast("KinematicTree", problem.model)  # a geometry is a KinematicTree's (``tree_curvature``)
         links, jacobian, columns, axes = geometry.kinematics(tree, theta)
@@ -385,6 +392,10 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
     else:
         links, dense = links_and_jacobian(problem.model, theta)
         jacobian = cast(Tensor, dense)  # asked for: not None
+    if shared:  # the one sample's links and Jacobian for all (a view: no copy)
+        links = links.expand(count, *links.shape[1:])
+        jacobian = jacobian.expand(-1, count) if problem.entries else jacobian.expand(count, *jacobian.shape[1:])
+        theta = theta.expand(count, -1)
     if problem.block_rows is not None:
         if not problem.entries:
             jacobian = jacobian.reshape(theta.shape[0], -1).T  # (L 3 D, N)
@@ -509,17 +520,12 @@ def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) 
 
 @dataclass
 class _Work:
-    """The working set, samples first: joints ``(n, D)``, the evaluation there, per unit ``(n, C)`` the damping,
-    whether it is still iterating and whether it stopped by a test, iterations ``(n,)`` and each sample's
-    place in the batch ``(n,)``."""
+    """The working set, samples first: joints ``(n, D)``, the ``_Evaluation`` there, per unit ``(n, C)`` the damping,
+    whether it is still iterating and whether it stopped by a test, iterations ``(n,)`` and each sample's place in
+    the batch ``(n,)``."""
 
     theta: Tensor
-    cost: Tensor
-    gradient: Tensor
-    normal: list[Tensor]
-    curvature: list[Tensor] | None
-    met: Tensor
-    squares: Tensor
+    at: _Evaluation
     damping: Tensor
     active: Tensor
     converged: Tensor
@@ -527,55 +533,65 @@ class _Work:
     columns: Tensor
 
     def select(self, index: Tensor) -> _Work:
-        def pick(value: Any) -> Any:
-            if isinstance(value, list):  # blocks, samples last
-                return [block.index_select(-1, index) for block in value]
-            return None if value is None else value[index]
-
-        return _Work(**{field.name: pick(getattr(self, field.name)) for field in fields(self)})
+        """The samples ``index`` of the working set."""
+        return _Work(*(_pick(value, index) for value in self._values()))
 
     def cat(self, other: _Work) -> _Work:
-        def join(first: Any, second: Any) -> Any:
-            if isinstance(first, list):  # blocks, samples last
-                return [torch.cat(pair, -1) for pair in zip(first, second, strict=True)]
-            return None if first is None else torch.cat((first, second))
+        """This working set and ``other`` after it."""
+        return _Work(*(_join(first, second) for first, second in zip(self._values(), other._values(), strict=True)))
 
-        return _Work(
-            **{field.name: join(getattr(self, field.name), getattr(other, field.name)) for field in fields(self)}
-        )
+    def _values(self) -> list[Any]:
+        return [getattr(self, field.name) for field in fields(self)]
 
     def take(self, theta: Tensor, evaluation: _Evaluation, accept: Tensor, problem: _Problem) -> None:
         """Move the units ``accept`` ``(n, C)`` to joints ``theta`` ``(n, D)`` and their ``evaluation``."""
-        units = problem.units
+        units, at = problem.units, self.at
         joints = units.spread(accept)
         self.theta = torch.where(joints, theta, self.theta)
-        self.cost = torch.where(accept, evaluation.cost, self.cost)
-        self.met = torch.where(accept, evaluation.met, self.met)
-        self.squares = torch.where(accept.index_select(1, problem.judged_units), evaluation.squares, self.squares)
-        self.gradient = torch.where(joints, evaluation.gradient, self.gradient)
         taken = [accept[:, block_units].T for block_units in units.block_units]  # (k, N) per block
-        pairs = zip(taken, evaluation.normal, self.normal, strict=True)
-        self.normal = [torch.where(a, new, old) for a, new, old in pairs]
-        if self.curvature is not None and evaluation.curvature is not None:
-            pairs = zip(taken, evaluation.curvature, self.curvature, strict=True)
-            self.curvature = [torch.where(a, new, old) for a, new, old in pairs]
+
+        def blocks(new: list[Tensor], old: list[Tensor]) -> list[Tensor]:
+            return [torch.where(a, n, o) for a, n, o in zip(taken, new, old, strict=True)]
+
+        self.at = _Evaluation(
+            torch.where(accept, evaluation.cost, at.cost),
+            torch.where(joints, evaluation.gradient, at.gradient),
+            blocks(evaluation.normal, at.normal),
+            None if at.curvature is None else blocks(cast(list[Tensor], evaluation.curvature), at.curvature),
+            torch.where(accept, evaluation.met, at.met),
+            torch.where(accept.index_select(1, problem.judged_units), evaluation.squares, at.squares),
+        )
+
+
+def _pick(value: Any, index: Tensor) -> Any:
+    """The samples ``index`` of a working set's value (blocks samples last, an ``_Evaluation`` field by field)."""
+    if isinstance(value, _Evaluation):
+        return _Evaluation(*(_pick(getattr(value, field.name), index) for field in fields(value)))
+    if isinstance(value, list):  # blocks, samples last
+        return [block.index_select(-1, index) for block in value]
+    return None if value is None else value[index]
+
+
+def _join(first: Any, second: Any) -> Any:
+    """Two working sets' values one after the other (as ``_pick``)."""
+    if isinstance(first, _Evaluation):
+        return _Evaluation(*(_join(getattr(first, f.name), getattr(second, f.name)) for f in fields(first)))
+    if isinstance(first, list):  # blocks, samples last
+        return [torch.cat(pair, -1) for pair in zip(first, second, strict=True)]
+    return None if first is None else torch.cat((first, second))
 
 
 def _start(
     problem: _Problem, terms: Sequence[Term], theta: Tensor, columns: Tensor, settings: LeastSquaresSettings
 ) -> _Work:
     """The working set of samples ``columns`` from joints ``theta`` ``(n, D)``."""
-    evaluation = _evaluate(problem, terms, theta)
+    shared = theta.shape[0] > 1 and bool((theta == theta[:1]).all())  # solve_dls's default start, for one
+    evaluation = _evaluate(problem, terms, theta, shared)
     count, units = theta.shape[0], problem.units.count
     flags = torch.zeros(count, units, dtype=torch.bool, device=theta.device)
     return _Work(
         theta,
-        evaluation.cost,
-        evaluation.gradient,
-        evaluation.normal,
-        evaluation.curvature,
-        evaluation.met,
-        evaluation.squares,
+        evaluation,
         torch.full((count, units), settings.damping, dtype=theta.dtype, device=theta.device),
         torch.full_like(flags, settings.max_iterations > 0),
         flags,
@@ -712,15 +728,17 @@ def _run(
             work = fresh if work is None else work.cat(fresh)
             local = fresh_terms if work is fresh else [term.select(work.columns) for term in selectable_terms]
         assert work is not None
-        bound = always | ((work.theta <= lower) & (work.gradient > 0)) | ((work.theta >= upper) & (work.gradient < 0))
-        small = units.reduce(torch.where(bound, 0.0, work.gradient).abs(), "max") <= settings.gradient_tolerance
+        bound = (
+            always | ((work.theta <= lower) & (work.at.gradient > 0)) | ((work.theta >= upper) & (work.at.gradient < 0))
+        )
+        small = units.reduce(torch.where(bound, 0.0, work.at.gradient).abs(), "max") <= settings.gradient_tolerance
         work.active &= (work.iterations < settings.max_iterations)[:, None]
-        done = work.active & (small | work.met)
+        done = work.active & (small | work.at.met)
         work.converged |= done
         work.active &= ~done
         if race > 1:  # a unit met in one start of a problem stops in its other starts
             owner = work.columns // race
-            raced.index_add_(0, owner, work.met.to(torch.int32))
+            raced.index_add_(0, owner, work.at.met.to(torch.int32))
             work.active &= raced.index_select(0, owner) == 0
         going = work.active.any(-1)
         remaining = int(going.sum())
@@ -732,9 +750,9 @@ def _run(
         if remaining < size and (remaining == 0 or refill or compact or tail):
             finished = (~going).nonzero()[:, 0]
             places = work.columns[finished]
-            out_theta[places], gradient = work.theta[finished], work.gradient[finished]
+            out_theta[places], gradient = work.theta[finished], work.at.gradient[finished]
             out_held[places] = _held(out_theta[places], gradient, lower, upper, always)
-            out_cost[places] = work.cost[finished].sum(-1)
+            out_cost[places] = work.at.cost[finished].sum(-1)
             out_iterations[places], out_converged[places] = work.iterations[finished], work.converged[finished]
             keep = going.nonzero()[:, 0]
             work = work.select(keep)
@@ -761,9 +779,9 @@ def _run(
         if refill:
             continue
         candidate, _ = _step(
-            work.normal,
-            work.curvature,
-            work.gradient,
+            work.at.normal,
+            work.at.curvature,
+            work.at.gradient,
             work.theta,
             lower,
             upper,
@@ -775,10 +793,10 @@ def _run(
         )
         evaluation = _evaluate(problem, local, candidate)
         active = work.active
-        accept = active & (evaluation.cost < work.cost)
+        accept = active & (evaluation.cost < work.at.cost)
         tiny_step = units.reduce((candidate - work.theta).abs(), "max") <= settings.step_tolerance
-        flat = active & ((work.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.cost)
-        flat &= ~_gained(work.squares, evaluation.squares, settings.cost_tolerance, problem)
+        flat = active & ((work.at.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.at.cost)
+        flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
         stuck = active & ~accept & (work.damping >= settings.damping_max)
         work.take(candidate, evaluation, accept, problem)
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
