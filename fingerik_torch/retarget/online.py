@@ -113,7 +113,7 @@ class FrameProblem:
         link.weight[...] = weight[0]
         for term in temporal:  # the JointResidual toward the previous solution
             term.target[...] = previous
-        theta, cost, iterations, converged, _, _ = solve_floats(
+        theta, cost, iterations, converged, *_ = solve_floats(
             self.tree,
             self.terms,
             previous.astype(np.float64),

@@ -37,9 +37,10 @@ never leaves the limits and no joint is merely clipped.
 
 Samples are independent and batched on the first axis, with no per-sample Python (up to
 ``FLOAT_MAX_SAMPLES`` samples on the CPU go through the same iteration on NumPy floats instead,
-``least_squares_floats``, where torch's per-op overhead would dominate). They stream through a working set
-of ``chunk_size`` samples: finished ones leave it and queued ones join it when it falls to half. The one
-host synchronisation per iteration is the test whether any sample is still going (on the CPU, also
+``least_squares_floats``, where torch's per-op overhead would dominate, and so do the last
+``FLOAT_TAIL_SAMPLES`` samples of a batch that are still iterating, from where they are). They stream through
+a working set of ``chunk_size`` samples: finished ones leave it and queued ones join it when it falls to half.
+The one host synchronisation per iteration is the test whether any sample is still going (on the CPU, also
 whether a projection pass put a new joint on a bound). A unit stops when every group of weight > 0 of its
 terms with a ``tolerance`` is within it, when a step changes its cost by at most ``cost_tolerance``
 relative (lowers it, or raises it by rounding at a minimum), its projected gradient is within
@@ -76,10 +77,12 @@ from .spd import solve_spd
 
 if TYPE_CHECKING:
     from ..tree.tree import KinematicTree
+    from .least_squares_floats import FloatTree
 
 __all__ = [
     "DEFAULT_CHUNK_SIZE",
     "FLOAT_MAX_SAMPLES",
+    "FLOAT_TAIL_SAMPLES",
     "JointResidual",
     "LeastSquaresSettings",
     "LeastSquaresSolution",
@@ -100,6 +103,12 @@ COMPACT_MIN_SAMPLES = 64
 FLOAT_MAX_SAMPLES = 4
 """Up to this many samples on the CPU, a ``KinematicTree`` with fixed coupling is solved on NumPy floats
 (``least_squares_floats``): the same iteration without per-op torch overhead."""
+FLOAT_TAIL_SAMPLES = 16
+"""When the batched loop on the CPU is down to this many samples still iterating (and none queued), they go on
+on NumPy floats from where they are (their joints, damping and iterations so far): a torch step of a few samples
+is all per-op overhead, about six float steps of one sample, and on floats each sample stops on its own where
+the batch steps until its slowest (solve_dls at N = 1000 on the hands with a long tail: 16 measured best of 4,
+8, 16 and 32)."""
 DEFAULT_CHUNK_SIZE = {"cpu": 1 << 13, "cuda": 1 << 20}
 """Samples iterated at a time where ``LeastSquaresSettings.chunk_size`` is None, by device type."""
 
@@ -150,7 +159,8 @@ class _Problem:
     tips' units (None for one unit), each term's groups' units, and ``differences``; ``judged_units``: the unit
     of each group of the terms with a tolerance, in order (``_measure``'s squares); ``block_rows``: each
     block's rows (``_block_rows``, None for one unit), read from the model's Jacobian entries where
-    ``entries`` (else from the dense Jacobian), with a zero row appended where ``zero_row``."""
+    ``entries`` (else from the dense Jacobian), with a zero row appended where ``zero_row``; ``floats``: the
+    model's ``FloatTree`` where the float path can finish the last few samples (else None)."""
 
     model: KinematicModel
     geometry: TreeCurvature | None
@@ -162,6 +172,7 @@ class _Problem:
     block_rows: list[_BlockRows] | None
     entries: bool = False
     zero_row: bool = True
+    floats: FloatTree | None = None
 
 
 @dataclass(frozen=True)
@@ -359,9 +370,16 @@ def _blocks(matrix: Tensor, units: Units) -> list[Tensor]:
     return [matrix[:, joints[:, None, :], joints[None, :, :]].permute(1, 2, 3, 0) for joints in units.blocks]
 
 
-def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evaluation:
-    """The costs, gradient, Gauss-Newton matrix, curvature and tolerance test at ``theta`` (module docstring)."""
+def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: bool = False) -> _Evaluation:
+    """The costs, gradient, Gauss-Newton matrix, curvature and tolerance test at ``theta`` (module docstring);
+    ``shared``: every sample has the first one's joints (a common start), whose links and Jacobian are computed
+    once (without curvature or differences)."""
     units, geometry = problem.units, problem.geometry
+    count = theta.shape[0]
+    if shared and geometry is None and not problem.differences:
+        theta = theta[:1]
+    else:
+        shared = False
     if geometry is not None:
         tree = cast("KinematicTree", problem.model)  # a geometry is a KinematicTree's (``tree_curvature``)
         links, jacobian, columns, axes = geometry.kinematics(tree, theta)
@@ -374,6 +392,10 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor) -> _Evalu
     else:
         links, dense = links_and_jacobian(problem.model, theta)
         jacobian = cast(Tensor, dense)  # asked for: not None
+    if shared:  # the one sample's links and Jacobian for all (a view: no copy)
+        links = links.expand(count, *links.shape[1:])
+        jacobian = jacobian.expand(-1, count) if problem.entries else jacobian.expand(count, *jacobian.shape[1:])
+        theta = theta.expand(count, -1)
     if problem.block_rows is not None:
         if not problem.entries:
             jacobian = jacobian.reshape(theta.shape[0], -1).T  # (L 3 D, N)
@@ -482,6 +504,11 @@ def _step(
     return torch.minimum(torch.maximum(theta + step, lower), upper).T, held.T
 
 
+def _held(theta: Tensor, gradient: Tensor, lower: Tensor, upper: Tensor, always: Tensor) -> Tensor:
+    """``(n, D)`` the joints held at the end: on a bound that the gradient presses against, or held throughout."""
+    return ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0)) | always
+
+
 def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) -> Tensor:
     """``(n, C)`` whether some group of a unit's terms with a tolerance came closer by more than ``tolerance`` of its
     own squared distance (``before``, ``after`` ``(n, G)``): progress, even where the unit's cost barely moved (a
@@ -493,17 +520,12 @@ def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) 
 
 @dataclass
 class _Work:
-    """The working set, samples first: joints ``(n, D)``, the evaluation there, per unit ``(n, C)`` the damping,
-    whether it is still iterating and whether it stopped by a test, iterations ``(n,)`` and each sample's
-    place in the batch ``(n,)``."""
+    """The working set, samples first: joints ``(n, D)``, the ``_Evaluation`` there, per unit ``(n, C)`` the damping,
+    whether it is still iterating and whether it stopped by a test, iterations ``(n,)`` and each sample's place in
+    the batch ``(n,)``."""
 
     theta: Tensor
-    cost: Tensor
-    gradient: Tensor
-    normal: list[Tensor]
-    curvature: list[Tensor] | None
-    met: Tensor
-    squares: Tensor
+    at: _Evaluation
     damping: Tensor
     active: Tensor
     converged: Tensor
@@ -511,55 +533,65 @@ class _Work:
     columns: Tensor
 
     def select(self, index: Tensor) -> _Work:
-        def pick(value: Any) -> Any:
-            if isinstance(value, list):  # blocks, samples last
-                return [block.index_select(-1, index) for block in value]
-            return None if value is None else value[index]
-
-        return _Work(**{field.name: pick(getattr(self, field.name)) for field in fields(self)})
+        """The samples ``index`` of the working set."""
+        return _Work(*(_pick(value, index) for value in self._values()))
 
     def cat(self, other: _Work) -> _Work:
-        def join(first: Any, second: Any) -> Any:
-            if isinstance(first, list):  # blocks, samples last
-                return [torch.cat(pair, -1) for pair in zip(first, second, strict=True)]
-            return None if first is None else torch.cat((first, second))
+        """This working set and ``other`` after it."""
+        return _Work(*(_join(first, second) for first, second in zip(self._values(), other._values(), strict=True)))
 
-        return _Work(
-            **{field.name: join(getattr(self, field.name), getattr(other, field.name)) for field in fields(self)}
-        )
+    def _values(self) -> list[Any]:
+        return [getattr(self, field.name) for field in fields(self)]
 
     def take(self, theta: Tensor, evaluation: _Evaluation, accept: Tensor, problem: _Problem) -> None:
         """Move the units ``accept`` ``(n, C)`` to joints ``theta`` ``(n, D)`` and their ``evaluation``."""
-        units = problem.units
+        units, at = problem.units, self.at
         joints = units.spread(accept)
         self.theta = torch.where(joints, theta, self.theta)
-        self.cost = torch.where(accept, evaluation.cost, self.cost)
-        self.met = torch.where(accept, evaluation.met, self.met)
-        self.squares = torch.where(accept.index_select(1, problem.judged_units), evaluation.squares, self.squares)
-        self.gradient = torch.where(joints, evaluation.gradient, self.gradient)
         taken = [accept[:, block_units].T for block_units in units.block_units]  # (k, N) per block
-        pairs = zip(taken, evaluation.normal, self.normal, strict=True)
-        self.normal = [torch.where(a, new, old) for a, new, old in pairs]
-        if self.curvature is not None and evaluation.curvature is not None:
-            pairs = zip(taken, evaluation.curvature, self.curvature, strict=True)
-            self.curvature = [torch.where(a, new, old) for a, new, old in pairs]
+
+        def blocks(new: list[Tensor], old: list[Tensor]) -> list[Tensor]:
+            return [torch.where(a, n, o) for a, n, o in zip(taken, new, old, strict=True)]
+
+        self.at = _Evaluation(
+            torch.where(accept, evaluation.cost, at.cost),
+            torch.where(joints, evaluation.gradient, at.gradient),
+            blocks(evaluation.normal, at.normal),
+            None if at.curvature is None else blocks(cast(list[Tensor], evaluation.curvature), at.curvature),
+            torch.where(accept, evaluation.met, at.met),
+            torch.where(accept.index_select(1, problem.judged_units), evaluation.squares, at.squares),
+        )
+
+
+def _pick(value: Any, index: Tensor) -> Any:
+    """The samples ``index`` of a working set's value (blocks samples last, an ``_Evaluation`` field by field)."""
+    if isinstance(value, _Evaluation):
+        return _Evaluation(*(_pick(getattr(value, field.name), index) for field in fields(value)))
+    if isinstance(value, list):  # blocks, samples last
+        return [block.index_select(-1, index) for block in value]
+    return None if value is None else value[index]
+
+
+def _join(first: Any, second: Any) -> Any:
+    """Two working sets' values one after the other (as ``_pick``)."""
+    if isinstance(first, _Evaluation):
+        return _Evaluation(*(_join(getattr(first, f.name), getattr(second, f.name)) for f in fields(first)))
+    if isinstance(first, list):  # blocks, samples last
+        return [torch.cat(pair, -1) for pair in zip(first, second, strict=True)]
+    return None if first is None else torch.cat((first, second))
 
 
 def _start(
     problem: _Problem, terms: Sequence[Term], theta: Tensor, columns: Tensor, settings: LeastSquaresSettings
 ) -> _Work:
     """The working set of samples ``columns`` from joints ``theta`` ``(n, D)``."""
-    evaluation = _evaluate(problem, terms, theta)
+    shared = theta.shape[0] > 1 and bool((theta == theta[:1]).all())  # solve_dls's default start, for one
+    evaluation = _evaluate(problem, terms, theta, shared)
     count, units = theta.shape[0], problem.units.count
     flags = torch.zeros(count, units, dtype=torch.bool, device=theta.device)
     return _Work(
         theta,
-        evaluation.cost,
-        evaluation.gradient,
-        evaluation.normal,
-        evaluation.curvature,
-        evaluation.met,
-        evaluation.squares,
+        evaluation,
         torch.full((count, units), settings.damping, dtype=theta.dtype, device=theta.device),
         torch.full_like(flags, settings.max_iterations > 0),
         flags,
@@ -612,13 +644,14 @@ def solve_least_squares(
         raise ValueError("units need terms whose groups name their links (LinkResidual, JointResidual)")
     tip_unit = None if split.count == 1 and settings.jacobian == "model" else tip_units(model, split)
     groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
-    few = count <= FLOAT_MAX_SAMPLES and initial.device.type == "cpu" and known and settings.jacobian == "model"
-    if few and _plain(initial, lower, upper, *(value for term in terms for value in vars(term).values())):
+    floats = None
+    on_floats = initial.device.type == "cpu" and known and settings.jacobian == "model"
+    if on_floats and _plain(initial, lower, upper, *(value for term in terms for value in vars(term).values())):
         from .least_squares_floats import float_tree, solve_few
 
-        tree = float_tree(model)
-        if tree is not None:
-            return solve_few(tree, terms, initial, lower, upper, held, settings, split, groups)
+        floats = float_tree(model)
+        if floats is not None and count <= FLOAT_MAX_SAMPLES:
+            return solve_few(floats, terms, initial, lower, upper, held, settings, split, groups)
     with torch.no_grad():
         theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
         second = settings.second_order and settings.jacobian == "model" and known
@@ -643,7 +676,7 @@ def solve_least_squares(
             lookup = cast(JacobianEntries, model).jacobian_entries.tolist() if entries else None
             block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup)
         problem = _Problem(
-            model, geometry, split, tip_unit, groups, differences, judged_units, block_rows, entries, zero_row
+            model, geometry, split, tip_unit, groups, differences, judged_units, block_rows, entries, zero_row, floats
         )
         return _run(problem, terms, theta, lower, upper, held, settings, race)
 
@@ -677,7 +710,7 @@ def _run(
     selectable_terms = cast(list[SelectableTerm], terms)  # read only where ``selectable``
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(device.type, DEFAULT_CHUNK_SIZE["cpu"])
     chunk = chunk if selectable else max(count, 1)
-    out_theta, out_gradient = torch.empty_like(theta), torch.empty_like(theta)
+    out_theta, out_held = torch.empty_like(theta), torch.empty_like(theta, dtype=torch.bool)
     out_cost = theta.new_empty(count)
     out_iterations = torch.zeros(count, dtype=torch.int32, device=device)
     out_converged = torch.zeros(count, units.count, dtype=torch.bool, device=device)
@@ -695,26 +728,31 @@ def _run(
             work = fresh if work is None else work.cat(fresh)
             local = fresh_terms if work is fresh else [term.select(work.columns) for term in selectable_terms]
         assert work is not None
-        bound = always | ((work.theta <= lower) & (work.gradient > 0)) | ((work.theta >= upper) & (work.gradient < 0))
-        small = units.reduce(torch.where(bound, 0.0, work.gradient).abs(), "max") <= settings.gradient_tolerance
+        bound = (
+            always | ((work.theta <= lower) & (work.at.gradient > 0)) | ((work.theta >= upper) & (work.at.gradient < 0))
+        )
+        small = units.reduce(torch.where(bound, 0.0, work.at.gradient).abs(), "max") <= settings.gradient_tolerance
         work.active &= (work.iterations < settings.max_iterations)[:, None]
-        done = work.active & (small | work.met)
+        done = work.active & (small | work.at.met)
         work.converged |= done
         work.active &= ~done
         if race > 1:  # a unit met in one start of a problem stops in its other starts
             owner = work.columns // race
-            raced.index_add_(0, owner, work.met.to(torch.int32))
+            raced.index_add_(0, owner, work.at.met.to(torch.int32))
             work.active &= raced.index_select(0, owner) == 0
         going = work.active.any(-1)
         remaining = int(going.sum())
         size = work.theta.shape[0]
         refill = queued < count and remaining <= chunk // 2
         compact = selectable and 4 * (size - remaining) >= size and size >= COMPACT_MIN_SAMPLES
-        if remaining < size and (remaining == 0 or refill or compact):
+        tail = selectable and problem.floats is not None and queued == count
+        tail &= remaining <= FLOAT_TAIL_SAMPLES
+        if remaining < size and (remaining == 0 or refill or compact or tail):
             finished = (~going).nonzero()[:, 0]
             places = work.columns[finished]
-            out_theta[places], out_gradient[places] = work.theta[finished], work.gradient[finished]
-            out_cost[places] = work.cost[finished].sum(-1)
+            out_theta[places], gradient = work.theta[finished], work.at.gradient[finished]
+            out_held[places] = _held(out_theta[places], gradient, lower, upper, always)
+            out_cost[places] = work.at.cost[finished].sum(-1)
             out_iterations[places], out_converged[places] = work.iterations[finished], work.converged[finished]
             keep = going.nonzero()[:, 0]
             work = work.select(keep)
@@ -726,12 +764,24 @@ def _run(
                 break
             work = None
             continue
+        if tail:  # the last few samples go on on floats from where they are (no torch overhead per op)
+            from .least_squares_floats import solve_few
+
+            state = (work.damping, work.active, work.iterations)
+            tree = cast("FloatTree", problem.floats)  # ``tail`` is only where there is one
+            problems = work.columns // race if race > 1 else None
+            groups = problem.group_units
+            rest = solve_few(tree, local, work.theta, lower, upper, held, settings, units, groups, state, problems)
+            places = work.columns
+            out_theta[places], out_held[places], out_cost[places] = rest.theta, rest.held, rest.cost
+            out_iterations[places], out_converged[places] = rest.iterations, work.converged | rest.unit_converged
+            break
         if refill:
             continue
         candidate, _ = _step(
-            work.normal,
-            work.curvature,
-            work.gradient,
+            work.at.normal,
+            work.at.curvature,
+            work.at.gradient,
             work.theta,
             lower,
             upper,
@@ -743,10 +793,10 @@ def _run(
         )
         evaluation = _evaluate(problem, local, candidate)
         active = work.active
-        accept = active & (evaluation.cost < work.cost)
+        accept = active & (evaluation.cost < work.at.cost)
         tiny_step = units.reduce((candidate - work.theta).abs(), "max") <= settings.step_tolerance
-        flat = active & ((work.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.cost)
-        flat &= ~_gained(work.squares, evaluation.squares, settings.cost_tolerance, problem)
+        flat = active & ((work.at.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.at.cost)
+        flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
         stuck = active & ~accept & (work.damping >= settings.damping_max)
         work.take(candidate, evaluation, accept, problem)
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
@@ -755,9 +805,6 @@ def _run(
         stop = active & (tiny_step | flat | stuck)
         work.converged |= stop
         work.active = active & ~stop
-    at_lower = (out_theta <= lower) & (out_gradient >= 0)
-    at_upper = (out_theta >= upper) & (out_gradient <= 0)
-    out_held = at_lower | at_upper | always
     return LeastSquaresSolution(
         out_theta, out_cost, out_iterations, out_converged.all(-1), out_held, units.joint_unit, out_converged
     )

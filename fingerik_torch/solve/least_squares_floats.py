@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import cast
 
 import numpy as np
@@ -467,11 +467,15 @@ def solve_floats(
     held: np.ndarray,
     settings: LeastSquaresSettings,
     units: _Units | None = None,
-) -> tuple[np.ndarray, float, int, list[bool], np.ndarray, np.ndarray]:
+    damping: Sequence[float] | None = None,
+    active: Sequence[bool] | None = None,
+) -> tuple[np.ndarray, float, int, list[bool], np.ndarray, np.ndarray, list[bool]]:
     """``solve_least_squares`` of one sample of the terms ``arrays`` (``_terms``, ``tip_term``): joints ``(D,)``,
-    cost, iterations, whether each of the ``units`` (default: one) converged, the held joints ``(D,)`` and the
-    tips ``(T, 3)`` at the joints. Each unit has its own damping, acceptance and stopping tests, and its own
-    block of the step (the units share no residual group)."""
+    cost, iterations, whether each of the ``units`` (default: one) converged, the held joints ``(D,)``, the tips
+    ``(T, 3)`` at the joints and whether each unit's groups in terms with a tolerance are all met. Each unit has
+    its own damping, acceptance and stopping tests, and its own block of the step (the units share no residual
+    group). ``damping`` and ``active`` (per unit): the state of a sample that the batched loop hands on mid-way
+    (its damping so far, the units still iterating; default: ``settings.damping``, all)."""
     units = units or _Units(1, (slice(None),))
     count = units.count
     joint_scale = settings.damping_scale == "joint"
@@ -487,9 +491,9 @@ def solve_floats(
         if term.tolerance is not None
     ]
     judged_units = np.concatenate(judged) if judged else None  # the unit of each of ``squares``' groups
-    damping = [settings.damping] * count
+    damping = [settings.damping] * count if damping is None else list(damping)
     floor = max(settings.damping_min, 10.0 * np.finfo(np.float64).eps)
-    iterations, converged, active = 0, [False] * count, [True] * count
+    iterations, converged, active = 0, [False] * count, [True] * count if active is None else list(active)
     # with several units (the only case that reads them) each unit's joints are an index array and members is set
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
@@ -567,7 +571,7 @@ def solve_floats(
             break
     bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
     tips = tree.frames_and_tips(theta)[1] if tips is None else tips
-    return theta, sum(cost), iterations, converged, bound, tips
+    return theta, sum(cost), iterations, converged, bound, tips, met
 
 
 def float_tree(model: KinematicModel) -> FloatTree | None:
@@ -591,27 +595,53 @@ def solve_few(
     settings: LeastSquaresSettings,
     units: Units,
     group_units: Sequence[Tensor | None],
+    state: tuple[Tensor, Tensor, Tensor] | None = None,
+    problems: Tensor | None = None,
 ) -> LeastSquaresSolution:
     """``solve_least_squares`` of a few samples ``(N, D)``, one after the other on floats, with ``units`` and each
-    term's groups' units (``least_squares_problem.group_units``, None for one unit)."""
+    term's groups' units (``least_squares_problem.group_units``, None for one unit); ``state``: where the
+    batched loop hands samples on mid-way, their damping and units still iterating ``(N, C)`` and iterations so
+    far ``(N,)`` (the iterations returned count them; a unit not iterating is not converged here); ``problems``
+    ``(N,)``: samples of one label are starts of one problem (``solve_least_squares``'s ``race``): a unit met in
+    one does not iterate in the later ones."""
     lower_floats, upper_floats = lower.detach().double().numpy(), upper.detach().double().numpy()
     dof = initial.shape[1]
     always = np.zeros(dof, dtype=bool) if held is None else held.cpu().numpy()
     starts = initial.detach().double().numpy()
     split = _Units.of(units)
     tips = tree.tip_frame.shape[0]
-    outcomes = [
-        solve_floats(
-            tree, _terms(terms, i, tips, group_units), starts[i], lower_floats, upper_floats, always, settings, split
+    damping, active, done = (None, None, [0] * initial.shape[0]) if state is None else (
+        state[0].double().tolist(), state[1].tolist(), state[2].tolist()
+    )  # fmt: skip
+    labels = None if problems is None else problems.tolist()
+    met: dict[int, list[bool]] = {}  # each problem's units met so far
+    outcomes = []
+    for i in range(initial.shape[0]):
+        going = None if active is None else active[i]
+        if labels is not None:  # the units met in an earlier start of the problem do not iterate
+            own = met.get(labels[i], [False] * units.count)
+            going = [not stop and still for stop, still in zip(own, going or [True] * units.count, strict=True)]
+        outcome = solve_floats(
+            tree,
+            _terms(terms, i, tips, group_units),
+            starts[i],
+            lower_floats,
+            upper_floats,
+            always,
+            settings if state is None else replace(settings, max_iterations=settings.max_iterations - done[i]),
+            split,
+            None if damping is None else damping[i],
+            going,
         )
-        for i in range(initial.shape[0])
-    ]
+        if labels is not None:
+            met[labels[i]] = [before or now for before, now in zip(own, outcome[6], strict=True)]
+        outcomes.append(outcome)
     theta = np.array([outcome[0] for outcome in outcomes]).reshape(-1, dof)
     converged = torch.tensor([outcome[3] for outcome in outcomes], dtype=torch.bool).reshape(-1, units.count)
     return LeastSquaresSolution(
         torch.from_numpy(theta).to(initial.dtype),
         torch.tensor([outcome[1] for outcome in outcomes], dtype=initial.dtype),
-        torch.tensor([outcome[2] for outcome in outcomes], dtype=torch.int32),
+        torch.tensor([outcome[2] + done[i] for i, outcome in enumerate(outcomes)], dtype=torch.int32),
         converged.all(-1),
         torch.from_numpy(np.array([outcome[4] for outcome in outcomes]).reshape(-1, dof)),
         units.joint_unit,
