@@ -272,7 +272,8 @@ class HumanHand(nn.Module):
         target[thumb_tip] = tip + gap * offset / torch.linalg.vector_norm(offset)
         weights = torch.zeros(NUM_KEYPOINTS, dtype=angles.dtype)
         weights[thumb_tip] = 1.0
-        result = solve_dls(self.tree, target, weights=weights, initial=angles, restarts=8, seed=0)
+        # the relaxed pose lies far from the pinch: the damping of a cold start, not of a warm one
+        result = solve_dls(self.tree, target, weights=weights, initial=angles, restarts=8, seed=0, damping=1.0)
         angles[:4] = result.theta[:4]
         self._pinch_poses[finger, gap] = angles.detach().clone()
         return angles
