@@ -204,7 +204,8 @@ class VectorObjective(Objective):
         self.register_buffer("task_index", self._link_index(task))
         self.register_buffer("human_origin", human[0])
         self.register_buffer("human_task", human[1])
-        self.register_buffer("group_weight", torch.full((len(task),), 1.0 / len(task), dtype=torch.float64))
+        weight = torch.full((len(task),), 1.0 / len(task), dtype=torch.float64)
+        self.register_buffer("group_weight", weight, persistent=False)  # derived: not in the state dict
 
     def human_vectors(self, human: Array) -> Array:
         """``(N, V, 3)`` the human vectors."""
@@ -213,8 +214,7 @@ class VectorObjective(Objective):
 
     def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
         constants = self._constants(human)
-        target = constants.scaling * (human[:, constants.human_task] - human[:, constants.human_origin])
-        return target, constants.group_weight[None]
+        return constants.scaling * self.human_vectors(human), constants.group_weight[None]
 
     def _residual(self, target: Tensor, weight: Tensor) -> LinkResidual:
         return LinkResidual(self.task_index, self.origin_index, target, weight, self.huber_delta)
@@ -257,7 +257,8 @@ class PositionObjective(Objective):
         self._set_scaling(scaling)
         self.register_buffer("link_index", self._link_index(names))
         self.register_buffer("human_index", human)
-        self.register_buffer("group_weight", torch.full((len(names),), 1.0 / (3 * len(names)), dtype=torch.float64))
+        weight = torch.full((len(names),), 1.0 / (3 * len(names)), dtype=torch.float64)
+        self.register_buffer("group_weight", weight, persistent=False)  # derived: not in the state dict
 
     def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
         constants = self._constants(human)
@@ -361,7 +362,7 @@ class DexPilotObjective(Objective):
         lengths = [eta1] * self.thumb_pairs + [eta2] * (self.pairs - self.thumb_pairs)
         self.register_buffer("projected_length", torch.tensor(lengths, dtype=torch.float64))
         wrist = torch.full((fingers,), float(self.pairs + fingers), dtype=torch.float64)
-        self.register_buffer("wrist_weight", wrist)
+        self.register_buffer("wrist_weight", wrist, persistent=False)  # derived: not in the state dict
 
     def human_vectors(self, human: Array) -> Array:
         """``(N, V, 3)`` the human vectors (pairs first, then the wrist vectors)."""
@@ -388,7 +389,7 @@ class DexPilotObjective(Objective):
     def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
         state = cast(Array, state)  # this objective's state (``state``) is never None
         constants, xp = self._constants(human), _backend(human)
-        vectors = human[:, constants.human_task] - human[:, constants.human_origin]  # (N, V, 3)
+        vectors = self.human_vectors(human)  # (N, V, 3)
         pairs = vectors[:, : self.pairs]
         direction = pairs / (_norm(pairs)[..., None] + _DIRECTION_EPS)
         projected = direction * constants.projected_length[:, None]

@@ -22,8 +22,9 @@ A frame with a non-finite keypoint that the objective reads (a dropped detection
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
 DexPilot does not move on it.
 
-``step`` without a gradient to carry, on the CPU, solves its frame on NumPy arrays (``online``): the
-same terms and iteration as the batched path, without torch's per-op overhead.
+``step`` without a gradient to carry, on the CPU, solves its frame on NumPy arrays (``online``), and so does
+causal ``retarget`` of up to ``FLOAT_MAX_SAMPLES`` sequences, one after the other: the same terms and
+iteration as ``solve_least_squares`` runs for a few samples, without torch's per-op overhead.
 
 Gradients: ``theta`` carries the implicit gradient of the minimum with respect to the keypoints, a
 learnable scaling and learnable coupling parameters. At a minimum the projected gradient of the cost
