@@ -585,7 +585,7 @@ def _start(
     problem: _Problem, terms: Sequence[Term], theta: Tensor, columns: Tensor, settings: LeastSquaresSettings
 ) -> _Work:
     """The working set of samples ``columns`` from joints ``theta`` ``(n, D)``."""
-    shared = theta.shape[0] > 1 and bool((theta == theta[:1]).all())  # solve_dls's default start, for one
+    shared = theta.shape[0] > 1 and bool((theta == theta[:1]).all())  # a common start (solve_dls's default)
     evaluation = _evaluate(problem, terms, theta, shared)
     count, units = theta.shape[0], problem.units.count
     flags = torch.zeros(count, units, dtype=torch.bool, device=theta.device)

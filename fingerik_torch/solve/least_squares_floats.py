@@ -464,9 +464,9 @@ def solve_floats(
 ) -> tuple[np.ndarray, float, int, list[bool], np.ndarray, list[bool]]:
     """``solve_least_squares`` of sample ``sample`` of ``terms``: joints ``(D,)``, cost, iterations, whether each
     of the ``units`` (default: one) converged, the held joints ``(D,)`` and whether each unit's groups in terms
-    with a tolerance are all met; ``group_units``: the unit of each
-    term's groups (``least_squares_problem.group_units``; None for one unit). Each unit has its own damping,
-    acceptance and stopping tests, and its own block of the step (the units share no residual group).
+    with a tolerance are all met; ``group_units``: the unit of each term's groups
+    (``least_squares_problem.group_units``; None for one unit). Each unit has its own damping, acceptance and
+    stopping tests, and its own block of the step (the units share no residual group).
     ``damping`` and ``active`` (per unit): the state of a sample that the batched loop hands on mid-way (its
     damping so far, the units still iterating; default: ``settings.damping``, all)."""
     units = units or _Units(1, (slice(None),))
