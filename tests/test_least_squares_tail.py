@@ -42,3 +42,28 @@ def test_the_float_tail_finishes_as_the_batched_loop(name, monkeypatch):
         assert torch.equal(finished.unit_converged, batched.unit_converged)
         assert torch.equal(finished.held[~reached], batched.held[~reached])  # (at a reached target: a zero gradient)
         assert finished.iterations[reached].tolist() == batched.iterations[reached].tolist()
+
+
+def test_the_float_tail_keeps_the_race_of_restarts(monkeypatch):
+    """Starts of one problem (``race``) handed to the float path one after the other: a finger met in the first
+    does not iterate in the second, which keeps its start and is not converged; the first is the problem's own
+    solution."""
+    model = load_hand("hand16")
+    lower, upper = model.limits.unbind(-1)
+    problems = 5
+    q = random_inside(lower, upper, (problems,), torch.Generator().manual_seed(7))
+    targets = model(q).repeat_interleave(2, 0)  # two starts of each problem
+    tips = torch.arange(len(model.tip_names))
+    weight = torch.ones(2 * problems, tips.numel(), dtype=torch.float64)
+    term = LinkResidual(tips, None, targets, weight, tolerance=1e-9)
+    start = model.limits.mean(-1).expand(2 * problems, -1)
+    settings = LeastSquaresSettings(damping=1.0, second_order=False, max_iterations=60)
+    monkeypatch.setattr("fingerik_torch.solve.least_squares.FLOAT_TAIL_SAMPLES", 2 * problems)
+    raced = solve_least_squares(model, [term], start, lower, upper, settings=settings, race=2)
+    monkeypatch.setattr("fingerik_torch.solve.least_squares.FLOAT_TAIL_SAMPLES", 0)
+    alone = solve_least_squares(model, [term], start, lower, upper, settings=settings)
+    assert bool(alone.unit_converged.all()) and bool((alone.cost < 1e-16).all())
+    torch.testing.assert_close(raced.theta[0::2], alone.theta[0::2], rtol=0, atol=1e-7)
+    assert bool(raced.unit_converged[0::2].all()) and not bool(raced.unit_converged[1::2].any())
+    assert raced.iterations[1::2].tolist() == [0] * problems
+    assert torch.equal(raced.theta[1::2], start[1::2])
