@@ -1,0 +1,138 @@
+"""The paper's planar fingers as a model of the least-squares core: F fingers, F units of two joints.
+
+``PlanarTips(finger, dtype)`` is the ``KinematicModel`` and ``JacobianEntries`` view of a ``PlanarClosedForm``
+(``CoupledFinger``, ``PlanarHand``, a learnable finger) that ``least_squares.solve_least_squares`` iterates:
+D = 2 F joints (theta1, theta2 of each finger in turn, theta3 = lambda theta2), F tips (x, y, 0) in each
+finger's own plane, and the four Jacobian entries of each tip that are not structurally zero, all from the one
+planar formula (eqs 2-3: ``kinematics.tip_and_turned_jacobian`` for a ``PlanarFingers``, else the model's own
+``finger(theta)`` and ``finger.jacobian(theta)``). No joint moves two fingers, so each finger is a unit of
+the core with its own damping, acceptance and stopping.
+
+``solve_planar_core`` runs the core on such a model from given starts with ``solve_dls``'s settings for the
+paper's finger: the fingertip residual of each finger, damped on the mean diagonal of its J^T J, stopped
+within the tolerance or at a least-squares minimum inside the limits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+from .. import kinematics
+from ..finger import PlanarFingers
+from ..tree.protocol import PlanarClosedForm
+from ..workspace.constants import FingerConstants
+from .least_squares import LinkResidual, solve_least_squares
+from .lm import DEFAULT_CHUNK_SIZE, core_settings
+
+if TYPE_CHECKING:
+    from .dls_settings import DLSSettings
+
+__all__ = ["PlanarTips", "solve_planar_core"]
+
+
+class PlanarTips:
+    """A ``PlanarClosedForm``'s F fingers as one model of D = 2 F joints and F tips ``(x, y, 0)`` (module
+    docstring); its geometry in ``dtype``."""
+
+    def __init__(self, finger: PlanarClosedForm, dtype: torch.dtype) -> None:
+        self.finger = finger
+        self.fingers = math.prod(finger.event_shape[:-1])
+        self.dof = 2 * self.fingers
+        self.tip_names = tuple(getattr(finger, "tip_names", [f"tip_{index}" for index in range(self.fingers)]))
+        self.joint_names = tuple(getattr(finger, "joint_names", [f"joint_{index}" for index in range(self.dof)]))
+        self.limits = finger.limits.detach().to(dtype).reshape(self.dof, 2)
+        # (finger, x/y, its theta1/theta2) in the flat (T, 3, D) Jacobian
+        self.jacobian_entries = torch.tensor(
+            [
+                (3 * tip + row) * self.dof + 2 * tip + joint
+                for tip in range(self.fingers)
+                for row in (0, 1)
+                for joint in (0, 1)
+            ],
+            dtype=torch.long,
+            device=self.limits.device,
+        )
+        self._rates_arms: tuple[Tensor, Tensor] | None = None
+        if isinstance(finger, PlanarFingers):
+            constants = FingerConstants.of(finger.lengths, finger.coupling)
+            self._rates_arms = constants.rates.to(dtype), constants.arms.to(dtype)
+
+    def _planar(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """The fingertips ``(N, F, 2)`` and their Jacobians ``(N, F, 2, 2)`` (rows x, y; columns theta1, theta2)
+        at joints ``(N, D)``."""
+        theta = q.reshape(q.shape[0], *self.finger.event_shape)
+        if self._rates_arms is None:
+            tips, jacobian = self.finger(theta), self.finger.jacobian(theta)
+        else:  # J = R M, R the quarter turn: row x of J is -(row y of M), row y is row x of M
+            tips, turned = kinematics.tip_and_turned_jacobian(theta, *self._rates_arms)
+            jacobian = torch.stack((-turned[..., 1, :], turned[..., 0, :]), dim=-2)
+        return tips.reshape(q.shape[0], self.fingers, 2), jacobian.reshape(q.shape[0], self.fingers, 2, 2)
+
+    def tips_and_entries(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """Tips ``(N, F, 3)`` and the Jacobian's entries ``(N, 4 F)`` at ``jacobian_entries`` for joints ``(N, D)``."""
+        tips, jacobian = self._planar(q)
+        return torch.cat((tips, tips.new_zeros(*tips.shape[:-1], 1)), -1), jacobian.reshape(q.shape[0], -1)
+
+    def __call__(self, q: Tensor) -> Tensor:
+        return self.tips_and_entries(q)[0]
+
+    def jacobian(self, q: Tensor) -> Tensor:
+        """``(N, F, 3, D)``: each tip's Jacobian, zero off its own finger's joints and in z."""
+        _, entries = self.tips_and_entries(q)
+        dense = entries.new_zeros(q.shape[0], self.fingers * 3 * self.dof)
+        dense.index_copy_(1, self.jacobian_entries, entries)
+        return dense.view(q.shape[0], self.fingers, 3, self.dof)
+
+    def joints(self, q: Tensor) -> Tensor:
+        return self.finger.joints(q.reshape(*q.shape[:-1], *self.finger.event_shape))
+
+
+def solve_planar_core(
+    finger: PlanarClosedForm,
+    goal: Tensor,
+    start: Tensor,
+    valid: Tensor,
+    settings: DLSSettings,
+    tolerance: float,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The fingertip least squares of each finger by the core from ``start`` inside the limits.
+
+    Args:
+        goal: ``(..., *event_shape)`` finite targets; start: joints of that shape; valid: ``(..., *fingers)``
+            the fingers to solve (the others keep their start, 0 iterations).
+
+    Returns:
+        theta ``(..., *event_shape)``, the fingertip error and, per finger ``(..., *fingers)``, the iterations of
+        its sample and whether it stopped at a minimum (by a test of the core, above the tolerance).
+    """
+    model = PlanarTips(finger, goal.dtype)
+    count = goal.numel() // model.dof
+    flat_goal = goal.reshape(count, model.fingers, 2)
+    target = torch.cat((flat_goal, flat_goal.new_zeros(count, model.fingers, 1)), -1)
+    weight = valid.reshape(count, model.fingers).to(goal.dtype)
+    term = LinkResidual(torch.arange(model.fingers, device=goal.device), None, target, weight, tolerance=tolerance)
+    chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(goal.device.type, DEFAULT_CHUNK_SIZE["cpu"])
+    core = replace(
+        core_settings(settings, goal.dtype, chunk, False), damping=settings.initial_damping(whole_hand=False)
+    )
+    units = torch.arange(model.dof, device=goal.device) // 2
+    lower, upper = model.limits.unbind(-1)
+    solution = solve_least_squares(
+        model, [term], start.reshape(count, model.dof), lower, upper, settings=core, units=units
+    )
+    theta = solution.theta
+    error = torch.linalg.vector_norm(model(theta)[..., :2] - flat_goal, dim=-1)  # (N, F)
+    stalled = solution.unit_converged & (error > tolerance)
+    iterations = torch.where(weight > 0, solution.iterations[:, None], 0).to(torch.int32)
+    shape = valid.shape
+    return (
+        theta.reshape(goal.shape),
+        error.reshape(shape),
+        iterations.reshape(shape),
+        stalled.reshape(shape),
+    )

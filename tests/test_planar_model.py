@@ -1,0 +1,79 @@
+"""The paper's planar fingers as a model of the least-squares core (``solve.planar_model``): its tips and Jacobian
+against the planar formula and autograd, its units, and the core on it against solve_dls's planar loop."""
+
+import math
+
+import pytest
+import torch
+
+from fingerik_torch import INDEX, CoupledFinger, FingerSpec, PlanarHand, Status
+from fingerik_torch.kinematics import fingertip
+from fingerik_torch.solve.dls import DLSSettings, default_initial, solve_dls
+from fingerik_torch.solve.planar_model import PlanarTips, solve_planar_core
+from fingerik_torch.solve.structure import structure_of
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+LIMITED = FingerSpec("limited", INDEX.lengths, INDEX.coupling, limits=((-0.5, 1.2), (0.1, 1.4)))
+
+
+def fingers():
+    return [
+        CoupledFinger(INDEX).double(),
+        CoupledFinger(LIMITED).double(),
+        PlanarHand().double(),
+        CoupledFinger(INDEX, learnable=True).double(),
+    ]
+
+
+@pytest.mark.parametrize("finger", fingers(), ids=["index", "limited", "hand", "learnable"])
+def test_tips_and_jacobian_are_the_planar_formula(finger, generator):
+    model = PlanarTips(finger, torch.float64)
+    q = torch.rand(5, model.dof, generator=generator, dtype=torch.float64) * 2.0 - 1.0
+    tips = model(q)
+    theta = q.reshape(5, *finger.event_shape)
+    expected = fingertip(theta, finger.lengths.detach(), finger.coupling.detach()).reshape(5, -1, 2)
+    torch.testing.assert_close(tips[..., :2], expected, rtol=0, atol=1e-15)
+    assert bool((tips[..., 2] == 0).all())  # each finger in its own plane
+    dense = model.jacobian(q)  # (N, F, 3, D)
+    by_autograd = torch.autograd.functional.jacobian(lambda joints: model(joints[None])[0], q[0])
+    torch.testing.assert_close(dense[0], by_autograd, rtol=0, atol=1e-14)
+    _, entries = model.tips_and_entries(q)
+    torch.testing.assert_close(entries, dense.reshape(5, -1)[:, model.jacobian_entries], rtol=0, atol=0)
+
+
+def test_each_finger_is_a_unit_of_the_core():
+    hand = PlanarHand().double()
+    structure = structure_of(PlanarTips(hand, torch.float64))
+    assert structure.joint_unit.tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert structure.tip_unit.tolist() == [0, 1, 2, 3] and not structure.several_tips
+
+
+@pytest.mark.parametrize("finger", fingers(), ids=["index", "limited", "hand", "learnable"])
+def test_the_core_on_the_planar_model_matches_solve_dls(finger, generator):
+    """From solve_dls's default start, the core reaches the same joints (to rounding) and the same solved and
+    stalled targets as solve_dls's planar loop, on reachable, unreachable and singular targets."""
+    batch = 40
+    theta = (torch.rand(batch, *finger.event_shape, generator=generator, dtype=torch.float64) - 0.3) * 2.0
+    with torch.no_grad():
+        targets = finger(theta)
+    targets[:4] *= torch.tensor([3.0, 0.02, 1.0, 0.0], dtype=torch.float64).reshape(4, *[1] * (targets.dim() - 1))
+    settings = DLSSettings()
+    reference = solve_dls(finger, targets, restarts=1, settings=settings)
+    tolerance = 1e-9  # the default tolerance of a float64 finger of these lengths (result.default_tolerance)
+    assert math.isclose(float(reference.error[reference.solved].max()), 0.0, abs_tol=tolerance)
+    valid = targets.isfinite().all(-1)
+    with torch.no_grad():
+        start = default_initial(finger, targets)
+    theta, error, iterations, stalled = solve_planar_core(finger, targets, start, valid, settings, tolerance)
+    solved = error <= tolerance
+    assert torch.equal(solved, reference.solved)
+    proven = reference.status == Status.UNREACHABLE  # by the workspace's closed form, stalled or not
+    assert torch.equal(stalled[~proven], (reference.status == Status.LOCAL_MINIMUM)[~proven])
+    assert bool(proven[:2].all()) and bool(proven.any())
+    lower, upper = finger.limits.reshape(*finger.event_shape, 2).unbind(-1)
+    assert bool(((theta >= lower) & (theta <= upper)).all())
+    torch.testing.assert_close(theta[solved], reference.theta[solved], rtol=0, atol=1e-7)
+    at_minimum = stalled & (reference.status == Status.LOCAL_MINIMUM)  # the same minimum (not cut off mid-way)
+    torch.testing.assert_close(error[at_minimum], reference.error[at_minimum], rtol=1e-6, atol=1e-12)
+    assert int(iterations.max()) <= settings.max_iterations
