@@ -40,6 +40,10 @@ def test_tips_and_jacobian_are_the_planar_formula(finger, generator):
     torch.testing.assert_close(dense[0], by_autograd, rtol=0, atol=1e-14)
     _, entries = model.tips_and_entries(q)
     torch.testing.assert_close(entries, dense.reshape(5, -1)[:, model.jacobian_entries], rtol=0, atol=0)
+    assert model.joints(q).shape == (5, len(model.full_joint_names))
+    torch.testing.assert_close(model.joints(q), finger.joints(theta).reshape(5, -1), rtol=0, atol=0)
+    frames = model.frames(q)
+    assert frames.shape == (5, len(model.link_names), 4, 4)
 
 
 def test_each_finger_is_a_unit_of_the_core():

@@ -24,7 +24,7 @@ from torch import Tensor
 
 from .. import kinematics
 from ..finger import PlanarFingers
-from ..tree.protocol import PlanarClosedForm
+from ..tree.protocol import JacobianEntries, KinematicModel, PlanarClosedForm, implements
 from ..workspace.constants import FingerConstants
 from .least_squares import LinkResidual, solve_least_squares
 from .lm import DEFAULT_CHUNK_SIZE, core_settings
@@ -35,61 +35,67 @@ if TYPE_CHECKING:
 __all__ = ["PlanarTips", "solve_planar_core"]
 
 
+@implements(KinematicModel, JacobianEntries)
 class PlanarTips:
     """A ``PlanarClosedForm``'s F fingers as one model of D = 2 F joints and F tips ``(x, y, 0)`` (module
-    docstring); its geometry in ``dtype``."""
+    docstring); its geometry in ``dtype``. Joints, links and frames are the finger's, flattened over the fingers."""
 
     def __init__(self, finger: PlanarClosedForm, dtype: torch.dtype) -> None:
         self.finger = finger
         self.fingers = math.prod(finger.event_shape[:-1])
         self.dof = 2 * self.fingers
-        self.tip_names = tuple(getattr(finger, "tip_names", [f"tip_{index}" for index in range(self.fingers)]))
-        self.joint_names = tuple(getattr(finger, "joint_names", [f"joint_{index}" for index in range(self.dof)]))
+        self.joint_names = tuple(finger.joint_names)
+        self.full_joint_names = tuple(finger.full_joint_names)
+        self.tip_names = tuple(finger.tip_names)
+        self.link_names = tuple(finger.link_names)
         self.limits = finger.limits.detach().to(dtype).reshape(self.dof, 2)
         # (finger, x/y, its theta1/theta2) in the flat (T, 3, D) Jacobian
-        self.jacobian_entries = torch.tensor(
-            [
-                (3 * tip + row) * self.dof + 2 * tip + joint
-                for tip in range(self.fingers)
-                for row in (0, 1)
-                for joint in (0, 1)
-            ],
-            dtype=torch.long,
-            device=self.limits.device,
-        )
+        entries = [
+            (3 * tip + row) * self.dof + 2 * tip + joint
+            for tip in range(self.fingers)
+            for row in (0, 1)
+            for joint in (0, 1)
+        ]
+        self.jacobian_entries = torch.tensor(entries, dtype=torch.long, device=self.limits.device)
         self._rates_arms: tuple[Tensor, Tensor] | None = None
         if isinstance(finger, PlanarFingers):
             constants = FingerConstants.of(finger.lengths, finger.coupling)
             self._rates_arms = constants.rates.to(dtype), constants.arms.to(dtype)
 
-    def _planar(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        """The fingertips ``(N, F, 2)`` and their Jacobians ``(N, F, 2, 2)`` (rows x, y; columns theta1, theta2)
-        at joints ``(N, D)``."""
-        theta = q.reshape(q.shape[0], *self.finger.event_shape)
+    def _theta(self, q: Tensor) -> Tensor:
+        return q.reshape(*q.shape[:-1], *self.finger.event_shape)
+
+    def tips_and_entries(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """Tips ``(..., F, 3)`` and the Jacobian's entries ``(..., 4 F)`` at ``jacobian_entries`` for joints
+        ``(..., D)``."""
+        theta = self._theta(q)
         if self._rates_arms is None:
             tips, jacobian = self.finger(theta), self.finger.jacobian(theta)
         else:  # J = R M, R the quarter turn: row x of J is -(row y of M), row y is row x of M
             tips, turned = kinematics.tip_and_turned_jacobian(theta, *self._rates_arms)
             jacobian = torch.stack((-turned[..., 1, :], turned[..., 0, :]), dim=-2)
-        return tips.reshape(q.shape[0], self.fingers, 2), jacobian.reshape(q.shape[0], self.fingers, 2, 2)
-
-    def tips_and_entries(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        """Tips ``(N, F, 3)`` and the Jacobian's entries ``(N, 4 F)`` at ``jacobian_entries`` for joints ``(N, D)``."""
-        tips, jacobian = self._planar(q)
-        return torch.cat((tips, tips.new_zeros(*tips.shape[:-1], 1)), -1), jacobian.reshape(q.shape[0], -1)
+        batch = q.shape[:-1]
+        tips = tips.reshape(*batch, self.fingers, 2)
+        return torch.cat((tips, tips.new_zeros(*batch, self.fingers, 1)), -1), jacobian.reshape(*batch, -1)
 
     def __call__(self, q: Tensor) -> Tensor:
+        """Tips ``(..., F, 3)`` for joints ``(..., D)``."""
         return self.tips_and_entries(q)[0]
 
     def jacobian(self, q: Tensor) -> Tensor:
-        """``(N, F, 3, D)``: each tip's Jacobian, zero off its own finger's joints and in z."""
+        """``(..., F, 3, D)``: each tip's Jacobian, zero off its own finger's joints and in z."""
         _, entries = self.tips_and_entries(q)
-        dense = entries.new_zeros(q.shape[0], self.fingers * 3 * self.dof)
-        dense.index_copy_(1, self.jacobian_entries, entries)
-        return dense.view(q.shape[0], self.fingers, 3, self.dof)
+        dense = entries.new_zeros(*q.shape[:-1], self.fingers * 3 * self.dof)
+        dense.index_copy_(-1, self.jacobian_entries, entries)
+        return dense.view(*q.shape[:-1], self.fingers, 3, self.dof)
 
     def joints(self, q: Tensor) -> Tensor:
-        return self.finger.joints(q.reshape(*q.shape[:-1], *self.finger.event_shape))
+        """``(..., 3 F)``: theta1, theta2 and theta3 = lambda theta2 of each finger in turn (eq. 4)."""
+        return self.finger.joints(self._theta(q)).reshape(*q.shape[:-1], -1)
+
+    def frames(self, q: Tensor) -> Tensor:
+        """The finger's link poses ``(..., L, 4, 4)``."""
+        return self.finger.frames(self._theta(q)).reshape(*q.shape[:-1], -1, 4, 4)
 
 
 def solve_planar_core(
