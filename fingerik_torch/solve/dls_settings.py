@@ -44,7 +44,8 @@ class DLSSettings:
             one that solves the finger, and the round's slowest start sets its time.
         restart_patience: a target (whole-hand: a finger) stops restarting after this many starts in a
             row that did not lower its best residual (an unreachable target that no bound proves so); one
-            proven unreachable is never restarted.
+            proven unreachable is never restarted. The default 32 lets every default start run: a hand whose
+            wrist joins its fingers into one 20-joint problem can fall into one local minimum from most starts.
         chunk_size: whole-hand targets iterated at a time (None: 2^13 on CPU, 2^20 on CUDA); finished
             targets make room for the next ones (``fingerik_torch.solve.lm``).
         jacobian: whole-hand models: ``"model"`` (``model.jacobian``) or ``"differences"`` (grouped
@@ -63,7 +64,7 @@ class DLSSettings:
     seed: int = 0
     restarts: int = 32
     restart_iterations: int = 30
-    restart_patience: int = 16
+    restart_patience: int = 32
     chunk_size: int | None = None
     jacobian: str = "model"
 
