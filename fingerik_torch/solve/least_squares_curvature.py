@@ -123,7 +123,7 @@ class TreeCurvature:
             long([joint for _, joint in pairs]),
             long([p for p, _, _, _ in spread]),
             real([value for _, value, _, _ in spread]),
-            long([[tip * 3 * dof + c * dof + d for c in range(3)] for _, _, tip, d in spread]).reshape(-1, 3),
+            long([tip * 3 * dof + c * dof + d for _, _, tip, d in spread for c in range(3)]).reshape(-1, 3),
             long([i for i, _ in uppers]),
             long([j for _, j in uppers]),
             long([q for q, _, _ in fold]),
