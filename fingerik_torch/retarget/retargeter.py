@@ -12,12 +12,11 @@ axes are independent sequences, solved together.
   frame to both neighbours and each sequence's cost,
   sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
   from the independent frames' joints by damped projected Newton steps on its exact Hessian, block
-  tridiagonal over the frames (``banded``), unit by unit (the joints that no residual group couples, as in
-  the solver: each unit of each sequence is a problem of its own, with its share of the cost): joints on
-  a bound whose descent points outward are held, a step is projected onto the limits and taken where it
-  lowers the unit's cost, the damping grows (on the same Hessian) until it does; a unit stops when a step
-  lowers its cost by at most ``SMOOTHING_TOLERANCE`` relative, or on the solver's tolerances
-  (``LeastSquaresSettings``: projected gradient, step, damping cap), and a sequence when all its units have.
+  tridiagonal over the frames (``banded``): joints on a bound whose descent points outward are held, a
+  step is projected onto the limits and taken where it lowers the sequence's cost, the damping grows
+  (on the same Hessian) until it does; a sequence stops when a step lowers its cost by at most
+  ``SMOOTHING_TOLERANCE`` relative, or on the solver's tolerances (``LeastSquaresSettings``: projected
+  gradient, step, damping cap).
 
 A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
@@ -57,12 +56,10 @@ from ..solve.least_squares import (
     LinkResidual,
     SelectableTerm,
     Term,
-    Units,
     problem_cost,
     solve_least_squares,
 )
 from ..solve.least_squares_curvature import exact_derivatives, tree_curvature
-from ..solve.least_squares_problem import group_units, tip_units
 from ..status import Status
 from ..tree.tree import KinematicTree
 from . import banded
@@ -74,7 +71,7 @@ from .objective import KEYPOINTS, Objective
 __all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
 
 SMOOTHING_TOLERANCE = 1e-5
-"""Offline smoothing stops a unit when a Newton step lowers its cost by at most this fraction (or on the
+"""Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
 solver's own, stricter ``cost_tolerance``, and its other tests); the frames' costs are then near their
 minimum to about this fraction too."""
 TRANSFORMS_REFUSED = (
@@ -443,91 +440,70 @@ class Retargeter(nn.Module):
         self, terms: list[Term], solution: LeastSquaresSolution, start: Tensor, valid: Tensor
     ) -> LeastSquaresSolution:
         """Each sequence's cost (the frames' costs and the temporal term) minimized from the independent frames'
-        ``solution`` by projected damped Newton steps on its block-tridiagonal Hessian (module docstring), unit by
-        unit (``_SequenceUnits``): each unit of each sequence is a problem of its own."""
+        ``solution`` by projected damped Newton steps on its block-tridiagonal Hessian (module docstring)."""
         settings = self.settings
         count, frames = valid.shape
         shape = (count, frames, self.dof)
         theta = solution.theta.view(shape).clone()
         limits = self.limits.to(theta.dtype)
         lower, upper = limits[:, 0], limits[:, 1]
-        parts = _SequenceUnits.of(self.model, terms, solution.unit)
-        units = parts.units
         sequences = torch.arange(count * frames, device=theta.device).view(count, frames)
-        energy = self._unit_energy(terms, parts, theta, start)  # (S, C)
+        energy = self._sequence_cost(terms, theta, start).sum(-1)  # (S,)
         damping = torch.full_like(energy, settings.damping)
         floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
         steps = torch.zeros(count, dtype=torch.int32, device=theta.device)
-        converged = torch.zeros(energy.shape, dtype=torch.bool, device=theta.device)
-        active = torch.ones_like(converged)
+        converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
+        active = torch.ones(count, dtype=torch.bool, device=theta.device)
         held = solution.held.view(shape).clone()
-        tolerance = max(settings.cost_tolerance, SMOOTHING_TOLERANCE)
         for _ in range(settings.max_iterations):
-            going = active.any(-1).nonzero()[:, 0]
+            going = active.nonzero()[:, 0]
             if going.numel() == 0:
                 break
             index = sequences[going].flatten()
             chosen: list[Term] = [cast(SelectableTerm, term).select(index) for term in terms]
-            current, running = theta[going], active[going]
+            current = theta[going]
             gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1), graph=False)
-            hessian = parts.split_matrix(hessian.view(*current.shape, self.dof))
+            hessian = hessian.view(*current.shape, self.dof)
             gradient = gradient.view(current.shape) + self._temporal_gradient(current, start[going])
             bound = self.held | ((current <= lower) & (gradient > 0)) | ((current >= upper) & (gradient < 0))
             held[going] = bound
-            small = units.reduce(torch.where(bound, 0.0, gradient).abs().amax(1), "max") <= settings.gradient_tolerance
-            free = parts.split((~bound).to(theta.dtype))
-            gradient = parts.split(gradient)
+            small = torch.where(bound, 0.0, gradient).abs().amax((1, 2)) <= settings.gradient_tolerance
+            free = (~bound).to(theta.dtype)
             before, mu = energy[going], damping[going]
             accept = torch.zeros_like(small)
             candidate, new_energy = current, before
             while True:  # the Hessian is kept: more damping until the step is taken or mu reaches its cap
-                trying = running & ~accept & ~small & (mu <= settings.damping_max)
+                trying = ~accept & ~small & (mu <= settings.damping_max)
                 if not bool(trying.any()):
                     break
-                system = self._sequence_system(hessian, free, mu.flatten())
-                moved = torch.minimum(torch.maximum(current + parts.join(system.solve(-gradient * free)), lower), upper)
-                moved = torch.where(units.spread(trying)[:, None], moved, current)
-                moved_energy = self._unit_energy(chosen, parts, moved, start[going])
-                better = trying & system.definite.view(trying.shape) & (moved_energy < before)
-                candidate = torch.where(units.spread(better)[:, None], moved, candidate)
+                system = self._sequence_system(hessian, free, mu)
+                moved = torch.minimum(torch.maximum(current + system.solve(-gradient * free), lower), upper)
+                moved_energy = self._sequence_cost(chosen, moved, start[going]).sum(-1)
+                better = trying & system.definite & (moved_energy < before)
+                candidate = torch.where(better[:, None, None], moved, candidate)
                 new_energy = torch.where(better, moved_energy, new_energy)
                 accept |= better
                 mu = torch.where(trying & ~better, mu * settings.damping_increase, mu)
             theta[going] = candidate
             energy[going] = new_energy
+            tolerance = max(settings.cost_tolerance, SMOOTHING_TOLERANCE)
             flat = accept & ((before - new_energy) <= tolerance * before)
-            tiny = accept & (units.reduce((candidate - current).abs().amax(1), "max") <= settings.step_tolerance)
-            damping[going] = torch.where(
-                running, (mu * settings.damping_decrease).clamp(floor, settings.damping_max), mu
-            )
-            steps[going] += (running & ~small).any(-1).to(torch.int32)
+            tiny = accept & ((candidate - current).abs().amax((1, 2)) <= settings.step_tolerance)
+            damping[going] = (mu * settings.damping_decrease).clamp(floor, settings.damping_max)
+            steps[going] += (~small).to(torch.int32)
             done = small | flat | tiny | ~accept  # not accepted: mu reached its cap, a minimum to rounding
-            converged[going] = torch.where(running, done, converged[going])
-            active[going] = running & ~done
+            converged[going] = done
+            active[going] = ~done
         cost = self._sequence_cost(terms, theta, start)
         return LeastSquaresSolution(
             theta.flatten(0, 1),
             cost.flatten(),
             (solution.iterations.view(count, frames) + steps[:, None]).flatten(),
-            converged.all(-1)[:, None].expand(count, frames).flatten(),
+            converged[:, None].expand(count, frames).flatten(),
             held.flatten(0, 1),
             solution.unit,
-            converged[:, None].expand(count, frames, units.count).flatten(0, 1),
+            converged[:, None, None].expand(count, frames, solution.unit_converged.shape[-1]).flatten(0, 1),
         )
-
-    def _unit_energy(self, terms: list[Term], parts: _SequenceUnits, theta: Tensor, start: Tensor) -> Tensor:
-        """``(S, C)`` each unit's share of each sequence's cost at ``theta`` ``(S, F, D)`` (q_{-1} = ``start``
-        ``(S, D)``): its groups' costs and its joints' temporal terms over the frames (groups that no joint moves
-        left out: they are constant)."""
-        flat = theta.flatten(0, 1)
-        links = self.model(flat)
-        cost = flat.new_zeros(flat.shape[0], parts.units.count + 1)  # column C: groups no joint moves
-        for term, unit in zip(terms, parts.groups, strict=True):
-            cost.index_add_(1, unit, term.residual(links, None, flat).group_cost())
-        step = theta - torch.cat((start[:, None], theta[:, :-1]), 1)
-        temporal = self.regularization * step.square().sum(1)  # (S, D)
-        data = cost[:, :-1].view(*theta.shape[:2], -1).sum(1)
-        return data + temporal.new_zeros(data.shape).index_add_(1, parts.units.joint_unit, temporal)
 
     def _sequence_cost(self, terms: list[Term], theta: Tensor, start: Tensor) -> Tensor:
         """``(S, F)`` each frame's cost at ``theta`` ``(S, F, D)`` plus regularization * |q_f - q_{f-1}|^2
@@ -635,52 +611,3 @@ class Retargeter(nn.Module):
         output = self._filter(theta[:, None], self._filtered)[:, 0]
         self._filtered = output if gradient else output.detach()
         return output[0]
-
-
-@dataclass(frozen=True)
-class _SequenceUnits:
-    """The units of the smoothing problem (``least_squares.units_of``: joints that no residual group couples; the
-    temporal term couples a joint only to itself in the neighbouring frames, so a sequence's Hessian is block
-    tridiagonal per unit too) and the maps between a batch's joints ``(S, F, D)`` and its units' ``(S C, F, b)``,
-    b the largest unit, padded with joints that stay 0.
-
-    Attributes:
-        units: the ``Units``.
-        groups: each term's groups' units ``(G,)`` (C: a group no joint moves).
-        table: ``(C, b)`` long, each unit's joints; D pads.
-    """
-
-    units: Units
-    groups: list[Tensor]
-    table: Tensor
-
-    @classmethod
-    def of(cls, model: KinematicTree, terms: Sequence[Term], joint_unit: Tensor) -> _SequenceUnits:
-        units = Units.of(joint_unit.tolist(), joint_unit.device)
-        tips = tip_units(model, units)
-        groups = [group_units(term, units, tips) for term in terms]
-        labels = units.joint_unit.tolist()
-        members = [[joint for joint, unit in enumerate(labels) if unit == label] for label in range(units.count)]
-        width = max(len(joints) for joints in members)
-        table = [joints + [len(labels)] * (width - len(joints)) for joints in members]
-        return cls(units, groups, torch.tensor(table, dtype=torch.long, device=joint_unit.device))
-
-    def split(self, values: Tensor) -> Tensor:
-        """``(S C, F, b)`` each unit's joints of ``values`` ``(S, F, D)`` (0 on the padding)."""
-        padded = torch.cat((values, values.new_zeros(*values.shape[:2], 1)), -1)
-        parts = padded[..., self.table]  # (S, F, C, b)
-        return parts.transpose(1, 2).flatten(0, 1)
-
-    def split_matrix(self, values: Tensor) -> Tensor:
-        """``(S C, F, b, b)`` each unit's block of ``values`` ``(S, F, D, D)`` (0 on the padding)."""
-        padded = torch.nn.functional.pad(values, (0, 1, 0, 1))
-        parts = padded[:, :, self.table[:, :, None], self.table[:, None, :]]  # (S, F, C, b, b)
-        return parts.transpose(1, 2).flatten(0, 1)
-
-    def join(self, parts: Tensor) -> Tensor:
-        """``(S, F, D)`` the joints of the units' ``parts`` ``(S C, F, b)``."""
-        count, frames, width = parts.shape[0] // self.table.shape[0], parts.shape[1], self.table.shape[1]
-        dof = int(self.units.joint_unit.numel())
-        joined = parts.new_zeros(count, frames, dof + 1)
-        joined[..., self.table] = parts.view(count, -1, frames, width).transpose(1, 2)
-        return joined[..., :dof]
