@@ -160,7 +160,8 @@ class _Problem:
     of each group of the terms with a tolerance, in order (``_measure``'s squares); ``block_rows``: each
     block's rows (``_block_rows``, None for one unit), read from the model's Jacobian entries where
     ``entries`` (else from the dense Jacobian), with a zero row appended where ``zero_row``; ``floats``: the
-    model's ``FloatTree`` where the float path can finish the last few samples (else None)."""
+    model's ``FloatTree`` where the float path can finish the last few samples (else None); ``judged``: the
+    units with a tolerance group (``_judged``)."""
 
     model: KinematicModel
     geometry: TreeCurvature | None
@@ -173,6 +174,7 @@ class _Problem:
     entries: bool = False
     zero_row: bool = True
     floats: FloatTree | None = None
+    judged: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -274,6 +276,7 @@ def _measure(
     units: Units | None = None,
     groups: Sequence[Tensor | None] | None = None,
     block_rows: list[_BlockRows] | None = None,
+    judged: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor | list[Tensor], Tensor | None, Tensor, Tensor]:
     """The cost, the gradient g ``(N, D)``, the Gauss-Newton matrix H ``(N, D, D)``, with ``forces`` the weighted
     residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None), whether each unit's
@@ -282,18 +285,20 @@ def _measure(
     test ``(N, 1)``; with them (and ``groups``, each term's groups' units) both are per unit ``(N, C)``. With
     ``block_rows`` (``_block_rows``) ``jacobian`` is the flat link Jacobian samples last ``(S, N)`` that they
     index and H comes as the units' blocks ``(b, b, k, N)``; else ``jacobian`` is ``(N, L, 3, D)`` and H dense
-    ``(N, D, D)``."""
+    ``(N, D, D)``; ``judged``: ``(C + 1,)`` bool, the units with a group in a term with a tolerance (``_judged``;
+    None: computed here)."""
     count, dof = theta.shape
     single = units is None or units.count == 1
     width = 1 if units is None else units.count
     by_blocks = block_rows is not None and units is not None
     cost = theta.new_zeros(count) if single else theta.new_zeros(count, width + 1)  # column C: no joint moves
     unmet = torch.zeros(count, width + 1, dtype=torch.int32, device=theta.device)  # groups not met
-    judged = torch.zeros(width + 1, dtype=torch.bool, device=theta.device)
+    judged = _judged(terms, groups, width, theta.device) if judged is None else judged
     gradient = theta.new_zeros(count, dof)
     normal = None if by_blocks else theta.new_zeros(count, dof, dof)
     diagonal_sum = None  # the joints' own terms (blocks)
-    roots, weighted_rows = [theta.new_zeros(count, 1)], [theta.new_zeros(count, 1)]  # row 0: padding (blocks)
+    padding = theta.new_zeros(1, count)  # row 0 of the blocks' rows (samples last): padding
+    roots, weighted_rows = [padding], [padding]
     force = links.new_zeros(links.shape) if forces else None
     squares = []
     for index, term in enumerate(terms):
@@ -310,10 +315,8 @@ def _measure(
             off = ~(square.sqrt() <= tolerance)
             if group_unit is None:
                 unmet[:, 0] += off.sum(-1, dtype=torch.int32)
-                judged[0] = True
             else:
                 unmet.index_add_(1, group_unit, off.to(torch.int32))
-                judged.index_fill_(0, group_unit, True)
         weight = residual.reweighted()  # (N, G)
         if not isinstance(term, LinkResidual) if by_blocks else residual.jacobian is None:  # the joints themselves
             values, diagonal = residual.values.reshape(count, dof), weight.reshape(count, dof)
@@ -326,8 +329,8 @@ def _measure(
         root = weight.sqrt()[..., None]  # (N, G, 1)
         weighted = (residual.values * root).reshape(count, -1, 1)  # W^1/2 r
         if by_blocks:
-            roots.append(root.expand(residual.values.shape).reshape(count, -1))
-            weighted_rows.append(weighted[..., 0])
+            roots.append(root.expand(residual.values.shape).permute(1, 2, 0).reshape(-1, count))
+            weighted_rows.append(weighted[..., 0].T)
         else:
             # not by blocks: the dense normal, and a term with a Jacobian
             rows = (cast(Tensor, residual.jacobian) * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
@@ -344,9 +347,9 @@ def _measure(
     if not by_blocks:
         return cost, gradient, cast(Tensor, normal), force, met, squared
     assert block_rows is not None and units is not None
-    root_rows = torch.cat(roots, 1).T.contiguous()  # (R + 1, N), samples last
-    residual_rows = torch.cat(weighted_rows, 1).T.contiguous()
-    own_gradient = gradient.T.contiguous()  # (D, N)
+    root_rows = torch.cat(roots)  # (R + 1, N), samples last
+    residual_rows = torch.cat(weighted_rows)
+    own_gradient = theta.new_zeros(dof, count) if diagonal_sum is None else gradient.T.contiguous()  # (D, N)
     blocks = []
     for block_row, joints in zip(block_rows, units.blocks, strict=True):
         shape = (*block_row.task.shape, count)  # (r, b, k, N)
@@ -361,6 +364,17 @@ def _measure(
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
         blocks.append(block)
     return cost, own_gradient.T, blocks, force, met, squared
+
+
+def _judged(terms: Sequence[Term], groups: Sequence[Tensor | None] | None, width: int, device: torch.device) -> Tensor:
+    """``(C + 1,)`` bool: the units (of ``width``, plus the column of no joint) with a group in a term with a
+    ``tolerance`` (``groups``: each term's groups' units, None: one unit)."""
+    judged = torch.zeros(width + 1, dtype=torch.bool, device=device)
+    for index, term in enumerate(terms):
+        if getattr(term, "tolerance", None) is not None:
+            group_unit = None if groups is None else groups[index]
+            judged[0 if group_unit is None else group_unit] = True
+    return judged
 
 
 def _blocks(matrix: Tensor, units: Units) -> list[Tensor]:
@@ -402,7 +416,15 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: b
         if problem.zero_row:
             jacobian = torch.cat((jacobian, jacobian.new_zeros(1, theta.shape[0])))
     cost, gradient, normal, force, met, squares = _measure(
-        terms, links, jacobian, theta, geometry is not None, units, problem.group_units, problem.block_rows
+        terms,
+        links,
+        jacobian,
+        theta,
+        geometry is not None,
+        units,
+        problem.group_units,
+        problem.block_rows,
+        problem.judged,
     )
     blocks = _blocks(normal, units) if isinstance(normal, Tensor) else normal
     curvature = None if geometry is None else _blocks(geometry.curvature(columns, axes, cast(Tensor, force)), units)
@@ -428,7 +450,10 @@ def _solve_block(
     system = matrix * (free[:, None] * free[None, :])
     system.diagonal(dim1=0, dim2=1).add_(shift.permute(1, 2, 0))
     rhs = -gradient * free
-    solution = solve_spd(system, rhs, systems)
+    if system.shape[0] == 1:  # one joint: a division (0 where the system is not positive)
+        solution = torch.where(system[0] > 0.0, rhs / system[0], 0.0)
+    else:
+        solution = solve_spd(system, rhs, systems)
     return solution, (solution != 0).any(0) | (rhs == 0).all(0) if test else None
 
 
@@ -675,8 +700,20 @@ def solve_least_squares(
             assert tip_unit is not None
             lookup = cast(JacobianEntries, model).jacobian_entries.tolist() if entries else None
             block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup)
+        judged_mask = _judged(terms, groups, split.count, theta.device)
         problem = _Problem(
-            model, geometry, split, tip_unit, groups, differences, judged_units, block_rows, entries, zero_row, floats
+            model,
+            geometry,
+            split,
+            tip_unit,
+            groups,
+            differences,
+            judged_units,
+            block_rows,
+            entries,
+            zero_row,
+            floats,
+            judged_mask,
         )
         return _run(problem, terms, theta, lower, upper, held, settings, race)
 
