@@ -5,8 +5,13 @@ import pytest
 import torch
 
 from fingerik_torch import load_hand
-from fingerik_torch.solve.least_squares import LeastSquaresSettings, LinkResidual, solve_least_squares
-from fingerik_torch.solve.least_squares import _solve_block, _squared_norms
+from fingerik_torch.solve.least_squares import (
+    LeastSquaresSettings,
+    LinkResidual,
+    _solve_block,
+    _squared_norms,
+    solve_least_squares,
+)
 from fingerik_torch.solve.spd import solve_spd
 from fingerik_torch.solve.structure import random_inside
 
