@@ -9,9 +9,9 @@ from fingerik_torch.solve.least_squares import (
     LeastSquaresSettings,
     LinkResidual,
     _solve_block,
-    _squared_norms,
     solve_least_squares,
 )
+from fingerik_torch.solve.least_squares_problem import squared_norms
 from fingerik_torch.solve.spd import solve_spd
 from fingerik_torch.solve.structure import random_inside
 
@@ -23,7 +23,7 @@ def test_squared_norms_are_the_reduction_bit_for_bit(width):
     values = torch.randn(50, 4, width, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     values[0, 0, 0], values[1, 1, -1], values[2, 2, 0] = float("inf"), float("nan"), 1e200
     expected = values.square().sum(-1)
-    torch.testing.assert_close(_squared_norms(values), expected, rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(squared_norms(values), expected, rtol=0, atol=0, equal_nan=True)
 
 
 def test_a_one_joint_block_is_a_division():

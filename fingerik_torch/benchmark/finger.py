@@ -171,6 +171,7 @@ def make_methods(args: argparse.Namespace, finger_name: str) -> list[Method]:
         return theta, None, theta
 
     methods.append(Method("amortized (raw)", torch.float32, raw))
+
     def refined(steps: int, f: CoupledFinger, p: Tensor) -> tuple[Tensor, float | None, Any]:
         return _from_result(model_on(p.device).solve(f, p, refine_steps=steps))
 

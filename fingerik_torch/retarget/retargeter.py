@@ -697,4 +697,3 @@ class Retargeter(nn.Module):
         online.previous = torch.from_numpy(theta)[None]
         online.filtered = torch.from_numpy(output)[None]
         return online.filtered[0]
-

@@ -70,6 +70,7 @@ from .least_squares_problem import (
     Term,
     Units,
     group_units,
+    squared_norms,
     tip_units,
     units_of,
 )
@@ -310,7 +311,7 @@ def _measure(
             cost.index_add_(1, group_unit, residual.group_cost())
         tolerance = getattr(term, "tolerance", None)
         if tolerance is not None:
-            square = torch.where(residual.weight > 0, _squared_norms(residual.values), 0.0)  # (N, G)
+            square = torch.where(residual.weight > 0, squared_norms(residual.values), 0.0)  # (N, G)
             squares.append(square)
             off = ~(square.sqrt() <= tolerance)
             if group_unit is None:
@@ -364,16 +365,6 @@ def _measure(
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
         blocks.append(block)
     return cost, own_gradient.T, blocks, force, met, squared
-
-
-def _squared_norms(values: Tensor) -> Tensor:
-    """``(N, G)`` abs(r_g)^2 of ``values`` ``(N, G, k)``, ``values.square().sum(-1)`` in the same order by
-    elementwise adds (on the CPU a reduction over a last axis of 3 is several times slower)."""
-    squares = values.square()
-    total = squares[..., 0]
-    for index in range(1, squares.shape[-1]):
-        total = total + squares[..., index]
-    return total
 
 
 def _judged(terms: Sequence[Term], groups: Sequence[Tensor | None] | None, width: int, device: torch.device) -> Tensor:

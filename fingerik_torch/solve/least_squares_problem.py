@@ -122,6 +122,16 @@ class LeastSquaresSettings:
         return replace(settings or cls(), **options) if options else settings or cls()
 
 
+def squared_norms(values: Tensor) -> Tensor:
+    """``(N, G)`` abs(r_g)^2 of ``values`` ``(N, G, k)``, ``values.square().sum(-1)`` in the same order by
+    elementwise adds (on the CPU a reduction over a last axis of 3 is several times slower)."""
+    squares = values.square()
+    total = squares[..., 0]
+    for index in range(1, squares.shape[-1]):
+        total = total + squares[..., index]
+    return total
+
+
 @dataclass
 class Residual:
     """G groups of k residuals of N samples: ``values`` ``(N, G, k)``, their Jacobian ``(N, G, k, D)`` (None:
@@ -139,7 +149,7 @@ class Residual:
 
     def group_cost(self) -> Tensor:
         """``(N, G)`` each group's cost, w_g abs(r_g)^2 or w_g h(abs(r_g))."""
-        square = self.values.square().sum(-1)  # (N, G)
+        square = squared_norms(self.values)  # (N, G)
         if self.huber is None:
             return self.weight * square
         delta = self.huber
@@ -151,7 +161,7 @@ class Residual:
         """``(N, G)`` the group weights W_g of the Gauss-Newton model at the current residuals."""
         if self.huber is None:
             return 2.0 * self.weight
-        distance = self.values.square().sum(-1).sqrt()
+        distance = squared_norms(self.values).sqrt()
         return self.weight / torch.clamp_min(distance, self.huber)
 
 
