@@ -171,8 +171,8 @@ class FloatTree:
         np.sin(w[:, 0], out=w[:, 0])
         np.cos(w[:, 1], out=w[:, 1])
         frames = (self.blocks @ w[..., None]).reshape(count + 1, 4, 4)  # each from its parent
-        for start, end, parents in self.levels:  # then from the root, depth by depth
-            np.matmul(frames[parents], frames[start:end], out=frames[start:end])
+        for start, end, parents in self.levels:  # then from the root, depth by depth (out= on its input copies)
+            frames[start:end] = frames[parents] @ frames[start:end]
         return frames, (frames[self.tip_frame] @ self.tip_offset)[:, :3, 0]
 
     def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -300,8 +300,9 @@ def _measure(
     on their origin tip; the link terms' gradient is J^T force), and (whether each unit's groups in terms with a
     tolerance are all met, those groups' squared distances, 0 where their weight is)."""
     dof = theta.shape[0]
-    cost, gradient, normal, force = 0.0, np.zeros(dof), np.zeros((dof, dof)), np.zeros_like(tips)
-    costs = np.zeros(units + 1) if units > 1 else None  # entry C: groups no joint moves
+    several = units > 1
+    cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
+    costs = np.zeros(units + 1) if several else None  # entry C: groups no joint moves
     unmet, judged = np.zeros(units + 1), np.zeros(units + 1, dtype=bool)
     squares = []
     for term in terms:
@@ -313,7 +314,8 @@ def _measure(
                 costs += np.bincount(
                     cast(np.ndarray, term.unit), weights=term.weight * values * values, minlength=units + 1
                 )
-            gradient += 2.0 * term.weight * values
+            gradient = _plus(gradient, 2.0 * term.weight * values)
+            normal = np.zeros((dof, dof)) if normal is None else normal.copy()
             normal.reshape(-1)[:: dof + 1] += 2.0 * term.weight
             continue
         if term.spread is None:
@@ -342,18 +344,32 @@ def _measure(
             squares.append(counted)
             off = ~(np.sqrt(counted) <= term.tolerance)
             if costs is None:
-                unmet[0] += off.sum()
+                unmet[0] += off.any()
                 judged[0] = True
             else:
                 unmet += np.bincount(cast(np.ndarray, term.unit), weights=off, minlength=units + 1)
                 judged[term.unit] = True
-        normal += (rows * reweighted[:, None, None]).reshape(-1, dof).T @ rows.reshape(-1, dof)
+        normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T @ rows.reshape(-1, dof))
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
-        force += weighted if term.spread is None else term.spread @ weighted
-    gradient += jacobian.reshape(3 * tips.shape[0], dof).T @ force.reshape(-1)  # the link terms'
+        force = _plus(force, weighted if term.spread is None else term.spread @ weighted)
+    if force is None:
+        force = np.zeros_like(tips)
+    else:  # the link terms'
+        gradient = _plus(gradient, jacobian.reshape(3 * tips.shape[0], dof).T @ force.reshape(-1))
     met = ((unmet == 0) & judged)[:units].tolist()
-    squared = np.concatenate(squares) if squares else np.zeros(0)
-    return [cost] if costs is None else costs[:units].tolist(), gradient, normal, force, (met, squared)
+    squared = squares[0] if len(squares) == 1 else np.concatenate(squares) if squares else np.zeros(0)
+    return (
+        [cost] if costs is None else costs[:units].tolist(),
+        np.zeros(dof) if gradient is None else gradient,
+        np.zeros((dof, dof)) if normal is None else normal,
+        force,
+        (met, squared),
+    )
+
+
+def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
+    """``total + part``, or ``part`` where ``total`` is None (none so far)."""
+    return part if total is None else total + part
 
 
 def _evaluate(
@@ -410,6 +426,7 @@ def _step(
     mu: float | np.ndarray
     for index in range(passes):
         free = ~held
+        loose = not held.any()  # no joint held: the masks below keep every entry (the same values, fewer ops)
         if labels is None:
             scale, mu = float(diagonal @ free) / max(cast(int, np.count_nonzero(free)), 1), damping
         else:  # each joint's unit's mean diagonal over its free joints
@@ -420,12 +437,16 @@ def _step(
             mu = unit_damping[labels]
         if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
             own = np.maximum(diagonal, JOINT_SCALE_MIN * scale)
-            shift = np.where(free, mu * (own + eps * scale + eps), 1.0)  # no absolute term
+            shift = mu * (own + eps * scale + eps)  # no absolute term
         else:
-            shift = np.where(free, mu * scale + eps, 1.0)
-        mask = free[:, None] & free
-        rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free  # fixed = 0 first
-        system = model * mask
+            shift = mu * scale + eps
+        if loose:
+            rhs = -gradient if index == 0 else -(gradient + model @ fixed)  # fixed = 0 first
+            system = model.copy()
+        else:
+            shift = np.where(free, shift, 1.0)
+            rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free
+            system = model * (free[:, None] & free)
         system.reshape(-1)[:: dof + 1] += shift
         solved = _cholesky_solve(system, rhs)
         if solved is None and labels is not None:
@@ -433,12 +454,12 @@ def _step(
         if solved is None and model is not normal:  # not positive definite: Gauss-Newton from here on
             model = normal
             rhs = -(gradient + model @ fixed) * free
-            system = model * mask
+            system = model * (free[:, None] & free)
             system.reshape(-1)[:: dof + 1] += shift
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros_like(theta)
-        step = np.where(held, fixed, solved)
+        step = solved if loose else np.where(held, fixed, solved)
         moved = theta + step
         crossing = free & ((moved < lower) | (moved > upper))
         if not crossing.any():
