@@ -302,17 +302,21 @@ def _measure(
     dof = theta.shape[0]
     several = units > 1
     cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
-    costs = np.zeros(units + 1) if several else None  # entry C: groups no joint moves
-    unmet, judged = np.zeros(units + 1), np.zeros(units + 1, dtype=bool)
+    costs = unmet = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
+    judged = np.zeros(units + 1, dtype=bool)
+    met_one = True  # one unit: its judged groups are all met so far
     squares = []
     for term in terms:
         if term.task is None:  # the joints themselves
             values = theta - term.target
-            if costs is None:
+            if not several:
                 cost += float(term.weight @ (values * values))
             else:
-                costs += np.bincount(
-                    cast(np.ndarray, term.unit), weights=term.weight * values * values, minlength=units + 1
+                costs = _plus(
+                    costs,
+                    np.bincount(
+                        cast(np.ndarray, term.unit), weights=term.weight * values * values, minlength=units + 1
+                    ),
                 )
             gradient = _plus(gradient, 2.0 * term.weight * values)
             normal = np.zeros((dof, dof)) if normal is None else normal.copy()
@@ -335,19 +339,19 @@ def _measure(
             distance = np.sqrt(square)
             loss = np.where(distance > delta, distance - 0.5 * delta, 0.5 * square / delta)
             reweighted = weight / np.maximum(distance, delta)
-        if costs is None:
+        if not several:
             cost += float(weight @ loss)
         else:
-            costs += np.bincount(cast(np.ndarray, term.unit), weights=weight * loss, minlength=units + 1)
+            costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weights=weight * loss, minlength=units + 1))
         if term.tolerance is not None:
             counted = np.where(weight > 0, square, 0.0)
             squares.append(counted)
-            off = ~(np.sqrt(counted) <= term.tolerance)
-            if costs is None:
-                unmet[0] += off.any()
+            within = np.sqrt(counted) <= term.tolerance
+            if not several:
+                met_one = met_one and bool(within.all())
                 judged[0] = True
             else:
-                unmet += np.bincount(cast(np.ndarray, term.unit), weights=off, minlength=units + 1)
+                unmet = _plus(unmet, np.bincount(cast(np.ndarray, term.unit), weights=~within, minlength=units + 1))
                 judged[term.unit] = True
         normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T @ rows.reshape(-1, dof))
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
@@ -356,10 +360,13 @@ def _measure(
         force = np.zeros_like(tips)
     else:  # the link terms'
         gradient = _plus(gradient, jacobian.reshape(3 * tips.shape[0], dof).T @ force.reshape(-1))
-    met = ((unmet == 0) & judged)[:units].tolist()
+    if not several:
+        met = [met_one and bool(judged[0])]
+    else:
+        met = (judged if unmet is None else (unmet == 0) & judged)[:units].tolist()
     squared = squares[0] if len(squares) == 1 else np.concatenate(squares) if squares else np.zeros(0)
     return (
-        [cost] if costs is None else costs[:units].tolist(),
+        [cost] if not several else [0.0] * units if costs is None else costs[:units].tolist(),
         np.zeros(dof) if gradient is None else gradient,
         np.zeros((dof, dof)) if normal is None else normal,
         force,
@@ -530,7 +537,7 @@ def solve_floats(
         if count == 1:
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
-            still = bound | ~np.array(active)[units.labels]
+            still = bound if all(active) else bound | ~np.array(active)[units.labels]
             mu = np.array(damping)
             candidate = _step(
                 normal, curvature, gradient, theta, lower, upper, mu, still, passes, joint_scale, units.labels
@@ -559,9 +566,13 @@ def solve_floats(
         gained = [False] * count  # some tolerance group came closer by more than cost_tolerance of its own
         if judged_units is not None:
             closer = squares - new_squares > settings.cost_tolerance * squares
-            gained = (np.bincount(judged_units, weights=closer, minlength=count + 1)[:count] > 0).tolist()
-            accepted = np.array([new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False])
-            squares = np.where(accepted[judged_units], new_squares, squares)
+            if count == 1:  # every group is the one unit's
+                gained = [bool(closer.any())]
+                squares = new_squares if new_cost[0] < cost[0] and active[0] else squares
+            else:
+                gained = (np.bincount(judged_units, weights=closer, minlength=count + 1)[:count] > 0).tolist()
+                accepted = np.array([new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False])
+                squares = np.where(accepted[judged_units], new_squares, squares)
         taken = []  # the units whose part of the step is accepted
         stepping = [unit for unit in range(count) if active[unit]]
         for unit in range(count):
