@@ -319,7 +319,7 @@ def _measure(
                     ),
                 )
             gradient = _plus(gradient, 2.0 * term.weight * values)
-            normal = np.zeros((dof, dof)) if normal is None else normal.copy()
+            normal = np.zeros((dof, dof)) if normal is None else normal  # this call's own array: added in place
             normal.reshape(-1)[:: dof + 1] += 2.0 * term.weight
             continue
         if term.spread is None:
@@ -426,7 +426,7 @@ def _step(
     dof = theta.shape[0]
     eps = _EPS
     fixed = np.zeros_like(theta)
-    step = fixed
+    moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
     scale: float | np.ndarray
@@ -466,14 +466,14 @@ def _step(
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros_like(theta)
-        step = solved if loose else np.where(held, fixed, solved)
-        moved = theta + step
-        crossing = free & ((moved < lower) | (moved > upper))
+        moved = theta + (solved if loose else np.where(held, fixed, solved))
+        outside = (moved < lower) | (moved > upper)
+        crossing = outside if loose else free & outside
         if not crossing.any():
             break
         fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
-    return np.minimum(np.maximum(theta + step, lower), upper)
+    return np.minimum(np.maximum(moved, lower), upper)
 
 
 def tip_term(goal: np.ndarray, weight: np.ndarray, tolerance: float, unit: np.ndarray | None) -> _Term:
@@ -526,10 +526,15 @@ def solve_floats(
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
     for _ in range(settings.max_iterations):
+        for unit in range(count):
+            if active[unit] and met[unit]:
+                converged[unit], active[unit] = True, False
+        if not any(active):
+            break
         bound = held | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
         projected = units.largest(np.abs(np.where(bound, 0.0, gradient)))
         for unit in range(count):
-            if active[unit] and (met[unit] or projected[unit] <= settings.gradient_tolerance):
+            if active[unit] and projected[unit] <= settings.gradient_tolerance:
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
