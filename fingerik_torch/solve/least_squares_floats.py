@@ -171,7 +171,7 @@ class FloatTree:
         np.sin(w[:, 0], out=w[:, 0])
         np.cos(w[:, 1], out=w[:, 1])
         frames = (self.blocks @ w[..., None]).reshape(count + 1, 4, 4)  # each from its parent
-        for start, end, parents in self.levels:  # then from the root, depth by depth (out= on its input copies)
+        for start, end, parents in self.levels:  # then from the root, depth by depth (out= on an input copies it)
             frames[start:end] = frames[parents] @ frames[start:end]
         return frames, (frames[self.tip_frame] @ self.tip_offset)[:, :3, 0]
 
