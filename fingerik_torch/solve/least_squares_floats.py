@@ -171,8 +171,8 @@ class FloatTree:
         np.sin(w[:, 0], out=w[:, 0])
         np.cos(w[:, 1], out=w[:, 1])
         frames = (self.blocks @ w[..., None]).reshape(count + 1, 4, 4)  # each from its parent
-        for start, end, parents in self.levels:  # then from the root, depth by depth
-            np.matmul(frames[parents], frames[start:end], out=frames[start:end])
+        for start, end, parents in self.levels:  # then from the root, depth by depth (out= on an input copies it)
+            frames[start:end] = frames[parents] @ frames[start:end]
         return frames, (frames[self.tip_frame] @ self.tip_offset)[:, :3, 0]
 
     def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -300,20 +300,26 @@ def _measure(
     on their origin tip; the link terms' gradient is J^T force), and (whether each unit's groups in terms with a
     tolerance are all met, those groups' squared distances, 0 where their weight is)."""
     dof = theta.shape[0]
-    cost, gradient, normal, force = 0.0, np.zeros(dof), np.zeros((dof, dof)), np.zeros_like(tips)
-    costs = np.zeros(units + 1) if units > 1 else None  # entry C: groups no joint moves
-    unmet, judged = np.zeros(units + 1), np.zeros(units + 1, dtype=bool)
+    several = units > 1
+    cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
+    costs = unmet = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
+    judged = np.zeros(units + 1, dtype=bool)
+    met_one = True  # one unit: its judged groups are all met so far
     squares = []
     for term in terms:
         if term.task is None:  # the joints themselves
             values = theta - term.target
-            if costs is None:
+            if not several:
                 cost += float(term.weight @ (values * values))
             else:
-                costs += np.bincount(
-                    cast(np.ndarray, term.unit), weights=term.weight * values * values, minlength=units + 1
+                costs = _plus(
+                    costs,
+                    np.bincount(
+                        cast(np.ndarray, term.unit), weights=term.weight * values * values, minlength=units + 1
+                    ),
                 )
-            gradient += 2.0 * term.weight * values
+            gradient = _plus(gradient, 2.0 * term.weight * values)
+            normal = np.zeros((dof, dof)) if normal is None else normal  # this call's own array: added in place
             normal.reshape(-1)[:: dof + 1] += 2.0 * term.weight
             continue
         if term.spread is None:
@@ -333,27 +339,44 @@ def _measure(
             distance = np.sqrt(square)
             loss = np.where(distance > delta, distance - 0.5 * delta, 0.5 * square / delta)
             reweighted = weight / np.maximum(distance, delta)
-        if costs is None:
+        if not several:
             cost += float(weight @ loss)
         else:
-            costs += np.bincount(cast(np.ndarray, term.unit), weights=weight * loss, minlength=units + 1)
+            costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weights=weight * loss, minlength=units + 1))
         if term.tolerance is not None:
             counted = np.where(weight > 0, square, 0.0)
             squares.append(counted)
-            off = ~(np.sqrt(counted) <= term.tolerance)
-            if costs is None:
-                unmet[0] += off.sum()
+            within = np.sqrt(counted) <= term.tolerance
+            if not several:
+                met_one = met_one and bool(within.all())
                 judged[0] = True
             else:
-                unmet += np.bincount(cast(np.ndarray, term.unit), weights=off, minlength=units + 1)
+                unmet = _plus(unmet, np.bincount(cast(np.ndarray, term.unit), weights=~within, minlength=units + 1))
                 judged[term.unit] = True
-        normal += (rows * reweighted[:, None, None]).reshape(-1, dof).T @ rows.reshape(-1, dof)
+        normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T @ rows.reshape(-1, dof))
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
-        force += weighted if term.spread is None else term.spread @ weighted
-    gradient += jacobian.reshape(3 * tips.shape[0], dof).T @ force.reshape(-1)  # the link terms'
-    met = ((unmet == 0) & judged)[:units].tolist()
-    squared = np.concatenate(squares) if squares else np.zeros(0)
-    return [cost] if costs is None else costs[:units].tolist(), gradient, normal, force, (met, squared)
+        force = _plus(force, weighted if term.spread is None else term.spread @ weighted)
+    if force is None:
+        force = np.zeros_like(tips)
+    else:  # the link terms'
+        gradient = _plus(gradient, jacobian.reshape(3 * tips.shape[0], dof).T @ force.reshape(-1))
+    if not several:
+        met = [met_one and bool(judged[0])]
+    else:
+        met = (judged if unmet is None else (unmet == 0) & judged)[:units].tolist()
+    squared = squares[0] if len(squares) == 1 else np.concatenate(squares) if squares else np.zeros(0)
+    return (
+        [cost] if not several else [0.0] * units if costs is None else costs[:units].tolist(),
+        np.zeros(dof) if gradient is None else gradient,
+        np.zeros((dof, dof)) if normal is None else normal,
+        force,
+        (met, squared),
+    )
+
+
+def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
+    """``total + part``, or ``part`` where ``total`` is None (none so far)."""
+    return part if total is None else total + part
 
 
 def _evaluate(
@@ -403,13 +426,14 @@ def _step(
     dof = theta.shape[0]
     eps = _EPS
     fixed = np.zeros_like(theta)
-    step = fixed
+    moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
     scale: float | np.ndarray
     mu: float | np.ndarray
     for index in range(passes):
         free = ~held
+        loose = not held.any()  # no joint held: the masks below keep every entry (the same values, fewer ops)
         if labels is None:
             scale, mu = float(diagonal @ free) / max(cast(int, np.count_nonzero(free)), 1), damping
         else:  # each joint's unit's mean diagonal over its free joints
@@ -420,12 +444,16 @@ def _step(
             mu = unit_damping[labels]
         if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
             own = np.maximum(diagonal, JOINT_SCALE_MIN * scale)
-            shift = np.where(free, mu * (own + eps * scale + eps), 1.0)  # no absolute term
+            shift = mu * (own + eps * scale + eps)  # no absolute term
         else:
-            shift = np.where(free, mu * scale + eps, 1.0)
-        mask = free[:, None] & free
-        rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free  # fixed = 0 first
-        system = model * mask
+            shift = mu * scale + eps
+        if loose:
+            rhs = -gradient if index == 0 else -(gradient + model @ fixed)  # fixed = 0 first
+            system = model.copy()
+        else:
+            shift = np.where(free, shift, 1.0)
+            rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free
+            system = model * (free[:, None] & free)
         system.reshape(-1)[:: dof + 1] += shift
         solved = _cholesky_solve(system, rhs)
         if solved is None and labels is not None:
@@ -433,19 +461,19 @@ def _step(
         if solved is None and model is not normal:  # not positive definite: Gauss-Newton from here on
             model = normal
             rhs = -(gradient + model @ fixed) * free
-            system = model * mask
+            system = model * (free[:, None] & free)
             system.reshape(-1)[:: dof + 1] += shift
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros_like(theta)
-        step = np.where(held, fixed, solved)
-        moved = theta + step
-        crossing = free & ((moved < lower) | (moved > upper))
+        moved = theta + (solved if loose else np.where(held, fixed, solved))
+        outside = (moved < lower) | (moved > upper)
+        crossing = outside if loose else free & outside
         if not crossing.any():
             break
         fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
-    return np.minimum(np.maximum(theta + step, lower), upper)
+    return np.minimum(np.maximum(moved, lower), upper)
 
 
 def tip_term(goal: np.ndarray, weight: np.ndarray, tolerance: float, unit: np.ndarray | None) -> _Term:
@@ -498,10 +526,15 @@ def solve_floats(
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
     for _ in range(settings.max_iterations):
+        for unit in range(count):
+            if active[unit] and met[unit]:
+                converged[unit], active[unit] = True, False
+        if not any(active):
+            break
         bound = held | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
         projected = units.largest(np.abs(np.where(bound, 0.0, gradient)))
         for unit in range(count):
-            if active[unit] and (met[unit] or projected[unit] <= settings.gradient_tolerance):
+            if active[unit] and projected[unit] <= settings.gradient_tolerance:
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
@@ -509,7 +542,7 @@ def solve_floats(
         if count == 1:
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
-            still = bound | ~np.array(active)[units.labels]
+            still = bound if all(active) else bound | ~np.array(active)[units.labels]
             mu = np.array(damping)
             candidate = _step(
                 normal, curvature, gradient, theta, lower, upper, mu, still, passes, joint_scale, units.labels
@@ -538,9 +571,13 @@ def solve_floats(
         gained = [False] * count  # some tolerance group came closer by more than cost_tolerance of its own
         if judged_units is not None:
             closer = squares - new_squares > settings.cost_tolerance * squares
-            gained = (np.bincount(judged_units, weights=closer, minlength=count + 1)[:count] > 0).tolist()
-            accepted = np.array([new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False])
-            squares = np.where(accepted[judged_units], new_squares, squares)
+            if count == 1:  # every group is the one unit's
+                gained = [bool(closer.any())]
+                squares = new_squares if new_cost[0] < cost[0] and active[0] else squares
+            else:
+                gained = (np.bincount(judged_units, weights=closer, minlength=count + 1)[:count] > 0).tolist()
+                accepted = np.array([new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False])
+                squares = np.where(accepted[judged_units], new_squares, squares)
         taken = []  # the units whose part of the step is accepted
         stepping = [unit for unit in range(count) if active[unit]]
         for unit in range(count):
