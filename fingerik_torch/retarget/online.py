@@ -113,7 +113,7 @@ class FrameProblem:
         link.weight[...] = weight[0]
         for term in temporal:  # the JointResidual toward the previous solution
             term.target[...] = previous
-        theta, cost, iterations, converged, *_ = solve_floats(
+        solution = solve_floats(
             self.tree,
             self.terms,
             previous.astype(np.float64),
@@ -123,7 +123,9 @@ class FrameProblem:
             self.settings,
             self.units,
         )
-        return FrameSolution(theta.astype(self.dtype), cost, iterations, all(converged), state)
+        return FrameSolution(
+            solution.theta.astype(self.dtype), solution.cost, solution.iterations, all(solution.converged), state
+        )
 
 
 @dataclass

@@ -15,7 +15,7 @@ from __future__ import annotations
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import cast
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch
@@ -34,7 +34,16 @@ from .least_squares_problem import (
     Units,
 )
 
-__all__ = ["FloatTree", "FloatUnits", "float_terms", "float_tree", "solve_few", "solve_floats", "tip_term"]
+__all__ = [
+    "FloatSolution",
+    "FloatTree",
+    "FloatUnits",
+    "float_terms",
+    "float_tree",
+    "solve_few",
+    "solve_floats",
+    "tip_term",
+]
 
 _cache: weakref.WeakKeyDictionary[KinematicTree, FloatTree] = weakref.WeakKeyDictionary()
 
@@ -486,6 +495,18 @@ _ALL = np.zeros(0, dtype=np.int64)
 """``tip_term``'s task: any array (``_measure`` reads the task only as a link term's mark; spread None: every tip)."""
 
 
+class FloatSolution(NamedTuple):
+    """What ``solve_floats`` returns for one sample."""
+
+    theta: np.ndarray  # (D,) the joints
+    cost: float
+    iterations: int
+    converged: list[bool]  # per unit
+    bound: np.ndarray  # (D,) bool: the joints held on a bound at the end
+    tips: np.ndarray  # (T, 3) the tips at the joints
+    met: list[bool]  # per unit: its groups in terms with a tolerance are all met
+
+
 def solve_floats(
     tree: FloatTree,
     arrays: list[_Term],
@@ -497,10 +518,8 @@ def solve_floats(
     units: _Units | None = None,
     damping: Sequence[float] | None = None,
     active: Sequence[bool] | None = None,
-) -> tuple[np.ndarray, float, int, list[bool], np.ndarray, np.ndarray, list[bool]]:
-    """``solve_least_squares`` of one sample of the terms ``arrays`` (``_terms``, ``tip_term``): joints ``(D,)``,
-    cost, iterations, whether each of the ``units`` (default: one) converged, the held joints ``(D,)``, the tips
-    ``(T, 3)`` at the joints and whether each unit's groups in terms with a tolerance are all met. Each unit has
+) -> FloatSolution:
+    """``solve_least_squares`` of one sample of the terms ``arrays`` (``_terms``, ``tip_term``). Each unit has
     its own damping, acceptance and stopping tests, and its own block of the step (the units share no residual
     group). ``damping`` and ``active`` (per unit): the state of a sample that the batched loop hands on mid-way
     (its damping so far, the units still iterating; default: ``settings.damping``, all)."""
@@ -608,7 +627,7 @@ def solve_floats(
             break
     bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
     tips = tree.frames_and_tips(theta)[1] if tips is None else tips
-    return theta, sum(cost), iterations, converged, bound, tips, met
+    return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met)
 
 
 def float_tree(model: KinematicModel) -> FloatTree | None:
@@ -671,16 +690,16 @@ def solve_few(
             going,
         )
         if labels is not None:
-            met[labels[i]] = [before or now for before, now in zip(own, outcome[6], strict=True)]
+            met[labels[i]] = [before or now for before, now in zip(own, outcome.met, strict=True)]
         outcomes.append(outcome)
-    theta = np.array([outcome[0] for outcome in outcomes]).reshape(-1, dof)
-    converged = torch.tensor([outcome[3] for outcome in outcomes], dtype=torch.bool).reshape(-1, units.count)
+    theta = np.array([outcome.theta for outcome in outcomes]).reshape(-1, dof)
+    converged = torch.tensor([outcome.converged for outcome in outcomes], dtype=torch.bool).reshape(-1, units.count)
     return LeastSquaresSolution(
         torch.from_numpy(theta).to(initial.dtype),
-        torch.tensor([outcome[1] for outcome in outcomes], dtype=initial.dtype),
-        torch.tensor([outcome[2] + done[i] for i, outcome in enumerate(outcomes)], dtype=torch.int32),
+        torch.tensor([outcome.cost for outcome in outcomes], dtype=initial.dtype),
+        torch.tensor([outcome.iterations + done[i] for i, outcome in enumerate(outcomes)], dtype=torch.int32),
         converged.all(-1),
-        torch.from_numpy(np.array([outcome[4] for outcome in outcomes]).reshape(-1, dof)),
+        torch.from_numpy(np.array([outcome.bound for outcome in outcomes]).reshape(-1, dof)),
         units.joint_unit,
         converged,
     )

@@ -261,12 +261,12 @@ def _solve_few(
         solution = solve_floats(
             tree, [term], theta[row], constants.lower, constants.upper, held, steps, constants.units
         )
-        theta[row], iterations[row], reached = solution[0], solution[2], solution[5]
+        theta[row], iterations[row], reached = solution.theta, solution.iterations, solution.tips
         if rounds:
             theta[row] = torch.from_numpy(theta[row]).to(targets.dtype).double().numpy()
             reached = tree.frames_and_tips(theta[row])[1]
         distance[row] = np.sqrt(np.square(reached - goal[row]).sum(-1))
-        converged[row, : constants.joint_units] = solution[3]
+        converged[row, : constants.joint_units] = solution.converged
     unit_error = _by_unit(np.where(counted, distance, 0.0), constants.tip_members)  # (N, C)
     stalled = converged & (unit_error > tolerance) & valid[:, None]
     near = max(tolerance, NEAR_MINIMUM * (constants.extent or 0.0))
