@@ -517,12 +517,7 @@ def solve_checked(
         tip_error = torch.where(finite_tips, distance, math.inf)
         counted = torch.where(flat_weights > 0, tip_error, 0.0)
         error = torch.where(valid, counted.amax(0) if tips else counted.new_zeros(count), math.inf)
-        unreachable = proven.any(0) & valid
-        status = torch.full((count,), Status.NOT_CONVERGED, dtype=torch.int8, device=targets.device)
-        status.masked_fill_(stalled, Status.LOCAL_MINIMUM)
-        status.masked_fill_(unreachable, Status.UNREACHABLE)
-        status.masked_fill_(error <= tolerance, Status.SOLVED)
-        status.masked_fill_(~valid, Status.INVALID)
+        status = status_codes(stalled, proven.any(0) & valid, error <= tolerance, valid)
         theta, tip_error = theta.T, tip_error.T
     theta, status = theta.reshape(*batch, dof), status.reshape(batch)
     if needs_gradient(model, targets):
@@ -535,6 +530,16 @@ def solve_checked(
         status=status,
         tip_error=tip_error.reshape(*batch, tips),
     )
+
+
+def status_codes(stalled: Tensor, unreachable: Tensor, solved: Tensor, valid: Tensor) -> Tensor:
+    """``(N,)`` int8 statuses from ``(N,)`` bool flags, by precedence: INVALID where not ``valid``, else SOLVED, else
+    UNREACHABLE (proven), else LOCAL_MINIMUM (some unit ``stalled`` short of the tolerance), else NOT_CONVERGED."""
+    status = torch.full(stalled.shape, Status.NOT_CONVERGED, dtype=torch.int8, device=stalled.device)
+    status.masked_fill_(stalled, Status.LOCAL_MINIMUM)
+    status.masked_fill_(unreachable, Status.UNREACHABLE)
+    status.masked_fill_(solved, Status.SOLVED)
+    return status.masked_fill_(~valid, Status.INVALID)
 
 
 def _unsolved(finite_tips: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -577,11 +582,18 @@ def _beyond_reach(
     centers, reach = centers.to(goal), reach.to(device=goal.device)
     offset = goal - centers[:, :, None]
     distance = _distance(offset, torch.zeros_like(offset)).double()  # (T, N)
-    extent = reach + centers.double().norm(dim=-1)
-    margin = 1e-9 * extent + 1e-12  # the rounding of the model's numbers
-    beyond = counted & (distance > (reach + margin)[:, None])
-    far = beyond & (distance > _FAR * extent.clamp_min(1e-3)[:, None])
+    limit, far_radius = reach_thresholds(centers, reach)
+    beyond = counted & (distance > limit[:, None])
+    far = beyond & (distance > far_radius[:, None])
     if bool(far.any()):
-        shrink = torch.where(far, _FAR * extent.clamp_min(1e-3)[:, None] / distance, 1.0).to(goal)
+        shrink = torch.where(far, far_radius[:, None] / distance, 1.0).to(goal)
         goal = centers[:, :, None] + offset * shrink[:, None]
     return beyond, far, goal
+
+
+def reach_thresholds(centers: Tensor, reach: Tensor) -> tuple[Tensor, Tensor]:
+    """``(T,)`` float64 each tip's proof radius, its reach bound ``reach`` ``(T,)`` from its chain's center
+    ``centers`` ``(T, 3)`` plus a margin for the rounding of the model's numbers (a target farther is proven out of
+    reach), and the radius of ``_FAR`` extents beyond which a target is moved onto that sphere."""
+    extent = reach + centers.double().norm(dim=-1)
+    return reach + (1e-9 * extent + 1e-12), _FAR * extent.clamp_min(1e-3)

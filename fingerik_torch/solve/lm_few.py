@@ -1,15 +1,16 @@
 """Whole-hand tip IK (``solve_model``) and its few-target path: up to ``FLOAT_MAX_SAMPLES`` targets of a
 ``KinematicTree`` on the CPU on NumPy floats; any other problem goes to ``lm``'s batched layer.
 
-One whole-hand target per call (teleoperation, online retargeting) spends more in the tip-IK layer's small torch
-ops than in the iteration itself. Here the checked targets are converted to NumPy once; the default start, the
-reach proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), the tip distances and the
-statuses run on float64 arrays, and the result's tensors are built once at the end. What does not change per model
-and dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling) is kept while
-the buffers it reads are unchanged. The formulas are ``lm``'s (``lm._beyond_reach``, ``lm._distance``,
-``lm._run``'s per-unit outcome, ``lm.solve_checked``'s statuses) on arrays; the restarts, where a unit needs them,
-and the implicit gradients, where they are needed, are the batched layer's own (``lm._restart``,
-``implicit.attach_least_squares_gradient``). tests/test_hand_ik_paths.py compares the two paths.
+One whole-hand target per call (teleoperation, online retargeting) spends more in the tip-IK layer's small torch ops
+than in the iteration itself. Here the checked targets are converted to NumPy once; the default start, the reach
+proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), the tip distances and the statuses'
+flags run on float64 arrays, and the result's tensors are built once at the end. What does not change per model and
+dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling) is kept while the
+buffers it reads are unchanged. The formulas are ``lm``'s (``lm._beyond_reach`` with its thresholds
+``lm.reach_thresholds``, ``lm._distance``, ``lm._run``'s per-unit outcome) on arrays, the statuses
+``lm.status_codes`` of the same flags; the restarts, where a unit needs them, and the implicit gradients, where they
+are needed, are the batched layer's own (``lm._restart``, ``implicit.attach_least_squares_gradient``).
+tests/test_hand_ik_paths.py compares the two paths.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ import torch
 from torch import Tensor
 
 from ..result import IKResult
-from ..status import Status
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
 from .dls_settings import DLSSettings
@@ -33,7 +33,6 @@ from .least_squares import DEFAULT_CHUNK_SIZE, FLOAT_MAX_SAMPLES
 from .least_squares_floats import FloatTree, _Units, float_tree, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units
 from .lm import (
-    _FAR,
     _ROUNDED,
     NEAR_MINIMUM,
     _Outcome,
@@ -44,7 +43,9 @@ from .lm import (
     default_model_initial,
     limits_in,
     model_extent,
+    reach_thresholds,
     solve_checked,
+    status_codes,
 )
 from .structure import Structure, reach_bounds
 
@@ -119,8 +120,7 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
     middle = default_model_initial(model, (), dtype).double().numpy()
     bounds = reach_bounds(model)
     assert bounds is not None  # a KinematicTree exposes its chains
-    centers, reach = (value.double().numpy() for value in bounds)
-    extent = reach + np.linalg.norm(centers, axis=-1)
+    reach_limit, far = (value.numpy() for value in reach_thresholds(bounds[0].double(), bounds[1].double()))
     tip_unit, joint_unit = structure.tip_unit.numpy(), structure.joint_unit.numpy()
     joint_units = int(joint_unit.max()) + 1 if joint_unit.size else 0
     units = Units.of(joint_unit.tolist(), torch.device("cpu"))
@@ -132,9 +132,9 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         upper=upper,
         middle=middle,
         zero=np.minimum(np.maximum(0.0, lower), upper),
-        centers=centers,
-        reach_limit=reach + 1e-9 * extent + 1e-12,  # the margin: the rounding of the model's numbers
-        far=_FAR * np.maximum(extent, 1e-3),
+        centers=bounds[0].double().numpy(),
+        reach_limit=reach_limit,
+        far=far,
         extent=model_extent(model, bounds),
         tip_unit=tip_unit,
         joint_unit=joint_unit,
@@ -297,12 +297,8 @@ def _solve_few(
     tip_error = np.where(finite, distance, math.inf)
     error = np.where(counted, tip_error, 0.0).max(-1, initial=0.0)
     error = np.where(valid, error, math.inf)
-    unreachable = proven.any(-1) & valid
-    status = np.full(count, int(Status.NOT_CONVERGED), dtype=np.int8)
-    status[stalled.any(-1)] = Status.LOCAL_MINIMUM
-    status[unreachable] = Status.UNREACHABLE
-    status[error <= tolerance] = Status.SOLVED
-    status[~valid] = Status.INVALID
+    flags = (stalled.any(-1), proven.any(-1) & valid, error <= tolerance, valid)
+    status = status_codes(*(torch.from_numpy(flag) for flag in flags))
     return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
 
 
@@ -356,7 +352,7 @@ def _result(
     targets: Tensor,
     weights: Tensor,
     theta: np.ndarray,
-    status: np.ndarray,
+    status: Tensor,
     error: np.ndarray,
     iterations: np.ndarray,
     tip_error: np.ndarray,
@@ -365,7 +361,7 @@ def _result(
     gradient attached where the targets or the model's parameters require it."""
     batch, dtype = targets.shape[:-2], targets.dtype
     solved = torch.from_numpy(theta).to(dtype).reshape(*batch, theta.shape[-1])
-    codes = torch.from_numpy(status).reshape(batch)
+    codes = status.reshape(batch)
     grad = torch.is_grad_enabled() and targets.requires_grad
     if grad or (constants.parameters and needs_gradient(model, targets)):
         solved = attach_least_squares_gradient(model, solved, targets, weights, codes)
