@@ -109,8 +109,8 @@ def test_exact_derivatives_equal_autograd(coupled_hand, objective):
     kinematics' curvature and the radial part of the Huber groups past their threshold) equal autograd's of the
     same cost, float64, on groups on both sides of the threshold, mimic couplings and a free base included."""
     from fingerik_torch.retarget import DexPilotObjective, PositionObjective, Retargeter
-    from fingerik_torch.solve.least_squares import JointResidual
-    from fingerik_torch.solve.least_squares_curvature import exact_derivatives, tree_curvature
+    from fingerik_torch.solve.least_squares import JointResidual, exact_derivatives
+    from fingerik_torch.solve.least_squares_curvature import tree_curvature
 
     objectives = {
         "vector": tip_vectors(coupled_hand).objective,

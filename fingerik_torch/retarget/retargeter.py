@@ -33,7 +33,7 @@ vanishes, G(theta*, x) = 0 on the free joints (those not on an active bound), so
     d theta*_free / d x = -(d^2 C / d theta_free^2)^-1 d^2 C / d theta_free d x,
 
 with the exact Hessian of the cost (second derivatives of the kinematics included: the residuals do not
-vanish at a retargeting minimum; ``least_squares_curvature.exact_derivatives``, by autograd on a learnable
+vanish at a retargeting minimum; ``least_squares.exact_derivatives``, by autograd on a learnable
 model); held joints get none. In causal mode the
 previous solution enters the temporal term, so the gradient also flows back through earlier frames.
 Offline with regularization > 0 the same holds for each sequence's cost, with its block-tridiagonal
@@ -61,10 +61,11 @@ from ..solve.least_squares import (
     LinkResidual,
     SelectableTerm,
     Term,
+    exact_derivatives,
     problem_cost,
     solve_least_squares,
 )
-from ..solve.least_squares_curvature import exact_derivatives, tree_curvature
+from ..solve.least_squares_curvature import tree_curvature
 from ..status import Status
 from ..tree.tree import KinematicTree
 from . import banded

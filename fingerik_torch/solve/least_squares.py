@@ -92,6 +92,7 @@ __all__ = [
     "SelectableTerm",
     "Term",
     "Units",
+    "exact_derivatives",
     "links_and_jacobian",
     "problem_cost",
     "solve_least_squares",
@@ -365,6 +366,29 @@ def _measure(
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
         blocks.append(block)
     return cost, own_gradient.T, blocks, force, met, squared
+
+
+def exact_derivatives(
+    geometry: TreeCurvature, model: KinematicTree, terms: Sequence[Term], theta: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The cost ``(N,)``, its gradient ``(N, D)`` and its exact Hessian ``(N, D, D)`` at joints ``(N, D)`` of a sum
+    of ``LinkResidual`` and ``JointResidual`` terms on ``model``'s tips, without autograd: ``_measure``'s
+    Gauss-Newton matrix H plus the kinematics' curvature S (``geometry``), less the rest of a robust term's
+    Hessian: a group past its Huber threshold (d_g > delta) has the Hessian W_g (I - u_g u_g^T) in its residual
+    (u_g = r_g / d_g), not the W_g I of its Gauss-Newton model, so H + S - sum W_g (J_g^T u_g)(J_g^T u_g)^T."""
+    links, jacobian, columns, axes = geometry.kinematics(model, theta)
+    cost, gradient, normal, force, _, _ = _measure(terms, links, jacobian, theta, True)
+    hessian = cast(Tensor, normal) + geometry.curvature(columns, axes, cast(Tensor, force))
+    for term in terms:
+        if not isinstance(term, LinkResidual) or term.huber is None:
+            continue
+        residual = term.residual(links, jacobian, theta)
+        weight, square = residual.reweighted(), squared_norms(residual.values)  # W_g, d_g^2 (N, G)
+        linear = square > term.huber * term.huber  # as ``Residual.group_cost``
+        scale = torch.where(linear, weight / torch.where(linear, square, 1.0), 0.0).sqrt()  # (W_g / d_g^2)^1/2
+        radial = (cast(Tensor, residual.jacobian) * residual.values[..., None]).sum(2) * scale[..., None]  # (N, G, D)
+        hessian = hessian - radial.mT @ radial
+    return cost, gradient, hessian
 
 
 def _judged(terms: Sequence[Term], groups: Sequence[Tensor | None] | None, width: int, device: torch.device) -> Tensor:

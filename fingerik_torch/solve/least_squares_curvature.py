@@ -12,27 +12,20 @@ zero for a prismatic i), so
 summed over the links, and q = A theta + b folds the couplings in: A^T S A. ``TreeCurvature`` reads
 the axes, joint origins and link positions from one ``KinematicTree.frames`` pass; the NumPy path
 (``least_squares_floats.FloatTree.curvature``) applies the same formula to one sample.
-
-``exact_derivatives`` adds the rest of a robust term's exact Hessian: a group past its Huber threshold
-(d_g > delta) has the Hessian W_g (I - u_g u_g^T) in its residual (u_g = r_g / d_g), not the W_g I of its
-Gauss-Newton model, so H + S - sum W_g (J_g^T u_g)(J_g^T u_g)^T is the cost's Hessian, without autograd.
 """
 
 from __future__ import annotations
 
 import weakref
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import cast
 
 import torch
 from torch import Tensor
 
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
-from .least_squares_problem import LinkResidual, Term
 
-__all__ = ["TreeCurvature", "exact_derivatives", "tree_curvature"]
+__all__ = ["TreeCurvature", "tree_curvature"]
 
 _cache: weakref.WeakKeyDictionary[KinematicTree, dict[tuple[torch.dtype, torch.device], TreeCurvature]] = (
     weakref.WeakKeyDictionary()
@@ -173,36 +166,3 @@ def tree_curvature(model: KinematicModel, theta: Tensor) -> TreeCurvature | None
     if key not in kept:
         kept[key] = TreeCurvature.of(model, theta.dtype, theta.device)
     return kept[key]
-
-
-def exact_derivatives(
-    geometry: TreeCurvature, model: KinematicTree, terms: Sequence[Term], theta: Tensor
-) -> tuple[Tensor, Tensor, Tensor]:
-    """The cost ``(N,)``, its gradient ``(N, D)`` and its exact Hessian ``(N, D, D)`` at joints ``(N, D)`` of a sum
-    of ``LinkResidual`` and ``JointResidual`` terms on ``model``'s tips (module docstring)."""
-    links, jacobian, columns, axes = geometry.kinematics(model, theta)
-    count, dof = theta.shape
-    cost = theta.new_zeros(count)
-    gradient = theta.new_zeros(count, dof)
-    hessian = theta.new_zeros(count, dof, dof)
-    force = links.new_zeros(links.shape)
-    for term in terms:
-        residual = term.residual(links, jacobian, theta)
-        cost = cost + residual.cost()
-        weight = residual.reweighted()  # W_g (N, G)
-        weighted = residual.values * weight[..., None]  # W_g r_g (N, G, k)
-        if residual.jacobian is None:  # the joints themselves
-            gradient = gradient + weighted.reshape(count, dof)
-            hessian = hessian + torch.diag_embed(weight.reshape(count, dof))
-            continue
-        rows = residual.jacobian * weight.sqrt()[..., None, None]  # W^1/2 J (N, G, k, D)
-        gradient = gradient + (residual.jacobian * weighted[..., None]).sum((1, 2))
-        hessian = hessian + rows.flatten(1, 2).mT @ rows.flatten(1, 2)
-        if residual.huber is not None:
-            square = residual.values.square().sum(-1)  # (N, G)
-            linear = square > residual.huber * residual.huber  # as ``Residual.group_cost``
-            scale = torch.where(linear, weight / torch.where(linear, square, 1.0), 0.0).sqrt()  # (W_g / d_g^2)^1/2
-            radial = (residual.jacobian * residual.values[..., None]).sum(2) * scale[..., None]  # (N, G, D)
-            hessian = hessian - radial.mT @ radial
-        force = force + cast(LinkResidual, term).forces(weighted, links.shape[1])
-    return cost, gradient, hessian + geometry.curvature(columns, axes, force)
