@@ -36,6 +36,7 @@ __all__ = [
     "Term",
     "Units",
     "group_units",
+    "squared_norms",
     "tip_units",
     "units_of",
 ]
