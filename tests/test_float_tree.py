@@ -91,3 +91,37 @@ def test_one_step_of_every_unit_equals_the_units_own_steps(generator):
     assert ((together == lower) | (together == upper)).any()  # a pass put some joint on a bound
     indefinite = normal - 2.0 * np.abs(np.linalg.eigvalsh(normal)).max() * np.eye(dof) * (labels == 1)
     assert _step(indefinite, None, gradient, theta, lower, upper, damping, held, 4, False, labels) is None
+
+
+@pytest.mark.parametrize("name", ["hand16", "gripper", "hand16 on a free base"])
+def test_the_three_generated_functions_agree(name, generator):
+    tree = TREES[name]()
+    floats = FloatTree.of(tree)
+    lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
+    q = (lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)).numpy()
+    tips, jacobian = floats.tips_and_jacobian(q)
+    all_tips, all_jacobian, columns, axes = floats.kinematics(q)
+    np.testing.assert_array_equal(floats.tips(q), tips)
+    np.testing.assert_array_equal(all_tips, tips)
+    np.testing.assert_array_equal(all_jacobian, jacobian)
+    np.testing.assert_allclose(
+        columns.reshape(-1, floats.matrix.shape[0]) @ floats.matrix, jacobian.reshape(-1, tree.dof)
+    )
+    assert axes.shape == (floats.matrix.shape[0], 3)
+
+
+def test_an_infinite_joint_gives_nan_below_it_only():
+    """As on arrays: sin(inf) is NaN for the tips that the joint moves (``math.sin`` raises on it)."""
+    tree = load_hand("hand16")
+    floats = FloatTree.of(tree)
+    q = tree.limits.mean(-1).double()
+    joint = tree.joint_names.index(next(name for name in tree.joint_names if "index" in name))
+    q[joint] = float("inf")
+    tips, jacobian = floats.tips_and_jacobian(q.numpy())
+    moved = torch.tensor(["index" in name for name in tree.tip_names])
+    assert np.isnan(tips[moved.numpy()]).all()
+    q[joint] = 0.0
+    with torch.no_grad():
+        expected = tree(q)
+    np.testing.assert_allclose(tips[~moved.numpy()], expected[~moved].numpy(), rtol=0.0, atol=1e-14)
+    assert np.isfinite(jacobian[~moved.numpy()]).all()

@@ -11,7 +11,7 @@ from .._checks import check_count, check_tolerance
 
 __all__ = ["DLSSettings"]
 
-_DEFAULT_DAMPING = {"whole_hand": 1.0, "warm": 1e-2, "finger": 1e-3}
+_DEFAULT_DAMPING = {"whole_hand": 1.0, "warm": 1e-3, "finger": 1e-3}
 
 
 @dataclass(frozen=True)

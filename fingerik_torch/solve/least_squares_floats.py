@@ -1,12 +1,12 @@
 """The latency path of ``solve_least_squares``: one sample on NumPy float64 arrays.
 
 An online retargeter solves one frame at a time, where the batched loop's cost is per-op torch
-overhead (a few hundred small tensor ops per iteration). ``FloatTree.of(tree)`` flattens a
-``KinematicTree`` once into NumPy arrays (each moving joint's parent, constant transform, axis and
-kind by depth, the coupling A and b, each tip's frame and offset); ``solve_floats`` then runs the same
-iteration as ``solve_least_squares`` (the same reweighting, projected damped step with its active set,
-acceptance on the true cost, damping and stopping rules, on the same ``LinkResidual`` and
-``JointResidual`` terms, their tensors read as arrays) for one sample. Its results equal the batched
+overhead (a few hundred small tensor ops per iteration). ``FloatTree.of(tree)`` turns a
+``KinematicTree`` once into straight-line Python of its kinematics on floats (``float_code``: the tips,
+their Jacobian, the moving joints' columns and axes, the tree's constants folded in); ``solve_floats`` then
+runs the same iteration as ``solve_least_squares`` (the same reweighting, projected damped step with its
+active set, acceptance on the true cost, damping and stopping rules, on the same ``LinkResidual`` and
+``JointResidual`` terms, their tensors read as arrays) for one sample on NumPy. Its results equal the batched
 loop's to rounding (tests/test_retarget.py checks them side by side).
 """
 
@@ -25,6 +25,7 @@ from torch import Tensor
 from ..tree.layout import Layout
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
+from .float_code import FloatCode, JointCode, compile_kinematics
 from .least_squares_problem import (
     JOINT_SCALE_MIN,
     JointResidual,
@@ -58,44 +59,30 @@ def _cross_matrices() -> np.ndarray:
 _CROSS = _cross_matrices()
 """``(3, 9)``: v @ _CROSS is [v]x ``(3, 3)`` flattened (the Levi-Civita symbol, [v]x_ab = -eps_abc v_c)."""
 _EPS = float(np.finfo(np.float64).eps)
-_CROSS_BY_COLUMN = _CROSS.reshape(3, 3, 3).transpose(2, 1, 0).reshape(9, 3)
-"""``(9, 3)``: _CROSS_BY_COLUMN @ v is [v]x transposed, flattened: row 3 c + i holds [v]x_ic."""
+_ROUNDED_ZERO = 1e-15
+"""Entries of an origin's rotation this small are the rounding of a right angle (cos(pi / 2)): taken as zero."""
 
 
 @dataclass(frozen=True)
 class FloatTree:
-    """A ``KinematicTree`` as float64 arrays, its n moving joints by depth (``Layout``), frame n the root.
+    """A ``KinematicTree`` for one sample on floats: its kinematics as generated straight-line code
+    (``float_code``), its n moving joints by depth (``Layout``).
 
-    Each joint's transform from its parent frame is linear in w_j = (sin q_j, cos q_j, q_j, 1): for a
-    revolute joint R0 (I + sin q K + (1 - cos q) K^2) (K = [a]x) with the constant offset t0, for a prismatic
-    one R0 with t0 + q R0 a; the frames then compose depth by depth.
+    Each joint's transform from its parent is linear in w_j = (sin q_j, cos q_j, q_j, 1): for a revolute
+    joint R0 (I + sin q K + (1 - cos q) K^2) (K = [a]x) with the constant offset t0, for a prismatic one R0
+    with t0 + q R0 a (q = A theta + b); the frames then compose from the root.
 
     Attributes:
-        angles, offset: ``(4 (n + 1), D)``, ``(4 (n + 1),)``: w = angles theta + offset holds (q_j, q_j, q_j, 1)
-            per joint (q = A theta + b), (0, 0, 0, 1) for the root, before the sine and cosine.
-        blocks: ``(n + 1, 16, 4)`` each frame's transform from its parent ``(4, 4)`` flattened, as a matrix on w_j.
-        levels: per depth from 2: (first joint, end, the parents: a slice or an index array); depth 1 hangs
-            from the root, whose transform is the identity.
-        axis: ``(n, 3, 1)`` each joint's axis in its own frame.
-        revolute, prismatic: ``(n, 1)`` 1 for a joint of that kind, 0 for the other (None: every joint revolute).
+        code: the compiled functions of the tips, their Jacobian and the moving joints' columns and axes.
         matrix: ``(n, D)`` A of q = A theta + b by depth.
-        tip_frame: ``(T,)`` each tip's frame; tip_offset: ``(T, 4, 1)`` the tip in it, homogeneous.
-        moves: ``(T, 1, n)`` 1 where joint j moves tip t.
+        tip_frame: ``(T,)`` each tip's frame (n: the root).
         above: ``(n, n)`` 1 where joint i is above joint j, 1/2 where i = j, 0 elsewhere (the pairs where
             d^2 p / dq_i dq_j = a_i x dp/dq_j for a revolute i).
     """
 
-    angles: np.ndarray
-    offset: np.ndarray
-    blocks: np.ndarray
-    levels: tuple[tuple[int, int, slice | np.ndarray], ...]
-    axis: np.ndarray
-    revolute: np.ndarray | None
-    prismatic: np.ndarray | None
+    code: FloatCode
     matrix: np.ndarray
     tip_frame: np.ndarray
-    tip_offset: np.ndarray
-    moves: np.ndarray
     above: np.ndarray
 
     @classmethod
@@ -104,102 +91,65 @@ class FloatTree:
         order, index = layout.order, layout.index
         count = len(order)
         transforms = np.array([layout.origin[joint.name][1].numpy() for joint in order]).reshape(count, 4, 4)
-        rotation, translation = transforms[:, :3, :3], transforms[:, :3, 3]
+        rotation, translation = transforms[:, :3, :3].copy(), transforms[:, :3, 3]
+        rotation[np.abs(rotation) < _ROUNDED_ZERO] = 0.0
         axis = np.array([joint.axis for joint in order], dtype=np.float64).reshape(count, 3)
         revolute = np.array([joint.kind != "prismatic" for joint in order], dtype=bool)
         skew = ((axis * revolute[:, None]) @ _CROSS).reshape(count, 3, 3)  # K = [a]x, 0 for a prismatic joint
         cross, square = rotation @ skew, rotation @ skew @ skew  # R0 K, R0 K^2
-        blocks = np.zeros((count + 1, 4, 4, 4))  # (frame, row, column, [sin, cos, q, 1])
-        blocks[:count, :3, :3, 0] = cross
-        blocks[:count, :3, :3, 1] = -square
-        blocks[:count, :3, :3, 3] = rotation + square
-        blocks[:count, :3, 3, 2] = (rotation @ axis[..., None])[..., 0] * ~revolute[:, None]
-        blocks[:count, :3, 3, 3] = translation
-        blocks[:, 3, 3, 3] = 1.0
-        blocks[count, :3, :3, 3] = np.eye(3)
-        parents = np.array([index[layout.origin[joint.name][0]] for joint in order], dtype=np.int64)
-        depth = np.array([layout.depth[joint.name] for joint in order], dtype=np.int64)
-        levels = []
-        for level in range(2, int(depth.max(initial=0)) + 1):
-            (joints,) = np.nonzero(depth == level)
-            start, end = int(joints[0]), int(joints[-1]) + 1
-            if end - start != len(joints):
-                raise AssertionError("Layout orders the joints by depth")
-            parent_rows = parents[start:end]
-            parent_slice: slice | np.ndarray = parent_rows
-            if (parent_rows == parent_rows[0]).all():
-                parent_slice = slice(int(parent_rows[0]), int(parent_rows[0]) + 1)  # one parent: broadcast
-            elif (np.diff(parent_rows) == 1).all():
-                parent_slice = slice(int(parent_rows[0]), int(parent_rows[-1]) + 1)
-            levels.append((start, end, parent_slice))
+        blocks = np.zeros((count, 3, 4, 4))  # (joint, row, column, [sin, cos, q, 1])
+        blocks[:, :, :3, 0] = cross
+        blocks[:, :, :3, 1] = -square
+        blocks[:, :, :3, 3] = rotation + square
+        blocks[:, :, 3, 2] = (rotation @ axis[..., None])[..., 0] * ~revolute[:, None]
+        blocks[:, :, 3, 3] = translation
+        parents = [index[layout.origin[joint.name][0]] for joint in order]
         with torch.no_grad():  # A and b through the public map q -> A q + b, rows by depth
             basis = torch.cat((torch.zeros(1, tree.dof), torch.eye(tree.dof))).to(tree.limits)
             full = tree.joints(basis).double().cpu().numpy()  # (1 + D, n) in full_joint_names order
         rows = [tree.full_joint_names.index(joint.name) for joint in order]
         bias, matrix = full[0, rows], (full[1:, rows] - full[0, rows]).T
-        angles = np.zeros((count + 1, 4, tree.dof))
-        angles[:count, :3] = matrix[:, None, :]
-        offset = np.zeros((count + 1, 4))
-        offset[:count, :3] = bias[:, None]
-        offset[:, 3] = 1.0
+        joints = [
+            JointCode(
+                -1 if parents[j] == count else parents[j],
+                blocks[j],
+                axis[j],
+                bool(revolute[j]),
+                matrix[j],
+                float(bias[j]),
+            )
+            for j in range(count)
+        ]
         frames = np.array([index[layout.placement[tip][0]] for tip in tree.tip_names], dtype=np.int64)
-        offsets = np.array([layout.placement[tip][1][:, 3].numpy() for tip in tree.tip_names]).reshape(-1, 4, 1)
-        moves = np.zeros((len(frames), 1, count))
-        for tip, frame in enumerate(frames):
-            moves[tip, 0, layout.path(int(frame))] = 1.0
+        offsets = [layout.placement[tip][1][:3, 3].numpy() for tip in tree.tip_names]
+        tips = [(-1 if frame == count else int(frame), offset) for frame, offset in zip(frames, offsets, strict=True)]
         above = np.zeros((count, count))
         for joint in range(count):
             above[layout.path(joint), joint] = 1.0
         above[np.diag_indices(count)] = 0.5
-        kinds: tuple[np.ndarray | None, np.ndarray | None] = (
-            (None, None) if revolute.all() else (revolute[:, None] * 1.0, ~revolute[:, None] * 1.0)
-        )
-        return cls(
-            angles.reshape(4 * (count + 1), tree.dof),
-            offset.reshape(-1),
-            blocks.reshape(count + 1, 16, 4),
-            tuple(levels),
-            axis[..., None],
-            *kinds,
-            matrix,
-            frames,
-            offsets,
-            moves,
-            above,
-        )
+        return cls(compile_kinematics(joints, tips, tree.dof), matrix, frames, above)
+
+    def tips(self, theta: np.ndarray) -> np.ndarray:
+        """The tip positions ``(T, 3)`` at the independent joints ``(D,)``."""
+        return np.array(self.code.tips(theta.tolist())).reshape(-1, 3)
 
     def tips_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip positions ``(T, 3)`` and their Jacobian ``(T, 3, D)`` at the independent joints ``(D,)``."""
-        tips, jacobian, _, _ = self.kinematics(theta)
-        return tips, jacobian
-
-    def frames_and_tips(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """At the independent joints ``(D,)``: each frame from the root ``(n + 1, 4, 4)`` and the tips ``(T, 3)``."""
-        count = self.matrix.shape[0]
-        w = (self.angles @ theta + self.offset).reshape(count + 1, 4)
-        np.sin(w[:, 0], out=w[:, 0])
-        np.cos(w[:, 1], out=w[:, 1])
-        frames = (self.blocks @ w[..., None]).reshape(count + 1, 4, 4)  # each from its parent
-        for start, end, parents in self.levels:  # then from the root, depth by depth (out= on an input copies it)
-            frames[start:end] = frames[parents] @ frames[start:end]
-        return frames, (frames[self.tip_frame] @ self.tip_offset)[:, :3, 0]
+        tips, jacobian = self.code.tips_and_jacobian(theta.tolist())
+        return np.array(tips).reshape(-1, 3), np.array(jacobian).reshape(len(tips) // 3, 3, self.matrix.shape[1])
 
     def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """At the independent joints ``(D,)``: the tip positions ``(T, 3)``, their Jacobian ``(T, 3, D)``, their
         derivatives by the n moving joints ``(T, 3, n)`` (zero where a joint does not move a tip) and the
         revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic joint)."""
-        count, tips_count = self.matrix.shape[0], self.tip_frame.shape[0]
-        frames, tips = self.frames_and_tips(theta)
-        axes = (frames[:count, :3, :3] @ self.axis)[..., 0]  # (n, 3) R_j a_j
-        turning = axes if self.revolute is None else axes * self.revolute
-        skew = (_CROSS_BY_COLUMN @ turning.T).reshape(3, 3, count)  # [c, i, j]: [a_j]x_ic
-        lever = (skew * frames[:count, :3, 3].T).sum(1)  # (3, n): [a_j]x^T o_j = -a_j x o_j
-        if self.prismatic is not None:
-            lever = lever + (axes * self.prismatic).T  # a prismatic joint moves its tips along R_j a_j
-        # a_j x (p_t - o_j) = [a_j]x p_t - a_j x o_j, zero where joint j does not move tip t
-        columns = (tips @ skew.reshape(3, 3 * count) + lever.reshape(-1)).reshape(tips_count, 3, count) * self.moves
-        jacobian = (columns.reshape(3 * tips_count, count) @ self.matrix).reshape(tips_count, 3, self.matrix.shape[1])
-        return tips, jacobian, columns, turning
+        tips, jacobian, columns, axes = self.code.kinematics(theta.tolist())
+        count, tip_count = self.matrix.shape[0], len(tips) // 3
+        return (
+            np.array(tips).reshape(tip_count, 3),
+            np.array(jacobian).reshape(tip_count, 3, self.matrix.shape[1]),
+            np.array(columns).reshape(tip_count, 3, count),
+            np.array(axes).reshape(count, 3),
+        )
 
     def curvature(self, columns: np.ndarray, axes: np.ndarray, force: np.ndarray) -> np.ndarray:
         """``(D, D)`` sum_t force_t . d^2 p_t / dtheta^2: the second derivatives of the tips weighted by
@@ -393,9 +343,13 @@ def _evaluate(
 ) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray | None, tuple[list[bool], np.ndarray], np.ndarray]:
     """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) the kinematics' curvature term,
     each unit's tolerance test with its groups' squared distances, and the tips ``(T, 3)`` at ``theta``."""
+    if not second_order:
+        tips, jacobian = tree.tips_and_jacobian(theta)
+        cost, gradient, normal, _, met = _measure(terms, tips, jacobian, theta, units)
+        return cost, gradient, normal, None, met, tips
     tips, jacobian, columns, axes = tree.kinematics(theta)
     cost, gradient, normal, force, met = _measure(terms, tips, jacobian, theta, units)
-    return cost, gradient, normal, tree.curvature(columns, axes, force) if second_order else None, met, tips
+    return cost, gradient, normal, tree.curvature(columns, axes, force), met, tips
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -626,7 +580,7 @@ def solve_floats(
         if not any(active):
             break
     bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
-    tips = tree.frames_and_tips(theta)[1] if tips is None else tips
+    tips = tree.tips(theta) if tips is None else tips
     return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met)
 
 

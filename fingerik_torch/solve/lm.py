@@ -214,7 +214,7 @@ def _tips(model: KinematicModel, theta: Tensor) -> Tensor:
     tree = float_tree(model) if few and not torch._C._functorch.is_functorch_wrapped_tensor(theta) else None
     if tree is None:
         return model(theta)
-    tips = [tree.frames_and_tips(joints)[1] for joints in theta.double().numpy()]
+    tips = [tree.tips(joints) for joints in theta.double().numpy()]
     return torch.from_numpy(np.stack(tips)).to(theta.dtype)
 
 

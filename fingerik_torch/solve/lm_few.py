@@ -264,7 +264,7 @@ def _solve_few(
         theta[row], iterations[row], reached = solution.theta, solution.iterations, solution.tips
         if rounds:
             theta[row] = torch.from_numpy(theta[row]).to(targets.dtype).double().numpy()
-            reached = tree.frames_and_tips(theta[row])[1]
+            reached = tree.tips(theta[row])
         distance[row] = np.sqrt(np.square(reached - goal[row]).sum(-1))
         converged[row, : constants.joint_units] = solution.converged
     unit_error = _by_unit(np.where(counted, distance, 0.0), constants.tip_members)  # (N, C)
@@ -292,7 +292,7 @@ def _solve_few(
     measure = ~valid | far.any(-1)  # invalid targets, moved goals: against the target as given
     if measure.any():
         again = np.flatnonzero(measure)
-        measured = np.stack([tree.frames_and_tips(theta[row])[1] for row in again])
+        measured = np.stack([tree.tips(theta[row]) for row in again])
         distance[again] = _distance(measured - targets.detach().reshape(count, tips, 3).double().numpy()[again])
     tip_error = np.where(finite, distance, math.inf)
     error = np.where(counted, tip_error, 0.0).max(-1, initial=0.0)

@@ -1,0 +1,215 @@
+"""A tree's kinematics as straight-line Python on floats, generated once per tree (``FloatTree``'s evaluation).
+
+One sample's tips and Jacobian are a few hundred multiplications, but as NumPy on arrays of a few entries
+each they cost about a hundred array ops of a microsecond each. Here the tree's constants are folded into
+Python source once: each joint's transform from its parent is linear in (sin q, cos q, q, 1) with constant
+coefficients (most of them zero for an axis along a coordinate axis), a frame from the root multiplies only
+the entries that are not zero, and a Jacobian column is a_j x (p_t - o_j) over the joints on tip t's path
+(a_j for a prismatic joint), mapped to the independent joints through the nonzero entries of the coupling A.
+The compiled function takes the independent joints as a list of floats and returns flat lists.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["FloatCode", "JointCode", "compile_kinematics"]
+
+Value = float | str
+"""An entry of the generated code: a constant folded in, or the name of a local variable."""
+
+
+@dataclass(frozen=True)
+class JointCode:
+    """One moving joint of a tree, its parent first (joints in depth order).
+
+    Attributes:
+        parent: the parent joint's index (-1: the root frame).
+        block: ``(3, 4, 4)`` its transform from the parent frame, rows 0-2: entry [a, b] is
+            block[a, b] @ (sin q, cos q, q, 1).
+        axis: ``(3,)`` the joint's axis in its own frame; revolute: False for a prismatic joint.
+        coupling: ``(D,)`` and bias: q = coupling @ theta + bias.
+    """
+
+    parent: int
+    block: np.ndarray
+    axis: np.ndarray
+    revolute: bool
+    coupling: np.ndarray
+    bias: float
+
+
+@dataclass(frozen=True)
+class FloatCode:
+    """The compiled functions of one tree; each takes the D independent joints as a list of floats.
+
+    Attributes:
+        tips: returns the tips ``3 T`` (tip-major).
+        tips_and_jacobian: returns those and the Jacobian ``3 T D`` (tip, coordinate, joint).
+        kinematics: returns those, the derivatives of the tips by the n moving joints ``3 T n`` (zero where a
+            joint does not move a tip) and the revolute joints' axes ``3 n`` in the root frame (zero for a
+            prismatic one).
+    """
+
+    tips: Callable[[list[float]], list[float]]
+    tips_and_jacobian: Callable[[list[float]], tuple[list[float], list[float]]]
+    kinematics: Callable[[list[float]], tuple[list[float], list[float], list[float], list[float]]]
+
+
+class _Source:
+    """Lines of straight-line code, each a sum of products with the constants folded in."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+
+    def combine(self, terms: Sequence[Sequence[Value]], constant: float = 0.0) -> Value:
+        """sum over ``terms`` of the product of each one's factors, plus ``constant``: a constant where no
+        factor is a variable, the variable itself for one factor 1 x, else a new variable."""
+        parts = []
+        for factors in terms:
+            coefficient, names = 1.0, []
+            for factor in factors:
+                if isinstance(factor, str):
+                    names.append(factor)
+                else:
+                    coefficient *= factor
+            if coefficient == 0.0:
+                continue
+            if not names:
+                constant += coefficient
+                continue
+            product = "*".join(names)
+            parts.append(
+                f"+{product}" if coefficient == 1.0 else f"-{product}" if coefficient == -1.0
+                else f"+{product}*{coefficient!r}"
+            )  # fmt: skip
+        if not parts:
+            return constant
+        if constant != 0.0:
+            parts.append(f"+{constant!r}")
+        if len(parts) == 1 and parts[0][0] == "+" and "*" not in parts[0]:
+            return parts[0][1:]
+        name = f"v{len(self.lines)}"
+        self.lines.append(f"{name} = {''.join(parts).removeprefix('+')}")
+        return name
+
+
+def _source(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]], dof: int, outputs: str) -> str:
+    """The source of ``def kinematics(theta, sin, cos)`` returning ``outputs``: "tips", "jacobian" or "all"
+    (``FloatCode``'s three functions)."""
+    code = _Source()
+    theta = [f"t{d}" for d in range(dof)]
+    identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    rotation: list[list[list[Value]]] = []  # per joint, R from the root (3 x 3)
+    origin: list[list[Value]] = []  # per joint, its origin from the root (3)
+    for index, joint in enumerate(joints):
+        q = code.combine([(name, float(value)) for name, value in zip(theta, joint.coupling, strict=True)], joint.bias)
+        sine: Value = math.sin(q) if isinstance(q, float) else f"s{index}"
+        cosine: Value = math.cos(q) if isinstance(q, float) else f"c{index}"
+        if isinstance(q, str) and joint.revolute:
+            code.lines.append(f"s{index} = sin({q}); c{index} = cos({q})")
+        local = [
+            [
+                code.combine(
+                    [
+                        (sine, float(joint.block[a, b, 0])),
+                        (cosine, float(joint.block[a, b, 1])),
+                        (q, float(joint.block[a, b, 2])),
+                    ],
+                    float(joint.block[a, b, 3]),
+                )
+                for b in range(4)
+            ]
+            for a in range(3)
+        ]
+        above = identity if joint.parent < 0 else rotation[joint.parent]
+        start: list[Value] = [0.0, 0.0, 0.0] if joint.parent < 0 else origin[joint.parent]
+        rotation.append(
+            [[code.combine([(above[a][k], local[k][b]) for k in range(3)]) for b in range(3)] for a in range(3)]
+        )
+        origin.append([code.combine([(above[a][k], local[k][3]) for k in range(3)] + [(start[a],)]) for a in range(3)])
+    positions = []
+    for frame, offset in tips:
+        turn, start = (identity, [0.0, 0.0, 0.0]) if frame < 0 else (rotation[frame], origin[frame])
+        positions.append(
+            [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
+        )
+    returned = [_listed(value for tip in positions for value in tip)]
+    if outputs != "tips":
+        axes = [
+            [code.combine([(rotation[j][a][k], float(joint.axis[k])) for k in range(3)]) for a in range(3)]
+            for j, joint in enumerate(joints)
+        ]
+        columns: list[dict[int, list[Value]]] = []  # per tip, the moving joints' columns d p_t / d q_j
+        for (frame, _), tip in zip(tips, positions, strict=True):
+            on_path: dict[int, list[Value]] = {}
+            joint_index = frame
+            while joint_index >= 0:
+                a, o = axes[joint_index], origin[joint_index]
+                if joints[joint_index].revolute:  # a x (p - o)
+                    lever = [code.combine([(tip[k],), (-1.0, o[k])]) for k in range(3)]
+                    on_path[joint_index] = [
+                        code.combine([(a[(k + 1) % 3], lever[(k + 2) % 3]), (-1.0, a[(k + 2) % 3], lever[(k + 1) % 3])])
+                        for k in range(3)
+                    ]
+                else:
+                    on_path[joint_index] = list(a)
+                joint_index = joints[joint_index].parent
+            columns.append(on_path)
+        jacobian = [
+            code.combine([(float(joints[j].coupling[d]), column[k]) for j, column in on_path.items()])
+            for on_path in columns
+            for k in range(3)
+            for d in range(dof)
+        ]
+        returned.append(_listed(jacobian))
+        if outputs == "all":
+            returned.append(
+                _listed(
+                    on_path.get(j, (0.0, 0.0, 0.0))[k]
+                    for on_path in columns
+                    for k in range(3)
+                    for j in range(len(joints))
+                )
+            )
+            returned.append(
+                _listed(axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3))
+            )
+    body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *code.lines, f"return {', '.join(returned)}"]
+    return "def kinematics(theta, sin, cos):\n" + "".join(f"    {line}\n" for line in body)
+
+
+def _listed(values: object) -> str:
+    return "[" + ", ".join(value if isinstance(value, str) else repr(float(value)) for value in values) + "]"  # type: ignore[attr-defined]
+
+
+def _finite_or_nan(function: Callable[[float], float]) -> Callable[[float], float]:
+    """``function`` with NaN for an infinite argument (as NumPy's; ``math.sin(inf)`` raises)."""
+    return lambda x: function(x) if math.isfinite(x) else math.nan
+
+
+_SIN, _COS = _finite_or_nan(math.sin), _finite_or_nan(math.cos)
+
+
+def _compiled(source: str) -> Callable[..., object]:
+    namespace: dict[str, object] = {}
+    exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
+    generated = namespace["kinematics"]
+
+    def run(theta: list[float]) -> object:
+        try:
+            return generated(theta, math.sin, math.cos)  # type: ignore[operator]
+        except ValueError:  # an infinite joint: NaN below it, as on arrays
+            return generated(theta, _SIN, _COS)  # type: ignore[operator]
+
+    return run
+
+
+def compile_kinematics(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]], dof: int) -> FloatCode:
+    """The ``FloatCode`` of a tree of ``joints`` (depth order) with ``tips`` (each its joint frame, -1 for the
+    root, and its offset ``(3,)`` in that frame) and ``dof`` independent joints."""
+    return FloatCode(*(_compiled(_source(joints, tips, dof, outputs)) for outputs in ("tips", "jacobian", "all")))  # type: ignore[arg-type]
