@@ -104,6 +104,7 @@ def _source(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]],
     code = _Source()
     theta = [f"t{d}" for d in range(dof)]
     identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    root: list[Value] = [0.0, 0.0, 0.0]  # the root frame's origin
     rotation: list[list[list[Value]]] = []  # per joint, R from the root (3 x 3)
     origin: list[list[Value]] = []  # per joint, its origin from the root (3)
     for index, joint in enumerate(joints):
@@ -127,14 +128,14 @@ def _source(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]],
             for a in range(3)
         ]
         above = identity if joint.parent < 0 else rotation[joint.parent]
-        start: list[Value] = [0.0, 0.0, 0.0] if joint.parent < 0 else origin[joint.parent]
+        start = root if joint.parent < 0 else origin[joint.parent]
         rotation.append(
             [[code.combine([(above[a][k], local[k][b]) for k in range(3)]) for b in range(3)] for a in range(3)]
         )
         origin.append([code.combine([(above[a][k], local[k][3]) for k in range(3)] + [(start[a],)]) for a in range(3)])
     positions = []
     for frame, offset in tips:
-        turn, start = (identity, [0.0, 0.0, 0.0]) if frame < 0 else (rotation[frame], origin[frame])
+        turn, start = (identity, root) if frame < 0 else (rotation[frame], origin[frame])
         positions.append(
             [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
         )
