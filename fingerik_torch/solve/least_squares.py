@@ -102,9 +102,10 @@ __all__ = [
 
 COMPACT_MIN_SAMPLES = 64
 """A working set of at least this many samples drops its finished ones when they are a quarter of it."""
-FLOAT_MAX_SAMPLES = 4
+FLOAT_MAX_SAMPLES = 8
 """Up to this many samples on the CPU, a ``KinematicTree`` with fixed coupling is solved on NumPy floats
-(``least_squares_floats``): the same iteration without per-op torch overhead."""
+(``least_squares_floats``), one after the other: the same iteration without per-op torch overhead (8 cold
+whole-hand targets: 1.5x faster than one batched call; 32: slower)."""
 FLOAT_TAIL_SAMPLES = 16
 """When the batched loop on the CPU is down to this many samples still iterating (and none queued), they go on
 on NumPy floats from where they are (their joints, damping and iterations so far): a torch step of a few samples
