@@ -15,7 +15,7 @@ from conftest import COUPLED_HAND, COUPLED_TIPS, HUMAN_TIPS, tip_motion, tip_vec
 
 
 def test_reaches_reachable_keypoints(coupled_hand):
-    """Keypoints made by the robot's own kinematics are matched to rounding, inside the limits."""
+    """Keypoints made by the robot's own kinematics are matched (cost below 1e-14), inside the limits."""
     theta, keypoints = tip_motion(coupled_hand, 6)
     result = tip_vectors(coupled_hand, regularization=0.0).retarget(keypoints)
     assert result.theta.shape == (6, coupled_hand.dof) and result.joints.shape == (

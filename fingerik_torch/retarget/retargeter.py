@@ -75,7 +75,22 @@ from .free_base import FREE_BASE_JOINTS, free_base_robot
 from .objective import KEYPOINTS, Objective
 from .online import FrameProblem, OnlineState
 
-__all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
+__all__ = [
+    "FREE_BASE_JOINTS",
+    "RETARGET_SETTINGS",
+    "TRANSFORMS_REFUSED",
+    "RetargetResult",
+    "Retargeter",
+    "free_base_robot",
+]
+
+RETARGET_SETTINGS = LeastSquaresSettings(cost_tolerance=1e-6, gradient_tolerance=1e-8)
+"""A retargeter's solver settings where none are given: the solver's defaults but a frame stops when a step
+changes its cost by at most 1e-6 of it (or its projected gradient is within 1e-8). From a warm start the
+Newton steps converge quadratically: the solver's own 1e-10 and 1e-12 take one more step on most frames for
+a change of the cost below 1e-9 of it. dex-retargeting's NLopt stops on an absolute change of the cost of
+1e-6 (1e-5 for positions), 1e-5 to 1e-4 of a frame's cost. Keypoints the robot reaches are matched to about
+1e-8 m (the gradient test; the cost test is relative), where the solver's defaults go on to rounding."""
 
 SMOOTHING_TOLERANCE = 1e-5
 """Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
@@ -165,8 +180,8 @@ class Retargeter(nn.Module):
             the others are held at their initial value.
         hand: the robot hand's side ("right", "left"; None: unknown): keypoints of the other hand warn
             (``frame.check_hand_side``).
-        settings: ``LeastSquaresSettings``; ``options`` override its fields by name (unknown keys:
-            ``TypeError``).
+        settings: ``LeastSquaresSettings`` (default ``RETARGET_SETTINGS``); ``options`` override its fields by
+            name (unknown keys: ``TypeError``).
 
     Attributes:
         joint_names: the D independent joints of ``theta`` (a free base's first).
@@ -206,7 +221,7 @@ class Retargeter(nn.Module):
         self.model = _link_tree(model, objective)
         self.regularization = float(regularization)
         self.low_pass_alpha = float(low_pass_alpha)
-        self.settings = LeastSquaresSettings.of(settings, **options)
+        self.settings = LeastSquaresSettings.of(settings or RETARGET_SETTINGS, **options)
         self.joint_names, self.full_joint_names = self.model.joint_names, self.model.full_joint_names
         self.dof = self.model.dof
         if joints is None:
