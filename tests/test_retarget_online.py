@@ -103,10 +103,10 @@ def test_dropped_frames_hold_the_output_and_the_hysteresis(hand):
     retargeter.reset()
     outputs = []
     for index, frame in enumerate(dropped):
-        before = None if retargeter._online is None else retargeter._online.hysteresis.clone()
+        before = None if retargeter._online is None else torch.as_tensor(retargeter._online.hysteresis).clone()
         outputs.append(retargeter.step(frame))
         if index == 5:
-            assert torch.equal(retargeter._online.hysteresis, before)
+            assert torch.equal(torch.as_tensor(retargeter._online.hysteresis), before)
     online = torch.stack(outputs)
     assert bool(online.isfinite().all())
     assert torch.equal(online[5], online[4])

@@ -84,6 +84,12 @@ def _norm(vectors: Array) -> Array:
     return vectors.norm(dim=-1)
 
 
+def _vectors(human: Array, constants: SimpleNamespace) -> Array:
+    """``(N, V, 3)`` the human vectors of ``human`` ``(N, 21, 3)`` between the keypoints ``constants.human_origin``
+    and ``constants.human_task`` (``Objective._constants``)."""
+    return human[:, constants.human_task] - human[:, constants.human_origin]
+
+
 def _positive(value: float, name: str) -> float:
     if not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0.0 and value < float("inf")):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
@@ -209,12 +215,11 @@ class VectorObjective(Objective):
 
     def human_vectors(self, human: Array) -> Array:
         """``(N, V, 3)`` the human vectors."""
-        constants = self._constants(human)
-        return human[:, constants.human_task] - human[:, constants.human_origin]
+        return _vectors(human, self._constants(human))
 
     def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
         constants = self._constants(human)
-        return constants.scaling * self.human_vectors(human), constants.group_weight[None]
+        return constants.scaling * _vectors(human, constants), constants.group_weight[None]
 
     def _residual(self, target: Tensor, weight: Tensor) -> LinkResidual:
         return LinkResidual(self.task_index, self.origin_index, target, weight, self.huber_delta)
@@ -366,8 +371,7 @@ class DexPilotObjective(Objective):
 
     def human_vectors(self, human: Array) -> Array:
         """``(N, V, 3)`` the human vectors (pairs first, then the wrist vectors)."""
-        constants = self._constants(human)
-        return human[:, constants.human_task] - human[:, constants.human_origin]
+        return _vectors(human, self._constants(human))
 
     def state(self, count: int, device: torch.device) -> Tensor:
         """``(count, P)`` bool: which fingertip pairs are projected (none at the start)."""
@@ -377,7 +381,7 @@ class DexPilotObjective(Objective):
         if isinstance(human, Tensor):
             human = human.detach()
         constants, xp = self._constants(human), _backend(human)
-        distance = _norm(self.human_vectors(human)[:, : self.pairs])  # (N, P)
+        distance = _norm(_vectors(human, constants)[:, : self.pairs])  # (N, P)
         state = cast(Array, state)  # this objective's state (``state``) is never None
         thumb = distance[:, : self.thumb_pairs]
         old = state[:, : self.thumb_pairs]
@@ -389,7 +393,7 @@ class DexPilotObjective(Objective):
     def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
         state = cast(Array, state)  # this objective's state (``state``) is never None
         constants, xp = self._constants(human), _backend(human)
-        vectors = self.human_vectors(human)  # (N, V, 3)
+        vectors = _vectors(human, constants)  # (N, V, 3)
         pairs = vectors[:, : self.pairs]
         direction = pairs / (_norm(pairs)[..., None] + _DIRECTION_EPS)
         projected = direction * constants.projected_length[:, None]
@@ -398,7 +402,7 @@ class DexPilotObjective(Objective):
             (xp.where(state[..., None], projected, scaled[:, : self.pairs]), scaled[:, self.pairs :]), axis=1
         )
         weight = xp.where(state, constants.projected_weight, 1.0)
-        wrist = xp.broadcast_to(constants.wrist_weight, (weight.shape[0], self.fingers))
+        wrist = xp.ones_like(weight[:, :1]) * constants.wrist_weight  # (N, fingers)
         return target, xp.concatenate((weight, wrist), axis=1) * (1.0 / self.task_index.numel())
 
     def _residual(self, target: Tensor, weight: Tensor) -> LinkResidual:

@@ -24,23 +24,35 @@ from ..solve.least_squares_floats import FloatTree, FloatUnits, float_terms, flo
 from ..solve.least_squares_problem import group_units, tip_units
 from .objective import Objective
 
-__all__ = ["FrameProblem", "FrameSolution", "OnlineState"]
+__all__ = ["FrameProblem", "FrameSolution", "OnlineState", "as_array", "as_tensor"]
 
 
 @dataclass
 class OnlineState:
-    """``Retargeter.step``'s state between frames, tensors (with their graph where the last frame carried a
-    gradient): ``previous`` ``(1, D)`` the last solution (the initial joints before the first frame),
-    ``hysteresis`` ``(1, P)`` the objective's state (None where it keeps none), ``filtered`` ``(1, D)`` the
-    low-pass filter's last output (None before the first solved frame)."""
+    """``Retargeter.step``'s state between frames of keypoints of ``dtype``: ``previous`` ``(D,)`` the last solution
+    (the initial joints before the first frame), ``hysteresis`` ``(1, P)`` the objective's state (None where it
+    keeps none), ``filtered`` ``(D,)`` the low-pass filter's last output (None before the first solved frame).
+    Each is what the last solved frame's path left: a tensor on the tensor path (with its graph where the frame
+    carried a gradient), a NumPy array on the array path; ``as_tensor`` and ``as_array`` read either."""
 
-    previous: Tensor
-    hysteresis: Tensor | None
-    filtered: Tensor | None
+    dtype: torch.dtype
+    previous: Tensor | np.ndarray
+    hysteresis: Tensor | np.ndarray | None
+    filtered: Tensor | np.ndarray | None
 
     def output(self) -> Tensor:
         """``(D,)`` what ``step`` returns on a frame it does not solve: its last output."""
-        return (self.previous if self.filtered is None else self.filtered)[0]
+        return as_tensor(self.previous if self.filtered is None else self.filtered)
+
+
+def as_tensor(value: Tensor | np.ndarray) -> Tensor:
+    """``value`` as a tensor (an array's memory shared)."""
+    return torch.from_numpy(value) if isinstance(value, np.ndarray) else value
+
+
+def as_array(value: Tensor | np.ndarray) -> np.ndarray:
+    """``value`` as a NumPy array (a tensor detached, its memory shared)."""
+    return value if isinstance(value, np.ndarray) else value.detach().numpy()
 
 
 @dataclass
@@ -107,10 +119,10 @@ class FrameProblem:
         frame = human[None]
         if state is not None:
             state = self.objective.advance(frame, _ONE_VALID, state)
-        target, weight = self.objective.targets(frame, state)
+        target, weight = self.objective.targets(frame, state)  # (1, G, 3), (1, G)
         link, *temporal = self.terms
-        link.target[...] = target[0]
-        link.weight[...] = weight[0]
+        link.target[...] = target
+        link.weight[...] = weight
         for term in temporal:  # the JointResidual toward the previous solution
             term.target[...] = previous
         solution = solve_floats(

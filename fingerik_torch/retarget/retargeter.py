@@ -51,6 +51,7 @@ from typing import Any, cast
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.autograd import forward_ad
 
 from ..solve.implicit import attach_solution, tensors_need_gradient
 from ..solve.least_squares import (
@@ -73,7 +74,7 @@ from .config import DexConfig
 from .frame import HANDS, check_hand_side
 from .free_base import FREE_BASE_JOINTS, free_base_robot
 from .objective import KEYPOINTS, Objective
-from .online import FrameProblem, OnlineState
+from .online import FrameProblem, OnlineState, as_array, as_tensor
 
 __all__ = [
     "FREE_BASE_JOINTS",
@@ -114,10 +115,16 @@ def _check_span(median: float) -> None:
         )
 
 
+def _no_transform() -> bool:
+    """No ``torch.func`` transform runs and no forward-mode AD level is open (where torch does not say, one may
+    be): no tensor can be traced."""
+    return not torch._C._functorch.peek_interpreter_stack() and getattr(forward_ad, "_current_level", 0) < 0
+
+
 def _low_pass(current: Any, filtered: Any, alpha: float) -> Any:
     """The low-pass filter y <- y + alpha (theta - y): its output after ``current`` (a tensor or an array) from
-    its last output ``filtered`` (None: the first frame, which passes)."""
-    return current if filtered is None else filtered + alpha * (current - filtered)
+    its last output ``filtered`` (None: the first frame, which passes, as every frame does with ``alpha`` 1)."""
+    return current if filtered is None or alpha == 1.0 else filtered + alpha * (current - filtered)
 
 
 @dataclass
@@ -329,6 +336,8 @@ class Retargeter(nn.Module):
 
     def _needs_gradient(self, keypoints: Tensor) -> bool:
         """Whether the joints must carry the implicit gradient; ``torch.func`` transforms are refused."""
+        if not torch.is_grad_enabled() and _no_transform():  # nothing can ask for a derivative
+            return False
         tensors = [keypoints, *self.parameters()]
         if any(torch._C._functorch.is_functorch_wrapped_tensor(tensor) for tensor in tensors):
             raise NotImplementedError(TRANSFORMS_REFUSED)
@@ -668,10 +677,10 @@ class Retargeter(nn.Module):
         frame with a non-finite keypoint returns the previous output."""
         frame = self._check_keypoints(frame, "frame", frames=False)
         online = self._online
-        first = online is None or online.previous.dtype != frame.dtype
+        first = online is None or online.dtype != frame.dtype
         if online is None or first:  # ``first`` holds ``online is None``; said again for the type checker
-            initial = self.default_initial(frame.dtype)[None]
-            online = self._online = OnlineState(initial, self.objective.state(1, frame.device), None)
+            initial = self.default_initial(frame.dtype)
+            online = self._online = OnlineState(frame.dtype, initial, self.objective.state(1, frame.device), None)
         gradient = self._needs_gradient(frame)
         problem = None if gradient else self._frame_problem(frame.dtype)
         if problem is None:
@@ -687,15 +696,19 @@ class Retargeter(nn.Module):
         self._check_units(frame, valid[0])
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
-        theta, _, online.hysteresis = self._next_frame(human, valid, online.previous, online.hysteresis, gradient)
-        online.previous = theta if gradient else theta.detach()
-        output = self._filter(theta[:, None], online.filtered)[:, 0]
-        online.filtered = output if gradient else output.detach()
+        previous = as_tensor(online.previous)[None]
+        hysteresis = None if online.hysteresis is None else as_tensor(online.hysteresis)
+        theta, _, online.hysteresis = self._next_frame(human, valid, previous, hysteresis, gradient)
+        online.previous = (theta if gradient else theta.detach())[0]
+        filtered = None if online.filtered is None else as_tensor(online.filtered)[None]
+        output = self._filter(theta[:, None], filtered)[:, 0]
+        online.filtered = (output if gradient else output.detach())[0]
         return output[0]
 
     def _step_arrays(self, frame: Tensor, online: OnlineState, first: bool, problem: FrameProblem) -> Tensor:
         """``step`` on NumPy arrays (``online``): the same frame, state and answer as ``_step_tensors`` without a
-        gradient; the state stays tensors, sharing the arrays' memory (a graph a previous frame left is dropped)."""
+        gradient; the state is left as arrays (a graph a previous frame left is dropped), the answer shares the
+        filter's."""
         human = frame.detach().numpy()  # (21, 3)
         used = human[problem.used]
         if not np.isfinite(used).all():
@@ -704,12 +717,9 @@ class Retargeter(nn.Module):
         _check_span(math.sqrt(span @ span))
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
-        hysteresis = None if online.hysteresis is None else online.hysteresis.numpy()
-        solution = problem.solve(human, hysteresis, online.previous.detach().numpy()[0])
-        theta = solution.theta
-        filtered = None if online.filtered is None else online.filtered.detach().numpy()[0]
-        output = theta if self.low_pass_alpha == 1.0 else _low_pass(theta, filtered, self.low_pass_alpha)
-        online.hysteresis = None if solution.state is None else torch.from_numpy(solution.state)
-        online.previous = torch.from_numpy(theta)[None]
-        online.filtered = torch.from_numpy(output)[None]
-        return online.filtered[0]
+        hysteresis = None if online.hysteresis is None else as_array(online.hysteresis)
+        solution = problem.solve(human, hysteresis, as_array(online.previous))
+        filtered = None if online.filtered is None else as_array(online.filtered)
+        output = _low_pass(solution.theta, filtered, self.low_pass_alpha)
+        online.previous, online.hysteresis, online.filtered = solution.theta, solution.state, output
+        return torch.from_numpy(output)
