@@ -10,7 +10,8 @@ import torch
 
 import fingerik_torch as fk
 from fingerik_torch.retarget import DexPilotObjective, PositionObjective, Retargeter, VectorObjective
-from fingerik_torch.solve.least_squares import FLOAT_MAX_SAMPLES
+from fingerik_torch.retarget.retargeter import RETARGET_SETTINGS
+from fingerik_torch.solve.least_squares import FLOAT_MAX_SAMPLES, LeastSquaresSettings
 
 TIPS = ("thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip")
 HUMAN_TIPS = [4, 8, 12, 16, 20]
@@ -146,3 +147,21 @@ def test_causal_retargeting_of_a_few_sequences_on_arrays(hand, kind):
             result = retargeter.retarget(keypoints.to(dtype))
         assert result.theta.dtype == result.cost.dtype == dtype
         assert result.status.dtype == torch.int8 and result.iterations.dtype == torch.int32
+
+
+@pytest.mark.parametrize("kind", ["vector", "dexpilot", "position"])
+def test_default_settings_stop_at_the_solver_defaults_minimum(hand, kind):
+    """``RETARGET_SETTINGS`` (the retargeter's default) stop each causal frame in fewer solver steps than the solver's
+    own defaults, at the same cost to 1e-5 of it and the same joints to 1e-4 rad."""
+    keypoints = _keypoints(hand, 24, seed=6, pinch=kind == "dexpilot")
+    retargeter = _retargeters(hand)[kind]
+    tight = Retargeter(
+        hand, retargeter.objective, low_pass_alpha=retargeter.low_pass_alpha, settings=LeastSquaresSettings()
+    )
+    assert retargeter.settings == RETARGET_SETTINGS
+    with torch.no_grad():
+        ours, reference = retargeter.retarget(keypoints), tight.retarget(keypoints)
+    assert bool((ours.status == fk.Status.SOLVED).all())
+    torch.testing.assert_close(ours.cost, reference.cost, atol=1e-12, rtol=1e-5)
+    torch.testing.assert_close(ours.theta, reference.theta, atol=1e-4, rtol=0.0)
+    assert int(ours.iterations.sum()) < int(reference.iterations.sum())

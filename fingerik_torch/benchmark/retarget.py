@@ -7,8 +7,9 @@ hand) the rows are:
 
 * speed, frames per second on one sequence of ``--retarget-frames`` frames: ours online (``step``, one
   frame at a time, the config's filter) and dex-retargeting's ``SeqRetargeting.retarget`` (its
-  Pinocchio + NLopt SLSQP, one frame at a time), each from its reset state after one untimed pass over the
-  same frames (first-call set-up, on either side, is not a frame's cost); ours offline
+  Pinocchio + NLopt SLSQP, one frame at a time), each the best of ``--max-repeats`` passes over the same
+  frames from its reset state, after one untimed pass (first-call set-up, on either side, is not a frame's
+  cost; the same number of passes on either side, so that a loaded machine slows both alike); ours offline
   (``retarget(causal=False)``, the ``--retarget-sequences`` sequences in one call) with the temporal term
   off (independent frames) and at the config's weight (smoothed); the same on CUDA where there is a GPU.
   Speedup = frames/s over dex-retargeting's on the same config.
@@ -29,6 +30,7 @@ dex-retargeting is optional (the ``bench`` extra); without it only our rows are 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -43,7 +45,7 @@ from torch import Tensor
 from ..retarget.config import config_names, read_dex_config
 from ..retarget.human import human_motion
 from ..retarget.objective import DexPilotObjective, VectorObjective
-from .common import Suite, attempt, bar, rate, synchronize
+from .common import Suite, attempt, bar, rate, synchronize, time_call
 
 __all__ = ["DexRetargeting", "add_arguments", "check_arguments", "run"]
 
@@ -170,6 +172,11 @@ def _seconds(run: Any, device: torch.device) -> tuple[float, Any]:
     return time.perf_counter() - start, outputs
 
 
+def _best_pass(run: Any, passes: int) -> float:
+    """The fewest seconds of ``passes`` calls of ``run`` (on the CPU)."""
+    return time_call(run, torch.device("cpu"), math.inf, passes)[0]
+
+
 def _say(args: argparse.Namespace, started: float, text: str) -> None:
     if not args.quiet:
         print(f"[retarget {time.perf_counter() - started:6.1f} s] {text}", file=sys.stderr, flush=True)
@@ -195,7 +202,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
         dex_rate = None
         if dex is not None:
             dex.run(keypoints.numpy())  # the untimed pass
-            seconds, _ = _seconds(lambda dex=dex: dex.run(keypoints.numpy()), torch.device("cpu"))
+            seconds = _best_pass(lambda dex=dex: dex.run(keypoints.numpy()), args.max_repeats)
             dex_rate = frames / seconds
             rows.append(Row(name, f"{DEX} online", "cpu", frames, dex_rate))
 
@@ -205,7 +212,7 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
                 return torch.stack([rt.step(frame) for frame in keypoints])
 
         online()  # the untimed pass
-        seconds, _ = _seconds(online, torch.device("cpu"))
+        seconds = _best_pass(online, args.max_repeats)
         rows.append(Row(name, "ours online (step)", "cpu", frames, frames / seconds))
         for device_name in () if args.retarget_online_only else devices:
             device = torch.device(device_name)
