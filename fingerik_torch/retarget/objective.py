@@ -403,7 +403,7 @@ class DexPilotObjective(Objective):
         )
         weight = xp.where(state, constants.projected_weight, 1.0)
         wrist = xp.ones_like(weight[:, :1]) * constants.wrist_weight  # (N, fingers)
-        return target, xp.concatenate((weight, wrist), axis=1) * (1.0 / self.task_index.numel())
+        return target, xp.concatenate((weight, wrist), axis=1) * (1.0 / (self.pairs + self.fingers))  # / V
 
     def _residual(self, target: Tensor, weight: Tensor) -> LinkResidual:
         return LinkResidual(self.task_index, self.origin_index, target, weight, self.huber_delta)
