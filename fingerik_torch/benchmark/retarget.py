@@ -9,7 +9,7 @@ hand) the rows are:
   frame at a time, the config's filter) and dex-retargeting's ``SeqRetargeting.retarget`` (its
   Pinocchio + NLopt SLSQP, one frame at a time), each the best of ``--max-repeats`` passes over the same
   frames from its reset state, after one untimed pass (first-call set-up, on either side, is not a frame's
-  cost; the same number of passes on either side, so that a loaded machine slows both alike); ours offline
+  cost); the passes alternate between the two, so that a busy spell of the machine slows both; ours offline
   (``retarget(causal=False)``, the ``--retarget-sequences`` sequences in one call) with the temporal term
   off (independent frames) and at the config's weight (smoothed); the same on CUDA where there is a GPU.
   Speedup = frames/s over dex-retargeting's on the same config.
@@ -45,7 +45,7 @@ from torch import Tensor
 from ..retarget.config import config_names, read_dex_config
 from ..retarget.human import human_motion
 from ..retarget.objective import DexPilotObjective, VectorObjective
-from .common import Suite, attempt, bar, rate, synchronize, time_call
+from .common import Suite, attempt, bar, rate, synchronize
 
 __all__ = ["DexRetargeting", "add_arguments", "check_arguments", "run"]
 
@@ -172,9 +172,18 @@ def _seconds(run: Any, device: torch.device) -> tuple[float, Any]:
     return time.perf_counter() - start, outputs
 
 
-def _best_pass(run: Any, passes: int) -> float:
-    """The fewest seconds of ``passes`` calls of ``run`` (on the CPU)."""
-    return time_call(run, torch.device("cpu"), math.inf, passes)[0]
+def _best_passes(runs: Sequence[Any], passes: int) -> list[float]:
+    """The fewest seconds of each of ``runs`` over ``passes`` rounds, after an untimed call of each: each round
+    calls every one once, so that a busy spell of the machine slows them alike."""
+    for run in runs:
+        run()
+    best = [math.inf] * len(runs)
+    for _ in range(passes):
+        for index, run in enumerate(runs):
+            start = time.perf_counter()
+            run()
+            best[index] = min(best[index], time.perf_counter() - start)
+    return best
 
 
 def _say(args: argparse.Namespace, started: float, text: str) -> None:
@@ -199,20 +208,17 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
     for name in args.retarget_configs:
         rt = Retargeter.from_dex_config(name)
         dex = attempt(skipped, f"{DEX} {name}", partial(DexRetargeting, name))
-        dex_rate = None
-        if dex is not None:
-            dex.run(keypoints.numpy())  # the untimed pass
-            seconds = _best_pass(lambda dex=dex: dex.run(keypoints.numpy()), args.max_repeats)
-            dex_rate = frames / seconds
-            rows.append(Row(name, f"{DEX} online", "cpu", frames, dex_rate))
 
         def online(rt: Any = rt) -> Tensor:
             rt.reset()
             with torch.no_grad():
                 return torch.stack([rt.step(frame) for frame in keypoints])
 
-        online()  # the untimed pass
-        seconds = _best_pass(online, args.max_repeats)
+        runs = [online] if dex is None else [lambda dex=dex: dex.run(keypoints.numpy()), online]
+        *dex_seconds, seconds = _best_passes(runs, args.max_repeats)
+        dex_rate = frames / dex_seconds[0] if dex_seconds else None
+        if dex_rate is not None:
+            rows.append(Row(name, f"{DEX} online", "cpu", frames, dex_rate))
         rows.append(Row(name, "ours online (step)", "cpu", frames, frames / seconds))
         for device_name in () if args.retarget_online_only else devices:
             device = torch.device(device_name)
