@@ -7,8 +7,9 @@ hand) the rows are:
 
 * speed, frames per second on one sequence of ``--retarget-frames`` frames: ours online (``step``, one
   frame at a time, the config's filter) and dex-retargeting's ``SeqRetargeting.retarget`` (its
-  Pinocchio + NLopt SLSQP, one frame at a time), each from its reset state after one untimed pass over the
-  same frames (first-call set-up, on either side, is not a frame's cost); ours offline
+  Pinocchio + NLopt SLSQP, one frame at a time), each the best of ``--max-repeats`` passes over the same
+  frames from its reset state, after one untimed pass (first-call set-up, on either side, is not a frame's
+  cost); the passes alternate between the two, so that a busy spell of the machine slows both; ours offline
   (``retarget(causal=False)``, the ``--retarget-sequences`` sequences in one call) with the temporal term
   off (independent frames) and at the config's weight (smoothed); the same on CUDA where there is a GPU.
   Speedup = frames/s over dex-retargeting's on the same config.
@@ -29,6 +30,7 @@ dex-retargeting is optional (the ``bench`` extra); without it only our rows are 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -170,6 +172,20 @@ def _seconds(run: Any, device: torch.device) -> tuple[float, Any]:
     return time.perf_counter() - start, outputs
 
 
+def _best_passes(runs: Sequence[Any], passes: int) -> list[float]:
+    """The fewest seconds of each of ``runs`` over ``passes`` rounds, after an untimed call of each: each round
+    calls every one once, so that a busy spell of the machine slows them alike."""
+    for run in runs:
+        run()
+    best = [math.inf] * len(runs)
+    for _ in range(passes):
+        for index, run in enumerate(runs):
+            start = time.perf_counter()
+            run()
+            best[index] = min(best[index], time.perf_counter() - start)
+    return best
+
+
 def _say(args: argparse.Namespace, started: float, text: str) -> None:
     if not args.quiet:
         print(f"[retarget {time.perf_counter() - started:6.1f} s] {text}", file=sys.stderr, flush=True)
@@ -192,20 +208,17 @@ def run(args: argparse.Namespace, devices: Sequence[str]) -> Suite:
     for name in args.retarget_configs:
         rt = Retargeter.from_dex_config(name)
         dex = attempt(skipped, f"{DEX} {name}", partial(DexRetargeting, name))
-        dex_rate = None
-        if dex is not None:
-            dex.run(keypoints.numpy())  # the untimed pass
-            seconds, _ = _seconds(lambda dex=dex: dex.run(keypoints.numpy()), torch.device("cpu"))
-            dex_rate = frames / seconds
-            rows.append(Row(name, f"{DEX} online", "cpu", frames, dex_rate))
 
         def online(rt: Any = rt) -> Tensor:
             rt.reset()
             with torch.no_grad():
                 return torch.stack([rt.step(frame) for frame in keypoints])
 
-        online()  # the untimed pass
-        seconds, _ = _seconds(online, torch.device("cpu"))
+        runs = [online] if dex is None else [lambda dex=dex: dex.run(keypoints.numpy()), online]
+        *dex_seconds, seconds = _best_passes(runs, args.max_repeats)
+        dex_rate = frames / dex_seconds[0] if dex_seconds else None
+        if dex_rate is not None:
+            rows.append(Row(name, f"{DEX} online", "cpu", frames, dex_rate))
         rows.append(Row(name, "ours online (step)", "cpu", frames, frames / seconds))
         for device_name in () if args.retarget_online_only else devices:
             device = torch.device(device_name)

@@ -51,6 +51,7 @@ from typing import Any, cast
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.autograd import forward_ad
 
 from ..solve.implicit import attach_solution, tensors_need_gradient
 from ..solve.least_squares import (
@@ -73,9 +74,24 @@ from .config import DexConfig
 from .frame import HANDS, check_hand_side
 from .free_base import FREE_BASE_JOINTS, free_base_robot
 from .objective import KEYPOINTS, Objective
-from .online import FrameProblem, OnlineState
+from .online import FrameProblem, OnlineState, as_array, as_tensor
 
-__all__ = ["FREE_BASE_JOINTS", "TRANSFORMS_REFUSED", "RetargetResult", "Retargeter", "free_base_robot"]
+__all__ = [
+    "FREE_BASE_JOINTS",
+    "RETARGET_SETTINGS",
+    "TRANSFORMS_REFUSED",
+    "RetargetResult",
+    "Retargeter",
+    "free_base_robot",
+]
+
+RETARGET_SETTINGS = LeastSquaresSettings(cost_tolerance=1e-6, gradient_tolerance=1e-8)
+"""A retargeter's solver settings where none are given: the solver's defaults but a frame stops when a step
+changes its cost by at most 1e-6 of it (or its projected gradient is within 1e-8). From a warm start the
+Newton steps converge quadratically: the solver's own 1e-10 and 1e-12 take one more step on most frames for
+a change of the cost below 1e-9 of it. dex-retargeting's NLopt stops on an absolute change of the cost of
+1e-6 (1e-5 for positions), 1e-5 to 1e-4 of a frame's cost. Keypoints the robot reaches are matched to about
+1e-8 m (the gradient test; the cost test is relative), where the solver's defaults go on to rounding."""
 
 SMOOTHING_TOLERANCE = 1e-5
 """Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
@@ -99,10 +115,16 @@ def _check_span(median: float) -> None:
         )
 
 
+def _no_transform() -> bool:
+    """No ``torch.func`` transform runs and no forward-mode AD level is open (where torch does not say, one may
+    be): no tensor can be traced."""
+    return not torch._C._functorch.peek_interpreter_stack() and getattr(forward_ad, "_current_level", 0) < 0
+
+
 def _low_pass(current: Any, filtered: Any, alpha: float) -> Any:
     """The low-pass filter y <- y + alpha (theta - y): its output after ``current`` (a tensor or an array) from
-    its last output ``filtered`` (None: the first frame, which passes)."""
-    return current if filtered is None else filtered + alpha * (current - filtered)
+    its last output ``filtered`` (None: the first frame, which passes, as every frame does with ``alpha`` 1)."""
+    return current if filtered is None or alpha == 1.0 else filtered + alpha * (current - filtered)
 
 
 @dataclass
@@ -165,8 +187,8 @@ class Retargeter(nn.Module):
             the others are held at their initial value.
         hand: the robot hand's side ("right", "left"; None: unknown): keypoints of the other hand warn
             (``frame.check_hand_side``).
-        settings: ``LeastSquaresSettings``; ``options`` override its fields by name (unknown keys:
-            ``TypeError``).
+        settings: ``LeastSquaresSettings`` (default ``RETARGET_SETTINGS``); ``options`` override its fields by
+            name (unknown keys: ``TypeError``).
 
     Attributes:
         joint_names: the D independent joints of ``theta`` (a free base's first).
@@ -206,7 +228,7 @@ class Retargeter(nn.Module):
         self.model = _link_tree(model, objective)
         self.regularization = float(regularization)
         self.low_pass_alpha = float(low_pass_alpha)
-        self.settings = LeastSquaresSettings.of(settings, **options)
+        self.settings = LeastSquaresSettings.of(settings or RETARGET_SETTINGS, **options)
         self.joint_names, self.full_joint_names = self.model.joint_names, self.model.full_joint_names
         self.dof = self.model.dof
         if joints is None:
@@ -314,6 +336,8 @@ class Retargeter(nn.Module):
 
     def _needs_gradient(self, keypoints: Tensor) -> bool:
         """Whether the joints must carry the implicit gradient; ``torch.func`` transforms are refused."""
+        if not torch.is_grad_enabled() and _no_transform():  # nothing can ask for a derivative
+            return False
         tensors = [keypoints, *self.parameters()]
         if any(torch._C._functorch.is_functorch_wrapped_tensor(tensor) for tensor in tensors):
             raise NotImplementedError(TRANSFORMS_REFUSED)
@@ -653,10 +677,10 @@ class Retargeter(nn.Module):
         frame with a non-finite keypoint returns the previous output."""
         frame = self._check_keypoints(frame, "frame", frames=False)
         online = self._online
-        first = online is None or online.previous.dtype != frame.dtype
+        first = online is None or online.dtype != frame.dtype
         if online is None or first:  # ``first`` holds ``online is None``; said again for the type checker
-            initial = self.default_initial(frame.dtype)[None]
-            online = self._online = OnlineState(initial, self.objective.state(1, frame.device), None)
+            initial = self.default_initial(frame.dtype)
+            online = self._online = OnlineState(frame.dtype, initial, self.objective.state(1, frame.device), None)
         gradient = self._needs_gradient(frame)
         problem = None if gradient else self._frame_problem(frame.dtype)
         if problem is None:
@@ -672,15 +696,19 @@ class Retargeter(nn.Module):
         self._check_units(frame, valid[0])
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
-        theta, _, online.hysteresis = self._next_frame(human, valid, online.previous, online.hysteresis, gradient)
-        online.previous = theta if gradient else theta.detach()
-        output = self._filter(theta[:, None], online.filtered)[:, 0]
-        online.filtered = output if gradient else output.detach()
+        previous = as_tensor(online.previous)[None]
+        hysteresis = None if online.hysteresis is None else as_tensor(online.hysteresis)
+        theta, _, online.hysteresis = self._next_frame(human, valid, previous, hysteresis, gradient)
+        online.previous = (theta if gradient else theta.detach())[0]
+        filtered = None if online.filtered is None else as_tensor(online.filtered)[None]
+        output = self._filter(theta[:, None], filtered)[:, 0]
+        online.filtered = (output if gradient else output.detach())[0]
         return output[0]
 
     def _step_arrays(self, frame: Tensor, online: OnlineState, first: bool, problem: FrameProblem) -> Tensor:
         """``step`` on NumPy arrays (``online``): the same frame, state and answer as ``_step_tensors`` without a
-        gradient; the state stays tensors, sharing the arrays' memory (a graph a previous frame left is dropped)."""
+        gradient; the state is left as arrays (a graph a previous frame left is dropped), the answer shares the
+        filter's."""
         human = frame.detach().numpy()  # (21, 3)
         used = human[problem.used]
         if not np.isfinite(used).all():
@@ -689,12 +717,9 @@ class Retargeter(nn.Module):
         _check_span(math.sqrt(span @ span))
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
-        hysteresis = None if online.hysteresis is None else online.hysteresis.numpy()
-        solution = problem.solve(human, hysteresis, online.previous.detach().numpy()[0])
-        theta = solution.theta
-        filtered = None if online.filtered is None else online.filtered.detach().numpy()[0]
-        output = theta if self.low_pass_alpha == 1.0 else _low_pass(theta, filtered, self.low_pass_alpha)
-        online.hysteresis = None if solution.state is None else torch.from_numpy(solution.state)
-        online.previous = torch.from_numpy(theta)[None]
-        online.filtered = torch.from_numpy(output)[None]
-        return online.filtered[0]
+        hysteresis = None if online.hysteresis is None else as_array(online.hysteresis)
+        solution = problem.solve(human, hysteresis, as_array(online.previous))
+        filtered = None if online.filtered is None else as_array(online.filtered)
+        output = _low_pass(solution.theta, filtered, self.low_pass_alpha)
+        online.previous, online.hysteresis, online.filtered = solution.theta, solution.state, output
+        return torch.from_numpy(output)
