@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple, cast
 
 import numpy as np
@@ -78,12 +78,16 @@ class FloatTree:
         tip_frame: ``(T,)`` each tip's frame (n: the root).
         above: ``(n, n)`` 1 where joint i is above joint j, 1/2 where i = j, 0 elsewhere (the pairs where
             d^2 p / dq_i dq_j = a_i x dp/dq_j for a revolute i).
+        last: the joints of the last evaluation and its arrays (``_remembered``).
     """
 
     code: FloatCode
     matrix: np.ndarray
     tip_frame: np.ndarray
     above: np.ndarray
+    last: list[tuple[list[float], tuple[np.ndarray, ...]] | None] = field(
+        default_factory=lambda: [None], compare=False, repr=False
+    )
 
     @classmethod
     def of(cls, tree: KinematicTree) -> FloatTree:
@@ -135,21 +139,40 @@ class FloatTree:
 
     def tips_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip positions ``(T, 3)`` and their Jacobian ``(T, 3, D)`` at the independent joints ``(D,)``."""
-        tips, jacobian = self.code.tips_and_jacobian(theta.tolist())
-        return np.array(tips).reshape(-1, 3), np.array(jacobian).reshape(len(tips) // 3, 3, self.matrix.shape[1])
+        joints = theta.tolist()
+        found = self._remembered(joints, 2)
+        if found is not None:
+            return found[0], found[1]
+        tips, jacobian = self.code.tips_and_jacobian(joints)
+        arrays = (np.array(tips).reshape(-1, 3), np.array(jacobian).reshape(len(tips) // 3, 3, self.matrix.shape[1]))
+        self.last[0] = (joints, arrays)
+        return arrays
 
     def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """At the independent joints ``(D,)``: the tip positions ``(T, 3)``, their Jacobian ``(T, 3, D)``, their
         derivatives by the n moving joints ``(T, 3, n)`` (zero where a joint does not move a tip) and the
         revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic joint)."""
-        tips, jacobian, columns, axes = self.code.kinematics(theta.tolist())
+        joints = theta.tolist()
+        found = self._remembered(joints, 4)
+        if found is not None:
+            return cast(tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], found)
+        tips, jacobian, columns, axes = self.code.kinematics(joints)
         count, tip_count = self.matrix.shape[0], len(tips) // 3
-        return (
+        arrays = (
             np.array(tips).reshape(tip_count, 3),
             np.array(jacobian).reshape(tip_count, 3, self.matrix.shape[1]),
             np.array(columns).reshape(tip_count, 3, count),
             np.array(axes).reshape(count, 3),
         )
+        self.last[0] = (joints, arrays)
+        return arrays
+
+    def _remembered(self, joints: list[float], size: int) -> tuple[np.ndarray, ...] | None:
+        """The last call's arrays where it was at ``joints`` and gave at least ``size`` of them: a solve
+        warm-started from the previous one's answer begins where that one last evaluated. The arrays are
+        read, never written."""
+        last = self.last[0]
+        return last[1] if last is not None and len(last[1]) >= size and last[0] == joints else None
 
     def curvature(self, columns: np.ndarray, axes: np.ndarray, force: np.ndarray) -> np.ndarray:
         """``(D, D)`` sum_t force_t . d^2 p_t / dtheta^2: the second derivatives of the tips weighted by
@@ -261,6 +284,7 @@ def _measure(
     dof = theta.shape[0]
     several = units > 1
     cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
+    diagonal = None  # the joint terms' part of the Gauss-Newton matrix, its diagonal (D,)
     costs = unmet = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
     judged = np.zeros(units + 1, dtype=bool)
     met_one = True  # one unit: its judged groups are all met so far
@@ -278,8 +302,7 @@ def _measure(
                     ),
                 )
             gradient = _plus(gradient, 2.0 * term.weight * values)
-            normal = np.zeros((dof, dof)) if normal is None else normal  # this call's own array: added in place
-            normal.reshape(-1)[:: dof + 1] += 2.0 * term.weight
+            diagonal = _plus(diagonal, 2.0 * term.weight)
             continue
         if term.spread is None:
             values, rows = tips - term.target, jacobian
@@ -319,6 +342,11 @@ def _measure(
         force = np.zeros_like(tips)
     else:  # the link terms'
         gradient = _plus(gradient, jacobian.reshape(3 * tips.shape[0], dof).T @ force.reshape(-1))
+    if diagonal is not None:
+        if normal is None:
+            normal = np.diag(diagonal)
+        else:  # this call's own array (a product or a sum): added in place
+            normal.reshape(-1)[:: dof + 1] += diagonal
     if not several:
         met = [met_one and bool(judged[0])]
     else:
@@ -388,13 +416,13 @@ def _step(
     a damped system is not positive definite (which unit's is not known: the caller steps unit by unit)."""
     dof = theta.shape[0]
     eps = _EPS
-    fixed = np.zeros_like(theta)
+    fixed: np.ndarray | None = None  # the held joints' steps onto their bounds (None: zero, none crossed yet)
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
     scale: float | np.ndarray
     mu: float | np.ndarray
-    for index in range(passes):
+    for _ in range(passes):
         free = ~held
         loose = not held.any()  # no joint held: the masks below keep every entry (the same values, fewer ops)
         if labels is None:
@@ -411,11 +439,11 @@ def _step(
         else:
             shift = mu * scale + eps
         if loose:
-            rhs = -gradient if index == 0 else -(gradient + model @ fixed)  # fixed = 0 first
+            rhs = -gradient if fixed is None else -(gradient + model @ fixed)
             system = model.copy()
         else:
             shift = np.where(free, shift, 1.0)
-            rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free
+            rhs = np.where(free, -gradient, 0.0) if fixed is None else -(gradient + model @ fixed) * free
             system = model * (free[:, None] & free)
         system.reshape(-1)[:: dof + 1] += shift
         solved = _cholesky_solve(system, rhs)
@@ -423,18 +451,18 @@ def _step(
             return None
         if solved is None and model is not normal:  # not positive definite: Gauss-Newton from here on
             model = normal
-            rhs = -(gradient + model @ fixed) * free
+            rhs = -(gradient if fixed is None else gradient + model @ fixed) * free
             system = model * (free[:, None] & free)
             system.reshape(-1)[:: dof + 1] += shift
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros_like(theta)
-        moved = theta + (solved if loose else np.where(held, fixed, solved))
+        moved = theta + (solved if loose else np.where(held, 0.0 if fixed is None else fixed, solved))
         outside = (moved < lower) | (moved > upper)
         crossing = outside if loose else free & outside
         if not crossing.any():
             break
-        fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
+        fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, 0.0 if fixed is None else fixed)
         held = held | crossing
     return np.minimum(np.maximum(moved, lower), upper)
 
@@ -493,7 +521,7 @@ def solve_floats(
     ]
     judged_units = np.concatenate(judged) if judged else None  # the unit of each of ``squares``' groups
     damping = [settings.damping] * count if damping is None else list(damping)
-    floor = max(settings.damping_min, 10.0 * np.finfo(np.float64).eps)
+    floor = max(settings.damping_min, 10.0 * _EPS)
     iterations, converged, active = 0, [False] * count, [True] * count if active is None else list(active)
     # with several units (the only case that reads them) each unit's joints are an index array and members is set
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
