@@ -28,7 +28,7 @@ import functools
 import math
 import weakref
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import torch
@@ -532,14 +532,28 @@ def solve_checked(
     )
 
 
-def status_codes(stalled: Tensor, unreachable: Tensor, solved: Tensor, valid: Tensor) -> Tensor:
-    """``(N,)`` int8 statuses from ``(N,)`` bool flags, by precedence: INVALID where not ``valid``, else SOLVED, else
-    UNREACHABLE (proven), else LOCAL_MINIMUM (some unit ``stalled`` short of the tolerance), else NOT_CONVERGED."""
+def status_codes(stalled: _Flags, unreachable: _Flags, solved: _Flags, valid: _Flags) -> _Flags:
+    """``(N,)`` int8 statuses from ``(N,)`` bool flags (tensors, or NumPy arrays for an array), by precedence: INVALID
+    where not ``valid``, else SOLVED, else UNREACHABLE (proven), else LOCAL_MINIMUM (some unit ``stalled`` short of the
+    tolerance), else NOT_CONVERGED."""
+    ordered = (
+        (stalled, Status.LOCAL_MINIMUM),
+        (unreachable, Status.UNREACHABLE),
+        (solved, Status.SOLVED),
+        (~valid, Status.INVALID),
+    )
+    if isinstance(stalled, np.ndarray):
+        codes = np.full(stalled.shape, Status.NOT_CONVERGED, dtype=np.int8)
+        for flag, code in ordered:
+            codes[flag] = code
+        return codes
     status = torch.full(stalled.shape, Status.NOT_CONVERGED, dtype=torch.int8, device=stalled.device)
-    status.masked_fill_(stalled, Status.LOCAL_MINIMUM)
-    status.masked_fill_(unreachable, Status.UNREACHABLE)
-    status.masked_fill_(solved, Status.SOLVED)
-    return status.masked_fill_(~valid, Status.INVALID)
+    for flag, code in ordered:
+        status.masked_fill_(flag, code)
+    return status
+
+
+_Flags = TypeVar("_Flags", Tensor, np.ndarray)
 
 
 def _unsolved(finite_tips: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:

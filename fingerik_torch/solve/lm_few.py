@@ -30,7 +30,7 @@ from ..tree.tree import KinematicTree
 from .dls_settings import DLSSettings
 from .implicit import _traced, attach_least_squares_gradient, needs_gradient
 from .least_squares import DEFAULT_CHUNK_SIZE, FLOAT_MAX_SAMPLES
-from .least_squares_floats import FloatTree, _Units, float_tree, solve_floats, tip_term
+from .least_squares_floats import FloatTree, _floats, _Units, float_tree, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units
 from .lm import (
     _ROUNDED,
@@ -66,7 +66,8 @@ class _Constants:
             ``reach_limit`` from its center is proven out of reach, one farther than ``far`` is moved onto the
             sphere of that radius (``lm._beyond_reach``); extent: ``lm.model_extent``.
         tip_unit, joint_unit: ``(T,)``, ``(D,)`` the ``Structure``'s units; tip_members, joint_members:
-            ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints.
+            ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints;
+            held: ``(D,)`` all False, the core's joints held throughout (none).
         units, group_unit: the core's units (``_Units``) and each tip's unit among them (C' where no joint
             moves it; None for one unit).
         scale, bias, column: ``(n,)`` ``model.joints``' q_j = scale_j theta_column_j + bias_j (``full_joint_names``
@@ -88,6 +89,7 @@ class _Constants:
     tip_members: np.ndarray
     joint_members: np.ndarray
     joint_units: int
+    held: np.ndarray
     units: _Units
     group_unit: np.ndarray | None
     scale: Tensor
@@ -141,6 +143,7 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         tip_members=tip_unit == np.arange(structure.units)[:, None],
         joint_members=joint_unit == np.arange(structure.units)[:, None],
         joint_units=joint_units,
+        held=np.zeros(len(joint_unit), dtype=bool),
         units=_Units.of(units),
         group_unit=None if units.count == 1 else np.minimum(tip_unit, units.count),
         scale=scale,
@@ -175,13 +178,13 @@ def solve_model(
 ) -> IKResult:
     """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``): ``lm.check_problem``,
     then the few-target path on NumPy where ``_few_tree`` finds it serves, else ``lm.solve_checked``."""
+    uniform = weights is None
     structure, targets, weights, given = check_problem(model, targets, weights, initial)
     tree = _few_tree(model, structure, settings, targets, weights, given)
     if tree is None:
         return solve_checked(model, structure, targets, weights, given, restarts, settings, tolerance)
-    return _solve_few(
-        cast(KinematicTree, model), tree, structure, targets, weights, given, restarts, settings, tolerance
-    )
+    model = cast(KinematicTree, model)
+    return _solve_few(model, tree, structure, targets, weights, uniform, given, restarts, settings, tolerance)
 
 
 def _few_tree(
@@ -209,96 +212,114 @@ def _solve_few(
     structure: Structure,
     targets: Tensor,
     weights: Tensor,
+    uniform: bool,
     initial: Tensor | None,
     restarts: int,
     settings: DLSSettings,
     tolerance: float,
 ) -> IKResult:
     """``lm.solve_checked`` of checked ``targets`` ``(..., T, 3)`` (at most ``FLOAT_MAX_SAMPLES``, on the CPU, no
-    ``torch.func`` transform), ``weights`` ``(..., T)`` and ``initial`` ``(..., D)`` (or None) on NumPy floats."""
+    ``torch.func`` transform), ``weights`` ``(..., T)`` (``uniform``: every one 1, as the caller gave none) and
+    ``initial`` ``(..., D)`` (or None) on NumPy floats. A mask that selects every target (all finite, none moved
+    onto the far sphere) is not applied, nor are the restarts' tests run where every unit is solved: the one target
+    of a tracking call pays for little more than its iteration."""
     constants = _constants(model, structure, targets.dtype)
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
-    goal = targets.detach().reshape(count, tips, 3).double().numpy()
-    weight = weights.detach().reshape(count, tips).double().numpy()
-    finite = np.isfinite(goal).all(-1)  # (N, T)
-    counted = weight > 0
-    valid = (finite | ~counted).all(-1)  # (N,)
+    given = _floats(targets).reshape(count, tips, 3)
+    finite = np.isfinite(given).all(-1)  # (N, T)
+    # each row of the scaled weights contiguous, however the weights came: the core's dot products round by the stride
+    if uniform:  # each unit's largest weight is 1: the scaled weights are the weights
+        counted, scaled = np.ones((count, tips), dtype=bool), np.ones((count, tips))
+    else:
+        weight = _floats(weights).reshape(count, tips)
+        counted = weight > 0
+        largest = _by_unit(weight, constants.tip_members)[:, constants.tip_unit]  # (N, T) each tip's unit's largest
+        scaled = np.ascontiguousarray(np.where(largest > 0, weight / np.where(largest > 0, largest, 1.0), 0.0))
+    every_finite = bool(finite.all())
+    valid = np.ones(count, dtype=bool) if every_finite else (finite | ~counted).all(-1)  # (N,)
+    every_valid = every_finite or bool(valid.all())
     warm = False  # every start the caller's (a row with a non-finite entry gets the default)
     if initial is None:
         start = np.broadcast_to(constants.middle, (count, dof))
     else:
-        start = initial.reshape(count, dof).double().numpy()
+        start = _floats(initial).reshape(count, dof)
         finite_start = np.isfinite(start).all(-1, keepdims=True)
         warm = bool(finite_start.all())
-        start = np.where(finite_start, start, constants.middle)
+        if not warm:
+            start = np.where(finite_start, start, constants.middle)
     theta = np.minimum(np.maximum(start, constants.lower), constants.upper)
-    theta = np.where(valid[:, None], theta, constants.zero)
-    goal = np.where(finite[..., None], goal, 0.0)
+    goal = given
+    if not every_valid:
+        theta = np.where(valid[:, None], theta, constants.zero)
+    if not every_finite:
+        goal = np.where(finite[..., None], given, 0.0)
     # the reach proof (lm._beyond_reach)
     offset = goal - constants.centers
     reach_distance = _distance(offset)
-    beyond = finite & counted & (reach_distance > constants.reach_limit)
-    far = beyond & (reach_distance > constants.far)
-    if far.any():
-        shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
-        goal = constants.centers + offset * shrink[..., None]
-    largest = _by_unit(weight, constants.tip_members)[:, constants.tip_unit]  # (N, T) each tip's unit's largest
-    scaled = np.where(largest > 0, weight / np.where(largest > 0, largest, 1.0), 0.0)
-    proven = _by_unit(beyond * 1.0, constants.tip_members) > 0  # (N, C)
+    beyond = finite & counted & (reach_distance > constants.reach_limit)  # (N, T)
+    far = np.zeros_like(beyond)
+    proven = np.zeros((count, structure.units), dtype=bool)  # (N, C)
+    if beyond.any():
+        far = beyond & (reach_distance > constants.far)
+        proven = _by_unit(beyond * 1.0, constants.tip_members) > 0
+        if far.any():
+            shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
+            goal = constants.centers + offset * shrink[..., None]
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
     core = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm)
     newton = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm, newton=True)
-    held = np.zeros(dof, dtype=bool)
-    iterations = np.zeros(count, dtype=np.int64)
+    iterations = np.zeros(count, dtype=np.int32)
     distance = np.full((count, tips), math.inf)
     rows = np.flatnonzero(valid)
     converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
-    rounds = targets.dtype != torch.float64  # the joints are returned in the targets' dtype: measured there
+    rounding = None if targets.dtype == torch.float64 else np.float32  # the joints returned in float32: measured there
     for row in rows:
         term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
         steps = newton if proven[row].any() else core  # as lm._first_run
         solution = solve_floats(
-            tree, [term], theta[row], constants.lower, constants.upper, held, steps, constants.units
+            tree, [term], theta[row], constants.lower, constants.upper, constants.held, steps, constants.units
         )
         theta[row], iterations[row], reached = solution.theta, solution.iterations, solution.tips
-        if rounds:
-            theta[row] = torch.from_numpy(theta[row]).to(targets.dtype).double().numpy()
+        if rounding is not None:
+            theta[row] = theta[row].astype(rounding)
             reached = tree.frames_and_tips(theta[row])[1]
         distance[row] = np.sqrt(np.square(reached - goal[row]).sum(-1))
         converged[row, : constants.joint_units] = solution.converged
     unit_error = _by_unit(np.where(counted, distance, 0.0), constants.tip_members)  # (N, C)
-    stalled = converged & (unit_error > tolerance) & valid[:, None]
-    near = max(tolerance, NEAR_MINIMUM * (constants.extent or 0.0))
-    bounded = _by_unit(((theta <= constants.lower) | (theta >= constants.upper)) * 1.0, constants.joint_members) > 0
-    unsolved = (unit_error > tolerance) & ~proven
-    beside = stalled & ~bounded & (unit_error > _ROUNDED * tolerance) & (unit_error <= near)
-    if restarts > 1 and settings.max_iterations and (unsolved & ~beside)[rows].any():
-        cost = np.where(constants.tip_members, (scaled * distance**2)[:, None, :], 0.0).sum(-1)
-        theta[rows], distance[rows], stalled[rows], iterations[rows] = _restarted(
-            model,
-            structure,
-            targets.dtype,
-            (goal, scaled, counted, constants),
-            (theta, distance, cost, unit_error, stalled, bounded, iterations),
-            rows,
-            settings,
-            core,
-            tolerance,
-            restarts,
-            proven,
-            near,
-        )
-    measure = ~valid | far.any(-1)  # invalid targets, moved goals: against the target as given
-    if measure.any():
-        again = np.flatnonzero(measure)
+    short = unit_error > tolerance
+    stalled = converged & short & valid[:, None]
+    unsolved = short & ~proven
+    if restarts > 1 and settings.max_iterations and unsolved[rows].any():
+        near = max(tolerance, NEAR_MINIMUM * (constants.extent or 0.0))
+        at_limit = (theta <= constants.lower) | (theta >= constants.upper)
+        bounded = _by_unit(at_limit * 1.0, constants.joint_members) > 0
+        beside = stalled & ~bounded & (unit_error > _ROUNDED * tolerance) & (unit_error <= near)
+        if (unsolved & ~beside)[rows].any():
+            cost = np.where(constants.tip_members, (scaled * distance**2)[:, None, :], 0.0).sum(-1)
+            theta[rows], distance[rows], stalled[rows], iterations[rows] = _restarted(
+                model,
+                structure,
+                targets.dtype,
+                (goal, scaled, counted, constants),
+                (theta, distance, cost, unit_error, stalled, bounded, iterations),
+                rows,
+                settings,
+                core,
+                tolerance,
+                restarts,
+                proven,
+                near,
+            )
+    if not every_valid or far.any():  # invalid targets, moved goals: measured against the targets as given
+        again = np.flatnonzero(~valid | far.any(-1))
         measured = np.stack([tree.frames_and_tips(theta[row])[1] for row in again])
-        distance[again] = _distance(measured - targets.detach().reshape(count, tips, 3).double().numpy()[again])
-    tip_error = np.where(finite, distance, math.inf)
+        distance[again] = _distance(measured - given[again])
+    tip_error = distance if every_finite else np.where(finite, distance, math.inf)
     error = np.where(counted, tip_error, 0.0).max(-1, initial=0.0)
-    error = np.where(valid, error, math.inf)
-    flags = (stalled.any(-1), proven.any(-1) & valid, error <= tolerance, valid)
-    status = status_codes(*(torch.from_numpy(flag) for flag in flags))
+    if not every_valid:
+        error = np.where(valid, error, math.inf)
+    status = status_codes(stalled.any(-1), proven.any(-1) & valid, error <= tolerance, valid)
     return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
 
 
@@ -352,7 +373,7 @@ def _result(
     targets: Tensor,
     weights: Tensor,
     theta: np.ndarray,
-    status: Tensor,
+    status: np.ndarray,
     error: np.ndarray,
     iterations: np.ndarray,
     tip_error: np.ndarray,
@@ -360,8 +381,8 @@ def _result(
     """The ``IKResult`` of the arrays (samples first), in the batch shape and dtype of ``targets``; the implicit
     gradient attached where the targets or the model's parameters require it."""
     batch, dtype = targets.shape[:-2], targets.dtype
-    solved = torch.from_numpy(theta).to(dtype).reshape(*batch, theta.shape[-1])
-    codes = status.reshape(batch)
+    solved = torch.from_numpy(theta.reshape(*batch, theta.shape[-1])).to(dtype)
+    codes = torch.from_numpy(status.reshape(batch))
     grad = torch.is_grad_enabled() and targets.requires_grad
     if grad or (constants.parameters and needs_gradient(model, targets)):
         solved = attach_least_squares_gradient(model, solved, targets, weights, codes)
@@ -371,8 +392,8 @@ def _result(
     return IKResult(
         theta=solved,
         joints=joints,
-        error=torch.from_numpy(error).to(dtype).reshape(batch),
-        iterations=torch.from_numpy(iterations).to(torch.int32).reshape(batch),
+        error=torch.from_numpy(error.reshape(batch)).to(dtype),
+        iterations=torch.from_numpy(iterations.reshape(batch)),
         status=codes,
-        tip_error=torch.from_numpy(tip_error).to(dtype).reshape(*batch, tip_error.shape[-1]),
+        tip_error=torch.from_numpy(tip_error.reshape(*batch, tip_error.shape[-1])).to(dtype),
     )
