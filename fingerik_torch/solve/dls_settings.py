@@ -101,9 +101,28 @@ class DLSSettings:
 
     @classmethod
     def of(cls, settings: DLSSettings | None = None, **options: Any) -> DLSSettings:
-        """``settings`` (default: the defaults) with ``options`` replaced; unknown keys raise ``TypeError``."""
+        """``settings`` (default: the defaults) with ``options`` replaced; unknown keys raise ``TypeError``. Kept per
+        ``settings`` and options (their names, types and values; both are frozen), so that a call with the same ones
+        (a tracking loop's) checks and builds nothing."""
+        try:
+            key = (cls, settings, *((name, type(value), value) for name, value in options.items()))
+            return _resolved[key]
+        except KeyError:
+            pass
+        except TypeError:  # an unhashable value: not kept
+            key = None
         names = [field.name for field in fields(cls)]
         unknown = sorted(set(options) - set(names))
         if unknown:
             raise TypeError(f"unknown solve_dls option(s) {unknown}; valid options: {names}")
-        return replace(settings or cls(), **options) if options else settings or cls()
+        resolved = replace(settings or cls(), **options) if options else settings or cls()
+        if key is not None:
+            if len(_resolved) >= _KEPT:
+                _resolved.clear()
+            _resolved[key] = resolved
+        return resolved
+
+
+_KEPT = 64
+"""The most ``DLSSettings.of`` results kept (all are dropped when it is reached)."""
+_resolved: dict[tuple[Any, ...], DLSSettings] = {}

@@ -341,21 +341,23 @@ def check_model(model: object) -> None:
 
 
 def _check_targets(model: KinematicModel, targets: object, dim: int) -> Tensor:
-    tips = len(model.tip_names)
-    device = model.limits.device
-    expected = f"(..., {tips}, {dim}) = one position per tip {tuple(model.tip_names)} in metres"
+    def expected() -> str:
+        return f"(..., {len(model.tip_names)}, {dim}) = one position per tip {tuple(model.tip_names)} in metres"
+
     if not isinstance(targets, Tensor):
-        raise TypeError(f"targets must be a torch.Tensor of shape {expected}, got {type(targets).__name__}")
+        raise TypeError(f"targets must be a torch.Tensor of shape {expected()}, got {type(targets).__name__}")
     if targets.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"targets must be float32 or float64, got {targets.dtype}")
-    if targets.dim() < 2 or targets.shape[-2] != tips or targets.shape[-1] != dim:
-        raise ValueError(f"targets must have shape {expected}, got {tuple(targets.shape)}")
+    if targets.dim() < 2 or targets.shape[-2] != len(model.tip_names) or targets.shape[-1] != dim:
+        raise ValueError(f"targets must have shape {expected()}, got {tuple(targets.shape)}")
+    device = model.limits.device
     if targets.device != device:
         raise ValueError(f"targets are on {targets.device} but the model is on {device}; move one with .to()")
     return targets
 
 
 def _check_weights(weights: object, targets: Tensor) -> Tensor:
+    """``weights`` ``(..., T)`` broadcast to the targets' batch, in their dtype (None: every tip's 1)."""
     batch, tips = targets.shape[:-2], targets.shape[-2]
     expected = f"({tips},) or (..., {tips}) broadcasting to the targets' {(*batch, tips)}"
     if weights is None:
@@ -433,23 +435,24 @@ sphere (along the same ray) for the iteration, so that squares never overflow; i
 
 def check_problem(
     model: KinematicModel, targets: object, weights: object, initial: object
-) -> tuple[Structure, Tensor, Tensor, Tensor | None]:
+) -> tuple[Structure, Tensor, Tensor | None, Tensor | None]:
     """``solve_dls``' checks of a whole-hand problem: the model's ``Structure`` (on the targets' device), the
-    targets ``(..., T, d)``, the weights broadcast to ``(..., T)`` and the initial guess ``(..., D)`` detached in
-    the targets' dtype (None: the default start)."""
+    targets ``(..., T, d)``, the weights broadcast to ``(..., T)`` (None where none are given: every tip's 1,
+    ``_check_weights`` builds them) and the initial guess ``(..., D)`` detached in the targets' dtype (None: the
+    default start)."""
     check_model(model)
     structure = structure_of(model)
     targets = _check_targets(model, targets, structure.dim)
     structure = structure.to(targets.device)
-    weights = _check_weights(weights, targets)
-    return structure, targets, weights, None if initial is None else _check_initial(model, initial, targets)
+    checked = None if weights is None else _check_weights(weights, targets)
+    return structure, targets, checked, None if initial is None else _check_initial(model, initial, targets)
 
 
 def solve_checked(
     model: KinematicModel,
     structure: Structure,
     targets: Tensor,
-    weights: Tensor,
+    weights: Tensor | None,
     given: Tensor | None,
     restarts: int,
     settings: DLSSettings,
@@ -458,6 +461,8 @@ def solve_checked(
     """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``) of the problem that
     ``check_problem`` returns, batched on torch."""
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
+    if weights is None:
+        weights = _check_weights(None, targets)
     count = math.prod(batch)
     warm = False  # every start the caller's (a row with a non-finite entry gets the default)
     if given is None:

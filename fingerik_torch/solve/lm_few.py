@@ -35,6 +35,7 @@ from .least_squares_problem import LeastSquaresSettings, Units
 from .lm import (
     _ROUNDED,
     NEAR_MINIMUM,
+    _check_weights,
     _Outcome,
     _Problem,
     _restart,
@@ -178,13 +179,13 @@ def solve_model(
 ) -> IKResult:
     """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``): ``lm.check_problem``,
     then the few-target path on NumPy where ``_few_tree`` finds it serves, else ``lm.solve_checked``."""
-    uniform = weights is None
     structure, targets, weights, given = check_problem(model, targets, weights, initial)
     tree = _few_tree(model, structure, settings, targets, weights, given)
     if tree is None:
         return solve_checked(model, structure, targets, weights, given, restarts, settings, tolerance)
-    model = cast(KinematicTree, model)
-    return _solve_few(model, tree, structure, targets, weights, uniform, given, restarts, settings, tolerance)
+    return _solve_few(
+        cast(KinematicTree, model), tree, structure, targets, weights, given, restarts, settings, tolerance
+    )
 
 
 def _few_tree(
@@ -192,7 +193,7 @@ def _few_tree(
     structure: Structure,
     settings: DLSSettings,
     targets: Tensor,
-    weights: Tensor,
+    weights: Tensor | None,
     initial: Tensor | None,
 ) -> FloatTree | None:
     """The ``FloatTree`` of ``model`` where the few-target path serves: at most ``FLOAT_MAX_SAMPLES`` targets on the
@@ -211,15 +212,14 @@ def _solve_few(
     tree: FloatTree,
     structure: Structure,
     targets: Tensor,
-    weights: Tensor,
-    uniform: bool,
+    weights: Tensor | None,
     initial: Tensor | None,
     restarts: int,
     settings: DLSSettings,
     tolerance: float,
 ) -> IKResult:
     """``lm.solve_checked`` of checked ``targets`` ``(..., T, 3)`` (at most ``FLOAT_MAX_SAMPLES``, on the CPU, no
-    ``torch.func`` transform), ``weights`` ``(..., T)`` (``uniform``: every one 1, as the caller gave none) and
+    ``torch.func`` transform), ``weights`` ``(..., T)`` (None: every tip's 1) and
     ``initial`` ``(..., D)`` (or None) on NumPy floats. A mask that selects every target (all finite, none moved
     onto the far sphere) is not applied, nor are the restarts' tests run where every unit is solved: the one target
     of a tracking call pays for little more than its iteration."""
@@ -229,7 +229,7 @@ def _solve_few(
     given = _floats(targets).reshape(count, tips, 3)
     finite = np.isfinite(given).all(-1)  # (N, T)
     # each row of the scaled weights contiguous, however the weights came: the core's dot products round by the stride
-    if uniform:  # each unit's largest weight is 1: the scaled weights are the weights
+    if weights is None:  # each unit's largest weight is 1: the scaled weights are the weights
         counted, scaled = np.ones((count, tips), dtype=bool), np.ones((count, tips))
     else:
         weight = _floats(weights).reshape(count, tips)
@@ -371,7 +371,7 @@ def _result(
     model: KinematicTree,
     constants: _Constants,
     targets: Tensor,
-    weights: Tensor,
+    weights: Tensor | None,
     theta: np.ndarray,
     status: np.ndarray,
     error: np.ndarray,
@@ -381,19 +381,25 @@ def _result(
     """The ``IKResult`` of the arrays (samples first), in the batch shape and dtype of ``targets``; the implicit
     gradient attached where the targets or the model's parameters require it."""
     batch, dtype = targets.shape[:-2], targets.dtype
-    solved = torch.from_numpy(theta.reshape(*batch, theta.shape[-1])).to(dtype)
+    numbers = np.float64 if dtype == torch.float64 else np.float32  # the conversion on NumPy: the same rounding
+
+    def tensor(values: np.ndarray, shape: tuple[int, ...]) -> Tensor:
+        return torch.from_numpy(values.reshape(shape).astype(numbers, copy=False))
+
+    solved = tensor(theta, (*batch, theta.shape[-1]))
     codes = torch.from_numpy(status.reshape(batch))
     grad = torch.is_grad_enabled() and targets.requires_grad
     if grad or (constants.parameters and needs_gradient(model, targets)):
+        weights = _check_weights(None, targets) if weights is None else weights
         solved = attach_least_squares_gradient(model, solved, targets, weights, codes)
         joints = model.joints(solved)
-    else:
-        joints = torch.addcmul(constants.bias, constants.scale, solved[..., constants.column])  # as model.joints
+    else:  # as model.joints
+        joints = torch.addcmul(constants.bias, constants.scale, solved.index_select(-1, constants.column))
     return IKResult(
         theta=solved,
         joints=joints,
-        error=torch.from_numpy(error.reshape(batch)).to(dtype),
+        error=tensor(error, batch),
         iterations=torch.from_numpy(iterations.reshape(batch)),
         status=codes,
-        tip_error=torch.from_numpy(tip_error.reshape(*batch, tip_error.shape[-1])).to(dtype),
+        tip_error=tensor(tip_error, (*batch, tip_error.shape[-1])),
     )
