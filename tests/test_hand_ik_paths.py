@@ -115,3 +115,48 @@ def test_a_proven_unreachable_target_stops_at_its_least_squares_minimum(name):
         pushed_out = ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
         scale = float(model.jacobian(theta).abs().amax() * residual.abs().amax())
         assert float(gradient[~pushed_out].abs().max()) <= 1e-7 * scale  # the rounding of the cost near its minimum
+
+
+def _fields(result):
+    return (result.theta, result.joints, result.error, result.iterations, result.status, result.tip_error)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=str)
+@pytest.mark.parametrize("name", ["shadow_like", "hand16"])
+def test_few_targets_give_the_same_answer_whatever_form_the_unit_weights_take(name, dtype):
+    """No weights, weights ``(T,)`` of ones and weights ``(N, T)`` of ones pose one problem: the few-target path
+    returns the same bits for each (reachable, unreachable and far targets, one unit and several), in the batch
+    shape and dtypes of the batched layer."""
+    model = load_hand(name).to(dtype)
+    targets = _targets(model, seed=0)
+    targets[3, -1] = 1e9
+    tips, tolerance = targets.shape[1], 1e-5 if dtype == torch.float32 else 1e-9
+    few, batched = _both_paths(model, targets, None, None, 2, tolerance=tolerance)
+    for weights in (torch.ones(tips, dtype=dtype), torch.ones(4, tips, dtype=dtype)):
+        weighted = solve_dls(model, targets, weights=weights, restarts=2, tolerance=tolerance)
+        for first, other in zip(_fields(few), _fields(weighted), strict=True):
+            assert torch.equal(first, other) and first.dtype == other.dtype
+    for first, other in zip(_fields(few), _fields(batched), strict=True):
+        assert first.dtype == other.dtype and first.shape == other.shape
+    assert few.status.tolist() == batched.status.tolist()
+    assert few.status[2] == Status.UNREACHABLE and few.status[3] == Status.UNREACHABLE
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=str)
+def test_few_targets_with_finite_coordinates_whose_sum_overflows_are_valid(dtype):
+    """Finite targets and starts near the dtype's largest number (their sums overflow) are no invalid input: the
+    far targets are UNREACHABLE at a finite error or inf (their distance overflows), the others SOLVED, as on the
+    batched layer; a start of huge finite joints is the caller's (projected onto the limits)."""
+    model = load_hand("inspire_like").to(dtype)
+    targets = _targets(model, seed=10)
+    targets[2] = model(model.limits.mean(-1))  # reachable again
+    huge = torch.finfo(dtype).max / 2
+    targets[1, -1] = huge
+    targets[3, 0] = torch.tensor([huge, -huge, huge], dtype=dtype)
+    initial = torch.zeros(4, model.dof, dtype=dtype)
+    initial[:, 0] = huge
+    few, batched = _both_paths(model, targets, None, initial, 1, tolerance=1e-5 if dtype == torch.float32 else 1e-9)
+    assert few.status.tolist() == batched.status.tolist()
+    assert few.status[1] == Status.UNREACHABLE and few.status[3] == Status.UNREACHABLE
+    assert not bool(few.theta.isnan().any()) and bool((few.error[[0, 2]] < 1e-3).all())
+    torch.testing.assert_close(few.theta[[0, 2]], batched.theta[[0, 2]], rtol=0, atol=1e-3)

@@ -206,6 +206,21 @@ def test_settings_reject_unknown_and_bad_values():
     assert settings.damping == 1e-2 and settings.max_iterations == 7
 
 
+def test_settings_are_kept_per_options_and_still_checked():
+    """``DLSSettings.of`` returns the settings it built for the same settings and options (a tracking loop's), tells
+    options apart by type (True is no iteration count, though it equals 1) and checks unhashable values afresh."""
+    first = DLSSettings.of(None, tolerance=5e-7, max_iterations=1)
+    assert DLSSettings.of(None, tolerance=5e-7, max_iterations=1) is first
+    assert first.max_iterations == 1 and first.tolerance == 5e-7
+    for _ in range(2):
+        with pytest.raises(ValueError, match="max_iterations"):
+            DLSSettings.of(None, tolerance=5e-7, max_iterations=True)
+        with pytest.raises(TypeError, match="unknown solve_dls option"):
+            DLSSettings.of(None, tolerance=5e-7, steps=[1])
+    assert DLSSettings.of(first) is first and DLSSettings.of() == DLSSettings()
+    assert DLSSettings.of(DLSSettings(seed=3), seed=4).seed == 4
+
+
 def test_strict_raises():
     finger = CoupledFinger(INDEX)
     targets = torch.tensor([[0.05, 0.05], [0.3, 0.0], [math.nan, 0.0]], dtype=torch.float64)

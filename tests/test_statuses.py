@@ -1,12 +1,15 @@
 """Whole-hand statuses say what is proven: UNREACHABLE beyond a chain's reach, LOCAL_MINIMUM for a trapped target,
 SOLVED by default for reachable ones, the same statuses under any weight scale."""
 
+import itertools
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from fingerik_torch import Status, load_hand, solve_dls
+from fingerik_torch.solve.lm import status_codes
 from fingerik_torch.solve.structure import random_inside, reach_bounds
 from fingerik_torch.tree import KinematicTree
 from fingerik_torch.urdf import parse_urdf
@@ -229,3 +232,18 @@ def test_no_restart_is_spent_beside_a_target_just_off_the_workspace():
     assert (once.status == Status.LOCAL_MINIMUM).all() and (default.status == Status.LOCAL_MINIMUM).all()
     assert torch.equal(default.iterations, once.iterations) and torch.equal(default.theta, once.theta)
     assert (once.error < 1e-5).all()
+
+
+def test_status_codes_on_arrays_are_those_on_tensors():
+    """``lm.status_codes`` on NumPy flags (the few-target path) and on tensors (the batched layer): one precedence,
+    every combination of the four flags, INVALID over SOLVED over UNREACHABLE over LOCAL_MINIMUM."""
+    flags = np.array(list(itertools.product([False, True], repeat=4))).T  # (4, 16)
+    arrays = status_codes(*flags)
+    tensors = status_codes(*torch.from_numpy(flags))
+    assert arrays.dtype == np.int8 and tensors.dtype == torch.int8
+    assert arrays.tolist() == tensors.tolist()
+    stalled, unreachable, solved, valid = flags
+    assert (arrays[~valid] == Status.INVALID).all() and (arrays[valid & solved] == Status.SOLVED).all()
+    assert (arrays[valid & ~solved & unreachable] == Status.UNREACHABLE).all()
+    assert (arrays[valid & ~solved & ~unreachable & stalled] == Status.LOCAL_MINIMUM).all()
+    assert (arrays[valid & ~solved & ~unreachable & ~stalled] == Status.NOT_CONVERGED).all()

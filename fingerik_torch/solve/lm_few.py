@@ -15,6 +15,7 @@ tests/test_hand_ik_paths.py compares the two paths.
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from dataclasses import dataclass
@@ -156,11 +157,24 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
     return constants
 
 
+@functools.lru_cache(maxsize=64, typed=True)
+def _constant(shape: tuple[int, ...], value: bool | float) -> np.ndarray:
+    """A read-only array of ``shape`` filled with ``value``: the masks and weights that select every entry, kept."""
+    array = np.full(shape, value)
+    array.flags.writeable = False
+    return array
+
+
 def _distance(difference: np.ndarray) -> np.ndarray:
     """``(..., T)`` abs(``difference``) ``(..., T, 3)`` over the coordinates without overflow (``lm._distance``)."""
     scale = np.abs(difference).max(-1, keepdims=True)
     scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
     return np.sqrt(np.square(difference / scale).sum(-1)) * scale[..., 0]
+
+
+def _counted(values: np.ndarray, counted: np.ndarray, weights: Tensor | None) -> np.ndarray:
+    """``values`` ``(N, T)`` where ``counted`` (a weight > 0), else 0 (all of them where no ``weights`` are given)."""
+    return values if weights is None else np.where(counted, values, 0.0)
 
 
 def _by_unit(values: np.ndarray, members: np.ndarray) -> np.ndarray:
@@ -227,27 +241,26 @@ def _solve_few(
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
     given = _floats(targets).reshape(count, tips, 3)
-    finite = np.isfinite(given).all(-1)  # (N, T)
+    every_finite = bool(np.isfinite(given).all())
+    finite = _constant((count, tips), True) if every_finite else np.isfinite(given).all(-1)  # (N, T)
     # each row of the scaled weights contiguous, however the weights came: the core's dot products round by the stride
     if weights is None:  # each unit's largest weight is 1: the scaled weights are the weights
-        counted, scaled = np.ones((count, tips), dtype=bool), np.ones((count, tips))
+        counted, scaled = _constant((count, tips), True), _constant((count, tips), 1.0)
     else:
         weight = _floats(weights).reshape(count, tips)
         counted = weight > 0
         largest = _by_unit(weight, constants.tip_members)[:, constants.tip_unit]  # (N, T) each tip's unit's largest
         scaled = np.ascontiguousarray(np.where(largest > 0, weight / np.where(largest > 0, largest, 1.0), 0.0))
-    every_finite = bool(finite.all())
-    valid = np.ones(count, dtype=bool) if every_finite else (finite | ~counted).all(-1)  # (N,)
+    valid = _constant((count,), True) if every_finite else (finite | ~counted).all(-1)  # (N,)
     every_valid = every_finite or bool(valid.all())
     warm = False  # every start the caller's (a row with a non-finite entry gets the default)
     if initial is None:
         start = np.broadcast_to(constants.middle, (count, dof))
     else:
         start = _floats(initial).reshape(count, dof)
-        finite_start = np.isfinite(start).all(-1, keepdims=True)
-        warm = bool(finite_start.all())
+        warm = bool(np.isfinite(start).all())
         if not warm:
-            start = np.where(finite_start, start, constants.middle)
+            start = np.where(np.isfinite(start).all(-1, keepdims=True), start, constants.middle)
     theta = np.minimum(np.maximum(start, constants.lower), constants.upper)
     goal = given
     if not every_valid:
@@ -258,11 +271,13 @@ def _solve_few(
     offset = goal - constants.centers
     reach_distance = _distance(offset)
     beyond = finite & counted & (reach_distance > constants.reach_limit)  # (N, T)
-    far = np.zeros_like(beyond)
-    proven = np.zeros((count, structure.units), dtype=bool)  # (N, C)
+    far = _constant((count, tips), False)
+    proven = _constant((count, structure.units), False)  # (N, C)
+    newton_rows = _constant((count,), False)  # the targets with a unit proven out of reach (N,)
     if beyond.any():
         far = beyond & (reach_distance > constants.far)
         proven = _by_unit(beyond * 1.0, constants.tip_members) > 0
+        newton_rows = proven.any(-1)
         if far.any():
             shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
             goal = constants.centers + offset * shrink[..., None]
@@ -271,12 +286,12 @@ def _solve_few(
     newton = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm, newton=True)
     iterations = np.zeros(count, dtype=np.int32)
     distance = np.full((count, tips), math.inf)
-    rows = np.flatnonzero(valid)
+    rows = valid.nonzero()[0]
     converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
     rounding = None if targets.dtype == torch.float64 else np.float32  # the joints returned in float32: measured there
-    for row in rows:
+    for row in rows.tolist():
         term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
-        steps = newton if proven[row].any() else core  # as lm._first_run
+        steps = newton if newton_rows[row] else core  # as lm._first_run
         solution = solve_floats(
             tree, [term], theta[row], constants.lower, constants.upper, constants.held, steps, constants.units
         )
@@ -286,11 +301,11 @@ def _solve_few(
             reached = tree.frames_and_tips(theta[row])[1]
         distance[row] = np.sqrt(np.square(reached - goal[row]).sum(-1))
         converged[row, : constants.joint_units] = solution.converged
-    unit_error = _by_unit(np.where(counted, distance, 0.0), constants.tip_members)  # (N, C)
+    unit_error = _by_unit(_counted(distance, counted, weights), constants.tip_members)  # (N, C)
     short = unit_error > tolerance
     stalled = converged & short & valid[:, None]
     unsolved = short & ~proven
-    if restarts > 1 and settings.max_iterations and unsolved[rows].any():
+    if restarts > 1 and settings.max_iterations and (unsolved if every_valid else unsolved[rows]).any():
         near = max(tolerance, NEAR_MINIMUM * (constants.extent or 0.0))
         at_limit = (theta <= constants.lower) | (theta >= constants.upper)
         bounded = _by_unit(at_limit * 1.0, constants.joint_members) > 0
@@ -316,10 +331,10 @@ def _solve_few(
         measured = np.stack([tree.frames_and_tips(theta[row])[1] for row in again])
         distance[again] = _distance(measured - given[again])
     tip_error = distance if every_finite else np.where(finite, distance, math.inf)
-    error = np.where(counted, tip_error, 0.0).max(-1, initial=0.0)
+    error = _counted(tip_error, counted, weights).max(-1, initial=0.0)
     if not every_valid:
         error = np.where(valid, error, math.inf)
-    status = status_codes(stalled.any(-1), proven.any(-1) & valid, error <= tolerance, valid)
+    status = status_codes(stalled.any(-1), newton_rows & valid, error <= tolerance, valid)
     return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
 
 
@@ -381,10 +396,10 @@ def _result(
     """The ``IKResult`` of the arrays (samples first), in the batch shape and dtype of ``targets``; the implicit
     gradient attached where the targets or the model's parameters require it."""
     batch, dtype = targets.shape[:-2], targets.dtype
-    numbers = np.float64 if dtype == torch.float64 else np.float32  # the conversion on NumPy: the same rounding
 
     def tensor(values: np.ndarray, shape: tuple[int, ...]) -> Tensor:
-        return torch.from_numpy(values.reshape(shape).astype(numbers, copy=False))
+        converted = torch.from_numpy(values.reshape(shape))
+        return converted if dtype == torch.float64 else converted.to(dtype)
 
     solved = tensor(theta, (*batch, theta.shape[-1]))
     codes = torch.from_numpy(status.reshape(batch))
