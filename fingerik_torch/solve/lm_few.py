@@ -3,13 +3,16 @@
 
 One whole-hand target per call (teleoperation, online retargeting) spends more in the tip-IK layer's small torch ops
 than in the iteration itself. Here the checked targets are converted to NumPy once; the default start, the reach
-proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), the tip distances and the statuses'
-flags run on float64 arrays, and the result's tensors are built once at the end. What does not change per model and
-dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling) is kept while the
-buffers it reads are unchanged. The formulas are ``lm``'s (``lm._beyond_reach`` with its thresholds
+proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), the tip distances and the statuses
+run on float64 arrays, and the result's tensors are made from them at the end (``torch.from_numpy``). What does not
+change per model and dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling)
+is kept while the buffers it reads are unchanged, and so are the masks that select every entry (``_constant``):
+a tracking call (finite targets, no weights, nothing out of reach, every finger solved) applies no mask, scales no
+weight and runs none of the restarts' tests. The formulas are ``lm``'s (``lm._beyond_reach`` with its thresholds
 ``lm.reach_thresholds``, ``lm._distance``, ``lm._run``'s per-unit outcome) on arrays, the statuses
-``lm.status_codes`` of the same flags; the restarts, where a unit needs them, and the implicit gradients, where they
-are needed, are the batched layer's own (``lm._restart``, ``implicit.attach_least_squares_gradient``).
+``lm.status_codes`` of the same flags (on arrays); the restarts, where a unit needs them, and the implicit
+gradients, where they are needed, are the batched layer's own (``lm._restart``,
+``implicit.attach_least_squares_gradient``).
 tests/test_hand_ik_paths.py compares the two paths.
 """
 
