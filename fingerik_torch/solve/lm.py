@@ -537,6 +537,9 @@ def solve_checked(
     )
 
 
+_Flags = TypeVar("_Flags", Tensor, np.ndarray)
+
+
 def status_codes(stalled: _Flags, unreachable: _Flags, solved: _Flags, valid: _Flags) -> _Flags:
     """``(N,)`` int8 statuses from ``(N,)`` bool flags (tensors, or NumPy arrays for an array), by precedence: INVALID
     where not ``valid``, else SOLVED, else UNREACHABLE (proven), else LOCAL_MINIMUM (some unit ``stalled`` short of the
@@ -556,9 +559,6 @@ def status_codes(stalled: _Flags, unreachable: _Flags, solved: _Flags, valid: _F
     for flag, code in ordered:
         status.masked_fill_(flag, code)
     return status
-
-
-_Flags = TypeVar("_Flags", Tensor, np.ndarray)
 
 
 def _unsolved(finite_tips: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:

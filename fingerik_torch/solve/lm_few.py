@@ -280,7 +280,7 @@ def _solve_few(
     if beyond.any():
         far = beyond & (reach_distance > constants.far)
         proven = _by_unit(beyond * 1.0, constants.tip_members) > 0
-        newton_rows = proven.any(-1)
+        newton_rows = cast(np.ndarray, proven.any(-1))
         if far.any():
             shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
             goal = constants.centers + offset * shrink[..., None]
