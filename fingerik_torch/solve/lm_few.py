@@ -3,18 +3,22 @@
 
 One whole-hand target per call (teleoperation, online retargeting) spends more in the tip-IK layer's small torch ops
 than in the iteration itself. Here the checked targets are converted to NumPy once; the default start, the reach
-proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), the tip distances and the statuses'
-flags run on float64 arrays, and the result's tensors are built once at the end. What does not change per model and
-dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling) is kept while the
-buffers it reads are unchanged. The formulas are ``lm``'s (``lm._beyond_reach`` with its thresholds
+proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), the tip distances and the statuses
+run on float64 arrays, and the result's tensors are made from them at the end (``torch.from_numpy``). What does not
+change per model and dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling)
+is kept while the buffers it reads are unchanged, and so are the masks that select every entry (``_constant``):
+a tracking call (finite targets, no weights, nothing out of reach, every finger solved) applies no mask, scales no
+weight and runs none of the restarts' tests. The formulas are ``lm``'s (``lm._beyond_reach`` with its thresholds
 ``lm.reach_thresholds``, ``lm._distance``, ``lm._run``'s per-unit outcome) on arrays, the statuses
-``lm.status_codes`` of the same flags; the restarts, where a unit needs them, and the implicit gradients, where they
-are needed, are the batched layer's own (``lm._restart``, ``implicit.attach_least_squares_gradient``).
+``lm.status_codes`` of the same flags (on arrays); the restarts, where a unit needs them, and the implicit
+gradients, where they are needed, are the batched layer's own (``lm._restart``,
+``implicit.attach_least_squares_gradient``).
 tests/test_hand_ik_paths.py compares the two paths.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from dataclasses import dataclass
@@ -30,11 +34,12 @@ from ..tree.tree import KinematicTree
 from .dls_settings import DLSSettings
 from .implicit import _traced, attach_least_squares_gradient, needs_gradient
 from .least_squares import DEFAULT_CHUNK_SIZE, FLOAT_MAX_SAMPLES
-from .least_squares_floats import FloatTree, _Units, float_tree, solve_floats, tip_term
+from .least_squares_floats import FloatTree, _floats, _Units, float_tree, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units
 from .lm import (
     _ROUNDED,
     NEAR_MINIMUM,
+    _check_weights,
     _Outcome,
     _Problem,
     _restart,
@@ -66,7 +71,8 @@ class _Constants:
             ``reach_limit`` from its center is proven out of reach, one farther than ``far`` is moved onto the
             sphere of that radius (``lm._beyond_reach``); extent: ``lm.model_extent``.
         tip_unit, joint_unit: ``(T,)``, ``(D,)`` the ``Structure``'s units; tip_members, joint_members:
-            ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints.
+            ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints;
+            held: ``(D,)`` all False, the core's joints held throughout (none).
         units, group_unit: the core's units (``_Units``) and each tip's unit among them (C' where no joint
             moves it; None for one unit).
         scale, bias, column: ``(n,)`` ``model.joints``' q_j = scale_j theta_column_j + bias_j (``full_joint_names``
@@ -88,6 +94,7 @@ class _Constants:
     tip_members: np.ndarray
     joint_members: np.ndarray
     joint_units: int
+    held: np.ndarray
     units: _Units
     group_unit: np.ndarray | None
     scale: Tensor
@@ -141,6 +148,7 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         tip_members=tip_unit == np.arange(structure.units)[:, None],
         joint_members=joint_unit == np.arange(structure.units)[:, None],
         joint_units=joint_units,
+        held=np.zeros(len(joint_unit), dtype=bool),
         units=_Units.of(units),
         group_unit=None if units.count == 1 else np.minimum(tip_unit, units.count),
         scale=scale,
@@ -152,11 +160,24 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
     return constants
 
 
+@functools.lru_cache(maxsize=64, typed=True)
+def _constant(shape: tuple[int, ...], value: bool | float) -> np.ndarray:
+    """A read-only array of ``shape`` filled with ``value``: the masks and weights that select every entry, kept."""
+    array = np.full(shape, value)
+    array.flags.writeable = False
+    return array
+
+
 def _distance(difference: np.ndarray) -> np.ndarray:
     """``(..., T)`` abs(``difference``) ``(..., T, 3)`` over the coordinates without overflow (``lm._distance``)."""
     scale = np.abs(difference).max(-1, keepdims=True)
     scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
     return np.sqrt(np.square(difference / scale).sum(-1)) * scale[..., 0]
+
+
+def _counted(values: np.ndarray, counted: np.ndarray, weights: Tensor | None) -> np.ndarray:
+    """``values`` ``(N, T)`` where ``counted`` (a weight > 0), else 0 (all of them where no ``weights`` are given)."""
+    return values if weights is None else np.where(counted, values, 0.0)
 
 
 def _by_unit(values: np.ndarray, members: np.ndarray) -> np.ndarray:
@@ -189,7 +210,7 @@ def _few_tree(
     structure: Structure,
     settings: DLSSettings,
     targets: Tensor,
-    weights: Tensor,
+    weights: Tensor | None,
     initial: Tensor | None,
 ) -> FloatTree | None:
     """The ``FloatTree`` of ``model`` where the few-target path serves: at most ``FLOAT_MAX_SAMPLES`` targets on the
@@ -208,97 +229,115 @@ def _solve_few(
     tree: FloatTree,
     structure: Structure,
     targets: Tensor,
-    weights: Tensor,
+    weights: Tensor | None,
     initial: Tensor | None,
     restarts: int,
     settings: DLSSettings,
     tolerance: float,
 ) -> IKResult:
     """``lm.solve_checked`` of checked ``targets`` ``(..., T, 3)`` (at most ``FLOAT_MAX_SAMPLES``, on the CPU, no
-    ``torch.func`` transform), ``weights`` ``(..., T)`` and ``initial`` ``(..., D)`` (or None) on NumPy floats."""
+    ``torch.func`` transform), ``weights`` ``(..., T)`` (None: every tip's 1) and
+    ``initial`` ``(..., D)`` (or None) on NumPy floats. A mask that selects every target (all finite, none moved
+    onto the far sphere) is not applied, nor are the restarts' tests run where every unit is solved: the one target
+    of a tracking call pays for little more than its iteration."""
     constants = _constants(model, structure, targets.dtype)
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
-    goal = targets.detach().reshape(count, tips, 3).double().numpy()
-    weight = weights.detach().reshape(count, tips).double().numpy()
-    finite = np.isfinite(goal).all(-1)  # (N, T)
-    counted = weight > 0
-    valid = (finite | ~counted).all(-1)  # (N,)
+    given = _floats(targets).reshape(count, tips, 3)
+    every_finite = bool(np.isfinite(given).all())
+    finite = _constant((count, tips), True) if every_finite else np.isfinite(given).all(-1)  # (N, T)
+    # each row of the scaled weights contiguous, however the weights came: the core's dot products round by the stride
+    if weights is None:  # each unit's largest weight is 1: the scaled weights are the weights
+        counted, scaled = _constant((count, tips), True), _constant((count, tips), 1.0)
+    else:
+        weight = _floats(weights).reshape(count, tips)
+        counted = weight > 0
+        largest = _by_unit(weight, constants.tip_members)[:, constants.tip_unit]  # (N, T) each tip's unit's largest
+        scaled = np.ascontiguousarray(np.where(largest > 0, weight / np.where(largest > 0, largest, 1.0), 0.0))
+    valid = _constant((count,), True) if every_finite else (finite | ~counted).all(-1)  # (N,)
+    every_valid = every_finite or bool(valid.all())
     warm = False  # every start the caller's (a row with a non-finite entry gets the default)
     if initial is None:
         start = np.broadcast_to(constants.middle, (count, dof))
     else:
-        start = initial.reshape(count, dof).double().numpy()
-        finite_start = np.isfinite(start).all(-1, keepdims=True)
-        warm = bool(finite_start.all())
-        start = np.where(finite_start, start, constants.middle)
+        start = _floats(initial).reshape(count, dof)
+        warm = bool(np.isfinite(start).all())
+        if not warm:
+            start = np.where(np.isfinite(start).all(-1, keepdims=True), start, constants.middle)
     theta = np.minimum(np.maximum(start, constants.lower), constants.upper)
-    theta = np.where(valid[:, None], theta, constants.zero)
-    goal = np.where(finite[..., None], goal, 0.0)
+    goal = given
+    if not every_valid:
+        theta = np.where(valid[:, None], theta, constants.zero)
+    if not every_finite:
+        goal = np.where(finite[..., None], given, 0.0)
     # the reach proof (lm._beyond_reach)
     offset = goal - constants.centers
     reach_distance = _distance(offset)
-    beyond = finite & counted & (reach_distance > constants.reach_limit)
-    far = beyond & (reach_distance > constants.far)
-    if far.any():
-        shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
-        goal = constants.centers + offset * shrink[..., None]
-    largest = _by_unit(weight, constants.tip_members)[:, constants.tip_unit]  # (N, T) each tip's unit's largest
-    scaled = np.where(largest > 0, weight / np.where(largest > 0, largest, 1.0), 0.0)
-    proven = _by_unit(beyond * 1.0, constants.tip_members) > 0  # (N, C)
+    beyond = finite & counted & (reach_distance > constants.reach_limit)  # (N, T)
+    far = _constant((count, tips), False)
+    proven = _constant((count, structure.units), False)  # (N, C)
+    newton_rows = _constant((count,), False)  # the targets with a unit proven out of reach (N,)
+    if beyond.any():
+        far = beyond & (reach_distance > constants.far)
+        proven = _by_unit(beyond * 1.0, constants.tip_members) > 0
+        newton_rows = cast(np.ndarray, proven.any(-1))
+        if far.any():
+            shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
+            goal = constants.centers + offset * shrink[..., None]
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
     core = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm)
     newton = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm, newton=True)
-    held = np.zeros(dof, dtype=bool)
-    iterations = np.zeros(count, dtype=np.int64)
+    iterations = np.zeros(count, dtype=np.int32)
     distance = np.full((count, tips), math.inf)
-    rows = np.flatnonzero(valid)
+    rows = valid.nonzero()[0]
     converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
-    rounds = targets.dtype != torch.float64  # the joints are returned in the targets' dtype: measured there
-    for row in rows:
+    rounding = None if targets.dtype == torch.float64 else np.float32  # the joints returned in float32: measured there
+    for row in rows.tolist():
         term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
-        steps = newton if proven[row].any() else core  # as lm._first_run
+        steps = newton if newton_rows[row] else core  # as lm._first_run
         solution = solve_floats(
-            tree, [term], theta[row], constants.lower, constants.upper, held, steps, constants.units
+            tree, [term], theta[row], constants.lower, constants.upper, constants.held, steps, constants.units
         )
         theta[row], iterations[row], reached = solution.theta, solution.iterations, solution.tips
-        if rounds:
-            theta[row] = torch.from_numpy(theta[row]).to(targets.dtype).double().numpy()
+        if rounding is not None:
+            theta[row] = theta[row].astype(rounding)
             reached = tree.tips(theta[row])
         distance[row] = np.sqrt(np.square(reached - goal[row]).sum(-1))
         converged[row, : constants.joint_units] = solution.converged
-    unit_error = _by_unit(np.where(counted, distance, 0.0), constants.tip_members)  # (N, C)
-    stalled = converged & (unit_error > tolerance) & valid[:, None]
-    near = max(tolerance, NEAR_MINIMUM * (constants.extent or 0.0))
-    bounded = _by_unit(((theta <= constants.lower) | (theta >= constants.upper)) * 1.0, constants.joint_members) > 0
-    unsolved = (unit_error > tolerance) & ~proven
-    beside = stalled & ~bounded & (unit_error > _ROUNDED * tolerance) & (unit_error <= near)
-    if restarts > 1 and settings.max_iterations and (unsolved & ~beside)[rows].any():
-        cost = np.where(constants.tip_members, (scaled * distance**2)[:, None, :], 0.0).sum(-1)
-        theta[rows], distance[rows], stalled[rows], iterations[rows] = _restarted(
-            model,
-            structure,
-            targets.dtype,
-            (goal, scaled, counted, constants),
-            (theta, distance, cost, unit_error, stalled, bounded, iterations),
-            rows,
-            settings,
-            core,
-            tolerance,
-            restarts,
-            proven,
-            near,
-        )
-    measure = ~valid | far.any(-1)  # invalid targets, moved goals: against the target as given
-    if measure.any():
-        again = np.flatnonzero(measure)
+    unit_error = _by_unit(_counted(distance, counted, weights), constants.tip_members)  # (N, C)
+    short = unit_error > tolerance
+    stalled = converged & short & valid[:, None]
+    unsolved = short & ~proven
+    if restarts > 1 and settings.max_iterations and (unsolved if every_valid else unsolved[rows]).any():
+        near = max(tolerance, NEAR_MINIMUM * (constants.extent or 0.0))
+        at_limit = (theta <= constants.lower) | (theta >= constants.upper)
+        bounded = _by_unit(at_limit * 1.0, constants.joint_members) > 0
+        beside = stalled & ~bounded & (unit_error > _ROUNDED * tolerance) & (unit_error <= near)
+        if (unsolved & ~beside)[rows].any():
+            cost = np.where(constants.tip_members, (scaled * distance**2)[:, None, :], 0.0).sum(-1)
+            theta[rows], distance[rows], stalled[rows], iterations[rows] = _restarted(
+                model,
+                structure,
+                targets.dtype,
+                (goal, scaled, counted, constants),
+                (theta, distance, cost, unit_error, stalled, bounded, iterations),
+                rows,
+                settings,
+                core,
+                tolerance,
+                restarts,
+                proven,
+                near,
+            )
+    if not every_valid or far.any():  # invalid targets, moved goals: measured against the targets as given
+        again = np.flatnonzero(~valid | far.any(-1))
         measured = np.stack([tree.tips(theta[row]) for row in again])
-        distance[again] = _distance(measured - targets.detach().reshape(count, tips, 3).double().numpy()[again])
-    tip_error = np.where(finite, distance, math.inf)
-    error = np.where(counted, tip_error, 0.0).max(-1, initial=0.0)
-    error = np.where(valid, error, math.inf)
-    flags = (stalled.any(-1), proven.any(-1) & valid, error <= tolerance, valid)
-    status = status_codes(*(torch.from_numpy(flag) for flag in flags))
+        distance[again] = _distance(measured - given[again])
+    tip_error = distance if every_finite else np.where(finite, distance, math.inf)
+    error = _counted(tip_error, counted, weights).max(-1, initial=0.0)
+    if not every_valid:
+        error = np.where(valid, error, math.inf)
+    status = status_codes(stalled.any(-1), newton_rows & valid, error <= tolerance, valid)
     return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
 
 
@@ -350,9 +389,9 @@ def _result(
     model: KinematicTree,
     constants: _Constants,
     targets: Tensor,
-    weights: Tensor,
+    weights: Tensor | None,
     theta: np.ndarray,
-    status: Tensor,
+    status: np.ndarray,
     error: np.ndarray,
     iterations: np.ndarray,
     tip_error: np.ndarray,
@@ -360,19 +399,25 @@ def _result(
     """The ``IKResult`` of the arrays (samples first), in the batch shape and dtype of ``targets``; the implicit
     gradient attached where the targets or the model's parameters require it."""
     batch, dtype = targets.shape[:-2], targets.dtype
-    solved = torch.from_numpy(theta).to(dtype).reshape(*batch, theta.shape[-1])
-    codes = status.reshape(batch)
+
+    def tensor(values: np.ndarray, shape: tuple[int, ...]) -> Tensor:
+        converted = torch.from_numpy(values.reshape(shape))
+        return converted if dtype == torch.float64 else converted.to(dtype)
+
+    solved = tensor(theta, (*batch, theta.shape[-1]))
+    codes = torch.from_numpy(status.reshape(batch))
     grad = torch.is_grad_enabled() and targets.requires_grad
     if grad or (constants.parameters and needs_gradient(model, targets)):
+        weights = _check_weights(None, targets) if weights is None else weights
         solved = attach_least_squares_gradient(model, solved, targets, weights, codes)
         joints = model.joints(solved)
-    else:
-        joints = torch.addcmul(constants.bias, constants.scale, solved[..., constants.column])  # as model.joints
+    else:  # as model.joints
+        joints = torch.addcmul(constants.bias, constants.scale, solved.index_select(-1, constants.column))
     return IKResult(
         theta=solved,
         joints=joints,
-        error=torch.from_numpy(error).to(dtype).reshape(batch),
-        iterations=torch.from_numpy(iterations).to(torch.int32).reshape(batch),
+        error=tensor(error, batch),
+        iterations=torch.from_numpy(iterations.reshape(batch)),
         status=codes,
-        tip_error=torch.from_numpy(tip_error).to(dtype).reshape(*batch, tip_error.shape[-1]),
+        tip_error=tensor(tip_error, (*batch, tip_error.shape[-1])),
     )
