@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FloatCode", "JointCode", "compile_kinematics"]
+__all__ = ["Compiled", "FloatCode", "JointCode", "compile_kinematics"]
 
 Value = float | str
 """An entry of the generated code: a constant folded in, or the name of a local variable."""
@@ -44,20 +44,48 @@ class JointCode:
 
 
 @dataclass(frozen=True)
-class FloatCode:
-    """The compiled functions of one tree; each takes the D independent joints as a list of floats.
+class Compiled:
+    """One generated function and where its values go: called on the D independent joints (a list of floats)
+    it returns its outputs as flat arrays. The function returns only the entries that vary; the constant ones
+    (a structural zero, a tip fixed to the root) are in ``template``, so one list is converted per call.
 
     Attributes:
-        tips: returns the tips ``3 T`` (tip-major).
-        tips_and_jacobian: returns those and the Jacobian ``3 T D`` (tip, coordinate, joint).
-        kinematics: returns those, the derivatives of the tips by the n moving joints ``3 T n`` (zero where a
-            joint does not move a tip) and the revolute joints' axes ``3 n`` in the root frame (zero for a
-            prismatic one).
+        function: ``function(theta, sin, cos)``, the varying entries in order.
+        template: every output entry, one after the other, the constants in place.
+        positions: each varying entry's place in ``template``.
+        bounds: each output's (start, end) in ``template``.
     """
 
-    tips: Callable[[list[float]], list[float]]
-    tips_and_jacobian: Callable[[list[float]], tuple[list[float], list[float]]]
-    kinematics: Callable[[list[float]], tuple[list[float], list[float], list[float], list[float]]]
+    function: Callable[[list[float], Callable[[float], float], Callable[[float], float]], list[float]]
+    template: np.ndarray
+    positions: np.ndarray
+    bounds: tuple[tuple[int, int], ...]
+
+    def __call__(self, theta: list[float]) -> list[np.ndarray]:
+        try:
+            values = self.function(theta, math.sin, math.cos)
+        except ValueError:  # an infinite joint: NaN below it, as on arrays (``math.sin(inf)`` raises)
+            values = self.function(theta, _SIN, _COS)
+        out = self.template.copy()
+        out[self.positions] = values
+        return [out[start:end] for start, end in self.bounds]
+
+
+@dataclass(frozen=True)
+class FloatCode:
+    """The compiled functions of one tree (``Compiled``), each of the D independent joints as a list of floats.
+
+    Attributes:
+        tips: the tips ``3 T`` (tip-major).
+        tips_and_jacobian: those and the Jacobian ``3 T D`` (tip, coordinate, joint).
+        kinematics: those, the derivatives of the tips by the n moving joints ``3 T n`` (zero where a joint
+            does not move a tip) and the revolute joints' axes ``3 n`` in the root frame (zero for a prismatic
+            one).
+    """
+
+    tips: Compiled
+    tips_and_jacobian: Compiled
+    kinematics: Compiled
 
 
 class _Source:
@@ -98,9 +126,8 @@ class _Source:
         return name
 
 
-def _source(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]], dof: int, outputs: str) -> str:
-    """The source of ``def kinematics(theta, sin, cos)`` returning ``outputs``: "tips", "jacobian" or "all"
-    (``FloatCode``'s three functions)."""
+def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]], dof: int, outputs: str) -> Compiled:
+    """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three)."""
     code = _Source()
     theta = [f"t{d}" for d in range(dof)]
     identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -139,7 +166,7 @@ def _source(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]],
         positions.append(
             [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
         )
-    returned = [_listed(value for tip in positions for value in tip)]
+    returned: list[list[Value]] = [[value for tip in positions for value in tip]]
     if outputs != "tips":
         axes = [
             [code.combine([(rotation[j][a][k], float(joint.axis[k])) for k in range(3)]) for a in range(3)]
@@ -167,25 +194,30 @@ def _source(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]],
             for k in range(3)
             for d in range(dof)
         ]
-        returned.append(_listed(jacobian))
+        returned.append(jacobian)
         if outputs == "all":
+            zero: list[Value] = [0.0, 0.0, 0.0]
             returned.append(
-                _listed(
-                    on_path.get(j, (0.0, 0.0, 0.0))[k]
-                    for on_path in columns
-                    for k in range(3)
-                    for j in range(len(joints))
-                )
+                [on_path.get(j, zero)[k] for on_path in columns for k in range(3) for j in range(len(joints))]
             )
-            returned.append(
-                _listed(axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3))
-            )
-    body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *code.lines, f"return {', '.join(returned)}"]
-    return "def kinematics(theta, sin, cos):\n" + "".join(f"    {line}\n" for line in body)
-
-
-def _listed(values: object) -> str:
-    return "[" + ", ".join(value if isinstance(value, str) else repr(float(value)) for value in values) + "]"  # type: ignore[attr-defined]
+            returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
+    entries = [value for output in returned for value in output]
+    varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
+    body = [
+        f"{', '.join(theta)}, = theta" if dof else "del theta",
+        *code.lines,
+        f"return [{', '.join(str(entries[place]) for place in varying)}]",
+    ]
+    source = "def kinematics(theta, sin, cos):\n" + "".join(f"    {line}\n" for line in body)
+    namespace: dict[str, Callable[..., list[float]]] = {}
+    exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
+    ends = np.cumsum([len(output) for output in returned]).tolist()
+    return Compiled(
+        namespace["kinematics"],
+        np.array([0.0 if isinstance(value, str) else value for value in entries], dtype=np.float64),
+        np.array(varying, dtype=np.intp),
+        tuple(zip([0, *ends[:-1]], ends, strict=True)),
+    )
 
 
 def _finite_or_nan(function: Callable[[float], float]) -> Callable[[float], float]:
@@ -196,21 +228,7 @@ def _finite_or_nan(function: Callable[[float], float]) -> Callable[[float], floa
 _SIN, _COS = _finite_or_nan(math.sin), _finite_or_nan(math.cos)
 
 
-def _compiled(source: str) -> Callable[..., object]:
-    namespace: dict[str, object] = {}
-    exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
-    generated = namespace["kinematics"]
-
-    def run(theta: list[float]) -> object:
-        try:
-            return generated(theta, math.sin, math.cos)  # type: ignore[operator]
-        except ValueError:  # an infinite joint: NaN below it, as on arrays
-            return generated(theta, _SIN, _COS)  # type: ignore[operator]
-
-    return run
-
-
 def compile_kinematics(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]], dof: int) -> FloatCode:
     """The ``FloatCode`` of a tree of ``joints`` (depth order) with ``tips`` (each its joint frame, -1 for the
     root, and its offset ``(3,)`` in that frame) and ``dof`` independent joints."""
-    return FloatCode(*(_compiled(_source(joints, tips, dof, outputs)) for outputs in ("tips", "jacobian", "all")))  # type: ignore[arg-type]
+    return FloatCode(*(_compiled(joints, tips, dof, outputs) for outputs in ("tips", "jacobian", "all")))

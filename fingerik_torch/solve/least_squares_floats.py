@@ -135,7 +135,7 @@ class FloatTree:
 
     def tips(self, theta: np.ndarray) -> np.ndarray:
         """The tip positions ``(T, 3)`` at the independent joints ``(D,)``."""
-        return np.array(self.code.tips(theta.tolist())).reshape(-1, 3)
+        return self.code.tips(theta.tolist())[0].reshape(-1, 3)
 
     def tips_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip positions ``(T, 3)`` and their Jacobian ``(T, 3, D)`` at the independent joints ``(D,)``."""
@@ -144,7 +144,7 @@ class FloatTree:
         if found is not None:
             return found[0], found[1]
         tips, jacobian = self.code.tips_and_jacobian(joints)
-        arrays = (np.array(tips).reshape(-1, 3), np.array(jacobian).reshape(len(tips) // 3, 3, self.matrix.shape[1]))
+        arrays = (tips.reshape(-1, 3), jacobian.reshape(tips.shape[0] // 3, 3, self.matrix.shape[1]))
         self.last[0] = (joints, arrays)
         return arrays
 
@@ -157,12 +157,12 @@ class FloatTree:
         if found is not None:
             return cast(tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], found)
         tips, jacobian, columns, axes = self.code.kinematics(joints)
-        count, tip_count = self.matrix.shape[0], len(tips) // 3
+        count, tip_count = self.matrix.shape[0], tips.shape[0] // 3
         arrays = (
-            np.array(tips).reshape(tip_count, 3),
-            np.array(jacobian).reshape(tip_count, 3, self.matrix.shape[1]),
-            np.array(columns).reshape(tip_count, 3, count),
-            np.array(axes).reshape(count, 3),
+            tips.reshape(tip_count, 3),
+            jacobian.reshape(tip_count, 3, self.matrix.shape[1]),
+            columns.reshape(tip_count, 3, count),
+            axes.reshape(count, 3),
         )
         self.last[0] = (joints, arrays)
         return arrays
