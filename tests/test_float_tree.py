@@ -28,6 +28,9 @@ TREES = {
     "hand16 on a free base": lambda: KinematicTree(  # three prismatic joints, then three revolute ones
         free_base_robot(load_hand("hand16").robot), ("palm", "thumb_tip", "index_tip"), None, False, torch.float64
     ),
+    "hand16 with its root as a tip": lambda: KinematicTree(  # a tip no joint moves: constants only
+        load_hand("hand16").robot, ("palm", "index_tip"), None, False, torch.float64
+    ),
 }
 
 
