@@ -6,7 +6,7 @@ Python source once: each joint's transform from its parent is linear in (sin q, 
 coefficients (most of them zero for an axis along a coordinate axis), a frame from the root multiplies only
 the entries that are not zero, and a Jacobian column is a_j x (p_t - o_j) over the joints on tip t's path
 (a_j for a prismatic joint), mapped to the independent joints through the nonzero entries of the coupling A.
-The compiled function takes the independent joints as a list of floats and returns flat lists.
+Each compiled function takes the independent joints as a list of floats and returns flat, read-only arrays.
 """
 
 from __future__ import annotations
@@ -68,6 +68,7 @@ class Compiled:
             values = self.function(theta, _SIN, _COS)
         out = self.template.copy()
         out[self.positions] = values
+        out.flags.writeable = False  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
         return [out[start:end] for start, end in self.bounds]
 
 

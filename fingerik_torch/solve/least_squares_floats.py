@@ -169,8 +169,8 @@ class FloatTree:
 
     def _remembered(self, joints: list[float], size: int) -> tuple[np.ndarray, ...] | None:
         """The last call's arrays where it was at ``joints`` and gave at least ``size`` of them: a solve
-        warm-started from the previous one's answer begins where that one last evaluated. The arrays are
-        read, never written."""
+        warm-started from the previous one's answer begins where that one last evaluated (the arrays are read
+        only)."""
         last = self.last[0]
         return last[1] if last is not None and len(last[1]) >= size and last[0] == joints else None
 
