@@ -6,7 +6,7 @@ Python source once: each joint's transform from its parent is linear in (sin q, 
 coefficients (most of them zero for an axis along a coordinate axis), a frame from the root multiplies only
 the entries that are not zero, and a Jacobian column is a_j x (p_t - o_j) over the joints on tip t's path
 (a_j for a prismatic joint), mapped to the independent joints through the nonzero entries of the coupling A.
-Each compiled function takes the independent joints as a list of floats and returns flat, read-only arrays.
+Each compiled function takes the independent joints as a list of floats and returns read-only arrays.
 """
 
 from __future__ import annotations
@@ -46,20 +46,21 @@ class JointCode:
 @dataclass(frozen=True)
 class Compiled:
     """One generated function and where its values go: called on the D independent joints (a list of floats)
-    it returns its outputs as flat arrays. The function returns only the entries that vary; the constant ones
-    (a structural zero, a tip fixed to the root) are in ``template``, so one list is converted per call.
+    it returns its outputs as read-only arrays of their shapes. The function returns only the entries that vary;
+    the constant ones (a structural zero, a tip fixed to the root) are in ``template``, so one list is converted
+    per call.
 
     Attributes:
         function: ``function(theta, sin, cos)``, the varying entries in order.
         template: every output entry, one after the other, the constants in place.
         positions: each varying entry's place in ``template``.
-        bounds: each output's (start, end) in ``template``.
+        outputs: each output's (start, end) in ``template`` and its shape.
     """
 
     function: Callable[[list[float], Callable[[float], float], Callable[[float], float]], list[float]]
     template: np.ndarray
     positions: np.ndarray
-    bounds: tuple[tuple[int, int], ...]
+    outputs: tuple[tuple[int, int, tuple[int, ...]], ...]
 
     def __call__(self, theta: list[float]) -> list[np.ndarray]:
         try:
@@ -69,7 +70,7 @@ class Compiled:
         out = self.template.copy()
         out[self.positions] = values
         out.flags.writeable = False  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
-        return [out[start:end] for start, end in self.bounds]
+        return [out[start:end].reshape(shape) for start, end, shape in self.outputs]
 
 
 @dataclass(frozen=True)
@@ -77,10 +78,10 @@ class FloatCode:
     """The compiled functions of one tree (``Compiled``), each of the D independent joints as a list of floats.
 
     Attributes:
-        tips: the tips ``3 T`` (tip-major).
-        tips_and_jacobian: those and the Jacobian ``3 T D`` (tip, coordinate, joint).
-        kinematics: those, the derivatives of the tips by the n moving joints ``3 T n`` (zero where a joint
-            does not move a tip) and the revolute joints' axes ``3 n`` in the root frame (zero for a prismatic
+        tips: the tips ``(T, 3)``.
+        tips_and_jacobian: those and the Jacobian ``(T, 3, D)``.
+        kinematics: those, the derivatives of the tips by the n moving joints ``(T, 3, n)`` (zero where a joint
+            does not move a tip) and the revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic
             one).
     """
 
@@ -213,11 +214,12 @@ def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]
     namespace: dict[str, Callable[..., list[float]]] = {}
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
+    shapes = ((len(tips), 3), (len(tips), 3, dof), (len(tips), 3, len(joints)), (len(joints), 3))
     return Compiled(
         namespace["kinematics"],
         np.array([0.0 if isinstance(value, str) else value for value in entries], dtype=np.float64),
         np.array(varying, dtype=np.intp),
-        tuple(zip([0, *ends[:-1]], ends, strict=True)),
+        tuple(zip([0, *ends[:-1]], ends, shapes[: len(returned)], strict=True)),
     )
 
 

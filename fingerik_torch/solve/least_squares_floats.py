@@ -25,7 +25,7 @@ from torch import Tensor
 from ..tree.layout import Layout
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
-from .float_code import FloatCode, JointCode, compile_kinematics
+from .float_code import Compiled, FloatCode, JointCode, compile_kinematics
 from .least_squares_problem import (
     JOINT_SCALE_MIN,
     JointResidual,
@@ -78,7 +78,7 @@ class FloatTree:
         tip_frame: ``(T,)`` each tip's frame (n: the root).
         above: ``(n, n)`` 1 where joint i is above joint j, 1/2 where i = j, 0 elsewhere (the pairs where
             d^2 p / dq_i dq_j = a_i x dp/dq_j for a revolute i).
-        last: the joints of the last evaluation and its arrays (``_remembered``).
+        last: the joints of the last evaluation and its arrays (``_arrays``).
     """
 
     code: FloatCode
@@ -135,44 +135,32 @@ class FloatTree:
 
     def tips(self, theta: np.ndarray) -> np.ndarray:
         """The tip positions ``(T, 3)`` at the independent joints ``(D,)``."""
-        return self.code.tips(theta.tolist())[0].reshape(-1, 3)
+        return self._arrays(theta, self.code.tips, 1)[0]
 
     def tips_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip positions ``(T, 3)`` and their Jacobian ``(T, 3, D)`` at the independent joints ``(D,)``."""
-        joints = theta.tolist()
-        found = self._remembered(joints, 2)
-        if found is not None:
-            return found[0], found[1]
-        tips, jacobian = self.code.tips_and_jacobian(joints)
-        arrays = (tips.reshape(-1, 3), jacobian.reshape(tips.shape[0] // 3, 3, self.matrix.shape[1]))
-        self.last[0] = (joints, arrays)
-        return arrays
+        tips, jacobian = self._arrays(theta, self.code.tips_and_jacobian, 2)
+        return tips, jacobian
 
     def kinematics(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """At the independent joints ``(D,)``: the tip positions ``(T, 3)``, their Jacobian ``(T, 3, D)``, their
         derivatives by the n moving joints ``(T, 3, n)`` (zero where a joint does not move a tip) and the
         revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic joint)."""
-        joints = theta.tolist()
-        found = self._remembered(joints, 4)
-        if found is not None:
-            return cast(tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], found)
-        tips, jacobian, columns, axes = self.code.kinematics(joints)
-        count, tip_count = self.matrix.shape[0], tips.shape[0] // 3
-        arrays = (
-            tips.reshape(tip_count, 3),
-            jacobian.reshape(tip_count, 3, self.matrix.shape[1]),
-            columns.reshape(tip_count, 3, count),
-            axes.reshape(count, 3),
-        )
-        self.last[0] = (joints, arrays)
-        return arrays
+        tips, jacobian, columns, axes = self._arrays(theta, self.code.kinematics, 4)
+        return tips, jacobian, columns, axes
 
-    def _remembered(self, joints: list[float], size: int) -> tuple[np.ndarray, ...] | None:
-        """The last call's arrays where it was at ``joints`` and gave at least ``size`` of them: a solve
-        warm-started from the previous one's answer begins where that one last evaluated (the arrays are read
-        only)."""
+    def _arrays(self, theta: np.ndarray, function: Compiled, size: int) -> tuple[np.ndarray, ...]:
+        """The first ``size`` of the tips, Jacobian, columns and axes at ``theta`` (``function``'s outputs). The
+        last evaluation's joints and arrays are kept (``last``; not a tips-only one): a solve warm-started from
+        the previous one's answer begins where that one last evaluated (the arrays are read only)."""
+        joints = theta.tolist()
         last = self.last[0]
-        return last[1] if last is not None and len(last[1]) >= size and last[0] == joints else None
+        if last is not None and len(last[1]) >= size and last[0] == joints:
+            return last[1]
+        arrays = tuple(function(joints))
+        if size > 1:
+            self.last[0] = (joints, arrays)
+        return arrays
 
     def curvature(self, columns: np.ndarray, axes: np.ndarray, force: np.ndarray) -> np.ndarray:
         """``(D, D)`` sum_t force_t . d^2 p_t / dtheta^2: the second derivatives of the tips weighted by
@@ -416,13 +404,13 @@ def _step(
     a damped system is not positive definite (which unit's is not known: the caller steps unit by unit)."""
     dof = theta.shape[0]
     eps = _EPS
-    fixed: np.ndarray | None = None  # the held joints' steps onto their bounds (None: zero, none crossed yet)
+    fixed = np.zeros_like(theta)  # the held joints' steps onto their bounds (0 until one crosses)
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
     scale: float | np.ndarray
     mu: float | np.ndarray
-    for _ in range(passes):
+    for index in range(passes):
         free = ~held
         loose = not held.any()  # no joint held: the masks below keep every entry (the same values, fewer ops)
         if labels is None:
@@ -439,11 +427,11 @@ def _step(
         else:
             shift = mu * scale + eps
         if loose:
-            rhs = -gradient if fixed is None else -(gradient + model @ fixed)
+            rhs = -gradient if index == 0 else -(gradient + model @ fixed)  # fixed = 0 first
             system = model.copy()
         else:
             shift = np.where(free, shift, 1.0)
-            rhs = np.where(free, -gradient, 0.0) if fixed is None else -(gradient + model @ fixed) * free
+            rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free
             system = model * (free[:, None] & free)
         system.reshape(-1)[:: dof + 1] += shift
         solved = _cholesky_solve(system, rhs)
@@ -451,18 +439,18 @@ def _step(
             return None
         if solved is None and model is not normal:  # not positive definite: Gauss-Newton from here on
             model = normal
-            rhs = -(gradient if fixed is None else gradient + model @ fixed) * free
+            rhs = -(gradient + model @ fixed) * free
             system = model * (free[:, None] & free)
             system.reshape(-1)[:: dof + 1] += shift
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros_like(theta)
-        moved = theta + (solved if loose else np.where(held, 0.0 if fixed is None else fixed, solved))
+        moved = theta + (solved if loose else np.where(held, fixed, solved))
         outside = (moved < lower) | (moved > upper)
         crossing = outside if loose else free & outside
         if not crossing.any():
             break
-        fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, 0.0 if fixed is None else fixed)
+        fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
     return np.minimum(np.maximum(moved, lower), upper)
 
