@@ -51,9 +51,8 @@ from typing import Any, cast
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.autograd import forward_ad
 
-from ..solve.implicit import attach_solution, tensors_need_gradient
+from ..solve.implicit import attach_solution, nothing_traced, tensors_need_gradient
 from ..solve.least_squares import (
     FLOAT_MAX_SAMPLES,
     JointResidual,
@@ -113,12 +112,6 @@ def _check_span(median: float) -> None:
             f"keypoints span {median:.3g} (median over frames) between the keypoints the objective reads; a "
             f"human hand spans about 0.2 m: the keypoints must be in metres (were they given in millimetres?)"
         )
-
-
-def _no_transform() -> bool:
-    """No ``torch.func`` transform runs and no forward-mode AD level is open (where torch does not say, one may
-    be): no tensor can be traced."""
-    return not torch._C._functorch.peek_interpreter_stack() and getattr(forward_ad, "_current_level", 0) < 0
 
 
 def _low_pass(current: Any, filtered: Any, alpha: float) -> Any:
@@ -336,7 +329,7 @@ class Retargeter(nn.Module):
 
     def _needs_gradient(self, keypoints: Tensor) -> bool:
         """Whether the joints must carry the implicit gradient; ``torch.func`` transforms are refused."""
-        if not torch.is_grad_enabled() and _no_transform():  # nothing can ask for a derivative
+        if not torch.is_grad_enabled() and nothing_traced():  # nothing can ask for a derivative
             return False
         tensors = [keypoints, *self.parameters()]
         if any(torch._C._functorch.is_functorch_wrapped_tensor(tensor) for tensor in tensors):

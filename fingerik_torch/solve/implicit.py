@@ -67,6 +67,7 @@ __all__ = [
     "attach_least_squares_gradient",
     "joints_at_bounds",
     "needs_gradient",
+    "nothing_traced",
     "tensors_need_gradient",
     "solve_2x2",
 ]
@@ -128,10 +129,19 @@ def needs_gradient(model: Any, targets: Tensor) -> bool:
     return tensors_need_gradient([targets, *(model.parameters() if hasattr(model, "parameters") else ())])
 
 
+def nothing_traced() -> bool:
+    """No ``torch.func`` transform runs and no forward-mode AD level is open (where torch does not say, one may
+    be): no tensor can be ``_traced``."""
+    return not torch._C._functorch.peek_interpreter_stack() and getattr(forward_ad, "_current_level", 0) < 0
+
+
 def tensors_need_gradient(tensors: Sequence[Tensor]) -> bool:
     """``needs_gradient`` of the ``tensors`` themselves (the targets and the model's parameters)."""
-    if torch.is_grad_enabled() and any(tensor.requires_grad for tensor in tensors):
-        return True
+    if torch.is_grad_enabled():
+        if any(tensor.requires_grad for tensor in tensors):
+            return True
+    elif nothing_traced():  # grad mode off and nothing traced: nothing can ask for a derivative
+        return False
     return any(_traced(tensor) for tensor in tensors)
 
 
