@@ -182,15 +182,21 @@ class _Problem:
 
 @dataclass(frozen=True)
 class _BlockRows:
-    """The weighted Jacobian rows of a block of k units of b joints, samples last: ``task`` and ``origin``
-    ``(r, b, k)`` long, the rows of the link Jacobian (flat over (link, coordinate, joint), or the model's
-    entries) whose difference is row i of each unit at its joints (``origin`` None: no term has an origin);
-    ``row`` ``(r, k)`` long, the residual row it belongs to (0: padding up to the most rows of any unit of the
-    block, whose weight is 0)."""
+    """The weighted Jacobian entries of a block of k units of b joints that are not structurally zero, samples
+    last: ``task`` and ``origin`` ``(M,)`` long, the rows of the link Jacobian (flat over (link, coordinate,
+    joint), or the model's entries) whose difference is the entry (``origin`` None: no term has an origin);
+    ``row`` ``(M,)`` long, the residual row it belongs to; ``joint`` ``(M,)`` long, its joint; and the products
+    of two entries of one residual row that make up J^T W J: ``left``, ``right`` ``(P,)`` long into the M entries
+    and ``pair`` ``(P,)`` long, the place of their product in the block ``(b, b, k)`` flat (in the order of the
+    rows, so that each entry of the block sums its rows in order)."""
 
     task: Tensor
     origin: Tensor | None
     row: Tensor
+    joint: Tensor
+    left: Tensor
+    right: Tensor
+    pair: Tensor
 
 
 def _block_rows(
@@ -200,13 +206,16 @@ def _block_rows(
     dof: int,
     links: int,
     entries: list[int] | None,
+    nonzero: set[int] | None = None,
 ) -> tuple[list[_BlockRows], bool]:
-    """Each of ``units``' blocks' rows (``_BlockRows``) over the residual rows of the ``LinkResidual`` terms in
-    order (numbered from 1), into the flat Jacobian of ``links`` links (``(links 3 D,)``, or the model's
-    ``entries`` at those flat indices), where index Z, the last, is a zero row; and whether some real row
-    reads Z (a structural zero, or a term without an origin beside one with)."""
+    """Each of ``units``' blocks' entries (``_BlockRows``) over the residual rows of the ``LinkResidual`` terms in
+    order, into the flat Jacobian of ``links`` links (``(links 3 D,)``, or the model's ``entries`` at those flat
+    indices), where index Z, the last, is a zero row; ``nonzero``: the flat indices that are not structurally
+    zero where known (a flat index outside them, or outside ``entries``, is skipped); and whether some kept entry
+    reads Z (one side of a difference that is a structural zero, or a term without an origin beside one with)."""
     zero = links * 3 * dof if entries is None else len(entries)
     lookup = None if entries is None else {flat: index for index, flat in enumerate(entries)}
+    known = nonzero if lookup is None else set(lookup)
     origins = any(isinstance(term, LinkResidual) and term.origin is not None for term in terms)
     row_unit: list[int] = []
     row_task: list[int] = []  # the flat row (link, coordinate) of each residual row
@@ -223,35 +232,40 @@ def _block_rows(
         if link_row < 0:
             return zero
         index = link_row * dof + joint
-        return index if lookup is None else lookup.get(index, zero)
+        if known is not None and index not in known:
+            return zero
+        return index if lookup is None else lookup[index]
 
-    def gather(
-        table: list[list[int]], at: list[list[int]], link_rows: list[int], padding: int
-    ) -> list[list[list[int]]]:
-        """``(r, b, k)`` the flat Jacobian row of row i of each unit (``table`` ``(k, r)``) at its joints ``at``
-        ``(b, k)``."""
-        depth = len(table[0])
-        return [
-            [
-                [padding if own[i] < 0 else flat(link_rows[own[i]], joint[u]) for u, own in enumerate(table)]
-                for joint in at
-            ]
-            for i in range(depth)
-        ]
-
-    blocks, reads_zero = [], origins
+    blocks, reads_zero = [], False
     for joints, block_units in zip(units.blocks, units.block_units, strict=True):
-        rows = [[row for row, owner in enumerate(row_unit) if owner == unit] for unit in block_units.tolist()]
-        depth = max(1, *(len(own) for own in rows))
-        table = [own + [-1] * (depth - len(own)) for own in rows]  # (k, r), -1: padding
-        at = joints.tolist()  # (b, k)
+        size, width = joints.shape
+        at = joints.T.tolist()  # (k, b)
+        task, origin, row, joint, left, right, pair = [], [], [], [], [], [], []
+        for place, unit in enumerate(block_units.tolist()):
+            for residual_row in (row for row, owner in enumerate(row_unit) if owner == unit):
+                kept = []  # (entry, joint's place in the unit) of this row
+                for position, column in enumerate(at[place]):
+                    source = flat(row_task[residual_row], column)
+                    other = flat(row_origin[residual_row], column) if origins else zero
+                    if source == zero and other == zero:
+                        continue  # a structural zero
+                    reads_zero |= origins and (source == zero or other == zero)
+                    kept.append((len(task), position))
+                    task.append(source)
+                    origin.append(other)
+                    row.append(residual_row)
+                    joint.append(column)
+                for first, first_position in kept:
+                    for second, second_position in kept:
+                        left.append(first)
+                        right.append(second)
+                        pair.append((first_position * size + second_position) * width + place)
 
-        device = joints.device
-        task = torch.tensor(gather(table, at, row_task, 0), dtype=torch.long, device=device)  # padding: weight 0
-        reads_zero |= bool((task == zero).any())
-        origin = torch.tensor(gather(table, at, row_origin, zero), dtype=torch.long, device=device) if origins else None
-        row = (torch.tensor(table, dtype=torch.long, device=device).T + 1).contiguous()
-        blocks.append(_BlockRows(task, origin, row))
+        def long(values: list[int], device: torch.device = joints.device) -> Tensor:
+            return torch.tensor(values, dtype=torch.long, device=device)
+
+        kept_origin = long(origin) if origins else None
+        blocks.append(_BlockRows(long(task), kept_origin, long(row), long(joint), long(left), long(right), long(pair)))
     return blocks, reads_zero
 
 
@@ -300,8 +314,7 @@ def _measure(
     gradient = theta.new_zeros(count, dof)
     normal = None if by_blocks else theta.new_zeros(count, dof, dof)
     diagonal_sum = None  # the joints' own terms (blocks)
-    padding = theta.new_zeros(1, count)  # row 0 of the blocks' rows (samples last): padding
-    roots, weighted_rows = [padding], [padding]
+    roots, weighted_rows = [], []  # the blocks' residual rows, samples last
     force = links.new_zeros(links.shape) if forces else None
     squares = []
     for index, term in enumerate(terms):
@@ -350,19 +363,20 @@ def _measure(
     if not by_blocks:
         return cost, gradient, cast(Tensor, normal), force, met, squared
     assert block_rows is not None and units is not None
-    root_rows = torch.cat(roots)  # (R + 1, N), samples last
-    residual_rows = torch.cat(weighted_rows)
+    root_rows = torch.cat(roots) if roots else theta.new_zeros(0, count)  # (R, N), samples last
+    residual_rows = torch.cat(weighted_rows) if weighted_rows else root_rows
     own_gradient = theta.new_zeros(dof, count) if diagonal_sum is None else gradient.T.contiguous()  # (D, N)
     blocks = []
     for block_row, joints in zip(block_rows, units.blocks, strict=True):
-        shape = (*block_row.task.shape, count)  # (r, b, k, N)
-        part = jacobian.index_select(0, block_row.task.view(-1)).view(shape)
+        size, width = joints.shape
+        part = jacobian.index_select(0, block_row.task)  # the entries (M, N)
         if block_row.origin is not None:
-            part = part - jacobian.index_select(0, block_row.origin.view(-1)).view(shape)
-        part = part * root_rows.index_select(0, block_row.row.view(-1)).view(shape[0], 1, *shape[2:])  # W^1/2 J
-        block = (part[:, :, None] * part[:, None]).sum(0)  # (b, b, k, N)
-        weighted_residual = residual_rows.index_select(0, block_row.row.view(-1)).view(shape[0], 1, *shape[2:])
-        own_gradient.index_add_(0, joints.view(-1), (part * weighted_residual).sum(0).view(-1, count))
+            part = part - jacobian.index_select(0, block_row.origin)
+        part = part * root_rows.index_select(0, block_row.row)  # W^1/2 J
+        own_gradient.index_add_(0, block_row.joint, part * residual_rows.index_select(0, block_row.row))
+        products = part.index_select(0, block_row.left) * part.index_select(0, block_row.right)
+        block = part.new_zeros(size * size * width, count).index_add_(0, block_row.pair, products)
+        block = block.view(size, size, width, count)  # (b, b, k, N)
         if diagonal_sum is not None:
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
         blocks.append(block)
@@ -724,8 +738,10 @@ def solve_least_squares(
         block_rows, zero_row = None, True
         if split.count > 1:
             assert tip_unit is not None
-            lookup = cast(JacobianEntries, model).jacobian_entries.tolist() if entries else None
-            block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup)
+            flat_entries = model.jacobian_entries.tolist() if hasattr(model, "jacobian_entries") else None
+            lookup = flat_entries if entries else None
+            nonzero = None if flat_entries is None else set(flat_entries)
+            block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
         judged_mask = _judged(terms, groups, split.count, theta.device)
         problem = _Problem(
             model,
@@ -764,6 +780,8 @@ def _run(
     """The loop over the samples of ``theta`` ``(N, D)``, streamed through the working set (module docstring);
     ``race``: see ``solve_least_squares``."""
     units = problem.units
+    if problem.entries:  # the links come samples last: so do the targets they are compared with
+        terms = [term.samples_last() if isinstance(term, LinkResidual) else term for term in terms]
     raced = torch.zeros(max(1, theta.shape[0] // race), units.count, dtype=torch.int32, device=theta.device)
     count, dof = theta.shape
     device = theta.device
