@@ -39,7 +39,9 @@ Samples are independent and batched on the first axis, with no per-sample Python
 ``FLOAT_MAX_SAMPLES`` samples on the CPU go through the same iteration on NumPy floats instead,
 ``least_squares_floats``, where torch's per-op overhead would dominate, and so do the last
 ``FLOAT_TAIL_SAMPLES`` samples of a batch that are still iterating, from where they are). They stream through
-a working set of ``chunk_size`` samples: finished ones leave it and queued ones join it when it falls to half.
+a working set of ``chunk_size`` samples: finished ones leave it and queued ones join it when it falls to half (a
+last remainder of at most half a working set joins with the samples before it rather than as a round of its own:
+every round costs the per-op overhead of its iterations, which dominates below about 1e4 samples on the CPU).
 The one host synchronisation per iteration is the test whether any sample is still going (on the CPU, also
 whether a projection pass put a new joint on a bound). A unit stops when every group of weight > 0 of its
 terms with a ``tolerance`` is within it, when a step changes its cost by at most ``cost_tolerance``
@@ -188,7 +190,9 @@ class _BlockRows:
     ``row`` ``(M,)`` long, the residual row it belongs to; ``joint`` ``(M,)`` long, its joint; and the products
     of two entries of one residual row that make up J^T W J: ``left``, ``right`` ``(P,)`` long into the M entries
     and ``pair`` ``(P,)`` long, the place of their product in the block ``(b, b, k)`` flat (in the order of the
-    rows, so that each entry of the block sums its rows in order)."""
+    rows, so that each entry of the block sums its rows in order). ``dense``: r > 0 where no entry of the block is a
+    structural zero (every unit has r rows; the entries are ``(r, k, b)`` in order and the products the rows' outer
+    products, one broadcast op, with no pairs listed), else 0."""
 
     task: Tensor
     origin: Tensor | None
@@ -197,6 +201,7 @@ class _BlockRows:
     left: Tensor
     right: Tensor
     pair: Tensor
+    dense: int = 0
 
 
 def _block_rows(
@@ -240,32 +245,40 @@ def _block_rows(
     for joints, block_units in zip(units.blocks, units.block_units, strict=True):
         size, width = joints.shape
         at = joints.T.tolist()  # (k, b)
+        rows = [[row for row, owner in enumerate(row_unit) if owner == unit] for unit in block_units.tolist()]
+        depth = max(0, *(len(own) for own in rows))
         task, origin, row, joint, left, right, pair = [], [], [], [], [], [], []
-        for place, unit in enumerate(block_units.tolist()):
-            for residual_row in (row for row, owner in enumerate(row_unit) if owner == unit):
+        for slot in range(depth):  # row ``slot`` of each unit, so that each entry of the block sums its rows in order
+            for place, own in enumerate(rows):
+                if slot >= len(own):
+                    continue
                 kept = []  # (entry, joint's place in the unit) of this row
                 for position, column in enumerate(at[place]):
-                    source = flat(row_task[residual_row], column)
-                    other = flat(row_origin[residual_row], column) if origins else zero
+                    source = flat(row_task[own[slot]], column)
+                    other = flat(row_origin[own[slot]], column) if origins else zero
                     if source == zero and other == zero:
                         continue  # a structural zero
                     reads_zero |= origins and (source == zero or other == zero)
                     kept.append((len(task), position))
                     task.append(source)
                     origin.append(other)
-                    row.append(residual_row)
+                    row.append(own[slot])
                     joint.append(column)
                 for first, first_position in kept:
                     for second, second_position in kept:
                         left.append(first)
                         right.append(second)
                         pair.append((first_position * size + second_position) * width + place)
+        dense = len(task) == depth * size * width  # no structural zero: the entries are (r, k, b) in order
+        if dense:
+            left, right, pair = [], [], []
 
         def long(values: list[int], device: torch.device = joints.device) -> Tensor:
             return torch.tensor(values, dtype=torch.long, device=device)
 
         kept_origin = long(origin) if origins else None
-        blocks.append(_BlockRows(long(task), kept_origin, long(row), long(joint), long(left), long(right), long(pair)))
+        entries_of = (long(task), kept_origin, long(row), long(joint), long(left), long(right), long(pair))
+        blocks.append(_BlockRows(*entries_of, depth if dense else 0))
     return blocks, reads_zero
 
 
@@ -320,20 +333,21 @@ def _measure(
     for index, term in enumerate(terms):
         residual = term.residual(links, None if by_blocks else jacobian, theta)
         group_unit = None if groups is None else groups[index]
+        norms = squared_norms(residual.values)  # (N, G)
         if group_unit is None:
-            cost = cost + residual.cost()
+            cost = cost + residual.group_cost(norms).sum(-1)
         else:
-            cost.index_add_(1, group_unit, residual.group_cost())
+            cost.index_add_(1, group_unit, residual.group_cost(norms))
         tolerance = getattr(term, "tolerance", None)
         if tolerance is not None:
-            square = torch.where(residual.weight > 0, squared_norms(residual.values), 0.0)  # (N, G)
+            square = torch.where(residual.weight > 0, norms, 0.0)  # (N, G)
             squares.append(square)
             off = ~(square.sqrt() <= tolerance)
             if group_unit is None:
                 unmet[:, 0] += off.sum(-1, dtype=torch.int32)
             else:
                 unmet.index_add_(1, group_unit, off.to(torch.int32))
-        weight = residual.reweighted()  # (N, G)
+        weight = residual.reweighted(norms)  # (N, G)
         if not isinstance(term, LinkResidual) if by_blocks else residual.jacobian is None:  # the joints themselves
             values, diagonal = residual.values.reshape(count, dof), weight.reshape(count, dof)
             gradient = gradient + diagonal * values
@@ -359,12 +373,12 @@ def _measure(
         cost = cost[:, :width]
     elif units is not None:
         cost = cost[:, None]
-    squared = torch.cat(squares, -1) if squares else theta.new_zeros(count, 0)
+    squared = _joined(squares, -1) if squares else theta.new_zeros(count, 0)
     if not by_blocks:
         return cost, gradient, cast(Tensor, normal), force, met, squared
     assert block_rows is not None and units is not None
-    root_rows = torch.cat(roots) if roots else theta.new_zeros(0, count)  # (R, N), samples last
-    residual_rows = torch.cat(weighted_rows) if weighted_rows else root_rows
+    root_rows = _joined(roots, 0) if roots else theta.new_zeros(0, count)  # (R, N), samples last
+    residual_rows = _joined(weighted_rows, 0) if weighted_rows else root_rows
     own_gradient = theta.new_zeros(dof, count) if diagonal_sum is None else gradient.T.contiguous()  # (D, N)
     blocks = []
     for block_row, joints in zip(block_rows, units.blocks, strict=True):
@@ -374,13 +388,22 @@ def _measure(
             part = part - jacobian.index_select(0, block_row.origin)
         part = part * root_rows.index_select(0, block_row.row)  # W^1/2 J
         own_gradient.index_add_(0, block_row.joint, part * residual_rows.index_select(0, block_row.row))
-        products = part.index_select(0, block_row.left) * part.index_select(0, block_row.right)
-        block = part.new_zeros(size * size * width, count).index_add_(0, block_row.pair, products)
-        block = block.view(size, size, width, count)  # (b, b, k, N)
+        if block_row.dense:  # the rows' outer products
+            part = part.view(block_row.dense, width, size, count).transpose(1, 2)  # (r, b, k, N)
+            block = (part[:, :, None] * part[:, None]).sum(0)  # (b, b, k, N)
+        else:
+            products = part.index_select(0, block_row.left) * part.index_select(0, block_row.right)
+            block = part.new_zeros(size * size * width, count).index_add_(0, block_row.pair, products)
+            block = block.view(size, size, width, count)  # (b, b, k, N)
         if diagonal_sum is not None:
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
         blocks.append(block)
     return cost, own_gradient.T, blocks, force, met, squared
+
+
+def _joined(parts: list[Tensor], dim: int) -> Tensor:
+    """``torch.cat(parts, dim)``, without a copy of a single part."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim)
 
 
 def exact_derivatives(
@@ -801,7 +824,9 @@ def _run(
     while True:
         size = 0 if work is None else work.theta.shape[0]
         if queued < count and size <= chunk // 2:
-            joining = torch.arange(queued, min(count, queued + chunk - size), device=device)
+            end = queued + chunk - size
+            end = count if count - end <= chunk // 2 else end  # no last round of under half a working set
+            joining = torch.arange(queued, end, device=device)
             queued += joining.numel()
             whole = joining.numel() == count  # the usual case: no copy of the terms
             fresh_terms: list[Term] = terms if whole else [term.select(joining) for term in selectable_terms]

@@ -148,9 +148,10 @@ class Residual:
         """``(N,)`` the term's cost (module docstring), differentiable (no NaN gradient at a zero residual)."""
         return self.group_cost().sum(-1)
 
-    def group_cost(self) -> Tensor:
-        """``(N, G)`` each group's cost, w_g abs(r_g)^2 or w_g h(abs(r_g))."""
-        square = squared_norms(self.values)  # (N, G)
+    def group_cost(self, square: Tensor | None = None) -> Tensor:
+        """``(N, G)`` each group's cost, w_g abs(r_g)^2 or w_g h(abs(r_g)); ``square``: abs(r_g)^2 where the caller
+        holds it (``squared_norms(values)``)."""
+        square = squared_norms(self.values) if square is None else square  # (N, G)
         if self.huber is None:
             return self.weight * square
         delta = self.huber
@@ -158,11 +159,12 @@ class Residual:
         loss = torch.where(square > delta * delta, distance - 0.5 * delta, 0.5 * square / delta)
         return self.weight * loss
 
-    def reweighted(self) -> Tensor:
-        """``(N, G)`` the group weights W_g of the Gauss-Newton model at the current residuals."""
+    def reweighted(self, square: Tensor | None = None) -> Tensor:
+        """``(N, G)`` the group weights W_g of the Gauss-Newton model at the current residuals (``square``: as in
+        ``group_cost``)."""
         if self.huber is None:
             return 2.0 * self.weight
-        distance = squared_norms(self.values).sqrt()
+        distance = (squared_norms(self.values) if square is None else square).sqrt()
         return self.weight / torch.clamp_min(distance, self.huber)
 
 
