@@ -52,34 +52,33 @@ def _solve_2x2(matrix: Tensor, rhs: Tensor) -> Tensor:
 
 
 def _unrolled_cholesky_solve(matrix: Tensor, rhs: Tensor) -> Tensor:
-    """``(b, *batch)`` solution of ``matrix`` ``(b, b, *batch)`` and ``rhs`` ``(b, *batch)`` (A = L L^T)."""
+    """``(b, *batch)`` solution of ``matrix`` ``(b, b, *batch)`` and ``rhs`` ``(b, *batch)`` (A = L L^T; each
+    ``x - a b`` one ``addcmul``, and L's diagonal kept as its inverse only: the substitutions divide by it)."""
     size = matrix.shape[0]
-    lower: list[list[Tensor]] = [[] for _ in range(size)]  # lower[i][k] = L_ik, k <= i
-    inverse_pivot: list[Tensor] = []
+    lower: list[list[Tensor]] = [[] for _ in range(size)]  # lower[i][k] = L_ik, k < i
+    inverse_pivot: list[Tensor] = []  # 1 / L_jj
     definite = torch.ones_like(rhs[0], dtype=torch.bool)
     for j in range(size):
         pivot = matrix[j, j]
         for k in range(j):
-            pivot = pivot - lower[j][k] * lower[j][k]
+            pivot = torch.addcmul(pivot, lower[j][k], lower[j][k], value=-1.0)
         definite &= pivot > 0.0
-        pivot = torch.where(pivot > 0.0, pivot, 1.0)
-        inverse_pivot.append(pivot.rsqrt())
-        lower[j].append(pivot.sqrt())
+        inverse_pivot.append(torch.where(pivot > 0.0, pivot, 1.0).rsqrt())
         for i in range(j + 1, size):
             entry = matrix[i, j]
             for k in range(j):
-                entry = entry - lower[i][k] * lower[j][k]
+                entry = torch.addcmul(entry, lower[i][k], lower[j][k], value=-1.0)
             lower[i].append(entry * inverse_pivot[j])
     forward: list[Tensor] = []  # L y = rhs
     for j in range(size):
         value = rhs[j]
         for k in range(j):
-            value = value - lower[j][k] * forward[k]
+            value = torch.addcmul(value, lower[j][k], forward[k], value=-1.0)
         forward.append(value * inverse_pivot[j])
     solution: list[Tensor] = [rhs[0]] * size  # L^T x = y
     for j in reversed(range(size)):
         value = forward[j]
         for k in range(j + 1, size):
-            value = value - lower[k][j] * solution[k]
+            value = torch.addcmul(value, lower[k][j], solution[k], value=-1.0)
         solution[j] = value * inverse_pivot[j]
     return torch.where(definite, torch.stack(solution), 0.0)
