@@ -38,7 +38,7 @@ def _terms(model, kind, samples, generator):
 def test_blocks_match_the_dense_normal_matrix(hand, kind, monkeypatch):
     """Dense blocks (every tip of a finger moved by all its joints: hand16's), sparse ones (svh_like's palm joint
     shared by fingers that each move few of the unit's joints), origins and a term on the joints: each block of the
-    units and the gradient equal the dense J^T W J and gradient, in both storage orders of the targets."""
+    units and the gradient equal the dense J^T W J and gradient."""
     model = load_hand(hand)
     lower, upper = model.limits.unbind(-1)
     samples = 20
@@ -65,9 +65,7 @@ def test_blocks_match_the_dense_normal_matrix(hand, kind, monkeypatch):
     links, jacobian = links_and_jacobian(model, theta)
     _, gradient, normal, _, _, _ = least_squares._measure(terms, links, jacobian, theta)
     expected = least_squares._blocks(normal, problem.units)
-    stored = [term.samples_last() if isinstance(term, LinkResidual) else term for term in terms]
-    for layout in (terms, stored):
-        evaluation = least_squares._evaluate(problem, layout, theta)
-        torch.testing.assert_close(evaluation.gradient, gradient, rtol=1e-12, atol=1e-14)
-        for block, dense in zip(evaluation.normal, expected, strict=True):
-            torch.testing.assert_close(block, dense, rtol=1e-12, atol=1e-14)
+    evaluation = least_squares._evaluate(problem, terms, theta)
+    torch.testing.assert_close(evaluation.gradient, gradient, rtol=1e-12, atol=1e-14)
+    for block, dense in zip(evaluation.normal, expected, strict=True):
+        torch.testing.assert_close(block, dense, rtol=1e-12, atol=1e-14)

@@ -803,8 +803,6 @@ def _run(
     """The loop over the samples of ``theta`` ``(N, D)``, streamed through the working set (module docstring);
     ``race``: see ``solve_least_squares``."""
     units = problem.units
-    if problem.entries:  # the links come samples last: so do the targets they are compared with
-        terms = [term.samples_last() if isinstance(term, LinkResidual) else term for term in terms]
     raced = torch.zeros(max(1, theta.shape[0] // race), units.count, dtype=torch.int32, device=theta.device)
     count, dof = theta.shape
     device = theta.device

@@ -208,14 +208,14 @@ class LinkResidual:
     tolerance: float | None = None
 
     def residual(self, links: Tensor, jacobian: Tensor | None, theta: Tensor) -> Residual:
-        values = _links(links, self.task) - self.target
+        values = links.index_select(1, self.task) - self.target
         derivative: Tensor | None = None
         if jacobian is not None:
             derivative = jacobian.index_select(1, self.task)
             if self.origin is not None:
                 derivative = derivative - jacobian.index_select(1, self.origin)
         if self.origin is not None:
-            values = values - _links(links, self.origin)
+            values = values - links.index_select(1, self.origin)
         weight = self.weight
         if self.per_coordinate:
             values = values.reshape(values.shape[0], -1, 1)
@@ -225,14 +225,8 @@ class LinkResidual:
         return Residual(values, derivative, weight, self.huber)
 
     def select(self, index: Tensor) -> LinkResidual:
-        """The term of the samples ``index`` (in the storage order of this one's: see ``samples_last``)."""
-        return replace(self, target=_select_samples(self.target, index), weight=_select_samples(self.weight, index))
-
-    def samples_last(self) -> LinkResidual:
-        """This term with its target and weight stored samples last (the same values and shapes): elementwise ops
-        against link positions stored samples last (``KinematicTree.tips_and_entries``) then run over contiguous
-        memory, several times faster on the CPU than across the two layouts."""
-        return replace(self, target=_stored_samples_last(self.target), weight=_stored_samples_last(self.weight))
+        """The term of the samples ``index``."""
+        return replace(self, target=self.target[index], weight=self.weight[index])
 
     def forces(self, weighted: Tensor, links: int) -> Tensor:
         """``(N, links, 3)`` the groups' weighted residuals W_g r_g (``weighted``, as ``residual``'s values)
@@ -244,32 +238,6 @@ class LinkResidual:
         if self.origin is not None:
             forces.index_add_(1, self.origin, -weighted)
         return forces
-
-
-def _stored_samples_last(values: Tensor) -> Tensor:
-    """``values`` ``(N, ...)`` with the same shape, stored with the samples axis innermost."""
-    order = (*range(1, values.dim()), 0)
-    return values.permute(order).contiguous().permute(values.dim() - 1, *range(values.dim() - 1))
-
-
-def _samples_last(values: Tensor) -> bool:
-    """Whether ``values`` ``(N, ...)`` is stored with the samples axis innermost (and more than one sample)."""
-    return values.dim() > 1 and values.shape[0] > 1 and values.stride(0) == 1
-
-
-def _select_samples(values: Tensor, index: Tensor) -> Tensor:
-    """``values[index]`` on the first (samples) axis, stored as ``values`` is (samples last or first)."""
-    if not _samples_last(values):
-        return values[index]
-    order = (*range(1, values.dim()), 0)
-    return values.permute(order).index_select(-1, index).permute(values.dim() - 1, *range(values.dim() - 1))
-
-
-def _links(links: Tensor, index: Tensor) -> Tensor:
-    """``(N, G, 3)`` the links ``index`` ``(G,)`` of ``links`` ``(N, L, 3)``, gathered in their storage order."""
-    if not _samples_last(links):
-        return links.index_select(1, index)
-    return links.permute(1, 2, 0).index_select(0, index).permute(2, 0, 1)
 
 
 @dataclass
