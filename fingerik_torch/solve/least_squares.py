@@ -28,7 +28,10 @@ when some group reads a link that both move; a hand's fingers without a shared w
 own), so H and S are block diagonal and the problem is one independent problem per unit. Each unit of
 each sample has its own mu, s, step acceptance (on its own cost) and stopping tests, and its block is
 solved on its own (the units of one size batched together): exactly as if the units were solved one by
-one. A problem of one unit is the plain loop.
+one. A problem of one unit is the plain loop. A block's H is summed from the products of the Jacobian entries
+of each residual row that are not structurally zero (the model's ``jacobian_entries``): a unit joined by a
+shared joint (svh_like's palm) moves each tip by a few of its joints only, and its dense outer products were
+mostly zeros, several times the memory traffic (the reason its rate did not grow from N = 1e3 to 1e4).
 
 Bounds by an active set: a joint at a bound whose descent direction -g points out of its range is held
 (as is every joint of ``held``); a free joint that the step would carry past a bound is put on the bound
@@ -163,8 +166,9 @@ class _Problem:
     """What the loop reads at every evaluation: the model, its curvature geometry (or None), the units, the
     tips' units (None for one unit), each term's groups' units, and ``differences``; ``judged_units``: the unit
     of each group of the terms with a tolerance, in order (``_measure``'s squares); ``block_rows``: each
-    block's rows (``_block_rows``, None for one unit), read from the model's Jacobian entries where
-    ``entries`` (else from the dense Jacobian), with a zero row appended where ``zero_row``; ``floats``: the
+    block's Jacobian entries that are not structurally zero (``_block_rows``, None for one unit), read from the
+    model's Jacobian entries where ``entries`` (else from the dense Jacobian), with a zero row appended where
+    ``zero_row``; ``floats``: the
     model's ``FloatTree`` where the float path can finish the last few samples (else None); ``judged``: the
     units with a tolerance group (``_judged``)."""
 
