@@ -42,9 +42,7 @@ Samples are independent and batched on the first axis, with no per-sample Python
 ``FLOAT_MAX_SAMPLES`` samples on the CPU go through the same iteration on NumPy floats instead,
 ``least_squares_floats``, where torch's per-op overhead would dominate, and so do the last
 ``FLOAT_TAIL_SAMPLES`` samples of a batch that are still iterating, from where they are). They stream through
-a working set of ``chunk_size`` samples: finished ones leave it and queued ones join it when it falls to half (a
-last remainder of at most half a working set joins with the samples before it rather than as a round of its own:
-every round costs the per-op overhead of its iterations, which dominates below about 1e4 samples on the CPU).
+a working set of ``chunk_size`` samples: finished ones leave it and queued ones join it when it falls to half.
 The one host synchronisation per iteration is the test whether any sample is still going (on the CPU, also
 whether a projection pass put a new joint on a bound). A unit stops when every group of weight > 0 of its
 terms with a ``tolerance`` is within it, when a step changes its cost by at most ``cost_tolerance``
@@ -826,9 +824,7 @@ def _run(
     while True:
         size = 0 if work is None else work.theta.shape[0]
         if queued < count and size <= chunk // 2:
-            end = queued + chunk - size
-            end = count if count - end <= chunk // 2 else end  # no last round of under half a working set
-            joining = torch.arange(queued, end, device=device)
+            joining = torch.arange(queued, min(count, queued + chunk - size), device=device)
             queued += joining.numel()
             whole = joining.numel() == count  # the usual case: no copy of the terms
             fresh_terms: list[Term] = terms if whole else [term.select(joining) for term in selectable_terms]

@@ -69,7 +69,7 @@ class LeastSquaresSettings:
             Gauss-Newton matrix alone where that damped sum is not positive definite (a ``KinematicTree``
             with fixed coupling and ``jacobian="model"`` only).
         chunk_size: samples iterated at a time (None: 2^13 on the CPU, 2^20 on CUDA); finished samples make
-            room for the next ones, and a last remainder of at most half of it joins the samples before it.
+            room for the next ones.
         jacobian: ``"model"`` (the model's Jacobian) or ``"differences"`` (forward differences of ``model(q)``,
             one evaluation per joint of the largest unit).
     """
