@@ -166,9 +166,8 @@ class _Problem:
     of each group of the terms with a tolerance, in order (``_measure``'s squares); ``block_rows``: each
     block's Jacobian entries that are not structurally zero (``_block_rows``, None for one unit), read from the
     model's Jacobian entries where ``entries`` (else from the dense Jacobian), with a zero row appended where
-    ``zero_row``; ``floats``: the
-    model's ``FloatTree`` where the float path can finish the last few samples (else None); ``judged``: the
-    units with a tolerance group (``_judged``)."""
+    ``zero_row``; ``floats``: the model's ``FloatTree`` where the float path can finish the last few samples
+    (else None); ``judged``: the units with a tolerance group (``_judged``)."""
 
     model: KinematicModel
     geometry: TreeCurvature | None
@@ -763,7 +762,8 @@ def solve_least_squares(
         block_rows, zero_row = None, True
         if split.count > 1:
             assert tip_unit is not None
-            flat_entries = model.jacobian_entries.tolist() if hasattr(model, "jacobian_entries") else None
+            known = hasattr(model, "jacobian_entries")  # its structural zeros
+            flat_entries = cast(JacobianEntries, model).jacobian_entries.tolist() if known else None
             lookup = flat_entries if entries else None
             nonzero = None if flat_entries is None else set(flat_entries)
             block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
