@@ -268,51 +268,57 @@ def _measure(
     """Each of the ``units``' cost, the gradient ``(D,)``, the Gauss-Newton matrix ``(D, D)``
     (``least_squares._evaluate``), the tip forces ``(T, 3)`` (sum over groups of W_g r_g on their task tip, minus
     on their origin tip; the link terms' gradient is J^T force), and (whether each unit's groups in terms with a
-    tolerance are all met, those groups' squared distances, 0 where their weight is)."""
+    tolerance are all met, those groups' squared distances, 0 where their weight is).
+
+    On arrays of a few entries each NumPy call costs about a microsecond whatever it computes, so the forms
+    here are the ones with the fewest calls: ``a.dot(b)`` (not ``@``), a group's vector as index differences."""
     dof = theta.shape[0]
     several = units > 1
     cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
     diagonal = None  # the joint terms' part of the Gauss-Newton matrix, its diagonal (D,)
     costs = unmet = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
-    judged = np.zeros(units + 1, dtype=bool)
+    judged = [False] * (units + 1)
     met_one = True  # one unit: its judged groups are all met so far
     squares = []
     for term in terms:
+        weight = term.weight
         if term.task is None:  # the joints themselves
             values = theta - term.target
+            weighted = weight * values
             if not several:
-                cost += float(term.weight @ (values * values))
+                cost += float(values.dot(weighted))
             else:
-                costs = _plus(
-                    costs,
-                    np.bincount(
-                        cast(np.ndarray, term.unit), weights=term.weight * values * values, minlength=units + 1
-                    ),
-                )
-            gradient = _plus(gradient, 2.0 * term.weight * values)
-            diagonal = _plus(diagonal, 2.0 * term.weight)
+                costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted * values, units + 1))
+            doubled = weight + weight
+            gradient = _plus(gradient, doubled * values)
+            diagonal = _plus(diagonal, doubled)
             continue
         if term.spread is None:
             values, rows = tips - term.target, jacobian
+        elif term.origin is None:  # p(task) - target
+            values, rows = tips[term.task] - term.target, jacobian[term.task]
         else:  # p(task) - p(origin) - target
-            values = term.spread.T @ tips - term.target
-            rows = (term.spread.T @ jacobian.reshape(tips.shape[0], 3 * dof)).reshape(-1, 3, dof)
-        weight = term.weight
+            values = tips[term.task] - tips[term.origin] - term.target
+            rows = jacobian[term.task] - jacobian[term.origin]
         if term.per_coordinate:
             values, rows, weight = values.reshape(-1, 1), rows.reshape(-1, 1, dof), np.repeat(weight, 3)
-        square = (values * values).sum(-1)
+        square = (values * values).sum(1)
         if term.huber is None:
-            loss = square
-            reweighted = 2.0 * weight
-        else:
+            reweighted = weight + weight
+            weighted_loss = weight * square if several else None
+            if not several:
+                cost += float(weight.dot(square))
+        else:  # SmoothL1_delta(d) = s / m - min(s, delta^2) / (2 delta), m = max(d, delta), s = d^2
             delta = term.huber
-            distance = np.sqrt(square)
-            loss = np.where(distance > delta, distance - 0.5 * delta, 0.5 * square / delta)
-            reweighted = weight / np.maximum(distance, delta)
-        if not several:
-            cost += float(weight @ loss)
-        else:
-            costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weights=weight * loss, minlength=units + 1))
+            reach = np.maximum(np.sqrt(square), delta)
+            reweighted = weight / reach
+            near = np.minimum(square, delta * delta)
+            if not several:
+                cost += float(reweighted.dot(square)) - float(weight.dot(near)) * (0.5 / delta)
+            else:
+                weighted_loss = reweighted * square - weight * near * (0.5 / delta)
+        if several:
+            costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted_loss, units + 1))
         if term.tolerance is not None:
             counted = np.where(weight > 0, square, 0.0)
             squares.append(counted)
@@ -321,25 +327,28 @@ def _measure(
                 met_one = met_one and bool(within.all())
                 judged[0] = True
             else:
-                unmet = _plus(unmet, np.bincount(cast(np.ndarray, term.unit), weights=~within, minlength=units + 1))
-                judged[term.unit] = True
-        normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T @ rows.reshape(-1, dof))
+                unmet = _plus(unmet, np.bincount(cast(np.ndarray, term.unit), ~within, units + 1))
+                for unit in set(cast(np.ndarray, term.unit).tolist()):
+                    judged[unit] = True
+        flat = rows.reshape(-1, dof)
+        normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T.dot(flat))
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
-        force = _plus(force, weighted if term.spread is None else term.spread @ weighted)
+        force = _plus(force, weighted if term.spread is None else term.spread.dot(weighted))
     if force is None:
         force = np.zeros_like(tips)
     else:  # the link terms'
-        gradient = _plus(gradient, jacobian.reshape(3 * tips.shape[0], dof).T @ force.reshape(-1))
+        gradient = _plus(gradient, force.reshape(-1).dot(jacobian.reshape(-1, dof)))
     if diagonal is not None:
         if normal is None:
             normal = np.diag(diagonal)
         else:  # this call's own array (a product or a sum): added in place
             normal.reshape(-1)[:: dof + 1] += diagonal
     if not several:
-        met = [met_one and bool(judged[0])]
+        met = [met_one and judged[0]]
     else:
-        met = (judged if unmet is None else (unmet == 0) & judged)[:units].tolist()
-    squared = squares[0] if len(squares) == 1 else np.concatenate(squares) if squares else np.zeros(0)
+        counts = [0.0] * (units + 1) if unmet is None else unmet.tolist()
+        met = [unit_judged and count == 0 for unit_judged, count in zip(judged, counts, strict=True)][:units]
+    squared = squares[0] if len(squares) == 1 else np.concatenate(squares) if squares else _NO_GROUPS
     return (
         [cost] if not several else [0.0] * units if costs is None else costs[:units].tolist(),
         np.zeros(dof) if gradient is None else gradient,
@@ -347,6 +356,10 @@ def _measure(
         force,
         (met, squared),
     )
+
+
+_NO_GROUPS = np.zeros(0)
+"""``_measure``'s squared distances where no term has a tolerance."""
 
 
 def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
@@ -404,7 +417,7 @@ def _step(
     a damped system is not positive definite (which unit's is not known: the caller steps unit by unit)."""
     dof = theta.shape[0]
     eps = _EPS
-    fixed = np.zeros_like(theta)  # the held joints' steps onto their bounds (0 until one crosses)
+    fixed = np.zeros(dof)  # the held joints' steps onto their bounds (0 until one crosses)
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
@@ -412,9 +425,10 @@ def _step(
     mu: float | np.ndarray
     for index in range(passes):
         free = ~held
-        loose = not held.any()  # no joint held: the masks below keep every entry (the same values, fewer ops)
+        free_count = dof - np.count_nonzero(held)
+        loose = free_count == dof  # no joint held: the masks below keep every entry (the same values, fewer ops)
         if labels is None:
-            scale, mu = float(diagonal @ free) / max(cast(int, np.count_nonzero(free)), 1), damping
+            scale, mu = float(diagonal.dot(free)) / max(free_count, 1), damping
         else:  # each joint's unit's mean diagonal over its free joints
             unit_damping = cast(np.ndarray, damping)  # (C,) with labels
             units = unit_damping.shape[0]
@@ -444,11 +458,11 @@ def _step(
             system.reshape(-1)[:: dof + 1] += shift
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
-            solved = np.zeros_like(theta)
+            solved = np.zeros(dof)
         moved = theta + (solved if loose else np.where(held, fixed, solved))
         outside = (moved < lower) | (moved > upper)
         crossing = outside if loose else free & outside
-        if not crossing.any():
+        if not np.count_nonzero(crossing):
             break
         fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
