@@ -233,5 +233,6 @@ def test_curvature_completes_the_hessian(hand, name):
     floats = float_tree(tree)
     for sample in range(3):
         arrays = _terms(terms, sample, floats.tip_frame.shape[0])
-        normal, curvature = evaluate_floats(floats, arrays, theta[sample].numpy(), True)[2:4]
+        normal, pending = evaluate_floats(floats, arrays, theta[sample].numpy(), True)[2:4]
+        curvature = floats.curvature(*pending)
         np.testing.assert_allclose(normal + curvature, reference[sample].numpy(), rtol=1e-9, atol=1e-12)

@@ -12,6 +12,7 @@ Each compiled function takes the independent joints as a list of floats and retu
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -47,17 +48,17 @@ class JointCode:
 class Compiled:
     """One generated function and where its values go: called on the D independent joints (a list of floats)
     it returns its outputs as read-only arrays of their shapes. The function returns only the entries that vary;
-    the constant ones (a structural zero, a tip fixed to the root) are in ``template``, so one list is converted
-    per call.
+    the constant ones (a structural zero, a tip fixed to the root) are in ``template``. It returns them packed
+    as float64 bytes (``struct``): reading those is a few times cheaper than converting a list of floats.
 
     Attributes:
-        function: ``function(theta, sin, cos)``, the varying entries in order.
+        function: ``function(theta, sin, cos)``, the varying entries in order as float64 bytes.
         template: every output entry, one after the other, the constants in place.
         positions: each varying entry's place in ``template``.
         outputs: each output's (start, end) in ``template`` and its shape.
     """
 
-    function: Callable[[list[float], Callable[[float], float], Callable[[float], float]], list[float]]
+    function: Callable[[list[float], Callable[[float], float], Callable[[float], float]], bytes]
     template: np.ndarray
     positions: np.ndarray
     outputs: tuple[tuple[int, int, tuple[int, ...]], ...]
@@ -68,7 +69,7 @@ class Compiled:
         except ValueError:  # an infinite joint: NaN below it, as on arrays (``math.sin(inf)`` raises)
             values = self.function(theta, _SIN, _COS)
         out = self.template.copy()
-        out[self.positions] = values
+        out[self.positions] = np.frombuffer(values)
         out.flags.writeable = False  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
         return [out[start:end].reshape(shape) for start, end, shape in self.outputs]
 
@@ -208,10 +209,10 @@ def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]
     body = [
         f"{', '.join(theta)}, = theta" if dof else "del theta",
         *code.lines,
-        f"return [{', '.join(str(entries[place]) for place in varying)}]",
+        f"return pack({', '.join(str(entries[place]) for place in varying)})",
     ]
     source = "def kinematics(theta, sin, cos):\n" + "".join(f"    {line}\n" for line in body)
-    namespace: dict[str, Callable[..., list[float]]] = {}
+    namespace: dict[str, Callable[..., bytes]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
     shapes = ((len(tips), 3), (len(tips), 3, dof), (len(tips), 3, len(joints)), (len(joints), 3))

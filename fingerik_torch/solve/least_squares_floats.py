@@ -367,18 +367,24 @@ def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
     return part if total is None else total + part
 
 
+Curvature = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""What ``FloatTree.curvature`` reads at some joints: the columns, axes and tip forces there."""
+
+
 def _evaluate(
     tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool, units: int = 1
-) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray | None, tuple[list[bool], np.ndarray], np.ndarray]:
-    """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) the kinematics' curvature term,
-    each unit's tolerance test with its groups' squared distances, and the tips ``(T, 3)`` at ``theta``."""
+) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], np.ndarray], np.ndarray]:
+    """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) what the kinematics' curvature
+    term is computed from (``FloatTree.curvature(*curvature)``, where a step needs it: not after the last
+    evaluation, nor at a rejected candidate), each unit's tolerance test with its groups' squared distances, and
+    the tips ``(T, 3)`` at ``theta``."""
     if not second_order:
         tips, jacobian = tree.tips_and_jacobian(theta)
         cost, gradient, normal, _, met = _measure(terms, tips, jacobian, theta, units)
         return cost, gradient, normal, None, met, tips
     tips, jacobian, columns, axes = tree.kinematics(theta)
     cost, gradient, normal, force, met = _measure(terms, tips, jacobian, theta, units)
-    return cost, gradient, normal, tree.curvature(columns, axes, force), met, tips
+    return cost, gradient, normal, (columns, axes, force), met, tips
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -512,7 +518,8 @@ def solve_floats(
     joint_scale = settings.damping_scale == "joint"
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    cost, gradient, normal, curvature, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count)
+    cost, gradient, normal, pending, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count)
+    curvature = None  # the curvature term at theta, from ``pending`` once a step needs it
     tips: np.ndarray | None = first_tips
     judged = [
         np.zeros(term.weight.shape[0] * (3 if term.per_coordinate else 1), dtype=np.int64)
@@ -542,6 +549,8 @@ def solve_floats(
         if not any(active):
             break
         passes = settings.projection_passes
+        if pending is not None and curvature is None:
+            curvature = tree.curvature(*pending)
         if count == 1:
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
@@ -567,7 +576,7 @@ def solve_floats(
                         settings.projection_passes,
                         joint_scale,
                     )
-        new_cost, new_gradient, new_normal, new_curvature, (new_met, new_squares), new_tips = _evaluate(
+        new_cost, new_gradient, new_normal, new_pending, (new_met, new_squares), new_tips = _evaluate(
             tree, arrays, candidate, second, count
         )
         change = units.largest(np.abs(candidate - theta))
@@ -598,13 +607,15 @@ def solve_floats(
             if tiny_step or flat or stuck:
                 converged[unit], active[unit] = True, False
         if taken and len(taken) == len(stepping):  # every stepping unit's: the candidate (the others were held)
-            theta, gradient, normal, curvature, tips = candidate, new_gradient, new_normal, new_curvature, new_tips
+            theta, gradient, normal, tips = candidate, new_gradient, new_normal, new_tips
+            pending, curvature = new_pending, None
         elif taken:  # the accepted units' joints and their blocks of the (block diagonal) matrices
             moved = cast(np.ndarray, unit_members[taken].any(0))  # (D,) the accepted units' joints
             pairs = moved[:, None] & moved
             theta, gradient = np.where(moved, candidate, theta), np.where(moved, new_gradient, gradient)
             normal = np.where(pairs, new_normal, normal)
-            curvature = None if curvature is None else np.where(pairs, cast(np.ndarray, new_curvature), curvature)
+            if curvature is not None:
+                curvature = np.where(pairs, tree.curvature(*cast(Curvature, new_pending)), curvature)
             tips = None  # some units' tips are the candidate's, the others' the old ones: measured at the end
         iterations += 1
         if not any(active):
