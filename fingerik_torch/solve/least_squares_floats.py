@@ -78,6 +78,8 @@ class FloatTree:
         tip_frame: ``(T,)`` each tip's frame (n: the root).
         above: ``(n, n)`` 1 where joint i is above joint j, 1/2 where i = j, 0 elsewhere (the pairs where
             d^2 p / dq_i dq_j = a_i x dp/dq_j for a revolute i).
+        coupled: whether A is not the identity (every moving joint independent, by depth: the products by A
+            skipped).
         last: the joints of the last evaluation and its arrays (``_arrays``).
     """
 
@@ -85,6 +87,7 @@ class FloatTree:
     matrix: np.ndarray
     tip_frame: np.ndarray
     above: np.ndarray
+    coupled: bool
     last: list[tuple[list[float], tuple[np.ndarray, ...]] | None] = field(
         default_factory=lambda: [None], compare=False, repr=False
     )
@@ -131,7 +134,8 @@ class FloatTree:
         for joint in range(count):
             above[layout.path(joint), joint] = 1.0
         above[np.diag_indices(count)] = 0.5
-        return cls(compile_kinematics(joints, tips, tree.dof), matrix, frames, above)
+        coupled = matrix.shape != (tree.dof, tree.dof) or bool((matrix != np.eye(tree.dof)).any())
+        return cls(compile_kinematics(joints, tips, tree.dof), matrix, frames, above, coupled)
 
     def tips(self, theta: np.ndarray) -> np.ndarray:
         """The tip positions ``(T, 3)`` at the independent joints ``(D,)``."""
@@ -166,10 +170,11 @@ class FloatTree:
         """``(D, D)`` sum_t force_t . d^2 p_t / dtheta^2: the second derivatives of the tips weighted by
         ``force`` ``(T, 3)``, from ``kinematics``' ``columns`` and ``axes``. For revolute i equal to or above
         j, d^2 p / dq_i dq_j = a_i x dp/dq_j, so force . (a_i x c_j) = a_i . (c_j x force); q = A theta + b."""
-        skew = (force @ _CROSS).reshape(-1, 3)  # (T 3, 3): [force_t]x; c x f = c^T [f]x as a row
-        moment = skew.T @ columns.reshape(3 * columns.shape[0], columns.shape[2])  # (3, n): sum_t c_tj x force_t
-        upper = (axes @ moment) * self.above  # (n, n): a_i . m_j, i above j, half of it on the diagonal
-        return self.matrix.T @ (upper + upper.T) @ self.matrix
+        skew = force.dot(_CROSS).reshape(-1, 3)  # (T 3, 3): [force_t]x; c x f = c^T [f]x as a row
+        moment = skew.T.dot(columns.reshape(-1, columns.shape[2]))  # (3, n): sum_t c_tj x force_t
+        upper = axes.dot(moment) * self.above  # (n, n): a_i . m_j, i above j, half of it on the diagonal
+        symmetric = upper + upper.T
+        return self.matrix.T.dot(symmetric).dot(self.matrix) if self.coupled else symmetric
 
 
 @dataclass
@@ -203,6 +208,8 @@ class _Units:
     joints: tuple[np.ndarray | slice, ...]
     labels: np.ndarray | None = None  # (D,) each joint's unit (None for one unit)
     members: np.ndarray | None = None  # (C, D) bool, unit c holds joint j (None for one unit)
+    order: np.ndarray | None = None  # (D,) the joints unit by unit (None for one unit)
+    starts: np.ndarray | None = None  # (C,) where each unit's joints start in ``order`` (None for one unit)
 
     @staticmethod
     def of(units: Units) -> _Units:
@@ -221,13 +228,22 @@ class _Units:
             return _Units(1, (slice(None),))
         labels = units.joint_unit.cpu().numpy()
         members = labels == np.arange(units.count)[:, None]
-        return _Units(units.count, tuple(np.flatnonzero(row) for row in members), labels, members)
+        joints = tuple(np.flatnonzero(row) for row in members)
+        sizes = [len(unit) for unit in joints]
+        order, starts = np.concatenate(joints), np.cumsum([0, *sizes[:-1]])
+        return (
+            _Units(units.count, joints, labels, members, order, starts)
+            if min(sizes)
+            else _Units(units.count, joints, labels, members)
+        )
 
     def largest(self, values: np.ndarray) -> list[float]:
         """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none)."""
         if self.members is None:
-            return [float(values.max(initial=0.0))]
-        return np.where(self.members, values, 0.0).max(1, initial=0.0).tolist()
+            return [float(np.maximum.reduce(values, initial=0.0))]
+        if self.order is not None:  # every unit holds a joint: the maxima over its run of ``order``
+            return np.maximum.reduceat(values[self.order], self.starts).tolist()
+        return np.maximum.reduce(np.where(self.members, values, 0.0), 1, initial=0.0).tolist()
 
 
 _units_cache: dict[int, tuple[Units, _Units]] = {}
@@ -447,11 +463,15 @@ def _step(
         else:
             shift = mu * scale + eps
         if loose:
-            rhs = -gradient if index == 0 else -(gradient + model @ fixed)  # fixed = 0 first
+            rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))  # fixed = 0 first
             system = model.copy()
         else:
-            shift = np.where(free, shift, 1.0)
-            rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free
+            if isinstance(shift, np.ndarray):  # this pass's own array
+                shift[held] = 1.0
+            else:
+                shift = np.where(free, shift, 1.0)
+            rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))
+            rhs[held] = 0.0
             system = model * (free[:, None] & free)
         system.reshape(-1)[:: dof + 1] += shift
         solved = _cholesky_solve(system, rhs)
