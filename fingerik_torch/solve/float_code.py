@@ -12,6 +12,7 @@ Each compiled function takes the independent joints as a list of floats and retu
 from __future__ import annotations
 
 import math
+import re
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -21,7 +22,11 @@ import numpy as np
 __all__ = ["Compiled", "FloatCode", "JointCode", "compile_kinematics"]
 
 Value = float | str
-"""An entry of the generated code: a constant folded in, or the name of a local variable."""
+"""An entry of the generated code: a constant folded in, or the name of a local variable (``-name``: its
+negative, which takes no line of its own)."""
+_NAME = re.compile(r"\b[vsc]\d+\b")
+"""The names of the generated code's local variables (``t`` the joints, ``v`` sums, ``s`` and ``c`` sines and
+cosines)."""
 
 
 @dataclass(frozen=True)
@@ -99,13 +104,16 @@ class _Source:
 
     def combine(self, terms: Sequence[Sequence[Value]], constant: float = 0.0) -> Value:
         """sum over ``terms`` of the product of each one's factors, plus ``constant``: a constant where no
-        factor is a variable, the variable itself for one factor 1 x, else a new variable."""
+        factor is a variable, the variable itself (or its negative) for one factor 1 x (or -1 x), else a new
+        variable."""
         parts = []
         for factors in terms:
             coefficient, names = 1.0, []
             for factor in factors:
                 if isinstance(factor, str):
-                    names.append(factor)
+                    negative = factor.startswith("-")
+                    coefficient = -coefficient if negative else coefficient
+                    names.append(factor[1:] if negative else factor)
                 else:
                     coefficient *= factor
             if coefficient == 0.0:
@@ -122,8 +130,8 @@ class _Source:
             return constant
         if constant != 0.0:
             parts.append(f"+{constant!r}")
-        if len(parts) == 1 and parts[0][0] == "+" and "*" not in parts[0]:
-            return parts[0][1:]
+        if len(parts) == 1 and "*" not in parts[0]:
+            return parts[0].removeprefix("+")
         name = f"v{len(self.lines)}"
         self.lines.append(f"{name} = {''.join(parts).removeprefix('+')}")
         return name
@@ -206,11 +214,8 @@ def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]
             returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
-    body = [
-        f"{', '.join(theta)}, = theta" if dof else "del theta",
-        *code.lines,
-        f"return pack({', '.join(str(entries[place]) for place in varying)})",
-    ]
+    result = f"return pack({', '.join(str(entries[place]) for place in varying)})"
+    body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *_needed(code.lines, result), result]
     source = "def kinematics(theta, sin, cos):\n" + "".join(f"    {line}\n" for line in body)
     namespace: dict[str, Callable[..., bytes]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
@@ -222,6 +227,19 @@ def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]
         np.array(varying, dtype=np.intp),
         tuple(zip([0, *ends[:-1]], ends, shapes[: len(returned)], strict=True)),
     )
+
+
+def _needed(lines: Sequence[str], result: str) -> list[str]:
+    """The ``lines`` that ``result`` reads, directly or through other lines (a rotation entry that no child,
+    tip or axis reads is left out)."""
+    read = set(_NAME.findall(result))
+    kept = []
+    for line in reversed(lines):
+        written = [part.split("=", 1)[0].strip() for part in line.split(";")]
+        if read.intersection(written):
+            kept.append(line)
+            read.update(_NAME.findall(line))
+    return kept[::-1]
 
 
 def _finite_or_nan(function: Callable[[float], float]) -> Callable[[float], float]:

@@ -555,6 +555,8 @@ def solve_floats(
     # with several units (the only case that reads them) each unit's joints are an index array and members is set
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
+    stepped: list[bool] = []  # the units iterating at the last step, and (D,) the joints of the others
+    resting = np.zeros(0, dtype=bool)
     for _ in range(settings.max_iterations):
         for unit in range(count):
             if active[unit] and met[unit]:
@@ -574,7 +576,9 @@ def solve_floats(
         if count == 1:
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
-            still = bound if all(active) else bound | ~np.array(active)[units.labels]
+            if active != stepped:  # the joints of the units no longer iterating, held
+                stepped, resting = list(active), ~np.array(active)[units.labels]
+            still = bound | resting
             mu = np.array(damping)
             candidate = _step(
                 normal, curvature, gradient, theta, lower, upper, mu, still, passes, joint_scale, units.labels
