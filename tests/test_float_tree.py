@@ -128,3 +128,34 @@ def test_an_infinite_joint_gives_nan_below_it_only():
         expected = tree(q)
     np.testing.assert_allclose(tips[~moved.numpy()], expected[~moved].numpy(), rtol=0.0, atol=1e-14)
     assert np.isfinite(jacobian[~moved.numpy()]).all()
+
+
+@pytest.mark.parametrize("name", ["hand16", "shadow_like", "inspire_like", "hand16 on a free base"])
+def test_a_tree_of_vectors_equals_the_differences_of_its_tips(name, generator):
+    """``FloatTree.of(tree, vectors)``: its outputs, Jacobian and columns are the tips' differences, and its
+    curvature term with the vectors' forces is the tips' with those forces spread onto the tips (+ on the task
+    tip, - on the origin)."""
+    tree = TREES[name]()
+    count = len(tree.tip_names)
+    vectors = ((count - 1, 0), (1, None), *((task, task - 1) for task in range(2, count)))
+    floats, between = FloatTree.of(tree), FloatTree.of(tree, vectors)
+    lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
+    q = (lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)).numpy()
+    spread = np.zeros((count, len(vectors)))
+    for group, (task, origin) in enumerate(vectors):
+        spread[task, group] += 1.0
+        if origin is not None:
+            spread[origin, group] -= 1.0
+    tips, jacobian, columns, axes = floats.kinematics(q)
+    got = between.kinematics(q)
+    for expected, value in zip((tips, jacobian, columns), got[:3], strict=True):
+        np.testing.assert_allclose(value, np.einsum("tg,t...->g...", spread, expected), rtol=0.0, atol=1e-14)
+    np.testing.assert_array_equal(got[3], axes)
+    np.testing.assert_array_equal(between.tips(q), got[0])
+    force = torch.randn(len(vectors), 3, generator=generator, dtype=torch.float64).numpy()
+    np.testing.assert_allclose(
+        between.curvature(got[2], got[3], force),
+        floats.curvature(columns, axes, spread @ force),
+        rtol=1e-12,
+        atol=1e-14,
+    )

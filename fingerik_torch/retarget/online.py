@@ -12,8 +12,8 @@ and the previous solution into those arrays and runs the same iteration (``solve
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -61,7 +61,9 @@ class FrameProblem:
 
     Attributes:
         objective: the retargeter's objective.
-        tree: the retargeter's tree as arrays.
+        tree: the retargeter's tree as arrays; where the objective's residuals are vectors between links (no
+            more than the links), its outputs are those vectors (``FloatTree.of``), the link term's groups those
+            in order.
         terms: the objective's ``LinkResidual`` then (with a temporal term) the ``JointResidual``, as arrays.
         lower, upper: ``(D,)`` the limits in the keypoints' dtype, as float64; held: ``(D,)`` bool.
         units: the problem's units.
@@ -99,6 +101,13 @@ class FrameProblem:
         split = units_of(model, terms, retargeter.dof, device)  # as ``solve_least_squares`` finds them
         tip_unit = None if split.count == 1 else tip_units(model, split)
         groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
+        link, *rest = terms
+        if link.origin is not None and link.task.shape[0] <= tree.tip_frame.shape[0]:
+            # the tree's outputs are the vectors, the term's groups those in order: no index differences per
+            # evaluation, where the vectors are no more than the tips (the generated code grows with its outputs)
+            vectors = tuple(zip(link.task.tolist(), link.origin.tolist(), strict=True))
+            tree = cast(FloatTree, float_tree(model, vectors))
+            terms = [replace(link, task=torch.arange(len(vectors)), origin=None), *rest]
         limits = retargeter.limits.to(dtype).double().numpy()
         return cls(
             retargeter.objective,

@@ -16,6 +16,7 @@ import re
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -24,6 +25,7 @@ __all__ = ["Compiled", "FloatCode", "JointCode", "compile_kinematics"]
 Value = float | str
 """An entry of the generated code: a constant folded in, or the name of a local variable (``-name``: its
 negative, which takes no line of its own)."""
+_Entry = TypeVar("_Entry")
 _NAME = re.compile(r"\b[vsc]\d+\b")
 """The names of the generated code's local variables (``t`` the joints, ``v`` sums, ``s`` and ``c`` sines and
 cosines)."""
@@ -137,8 +139,15 @@ class _Source:
         return name
 
 
-def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]], dof: int, outputs: str) -> Compiled:
-    """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three)."""
+def _compiled(
+    joints: Sequence[JointCode],
+    tips: Sequence[tuple[int, np.ndarray]],
+    dof: int,
+    outputs: str,
+    vectors: Sequence[tuple[int, int | None]] | None,
+) -> Compiled:
+    """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three), of the tips
+    or of the ``vectors`` between them (``compile_kinematics``)."""
     code = _Source()
     theta = [f"t{d}" for d in range(dof)]
     identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -177,7 +186,10 @@ def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]
         positions.append(
             [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
         )
-    returned: list[list[Value]] = [[value for tip in positions for value in tip]]
+    rows = [(tip, None) for tip in range(len(tips))] if vectors is None else vectors
+    returned: list[list[Value]] = [
+        [value for task, origin in rows for value in _minus(code, positions[task], _at(positions, origin))]
+    ]
     if outputs != "tips":
         axes = [
             [code.combine([(rotation[j][a][k], float(joint.axis[k])) for k in range(3)]) for a in range(3)]
@@ -200,17 +212,25 @@ def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]
                 joint_index = joints[joint_index].parent
             columns.append(on_path)
         jacobian = [
-            code.combine([(float(joints[j].coupling[d]), column[k]) for j, column in on_path.items()])
+            [
+                code.combine([(float(joints[j].coupling[d]), column[k]) for j, column in on_path.items()])
+                for k in range(3)
+                for d in range(dof)
+            ]
             for on_path in columns
-            for k in range(3)
-            for d in range(dof)
         ]
-        returned.append(jacobian)
+        returned.append(
+            [value for task, origin in rows for value in _minus(code, jacobian[task], _at(jacobian, origin))]
+        )
         if outputs == "all":
             zero: list[Value] = [0.0, 0.0, 0.0]
-            returned.append(
-                [on_path.get(j, zero)[k] for on_path in columns for k in range(3) for j in range(len(joints))]
-            )
+            moved = []  # per row, the moving joints' columns (those of its task tip minus those of its origin)
+            for task, origin in rows:
+                other = _at(columns, origin) or {}
+                moved.append(
+                    {j: _minus(code, columns[task].get(j, zero), other.get(j, zero)) for j in columns[task] | other}
+                )
+            returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
             returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
@@ -220,7 +240,7 @@ def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]
     namespace: dict[str, Callable[..., bytes]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
-    shapes = ((len(tips), 3), (len(tips), 3, dof), (len(tips), 3, len(joints)), (len(joints), 3))
+    shapes = ((len(rows), 3), (len(rows), 3, dof), (len(rows), 3, len(joints)), (len(joints), 3))
     return Compiled(
         namespace["kinematics"],
         np.array([0.0 if isinstance(value, str) else value for value in entries], dtype=np.float64),
@@ -242,6 +262,18 @@ def _needed(lines: Sequence[str], result: str) -> list[str]:
     return kept[::-1]
 
 
+def _at(values: Sequence[_Entry], index: int | None) -> _Entry | None:
+    """``values[index]`` (None for None)."""
+    return None if index is None else values[index]
+
+
+def _minus(code: _Source, first: Sequence[Value], second: Sequence[Value] | None) -> list[Value]:
+    """``first - second`` entry by entry (``first`` where ``second`` is None)."""
+    if second is None:
+        return list(first)
+    return [code.combine([(a,), (-1.0, b)]) for a, b in zip(first, second, strict=True)]
+
+
 def _finite_or_nan(function: Callable[[float], float]) -> Callable[[float], float]:
     """``function`` with NaN for an infinite argument (as NumPy's; ``math.sin(inf)`` raises)."""
     return lambda x: function(x) if math.isfinite(x) else math.nan
@@ -250,7 +282,16 @@ def _finite_or_nan(function: Callable[[float], float]) -> Callable[[float], floa
 _SIN, _COS = _finite_or_nan(math.sin), _finite_or_nan(math.cos)
 
 
-def compile_kinematics(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]], dof: int) -> FloatCode:
+def compile_kinematics(
+    joints: Sequence[JointCode],
+    tips: Sequence[tuple[int, np.ndarray]],
+    dof: int,
+    vectors: Sequence[tuple[int, int | None]] | None = None,
+) -> FloatCode:
     """The ``FloatCode`` of a tree of ``joints`` (depth order) with ``tips`` (each its joint frame, -1 for the
-    root, and its offset ``(3,)`` in that frame) and ``dof`` independent joints."""
-    return FloatCode(*(_compiled(joints, tips, dof, outputs) for outputs in ("tips", "jacobian", "all")))
+    root, and its offset ``(3,)`` in that frame) and ``dof`` independent joints. With ``vectors`` (task, origin)
+    tip indices (origin None: the task tip itself) its outputs are those vectors p(task) - p(origin) instead of
+    the tips, their Jacobians and columns the differences of the tips' (a residual between links without index
+    differences and spread matrices on arrays; the curvature formula holds for them, being linear in the
+    columns)."""
+    return FloatCode(*(_compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")))

@@ -46,7 +46,9 @@ __all__ = [
     "tip_term",
 ]
 
-_cache: weakref.WeakKeyDictionary[KinematicTree, FloatTree] = weakref.WeakKeyDictionary()
+_cache: weakref.WeakKeyDictionary[KinematicTree, dict[tuple[tuple[int, int | None], ...] | None, FloatTree]] = (
+    weakref.WeakKeyDictionary()
+)
 
 
 def _cross_matrices() -> np.ndarray:
@@ -93,7 +95,10 @@ class FloatTree:
     )
 
     @classmethod
-    def of(cls, tree: KinematicTree) -> FloatTree:
+    def of(cls, tree: KinematicTree, vectors: Sequence[tuple[int, int | None]] | None = None) -> FloatTree:
+        """The ``FloatTree`` of ``tree``; with ``vectors`` (task, origin) indices of its tips (origin None: the
+        task tip), one whose tips are those vectors p(task) - p(origin) (``compile_kinematics``), each of
+        ``tip_frame`` its task tip's."""
         layout = Layout.of(tree.robot, tree.root_name)
         order, index = layout.order, layout.index
         count = len(order)
@@ -135,7 +140,9 @@ class FloatTree:
             above[layout.path(joint), joint] = 1.0
         above[np.diag_indices(count)] = 0.5
         coupled = matrix.shape != (tree.dof, tree.dof) or bool((matrix != np.eye(tree.dof)).any())
-        return cls(compile_kinematics(joints, tips, tree.dof), matrix, frames, above, coupled)
+        if vectors is not None:
+            frames = frames[[task for task, _ in vectors]]
+        return cls(compile_kinematics(joints, tips, tree.dof, vectors), matrix, frames, above, coupled)
 
     def tips(self, theta: np.ndarray) -> np.ndarray:
         """The tip positions ``(T, 3)`` at the independent joints ``(D,)``."""
@@ -649,14 +656,16 @@ def solve_floats(
     return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met)
 
 
-def float_tree(model: KinematicModel) -> FloatTree | None:
-    """The ``FloatTree`` of ``model`` (kept per model), or None where the float path does not serve it: not a
-    ``KinematicTree``, or a learnable coupling (composed at every call)."""
+def float_tree(model: KinematicModel, vectors: tuple[tuple[int, int | None], ...] | None = None) -> FloatTree | None:
+    """The ``FloatTree`` of ``model`` (of the ``vectors`` between its tips: ``FloatTree.of``; kept per model and
+    vectors), or None where the float path does not serve it: not a ``KinematicTree``, or a learnable coupling
+    (composed at every call)."""
     if not isinstance(model, KinematicTree) or model.learnable:
         return None
-    tree = _cache.get(model)
+    kept = _cache.setdefault(model, {})
+    tree = kept.get(vectors)
     if tree is None:
-        tree = _cache[model] = FloatTree.of(model)
+        tree = kept[vectors] = FloatTree.of(model, vectors)
     return tree
 
 
