@@ -53,7 +53,8 @@ def test_cholesky_solve_refuses_a_matrix_that_is_not_positive_definite(generator
     definite, rhs = rows @ rows.T + np.eye(6), np.arange(6.0)
     np.testing.assert_allclose(definite @ _cholesky_solve(definite, rhs), rhs, rtol=0.0, atol=1e-12)
     indefinite = definite - 2.0 * np.abs(np.linalg.eigvalsh(definite)).max() * np.outer(rhs, rhs) / (rhs @ rhs)
-    assert _cholesky_solve(indefinite, rhs) is None
+    with np.errstate(invalid="ignore"):  # as solve_floats calls it
+        assert _cholesky_solve(indefinite, rhs) is None
     assert _cholesky_solve(np.zeros((0, 0)), np.zeros(0)).shape == (0,)
 
 
@@ -93,7 +94,8 @@ def test_one_step_of_every_unit_equals_the_units_own_steps(generator):
             np.testing.assert_allclose(together[joints], alone, rtol=0.0, atol=1e-14)
     assert ((together == lower) | (together == upper)).any()  # a pass put some joint on a bound
     indefinite = normal - 2.0 * np.abs(np.linalg.eigvalsh(normal)).max() * np.eye(dof) * (labels == 1)
-    assert _step(indefinite, None, gradient, theta, lower, upper, damping, held, 4, False, labels) is None
+    with np.errstate(invalid="ignore"):  # as solve_floats calls it
+        assert _step(indefinite, None, gradient, theta, lower, upper, damping, held, 4, False, labels) is None
 
 
 @pytest.mark.parametrize("name", ["hand16", "gripper", "hand16 on a free base"])

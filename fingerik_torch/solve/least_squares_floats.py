@@ -414,14 +414,14 @@ def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
     """``system^-1 rhs``, or None where ``system`` is not positive definite (its Cholesky factorization fails:
     the test; one LU solve is then cheaper than two triangular solves through NumPy). The gufuncs behind
     ``np.linalg.cholesky`` and ``np.linalg.solve``, called directly: their wrappers' checks and error state
-    cost more than the factorizations of these small systems; a failed factorization is all NaN."""
+    cost more than the factorizations of these small systems; a failed factorization is all NaN (and raises the
+    invalid flag: called under ``np.errstate(invalid="ignore")``, which ``solve_floats`` enters once)."""
     if system.shape[0] == 0:
         return rhs.copy()
-    with np.errstate(invalid="ignore"):
-        factor = _umath_linalg.cholesky_lo(system)
-        if factor[0, 0] != factor[0, 0]:  # NaN: not positive definite
-            return None
-        return _umath_linalg.solve1(system, rhs)
+    factor = _umath_linalg.cholesky_lo(system)
+    if factor[0, 0] != factor[0, 0]:  # NaN: not positive definite
+        return None
+    return _umath_linalg.solve1(system, rhs)
 
 
 def _step(
@@ -540,6 +540,23 @@ def solve_floats(
     its own damping, acceptance and stopping tests, and its own block of the step (the units share no residual
     group). ``damping`` and ``active`` (per unit): the state of a sample that the batched loop hands on mid-way
     (its damping so far, the units still iterating; default: ``settings.damping``, all)."""
+    with np.errstate(invalid="ignore"):  # a failed factorization, ``_cholesky_solve``'s test, is NaN
+        return _iterate(tree, arrays, initial, lower, upper, held, settings, units, damping, active)
+
+
+def _iterate(
+    tree: FloatTree,
+    arrays: list[_Term],
+    initial: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    held: np.ndarray,
+    settings: LeastSquaresSettings,
+    units: _Units | None = None,
+    damping: Sequence[float] | None = None,
+    active: Sequence[bool] | None = None,
+) -> FloatSolution:
+    """``solve_floats``'s iteration."""
     units = units or _Units(1, (slice(None),))
     count = units.count
     joint_scale = settings.damping_scale == "joint"
