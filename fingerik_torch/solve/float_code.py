@@ -188,7 +188,7 @@ def _compiled(
         )
     rows = [(tip, None) for tip in range(len(tips))] if vectors is None else vectors
     returned: list[list[Value]] = [
-        [value for task, origin in rows for value in _minus(code, positions[task], _at(positions, origin))]
+        [value for task, base in rows for value in _minus(code, positions[task], _at(positions, base))]
     ]
     if outputs != "tips":
         axes = [
@@ -219,14 +219,12 @@ def _compiled(
             ]
             for on_path in columns
         ]
-        returned.append(
-            [value for task, origin in rows for value in _minus(code, jacobian[task], _at(jacobian, origin))]
-        )
+        returned.append([value for task, base in rows for value in _minus(code, jacobian[task], _at(jacobian, base))])
         if outputs == "all":
             zero: list[Value] = [0.0, 0.0, 0.0]
             moved = []  # per row, the moving joints' columns (those of its task tip minus those of its origin)
-            for task, origin in rows:
-                other = _at(columns, origin) or {}
+            for task, base in rows:  # base: the origin tip (``origin`` holds the joints' origins)
+                other = _at(columns, base) or {}
                 moved.append(
                     {j: _minus(code, columns[task].get(j, zero), other.get(j, zero)) for j in columns[task] | other}
                 )

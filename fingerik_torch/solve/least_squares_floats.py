@@ -249,7 +249,7 @@ class _Units:
         if self.members is None:
             return [float(np.maximum.reduce(values, initial=0.0))]
         if self.order is not None:  # every unit holds a joint: the maxima over its run of ``order``
-            return np.maximum.reduceat(values[self.order], self.starts).tolist()
+            return np.maximum.reduceat(values[self.order], cast(np.ndarray, self.starts)).tolist()
         return np.maximum.reduce(np.where(self.members, values, 0.0), 1, initial=0.0).tolist()
 
 
