@@ -704,11 +704,10 @@ class Retargeter(nn.Module):
         filter's."""
         human = frame.detach().numpy()  # (21, 3)
         used = human[problem.used]
-        span = np.maximum.reduce(used) - np.minimum.reduce(used)
-        extent = float(span.dot(span))  # finite where every keypoint read is (or the span overflows: refused)
-        if not math.isfinite(extent) and not np.isfinite(used).all():
+        if not np.isfinite(used).all():
             return online.output()
-        _check_span(math.sqrt(extent))
+        span = used.max(0) - used.min(0)
+        _check_span(math.sqrt(span @ span))
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
         hysteresis = None if online.hysteresis is None else as_array(online.hysteresis)
