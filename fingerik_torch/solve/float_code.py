@@ -12,15 +12,23 @@ Each compiled function takes the independent joints as a list of floats and retu
 from __future__ import annotations
 
 import math
+import re
+import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
 __all__ = ["Compiled", "FloatCode", "JointCode", "compile_kinematics"]
 
 Value = float | str
-"""An entry of the generated code: a constant folded in, or the name of a local variable."""
+"""An entry of the generated code: a constant folded in, or the name of a local variable (``-name``: its
+negative, which takes no line of its own)."""
+_Entry = TypeVar("_Entry")
+_NAME = re.compile(r"\b[vsc]\d+\b")
+"""The names of the generated code's local variables (``t`` the joints, ``v`` sums, ``s`` and ``c`` sines and
+cosines)."""
 
 
 @dataclass(frozen=True)
@@ -47,17 +55,17 @@ class JointCode:
 class Compiled:
     """One generated function and where its values go: called on the D independent joints (a list of floats)
     it returns its outputs as read-only arrays of their shapes. The function returns only the entries that vary;
-    the constant ones (a structural zero, a tip fixed to the root) are in ``template``, so one list is converted
-    per call.
+    the constant ones (a structural zero, a tip fixed to the root) are in ``template``. It returns them packed
+    as float64 bytes (``struct``): reading those is a few times cheaper than converting a list of floats.
 
     Attributes:
-        function: ``function(theta, sin, cos)``, the varying entries in order.
+        function: ``function(theta, sin, cos)``, the varying entries in order as float64 bytes.
         template: every output entry, one after the other, the constants in place.
         positions: each varying entry's place in ``template``.
         outputs: each output's (start, end) in ``template`` and its shape.
     """
 
-    function: Callable[[list[float], Callable[[float], float], Callable[[float], float]], list[float]]
+    function: Callable[[list[float], Callable[[float], float], Callable[[float], float]], bytes]
     template: np.ndarray
     positions: np.ndarray
     outputs: tuple[tuple[int, int, tuple[int, ...]], ...]
@@ -68,7 +76,7 @@ class Compiled:
         except ValueError:  # an infinite joint: NaN below it, as on arrays (``math.sin(inf)`` raises)
             values = self.function(theta, _SIN, _COS)
         out = self.template.copy()
-        out[self.positions] = values
+        out[self.positions] = np.frombuffer(values)
         out.flags.writeable = False  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
         return [out[start:end].reshape(shape) for start, end, shape in self.outputs]
 
@@ -98,13 +106,16 @@ class _Source:
 
     def combine(self, terms: Sequence[Sequence[Value]], constant: float = 0.0) -> Value:
         """sum over ``terms`` of the product of each one's factors, plus ``constant``: a constant where no
-        factor is a variable, the variable itself for one factor 1 x, else a new variable."""
+        factor is a variable, the variable itself (or its negative) for one factor 1 x (or -1 x), else a new
+        variable."""
         parts = []
         for factors in terms:
             coefficient, names = 1.0, []
             for factor in factors:
                 if isinstance(factor, str):
-                    names.append(factor)
+                    negative = factor.startswith("-")
+                    coefficient = -coefficient if negative else coefficient
+                    names.append(factor[1:] if negative else factor)
                 else:
                     coefficient *= factor
             if coefficient == 0.0:
@@ -121,15 +132,22 @@ class _Source:
             return constant
         if constant != 0.0:
             parts.append(f"+{constant!r}")
-        if len(parts) == 1 and parts[0][0] == "+" and "*" not in parts[0]:
-            return parts[0][1:]
+        if len(parts) == 1 and "*" not in parts[0]:
+            return parts[0].removeprefix("+")
         name = f"v{len(self.lines)}"
         self.lines.append(f"{name} = {''.join(parts).removeprefix('+')}")
         return name
 
 
-def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]], dof: int, outputs: str) -> Compiled:
-    """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three)."""
+def _compiled(
+    joints: Sequence[JointCode],
+    tips: Sequence[tuple[int, np.ndarray]],
+    dof: int,
+    outputs: str,
+    vectors: Sequence[tuple[int, int | None]] | None,
+) -> Compiled:
+    """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three), of the tips
+    or of the ``vectors`` between them (``compile_kinematics``)."""
     code = _Source()
     theta = [f"t{d}" for d in range(dof)]
     identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -168,7 +186,10 @@ def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]
         positions.append(
             [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
         )
-    returned: list[list[Value]] = [[value for tip in positions for value in tip]]
+    rows = [(tip, None) for tip in range(len(tips))] if vectors is None else vectors
+    returned: list[list[Value]] = [
+        [value for task, base in rows for value in _minus(code, positions[task], _at(positions, base))]
+    ]
     if outputs != "tips":
         axes = [
             [code.combine([(rotation[j][a][k], float(joint.axis[k])) for k in range(3)]) for a in range(3)]
@@ -191,36 +212,64 @@ def _compiled(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]
                 joint_index = joints[joint_index].parent
             columns.append(on_path)
         jacobian = [
-            code.combine([(float(joints[j].coupling[d]), column[k]) for j, column in on_path.items()])
+            [
+                code.combine([(float(joints[j].coupling[d]), column[k]) for j, column in on_path.items()])
+                for k in range(3)
+                for d in range(dof)
+            ]
             for on_path in columns
-            for k in range(3)
-            for d in range(dof)
         ]
-        returned.append(jacobian)
+        returned.append([value for task, base in rows for value in _minus(code, jacobian[task], _at(jacobian, base))])
         if outputs == "all":
             zero: list[Value] = [0.0, 0.0, 0.0]
-            returned.append(
-                [on_path.get(j, zero)[k] for on_path in columns for k in range(3) for j in range(len(joints))]
-            )
+            moved = []  # per row, the moving joints' columns (those of its task tip minus those of its origin)
+            for task, base in rows:  # base: the origin tip (``origin`` holds the joints' origins)
+                other = _at(columns, base) or {}
+                moved.append(
+                    {j: _minus(code, columns[task].get(j, zero), other.get(j, zero)) for j in columns[task] | other}
+                )
+            returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
             returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
-    body = [
-        f"{', '.join(theta)}, = theta" if dof else "del theta",
-        *code.lines,
-        f"return [{', '.join(str(entries[place]) for place in varying)}]",
-    ]
+    result = f"return pack({', '.join(str(entries[place]) for place in varying)})"
+    body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *_needed(code.lines, result), result]
     source = "def kinematics(theta, sin, cos):\n" + "".join(f"    {line}\n" for line in body)
-    namespace: dict[str, Callable[..., list[float]]] = {}
+    namespace: dict[str, Callable[..., bytes]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
-    shapes = ((len(tips), 3), (len(tips), 3, dof), (len(tips), 3, len(joints)), (len(joints), 3))
+    shapes = ((len(rows), 3), (len(rows), 3, dof), (len(rows), 3, len(joints)), (len(joints), 3))
     return Compiled(
         namespace["kinematics"],
         np.array([0.0 if isinstance(value, str) else value for value in entries], dtype=np.float64),
         np.array(varying, dtype=np.intp),
         tuple(zip([0, *ends[:-1]], ends, shapes[: len(returned)], strict=True)),
     )
+
+
+def _needed(lines: Sequence[str], result: str) -> list[str]:
+    """The ``lines`` that ``result`` reads, directly or through other lines (a rotation entry that no child,
+    tip or axis reads is left out)."""
+    read = set(_NAME.findall(result))
+    kept = []
+    for line in reversed(lines):
+        written = [part.split("=", 1)[0].strip() for part in line.split(";")]
+        if read.intersection(written):
+            kept.append(line)
+            read.update(_NAME.findall(line))
+    return kept[::-1]
+
+
+def _at(values: Sequence[_Entry], index: int | None) -> _Entry | None:
+    """``values[index]`` (None for None)."""
+    return None if index is None else values[index]
+
+
+def _minus(code: _Source, first: Sequence[Value], second: Sequence[Value] | None) -> list[Value]:
+    """``first - second`` entry by entry (``first`` where ``second`` is None)."""
+    if second is None:
+        return list(first)
+    return [code.combine([(a,), (-1.0, b)]) for a, b in zip(first, second, strict=True)]
 
 
 def _finite_or_nan(function: Callable[[float], float]) -> Callable[[float], float]:
@@ -231,7 +280,16 @@ def _finite_or_nan(function: Callable[[float], float]) -> Callable[[float], floa
 _SIN, _COS = _finite_or_nan(math.sin), _finite_or_nan(math.cos)
 
 
-def compile_kinematics(joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]], dof: int) -> FloatCode:
+def compile_kinematics(
+    joints: Sequence[JointCode],
+    tips: Sequence[tuple[int, np.ndarray]],
+    dof: int,
+    vectors: Sequence[tuple[int, int | None]] | None = None,
+) -> FloatCode:
     """The ``FloatCode`` of a tree of ``joints`` (depth order) with ``tips`` (each its joint frame, -1 for the
-    root, and its offset ``(3,)`` in that frame) and ``dof`` independent joints."""
-    return FloatCode(*(_compiled(joints, tips, dof, outputs) for outputs in ("tips", "jacobian", "all")))
+    root, and its offset ``(3,)`` in that frame) and ``dof`` independent joints. With ``vectors`` (task, origin)
+    tip indices (origin None: the task tip itself) its outputs are those vectors p(task) - p(origin) instead of
+    the tips, their Jacobians and columns the differences of the tips' (a residual between links without index
+    differences and spread matrices on arrays; the curvature formula holds for them, being linear in the
+    columns)."""
+    return FloatCode(*(_compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")))

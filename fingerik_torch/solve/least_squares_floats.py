@@ -46,7 +46,9 @@ __all__ = [
     "tip_term",
 ]
 
-_cache: weakref.WeakKeyDictionary[KinematicTree, FloatTree] = weakref.WeakKeyDictionary()
+_cache: weakref.WeakKeyDictionary[KinematicTree, dict[tuple[tuple[int, int | None], ...] | None, FloatTree]] = (
+    weakref.WeakKeyDictionary()
+)
 
 
 def _cross_matrices() -> np.ndarray:
@@ -78,6 +80,8 @@ class FloatTree:
         tip_frame: ``(T,)`` each tip's frame (n: the root).
         above: ``(n, n)`` 1 where joint i is above joint j, 1/2 where i = j, 0 elsewhere (the pairs where
             d^2 p / dq_i dq_j = a_i x dp/dq_j for a revolute i).
+        coupled: whether A is not the identity (every moving joint independent, by depth: the products by A
+            skipped).
         last: the joints of the last evaluation and its arrays (``_arrays``).
     """
 
@@ -85,12 +89,16 @@ class FloatTree:
     matrix: np.ndarray
     tip_frame: np.ndarray
     above: np.ndarray
+    coupled: bool
     last: list[tuple[list[float], tuple[np.ndarray, ...]] | None] = field(
         default_factory=lambda: [None], compare=False, repr=False
     )
 
     @classmethod
-    def of(cls, tree: KinematicTree) -> FloatTree:
+    def of(cls, tree: KinematicTree, vectors: Sequence[tuple[int, int | None]] | None = None) -> FloatTree:
+        """The ``FloatTree`` of ``tree``; with ``vectors`` (task, origin) indices of its tips (origin None: the
+        task tip), one whose tips are those vectors p(task) - p(origin) (``compile_kinematics``), each of
+        ``tip_frame`` its task tip's."""
         layout = Layout.of(tree.robot, tree.root_name)
         order, index = layout.order, layout.index
         count = len(order)
@@ -131,7 +139,10 @@ class FloatTree:
         for joint in range(count):
             above[layout.path(joint), joint] = 1.0
         above[np.diag_indices(count)] = 0.5
-        return cls(compile_kinematics(joints, tips, tree.dof), matrix, frames, above)
+        coupled = matrix.shape != (tree.dof, tree.dof) or bool((matrix != np.eye(tree.dof)).any())
+        if vectors is not None:
+            frames = frames[[task for task, _ in vectors]]
+        return cls(compile_kinematics(joints, tips, tree.dof, vectors), matrix, frames, above, coupled)
 
     def tips(self, theta: np.ndarray) -> np.ndarray:
         """The tip positions ``(T, 3)`` at the independent joints ``(D,)``."""
@@ -166,10 +177,11 @@ class FloatTree:
         """``(D, D)`` sum_t force_t . d^2 p_t / dtheta^2: the second derivatives of the tips weighted by
         ``force`` ``(T, 3)``, from ``kinematics``' ``columns`` and ``axes``. For revolute i equal to or above
         j, d^2 p / dq_i dq_j = a_i x dp/dq_j, so force . (a_i x c_j) = a_i . (c_j x force); q = A theta + b."""
-        skew = (force @ _CROSS).reshape(-1, 3)  # (T 3, 3): [force_t]x; c x f = c^T [f]x as a row
-        moment = skew.T @ columns.reshape(3 * columns.shape[0], columns.shape[2])  # (3, n): sum_t c_tj x force_t
-        upper = (axes @ moment) * self.above  # (n, n): a_i . m_j, i above j, half of it on the diagonal
-        return self.matrix.T @ (upper + upper.T) @ self.matrix
+        skew = force.dot(_CROSS).reshape(-1, 3)  # (T 3, 3): [force_t]x; c x f = c^T [f]x as a row
+        moment = skew.T.dot(columns.reshape(-1, columns.shape[2]))  # (3, n): sum_t c_tj x force_t
+        upper = axes.dot(moment) * self.above  # (n, n): a_i . m_j, i above j, half of it on the diagonal
+        symmetric = upper + upper.T
+        return self.matrix.T.dot(symmetric).dot(self.matrix) if self.coupled else symmetric
 
 
 @dataclass
@@ -203,6 +215,8 @@ class _Units:
     joints: tuple[np.ndarray | slice, ...]
     labels: np.ndarray | None = None  # (D,) each joint's unit (None for one unit)
     members: np.ndarray | None = None  # (C, D) bool, unit c holds joint j (None for one unit)
+    order: np.ndarray | None = None  # (D,) the joints unit by unit (None for one unit)
+    starts: np.ndarray | None = None  # (C,) where each unit's joints start in ``order`` (None for one unit)
 
     @staticmethod
     def of(units: Units) -> _Units:
@@ -221,13 +235,22 @@ class _Units:
             return _Units(1, (slice(None),))
         labels = units.joint_unit.cpu().numpy()
         members = labels == np.arange(units.count)[:, None]
-        return _Units(units.count, tuple(np.flatnonzero(row) for row in members), labels, members)
+        joints = tuple(np.flatnonzero(row) for row in members)
+        sizes = [len(unit) for unit in joints]
+        order, starts = np.concatenate(joints), np.cumsum([0, *sizes[:-1]])
+        return (
+            _Units(units.count, joints, labels, members, order, starts)
+            if min(sizes)
+            else _Units(units.count, joints, labels, members)
+        )
 
     def largest(self, values: np.ndarray) -> list[float]:
         """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none)."""
         if self.members is None:
-            return [float(values.max(initial=0.0))]
-        return np.where(self.members, values, 0.0).max(1, initial=0.0).tolist()
+            return [float(np.maximum.reduce(values, initial=0.0))]
+        if self.order is not None:  # every unit holds a joint: the maxima over its run of ``order``
+            return np.maximum.reduceat(values[self.order], cast(np.ndarray, self.starts)).tolist()
+        return np.maximum.reduce(np.where(self.members, values, 0.0), 1, initial=0.0).tolist()
 
 
 _units_cache: dict[int, tuple[Units, _Units]] = {}
@@ -268,51 +291,57 @@ def _measure(
     """Each of the ``units``' cost, the gradient ``(D,)``, the Gauss-Newton matrix ``(D, D)``
     (``least_squares._evaluate``), the tip forces ``(T, 3)`` (sum over groups of W_g r_g on their task tip, minus
     on their origin tip; the link terms' gradient is J^T force), and (whether each unit's groups in terms with a
-    tolerance are all met, those groups' squared distances, 0 where their weight is)."""
+    tolerance are all met, those groups' squared distances, 0 where their weight is).
+
+    On arrays of a few entries each NumPy call costs about a microsecond whatever it computes, so the forms
+    here are the ones with the fewest calls: ``a.dot(b)`` (not ``@``), a group's vector as index differences."""
     dof = theta.shape[0]
     several = units > 1
     cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
     diagonal = None  # the joint terms' part of the Gauss-Newton matrix, its diagonal (D,)
     costs = unmet = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
-    judged = np.zeros(units + 1, dtype=bool)
+    judged = [False] * (units + 1)
     met_one = True  # one unit: its judged groups are all met so far
     squares = []
     for term in terms:
+        weight = term.weight
         if term.task is None:  # the joints themselves
             values = theta - term.target
+            weighted = weight * values
             if not several:
-                cost += float(term.weight @ (values * values))
+                cost += float(values.dot(weighted))
             else:
-                costs = _plus(
-                    costs,
-                    np.bincount(
-                        cast(np.ndarray, term.unit), weights=term.weight * values * values, minlength=units + 1
-                    ),
-                )
-            gradient = _plus(gradient, 2.0 * term.weight * values)
-            diagonal = _plus(diagonal, 2.0 * term.weight)
+                costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted * values, units + 1))
+            doubled = weight + weight
+            gradient = _plus(gradient, doubled * values)
+            diagonal = _plus(diagonal, doubled)
             continue
         if term.spread is None:
             values, rows = tips - term.target, jacobian
+        elif term.origin is None:  # p(task) - target
+            values, rows = tips[term.task] - term.target, jacobian[term.task]
         else:  # p(task) - p(origin) - target
-            values = term.spread.T @ tips - term.target
-            rows = (term.spread.T @ jacobian.reshape(tips.shape[0], 3 * dof)).reshape(-1, 3, dof)
-        weight = term.weight
+            values = tips[term.task] - tips[term.origin] - term.target
+            rows = jacobian[term.task] - jacobian[term.origin]
         if term.per_coordinate:
             values, rows, weight = values.reshape(-1, 1), rows.reshape(-1, 1, dof), np.repeat(weight, 3)
-        square = (values * values).sum(-1)
+        square = (values * values).sum(1)
         if term.huber is None:
-            loss = square
-            reweighted = 2.0 * weight
-        else:
+            reweighted = weight + weight
+            weighted_loss = weight * square if several else None
+            if not several:
+                cost += float(weight.dot(square))
+        else:  # SmoothL1_delta(d) = s / m - min(s, delta^2) / (2 delta), m = max(d, delta), s = d^2
             delta = term.huber
-            distance = np.sqrt(square)
-            loss = np.where(distance > delta, distance - 0.5 * delta, 0.5 * square / delta)
-            reweighted = weight / np.maximum(distance, delta)
-        if not several:
-            cost += float(weight @ loss)
-        else:
-            costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weights=weight * loss, minlength=units + 1))
+            reach = np.maximum(np.sqrt(square), delta)
+            reweighted = weight / reach
+            near = np.minimum(square, delta * delta)
+            if not several:
+                cost += float(reweighted.dot(square)) - float(weight.dot(near)) * (0.5 / delta)
+            else:
+                weighted_loss = reweighted * square - weight * near * (0.5 / delta)
+        if several:
+            costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted_loss, units + 1))
         if term.tolerance is not None:
             counted = np.where(weight > 0, square, 0.0)
             squares.append(counted)
@@ -321,25 +350,28 @@ def _measure(
                 met_one = met_one and bool(within.all())
                 judged[0] = True
             else:
-                unmet = _plus(unmet, np.bincount(cast(np.ndarray, term.unit), weights=~within, minlength=units + 1))
-                judged[term.unit] = True
-        normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T @ rows.reshape(-1, dof))
+                unmet = _plus(unmet, np.bincount(cast(np.ndarray, term.unit), ~within, units + 1))
+                for unit in set(cast(np.ndarray, term.unit).tolist()):
+                    judged[unit] = True
+        flat = rows.reshape(-1, dof)
+        normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T.dot(flat))
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
-        force = _plus(force, weighted if term.spread is None else term.spread @ weighted)
+        force = _plus(force, weighted if term.spread is None else term.spread.dot(weighted))
     if force is None:
         force = np.zeros_like(tips)
     else:  # the link terms'
-        gradient = _plus(gradient, jacobian.reshape(3 * tips.shape[0], dof).T @ force.reshape(-1))
+        gradient = _plus(gradient, force.reshape(-1).dot(jacobian.reshape(-1, dof)))
     if diagonal is not None:
         if normal is None:
             normal = np.diag(diagonal)
         else:  # this call's own array (a product or a sum): added in place
             normal.reshape(-1)[:: dof + 1] += diagonal
     if not several:
-        met = [met_one and bool(judged[0])]
+        met = [met_one and judged[0]]
     else:
-        met = (judged if unmet is None else (unmet == 0) & judged)[:units].tolist()
-    squared = squares[0] if len(squares) == 1 else np.concatenate(squares) if squares else np.zeros(0)
+        counts = [0.0] * (units + 1) if unmet is None else unmet.tolist()
+        met = [unit_judged and count == 0 for unit_judged, count in zip(judged, counts, strict=True)][:units]
+    squared = squares[0] if len(squares) == 1 else np.concatenate(squares) if squares else _NO_GROUPS
     return (
         [cost] if not several else [0.0] * units if costs is None else costs[:units].tolist(),
         np.zeros(dof) if gradient is None else gradient,
@@ -349,37 +381,47 @@ def _measure(
     )
 
 
+_NO_GROUPS = np.zeros(0)
+"""``_measure``'s squared distances where no term has a tolerance."""
+
+
 def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
     """``total + part``, or ``part`` where ``total`` is None (none so far)."""
     return part if total is None else total + part
 
 
+Curvature = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""What ``FloatTree.curvature`` reads at some joints: the columns, axes and tip forces there."""
+
+
 def _evaluate(
     tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool, units: int = 1
-) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray | None, tuple[list[bool], np.ndarray], np.ndarray]:
-    """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) the kinematics' curvature term,
-    each unit's tolerance test with its groups' squared distances, and the tips ``(T, 3)`` at ``theta``."""
+) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], np.ndarray], np.ndarray]:
+    """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) what the kinematics' curvature
+    term is computed from (``FloatTree.curvature(*curvature)``, where a step needs it: not after the last
+    evaluation, nor at a rejected candidate), each unit's tolerance test with its groups' squared distances, and
+    the tips ``(T, 3)`` at ``theta``."""
     if not second_order:
         tips, jacobian = tree.tips_and_jacobian(theta)
         cost, gradient, normal, _, met = _measure(terms, tips, jacobian, theta, units)
         return cost, gradient, normal, None, met, tips
     tips, jacobian, columns, axes = tree.kinematics(theta)
     cost, gradient, normal, force, met = _measure(terms, tips, jacobian, theta, units)
-    return cost, gradient, normal, tree.curvature(columns, axes, force), met, tips
+    return cost, gradient, normal, (columns, axes, force), met, tips
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
     """``system^-1 rhs``, or None where ``system`` is not positive definite (its Cholesky factorization fails:
     the test; one LU solve is then cheaper than two triangular solves through NumPy). The gufuncs behind
     ``np.linalg.cholesky`` and ``np.linalg.solve``, called directly: their wrappers' checks and error state
-    cost more than the factorizations of these small systems; a failed factorization is all NaN."""
+    cost more than the factorizations of these small systems; a failed factorization is all NaN (and raises the
+    invalid flag: called under ``np.errstate(invalid="ignore")``, which ``solve_floats`` enters once)."""
     if system.shape[0] == 0:
         return rhs.copy()
-    with np.errstate(invalid="ignore"):
-        factor = _umath_linalg.cholesky_lo(system)
-        if factor[0, 0] != factor[0, 0]:  # NaN: not positive definite
-            return None
-        return _umath_linalg.solve1(system, rhs)
+    factor = _umath_linalg.cholesky_lo(system)
+    if factor[0, 0] != factor[0, 0]:  # NaN: not positive definite
+        return None
+    return _umath_linalg.solve1(system, rhs)
 
 
 def _step(
@@ -404,7 +446,7 @@ def _step(
     a damped system is not positive definite (which unit's is not known: the caller steps unit by unit)."""
     dof = theta.shape[0]
     eps = _EPS
-    fixed = np.zeros_like(theta)  # the held joints' steps onto their bounds (0 until one crosses)
+    fixed = np.zeros(dof)  # the held joints' steps onto their bounds (0 until one crosses)
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
@@ -412,9 +454,10 @@ def _step(
     mu: float | np.ndarray
     for index in range(passes):
         free = ~held
-        loose = not held.any()  # no joint held: the masks below keep every entry (the same values, fewer ops)
+        free_count = dof - np.count_nonzero(held)
+        loose = free_count == dof  # no joint held: the masks below keep every entry (the same values, fewer ops)
         if labels is None:
-            scale, mu = float(diagonal @ free) / max(cast(int, np.count_nonzero(free)), 1), damping
+            scale, mu = float(diagonal.dot(free)) / max(free_count, 1), damping
         else:  # each joint's unit's mean diagonal over its free joints
             unit_damping = cast(np.ndarray, damping)  # (C,) with labels
             units = unit_damping.shape[0]
@@ -427,11 +470,15 @@ def _step(
         else:
             shift = mu * scale + eps
         if loose:
-            rhs = -gradient if index == 0 else -(gradient + model @ fixed)  # fixed = 0 first
+            rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))  # fixed = 0 first
             system = model.copy()
         else:
-            shift = np.where(free, shift, 1.0)
-            rhs = np.where(free, -gradient, 0.0) if index == 0 else -(gradient + model @ fixed) * free
+            if isinstance(shift, np.ndarray):  # this pass's own array
+                shift[held] = 1.0
+            else:
+                shift = np.where(free, shift, 1.0)
+            rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))
+            rhs[held] = 0.0
             system = model * (free[:, None] & free)
         system.reshape(-1)[:: dof + 1] += shift
         solved = _cholesky_solve(system, rhs)
@@ -444,11 +491,11 @@ def _step(
             system.reshape(-1)[:: dof + 1] += shift
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
-            solved = np.zeros_like(theta)
+            solved = np.zeros(dof)
         moved = theta + (solved if loose else np.where(held, fixed, solved))
         outside = (moved < lower) | (moved > upper)
         crossing = outside if loose else free & outside
-        if not crossing.any():
+        if not np.count_nonzero(crossing):
             break
         fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
@@ -493,12 +540,30 @@ def solve_floats(
     its own damping, acceptance and stopping tests, and its own block of the step (the units share no residual
     group). ``damping`` and ``active`` (per unit): the state of a sample that the batched loop hands on mid-way
     (its damping so far, the units still iterating; default: ``settings.damping``, all)."""
+    with np.errstate(invalid="ignore"):  # a failed factorization, ``_cholesky_solve``'s test, is NaN
+        return _iterate(tree, arrays, initial, lower, upper, held, settings, units, damping, active)
+
+
+def _iterate(
+    tree: FloatTree,
+    arrays: list[_Term],
+    initial: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    held: np.ndarray,
+    settings: LeastSquaresSettings,
+    units: _Units | None = None,
+    damping: Sequence[float] | None = None,
+    active: Sequence[bool] | None = None,
+) -> FloatSolution:
+    """``solve_floats``'s iteration."""
     units = units or _Units(1, (slice(None),))
     count = units.count
     joint_scale = settings.damping_scale == "joint"
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    cost, gradient, normal, curvature, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count)
+    cost, gradient, normal, pending, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count)
+    curvature = None  # the curvature term at theta, from ``pending`` once a step needs it
     tips: np.ndarray | None = first_tips
     judged = [
         np.zeros(term.weight.shape[0] * (3 if term.per_coordinate else 1), dtype=np.int64)
@@ -514,6 +579,8 @@ def solve_floats(
     # with several units (the only case that reads them) each unit's joints are an index array and members is set
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
+    stepped: list[bool] = []  # the units iterating at the last step, and (D,) the joints of the others
+    resting = np.zeros(0, dtype=bool)
     for _ in range(settings.max_iterations):
         for unit in range(count):
             if active[unit] and met[unit]:
@@ -528,10 +595,14 @@ def solve_floats(
         if not any(active):
             break
         passes = settings.projection_passes
+        if pending is not None and curvature is None:
+            curvature = tree.curvature(*pending)
         if count == 1:
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
-            still = bound if all(active) else bound | ~np.array(active)[units.labels]
+            if active != stepped:  # the joints of the units no longer iterating, held
+                stepped, resting = list(active), ~np.array(active)[units.labels]
+            still = bound | resting
             mu = np.array(damping)
             candidate = _step(
                 normal, curvature, gradient, theta, lower, upper, mu, still, passes, joint_scale, units.labels
@@ -553,7 +624,7 @@ def solve_floats(
                         settings.projection_passes,
                         joint_scale,
                     )
-        new_cost, new_gradient, new_normal, new_curvature, (new_met, new_squares), new_tips = _evaluate(
+        new_cost, new_gradient, new_normal, new_pending, (new_met, new_squares), new_tips = _evaluate(
             tree, arrays, candidate, second, count
         )
         change = units.largest(np.abs(candidate - theta))
@@ -584,13 +655,15 @@ def solve_floats(
             if tiny_step or flat or stuck:
                 converged[unit], active[unit] = True, False
         if taken and len(taken) == len(stepping):  # every stepping unit's: the candidate (the others were held)
-            theta, gradient, normal, curvature, tips = candidate, new_gradient, new_normal, new_curvature, new_tips
+            theta, gradient, normal, tips = candidate, new_gradient, new_normal, new_tips
+            pending, curvature = new_pending, None
         elif taken:  # the accepted units' joints and their blocks of the (block diagonal) matrices
             moved = cast(np.ndarray, unit_members[taken].any(0))  # (D,) the accepted units' joints
             pairs = moved[:, None] & moved
             theta, gradient = np.where(moved, candidate, theta), np.where(moved, new_gradient, gradient)
             normal = np.where(pairs, new_normal, normal)
-            curvature = None if curvature is None else np.where(pairs, cast(np.ndarray, new_curvature), curvature)
+            if curvature is not None:
+                curvature = np.where(pairs, tree.curvature(*cast(Curvature, new_pending)), curvature)
             tips = None  # some units' tips are the candidate's, the others' the old ones: measured at the end
         iterations += 1
         if not any(active):
@@ -600,14 +673,16 @@ def solve_floats(
     return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met)
 
 
-def float_tree(model: KinematicModel) -> FloatTree | None:
-    """The ``FloatTree`` of ``model`` (kept per model), or None where the float path does not serve it: not a
-    ``KinematicTree``, or a learnable coupling (composed at every call)."""
+def float_tree(model: KinematicModel, vectors: tuple[tuple[int, int | None], ...] | None = None) -> FloatTree | None:
+    """The ``FloatTree`` of ``model`` (of the ``vectors`` between its tips: ``FloatTree.of``; kept per model and
+    vectors), or None where the float path does not serve it: not a ``KinematicTree``, or a learnable coupling
+    (composed at every call)."""
     if not isinstance(model, KinematicTree) or model.learnable:
         return None
-    tree = _cache.get(model)
+    kept = _cache.setdefault(model, {})
+    tree = kept.get(vectors)
     if tree is None:
-        tree = _cache[model] = FloatTree.of(model)
+        tree = kept[vectors] = FloatTree.of(model, vectors)
     return tree
 
 
