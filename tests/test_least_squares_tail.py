@@ -6,7 +6,12 @@ import pytest
 import torch
 
 from fingerik_torch import load_hand
-from fingerik_torch.solve.least_squares import LeastSquaresSettings, LinkResidual, solve_least_squares
+from fingerik_torch.solve.least_squares import (
+    FLOAT_MAX_SAMPLES,
+    LeastSquaresSettings,
+    LinkResidual,
+    solve_least_squares,
+)
 from fingerik_torch.solve.structure import random_inside
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -66,4 +71,27 @@ def test_the_float_tail_keeps_the_race_of_restarts(monkeypatch):
     torch.testing.assert_close(raced.theta[0::2], alone.theta[0::2], rtol=0, atol=1e-7)
     assert bool(raced.unit_converged[0::2].all()) and not bool(raced.unit_converged[1::2].any())
     assert raced.iterations[1::2].tolist() == [0] * problems
+    assert torch.equal(raced.theta[1::2], start[1::2])
+
+
+def test_a_few_samples_on_floats_keep_the_race_of_restarts():
+    """At most ``FLOAT_MAX_SAMPLES`` samples go to the float path from the start, with their ``race``: a finger met
+    in the first start of its problem does not iterate in the second (which keeps its start), and the first start
+    is the problem's own solution, as without a race."""
+    model = load_hand("hand16")
+    lower, upper = model.limits.unbind(-1)
+    problems = FLOAT_MAX_SAMPLES // 2
+    q = random_inside(lower, upper, (problems,), torch.Generator().manual_seed(8))
+    targets = model(q).repeat_interleave(2, 0)
+    tips = torch.arange(len(model.tip_names))
+    weight = torch.ones(2 * problems, tips.numel(), dtype=torch.float64)
+    term = LinkResidual(tips, None, targets, weight, tolerance=1e-9)
+    start = model.limits.mean(-1).expand(2 * problems, -1)
+    settings = LeastSquaresSettings(damping=1.0, second_order=False, max_iterations=60)
+    raced = solve_least_squares(model, [term], start, lower, upper, settings=settings, race=2)
+    alone = solve_least_squares(model, [term], start, lower, upper, settings=settings)
+    assert bool(alone.unit_converged.all()) and bool((alone.cost < 1e-16).all())
+    assert torch.equal(raced.theta[0::2], alone.theta[0::2])
+    assert raced.iterations[0::2].tolist() == alone.iterations[0::2].tolist()
+    assert raced.iterations[1::2].tolist() == [0] * problems and not bool(raced.unit_converged[1::2].any())
     assert torch.equal(raced.theta[1::2], start[1::2])

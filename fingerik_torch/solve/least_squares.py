@@ -702,7 +702,8 @@ def solve_least_squares(
 
         floats = float_tree(model)
         if floats is not None and count <= FLOAT_MAX_SAMPLES:
-            return solve_few(floats, terms, initial, lower, upper, held, settings, split, groups)
+            problems = torch.arange(count) // race if race > 1 else None  # a unit met in one start stops the rest
+            return solve_few(floats, terms, initial, lower, upper, held, settings, split, groups, problems=problems)
     with torch.no_grad():
         theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
         second = settings.second_order and settings.jacobian == "model" and known
