@@ -97,24 +97,23 @@ def solve_dls(
     settings = DLSSettings.of(settings, **options)
     threads = torch.get_num_threads()
     planar = has_closed_forms(model)
-    # a whole-hand model iterates a working set of chunk_size targets at most, whatever the batch size
-    working = _batch_size(targets) if isinstance(targets, Tensor) else 0
-    if not planar:
-        working = min(working, settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"])
-    few = isinstance(targets, Tensor) and targets.device.type == "cpu" and working <= SINGLE_THREAD_MAX
-    if few and threads > 1:
+    few = threads > 1 and isinstance(targets, Tensor) and targets.device.type == "cpu"
+    if few and _working_set(targets, planar, settings) <= SINGLE_THREAD_MAX:
         torch.set_num_threads(1)
-    try:
-        result = _solve(model, planar, targets, weights, initial, restarts, settings)
-    finally:
-        if few and threads > 1:
+        try:
+            result = _solve(model, planar, targets, weights, initial, restarts, settings)
+        finally:
             torch.set_num_threads(threads)
+    else:
+        result = _solve(model, planar, targets, weights, initial, restarts, settings)
     return result.raise_if_failed() if strict else result
 
 
-def _batch_size(targets: Tensor) -> int:
-    """The number of targets, about: a whole-hand batch (..., T, d) or a finger's (..., 2)."""
-    return targets.numel() // max(1, math.prod(targets.shape[-2:]))
+def _working_set(targets: Tensor, planar: bool, settings: DLSSettings) -> int:
+    """The number of targets iterated at once, about: a finger's batch (..., 2), a whole-hand batch (..., T, d) up
+    to ``chunk_size`` (its working set, whatever the batch size)."""
+    working = targets.numel() // max(1, math.prod(targets.shape[-2:]))
+    return working if planar else min(working, settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"])
 
 
 def _solve(

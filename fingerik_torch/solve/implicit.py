@@ -137,12 +137,9 @@ def nothing_traced() -> bool:
 
 def tensors_need_gradient(tensors: Sequence[Tensor]) -> bool:
     """``needs_gradient`` of the ``tensors`` themselves (the targets and the model's parameters)."""
-    if torch.is_grad_enabled():
-        if any(tensor.requires_grad for tensor in tensors):
-            return True
-    elif nothing_traced():  # grad mode off and nothing traced: nothing can ask for a derivative
-        return False
-    return any(_traced(tensor) for tensor in tensors)
+    if torch.is_grad_enabled() and any(tensor.requires_grad for tensor in tensors):
+        return True
+    return not nothing_traced() and any(_traced(tensor) for tensor in tensors)  # no transform: none is traced
 
 
 class _SecondOrderGuard(torch.autograd.Function):

@@ -29,10 +29,11 @@ import torch
 from torch import Tensor
 
 from ..result import IKResult
+from ..status import Status
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
 from .dls_settings import DLSSettings
-from .implicit import _traced, attach_least_squares_gradient, needs_gradient
+from .implicit import _traced, attach_least_squares_gradient, needs_gradient, nothing_traced
 from .least_squares import DEFAULT_CHUNK_SIZE, FLOAT_MAX_SAMPLES
 from .least_squares_floats import FloatTree, _floats, _Units, float_tree, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units
@@ -70,13 +71,15 @@ class _Constants:
         centers, reach_limit, far: ``(T, 3)``, ``(T,)`` the reach bounds: a tip's target farther than
             ``reach_limit`` from its center is proven out of reach, one farther than ``far`` is moved onto the
             sphere of that radius (``lm._beyond_reach``); extent: ``lm.model_extent``.
+        inside: ``(T,)`` a squared distance from the center below which a target is within ``reach_limit`` however
+            the square and the distance round (``_within_reach``).
         tip_unit, joint_unit: ``(T,)``, ``(D,)`` the ``Structure``'s units; tip_members, joint_members:
             ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints;
             held: ``(D,)`` all False, the core's joints held throughout (none).
         units, group_unit: the core's units (``_Units``) and each tip's unit among them (C' where no joint
             moves it; None for one unit).
-        scale, bias, column: ``(n,)`` ``model.joints``' q_j = scale_j theta_column_j + bias_j (``full_joint_names``
-            order), in the targets' dtype.
+        scale, bias, columns: ``(n,)`` ``model.joints``' q_j = scale_j theta_column_j + bias_j (``full_joint_names``
+            order), in the targets' dtype; the columns an array.
         parameters: the model's parameters (a gradient reaches them only where some requires grad).
     """
 
@@ -88,6 +91,7 @@ class _Constants:
     centers: np.ndarray
     reach_limit: np.ndarray
     far: np.ndarray
+    inside: np.ndarray
     extent: float | None
     tip_unit: np.ndarray
     joint_unit: np.ndarray
@@ -99,7 +103,7 @@ class _Constants:
     group_unit: np.ndarray | None
     scale: Tensor
     bias: Tensor
-    column: Tensor
+    columns: np.ndarray
     parameters: tuple[Tensor, ...]
 
 
@@ -142,6 +146,7 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         centers=bounds[0].double().numpy(),
         reach_limit=reach_limit,
         far=far,
+        inside=np.square(reach_limit * (1.0 - _INSIDE_MARGIN)),
         extent=model_extent(model, bounds),
         tip_unit=tip_unit,
         joint_unit=joint_unit,
@@ -153,11 +158,16 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         group_unit=None if units.count == 1 else np.minimum(tip_unit, units.count),
         scale=scale,
         bias=bias,
-        column=model.coupling.column[model.file_order],
+        columns=model.coupling.column[model.file_order].numpy(),
         parameters=tuple(model.parameters()),
     )
     kept[dtype] = constants
     return constants
+
+
+_INSIDE_MARGIN = 1e-9
+"""``_Constants.inside``'s relative margin below the reach limit: far more than the rounding of a sum of three
+squares and of ``_distance``'s scaled norm (a few eps), so that the shortcut never decides otherwise."""
 
 
 @functools.lru_cache(maxsize=64, typed=True)
@@ -168,11 +178,42 @@ def _constant(shape: tuple[int, ...], value: bool | float) -> np.ndarray:
     return array
 
 
+_kept_settings: dict[tuple[object, ...], tuple[DLSSettings, LeastSquaresSettings]] = {}
+
+
+def _core_settings(
+    settings: DLSSettings, dtype: torch.dtype, several_tips: bool, warm: bool, newton: bool
+) -> LeastSquaresSettings:
+    """``lm.core_settings`` of the few-target path (the CPU's chunk), kept per ``settings`` object (``DLSSettings.of``
+    keeps those per options: a tracking loop's calls share one) and the other arguments."""
+    key = (id(settings), dtype, several_tips, warm, newton)
+    found = _kept_settings.get(key)
+    if found is not None and found[0] is settings:
+        return found[1]
+    if len(_kept_settings) >= _KEPT_SETTINGS:
+        _kept_settings.clear()
+    chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
+    core = core_settings(settings, dtype, chunk, several_tips, warm, newton=newton)
+    _kept_settings[key] = (settings, core)
+    return core
+
+
+_KEPT_SETTINGS = 64
+"""The most ``_core_settings`` kept (all are dropped when it is reached)."""
+
+
 def _distance(difference: np.ndarray) -> np.ndarray:
     """``(..., T)`` abs(``difference``) ``(..., T, 3)`` over the coordinates without overflow (``lm._distance``)."""
     scale = np.abs(difference).max(-1, keepdims=True)
     scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
     return np.sqrt(np.square(difference / scale).sum(-1)) * scale[..., 0]
+
+
+def _within_reach(offset: np.ndarray, constants: _Constants) -> bool:
+    """Whether every target lies short of its tip's reach limit, its ``offset`` ``(N, T, 3)`` from its chain's center
+    finite, whatever the rounding: its square below ``inside``; else the targets are checked one by one (a non-finite
+    offset fails this test: NaN compares false, inf is not below; ``einsum``'s sums overflow without a warning)."""
+    return bool((np.einsum("ntc,ntc->nt", offset, offset) < constants.inside).all())
 
 
 def _counted(values: np.ndarray, counted: np.ndarray, weights: Tensor | None) -> np.ndarray:
@@ -219,7 +260,7 @@ def _few_tree(
     few = targets.numel() <= FLOAT_MAX_SAMPLES * max(1, targets.shape[-2] * targets.shape[-1])
     if not (few and targets.device.type == "cpu" and settings.jacobian == "model" and structure.moving):
         return None
-    if any(_traced(value) for value in (targets, weights, initial) if value is not None):
+    if not nothing_traced() and any(_traced(value) for value in (targets, weights, initial) if value is not None):
         return None
     return float_tree(model)
 
@@ -244,7 +285,9 @@ def _solve_few(
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
     given = _floats(targets).reshape(count, tips, 3)
-    every_finite = bool(np.isfinite(given).all())
+    offset = given - constants.centers  # (N, T, 3)
+    within = _within_reach(offset, constants)  # every target finite and short of its reach: a tracking call's one test
+    every_finite = within or bool(np.isfinite(given).all())
     finite = _constant((count, tips), True) if every_finite else np.isfinite(given).all(-1)  # (N, T)
     # each row of the scaled weights contiguous, however the weights came: the core's dot products round by the stride
     if weights is None:  # each unit's largest weight is 1: the scaled weights are the weights
@@ -264,46 +307,59 @@ def _solve_few(
         warm = bool(np.isfinite(start).all())
         if not warm:
             start = np.where(np.isfinite(start).all(-1, keepdims=True), start, constants.middle)
-    theta = np.minimum(np.maximum(start, constants.lower), constants.upper)
+    # the joints: the core's answer for each valid target (from its start, which the core projects), 0 projected onto
+    # the limits for the others
+    theta = np.empty((count, dof)) if every_valid else np.where(valid[:, None], 0.0, constants.zero)
     goal = given
-    if not every_valid:
-        theta = np.where(valid[:, None], theta, constants.zero)
-    if not every_finite:
-        goal = np.where(finite[..., None], given, 0.0)
-    # the reach proof (lm._beyond_reach)
-    offset = goal - constants.centers
-    reach_distance = _distance(offset)
-    beyond = finite & counted & (reach_distance > constants.reach_limit)  # (N, T)
     far = _constant((count, tips), False)
+    moved = False  # some goal moved onto the far sphere
     proven = _constant((count, structure.units), False)  # (N, C)
     newton_rows = _constant((count,), False)  # the targets with a unit proven out of reach (N,)
-    if beyond.any():
-        far = beyond & (reach_distance > constants.far)
-        proven = _by_unit(beyond * 1.0, constants.tip_members) > 0
-        newton_rows = cast(np.ndarray, proven.any(-1))
-        if far.any():
-            shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
-            goal = constants.centers + offset * shrink[..., None]
-    chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
-    core = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm)
-    newton = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm, newton=True)
+    if not within:  # the reach proof (lm._beyond_reach)
+        if not every_finite:
+            goal = np.where(finite[..., None], given, 0.0)
+            offset = goal - constants.centers
+        reach_distance = _distance(offset)
+        beyond = finite & counted & (reach_distance > constants.reach_limit)  # (N, T)
+        if beyond.any():
+            far = beyond & (reach_distance > constants.far)
+            proven = _by_unit(beyond * 1.0, constants.tip_members) > 0
+            newton_rows = cast(np.ndarray, proven.any(-1))
+            moved = bool(far.any())
+            if moved:
+                shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
+                goal = constants.centers + offset * shrink[..., None]
+    core = _core_settings(settings, targets.dtype, structure.several_tips, warm, False)
+    newton = (
+        _core_settings(settings, targets.dtype, structure.several_tips, warm, True) if moved or not within else core
+    )
     iterations = np.zeros(count, dtype=np.int32)
-    distance = np.full((count, tips), math.inf)
-    rows = valid.nonzero()[0]
-    converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
+    distance = np.empty((count, tips)) if every_valid else np.full((count, tips), math.inf)
+    rows = range(count) if every_valid else valid.nonzero()[0].tolist()
+    unit_converged = {}  # each valid target's units with joints: converged (a minimum, or the tolerance met)
     rounding = None if targets.dtype == torch.float64 else np.float32  # the joints returned in float32: measured there
-    for row in rows.tolist():
+    for row in rows:
         term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
         steps = newton if newton_rows[row] else core  # as lm._first_run
         solution = solve_floats(
-            tree, [term], theta[row], constants.lower, constants.upper, constants.held, steps, constants.units
+            tree, [term], start[row], constants.lower, constants.upper, constants.held, steps, constants.units
         )
         theta[row], iterations[row], reached = solution.theta, solution.iterations, solution.tips
         if rounding is not None:
             theta[row] = theta[row].astype(rounding)
             reached = tree.tips(theta[row])
         distance[row] = np.sqrt(np.square(reached - goal[row]).sum(-1))
-        converged[row, : constants.joint_units] = solution.converged
+        unit_converged[row] = solution.converged
+    if every_valid and not moved:  # the tips' distances are their errors
+        tip_error = distance if every_finite else np.where(finite, distance, math.inf)
+        error = _counted(tip_error, counted, weights).max(-1, initial=0.0)
+        if error.max(initial=0.0) <= tolerance:  # every target SOLVED (its units too): none restarts
+            status = np.full(count, Status.SOLVED, dtype=np.int8)
+            return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
+    converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
+    for row, units in unit_converged.items():
+        converged[row, : constants.joint_units] = units
+    rows = np.fromiter(unit_converged, dtype=np.int64, count=len(unit_converged))  # the valid targets
     unit_error = _by_unit(_counted(distance, counted, weights), constants.tip_members)  # (N, C)
     short = unit_error > tolerance
     stalled = converged & short & valid[:, None]
@@ -411,8 +467,9 @@ def _result(
         weights = _check_weights(None, targets) if weights is None else weights
         solved = attach_least_squares_gradient(model, solved, targets, weights, codes)
         joints = model.joints(solved)
-    else:  # as model.joints
-        joints = torch.addcmul(constants.bias, constants.scale, solved.index_select(-1, constants.column))
+    else:  # as model.joints, the joints' columns picked on NumPy (one conversion instead of a torch index)
+        columns = constants.columns
+        joints = torch.addcmul(constants.bias, constants.scale, tensor(theta[:, columns], (*batch, len(columns))))
     return IKResult(
         theta=solved,
         joints=joints,
