@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 import weakref
 from dataclasses import dataclass
 from typing import cast
@@ -65,13 +66,13 @@ class _Constants:
     """A tree's arrays for the few-target path, in one dtype of the targets (float64 numbers).
 
     Attributes:
-        stamp: the buffers read, with their version counters (``_constants`` rebuilds when one changes).
+        sources, versions: the buffers read and their version counters (``_constants`` rebuilds when one changes).
         lower, upper: ``(D,)`` ``lm.limits_in`` of the targets' dtype; middle, zero: ``(D,)`` the default start
             (``lm.default_model_initial``) and that of an invalid target (0 projected onto the limits).
         centers, reach_limit, far: ``(T, 3)``, ``(T,)`` the reach bounds: a tip's target farther than
             ``reach_limit`` from its center is proven out of reach, one farther than ``far`` is moved onto the
             sphere of that radius (``lm._beyond_reach``); extent: ``lm.model_extent``.
-        inside: ``(T,)`` a squared distance from the center below which a target is within ``reach_limit`` however
+        inside: T floats, a squared distance from the center below which a target is within ``reach_limit`` however
             the square and the distance round (``_within_reach``).
         tip_unit, joint_unit: ``(T,)``, ``(D,)`` the ``Structure``'s units; tip_members, joint_members:
             ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints;
@@ -83,7 +84,8 @@ class _Constants:
         parameters: the model's parameters (a gradient reaches them only where some requires grad).
     """
 
-    stamp: tuple[tuple[Tensor, int], ...]
+    sources: tuple[Tensor, ...]
+    versions: tuple[int, ...]
     lower: np.ndarray
     upper: np.ndarray
     middle: np.ndarray
@@ -91,7 +93,7 @@ class _Constants:
     centers: np.ndarray
     reach_limit: np.ndarray
     far: np.ndarray
-    inside: np.ndarray
+    inside: tuple[float, ...]
     extent: float | None
     tip_unit: np.ndarray
     joint_unit: np.ndarray
@@ -109,21 +111,19 @@ class _Constants:
 
 _SOURCES = ("limits", "steps", "step_translations", "tip_offsets", "prismatic", "file_order")
 """The buffers of a ``KinematicTree`` that ``_Constants`` reads (besides those of ``FloatTree``, fixed per tree)."""
+_VERSION = operator.attrgetter("_version")
+_NONE: dict[torch.dtype, _Constants] = {}  # (never written: the lookup of a model not kept)
 
 
 def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -> _Constants:
     """The ``_Constants`` of ``model`` in ``dtype``, kept per model and dtype while its buffers are unchanged."""
     buffers = model._buffers  # read directly: nn.Module's attribute lookup costs more than the check
-    sources = [cast(Tensor, buffers[name]) for name in _SOURCES]
-    kept = _cache.setdefault(model, {})
-    found = kept.get(dtype)
+    sources = tuple(map(buffers.__getitem__, _SOURCES))  # (C-level maps: no Python frame per buffer)
+    found = _cache.get(model, _NONE).get(dtype)
     if (
         found is not None
-        and len(found.stamp) == len(sources)
-        and all(
-            value is old and value._version == version
-            for value, (old, version) in zip(sources, found.stamp, strict=True)
-        )
+        and all(map(operator.is_, sources, found.sources))
+        and tuple(map(_VERSION, sources)) == found.versions
     ):
         return found
     limits = limits_in(model.limits, dtype).double().numpy()
@@ -138,7 +138,8 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
     with torch.no_grad():
         scale, bias = (value.to(dtype)[model.file_order] for value in model.coupling())
     constants = _Constants(
-        stamp=tuple((value, value._version) for value in sources),
+        sources=sources,
+        versions=tuple(map(_VERSION, sources)),
         lower=lower,
         upper=upper,
         middle=middle,
@@ -146,7 +147,7 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         centers=bounds[0].double().numpy(),
         reach_limit=reach_limit,
         far=far,
-        inside=np.square(reach_limit * (1.0 - _INSIDE_MARGIN)),
+        inside=tuple(np.square(reach_limit * (1.0 - _INSIDE_MARGIN)).tolist()),
         extent=model_extent(model, bounds),
         tip_unit=tip_unit,
         joint_unit=joint_unit,
@@ -161,10 +162,11 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         columns=model.coupling.column[model.file_order].numpy(),
         parameters=tuple(model.parameters()),
     )
-    kept[dtype] = constants
+    _cache.setdefault(model, {})[dtype] = constants
     return constants
 
 
+_SOLVED = int(Status.SOLVED)
 _INSIDE_MARGIN = 1e-9
 """``_Constants.inside``'s relative margin below the reach limit: far more than the rounding of a sum of three
 squares and of ``_distance``'s scaled norm (a few eps), so that the shortcut never decides otherwise."""
@@ -211,9 +213,14 @@ def _distance(difference: np.ndarray) -> np.ndarray:
 
 def _within_reach(offset: np.ndarray, constants: _Constants) -> bool:
     """Whether every target lies short of its tip's reach limit, its ``offset`` ``(N, T, 3)`` from its chain's center
-    finite, whatever the rounding: its square below ``inside``; else the targets are checked one by one (a non-finite
-    offset fails this test: NaN compares false, inf is not below; ``einsum``'s sums overflow without a warning)."""
-    return bool((np.einsum("ntc,ntc->nt", offset, offset) < constants.inside).all())
+    finite, whatever the rounding: its square below ``inside``; else the targets are checked one by one. On Python
+    floats (a few numbers: cheaper than any NumPy reduction), whose squares overflow to inf without a warning; a
+    non-finite offset fails the test (NaN compares false, inf is not below)."""
+    for target in offset.tolist():
+        for (x, y, z), inside in zip(target, constants.inside, strict=True):
+            if not x * x + y * y + z * z < inside:
+                return False
+    return True
 
 
 def _counted(values: np.ndarray, counted: np.ndarray, weights: Tensor | None) -> np.ndarray:
@@ -258,7 +265,7 @@ def _few_tree(
     CPU of a ``KinematicTree`` with some moving joint (``float_tree``: not a learnable coupling), the model's
     Jacobian, and no ``torch.func`` transform or forward-mode AD on the inputs; else None."""
     few = targets.numel() <= FLOAT_MAX_SAMPLES * max(1, targets.shape[-2] * targets.shape[-1])
-    if not (few and targets.device.type == "cpu" and settings.jacobian == "model" and structure.moving):
+    if not (few and targets.is_cpu and settings.jacobian == "model" and structure.moving):
         return None
     if not nothing_traced() and any(_traced(value) for value in (targets, weights, initial) if value is not None):
         return None
@@ -354,7 +361,7 @@ def _solve_few(
         tip_error = distance if every_finite else np.where(finite, distance, math.inf)
         error = _counted(tip_error, counted, weights).max(-1, initial=0.0)
         if error.max(initial=0.0) <= tolerance:  # every target SOLVED (its units too): none restarts
-            status = np.full(count, Status.SOLVED, dtype=np.int8)
+            status = np.array([_SOLVED] * count, dtype=np.int8)
             return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
     converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
     for row, units in unit_converged.items():
