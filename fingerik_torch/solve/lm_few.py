@@ -204,6 +204,15 @@ _KEPT_SETTINGS = 64
 """The most ``_core_settings`` kept (all are dropped when it is reached)."""
 
 
+def _distances(tips: np.ndarray, goal: np.ndarray) -> list[float]:
+    """The distances of ``tips`` ``(T, 3)`` from ``goal`` ``(T, 3)``, sqrt((x^2 + y^2) + z^2) as NumPy's norm of a
+    row rounds it, on Python floats (cheaper for a few tips than NumPy's four calls)."""
+    return [
+        math.sqrt((x - a) * (x - a) + (y - b) * (y - b) + (z - c) * (z - c))
+        for (x, y, z), (a, b, c) in zip(tips.tolist(), goal.tolist(), strict=True)
+    ]
+
+
 def _distance(difference: np.ndarray) -> np.ndarray:
     """``(..., T)`` abs(``difference``) ``(..., T, 3)`` over the coordinates without overflow (``lm._distance``)."""
     scale = np.abs(difference).max(-1, keepdims=True)
@@ -341,7 +350,7 @@ def _solve_few(
         _core_settings(settings, targets.dtype, structure.several_tips, warm, True) if moved or not within else core
     )
     iterations = np.zeros(count, dtype=np.int32)
-    distance = np.empty((count, tips)) if every_valid else np.full((count, tips), math.inf)
+    distances = [[math.inf] * tips] * count  # each target's tips' distances from their goals (an invalid one's inf)
     rows = range(count) if every_valid else valid.nonzero()[0].tolist()
     unit_converged = {}  # each valid target's units with joints: converged (a minimum, or the tolerance met)
     rounding = None if targets.dtype == torch.float64 else np.float32  # the joints returned in float32: measured there
@@ -355,12 +364,13 @@ def _solve_few(
         if rounding is not None:
             theta[row] = theta[row].astype(rounding)
             reached = tree.tips(theta[row])
-        distance[row] = np.sqrt(np.square(reached - goal[row]).sum(-1))
+        distances[row] = _distances(reached, goal[row])
         unit_converged[row] = solution.converged
+    distance = np.array(distances) if count else np.zeros((0, tips))  # (N, T)
     if every_valid and not moved:  # the tips' distances are their errors
         tip_error = distance if every_finite else np.where(finite, distance, math.inf)
         error = _counted(tip_error, counted, weights).max(-1, initial=0.0)
-        if error.max(initial=0.0) <= tolerance:  # every target SOLVED (its units too): none restarts
+        if max(error.tolist(), default=0.0) <= tolerance:  # every target SOLVED (its units too): none restarts
             status = np.array([_SOLVED] * count, dtype=np.int8)
             return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
     converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
@@ -464,11 +474,11 @@ def _result(
     batch, dtype = targets.shape[:-2], targets.dtype
 
     def tensor(values: np.ndarray, shape: tuple[int, ...]) -> Tensor:
-        converted = torch.from_numpy(values.reshape(shape))
+        converted = torch.from_numpy(values if values.shape == shape else values.reshape(shape))
         return converted if dtype == torch.float64 else converted.to(dtype)
 
     solved = tensor(theta, (*batch, theta.shape[-1]))
-    codes = torch.from_numpy(status.reshape(batch))
+    codes = torch.from_numpy(status if status.shape == batch else status.reshape(batch))
     grad = torch.is_grad_enabled() and targets.requires_grad
     if grad or (constants.parameters and needs_gradient(model, targets)):
         weights = _check_weights(None, targets) if weights is None else weights
@@ -481,7 +491,7 @@ def _result(
         theta=solved,
         joints=joints,
         error=tensor(error, batch),
-        iterations=torch.from_numpy(iterations.reshape(batch)),
+        iterations=torch.from_numpy(iterations if iterations.shape == batch else iterations.reshape(batch)),
         status=codes,
         tip_error=tensor(tip_error, (*batch, tip_error.shape[-1])),
     )
