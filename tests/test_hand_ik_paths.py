@@ -9,8 +9,8 @@ import torch
 from fingerik_torch import Status, load_hand, solve_dls
 from fingerik_torch.solve.dls_settings import DLSSettings
 from fingerik_torch.solve.least_squares import FLOAT_MAX_SAMPLES
-from fingerik_torch.solve.lm import check_problem, solve_checked
-from fingerik_torch.solve.structure import random_inside
+from fingerik_torch.solve.lm import check_problem, reach_thresholds, solve_checked
+from fingerik_torch.solve.structure import random_inside, reach_bounds
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -160,3 +160,25 @@ def test_few_targets_with_finite_coordinates_whose_sum_overflows_are_valid(dtype
     assert few.status[1] == Status.UNREACHABLE and few.status[3] == Status.UNREACHABLE
     assert not bool(few.theta.isnan().any()) and bool((few.error[[0, 2]] < 1e-3).all())
     torch.testing.assert_close(few.theta[[0, 2]], batched.theta[[0, 2]], rtol=0, atol=1e-3)
+
+
+@pytest.mark.parametrize("name", ["inspire_like", "hand16"])
+def test_targets_at_the_reach_limit_get_the_proof_of_the_batched_layer(name):
+    """A tip's target a hair inside, on and a hair beyond its proof radius (``lm.reach_thresholds``) from its chain's
+    center, the other tips reachable: the few-target path's quick test of a tracking target (squared distances)
+    never decides otherwise than the batched layer's distances, one target at a time and together."""
+    model = load_hand(name)
+    centers, reach = reach_bounds(model)
+    limit = reach_thresholds(centers.double(), reach.double())[0]
+    lower, upper = model.limits.unbind(-1)
+    base = model(random_inside(lower, upper, (1,), torch.Generator().manual_seed(11)))[0]
+    direction = torch.nn.functional.normalize(base[0] - centers[0], dim=0)
+    targets = base.repeat(4, 1, 1)
+    for row, factor in enumerate((1.0 - 1e-12, 1.0, 1.0 + 1e-12, 1.0 + 1e-6)):
+        targets[row, 0] = centers[0] + direction * (limit[0] * factor)
+    few, batched = _both_paths(model, targets, None, None, 1, max_iterations=5, tolerance=1e-9)
+    assert few.status.tolist() == batched.status.tolist()
+    assert few.status[3] == Status.UNREACHABLE and few.status[0] != Status.UNREACHABLE
+    for row in range(4):
+        alone = solve_dls(model, targets[row : row + 1], restarts=1, max_iterations=5, tolerance=1e-9)
+        assert alone.status.tolist() == batched.status[row : row + 1].tolist()
