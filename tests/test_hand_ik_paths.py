@@ -182,3 +182,21 @@ def test_targets_at_the_reach_limit_get_the_proof_of_the_batched_layer(name):
     for row in range(4):
         alone = solve_dls(model, targets[row : row + 1], restarts=1, max_iterations=5, tolerance=1e-9)
         assert alone.status.tolist() == batched.status[row : row + 1].tolist()
+
+
+@pytest.mark.parametrize("name", ["svh_like", "shadow_like"])
+def test_a_target_with_every_finger_out_of_reach_stops_when_its_cost_is_flat(name):
+    """Every tip 1.5 times as far from the root as a pose puts it: no finger can meet the tolerance, so the
+    few-target path iterates without it (a step that moves some tip by more than rounding while the cost stays flat
+    to rounding ends the iteration): the batched layer's status and joints to 1e-6 rad, in no more iterations,
+    at a cost no higher to rounding."""
+    model = load_hand(name)
+    lower, upper = model.limits.unbind(-1)
+    q = random_inside(lower, upper, (3,), torch.Generator().manual_seed(12))
+    targets = 1.5 * model(q)
+    few, batched = _both_paths(model, targets, None, None, 1, tolerance=1e-9)
+    assert few.status.tolist() == batched.status.tolist() == [Status.UNREACHABLE] * 3
+    torch.testing.assert_close(few.theta, batched.theta, rtol=0, atol=1e-6)
+    assert bool((few.iterations <= batched.iterations).all()) and bool((few.iterations < batched.iterations).any())
+    cost = [(result.tip_error**2).sum(-1) for result in (few, batched)]
+    assert bool((cost[0] <= cost[1] * (1 + 1e-9)).all())

@@ -355,7 +355,10 @@ def _solve_few(
     unit_converged = {}  # each valid target's units with joints: converged (a minimum, or the tolerance met)
     rounding = None if targets.dtype == torch.float64 else np.float32  # the joints returned in float32: measured there
     for row in rows:
-        term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
+        # a target whose every finger is proven out of reach meets no tolerance: without one, its iteration ends when
+        # a step changes the cost by rounding (with one, a tip that moves closer by more than rounding goes on)
+        hopeless = newton_rows[row] and bool(proven[row, : constants.joint_units].all())
+        term = tip_term(goal[row], scaled[row], None if hopeless else tolerance, constants.group_unit)
         steps = newton if newton_rows[row] else core  # as lm._first_run
         solution = solve_floats(
             tree, [term], start[row], constants.lower, constants.upper, constants.held, steps, constants.units
