@@ -118,7 +118,7 @@ _NONE: dict[torch.dtype, _Constants] = {}  # (never written: the lookup of a mod
 def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -> _Constants:
     """The ``_Constants`` of ``model`` in ``dtype``, kept per model and dtype while its buffers are unchanged."""
     buffers = model._buffers  # read directly: nn.Module's attribute lookup costs more than the check
-    sources = tuple(map(buffers.__getitem__, _SOURCES))  # (C-level maps: no Python frame per buffer)
+    sources = cast("tuple[Tensor, ...]", tuple(map(buffers.__getitem__, _SOURCES)))  # (C-level maps: no frames)
     found = _cache.get(model, _NONE).get(dtype)
     if (
         found is not None
@@ -346,19 +346,18 @@ def _solve_few(
                 shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
                 goal = constants.centers + offset * shrink[..., None]
     core = _core_settings(settings, targets.dtype, structure.several_tips, warm, False)
-    newton = (
-        _core_settings(settings, targets.dtype, structure.several_tips, warm, True) if moved or not within else core
-    )
+    newton = core if within else _core_settings(settings, targets.dtype, structure.several_tips, warm, True)
     iterations = np.zeros(count, dtype=np.int32)
     distances = [[math.inf] * tips] * count  # each target's tips' distances from their goals (an invalid one's inf)
-    rows = range(count) if every_valid else valid.nonzero()[0].tolist()
-    unit_converged = {}  # each valid target's units with joints: converged (a minimum, or the tolerance met)
+    solving = range(count) if every_valid else valid.nonzero()[0].tolist()
+    unit_converged: dict[int, list[bool]] = {}  # each valid target's units with joints: converged (minimum or met)
     rounding = None if targets.dtype == torch.float64 else np.float32  # the joints returned in float32: measured there
-    for row in rows:
+    for row in solving:
         # a target whose every finger is proven out of reach meets no tolerance: without one, its iteration ends when
         # a step changes the cost by rounding (with one, a tip that moves closer by more than rounding goes on)
-        hopeless = newton_rows[row] and bool(proven[row, : constants.joint_units].all())
-        term = tip_term(goal[row], scaled[row], None if hopeless else tolerance, constants.group_unit)
+        term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
+        if newton_rows[row] and bool(proven[row, : constants.joint_units].all()):
+            term.tolerance = None
         steps = newton if newton_rows[row] else core  # as lm._first_run
         solution = solve_floats(
             tree, [term], start[row], constants.lower, constants.upper, constants.held, steps, constants.units
