@@ -37,7 +37,7 @@ from ..tree.protocol import KinematicModel, PlanarClosedForm, has_closed_forms
 from ..workspace.constants import FingerConstants
 from .dls_settings import DLSSettings
 from .implicit import attach_implicit_gradient, needs_gradient
-from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT, limits_in, model_extent
+from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT, limits_in
 from .lm_few import solve_model
 from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats, tensor_of
 from .structure import random_inside
@@ -131,11 +131,7 @@ def _solve(
     if not (isinstance(restarts, int) and not isinstance(restarts, bool) and restarts >= 1):
         raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
     if not planar:
-        dtype = targets.dtype if isinstance(targets, Tensor) else None
-        tolerance = settings.tolerance
-        if tolerance is None:  # the model's extent only where it sets the tolerance
-            tolerance = _tolerance(settings, dtype, model_extent(model))
-        result = solve_model(model, targets, weights, initial, restarts, settings, tolerance)
+        result = solve_model(model, targets, weights, initial, restarts, settings)
     else:
         if weights is not None:
             raise ValueError(

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..result import IKResult
+from ..result import IKResult, default_tolerance
 from ..status import Status
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
@@ -249,17 +249,19 @@ def solve_model(
     initial: object,
     restarts: int,
     settings: DLSSettings,
-    tolerance: float,
 ) -> IKResult:
     """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``): ``lm.check_problem``,
-    then the few-target path on NumPy where ``_few_tree`` finds it serves, else ``lm.solve_checked``."""
+    then the few-target path on NumPy where ``_few_tree`` finds it serves, else ``lm.solve_checked``; the tolerance
+    ``settings.tolerance`` or ``result.default_tolerance`` of the targets' dtype and the model's extent (the few-target
+    path's kept one: ``lm.model_extent`` costs more than a tracking call's layer)."""
     structure, targets, weights, given = check_problem(model, targets, weights, initial)
     tree = _few_tree(model, structure, settings, targets, weights, given)
     if tree is None:
+        tolerance = settings.tolerance
+        if tolerance is None:
+            tolerance = default_tolerance(targets.dtype, model_extent(model))
         return solve_checked(model, structure, targets, weights, given, restarts, settings, tolerance)
-    return _solve_few(
-        cast(KinematicTree, model), tree, structure, targets, weights, given, restarts, settings, tolerance
-    )
+    return _solve_few(cast(KinematicTree, model), tree, structure, targets, weights, given, restarts, settings)
 
 
 def _few_tree(
@@ -290,7 +292,6 @@ def _solve_few(
     initial: Tensor | None,
     restarts: int,
     settings: DLSSettings,
-    tolerance: float,
 ) -> IKResult:
     """``lm.solve_checked`` of checked ``targets`` ``(..., T, 3)`` (at most ``FLOAT_MAX_SAMPLES``, on the CPU, no
     ``torch.func`` transform), ``weights`` ``(..., T)`` (None: every tip's 1) and
@@ -298,6 +299,7 @@ def _solve_few(
     onto the far sphere) is not applied, nor are the restarts' tests run where every unit is solved: the one target
     of a tracking call pays for little more than its iteration."""
     constants = _constants(model, structure, targets.dtype)
+    tolerance = default_tolerance(targets.dtype, constants.extent) if settings.tolerance is None else settings.tolerance
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
     given = _floats(targets).reshape(count, tips, 3)
