@@ -105,7 +105,7 @@ class DLSSettings:
         ``settings`` and options (their names, types and values; both are frozen), so that a call with the same ones
         (a tracking loop's) checks and builds nothing."""
         try:
-            key = (cls, settings, *((name, type(value), value) for name, value in options.items()))
+            key = (cls, settings, *options.items(), *map(type, options.values()))  # the types tell 1 from 1.0 and True
             return _resolved[key]
         except KeyError:
             pass

@@ -72,8 +72,8 @@ class _Constants:
         centers, reach_limit, far: ``(T, 3)``, ``(T,)`` the reach bounds: a tip's target farther than
             ``reach_limit`` from its center is proven out of reach, one farther than ``far`` is moved onto the
             sphere of that radius (``lm._beyond_reach``); extent: ``lm.model_extent``.
-        inside: T floats, a squared distance from the center below which a target is within ``reach_limit`` however
-            the square and the distance round (``_within_reach``).
+        inside, center_floats: T floats, a squared distance from the center below which a target is within
+            ``reach_limit`` however the square and the distance round (``_within_reach``), and the centers as floats.
         tip_unit, joint_unit: ``(T,)``, ``(D,)`` the ``Structure``'s units; tip_members, joint_members:
             ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints;
             held: ``(D,)`` all False, the core's joints held throughout (none).
@@ -94,6 +94,7 @@ class _Constants:
     reach_limit: np.ndarray
     far: np.ndarray
     inside: tuple[float, ...]
+    center_floats: tuple[tuple[float, float, float], ...]
     extent: float | None
     tip_unit: np.ndarray
     joint_unit: np.ndarray
@@ -148,6 +149,7 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         reach_limit=reach_limit,
         far=far,
         inside=tuple(np.square(reach_limit * (1.0 - _INSIDE_MARGIN)).tolist()),
+        center_floats=tuple(map(tuple, bounds[0].double().tolist())),
         extent=model_extent(model, bounds),
         tip_unit=tip_unit,
         joint_unit=joint_unit,
@@ -220,14 +222,14 @@ def _distance(difference: np.ndarray) -> np.ndarray:
     return np.sqrt(np.square(difference / scale).sum(-1)) * scale[..., 0]
 
 
-def _within_reach(offset: np.ndarray, constants: _Constants) -> bool:
-    """Whether every target lies short of its tip's reach limit, its ``offset`` ``(N, T, 3)`` from its chain's center
-    finite, whatever the rounding: its square below ``inside``; else the targets are checked one by one. On Python
-    floats (a few numbers: cheaper than any NumPy reduction), whose squares overflow to inf without a warning; a
-    non-finite offset fails the test (NaN compares false, inf is not below)."""
-    for target in offset.tolist():
-        for (x, y, z), inside in zip(target, constants.inside, strict=True):
-            if not x * x + y * y + z * z < inside:
+def _within_reach(given: np.ndarray, constants: _Constants) -> bool:
+    """Whether every target of ``given`` ``(N, T, 3)`` is finite and lies short of its tip's reach limit, whatever the
+    rounding: its squared distance from its chain's center below ``inside``; else the targets are checked one by one.
+    On Python floats (a few numbers: cheaper than NumPy's calls), whose squares overflow to inf without a warning; a
+    non-finite target fails the test (NaN compares false, inf is not below)."""
+    for target in given.tolist():
+        for (x, y, z), (a, b, c), inside in zip(target, constants.center_floats, constants.inside, strict=True):
+            if not (x - a) * (x - a) + (y - b) * (y - b) + (z - c) * (z - c) < inside:
                 return False
     return True
 
@@ -302,9 +304,9 @@ def _solve_few(
     tolerance = default_tolerance(targets.dtype, constants.extent) if settings.tolerance is None else settings.tolerance
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
-    given = _floats(targets).reshape(count, tips, 3)
-    offset = given - constants.centers  # (N, T, 3)
-    within = _within_reach(offset, constants)  # every target finite and short of its reach: a tracking call's one test
+    given = _floats(targets)
+    given = given if given.ndim == 3 else given.reshape(count, tips, 3)
+    within = _within_reach(given, constants)  # every target finite and short of its reach: a tracking call's one test
     every_finite = within or bool(np.isfinite(given).all())
     finite = _constant((count, tips), True) if every_finite else np.isfinite(given).all(-1)  # (N, T)
     # each row of the scaled weights contiguous, however the weights came: the core's dot products round by the stride
@@ -321,8 +323,9 @@ def _solve_few(
     if initial is None:
         start = np.broadcast_to(constants.middle, (count, dof))
     else:
-        start = _floats(initial).reshape(count, dof)
-        warm = bool(np.isfinite(start).all())
+        start = _floats(initial)
+        start = start if start.ndim == 2 else start.reshape(count, dof)
+        warm = all(map(math.isfinite, start.ravel().tolist()))
         if not warm:
             start = np.where(np.isfinite(start).all(-1, keepdims=True), start, constants.middle)
     # the joints: the core's answer for each valid target (from its start, which the core projects), 0 projected onto
@@ -336,7 +339,7 @@ def _solve_few(
     if not within:  # the reach proof (lm._beyond_reach)
         if not every_finite:
             goal = np.where(finite[..., None], given, 0.0)
-            offset = goal - constants.centers
+        offset = goal - constants.centers  # (N, T, 3)
         reach_distance = _distance(offset)
         beyond = finite & counted & (reach_distance > constants.reach_limit)  # (N, T)
         if beyond.any():
