@@ -7,11 +7,14 @@ proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), t
 run on float64 arrays, and the result's tensors are made from them at the end (``torch.from_numpy``). What does not
 change per model and dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling)
 is kept while the buffers it reads are unchanged, and so are the masks that select every entry (``_constant``):
-a tracking call (finite targets, no weights, nothing out of reach, every finger solved) applies no mask, scales no
-weight and runs none of the restarts' tests. The formulas are ``lm``'s (``lm._beyond_reach`` with its thresholds
-``lm.reach_thresholds``, ``lm._distance``, ``lm._run``'s per-unit outcome) on arrays, the statuses
-``lm.status_codes`` of the same flags (on arrays); the restarts, where a unit needs them, and the implicit
-gradients, where they are needed, are the batched layer's own (``lm._restart``,
+a tracking call (finite targets, no weights, nothing out of reach, every finger solved) takes one reach test on
+Python floats (``_within_reach``), applies no mask, scales no weight, and builds no unit errors, restarts' tests or
+status flags. A target whose every finger is proven out of reach iterates without the tolerance, which none can
+meet: it stops when a step changes its cost by rounding (the batched layer, which keeps the tolerance, goes on
+while single tips still move by more: the same status and joints to rounding, in fewer iterations). The formulas
+are ``lm``'s (``lm._beyond_reach`` with its thresholds ``lm.reach_thresholds``, ``lm._distance``, ``lm._run``'s
+per-unit outcome) on arrays, the statuses ``lm.status_codes`` of the same flags (on arrays); the restarts, where a
+unit needs them, and the implicit gradients, where they are needed, are the batched layer's own (``lm._restart``,
 ``implicit.attach_least_squares_gradient``).
 tests/test_hand_ik_paths.py compares the two paths.
 """
