@@ -37,7 +37,7 @@ from ..tree.protocol import KinematicModel, PlanarClosedForm, has_closed_forms
 from ..workspace.constants import FingerConstants
 from .dls_settings import DLSSettings
 from .implicit import attach_implicit_gradient, needs_gradient
-from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT, limits_in, model_extent
+from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT, limits_in
 from .lm_few import solve_model
 from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats, tensor_of
 from .structure import random_inside
@@ -97,24 +97,23 @@ def solve_dls(
     settings = DLSSettings.of(settings, **options)
     threads = torch.get_num_threads()
     planar = has_closed_forms(model)
-    # a whole-hand model iterates a working set of chunk_size targets at most, whatever the batch size
-    working = _batch_size(targets) if isinstance(targets, Tensor) else 0
-    if not planar:
-        working = min(working, settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"])
-    few = isinstance(targets, Tensor) and targets.device.type == "cpu" and working <= SINGLE_THREAD_MAX
-    if few and threads > 1:
+    few = threads > 1 and isinstance(targets, Tensor) and targets.device.type == "cpu"
+    if few and _working_set(targets, planar, settings) <= SINGLE_THREAD_MAX:
         torch.set_num_threads(1)
-    try:
-        result = _solve(model, planar, targets, weights, initial, restarts, settings)
-    finally:
-        if few and threads > 1:
+        try:
+            result = _solve(model, planar, targets, weights, initial, restarts, settings)
+        finally:
             torch.set_num_threads(threads)
+    else:
+        result = _solve(model, planar, targets, weights, initial, restarts, settings)
     return result.raise_if_failed() if strict else result
 
 
-def _batch_size(targets: Tensor) -> int:
-    """The number of targets, about: a whole-hand batch (..., T, d) or a finger's (..., 2)."""
-    return targets.numel() // max(1, math.prod(targets.shape[-2:]))
+def _working_set(targets: Tensor, planar: bool, settings: DLSSettings) -> int:
+    """The number of targets iterated at once, about: a finger's batch (..., 2), a whole-hand batch (..., T, d) up
+    to ``chunk_size`` (its working set, whatever the batch size)."""
+    working = targets.numel() // max(1, math.prod(targets.shape[-2:]))
+    return working if planar else min(working, settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"])
 
 
 def _solve(
@@ -132,11 +131,7 @@ def _solve(
     if not (isinstance(restarts, int) and not isinstance(restarts, bool) and restarts >= 1):
         raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
     if not planar:
-        dtype = targets.dtype if isinstance(targets, Tensor) else None
-        tolerance = settings.tolerance
-        if tolerance is None:  # the model's extent only where it sets the tolerance
-            tolerance = _tolerance(settings, dtype, model_extent(model))
-        result = solve_model(model, targets, weights, initial, restarts, settings, tolerance)
+        result = solve_model(model, targets, weights, initial, restarts, settings)
     else:
         if weights is not None:
             raise ValueError(

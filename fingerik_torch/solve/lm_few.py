@@ -7,11 +7,14 @@ proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), t
 run on float64 arrays, and the result's tensors are made from them at the end (``torch.from_numpy``). What does not
 change per model and dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling)
 is kept while the buffers it reads are unchanged, and so are the masks that select every entry (``_constant``):
-a tracking call (finite targets, no weights, nothing out of reach, every finger solved) applies no mask, scales no
-weight and runs none of the restarts' tests. The formulas are ``lm``'s (``lm._beyond_reach`` with its thresholds
-``lm.reach_thresholds``, ``lm._distance``, ``lm._run``'s per-unit outcome) on arrays, the statuses
-``lm.status_codes`` of the same flags (on arrays); the restarts, where a unit needs them, and the implicit
-gradients, where they are needed, are the batched layer's own (``lm._restart``,
+a tracking call (finite targets, no weights, nothing out of reach, every finger solved) takes one reach test on
+Python floats (``_within_reach``), applies no mask, scales no weight, and builds no unit errors, restarts' tests or
+status flags. A target whose every finger is proven out of reach iterates without the tolerance, which none can
+meet: it stops when a step changes its cost by rounding (the batched layer, which keeps the tolerance, goes on
+while single tips still move by more: the same status and joints to rounding, in fewer iterations). The formulas
+are ``lm``'s (``lm._beyond_reach`` with its thresholds ``lm.reach_thresholds``, ``lm._distance``, ``lm._run``'s
+per-unit outcome) on arrays, the statuses ``lm.status_codes`` of the same flags (on arrays); the restarts, where a
+unit needs them, and the implicit gradients, where they are needed, are the batched layer's own (``lm._restart``,
 ``implicit.attach_least_squares_gradient``).
 tests/test_hand_ik_paths.py compares the two paths.
 """
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 import weakref
 from dataclasses import dataclass
 from typing import cast
@@ -28,11 +32,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..result import IKResult
+from ..result import IKResult, default_tolerance
+from ..status import Status
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
 from .dls_settings import DLSSettings
-from .implicit import _traced, attach_least_squares_gradient, needs_gradient
+from .implicit import _traced, attach_least_squares_gradient, needs_gradient, nothing_traced
 from .least_squares import DEFAULT_CHUNK_SIZE, FLOAT_MAX_SAMPLES
 from .least_squares_floats import FloatTree, _floats, _Units, float_tree, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units
@@ -64,23 +69,26 @@ class _Constants:
     """A tree's arrays for the few-target path, in one dtype of the targets (float64 numbers).
 
     Attributes:
-        stamp: the buffers read, with their version counters (``_constants`` rebuilds when one changes).
+        sources, versions: the buffers read and their version counters (``_constants`` rebuilds when one changes).
         lower, upper: ``(D,)`` ``lm.limits_in`` of the targets' dtype; middle, zero: ``(D,)`` the default start
             (``lm.default_model_initial``) and that of an invalid target (0 projected onto the limits).
         centers, reach_limit, far: ``(T, 3)``, ``(T,)`` the reach bounds: a tip's target farther than
             ``reach_limit`` from its center is proven out of reach, one farther than ``far`` is moved onto the
             sphere of that radius (``lm._beyond_reach``); extent: ``lm.model_extent``.
+        inside, center_floats: T floats, a squared distance from the center below which a target is within
+            ``reach_limit`` however the square and the distance round (``_within_reach``), and the centers as floats.
         tip_unit, joint_unit: ``(T,)``, ``(D,)`` the ``Structure``'s units; tip_members, joint_members:
             ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints;
             held: ``(D,)`` all False, the core's joints held throughout (none).
         units, group_unit: the core's units (``_Units``) and each tip's unit among them (C' where no joint
             moves it; None for one unit).
-        scale, bias, column: ``(n,)`` ``model.joints``' q_j = scale_j theta_column_j + bias_j (``full_joint_names``
-            order), in the targets' dtype.
+        scale, bias, columns: ``(n,)`` ``model.joints``' q_j = scale_j theta_column_j + bias_j (``full_joint_names``
+            order), in the targets' dtype; the columns an array.
         parameters: the model's parameters (a gradient reaches them only where some requires grad).
     """
 
-    stamp: tuple[tuple[Tensor, int], ...]
+    sources: tuple[Tensor, ...]
+    versions: tuple[int, ...]
     lower: np.ndarray
     upper: np.ndarray
     middle: np.ndarray
@@ -88,6 +96,8 @@ class _Constants:
     centers: np.ndarray
     reach_limit: np.ndarray
     far: np.ndarray
+    inside: tuple[float, ...]
+    center_floats: tuple[tuple[float, float, float], ...]
     extent: float | None
     tip_unit: np.ndarray
     joint_unit: np.ndarray
@@ -99,27 +109,25 @@ class _Constants:
     group_unit: np.ndarray | None
     scale: Tensor
     bias: Tensor
-    column: Tensor
+    columns: np.ndarray
     parameters: tuple[Tensor, ...]
 
 
 _SOURCES = ("limits", "steps", "step_translations", "tip_offsets", "prismatic", "file_order")
 """The buffers of a ``KinematicTree`` that ``_Constants`` reads (besides those of ``FloatTree``, fixed per tree)."""
+_VERSION = operator.attrgetter("_version")
+_NONE: dict[torch.dtype, _Constants] = {}  # (never written: the lookup of a model not kept)
 
 
 def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -> _Constants:
     """The ``_Constants`` of ``model`` in ``dtype``, kept per model and dtype while its buffers are unchanged."""
     buffers = model._buffers  # read directly: nn.Module's attribute lookup costs more than the check
-    sources = [cast(Tensor, buffers[name]) for name in _SOURCES]
-    kept = _cache.setdefault(model, {})
-    found = kept.get(dtype)
+    sources = cast("tuple[Tensor, ...]", tuple(map(buffers.__getitem__, _SOURCES)))  # (C-level maps: no frames)
+    found = _cache.get(model, _NONE).get(dtype)
     if (
         found is not None
-        and len(found.stamp) == len(sources)
-        and all(
-            value is old and value._version == version
-            for value, (old, version) in zip(sources, found.stamp, strict=True)
-        )
+        and all(map(operator.is_, sources, found.sources))
+        and tuple(map(_VERSION, sources)) == found.versions
     ):
         return found
     limits = limits_in(model.limits, dtype).double().numpy()
@@ -134,7 +142,8 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
     with torch.no_grad():
         scale, bias = (value.to(dtype)[model.file_order] for value in model.coupling())
     constants = _Constants(
-        stamp=tuple((value, value._version) for value in sources),
+        sources=sources,
+        versions=tuple(map(_VERSION, sources)),
         lower=lower,
         upper=upper,
         middle=middle,
@@ -142,6 +151,8 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         centers=bounds[0].double().numpy(),
         reach_limit=reach_limit,
         far=far,
+        inside=tuple(np.square(reach_limit * (1.0 - _INSIDE_MARGIN)).tolist()),
+        center_floats=tuple(map(tuple, bounds[0].double().tolist())),
         extent=model_extent(model, bounds),
         tip_unit=tip_unit,
         joint_unit=joint_unit,
@@ -153,11 +164,17 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         group_unit=None if units.count == 1 else np.minimum(tip_unit, units.count),
         scale=scale,
         bias=bias,
-        column=model.coupling.column[model.file_order],
+        columns=model.coupling.column[model.file_order].numpy(),
         parameters=tuple(model.parameters()),
     )
-    kept[dtype] = constants
+    _cache.setdefault(model, {})[dtype] = constants
     return constants
+
+
+_SOLVED = int(Status.SOLVED)
+_INSIDE_MARGIN = 1e-9
+"""``_Constants.inside``'s relative margin below the reach limit: far more than the rounding of a sum of three
+squares and of ``_distance``'s scaled norm (a few eps), so that the shortcut never decides otherwise."""
 
 
 @functools.lru_cache(maxsize=64, typed=True)
@@ -168,11 +185,56 @@ def _constant(shape: tuple[int, ...], value: bool | float) -> np.ndarray:
     return array
 
 
+_kept_settings: dict[tuple[object, ...], tuple[DLSSettings, LeastSquaresSettings]] = {}
+
+
+def _core_settings(
+    settings: DLSSettings, dtype: torch.dtype, several_tips: bool, warm: bool, newton: bool
+) -> LeastSquaresSettings:
+    """``lm.core_settings`` of the few-target path (the CPU's chunk), kept per ``settings`` object (``DLSSettings.of``
+    keeps those per options: a tracking loop's calls share one) and the other arguments."""
+    key = (id(settings), dtype, several_tips, warm, newton)
+    found = _kept_settings.get(key)
+    if found is not None and found[0] is settings:
+        return found[1]
+    if len(_kept_settings) >= _KEPT_SETTINGS:
+        _kept_settings.clear()
+    chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
+    core = core_settings(settings, dtype, chunk, several_tips, warm, newton=newton)
+    _kept_settings[key] = (settings, core)
+    return core
+
+
+_KEPT_SETTINGS = 64
+"""The most ``_core_settings`` kept (all are dropped when it is reached)."""
+
+
+def _distances(tips: np.ndarray, goal: np.ndarray) -> list[float]:
+    """The distances of ``tips`` ``(T, 3)`` from ``goal`` ``(T, 3)``, sqrt((x^2 + y^2) + z^2) as NumPy's norm of a
+    row rounds it, on Python floats (cheaper for a few tips than NumPy's four calls)."""
+    return [
+        math.sqrt((x - a) * (x - a) + (y - b) * (y - b) + (z - c) * (z - c))
+        for (x, y, z), (a, b, c) in zip(tips.tolist(), goal.tolist(), strict=True)
+    ]
+
+
 def _distance(difference: np.ndarray) -> np.ndarray:
     """``(..., T)`` abs(``difference``) ``(..., T, 3)`` over the coordinates without overflow (``lm._distance``)."""
     scale = np.abs(difference).max(-1, keepdims=True)
     scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
     return np.sqrt(np.square(difference / scale).sum(-1)) * scale[..., 0]
+
+
+def _within_reach(given: np.ndarray, constants: _Constants) -> bool:
+    """Whether every target of ``given`` ``(N, T, 3)`` is finite and lies short of its tip's reach limit, whatever the
+    rounding: its squared distance from its chain's center below ``inside``; else the targets are checked one by one.
+    On Python floats (a few numbers: cheaper than NumPy's calls), whose squares overflow to inf without a warning; a
+    non-finite target fails the test (NaN compares false, inf is not below)."""
+    for target in given.tolist():
+        for (x, y, z), (a, b, c), inside in zip(target, constants.center_floats, constants.inside, strict=True):
+            if not (x - a) * (x - a) + (y - b) * (y - b) + (z - c) * (z - c) < inside:
+                return False
+    return True
 
 
 def _counted(values: np.ndarray, counted: np.ndarray, weights: Tensor | None) -> np.ndarray:
@@ -192,17 +254,19 @@ def solve_model(
     initial: object,
     restarts: int,
     settings: DLSSettings,
-    tolerance: float,
 ) -> IKResult:
     """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``): ``lm.check_problem``,
-    then the few-target path on NumPy where ``_few_tree`` finds it serves, else ``lm.solve_checked``."""
+    then the few-target path on NumPy where ``_few_tree`` finds it serves, else ``lm.solve_checked``; the tolerance
+    ``settings.tolerance`` or ``result.default_tolerance`` of the targets' dtype and the model's extent (the few-target
+    path's kept one: ``lm.model_extent`` costs more than a tracking call's layer)."""
     structure, targets, weights, given = check_problem(model, targets, weights, initial)
     tree = _few_tree(model, structure, settings, targets, weights, given)
     if tree is None:
+        tolerance = settings.tolerance
+        if tolerance is None:
+            tolerance = default_tolerance(targets.dtype, model_extent(model))
         return solve_checked(model, structure, targets, weights, given, restarts, settings, tolerance)
-    return _solve_few(
-        cast(KinematicTree, model), tree, structure, targets, weights, given, restarts, settings, tolerance
-    )
+    return _solve_few(cast(KinematicTree, model), tree, structure, targets, weights, given, restarts, settings)
 
 
 def _few_tree(
@@ -217,9 +281,9 @@ def _few_tree(
     CPU of a ``KinematicTree`` with some moving joint (``float_tree``: not a learnable coupling), the model's
     Jacobian, and no ``torch.func`` transform or forward-mode AD on the inputs; else None."""
     few = targets.numel() <= FLOAT_MAX_SAMPLES * max(1, targets.shape[-2] * targets.shape[-1])
-    if not (few and targets.device.type == "cpu" and settings.jacobian == "model" and structure.moving):
+    if not (few and targets.is_cpu and settings.jacobian == "model" and structure.moving):
         return None
-    if any(_traced(value) for value in (targets, weights, initial) if value is not None):
+    if not nothing_traced() and any(_traced(value) for value in (targets, weights, initial) if value is not None):
         return None
     return float_tree(model)
 
@@ -233,7 +297,6 @@ def _solve_few(
     initial: Tensor | None,
     restarts: int,
     settings: DLSSettings,
-    tolerance: float,
 ) -> IKResult:
     """``lm.solve_checked`` of checked ``targets`` ``(..., T, 3)`` (at most ``FLOAT_MAX_SAMPLES``, on the CPU, no
     ``torch.func`` transform), ``weights`` ``(..., T)`` (None: every tip's 1) and
@@ -241,10 +304,13 @@ def _solve_few(
     onto the far sphere) is not applied, nor are the restarts' tests run where every unit is solved: the one target
     of a tracking call pays for little more than its iteration."""
     constants = _constants(model, structure, targets.dtype)
+    tolerance = default_tolerance(targets.dtype, constants.extent) if settings.tolerance is None else settings.tolerance
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
-    given = _floats(targets).reshape(count, tips, 3)
-    every_finite = bool(np.isfinite(given).all())
+    given = _floats(targets)
+    given = given if given.ndim == 3 else given.reshape(count, tips, 3)
+    within = _within_reach(given, constants)  # every target finite and short of its reach: a tracking call's one test
+    every_finite = within or bool(np.isfinite(given).all())
     finite = _constant((count, tips), True) if every_finite else np.isfinite(given).all(-1)  # (N, T)
     # each row of the scaled weights contiguous, however the weights came: the core's dot products round by the stride
     if weights is None:  # each unit's largest weight is 1: the scaled weights are the weights
@@ -260,50 +326,67 @@ def _solve_few(
     if initial is None:
         start = np.broadcast_to(constants.middle, (count, dof))
     else:
-        start = _floats(initial).reshape(count, dof)
-        warm = bool(np.isfinite(start).all())
+        start = _floats(initial)
+        start = start if start.ndim == 2 else start.reshape(count, dof)
+        warm = all(map(math.isfinite, start.ravel().tolist()))
         if not warm:
             start = np.where(np.isfinite(start).all(-1, keepdims=True), start, constants.middle)
-    theta = np.minimum(np.maximum(start, constants.lower), constants.upper)
+    # the joints: the core's answer for each valid target (from its start, which the core projects), 0 projected onto
+    # the limits for the others
+    theta = np.empty((count, dof)) if every_valid else np.where(valid[:, None], 0.0, constants.zero)
     goal = given
-    if not every_valid:
-        theta = np.where(valid[:, None], theta, constants.zero)
-    if not every_finite:
-        goal = np.where(finite[..., None], given, 0.0)
-    # the reach proof (lm._beyond_reach)
-    offset = goal - constants.centers
-    reach_distance = _distance(offset)
-    beyond = finite & counted & (reach_distance > constants.reach_limit)  # (N, T)
     far = _constant((count, tips), False)
+    moved = False  # some goal moved onto the far sphere
     proven = _constant((count, structure.units), False)  # (N, C)
     newton_rows = _constant((count,), False)  # the targets with a unit proven out of reach (N,)
-    if beyond.any():
-        far = beyond & (reach_distance > constants.far)
-        proven = _by_unit(beyond * 1.0, constants.tip_members) > 0
-        newton_rows = cast(np.ndarray, proven.any(-1))
-        if far.any():
-            shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
-            goal = constants.centers + offset * shrink[..., None]
-    chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
-    core = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm)
-    newton = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm, newton=True)
+    if not within:  # the reach proof (lm._beyond_reach)
+        if not every_finite:
+            goal = np.where(finite[..., None], given, 0.0)
+        offset = goal - constants.centers  # (N, T, 3)
+        reach_distance = _distance(offset)
+        beyond = finite & counted & (reach_distance > constants.reach_limit)  # (N, T)
+        if beyond.any():
+            far = beyond & (reach_distance > constants.far)
+            proven = _by_unit(beyond * 1.0, constants.tip_members) > 0
+            newton_rows = cast(np.ndarray, proven.any(-1))
+            moved = bool(far.any())
+            if moved:
+                shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
+                goal = constants.centers + offset * shrink[..., None]
+    core = _core_settings(settings, targets.dtype, structure.several_tips, warm, False)
+    newton = core if within else _core_settings(settings, targets.dtype, structure.several_tips, warm, True)
     iterations = np.zeros(count, dtype=np.int32)
-    distance = np.full((count, tips), math.inf)
-    rows = valid.nonzero()[0]
-    converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
+    distances = [[math.inf] * tips] * count  # each target's tips' distances from their goals (an invalid one's inf)
+    solving = range(count) if every_valid else valid.nonzero()[0].tolist()
+    unit_converged: dict[int, list[bool]] = {}  # each valid target's units with joints: converged (minimum or met)
     rounding = None if targets.dtype == torch.float64 else np.float32  # the joints returned in float32: measured there
-    for row in rows.tolist():
+    for row in solving:
+        # a target whose every finger is proven out of reach meets no tolerance: without one, its iteration ends when
+        # a step changes the cost by rounding (with one, a tip that moves closer by more than rounding goes on)
         term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
+        if newton_rows[row] and bool(proven[row, : constants.joint_units].all()):
+            term.tolerance = None
         steps = newton if newton_rows[row] else core  # as lm._first_run
         solution = solve_floats(
-            tree, [term], theta[row], constants.lower, constants.upper, constants.held, steps, constants.units
+            tree, [term], start[row], constants.lower, constants.upper, constants.held, steps, constants.units
         )
         theta[row], iterations[row], reached = solution.theta, solution.iterations, solution.tips
         if rounding is not None:
             theta[row] = theta[row].astype(rounding)
             reached = tree.tips(theta[row])
-        distance[row] = np.sqrt(np.square(reached - goal[row]).sum(-1))
-        converged[row, : constants.joint_units] = solution.converged
+        distances[row] = _distances(reached, goal[row])
+        unit_converged[row] = solution.converged
+    distance = np.array(distances) if count else np.zeros((0, tips))  # (N, T)
+    if every_valid and not moved:  # the tips' distances are their errors
+        tip_error = distance if every_finite else np.where(finite, distance, math.inf)
+        error = _counted(tip_error, counted, weights).max(-1, initial=0.0)
+        if max(error.tolist(), default=0.0) <= tolerance:  # every target SOLVED (its units too): none restarts
+            status = np.array([_SOLVED] * count, dtype=np.int8)
+            return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
+    converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
+    for row, units in unit_converged.items():
+        converged[row, : constants.joint_units] = units
+    rows = np.fromiter(unit_converged, dtype=np.int64, count=len(unit_converged))  # the valid targets
     unit_error = _by_unit(_counted(distance, counted, weights), constants.tip_members)  # (N, C)
     short = unit_error > tolerance
     stalled = converged & short & valid[:, None]
@@ -401,23 +484,24 @@ def _result(
     batch, dtype = targets.shape[:-2], targets.dtype
 
     def tensor(values: np.ndarray, shape: tuple[int, ...]) -> Tensor:
-        converted = torch.from_numpy(values.reshape(shape))
+        converted = torch.from_numpy(values if values.shape == shape else values.reshape(shape))
         return converted if dtype == torch.float64 else converted.to(dtype)
 
     solved = tensor(theta, (*batch, theta.shape[-1]))
-    codes = torch.from_numpy(status.reshape(batch))
+    codes = torch.from_numpy(status if status.shape == batch else status.reshape(batch))
     grad = torch.is_grad_enabled() and targets.requires_grad
     if grad or (constants.parameters and needs_gradient(model, targets)):
         weights = _check_weights(None, targets) if weights is None else weights
         solved = attach_least_squares_gradient(model, solved, targets, weights, codes)
         joints = model.joints(solved)
-    else:  # as model.joints
-        joints = torch.addcmul(constants.bias, constants.scale, solved.index_select(-1, constants.column))
+    else:  # as model.joints, the joints' columns picked on NumPy (one conversion instead of a torch index)
+        columns = constants.columns
+        joints = torch.addcmul(constants.bias, constants.scale, tensor(theta[:, columns], (*batch, len(columns))))
     return IKResult(
         theta=solved,
         joints=joints,
         error=tensor(error, batch),
-        iterations=torch.from_numpy(iterations.reshape(batch)),
+        iterations=torch.from_numpy(iterations if iterations.shape == batch else iterations.reshape(batch)),
         status=codes,
         tip_error=tensor(tip_error, (*batch, tip_error.shape[-1])),
     )
