@@ -225,9 +225,10 @@ def test_curvature_completes_the_hessian(hand, name):
         rows.append(torch.autograd.functional.hessian(cost, theta[sample]))
     reference = torch.stack(rows)
     geometry = tree_curvature(tree, theta)
-    links, jacobian, columns, axes = geometry.kinematics(tree, theta)
+    tips, entries, columns, axes = geometry.kinematics(tree, theta)
+    links, jacobian = tips.permute(2, 0, 1), geometry.dense(entries, tips.shape[0])
     normal, force = _measure(terms, links, jacobian, theta, forces=True)[2:4]
-    curvature = geometry.curvature(columns, axes, force)
+    curvature = geometry.curvature(columns, axes, force.permute(1, 2, 0)).permute(2, 0, 1)
     assert float((reference - normal).abs().max()) > 1e-3 * float(reference.abs().max())  # the term matters
     torch.testing.assert_close(normal + curvature, reference, rtol=1e-9, atol=1e-12)
     floats = float_tree(tree)

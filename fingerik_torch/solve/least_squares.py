@@ -377,9 +377,11 @@ def exact_derivatives(
     Gauss-Newton matrix H plus the kinematics' curvature S (``geometry``), less the rest of a robust term's
     Hessian: a group past its Huber threshold (d_g > delta) has the Hessian W_g (I - u_g u_g^T) in its residual
     (u_g = r_g / d_g), not the W_g I of its Gauss-Newton model, so H + S - sum W_g (J_g^T u_g)(J_g^T u_g)^T."""
-    links, jacobian, columns, axes = geometry.kinematics(model, theta)
+    tips, entries, columns, axes = geometry.kinematics(model, theta)
+    links, jacobian = tips.permute(2, 0, 1), geometry.dense(entries, tips.shape[0])
     cost, gradient, normal, force, _, _ = _measure(terms, links, jacobian, theta, True)
-    hessian = cast(Tensor, normal) + geometry.curvature(columns, axes, cast(Tensor, force))
+    curvature = geometry.curvature(columns, axes, cast(Tensor, force).permute(1, 2, 0))
+    hessian = cast(Tensor, normal) + curvature.permute(2, 0, 1)
     for term in terms:
         if not isinstance(term, LinkResidual) or term.huber is None:
             continue
@@ -422,7 +424,10 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: b
         shared = False
     if geometry is not None:
         tree = cast("KinematicTree", problem.model)  # a geometry is a KinematicTree's (``tree_curvature``)
-        links, jacobian, columns, axes = geometry.kinematics(tree, theta)
+        tips, jacobian, columns, axes = geometry.kinematics(tree, theta)  # samples last
+        links = tips.permute(2, 0, 1)
+        if problem.block_rows is None:
+            jacobian = geometry.dense(jacobian, tips.shape[0])
     elif problem.differences:
         assert problem.tip_unit is not None
         links, jacobian = _differences(problem.model, theta, units, problem.tip_unit)
@@ -436,7 +441,7 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: b
         links = links.expand(count, *links.shape[1:])
         jacobian = jacobian.expand(-1, count) if problem.entries else jacobian.expand(count, *jacobian.shape[1:])
         theta = theta.expand(count, -1)
-    if problem.block_rows is not None:
+    if problem.block_rows is not None and geometry is None:
         if not problem.entries:
             jacobian = jacobian.reshape(theta.shape[0], -1).T  # (L 3 D, N)
         if problem.zero_row:
@@ -453,7 +458,9 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: b
         problem.judged,
     )
     blocks = _blocks(normal, units) if isinstance(normal, Tensor) else normal
-    curvature = None if geometry is None else _blocks(geometry.curvature(columns, axes, cast(Tensor, force)), units)
+    curvature = None
+    if geometry is not None:
+        curvature = geometry.blocks(geometry.curvature(columns, axes, cast(Tensor, force).permute(1, 2, 0)), units)
     return _Evaluation(cost, gradient, blocks, curvature, met, squares)
 
 
@@ -725,6 +732,8 @@ def solve_least_squares(
         if split.count > 1:
             assert tip_unit is not None
             lookup = cast(JacobianEntries, model).jacobian_entries.tolist() if entries else None
+            if geometry is not None:  # its Jacobian: the entries that are not structurally zero, a zero row last
+                lookup = list(geometry.entry_places)
             block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup)
         judged_mask = _judged(terms, groups, split.count, theta.device)
         problem = _Problem(

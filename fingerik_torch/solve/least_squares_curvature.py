@@ -10,7 +10,7 @@ zero for a prismatic i), so
     f_l . d^2 p_l / dq_i dq_j = a_i . (c_lj x f_l),    c_lj = dp_l / dq_j,
 
 summed over the links, and q = A theta + b folds the couplings in: A^T S A. ``TreeCurvature`` reads
-the axes, joint origins and link positions from one ``KinematicTree.frames`` pass; the NumPy path
+the axes, joint origins and tip positions from one ``KinematicTree.joint_frames`` pass, samples last; the NumPy path
 (``least_squares_floats.FloatTree.curvature``) applies the same formula to one sample.
 """
 
@@ -24,6 +24,7 @@ from torch import Tensor
 
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
+from .least_squares_problem import Units
 
 __all__ = ["TreeCurvature", "tree_curvature"]
 
@@ -34,34 +35,41 @@ _cache: weakref.WeakKeyDictionary[KinematicTree, dict[tuple[torch.dtype, torch.d
 
 @dataclass(frozen=True)
 class TreeCurvature:
-    """A ``KinematicTree``'s structure for its tips' Jacobian and curvature from its link poses, on the P
-    (tip, joint) pairs where the joint moves the tip and the Q (joint, joint) pairs on one path, and the
-    nonzero entries of A (the other entries are structural zeros: a finger's joints move only its tips).
+    """A ``KinematicTree``'s structure for its tips' Jacobian and curvature from its joint frames
+    (``KinematicTree.joint_frames``, samples last), on the P (tip, joint) pairs where the joint moves the tip and
+    the Q (joint, joint) pairs on one path, and the nonzero entries of A (the other entries are structural zeros:
+    a finger's joints move only its tips). Joints are numbered as the tree's joint frames (``file_order``).
 
     Attributes:
-        tips: ``(T,)`` each tip's index in ``link_names``.
-        children: ``(n,)`` each moving joint's child link in ``link_names`` (order ``full_joint_names``).
-        axis: ``(n, 3)`` each joint's axis in its child frame.
-        revolute: ``(n, 1)`` 1 for a revolute joint, 0 for a prismatic one.
+        tip_frame: ``(T,)`` the joint frame each tip hangs from (n: the root); tip_offset: ``(T, 3, 1)`` its
+            position there.
+        axis: ``(n, 3, 1)`` each joint's axis in its frame.
+        revolute: ``(n, 1, 1)`` 1 for a revolute joint, 0 for a prismatic one.
         pair_tip, pair_joint: ``(P,)`` the tip t and the moving joint j of each pair where j moves t.
-        spread_pair, spread_weight: ``(R,)`` a pair (t, j) and A_jd for each nonzero A_jd.
-        spread_entry: ``(R, 3)`` the places t 3 D + c D + d of its coordinates c in the flat ``(T, 3, D)``
-            Jacobian.
+        entries: ``(E,)`` the Jacobian's entries that are not structurally zero, at their places t 3 D + c D + d in
+            the flat ``(T, 3, D)`` Jacobian, ascending (``entry_places``: the same as a tuple).
+        first_source, first_weight: ``(E,)`` a row 3 p + c of the pairs' columns ``(P 3, N)`` and A_jd, one term of
+            each entry (t, c, d): pair p = (t, j), A_jd nonzero.
+        more_entry, more_source, more_weight: ``(R,)`` the other terms (a mimic joint on the same path as its leader).
         upper_row, upper_column: ``(Q,)`` revolute joint i and joint j, i equal to or above j.
         fold_pair, fold_weight: ``(M,)`` a pair (i, j), in either order, and A_id A_je for each nonzero one.
         fold_entry: ``(M,)`` its place d D + e in the flat ``(D, D)`` curvature.
         dof: D.
     """
 
-    tips: Tensor
-    children: Tensor
+    tip_frame: Tensor
+    tip_offset: Tensor
     axis: Tensor
     revolute: Tensor
     pair_tip: Tensor
     pair_joint: Tensor
-    spread_pair: Tensor
-    spread_weight: Tensor
-    spread_entry: Tensor
+    entries: Tensor
+    entry_places: tuple[int, ...]
+    first_source: Tensor
+    first_weight: Tensor
+    more_entry: Tensor
+    more_source: Tensor
+    more_weight: Tensor
     upper_row: Tensor
     upper_column: Tensor
     fold_pair: Tensor
@@ -73,8 +81,12 @@ class TreeCurvature:
     def of(cls, tree: KinematicTree, dtype: torch.dtype, device: torch.device) -> TreeCurvature:
         robot = tree.robot
         by_child = {joint.child: joint for joint in robot.joints}
-        position = {name: index for index, name in enumerate(tree.full_joint_names)}
-        joints = [robot.by_name[name] for name in tree.full_joint_names]
+        row = tree.file_order.tolist()  # full joint k -> its joint frame
+        frame_names = [""] * len(row)
+        for name, index in zip(tree.full_joint_names, row, strict=True):
+            frame_names[index] = name
+        position = {name: index for index, name in enumerate(frame_names)}
+        joints = [robot.by_name[name] for name in frame_names]
 
         def path(link: str) -> list[int]:  # the moving joints above ``link``
             moving = []
@@ -89,17 +101,24 @@ class TreeCurvature:
         with torch.no_grad():  # A through the public map q -> A q + b
             basis = torch.cat((torch.zeros(1, tree.dof), torch.eye(tree.dof))).to(tree.limits)
             full = tree.joints(basis).double()  # (1 + D, n)
-        matrix = (full[1:] - full[0]).T.tolist()  # (n, D)
+        by_full = (full[1:] - full[0]).T.tolist()  # (n, D), rows in full_joint_names order
+        matrix = [by_full[k] for k in sorted(range(len(row)), key=row.__getitem__)]  # rows by joint frame
         dof = tree.dof
-        nonzero = [[(d, value) for d, value in enumerate(row) if value != 0.0] for row in matrix]
+        nonzero = [[(d, value) for d, value in enumerate(line) if value != 0.0] for line in matrix]
         pairs = [(tip, joint) for tip, name in enumerate(tree.tip_names) for joint in path(name)]
-        spread = [(p, value, tip, d) for p, (tip, joint) in enumerate(pairs) for d, value in nonzero[joint]]
+        terms: dict[int, list[tuple[int, float]]] = {}  # entry place -> (column row, A_jd)
+        for p, (tip, joint) in enumerate(pairs):
+            for d, value in nonzero[joint]:
+                for c in range(3):
+                    terms.setdefault(tip * 3 * dof + c * dof + d, []).append((3 * p + c, value))
+        places = sorted(terms)
+        more = [(e, source, value) for e, place in enumerate(places) for source, value in terms[place][1:]]
         uppers = [(i, j) for j, joint in enumerate(joints) for i in path(joint.child) if revolute[i]]
         orders = [(q, i, j) for q, (i, j) in enumerate(uppers)] + [
             (q, j, i) for q, (i, j) in enumerate(uppers) if i != j
         ]
         fold = [(q, a * b, d * dof + e) for q, i, j in orders for d, a in nonzero[i] for e, b in nonzero[j]]
-        names = list(tree.link_names)
+        tips = torch.tensor([tree.link_names.index(name) for name in tree.tip_names], dtype=torch.long)
 
         def long(values: list[int]) -> Tensor:
             return torch.tensor(values, dtype=torch.long, device=device)
@@ -108,15 +127,19 @@ class TreeCurvature:
             return torch.tensor(values, dtype=dtype, device=device)
 
         return cls(
-            long([names.index(name) for name in tree.tip_names]),
-            long([names.index(joint.child) for joint in joints]),
-            torch.tensor([joint.axis for joint in joints], dtype=dtype, device=device).reshape(len(joints), 3),
-            real([float(kind) for kind in revolute])[:, None],
+            tree.link_frame[tips].to(device),
+            tree.link_offsets[tips].to(dtype=dtype, device=device),
+            torch.tensor([joint.axis for joint in joints], dtype=dtype, device=device).reshape(len(joints), 3, 1),
+            real([float(kind) for kind in revolute])[:, None, None],
             long([tip for tip, _ in pairs]),
             long([joint for _, joint in pairs]),
-            long([p for p, _, _, _ in spread]),
-            real([value for _, value, _, _ in spread]),
-            long([tip * 3 * dof + c * dof + d for _, _, tip, d in spread for c in range(3)]).reshape(-1, 3),
+            long(places),
+            tuple(places),
+            long([terms[place][0][0] for place in places]),
+            real([terms[place][0][1] for place in places]),
+            long([e for e, _, _ in more]),
+            long([source for _, source, _ in more]),
+            real([value for _, _, value in more]),
             long([i for i, _ in uppers]),
             long([j for _, j in uppers]),
             long([q for q, _, _ in fold]),
@@ -126,34 +149,49 @@ class TreeCurvature:
         )
 
     def kinematics(self, model: KinematicTree, theta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """At joints ``(N, D)``: the tips ``(N, T, 3)``, their Jacobian ``(N, T, 3, D)``, the derivatives
-        dp_t / dq_j of the pairs ``(N, P, 3)`` and the revolute axes in the root frame ``(N, n, 3)``."""
-        poses = model.frames(theta)  # (N, L, 4, 4)
-        position = poses[..., :3, 3]
-        rotation = poses[..., :3, :3].index_select(1, self.children)  # (N, n, 3, 3)
-        axis = self.axis
-        world = rotation[..., 0] * axis[:, :1] + rotation[..., 1] * axis[:, 1:2] + rotation[..., 2] * axis[:, 2:]
-        axes = world * self.revolute  # (N, n, 3); a prismatic joint's world axis is its column
-        tips = position.index_select(1, self.tips)  # (N, T, 3)
-        lever = tips.index_select(1, self.pair_tip) - position.index_select(1, self.children[self.pair_joint])
-        columns = torch.linalg.cross(axes.index_select(1, self.pair_joint), lever)
-        columns = columns + (world - axes).index_select(1, self.pair_joint)  # (N, P, 3)
-        count, dof = theta.shape
-        spread = columns.index_select(1, self.spread_pair) * self.spread_weight[:, None]  # (N, R, 3)
-        jacobian = columns.new_zeros(count, tips.shape[1] * 3 * dof)
-        jacobian.index_add_(1, self.spread_entry.view(-1), spread.view(count, -1))
-        return tips, jacobian.view(count, -1, 3, dof), columns, axes
+        """At joints ``(N, D)``, samples last: the tips ``(T, 3, N)``, the Jacobian's ``entries`` ``(E + 1, N)`` with
+        a zero row last (what ``_block_rows`` reads for a structural zero), the derivatives dp_t / dq_j of the
+        pairs ``(P, 3, N)`` and the joints' axes in the root frame ``(n, 3, N)`` (0 for a prismatic joint)."""
+        rotations, positions = model.joint_frames(theta)  # (n + 1, 3, 3, N), (n + 1, 3, N)
+        frame, offset = self.tip_frame, self.tip_offset
+        tips = (rotations.index_select(0, frame) * offset[:, None]).sum(2) + positions.index_select(0, frame)
+        joints = self.axis.shape[0]
+        world = (rotations[:joints] * self.axis[:, None]).sum(2)  # (n, 3, N)
+        axes = world * self.revolute
+        lever = tips.index_select(0, self.pair_tip) - positions.index_select(0, self.pair_joint)
+        columns = torch.linalg.cross(axes.index_select(0, self.pair_joint), lever, dim=1)
+        columns = columns + (world - axes).index_select(0, self.pair_joint)  # a prismatic joint: its axis
+        rows = columns.view(-1, theta.shape[0])  # (P 3, N)
+        jacobian = rows.new_empty(self.entries.shape[0] + 1, theta.shape[0])
+        jacobian[-1] = 0.0
+        torch.mul(rows.index_select(0, self.first_source), self.first_weight[:, None], out=jacobian[:-1])
+        if self.more_entry.numel():
+            jacobian.index_add_(0, self.more_entry, rows.index_select(0, self.more_source) * self.more_weight[:, None])
+        return tips, jacobian, columns, axes
+
+    def dense(self, jacobian: Tensor, tips: int) -> Tensor:
+        """``(N, T, 3, D)`` the Jacobian from ``kinematics``' ``(E + 1, N)`` entries (a view of samples-last storage)."""
+        count = jacobian.shape[1]
+        flat = jacobian.new_zeros(tips * 3 * self.dof, count).index_copy_(0, self.entries, jacobian[:-1])
+        return flat.T.view(count, tips, 3, self.dof)
 
     def curvature(self, columns: Tensor, axes: Tensor, force: Tensor) -> Tensor:
-        """``(N, D, D)`` sum_t force_t . d^2 p_t / dtheta^2 from ``kinematics``' ``columns`` and ``axes`` and the
-        tip forces ``(N, T, 3)`` (module docstring)."""
-        count = axes.shape[0]
-        pair_moment = torch.linalg.cross(columns, force.index_select(1, self.pair_tip))  # c_tj x f_t (N, P, 3)
-        moment = axes.new_zeros(axes.shape).index_add_(1, self.pair_joint, pair_moment)  # (N, n, 3)
-        upper = (axes.index_select(1, self.upper_row) * moment.index_select(1, self.upper_column)).sum(-1)  # (N, Q)
+        """``(D, D, N)`` sum_t force_t . d^2 p_t / dtheta^2 from ``kinematics``' ``columns`` and ``axes`` and the
+        tip forces ``(T, 3, N)`` (module docstring), samples last."""
+        count = axes.shape[-1]
+        pair_moment = torch.linalg.cross(columns, force.index_select(0, self.pair_tip), dim=1)  # c_tj x f_t (P, 3, N)
+        moment = axes.new_zeros(axes.shape).index_add_(0, self.pair_joint, pair_moment)  # (n, 3, N)
+        upper = (axes.index_select(0, self.upper_row) * moment.index_select(0, self.upper_column)).sum(1)  # (Q, N)
         dof = self.dof
-        folded = upper.index_select(1, self.fold_pair) * self.fold_weight  # (N, M)
-        return upper.new_zeros(count, dof * dof).index_add_(1, self.fold_entry, folded).view(count, dof, dof)
+        folded = upper.index_select(0, self.fold_pair) * self.fold_weight[:, None]  # (M, N)
+        return upper.new_zeros(dof * dof, count).index_add_(0, self.fold_entry, folded).view(dof, dof, count)
+
+
+    def blocks(self, curvature: Tensor, units: Units) -> list[Tensor]:
+        """The units' blocks ``(b, b, k, N)`` of ``curvature`` ``(D, D, N)`` (block diagonal; one unit: a view)."""
+        if units.count == 1:
+            return [curvature[:, :, None]]
+        return [curvature[joints[:, None, :], joints[None, :, :]] for joints in units.blocks]
 
 
 def tree_curvature(model: KinematicModel, theta: Tensor) -> TreeCurvature | None:

@@ -294,6 +294,15 @@ class KinematicTree(nn.Module):
         """Poses ``(..., L, 4, 4)`` of all links in the root link's frame, in the order of ``link_names``."""
         return self._per_block(self._frames, self.check_q(q), (len(self.link_names), 4, 4), _FRAME_BLOCK)
 
+    def joint_frames(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """World rotations ``(n + 1, 3, 3, N)`` and positions ``(n + 1, 3, N)`` of the joint frames at q ``(N, D)``,
+        samples last, the moving joints in ``file_order``'s rows (each depth after the one above) and the root
+        last: one ``kernel.frames_by_depth`` pass, without the links' poses."""
+        sin, versine, slide, _ = self._angles(self.check_q(q))
+        dtype = sin.dtype
+        levels = [(level.start, level.end, level.parent, self._cast(level.columns, dtype)) for level in self._depths()]
+        return kernel.frames_by_depth(sin, versine, slide, levels)
+
     def joints(self, q: Tensor) -> Tensor:
         """The moving joints ``(..., n)`` = A q + b, in the order of ``full_joint_names``."""
         q = self.check_q(q)
@@ -351,10 +360,8 @@ class KinematicTree(nn.Module):
         return jacobian.T.reshape(flat.shape[0], len(self.tip_names), 3, self.dof)
 
     def _frames(self, flat: Tensor) -> Tensor:
-        sin, versine, slide, _ = self._angles(flat)
         dtype = flat.dtype
-        levels = [(level.start, level.end, level.parent, level.columns.to(dtype)) for level in self._depths()]
-        rotations, positions = kernel.frames_by_depth(sin, versine, slide, levels)
+        rotations, positions = self.joint_frames(flat)
         rotation = torch.einsum("limn,lmj->lijn", rotations[self.link_frame], self.link_rotations.to(dtype))
         position = kernel.points(rotations, positions, self.link_frame, self.link_offsets.to(dtype))  # (L, 3, N)
         bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=flat.device)[None, None, :, None]
