@@ -24,15 +24,16 @@ __all__ = ["BlockTridiagonal"]
 
 @dataclass(frozen=True)
 class BlockTridiagonal:
-    """The factorization of K (module docstring) of S sequences of F frames of D joints.
+    """The factorization of K (module docstring) of S sequences of F frames of D joints, frames first (each
+    frame's blocks of all sequences contiguous: the recurrence's steps read them whole).
 
     Attributes:
-        inverses: ``(S, F, D, D)`` C_f^-1, the inverses of the pivot blocks (from their Cholesky factors).
-        coupling: ``(S, F - 1, D)`` b_f, the diagonals of the off-diagonal blocks.
+        inverses: F ``(S, D, D)``, C_f^-1, the inverses of the pivot blocks (from their Cholesky factors).
+        coupling: ``(F - 1, S, D)`` b_f, the diagonals of the off-diagonal blocks.
         definite: ``(S,)`` bool, whether each sequence's K is positive definite.
     """
 
-    inverses: Tensor
+    inverses: tuple[Tensor, ...]
     coupling: Tensor
     definite: Tensor
 
@@ -41,36 +42,38 @@ class BlockTridiagonal:
         """Factor K from its diagonal blocks ``(S, F, D, D)`` (symmetric) and ``coupling`` ``(S, F - 1, D)``."""
         count, frames, dof = diagonal.shape[:3]
         identity = torch.eye(dof, dtype=diagonal.dtype, device=diagonal.device)
-        definite = torch.ones(count, dtype=torch.bool, device=diagonal.device)
+        side = coupling.transpose(0, 1).contiguous()  # (F - 1, S, D)
+        outer = side[..., :, None] * side[..., None, :]  # B X B = X_ij b_i b_j for B = diag(b)
         inverses: list[Tensor] = []
+        failed: list[Tensor] = []
         pivot = diagonal[:, 0]
         for frame in range(frames):
-            if frame:  # C_f = A_f - B C_{f-1}^-1 B, B = diag(b): (C^-1)_ij b_i b_j
-                side = coupling[:, frame - 1]
-                pivot = diagonal[:, frame] - inverses[-1] * side[:, :, None] * side[:, None, :]
+            if frame:  # C_f = A_f - B C_{f-1}^-1 B
+                pivot = torch.addcmul(diagonal[:, frame], inverses[-1], outer[frame - 1], value=-1.0)
             factor, info = torch.linalg.cholesky_ex(pivot)
-            definite &= info == 0
-            inverses.append(torch.cholesky_inverse(torch.where((info == 0)[:, None, None], factor, identity)))
-        return cls(torch.stack(inverses, 1), coupling, definite)
+            failed.append(info)
+            if bool(info.any()):  # a pivot that is not definite: the identity goes on in its place
+                factor = torch.where((info == 0)[:, None, None], factor, identity)
+            inverses.append(torch.cholesky_inverse(factor))
+        definite = (
+            (torch.stack(failed) == 0).all(0) if failed else torch.ones(count, dtype=torch.bool, device=side.device)
+        )
+        return cls(tuple(inverses), side, definite)
 
     def solve(self, rhs: Tensor) -> Tensor:
         """``(S, F, D)`` K^-1 ``rhs`` ``(S, F, D)``; 0 for a sequence whose K is not positive definite."""
         frames = rhs.shape[1]
-        inverses = self.inverses.unbind(1)
-
-        def apply(frame: int, value: Tensor) -> Tensor:  # C_f^-1 value
-            return (inverses[frame] * value[:, None, :]).sum(-1)
-
-        forward: list[Tensor] = []  # y_f = rhs_f - B_{f-1} C_{f-1}^-1 y_{f-1}
+        inverses, coupling = self.inverses, self.coupling
+        forward: list[Tensor] = []  # y_f = rhs_f - B_{f-1} C_{f-1}^-1 y_{f-1}, and z_f = C_f^-1 y_f
+        inverse_forward: list[Tensor] = []
         for frame in range(frames):
             value = rhs[:, frame]
             if frame:
-                value = value - self.coupling[:, frame - 1] * apply(frame - 1, forward[-1])
+                value = torch.addcmul(value, coupling[frame - 1], inverse_forward[-1], value=-1.0)
             forward.append(value)
-        solution: list[Tensor] = [rhs[:, 0]] * frames  # x_f = C_f^-1 (y_f - B_f x_{f+1})
-        for frame in reversed(range(frames)):
-            value = forward[frame]
-            if frame < frames - 1:
-                value = value - self.coupling[:, frame] * solution[frame + 1]
-            solution[frame] = apply(frame, value)
-        return torch.where(self.definite[:, None, None], torch.stack(solution, 1), 0.0)
+            inverse_forward.append(torch.bmm(inverses[frame], value[..., None])[..., 0])
+        solution = inverse_forward[-1:]  # x_f = C_f^-1 (y_f - B_f x_{f+1}), from the last frame
+        for frame in reversed(range(frames - 1)):
+            value = torch.addcmul(forward[frame], coupling[frame], solution[-1], value=-1.0)
+            solution.append(torch.bmm(inverses[frame], value[..., None])[..., 0])
+        return torch.where(self.definite[:, None, None], torch.stack(solution[::-1], 1), 0.0)

@@ -554,10 +554,10 @@ class Retargeter(nn.Module):
                 trying = ~accept & ~small & (mu <= settings.damping_max)
                 if not bool(trying.any()):
                     break
-                system = self._sequence_system(hessian, free, mu)
-                moved = torch.minimum(torch.maximum(current + system.solve(-gradient * free), lower), upper)
-                moved_energy = self._sequence_cost(chosen, moved, start[going]).sum(-1)
-                better = trying & system.definite & (moved_energy < before)
+                pick = None if bool(trying.all()) else trying.nonzero()[:, 0]  # the others: a step, or none
+                moved, moved_energy, better = self._damped_step(
+                    hessian, gradient, free, mu, current, start[going], chosen, before, pick
+                )
                 candidate = torch.where(better[:, None, None], moved, candidate)
                 new_energy = torch.where(better, moved_energy, new_energy)
                 accept |= better
@@ -582,6 +582,39 @@ class Retargeter(nn.Module):
             solution.unit,
             converged[:, None, None].expand(count, frames, solution.unit_converged.shape[-1]).flatten(0, 1),
         )
+
+    def _damped_step(
+        self,
+        hessian: Tensor,
+        gradient: Tensor,
+        free: Tensor,
+        damping: Tensor,
+        theta: Tensor,
+        start: Tensor,
+        terms: list[Term],
+        energy: Tensor,
+        pick: Tensor | None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """A damped Newton step of the sequences ``pick`` (None: all) at ``theta`` ``(S, F, D)``, from their frames'
+        Hessians ``(S, F, D, D)``, their gradient and ``free`` joints ``(S, F, D)`` and ``damping`` ``(S,)``,
+        projected onto the limits: the moved joints, their sequence costs ``(S,)`` and whether each is a definite
+        step below ``energy`` ``(S,)`` (the sequences not picked: ``theta``, ``energy`` and False)."""
+        if pick is not None:
+            frames = theta.shape[1]
+            rows = (pick[:, None] * frames + torch.arange(frames, device=pick.device)).flatten()
+            terms = [cast(SelectableTerm, term).select(rows) for term in terms]
+            picked = (value[pick] for value in (hessian, gradient, free, damping, start))
+            hessian, gradient, free, damping, start = picked
+        at, before = (theta, energy) if pick is None else (theta[pick], energy[pick])
+        limits = self.limits.to(theta.dtype)
+        system = self._sequence_system(hessian, free, damping)
+        moved = torch.minimum(torch.maximum(at + system.solve(-gradient * free), limits[:, 0]), limits[:, 1])
+        moved_energy = self._sequence_cost(terms, moved, start).sum(-1)
+        better = system.definite & (moved_energy < before)
+        if pick is None:
+            return moved, moved_energy, better
+        none = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
+        return theta.index_put((pick,), moved), energy.index_put((pick,), moved_energy), none.index_put((pick,), better)
 
     def _sequence_cost(self, terms: list[Term], theta: Tensor, start: Tensor) -> Tensor:
         """``(S, F)`` each frame's cost at ``theta`` ``(S, F, D)`` plus regularization * |q_f - q_{f-1}|^2

@@ -170,10 +170,11 @@ class TreeCurvature:
         return tips, jacobian, columns, axes
 
     def dense(self, jacobian: Tensor, tips: int) -> Tensor:
-        """``(N, T, 3, D)`` the Jacobian from ``kinematics``' ``(E + 1, N)`` entries (a view of samples-last storage)."""
+        """``(N, T, 3, D)`` the Jacobian from ``kinematics``' ``(E + 1, N)`` entries, samples first (what the dense
+        Gauss-Newton products read)."""
         count = jacobian.shape[1]
-        flat = jacobian.new_zeros(tips * 3 * self.dof, count).index_copy_(0, self.entries, jacobian[:-1])
-        return flat.T.view(count, tips, 3, self.dof)
+        flat = jacobian.new_zeros(count, tips * 3 * self.dof).index_copy_(1, self.entries, jacobian[:-1].T)
+        return flat.view(count, tips, 3, self.dof)
 
     def curvature(self, columns: Tensor, axes: Tensor, force: Tensor) -> Tensor:
         """``(D, D, N)`` sum_t force_t . d^2 p_t / dtheta^2 from ``kinematics``' ``columns`` and ``axes`` and the
@@ -185,7 +186,6 @@ class TreeCurvature:
         dof = self.dof
         folded = upper.index_select(0, self.fold_pair) * self.fold_weight[:, None]  # (M, N)
         return upper.new_zeros(dof * dof, count).index_add_(0, self.fold_entry, folded).view(dof, dof, count)
-
 
     def blocks(self, curvature: Tensor, units: Units) -> list[Tensor]:
         """The units' blocks ``(b, b, k, N)`` of ``curvature`` ``(D, D, N)`` (block diagonal; one unit: a view)."""
