@@ -65,7 +65,7 @@ from ..solve.least_squares import (
     problem_cost,
     solve_least_squares,
 )
-from ..solve.least_squares_curvature import tree_curvature
+from ..solve.least_squares_curvature import TreeCurvature, tree_curvature
 from ..status import Status
 from ..tree.tree import KinematicTree
 from . import banded
@@ -96,6 +96,9 @@ SMOOTHING_TOLERANCE = 1e-5
 """Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
 solver's own, stricter ``cost_tolerance``, and its other tests); the frames' costs are then near their
 minimum to about this fraction too."""
+DERIVATIVE_BLOCK = 2048
+"""Frames per block of ``exact_derivatives`` on the CPU: its intermediates (each frame's dense Jacobian and
+Gauss-Newton rows) then stay in the cache (2.9x faster than one pass over 15,360 frames, hand16_vector)."""
 TRANSFORMS_REFUSED = (
     "torch.func transforms (jacrev, jacfwd, jvp, grad, vmap) of retargeted joints are not supported: forward-mode "
     "derivatives are refused, and the implicit gradient is taken in reverse mode with torch.autograd (backward, "
@@ -357,7 +360,7 @@ class Retargeter(nn.Module):
         known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
         geometry = tree_curvature(self.model, theta) if known else None
         if geometry is not None:
-            _, gradient, hessian = exact_derivatives(geometry, self.model, terms, theta.detach())
+            gradient, hessian = self._exact_derivatives(geometry, terms, theta.detach())
             if not graph:
                 return gradient, hessian
         theta = theta.detach().requires_grad_(True)
@@ -372,6 +375,20 @@ class Retargeter(nn.Module):
             ]
         hessian = torch.stack([torch.zeros_like(theta) if row is None else row for row in rows], 1).detach()
         return gradient if graph else gradient.detach(), hessian
+
+    def _exact_derivatives(self, geometry: TreeCurvature, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
+        """``exact_derivatives``' gradient ``(N, D)`` and Hessian ``(N, D, D)`` at ``theta`` ``(N, D)``, on the CPU in
+        blocks of ``DERIVATIVE_BLOCK`` frames."""
+        count = theta.shape[0]
+        if theta.device.type != "cpu" or count <= DERIVATIVE_BLOCK:
+            return exact_derivatives(geometry, self.model, terms, theta)[1:]
+        parts = []
+        for begin in range(0, count, DERIVATIVE_BLOCK):
+            rows = torch.arange(begin, min(count, begin + DERIVATIVE_BLOCK), device=theta.device)
+            block = [cast(SelectableTerm, term).select(rows) for term in terms]
+            parts.append(exact_derivatives(geometry, self.model, block, theta[rows])[1:])
+        gradients, hessians = zip(*parts, strict=True)
+        return torch.cat(gradients), torch.cat(hessians)
 
     def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
         """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
