@@ -360,7 +360,7 @@ class Retargeter(nn.Module):
         known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
         geometry = tree_curvature(self.model, theta) if known else None
         if geometry is not None:
-            gradient, hessian = self._exact_derivatives(geometry, terms, theta.detach())
+            gradient, hessian = self._exact_derivatives(geometry, terms, theta)
             if not graph:
                 return gradient, hessian
         theta = theta.detach().requires_grad_(True)
@@ -378,15 +378,16 @@ class Retargeter(nn.Module):
 
     def _exact_derivatives(self, geometry: TreeCurvature, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
         """``exact_derivatives``' gradient ``(N, D)`` and Hessian ``(N, D, D)`` at ``theta`` ``(N, D)``, on the CPU in
-        blocks of ``DERIVATIVE_BLOCK`` frames."""
+        blocks of ``DERIVATIVE_BLOCK`` frames; without a graph."""
         count = theta.shape[0]
-        if theta.device.type != "cpu" or count <= DERIVATIVE_BLOCK:
-            return exact_derivatives(geometry, self.model, terms, theta)[1:]
-        parts = []
-        for begin in range(0, count, DERIVATIVE_BLOCK):
-            rows = torch.arange(begin, min(count, begin + DERIVATIVE_BLOCK), device=theta.device)
-            block = [cast(SelectableTerm, term).select(rows) for term in terms]
-            parts.append(exact_derivatives(geometry, self.model, block, theta[rows])[1:])
+        with torch.no_grad():
+            if theta.device.type != "cpu" or count <= DERIVATIVE_BLOCK:
+                return exact_derivatives(geometry, self.model, terms, theta)[1:]
+            parts = []
+            for begin in range(0, count, DERIVATIVE_BLOCK):
+                rows = torch.arange(begin, min(count, begin + DERIVATIVE_BLOCK), device=theta.device)
+                block = [cast(SelectableTerm, term).select(rows) for term in terms]
+                parts.append(exact_derivatives(geometry, self.model, block, theta[rows])[1:])
         gradients, hessians = zip(*parts, strict=True)
         return torch.cat(gradients), torch.cat(hessians)
 
