@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from fingerik_torch.retarget import retargeter as retargeter_module
-from fingerik_torch.retarget.banded import BlockTridiagonal
-from fingerik_torch.solve.least_squares import problem_cost
+from fingerik_torch.retarget.banded import BlockTridiagonal, UnitTridiagonal
+from fingerik_torch.solve.least_squares import Units, problem_cost
 from fingerik_torch.status import Status
 
 from conftest import COUPLED_TIPS, HUMAN_TIPS, tip_motion, tip_vectors
@@ -37,6 +37,31 @@ def test_block_tridiagonal_solve_equals_the_dense_solve():
     broken = BlockTridiagonal.factor(indefinite, coupling)
     assert broken.definite.tolist() == [True, False, True]
     assert bool((broken.solve(rhs)[1] == 0).all())
+
+
+def test_unit_tridiagonal_solve_equals_the_whole_solve():
+    """Units that K does not couple (joints 0 and 3, 1 and 4, 2 alone: blocks of sizes 2 and 1) solved unit by unit
+    equal the whole band's solve; a unit that is not definite makes its whole sequence so."""
+    generator = torch.Generator().manual_seed(5)
+    count, frames, dof = 3, 6, 5
+    units = Units.of([0, 1, 2, 0, 1], torch.device("cpu"))
+    same = torch.tensor([0, 1, 2, 0, 1])
+    blocks = torch.randn(count, frames, dof, dof, generator=generator, dtype=torch.float64)
+    mask = (same[:, None] == same[None, :]).to(torch.float64)
+    diagonal = (blocks @ blocks.mT + 3.0 * torch.eye(dof, dtype=torch.float64)) * mask  # zero between units
+    coupling = -torch.rand(count, frames - 1, dof, generator=generator, dtype=torch.float64)
+    rhs = torch.randn(count, frames, dof, generator=generator, dtype=torch.float64)
+    whole = BlockTridiagonal.factor(diagonal, coupling)
+    split = UnitTridiagonal.factor(diagonal, coupling, units.blocks)
+    torch.testing.assert_close(split.solve(rhs), whole.solve(rhs), atol=1e-13, rtol=1e-12)
+    assert bool(split.definite.all())
+    indefinite = diagonal.clone()
+    indefinite[2, 4, 2, 2] = -5.0  # joint 2 (a unit of its own) of sequence 2
+    broken = UnitTridiagonal.factor(indefinite, coupling, units.blocks)
+    assert broken.definite.tolist() == [True, True, False]
+    solution = broken.solve(rhs)
+    assert bool((solution[2] == 0).all())
+    torch.testing.assert_close(solution[:2], whole.solve(rhs)[:2], atol=1e-13, rtol=1e-12)
 
 
 def _sequence_cost(retargeter, keypoints, theta):

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["BlockTridiagonal"]
+__all__ = ["BlockTridiagonal", "UnitTridiagonal"]
 
 
 @dataclass(frozen=True)
@@ -77,3 +77,48 @@ class BlockTridiagonal:
             value = torch.addcmul(forward[frame], coupling[frame], solution[-1], value=-1.0)
             solution.append(torch.bmm(inverses[frame], value[..., None])[..., 0])
         return torch.where(self.definite[:, None, None], torch.stack(solution[::-1], 1), 0.0)
+
+
+@dataclass(frozen=True)
+class UnitTridiagonal:
+    """K of sequences whose joints fall into units that K does not couple (each frame's block diagonal over the
+    units, as the frames' Hessians of units that no residual couples; the temporal coupling joint by joint): one
+    ``BlockTridiagonal`` per block of units of one size b, over the S k systems of its k units, with ``(F b, F b)``
+    bands in place of ``(F D, F D)``.
+
+    Attributes:
+        parts: per block of units, the factorization of its S k systems (sequence by sequence, unit by unit).
+        blocks: per block, ``(b, k)`` long, joint i of each of its k units (``Units.blocks``).
+        definite: ``(S,)`` bool, whether each sequence's K is positive definite (each of its units' is).
+    """
+
+    parts: tuple[BlockTridiagonal, ...]
+    blocks: tuple[Tensor, ...]
+    definite: Tensor
+
+    @classmethod
+    def factor(cls, diagonal: Tensor, coupling: Tensor, blocks: tuple[Tensor, ...]) -> UnitTridiagonal:
+        """Factor K from its diagonal blocks ``(S, F, D, D)`` (symmetric, zero between units) and ``coupling``
+        ``(S, F - 1, D)``, by the units' ``blocks``."""
+        count, frames = diagonal.shape[:2]
+        definite = torch.ones(count, dtype=torch.bool, device=diagonal.device)
+        parts = []
+        for joints in blocks:
+            size, units = joints.shape
+            block = diagonal[:, :, joints[:, None, :], joints[None, :, :]]  # (S, F, b, b, k)
+            block = block.permute(0, 4, 1, 2, 3).reshape(count * units, frames, size, size)
+            side = coupling[:, :, joints].permute(0, 3, 1, 2).reshape(count * units, frames - 1, size)
+            part = BlockTridiagonal.factor(block, side)
+            definite &= part.definite.view(count, units).all(1)
+            parts.append(part)
+        return cls(tuple(parts), blocks, definite)
+
+    def solve(self, rhs: Tensor) -> Tensor:
+        """``(S, F, D)`` K^-1 ``rhs`` ``(S, F, D)``; 0 for a sequence whose K is not positive definite."""
+        count, frames = rhs.shape[:2]
+        solution = torch.zeros_like(rhs)
+        for part, joints in zip(self.parts, self.blocks, strict=True):
+            size, units = joints.shape
+            value = rhs[:, :, joints].permute(0, 3, 1, 2).reshape(count * units, frames, size)  # (S k, F, b)
+            solution[:, :, joints] = part.solve(value).view(count, units, frames, size).permute(0, 2, 3, 1)
+        return torch.where(self.definite[:, None, None], solution, 0.0)

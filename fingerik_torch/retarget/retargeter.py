@@ -61,6 +61,7 @@ from ..solve.least_squares import (
     LinkResidual,
     SelectableTerm,
     Term,
+    Units,
     exact_derivatives,
     problem_cost,
     solve_least_squares,
@@ -431,7 +432,8 @@ class Retargeter(nn.Module):
         held = self.held | ((theta <= limits[:, 0]) & (total >= 0)) | ((theta >= limits[:, 1]) & (total <= 0))
         converged = solution.converged.view(count, frames).all(1)
         free = (~held & converged[:, None, None]).to(theta.dtype)
-        system = self._sequence_system(hessian.view(*shape, self.dof), free, None)
+        units = Units.of(solution.unit.tolist(), theta.device)
+        system = self._sequence_system(hessian.view(*shape, self.dof), free, None, units)
 
         def adjoint(upstream: Tensor) -> Tensor:
             return -(system.solve(upstream.view(shape) * free) * free).flatten(0, 1)
@@ -551,6 +553,7 @@ class Retargeter(nn.Module):
         converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
         active = torch.ones(count, dtype=torch.bool, device=theta.device)
         held = solution.held.view(shape).clone()
+        units = Units.of(solution.unit.tolist(), theta.device)
         for _ in range(settings.max_iterations):
             going = active.nonzero()[:, 0]
             if going.numel() == 0:
@@ -574,7 +577,7 @@ class Retargeter(nn.Module):
                     break
                 pick = None if bool(trying.all()) else trying.nonzero()[:, 0]  # the others: a step, or none
                 moved, moved_energy, better = self._damped_step(
-                    hessian, gradient, free, mu, current, start[going], chosen, before, pick
+                    hessian, gradient, free, mu, current, start[going], chosen, before, pick, units
                 )
                 candidate = torch.where(better[:, None, None], moved, candidate)
                 new_energy = torch.where(better, moved_energy, new_energy)
@@ -612,11 +615,13 @@ class Retargeter(nn.Module):
         terms: list[Term],
         energy: Tensor,
         pick: Tensor | None,
+        units: Units,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """A damped Newton step of the sequences ``pick`` (None: all) at ``theta`` ``(S, F, D)``, from their frames'
         Hessians ``(S, F, D, D)``, their gradient and ``free`` joints ``(S, F, D)`` and ``damping`` ``(S,)``,
         projected onto the limits: the moved joints, their sequence costs ``(S,)`` and whether each is a definite
-        step below ``energy`` ``(S,)`` (the sequences not picked: ``theta``, ``energy`` and False)."""
+        step below ``energy`` ``(S,)`` (the sequences not picked: ``theta``, ``energy`` and False); the system
+        unit by ``units``."""
         if pick is not None:
             frames = theta.shape[1]
             rows = (pick[:, None] * frames + torch.arange(frames, device=pick.device)).flatten()
@@ -625,7 +630,7 @@ class Retargeter(nn.Module):
             hessian, gradient, free, damping, start = picked
         at, before = (theta, energy) if pick is None else (theta[pick], energy[pick])
         limits = self.limits.to(theta.dtype)
-        system = self._sequence_system(hessian, free, damping)
+        system = self._sequence_system(hessian, free, damping, units)
         moved = torch.minimum(torch.maximum(at + system.solve(-gradient * free), limits[:, 0]), limits[:, 1])
         moved_energy = self._sequence_cost(terms, moved, start).sum(-1)
         better = system.definite & (moved_energy < before)
@@ -648,10 +653,13 @@ class Retargeter(nn.Module):
         ahead = torch.cat((step[:, 1:], torch.zeros_like(step[:, :1])), 1)  # q_{f+1} - q_f, 0 after the last
         return 2.0 * self.regularization * (step - ahead)
 
-    def _sequence_system(self, hessian: Tensor, free: Tensor, damping: Tensor | None) -> banded.BlockTridiagonal:
+    def _sequence_system(
+        self, hessian: Tensor, free: Tensor, damping: Tensor | None, units: Units
+    ) -> banded.BlockTridiagonal | banded.UnitTridiagonal:
         """The factored Hessian of each sequence's cost from the frames' Hessians ``(S, F, D, D)`` and the temporal
         term's, on the ``free`` ``(S, F, D)`` joints (the identity on the others), with ``damping`` ``(S,)`` mu
-        times the mean diagonal over the free joints added (None: none)."""
+        times the mean diagonal over the free joints added (None: none); unit by unit where the frames' solve
+        found several ``units`` (no term couples them: the Hessian is zero between them)."""
         frames = free.shape[1]
         edges = torch.full((frames,), 2.0, dtype=free.dtype, device=free.device)
         edges[-1] = 1.0  # the temporal terms that hold frame f: to f - 1 (or the initial) and to f + 1
@@ -663,6 +671,8 @@ class Retargeter(nn.Module):
             shift = shift + (damping * mean)[:, None, None]
         diagonal = diagonal + torch.diag_embed(free * shift + (1.0 - free))
         coupling = -weight * free[:, :-1] * free[:, 1:]
+        if units.count > 1:
+            return banded.UnitTridiagonal.factor(diagonal, coupling, units.blocks)
         return banded.BlockTridiagonal.factor(diagonal, coupling)
 
     def _filter(self, theta: Tensor, filtered: Tensor | None) -> Tensor:
