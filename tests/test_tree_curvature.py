@@ -65,3 +65,29 @@ def test_blocked_exact_derivatives_equal_one_pass(coupled_hand, monkeypatch):
     blocked = retargeter._cost_derivatives(terms, theta, graph=False)
     for one, other in zip(whole, blocked, strict=True):
         torch.testing.assert_close(other, one, rtol=1e-12, atol=1e-15)
+
+
+def test_curvature_blocks_equal_the_dense_curvature(coupled_hand):
+    """The curvature folded into the units' blocks equals the blocks of the dense ``(D, D, N)`` one, which is zero
+    between units."""
+    from fingerik_torch.solve.least_squares import units_of
+
+    retargeter = tip_vectors(coupled_hand)
+    count = 6
+    generator = torch.Generator().manual_seed(8)
+    lower, upper = coupled_hand.limits.unbind(-1)
+    theta = lower + torch.rand(count, coupled_hand.dof, generator=generator, dtype=torch.float64) * (upper - lower)
+    keypoints = torch.randn(count, 21, 3, generator=generator, dtype=torch.float64) * 0.05
+    terms = retargeter.objective.terms(keypoints, torch.ones(count, dtype=torch.bool), None)
+    tree = retargeter.model
+    units = units_of(tree, terms, tree.dof, theta.device)
+    assert units.count > 1
+    geometry = tree_curvature(tree, theta)
+    _, _, columns, axes = geometry.kinematics(tree, theta)
+    force = torch.randn(len(tree.tip_names), 3, count, generator=generator, dtype=torch.float64)
+    dense = geometry.curvature(columns, axes, force)
+    same = units.joint_unit[:, None] == units.joint_unit[None, :]
+    assert bool((dense[~same] == 0).all()) and float(dense[same].abs().max()) > 0
+    blocks = geometry.curvature_blocks(columns, axes, force, units)
+    for block, joints in zip(blocks, units.blocks, strict=True):
+        torch.testing.assert_close(block, dense[joints[:, None, :], joints[None, :, :]], rtol=1e-14, atol=0.0)

@@ -460,7 +460,7 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: b
     blocks = _blocks(normal, units) if isinstance(normal, Tensor) else normal
     curvature = None
     if geometry is not None:
-        curvature = geometry.blocks(geometry.curvature(columns, axes, cast(Tensor, force).permute(1, 2, 0)), units)
+        curvature = geometry.curvature_blocks(columns, axes, cast(Tensor, force).permute(1, 2, 0), units)
     return _Evaluation(cost, gradient, blocks, curvature, met, squares)
 
 

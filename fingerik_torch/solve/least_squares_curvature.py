@@ -16,8 +16,9 @@ the axes, joint origins and tip positions from one ``KinematicTree.joint_frames`
 
 from __future__ import annotations
 
+import math
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -76,6 +77,9 @@ class TreeCurvature:
     fold_weight: Tensor
     fold_entry: Tensor
     dof: int
+    _kept_places: dict[tuple[int, ...], tuple[Tensor, list[tuple[int, int, int]]]] = field(
+        default_factory=dict, compare=False, repr=False
+    )
 
     @classmethod
     def of(cls, tree: KinematicTree, dtype: torch.dtype, device: torch.device) -> TreeCurvature:
@@ -179,19 +183,43 @@ class TreeCurvature:
     def curvature(self, columns: Tensor, axes: Tensor, force: Tensor) -> Tensor:
         """``(D, D, N)`` sum_t force_t . d^2 p_t / dtheta^2 from ``kinematics``' ``columns`` and ``axes`` and the
         tip forces ``(T, 3, N)`` (module docstring), samples last."""
-        count = axes.shape[-1]
+        dof, count = self.dof, axes.shape[-1]
+        folded = self._folded(columns, axes, force)
+        return folded.new_zeros(dof * dof, count).index_add_(0, self.fold_entry, folded).view(dof, dof, count)
+
+    def curvature_blocks(self, columns: Tensor, axes: Tensor, force: Tensor, units: Units) -> list[Tensor]:
+        """``curvature`` as the units' blocks ``(b, b, k, N)`` (it is zero between units), folded into them."""
+        if units.count == 1:
+            return [self.curvature(columns, axes, force)[:, :, None]]
+        places, shapes = self._places(units)
+        folded = self._folded(columns, axes, force)
+        sizes = [math.prod(shape) for shape in shapes]
+        blocks = folded.new_zeros(sum(sizes) + 1, axes.shape[-1]).index_add_(0, places, folded)
+        return [block.view(*shape, -1) for block, shape in zip(blocks[:-1].split(sizes), shapes, strict=True)]
+
+    def _folded(self, columns: Tensor, axes: Tensor, force: Tensor) -> Tensor:
+        """``(M, N)`` A_id A_je a_i . (c_tj x f_t) summed over the tips, for each of ``fold_entry``'s places."""
         pair_moment = _cross(columns, force.index_select(0, self.pair_tip))  # c_tj x f_t (P, 3, N)
         moment = axes.new_zeros(axes.shape).index_add_(0, self.pair_joint, pair_moment)  # (n, 3, N)
         upper = (axes.index_select(0, self.upper_row) * moment.index_select(0, self.upper_column)).sum(1)  # (Q, N)
-        dof = self.dof
-        folded = upper.index_select(0, self.fold_pair) * self.fold_weight[:, None]  # (M, N)
-        return upper.new_zeros(dof * dof, count).index_add_(0, self.fold_entry, folded).view(dof, dof, count)
+        return upper.index_select(0, self.fold_pair) * self.fold_weight[:, None]
 
-    def blocks(self, curvature: Tensor, units: Units) -> list[Tensor]:
-        """The units' blocks ``(b, b, k, N)`` of ``curvature`` ``(D, D, N)`` (block diagonal; one unit: a view)."""
-        if units.count == 1:
-            return [curvature[:, :, None]]
-        return [curvature[joints[:, None, :], joints[None, :, :]] for joints in units.blocks]
+    def _places(self, units: Units) -> tuple[Tensor, list[tuple[int, int, int]]]:
+        """``(M,)`` the place of each fold entry (d, e) in the units' blocks ``(b, b, k)`` laid end to end, and their
+        shapes (kept per units); an entry between two units (a pair of joints whose tips below no term reads: its
+        value is 0) goes to one more row past the blocks."""
+        key = tuple(units.joint_unit.tolist())
+        if key not in self._kept_places:
+            sizes = [joints.shape[0] ** 2 * joints.shape[1] for joints in units.blocks]
+            table = torch.full((self.dof * self.dof,), sum(sizes), dtype=torch.long)
+            offset = 0
+            for joints, size in zip(units.blocks, sizes, strict=True):
+                rows = joints.cpu()[:, None, :] * self.dof + joints.cpu()[None, :, :]  # (b, b, k): d D + e
+                table[rows.flatten()] = offset + torch.arange(size)
+                offset += size
+            shapes = [(joints.shape[0], joints.shape[0], joints.shape[1]) for joints in units.blocks]
+            self._kept_places[key] = (table[self.fold_entry.cpu()].to(self.fold_entry.device), shapes)
+        return self._kept_places[key]
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:
