@@ -14,6 +14,7 @@ gets the solution 0.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -83,42 +84,45 @@ class BlockTridiagonal:
 class UnitTridiagonal:
     """K of sequences whose joints fall into units that K does not couple (each frame's block diagonal over the
     units, as the frames' Hessians of units that no residual couples; the temporal coupling joint by joint): one
-    ``BlockTridiagonal`` per block of units of one size b, over the S k systems of its k units, with ``(F b, F b)``
-    bands in place of ``(F D, F D)``.
+    ``BlockTridiagonal`` over the S C systems of the C units, each padded to the largest unit's b joints with
+    the identity, ``(F b, F b)`` bands in place of ``(F D, F D)``.
 
     Attributes:
-        parts: per block of units, the factorization of its S k systems (sequence by sequence, unit by unit).
-        blocks: per block, ``(b, k)`` long, joint i of each of its k units (``Units.blocks``).
+        part: the factorization of the S C systems (sequence by sequence, unit by unit).
+        units: ``(b, C)`` long, joint i of each unit, -1 past its own joints.
         definite: ``(S,)`` bool, whether each sequence's K is positive definite (each of its units' is).
     """
 
-    parts: tuple[BlockTridiagonal, ...]
-    blocks: tuple[Tensor, ...]
+    part: BlockTridiagonal
+    units: Tensor
     definite: Tensor
 
     @classmethod
-    def factor(cls, diagonal: Tensor, coupling: Tensor, blocks: tuple[Tensor, ...]) -> UnitTridiagonal:
+    def factor(cls, diagonal: Tensor, coupling: Tensor, blocks: Sequence[Tensor]) -> UnitTridiagonal:
         """Factor K from its diagonal blocks ``(S, F, D, D)`` (symmetric, zero between units) and ``coupling``
-        ``(S, F - 1, D)``, by the units' ``blocks``."""
+        ``(S, F - 1, D)``, by the units' ``blocks`` (``Units.blocks``: ``(b, k)`` joint i of each of k units)."""
         count, frames = diagonal.shape[:2]
-        definite = torch.ones(count, dtype=torch.bool, device=diagonal.device)
-        parts = []
-        for joints in blocks:
-            size, units = joints.shape
-            block = diagonal[:, :, joints[:, None, :], joints[None, :, :]]  # (S, F, b, b, k)
-            block = block.permute(0, 4, 1, 2, 3).reshape(count * units, frames, size, size)
-            side = coupling[:, :, joints].permute(0, 3, 1, 2).reshape(count * units, frames - 1, size)
-            part = BlockTridiagonal.factor(block, side)
-            definite &= part.definite.view(count, units).all(1)
-            parts.append(part)
-        return cls(tuple(parts), blocks, definite)
+        size = max(joints.shape[0] for joints in blocks)
+        units = torch.cat(
+            [torch.nn.functional.pad(joints, (0, 0, 0, size - joints.shape[0]), value=-1) for joints in blocks], 1
+        )
+        real, at = units >= 0, units.clamp_min(0)  # (b, C)
+        identity = torch.eye(size, dtype=diagonal.dtype, device=diagonal.device)[..., None]
+        block = diagonal[:, :, at[:, None, :], at[None, :, :]]  # (S, F, b, b, C)
+        block = torch.where(real[:, None, :] & real[None, :, :], block, identity)  # the padding: the identity
+        block = block.permute(0, 4, 1, 2, 3).reshape(-1, frames, size, size)
+        side = torch.where(real, coupling[:, :, at], 0.0).permute(0, 3, 1, 2).reshape(-1, frames - 1, size)
+        part = BlockTridiagonal.factor(block, side)
+        return cls(part, units, part.definite.view(count, -1).all(1))
 
     def solve(self, rhs: Tensor) -> Tensor:
         """``(S, F, D)`` K^-1 ``rhs`` ``(S, F, D)``; 0 for a sequence whose K is not positive definite."""
-        count, frames = rhs.shape[:2]
-        solution = torch.zeros_like(rhs)
-        for part, joints in zip(self.parts, self.blocks, strict=True):
-            size, units = joints.shape
-            value = rhs[:, :, joints].permute(0, 3, 1, 2).reshape(count * units, frames, size)  # (S k, F, b)
-            solution[:, :, joints] = part.solve(value).view(count, units, frames, size).permute(0, 2, 3, 1)
-        return torch.where(self.definite[:, None, None], solution, 0.0)
+        count, frames, dof = rhs.shape
+        units = self.units
+        real = units >= 0
+        size, width = units.shape
+        value = torch.where(real, rhs[:, :, units.clamp_min(0)], 0.0).permute(0, 3, 1, 2).reshape(-1, frames, size)
+        solution = rhs.new_zeros(count, frames, dof + 1)  # joint D: where the padding goes
+        places = torch.where(real, units, dof)
+        solution[:, :, places] = self.part.solve(value).view(count, width, frames, size).permute(0, 2, 3, 1)
+        return torch.where(self.definite[:, None, None], solution[..., :dof], 0.0)
