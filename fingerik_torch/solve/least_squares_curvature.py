@@ -227,7 +227,7 @@ def _cross(a: Tensor, b: Tensor) -> Tensor:
     samples: 5x faster than ``torch.linalg.cross`` over dim 1), differentiable."""
     product = torch.empty_like(a)
     for i, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):
-        product[:, i].copy_(a[:, j]).mul_(b[:, k]).addcmul_(a[:, k], b[:, j], value=-1.0)
+        product[:, i].copy_(a[:, k]).mul_(b[:, j]).neg_().addcmul_(a[:, j], b[:, k])  # as linalg.cross rounds
     return product
 
 
