@@ -14,25 +14,27 @@ gets the solution 0.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-__all__ = ["BlockTridiagonal"]
+__all__ = ["BlockTridiagonal", "UnitTridiagonal"]
 
 
 @dataclass(frozen=True)
 class BlockTridiagonal:
-    """The factorization of K (module docstring) of S sequences of F frames of D joints.
+    """The factorization of K (module docstring) of S sequences of F frames of D joints, frames first (each
+    frame's blocks of all sequences contiguous: the recurrence's steps read them whole).
 
     Attributes:
-        inverses: ``(S, F, D, D)`` C_f^-1, the inverses of the pivot blocks (from their Cholesky factors).
-        coupling: ``(S, F - 1, D)`` b_f, the diagonals of the off-diagonal blocks.
+        inverses: F ``(S, D, D)``, C_f^-1, the inverses of the pivot blocks (from their Cholesky factors).
+        coupling: ``(F - 1, S, D)`` b_f, the diagonals of the off-diagonal blocks.
         definite: ``(S,)`` bool, whether each sequence's K is positive definite.
     """
 
-    inverses: Tensor
+    inverses: tuple[Tensor, ...]
     coupling: Tensor
     definite: Tensor
 
@@ -41,36 +43,86 @@ class BlockTridiagonal:
         """Factor K from its diagonal blocks ``(S, F, D, D)`` (symmetric) and ``coupling`` ``(S, F - 1, D)``."""
         count, frames, dof = diagonal.shape[:3]
         identity = torch.eye(dof, dtype=diagonal.dtype, device=diagonal.device)
-        definite = torch.ones(count, dtype=torch.bool, device=diagonal.device)
+        side = coupling.transpose(0, 1).contiguous()  # (F - 1, S, D)
+        outer = side[..., :, None] * side[..., None, :]  # B X B = X_ij b_i b_j for B = diag(b)
         inverses: list[Tensor] = []
+        failed: list[Tensor] = []
         pivot = diagonal[:, 0]
         for frame in range(frames):
-            if frame:  # C_f = A_f - B C_{f-1}^-1 B, B = diag(b): (C^-1)_ij b_i b_j
-                side = coupling[:, frame - 1]
-                pivot = diagonal[:, frame] - inverses[-1] * side[:, :, None] * side[:, None, :]
+            if frame:  # C_f = A_f - B C_{f-1}^-1 B
+                pivot = torch.addcmul(diagonal[:, frame], inverses[-1], outer[frame - 1], value=-1.0)
             factor, info = torch.linalg.cholesky_ex(pivot)
-            definite &= info == 0
-            inverses.append(torch.cholesky_inverse(torch.where((info == 0)[:, None, None], factor, identity)))
-        return cls(torch.stack(inverses, 1), coupling, definite)
+            failed.append(info)
+            if bool(info.any()):  # a pivot that is not definite: the identity goes on in its place
+                factor = torch.where((info == 0)[:, None, None], factor, identity)
+            inverses.append(torch.cholesky_inverse(factor))
+        definite = (
+            (torch.stack(failed) == 0).all(0) if failed else torch.ones(count, dtype=torch.bool, device=side.device)
+        )
+        return cls(tuple(inverses), side, definite)
 
     def solve(self, rhs: Tensor) -> Tensor:
         """``(S, F, D)`` K^-1 ``rhs`` ``(S, F, D)``; 0 for a sequence whose K is not positive definite."""
         frames = rhs.shape[1]
-        inverses = self.inverses.unbind(1)
-
-        def apply(frame: int, value: Tensor) -> Tensor:  # C_f^-1 value
-            return (inverses[frame] * value[:, None, :]).sum(-1)
-
-        forward: list[Tensor] = []  # y_f = rhs_f - B_{f-1} C_{f-1}^-1 y_{f-1}
+        inverses, coupling = self.inverses, self.coupling
+        forward: list[Tensor] = []  # y_f = rhs_f - B_{f-1} C_{f-1}^-1 y_{f-1}, and z_f = C_f^-1 y_f
+        inverse_forward: list[Tensor] = []
         for frame in range(frames):
             value = rhs[:, frame]
             if frame:
-                value = value - self.coupling[:, frame - 1] * apply(frame - 1, forward[-1])
+                value = torch.addcmul(value, coupling[frame - 1], inverse_forward[-1], value=-1.0)
             forward.append(value)
-        solution: list[Tensor] = [rhs[:, 0]] * frames  # x_f = C_f^-1 (y_f - B_f x_{f+1})
-        for frame in reversed(range(frames)):
-            value = forward[frame]
-            if frame < frames - 1:
-                value = value - self.coupling[:, frame] * solution[frame + 1]
-            solution[frame] = apply(frame, value)
-        return torch.where(self.definite[:, None, None], torch.stack(solution, 1), 0.0)
+            inverse_forward.append(torch.bmm(inverses[frame], value[..., None])[..., 0])
+        solution = inverse_forward[-1:]  # x_f = C_f^-1 (y_f - B_f x_{f+1}), from the last frame
+        for frame in reversed(range(frames - 1)):
+            value = torch.addcmul(forward[frame], coupling[frame], solution[-1], value=-1.0)
+            solution.append(torch.bmm(inverses[frame], value[..., None])[..., 0])
+        return torch.where(self.definite[:, None, None], torch.stack(solution[::-1], 1), 0.0)
+
+
+@dataclass(frozen=True)
+class UnitTridiagonal:
+    """K of sequences whose joints fall into units that K does not couple (each frame's block diagonal over the
+    units, as the frames' Hessians of units that no residual couples; the temporal coupling joint by joint): one
+    ``BlockTridiagonal`` over the S C systems of the C units, each padded to the largest unit's b joints with
+    the identity, ``(F b, F b)`` bands in place of ``(F D, F D)``.
+
+    Attributes:
+        part: the factorization of the S C systems (sequence by sequence, unit by unit).
+        units: ``(b, C)`` long, joint i of each unit, -1 past its own joints.
+        definite: ``(S,)`` bool, whether each sequence's K is positive definite (each of its units' is).
+    """
+
+    part: BlockTridiagonal
+    units: Tensor
+    definite: Tensor
+
+    @classmethod
+    def factor(cls, diagonal: Tensor, coupling: Tensor, blocks: Sequence[Tensor]) -> UnitTridiagonal:
+        """Factor K from its diagonal blocks ``(S, F, D, D)`` (symmetric, zero between units) and ``coupling``
+        ``(S, F - 1, D)``, by the units' ``blocks`` (``Units.blocks``: ``(b, k)`` joint i of each of k units)."""
+        count, frames = diagonal.shape[:2]
+        size = max(joints.shape[0] for joints in blocks)
+        units = torch.cat(
+            [torch.nn.functional.pad(joints, (0, 0, 0, size - joints.shape[0]), value=-1) for joints in blocks], 1
+        )
+        real, at = units >= 0, units.clamp_min(0)  # (b, C)
+        identity = torch.eye(size, dtype=diagonal.dtype, device=diagonal.device)[..., None]
+        block = diagonal[:, :, at[:, None, :], at[None, :, :]]  # (S, F, b, b, C)
+        block = torch.where(real[:, None, :] & real[None, :, :], block, identity)  # the padding: the identity
+        block = block.permute(0, 4, 1, 2, 3).reshape(-1, frames, size, size)
+        side = torch.where(real, coupling[:, :, at], 0.0).permute(0, 3, 1, 2).reshape(-1, frames - 1, size)
+        part = BlockTridiagonal.factor(block, side)
+        return cls(part, units, part.definite.view(count, -1).all(1))
+
+    def solve(self, rhs: Tensor) -> Tensor:
+        """``(S, F, D)`` K^-1 ``rhs`` ``(S, F, D)``; 0 for a sequence whose K is not positive definite."""
+        count, frames, dof = rhs.shape
+        units = self.units
+        real = units >= 0
+        size, width = units.shape
+        value = torch.where(real, rhs[:, :, units.clamp_min(0)], 0.0).permute(0, 3, 1, 2).reshape(-1, frames, size)
+        solution = rhs.new_zeros(count, frames, dof + 1)  # joint D: where the padding goes
+        places = torch.where(real, units, dof)
+        solution[:, :, places] = self.part.solve(value).view(count, width, frames, size).permute(0, 2, 3, 1)
+        return torch.where(self.definite[:, None, None], solution[..., :dof], 0.0)

@@ -61,11 +61,12 @@ from ..solve.least_squares import (
     LinkResidual,
     SelectableTerm,
     Term,
+    Units,
     exact_derivatives,
     problem_cost,
     solve_least_squares,
 )
-from ..solve.least_squares_curvature import tree_curvature
+from ..solve.least_squares_curvature import TreeCurvature, tree_curvature
 from ..status import Status
 from ..tree.tree import KinematicTree
 from . import banded
@@ -96,6 +97,9 @@ SMOOTHING_TOLERANCE = 1e-5
 """Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
 solver's own, stricter ``cost_tolerance``, and its other tests); the frames' costs are then near their
 minimum to about this fraction too."""
+DERIVATIVE_BLOCK = 2048
+"""Frames per block of ``exact_derivatives`` on the CPU: its intermediates (each frame's dense Jacobian and
+Gauss-Newton rows) then stay in the cache (2.9x faster than one pass over 15,360 frames, hand16_vector)."""
 TRANSFORMS_REFUSED = (
     "torch.func transforms (jacrev, jacfwd, jvp, grad, vmap) of retargeted joints are not supported: forward-mode "
     "derivatives are refused, and the implicit gradient is taken in reverse mode with torch.autograd (backward, "
@@ -357,7 +361,7 @@ class Retargeter(nn.Module):
         known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
         geometry = tree_curvature(self.model, theta) if known else None
         if geometry is not None:
-            _, gradient, hessian = exact_derivatives(geometry, self.model, terms, theta.detach())
+            gradient, hessian = self._exact_derivatives(geometry, terms, theta)
             if not graph:
                 return gradient, hessian
         theta = theta.detach().requires_grad_(True)
@@ -372,6 +376,21 @@ class Retargeter(nn.Module):
             ]
         hessian = torch.stack([torch.zeros_like(theta) if row is None else row for row in rows], 1).detach()
         return gradient if graph else gradient.detach(), hessian
+
+    def _exact_derivatives(self, geometry: TreeCurvature, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
+        """``exact_derivatives``' gradient ``(N, D)`` and Hessian ``(N, D, D)`` at ``theta`` ``(N, D)``, on the CPU in
+        blocks of ``DERIVATIVE_BLOCK`` frames; without a graph."""
+        count = theta.shape[0]
+        with torch.no_grad():
+            if theta.device.type != "cpu" or count <= DERIVATIVE_BLOCK:
+                return exact_derivatives(geometry, self.model, terms, theta)[1:]
+            parts = []
+            for begin in range(0, count, DERIVATIVE_BLOCK):
+                rows = torch.arange(begin, min(count, begin + DERIVATIVE_BLOCK), device=theta.device)
+                block = [cast(SelectableTerm, term).select(rows) for term in terms]
+                parts.append(exact_derivatives(geometry, self.model, block, theta[rows])[1:])
+        gradients, hessians = zip(*parts, strict=True)
+        return torch.cat(gradients), torch.cat(hessians)
 
     def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
         """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
@@ -413,7 +432,8 @@ class Retargeter(nn.Module):
         held = self.held | ((theta <= limits[:, 0]) & (total >= 0)) | ((theta >= limits[:, 1]) & (total <= 0))
         converged = solution.converged.view(count, frames).all(1)
         free = (~held & converged[:, None, None]).to(theta.dtype)
-        system = self._sequence_system(hessian.view(*shape, self.dof), free, None)
+        units = Units.of(solution.unit.tolist(), theta.device)
+        system = self._sequence_system(hessian.view(*shape, self.dof), free, None, units)
 
         def adjoint(upstream: Tensor) -> Tensor:
             return -(system.solve(upstream.view(shape) * free) * free).flatten(0, 1)
@@ -533,6 +553,7 @@ class Retargeter(nn.Module):
         converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
         active = torch.ones(count, dtype=torch.bool, device=theta.device)
         held = solution.held.view(shape).clone()
+        units = Units.of(solution.unit.tolist(), theta.device)
         for _ in range(settings.max_iterations):
             going = active.nonzero()[:, 0]
             if going.numel() == 0:
@@ -554,10 +575,10 @@ class Retargeter(nn.Module):
                 trying = ~accept & ~small & (mu <= settings.damping_max)
                 if not bool(trying.any()):
                     break
-                system = self._sequence_system(hessian, free, mu)
-                moved = torch.minimum(torch.maximum(current + system.solve(-gradient * free), lower), upper)
-                moved_energy = self._sequence_cost(chosen, moved, start[going]).sum(-1)
-                better = trying & system.definite & (moved_energy < before)
+                pick = None if bool(trying.all()) else trying.nonzero()[:, 0]  # the others: a step, or none
+                moved, moved_energy, better = self._damped_step(
+                    hessian, gradient, free, mu, current, start[going], chosen, before, pick, units
+                )
                 candidate = torch.where(better[:, None, None], moved, candidate)
                 new_energy = torch.where(better, moved_energy, new_energy)
                 accept |= better
@@ -583,6 +604,41 @@ class Retargeter(nn.Module):
             converged[:, None, None].expand(count, frames, solution.unit_converged.shape[-1]).flatten(0, 1),
         )
 
+    def _damped_step(
+        self,
+        hessian: Tensor,
+        gradient: Tensor,
+        free: Tensor,
+        damping: Tensor,
+        theta: Tensor,
+        start: Tensor,
+        terms: list[Term],
+        energy: Tensor,
+        pick: Tensor | None,
+        units: Units,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """A damped Newton step of the sequences ``pick`` (None: all) at ``theta`` ``(S, F, D)``, from their frames'
+        Hessians ``(S, F, D, D)``, their gradient and ``free`` joints ``(S, F, D)`` and ``damping`` ``(S,)``,
+        projected onto the limits: the moved joints, their sequence costs ``(S,)`` and whether each is a definite
+        step below ``energy`` ``(S,)`` (the sequences not picked: ``theta``, ``energy`` and False); the system
+        unit by ``units``."""
+        if pick is not None:
+            frames = theta.shape[1]
+            rows = (pick[:, None] * frames + torch.arange(frames, device=pick.device)).flatten()
+            terms = [cast(SelectableTerm, term).select(rows) for term in terms]
+            picked = (value[pick] for value in (hessian, gradient, free, damping, start))
+            hessian, gradient, free, damping, start = picked
+        at, before = (theta, energy) if pick is None else (theta[pick], energy[pick])
+        limits = self.limits.to(theta.dtype)
+        system = self._sequence_system(hessian, free, damping, units)
+        moved = torch.minimum(torch.maximum(at + system.solve(-gradient * free), limits[:, 0]), limits[:, 1])
+        moved_energy = self._sequence_cost(terms, moved, start).sum(-1)
+        better = system.definite & (moved_energy < before)
+        if pick is None:
+            return moved, moved_energy, better
+        none = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
+        return theta.index_put((pick,), moved), energy.index_put((pick,), moved_energy), none.index_put((pick,), better)
+
     def _sequence_cost(self, terms: list[Term], theta: Tensor, start: Tensor) -> Tensor:
         """``(S, F)`` each frame's cost at ``theta`` ``(S, F, D)`` plus regularization * |q_f - q_{f-1}|^2
         (q_{-1} = ``start`` ``(S, D)``): a sequence's cost is their sum."""
@@ -597,10 +653,13 @@ class Retargeter(nn.Module):
         ahead = torch.cat((step[:, 1:], torch.zeros_like(step[:, :1])), 1)  # q_{f+1} - q_f, 0 after the last
         return 2.0 * self.regularization * (step - ahead)
 
-    def _sequence_system(self, hessian: Tensor, free: Tensor, damping: Tensor | None) -> banded.BlockTridiagonal:
+    def _sequence_system(
+        self, hessian: Tensor, free: Tensor, damping: Tensor | None, units: Units
+    ) -> banded.BlockTridiagonal | banded.UnitTridiagonal:
         """The factored Hessian of each sequence's cost from the frames' Hessians ``(S, F, D, D)`` and the temporal
         term's, on the ``free`` ``(S, F, D)`` joints (the identity on the others), with ``damping`` ``(S,)`` mu
-        times the mean diagonal over the free joints added (None: none)."""
+        times the mean diagonal over the free joints added (None: none); unit by unit where the frames' solve
+        found several ``units`` (no term couples them: the Hessian is zero between them)."""
         frames = free.shape[1]
         edges = torch.full((frames,), 2.0, dtype=free.dtype, device=free.device)
         edges[-1] = 1.0  # the temporal terms that hold frame f: to f - 1 (or the initial) and to f + 1
@@ -612,6 +671,8 @@ class Retargeter(nn.Module):
             shift = shift + (damping * mean)[:, None, None]
         diagonal = diagonal + torch.diag_embed(free * shift + (1.0 - free))
         coupling = -weight * free[:, :-1] * free[:, 1:]
+        if units.count > 1:
+            return banded.UnitTridiagonal.factor(diagonal, coupling, units.blocks)
         return banded.BlockTridiagonal.factor(diagonal, coupling)
 
     def _filter(self, theta: Tensor, filtered: Tensor | None) -> Tensor:
