@@ -50,14 +50,21 @@ def test_kinematics_equal_autograd(tips):
     torch.testing.assert_close(axes[revolute].norm(dim=1), torch.ones_like(axes[revolute][:, 0]))
 
 
+def _random_frames(tree, count, seed):
+    """``count`` joint vectors uniform inside ``tree``'s limits ``(count, D)``, keypoints ``(count, 21, 3)`` of a
+    few centimetres and the generator that drew them (float64)."""
+    generator = torch.Generator().manual_seed(seed)
+    lower, upper = tree.limits.unbind(-1)
+    theta = lower + torch.rand(count, tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)
+    keypoints = torch.randn(count, 21, 3, generator=generator, dtype=torch.float64) * 0.05
+    return theta, keypoints, generator
+
+
 def test_blocked_exact_derivatives_equal_one_pass(coupled_hand, monkeypatch):
     """The smoothing's gradient and Hessian in blocks of frames equal one pass over all frames."""
     retargeter = tip_vectors(coupled_hand)
     count = 7
-    generator = torch.Generator().manual_seed(4)
-    lower, upper = coupled_hand.limits.unbind(-1)
-    theta = lower + torch.rand(count, coupled_hand.dof, generator=generator, dtype=torch.float64) * (upper - lower)
-    keypoints = torch.randn(count, 21, 3, generator=generator, dtype=torch.float64) * 0.05
+    theta, keypoints, _ = _random_frames(coupled_hand, count, seed=4)
     valid = torch.ones(count, dtype=torch.bool)
     terms = retargeter.objective.terms(keypoints, valid, retargeter.objective.state(count, keypoints.device))
     whole = retargeter._cost_derivatives(terms, theta, graph=False)
@@ -74,10 +81,7 @@ def test_curvature_blocks_equal_the_dense_curvature(coupled_hand):
 
     retargeter = tip_vectors(coupled_hand)
     count = 6
-    generator = torch.Generator().manual_seed(8)
-    lower, upper = coupled_hand.limits.unbind(-1)
-    theta = lower + torch.rand(count, coupled_hand.dof, generator=generator, dtype=torch.float64) * (upper - lower)
-    keypoints = torch.randn(count, 21, 3, generator=generator, dtype=torch.float64) * 0.05
+    theta, keypoints, generator = _random_frames(coupled_hand, count, seed=8)
     terms = retargeter.objective.terms(keypoints, torch.ones(count, dtype=torch.bool), None)
     tree = retargeter.model
     units = units_of(tree, terms, tree.dof, theta.device)

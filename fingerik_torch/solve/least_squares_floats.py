@@ -524,6 +524,7 @@ class FloatSolution(NamedTuple):
     met: list[bool]  # per unit: its groups in terms with a tolerance are all met
 
 
+@np.errstate(invalid="ignore")
 def solve_floats(
     tree: FloatTree,
     arrays: list[_Term],
@@ -539,24 +540,8 @@ def solve_floats(
     """``solve_least_squares`` of one sample of the terms ``arrays`` (``_terms``, ``tip_term``). Each unit has
     its own damping, acceptance and stopping tests, and its own block of the step (the units share no residual
     group). ``damping`` and ``active`` (per unit): the state of a sample that the batched loop hands on mid-way
-    (its damping so far, the units still iterating; default: ``settings.damping``, all)."""
-    with np.errstate(invalid="ignore"):  # a failed factorization, ``_cholesky_solve``'s test, is NaN
-        return _iterate(tree, arrays, initial, lower, upper, held, settings, units, damping, active)
-
-
-def _iterate(
-    tree: FloatTree,
-    arrays: list[_Term],
-    initial: np.ndarray,
-    lower: np.ndarray,
-    upper: np.ndarray,
-    held: np.ndarray,
-    settings: LeastSquaresSettings,
-    units: _Units | None = None,
-    damping: Sequence[float] | None = None,
-    active: Sequence[bool] | None = None,
-) -> FloatSolution:
-    """``solve_floats``'s iteration."""
+    (its damping so far, the units still iterating; default: ``settings.damping``, all). NumPy's
+    invalid-value state is off inside: a failed factorization, ``_cholesky_solve``'s test, is NaN."""
     units = units or _Units(1, (slice(None),))
     count = units.count
     joint_scale = settings.damping_scale == "joint"
