@@ -115,6 +115,30 @@ def test_dropped_frames_hold_the_output_and_the_hysteresis(hand):
     torch.testing.assert_close(online, result.theta, atol=1e-9, rtol=0.0)
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, "inf_everywhere"])
+def test_a_frame_that_is_not_finite_is_held_whatever_its_kind(hand, bad):
+    """NaN, +inf, -inf in a keypoint the objective reads, or one coordinate infinite at every keypoint (the span's
+    inf - inf), hold the previous output on the array path as on the tensor path; a finite frame in millimetres
+    raises."""
+    retargeter = _retargeters(hand)["vector"]
+    keypoints = _keypoints(hand, 3, seed=6)
+    frame = keypoints[1].clone()
+    if bad == "inf_everywhere":
+        frame[:, 0] = math.inf
+    else:
+        frame[8, 2] = bad
+    with torch.no_grad():
+        retargeter.reset()
+        first = retargeter.step(keypoints[0]).clone()
+        assert torch.equal(retargeter.step(frame), first)
+        retargeter.reset()
+        retargeter.step(keypoints[0])
+    tensors = retargeter.step(frame.clone().requires_grad_(True))  # the tensor path's own test
+    assert torch.equal(tensors.detach(), first)
+    with pytest.raises(ValueError, match="millimetres"):
+        retargeter.step(keypoints[2] * 1000)
+
+
 def test_float32_frames(hand):
     """float32 frames give float32 joints, near the float64 frames' (float32's rounding of the keypoints)."""
     retargeter = _retargeters(hand)["vector"]

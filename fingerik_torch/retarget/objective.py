@@ -80,14 +80,19 @@ def _backend(like: Array) -> Any:
 def _norm(vectors: Array) -> Array:
     """``(...)`` the lengths of ``vectors`` ``(..., 3)``."""
     if isinstance(vectors, np.ndarray):
-        return np.sqrt((vectors * vectors).sum(-1))
+        return np.sqrt(np.add.reduce(vectors * vectors, -1))  # ndarray.sum without its Python wrapper
     return vectors.norm(dim=-1)
+
+
+def _columns(values: Array, index: Array) -> Array:
+    """``values[:, index]`` of ``values`` ``(N, K, ...)`` (for an array ``take``: a third of the cost of indexing)."""
+    return values.take(index, 1) if isinstance(values, np.ndarray) else values[:, index]
 
 
 def _vectors(human: Array, constants: SimpleNamespace) -> Array:
     """``(N, V, 3)`` the human vectors of ``human`` ``(N, 21, 3)`` between the keypoints ``constants.human_origin``
     and ``constants.human_task`` (``Objective._constants``)."""
-    return human[:, constants.human_task] - human[:, constants.human_origin]
+    return _columns(human, constants.human_task) - _columns(human, constants.human_origin)
 
 
 def _positive(value: float, name: str) -> float:
@@ -267,7 +272,7 @@ class PositionObjective(Objective):
 
     def targets(self, human: Array, state: Array | None) -> tuple[Array, Array]:
         constants = self._constants(human)
-        target = constants.scaling * human[:, constants.human_index]
+        target = constants.scaling * _columns(human, constants.human_index)
         return target, constants.group_weight[None]
 
     def _residual(self, target: Tensor, weight: Tensor) -> LinkResidual:
@@ -386,7 +391,7 @@ class DexPilotObjective(Objective):
         thumb = distance[:, : self.thumb_pairs]
         old = state[:, : self.thumb_pairs]
         pinched = (thumb < self.project_dist) | (old & ~(thumb > self.escape_dist))
-        both = pinched[:, constants.pair_first] & pinched[:, constants.pair_second]
+        both = _columns(pinched, constants.pair_first) & _columns(pinched, constants.pair_second)
         fingers = both & (distance[:, self.thumb_pairs :] <= _PAIR_REACH)
         return xp.where(valid[:, None], xp.concatenate((pinched, fingers), axis=1), state)
 

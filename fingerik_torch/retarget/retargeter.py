@@ -764,11 +764,13 @@ class Retargeter(nn.Module):
         gradient; the state is left as arrays (a graph a previous frame left is dropped), the answer shares the
         filter's."""
         human = frame.detach().numpy()  # (21, 3)
-        used = human[problem.used]
-        if not np.isfinite(used).all():
-            return online.output()
-        span = used.max(0) - used.min(0)
-        _check_span(math.sqrt(span @ span))
+        used = human.take(problem.used, 0)
+        span = np.maximum.reduce(used, 0) - np.minimum.reduce(used, 0)  # NaN or inf where a keypoint is not finite
+        squared = float(span.dot(span))
+        if not squared <= _HAND_SPAN_LIMIT**2:  # one test passes a finite frame in metres; otherwise the diagnosis
+            if not np.isfinite(used).all():
+                return online.output()
+            _check_span(math.sqrt(squared))
         if first and self.hand is not None:
             check_hand_side(frame, self.hand)
         hysteresis = None if online.hysteresis is None else as_array(online.hysteresis)

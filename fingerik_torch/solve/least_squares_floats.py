@@ -294,7 +294,8 @@ def _measure(
     tolerance are all met, those groups' squared distances, 0 where their weight is).
 
     On arrays of a few entries each NumPy call costs about a microsecond whatever it computes, so the forms
-    here are the ones with the fewest calls: ``a.dot(b)`` (not ``@``), a group's vector as index differences."""
+    here are the ones with the fewest calls: ``a.dot(b)`` (not ``@``), a group's vector as index differences
+    (``take``: a third of the cost of indexing with an array)."""
     dof = theta.shape[0]
     several = units > 1
     cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
@@ -319,13 +320,13 @@ def _measure(
         if term.spread is None:
             values, rows = tips - term.target, jacobian
         elif term.origin is None:  # p(task) - target
-            values, rows = tips[term.task] - term.target, jacobian[term.task]
+            values, rows = tips.take(term.task, 0) - term.target, jacobian.take(term.task, 0)
         else:  # p(task) - p(origin) - target
-            values = tips[term.task] - tips[term.origin] - term.target
-            rows = jacobian[term.task] - jacobian[term.origin]
+            values = tips.take(term.task, 0) - tips.take(term.origin, 0) - term.target
+            rows = jacobian.take(term.task, 0) - jacobian.take(term.origin, 0)
         if term.per_coordinate:
             values, rows, weight = values.reshape(-1, 1), rows.reshape(-1, 1, dof), np.repeat(weight, 3)
-        square = (values * values).sum(1)
+        square = np.add.reduce(values * values, 1)  # ndarray.sum without its Python wrapper
         if term.huber is None:
             reweighted = weight + weight
             weighted_loss = weight * square if several else None
