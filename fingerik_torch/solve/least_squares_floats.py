@@ -249,7 +249,7 @@ class _Units:
         if self.members is None:
             return [float(np.maximum.reduce(values, initial=0.0))]
         if self.order is not None:  # every unit holds a joint: the maxima over its run of ``order``
-            return np.maximum.reduceat(values[self.order], cast(np.ndarray, self.starts)).tolist()
+            return np.maximum.reduceat(values.take(self.order), cast(np.ndarray, self.starts)).tolist()
         return np.maximum.reduce(np.where(self.members, values, 0.0), 1, initial=0.0).tolist()
 
 
@@ -463,8 +463,8 @@ def _step(
             unit_damping = cast(np.ndarray, damping)  # (C,) with labels
             units = unit_damping.shape[0]
             count = np.maximum(np.bincount(labels, weights=free, minlength=units), 1.0)
-            scale = (np.bincount(labels, weights=diagonal * free, minlength=units) / count)[labels]
-            mu = unit_damping[labels]
+            scale = (np.bincount(labels, weights=diagonal * free, minlength=units) / count).take(labels)
+            mu = unit_damping.take(labels)
         if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
             own = np.maximum(diagonal, JOINT_SCALE_MIN * scale)
             shift = mu * (own + eps * scale + eps)  # no absolute term
