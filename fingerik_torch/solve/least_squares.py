@@ -586,7 +586,15 @@ def _step(
             if definite is not None and (theta.device.type != "cpu" or not bool(definite.all())):
                 model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
                 models[block] = model
-                step = torch.where(definite, step, _solve_block(model, own_gradient, moved, own_free, shift)[0])
+                if theta.device.type == "cpu":  # solved again: only the samples with a unit on H + S not definite
+                    failed = (~definite).any(0).nonzero()[:, 0]
+                    parts = (model, own_gradient, moved, own_free, shift)
+                    chosen = [None if value is None else value.index_select(-1, failed) for value in parts]
+                    again_step = _solve_block(*chosen, systems=shift[0].numel())[0]  # as in the whole batch
+                    kept = definite.index_select(-1, failed)
+                    step[..., failed] = torch.where(kept, step.index_select(-1, failed), again_step)
+                else:
+                    step = torch.where(definite, step, _solve_block(model, own_gradient, moved, own_free, shift)[0])
             solved.index_copy_(0, joints.view(-1), step.reshape(-1, count))
         step = torch.where(held, fixed, solved)
         moved = theta + step
