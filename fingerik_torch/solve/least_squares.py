@@ -326,7 +326,7 @@ def _measure(
     unmet = torch.zeros(count, width + 1, dtype=torch.int32, device=theta.device)  # groups not met
     judged = _judged(terms, groups, width, theta.device) if judged is None else judged
     gradient = theta.new_zeros(count, dof)
-    normal = None if by_blocks else theta.new_zeros(count, dof, dof)
+    normal: Tensor | None = None  # dense, summed in place (0 + x is x: as from zeros)
     diagonal_sum = None  # the joints' own terms (blocks)
     roots, weighted_rows = [], []  # the blocks' residual rows, samples last
     force = links.new_zeros(links.shape) if forces else None
@@ -352,10 +352,11 @@ def _measure(
         if not isinstance(term, LinkResidual) if by_blocks else residual.jacobian is None:  # the joints themselves
             values, diagonal = residual.values.reshape(count, dof), weight.reshape(count, dof)
             gradient = gradient + diagonal * values
-            if normal is None:
+            if by_blocks:
                 diagonal_sum = diagonal if diagonal_sum is None else diagonal_sum + diagonal
             else:
-                normal = normal + torch.diag_embed(diagonal)
+                normal = theta.new_zeros(count, dof, dof) if normal is None else normal
+                normal.diagonal(dim1=1, dim2=2).add_(diagonal)
             continue
         root = weight.sqrt()[..., None]  # (N, G, 1)
         weighted = (residual.values * root).reshape(count, -1, 1)  # W^1/2 r
@@ -366,7 +367,8 @@ def _measure(
             # not by blocks: the dense normal, and a term with a Jacobian
             rows = (cast(Tensor, residual.jacobian) * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
             gradient = gradient + (rows.mT @ weighted)[..., 0]
-            normal = cast(Tensor, normal) + rows.mT @ rows
+            product = rows.mT @ rows
+            normal = product if normal is None else normal.add_(product)
         if force is not None:  # second order: known terms, and only a LinkResidual comes here
             force = force + cast(LinkResidual, term).forces(residual.values * weight[..., None], links.shape[1])
     met = ((unmet == 0) & judged)[:, :width]
@@ -376,7 +378,8 @@ def _measure(
         cost = cost[:, None]
     squared = _joined(squares, -1) if squares else theta.new_zeros(count, 0)
     if not by_blocks:
-        return cost, gradient, cast(Tensor, normal), force, met, squared
+        normal = theta.new_zeros(count, dof, dof) if normal is None else normal
+        return cost, gradient, normal, force, met, squared
     assert block_rows is not None and units is not None
     root_rows = _joined(roots, 0) if roots else theta.new_zeros(0, count)  # (R, N), samples last
     residual_rows = _joined(weighted_rows, 0) if weighted_rows else root_rows
@@ -518,7 +521,10 @@ def _solve_block(
     one), else None; ``systems``: see ``solve_spd``."""
     if moved is not None:
         gradient = gradient + (matrix * moved[None]).sum(1)
-    system = matrix * (free[:, None] * free[None, :])
+    if matrix.device.type != "cpu" or not bool((free != 0).all()):  # the held joints' rows and columns out
+        system = matrix * (free[:, None] * free[None, :])
+    else:
+        system = matrix.clone()
     system.diagonal(dim1=0, dim2=1).add_(shift.permute(1, 2, 0))
     rhs = -gradient * free
     if system.shape[0] == 1:  # one joint: a division (0 where the system is not positive)
@@ -584,16 +590,20 @@ def _step(
                 continue
             step, definite = _solve_block(model, own_gradient, moved, own_free, shift, test)
             if definite is not None and (theta.device.type != "cpu" or not bool(definite.all())):
-                model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
-                models[block] = model
                 if theta.device.type == "cpu":  # solved again: only the samples with a unit on H + S not definite
                     failed = (~definite).any(0).nonzero()[:, 0]
+                    kept = definite.index_select(-1, failed)
+                    # Gauss-Newton from here on (``model``, H + S, is this step's own)
+                    model[..., failed] = torch.where(
+                        kept, model.index_select(-1, failed), hessian.index_select(-1, failed)
+                    )
                     parts = (model, own_gradient, moved, own_free, shift)
                     chosen = [None if value is None else value.index_select(-1, failed) for value in parts]
                     again_step = _solve_block(*chosen, systems=shift[0].numel())[0]  # as in the whole batch
-                    kept = definite.index_select(-1, failed)
                     step[..., failed] = torch.where(kept, step.index_select(-1, failed), again_step)
                 else:
+                    model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
+                    models[block] = model
                     step = torch.where(definite, step, _solve_block(model, own_gradient, moved, own_free, shift)[0])
             solved.index_copy_(0, joints.view(-1), step.reshape(-1, count))
         step = torch.where(held, fixed, solved)

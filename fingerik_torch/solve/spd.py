@@ -37,7 +37,8 @@ def solve_spd(matrix: Tensor, rhs: Tensor, systems: int | None = None) -> Tensor
     stacked = matrix.reshape(size, size, -1).permute(2, 0, 1)  # (B, b, b)
     factor, info = torch.linalg.cholesky_ex(stacked)
     definite = info == 0
-    factor = torch.where(definite[:, None, None], factor, torch.eye(size, dtype=matrix.dtype, device=matrix.device))
+    if matrix.device.type != "cpu" or not bool(definite.all()):  # the identity in place of a failed factor
+        factor = torch.where(definite[:, None, None], factor, torch.eye(size, dtype=matrix.dtype, device=matrix.device))
     solution = torch.cholesky_solve(rhs.reshape(size, -1).T[..., None], factor)[..., 0]  # (B, b)
     return torch.where(definite[:, None], solution, 0.0).T.reshape(size, *batch)
 
