@@ -580,12 +580,16 @@ def _step(
             own_gradient = own(gradient, joints)
             moved = own(fixed, joints) if index else None  # nothing moved in the first pass
             test = curvature is not None
-            if again is not None and moved is not None and not test:  # the others' systems are the last pass's
-                chosen = (value.index_select(-1, again) for value in (model, own_gradient, moved, own_free, shift))
+            if again is not None and moved is not None:  # the others' systems and steps are the last pass's
+                chosen = (_samples(value, again) for value in (model, own_gradient, moved, own_free, shift))
                 matrix_part, gradient_part, moved_part, free_part, shift_part = chosen
-                step = _solve_block(  # solved as in the whole batch
-                    matrix_part, gradient_part, moved_part, free_part, shift_part, systems=shift[0].numel()
-                )[0]
+                parts = (gradient_part, moved_part, free_part, shift_part)
+                systems = shift[0].numel()  # solved as in the whole batch
+                step, definite = _solve_block(matrix_part, *parts, test, systems)
+                if definite is not None and not bool(definite.all()):  # Gauss-Newton from here on
+                    matrix_part = torch.where(definite, matrix_part, _samples(hessian, again))
+                    model[..., again] = matrix_part  # ``model``, H + S, is this step's own
+                    step = torch.where(definite, step, _solve_block(matrix_part, *parts, systems=systems)[0])
                 solved[joints.view(-1, 1), again] = step.reshape(-1, again.numel())
                 continue
             step, definite = _solve_block(model, own_gradient, moved, own_free, shift, test)
@@ -594,11 +598,9 @@ def _step(
                     failed = (~definite).any(0).nonzero()[:, 0]
                     kept = definite.index_select(-1, failed)
                     # Gauss-Newton from here on (``model``, H + S, is this step's own)
-                    model[..., failed] = torch.where(
-                        kept, model.index_select(-1, failed), hessian.index_select(-1, failed)
-                    )
+                    model[..., failed] = torch.where(kept, _samples(model, failed), _samples(hessian, failed))
                     parts = (model, own_gradient, moved, own_free, shift)
-                    chosen = [None if value is None else value.index_select(-1, failed) for value in parts]
+                    chosen = [None if value is None else _samples(value, failed) for value in parts]
                     again_step = _solve_block(*chosen, systems=shift[0].numel())[0]  # as in the whole batch
                     step[..., failed] = torch.where(kept, step.index_select(-1, failed), again_step)
                 else:
@@ -616,6 +618,14 @@ def _step(
         fixed = torch.where(crossing, torch.minimum(torch.maximum(moved, lower), upper) - theta, fixed)
         held = held | crossing
     return torch.minimum(torch.maximum(theta + step, lower), upper).T, held.T
+
+
+def _samples(value: Tensor, index: Tensor) -> Tensor:
+    """The samples ``index`` of ``value`` ``(..., N)`` laid out in memory as ``value`` is (samples last, or first as a
+    block viewed from ``(N, D, D)``), so that the sums over its joints round as in the whole batch."""
+    if value.stride(-1) == 1 or value.shape[-1] == 1:
+        return value.index_select(-1, index)
+    return value.movedim(-1, 0).index_select(0, index).movedim(0, -1)
 
 
 def _held(theta: Tensor, gradient: Tensor, lower: Tensor, upper: Tensor, always: Tensor) -> Tensor:
