@@ -599,9 +599,14 @@ def _step(
                     kept = definite.index_select(-1, failed)
                     # Gauss-Newton from here on (``model``, H + S, is this step's own)
                     model[..., failed] = torch.where(kept, _samples(model, failed), _samples(hessian, failed))
-                    parts = (model, own_gradient, moved, own_free, shift)
-                    chosen = [None if value is None else _samples(value, failed) for value in parts]
-                    again_step = _solve_block(*chosen, systems=shift[0].numel())[0]  # as in the whole batch
+                    again_step = _solve_block(  # as in the whole batch
+                        _samples(model, failed),
+                        _samples(own_gradient, failed),
+                        None if moved is None else _samples(moved, failed),
+                        _samples(own_free, failed),
+                        _samples(shift, failed),
+                        systems=shift[0].numel(),
+                    )[0]
                     step[..., failed] = torch.where(kept, step.index_select(-1, failed), again_step)
                 else:
                     model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
