@@ -30,8 +30,8 @@ each sample has its own mu, s, step acceptance (on its own cost) and stopping te
 solved on its own (the units of one size batched together): exactly as if the units were solved one by
 one. A problem of one unit is the plain loop. A block's H is summed from the products of the Jacobian entries
 of each residual row that are not structurally zero (the model's ``jacobian_entries``): a unit joined by a
-shared joint (svh_like's palm) moves each tip by a few of its joints only, and its dense outer products were
-mostly zeros, several times the memory traffic (the reason its rate did not grow from N = 1e3 to 1e4).
+shared joint (svh_like's palm) moves each tip by a few of its joints only, so most products of its dense rows
+would be zeros.
 
 Bounds by an active set: a joint at a bound whose descent direction -g points out of its range is held
 (as is every joint of ``held``); a free joint that the step would carry past a bound is put on the bound
