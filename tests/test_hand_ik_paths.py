@@ -200,3 +200,51 @@ def test_a_target_with_every_finger_out_of_reach_stops_when_its_cost_is_flat(nam
     assert bool((few.iterations <= batched.iterations).all()) and bool((few.iterations < batched.iterations).any())
     cost = [(result.tip_error**2).sum(-1) for result in (few, batched)]
     assert bool((cost[0] <= cost[1] * (1 + 1e-9)).all())
+
+
+def _same_result(first, second):
+    for name in ("theta", "joints", "error", "iterations", "status", "tip_error"):
+        a, b = getattr(first, name), getattr(second, name)
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        assert torch.equal(a, b), name
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=str)
+def test_a_tracking_call_skips_no_check_that_could_fail(dtype, monkeypatch):
+    """Once a model's constants are kept, a call that passes ``lm_few._tracking_constants``' one test gives the
+    result of the full checks' path, and every call that fails it still gets the full checks' error."""
+    from fingerik_torch.solve import lm_few
+
+    model = load_hand("coupled_hand").to(dtype)
+    targets = _targets(model, seed=5)[:1]
+    first = solve_dls(model, targets)
+    assert lm_few._tracking_constants(model, targets, None, first.theta, DLSSettings.of()) is not None
+    warm = solve_dls(model, targets, initial=first.theta)
+    monkeypatch.setattr(lm_few, "_tracking_constants", lambda *args: None)  # every call through the full checks
+    _same_result(warm, solve_dls(model, targets, initial=first.theta))
+    monkeypatch.undo()
+    bad_targets = [targets.to(torch.float16), targets[..., :2], targets[0, 0], targets.tolist()]
+    for bad in bad_targets:
+        with pytest.raises((TypeError, ValueError)):
+            solve_dls(model, bad, initial=first.theta)
+    bad_initial = [first.theta[..., :-1], first.theta[0], first.theta.tolist(), torch.zeros(2, model.dof)]
+    for bad in bad_initial:
+        with pytest.raises(ValueError, match="initial must be"):
+            solve_dls(model, targets, initial=bad)
+    nan = targets.clone()
+    nan[0, 1, 2] = float("nan")
+    assert solve_dls(model, nan, initial=first.theta).status.tolist() == [Status.INVALID]
+    far = targets.clone()
+    far[0, 0, 0] += 1.0
+    assert solve_dls(model, far, initial=first.theta).status.tolist() == [Status.UNREACHABLE]
+    # an initial guess of the other dtype is cast as the checks cast it
+    other = torch.float32 if dtype == torch.float64 else torch.float64
+    _same_result(
+        solve_dls(model, targets, initial=first.theta.to(other)),
+        solve_dls(model, targets, initial=first.theta.to(other).to(dtype)),
+    )
+    # targets that require grad get the implicit gradient
+    wanted = targets.clone().requires_grad_()
+    solved = solve_dls(model, wanted, initial=first.theta)
+    solved.theta.sum().backward()
+    assert wanted.grad is not None and bool((wanted.grad != 0).any())

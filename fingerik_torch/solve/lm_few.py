@@ -26,7 +26,7 @@ import math
 import operator
 import weakref
 from dataclasses import dataclass
-from typing import cast
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch
@@ -70,6 +70,8 @@ class _Constants:
 
     Attributes:
         sources, versions: the buffers read and their version counters (``_constants`` rebuilds when one changes).
+        tree, structure: the model's ``FloatTree`` and ``Structure`` (both kept per model by their own caches).
+        event: ``(T, 3)`` a target's shape; tolerance: ``result.default_tolerance`` of the dtype and the extent.
         lower, upper: ``(D,)`` ``lm.limits_in`` of the targets' dtype; middle, zero: ``(D,)`` the default start
             (``lm.default_model_initial``) and that of an invalid target (0 projected onto the limits).
         centers, reach_limit, far: ``(T, 3)``, ``(T,)`` the reach bounds: a tip's target farther than
@@ -89,6 +91,10 @@ class _Constants:
 
     sources: tuple[Tensor, ...]
     versions: tuple[int, ...]
+    tree: FloatTree
+    structure: Structure
+    event: tuple[int, int]
+    tolerance: float
     lower: np.ndarray
     upper: np.ndarray
     middle: np.ndarray
@@ -119,17 +125,27 @@ _VERSION = operator.attrgetter("_version")
 _NONE: dict[torch.dtype, _Constants] = {}  # (never written: the lookup of a model not kept)
 
 
-def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -> _Constants:
-    """The ``_Constants`` of ``model`` in ``dtype``, kept per model and dtype while its buffers are unchanged."""
-    buffers = model._buffers  # read directly: nn.Module's attribute lookup costs more than the check
-    sources = cast("tuple[Tensor, ...]", tuple(map(buffers.__getitem__, _SOURCES)))  # (C-level maps: no frames)
+def _kept(model: KinematicTree, dtype: torch.dtype) -> _Constants | None:
+    """The kept ``_Constants`` of ``model`` in ``dtype`` while the buffers they were made of are unchanged (else
+    None)."""
     found = _cache.get(model, _NONE).get(dtype)
-    if (
-        found is not None
-        and all(map(operator.is_, sources, found.sources))
-        and tuple(map(_VERSION, sources)) == found.versions
-    ):
+    if found is None:
+        return None
+    buffers = model._buffers  # read directly: nn.Module's attribute lookup costs more than the check
+    sources = tuple(map(buffers.__getitem__, _SOURCES))  # (C-level maps: no frames)
+    if all(map(operator.is_, sources, found.sources)) and tuple(map(_VERSION, sources)) == found.versions:
         return found
+    return None
+
+
+def _constants(model: KinematicTree, tree: FloatTree, structure: Structure, dtype: torch.dtype) -> _Constants:
+    """The ``_Constants`` of ``model`` (its ``FloatTree`` ``tree``, its ``Structure``) in ``dtype``, kept per model
+    and dtype while its buffers are unchanged."""
+    found = _kept(model, dtype)
+    if found is not None:
+        return found
+    buffers = model._buffers
+    sources = cast("tuple[Tensor, ...]", tuple(map(buffers.__getitem__, _SOURCES)))
     limits = limits_in(model.limits, dtype).double().numpy()
     lower, upper = np.ascontiguousarray(limits[:, 0]), np.ascontiguousarray(limits[:, 1])
     middle = default_model_initial(model, (), dtype).double().numpy()
@@ -141,9 +157,14 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
     units = Units.of(joint_unit.tolist(), torch.device("cpu"))
     with torch.no_grad():
         scale, bias = (value.to(dtype)[model.file_order] for value in model.coupling())
+    extent = model_extent(model, bounds)
     constants = _Constants(
         sources=sources,
         versions=tuple(map(_VERSION, sources)),
+        tree=tree,
+        structure=structure,
+        event=(len(tip_unit), structure.dim),
+        tolerance=default_tolerance(dtype, extent),
         lower=lower,
         upper=upper,
         middle=middle,
@@ -153,7 +174,7 @@ def _constants(model: KinematicTree, structure: Structure, dtype: torch.dtype) -
         far=far,
         inside=tuple(np.square(reach_limit * (1.0 - _INSIDE_MARGIN)).tolist()),
         center_floats=tuple(map(tuple, bounds[0].double().tolist())),
-        extent=model_extent(model, bounds),
+        extent=extent,
         tip_unit=tip_unit,
         joint_unit=joint_unit,
         tip_members=tip_unit == np.arange(structure.units)[:, None],
@@ -255,10 +276,17 @@ def solve_model(
     restarts: int,
     settings: DLSSettings,
 ) -> IKResult:
-    """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``): ``lm.check_problem``,
-    then the few-target path on NumPy where ``_few_tree`` finds it serves, else ``lm.solve_checked``; the tolerance
-    ``settings.tolerance`` or ``result.default_tolerance`` of the targets' dtype and the model's extent (the few-target
-    path's kept one: ``lm.model_extent`` costs more than a tracking call's layer)."""
+    """``solve_dls`` for a whole-hand model (see ``fingerik_torch.solve.dls.solve_dls``): the few-target path on
+    NumPy where ``_tracking_constants``' one test shows that the checks would pass the inputs unchanged (a tracking
+    call), else ``lm.check_problem``, then the few-target path where ``_few_tree`` finds it serves, else
+    ``lm.solve_checked``; the tolerance ``settings.tolerance`` or ``result.default_tolerance`` of the targets' dtype
+    and the model's extent (the few-target path's kept one: ``lm.model_extent`` costs more than a tracking call's
+    layer)."""
+    constants = _tracking_constants(model, targets, weights, initial, settings)
+    if constants is not None:
+        return _solve_few(
+            cast(KinematicTree, model), constants, cast(Tensor, targets), None, initial, restarts, settings
+        )
     structure, targets, weights, given = check_problem(model, targets, weights, initial)
     tree = _few_tree(model, structure, settings, targets, weights, given)
     if tree is None:
@@ -266,7 +294,35 @@ def solve_model(
         if tolerance is None:
             tolerance = default_tolerance(targets.dtype, model_extent(model))
         return solve_checked(model, structure, targets, weights, given, restarts, settings, tolerance)
-    return _solve_few(cast(KinematicTree, model), tree, structure, targets, weights, given, restarts, settings)
+    model = cast(KinematicTree, model)
+    constants = _constants(model, tree, structure, targets.dtype)
+    return _solve_few(model, constants, targets, weights, given, restarts, settings)
+
+
+def _tracking_constants(
+    model: object, targets: object, weights: object, initial: object, settings: DLSSettings
+) -> _Constants | None:
+    """The kept ``_Constants`` of ``model`` in the targets' dtype where one cheap test shows that ``check_problem``
+    would pass the inputs unchanged and ``_few_tree`` serve them: a ``KinematicTree`` whose constants an earlier call
+    kept (so it is on the CPU, with some moving joint and no learnable coupling), no weights, ``targets`` a plain CPU
+    tensor ``(..., T, 3)`` of at most ``FLOAT_MAX_SAMPLES`` targets, ``initial`` None or a plain CPU tensor
+    ``(..., D)`` of their dtype, the model's Jacobian, and no ``torch.func`` transform or forward-mode AD level.
+    Else None: the full checks then name what is wrong, or take the path that serves."""
+    if weights is not None or type(targets) is not Tensor or not isinstance(model, KinematicTree):
+        return None
+    constants = _kept(model, targets.dtype)
+    if constants is None or targets.shape[-2:] != constants.event or not targets.is_cpu:
+        return None
+    if targets.numel() > FLOAT_MAX_SAMPLES * max(1, constants.event[0] * constants.event[1]):
+        return None
+    if initial is not None and not (
+        type(initial) is Tensor
+        and initial.dtype == targets.dtype
+        and initial.is_cpu
+        and initial.shape == (*targets.shape[:-2], len(constants.lower))
+    ):
+        return None
+    return constants if settings.jacobian == "model" and nothing_traced() else None
 
 
 def _few_tree(
@@ -288,31 +344,58 @@ def _few_tree(
     return float_tree(model)
 
 
-def _solve_few(
-    model: KinematicTree,
-    tree: FloatTree,
-    structure: Structure,
-    targets: Tensor,
-    weights: Tensor | None,
-    initial: Tensor | None,
-    restarts: int,
-    settings: DLSSettings,
-) -> IKResult:
-    """``lm.solve_checked`` of checked ``targets`` ``(..., T, 3)`` (at most ``FLOAT_MAX_SAMPLES``, on the CPU, no
-    ``torch.func`` transform), ``weights`` ``(..., T)`` (None: every tip's 1) and
-    ``initial`` ``(..., D)`` (or None) on NumPy floats. A mask that selects every target (all finite, none moved
-    onto the far sphere) is not applied, nor are the restarts' tests run where every unit is solved: the one target
-    of a tracking call pays for little more than its iteration."""
-    constants = _constants(model, structure, targets.dtype)
-    tolerance = default_tolerance(targets.dtype, constants.extent) if settings.tolerance is None else settings.tolerance
-    batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
-    count = math.prod(batch)
-    given = _floats(targets)
-    given = given if given.ndim == 3 else given.reshape(count, tips, 3)
-    within = _within_reach(given, constants)  # every target finite and short of its reach: a tracking call's one test
+class _Masks(NamedTuple):
+    """What the checks of finiteness, the weights and the reach proof make of ``(N, T, 3)`` targets (samples first).
+
+    Attributes:
+        finite: ``(N, T)`` the tip's target is finite; counted: ``(N, T)`` its weight > 0; scaled: ``(N, T)`` the
+            weights over their unit's largest (contiguous rows: the core's dot products round by the stride).
+        valid: ``(N,)`` every counted tip's target finite; far: ``(N, T)`` the goal moved onto the far sphere;
+            proven: ``(N, C)`` the unit has a tip proven out of reach; newton_rows: ``(N,)`` some unit of the target.
+        within: every target finite and short of its reach (``_within_reach``); every_finite, every_valid: all of
+            ``finite``, ``valid``; moved: some of ``far``.
+    """
+
+    finite: np.ndarray
+    counted: np.ndarray
+    scaled: np.ndarray
+    valid: np.ndarray
+    far: np.ndarray
+    proven: np.ndarray
+    newton_rows: np.ndarray
+    within: bool
+    every_finite: bool
+    every_valid: bool
+    moved: bool
+
+
+@functools.lru_cache(maxsize=64)
+def _plain(count: int, tips: int, units: int) -> _Masks:
+    """The ``_Masks`` of ``count`` targets of ``tips`` tips in ``units`` units, all finite and within reach, without
+    weights: read-only masks that select every entry, kept."""
+    everything, nothing = _constant((count, tips), True), _constant((count, tips), False)
+    return _Masks(
+        finite=everything,
+        counted=everything,
+        scaled=_constant((count, tips), 1.0),  # each unit's largest weight is 1: the scaled weights are the weights
+        valid=_constant((count,), True),
+        far=nothing,
+        proven=_constant((count, units), False),
+        newton_rows=_constant((count,), False),
+        within=True,
+        every_finite=True,
+        every_valid=True,
+        moved=False,
+    )
+
+
+def _masks(given: np.ndarray, weights: Tensor | None, constants: _Constants, within: bool) -> tuple[_Masks, np.ndarray]:
+    """The ``_Masks`` of targets ``given`` ``(N, T, 3)`` with ``weights`` ``(..., T)`` (None: every tip's 1), and the
+    goals ``(N, T, 3)`` iterated: non-finite ones 0, those beyond the far sphere moved onto it (``lm._beyond_reach``);
+    ``within``: ``_within_reach(given, constants)``."""
+    count, tips = given.shape[:2]
     every_finite = within or bool(np.isfinite(given).all())
     finite = _constant((count, tips), True) if every_finite else np.isfinite(given).all(-1)  # (N, T)
-    # each row of the scaled weights contiguous, however the weights came: the core's dot products round by the stride
     if weights is None:  # each unit's largest weight is 1: the scaled weights are the weights
         counted, scaled = _constant((count, tips), True), _constant((count, tips), 1.0)
     else:
@@ -321,23 +404,10 @@ def _solve_few(
         largest = _by_unit(weight, constants.tip_members)[:, constants.tip_unit]  # (N, T) each tip's unit's largest
         scaled = np.ascontiguousarray(np.where(largest > 0, weight / np.where(largest > 0, largest, 1.0), 0.0))
     valid = _constant((count,), True) if every_finite else (finite | ~counted).all(-1)  # (N,)
-    every_valid = every_finite or bool(valid.all())
-    warm = False  # every start the caller's (a row with a non-finite entry gets the default)
-    if initial is None:
-        start = np.broadcast_to(constants.middle, (count, dof))
-    else:
-        start = _floats(initial)
-        start = start if start.ndim == 2 else start.reshape(count, dof)
-        warm = all(map(math.isfinite, start.ravel().tolist()))
-        if not warm:
-            start = np.where(np.isfinite(start).all(-1, keepdims=True), start, constants.middle)
-    # the joints: the core's answer for each valid target (from its start, which the core projects), 0 projected onto
-    # the limits for the others
-    theta = np.empty((count, dof)) if every_valid else np.where(valid[:, None], 0.0, constants.zero)
     goal = given
     far = _constant((count, tips), False)
     moved = False  # some goal moved onto the far sphere
-    proven = _constant((count, structure.units), False)  # (N, C)
+    proven = _constant((count, constants.structure.units), False)  # (N, C)
     newton_rows = _constant((count,), False)  # the targets with a unit proven out of reach (N,)
     if not within:  # the reach proof (lm._beyond_reach)
         if not every_finite:
@@ -353,6 +423,54 @@ def _solve_few(
             if moved:
                 shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
                 goal = constants.centers + offset * shrink[..., None]
+    every_valid = every_finite or bool(valid.all())
+    return _Masks(
+        finite, counted, scaled, valid, far, proven, newton_rows, within, every_finite, every_valid, moved
+    ), goal
+
+
+def _start(initial: Tensor | None, constants: _Constants, count: int) -> tuple[np.ndarray, bool]:
+    """The starts ``(N, D)`` of ``initial`` ``(..., D)`` (None: ``constants.middle``; a row with a non-finite entry
+    gets it too), and whether every start is the caller's."""
+    if initial is None:
+        return np.broadcast_to(constants.middle, (count, len(constants.middle))), False
+    start = _floats(initial)
+    start = start if start.ndim == 2 else start.reshape(count, len(constants.middle))
+    if all(map(math.isfinite, start.ravel().tolist())):
+        return start, True
+    return np.where(np.isfinite(start).all(-1, keepdims=True), start, constants.middle), False
+
+
+def _solve_few(
+    model: KinematicTree,
+    constants: _Constants,
+    targets: Tensor,
+    weights: Tensor | None,
+    initial: Tensor | None,
+    restarts: int,
+    settings: DLSSettings,
+) -> IKResult:
+    """``lm.solve_checked`` of checked ``targets`` ``(..., T, 3)`` (at most ``FLOAT_MAX_SAMPLES``, on the CPU, no
+    ``torch.func`` transform), ``weights`` ``(..., T)`` (None: every tip's 1) and ``initial`` ``(..., D)`` (or None)
+    of ``model`` (its ``constants``) on NumPy floats. A mask that selects every target (all finite, none moved
+    onto the far sphere) is not applied, nor are the restarts' tests run where every unit is solved: the one target
+    of a tracking call pays for little more than its iteration."""
+    structure, tree = constants.structure, constants.tree
+    tolerance = constants.tolerance if settings.tolerance is None else settings.tolerance
+    batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
+    count = math.prod(batch)
+    given = _floats(targets)
+    given = given if given.ndim == 3 else given.reshape(count, tips, 3)
+    within = _within_reach(given, constants)  # every target finite and short of its reach: a tracking call's one test
+    if within and weights is None:
+        masks, goal = _plain(count, tips, structure.units), given
+    else:
+        masks, goal = _masks(given, weights, constants, within)
+    finite, counted, scaled, valid, far, proven, newton_rows, _, every_finite, every_valid, moved = masks
+    start, warm = _start(initial, constants, count)
+    # the joints: the core's answer for each valid target (from its start, which the core projects), 0 projected onto
+    # the limits for the others
+    theta = np.empty((count, dof)) if every_valid else np.where(valid[:, None], 0.0, constants.zero)
     core = _core_settings(settings, targets.dtype, structure.several_tips, warm, False)
     newton = core if within else _core_settings(settings, targets.dtype, structure.several_tips, warm, True)
     iterations = np.zeros(count, dtype=np.int32)
@@ -496,7 +614,7 @@ def _result(
         joints = model.joints(solved)
     else:  # as model.joints, the joints' columns picked on NumPy (one conversion instead of a torch index)
         columns = constants.columns
-        joints = torch.addcmul(constants.bias, constants.scale, tensor(theta[:, columns], (*batch, len(columns))))
+        joints = torch.addcmul(constants.bias, constants.scale, tensor(theta.take(columns, 1), (*batch, len(columns))))
     return IKResult(
         theta=solved,
         joints=joints,
