@@ -73,7 +73,8 @@ class _Constants:
         tree, structure: the model's ``FloatTree`` and ``Structure`` (both kept per model by their own caches).
         event: ``(T, 3)`` a target's shape; tolerance: ``result.default_tolerance`` of the dtype and the extent.
         lower, upper: ``(D,)`` ``lm.limits_in`` of the targets' dtype; middle, zero: ``(D,)`` the default start
-            (``lm.default_model_initial``) and that of an invalid target (0 projected onto the limits).
+            (``lm.default_model_initial``) and that of an invalid target (0 projected onto the limits); middles:
+            ``(FLOAT_MAX_SAMPLES, D)`` read-only rows of the default start.
         centers, reach_limit, far: ``(T, 3)``, ``(T,)`` the reach bounds: a tip's target farther than
             ``reach_limit`` from its center is proven out of reach, one farther than ``far`` is moved onto the
             sphere of that radius (``lm._beyond_reach``); extent: ``lm.model_extent``.
@@ -98,6 +99,7 @@ class _Constants:
     lower: np.ndarray
     upper: np.ndarray
     middle: np.ndarray
+    middles: np.ndarray
     zero: np.ndarray
     centers: np.ndarray
     reach_limit: np.ndarray
@@ -168,6 +170,7 @@ def _constants(model: KinematicTree, tree: FloatTree, structure: Structure, dtyp
         lower=lower,
         upper=upper,
         middle=middle,
+        middles=_read_only(np.tile(middle, (FLOAT_MAX_SAMPLES, 1))),
         zero=np.minimum(np.maximum(0.0, lower), upper),
         centers=bounds[0].double().numpy(),
         reach_limit=reach_limit,
@@ -198,12 +201,16 @@ _INSIDE_MARGIN = 1e-9
 squares and of ``_distance``'s scaled norm (a few eps), so that the shortcut never decides otherwise."""
 
 
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """``array``, made read-only (it is kept and handed out)."""
+    array.flags.writeable = False
+    return array
+
+
 @functools.lru_cache(maxsize=64, typed=True)
 def _constant(shape: tuple[int, ...], value: bool | float) -> np.ndarray:
     """A read-only array of ``shape`` filled with ``value``: the masks and weights that select every entry, kept."""
-    array = np.full(shape, value)
-    array.flags.writeable = False
-    return array
+    return _read_only(np.full(shape, value))
 
 
 _kept_settings: dict[tuple[object, ...], tuple[DLSSettings, LeastSquaresSettings]] = {}
@@ -265,7 +272,7 @@ def _counted(values: np.ndarray, counted: np.ndarray, weights: Tensor | None) ->
 
 def _by_unit(values: np.ndarray, members: np.ndarray) -> np.ndarray:
     """``(N, C)`` the largest of ``values`` ``(N, k)`` >= 0 over each unit's entries ``members`` ``(C, k)``."""
-    return np.where(members, values[:, None, :], 0.0).max(-1, initial=0.0)
+    return np.maximum.reduce(np.where(members, values[:, None, :], 0.0), axis=-1, initial=0.0)
 
 
 def solve_model(
@@ -432,8 +439,8 @@ def _masks(given: np.ndarray, weights: Tensor | None, constants: _Constants, wit
 def _start(initial: Tensor | None, constants: _Constants, count: int) -> tuple[np.ndarray, bool]:
     """The starts ``(N, D)`` of ``initial`` ``(..., D)`` (None: ``constants.middle``; a row with a non-finite entry
     gets it too), and whether every start is the caller's."""
-    if initial is None:
-        return np.broadcast_to(constants.middle, (count, len(constants.middle))), False
+    if initial is None:  # (the few-target path has at most FLOAT_MAX_SAMPLES targets)
+        return constants.middles[:count], False
     start = _floats(initial)
     start = start if start.ndim == 2 else start.reshape(count, len(constants.middle))
     if all(map(math.isfinite, start.ravel().tolist())):
@@ -530,7 +537,7 @@ def _solve_few(
                 proven,
                 near,
             )
-    if not every_valid or far.any():  # invalid targets, moved goals: measured against the targets as given
+    if not every_valid or moved:  # invalid targets, moved goals: measured against the targets as given
         again = np.flatnonzero(~valid | far.any(-1))
         measured = np.stack([tree.tips(theta[row]) for row in again])
         distance[again] = _distance(measured - given[again])
