@@ -3,6 +3,9 @@ NumPy) against the batched path: the same statuses, joints and implicit gradient
 with joints on their limits and unreachable ones, on hands with and without a shared wrist; with warm starts,
 weights, far and non-finite targets; and through restarts."""
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
@@ -248,3 +251,29 @@ def test_a_tracking_call_skips_no_check_that_could_fail(dtype, monkeypatch):
     solved = solve_dls(model, wanted, initial=first.theta)
     solved.theta.sum().backward()
     assert wanted.grad is not None and bool((wanted.grad != 0).any())
+
+
+def test_the_few_target_distances_round_as_numpys_norm_of_a_row():
+    """``lm_few._lengths`` (the few-target path's reach proof and errors, on Python floats) gives ``lm._distance``'s
+    scaled norm as NumPy rounds it on arrays, to the last bit, and the batched layer's to a few eps, for tiny, huge,
+    zero and non-finite differences."""
+    from fingerik_torch.solve import lm, lm_few
+
+    generator = torch.Generator().manual_seed(0)
+    magnitude = 10.0 ** torch.randint(-300, 300, (400, 5, 3), generator=generator).double()
+    differences = torch.randn(400, 5, 3, generator=generator, dtype=torch.float64) * magnitude
+    differences[:50] = torch.randn(50, 5, 3, generator=generator, dtype=torch.float64)  # ordinary lengths
+    differences[50:60, 0] = 0.0
+    differences[60:70, 1, 0] = math.inf
+    differences[70:80, 2, 1] = -math.inf
+    differences[80:90, 3, 2] = math.nan
+    few = torch.tensor(lm_few._lengths(differences.tolist()), dtype=torch.float64)  # (N, T)
+    array = differences.numpy()
+    scale = np.abs(array).max(-1, keepdims=True)
+    scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
+    numpy = torch.from_numpy(np.sqrt(np.square(array / scale).sum(-1)) * scale[..., 0])
+    torch.testing.assert_close(few, numpy, rtol=0, atol=0, equal_nan=True)
+    batched = lm._distance(differences.permute(1, 2, 0), torch.zeros(5, 3, 400, dtype=torch.float64)).T
+    torch.testing.assert_close(few, batched, rtol=4e-16, atol=0, equal_nan=True)
+    assert bool(few[60:70, 1].isinf().all()) and bool(few[70:80, 2].isinf().all()) and bool(few[80:90, 3].isnan().all())
+    assert bool(few[:50].gt(0).all()) and bool(few[50:60, 0].eq(0).all())

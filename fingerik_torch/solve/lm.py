@@ -544,21 +544,26 @@ def status_codes(stalled: _Flags, unreachable: _Flags, solved: _Flags, valid: _F
     """``(N,)`` int8 statuses from ``(N,)`` bool flags (tensors, or NumPy arrays for an array), by precedence: INVALID
     where not ``valid``, else SOLVED, else UNREACHABLE (proven), else LOCAL_MINIMUM (some unit ``stalled`` short of the
     tolerance), else NOT_CONVERGED."""
-    ordered = (
-        (stalled, Status.LOCAL_MINIMUM),
-        (unreachable, Status.UNREACHABLE),
-        (solved, Status.SOLVED),
-        (~valid, Status.INVALID),
-    )
-    if isinstance(stalled, np.ndarray):
-        codes = np.full(stalled.shape, Status.NOT_CONVERGED, dtype=np.int8)
-        for flag, code in ordered:
-            codes[flag] = code
-        return codes
-    status = torch.full(stalled.shape, Status.NOT_CONVERGED, dtype=torch.int8, device=stalled.device)
-    for flag, code in ordered:
+    flags = (stalled, unreachable, solved, ~valid)
+    if isinstance(stalled, np.ndarray):  # the few targets of ``lm_few``: on Python bools (cheaper than NumPy's masks)
+        codes = []
+        for raised in zip(*(flag.tolist() for flag in flags), strict=True):
+            code = _NOT_CONVERGED
+            for flag, value in zip(raised, _PRECEDENCE, strict=True):
+                if flag:
+                    code = value
+            codes.append(code)
+        return np.array(codes, dtype=np.int8)
+    status = torch.full(stalled.shape, _NOT_CONVERGED, dtype=torch.int8, device=stalled.device)
+    for flag, code in zip(flags, _PRECEDENCE, strict=True):
         status.masked_fill_(flag, code)
     return status
+
+
+_PRECEDENCE = tuple(int(code) for code in (Status.LOCAL_MINIMUM, Status.UNREACHABLE, Status.SOLVED, Status.INVALID))
+"""``status_codes``' codes as ints (an enum member costs a lookup and a conversion at each use), each overriding
+those before it."""
+_NOT_CONVERGED = int(Status.NOT_CONVERGED)
 
 
 def _unsolved(finite_tips: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:

@@ -79,9 +79,11 @@ class _Constants:
             ``reach_limit`` from its center is proven out of reach, one farther than ``far`` is moved onto the
             sphere of that radius (``lm._beyond_reach``); extent: ``lm.model_extent``.
         inside, center_floats: T floats, a squared distance from the center below which a target is within
-            ``reach_limit`` however the square and the distance round (``_within_reach``), and the centers as floats.
+            ``reach_limit`` however the square and the distance round (``_within_reach``), and the centers as floats;
+            limit_floats, far_floats: ``reach_limit`` and ``far`` as floats.
         tip_unit, joint_unit: ``(T,)``, ``(D,)`` the ``Structure``'s units; tip_members, joint_members:
-            ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; joint_units: C', the units with joints;
+            ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; unit_tips: each unit's tips (C tuples);
+            joint_units: C', the units with joints;
             held: ``(D,)`` all False, the core's joints held throughout (none).
         units, group_unit: the core's units (``_Units``) and each tip's unit among them (C' where no joint
             moves it; None for one unit).
@@ -106,11 +108,14 @@ class _Constants:
     far: np.ndarray
     inside: tuple[float, ...]
     center_floats: tuple[tuple[float, float, float], ...]
+    limit_floats: tuple[float, ...]
+    far_floats: tuple[float, ...]
     extent: float | None
     tip_unit: np.ndarray
     joint_unit: np.ndarray
     tip_members: np.ndarray
     joint_members: np.ndarray
+    unit_tips: tuple[tuple[int, ...], ...]
     joint_units: int
     held: np.ndarray
     units: _Units
@@ -177,11 +182,14 @@ def _constants(model: KinematicTree, tree: FloatTree, structure: Structure, dtyp
         far=far,
         inside=tuple(np.square(reach_limit * (1.0 - _INSIDE_MARGIN)).tolist()),
         center_floats=tuple(map(tuple, bounds[0].double().tolist())),
+        limit_floats=tuple(reach_limit.tolist()),
+        far_floats=tuple(far.tolist()),
         extent=extent,
         tip_unit=tip_unit,
         joint_unit=joint_unit,
         tip_members=tip_unit == np.arange(structure.units)[:, None],
         joint_members=joint_unit == np.arange(structure.units)[:, None],
+        unit_tips=tuple(tuple(np.flatnonzero(tip_unit == unit).tolist()) for unit in range(structure.units)),
         joint_units=joint_units,
         held=np.zeros(len(joint_unit), dtype=bool),
         units=_Units.of(units),
@@ -246,11 +254,21 @@ def _distances(tips: np.ndarray, goal: np.ndarray) -> list[float]:
     ]
 
 
-def _distance(difference: np.ndarray) -> np.ndarray:
-    """``(..., T)`` abs(``difference``) ``(..., T, 3)`` over the coordinates without overflow (``lm._distance``)."""
-    scale = np.abs(difference).max(-1, keepdims=True)
-    scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
-    return np.sqrt(np.square(difference / scale).sum(-1)) * scale[..., 0]
+def _lengths(differences: list[list[list[float]]]) -> list[list[float]]:
+    """``(N, T)`` abs of each difference of ``differences`` ``(N, T, 3)`` over its coordinates without overflow
+    (``lm._distance``: scaled by its largest coordinate where that is finite and > 0), on Python floats, rounded as
+    NumPy's norm of a row: sqrt((x^2 + y^2) + z^2) of the scaled coordinates (NaN where one is NaN)."""
+    lengths = []
+    for row in differences:
+        out = []
+        for x, y, z in row:
+            scale = max(abs(x), abs(y), abs(z))
+            if not 0.0 < scale < math.inf:
+                scale = 1.0
+            x, y, z = x / scale, y / scale, z / scale
+            out.append(math.sqrt(x * x + y * y + z * z) * scale)
+        lengths.append(out)
+    return lengths
 
 
 def _within_reach(given: np.ndarray, constants: _Constants) -> bool:
@@ -416,18 +434,25 @@ def _masks(given: np.ndarray, weights: Tensor | None, constants: _Constants, wit
     moved = False  # some goal moved onto the far sphere
     proven = _constant((count, constants.structure.units), False)  # (N, C)
     newton_rows = _constant((count,), False)  # the targets with a unit proven out of reach (N,)
-    if not within:  # the reach proof (lm._beyond_reach)
+    if not within:  # the reach proof (lm._beyond_reach), on Python floats (a few numbers)
         if not every_finite:
             goal = np.where(finite[..., None], given, 0.0)
         offset = goal - constants.centers  # (N, T, 3)
-        reach_distance = _distance(offset)
-        beyond = finite & counted & (reach_distance > constants.reach_limit)  # (N, T)
-        if beyond.any():
-            far = beyond & (reach_distance > constants.far)
-            proven = _by_unit(beyond * 1.0, constants.tip_members) > 0
+        reach_distance = _lengths(offset.tolist())  # (N, T)
+        beyond = [  # (N, T) a finite, counted target beyond its tip's reach limit
+            [out and length > limit for out, length, limit in zip(row, lengths, constants.limit_floats, strict=True)]
+            for row, lengths in zip((finite & counted).tolist(), reach_distance, strict=True)
+        ]
+        if any(map(any, beyond)):
+            proven = np.array([[any(row[tip] for tip in tips) for tips in constants.unit_tips] for row in beyond])
             newton_rows = cast(np.ndarray, proven.any(-1))
-            moved = bool(far.any())
+            far_rows = [
+                [out and length > far for out, length, far in zip(row, lengths, constants.far_floats, strict=True)]
+                for row, lengths in zip(beyond, reach_distance, strict=True)
+            ]
+            moved = any(map(any, far_rows))
             if moved:
+                far = np.array(far_rows)
                 shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
                 goal = constants.centers + offset * shrink[..., None]
     every_valid = every_finite or bool(valid.all())
@@ -540,7 +565,7 @@ def _solve_few(
     if not every_valid or moved:  # invalid targets, moved goals: measured against the targets as given
         again = np.flatnonzero(~valid | far.any(-1))
         measured = np.stack([tree.tips(theta[row]) for row in again])
-        distance[again] = _distance(measured - given[again])
+        distance[again] = _lengths((measured - given[again]).tolist())
     tip_error = distance if every_finite else np.where(finite, distance, math.inf)
     error = _counted(tip_error, counted, weights).max(-1, initial=0.0)
     if not every_valid:
