@@ -37,7 +37,7 @@ from ..status import Status
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
 from .dls_settings import DLSSettings
-from .implicit import _traced, attach_least_squares_gradient, needs_gradient, nothing_traced
+from .implicit import _traced, attach_least_squares_gradient, nothing_traced, tensors_need_gradient
 from .least_squares import DEFAULT_CHUNK_SIZE, FLOAT_MAX_SAMPLES
 from .least_squares_floats import FloatTree, _floats, _Units, float_tree, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units
@@ -630,28 +630,35 @@ def _result(
     tip_error: np.ndarray,
 ) -> IKResult:
     """The ``IKResult`` of the arrays (samples first), in the batch shape and dtype of ``targets``; the implicit
-    gradient attached where the targets or the model's parameters require it."""
+    gradient attached where the targets or the model's parameters require it. One tensor per field, each made from
+    its array (``torch.from_numpy``; a float32 one cast): a tracking call's result costs little more than its six
+    tensors."""
     batch, dtype = targets.shape[:-2], targets.dtype
-
-    def tensor(values: np.ndarray, shape: tuple[int, ...]) -> Tensor:
-        converted = torch.from_numpy(values if values.shape == shape else values.reshape(shape))
-        return converted if dtype == torch.float64 else converted.to(dtype)
-
-    solved = tensor(theta, (*batch, theta.shape[-1]))
-    codes = torch.from_numpy(status if status.shape == batch else status.reshape(batch))
-    grad = torch.is_grad_enabled() and targets.requires_grad
-    if grad or (constants.parameters and needs_gradient(model, targets)):
+    if len(batch) != 1:  # the arrays' samples in the targets' batch shape
+        theta, tip_error = theta.reshape(*batch, -1), tip_error.reshape(*batch, -1)
+        status, error, iterations = status.reshape(batch), error.reshape(batch), iterations.reshape(batch)
+    codes = torch.from_numpy(status)
+    solved, error_tensor, tip_error_tensor = (
+        torch.from_numpy(theta),
+        torch.from_numpy(error),
+        torch.from_numpy(tip_error),
+    )
+    if dtype != torch.float64:
+        solved, error_tensor, tip_error_tensor = solved.to(dtype), error_tensor.to(dtype), tip_error_tensor.to(dtype)
+    if (targets.requires_grad and torch.is_grad_enabled()) or (
+        constants.parameters and tensors_need_gradient([targets, *constants.parameters])
+    ):
         weights = _check_weights(None, targets) if weights is None else weights
         solved = attach_least_squares_gradient(model, solved, targets, weights, codes)
         joints = model.joints(solved)
     else:  # as model.joints, the joints' columns picked on NumPy (one conversion instead of a torch index)
-        columns = constants.columns
-        joints = torch.addcmul(constants.bias, constants.scale, tensor(theta.take(columns, 1), (*batch, len(columns))))
+        taken = torch.from_numpy(theta.take(constants.columns, -1))
+        joints = torch.addcmul(constants.bias, constants.scale, taken if dtype == torch.float64 else taken.to(dtype))
     return IKResult(
         theta=solved,
         joints=joints,
-        error=tensor(error, batch),
-        iterations=torch.from_numpy(iterations if iterations.shape == batch else iterations.reshape(batch)),
+        error=error_tensor,
+        iterations=torch.from_numpy(iterations),
         status=codes,
-        tip_error=tensor(tip_error, (*batch, tip_error.shape[-1])),
+        tip_error=tip_error_tensor,
     )
