@@ -271,6 +271,14 @@ def _lengths(differences: list[list[list[float]]]) -> list[list[float]]:
     return lengths
 
 
+def _array(value: Tensor) -> np.ndarray:
+    """``least_squares_floats._floats`` of a CPU tensor: NumPy's view of a float64 one that records no gradient
+    (without the detach and the checks that ``numpy(force=True)`` makes)."""
+    if value.dtype != torch.float64 or value.requires_grad or value.is_neg():
+        return _floats(value)
+    return value.numpy()
+
+
 def _within_reach(given: np.ndarray, constants: _Constants) -> bool:
     """Whether every target of ``given`` ``(N, T, 3)`` is finite and lies short of its tip's reach limit, whatever the
     rounding: its squared distance from its chain's center below ``inside``; else the targets are checked one by one.
@@ -419,7 +427,7 @@ def _masks(given: np.ndarray, weights: Tensor | None, constants: _Constants, wit
     goals ``(N, T, 3)`` iterated: non-finite ones 0, those beyond the far sphere moved onto it (``lm._beyond_reach``);
     ``within``: ``_within_reach(given, constants)``."""
     count, tips = given.shape[:2]
-    every_finite = within or bool(np.isfinite(given).all())
+    every_finite = within or all(map(math.isfinite, given.ravel().tolist()))  # (a few numbers: on floats)
     finite = _constant((count, tips), True) if every_finite else np.isfinite(given).all(-1)  # (N, T)
     if weights is None:  # each unit's largest weight is 1: the scaled weights are the weights
         counted, scaled = _constant((count, tips), True), _constant((count, tips), 1.0)
@@ -444,8 +452,8 @@ def _masks(given: np.ndarray, weights: Tensor | None, constants: _Constants, wit
             for row, lengths in zip((finite & counted).tolist(), reach_distance, strict=True)
         ]
         if any(map(any, beyond)):
-            proven = np.array([[any(row[tip] for tip in tips) for tips in constants.unit_tips] for row in beyond])
-            newton_rows = cast(np.ndarray, proven.any(-1))
+            proven_rows = [[any(row[tip] for tip in tips) for tips in constants.unit_tips] for row in beyond]
+            proven, newton_rows = np.array(proven_rows), np.array(list(map(any, proven_rows)))
             far_rows = [
                 [out and length > far for out, length, far in zip(row, lengths, constants.far_floats, strict=True)]
                 for row, lengths in zip(beyond, reach_distance, strict=True)
@@ -466,7 +474,7 @@ def _start(initial: Tensor | None, constants: _Constants, count: int) -> tuple[n
     gets it too), and whether every start is the caller's."""
     if initial is None:  # (the few-target path has at most FLOAT_MAX_SAMPLES targets)
         return constants.middles[:count], False
-    start = _floats(initial)
+    start = _array(initial)
     start = start if start.ndim == 2 else start.reshape(count, len(constants.middle))
     if all(map(math.isfinite, start.ravel().tolist())):
         return start, True
@@ -491,7 +499,7 @@ def _solve_few(
     tolerance = constants.tolerance if settings.tolerance is None else settings.tolerance
     batch, dof, tips = targets.shape[:-2], model.dof, targets.shape[-2]
     count = math.prod(batch)
-    given = _floats(targets)
+    given = _array(targets)
     given = given if given.ndim == 3 else given.reshape(count, tips, 3)
     within = _within_reach(given, constants)  # every target finite and short of its reach: a tracking call's one test
     if within and weights is None:
@@ -529,7 +537,7 @@ def _solve_few(
     distance = np.array(distances) if count else np.zeros((0, tips))  # (N, T)
     if every_valid and not moved:  # the tips' distances are their errors
         tip_error = distance if every_finite else np.where(finite, distance, math.inf)
-        error = _counted(tip_error, counted, weights).max(-1, initial=0.0)
+        error = np.maximum.reduce(_counted(tip_error, counted, weights), axis=-1, initial=0.0)
         if max(error.tolist(), default=0.0) <= tolerance:  # every target SOLVED (its units too): none restarts
             status = np.array([_SOLVED] * count, dtype=np.int8)
             return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
@@ -570,7 +578,7 @@ def _solve_few(
     error = _counted(tip_error, counted, weights).max(-1, initial=0.0)
     if not every_valid:
         error = np.where(valid, error, math.inf)
-    status = status_codes(stalled.any(-1), newton_rows & valid, error <= tolerance, valid)
+    status = status_codes(np.logical_or.reduce(stalled, -1), newton_rows & valid, error <= tolerance, valid)
     return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
 
 
