@@ -4,18 +4,22 @@
 One whole-hand target per call (teleoperation, online retargeting) spends more in the tip-IK layer's small torch ops
 than in the iteration itself. Here the checked targets are converted to NumPy once; the default start, the reach
 proof, the weights' scaling, the core (``least_squares_floats.solve_floats``), the tip distances and the statuses
-run on float64 arrays, and the result's tensors are made from them at the end (``torch.from_numpy``). What does not
-change per model and dtype (``_Constants``: the limits, the default start, the reach bounds, the units, the coupling)
-is kept while the buffers it reads are unchanged, and so are the masks that select every entry (``_constant``):
-a tracking call (finite targets, no weights, nothing out of reach, every finger solved) takes one reach test on
-Python floats (``_within_reach``), applies no mask, scales no weight, and builds no unit errors, restarts' tests or
-status flags. A target whose every finger is proven out of reach iterates without the tolerance, which none can
-meet: it stops when a step changes its cost by rounding (the batched layer, which keeps the tolerance, goes on
-while single tips still move by more: the same status and joints to rounding, in fewer iterations). The formulas
-are ``lm``'s (``lm._beyond_reach`` with its thresholds ``lm.reach_thresholds``, ``lm._distance``, ``lm._run``'s
-per-unit outcome) on arrays, the statuses ``lm.status_codes`` of the same flags (on arrays); the restarts, where a
-unit needs them, and the implicit gradients, where they are needed, are the batched layer's own (``lm._restart``,
-``implicit.attach_least_squares_gradient``).
+run on float64 arrays or, where they are a few numbers, on Python floats, and the result's tensors are made from
+them at the end (``torch.from_numpy``, one per field). What does not change per model and dtype (``_Constants``: the
+limits, the default start, the reach bounds, the units, the coupling, the default tolerance) is kept while the
+buffers it reads are unchanged, and so are the masks that select every entry (``_constant``, ``_plain``). A call
+whose model already has its constants kept passes one cheap test instead of the checks (``_tracking_constants``:
+no weights, plain CPU tensors of the expected shapes and dtype, the few-target path's conditions); any other call,
+a bad one included, goes through ``lm.check_problem``, which names what is wrong. A tracking call (finite targets,
+no weights, nothing out of reach, every finger solved) then takes one reach test on Python floats
+(``_within_reach``), applies no mask, scales no weight, and builds no unit errors, restarts' tests or status flags.
+A target whose every finger is proven out of reach iterates without the tolerance, which none can meet: it stops
+when a step changes its cost by rounding (the batched layer, which keeps the tolerance, goes on while single tips
+still move by more: the same status and joints to rounding, in fewer iterations). The formulas are ``lm``'s
+(``lm._beyond_reach`` with its thresholds ``lm.reach_thresholds``, ``lm._distance`` as NumPy rounds it on a row:
+``_lengths``, ``lm._run``'s per-unit outcome), the statuses ``lm.status_codes`` of the same flags (on arrays); the
+restarts, where a unit needs them, and the implicit gradients, where they are needed, are the batched layer's own
+(``lm._restart``, ``implicit.attach_least_squares_gradient``).
 tests/test_hand_ik_paths.py compares the two paths.
 """
 
