@@ -246,6 +246,11 @@ def test_a_tracking_call_skips_no_check_that_could_fail(dtype, monkeypatch):
         solve_dls(model, targets, initial=first.theta.to(other)),
         solve_dls(model, targets, initial=first.theta.to(other).to(dtype)),
     )
+    # batch shapes other than (N,): the result's fields in that shape
+    for batch in [(), (3, 0), (2, 2)]:
+        shaped = solve_dls(model, targets.expand(*batch, *targets.shape[-2:]) if batch else targets[0])
+        assert shaped.status.shape == batch and shaped.theta.shape == (*batch, model.dof)
+        assert shaped.tip_error.shape == (*batch, targets.shape[-2]) and shaped.joints.shape[:-1] == batch
     # targets that require grad get the implicit gradient
     wanted = targets.clone().requires_grad_()
     solved = solve_dls(model, wanted, initial=first.theta)

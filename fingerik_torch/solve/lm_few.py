@@ -647,7 +647,7 @@ def _result(
     tensors."""
     batch, dtype = targets.shape[:-2], targets.dtype
     if len(batch) != 1:  # the arrays' samples in the targets' batch shape
-        theta, tip_error = theta.reshape(*batch, -1), tip_error.reshape(*batch, -1)
+        theta, tip_error = theta.reshape(*batch, theta.shape[-1]), tip_error.reshape(*batch, tip_error.shape[-1])
         status, error, iterations = status.reshape(batch), error.reshape(batch), iterations.reshape(batch)
     codes = torch.from_numpy(status)
     solved, error_tensor, tip_error_tensor = (
