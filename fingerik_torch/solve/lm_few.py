@@ -321,9 +321,8 @@ def solve_model(
     layer)."""
     constants = _tracking_constants(model, targets, weights, initial, settings)
     if constants is not None:
-        return _solve_few(
-            cast(KinematicTree, model), constants, cast(Tensor, targets), None, initial, restarts, settings
-        )
+        model, targets, start = cast(KinematicTree, model), cast(Tensor, targets), cast("Tensor | None", initial)
+        return _solve_few(model, constants, targets, None, start, restarts, settings)
     structure, targets, weights, given = check_problem(model, targets, weights, initial)
     tree = _few_tree(model, structure, settings, targets, weights, given)
     if tree is None:
