@@ -10,6 +10,9 @@ and tiny batches (where the unrolled ops' per-op overhead dominates), go to ``to
 
 from __future__ import annotations
 
+import functools
+import operator
+
 import torch
 from torch import Tensor
 
@@ -56,30 +59,32 @@ def _unrolled_cholesky_solve(matrix: Tensor, rhs: Tensor) -> Tensor:
     """``(b, *batch)`` solution of ``matrix`` ``(b, b, *batch)`` and ``rhs`` ``(b, *batch)`` (A = L L^T; each
     ``x - a b`` one ``addcmul``, and L's diagonal kept as its inverse only: the substitutions divide by it)."""
     size = matrix.shape[0]
+    entries = [row.unbind(0) for row in matrix.unbind(0)]  # entries[i][j] = A_ij: views made once
+    right = rhs.unbind(0)
     lower: list[list[Tensor]] = [[] for _ in range(size)]  # lower[i][k] = L_ik, k < i
     inverse_pivot: list[Tensor] = []  # 1 / L_jj
-    definite = torch.ones_like(rhs[0], dtype=torch.bool)
+    positive: list[Tensor] = []  # L_jj^2 > 0
     for j in range(size):
-        pivot = matrix[j, j]
+        pivot = entries[j][j]
         for k in range(j):
             pivot = torch.addcmul(pivot, lower[j][k], lower[j][k], value=-1.0)
-        definite &= pivot > 0.0
-        inverse_pivot.append(torch.where(pivot > 0.0, pivot, 1.0).rsqrt())
+        positive.append(pivot > 0.0)
+        inverse_pivot.append(torch.where(positive[j], pivot, 1.0).rsqrt())
         for i in range(j + 1, size):
-            entry = matrix[i, j]
+            entry = entries[i][j]
             for k in range(j):
                 entry = torch.addcmul(entry, lower[i][k], lower[j][k], value=-1.0)
             lower[i].append(entry * inverse_pivot[j])
     forward: list[Tensor] = []  # L y = rhs
     for j in range(size):
-        value = rhs[j]
+        value = right[j]
         for k in range(j):
             value = torch.addcmul(value, lower[j][k], forward[k], value=-1.0)
         forward.append(value * inverse_pivot[j])
-    solution: list[Tensor] = [rhs[0]] * size  # L^T x = y
+    solution: list[Tensor] = [right[0]] * size  # L^T x = y
     for j in reversed(range(size)):
         value = forward[j]
         for k in range(j + 1, size):
             value = torch.addcmul(value, lower[k][j], solution[k], value=-1.0)
         solution[j] = value * inverse_pivot[j]
-    return torch.where(definite, torch.stack(solution), 0.0)
+    return torch.where(functools.reduce(operator.and_, positive), torch.stack(solution), 0.0)

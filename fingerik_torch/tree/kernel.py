@@ -91,21 +91,27 @@ def tips_and_derivatives(
         coefficients: ``(S, T, B)`` A_ji of each step's joint j and each tip's independent joints i.
     """
     tips, width, samples = offsets.shape[0], coefficients.shape[-1], sin.shape[-1]
-    step_sin, step_versine = sin[steps][:, :, None, None], versine[steps][:, :, None, None]  # (S, T, 1, 1, N)
-    step_slide = None if slide is None else slide[steps][:, :, None]
+    # every step's constants and angles as views made once (one op each, not a few per step)
+    point_sin, point_versine = sin[steps][:, :, None], versine[steps][:, :, None]  # (S, T, 1, N)
+    step_sin, step_versine = point_sin[:, :, None].unbind(0), point_versine[:, :, None].unbind(0)  # (T, 1, 1, N)
+    step_cos = (1.0 - point_versine).unbind(0)  # (T, 1, N)
+    steps_slide = None if slide is None else (slide[steps][:, :, None] * slides).unbind(0)  # d R0 a (T, 3, N)
+    turn_slides = slides.unbind(0)
+    step_coefficients = coefficients[:, :, None, :, None].unbind(0)  # (T, 1, B, 1)
     state = offsets.new_zeros(tips, 3, 1 + width, 1)  # the point, then its derivatives: constant until a joint
     state[:, :, 0] = offsets
-    for s in range(steps.shape[0]):
-        u = torch.bmm(matrices[s], state.view(tips, 3, -1)).view(tips, 9, 1 + width, -1)
-        state = torch.addcmul(u[:, :3], step_sin[s], u[:, 3:6])
-        state = torch.addcmul(state, step_versine[s], u[:, 6:])
-        sin_s, cos_s = step_sin[s][:, :, 0], 1.0 - step_versine[s][:, :, 0]  # (T, 1, N)
-        turn = torch.addcmul(u[:, 6:, 0] * sin_s, cos_s, u[:, 3:6, 0])  # R0 R'(theta) v
-        state[:, :, 0] += translations[s]
-        if step_slide is not None:
-            state[:, :, 0] += step_slide[s] * slides[s]
-            turn = turn + slides[s]
-        state[:, :, 1:] += coefficients[s][:, None, :, None] * turn[:, :, None]
+    for s, (matrix, translation) in enumerate(zip(matrices.unbind(0), translations.unbind(0), strict=True)):
+        u = torch.bmm(matrix, state.view(tips, 3, -1)).view(tips, 9, 1 + width, -1)
+        fixed, sine, versed = u.split(3, 1)  # M0, M1, M2 times the state (T, 3, 1 + B, N)
+        state = torch.addcmul(fixed, step_sin[s], sine)
+        state = torch.addcmul(state, step_versine[s], versed)
+        turn = torch.addcmul(versed[:, :, 0] * point_sin[s], step_cos[s], sine[:, :, 0])  # R0 R'(theta) v
+        point = state.select(2, 0)
+        point += translation
+        if steps_slide is not None:
+            point += steps_slide[s]
+            turn = turn + turn_slides[s]
+        state.narrow(2, 1, width).add_(step_coefficients[s] * turn[:, :, None])
     state = state.expand(-1, -1, -1, samples)
     return state[:, :, 0], state[:, :, 1:]
 
