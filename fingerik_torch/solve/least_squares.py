@@ -283,6 +283,44 @@ def _block_rows(
     return blocks, reads_zero
 
 
+_BLOCK_ROWS_KEPT = 64
+"""``_block_rows`` of this many problem structures are kept (a few targets' solve would build them at every call)."""
+_kept: dict[tuple[Any, ...], tuple[list[_BlockRows], bool]] = {}
+
+
+def _kept_block_rows(
+    terms: Sequence[Term],
+    groups: Sequence[Tensor | None],
+    units: Units,
+    dof: int,
+    links: int,
+    entries: list[int] | None,
+    nonzero: set[int] | None,
+) -> tuple[list[_BlockRows], bool]:
+    """``_block_rows`` of a problem, kept per structure: the terms' kinds, links and layout, the groups' and the
+    joints' units, the device and the Jacobian's layout (what they read, not the targets or weights)."""
+    shape = tuple(
+        (type(term).__name__, tuple(term.task.tolist()), None if term.origin is None else tuple(term.origin.tolist()),
+         term.per_coordinate) if isinstance(term, LinkResidual) else type(term).__name__
+        for term in terms
+    )  # fmt: skip
+    key = (
+        shape,
+        tuple(None if unit is None else tuple(unit.tolist()) for unit in groups),
+        tuple(units.joint_unit.tolist()),
+        units.joint_unit.device,
+        dof,
+        links,
+        None if entries is None else tuple(entries),
+        None if nonzero is None else tuple(sorted(nonzero)),
+    )
+    if key not in _kept:
+        if len(_kept) >= _BLOCK_ROWS_KEPT:
+            del _kept[next(iter(_kept))]  # the oldest
+        _kept[key] = _block_rows(terms, groups, units, dof, links, entries, nonzero)
+    return _kept[key]
+
+
 @dataclass
 class _Evaluation:
     """At joints ``(N, D)``: each unit's cost ``(N, C)``, the gradient g ``(N, D)``, the Gauss-Newton matrix H and
@@ -557,28 +595,32 @@ def _step(
     theta, gradient, held = theta.T.contiguous(), gradient.T.contiguous(), held.T.contiguous()  # (D, N)
     lower, upper, damping = lower[:, None], upper[:, None], damping.T.contiguous()
 
-    def own(values: Tensor, joints: Tensor) -> Tensor:  # (b, k, N) of ``values`` (D, N)
-        return values.index_select(0, joints.view(-1)).view(*joints.shape, count)
+    flat_joints = [joints.reshape(-1) for joints in units.blocks]
+
+    def own(values: Tensor, block: int) -> Tensor:  # (b, k, N) of ``values`` (D, N)
+        return values.index_select(0, flat_joints[block]).view(*units.blocks[block].shape, count)
 
     fixed = torch.zeros_like(theta)  # the step of the held joints: 0, or onto the bound they would cross
     models = normal if curvature is None else [h + c for h, c in zip(normal, curvature, strict=True)]
     solved = torch.empty_like(theta)
+    # what no pass changes, per block: the diagonal of H (b, k, N), the gradient (b, k, N) and mu (k, N)
+    diagonals = [hessian.diagonal(dim1=0, dim2=1).permute(2, 0, 1) for hessian in normal]
+    gradients = [own(gradient, block) for block in range(len(units.blocks))]
+    dampings = [damping.index_select(0, block_units) for block_units in units.block_units]
     again = None  # the samples solved again in a later pass on the CPU: those with a joint newly on a bound
     for index in range(passes):
         free = (~held).to(theta.dtype)
-        for block, (joints, block_units) in enumerate(zip(units.blocks, units.block_units, strict=True)):
-            hessian, model = normal[block], models[block]
-            own_free = own(free, joints)  # (b, k, N)
-            diagonal = hessian.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # (b, k, N)
+        for block in range(len(units.blocks)):
+            hessian, model, diagonal, mu = normal[block], models[block], diagonals[block], dampings[block]
+            own_free = own(free, block)  # (b, k, N)
             scale = (diagonal * own_free).sum(0) / own_free.sum(0).clamp_min(1.0)  # s (k, N)
-            mu = damping.index_select(0, block_units)  # (k, N)
             if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
                 shift = mu * (torch.maximum(diagonal, JOINT_SCALE_MIN * scale) + eps * scale + eps)
             else:
                 shift = mu * scale + eps
             shift = shift * own_free + (1.0 - own_free)
-            own_gradient = own(gradient, joints)
-            moved = own(fixed, joints) if index else None  # nothing moved in the first pass
+            own_gradient = gradients[block]
+            moved = own(fixed, block) if index else None  # nothing moved in the first pass
             test = curvature is not None
             if again is not None and moved is not None:  # the others' systems and steps are the last pass's
                 chosen = (_samples(value, again) for value in (model, own_gradient, moved, own_free, shift))
@@ -590,7 +632,7 @@ def _step(
                     matrix_part = torch.where(definite, matrix_part, _samples(hessian, again))
                     model[..., again] = matrix_part  # ``model``, H + S, is this step's own
                     step = torch.where(definite, step, _solve_block(matrix_part, *parts, systems=systems)[0])
-                solved[joints.view(-1, 1), again] = step.reshape(-1, again.numel())
+                solved[flat_joints[block][:, None], again] = step.reshape(-1, again.numel())
                 continue
             step, definite = _solve_block(model, own_gradient, moved, own_free, shift, test)
             if definite is not None and (theta.device.type != "cpu" or not bool(definite.all())):
@@ -612,7 +654,7 @@ def _step(
                     model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
                     models[block] = model
                     step = torch.where(definite, step, _solve_block(model, own_gradient, moved, own_free, shift)[0])
-            solved.index_copy_(0, joints.view(-1), step.reshape(-1, count))
+            solved.index_copy_(0, flat_joints[block], step.reshape(-1, count))
         step = torch.where(held, fixed, solved)
         moved = theta + step
         crossing = ~held & ((moved < lower) | (moved > upper))
@@ -677,7 +719,7 @@ class _Work:
         units, at = problem.units, self.at
         joints = units.spread(accept)
         self.theta = torch.where(joints, theta, self.theta)
-        taken = [accept[:, block_units].T for block_units in units.block_units]  # (k, N) per block
+        taken = [accept.index_select(1, block_units).T for block_units in units.block_units]  # (k, N) per block
 
         def blocks(new: list[Tensor], old: list[Tensor]) -> list[Tensor]:
             return [torch.where(a, n, o) for a, n, o in zip(taken, new, old, strict=True)]
@@ -809,7 +851,7 @@ def solve_least_squares(
             if geometry is not None:  # its Jacobian: the entries that are not structurally zero, a zero row last
                 lookup = list(geometry.entry_places)
             nonzero = None if flat_entries is None else set(flat_entries)
-            block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
+            block_rows, zero_row = _kept_block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
         judged_mask = _judged(terms, groups, split.count, theta.device)
         problem = _Problem(
             model,
@@ -864,6 +906,7 @@ def _run(
     work: _Work | None = None
     local = terms
     queued = 0
+    steps = 0  # steps taken by the loop: at least those of any sample
     while True:
         size = 0 if work is None else work.theta.shape[0]
         if queued < count and size <= chunk // 2:
@@ -875,14 +918,14 @@ def _run(
             work = fresh if work is None else work.cat(fresh)
             local = fresh_terms if work is fresh else [term.select(work.columns) for term in selectable_terms]
         assert work is not None
-        bound = (
-            always | ((work.theta <= lower) & (work.at.gradient > 0)) | ((work.theta >= upper) & (work.at.gradient < 0))
-        )
+        bound = ((work.theta <= lower) & (work.at.gradient > 0)) | ((work.theta >= upper) & (work.at.gradient < 0))
+        bound = bound if held is None else always | bound
         small = units.reduce(torch.where(bound, 0.0, work.at.gradient).abs(), "max") <= settings.gradient_tolerance
-        work.active &= (work.iterations < settings.max_iterations)[:, None]
+        if steps >= settings.max_iterations:  # before, no sample has taken that many steps
+            work.active &= (work.iterations < settings.max_iterations)[:, None]
         done = work.active & (small | work.at.met)
         work.converged |= done
-        work.active &= ~done
+        work.active ^= done  # done is within active: active & ~done
         if race > 1:  # a unit met in one start of a problem stops in its other starts
             owner = work.columns // race
             raced.index_add_(0, owner, work.at.met.to(torch.int32))
@@ -925,6 +968,7 @@ def _run(
             break
         if refill:
             continue
+        steps += 1
         candidate, _ = _step(
             work.at.normal,
             work.at.curvature,
@@ -944,14 +988,14 @@ def _run(
         tiny_step = units.reduce((candidate - work.theta).abs(), "max") <= settings.step_tolerance
         flat = active & ((work.at.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.at.cost)
         flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
-        stuck = active & ~accept & (work.damping >= settings.damping_max)
+        stuck = (active ^ accept) & (work.damping >= settings.damping_max)  # accept is within active
         work.take(candidate, evaluation, accept, problem)
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
         work.damping = torch.where(active, (work.damping * factor).clamp(floor, settings.damping_max), work.damping)
-        work.iterations += active.any(-1).to(torch.int32)
+        work.iterations += active.any(-1)
         stop = active & (tiny_step | flat | stuck)
         work.converged |= stop
-        work.active = active & ~stop
+        work.active = active ^ stop  # stop is within active
     return LeastSquaresSolution(
         out_theta, out_cost, out_iterations, out_converged.all(-1), out_held, units.joint_unit, out_converged
     )
