@@ -66,7 +66,8 @@ def test_step_equals_the_batched_loop(hand, kind):
     online = _steps(retargeter, keypoints)
     with torch.no_grad():
         batched = retargeter.retarget(keypoints.expand(FLOAT_MAX_SAMPLES + 1, -1, -1, -1)).theta
-    assert torch.equal(batched[0], batched[-1])
+    # the same sequences to rounding (the batched loop's BLAS products round by a sample's place in the batch)
+    torch.testing.assert_close(batched[-1], batched[0], atol=1e-12, rtol=0.0)
     torch.testing.assert_close(online, batched[0], atol=1e-6, rtol=0.0)
     if kind == "dexpilot":  # the thumb-index pinch engages and releases
         objective, valid = retargeter.objective, torch.ones(1, dtype=torch.bool)
