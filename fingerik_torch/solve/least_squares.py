@@ -111,8 +111,8 @@ FLOAT_MAX_SAMPLES = 16
 most ``FLOAT_TAIL_SAMPLES`` would go on on floats after its first torch evaluation anyway, paying only torch's set-up
 and that evaluation; beyond, the crossover depends on the hand (solve_dls of N random reachable targets, one thread,
 best of 5, this constant set to N against 0: one batched call costs 1.3-1.8x the floats at N = 8 to 16 on
-coupled_hand, inspire_like, hand16 and shadow_like, 0.9-1.1x at N = 20, 0.75x at N = 32 but on shadow_like, whose
-one unit of 24 joints makes each batched step dear: 1.4x at 24, 1.1x at 32)."""
+coupled_hand, inspire_like, hand16 and shadow_like, 0.9-1.1x at N = 20, 0.64-0.75x at N = 32 but on shadow_like,
+whose one unit of 20 joints makes each batched step dear: 1.4x at 24, 1.1x at 32)."""
 FLOAT_TAIL_SAMPLES = 16
 """When the batched loop on the CPU is down to this many samples still iterating (and none queued), they go on
 on NumPy floats from where they are (their joints, damping and iterations so far): a torch step of a few samples
