@@ -69,3 +69,38 @@ def test_blocks_match_the_dense_normal_matrix(hand, kind, monkeypatch):
     torch.testing.assert_close(evaluation.gradient, gradient, rtol=1e-12, atol=1e-14)
     for block, dense in zip(evaluation.normal, expected, strict=True):
         torch.testing.assert_close(block, dense, rtol=1e-12, atol=1e-14)
+
+
+def test_block_rows_are_kept_per_structure(monkeypatch):
+    """The block rows built for one problem serve a later one of the same structure (other targets and weights),
+    never one whose terms read other links or are laid out otherwise."""
+    model = load_hand("svh_like")
+    lower, upper = model.limits.unbind(-1)
+    generator = torch.Generator().manual_seed(5)
+    problems = []
+    run = least_squares._run
+
+    def kept(problem, *args, **kwargs):
+        problems.append(problem)
+        return run(problem, *args, **kwargs)
+
+    monkeypatch.setattr(least_squares, "_run", kept)
+    monkeypatch.setattr(least_squares, "_kept", {})
+    settings = LeastSquaresSettings(max_iterations=0, second_order=False)
+
+    def rows(kind):
+        terms, theta = _terms(model, kind, 20, generator), random_inside(lower, upper, (20,), generator)
+        solve_least_squares(model, terms, theta, lower, upper, settings=settings)
+        return problems[-1].block_rows
+
+    vectors = rows("vectors")
+    least_squares._kept.clear()
+    tips = rows("tips")
+    assert rows("tips") is tips  # kept: the same structure, other targets
+    after = rows("vectors")
+    assert after is not tips and len(after) == len(vectors)
+    for built, fresh in zip(after, vectors, strict=True):
+        for name in ("task", "origin", "row", "joint", "left", "right", "pair"):
+            first, second = getattr(built, name), getattr(fresh, name)
+            assert (first is None and second is None) or torch.equal(first, second)
+        assert built.dense == fresh.dense
