@@ -12,6 +12,7 @@ loop's to rounding (tests/test_retarget.py checks them side by side).
 
 from __future__ import annotations
 
+import math
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -215,8 +216,7 @@ class _Units:
     joints: tuple[np.ndarray | slice, ...]
     labels: np.ndarray | None = None  # (D,) each joint's unit (None for one unit)
     members: np.ndarray | None = None  # (C, D) bool, unit c holds joint j (None for one unit)
-    order: np.ndarray | None = None  # (D,) the joints unit by unit (None for one unit)
-    starts: np.ndarray | None = None  # (C,) where each unit's joints start in ``order`` (None for one unit)
+    lists: tuple[list[int], ...] | None = None  # each unit's joints as ints (None for one unit)
 
     @staticmethod
     def of(units: Units) -> _Units:
@@ -236,21 +236,20 @@ class _Units:
         labels = units.joint_unit.cpu().numpy()
         members = labels == np.arange(units.count)[:, None]
         joints = tuple(np.flatnonzero(row) for row in members)
-        sizes = [len(unit) for unit in joints]
-        order, starts = np.concatenate(joints), np.cumsum([0, *sizes[:-1]])
-        return (
-            _Units(units.count, joints, labels, members, order, starts)
-            if min(sizes)
-            else _Units(units.count, joints, labels, members)
-        )
+        return _Units(units.count, joints, labels, members, tuple(unit.tolist() for unit in joints))
 
-    def largest(self, values: np.ndarray) -> list[float]:
-        """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none)."""
-        if self.members is None:
-            return [float(np.maximum.reduce(values, initial=0.0))]
-        if self.order is not None:  # every unit holds a joint: the maxima over its run of ``order``
-            return np.maximum.reduceat(values.take(self.order), cast(np.ndarray, self.starts)).tolist()
-        return np.maximum.reduce(np.where(self.members, values, 0.0), 1, initial=0.0).tolist()
+    def largest(self, values: list[float]) -> list[float]:
+        """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none; NaN where one of its values is, as
+        NumPy's maximum). On floats: a few comparisons cost less than the NumPy calls of a maximum by unit."""
+        if self.lists is None:
+            return [_largest(values)]
+        return [_largest([values[joint] for joint in joints]) for joints in self.lists]
+
+
+def _largest(values: list[float]) -> float:
+    """The largest of ``values`` >= 0 (0 for none, NaN where one is: their sum is NaN only then)."""
+    total = sum(values)
+    return max(values, default=0.0) if total == total else math.nan
 
 
 _units_cache: dict[int, tuple[Units, _Units]] = {}
@@ -287,7 +286,7 @@ def _terms(
 
 def _measure(
     terms: list[_Term], tips: np.ndarray, jacobian: np.ndarray, theta: np.ndarray, units: int = 1
-) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray, tuple[list[bool], np.ndarray]]:
+) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray, tuple[list[bool], list[float]]]:
     """Each of the ``units``' cost, the gradient ``(D,)``, the Gauss-Newton matrix ``(D, D)``
     (``least_squares._evaluate``), the tip forces ``(T, 3)`` (sum over groups of W_g r_g on their task tip, minus
     on their origin tip; the link terms' gradient is J^T force), and (whether each unit's groups in terms with a
@@ -300,10 +299,11 @@ def _measure(
     several = units > 1
     cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
     diagonal = None  # the joint terms' part of the Gauss-Newton matrix, its diagonal (D,)
-    costs = unmet = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
-    judged = [False] * (units + 1)
+    costs = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
+    judged = [False] * (units + 1)  # with several units, whether a unit has a group with a tolerance, one not met
+    unmet = [False] * (units + 1)
     met_one = True  # one unit: its judged groups are all met so far
-    squares = []
+    squares: list[float] = []
     for term in terms:
         weight = term.weight
         if term.task is None:  # the joints themselves
@@ -343,17 +343,17 @@ def _measure(
                 weighted_loss = reweighted * square - weight * near * (0.5 / delta)
         if several:
             costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted_loss, units + 1))
-        if term.tolerance is not None:
-            counted = np.where(weight > 0, square, 0.0)
-            squares.append(counted)
-            within = np.sqrt(counted) <= term.tolerance
+        if term.tolerance is not None:  # on floats: a few groups
+            counted = [size if positive > 0 else 0.0 for size, positive in zip(square.tolist(), weight.tolist())]
+            squares += counted
             if not several:
-                met_one = met_one and bool(within.all())
+                met_one = met_one and all(math.sqrt(size) <= term.tolerance for size in counted)
                 judged[0] = True
             else:
-                unmet = _plus(unmet, np.bincount(cast(np.ndarray, term.unit), ~within, units + 1))
-                for unit in set(cast(np.ndarray, term.unit).tolist()):
+                for unit, size in zip(cast(np.ndarray, term.unit).tolist(), counted, strict=True):
                     judged[unit] = True
+                    if not math.sqrt(size) <= term.tolerance:
+                        unmet[unit] = True
         flat = rows.reshape(-1, dof)
         normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T.dot(flat))
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
@@ -370,20 +370,14 @@ def _measure(
     if not several:
         met = [met_one and judged[0]]
     else:
-        counts = [0.0] * (units + 1) if unmet is None else unmet.tolist()
-        met = [unit_judged and count == 0 for unit_judged, count in zip(judged, counts, strict=True)][:units]
-    squared = squares[0] if len(squares) == 1 else np.concatenate(squares) if squares else _NO_GROUPS
+        met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
     return (
         [cost] if not several else [0.0] * units if costs is None else costs[:units].tolist(),
         np.zeros(dof) if gradient is None else gradient,
         np.zeros((dof, dof)) if normal is None else normal,
         force,
-        (met, squared),
+        (met, squares),
     )
-
-
-_NO_GROUPS = np.zeros(0)
-"""``_measure``'s squared distances where no term has a tolerance."""
 
 
 def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
@@ -397,7 +391,7 @@ Curvature = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 def _evaluate(
     tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool, units: int = 1
-) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], np.ndarray], np.ndarray]:
+) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], list[float]], np.ndarray]:
     """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) what the kinematics' curvature
     term is computed from (``FloatTree.curvature(*curvature)``, where a step needs it: not after the last
     evaluation, nor at a rejected candidate), each unit's tolerance test with its groups' squared distances, and
@@ -551,14 +545,11 @@ def solve_floats(
     cost, gradient, normal, pending, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count)
     curvature = None  # the curvature term at theta, from ``pending`` once a step needs it
     tips: np.ndarray | None = first_tips
-    judged = [
-        np.zeros(term.weight.shape[0] * (3 if term.per_coordinate else 1), dtype=np.int64)
-        if term.unit is None
-        else term.unit
-        for term in arrays
-        if term.tolerance is not None
-    ]
-    judged_units = np.concatenate(judged) if judged else None  # the unit of each of ``squares``' groups
+    judged: list[int] = []  # the unit of each of ``squares``' groups
+    for term in arrays:
+        if term.tolerance is not None:
+            groups = term.weight.shape[0] * (3 if term.per_coordinate else 1)
+            judged += [0] * groups if term.unit is None else term.unit.tolist()
     damping = [settings.damping] * count if damping is None else list(damping)
     floor = max(settings.damping_min, 10.0 * _EPS)
     iterations, converged, active = 0, [False] * count, [True] * count if active is None else list(active)
@@ -567,19 +558,32 @@ def solve_floats(
     unit_members = cast(np.ndarray, units.members)
     stepped: list[bool] = []  # the units iterating at the last step, and (D,) the joints of the others
     resting = np.zeros(0, dtype=bool)
+    # the per-joint and per-unit bookkeeping on floats: on a few entries a Python comparison costs less than a
+    # NumPy call
+    held_floats, lower_floats, upper_floats = held.tolist(), lower.tolist(), upper.tolist()
+    theta_floats = theta.tolist()
     for _ in range(settings.max_iterations):
         for unit in range(count):
             if active[unit] and met[unit]:
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
-        bound = held | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
-        projected = units.largest(np.abs(np.where(bound, 0.0, gradient)))
+        gradient_floats = gradient.tolist()
+        bound_floats = [
+            keep or (at <= low and slope > 0) or (at >= high and slope < 0)
+            for keep, at, low, high, slope in zip(
+                held_floats, theta_floats, lower_floats, upper_floats, gradient_floats, strict=True
+            )
+        ]
+        projected = units.largest(
+            [0.0 if on else abs(slope) for on, slope in zip(bound_floats, gradient_floats, strict=True)]
+        )
         for unit in range(count):
             if active[unit] and projected[unit] <= settings.gradient_tolerance:
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
+        bound = np.array(bound_floats)
         passes = settings.projection_passes
         if pending is not None and curvature is None:
             curvature = tree.curvature(*pending)
@@ -613,17 +617,16 @@ def solve_floats(
         new_cost, new_gradient, new_normal, new_pending, (new_met, new_squares), new_tips = _evaluate(
             tree, arrays, candidate, second, count
         )
-        change = units.largest(np.abs(candidate - theta))
-        gained = [False] * count  # some tolerance group came closer by more than cost_tolerance of its own
-        if judged_units is not None:
-            closer = squares - new_squares > settings.cost_tolerance * squares
-            if count == 1:  # every group is the one unit's
-                gained = [bool(closer.any())]
-                squares = new_squares if new_cost[0] < cost[0] and active[0] else squares
-            else:
-                gained = (np.bincount(judged_units, weights=closer, minlength=count + 1)[:count] > 0).tolist()
-                accepted = np.array([new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False])
-                squares = np.where(accepted[judged_units], new_squares, squares)
+        candidate_floats = candidate.tolist()
+        change = units.largest([abs(new - old) for new, old in zip(candidate_floats, theta_floats, strict=True)])
+        gained = [False] * (count + 1)  # some tolerance group came closer by more than cost_tolerance of its own
+        accepted = [new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False]
+        tolerance = settings.cost_tolerance
+        for group, (unit, old, new) in enumerate(zip(judged, squares, new_squares, strict=True)):
+            if old - new > tolerance * old:
+                gained[unit] = True
+            if accepted[unit]:
+                squares[group] = new
         taken = []  # the units whose part of the step is accepted
         stepping = [unit for unit in range(count) if active[unit]]
         for unit in range(count):
@@ -642,11 +645,13 @@ def solve_floats(
                 converged[unit], active[unit] = True, False
         if taken and len(taken) == len(stepping):  # every stepping unit's: the candidate (the others were held)
             theta, gradient, normal, tips = candidate, new_gradient, new_normal, new_tips
+            theta_floats = candidate_floats
             pending, curvature = new_pending, None
         elif taken:  # the accepted units' joints and their blocks of the (block diagonal) matrices
             moved = cast(np.ndarray, unit_members[taken].any(0))  # (D,) the accepted units' joints
             pairs = moved[:, None] & moved
             theta, gradient = np.where(moved, candidate, theta), np.where(moved, new_gradient, gradient)
+            theta_floats = theta.tolist()
             normal = np.where(pairs, new_normal, normal)
             if curvature is not None:
                 curvature = np.where(pairs, tree.curvature(*cast(Curvature, new_pending)), curvature)
