@@ -344,7 +344,8 @@ def _measure(
         if several:
             costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted_loss, units + 1))
         if term.tolerance is not None:  # on floats: a few groups
-            counted = [size if positive > 0 else 0.0 for size, positive in zip(square.tolist(), weight.tolist())]
+            sizes, positive = square.tolist(), (weight > 0).tolist()
+            counted = [size if weighted else 0.0 for size, weighted in zip(sizes, positive, strict=True)]
             squares += counted
             if not several:
                 met_one = met_one and all(math.sqrt(size) <= term.tolerance for size in counted)
