@@ -75,7 +75,19 @@ def test_one_step_of_every_unit_equals_the_units_own_steps(generator):
     held[3] = True
     damping = np.array([1e-3, 1e-1, 1e-2])
     for joint_scale in (False, True):
-        together = _step(normal, curvature * 1e-3, gradient, theta, lower, upper, damping, held, 4, joint_scale, labels)
+        together = _step(
+            normal,
+            curvature * 1e-3,
+            gradient,
+            theta,
+            lower,
+            upper,
+            damping.tolist(),
+            held,
+            4,
+            joint_scale,
+            labels.tolist(),
+        )
         for unit in range(3):
             joints = np.flatnonzero(labels == unit)
             block = np.ix_(joints, joints)
@@ -95,7 +107,10 @@ def test_one_step_of_every_unit_equals_the_units_own_steps(generator):
     assert ((together == lower) | (together == upper)).any()  # a pass put some joint on a bound
     indefinite = normal - 2.0 * np.abs(np.linalg.eigvalsh(normal)).max() * np.eye(dof) * (labels == 1)
     with np.errstate(invalid="ignore"):  # as solve_floats calls it
-        assert _step(indefinite, None, gradient, theta, lower, upper, damping, held, 4, False, labels) is None
+        assert (
+            _step(indefinite, None, gradient, theta, lower, upper, damping.tolist(), held, 4, False, labels.tolist())
+            is None
+        )
 
 
 @pytest.mark.parametrize("name", ["hand16", "gripper", "hand16 on a free base"])

@@ -12,6 +12,7 @@ loop's to rounding (tests/test_retarget.py checks them side by side).
 
 from __future__ import annotations
 
+import itertools
 import math
 import weakref
 from collections.abc import Sequence
@@ -216,7 +217,7 @@ class _Units:
     joints: tuple[np.ndarray | slice, ...]
     labels: np.ndarray | None = None  # (D,) each joint's unit (None for one unit)
     members: np.ndarray | None = None  # (C, D) bool, unit c holds joint j (None for one unit)
-    lists: tuple[list[int], ...] | None = None  # each unit's joints as ints (None for one unit)
+    label_list: list[int] | None = None  # each joint's unit as ints (None for one unit)
 
     @staticmethod
     def of(units: Units) -> _Units:
@@ -236,20 +237,17 @@ class _Units:
         labels = units.joint_unit.cpu().numpy()
         members = labels == np.arange(units.count)[:, None]
         joints = tuple(np.flatnonzero(row) for row in members)
-        return _Units(units.count, joints, labels, members, tuple(unit.tolist() for unit in joints))
+        return _Units(units.count, joints, labels, members, labels.tolist())
 
     def largest(self, values: list[float]) -> list[float]:
         """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none; NaN where one of its values is, as
         NumPy's maximum). On floats: a few comparisons cost less than the NumPy calls of a maximum by unit."""
-        if self.lists is None:
-            return [_largest(values)]
-        return [_largest([values[joint] for joint in joints]) for joints in self.lists]
-
-
-def _largest(values: list[float]) -> float:
-    """The largest of ``values`` >= 0 (0 for none, NaN where one is: their sum is NaN only then)."""
-    total = sum(values)
-    return max(values, default=0.0) if total == total else math.nan
+        top = [0.0] * self.count
+        labels = itertools.repeat(0) if self.label_list is None else self.label_list
+        for unit, value in zip(labels, values, strict=False):  # as long as ``values``
+            if value > top[unit] or value != value:  # NaN: kept (no later value is greater)
+                top[unit] = value
+        return top
 
 
 _units_cache: dict[int, tuple[Units, _Units]] = {}
@@ -427,53 +425,58 @@ def _step(
     theta: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
-    damping: float | np.ndarray,
+    damping: float | Sequence[float],
     held: np.ndarray,
     passes: int,
     joint_scale: bool = False,
-    labels: np.ndarray | None = None,
+    labels: Sequence[int] | None = None,
 ) -> np.ndarray | None:
     """The projected damped step's candidate joints (``least_squares._step``): on ``normal + curvature`` while
     that damped system is positive definite, on the Gauss-Newton ``normal`` alone otherwise.
 
-    With ``labels`` ``(D,)`` (each joint's unit) and ``damping`` ``(C,)`` (each unit's), every unit's step at
+    With ``labels`` (each joint's unit, ``(D,)``) and ``damping`` (each unit's, ``(C,)``), every unit's step at
     once: the units share no residual group, so the systems are block diagonal and one solve is the units' own
     (each its own mean diagonal and damping, its joints' passes unchanged once it has none crossing); None where
-    a damped system is not positive definite (which unit's is not known: the caller steps unit by unit)."""
+    a damped system is not positive definite (which unit's is not known: the caller steps unit by unit). The
+    damping's shift of each joint and the passes' bound tests are on floats (a few entries each)."""
     dof = theta.shape[0]
     eps = _EPS
     fixed = np.zeros(dof)  # the held joints' steps onto their bounds (0 until one crosses)
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
-    scale: float | np.ndarray
-    mu: float | np.ndarray
+    diagonal_floats = diagonal.tolist()
+    lower_floats, upper_floats = lower.tolist(), upper.tolist()
+    held_floats = held.tolist()
     for index in range(passes):
         free = ~held
-        free_count = dof - np.count_nonzero(held)
+        free_count = dof - sum(held_floats)
         loose = free_count == dof  # no joint held: the masks below keep every entry (the same values, fewer ops)
         if labels is None:
-            scale, mu = float(diagonal.dot(free)) / max(free_count, 1), damping
-        else:  # each joint's unit's mean diagonal over its free joints
-            unit_damping = cast(np.ndarray, damping)  # (C,) with labels
-            units = unit_damping.shape[0]
-            count = np.maximum(np.bincount(labels, weights=free, minlength=units), 1.0)
-            scale = (np.bincount(labels, weights=diagonal * free, minlength=units) / count).take(labels)
-            mu = unit_damping.take(labels)
-        if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
-            own = np.maximum(diagonal, JOINT_SCALE_MIN * scale)
-            shift = mu * (own + eps * scale + eps)  # no absolute term
+            scales = [float(diagonal.dot(free)) / max(free_count, 1)] * dof
+            mus = [cast(float, damping)] * dof
+        else:  # each joint's unit's mean diagonal over its free joints (sums in joint order, as a bincount's)
+            unit_damping = cast(Sequence[float], damping)
+            totals, counts = [0.0] * len(unit_damping), [0.0] * len(unit_damping)
+            for label, entry, on in zip(labels, diagonal_floats, held_floats, strict=True):
+                weight = 0.0 if on else 1.0
+                totals[label] += entry * weight
+                counts[label] += weight
+            means = [total / max(count, 1.0) for total, count in zip(totals, counts, strict=True)]
+            scales = [means[label] for label in labels]
+            mus = [unit_damping[label] for label in labels]
+        if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
+            shift = [
+                mu * (max(entry, JOINT_SCALE_MIN * scale) + eps * scale + eps)
+                for mu, entry, scale in zip(mus, diagonal_floats, scales, strict=True)
+            ]
         else:
-            shift = mu * scale + eps
+            shift = [mu * scale + eps for mu, scale in zip(mus, scales, strict=True)]
+        rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))  # fixed = 0 first
         if loose:
-            rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))  # fixed = 0 first
             system = model.copy()
         else:
-            if isinstance(shift, np.ndarray):  # this pass's own array
-                shift[held] = 1.0
-            else:
-                shift = np.where(free, shift, 1.0)
-            rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))
+            shift = [1.0 if on else value for on, value in zip(held_floats, shift, strict=True)]
             rhs[held] = 0.0
             system = model * (free[:, None] & free)
         system.reshape(-1)[:: dof + 1] += shift
@@ -489,12 +492,15 @@ def _step(
         if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros(dof)
         moved = theta + (solved if loose else np.where(held, fixed, solved))
-        outside = (moved < lower) | (moved > upper)
-        crossing = outside if loose else free & outside
-        if not np.count_nonzero(crossing):
+        crossing = [
+            not on and (value < low or value > high)
+            for on, value, low, high in zip(held_floats, moved.tolist(), lower_floats, upper_floats, strict=True)
+        ]
+        if not any(crossing):
             break
         fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
-        held = held | crossing
+        held_floats = [on or cross for on, cross in zip(held_floats, crossing, strict=True)]
+        held = np.array(held_floats)
     return np.minimum(np.maximum(moved, lower), upper)
 
 
@@ -594,9 +600,8 @@ def solve_floats(
             if active != stepped:  # the joints of the units no longer iterating, held
                 stepped, resting = list(active), ~np.array(active)[units.labels]
             still = bound | resting
-            mu = np.array(damping)
             candidate = _step(
-                normal, curvature, gradient, theta, lower, upper, mu, still, passes, joint_scale, units.labels
+                normal, curvature, gradient, theta, lower, upper, damping, still, passes, joint_scale, units.label_list
             )
         if candidate is None:
             candidate = theta.copy()
