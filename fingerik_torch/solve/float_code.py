@@ -11,6 +11,7 @@ Each compiled function takes the independent joints as a list of floats and retu
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import struct
@@ -59,22 +60,22 @@ class Compiled:
     as float64 bytes (``struct``): reading those is a few times cheaper than converting a list of floats.
 
     Attributes:
-        function: ``function(theta, sin, cos)``, the varying entries in order as float64 bytes.
+        function: ``function(theta, sin, cos, *inputs)``, the varying entries in order as float64 bytes.
         template: every output entry, one after the other, the constants in place.
         positions: each varying entry's place in ``template``.
         outputs: each output's (start, end) in ``template`` and its shape.
     """
 
-    function: Callable[[list[float], Callable[[float], float], Callable[[float], float]], bytes]
+    function: Callable[..., bytes]
     template: np.ndarray
     positions: np.ndarray
     outputs: tuple[tuple[int, int, tuple[int, ...]], ...]
 
-    def __call__(self, theta: list[float]) -> list[np.ndarray]:
+    def __call__(self, theta: list[float], *inputs: list[float]) -> list[np.ndarray]:
         try:
-            values = self.function(theta, math.sin, math.cos)
+            values = self.function(theta, math.sin, math.cos, *inputs)
         except ValueError:  # an infinite joint: NaN below it, as on arrays (``math.sin(inf)`` raises)
-            values = self.function(theta, _SIN, _COS)
+            values = self.function(theta, _SIN, _COS, *inputs)
         out = self.template.copy()
         out[self.positions] = np.frombuffer(values)
         out.flags.writeable = False  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
@@ -91,11 +92,20 @@ class FloatCode:
         kinematics: those, the derivatives of the tips by the n moving joints ``(T, 3, n)`` (zero where a joint
             does not move a tip) and the revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic
             one).
+        gauss_newton: (compiled at its first use) of the joints, goals ``(T 3,)`` and rates ``(T,)``: the tips
+            ``(T, 3)``, the squared distances ``(T,)`` of the residuals r_t = p_t - goal_t, the gradient
+            ``(D,)`` J^T f of the forces f_t = rate_t r_t, the matrix ``(D, D)`` J^T diag(rate) J and the forces
+            ``(T, 3)``.
     """
 
     tips: Compiled
     tips_and_jacobian: Compiled
     kinematics: Compiled
+    parts: tuple[Sequence[JointCode], Sequence[tuple[int, np.ndarray]], int, Sequence[tuple[int, int | None]] | None]
+
+    @functools.cached_property
+    def gauss_newton(self) -> Compiled:
+        return _compiled(*self.parts[:3], "gauss_newton", self.parts[3])
 
 
 class _Source:
@@ -187,9 +197,9 @@ def _compiled(
             [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
         )
     rows = [(tip, None) for tip in range(len(tips))] if vectors is None else vectors
-    returned: list[list[Value]] = [
-        [value for task, base in rows for value in _minus(code, positions[task], _at(positions, base))]
-    ]
+    row_tips = [_minus(code, positions[task], _at(positions, base)) for task, base in rows]
+    returned: list[list[Value]] = [[value for row in row_tips for value in row]]
+    inputs = ""
     if outputs != "tips":
         axes = [
             [code.combine([(rotation[j][a][k], float(joint.axis[k])) for k in range(3)]) for a in range(3)]
@@ -219,7 +229,12 @@ def _compiled(
             ]
             for on_path in columns
         ]
-        returned.append([value for task, base in rows for value in _minus(code, jacobian[task], _at(jacobian, base))])
+        row_jacobian = [_minus(code, jacobian[task], _at(jacobian, base)) for task, base in rows]
+        if outputs == "gauss_newton":
+            returned = _gauss_newton(code, row_tips, row_jacobian, dof)
+            inputs = ", goal, rate"
+        else:
+            returned.append([value for row in row_jacobian for value in row])
         if outputs == "all":
             zero: list[Value] = [0.0, 0.0, 0.0]
             moved = []  # per row, the moving joints' columns (those of its task tip minus those of its origin)
@@ -234,17 +249,63 @@ def _compiled(
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
     result = f"return pack({', '.join(str(entries[place]) for place in varying)})"
     body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *_needed(code.lines, result), result]
-    source = "def kinematics(theta, sin, cos):\n" + "".join(f"    {line}\n" for line in body)
+    if inputs:  # the goals and rates by row
+        body[:0] = [f"{', '.join(_GOAL % i for i in range(3 * len(rows)))}, = goal" if rows else "del goal"]
+        body[:0] = [f"{', '.join(_RATE % i for i in range(len(rows)))}, = rate" if rows else "del rate"]
+    source = f"def kinematics(theta, sin, cos{inputs}):\n" + "".join(f"    {line}\n" for line in body)
     namespace: dict[str, Callable[..., bytes]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
-    shapes = ((len(rows), 3), (len(rows), 3, dof), (len(rows), 3, len(joints)), (len(joints), 3))
+    shapes = (
+        ((len(rows), 3), (len(rows),), (dof,), (dof, dof), (len(rows), 3))
+        if outputs == "gauss_newton"
+        else ((len(rows), 3), (len(rows), 3, dof), (len(rows), 3, len(joints)), (len(joints), 3))
+    )
     return Compiled(
         namespace["kinematics"],
         np.array([0.0 if isinstance(value, str) else value for value in entries], dtype=np.float64),
         np.array(varying, dtype=np.intp),
         tuple(zip([0, *ends[:-1]], ends, shapes[: len(returned)], strict=True)),
     )
+
+
+_GOAL, _RATE = "g%d", "w%d"
+"""The names of the Gauss-Newton function's inputs: the rows' goals (3 a row) and rates."""
+
+
+def _gauss_newton(
+    code: _Source, tips: Sequence[Sequence[Value]], jacobian: Sequence[Sequence[Value]], dof: int
+) -> list[list[Value]]:
+    """The outputs of ``FloatCode.gauss_newton`` from each row's tip ``(3,)`` and Jacobian ``(3 D,)``: the tips,
+    the squared distances s = |r|^2 of the residuals r = p - goal, the gradient J^T f of the forces f = rate r,
+    the matrix J^T diag(rate) J (each entry over the rows that move both joints: the Jacobian's structural zeros
+    are no terms) and the forces."""
+    residuals = [
+        [code.combine([(tip[k],), (-1.0, _GOAL % (3 * row + k))]) for k in range(3)] for row, tip in enumerate(tips)
+    ]
+    squares = [code.combine([(value, value) for value in residual]) for residual in residuals]
+    forces = [[code.combine([(_RATE % row, value)]) for value in residual] for row, residual in enumerate(residuals)]
+    pairs = list(zip(jacobian, forces, strict=True))
+    gradient = [
+        code.combine([(rows[k * dof + d], force[k]) for rows, force in pairs for k in range(3)]) for d in range(dof)
+    ]
+    matrix: list[list[Value]] = [[0.0] * dof for _ in range(dof)]
+    for d in range(dof):
+        for e in range(d, dof):
+            matrix[d][e] = matrix[e][d] = code.combine(
+                [
+                    (rows[k * dof + d], _RATE % row, rows[k * dof + e])
+                    for row, rows in enumerate(jacobian)
+                    for k in range(3)
+                ]
+            )
+    return [
+        [value for tip in tips for value in tip],
+        squares,
+        gradient,
+        [value for line in matrix for value in line],
+        [value for force in forces for value in force],
+    ]
 
 
 def _needed(lines: Sequence[str], result: str) -> list[str]:
@@ -292,4 +353,5 @@ def compile_kinematics(
     the tips, their Jacobians and columns the differences of the tips' (a residual between links without index
     differences and spread matrices on arrays; the curvature formula holds for them, being linear in the
     columns)."""
-    return FloatCode(*(_compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")))
+    compiled = (_compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all"))
+    return FloatCode(*compiled, (joints, tips, dof, vectors))

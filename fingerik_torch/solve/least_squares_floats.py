@@ -12,6 +12,7 @@ loop's to rounding (tests/test_retarget.py checks them side by side).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import weakref
@@ -145,6 +146,17 @@ class FloatTree:
         if vectors is not None:
             frames = frames[[task for task, _ in vectors]]
         return cls(compile_kinematics(joints, tips, tree.dof, vectors), matrix, frames, above, coupled)
+
+    @functools.cached_property
+    def products(self) -> int:
+        """The products of the Gauss-Newton function (``FloatCode.gauss_newton``): over the rows of the tips'
+        Jacobian, n (n + 1) / 2 + n for its n structural nonzeros."""
+        function = self.code.tips_and_jacobian
+        start, end, shape = function.outputs[1]
+        entries = function.template != 0.0
+        entries[function.positions] = True
+        counts = entries[start:end].reshape(-1, shape[2]).sum(-1)
+        return int((counts * (counts + 3) // 2).sum())
 
     def tips(self, theta: np.ndarray) -> np.ndarray:
         """The tip positions ``(T, 3)`` at the independent joints ``(D,)``."""
@@ -298,9 +310,8 @@ def _measure(
     cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
     diagonal = None  # the joint terms' part of the Gauss-Newton matrix, its diagonal (D,)
     costs = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
-    judged = [False] * (units + 1)  # with several units, whether a unit has a group with a tolerance, one not met
+    judged = [False] * (units + 1)  # whether a unit has a group with a tolerance, one not met (``_judge``)
     unmet = [False] * (units + 1)
-    met_one = True  # one unit: its judged groups are all met so far
     squares: list[float] = []
     for term in terms:
         weight = term.weight
@@ -345,14 +356,7 @@ def _measure(
             sizes, positive = square.tolist(), (weight > 0).tolist()
             counted = [size if weighted else 0.0 for size, weighted in zip(sizes, positive, strict=True)]
             squares += counted
-            if not several:
-                met_one = met_one and all(math.sqrt(size) <= term.tolerance for size in counted)
-                judged[0] = True
-            else:
-                for unit, size in zip(cast(np.ndarray, term.unit).tolist(), counted, strict=True):
-                    judged[unit] = True
-                    if not math.sqrt(size) <= term.tolerance:
-                        unmet[unit] = True
+            _judge(counted, cast(np.ndarray, term.unit).tolist() if several else None, term.tolerance, judged, unmet)
         flat = rows.reshape(-1, dof)
         normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T.dot(flat))
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
@@ -366,10 +370,7 @@ def _measure(
             normal = np.diag(diagonal)
         else:  # this call's own array (a product or a sum): added in place
             normal.reshape(-1)[:: dof + 1] += diagonal
-    if not several:
-        met = [met_one and judged[0]]
-    else:
-        met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
+    met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
     return (
         [cost] if not several else [0.0] * units if costs is None else costs[:units].tolist(),
         np.zeros(dof) if gradient is None else gradient,
@@ -377,6 +378,17 @@ def _measure(
         force,
         (met, squares),
     )
+
+
+def _judge(
+    squares: list[float], labels: list[int] | None, tolerance: float, judged: list[bool], unmet: list[bool]
+) -> None:
+    """Marks each unit of the groups with squared distances ``squares`` (``labels``, None: all unit 0) as judged,
+    and as unmet where one of its groups is farther than ``tolerance`` (or NaN). On floats: a few groups."""
+    for unit, size in zip(itertools.repeat(0) if labels is None else labels, squares, strict=False):
+        judged[unit] = True
+        if not math.sqrt(size) <= tolerance:
+            unmet[unit] = True
 
 
 def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
@@ -389,12 +401,30 @@ Curvature = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def _evaluate(
-    tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool, units: int = 1
+    tree: FloatTree,
+    terms: list[_Term],
+    theta: np.ndarray,
+    second_order: bool,
+    units: int = 1,
+    rows: _Rows | None = None,
 ) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], list[float]], np.ndarray]:
     """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) what the kinematics' curvature
     term is computed from (``FloatTree.curvature(*curvature)``, where a step needs it: not after the last
     evaluation, nor at a rejected candidate), each unit's tolerance test with its groups' squared distances, and
-    the tips ``(T, 3)`` at ``theta``."""
+    the tips ``(T, 3)`` at ``theta``. With ``rows`` (``_Rows.of(tree, terms, second_order)``) all of it from the
+    tree's generated Gauss-Newton function, the rest on floats."""
+    if rows is not None:
+        tips, squared, gradient, normal, _ = tree.code.gauss_newton(theta.tolist(), rows.goal, rows.rate)
+        sizes, several = squared.tolist(), units > 1
+        costs = [0.0] * (units + 1)  # entry C: groups no joint moves
+        for unit, weight, size in zip(rows.labels or itertools.repeat(0), rows.weight, sizes, strict=False):
+            costs[unit] += weight * size
+        judged, unmet, squares = [False] * (units + 1), [False] * (units + 1), []
+        if rows.tolerance is not None:
+            squares = [size if weight > 0 else 0.0 for weight, size in zip(rows.weight, sizes, strict=True)]
+            _judge(squares, rows.labels if several else None, rows.tolerance, judged, unmet)
+        met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
+        return costs[:units], gradient, normal, None, (met, squares), tips
     if not second_order:
         tips, jacobian = tree.tips_and_jacobian(theta)
         cost, gradient, normal, _, met = _measure(terms, tips, jacobian, theta, units)
@@ -402,6 +432,43 @@ def _evaluate(
     tips, jacobian, columns, axes = tree.kinematics(theta)
     cost, gradient, normal, force, met = _measure(terms, tips, jacobian, theta, units)
     return cost, gradient, normal, (columns, axes, force), met, tips
+
+
+class _Rows(NamedTuple):
+    """A problem of one link term on the tree's outputs in order (no Huber loss, a distance per group) as the
+    inputs of the tree's generated Gauss-Newton function (``FloatCode.gauss_newton``), read as floats: the goals
+    ``(T 3,)``, the rates 2 w ``(T,)``, the weights ``(T,)``, each group's unit (None for one unit) and the
+    tolerance."""
+
+    goal: list[float]
+    rate: list[float]
+    weight: list[float]
+    labels: list[int] | None
+    tolerance: float | None
+
+    @staticmethod
+    def of(tree: FloatTree, terms: list[_Term], second_order: bool) -> _Rows | None:
+        """The rows of ``terms`` on ``tree``, or None where the generated function does not serve them: other
+        terms, second order, or a tree whose Gauss-Newton products are more than ``GENERATED_PRODUCTS_MAX``."""
+        if second_order or len(terms) != 1 or tree.products > GENERATED_PRODUCTS_MAX:
+            return None
+        term = terms[0]
+        if term.task is None or term.spread is not None or term.huber is not None or term.per_coordinate:
+            return None
+        weight = term.weight.tolist()
+        return _Rows(
+            term.target.reshape(-1).tolist(),
+            [value + value for value in weight],
+            weight,
+            None if term.unit is None else term.unit.tolist(),
+            term.tolerance,
+        )
+
+
+GENERATED_PRODUCTS_MAX = 600
+"""The most products (entries of J^T W J and J^T f over the Jacobian's structural nonzeros) of a tree whose
+Gauss-Newton function is generated (``_Rows``): beyond, NumPy's products on arrays cost less than straight-line
+Python (measured on the bundled hands)."""
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -549,7 +616,8 @@ def solve_floats(
     joint_scale = settings.damping_scale == "joint"
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    cost, gradient, normal, pending, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count)
+    rows = _Rows.of(tree, arrays, second)
+    cost, gradient, normal, pending, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count, rows)
     curvature = None  # the curvature term at theta, from ``pending`` once a step needs it
     tips: np.ndarray | None = first_tips
     judged: list[int] = []  # the unit of each of ``squares``' groups
@@ -621,7 +689,7 @@ def solve_floats(
                         joint_scale,
                     )
         new_cost, new_gradient, new_normal, new_pending, (new_met, new_squares), new_tips = _evaluate(
-            tree, arrays, candidate, second, count
+            tree, arrays, candidate, second, count, rows
         )
         candidate_floats = candidate.tolist()
         change = units.largest([abs(new - old) for new, old in zip(candidate_floats, theta_floats, strict=True)])
