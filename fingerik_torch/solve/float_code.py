@@ -94,8 +94,7 @@ class FloatCode:
             one).
         gauss_newton: (compiled at its first use) of the joints, goals ``(T 3,)`` and rates ``(T,)``: the tips
             ``(T, 3)``, the squared distances ``(T,)`` of the residuals r_t = p_t - goal_t, the gradient
-            ``(D,)`` J^T f of the forces f_t = rate_t r_t, the matrix ``(D, D)`` J^T diag(rate) J and the forces
-            ``(T, 3)``.
+            ``(D,)`` J^T f of the forces f_t = rate_t r_t and the matrix ``(D, D)`` J^T diag(rate) J.
     """
 
     tips: Compiled
@@ -257,7 +256,7 @@ def _compiled(
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
     shapes = (
-        ((len(rows), 3), (len(rows),), (dof,), (dof, dof), (len(rows), 3))
+        ((len(rows), 3), (len(rows),), (dof,), (dof, dof))
         if outputs == "gauss_newton"
         else ((len(rows), 3), (len(rows), 3, dof), (len(rows), 3, len(joints)), (len(joints), 3))
     )
@@ -277,9 +276,9 @@ def _gauss_newton(
     code: _Source, tips: Sequence[Sequence[Value]], jacobian: Sequence[Sequence[Value]], dof: int
 ) -> list[list[Value]]:
     """The outputs of ``FloatCode.gauss_newton`` from each row's tip ``(3,)`` and Jacobian ``(3 D,)``: the tips,
-    the squared distances s = |r|^2 of the residuals r = p - goal, the gradient J^T f of the forces f = rate r,
+    the squared distances s = |r|^2 of the residuals r = p - goal, the gradient J^T f of the forces f = rate r and
     the matrix J^T diag(rate) J (each entry over the rows that move both joints: the Jacobian's structural zeros
-    are no terms) and the forces."""
+    are no terms)."""
     residuals = [
         [code.combine([(tip[k],), (-1.0, _GOAL % (3 * row + k))]) for k in range(3)] for row, tip in enumerate(tips)
     ]
@@ -304,7 +303,6 @@ def _gauss_newton(
         squares,
         gradient,
         [value for line in matrix for value in line],
-        [value for force in forces for value in force],
     ]
 
 

@@ -414,7 +414,7 @@ def _evaluate(
     the tips ``(T, 3)`` at ``theta``. With ``rows`` (``_Rows.of(tree, terms, second_order)``) all of it from the
     tree's generated Gauss-Newton function, the rest on floats."""
     if rows is not None:
-        tips, squared, gradient, normal, _ = tree.code.gauss_newton(theta.tolist(), rows.goal, rows.rate)
+        tips, squared, gradient, normal = tree.code.gauss_newton(theta.tolist(), rows.goal, rows.rate)
         sizes, several = squared.tolist(), units > 1
         costs = [0.0] * (units + 1)  # entry C: groups no joint moves
         for unit, weight, size in zip(rows.labels or itertools.repeat(0), rows.weight, sizes, strict=False):
@@ -508,14 +508,14 @@ def _step(
     damping's shift of each joint and the passes' bound tests are on floats (a few entries each)."""
     dof = theta.shape[0]
     eps = _EPS
-    fixed = np.zeros(dof)  # the held joints' steps onto their bounds (0 until one crosses)
+    fixed = None  # the held joints' steps onto their bounds (None: 0, until one crosses)
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
     diagonal_floats = diagonal.tolist()
     lower_floats, upper_floats = lower.tolist(), upper.tolist()
     held_floats = held.tolist()
-    for index in range(passes):
+    for _ in range(passes):
         free = ~held
         free_count = dof - sum(held_floats)
         loose = free_count == dof  # no joint held: the masks below keep every entry (the same values, fewer ops)
@@ -539,7 +539,7 @@ def _step(
             ]
         else:
             shift = [mu * scale + eps for mu, scale in zip(mus, scales, strict=True)]
-        rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))  # fixed = 0 first
+        rhs = -gradient if fixed is None else -(gradient + model.dot(fixed))
         if loose:
             system = model.copy()
         else:
@@ -552,20 +552,22 @@ def _step(
             return None
         if solved is None and model is not normal:  # not positive definite: Gauss-Newton from here on
             model = normal
-            rhs = -(gradient + model @ fixed) * free
+            rhs = -(gradient + model @ (np.zeros(dof) if fixed is None else fixed)) * free
             system = model * (free[:, None] & free)
             system.reshape(-1)[:: dof + 1] += shift
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros(dof)
-        moved = theta + (solved if loose else np.where(held, fixed, solved))
+        moved = theta + (solved if loose else np.where(held, 0.0 if fixed is None else fixed, solved))
         crossing = [
             not on and (value < low or value > high)
             for on, value, low, high in zip(held_floats, moved.tolist(), lower_floats, upper_floats, strict=True)
         ]
         if not any(crossing):
+            if loose:  # every joint within its bounds
+                return moved
             break
-        fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
+        fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, 0.0 if fixed is None else fixed)
         held_floats = [on or cross for on, cross in zip(held_floats, crossing, strict=True)]
         held = np.array(held_floats)
     return np.minimum(np.maximum(moved, lower), upper)
