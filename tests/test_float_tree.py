@@ -1,5 +1,6 @@
 """The NumPy path's kinematics (``least_squares_floats.FloatTree``) against the tree's own, on every bundled hand,
-a prismatic joint and a free base; its positive definite solve and its step of several units at once."""
+a prismatic joint and a free base; its generated Gauss-Newton function against the Jacobian's products; its
+positive definite solve, its step of several units at once and its units' maxima."""
 
 from pathlib import Path
 
@@ -176,3 +177,83 @@ def test_a_tree_of_vectors_equals_the_differences_of_its_tips(name, generator):
         rtol=1e-12,
         atol=1e-14,
     )
+
+
+@pytest.mark.parametrize("name", [*TREES, "shadow_like between its tips"])
+def test_the_generated_gauss_newton_function_equals_the_products_of_the_jacobian(name, generator):
+    """``FloatCode.gauss_newton``: the tips, squared distances, J^T diag(rate) r and J^T diag(rate) J over the
+    structural nonzeros equal the dense products of ``tips_and_jacobian``'s arrays; ``FloatTree.products``, counted
+    over the structural nonzeros, is at least the count over the entries not zero at random joints (a column can
+    vanish there: a tip on a joint's axis) and at most the dense count."""
+    tree = TREES[name.removesuffix(" between its tips")]()
+    count = len(tree.tip_names)
+    vectors = tuple((task, task - 1) for task in range(1, count)) if name.endswith("between its tips") else None
+    floats = FloatTree.of(tree, vectors)
+    lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
+    q = (lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)).numpy()
+    tips, jacobian = floats.tips_and_jacobian(q)
+    rows = tips.shape[0]
+    goal = tips + 0.01 * torch.randn(rows, 3, generator=generator, dtype=torch.float64).numpy()
+    rate = torch.rand(rows, generator=generator, dtype=torch.float64).numpy()
+    got_tips, squares, gradient, normal = floats.code.gauss_newton(q.tolist(), goal.reshape(-1).tolist(), rate.tolist())
+    residual = tips - goal
+    flat, weights = jacobian.reshape(-1, tree.dof), np.repeat(rate, 3)
+    np.testing.assert_array_equal(got_tips, tips)
+    np.testing.assert_allclose(squares, (residual**2).sum(-1), rtol=1e-14, atol=0.0)
+    np.testing.assert_allclose(gradient, flat.T @ (weights * residual.reshape(-1)), rtol=1e-12, atol=1e-17)
+    np.testing.assert_allclose(normal, (flat * weights[:, None]).T @ flat, rtol=1e-12, atol=1e-17)
+    np.testing.assert_array_equal(normal, normal.T)
+    nonzero = (flat != 0.0).sum(-1)
+    assert (
+        int((nonzero * (nonzero + 3) // 2).sum()) <= floats.products <= flat.shape[0] * tree.dof * (tree.dof + 3) // 2
+    )
+
+
+def test_the_generated_and_the_array_gauss_newton_paths_solve_alike(generator, monkeypatch):
+    """One tip term on a small hand, one unit and a unit per finger: ``solve_floats`` on the generated
+    Gauss-Newton function and on NumPy's products (``GENERATED_PRODUCTS_MAX`` below the tree's) take the same
+    iterations to the same joints, tips and statuses."""
+    from fingerik_torch.solve import least_squares_floats as floats_path
+    from fingerik_torch.solve.least_squares_problem import LeastSquaresSettings, LinkResidual, tip_units, units_of
+
+    tree = load_hand("inspire_like")
+    floats = FloatTree.of(tree)
+    lower, upper = (limit.numpy() for limit in tree.limits.unbind(-1))
+    start = lower + 0.5 * torch.rand(tree.dof, generator=generator, dtype=torch.float64).numpy() * (upper - lower)
+    goal = floats.tips(lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64).numpy() * (upper - lower))
+    count = goal.shape[0]
+    link = LinkResidual(torch.arange(count), None, torch.tensor(goal)[None], torch.ones(1, count))
+    split = units_of(tree, [link], tree.dof, torch.device("cpu"))
+    assert split.count > 1
+    held = np.zeros(tree.dof, dtype=bool)
+    limit = floats_path.GENERATED_PRODUCTS_MAX
+    settings = LeastSquaresSettings(second_order=False)
+    for units, unit in ((None, None), (floats_path.FloatUnits.of(split), tip_units(tree, split).numpy())):
+        answers = []
+        for most in (limit, -1):
+            monkeypatch.setattr(floats_path, "GENERATED_PRODUCTS_MAX", most)
+            term = floats_path.tip_term(goal, np.ones(count), 1e-9, unit)
+            assert (floats_path._Rows.of(floats, [term], False) is None) == (most < 0)
+            answers.append(floats_path.solve_floats(floats, [term], start, lower, upper, held, settings, units))
+        generated, arrays = answers
+        assert generated.iterations == arrays.iterations > 1
+        np.testing.assert_allclose(generated.theta, arrays.theta, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(generated.tips, arrays.tips, rtol=0.0, atol=1e-14)
+        assert generated.converged == arrays.converged and generated.met == arrays.met
+        np.testing.assert_array_equal(generated.bound, arrays.bound)
+        assert abs(generated.cost - arrays.cost) <= 1e-22  # m^2: tips equal to rounding, 1e-10 m from their goals
+
+
+def test_the_units_largest_values():
+    """Each unit's largest (0 for a unit of no joint, NaN where one of its values is), one unit or several."""
+    from fingerik_torch.solve.least_squares_floats import FloatUnits
+    from fingerik_torch.solve.least_squares_problem import Units
+
+    several = FloatUnits.of(Units.of([0, 1, 0, 2, 1], torch.device("cpu")))
+    assert several.largest([1.0, 2.0, 3.0, 0.5, 0.0]) == [3.0, 2.0, 0.5]
+    got = several.largest([1.0, float("nan"), 3.0, 0.5, 4.0])
+    assert got[0] == 3.0 and got[1] != got[1] and got[2] == 0.5
+    one = FloatUnits.of(Units.of([0, 0, 0], torch.device("cpu")))
+    assert one.largest([0.0, 2.0, 1.0]) == [2.0]
+    assert one.largest([]) == [0.0]
+    assert one.largest([float("nan"), 1.0])[0] != one.largest([float("nan"), 1.0])[0]

@@ -465,10 +465,11 @@ class _Rows(NamedTuple):
         )
 
 
-GENERATED_PRODUCTS_MAX = 600
+GENERATED_PRODUCTS_MAX = 400
 """The most products (entries of J^T W J and J^T f over the Jacobian's structural nonzeros) of a tree whose
-Gauss-Newton function is generated (``_Rows``): beyond, NumPy's products on arrays cost less than straight-line
-Python (measured on the bundled hands)."""
+Gauss-Newton function is generated (``_Rows``): one iteration on it costs 0.8x NumPy's on svh_like (84
+products), hand16 (163) and 0.98x on shadow_like (333); beyond, NumPy's products on arrays cost less than
+straight-line Python."""
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
