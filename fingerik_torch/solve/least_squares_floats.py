@@ -635,7 +635,7 @@ def solve_floats(
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
     stepped: list[bool] = []  # the units iterating at the last step, and (D,) the joints of the others
-    resting = np.zeros(0, dtype=bool)
+    resting: np.ndarray | None = None
     # the per-joint and per-unit bookkeeping on floats: on a few entries a Python comparison costs less than a
     # NumPy call
     held_floats, lower_floats, upper_floats = held.tolist(), lower.tolist(), upper.tolist()
@@ -668,9 +668,9 @@ def solve_floats(
         if count == 1:
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
-            if active != stepped:  # the joints of the units no longer iterating, held
-                stepped, resting = list(active), ~np.array(active)[units.labels]
-            still = bound | resting
+            if active != stepped:  # the joints of the units no longer iterating, held (None: every unit iterates)
+                stepped, resting = list(active), None if all(active) else ~np.array(active)[units.labels]
+            still = bound if resting is None else bound | resting
             candidate = _step(
                 normal, curvature, gradient, theta, lower, upper, damping, still, passes, joint_scale, units.label_list
             )
