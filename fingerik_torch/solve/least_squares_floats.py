@@ -254,9 +254,11 @@ class _Units:
     def largest(self, values: list[float]) -> list[float]:
         """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none; NaN where one of its values is, as
         NumPy's maximum). On floats: a few comparisons cost less than the NumPy calls of a maximum by unit."""
+        if self.label_list is None:  # NaN where their sum is (the values are >= 0)
+            total = sum(values)
+            return [max(values, default=0.0) if total == total else math.nan]
         top = [0.0] * self.count
-        labels = itertools.repeat(0) if self.label_list is None else self.label_list
-        for unit, value in zip(labels, values, strict=False):  # as long as ``values``
+        for unit, value in zip(self.label_list, values, strict=True):
             if value > top[unit] or value != value:  # NaN: kept (no later value is greater)
                 top[unit] = value
         return top
@@ -513,38 +515,38 @@ def _step(
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
-    diagonal_floats = diagonal.tolist()
+    diagonal_floats = diagonal.tolist() if joint_scale or labels is not None else []
     lower_floats, upper_floats = lower.tolist(), upper.tolist()
     held_floats = held.tolist()
     for _ in range(passes):
         free = ~held
         free_count = dof - sum(held_floats)
         loose = free_count == dof  # no joint held: the masks below keep every entry (the same values, fewer ops)
+        means: list[float]  # each unit's mean diagonal over its free joints, and its damping
         if labels is None:
-            scales = [float(diagonal.dot(free)) / max(free_count, 1)] * dof
-            mus = [cast(float, damping)] * dof
-        else:  # each joint's unit's mean diagonal over its free joints (sums in joint order, as a bincount's)
-            unit_damping = cast(Sequence[float], damping)
-            totals, counts = [0.0] * len(unit_damping), [0.0] * len(unit_damping)
+            means, mus = [float(diagonal.dot(free)) / max(free_count, 1)], [cast(float, damping)]
+        else:  # sums in joint order, as a bincount's
+            mus = list(cast(Sequence[float], damping))
+            totals, counts = [0.0] * len(mus), [0.0] * len(mus)
             for label, entry, on in zip(labels, diagonal_floats, held_floats, strict=True):
                 weight = 0.0 if on else 1.0
                 totals[label] += entry * weight
                 counts[label] += weight
             means = [total / max(count, 1.0) for total, count in zip(totals, counts, strict=True)]
-            scales = [means[label] for label in labels]
-            mus = [unit_damping[label] for label in labels]
+        shift: float | list[float] | np.ndarray
         if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
             shift = [
-                mu * (max(entry, JOINT_SCALE_MIN * scale) + eps * scale + eps)
-                for mu, entry, scale in zip(mus, diagonal_floats, scales, strict=True)
+                mus[label] * (max(entry, JOINT_SCALE_MIN * means[label]) + eps * means[label] + eps)
+                for label, entry in zip([0] * dof if labels is None else labels, diagonal_floats, strict=True)
             ]
         else:
-            shift = [mu * scale + eps for mu, scale in zip(mus, scales, strict=True)]
+            unit_shift = [mu * mean + eps for mu, mean in zip(mus, means, strict=True)]
+            shift = unit_shift[0] if labels is None else [unit_shift[label] for label in labels]
         rhs = -gradient if fixed is None else -(gradient + model.dot(fixed))
         if loose:
             system = model.copy()
         else:
-            shift = [1.0 if on else value for on, value in zip(held_floats, shift, strict=True)]
+            shift = np.where(held, 1.0, shift)
             rhs[held] = 0.0
             system = model * (free[:, None] & free)
         system.reshape(-1)[:: dof + 1] += shift
