@@ -8,6 +8,14 @@ runs the same iteration as ``solve_least_squares`` (the same reweighting, projec
 active set, acceptance on the true cost, damping and stopping rules, on the same ``LinkResidual`` and
 ``JointResidual`` terms, their tensors read as arrays) for one sample on NumPy. Its results equal the batched
 loop's to rounding (tests/test_retarget.py checks them side by side).
+
+On arrays of a few entries every NumPy call costs about a microsecond, whatever it computes: the per-joint and
+per-unit bookkeeping (the active set's bounds, the projected gradient, the units' maxima and tolerance tests,
+the damping's shift of each joint) runs on Python floats, and a problem of one link term on the tree's outputs
+in order with no Huber loss and first-order steps (a tracking target) takes its tips, squared distances,
+gradient and Gauss-Newton matrix from one generated function (``FloatCode.gauss_newton``: the sums over the
+Jacobian's structural nonzeros only) on trees small enough for straight-line Python to win
+(``GENERATED_PRODUCTS_MAX``).
 """
 
 from __future__ import annotations
