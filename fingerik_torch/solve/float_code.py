@@ -351,5 +351,7 @@ def compile_kinematics(
     the tips, their Jacobians and columns the differences of the tips' (a residual between links without index
     differences and spread matrices on arrays; the curvature formula holds for them, being linear in the
     columns)."""
-    compiled = (_compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all"))
-    return FloatCode(*compiled, (joints, tips, dof, vectors))
+    tips_only, jacobian, kinematics = (
+        _compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")
+    )
+    return FloatCode(tips_only, jacobian, kinematics, (joints, tips, dof, vectors))

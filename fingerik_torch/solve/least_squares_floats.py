@@ -433,8 +433,8 @@ def _evaluate(
         if rows.tolerance is not None:
             squares = [size if weight > 0 else 0.0 for weight, size in zip(rows.weight, sizes, strict=True)]
             _judge(squares, rows.labels if several else None, rows.tolerance, judged, unmet)
-        met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
-        return costs[:units], gradient, normal, None, (met, squares), tips
+        unit_met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
+        return costs[:units], gradient, normal, None, (unit_met, squares), tips
     if not second_order:
         tips, jacobian = tree.tips_and_jacobian(theta)
         cost, gradient, normal, _, met = _measure(terms, tips, jacobian, theta, units)
