@@ -194,9 +194,12 @@ def test_the_generated_gauss_newton_function_equals_the_products_of_the_jacobian
     tips, jacobian = floats.tips_and_jacobian(q)
     rows = tips.shape[0]
     goal = tips + 0.01 * torch.randn(rows, 3, generator=generator, dtype=torch.float64).numpy()
-    rate = torch.rand(rows, generator=generator, dtype=torch.float64).numpy()
-    got_tips, squares, gradient, normal = floats.code.gauss_newton(q.tolist(), goal.reshape(-1).tolist(), rate.tolist())
-    residual = tips - goal
+    weight = torch.rand(rows, generator=generator, dtype=torch.float64).numpy()
+    got_tips, squares, losses, gradient, normal = floats.code.gauss_newton(
+        q.tolist(), goal.reshape(-1).tolist(), weight.tolist()
+    )
+    residual, rate = tips - goal, 2.0 * weight
+    np.testing.assert_allclose(losses, weight * (residual**2).sum(-1), rtol=1e-14, atol=0.0)
     flat, weights = jacobian.reshape(-1, tree.dof), np.repeat(rate, 3)
     np.testing.assert_array_equal(got_tips, tips)
     np.testing.assert_allclose(squares, (residual**2).sum(-1), rtol=1e-14, atol=0.0)
@@ -257,3 +260,56 @@ def test_the_units_largest_values():
     assert one.largest([0.0, 2.0, 1.0]) == [2.0]
     assert one.largest([]) == [0.0]
     assert one.largest([float("nan"), 1.0])[0] != one.largest([float("nan"), 1.0])[0]
+
+
+@pytest.mark.parametrize("second_order", [False, True])
+@pytest.mark.parametrize("huber", [None, 0.02])
+@pytest.mark.parametrize("several", [False, True])
+def test_the_generated_gauss_newton_function_equals_measure_on_vector_huber_and_joint_terms(
+    second_order, huber, several, generator
+):
+    """The generated path (``_evaluate`` with ``_Rows``) of a term on vectors between tips (Huber loss or none) and
+    a joint term equals NumPy's ``_measure``: each unit's cost, the gradient, the Gauss-Newton matrix, the tips
+    and (second order) the curvature term, one unit and a unit per finger."""
+    from fingerik_torch.solve import least_squares_floats as floats_path
+    from fingerik_torch.solve.least_squares_problem import (
+        JointResidual,
+        LinkResidual,
+        group_units,
+        tip_units,
+        units_of,
+    )
+
+    tree = load_hand("svh_like")  # coupled joints
+    count = len(tree.tip_names)
+    # one unit: each tip from the first (the first itself), which joins the fingers; several: the tips themselves
+    vectors = tuple((task, None if several or not task else 0) for task in range(count))
+    floats = FloatTree.of(tree, vectors)
+    lower, upper = tree.limits.unbind(-1)
+    q = (lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)).numpy()
+    goal = floats.tips(q) + 0.03 * torch.randn(count, 3, generator=generator, dtype=torch.float64).numpy()
+    weight = torch.rand(1, count, generator=generator, dtype=torch.float64)
+    task = torch.arange(count)
+    origin = None if several else torch.tensor([task if origin is None else origin for task, origin in vectors])
+    link = LinkResidual(task, origin, torch.tensor(goal)[None], weight, huber=huber)  # on the tree's tips
+    joint = JointResidual(torch.tensor(q + 0.1)[None], 0.3)
+    split = units_of(tree, [link, joint], tree.dof, torch.device("cpu"))
+    assert (split.count > 1) == several
+    groups = [group_units(term, split, tip_units(tree, split)) for term in (link, joint)] if several else None
+    terms = [LinkResidual(task, None, link.target, weight, huber=huber), joint]  # on the vectors, in order
+    arrays = floats_path.float_terms(terms, count, groups)
+    units = split.count if several else 1
+    rows = floats_path._Rows.of(floats, arrays, second_order)
+    assert rows is not None and rows.joint is not None and rows.huber == huber
+    generated = floats_path._evaluate(floats, arrays, q, second_order, units, rows)
+    measured = floats_path._evaluate(floats, arrays, q, second_order, units, None)
+    np.testing.assert_allclose(generated[0], measured[0], rtol=1e-13, atol=1e-18)
+    for got, expected in zip(generated[1:3], measured[1:3], strict=True):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(generated[5], measured[5])
+    assert generated[4][0] == measured[4][0]
+    if second_order:
+        got, expected = (floats.curvature(*result[3]) for result in (generated, measured))
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-15)
+    else:
+        assert generated[3] is None and measured[3] is None

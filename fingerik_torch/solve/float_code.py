@@ -11,13 +11,12 @@ Each compiled function takes the independent joints as a list of floats and retu
 
 from __future__ import annotations
 
-import functools
 import math
 import re
 import struct
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import TypeVar
+from dataclasses import dataclass, field
+from typing import TypeVar, cast
 
 import numpy as np
 
@@ -92,9 +91,7 @@ class FloatCode:
         kinematics: those, the derivatives of the tips by the n moving joints ``(T, 3, n)`` (zero where a joint
             does not move a tip) and the revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic
             one).
-        gauss_newton: (compiled at its first use) of the joints, goals ``(T 3,)`` and rates ``(T,)``: the tips
-            ``(T, 3)``, the squared distances ``(T,)`` of the residuals r_t = p_t - goal_t, the gradient
-            ``(D,)`` J^T f of the forces f_t = rate_t r_t and the matrix ``(D, D)`` J^T diag(rate) J.
+        gauss_newton: ``gauss_newton_of(False, False)``.
     """
 
     tips: Compiled
@@ -102,9 +99,28 @@ class FloatCode:
     kinematics: Compiled
     parts: tuple[Sequence[JointCode], Sequence[tuple[int, np.ndarray]], int, Sequence[tuple[int, int | None]] | None]
 
-    @functools.cached_property
+    variants: dict[tuple[bool, bool, bool], Compiled] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
     def gauss_newton(self) -> Compiled:
-        return _compiled(*self.parts[:3], "gauss_newton", self.parts[3])
+        return self.gauss_newton_of(False, False, False)
+
+    def gauss_newton_of(self, huber: bool, joint: bool, second: bool) -> Compiled:
+        """The generated Gauss-Newton function of a link term on the outputs in order (compiled at its first use,
+        kept). Of the joints, the goals ``(T 3,)`` and weights w ``(T,)``, (``huber``) delta and (``joint``) a
+        joint term's targets and weights ``(D,)``: the tips ``(T, 3)``, the squared distances s ``(T,)`` of the
+        residuals r_t = p_t - goal_t, each row's loss ``(T,)`` (w s; ``huber``: SmoothL1's, s rate - w min(s,
+        delta^2) / (2 delta) with the rate w / max(sqrt(s), delta); else the rate is 2 w), (``joint``) each
+        joint's loss w_j (theta_j - target_j)^2 ``(D,)``, the gradient ``(D,)`` J^T f of the forces
+        f_t = rate_t r_t (plus the joint term's 2 w_j (theta_j - target_j)) and the matrix ``(D, D)``
+        J^T diag(rate) J (plus diag(2 w_j)); (``second``) also the forces ``(T, 3)`` and ``kinematics``' columns
+        ``(T, 3, n)`` and axes ``(n, 3)`` (``FloatTree.curvature``'s inputs)."""
+        found = self.variants.get((huber, joint, second))
+        if found is None:
+            kind = " ".join(name for name, on in (("huber", huber), ("joint", joint), ("second", second)) if on)
+            kind = f"{kind} gauss_newton"
+            found = self.variants[huber, joint, second] = _compiled(*self.parts[:3], kind, self.parts[3])
+        return found
 
 
 class _Source:
@@ -155,8 +171,9 @@ def _compiled(
     outputs: str,
     vectors: Sequence[tuple[int, int | None]] | None,
 ) -> Compiled:
-    """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three), of the tips
-    or of the ``vectors`` between them (``compile_kinematics``)."""
+    """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three), or
+    "[huber] [joint] [second] gauss_newton" (``FloatCode.gauss_newton_of``), of the tips or of the ``vectors``
+    between them (``compile_kinematics``)."""
     code = _Source()
     theta = [f"t{d}" for d in range(dof)]
     identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -199,6 +216,8 @@ def _compiled(
     row_tips = [_minus(code, positions[task], _at(positions, base)) for task, base in rows]
     returned: list[list[Value]] = [[value for row in row_tips for value in row]]
     inputs = ""
+    kind = outputs.split()
+    huber, joint_term, second = "huber" in kind, "joint" in kind, "second" in kind
     if outputs != "tips":
         axes = [
             [code.combine([(rotation[j][a][k], float(joint.axis[k])) for k in range(3)]) for a in range(3)]
@@ -229,12 +248,13 @@ def _compiled(
             for on_path in columns
         ]
         row_jacobian = [_minus(code, jacobian[task], _at(jacobian, base)) for task, base in rows]
-        if outputs == "gauss_newton":
-            returned = _gauss_newton(code, row_tips, row_jacobian, dof)
-            inputs = ", goal, rate"
+        if "gauss_newton" in kind:
+            returned = _gauss_newton(code, row_tips, row_jacobian, dof, theta if joint_term else None, huber)
+            returned = returned[: None if second else -1]
+            inputs = ", goal, weight" + ", huber" * huber + ", target, joint_weight" * joint_term
         else:
             returned.append([value for row in row_jacobian for value in row])
-        if outputs == "all":
+        if outputs == "all" or second:
             zero: list[Value] = [0.0, 0.0, 0.0]
             moved = []  # per row, the moving joints' columns (those of its task tip minus those of its origin)
             for task, base in rows:  # base: the origin tip (``origin`` holds the joints' origins)
@@ -248,61 +268,105 @@ def _compiled(
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
     result = f"return pack({', '.join(str(entries[place]) for place in varying)})"
     body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *_needed(code.lines, result), result]
-    if inputs:  # the goals and rates by row
+    if inputs:  # the goals and weights by row, delta's square and half its inverse, the joint term by joint
         body[:0] = [f"{', '.join(_GOAL % i for i in range(3 * len(rows)))}, = goal" if rows else "del goal"]
-        body[:0] = [f"{', '.join(_RATE % i for i in range(len(rows)))}, = rate" if rows else "del rate"]
+        body[:0] = [f"{', '.join(_WEIGHT % i for i in range(len(rows)))}, = weight" if rows else "del weight"]
+        if huber:
+            body[:0] = ["near = huber*huber; half = 0.5/huber"]
+        if joint_term and dof:
+            body[:0] = [f"{', '.join(_TARGET % d for d in range(dof))}, = target"]
+            body[:0] = [f"{', '.join(_JOINT_WEIGHT % d for d in range(dof))}, = joint_weight"]
     source = f"def kinematics(theta, sin, cos{inputs}):\n" + "".join(f"    {line}\n" for line in body)
-    namespace: dict[str, Callable[..., bytes]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
+    namespace: dict[str, Callable[..., object]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
+    namespace["sqrt"] = math.sqrt
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
-    shapes = (
-        ((len(rows), 3), (len(rows),), (dof,), (dof, dof))
-        if outputs == "gauss_newton"
-        else ((len(rows), 3), (len(rows), 3, dof), (len(rows), 3, len(joints)), (len(joints), 3))
-    )
+    count = len(rows)
+    kinematic_shapes = ((count, 3, len(joints)), (len(joints), 3))
+    shapes: tuple[tuple[int, ...], ...] = ((count, 3), (count, 3, dof), *kinematic_shapes)
+    if "gauss_newton" in kind:
+        shapes = ((count, 3), (count,), (count,), *[(dof,)] * joint_term, (dof,), (dof, dof))
+        shapes += ((count, 3), *kinematic_shapes) if second else ()
     return Compiled(
-        namespace["kinematics"],
+        cast(Callable[..., bytes], namespace["kinematics"]),
         np.array([0.0 if isinstance(value, str) else value for value in entries], dtype=np.float64),
         np.array(varying, dtype=np.intp),
         tuple(zip([0, *ends[:-1]], ends, shapes[: len(returned)], strict=True)),
     )
 
 
-_GOAL, _RATE = "g%d", "w%d"
-"""The names of the Gauss-Newton function's inputs: the rows' goals (3 a row) and rates."""
+_GOAL, _WEIGHT, _TARGET, _JOINT_WEIGHT = "g%d", "w%d", "j%d", "u%d"
+"""The names of the Gauss-Newton function's inputs: the rows' goals (3 a row) and weights, the joint term's
+targets and weights."""
 
 
 def _gauss_newton(
-    code: _Source, tips: Sequence[Sequence[Value]], jacobian: Sequence[Sequence[Value]], dof: int
+    code: _Source,
+    tips: Sequence[Sequence[Value]],
+    jacobian: Sequence[Sequence[Value]],
+    dof: int,
+    theta: Sequence[str] | None,
+    huber: bool,
 ) -> list[list[Value]]:
-    """The outputs of ``FloatCode.gauss_newton`` from each row's tip ``(3,)`` and Jacobian ``(3 D,)``: the tips,
-    the squared distances s = |r|^2 of the residuals r = p - goal, the gradient J^T f of the forces f = rate r and
-    the matrix J^T diag(rate) J (each entry over the rows that move both joints: the Jacobian's structural zeros
-    are no terms)."""
+    """The outputs of ``FloatCode.gauss_newton_of`` from each row's tip ``(3,)`` and Jacobian ``(3 D,)`` (and, with
+    a joint term, the joints' names ``theta``): each entry of the gradient and the matrix is a sum over the rows
+    that move its joints only (the Jacobian's structural zeros are no terms). The rates and losses as
+    ``least_squares_floats._measure``'s (eq. of ``least_squares._evaluate``)."""
     residuals = [
         [code.combine([(tip[k],), (-1.0, _GOAL % (3 * row + k))]) for k in range(3)] for row, tip in enumerate(tips)
     ]
     squares = [code.combine([(value, value) for value in residual]) for residual in residuals]
-    forces = [[code.combine([(_RATE % row, value)]) for value in residual] for row, residual in enumerate(residuals)]
-    pairs = list(zip(jacobian, forces, strict=True))
-    gradient = [
-        code.combine([(rows[k * dof + d], force[k]) for rows, force in pairs for k in range(3)]) for d in range(dof)
+    rates: list[Value] = []
+    losses: list[Value] = []
+    for row, square in enumerate(squares):
+        weight = _WEIGHT % row
+        if huber:  # rate = w / max(d, delta), d = sqrt(s); loss = s rate - w min(s, delta^2) / (2 delta)
+            rates.append(f"v{len(code.lines)}")
+            code.lines.append(f"{rates[-1]} = {weight}/max(sqrt({square}), huber)")
+            losses.append(f"v{len(code.lines)}")
+            code.lines.append(f"{losses[-1]} = {rates[-1]}*{square} - {weight}*min({square}, near)*half")
+        else:  # rate = 2 w; loss = w s
+            rates.append(code.combine([(weight,), (weight,)]))
+            losses.append(code.combine([(weight, square)]))
+    forces = [
+        [code.combine([(rate, value)]) for value in residual] for rate, residual in zip(rates, residuals, strict=True)
     ]
+    gradient_terms: list[list[Sequence[Value]]] = [
+        [(rows[k * dof + d], force[k]) for rows, force in zip(jacobian, forces, strict=True) for k in range(3)]
+        for d in range(dof)
+    ]
+    matrix_terms: list[list[list[Sequence[Value]]]] = [
+        [
+            [
+                (rows[k * dof + d], rate, rows[k * dof + e])
+                for rate, rows in zip(rates, jacobian, strict=True)
+                for k in range(3)
+            ]
+            for e in range(dof)
+        ]
+        for d in range(dof)
+    ]
+    joint_losses: list[list[Value]] = []
+    if theta is not None:  # w_j (theta_j - target_j)^2; its gradient 2 w_j (theta_j - target_j), its diagonal 2 w_j
+        values = [code.combine([(name,), (-1.0, _TARGET % d)]) for d, name in enumerate(theta)]
+        doubled = [code.combine([(_JOINT_WEIGHT % d,), (_JOINT_WEIGHT % d,)]) for d in range(dof)]
+        joint_losses.append([code.combine([(value, _JOINT_WEIGHT % d, value)]) for d, value in enumerate(values)])
+        for d in range(dof):
+            gradient_terms[d].append((doubled[d], values[d]))
+            matrix_terms[d][d].append((doubled[d],))
+    gradient = [code.combine(terms) for terms in gradient_terms]
     matrix: list[list[Value]] = [[0.0] * dof for _ in range(dof)]
     for d in range(dof):
         for e in range(d, dof):
-            matrix[d][e] = matrix[e][d] = code.combine(
-                [
-                    (rows[k * dof + d], _RATE % row, rows[k * dof + e])
-                    for row, rows in enumerate(jacobian)
-                    for k in range(3)
-                ]
-            )
+            matrix[d][e] = matrix[e][d] = code.combine(matrix_terms[d][e])
     return [
         [value for tip in tips for value in tip],
         squares,
+        losses,
+        *joint_losses,
         gradient,
         [value for line in matrix for value in line],
+        [value for force in forces for value in force],
     ]
 
 

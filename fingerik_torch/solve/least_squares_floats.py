@@ -12,10 +12,13 @@ loop's to rounding (tests/test_retarget.py checks them side by side).
 On arrays of a few entries every NumPy call costs about a microsecond, whatever it computes: the per-joint and
 per-unit bookkeeping (the active set's bounds, the projected gradient, the units' maxima and tolerance tests,
 the damping's shift of each joint) runs on Python floats, and a problem of one link term on the tree's outputs
-in order with no Huber loss and first-order steps (a tracking target) takes its tips, squared distances,
-gradient and Gauss-Newton matrix from one generated function (``FloatCode.gauss_newton``: the sums over the
-Jacobian's structural nonzeros only) on trees small enough for straight-line Python to win
-(``GENERATED_PRODUCTS_MAX``).
+in order (a tracking target; an online retargeter's vectors on a tree of those vectors), with or without a
+Huber loss, and at most one joint term takes its tips, squared distances, losses, gradient and Gauss-Newton
+matrix (with second-order steps also the curvature's inputs) from one generated function
+(``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural nonzeros only) on trees small enough
+for straight-line Python to win (``GENERATED_PRODUCTS_MAX``, ``GENERATED_SECOND_ORDER_PRODUCTS_MAX``).
+``_measure``'s NumPy forms of those terms serve larger trees and the other problems (several link terms,
+groups not the tree's outputs in order, a distance per coordinate).
 """
 
 from __future__ import annotations
@@ -312,9 +315,11 @@ def _measure(
     on their origin tip; the link terms' gradient is J^T force), and (whether each unit's groups in terms with a
     tolerance are all met, those groups' squared distances, 0 where their weight is).
 
-    On arrays of a few entries each NumPy call costs about a microsecond whatever it computes, so the forms
-    here are the ones with the fewest calls: ``a.dot(b)`` (not ``@``), a group's vector as index differences
-    (``take``: a third of the cost of indexing with an array)."""
+    The generated function (``_generated``) computes the same for the problems that ``_Rows`` serves; these NumPy
+    forms serve the others and trees beyond its products limits. On arrays of a few entries each NumPy call costs
+    about a microsecond whatever it computes, so the forms here are the ones with the fewest calls: ``a.dot(b)``
+    (not ``@``), a group's vector as index differences (``take``: a third of the cost of indexing with an
+    array)."""
     dof = theta.shape[0]
     several = units > 1
     cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
@@ -326,14 +331,12 @@ def _measure(
     for term in terms:
         weight = term.weight
         if term.task is None:  # the joints themselves
-            values = theta - term.target
-            weighted = weight * values
+            joint_cost, joint_gradient, doubled = _joint_term(term, theta, units)
             if not several:
-                cost += float(values.dot(weighted))
+                cost += cast(float, joint_cost)
             else:
-                costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted * values, units + 1))
-            doubled = weight + weight
-            gradient = _plus(gradient, doubled * values)
+                costs = _plus(costs, cast(np.ndarray, joint_cost))
+            gradient = _plus(gradient, joint_gradient)
             diagonal = _plus(diagonal, doubled)
             continue
         if term.spread is None:
@@ -390,6 +393,18 @@ def _measure(
     )
 
 
+def _joint_term(term: _Term, theta: np.ndarray, units: int) -> tuple[float | np.ndarray, np.ndarray, np.ndarray]:
+    """A ``JointResidual``'s part at ``theta`` ``(D,)``: its cost (one unit: a float; several: ``(C + 1,)`` by
+    unit), gradient 2 w (theta - target) ``(D,)`` and Gauss-Newton diagonal 2 w ``(D,)``."""
+    weight = term.weight
+    values = theta - term.target
+    weighted = weight * values
+    doubled = weight + weight
+    if units == 1:
+        return float(values.dot(weighted)), doubled * values, doubled
+    return np.bincount(cast(np.ndarray, term.unit), weighted * values, units + 1), doubled * values, doubled
+
+
 def _judge(
     squares: list[float], labels: list[int] | None, tolerance: float, judged: list[bool], unmet: list[bool]
 ) -> None:
@@ -424,17 +439,7 @@ def _evaluate(
     the tips ``(T, 3)`` at ``theta``. With ``rows`` (``_Rows.of(tree, terms, second_order)``) all of it from the
     tree's generated Gauss-Newton function, the rest on floats."""
     if rows is not None:
-        tips, squared, gradient, normal = tree.code.gauss_newton(theta.tolist(), rows.goal, rows.rate)
-        sizes, several = squared.tolist(), units > 1
-        costs = [0.0] * (units + 1)  # entry C: groups no joint moves
-        for unit, weight, size in zip(rows.labels or itertools.repeat(0), rows.weight, sizes, strict=False):
-            costs[unit] += weight * size
-        judged, unmet, squares = [False] * (units + 1), [False] * (units + 1), []
-        if rows.tolerance is not None:
-            squares = [size if weight > 0 else 0.0 for weight, size in zip(rows.weight, sizes, strict=True)]
-            _judge(squares, rows.labels if several else None, rows.tolerance, judged, unmet)
-        unit_met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
-        return costs[:units], gradient, normal, None, (unit_met, squares), tips
+        return _generated(tree, rows, theta, second_order, units)
     if not second_order:
         tips, jacobian = tree.tips_and_jacobian(theta)
         cost, gradient, normal, _, met = _measure(terms, tips, jacobian, theta, units)
@@ -444,34 +449,71 @@ def _evaluate(
     return cost, gradient, normal, (columns, axes, force), met, tips
 
 
+def _generated(
+    tree: FloatTree, rows: _Rows, theta: np.ndarray, second_order: bool, units: int
+) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], list[float]], np.ndarray]:
+    """``_evaluate`` from the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``) of ``rows``:
+    the tips, distances, losses, gradient and matrix (and the curvature's inputs) from it, each unit's cost and
+    the tolerance test on floats."""
+    joint = rows.joint
+    inputs = [rows.goal, rows.weight, *(() if rows.huber is None else (rows.huber,))]
+    if joint is not None:
+        inputs += [joint.target.tolist(), joint.weight.tolist()]
+    outputs = tree.code.gauss_newton_of(rows.huber is not None, joint is not None, second_order)(
+        theta.tolist(), *inputs
+    )
+    tips, squared = outputs[0], outputs[1]
+    gradient, normal = outputs[-5:-3] if second_order else outputs[-2:]
+    sizes, several = squared.tolist(), units > 1
+    costs = [0.0] * (units + 1)  # entry C: groups no joint moves
+    for unit, loss in zip(rows.labels or itertools.repeat(0), outputs[2].tolist(), strict=False):
+        costs[unit] += loss
+    if joint is not None:
+        labels = cast(np.ndarray, joint.unit).tolist() if several else itertools.repeat(0)
+        for unit, loss in zip(labels, outputs[3].tolist(), strict=False):
+            costs[unit] += loss
+    judged, unmet, squares = [False] * (units + 1), [False] * (units + 1), []
+    if rows.tolerance is not None:
+        squares = [size if weight > 0 else 0.0 for weight, size in zip(rows.weight, sizes, strict=True)]
+        _judge(squares, rows.labels if several else None, rows.tolerance, judged, unmet)
+    unit_met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
+    pending = (outputs[-2], outputs[-1], outputs[-3]) if second_order else None
+    return costs[:units], gradient, normal, pending, (unit_met, squares), tips
+
+
 class _Rows(NamedTuple):
-    """A problem of one link term on the tree's outputs in order (no Huber loss, a distance per group) as the
-    inputs of the tree's generated Gauss-Newton function (``FloatCode.gauss_newton``), read as floats: the goals
-    ``(T 3,)``, the rates 2 w ``(T,)``, the weights ``(T,)``, each group's unit (None for one unit) and the
-    tolerance."""
+    """A problem of one link term on the tree's outputs in order (a distance per group) and at most one joint term
+    as the inputs of the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``), read as floats:
+    the goals ``(T 3,)``, the weights ``(T,)``, each group's unit (None for one unit), the tolerance, the Huber
+    loss's delta (None: none) and the joint term (None: none; its targets are read at each evaluation)."""
 
     goal: list[float]
-    rate: list[float]
     weight: list[float]
     labels: list[int] | None
     tolerance: float | None
+    huber: float | None
+    joint: _Term | None
 
     @staticmethod
     def of(tree: FloatTree, terms: list[_Term], second_order: bool) -> _Rows | None:
-        """The rows of ``terms`` on ``tree``, or None where the generated function does not serve them: other
-        terms, second order, or a tree whose Gauss-Newton products are more than ``GENERATED_PRODUCTS_MAX``."""
-        if second_order or len(terms) != 1 or tree.products > GENERATED_PRODUCTS_MAX:
+        """The rows of ``terms`` on ``tree``, or None where the generated function does not serve them (``_measure``
+        does): other terms, or a tree whose Gauss-Newton products are more than ``GENERATED_PRODUCTS_MAX``
+        (``GENERATED_SECOND_ORDER_PRODUCTS_MAX`` for second-order steps)."""
+        most = GENERATED_SECOND_ORDER_PRODUCTS_MAX if second_order else GENERATED_PRODUCTS_MAX
+        if not terms or len(terms) > 2 or tree.products > most:
             return None
-        term = terms[0]
-        if term.task is None or term.spread is not None or term.huber is not None or term.per_coordinate:
+        term, *joints = terms
+        if term.task is None or term.spread is not None or term.per_coordinate:
             return None
-        weight = term.weight.tolist()
+        if any(joint.task is not None for joint in joints):
+            return None
         return _Rows(
             term.target.reshape(-1).tolist(),
-            [value + value for value in weight],
-            weight,
+            term.weight.tolist(),
             None if term.unit is None else term.unit.tolist(),
             term.tolerance,
+            term.huber,
+            joints[0] if joints else None,
         )
 
 
@@ -480,6 +522,10 @@ GENERATED_PRODUCTS_MAX = 400
 Gauss-Newton function is generated (``_Rows``): one iteration on it costs 0.8x NumPy's on svh_like (84
 products), hand16 (163) and 0.98x on shadow_like (333); beyond, NumPy's products on arrays cost less than
 straight-line Python."""
+GENERATED_SECOND_ORDER_PRODUCTS_MAX = 200
+"""The most products of a tree whose Gauss-Newton function is generated for second-order steps (it then also
+returns the tips' columns and the forces, ``FloatTree.curvature``'s inputs): an online retargeting step on
+inspire_like's vectors (28 products) costs 0.9x NumPy's, on hand16's (326) 0.97-1.03x (no gain)."""
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
