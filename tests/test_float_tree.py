@@ -309,7 +309,7 @@ def test_the_generated_gauss_newton_function_equals_measure_on_vector_huber_and_
     np.testing.assert_array_equal(generated[5], measured[5])
     assert generated[4][0] == measured[4][0]
     if second_order:
-        got, expected = (floats.curvature(*result[3]) for result in (generated, measured))
+        got, expected = (floats_path._curvature(floats, result[3]) for result in (generated, measured))
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-15)
     else:
         assert generated[3] is None and measured[3] is None

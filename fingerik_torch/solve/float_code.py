@@ -113,8 +113,9 @@ class FloatCode:
         delta^2) / (2 delta) with the rate w / max(sqrt(s), delta); else the rate is 2 w), (``joint``) each
         joint's loss w_j (theta_j - target_j)^2 ``(D,)``, the gradient ``(D,)`` J^T f of the forces
         f_t = rate_t r_t (plus the joint term's 2 w_j (theta_j - target_j)) and the matrix ``(D, D)``
-        J^T diag(rate) J (plus diag(2 w_j)); (``second``) also the forces ``(T, 3)`` and ``kinematics``' columns
-        ``(T, 3, n)`` and axes ``(n, 3)`` (``FloatTree.curvature``'s inputs)."""
+        J^T diag(rate) J (plus diag(2 w_j)); (``second``) also the forces' moments sum_t c_tj x f_t ``(3, n)`` about
+        the columns c_tj = dp_t / dq_j and the revolute joints' axes ``(n, 3)`` (``FloatTree.moment_curvature``'s
+        inputs)."""
         found = self.variants.get((huber, joint, second))
         if found is None:
             kind = " ".join(name for name, on in (("huber", huber), ("joint", joint), ("second", second)) if on)
@@ -262,7 +263,10 @@ def _compiled(
                 moved.append(
                     {j: _minus(code, columns[task].get(j, zero), other.get(j, zero)) for j in columns[task] | other}
                 )
-            returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
+            if second:  # the forces' moments sum_t c_tj x f_t (3, n) in place of the forces
+                returned[-1] = _moments(code, moved, returned[-1], len(joints))
+            else:
+                returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
             returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
@@ -286,7 +290,7 @@ def _compiled(
     shapes: tuple[tuple[int, ...], ...] = ((count, 3), (count, 3, dof), *kinematic_shapes)
     if "gauss_newton" in kind:
         shapes = ((count, 3), (count,), (count,), *[(dof,)] * joint_term, (dof,), (dof, dof))
-        shapes += ((count, 3), *kinematic_shapes) if second else ()
+        shapes += ((3, len(joints)), (len(joints), 3)) if second else ()
     return Compiled(
         cast(Callable[..., bytes], namespace["kinematics"]),
         np.array([0.0 if isinstance(value, str) else value for value in entries], dtype=np.float64),
@@ -368,6 +372,24 @@ def _gauss_newton(
         [value for line in matrix for value in line],
         [value for force in forces for value in force],
     ]
+
+
+def _moments(
+    code: _Source, columns: Sequence[dict[int, list[Value]]], forces: Sequence[Value], count: int
+) -> list[Value]:
+    """``(3, n)`` flat: the moments m_j = sum_t c_tj x f_t of the rows' forces ``(T 3,)`` about their columns by
+    the n moving joints (``columns``: per row, those of the joints that move it), ``FloatTree.curvature``'s."""
+    moments: list[Value] = []
+    for k in range(3):  # (c x f)_k = c_k+1 f_k+2 - c_k+2 f_k+1
+        after, last = (k + 1) % 3, (k + 2) % 3
+        for j in range(count):
+            terms: list[Sequence[Value]] = []
+            for row, on_path in enumerate(columns):
+                if j in on_path:
+                    column, force = on_path[j], forces[3 * row : 3 * row + 3]
+                    terms += [(column[after], force[last]), (-1.0, column[last], force[after])]
+            moments.append(code.combine(terms))
+    return moments
 
 
 def _needed(lines: Sequence[str], result: str) -> list[str]:

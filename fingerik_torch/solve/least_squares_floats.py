@@ -203,7 +203,10 @@ class FloatTree:
         ``force`` ``(T, 3)``, from ``kinematics``' ``columns`` and ``axes``. For revolute i equal to or above
         j, d^2 p / dq_i dq_j = a_i x dp/dq_j, so force . (a_i x c_j) = a_i . (c_j x force); q = A theta + b."""
         skew = force.dot(_CROSS).reshape(-1, 3)  # (T 3, 3): [force_t]x; c x f = c^T [f]x as a row
-        moment = skew.T.dot(columns.reshape(-1, columns.shape[2]))  # (3, n): sum_t c_tj x force_t
+        return self.moment_curvature(skew.T.dot(columns.reshape(-1, columns.shape[2])), axes)
+
+    def moment_curvature(self, moment: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """``curvature`` from the moments ``(3, n)`` m_j = sum_t c_tj x force_t and the axes ``(n, 3)``."""
         upper = axes.dot(moment) * self.above  # (n, n): a_i . m_j, i above j, half of it on the diagonal
         symmetric = upper + upper.T
         return self.matrix.T.dot(symmetric).dot(self.matrix) if self.coupled else symmetric
@@ -421,8 +424,14 @@ def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
     return part if total is None else total + part
 
 
-Curvature = tuple[np.ndarray, np.ndarray, np.ndarray]
-"""What ``FloatTree.curvature`` reads at some joints: the columns, axes and tip forces there."""
+Curvature = tuple[np.ndarray, ...]
+"""What the curvature term is computed from at some joints (``_curvature``): the columns, axes and tip forces there
+(``FloatTree.curvature``'s), or the forces' moments and the axes (``FloatTree.moment_curvature``'s)."""
+
+
+def _curvature(tree: FloatTree, parts: Curvature) -> np.ndarray:
+    """The curvature term ``(D, D)`` from ``parts`` (``Curvature``)."""
+    return tree.moment_curvature(*parts) if len(parts) == 2 else tree.curvature(*parts)
 
 
 def _evaluate(
@@ -434,7 +443,7 @@ def _evaluate(
     rows: _Rows | None = None,
 ) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], list[float]], np.ndarray]:
     """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) what the kinematics' curvature
-    term is computed from (``FloatTree.curvature(*curvature)``, where a step needs it: not after the last
+    term is computed from (``_curvature``, where a step needs it: not after the last
     evaluation, nor at a rejected candidate), each unit's tolerance test with its groups' squared distances, and
     the tips ``(T, 3)`` at ``theta``. With ``rows`` (``_Rows.of(tree, terms, second_order)``) all of it from the
     tree's generated Gauss-Newton function, the rest on floats."""
@@ -463,7 +472,7 @@ def _generated(
         theta.tolist(), *inputs
     )
     tips, squared = outputs[0], outputs[1]
-    gradient, normal = outputs[-5:-3] if second_order else outputs[-2:]
+    gradient, normal = outputs[-4:-2] if second_order else outputs[-2:]
     sizes, several = squared.tolist(), units > 1
     costs = [0.0] * (units + 1)  # entry C: groups no joint moves
     for unit, loss in zip(rows.labels or itertools.repeat(0), outputs[2].tolist(), strict=False):
@@ -477,7 +486,7 @@ def _generated(
         squares = [size if weight > 0 else 0.0 for weight, size in zip(rows.weight, sizes, strict=True)]
         _judge(squares, rows.labels if several else None, rows.tolerance, judged, unmet)
     unit_met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
-    pending = (outputs[-2], outputs[-1], outputs[-3]) if second_order else None
+    pending = (outputs[-2], outputs[-1]) if second_order else None
     return costs[:units], gradient, normal, pending, (unit_met, squares), tips
 
 
@@ -720,7 +729,7 @@ def solve_floats(
         bound = np.array(bound_floats)
         passes = settings.projection_passes
         if pending is not None and curvature is None:
-            curvature = tree.curvature(*pending)
+            curvature = _curvature(tree, pending)
         if count == 1:
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
@@ -787,7 +796,7 @@ def solve_floats(
             theta_floats = theta.tolist()
             normal = np.where(pairs, new_normal, normal)
             if curvature is not None:
-                curvature = np.where(pairs, tree.curvature(*cast(Curvature, new_pending)), curvature)
+                curvature = np.where(pairs, _curvature(tree, cast(Curvature, new_pending)), curvature)
             tips = None  # some units' tips are the candidate's, the others' the old ones: measured at the end
         iterations += 1
         if not any(active):
