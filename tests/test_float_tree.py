@@ -313,3 +313,36 @@ def test_the_generated_gauss_newton_function_equals_measure_on_vector_huber_and_
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-15)
     else:
         assert generated[3] is None and measured[3] is None
+
+
+def test_an_online_frame_on_the_generated_function_equals_it_on_numpy_s_products(monkeypatch):
+    """A retargeter's frames (vectors between links, a Huber loss, the temporal joint term, second-order steps,
+    a unit per finger) on the generated Gauss-Newton function and on ``_measure`` (the products limit below the
+    tree's): the same iterations, statuses and joints to rounding."""
+    from fingerik_torch.retarget.human import human_motion
+    from fingerik_torch.retarget.online import FrameProblem
+    from fingerik_torch.retarget.retargeter import Retargeter
+    from fingerik_torch.solve import least_squares_floats as floats_path
+
+    retargeter = Retargeter.from_dex_config("inspire_like_vector")
+    problem = FrameProblem.of(retargeter, torch.float64)
+    assert problem is not None and problem.settings.second_order and problem.units.count > 1
+    assert floats_path._Rows.of(problem.tree, problem.terms, True) is not None
+    frames = human_motion("mixed", 12, noise=1e-3, seed=0).keypoints.double().numpy()
+    limit = floats_path.GENERATED_SECOND_ORDER_PRODUCTS_MAX
+    answers = []
+    for most in (limit, -1):
+        monkeypatch.setattr(floats_path, "GENERATED_SECOND_ORDER_PRODUCTS_MAX", most)
+        state = retargeter.objective.state(1, torch.device("cpu"))
+        state = None if state is None else state.numpy()
+        previous, solutions = retargeter.default_initial(torch.float64).numpy(), []
+        for frame in frames:
+            solution = problem.solve(frame, state, previous)
+            previous, state = solution.theta, solution.state
+            solutions.append(solution)
+        answers.append(solutions)
+    assert sum(solution.iterations for solution in answers[0]) > len(frames)
+    for generated, measured in zip(*answers, strict=True):
+        assert generated.iterations == measured.iterations and generated.converged == measured.converged
+        np.testing.assert_allclose(generated.theta, measured.theta, rtol=0.0, atol=1e-12)
+        assert abs(generated.cost - measured.cost) <= 1e-12 * max(measured.cost, 1e-30)

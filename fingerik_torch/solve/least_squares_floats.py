@@ -465,9 +465,7 @@ def _generated(
     the tips, distances, losses, gradient and matrix (and the curvature's inputs) from it, each unit's cost and
     the tolerance test on floats."""
     joint = rows.joint
-    inputs = [rows.goal, rows.weight, *(() if rows.huber is None else (rows.huber,))]
-    if joint is not None:
-        inputs += [joint.target.tolist(), joint.weight.tolist()]
+    inputs = [rows.goal, rows.weight, *(() if rows.huber is None else (rows.huber,)), *rows.joint_inputs]
     outputs = tree.code.gauss_newton_of(rows.huber is not None, joint is not None, second_order)(
         theta.tolist(), *inputs
     )
@@ -494,7 +492,7 @@ class _Rows(NamedTuple):
     """A problem of one link term on the tree's outputs in order (a distance per group) and at most one joint term
     as the inputs of the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``), read as floats:
     the goals ``(T 3,)``, the weights ``(T,)``, each group's unit (None for one unit), the tolerance, the Huber
-    loss's delta (None: none) and the joint term (None: none; its targets are read at each evaluation)."""
+    loss's delta (None: none), the joint term (None: none) and its targets and weights ``(D,)`` (none: empty)."""
 
     goal: list[float]
     weight: list[float]
@@ -502,6 +500,7 @@ class _Rows(NamedTuple):
     tolerance: float | None
     huber: float | None
     joint: _Term | None
+    joint_inputs: tuple[list[float], ...]
 
     @staticmethod
     def of(tree: FloatTree, terms: list[_Term], second_order: bool) -> _Rows | None:
@@ -523,6 +522,7 @@ class _Rows(NamedTuple):
             term.tolerance,
             term.huber,
             joints[0] if joints else None,
+            (joints[0].target.tolist(), joints[0].weight.tolist()) if joints else (),
         )
 
 
