@@ -70,7 +70,7 @@ class Compiled:
     positions: np.ndarray
     outputs: tuple[tuple[int, int, tuple[int, ...]], ...]
 
-    def __call__(self, theta: list[float], *inputs: list[float]) -> list[np.ndarray]:
+    def __call__(self, theta: list[float], *inputs: list[float] | float) -> list[np.ndarray]:
         try:
             values = self.function(theta, math.sin, math.cos, *inputs)
         except ValueError:  # an infinite joint: NaN below it, as on arrays (``math.sin(inf)`` raises)
@@ -91,7 +91,7 @@ class FloatCode:
         kinematics: those, the derivatives of the tips by the n moving joints ``(T, 3, n)`` (zero where a joint
             does not move a tip) and the revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic
             one).
-        gauss_newton: ``gauss_newton_of(False, False)``.
+        gauss_newton: ``gauss_newton_of(False, False, False)``: a link term alone, no Huber loss, first order.
     """
 
     tips: Compiled
@@ -314,8 +314,8 @@ def _gauss_newton(
 ) -> list[list[Value]]:
     """The outputs of ``FloatCode.gauss_newton_of`` from each row's tip ``(3,)`` and Jacobian ``(3 D,)`` (and, with
     a joint term, the joints' names ``theta``): each entry of the gradient and the matrix is a sum over the rows
-    that move its joints only (the Jacobian's structural zeros are no terms). The rates and losses as
-    ``least_squares_floats._measure``'s (eq. of ``least_squares._evaluate``)."""
+    that move its joints only (the Jacobian's structural zeros are no terms). The rates and losses are
+    ``least_squares_floats._measure``'s, operation for operation."""
     residuals = [
         [code.combine([(tip[k],), (-1.0, _GOAL % (3 * row + k))]) for k in range(3)] for row, tip in enumerate(tips)
     ]

@@ -465,10 +465,7 @@ def _generated(
     the tips, distances, losses, gradient and matrix (and the curvature's inputs) from it, each unit's cost and
     the tolerance test on floats."""
     joint = rows.joint
-    inputs = [rows.goal, rows.weight, *(() if rows.huber is None else (rows.huber,)), *rows.joint_inputs]
-    outputs = tree.code.gauss_newton_of(rows.huber is not None, joint is not None, second_order)(
-        theta.tolist(), *inputs
-    )
+    outputs = rows.function(theta.tolist(), *rows.inputs)
     tips, squared = outputs[0], outputs[1]
     gradient, normal = outputs[-4:-2] if second_order else outputs[-2:]
     sizes, several = squared.tolist(), units > 1
@@ -492,7 +489,7 @@ class _Rows(NamedTuple):
     """A problem of one link term on the tree's outputs in order (a distance per group) and at most one joint term
     as the inputs of the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``), read as floats:
     the goals ``(T 3,)``, the weights ``(T,)``, each group's unit (None for one unit), the tolerance, the Huber
-    loss's delta (None: none), the joint term (None: none) and its targets and weights ``(D,)`` (none: empty)."""
+    loss's delta (None: none), the joint term (None: none), the function and its inputs after the joints."""
 
     goal: list[float]
     weight: list[float]
@@ -500,7 +497,8 @@ class _Rows(NamedTuple):
     tolerance: float | None
     huber: float | None
     joint: _Term | None
-    joint_inputs: tuple[list[float], ...]
+    function: Compiled
+    inputs: tuple[list[float] | float, ...]
 
     @staticmethod
     def of(tree: FloatTree, terms: list[_Term], second_order: bool) -> _Rows | None:
@@ -515,14 +513,19 @@ class _Rows(NamedTuple):
             return None
         if any(joint.task is not None for joint in joints):
             return None
+        goal, weight = term.target.reshape(-1).tolist(), term.weight.tolist()
+        inputs: tuple[list[float] | float, ...] = (goal, weight) if term.huber is None else (goal, weight, term.huber)
+        if joints:
+            inputs += (joints[0].target.tolist(), joints[0].weight.tolist())
         return _Rows(
-            term.target.reshape(-1).tolist(),
-            term.weight.tolist(),
+            goal,
+            weight,
             None if term.unit is None else term.unit.tolist(),
             term.tolerance,
             term.huber,
             joints[0] if joints else None,
-            (joints[0].target.tolist(), joints[0].weight.tolist()) if joints else (),
+            tree.code.gauss_newton_of(term.huber is not None, bool(joints), second_order),
+            inputs,
         )
 
 
