@@ -1,5 +1,6 @@
 """The NumPy path's kinematics (``least_squares_floats.FloatTree``) against the tree's own, on every bundled hand,
-a prismatic joint and a free base; its positive definite solve and its step of several units at once."""
+a prismatic joint and a free base; its generated Gauss-Newton function against the Jacobian's products; its
+positive definite solve, its step of several units at once and its units' maxima."""
 
 from pathlib import Path
 
@@ -75,7 +76,19 @@ def test_one_step_of_every_unit_equals_the_units_own_steps(generator):
     held[3] = True
     damping = np.array([1e-3, 1e-1, 1e-2])
     for joint_scale in (False, True):
-        together = _step(normal, curvature * 1e-3, gradient, theta, lower, upper, damping, held, 4, joint_scale, labels)
+        together = _step(
+            normal,
+            curvature * 1e-3,
+            gradient,
+            theta,
+            lower,
+            upper,
+            damping.tolist(),
+            held,
+            4,
+            joint_scale,
+            labels.tolist(),
+        )
         for unit in range(3):
             joints = np.flatnonzero(labels == unit)
             block = np.ix_(joints, joints)
@@ -95,7 +108,10 @@ def test_one_step_of_every_unit_equals_the_units_own_steps(generator):
     assert ((together == lower) | (together == upper)).any()  # a pass put some joint on a bound
     indefinite = normal - 2.0 * np.abs(np.linalg.eigvalsh(normal)).max() * np.eye(dof) * (labels == 1)
     with np.errstate(invalid="ignore"):  # as solve_floats calls it
-        assert _step(indefinite, None, gradient, theta, lower, upper, damping, held, 4, False, labels) is None
+        assert (
+            _step(indefinite, None, gradient, theta, lower, upper, damping.tolist(), held, 4, False, labels.tolist())
+            is None
+        )
 
 
 @pytest.mark.parametrize("name", ["hand16", "gripper", "hand16 on a free base"])
@@ -161,3 +177,172 @@ def test_a_tree_of_vectors_equals_the_differences_of_its_tips(name, generator):
         rtol=1e-12,
         atol=1e-14,
     )
+
+
+@pytest.mark.parametrize("name", [*TREES, "shadow_like between its tips"])
+def test_the_generated_gauss_newton_function_equals_the_products_of_the_jacobian(name, generator):
+    """``FloatCode.gauss_newton``: the tips, squared distances, J^T diag(rate) r and J^T diag(rate) J over the
+    structural nonzeros equal the dense products of ``tips_and_jacobian``'s arrays; ``FloatTree.products``, counted
+    over the structural nonzeros, is at least the count over the entries not zero at random joints (a column can
+    vanish there: a tip on a joint's axis) and at most the dense count."""
+    tree = TREES[name.removesuffix(" between its tips")]()
+    count = len(tree.tip_names)
+    vectors = tuple((task, task - 1) for task in range(1, count)) if name.endswith("between its tips") else None
+    floats = FloatTree.of(tree, vectors)
+    lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
+    q = (lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)).numpy()
+    tips, jacobian = floats.tips_and_jacobian(q)
+    rows = tips.shape[0]
+    goal = tips + 0.01 * torch.randn(rows, 3, generator=generator, dtype=torch.float64).numpy()
+    weight = torch.rand(rows, generator=generator, dtype=torch.float64).numpy()
+    got_tips, squares, losses, gradient, normal = floats.code.gauss_newton(
+        q.tolist(), goal.reshape(-1).tolist(), weight.tolist()
+    )
+    residual, rate = tips - goal, 2.0 * weight
+    np.testing.assert_allclose(losses, weight * (residual**2).sum(-1), rtol=1e-14, atol=0.0)
+    flat, weights = jacobian.reshape(-1, tree.dof), np.repeat(rate, 3)
+    np.testing.assert_array_equal(got_tips, tips)
+    np.testing.assert_allclose(squares, (residual**2).sum(-1), rtol=1e-14, atol=0.0)
+    np.testing.assert_allclose(gradient, flat.T @ (weights * residual.reshape(-1)), rtol=1e-12, atol=1e-17)
+    np.testing.assert_allclose(normal, (flat * weights[:, None]).T @ flat, rtol=1e-12, atol=1e-17)
+    np.testing.assert_array_equal(normal, normal.T)
+    nonzero = (flat != 0.0).sum(-1)
+    assert (
+        int((nonzero * (nonzero + 3) // 2).sum()) <= floats.products <= flat.shape[0] * tree.dof * (tree.dof + 3) // 2
+    )
+
+
+def test_the_generated_and_the_array_gauss_newton_paths_solve_alike(generator, monkeypatch):
+    """One tip term on a small hand, one unit and a unit per finger: ``solve_floats`` on the generated
+    Gauss-Newton function and on NumPy's products (``GENERATED_PRODUCTS_MAX`` below the tree's) take the same
+    iterations to the same joints, tips and statuses."""
+    from fingerik_torch.solve import least_squares_floats as floats_path
+    from fingerik_torch.solve.least_squares_problem import LeastSquaresSettings, LinkResidual, tip_units, units_of
+
+    tree = load_hand("inspire_like")
+    floats = FloatTree.of(tree)
+    lower, upper = (limit.numpy() for limit in tree.limits.unbind(-1))
+    start = lower + 0.5 * torch.rand(tree.dof, generator=generator, dtype=torch.float64).numpy() * (upper - lower)
+    goal = floats.tips(lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64).numpy() * (upper - lower))
+    count = goal.shape[0]
+    link = LinkResidual(torch.arange(count), None, torch.tensor(goal)[None], torch.ones(1, count))
+    split = units_of(tree, [link], tree.dof, torch.device("cpu"))
+    assert split.count > 1
+    held = np.zeros(tree.dof, dtype=bool)
+    limit = floats_path.GENERATED_PRODUCTS_MAX
+    settings = LeastSquaresSettings(second_order=False)
+    for units, unit in ((None, None), (floats_path.FloatUnits.of(split), tip_units(tree, split).numpy())):
+        answers = []
+        for most in (limit, -1):
+            monkeypatch.setattr(floats_path, "GENERATED_PRODUCTS_MAX", most)
+            term = floats_path.tip_term(goal, np.ones(count), 1e-9, unit)
+            assert (floats_path._Rows.of(floats, [term], False) is None) == (most < 0)
+            answers.append(floats_path.solve_floats(floats, [term], start, lower, upper, held, settings, units))
+        generated, arrays = answers
+        assert generated.iterations == arrays.iterations > 1
+        np.testing.assert_allclose(generated.theta, arrays.theta, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(generated.tips, arrays.tips, rtol=0.0, atol=1e-14)
+        assert generated.converged == arrays.converged and generated.met == arrays.met
+        np.testing.assert_array_equal(generated.bound, arrays.bound)
+        assert abs(generated.cost - arrays.cost) <= 1e-22  # m^2: tips equal to rounding, 1e-10 m from their goals
+
+
+def test_the_units_largest_values():
+    """Each unit's largest (0 for a unit of no joint, NaN where one of its values is), one unit or several."""
+    from fingerik_torch.solve.least_squares_floats import FloatUnits
+    from fingerik_torch.solve.least_squares_problem import Units
+
+    several = FloatUnits.of(Units.of([0, 1, 0, 2, 1], torch.device("cpu")))
+    assert several.largest([1.0, 2.0, 3.0, 0.5, 0.0]) == [3.0, 2.0, 0.5]
+    got = several.largest([1.0, float("nan"), 3.0, 0.5, 4.0])
+    assert got[0] == 3.0 and got[1] != got[1] and got[2] == 0.5
+    one = FloatUnits.of(Units.of([0, 0, 0], torch.device("cpu")))
+    assert one.largest([0.0, 2.0, 1.0]) == [2.0]
+    assert one.largest([]) == [0.0]
+    assert one.largest([float("nan"), 1.0])[0] != one.largest([float("nan"), 1.0])[0]
+
+
+@pytest.mark.parametrize("second_order", [False, True])
+@pytest.mark.parametrize("huber", [None, 0.02])
+@pytest.mark.parametrize("several", [False, True])
+def test_the_generated_gauss_newton_function_equals_measure_on_vector_huber_and_joint_terms(
+    second_order, huber, several, generator
+):
+    """The generated path (``_evaluate`` with ``_Rows``) of a term on vectors between tips (Huber loss or none) and
+    a joint term equals NumPy's ``_measure``: each unit's cost, the gradient, the Gauss-Newton matrix, the tips
+    and (second order) the curvature term, one unit and a unit per finger."""
+    from fingerik_torch.solve import least_squares_floats as floats_path
+    from fingerik_torch.solve.least_squares_problem import (
+        JointResidual,
+        LinkResidual,
+        group_units,
+        tip_units,
+        units_of,
+    )
+
+    tree = load_hand("svh_like")  # coupled joints
+    count = len(tree.tip_names)
+    # one unit: each tip from the first (the first itself), which joins the fingers; several: the tips themselves
+    vectors = tuple((task, None if several or not task else 0) for task in range(count))
+    floats = FloatTree.of(tree, vectors)
+    lower, upper = tree.limits.unbind(-1)
+    q = (lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)).numpy()
+    goal = floats.tips(q) + 0.03 * torch.randn(count, 3, generator=generator, dtype=torch.float64).numpy()
+    weight = torch.rand(1, count, generator=generator, dtype=torch.float64)
+    task = torch.arange(count)
+    origin = None if several else torch.tensor([task if origin is None else origin for task, origin in vectors])
+    link = LinkResidual(task, origin, torch.tensor(goal)[None], weight, huber=huber)  # on the tree's tips
+    joint = JointResidual(torch.tensor(q + 0.1)[None], 0.3)
+    split = units_of(tree, [link, joint], tree.dof, torch.device("cpu"))
+    assert (split.count > 1) == several
+    groups = [group_units(term, split, tip_units(tree, split)) for term in (link, joint)] if several else None
+    terms = [LinkResidual(task, None, link.target, weight, huber=huber), joint]  # on the vectors, in order
+    arrays = floats_path.float_terms(terms, count, groups)
+    units = split.count if several else 1
+    rows = floats_path._Rows.of(floats, arrays, second_order)
+    assert rows is not None and rows.joint is not None and rows.huber == huber
+    generated = floats_path._evaluate(floats, arrays, q, second_order, units, rows)
+    measured = floats_path._evaluate(floats, arrays, q, second_order, units, None)
+    np.testing.assert_allclose(generated[0], measured[0], rtol=1e-13, atol=1e-18)
+    for got, expected in zip(generated[1:3], measured[1:3], strict=True):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(generated[5], measured[5])
+    assert generated[4][0] == measured[4][0]
+    if second_order:
+        got, expected = (floats_path._curvature(floats, result[3]) for result in (generated, measured))
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-15)
+    else:
+        assert generated[3] is None and measured[3] is None
+
+
+def test_an_online_frame_on_the_generated_function_equals_it_on_numpy_s_products(monkeypatch):
+    """A retargeter's frames (vectors between links, a Huber loss, the temporal joint term, second-order steps,
+    a unit per finger) on the generated Gauss-Newton function and on ``_measure`` (the products limit below the
+    tree's): the same iterations, statuses and joints to rounding."""
+    from fingerik_torch.retarget.human import human_motion
+    from fingerik_torch.retarget.online import FrameProblem
+    from fingerik_torch.retarget.retargeter import Retargeter
+    from fingerik_torch.solve import least_squares_floats as floats_path
+
+    retargeter = Retargeter.from_dex_config("inspire_like_vector")
+    problem = FrameProblem.of(retargeter, torch.float64)
+    assert problem is not None and problem.settings.second_order and problem.units.count > 1
+    assert floats_path._Rows.of(problem.tree, problem.terms, True) is not None
+    frames = human_motion("mixed", 12, noise=1e-3, seed=0).keypoints.double().numpy()
+    limit = floats_path.GENERATED_SECOND_ORDER_PRODUCTS_MAX
+    answers = []
+    for most in (limit, -1):
+        monkeypatch.setattr(floats_path, "GENERATED_SECOND_ORDER_PRODUCTS_MAX", most)
+        state = retargeter.objective.state(1, torch.device("cpu"))
+        state = None if state is None else state.numpy()
+        previous, solutions = retargeter.default_initial(torch.float64).numpy(), []
+        for frame in frames:
+            solution = problem.solve(frame, state, previous)
+            previous, state = solution.theta, solution.state
+            solutions.append(solution)
+        answers.append(solutions)
+    assert sum(solution.iterations for solution in answers[0]) > len(frames)
+    for generated, measured in zip(*answers, strict=True):
+        assert generated.iterations == measured.iterations and generated.converged == measured.converged
+        np.testing.assert_allclose(generated.theta, measured.theta, rtol=0.0, atol=1e-12)
+        assert abs(generated.cost - measured.cost) <= 1e-12 * max(measured.cost, 1e-30)

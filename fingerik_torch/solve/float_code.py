@@ -15,8 +15,8 @@ import math
 import re
 import struct
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import TypeVar
+from dataclasses import dataclass, field
+from typing import TypeVar, cast
 
 import numpy as np
 
@@ -59,22 +59,22 @@ class Compiled:
     as float64 bytes (``struct``): reading those is a few times cheaper than converting a list of floats.
 
     Attributes:
-        function: ``function(theta, sin, cos)``, the varying entries in order as float64 bytes.
+        function: ``function(theta, sin, cos, *inputs)``, the varying entries in order as float64 bytes.
         template: every output entry, one after the other, the constants in place.
         positions: each varying entry's place in ``template``.
         outputs: each output's (start, end) in ``template`` and its shape.
     """
 
-    function: Callable[[list[float], Callable[[float], float], Callable[[float], float]], bytes]
+    function: Callable[..., bytes]
     template: np.ndarray
     positions: np.ndarray
     outputs: tuple[tuple[int, int, tuple[int, ...]], ...]
 
-    def __call__(self, theta: list[float]) -> list[np.ndarray]:
+    def __call__(self, theta: list[float], *inputs: list[float] | float) -> list[np.ndarray]:
         try:
-            values = self.function(theta, math.sin, math.cos)
+            values = self.function(theta, math.sin, math.cos, *inputs)
         except ValueError:  # an infinite joint: NaN below it, as on arrays (``math.sin(inf)`` raises)
-            values = self.function(theta, _SIN, _COS)
+            values = self.function(theta, _SIN, _COS, *inputs)
         out = self.template.copy()
         out[self.positions] = np.frombuffer(values)
         out.flags.writeable = False  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
@@ -91,11 +91,37 @@ class FloatCode:
         kinematics: those, the derivatives of the tips by the n moving joints ``(T, 3, n)`` (zero where a joint
             does not move a tip) and the revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic
             one).
+        gauss_newton: ``gauss_newton_of(False, False, False)``: a link term alone, no Huber loss, first order.
     """
 
     tips: Compiled
     tips_and_jacobian: Compiled
     kinematics: Compiled
+    parts: tuple[Sequence[JointCode], Sequence[tuple[int, np.ndarray]], int, Sequence[tuple[int, int | None]] | None]
+
+    variants: dict[tuple[bool, bool, bool], Compiled] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def gauss_newton(self) -> Compiled:
+        return self.gauss_newton_of(False, False, False)
+
+    def gauss_newton_of(self, huber: bool, joint: bool, second: bool) -> Compiled:
+        """The generated Gauss-Newton function of a link term on the outputs in order (compiled at its first use,
+        kept). Of the joints, the goals ``(T 3,)`` and weights w ``(T,)``, (``huber``) delta and (``joint``) a
+        joint term's targets and weights ``(D,)``: the tips ``(T, 3)``, the squared distances s ``(T,)`` of the
+        residuals r_t = p_t - goal_t, each row's loss ``(T,)`` (w s; ``huber``: SmoothL1's, s rate - w min(s,
+        delta^2) / (2 delta) with the rate w / max(sqrt(s), delta); else the rate is 2 w), (``joint``) each
+        joint's loss w_j (theta_j - target_j)^2 ``(D,)``, the gradient ``(D,)`` J^T f of the forces
+        f_t = rate_t r_t (plus the joint term's 2 w_j (theta_j - target_j)) and the matrix ``(D, D)``
+        J^T diag(rate) J (plus diag(2 w_j)); (``second``) also the forces' moments sum_t c_tj x f_t ``(3, n)`` about
+        the columns c_tj = dp_t / dq_j and the revolute joints' axes ``(n, 3)`` (``FloatTree.moment_curvature``'s
+        inputs)."""
+        found = self.variants.get((huber, joint, second))
+        if found is None:
+            kind = " ".join(name for name, on in (("huber", huber), ("joint", joint), ("second", second)) if on)
+            kind = f"{kind} gauss_newton"
+            found = self.variants[huber, joint, second] = _compiled(*self.parts[:3], kind, self.parts[3])
+        return found
 
 
 class _Source:
@@ -146,8 +172,9 @@ def _compiled(
     outputs: str,
     vectors: Sequence[tuple[int, int | None]] | None,
 ) -> Compiled:
-    """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three), of the tips
-    or of the ``vectors`` between them (``compile_kinematics``)."""
+    """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three), or
+    "[huber] [joint] [second] gauss_newton" (``FloatCode.gauss_newton_of``), of the tips or of the ``vectors``
+    between them (``compile_kinematics``)."""
     code = _Source()
     theta = [f"t{d}" for d in range(dof)]
     identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -187,9 +214,11 @@ def _compiled(
             [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
         )
     rows = [(tip, None) for tip in range(len(tips))] if vectors is None else vectors
-    returned: list[list[Value]] = [
-        [value for task, base in rows for value in _minus(code, positions[task], _at(positions, base))]
-    ]
+    row_tips = [_minus(code, positions[task], _at(positions, base)) for task, base in rows]
+    returned: list[list[Value]] = [[value for row in row_tips for value in row]]
+    inputs = ""
+    kind = outputs.split()
+    huber, joint_term, second = "huber" in kind, "joint" in kind, "second" in kind
     if outputs != "tips":
         axes = [
             [code.combine([(rotation[j][a][k], float(joint.axis[k])) for k in range(3)]) for a in range(3)]
@@ -219,8 +248,14 @@ def _compiled(
             ]
             for on_path in columns
         ]
-        returned.append([value for task, base in rows for value in _minus(code, jacobian[task], _at(jacobian, base))])
-        if outputs == "all":
+        row_jacobian = [_minus(code, jacobian[task], _at(jacobian, base)) for task, base in rows]
+        if "gauss_newton" in kind:
+            returned = _gauss_newton(code, row_tips, row_jacobian, dof, theta if joint_term else None, huber)
+            returned = returned[: None if second else -1]
+            inputs = ", goal, weight" + ", huber" * huber + ", target, joint_weight" * joint_term
+        else:
+            returned.append([value for row in row_jacobian for value in row])
+        if outputs == "all" or second:
             zero: list[Value] = [0.0, 0.0, 0.0]
             moved = []  # per row, the moving joints' columns (those of its task tip minus those of its origin)
             for task, base in rows:  # base: the origin tip (``origin`` holds the joints' origins)
@@ -228,23 +263,133 @@ def _compiled(
                 moved.append(
                     {j: _minus(code, columns[task].get(j, zero), other.get(j, zero)) for j in columns[task] | other}
                 )
-            returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
+            if second:  # the forces' moments sum_t c_tj x f_t (3, n) in place of the forces
+                returned[-1] = _moments(code, moved, returned[-1], len(joints))
+            else:
+                returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
             returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
     result = f"return pack({', '.join(str(entries[place]) for place in varying)})"
     body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *_needed(code.lines, result), result]
-    source = "def kinematics(theta, sin, cos):\n" + "".join(f"    {line}\n" for line in body)
-    namespace: dict[str, Callable[..., bytes]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
+    if inputs:  # the goals and weights by row, delta's square and half its inverse, the joint term by joint
+        body[:0] = [f"{', '.join(_GOAL % i for i in range(3 * len(rows)))}, = goal" if rows else "del goal"]
+        body[:0] = [f"{', '.join(_WEIGHT % i for i in range(len(rows)))}, = weight" if rows else "del weight"]
+        if huber:
+            body[:0] = ["near = huber*huber; half = 0.5/huber"]
+        if joint_term and dof:
+            body[:0] = [f"{', '.join(_TARGET % d for d in range(dof))}, = target"]
+            body[:0] = [f"{', '.join(_JOINT_WEIGHT % d for d in range(dof))}, = joint_weight"]
+    source = f"def kinematics(theta, sin, cos{inputs}):\n" + "".join(f"    {line}\n" for line in body)
+    namespace: dict[str, Callable[..., object]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
+    namespace["sqrt"] = math.sqrt
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
-    shapes = ((len(rows), 3), (len(rows), 3, dof), (len(rows), 3, len(joints)), (len(joints), 3))
+    count = len(rows)
+    kinematic_shapes = ((count, 3, len(joints)), (len(joints), 3))
+    shapes: tuple[tuple[int, ...], ...] = ((count, 3), (count, 3, dof), *kinematic_shapes)
+    if "gauss_newton" in kind:
+        shapes = ((count, 3), (count,), (count,), *[(dof,)] * joint_term, (dof,), (dof, dof))
+        shapes += ((3, len(joints)), (len(joints), 3)) if second else ()
     return Compiled(
-        namespace["kinematics"],
+        cast(Callable[..., bytes], namespace["kinematics"]),
         np.array([0.0 if isinstance(value, str) else value for value in entries], dtype=np.float64),
         np.array(varying, dtype=np.intp),
         tuple(zip([0, *ends[:-1]], ends, shapes[: len(returned)], strict=True)),
     )
+
+
+_GOAL, _WEIGHT, _TARGET, _JOINT_WEIGHT = "g%d", "w%d", "j%d", "u%d"
+"""The names of the Gauss-Newton function's inputs: the rows' goals (3 a row) and weights, the joint term's
+targets and weights."""
+
+
+def _gauss_newton(
+    code: _Source,
+    tips: Sequence[Sequence[Value]],
+    jacobian: Sequence[Sequence[Value]],
+    dof: int,
+    theta: Sequence[str] | None,
+    huber: bool,
+) -> list[list[Value]]:
+    """The outputs of ``FloatCode.gauss_newton_of`` from each row's tip ``(3,)`` and Jacobian ``(3 D,)`` (and, with
+    a joint term, the joints' names ``theta``): each entry of the gradient and the matrix is a sum over the rows
+    that move its joints only (the Jacobian's structural zeros are no terms). The rates and losses are
+    ``least_squares_floats._measure``'s, operation for operation."""
+    residuals = [
+        [code.combine([(tip[k],), (-1.0, _GOAL % (3 * row + k))]) for k in range(3)] for row, tip in enumerate(tips)
+    ]
+    squares = [code.combine([(value, value) for value in residual]) for residual in residuals]
+    rates: list[Value] = []
+    losses: list[Value] = []
+    for row, square in enumerate(squares):
+        weight = _WEIGHT % row
+        if huber:  # rate = w / max(d, delta), d = sqrt(s); loss = s rate - w min(s, delta^2) / (2 delta)
+            rates.append(f"v{len(code.lines)}")
+            code.lines.append(f"{rates[-1]} = {weight}/max(sqrt({square}), huber)")
+            losses.append(f"v{len(code.lines)}")
+            code.lines.append(f"{losses[-1]} = {rates[-1]}*{square} - {weight}*min({square}, near)*half")
+        else:  # rate = 2 w; loss = w s
+            rates.append(code.combine([(weight,), (weight,)]))
+            losses.append(code.combine([(weight, square)]))
+    forces = [
+        [code.combine([(rate, value)]) for value in residual] for rate, residual in zip(rates, residuals, strict=True)
+    ]
+    gradient_terms: list[list[Sequence[Value]]] = [
+        [(rows[k * dof + d], force[k]) for rows, force in zip(jacobian, forces, strict=True) for k in range(3)]
+        for d in range(dof)
+    ]
+    matrix_terms: list[list[list[Sequence[Value]]]] = [
+        [
+            [
+                (rows[k * dof + d], rate, rows[k * dof + e])
+                for rate, rows in zip(rates, jacobian, strict=True)
+                for k in range(3)
+            ]
+            for e in range(dof)
+        ]
+        for d in range(dof)
+    ]
+    joint_losses: list[list[Value]] = []
+    if theta is not None:  # w_j (theta_j - target_j)^2; its gradient 2 w_j (theta_j - target_j), its diagonal 2 w_j
+        values = [code.combine([(name,), (-1.0, _TARGET % d)]) for d, name in enumerate(theta)]
+        doubled = [code.combine([(_JOINT_WEIGHT % d,), (_JOINT_WEIGHT % d,)]) for d in range(dof)]
+        joint_losses.append([code.combine([(value, _JOINT_WEIGHT % d, value)]) for d, value in enumerate(values)])
+        for d in range(dof):
+            gradient_terms[d].append((doubled[d], values[d]))
+            matrix_terms[d][d].append((doubled[d],))
+    gradient = [code.combine(terms) for terms in gradient_terms]
+    matrix: list[list[Value]] = [[0.0] * dof for _ in range(dof)]
+    for d in range(dof):
+        for e in range(d, dof):
+            matrix[d][e] = matrix[e][d] = code.combine(matrix_terms[d][e])
+    return [
+        [value for tip in tips for value in tip],
+        squares,
+        losses,
+        *joint_losses,
+        gradient,
+        [value for line in matrix for value in line],
+        [value for force in forces for value in force],
+    ]
+
+
+def _moments(
+    code: _Source, columns: Sequence[dict[int, list[Value]]], forces: Sequence[Value], count: int
+) -> list[Value]:
+    """``(3, n)`` flat: the moments m_j = sum_t c_tj x f_t of the rows' forces ``(T 3,)`` about their columns by
+    the n moving joints (``columns``: per row, those of the joints that move it), ``FloatTree.curvature``'s."""
+    moments: list[Value] = []
+    for k in range(3):  # (c x f)_k = c_k+1 f_k+2 - c_k+2 f_k+1
+        after, last = (k + 1) % 3, (k + 2) % 3
+        for j in range(count):
+            terms: list[Sequence[Value]] = []
+            for row, on_path in enumerate(columns):
+                if j in on_path:
+                    column, force = on_path[j], forces[3 * row : 3 * row + 3]
+                    terms += [(column[after], force[last]), (-1.0, column[last], force[after])]
+            moments.append(code.combine(terms))
+    return moments
 
 
 def _needed(lines: Sequence[str], result: str) -> list[str]:
@@ -292,4 +437,7 @@ def compile_kinematics(
     the tips, their Jacobians and columns the differences of the tips' (a residual between links without index
     differences and spread matrices on arrays; the curvature formula holds for them, being linear in the
     columns)."""
-    return FloatCode(*(_compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")))
+    tips_only, jacobian, kinematics = (
+        _compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")
+    )
+    return FloatCode(tips_only, jacobian, kinematics, (joints, tips, dof, vectors))

@@ -8,10 +8,24 @@ runs the same iteration as ``solve_least_squares`` (the same reweighting, projec
 active set, acceptance on the true cost, damping and stopping rules, on the same ``LinkResidual`` and
 ``JointResidual`` terms, their tensors read as arrays) for one sample on NumPy. Its results equal the batched
 loop's to rounding (tests/test_retarget.py checks them side by side).
+
+On arrays of a few entries every NumPy call costs about a microsecond, whatever it computes: the per-joint and
+per-unit bookkeeping (the active set's bounds, the projected gradient, the units' maxima and tolerance tests,
+the damping's shift of each joint) runs on Python floats, and a problem of one link term on the tree's outputs
+in order (a tracking target; an online retargeter's vectors on a tree of those vectors), with or without a
+Huber loss, and at most one joint term takes its tips, squared distances, losses, gradient and Gauss-Newton
+matrix (with second-order steps also the curvature's inputs) from one generated function
+(``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural nonzeros only) on trees small enough
+for straight-line Python to win (``GENERATED_PRODUCTS_MAX``, ``GENERATED_SECOND_ORDER_PRODUCTS_MAX``).
+``_measure``'s NumPy forms of those terms serve larger trees and the other problems (several link terms,
+groups not the tree's outputs in order, a distance per coordinate).
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
+import math
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -144,6 +158,17 @@ class FloatTree:
             frames = frames[[task for task, _ in vectors]]
         return cls(compile_kinematics(joints, tips, tree.dof, vectors), matrix, frames, above, coupled)
 
+    @functools.cached_property
+    def products(self) -> int:
+        """The products of the Gauss-Newton function (``FloatCode.gauss_newton``): over the rows of the tips'
+        Jacobian, n (n + 1) / 2 + n for its n structural nonzeros."""
+        function = self.code.tips_and_jacobian
+        start, end, shape = function.outputs[1]
+        entries = function.template != 0.0
+        entries[function.positions] = True
+        counts = entries[start:end].reshape(-1, shape[2]).sum(-1)
+        return int((counts * (counts + 3) // 2).sum())
+
     def tips(self, theta: np.ndarray) -> np.ndarray:
         """The tip positions ``(T, 3)`` at the independent joints ``(D,)``."""
         return self._arrays(theta, self.code.tips, 1)[0]
@@ -178,7 +203,10 @@ class FloatTree:
         ``force`` ``(T, 3)``, from ``kinematics``' ``columns`` and ``axes``. For revolute i equal to or above
         j, d^2 p / dq_i dq_j = a_i x dp/dq_j, so force . (a_i x c_j) = a_i . (c_j x force); q = A theta + b."""
         skew = force.dot(_CROSS).reshape(-1, 3)  # (T 3, 3): [force_t]x; c x f = c^T [f]x as a row
-        moment = skew.T.dot(columns.reshape(-1, columns.shape[2]))  # (3, n): sum_t c_tj x force_t
+        return self.moment_curvature(skew.T.dot(columns.reshape(-1, columns.shape[2])), axes)
+
+    def moment_curvature(self, moment: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """``curvature`` from the moments ``(3, n)`` m_j = sum_t c_tj x force_t and the axes ``(n, 3)``."""
         upper = axes.dot(moment) * self.above  # (n, n): a_i . m_j, i above j, half of it on the diagonal
         symmetric = upper + upper.T
         return self.matrix.T.dot(symmetric).dot(self.matrix) if self.coupled else symmetric
@@ -215,8 +243,7 @@ class _Units:
     joints: tuple[np.ndarray | slice, ...]
     labels: np.ndarray | None = None  # (D,) each joint's unit (None for one unit)
     members: np.ndarray | None = None  # (C, D) bool, unit c holds joint j (None for one unit)
-    order: np.ndarray | None = None  # (D,) the joints unit by unit (None for one unit)
-    starts: np.ndarray | None = None  # (C,) where each unit's joints start in ``order`` (None for one unit)
+    label_list: list[int] | None = None  # each joint's unit as ints (None for one unit)
 
     @staticmethod
     def of(units: Units) -> _Units:
@@ -236,21 +263,19 @@ class _Units:
         labels = units.joint_unit.cpu().numpy()
         members = labels == np.arange(units.count)[:, None]
         joints = tuple(np.flatnonzero(row) for row in members)
-        sizes = [len(unit) for unit in joints]
-        order, starts = np.concatenate(joints), np.cumsum([0, *sizes[:-1]])
-        return (
-            _Units(units.count, joints, labels, members, order, starts)
-            if min(sizes)
-            else _Units(units.count, joints, labels, members)
-        )
+        return _Units(units.count, joints, labels, members, labels.tolist())
 
-    def largest(self, values: np.ndarray) -> list[float]:
-        """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none)."""
-        if self.members is None:
-            return [float(np.maximum.reduce(values, initial=0.0))]
-        if self.order is not None:  # every unit holds a joint: the maxima over its run of ``order``
-            return np.maximum.reduceat(values.take(self.order), cast(np.ndarray, self.starts)).tolist()
-        return np.maximum.reduce(np.where(self.members, values, 0.0), 1, initial=0.0).tolist()
+    def largest(self, values: list[float]) -> list[float]:
+        """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none; NaN where one of its values is, as
+        NumPy's maximum). On floats: a few comparisons cost less than the NumPy calls of a maximum by unit."""
+        if self.label_list is None:  # NaN where their sum is (the values are >= 0)
+            total = sum(values)
+            return [max(values, default=0.0) if total == total else math.nan]
+        top = [0.0] * self.count
+        for unit, value in zip(self.label_list, values, strict=True):
+            if value > top[unit] or value != value:  # NaN: kept (no later value is greater)
+                top[unit] = value
+        return top
 
 
 _units_cache: dict[int, tuple[Units, _Units]] = {}
@@ -287,34 +312,34 @@ def _terms(
 
 def _measure(
     terms: list[_Term], tips: np.ndarray, jacobian: np.ndarray, theta: np.ndarray, units: int = 1
-) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray, tuple[list[bool], np.ndarray]]:
+) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray, tuple[list[bool], list[float]]]:
     """Each of the ``units``' cost, the gradient ``(D,)``, the Gauss-Newton matrix ``(D, D)``
     (``least_squares._evaluate``), the tip forces ``(T, 3)`` (sum over groups of W_g r_g on their task tip, minus
     on their origin tip; the link terms' gradient is J^T force), and (whether each unit's groups in terms with a
     tolerance are all met, those groups' squared distances, 0 where their weight is).
 
-    On arrays of a few entries each NumPy call costs about a microsecond whatever it computes, so the forms
-    here are the ones with the fewest calls: ``a.dot(b)`` (not ``@``), a group's vector as index differences
-    (``take``: a third of the cost of indexing with an array)."""
+    The generated function (``_generated``) computes the same for the problems that ``_Rows`` serves; these NumPy
+    forms serve the others and trees beyond its products limits. On arrays of a few entries each NumPy call costs
+    about a microsecond whatever it computes, so the forms here are the ones with the fewest calls: ``a.dot(b)``
+    (not ``@``), a group's vector as index differences (``take``: a third of the cost of indexing with an
+    array)."""
     dof = theta.shape[0]
     several = units > 1
     cost, gradient, normal, force = 0.0, None, None, None  # None: no term so far (zero)
     diagonal = None  # the joint terms' part of the Gauss-Newton matrix, its diagonal (D,)
-    costs = unmet = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
-    judged = [False] * (units + 1)
-    met_one = True  # one unit: its judged groups are all met so far
-    squares = []
+    costs = None  # (C + 1,) with several units, entry C: groups no joint moves (None: zero so far)
+    judged = [False] * (units + 1)  # whether a unit has a group with a tolerance, one not met (``_judge``)
+    unmet = [False] * (units + 1)
+    squares: list[float] = []
     for term in terms:
         weight = term.weight
         if term.task is None:  # the joints themselves
-            values = theta - term.target
-            weighted = weight * values
+            joint_cost, joint_gradient, doubled = _joint_term(term, theta, units)
             if not several:
-                cost += float(values.dot(weighted))
+                cost += cast(float, joint_cost)
             else:
-                costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted * values, units + 1))
-            doubled = weight + weight
-            gradient = _plus(gradient, doubled * values)
+                costs = _plus(costs, cast(np.ndarray, joint_cost))
+            gradient = _plus(gradient, joint_gradient)
             diagonal = _plus(diagonal, doubled)
             continue
         if term.spread is None:
@@ -343,17 +368,11 @@ def _measure(
                 weighted_loss = reweighted * square - weight * near * (0.5 / delta)
         if several:
             costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted_loss, units + 1))
-        if term.tolerance is not None:
-            counted = np.where(weight > 0, square, 0.0)
-            squares.append(counted)
-            within = np.sqrt(counted) <= term.tolerance
-            if not several:
-                met_one = met_one and bool(within.all())
-                judged[0] = True
-            else:
-                unmet = _plus(unmet, np.bincount(cast(np.ndarray, term.unit), ~within, units + 1))
-                for unit in set(cast(np.ndarray, term.unit).tolist()):
-                    judged[unit] = True
+        if term.tolerance is not None:  # on floats: a few groups
+            sizes, positive = square.tolist(), (weight > 0).tolist()
+            counted = [size if weighted else 0.0 for size, weighted in zip(sizes, positive, strict=True)]
+            squares += counted
+            _judge(counted, cast(np.ndarray, term.unit).tolist() if several else None, term.tolerance, judged, unmet)
         flat = rows.reshape(-1, dof)
         normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T.dot(flat))
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
@@ -367,23 +386,37 @@ def _measure(
             normal = np.diag(diagonal)
         else:  # this call's own array (a product or a sum): added in place
             normal.reshape(-1)[:: dof + 1] += diagonal
-    if not several:
-        met = [met_one and judged[0]]
-    else:
-        counts = [0.0] * (units + 1) if unmet is None else unmet.tolist()
-        met = [unit_judged and count == 0 for unit_judged, count in zip(judged, counts, strict=True)][:units]
-    squared = squares[0] if len(squares) == 1 else np.concatenate(squares) if squares else _NO_GROUPS
+    met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
     return (
         [cost] if not several else [0.0] * units if costs is None else costs[:units].tolist(),
         np.zeros(dof) if gradient is None else gradient,
         np.zeros((dof, dof)) if normal is None else normal,
         force,
-        (met, squared),
+        (met, squares),
     )
 
 
-_NO_GROUPS = np.zeros(0)
-"""``_measure``'s squared distances where no term has a tolerance."""
+def _joint_term(term: _Term, theta: np.ndarray, units: int) -> tuple[float | np.ndarray, np.ndarray, np.ndarray]:
+    """A ``JointResidual``'s part at ``theta`` ``(D,)``: its cost (one unit: a float; several: ``(C + 1,)`` by
+    unit), gradient 2 w (theta - target) ``(D,)`` and Gauss-Newton diagonal 2 w ``(D,)``."""
+    weight = term.weight
+    values = theta - term.target
+    weighted = weight * values
+    doubled = weight + weight
+    if units == 1:
+        return float(values.dot(weighted)), doubled * values, doubled
+    return np.bincount(cast(np.ndarray, term.unit), weighted * values, units + 1), doubled * values, doubled
+
+
+def _judge(
+    squares: list[float], labels: list[int] | None, tolerance: float, judged: list[bool], unmet: list[bool]
+) -> None:
+    """Marks each unit of the groups with squared distances ``squares`` (``labels``, None: all unit 0) as judged,
+    and as unmet where one of its groups is farther than ``tolerance`` (or NaN). On floats: a few groups."""
+    for unit, size in zip(itertools.repeat(0) if labels is None else labels, squares, strict=False):
+        judged[unit] = True
+        if not math.sqrt(size) <= tolerance:
+            unmet[unit] = True
 
 
 def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
@@ -391,17 +424,31 @@ def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
     return part if total is None else total + part
 
 
-Curvature = tuple[np.ndarray, np.ndarray, np.ndarray]
-"""What ``FloatTree.curvature`` reads at some joints: the columns, axes and tip forces there."""
+Curvature = tuple[np.ndarray, ...]
+"""What the curvature term is computed from at some joints (``_curvature``): the columns, axes and tip forces there
+(``FloatTree.curvature``'s), or the forces' moments and the axes (``FloatTree.moment_curvature``'s)."""
+
+
+def _curvature(tree: FloatTree, parts: Curvature) -> np.ndarray:
+    """The curvature term ``(D, D)`` from ``parts`` (``Curvature``)."""
+    return tree.moment_curvature(*parts) if len(parts) == 2 else tree.curvature(*parts)
 
 
 def _evaluate(
-    tree: FloatTree, terms: list[_Term], theta: np.ndarray, second_order: bool, units: int = 1
-) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], np.ndarray], np.ndarray]:
+    tree: FloatTree,
+    terms: list[_Term],
+    theta: np.ndarray,
+    second_order: bool,
+    units: int = 1,
+    rows: _Rows | None = None,
+) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], list[float]], np.ndarray]:
     """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) what the kinematics' curvature
-    term is computed from (``FloatTree.curvature(*curvature)``, where a step needs it: not after the last
+    term is computed from (``_curvature``, where a step needs it: not after the last
     evaluation, nor at a rejected candidate), each unit's tolerance test with its groups' squared distances, and
-    the tips ``(T, 3)`` at ``theta``."""
+    the tips ``(T, 3)`` at ``theta``. With ``rows`` (``_Rows.of(tree, terms, second_order)``) all of it from the
+    tree's generated Gauss-Newton function, the rest on floats."""
+    if rows is not None:
+        return _generated(tree, rows, theta, second_order, units)
     if not second_order:
         tips, jacobian = tree.tips_and_jacobian(theta)
         cost, gradient, normal, _, met = _measure(terms, tips, jacobian, theta, units)
@@ -409,6 +456,88 @@ def _evaluate(
     tips, jacobian, columns, axes = tree.kinematics(theta)
     cost, gradient, normal, force, met = _measure(terms, tips, jacobian, theta, units)
     return cost, gradient, normal, (columns, axes, force), met, tips
+
+
+def _generated(
+    tree: FloatTree, rows: _Rows, theta: np.ndarray, second_order: bool, units: int
+) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], list[float]], np.ndarray]:
+    """``_evaluate`` from the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``) of ``rows``:
+    the tips, distances, losses, gradient and matrix (and the curvature's inputs) from it, each unit's cost and
+    the tolerance test on floats."""
+    joint = rows.joint
+    outputs = rows.function(theta.tolist(), *rows.inputs)
+    tips, squared = outputs[0], outputs[1]
+    gradient, normal = outputs[-4:-2] if second_order else outputs[-2:]
+    sizes, several = squared.tolist(), units > 1
+    costs = [0.0] * (units + 1)  # entry C: groups no joint moves
+    for unit, loss in zip(rows.labels or itertools.repeat(0), outputs[2].tolist(), strict=False):
+        costs[unit] += loss
+    if joint is not None:
+        labels = cast(np.ndarray, joint.unit).tolist() if several else itertools.repeat(0)
+        for unit, loss in zip(labels, outputs[3].tolist(), strict=False):
+            costs[unit] += loss
+    judged, unmet, squares = [False] * (units + 1), [False] * (units + 1), []
+    if rows.tolerance is not None:
+        squares = [size if weight > 0 else 0.0 for weight, size in zip(rows.weight, sizes, strict=True)]
+        _judge(squares, rows.labels if several else None, rows.tolerance, judged, unmet)
+    unit_met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
+    pending = (outputs[-2], outputs[-1]) if second_order else None
+    return costs[:units], gradient, normal, pending, (unit_met, squares), tips
+
+
+class _Rows(NamedTuple):
+    """A problem of one link term on the tree's outputs in order (a distance per group) and at most one joint term
+    as the inputs of the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``), read as floats:
+    the goals ``(T 3,)``, the weights ``(T,)``, each group's unit (None for one unit), the tolerance, the Huber
+    loss's delta (None: none), the joint term (None: none), the function and its inputs after the joints."""
+
+    goal: list[float]
+    weight: list[float]
+    labels: list[int] | None
+    tolerance: float | None
+    huber: float | None
+    joint: _Term | None
+    function: Compiled
+    inputs: tuple[list[float] | float, ...]
+
+    @staticmethod
+    def of(tree: FloatTree, terms: list[_Term], second_order: bool) -> _Rows | None:
+        """The rows of ``terms`` on ``tree``, or None where the generated function does not serve them (``_measure``
+        does): other terms, or a tree whose Gauss-Newton products are more than ``GENERATED_PRODUCTS_MAX``
+        (``GENERATED_SECOND_ORDER_PRODUCTS_MAX`` for second-order steps)."""
+        most = GENERATED_SECOND_ORDER_PRODUCTS_MAX if second_order else GENERATED_PRODUCTS_MAX
+        if not terms or len(terms) > 2 or tree.products > most:
+            return None
+        term, *joints = terms
+        if term.task is None or term.spread is not None or term.per_coordinate:
+            return None
+        if any(joint.task is not None for joint in joints):
+            return None
+        goal, weight = term.target.reshape(-1).tolist(), term.weight.tolist()
+        inputs: tuple[list[float] | float, ...] = (goal, weight) if term.huber is None else (goal, weight, term.huber)
+        if joints:
+            inputs += (joints[0].target.tolist(), joints[0].weight.tolist())
+        return _Rows(
+            goal,
+            weight,
+            None if term.unit is None else term.unit.tolist(),
+            term.tolerance,
+            term.huber,
+            joints[0] if joints else None,
+            tree.code.gauss_newton_of(term.huber is not None, bool(joints), second_order),
+            inputs,
+        )
+
+
+GENERATED_PRODUCTS_MAX = 400
+"""The most products (entries of J^T W J and J^T f over the Jacobian's structural nonzeros) of a tree whose
+Gauss-Newton function is generated (``_Rows``): one iteration on it costs 0.8x NumPy's on svh_like (84
+products), hand16 (163) and 0.98x on shadow_like (333); beyond, NumPy's products on arrays cost less than
+straight-line Python."""
+GENERATED_SECOND_ORDER_PRODUCTS_MAX = 200
+"""The most products of a tree whose Gauss-Newton function is generated for second-order steps (it then also
+returns the tips' columns and the forces, ``FloatTree.curvature``'s inputs): an online retargeting step on
+inspire_like's vectors (28 products) costs 0.9x NumPy's, on hand16's (326) 0.97-1.03x (no gain)."""
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -432,53 +561,58 @@ def _step(
     theta: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
-    damping: float | np.ndarray,
+    damping: float | Sequence[float],
     held: np.ndarray,
     passes: int,
     joint_scale: bool = False,
-    labels: np.ndarray | None = None,
+    labels: Sequence[int] | None = None,
 ) -> np.ndarray | None:
     """The projected damped step's candidate joints (``least_squares._step``): on ``normal + curvature`` while
     that damped system is positive definite, on the Gauss-Newton ``normal`` alone otherwise.
 
-    With ``labels`` ``(D,)`` (each joint's unit) and ``damping`` ``(C,)`` (each unit's), every unit's step at
+    With ``labels`` (each joint's unit, ``(D,)``) and ``damping`` (each unit's, ``(C,)``), every unit's step at
     once: the units share no residual group, so the systems are block diagonal and one solve is the units' own
     (each its own mean diagonal and damping, its joints' passes unchanged once it has none crossing); None where
-    a damped system is not positive definite (which unit's is not known: the caller steps unit by unit)."""
+    a damped system is not positive definite (which unit's is not known: the caller steps unit by unit). The
+    damping's shift of each joint and the passes' bound tests are on floats (a few entries each)."""
     dof = theta.shape[0]
     eps = _EPS
-    fixed = np.zeros(dof)  # the held joints' steps onto their bounds (0 until one crosses)
+    fixed = None  # the held joints' steps onto their bounds (None: 0, until one crosses)
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
-    scale: float | np.ndarray
-    mu: float | np.ndarray
-    for index in range(passes):
+    diagonal_floats = diagonal.tolist() if joint_scale or labels is not None else []
+    lower_floats, upper_floats = lower.tolist(), upper.tolist()
+    held_floats = held.tolist()
+    for _ in range(passes):
         free = ~held
-        free_count = dof - np.count_nonzero(held)
+        free_count = dof - sum(held_floats)
         loose = free_count == dof  # no joint held: the masks below keep every entry (the same values, fewer ops)
+        means: list[float]  # each unit's mean diagonal over its free joints, and its damping
         if labels is None:
-            scale, mu = float(diagonal.dot(free)) / max(free_count, 1), damping
-        else:  # each joint's unit's mean diagonal over its free joints
-            unit_damping = cast(np.ndarray, damping)  # (C,) with labels
-            units = unit_damping.shape[0]
-            count = np.maximum(np.bincount(labels, weights=free, minlength=units), 1.0)
-            scale = (np.bincount(labels, weights=diagonal * free, minlength=units) / count).take(labels)
-            mu = unit_damping.take(labels)
-        if joint_scale:  # each joint's own diagonal, at least a fraction of the mean
-            own = np.maximum(diagonal, JOINT_SCALE_MIN * scale)
-            shift = mu * (own + eps * scale + eps)  # no absolute term
+            means, mus = [float(diagonal.dot(free)) / max(free_count, 1)], [cast(float, damping)]
+        else:  # sums in joint order, as a bincount's
+            mus = list(cast(Sequence[float], damping))
+            totals, counts = [0.0] * len(mus), [0.0] * len(mus)
+            for label, entry, on in zip(labels, diagonal_floats, held_floats, strict=True):
+                weight = 0.0 if on else 1.0
+                totals[label] += entry * weight
+                counts[label] += weight
+            means = [total / max(count, 1.0) for total, count in zip(totals, counts, strict=True)]
+        shift: float | list[float] | np.ndarray
+        if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
+            shift = [
+                mus[label] * (max(entry, JOINT_SCALE_MIN * means[label]) + eps * means[label] + eps)
+                for label, entry in zip([0] * dof if labels is None else labels, diagonal_floats, strict=True)
+            ]
         else:
-            shift = mu * scale + eps
+            unit_shift = [mu * mean + eps for mu, mean in zip(mus, means, strict=True)]
+            shift = unit_shift[0] if labels is None else [unit_shift[label] for label in labels]
+        rhs = -gradient if fixed is None else -(gradient + model.dot(fixed))
         if loose:
-            rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))  # fixed = 0 first
             system = model.copy()
         else:
-            if isinstance(shift, np.ndarray):  # this pass's own array
-                shift[held] = 1.0
-            else:
-                shift = np.where(free, shift, 1.0)
-            rhs = -gradient if index == 0 else -(gradient + model.dot(fixed))
+            shift = np.where(held, 1.0, shift)
             rhs[held] = 0.0
             system = model * (free[:, None] & free)
         system.reshape(-1)[:: dof + 1] += shift
@@ -487,19 +621,24 @@ def _step(
             return None
         if solved is None and model is not normal:  # not positive definite: Gauss-Newton from here on
             model = normal
-            rhs = -(gradient + model @ fixed) * free
+            rhs = -(gradient + model @ (np.zeros(dof) if fixed is None else fixed)) * free
             system = model * (free[:, None] & free)
             system.reshape(-1)[:: dof + 1] += shift
             solved = _cholesky_solve(system, rhs)
         if solved is None:  # no step (rejected, the damping grows)
             solved = np.zeros(dof)
-        moved = theta + (solved if loose else np.where(held, fixed, solved))
-        outside = (moved < lower) | (moved > upper)
-        crossing = outside if loose else free & outside
-        if not np.count_nonzero(crossing):
+        moved = theta + (solved if loose else np.where(held, 0.0 if fixed is None else fixed, solved))
+        crossing = [
+            not on and (value < low or value > high)
+            for on, value, low, high in zip(held_floats, moved.tolist(), lower_floats, upper_floats, strict=True)
+        ]
+        if not any(crossing):
+            if loose:  # every joint within its bounds
+                return moved
             break
-        fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, fixed)
-        held = held | crossing
+        fixed = np.where(crossing, np.minimum(np.maximum(moved, lower), upper) - theta, 0.0 if fixed is None else fixed)
+        held_floats = [on or cross for on, cross in zip(held_floats, crossing, strict=True)]
+        held = np.array(held_floats)
     return np.minimum(np.maximum(moved, lower), upper)
 
 
@@ -548,17 +687,15 @@ def solve_floats(
     joint_scale = settings.damping_scale == "joint"
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    cost, gradient, normal, pending, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count)
+    rows = _Rows.of(tree, arrays, second)
+    cost, gradient, normal, pending, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count, rows)
     curvature = None  # the curvature term at theta, from ``pending`` once a step needs it
     tips: np.ndarray | None = first_tips
-    judged = [
-        np.zeros(term.weight.shape[0] * (3 if term.per_coordinate else 1), dtype=np.int64)
-        if term.unit is None
-        else term.unit
-        for term in arrays
-        if term.tolerance is not None
-    ]
-    judged_units = np.concatenate(judged) if judged else None  # the unit of each of ``squares``' groups
+    judged: list[int] = []  # the unit of each of ``squares``' groups
+    for term in arrays:
+        if term.tolerance is not None:
+            groups = term.weight.shape[0] * (3 if term.per_coordinate else 1)
+            judged += [0] * groups if term.unit is None else term.unit.tolist()
     damping = [settings.damping] * count if damping is None else list(damping)
     floor = max(settings.damping_min, 10.0 * _EPS)
     iterations, converged, active = 0, [False] * count, [True] * count if active is None else list(active)
@@ -566,32 +703,44 @@ def solve_floats(
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
     stepped: list[bool] = []  # the units iterating at the last step, and (D,) the joints of the others
-    resting = np.zeros(0, dtype=bool)
+    resting: np.ndarray | None = None
+    # the per-joint and per-unit bookkeeping on floats: on a few entries a Python comparison costs less than a
+    # NumPy call
+    held_floats, lower_floats, upper_floats = held.tolist(), lower.tolist(), upper.tolist()
+    theta_floats = theta.tolist()
     for _ in range(settings.max_iterations):
         for unit in range(count):
             if active[unit] and met[unit]:
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
-        bound = held | ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))
-        projected = units.largest(np.abs(np.where(bound, 0.0, gradient)))
+        gradient_floats = gradient.tolist()
+        bound_floats = [
+            keep or (at <= low and slope > 0) or (at >= high and slope < 0)
+            for keep, at, low, high, slope in zip(
+                held_floats, theta_floats, lower_floats, upper_floats, gradient_floats, strict=True
+            )
+        ]
+        projected = units.largest(
+            [0.0 if on else abs(slope) for on, slope in zip(bound_floats, gradient_floats, strict=True)]
+        )
         for unit in range(count):
             if active[unit] and projected[unit] <= settings.gradient_tolerance:
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
+        bound = np.array(bound_floats)
         passes = settings.projection_passes
         if pending is not None and curvature is None:
-            curvature = tree.curvature(*pending)
+            curvature = _curvature(tree, pending)
         if count == 1:
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
-            if active != stepped:  # the joints of the units no longer iterating, held
-                stepped, resting = list(active), ~np.array(active)[units.labels]
-            still = bound | resting
-            mu = np.array(damping)
+            if active != stepped:  # the joints of the units no longer iterating, held (None: every unit iterates)
+                stepped, resting = list(active), None if all(active) else ~np.array(active)[units.labels]
+            still = bound if resting is None else bound | resting
             candidate = _step(
-                normal, curvature, gradient, theta, lower, upper, mu, still, passes, joint_scale, units.labels
+                normal, curvature, gradient, theta, lower, upper, damping, still, passes, joint_scale, units.label_list
             )
         if candidate is None:
             candidate = theta.copy()
@@ -611,19 +760,18 @@ def solve_floats(
                         joint_scale,
                     )
         new_cost, new_gradient, new_normal, new_pending, (new_met, new_squares), new_tips = _evaluate(
-            tree, arrays, candidate, second, count
+            tree, arrays, candidate, second, count, rows
         )
-        change = units.largest(np.abs(candidate - theta))
-        gained = [False] * count  # some tolerance group came closer by more than cost_tolerance of its own
-        if judged_units is not None:
-            closer = squares - new_squares > settings.cost_tolerance * squares
-            if count == 1:  # every group is the one unit's
-                gained = [bool(closer.any())]
-                squares = new_squares if new_cost[0] < cost[0] and active[0] else squares
-            else:
-                gained = (np.bincount(judged_units, weights=closer, minlength=count + 1)[:count] > 0).tolist()
-                accepted = np.array([new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False])
-                squares = np.where(accepted[judged_units], new_squares, squares)
+        candidate_floats = candidate.tolist()
+        change = units.largest([abs(new - old) for new, old in zip(candidate_floats, theta_floats, strict=True)])
+        gained = [False] * (count + 1)  # some tolerance group came closer by more than cost_tolerance of its own
+        accepted = [new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False]
+        tolerance = settings.cost_tolerance
+        for group, (unit, old, new) in enumerate(zip(judged, squares, new_squares, strict=True)):
+            if old - new > tolerance * old:
+                gained[unit] = True
+            if accepted[unit]:
+                squares[group] = new
         taken = []  # the units whose part of the step is accepted
         stepping = [unit for unit in range(count) if active[unit]]
         for unit in range(count):
@@ -642,14 +790,16 @@ def solve_floats(
                 converged[unit], active[unit] = True, False
         if taken and len(taken) == len(stepping):  # every stepping unit's: the candidate (the others were held)
             theta, gradient, normal, tips = candidate, new_gradient, new_normal, new_tips
+            theta_floats = candidate_floats
             pending, curvature = new_pending, None
         elif taken:  # the accepted units' joints and their blocks of the (block diagonal) matrices
             moved = cast(np.ndarray, unit_members[taken].any(0))  # (D,) the accepted units' joints
             pairs = moved[:, None] & moved
             theta, gradient = np.where(moved, candidate, theta), np.where(moved, new_gradient, gradient)
+            theta_floats = theta.tolist()
             normal = np.where(pairs, new_normal, normal)
             if curvature is not None:
-                curvature = np.where(pairs, tree.curvature(*cast(Curvature, new_pending)), curvature)
+                curvature = np.where(pairs, _curvature(tree, cast(Curvature, new_pending)), curvature)
             tips = None  # some units' tips are the candidate's, the others' the old ones: measured at the end
         iterations += 1
         if not any(active):
