@@ -33,6 +33,19 @@ def _terms(model, kind, samples, generator):
     return [pinch, others, previous]
 
 
+def _captured_problems(monkeypatch):
+    """The list that every problem the core runs (``least_squares._run``) is appended to."""
+    problems = []
+    run = least_squares._run
+
+    def kept(problem, *args, **kwargs):
+        problems.append(problem)
+        return run(problem, *args, **kwargs)
+
+    monkeypatch.setattr(least_squares, "_run", kept)
+    return problems
+
+
 @pytest.mark.parametrize("kind", ["tips", "vectors"])
 @pytest.mark.parametrize("hand", ["hand16", "svh_like", "coupled_hand"])
 def test_blocks_match_the_dense_normal_matrix(hand, kind, monkeypatch):
@@ -45,14 +58,7 @@ def test_blocks_match_the_dense_normal_matrix(hand, kind, monkeypatch):
     generator = torch.Generator().manual_seed(4)
     terms = _terms(model, kind, samples, generator)
     theta = random_inside(lower, upper, (samples,), generator)
-    problems = []
-    run = least_squares._run
-
-    def kept(problem, *args, **kwargs):
-        problems.append(problem)
-        return run(problem, *args, **kwargs)
-
-    monkeypatch.setattr(least_squares, "_run", kept)
+    problems = _captured_problems(monkeypatch)
     settings = LeastSquaresSettings(max_iterations=0, second_order=False)
     solve_least_squares(model, terms, theta, lower, upper, settings=settings)
     (problem,) = problems
@@ -77,14 +83,7 @@ def test_block_rows_are_kept_per_structure(monkeypatch):
     model = load_hand("svh_like")
     lower, upper = model.limits.unbind(-1)
     generator = torch.Generator().manual_seed(5)
-    problems = []
-    run = least_squares._run
-
-    def kept(problem, *args, **kwargs):
-        problems.append(problem)
-        return run(problem, *args, **kwargs)
-
-    monkeypatch.setattr(least_squares, "_run", kept)
+    problems = _captured_problems(monkeypatch)
     monkeypatch.setattr(least_squares, "_kept", {})
     settings = LeastSquaresSettings(max_iterations=0, second_order=False)
 

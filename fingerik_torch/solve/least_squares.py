@@ -222,7 +222,28 @@ def _block_rows(
     order, into the flat Jacobian of ``links`` links (``(links 3 D,)``, or the model's ``entries`` at those flat
     indices), where index Z, the last, is a zero row; ``nonzero``: the flat indices that are not structurally
     zero where known (a flat index outside them, or outside ``entries``, is skipped); and whether some kept entry
-    reads Z (one side of a difference that is a structural zero, or a term without an origin beside one with)."""
+    reads Z (one side of a difference that is a structural zero, or a term without an origin beside one with).
+    Kept per structure (``_kept``): the terms' kinds, links and layout, the groups' and the joints' units, the
+    device and the Jacobian's layout (what they read, not the targets or weights)."""
+    shape = tuple(
+        (type(term).__name__, tuple(term.task.tolist()), None if term.origin is None else tuple(term.origin.tolist()),
+         term.per_coordinate) if isinstance(term, LinkResidual) else type(term).__name__
+        for term in terms
+    )  # fmt: skip
+    key = (
+        shape,
+        tuple(None if unit is None else tuple(unit.tolist()) for unit in groups),
+        tuple(units.joint_unit.tolist()),
+        units.joint_unit.device,
+        dof,
+        links,
+        None if entries is None else tuple(entries),
+        None if nonzero is None else tuple(sorted(nonzero)),
+    )
+    if key in _kept:
+        return _kept[key]
+    if len(_kept) >= _BLOCK_ROWS_KEPT:
+        del _kept[next(iter(_kept))]  # the oldest
     zero = links * 3 * dof if entries is None else len(entries)
     lookup = None if entries is None else {flat: index for index, flat in enumerate(entries)}
     known = nonzero if lookup is None else set(lookup)
@@ -284,45 +305,13 @@ def _block_rows(
         kept_origin = long(origin) if origins else None
         entries_of = (long(task), kept_origin, long(row), long(joint), long(left), long(right), long(pair))
         blocks.append(_BlockRows(*entries_of, depth if dense else 0))
+    _kept[key] = blocks, reads_zero
     return blocks, reads_zero
 
 
 _BLOCK_ROWS_KEPT = 64
 """``_block_rows`` of this many problem structures are kept (a few targets' solve would build them at every call)."""
 _kept: dict[tuple[Any, ...], tuple[list[_BlockRows], bool]] = {}
-
-
-def _kept_block_rows(
-    terms: Sequence[Term],
-    groups: Sequence[Tensor | None],
-    units: Units,
-    dof: int,
-    links: int,
-    entries: list[int] | None,
-    nonzero: set[int] | None,
-) -> tuple[list[_BlockRows], bool]:
-    """``_block_rows`` of a problem, kept per structure: the terms' kinds, links and layout, the groups' and the
-    joints' units, the device and the Jacobian's layout (what they read, not the targets or weights)."""
-    shape = tuple(
-        (type(term).__name__, tuple(term.task.tolist()), None if term.origin is None else tuple(term.origin.tolist()),
-         term.per_coordinate) if isinstance(term, LinkResidual) else type(term).__name__
-        for term in terms
-    )  # fmt: skip
-    key = (
-        shape,
-        tuple(None if unit is None else tuple(unit.tolist()) for unit in groups),
-        tuple(units.joint_unit.tolist()),
-        units.joint_unit.device,
-        dof,
-        links,
-        None if entries is None else tuple(entries),
-        None if nonzero is None else tuple(sorted(nonzero)),
-    )
-    if key not in _kept:
-        if len(_kept) >= _BLOCK_ROWS_KEPT:
-            del _kept[next(iter(_kept))]  # the oldest
-        _kept[key] = _block_rows(terms, groups, units, dof, links, entries, nonzero)
-    return _kept[key]
 
 
 @dataclass
@@ -855,7 +844,7 @@ def solve_least_squares(
             if geometry is not None:  # its Jacobian: the entries that are not structurally zero, a zero row last
                 lookup = list(geometry.entry_places)
             nonzero = None if flat_entries is None else set(flat_entries)
-            block_rows, zero_row = _kept_block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
+            block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
         judged_mask = _judged(terms, groups, split.count, theta.device)
         problem = _Problem(
             model,
