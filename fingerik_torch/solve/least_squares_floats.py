@@ -554,6 +554,121 @@ def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
     return _umath_linalg.solve1(system, rhs)
 
 
+FLOAT_BLOCK_MAX = 3
+"""The largest unit whose step ``_step_floats`` solves on Python floats; larger blocks go to NumPy's LAPACK
+(``_step``). A unit of 3 joints costs about as much on floats as through NumPy's gufuncs."""
+
+
+def _cholesky_floats(system: list[list[float]], rhs: list[float]) -> list[float] | None:
+    """``system^-1 rhs`` on floats for a small ``system`` (n x n, lists), or None where it is not positive
+    definite: the square-root-free Cholesky factorization ``system = L D L^T`` (unit lower ``L``), the test
+    LAPACK's ``potrf`` makes (a pivot ``D_ii`` = ``L_ii^2`` not > 0, or NaN, fails), then ``L``, ``D``, ``L^T``
+    solved in turn (a 1 x 1 is a division)."""
+    size = len(rhs)
+    lower: list[list[float]] = []  # row i: L_ij for j < i
+    pivots: list[float] = []  # D_ii
+    for i in range(size):
+        row = system[i]
+        factors: list[float] = []
+        for j in range(i):
+            entry = row[j]
+            above = lower[j]
+            for k in range(j):
+                entry -= factors[k] * above[k] * pivots[k]
+            factors.append(entry / pivots[j])
+        pivot = row[i]
+        for k in range(i):
+            pivot -= factors[k] * factors[k] * pivots[k]
+        if not pivot > 0.0:
+            return None
+        lower.append(factors)
+        pivots.append(pivot)
+    solved: list[float] = []
+    for i in range(size):  # L y = rhs
+        entry = rhs[i]
+        factors = lower[i]
+        for k in range(i):
+            entry -= factors[k] * solved[k]
+        solved.append(entry)
+    for i in range(size):  # D z = y
+        solved[i] /= pivots[i]
+    for i in reversed(range(size)):  # L^T x = z
+        entry = solved[i]
+        for k in range(i + 1, size):
+            entry -= lower[k][i] * solved[k]
+        solved[i] = entry
+    return solved
+
+
+def _step_floats(
+    normal: np.ndarray,
+    curvature: np.ndarray | None,
+    gradient: list[float],
+    theta: list[float],
+    lower: list[float],
+    upper: list[float],
+    damping: Sequence[float],
+    held: list[bool],
+    passes: int,
+    joint_scale: bool,
+    unit_joints: Sequence[list[int]],
+    active: Sequence[bool],
+) -> np.ndarray:
+    """``_step`` of units of at most ``FLOAT_BLOCK_MAX`` joints on Python floats: each active unit's block of
+    ``normal + curvature`` with its damping shift factored and solved by ``_cholesky_floats``, its own
+    Gauss-Newton fallback (``normal`` alone from the pass where the damped system is not positive definite; no
+    step where that is not either), its own projection passes over its free joints (held joints: a step of 0,
+    or onto the bound they crossed). The joints of units not ``active`` stay. ``(D,)`` candidate joints."""
+    eps = _EPS
+    model_rows = (normal if curvature is None else normal + curvature).tolist()
+    normal_rows = model_rows if curvature is None else None
+    diagonal = normal.diagonal().tolist()
+    moved = list(theta)
+    for unit, joints in enumerate(unit_joints):
+        if not active[unit]:
+            continue
+        mu = damping[unit]
+        rows = model_rows
+        unit_held = [held[joint] for joint in joints]
+        fixed = [0.0] * len(joints)  # the held joints' steps (onto the bound they crossed)
+        for _ in range(passes):
+            free = [index for index, on in enumerate(unit_held) if not on]
+            free_joints = [joints[index] for index in free]
+            mean = sum(diagonal[joint] for joint in free_joints) / max(len(free_joints), 1)
+            if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
+                floor = JOINT_SCALE_MIN * mean
+                shifts = [mu * (max(diagonal[joint], floor) + eps * mean + eps) for joint in free_joints]
+            else:
+                shifts = [mu * mean + eps] * len(free_joints)
+            solved = None
+            while solved is None:
+                pinned = [(joints[index], fixed[index]) for index in range(len(joints)) if unit_held[index]]
+                rhs = [-(gradient[row] + sum(rows[row][joint] * step for joint, step in pinned)) for row in free_joints]
+                system = [[rows[row][joint] for joint in free_joints] for row in free_joints]
+                for index, shift in enumerate(shifts):
+                    system[index][index] += shift
+                solved = _cholesky_floats(system, rhs)
+                if solved is None:
+                    if rows is normal_rows:  # no step (rejected, the damping grows)
+                        solved = [0.0] * len(free_joints)
+                    else:  # not positive definite: Gauss-Newton from here on
+                        rows = normal_rows = normal.tolist()
+            steps = list(fixed)
+            for index, step in zip(free, solved, strict=True):
+                steps[index] = step
+            crossing = False
+            for index, (joint, step) in enumerate(zip(joints, steps, strict=True)):
+                value = theta[joint] + step
+                moved[joint] = value
+                if not unit_held[index] and (value < lower[joint] or value > upper[joint]):
+                    crossing = True
+                    unit_held[index] = True
+                    fixed[index] = min(max(value, lower[joint]), upper[joint]) - theta[joint]
+            if not crossing:
+                break
+    return np.array([min(max(value, low), high) for value, low, high in zip(moved, lower, upper, strict=True)])
+
+
 def _step(
     normal: np.ndarray,
     curvature: np.ndarray | None,
@@ -708,6 +823,8 @@ def solve_floats(
     # NumPy call
     held_floats, lower_floats, upper_floats = held.tolist(), lower.tolist(), upper.tolist()
     theta_floats = theta.tolist()
+    block_joints = [list(range(theta.shape[0]))] if count == 1 else [joints.tolist() for joints in unit_joints]
+    small_blocks = max(map(len, block_joints)) <= FLOAT_BLOCK_MAX
     for _ in range(settings.max_iterations):
         for unit in range(count):
             if active[unit] and met[unit]:
@@ -729,13 +846,19 @@ def solve_floats(
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
-        bound = np.array(bound_floats)
         passes = settings.projection_passes
         if pending is not None and curvature is None:
             curvature = _curvature(tree, pending)
-        if count == 1:
+        if small_blocks:
+            candidate = _step_floats(
+                normal, curvature, gradient_floats, theta_floats, lower_floats, upper_floats, damping, bound_floats,
+                passes, joint_scale, block_joints, active,
+            )  # fmt: skip
+        elif count == 1:
+            bound = np.array(bound_floats)
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
+            bound = np.array(bound_floats)
             if active != stepped:  # the joints of the units no longer iterating, held (None: every unit iterates)
                 stepped, resting = list(active), None if all(active) else ~np.array(active)[units.labels]
             still = bound if resting is None else bound | resting
