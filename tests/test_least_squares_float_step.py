@@ -1,4 +1,4 @@
-"""The one-sample core's step of small units on Python floats (``_step_floats``, ``_cholesky_floats``) against
+"""The one-sample core's step of small units on Python floats (``_step_floats``, ``_block_solver``) against
 NumPy's LAPACK: the solve, the positive definiteness test, and the step of each unit (its damping shift,
 Gauss-Newton fallback, held joints and projection passes) against ``_step`` on that unit's block alone."""
 
@@ -14,20 +14,33 @@ def _definite(generator: np.random.Generator, size: int) -> np.ndarray:
 
 
 @pytest.mark.parametrize("size", [1, 2, 3, 5])
-def test_float_cholesky_solves_definite_systems_as_lapack_and_refuses_the_others(size):
+def test_block_solver_solves_definite_systems_as_lapack_and_refuses_the_others(size):
     generator = np.random.default_rng(size)
     for _ in range(20):
         system = _definite(generator, size)
         rhs = generator.standard_normal(size)
-        solved = lsf._cholesky_floats(system.tolist(), rhs.tolist())
+        solver = lsf._block_solver(tuple(range(size)))
+        solved = solver(system.tolist(), rhs.tolist(), [0.0] * size)
         assert solved is not None
         np.testing.assert_allclose(solved, np.linalg.solve(system, rhs), rtol=1e-9, atol=1e-12)
         shape = generator.standard_normal(size)
         indefinite = system - 3.0 * (shape @ system @ shape) / (shape @ shape) ** 2 * np.outer(shape, shape)
         with pytest.raises(np.linalg.LinAlgError):
             np.linalg.cholesky(indefinite)
-        assert lsf._cholesky_floats(indefinite.tolist(), rhs.tolist()) is None
-    assert lsf._cholesky_floats([[float("nan")]], [1.0]) is None
+        assert solver(indefinite.tolist(), rhs.tolist(), [0.0] * size) is None
+        shift = generator.uniform(0.0, 1.0, size)  # on the diagonal, as the damping's
+        np.testing.assert_allclose(
+            solver(system.tolist(), rhs.tolist(), shift.tolist()),
+            np.linalg.solve(system + np.diag(shift), rhs),
+            rtol=1e-9,
+            atol=1e-12,
+        )
+    assert lsf._block_solver((0,))([[float("nan")]], [1.0], [0.0]) is None
+    spread = lsf._block_solver((2, 0))  # the block of joints 2 and 0 of a larger system, in that order
+    system = _definite(generator, 3)
+    np.testing.assert_allclose(
+        spread(system.tolist(), [1.0, 2.0], [0.0, 0.0]), np.linalg.solve(system[np.ix_([2, 0], [2, 0])], [1.0, 2.0])
+    )
 
 
 @pytest.mark.parametrize("joint_scale", [False, True])

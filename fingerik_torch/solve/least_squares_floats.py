@@ -27,7 +27,7 @@ import functools
 import itertools
 import math
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple, cast
 
@@ -559,45 +559,35 @@ FLOAT_BLOCK_MAX = 3
 (``_step``). A unit of 3 joints costs about as much on floats as through NumPy's gufuncs."""
 
 
-def _cholesky_floats(system: list[list[float]], rhs: list[float]) -> list[float] | None:
-    """``system^-1 rhs`` on floats for a small ``system`` (n x n, lists), or None where it is not positive
-    definite: the square-root-free Cholesky factorization ``system = L D L^T`` (unit lower ``L``), the test
-    LAPACK's ``potrf`` makes (a pivot ``D_ii`` = ``L_ii^2`` not > 0, or NaN, fails), then ``L``, ``D``, ``L^T``
-    solved in turn (a 1 x 1 is a division)."""
-    size = len(rhs)
-    lower: list[list[float]] = []  # row i: L_ij for j < i
-    pivots: list[float] = []  # D_ii
+BlockSolver = Callable[[list[list[float]], list[float], list[float]], list[float] | None]
+"""``solver(rows, rhs, shifts)``: ``(A + diag(shifts))^-1 rhs`` for ``A`` the block of ``rows`` (``(D, D)``
+lists) on a unit's free joints, or None where it is not positive definite."""
+
+
+@functools.cache
+def _block_solver(free: tuple[int, ...]) -> BlockSolver:
+    """The ``BlockSolver`` of the joints ``free`` as straight-line Python: the square-root-free Cholesky
+    factorization ``A + diag(shifts) = L D L^T`` (unit lower ``L``) with the test LAPACK's ``potrf`` makes (a
+    pivot ``D_ii`` = ``L_ii^2`` not > 0, or NaN, fails), then ``L``, ``D`` and ``L^T`` solved in turn (on one
+    joint, a division). One formula for every size, unrolled here."""
+    size = len(free)
+    lines = [f"    r{i} = rows[{joint}]" for i, joint in enumerate(free)]
     for i in range(size):
-        row = system[i]
-        factors: list[float] = []
-        for j in range(i):
-            entry = row[j]
-            above = lower[j]
-            for k in range(j):
-                entry -= factors[k] * above[k] * pivots[k]
-            factors.append(entry / pivots[j])
-        pivot = row[i]
-        for k in range(i):
-            pivot -= factors[k] * factors[k] * pivots[k]
-        if not pivot > 0.0:
-            return None
-        lower.append(factors)
-        pivots.append(pivot)
-    solved: list[float] = []
+        for j in range(i):  # L_ij = (A_ij - sum_k L_ik L_jk D_k) / D_j
+            terms = "".join(f" - l{i}_{k} * l{j}_{k} * d{k}" for k in range(j))
+            lines.append(f"    l{i}_{j} = (r{i}[{free[j]}]{terms}) / d{j}")
+        terms = "".join(f" - l{i}_{k} * l{i}_{k} * d{k}" for k in range(i))  # D_ii = A_ii - sum_k L_ik^2 D_k
+        lines += [f"    d{i} = r{i}[{free[i]}] + shifts[{i}]{terms}", f"    if not d{i} > 0.0:", "        return None"]
     for i in range(size):  # L y = rhs
-        entry = rhs[i]
-        factors = lower[i]
-        for k in range(i):
-            entry -= factors[k] * solved[k]
-        solved.append(entry)
-    for i in range(size):  # D z = y
-        solved[i] /= pivots[i]
-    for i in reversed(range(size)):  # L^T x = z
-        entry = solved[i]
-        for k in range(i + 1, size):
-            entry -= lower[k][i] * solved[k]
-        solved[i] = entry
-    return solved
+        terms = "".join(f" - l{i}_{k} * y{k}" for k in range(i))
+        lines.append(f"    y{i} = rhs[{i}]{terms}")
+    for i in reversed(range(size)):  # D z = y, L^T x = z
+        terms = "".join(f" - l{k}_{i} * x{k}" for k in range(i + 1, size))
+        lines.append(f"    x{i} = y{i} / d{i}{terms}")
+    lines.append(f"    return [{', '.join(f'x{i}' for i in range(size))}]")
+    namespace: dict[str, BlockSolver] = {}
+    exec("def solve(rows, rhs, shifts):\n" + "\n".join(lines), namespace)
+    return namespace["solve"]
 
 
 def _step_floats(
@@ -615,7 +605,7 @@ def _step_floats(
     active: Sequence[bool],
 ) -> np.ndarray:
     """``_step`` of units of at most ``FLOAT_BLOCK_MAX`` joints on Python floats: each active unit's block of
-    ``normal + curvature`` with its damping shift factored and solved by ``_cholesky_floats``, its own
+    ``normal + curvature`` with its damping shift factored and solved by ``_block_solver``, its own
     Gauss-Newton fallback (``normal`` alone from the pass where the damped system is not positive definite; no
     step where that is not either), its own projection passes over its free joints (held joints: a step of 0,
     or onto the bound they crossed). The joints of units not ``active`` stay. ``(D,)`` candidate joints."""
@@ -624,47 +614,45 @@ def _step_floats(
     normal_rows = model_rows if curvature is None else None
     diagonal = normal.diagonal().tolist()
     moved = list(theta)
+    held = list(held)  # the bound joints, then those that cross a bound
     for unit, joints in enumerate(unit_joints):
         if not active[unit]:
             continue
         mu = damping[unit]
         rows = model_rows
-        unit_held = [held[joint] for joint in joints]
-        fixed = [0.0] * len(joints)  # the held joints' steps (onto the bound they crossed)
+        pinned: list[tuple[int, float]] = []  # the crossed joints and their steps onto their bounds
         for _ in range(passes):
-            free = [index for index, on in enumerate(unit_held) if not on]
-            free_joints = [joints[index] for index in free]
-            mean = sum(diagonal[joint] for joint in free_joints) / max(len(free_joints), 1)
+            for joint, step in pinned:
+                moved[joint] = theta[joint] + step
+            free = [joint for joint in joints if not held[joint]]
+            total = 0.0
+            for joint in free:
+                total += diagonal[joint]
+            mean = total / (len(free) or 1)
             if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
-                floor = JOINT_SCALE_MIN * mean
-                shifts = [mu * (max(diagonal[joint], floor) + eps * mean + eps) for joint in free_joints]
+                least = JOINT_SCALE_MIN * mean
+                shifts = [mu * (max(diagonal[joint], least) + eps * mean + eps) for joint in free]
             else:
-                shifts = [mu * mean + eps] * len(free_joints)
+                shifts = [mu * mean + eps] * len(free)
             solved = None
             while solved is None:
-                pinned = [(joints[index], fixed[index]) for index in range(len(joints)) if unit_held[index]]
-                rhs = [-(gradient[row] + sum(rows[row][joint] * step for joint, step in pinned)) for row in free_joints]
-                system = [[rows[row][joint] for joint in free_joints] for row in free_joints]
-                for index, shift in enumerate(shifts):
-                    system[index][index] += shift
-                solved = _cholesky_floats(system, rhs)
+                if pinned:
+                    rhs = [-(gradient[row] + sum([rows[row][joint] * step for joint, step in pinned])) for row in free]
+                else:
+                    rhs = [-gradient[row] for row in free]
+                solved = _block_solver(tuple(free))(rows, rhs, shifts)
                 if solved is None:
                     if rows is normal_rows:  # no step (rejected, the damping grows)
-                        solved = [0.0] * len(free_joints)
+                        solved = [0.0] * len(free)
                     else:  # not positive definite: Gauss-Newton from here on
                         rows = normal_rows = normal.tolist()
-            steps = list(fixed)
-            for index, step in zip(free, solved, strict=True):
-                steps[index] = step
-            crossing = False
-            for index, (joint, step) in enumerate(zip(joints, steps, strict=True)):
-                value = theta[joint] + step
-                moved[joint] = value
-                if not unit_held[index] and (value < lower[joint] or value > upper[joint]):
-                    crossing = True
-                    unit_held[index] = True
-                    fixed[index] = min(max(value, lower[joint]), upper[joint]) - theta[joint]
-            if not crossing:
+            crossed = False
+            for joint, step in zip(free, solved, strict=True):
+                value = moved[joint] = theta[joint] + step
+                if value < lower[joint] or value > upper[joint]:
+                    crossed = held[joint] = True
+                    pinned.append((joint, min(max(value, lower[joint]), upper[joint]) - theta[joint]))
+            if not crossed:
                 break
     return np.array([min(max(value, low), high) for value, low, high in zip(moved, lower, upper, strict=True)])
 
