@@ -555,8 +555,10 @@ def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
 
 
 FLOAT_BLOCK_MAX = 3
-"""The largest unit whose step ``_step_floats`` solves on Python floats; larger blocks go to NumPy's LAPACK
-(``_step``). A unit of 3 joints costs about as much on floats as through NumPy's gufuncs."""
+"""The largest unit whose step ``_step_floats`` solves on Python floats; a problem with a larger one goes to
+NumPy's LAPACK (``_step``). Measured: units of 1-3 joints step in 0.65-0.75x the time on floats, hand16's of 4
+in 0.7x but its unreachable targets' joints then move by up to 1e-7 rad (their LU and LDL^T sums differ, on
+ill-conditioned steps), svh_like's unit of 7 in about the time of NumPy's gufuncs."""
 
 
 BlockSolver = Callable[[list[list[float]], list[float], list[float]], list[float] | None]
