@@ -839,6 +839,7 @@ def solve_floats(
         passes = settings.projection_passes
         if pending is not None and curvature is None:
             curvature = _curvature(tree, pending)
+        candidate: np.ndarray | None  # None: the units step one by one (below)
         if small_blocks:
             candidate = _step_floats(
                 normal, curvature, gradient_floats, theta_floats, lower_floats, upper_floats, damping, bound_floats,
