@@ -14,10 +14,10 @@ per-unit bookkeeping (the active set's bounds, the projected gradient, the units
 the damping's shift of each joint) runs on Python floats, and so does the step of units of at most
 ``FLOAT_BLOCK_MAX`` joints (``_step_floats``: each unit's block factored by generated straight-line code). A
 problem of one link term on the tree's outputs in order (a tracking target; an online retargeter's vectors
-on a tree of those vectors), with or without a Huber loss, and at most one joint term takes its tips, squared distances, losses, gradient and Gauss-Newton
-matrix (with second-order steps also the curvature's inputs) from one generated function
-(``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural nonzeros only) on trees small enough
-for straight-line Python to win (``GENERATED_PRODUCTS_MAX``, ``GENERATED_SECOND_ORDER_PRODUCTS_MAX``).
+on a tree of those vectors), with or without a Huber loss, and at most one joint term takes its tips,
+squared distances, losses, gradient and Gauss-Newton matrix (with second-order steps also the curvature's
+inputs) from one generated function (``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural
+nonzeros only) on trees small enough for straight-line Python to win (``GENERATED_PRODUCTS_MAX``, ``GENERATED_SECOND_ORDER_PRODUCTS_MAX``).
 ``_measure``'s NumPy forms of those terms serve larger trees and the other problems (several link terms,
 groups not the tree's outputs in order, a distance per coordinate).
 """
