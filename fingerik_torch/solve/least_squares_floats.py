@@ -17,7 +17,8 @@ problem of one link term on the tree's outputs in order (a tracking target; an o
 on a tree of those vectors), with or without a Huber loss, and at most one joint term takes its tips,
 squared distances, losses, gradient and Gauss-Newton matrix (with second-order steps also the curvature's
 inputs) from one generated function (``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural
-nonzeros only) on trees small enough for straight-line Python to win (``GENERATED_PRODUCTS_MAX``, ``GENERATED_SECOND_ORDER_PRODUCTS_MAX``).
+nonzeros only) on trees small enough for straight-line Python to win (``GENERATED_PRODUCTS_MAX``,
+``GENERATED_SECOND_ORDER_PRODUCTS_MAX``).
 ``_measure``'s NumPy forms of those terms serve larger trees and the other problems (several link terms,
 groups not the tree's outputs in order, a distance per coordinate).
 """
