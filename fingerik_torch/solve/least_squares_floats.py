@@ -11,12 +11,14 @@ loop's to rounding (tests/test_retarget.py checks them side by side).
 
 On arrays of a few entries every NumPy call costs about a microsecond, whatever it computes: the per-joint and
 per-unit bookkeeping (the active set's bounds, the projected gradient, the units' maxima and tolerance tests,
-the damping's shift of each joint) runs on Python floats, and a problem of one link term on the tree's outputs
-in order (a tracking target; an online retargeter's vectors on a tree of those vectors), with or without a
-Huber loss, and at most one joint term takes its tips, squared distances, losses, gradient and Gauss-Newton
-matrix (with second-order steps also the curvature's inputs) from one generated function
-(``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural nonzeros only) on trees small enough
-for straight-line Python to win (``GENERATED_PRODUCTS_MAX``, ``GENERATED_SECOND_ORDER_PRODUCTS_MAX``).
+the damping's shift of each joint) runs on Python floats, and so does the step of units of at most
+``FLOAT_BLOCK_MAX`` joints (``_step_floats``: each unit's block factored by generated straight-line code). A
+problem of one link term on the tree's outputs in order (a tracking target; an online retargeter's vectors
+on a tree of those vectors), with or without a Huber loss, and at most one joint term takes its tips,
+squared distances, losses, gradient and Gauss-Newton matrix (with second-order steps also the curvature's
+inputs) from one generated function (``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural
+nonzeros only) on trees small enough for straight-line Python to win (``GENERATED_PRODUCTS_MAX``,
+``GENERATED_SECOND_ORDER_PRODUCTS_MAX``).
 ``_measure``'s NumPy forms of those terms serve larger trees and the other problems (several link terms,
 groups not the tree's outputs in order, a distance per coordinate).
 """
@@ -27,7 +29,7 @@ import functools
 import itertools
 import math
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple, cast
 
@@ -554,6 +556,111 @@ def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
     return _umath_linalg.solve1(system, rhs)
 
 
+FLOAT_BLOCK_MAX = 3
+"""The largest unit whose step ``_step_floats`` solves on Python floats; a problem with a larger one goes to
+NumPy's LAPACK (``_step``). Measured: units of 1-3 joints step in 0.65-0.75x the time on floats, hand16's of 4
+in 0.7x but its unreachable targets' joints then move by up to 1e-7 rad (their LU and LDL^T sums differ, on
+ill-conditioned steps), svh_like's unit of 7 in about the time of NumPy's gufuncs."""
+
+
+BlockSolver = Callable[[list[list[float]], list[float], list[float]], list[float] | None]
+"""``solver(rows, rhs, shifts)``: ``(A + diag(shifts))^-1 rhs`` for ``A`` the block of ``rows`` (``(D, D)``
+lists) on a unit's free joints, or None where it is not positive definite."""
+
+
+@functools.cache
+def _block_solver(free: tuple[int, ...]) -> BlockSolver:
+    """The ``BlockSolver`` of the joints ``free`` as straight-line Python: the square-root-free Cholesky
+    factorization ``A + diag(shifts) = L D L^T`` (unit lower ``L``) with the test LAPACK's ``potrf`` makes (a
+    pivot ``D_ii`` = ``L_ii^2`` not > 0, or NaN, fails), then ``L``, ``D`` and ``L^T`` solved in turn (on one
+    joint, a division). One formula for every size, unrolled here."""
+    size = len(free)
+    lines = [f"    r{i} = rows[{joint}]" for i, joint in enumerate(free)]
+    for i in range(size):
+        for j in range(i):  # L_ij = (A_ij - sum_k L_ik L_jk D_k) / D_j
+            terms = "".join(f" - l{i}_{k} * l{j}_{k} * d{k}" for k in range(j))
+            lines.append(f"    l{i}_{j} = (r{i}[{free[j]}]{terms}) / d{j}")
+        terms = "".join(f" - l{i}_{k} * l{i}_{k} * d{k}" for k in range(i))  # D_ii = A_ii - sum_k L_ik^2 D_k
+        lines += [f"    d{i} = r{i}[{free[i]}] + shifts[{i}]{terms}", f"    if not d{i} > 0.0:", "        return None"]
+    for i in range(size):  # L y = rhs
+        terms = "".join(f" - l{i}_{k} * y{k}" for k in range(i))
+        lines.append(f"    y{i} = rhs[{i}]{terms}")
+    for i in reversed(range(size)):  # D z = y, L^T x = z
+        terms = "".join(f" - l{k}_{i} * x{k}" for k in range(i + 1, size))
+        lines.append(f"    x{i} = y{i} / d{i}{terms}")
+    lines.append(f"    return [{', '.join(f'x{i}' for i in range(size))}]")
+    namespace: dict[str, BlockSolver] = {}
+    exec("def solve(rows, rhs, shifts):\n" + "\n".join(lines), namespace)
+    return namespace["solve"]
+
+
+def _step_floats(
+    normal: np.ndarray,
+    curvature: np.ndarray | None,
+    gradient: list[float],
+    theta: list[float],
+    lower: list[float],
+    upper: list[float],
+    damping: Sequence[float],
+    held: list[bool],
+    passes: int,
+    joint_scale: bool,
+    unit_joints: Sequence[list[int]],
+    active: Sequence[bool],
+) -> np.ndarray:
+    """``_step`` of units of at most ``FLOAT_BLOCK_MAX`` joints on Python floats: each active unit's block of
+    ``normal + curvature`` with its damping shift factored and solved by ``_block_solver``, its own
+    Gauss-Newton fallback (``normal`` alone from the pass where the damped system is not positive definite; no
+    step where that is not either), its own projection passes over its free joints (held joints: a step of 0,
+    or onto the bound they crossed). The joints of units not ``active`` stay. ``(D,)`` candidate joints."""
+    eps = _EPS
+    model_rows = (normal if curvature is None else normal + curvature).tolist()
+    normal_rows = model_rows if curvature is None else None
+    diagonal = normal.diagonal().tolist()
+    moved = list(theta)
+    held = list(held)  # the bound joints, then those that cross a bound
+    for unit, joints in enumerate(unit_joints):
+        if not active[unit]:
+            continue
+        mu = damping[unit]
+        rows = model_rows
+        pinned: list[tuple[int, float]] = []  # the crossed joints and their steps onto their bounds
+        for _ in range(passes):
+            for joint, step in pinned:
+                moved[joint] = theta[joint] + step
+            free = [joint for joint in joints if not held[joint]]
+            total = 0.0
+            for joint in free:
+                total += diagonal[joint]
+            mean = total / (len(free) or 1)
+            if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
+                least = JOINT_SCALE_MIN * mean
+                shifts = [mu * (max(diagonal[joint], least) + eps * mean + eps) for joint in free]
+            else:
+                shifts = [mu * mean + eps] * len(free)
+            solved = None
+            while solved is None:
+                if pinned:
+                    rhs = [-(gradient[row] + sum([rows[row][joint] * step for joint, step in pinned])) for row in free]
+                else:
+                    rhs = [-gradient[row] for row in free]
+                solved = _block_solver(tuple(free))(rows, rhs, shifts)
+                if solved is None:
+                    if rows is normal_rows:  # no step (rejected, the damping grows)
+                        solved = [0.0] * len(free)
+                    else:  # not positive definite: Gauss-Newton from here on
+                        rows = normal_rows = normal.tolist()
+            crossed = False
+            for joint, step in zip(free, solved, strict=True):
+                value = moved[joint] = theta[joint] + step
+                if value < lower[joint] or value > upper[joint]:
+                    crossed = held[joint] = True
+                    pinned.append((joint, min(max(value, lower[joint]), upper[joint]) - theta[joint]))
+            if not crossed:
+                break
+    return np.array([min(max(value, low), high) for value, low, high in zip(moved, lower, upper, strict=True)])
+
+
 def _step(
     normal: np.ndarray,
     curvature: np.ndarray | None,
@@ -708,6 +815,8 @@ def solve_floats(
     # NumPy call
     held_floats, lower_floats, upper_floats = held.tolist(), lower.tolist(), upper.tolist()
     theta_floats = theta.tolist()
+    block_joints = [list(range(theta.shape[0]))] if count == 1 else [joints.tolist() for joints in unit_joints]
+    small_blocks = max(map(len, block_joints)) <= FLOAT_BLOCK_MAX
     for _ in range(settings.max_iterations):
         for unit in range(count):
             if active[unit] and met[unit]:
@@ -729,13 +838,20 @@ def solve_floats(
                 converged[unit], active[unit] = True, False
         if not any(active):
             break
-        bound = np.array(bound_floats)
         passes = settings.projection_passes
         if pending is not None and curvature is None:
             curvature = _curvature(tree, pending)
-        if count == 1:
+        candidate: np.ndarray | None  # None: the units step one by one (below)
+        if small_blocks:
+            candidate = _step_floats(
+                normal, curvature, gradient_floats, theta_floats, lower_floats, upper_floats, damping, bound_floats,
+                passes, joint_scale, block_joints, active,
+            )  # fmt: skip
+        elif count == 1:
+            bound = np.array(bound_floats)
             candidate = _step(normal, curvature, gradient, theta, lower, upper, damping[0], bound, passes, joint_scale)
         else:  # every active unit at once; unit by unit where a system is not positive definite
+            bound = np.array(bound_floats)
             if active != stepped:  # the joints of the units no longer iterating, held (None: every unit iterates)
                 stepped, resting = list(active), None if all(active) else ~np.array(active)[units.labels]
             still = bound if resting is None else bound | resting
