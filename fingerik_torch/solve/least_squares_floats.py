@@ -371,10 +371,8 @@ def _measure(
         if several:
             costs = _plus(costs, np.bincount(cast(np.ndarray, term.unit), weighted_loss, units + 1))
         if term.tolerance is not None:  # on floats: a few groups
-            sizes, positive = square.tolist(), (weight > 0).tolist()
-            counted = [size if weighted else 0.0 for size, weighted in zip(sizes, positive, strict=True)]
-            squares += counted
-            _judge(counted, cast(np.ndarray, term.unit).tolist() if several else None, term.tolerance, judged, unmet)
+            labels = cast(np.ndarray, term.unit).tolist() if several else None
+            squares += _judge(square.tolist(), weight.tolist(), labels, term.tolerance, judged, unmet)
         flat = rows.reshape(-1, dof)
         normal = _plus(normal, (rows * reweighted[:, None, None]).reshape(-1, dof).T.dot(flat))
         weighted = (reweighted[:, None] * values).reshape(-1, 3)  # W^1/2 (W^1/2 r), by group
@@ -388,13 +386,12 @@ def _measure(
             normal = np.diag(diagonal)
         else:  # this call's own array (a product or a sum): added in place
             normal.reshape(-1)[:: dof + 1] += diagonal
-    met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
     return (
         [cost] if not several else [0.0] * units if costs is None else costs[:units].tolist(),
         np.zeros(dof) if gradient is None else gradient,
         np.zeros((dof, dof)) if normal is None else normal,
         force,
-        (met, squares),
+        (_met(judged, unmet, units), squares),
     )
 
 
@@ -411,14 +408,28 @@ def _joint_term(term: _Term, theta: np.ndarray, units: int) -> tuple[float | np.
 
 
 def _judge(
-    squares: list[float], labels: list[int] | None, tolerance: float, judged: list[bool], unmet: list[bool]
-) -> None:
-    """Marks each unit of the groups with squared distances ``squares`` (``labels``, None: all unit 0) as judged,
-    and as unmet where one of its groups is farther than ``tolerance`` (or NaN). On floats: a few groups."""
-    for unit, size in zip(itertools.repeat(0) if labels is None else labels, squares, strict=False):
+    sizes: list[float],
+    weights: list[float],
+    labels: list[int] | None,
+    tolerance: float,
+    judged: list[bool],
+    unmet: list[bool],
+) -> list[float]:
+    """The squared distances ``sizes`` of groups in a term with a ``tolerance`` counted (0 where a group's weight is
+    not > 0); marks each unit of those groups (``labels``, None: all unit 0) as judged, and as unmet where one of
+    them is farther than ``tolerance`` (or NaN). On floats: a few groups."""
+    counted = [size if weight > 0 else 0.0 for size, weight in zip(sizes, weights, strict=True)]
+    for unit, size in zip(itertools.repeat(0) if labels is None else labels, counted, strict=False):
         judged[unit] = True
         if not math.sqrt(size) <= tolerance:
             unmet[unit] = True
+    return counted
+
+
+def _met(judged: list[bool], unmet: list[bool], units: int) -> list[bool]:
+    """Each of the ``units``' tolerance test (``_judge``'s marks; entry C, the groups no joint moves, left out): some
+    group judged and none unmet."""
+    return [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
 
 
 def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
@@ -470,7 +481,7 @@ def _generated(
     outputs = rows.function(theta.tolist(), *rows.inputs)
     tips, squared = outputs[0], outputs[1]
     gradient, normal = outputs[-4:-2] if second_order else outputs[-2:]
-    sizes, several = squared.tolist(), units > 1
+    several = units > 1
     costs = [0.0] * (units + 1)  # entry C: groups no joint moves
     for unit, loss in zip(rows.labels or itertools.repeat(0), outputs[2].tolist(), strict=False):
         costs[unit] += loss
@@ -480,11 +491,9 @@ def _generated(
             costs[unit] += loss
     judged, unmet, squares = [False] * (units + 1), [False] * (units + 1), []
     if rows.tolerance is not None:
-        squares = [size if weight > 0 else 0.0 for weight, size in zip(rows.weight, sizes, strict=True)]
-        _judge(squares, rows.labels if several else None, rows.tolerance, judged, unmet)
-    unit_met = [unit_judged and not missed for unit_judged, missed in zip(judged, unmet, strict=True)][:units]
+        squares = _judge(squared.tolist(), rows.weight, rows.labels if several else None, rows.tolerance, judged, unmet)
     pending = (outputs[-2], outputs[-1]) if second_order else None
-    return costs[:units], gradient, normal, pending, (unit_met, squares), tips
+    return costs[:units], gradient, normal, pending, (_met(judged, unmet, units), squares), tips
 
 
 class _Rows(NamedTuple):
@@ -563,6 +572,15 @@ in 0.7x but its unreachable targets' joints then move by up to 1e-7 rad (their L
 ill-conditioned steps), svh_like's unit of 7 in about the time of NumPy's gufuncs."""
 
 
+def _damping_shift(mu: float, mean: float, entry: float, joint_scale: bool) -> float:
+    """A free joint's damping shift on the diagonal, from its unit's damping ``mu`` and mean diagonal over its free
+    joints ``mean``: mu mean + eps, or (``joint_scale``) mu (its own diagonal ``entry``, at least
+    ``JOINT_SCALE_MIN`` of the mean, + eps mean + eps), no absolute term."""
+    if joint_scale:
+        return mu * (max(entry, JOINT_SCALE_MIN * mean) + _EPS * mean + _EPS)
+    return mu * mean + _EPS
+
+
 BlockSolver = Callable[[list[list[float]], list[float], list[float]], list[float] | None]
 """``solver(rows, rhs, shifts)``: ``(A + diag(shifts))^-1 rhs`` for ``A`` the block of ``rows`` (``(D, D)``
 lists) on a unit's free joints, or None where it is not positive definite."""
@@ -613,7 +631,6 @@ def _step_floats(
     Gauss-Newton fallback (``normal`` alone from the pass where the damped system is not positive definite; no
     step where that is not either), its own projection passes over its free joints (held joints: a step of 0,
     or onto the bound they crossed). The joints of units not ``active`` stay. ``(D,)`` candidate joints."""
-    eps = _EPS
     model_rows = (normal if curvature is None else normal + curvature).tolist()
     normal_rows = model_rows if curvature is None else None
     diagonal = normal.diagonal().tolist()
@@ -633,11 +650,7 @@ def _step_floats(
             for joint in free:
                 total += diagonal[joint]
             mean = total / (len(free) or 1)
-            if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
-                least = JOINT_SCALE_MIN * mean
-                shifts = [mu * (max(diagonal[joint], least) + eps * mean + eps) for joint in free]
-            else:
-                shifts = [mu * mean + eps] * len(free)
+            shifts = [_damping_shift(mu, mean, diagonal[joint], joint_scale) for joint in free]
             solved = None
             while solved is None:
                 if pinned:
@@ -683,7 +696,6 @@ def _step(
     a damped system is not positive definite (which unit's is not known: the caller steps unit by unit). The
     damping's shift of each joint and the passes' bound tests are on floats (a few entries each)."""
     dof = theta.shape[0]
-    eps = _EPS
     fixed = None  # the held joints' steps onto their bounds (None: 0, until one crosses)
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
@@ -707,13 +719,13 @@ def _step(
                 counts[label] += weight
             means = [total / max(count, 1.0) for total, count in zip(totals, counts, strict=True)]
         shift: float | list[float] | np.ndarray
-        if joint_scale:  # each joint's own diagonal, at least a fraction of the mean; no absolute term
+        if joint_scale:
             shift = [
-                mus[label] * (max(entry, JOINT_SCALE_MIN * means[label]) + eps * means[label] + eps)
+                _damping_shift(mus[label], means[label], entry, True)
                 for label, entry in zip([0] * dof if labels is None else labels, diagonal_floats, strict=True)
             ]
         else:
-            unit_shift = [mu * mean + eps for mu, mean in zip(mus, means, strict=True)]
+            unit_shift = [_damping_shift(mu, mean, 0.0, False) for mu, mean in zip(mus, means, strict=True)]
             shift = unit_shift[0] if labels is None else [unit_shift[label] for label in labels]
         rhs = -gradient if fixed is None else -(gradient + model.dot(fixed))
         if loose:
