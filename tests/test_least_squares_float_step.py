@@ -1,6 +1,7 @@
-"""The one-sample core's step of small units on Python floats (``_step_floats``, ``_block_solver``) against
-NumPy's LAPACK: the solve, the positive definiteness test, and the step of each unit (its damping shift,
-Gauss-Newton fallback, held joints and projection passes) against ``_step`` on that unit's block alone."""
+"""The one-sample core's step of units of up to ``FLOAT_BLOCK_MAX`` joints on Python floats (``_step_floats``,
+``_block_solver``) against NumPy's LAPACK: the solve, the positive definiteness test, and the step of each unit
+(its damping shift, Gauss-Newton fallback, held joints and projection passes) against ``_step`` on that unit's
+block alone."""
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ def _definite(generator: np.random.Generator, size: int) -> np.ndarray:
     return rows.T @ rows
 
 
-@pytest.mark.parametrize("size", [1, 2, 3, 5])
+@pytest.mark.parametrize("size", [1, 2, 3, 5, 7, 8])
 def test_block_solver_solves_definite_systems_as_lapack_and_refuses_the_others(size):
     generator = np.random.default_rng(size)
     for _ in range(20):
@@ -43,10 +44,11 @@ def test_block_solver_solves_definite_systems_as_lapack_and_refuses_the_others(s
     )
 
 
+@pytest.mark.parametrize("sizes", [[1, 2, 3, 2], [4, 7, 1], [8, 5]])
 @pytest.mark.parametrize("joint_scale", [False, True])
-def test_step_of_small_units_on_floats_is_each_units_lapack_step(joint_scale):
-    generator = np.random.default_rng(7 + joint_scale)
-    sizes = [1, 2, 3, 2]
+def test_step_of_units_on_floats_is_each_units_lapack_step(joint_scale, sizes):
+    assert max(sizes) <= lsf.FLOAT_BLOCK_MAX
+    generator = np.random.default_rng(7 + joint_scale + 10 * len(sizes) + sizes[0])
     labels = np.repeat(np.arange(len(sizes)), sizes)
     dof = labels.size
     unit_joints = [np.flatnonzero(labels == unit) for unit in range(len(sizes))]
@@ -65,7 +67,7 @@ def test_step_of_small_units_on_floats_is_each_units_lapack_step(joint_scale):
         lower, upper = theta - generator.uniform(0, width, dof), theta + generator.uniform(0, width, dof)
         held = generator.random(dof) < 0.2
         damping = generator.uniform(1e-4, 1e-1, len(sizes)).tolist()
-        active = [True, trial % 4 != 1, True, True]
+        active = [trial % 4 != 1 or unit != 1 for unit in range(len(sizes))]
         with_curvature = None if trial % 5 == 4 else curvature
         candidate = lsf._step_floats(
             normal, with_curvature, gradient.tolist(), theta.tolist(), lower.tolist(), upper.tolist(), damping,

@@ -565,11 +565,15 @@ def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
     return _umath_linalg.solve1(system, rhs)
 
 
-FLOAT_BLOCK_MAX = 3
+FLOAT_BLOCK_MAX = 8
 """The largest unit whose step ``_step_floats`` solves on Python floats; a problem with a larger one goes to
-NumPy's LAPACK (``_step``). Measured: units of 1-3 joints step in 0.65-0.75x the time on floats, hand16's of 4
-in 0.7x but its unreachable targets' joints then move by up to 1e-7 rad (their LU and LDL^T sums differ, on
-ill-conditioned steps), svh_like's unit of 7 in about the time of NumPy's gufuncs."""
+NumPy's LAPACK (``_step``). Measured, one step of one unit: on floats 0.6-0.7x LAPACK's time at 3-4 joints,
+0.9x at 6, 1.0x at 7 and 1.2x at 8 for a pass with no joint held (the unrolled LDL^T's products grow as n^3 / 6,
+LAPACK's gufunc calls are ~15 us whatever the size), 0.6x at 8 and 0.8x at 10 with a held joint (a masked system
+and a second pass through NumPy); in the loop, svh_like's unit of 7 and the units of 4 of hand16, allegro_like and
+leap_like frame 0.9x the time, shadow_like's unit of 20 1.14x. The two factorizations round differently: on
+ill-conditioned steps (targets out of reach) the joints differ from LAPACK's by up to 1e-7 rad, as LAPACK's own
+do between CPUs (its kernels with and without fused multiply-adds)."""
 
 
 def _damping_shift(mu: float, mean: float, entry: float, joint_scale: bool) -> float:
