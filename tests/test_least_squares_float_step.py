@@ -14,34 +14,42 @@ def _definite(generator: np.random.Generator, size: int) -> np.ndarray:
     return rows.T @ rows
 
 
+def _shifted(system: np.ndarray, joints: list[int], mu: float, joint_scale: bool) -> np.ndarray:
+    """The block of ``system`` on ``joints`` with its damping shifts (``_damping_shift``) on the diagonal."""
+    block = system[np.ix_(joints, joints)]
+    diagonal = np.diag(system)[joints]
+    mean = float(diagonal.mean())
+    return block + np.diag([lsf._damping_shift(mu, mean, float(entry), joint_scale) for entry in diagonal])
+
+
 @pytest.mark.parametrize("size", [1, 2, 3, 5, 7, 8])
-def test_block_solver_solves_definite_systems_as_lapack_and_refuses_the_others(size):
-    generator = np.random.default_rng(size)
+@pytest.mark.parametrize("joint_scale", [False, True])
+def test_block_solver_solves_definite_systems_as_lapack_and_refuses_the_others(size, joint_scale):
+    generator = np.random.default_rng(size + 10 * joint_scale)
+    joints = list(range(size))
+    solver = lsf._block_solver(tuple(joints), joint_scale)
     for _ in range(20):
         system = _definite(generator, size)
-        rhs = generator.standard_normal(size)
-        solver = lsf._block_solver(tuple(range(size)))
-        solved = solver(system.tolist(), rhs.tolist(), [0.0] * size)
-        assert solved is not None
-        np.testing.assert_allclose(solved, np.linalg.solve(system, rhs), rtol=1e-9, atol=1e-12)
+        gradient = generator.standard_normal(size)
+        for mu in (0.0, float(generator.uniform(1e-4, 1.0))):  # mu 0: the shift is eps (the floor)
+            solved = solver(system.tolist(), gradient.tolist(), np.diag(system).tolist(), mu)
+            assert solved is not None
+            expected = np.linalg.solve(_shifted(system, joints, mu, joint_scale), -gradient)
+            np.testing.assert_allclose(solved, expected, rtol=1e-9, atol=1e-12)
         shape = generator.standard_normal(size)
         indefinite = system - 3.0 * (shape @ system @ shape) / (shape @ shape) ** 2 * np.outer(shape, shape)
         with pytest.raises(np.linalg.LinAlgError):
-            np.linalg.cholesky(indefinite)
-        assert solver(indefinite.tolist(), rhs.tolist(), [0.0] * size) is None
-        shift = generator.uniform(0.0, 1.0, size)  # on the diagonal, as the damping's
-        np.testing.assert_allclose(
-            solver(system.tolist(), rhs.tolist(), shift.tolist()),
-            np.linalg.solve(system + np.diag(shift), rhs),
-            rtol=1e-9,
-            atol=1e-12,
-        )
-    assert lsf._block_solver((0,))([[float("nan")]], [1.0], [0.0]) is None
-    spread = lsf._block_solver((2, 0))  # the block of joints 2 and 0 of a larger system, in that order
+            np.linalg.cholesky(_shifted(indefinite, joints, 0.0, joint_scale))
+        assert solver(indefinite.tolist(), gradient.tolist(), np.diag(indefinite).tolist(), 0.0) is None
+    assert lsf._block_solver((0,), joint_scale)([[float("nan")]], [1.0], [1.0], 0.0) is None
+    spread = lsf._block_solver((2, 0), joint_scale)  # the block of joints 2 and 0 of a larger system, in that order
     system = _definite(generator, 3)
+    gradient = generator.standard_normal(3)
     np.testing.assert_allclose(
-        spread(system.tolist(), [1.0, 2.0], [0.0, 0.0]), np.linalg.solve(system[np.ix_([2, 0], [2, 0])], [1.0, 2.0])
+        spread(system.tolist(), gradient.tolist(), np.diag(system).tolist(), 0.1),
+        np.linalg.solve(_shifted(system, [2, 0], 0.1, joint_scale), -gradient[[2, 0]]),
     )
+    assert lsf._block_solver((), joint_scale)(system.tolist(), gradient.tolist(), np.diag(system).tolist(), 0.1) == []
 
 
 @pytest.mark.parametrize("sizes", [[1, 2, 3, 2], [4, 7, 1], [8, 5]])

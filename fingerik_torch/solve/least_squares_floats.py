@@ -585,35 +585,45 @@ def _damping_shift(mu: float, mean: float, entry: float, joint_scale: bool) -> f
     return mu * mean + _EPS
 
 
-BlockSolver = Callable[[list[list[float]], list[float], list[float]], list[float] | None]
-"""``solver(rows, rhs, shifts)``: ``(A + diag(shifts))^-1 rhs`` for ``A`` the block of ``rows`` (``(D, D)``
-lists) on a unit's free joints, or None where it is not positive definite."""
+BlockSolver = Callable[[list[list[float]], Sequence[float], list[float], float], list[float] | None]
+"""``solver(rows, gradient, diagonal, mu)``: ``-(A + diag(shifts))^-1 g`` for ``A`` the block of ``rows``
+(``(D, D)`` lists) on a unit's free joints, ``g`` the entries of ``gradient`` (indexed by joint) there and
+``shifts`` the unit's damping shifts (``_damping_shift`` of ``mu`` and the mean of ``diagonal`` ``(D,)`` over
+its free joints), or None where the damped block is not positive definite."""
 
 
 @functools.cache
-def _block_solver(free: tuple[int, ...]) -> BlockSolver:
-    """The ``BlockSolver`` of the joints ``free`` as straight-line Python: the square-root-free Cholesky
+def _block_solver(free: tuple[int, ...], joint_scale: bool) -> BlockSolver:
+    """The ``BlockSolver`` of the joints ``free`` (``joint_scale``: each joint's shift from its own diagonal
+    entry) as straight-line Python: the mean diagonal and the shifts, the square-root-free Cholesky
     factorization ``A + diag(shifts) = L D L^T`` (unit lower ``L``) with the test LAPACK's ``potrf`` makes (a
     pivot ``D_ii`` = ``L_ii^2`` not > 0, or NaN, fails), then ``L``, ``D`` and ``L^T`` solved in turn (on one
     joint, a division). One formula for every size, unrolled here."""
     size = len(free)
-    lines = [f"    r{i} = rows[{joint}]" for i, joint in enumerate(free)]
+    total = "".join(f" + diagonal[{joint}]" for joint in free)  # summed in joint order, from 0.0
+    lines = [f"    mean = (0.0{total}) / {size}"] if size else ["    return []"]
+    if joint_scale:
+        lines += [f"    s{i} = shift(mu, mean, diagonal[{joint}], True)" for i, joint in enumerate(free)]
+    else:  # the same shift for every free joint
+        lines += ["    s = shift(mu, mean, 0.0, False)"] + [f"    s{i} = s" for i in range(size)]
+    lines += [f"    r{i} = rows[{joint}]" for i, joint in enumerate(free)]
     for i in range(size):
         for j in range(i):  # L_ij = (A_ij - sum_k L_ik L_jk D_k) / D_j
             terms = "".join(f" - l{i}_{k} * l{j}_{k} * d{k}" for k in range(j))
             lines.append(f"    l{i}_{j} = (r{i}[{free[j]}]{terms}) / d{j}")
         terms = "".join(f" - l{i}_{k} * l{i}_{k} * d{k}" for k in range(i))  # D_ii = A_ii - sum_k L_ik^2 D_k
-        lines += [f"    d{i} = r{i}[{free[i]}] + shifts[{i}]{terms}", f"    if not d{i} > 0.0:", "        return None"]
-    for i in range(size):  # L y = rhs
+        lines += [f"    d{i} = r{i}[{free[i]}] + s{i}{terms}", f"    if not d{i} > 0.0:", "        return None"]
+    for i, joint in enumerate(free):  # L y = -g
         terms = "".join(f" - l{i}_{k} * y{k}" for k in range(i))
-        lines.append(f"    y{i} = rhs[{i}]{terms}")
+        lines.append(f"    y{i} = -gradient[{joint}]{terms}")
     for i in reversed(range(size)):  # D z = y, L^T x = z
         terms = "".join(f" - l{k}_{i} * x{k}" for k in range(i + 1, size))
         lines.append(f"    x{i} = y{i} / d{i}{terms}")
-    lines.append(f"    return [{', '.join(f'x{i}' for i in range(size))}]")
-    namespace: dict[str, BlockSolver] = {}
-    exec("def solve(rows, rhs, shifts):\n" + "\n".join(lines), namespace)
-    return namespace["solve"]
+    if size:
+        lines.append(f"    return [{', '.join(f'x{i}' for i in range(size))}]")
+    namespace: dict[str, object] = {"shift": _damping_shift}
+    exec("def solve(rows, gradient, diagonal, mu):\n" + "\n".join(lines), namespace)
+    return cast(BlockSolver, namespace["solve"])
 
 
 def _step_floats(
@@ -650,18 +660,13 @@ def _step_floats(
             for joint, step in pinned:
                 moved[joint] = theta[joint] + step
             free = [joint for joint in joints if not held[joint]]
-            total = 0.0
-            for joint in free:
-                total += diagonal[joint]
-            mean = total / (len(free) or 1)
-            shifts = [_damping_shift(mu, mean, diagonal[joint], joint_scale) for joint in free]
+            solver = _block_solver(tuple(free), joint_scale)
             solved = None
             while solved is None:
+                slope: Sequence[float] | dict[int, float] = gradient  # with pinned joints: plus their steps' part
                 if pinned:
-                    rhs = [-(gradient[row] + sum([rows[row][joint] * step for joint, step in pinned])) for row in free]
-                else:
-                    rhs = [-gradient[row] for row in free]
-                solved = _block_solver(tuple(free))(rows, rhs, shifts)
+                    slope = {row: gradient[row] + sum([rows[row][at] * step for at, step in pinned]) for row in free}
+                solved = solver(rows, slope, diagonal, mu)
                 if solved is None:
                     if rows is normal_rows:  # no step (rejected, the damping grows)
                         solved = [0.0] * len(free)
@@ -675,7 +680,8 @@ def _step_floats(
                     pinned.append((joint, min(max(value, lower[joint]), upper[joint]) - theta[joint]))
             if not crossed:
                 break
-    return np.array([min(max(value, low), high) for value, low, high in zip(moved, lower, upper, strict=True)])
+    raised = [low if value < low else value for value, low in zip(moved, lower, strict=True)]  # max(value, low)
+    return np.array([high if value > high else value for value, high in zip(raised, upper, strict=True)])
 
 
 def _step(
