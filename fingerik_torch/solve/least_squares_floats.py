@@ -246,6 +246,7 @@ class _Units:
     labels: np.ndarray | None = None  # (D,) each joint's unit (None for one unit)
     members: np.ndarray | None = None  # (C, D) bool, unit c holds joint j (None for one unit)
     label_list: list[int] | None = None  # each joint's unit as ints (None for one unit)
+    joint_lists: list[list[int]] | None = None  # each unit's joints as ints (None for one unit)
 
     @staticmethod
     def of(units: Units) -> _Units:
@@ -265,7 +266,7 @@ class _Units:
         labels = units.joint_unit.cpu().numpy()
         members = labels == np.arange(units.count)[:, None]
         joints = tuple(np.flatnonzero(row) for row in members)
-        return _Units(units.count, joints, labels, members, labels.tolist())
+        return _Units(units.count, joints, labels, members, labels.tolist(), [row.tolist() for row in joints])
 
     def largest(self, values: list[float]) -> list[float]:
         """Each unit's largest of ``values`` ``(D,)`` >= 0 (0 for none; NaN where one of its values is, as
@@ -837,7 +838,7 @@ def solve_floats(
     # NumPy call
     held_floats, lower_floats, upper_floats = held.tolist(), lower.tolist(), upper.tolist()
     theta_floats = theta.tolist()
-    block_joints = [list(range(theta.shape[0]))] if count == 1 else [joints.tolist() for joints in unit_joints]
+    block_joints = [list(range(theta.shape[0]))] if count == 1 else cast(list[list[int]], units.joint_lists)
     small_blocks = max(map(len, block_joints)) <= FLOAT_BLOCK_MAX
     for _ in range(settings.max_iterations):
         for unit in range(count):
@@ -942,7 +943,15 @@ def solve_floats(
         iterations += 1
         if not any(active):
             break
-    bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
+    bound = np.array(  # held, or on a bound that the gradient leads out of (on floats: a few entries)
+        [
+            keep or (at <= low and slope >= 0) or (at >= high and slope <= 0)
+            for keep, at, low, high, slope in zip(
+                held_floats, theta_floats, lower_floats, upper_floats, gradient.tolist(), strict=True
+            )
+        ],
+        dtype=bool,
+    )
     tips = tree.tips(theta) if tips is None else tips
     return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met)
 
