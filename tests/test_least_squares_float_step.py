@@ -15,11 +15,11 @@ def _definite(generator: np.random.Generator, size: int) -> np.ndarray:
 
 
 def _shifted(system: np.ndarray, joints: list[int], mu: float, joint_scale: bool) -> np.ndarray:
-    """The block of ``system`` on ``joints`` with its damping shifts (``_damping_shift``) on the diagonal."""
+    """The block of ``system`` on ``joints`` with its damping shifts (``_damping_shifts``) on the diagonal."""
     block = system[np.ix_(joints, joints)]
     diagonal = np.diag(system)[joints]
     mean = float(diagonal.mean())
-    return block + np.diag([lsf._damping_shift(mu, mean, float(entry), joint_scale) for entry in diagonal])
+    return block + np.diag(lsf._damping_shifts(mu, mean, diagonal.tolist(), joint_scale))
 
 
 @pytest.mark.parametrize("size", [1, 2, 3, 5, 7, 8])

@@ -577,19 +577,20 @@ ill-conditioned steps (targets out of reach) the joints differ from LAPACK's by 
 do between CPUs (its kernels with and without fused multiply-adds)."""
 
 
-def _damping_shift(mu: float, mean: float, entry: float, joint_scale: bool) -> float:
-    """A free joint's damping shift on the diagonal, from its unit's damping ``mu`` and mean diagonal over its free
-    joints ``mean``: mu mean + eps, or (``joint_scale``) mu (its own diagonal ``entry``, at least
-    ``JOINT_SCALE_MIN`` of the mean, + eps mean + eps), no absolute term."""
+def _damping_shifts(mu: float, mean: float, entries: Sequence[float], joint_scale: bool) -> list[float]:
+    """The damping shifts on the diagonal of a unit's free joints, from its damping ``mu`` and mean diagonal over
+    its free joints ``mean``: mu mean + eps each, or (``joint_scale``) mu (the joint's own diagonal entry of
+    ``entries``, at least ``JOINT_SCALE_MIN`` of the mean, + eps mean + eps), no absolute term."""
     if joint_scale:
-        return mu * (max(entry, JOINT_SCALE_MIN * mean) + _EPS * mean + _EPS)
-    return mu * mean + _EPS
+        least, small = JOINT_SCALE_MIN * mean, _EPS * mean  # (the floor as max(entry, least) picks it, NaN kept)
+        return [mu * ((least if least > entry else entry) + small + _EPS) for entry in entries]
+    return [mu * mean + _EPS] * len(entries)
 
 
 BlockSolver = Callable[[list[list[float]], Sequence[float], list[float], float], list[float] | None]
 """``solver(rows, gradient, diagonal, mu)``: ``-(A + diag(shifts))^-1 g`` for ``A`` the block of ``rows``
 (``(D, D)`` lists) on a unit's free joints, ``g`` the entries of ``gradient`` (indexed by joint) there and
-``shifts`` the unit's damping shifts (``_damping_shift`` of ``mu`` and the mean of ``diagonal`` ``(D,)`` over
+``shifts`` the unit's damping shifts (``_damping_shifts`` of ``mu`` and the mean of ``diagonal`` ``(D,)`` over
 its free joints), or None where the damped block is not positive definite."""
 
 
@@ -603,10 +604,10 @@ def _block_solver(free: tuple[int, ...], joint_scale: bool) -> BlockSolver:
     size = len(free)
     total = "".join(f" + diagonal[{joint}]" for joint in free)  # summed in joint order, from 0.0
     lines = [f"    mean = (0.0{total}) / {size}"] if size else ["    return []"]
-    if joint_scale:
-        lines += [f"    s{i} = shift(mu, mean, diagonal[{joint}], True)" for i, joint in enumerate(free)]
-    else:  # the same shift for every free joint
-        lines += ["    s = shift(mu, mean, 0.0, False)"] + [f"    s{i} = s" for i in range(size)]
+    if size:
+        shifts = ", ".join(f"s{i}" for i in range(size))
+        entries = ", ".join(f"diagonal[{joint}]" for joint in free)
+        lines.append(f"    {shifts}, = shifts(mu, mean, ({entries},), {joint_scale})")
     lines += [f"    r{i} = rows[{joint}]" for i, joint in enumerate(free)]
     for i in range(size):
         for j in range(i):  # L_ij = (A_ij - sum_k L_ik L_jk D_k) / D_j
@@ -622,7 +623,7 @@ def _block_solver(free: tuple[int, ...], joint_scale: bool) -> BlockSolver:
         lines.append(f"    x{i} = y{i} / d{i}{terms}")
     if size:
         lines.append(f"    return [{', '.join(f'x{i}' for i in range(size))}]")
-    namespace: dict[str, object] = {"shift": _damping_shift}
+    namespace: dict[str, object] = {"shifts": _damping_shifts}
     exec("def solve(rows, gradient, diagonal, mu):\n" + "\n".join(lines), namespace)
     return cast(BlockSolver, namespace["solve"])
 
@@ -711,7 +712,7 @@ def _step(
     moved = theta  # no pass: no step
     model = normal if curvature is None else normal + curvature
     diagonal = normal.diagonal()
-    diagonal_floats = diagonal.tolist() if joint_scale or labels is not None else []
+    diagonal_floats = diagonal.tolist()
     lower_floats, upper_floats = lower.tolist(), upper.tolist()
     held_floats = held.tolist()
     for _ in range(passes):
@@ -729,15 +730,14 @@ def _step(
                 totals[label] += entry * weight
                 counts[label] += weight
             means = [total / max(count, 1.0) for total, count in zip(totals, counts, strict=True)]
-        shift: float | list[float] | np.ndarray
-        if joint_scale:
-            shift = [
-                _damping_shift(mus[label], means[label], entry, True)
-                for label, entry in zip([0] * dof if labels is None else labels, diagonal_floats, strict=True)
+        shift: list[float] | np.ndarray
+        if labels is None:
+            shift = _damping_shifts(mus[0], means[0], diagonal_floats, joint_scale)
+        else:  # each unit's shifts, each joint's from its unit's
+            by_unit = [
+                _damping_shifts(mu, mean, diagonal_floats, joint_scale) for mu, mean in zip(mus, means, strict=True)
             ]
-        else:
-            unit_shift = [_damping_shift(mu, mean, 0.0, False) for mu, mean in zip(mus, means, strict=True)]
-            shift = unit_shift[0] if labels is None else [unit_shift[label] for label in labels]
+            shift = [by_unit[label][joint] for joint, label in enumerate(labels)]
         rhs = -gradient if fixed is None else -(gradient + model.dot(fixed))
         if loose:
             system = model.copy()
