@@ -730,14 +730,15 @@ def _step(
                 totals[label] += entry * weight
                 counts[label] += weight
             means = [total / max(count, 1.0) for total, count in zip(totals, counts, strict=True)]
-        shift: list[float] | np.ndarray
-        if labels is None:
-            shift = _damping_shifts(mus[0], means[0], diagonal_floats, joint_scale)
-        else:  # each unit's shifts, each joint's from its unit's
-            by_unit = [
-                _damping_shifts(mu, mean, diagonal_floats, joint_scale) for mu, mean in zip(mus, means, strict=True)
+        shift: float | list[float] | np.ndarray
+        if labels is None:  # without joint_scale one shift for every joint
+            shift = _damping_shifts(mus[0], means[0], diagonal_floats if joint_scale else [0.0], joint_scale)
+            shift = shift if joint_scale else shift[0]
+        else:  # each joint's from its unit's damping and mean
+            shift = [
+                _damping_shifts(mus[label], means[label], (entry,), joint_scale)[0]
+                for label, entry in zip(labels, diagonal_floats, strict=True)
             ]
-            shift = [by_unit[label][joint] for joint, label in enumerate(labels)]
         rhs = -gradient if fixed is None else -(gradient + model.dot(fixed))
         if loose:
             system = model.copy()
