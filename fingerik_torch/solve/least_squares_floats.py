@@ -587,11 +587,11 @@ def _damping_shifts(mu: float, mean: float, entries: Sequence[float], joint_scal
     return [mu * mean + _EPS] * len(entries)
 
 
-BlockSolver = Callable[[list[list[float]], Sequence[float], list[float], float], list[float] | None]
+BlockSolver = Callable[[list[list[float]], Sequence[float] | dict[int, float], list[float], float], list[float] | None]
 """``solver(rows, gradient, diagonal, mu)``: ``-(A + diag(shifts))^-1 g`` for ``A`` the block of ``rows``
-(``(D, D)`` lists) on a unit's free joints, ``g`` the entries of ``gradient`` (indexed by joint) there and
-``shifts`` the unit's damping shifts (``_damping_shifts`` of ``mu`` and the mean of ``diagonal`` ``(D,)`` over
-its free joints), or None where the damped block is not positive definite."""
+(``(D, D)`` lists) on a unit's free joints, ``g`` the entries of ``gradient`` there (indexed by joint: a list,
+or a dict of the free joints) and ``shifts`` the unit's damping shifts (``_damping_shifts`` of ``mu`` and the
+mean of ``diagonal`` ``(D,)`` over its free joints), or None where the damped block is not positive definite."""
 
 
 @functools.cache
