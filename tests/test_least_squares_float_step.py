@@ -100,3 +100,16 @@ def test_step_of_units_on_floats_is_each_units_lapack_step(joint_scale, sizes):
             kinds["crossed"] += bool(np.any((expected == lower[joints]) | (expected == upper[joints])) and free.any())
             np.testing.assert_array_equal(candidate[joints][~free], theta[joints][~free])
     assert min(kinds.values()) > 0, kinds  # every case met
+
+
+def test_damping_shifts_scale_each_joint_by_its_own_diagonal_floored_at_a_share_of_the_mean():
+    mu, mean = 0.01, 2.0
+    least = lsf.JOINT_SCALE_MIN * mean
+    entries = [least / 2, least, 3.0, float("nan")]
+    scaled = lsf._damping_shifts(mu, mean, entries, True)
+    eps = np.finfo(np.float64).eps
+    expected = [mu * (max(entry, least) + eps * mean + eps) for entry in entries[:3]]
+    assert scaled[:3] == expected and scaled[0] == scaled[1] < scaled[2]
+    assert scaled[3] != scaled[3]  # a NaN diagonal entry stays NaN (the factorization then refuses the block)
+    assert lsf._damping_shifts(mu, mean, entries, False) == [mu * mean + eps] * len(entries)
+    assert lsf._damping_shifts(mu, mean, [], True) == []
