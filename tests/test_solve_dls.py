@@ -282,8 +282,10 @@ def test_cuda(generator):
 
 
 def test_few_targets_on_floats_match_the_batched_loop(generator):
-    """At most 8 targets run on Python floats (the latency path); the same targets in a batch of 9 take the
-    batched loop: the same statuses and joints to rounding, with limits, unreachable and bad rows."""
+    """At most 8 targets run on floats (the latency path, float64 arithmetic); the same targets in a batch of 9
+    take the batched loop (in the targets' dtype): the same statuses, with limits, unreachable and bad rows, and
+    the same joints to rounding; in float32 each path's fingertip lies within the tolerance of the target, so their
+    joints agree to 2 tolerance / sigma_min(J), loose near a singular posture."""
     limited = FingerSpec("limited", INDEX.lengths, INDEX.coupling, limits=((-0.5, 1.2), (0.1, 1.4)))
     for spec in (INDEX, limited):
         finger = CoupledFinger(spec)
@@ -293,13 +295,25 @@ def test_few_targets_on_floats_match_the_batched_loop(generator):
                 torch.tensor([[0.3, 0.0], [0.0, 0.002], [math.nan, 0.0], [0.0, 0.09]], dtype=torch.float64),
             )
         )
-        for dtype, atol in ((torch.float64, 1e-9), (torch.float32, 1e-4)):
+        for dtype, atol in ((torch.float64, 1e-9), (torch.float32, 1e-5)):
             few = solve_dls(finger, targets.to(dtype))  # 8 targets
             batched = solve_dls(finger, torch.cat((targets, targets[:1])).to(dtype))  # 9 targets
             assert few.status.tolist() == batched.status[:8].tolist()
             solved = few.solved  # the nearest point of an unreachable target is singular: theta is loose there
-            torch.testing.assert_close(few.theta[solved], batched.theta[:8][solved], rtol=0, atol=atol)
-            torch.testing.assert_close(few.error, batched.error[:8], rtol=1e-4, atol=atol * 1e-2)
+            if dtype == torch.float32:
+                tolerance = 1e-6  # result.default_tolerance of float32 at these lengths
+                assert bool((few.error[solved] <= tolerance).all() and (batched.error[:8][solved] <= tolerance).all())
+                sigma = torch.linalg.svdvals(finger.jacobian(few.theta[solved].double()))[..., -1]
+                loose = atol + 2.0 * tolerance / sigma
+                gap = (few.theta[solved] - batched.theta[:8][solved]).double().abs().amax(-1)
+                assert bool((gap <= loose).all()), (gap, loose)
+            else:
+                torch.testing.assert_close(few.theta[solved], batched.theta[:8][solved], rtol=0, atol=atol)
+            measured = torch.ones_like(solved)
+            if dtype == torch.float32:  # the solved ones above; the others where both stopped at a minimum
+                capped = torch.maximum(few.iterations, batched.iterations[:8]) >= DLSSettings().max_iterations
+                measured = ~solved & ~capped
+            torch.testing.assert_close(few.error[measured], batched.error[:8][measured], rtol=1e-4, atol=atol * 1e-2)
             if dtype == torch.float64:  # unreachable targets may stop an iteration apart
                 assert few.iterations[few.solved].tolist() == batched.iterations[:8][few.solved].tolist()
 

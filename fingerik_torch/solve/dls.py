@@ -22,14 +22,11 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, cast
 
 import torch
 from torch import Tensor
 
-from .. import kinematics
 from ..finger import PlanarFingers
 from ..result import IKResult, default_tolerance
 from ..status import Status
@@ -37,9 +34,10 @@ from ..tree.protocol import KinematicModel, PlanarClosedForm, has_closed_forms
 from ..workspace.constants import FingerConstants
 from .dls_settings import DLSSettings
 from .implicit import attach_implicit_gradient, needs_gradient
-from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT, limits_in
+from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT
 from .lm_few import solve_model
-from .scalar import SCALAR_MAX_TARGETS, PlanarFloats, solve_planar_floats, tensor_of
+from .planar_few import serves_few, solve_planar_few
+from .planar_model import default_initial, planar_limits, project, solve_planar_core
 from .structure import random_inside
 
 __all__ = ["SINGLE_THREAD_MAX", "DLSSettings", "default_initial", "solve_dls"]
@@ -148,90 +146,13 @@ def _tolerance(settings: DLSSettings, dtype: torch.dtype | None, extent: float |
     return default_tolerance(dtype or torch.float64, extent)
 
 
-def _planar_extent(finger: PlanarClosedForm) -> float | None:
-    """The farthest the finger's tip reaches from its base (r_max), for the default tolerance."""
-    if isinstance(finger, PlanarFingers):
-        return float(FingerConstants.of(finger.lengths, finger.coupling).r_max.max())
+def _planar_extent(finger: PlanarClosedForm, geometry: FingerConstants | None) -> float | None:
+    """The farthest the finger's tip reaches from its base (r_max), for the default tolerance; ``geometry``: the
+    ``FingerConstants`` of a ``PlanarFingers``."""
+    if geometry is not None:
+        return float(geometry.r_max.max())
     reach = getattr(finger, "reach", None)
     return float(reach[1].detach().max()) if isinstance(reach, tuple) else None
-
-
-# the paper's planar fingers -----------------------------------------------------------------------
-def _limits(finger: PlanarClosedForm, like: Tensor) -> tuple[Tensor, Tensor]:
-    limits = limits_in(finger.limits, like.dtype).reshape(*finger.event_shape, 2)  # (*fingers, 2, lo/hi), inwards
-    return limits[..., 0], limits[..., 1]
-
-
-def _project(theta: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
-    return torch.minimum(torch.maximum(theta, lower), upper)
-
-
-def default_initial(finger: PlanarClosedForm, targets: Tensor) -> Tensor:
-    """A posture ``(..., 2)`` that points the fingertip along each target's direction.
-
-    theta2 is the middle of its limits where they are finite, else theta2* / 2 where the finger
-    knows theta2*, else pi / 4; theta1 turns the tip of (0, theta2) onto the target's ray.
-    """
-    lower, upper = _limits(finger, targets)
-    if isinstance(finger, PlanarFingers):
-        bend = 0.5 * FingerConstants.of(finger.lengths, finger.coupling).theta2_singular.to(targets.dtype)
-    elif hasattr(finger, "theta2_singular"):
-        bend = 0.5 * finger.theta2_singular.to(targets.dtype)
-    else:
-        bend = torch.full_like(lower[..., 1], 0.25 * math.pi)
-    bounded = lower[..., 1].isfinite() & upper[..., 1].isfinite()
-    theta2 = torch.where(bounded, 0.5 * (lower[..., 1] + upper[..., 1]), bend).expand(targets.shape[:-1])
-    bent = torch.stack((torch.zeros_like(theta2), theta2), dim=-1)
-    tip = finger(bent)
-    turn = torch.atan2(targets[..., 1], targets[..., 0]) - torch.atan2(tip[..., 1], tip[..., 0])
-    theta1 = torch.atan2(torch.sin(turn), torch.cos(turn))  # wrapped to [-pi, pi]
-    return _project(torch.stack((theta1, theta2), dim=-1), lower, upper)
-
-
-_PlanarKinematics = Callable[[Tensor], tuple[Tensor, Tensor]]
-"""theta ``(..., 2)`` -> the tip ``(..., 2)`` and M = R^T J ``(..., 2, 2)`` (``_planar_kinematics``)."""
-
-
-def _damped_step(
-    matrix: Tensor, residual: Tensor, damping: Tensor, turn: Tensor, bounds: tuple[Tensor, Tensor, Tensor] | None
-) -> Tensor:
-    """``-(J^T J + mu s I)^-1 J^T r`` ``(..., 2)`` in closed form from M = R^T J (``_planar_kinematics``)
-    and ``turn`` = R, s = trace(J^T J) / 2 + eps. With ``bounds`` (theta, lower, upper), a joint at a limit
-    whose descent leads outward is held and the other takes its own damped step (the active set)."""
-    normal = matrix.mT @ matrix  # J^T J = M^T M
-    gradient = ((residual @ turn)[..., None, :] @ matrix)[..., 0, :]  # J^T r = M^T (R^T r)
-    g0, g1 = gradient.neg().unbind(-1)
-    a, b, c = normal[..., 0, 0], normal[..., 0, 1], normal[..., 1, 1]
-    shift = damping * (0.5 * (a + c) + torch.finfo(a.dtype).eps)
-    a, c = a + shift, c + shift
-    step = torch.stack(kinematics.solve_2x2(a, b, b, c, g0, g1)[:2], dim=-1)  # determinant > 0
-    if bounds is None:
-        return step
-    theta, lower, upper = bounds
-    held = ((theta <= lower) & (gradient > 0)) | ((theta >= upper) & (gradient < 0))  # (..., 2)
-    own = -gradient / torch.stack((a, c), dim=-1)
-    return torch.where(held, 0.0, torch.where(held.any(-1, keepdim=True), own, step))
-
-
-def _planar_kinematics(finger: PlanarClosedForm, like: Tensor) -> _PlanarKinematics:
-    """``theta -> (tip (..., 2), M (..., 2, 2))`` with J = R M, R the quarter turn
-    (``kinematics.tip_and_turned_jacobian``): J^T J = M^T M and J^T r = M^T R^T r, so the loop never needs
-    J itself. For a ``PlanarFingers`` M comes from its cached rates and arms (``FingerConstants``): seven ops
-    for the tip and the Jacobian."""
-    if not isinstance(finger, PlanarFingers):
-        turn_back = torch.tensor(kinematics.QUARTER_TURN, dtype=like.dtype, device=like.device).mT
-
-        def evaluate_any(theta: Tensor) -> tuple[Tensor, Tensor]:
-            return finger(theta), turn_back @ finger.jacobian(theta)
-
-        return evaluate_any
-    constants = FingerConstants.of(finger.lengths, finger.coupling)
-    rates, arms = constants.rates.to(like.dtype), constants.arms.to(like.dtype)
-
-    def evaluate(theta: Tensor) -> tuple[Tensor, Tensor]:
-        return kinematics.tip_and_turned_jacobian(theta, rates, arms)
-
-    return evaluate
 
 
 def _reachable(finger: PlanarClosedForm, targets: Tensor) -> Tensor | None:
@@ -243,7 +164,8 @@ def _solve_planar(
     finger: PlanarClosedForm, targets: Tensor, initial: Tensor | None, restarts: int, settings: DLSSettings
 ) -> IKResult:
     targets = finger.check_targets(targets)
-    tolerance = _tolerance(settings, targets.dtype, _planar_extent(finger))
+    geometry = FingerConstants.of(finger.lengths, finger.coupling) if isinstance(finger, PlanarFingers) else None
+    tolerance = _tolerance(settings, targets.dtype, _planar_extent(finger, geometry))
     if initial is not None:
         if not isinstance(initial, Tensor) or initial.shape != targets.shape or initial.device != targets.device:
             got = (tuple(initial.shape), str(initial.device)) if isinstance(initial, Tensor) else type(initial).__name__
@@ -253,10 +175,12 @@ def _solve_planar(
             )
         initial = initial.detach().to(targets.dtype)
     detached = targets.detach()
-    chain = finger if isinstance(finger, PlanarFingers) and targets.numel() <= 2 * SCALAR_MAX_TARGETS else None
-    few = chain is not None
-    if chain is not None:  # a few targets on floats; restarts, where one is needed, by the batched loop
-        theta, error, iterations, status = _solve_floats(chain, detached, initial, settings, tolerance)
+    few = geometry is not None and serves_few(finger, detached, initial)
+    if few:  # a few targets on floats; restarts, where one is needed, by the batched path
+        assert geometry is not None
+        theta, error, iterations, status = solve_planar_few(
+            cast(PlanarFingers, finger), geometry, detached, initial, settings, tolerance
+        )
     restart = (
         few
         and restarts > 1
@@ -270,68 +194,6 @@ def _solve_planar(
     return IKResult(theta=theta, joints=finger.joints(theta), error=error, iterations=iterations, status=status)
 
 
-def _solve_floats(
-    finger: PlanarFingers, targets: Tensor, initial: Tensor | None, settings: DLSSettings, tolerance: float
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``_solve_batched`` for a few targets, on Python floats (``fingerik_torch.solve.scalar``)."""
-    constants = FingerConstants.of(finger.lengths, finger.coupling)
-    limits = finger.limits.reshape(-1, 2, 2).tolist()
-    fingers = [
-        PlanarFloats(floats, (tuple(lim[0]), tuple(lim[1])), singular)
-        for floats, (singular, _, _), lim in zip(constants.fingers, constants.reach_floats, limits, strict=True)
-    ]
-    starts = [None] * (targets.numel() // 2) if initial is None else initial.reshape(-1, 2).tolist()
-    thetas: list[float] = []
-    errors: list[float] = []
-    counts: list[int] = []
-    statuses: list[Status] = []
-    for index, ((x, y), start) in enumerate(zip(targets.reshape(-1, 2).tolist(), starts, strict=True)):
-        model = fingers[index % len(fingers)]
-        if not (math.isfinite(x) and math.isfinite(y)):
-            thetas += model.project(0.0, 0.0)
-            errors.append(math.inf)
-            counts.append(0)
-            statuses.append(Status.INVALID)
-            continue
-        if start is None or not all(map(math.isfinite, start)):
-            start = model.default_initial(x, y)
-        theta1, theta2, error, iterations, stalled = solve_planar_floats(
-            model, x, y, model.project(*start), settings, tolerance
-        )
-        thetas += (theta1, theta2)
-        errors.append(error)
-        counts.append(iterations)
-        if error <= tolerance:
-            statuses.append(Status.SOLVED)
-        else:
-            statuses.append(Status.LOCAL_MINIMUM if stalled else Status.NOT_CONVERGED)
-    dtype, device, shape = targets.dtype, targets.device, targets.shape[:-1]
-    status = tensor_of(statuses, torch.int8, shape, device)
-    unsolved = (status == Status.LOCAL_MINIMUM) | (status == Status.NOT_CONVERGED)
-    if bool(unsolved.any()):  # proven outside the workspace inside the limits
-        status.masked_fill_(unsolved & ~finger.is_reachable(targets), Status.UNREACHABLE)
-    theta = tensor_of(thetas, dtype, targets.shape, device)
-    if dtype != torch.float64:  # rounded inside the limits, and the error of the theta returned
-        theta = _project(theta, *_limits(finger, theta))
-        errors = _float_errors(fingers, theta, targets, errors)
-    return (
-        theta,
-        tensor_of(errors, dtype, shape, device),
-        tensor_of(counts, torch.int32, shape, device),
-        status,
-    )
-
-
-def _float_errors(fingers: list[PlanarFloats], theta: Tensor, targets: Tensor, errors: list[float]) -> list[float]:
-    rounded = theta.reshape(-1, 2).tolist()
-    points = targets.reshape(-1, 2).tolist()
-    out = []
-    for index, ((theta1, theta2), (x, y), error) in enumerate(zip(rounded, points, errors, strict=True)):
-        tip_x, tip_y, _ = fingers[index % len(fingers)].finger.tip_and_jacobian(theta1, theta2)
-        out.append(math.hypot(tip_x - x, tip_y - y) if math.isfinite(error) else error)
-    return out
-
-
 def _solve_batched(
     finger: PlanarClosedForm,
     targets: Tensor,
@@ -340,23 +202,20 @@ def _solve_batched(
     settings: DLSSettings,
     tolerance: float,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """theta, error, iterations and status of detached targets, by the batched loop (``_PlanarRun``)."""
+    """theta, error, iterations and status of detached targets, by the batched core (``solve_planar_core``)."""
     with torch.no_grad():
         goal = targets
         valid = goal.isfinite().all(-1)
         goal = torch.where(valid[..., None], goal, 0.0)
-        lower, upper = _limits(finger, goal)
-        bounded = bool(lower.isfinite().any() | upper.isfinite().any())
+        lower, upper = planar_limits(finger, goal)
         if initial is None:
             start = default_initial(finger, goal)
         else:
-            start = _project(initial, lower, upper)
+            start = project(initial, lower, upper)
             if not bool(initial.isfinite().all()):
                 start = torch.where(initial.isfinite().all(-1, keepdim=True), start, default_initial(finger, goal))
-        start = torch.where(valid[..., None], start, _project(torch.zeros_like(start), lower, upper))
-        kinematics = _planar_kinematics(finger, goal)
-        run = _PlanarRun(kinematics, goal, lower, upper, bounded, settings, tolerance, valid)
-        theta, error, iterations, stalled = run(start)
+        start = torch.where(valid[..., None], start, project(torch.zeros_like(start), lower, upper))
+        theta, error, iterations, stalled = solve_planar_core(finger, goal, start, valid, settings, tolerance)
         generator = torch.Generator().manual_seed(settings.seed)
         batch_shape = goal.shape[: goal.dim() - len(finger.event_shape)]
         reachable = _reachable(finger, goal)
@@ -367,7 +226,7 @@ def _solve_batched(
             if not bool(failed.any()):
                 break
             drawn = random_inside(lower, upper, tuple(batch_shape), generator).to(goal)
-            again = run(torch.where(failed[..., None], drawn, theta))
+            again = _restarted(finger, goal, torch.where(failed[..., None], drawn, theta), failed, settings, tolerance)
             better = failed & ((again[1] <= tolerance) | (again[1] < error))
             improved = failed & ((again[1] <= tolerance) | (again[1] < (1.0 - IMPROVEMENT) * error))
             stale = torch.where(improved, 0, stale + failed.to(stale.dtype))
@@ -384,51 +243,23 @@ def _solve_batched(
     return theta, error, iterations, status
 
 
-@dataclass
-class _PlanarRun:
-    """The Levenberg-Marquardt loop of the planar fingers from a start ``(..., 2)`` inside the limits;
-    returns theta, error, iterations and stalled."""
-
-    kinematics: _PlanarKinematics
-    goal: Tensor
-    lower: Tensor
-    upper: Tensor
-    bounded: bool
-    settings: DLSSettings
-    tolerance: float
-    valid: Tensor
-
-    def __call__(self, theta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        settings, tolerance = self.settings, self.tolerance
-        turn = torch.tensor(kinematics.QUARTER_TURN, dtype=theta.dtype, device=theta.device)
-        tips, matrix = self.kinematics(theta)
-        residual = tips - self.goal
-        error = torch.linalg.vector_norm(residual, dim=-1)
-        damping = torch.full_like(error, settings.initial_damping(whole_hand=False))
-        iterations = torch.zeros(error.shape, dtype=torch.int32, device=error.device)
-        stalled = torch.zeros_like(self.valid)
-        active = self.valid & (error > tolerance)
-        for _ in range(settings.max_iterations):
-            if not bool(active.any()):
-                break
-            bounds = (theta, self.lower, self.upper) if self.bounded else None
-            candidate = theta + _damped_step(matrix, residual, damping, turn, bounds)
-            if self.bounded:
-                candidate = _project(candidate, self.lower, self.upper)
-            candidate_tips, candidate_matrix = self.kinematics(candidate)
-            candidate_residual = candidate_tips - self.goal
-            candidate_error = torch.linalg.vector_norm(candidate_residual, dim=-1)
-            accept = active & (candidate_error < error)
-            stalled |= active & (torch.linalg.vector_norm(candidate - theta, dim=-1) <= settings.step_tolerance)
-            theta = torch.where(accept[..., None], candidate, theta)
-            residual = torch.where(accept[..., None], candidate_residual, residual)
-            error = torch.where(accept, candidate_error, error)
-            matrix = torch.where(accept[..., None, None], candidate_matrix, matrix)
-            damping = torch.where(
-                accept,
-                (damping * settings.damping_decrease).clamp_min(settings.damping_min),
-                torch.where(active, (damping * settings.damping_increase).clamp_max(settings.damping_max), damping),
-            )
-            iterations += active.to(torch.int32)
-            active &= (error > tolerance) & ~stalled
-        return theta, error, iterations, stalled
+def _restarted(
+    finger: PlanarClosedForm, goal: Tensor, start: Tensor, failed: Tensor, settings: DLSSettings, tolerance: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``solve_planar_core`` of the ``failed`` fingers ``(..., *fingers)`` from ``start``; only the samples with one
+    iterate (the other fingers keep their start: error inf, 0 iterations, not stalled)."""
+    event = finger.event_shape
+    count = goal.numel() // math.prod(event)
+    flat_failed = failed.reshape(count, *event[:-1])
+    rows = flat_failed.reshape(count, -1).any(-1).nonzero()[:, 0]
+    flat_start = start.reshape(count, *event)
+    picked = solve_planar_core(
+        finger, goal.reshape(count, *event)[rows], flat_start[rows], flat_failed[rows], settings, tolerance
+    )
+    theta = flat_start.clone()
+    error = torch.full(flat_failed.shape, math.inf, dtype=goal.dtype, device=goal.device)
+    iterations = torch.zeros(flat_failed.shape, dtype=torch.int32, device=goal.device)
+    stalled = torch.zeros_like(flat_failed)
+    for out, value in zip((theta, error, iterations, stalled), picked, strict=True):
+        out[rows] = value
+    return theta.reshape(start.shape), *(value.reshape(failed.shape) for value in (error, iterations, stalled))

@@ -2,7 +2,7 @@
 
 A controller or a simulator step calls IK one target at a time, where the batched solver's cost is
 per-op overhead (some hundred tensor ops per chunk at a few microseconds each, for a few hundred flops
-per target). For at most ``SCALAR_MAX_TARGETS`` targets (as ``solve_dls``, ``fingerik_torch.solve.scalar``)
+per target). For at most ``SCALAR_MAX_TARGETS`` targets (``fingerik_torch.solve.scalar``)
 ``solve_exact`` runs this path instead: the same table guess, Newton step, settling test, safeguarded
 iteration, theta1, joint limits (``fingerik_torch.workspace.limits``: the pieces of the domain, the search
 and the nearest point), error and statuses as the batched solver (``fingerik_torch.solve.exact``),

@@ -15,6 +15,7 @@ within the tolerance or at a least-squares minimum inside the limits.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 from typing import TYPE_CHECKING
@@ -27,12 +28,21 @@ from ..finger import PlanarFingers
 from ..tree.protocol import JacobianEntries, KinematicModel, PlanarClosedForm, implements
 from ..workspace.constants import FingerConstants
 from .least_squares import LinkResidual, solve_least_squares
-from .lm import DEFAULT_CHUNK_SIZE, core_settings
+from .least_squares_problem import LeastSquaresSettings
+from .lm import DEFAULT_CHUNK_SIZE, core_settings, limits_in
 
 if TYPE_CHECKING:
     from .dls_settings import DLSSettings
 
-__all__ = ["PlanarTips", "solve_planar_core"]
+__all__ = [
+    "PlanarTips",
+    "default_bend",
+    "default_initial",
+    "planar_core_settings",
+    "planar_limits",
+    "project",
+    "solve_planar_core",
+]
 
 
 @implements(KinematicModel, JacobianEntries)
@@ -98,6 +108,53 @@ class PlanarTips:
         return self.finger.frames(self._theta(q)).reshape(*q.shape[:-1], -1, 4, 4)
 
 
+def planar_limits(finger: PlanarClosedForm, like: Tensor) -> tuple[Tensor, Tensor]:
+    """The lower and upper limits ``(*fingers, 2)`` of (theta1, theta2) in ``like``'s dtype (``lm.limits_in``)."""
+    limits = limits_in(finger.limits, like.dtype).reshape(*finger.event_shape, 2)  # (*fingers, 2, lo/hi), inwards
+    return limits[..., 0], limits[..., 1]
+
+
+def project(theta: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
+    """``theta`` projected onto [lower, upper]."""
+    return torch.minimum(torch.maximum(theta, lower), upper)
+
+
+def default_bend(finger: PlanarClosedForm, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """``default_initial``'s theta2 ``(*fingers)`` in ``dtype`` and the fingertip at (0, theta2) ``(*fingers, 2)``."""
+    lower, upper = (value[..., 1] for value in planar_limits(finger, torch.empty((), dtype=dtype)))
+    if isinstance(finger, PlanarFingers):
+        bend = 0.5 * FingerConstants.of(finger.lengths, finger.coupling).theta2_singular.to(dtype)
+    elif hasattr(finger, "theta2_singular"):
+        bend = 0.5 * finger.theta2_singular.to(dtype)
+    else:
+        bend = torch.full_like(lower, 0.25 * math.pi)
+    theta2 = torch.where(lower.isfinite() & upper.isfinite(), 0.5 * (lower + upper), bend)
+    return theta2, finger(torch.stack((torch.zeros_like(theta2), theta2), dim=-1))
+
+
+def default_initial(finger: PlanarClosedForm, targets: Tensor) -> Tensor:
+    """A posture ``(..., 2)`` that points the fingertip along each target's direction.
+
+    theta2 is the middle of its limits where they are finite, else theta2* / 2 where the finger
+    knows theta2*, else pi / 4; theta1 turns the tip of (0, theta2) onto the target's ray.
+    """
+    lower, upper = planar_limits(finger, targets)
+    theta2, tip = default_bend(finger, targets.dtype)
+    turn = torch.atan2(targets[..., 1], targets[..., 0]) - torch.atan2(tip[..., 1], tip[..., 0])
+    theta1 = torch.atan2(torch.sin(turn), torch.cos(turn))  # wrapped to [-pi, pi]
+    return project(torch.stack((theta1, theta2.expand(theta1.shape)), dim=-1), lower, upper)
+
+
+@functools.lru_cache(maxsize=64)
+def planar_core_settings(settings: DLSSettings, dtype: torch.dtype, chunk: int | None = None) -> LeastSquaresSettings:
+    """The core's settings for ``solve_dls``'s on the paper's fingers: ``lm.core_settings`` of one tip per unit
+    (Gauss-Newton steps damped on the mean diagonal of each finger's J^T J, a unit at a minimum when a step changes
+    its cost by rounding or by at most ``step_tolerance``), from the finger's initial damping; ``chunk`` (None: the
+    CPU's) samples at a time (kept per arguments: both settings are frozen)."""
+    core = core_settings(settings, dtype, chunk or settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"], False)
+    return replace(core, damping=settings.initial_damping(whole_hand=False))
+
+
 def solve_planar_core(
     finger: PlanarClosedForm,
     goal: Tensor,
@@ -123,9 +180,7 @@ def solve_planar_core(
     weight = valid.reshape(count, model.fingers).to(goal.dtype)
     term = LinkResidual(torch.arange(model.fingers, device=goal.device), None, target, weight, tolerance=tolerance)
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(goal.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-    core = replace(
-        core_settings(settings, goal.dtype, chunk, False), damping=settings.initial_damping(whole_hand=False)
-    )
+    core = planar_core_settings(settings, goal.dtype, chunk)
     units = torch.arange(model.dof, device=goal.device) // 2
     lower, upper = model.limits.unbind(-1)
     solution = solve_least_squares(
