@@ -178,16 +178,10 @@ def _solve_planar(
     few = geometry is not None and serves_few(finger, detached, initial)
     if few:  # a few targets on floats; restarts, where one is needed, by the batched path
         assert geometry is not None
-        theta, error, iterations, status = solve_planar_few(
+        theta, error, iterations, status, unsolved = solve_planar_few(
             cast(PlanarFingers, finger), geometry, detached, initial, settings, tolerance
         )
-    restart = (
-        few
-        and restarts > 1
-        and settings.max_iterations > 0
-        and bool(((status == Status.LOCAL_MINIMUM) | (status == Status.NOT_CONVERGED)).any())
-    )
-    if not few or restart:
+    if not few or (unsolved and restarts > 1 and settings.max_iterations > 0):
         theta, error, iterations, status = _solve_batched(finger, detached, initial, restarts, settings, tolerance)
     if needs_gradient(finger, targets):
         theta = attach_implicit_gradient(finger, theta, targets, status)

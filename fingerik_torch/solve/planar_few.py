@@ -29,9 +29,14 @@ from .least_squares_floats import FloatTree, _Units, float_tree, solve_floats, t
 from .least_squares_problem import Units
 from .lm import limits_in
 from .planar_model import default_bend, planar_core_settings
+from .scalar import tensor_of
 
 __all__ = ["serves_few", "solve_planar_few"]
 
+_SOLVED, _UNREACHABLE, _LOCAL_MINIMUM, _NOT_CONVERGED, _INVALID = (
+    int(status)
+    for status in (Status.SOLVED, Status.UNREACHABLE, Status.LOCAL_MINIMUM, Status.NOT_CONVERGED, Status.INVALID)
+)
 _KEPT = 16
 """The most ``_Constants`` kept (all are dropped when it is reached)."""
 
@@ -43,24 +48,28 @@ class _Constants:
     Attributes:
         geometry, limits, version: the ``FingerConstants`` and the limits tensor they were made from, and its
             version counter (``_constants`` rebuilds when one changes).
-        tree: the float kinematics of ``finger.to_tree()`` (D = 2 F joints, F tips).
-        lower, upper: ``(D,)`` ``lm.limits_in`` of the dtype; zero: ``(D,)`` 0 projected onto them (an invalid
-            finger's joints).
-        bend, bend_turn: ``(F,)`` ``dls.default_initial``'s theta2 and the direction of the tip at (0, theta2).
+        fingers: F; tree: the float kinematics of ``finger.to_tree()`` (D = 2 F joints, F tips).
+        lower, upper: ``(D,)`` ``lm.limits_in`` of the dtype; zero: D floats, 0 projected onto them (an invalid
+            finger's joints); held: ``(D,)`` all False (no joint held throughout).
+        bend, bend_turn: F floats, ``default_initial``'s theta2 and the direction of the tip at (0, theta2).
         units, group_unit: the core's units (one per finger) and each tip's unit (None for one finger).
+        rounding: the NumPy type of the dtype where it is not float64 (the joints are rounded to it), else None.
     """
 
     geometry: FingerConstants
     limits: Tensor
     version: int
+    fingers: int
     tree: FloatTree
     lower: np.ndarray
     upper: np.ndarray
-    zero: np.ndarray
-    bend: np.ndarray
-    bend_turn: np.ndarray
+    zero: list[float]
+    held: np.ndarray
+    bend: list[float]
+    bend_turn: list[float]
     units: _Units
     group_unit: np.ndarray | None
+    rounding: type | None
 
 
 _cache: dict[tuple[int, torch.dtype], tuple[PlanarFingers, _Constants]] = {}
@@ -91,14 +100,17 @@ def _constants(finger: PlanarFingers, geometry: FingerConstants, dtype: torch.dt
         geometry=geometry,
         limits=limits,
         version=limits._version,
+        fingers=fingers,
         tree=tree,
         lower=lower,
         upper=upper,
-        zero=np.minimum(np.maximum(0.0, lower), upper),
-        bend=bend.double().reshape(fingers).numpy(),
-        bend_turn=torch.atan2(tip[..., 1], tip[..., 0]).double().reshape(fingers).numpy(),
+        zero=np.minimum(np.maximum(0.0, lower), upper).tolist(),
+        held=np.zeros(2 * fingers, dtype=bool),
+        bend=bend.double().reshape(fingers).tolist(),
+        bend_turn=torch.atan2(tip[..., 1], tip[..., 0]).double().reshape(fingers).tolist(),
         units=_Units.of(Units.of([joint // 2 for joint in range(2 * fingers)], torch.device("cpu"))),
         group_unit=None if fingers == 1 else np.arange(fingers),
+        rounding=None if dtype == torch.float64 else type(torch.empty((), dtype=dtype).numpy()),
     )
     if len(_cache) >= _KEPT:
         _cache.clear()
@@ -123,66 +135,77 @@ def solve_planar_few(
     initial: Tensor | None,
     settings: DLSSettings,
     tolerance: float,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor, bool]:
     """theta, error, iterations and status of detached checked ``targets`` ``(..., *event_shape)`` (``serves_few``)
     from ``initial`` (or the default start; a row with a non-finite entry gets it), one start each: the batched
-    path's (``dls._solve_batched`` with one start) on floats. ``geometry``: the finger's ``FingerConstants``."""
-    dtype = targets.dtype
+    path's (``dls._solve_batched`` with one start) on floats; and whether some finger is left LOCAL_MINIMUM or
+    NOT_CONVERGED. ``geometry``: the finger's ``FingerConstants``. The layer around the core runs on Python floats
+    (a few numbers: cheaper than NumPy's or torch's calls on them)."""
+    dtype, device = targets.dtype, targets.device
     constants = _constants(finger, geometry, dtype)
-    fingers, dof = constants.bend.shape[0], constants.lower.shape[0]
-    batch = targets.shape[: targets.dim() - len(finger.event_shape)]
-    count = math.prod(batch)
-    given = targets.numpy().astype(np.float64, copy=False).reshape(count, fingers, 2)
-    finite = np.isfinite(given).all(-1)  # (N, F)
-    every_finite = bool(finite.all())
-    goal = np.zeros((count, fingers, 3))
-    goal[..., :2] = given if every_finite else np.where(finite[..., None], given, 0.0)
-    # the start: the caller's where finite (projected by the core), else the ray-pointing default
-    theta1 = np.arctan2(goal[..., 1], goal[..., 0]) - constants.bend_turn
-    default = np.stack((np.arctan2(np.sin(theta1), np.cos(theta1)), np.broadcast_to(constants.bend, theta1.shape)), -1)
-    start = np.minimum(np.maximum(default.reshape(count, dof), constants.lower), constants.upper)
-    if initial is not None:
-        chosen = initial.numpy().astype(np.float64, copy=False).reshape(count, fingers, 2)
-        start = np.where(np.isfinite(chosen).all(-1, keepdims=True), chosen, start.reshape(count, fingers, 2))
-        start = start.reshape(count, dof)
-    if not every_finite:  # an invalid finger rests at 0 projected onto the limits (no residual moves it)
-        start = np.where(np.repeat(finite, 2, -1), start, constants.zero)
-    weight = finite.astype(np.float64)
+    fingers = constants.fingers
+    points = targets.reshape(-1, 2).tolist()
+    starts = None if initial is None else initial.reshape(-1, 2).tolist()
+    count = len(points) // fingers
     core = planar_core_settings(settings, dtype)
-    tree, held = constants.tree, np.zeros(dof, dtype=bool)
-    theta = np.empty((count, dof))
-    iterations = np.zeros((count, fingers), dtype=np.int32)
-    converged = np.zeros((count, fingers), dtype=bool)
-    tips = np.zeros((count, fingers, 3))
+    tree, lower, upper = constants.tree, constants.lower, constants.upper
+    rounding = constants.rounding
+    thetas: list[float] = []
+    errors: list[float] = []
+    counts: list[int] = []
+    statuses: list[int] = []
+    unsolved = []  # the fingers left above the tolerance (their index)
     for row in range(count):
-        term = tip_term(goal[row], weight[row], tolerance, constants.group_unit)
-        solution = solve_floats(tree, [term], start[row], constants.lower, constants.upper, held, core, constants.units)
-        theta[row], iterations[row], converged[row], tips[row] = (
-            solution.theta,
-            solution.iterations,
-            solution.converged,
-            solution.tips,
-        )
-    if dtype != torch.float64:  # the joints returned in the targets' dtype (inside its limits): measured there
-        theta = theta.astype(torch.empty((), dtype=dtype).numpy().dtype).astype(np.float64)
-        tips = np.stack([tree.tips(row) for row in theta]) if count else tips
-    difference = tips[..., :2] - given
-    error = np.sqrt(np.square(difference).sum(-1))  # (N, F)
-    solved = error <= tolerance
-    status = np.where(solved, int(Status.SOLVED), int(Status.NOT_CONVERGED)).astype(np.int8)
-    status[~solved & converged] = int(Status.LOCAL_MINIMUM)
-    error = np.where(finite, error, math.inf)
-    iterations = np.where(finite, iterations, 0).astype(np.int32)
-    status[~finite] = int(Status.INVALID)
-    shape = batch + finger.event_shape[:-1]
-    status_tensor = torch.from_numpy(status.reshape(shape))
-    unsolved = finite & ~solved
-    if unsolved.any():  # proven outside the workspace inside the limits
-        reachable = finger.is_reachable(targets).reshape(count, fingers).numpy()
-        status_tensor.view(count, fingers)[torch.from_numpy(unsolved & ~reachable)] = Status.UNREACHABLE
+        goal, weight, start, finite = [], [], [], []
+        for finger_index in range(fingers):
+            index = row * fingers + finger_index
+            x, y = points[index]
+            valid = math.isfinite(x) and math.isfinite(y)
+            finite.append(valid)
+            goal.append((x, y, 0.0) if valid else (0.0, 0.0, 0.0))
+            weight.append(1.0 if valid else 0.0)
+            chosen = None if starts is None else starts[index]
+            if not valid:  # an invalid finger rests at 0 projected onto the limits (no residual moves it)
+                start += constants.zero[2 * finger_index : 2 * finger_index + 2]
+            elif chosen is not None and math.isfinite(chosen[0]) and math.isfinite(chosen[1]):
+                start += chosen  # projected by the core
+            else:  # dls.default_initial: theta1 turns the tip of (0, bend) onto the target's ray
+                turn = math.atan2(y, x) - constants.bend_turn[finger_index]
+                start += (math.atan2(math.sin(turn), math.cos(turn)), constants.bend[finger_index])
+        term = tip_term(np.array(goal), np.array(weight), tolerance, constants.group_unit)
+        solution = solve_floats(tree, [term], np.array(start), lower, upper, constants.held, core, constants.units)
+        theta, tips = solution.theta, solution.tips
+        if rounding is not None:  # the joints returned in the targets' dtype (inside its limits): measured there
+            theta = theta.astype(rounding).astype(np.float64)
+            tips = tree.tips(theta)
+        thetas += theta.tolist()
+        for finger_index, ((tip_x, tip_y, _), (x, y, _), valid, converged) in enumerate(
+            zip(tips.tolist(), goal, finite, solution.converged, strict=True)
+        ):
+            if not valid:
+                errors.append(math.inf)
+                counts.append(0)
+                statuses.append(_INVALID)
+                continue
+            error = math.sqrt((tip_x - x) * (tip_x - x) + (tip_y - y) * (tip_y - y))
+            errors.append(error)
+            counts.append(solution.iterations)
+            if error <= tolerance:
+                statuses.append(_SOLVED)
+            else:
+                statuses.append(_LOCAL_MINIMUM if converged else _NOT_CONVERGED)
+                unsolved.append(row * fingers + finger_index)
+    shape = targets.shape[:-1]
+    if unsolved:  # proven outside the workspace inside the limits
+        reachable = finger.is_reachable(targets).reshape(-1).tolist()
+        for index in unsolved:
+            if not reachable[index]:
+                statuses[index] = _UNREACHABLE
+    retry = any(statuses[index] != _UNREACHABLE for index in unsolved)
     return (
-        torch.from_numpy(theta.reshape(*shape, 2)).to(dtype),
-        torch.from_numpy(error.reshape(shape)).to(dtype),
-        torch.from_numpy(iterations.reshape(shape)),
-        status_tensor,
+        tensor_of(thetas, dtype, targets.shape, device),
+        tensor_of(errors, dtype, shape, device),
+        tensor_of(counts, torch.int32, shape, device),
+        tensor_of(statuses, torch.int8, shape, device),
+        retry,
     )
