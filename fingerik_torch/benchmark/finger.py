@@ -1,11 +1,9 @@
 """The finger suite: the batch IK solvers of the paper's finger against pytorch-kinematics on the same targets.
 
-Rows: ``solve_exact`` (float64, float32), ``solve_dls``, its iteration on the least-squares core that whole
-hands run on (``solve.planar_model``, one start: what moving the planar fingers onto it would cost), ``AmortizedIK``
-raw and refined by k DLS steps,
-the paper's online learner with B networks (``solve_online``), and pytorch-kinematics
-``PseudoInverseIK`` with the coupling applied (q_full = A q, J = J_full(A q) A) and position-only
-settings; CUDA rows too when a GPU is present. Every method gets the same targets: the first N of
+Rows: ``solve_exact`` (float64, float32), ``solve_dls`` (the least-squares core on the planar fingers),
+``AmortizedIK`` raw and refined by k DLS steps, the paper's online learner with B networks (``solve_online``),
+and pytorch-kinematics ``PseudoInverseIK`` with the coupling applied (q_full = A q, J = J_full(A q) A) and
+position-only settings; CUDA rows too when a GPU is present. Every method gets the same targets: the first N of
 one seeded area-uniform sample of the reachable annulus.
 
 Columns: targets/s (best of a few repeats, wall clock), the max and median fingertip distance
@@ -149,14 +147,6 @@ def make_methods(args: argparse.Namespace, finger_name: str) -> list[Method]:
         Method("solve_exact", torch.float32, lambda f, p: _from_result(solve_exact(f, p))),
     ]
     methods.append(Method("solve_dls", torch.float64, lambda f, p: _from_result(solve_dls(f, p))))
-    methods.append(
-        Method(
-            "least-squares core (planar model)",
-            torch.float64,
-            _on_core,
-            note="solve_dls's iteration on the core's loop (solve.planar_model), one start: the gap to its planar loop",
-        )
-    )
     amortized = AmortizedIK.load(finger_name)
     models: dict[str, AmortizedIK] = {}
 
@@ -209,18 +199,6 @@ def make_methods(args: argparse.Namespace, finger_name: str) -> list[Method]:
             )
         )
     return methods
-
-
-def _on_core(f: CoupledFinger, p: Tensor) -> tuple[Tensor, float | None, Any]:
-    from ..result import default_tolerance
-    from ..solve.dls import DLSSettings, default_initial
-    from ..solve.planar_model import solve_planar_core
-
-    tolerance = default_tolerance(p.dtype, float(f.reach[1].detach().max()))  # solve_dls's
-    with torch.no_grad():
-        start = default_initial(f, p)
-    theta, error, _, _ = solve_planar_core(f, p, start, p.isfinite().all(-1), DLSSettings(), tolerance)
-    return theta, float((error <= tolerance).double().mean()), theta
 
 
 def _from_result(result: Any) -> tuple[Tensor, float | None, Any]:

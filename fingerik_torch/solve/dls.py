@@ -1,18 +1,23 @@
 """Batched damped least squares (Levenberg-Marquardt) for any finger, hand or kinematic model.
 
-``solve_dls(model, targets)`` serves two kinds of model:
+``solve_dls(model, targets)`` runs every model through the one least-squares core
+(``fingerik_torch.solve.least_squares``) and serves two kinds of model:
 
 * the paper's planar fingers (``CoupledFinger``, ``PlanarHand``, learnable or ``load_urdf`` fingers: any
   ``protocol.PlanarClosedForm``, ``protocol.has_closed_forms``; targets ``(..., 2)`` or ``(..., F, 2)``):
-  each target runs its own Levenberg-Marquardt iteration on the fingertip residual r = fk(theta) - p,
+  the core on ``planar_model.PlanarTips`` (D = 2 F joints, the F fingertips (x, y, 0), each finger a unit of
+  its own), on the fingertip residual r = fk(theta) - p of each finger,
 
-      step = -(J^T J + mu s I)^-1 J^T r,    s = trace(J^T J) / 2,
+      step = -(J^T J + mu s I)^-1 J^T r,    s = trace(J^T J) / 2 (the mean diagonal),
 
-  solved in closed form (2 x 2), then projected onto the joint limits. A step that lowers the
-  fingertip error is accepted and mu shrinks; otherwise it is rejected and mu grows (per target,
-  ``torch.where``, theseus style). Targets that reach the tolerance, or whose projected step falls
-  below ``step_tolerance`` (a local minimum of the error, e.g. the nearest reachable point of an
-  unreachable target), are frozen; the loop ends when none is left or at ``max_iterations``.
+  projected onto the joint limits (a joint at a limit whose descent leads outward is held, the other takes its
+  own step). A step that lowers the fingertip error is accepted and mu shrinks; otherwise it is rejected and mu
+  grows (per finger). A finger stops within the tolerance, or at a least-squares minimum (a step below
+  ``step_tolerance`` or one that changes its error by rounding: e.g. the nearest reachable point of an
+  unreachable target), or at ``max_iterations``. A few samples of a ``PlanarFingers`` on the CPU run the same
+  iteration on NumPy floats (``planar_few``), any other batch on torch (``planar_model.solve_planar_core``);
+  around either: the ray-pointing start ``default_initial``, the restarts, UNREACHABLE from the closed form
+  ``is_reachable``, the implicit gradients.
 * any other ``KinematicModel`` (``load_hand``, ``CoupledFinger.to_tree()``: ``dof``,
   ``tip_names``, ``limits`` ``(D, 2)``, ``model(q)`` -> ``(..., T, d)``, ``model.jacobian(q)``; targets
   ``(..., T, d)``): the same iteration on the weighted residual of every tip at once, bounded, finger
@@ -75,7 +80,7 @@ def solve_dls(
             the targets (whole-hand: the fingers) left unsolved, and not proven unreachable, restart
             from joints drawn uniformly inside the limits (``seed``), each keeping its best: SOLVED
             first, then the lowest residual; ``restart_patience`` ends a finger's restarts early.
-            ``iterations`` sums all starts.
+            ``iterations`` sums all starts (a hand's fingers iterate together: each reports its sample's).
         strict: raise ``ValueError`` if any target is not SOLVED.
         settings: a ``DLSSettings``; ``options`` override its fields by name (``damping``,
             ``max_iterations``, ``tolerance``, ``seed``, ...). Unknown names raise ``TypeError``.

@@ -9,8 +9,9 @@ planar formula (eqs 2-3: ``kinematics.tip_and_turned_jacobian`` for a ``PlanarFi
 the core with its own damping, acceptance and stopping.
 
 ``solve_planar_core`` runs the core on such a model from given starts with ``solve_dls``'s settings for the
-paper's finger: the fingertip residual of each finger, damped on the mean diagonal of its J^T J, stopped
-within the tolerance or at a least-squares minimum inside the limits.
+paper's finger (``planar_core_settings``): the fingertip residual of each finger, damped on the mean diagonal of
+its J^T J, stopped within the tolerance or at a least-squares minimum inside the limits. ``default_initial`` is
+``solve_dls``'s start: theta2 mid-range (or theta2* / 2), theta1 pointing the fingertip along the target's ray.
 """
 
 from __future__ import annotations
