@@ -29,7 +29,6 @@ def expected_methods() -> set[tuple[str, str]]:
         ("solve_exact", "float64"),
         ("solve_exact", "float32"),
         ("solve_dls", "float64"),
-        ("least-squares core (planar model)", "float64"),
         ("amortized (raw)", "float32"),
         ("amortized + 1 DLS", "float64"),
         ("amortized + 2 DLS", "float64"),
@@ -55,7 +54,7 @@ def test_every_method_has_rows_with_sane_values(report) -> None:
     caps = {"pytorch-kinematics": 8, "solve_online": 4}  # --max-n-slow, --max-n-online
     capped = [(row["n"], cap) for row in rows for prefix, cap in caps.items() if row["method"].startswith(prefix)]
     assert len(capped) == 3 and all(n <= cap for n, cap in capped)
-    converging = ("solve_exact", "solve_dls", "least-squares core (planar model)")
+    converging = ("solve_exact", "solve_dls")
     for row in rows:
         if row["method"] in converging or row["method"].startswith("amortized +"):
             assert row["success_rate"] == 1.0 and row["max_error_m"] < 1e-5
