@@ -261,4 +261,9 @@ def _restarted(
     stalled = torch.zeros_like(flat_failed)
     for out, value in zip((theta, error, iterations, stalled), picked, strict=True):
         out[rows] = value
-    return theta.reshape(start.shape), *(value.reshape(failed.shape) for value in (error, iterations, stalled))
+    return (
+        theta.reshape(start.shape),
+        error.reshape(failed.shape),
+        iterations.reshape(failed.shape),
+        stalled.reshape(failed.shape),
+    )
