@@ -155,7 +155,7 @@ def _planar_extent(finger: PlanarClosedForm, geometry: FingerConstants | None) -
     """The farthest the finger's tip reaches from its base (r_max), for the default tolerance; ``geometry``: the
     ``FingerConstants`` of a ``PlanarFingers``."""
     if geometry is not None:
-        return float(geometry.r_max.max())
+        return max(r_max for _, _, r_max in geometry.reach_floats)
     reach = getattr(finger, "reach", None)
     return float(reach[1].detach().max()) if isinstance(reach, tuple) else None
 
