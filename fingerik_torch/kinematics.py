@@ -16,8 +16,9 @@ The link phases are theta1 + rate_i theta2 with rates (0, 1, 1 + lambda) (``link
   once (``link_rates``, ``link_arms``; ``workspace.constants.FingerConstants`` caches them per finger):
   seven ops, for the solvers' iterations.
 
-``FingerFloats`` is the same fingertip and Jacobian on Python floats, for the latency paths of the
-solvers (a few targets, where a tensor op's overhead would dominate).
+``FingerFloats`` is the same fingertip and Jacobian on Python floats, for ``solve_exact``'s latency path (a few
+targets, where a tensor op's overhead would dominate). ``solve_2x2`` is the one 2 x 2 solve (the SPD solves of the
+least-squares core, the implicit gradients).
 """
 
 from __future__ import annotations
