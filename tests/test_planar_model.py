@@ -1,5 +1,6 @@
 """The paper's planar fingers as a model of the least-squares core (``solve.planar_model``): its tips and Jacobian
-against the planar formula and autograd, its units, and the core on it against solve_dls's planar loop."""
+against the planar formula and autograd, its units, and solve_dls on it against a peer: the same core on the
+finger's ``to_tree()`` through the whole-hand layer (``lm``)."""
 
 import math
 
@@ -54,30 +55,41 @@ def test_each_finger_is_a_unit_of_the_core():
 
 
 @pytest.mark.parametrize("finger", fingers(), ids=["index", "limited", "hand", "learnable"])
-def test_the_core_on_the_planar_model_matches_solve_dls(finger, generator):
-    """From solve_dls's default start, the core reaches the same joints (to rounding) and the same solved and
-    stalled targets as solve_dls's planar loop, on reachable, unreachable and singular targets."""
+def test_the_core_on_the_planar_model_matches_the_finger_tree(finger, generator):
+    """From solve_dls's default start and one damping, solve_dls on the planar model and on ``finger.to_tree()``
+    (the generic tree kinematics and the whole-hand layer around the same core) solve the same targets to the same
+    joints; ``solve_planar_core`` returns solve_dls's one-start answer, its stalled targets the LOCAL_MINIMUM ones,
+    on reachable, unreachable and singular targets."""
     batch = 40
     theta = (torch.rand(batch, *finger.event_shape, generator=generator, dtype=torch.float64) - 0.3) * 2.0
     with torch.no_grad():
         targets = finger(theta)
     targets[:4] *= torch.tensor([3.0, 0.02, 1.0, 0.0], dtype=torch.float64).reshape(4, *[1] * (targets.dim() - 1))
-    settings = DLSSettings()
-    reference = solve_dls(finger, targets, restarts=1, settings=settings)
-    tolerance = 1e-9  # the default tolerance of a float64 finger of these lengths (result.default_tolerance)
-    assert math.isclose(float(reference.error[reference.solved].max()), 0.0, abs_tol=tolerance)
-    valid = targets.isfinite().all(-1)
     with torch.no_grad():
         start = default_initial(finger, targets)
+    settings = DLSSettings(damping=1e-3)
+    reference = solve_dls(finger, targets, initial=start, restarts=1, settings=settings)
+    tolerance = 1e-9  # the default tolerance of a float64 finger of these lengths (result.default_tolerance)
+    assert math.isclose(float(reference.error[reference.solved].max()), 0.0, abs_tol=tolerance)
+    flat = targets.reshape(batch, -1, 2)
+    peer = solve_dls(
+        finger.to_tree(),
+        torch.cat((flat, torch.zeros_like(flat[..., :1])), -1),
+        initial=start.reshape(batch, -1),
+        restarts=1,
+        settings=settings,
+    )
+    solved = reference.solved.reshape(batch, -1)
+    assert torch.equal(solved, peer.tip_error <= tolerance)
+    gap = (reference.theta.detach().reshape(batch, -1, 2) - peer.theta.detach().reshape(batch, -1, 2)).abs()
+    assert float(gap[solved].max()) <= 1e-12
+    valid = targets.isfinite().all(-1)
     theta, error, iterations, stalled = solve_planar_core(finger, targets, start, valid, settings, tolerance)
-    solved = error <= tolerance
-    assert torch.equal(solved, reference.solved)
+    assert torch.equal(error <= tolerance, reference.solved)
+    torch.testing.assert_close(theta, reference.theta.detach(), rtol=0, atol=0)
     proven = reference.status == Status.UNREACHABLE  # by the workspace's closed form, stalled or not
     assert torch.equal(stalled[~proven], (reference.status == Status.LOCAL_MINIMUM)[~proven])
     assert bool(proven[:2].all()) and bool(proven.any())
     lower, upper = finger.limits.reshape(*finger.event_shape, 2).unbind(-1)
     assert bool(((theta >= lower) & (theta <= upper)).all())
-    torch.testing.assert_close(theta[solved], reference.theta[solved], rtol=0, atol=1e-7)
-    at_minimum = stalled & (reference.status == Status.LOCAL_MINIMUM)  # the same minimum (not cut off mid-way)
-    torch.testing.assert_close(error[at_minimum], reference.error[at_minimum], rtol=1e-6, atol=1e-12)
     assert int(iterations.max()) <= settings.max_iterations
