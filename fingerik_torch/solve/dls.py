@@ -41,7 +41,7 @@ from .dls_settings import DLSSettings
 from .implicit import attach_implicit_gradient, needs_gradient
 from .lm import DEFAULT_CHUNK_SIZE, IMPROVEMENT
 from .lm_few import solve_model
-from .planar_few import serves_few, solve_planar_few
+from .planar_few import constants_of, plain_constants, serves_few, solve_planar_few
 from .planar_model import default_initial, planar_limits, project, solve_planar_core
 from .structure import random_inside
 
@@ -168,6 +168,15 @@ def _reachable(finger: PlanarClosedForm, targets: Tensor) -> Tensor | None:
 def _solve_planar(
     finger: PlanarClosedForm, targets: Tensor, initial: Tensor | None, restarts: int, settings: DLSSettings
 ) -> IKResult:
+    constants = plain_constants(finger, targets, initial) if isinstance(finger, PlanarFingers) else None
+    if constants is not None:  # a plain call of a few targets: the checks would pass them unchanged
+        finger = cast(PlanarFingers, finger)
+        tolerance = constants.tolerance if settings.tolerance is None else settings.tolerance
+        few = solve_planar_few(finger, constants, targets, initial, settings, tolerance)
+        if not (few.retry and restarts > 1 and settings.max_iterations > 0):
+            return IKResult(
+                theta=few.theta, joints=few.joints, error=few.error, iterations=few.iterations, status=few.status
+            )
     targets = finger.check_targets(targets)
     geometry = FingerConstants.of(finger.lengths, finger.coupling) if isinstance(finger, PlanarFingers) else None
     tolerance = _tolerance(settings, targets.dtype, _planar_extent(finger, geometry))
@@ -180,13 +189,14 @@ def _solve_planar(
             )
         initial = initial.detach().to(targets.dtype)
     detached = targets.detach()
-    few = geometry is not None and serves_few(finger, detached, initial)
-    if few:  # a few targets on floats; restarts, where one is needed, by the batched path
-        assert geometry is not None
-        theta, error, iterations, status, unsolved = solve_planar_few(
-            cast(PlanarFingers, finger), geometry, detached, initial, settings, tolerance
-        )
-    if not few or (unsolved and restarts > 1 and settings.max_iterations > 0):
+    few_result = None
+    if constants is None and geometry is not None and serves_few(finger, detached, initial):
+        # a few targets on floats; restarts, where one is needed, by the batched path
+        kept = constants_of(cast(PlanarFingers, finger), geometry, targets.dtype)
+        few_result = solve_planar_few(cast(PlanarFingers, finger), kept, detached, initial, settings, tolerance)
+    if few_result is not None and not (few_result.retry and restarts > 1 and settings.max_iterations > 0):
+        theta, error, iterations, status = few_result.theta, few_result.error, few_result.iterations, few_result.status
+    else:
         theta, error, iterations, status = _solve_batched(finger, detached, initial, restarts, settings, tolerance)
     if needs_gradient(finger, targets):
         theta = attach_implicit_gradient(finger, theta, targets, status)

@@ -781,6 +781,7 @@ class FloatSolution(NamedTuple):
     bound: np.ndarray  # (D,) bool: the joints held on a bound at the end
     tips: np.ndarray  # (T, 3) the tips at the joints
     met: list[bool]  # per unit: its groups in terms with a tolerance are all met
+    unit_iterations: list[int]  # per unit: the iterations it stepped in (``iterations`` is their largest)
 
 
 @np.errstate(invalid="ignore")
@@ -818,6 +819,7 @@ def solve_floats(
     damping = [settings.damping] * count if damping is None else list(damping)
     floor = max(settings.damping_min, 10.0 * _EPS)
     iterations, converged, active = 0, [False] * count, [True] * count if active is None else list(active)
+    unit_iterations = [0] * count
     # with several units (the only case that reads them) each unit's joints are an index array and members is set
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
@@ -902,6 +904,8 @@ def solve_floats(
                 squares[group] = new
         taken = []  # the units whose part of the step is accepted
         stepping = [unit for unit in range(count) if active[unit]]
+        for unit in stepping:
+            unit_iterations[unit] += 1
         for unit in range(count):
             if not active[unit]:
                 continue
@@ -934,7 +938,7 @@ def solve_floats(
             break
     bound = held | ((theta <= lower) & (gradient >= 0)) | ((theta >= upper) & (gradient <= 0))
     tips = tree.tips(theta) if tips is None else tips
-    return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met)
+    return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met, unit_iterations)
 
 
 def float_tree(model: KinematicModel, vectors: tuple[tuple[int, int | None], ...] | None = None) -> FloatTree | None:
