@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import fingerik_torch
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, PlanarHand, Status
+from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, PlanarHand, Status
 from fingerik_torch.kinematics import fingertip, fingertip_jacobian, joint_angles
 from fingerik_torch.solve.dls import DLSSettings, default_initial, solve_dls
 from fingerik_torch.tree import KinematicModel, PlanarClosedForm, has_closed_forms
@@ -367,3 +367,30 @@ def test_a_joint_held_at_its_limit_lets_the_other_converge(count):
     result = solve_dls(finger, targets, max_iterations=500)
     assert (result.status == Status.UNREACHABLE).all() and (result.iterations < 250).all()
     assert torch.allclose(result.theta, torch.tensor([0.2, 0.3], dtype=torch.float64), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "spec", [INDEX, FingerSpec("limited", INDEX.lengths, INDEX.coupling, ((-0.5, 1.2), (0.1, 1.4)))], ids=str
+)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+def test_few_samples_solved_together_as_one_at_a_time(spec, dtype, generator):
+    """The few-target path solves several samples' fingers as the units of one float problem: each sample gets the
+    joints, iterations and status it gets alone (units share no residual), bad and unreachable rows included; the
+    full joints are the finger's ``joints`` of theta, which lies on the targets' dtype's grid inside the limits."""
+    for finger in (CoupledFinger(spec), PlanarHand((spec, LITTLE))):
+        box = torch.tensor([[-0.4, 0.2]], dtype=torch.float64), torch.tensor([[1.5, 1.1]], dtype=torch.float64)
+        theta = box[0] + torch.rand(6, *finger.event_shape, generator=generator, dtype=torch.float64) * box[1]
+        with torch.no_grad():  # inside the limits of both specs
+            targets = finger(theta)
+        targets[0] *= 3.0  # out of reach
+        targets[1] = math.nan
+        targets = targets.to(dtype)
+        together = solve_dls(finger, targets, restarts=1)
+        alone = [solve_dls(finger, targets[row : row + 1], restarts=1) for row in range(6)]
+        for name in ("theta", "joints", "iterations", "status", "error"):
+            assert torch.equal(getattr(together, name), torch.cat([getattr(one, name) for one in alone])), name
+        assert torch.equal(together.joints, finger.joints(together.theta))
+        assert bool((together.status[2:] == Status.SOLVED).all()) and bool((together.status[1] == Status.INVALID).all())
+        assert together.theta.dtype == dtype and bool(together.theta.isfinite().all())
+        lower, upper = finger.limits.reshape(*finger.event_shape, 2).to(dtype).unbind(-1)
+        assert bool(((together.theta >= lower) & (together.theta <= upper)).all())

@@ -80,8 +80,8 @@ class _Constants:
             finger's joints); bend, bend_turn: F floats, ``default_initial``'s theta2 and the direction of the
             tip at (0, theta2); coupling: F floats, lambda in the dtype (theta3 = lambda theta2, eq. 4).
         rounding: the NumPy type of the dtype where it is not float64 (the joints are rounded to it), else None.
-        base: the float kinematics of ``finger.to_tree()``; problems: the ``_Problem`` of each number of samples,
-            made at first use.
+        shape: the geometry's values (``_trees``' key); problems: the ``_Problem`` of each number of samples (a power
+            of two), made at first use.
     """
 
     values: list[object]
@@ -96,24 +96,46 @@ class _Constants:
     bend: list[float]
     bend_turn: list[float]
     coupling: list[float]
-    rounding: type | None
-    base: FloatTree
+    rounding: np.dtype | None
+    shape: tuple[float, ...]
     problems: dict[int, _Problem] = field(default_factory=dict, compare=False, repr=False)
 
-    def problem(self, copies: int) -> _Problem:
-        """The ``_Problem`` of ``copies`` samples (kept)."""
+    def problem(self, finger: PlanarFingers, copies: int) -> _Problem:
+        """The ``_Problem`` of ``copies`` samples of ``finger`` (kept)."""
         found = self.problems.get(copies)
         if found is None:
             bounds = np.array(self.lower * copies), np.array(self.upper * copies)
             units = Units.of([joint // 2 for joint in range(2 * self.fingers * copies)], torch.device("cpu"))
             found = self.problems[copies] = _Problem(
-                _stacked(self.base, copies) if copies > 1 else self.base,
+                _tree(finger, self.shape, copies),
                 *bounds,
                 np.zeros(2 * self.fingers * copies, dtype=bool),
                 _Units.of(units),
                 None if self.fingers * copies == 1 else np.arange(self.fingers * copies),
             )
         return found
+
+
+_trees: dict[tuple[tuple[float, ...], int], FloatTree] = {}
+"""The float kinematics of ``copies`` samples of a geometry (its values; the tree does not depend on the limits),
+kept across fingers of that geometry: compiling one costs milliseconds (``_KEPT`` at most, all dropped when it is
+reached)."""
+
+
+def _tree(finger: PlanarFingers, shape: tuple[float, ...], copies: int) -> FloatTree:
+    """The float kinematics of ``copies`` samples of ``finger`` (its geometry's values ``shape``): of
+    ``finger.to_tree()`` for one, ``_stacked`` for more."""
+    found = _trees.get((shape, copies))
+    if found is None:
+        if copies == 1:
+            found = float_tree(finger.to_tree().double())
+            assert found is not None  # a fixed coupling: the tree of a snapshot of the geometry
+        else:
+            found = _stacked(_tree(finger, shape, 1), copies)
+        if len(_trees) >= _KEPT:
+            _trees.clear()
+        _trees[shape, copies] = found
+    return found
 
 
 _cache: dict[tuple[int, torch.dtype], tuple[PlanarFingers, _Constants]] = {}
@@ -151,8 +173,6 @@ def constants_of(finger: PlanarFingers, geometry: FingerConstants, dtype: torch.
     found = _kept(finger, dtype)
     if found is not None:
         return found
-    base = float_tree(finger.to_tree().double())
-    assert base is not None  # a fixed coupling: the tree of a snapshot of the geometry
     flat = limits_in(finger.limits, dtype).double().numpy()
     lower, upper = flat[:, 0].tolist(), flat[:, 1].tolist()
     with torch.no_grad():
@@ -163,7 +183,7 @@ def constants_of(finger: PlanarFingers, geometry: FingerConstants, dtype: torch.
         parameters=tuple(finger.parameters()),
         event=tuple(finger.event_shape),
         fingers=fingers,
-        samples=max(1, STACKED_FINGERS // fingers),
+        samples=1 << (max(1, STACKED_FINGERS // fingers).bit_length() - 1),
         tolerance=default_tolerance(dtype, max(r_max for _, _, r_max in geometry.reach_floats)),
         lower=lower,
         upper=upper,
@@ -171,8 +191,8 @@ def constants_of(finger: PlanarFingers, geometry: FingerConstants, dtype: torch.
         bend=bend.double().reshape(fingers).tolist(),
         bend_turn=torch.atan2(tip[..., 1], tip[..., 0]).double().reshape(fingers).tolist(),
         coupling=geometry.coupling.to(dtype).double().reshape(fingers).tolist(),
-        rounding=None if dtype == torch.float64 else type(torch.empty((), dtype=dtype).numpy()),
-        base=base,
+        rounding=None if dtype == torch.float64 else torch.empty((), dtype=dtype).numpy().dtype,
+        shape=(*geometry.lengths.reshape(-1).tolist(), *geometry.coupling.reshape(-1).tolist()),
     )
     if len(_cache) >= _KEPT:
         _cache.clear()
@@ -303,18 +323,19 @@ def solve_planar_few(
     statuses: list[int] = []
     unsolved = []  # the fingers left above the tolerance (their index)
     for first in range(0, count, samples):
-        copies = min(samples, count - first)
-        problem = constants.problem(copies)
+        real = min(samples, count - first) * fingers  # the fingers of these samples, then padding
+        copies = 1 << (real // fingers - 1).bit_length()  # a power of two: few problems to compile
+        problem = constants.problem(finger, copies)
         goal, weight, start, finite = [], [], [], []
-        for index in range(first * fingers, (first + copies) * fingers):
+        for index in range(first * fingers, first * fingers + copies * fingers):
             own = index % fingers
-            x, y = points[index]
+            x, y = points[index] if index < len(points) else (math.nan, math.nan)
             valid = math.isfinite(x) and math.isfinite(y)
             finite.append(valid)
             goal.append((x, y, 0.0) if valid else (0.0, 0.0, 0.0))
             weight.append(1.0 if valid else 0.0)
-            chosen = None if starts is None else starts[index]
-            if not valid:  # an invalid finger rests at 0 projected onto the limits (no residual moves it)
+            chosen = None if starts is None or index >= len(points) else starts[index]
+            if not valid:  # an invalid finger (or padding) rests at 0 projected onto the limits (no residual moves it)
                 start += zero[2 * own : 2 * own + 2]
             elif chosen is not None and math.isfinite(chosen[0]) and math.isfinite(chosen[1]):
                 start += chosen  # projected by the core
@@ -329,10 +350,10 @@ def solve_planar_few(
         if rounding is not None:  # the joints returned in the targets' dtype (inside its limits): measured there
             theta = theta.astype(rounding).astype(np.float64)
             tips = problem.tree.tips(theta)
-        thetas += theta.tolist()
+        thetas += theta.tolist()[: 2 * real]
         stepped = solution.unit_iterations
         for unit, ((tip_x, tip_y, _), (x, y, _), valid, converged) in enumerate(
-            zip(tips.tolist(), goal, finite, solution.converged, strict=True)
+            zip(tips.tolist()[:real], goal, finite, solution.converged, strict=False)
         ):
             if not valid:
                 errors.append(math.inf)
@@ -355,9 +376,7 @@ def solve_planar_few(
             if not reachable[index]:
                 statuses[index] = _UNREACHABLE
     coupling = constants.coupling
-    joints: list[
-        float
-    ] = []  # theta1, theta2, theta3 = lambda theta2 (eq. 4; the product of two floats of the dtype, rounded once)
+    joints: list[float] = []  # theta1, theta2, lambda theta2 (eq. 4; two floats of the dtype: rounded once)
     for index in range(len(errors)):
         theta1, theta2 = thetas[2 * index], thetas[2 * index + 1]
         joints += (theta1, theta2, coupling[index % fingers] * theta2)
