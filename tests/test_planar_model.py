@@ -60,7 +60,7 @@ def test_the_core_on_the_planar_model_matches_the_finger_tree(finger, generator)
     (the generic tree kinematics and the whole-hand layer around the same core) solve the same targets to the same
     joints; ``solve_planar_core`` returns solve_dls's one-start answer, its stalled targets the LOCAL_MINIMUM ones,
     on reachable, unreachable and singular targets."""
-    batch = 40
+    batch = 160  # beyond the few-target path: the batched core on the planar model
     theta = (torch.rand(batch, *finger.event_shape, generator=generator, dtype=torch.float64) - 0.3) * 2.0
     with torch.no_grad():
         targets = finger(theta)

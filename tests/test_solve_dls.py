@@ -10,6 +10,7 @@ import fingerik_torch
 from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, PlanarHand, Status
 from fingerik_torch.kinematics import fingertip, fingertip_jacobian, joint_angles
 from fingerik_torch.solve.dls import DLSSettings, default_initial, solve_dls
+from fingerik_torch.solve.planar_few import FEW_FINGERS_MAX
 from fingerik_torch.tree import KinematicModel, PlanarClosedForm, has_closed_forms
 
 from conftest import BATCH_SHAPES, cuda
@@ -180,7 +181,10 @@ def test_initial_guess(generator):
     targets = finger(theta)
     exact_start = solve_dls(finger, targets, initial=theta)
     assert bool(exact_start.solved.all()) and int(exact_start.iterations.max()) == 0
-    assert torch.equal(solve_dls(finger, targets, max_iterations=0).theta, default_initial(finger, targets))
+    batch = targets.repeat(10, 1)  # beyond the few-target path: the batched loop's start is default_initial itself
+    assert torch.equal(solve_dls(finger, batch, max_iterations=0).theta, default_initial(finger, batch))
+    start = solve_dls(finger, targets, max_iterations=0).theta  # on floats: libm's atan2, sin and cos, to an ulp
+    torch.testing.assert_close(start, default_initial(finger, targets), rtol=0, atol=4 * math.ulp(math.pi))
     with pytest.raises(ValueError, match="initial"):
         solve_dls(finger, targets, initial=theta[:5])
 
@@ -282,10 +286,10 @@ def test_cuda(generator):
 
 
 def test_few_targets_on_floats_match_the_batched_loop(generator):
-    """At most 8 targets run on floats (the latency path, float64 arithmetic); the same targets in a batch of 9
-    take the batched loop (in the targets' dtype): the same statuses, with limits, unreachable and bad rows, and
-    the same joints to rounding; in float32 each path's fingertip lies within the tolerance of the target, so their
-    joints agree to 2 tolerance / sigma_min(J), loose near a singular posture."""
+    """A few targets run on floats (the latency path, float64 arithmetic); the same targets in a batch beyond
+    ``FEW_FINGERS_MAX`` take the batched loop (in the targets' dtype): the same statuses, with limits, unreachable
+    and bad rows, and the same joints to rounding; in float32 each path's fingertip lies within the tolerance of the
+    target, so their joints agree to 2 tolerance / sigma_min(J), loose near a singular posture."""
     limited = FingerSpec("limited", INDEX.lengths, INDEX.coupling, limits=((-0.5, 1.2), (0.1, 1.4)))
     for spec in (INDEX, limited):
         finger = CoupledFinger(spec)
@@ -297,7 +301,7 @@ def test_few_targets_on_floats_match_the_batched_loop(generator):
         )
         for dtype, atol in ((torch.float64, 1e-9), (torch.float32, 1e-5)):
             few = solve_dls(finger, targets.to(dtype))  # 8 targets
-            batched = solve_dls(finger, torch.cat((targets, targets[:1])).to(dtype))  # 9 targets
+            batched = solve_dls(finger, targets.repeat(FEW_FINGERS_MAX // 8 + 1, 1).to(dtype))
             assert few.status.tolist() == batched.status[:8].tolist()
             solved = few.solved  # the nearest point of an unreachable target is singular: theta is loose there
             if dtype == torch.float32:
@@ -357,7 +361,7 @@ def test_status_names_in_the_result():
     assert "metres" in Status.UNREACHABLE.explanation
 
 
-@pytest.mark.parametrize("count", [1, 40], ids=["floats", "batched"])
+@pytest.mark.parametrize("count", [1, 200], ids=["floats", "batched"])
 def test_a_joint_held_at_its_limit_lets_the_other_converge(count):
     """A target just beyond the reach left by theta2 >= 0.3: the nearest posture rests theta2 on its limit, and
     theta1 converges to the target's ray (the active set), well inside the iteration budget."""

@@ -14,10 +14,11 @@
   own step). A step that lowers the fingertip error is accepted and mu shrinks; otherwise it is rejected and mu
   grows (per finger). A finger stops within the tolerance, or at a least-squares minimum (a step below
   ``step_tolerance`` or one that changes its error by rounding: e.g. the nearest reachable point of an
-  unreachable target), or at ``max_iterations``. A few samples of a ``PlanarFingers`` on the CPU run the same
-  iteration on NumPy floats (``planar_few``), any other batch on torch (``planar_model.solve_planar_core``);
-  around either: the ray-pointing start ``default_initial``, the restarts, UNREACHABLE from the closed form
-  ``is_reachable``, the implicit gradients.
+  unreachable target), or at ``max_iterations``. Up to ``planar_few.FEW_FINGERS_MAX`` fingertips of a
+  ``PlanarFingers`` on the CPU run the same iteration on NumPy floats, the samples' fingers the units of one
+  problem (``planar_few``; a plain call passes one cheap test instead of the checks), any other batch on torch
+  (``planar_model.solve_planar_core``); around either: the ray-pointing start ``default_initial``, the restarts,
+  UNREACHABLE from the closed form ``is_reachable``, the implicit gradients.
 * any other ``KinematicModel`` (``load_hand``, ``CoupledFinger.to_tree()``: ``dof``,
   ``tip_names``, ``limits`` ``(D, 2)``, ``model(q)`` -> ``(..., T, d)``, ``model.jacobian(q)``; targets
   ``(..., T, d)``): the same iteration on the weighted residual of every tip at once, bounded, finger

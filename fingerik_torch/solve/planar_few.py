@@ -41,10 +41,15 @@ from .scalar import tensor_of
 
 __all__ = ["FEW_FINGERS_MAX", "STACKED_FINGERS", "PlanarFew", "constants_of", "plain_constants", "solve_planar_few"]
 
-FEW_FINGERS_MAX = 16
-"""The most fingertips (samples times fingers) ``solve_dls`` solves on floats; beyond, the batched loop."""
+FEW_FINGERS_MAX = 128
+"""The most fingertips (samples times fingers) ``solve_dls`` solves on floats; beyond, the batched loop. Measured
+(one thread, random reachable targets, this constant set to a million against 0): the floats take 0.13-0.3x the
+batched loop's time at 4 to 64 samples of a finger or of a 4-finger hand, 0.6x at 128 fingertips, the same at
+256."""
 STACKED_FINGERS = 8
-"""The most fingers of one float problem (whole samples of a hand; at least one sample)."""
+"""The most fingers of one float problem (whole samples of a hand, a power of two of them; at least one sample).
+Measured: 8 samples of a finger in one problem take 0.85x the time of two problems of 4, 16 the time of 8 (a
+problem iterates until its last unit stops, and compiling its kinematics grows faster than its fingers)."""
 _SOLVED, _UNREACHABLE, _LOCAL_MINIMUM, _NOT_CONVERGED, _INVALID = (
     int(status)
     for status in (Status.SOLVED, Status.UNREACHABLE, Status.LOCAL_MINIMUM, Status.NOT_CONVERGED, Status.INVALID)

@@ -1,29 +1,28 @@
 """What ``solve_exact``'s latency path on Python floats (``fingerik_torch.solve.exact_scalar``) shares with its
-caller: the most targets it serves (``SCALAR_MAX_TARGETS``) and the result tensors made from its numbers
-(``tensor_of``)."""
+caller, and ``solve_dls``'s few-target planar path too: the most targets it serves (``SCALAR_MAX_TARGETS``) and the
+result tensors made from their numbers (``tensor_of``)."""
 
 from __future__ import annotations
 
-from array import array
-from collections.abc import Iterable
+from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
 __all__ = ["SCALAR_MAX_TARGETS", "tensor_of"]
 
 SCALAR_MAX_TARGETS = 8
-_ARRAY_CODES = {torch.float64: "d", torch.float32: "f", torch.int32: "i", torch.int8: "b"}
+_NUMPY_TYPES = {torch.float64: np.float64, torch.float32: np.float32, torch.int32: np.int32, torch.int8: np.int8}
 
 
-def tensor_of(values: Iterable[float], dtype: torch.dtype, shape: tuple[int, ...], device: torch.device) -> Tensor:
-    """A tensor of ``shape`` on ``device`` holding the Python numbers ``values`` (float64/float32/int32/int8).
+def tensor_of(values: Sequence[float], dtype: torch.dtype, shape: tuple[int, ...], device: torch.device) -> Tensor:
+    """A tensor of ``shape`` on ``device`` holding the Python numbers ``values`` (float64/float32/int32/int8; a
+    float rounded to float32 once, to nearest).
 
-    On the CPU it shares the memory of one ``array``: ``torch.frombuffer`` costs a third of ``torch.tensor``
-    of a list, which matters on the latency paths.
+    On the CPU it shares the memory of one NumPy array, shaped there: ``torch.from_numpy`` of it costs a third of
+    ``torch.frombuffer`` and a torch ``view`` (and a tenth of ``torch.tensor`` of a list), which matters on the
+    latency paths.
     """
-    buffer = array(_ARRAY_CODES[dtype], values)
-    if not buffer:
-        return torch.empty(shape, dtype=dtype, device=device)
-    tensor = torch.frombuffer(buffer, dtype=dtype).view(shape)
+    tensor = torch.from_numpy(np.array(values, dtype=_NUMPY_TYPES[dtype]).reshape(shape))
     return tensor if device.type == "cpu" else tensor.to(device)
