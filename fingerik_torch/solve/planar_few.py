@@ -43,9 +43,8 @@ __all__ = ["FEW_FINGERS_MAX", "STACKED_FINGERS", "PlanarFew", "constants_of", "p
 
 FEW_FINGERS_MAX = 128
 """The most fingertips (samples times fingers) ``solve_dls`` solves on floats; beyond, the batched loop. Measured
-(one thread, random reachable targets, this constant set to a million against 0): the floats take 0.13-0.3x the
-batched loop's time at 4 to 64 samples of a finger or of a 4-finger hand, 0.6x at 128 fingertips, the same at
-256."""
+(one thread, random reachable targets of a finger or a 4-finger hand, this constant set to a million against 0):
+the floats take 0.1-0.35x the batched loop's time at 16 to 64 fingertips, 0.6-0.7x at 128, 1.0-1.2x at 256."""
 STACKED_FINGERS = 8
 """The most fingers of one float problem (whole samples of a hand, a power of two of them; at least one sample).
 Measured: 8 samples of a finger in one problem take 0.85x the time of two problems of 4, 16 the time of 8 (a
