@@ -9,10 +9,12 @@ damping, acceptance and stopping (no joint moves two fingers), on the float kine
 ``planar_model.PlanarTips``, as generated straight-line code), with the batched path's settings
 (``planar_model.planar_core_settings``), its start (``planar_model.default_initial``'s ray-pointing posture, on
 floats) and its statuses; a sample reports the iterations of its fingers' units (their largest), as the batched
-core does. What does not change per geometry, limits and dtype (``_Constants``) is kept while the finger's tensors
-are unchanged. A call whose finger already has its constants kept passes one cheap test instead of the checks
-(``plain_constants``: plain CPU tensors of the expected shapes and dtype, no gradient to attach, no ``torch.func``
-transform); any other call goes through ``solve_dls``'s checks, which name what is wrong.
+core does. A call's last problem is padded to a power of two of samples with fingers of weight 0 (met at once,
+never stepped), so that few trees are compiled; they are kept per geometry (``_trees``). What does not change per
+geometry, limits and dtype (``_Constants``) is kept while the finger's tensors are unchanged. A call whose finger
+already has its constants kept passes one cheap test instead of the checks (``plain_constants``: plain CPU tensors
+of the expected shapes and dtype, no gradient to attach, no ``torch.func`` transform); any other call goes through
+``solve_dls``'s checks, which name what is wrong.
 tests/test_solve_dls.py compares the two paths.
 """
 
