@@ -7,9 +7,10 @@ import pytest
 import torch
 
 import fingerik_torch
-from fingerik_torch import INDEX, CoupledFinger, FingerSpec, PlanarHand, Status
+from fingerik_torch import INDEX, LITTLE, CoupledFinger, FingerSpec, PlanarHand, Status
 from fingerik_torch.kinematics import fingertip, fingertip_jacobian, joint_angles
 from fingerik_torch.solve.dls import DLSSettings, default_initial, solve_dls
+from fingerik_torch.solve.planar_few import FEW_FINGERS_MAX
 from fingerik_torch.tree import KinematicModel, PlanarClosedForm, has_closed_forms
 
 from conftest import BATCH_SHAPES, cuda
@@ -180,7 +181,10 @@ def test_initial_guess(generator):
     targets = finger(theta)
     exact_start = solve_dls(finger, targets, initial=theta)
     assert bool(exact_start.solved.all()) and int(exact_start.iterations.max()) == 0
-    assert torch.equal(solve_dls(finger, targets, max_iterations=0).theta, default_initial(finger, targets))
+    batch = targets.repeat(10, 1)  # beyond the few-target path: the batched loop's start is default_initial itself
+    assert torch.equal(solve_dls(finger, batch, max_iterations=0).theta, default_initial(finger, batch))
+    start = solve_dls(finger, targets, max_iterations=0).theta  # on floats: libm's atan2, sin and cos, to an ulp
+    torch.testing.assert_close(start, default_initial(finger, targets), rtol=0, atol=4 * math.ulp(math.pi))
     with pytest.raises(ValueError, match="initial"):
         solve_dls(finger, targets, initial=theta[:5])
 
@@ -282,8 +286,10 @@ def test_cuda(generator):
 
 
 def test_few_targets_on_floats_match_the_batched_loop(generator):
-    """At most 8 targets run on Python floats (the latency path); the same targets in a batch of 9 take the
-    batched loop: the same statuses and joints to rounding, with limits, unreachable and bad rows."""
+    """A few targets run on floats (the latency path, float64 arithmetic); the same targets in a batch beyond
+    ``FEW_FINGERS_MAX`` take the batched loop (in the targets' dtype): the same statuses, with limits, unreachable
+    and bad rows, and the same joints to rounding; in float32 each path's fingertip lies within the tolerance of the
+    target, so their joints agree to 2 tolerance / sigma_min(J), loose near a singular posture."""
     limited = FingerSpec("limited", INDEX.lengths, INDEX.coupling, limits=((-0.5, 1.2), (0.1, 1.4)))
     for spec in (INDEX, limited):
         finger = CoupledFinger(spec)
@@ -293,13 +299,25 @@ def test_few_targets_on_floats_match_the_batched_loop(generator):
                 torch.tensor([[0.3, 0.0], [0.0, 0.002], [math.nan, 0.0], [0.0, 0.09]], dtype=torch.float64),
             )
         )
-        for dtype, atol in ((torch.float64, 1e-9), (torch.float32, 1e-4)):
+        for dtype, atol in ((torch.float64, 1e-9), (torch.float32, 1e-5)):
             few = solve_dls(finger, targets.to(dtype))  # 8 targets
-            batched = solve_dls(finger, torch.cat((targets, targets[:1])).to(dtype))  # 9 targets
+            batched = solve_dls(finger, targets.repeat(FEW_FINGERS_MAX // 8 + 1, 1).to(dtype))
             assert few.status.tolist() == batched.status[:8].tolist()
             solved = few.solved  # the nearest point of an unreachable target is singular: theta is loose there
-            torch.testing.assert_close(few.theta[solved], batched.theta[:8][solved], rtol=0, atol=atol)
-            torch.testing.assert_close(few.error, batched.error[:8], rtol=1e-4, atol=atol * 1e-2)
+            if dtype == torch.float32:
+                tolerance = 1e-6  # result.default_tolerance of float32 at these lengths
+                assert bool((few.error[solved] <= tolerance).all() and (batched.error[:8][solved] <= tolerance).all())
+                sigma = torch.linalg.svdvals(finger.jacobian(few.theta[solved].double()))[..., -1]
+                loose = atol + 2.0 * tolerance / sigma
+                gap = (few.theta[solved] - batched.theta[:8][solved]).double().abs().amax(-1)
+                assert bool((gap <= loose).all()), (gap, loose)
+            else:
+                torch.testing.assert_close(few.theta[solved], batched.theta[:8][solved], rtol=0, atol=atol)
+            measured = torch.ones_like(solved)
+            if dtype == torch.float32:  # the solved ones above; the others where both stopped at a minimum
+                capped = torch.maximum(few.iterations, batched.iterations[:8]) >= DLSSettings().max_iterations
+                measured = ~solved & ~capped
+            torch.testing.assert_close(few.error[measured], batched.error[:8][measured], rtol=1e-4, atol=atol * 1e-2)
             if dtype == torch.float64:  # unreachable targets may stop an iteration apart
                 assert few.iterations[few.solved].tolist() == batched.iterations[:8][few.solved].tolist()
 
@@ -343,7 +361,7 @@ def test_status_names_in_the_result():
     assert "metres" in Status.UNREACHABLE.explanation
 
 
-@pytest.mark.parametrize("count", [1, 40], ids=["floats", "batched"])
+@pytest.mark.parametrize("count", [1, 200], ids=["floats", "batched"])
 def test_a_joint_held_at_its_limit_lets_the_other_converge(count):
     """A target just beyond the reach left by theta2 >= 0.3: the nearest posture rests theta2 on its limit, and
     theta1 converges to the target's ray (the active set), well inside the iteration budget."""
@@ -353,3 +371,30 @@ def test_a_joint_held_at_its_limit_lets_the_other_converge(count):
     result = solve_dls(finger, targets, max_iterations=500)
     assert (result.status == Status.UNREACHABLE).all() and (result.iterations < 250).all()
     assert torch.allclose(result.theta, torch.tensor([0.2, 0.3], dtype=torch.float64), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "spec", [INDEX, FingerSpec("limited", INDEX.lengths, INDEX.coupling, ((-0.5, 1.2), (0.1, 1.4)))], ids=str
+)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+def test_few_samples_solved_together_as_one_at_a_time(spec, dtype, generator):
+    """The few-target path solves several samples' fingers as the units of one float problem: each sample gets the
+    joints, iterations and status it gets alone (units share no residual), bad and unreachable rows included; the
+    full joints are the finger's ``joints`` of theta, which lies on the targets' dtype's grid inside the limits."""
+    for finger in (CoupledFinger(spec), PlanarHand((spec, LITTLE))):
+        box = torch.tensor([[-0.4, 0.2]], dtype=torch.float64), torch.tensor([[1.5, 1.1]], dtype=torch.float64)
+        theta = box[0] + torch.rand(6, *finger.event_shape, generator=generator, dtype=torch.float64) * box[1]
+        with torch.no_grad():  # inside the limits of both specs
+            targets = finger(theta)
+        targets[0] *= 3.0  # out of reach
+        targets[1] = math.nan
+        targets = targets.to(dtype)
+        together = solve_dls(finger, targets, restarts=1)
+        alone = [solve_dls(finger, targets[row : row + 1], restarts=1) for row in range(6)]
+        for name in ("theta", "joints", "iterations", "status", "error"):
+            assert torch.equal(getattr(together, name), torch.cat([getattr(one, name) for one in alone])), name
+        assert torch.equal(together.joints, finger.joints(together.theta))
+        assert bool((together.status[2:] == Status.SOLVED).all()) and bool((together.status[1] == Status.INVALID).all())
+        assert together.theta.dtype == dtype and bool(together.theta.isfinite().all())
+        lower, upper = finger.limits.reshape(*finger.event_shape, 2).to(dtype).unbind(-1)
+        assert bool(((together.theta >= lower) & (together.theta <= upper)).all())
