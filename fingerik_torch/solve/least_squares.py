@@ -193,11 +193,13 @@ class _BlockRows:
     last: ``task`` and ``origin`` ``(M,)`` long, the rows of the link Jacobian (flat over (link, coordinate,
     joint), or the model's entries) whose difference is the entry (``origin`` None: no term has an origin);
     ``row`` ``(M,)`` long, the residual row it belongs to; ``joint`` ``(M,)`` long, its joint; and the products
-    of two entries of one residual row that make up J^T W J: ``left``, ``right`` ``(P,)`` long into the M entries
-    and ``pair`` ``(P,)`` long, the place of their product in the block ``(b, b, k)`` flat (in the order of the
-    rows, so that each entry of the block sums its rows in order). ``dense``: r > 0 where no entry of the block is a
-    structural zero (every unit has r rows; the entries are ``(r, k, b)`` in order and the products the rows' outer
-    products, one broadcast op, with no pairs listed), else 0."""
+    of two entries of one residual row that make up the upper triangle of J^T W J (J^T W J is symmetric, and
+    a b = b a in floating point, so the lower triangle is the same sums): ``left``, ``right`` ``(P,)`` long into the
+    M entries and ``pair`` ``(P,)`` long, the place of their product among the upper triangle's U entries i <= j of
+    the k units (in the order of the rows, so that each entry of the block sums its rows in order); ``mirror``
+    ``(b b k,)`` long, the place in those U entries of each entry of the block ``(b, b, k)`` flat. ``dense``: r > 0
+    where no entry of the block is a structural zero (every unit has r rows; the entries are ``(r, k, b)`` in order
+    and the products the rows' outer products, one broadcast op, with no pairs listed), else 0."""
 
     task: Tensor
     origin: Tensor | None
@@ -206,6 +208,7 @@ class _BlockRows:
     left: Tensor
     right: Tensor
     pair: Tensor
+    mirror: Tensor
     dense: int = 0
 
 
@@ -274,6 +277,11 @@ def _block_rows(
         rows = [[row for row, owner in enumerate(row_unit) if owner == unit] for unit in block_units.tolist()]
         depth = max(0, *(len(own) for own in rows))
         task, origin, row, joint, left, right, pair = [], [], [], [], [], [], []
+        upper = [[0] * size for _ in range(size)]  # the place of (i, j) and (j, i), i <= j, in the upper triangle
+        triangle = [(i, j) for i in range(size) for j in range(i, size)]
+        for index, (i, j) in enumerate(triangle):
+            upper[i][j] = upper[j][i] = index
+        mirror = [upper[i][j] * width + place for i in range(size) for j in range(size) for place in range(width)]
         for slot in range(depth):  # row ``slot`` of each unit, so that each entry of the block sums its rows in order
             for place, own in enumerate(rows):
                 if slot >= len(own):
@@ -292,9 +300,10 @@ def _block_rows(
                     joint.append(column)
                 for first, first_position in kept:
                     for second, second_position in kept:
-                        left.append(first)
-                        right.append(second)
-                        pair.append((first_position * size + second_position) * width + place)
+                        if first_position <= second_position:
+                            left.append(first)
+                            right.append(second)
+                            pair.append(upper[first_position][second_position] * width + place)
         dense = len(task) == depth * size * width  # no structural zero: the entries are (r, k, b) in order
         if dense:
             left, right, pair = [], [], []
@@ -303,7 +312,8 @@ def _block_rows(
             return torch.tensor(values, dtype=torch.long, device=device)
 
         kept_origin = long(origin) if origins else None
-        entries_of = (long(task), kept_origin, long(row), long(joint), long(left), long(right), long(pair))
+        pairs = (long(left), long(right), long(pair), long(mirror))
+        entries_of = (long(task), kept_origin, long(row), long(joint), *pairs)
         blocks.append(_BlockRows(*entries_of, depth if dense else 0))
     _kept[key] = blocks, reads_zero
     return blocks, reads_zero
@@ -428,8 +438,8 @@ def _measure(
             block = (part[:, :, None] * part[:, None]).sum(0)  # (b, b, k, N)
         else:
             products = part.index_select(0, block_row.left) * part.index_select(0, block_row.right)
-            block = part.new_zeros(size * size * width, count).index_add_(0, block_row.pair, products)
-            block = block.view(size, size, width, count)  # (b, b, k, N)
+            upper = part.new_zeros(size * (size + 1) // 2 * width, count).index_add_(0, block_row.pair, products)
+            block = upper.index_select(0, block_row.mirror).view(size, size, width, count)  # (b, b, k, N)
         if diagonal_sum is not None:
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
         blocks.append(block)
@@ -707,23 +717,31 @@ class _Work:
     def _values(self) -> list[Any]:
         return [getattr(self, field.name) for field in fields(self)]
 
-    def take(self, theta: Tensor, evaluation: _Evaluation, accept: Tensor, problem: _Problem) -> None:
-        """Move the units ``accept`` ``(n, C)`` to joints ``theta`` ``(n, D)`` and their ``evaluation``."""
+    def take(
+        self, theta: Tensor, evaluation: _Evaluation, accept: Tensor, problem: _Problem, in_place: bool = False
+    ) -> None:
+        """Move the units ``accept`` ``(n, C)`` to joints ``theta`` ``(n, D)`` and their ``evaluation``; ``in_place``:
+        into the working set's own tensors (no fresh buffers, whose first touch costs more than the copy on the CPU;
+        not under a ``torch.func`` transform)."""
         units, at = problem.units, self.at
         joints = units.spread(accept)
-        self.theta = torch.where(joints, theta, self.theta)
+
+        def choose(condition: Tensor, new: Tensor, old: Tensor) -> Tensor:
+            return torch.where(condition, new, old, out=old) if in_place else torch.where(condition, new, old)
+
+        self.theta = choose(joints, theta, self.theta)
         taken = [accept.index_select(1, block_units).T for block_units in units.block_units]  # (k, N) per block
 
         def blocks(new: list[Tensor], old: list[Tensor]) -> list[Tensor]:
-            return [torch.where(a, n, o) for a, n, o in zip(taken, new, old, strict=True)]
+            return [choose(a, n, o) for a, n, o in zip(taken, new, old, strict=True)]
 
         self.at = _Evaluation(
-            torch.where(accept, evaluation.cost, at.cost),
-            torch.where(joints, evaluation.gradient, at.gradient),
+            choose(accept, evaluation.cost, at.cost),
+            choose(joints, evaluation.gradient, at.gradient),
             blocks(evaluation.normal, at.normal),
             None if at.curvature is None else blocks(cast(list[Tensor], evaluation.curvature), at.curvature),
-            torch.where(accept, evaluation.met, at.met),
-            torch.where(accept.index_select(1, problem.judged_units), evaluation.squares, at.squares),
+            choose(accept, evaluation.met, at.met),
+            choose(accept.index_select(1, problem.judged_units), evaluation.squares, at.squares),
         )
 
 
@@ -900,6 +918,8 @@ def _run(
     local = terms
     queued = 0
     steps = 0  # steps taken by the loop: at least those of any sample
+    known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+    in_place = known and _plain(theta, *(value for term in terms for value in vars(term).values()))  # not transformed
     while True:
         size = 0 if work is None else work.theta.shape[0]
         if queued < count and size <= chunk // 2:
@@ -982,7 +1002,7 @@ def _run(
         flat = active & ((work.at.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.at.cost)
         flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
         stuck = (active ^ accept) & (work.damping >= settings.damping_max)  # accept is within active
-        work.take(candidate, evaluation, accept, problem)
+        work.take(candidate, evaluation, accept, problem, in_place)
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
         work.damping = torch.where(active, (work.damping * factor).clamp(floor, settings.damping_max), work.damping)
         work.iterations += active.any(-1)
