@@ -100,20 +100,42 @@ def tips_and_derivatives(
     step_coefficients = coefficients[:, :, None, :, None].unbind(0)  # (T, 1, B, 1)
     state = offsets.new_zeros(tips, 3, 1 + width, 1)  # the point, then its derivatives: constant until a joint
     state[:, :, 0] = offsets
+    # once the state spans the samples, each step writes into the same buffers (a fresh one's first touch costs
+    # more than the op on the CPU): the products, the state and the turn; not where autograd or a torch.func
+    # transform follows the inputs (``out=`` has no derivative)
+    inputs = (sin, versine, slide, matrices, translations, slides, offsets, coefficients)
+    reuse = _plain(inputs)
+    products: Tensor | None = None
+    turn: Tensor | None = None
+    moved: Tensor | None = None
     for s, (matrix, translation) in enumerate(zip(matrices.unbind(0), translations.unbind(0), strict=True)):
-        u = torch.bmm(matrix, state.view(tips, 3, -1)).view(tips, 9, 1 + width, -1)
+        flat = state.view(tips, 3, -1)
+        full = reuse and flat.shape[-1] == (1 + width) * samples
+        if full and products is None:
+            products = flat.new_empty(tips, 9, flat.shape[-1])
+            turn, moved = flat.new_empty(tips, 3, samples), flat.new_empty(tips, 3, width, samples)
+        u = torch.bmm(matrix, flat, out=products if full else None).view(tips, 9, 1 + width, -1)
         fixed, sine, versed = u.split(3, 1)  # M0, M1, M2 times the state (T, 3, 1 + B, N)
-        state = torch.addcmul(fixed, step_sin[s], sine)
-        state = torch.addcmul(state, step_versine[s], versed)
-        turn = torch.addcmul(versed[:, :, 0] * point_sin[s], step_cos[s], sine[:, :, 0])  # R0 R'(theta) v
+        state = torch.addcmul(fixed, step_sin[s], sine, out=state if full else None)
+        state = torch.addcmul(state, step_versine[s], versed, out=state if full else None)
+        sine_turn = torch.mul(versed[:, :, 0], point_sin[s], out=turn if full else None)
+        step_turn = torch.addcmul(sine_turn, step_cos[s], sine[:, :, 0], out=turn if full else None)  # R0 R'(theta) v
         point = state.select(2, 0)
         point += translation
         if steps_slide is not None:
             point += steps_slide[s]
-            turn = turn + turn_slides[s]
-        state.narrow(2, 1, width).add_(step_coefficients[s] * turn[:, :, None])
+            step_turn = step_turn + turn_slides[s]
+        state.narrow(2, 1, width).add_(torch.mul(step_coefficients[s], step_turn[:, :, None], out=moved))
     state = state.expand(-1, -1, -1, samples)
     return state[:, :, 0], state[:, :, 1:]
+
+
+def _plain(tensors: Sequence[Tensor | None]) -> bool:
+    """Whether no derivative is taken through ``tensors``: no autograd graph records them and no ``torch.func``
+    transform wraps them."""
+    present = [tensor for tensor in tensors if tensor is not None]
+    recorded = torch.is_grad_enabled() and any(tensor.requires_grad for tensor in present)
+    return not recorded and not any(torch._C._functorch.is_functorch_wrapped_tensor(tensor) for tensor in present)
 
 
 def frames_by_depth(
