@@ -151,21 +151,41 @@ def frames_by_depth(
         in the root frame.
     """
     samples = sin.shape[-1]
+    joints = levels[-1][1] if levels else 0
+    # where no derivative is taken, each depth writes into the outputs and one buffer of the products (no
+    # concatenation, no fresh buffer per depth)
+    reuse = _plain((sin, versine, slide, *(level[3] for level in levels)))
+    rotations_out = sin.new_empty(joints + 1, 3, 3, samples) if reuse else None
+    positions_out = sin.new_empty(joints + 1, 3, samples) if reuse else None
+    widest = max((level[3].shape[0] for level in levels[1:]), default=0)
+    products = sin.new_empty(widest, 11, samples) if reuse else None
     rotations: list[Tensor] = []
     positions: list[Tensor] = []
     for start, end, parent, constants in levels:
         s, c = sin[start:end, None, None], versine[start:end, None, None]  # (k, 1, 1, N)
+        rotation_out = None if rotations_out is None else rotations_out[start:end]
+        position_out = None if positions_out is None else positions_out[start:end]
         if start == 0:  # depth 1: the parent is the root, R_p C = C
             u = constants[..., None].expand(-1, -1, -1, samples)  # (k, 3, 11, N)
         else:
             parent_rotation = rotations[-1][parent].reshape(3 * (end - start), 3, samples)
-            u = torch.bmm(constants, parent_rotation).reshape(end - start, 3, 11, samples)  # R_p C
-        rotations.append(torch.addcmul(torch.addcmul(u[:, :, 0:3], s, u[:, :, 3:6]), c, u[:, :, 6:9]))
-        origin = u[:, :, 9] if start == 0 else u[:, :, 9] + positions[-1][parent]
-        positions.append(origin if slide is None else torch.addcmul(origin, slide[start:end, None], u[:, :, 10]))
-    rotations.append(torch.eye(3, dtype=sin.dtype, device=sin.device)[None, ..., None].expand(1, 3, 3, samples))
-    positions.append(sin.new_zeros(1, 3, samples))
-    return torch.cat(rotations), torch.cat(positions)
+            out = None if products is None else products[: 3 * (end - start)]
+            u = torch.bmm(constants, parent_rotation, out=out).reshape(end - start, 3, 11, samples)  # R_p C
+        rotation = torch.addcmul(u[:, :, 0:3], s, u[:, :, 3:6], out=rotation_out)
+        rotations.append(torch.addcmul(rotation, c, u[:, :, 6:9], out=rotation_out))
+        if start == 0:
+            origin = u[:, :, 9] if position_out is None else position_out.copy_(u[:, :, 9])
+        else:
+            origin = torch.add(u[:, :, 9], positions[-1][parent], out=position_out)
+        if slide is not None:
+            origin = torch.addcmul(origin, slide[start:end, None], u[:, :, 10], out=position_out)
+        positions.append(origin)
+    root_rotation = torch.eye(3, dtype=sin.dtype, device=sin.device)[None, ..., None].expand(1, 3, 3, samples)
+    if rotations_out is None or positions_out is None:
+        return torch.cat([*rotations, root_rotation]), torch.cat([*positions, sin.new_zeros(1, 3, samples)])
+    rotations_out[joints:].copy_(root_rotation)
+    positions_out[joints:].zero_()
+    return rotations_out, positions_out
 
 
 def points(rotations: Tensor, positions: Tensor, frame: Tensor, offsets: Tensor) -> Tensor:
