@@ -56,12 +56,18 @@ def tips_inward(
     v = offsets
     step_sin, step_versine = sin[steps][:, :, None], versine[steps][:, :, None]  # (S, T, 1, N)
     step_slide = None if slide is None else slide[steps][:, :, None]
+    tips, samples = offsets.shape[0], sin.shape[-1]
+    # where no derivative is taken, the steps after the first write into two buffers made once
+    reuse = _plain((sin, versine, slide, matrices, translations, slides, offsets))
+    products = sin.new_empty(tips, 9, samples) if reuse else None
     for s in range(steps.shape[0]):
-        u = torch.bmm(matrices[s], v) if v.shape[-1] > 1 else matrices[s] @ v  # (T, 9, N)
-        v = torch.addcmul(u[:, :3], step_sin[s], u[:, 3:6])
-        v = torch.addcmul(v, step_versine[s], u[:, 6:]) + translations[s]
+        full = products is not None and s > 0 and v.shape[-1] == samples  # ``v``: the first step's, not ``offsets``
+        u = torch.bmm(matrices[s], v, out=products if full else None) if v.shape[-1] > 1 else matrices[s] @ v
+        out = v if full else None  # (T, 3, N): the last step's point, read by the products above only
+        v = torch.addcmul(u[:, :3], step_sin[s], u[:, 3:6], out=out)
+        v = torch.add(torch.addcmul(v, step_versine[s], u[:, 6:], out=out), translations[s], out=out)
         if step_slide is not None:
-            v = torch.addcmul(v, step_slide[s], slides[s])
+            v = torch.addcmul(v, step_slide[s], slides[s], out=out)
     return v.expand(-1, -1, sin.shape[-1])
 
 
