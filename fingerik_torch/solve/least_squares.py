@@ -724,13 +724,16 @@ class _Work:
         self, theta: Tensor, evaluation: _Evaluation, accept: Tensor, problem: _Problem, in_place: bool = False
     ) -> None:
         """Move the units ``accept`` ``(n, C)`` to joints ``theta`` ``(n, D)`` and their ``evaluation``; ``in_place``:
-        into the working set's own tensors (no fresh buffers, whose first touch costs more than the copy on the CPU;
-        not under a ``torch.func`` transform)."""
+        into the working set's own tensors where they are laid out as the evaluation's (no fresh buffers, whose first
+        touch costs more than the copy on the CPU; the layout decides how later sums over joints round; not under a
+        ``torch.func`` transform)."""
         units, at = problem.units, self.at
         joints = units.spread(accept)
 
-        def choose(condition: Tensor, new: Tensor, old: Tensor) -> Tensor:
-            return torch.where(condition, new, old, out=old) if in_place else torch.where(condition, new, old)
+        def choose(condition: Tensor, new: Tensor, old: Tensor) -> Tensor:  # else a fresh one, laid out as torch picks
+            if in_place and new.stride() == old.stride():  # (a compacted block is samples last, a fresh one may not be)
+                return torch.where(condition, new, old, out=old)
+            return torch.where(condition, new, old)
 
         self.theta = choose(joints, theta, self.theta)
         taken = [accept.index_select(1, block_units).T for block_units in units.block_units]  # (k, N) per block
