@@ -434,10 +434,11 @@ def _measure(
         part = part * root_rows.index_select(0, block_row.row)  # W^1/2 J
         own_gradient.index_add_(0, block_row.joint, part * residual_rows.index_select(0, block_row.row))
         if block_row.dense:  # the rows' outer products, summed row after row into one block (b, b, k, N)
-            rows = part.view(block_row.dense, width, size, count).transpose(1, 2).unbind(0)  # r of (b, k, N)
-            block = torch.mul(rows[0][:, None], rows[0][None], out=part.new_empty(size, size, width, count))
-            product = torch.empty_like(block) if len(rows) > 1 else block
-            for row in rows[1:]:  # as ``sum(0)`` of the (r, b, b, k, N) products rounds up to 17 rows, without them
+            entry_rows = part.view(block_row.dense, width, size, count).transpose(1, 2).unbind(0)  # r of (b, k, N)
+            first = entry_rows[0]
+            block = torch.mul(first[:, None], first[None], out=part.new_empty(size, size, width, count))
+            product = torch.empty_like(block) if len(entry_rows) > 1 else block
+            for row in entry_rows[1:]:  # in row order, without the (r, b, b, k, N) products of one broadcast op
                 block += torch.mul(row[:, None], row[None], out=product)
         else:
             products = part.index_select(0, block_row.left) * part.index_select(0, block_row.right)
