@@ -56,12 +56,18 @@ def tips_inward(
     v = offsets
     step_sin, step_versine = sin[steps][:, :, None], versine[steps][:, :, None]  # (S, T, 1, N)
     step_slide = None if slide is None else slide[steps][:, :, None]
+    tips, samples = offsets.shape[0], sin.shape[-1]
+    # where no derivative is taken, the steps after the first write into two buffers made once
+    reuse = _plain((sin, versine, slide, matrices, translations, slides, offsets))
+    products = sin.new_empty(tips, 9, samples) if reuse else None
     for s in range(steps.shape[0]):
-        u = torch.bmm(matrices[s], v) if v.shape[-1] > 1 else matrices[s] @ v  # (T, 9, N)
-        v = torch.addcmul(u[:, :3], step_sin[s], u[:, 3:6])
-        v = torch.addcmul(v, step_versine[s], u[:, 6:]) + translations[s]
+        full = products is not None and s > 0 and v.shape[-1] == samples  # ``v``: the first step's, not ``offsets``
+        u = torch.bmm(matrices[s], v, out=products if full else None) if v.shape[-1] > 1 else matrices[s] @ v
+        out = v if full else None  # (T, 3, N): the last step's point, read by the products above only
+        v = torch.addcmul(u[:, :3], step_sin[s], u[:, 3:6], out=out)
+        v = torch.add(torch.addcmul(v, step_versine[s], u[:, 6:], out=out), translations[s], out=out)
         if step_slide is not None:
-            v = torch.addcmul(v, step_slide[s], slides[s])
+            v = torch.addcmul(v, step_slide[s], slides[s], out=out)
     return v.expand(-1, -1, sin.shape[-1])
 
 
@@ -100,20 +106,42 @@ def tips_and_derivatives(
     step_coefficients = coefficients[:, :, None, :, None].unbind(0)  # (T, 1, B, 1)
     state = offsets.new_zeros(tips, 3, 1 + width, 1)  # the point, then its derivatives: constant until a joint
     state[:, :, 0] = offsets
+    # once the state spans the samples, each step writes into the same buffers (a fresh one's first touch costs
+    # more than the op on the CPU): the products, the state and the turn; not where autograd or a torch.func
+    # transform follows the inputs (``out=`` has no derivative)
+    inputs = (sin, versine, slide, matrices, translations, slides, offsets, coefficients)
+    reuse = _plain(inputs)
+    products: Tensor | None = None
+    turn: Tensor | None = None
+    moved: Tensor | None = None
     for s, (matrix, translation) in enumerate(zip(matrices.unbind(0), translations.unbind(0), strict=True)):
-        u = torch.bmm(matrix, state.view(tips, 3, -1)).view(tips, 9, 1 + width, -1)
+        flat = state.view(tips, 3, -1)
+        full = reuse and flat.shape[-1] == (1 + width) * samples
+        if full and products is None:
+            products = flat.new_empty(tips, 9, flat.shape[-1])
+            turn, moved = flat.new_empty(tips, 3, samples), flat.new_empty(tips, 3, width, samples)
+        u = torch.bmm(matrix, flat, out=products if full else None).view(tips, 9, 1 + width, -1)
         fixed, sine, versed = u.split(3, 1)  # M0, M1, M2 times the state (T, 3, 1 + B, N)
-        state = torch.addcmul(fixed, step_sin[s], sine)
-        state = torch.addcmul(state, step_versine[s], versed)
-        turn = torch.addcmul(versed[:, :, 0] * point_sin[s], step_cos[s], sine[:, :, 0])  # R0 R'(theta) v
+        state = torch.addcmul(fixed, step_sin[s], sine, out=state if full else None)
+        state = torch.addcmul(state, step_versine[s], versed, out=state if full else None)
+        sine_turn = torch.mul(versed[:, :, 0], point_sin[s], out=turn if full else None)
+        step_turn = torch.addcmul(sine_turn, step_cos[s], sine[:, :, 0], out=turn if full else None)  # R0 R'(theta) v
         point = state.select(2, 0)
         point += translation
         if steps_slide is not None:
             point += steps_slide[s]
-            turn = turn + turn_slides[s]
-        state.narrow(2, 1, width).add_(step_coefficients[s] * turn[:, :, None])
+            step_turn = step_turn + turn_slides[s]
+        state.narrow(2, 1, width).add_(torch.mul(step_coefficients[s], step_turn[:, :, None], out=moved))
     state = state.expand(-1, -1, -1, samples)
     return state[:, :, 0], state[:, :, 1:]
+
+
+def _plain(tensors: Sequence[Tensor | None]) -> bool:
+    """Whether no derivative is taken through ``tensors``: no autograd graph records them and no ``torch.func``
+    transform wraps them."""
+    present = [tensor for tensor in tensors if tensor is not None]
+    recorded = torch.is_grad_enabled() and any(tensor.requires_grad for tensor in present)
+    return not recorded and not any(torch._C._functorch.is_functorch_wrapped_tensor(tensor) for tensor in present)
 
 
 def frames_by_depth(
@@ -129,21 +157,41 @@ def frames_by_depth(
         in the root frame.
     """
     samples = sin.shape[-1]
+    joints = levels[-1][1] if levels else 0
+    # where no derivative is taken, each depth writes into the outputs and one buffer of the products (no
+    # concatenation, no fresh buffer per depth)
+    reuse = _plain((sin, versine, slide, *(level[3] for level in levels)))
+    rotations_out = sin.new_empty(joints + 1, 3, 3, samples) if reuse else None
+    positions_out = sin.new_empty(joints + 1, 3, samples) if reuse else None
+    widest = max((level[3].shape[0] for level in levels[1:]), default=0)
+    products = sin.new_empty(widest, 11, samples) if reuse else None
     rotations: list[Tensor] = []
     positions: list[Tensor] = []
     for start, end, parent, constants in levels:
         s, c = sin[start:end, None, None], versine[start:end, None, None]  # (k, 1, 1, N)
+        rotation_out = None if rotations_out is None else rotations_out[start:end]
+        position_out = None if positions_out is None else positions_out[start:end]
         if start == 0:  # depth 1: the parent is the root, R_p C = C
             u = constants[..., None].expand(-1, -1, -1, samples)  # (k, 3, 11, N)
         else:
             parent_rotation = rotations[-1][parent].reshape(3 * (end - start), 3, samples)
-            u = torch.bmm(constants, parent_rotation).reshape(end - start, 3, 11, samples)  # R_p C
-        rotations.append(torch.addcmul(torch.addcmul(u[:, :, 0:3], s, u[:, :, 3:6]), c, u[:, :, 6:9]))
-        origin = u[:, :, 9] if start == 0 else u[:, :, 9] + positions[-1][parent]
-        positions.append(origin if slide is None else torch.addcmul(origin, slide[start:end, None], u[:, :, 10]))
-    rotations.append(torch.eye(3, dtype=sin.dtype, device=sin.device)[None, ..., None].expand(1, 3, 3, samples))
-    positions.append(sin.new_zeros(1, 3, samples))
-    return torch.cat(rotations), torch.cat(positions)
+            out = None if products is None else products[: 3 * (end - start)]
+            u = torch.bmm(constants, parent_rotation, out=out).reshape(end - start, 3, 11, samples)  # R_p C
+        rotation = torch.addcmul(u[:, :, 0:3], s, u[:, :, 3:6], out=rotation_out)
+        rotations.append(torch.addcmul(rotation, c, u[:, :, 6:9], out=rotation_out))
+        if start == 0:
+            origin = u[:, :, 9] if position_out is None else position_out.copy_(u[:, :, 9])
+        else:
+            origin = torch.add(u[:, :, 9], positions[-1][parent], out=position_out)
+        if slide is not None:
+            origin = torch.addcmul(origin, slide[start:end, None], u[:, :, 10], out=position_out)
+        positions.append(origin)
+    root_rotation = torch.eye(3, dtype=sin.dtype, device=sin.device)[None, ..., None].expand(1, 3, 3, samples)
+    if rotations_out is None or positions_out is None:
+        return torch.cat([*rotations, root_rotation]), torch.cat([*positions, sin.new_zeros(1, 3, samples)])
+    rotations_out[joints:].copy_(root_rotation)
+    positions_out[joints:].zero_()
+    return rotations_out, positions_out
 
 
 def points(rotations: Tensor, positions: Tensor, frame: Tensor, offsets: Tensor) -> Tensor:
