@@ -37,18 +37,34 @@ class JointCode:
 
     Attributes:
         parent: the parent joint's index (-1: the root frame).
-        block: ``(3, 4, 4)`` its transform from the parent frame, rows 0-2: entry [a, b] is
-            block[a, b] @ (sin q, cos q, q, 1).
+        rotation: ``(3, 3)`` R0 and translation: ``(3,)`` t0, its origin in the parent frame.
         axis: ``(3,)`` the joint's axis in its own frame; revolute: False for a prismatic joint.
         coupling: ``(D,)`` and bias: q = coupling @ theta + bias.
     """
 
     parent: int
-    block: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
     axis: np.ndarray
     revolute: bool
     coupling: np.ndarray
     bias: float
+
+    @property
+    def block(self) -> np.ndarray:
+        """``(3, 4, 4)`` the transform from the parent frame, rows 0-2, linear in w = (sin q, cos q, q, 1): entry
+        [a, b] is block[a, b] @ w. Revolute: R0 (I + sin q K + (1 - cos q) K^2) (K = [a]x) with t0; prismatic: R0
+        with t0 + q R0 a."""
+        block = np.zeros((3, 4, 4))
+        if self.revolute:
+            skew = np.cross(np.eye(3), self.axis)  # K = [a]x
+            cross, square = self.rotation @ skew, self.rotation @ skew @ skew  # R0 K, R0 K^2
+            block[:, :3, 0], block[:, :3, 1], block[:, :3, 3] = cross, -square, self.rotation + square
+        else:
+            block[:, :3, 3] = self.rotation
+            block[:, 3, 2] = self.rotation @ self.axis
+        block[:, 3, 3] = self.translation
+        return block
 
 
 @dataclass(frozen=True)
@@ -179,40 +195,49 @@ def _compiled(
     theta = [f"t{d}" for d in range(dof)]
     identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     root: list[Value] = [0.0, 0.0, 0.0]  # the root frame's origin
-    rotation: list[list[list[Value]]] = []  # per joint, R from the root (3 x 3)
+    blocks = [joint.block for joint in joints]
+    parents = {joint.parent for joint in joints}
+    rotation: list[list[list[Value]] | None] = []  # per joint, R from the root (3 x 3; None: a joint with no child)
     origin: list[list[Value]] = []  # per joint, its origin from the root (3)
+    axes: list[list[Value]] = []  # per joint, its axis from the root: R_parent (R0 a), the same at every q
+    linear: list[Callable[[np.ndarray], Value]] = []  # per joint, its entry of coefficients (4,) on (sin, cos, q, 1)
     for index, joint in enumerate(joints):
         q = code.combine([(name, float(value)) for name, value in zip(theta, joint.coupling, strict=True)], joint.bias)
         sine: Value = math.sin(q) if isinstance(q, float) else f"s{index}"
         cosine: Value = math.cos(q) if isinstance(q, float) else f"c{index}"
         if isinstance(q, str) and joint.revolute:
             code.lines.append(f"s{index} = sin({q}); c{index} = cos({q})")
-        local = [
-            [
-                code.combine(
-                    [
-                        (sine, float(joint.block[a, b, 0])),
-                        (cosine, float(joint.block[a, b, 1])),
-                        (q, float(joint.block[a, b, 2])),
-                    ],
-                    float(joint.block[a, b, 3]),
-                )
-                for b in range(4)
-            ]
-            for a in range(3)
-        ]
-        above = identity if joint.parent < 0 else rotation[joint.parent]
+        linear.append(
+            lambda w, sine=sine, cosine=cosine, q=q: code.combine(
+                [(sine, float(w[0])), (cosine, float(w[1])), (q, float(w[2]))], float(w[3])
+            )
+        )
+        local = [[linear[index](blocks[index][a, b]) for b in range(4)] for a in range(3)]
+        above = identity if joint.parent < 0 else _rotation_of(rotation, joint.parent)
         start = root if joint.parent < 0 else origin[joint.parent]
         rotation.append(
             [[code.combine([(above[a][k], local[k][b]) for k in range(3)]) for b in range(3)] for a in range(3)]
+            if index in parents
+            else None
         )
         origin.append([code.combine([(above[a][k], local[k][3]) for k in range(3)] + [(start[a],)]) for a in range(3)])
+        turned = joint.rotation @ joint.axis  # R0 a: Rot(a, q) a = a
+        axes.append([code.combine([(above[a][k], float(turned[k])) for k in range(3)]) for a in range(3)])
     positions = []
+    levers: list[list[Value] | None] = []  # per tip on a joint with no child, p - o_j = R_parent R0 Rot(a, q) offset
     for frame, offset in tips:
-        turn, start = (identity, root) if frame < 0 else (rotation[frame], origin[frame])
-        positions.append(
-            [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
-        )
+        if frame < 0 or rotation[frame] is not None:
+            turn, start = (identity, root) if frame < 0 else (_rotation_of(rotation, frame), origin[frame])
+            positions.append(
+                [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
+            )
+            levers.append(None)
+            continue
+        parent = joints[frame].parent
+        above = identity if parent < 0 else _rotation_of(rotation, parent)
+        moved = [linear[frame](np.tensordot(blocks[frame][a, :3], offset, (0, 0))) for a in range(3)]
+        levers.append([code.combine([(above[a][k], moved[k]) for k in range(3)]) for a in range(3)])
+        positions.append([code.combine([(origin[frame][a],), (levers[-1][a],)]) for a in range(3)])
     rows = [(tip, None) for tip in range(len(tips))] if vectors is None else vectors
     row_tips = [_minus(code, positions[task], _at(positions, base)) for task, base in rows]
     returned: list[list[Value]] = [[value for row in row_tips for value in row]]
@@ -220,18 +245,17 @@ def _compiled(
     kind = outputs.split()
     huber, joint_term, second = "huber" in kind, "joint" in kind, "second" in kind
     if outputs != "tips":
-        axes = [
-            [code.combine([(rotation[j][a][k], float(joint.axis[k])) for k in range(3)]) for a in range(3)]
-            for j, joint in enumerate(joints)
-        ]
         columns: list[dict[int, list[Value]]] = []  # per tip, the moving joints' columns d p_t / d q_j
-        for (frame, _), tip in zip(tips, positions, strict=True):
+        for (frame, _), tip, own in zip(tips, positions, levers, strict=True):
             on_path: dict[int, list[Value]] = {}
             joint_index = frame
             while joint_index >= 0:
                 a, o = axes[joint_index], origin[joint_index]
                 if joints[joint_index].revolute:  # a x (p - o)
-                    lever = [code.combine([(tip[k],), (-1.0, o[k])]) for k in range(3)]
+                    lever = (
+                        own if joint_index == frame and own is not None
+                        else [code.combine([(tip[k],), (-1.0, o[k])]) for k in range(3)]
+                    )  # fmt: skip
                     on_path[joint_index] = [
                         code.combine([(a[(k + 1) % 3], lever[(k + 2) % 3]), (-1.0, a[(k + 2) % 3], lever[(k + 1) % 3])])
                         for k in range(3)
@@ -403,6 +427,13 @@ def _needed(lines: Sequence[str], result: str) -> list[str]:
             kept.append(line)
             read.update(_NAME.findall(line))
     return kept[::-1]
+
+
+def _rotation_of(rotation: Sequence[list[list[Value]] | None], joint: int) -> list[list[Value]]:
+    """``rotation[joint]``, a joint with a child (one with none has no rotation from the root)."""
+    found = rotation[joint]
+    assert found is not None
+    return found
 
 
 def _at(values: Sequence[_Entry], index: int | None) -> _Entry | None:

@@ -123,14 +123,6 @@ class FloatTree:
         rotation[np.abs(rotation) < _ROUNDED_ZERO] = 0.0
         axis = np.array([joint.axis for joint in order], dtype=np.float64).reshape(count, 3)
         revolute = np.array([joint.kind != "prismatic" for joint in order], dtype=bool)
-        skew = ((axis * revolute[:, None]) @ _CROSS).reshape(count, 3, 3)  # K = [a]x, 0 for a prismatic joint
-        cross, square = rotation @ skew, rotation @ skew @ skew  # R0 K, R0 K^2
-        blocks = np.zeros((count, 3, 4, 4))  # (joint, row, column, [sin, cos, q, 1])
-        blocks[:, :, :3, 0] = cross
-        blocks[:, :, :3, 1] = -square
-        blocks[:, :, :3, 3] = rotation + square
-        blocks[:, :, 3, 2] = (rotation @ axis[..., None])[..., 0] * ~revolute[:, None]
-        blocks[:, :, 3, 3] = translation
         parents = [index[layout.origin[joint.name][0]] for joint in order]
         with torch.no_grad():  # A and b through the public map q -> A q + b, rows by depth
             basis = torch.cat((torch.zeros(1, tree.dof), torch.eye(tree.dof))).to(tree.limits)
@@ -140,7 +132,8 @@ class FloatTree:
         joints = [
             JointCode(
                 -1 if parents[j] == count else parents[j],
-                blocks[j],
+                rotation[j],
+                translation[j],
                 axis[j],
                 bool(revolute[j]),
                 matrix[j],
