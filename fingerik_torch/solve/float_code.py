@@ -53,13 +53,17 @@ class JointCode:
     @property
     def block(self) -> np.ndarray:
         """``(3, 4, 4)`` the transform from the parent frame, rows 0-2, linear in w = (sin q, cos q, q, 1): entry
-        [a, b] is block[a, b] @ w. Revolute: R0 (I + sin q K + (1 - cos q) K^2) (K = [a]x) with t0; prismatic: R0
-        with t0 + q R0 a."""
+        [a, b] is block[a, b] @ w. Revolute: R0 (I + sin q K + (1 - cos q) K^2) = R0 (cos q I + sin q K + (1 - cos q)
+        a a^T) (K = [a]x) with t0; prismatic: R0 with t0 + q R0 a."""
         block = np.zeros((3, 4, 4))
-        if self.revolute:
-            skew = np.cross(np.eye(3), self.axis)  # K = [a]x
-            cross, square = self.rotation @ skew, self.rotation @ skew @ skew  # R0 K, R0 K^2
-            block[:, :3, 0], block[:, :3, 1], block[:, :3, 3] = cross, -square, self.rotation + square
+        if self.revolute:  # I + K^2 = a a^T: R0 (I + K^2) is zero where R0 a or a is (no rounding residue there)
+            along = np.outer(self.rotation @ self.axis, self.axis)
+            block[:, :3, 0], block[:, :3, 1], block[:, :3, 3] = (
+                self.rotation @ np.cross(np.eye(3), self.axis),
+                -along,
+                along,
+            )
+            block[:, :3, 1] += self.rotation
         else:
             block[:, :3, 3] = self.rotation
             block[:, 3, 2] = self.rotation @ self.axis
