@@ -472,7 +472,92 @@ def compile_kinematics(
     the tips, their Jacobians and columns the differences of the tips' (a residual between links without index
     differences and spread matrices on arrays; the curvature formula holds for them, being linear in the
     columns)."""
+    joints, tips = _along_z(joints, tips)
     tips_only, jacobian, kinematics = (
         _compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")
     )
     return FloatCode(tips_only, jacobian, kinematics, (joints, tips, dof, vectors))
+
+
+_ROUNDED_ZERO = 1e-15
+"""Entries of a frame change this small (relative to their vector's length) are the rounding of zero: taken as
+zero."""
+
+
+def _cleaned(vector: np.ndarray) -> np.ndarray:
+    """``vector`` (or each column) with the entries that are rounding residues of zero set to zero."""
+    return np.where(np.abs(vector) < _ROUNDED_ZERO * np.linalg.norm(vector, axis=0), 0.0, vector)
+
+
+def _unit(vector: np.ndarray) -> np.ndarray:
+    """``vector`` (or each column) cleaned (``_cleaned``) and of length 1: a lone entry +-1."""
+    cleaned = _cleaned(vector)
+    return cleaned / np.linalg.norm(cleaned, axis=0)
+
+
+def _turn_to(axis: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` a rotation whose column 2 is the unit ``axis``, with as few entries that are not 0 or +-1 (then
+    not 0) as one of its columns 0 along e_i x axis gives (the identity for the z axis)."""
+    best: np.ndarray | None = None
+    for unit in np.eye(3)[[1, 0, 2]]:
+        normal = np.cross(unit, axis)
+        if np.linalg.norm(normal) < 0.5:  # one of the three is at least sqrt(2 / 3)
+            continue
+        first = _unit(normal)
+        turn = np.stack((first, _unit(np.cross(axis, first)), axis), axis=1)
+        if best is None or _cost(turn) < _cost(best):
+            best = turn
+    assert best is not None
+    return best
+
+
+def _cost(turn: np.ndarray) -> tuple[int, int]:
+    """A rotation's entries that are not 0 or +-1 (products by it), then those not 0 (sums)."""
+    return int((~np.isin(turn, (0.0, 1.0, -1.0))).sum()), int((turn != 0.0).sum())
+
+
+def _along_z(
+    joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]]
+) -> tuple[list[JointCode], list[tuple[int, np.ndarray]]]:
+    """The same tree in joint frames turned (a constant rotation C_j about each joint's origin) so that each axis is
+    z: its rotation from the parent's turned frame is M_j Rot_z(q) with M_j = C_parent^T R0 C_j, its offset
+    C_parent^T t0, a tip's offset C_j^T offset. A joint's turn about its axis is free: one with a child not
+    parallel to it takes its x along their common normal (a x R0_c a_c, Denavit and Hartenberg's choice), so that
+    the child's M has column 0 or 1 along x; every M is taken in the sparsest form with its column 2
+    (``_turn_to``), the difference a turn Rot_z(gamma) about the axis, which a revolute joint's angle takes
+    (q + gamma), a prismatic one's frame (C_j). Parallel axes then give M = I, an axis along a coordinate axis of
+    the root an M of 0 and +-1."""
+    frames: list[np.ndarray] = []  # per joint, C_j
+    turned_joints = []
+    for index, joint in enumerate(joints):
+        above = np.eye(3) if joint.parent < 0 else frames[joint.parent]
+        turned = above.T @ joint.rotation  # C_parent^T R0
+        axis = joint.axis / np.linalg.norm(joint.axis)
+        sparse = _turn_to(_unit(turned @ axis))
+        frame, shift = turned.T @ sparse, 0.0  # M = the sparse form
+        children = [child for child in joints[index + 1 :] if child.parent == index]
+        normals = [_cleaned(np.cross(axis, child.rotation @ child.axis)) for child in children]
+        normal = next((normal for normal in normals if normal.any()), None)
+        if joint.revolute and normal is not None:
+            first = normal - (normal @ axis) * axis
+            first /= np.linalg.norm(first)
+            frame = np.stack((first, np.cross(axis, first), axis), axis=1)
+            turn = sparse.T @ turned @ frame  # M = sparse Rot_z(gamma)
+            shift = math.atan2(turn[1, 0], turn[0, 0])
+            kept = _unit(turned @ frame)
+            if _cost(kept) <= _cost(sparse):  # gamma a multiple of pi / 2: M as sparse without it
+                sparse, shift = kept, 0.0
+        frames.append(frame)
+        turned_joints.append(
+            JointCode(
+                joint.parent,
+                sparse,
+                _cleaned(above.T @ joint.translation),
+                np.array([0.0, 0.0, 1.0]),
+                joint.revolute,
+                joint.coupling,
+                joint.bias + shift,
+            )
+        )
+    turned_tips = [(frame, offset if frame < 0 else _cleaned(frames[frame].T @ offset)) for frame, offset in tips]
+    return turned_joints, turned_tips
