@@ -74,13 +74,13 @@ class JointCode:
 @dataclass(frozen=True)
 class Compiled:
     """One generated function and where its values go: called on the D independent joints (a list of floats)
-    it returns its outputs as read-only arrays of their shapes. The function returns only the entries that vary;
-    the constant ones (a structural zero, a tip fixed to the root) are in ``template``. It returns them packed
-    as float64 bytes (``struct``): reading those is a few times cheaper than converting a list of floats.
+    it returns its outputs as read-only arrays of their shapes. The function returns every entry, the constant
+    ones (a structural zero, a tip fixed to the root) among them, packed as float64 bytes (``struct``): reading
+    those is a few times cheaper than converting a list of floats, and cheaper than placing the varying entries.
 
     Attributes:
-        function: ``function(theta, sin, cos, *inputs)``, the varying entries in order as float64 bytes.
-        template: every output entry, one after the other, the constants in place.
+        function: ``function(theta, sin, cos, *inputs)``, the entries in order as float64 bytes.
+        template: every output entry, one after the other, the constants in place (0 for one that varies).
         positions: each varying entry's place in ``template``.
         outputs: each output's (start, end) in ``template`` and its shape.
     """
@@ -95,10 +95,10 @@ class Compiled:
             values = self.function(theta, math.sin, math.cos, *inputs)
         except ValueError:  # an infinite joint: NaN below it, as on arrays (``math.sin(inf)`` raises)
             values = self.function(theta, _SIN, _COS, *inputs)
-        out = self.template.copy()
-        out[self.positions] = np.frombuffer(values)
-        out.flags.writeable = False  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
-        return [out[start:end].reshape(shape) for start, end, shape in self.outputs]
+        out = np.frombuffer(values)  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
+        return [
+            out[start:end] if len(shape) < 2 else out[start:end].reshape(shape) for start, end, shape in self.outputs
+        ]
 
 
 @dataclass(frozen=True)
@@ -149,6 +149,7 @@ class _Source:
 
     def __init__(self) -> None:
         self.lines: list[str] = []
+        self.named: dict[str, str] = {}  # each sum's variable: a sum met again is not computed again
 
     def combine(self, terms: Sequence[Sequence[Value]], constant: float = 0.0) -> Value:
         """sum over ``terms`` of the product of each one's factors, plus ``constant``: a constant where no
@@ -180,8 +181,11 @@ class _Source:
             parts.append(f"+{constant!r}")
         if len(parts) == 1 and "*" not in parts[0]:
             return parts[0].removeprefix("+")
-        name = f"v{len(self.lines)}"
-        self.lines.append(f"{name} = {''.join(parts).removeprefix('+')}")
+        expression = "".join(parts).removeprefix("+")
+        name = self.named.get(expression)
+        if name is None:
+            name = self.named[expression] = f"v{len(self.lines)}"
+            self.lines.append(f"{name} = {expression}")
         return name
 
 
@@ -205,11 +209,13 @@ def _compiled(
     origin: list[list[Value]] = []  # per joint, its origin from the root (3)
     axes: list[list[Value]] = []  # per joint, its axis from the root: R_parent (R0 a), the same at every q
     linear: list[Callable[[np.ndarray], Value]] = []  # per joint, its entry of coefficients (4,) on (sin, cos, q, 1)
+    trigonometry: dict[str, tuple[str, str]] = {}  # the sine and cosine of each angle (joints at one angle share them)
     for index, joint in enumerate(joints):
         q = code.combine([(name, float(value)) for name, value in zip(theta, joint.coupling, strict=True)], joint.bias)
-        sine: Value = math.sin(q) if isinstance(q, float) else f"s{index}"
-        cosine: Value = math.cos(q) if isinstance(q, float) else f"c{index}"
-        if isinstance(q, str) and joint.revolute:
+        sine: Value = math.sin(q) if isinstance(q, float) else trigonometry.get(q, (f"s{index}", ""))[0]
+        cosine: Value = math.cos(q) if isinstance(q, float) else trigonometry.get(q, ("", f"c{index}"))[1]
+        if isinstance(q, str) and joint.revolute and q not in trigonometry:
+            trigonometry[q] = (f"s{index}", f"c{index}")
             code.lines.append(f"s{index} = sin({q}); c{index} = cos({q})")
         linear.append(
             lambda w, sine=sine, cosine=cosine, q=q: code.combine(
@@ -298,7 +304,7 @@ def _compiled(
             returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
-    result = f"return pack({', '.join(str(entries[place]) for place in varying)})"
+    result = f"return pack({', '.join(map(str, entries))})"
     body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *_needed(code.lines, result), result]
     if inputs:  # the goals and weights by row, delta's square and half its inverse, the joint term by joint
         body[:0] = [f"{', '.join(_GOAL % i for i in range(3 * len(rows)))}, = goal" if rows else "del goal"]
@@ -309,7 +315,7 @@ def _compiled(
             body[:0] = [f"{', '.join(_TARGET % d for d in range(dof))}, = target"]
             body[:0] = [f"{', '.join(_JOINT_WEIGHT % d for d in range(dof))}, = joint_weight"]
     source = f"def kinematics(theta, sin, cos{inputs}):\n" + "".join(f"    {line}\n" for line in body)
-    namespace: dict[str, Callable[..., object]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
+    namespace: dict[str, Callable[..., object]] = {"pack": struct.Struct(f"{len(entries)}d").pack}
     namespace["sqrt"] = math.sqrt
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
@@ -367,11 +373,21 @@ def _gauss_newton(
         [(rows[k * dof + d], force[k]) for rows, force in zip(jacobian, forces, strict=True) for k in range(3)]
         for d in range(dof)
     ]
-    matrix_terms: list[list[list[Sequence[Value]]]] = [
+    scaled: list[list[tuple[Value, ...]]] = []  # per row, the factors of J_d rate (d within each of its 3 lines)
+    for rate, rows in zip(rates, jacobian, strict=True):  # one variable J_d rate where J_d meets another entry
+        lines = [rows[k * dof : k * dof + dof] for k in range(3)]
+        scaled.append(
+            [
+                (code.combine([(entry, rate)]),) if sum(value != 0.0 for value in line) > 1 else (entry, rate)
+                for line in lines
+                for entry in line
+            ]
+        )
+    matrix_terms: list[list[list[Sequence[Value]]]] = [  # (J_d rate) J_e: the same products either way
         [
             [
-                (rows[k * dof + d], rate, rows[k * dof + e])
-                for rate, rows in zip(rates, jacobian, strict=True)
+                (*by_rate[k * dof + d], rows[k * dof + e])
+                for by_rate, rows in zip(scaled, jacobian, strict=True)
                 for k in range(3)
             ]
             for e in range(dof)
