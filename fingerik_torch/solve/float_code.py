@@ -11,6 +11,7 @@ Each compiled function takes the independent joints as a list of floats and retu
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 import struct
@@ -304,7 +305,8 @@ def _compiled(
             returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
-    result = f"return pack({', '.join(map(str, entries))})"
+    packed = [value for value in entries if not _zero(value)]
+    result = f"return pack({', '.join(map(str, packed))})"
     body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *_needed(code.lines, result), result]
     if inputs:  # the goals and weights by row, delta's square and half its inverse, the joint term by joint
         body[:0] = [f"{', '.join(_GOAL % i for i in range(3 * len(rows)))}, = goal" if rows else "del goal"]
@@ -315,7 +317,7 @@ def _compiled(
             body[:0] = [f"{', '.join(_TARGET % d for d in range(dof))}, = target"]
             body[:0] = [f"{', '.join(_JOINT_WEIGHT % d for d in range(dof))}, = joint_weight"]
     source = f"def kinematics(theta, sin, cos{inputs}):\n" + "".join(f"    {line}\n" for line in body)
-    namespace: dict[str, Callable[..., object]] = {"pack": struct.Struct(f"{len(entries)}d").pack}
+    namespace: dict[str, Callable[..., object]] = {"pack": struct.Struct(_layout(entries)).pack}
     namespace["sqrt"] = math.sqrt
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
@@ -454,6 +456,18 @@ def _rotation_of(rotation: Sequence[list[list[Value]] | None], joint: int) -> li
     found = rotation[joint]
     assert found is not None
     return found
+
+
+def _zero(value: Value) -> bool:
+    """Whether ``value`` is the constant +0.0 (all its bytes zero)."""
+    return not isinstance(value, str) and value == 0.0 and math.copysign(1.0, value) > 0.0
+
+
+def _layout(entries: Sequence[Value]) -> str:
+    """The ``struct`` format of ``entries`` as float64, each run of zeros (``_zero``) pad bytes: the zeros of a
+    sparse matrix cost no argument."""
+    runs = [(zero, len(list(run))) for zero, run in itertools.groupby(map(_zero, entries))]
+    return "=" + "".join(f"{8 * length}x" if zero else f"{length}d" for zero, length in runs)
 
 
 def _at(values: Sequence[_Entry], index: int | None) -> _Entry | None:
