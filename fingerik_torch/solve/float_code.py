@@ -11,6 +11,7 @@ Each compiled function takes the independent joints as a list of floats and retu
 
 from __future__ import annotations
 
+import heapq
 import itertools
 import math
 import re
@@ -307,7 +308,8 @@ def _compiled(
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
     packed = [value for value in entries if not _zero(value)]
     result = f"return pack({', '.join(map(str, packed))})"
-    body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *_needed(code.lines, result), result]
+    lines, result = _renamed(_needed(code.lines, result), result)
+    body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *lines, result]
     if inputs:  # the goals and weights by row, delta's square and half its inverse, the joint term by joint
         body[:0] = [f"{', '.join(_GOAL % i for i in range(3 * len(rows)))}, = goal" if rows else "del goal"]
         body[:0] = [f"{', '.join(_WEIGHT % i for i in range(len(rows)))}, = weight" if rows else "del weight"]
@@ -375,27 +377,12 @@ def _gauss_newton(
         [(rows[k * dof + d], force[k]) for rows, force in zip(jacobian, forces, strict=True) for k in range(3)]
         for d in range(dof)
     ]
-    scaled: list[list[tuple[Value, ...]]] = []  # per row, the factors of J_d rate (d within each of its 3 lines)
-    for rate, rows in zip(rates, jacobian, strict=True):  # one variable J_d rate where J_d meets another entry
-        lines = [rows[k * dof : k * dof + dof] for k in range(3)]
-        scaled.append(
-            [
-                (code.combine([(entry, rate)]),) if sum(value != 0.0 for value in line) > 1 else (entry, rate)
-                for line in lines
-                for entry in line
-            ]
-        )
-    matrix_terms: list[list[list[Sequence[Value]]]] = [  # (J_d rate) J_e: the same products either way
-        [
-            [
-                (*by_rate[k * dof + d], rows[k * dof + e])
-                for by_rate, rows in zip(scaled, jacobian, strict=True)
-                for k in range(3)
-            ]
-            for e in range(dof)
-        ]
-        for d in range(dof)
-    ]
+    matrix_terms: list[list[list[Sequence[Value]]]] = [[[] for _ in range(dof)] for _ in range(dof)]
+    for d in range(dof):  # (d, e): rate_t (sum_k J_tkd J_tke) over the rows t, e >= d
+        for e in range(d, dof):
+            for rate, rows in zip(rates, jacobian, strict=True):
+                inner = code.combine([(rows[k * dof + d], rows[k * dof + e]) for k in range(3)])
+                matrix_terms[d][e].append((rate, inner))
     joint_losses: list[list[Value]] = []
     if theta is not None:  # w_j (theta_j - target_j)^2; its gradient 2 w_j (theta_j - target_j), its diagonal 2 w_j
         values = [code.combine([(name,), (-1.0, _TARGET % d)]) for d, name in enumerate(theta)]
@@ -449,6 +436,33 @@ def _needed(lines: Sequence[str], result: str) -> list[str]:
             kept.append(line)
             read.update(_NAME.findall(line))
     return kept[::-1]
+
+
+def _renamed(lines: Sequence[str], result: str) -> tuple[list[str], str]:
+    """``lines`` and ``result`` with their variables renamed ``r0``, ``r1``, ...: a name is taken again once the
+    variable it held is read no more, so that there are as few as variables live at once. CPython reads a local
+    of index 256 or more through one more instruction (and without its paired loads)."""
+    last: dict[str, int] = {}  # each variable's last line read (len(lines): the result)
+    for index, line in enumerate([*lines, result]):
+        for name in _NAME.findall(line.split("=", 1)[1] if index < len(lines) else line):
+            last[name] = index
+    names: dict[str, str] = {}
+    free: list[int] = []  # a heap of the names not taken
+    count = 0
+    renamed = []
+    for index, line in enumerate(lines):
+        reads = set(_NAME.findall(line.split("=", 1)[1]))
+        written = [part.split("=", 1)[0].strip() for part in line.split(";")]
+        for name in written:
+            if free:
+                names[name] = f"r{heapq.heappop(free)}"
+            else:
+                names[name], count = f"r{count}", count + 1
+        renamed.append(_NAME.sub(lambda match: names[match.group()], line))
+        for name in {*written, *reads}:
+            if last.get(name, -1) <= index:  # read no more (or never)
+                heapq.heappush(free, int(names[name][1:]))
+    return renamed, _NAME.sub(lambda match: names[match.group()], result)
 
 
 def _rotation_of(rotation: Sequence[list[list[Value]] | None], joint: int) -> list[list[Value]]:
