@@ -151,13 +151,14 @@ class _Source:
 
     def __init__(self) -> None:
         self.lines: list[str] = []
-        self.named: dict[str, str] = {}  # each sum's variable: a sum met again is not computed again
+        self.named: dict[tuple[tuple[str, float], ...], str] = {}  # each sum's variable (a sum met again)
 
     def combine(self, terms: Sequence[Sequence[Value]], constant: float = 0.0) -> Value:
         """sum over ``terms`` of the product of each one's factors, plus ``constant``: a constant where no
-        factor is a variable, the variable itself (or its negative) for one factor 1 x (or -1 x), else a new
-        variable."""
-        parts = []
+        factor is a variable, the variable itself (or its negative) for one factor 1 x (or -1 x), the variable
+        (or the negative of the variable) of the same sum (or of its negative) met before, else a new variable.
+        Two summands go in either order (x + y = y + x, exactly), one not negative first."""
+        products: list[tuple[str, float]] = []  # (the variables' product, its coefficient); "": the constant
         for factors in terms:
             coefficient, names = 1.0, []
             for factor in factors:
@@ -172,23 +173,42 @@ class _Source:
             if not names:
                 constant += coefficient
                 continue
-            product = "*".join(names)
-            parts.append(
-                f"+{product}" if coefficient == 1.0 else f"-{product}" if coefficient == -1.0
-                else f"+{product}*{coefficient!r}"
-            )  # fmt: skip
-        if not parts:
+            products.append(("*".join(names), coefficient))
+        if not products:
             return constant
         if constant != 0.0:
-            parts.append(f"+{constant!r}")
-        if len(parts) == 1 and "*" not in parts[0]:
-            return parts[0].removeprefix("+")
-        expression = "".join(parts).removeprefix("+")
-        name = self.named.get(expression)
-        if name is None:
-            name = self.named[expression] = f"v{len(self.lines)}"
-            self.lines.append(f"{name} = {expression}")
+            products.append(("", constant))
+        if len(products) == 1 and "*" not in products[0][0] and abs(products[0][1]) == 1.0:
+            return products[0][0] if products[0][1] > 0.0 else f"-{products[0][0]}"
+        key = _ordered(products)
+        name = self.named.get(key)
+        if name is not None:
+            return name
+        negative = self.named.get(_ordered([(product, -coefficient) for product, coefficient in products]))
+        if negative is not None:
+            return f"-{negative}"
+        name = self.named[key] = f"v{len(self.lines)}"
+        self.lines.append(f"{name} = {''.join(map(_summand, key)).removeprefix('+')}")
         return name
+
+
+def _ordered(products: list[tuple[str, float]]) -> tuple[tuple[str, float], ...]:
+    """The summands of ``_Source.combine`` in the order they are added: two of them a positive one first (their
+    sum is the same either way), three or more as they come (a sum in another order rounds otherwise)."""
+    if len(products) == 2:
+        return tuple(sorted(products, key=lambda summand: (summand[1] < 0.0, summand)))
+    return tuple(products)
+
+
+def _summand(summand: tuple[str, float]) -> str:
+    """One summand of a line: ``+x*y``, ``-x*y``, ``+x*y*c`` or the constant ``+c``."""
+    product, coefficient = summand
+    if not product:
+        return f"+{coefficient!r}"
+    return (
+        f"+{product}" if coefficient == 1.0 else f"-{product}" if coefficient == -1.0
+        else f"+{product}*{coefficient!r}"
+    )  # fmt: skip
 
 
 def _compiled(
