@@ -548,9 +548,11 @@ _ROUNDED_ZERO = 1e-15
 zero."""
 
 
-def _cleaned(vector: np.ndarray) -> np.ndarray:
-    """``vector`` (or each column) with the entries that are rounding residues of zero set to zero."""
-    return np.where(np.abs(vector) < _ROUNDED_ZERO * np.linalg.norm(vector, axis=0), 0.0, vector)
+def _cleaned(vector: np.ndarray, scale: float | None = None) -> np.ndarray:
+    """``vector`` (or each column) with the entries that are rounding residues of zero set to zero: below
+    ``_ROUNDED_ZERO`` times ``scale`` (None: the length of the vector)."""
+    length = np.linalg.norm(vector, axis=0) if scale is None else scale
+    return np.where(np.abs(vector) < _ROUNDED_ZERO * length, 0.0, vector)
 
 
 def _unit(vector: np.ndarray) -> np.ndarray:
@@ -596,11 +598,11 @@ def _along_z(
     for index, joint in enumerate(joints):
         above = np.eye(3) if joint.parent < 0 else frames[joint.parent]
         turned = above.T @ joint.rotation  # C_parent^T R0
-        axis = joint.axis / np.linalg.norm(joint.axis)
+        axis = _unit(joint.axis)
         sparse = _turn_to(_unit(turned @ axis))
         frame, shift = turned.T @ sparse, 0.0  # M = the sparse form
         children = [child for child in joints[index + 1 :] if child.parent == index]
-        normals = [_cleaned(np.cross(axis, child.rotation @ child.axis)) for child in children]
+        normals = [_cleaned(np.cross(axis, child.rotation @ _unit(child.axis)), 1.0) for child in children]
         normal = next((normal for normal in normals if normal.any()), None)
         if joint.revolute and normal is not None:
             first = normal - (normal @ axis) * axis
