@@ -278,32 +278,51 @@ def _compiled(
     huber, joint_term, second = "huber" in kind, "joint" in kind, "second" in kind
     if outputs != "tips":
         columns: list[dict[int, list[Value]]] = []  # per tip, the moving joints' columns d p_t / d q_j
+        arms: list[dict[int, list[list[tuple[float, Value]]]]] = []  # per tip, the revolute joints' p - o_j as terms
         for (frame, _), tip, own in zip(tips, positions, levers, strict=True):
             on_path: dict[int, list[Value]] = {}
+            arms.append({})
             joint_index = frame
             while joint_index >= 0:
                 a, o = axes[joint_index], origin[joint_index]
                 if joints[joint_index].revolute:  # a x (p - o)
-                    lever = (
-                        own if joint_index == frame and own is not None
-                        else [code.combine([(tip[k],), (-1.0, o[k])]) for k in range(3)]
+                    arms[-1][joint_index] = (
+                        [[(1.0, value)] for value in own] if joint_index == frame and own is not None
+                        else [[(1.0, tip[k]), (-1.0, o[k])] for k in range(3)]
                     )  # fmt: skip
-                    on_path[joint_index] = [
-                        code.combine([(a[(k + 1) % 3], lever[(k + 2) % 3]), (-1.0, a[(k + 2) % 3], lever[(k + 1) % 3])])
-                        for k in range(3)
-                    ]
+                    lever = [code.combine(terms) for terms in arms[-1][joint_index]]
+                    on_path[joint_index] = _cross(code, a, lever)
                 else:
                     on_path[joint_index] = list(a)
                 joint_index = joints[joint_index].parent
             columns.append(on_path)
-        jacobian = [
-            [
-                code.combine([(float(joints[j].coupling[d]), column[k]) for j, column in on_path.items()])
-                for k in range(3)
-                for d in range(dof)
-            ]
-            for on_path in columns
-        ]
+        jacobian = []
+        for on_path, arm in zip(columns, arms, strict=True):
+            entries: list[list[Value]] = [[0.0] * dof for _ in range(3)]
+            for d in range(dof):  # sum_j A_jd c_j; joints of one axis a: a x sum_j A_jd (p - o_j)
+                moved = [(j, float(joints[j].coupling[d])) for j in on_path if joints[j].coupling[d] != 0.0]
+                parallel: dict[tuple[Value, ...], list[tuple[int, float]]] = {}
+                for j, share in moved:
+                    if j in arm:
+                        parallel.setdefault(tuple(axes[j]), []).append((j, share))
+                terms: list[list[Sequence[Value]]] = [[] for _ in range(3)]
+                for j, share in moved:
+                    if j not in arm or len(parallel[tuple(axes[j])]) == 1:
+                        for k in range(3):
+                            terms[k].append((share, on_path[j][k]))
+                for axis, group in parallel.items():
+                    if len(group) > 1:
+                        lever = [
+                            _merged([(share * c, value) for j, share in group for c, value in arm[j][k]])
+                            for k in range(3)
+                        ]
+                        for k, value in enumerate(
+                            _cross(code, list(axis), [code.combine(summands) for summands in lever])
+                        ):
+                            terms[k].append((value,))
+                for k in range(3):
+                    entries[k][d] = code.combine(terms[k])
+            jacobian.append([value for line in entries for value in line])
         row_jacobian = [_minus(code, jacobian[task], _at(jacobian, base)) for task, base in rows]
         if "gauss_newton" in kind:
             returned = _gauss_newton(code, row_tips, row_jacobian, dof, theta if joint_term else None, huber)
@@ -443,6 +462,22 @@ def _moments(
                     terms += [(column[after], force[last]), (-1.0, column[last], force[after])]
             moments.append(code.combine(terms))
     return moments
+
+
+def _cross(code: _Source, first: Sequence[Value], second: Sequence[Value]) -> list[Value]:
+    """``first x second``: (a x b)_k = a_k+1 b_k+2 - a_k+2 b_k+1."""
+    return [
+        code.combine([(first[(k + 1) % 3], second[(k + 2) % 3]), (-1.0, first[(k + 2) % 3], second[(k + 1) % 3])])
+        for k in range(3)
+    ]
+
+
+def _merged(terms: Sequence[tuple[float, Value]]) -> list[tuple[float, Value]]:
+    """``terms`` (coefficient, value) with the coefficients of one value summed, in their first order."""
+    merged: dict[Value, float] = {}
+    for coefficient, value in terms:
+        merged[value] = merged.get(value, 0.0) + coefficient
+    return [(coefficient, value) for value, coefficient in merged.items()]
 
 
 def _needed(lines: Sequence[str], result: str) -> list[str]:
