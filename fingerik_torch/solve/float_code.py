@@ -2,11 +2,17 @@
 
 One sample's tips and Jacobian are a few hundred multiplications, but as NumPy on arrays of a few entries
 each they cost about a hundred array ops of a microsecond each. Here the tree's constants are folded into
-Python source once: each joint's transform from its parent is linear in (sin q, cos q, q, 1) with constant
-coefficients (most of them zero for an axis along a coordinate axis), a frame from the root multiplies only
-the entries that are not zero, and a Jacobian column is a_j x (p_t - o_j) over the joints on tip t's path
-(a_j for a prismatic joint), mapped to the independent joints through the nonzero entries of the coupling A.
-Each compiled function takes the independent joints as a list of floats and returns read-only arrays.
+Python source once. Each joint's frame is first turned so that its axis is z (``_along_z``): its transform
+from its parent is then M Rot_z(q) with a constant M as sparse as its axis allows (the identity between
+parallel joints), linear in (sin q, cos q, q, 1); a frame from the root multiplies only the entries that are
+not 0 (nor +-1), a joint no other joint hangs below has no rotation from the root (its tips are o_j +
+R_parent (M Rot_z(q) offset)), an axis is R_parent M z, and a Jacobian column is a_j x (p_t - o_j) over the
+joints on tip t's path (a_j for a prismatic joint), mapped to the independent joints through the nonzero
+entries of the coupling A (coupled joints of one axis through one cross product). A sum met again is not
+computed again, and the variables are renamed to as few as are live at once (``_renamed``). CPython's cost
+is about one operation per multiplication, addition or negation, and one more instruction per load of a
+local past the 255th. Each compiled function takes the independent joints as a list of floats and returns
+read-only arrays.
 """
 
 from __future__ import annotations
@@ -29,8 +35,8 @@ Value = float | str
 negative, which takes no line of its own)."""
 _Entry = TypeVar("_Entry")
 _NAME = re.compile(r"\b[vsc]\d+\b")
-"""The names of the generated code's local variables (``t`` the joints, ``v`` sums, ``s`` and ``c`` sines and
-cosines)."""
+"""The names of the generated code's local variables as generated (``t`` the joints, ``v`` sums, ``s`` and ``c``
+sines and cosines), before ``_renamed`` names them ``r``."""
 
 
 @dataclass(frozen=True)
@@ -495,7 +501,7 @@ def _needed(lines: Sequence[str], result: str) -> list[str]:
 
 def _renamed(lines: Sequence[str], result: str) -> tuple[list[str], str]:
     """``lines`` and ``result`` with their variables renamed ``r0``, ``r1``, ...: a name is taken again once the
-    variable it held is read no more, so that there are as few as variables live at once. CPython reads a local
+    variable it held is read no more, so that there are as few names as variables live at once. CPython reads a local
     of index 256 or more through one more instruction (and without its paired loads)."""
     last: dict[str, int] = {}  # each variable's last line read (len(lines): the result)
     for index, line in enumerate([*lines, result]):
