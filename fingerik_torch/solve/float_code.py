@@ -190,9 +190,9 @@ class _Source:
         name = self.named.get(key)
         if name is not None:
             return name
-        negative = self.named.get(_ordered([(product, -coefficient) for product, coefficient in products]))
-        if negative is not None:
-            return f"-{negative}"
+        opposite = self.named.get(_ordered([(product, -coefficient) for product, coefficient in products]))
+        if opposite is not None:
+            return f"-{opposite}"
         name = self.named[key] = f"v{len(self.lines)}"
         self.lines.append(f"{name} = {''.join(map(_summand, key)).removeprefix('+')}")
         return name
@@ -236,7 +236,7 @@ def _compiled(
     rotation: list[list[list[Value]] | None] = []  # per joint, R from the root (3 x 3; None: a joint with no child)
     origin: list[list[Value]] = []  # per joint, its origin from the root (3)
     axes: list[list[Value]] = []  # per joint, its axis from the root: R_parent (R0 a), the same at every q
-    linear: list[Callable[[np.ndarray], Value]] = []  # per joint, its entry of coefficients (4,) on (sin, cos, q, 1)
+    angles: list[tuple[Value, Value, Value]] = []  # per joint, (sin q, cos q, q)
     trigonometry: dict[str, tuple[str, str]] = {}  # the sine and cosine of each angle (joints at one angle share them)
     for index, joint in enumerate(joints):
         q = code.combine([(name, float(value)) for name, value in zip(theta, joint.coupling, strict=True)], joint.bias)
@@ -245,12 +245,8 @@ def _compiled(
         if isinstance(q, str) and joint.revolute and q not in trigonometry:
             trigonometry[q] = (f"s{index}", f"c{index}")
             code.lines.append(f"s{index} = sin({q}); c{index} = cos({q})")
-        linear.append(
-            lambda w, sine=sine, cosine=cosine, q=q: code.combine(
-                [(sine, float(w[0])), (cosine, float(w[1])), (q, float(w[2]))], float(w[3])
-            )
-        )
-        local = [[linear[index](blocks[index][a, b]) for b in range(4)] for a in range(3)]
+        angles.append((sine, cosine, q))
+        local = [[_linear(code, angles[index], blocks[index][a, b]) for b in range(4)] for a in range(3)]
         above = identity if joint.parent < 0 else _rotation_of(rotation, joint.parent)
         start = root if joint.parent < 0 else origin[joint.parent]
         rotation.append(
@@ -259,8 +255,8 @@ def _compiled(
             else None
         )
         origin.append([code.combine([(above[a][k], local[k][3]) for k in range(3)] + [(start[a],)]) for a in range(3)])
-        turned = joint.rotation @ joint.axis  # R0 a: Rot(a, q) a = a
-        axes.append([code.combine([(above[a][k], float(turned[k])) for k in range(3)]) for a in range(3)])
+        along = joint.rotation @ joint.axis  # R0 a: Rot(a, q) a = a
+        axes.append([code.combine([(above[a][k], float(along[k])) for k in range(3)]) for a in range(3)])
     positions = []
     levers: list[list[Value] | None] = []  # per tip on a joint with no child, p - o_j = R_parent R0 Rot(a, q) offset
     for frame, offset in tips:
@@ -273,9 +269,10 @@ def _compiled(
             continue
         parent = joints[frame].parent
         above = identity if parent < 0 else _rotation_of(rotation, parent)
-        moved = [linear[frame](np.tensordot(blocks[frame][a, :3], offset, (0, 0))) for a in range(3)]
-        levers.append([code.combine([(above[a][k], moved[k]) for k in range(3)]) for a in range(3)])
-        positions.append([code.combine([(origin[frame][a],), (levers[-1][a],)]) for a in range(3)])
+        turned = [_linear(code, angles[frame], np.tensordot(blocks[frame][a, :3], offset, (0, 0))) for a in range(3)]
+        lever = [code.combine([(above[a][k], turned[k]) for k in range(3)]) for a in range(3)]
+        levers.append(lever)
+        positions.append([code.combine([(origin[frame][a],), (lever[a],)]) for a in range(3)])
     rows = [(tip, None) for tip in range(len(tips))] if vectors is None else vectors
     row_tips = [_minus(code, positions[task], _at(positions, base)) for task, base in rows]
     returned: list[list[Value]] = [[value for row in row_tips for value in row]]
@@ -302,33 +299,9 @@ def _compiled(
                     on_path[joint_index] = list(a)
                 joint_index = joints[joint_index].parent
             columns.append(on_path)
-        jacobian = []
-        for on_path, arm in zip(columns, arms, strict=True):
-            entries: list[list[Value]] = [[0.0] * dof for _ in range(3)]
-            for d in range(dof):  # sum_j A_jd c_j; joints of one axis a: a x sum_j A_jd (p - o_j)
-                moved = [(j, float(joints[j].coupling[d])) for j in on_path if joints[j].coupling[d] != 0.0]
-                parallel: dict[tuple[Value, ...], list[tuple[int, float]]] = {}
-                for j, share in moved:
-                    if j in arm:
-                        parallel.setdefault(tuple(axes[j]), []).append((j, share))
-                terms: list[list[Sequence[Value]]] = [[] for _ in range(3)]
-                for j, share in moved:
-                    if j not in arm or len(parallel[tuple(axes[j])]) == 1:
-                        for k in range(3):
-                            terms[k].append((share, on_path[j][k]))
-                for axis, group in parallel.items():
-                    if len(group) > 1:
-                        lever = [
-                            _merged([(share * c, value) for j, share in group for c, value in arm[j][k]])
-                            for k in range(3)
-                        ]
-                        for k, value in enumerate(
-                            _cross(code, list(axis), [code.combine(summands) for summands in lever])
-                        ):
-                            terms[k].append((value,))
-                for k in range(3):
-                    entries[k][d] = code.combine(terms[k])
-            jacobian.append([value for line in entries for value in line])
+        jacobian = [
+            _jacobian(code, joints, axes, on_path, arm, dof) for on_path, arm in zip(columns, arms, strict=True)
+        ]
         row_jacobian = [_minus(code, jacobian[task], _at(jacobian, base)) for task, base in rows]
         if "gauss_newton" in kind:
             returned = _gauss_newton(code, row_tips, row_jacobian, dof, theta if joint_term else None, huber)
@@ -468,6 +441,49 @@ def _moments(
                     terms += [(column[after], force[last]), (-1.0, column[last], force[after])]
             moments.append(code.combine(terms))
     return moments
+
+
+def _linear(code: _Source, angle: tuple[Value, Value, Value], coefficients: np.ndarray) -> Value:
+    """The entry ``coefficients`` ``(4,)`` @ (sin q, cos q, q, 1) of ``angle`` (sin q, cos q, q)."""
+    sine, cosine, q = angle
+    terms = [(sine, float(coefficients[0])), (cosine, float(coefficients[1])), (q, float(coefficients[2]))]
+    return code.combine(terms, float(coefficients[3]))
+
+
+def _jacobian(
+    code: _Source,
+    joints: Sequence[JointCode],
+    axes: Sequence[list[Value]],
+    columns: dict[int, list[Value]],
+    arms: dict[int, list[list[tuple[float, Value]]]],
+    dof: int,
+) -> list[Value]:
+    """``(3 D,)`` one tip's Jacobian sum_j A_jd c_j from the columns c_j of the joints on its path, those of the
+    revolute joints of one axis a (the same variables) as a x sum_j A_jd (p - o_j) (``arms``: each one's p - o_j
+    as (coefficient, value) terms), one cross product."""
+    entries: list[list[Value]] = [[0.0] * dof for _ in range(3)]
+    for d in range(dof):
+        moved = [(j, float(joints[j].coupling[d])) for j in columns if joints[j].coupling[d] != 0.0]
+        parallel: dict[tuple[Value, ...], list[tuple[int, float]]] = {}
+        for j, share in moved:
+            if j in arms:
+                parallel.setdefault(tuple(axes[j]), []).append((j, share))
+        terms: list[list[Sequence[Value]]] = [[] for _ in range(3)]
+        for j, share in moved:
+            if j not in arms or len(parallel[tuple(axes[j])]) == 1:
+                for k in range(3):
+                    terms[k].append((share, columns[j][k]))
+        for axis, group in parallel.items():
+            if len(group) > 1:
+                arm = [
+                    code.combine(_merged([(share * c, value) for j, share in group for c, value in arms[j][k]]))
+                    for k in range(3)
+                ]
+                for k, value in enumerate(_cross(code, list(axis), arm)):
+                    terms[k].append((value,))
+        for k in range(3):
+            entries[k][d] = code.combine(terms[k])
+    return [value for line in entries for value in line]
 
 
 def _cross(code: _Source, first: Sequence[Value], second: Sequence[Value]) -> list[Value]:
