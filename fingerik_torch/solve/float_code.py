@@ -2,15 +2,23 @@
 
 One sample's tips and Jacobian are a few hundred multiplications, but as NumPy on arrays of a few entries
 each they cost about a hundred array ops of a microsecond each. Here the tree's constants are folded into
-Python source once: each joint's transform from its parent is linear in (sin q, cos q, q, 1) with constant
-coefficients (most of them zero for an axis along a coordinate axis), a frame from the root multiplies only
-the entries that are not zero, and a Jacobian column is a_j x (p_t - o_j) over the joints on tip t's path
-(a_j for a prismatic joint), mapped to the independent joints through the nonzero entries of the coupling A.
-Each compiled function takes the independent joints as a list of floats and returns read-only arrays.
+Python source once. Each joint's frame is first turned so that its axis is z (``_along_z``): its transform
+from its parent is then M Rot_z(q) with a constant M as sparse as its axis allows (the identity between
+parallel joints), linear in (sin q, cos q, q, 1); a frame from the root multiplies only the entries that are
+not 0 (nor +-1), a joint no other joint hangs below has no rotation from the root (its tips are o_j +
+R_parent (M Rot_z(q) offset)), an axis is R_parent M z, and a Jacobian column is a_j x (p_t - o_j) over the
+joints on tip t's path (a_j for a prismatic joint), mapped to the independent joints through the nonzero
+entries of the coupling A (coupled joints of one axis through one cross product). A sum met again is not
+computed again, and the variables are renamed to as few as are live at once (``_renamed``). CPython's cost
+is about one operation per multiplication, addition or negation, and one more instruction per load of a
+local past the 255th. Each compiled function takes the independent joints as a list of floats and returns
+read-only arrays.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import math
 import re
 import struct
@@ -27,8 +35,8 @@ Value = float | str
 negative, which takes no line of its own)."""
 _Entry = TypeVar("_Entry")
 _NAME = re.compile(r"\b[vsc]\d+\b")
-"""The names of the generated code's local variables (``t`` the joints, ``v`` sums, ``s`` and ``c`` sines and
-cosines)."""
+"""The names of the generated code's local variables as generated (``t`` the joints, ``v`` sums, ``s`` and ``c``
+sines and cosines), before ``_renamed`` names them ``r``."""
 
 
 @dataclass(frozen=True)
@@ -37,30 +45,50 @@ class JointCode:
 
     Attributes:
         parent: the parent joint's index (-1: the root frame).
-        block: ``(3, 4, 4)`` its transform from the parent frame, rows 0-2: entry [a, b] is
-            block[a, b] @ (sin q, cos q, q, 1).
+        rotation: ``(3, 3)`` R0 and translation: ``(3,)`` t0, its origin in the parent frame.
         axis: ``(3,)`` the joint's axis in its own frame; revolute: False for a prismatic joint.
         coupling: ``(D,)`` and bias: q = coupling @ theta + bias.
     """
 
     parent: int
-    block: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
     axis: np.ndarray
     revolute: bool
     coupling: np.ndarray
     bias: float
 
+    @property
+    def block(self) -> np.ndarray:
+        """``(3, 4, 4)`` the transform from the parent frame, rows 0-2, linear in w = (sin q, cos q, q, 1): entry
+        [a, b] is block[a, b] @ w. Revolute: R0 (I + sin q K + (1 - cos q) K^2) = R0 (cos q I + sin q K + (1 - cos q)
+        a a^T) (K = [a]x) with t0; prismatic: R0 with t0 + q R0 a."""
+        block = np.zeros((3, 4, 4))
+        if self.revolute:  # I + K^2 = a a^T: R0 (I + K^2) is zero where R0 a or a is (no rounding residue there)
+            along = np.outer(self.rotation @ self.axis, self.axis)
+            block[:, :3, 0], block[:, :3, 1], block[:, :3, 3] = (
+                self.rotation @ np.cross(np.eye(3), self.axis),
+                -along,
+                along,
+            )
+            block[:, :3, 1] += self.rotation
+        else:
+            block[:, :3, 3] = self.rotation
+            block[:, 3, 2] = self.rotation @ self.axis
+        block[:, 3, 3] = self.translation
+        return block
+
 
 @dataclass(frozen=True)
 class Compiled:
     """One generated function and where its values go: called on the D independent joints (a list of floats)
-    it returns its outputs as read-only arrays of their shapes. The function returns only the entries that vary;
-    the constant ones (a structural zero, a tip fixed to the root) are in ``template``. It returns them packed
-    as float64 bytes (``struct``): reading those is a few times cheaper than converting a list of floats.
+    it returns its outputs as read-only arrays of their shapes. The function returns every entry, the constant
+    ones (a structural zero, a tip fixed to the root) among them, packed as float64 bytes (``struct``): reading
+    those is a few times cheaper than converting a list of floats, and cheaper than placing the varying entries.
 
     Attributes:
-        function: ``function(theta, sin, cos, *inputs)``, the varying entries in order as float64 bytes.
-        template: every output entry, one after the other, the constants in place.
+        function: ``function(theta, sin, cos, *inputs)``, the entries in order as float64 bytes.
+        template: every output entry, one after the other, the constants in place (0 for one that varies).
         positions: each varying entry's place in ``template``.
         outputs: each output's (start, end) in ``template`` and its shape.
     """
@@ -75,10 +103,10 @@ class Compiled:
             values = self.function(theta, math.sin, math.cos, *inputs)
         except ValueError:  # an infinite joint: NaN below it, as on arrays (``math.sin(inf)`` raises)
             values = self.function(theta, _SIN, _COS, *inputs)
-        out = self.template.copy()
-        out[self.positions] = np.frombuffer(values)
-        out.flags.writeable = False  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
-        return [out[start:end].reshape(shape) for start, end, shape in self.outputs]
+        out = np.frombuffer(values)  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
+        return [
+            out[start:end] if len(shape) < 2 else out[start:end].reshape(shape) for start, end, shape in self.outputs
+        ]
 
 
 @dataclass(frozen=True)
@@ -129,12 +157,14 @@ class _Source:
 
     def __init__(self) -> None:
         self.lines: list[str] = []
+        self.named: dict[tuple[tuple[str, float], ...], str] = {}  # each sum's variable (a sum met again)
 
     def combine(self, terms: Sequence[Sequence[Value]], constant: float = 0.0) -> Value:
         """sum over ``terms`` of the product of each one's factors, plus ``constant``: a constant where no
-        factor is a variable, the variable itself (or its negative) for one factor 1 x (or -1 x), else a new
-        variable."""
-        parts = []
+        factor is a variable, the variable itself (or its negative) for one factor 1 x (or -1 x), the variable
+        (or the negative of the variable) of the same sum (or of its negative) met before, else a new variable.
+        Two summands go in either order (x + y = y + x, exactly), one not negative first."""
+        products: list[tuple[str, float]] = []  # (the variables' product, its coefficient); "": the constant
         for factors in terms:
             coefficient, names = 1.0, []
             for factor in factors:
@@ -149,20 +179,42 @@ class _Source:
             if not names:
                 constant += coefficient
                 continue
-            product = "*".join(names)
-            parts.append(
-                f"+{product}" if coefficient == 1.0 else f"-{product}" if coefficient == -1.0
-                else f"+{product}*{coefficient!r}"
-            )  # fmt: skip
-        if not parts:
+            products.append(("*".join(names), coefficient))
+        if not products:
             return constant
         if constant != 0.0:
-            parts.append(f"+{constant!r}")
-        if len(parts) == 1 and "*" not in parts[0]:
-            return parts[0].removeprefix("+")
-        name = f"v{len(self.lines)}"
-        self.lines.append(f"{name} = {''.join(parts).removeprefix('+')}")
+            products.append(("", constant))
+        if len(products) == 1 and "*" not in products[0][0] and abs(products[0][1]) == 1.0:
+            return products[0][0] if products[0][1] > 0.0 else f"-{products[0][0]}"
+        key = _ordered(products)
+        name = self.named.get(key)
+        if name is not None:
+            return name
+        opposite = self.named.get(_ordered([(product, -coefficient) for product, coefficient in products]))
+        if opposite is not None:
+            return f"-{opposite}"
+        name = self.named[key] = f"v{len(self.lines)}"
+        self.lines.append(f"{name} = {''.join(map(_summand, key)).removeprefix('+')}")
         return name
+
+
+def _ordered(products: list[tuple[str, float]]) -> tuple[tuple[str, float], ...]:
+    """The summands of ``_Source.combine`` in the order they are added: two of them a positive one first (their
+    sum is the same either way), three or more as they come (a sum in another order rounds otherwise)."""
+    if len(products) == 2:
+        return tuple(sorted(products, key=lambda summand: (summand[1] < 0.0, summand)))
+    return tuple(products)
+
+
+def _summand(summand: tuple[str, float]) -> str:
+    """One summand of a line: ``+x*y``, ``-x*y``, ``+x*y*c`` or the constant ``+c``."""
+    product, coefficient = summand
+    if not product:
+        return f"+{coefficient!r}"
+    return (
+        f"+{product}" if coefficient == 1.0 else f"-{product}" if coefficient == -1.0
+        else f"+{product}*{coefficient!r}"
+    )  # fmt: skip
 
 
 def _compiled(
@@ -179,40 +231,48 @@ def _compiled(
     theta = [f"t{d}" for d in range(dof)]
     identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     root: list[Value] = [0.0, 0.0, 0.0]  # the root frame's origin
-    rotation: list[list[list[Value]]] = []  # per joint, R from the root (3 x 3)
+    blocks = [joint.block for joint in joints]
+    parents = {joint.parent for joint in joints}
+    rotation: list[list[list[Value]] | None] = []  # per joint, R from the root (3 x 3; None: a joint with no child)
     origin: list[list[Value]] = []  # per joint, its origin from the root (3)
+    axes: list[list[Value]] = []  # per joint, its axis from the root: R_parent (R0 a), the same at every q
+    angles: list[tuple[Value, Value, Value]] = []  # per joint, (sin q, cos q, q)
+    trigonometry: dict[str, tuple[str, str]] = {}  # the sine and cosine of each angle (joints at one angle share them)
     for index, joint in enumerate(joints):
         q = code.combine([(name, float(value)) for name, value in zip(theta, joint.coupling, strict=True)], joint.bias)
-        sine: Value = math.sin(q) if isinstance(q, float) else f"s{index}"
-        cosine: Value = math.cos(q) if isinstance(q, float) else f"c{index}"
-        if isinstance(q, str) and joint.revolute:
+        sine: Value = math.sin(q) if isinstance(q, float) else trigonometry.get(q, (f"s{index}", ""))[0]
+        cosine: Value = math.cos(q) if isinstance(q, float) else trigonometry.get(q, ("", f"c{index}"))[1]
+        if isinstance(q, str) and joint.revolute and q not in trigonometry:
+            trigonometry[q] = (f"s{index}", f"c{index}")
             code.lines.append(f"s{index} = sin({q}); c{index} = cos({q})")
-        local = [
-            [
-                code.combine(
-                    [
-                        (sine, float(joint.block[a, b, 0])),
-                        (cosine, float(joint.block[a, b, 1])),
-                        (q, float(joint.block[a, b, 2])),
-                    ],
-                    float(joint.block[a, b, 3]),
-                )
-                for b in range(4)
-            ]
-            for a in range(3)
-        ]
-        above = identity if joint.parent < 0 else rotation[joint.parent]
+        angles.append((sine, cosine, q))
+        local = [[_linear(code, angles[index], blocks[index][a, b]) for b in range(4)] for a in range(3)]
+        above = identity if joint.parent < 0 else _rotation_of(rotation, joint.parent)
         start = root if joint.parent < 0 else origin[joint.parent]
         rotation.append(
             [[code.combine([(above[a][k], local[k][b]) for k in range(3)]) for b in range(3)] for a in range(3)]
+            if index in parents
+            else None
         )
         origin.append([code.combine([(above[a][k], local[k][3]) for k in range(3)] + [(start[a],)]) for a in range(3)])
+        along = joint.rotation @ joint.axis  # R0 a: Rot(a, q) a = a
+        axes.append([code.combine([(above[a][k], float(along[k])) for k in range(3)]) for a in range(3)])
     positions = []
+    levers: list[list[Value] | None] = []  # per tip on a joint with no child, p - o_j = R_parent R0 Rot(a, q) offset
     for frame, offset in tips:
-        turn, start = (identity, root) if frame < 0 else (rotation[frame], origin[frame])
-        positions.append(
-            [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
-        )
+        if frame < 0 or rotation[frame] is not None:
+            turn, start = (identity, root) if frame < 0 else (_rotation_of(rotation, frame), origin[frame])
+            positions.append(
+                [code.combine([(turn[a][k], float(offset[k])) for k in range(3)] + [(start[a],)]) for a in range(3)]
+            )
+            levers.append(None)
+            continue
+        parent = joints[frame].parent
+        above = identity if parent < 0 else _rotation_of(rotation, parent)
+        turned = [_linear(code, angles[frame], np.tensordot(blocks[frame][a, :3], offset, (0, 0))) for a in range(3)]
+        lever = [code.combine([(above[a][k], turned[k]) for k in range(3)]) for a in range(3)]
+        levers.append(lever)
+        positions.append([code.combine([(origin[frame][a],), (lever[a],)]) for a in range(3)])
     rows = [(tip, None) for tip in range(len(tips))] if vectors is None else vectors
     row_tips = [_minus(code, positions[task], _at(positions, base)) for task, base in rows]
     returned: list[list[Value]] = [[value for row in row_tips for value in row]]
@@ -220,33 +280,27 @@ def _compiled(
     kind = outputs.split()
     huber, joint_term, second = "huber" in kind, "joint" in kind, "second" in kind
     if outputs != "tips":
-        axes = [
-            [code.combine([(rotation[j][a][k], float(joint.axis[k])) for k in range(3)]) for a in range(3)]
-            for j, joint in enumerate(joints)
-        ]
         columns: list[dict[int, list[Value]]] = []  # per tip, the moving joints' columns d p_t / d q_j
-        for (frame, _), tip in zip(tips, positions, strict=True):
+        arms: list[dict[int, list[list[tuple[float, Value]]]]] = []  # per tip, the revolute joints' p - o_j as terms
+        for (frame, _), tip, own in zip(tips, positions, levers, strict=True):
             on_path: dict[int, list[Value]] = {}
+            arms.append({})
             joint_index = frame
             while joint_index >= 0:
                 a, o = axes[joint_index], origin[joint_index]
                 if joints[joint_index].revolute:  # a x (p - o)
-                    lever = [code.combine([(tip[k],), (-1.0, o[k])]) for k in range(3)]
-                    on_path[joint_index] = [
-                        code.combine([(a[(k + 1) % 3], lever[(k + 2) % 3]), (-1.0, a[(k + 2) % 3], lever[(k + 1) % 3])])
-                        for k in range(3)
-                    ]
+                    arms[-1][joint_index] = (
+                        [[(1.0, value)] for value in own] if joint_index == frame and own is not None
+                        else [[(1.0, tip[k]), (-1.0, o[k])] for k in range(3)]
+                    )  # fmt: skip
+                    lever = [code.combine(terms) for terms in arms[-1][joint_index]]
+                    on_path[joint_index] = _cross(code, a, lever)
                 else:
                     on_path[joint_index] = list(a)
                 joint_index = joints[joint_index].parent
             columns.append(on_path)
         jacobian = [
-            [
-                code.combine([(float(joints[j].coupling[d]), column[k]) for j, column in on_path.items()])
-                for k in range(3)
-                for d in range(dof)
-            ]
-            for on_path in columns
+            _jacobian(code, joints, axes, on_path, arm, dof) for on_path, arm in zip(columns, arms, strict=True)
         ]
         row_jacobian = [_minus(code, jacobian[task], _at(jacobian, base)) for task, base in rows]
         if "gauss_newton" in kind:
@@ -270,8 +324,10 @@ def _compiled(
             returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
-    result = f"return pack({', '.join(str(entries[place]) for place in varying)})"
-    body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *_needed(code.lines, result), result]
+    packed = [value for value in entries if not _zero(value)]
+    result = f"return pack({', '.join(map(str, packed))})"
+    lines, result = _renamed(_needed(code.lines, result), result)
+    body = [f"{', '.join(theta)}, = theta" if dof else "del theta", *lines, result]
     if inputs:  # the goals and weights by row, delta's square and half its inverse, the joint term by joint
         body[:0] = [f"{', '.join(_GOAL % i for i in range(3 * len(rows)))}, = goal" if rows else "del goal"]
         body[:0] = [f"{', '.join(_WEIGHT % i for i in range(len(rows)))}, = weight" if rows else "del weight"]
@@ -281,7 +337,7 @@ def _compiled(
             body[:0] = [f"{', '.join(_TARGET % d for d in range(dof))}, = target"]
             body[:0] = [f"{', '.join(_JOINT_WEIGHT % d for d in range(dof))}, = joint_weight"]
     source = f"def kinematics(theta, sin, cos{inputs}):\n" + "".join(f"    {line}\n" for line in body)
-    namespace: dict[str, Callable[..., object]] = {"pack": struct.Struct(f"{len(varying)}d").pack}
+    namespace: dict[str, Callable[..., object]] = {"pack": struct.Struct(_layout(entries)).pack}
     namespace["sqrt"] = math.sqrt
     exec(compile(source, "<fingerik_torch kinematics>", "exec"), namespace)
     ends = np.cumsum([len(output) for output in returned]).tolist()
@@ -339,17 +395,12 @@ def _gauss_newton(
         [(rows[k * dof + d], force[k]) for rows, force in zip(jacobian, forces, strict=True) for k in range(3)]
         for d in range(dof)
     ]
-    matrix_terms: list[list[list[Sequence[Value]]]] = [
-        [
-            [
-                (rows[k * dof + d], rate, rows[k * dof + e])
-                for rate, rows in zip(rates, jacobian, strict=True)
-                for k in range(3)
-            ]
-            for e in range(dof)
-        ]
-        for d in range(dof)
-    ]
+    matrix_terms: list[list[list[Sequence[Value]]]] = [[[] for _ in range(dof)] for _ in range(dof)]
+    for d in range(dof):  # (d, e): rate_t (sum_k J_tkd J_tke) over the rows t, e >= d
+        for e in range(d, dof):
+            for rate, rows in zip(rates, jacobian, strict=True):
+                inner = code.combine([(rows[k * dof + d], rows[k * dof + e]) for k in range(3)])
+                matrix_terms[d][e].append((rate, inner))
     joint_losses: list[list[Value]] = []
     if theta is not None:  # w_j (theta_j - target_j)^2; its gradient 2 w_j (theta_j - target_j), its diagonal 2 w_j
         values = [code.combine([(name,), (-1.0, _TARGET % d)]) for d, name in enumerate(theta)]
@@ -392,6 +443,65 @@ def _moments(
     return moments
 
 
+def _linear(code: _Source, angle: tuple[Value, Value, Value], coefficients: np.ndarray) -> Value:
+    """The entry ``coefficients`` ``(4,)`` @ (sin q, cos q, q, 1) of ``angle`` (sin q, cos q, q)."""
+    sine, cosine, q = angle
+    terms = [(sine, float(coefficients[0])), (cosine, float(coefficients[1])), (q, float(coefficients[2]))]
+    return code.combine(terms, float(coefficients[3]))
+
+
+def _jacobian(
+    code: _Source,
+    joints: Sequence[JointCode],
+    axes: Sequence[list[Value]],
+    columns: dict[int, list[Value]],
+    arms: dict[int, list[list[tuple[float, Value]]]],
+    dof: int,
+) -> list[Value]:
+    """``(3 D,)`` one tip's Jacobian sum_j A_jd c_j from the columns c_j of the joints on its path, those of the
+    revolute joints of one axis a (the same variables) as a x sum_j A_jd (p - o_j) (``arms``: each one's p - o_j
+    as (coefficient, value) terms), one cross product."""
+    entries: list[list[Value]] = [[0.0] * dof for _ in range(3)]
+    for d in range(dof):
+        moved = [(j, float(joints[j].coupling[d])) for j in columns if joints[j].coupling[d] != 0.0]
+        parallel: dict[tuple[Value, ...], list[tuple[int, float]]] = {}
+        for j, share in moved:
+            if j in arms:
+                parallel.setdefault(tuple(axes[j]), []).append((j, share))
+        terms: list[list[Sequence[Value]]] = [[] for _ in range(3)]
+        for j, share in moved:
+            if j not in arms or len(parallel[tuple(axes[j])]) == 1:
+                for k in range(3):
+                    terms[k].append((share, columns[j][k]))
+        for axis, group in parallel.items():
+            if len(group) > 1:
+                arm = [
+                    code.combine(_merged([(share * c, value) for j, share in group for c, value in arms[j][k]]))
+                    for k in range(3)
+                ]
+                for k, value in enumerate(_cross(code, list(axis), arm)):
+                    terms[k].append((value,))
+        for k in range(3):
+            entries[k][d] = code.combine(terms[k])
+    return [value for line in entries for value in line]
+
+
+def _cross(code: _Source, first: Sequence[Value], second: Sequence[Value]) -> list[Value]:
+    """``first x second``: (a x b)_k = a_k+1 b_k+2 - a_k+2 b_k+1."""
+    return [
+        code.combine([(first[(k + 1) % 3], second[(k + 2) % 3]), (-1.0, first[(k + 2) % 3], second[(k + 1) % 3])])
+        for k in range(3)
+    ]
+
+
+def _merged(terms: Sequence[tuple[float, Value]]) -> list[tuple[float, Value]]:
+    """``terms`` (coefficient, value) with the coefficients of one value summed, in their first order."""
+    merged: dict[Value, float] = {}
+    for coefficient, value in terms:
+        merged[value] = merged.get(value, 0.0) + coefficient
+    return [(coefficient, value) for value, coefficient in merged.items()]
+
+
 def _needed(lines: Sequence[str], result: str) -> list[str]:
     """The ``lines`` that ``result`` reads, directly or through other lines (a rotation entry that no child,
     tip or axis reads is left out)."""
@@ -403,6 +513,52 @@ def _needed(lines: Sequence[str], result: str) -> list[str]:
             kept.append(line)
             read.update(_NAME.findall(line))
     return kept[::-1]
+
+
+def _renamed(lines: Sequence[str], result: str) -> tuple[list[str], str]:
+    """``lines`` and ``result`` with their variables renamed ``r0``, ``r1``, ...: a name is taken again once the
+    variable it held is read no more, so that there are as few names as variables live at once. CPython reads a local
+    of index 256 or more through one more instruction (and without its paired loads)."""
+    last: dict[str, int] = {}  # each variable's last line read (len(lines): the result)
+    for index, line in enumerate([*lines, result]):
+        for name in _NAME.findall(line.split("=", 1)[1] if index < len(lines) else line):
+            last[name] = index
+    names: dict[str, str] = {}
+    free: list[int] = []  # a heap of the names not taken
+    count = 0
+    renamed = []
+    for index, line in enumerate(lines):
+        reads = set(_NAME.findall(line.split("=", 1)[1]))
+        written = [part.split("=", 1)[0].strip() for part in line.split(";")]
+        for name in written:
+            if free:
+                names[name] = f"r{heapq.heappop(free)}"
+            else:
+                names[name], count = f"r{count}", count + 1
+        renamed.append(_NAME.sub(lambda match: names[match.group()], line))
+        for name in {*written, *reads}:
+            if last.get(name, -1) <= index:  # read no more (or never)
+                heapq.heappush(free, int(names[name][1:]))
+    return renamed, _NAME.sub(lambda match: names[match.group()], result)
+
+
+def _rotation_of(rotation: Sequence[list[list[Value]] | None], joint: int) -> list[list[Value]]:
+    """``rotation[joint]``, a joint with a child (one with none has no rotation from the root)."""
+    found = rotation[joint]
+    assert found is not None
+    return found
+
+
+def _zero(value: Value) -> bool:
+    """Whether ``value`` is the constant +0.0 (all its bytes zero)."""
+    return not isinstance(value, str) and value == 0.0 and math.copysign(1.0, value) > 0.0
+
+
+def _layout(entries: Sequence[Value]) -> str:
+    """The ``struct`` format of ``entries`` as float64, each run of zeros (``_zero``) pad bytes: the zeros of a
+    sparse matrix cost no argument."""
+    runs = [(zero, len(list(run))) for zero, run in itertools.groupby(map(_zero, entries))]
+    return "=" + "".join(f"{8 * length}x" if zero else f"{length}d" for zero, length in runs)
 
 
 def _at(values: Sequence[_Entry], index: int | None) -> _Entry | None:
@@ -437,7 +593,94 @@ def compile_kinematics(
     the tips, their Jacobians and columns the differences of the tips' (a residual between links without index
     differences and spread matrices on arrays; the curvature formula holds for them, being linear in the
     columns)."""
+    joints, tips = _along_z(joints, tips)
     tips_only, jacobian, kinematics = (
         _compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")
     )
     return FloatCode(tips_only, jacobian, kinematics, (joints, tips, dof, vectors))
+
+
+_ROUNDED_ZERO = 1e-15
+"""Entries of a frame change this small (relative to their vector's length) are the rounding of zero: taken as
+zero."""
+
+
+def _cleaned(vector: np.ndarray, scale: float | None = None) -> np.ndarray:
+    """``vector`` (or each column) with the entries that are rounding residues of zero set to zero: below
+    ``_ROUNDED_ZERO`` times ``scale`` (None: the length of the vector)."""
+    length = np.linalg.norm(vector, axis=0) if scale is None else scale
+    return np.where(np.abs(vector) < _ROUNDED_ZERO * length, 0.0, vector)
+
+
+def _unit(vector: np.ndarray) -> np.ndarray:
+    """``vector`` (or each column) cleaned (``_cleaned``) and of length 1: a lone entry +-1."""
+    cleaned = _cleaned(vector)
+    return cleaned / np.linalg.norm(cleaned, axis=0)
+
+
+def _turn_to(axis: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` a rotation whose column 2 is the unit ``axis``, with as few entries that are not 0 or +-1 (then
+    not 0) as one of its columns 0 along e_i x axis gives (the identity for the z axis)."""
+    best: np.ndarray | None = None
+    for unit in np.eye(3)[[1, 0, 2]]:
+        normal = np.cross(unit, axis)
+        if np.linalg.norm(normal) < 0.5:  # one of the three is at least sqrt(2 / 3)
+            continue
+        first = _unit(normal)
+        turn = np.stack((first, _unit(np.cross(axis, first)), axis), axis=1)
+        if best is None or _cost(turn) < _cost(best):
+            best = turn
+    assert best is not None
+    return best
+
+
+def _cost(turn: np.ndarray) -> tuple[int, int]:
+    """A rotation's entries that are not 0 or +-1 (products by it), then those not 0 (sums)."""
+    return int((~np.isin(turn, (0.0, 1.0, -1.0))).sum()), int((turn != 0.0).sum())
+
+
+def _along_z(
+    joints: Sequence[JointCode], tips: Sequence[tuple[int, np.ndarray]]
+) -> tuple[list[JointCode], list[tuple[int, np.ndarray]]]:
+    """The same tree in joint frames turned (a constant rotation C_j about each joint's origin) so that each axis is
+    z: its rotation from the parent's turned frame is M_j Rot_z(q) with M_j = C_parent^T R0 C_j, its offset
+    C_parent^T t0, a tip's offset C_j^T offset. A joint's turn about its axis is free: one with a child not
+    parallel to it takes its x along their common normal (a x R0_c a_c, Denavit and Hartenberg's choice), so that
+    the child's M has column 0 or 1 along x; every M is taken in the sparsest form with its column 2
+    (``_turn_to``), the difference a turn Rot_z(gamma) about the axis, which a revolute joint's angle takes
+    (q + gamma), a prismatic one's frame (C_j). Parallel axes then give M = I, an axis along a coordinate axis of
+    the root an M of 0 and +-1."""
+    frames: list[np.ndarray] = []  # per joint, C_j
+    turned_joints = []
+    for index, joint in enumerate(joints):
+        above = np.eye(3) if joint.parent < 0 else frames[joint.parent]
+        turned = above.T @ joint.rotation  # C_parent^T R0
+        axis = _unit(joint.axis)
+        sparse = _turn_to(_unit(turned @ axis))
+        frame, shift = turned.T @ sparse, 0.0  # M = the sparse form
+        children = [child for child in joints[index + 1 :] if child.parent == index]
+        normals = [_cleaned(np.cross(axis, child.rotation @ _unit(child.axis)), 1.0) for child in children]
+        normal = next((normal for normal in normals if normal.any()), None)
+        if joint.revolute and normal is not None:
+            first = normal - (normal @ axis) * axis
+            first /= np.linalg.norm(first)
+            frame = np.stack((first, np.cross(axis, first), axis), axis=1)
+            turn = sparse.T @ turned @ frame  # M = sparse Rot_z(gamma)
+            shift = math.atan2(turn[1, 0], turn[0, 0])
+            kept = _unit(turned @ frame)
+            if _cost(kept) <= _cost(sparse):  # gamma a multiple of pi / 2: M as sparse without it
+                sparse, shift = kept, 0.0
+        frames.append(frame)
+        turned_joints.append(
+            JointCode(
+                joint.parent,
+                sparse,
+                _cleaned(above.T @ joint.translation),
+                np.array([0.0, 0.0, 1.0]),
+                joint.revolute,
+                joint.coupling,
+                joint.bias + shift,
+            )
+        )
+    turned_tips = [(frame, offset if frame < 0 else _cleaned(frames[frame].T @ offset)) for frame, offset in tips]
+    return turned_joints, turned_tips
