@@ -20,6 +20,7 @@ tests/test_solve_dls.py compares the two paths.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import cast
@@ -33,7 +34,7 @@ from ..result import default_tolerance
 from ..status import Status
 from ..workspace.constants import FingerConstants
 from .dls_settings import DLSSettings
-from .float_code import JointCode, compile_kinematics
+from .float_code import compile_kinematics
 from .implicit import _traced, nothing_traced
 from .least_squares_floats import FloatTree, _Units, float_tree, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units
@@ -218,7 +219,7 @@ def _stacked(base: FloatTree, copies: int) -> FloatTree:
             coupling = np.zeros(copies * dof)
             coupling[copy * dof : (copy + 1) * dof] = joint.coupling
             parent = joint.parent + copy * moving if joint.parent >= 0 else -1
-            stacked_joints.append(JointCode(parent, joint.block, joint.axis, joint.revolute, coupling, joint.bias))
+            stacked_joints.append(dataclasses.replace(joint, parent=parent, coupling=coupling))
     stacked_tips = [
         (frame + copy * moving if frame >= 0 else -1, offset) for copy in range(copies) for frame, offset in tips
     ]
