@@ -74,7 +74,8 @@ class KinematicModel(Protocol):
 @runtime_checkable
 class PlanarClosedForm(KinematicModel, Protocol):
     """Optional: a model of the paper's planar coupled fingers (theta3 = lambda theta2, eqs 1-5), whose
-    geometry the closed forms read: ``solve_exact`` needs it, ``solve_dls`` takes its 2 x 2 fast path for it.
+    geometry the closed forms read: ``solve_exact`` needs it; ``solve_dls`` reads it for its start, its reach test and
+    its units (each finger two joints of the one least-squares core).
 
     Each finger has two independent joints theta = (theta1, theta2) and its fingertip (x, y) moves in its
     base's x-y plane, l1, l2 and l3 along its links, from its MCP joint at the origin.
