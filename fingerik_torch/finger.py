@@ -23,6 +23,9 @@ if TYPE_CHECKING:
 __all__ = ["PlanarFingers", "CoupledFinger", "PlanarHand"]
 
 _UNBOUNDED = (-math.inf, math.inf)
+_REACHES_KEPT = 64
+"""``PlanarFingers._kept_reach`` keeps the reach of this many geometries (all are dropped when it is reached)."""
+_kept_reaches: dict[tuple[object, ...], tuple[Tensor, Tensor]] = {}
 
 
 class Fixed(nn.Module):
@@ -164,6 +167,29 @@ class PlanarFingers(nn.Module):
         (``workspace.theta2_domain``; without limits theta2 in [-pi, pi]), differentiable in the geometry."""
         return workspace.reach(self.lengths, self.coupling, limits=self._finger_limits())
 
+    def _kept_reach(self) -> tuple[Tensor, Tensor]:
+        """``reach`` without a graph, kept per values of the geometry and limits, dtype and device (``is_reachable``
+        decides by it: its workspace search costs milliseconds a call)."""
+        with torch.no_grad():
+            lengths, coupling, limits = self.lengths, self.coupling, self._finger_limits()
+            if any(map(torch._C._functorch.is_functorch_wrapped_tensor, (lengths, coupling, limits))):
+                return self.reach  # under a ``torch.func`` transform of the geometry: not kept
+            key = (
+                tuple(lengths.flatten().tolist()),
+                tuple(coupling.flatten().tolist()),
+                tuple(limits.flatten().tolist()),
+                tuple(coupling.shape),
+                lengths.dtype,
+                str(limits.device),
+            )
+            found = _kept_reaches.get(key)
+            if found is None:
+                if len(_kept_reaches) >= _REACHES_KEPT:
+                    _kept_reaches.clear()
+                found = workspace.reach(lengths, coupling, limits=limits)
+                _kept_reaches[key] = found
+        return found
+
     def is_reachable(self, targets: Tensor, tolerance: float = 0.0) -> Tensor:
         """Boolean ``(..., *event_shape[:-1])``: the target lies within ``tolerance`` of the workspace inside the
         joint limits. That is r_min - tolerance <= abs(p) <= r_max + tolerance (``reach``, widened by 8 ulps of
@@ -174,7 +200,7 @@ class PlanarFingers(nn.Module):
         Non-finite targets are not reachable.
         """
         targets = self.check_targets(targets)
-        r_min, r_max = (r.to(targets.dtype) for r in self.reach)
+        r_min, r_max = (r.to(targets.dtype) for r in self._kept_reach())
         distance = torch.linalg.vector_norm(targets, dim=-1)
         slack = tolerance + 8.0 * torch.finfo(targets.dtype).eps * r_max  # the rounding of an FK output
         reachable = (distance >= r_min - slack) & (distance <= r_max + slack) & targets.isfinite().all(-1)

@@ -81,7 +81,7 @@ def solve_dls(
             the targets (whole-hand: the fingers) left unsolved, and not proven unreachable, restart
             from joints drawn uniformly inside the limits (``seed``), each keeping its best: SOLVED
             first, then the lowest residual; ``restart_patience`` ends a finger's restarts early.
-            ``iterations`` sums all starts (a hand's fingers iterate together: each reports its sample's).
+            ``iterations`` sums all starts (a hand's fingers iterate together, each reporting its own).
         strict: raise ``ValueError`` if any target is not SOLVED.
         settings: a ``DLSSettings``; ``options`` override its fields by name (``damping``,
             ``max_iterations``, ``tolerance``, ``seed``, ...). Unknown names raise ``TypeError``.

@@ -699,8 +699,8 @@ def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) 
 @dataclass
 class _Work:
     """The working set, samples first: joints ``(n, D)``, the ``_Evaluation`` there, per unit ``(n, C)`` the damping,
-    whether it is still iterating and whether it stopped by a test, iterations ``(n,)`` and each sample's place in
-    the batch ``(n,)``."""
+    whether it is still iterating and whether it stopped by a test, iterations ``(n,)``, each sample's place in
+    the batch ``(n,)`` and each unit's iterations ``(n, C)``."""
 
     theta: Tensor
     at: _Evaluation
@@ -709,6 +709,7 @@ class _Work:
     converged: Tensor
     iterations: Tensor
     columns: Tensor
+    unit_iterations: Tensor
 
     def select(self, index: Tensor) -> _Work:
         """The samples ``index`` of the working set."""
@@ -786,6 +787,7 @@ def _start(
         flags,
         torch.zeros(count, dtype=torch.int32, device=theta.device),
         columns,
+        torch.zeros(count, units, dtype=torch.int32, device=theta.device),
     )
 
 
@@ -921,6 +923,7 @@ def _run(
     out_cost = theta.new_empty(count)
     out_iterations = torch.zeros(count, dtype=torch.int32, device=device)
     out_converged = torch.zeros(count, units.count, dtype=torch.bool, device=device)
+    out_unit_iterations: Tensor | None = torch.zeros(count, units.count, dtype=torch.int32, device=device)
     work: _Work | None = None
     local = terms
     queued = 0
@@ -964,6 +967,7 @@ def _run(
             out_held[places] = _held(out_theta[places], gradient, lower, upper, always)
             out_cost[places] = work.at.cost[finished].sum(-1)
             out_iterations[places], out_converged[places] = work.iterations[finished], work.converged[finished]
+            cast(Tensor, out_unit_iterations)[places] = work.unit_iterations[finished]  # None only after the tail
             keep = going.nonzero()[:, 0]
             work = work.select(keep)
             local = [term.select(work.columns) for term in selectable_terms] if selectable else local
@@ -985,6 +989,7 @@ def _run(
             places = work.columns
             out_theta[places], out_held[places], out_cost[places] = rest.theta, rest.held, rest.cost
             out_iterations[places], out_converged[places] = rest.iterations, work.converged | rest.unit_converged
+            out_unit_iterations = None  # the float path reports a sample's iterations only
             break
         if refill:
             continue
@@ -1013,9 +1018,17 @@ def _run(
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
         work.damping = torch.where(active, (work.damping * factor).clamp(floor, settings.damping_max), work.damping)
         work.iterations += active.any(-1)
+        work.unit_iterations += active
         stop = active & (tiny_step | flat | stuck)
         work.converged |= stop
         work.active = active ^ stop  # stop is within active
     return LeastSquaresSolution(
-        out_theta, out_cost, out_iterations, out_converged.all(-1), out_held, units.joint_unit, out_converged
+        out_theta,
+        out_cost,
+        out_iterations,
+        out_converged.all(-1),
+        out_held,
+        units.joint_unit,
+        out_converged,
+        out_unit_iterations,
     )

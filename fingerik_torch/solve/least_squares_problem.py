@@ -267,7 +267,9 @@ class LeastSquaresSolution:
     unit stopped by a test, not by ``max_iterations``) and ``held`` ``(N, D)`` bool (the joints held at the end:
     on an active bound or held throughout); the units: ``unit`` ``(D,)`` long, each joint's unit, and
     ``unit_converged`` ``(N, C)`` bool, whether each unit stopped by a test (within its terms' tolerance, or
-    at a minimum: its gradient, step or change of cost below the tolerances, or its damping at the most)."""
+    at a minimum: its gradient, step or change of cost below the tolerances, or its damping at the most);
+    ``unit_iterations`` ``(N, C)`` int32, the iterations each unit stepped in (``iterations`` is their largest),
+    where the batched loop finished every sample (else None)."""
 
     theta: Tensor
     cost: Tensor
@@ -276,6 +278,7 @@ class LeastSquaresSolution:
     held: Tensor
     unit: Tensor
     unit_converged: Tensor
+    unit_iterations: Tensor | None = None
 
 
 @dataclass(frozen=True)

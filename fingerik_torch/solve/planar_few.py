@@ -8,7 +8,7 @@ damping, acceptance and stopping (no joint moves two fingers), on the float kine
 ``to_tree()`` repeated once per sample (``_stacked``: the fingertips (x, y, 0) and Jacobian of
 ``planar_model.PlanarTips``, as generated straight-line code), with the batched path's settings
 (``planar_model.planar_core_settings``), its start (``planar_model.default_initial``'s ray-pointing posture, on
-floats) and its statuses; a sample reports the iterations of its fingers' units (their largest), as the batched
+floats) and its statuses; a finger reports the iterations of its own unit, as the batched
 core does. A call's last problem is padded to a power of two of samples with fingers of weight 0 (met at once,
 never stepped), so that few trees are compiled; they are kept per geometry (``_trees``). What does not change per
 geometry, limits and dtype (``_Constants``) is kept while the finger's tensors are unchanged. A call whose finger
@@ -48,10 +48,11 @@ FEW_FINGERS_MAX = 128
 """The most fingertips (samples times fingers) ``solve_dls`` solves on floats; beyond, the batched loop. Measured
 (one thread, random reachable targets of a finger or a 4-finger hand, this constant set to a million against 0):
 the floats take 0.1-0.35x the batched loop's time at 16 to 64 fingertips, 0.6-0.7x at 128, 1.0-1.2x at 256."""
-STACKED_FINGERS = 8
+STACKED_FINGERS = 16
 """The most fingers of one float problem (whole samples of a hand, a power of two of them; at least one sample).
-Measured: 8 samples of a finger in one problem take 0.85x the time of two problems of 4, 16 the time of 8 (a
-problem iterates until its last unit stops, and compiling its kinematics grows faster than its fingers)."""
+Measured (one thread, random reachable targets, this constant at 8, 16, 32 and 64): 16 takes 0.90-0.93x the
+time of 8 at 16 to 256 fingertips of a finger or a 4-finger hand, 32 the time of 8, 64 up to 1.9x (a problem
+iterates until its last unit stops, and compiling its kinematics grows faster than its fingers)."""
 _SOLVED, _UNREACHABLE, _LOCAL_MINIMUM, _NOT_CONVERGED, _INVALID = (
     int(status)
     for status in (Status.SOLVED, Status.UNREACHABLE, Status.LOCAL_MINIMUM, Status.NOT_CONVERGED, Status.INVALID)
@@ -369,8 +370,7 @@ def solve_planar_few(
                 continue
             error = math.sqrt((tip_x - x) * (tip_x - x) + (tip_y - y) * (tip_y - y))
             errors.append(error)
-            sample = unit - unit % fingers
-            counts.append(max(stepped[sample : sample + fingers]))  # the sample's iterations
+            counts.append(stepped[unit])  # the finger's own iterations
             if error <= tolerance:
                 statuses.append(_SOLVED)
             else:

@@ -171,8 +171,8 @@ def solve_planar_core(
             the fingers to solve (the others keep their start, 0 iterations).
 
     Returns:
-        theta ``(..., *event_shape)``, the fingertip error and, per finger ``(..., *fingers)``, the iterations of
-        its sample and whether it stopped at a minimum (by a test of the core, above the tolerance).
+        theta ``(..., *event_shape)``, the fingertip error and, per finger ``(..., *fingers)``, its iterations (its
+        unit's) and whether it stopped at a minimum (by a test of the core, above the tolerance).
     """
     model = PlanarTips(finger, goal.dtype)
     count = goal.numel() // model.dof
@@ -190,7 +190,8 @@ def solve_planar_core(
     theta = solution.theta
     error = torch.linalg.vector_norm(model(theta)[..., :2] - flat_goal, dim=-1)  # (N, F)
     stalled = solution.unit_converged & (error > tolerance)
-    iterations = torch.where(weight > 0, solution.iterations[:, None], 0).to(torch.int32)
+    assert solution.unit_iterations is not None  # the batched loop finished every sample (no float tail)
+    iterations = torch.where(weight > 0, solution.unit_iterations, 0)
     shape = valid.shape
     return (
         theta.reshape(goal.shape),
