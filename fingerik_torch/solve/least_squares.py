@@ -840,7 +840,7 @@ def solve_least_squares(
     if on_floats and _plain(initial, lower, upper, *(value for term in terms for value in vars(term).values())):
         from .least_squares_floats import float_tree, solve_few
 
-        floats = float_tree(model)
+        floats = cast("FloatTree | None", model.float_tree()) if hasattr(model, "float_tree") else float_tree(model)
         if floats is not None and count <= FLOAT_MAX_SAMPLES:
             problems = torch.arange(count) // race if race > 1 else None  # a unit met in one start stops the rest
             return solve_few(floats, terms, initial, lower, upper, held, settings, split, groups, problems=problems)
@@ -923,7 +923,7 @@ def _run(
     out_cost = theta.new_empty(count)
     out_iterations = torch.zeros(count, dtype=torch.int32, device=device)
     out_converged = torch.zeros(count, units.count, dtype=torch.bool, device=device)
-    out_unit_iterations: Tensor | None = torch.zeros(count, units.count, dtype=torch.int32, device=device)
+    out_unit_iterations = torch.zeros(count, units.count, dtype=torch.int32, device=device)
     work: _Work | None = None
     local = terms
     queued = 0
@@ -967,7 +967,7 @@ def _run(
             out_held[places] = _held(out_theta[places], gradient, lower, upper, always)
             out_cost[places] = work.at.cost[finished].sum(-1)
             out_iterations[places], out_converged[places] = work.iterations[finished], work.converged[finished]
-            cast(Tensor, out_unit_iterations)[places] = work.unit_iterations[finished]  # None only after the tail
+            out_unit_iterations[places] = work.unit_iterations[finished]
             keep = going.nonzero()[:, 0]
             work = work.select(keep)
             local = [term.select(work.columns) for term in selectable_terms] if selectable else local
@@ -989,7 +989,8 @@ def _run(
             places = work.columns
             out_theta[places], out_held[places], out_cost[places] = rest.theta, rest.held, rest.cost
             out_iterations[places], out_converged[places] = rest.iterations, work.converged | rest.unit_converged
-            out_unit_iterations = None  # the float path reports a sample's iterations only
+            assert rest.unit_iterations is not None  # ``solve_few`` counts each unit's steps
+            out_unit_iterations[places] = work.unit_iterations + rest.unit_iterations
             break
         if refill:
             continue

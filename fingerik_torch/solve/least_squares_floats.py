@@ -983,7 +983,8 @@ def solve_few(
     """``solve_least_squares`` of a few samples ``(N, D)``, one after the other on floats, with ``units`` and each
     term's groups' units (``least_squares_problem.group_units``, None for one unit); ``state``: where the
     batched loop hands samples on mid-way, their damping and units still iterating ``(N, C)`` and iterations so
-    far ``(N,)`` (the iterations returned count them; a unit not iterating is not converged here); ``problems``
+    far ``(N,)`` (the iterations returned count them, each unit's only its steps here; a unit not iterating is
+    not converged here); ``problems``
     ``(N,)``: samples of one label are starts of one problem (``solve_least_squares``'s ``race``): a unit met in
     one does not iterate in the later ones."""
     lower_floats, upper_floats = lower.detach().double().numpy(), upper.detach().double().numpy()
@@ -1020,6 +1021,7 @@ def solve_few(
         outcomes.append(outcome)
     theta = np.array([outcome.theta for outcome in outcomes]).reshape(-1, dof)
     converged = torch.tensor([outcome.converged for outcome in outcomes], dtype=torch.bool).reshape(-1, units.count)
+    stepped = [outcome.unit_iterations for outcome in outcomes]
     return LeastSquaresSolution(
         torch.from_numpy(theta).to(initial.dtype),
         torch.tensor([outcome.cost for outcome in outcomes], dtype=initial.dtype),
@@ -1028,6 +1030,7 @@ def solve_few(
         torch.from_numpy(np.array([outcome.bound for outcome in outcomes]).reshape(-1, dof)),
         units.joint_unit,
         converged,
+        torch.tensor(stepped, dtype=torch.int32).reshape(-1, units.count),  # this call's (a tail adds the loop's)
     )
 
 

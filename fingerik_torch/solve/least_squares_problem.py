@@ -268,8 +268,8 @@ class LeastSquaresSolution:
     on an active bound or held throughout); the units: ``unit`` ``(D,)`` long, each joint's unit, and
     ``unit_converged`` ``(N, C)`` bool, whether each unit stopped by a test (within its terms' tolerance, or
     at a minimum: its gradient, step or change of cost below the tolerances, or its damping at the most);
-    ``unit_iterations`` ``(N, C)`` int32, the iterations each unit stepped in (``iterations`` is their largest),
-    where the batched loop finished every sample (else None)."""
+    ``unit_iterations`` ``(N, C)`` int32, the iterations each unit stepped in (``iterations`` is their largest;
+    None where a caller does not count them)."""
 
     theta: Tensor
     cost: Tensor

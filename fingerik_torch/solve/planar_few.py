@@ -130,6 +130,12 @@ kept across fingers of that geometry: compiling one costs milliseconds (``_KEPT`
 reached)."""
 
 
+def finger_tree(finger: PlanarFingers, shape: tuple[float, ...]) -> FloatTree:
+    """The float kinematics of one sample of ``finger`` (its geometry's values ``shape``), kept: what the batched
+    loop finishes its last few samples on (``planar_model.PlanarTips.float_tree``)."""
+    return _tree(finger, shape, 1)
+
+
 def _tree(finger: PlanarFingers, shape: tuple[float, ...], copies: int) -> FloatTree:
     """The float kinematics of ``copies`` samples of ``finger`` (its geometry's values ``shape``): of
     ``finger.to_tree()`` for one, ``_stacked`` for more."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import torch
 from torch import Tensor
@@ -34,6 +34,7 @@ from .lm import DEFAULT_CHUNK_SIZE, core_settings, limits_in
 
 if TYPE_CHECKING:
     from .dls_settings import DLSSettings
+    from .least_squares_floats import FloatTree
 
 __all__ = [
     "PlanarTips",
@@ -41,6 +42,7 @@ __all__ = [
     "default_initial",
     "planar_core_settings",
     "planar_limits",
+    "planar_tips",
     "project",
     "solve_planar_core",
 ]
@@ -69,9 +71,11 @@ class PlanarTips:
         ]
         self.jacobian_entries = torch.tensor(entries, dtype=torch.long, device=self.limits.device)
         self._rates_arms: tuple[Tensor, Tensor] | None = None
+        self._shape: tuple[float, ...] | None = None  # a PlanarFingers' geometry values (its float kinematics' key)
         if isinstance(finger, PlanarFingers):
             constants = FingerConstants.of(finger.lengths, finger.coupling)
             self._rates_arms = constants.rates.to(dtype), constants.arms.to(dtype)
+            self._shape = (*constants.lengths.reshape(-1).tolist(), *constants.coupling.reshape(-1).tolist())
 
     def _theta(self, q: Tensor) -> Tensor:
         return q.reshape(*q.shape[:-1], *self.finger.event_shape)
@@ -88,6 +92,15 @@ class PlanarTips:
         batch = q.shape[:-1]
         tips = tips.reshape(*batch, self.fingers, 2)
         return torch.cat((tips, tips.new_zeros(*batch, self.fingers, 1)), -1), jacobian.reshape(*batch, -1)
+
+    def float_tree(self) -> FloatTree | None:
+        """The float kinematics of one sample (``planar_few``'s, of the finger's ``to_tree()``), on which the core
+        finishes its last few samples; None where the finger is not a ``PlanarFingers`` on the CPU."""
+        if self._shape is None or not self.limits.is_cpu:
+            return None
+        from .planar_few import finger_tree  # planar_few builds on this module
+
+        return finger_tree(cast(PlanarFingers, self.finger), self._shape)
 
     def __call__(self, q: Tensor) -> Tensor:
         """Tips ``(..., F, 3)`` for joints ``(..., D)``."""
@@ -107,6 +120,32 @@ class PlanarTips:
     def frames(self, q: Tensor) -> Tensor:
         """The finger's link poses ``(..., L, 4, 4)``."""
         return self.finger.frames(self._theta(q)).reshape(*q.shape[:-1], -1, 4, 4)
+
+
+_KEPT_MODELS = 16
+"""The most ``PlanarTips`` kept (``planar_tips``; all are dropped when it is reached)."""
+_models: dict[tuple[int, torch.dtype], tuple[PlanarFingers, list[object], PlanarTips]] = {}
+
+
+def planar_tips(finger: PlanarClosedForm, dtype: torch.dtype) -> PlanarTips:
+    """``PlanarTips(finger, dtype)``, kept for a ``PlanarFingers`` while its limits and geometry hold the values it
+    was made from (the core probes a model's structure once per model object: ``structure.structure_of``)."""
+    if not isinstance(finger, PlanarFingers):
+        return PlanarTips(finger, dtype)
+    with torch.no_grad():
+        values: list[object] = [
+            str(finger.limits.device),
+            *(value.tolist() for value in (finger.limits, finger.lengths, finger.coupling)),
+        ]
+    key = (id(finger), dtype)
+    found = _models.get(key)
+    if found is not None and found[0] is finger and found[1] == values:
+        return found[2]
+    if len(_models) >= _KEPT_MODELS:
+        _models.clear()
+    model = PlanarTips(finger, dtype)
+    _models[key] = (finger, values, model)
+    return model
 
 
 def planar_limits(finger: PlanarClosedForm, like: Tensor) -> tuple[Tensor, Tensor]:
@@ -174,7 +213,7 @@ def solve_planar_core(
         theta ``(..., *event_shape)``, the fingertip error and, per finger ``(..., *fingers)``, its iterations (its
         unit's) and whether it stopped at a minimum (by a test of the core, above the tolerance).
     """
-    model = PlanarTips(finger, goal.dtype)
+    model = planar_tips(finger, goal.dtype)
     count = goal.numel() // model.dof
     flat_goal = goal.reshape(count, model.fingers, 2)
     target = torch.cat((flat_goal, flat_goal.new_zeros(count, model.fingers, 1)), -1)
