@@ -93,3 +93,23 @@ def test_the_core_on_the_planar_model_matches_the_finger_tree(finger, generator)
     lower, upper = finger.limits.reshape(*finger.event_shape, 2).unbind(-1)
     assert bool(((theta >= lower) & (theta <= upper)).all())
     assert int(iterations.max()) <= settings.max_iterations
+    assert torch.equal(iterations, reference.iterations)  # each finger's own (its unit's)
+
+
+def test_the_core_counts_each_units_iterations(generator):
+    """The batched core counts the steps of each unit (a finger): a unit that met its target early stops counting,
+    and the counts are those of the same samples solved on floats from the start (the batch's last samples
+    finish on floats too)."""
+    hand = PlanarHand().double()
+    model = PlanarTips(hand, torch.float64)
+    theta = torch.rand(300, 4, 2, generator=generator, dtype=torch.float64) * 1.2
+    with torch.no_grad():
+        goal = hand(theta)
+    start = default_initial(hand, goal)
+    valid = goal.isfinite().all(-1)
+    _, error, iterations, _ = solve_planar_core(hand, goal, start, valid, DLSSettings(), 1e-9)
+    assert bool((error <= 1e-9).all()) and model.float_tree() is not None
+    assert bool((iterations.amin(-1) < iterations.amax(-1)).any())  # a sample's fingers stop apart
+    rows = slice(0, 3)  # on floats from the start (a few samples)
+    alone = solve_planar_core(hand, goal[rows], start[rows], valid[rows], DLSSettings(), 1e-9)
+    assert torch.equal(iterations[rows], alone[2])

@@ -398,3 +398,29 @@ def test_few_samples_solved_together_as_one_at_a_time(spec, dtype, generator):
         assert together.theta.dtype == dtype and bool(together.theta.isfinite().all())
         lower, upper = finger.limits.reshape(*finger.event_shape, 2).to(dtype).unbind(-1)
         assert bool(((together.theta >= lower) & (together.theta <= upper)).all())
+
+
+def test_a_hands_fingers_report_their_own_iterations(generator):
+    """Each finger of a hand is a unit of its own: on both paths (a few targets on floats, a batch beyond
+    ``FEW_FINGERS_MAX`` on torch) it reports the iterations it stepped, which are those of its finger solved alone
+    (same tolerance), not its sample's largest."""
+    specs = (INDEX, LITTLE)
+    hand = PlanarHand(specs)
+    box = torch.tensor([-0.4, 0.2], dtype=torch.float64), torch.tensor([1.5, 1.1], dtype=torch.float64)
+    theta = box[0] + torch.rand(8, 2, 2, generator=generator, dtype=torch.float64) * box[1]
+    with torch.no_grad():
+        targets = hand(theta)
+    tolerance = 1e-9
+    few = solve_dls(hand, targets, tolerance=tolerance, restarts=1)
+    alone = torch.stack(
+        [solve_dls(CoupledFinger(spec), targets[:, place], tolerance=tolerance, restarts=1).iterations
+         for place, spec in enumerate(specs)],
+        -1,
+    )  # fmt: skip
+    assert bool(few.solved.all())
+    assert torch.equal(few.iterations, alone)
+    assert bool((few.iterations[:, 0] != few.iterations[:, 1]).any())  # not one count per sample
+    copies = FEW_FINGERS_MAX // 2 + 1
+    batched = solve_dls(hand, targets.repeat(copies, 1, 1), tolerance=tolerance, restarts=1)
+    assert batched.status.tolist() == few.status.repeat(copies, 1).tolist()
+    assert batched.iterations.tolist() == few.iterations.repeat(copies, 1).tolist()
