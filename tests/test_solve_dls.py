@@ -424,3 +424,22 @@ def test_a_hands_fingers_report_their_own_iterations(generator):
     batched = solve_dls(hand, targets.repeat(copies, 1, 1), tolerance=tolerance, restarts=1)
     assert batched.status.tolist() == few.status.repeat(copies, 1).tolist()
     assert batched.iterations.tolist() == few.iterations.repeat(copies, 1).tolist()
+
+
+def test_reachability_follows_the_fingers_values():
+    """``is_reachable`` (solve_dls's UNREACHABLE) keeps the workspace's reach per values of the geometry and limits:
+    a change in place (limits narrowed, the lengths scaled) is seen at the next call, as by ``reach``."""
+    finger = CoupledFinger(INDEX).double()
+    r_max = float(finger.reach[1])
+    target = torch.tensor([[0.97 * r_max, 0.0]], dtype=torch.float64)
+    assert bool(finger.is_reachable(target).all())
+    bent = torch.tensor([0.8, 1.2], dtype=torch.float64)  # theta2 bent: the stretched tip is out of reach
+    finger.limits[1] = bent
+    assert not bool(finger.is_reachable(target).any())
+    assert solve_dls(finger, target, restarts=1).status.tolist() == [Status.UNREACHABLE]
+    finger.limits[1] = torch.tensor([0.0, math.pi / 2], dtype=torch.float64)
+    assert bool(finger.is_reachable(target).all())
+    for lengths in finger.link_lengths.buffers():
+        lengths.mul_(0.5)
+    assert math.isclose(float(finger.reach[1]), 0.5 * r_max, rel_tol=1e-12)
+    assert not bool(finger.is_reachable(target).any()) and bool(finger.is_reachable(0.5 * target).all())
