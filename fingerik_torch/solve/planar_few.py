@@ -36,10 +36,10 @@ from ..workspace.constants import FingerConstants
 from .dls_settings import DLSSettings
 from .float_code import compile_kinematics
 from .implicit import _traced, nothing_traced
-from .least_squares_floats import FloatTree, _Units, float_tree, solve_floats, tip_term
+from .least_squares_floats import FloatTree, _Units, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units
 from .lm import limits_in
-from .planar_model import default_bend, planar_core_settings
+from .planar_model import default_bend, finger_tree, planar_core_settings
 from .scalar import tensor_of
 
 __all__ = ["FEW_FINGERS_MAX", "STACKED_FINGERS", "PlanarFew", "constants_of", "plain_constants", "solve_planar_few"]
@@ -125,27 +125,19 @@ class _Constants:
 
 
 _trees: dict[tuple[tuple[float, ...], int], FloatTree] = {}
-"""The float kinematics of ``copies`` samples of a geometry (its values; the tree does not depend on the limits),
-kept across fingers of that geometry: compiling one costs milliseconds (``_KEPT`` at most, all dropped when it is
-reached)."""
-
-
-def finger_tree(finger: PlanarFingers, shape: tuple[float, ...]) -> FloatTree:
-    """The float kinematics of one sample of ``finger`` (its geometry's values ``shape``), kept: what the batched
-    loop finishes its last few samples on (``planar_model.PlanarTips.float_tree``)."""
-    return _tree(finger, shape, 1)
+"""The float kinematics of ``copies`` > 1 samples of a geometry (its values; the tree does not depend on the
+limits), kept across fingers of that geometry: compiling one costs milliseconds (``_KEPT`` at most, all dropped
+when it is reached)."""
 
 
 def _tree(finger: PlanarFingers, shape: tuple[float, ...], copies: int) -> FloatTree:
-    """The float kinematics of ``copies`` samples of ``finger`` (its geometry's values ``shape``): of
-    ``finger.to_tree()`` for one, ``_stacked`` for more."""
+    """The float kinematics of ``copies`` samples of ``finger`` (its geometry's values ``shape``): the one sample's
+    (``planar_model.finger_tree``), ``_stacked`` for more."""
+    if copies == 1:
+        return finger_tree(finger, shape)
     found = _trees.get((shape, copies))
     if found is None:
-        if copies == 1:
-            found = float_tree(finger.to_tree().double())
-            assert found is not None  # a fixed coupling: the tree of a snapshot of the geometry
-        else:
-            found = _stacked(_tree(finger, shape, 1), copies)
+        found = _stacked(finger_tree(finger, shape), copies)
         if len(_trees) >= _KEPT:
             _trees.clear()
         _trees[shape, copies] = found

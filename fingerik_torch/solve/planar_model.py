@@ -29,17 +29,18 @@ from ..finger import PlanarFingers
 from ..tree.protocol import JacobianEntries, KinematicModel, PlanarClosedForm, implements
 from ..workspace.constants import FingerConstants
 from .least_squares import LinkResidual, solve_least_squares
+from .least_squares_floats import FloatTree, float_tree
 from .least_squares_problem import LeastSquaresSettings
 from .lm import DEFAULT_CHUNK_SIZE, core_settings, limits_in
 
 if TYPE_CHECKING:
     from .dls_settings import DLSSettings
-    from .least_squares_floats import FloatTree
 
 __all__ = [
     "PlanarTips",
     "default_bend",
     "default_initial",
+    "finger_tree",
     "planar_core_settings",
     "planar_limits",
     "planar_tips",
@@ -94,12 +95,10 @@ class PlanarTips:
         return torch.cat((tips, tips.new_zeros(*batch, self.fingers, 1)), -1), jacobian.reshape(*batch, -1)
 
     def float_tree(self) -> FloatTree | None:
-        """The float kinematics of one sample (``planar_few``'s, of the finger's ``to_tree()``), on which the core
-        finishes its last few samples; None where the finger is not a ``PlanarFingers`` on the CPU."""
+        """The float kinematics of one sample (``finger_tree``), on which the core finishes its last few samples;
+        None where the finger is not a ``PlanarFingers`` on the CPU."""
         if self._shape is None or not self.limits.is_cpu:
             return None
-        from .planar_few import finger_tree  # planar_few builds on this module
-
         return finger_tree(cast(PlanarFingers, self.finger), self._shape)
 
     def __call__(self, q: Tensor) -> Tensor:
@@ -120,6 +119,25 @@ class PlanarTips:
     def frames(self, q: Tensor) -> Tensor:
         """The finger's link poses ``(..., L, 4, 4)``."""
         return self.finger.frames(self._theta(q)).reshape(*q.shape[:-1], -1, 4, 4)
+
+
+_KEPT_TREES = 16
+"""The most geometries whose ``finger_tree`` is kept (all are dropped when it is reached)."""
+_trees: dict[tuple[float, ...], FloatTree] = {}
+
+
+def finger_tree(finger: PlanarFingers, shape: tuple[float, ...]) -> FloatTree:
+    """The float kinematics of one sample of ``finger`` (of ``finger.to_tree()``; the tree does not depend on the
+    limits), kept per its geometry's values ``shape`` across fingers of that geometry: compiling one costs
+    milliseconds. The core finishes its last samples on it (``PlanarTips.float_tree``); ``planar_few`` stacks it."""
+    found = _trees.get(shape)
+    if found is None:
+        found = float_tree(finger.to_tree().double())
+        assert found is not None  # a fixed coupling: the tree of a snapshot of the geometry
+        if len(_trees) >= _KEPT_TREES:
+            _trees.clear()
+        _trees[shape] = found
+    return found
 
 
 _KEPT_MODELS = 16
