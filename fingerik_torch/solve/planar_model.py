@@ -37,6 +37,7 @@ if TYPE_CHECKING:
     from .dls_settings import DLSSettings
 
 __all__ = [
+    "CHUNK_FINGERTIPS",
     "PlanarTips",
     "default_bend",
     "default_initial",
@@ -121,6 +122,12 @@ class PlanarTips:
         return self.finger.frames(self._theta(q)).reshape(*q.shape[:-1], -1, 4, 4)
 
 
+CHUNK_FINGERTIPS = 1 << 16
+"""The fingertips of the core's working set on the CPU where ``chunk_size`` is None (samples: this over the
+fingers; a sample is two joints a finger, so the working set holds more of them than a hand's). Measured (one
+thread, random reachable targets, 1e4 to 1e5 of them, this constant at 2^13 to 2^18): against the 8192 samples of
+``DEFAULT_CHUNK_SIZE``, 0.75-0.85x the time for a finger at 3e4 to 1e5 targets, 0.9-1.0x for a 4-finger hand;
+2^15 to 2^17 within the noise of each other, 2^18 slower for a hand at 1e5."""
 _KEPT_TREES = 16
 """The most geometries whose ``finger_tree`` is kept (all are dropped when it is reached)."""
 _trees: dict[tuple[float, ...], FloatTree] = {}
@@ -237,7 +244,12 @@ def solve_planar_core(
     target = torch.cat((flat_goal, flat_goal.new_zeros(count, model.fingers, 1)), -1)
     weight = valid.reshape(count, model.fingers).to(goal.dtype)
     term = LinkResidual(torch.arange(model.fingers, device=goal.device), None, target, weight, tolerance=tolerance)
-    chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(goal.device.type, DEFAULT_CHUNK_SIZE["cpu"])
+    if settings.chunk_size is not None:
+        chunk = settings.chunk_size
+    elif goal.device.type == "cpu":
+        chunk = max(1, CHUNK_FINGERTIPS // model.fingers)
+    else:
+        chunk = DEFAULT_CHUNK_SIZE.get(goal.device.type, DEFAULT_CHUNK_SIZE["cpu"])
     core = planar_core_settings(settings, goal.dtype, chunk)
     units = torch.arange(model.dof, device=goal.device) // 2
     lower, upper = model.limits.unbind(-1)
