@@ -807,7 +807,8 @@ def solve_least_squares(
 
     Args:
         model: a model whose tips are the links the terms read (``model(q)`` -> ``(N, L, 3)``, ``jacobian``),
-            e.g. a ``KinematicTree`` over those links.
+            e.g. a ``KinematicTree`` over those links (a model with ``float_tree()``, such as
+            ``planar_model.PlanarTips``, gives the float path its kinematics: a ``FloatTree`` or None).
         terms: the residual terms (``LinkResidual``, ``JointResidual`` or any ``Term``).
         initial: ``(N, D)`` the starting joints (projected onto the limits).
         lower, upper: ``(D,)`` the limits (+-inf where none).

@@ -984,9 +984,8 @@ def solve_few(
     term's groups' units (``least_squares_problem.group_units``, None for one unit); ``state``: where the
     batched loop hands samples on mid-way, their damping and units still iterating ``(N, C)`` and iterations so
     far ``(N,)`` (the iterations returned count them, each unit's only its steps here; a unit not iterating is
-    not converged here); ``problems``
-    ``(N,)``: samples of one label are starts of one problem (``solve_least_squares``'s ``race``): a unit met in
-    one does not iterate in the later ones."""
+    not converged here); ``problems`` ``(N,)``: samples of one label are starts of one problem
+    (``solve_least_squares``'s ``race``): a unit met in one does not iterate in the later ones."""
     lower_floats, upper_floats = lower.detach().double().numpy(), upper.detach().double().numpy()
     dof = initial.shape[1]
     always = np.zeros(dof, dtype=bool) if held is None else held.cpu().numpy()
