@@ -1014,7 +1014,8 @@ def _run(
         accept = active & (evaluation.cost < work.at.cost)
         tiny_step = units.reduce((candidate - work.theta).abs(), "max") <= settings.step_tolerance
         flat = active & ((work.at.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.at.cost)
-        flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
+        if device.type != "cpu" or bool(flat.any()):  # on the CPU, no unit flat (most passes): nothing to test
+            flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
         stuck = (active ^ accept) & (work.damping >= settings.damping_max)  # accept is within active
         work.take(candidate, evaluation, accept, problem, in_place)
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
