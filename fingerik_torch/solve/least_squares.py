@@ -699,8 +699,8 @@ def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) 
 @dataclass
 class _Work:
     """The working set, samples first: joints ``(n, D)``, the ``_Evaluation`` there, per unit ``(n, C)`` the damping,
-    whether it is still iterating and whether it stopped by a test, iterations ``(n,)`` and each sample's place in
-    the batch ``(n,)``."""
+    whether it is still iterating and whether it stopped by a test, iterations ``(n,)``, each sample's place in
+    the batch ``(n,)`` and each unit's iterations ``(n, C)``."""
 
     theta: Tensor
     at: _Evaluation
@@ -709,6 +709,7 @@ class _Work:
     converged: Tensor
     iterations: Tensor
     columns: Tensor
+    unit_iterations: Tensor
 
     def select(self, index: Tensor) -> _Work:
         """The samples ``index`` of the working set."""
@@ -786,6 +787,7 @@ def _start(
         flags,
         torch.zeros(count, dtype=torch.int32, device=theta.device),
         columns,
+        torch.zeros(count, units, dtype=torch.int32, device=theta.device),
     )
 
 
@@ -805,7 +807,8 @@ def solve_least_squares(
 
     Args:
         model: a model whose tips are the links the terms read (``model(q)`` -> ``(N, L, 3)``, ``jacobian``),
-            e.g. a ``KinematicTree`` over those links.
+            e.g. a ``KinematicTree`` over those links (a model with ``float_tree()``, such as
+            ``planar_model.PlanarTips``, gives the float path its kinematics: a ``FloatTree`` or None).
         terms: the residual terms (``LinkResidual``, ``JointResidual`` or any ``Term``).
         initial: ``(N, D)`` the starting joints (projected onto the limits).
         lower, upper: ``(D,)`` the limits (+-inf where none).
@@ -838,7 +841,7 @@ def solve_least_squares(
     if on_floats and _plain(initial, lower, upper, *(value for term in terms for value in vars(term).values())):
         from .least_squares_floats import float_tree, solve_few
 
-        floats = float_tree(model)
+        floats = cast("FloatTree | None", model.float_tree()) if hasattr(model, "float_tree") else float_tree(model)
         if floats is not None and count <= FLOAT_MAX_SAMPLES:
             problems = torch.arange(count) // race if race > 1 else None  # a unit met in one start stops the rest
             return solve_few(floats, terms, initial, lower, upper, held, settings, split, groups, problems=problems)
@@ -921,6 +924,7 @@ def _run(
     out_cost = theta.new_empty(count)
     out_iterations = torch.zeros(count, dtype=torch.int32, device=device)
     out_converged = torch.zeros(count, units.count, dtype=torch.bool, device=device)
+    out_unit_iterations = torch.zeros(count, units.count, dtype=torch.int32, device=device)
     work: _Work | None = None
     local = terms
     queued = 0
@@ -964,6 +968,7 @@ def _run(
             out_held[places] = _held(out_theta[places], gradient, lower, upper, always)
             out_cost[places] = work.at.cost[finished].sum(-1)
             out_iterations[places], out_converged[places] = work.iterations[finished], work.converged[finished]
+            out_unit_iterations[places] = work.unit_iterations[finished]
             keep = going.nonzero()[:, 0]
             work = work.select(keep)
             local = [term.select(work.columns) for term in selectable_terms] if selectable else local
@@ -985,6 +990,8 @@ def _run(
             places = work.columns
             out_theta[places], out_held[places], out_cost[places] = rest.theta, rest.held, rest.cost
             out_iterations[places], out_converged[places] = rest.iterations, work.converged | rest.unit_converged
+            assert rest.unit_iterations is not None  # ``solve_few`` counts each unit's steps
+            out_unit_iterations[places] = work.unit_iterations + rest.unit_iterations
             break
         if refill:
             continue
@@ -1007,15 +1014,24 @@ def _run(
         accept = active & (evaluation.cost < work.at.cost)
         tiny_step = units.reduce((candidate - work.theta).abs(), "max") <= settings.step_tolerance
         flat = active & ((work.at.cost - evaluation.cost).abs() <= settings.cost_tolerance * work.at.cost)
-        flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
+        if device.type != "cpu" or bool(flat.any()):  # on the CPU, no unit flat (most passes): nothing to test
+            flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
         stuck = (active ^ accept) & (work.damping >= settings.damping_max)  # accept is within active
         work.take(candidate, evaluation, accept, problem, in_place)
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
         work.damping = torch.where(active, (work.damping * factor).clamp(floor, settings.damping_max), work.damping)
         work.iterations += active.any(-1)
+        work.unit_iterations += active
         stop = active & (tiny_step | flat | stuck)
         work.converged |= stop
         work.active = active ^ stop  # stop is within active
     return LeastSquaresSolution(
-        out_theta, out_cost, out_iterations, out_converged.all(-1), out_held, units.joint_unit, out_converged
+        out_theta,
+        out_cost,
+        out_iterations,
+        out_converged.all(-1),
+        out_held,
+        units.joint_unit,
+        out_converged,
+        out_unit_iterations,
     )

@@ -19,7 +19,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import torch
 from torch import Tensor
@@ -29,6 +29,7 @@ from ..finger import PlanarFingers
 from ..tree.protocol import JacobianEntries, KinematicModel, PlanarClosedForm, implements
 from ..workspace.constants import FingerConstants
 from .least_squares import LinkResidual, solve_least_squares
+from .least_squares_floats import FloatTree, float_tree
 from .least_squares_problem import LeastSquaresSettings
 from .lm import DEFAULT_CHUNK_SIZE, core_settings, limits_in
 
@@ -36,11 +37,14 @@ if TYPE_CHECKING:
     from .dls_settings import DLSSettings
 
 __all__ = [
+    "CHUNK_FINGERTIPS",
     "PlanarTips",
     "default_bend",
     "default_initial",
+    "finger_tree",
     "planar_core_settings",
     "planar_limits",
+    "planar_tips",
     "project",
     "solve_planar_core",
 ]
@@ -69,9 +73,11 @@ class PlanarTips:
         ]
         self.jacobian_entries = torch.tensor(entries, dtype=torch.long, device=self.limits.device)
         self._rates_arms: tuple[Tensor, Tensor] | None = None
+        self._shape: tuple[float, ...] | None = None  # a PlanarFingers' geometry values (its float kinematics' key)
         if isinstance(finger, PlanarFingers):
             constants = FingerConstants.of(finger.lengths, finger.coupling)
             self._rates_arms = constants.rates.to(dtype), constants.arms.to(dtype)
+            self._shape = (*constants.lengths.reshape(-1).tolist(), *constants.coupling.reshape(-1).tolist())
 
     def _theta(self, q: Tensor) -> Tensor:
         return q.reshape(*q.shape[:-1], *self.finger.event_shape)
@@ -88,6 +94,13 @@ class PlanarTips:
         batch = q.shape[:-1]
         tips = tips.reshape(*batch, self.fingers, 2)
         return torch.cat((tips, tips.new_zeros(*batch, self.fingers, 1)), -1), jacobian.reshape(*batch, -1)
+
+    def float_tree(self) -> FloatTree | None:
+        """The float kinematics of one sample (``finger_tree``), on which the core finishes its last few samples;
+        None where the finger is not a ``PlanarFingers`` on the CPU."""
+        if self._shape is None or not self.limits.is_cpu:
+            return None
+        return finger_tree(cast(PlanarFingers, self.finger), self._shape)
 
     def __call__(self, q: Tensor) -> Tensor:
         """Tips ``(..., F, 3)`` for joints ``(..., D)``."""
@@ -107,6 +120,57 @@ class PlanarTips:
     def frames(self, q: Tensor) -> Tensor:
         """The finger's link poses ``(..., L, 4, 4)``."""
         return self.finger.frames(self._theta(q)).reshape(*q.shape[:-1], -1, 4, 4)
+
+
+CHUNK_FINGERTIPS = 1 << 16
+"""The fingertips of the core's working set on the CPU where ``chunk_size`` is None (samples: this over the
+fingers; a sample is two joints a finger, so the working set holds more of them than a hand's). Measured (one
+thread, random reachable targets, 1e4 to 1e5 of them, this constant at 2^13 to 2^18): against the 8192 samples of
+``DEFAULT_CHUNK_SIZE``, 0.75-0.85x the time for a finger at 3e4 to 1e5 targets, 0.9-1.0x for a 4-finger hand;
+2^15 to 2^17 within the noise of each other, 2^18 slower for a hand at 1e5."""
+_KEPT_TREES = 16
+"""The most geometries whose ``finger_tree`` is kept (all are dropped when it is reached)."""
+_trees: dict[tuple[float, ...], FloatTree] = {}
+
+
+def finger_tree(finger: PlanarFingers, shape: tuple[float, ...]) -> FloatTree:
+    """The float kinematics of one sample of ``finger`` (of ``finger.to_tree()``; the tree does not depend on the
+    limits), kept per its geometry's values ``shape`` across fingers of that geometry: compiling one costs
+    milliseconds. The core finishes its last samples on it (``PlanarTips.float_tree``); ``planar_few`` stacks it."""
+    found = _trees.get(shape)
+    if found is None:
+        found = float_tree(finger.to_tree().double())
+        assert found is not None  # a fixed coupling: the tree of a snapshot of the geometry
+        if len(_trees) >= _KEPT_TREES:
+            _trees.clear()
+        _trees[shape] = found
+    return found
+
+
+_KEPT_MODELS = 16
+"""The most ``PlanarTips`` kept (``planar_tips``; all are dropped when it is reached)."""
+_models: dict[tuple[int, torch.dtype], tuple[PlanarFingers, list[object], PlanarTips]] = {}
+
+
+def planar_tips(finger: PlanarClosedForm, dtype: torch.dtype) -> PlanarTips:
+    """``PlanarTips(finger, dtype)``, kept for a ``PlanarFingers`` while its limits and geometry hold the values it
+    was made from (the core probes a model's structure once per model object: ``structure.structure_of``)."""
+    if not isinstance(finger, PlanarFingers):
+        return PlanarTips(finger, dtype)
+    with torch.no_grad():
+        held = (finger.limits, finger.lengths, finger.coupling)
+        if any(map(torch._C._functorch.is_functorch_wrapped_tensor, held)):
+            return PlanarTips(finger, dtype)  # under a ``torch.func`` transform of the finger: not kept
+        values: list[object] = [str(finger.limits.device), *(value.tolist() for value in held)]
+    key = (id(finger), dtype)
+    found = _models.get(key)
+    if found is not None and found[0] is finger and found[1] == values:
+        return found[2]
+    if len(_models) >= _KEPT_MODELS:
+        _models.clear()
+    model = PlanarTips(finger, dtype)
+    _models[key] = (finger, values, model)
+    return model
 
 
 def planar_limits(finger: PlanarClosedForm, like: Tensor) -> tuple[Tensor, Tensor]:
@@ -171,16 +235,21 @@ def solve_planar_core(
             the fingers to solve (the others keep their start, 0 iterations).
 
     Returns:
-        theta ``(..., *event_shape)``, the fingertip error and, per finger ``(..., *fingers)``, the iterations of
-        its sample and whether it stopped at a minimum (by a test of the core, above the tolerance).
+        theta ``(..., *event_shape)``, the fingertip error and, per finger ``(..., *fingers)``, its iterations (its
+        unit's) and whether it stopped at a minimum (by a test of the core, above the tolerance).
     """
-    model = PlanarTips(finger, goal.dtype)
+    model = planar_tips(finger, goal.dtype)
     count = goal.numel() // model.dof
     flat_goal = goal.reshape(count, model.fingers, 2)
     target = torch.cat((flat_goal, flat_goal.new_zeros(count, model.fingers, 1)), -1)
     weight = valid.reshape(count, model.fingers).to(goal.dtype)
     term = LinkResidual(torch.arange(model.fingers, device=goal.device), None, target, weight, tolerance=tolerance)
-    chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(goal.device.type, DEFAULT_CHUNK_SIZE["cpu"])
+    if settings.chunk_size is not None:
+        chunk = settings.chunk_size
+    elif goal.device.type == "cpu":
+        chunk = max(1, CHUNK_FINGERTIPS // model.fingers)
+    else:
+        chunk = DEFAULT_CHUNK_SIZE.get(goal.device.type, DEFAULT_CHUNK_SIZE["cpu"])
     core = planar_core_settings(settings, goal.dtype, chunk)
     units = torch.arange(model.dof, device=goal.device) // 2
     lower, upper = model.limits.unbind(-1)
@@ -190,7 +259,8 @@ def solve_planar_core(
     theta = solution.theta
     error = torch.linalg.vector_norm(model(theta)[..., :2] - flat_goal, dim=-1)  # (N, F)
     stalled = solution.unit_converged & (error > tolerance)
-    iterations = torch.where(weight > 0, solution.iterations[:, None], 0).to(torch.int32)
+    assert solution.unit_iterations is not None  # the batched loop finished every sample (no float tail)
+    iterations = torch.where(weight > 0, solution.unit_iterations, 0)
     shape = valid.shape
     return (
         theta.reshape(goal.shape),
