@@ -236,7 +236,8 @@ def test_the_generated_and_the_array_gauss_newton_paths_solve_alike(generator, m
         for most in (limit, -1):
             monkeypatch.setattr(floats_path, "GENERATED_PRODUCTS_MAX", most)
             term = floats_path.tip_term(goal, np.ones(count), 1e-9, unit)
-            assert (floats_path._Rows.of(floats, [term], False) is None) == (most < 0)
+            count_units = 1 if units is None else units.count
+            assert (floats_path._Rows.of(floats, [term], False, count_units) is None) == (most < 0)
             answers.append(floats_path.solve_floats(floats, [term], start, lower, upper, held, settings, units))
         generated, arrays = answers
         assert generated.iterations == arrays.iterations > 1
@@ -299,7 +300,7 @@ def test_the_generated_gauss_newton_function_equals_measure_on_vector_huber_and_
     terms = [LinkResidual(task, None, link.target, weight, huber=huber), joint]  # on the vectors, in order
     arrays = floats_path.float_terms(terms, count, groups)
     units = split.count if several else 1
-    rows = floats_path._Rows.of(floats, arrays, second_order)
+    rows = floats_path._Rows.of(floats, arrays, second_order, units)
     assert rows is not None and rows.joint is not None and rows.huber == huber
     generated = floats_path._evaluate(floats, arrays, q, second_order, units, rows)
     measured = floats_path._evaluate(floats, arrays, q, second_order, units, None)
@@ -327,7 +328,7 @@ def test_an_online_frame_on_the_generated_function_equals_it_on_numpy_s_products
     retargeter = Retargeter.from_dex_config("inspire_like_vector")
     problem = FrameProblem.of(retargeter, torch.float64)
     assert problem is not None and problem.settings.second_order and problem.units.count > 1
-    assert floats_path._Rows.of(problem.tree, problem.terms, True) is not None
+    assert floats_path._Rows.of(problem.tree, problem.terms, True, problem.units.count) is not None
     frames = human_motion("mixed", 12, noise=1e-3, seed=0).keypoints.double().numpy()
     limit = floats_path.GENERATED_SECOND_ORDER_PRODUCTS_MAX
     answers = []
@@ -346,3 +347,35 @@ def test_an_online_frame_on_the_generated_function_equals_it_on_numpy_s_products
         assert generated.iterations == measured.iterations and generated.converged == measured.converged
         np.testing.assert_allclose(generated.theta, measured.theta, rtol=0.0, atol=1e-12)
         assert abs(generated.cost - measured.cost) <= 1e-12 * max(measured.cost, 1e-30)
+
+
+def test_the_generated_tally_equals_judge_and_met():
+    """``_tally``'s costs, tolerance tests and counted squares equal ``_measure``'s sums and ``_judge``/``_met``: a
+    group no joint moves (unit C), one of weight 0, a NaN distance, a unit without groups, a joint term."""
+    import itertools
+
+    from fingerik_torch.solve import least_squares_floats as floats_path
+
+    labels, joint_labels, units = [0, 2, 1, 0, 3, 2], [0, 0, 1, 2, 2], 4
+    weights = [1.0, 0.5, 0.0, 2.0, 1.0, 1.0]
+    losses, joint_losses = [0.1, 0.2, 0.3, 0.4, 0.5, 0.7], [0.01, 0.02, 0.03, 0.04, 0.05]
+    for squares, tolerance in itertools.product(([1e-20, 4e-18, 0.3, 1e-19, 2.0, 1e-18], [np.nan] * 6), (1e-9, None)):
+        tally = floats_path._tally(
+            tuple(labels), tuple(joint_labels), None if tolerance is None else tuple(labels),
+            tuple(weight > 0 for weight in weights), units,
+        )  # fmt: skip
+        costs, met, counted = tally(losses, joint_losses, list(squares), tolerance)
+        expected = [0.0] * (units + 1)
+        for unit, loss in [*zip(labels, losses, strict=True), *zip(joint_labels, joint_losses, strict=True)]:
+            expected[unit] += loss
+        judged, unmet, kept = [False] * (units + 1), [False] * (units + 1), []
+        if tolerance is not None:
+            kept = floats_path._judge(list(squares), weights, labels, tolerance, judged, unmet)
+        assert costs == expected[:units]
+        assert met == floats_path._met(judged, unmet, units)
+        np.testing.assert_array_equal(counted, kept)
+    assert floats_path._tally((0, 0), None, (0, 0), (True, True), 1)([1.0, 2.0], None, [0.0, 1.0], 0.5) == (
+        [3.0],
+        [False],
+        [0.0, 1.0],
+    )

@@ -452,7 +452,7 @@ def _evaluate(
     """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) what the kinematics' curvature
     term is computed from (``_curvature``, where a step needs it: not after the last
     evaluation, nor at a rejected candidate), each unit's tolerance test with its groups' squared distances, and
-    the tips ``(T, 3)`` at ``theta``. With ``rows`` (``_Rows.of(tree, terms, second_order)``) all of it from the
+    the tips ``(T, 3)`` at ``theta``. With ``rows`` (``_Rows.of(tree, terms, second_order, units)``) all of it from the
     tree's generated Gauss-Newton function, the rest on floats."""
     if rows is not None:
         return _generated(tree, rows, theta, second_order, units)
@@ -470,31 +470,67 @@ def _generated(
 ) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], list[float]], np.ndarray]:
     """``_evaluate`` from the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``) of ``rows``:
     the tips, distances, losses, gradient and matrix (and the curvature's inputs) from it, each unit's cost and
-    the tolerance test on floats."""
-    joint = rows.joint
+    the tolerance test from ``rows.tally`` (``_tally``)."""
     outputs = rows.function(theta.tolist(), *rows.inputs)
-    tips, squared = outputs[0], outputs[1]
     gradient, normal = outputs[-4:-2] if second_order else outputs[-2:]
-    several = units > 1
-    costs = [0.0] * (units + 1)  # entry C: groups no joint moves
-    for unit, loss in zip(rows.labels or itertools.repeat(0), outputs[2].tolist(), strict=False):
-        costs[unit] += loss
-    if joint is not None:
-        labels = cast(np.ndarray, joint.unit).tolist() if several else itertools.repeat(0)
-        for unit, loss in zip(labels, outputs[3].tolist(), strict=False):
-            costs[unit] += loss
-    judged, unmet, squares = [False] * (units + 1), [False] * (units + 1), []
-    if rows.tolerance is not None:
-        squares = _judge(squared.tolist(), rows.weight, rows.labels if several else None, rows.tolerance, judged, unmet)
+    joint_losses = outputs[3].tolist() if rows.joint is not None else None
+    costs, met, squares = rows.tally(outputs[2].tolist(), joint_losses, outputs[1].tolist(), rows.tolerance)
     pending = (outputs[-2], outputs[-1]) if second_order else None
-    return costs[:units], gradient, normal, pending, (_met(judged, unmet, units), squares), tips
+    return costs, gradient, normal, pending, (met, squares), outputs[0]
+
+
+Tally = Callable[
+    [list[float], list[float] | None, list[float], float | None], tuple[list[float], list[bool], list[float]]
+]
+"""``tally(losses, joint_losses, squares, tolerance)``: from the generated function's rows' losses ``(T,)``, the
+joint term's ``(D,)`` (None: none) and the rows' squared distances ``(T,)``, each unit's cost, its tolerance test and
+the squared distances counted (``_measure``'s: ``_judge`` and ``_met``)."""
+
+
+@functools.lru_cache(maxsize=256)
+def _tally(
+    cost_labels: tuple[int, ...],
+    joint_labels: tuple[int, ...] | None,
+    judged: tuple[int, ...] | None,
+    counted: tuple[bool, ...],
+    units: int,
+) -> Tally:
+    """The ``Tally`` of rows whose losses go to the units ``cost_labels`` (C: groups no joint moves, not returned),
+    the joint term's to ``joint_labels`` (None: no joint term) and whose tolerance test is the units' ``judged`` (None:
+    no tolerance), ``counted`` each row's weight > 0 (a row not counted is 0), as straight-line Python: each unit's
+    cost summed from 0.0 in the order of ``_measure`` (its rows', then its joints'), a unit met where it has a judged
+    group and each one's sqrt(s) <= tolerance (as ``_judge``: NaN is not met). One formula for every problem."""
+    count = len(cost_labels)
+    parts: list[list[str]] = [[] for _ in range(units + 1)]
+    for row, unit in enumerate(cost_labels):
+        parts[unit].append(f"l{row}")
+    for joint, unit in enumerate(joint_labels or ()):
+        parts[unit].append(f"j{joint}")
+    costs = ", ".join("0.0" + "".join(f" + {name}" for name in part) for part in parts[:units])
+    sizes = [f"s{row}" if on else "0.0" for row, on in enumerate(counted)]
+    tests: list[list[str]] = [[] for _ in range(units + 1)]
+    for row, unit in enumerate(judged or ()):
+        tests[unit].append(f"sqrt({sizes[row]}) <= tolerance")
+    met = ", ".join(" and ".join(test) or "False" for test in tests[:units])
+    lines = [f"{''.join(f'l{row}, ' for row in range(count))}= losses" if count else "del losses"]
+    if joint_labels:
+        lines.append(f"{''.join(f'j{joint}, ' for joint in range(len(joint_labels)))}= joint_losses")
+    if judged is not None and count:
+        lines.append(f"{''.join(f's{row}, ' for row in range(count))}= squares")
+    counted_squares = "squares" if all(counted) else f"[{', '.join(sizes)}]"
+    lines.append(f"return [{costs}], [{met}], {counted_squares if judged is not None else '[]'}")
+    namespace: dict[str, object] = {"sqrt": math.sqrt}
+    source = "def tally(losses, joint_losses, squares, tolerance):\n" + "".join(f"    {line}\n" for line in lines)
+    exec(source, namespace)
+    return cast(Tally, namespace["tally"])
 
 
 class _Rows(NamedTuple):
     """A problem of one link term on the tree's outputs in order (a distance per group) and at most one joint term
     as the inputs of the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``), read as floats:
     the goals ``(T 3,)``, the weights ``(T,)``, each group's unit (None for one unit), the tolerance, the Huber
-    loss's delta (None: none), the joint term (None: none), the function and its inputs after the joints."""
+    loss's delta (None: none), the joint term (None: none), the function and its inputs after the joints, and the
+    ``Tally`` of each unit's cost and tolerance test (``_tally``) among ``units``."""
 
     goal: list[float]
     weight: list[float]
@@ -504,12 +540,13 @@ class _Rows(NamedTuple):
     joint: _Term | None
     function: Compiled
     inputs: tuple[list[float] | float, ...]
+    tally: Tally
 
     @staticmethod
-    def of(tree: FloatTree, terms: list[_Term], second_order: bool) -> _Rows | None:
-        """The rows of ``terms`` on ``tree``, or None where the generated function does not serve them (``_measure``
-        does): other terms, or a tree whose Gauss-Newton products are more than ``GENERATED_PRODUCTS_MAX``
-        (``GENERATED_SECOND_ORDER_PRODUCTS_MAX`` for second-order steps)."""
+    def of(tree: FloatTree, terms: list[_Term], second_order: bool, units: int) -> _Rows | None:
+        """The rows of ``terms`` on ``tree`` in a problem of ``units`` units, or None where the generated function does
+        not serve them (``_measure`` does): other terms, or a tree whose Gauss-Newton products are more than
+        ``GENERATED_PRODUCTS_MAX`` (``GENERATED_SECOND_ORDER_PRODUCTS_MAX`` for second-order steps)."""
         most = GENERATED_SECOND_ORDER_PRODUCTS_MAX if second_order else GENERATED_PRODUCTS_MAX
         if not terms or len(terms) > 2 or tree.products > most:
             return None
@@ -522,15 +559,28 @@ class _Rows(NamedTuple):
         inputs: tuple[list[float] | float, ...] = (goal, weight) if term.huber is None else (goal, weight, term.huber)
         if joints:
             inputs += (joints[0].target.tolist(), joints[0].weight.tolist())
+        labels = None if term.unit is None else term.unit.tolist()
+        several = units > 1
+        joint_labels = None
+        if joints:
+            joint_labels = tuple(joints[0].unit.tolist()) if several else (0,) * len(joints[0].target)
+        tally = _tally(
+            tuple(labels or [0] * len(weight)),
+            joint_labels,
+            None if term.tolerance is None else tuple(labels if several and labels is not None else [0] * len(weight)),
+            tuple(value > 0 for value in weight),
+            units,
+        )
         return _Rows(
             goal,
             weight,
-            None if term.unit is None else term.unit.tolist(),
+            labels,
             term.tolerance,
             term.huber,
             joints[0] if joints else None,
             tree.code.gauss_newton_of(term.huber is not None, bool(joints), second_order),
             inputs,
+            tally,
         )
 
 
@@ -812,7 +862,7 @@ def solve_floats(
     joint_scale = settings.damping_scale == "joint"
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    rows = _Rows.of(tree, arrays, second)
+    rows = _Rows.of(tree, arrays, second, count)
     cost, gradient, normal, pending, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count, rows)
     curvature = None  # the curvature term at theta, from ``pending`` once a step needs it
     tips: np.ndarray | None = first_tips
