@@ -79,7 +79,8 @@ def test_step_of_units_on_floats_is_each_units_lapack_step(joint_scale, sizes):
         with_curvature = None if trial % 5 == 4 else curvature
         candidate = lsf._step_floats(
             normal, with_curvature, gradient.tolist(), theta.tolist(), lower.tolist(), upper.tolist(), damping,
-            held.tolist(), 4, joint_scale, [joints.tolist() for joints in unit_joints], active,
+            held.tolist(), 4, lsf._unit_steps(tuple(tuple(joints.tolist()) for joints in unit_joints), joint_scale),
+            active,
         )  # fmt: skip
         for unit, joints in enumerate(unit_joints):
             if not active[unit]:
@@ -113,3 +114,41 @@ def test_damping_shifts_scale_each_joint_by_its_own_diagonal_floored_at_a_share_
     assert scaled[3] != scaled[3]  # a NaN diagonal entry stays NaN (the factorization then refuses the block)
     assert lsf._damping_shifts(mu, mean, entries, False) == [mu * mean + eps] * len(entries)
     assert lsf._damping_shifts(mu, mean, [], True) == []
+
+
+@pytest.mark.parametrize("joint_scale", [False, True])
+def test_the_units_first_passes_in_one_function_equal_the_unit_by_unit_step(joint_scale):
+    """``_unit_steps``' straight-line first passes give the candidate joints bit for bit of the step made unit by unit
+    from the start (every active unit left to ``_step_floats``' own passes): held joints, crossed bounds, blocks not
+    positive definite, units not active among the trials."""
+    generator = np.random.default_rng(3 + joint_scale)
+    sizes = [1, 3, 2, 6]
+    labels = np.repeat(np.arange(len(sizes)), sizes)
+    dof = labels.size
+    joints = tuple(tuple(np.flatnonzero(labels == unit).tolist()) for unit in range(len(sizes)))
+    steps = lsf._unit_steps(joints, joint_scale)
+    one_by_one = lsf._UnitSteps(joints, joint_scale, lambda *args: [unit for unit, on in enumerate(args[7]) if on])
+    fast = 0  # units stepped by the first passes
+    for trial in range(80):
+        normal = np.zeros((dof, dof))
+        for unit_joints in joints:
+            block = np.ix_(unit_joints, unit_joints)
+            shape = generator.standard_normal((len(unit_joints), len(unit_joints)))
+            normal[block] = shape @ shape.T * (1.0 if trial % 7 else -1.0)
+        curvature = None if trial % 3 else 0.3 * normal
+        theta = generator.uniform(-0.5, 0.5, dof)
+        width = 0.05 if trial % 4 == 0 else 10.0
+        lower, upper = theta - generator.uniform(0, width, dof), theta + generator.uniform(0, width, dof)
+        held = (generator.random(dof) < 0.1).tolist()
+        active = [trial % 5 != 1 or unit != 2 for unit in range(len(sizes))]
+        args = (generator.standard_normal(dof).tolist(), theta.tolist(), lower.tolist(), upper.tolist())
+        damping = generator.uniform(1e-4, 1e-1, len(sizes)).tolist()
+        got, expected = (
+            lsf._step_floats(normal, curvature, *args, damping, held, 4, units, active) for units in (steps, one_by_one)
+        )
+        np.testing.assert_array_equal(got, expected)
+        moved = list(theta)
+        fast += sum(active) - len(
+            steps.first(normal.tolist(), args[0], np.diag(normal).tolist(), damping, *args[1:], active, held, moved)
+        )
+    assert 0 < fast < 80 * len(sizes)

@@ -637,38 +637,96 @@ or a dict of the free joints) and ``shifts`` the unit's damping shifts (``_dampi
 mean of ``diagonal`` ``(D,)`` over its free joints), or None where the damped block is not positive definite."""
 
 
+def _solver_groups(free: tuple[int, ...], joint_scale: bool, mu: str, prefix: str) -> list[tuple[list[str], str]]:
+    """The lines of the damped solve of the joints ``free`` (``_block_solver``'s formula; the damping ``mu`` an
+    expression, the variables named with ``prefix``) in groups, each with the pivot that must be > 0 for the next
+    group to run (the last group's, "": none): the mean diagonal, the shifts and row 0's pivot; each row's entries
+    of ``L`` and its pivot; then ``L``, ``D`` and ``L^T`` solved in turn, the step's entries ``{prefix}x{i}``."""
+    size, p = len(free), prefix
+    if not size:
+        return []
+    total = "".join(f" + diagonal[{joint}]" for joint in free)  # summed in joint order, from 0.0
+    shifts = ", ".join(f"{p}s{i}" for i in range(size))
+    entries = ", ".join(f"diagonal[{joint}]" for joint in free)
+    lines = [f"{p}mean = (0.0{total}) / {size}", f"{shifts}, = shifts({mu}, {p}mean, ({entries},), {joint_scale})"]
+    lines += [f"{p}r{i} = rows[{joint}]" for i, joint in enumerate(free)]
+    groups = []
+    for i in range(size):
+        for j in range(i):  # L_ij = (A_ij - sum_k L_ik L_jk D_k) / D_j
+            terms = "".join(f" - {p}l{i}_{k} * {p}l{j}_{k} * {p}d{k}" for k in range(j))
+            lines.append(f"{p}l{i}_{j} = ({p}r{i}[{free[j]}]{terms}) / {p}d{j}")
+        terms = "".join(f" - {p}l{i}_{k} * {p}l{i}_{k} * {p}d{k}" for k in range(i))  # D_ii = A_ii - sum L_ik^2 D_k
+        lines.append(f"{p}d{i} = {p}r{i}[{free[i]}] + {p}s{i}{terms}")
+        groups.append((lines, f"{p}d{i}"))
+        lines = []
+    for i, joint in enumerate(free):  # L y = -g
+        terms = "".join(f" - {p}l{i}_{k} * {p}y{k}" for k in range(i))
+        lines.append(f"{p}y{i} = -gradient[{joint}]{terms}")
+    for i in reversed(range(size)):  # D z = y, L^T x = z
+        terms = "".join(f" - {p}l{k}_{i} * {p}x{k}" for k in range(i + 1, size))
+        lines.append(f"{p}x{i} = {p}y{i} / {p}d{i}{terms}")
+    return [*groups, (lines, "")]
+
+
 @functools.cache
 def _block_solver(free: tuple[int, ...], joint_scale: bool) -> BlockSolver:
     """The ``BlockSolver`` of the joints ``free`` (``joint_scale``: each joint's shift from its own diagonal
     entry) as straight-line Python: the mean diagonal and the shifts, the square-root-free Cholesky
     factorization ``A + diag(shifts) = L D L^T`` (unit lower ``L``) with the test LAPACK's ``potrf`` makes (a
     pivot ``D_ii`` = ``L_ii^2`` not > 0, or NaN, fails), then ``L``, ``D`` and ``L^T`` solved in turn (on one
-    joint, a division). One formula for every size, unrolled here."""
-    size = len(free)
-    total = "".join(f" + diagonal[{joint}]" for joint in free)  # summed in joint order, from 0.0
-    lines = [f"    mean = (0.0{total}) / {size}"] if size else ["    return []"]
-    if size:
-        shifts = ", ".join(f"s{i}" for i in range(size))
-        entries = ", ".join(f"diagonal[{joint}]" for joint in free)
-        lines.append(f"    {shifts}, = shifts(mu, mean, ({entries},), {joint_scale})")
-    lines += [f"    r{i} = rows[{joint}]" for i, joint in enumerate(free)]
-    for i in range(size):
-        for j in range(i):  # L_ij = (A_ij - sum_k L_ik L_jk D_k) / D_j
-            terms = "".join(f" - l{i}_{k} * l{j}_{k} * d{k}" for k in range(j))
-            lines.append(f"    l{i}_{j} = (r{i}[{free[j]}]{terms}) / d{j}")
-        terms = "".join(f" - l{i}_{k} * l{i}_{k} * d{k}" for k in range(i))  # D_ii = A_ii - sum_k L_ik^2 D_k
-        lines += [f"    d{i} = r{i}[{free[i]}] + s{i}{terms}", f"    if not d{i} > 0.0:", "        return None"]
-    for i, joint in enumerate(free):  # L y = -g
-        terms = "".join(f" - l{i}_{k} * y{k}" for k in range(i))
-        lines.append(f"    y{i} = -gradient[{joint}]{terms}")
-    for i in reversed(range(size)):  # D z = y, L^T x = z
-        terms = "".join(f" - l{k}_{i} * x{k}" for k in range(i + 1, size))
-        lines.append(f"    x{i} = y{i} / d{i}{terms}")
-    if size:
-        lines.append(f"    return [{', '.join(f'x{i}' for i in range(size))}]")
+    joint, a division). One formula for every size, unrolled here (``_solver_groups``)."""
+    lines = []
+    for group, pivot in _solver_groups(free, joint_scale, "mu", ""):
+        lines += group + ([f"if not {pivot} > 0.0:", "    return None"] if pivot else [])
+    lines.append(f"return [{', '.join(f'x{i}' for i in range(len(free)))}]")
     namespace: dict[str, object] = {"shifts": _damping_shifts}
-    exec("def solve(rows, gradient, diagonal, mu):\n" + "\n".join(lines), namespace)
+    exec("def solve(rows, gradient, diagonal, mu):\n" + "".join(f"    {line}\n" for line in lines), namespace)
     return cast(BlockSolver, namespace["solve"])
+
+
+FirstPasses = Callable[..., list[int]]
+"""``first(rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved)``: the first projection pass
+of each active unit with no joint held whose damped block is positive definite and whose step crosses no bound,
+written into ``moved`` (the joints, a list); returns the other active units, which ``_step_floats`` steps one by
+one."""
+
+
+@dataclass(frozen=True)
+class _UnitSteps:
+    """The units of ``_step_floats``: each one's joints, ``joint_scale``, their ``FirstPasses`` (``_unit_steps``)."""
+
+    joints: tuple[tuple[int, ...], ...]
+    joint_scale: bool
+    first: FirstPasses
+
+
+@functools.lru_cache(maxsize=256)
+def _unit_steps(joints: tuple[tuple[int, ...], ...], joint_scale: bool) -> _UnitSteps:
+    """The ``_UnitSteps`` of units of ``joints``: their ``FirstPasses`` as straight-line Python, each unit's solve
+    ``_block_solver``'s lines (``_solver_groups``) on all its joints, its steps tested against the bounds as
+    ``_step_floats`` does. A tracking step (no joint held, no bound crossed) then makes no call per unit."""
+    lines = ["left = []"]
+    for unit, free in enumerate(joints):
+        if not free:
+            continue
+        p = f"u{unit}_"
+        held = " or ".join(f"held[{joint}]" for joint in free)
+        lines += [f"if active[{unit}] and not ({held}):", f"    {p}ok = True"]
+        for group, pivot in _solver_groups(free, joint_scale, f"damping[{unit}]", p):
+            lines += [f"    if {p}ok:", *(f"        {line}" for line in group)]
+            if pivot:
+                lines.append(f"        {p}ok = {pivot} > 0.0")
+        values = [f"theta[{joint}] + {p}x{i}" for i, joint in enumerate(free)]
+        lines += [f"    if {p}ok:", *(f"        {p}v{i} = {value}" for i, value in enumerate(values))]
+        within = " or ".join(f"{p}v{i} < lower[{joint}] or {p}v{i} > upper[{joint}]" for i, joint in enumerate(free))
+        lines += [f"        {p}ok = not ({within})", f"    if {p}ok:"]
+        lines += [f"        moved[{joint}] = {p}v{i}" for i, joint in enumerate(free)]
+        lines += ["    else:", f"        left.append({unit})", f"elif active[{unit}]:", f"    left.append({unit})"]
+    lines.append("return left")
+    namespace: dict[str, object] = {"shifts": _damping_shifts}
+    source = "def first(rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved):\n"
+    exec(source + "".join(f"    {line}\n" for line in lines), namespace)
+    return _UnitSteps(joints, joint_scale, cast(FirstPasses, namespace["first"]))
 
 
 def _step_floats(
@@ -681,31 +739,33 @@ def _step_floats(
     damping: Sequence[float],
     held: list[bool],
     passes: int,
-    joint_scale: bool,
-    unit_joints: Sequence[list[int]],
+    units: _UnitSteps,
     active: Sequence[bool],
 ) -> np.ndarray:
     """``_step`` of units of at most ``FLOAT_BLOCK_MAX`` joints on Python floats: each active unit's block of
     ``normal + curvature`` with its damping shift factored and solved by ``_block_solver``, its own
     Gauss-Newton fallback (``normal`` alone from the pass where the damped system is not positive definite; no
     step where that is not either), its own projection passes over its free joints (held joints: a step of 0,
-    or onto the bound they crossed). The joints of units not ``active`` stay. ``(D,)`` candidate joints."""
+    or onto the bound they crossed). The joints of units not ``active`` stay. ``(D,)`` candidate joints. The units'
+    first passes where no joint is held run as one straight-line function (``units.first``); a unit it leaves
+    (a held joint, a crossed bound, a block not positive definite) steps here from the start."""
     model_rows = (normal if curvature is None else normal + curvature).tolist()
     normal_rows = model_rows if curvature is None else None
     diagonal = normal.diagonal().tolist()
     moved = list(theta)
+    left = (
+        units.first(model_rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved) if passes else []
+    )
     held = list(held)  # the bound joints, then those that cross a bound
-    for unit, joints in enumerate(unit_joints):
-        if not active[unit]:
-            continue
-        mu = damping[unit]
+    for unit in left:
+        joints, mu = units.joints[unit], damping[unit]
         rows = model_rows
         pinned: list[tuple[int, float]] = []  # the crossed joints and their steps onto their bounds
         for _ in range(passes):
             for joint, step in pinned:
                 moved[joint] = theta[joint] + step
             free = [joint for joint in joints if not held[joint]]
-            solver = _block_solver(tuple(free), joint_scale)
+            solver = _block_solver(tuple(free), units.joint_scale)
             solved = None
             while solved is None:
                 slope: Sequence[float] | dict[int, float] = gradient  # with pinned joints: plus their steps' part
@@ -886,6 +946,7 @@ def solve_floats(
     theta_floats = theta.tolist()
     block_joints = [list(range(theta.shape[0]))] if count == 1 else cast(list[list[int]], units.joint_lists)
     small_blocks = max(map(len, block_joints)) <= FLOAT_BLOCK_MAX
+    unit_steps = _unit_steps(tuple(map(tuple, block_joints)), joint_scale) if small_blocks else None
     for _ in range(settings.max_iterations):
         for unit in range(count):
             if active[unit] and met[unit]:
@@ -914,7 +975,7 @@ def solve_floats(
         if small_blocks:
             candidate = _step_floats(
                 normal, curvature, gradient_floats, theta_floats, lower_floats, upper_floats, damping, bound_floats,
-                passes, joint_scale, block_joints, active,
+                passes, cast(_UnitSteps, unit_steps), active,
             )  # fmt: skip
         elif count == 1:
             bound = np.array(bound_floats)
