@@ -17,6 +17,7 @@ read-only arrays.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import math
@@ -104,9 +105,12 @@ class Compiled:
         except ValueError:  # an infinite joint: NaN below it, as on arrays (``math.sin(inf)`` raises)
             values = self.function(theta, _SIN, _COS, *inputs)
         out = np.frombuffer(values)  # read only: ``FloatTree`` hands the same arrays to a later call at these joints
-        return [
-            out[start:end] if len(shape) < 2 else out[start:end].reshape(shape) for start, end, shape in self.outputs
-        ]
+        return [out[start:end] if shape is None else out[start:end].reshape(shape) for start, end, shape in self.slices]
+
+    @functools.cached_property
+    def slices(self) -> tuple[tuple[int, int, tuple[int, ...] | None], ...]:
+        """``outputs`` with the shape of a flat one None (its slice is not reshaped)."""
+        return tuple((start, end, shape if len(shape) > 1 else None) for start, end, shape in self.outputs)
 
 
 @dataclass(frozen=True)

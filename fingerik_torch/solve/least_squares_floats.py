@@ -893,7 +893,7 @@ class FloatSolution(NamedTuple):
     cost: float
     iterations: int
     converged: list[bool]  # per unit
-    bound: np.ndarray  # (D,) bool: the joints held on a bound at the end
+    bound: list[bool]  # (D,) the joints held on a bound at the end
     tips: np.ndarray  # (T, 3) the tips at the joints
     met: list[bool]  # per unit: its groups in terms with a tolerance are all met
     unit_iterations: list[int]  # per unit: the iterations it stepped in (``iterations`` is their largest)
@@ -1052,15 +1052,12 @@ def solve_floats(
         iterations += 1
         if not any(active):
             break
-    bound = np.array(  # held, or on a bound that the gradient leads out of (on floats: a few entries)
-        [
-            keep or (at <= low and slope >= 0) or (at >= high and slope <= 0)
-            for keep, at, low, high, slope in zip(
-                held_floats, theta_floats, lower_floats, upper_floats, gradient.tolist(), strict=True
-            )
-        ],
-        dtype=bool,
-    )
+    bound = [  # held, or on a bound that the gradient leads out of (on floats: a few entries)
+        keep or (at <= low and slope >= 0) or (at >= high and slope <= 0)
+        for keep, at, low, high, slope in zip(
+            held_floats, theta_floats, lower_floats, upper_floats, gradient.tolist(), strict=True
+        )
+    ]
     tips = tree.tips(theta) if tips is None else tips
     return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met, unit_iterations)
 
@@ -1136,7 +1133,7 @@ def solve_few(
         torch.tensor([outcome.cost for outcome in outcomes], dtype=initial.dtype),
         torch.tensor([outcome.iterations + done[i] for i, outcome in enumerate(outcomes)], dtype=torch.int32),
         converged.all(-1),
-        torch.from_numpy(np.array([outcome.bound for outcome in outcomes]).reshape(-1, dof)),
+        torch.from_numpy(np.array([outcome.bound for outcome in outcomes], dtype=bool).reshape(-1, dof)),
         units.joint_unit,
         converged,
     )
