@@ -563,7 +563,7 @@ class _Rows(NamedTuple):
         several = units > 1
         joint_labels = None
         if joints:
-            joint_labels = tuple(joints[0].unit.tolist()) if several else (0,) * len(joints[0].target)
+            joint_labels = tuple(cast(np.ndarray, joints[0].unit).tolist()) if several else (0,) * len(joints[0].target)
         tally = _tally(
             tuple(labels or [0] * len(weight)),
             joint_labels,
@@ -1052,14 +1052,14 @@ def solve_floats(
         iterations += 1
         if not any(active):
             break
-    bound = [  # held, or on a bound that the gradient leads out of (on floats: a few entries)
+    held_at_end = [  # held, or on a bound that the gradient leads out of (on floats: a few entries)
         keep or (at <= low and slope >= 0) or (at >= high and slope <= 0)
         for keep, at, low, high, slope in zip(
             held_floats, theta_floats, lower_floats, upper_floats, gradient.tolist(), strict=True
         )
     ]
     tips = tree.tips(theta) if tips is None else tips
-    return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met, unit_iterations)
+    return FloatSolution(theta, sum(cost), iterations, converged, held_at_end, tips, met, unit_iterations)
 
 
 def float_tree(model: KinematicModel, vectors: tuple[tuple[int, int | None], ...] | None = None) -> FloatTree | None:
