@@ -119,16 +119,18 @@ def test_damping_shifts_scale_each_joint_by_its_own_diagonal_floored_at_a_share_
 @pytest.mark.parametrize("joint_scale", [False, True])
 def test_the_units_first_passes_in_one_function_equal_the_unit_by_unit_step(joint_scale):
     """``_unit_steps``' straight-line first passes give the candidate joints bit for bit of the step made unit by unit
-    from the start (every active unit left to ``_step_floats``' own passes): held joints, crossed bounds, blocks not
-    positive definite, units not active among the trials."""
+    from the start (every active unit left to ``_step_floats``' own passes): held joints, crossed bounds and blocks not
+    positive definite (their first solves handed on), units not active among the trials."""
     generator = np.random.default_rng(3 + joint_scale)
     sizes = [1, 3, 2, 6]
     labels = np.repeat(np.arange(len(sizes)), sizes)
     dof = labels.size
     joints = tuple(tuple(np.flatnonzero(labels == unit).tolist()) for unit in range(len(sizes)))
     steps = lsf._unit_steps(joints, joint_scale)
-    one_by_one = lsf._UnitSteps(joints, joint_scale, lambda *args: [unit for unit, on in enumerate(args[7]) if on])
-    fast = 0  # units stepped by the first passes
+    one_by_one = lsf._UnitSteps(
+        joints, joint_scale, lambda *args: ([unit for unit, on in enumerate(args[7]) if on], {})
+    )
+    fast, crossed, indefinite = 0, 0, 0  # units stepped by the first passes, first solves handed on
     for trial in range(80):
         normal = np.zeros((dof, dof))
         for unit_joints in joints:
@@ -147,8 +149,11 @@ def test_the_units_first_passes_in_one_function_equal_the_unit_by_unit_step(join
             lsf._step_floats(normal, curvature, *args, damping, held, 4, units, active) for units in (steps, one_by_one)
         )
         np.testing.assert_array_equal(got, expected)
-        moved = list(theta)
-        fast += sum(active) - len(
-            steps.first(normal.tolist(), args[0], np.diag(normal).tolist(), damping, *args[1:], active, held, moved)
+        model = (normal if curvature is None else normal + curvature).tolist()
+        left, tried = steps.first(
+            model, args[0], np.diag(normal).tolist(), damping, *args[1:], active, held, list(theta)
         )
-    assert 0 < fast < 80 * len(sizes)
+        fast += sum(active) - len(left)
+        crossed += sum(solve is not None for solve in tried.values())
+        indefinite += sum(solve is None for solve in tried.values())
+    assert 0 < fast < 80 * len(sizes) and crossed > 0 and indefinite > 0

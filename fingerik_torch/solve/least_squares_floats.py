@@ -684,11 +684,12 @@ def _block_solver(free: tuple[int, ...], joint_scale: bool) -> BlockSolver:
     return cast(BlockSolver, namespace["solve"])
 
 
-FirstPasses = Callable[..., list[int]]
+FirstPasses = Callable[..., tuple[list[int], dict[int, list[float] | None]]]
 """``first(rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved)``: the first projection pass
 of each active unit with no joint held whose damped block is positive definite and whose step crosses no bound,
 written into ``moved`` (the joints, a list); returns the other active units, which ``_step_floats`` steps one by
-one."""
+one, and the first solve of those that tried one (its step where it crosses a bound, None where the damped block is
+not positive definite)."""
 
 
 @dataclass(frozen=True)
@@ -705,7 +706,7 @@ def _unit_steps(joints: tuple[tuple[int, ...], ...], joint_scale: bool) -> _Unit
     """The ``_UnitSteps`` of units of ``joints``: their ``FirstPasses`` as straight-line Python, each unit's solve
     ``_block_solver``'s lines (``_solver_groups``) on all its joints, its steps tested against the bounds as
     ``_step_floats`` does. A tracking step (no joint held, no bound crossed) then makes no call per unit."""
-    lines = ["left = []"]
+    lines = ["left, tried = [], {}"]
     for unit, free in enumerate(joints):
         if not free:
             continue
@@ -718,15 +719,24 @@ def _unit_steps(joints: tuple[tuple[int, ...], ...], joint_scale: bool) -> _Unit
                 lines.append(f"        {p}ok = {pivot} > 0.0")
         values = [f"theta[{joint}] + {p}x{i}" for i, joint in enumerate(free)]
         lines += [f"    if {p}ok:", *(f"        {p}v{i} = {value}" for i, value in enumerate(values))]
-        within = " or ".join(f"{p}v{i} < lower[{joint}] or {p}v{i} > upper[{joint}]" for i, joint in enumerate(free))
-        lines += [f"        {p}ok = not ({within})", f"    if {p}ok:"]
-        lines += [f"        moved[{joint}] = {p}v{i}" for i, joint in enumerate(free)]
-        lines += ["    else:", f"        left.append({unit})", f"elif active[{unit}]:", f"    left.append({unit})"]
-    lines.append("return left")
+        crossing = " or ".join(f"{p}v{i} < lower[{joint}] or {p}v{i} > upper[{joint}]" for i, joint in enumerate(free))
+        lines += [
+            f"        if {crossing}:",
+            f"            tried[{unit}] = [{', '.join(f'{p}x{i}' for i in range(len(free)))}]",
+        ]
+        lines += [f"            left.append({unit})", "        else:"]
+        lines += [f"            moved[{joint}] = {p}v{i}" for i, joint in enumerate(free)]
+        lines += ["    else:", f"        tried[{unit}] = None", f"        left.append({unit})"]
+        lines += [f"elif active[{unit}]:", f"    left.append({unit})"]
+    lines.append("return left, tried")
     namespace: dict[str, object] = {"shifts": _damping_shifts}
     source = "def first(rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved):\n"
     exec(source + "".join(f"    {line}\n" for line in lines), namespace)
     return _UnitSteps(joints, joint_scale, cast(FirstPasses, namespace["first"]))
+
+
+_UNTRIED = object()
+"""``_step_floats``' mark of a unit whose first solve ``units.first`` did not try (a held joint)."""
 
 
 def _step_floats(
@@ -748,19 +758,22 @@ def _step_floats(
     step where that is not either), its own projection passes over its free joints (held joints: a step of 0,
     or onto the bound they crossed). The joints of units not ``active`` stay. ``(D,)`` candidate joints. The units'
     first passes where no joint is held run as one straight-line function (``units.first``); a unit it leaves
-    (a held joint, a crossed bound, a block not positive definite) steps here from the start."""
+    (a held joint, a crossed bound, a block not positive definite) steps here, from the first solve it made."""
     model_rows = (normal if curvature is None else normal + curvature).tolist()
     normal_rows = model_rows if curvature is None else None
     diagonal = normal.diagonal().tolist()
     moved = list(theta)
-    left = (
-        units.first(model_rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved) if passes else []
+    left, tried = (
+        units.first(model_rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved)
+        if passes
+        else ([], {})
     )
     held = list(held)  # the bound joints, then those that cross a bound
     for unit in left:
         joints, mu = units.joints[unit], damping[unit]
         rows = model_rows
         pinned: list[tuple[int, float]] = []  # the crossed joints and their steps onto their bounds
+        attempt = tried.get(unit, _UNTRIED)  # the first solve, as ``units.first`` made it
         for _ in range(passes):
             for joint, step in pinned:
                 moved[joint] = theta[joint] + step
@@ -771,7 +784,10 @@ def _step_floats(
                 slope: Sequence[float] | dict[int, float] = gradient  # with pinned joints: plus their steps' part
                 if pinned:
                     slope = {row: gradient[row] + sum([rows[row][at] * step for at, step in pinned]) for row in free}
-                solved = solver(rows, slope, diagonal, mu)
+                solved = (
+                    solver(rows, slope, diagonal, mu) if attempt is _UNTRIED else cast("list[float] | None", attempt)
+                )
+                attempt = _UNTRIED
                 if solved is None:
                     if rows is normal_rows:  # no step (rejected, the damping grows)
                         solved = [0.0] * len(free)
