@@ -452,7 +452,7 @@ def _evaluate(
     """Each unit's cost, the gradient, the Gauss-Newton matrix, (``second_order``) what the kinematics' curvature
     term is computed from (``_curvature``, where a step needs it: not after the last
     evaluation, nor at a rejected candidate), each unit's tolerance test with its groups' squared distances, and
-    the tips ``(T, 3)`` at ``theta``. With ``rows`` (``_Rows.of(tree, terms, second_order)``) all of it from the
+    the tips ``(T, 3)`` at ``theta``. With ``rows`` (``_Rows.of(tree, terms, second_order, units)``) all of it from the
     tree's generated Gauss-Newton function, the rest on floats."""
     if rows is not None:
         return _generated(tree, rows, theta, second_order, units)
@@ -470,31 +470,67 @@ def _generated(
 ) -> tuple[list[float], np.ndarray, np.ndarray, Curvature | None, tuple[list[bool], list[float]], np.ndarray]:
     """``_evaluate`` from the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``) of ``rows``:
     the tips, distances, losses, gradient and matrix (and the curvature's inputs) from it, each unit's cost and
-    the tolerance test on floats."""
-    joint = rows.joint
+    the tolerance test from ``rows.tally`` (``_tally``)."""
     outputs = rows.function(theta.tolist(), *rows.inputs)
-    tips, squared = outputs[0], outputs[1]
     gradient, normal = outputs[-4:-2] if second_order else outputs[-2:]
-    several = units > 1
-    costs = [0.0] * (units + 1)  # entry C: groups no joint moves
-    for unit, loss in zip(rows.labels or itertools.repeat(0), outputs[2].tolist(), strict=False):
-        costs[unit] += loss
-    if joint is not None:
-        labels = cast(np.ndarray, joint.unit).tolist() if several else itertools.repeat(0)
-        for unit, loss in zip(labels, outputs[3].tolist(), strict=False):
-            costs[unit] += loss
-    judged, unmet, squares = [False] * (units + 1), [False] * (units + 1), []
-    if rows.tolerance is not None:
-        squares = _judge(squared.tolist(), rows.weight, rows.labels if several else None, rows.tolerance, judged, unmet)
+    joint_losses = outputs[3].tolist() if rows.joint is not None else None
+    costs, met, squares = rows.tally(outputs[2].tolist(), joint_losses, outputs[1].tolist(), rows.tolerance)
     pending = (outputs[-2], outputs[-1]) if second_order else None
-    return costs[:units], gradient, normal, pending, (_met(judged, unmet, units), squares), tips
+    return costs, gradient, normal, pending, (met, squares), outputs[0]
+
+
+Tally = Callable[
+    [list[float], list[float] | None, list[float], float | None], tuple[list[float], list[bool], list[float]]
+]
+"""``tally(losses, joint_losses, squares, tolerance)``: from the generated function's rows' losses ``(T,)``, the
+joint term's ``(D,)`` (None: none) and the rows' squared distances ``(T,)``, each unit's cost, its tolerance test and
+the squared distances counted (``_measure``'s: ``_judge`` and ``_met``)."""
+
+
+@functools.lru_cache(maxsize=256)
+def _tally(
+    cost_labels: tuple[int, ...],
+    joint_labels: tuple[int, ...] | None,
+    judged: tuple[int, ...] | None,
+    counted: tuple[bool, ...],
+    units: int,
+) -> Tally:
+    """The ``Tally`` of rows whose losses go to the units ``cost_labels`` (C: groups no joint moves, not returned),
+    the joint term's to ``joint_labels`` (None: no joint term) and whose tolerance test is the units' ``judged`` (None:
+    no tolerance), ``counted`` each row's weight > 0 (a row not counted is 0), as straight-line Python: each unit's
+    cost summed from 0.0 in the order of ``_measure`` (its rows', then its joints'), a unit met where it has a judged
+    group and each one's sqrt(s) <= tolerance (as ``_judge``: NaN is not met). One formula for every problem."""
+    count = len(cost_labels)
+    parts: list[list[str]] = [[] for _ in range(units + 1)]
+    for row, unit in enumerate(cost_labels):
+        parts[unit].append(f"l{row}")
+    for joint, unit in enumerate(joint_labels or ()):
+        parts[unit].append(f"j{joint}")
+    costs = ", ".join("0.0" + "".join(f" + {name}" for name in part) for part in parts[:units])
+    sizes = [f"s{row}" if on else "0.0" for row, on in enumerate(counted)]
+    tests: list[list[str]] = [[] for _ in range(units + 1)]
+    for row, unit in enumerate(judged or ()):
+        tests[unit].append(f"sqrt({sizes[row]}) <= tolerance")
+    met = ", ".join(" and ".join(test) or "False" for test in tests[:units])
+    lines = [f"{''.join(f'l{row}, ' for row in range(count))}= losses" if count else "del losses"]
+    if joint_labels:
+        lines.append(f"{''.join(f'j{joint}, ' for joint in range(len(joint_labels)))}= joint_losses")
+    if judged is not None and count:
+        lines.append(f"{''.join(f's{row}, ' for row in range(count))}= squares")
+    counted_squares = "squares" if all(counted) else f"[{', '.join(sizes)}]"
+    lines.append(f"return [{costs}], [{met}], {counted_squares if judged is not None else '[]'}")
+    namespace: dict[str, object] = {"sqrt": math.sqrt}
+    source = "def tally(losses, joint_losses, squares, tolerance):\n" + "".join(f"    {line}\n" for line in lines)
+    exec(source, namespace)
+    return cast(Tally, namespace["tally"])
 
 
 class _Rows(NamedTuple):
     """A problem of one link term on the tree's outputs in order (a distance per group) and at most one joint term
     as the inputs of the tree's generated Gauss-Newton function (``FloatCode.gauss_newton_of``), read as floats:
     the goals ``(T 3,)``, the weights ``(T,)``, each group's unit (None for one unit), the tolerance, the Huber
-    loss's delta (None: none), the joint term (None: none), the function and its inputs after the joints."""
+    loss's delta (None: none), the joint term (None: none), the function and its inputs after the joints, and the
+    ``Tally`` of each unit's cost and tolerance test (``_tally``) among ``units``."""
 
     goal: list[float]
     weight: list[float]
@@ -504,12 +540,13 @@ class _Rows(NamedTuple):
     joint: _Term | None
     function: Compiled
     inputs: tuple[list[float] | float, ...]
+    tally: Tally
 
     @staticmethod
-    def of(tree: FloatTree, terms: list[_Term], second_order: bool) -> _Rows | None:
-        """The rows of ``terms`` on ``tree``, or None where the generated function does not serve them (``_measure``
-        does): other terms, or a tree whose Gauss-Newton products are more than ``GENERATED_PRODUCTS_MAX``
-        (``GENERATED_SECOND_ORDER_PRODUCTS_MAX`` for second-order steps)."""
+    def of(tree: FloatTree, terms: list[_Term], second_order: bool, units: int) -> _Rows | None:
+        """The rows of ``terms`` on ``tree`` in a problem of ``units`` units, or None where the generated function does
+        not serve them (``_measure`` does): other terms, or a tree whose Gauss-Newton products are more than
+        ``GENERATED_PRODUCTS_MAX`` (``GENERATED_SECOND_ORDER_PRODUCTS_MAX`` for second-order steps)."""
         most = GENERATED_SECOND_ORDER_PRODUCTS_MAX if second_order else GENERATED_PRODUCTS_MAX
         if not terms or len(terms) > 2 or tree.products > most:
             return None
@@ -522,15 +559,28 @@ class _Rows(NamedTuple):
         inputs: tuple[list[float] | float, ...] = (goal, weight) if term.huber is None else (goal, weight, term.huber)
         if joints:
             inputs += (joints[0].target.tolist(), joints[0].weight.tolist())
+        labels = None if term.unit is None else term.unit.tolist()
+        several = units > 1
+        joint_labels = None
+        if joints:
+            joint_labels = tuple(cast(np.ndarray, joints[0].unit).tolist()) if several else (0,) * len(joints[0].target)
+        tally = _tally(
+            tuple(labels or [0] * len(weight)),
+            joint_labels,
+            None if term.tolerance is None else tuple(labels if several and labels is not None else [0] * len(weight)),
+            tuple(value > 0 for value in weight),
+            units,
+        )
         return _Rows(
             goal,
             weight,
-            None if term.unit is None else term.unit.tolist(),
+            labels,
             term.tolerance,
             term.huber,
             joints[0] if joints else None,
             tree.code.gauss_newton_of(term.huber is not None, bool(joints), second_order),
             inputs,
+            tally,
         )
 
 
@@ -587,38 +637,106 @@ or a dict of the free joints) and ``shifts`` the unit's damping shifts (``_dampi
 mean of ``diagonal`` ``(D,)`` over its free joints), or None where the damped block is not positive definite."""
 
 
+def _solver_groups(free: tuple[int, ...], joint_scale: bool, mu: str, prefix: str) -> list[tuple[list[str], str]]:
+    """The lines of the damped solve of the joints ``free`` (``_block_solver``'s formula; the damping ``mu`` an
+    expression, the variables named with ``prefix``) in groups, each with the pivot that must be > 0 for the next
+    group to run (the last group's, "": none): the mean diagonal, the shifts and row 0's pivot; each row's entries
+    of ``L`` and its pivot; then ``L``, ``D`` and ``L^T`` solved in turn, the step's entries ``{prefix}x{i}``."""
+    size, p = len(free), prefix
+    if not size:
+        return []
+    total = "".join(f" + diagonal[{joint}]" for joint in free)  # summed in joint order, from 0.0
+    shifts = ", ".join(f"{p}s{i}" for i in range(size))
+    entries = ", ".join(f"diagonal[{joint}]" for joint in free)
+    lines = [f"{p}mean = (0.0{total}) / {size}", f"{shifts}, = shifts({mu}, {p}mean, ({entries},), {joint_scale})"]
+    lines += [f"{p}r{i} = rows[{joint}]" for i, joint in enumerate(free)]
+    groups = []
+    for i in range(size):
+        for j in range(i):  # L_ij = (A_ij - sum_k L_ik L_jk D_k) / D_j
+            terms = "".join(f" - {p}l{i}_{k} * {p}l{j}_{k} * {p}d{k}" for k in range(j))
+            lines.append(f"{p}l{i}_{j} = ({p}r{i}[{free[j]}]{terms}) / {p}d{j}")
+        terms = "".join(f" - {p}l{i}_{k} * {p}l{i}_{k} * {p}d{k}" for k in range(i))  # D_ii = A_ii - sum L_ik^2 D_k
+        lines.append(f"{p}d{i} = {p}r{i}[{free[i]}] + {p}s{i}{terms}")
+        groups.append((lines, f"{p}d{i}"))
+        lines = []
+    for i, joint in enumerate(free):  # L y = -g
+        terms = "".join(f" - {p}l{i}_{k} * {p}y{k}" for k in range(i))
+        lines.append(f"{p}y{i} = -gradient[{joint}]{terms}")
+    for i in reversed(range(size)):  # D z = y, L^T x = z
+        terms = "".join(f" - {p}l{k}_{i} * {p}x{k}" for k in range(i + 1, size))
+        lines.append(f"{p}x{i} = {p}y{i} / {p}d{i}{terms}")
+    return [*groups, (lines, "")]
+
+
 @functools.cache
 def _block_solver(free: tuple[int, ...], joint_scale: bool) -> BlockSolver:
     """The ``BlockSolver`` of the joints ``free`` (``joint_scale``: each joint's shift from its own diagonal
     entry) as straight-line Python: the mean diagonal and the shifts, the square-root-free Cholesky
     factorization ``A + diag(shifts) = L D L^T`` (unit lower ``L``) with the test LAPACK's ``potrf`` makes (a
     pivot ``D_ii`` = ``L_ii^2`` not > 0, or NaN, fails), then ``L``, ``D`` and ``L^T`` solved in turn (on one
-    joint, a division). One formula for every size, unrolled here."""
-    size = len(free)
-    total = "".join(f" + diagonal[{joint}]" for joint in free)  # summed in joint order, from 0.0
-    lines = [f"    mean = (0.0{total}) / {size}"] if size else ["    return []"]
-    if size:
-        shifts = ", ".join(f"s{i}" for i in range(size))
-        entries = ", ".join(f"diagonal[{joint}]" for joint in free)
-        lines.append(f"    {shifts}, = shifts(mu, mean, ({entries},), {joint_scale})")
-    lines += [f"    r{i} = rows[{joint}]" for i, joint in enumerate(free)]
-    for i in range(size):
-        for j in range(i):  # L_ij = (A_ij - sum_k L_ik L_jk D_k) / D_j
-            terms = "".join(f" - l{i}_{k} * l{j}_{k} * d{k}" for k in range(j))
-            lines.append(f"    l{i}_{j} = (r{i}[{free[j]}]{terms}) / d{j}")
-        terms = "".join(f" - l{i}_{k} * l{i}_{k} * d{k}" for k in range(i))  # D_ii = A_ii - sum_k L_ik^2 D_k
-        lines += [f"    d{i} = r{i}[{free[i]}] + s{i}{terms}", f"    if not d{i} > 0.0:", "        return None"]
-    for i, joint in enumerate(free):  # L y = -g
-        terms = "".join(f" - l{i}_{k} * y{k}" for k in range(i))
-        lines.append(f"    y{i} = -gradient[{joint}]{terms}")
-    for i in reversed(range(size)):  # D z = y, L^T x = z
-        terms = "".join(f" - l{k}_{i} * x{k}" for k in range(i + 1, size))
-        lines.append(f"    x{i} = y{i} / d{i}{terms}")
-    if size:
-        lines.append(f"    return [{', '.join(f'x{i}' for i in range(size))}]")
+    joint, a division). One formula for every size, unrolled here (``_solver_groups``)."""
+    lines = []
+    for group, pivot in _solver_groups(free, joint_scale, "mu", ""):
+        lines += group + ([f"if not {pivot} > 0.0:", "    return None"] if pivot else [])
+    lines.append(f"return [{', '.join(f'x{i}' for i in range(len(free)))}]")
     namespace: dict[str, object] = {"shifts": _damping_shifts}
-    exec("def solve(rows, gradient, diagonal, mu):\n" + "\n".join(lines), namespace)
+    exec("def solve(rows, gradient, diagonal, mu):\n" + "".join(f"    {line}\n" for line in lines), namespace)
     return cast(BlockSolver, namespace["solve"])
+
+
+FirstPasses = Callable[..., tuple[list[int], dict[int, list[float] | None]]]
+"""``first(rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved)``: the first projection pass
+of each active unit with no joint held whose damped block is positive definite and whose step crosses no bound,
+written into ``moved`` (the joints, a list); returns the other active units, which ``_step_floats`` steps one by
+one, and the first solve of those that tried one (its step where it crosses a bound, None where the damped block is
+not positive definite)."""
+
+
+@dataclass(frozen=True)
+class _UnitSteps:
+    """The units of ``_step_floats``: each one's joints, ``joint_scale``, their ``FirstPasses`` (``_unit_steps``)."""
+
+    joints: tuple[tuple[int, ...], ...]
+    joint_scale: bool
+    first: FirstPasses
+
+
+@functools.lru_cache(maxsize=256)
+def _unit_steps(joints: tuple[tuple[int, ...], ...], joint_scale: bool) -> _UnitSteps:
+    """The ``_UnitSteps`` of units of ``joints``: their ``FirstPasses`` as straight-line Python, each unit's solve
+    ``_block_solver``'s lines (``_solver_groups``) on all its joints, its steps tested against the bounds as
+    ``_step_floats`` does. A tracking step (no joint held, no bound crossed) then makes no call per unit."""
+    lines = ["left, tried = [], {}"]
+    for unit, free in enumerate(joints):
+        if not free:
+            continue
+        p = f"u{unit}_"
+        held = " or ".join(f"held[{joint}]" for joint in free)
+        lines += [f"if active[{unit}] and not ({held}):", f"    {p}ok = True"]
+        for group, pivot in _solver_groups(free, joint_scale, f"damping[{unit}]", p):
+            lines += [f"    if {p}ok:", *(f"        {line}" for line in group)]
+            if pivot:
+                lines.append(f"        {p}ok = {pivot} > 0.0")
+        values = [f"theta[{joint}] + {p}x{i}" for i, joint in enumerate(free)]
+        lines += [f"    if {p}ok:", *(f"        {p}v{i} = {value}" for i, value in enumerate(values))]
+        crossing = " or ".join(f"{p}v{i} < lower[{joint}] or {p}v{i} > upper[{joint}]" for i, joint in enumerate(free))
+        lines += [
+            f"        if {crossing}:",
+            f"            tried[{unit}] = [{', '.join(f'{p}x{i}' for i in range(len(free)))}]",
+        ]
+        lines += [f"            left.append({unit})", "        else:"]
+        lines += [f"            moved[{joint}] = {p}v{i}" for i, joint in enumerate(free)]
+        lines += ["    else:", f"        tried[{unit}] = None", f"        left.append({unit})"]
+        lines += [f"elif active[{unit}]:", f"    left.append({unit})"]
+    lines.append("return left, tried")
+    namespace: dict[str, object] = {"shifts": _damping_shifts}
+    source = "def first(rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved):\n"
+    exec(source + "".join(f"    {line}\n" for line in lines), namespace)
+    return _UnitSteps(joints, joint_scale, cast(FirstPasses, namespace["first"]))
+
+
+_UNTRIED = object()
+"""``_step_floats``' mark of a unit whose first solve ``units.first`` did not try (a held joint)."""
 
 
 def _step_floats(
@@ -631,37 +749,45 @@ def _step_floats(
     damping: Sequence[float],
     held: list[bool],
     passes: int,
-    joint_scale: bool,
-    unit_joints: Sequence[list[int]],
+    units: _UnitSteps,
     active: Sequence[bool],
 ) -> np.ndarray:
     """``_step`` of units of at most ``FLOAT_BLOCK_MAX`` joints on Python floats: each active unit's block of
     ``normal + curvature`` with its damping shift factored and solved by ``_block_solver``, its own
     Gauss-Newton fallback (``normal`` alone from the pass where the damped system is not positive definite; no
     step where that is not either), its own projection passes over its free joints (held joints: a step of 0,
-    or onto the bound they crossed). The joints of units not ``active`` stay. ``(D,)`` candidate joints."""
+    or onto the bound they crossed). The joints of units not ``active`` stay. ``(D,)`` candidate joints. The units'
+    first passes where no joint is held run as one straight-line function (``units.first``); a unit it leaves
+    (a held joint, a crossed bound, a block not positive definite) steps here, from the first solve it made."""
     model_rows = (normal if curvature is None else normal + curvature).tolist()
     normal_rows = model_rows if curvature is None else None
     diagonal = normal.diagonal().tolist()
     moved = list(theta)
+    left, tried = (
+        units.first(model_rows, gradient, diagonal, damping, theta, lower, upper, active, held, moved)
+        if passes
+        else ([], {})
+    )
     held = list(held)  # the bound joints, then those that cross a bound
-    for unit, joints in enumerate(unit_joints):
-        if not active[unit]:
-            continue
-        mu = damping[unit]
+    for unit in left:
+        joints, mu = units.joints[unit], damping[unit]
         rows = model_rows
         pinned: list[tuple[int, float]] = []  # the crossed joints and their steps onto their bounds
+        attempt = tried.get(unit, _UNTRIED)  # the first solve, as ``units.first`` made it
         for _ in range(passes):
             for joint, step in pinned:
                 moved[joint] = theta[joint] + step
             free = [joint for joint in joints if not held[joint]]
-            solver = _block_solver(tuple(free), joint_scale)
+            solver = _block_solver(tuple(free), units.joint_scale)
             solved = None
             while solved is None:
                 slope: Sequence[float] | dict[int, float] = gradient  # with pinned joints: plus their steps' part
                 if pinned:
                     slope = {row: gradient[row] + sum([rows[row][at] * step for at, step in pinned]) for row in free}
-                solved = solver(rows, slope, diagonal, mu)
+                solved = (
+                    solver(rows, slope, diagonal, mu) if attempt is _UNTRIED else cast("list[float] | None", attempt)
+                )
+                attempt = _UNTRIED
                 if solved is None:
                     if rows is normal_rows:  # no step (rejected, the damping grows)
                         solved = [0.0] * len(free)
@@ -783,7 +909,7 @@ class FloatSolution(NamedTuple):
     cost: float
     iterations: int
     converged: list[bool]  # per unit
-    bound: np.ndarray  # (D,) bool: the joints held on a bound at the end
+    bound: list[bool]  # (D,) the joints held on a bound at the end
     tips: np.ndarray  # (T, 3) the tips at the joints
     met: list[bool]  # per unit: its groups in terms with a tolerance are all met
     unit_iterations: list[int]  # per unit: the iterations it stepped in (``iterations`` is their largest)
@@ -812,7 +938,7 @@ def solve_floats(
     joint_scale = settings.damping_scale == "joint"
     second = settings.second_order
     theta = np.minimum(np.maximum(initial, lower), upper)
-    rows = _Rows.of(tree, arrays, second)
+    rows = _Rows.of(tree, arrays, second, count)
     cost, gradient, normal, pending, (met, squares), first_tips = _evaluate(tree, arrays, theta, second, count, rows)
     curvature = None  # the curvature term at theta, from ``pending`` once a step needs it
     tips: np.ndarray | None = first_tips
@@ -836,6 +962,7 @@ def solve_floats(
     theta_floats = theta.tolist()
     block_joints = [list(range(theta.shape[0]))] if count == 1 else cast(list[list[int]], units.joint_lists)
     small_blocks = max(map(len, block_joints)) <= FLOAT_BLOCK_MAX
+    unit_steps = _unit_steps(tuple(map(tuple, block_joints)), joint_scale) if small_blocks else None
     for _ in range(settings.max_iterations):
         for unit in range(count):
             if active[unit] and met[unit]:
@@ -864,7 +991,7 @@ def solve_floats(
         if small_blocks:
             candidate = _step_floats(
                 normal, curvature, gradient_floats, theta_floats, lower_floats, upper_floats, damping, bound_floats,
-                passes, joint_scale, block_joints, active,
+                passes, cast(_UnitSteps, unit_steps), active,
             )  # fmt: skip
         elif count == 1:
             bound = np.array(bound_floats)
@@ -941,17 +1068,14 @@ def solve_floats(
         iterations += 1
         if not any(active):
             break
-    bound = np.array(  # held, or on a bound that the gradient leads out of (on floats: a few entries)
-        [
-            keep or (at <= low and slope >= 0) or (at >= high and slope <= 0)
-            for keep, at, low, high, slope in zip(
-                held_floats, theta_floats, lower_floats, upper_floats, gradient.tolist(), strict=True
-            )
-        ],
-        dtype=bool,
-    )
+    held_at_end = [  # held, or on a bound that the gradient leads out of (on floats: a few entries)
+        keep or (at <= low and slope >= 0) or (at >= high and slope <= 0)
+        for keep, at, low, high, slope in zip(
+            held_floats, theta_floats, lower_floats, upper_floats, gradient.tolist(), strict=True
+        )
+    ]
     tips = tree.tips(theta) if tips is None else tips
-    return FloatSolution(theta, sum(cost), iterations, converged, bound, tips, met, unit_iterations)
+    return FloatSolution(theta, sum(cost), iterations, converged, held_at_end, tips, met, unit_iterations)
 
 
 def float_tree(model: KinematicModel, vectors: tuple[tuple[int, int | None], ...] | None = None) -> FloatTree | None:
@@ -1026,7 +1150,7 @@ def solve_few(
         torch.tensor([outcome.cost for outcome in outcomes], dtype=initial.dtype),
         torch.tensor([outcome.iterations + done[i] for i, outcome in enumerate(outcomes)], dtype=torch.int32),
         converged.all(-1),
-        torch.from_numpy(np.array([outcome.bound for outcome in outcomes]).reshape(-1, dof)),
+        torch.from_numpy(np.array([outcome.bound for outcome in outcomes], dtype=bool).reshape(-1, dof)),
         units.joint_unit,
         converged,
         torch.tensor(stepped, dtype=torch.int32).reshape(-1, units.count),  # this call's (a tail adds the loop's)
