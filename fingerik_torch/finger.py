@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import torch
 from torch import Tensor, nn
@@ -24,8 +24,8 @@ __all__ = ["PlanarFingers", "CoupledFinger", "PlanarHand"]
 
 _UNBOUNDED = (-math.inf, math.inf)
 _REACHES_KEPT = 64
-"""``PlanarFingers._kept_reach`` keeps the reach of this many geometries (all are dropped when it is reached)."""
-_kept_reaches: dict[tuple[object, ...], tuple[Tensor, Tensor]] = {}
+"""``PlanarFingers._kept_reach`` keeps the reach of this many fingers (all are dropped when it is reached)."""
+_kept_reaches: dict[int, tuple[PlanarFingers, list[object], tuple[Tensor, Tensor]]] = {}
 
 
 class Fixed(nn.Module):
@@ -167,28 +167,37 @@ class PlanarFingers(nn.Module):
         (``workspace.theta2_domain``; without limits theta2 in [-pi, pi]), differentiable in the geometry."""
         return workspace.reach(self.lengths, self.coupling, limits=self._finger_limits())
 
+    def geometry_values(self) -> list[object] | None:
+        """What the limits and the geometry are made from, as Python values: their device and dtype and the entries
+        of the limits and of each geometry module's own tensors (a ``Fixed`` buffer, a ``LowerBounded`` parameter),
+        read directly (``nn.Module``'s attribute lookup costs more than a cache's test). Equal while those hold: a
+        cache that compares it also sees a change made through ``.data``, which no version counter sees. None
+        under a ``torch.func`` transform of them (nothing to keep)."""
+        held = [self._buffers["limits"]]
+        for name in ("link_lengths", "joint_coupling"):
+            module = self._modules[name]
+            assert module is not None
+            held += [*module._parameters.values(), *module._buffers.values()]
+        sources = cast("list[Tensor]", held)
+        if any(map(torch._C._functorch.is_functorch_wrapped_tensor, sources)):
+            return None
+        return [str(sources[0].device), sources[0].dtype, *(source.tolist() for source in sources)]
+
     def _kept_reach(self) -> tuple[Tensor, Tensor]:
-        """``reach`` without a graph, kept per values of the geometry and limits, dtype and device (``is_reachable``
-        decides by it: its workspace search costs milliseconds a call)."""
+        """``reach`` without a graph, kept while ``geometry_values`` holds (``is_reachable`` decides by it: its
+        workspace search costs milliseconds a call)."""
+        values = self.geometry_values()
+        if values is None:
+            return self.reach  # under a ``torch.func`` transform of the geometry: not kept
+        found = _kept_reaches.get(id(self))
+        if found is not None and found[0] is self and found[1] == values:
+            return found[2]
+        if len(_kept_reaches) >= _REACHES_KEPT:
+            _kept_reaches.clear()
         with torch.no_grad():
-            lengths, coupling, limits = self.lengths, self.coupling, self._finger_limits()
-            if any(map(torch._C._functorch.is_functorch_wrapped_tensor, (lengths, coupling, limits))):
-                return self.reach  # under a ``torch.func`` transform of the geometry: not kept
-            key = (
-                tuple(lengths.flatten().tolist()),
-                tuple(coupling.flatten().tolist()),
-                tuple(limits.flatten().tolist()),
-                tuple(coupling.shape),
-                lengths.dtype,
-                str(limits.device),
-            )
-            found = _kept_reaches.get(key)
-            if found is None:
-                if len(_kept_reaches) >= _REACHES_KEPT:
-                    _kept_reaches.clear()
-                found = workspace.reach(lengths, coupling, limits=limits)
-                _kept_reaches[key] = found
-        return found
+            reach = workspace.reach(self.lengths, self.coupling, limits=self._finger_limits())
+        _kept_reaches[id(self)] = (self, values, reach)
+        return reach
 
     def is_reachable(self, targets: Tensor, tolerance: float = 0.0) -> Tensor:
         """Boolean ``(..., *event_shape[:-1])``: the target lies within ``tolerance`` of the workspace inside the

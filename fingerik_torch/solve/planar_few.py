@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import cast
 
 import numpy as np
 import torch
@@ -80,7 +79,7 @@ class _Constants:
     """A finger's numbers for the few-target path in one dtype of the targets (float64 numbers).
 
     Attributes:
-        values: the values of the finger's limits and geometry tensors (``_kept`` finds the constants while they
+        values: the finger's ``geometry_values`` when they were made (``_kept`` finds the constants while they
             are unchanged); parameters: its parameters (a gradient to attach where one requires grad).
         event: the finger's ``event_shape``; fingers: F; samples: the samples of one float problem.
         tolerance: ``result.default_tolerance`` of the dtype and the finger's farthest reach (r_max).
@@ -92,7 +91,7 @@ class _Constants:
             of two), made at first use.
     """
 
-    values: list[object]
+    values: list[object] | None
     parameters: tuple[Tensor, ...]
     event: tuple[int, ...]
     fingers: int
@@ -147,18 +146,6 @@ def _tree(finger: PlanarFingers, shape: tuple[float, ...], copies: int) -> Float
 _cache: dict[tuple[int, torch.dtype], tuple[PlanarFingers, _Constants]] = {}
 
 
-def _sources(finger: PlanarFingers) -> list[Tensor]:
-    """The tensors the constants are made from: the limits and the geometry's own tensors (a ``Fixed`` buffer, a
-    ``LowerBounded`` parameter), read directly (``nn.Module``'s attribute lookup costs more than the test)."""
-    modules = finger._modules
-    held = [finger._buffers["limits"]]
-    for name in ("link_lengths", "joint_coupling"):
-        module = modules[name]
-        assert module is not None
-        held += [*module._parameters.values(), *module._buffers.values()]
-    return cast("list[Tensor]", held)
-
-
 def _kept(finger: PlanarFingers, dtype: torch.dtype) -> _Constants | None:
     """The kept ``_Constants`` of ``finger`` in ``dtype`` while its tensors hold the values they were made from and
     it stays on the CPU (else None). By value: a gradient check perturbs a parameter through ``.data``, which no
@@ -167,8 +154,8 @@ def _kept(finger: PlanarFingers, dtype: torch.dtype) -> _Constants | None:
     if found is None or found[0] is not finger:
         return None
     constants = found[1]
-    sources = _sources(finger)
-    if not sources[0].is_cpu or [source.tolist() for source in sources] != constants.values:
+    values = finger.geometry_values()
+    if values is None or values[0] != "cpu" or values != constants.values:
         return None
     return constants
 
@@ -185,7 +172,7 @@ def constants_of(finger: PlanarFingers, geometry: FingerConstants, dtype: torch.
         bend, tip = default_bend(finger, dtype)
     fingers = geometry.coupling.numel()
     constants = _Constants(
-        values=[source.tolist() for source in _sources(finger)],
+        values=finger.geometry_values(),
         parameters=tuple(finger.parameters()),
         event=tuple(finger.event_shape),
         fingers=fingers,

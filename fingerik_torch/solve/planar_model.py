@@ -157,11 +157,9 @@ def planar_tips(finger: PlanarClosedForm, dtype: torch.dtype) -> PlanarTips:
     was made from (the core probes a model's structure once per model object: ``structure.structure_of``)."""
     if not isinstance(finger, PlanarFingers):
         return PlanarTips(finger, dtype)
-    with torch.no_grad():
-        held = (finger.limits, finger.lengths, finger.coupling)
-        if any(map(torch._C._functorch.is_functorch_wrapped_tensor, held)):
-            return PlanarTips(finger, dtype)  # under a ``torch.func`` transform of the finger: not kept
-        values: list[object] = [str(finger.limits.device), *(value.tolist() for value in held)]
+    values = finger.geometry_values()
+    if values is None:  # under a ``torch.func`` transform of the finger: not kept
+        return PlanarTips(finger, dtype)
     key = (id(finger), dtype)
     found = _models.get(key)
     if found is not None and found[0] is finger and found[1] == values:
