@@ -6,6 +6,7 @@ import math
 from collections.abc import Callable
 
 import torch
+import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
 
 SUPPORTED_DTYPES = (torch.float32, torch.float64)
@@ -87,3 +88,9 @@ def check_count(name: str, value: object, minimum: int, optional: bool = False) 
     if not (isinstance(value, int) and not isinstance(value, bool) and value >= minimum):
         alternative = " (or None for the default)" if optional else ""
         raise ValueError(f"{name} must be an int >= {minimum}{alternative}, got {value!r}")
+
+
+def nothing_traced() -> bool:
+    """No ``torch.func`` transform runs and no forward-mode AD level is open (where torch does not say, one may
+    be): no tensor can carry a derivative that autograd's ``requires_grad`` does not show."""
+    return not torch._C._functorch.peek_interpreter_stack() and getattr(forward_ad, "_current_level", 0) < 0

@@ -67,3 +67,24 @@ def test_buffered_pass_leaves_the_tree_constants_alone(generator):
     assert all(torch.equal(a, b) for a, b in zip(first, again, strict=True))
     assert torch.equal(one, first[0][:1])
     assert all(torch.equal(value, tree.state_dict()[name]) for name, value in before.items())
+
+
+@pytest.mark.parametrize("hand", sorted(FILES))
+def test_forward_mode_derivatives_of_the_kinematics(hand, generator):
+    """Under forward-mode AD (``torch.autograd.forward_ad``, ``torch.func.jvp``) the kernels take the recorded
+    way: the tips' tangent is J v, and the Jacobian's is its own forward difference."""
+    import torch.autograd.forward_ad as forward_ad
+
+    tree = load_hand(FILES[hand])
+    q = _joints(tree, 37, generator)
+    direction = torch.randn(q.shape, generator=generator, dtype=torch.float64)
+    expected = torch.einsum("ntdk,nk->ntd", tree.jacobian(q), direction)
+    with forward_ad.dual_level():
+        dual = forward_ad.make_dual(q, direction)
+        tips = forward_ad.unpack_dual(tree(dual)).tangent
+        jacobian = forward_ad.unpack_dual(tree.jacobian(dual)).tangent
+    torch.testing.assert_close(tips, expected, rtol=0.0, atol=1e-12)
+    torch.testing.assert_close(torch.func.jvp(tree, (q,), (direction,))[1], expected, rtol=0.0, atol=1e-12)
+    step = 1e-6
+    difference = (tree.jacobian(q + step * direction) - tree.jacobian(q - step * direction)) / (2 * step)
+    torch.testing.assert_close(jacobian, difference, rtol=0.0, atol=1e-6)

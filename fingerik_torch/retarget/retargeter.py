@@ -52,7 +52,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..solve.implicit import attach_solution, nothing_traced, tensors_need_gradient
+from .._checks import nothing_traced
+from ..solve.implicit import attach_solution, tensors_need_gradient
 from ..solve.least_squares import (
     FLOAT_MAX_SAMPLES,
     JointResidual,

@@ -59,6 +59,7 @@ import torch.autograd.forward_ad as forward_ad
 from torch import Tensor
 
 from .. import kinematics
+from .._checks import nothing_traced
 from ..status import Status
 
 __all__ = [
@@ -67,7 +68,6 @@ __all__ = [
     "attach_least_squares_gradient",
     "joints_at_bounds",
     "needs_gradient",
-    "nothing_traced",
     "tensors_need_gradient",
     "solve_2x2",
 ]
@@ -127,12 +127,6 @@ def needs_gradient(model: Any, targets: Tensor) -> bool:
     the model require grad, or a ``torch.func`` transform or forward-mode AD follows them (which the
     solution then refuses with a clear error instead of returning zeros)."""
     return tensors_need_gradient([targets, *(model.parameters() if hasattr(model, "parameters") else ())])
-
-
-def nothing_traced() -> bool:
-    """No ``torch.func`` transform runs and no forward-mode AD level is open (where torch does not say, one may
-    be): no tensor can be ``_traced``."""
-    return not torch._C._functorch.peek_interpreter_stack() and getattr(forward_ad, "_current_level", 0) < 0
 
 
 def tensors_need_gradient(tensors: Sequence[Tensor]) -> bool:

@@ -36,12 +36,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .._checks import nothing_traced
 from ..result import IKResult, default_tolerance
 from ..status import Status
 from ..tree.protocol import KinematicModel
 from ..tree.tree import KinematicTree
 from .dls_settings import DLSSettings
-from .implicit import _traced, attach_least_squares_gradient, nothing_traced, tensors_need_gradient
+from .implicit import _traced, attach_least_squares_gradient, tensors_need_gradient
 from .least_squares import DEFAULT_CHUNK_SIZE, FLOAT_MAX_SAMPLES
 from .least_squares_floats import FloatTree, _floats, _Units, float_tree, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units

@@ -28,13 +28,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .._checks import nothing_traced
 from ..finger import PlanarFingers
 from ..result import default_tolerance
 from ..status import Status
 from ..workspace.constants import FingerConstants
 from .dls_settings import DLSSettings
 from .float_code import compile_kinematics
-from .implicit import _traced, nothing_traced
+from .implicit import _traced
 from .least_squares_floats import FloatTree, _Units, solve_floats, tip_term
 from .least_squares_problem import LeastSquaresSettings, Units
 from .lm import limits_in

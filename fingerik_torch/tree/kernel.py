@@ -22,6 +22,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from .._checks import nothing_traced
+
 __all__ = ["Level", "frames_by_depth", "points", "tips_and_derivatives", "tips_inward"]
 
 Level = tuple[int, int, Tensor, Tensor]
@@ -137,11 +139,12 @@ def tips_and_derivatives(
 
 
 def _plain(tensors: Sequence[Tensor | None]) -> bool:
-    """Whether no derivative is taken through ``tensors``: no autograd graph records them and no ``torch.func``
-    transform wraps them."""
-    present = [tensor for tensor in tensors if tensor is not None]
-    recorded = torch.is_grad_enabled() and any(tensor.requires_grad for tensor in present)
-    return not recorded and not any(torch._C._functorch.is_functorch_wrapped_tensor(tensor) for tensor in present)
+    """Whether no derivative is taken through ``tensors``: no autograd graph records them, and no ``torch.func``
+    transform runs and no forward-mode AD level is open (``nothing_traced``: ``out=`` has no derivative of either
+    kind)."""
+    if not nothing_traced():
+        return False
+    return not (torch.is_grad_enabled() and any(tensor is not None and tensor.requires_grad for tensor in tensors))
 
 
 def frames_by_depth(
