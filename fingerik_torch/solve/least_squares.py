@@ -782,13 +782,22 @@ def _start(
     return _Work(
         theta,
         evaluation,
-        torch.full((count, units), settings.damping, dtype=theta.dtype, device=theta.device),
+        _initial_damping(settings, count, units, theta),
         torch.full_like(flags, settings.max_iterations > 0),
         flags,
         torch.zeros(count, dtype=torch.int32, device=theta.device),
         columns,
         torch.zeros(count, units, dtype=torch.int32, device=theta.device),
     )
+
+
+def _initial_damping(settings: LeastSquaresSettings, count: int, units: int, theta: Tensor) -> Tensor:
+    """``(count, units)`` each unit's initial mu: ``settings.unit_damping``, or ``settings.damping`` for all."""
+    if settings.unit_damping is None:
+        return torch.full((count, units), settings.damping, dtype=theta.dtype, device=theta.device)
+    if len(settings.unit_damping) != units:
+        raise ValueError(f"LeastSquaresSettings.unit_damping has {len(settings.unit_damping)} values for {units} units")
+    return torch.tensor(settings.unit_damping, dtype=theta.dtype, device=theta.device).expand(count, units).clone()
 
 
 def solve_least_squares(

@@ -947,7 +947,11 @@ def solve_floats(
         if term.tolerance is not None:
             groups = term.weight.shape[0] * (3 if term.per_coordinate else 1)
             judged += [0] * groups if term.unit is None else term.unit.tolist()
-    damping = [settings.damping] * count if damping is None else list(damping)
+    if damping is None:  # ``settings.unit_damping``, or ``settings.damping`` for every unit
+        damping = settings.unit_damping or [settings.damping] * count
+        if len(damping) != count:
+            raise ValueError(f"LeastSquaresSettings.unit_damping has {len(damping)} values for {count} units")
+    damping = list(damping)
     floor = max(settings.damping_min, 10.0 * _EPS)
     iterations, converged, active = 0, [False] * count, [True] * count if active is None else list(active)
     unit_iterations = [0] * count

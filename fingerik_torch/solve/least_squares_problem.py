@@ -52,6 +52,7 @@ class LeastSquaresSettings:
 
     Attributes:
         damping: initial mu, relative to the mean diagonal of the Gauss-Newton matrix over the free joints.
+        unit_damping: each unit's initial mu in place of ``damping`` (in the units' order, ``Units``), or None.
         damping_increase, damping_decrease: factors on mu after a rejected (> 1) / accepted (in (0, 1]) step.
         damping_min, damping_max: bounds of mu; a unit whose mu reaches ``damping_max`` stops (converged).
         max_iterations: steps per sample (0 returns the projected initial joints).
@@ -88,12 +89,14 @@ class LeastSquaresSettings:
     damping_scale: str = "mean"
     chunk_size: int | None = None
     jacobian: str = "model"
+    unit_damping: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.damping_min <= self.damping <= self.damping_max:
+        dampings = (self.damping, *(self.unit_damping or ()))
+        if not all(0.0 < self.damping_min <= value <= self.damping_max for value in dampings):
             raise ValueError(
-                "LeastSquaresSettings needs 0 < damping_min <= damping <= damping_max, got "
-                f"{self.damping_min}, {self.damping}, {self.damping_max}"
+                "LeastSquaresSettings needs 0 < damping_min <= damping, unit_damping <= damping_max, got "
+                f"{self.damping_min}, {self.damping}, {self.unit_damping}, {self.damping_max}"
             )
         if not self.damping_increase > 1.0:
             raise ValueError(f"LeastSquaresSettings.damping_increase must be > 1, got {self.damping_increase}")

@@ -112,16 +112,19 @@ def core_settings(
     several_tips: bool = True,
     warm: bool = False,
     newton: bool = False,
+    redundant: tuple[bool, ...] = (),
 ) -> LeastSquaresSettings:
     """The core's settings for ``solve_dls``'s: Gauss-Newton steps (no curvature: the residuals vanish at a
     reachable target), or with the kinematics' curvature (``newton``: for a target proven out of reach, whose
     residual does not vanish at its minimum, where Gauss-Newton converges slowly: the cold unreachable targets of
     the latency suite took 100 iterations and take 6 to 21), damping on each joint's own scale where a unit
     moves ``several_tips`` (tips of very different weights; else the mean diagonal: one tip, one weight), the
-    initial damping of a ``warm`` start (the caller's initial guess) or of the default one, no gradient test,
-    and a unit at a minimum when a step changes its cost by rounding (kept per settings: both are frozen)."""
+    initial damping of a ``warm`` start (the caller's initial guess) or of the default one (``initial_damping``),
+    no gradient test, and a unit at a minimum when a step changes its cost by rounding (kept per settings: both
+    are frozen)."""
+    damping, unit_damping = initial_damping(settings, warm, redundant)
     return LeastSquaresSettings(
-        damping=settings.initial_damping(whole_hand=True, warm=warm),
+        damping=damping,
         damping_increase=settings.damping_increase,
         damping_decrease=settings.damping_decrease,
         damping_min=settings.damping_min,
@@ -134,7 +137,18 @@ def core_settings(
         damping_scale="joint" if several_tips else "mean",
         chunk_size=chunk,
         jacobian=settings.jacobian,
+        unit_damping=unit_damping,
     )
+
+
+def initial_damping(
+    settings: DLSSettings, warm: bool, redundant: tuple[bool, ...]
+) -> tuple[float, tuple[float, ...] | None]:
+    """The core's ``damping`` and ``unit_damping`` of a whole-hand model whose units with joints are ``redundant``
+    or not (``Structure.redundant``; empty: one redundant unit): ``settings.initial_damping`` of each unit, one value
+    (no ``unit_damping``) where they agree: an explicit ``damping``, a ``warm`` start, a hand of one kind of unit."""
+    values = tuple(settings.initial_damping(True, warm, unit) for unit in redundant or (True,))
+    return values[0], None if len(set(values)) == 1 else values
 
 
 _ROUNDING = 16.0
@@ -253,11 +267,10 @@ def _restart(
         if columns.numel() == 0:
             break
         fan = min(fan, restarts - used)
-        capped = capped or replace(
-            core,
-            damping=settings.initial_damping(whole_hand=True),  # a random start lies far from the target
-            max_iterations=min(settings.restart_iterations, settings.max_iterations),
-        )
+        if capped is None:  # a random start lies far from the target: the default start's damping
+            damping, unit_damping = initial_damping(settings, False, structure.redundant)
+            iterations = min(settings.restart_iterations, settings.max_iterations)
+            capped = replace(core, damping=damping, unit_damping=unit_damping, max_iterations=iterations)
         generator = generator or torch.Generator().manual_seed(settings.seed)
         count = columns.numel()
         replicas = columns.repeat_interleave(fan)
@@ -492,13 +505,14 @@ def solve_checked(
         problem = _Problem(goal, scaled, flat_weights > 0, lower, upper)
         proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-        core = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm)
+        several, redundant = structure.several_tips, structure.redundant
+        core = core_settings(settings, targets.dtype, chunk, several, warm, redundant=redundant)
         columns = valid.nonzero()[:, 0]
         if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets
             local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
             local_proven = proven if every else proven[:, columns]
-            newton = core_settings(settings, targets.dtype, chunk, structure.several_tips, warm, newton=True)
+            newton = core_settings(settings, targets.dtype, chunk, several, warm, True, redundant)
             outcome = _first_run(model, local, structure, start, (core, newton), tolerance, local_proven.any(0))
             near = max(tolerance, NEAR_MINIMUM * (model_extent(model, bounds) or 0.0))
             outcome = _restart(

@@ -230,18 +230,20 @@ _kept_settings: dict[tuple[object, ...], tuple[DLSSettings, LeastSquaresSettings
 
 
 def _core_settings(
-    settings: DLSSettings, dtype: torch.dtype, several_tips: bool, warm: bool, newton: bool
+    settings: DLSSettings, dtype: torch.dtype, structure: Structure, warm: bool, newton: bool
 ) -> LeastSquaresSettings:
-    """``lm.core_settings`` of the few-target path (the CPU's chunk), kept per ``settings`` object (``DLSSettings.of``
-    keeps those per options: a tracking loop's calls share one) and the other arguments."""
-    key = (id(settings), dtype, several_tips, warm, newton)
+    """``lm.core_settings`` of the few-target path (the CPU's chunk) for a model of ``structure``, kept per
+    ``settings`` object (``DLSSettings.of`` keeps those per options: a tracking loop's calls share one) and the
+    other arguments."""
+    several, redundant = structure.several_tips, structure.redundant
+    key = (id(settings), dtype, several, redundant, warm, newton)
     found = _kept_settings.get(key)
     if found is not None and found[0] is settings:
         return found[1]
     if len(_kept_settings) >= _KEPT_SETTINGS:
         _kept_settings.clear()
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
-    core = core_settings(settings, dtype, chunk, several_tips, warm, newton=newton)
+    core = core_settings(settings, dtype, chunk, several, warm, newton, redundant)
     _kept_settings[key] = (settings, core)
     return core
 
@@ -515,8 +517,8 @@ def _solve_few(
     # the joints: the core's answer for each valid target (from its start, which the core projects), 0 projected onto
     # the limits for the others
     theta = np.empty((count, dof)) if every_valid else np.where(valid[:, None], 0.0, constants.zero)
-    core = _core_settings(settings, targets.dtype, structure.several_tips, warm, False)
-    newton = core if within else _core_settings(settings, targets.dtype, structure.several_tips, warm, True)
+    core = _core_settings(settings, targets.dtype, structure, warm, False)
+    newton = core if within else _core_settings(settings, targets.dtype, structure, warm, True)
     iterations = np.zeros(count, dtype=np.int32)
     distances = [[math.inf] * tips] * count  # each target's tips' distances from their goals (an invalid one's inf)
     solving = range(count) if every_valid else valid.nonzero()[0].tolist()

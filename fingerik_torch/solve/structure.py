@@ -68,6 +68,16 @@ class Structure:
         """Whether some unit of joints moves several tips."""
         return self.moving and bool((torch.bincount(self.moved_tip_unit) > 1).any())
 
+    @functools.cached_property
+    def redundant(self) -> tuple[bool, ...]:
+        """Per unit with joints (numbered as ``joint_unit``): whether it has more joints than its tips have
+        coordinates (a 4-joint finger for one 3-D tip; a 20-joint hand for 5), so that many joint vectors put
+        its tips on their targets."""
+        joint_units = int(self.joint_unit.max()) + 1 if self.joint_unit.numel() else 0
+        joints = torch.bincount(self.joint_unit.cpu(), minlength=joint_units).tolist()
+        tips = torch.bincount(self.moved_tip_unit.cpu(), minlength=joint_units).tolist()
+        return tuple(count > self.dim * tip_count for count, tip_count in zip(joints, tips, strict=True))
+
     def to(self, device: torch.device) -> Structure:
         if self.joint_unit.device == device:
             return self
