@@ -1,16 +1,16 @@
-"""The initial damping of a whole-hand model per unit: a redundant finger (more joints than its tip's coordinates)
-starts at mu = 1, another at 1e-3; an explicit ``damping`` and a warm start set every unit's; the core takes one
-value per unit (``LeastSquaresSettings.unit_damping``) and iterates each unit as if it were solved alone with its
-own."""
+"""The initial damping of a whole-hand model per unit: from the default start a redundant finger (more joints than
+its tip's coordinates) or one with an unbounded joint starts at mu = 1, another at 1e-3; an explicit ``damping`` and a
+warm start set every unit's; the core takes one value per unit (``LeastSquaresSettings.unit_damping``) and iterates
+each unit as if it were solved alone with its own."""
 
 import pytest
 import torch
 
-from fingerik_torch import Status, load_hand, solve_dls
+from fingerik_torch import PlanarHand, Status, load_hand, solve_dls
 from fingerik_torch.benchmark.common import joints_within_limits
 from fingerik_torch.solve.dls_settings import DLSSettings
 from fingerik_torch.solve.least_squares import LeastSquaresSettings, LinkResidual, solve_least_squares
-from fingerik_torch.solve.lm import core_settings
+from fingerik_torch.solve.lm import core_settings, determined_units
 from fingerik_torch.solve.structure import structure_of
 
 
@@ -49,25 +49,30 @@ def mixed(tmp_path_factory):
 def test_a_redundant_and_a_determined_unit_get_their_own_initial_damping(mixed):
     structure = structure_of(mixed)
     assert structure.redundant == (True, False)
-    cold = core_settings(DLSSettings(), torch.float64, 64, redundant=structure.redundant)
+    determined = determined_units(mixed, structure)
+    assert determined == (False, True)
+    cold = core_settings(DLSSettings(), torch.float64, 64, determined=determined)
     assert cold.unit_damping == (1.0, 1e-3)
-    warm = core_settings(DLSSettings(), torch.float64, 64, warm=True, redundant=structure.redundant)
+    warm = core_settings(DLSSettings(), torch.float64, 64, warm=True, determined=determined)
     assert (warm.damping, warm.unit_damping) == (1e-3, None)
-    given = core_settings(DLSSettings(damping=0.05), torch.float64, 64, redundant=structure.redundant)
+    given = core_settings(DLSSettings(damping=0.05), torch.float64, 64, determined=determined)
     assert (given.damping, given.unit_damping) == (0.05, None)
 
 
-@pytest.mark.parametrize("name", ["coupled_hand", "inspire_like", "svh_like", "hand16", "shadow_like"])
+@pytest.mark.parametrize("name", ["coupled_hand", "inspire_like", "svh_like", "hand16", "shadow_like", "paper"])
 def test_the_bundled_hands_units_start_at_one_damping_each(name):
-    model = load_hand(name)
+    model = PlanarHand().to_tree() if name == "paper" else load_hand(name)
     structure = structure_of(model)
-    settings = core_settings(DLSSettings(), torch.float64, 64, redundant=structure.redundant)
+    determined = determined_units(model, structure)
+    settings = core_settings(DLSSettings(), torch.float64, 64, determined=determined)
     joints = torch.bincount(structure.joint_unit)
     tips = torch.bincount(structure.moved_tip_unit, minlength=joints.numel())
     redundant = joints > 3 * tips
     assert structure.redundant == tuple(redundant.tolist())
+    bounded = bool(model.limits.isfinite().all())  # the paper's fingers' joints have no limits: they start at 0
+    assert determined == tuple((~redundant & bounded).tolist())
     assert settings.unit_damping is None
-    assert settings.damping == (1.0 if bool(redundant.all()) else 1e-3)
+    assert settings.damping == (1e-3 if bounded and not bool(redundant.any()) else 1.0)
 
 
 @pytest.mark.parametrize("count", [3, 40])  # the float path and the batched one

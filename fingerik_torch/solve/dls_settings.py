@@ -11,9 +11,9 @@ from .._checks import check_count, check_tolerance
 
 __all__ = ["DLSSettings"]
 
-_DEFAULT_DAMPING = {"redundant": 1.0, "cold": 1e-3, "warm": 1e-3, "finger": 1e-3}
-"""``DLSSettings.damping``'s defaults: a whole-hand model's redundant unit and its other units from a default or
-random start, a warm start, the paper's finger."""
+_DEFAULT_DAMPING = {"whole_hand": 1.0, "determined": 1e-3, "warm": 1e-3, "finger": 1e-3}
+"""``DLSSettings.damping``'s defaults: a whole-hand model's units from a default or random start, a determined unit
+from the middle of its limits, a warm start, the paper's finger."""
 
 
 @dataclass(frozen=True)
@@ -21,15 +21,17 @@ class DLSSettings:
     """Settings of ``solve_dls``; ``DLSSettings.of(**options)`` rejects unknown keys.
 
     Attributes:
-        damping: initial mu of every unit (finger), relative to the mean diagonal of J^T J. None: per unit of a
-            whole-hand model from its default mid-range start or a random restart, which lie far from the target,
-            1 for a redundant unit (more joints than its tips' coordinates: nearly full Gauss-Newton steps run into
-            the limits and stall there; 1e-3 left 39% of a 16-joint LEAP-like hand's targets unsolved from the
-            first start, 1 four percent) and 1e-3 for the others (units of 1-2 joints for one tip, or 7 for 4 tips:
-            1 solves the same targets in about one iteration more); 1e-3 from the caller's ``initial`` (finite
-            throughout), a warm start such as the last frame's answer, which lies near the target (tracking an
-            Inspire-like hand: 5.1 iterations per frame at 1, 2.9 at 1e-2, 2.1 at 1e-3); 1e-3 for the paper's
-            finger, whose default start points at the target.
+        damping: initial mu of every unit (finger), relative to the mean diagonal of J^T J. None: for a whole-hand
+            model from its default start or a random restart, which lie far from the target, 1 (nearly full
+            Gauss-Newton steps run into the limits and stall there: from the middle of the limits 1e-3 left 39% of
+            a 16-joint LEAP-like hand's targets unsolved by the first start, 1 four percent), but 1e-3 from the
+            default start for a determined unit (no more joints than its tips' coordinates, every joint with finite
+            limits, starting from their middle: fingers of 1-2 joints for one tip, or 7 joints for 4 tips, which 1
+            brings to the same targets in about one iteration more; a joint without limits starts at 0, the paper's
+            finger stretched, a singular pose that 1e-3 leaves unsolved twice as often); 1e-3 from the caller's
+            ``initial`` (finite throughout), a warm start such as the last frame's answer, which lies near the
+            target (tracking an Inspire-like hand: 5.1 iterations per frame at 1, 2.9 at 1e-2, 2.1 at 1e-3); 1e-3
+            for the paper's finger, whose default start points at the target.
         damping_increase: factor on mu after a rejected step (> 1).
         damping_decrease: factor on mu after an accepted step (in (0, 1]).
         damping_min, damping_max: bounds of mu.
@@ -96,14 +98,15 @@ class DLSSettings:
         if self.jacobian not in ("model", "differences"):
             raise ValueError(f"DLSSettings.jacobian must be 'model' or 'differences', got {self.jacobian!r}")
 
-    def initial_damping(self, whole_hand: bool, warm: bool = False, redundant: bool = True) -> float:
-        """``damping``, or its default for a unit of a whole-hand model (from the caller's initial guess where ``warm``,
-        else a ``redundant`` unit's or another's) or for the paper's finger."""
+    def initial_damping(self, whole_hand: bool, warm: bool = False, determined: bool = False) -> float:
+        """``damping``, or its default for a unit of a whole-hand model (from the caller's initial guess where ``warm``;
+        from the default start: a ``determined`` unit's or another's; from a random restart: not ``determined``) or
+        for the paper's finger."""
         if self.damping is not None:
             return self.damping
         if not whole_hand:
             return _DEFAULT_DAMPING["finger"]
-        return _DEFAULT_DAMPING["warm" if warm else "redundant" if redundant else "cold"]
+        return _DEFAULT_DAMPING["warm" if warm else "determined" if determined else "whole_hand"]
 
     @classmethod
     def of(cls, settings: DLSSettings | None = None, **options: Any) -> DLSSettings:

@@ -112,17 +112,18 @@ def core_settings(
     several_tips: bool = True,
     warm: bool = False,
     newton: bool = False,
-    redundant: tuple[bool, ...] = (),
+    determined: tuple[bool, ...] = (),
 ) -> LeastSquaresSettings:
     """The core's settings for ``solve_dls``'s: Gauss-Newton steps (no curvature: the residuals vanish at a
     reachable target), or with the kinematics' curvature (``newton``: for a target proven out of reach, whose
     residual does not vanish at its minimum, where Gauss-Newton converges slowly: the cold unreachable targets of
     the latency suite took 100 iterations and take 6 to 21), damping on each joint's own scale where a unit
     moves ``several_tips`` (tips of very different weights; else the mean diagonal: one tip, one weight), the
-    initial damping of a ``warm`` start (the caller's initial guess) or of the default one (``initial_damping``),
+    initial damping of a ``warm`` start (the caller's initial guess) or of the default one (``initial_damping`` of
+    the units' ``determined`` flags),
     no gradient test, and a unit at a minimum when a step changes its cost by rounding (kept per settings: both
     are frozen)."""
-    damping, unit_damping = initial_damping(settings, warm, redundant)
+    damping, unit_damping = initial_damping(settings, warm, determined)
     return LeastSquaresSettings(
         damping=damping,
         damping_increase=settings.damping_increase,
@@ -142,13 +143,24 @@ def core_settings(
 
 
 def initial_damping(
-    settings: DLSSettings, warm: bool, redundant: tuple[bool, ...]
+    settings: DLSSettings, warm: bool, determined: tuple[bool, ...]
 ) -> tuple[float, tuple[float, ...] | None]:
-    """The core's ``damping`` and ``unit_damping`` of a whole-hand model whose units with joints are ``redundant``
-    or not (``Structure.redundant``; empty: one redundant unit): ``settings.initial_damping`` of each unit, one value
-    (no ``unit_damping``) where they agree: an explicit ``damping``, a ``warm`` start, a hand of one kind of unit."""
-    values = tuple(settings.initial_damping(True, warm, unit) for unit in redundant or (True,))
+    """The core's ``damping`` and ``unit_damping`` of a whole-hand model whose units with joints are ``determined``
+    or not (``determined_units``; empty: one unit, not determined): ``settings.initial_damping`` of each unit, one
+    value (no ``unit_damping``) where they agree: an explicit ``damping``, a ``warm`` start, units of one kind."""
+    values = tuple(settings.initial_damping(True, warm, unit) for unit in determined or (False,))
     return values[0], None if len(set(values)) == 1 else values
+
+
+def determined_units(model: KinematicModel, structure: Structure) -> tuple[bool, ...]:
+    """Per unit with joints of ``model`` (``structure``'s): whether it is determined, starting from the default start
+    at ``DLSSettings``' smaller damping: not ``Structure.redundant``, and every joint with finite limits (whose middle
+    is that start; a joint without one starts at 0, the paper's finger stretched, a singular pose)."""
+    bounded = model.limits.detach().isfinite().all(-1).cpu()
+    joint_unit = structure.joint_unit.cpu()
+    return tuple(
+        not redundant and bool(bounded[joint_unit == unit].all()) for unit, redundant in enumerate(structure.redundant)
+    )
 
 
 _ROUNDING = 16.0
@@ -267,10 +279,12 @@ def _restart(
         if columns.numel() == 0:
             break
         fan = min(fan, restarts - used)
-        if capped is None:  # a random start lies far from the target: the default start's damping
-            damping, unit_damping = initial_damping(settings, False, structure.redundant)
-            iterations = min(settings.restart_iterations, settings.max_iterations)
-            capped = replace(core, damping=damping, unit_damping=unit_damping, max_iterations=iterations)
+        capped = capped or replace(
+            core,
+            damping=settings.initial_damping(whole_hand=True),  # a random start lies far from the target
+            unit_damping=None,
+            max_iterations=min(settings.restart_iterations, settings.max_iterations),
+        )
         generator = generator or torch.Generator().manual_seed(settings.seed)
         count = columns.numel()
         replicas = columns.repeat_interleave(fan)
@@ -505,14 +519,14 @@ def solve_checked(
         problem = _Problem(goal, scaled, flat_weights > 0, lower, upper)
         proven = _by_unit(beyond.to(targets.dtype), structure.tip_unit, structure.units, "max") > 0  # (C, N)
         chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(targets.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-        several, redundant = structure.several_tips, structure.redundant
-        core = core_settings(settings, targets.dtype, chunk, several, warm, redundant=redundant)
+        several, determined = structure.several_tips, determined_units(model, structure)
+        core = core_settings(settings, targets.dtype, chunk, several, warm, determined=determined)
         columns = valid.nonzero()[:, 0]
         if columns.numel() and structure.moving:
             every = columns.numel() == count  # the usual case: no copy of the targets
             local, start = (problem, theta) if every else (problem.columns(columns), theta[:, columns])
             local_proven = proven if every else proven[:, columns]
-            newton = core_settings(settings, targets.dtype, chunk, several, warm, True, redundant)
+            newton = core_settings(settings, targets.dtype, chunk, several, warm, True, determined)
             outcome = _first_run(model, local, structure, start, (core, newton), tolerance, local_proven.any(0))
             near = max(tolerance, NEAR_MINIMUM * (model_extent(model, bounds) or 0.0))
             outcome = _restart(

@@ -56,6 +56,7 @@ from .lm import (
     check_problem,
     core_settings,
     default_model_initial,
+    determined_units,
     limits_in,
     model_extent,
     reach_thresholds,
@@ -88,7 +89,7 @@ class _Constants:
             limit_floats, far_floats: ``reach_limit`` and ``far`` as floats.
         tip_unit, joint_unit: ``(T,)``, ``(D,)`` the ``Structure``'s units; tip_members, joint_members:
             ``(C, T)``, ``(C, D)`` bool, unit c holds tip t / joint j; unit_tips: each unit's tips (C tuples);
-            joint_units: C', the units with joints;
+            joint_units: C', the units with joints; determined: C' bools, ``lm.determined_units``;
             held: ``(D,)`` all False, the core's joints held throughout (none).
         units, group_unit: the core's units (``_Units``) and each tip's unit among them (C' where no joint
             moves it; None for one unit).
@@ -122,6 +123,7 @@ class _Constants:
     joint_members: np.ndarray
     unit_tips: tuple[tuple[int, ...], ...]
     joint_units: int
+    determined: tuple[bool, ...]
     held: np.ndarray
     units: _Units
     group_unit: np.ndarray | None
@@ -196,6 +198,7 @@ def _constants(model: KinematicTree, tree: FloatTree, structure: Structure, dtyp
         joint_members=joint_unit == np.arange(structure.units)[:, None],
         unit_tips=tuple(tuple(np.flatnonzero(tip_unit == unit).tolist()) for unit in range(structure.units)),
         joint_units=joint_units,
+        determined=determined_units(model, structure),
         held=np.zeros(len(joint_unit), dtype=bool),
         units=_Units.of(units),
         group_unit=None if units.count == 1 else np.minimum(tip_unit, units.count),
@@ -230,20 +233,20 @@ _kept_settings: dict[tuple[object, ...], tuple[DLSSettings, LeastSquaresSettings
 
 
 def _core_settings(
-    settings: DLSSettings, dtype: torch.dtype, structure: Structure, warm: bool, newton: bool
+    settings: DLSSettings, dtype: torch.dtype, constants: _Constants, warm: bool, newton: bool
 ) -> LeastSquaresSettings:
-    """``lm.core_settings`` of the few-target path (the CPU's chunk) for a model of ``structure``, kept per
+    """``lm.core_settings`` of the few-target path (the CPU's chunk) for the model of ``constants``, kept per
     ``settings`` object (``DLSSettings.of`` keeps those per options: a tracking loop's calls share one) and the
     other arguments."""
-    several, redundant = structure.several_tips, structure.redundant
-    key = (id(settings), dtype, several, redundant, warm, newton)
+    several, determined = constants.structure.several_tips, constants.determined
+    key = (id(settings), dtype, several, determined, warm, newton)
     found = _kept_settings.get(key)
     if found is not None and found[0] is settings:
         return found[1]
     if len(_kept_settings) >= _KEPT_SETTINGS:
         _kept_settings.clear()
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE["cpu"]
-    core = core_settings(settings, dtype, chunk, several, warm, newton, redundant)
+    core = core_settings(settings, dtype, chunk, several, warm, newton, determined)
     _kept_settings[key] = (settings, core)
     return core
 
@@ -517,8 +520,8 @@ def _solve_few(
     # the joints: the core's answer for each valid target (from its start, which the core projects), 0 projected onto
     # the limits for the others
     theta = np.empty((count, dof)) if every_valid else np.where(valid[:, None], 0.0, constants.zero)
-    core = _core_settings(settings, targets.dtype, structure, warm, False)
-    newton = core if within else _core_settings(settings, targets.dtype, structure, warm, True)
+    core = _core_settings(settings, targets.dtype, constants, warm, False)
+    newton = core if within else _core_settings(settings, targets.dtype, constants, warm, True)
     iterations = np.zeros(count, dtype=np.int32)
     distances = [[math.inf] * tips] * count  # each target's tips' distances from their goals (an invalid one's inf)
     solving = range(count) if every_valid else valid.nonzero()[0].tolist()
