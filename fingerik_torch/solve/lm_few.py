@@ -211,7 +211,7 @@ def _constants(model: KinematicTree, tree: FloatTree, structure: Structure, dtyp
     return constants
 
 
-_SOLVED = int(Status.SOLVED)
+_SOLVED, _UNREACHABLE = int(Status.SOLVED), int(Status.UNREACHABLE)
 _INSIDE_MARGIN = 1e-9
 """``_Constants.inside``'s relative margin below the reach limit: far more than the rounding of a sum of three
 squares and of ``_distance``'s scaled norm (a few eps), so that the shortcut never decides otherwise."""
@@ -393,9 +393,10 @@ class _Masks(NamedTuple):
         finite: ``(N, T)`` the tip's target is finite; counted: ``(N, T)`` its weight > 0; scaled: ``(N, T)`` the
             weights over their unit's largest (contiguous rows: the core's dot products round by the stride).
         valid: ``(N,)`` every counted tip's target finite; far: ``(N, T)`` the goal moved onto the far sphere;
-            proven: ``(N, C)`` the unit has a tip proven out of reach; newton_rows: ``(N,)`` some unit of the target.
+            proven: ``(N, C)`` the unit has a tip proven out of reach; newton_rows: ``(N,)`` some unit of the target;
+            hopeless: N bools, every unit with joints of the target.
         within: every target finite and short of its reach (``_within_reach``); every_finite, every_valid: all of
-            ``finite``, ``valid``; moved: some of ``far``.
+            ``finite``, ``valid``; moved: some of ``far``; every_proven: all of ``proven``.
     """
 
     finite: np.ndarray
@@ -405,10 +406,12 @@ class _Masks(NamedTuple):
     far: np.ndarray
     proven: np.ndarray
     newton_rows: np.ndarray
+    hopeless: list[bool]
     within: bool
     every_finite: bool
     every_valid: bool
     moved: bool
+    every_proven: bool
 
 
 @functools.lru_cache(maxsize=64)
@@ -424,10 +427,12 @@ def _plain(count: int, tips: int, units: int) -> _Masks:
         far=nothing,
         proven=_constant((count, units), False),
         newton_rows=_constant((count,), False),
+        hopeless=[False] * count,
         within=True,
         every_finite=True,
         every_valid=True,
         moved=False,
+        every_proven=False,
     )
 
 
@@ -451,18 +456,30 @@ def _masks(given: np.ndarray, weights: Tensor | None, constants: _Constants, wit
     moved = False  # some goal moved onto the far sphere
     proven = _constant((count, constants.structure.units), False)  # (N, C)
     newton_rows = _constant((count,), False)  # the targets with a unit proven out of reach (N,)
+    hopeless, every_proven = [False] * count, False
     if not within:  # the reach proof (lm._beyond_reach), on Python floats (a few numbers)
         if not every_finite:
             goal = np.where(finite[..., None], given, 0.0)
-        offset = goal - constants.centers  # (N, T, 3)
-        reach_distance = _lengths(offset.tolist())  # (N, T)
-        beyond = [  # (N, T) a finite, counted target beyond its tip's reach limit
-            [out and length > limit for out, length, limit in zip(row, lengths, constants.limit_floats, strict=True)]
-            for row, lengths in zip((finite & counted).tolist(), reach_distance, strict=True)
+        centers = constants.center_floats
+        offsets = [
+            [[x - a, y - b, z - c] for (x, y, z), (a, b, c) in zip(target, centers, strict=True)]
+            for target in goal.tolist()
         ]
+        reach_distance = _lengths(offsets)  # (N, T) each goal's distance from its chain's center
+        beyond = [  # (N, T) a finite, counted target beyond its tip's reach limit
+            [length > limit for length, limit in zip(lengths, constants.limit_floats, strict=True)]
+            for lengths in reach_distance
+        ]
+        if not (every_finite and weights is None):  # some tip not finite or not counted
+            usable = (finite & counted).tolist()
+            beyond = [
+                [out and flag for out, flag in zip(*pair, strict=True)] for pair in zip(usable, beyond, strict=True)
+            ]
         if any(map(any, beyond)):
-            proven_rows = [[any(row[tip] for tip in tips) for tips in constants.unit_tips] for row in beyond]
+            proven_rows = [[any([row[tip] for tip in tips]) for tips in constants.unit_tips] for row in beyond]
             proven, newton_rows = np.array(proven_rows), np.array(list(map(any, proven_rows)))
+            hopeless = [all(row[: constants.joint_units]) for row in proven_rows]
+            every_proven = all(map(all, proven_rows))
             far_rows = [
                 [out and length > far for out, length, far in zip(row, lengths, constants.far_floats, strict=True)]
                 for row, lengths in zip(beyond, reach_distance, strict=True)
@@ -471,11 +488,24 @@ def _masks(given: np.ndarray, weights: Tensor | None, constants: _Constants, wit
             if moved:
                 far = np.array(far_rows)
                 shrink = np.where(far, constants.far / np.where(far, reach_distance, 1.0), 1.0)
-                goal = constants.centers + offset * shrink[..., None]
+                goal = constants.centers + (goal - constants.centers) * shrink[..., None]
     every_valid = every_finite or bool(valid.all())
-    return _Masks(
-        finite, counted, scaled, valid, far, proven, newton_rows, within, every_finite, every_valid, moved
-    ), goal
+    masks = _Masks(
+        finite,
+        counted,
+        scaled,
+        valid,
+        far,
+        proven,
+        newton_rows,
+        hopeless,
+        within,
+        every_finite,
+        every_valid,
+        moved,
+        every_proven,
+    )
+    return masks, goal
 
 
 def _start(initial: Tensor | None, constants: _Constants, count: int) -> tuple[np.ndarray, bool]:
@@ -515,7 +545,7 @@ def _solve_few(
         masks, goal = _plain(count, tips, structure.units), given
     else:
         masks, goal = _masks(given, weights, constants, within)
-    finite, counted, scaled, valid, far, proven, newton_rows, _, every_finite, every_valid, moved = masks
+    finite, counted, scaled, valid, far, proven, newton_rows, hopeless, _, every_finite, every_valid, moved, _ = masks
     start, warm = _start(initial, constants, count)
     # the joints: the core's answer for each valid target (from its start, which the core projects), 0 projected onto
     # the limits for the others
@@ -531,7 +561,7 @@ def _solve_few(
         # a target whose every finger is proven out of reach meets no tolerance: without one, its iteration ends when
         # a step changes the cost by rounding (with one, a tip that moves closer by more than rounding goes on)
         term = tip_term(goal[row], scaled[row], tolerance, constants.group_unit)
-        if newton_rows[row] and bool(proven[row, : constants.joint_units].all()):
+        if hopeless[row]:
             term.tolerance = None
         steps = newton if newton_rows[row] else core  # as lm._first_run
         solution = solve_floats(
@@ -547,8 +577,12 @@ def _solve_few(
     if every_valid and not moved:  # the tips' distances are their errors
         tip_error = distance if every_finite else np.where(finite, distance, math.inf)
         error = np.maximum.reduce(_counted(tip_error, counted, weights), axis=-1, initial=0.0)
-        if max(error.tolist(), default=0.0) <= tolerance:  # every target SOLVED (its units too): none restarts
+        errors = error.tolist()
+        if max(errors, default=0.0) <= tolerance:  # every target SOLVED (its units too): none restarts
             status = np.array([_SOLVED] * count, dtype=np.int8)
+            return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
+        if masks.every_proven:  # every unit of every target proven out of reach: none restarts, none is stalled
+            status = np.array([_SOLVED if value <= tolerance else _UNREACHABLE for value in errors], dtype=np.int8)
             return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
     converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
     for row, units in unit_converged.items():
