@@ -119,3 +119,13 @@ def test_an_explicit_damping_applies_to_every_unit(mixed):
     assert not torch.equal(default.theta[:, :4], given.theta[:, :4])
     assert torch.equal(default.theta[:, 4:], given.theta[:, 4:])  # the other finger starts at 1e-3 either way
     assert torch.equal(solve_dls(mixed, targets, restarts=1, damping=1.0).theta[:, :4], default.theta[:, :4])
+
+
+def test_the_few_target_path_and_the_batched_one_agree_on_each_units_damping(mixed, monkeypatch):
+    monkeypatch.setattr("fingerik_torch.solve.least_squares.FLOAT_TAIL_SAMPLES", 0)  # batched to the end
+    targets = mixed(joints_within_limits(mixed, 40, 5, 0.05))
+    targets[3, 1] += 0.2  # the second finger's tip out of reach
+    few, batched = solve_dls(mixed, targets[:4], restarts=1), solve_dls(mixed, targets, restarts=1)
+    assert few.status.tolist() == batched.status[:4].tolist() == [Status.SOLVED] * 3 + [Status.UNREACHABLE]
+    torch.testing.assert_close(few.theta, batched.theta[:4], rtol=0, atol=1e-9)
+    assert torch.equal(few.iterations, batched.iterations[:4])

@@ -12,7 +12,9 @@ whose model already has its constants kept passes one cheap test instead of the 
 no weights, plain CPU tensors of the expected shapes and dtype, the few-target path's conditions); any other call,
 a bad one included, goes through ``lm.check_problem``, which names what is wrong. A tracking call (finite targets,
 no weights, nothing out of reach, every finger solved) then takes one reach test on Python floats
-(``_within_reach``), applies no mask, scales no weight, and builds no unit errors, restarts' tests or status flags.
+(``_within_reach``), applies no mask, scales no weight, and builds no unit errors, restarts' tests or status flags;
+nor does a call whose every finger of every target is proven out of reach (none restarts: each is UNREACHABLE
+unless SOLVED), whose reach proof runs on Python floats.
 A target whose every finger is proven out of reach iterates without the tolerance, which none can meet: it stops
 when a step changes its cost by rounding (the batched layer, which keeps the tolerance, goes on while single tips
 still move by more: the same status and joints to rounding, in fewer iterations). The formulas are ``lm``'s
