@@ -30,7 +30,7 @@ class DLSSettings:
             brings to the same targets in about one iteration more; a joint without limits starts at 0, the paper's
             finger stretched, a singular pose that 1e-3 leaves unsolved twice as often); 1e-3 from the caller's
             ``initial`` (finite throughout), a warm start such as the last frame's answer, which lies near the
-            target (tracking an Inspire-like hand: 5.1 iterations per frame at 1, 2.9 at 1e-2, 2.1 at 1e-3); 1e-3
+            target (tracking an Inspire-like hand: 5.1 iterations per frame at 1, 3.1 at 1e-2, 2.8 at 1e-3); 1e-3
             for the paper's finger, whose default start points at the target.
         damping_increase: factor on mu after a rejected step (> 1).
         damping_decrease: factor on mu after an accepted step (in (0, 1]).
