@@ -156,11 +156,9 @@ def determined_units(model: KinematicModel, structure: Structure) -> tuple[bool,
     """Per unit with joints of ``model`` (``structure``'s): whether it is determined, starting from the default start
     at ``DLSSettings``' smaller damping: not ``Structure.redundant``, and every joint with finite limits (whose middle
     is that start; a joint without one starts at 0, the paper's finger stretched, a singular pose)."""
-    bounded = model.limits.detach().isfinite().all(-1).cpu()
-    joint_unit = structure.joint_unit.cpu()
-    return tuple(
-        not redundant and bool(bounded[joint_unit == unit].all()) for unit, redundant in enumerate(structure.redundant)
-    )
+    unbounded = ~model.limits.detach().isfinite().all(-1).cpu()
+    open_units = set(structure.joint_unit.cpu()[unbounded].tolist())
+    return tuple(not redundant and unit not in open_units for unit, redundant in enumerate(structure.redundant))
 
 
 _ROUNDING = 16.0
