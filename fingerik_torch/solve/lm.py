@@ -119,10 +119,9 @@ def core_settings(
     residual does not vanish at its minimum, where Gauss-Newton converges slowly: the cold unreachable targets of
     the latency suite took 100 iterations and take 6 to 21), damping on each joint's own scale where a unit
     moves ``several_tips`` (tips of very different weights; else the mean diagonal: one tip, one weight), the
-    initial damping of a ``warm`` start (the caller's initial guess) or of the default one (``initial_damping`` of
-    the units' ``determined`` flags),
-    no gradient test, and a unit at a minimum when a step changes its cost by rounding (kept per settings: both
-    are frozen)."""
+    initial damping of a ``warm`` start (the caller's initial guess) or of the default one, per unit by its
+    ``determined`` flag (``initial_damping``), no gradient test, and a unit at a minimum when a step changes its cost
+    by rounding (kept per settings: both are frozen)."""
     damping, unit_damping = initial_damping(settings, warm, determined)
     return LeastSquaresSettings(
         damping=damping,

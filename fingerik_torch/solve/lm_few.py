@@ -396,7 +396,7 @@ class _Masks(NamedTuple):
             weights over their unit's largest (contiguous rows: the core's dot products round by the stride).
         valid: ``(N,)`` every counted tip's target finite; far: ``(N, T)`` the goal moved onto the far sphere;
             proven: ``(N, C)`` the unit has a tip proven out of reach; newton_rows: ``(N,)`` some unit of the target;
-            hopeless: N bools, every unit with joints of the target.
+            hopeless: ``(N,)`` bools, every unit with joints of the target.
         within: every target finite and short of its reach (``_within_reach``); every_finite, every_valid: all of
             ``finite``, ``valid``; moved: some of ``far``; every_proven: all of ``proven``.
     """
@@ -408,7 +408,7 @@ class _Masks(NamedTuple):
     far: np.ndarray
     proven: np.ndarray
     newton_rows: np.ndarray
-    hopeless: list[bool]
+    hopeless: tuple[bool, ...]
     within: bool
     every_finite: bool
     every_valid: bool
@@ -429,7 +429,7 @@ def _plain(count: int, tips: int, units: int) -> _Masks:
         far=nothing,
         proven=_constant((count, units), False),
         newton_rows=_constant((count,), False),
-        hopeless=[False] * count,
+        hopeless=(False,) * count,
         within=True,
         every_finite=True,
         every_valid=True,
@@ -458,7 +458,7 @@ def _masks(given: np.ndarray, weights: Tensor | None, constants: _Constants, wit
     moved = False  # some goal moved onto the far sphere
     proven = _constant((count, constants.structure.units), False)  # (N, C)
     newton_rows = _constant((count,), False)  # the targets with a unit proven out of reach (N,)
-    hopeless, every_proven = [False] * count, False
+    hopeless, every_proven = (False,) * count, False
     if not within:  # the reach proof (lm._beyond_reach), on Python floats (a few numbers)
         if not every_finite:
             goal = np.where(finite[..., None], given, 0.0)
@@ -480,7 +480,7 @@ def _masks(given: np.ndarray, weights: Tensor | None, constants: _Constants, wit
         if any(map(any, beyond)):
             proven_rows = [[any([row[tip] for tip in tips]) for tips in constants.unit_tips] for row in beyond]
             proven, newton_rows = np.array(proven_rows), np.array(list(map(any, proven_rows)))
-            hopeless = [all(row[: constants.joint_units]) for row in proven_rows]
+            hopeless = tuple(all(row[: constants.joint_units]) for row in proven_rows)
             every_proven = all(map(all, proven_rows))
             far_rows = [
                 [out and length > far for out, length, far in zip(row, lengths, constants.far_floats, strict=True)]
