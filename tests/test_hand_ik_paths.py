@@ -205,6 +205,25 @@ def test_a_target_with_every_finger_out_of_reach_stops_when_its_cost_is_flat(nam
     assert bool((cost[0] <= cost[1] * (1 + 1e-9)).all())
 
 
+@pytest.mark.parametrize("name", ["coupled_hand", "inspire_like"])
+def test_targets_all_out_of_reach_get_the_statuses_and_joints_of_the_general_path(name):
+    """Every tip of every target out of reach: the few-target path returns without the stall flags and the
+    restarts' tests, with the batched layer's statuses, joints and errors, and the same fields as those targets
+    get beside a reachable one (which takes the general path)."""
+    model = load_hand(name)
+    lower, upper = model.limits.unbind(-1)
+    q = random_inside(lower, upper, (4,), torch.Generator().manual_seed(5))
+    targets = 1.5 * model(q[:3])
+    few, batched = _both_paths(model, targets, None, None, 32, tolerance=1e-9)
+    assert few.status.tolist() == batched.status.tolist() == [Status.UNREACHABLE] * 3
+    torch.testing.assert_close(few.theta, batched.theta, rtol=0, atol=1e-6)
+    torch.testing.assert_close(few.error, batched.error, rtol=1e-9, atol=0)
+    beside = solve_dls(model, torch.cat((targets, model(q[3:]))), tolerance=1e-9)
+    assert beside.status.tolist() == [Status.UNREACHABLE] * 3 + [Status.SOLVED]
+    for field in ("theta", "joints", "error", "iterations", "status", "tip_error"):
+        assert torch.equal(getattr(beside, field)[:3], getattr(few, field)), field
+
+
 def _same_result(first, second):
     for name in ("theta", "joints", "error", "iterations", "status", "tip_error"):
         a, b = getattr(first, name), getattr(second, name)

@@ -583,7 +583,7 @@ def _solve_few(
         if max(errors, default=0.0) <= tolerance:  # every target SOLVED (its units too): none restarts
             status = np.array([_SOLVED] * count, dtype=np.int8)
             return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
-        if masks.every_proven:  # every unit of every target proven out of reach: none restarts, none is stalled
+        if masks.every_proven:  # every unit of every target proven out of reach: none restarts (nor is a stall read)
             status = np.array([_SOLVED if value <= tolerance else _UNREACHABLE for value in errors], dtype=np.int8)
             return _result(model, constants, targets, weights, theta, status, error, iterations, tip_error)
     converged = np.ones((count, structure.units), dtype=bool)  # the tips that no joint moves: units of their own
