@@ -212,6 +212,58 @@ def test_the_generated_gauss_newton_function_equals_the_products_of_the_jacobian
     )
 
 
+@pytest.mark.parametrize("huber", [False, True])
+@pytest.mark.parametrize("name", [*TREES, "shadow_like between its tips", "svh_like from its first tip"])
+def test_the_generated_curvature_equals_the_second_derivatives_of_the_tips(name, huber, generator):
+    """The second-order generated Gauss-Newton function's curvature term sum_t f_t . d^2 p_t / dtheta^2 (f_t =
+    rate_t r_t its own forces) equals autograd's Hessian of sum_t f_t . p_t with the forces held, ``FloatTree.
+    curvature`` of the same forces and, on the tips, the batched ``TreeCurvature``'s, float64: couplings, prismatic
+    joints (the gripper, a free base), a tip no joint moves, vectors between tips."""
+    from fingerik_torch.solve.least_squares_curvature import tree_curvature
+
+    base = name.removesuffix(" between its tips").removesuffix(" from its first tip")
+    tree = TREES[base]()
+    count = len(tree.tip_names)
+    vectors = None
+    if name.endswith("between its tips"):
+        vectors = tuple((task, task - 1) for task in range(1, count))
+    elif name.endswith("from its first tip"):
+        vectors = tuple((task, None if task == 0 else 0) for task in range(count))
+    floats = FloatTree.of(tree, vectors)
+    lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
+    theta = lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)
+    q = theta.numpy()
+    tips, _, columns, axes = floats.kinematics(q)
+    rows = tips.shape[0]
+    goal = tips + 0.05 * torch.randn(rows, 3, generator=generator, dtype=torch.float64).numpy()
+    weight = torch.rand(rows, generator=generator, dtype=torch.float64).numpy()
+    delta = 0.02
+    inputs = (goal.reshape(-1).tolist(), weight.tolist()) + ((delta,) if huber else ())
+    curvature = floats.code.gauss_newton_of(huber, False, True)(q.tolist(), *inputs)[-1]
+    residual = tips - goal
+    rate = weight / np.maximum(np.sqrt((residual**2).sum(-1)), delta) if huber else 2.0 * weight
+    force = rate[:, None] * residual
+    pairs = [(task, origin) for task, origin in vectors] if vectors is not None else None
+
+    def work(joints):  # sum_t f_t . p_t, the forces held
+        points = tree(joints[None])[0]
+        if pairs is not None:
+            points = torch.stack([points[t] - (0.0 if o is None else points[o]) for t, o in pairs])
+        return (torch.from_numpy(force) * points).sum()
+
+    hessian = torch.func.hessian(work)(theta).numpy()
+    scale = max(float(np.abs(hessian).max()), 1e-3)
+    assert curvature.shape == (tree.dof, tree.dof)
+    np.testing.assert_array_equal(curvature, curvature.T)
+    np.testing.assert_allclose(curvature, hessian, rtol=0.0, atol=1e-12 * scale)
+    np.testing.assert_allclose(curvature, floats.curvature(columns, axes, force), rtol=0.0, atol=1e-14 * scale)
+    if vectors is None:  # the batched loop's, samples last
+        geometry = tree_curvature(tree, theta[None])
+        _, _, pair_columns, world_axes = geometry.kinematics(tree, theta[None])
+        batched = geometry.curvature(pair_columns, world_axes, torch.from_numpy(force)[..., None])[..., 0]
+        np.testing.assert_allclose(curvature, batched.numpy(), rtol=0.0, atol=1e-14 * scale)
+
+
 def test_the_generated_and_the_array_gauss_newton_paths_solve_alike(generator, monkeypatch):
     """One tip term on a small hand, one unit and a unit per finger: ``solve_floats`` on the generated
     Gauss-Newton function and on NumPy's products (``GENERATED_PRODUCTS_MAX`` below the tree's) take the same
@@ -330,10 +382,10 @@ def test_an_online_frame_on_the_generated_function_equals_it_on_numpy_s_products
     assert problem is not None and problem.settings.second_order and problem.units.count > 1
     assert floats_path._Rows.of(problem.tree, problem.terms, True, problem.units.count) is not None
     frames = human_motion("mixed", 12, noise=1e-3, seed=0).keypoints.double().numpy()
-    limit = floats_path.GENERATED_SECOND_ORDER_PRODUCTS_MAX
+    limit = floats_path.GENERATED_PRODUCTS_MAX
     answers = []
     for most in (limit, -1):
-        monkeypatch.setattr(floats_path, "GENERATED_SECOND_ORDER_PRODUCTS_MAX", most)
+        monkeypatch.setattr(floats_path, "GENERATED_PRODUCTS_MAX", most)
         state = retargeter.objective.state(1, torch.device("cpu"))
         state = None if state is None else state.numpy()
         previous, solutions = retargeter.default_initial(torch.float64).numpy(), []

@@ -145,9 +145,9 @@ class FloatCode:
         delta^2) / (2 delta) with the rate w / max(sqrt(s), delta); else the rate is 2 w), (``joint``) each
         joint's loss w_j (theta_j - target_j)^2 ``(D,)``, the gradient ``(D,)`` J^T f of the forces
         f_t = rate_t r_t (plus the joint term's 2 w_j (theta_j - target_j)) and the matrix ``(D, D)``
-        J^T diag(rate) J (plus diag(2 w_j)); (``second``) also the forces' moments sum_t c_tj x f_t ``(3, n)`` about
-        the columns c_tj = dp_t / dq_j and the revolute joints' axes ``(n, 3)`` (``FloatTree.moment_curvature``'s
-        inputs)."""
+        J^T diag(rate) J (plus diag(2 w_j)); (``second``) also the curvature term ``(D, D)`` sum_t f_t . d^2 p_t /
+        dtheta^2 (``FloatTree.curvature`` of the forces, from their moments sum_t c_tj x f_t about the columns
+        c_tj = dp_t / dq_j: ``_curvature``)."""
         found = self.variants.get((huber, joint, second))
         if found is None:
             kind = " ".join(name for name, on in (("huber", huber), ("joint", joint), ("second", second)) if on)
@@ -321,11 +321,13 @@ def _compiled(
                 moved.append(
                     {j: _minus(code, columns[task].get(j, zero), other.get(j, zero)) for j in columns[task] | other}
                 )
-            if second:  # the forces' moments sum_t c_tj x f_t (3, n) in place of the forces
-                returned[-1] = _moments(code, moved, returned[-1], len(joints))
+            if second:  # the curvature term (D, D) from the forces' moments, in place of the forces
+                returned[-1] = _curvature(code, joints, axes, _moments(code, moved, returned[-1], len(joints)), dof)
             else:
                 returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
-            returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
+                returned.append(
+                    [axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)]
+                )
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
     packed = [value for value in entries if not _zero(value)]
@@ -350,7 +352,7 @@ def _compiled(
     shapes: tuple[tuple[int, ...], ...] = ((count, 3), (count, 3, dof), *kinematic_shapes)
     if "gauss_newton" in kind:
         shapes = ((count, 3), (count,), (count,), *[(dof,)] * joint_term, (dof,), (dof, dof))
-        shapes += ((3, len(joints)), (len(joints), 3)) if second else ()
+        shapes += ((dof, dof),) if second else ()
     return Compiled(
         cast(Callable[..., bytes], namespace["kinematics"]),
         np.array([0.0 if isinstance(value, str) else value for value in entries], dtype=np.float64),
@@ -445,6 +447,32 @@ def _moments(
                     terms += [(column[after], force[last]), (-1.0, column[last], force[after])]
             moments.append(code.combine(terms))
     return moments
+
+
+def _curvature(
+    code: _Source, joints: Sequence[JointCode], axes: Sequence[list[Value]], moments: Sequence[Value], dof: int
+) -> list[Value]:
+    """``(D, D)`` flat: ``FloatTree.curvature``, sum_t f_t . d^2 p_t / dtheta^2 = A^T S A from the moments ``(3, n)``
+    flat (``_moments``) and the axes: S_ij = S_ji = a_i . m_j for a revolute joint i on the path of j (i = j
+    included, once), 0 elsewhere; entry (d, e) sums A_id A_je S_ij over the nonzero entries of the coupling A."""
+    count = len(joints)
+    terms: list[list[list[Sequence[Value]]]] = [[[] for _ in range(dof)] for _ in range(dof)]
+    for j in range(count):
+        i = j
+        while i >= 0:
+            if joints[i].revolute:  # a_i . m_j
+                value = code.combine([(axes[i][k], moments[k * count + j]) for k in range(3)])
+                for row, column in ((i, j), (j, i)) if i != j else ((i, j),):
+                    for d in np.flatnonzero(joints[row].coupling).tolist():
+                        for e in np.flatnonzero(joints[column].coupling[d:]).tolist():
+                            share = float(joints[row].coupling[d] * joints[column].coupling[d + e])
+                            terms[d][d + e].append((share, value))
+            i = joints[i].parent
+    matrix: list[list[Value]] = [[0.0] * dof for _ in range(dof)]
+    for d in range(dof):
+        for e in range(d, dof):
+            matrix[d][e] = matrix[e][d] = code.combine(terms[d][e])
+    return [value for line in matrix for value in line]
 
 
 def _linear(code: _Source, angle: tuple[Value, Value, Value], coefficients: np.ndarray) -> Value:

@@ -15,10 +15,9 @@ the damping's shift of each joint) runs on Python floats, and so does the step o
 ``FLOAT_BLOCK_MAX`` joints (``_step_floats``: each unit's block factored by generated straight-line code). A
 problem of one link term on the tree's outputs in order (a tracking target; an online retargeter's vectors
 on a tree of those vectors), with or without a Huber loss, and at most one joint term takes its tips,
-squared distances, losses, gradient and Gauss-Newton matrix (with second-order steps also the curvature's
-inputs) from one generated function (``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural
-nonzeros only) on trees small enough for straight-line Python to win (``GENERATED_PRODUCTS_MAX``,
-``GENERATED_SECOND_ORDER_PRODUCTS_MAX``).
+squared distances, losses, gradient and Gauss-Newton matrix (with second-order steps also the curvature
+term) from one generated function (``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural
+nonzeros only) on trees small enough for straight-line Python to win (``GENERATED_PRODUCTS_MAX``).
 ``_measure``'s NumPy forms of those terms serve larger trees and the other problems (several link terms,
 groups not the tree's outputs in order, a distance per coordinate).
 """
@@ -433,12 +432,12 @@ def _plus(total: np.ndarray | None, part: np.ndarray) -> np.ndarray:
 
 Curvature = tuple[np.ndarray, ...]
 """What the curvature term is computed from at some joints (``_curvature``): the columns, axes and tip forces there
-(``FloatTree.curvature``'s), or the forces' moments and the axes (``FloatTree.moment_curvature``'s)."""
+(``FloatTree.curvature``'s), or the term itself (the generated function's)."""
 
 
 def _curvature(tree: FloatTree, parts: Curvature) -> np.ndarray:
     """The curvature term ``(D, D)`` from ``parts`` (``Curvature``)."""
-    return tree.moment_curvature(*parts) if len(parts) == 2 else tree.curvature(*parts)
+    return parts[0] if len(parts) == 1 else tree.curvature(*parts)
 
 
 def _evaluate(
@@ -472,10 +471,10 @@ def _generated(
     the tips, distances, losses, gradient and matrix (and the curvature's inputs) from it, each unit's cost and
     the tolerance test from ``rows.tally`` (``_tally``)."""
     outputs = rows.function(theta.tolist(), *rows.inputs)
-    gradient, normal = outputs[-4:-2] if second_order else outputs[-2:]
+    gradient, normal = outputs[-3:-1] if second_order else outputs[-2:]
     joint_losses = outputs[3].tolist() if rows.joint is not None else None
     costs, met, squares = rows.tally(outputs[2].tolist(), joint_losses, outputs[1].tolist(), rows.tolerance)
-    pending = (outputs[-2], outputs[-1]) if second_order else None
+    pending = (outputs[-1],) if second_order else None
     return costs, gradient, normal, pending, (met, squares), outputs[0]
 
 
@@ -546,9 +545,8 @@ class _Rows(NamedTuple):
     def of(tree: FloatTree, terms: list[_Term], second_order: bool, units: int) -> _Rows | None:
         """The rows of ``terms`` on ``tree`` in a problem of ``units`` units, or None where the generated function does
         not serve them (``_measure`` does): other terms, or a tree whose Gauss-Newton products are more than
-        ``GENERATED_PRODUCTS_MAX`` (``GENERATED_SECOND_ORDER_PRODUCTS_MAX`` for second-order steps)."""
-        most = GENERATED_SECOND_ORDER_PRODUCTS_MAX if second_order else GENERATED_PRODUCTS_MAX
-        if not terms or len(terms) > 2 or tree.products > most:
+        ``GENERATED_PRODUCTS_MAX``."""
+        if not terms or len(terms) > 2 or tree.products > GENERATED_PRODUCTS_MAX:
             return None
         term, *joints = terms
         if term.task is None or term.spread is not None or term.per_coordinate:
@@ -586,13 +584,11 @@ class _Rows(NamedTuple):
 
 GENERATED_PRODUCTS_MAX = 400
 """The most products (entries of J^T W J and J^T f over the Jacobian's structural nonzeros) of a tree whose
-Gauss-Newton function is generated (``_Rows``): one iteration on it costs 0.8x NumPy's on svh_like (84
-products), hand16 (163) and 0.98x on shadow_like (333); beyond, NumPy's products on arrays cost less than
-straight-line Python."""
-GENERATED_SECOND_ORDER_PRODUCTS_MAX = 200
-"""The most products of a tree whose Gauss-Newton function is generated for second-order steps (it then also
-returns the tips' columns and the forces, ``FloatTree.curvature``'s inputs): an online retargeting step on
-inspire_like's vectors (28 products) costs 0.9x NumPy's, on hand16's (326) 0.97-1.03x (no gain)."""
+Gauss-Newton function is generated (``_Rows``), for first- and second-order steps (with the curvature term
+generated too). First order: one iteration on it costs 0.8x NumPy's on svh_like (84 products), hand16 (163) and
+0.98x on shadow_like (333). Second order: an online retargeting frame on inspire_like's vectors (28 products)
+0.85x, on hand16's (267) 0.83x; a cold unreachable target on shadow_like's tips (333) 0.93x, an online frame on
+shadow_like's vectors (643) 1.06x. Beyond, NumPy's products on arrays cost less than straight-line Python."""
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
