@@ -401,6 +401,42 @@ def test_an_online_frame_on_the_generated_function_equals_it_on_numpy_s_products
         assert abs(generated.cost - measured.cost) <= 1e-12 * max(measured.cost, 1e-30)
 
 
+def test_dexpilot_s_frames_on_its_vectors_generated_function_equal_them_on_the_tips_spread(monkeypatch):
+    """DexPilot's vectors (every fingertip pair and the wrist to each tip: more vectors than links) run on a tree of
+    those vectors where its generated Gauss-Newton function serves them, else on the links' tree with the vectors
+    as index differences (``_measure``'s spread): the same iterations, statuses and joints to rounding, the pinch
+    projection engaging on some frames."""
+    from fingerik_torch.retarget.human import human_motion
+    from fingerik_torch.retarget.online import FrameProblem
+    from fingerik_torch.retarget.retargeter import Retargeter
+    from fingerik_torch.solve import least_squares_floats as floats_path
+
+    retargeter = Retargeter.from_dex_config("inspire_like_dexpilot")
+    frames = human_motion("mixed", 40, noise=1e-3, seed=0).keypoints.double().numpy()
+    answers, pinched = [], []
+    for most in (floats_path.GENERATED_PRODUCTS_MAX, -1):
+        monkeypatch.setattr(floats_path, "GENERATED_PRODUCTS_MAX", most)
+        problem = FrameProblem.of(retargeter, torch.float64)
+        assert problem is not None
+        vectors = len(retargeter.objective.task_index)
+        on_vectors = most >= 0
+        assert (problem.tree.tip_frame.shape[0] == vectors) == on_vectors
+        assert (floats_path._Rows.of(problem.tree, problem.terms, True, problem.units.count) is not None) == on_vectors
+        state = retargeter.objective.state(1, torch.device("cpu")).numpy()
+        previous, solutions = retargeter.default_initial(torch.float64).numpy(), []
+        for frame in frames:
+            solution = problem.solve(frame, state, previous)
+            previous, state = solution.theta, solution.state
+            solutions.append(solution)
+            pinched.append(bool(state.any()))
+        answers.append(solutions)
+    assert any(pinched) and sum(solution.iterations for solution in answers[0]) > len(frames)
+    for generated, measured in zip(*answers, strict=True):
+        assert generated.iterations == measured.iterations and generated.converged == measured.converged
+        np.testing.assert_allclose(generated.theta, measured.theta, rtol=0.0, atol=1e-12)
+        assert abs(generated.cost - measured.cost) <= 1e-12 * max(measured.cost, 1e-30)
+
+
 def test_the_generated_tally_equals_judge_and_met():
     """``_tally``'s costs, tolerance tests and counted squares equal ``_measure``'s sums and ``_judge``/``_met``: a
     group no joint moves (unit C), one of weight 0, a NaN distance, a unit without groups, a joint term."""

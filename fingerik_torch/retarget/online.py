@@ -102,12 +102,15 @@ class FrameProblem:
         tip_unit = None if split.count == 1 else tip_units(model, split)
         groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
         link, *rest = terms
-        if link.origin is not None and link.task.shape[0] <= tree.tip_frame.shape[0]:
+        if link.origin is not None:
             # the tree's outputs are the vectors, the term's groups those in order: no index differences per
-            # evaluation, where the vectors are no more than the tips (the generated code grows with its outputs)
+            # evaluation, where the vectors are no more than the tips or the generated Gauss-Newton function
+            # serves them (the generated code grows with its outputs, NumPy's products with the vectors' rows)
             vectors = tuple(zip(link.task.tolist(), link.origin.tolist(), strict=True))
-            tree = cast(FloatTree, float_tree(model, vectors))
-            terms = [replace(link, task=torch.arange(len(vectors)), origin=None), *rest]
+            between = cast(FloatTree, float_tree(model, vectors))
+            if len(vectors) <= tree.tip_frame.shape[0] or between.generated:
+                tree = between
+                terms = [replace(link, task=torch.arange(len(vectors)), origin=None), *rest]
         limits = retargeter.limits.to(dtype).double().numpy()
         return cls(
             retargeter.objective,

@@ -163,6 +163,11 @@ class FloatTree:
         counts = entries[start:end].reshape(-1, shape[2]).sum(-1)
         return int((counts * (counts + 3) // 2).sum())
 
+    @property
+    def generated(self) -> bool:
+        """Whether its Gauss-Newton function is generated: ``products`` at most ``GENERATED_PRODUCTS_MAX``."""
+        return self.products <= GENERATED_PRODUCTS_MAX
+
     def tips(self, theta: np.ndarray) -> np.ndarray:
         """The tip positions ``(T, 3)`` at the independent joints ``(D,)``."""
         return self._arrays(theta, self.code.tips, 1)[0]
@@ -546,7 +551,7 @@ class _Rows(NamedTuple):
         """The rows of ``terms`` on ``tree`` in a problem of ``units`` units, or None where the generated function does
         not serve them (``_measure`` does): other terms, or a tree whose Gauss-Newton products are more than
         ``GENERATED_PRODUCTS_MAX``."""
-        if not terms or len(terms) > 2 or tree.products > GENERATED_PRODUCTS_MAX:
+        if not terms or len(terms) > 2 or not tree.generated:
             return None
         term, *joints = terms
         if term.task is None or term.spread is not None or term.per_coordinate:
