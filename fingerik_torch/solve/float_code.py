@@ -147,7 +147,7 @@ class FloatCode:
         f_t = rate_t r_t (plus the joint term's 2 w_j (theta_j - target_j)) and the matrix ``(D, D)``
         J^T diag(rate) J (plus diag(2 w_j)); (``second``) also the curvature term ``(D, D)`` sum_t f_t . d^2 p_t /
         dtheta^2 (``FloatTree.curvature`` of the forces, from their moments sum_t c_tj x f_t about the columns
-        c_tj = dp_t / dq_j: ``_curvature``)."""
+        c_tj = dp_t / dq_j: ``_curvature_entries``)."""
         found = self.variants.get((huber, joint, second))
         if found is None:
             kind = " ".join(name for name, on in (("huber", huber), ("joint", joint), ("second", second)) if on)
@@ -322,7 +322,8 @@ def _compiled(
                     {j: _minus(code, columns[task].get(j, zero), other.get(j, zero)) for j in columns[task] | other}
                 )
             if second:  # the curvature term (D, D) from the forces' moments, in place of the forces
-                returned[-1] = _curvature(code, joints, axes, _moments(code, moved, returned[-1], len(joints)), dof)
+                moments = _moments(code, moved, returned[-1], len(joints))
+                returned[-1] = _curvature_entries(code, joints, axes, moments, dof)
             else:
                 returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
                 returned.append(
@@ -449,7 +450,7 @@ def _moments(
     return moments
 
 
-def _curvature(
+def _curvature_entries(
     code: _Source, joints: Sequence[JointCode], axes: Sequence[list[Value]], moments: Sequence[Value], dof: int
 ) -> list[Value]:
     """``(D, D)`` flat: ``FloatTree.curvature``, sum_t f_t . d^2 p_t / dtheta^2 = A^T S A from the moments ``(3, n)``
