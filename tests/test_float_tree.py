@@ -179,15 +179,37 @@ def test_a_tree_of_vectors_equals_the_differences_of_its_tips(name, generator):
     )
 
 
-@pytest.mark.parametrize("name", [*TREES, "shadow_like between its tips"])
+def _vectors_of(name: str, count: int) -> tuple[tuple[int, int | None], ...] | None:
+    """The vectors between a tree's ``count`` tips that a test case ``name`` names (None: the tips themselves):
+    each tip from the one before, each from the first, or every pair (DexPilot's: the rows share fingertips)."""
+    if name.endswith(" between its tips"):
+        return tuple((task, task - 1) for task in range(1, count))
+    if name.endswith(" from its first tip"):
+        return tuple((task, None if task == 0 else 0) for task in range(count))
+    if name.endswith(" between every pair of its tips"):
+        return tuple((task, origin) for origin in range(count) for task in range(origin + 1, count))
+    return None
+
+
+def _base(name: str) -> str:
+    for suffix in (" between its tips", " from its first tip", " between every pair of its tips"):
+        name = name.removesuffix(suffix)
+    return name
+
+
+VECTOR_CASES = ["shadow_like between its tips", "svh_like from its first tip", "hand16 between every pair of its tips"]
+
+
+@pytest.mark.parametrize("name", [*TREES, *VECTOR_CASES])
 def test_the_generated_gauss_newton_function_equals_the_products_of_the_jacobian(name, generator):
     """``FloatCode.gauss_newton``: the tips, squared distances, J^T diag(rate) r and J^T diag(rate) J over the
-    structural nonzeros equal the dense products of ``tips_and_jacobian``'s arrays; ``FloatTree.products``, counted
-    over the structural nonzeros, is at least the count over the entries not zero at random joints (a column can
-    vanish there: a tip on a joint's axis) and at most the dense count."""
-    tree = TREES[name.removesuffix(" between its tips")]()
-    count = len(tree.tip_names)
-    vectors = tuple((task, task - 1) for task in range(1, count)) if name.endswith("between its tips") else None
+    structural nonzeros equal the dense products of ``tips_and_jacobian``'s arrays, whether formed over the outputs'
+    own Jacobian or over the tips' (vectors between tips, ``through_tips``); ``FloatTree.products``, counted over the
+    structural nonzeros, is at least the count of its form over the entries not zero at random joints (a column
+    can vanish there: a tip on a joint's axis) and at most the dense count; the tips' form where it takes fewer
+    products (not where every row shares the joints of a palm that moves, shadow_like's wrist)."""
+    tree = TREES[_base(name)]()
+    vectors = _vectors_of(name, len(tree.tip_names))
     floats = FloatTree.of(tree, vectors)
     lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
     q = (lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)).numpy()
@@ -204,16 +226,24 @@ def test_the_generated_gauss_newton_function_equals_the_products_of_the_jacobian
     np.testing.assert_array_equal(got_tips, tips)
     np.testing.assert_allclose(squares, (residual**2).sum(-1), rtol=1e-14, atol=0.0)
     np.testing.assert_allclose(gradient, flat.T @ (weights * residual.reshape(-1)), rtol=1e-12, atol=1e-17)
-    np.testing.assert_allclose(normal, (flat * weights[:, None]).T @ flat, rtol=1e-12, atol=1e-17)
+    scale = float(np.abs((flat * weights[:, None]).T @ np.abs(flat)).max())  # the sums' size: rows cancel over tips
+    np.testing.assert_allclose(normal, (flat * weights[:, None]).T @ flat, rtol=0.0, atol=1e-14 * scale)
     np.testing.assert_array_equal(normal, normal.T)
     nonzero = (flat != 0.0).sum(-1)
-    assert (
-        int((nonzero * (nonzero + 3) // 2).sum()) <= floats.products <= flat.shape[0] * tree.dof * (tree.dof + 3) // 2
-    )
+    own = int((nonzero * (nonzero + 3) // 2).sum())
+    if floats.code.through_tips:  # the tips' own products once, and those of two tips that share a row
+        assert vectors is not None
+        per_tip = (FloatTree.of(tree).tips_and_jacobian(q)[1] != 0.0).sum(-1)  # (T, 3)
+        pairs = {(min(task, origin), max(task, origin)) for task, origin in vectors if origin is not None}
+        named = {tip for row in vectors for tip in row if tip is not None}
+        own = sum(int((per_tip[tip] * (per_tip[tip] + 3) // 2).sum()) for tip in named)
+        own += sum(int((per_tip[a] * per_tip[b]).sum()) for a, b in pairs)
+    assert own <= floats.products <= flat.shape[0] * tree.dof * (tree.dof + 3) // 2
+    assert floats.code.through_tips == (vectors is not None and not name.startswith("shadow_like"))  # its palm moves
 
 
 @pytest.mark.parametrize("huber", [False, True])
-@pytest.mark.parametrize("name", [*TREES, "shadow_like between its tips", "svh_like from its first tip"])
+@pytest.mark.parametrize("name", [*TREES, *VECTOR_CASES])
 def test_the_generated_curvature_equals_the_second_derivatives_of_the_tips(name, huber, generator):
     """The second-order generated Gauss-Newton function's curvature term sum_t f_t . d^2 p_t / dtheta^2 (f_t =
     rate_t r_t its own forces) equals autograd's Hessian of sum_t f_t . p_t with the forces held, ``FloatTree.
@@ -221,14 +251,8 @@ def test_the_generated_curvature_equals_the_second_derivatives_of_the_tips(name,
     joints (the gripper, a free base), a tip no joint moves, vectors between tips."""
     from fingerik_torch.solve.least_squares_curvature import tree_curvature
 
-    base = name.removesuffix(" between its tips").removesuffix(" from its first tip")
-    tree = TREES[base]()
-    count = len(tree.tip_names)
-    vectors = None
-    if name.endswith("between its tips"):
-        vectors = tuple((task, task - 1) for task in range(1, count))
-    elif name.endswith("from its first tip"):
-        vectors = tuple((task, None if task == 0 else 0) for task in range(count))
+    tree = TREES[_base(name)]()
+    vectors = _vectors_of(name, len(tree.tip_names))
     floats = FloatTree.of(tree, vectors)
     lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
     theta = lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)

@@ -124,12 +124,18 @@ class FloatCode:
             does not move a tip) and the revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic
             one).
         gauss_newton: ``gauss_newton_of(False, False, False)``: a link term alone, no Huber loss, first order.
+        products: the products of the Gauss-Newton function's J^T f and J^T W J (``_products``), of the form it
+            takes: over the tips' Jacobians where the outputs are vectors between tips and that takes fewer
+            (``through_tips``: DexPilot's pairs of fingertips, each fingertip's products formed once), else over
+            the outputs' own.
     """
 
     tips: Compiled
     tips_and_jacobian: Compiled
     kinematics: Compiled
     parts: tuple[Sequence[JointCode], Sequence[tuple[int, np.ndarray]], int, Sequence[tuple[int, int | None]] | None]
+    products: int
+    through_tips: bool
 
     variants: dict[tuple[bool, bool, bool], Compiled] = field(default_factory=dict, compare=False, repr=False)
 
@@ -152,7 +158,8 @@ class FloatCode:
         if found is None:
             kind = " ".join(name for name, on in (("huber", huber), ("joint", joint), ("second", second)) if on)
             kind = f"{kind} gauss_newton"
-            found = self.variants[huber, joint, second] = _compiled(*self.parts[:3], kind, self.parts[3])
+            found = _compiled(*self.parts[:3], kind, self.parts[3], self.through_tips)
+            self.variants[huber, joint, second] = found
         return found
 
 
@@ -227,10 +234,12 @@ def _compiled(
     dof: int,
     outputs: str,
     vectors: Sequence[tuple[int, int | None]] | None,
+    through_tips: bool = False,
 ) -> Compiled:
     """The ``Compiled`` function of ``outputs``: "tips", "jacobian" or "all" (``FloatCode``'s three), or
     "[huber] [joint] [second] gauss_newton" (``FloatCode.gauss_newton_of``), of the tips or of the ``vectors``
-    between them (``compile_kinematics``)."""
+    between them (``compile_kinematics``); a Gauss-Newton function over the tips' Jacobians (``through_tips``) or
+    over the outputs' own (``_gauss_newton``)."""
     code = _Source()
     theta = [f"t{d}" for d in range(dof)]
     identity: list[list[Value]] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
@@ -307,28 +316,26 @@ def _compiled(
             _jacobian(code, joints, axes, on_path, arm, dof) for on_path, arm in zip(columns, arms, strict=True)
         ]
         row_jacobian = [_minus(code, jacobian[task], _at(jacobian, base)) for task, base in rows]
-        if "gauss_newton" in kind:
-            returned = _gauss_newton(code, row_tips, row_jacobian, dof, theta if joint_term else None, huber)
-            returned = returned[: None if second else -1]
+        if "gauss_newton" in kind:  # over the tips' Jacobians and columns, or over the rows' own
+            basis = jacobian if through_tips else row_jacobian
+            pairs = rows if through_tips else [(row, None) for row in range(len(rows))]
+            returned = _gauss_newton(code, row_tips, basis, pairs, dof, theta if joint_term else None, huber)
+            if second:  # the curvature term (D, D) from the forces' moments, in place of the forces
+                moving = columns if through_tips else _row_columns(code, columns, rows)
+                order = _tip_order(pairs)
+                forces = [returned[-1][3 * tip + k] for tip in order for k in range(3)]
+                moments = _moments(code, [moving[tip] for tip in order], forces, len(joints))
+                returned[-1] = _curvature_entries(code, joints, axes, moments, dof)
+            else:
+                returned.pop()
             inputs = ", goal, weight" + ", huber" * huber + ", target, joint_weight" * joint_term
         else:
             returned.append([value for row in row_jacobian for value in row])
-        if outputs == "all" or second:
+        if outputs == "all":
             zero: list[Value] = [0.0, 0.0, 0.0]
-            moved = []  # per row, the moving joints' columns (those of its task tip minus those of its origin)
-            for task, base in rows:  # base: the origin tip (``origin`` holds the joints' origins)
-                other = _at(columns, base) or {}
-                moved.append(
-                    {j: _minus(code, columns[task].get(j, zero), other.get(j, zero)) for j in columns[task] | other}
-                )
-            if second:  # the curvature term (D, D) from the forces' moments, in place of the forces
-                moments = _moments(code, moved, returned[-1], len(joints))
-                returned[-1] = _curvature_entries(code, joints, axes, moments, dof)
-            else:
-                returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
-                returned.append(
-                    [axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)]
-                )
+            moved = _row_columns(code, columns, rows)
+            returned.append([row.get(j, zero)[k] for row in moved for k in range(3) for j in range(len(joints))])
+            returned.append([axes[j][k] if joint.revolute else 0.0 for j, joint in enumerate(joints) for k in range(3)])
     entries = [value for output in returned for value in output]
     varying = [place for place, value in enumerate(entries) if isinstance(value, str)]
     packed = [value for value in entries if not _zero(value)]
@@ -367,20 +374,42 @@ _GOAL, _WEIGHT, _TARGET, _JOINT_WEIGHT = "g%d", "w%d", "j%d", "u%d"
 targets and weights."""
 
 
+def _tip_order(rows: Sequence[tuple[int, int | None]]) -> list[int]:
+    """The tips of the (task, origin) ``rows``, each once, in the order the rows first name them (task first)."""
+    return list(dict.fromkeys(tip for row in rows for tip in row if tip is not None))
+
+
+def _row_columns(
+    code: _Source, columns: Sequence[dict[int, list[Value]]], rows: Sequence[tuple[int, int | None]]
+) -> list[dict[int, list[Value]]]:
+    """Per (task, origin) row, the moving joints' columns: those of its task tip minus those of its origin."""
+    zero: list[Value] = [0.0, 0.0, 0.0]
+    moved = []
+    for task, base in rows:  # base: the origin tip (``origin`` holds the joints' origins)
+        other = _at(columns, base) or {}
+        moved.append({j: _minus(code, columns[task].get(j, zero), other.get(j, zero)) for j in columns[task] | other})
+    return moved
+
+
 def _gauss_newton(
     code: _Source,
-    tips: Sequence[Sequence[Value]],
+    vectors: Sequence[Sequence[Value]],
     jacobian: Sequence[Sequence[Value]],
+    rows: Sequence[tuple[int, int | None]],
     dof: int,
     theta: Sequence[str] | None,
     huber: bool,
 ) -> list[list[Value]]:
-    """The outputs of ``FloatCode.gauss_newton_of`` from each row's tip ``(3,)`` and Jacobian ``(3 D,)`` (and, with
-    a joint term, the joints' names ``theta``): each entry of the gradient and the matrix is a sum over the rows
-    that move its joints only (the Jacobian's structural zeros are no terms). The rates and losses are
+    """The outputs of ``FloatCode.gauss_newton_of`` from each row's vector ``(3,)``, the Jacobians ``(3 D,)`` of the
+    tips the rows join (``rows``: each row's (task, origin) tips, origin None: the task alone; a row of the outputs'
+    own Jacobians is (row, None)) and with a joint term the joints' names ``theta``; last the tips' forces ``(3,)``
+    each (F_t, the forces of the rows on their task tip minus those on their origin). The gradient is sum_t J_t^T
+    F_t and the matrix sum_ab M_ab J_a^T J_b over the pairs of tips of one row, M_ab = sum_r rate_r s_ra s_rb
+    (s_ra = +1 on the task, -1 on the origin; a row alone: rate_r J_r^T J_r), each entry a sum over the tips that
+    move its joints only (the Jacobian's structural zeros are no terms). The rates and losses are
     ``least_squares_floats._measure``'s, operation for operation."""
     residuals = [
-        [code.combine([(tip[k],), (-1.0, _GOAL % (3 * row + k))]) for k in range(3)] for row, tip in enumerate(tips)
+        [code.combine([(tip[k],), (-1.0, _GOAL % (3 * row + k))]) for k in range(3)] for row, tip in enumerate(vectors)
     ]
     squares = [code.combine([(value, value) for value in residual]) for residual in residuals]
     rates: list[Value] = []
@@ -398,16 +427,32 @@ def _gauss_newton(
     forces = [
         [code.combine([(rate, value)]) for value in residual] for rate, residual in zip(rates, residuals, strict=True)
     ]
+    order = _tip_order(rows)
+    parts: dict[int, list[tuple[float, list[Value]]]] = {tip: [] for tip in order}  # each tip's signed row forces
+    shares: dict[tuple[int, int], list[Sequence[Value]]] = {}  # M_ab's terms (sign, rate), a pair in one order
+    for (task, base), rate, force in zip(rows, rates, forces, strict=True):
+        parts[task].append((1.0, force))
+        shares.setdefault((task, task), []).append((rate,))
+        if base is not None:
+            parts[base].append((-1.0, force))
+            shares.setdefault((base, base), []).append((rate,))
+            shares.setdefault((base, task) if (base, task) in shares else (task, base), []).append((-1.0, rate))
+    tip_forces = {
+        tip: [code.combine([(sign, force[k]) for sign, force in parts[tip]]) for k in range(3)] for tip in order
+    }
     gradient_terms: list[list[Sequence[Value]]] = [
-        [(rows[k * dof + d], force[k]) for rows, force in zip(jacobian, forces, strict=True) for k in range(3)]
-        for d in range(dof)
+        [(jacobian[tip][k * dof + d], tip_forces[tip][k]) for tip in order for k in range(3)] for d in range(dof)
     ]
+    weights = {pair: code.combine(terms) for pair, terms in shares.items()}
     matrix_terms: list[list[list[Sequence[Value]]]] = [[[] for _ in range(dof)] for _ in range(dof)]
-    for d in range(dof):  # (d, e): rate_t (sum_k J_tkd J_tke) over the rows t, e >= d
+    for d in range(dof):  # (d, e): M_ab (sum_k J_akd J_bke (+ J_bkd J_ake for a != b)) over the pairs, e >= d
         for e in range(d, dof):
-            for rate, rows in zip(rates, jacobian, strict=True):
-                inner = code.combine([(rows[k * dof + d], rows[k * dof + e]) for k in range(3)])
-                matrix_terms[d][e].append((rate, inner))
+            for (a, b), weight in weights.items():
+                first, second = jacobian[a], jacobian[b]
+                products = [(first[k * dof + d], second[k * dof + e]) for k in range(3)]
+                if a != b:
+                    products += [(second[k * dof + d], first[k * dof + e]) for k in range(3)]
+                matrix_terms[d][e].append((weight, code.combine(products)))
     joint_losses: list[list[Value]] = []
     if theta is not None:  # w_j (theta_j - target_j)^2; its gradient 2 w_j (theta_j - target_j), its diagonal 2 w_j
         values = [code.combine([(name,), (-1.0, _TARGET % d)]) for d, name in enumerate(theta)]
@@ -421,22 +466,23 @@ def _gauss_newton(
     for d in range(dof):
         for e in range(d, dof):
             matrix[d][e] = matrix[e][d] = code.combine(matrix_terms[d][e])
+    zero: list[Value] = [0.0, 0.0, 0.0]
     return [
-        [value for tip in tips for value in tip],
+        [value for tip in vectors for value in tip],
         squares,
         losses,
         *joint_losses,
         gradient,
         [value for line in matrix for value in line],
-        [value for force in forces for value in force],
+        [value for tip in range(len(jacobian)) for value in tip_forces.get(tip, zero)],
     ]
 
 
 def _moments(
     code: _Source, columns: Sequence[dict[int, list[Value]]], forces: Sequence[Value], count: int
 ) -> list[Value]:
-    """``(3, n)`` flat: the moments m_j = sum_t c_tj x f_t of the rows' forces ``(T 3,)`` about their columns by
-    the n moving joints (``columns``: per row, those of the joints that move it), ``FloatTree.curvature``'s."""
+    """``(3, n)`` flat: the moments m_j = sum_t c_tj x f_t of the forces ``(T 3,)`` about their columns by the n
+    moving joints (``columns``: per tip or row, those of the joints that move it), ``FloatTree.curvature``'s."""
     moments: list[Value] = []
     for k in range(3):  # (c x f)_k = c_k+1 f_k+2 - c_k+2 f_k+1
         after, last = (k + 1) % 3, (k + 2) % 3
@@ -630,7 +676,26 @@ def compile_kinematics(
     tips_only, jacobian, kinematics = (
         _compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")
     )
-    return FloatCode(tips_only, jacobian, kinematics, (joints, tips, dof, vectors))
+    rows = jacobian.outputs[1][2][0]
+    products = _products(jacobian, [(row, None) for row in range(rows)])
+    through_tips = False
+    if vectors is not None:  # over the tips' Jacobians where that takes fewer products
+        over_tips = _products(_compiled(joints, tips, dof, "jacobian", None), vectors)
+        through_tips, products = over_tips < products, min(over_tips, products)
+    return FloatCode(tips_only, jacobian, kinematics, (joints, tips, dof, vectors), products, through_tips)
+
+
+def _products(function: Compiled, rows: Sequence[tuple[int, int | None]]) -> int:
+    """The products of ``_gauss_newton``'s J^T f and J^T W J over the Jacobian ``(T, 3, D)`` of ``function``'s
+    outputs and the (task, origin) ``rows`` between them: per coordinate, n (n + 3) / 2 for each tip's n structural
+    nonzeros and n_a n_b for two tips a, b of one row."""
+    start, end, shape = function.outputs[1]
+    entries = function.template != 0.0
+    entries[function.positions] = True
+    counts = entries[start:end].reshape(shape).sum(-1)  # (T, 3)
+    pairs = {(min(task, base), max(task, base)) for task, base in rows if base is not None and base != task}
+    own = sum(int((counts[tip] * (counts[tip] + 3) // 2).sum()) for tip in _tip_order(rows))
+    return own + sum(int((counts[a] * counts[b]).sum()) for a, b in pairs)
 
 
 _ROUNDED_ZERO = 1e-15

@@ -17,7 +17,7 @@ problem of one link term on the tree's outputs in order (a tracking target; an o
 on a tree of those vectors), with or without a Huber loss, and at most one joint term takes its tips,
 squared distances, losses, gradient and Gauss-Newton matrix (with second-order steps also the curvature
 term) from one generated function (``FloatCode.gauss_newton_of``: the sums over the Jacobian's structural
-nonzeros only) on trees small enough for straight-line Python to win (``GENERATED_PRODUCTS_MAX``).
+nonzeros only) on trees small enough for straight-line Python to win (``FloatTree.generated``).
 ``_measure``'s NumPy forms of those terms serve larger trees and the other problems (several link terms,
 groups not the tree's outputs in order, a distance per coordinate).
 """
@@ -152,16 +152,10 @@ class FloatTree:
             frames = frames[[task for task, _ in vectors]]
         return cls(compile_kinematics(joints, tips, tree.dof, vectors), matrix, frames, above, coupled)
 
-    @functools.cached_property
+    @property
     def products(self) -> int:
-        """The products of the Gauss-Newton function (``FloatCode.gauss_newton``): over the rows of the tips'
-        Jacobian, n (n + 1) / 2 + n for its n structural nonzeros."""
-        function = self.code.tips_and_jacobian
-        start, end, shape = function.outputs[1]
-        entries = function.template != 0.0
-        entries[function.positions] = True
-        counts = entries[start:end].reshape(-1, shape[2]).sum(-1)
-        return int((counts * (counts + 3) // 2).sum())
+        """The products of the Gauss-Newton function's J^T f and J^T W J (``FloatCode.products``)."""
+        return self.code.products
 
     @property
     def generated(self) -> bool:
@@ -550,7 +544,7 @@ class _Rows(NamedTuple):
     def of(tree: FloatTree, terms: list[_Term], second_order: bool, units: int) -> _Rows | None:
         """The rows of ``terms`` on ``tree`` in a problem of ``units`` units, or None where the generated function does
         not serve them (``_measure`` does): other terms, or a tree whose Gauss-Newton products are more than
-        ``GENERATED_PRODUCTS_MAX``."""
+        ``GENERATED_PRODUCTS_MAX`` (``FloatTree.generated``)."""
         if not terms or len(terms) > 2 or not tree.generated:
             return None
         term, *joints = terms
@@ -588,12 +582,13 @@ class _Rows(NamedTuple):
 
 
 GENERATED_PRODUCTS_MAX = 400
-"""The most products (entries of J^T W J and J^T f over the Jacobian's structural nonzeros) of a tree whose
-Gauss-Newton function is generated (``_Rows``), for first- and second-order steps (with the curvature term
-generated too). First order: one iteration on it costs 0.8x NumPy's on svh_like (84 products), hand16 (163) and
-0.98x on shadow_like (333). Second order: an online retargeting frame on inspire_like's vectors (28 products)
-0.85x, on hand16's (267) 0.83x; a cold unreachable target on shadow_like's tips (333) 0.93x, an online frame on
-shadow_like's vectors (643) 1.06x. Beyond, NumPy's products on arrays cost less than straight-line Python."""
+"""The most products (``FloatCode.products``: the entries of J^T W J and J^T f over the Jacobian's structural
+nonzeros) of a tree whose Gauss-Newton function is generated (``_Rows``), for first- and second-order steps (with
+the curvature term generated too). First order: one iteration on it costs 0.8x NumPy's on svh_like (84 products),
+hand16 (163) and 0.98x on shadow_like (333). Second order: an online retargeting frame 0.85x on inspire_like's
+vectors (28), 0.83x on hand16's (267), 0.91x on svh_like's DexPilot pairs (207) and 1.06x on shadow_like's
+vectors (643); a cold unreachable target 0.93x on shadow_like's tips (333). Beyond, NumPy's products on arrays
+cost less than straight-line Python."""
 
 
 def _cholesky_solve(system: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
