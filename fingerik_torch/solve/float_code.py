@@ -447,12 +447,12 @@ def _gauss_newton(
     matrix_terms: list[list[list[Sequence[Value]]]] = [[[] for _ in range(dof)] for _ in range(dof)]
     for d in range(dof):  # (d, e): M_ab (sum_k J_akd J_bke (+ J_bkd J_ake for a != b)) over the pairs, e >= d
         for e in range(d, dof):
-            for (a, b), weight in weights.items():
+            for (a, b), share in weights.items():
                 first, second = jacobian[a], jacobian[b]
                 products = [(first[k * dof + d], second[k * dof + e]) for k in range(3)]
                 if a != b:
                     products += [(second[k * dof + d], first[k * dof + e]) for k in range(3)]
-                matrix_terms[d][e].append((weight, code.combine(products)))
+                matrix_terms[d][e].append((share, code.combine(products)))
     joint_losses: list[list[Value]] = []
     if theta is not None:  # w_j (theta_j - target_j)^2; its gradient 2 w_j (theta_j - target_j), its diagonal 2 w_j
         values = [code.combine([(name,), (-1.0, _TARGET % d)]) for d, name in enumerate(theta)]
