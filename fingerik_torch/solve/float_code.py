@@ -679,7 +679,7 @@ def compile_kinematics(
     rows = jacobian.outputs[1][2][0]
     products = _products(jacobian, [(row, None) for row in range(rows)])
     through_tips = False
-    if vectors is not None:  # over the tips' Jacobians where that takes fewer products
+    if vectors is not None and all(task != base for task, base in vectors):  # over the tips' where that takes fewer
         over_tips = _products(_compiled(joints, tips, dof, "jacobian", None), vectors)
         through_tips, products = over_tips < products, min(over_tips, products)
     return FloatCode(tips_only, jacobian, kinematics, (joints, tips, dof, vectors), products, through_tips)
