@@ -122,7 +122,8 @@ class FloatCode:
         tips_and_jacobian: those and the Jacobian ``(T, 3, D)``.
         kinematics: those, the derivatives of the tips by the n moving joints ``(T, 3, n)`` (zero where a joint
             does not move a tip) and the revolute joints' axes ``(n, 3)`` in the root frame (zero for a prismatic
-            one).
+            one). These two are compiled at their first use (a tree of vectors that a frame problem turns down never
+            uses them).
         gauss_newton: ``gauss_newton_of(False, False, False)``: a link term alone, no Huber loss, first order.
         products: the products of the Gauss-Newton function's J^T f and J^T W J (``_products``), of the form it
             takes: over the tips' Jacobians where the outputs are vectors between tips and that takes fewer
@@ -130,14 +131,20 @@ class FloatCode:
             the outputs' own.
     """
 
-    tips: Compiled
     tips_and_jacobian: Compiled
-    kinematics: Compiled
     parts: tuple[Sequence[JointCode], Sequence[tuple[int, np.ndarray]], int, Sequence[tuple[int, int | None]] | None]
     products: int
     through_tips: bool
 
     variants: dict[tuple[bool, bool, bool], Compiled] = field(default_factory=dict, compare=False, repr=False)
+
+    @functools.cached_property
+    def tips(self) -> Compiled:
+        return _compiled(*self.parts[:3], "tips", self.parts[3])
+
+    @functools.cached_property
+    def kinematics(self) -> Compiled:
+        return _compiled(*self.parts[:3], "all", self.parts[3])
 
     @property
     def gauss_newton(self) -> Compiled:
@@ -673,16 +680,14 @@ def compile_kinematics(
     differences and spread matrices on arrays; the curvature formula holds for them, being linear in the
     columns)."""
     joints, tips = _along_z(joints, tips)
-    tips_only, jacobian, kinematics = (
-        _compiled(joints, tips, dof, outputs, vectors) for outputs in ("tips", "jacobian", "all")
-    )
+    jacobian = _compiled(joints, tips, dof, "jacobian", vectors)
     rows = jacobian.outputs[1][2][0]
     products = _products(jacobian, [(row, None) for row in range(rows)])
     through_tips = False
     if vectors is not None and all(task != base for task, base in vectors):  # over the tips' where that takes fewer
         over_tips = _products(_compiled(joints, tips, dof, "jacobian", None), vectors)
         through_tips, products = over_tips < products, min(over_tips, products)
-    return FloatCode(tips_only, jacobian, kinematics, (joints, tips, dof, vectors), products, through_tips)
+    return FloatCode(jacobian, (joints, tips, dof, vectors), products, through_tips)
 
 
 def _products(function: Compiled, rows: Sequence[tuple[int, int | None]]) -> int:
