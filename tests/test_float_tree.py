@@ -179,15 +179,37 @@ def test_a_tree_of_vectors_equals_the_differences_of_its_tips(name, generator):
     )
 
 
-@pytest.mark.parametrize("name", [*TREES, "shadow_like between its tips"])
+def _vectors_of(name: str, count: int) -> tuple[tuple[int, int | None], ...] | None:
+    """The vectors between a tree's ``count`` tips that a test case ``name`` names (None: the tips themselves):
+    each tip from the one before, each from the first, or every pair (DexPilot's: the rows share fingertips)."""
+    if name.endswith(" between its tips"):
+        return tuple((task, task - 1) for task in range(1, count))
+    if name.endswith(" from its first tip"):
+        return tuple((task, None if task == 0 else 0) for task in range(count))
+    if name.endswith(" between every pair of its tips"):
+        return tuple((task, origin) for origin in range(count) for task in range(origin + 1, count))
+    return None
+
+
+def _base(name: str) -> str:
+    for suffix in (" between its tips", " from its first tip", " between every pair of its tips"):
+        name = name.removesuffix(suffix)
+    return name
+
+
+VECTOR_CASES = ["shadow_like between its tips", "svh_like from its first tip", "hand16 between every pair of its tips"]
+
+
+@pytest.mark.parametrize("name", [*TREES, *VECTOR_CASES])
 def test_the_generated_gauss_newton_function_equals_the_products_of_the_jacobian(name, generator):
     """``FloatCode.gauss_newton``: the tips, squared distances, J^T diag(rate) r and J^T diag(rate) J over the
-    structural nonzeros equal the dense products of ``tips_and_jacobian``'s arrays; ``FloatTree.products``, counted
-    over the structural nonzeros, is at least the count over the entries not zero at random joints (a column can
-    vanish there: a tip on a joint's axis) and at most the dense count."""
-    tree = TREES[name.removesuffix(" between its tips")]()
-    count = len(tree.tip_names)
-    vectors = tuple((task, task - 1) for task in range(1, count)) if name.endswith("between its tips") else None
+    structural nonzeros equal the dense products of ``tips_and_jacobian``'s arrays, whether formed over the outputs'
+    own Jacobian or over the tips' (vectors between tips, ``through_tips``); ``FloatTree.products``, counted over the
+    structural nonzeros, is at least the count of its form over the entries not zero at random joints (a column
+    can vanish there: a tip on a joint's axis) and at most the dense count; the tips' form where it takes fewer
+    products (not where every row shares the joints of a palm that moves, shadow_like's wrist)."""
+    tree = TREES[_base(name)]()
+    vectors = _vectors_of(name, len(tree.tip_names))
     floats = FloatTree.of(tree, vectors)
     lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
     q = (lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)).numpy()
@@ -204,12 +226,66 @@ def test_the_generated_gauss_newton_function_equals_the_products_of_the_jacobian
     np.testing.assert_array_equal(got_tips, tips)
     np.testing.assert_allclose(squares, (residual**2).sum(-1), rtol=1e-14, atol=0.0)
     np.testing.assert_allclose(gradient, flat.T @ (weights * residual.reshape(-1)), rtol=1e-12, atol=1e-17)
-    np.testing.assert_allclose(normal, (flat * weights[:, None]).T @ flat, rtol=1e-12, atol=1e-17)
+    scale = float(np.abs((flat * weights[:, None]).T @ np.abs(flat)).max())  # the sums' size: rows cancel over tips
+    np.testing.assert_allclose(normal, (flat * weights[:, None]).T @ flat, rtol=0.0, atol=1e-14 * scale)
     np.testing.assert_array_equal(normal, normal.T)
     nonzero = (flat != 0.0).sum(-1)
-    assert (
-        int((nonzero * (nonzero + 3) // 2).sum()) <= floats.products <= flat.shape[0] * tree.dof * (tree.dof + 3) // 2
-    )
+    own = int((nonzero * (nonzero + 3) // 2).sum())
+    if floats.code.through_tips:  # the tips' own products once, and those of two tips that share a row
+        assert vectors is not None
+        per_tip = (FloatTree.of(tree).tips_and_jacobian(q)[1] != 0.0).sum(-1)  # (T, 3)
+        pairs = {(min(task, origin), max(task, origin)) for task, origin in vectors if origin is not None}
+        named = {tip for row in vectors for tip in row if tip is not None}
+        own = sum(int((per_tip[tip] * (per_tip[tip] + 3) // 2).sum()) for tip in named)
+        own += sum(int((per_tip[a] * per_tip[b]).sum()) for a, b in pairs)
+    assert own <= floats.products <= flat.shape[0] * tree.dof * (tree.dof + 3) // 2
+    assert floats.code.through_tips == (vectors is not None and not name.startswith("shadow_like"))  # its palm moves
+
+
+@pytest.mark.parametrize("huber", [False, True])
+@pytest.mark.parametrize("name", [*TREES, *VECTOR_CASES])
+def test_the_generated_curvature_equals_the_second_derivatives_of_the_tips(name, huber, generator):
+    """The second-order generated Gauss-Newton function's curvature term sum_t f_t . d^2 p_t / dtheta^2 (f_t =
+    rate_t r_t its own forces) equals autograd's Hessian of sum_t f_t . p_t with the forces held, ``FloatTree.
+    curvature`` of the same forces and, on the tips, the batched ``TreeCurvature``'s, float64: couplings, prismatic
+    joints (the gripper, a free base), a tip no joint moves, vectors between tips."""
+    from fingerik_torch.solve.least_squares_curvature import tree_curvature
+
+    tree = TREES[_base(name)]()
+    vectors = _vectors_of(name, len(tree.tip_names))
+    floats = FloatTree.of(tree, vectors)
+    lower, upper = tree.limits.clamp(-3.0, 3.0).unbind(-1)
+    theta = lower + torch.rand(tree.dof, generator=generator, dtype=torch.float64) * (upper - lower)
+    q = theta.numpy()
+    tips, _, columns, axes = floats.kinematics(q)
+    rows = tips.shape[0]
+    goal = tips + 0.05 * torch.randn(rows, 3, generator=generator, dtype=torch.float64).numpy()
+    weight = torch.rand(rows, generator=generator, dtype=torch.float64).numpy()
+    delta = 0.02
+    inputs = (goal.reshape(-1).tolist(), weight.tolist()) + ((delta,) if huber else ())
+    curvature = floats.code.gauss_newton_of(huber, False, True)(q.tolist(), *inputs)[-1]
+    residual = tips - goal
+    rate = weight / np.maximum(np.sqrt((residual**2).sum(-1)), delta) if huber else 2.0 * weight
+    force = rate[:, None] * residual
+    pairs = [(task, origin) for task, origin in vectors] if vectors is not None else None
+
+    def work(joints):  # sum_t f_t . p_t, the forces held
+        points = tree(joints[None])[0]
+        if pairs is not None:
+            points = torch.stack([points[t] - (0.0 if o is None else points[o]) for t, o in pairs])
+        return (torch.from_numpy(force) * points).sum()
+
+    hessian = torch.func.hessian(work)(theta).numpy()
+    scale = max(float(np.abs(hessian).max()), 1e-3)
+    assert curvature.shape == (tree.dof, tree.dof)
+    np.testing.assert_array_equal(curvature, curvature.T)
+    np.testing.assert_allclose(curvature, hessian, rtol=0.0, atol=1e-12 * scale)
+    np.testing.assert_allclose(curvature, floats.curvature(columns, axes, force), rtol=0.0, atol=1e-14 * scale)
+    if vectors is None:  # the batched loop's, samples last
+        geometry = tree_curvature(tree, theta[None])
+        _, _, pair_columns, world_axes = geometry.kinematics(tree, theta[None])
+        batched = geometry.curvature(pair_columns, world_axes, torch.from_numpy(force)[..., None])[..., 0]
+        np.testing.assert_allclose(curvature, batched.numpy(), rtol=0.0, atol=1e-14 * scale)
 
 
 def test_the_generated_and_the_array_gauss_newton_paths_solve_alike(generator, monkeypatch):
@@ -330,10 +406,10 @@ def test_an_online_frame_on_the_generated_function_equals_it_on_numpy_s_products
     assert problem is not None and problem.settings.second_order and problem.units.count > 1
     assert floats_path._Rows.of(problem.tree, problem.terms, True, problem.units.count) is not None
     frames = human_motion("mixed", 12, noise=1e-3, seed=0).keypoints.double().numpy()
-    limit = floats_path.GENERATED_SECOND_ORDER_PRODUCTS_MAX
+    limit = floats_path.GENERATED_PRODUCTS_MAX
     answers = []
     for most in (limit, -1):
-        monkeypatch.setattr(floats_path, "GENERATED_SECOND_ORDER_PRODUCTS_MAX", most)
+        monkeypatch.setattr(floats_path, "GENERATED_PRODUCTS_MAX", most)
         state = retargeter.objective.state(1, torch.device("cpu"))
         state = None if state is None else state.numpy()
         previous, solutions = retargeter.default_initial(torch.float64).numpy(), []
@@ -343,6 +419,42 @@ def test_an_online_frame_on_the_generated_function_equals_it_on_numpy_s_products
             solutions.append(solution)
         answers.append(solutions)
     assert sum(solution.iterations for solution in answers[0]) > len(frames)
+    for generated, measured in zip(*answers, strict=True):
+        assert generated.iterations == measured.iterations and generated.converged == measured.converged
+        np.testing.assert_allclose(generated.theta, measured.theta, rtol=0.0, atol=1e-12)
+        assert abs(generated.cost - measured.cost) <= 1e-12 * max(measured.cost, 1e-30)
+
+
+def test_dexpilot_s_frames_on_its_vectors_generated_function_equal_them_on_the_tips_spread(monkeypatch):
+    """DexPilot's vectors (every fingertip pair and the wrist to each tip: more vectors than links) run on a tree of
+    those vectors where its generated Gauss-Newton function serves them, else on the links' tree with the vectors
+    as index differences (``_measure``'s spread): the same iterations, statuses and joints to rounding, the pinch
+    projection engaging on some frames."""
+    from fingerik_torch.retarget.human import human_motion
+    from fingerik_torch.retarget.online import FrameProblem
+    from fingerik_torch.retarget.retargeter import Retargeter
+    from fingerik_torch.solve import least_squares_floats as floats_path
+
+    retargeter = Retargeter.from_dex_config("inspire_like_dexpilot")
+    frames = human_motion("mixed", 40, noise=1e-3, seed=0).keypoints.double().numpy()
+    answers, pinched = [], []
+    for most in (floats_path.GENERATED_PRODUCTS_MAX, -1):
+        monkeypatch.setattr(floats_path, "GENERATED_PRODUCTS_MAX", most)
+        problem = FrameProblem.of(retargeter, torch.float64)
+        assert problem is not None
+        vectors = len(retargeter.objective.task_index)
+        on_vectors = most >= 0
+        assert (problem.tree.tip_frame.shape[0] == vectors) == on_vectors
+        assert (floats_path._Rows.of(problem.tree, problem.terms, True, problem.units.count) is not None) == on_vectors
+        state = retargeter.objective.state(1, torch.device("cpu")).numpy()
+        previous, solutions = retargeter.default_initial(torch.float64).numpy(), []
+        for frame in frames:
+            solution = problem.solve(frame, state, previous)
+            previous, state = solution.theta, solution.state
+            solutions.append(solution)
+            pinched.append(bool(state.any()))
+        answers.append(solutions)
+    assert any(pinched) and sum(solution.iterations for solution in answers[0]) > len(frames)
     for generated, measured in zip(*answers, strict=True):
         assert generated.iterations == measured.iterations and generated.converged == measured.converged
         np.testing.assert_allclose(generated.theta, measured.theta, rtol=0.0, atol=1e-12)
