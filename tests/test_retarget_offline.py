@@ -6,8 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from fingerik_torch.retarget import retargeter as retargeter_module
-from fingerik_torch.retarget.banded import BlockTridiagonal, UnitTridiagonal
+from fingerik_torch.solve.banded import BlockTridiagonal, UnitTridiagonal
 from fingerik_torch.solve.least_squares import Units, problem_cost
 from fingerik_torch.status import Status
 
@@ -75,12 +74,11 @@ def _sequence_cost(retargeter, keypoints, theta):
     return data + retargeter.regularization * path.diff(dim=1).square().sum((1, 2))
 
 
-def test_smoothed_sequence_is_a_minimum_inside_the_limits(coupled_hand, monkeypatch):
+def test_smoothed_sequence_is_a_minimum_inside_the_limits(coupled_hand):
     """Offline smoothing minimizes each sequence's cost: no joint moved alone (inside its limits) lowers it,
     and it is not above the causal answer's or the independent frames' (to the solver's own tolerance)."""
-    monkeypatch.setattr(retargeter_module, "SMOOTHING_TOLERANCE", 0.0)
     keypoints = tip_motion(coupled_hand, 12, (2,), seed=1, noise=0.004)[1]
-    retargeter = tip_vectors(coupled_hand, regularization=4e-2)
+    retargeter = tip_vectors(coupled_hand, regularization=4e-2, cost_tolerance=0.0)
     result = retargeter.retarget(keypoints, causal=False)
     assert bool((result.status == Status.SOLVED).all())
     limits = retargeter.limits
@@ -98,10 +96,9 @@ def test_smoothed_sequence_is_a_minimum_inside_the_limits(coupled_hand, monkeypa
 
 
 @pytest.mark.slow
-def test_smoothed_gradcheck(coupled_hand, monkeypatch):
+def test_smoothed_gradcheck(coupled_hand):
     """The implicit gradient through the smoothed sequence (the block-tridiagonal Hessian) against finite
     differences of the solver, float64."""
-    monkeypatch.setattr(retargeter_module, "SMOOTHING_TOLERANCE", 0.0)
     keypoints = tip_motion(coupled_hand, 3, seed=11, noise=0.003)[1]
     retargeter = tip_vectors(
         coupled_hand, regularization=4e-2, cost_tolerance=0.0, step_tolerance=1e-15, gradient_tolerance=1e-15
@@ -116,14 +113,14 @@ def test_smoothed_gradcheck(coupled_hand, monkeypatch):
     assert torch.autograd.gradcheck(function, (used,), eps=1e-4, atol=1e-4, rtol=1e-3)
 
 
-def test_smoothing_tolerance_stays_near_the_minimum(coupled_hand, monkeypatch):
-    """The default smoothing tolerance stops each sequence within about that fraction of its minimum."""
+def test_smoothing_tolerance_stays_near_the_minimum(coupled_hand):
+    """The retargeter's cost tolerance stops each sequence within about that fraction of its minimum."""
     keypoints = tip_motion(coupled_hand, 12, (2,), seed=4, noise=0.004)[1]
     retargeter = tip_vectors(coupled_hand, regularization=4e-2)
-    tolerance = retargeter_module.SMOOTHING_TOLERANCE
+    tolerance = retargeter.settings.cost_tolerance
     stopped = _sequence_cost(retargeter, keypoints, retargeter.retarget(keypoints, causal=False).theta)
-    monkeypatch.setattr(retargeter_module, "SMOOTHING_TOLERANCE", 0.0)
-    best = _sequence_cost(retargeter, keypoints, retargeter.retarget(keypoints, causal=False).theta)
+    exact = tip_vectors(coupled_hand, regularization=4e-2, cost_tolerance=0.0)
+    best = _sequence_cost(retargeter, keypoints, exact.retarget(keypoints, causal=False).theta)
     assert bool((stopped >= best - 1e-12).all())
     assert bool((stopped <= best * (1 + 10 * tolerance)).all())
 

@@ -53,6 +53,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import nothing_traced
+from ..solve import banded
 from ..solve.implicit import attach_solution, tensors_need_gradient
 from ..solve.least_squares import (
     FLOAT_MAX_SAMPLES,
@@ -68,9 +69,9 @@ from ..solve.least_squares import (
     solve_least_squares,
 )
 from ..solve.least_squares_curvature import TreeCurvature, tree_curvature
+from ..solve.least_squares_sequence import Temporal, solve_sequences
 from ..status import Status
 from ..tree.tree import KinematicTree
-from . import banded
 from .config import DexConfig
 from .frame import HANDS, check_hand_side
 from .free_base import FREE_BASE_JOINTS, free_base_robot
@@ -94,10 +95,6 @@ a change of the cost below 1e-9 of it. dex-retargeting's NLopt stops on an absol
 1e-6 (1e-5 for positions), 1e-5 to 1e-4 of a frame's cost. Keypoints the robot reaches are matched to about
 1e-8 m (the gradient test; the cost test is relative), where the solver's defaults go on to rounding."""
 
-SMOOTHING_TOLERANCE = 1e-5
-"""Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
-solver's own, stricter ``cost_tolerance``, and its other tests); the frames' costs are then near their
-minimum to about this fraction too."""
 DERIVATIVE_BLOCK = 2048
 """Frames per block of ``exact_derivatives`` on the CPU: its intermediates (each frame's dense Jacobian and
 Gauss-Newton rows) then stay in the cache (2.9x faster than one pass over 15,360 frames, hand16_vector)."""
@@ -429,12 +426,12 @@ class Retargeter(nn.Module):
         gradient, hessian = self._cost_derivatives(terms, solution.theta)
         theta = solution.theta.view(shape)
         limits = self.limits.to(theta.dtype)
-        total = gradient.detach().view(shape) + self._temporal_gradient(theta, start)
+        total = gradient.detach().view(shape) + Temporal(start, self.regularization).gradient(theta)
         held = self.held | ((theta <= limits[:, 0]) & (total >= 0)) | ((theta >= limits[:, 1]) & (total <= 0))
         converged = solution.converged.view(count, frames).all(1)
         free = (~held & converged[:, None, None]).to(theta.dtype)
         units = Units.of(solution.unit.tolist(), theta.device)
-        system = self._sequence_system(hessian.view(*shape, self.dof), free, None, units)
+        system = self._sequence_system(hessian.view(*shape, self.dof), free, units)
 
         def adjoint(upstream: Tensor) -> Tensor:
             return -(system.solve(upstream.view(shape) * free) * free).flatten(0, 1)
@@ -520,7 +517,7 @@ class Retargeter(nn.Module):
         terms = self.objective.terms(human, ok, flat_state)
         solution = self._solve(terms, initial)
         if self.regularization > 0.0:
-            solution = self._smooth(terms, solution, start, valid)
+            solution = self._smoothed(terms, solution, start, valid)
             theta = self._attach_smoothed(terms, solution, start, valid) if gradient else solution.theta
         else:
             theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
@@ -535,142 +532,59 @@ class Retargeter(nn.Module):
         status = torch.where(valid, status, Status.INVALID).to(torch.int8)
         return theta, solution.cost.view(count, frames), status, solution.iterations.view(count, frames)
 
-    def _smooth(
+    def _smoothed(
         self, terms: list[Term], solution: LeastSquaresSolution, start: Tensor, valid: Tensor
     ) -> LeastSquaresSolution:
         """Each sequence's cost (the frames' costs and the temporal term) minimized from the independent frames'
-        ``solution`` by projected damped Newton steps on its block-tridiagonal Hessian (module docstring)."""
-        settings = self.settings
+        ``solution`` by ``solve_sequences`` (module docstring), frame by frame: each frame's cost its own plus its
+        temporal term, its iterations the frame's and its sequence's, its sequence's convergence."""
         count, frames = valid.shape
         shape = (count, frames, self.dof)
-        theta = solution.theta.view(shape).clone()
-        limits = self.limits.to(theta.dtype)
-        lower, upper = limits[:, 0], limits[:, 1]
-        sequences = torch.arange(count * frames, device=theta.device).view(count, frames)
-        energy = self._sequence_cost(terms, theta, start).sum(-1)  # (S,)
-        damping = torch.full_like(energy, settings.damping)
-        floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
-        steps = torch.zeros(count, dtype=torch.int32, device=theta.device)
-        converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
-        active = torch.ones(count, dtype=torch.bool, device=theta.device)
-        held = solution.held.view(shape).clone()
-        units = Units.of(solution.unit.tolist(), theta.device)
-        for _ in range(settings.max_iterations):
-            going = active.nonzero()[:, 0]
-            if going.numel() == 0:
-                break
-            index = sequences[going].flatten()
-            chosen: list[Term] = [cast(SelectableTerm, term).select(index) for term in terms]
-            current = theta[going]
-            gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1), graph=False)
-            hessian = hessian.view(*current.shape, self.dof)
-            gradient = gradient.view(current.shape) + self._temporal_gradient(current, start[going])
-            bound = self.held | ((current <= lower) & (gradient > 0)) | ((current >= upper) & (gradient < 0))
-            held[going] = bound
-            small = torch.where(bound, 0.0, gradient).abs().amax((1, 2)) <= settings.gradient_tolerance
-            free = (~bound).to(theta.dtype)
-            before, mu = energy[going], damping[going]
-            accept = torch.zeros_like(small)
-            candidate, new_energy = current, before
-            while True:  # the Hessian is kept: more damping until the step is taken or mu reaches its cap
-                trying = ~accept & ~small & (mu <= settings.damping_max)
-                if not bool(trying.any()):
-                    break
-                pick = None if bool(trying.all()) else trying.nonzero()[:, 0]  # the others: a step, or none
-                moved, moved_energy, better = self._damped_step(
-                    hessian, gradient, free, mu, current, start[going], chosen, before, pick, units
-                )
-                candidate = torch.where(better[:, None, None], moved, candidate)
-                new_energy = torch.where(better, moved_energy, new_energy)
-                accept |= better
-                mu = torch.where(trying & ~better, mu * settings.damping_increase, mu)
-            theta[going] = candidate
-            energy[going] = new_energy
-            tolerance = max(settings.cost_tolerance, SMOOTHING_TOLERANCE)
-            flat = accept & ((before - new_energy) <= tolerance * before)
-            tiny = accept & ((candidate - current).abs().amax((1, 2)) <= settings.step_tolerance)
-            damping[going] = (mu * settings.damping_decrease).clamp(floor, settings.damping_max)
-            steps[going] += (~small).to(torch.int32)
-            done = small | flat | tiny | ~accept  # not accepted: mu reached its cap, a minimum to rounding
-            converged[going] = done
-            active[going] = ~done
+        limits = self.limits.to(solution.theta.dtype)
+        smoothed = solve_sequences(
+            self.model,
+            terms,
+            solution.theta.view(shape),
+            start,
+            self.regularization,
+            limits[:, 0],
+            limits[:, 1],
+            held=self.held,
+            settings=self.settings,
+            units=solution.unit,
+        )
+        theta = smoothed.theta.view(shape)
         cost = self._sequence_cost(terms, theta, start)
+        units = solution.unit_converged.shape[-1]
         return LeastSquaresSolution(
             theta.flatten(0, 1),
             cost.flatten(),
-            (solution.iterations.view(count, frames) + steps[:, None]).flatten(),
-            converged[:, None].expand(count, frames).flatten(),
-            held.flatten(0, 1),
+            (solution.iterations.view(count, frames) + smoothed.iterations[:, None]).flatten(),
+            smoothed.converged[:, None].expand(count, frames).flatten(),
+            smoothed.held.view(shape).flatten(0, 1),
             solution.unit,
-            converged[:, None, None].expand(count, frames, solution.unit_converged.shape[-1]).flatten(0, 1),
+            smoothed.converged[:, None, None].expand(count, frames, units).flatten(0, 1),
         )
-
-    def _damped_step(
-        self,
-        hessian: Tensor,
-        gradient: Tensor,
-        free: Tensor,
-        damping: Tensor,
-        theta: Tensor,
-        start: Tensor,
-        terms: list[Term],
-        energy: Tensor,
-        pick: Tensor | None,
-        units: Units,
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """A damped Newton step of the sequences ``pick`` (None: all) at ``theta`` ``(S, F, D)``, from their frames'
-        Hessians ``(S, F, D, D)``, their gradient and ``free`` joints ``(S, F, D)`` and ``damping`` ``(S,)``,
-        projected onto the limits: the moved joints, their sequence costs ``(S,)`` and whether each is a definite
-        step below ``energy`` ``(S,)`` (the sequences not picked: ``theta``, ``energy`` and False); the system
-        unit by ``units``."""
-        if pick is not None:
-            frames = theta.shape[1]
-            rows = (pick[:, None] * frames + torch.arange(frames, device=pick.device)).flatten()
-            terms = [cast(SelectableTerm, term).select(rows) for term in terms]
-            picked = (value[pick] for value in (hessian, gradient, free, damping, start))
-            hessian, gradient, free, damping, start = picked
-        at, before = (theta, energy) if pick is None else (theta[pick], energy[pick])
-        limits = self.limits.to(theta.dtype)
-        system = self._sequence_system(hessian, free, damping, units)
-        moved = torch.minimum(torch.maximum(at + system.solve(-gradient * free), limits[:, 0]), limits[:, 1])
-        moved_energy = self._sequence_cost(terms, moved, start).sum(-1)
-        better = system.definite & (moved_energy < before)
-        if pick is None:
-            return moved, moved_energy, better
-        none = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
-        return theta.index_put((pick,), moved), energy.index_put((pick,), moved_energy), none.index_put((pick,), better)
 
     def _sequence_cost(self, terms: list[Term], theta: Tensor, start: Tensor) -> Tensor:
         """``(S, F)`` each frame's cost at ``theta`` ``(S, F, D)`` plus regularization * |q_f - q_{f-1}|^2
         (q_{-1} = ``start`` ``(S, D)``): a sequence's cost is their sum."""
         flat = theta.flatten(0, 1)
         data = problem_cost(terms, self.model(flat), flat).view(theta.shape[:2])
-        step = theta - torch.cat((start[:, None], theta[:, :-1]), 1)
-        return data + self.regularization * step.square().sum(-1)
-
-    def _temporal_gradient(self, theta: Tensor, start: Tensor) -> Tensor:
-        """``(S, F, D)`` the gradient of regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} = ``start``) at ``theta``."""
-        step = theta - torch.cat((start[:, None], theta[:, :-1]), 1)  # q_f - q_{f-1}
-        ahead = torch.cat((step[:, 1:], torch.zeros_like(step[:, :1])), 1)  # q_{f+1} - q_f, 0 after the last
-        return 2.0 * self.regularization * (step - ahead)
+        return data + Temporal(start, self.regularization).cost(theta)
 
     def _sequence_system(
-        self, hessian: Tensor, free: Tensor, damping: Tensor | None, units: Units
+        self, hessian: Tensor, free: Tensor, units: Units
     ) -> banded.BlockTridiagonal | banded.UnitTridiagonal:
         """The factored Hessian of each sequence's cost from the frames' Hessians ``(S, F, D, D)`` and the temporal
-        term's, on the ``free`` ``(S, F, D)`` joints (the identity on the others), with ``damping`` ``(S,)`` mu
-        times the mean diagonal over the free joints added (None: none); unit by unit where the frames' solve
-        found several ``units`` (no term couples them: the Hessian is zero between them)."""
+        term's, on the ``free`` ``(S, F, D)`` joints (the identity on the others), unit by unit (``units``: no term
+        couples them, the Hessian is zero between them; one unit: the whole band)."""
         frames = free.shape[1]
         edges = torch.full((frames,), 2.0, dtype=free.dtype, device=free.device)
         edges[-1] = 1.0  # the temporal terms that hold frame f: to f - 1 (or the initial) and to f + 1
         weight = 2.0 * self.regularization
         diagonal = hessian * (free[..., :, None] * free[..., None, :])
-        shift = weight * edges[:, None]
-        if damping is not None:
-            mean = ((diagonal.diagonal(dim1=-2, dim2=-1) + shift) * free).sum((1, 2)) / free.sum((1, 2)).clamp_min(1)
-            shift = shift + (damping * mean)[:, None, None]
-        diagonal = diagonal + torch.diag_embed(free * shift + (1.0 - free))
+        diagonal = diagonal + torch.diag_embed(free * weight * edges[:, None] + (1.0 - free))
         coupling = -weight * free[:, :-1] * free[:, 1:]
         if units.count > 1:
             return banded.UnitTridiagonal.factor(diagonal, coupling, units.blocks)

@@ -53,7 +53,7 @@ rounding): converged; a sample stops when all its units have, or at ``max_iterat
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any, cast
 
@@ -163,6 +163,46 @@ def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
     return cast(Tensor, sum(term.residual(links, None, theta).cost() for term in terms))
 
 
+class BlockDiagonal:
+    """The structure of a sample's system in the loop (``_run``, ``_step``): block diagonal over its units, one
+    ``(b, b)`` block per unit of b joints (the blocks of k units of one size ``(b, b, k, N)``, samples last). The
+    loop reads a sample only through it: its evaluation, the selection of its terms, the diagonal of its blocks
+    and their damped solve; another structure (a sequence's frames, ``least_squares_sequence``) plugs in its own.
+    ``compact_min``: a working set of at least this many samples drops its finished ones when they are a quarter of
+    it."""
+
+    compact_min = COMPACT_MIN_SAMPLES
+
+    def evaluate(self, problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: bool = False) -> _Evaluation:
+        """The ``_Evaluation`` at joints ``(N, D)`` (``_evaluate``)."""
+        return _evaluate(problem, terms, theta, shared)
+
+    def select(self, terms: Sequence[Term], index: Tensor) -> list[Term]:
+        """The terms of the samples ``index``."""
+        return [cast(SelectableTerm, term).select(index) for term in terms]
+
+    def diagonal(self, block: Tensor) -> Tensor:
+        """``(b, k, N)`` the diagonal of a block ``(b, b, k, N)``."""
+        return block.diagonal(dim1=0, dim2=1).permute(2, 0, 1)
+
+    def solve(
+        self,
+        matrix: Tensor,
+        gradient: Tensor,
+        moved: Tensor | None,
+        free: Tensor,
+        shift: Tensor,
+        test: bool = False,
+        systems: int | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
+        """A block's damped step (``_solve_block``)."""
+        return _solve_block(matrix, gradient, moved, free, shift, test, systems)
+
+
+BLOCK_DIAGONAL = BlockDiagonal()
+"""The structure of every ``solve_least_squares`` problem."""
+
+
 @dataclass
 class _Problem:
     """What the loop reads at every evaluation: the model, its curvature geometry (or None), the units, the
@@ -171,7 +211,11 @@ class _Problem:
     block's Jacobian entries that are not structurally zero (``_block_rows``, None for one unit), read from the
     model's Jacobian entries where ``entries`` (else from the dense Jacobian), with a zero row appended where
     ``zero_row``; ``floats``: the model's ``FloatTree`` where the float path can finish the last few samples
-    (else None); ``judged``: the units with a tolerance group (``_judged``)."""
+    (else None); ``judged``: the units with a tolerance group (``_judged``); ``exact``: H less the part of the
+    Huber groups past their threshold beyond their Hessian (``_radial_parts``: the exact Hessian, with the
+    curvature; the dense Jacobian, ``block_rows`` None and not ``entries``); ``system``: how a sample is evaluated
+    and its system solved (``BlockDiagonal``: a sample's units, one block each; a sequence's frames:
+    ``least_squares_sequence``)."""
 
     model: KinematicModel
     geometry: TreeCurvature | None
@@ -185,6 +229,8 @@ class _Problem:
     zero_row: bool = True
     floats: FloatTree | None = None
     judged: Tensor | None = None
+    exact: bool = False
+    system: BlockDiagonal = BLOCK_DIAGONAL
 
 
 @dataclass(frozen=True)
@@ -468,6 +514,16 @@ def exact_derivatives(
     cost, gradient, normal, force, _, _ = _measure(terms, links, jacobian, theta, True)
     curvature = geometry.curvature(columns, axes, cast(Tensor, force).permute(1, 2, 0))
     hessian = cast(Tensor, normal) + curvature.permute(2, 0, 1)
+    for radial in _radial_parts(terms, links, jacobian, theta):
+        hessian = hessian - radial
+    return cost, gradient, hessian
+
+
+def _radial_parts(terms: Sequence[Term], links: Tensor, jacobian: Tensor, theta: Tensor) -> Iterator[Tensor]:
+    """Each robust term's ``(N, D, D)`` sum_g W_g (J_g^T u_g)(J_g^T u_g)^T over its groups past the Huber threshold
+    (u_g = r_g / d_g; at links ``(N, L, 3)``, their dense Jacobian ``(N, L, 3, D)`` and joints ``(N, D)``): what the
+    Gauss-Newton matrix W_g J_g^T J_g of such a group has beyond its Hessian in the residual, W_g J_g^T (I - u_g
+    u_g^T) J_g (``exact_derivatives``)."""
     for term in terms:
         if not isinstance(term, LinkResidual) or term.huber is None:
             continue
@@ -476,8 +532,7 @@ def exact_derivatives(
         linear = square > term.huber * term.huber  # as ``Residual.group_cost``
         scale = torch.where(linear, weight / torch.where(linear, square, 1.0), 0.0).sqrt()  # (W_g / d_g^2)^1/2
         radial = (cast(Tensor, residual.jacobian) * residual.values[..., None]).sum(2) * scale[..., None]  # (N, G, D)
-        hessian = hessian - radial.mT @ radial
-    return cost, gradient, hessian
+        yield radial.mT @ radial
 
 
 def _judged(terms: Sequence[Term], groups: Sequence[Tensor | None] | None, width: int, device: torch.device) -> Tensor:
@@ -543,6 +598,9 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: b
         problem.block_rows,
         problem.judged,
     )
+    if problem.exact:
+        for radial in _radial_parts(terms, links, jacobian, theta):
+            normal = cast(Tensor, normal) - radial
     blocks = _blocks(normal, units) if isinstance(normal, Tensor) else normal
     curvature = None
     if geometry is not None:
@@ -591,12 +649,14 @@ def _step(
     passes: int,
     units: Units,
     joint_scale: bool = False,
+    system: BlockDiagonal = BLOCK_DIAGONAL,
 ) -> tuple[Tensor, Tensor]:
     """The projected damped step's candidate joints ``(N, D)`` and the joints it holds ``(N, D)`` (module
     docstring), unit by unit on the blocks of H (and S) ``(b, b, k, N)`` with each unit's damping ``(N, C)``
     (``joint_scale``: on each joint's own diagonal, ``LeastSquaresSettings.damping_scale="joint"``): each pass
     puts the free joints that the solved step carries past a bound on that bound. A unit steps on H + S where
-    that damped block is positive definite, on H elsewhere. (Worked samples last, as the blocks.)"""
+    that damped block is positive definite, on H elsewhere; ``system``: the blocks' structure (``BlockDiagonal``).
+    (Worked samples last, as the blocks.)"""
     eps = torch.finfo(theta.dtype).eps
     count = theta.shape[0]
     theta, gradient, held = theta.T.contiguous(), gradient.T.contiguous(), held.T.contiguous()  # (D, N)
@@ -611,7 +671,7 @@ def _step(
     models = normal if curvature is None else [h + c for h, c in zip(normal, curvature, strict=True)]
     solved = torch.empty_like(theta)
     # what no pass changes, per block: the diagonal of H (b, k, N), the gradient (b, k, N) and mu (k, N)
-    diagonals = [hessian.diagonal(dim1=0, dim2=1).permute(2, 0, 1) for hessian in normal]
+    diagonals = [system.diagonal(hessian) for hessian in normal]
     gradients = [own(gradient, block) for block in range(len(units.blocks))]
     dampings = [damping.index_select(0, block_units) for block_units in units.block_units]
     again = None  # the samples solved again in a later pass on the CPU: those with a joint newly on a bound
@@ -634,21 +694,21 @@ def _step(
                 matrix_part, gradient_part, moved_part, free_part, shift_part = chosen
                 parts = (gradient_part, moved_part, free_part, shift_part)
                 systems = shift[0].numel()  # solved as in the whole batch
-                step, definite = _solve_block(matrix_part, *parts, test, systems)
+                step, definite = system.solve(matrix_part, *parts, test, systems)
                 if definite is not None and not bool(definite.all()):  # Gauss-Newton from here on
                     matrix_part = torch.where(definite, matrix_part, _samples(hessian, again))
                     model[..., again] = matrix_part  # ``model``, H + S, is this step's own
-                    step = torch.where(definite, step, _solve_block(matrix_part, *parts, systems=systems)[0])
+                    step = torch.where(definite, step, system.solve(matrix_part, *parts, systems=systems)[0])
                 solved[flat_joints[block][:, None], again] = step.reshape(-1, again.numel())
                 continue
-            step, definite = _solve_block(model, own_gradient, moved, own_free, shift, test)
+            step, definite = system.solve(model, own_gradient, moved, own_free, shift, test)
             if definite is not None and (theta.device.type != "cpu" or not bool(definite.all())):
                 if theta.device.type == "cpu":  # solved again: only the samples with a unit on H + S not definite
                     failed = (~definite).any(0).nonzero()[:, 0]
                     kept = definite.index_select(-1, failed)
                     # Gauss-Newton from here on (``model``, H + S, is this step's own)
                     model[..., failed] = torch.where(kept, _samples(model, failed), _samples(hessian, failed))
-                    again_step = _solve_block(  # as in the whole batch
+                    again_step = system.solve(  # as in the whole batch
                         _samples(model, failed),
                         _samples(own_gradient, failed),
                         None if moved is None else _samples(moved, failed),
@@ -660,7 +720,7 @@ def _step(
                 else:
                     model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
                     models[block] = model
-                    step = torch.where(definite, step, _solve_block(model, own_gradient, moved, own_free, shift)[0])
+                    step = torch.where(definite, step, system.solve(model, own_gradient, moved, own_free, shift)[0])
             solved.index_copy_(0, flat_joints[block], step.reshape(-1, count))
         step = torch.where(held, fixed, solved)
         moved = theta + step
@@ -776,7 +836,7 @@ def _start(
 ) -> _Work:
     """The working set of samples ``columns`` from joints ``theta`` ``(n, D)``."""
     shared = theta.shape[0] > 1 and bool((theta == theta[:1]).all())  # a common start (solve_dls's default)
-    evaluation = _evaluate(problem, terms, theta, shared)
+    evaluation = problem.system.evaluate(problem, terms, theta, shared)
     count, units = theta.shape[0], problem.units.count
     flags = torch.zeros(count, units, dtype=torch.bool, device=theta.device)
     return _Work(
@@ -824,18 +884,9 @@ def solve_least_squares(
     """
     settings = settings or LeastSquaresSettings()
     terms = list(terms)
-    count, dof = initial.shape
-    if units is None:
-        split = units_of(model, terms, dof, initial.device)
-    else:
-        if tuple(units.shape) != (dof,):
-            raise ValueError(f"units must have shape ({dof},): one label per joint, got {tuple(units.shape)}")
-        split = Units.of(units.tolist(), initial.device)
+    count = initial.shape[0]
+    split, tip_unit, groups = problem_units(model, terms, initial.shape[1], initial.device, settings, units)
     known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
-    if split.count > 1 and not known:
-        raise ValueError("units need terms whose groups name their links (LinkResidual, JointResidual)")
-    tip_unit = None if split.count == 1 and settings.jacobian == "model" else tip_units(model, split)
-    groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
     floats = None
     on_floats = initial.device.type == "cpu" and known and settings.jacobian == "model"
     if on_floats and _plain(initial, lower, upper, *(value for term in terms for value in vars(term).values())):
@@ -847,48 +898,90 @@ def solve_least_squares(
             return solve_few(floats, terms, initial, lower, upper, held, settings, split, groups, problems=problems)
     with torch.no_grad():
         theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
-        second = settings.second_order and settings.jacobian == "model" and known
-        geometry = tree_curvature(model, theta) if second else None
-        judged = [
-            torch.zeros(
-                cast(LinkResidual, term).task.numel() * (3 if cast(LinkResidual, term).per_coordinate else 1),
-                dtype=torch.long,
-                device=theta.device,
-            )
-            if unit is None
-            else unit
-            for term, unit in zip(terms, groups, strict=True)
-            if getattr(term, "tolerance", None) is not None
-        ]
-        judged_units = torch.cat(judged) if judged else torch.zeros(0, dtype=torch.long, device=theta.device)
-        differences = settings.jacobian == "differences"
-        entries = split.count > 1 and geometry is None and not differences and hasattr(model, "tips_and_entries")
-        block_rows, zero_row = None, True
-        if split.count > 1:
-            assert tip_unit is not None
-            structural = hasattr(model, "jacobian_entries")  # the model knows its structural zeros
-            flat_entries = cast(JacobianEntries, model).jacobian_entries.tolist() if structural else None
-            lookup = flat_entries if entries else None
-            if geometry is not None:  # its Jacobian: the entries that are not structurally zero, a zero row last
-                lookup = list(geometry.entry_places)
-            nonzero = None if flat_entries is None else set(flat_entries)
-            block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
-        judged_mask = _judged(terms, groups, split.count, theta.device)
-        problem = _Problem(
-            model,
-            geometry,
-            split,
-            tip_unit,
-            groups,
-            differences,
-            judged_units,
-            block_rows,
-            entries,
-            zero_row,
-            floats,
-            judged_mask,
-        )
+        problem = make_problem(model, terms, theta, settings, split, tip_unit, groups, floats)
         return _run(problem, terms, theta, lower, upper, held, settings, race)
+
+
+def problem_units(
+    model: KinematicModel,
+    terms: Sequence[Term],
+    dof: int,
+    device: torch.device,
+    settings: LeastSquaresSettings,
+    units: Tensor | None = None,
+) -> tuple[Units, Tensor | None, list[Tensor | None]]:
+    """A problem's units (``units`` the caller's labels ``(D,)``, None: ``units_of``), its tips' units (None where
+    they are not needed) and each term's groups' units (None for one unit); refuses labels of another shape and
+    units over terms whose groups do not name their links."""
+    if units is None:
+        split = units_of(model, terms, dof, device)
+    else:
+        if tuple(units.shape) != (dof,):
+            raise ValueError(f"units must have shape ({dof},): one label per joint, got {tuple(units.shape)}")
+        split = Units.of(units.tolist(), device)
+    known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+    if split.count > 1 and not known:
+        raise ValueError("units need terms whose groups name their links (LinkResidual, JointResidual)")
+    tip_unit = None if split.count == 1 and settings.jacobian == "model" else tip_units(model, split)
+    groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
+    return split, tip_unit, groups
+
+
+def make_problem(
+    model: KinematicModel,
+    terms: Sequence[Term],
+    theta: Tensor,
+    settings: LeastSquaresSettings,
+    split: Units,
+    tip_unit: Tensor | None,
+    groups: list[Tensor | None],
+    floats: FloatTree | None = None,
+) -> _Problem:
+    """What the loop reads of the problem of ``terms`` on ``model`` at joints ``(N, D)`` with its units
+    (``problem_units``) and ``floats`` (the float path's kinematics, or None)."""
+    known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+    dof = theta.shape[1]
+    second = settings.second_order and settings.jacobian == "model" and known
+    geometry = tree_curvature(model, theta) if second else None
+    judged = [
+        torch.zeros(
+            cast(LinkResidual, term).task.numel() * (3 if cast(LinkResidual, term).per_coordinate else 1),
+            dtype=torch.long,
+            device=theta.device,
+        )
+        if unit is None
+        else unit
+        for term, unit in zip(terms, groups, strict=True)
+        if getattr(term, "tolerance", None) is not None
+    ]
+    judged_units = torch.cat(judged) if judged else torch.zeros(0, dtype=torch.long, device=theta.device)
+    differences = settings.jacobian == "differences"
+    entries = split.count > 1 and geometry is None and not differences and hasattr(model, "tips_and_entries")
+    block_rows, zero_row = None, True
+    if split.count > 1:
+        assert tip_unit is not None
+        structural = hasattr(model, "jacobian_entries")  # the model knows its structural zeros
+        flat_entries = cast(JacobianEntries, model).jacobian_entries.tolist() if structural else None
+        lookup = flat_entries if entries else None
+        if geometry is not None:  # its Jacobian: the entries that are not structurally zero, a zero row last
+            lookup = list(geometry.entry_places)
+        nonzero = None if flat_entries is None else set(flat_entries)
+        block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
+    judged_mask = _judged(terms, groups, split.count, theta.device)
+    return _Problem(
+        model,
+        geometry,
+        split,
+        tip_unit,
+        groups,
+        differences,
+        judged_units,
+        block_rows,
+        entries,
+        zero_row,
+        floats,
+        judged_mask,
+    )
 
 
 def _plain(*values: object) -> bool:
@@ -917,7 +1010,6 @@ def _run(
     always = torch.zeros(dof, dtype=torch.bool, device=device) if held is None else held
     floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
     selectable = all(hasattr(term, "select") for term in terms)
-    selectable_terms = cast(list[SelectableTerm], terms)  # read only where ``selectable``
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(device.type, DEFAULT_CHUNK_SIZE["cpu"])
     chunk = chunk if selectable else max(count, 1)
     out_theta, out_held = torch.empty_like(theta), torch.empty_like(theta, dtype=torch.bool)
@@ -937,10 +1029,10 @@ def _run(
             joining = torch.arange(queued, min(count, queued + chunk - size), device=device)
             queued += joining.numel()
             whole = joining.numel() == count  # the usual case: no copy of the terms
-            fresh_terms: list[Term] = terms if whole else [term.select(joining) for term in selectable_terms]
+            fresh_terms: list[Term] = terms if whole else problem.system.select(terms, joining)
             fresh = _start(problem, fresh_terms, theta if whole else theta[joining], joining, settings)
             work = fresh if work is None else work.cat(fresh)
-            local = fresh_terms if work is fresh else [term.select(work.columns) for term in selectable_terms]
+            local = fresh_terms if work is fresh else problem.system.select(terms, work.columns)
         assert work is not None
         bound = ((work.theta <= lower) & (work.at.gradient > 0)) | ((work.theta >= upper) & (work.at.gradient < 0))
         bound = bound if held is None else always | bound
@@ -958,7 +1050,7 @@ def _run(
         remaining = int(going.sum())
         size = work.theta.shape[0]
         refill = queued < count and remaining <= chunk // 2
-        compact = selectable and 4 * (size - remaining) >= size and size >= COMPACT_MIN_SAMPLES
+        compact = selectable and 4 * (size - remaining) >= size and size >= problem.system.compact_min
         tail = selectable and problem.floats is not None and queued == count
         tail &= remaining <= FLOAT_TAIL_SAMPLES
         if remaining < size and (remaining == 0 or refill or compact or tail):
@@ -971,7 +1063,7 @@ def _run(
             out_unit_iterations[places] = work.unit_iterations[finished]
             keep = going.nonzero()[:, 0]
             work = work.select(keep)
-            local = [term.select(work.columns) for term in selectable_terms] if selectable else local
+            local = problem.system.select(terms, work.columns) if selectable else local
             bound = bound[keep]
             size = remaining
         if size == 0:
@@ -1008,8 +1100,9 @@ def _run(
             settings.projection_passes,
             units,
             settings.damping_scale == "joint",
+            problem.system,
         )
-        evaluation = _evaluate(problem, local, candidate)
+        evaluation = problem.system.evaluate(problem, local, candidate)
         active = work.active
         accept = active & (evaluation.cost < work.at.cost)
         tiny_step = units.reduce((candidate - work.theta).abs(), "max") <= settings.step_tolerance
