@@ -11,12 +11,11 @@ axes are independent sequences, solved together.
   joints. With regularization 0 the frames are independent; otherwise the temporal term couples each
   frame to both neighbours and each sequence's cost,
   sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
-  from the independent frames' joints by damped projected Newton steps on its exact Hessian, block
-  tridiagonal over the frames (``banded``): joints on a bound whose descent points outward are held, a
-  step is projected onto the limits and taken where it lowers the sequence's cost, the damping grows
-  (on the same Hessian) until it does; a sequence stops when a step lowers its cost by at most
-  ``SMOOTHING_TOLERANCE`` relative, or on the solver's tolerances (``LeastSquaresSettings``: projected
-  gradient, step, damping cap).
+  from the independent frames' joints by the same loop (``solve.least_squares_sequence``): each sequence
+  one sample, its units the frames' units across all its frames, Newton steps on the exact Hessian
+  (the frames' blocks, their robust groups' exact part included, and the temporal term's: block
+  tridiagonal over the frames, ``solve.banded``), with the loop's damping per unit, acceptance on the true
+  cost, active set at the limits and stopping tests (``LeastSquaresSettings``).
 
 A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of

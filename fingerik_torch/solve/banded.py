@@ -1,4 +1,5 @@
-"""Symmetric block-tridiagonal systems over the frames of sequences: the Hessian of offline smoothing.
+"""Symmetric block-tridiagonal systems over the frames of sequences: a sequence's Hessian (``least_squares_sequence``,
+offline smoothing and its implicit gradient).
 
 The temporal term regularization * sum_f |q_f - q_{f-1}|^2 couples each frame only to its neighbours,
 and only joint by joint, so the Hessian of a sequence's cost is block tridiagonal,
@@ -10,6 +11,12 @@ recurrence (block Thomas) C_0 = A_0, C_f = A_f - B_{f-1} C_{f-1}^-1 B_{f-1} fact
 batched over the sequences, and keeps each C_f^-1 (from its Cholesky factor), so that a solve is products
 only; a sequence whose K is not positive definite (a pivot block C_f fails its Cholesky) is reported and
 gets the solution 0.
+
+``cyclic_solve`` solves one right-hand side without keeping a factorization, by block cyclic reduction: the odd
+frames are eliminated (their pivots' Cholesky factors), which leaves a block-tridiagonal system over the even
+frames with dense couplings, and so on, in about log2(F) levels of ops batched over the frames (the recurrence
+takes F steps of small ops each); the same elimination in another order, so positive definite exactly where
+the recurrence's pivots all are.
 """
 
 from __future__ import annotations
@@ -20,7 +27,49 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["BlockTridiagonal", "UnitTridiagonal"]
+__all__ = ["BlockTridiagonal", "UnitTridiagonal", "cyclic_solve"]
+
+
+def cyclic_solve(diagonal: Tensor, coupling: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
+    """``(S, F, D)`` K^-1 ``rhs`` ``(S, F, D)`` (0 for a system whose K is not positive definite) and ``(S,)``
+    whether each is, from K's diagonal blocks ``(S, F, D, D)`` (symmetric) and the diagonals of its off-diagonal
+    blocks ``coupling`` ``(S, F - 1, D)``, by block cyclic reduction (module docstring)."""
+    upper = torch.diag_embed(coupling)  # K[f, f + 1], dense from the first level on
+    solution, failed = _reduce(diagonal, upper, rhs)
+    definite = failed == 0
+    return torch.where(definite[:, None, None], solution, 0.0), definite
+
+
+def _reduce(diagonal: Tensor, upper: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
+    """One level of ``cyclic_solve`` on blocks A ``(S, n, D, D)``, U ``(S, n - 1, D, D)`` (K[f, f + 1]) and ``rhs``
+    ``(S, n, D)``, the rest recursively: the solution and ``(S,)`` how many pivots failed their Cholesky (a failed
+    one is replaced by the identity)."""
+    frames, dof = rhs.shape[1:]
+    identity = torch.eye(dof, dtype=rhs.dtype, device=rhs.device)
+    if frames == 1:
+        factor, info = torch.linalg.cholesky_ex(diagonal[:, 0])
+        factor = torch.where((info == 0)[:, None, None], factor, identity)
+        return torch.cholesky_solve(rhs[:, 0, :, None], factor)[:, None, :, 0], info
+    odd, last = frames // 2, (frames - 1) // 2  # odd frames; those with an even frame after them
+    left, right = upper[:, 0::2], upper[:, 1::2]  # K[2t, 2t + 1] (S, odd, D, D), K[2t + 1, 2t + 2] (S, last, D, D)
+    factor, info = torch.linalg.cholesky_ex(diagonal[:, 1::2])  # the odd frames' pivots
+    factor = torch.where((info == 0)[..., None, None], factor, identity)
+    inverse = torch.cholesky_inverse(factor)
+    toward_left = inverse @ left.mT  # A_odd^-1 K[odd, 2t]
+    toward_right = inverse[:, :last] @ right  # A_odd^-1 K[odd, 2t + 2]
+    own = (inverse @ rhs[:, 1::2, :, None])[..., 0]  # A_odd^-1 r_odd
+    reduced = diagonal[:, 0::2].clone()  # the even frames' Schur complement
+    reduced[:, :odd] -= left @ toward_left
+    reduced[:, 1 : last + 1] -= right.mT @ toward_right
+    even_rhs = rhs[:, 0::2].clone()
+    even_rhs[:, :odd] -= (left @ own[..., None])[..., 0]
+    even_rhs[:, 1 : last + 1] -= (right.mT @ own[:, :last, :, None])[..., 0]
+    even, failed = _reduce(reduced, -(left[:, :last] @ toward_right), even_rhs)
+    own = own - (toward_left @ even[:, :odd, :, None])[..., 0]
+    own[:, :last] -= (toward_right @ even[:, 1 : last + 1, :, None])[..., 0]
+    solution = torch.empty_like(rhs)
+    solution[:, 0::2], solution[:, 1::2] = even, own
+    return solution, failed + (info != 0).sum(1)
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,12 @@ of each residual row that are not structurally zero (the model's ``jacobian_entr
 shared joint (svh_like's palm) moves each tip by a few of its joints only, so most products of its dense rows
 would be zeros.
 
+The loop reads a sample's evaluation and its linear algebra through the problem's ``system``, the structure of
+its matrices: ``BlockDiagonal`` (the above: one block per unit) for every problem of ``solve_least_squares``;
+``least_squares_sequence.Frames`` makes a sequence of frames coupled by a temporal term one sample, its units the
+frames' units across all its frames, each unit's system block tridiagonal over the frames. Everything else (the
+damping, the acceptance, the active set and the stopping tests below) is the one loop's.
+
 Bounds by an active set: a joint at a bound whose descent direction -g points out of its range is held
 (as is every joint of ``held``); a free joint that the step would carry past a bound is put on the bound
 and held, and the others are solved again given that move (up to ``projection_passes`` times), so a step
@@ -395,6 +401,7 @@ def _measure(
     groups: Sequence[Tensor | None] | None = None,
     block_rows: list[_BlockRows] | None = None,
     judged: Tensor | None = None,
+    exact: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor | list[Tensor], Tensor | None, Tensor, Tensor]:
     """The cost, the gradient g ``(N, D)``, the Gauss-Newton matrix H ``(N, D, D)``, with ``forces`` the weighted
     residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None), whether each unit's
@@ -404,7 +411,7 @@ def _measure(
     ``block_rows`` (``_block_rows``) ``jacobian`` is the flat link Jacobian samples last ``(S, N)`` that they
     index and H comes as the units' blocks ``(b, b, k, N)``; else ``jacobian`` is ``(N, L, 3, D)`` and H dense
     ``(N, D, D)``; ``judged``: ``(C + 1,)`` bool, the units with a group in a term with a tolerance (``_judged``;
-    None: computed here)."""
+    None: computed here); ``exact`` (dense H only): less each robust term's ``_radial`` part."""
     count, dof = theta.shape
     single = units is None or units.count == 1
     width = 1 if units is None else units.count
@@ -456,6 +463,8 @@ def _measure(
             gradient = gradient + (rows.mT @ weighted)[..., 0]
             product = rows.mT @ rows
             normal = product if normal is None else normal.add_(product)
+            if exact and isinstance(term, LinkResidual) and term.huber is not None:
+                normal.sub_(_radial(term.huber, residual))
         if force is not None:  # second order: known terms, and only a LinkResidual comes here
             force = force + cast(LinkResidual, term).forces(residual.values * weight[..., None], links.shape[1])
     met = ((unmet == 0) & judged)[:, :width]
@@ -525,14 +534,18 @@ def _radial_parts(terms: Sequence[Term], links: Tensor, jacobian: Tensor, theta:
     Gauss-Newton matrix W_g J_g^T J_g of such a group has beyond its Hessian in the residual, W_g J_g^T (I - u_g
     u_g^T) J_g (``exact_derivatives``)."""
     for term in terms:
-        if not isinstance(term, LinkResidual) or term.huber is None:
-            continue
-        residual = term.residual(links, jacobian, theta)
-        weight, square = residual.reweighted(), squared_norms(residual.values)  # W_g, d_g^2 (N, G)
-        linear = square > term.huber * term.huber  # as ``Residual.group_cost``
-        scale = torch.where(linear, weight / torch.where(linear, square, 1.0), 0.0).sqrt()  # (W_g / d_g^2)^1/2
-        radial = (cast(Tensor, residual.jacobian) * residual.values[..., None]).sum(2) * scale[..., None]  # (N, G, D)
-        yield radial.mT @ radial
+        if isinstance(term, LinkResidual) and term.huber is not None:
+            yield _radial(term.huber, term.residual(links, jacobian, theta))
+
+
+def _radial(huber: float, residual: Residual) -> Tensor:
+    """``(N, D, D)`` ``_radial_parts``' part of one term of Huber threshold ``huber`` from its ``residual`` (with
+    its Jacobian)."""
+    weight, square = residual.reweighted(), squared_norms(residual.values)  # W_g, d_g^2 (N, G)
+    linear = square > huber * huber  # as ``Residual.group_cost``
+    scale = torch.where(linear, weight / torch.where(linear, square, 1.0), 0.0).sqrt()  # (W_g / d_g^2)^1/2
+    radial = (cast(Tensor, residual.jacobian) * residual.values[..., None]).sum(2) * scale[..., None]  # (N, G, D)
+    return radial.mT @ radial
 
 
 def _judged(terms: Sequence[Term], groups: Sequence[Tensor | None] | None, width: int, device: torch.device) -> Tensor:
@@ -597,10 +610,8 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: b
         problem.group_units,
         problem.block_rows,
         problem.judged,
+        problem.exact,
     )
-    if problem.exact:
-        for radial in _radial_parts(terms, links, jacobian, theta):
-            normal = cast(Tensor, normal) - radial
     blocks = _blocks(normal, units) if isinstance(normal, Tensor) else normal
     curvature = None
     if geometry is not None:

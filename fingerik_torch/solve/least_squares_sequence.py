@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from ..tree.protocol import KinematicModel
-from .banded import BlockTridiagonal
+from .banded import BlockTridiagonal, cyclic_solve
 from .least_squares import (
     BlockDiagonal,
     LeastSquaresSettings,
@@ -42,7 +42,15 @@ from .least_squares import (
     problem_units,
 )
 
-__all__ = ["Frames", "Temporal", "solve_sequences"]
+__all__ = ["CYCLIC_MAX_ENTRIES", "Frames", "Temporal", "solve_sequences"]
+
+CYCLIC_MAX_ENTRIES = 512
+"""A block's bands are solved by cyclic reduction (``banded.cyclic_solve``: about log2(F) levels of ops batched
+over the frames) where its systems' blocks hold at most this many entries in all (k S b^2), else by the block
+Cholesky recurrence (``banded.BlockTridiagonal``: F steps): the recurrence's cost is its F steps' per-op overhead
+where the blocks are small, the reduction's its larger products where they are not (120 frames, one thread:
+4.5-4.8x faster for 16 systems of 1 joint or 8 of 2, 1.5-2.1x for 256-576 entries, even at 400 (16 of 5), 0.84x
+at 1024 (64 of 4), 0.7x for 16 of 16)."""
 
 
 @dataclass(frozen=True)
@@ -159,13 +167,16 @@ class Frames(BlockDiagonal):
         system = matrix * (own_free[:, :, None] * own_free[:, None, :])
         system.diagonal(dim1=1, dim2=2).add_(by_frames(shift).permute(0, 2, 3, 1))
         band = coupling * own_free[:-1] * own_free[1:]  # (F - 1, b, k, S)
-        factored = BlockTridiagonal.factor(
-            system.permute(3, 4, 0, 1, 2).reshape(width * count, frames, size, size),
-            band.permute(2, 3, 0, 1).reshape(width * count, frames - 1, size),
-        )
+        blocks = system.permute(3, 4, 0, 1, 2).reshape(width * count, frames, size, size)
+        couplings = band.permute(2, 3, 0, 1).reshape(width * count, frames - 1, size)
         rhs = (-own_gradient * own_free).permute(2, 3, 0, 1).reshape(width * count, frames, size)
-        step = factored.solve(rhs).view(width, count, frames, size).permute(2, 3, 0, 1).reshape(gradient.shape)
-        return step, factored.definite.view(width, count) if test else None
+        if width * count * size * size <= CYCLIC_MAX_ENTRIES:
+            solution, definite = cyclic_solve(blocks, couplings, rhs)
+        else:
+            factored = BlockTridiagonal.factor(blocks, couplings)
+            solution, definite = factored.solve(rhs), factored.definite
+        step = solution.view(width, count, frames, size).permute(2, 3, 0, 1).reshape(gradient.shape)
+        return step, definite.view(width, count) if test else None
 
 
 def solve_sequences(
@@ -208,7 +219,8 @@ def solve_sequences(
     with torch.no_grad():
         theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
         frame_problem = make_problem(model, terms, theta.reshape(-1, dof), settings, split, tip_unit, groups)
-        frame_problem = replace(frame_problem, block_rows=None, entries=False, exact=True)  # dense, exact
+        # the frames' dense matrices, with their robust groups' exact Hessian (``_radial_parts``): Newton's steps
+        frame_problem = replace(frame_problem, block_rows=None, entries=False, exact=True)
         across = Units.of(split.joint_unit.repeat(frames).tolist(), device)  # unit u: its joints in every frame
         system = Frames(frames, frame_problem, regularization)
         problem = replace(
