@@ -42,7 +42,11 @@ from .least_squares import (
     problem_units,
 )
 
-__all__ = ["CYCLIC_MAX_ENTRIES", "Frames", "Temporal", "solve_sequences"]
+__all__ = ["CYCLIC_MAX_ENTRIES", "EVALUATION_FRAMES", "Frames", "Temporal", "solve_sequences"]
+
+EVALUATION_FRAMES = 2048
+"""On the CPU the frames are evaluated in blocks of whole sequences of at most this many frames: the
+intermediates (each frame's dense Jacobian and Gauss-Newton rows) then stay in the cache."""
 
 CYCLIC_MAX_ENTRIES = 512
 """A block's bands are solved by cyclic reduction (``banded.cyclic_solve``: about log2(F) levels of ops batched
@@ -51,6 +55,11 @@ Cholesky recurrence (``banded.BlockTridiagonal``: F steps): the recurrence's cos
 where the blocks are small, the reduction's its larger products where they are not (120 frames, one thread:
 4.5-4.8x faster for 16 systems of 1 joint or 8 of 2, 1.5-2.1x for 256-576 entries, even at 400 (16 of 5), 0.84x
 at 1024 (64 of 4), 0.7x for 16 of 16)."""
+
+
+def _cat(blocks: list[list[Tensor]]) -> list[Tensor]:
+    """Each block of several evaluations' ``blocks`` (samples last) one after the other."""
+    return [torch.cat(parts, -1) for parts in zip(*blocks, strict=True)]
 
 
 @dataclass(frozen=True)
@@ -95,7 +104,28 @@ class Frames(BlockDiagonal):
     def evaluate(self, problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: bool = False) -> _Evaluation:
         """The sequences' ``_Evaluation`` at joints ``(S, F D)``: each unit's cost over the frames with the temporal
         term's, the gradient, the frames' blocks plus the temporal term's diagonal, all frames' tolerance tests
-        and the frames' squared distances one after the other."""
+        and the frames' squared distances one after the other; on the CPU in blocks of whole sequences of at most
+        ``EVALUATION_FRAMES`` frames (at least one sequence)."""
+        count = theta.shape[0]
+        per = max(1, EVALUATION_FRAMES // self.frames)
+        if theta.device.type != "cpu" or count <= per:
+            return self._sequences(terms, theta)
+        parts = [
+            self._sequences(self.select(terms, index), theta[index])
+            for index in torch.arange(count, device=theta.device).split(per)
+        ]
+        curvature = None if parts[0].curvature is None else _cat([cast(list[Tensor], p.curvature) for p in parts])
+        return _Evaluation(
+            torch.cat([part.cost for part in parts]),
+            torch.cat([part.gradient for part in parts]),
+            _cat([part.normal for part in parts]),
+            curvature,
+            torch.cat([part.met for part in parts]),
+            torch.cat([part.squares for part in parts]),
+        )
+
+    def _sequences(self, terms: Sequence[Term], theta: Tensor) -> _Evaluation:
+        """``evaluate`` in one pass."""
         *frame_terms, temporal = terms
         assert isinstance(temporal, Temporal)
         count, frames = theta.shape[0], self.frames
