@@ -2,6 +2,8 @@
 frame against the same frame with a joint term, a longer sequence's minimum checked by autograd, and the band's cyclic
 reduction against its recurrence."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -11,7 +13,10 @@ from fingerik_torch.solve.least_squares import (
     JointResidual,
     LeastSquaresSettings,
     LinkResidual,
+    _evaluate,
+    make_problem,
     problem_cost,
+    problem_units,
     solve_least_squares,
 )
 from fingerik_torch.solve.least_squares_sequence import Frames, Temporal, solve_sequences
@@ -134,3 +139,34 @@ def _costs(model, term, theta, start, weight):
     flat = theta.flatten(0, 1)
     data = problem_cost([term], model(flat), flat).view(count, frames).sum(-1)
     return data + Temporal(start, weight).cost(theta).sum(-1)
+
+
+@pytest.mark.parametrize("hand", ["hand16", "allegro_like"])
+@pytest.mark.parametrize("per_coordinate", [False, True])
+def test_exact_blocks_equal_the_dense_exact_matrix(hand, per_coordinate):
+    """The units' blocks of the robust groups' exact Gauss-Newton part (``exact``, on the structural nonzeros) equal
+    the blocks of the dense one, and differ from the plain Gauss-Newton blocks where groups are past the threshold,
+    with and without an origin link."""
+    model = load_hand(hand)
+    lower, upper = model.limits.unbind(-1)
+    generator = torch.Generator().manual_seed(1)
+    q = random_inside(lower, upper, (12,), generator)
+    tips = torch.arange(len(model.tip_names))
+    links = model(q)
+    targets = links[:, 2:3] - links[:, 1:2] + 0.03 * torch.randn(12, 1, 3, generator=generator, dtype=q.dtype)
+    weight = torch.rand(12, 1, generator=generator, dtype=q.dtype)
+    vectors = LinkResidual(tips[2:3], tips[1:2], targets, weight, 0.02, per_coordinate)  # joins two fingers' units
+    noisy = links + 0.03 * torch.randn(links.shape, generator=generator, dtype=q.dtype)
+    reach = LinkResidual(tips, None, noisy, torch.ones(12, tips.numel(), dtype=q.dtype), 0.01, per_coordinate)
+    terms = [vectors, reach]
+    settings = LeastSquaresSettings()
+    split, tip_unit, groups = problem_units(model, terms, model.dof, q.device, settings)
+    problem = make_problem(model, terms, q, settings, split, tip_unit, groups)
+    assert split.count > 1 and problem.block_rows is not None
+    at = random_inside(lower, upper, (12,), generator)
+    blocks = _evaluate(replace(problem, exact=True), terms, at).normal
+    dense = _evaluate(replace(problem, exact=True, block_rows=None, entries=False), terms, at).normal
+    plain = _evaluate(problem, terms, at).normal
+    for block, reference in zip(blocks, dense, strict=True):
+        torch.testing.assert_close(block, reference, atol=1e-14, rtol=1e-12)
+    assert max(float((a - b).abs().max()) for a, b in zip(blocks, plain, strict=True)) > 1e-3

@@ -251,7 +251,10 @@ class _BlockRows:
     the k units (in the order of the rows, so that each entry of the block sums its rows in order); ``mirror``
     ``(b b k,)`` long, the place in those U entries of each entry of the block ``(b, b, k)`` flat. ``dense``: r > 0
     where no entry of the block is a structural zero (every unit has r rows; the entries are ``(r, k, b)`` in order
-    and the products the rows' outer products, one broadcast op, with no pairs listed), else 0."""
+    and the products the rows' outer products, one broadcast op, with no pairs listed), else 0. For the robust
+    groups' exact part (``_Problem.exact``): ``spot`` ``(M,)`` long, each entry's place g b + i among the G b of
+    J_g^T u_g (its row's group g of the G in all, its joint's place i in the unit), and ``unit_spots`` ``(k h b,)``
+    long, the places of the h groups at most of each unit (G b, a zero, past a unit's own)."""
 
     task: Tensor
     origin: Tensor | None
@@ -261,6 +264,9 @@ class _BlockRows:
     right: Tensor
     pair: Tensor
     mirror: Tensor
+    spot: Tensor
+    unit_spots: Tensor
+    groups: int
     dense: int = 0
 
 
@@ -306,9 +312,12 @@ def _block_rows(
     row_unit: list[int] = []
     row_task: list[int] = []  # the flat row (link, coordinate) of each residual row
     row_origin: list[int] = []  # -1: none
+    row_group: list[int] = []  # the residual group of each row, numbered over the terms
     for term, unit in zip(terms, groups, strict=True):
         if isinstance(term, LinkResidual) and unit is not None:
             row_unit += unit.repeat_interleave(1 if term.per_coordinate else 3).tolist()
+            first, rows_of = len(row_group), 3 * term.task.numel()
+            row_group += [first + (r if term.per_coordinate else r // 3) for r in range(rows_of)]
             sources = term.origin.tolist() if term.origin is not None else [-1] * term.task.numel()
             for task, source in zip(term.task.tolist(), sources, strict=True):
                 row_task += [3 * task + c for c in range(3)]
@@ -328,7 +337,7 @@ def _block_rows(
         at = joints.T.tolist()  # (k, b)
         rows = [[row for row, owner in enumerate(row_unit) if owner == unit] for unit in block_units.tolist()]
         depth = max(0, *(len(own) for own in rows))
-        task, origin, row, joint, left, right, pair = [], [], [], [], [], [], []
+        task, origin, row, joint, left, right, pair, spot = [], [], [], [], [], [], [], []
         upper = [[0] * size for _ in range(size)]  # the place of (i, j) and (j, i), i <= j, in the upper triangle
         triangle = [(i, j) for i in range(size) for j in range(i, size)]
         for index, (i, j) in enumerate(triangle):
@@ -350,6 +359,7 @@ def _block_rows(
                     origin.append(other)
                     row.append(own[slot])
                     joint.append(column)
+                    spot.append(row_group[own[slot]] * size + position)
                 for first, first_position in kept:
                     for second, second_position in kept:
                         if first_position <= second_position:
@@ -365,8 +375,17 @@ def _block_rows(
 
         kept_origin = long(origin) if origins else None
         pairs = (long(left), long(right), long(pair), long(mirror))
-        entries_of = (long(task), kept_origin, long(row), long(joint), *pairs)
-        blocks.append(_BlockRows(*entries_of, depth if dense else 0))
+        group_count = len(row_group)  # an upper bound of the groups' numbers
+        unit_groups = [sorted({row_group[r] for r in own}) for own in rows]
+        most = max(1, *(len(own) for own in unit_groups))
+        unit_spots = [
+            own[g] * size + i if g < len(own) else group_count * size
+            for own in unit_groups
+            for g in range(most)
+            for i in range(size)
+        ]
+        entries_of = (long(task), kept_origin, long(row), long(joint), *pairs, long(spot), long(unit_spots))
+        blocks.append(_BlockRows(*entries_of, group_count, depth if dense else 0))
     _kept[key] = blocks, reads_zero
     return blocks, reads_zero
 
@@ -411,7 +430,7 @@ def _measure(
     ``block_rows`` (``_block_rows``) ``jacobian`` is the flat link Jacobian samples last ``(S, N)`` that they
     index and H comes as the units' blocks ``(b, b, k, N)``; else ``jacobian`` is ``(N, L, 3, D)`` and H dense
     ``(N, D, D)``; ``judged``: ``(C + 1,)`` bool, the units with a group in a term with a tolerance (``_judged``;
-    None: computed here); ``exact`` (dense H only): less each robust term's ``_radial`` part."""
+    None: computed here); ``exact``: less each robust term's ``_radial`` part (on blocks, unit by unit)."""
     count, dof = theta.shape
     single = units is None or units.count == 1
     width = 1 if units is None else units.count
@@ -422,7 +441,7 @@ def _measure(
     gradient = theta.new_zeros(count, dof)
     normal: Tensor | None = None  # dense, summed in place (0 + x is x: as from zeros)
     diagonal_sum = None  # the joints' own terms (blocks)
-    roots, weighted_rows = [], []  # the blocks' residual rows, samples last
+    roots, weighted_rows, radial_rows = [], [], []  # the blocks' residual rows, samples last
     force = links.new_zeros(links.shape) if forces else None
     squares = []
     for index, term in enumerate(terms):
@@ -457,6 +476,11 @@ def _measure(
         if by_blocks:
             roots.append(root.expand(residual.values.shape).permute(1, 2, 0).reshape(-1, count))
             weighted_rows.append(weighted[..., 0].T)
+            if exact:  # r_g / d_g of the robust groups past their threshold, else 0: J_g^T u_g from W^1/2 J
+                robust = cast(LinkResidual, term).huber
+                linear = norms > robust * robust if robust is not None else torch.zeros_like(norms, dtype=torch.bool)
+                inverse = torch.where(linear, torch.where(linear, norms, 1.0).rsqrt(), 0.0)  # 1 / d_g (N, G)
+                radial_rows.append((residual.values * inverse[..., None]).permute(1, 2, 0).reshape(-1, count))
         else:
             # not by blocks: the dense normal, and a term with a Jacobian
             rows = (cast(Tensor, residual.jacobian) * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
@@ -480,6 +504,7 @@ def _measure(
     root_rows = _joined(roots, 0) if roots else theta.new_zeros(0, count)  # (R, N), samples last
     residual_rows = _joined(weighted_rows, 0) if weighted_rows else root_rows
     own_gradient = theta.new_zeros(dof, count) if diagonal_sum is None else gradient.T.contiguous()  # (D, N)
+    radial_row = _joined(radial_rows, 0) if radial_rows else None  # (R, N)
     blocks = []
     for block_row, joints in zip(block_rows, units.blocks, strict=True):
         size, width = joints.shape
@@ -501,6 +526,11 @@ def _measure(
             block = upper.index_select(0, block_row.mirror).view(size, size, width, count)  # (b, b, k, N)
         if diagonal_sum is not None:
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
+        if radial_row is not None:  # less sum_g W_g (J_g^T u_g)(J_g^T u_g)^T (``_radial``), unit by unit
+            moment = part * radial_row.index_select(0, block_row.row)  # W_g^1/2 J^T u_g's terms (M, N)
+            spread = part.new_zeros(block_row.groups * size + 1, count).index_add_(0, block_row.spot, moment)
+            own_moments = spread.index_select(0, block_row.unit_spots).view(width, -1, size, count)  # (k, h, b, N)
+            block = block - torch.einsum("kgin,kgjn->ijkn", own_moments, own_moments)
         blocks.append(block)
     return cost, own_gradient.T, blocks, force, met, squared
 

@@ -249,8 +249,7 @@ def solve_sequences(
     with torch.no_grad():
         theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
         frame_problem = make_problem(model, terms, theta.reshape(-1, dof), settings, split, tip_unit, groups)
-        # the frames' dense matrices, with their robust groups' exact Hessian (``_radial_parts``): Newton's steps
-        frame_problem = replace(frame_problem, block_rows=None, entries=False, exact=True)
+        frame_problem = replace(frame_problem, exact=True)  # the robust groups' exact Hessian: Newton's steps
         across = Units.of(split.joint_unit.repeat(frames).tolist(), device)  # unit u: its joints in every frame
         system = Frames(frames, frame_problem, regularization)
         problem = replace(
