@@ -21,7 +21,10 @@ kinematics' curvature sum_g W_g r_g . d^2 r_g / dtheta^2 (``least_squares_curvat
 step is Newton's on the kinematics, quadratic where the robot cannot match its targets and Gauss-Newton
 is linear at the rate of the residual over the lever arm; on H alone where H + S + mu s I is not
 positive definite, or with ``second_order=False``), and is accepted when it lowers the true (robust)
-cost; mu shrinks after an accepted step, grows after a rejected one.
+cost; mu shrinks after an accepted step, grows after a rejected one. Where the problem is ``exact`` (a sequence's
+frames, ``least_squares_sequence``), H is less each robust group's part past its threshold beyond its Hessian,
+sum_g W_g (J_g^T u_g)(J_g^T u_g)^T (u_g = r_g / d_g; ``_radial``, on the units' blocks too): with S, the exact
+Hessian, and Newton's step where Gauss-Newton's is linear along u_g.
 
 Units: the joints split into units that no residual group couples (``units_of``: two joints share a unit
 when some group reads a link that both move; a hand's fingers without a shared wrist are units of their

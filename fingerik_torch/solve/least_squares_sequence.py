@@ -9,11 +9,14 @@ Each sequence is one sample of ``least_squares``' loop, with F D joints (frame a
 per unit, acceptance on the true cost, stopping tests and active set at the limits as every other problem's,
 only the structure of the system differs (``Frames``, the loop's ``system``). The frames' costs, gradients,
 Gauss-Newton matrices and curvatures come from the loop's own evaluation (``_evaluate``, the frames as
-samples); the temporal term adds 2 regularization (q_f - q_{f-1} - (q_{f+1} - q_f)) to the gradient and is
-diagonal in the joints, so the frames' units stay uncoupled across frames: unit u of a sequence is unit u's
-joints in all its frames, and its system is block tridiagonal over the frames, blocks of the unit's size
-(the frames' blocks plus 2 regularization I, once for the last frame) and couplings -2 regularization I
-between neighbours, solved by the block Cholesky recurrence (``banded``).
+samples), exact (``_Problem.exact``: the robust groups' exact Hessian, so that the steps are Newton's on the
+sequence's cost; a sequence couples many frames whose Huber groups past their threshold would otherwise make
+them linear). The temporal term adds 2 regularization ((q_f - q_{f-1}) - (q_{f+1} - q_f)) to the gradient and
+is diagonal in the joints, so the frames' units stay uncoupled across frames: unit u of a sequence is unit u's
+joints in all its frames, and its system is block tridiagonal over the frames, blocks of the unit's size (the
+frames' blocks plus 4 regularization I, 2 regularization I at the last frame) and couplings -2 regularization I
+between neighbours, solved by the block Cholesky recurrence or, where the blocks are small, by cyclic
+reduction (``banded``).
 """
 
 from __future__ import annotations
