@@ -14,8 +14,9 @@ axes are independent sequences, solved together.
   from the independent frames' joints by the same loop (``solve.least_squares_sequence``): each sequence
   one sample, its units the frames' units across all its frames, Newton steps on the exact Hessian
   (the frames' blocks, their robust groups' exact part included, and the temporal term's: block
-  tridiagonal over the frames, ``solve.banded``), with the loop's damping per unit, acceptance on the true
-  cost, active set at the limits and stopping tests (``LeastSquaresSettings``).
+  tridiagonal over the frames, ``solve.banded``), with the loop's damping per unit (brought down by at most
+  ``SMOOTHING_DAMPING`` after an accepted step), acceptance on the true cost, active set at the limits and
+  stopping tests (``LeastSquaresSettings``).
 
 A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
@@ -44,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import numpy as np
@@ -94,6 +95,11 @@ a change of the cost below 1e-9 of it. dex-retargeting's NLopt stops on an absol
 1e-6 (1e-5 for positions), 1e-5 to 1e-4 of a frame's cost. Keypoints the robot reaches are matched to about
 1e-8 m (the gradient test; the cost test is relative), where the solver's defaults go on to rounding."""
 
+SMOOTHING_DAMPING = 0.3
+"""Offline smoothing: after an accepted step a sequence's damping shrinks by this factor at most (the settings'
+``damping_decrease`` where larger): a sequence's step moves all its frames, and one that suits most of them can
+still raise the cost of a few, so the damping comes down more gently than a frame's (16 sequences of 120 frames,
+one thread, against 0.1: 1.04-1.39x the frames/s on the four benchmark configs, the same costs to 1e-6)."""
 DERIVATIVE_BLOCK = 2048
 """Frames per block of ``exact_derivatives`` on the CPU: its intermediates (each frame's dense Jacobian and
 Gauss-Newton rows) then stay in the cache (2.9x faster than one pass over 15,360 frames, hand16_vector)."""
@@ -549,7 +555,7 @@ class Retargeter(nn.Module):
             limits[:, 0],
             limits[:, 1],
             held=self.held,
-            settings=self.settings,
+            settings=replace(self.settings, damping_decrease=max(self.settings.damping_decrease, SMOOTHING_DAMPING)),
             units=solution.unit,
         )
         theta = smoothed.theta.view(shape)
