@@ -61,15 +61,15 @@ def _random_frames(tree, count, seed):
 
 
 def test_blocked_exact_derivatives_equal_one_pass(coupled_hand, monkeypatch):
-    """The smoothing's gradient and Hessian in blocks of frames equal one pass over all frames."""
+    """The implicit gradient's cost gradient and exact Hessian in blocks of frames equal one pass over all frames."""
     retargeter = tip_vectors(coupled_hand)
     count = 7
     theta, keypoints, _ = _random_frames(coupled_hand, count, seed=4)
     valid = torch.ones(count, dtype=torch.bool)
     terms = retargeter.objective.terms(keypoints, valid, retargeter.objective.state(count, keypoints.device))
-    whole = retargeter._cost_derivatives(terms, theta, graph=False)
+    whole = [value.detach() for value in retargeter._cost_derivatives(terms, theta)]
     monkeypatch.setattr(retargeter_module, "DERIVATIVE_BLOCK", 3)
-    blocked = retargeter._cost_derivatives(terms, theta, graph=False)
+    blocked = [value.detach() for value in retargeter._cost_derivatives(terms, theta)]
     for one, other in zip(whole, blocked, strict=True):
         torch.testing.assert_close(other, one, rtol=1e-12, atol=1e-15)
 

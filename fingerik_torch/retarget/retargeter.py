@@ -356,17 +356,15 @@ class Retargeter(nn.Module):
             terms.append(JointResidual(toward, self.regularization * valid.to(human.dtype)))
         return terms
 
-    def _cost_derivatives(self, terms: list[Term], theta: Tensor, graph: bool = True) -> tuple[Tensor, Tensor]:
-        """The gradient ``(N, D)`` of the frames' costs at ``theta`` ``(N, D)`` (with ``graph``, with its graph to the
-        keypoints and parameters; else detached) and their exact Hessian ``(N, D, D)`` (detached): by
+    def _cost_derivatives(self, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
+        """The gradient ``(N, D)`` of the frames' costs at ``theta`` ``(N, D)``, with its graph to the keypoints and
+        parameters, and their exact Hessian ``(N, D, D)`` (detached): by
         ``exact_derivatives`` where the tree's curvature applies (fixed couplings, link and joint terms), else by
         autograd, one pass per joint."""
         known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
         geometry = tree_curvature(self.model, theta) if known else None
         if geometry is not None:
-            gradient, hessian = self._exact_derivatives(geometry, terms, theta)
-            if not graph:
-                return gradient, hessian
+            hessian = self._exact_hessian(geometry, terms, theta)
         theta = theta.detach().requires_grad_(True)
         with torch.enable_grad():
             cost = problem_cost(terms, self.model(theta), theta).sum()
@@ -378,22 +376,21 @@ class Retargeter(nn.Module):
                 for j in range(self.dof)
             ]
         hessian = torch.stack([torch.zeros_like(theta) if row is None else row for row in rows], 1).detach()
-        return gradient if graph else gradient.detach(), hessian
+        return gradient, hessian
 
-    def _exact_derivatives(self, geometry: TreeCurvature, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
-        """``exact_derivatives``' gradient ``(N, D)`` and Hessian ``(N, D, D)`` at ``theta`` ``(N, D)``, on the CPU in
-        blocks of ``DERIVATIVE_BLOCK`` frames; without a graph."""
+    def _exact_hessian(self, geometry: TreeCurvature, terms: list[Term], theta: Tensor) -> Tensor:
+        """``exact_derivatives``' Hessian ``(N, D, D)`` at ``theta`` ``(N, D)``, on the CPU in blocks of
+        ``DERIVATIVE_BLOCK`` frames; without a graph."""
         count = theta.shape[0]
         with torch.no_grad():
             if theta.device.type != "cpu" or count <= DERIVATIVE_BLOCK:
-                return exact_derivatives(geometry, self.model, terms, theta)[1:]
+                return exact_derivatives(geometry, self.model, terms, theta)[2]
             parts = []
             for begin in range(0, count, DERIVATIVE_BLOCK):
                 rows = torch.arange(begin, min(count, begin + DERIVATIVE_BLOCK), device=theta.device)
                 block = [cast(SelectableTerm, term).select(rows) for term in terms]
-                parts.append(exact_derivatives(geometry, self.model, block, theta[rows])[1:])
-        gradients, hessians = zip(*parts, strict=True)
-        return torch.cat(gradients), torch.cat(hessians)
+                parts.append(exact_derivatives(geometry, self.model, block, theta[rows])[2])
+        return torch.cat(parts)
 
     def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
         """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
