@@ -11,12 +11,12 @@ axes are independent sequences, solved together.
   joints. With regularization 0 the frames are independent; otherwise the temporal term couples each
   frame to both neighbours and each sequence's cost,
   sum_f C_f(q_f) + regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} the initial joints), is minimized
-  from the independent frames' joints by damped projected Newton steps on its exact Hessian, block
-  tridiagonal over the frames (``banded``): joints on a bound whose descent points outward are held, a
-  step is projected onto the limits and taken where it lowers the sequence's cost, the damping grows
-  (on the same Hessian) until it does; a sequence stops when a step lowers its cost by at most
-  ``SMOOTHING_TOLERANCE`` relative, or on the solver's tolerances (``LeastSquaresSettings``: projected
-  gradient, step, damping cap).
+  from the independent frames' joints by the same loop (``solve.least_squares_sequence``): each sequence
+  one sample, its units the frames' units across all its frames, Newton steps on the exact Hessian
+  (the frames' blocks, their robust groups' exact part included, and the temporal term's: block
+  tridiagonal over the frames, ``solve.banded``), with the loop's damping per unit (brought down by at most
+  ``SMOOTHING_DAMPING`` after an accepted step), acceptance on the true cost, active set at the limits and
+  stopping tests (``LeastSquaresSettings``).
 
 A frame with a non-finite keypoint that the objective reads (a dropped detection) holds the previous
 frame's solution (the initial joints before the first) and is marked INVALID; the hysteresis of
@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import numpy as np
@@ -53,6 +53,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import nothing_traced
+from ..solve import banded
 from ..solve.implicit import attach_solution, tensors_need_gradient
 from ..solve.least_squares import (
     FLOAT_MAX_SAMPLES,
@@ -68,9 +69,9 @@ from ..solve.least_squares import (
     solve_least_squares,
 )
 from ..solve.least_squares_curvature import TreeCurvature, tree_curvature
+from ..solve.least_squares_sequence import Temporal, solve_sequences
 from ..status import Status
 from ..tree.tree import KinematicTree
-from . import banded
 from .config import DexConfig
 from .frame import HANDS, check_hand_side
 from .free_base import FREE_BASE_JOINTS, free_base_robot
@@ -94,10 +95,11 @@ a change of the cost below 1e-9 of it. dex-retargeting's NLopt stops on an absol
 1e-6 (1e-5 for positions), 1e-5 to 1e-4 of a frame's cost. Keypoints the robot reaches are matched to about
 1e-8 m (the gradient test; the cost test is relative), where the solver's defaults go on to rounding."""
 
-SMOOTHING_TOLERANCE = 1e-5
-"""Offline smoothing stops when a Newton step lowers a sequence's cost by at most this fraction (or on the
-solver's own, stricter ``cost_tolerance``, and its other tests); the frames' costs are then near their
-minimum to about this fraction too."""
+SMOOTHING_DAMPING = 0.3
+"""Offline smoothing: after an accepted step a sequence's damping shrinks by this factor at most (the settings'
+``damping_decrease`` where larger): a sequence's step moves all its frames, and one that suits most of them can
+still raise the cost of a few, so the damping comes down more gently than a frame's (16 sequences of 120 frames,
+one thread, against 0.1: 1.04-1.39x the frames/s on the four benchmark configs, the same costs to 1e-6)."""
 DERIVATIVE_BLOCK = 2048
 """Frames per block of ``exact_derivatives`` on the CPU: its intermediates (each frame's dense Jacobian and
 Gauss-Newton rows) then stay in the cache (2.9x faster than one pass over 15,360 frames, hand16_vector)."""
@@ -354,17 +356,15 @@ class Retargeter(nn.Module):
             terms.append(JointResidual(toward, self.regularization * valid.to(human.dtype)))
         return terms
 
-    def _cost_derivatives(self, terms: list[Term], theta: Tensor, graph: bool = True) -> tuple[Tensor, Tensor]:
-        """The gradient ``(N, D)`` of the frames' costs at ``theta`` ``(N, D)`` (with ``graph``, with its graph to the
-        keypoints and parameters; else detached) and their exact Hessian ``(N, D, D)`` (detached): by
+    def _cost_derivatives(self, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
+        """The gradient ``(N, D)`` of the frames' costs at ``theta`` ``(N, D)``, with its graph to the keypoints and
+        parameters, and their exact Hessian ``(N, D, D)`` (detached): by
         ``exact_derivatives`` where the tree's curvature applies (fixed couplings, link and joint terms), else by
         autograd, one pass per joint."""
         known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
         geometry = tree_curvature(self.model, theta) if known else None
         if geometry is not None:
-            gradient, hessian = self._exact_derivatives(geometry, terms, theta)
-            if not graph:
-                return gradient, hessian
+            hessian = self._exact_hessian(geometry, terms, theta)
         theta = theta.detach().requires_grad_(True)
         with torch.enable_grad():
             cost = problem_cost(terms, self.model(theta), theta).sum()
@@ -376,22 +376,21 @@ class Retargeter(nn.Module):
                 for j in range(self.dof)
             ]
         hessian = torch.stack([torch.zeros_like(theta) if row is None else row for row in rows], 1).detach()
-        return gradient if graph else gradient.detach(), hessian
+        return gradient, hessian
 
-    def _exact_derivatives(self, geometry: TreeCurvature, terms: list[Term], theta: Tensor) -> tuple[Tensor, Tensor]:
-        """``exact_derivatives``' gradient ``(N, D)`` and Hessian ``(N, D, D)`` at ``theta`` ``(N, D)``, on the CPU in
-        blocks of ``DERIVATIVE_BLOCK`` frames; without a graph."""
+    def _exact_hessian(self, geometry: TreeCurvature, terms: list[Term], theta: Tensor) -> Tensor:
+        """``exact_derivatives``' Hessian ``(N, D, D)`` at ``theta`` ``(N, D)``, on the CPU in blocks of
+        ``DERIVATIVE_BLOCK`` frames; without a graph."""
         count = theta.shape[0]
         with torch.no_grad():
             if theta.device.type != "cpu" or count <= DERIVATIVE_BLOCK:
-                return exact_derivatives(geometry, self.model, terms, theta)[1:]
+                return exact_derivatives(geometry, self.model, terms, theta)[2]
             parts = []
             for begin in range(0, count, DERIVATIVE_BLOCK):
                 rows = torch.arange(begin, min(count, begin + DERIVATIVE_BLOCK), device=theta.device)
                 block = [cast(SelectableTerm, term).select(rows) for term in terms]
-                parts.append(exact_derivatives(geometry, self.model, block, theta[rows])[1:])
-        gradients, hessians = zip(*parts, strict=True)
-        return torch.cat(gradients), torch.cat(hessians)
+                parts.append(exact_derivatives(geometry, self.model, block, theta[rows])[2])
+        return torch.cat(parts)
 
     def _attach(self, terms: list[Term], solution: LeastSquaresSolution, keep: Tensor) -> Tensor:
         """``solution.theta`` with the implicit gradient (module docstring); frames not ``keep`` get none."""
@@ -429,12 +428,12 @@ class Retargeter(nn.Module):
         gradient, hessian = self._cost_derivatives(terms, solution.theta)
         theta = solution.theta.view(shape)
         limits = self.limits.to(theta.dtype)
-        total = gradient.detach().view(shape) + self._temporal_gradient(theta, start)
+        total = gradient.detach().view(shape) + Temporal(start, self.regularization).gradient(theta)
         held = self.held | ((theta <= limits[:, 0]) & (total >= 0)) | ((theta >= limits[:, 1]) & (total <= 0))
         converged = solution.converged.view(count, frames).all(1)
         free = (~held & converged[:, None, None]).to(theta.dtype)
         units = Units.of(solution.unit.tolist(), theta.device)
-        system = self._sequence_system(hessian.view(*shape, self.dof), free, None, units)
+        system = self._sequence_system(hessian.view(*shape, self.dof), free, units)
 
         def adjoint(upstream: Tensor) -> Tensor:
             return -(system.solve(upstream.view(shape) * free) * free).flatten(0, 1)
@@ -520,7 +519,7 @@ class Retargeter(nn.Module):
         terms = self.objective.terms(human, ok, flat_state)
         solution = self._solve(terms, initial)
         if self.regularization > 0.0:
-            solution = self._smooth(terms, solution, start, valid)
+            solution = self._smoothed(terms, solution, start, valid)
             theta = self._attach_smoothed(terms, solution, start, valid) if gradient else solution.theta
         else:
             theta = self._attach(terms, solution, ok & solution.converged) if gradient else solution.theta
@@ -535,142 +534,59 @@ class Retargeter(nn.Module):
         status = torch.where(valid, status, Status.INVALID).to(torch.int8)
         return theta, solution.cost.view(count, frames), status, solution.iterations.view(count, frames)
 
-    def _smooth(
+    def _smoothed(
         self, terms: list[Term], solution: LeastSquaresSolution, start: Tensor, valid: Tensor
     ) -> LeastSquaresSolution:
         """Each sequence's cost (the frames' costs and the temporal term) minimized from the independent frames'
-        ``solution`` by projected damped Newton steps on its block-tridiagonal Hessian (module docstring)."""
-        settings = self.settings
+        ``solution`` by ``solve_sequences`` (module docstring), frame by frame: each frame's cost its own plus its
+        temporal term, its iterations the frame's and its sequence's, its sequence's convergence."""
         count, frames = valid.shape
         shape = (count, frames, self.dof)
-        theta = solution.theta.view(shape).clone()
-        limits = self.limits.to(theta.dtype)
-        lower, upper = limits[:, 0], limits[:, 1]
-        sequences = torch.arange(count * frames, device=theta.device).view(count, frames)
-        energy = self._sequence_cost(terms, theta, start).sum(-1)  # (S,)
-        damping = torch.full_like(energy, settings.damping)
-        floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
-        steps = torch.zeros(count, dtype=torch.int32, device=theta.device)
-        converged = torch.zeros(count, dtype=torch.bool, device=theta.device)
-        active = torch.ones(count, dtype=torch.bool, device=theta.device)
-        held = solution.held.view(shape).clone()
-        units = Units.of(solution.unit.tolist(), theta.device)
-        for _ in range(settings.max_iterations):
-            going = active.nonzero()[:, 0]
-            if going.numel() == 0:
-                break
-            index = sequences[going].flatten()
-            chosen: list[Term] = [cast(SelectableTerm, term).select(index) for term in terms]
-            current = theta[going]
-            gradient, hessian = self._cost_derivatives(chosen, current.flatten(0, 1), graph=False)
-            hessian = hessian.view(*current.shape, self.dof)
-            gradient = gradient.view(current.shape) + self._temporal_gradient(current, start[going])
-            bound = self.held | ((current <= lower) & (gradient > 0)) | ((current >= upper) & (gradient < 0))
-            held[going] = bound
-            small = torch.where(bound, 0.0, gradient).abs().amax((1, 2)) <= settings.gradient_tolerance
-            free = (~bound).to(theta.dtype)
-            before, mu = energy[going], damping[going]
-            accept = torch.zeros_like(small)
-            candidate, new_energy = current, before
-            while True:  # the Hessian is kept: more damping until the step is taken or mu reaches its cap
-                trying = ~accept & ~small & (mu <= settings.damping_max)
-                if not bool(trying.any()):
-                    break
-                pick = None if bool(trying.all()) else trying.nonzero()[:, 0]  # the others: a step, or none
-                moved, moved_energy, better = self._damped_step(
-                    hessian, gradient, free, mu, current, start[going], chosen, before, pick, units
-                )
-                candidate = torch.where(better[:, None, None], moved, candidate)
-                new_energy = torch.where(better, moved_energy, new_energy)
-                accept |= better
-                mu = torch.where(trying & ~better, mu * settings.damping_increase, mu)
-            theta[going] = candidate
-            energy[going] = new_energy
-            tolerance = max(settings.cost_tolerance, SMOOTHING_TOLERANCE)
-            flat = accept & ((before - new_energy) <= tolerance * before)
-            tiny = accept & ((candidate - current).abs().amax((1, 2)) <= settings.step_tolerance)
-            damping[going] = (mu * settings.damping_decrease).clamp(floor, settings.damping_max)
-            steps[going] += (~small).to(torch.int32)
-            done = small | flat | tiny | ~accept  # not accepted: mu reached its cap, a minimum to rounding
-            converged[going] = done
-            active[going] = ~done
+        limits = self.limits.to(solution.theta.dtype)
+        smoothed = solve_sequences(
+            self.model,
+            terms,
+            solution.theta.view(shape),
+            start,
+            self.regularization,
+            limits[:, 0],
+            limits[:, 1],
+            held=self.held,
+            settings=replace(self.settings, damping_decrease=max(self.settings.damping_decrease, SMOOTHING_DAMPING)),
+            units=solution.unit,
+        )
+        theta = smoothed.theta.view(shape)
         cost = self._sequence_cost(terms, theta, start)
+        units = solution.unit_converged.shape[-1]
         return LeastSquaresSolution(
             theta.flatten(0, 1),
             cost.flatten(),
-            (solution.iterations.view(count, frames) + steps[:, None]).flatten(),
-            converged[:, None].expand(count, frames).flatten(),
-            held.flatten(0, 1),
+            (solution.iterations.view(count, frames) + smoothed.iterations[:, None]).flatten(),
+            smoothed.converged[:, None].expand(count, frames).flatten(),
+            smoothed.held.view(shape).flatten(0, 1),
             solution.unit,
-            converged[:, None, None].expand(count, frames, solution.unit_converged.shape[-1]).flatten(0, 1),
+            smoothed.converged[:, None, None].expand(count, frames, units).flatten(0, 1),
         )
-
-    def _damped_step(
-        self,
-        hessian: Tensor,
-        gradient: Tensor,
-        free: Tensor,
-        damping: Tensor,
-        theta: Tensor,
-        start: Tensor,
-        terms: list[Term],
-        energy: Tensor,
-        pick: Tensor | None,
-        units: Units,
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """A damped Newton step of the sequences ``pick`` (None: all) at ``theta`` ``(S, F, D)``, from their frames'
-        Hessians ``(S, F, D, D)``, their gradient and ``free`` joints ``(S, F, D)`` and ``damping`` ``(S,)``,
-        projected onto the limits: the moved joints, their sequence costs ``(S,)`` and whether each is a definite
-        step below ``energy`` ``(S,)`` (the sequences not picked: ``theta``, ``energy`` and False); the system
-        unit by ``units``."""
-        if pick is not None:
-            frames = theta.shape[1]
-            rows = (pick[:, None] * frames + torch.arange(frames, device=pick.device)).flatten()
-            terms = [cast(SelectableTerm, term).select(rows) for term in terms]
-            picked = (value[pick] for value in (hessian, gradient, free, damping, start))
-            hessian, gradient, free, damping, start = picked
-        at, before = (theta, energy) if pick is None else (theta[pick], energy[pick])
-        limits = self.limits.to(theta.dtype)
-        system = self._sequence_system(hessian, free, damping, units)
-        moved = torch.minimum(torch.maximum(at + system.solve(-gradient * free), limits[:, 0]), limits[:, 1])
-        moved_energy = self._sequence_cost(terms, moved, start).sum(-1)
-        better = system.definite & (moved_energy < before)
-        if pick is None:
-            return moved, moved_energy, better
-        none = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
-        return theta.index_put((pick,), moved), energy.index_put((pick,), moved_energy), none.index_put((pick,), better)
 
     def _sequence_cost(self, terms: list[Term], theta: Tensor, start: Tensor) -> Tensor:
         """``(S, F)`` each frame's cost at ``theta`` ``(S, F, D)`` plus regularization * |q_f - q_{f-1}|^2
         (q_{-1} = ``start`` ``(S, D)``): a sequence's cost is their sum."""
         flat = theta.flatten(0, 1)
         data = problem_cost(terms, self.model(flat), flat).view(theta.shape[:2])
-        step = theta - torch.cat((start[:, None], theta[:, :-1]), 1)
-        return data + self.regularization * step.square().sum(-1)
-
-    def _temporal_gradient(self, theta: Tensor, start: Tensor) -> Tensor:
-        """``(S, F, D)`` the gradient of regularization * sum_f |q_f - q_{f-1}|^2 (q_{-1} = ``start``) at ``theta``."""
-        step = theta - torch.cat((start[:, None], theta[:, :-1]), 1)  # q_f - q_{f-1}
-        ahead = torch.cat((step[:, 1:], torch.zeros_like(step[:, :1])), 1)  # q_{f+1} - q_f, 0 after the last
-        return 2.0 * self.regularization * (step - ahead)
+        return data + Temporal(start, self.regularization).cost(theta)
 
     def _sequence_system(
-        self, hessian: Tensor, free: Tensor, damping: Tensor | None, units: Units
+        self, hessian: Tensor, free: Tensor, units: Units
     ) -> banded.BlockTridiagonal | banded.UnitTridiagonal:
         """The factored Hessian of each sequence's cost from the frames' Hessians ``(S, F, D, D)`` and the temporal
-        term's, on the ``free`` ``(S, F, D)`` joints (the identity on the others), with ``damping`` ``(S,)`` mu
-        times the mean diagonal over the free joints added (None: none); unit by unit where the frames' solve
-        found several ``units`` (no term couples them: the Hessian is zero between them)."""
+        term's, on the ``free`` ``(S, F, D)`` joints (the identity on the others), unit by unit (``units``: no term
+        couples them, the Hessian is zero between them; one unit: the whole band)."""
         frames = free.shape[1]
         edges = torch.full((frames,), 2.0, dtype=free.dtype, device=free.device)
         edges[-1] = 1.0  # the temporal terms that hold frame f: to f - 1 (or the initial) and to f + 1
         weight = 2.0 * self.regularization
         diagonal = hessian * (free[..., :, None] * free[..., None, :])
-        shift = weight * edges[:, None]
-        if damping is not None:
-            mean = ((diagonal.diagonal(dim1=-2, dim2=-1) + shift) * free).sum((1, 2)) / free.sum((1, 2)).clamp_min(1)
-            shift = shift + (damping * mean)[:, None, None]
-        diagonal = diagonal + torch.diag_embed(free * shift + (1.0 - free))
+        diagonal = diagonal + torch.diag_embed(free * weight * edges[:, None] + (1.0 - free))
         coupling = -weight * free[:, :-1] * free[:, 1:]
         if units.count > 1:
             return banded.UnitTridiagonal.factor(diagonal, coupling, units.blocks)

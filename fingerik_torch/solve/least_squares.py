@@ -21,7 +21,10 @@ kinematics' curvature sum_g W_g r_g . d^2 r_g / dtheta^2 (``least_squares_curvat
 step is Newton's on the kinematics, quadratic where the robot cannot match its targets and Gauss-Newton
 is linear at the rate of the residual over the lever arm; on H alone where H + S + mu s I is not
 positive definite, or with ``second_order=False``), and is accepted when it lowers the true (robust)
-cost; mu shrinks after an accepted step, grows after a rejected one.
+cost; mu shrinks after an accepted step, grows after a rejected one. Where the problem is ``exact`` (a sequence's
+frames, ``least_squares_sequence``), H is less each robust group's part past its threshold beyond its Hessian,
+sum_g W_g (J_g^T u_g)(J_g^T u_g)^T (u_g = r_g / d_g; ``_radial``, on the units' blocks too): with S, the exact
+Hessian, and Newton's step where Gauss-Newton's is linear along u_g.
 
 Units: the joints split into units that no residual group couples (``units_of``: two joints share a unit
 when some group reads a link that both move; a hand's fingers without a shared wrist are units of their
@@ -32,6 +35,12 @@ one. A problem of one unit is the plain loop. A block's H is summed from the pro
 of each residual row that are not structurally zero (the model's ``jacobian_entries``): a unit joined by a
 shared joint (svh_like's palm) moves each tip by a few of its joints only, so most products of its dense rows
 would be zeros.
+
+The loop reads a sample's evaluation and its linear algebra through the problem's ``system``, the structure of
+its matrices: ``BlockDiagonal`` (the above: one block per unit) for every problem of ``solve_least_squares``;
+``least_squares_sequence.Frames`` makes a sequence of frames coupled by a temporal term one sample, its units the
+frames' units across all its frames, each unit's system block tridiagonal over the frames. Everything else (the
+damping, the acceptance, the active set and the stopping tests below) is the one loop's.
 
 Bounds by an active set: a joint at a bound whose descent direction -g points out of its range is held
 (as is every joint of ``held``); a free joint that the step would carry past a bound is put on the bound
@@ -53,7 +62,7 @@ rounding): converged; a sample stops when all its units have, or at ``max_iterat
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any, cast
 
@@ -163,6 +172,46 @@ def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
     return cast(Tensor, sum(term.residual(links, None, theta).cost() for term in terms))
 
 
+class BlockDiagonal:
+    """The structure of a sample's system in the loop (``_run``, ``_step``): block diagonal over its units, one
+    ``(b, b)`` block per unit of b joints (the blocks of k units of one size ``(b, b, k, N)``, samples last). The
+    loop reads a sample only through it: its evaluation, the selection of its terms, the diagonal of its blocks
+    and their damped solve; another structure (a sequence's frames, ``least_squares_sequence``) plugs in its own.
+    ``compact_min``: a working set of at least this many samples drops its finished ones when they are a quarter of
+    it."""
+
+    compact_min = COMPACT_MIN_SAMPLES
+
+    def evaluate(self, problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: bool = False) -> _Evaluation:
+        """The ``_Evaluation`` at joints ``(N, D)`` (``_evaluate``)."""
+        return _evaluate(problem, terms, theta, shared)
+
+    def select(self, terms: Sequence[Term], index: Tensor) -> list[Term]:
+        """The terms of the samples ``index``."""
+        return [cast(SelectableTerm, term).select(index) for term in terms]
+
+    def diagonal(self, block: Tensor) -> Tensor:
+        """``(b, k, N)`` the diagonal of a block ``(b, b, k, N)``."""
+        return block.diagonal(dim1=0, dim2=1).permute(2, 0, 1)
+
+    def solve(
+        self,
+        matrix: Tensor,
+        gradient: Tensor,
+        moved: Tensor | None,
+        free: Tensor,
+        shift: Tensor,
+        test: bool = False,
+        systems: int | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
+        """A block's damped step (``_solve_block``)."""
+        return _solve_block(matrix, gradient, moved, free, shift, test, systems)
+
+
+BLOCK_DIAGONAL = BlockDiagonal()
+"""The structure of every ``solve_least_squares`` problem."""
+
+
 @dataclass
 class _Problem:
     """What the loop reads at every evaluation: the model, its curvature geometry (or None), the units, the
@@ -171,7 +220,11 @@ class _Problem:
     block's Jacobian entries that are not structurally zero (``_block_rows``, None for one unit), read from the
     model's Jacobian entries where ``entries`` (else from the dense Jacobian), with a zero row appended where
     ``zero_row``; ``floats``: the model's ``FloatTree`` where the float path can finish the last few samples
-    (else None); ``judged``: the units with a tolerance group (``_judged``)."""
+    (else None); ``judged``: the units with a tolerance group (``_judged``); ``exact``: H less the part of the
+    Huber groups past their threshold beyond their Hessian (``_radial_parts``: the exact Hessian, with the
+    curvature; the dense Jacobian, ``block_rows`` None and not ``entries``); ``system``: how a sample is evaluated
+    and its system solved (``BlockDiagonal``: a sample's units, one block each; a sequence's frames:
+    ``least_squares_sequence``)."""
 
     model: KinematicModel
     geometry: TreeCurvature | None
@@ -185,6 +238,8 @@ class _Problem:
     zero_row: bool = True
     floats: FloatTree | None = None
     judged: Tensor | None = None
+    exact: bool = False
+    system: BlockDiagonal = BLOCK_DIAGONAL
 
 
 @dataclass(frozen=True)
@@ -199,7 +254,10 @@ class _BlockRows:
     the k units (in the order of the rows, so that each entry of the block sums its rows in order); ``mirror``
     ``(b b k,)`` long, the place in those U entries of each entry of the block ``(b, b, k)`` flat. ``dense``: r > 0
     where no entry of the block is a structural zero (every unit has r rows; the entries are ``(r, k, b)`` in order
-    and the products the rows' outer products, one broadcast op, with no pairs listed), else 0."""
+    and the products the rows' outer products, one broadcast op, with no pairs listed), else 0. For the robust
+    groups' exact part (``_Problem.exact``): ``spot`` ``(M,)`` long, each entry's place g b + i among the G b of
+    J_g^T u_g (its row's group g of the G in all, its joint's place i in the unit), and ``unit_spots`` ``(k h b,)``
+    long, the places of the h groups at most of each unit (G b, a zero, past a unit's own)."""
 
     task: Tensor
     origin: Tensor | None
@@ -209,6 +267,9 @@ class _BlockRows:
     right: Tensor
     pair: Tensor
     mirror: Tensor
+    spot: Tensor
+    unit_spots: Tensor
+    groups: int
     dense: int = 0
 
 
@@ -254,9 +315,12 @@ def _block_rows(
     row_unit: list[int] = []
     row_task: list[int] = []  # the flat row (link, coordinate) of each residual row
     row_origin: list[int] = []  # -1: none
+    row_group: list[int] = []  # the residual group of each row, numbered over the terms
     for term, unit in zip(terms, groups, strict=True):
         if isinstance(term, LinkResidual) and unit is not None:
             row_unit += unit.repeat_interleave(1 if term.per_coordinate else 3).tolist()
+            first, rows_of = len(row_group), 3 * term.task.numel()
+            row_group += [first + (r if term.per_coordinate else r // 3) for r in range(rows_of)]
             sources = term.origin.tolist() if term.origin is not None else [-1] * term.task.numel()
             for task, source in zip(term.task.tolist(), sources, strict=True):
                 row_task += [3 * task + c for c in range(3)]
@@ -276,7 +340,7 @@ def _block_rows(
         at = joints.T.tolist()  # (k, b)
         rows = [[row for row, owner in enumerate(row_unit) if owner == unit] for unit in block_units.tolist()]
         depth = max(0, *(len(own) for own in rows))
-        task, origin, row, joint, left, right, pair = [], [], [], [], [], [], []
+        task, origin, row, joint, left, right, pair, spot = [], [], [], [], [], [], [], []
         upper = [[0] * size for _ in range(size)]  # the place of (i, j) and (j, i), i <= j, in the upper triangle
         triangle = [(i, j) for i in range(size) for j in range(i, size)]
         for index, (i, j) in enumerate(triangle):
@@ -298,6 +362,7 @@ def _block_rows(
                     origin.append(other)
                     row.append(own[slot])
                     joint.append(column)
+                    spot.append(row_group[own[slot]] * size + position)
                 for first, first_position in kept:
                     for second, second_position in kept:
                         if first_position <= second_position:
@@ -313,8 +378,17 @@ def _block_rows(
 
         kept_origin = long(origin) if origins else None
         pairs = (long(left), long(right), long(pair), long(mirror))
-        entries_of = (long(task), kept_origin, long(row), long(joint), *pairs)
-        blocks.append(_BlockRows(*entries_of, depth if dense else 0))
+        group_count = len(row_group)  # an upper bound of the groups' numbers
+        unit_groups = [sorted({row_group[r] for r in own}) for own in rows]
+        most = max(1, *(len(own) for own in unit_groups))
+        unit_spots = [
+            own[g] * size + i if g < len(own) else group_count * size
+            for own in unit_groups
+            for g in range(most)
+            for i in range(size)
+        ]
+        entries_of = (long(task), kept_origin, long(row), long(joint), *pairs, long(spot), long(unit_spots))
+        blocks.append(_BlockRows(*entries_of, group_count, depth if dense else 0))
     _kept[key] = blocks, reads_zero
     return blocks, reads_zero
 
@@ -349,6 +423,7 @@ def _measure(
     groups: Sequence[Tensor | None] | None = None,
     block_rows: list[_BlockRows] | None = None,
     judged: Tensor | None = None,
+    exact: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor | list[Tensor], Tensor | None, Tensor, Tensor]:
     """The cost, the gradient g ``(N, D)``, the Gauss-Newton matrix H ``(N, D, D)``, with ``forces`` the weighted
     residuals gathered on the links ``(N, L, 3)`` (``LinkResidual.forces``; else None), whether each unit's
@@ -358,7 +433,7 @@ def _measure(
     ``block_rows`` (``_block_rows``) ``jacobian`` is the flat link Jacobian samples last ``(S, N)`` that they
     index and H comes as the units' blocks ``(b, b, k, N)``; else ``jacobian`` is ``(N, L, 3, D)`` and H dense
     ``(N, D, D)``; ``judged``: ``(C + 1,)`` bool, the units with a group in a term with a tolerance (``_judged``;
-    None: computed here)."""
+    None: computed here); ``exact``: less each robust term's ``_radial`` part (on blocks, unit by unit)."""
     count, dof = theta.shape
     single = units is None or units.count == 1
     width = 1 if units is None else units.count
@@ -369,7 +444,7 @@ def _measure(
     gradient = theta.new_zeros(count, dof)
     normal: Tensor | None = None  # dense, summed in place (0 + x is x: as from zeros)
     diagonal_sum = None  # the joints' own terms (blocks)
-    roots, weighted_rows = [], []  # the blocks' residual rows, samples last
+    roots, weighted_rows, radial_rows = [], [], []  # the blocks' residual rows, samples last
     force = links.new_zeros(links.shape) if forces else None
     squares = []
     for index, term in enumerate(terms):
@@ -404,12 +479,19 @@ def _measure(
         if by_blocks:
             roots.append(root.expand(residual.values.shape).permute(1, 2, 0).reshape(-1, count))
             weighted_rows.append(weighted[..., 0].T)
+            if exact:  # r_g / d_g of the robust groups past their threshold, else 0: J_g^T u_g from W^1/2 J
+                robust = cast(LinkResidual, term).huber
+                linear = norms > robust * robust if robust is not None else torch.zeros_like(norms, dtype=torch.bool)
+                inverse = torch.where(linear, torch.where(linear, norms, 1.0).rsqrt(), 0.0)  # 1 / d_g (N, G)
+                radial_rows.append((residual.values * inverse[..., None]).permute(1, 2, 0).reshape(-1, count))
         else:
             # not by blocks: the dense normal, and a term with a Jacobian
             rows = (cast(Tensor, residual.jacobian) * root[..., None]).reshape(count, -1, dof)  # W^1/2 J (N, G k, D)
             gradient = gradient + (rows.mT @ weighted)[..., 0]
             product = rows.mT @ rows
             normal = product if normal is None else normal.add_(product)
+            if exact and isinstance(term, LinkResidual) and term.huber is not None:
+                normal.sub_(_radial(term.huber, residual))
         if force is not None:  # second order: known terms, and only a LinkResidual comes here
             force = force + cast(LinkResidual, term).forces(residual.values * weight[..., None], links.shape[1])
     met = ((unmet == 0) & judged)[:, :width]
@@ -425,6 +507,7 @@ def _measure(
     root_rows = _joined(roots, 0) if roots else theta.new_zeros(0, count)  # (R, N), samples last
     residual_rows = _joined(weighted_rows, 0) if weighted_rows else root_rows
     own_gradient = theta.new_zeros(dof, count) if diagonal_sum is None else gradient.T.contiguous()  # (D, N)
+    radial_row = _joined(radial_rows, 0) if radial_rows else None  # (R, N)
     blocks = []
     for block_row, joints in zip(block_rows, units.blocks, strict=True):
         size, width = joints.shape
@@ -446,6 +529,11 @@ def _measure(
             block = upper.index_select(0, block_row.mirror).view(size, size, width, count)  # (b, b, k, N)
         if diagonal_sum is not None:
             block.diagonal(dim1=0, dim2=1).add_(diagonal_sum[:, joints].permute(2, 0, 1))
+        if radial_row is not None:  # less sum_g W_g (J_g^T u_g)(J_g^T u_g)^T (``_radial``), unit by unit
+            moment = part * radial_row.index_select(0, block_row.row)  # W_g^1/2 J^T u_g's terms (M, N)
+            spread = part.new_zeros(block_row.groups * size + 1, count).index_add_(0, block_row.spot, moment)
+            own_moments = spread.index_select(0, block_row.unit_spots).view(width, -1, size, count)  # (k, h, b, N)
+            block = block - torch.einsum("kgin,kgjn->ijkn", own_moments, own_moments)
         blocks.append(block)
     return cost, own_gradient.T, blocks, force, met, squared
 
@@ -468,16 +556,29 @@ def exact_derivatives(
     cost, gradient, normal, force, _, _ = _measure(terms, links, jacobian, theta, True)
     curvature = geometry.curvature(columns, axes, cast(Tensor, force).permute(1, 2, 0))
     hessian = cast(Tensor, normal) + curvature.permute(2, 0, 1)
-    for term in terms:
-        if not isinstance(term, LinkResidual) or term.huber is None:
-            continue
-        residual = term.residual(links, jacobian, theta)
-        weight, square = residual.reweighted(), squared_norms(residual.values)  # W_g, d_g^2 (N, G)
-        linear = square > term.huber * term.huber  # as ``Residual.group_cost``
-        scale = torch.where(linear, weight / torch.where(linear, square, 1.0), 0.0).sqrt()  # (W_g / d_g^2)^1/2
-        radial = (cast(Tensor, residual.jacobian) * residual.values[..., None]).sum(2) * scale[..., None]  # (N, G, D)
-        hessian = hessian - radial.mT @ radial
+    for radial in _radial_parts(terms, links, jacobian, theta):
+        hessian = hessian - radial
     return cost, gradient, hessian
+
+
+def _radial_parts(terms: Sequence[Term], links: Tensor, jacobian: Tensor, theta: Tensor) -> Iterator[Tensor]:
+    """Each robust term's ``(N, D, D)`` sum_g W_g (J_g^T u_g)(J_g^T u_g)^T over its groups past the Huber threshold
+    (u_g = r_g / d_g; at links ``(N, L, 3)``, their dense Jacobian ``(N, L, 3, D)`` and joints ``(N, D)``): what the
+    Gauss-Newton matrix W_g J_g^T J_g of such a group has beyond its Hessian in the residual, W_g J_g^T (I - u_g
+    u_g^T) J_g (``exact_derivatives``)."""
+    for term in terms:
+        if isinstance(term, LinkResidual) and term.huber is not None:
+            yield _radial(term.huber, term.residual(links, jacobian, theta))
+
+
+def _radial(huber: float, residual: Residual) -> Tensor:
+    """``(N, D, D)`` ``_radial_parts``' part of one term of Huber threshold ``huber`` from its ``residual`` (with
+    its Jacobian)."""
+    weight, square = residual.reweighted(), squared_norms(residual.values)  # W_g, d_g^2 (N, G)
+    linear = square > huber * huber  # as ``Residual.group_cost``
+    scale = torch.where(linear, weight / torch.where(linear, square, 1.0), 0.0).sqrt()  # (W_g / d_g^2)^1/2
+    radial = (cast(Tensor, residual.jacobian) * residual.values[..., None]).sum(2) * scale[..., None]  # (N, G, D)
+    return radial.mT @ radial
 
 
 def _judged(terms: Sequence[Term], groups: Sequence[Tensor | None] | None, width: int, device: torch.device) -> Tensor:
@@ -542,6 +643,7 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: b
         problem.group_units,
         problem.block_rows,
         problem.judged,
+        problem.exact,
     )
     blocks = _blocks(normal, units) if isinstance(normal, Tensor) else normal
     curvature = None
@@ -591,12 +693,14 @@ def _step(
     passes: int,
     units: Units,
     joint_scale: bool = False,
+    system: BlockDiagonal = BLOCK_DIAGONAL,
 ) -> tuple[Tensor, Tensor]:
     """The projected damped step's candidate joints ``(N, D)`` and the joints it holds ``(N, D)`` (module
     docstring), unit by unit on the blocks of H (and S) ``(b, b, k, N)`` with each unit's damping ``(N, C)``
     (``joint_scale``: on each joint's own diagonal, ``LeastSquaresSettings.damping_scale="joint"``): each pass
     puts the free joints that the solved step carries past a bound on that bound. A unit steps on H + S where
-    that damped block is positive definite, on H elsewhere. (Worked samples last, as the blocks.)"""
+    that damped block is positive definite, on H elsewhere; ``system``: the blocks' structure (``BlockDiagonal``).
+    (Worked samples last, as the blocks.)"""
     eps = torch.finfo(theta.dtype).eps
     count = theta.shape[0]
     theta, gradient, held = theta.T.contiguous(), gradient.T.contiguous(), held.T.contiguous()  # (D, N)
@@ -611,7 +715,7 @@ def _step(
     models = normal if curvature is None else [h + c for h, c in zip(normal, curvature, strict=True)]
     solved = torch.empty_like(theta)
     # what no pass changes, per block: the diagonal of H (b, k, N), the gradient (b, k, N) and mu (k, N)
-    diagonals = [hessian.diagonal(dim1=0, dim2=1).permute(2, 0, 1) for hessian in normal]
+    diagonals = [system.diagonal(hessian) for hessian in normal]
     gradients = [own(gradient, block) for block in range(len(units.blocks))]
     dampings = [damping.index_select(0, block_units) for block_units in units.block_units]
     again = None  # the samples solved again in a later pass on the CPU: those with a joint newly on a bound
@@ -634,21 +738,21 @@ def _step(
                 matrix_part, gradient_part, moved_part, free_part, shift_part = chosen
                 parts = (gradient_part, moved_part, free_part, shift_part)
                 systems = shift[0].numel()  # solved as in the whole batch
-                step, definite = _solve_block(matrix_part, *parts, test, systems)
+                step, definite = system.solve(matrix_part, *parts, test, systems)
                 if definite is not None and not bool(definite.all()):  # Gauss-Newton from here on
                     matrix_part = torch.where(definite, matrix_part, _samples(hessian, again))
                     model[..., again] = matrix_part  # ``model``, H + S, is this step's own
-                    step = torch.where(definite, step, _solve_block(matrix_part, *parts, systems=systems)[0])
+                    step = torch.where(definite, step, system.solve(matrix_part, *parts, systems=systems)[0])
                 solved[flat_joints[block][:, None], again] = step.reshape(-1, again.numel())
                 continue
-            step, definite = _solve_block(model, own_gradient, moved, own_free, shift, test)
+            step, definite = system.solve(model, own_gradient, moved, own_free, shift, test)
             if definite is not None and (theta.device.type != "cpu" or not bool(definite.all())):
                 if theta.device.type == "cpu":  # solved again: only the samples with a unit on H + S not definite
                     failed = (~definite).any(0).nonzero()[:, 0]
                     kept = definite.index_select(-1, failed)
                     # Gauss-Newton from here on (``model``, H + S, is this step's own)
                     model[..., failed] = torch.where(kept, _samples(model, failed), _samples(hessian, failed))
-                    again_step = _solve_block(  # as in the whole batch
+                    again_step = system.solve(  # as in the whole batch
                         _samples(model, failed),
                         _samples(own_gradient, failed),
                         None if moved is None else _samples(moved, failed),
@@ -660,7 +764,7 @@ def _step(
                 else:
                     model = torch.where(definite, model, hessian)  # Gauss-Newton from here on
                     models[block] = model
-                    step = torch.where(definite, step, _solve_block(model, own_gradient, moved, own_free, shift)[0])
+                    step = torch.where(definite, step, system.solve(model, own_gradient, moved, own_free, shift)[0])
             solved.index_copy_(0, flat_joints[block], step.reshape(-1, count))
         step = torch.where(held, fixed, solved)
         moved = theta + step
@@ -776,7 +880,7 @@ def _start(
 ) -> _Work:
     """The working set of samples ``columns`` from joints ``theta`` ``(n, D)``."""
     shared = theta.shape[0] > 1 and bool((theta == theta[:1]).all())  # a common start (solve_dls's default)
-    evaluation = _evaluate(problem, terms, theta, shared)
+    evaluation = problem.system.evaluate(problem, terms, theta, shared)
     count, units = theta.shape[0], problem.units.count
     flags = torch.zeros(count, units, dtype=torch.bool, device=theta.device)
     return _Work(
@@ -833,18 +937,9 @@ def solve_least_squares(
     """
     settings = settings or LeastSquaresSettings()
     terms = list(terms)
-    count, dof = initial.shape
-    if units is None:
-        split = units_of(model, terms, dof, initial.device)
-    else:
-        if tuple(units.shape) != (dof,):
-            raise ValueError(f"units must have shape ({dof},): one label per joint, got {tuple(units.shape)}")
-        split = Units.of(units.tolist(), initial.device)
+    count = initial.shape[0]
+    split, tip_unit, groups = problem_units(model, terms, initial.shape[1], initial.device, settings, units)
     known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
-    if split.count > 1 and not known:
-        raise ValueError("units need terms whose groups name their links (LinkResidual, JointResidual)")
-    tip_unit = None if split.count == 1 and settings.jacobian == "model" else tip_units(model, split)
-    groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
     floats = None
     on_floats = initial.device.type == "cpu" and known and settings.jacobian == "model"
     if on_floats and _plain(initial, lower, upper, *(value for term in terms for value in vars(term).values())):
@@ -856,48 +951,90 @@ def solve_least_squares(
             return solve_few(floats, terms, initial, lower, upper, held, settings, split, groups, problems=problems)
     with torch.no_grad():
         theta = torch.minimum(torch.maximum(initial.detach(), lower), upper)
-        second = settings.second_order and settings.jacobian == "model" and known
-        geometry = tree_curvature(model, theta) if second else None
-        judged = [
-            torch.zeros(
-                cast(LinkResidual, term).task.numel() * (3 if cast(LinkResidual, term).per_coordinate else 1),
-                dtype=torch.long,
-                device=theta.device,
-            )
-            if unit is None
-            else unit
-            for term, unit in zip(terms, groups, strict=True)
-            if getattr(term, "tolerance", None) is not None
-        ]
-        judged_units = torch.cat(judged) if judged else torch.zeros(0, dtype=torch.long, device=theta.device)
-        differences = settings.jacobian == "differences"
-        entries = split.count > 1 and geometry is None and not differences and hasattr(model, "tips_and_entries")
-        block_rows, zero_row = None, True
-        if split.count > 1:
-            assert tip_unit is not None
-            structural = hasattr(model, "jacobian_entries")  # the model knows its structural zeros
-            flat_entries = cast(JacobianEntries, model).jacobian_entries.tolist() if structural else None
-            lookup = flat_entries if entries else None
-            if geometry is not None:  # its Jacobian: the entries that are not structurally zero, a zero row last
-                lookup = list(geometry.entry_places)
-            nonzero = None if flat_entries is None else set(flat_entries)
-            block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
-        judged_mask = _judged(terms, groups, split.count, theta.device)
-        problem = _Problem(
-            model,
-            geometry,
-            split,
-            tip_unit,
-            groups,
-            differences,
-            judged_units,
-            block_rows,
-            entries,
-            zero_row,
-            floats,
-            judged_mask,
-        )
+        problem = make_problem(model, terms, theta, settings, split, tip_unit, groups, floats)
         return _run(problem, terms, theta, lower, upper, held, settings, race)
+
+
+def problem_units(
+    model: KinematicModel,
+    terms: Sequence[Term],
+    dof: int,
+    device: torch.device,
+    settings: LeastSquaresSettings,
+    units: Tensor | None = None,
+) -> tuple[Units, Tensor | None, list[Tensor | None]]:
+    """A problem's units (``units`` the caller's labels ``(D,)``, None: ``units_of``), its tips' units (None where
+    they are not needed) and each term's groups' units (None for one unit); refuses labels of another shape and
+    units over terms whose groups do not name their links."""
+    if units is None:
+        split = units_of(model, terms, dof, device)
+    else:
+        if tuple(units.shape) != (dof,):
+            raise ValueError(f"units must have shape ({dof},): one label per joint, got {tuple(units.shape)}")
+        split = Units.of(units.tolist(), device)
+    known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+    if split.count > 1 and not known:
+        raise ValueError("units need terms whose groups name their links (LinkResidual, JointResidual)")
+    tip_unit = None if split.count == 1 and settings.jacobian == "model" else tip_units(model, split)
+    groups = [None if split.count == 1 else group_units(term, split, tip_unit) for term in terms]
+    return split, tip_unit, groups
+
+
+def make_problem(
+    model: KinematicModel,
+    terms: Sequence[Term],
+    theta: Tensor,
+    settings: LeastSquaresSettings,
+    split: Units,
+    tip_unit: Tensor | None,
+    groups: list[Tensor | None],
+    floats: FloatTree | None = None,
+) -> _Problem:
+    """What the loop reads of the problem of ``terms`` on ``model`` at joints ``(N, D)`` with its units
+    (``problem_units``) and ``floats`` (the float path's kinematics, or None)."""
+    known = all(isinstance(term, (LinkResidual, JointResidual)) for term in terms)
+    dof = theta.shape[1]
+    second = settings.second_order and settings.jacobian == "model" and known
+    geometry = tree_curvature(model, theta) if second else None
+    judged = [
+        torch.zeros(
+            cast(LinkResidual, term).task.numel() * (3 if cast(LinkResidual, term).per_coordinate else 1),
+            dtype=torch.long,
+            device=theta.device,
+        )
+        if unit is None
+        else unit
+        for term, unit in zip(terms, groups, strict=True)
+        if getattr(term, "tolerance", None) is not None
+    ]
+    judged_units = torch.cat(judged) if judged else torch.zeros(0, dtype=torch.long, device=theta.device)
+    differences = settings.jacobian == "differences"
+    entries = split.count > 1 and geometry is None and not differences and hasattr(model, "tips_and_entries")
+    block_rows, zero_row = None, True
+    if split.count > 1:
+        assert tip_unit is not None
+        structural = hasattr(model, "jacobian_entries")  # the model knows its structural zeros
+        flat_entries = cast(JacobianEntries, model).jacobian_entries.tolist() if structural else None
+        lookup = flat_entries if entries else None
+        if geometry is not None:  # its Jacobian: the entries that are not structurally zero, a zero row last
+            lookup = list(geometry.entry_places)
+        nonzero = None if flat_entries is None else set(flat_entries)
+        block_rows, zero_row = _block_rows(terms, groups, split, dof, tip_unit.numel(), lookup, nonzero)
+    judged_mask = _judged(terms, groups, split.count, theta.device)
+    return _Problem(
+        model,
+        geometry,
+        split,
+        tip_unit,
+        groups,
+        differences,
+        judged_units,
+        block_rows,
+        entries,
+        zero_row,
+        floats,
+        judged_mask,
+    )
 
 
 def _plain(*values: object) -> bool:
@@ -926,7 +1063,6 @@ def _run(
     always = torch.zeros(dof, dtype=torch.bool, device=device) if held is None else held
     floor = max(settings.damping_min, 10.0 * torch.finfo(theta.dtype).eps)
     selectable = all(hasattr(term, "select") for term in terms)
-    selectable_terms = cast(list[SelectableTerm], terms)  # read only where ``selectable``
     chunk = settings.chunk_size or DEFAULT_CHUNK_SIZE.get(device.type, DEFAULT_CHUNK_SIZE["cpu"])
     chunk = chunk if selectable else max(count, 1)
     out_theta, out_held = torch.empty_like(theta), torch.empty_like(theta, dtype=torch.bool)
@@ -946,10 +1082,10 @@ def _run(
             joining = torch.arange(queued, min(count, queued + chunk - size), device=device)
             queued += joining.numel()
             whole = joining.numel() == count  # the usual case: no copy of the terms
-            fresh_terms: list[Term] = terms if whole else [term.select(joining) for term in selectable_terms]
+            fresh_terms: list[Term] = terms if whole else problem.system.select(terms, joining)
             fresh = _start(problem, fresh_terms, theta if whole else theta[joining], joining, settings)
             work = fresh if work is None else work.cat(fresh)
-            local = fresh_terms if work is fresh else [term.select(work.columns) for term in selectable_terms]
+            local = fresh_terms if work is fresh else problem.system.select(terms, work.columns)
         assert work is not None
         bound = ((work.theta <= lower) & (work.at.gradient > 0)) | ((work.theta >= upper) & (work.at.gradient < 0))
         bound = bound if held is None else always | bound
@@ -967,7 +1103,7 @@ def _run(
         remaining = int(going.sum())
         size = work.theta.shape[0]
         refill = queued < count and remaining <= chunk // 2
-        compact = selectable and 4 * (size - remaining) >= size and size >= COMPACT_MIN_SAMPLES
+        compact = selectable and 4 * (size - remaining) >= size and size >= problem.system.compact_min
         tail = selectable and problem.floats is not None and queued == count
         tail &= remaining <= FLOAT_TAIL_SAMPLES
         if remaining < size and (remaining == 0 or refill or compact or tail):
@@ -980,7 +1116,7 @@ def _run(
             out_unit_iterations[places] = work.unit_iterations[finished]
             keep = going.nonzero()[:, 0]
             work = work.select(keep)
-            local = [term.select(work.columns) for term in selectable_terms] if selectable else local
+            local = problem.system.select(terms, work.columns) if selectable else local
             bound = bound[keep]
             size = remaining
         if size == 0:
@@ -1017,8 +1153,9 @@ def _run(
             settings.projection_passes,
             units,
             settings.damping_scale == "joint",
+            problem.system,
         )
-        evaluation = _evaluate(problem, local, candidate)
+        evaluation = problem.system.evaluate(problem, local, candidate)
         active = work.active
         accept = active & (evaluation.cost < work.at.cost)
         tiny_step = units.reduce((candidate - work.theta).abs(), "max") <= settings.step_tolerance
