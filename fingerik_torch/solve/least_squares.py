@@ -1057,6 +1057,8 @@ def _run(
     """The loop over the samples of ``theta`` ``(N, D)``, streamed through the working set (module docstring);
     ``race``: see ``solve_least_squares``."""
     units = problem.units
+    if settings.predicted_tolerance > 0.0 and problem.system is not BLOCK_DIAGONAL:
+        raise ValueError("LeastSquaresSettings.predicted_tolerance serves solve_least_squares problems, not a sequence")
     raced = torch.zeros(max(1, theta.shape[0] // race), units.count, dtype=torch.int32, device=theta.device)
     count, dof = theta.shape
     device = theta.device
@@ -1155,6 +1157,16 @@ def _run(
             settings.damping_scale == "joint",
             problem.system,
         )
+        if settings.predicted_tolerance > 0.0:  # units whose step is predicted flat stop where they are, unevaluated
+            slope = units.reduce(work.at.gradient * (candidate - work.theta), "sum")  # g^T d of each unit
+            predicted = work.active & (slope.abs() <= settings.predicted_tolerance * work.at.cost)
+            if problem.judged is not None:  # not a unit with a tolerance group (its test, or the flat cost's)
+                predicted &= ~problem.judged[: units.count]
+            work.converged |= predicted
+            work.active ^= predicted  # predicted is within active
+            candidate = torch.where(units.spread(predicted), work.theta, candidate)
+            if not bool(work.active.any()):
+                continue
         evaluation = problem.system.evaluate(problem, local, candidate)
         active = work.active
         accept = active & (evaluation.cost < work.at.cost)

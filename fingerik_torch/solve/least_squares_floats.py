@@ -271,6 +271,15 @@ class _Units:
                 top[unit] = value
         return top
 
+    def sums(self, values: list[float]) -> list[float]:
+        """Each unit's sum of ``values`` ``(D,)``, in the joints' order."""
+        if self.label_list is None:
+            return [sum(values)]
+        totals = [0.0] * self.count
+        for unit, value in zip(self.label_list, values, strict=True):
+            totals[unit] += value
+        return totals
+
 
 _units_cache: dict[int, tuple[Units, _Units]] = {}
 
@@ -943,6 +952,7 @@ def solve_floats(
         if term.tolerance is not None:
             groups = term.weight.shape[0] * (3 if term.per_coordinate else 1)
             judged += [0] * groups if term.unit is None else term.unit.tolist()
+    tolerance_units = set(judged)
     if damping is None:  # ``settings.unit_damping``, or ``settings.damping`` for every unit
         damping = settings.unit_damping or [settings.damping] * count
         if len(damping) != count:
@@ -1021,14 +1031,35 @@ def solve_floats(
                         settings.projection_passes,
                         joint_scale,
                     )
+        candidate_floats = candidate.tolist()
+        tolerance = settings.cost_tolerance
+        if settings.predicted_tolerance > 0.0:  # units whose step is predicted flat stop where they are, unevaluated
+            slopes = units.sums(
+                [
+                    slope * (new - old)
+                    for slope, new, old in zip(gradient_floats, candidate_floats, theta_floats, strict=True)
+                ]
+            )  # g^T d of each unit
+            flat_slopes = [
+                unit
+                for unit in range(count)
+                if active[unit]
+                and unit not in tolerance_units
+                and abs(slopes[unit]) <= settings.predicted_tolerance * cost[unit]
+            ]  # not a unit with a tolerance group (its test, or the flat cost's)
+            for unit in flat_slopes:
+                converged[unit], active[unit] = True, False
+                candidate[unit_joints[unit]] = theta[unit_joints[unit]]
+            if not any(active):
+                break
+            if flat_slopes:
+                candidate_floats = candidate.tolist()
         new_cost, new_gradient, new_normal, new_pending, (new_met, new_squares), new_tips = _evaluate(
             tree, arrays, candidate, second, count, rows
         )
-        candidate_floats = candidate.tolist()
         change = units.largest([abs(new - old) for new, old in zip(candidate_floats, theta_floats, strict=True)])
         gained = [False] * (count + 1)  # some tolerance group came closer by more than cost_tolerance of its own
         accepted = [new_cost[unit] < cost[unit] and active[unit] for unit in range(count)] + [False]
-        tolerance = settings.cost_tolerance
         for group, (unit, old, new) in enumerate(zip(judged, squares, new_squares, strict=True)):
             if old - new > tolerance * old:
                 gained[unit] = True

@@ -58,6 +58,12 @@ class LeastSquaresSettings:
         max_iterations: steps per sample (0 returns the projected initial joints).
         cost_tolerance: a step that changes a unit's cost by at most this fraction (either way) ends the unit,
             unless a group of a term with a tolerance came closer by more than this fraction of its own.
+        predicted_tolerance: where > 0, a unit whose step d changes its cost to first order by at most this
+            fraction of it, abs(g^T d), also ends, at its joints and before the step is evaluated (not a unit with
+            a group of a term with a tolerance: it stops on that or on the flat cost). Where the model curves up
+            along d (d^T (H + S) d >= 0), -g^T d bounds the decrease that the undamped model predicts,
+            -g^T d - 1/2 d^T (H + S) d: for problems without a tolerance whose iteration ends at a minimum, where
+            that last evaluation would only confirm it (``solve_least_squares`` problems, not a sequence's frames).
         gradient_tolerance: a projected gradient within this (cost per radian) ends a unit.
         step_tolerance: a step within this (radians) ends a unit.
         projection_passes: solves per step at most, each putting the joints that left their range on it.
@@ -82,6 +88,7 @@ class LeastSquaresSettings:
     damping_max: float = 1e8
     max_iterations: int = 100
     cost_tolerance: float = 1e-10
+    predicted_tolerance: float = 0.0
     gradient_tolerance: float = 1e-12
     step_tolerance: float = 1e-10
     projection_passes: int = 4
@@ -111,7 +118,7 @@ class LeastSquaresSettings:
             )
         if self.jacobian not in ("model", "differences"):
             raise ValueError(f"LeastSquaresSettings.jacobian must be 'model' or 'differences', got {self.jacobian!r}")
-        for name in ("cost_tolerance", "gradient_tolerance", "step_tolerance"):
+        for name in ("cost_tolerance", "predicted_tolerance", "gradient_tolerance", "step_tolerance"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"LeastSquaresSettings.{name} must be a finite number >= 0, got {value!r}")

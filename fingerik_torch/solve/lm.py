@@ -121,7 +121,8 @@ def core_settings(
     moves ``several_tips`` (tips of very different weights; else the mean diagonal: one tip, one weight), the
     initial damping of a ``warm`` start (the caller's initial guess) or of the default one, per unit by its
     ``determined`` flag (``initial_damping``), no gradient test, and a unit at a minimum when a step changes its cost
-    by rounding (kept per settings: both are frozen)."""
+    by rounding (with Newton's steps, also where its step's first-order change is a fraction of the cost's rounding,
+    without evaluating it: ``predicted_tolerance``; kept per settings: both are frozen)."""
     damping, unit_damping = initial_damping(settings, warm, determined)
     return LeastSquaresSettings(
         damping=damping,
@@ -134,6 +135,7 @@ def core_settings(
         gradient_tolerance=0.0,
         step_tolerance=settings.step_tolerance,
         second_order=newton,
+        predicted_tolerance=_PREDICTED * torch.finfo(dtype).eps if newton else 0.0,
         damping_scale="joint" if several_tips else "mean",
         chunk_size=chunk,
         jacobian=settings.jacobian,
@@ -162,6 +164,10 @@ def determined_units(model: KinematicModel, structure: Structure) -> tuple[bool,
 
 _ROUNDING = 16.0
 """A step that changes a unit's cost by at most this many eps of the dtype (relative) ends it: a minimum."""
+_PREDICTED = 0.125
+"""With Newton's steps, a step whose first-order change in its unit's cost is at most this many eps (relative) ends
+the unit unevaluated: at 1 eps, joints up to 1e-7 rad from where the evaluated step would end on the latency suite's
+cold unreachable targets (a flat minimum), under 1e-8 at this."""
 
 
 def _run(
