@@ -73,6 +73,7 @@ from ..tree.protocol import JacobianEntries, KinematicModel
 from .least_squares_curvature import TreeCurvature, tree_curvature
 from .least_squares_problem import (
     JOINT_SCALE_MIN,
+    PREDICTED_AFTER,
     JointResidual,
     LeastSquaresSettings,
     LeastSquaresSolution,
@@ -804,7 +805,8 @@ def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) 
 class _Work:
     """The working set, samples first: joints ``(n, D)``, the ``_Evaluation`` there, per unit ``(n, C)`` the damping,
     whether it is still iterating and whether it stopped by a test, iterations ``(n,)``, each sample's place in
-    the batch ``(n,)`` and each unit's iterations ``(n, C)``."""
+    the batch ``(n,)``, each unit's iterations ``(n, C)`` and whether its next step is tested for a predicted flat
+    cost ``(n, C)`` (``PREDICTED_AFTER``)."""
 
     theta: Tensor
     at: _Evaluation
@@ -814,6 +816,7 @@ class _Work:
     iterations: Tensor
     columns: Tensor
     unit_iterations: Tensor
+    near: Tensor
 
     def select(self, index: Tensor) -> _Work:
         """The samples ``index`` of the working set."""
@@ -892,6 +895,7 @@ def _start(
         torch.zeros(count, dtype=torch.int32, device=theta.device),
         columns,
         torch.zeros(count, units, dtype=torch.int32, device=theta.device),
+        flags.clone(),
     )
 
 
@@ -1129,7 +1133,7 @@ def _run(
         if tail:  # the last few samples go on on floats from where they are (no torch overhead per op)
             from .least_squares_floats import solve_few
 
-            state = (work.damping, work.active, work.iterations)
+            state = (work.damping, work.active, work.iterations, work.near)
             tree = cast("FloatTree", problem.floats)  # ``tail`` is only where there is one
             problems = work.columns // race if race > 1 else None
             groups = problem.group_units
@@ -1159,7 +1163,7 @@ def _run(
         )
         if settings.predicted_tolerance > 0.0:  # units whose step is predicted flat stop where they are, unevaluated
             slope = units.reduce(work.at.gradient * (candidate - work.theta), "sum")  # g^T d of each unit
-            predicted = work.active & (slope.abs() <= settings.predicted_tolerance * work.at.cost)
+            predicted = work.active & work.near & (slope.abs() <= settings.predicted_tolerance * work.at.cost)
             if problem.judged is not None:  # not a unit with a tolerance group (its test, or the flat cost's)
                 predicted &= ~problem.judged[: units.count]
             work.converged |= predicted
@@ -1175,6 +1179,9 @@ def _run(
         if device.type != "cpu" or bool(flat.any()):  # on the CPU, no unit flat (most passes): nothing to test
             flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
         stuck = (active ^ accept) & (work.damping >= settings.damping_max)  # accept is within active
+        if settings.predicted_tolerance > 0.0:  # the units whose step is tested next (``PREDICTED_AFTER``)
+            near = accept & (work.at.cost - evaluation.cost <= PREDICTED_AFTER * work.at.cost)
+            work.near = torch.where(active, near, work.near)
         work.take(candidate, evaluation, accept, problem, in_place)
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
         work.damping = torch.where(active, (work.damping * factor).clamp(floor, settings.damping_max), work.damping)

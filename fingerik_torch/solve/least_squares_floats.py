@@ -43,6 +43,7 @@ from ..tree.tree import KinematicTree
 from .float_code import Compiled, FloatCode, JointCode, compile_kinematics
 from .least_squares_problem import (
     JOINT_SCALE_MIN,
+    PREDICTED_AFTER,
     JointResidual,
     LeastSquaresSettings,
     LeastSquaresSolution,
@@ -932,11 +933,13 @@ def solve_floats(
     units: _Units | None = None,
     damping: Sequence[float] | None = None,
     active: Sequence[bool] | None = None,
+    near: Sequence[bool] | None = None,
 ) -> FloatSolution:
     """``solve_least_squares`` of one sample of the terms ``arrays`` (``_terms``, ``tip_term``). Each unit has
     its own damping, acceptance and stopping tests, and its own block of the step (the units share no residual
     group). ``damping`` and ``active`` (per unit): the state of a sample that the batched loop hands on mid-way
-    (its damping so far, the units still iterating; default: ``settings.damping``, all). NumPy's
+    (its damping so far, the units still iterating; default: ``settings.damping``, all), and ``near``, the units whose
+    next step is tested for a predicted flat cost (``PREDICTED_AFTER``; default: none). NumPy's
     invalid-value state is off inside: a failed factorization, ``_cholesky_solve``'s test, is NaN."""
     units = units or _Units(1, (slice(None),))
     count = units.count
@@ -961,6 +964,7 @@ def solve_floats(
     floor = max(settings.damping_min, 10.0 * _EPS)
     iterations, converged, active = 0, [False] * count, [True] * count if active is None else list(active)
     unit_iterations = [0] * count
+    near = [False] * count if near is None else list(near)
     # with several units (the only case that reads them) each unit's joints are an index array and members is set
     unit_joints = cast(tuple[np.ndarray, ...], units.joints)
     unit_members = cast(np.ndarray, units.members)
@@ -1033,7 +1037,7 @@ def solve_floats(
                     )
         candidate_floats = candidate.tolist()
         tolerance = settings.cost_tolerance
-        if settings.predicted_tolerance > 0.0:  # units whose step is predicted flat stop where they are, unevaluated
+        if settings.predicted_tolerance > 0.0 and any(near):  # units whose step is predicted flat stop, unevaluated
             slopes = units.sums(
                 [
                     slope * (new - old)
@@ -1044,6 +1048,7 @@ def solve_floats(
                 unit
                 for unit in range(count)
                 if active[unit]
+                and near[unit]
                 and unit not in tolerance_units
                 and abs(slopes[unit]) <= settings.predicted_tolerance * cost[unit]
             ]  # not a unit with a tolerance group (its test, or the flat cost's)
@@ -1076,6 +1081,7 @@ def solve_floats(
             tiny_step = change[unit] <= settings.step_tolerance
             flat = abs(cost[unit] - new_cost[unit]) <= settings.cost_tolerance * cost[unit] and not gained[unit]
             stuck = not accept and damping[unit] >= settings.damping_max
+            near[unit] = accept and cost[unit] - new_cost[unit] <= PREDICTED_AFTER * cost[unit]
             if accept:
                 taken.append(unit)
                 cost[unit], met[unit] = new_cost[unit], new_met[unit]
@@ -1132,23 +1138,24 @@ def solve_few(
     settings: LeastSquaresSettings,
     units: Units,
     group_units: Sequence[Tensor | None],
-    state: tuple[Tensor, Tensor, Tensor] | None = None,
+    state: tuple[Tensor, Tensor, Tensor, Tensor] | None = None,
     problems: Tensor | None = None,
 ) -> LeastSquaresSolution:
     """``solve_least_squares`` of a few samples ``(N, D)``, one after the other on floats, with ``units`` and each
     term's groups' units (``least_squares_problem.group_units``, None for one unit); ``state``: where the
-    batched loop hands samples on mid-way, their damping and units still iterating ``(N, C)`` and iterations so
-    far ``(N,)`` (the iterations returned count them, each unit's only its steps here; a unit not iterating is
-    not converged here); ``problems`` ``(N,)``: samples of one label are starts of one problem
-    (``solve_least_squares``'s ``race``): a unit met in one does not iterate in the later ones."""
+    batched loop hands samples on mid-way, their damping and units still iterating ``(N, C)``, iterations so far
+    ``(N,)`` and units whose next step is tested for a predicted flat cost ``(N, C)`` (the iterations returned
+    count them, each unit's only its steps here; a unit not iterating is not converged here); ``problems``
+    ``(N,)``: samples of one label are starts of one problem (``solve_least_squares``'s ``race``): a unit met in
+    one does not iterate in the later ones."""
     lower_floats, upper_floats = lower.detach().double().numpy(), upper.detach().double().numpy()
     dof = initial.shape[1]
     always = np.zeros(dof, dtype=bool) if held is None else held.cpu().numpy()
     starts = initial.detach().double().numpy()
     split = _Units.of(units)
     tips = tree.tip_frame.shape[0]
-    damping, active, done = (None, None, [0] * initial.shape[0]) if state is None else (
-        state[0].double().tolist(), state[1].tolist(), state[2].tolist()
+    damping, active, done, near = (None, None, [0] * initial.shape[0], None) if state is None else (
+        state[0].double().tolist(), state[1].tolist(), state[2].tolist(), state[3].tolist()
     )  # fmt: skip
     labels = None if problems is None else problems.tolist()
     met: dict[int, list[bool]] = {}  # each problem's units met so far
@@ -1169,6 +1176,7 @@ def solve_few(
             split,
             None if damping is None else damping[i],
             going,
+            None if near is None else near[i],
         )
         if labels is not None:
             met[labels[i]] = [before or now for before, now in zip(own, outcome.met, strict=True)]

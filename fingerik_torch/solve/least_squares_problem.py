@@ -43,6 +43,10 @@ __all__ = [
 
 
 JOINT_SCALE_MIN = 1e-3
+PREDICTED_AFTER = 1e-6
+"""With ``LeastSquaresSettings.predicted_tolerance``, a unit's step is tested only after an accepted step that lowered
+its cost by at most this fraction of it: Newton's steps converge quadratically, so the step after a larger decrease
+is not flat to rounding, and the test's cost per step is spared until the end."""
 """With ``damping_scale="joint"``, a joint's damping scale is at least this fraction of its unit's mean diagonal."""
 
 
@@ -60,7 +64,8 @@ class LeastSquaresSettings:
             unless a group of a term with a tolerance came closer by more than this fraction of its own.
         predicted_tolerance: where > 0, a unit whose step d changes its cost to first order by at most this
             fraction of it, abs(g^T d), also ends, at its joints and before the step is evaluated (not a unit with
-            a group of a term with a tolerance: it stops on that or on the flat cost). Where the model curves up
+            a group of a term with a tolerance: it stops on that or on the flat cost; tested after a step that
+            lowered its cost by at most ``PREDICTED_AFTER`` of it). Where the model curves up
             along d (d^T (H + S) d >= 0), -g^T d bounds the decrease that the undamped model predicts,
             -g^T d - 1/2 d^T (H + S) d: for problems without a tolerance whose iteration ends at a minimum, where
             that last evaluation would only confirm it (``solve_least_squares`` problems, not a sequence's frames).
