@@ -1063,6 +1063,8 @@ def _run(
     units = problem.units
     if settings.predicted_tolerance > 0.0 and problem.system is not BLOCK_DIAGONAL:
         raise ValueError("LeastSquaresSettings.predicted_tolerance serves solve_least_squares problems, not a sequence")
+    untested = problem.judged[: units.count] if problem.judged is not None else None  # units with a tolerance group
+    predicting = settings.predicted_tolerance > 0.0 and not (untested is not None and bool(untested.all()))
     raced = torch.zeros(max(1, theta.shape[0] // race), units.count, dtype=torch.int32, device=theta.device)
     count, dof = theta.shape
     device = theta.device
@@ -1161,15 +1163,15 @@ def _run(
             settings.damping_scale == "joint",
             problem.system,
         )
-        if settings.predicted_tolerance > 0.0:  # units whose step is predicted flat stop where they are, unevaluated
+        if predicting:  # units whose step is predicted flat stop where they are, unevaluated
             slope = units.reduce(work.at.gradient * (candidate - work.theta), "sum")  # g^T d of each unit
             predicted = work.active & work.near & (slope.abs() <= settings.predicted_tolerance * work.at.cost)
-            if problem.judged is not None:  # not a unit with a tolerance group (its test, or the flat cost's)
-                predicted &= ~problem.judged[: units.count]
+            if untested is not None:  # not a unit with a tolerance group (its test, or the flat cost's)
+                predicted &= ~untested
             work.converged |= predicted
             work.active ^= predicted  # predicted is within active
             candidate = torch.where(units.spread(predicted), work.theta, candidate)
-            if not bool(work.active.any()):
+            if device.type == "cpu" and not bool(work.active.any()):  # (elsewhere, no sync: evaluated, not taken)
                 continue
         evaluation = problem.system.evaluate(problem, local, candidate)
         active = work.active
@@ -1179,7 +1181,7 @@ def _run(
         if device.type != "cpu" or bool(flat.any()):  # on the CPU, no unit flat (most passes): nothing to test
             flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
         stuck = (active ^ accept) & (work.damping >= settings.damping_max)  # accept is within active
-        if settings.predicted_tolerance > 0.0:  # the units whose step is tested next (``PREDICTED_AFTER``)
+        if predicting:  # the units whose step is tested next (``PREDICTED_AFTER``)
             near = accept & (work.at.cost - evaluation.cost <= PREDICTED_AFTER * work.at.cost)
             work.near = torch.where(active, near, work.near)
         work.take(candidate, evaluation, accept, problem, in_place)
