@@ -57,7 +57,8 @@ whether a projection pass put a new joint on a bound). A unit stops when every g
 terms with a ``tolerance`` is within it, when a step changes its cost by at most ``cost_tolerance``
 relative (lowers it, or raises it by rounding at a minimum), its projected gradient is within
 ``gradient_tolerance``, its step is within ``step_tolerance``, or mu reaches ``damping_max`` (a minimum to
-rounding): converged; a sample stops when all its units have, or at ``max_iterations``: not converged.
+rounding), or, with ``predicted_tolerance``, before a step whose first-order change in its cost is within it is
+evaluated: converged; a sample stops when all its units have, or at ``max_iterations``: not converged.
 """
 
 from __future__ import annotations

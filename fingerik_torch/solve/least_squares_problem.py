@@ -43,11 +43,11 @@ __all__ = [
 
 
 JOINT_SCALE_MIN = 1e-3
+"""With ``damping_scale="joint"``, a joint's damping scale is at least this fraction of its unit's mean diagonal."""
 PREDICTED_AFTER = 1e-6
 """With ``LeastSquaresSettings.predicted_tolerance``, a unit's step is tested only after an accepted step that lowered
 its cost by at most this fraction of it: Newton's steps converge quadratically, so the step after a larger decrease
 is not flat to rounding, and the test's cost per step is spared until the end."""
-"""With ``damping_scale="joint"``, a joint's damping scale is at least this fraction of its unit's mean diagonal."""
 
 
 @dataclass(frozen=True)

@@ -167,7 +167,7 @@ _ROUNDING = 16.0
 _PREDICTED = 0.125
 """With Newton's steps, a step whose first-order change in its unit's cost is at most this many eps (relative) ends
 the unit unevaluated: at 1 eps, joints up to 1e-7 rad from where the evaluated step would end on the latency suite's
-cold unreachable targets (a flat minimum), under 1e-8 at this."""
+cold unreachable targets (a flat minimum), at most 2.1e-8 at this."""
 
 
 def _run(
