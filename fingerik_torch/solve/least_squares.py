@@ -57,7 +57,8 @@ whether a projection pass put a new joint on a bound). A unit stops when every g
 terms with a ``tolerance`` is within it, when a step changes its cost by at most ``cost_tolerance``
 relative (lowers it, or raises it by rounding at a minimum), its projected gradient is within
 ``gradient_tolerance``, its step is within ``step_tolerance``, or mu reaches ``damping_max`` (a minimum to
-rounding): converged; a sample stops when all its units have, or at ``max_iterations``: not converged.
+rounding), or, with ``predicted_tolerance``, before a step whose first-order change in its cost is within it is
+evaluated: converged; a sample stops when all its units have, or at ``max_iterations``: not converged.
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ from ..tree.protocol import JacobianEntries, KinematicModel
 from .least_squares_curvature import TreeCurvature, tree_curvature
 from .least_squares_problem import (
     JOINT_SCALE_MIN,
+    PREDICTED_AFTER,
     JointResidual,
     LeastSquaresSettings,
     LeastSquaresSolution,
@@ -804,7 +806,8 @@ def _gained(before: Tensor, after: Tensor, tolerance: float, problem: _Problem) 
 class _Work:
     """The working set, samples first: joints ``(n, D)``, the ``_Evaluation`` there, per unit ``(n, C)`` the damping,
     whether it is still iterating and whether it stopped by a test, iterations ``(n,)``, each sample's place in
-    the batch ``(n,)`` and each unit's iterations ``(n, C)``."""
+    the batch ``(n,)``, each unit's iterations ``(n, C)`` and whether its next step is tested for a predicted flat
+    cost ``(n, C)`` (``PREDICTED_AFTER``)."""
 
     theta: Tensor
     at: _Evaluation
@@ -814,6 +817,7 @@ class _Work:
     iterations: Tensor
     columns: Tensor
     unit_iterations: Tensor
+    near: Tensor
 
     def select(self, index: Tensor) -> _Work:
         """The samples ``index`` of the working set."""
@@ -892,6 +896,7 @@ def _start(
         torch.zeros(count, dtype=torch.int32, device=theta.device),
         columns,
         torch.zeros(count, units, dtype=torch.int32, device=theta.device),
+        flags.clone(),
     )
 
 
@@ -1057,6 +1062,10 @@ def _run(
     """The loop over the samples of ``theta`` ``(N, D)``, streamed through the working set (module docstring);
     ``race``: see ``solve_least_squares``."""
     units = problem.units
+    if settings.predicted_tolerance > 0.0 and problem.system is not BLOCK_DIAGONAL:
+        raise ValueError("LeastSquaresSettings.predicted_tolerance serves solve_least_squares problems, not a sequence")
+    untested = problem.judged[: units.count] if problem.judged is not None else None  # units with a tolerance group
+    predicting = settings.predicted_tolerance > 0.0 and not (untested is not None and bool(untested.all()))
     raced = torch.zeros(max(1, theta.shape[0] // race), units.count, dtype=torch.int32, device=theta.device)
     count, dof = theta.shape
     device = theta.device
@@ -1127,7 +1136,7 @@ def _run(
         if tail:  # the last few samples go on on floats from where they are (no torch overhead per op)
             from .least_squares_floats import solve_few
 
-            state = (work.damping, work.active, work.iterations)
+            state = (work.damping, work.active, work.iterations, work.near)
             tree = cast("FloatTree", problem.floats)  # ``tail`` is only where there is one
             problems = work.columns // race if race > 1 else None
             groups = problem.group_units
@@ -1155,6 +1164,16 @@ def _run(
             settings.damping_scale == "joint",
             problem.system,
         )
+        if predicting:  # units whose step is predicted flat stop where they are, unevaluated
+            slope = units.reduce(work.at.gradient * (candidate - work.theta), "sum")  # g^T d of each unit
+            predicted = work.active & work.near & (slope.abs() <= settings.predicted_tolerance * work.at.cost)
+            if untested is not None:  # not a unit with a tolerance group (its test, or the flat cost's)
+                predicted &= ~untested
+            work.converged |= predicted
+            work.active ^= predicted  # predicted is within active
+            candidate = torch.where(units.spread(predicted), work.theta, candidate)
+            if device.type == "cpu" and not bool(work.active.any()):  # (elsewhere, no sync: evaluated, not taken)
+                continue
         evaluation = problem.system.evaluate(problem, local, candidate)
         active = work.active
         accept = active & (evaluation.cost < work.at.cost)
@@ -1163,6 +1182,9 @@ def _run(
         if device.type != "cpu" or bool(flat.any()):  # on the CPU, no unit flat (most passes): nothing to test
             flat &= ~_gained(work.at.squares, evaluation.squares, settings.cost_tolerance, problem)
         stuck = (active ^ accept) & (work.damping >= settings.damping_max)  # accept is within active
+        if predicting:  # the units whose step is tested next (``PREDICTED_AFTER``)
+            near = accept & (work.at.cost - evaluation.cost <= PREDICTED_AFTER * work.at.cost)
+            work.near = torch.where(active, near, work.near)
         work.take(candidate, evaluation, accept, problem, in_place)
         factor = torch.where(accept, settings.damping_decrease, settings.damping_increase)
         work.damping = torch.where(active, (work.damping * factor).clamp(floor, settings.damping_max), work.damping)
