@@ -51,17 +51,6 @@ EVALUATION_FRAMES = 2048
 """On the CPU the frames are evaluated in blocks of whole sequences of at most this many frames: the
 intermediates (each frame's dense Jacobian and Gauss-Newton rows) then stay in the cache."""
 
-CYCLIC_MAX_ENTRIES = 1536
-"""A block's bands are solved by cyclic reduction (``banded.cyclic_solve``: about log2(F) levels of ops batched
-over the frames) where its systems' blocks hold at most this many entries in all (k S b^2), else by the block
-Cholesky recurrence (``banded.BlockTridiagonal``: F steps): the recurrence's cost is its F steps' per-op overhead
-where the blocks are small, the reduction's its larger products where they are not (120 frames, one thread,
-recurrence / reduction: 4.5-4.8x for 16 systems of 1 joint or 8 of 2, 1.6x for 16 of 4, 1.8x for 2 of 16, 1.3x
-at 1024 (4 of 16) and 968 (2 of 22), 0.96x at 2048 (8 of 16), 0.88x at 1936 (4 of 22), 0.7x at 4096 (16 of 16))."""
-EVALUATION_FRAMES = 2048
-"""On the CPU the frames are evaluated in blocks of whole sequences of at most this many frames: the
-intermediates (each frame's dense Jacobian and Gauss-Newton rows) then stay in the cache."""
-
 CYCLIC_MAX_ENTRIES = 512
 """A block's bands are solved by cyclic reduction (``banded.cyclic_solve``: about log2(F) levels of ops batched
 over the frames) where its systems' blocks hold at most this many entries in all (k S b^2), else by the block
