@@ -174,6 +174,35 @@ def problem_cost(terms: Sequence[Term], links: Tensor, theta: Tensor) -> Tensor:
     return cast(Tensor, sum(term.residual(links, None, theta).cost() for term in terms))
 
 
+def _solve_block(
+    matrix: Tensor,
+    gradient: Tensor,
+    moved: Tensor | None,
+    free: Tensor,
+    shift: Tensor,
+    test: bool = False,
+    systems: int | None = None,
+) -> tuple[Tensor, Tensor | None]:
+    """The free joints' step ``(b, k, N)`` of a block of k units: ``matrix`` ``(b, b, k, N)`` restricted to the
+    ``free`` joints plus the damping ``shift`` (1 on the held joints) against the gradient ``(b, k, N)`` given the
+    held joints' ``moved`` (or None); 0 where the system is not positive definite, to rounding, and with ``test``
+    ``(k, N)`` whether each was (``solve_spd`` gives 0 for a system that is not; a zero right-hand side counts as
+    one), else None; ``systems``: see ``solve_spd``."""
+    if moved is not None:
+        gradient = gradient + (matrix * moved[None]).sum(1)
+    if matrix.device.type != "cpu" or not bool((free != 0).all()):  # the held joints' rows and columns out
+        system = matrix * (free[:, None] * free[None, :])
+    else:
+        system = matrix.clone()
+    system.diagonal(dim1=0, dim2=1).add_(shift.permute(1, 2, 0))
+    rhs = -gradient * free
+    if system.shape[0] == 1:  # one joint: a division (0 where the system is not positive)
+        solution = torch.where(system[0] > 0.0, rhs / system[0], 0.0)
+    else:
+        solution = solve_spd(system, rhs, systems)
+    return solution, (solution != 0).any(0) | (rhs == 0).all(0) if test else None
+
+
 class BlockDiagonal:
     """The structure of a sample's system in the loop (``_run``, ``_step``): block diagonal over its units, one
     ``(b, b)`` block per unit of b joints (the blocks of k units of one size ``(b, b, k, N)``, samples last). The
@@ -196,18 +225,8 @@ class BlockDiagonal:
         """``(b, k, N)`` the diagonal of a block ``(b, b, k, N)``."""
         return block.diagonal(dim1=0, dim2=1).permute(2, 0, 1)
 
-    def solve(
-        self,
-        matrix: Tensor,
-        gradient: Tensor,
-        moved: Tensor | None,
-        free: Tensor,
-        shift: Tensor,
-        test: bool = False,
-        systems: int | None = None,
-    ) -> tuple[Tensor, Tensor | None]:
-        """A block's damped step (``_solve_block``)."""
-        return _solve_block(matrix, gradient, moved, free, shift, test, systems)
+    solve = staticmethod(_solve_block)
+    """A block's damped step (``_solve_block``)."""
 
 
 BLOCK_DIAGONAL = BlockDiagonal()
@@ -652,35 +671,6 @@ def _evaluate(problem: _Problem, terms: Sequence[Term], theta: Tensor, shared: b
     if geometry is not None:
         curvature = geometry.curvature_blocks(columns, axes, cast(Tensor, force).permute(1, 2, 0), units)
     return _Evaluation(cost, gradient, blocks, curvature, met, squares)
-
-
-def _solve_block(
-    matrix: Tensor,
-    gradient: Tensor,
-    moved: Tensor | None,
-    free: Tensor,
-    shift: Tensor,
-    test: bool = False,
-    systems: int | None = None,
-) -> tuple[Tensor, Tensor | None]:
-    """The free joints' step ``(b, k, N)`` of a block of k units: ``matrix`` ``(b, b, k, N)`` restricted to the
-    ``free`` joints plus the damping ``shift`` (1 on the held joints) against the gradient ``(b, k, N)`` given the
-    held joints' ``moved`` (or None); 0 where the system is not positive definite, to rounding, and with ``test``
-    ``(k, N)`` whether each was (``solve_spd`` gives 0 for a system that is not; a zero right-hand side counts as
-    one), else None; ``systems``: see ``solve_spd``."""
-    if moved is not None:
-        gradient = gradient + (matrix * moved[None]).sum(1)
-    if matrix.device.type != "cpu" or not bool((free != 0).all()):  # the held joints' rows and columns out
-        system = matrix * (free[:, None] * free[None, :])
-    else:
-        system = matrix.clone()
-    system.diagonal(dim1=0, dim2=1).add_(shift.permute(1, 2, 0))
-    rhs = -gradient * free
-    if system.shape[0] == 1:  # one joint: a division (0 where the system is not positive)
-        solution = torch.where(system[0] > 0.0, rhs / system[0], 0.0)
-    else:
-        solution = solve_spd(system, rhs, systems)
-    return solution, (solution != 0).any(0) | (rhs == 0).all(0) if test else None
 
 
 def _step(
