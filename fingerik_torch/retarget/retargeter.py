@@ -69,7 +69,7 @@ from ..solve.least_squares import (
     solve_least_squares,
 )
 from ..solve.least_squares_curvature import TreeCurvature, tree_curvature
-from ..solve.least_squares_sequence import Temporal, solve_sequences
+from ..solve.least_squares_sequence import Temporal, solve_sequences, temporal_band
 from ..status import Status
 from ..tree.tree import KinematicTree
 from .config import DexConfig
@@ -581,13 +581,10 @@ class Retargeter(nn.Module):
         """The factored Hessian of each sequence's cost from the frames' Hessians ``(S, F, D, D)`` and the temporal
         term's, on the ``free`` ``(S, F, D)`` joints (the identity on the others), unit by unit (``units``: no term
         couples them, the Hessian is zero between them; one unit: the whole band)."""
-        frames = free.shape[1]
-        edges = torch.full((frames,), 2.0, dtype=free.dtype, device=free.device)
-        edges[-1] = 1.0  # the temporal terms that hold frame f: to f - 1 (or the initial) and to f + 1
-        weight = 2.0 * self.regularization
+        edges, weight = temporal_band(self.regularization, free.shape[1], free)
         diagonal = hessian * (free[..., :, None] * free[..., None, :])
-        diagonal = diagonal + torch.diag_embed(free * weight * edges[:, None] + (1.0 - free))
-        coupling = -weight * free[:, :-1] * free[:, 1:]
+        diagonal = diagonal + torch.diag_embed(free * edges[:, None] + (1.0 - free))
+        coupling = weight * free[:, :-1] * free[:, 1:]
         if units.count > 1:
             return banded.UnitTridiagonal.factor(diagonal, coupling, units.blocks)
         return banded.BlockTridiagonal.factor(diagonal, coupling)

@@ -45,7 +45,7 @@ from .least_squares import (
     problem_units,
 )
 
-__all__ = ["CYCLIC_MAX_ENTRIES", "EVALUATION_FRAMES", "Frames", "Temporal", "solve_sequences"]
+__all__ = ["CYCLIC_MAX_ENTRIES", "EVALUATION_FRAMES", "Frames", "Temporal", "solve_sequences", "temporal_band"]
 
 EVALUATION_FRAMES = 2048
 """On the CPU the frames are evaluated in blocks of whole sequences of at most this many frames: the
@@ -63,6 +63,16 @@ at 1024 (64 of 4), 0.7x for 16 of 16)."""
 def _cat(blocks: list[list[Tensor]]) -> list[Tensor]:
     """Each block of several evaluations' ``blocks`` (samples last) one after the other."""
     return [torch.cat(parts, -1) for parts in zip(*blocks, strict=True)]
+
+
+def temporal_band(regularization: float, frames: int, like: Tensor) -> tuple[Tensor, float]:
+    """The Hessian of regularization * sum_f |q_f - q_{f-1}|^2 over a sequence's ``frames`` frames, block tridiagonal
+    and the same for every joint: its diagonal ``(F,)`` (dtype and device of ``like``), 4 regularization, 2 at the
+    last frame (the terms that hold frame f: to f - 1, or the start, and to f + 1), and its coupling between
+    neighbours, -2 regularization."""
+    diagonal = like.new_full((frames,), 2.0 * regularization)
+    diagonal[:-1] *= 2.0
+    return diagonal, -2.0 * regularization
 
 
 @dataclass(frozen=True)
@@ -139,8 +149,7 @@ class Frames(BlockDiagonal):
             temporal.regularization * temporal.steps(joints).square().sum(1), "sum"
         )
         gradient = (at.gradient.reshape(joints.shape) + temporal.gradient(joints)).reshape(count, -1)
-        edges = theta.new_full((frames,), 2.0 * temporal.regularization)
-        edges[:-1] *= 2.0  # the terms that hold frame f: to f - 1 (or the start) and to f + 1
+        edges = temporal_band(temporal.regularization, frames, theta)[0]
         normal = []
         for block in at.normal:
             own = self._by_frames(block, count).clone()
@@ -184,7 +193,7 @@ class Frames(BlockDiagonal):
         positive definite, and with ``test`` ``(k, S)`` whether each is, else None (``systems``: unused, the
         recurrence rounds each system alike)."""
         frames, size, _, width, count = matrix.shape
-        coupling = -2.0 * self.regularization
+        coupling = temporal_band(self.regularization, frames, matrix)[1]
 
         def by_frames(values: Tensor) -> Tensor:  # (F, b, k, S)
             return values.view(frames, size, width, count)
